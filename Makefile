@@ -1,0 +1,34 @@
+# Two commands do all set-up on a fresh machine: `make demo` and `make test`.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+
+.PHONY: demo test install generated bench clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+# The main job: compile the paper's example and simulate it in closed loop.
+demo: $(STAMP)
+	$(BIN)/gdnmpc-gen check specs/quadrotor_attitude.yaml
+	$(BIN)/gdnmpc-gen compile specs/quadrotor_attitude.yaml -o out/quadrotor_attitude
+	$(BIN)/python examples/quadrotor_demo.py out/quadrotor_attitude
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+# Regenerate the committed golden output after a reviewed template change.
+generated: $(STAMP)
+	for s in specs/*.yaml; do $(BIN)/gdnmpc-gen compile $$s -o generated/$$(basename $$s .yaml) || exit 1; done
+
+bench: $(STAMP)
+	$(BIN)/python bench/derivation.py
+
+clean:
+	rm -rf $(VENV) out build dist

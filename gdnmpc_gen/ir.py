@@ -1,0 +1,245 @@
+"""The language-neutral program every emitter renders.
+
+Two kinds of kernel, both in three-address form over real numbers:
+
+* ``Kernel``: straight-line code. ``Lin`` is an affine combination, ``Mul`` a product,
+  ``Store`` writes an output element. This is all a polynomial needs, and after the
+  Taylor step every function of the model is a polynomial.
+* ``SeriesKernel``: a Taylor integrator (Jorba & Zou, heyoka). Every temporary is a
+  power series truncated at order M, stored as M+1 coefficients. The body runs once per
+  order k = 0..M-1: ``Lin`` acts coefficient-wise (its constant only at k = 0), ``Mul``
+  is the Cauchy product c[k] = sum_j a[j] b[k-j], and ``Rate`` closes the recurrence
+  x[k+1] = xdot[k] / (k+1). ``final`` (a sub-list of the body) runs once more at k = M to
+  complete the input series u[M].
+
+Operands are ``Const``, ``Temp`` (an earlier temporary) or ``Elem`` (an element of a
+named input array, flat row-major index). Nothing here knows SymPy.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Union
+
+
+@dataclass(frozen=True)
+class Const:
+    value: float
+
+
+@dataclass(frozen=True)
+class Temp:
+    id: int
+
+
+@dataclass(frozen=True)
+class Elem:
+    arg: str
+    index: int
+
+
+Operand = Union[Const, Temp, Elem]
+
+
+@dataclass(frozen=True)
+class Lin:
+    """dst = const + sum(coef * src)."""
+    dst: int
+    const: float
+    terms: tuple[tuple[float, Operand], ...]
+
+
+@dataclass(frozen=True)
+class Mul:
+    """dst = a * b (a Cauchy product inside a SeriesKernel)."""
+    dst: int
+    a: Operand
+    b: Operand
+
+
+@dataclass(frozen=True)
+class Store:
+    """arg[index] = src (inside a SeriesKernel: the k-th coefficient of output `arg`)."""
+    arg: str
+    index: int
+    src: Operand
+
+
+@dataclass(frozen=True)
+class Rate:
+    """Series of state `arg` (`x` or `lam`), element `index`: coef[k+1] = src[k] / (k+1)."""
+    arg: str
+    index: int
+    src: Operand
+
+
+Stmt = Union[Lin, Mul, Store, Rate]
+
+
+@dataclass(frozen=True)
+class Tensor:
+    name: str
+    shape: tuple[int, ...]
+    doc: str = ""
+
+    @property
+    def size(self) -> int:
+        n = 1
+        for s in self.shape:
+            n *= s
+        return n
+
+
+@dataclass(frozen=True)
+class Kernel:
+    name: str
+    doc: str
+    inputs: tuple[Tensor, ...]
+    outputs: tuple[Tensor, ...]
+    body: tuple[Stmt, ...]
+    ntemps: int
+
+
+@dataclass(frozen=True)
+class SeriesKernel:
+    """Coefficients of x(t), lam(t) (outputs ``a``, ``b``: (M+1, NX)) and of the input
+    u(t) (output ``c``: (M+1, NU)) from x(0) = x0, lam(0) = lam0 (inputs, ``Elem('x0', i)``
+    only appears in the initial condition; the body refers to the series as
+    ``Elem('x', i)`` and ``Elem('lam', i)``)."""
+    name: str
+    doc: str
+    order: int
+    nx: int
+    nu: int
+    body: tuple[Stmt, ...]
+    final: tuple[Stmt, ...]
+    ntemps: int
+
+    @property
+    def inputs(self) -> tuple[Tensor, ...]:
+        return (Tensor("x0", (self.nx,)), Tensor("lam0", (self.nx,)))
+
+    @property
+    def outputs(self) -> tuple[Tensor, ...]:
+        m1 = self.order + 1
+        return (Tensor("a", (m1, self.nx)), Tensor("b", (m1, self.nx)), Tensor("c", (m1, self.nu)))
+
+
+@dataclass(frozen=True)
+class Program:
+    """Everything an emitter needs: the kernels and plain-number settings."""
+    name: str
+    description: str
+    tool_version: str
+    source: str
+    source_sha256: str
+    states: tuple[str, ...]
+    inputs: tuple[str, ...]
+    taylor_order: int
+    series_order: int
+    sample_time: float
+    step_size: float
+    tolerance: float
+    max_iterations: int
+    algorithm: str
+    kernels: tuple[Kernel, ...]
+    series: SeriesKernel
+    x_bar: tuple[float, ...] = field(default=())
+
+    @property
+    def nx(self) -> int:
+        return len(self.states)
+
+    @property
+    def nu(self) -> int:
+        return len(self.inputs)
+
+    def kernel(self, name: str) -> Kernel:
+        for k in self.kernels:
+            if k.name == name:
+                return k
+        raise KeyError(name)
+
+
+# ---------------------------------------------------------------------------------------
+# Checks and counts read off the IR
+
+
+def _operands(stmt: Stmt) -> tuple[Operand, ...]:
+    if isinstance(stmt, Lin):
+        return tuple(src for _, src in stmt.terms)
+    if isinstance(stmt, Mul):
+        return (stmt.a, stmt.b)
+    return (stmt.src,)
+
+
+def verify(kernel: Kernel | SeriesKernel) -> None:
+    """Raise ValueError unless every temporary is defined once, before use, and every
+    output element is written exactly once (a malformed IR is a compiler bug)."""
+    defined: set[int] = set()
+    if isinstance(kernel, Kernel):
+        inputs = {t.name: t.size for t in kernel.inputs}
+        outputs = {t.name: t.size for t in kernel.outputs}
+    else:
+        inputs = {"x": kernel.nx, "lam": kernel.nx}
+        outputs = {"c": kernel.nu}
+    written: dict[str, set[int]] = {name: set() for name in outputs}
+    rates: set[tuple[str, int]] = set()
+    for stmt in kernel.body:
+        for op in _operands(stmt):
+            if isinstance(op, Temp) and op.id not in defined:
+                raise ValueError(f"{kernel.name}: temp {op.id} used before definition")
+            if isinstance(op, Elem) and (op.arg not in inputs or not 0 <= op.index < inputs[op.arg]):
+                raise ValueError(f"{kernel.name}: bad input element {op}")
+        if isinstance(stmt, (Lin, Mul)):
+            if stmt.dst in defined or not 0 <= stmt.dst < kernel.ntemps:
+                raise ValueError(f"{kernel.name}: temp {stmt.dst} defined twice or out of range")
+            defined.add(stmt.dst)
+        elif isinstance(stmt, Store):
+            if stmt.arg not in outputs or stmt.index in written[stmt.arg]:
+                raise ValueError(f"{kernel.name}: bad or repeated store {stmt.arg}[{stmt.index}]")
+            written[stmt.arg].add(stmt.index)
+        elif isinstance(stmt, Rate):
+            rates.add((stmt.arg, stmt.index))
+    for name, size in outputs.items():
+        if written[name] != set(range(size)):
+            raise ValueError(f"{kernel.name}: output {name} not fully written")
+    if isinstance(kernel, SeriesKernel):
+        want = {(a, i) for a in ("x", "lam") for i in range(kernel.nx)}
+        if rates != want:
+            raise ValueError(f"{kernel.name}: every state and costate needs exactly one Rate")
+        body = set(kernel.body)
+        if not set(kernel.final) <= body:
+            raise ValueError(f"{kernel.name}: final must be a sub-list of body")
+
+
+def _lin_flops(stmt: Lin) -> int:
+    mults = sum(1 for c, _ in stmt.terms if abs(c) != 1.0)
+    adds = len(stmt.terms) - 1 + (1 if stmt.const != 0.0 else 0)
+    return mults + max(adds, 0)
+
+
+def flops(kernel: Kernel | SeriesKernel) -> int:
+    """Floating-point operations of one call (multiplications and additions)."""
+    if isinstance(kernel, Kernel):
+        return sum(_lin_flops(s) if isinstance(s, Lin) else 1 if isinstance(s, Mul) else 0
+                   for s in kernel.body)
+    total = 0
+    for k in range(kernel.order + 1):
+        stmts = kernel.body if k < kernel.order else kernel.final
+        for s in stmts:
+            if isinstance(s, Lin):
+                f = _lin_flops(s)
+                if k > 0 and s.const != 0.0:
+                    f -= 1
+                total += f
+            elif isinstance(s, Mul):
+                total += 2 * k + 1
+            elif isinstance(s, Rate) and k < kernel.order:
+                total += 1
+    return total
+
+
+def size(kernel: Kernel | SeriesKernel) -> int:
+    """Number of statements: the size of the generated code, independent of M."""
+    return len(kernel.body)
