@@ -1,0 +1,116 @@
+"""Multivariate Taylor polynomial of total degree N around x-bar (paper eq. 13).
+
+Polynomial entries take an exact path (expansion in d = x - x-bar, terms of total
+degree > N dropped), so an entry of degree <= N comes back unchanged. Other entries are
+expanded from their partial derivatives at x-bar; an entry whose derivatives are not
+finite and real there (log at 0, sqrt at 0, abs at 0, ...) is rejected, because its
+Taylor series does not exist and the controller's model would be meaningless.
+"""
+
+from __future__ import annotations
+
+from math import factorial
+
+import sympy as sp
+
+from .errors import SpecError
+from .model import Model
+
+#: Digits kept for irrational coefficients (sin(0.3), ...) before the IR turns them into doubles.
+DIGITS = 30
+
+_NON_ANALYTIC_AT_ZERO = (sp.Abs, sp.sign, sp.Heaviside)
+
+
+class NotAnalytic(ValueError):
+    """Internal: raised by `taylor_polynomial`; `expand_model` adds the spec location."""
+
+
+def _shifted(xs, x_bar):
+    ds = tuple(sp.Symbol(f"d{i}", real=True) for i in range(len(xs)))
+    return ds, {x: xb + d for x, xb, d in zip(xs, x_bar, ds)}, {d: x - xb for x, xb, d in zip(xs, x_bar, ds)}
+
+
+def _number(c: sp.Expr) -> sp.Expr:
+    """An exact rational stays exact; anything else becomes a DIGITS-digit Float."""
+    if c.has(sp.zoo, sp.nan, sp.oo, -sp.oo):
+        raise NotAnalytic("a derivative is infinite or undefined at x-bar")
+    if c.is_Rational:
+        return c
+    if not c.is_number:
+        raise NotAnalytic(f"coefficient {c} is not a number")
+    v = sp.N(c, DIGITS)
+    if v.has(sp.zoo, sp.nan, sp.oo, -sp.oo) or not v.is_real:
+        raise NotAnalytic("a derivative is not finite and real at x-bar")
+    return sp.Float(v, DIGITS)
+
+
+def _check_kinks(expr: sp.Expr, at: dict) -> None:
+    for node in sp.preorder_traversal(expr):
+        if isinstance(node, _NON_ANALYTIC_AT_ZERO) and sp.simplify(node.args[0].subs(at)) == 0:
+            raise NotAnalytic(f"{node.func.__name__.lower()} of an argument that is zero at x-bar")
+
+
+def _multi_indices(nvars: int, degree: int):
+    """Exponent tuples of total degree exactly `degree`, in a fixed order."""
+    if nvars == 0:
+        if degree == 0:
+            yield ()
+        return
+    for first in range(degree, -1, -1):
+        for rest in _multi_indices(nvars - 1, degree - first):
+            yield (first,) + rest
+
+
+def taylor_polynomial(expr: sp.Expr, xs, x_bar, order: int) -> sp.Expr:
+    """Taylor polynomial of `expr` (in the symbols `xs`) of total degree `order` at `x_bar`."""
+    expr = sp.sympify(expr)  # an Expr already; never user text
+    ds, to_d, to_x = _shifted(xs, x_bar)
+    at = {x: xb for x, xb in zip(xs, x_bar)}
+    free = [x for x in xs if x in expr.free_symbols]
+    if not free:
+        return _number(expr) if expr.is_number else expr
+    if expr.is_polynomial(*free):
+        poly = sp.Poly(sp.expand(expr.subs(to_d)), *[ds[xs.index(x)] for x in free])
+        kept = sp.Add(*(_number(c) * sp.Mul(*(g ** e for g, e in zip(poly.gens, mono)))
+                        for mono, c in poly.terms() if sum(mono) <= order))
+        return kept.subs(to_x)
+    _check_kinks(expr, at)
+    terms = []
+    # derivative cache keyed by multi-index over the free variables
+    cache = {(0,) * len(free): expr}
+    for degree in range(order + 1):
+        for alpha in _multi_indices(len(free), degree):
+            if alpha not in cache:
+                i = next(j for j, a in enumerate(alpha) if a > 0)
+                parent = alpha[:i] + (alpha[i] - 1,) + alpha[i + 1:]
+                cache[alpha] = sp.diff(cache[parent], free[i])
+            value = _number(cache[alpha].subs(at))
+            if value == 0:
+                continue
+            denom = 1
+            mono = sp.Integer(1)
+            for x, a in zip(free, alpha):
+                denom *= factorial(a)
+                mono *= (x - at[x]) ** a
+            terms.append(value / denom * mono)
+    return sp.Add(*terms)
+
+
+def expand_model(model: Model) -> tuple[sp.ImmutableMatrix, sp.ImmutableMatrix]:
+    """F~, G~ of the model; a non-analytic entry is a SpecError naming its spec key."""
+    xs = model.x
+
+    def one(expr, *entry):
+        try:
+            return taylor_polynomial(expr, xs, model.x_bar, model.taylor_order)
+        except NotAnalytic as exc:
+            origin = model.origin(*entry)
+            raise SpecError(f"not analytic at the expansion point x-bar = {list(model.x_bar)}: {exc}",
+                            file=model.source, key=origin.key if origin else f"dynamics.{entry[0]}",
+                            line=origin.line if origin else None) from None
+
+    F = sp.ImmutableMatrix(model.nx, 1, [one(model.F[i], "F", i) for i in range(model.nx)])
+    G = sp.ImmutableMatrix(model.nx, model.nu,
+                           [one(model.G[i, j], "G", i, j) for i in range(model.nx) for j in range(model.nu)])
+    return F, G
