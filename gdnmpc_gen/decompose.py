@@ -1,0 +1,124 @@
+"""SymPy polynomial -> elementary operations of the IR (the Taylor-integrator way).
+
+A polynomial is cut into affine combinations (`ir.Lin`) and binary products (`ir.Mul`);
+powers become products by repeated squaring. Every sub-expression is lowered once and
+reused (hash-consing on SymPy's structural equality: this is the common-subexpression
+elimination), and products are built left to right over SymPy's canonical factor order
+so monomials that share a prefix share its product. In a series kernel a product is a
+Cauchy product, O(k) at order k, so the cost of the recurrences is O(M^2) times the
+number of products, never the blow-up of expanding the coefficients symbolically.
+"""
+
+from __future__ import annotations
+
+import sympy as sp
+
+from . import ir
+from .errors import DerivationError
+
+
+def _real(c: sp.Expr) -> float:
+    return float(c)
+
+
+class Builder:
+    """Accumulates statements; `operand(expr)` lowers an expression and returns where it lives.
+
+    ``series=True`` builds the body of a SeriesKernel: numbers then have to become
+    constant series (a Lin with no terms), because Cauchy products act on series.
+    """
+
+    def __init__(self, leaves: dict[sp.Symbol, ir.Operand], *, series: bool = False):
+        self.leaves = dict(leaves)
+        self.series = series
+        self.stmts: list[ir.Stmt] = []
+        self.ntemps = 0
+        self._memo: dict[sp.Expr, ir.Operand] = {}
+        self._products: dict[tuple, ir.Operand] = {}
+
+    # -- statements -------------------------------------------------------------------
+    def _new(self) -> int:
+        self.ntemps += 1
+        return self.ntemps - 1
+
+    def lin(self, const: float, terms: list[tuple[float, ir.Operand]]) -> ir.Operand:
+        merged: dict[ir.Operand, float] = {}
+        for coef, op in terms:
+            if isinstance(op, ir.Const):  # only in scalar mode
+                const += coef * op.value
+                continue
+            merged[op] = merged.get(op, 0.0) + coef
+        kept = tuple((c, op) for op, c in merged.items() if c != 0.0)
+        if not self.series and not kept:
+            return ir.Const(const)
+        if const == 0.0 and len(kept) == 1 and kept[0][0] == 1.0:
+            return kept[0][1]
+        key = ("lin", const, kept)
+        if key not in self._products:
+            dst = self._new()
+            self.stmts.append(ir.Lin(dst, const, kept))
+            self._products[key] = ir.Temp(dst)
+        return self._products[key]
+
+    def mul(self, a: ir.Operand, b: ir.Operand) -> ir.Operand:
+        if isinstance(a, ir.Const):
+            return self.lin(0.0, [(a.value, b)])
+        if isinstance(b, ir.Const):
+            return self.lin(0.0, [(b.value, a)])
+        key = ("mul",) + tuple(sorted((a, b), key=repr))
+        if key not in self._products:
+            dst = self._new()
+            self.stmts.append(ir.Mul(dst, a, b))
+            self._products[key] = ir.Temp(dst)
+        return self._products[key]
+
+    # -- lowering ---------------------------------------------------------------------
+    def define(self, symbol: sp.Symbol, expr: sp.Expr) -> ir.Operand:
+        """Lower `expr` and let later expressions refer to it as `symbol` (staged lowering)."""
+        op = self.operand(expr)
+        self.leaves[symbol] = op
+        return op
+
+    def operand(self, expr: sp.Expr) -> ir.Operand:
+        if expr in self._memo:
+            return self._memo[expr]
+        op = self._lower(expr)
+        self._memo[expr] = op
+        return op
+
+    def _lower(self, expr: sp.Expr) -> ir.Operand:
+        if expr.is_Number:
+            return self.lin(_real(expr), []) if self.series else ir.Const(_real(expr))
+        if expr.is_Symbol:
+            if expr not in self.leaves:
+                raise DerivationError(f"internal: symbol {expr} has no value in this kernel")
+            return self.leaves[expr]
+        if expr.is_Add:
+            const, terms = 0.0, []
+            for arg in expr.args:
+                coef, rest = arg.as_coeff_Mul()
+                if rest == 1:
+                    const += _real(coef)
+                else:
+                    terms.append((_real(coef), self.operand(rest)))
+            return self.lin(const, terms)
+        if expr.is_Mul:
+            coef, rest = expr.as_coeff_Mul()
+            if coef != 1:
+                return self.lin(0.0, [(_real(coef), self.operand(rest))])
+            factors = rest.args
+            acc = self.operand(factors[0])
+            for i in range(1, len(factors)):
+                prefix = sp.Mul(*factors[: i + 1], evaluate=False)
+                if prefix in self._memo:
+                    acc = self._memo[prefix]
+                else:
+                    acc = self.mul(acc, self.operand(factors[i]))
+                    self._memo[prefix] = acc
+            return acc
+        if expr.is_Pow and expr.exp.is_Integer and expr.exp >= 2:
+            e = int(expr.exp)
+            half = self.operand(sp.Pow(expr.base, e // 2))
+            sq = self.mul(half, half)
+            return self.mul(sq, self.operand(expr.base)) if e % 2 else sq
+        raise DerivationError(f"internal: not a polynomial after the Taylor step: {expr}")

@@ -1,0 +1,75 @@
+"""Pontryagin's equations (6)-(7) of the Taylor model, derived from the Hamiltonian.
+
+H(x, lam, u) = 1/2 (x^T Q x + u^T R u) + lam^T (F~(x) + G~(x) u).
+
+* u* solves dH/du = R u + G~^T lam = 0. H is quadratic in u, so u* = -R^-1 (dH/du at u=0),
+  read off the derivative rather than written down (eq. 5).
+* xdot = dH/dlam = F~ + G~ u.
+* lamdot = -dH/dx, differentiated with u held fixed and evaluated at u = u*. Since
+  dH/du = 0 there, this equals the total derivative of H(x, u*(x, lam), lam) (envelope
+  theorem), and it keeps the costate equation as a sum of products of small pieces
+  (lam_k u_j dG_kj/dx_i) instead of the expanded form of eq. (4), which is what makes the
+  power-series recurrences cheap.
+
+The descent direction of Algorithms 1-3, with the paper's two slips corrected (see
+interface.md section 5): eq. (3) gives d(xdot)/d(lam) = -M with M = G~ R^-1 G~^T
+(not G^T R^-1 G as eq. (12) prints), so over a short interval dx_f/dlam_o ~ -Ts M and
+grad J ~ -2 Ts M Q_f (x_f - x_ref). Descent is therefore lam <- lam + mu d with
+d = M(x_o) Q_f (x_f - x_ref), the constant 2 Ts folded into mu.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import sympy as sp
+
+from .model import Model, costate_symbols, input_symbols, state_symbols
+
+
+@dataclass(frozen=True)
+class PMP:
+    x: tuple[sp.Symbol, ...]
+    lam: tuple[sp.Symbol, ...]
+    u: tuple[sp.Symbol, ...]
+    F: sp.ImmutableMatrix        # F~ (n, 1)
+    G: sp.ImmutableMatrix        # G~ (n, m)
+    Q: sp.ImmutableMatrix
+    R_inv: sp.ImmutableMatrix
+    Q_f: sp.ImmutableMatrix
+    H: sp.Expr
+    GT_lam: tuple[sp.Expr, ...]  # G~^T lam = dH/du at u = 0
+    u_star: tuple[sp.Expr, ...]  # in x, lam
+    xdot: tuple[sp.Expr, ...]    # in x, u
+    lamdot: tuple[sp.Expr, ...]  # in x, lam, u
+
+    def closed(self) -> tuple[tuple[sp.Expr, ...], tuple[sp.Expr, ...]]:
+        """xdot, lamdot with u = u* substituted: eqs. (6)-(7) in x and lam only."""
+        sub = dict(zip(self.u, self.u_star))
+        return (tuple(e.xreplace(sub) for e in self.xdot), tuple(e.xreplace(sub) for e in self.lamdot))
+
+    def M(self) -> sp.ImmutableMatrix:
+        """M(x) = G~ R^-1 G~^T (n x n), the matrix eq. (11) describes."""
+        return sp.ImmutableMatrix(self.G * self.R_inv * self.G.T)
+
+
+def derive(model: Model, F: sp.ImmutableMatrix, G: sp.ImmutableMatrix) -> PMP:
+    n, m = model.nx, model.nu
+    x, lam, u = state_symbols(n), costate_symbols(n), input_symbols(m)
+    X, L, U = sp.Matrix(x), sp.Matrix(lam), sp.Matrix(u)
+    Q, R = sp.Matrix(model.Q), sp.Matrix(model.R)
+    H = (sp.Rational(1, 2) * (X.T * Q * X + U.T * R * U) + L.T * (F + G * U))[0, 0]
+
+    dH_du = [sp.diff(H, uj) for uj in u]
+    at_zero = {uj: 0 for uj in u}
+    GT_lam = tuple(d.xreplace(at_zero) for d in dH_du)
+    hess = sp.Matrix(m, m, lambda i, j: sp.diff(dH_du[i], u[j]))
+    if hess != R:  # H must be quadratic in u with Hessian R: a derivation bug otherwise
+        raise AssertionError("d2H/du2 != R")
+    R_inv = sp.ImmutableMatrix(R.inv())
+    u_star = tuple(-sum((R_inv[j, l] * GT_lam[l] for l in range(m)), sp.Integer(0)) for j in range(m))
+    xdot = tuple(sp.diff(H, li) for li in lam)
+    lamdot = tuple(-sp.diff(H, xi) for xi in x)
+    return PMP(x=x, lam=lam, u=u, F=sp.ImmutableMatrix(F), G=sp.ImmutableMatrix(G),
+               Q=sp.ImmutableMatrix(Q), R_inv=R_inv, Q_f=sp.ImmutableMatrix(model.Q_f), H=H,
+               GT_lam=GT_lam, u_star=u_star, xdot=xdot, lamdot=lamdot)

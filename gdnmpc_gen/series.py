@@ -1,0 +1,64 @@
+"""Power-series recurrences of the PMP system (paper eq. 8, Algorithm 2) as an IR kernel.
+
+With x(t) = sum a_k t^k and lam(t) = sum b_k t^k, matching powers of t in
+xdot = f(x, lam) gives a_{k+1} = [f]_k / (k+1), where [f]_k is the k-th Taylor
+coefficient of the right-hand side. Lowering the right-hand side into elementary
+operations (decompose.py) makes [f]_k computable from a_0..a_k, b_0..b_k one operation at
+a time: sums coefficient-wise, products as Cauchy products. The input u(t) rides along
+as one of those operations, so its series comes out of the same loop.
+
+Staging keeps the structure: w = G~^T lam, then u = -R^-1 w, then the right-hand sides
+in terms of u. F = 0 contributes nothing, a constant G~ makes u a linear combination
+of costates (no products at all), a diagonal R keeps u_j a single term.
+"""
+
+from __future__ import annotations
+
+import sympy as sp
+
+from . import ir
+from .decompose import Builder
+from .pmp import PMP
+
+
+def _needed(stmts: list[ir.Stmt], roots: list[ir.Operand]) -> tuple[ir.Stmt, ...]:
+    """The statements `roots` depend on, in program order."""
+    want = {op.id for op in roots if isinstance(op, ir.Temp)}
+    keep = []
+    for s in reversed(stmts):
+        if isinstance(s, (ir.Lin, ir.Mul)) and s.dst in want:
+            keep.append(s)
+            srcs = [src for _, src in s.terms] if isinstance(s, ir.Lin) else [s.a, s.b]
+            want.update(op.id for op in srcs if isinstance(op, ir.Temp))
+    return tuple(reversed(keep))
+
+
+def stage_inputs(b: Builder, pmp: PMP) -> list[ir.Operand]:
+    """Lower u* = -R^-1 (G~^T lam) in two stages and bind the input symbols to it."""
+    m = len(pmp.u)
+    w = [sp.Symbol(f"w{l}") for l in range(m)]
+    for wl, expr in zip(w, pmp.GT_lam):
+        b.define(wl, expr)
+    return [b.define(pmp.u[j], -sum((pmp.R_inv[j, l] * w[l] for l in range(m)), sp.Integer(0)))
+            for j in range(m)]
+
+
+def series_kernel(pmp: PMP, order: int) -> ir.SeriesKernel:
+    n, m = len(pmp.x), len(pmp.u)
+    leaves = {xi: ir.Elem("x", i) for i, xi in enumerate(pmp.x)}
+    leaves.update({li: ir.Elem("lam", i) for i, li in enumerate(pmp.lam)})
+    b = Builder(leaves, series=True)
+    u_ops = stage_inputs(b, pmp)
+    xdot = [b.operand(e) for e in pmp.xdot]
+    lamdot = [b.operand(e) for e in pmp.lamdot]
+    ops = list(b.stmts)
+    body = (ops + [ir.Rate("x", i, op) for i, op in enumerate(xdot)]
+            + [ir.Rate("lam", i, op) for i, op in enumerate(lamdot)]
+            + [ir.Store("c", j, op) for j, op in enumerate(u_ops)])
+    final = _needed(ops, u_ops) + tuple(ir.Store("c", j, op) for j, op in enumerate(u_ops))
+    kernel = ir.SeriesKernel(
+        name="series_coefficients",
+        doc="Power-series coefficients of x(t), lam(t) and u(t) of the PMP system (6)-(7).",
+        order=order, nx=n, nu=m, body=tuple(body), final=final, ntemps=b.ntemps)
+    ir.verify(kernel)
+    return kernel
