@@ -1,0 +1,160 @@
+"""Command line: click wiring only; every command is one call into the package.
+
+Exit codes (interface.md section 2): 0 success, 1 validation failed, 2 bad spec or usage.
+"""
+
+from __future__ import annotations
+
+import importlib
+import re
+import sys
+from pathlib import Path
+
+import click
+
+from . import __version__
+from .errors import GdnmpcError
+
+STARTER = """\
+# gdnmpc-gen spec: xdot = F(x) + G(x) u, written here in the f: form.
+# Check it with `gdnmpc-gen check {file}`, compile with `gdnmpc-gen compile {file}`.
+name: {name}                  # [a-z][a-z0-9_]*: prefixes every generated symbol
+description: A damped mass on a spring, pushed by a force
+states: [pos, vel]            # n = 2
+inputs: [force]               # m = 1
+parameters:                   # numbers usable in expressions
+  mass: 1.0
+  stiffness: 2.0
+  damping: 0.5
+dynamics:
+  # Either f: (n expressions of states, inputs, parameters; must be affine in the
+  # inputs) or F: (n expressions) and G: (n rows of m expressions) of states only.
+  f:
+    - vel
+    - (-stiffness*pos - damping*vel + force) / mass
+cost:
+  Q: [1, 1]                   # list = diagonal, list of lists = full; symmetric PSD
+  R: [1]                      # symmetric positive definite
+  # Q_f: [1, 1]               # weight of the final-state objective; default identity
+expansion:
+  order: 3                    # N: Taylor order of F and G (1..12)
+  point: [0, 0]               # x-bar: expansion point; default zeros
+series:
+  order: 6                    # M: power-series terms (1..40)
+controller:
+  sample_time: 0.01           # Ts in seconds (required)
+  step_size: 1                # mu, gradient-descent step (required)
+  tolerance: 1.0e-3           # epsilon of the offline descent; default 1e-3
+  max_iterations: 100000      # default 100000
+  algorithm: simplified       # simplified | series
+validation:                   # all optional: how `gdnmpc-gen validate` checks the result
+  radius: 0.1                 # half-width of the sample box around x-bar
+  samples: 6
+  seed: 0
+  duration: 1.0               # closed-loop horizon, seconds
+  reference: [0.1*sin(t), 0.1*cos(t)]   # x_ref(t), expressions of t and parameters
+"""
+
+
+def _fail(message: str) -> None:
+    click.echo(message, err=True)
+    sys.exit(2)
+
+
+def _lazy(module: str, command: str):
+    """Import a pipeline module only when its command runs (it may not exist yet)."""
+    try:
+        return importlib.import_module(f"gdnmpc_gen.{module}")
+    except ImportError as exc:
+        if exc.name and exc.name.startswith(f"gdnmpc_gen.{module}"):
+            _fail(f"{command}: not implemented yet")
+        raise
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="gdnmpc-gen")
+def main() -> None:
+    """Compile input-affine system specs into gradient-descent NMPC controllers."""
+
+
+@main.command()
+@click.argument("spec", type=click.Path(dir_okay=False, path_type=Path))
+def check(spec: Path) -> None:
+    """Validate SPEC only; exit 0, or 2 with a message naming file, key and line."""
+    from .spec import load_spec
+    try:
+        m = load_spec(spec)
+    except GdnmpcError as exc:
+        _fail(str(exc))
+    form = "f" if "f" in (m.dynamics_ast or {}) else "F, G"
+    click.echo(f"{spec}: ok: {m.name}: {m.nx} states, {m.nu} inputs, "
+               f"{len(m.parameters)} parameters, dynamics {form}, N={m.taylor_order}, "
+               f"M={m.series_order}, Ts={m.controller.sample_time:g} s, "
+               f"algorithm {m.controller.algorithm}")
+
+
+@main.command()
+@click.argument("name")
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path),
+              help="file to write (default NAME.yaml)")
+def init(name: str, output: Path | None) -> None:
+    """Write a commented starter spec called NAME (never overwrites)."""
+    if not re.fullmatch(r"[a-z][a-z0-9_]{0,39}", name):
+        _fail(f"init: NAME {name!r} must match [a-z][a-z0-9_]* (at most 40 characters)")
+    out = output or Path(f"{name}.yaml")
+    text = STARTER.format(name=name, file=out)
+    from .spec import load_spec_text
+    try:
+        load_spec_text(text, str(out))
+    except GdnmpcError as exc:
+        _fail(f"init: {exc}")
+    try:
+        with open(out, "x", encoding="utf-8") as fh:
+            fh.write(text)
+    except FileExistsError:
+        _fail(f"init: {out} already exists; not overwriting it")
+    except OSError as exc:
+        _fail(f"init: cannot write {out}: {exc.strerror}")
+    click.echo(f"wrote {out}")
+
+
+@main.command()
+@click.argument("spec", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=Path),
+              help="output directory (default generated/<name>)")
+def compile(spec: Path, out_dir: Path | None) -> None:  # noqa: A001 - the command's name
+    """Generate C and Python for SPEC."""
+    compiler = _lazy("compiler", "compile")
+    try:
+        files = compiler.compile_spec(spec, out_dir)
+    except GdnmpcError as exc:
+        _fail(str(exc))
+    for f in files:
+        click.echo(str(f))
+
+
+@main.command()
+@click.argument("spec", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="print the report as JSON")
+@click.option("--report", "report_dir", type=click.Path(file_okay=False, path_type=Path),
+              help="write a report (plots, JSON) into this directory")
+@click.option("--seed", type=int, default=None, help="override validation.seed")
+@click.option("--samples", type=click.IntRange(min=1), default=None,
+              help="override validation.samples")
+def validate(spec: Path, as_json: bool, report_dir: Path | None, seed: int | None,
+             samples: int | None) -> None:
+    """Check generated code against a CasADi reference; exit 1 on a miss."""
+    module = _lazy("validate", "validate")
+    command = getattr(module, "command", None)
+    if command is None:
+        _fail("validate: not implemented yet")
+    try:
+        code = command(spec, as_json=as_json, report_dir=report_dir, seed=seed,
+                       samples=samples)
+    except GdnmpcError as exc:
+        _fail(str(exc))
+    sys.exit(int(code))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()
