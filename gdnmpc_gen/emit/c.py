@@ -1,0 +1,208 @@
+"""C99 printer: IR kernels -> function bodies, plus the self-test's golden vectors.
+
+Straight-line kernels become `const` locals (dead ones dropped, unused arguments voided,
+so `-Wall -Wextra -Werror` holds for any program); the series kernel becomes one compact
+loop over the order k (heyoka's compact mode) with the temporaries' coefficients in a
+local array, so code size does not grow with M.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .. import interp, ir
+from ..errors import EmitError
+from . import Target, float_literal, header_lines, lin_expr, live_body, used_args
+
+
+class CPrinter:
+    def __init__(self, program: ir.Program):
+        self.program = program
+        self.p = program.name
+        self.P = program.name.upper()
+        self.real = f"{self.p}_real_t"
+
+    # literals ---------------------------------------------------------------------------
+    def lit(self, value: float) -> str:
+        """Exact double text inside a cast macro, so a float build converts without a
+        warning and a double build is untouched."""
+        text = float_literal(value)
+        if text.startswith("-"):
+            return f"-{self.P}_R({text[1:]})"
+        return f"{self.P}_R({text})"
+
+    def lits(self, values) -> str:
+        return ", ".join(self.lit(v) for v in np.asarray(values, dtype=float).reshape(-1))
+
+    @staticmethod
+    def dlits(values) -> str:
+        return ", ".join(float_literal(v) for v in np.asarray(values, dtype=float).reshape(-1))
+
+    # straight-line kernels ----------------------------------------------------------------
+    def _op(self, op: ir.Operand) -> str:
+        if isinstance(op, ir.Const):
+            return self.lit(op.value)
+        if isinstance(op, ir.Temp):
+            return f"t{op.id}"
+        return f"{op.arg}[{op.index}]"
+
+    def signature(self, k: ir.Kernel) -> str:
+        r = f"{self.P}_RESTRICT"
+        args = [f"const {self.real} *{r} {t.name}" for t in k.inputs]
+        args += [f"{self.real} *{r} {t.name}" for t in k.outputs]
+        return f"void {self.p}_{k.name}({', '.join(args)})"
+
+    def kernel_body(self, k: ir.Kernel, indent: str = "    ") -> str:
+        stmts = live_body(k.body, (ir.Store,))
+        used = used_args(stmts)
+        lines = [f"(void){t.name};" for t in k.inputs if t.name not in used]
+        for s in stmts:
+            if isinstance(s, ir.Lin):
+                lines.append(f"const {self.real} t{s.dst} = {lin_expr(s, self._op, self.lit)};")
+            elif isinstance(s, ir.Mul):
+                lines.append(f"const {self.real} t{s.dst} = {self._op(s.a)} * {self._op(s.b)};")
+            elif isinstance(s, ir.Store):
+                lines.append(f"{s.arg}[{s.index}] = {self._op(s.src)};")
+            else:
+                raise EmitError(f"kernel {k.name}: {type(s).__name__} in a straight-line kernel")
+        return "\n".join(indent + line for line in lines)
+
+    # series kernel ----------------------------------------------------------------------
+    def _sop(self, op: ir.Operand, idx: str) -> str:
+        if isinstance(op, ir.Temp):
+            return f"s[{op.id}][{idx}]"
+        if isinstance(op, ir.Elem) and op.arg in ("x", "lam"):
+            arr = "a" if op.arg == "x" else "b"
+            return f"{arr}[({idx}) * {self.P}_NX + {op.index}]"
+        raise EmitError(f"series kernel: operand {op} (constants belong in Lin.const, "
+                        "inputs are the series x and lam)")
+
+    def series_live(self) -> list:
+        return live_body(self.program.series.body, (ir.Store, ir.Rate))
+
+    def series_uses(self) -> dict:
+        stmts = self.series_live()
+        return {"temps": any(isinstance(s, (ir.Lin, ir.Mul)) for s in stmts),
+                "mul": any(isinstance(s, ir.Mul) for s in stmts)}
+
+    def series_stmts(self, final: bool, indent: str) -> str:
+        live = self.series_live()
+        if final:
+            fin = set(self.program.series.final)
+            stmts = [s for s in live if s in fin and not isinstance(s, ir.Rate)]
+        else:
+            stmts = live
+        P, lines = self.P, []
+        for s in stmts:
+            if isinstance(s, ir.Lin):
+                const = None
+                if s.const != 0.0:
+                    const = f"(k == 0 ? {self.lit(s.const)} : {P}_R(0.0))"
+                expr = lin_expr(s, lambda o: self._sop(o, "k"), self.lit, const)
+                lines.append(f"s[{s.dst}][k] = {expr};")
+            elif isinstance(s, ir.Mul):
+                lines += ["{",
+                          f"    {self.real} acc = {P}_R(0.0);",
+                          "    for (j = 0; j <= k; ++j) {",
+                          f"        acc += {self._sop(s.a, 'j')} * {self._sop(s.b, 'k - j')};",
+                          "    }",
+                          f"    s[{s.dst}][k] = acc;",
+                          "}"]
+            elif isinstance(s, ir.Rate):
+                arr = "a" if s.arg == "x" else "b"
+                lines.append(f"{arr}[(k + 1) * {P}_NX + {s.index}] = "
+                             f"{self._sop(s.src, 'k')} / ({self.real})(k + 1);")
+            elif isinstance(s, ir.Store):
+                lines.append(f"c[k * {P}_NU + {s.index}] = {self._sop(s.src, 'k')};")
+        return "\n".join(indent + line for line in lines)
+
+
+# ---------------------------------------------------------------------------------------
+# Golden vectors for the self-test, computed by the IR interpreter at compile time
+
+
+def _kernel(program: ir.Program, name: str, **inputs) -> np.ndarray:
+    k = program.kernel(name)
+    return interp.run_kernel(k, **inputs)[k.outputs[0].name].reshape(-1)
+
+
+def reference_step(program: ir.Program, state: dict, x_meas, x_ref) -> np.ndarray:
+    """Controller.step semantics on the interpreter (mutates `state`)."""
+    x_o = state["x_prev"] if state["started"] else x_meas
+    lam = state["lam"] + state["step_size"] * _kernel(program, "descent", x_o=x_o, x_f=x_meas,
+                                                      x_ref=x_ref)
+    if program.algorithm == "series":
+        c = interp.run_series(program.series, x_meas, lam)["c"]
+        w = c / np.arange(1, c.shape[0] + 1)[:, None]
+        u = interp.evaluate_series(w, program.sample_time)
+        state["coef"] = c
+    else:
+        u = _kernel(program, "control", x=x_meas, lam=lam)
+    state.update(lam=lam, x_prev=np.array(x_meas, dtype=float), started=True, u=u)
+    return u
+
+
+def reference_offline(program: ir.Program, x0, x_target, lam_start, step_size, tolerance,
+                      max_iterations) -> tuple[int, np.ndarray, int]:
+    lam = np.array(lam_start, dtype=float)
+    for it in range(max_iterations):
+        a = interp.run_series(program.series, x0, lam)
+        xf = interp.evaluate_series(a["a"], program.sample_time)
+        d = _kernel(program, "descent", x_o=x0, x_f=xf, x_ref=x_target)
+        if float(np.dot(d, d)) < tolerance * tolerance:
+            return 0, lam, it
+        lam = lam + step_size * d
+    return 1, lam, max_iterations
+
+
+def golden(program: ir.Program, samples: int = 3) -> dict:
+    """Deterministic inputs near x-bar (a fixed-seed PCG64 stream) and interp's outputs."""
+    rng = np.random.default_rng(20261212)
+    nx = program.nx
+    xbar = np.array(program.x_bar, dtype=float) if program.x_bar else np.zeros(nx)
+    vec = lambda: xbar + rng.uniform(-0.5, 0.5, nx)  # noqa: E731
+    cases = []
+    for i in range(samples):
+        x, lam, xf, xr = vec(), rng.uniform(-1, 1, nx), vec(), vec()
+        t = program.sample_time * (i + 1) / samples
+        ser = interp.run_series(program.series, x, lam)
+        cases.append(dict(
+            x=x, lam=lam, x_f=xf, x_ref=xr, t=t,
+            f=_kernel(program, "F", x=x), g=_kernel(program, "G", x=x), m=_kernel(program, "M", x=x),
+            u=_kernel(program, "control", x=x, lam=lam),
+            d=_kernel(program, "descent", x_o=x, x_f=xf, x_ref=xr),
+            a=ser["a"], b=ser["b"], c=ser["c"],
+            sx=interp.evaluate_series(ser["a"], t), slam=interp.evaluate_series(ser["b"], t)))
+    lam0 = rng.uniform(-0.1, 0.1, nx)
+    state = dict(lam=lam0.copy(), started=False, step_size=program.step_size)
+    steps = []
+    for _ in range(3):
+        xm, xr = vec(), vec()
+        u = reference_step(program, state, xm, xr)
+        at = None
+        if program.algorithm == "series":
+            at = interp.evaluate_series(state["coef"], 0.5 * program.sample_time)
+        steps.append(dict(x_meas=xm, x_ref=xr, u=u, lam=state["lam"].copy(), input_at=at))
+    x0, xt = vec(), vec()
+    iters = 3
+    status, lam_off, it = reference_offline(program, x0, xt, lam0, program.step_size, 0.0, iters)
+    return dict(cases=cases, lam0=lam0, steps=steps,
+                offline=dict(x0=x0, x_target=xt, lam_start=lam0, iterations=it, status=status,
+                             lam=lam_off, max_iterations=iters))
+
+
+def context(program: ir.Program) -> dict:
+    pr = CPrinter(program)
+    return dict(program=program, pr=pr, p=pr.p, P=pr.P, real=pr.real, header=header_lines(program),
+                kernels=[program.kernel(n) for n in ("F", "G", "M", "control", "descent")],
+                golden=golden(program), series_uses=pr.series_uses(),
+                ntemps=max(1, program.series.ntemps))
+
+
+TARGET = Target("c", context, (
+    ("c/header.h.j2", "c/{name}.h"),
+    ("c/source.c.j2", "c/{name}.c"),
+    ("c/test.c.j2", "c/test_{name}.c"),
+    ("c/Makefile.j2", "c/Makefile"),
+    ("c/CMakeLists.txt.j2", "c/CMakeLists.txt"),
+))

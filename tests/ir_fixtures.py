@@ -1,0 +1,168 @@
+"""Hand-built IR programs, so the emitters can be tested without the symbolic stage.
+
+`damped_program` is a 2-state, 1-input polynomial system whose series kernel is its true
+PMP system (derived by hand below); `linear_program` is a 3-state, 2-input linear system
+built from matrices, with a constant G (so F and G ignore some inputs, which exercises
+the unused-argument paths of the C printer).
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+
+from gdnmpc_gen import __version__, ir
+from gdnmpc_gen.ir import Const, Elem, Kernel, Lin, Mul, Rate, SeriesKernel, Store, Temp, Tensor
+
+T = Temp
+
+
+def _program(name, states, inputs, kernels, series, algorithm, **kw) -> ir.Program:
+    src = f"{name}.yaml"
+    settings = dict(taylor_order=2, series_order=series.order, sample_time=0.05, step_size=3.0,
+                    tolerance=1e-9, max_iterations=2000, x_bar=tuple(0.0 for _ in states))
+    settings.update(kw)
+    prog = ir.Program(name=name, description=f"hand-built fixture {name}", tool_version=__version__,
+                      source=src, source_sha256=hashlib.sha256(src.encode()).hexdigest(),
+                      states=tuple(states), inputs=tuple(inputs), algorithm=algorithm,
+                      kernels=tuple(kernels), series=series, **settings)
+    for k in prog.kernels:
+        ir.verify(k)
+    ir.verify(prog.series)
+    return prog
+
+
+def damped_program(algorithm: str = "simplified", order: int = 6, name: str = "damped") -> ir.Program:
+    """xdot0 = x1, xdot1 = -x0 - 0.5 x1 + 0.1 x0^2 + (1 + 0.2 x0) u; Q = I, R = 2, Q_f = diag(1, 2).
+
+    By hand: u = -0.5 g lam1 with g = 1 + 0.2 x0; M = [[0, 0], [0, 0.5 g^2]];
+    lamdot0 = -x0 - (-1 + 0.2 x0) lam1 + 0.1 g lam1^2, lamdot1 = -x1 - lam0 + 0.5 lam1.
+    """
+    x = lambda i: Elem("x", i)  # noqa: E731
+    F = Kernel("F", "drift", (Tensor("x", (2,)),), (Tensor("f", (2,)),), (
+        Mul(0, x(0), x(0)),
+        Lin(1, 0.0, ((-1.0, x(0)), (-0.5, x(1)), (0.1, T(0)))),
+        Mul(2, x(1), x(1)),  # dead on purpose: the C printer must drop it without a warning
+        Store("f", 0, x(1)),
+        Store("f", 1, T(1)),
+    ), 3)
+    G = Kernel("G", "input matrix", (Tensor("x", (2,)),), (Tensor("g", (2, 1)),), (
+        Store("g", 0, Const(0.0)),
+        Lin(0, 1.0, ((0.2, x(0)),)),
+        Store("g", 1, T(0)),
+    ), 1)
+    M = Kernel("M", "G R^-1 G^T", (Tensor("x", (2,)),), (Tensor("m", (2, 2)),), (
+        Lin(0, 1.0, ((0.2, x(0)),)),
+        Mul(1, T(0), T(0)),
+        Lin(2, 0.0, ((0.5, T(1)),)),
+        Store("m", 0, Const(0.0)), Store("m", 1, Const(0.0)), Store("m", 2, Const(0.0)),
+        Store("m", 3, T(2)),
+    ), 3)
+    control = Kernel("control", "u = -R^-1 G^T lam", (Tensor("x", (2,)), Tensor("lam", (2,))),
+                     (Tensor("u", (1,)),), (
+        Lin(0, 1.0, ((0.2, x(0)),)),
+        Mul(1, T(0), Elem("lam", 1)),
+        Lin(2, 0.0, ((-0.5, T(1)),)),
+        Store("u", 0, T(2)),
+    ), 3)
+    descent = Kernel("descent", "M(x_o) Q_f (x_f - x_ref)",
+                     (Tensor("x_o", (2,)), Tensor("x_f", (2,)), Tensor("x_ref", (2,))),
+                     (Tensor("d", (2,)),), (
+        Lin(0, 0.0, ((1.0, Elem("x_f", 1)), (-1.0, Elem("x_ref", 1)))),
+        Lin(1, 1.0, ((0.2, Elem("x_o", 0)),)),
+        Mul(2, T(1), T(1)),           # 0.5 g^2 * 2 (Q_f[1][1]) = g^2
+        Mul(3, T(2), T(0)),
+        Store("d", 0, Const(0.0)),
+        Store("d", 1, T(3)),
+    ), 4)
+    lam = lambda i: Elem("lam", i)  # noqa: E731
+    body = (
+        Lin(0, 1.0, ((0.2, x(0)),)),                      # g
+        Mul(1, T(0), lam(1)),                             # g lam1
+        Lin(2, 0.0, ((-0.5, T(1)),)),                     # u
+        Store("c", 0, T(2)),
+        Mul(3, x(0), x(0)),
+        Mul(4, T(0), T(2)),                               # g u
+        Rate("x", 0, x(1)),
+        Lin(5, 0.0, ((-1.0, x(0)), (-0.5, x(1)), (0.1, T(3)), (1.0, T(4)))),
+        Rate("x", 1, T(5)),
+        Mul(6, x(0), lam(1)),
+        Mul(7, T(1), lam(1)),                             # g lam1^2
+        Lin(8, 0.0, ((-1.0, x(0)), (1.0, lam(1)), (-0.2, T(6)), (0.1, T(7)))),
+        Rate("lam", 0, T(8)),
+        Lin(9, 0.0, ((-1.0, x(1)), (-1.0, lam(0)), (0.5, lam(1)))),
+        Rate("lam", 1, T(9)),
+    )
+    series = SeriesKernel("series", "PMP power series", order, 2, 1, body, body[:4], 10)
+    return _program(name, ("pos", "vel"), ("force",), (F, G, M, control, descent), series, algorithm)
+
+
+def _lin_row(dst, coefs, ops, const=0.0):
+    return Lin(dst, const, tuple((float(c), o) for c, o in zip(coefs, ops) if c != 0.0))
+
+
+def linear_program(algorithm: str = "series", order: int = 5, name: str = "linear3") -> ir.Program:
+    """xdot = A x + B u (B constant), Q = diag(q), R = diag(r), Q_f = diag(qf)."""
+    A, B, q, r, qf = linear_matrices()
+    n, m = B.shape
+    Minv = B @ np.diag(1.0 / r) @ B.T
+    xs = [Elem("x", i) for i in range(n)]
+    body, t = [], 0
+    for i in range(n):
+        body.append(_lin_row(t, A[i], xs))
+        body.append(Store("f", i, T(t)))
+        t += 1
+    F = Kernel("F", "drift", (Tensor("x", (n,)),), (Tensor("f", (n,)),), tuple(body), t)
+    G = Kernel("G", "input matrix", (Tensor("x", (n,)),), (Tensor("g", (n, m)),),
+               tuple(Store("g", i * m + j, Const(float(B[i, j]))) for i in range(n) for j in range(m)), 0)
+    Mk = Kernel("M", "G R^-1 G^T", (Tensor("x", (n,)),), (Tensor("m", (n, n)),),
+                tuple(Store("m", i * n + j, Const(float(Minv[i, j]))) for i in range(n) for j in range(n)), 0)
+    K = -np.diag(1.0 / r) @ B.T
+    lams = [Elem("lam", i) for i in range(n)]
+    control = Kernel("control", "u", (Tensor("x", (n,)), Tensor("lam", (n,))), (Tensor("u", (m,)),),
+                     tuple(s for j in range(m) for s in (_lin_row(j, K[j], lams), Store("u", j, T(j)))), m)
+    body, t = [], 0
+    for i in range(n):
+        body.append(_lin_row(t, (1.0, -1.0), (Elem("x_f", i), Elem("x_ref", i))))
+        t += 1
+    W = Minv @ np.diag(qf)
+    for i in range(n):
+        body.append(_lin_row(t, W[i], [T(j) for j in range(n)]))
+        body.append(Store("d", i, T(t)))
+        t += 1
+    descent = Kernel("descent", "M Q_f (x_f - x_ref)",
+                     (Tensor("x_o", (n,)), Tensor("x_f", (n,)), Tensor("x_ref", (n,))),
+                     (Tensor("d", (n,)),), tuple(body), t)
+    # Series: u = K lam; xdot = A x + B u; lamdot = -Q x - A^T lam.
+    sb, t = [], 0
+    for j in range(m):
+        sb += [_lin_row(t, K[j], lams), Store("c", j, T(t))]
+        t += 1
+    final = tuple(sb)
+    for i in range(n):
+        sb.append(_lin_row(t, list(A[i]) + list(B[i]), xs + [T(j) for j in range(m)]))
+        sb.append(Rate("x", i, T(t)))
+        t += 1
+        qrow = np.zeros(n)
+        qrow[i] = -q[i]
+        sb.append(_lin_row(t, list(qrow) + list(-A[:, i]), xs + lams))
+        sb.append(Rate("lam", i, T(t)))
+        t += 1
+    series = SeriesKernel("series", "PMP power series", order, n, m, tuple(sb), final, t)
+    return _program(name, ("a", "b", "c"), ("u", "v"), (F, G, Mk, control, descent), series, algorithm,
+                    sample_time=0.02, step_size=5.0, tolerance=1e-8, max_iterations=5000)
+
+
+def linear_matrices():
+    A = np.array([[0.0, 1.0, 0.0], [-2.0, -0.7, 0.3], [0.0, 0.25, -1.5]])
+    B = np.array([[0.0, 0.0], [1.0, 0.0], [0.5, 2.0]])
+    return A, B, np.array([1.0, 0.5, 2.0]), np.array([2.0, 0.5]), np.array([1.0, 1.0, 3.0])
+
+
+PROGRAMS = {
+    "damped": lambda: damped_program("simplified"),
+    "damped_series": lambda: damped_program("series", name="damped_series"),
+    "linear3": lambda: linear_program("series"),
+    "linear3_simple": lambda: linear_program("simplified", name="linear3_simple"),
+}
