@@ -1,0 +1,435 @@
+"""The independent CasADi reference: exact model, exact PMP flow, shooting TPBVP solver.
+
+Everything here is built from the spec's own expression ASTs (``model.dynamics_ast``)
+folded into CasADi SX, never from SymPy, the Taylor module or the IR, so that it can
+judge all of them. The truncated system (F~, G~) is re-derived here too, with CasADi's
+own directional derivatives, so the "pure series error" check does not trust taylor.py.
+
+PMP convention (paper eqs. 1-5): H = 1/2 x'Qx + 1/2 u'Ru + lam'(F + G u), so
+u* = -R^-1 G' lam, xdot = dH/dlam, lamdot = -dH/dx, both at u = u*.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+from dataclasses import dataclass
+from typing import Any, Callable, Mapping, Sequence
+
+import casadi as ca
+import numpy as np
+
+from ..errors import GdnmpcError
+
+__all__ = [
+    "ReferenceError", "ShootingNotConverged", "casadi_lib", "fold", "System",
+    "Shooter", "TPBVPSolution", "taylor_expand",
+]
+
+
+class ReferenceError(GdnmpcError):
+    """The CasADi reference could not be built or evaluated (e.g. a malformed AST)."""
+
+
+class ShootingNotConverged(ReferenceError):
+    """The TPBVP solver did not reach its residual tolerance; carries the last iterate
+    so a caller can report how far off it was, but it is never returned as a solution."""
+
+    def __init__(self, message: str, *, lam: np.ndarray, residual: float, iterations: int):
+        super().__init__(message)
+        self.lam, self.residual, self.iterations = lam, residual, iterations
+
+
+@contextlib.contextmanager
+def quiet_stderr():
+    """Silence SUNDIALS' own prints (fd 2) while a trial step may legitimately fail;
+    the failure still arrives as a RuntimeError."""
+    try:
+        fd = os.dup(2)
+    except OSError:
+        yield
+        return
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 2)
+            yield
+    finally:
+        os.dup2(fd, 2)
+        os.close(fd)
+
+
+# --------------------------------------------------------------------------------------
+# AST -> CasADi
+
+def _num(text):
+    return float(text)
+
+
+def casadi_lib() -> dict[str, Any]:
+    """The CasADi library for ``expr.evaluate`` (works on SX, MX, DM and floats)."""
+    return {
+        "num": _num,
+        "pi": math.pi,
+        "neg": lambda a: -a,
+        "add": lambda a, b: a + b,
+        "sub": lambda a, b: a - b,
+        "mul": lambda a, b: a * b,
+        "div": lambda a, b: a / b,
+        "pow": lambda a, b: a ** b,
+        "sin": ca.sin, "cos": ca.cos, "tan": ca.tan,
+        "asin": ca.asin, "acos": ca.acos, "atan": ca.atan, "atan2": ca.atan2,
+        "sinh": ca.sinh, "cosh": ca.cosh, "tanh": ca.tanh,
+        "exp": ca.exp, "log": ca.log, "sqrt": ca.sqrt, "abs": ca.fabs,
+    }
+
+
+_LIB = casadi_lib()
+_BINARY = ("add", "sub", "mul", "div", "pow")
+
+
+def fold(ast, env: Mapping[str, Any]):
+    """Fold an expression AST (docs/architecture.md, "Expression AST") with CasADi.
+
+    Our own fold rather than ``expr.evaluate`` so that the reference depends on nothing
+    but the fixed AST format; numbers may also appear bare (the spec allows ``0``)."""
+    if isinstance(ast, bool):
+        raise ReferenceError(f"not an expression: {ast!r}")
+    if isinstance(ast, (int, float)):
+        return float(ast)
+    if not isinstance(ast, tuple) or not ast:
+        raise ReferenceError(f"not an expression AST: {ast!r}")
+    kind = ast[0]
+    if kind == "num":
+        return _num(ast[1])
+    if kind == "name":
+        if ast[1] not in env:
+            raise ReferenceError(f"unknown name {ast[1]!r} in expression")
+        return env[ast[1]]
+    if kind == "pi":
+        return math.pi
+    if kind == "neg":
+        return -fold(ast[1], env)
+    if kind in _BINARY:
+        return _LIB[kind](fold(ast[1], env), fold(ast[2], env))
+    if kind == "call":
+        fn, args = ast[1], ast[2]
+        if fn not in _LIB or fn in _BINARY or fn in ("num", "pi", "neg"):
+            raise ReferenceError(f"unknown function {fn!r} in expression")
+        return _LIB[fn](*[fold(a, env) for a in args])
+    raise ReferenceError(f"unknown AST node {kind!r}")
+
+
+# --------------------------------------------------------------------------------------
+# Taylor re-expansion with CasADi (independent of SymPy's series)
+
+def taylor_expand(expr: ca.SX, x: ca.SX, x_bar: Sequence[float], order: int) -> ca.SX:
+    """Total-degree-`order` Taylor polynomial of `expr` (any shape) in x around x_bar:
+    sum_k 1/k! D^k f(x_bar)[d, ..., d] with d = x - x_bar, by nested directional
+    derivatives (jtimes), so no multi-index bookkeeping can go wrong."""
+    n = x.numel()
+    shape = expr.shape
+    flat = ca.reshape(expr, -1, 1)
+    xb = ca.SX.sym("xb", n)
+    d = ca.SX.sym("d", n)
+    g = ca.substitute(flat, x, xb)
+    total = g
+    fact = 1.0
+    for k in range(1, order + 1):
+        g = ca.jtimes(g, xb, d)
+        fact *= k
+        total = total + g / fact
+    xbar = ca.DM(np.asarray(x_bar, dtype=float).reshape(n, 1))
+    poly = ca.substitute(total, ca.vertcat(xb, d), ca.vertcat(xbar, x - xbar))
+    return ca.reshape(poly, shape[0], shape[1])
+
+
+# --------------------------------------------------------------------------------------
+# The system and its PMP equations
+
+def _matrix(a, n: int, name: str) -> np.ndarray:
+    m = np.asarray(a, dtype=float)
+    if m.ndim == 1:
+        m = np.diag(m)
+    if m.shape != (n, n):
+        raise ReferenceError(f"{name} must be {n}x{n}, got {m.shape}")
+    return m
+
+
+class System:
+    """xdot = F(x) + G(x) u with the running cost 1/2 (x'Qx + u'Ru), in CasADi SX."""
+
+    def __init__(self, x: ca.SX, F: ca.SX, G: ca.SX, Q, R, Q_f=None):
+        self.x = x
+        self.n = x.numel()
+        self.F = ca.reshape(F, self.n, 1)
+        self.G = ca.reshape(G, self.n, -1) if G.numel() else ca.SX(self.n, 0)
+        self.m = self.G.shape[1]
+        self.Q = _matrix(Q, self.n, "Q")
+        self.R = _matrix(R, self.m, "R")
+        self.Q_f = _matrix(np.eye(self.n) if Q_f is None else Q_f, self.n, "Q_f")
+        self.R_inv = np.linalg.inv(self.R)
+        self.lam = ca.SX.sym("lam", self.n)
+        self.u = ca.SX.sym("u", self.m)
+        self.Mx = self.G @ ca.DM(self.R_inv) @ self.G.T
+        self.u_star = -ca.DM(self.R_inv) @ self.G.T @ self.lam
+        H = (0.5 * ca.dot(self.x, ca.DM(self.Q) @ self.x)
+             + 0.5 * ca.dot(self.u, ca.DM(self.R) @ self.u)
+             + ca.dot(self.lam, self.F + self.G @ self.u))
+        at_u = lambda e: ca.substitute(e, self.u, self.u_star)  # noqa: E731
+        self.xdot = at_u(ca.jacobian(H, self.lam).T)
+        self.lamdot = at_u(-ca.jacobian(H, self.x).T)
+        self.F_fun = ca.Function("F", [self.x], [self.F])
+        self.G_fun = ca.Function("G", [self.x], [self.G])
+        self.M_fun = ca.Function("M", [self.x], [self.Mx])
+        self.u_fun = ca.Function("u_star", [self.x, self.lam], [self.u_star])
+        self.pmp_fun = ca.Function("pmp", [self.x, self.lam], [self.xdot, self.lamdot])
+        self.plant_fun = ca.Function("plant", [self.x, self.u], [self.F + self.G @ self.u])
+
+    # -- construction -------------------------------------------------------------------
+    @classmethod
+    def from_model(cls, model) -> "System":
+        """The exact system of a validated spec, from its original expression ASTs."""
+        ast = model.dynamics_ast
+        if ast is None:
+            raise ReferenceError("the model carries no dynamics ASTs to build the reference from")
+        n, m = model.nx, model.nu
+        x = ca.SX.sym("x", n)
+        u = ca.SX.sym("u", m)
+        env: dict[str, Any] = {}
+        params = ast.get("parameters") if isinstance(ast, Mapping) else None
+        if params is None:
+            params = dict(model.parameters)
+        env.update({k: float(v) for k, v in dict(params).items()})
+        env.update({name: x[i] for i, name in enumerate(model.states)})
+        if "f" in ast:
+            env_u = dict(env)
+            env_u.update({name: u[j] for j, name in enumerate(model.inputs)})
+            f = ca.vertcat(*[ca.SX(fold(e, env_u)) for e in ast["f"]])
+            G = ca.jacobian(f, u)
+            F = ca.substitute(f, u, ca.SX.zeros(m))
+            G = ca.substitute(G, u, ca.SX.zeros(m))
+        else:
+            F = ca.vertcat(*[ca.SX(fold(e, env)) for e in ast["F"]])
+            rows = [ca.horzcat(*[ca.SX(fold(e, env)) for e in row]) for row in ast["G"]]
+            G = ca.vertcat(*rows) if rows else ca.SX(n, 0)
+        if F.numel() != n or G.shape != (n, m):
+            raise ReferenceError(f"dynamics shape F {F.shape}, G {G.shape} does not match n={n}, m={m}")
+        num = lambda M: np.array(M.tolist(), dtype=float)  # noqa: E731
+        return cls(x, F, G, num(model.Q), num(model.R), num(model.Q_f))
+
+    def truncated(self, x_bar: Sequence[float], order: int) -> "System":
+        """The Taylor-truncated system F~, G~ of total degree `order` around x_bar."""
+        return System(self.x, taylor_expand(self.F, self.x, x_bar, order),
+                      taylor_expand(self.G, self.x, x_bar, order), self.Q, self.R, self.Q_f)
+
+    # -- numeric helpers ----------------------------------------------------------------
+    def f(self, x) -> np.ndarray:
+        return np.array(self.F_fun(x)).reshape(self.n)
+
+    def g(self, x) -> np.ndarray:
+        return np.array(self.G_fun(x)).reshape(self.n, self.m)
+
+    def M(self, x) -> np.ndarray:
+        return np.array(self.M_fun(x)).reshape(self.n, self.n)
+
+    def control(self, x, lam) -> np.ndarray:
+        return np.array(self.u_fun(x, lam)).reshape(self.m)
+
+    def preserves_norm(self, points: np.ndarray, tol: float = 1e-12) -> bool:
+        """True when x'F(x) = 0 and x'G(x) = 0 at every point: the flow keeps |x|
+        (the unit quaternion), so only points on the sphere are meaningful."""
+        for p in points:
+            scale = 1.0 + np.linalg.norm(p) ** 2
+            if abs(p @ self.f(p)) > tol * scale or np.max(np.abs(p @ self.g(p)), initial=0.0) > tol * scale:
+                return False
+        return True
+
+
+# --------------------------------------------------------------------------------------
+# Shooting
+
+@dataclass(frozen=True)
+class TPBVPSolution:
+    lam_o: np.ndarray
+    residual: float          # |phi(lam_o) - x_f|_inf on the reference integrator
+    iterations: int
+    segments: int
+
+
+class Shooter:
+    """The PMP flow of a System with cvodes, the shooting map phi and the TPBVP solver.
+
+    Time is scaled to [0, 1] with the horizon as a parameter, so one integrator serves
+    every T and every segment length."""
+
+    def __init__(self, system: System, *, abstol: float = 1e-12, reltol: float = 1e-12):
+        self.sys = system
+        n = system.n
+        z = ca.vertcat(system.x, system.lam)
+        T = ca.SX.sym("T")
+        ode = T * ca.vertcat(system.xdot, system.lamdot)
+        opts = {"abstol": abstol, "reltol": reltol, "max_num_steps": 100000}
+        self._int = ca.integrator("pmp_flow", "cvodes", {"x": z, "p": T, "ode": ode}, 0.0, 1.0, opts)
+        Z = ca.MX.sym("Z", 2 * n)
+        P = ca.MX.sym("P")
+        zf = self._int(x0=Z, p=P)["xf"]
+        self._flow = ca.Function("flow", [Z, P], [zf])
+        self._flow_jac = ca.Function("flow_jac", [Z, P], [zf, ca.jacobian(zf, Z)])
+
+    # -- the flow -----------------------------------------------------------------------
+    def flow(self, x_o, lam_o, T: float) -> tuple[np.ndarray, np.ndarray]:
+        """(x(T), lam(T)) of the PMP equations from (x_o, lam_o)."""
+        n = self.sys.n
+        if T == 0:
+            return np.array(x_o, dtype=float), np.array(lam_o, dtype=float)
+        with quiet_stderr():
+            zf = np.array(self._flow(np.concatenate([x_o, lam_o]), T)).reshape(2 * n)
+        if not np.all(np.isfinite(zf)):
+            raise ReferenceError("the PMP flow left the finite numbers")
+        return zf[:n], zf[n:]
+
+    def phi(self, x_o, lam_o, T: float) -> np.ndarray:
+        """The shooting map: the final state reached from (x_o, lam_o) after T."""
+        return self.flow(x_o, lam_o, T)[0]
+
+    def phi_jacobian(self, x_o, lam_o, T: float) -> tuple[np.ndarray, np.ndarray]:
+        """(phi, dphi/dlam_o) from cvodes forward sensitivities."""
+        n = self.sys.n
+        with quiet_stderr():
+            zf, J = self._flow_jac(np.concatenate([x_o, lam_o]), T)
+        return np.array(zf).reshape(2 * n)[:n], np.array(J)[:n, n:]
+
+    def _segment(self, z0, h):
+        with quiet_stderr():
+            zf, J = self._flow_jac(z0, h)
+        return np.array(zf).reshape(-1), np.array(J)
+
+    # -- the TPBVP ----------------------------------------------------------------------
+    def solve_tpbvp(self, x_o, x_f, T: float, *, lam_guess=None, segments: int = 1,
+                    tol: float = 1e-10, max_iterations: int = 60) -> TPBVPSolution:
+        """lam_o with phi(x_o, lam_o, T) = x_f, by Gauss-Newton with a minimum-norm
+        (pseudo-inverse) step and backtracking; `segments` > 1 is multiple shooting.
+
+        The pseudo-inverse makes singular maps work (the unit quaternion: lam along x
+        moves nothing, and phi stays on the sphere); starting from lam_guess (zeros by
+        default) the null-space part of lam stays near its start. Converged means
+        |phi(lam_o) - x_f|_inf <= tol * max(1, |x_f|_inf), re-measured by single shooting
+        over the whole horizon; otherwise ShootingNotConverged."""
+        n = self.sys.n
+        x_o = np.asarray(x_o, dtype=float)
+        x_f = np.asarray(x_f, dtype=float)
+        lam0 = np.zeros(n) if lam_guess is None else np.asarray(lam_guess, dtype=float)
+        K = int(segments)
+        if K < 1:
+            raise ReferenceError("segments must be >= 1")
+        h = T / K
+        bound = tol * max(1.0, float(np.max(np.abs(x_f))))
+
+        # unknowns w = [lam_0, z_1, ..., z_{K-1}], z_k = (x_k, lam_k) at t = k h
+        def unpack(w):
+            zs = [np.concatenate([x_o, w[:n]])]
+            for k in range(1, K):
+                zs.append(w[n + 2 * n * (k - 1): n + 2 * n * k])
+            return zs
+
+        def residual(w, with_jac):
+            zs = unpack(w)
+            res, rows = [], []
+            nw = w.size
+            for k, z in enumerate(zs):
+                if with_jac:
+                    zf, Jz = self._segment(z, h)
+                else:
+                    with quiet_stderr():
+                        zf, Jz = np.array(self._flow(z, h)).reshape(-1), None
+                last = k == K - 1
+                r = zf[:n] - x_f if last else zf - zs[k + 1]
+                res.append(r)
+                if with_jac:
+                    blk = np.zeros((r.size, nw))
+                    Jk = Jz[:n] if last else Jz
+                    if k == 0:
+                        blk[:, :n] = Jk[:, n:]
+                    else:
+                        c0 = n + 2 * n * (k - 1)
+                        blk[:, c0:c0 + 2 * n] = Jk
+                    if not last:
+                        c1 = n + 2 * n * k
+                        blk[:, c1:c1 + 2 * n] -= np.eye(2 * n)
+                    rows.append(blk)
+            r = np.concatenate(res)
+            return r, (np.vstack(rows) if with_jac else None)
+
+        # initial nodes from a forward roll-out of the guess, so that they lie on any
+        # invariant manifold of the flow (an interpolated x off the unit sphere makes
+        # the linearised equations inconsistent); interpolation if the roll-out fails
+        w = [lam0]
+        z = np.concatenate([x_o, lam0])
+        for k in range(1, K):
+            try:
+                with quiet_stderr():
+                    z = np.array(self._flow(z, h)).reshape(-1)
+                ok = np.all(np.isfinite(z))
+            except RuntimeError:
+                ok = False
+            if not ok:
+                z = np.concatenate([x_o + (x_f - x_o) * k / K, lam0])
+            w.append(z)
+        w = np.concatenate(w)
+
+        def norm(r):
+            return float(np.max(np.abs(r))) if np.all(np.isfinite(r)) else math.inf
+
+        it = 0
+        try:
+            r, J = residual(w, True)
+            it = 0
+            while it < max_iterations:
+                if norm(r) <= bound * 0.1:
+                    break
+                it += 1
+                step = -np.linalg.lstsq(J, r, rcond=1e-8)[0]
+                alpha, improved = 1.0, False
+                for _ in range(40):
+                    w_try = w + alpha * step
+                    try:
+                        r_try, _ = residual(w_try, False)
+                    except RuntimeError:
+                        r_try = np.full_like(r, np.inf)
+                    if norm(r_try) < norm(r) or norm(r_try) <= bound * 0.1:
+                        improved = True
+                        break
+                    alpha *= 0.5
+                if not improved:
+                    break
+                w = w_try
+                r, J = residual(w, True)
+        except RuntimeError:
+            pass  # the flow blew up at an accepted iterate: judged below like any miss
+        lam_o = w[:n].copy()
+        try:
+            final = norm(self.phi(x_o, lam_o, T) - x_f)
+        except (RuntimeError, ReferenceError):
+            final = math.inf
+        if not final <= bound:
+            raise ShootingNotConverged(
+                f"TPBVP shooting did not converge: |phi(lam_o) - x_f| = {final:.3e} > {bound:.3e} "
+                f"after {it} Gauss-Newton iterations ({K} segment(s), T = {T:g})",
+                lam=lam_o, residual=final, iterations=it)
+        return TPBVPSolution(lam_o=lam_o, residual=final, iterations=it, segments=K)
+
+
+def plant_integrator(system: System, Ts: float, *, abstol: float = 1e-12,
+                     reltol: float = 1e-12) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """The exact plant over one sample with the input held (zero-order hold)."""
+    n, m = system.n, system.m
+    u = ca.SX.sym("u_hold", m)
+    ode = system.F + system.G @ u
+    I = ca.integrator("plant", "cvodes", {"x": system.x, "p": u, "ode": ode}, 0.0, float(Ts),
+                      {"abstol": abstol, "reltol": reltol, "max_num_steps": 100000})
+
+    def step(x, u_val):
+        return np.array(I(x0=np.asarray(x, float), p=np.asarray(u_val, float))["xf"]).reshape(n)
+
+    return step

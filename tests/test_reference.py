@@ -1,0 +1,222 @@
+"""The CasADi reference against closed forms: it is what every other check trusts."""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from gdnmpc_gen.errors import GdnmpcError
+from gdnmpc_gen.validate.reference import (
+    ReferenceError, Shooter, ShootingNotConverged, System, fold, plant_integrator,
+    taylor_expand,
+)
+
+
+def expm(A: np.ndarray) -> np.ndarray:
+    """Matrix exponential by scaling and squaring a 30-term Taylor series (no CasADi)."""
+    norm = np.max(np.sum(np.abs(A), axis=1))
+    s = max(0, int(math.ceil(math.log2(norm / 0.25))) if norm > 0.25 else 0)
+    B = A / 2.0 ** s
+    E = np.eye(A.shape[0])
+    term = np.eye(A.shape[0])
+    for k in range(1, 30):
+        term = term @ B / k
+        E = E + term
+    for _ in range(s):
+        E = E @ E
+    return E
+
+
+def linear_system(A, B, Q, R):
+    n = A.shape[0]
+    x = ca.SX.sym("x", n)
+    return System(x, ca.DM(A) @ x, ca.SX(ca.DM(B)), Q, R)
+
+
+def random_linear(seed, n=3, m=2):
+    rng = np.random.default_rng(seed)
+    A = 0.5 * rng.standard_normal((n, n))
+    B = rng.standard_normal((n, m))
+    L = rng.standard_normal((n, n))
+    Q = 0.3 * L @ L.T
+    R = np.diag(rng.uniform(0.5, 2.0, m))
+    return A, B, Q, R, rng
+
+
+def hamiltonian_lam(A, B, Q, R, x_o, x_f, T):
+    """lam_o of the linear TPBVP from the Hamiltonian state-transition matrix."""
+    n = A.shape[0]
+    S = B @ np.linalg.inv(R) @ B.T
+    H = np.block([[A, -S], [-Q, -A.T]])
+    Phi = expm(H * T)
+    return np.linalg.solve(Phi[:n, n:], x_f - Phi[:n, :n] @ x_o)
+
+
+def test_expm_helper_matches_a_rotation():
+    # exp([[0, w], [-w, 0]] t) is a rotation by w t: a closed form for the helper itself
+    w, t = 2.3, 1.7
+    R = expm(np.array([[0, w], [-w, 0]]) * t)
+    c, s = math.cos(w * t), math.sin(w * t)
+    assert np.allclose(R, [[c, s], [-s, c]], atol=1e-14, rtol=0)
+
+
+def test_linear_tpbvp_single_shooting_matches_hamiltonian_transition():
+    A, B, Q, R, rng = random_linear(1)
+    sh = Shooter(linear_system(A, B, Q, R))
+    x_o, x_f, T = rng.standard_normal(3), rng.standard_normal(3), 0.8
+    sol = sh.solve_tpbvp(x_o, x_f, T)
+    lam_ref = hamiltonian_lam(A, B, Q, R, x_o, x_f, T)
+    assert np.max(np.abs(sol.lam_o - lam_ref)) <= 1e-9 * max(1.0, np.max(np.abs(lam_ref)))
+    assert sol.residual <= 1e-10 * max(1.0, np.max(np.abs(x_f)))
+    assert sol.segments == 1
+
+
+def test_linear_tpbvp_multiple_shooting_matches_hamiltonian_transition():
+    A, B, Q, R, rng = random_linear(2)
+    sh = Shooter(linear_system(A, B, Q, R))
+    x_o, x_f, T = rng.standard_normal(3), rng.standard_normal(3), 3.0
+    lam_ref = hamiltonian_lam(A, B, Q, R, x_o, x_f, T)
+    sol = sh.solve_tpbvp(x_o, x_f, T, segments=4)
+    assert sol.segments == 4
+    assert np.max(np.abs(sol.lam_o - lam_ref)) <= 1e-9 * max(1.0, np.max(np.abs(lam_ref)))
+
+
+def test_linear_tpbvp_with_q_zero_matches_controllability_gramian():
+    # Q = 0: lam(t) = e^{-A't} lam_o, and x_f - e^{AT} x_o = -W(T) e^{-A'T} lam_o with
+    # W(T) = int_0^T e^{As} S e^{A's} ds, so lam_o = -e^{A'T} W(T)^-1 (x_f - e^{AT} x_o).
+    # (The formula lam = -W^-1 (x_f - e^{AT} x_o) is the costate at t = T, not at 0.)
+    A, B, _, R, rng = random_linear(3)
+    n = 3
+    S = B @ np.linalg.inv(R) @ B.T
+    T = 1.1
+    nodes, weights = np.polynomial.legendre.leggauss(40)
+    W = np.zeros((n, n))
+    for s_, w_ in zip(nodes, weights):
+        s = 0.5 * T * (s_ + 1.0)
+        E = expm(A * s)
+        W += 0.5 * T * w_ * E @ S @ E.T
+    x_o, x_f = rng.standard_normal(n), rng.standard_normal(n)
+    lam_T = -np.linalg.solve(W, x_f - expm(A * T) @ x_o)
+    lam_ref = expm(A.T * T) @ lam_T
+    sh = Shooter(linear_system(A, B, np.zeros((n, n)), R))
+    sol = sh.solve_tpbvp(x_o, x_f, T)
+    assert np.max(np.abs(sol.lam_o - lam_ref)) <= 1e-9 * max(1.0, np.max(np.abs(lam_ref)))
+    # and the final costate of the flow is the Gramian formula itself
+    _, lam_f = sh.flow(x_o, sol.lam_o, T)
+    assert np.max(np.abs(lam_f - lam_T)) <= 1e-9 * max(1.0, np.max(np.abs(lam_T)))
+
+
+def quaternion_system():
+    x = ca.SX.sym("x", 4)
+    G = 0.5 * ca.vertcat(
+        ca.horzcat(-x[1], -x[2], -x[3]),
+        ca.horzcat(x[0], -x[3], x[2]),
+        ca.horzcat(x[3], x[0], -x[1]),
+        ca.horzcat(-x[2], x[1], x[0]))
+    return System(x, ca.SX.zeros(4), G, np.ones(4), [10.0, 15.0, 20.0])
+
+
+def test_pmp_equations_match_paper_eq4_written_out_for_the_quaternion():
+    # G is linear, G = sum_i x_i G_i; eq. (4) reads lamdot_i = -(Qx)_i + lam' G_i R^-1 G' lam
+    sysq = quaternion_system()
+    Gi = [sysq.g(e) for e in np.eye(4)]
+    Rinv = np.diag([1 / 10, 1 / 15, 1 / 20])
+    rng = np.random.default_rng(4)
+    for _ in range(5):
+        x, lam = rng.standard_normal(4), rng.standard_normal(4)
+        G = sum(xi * g for xi, g in zip(x, Gi))
+        xdot_ref = -G @ Rinv @ G.T @ lam
+        lamdot_ref = -x + np.array([lam @ Gi[i] @ Rinv @ G.T @ lam for i in range(4)])
+        xdot, lamdot = sysq.pmp_fun(x, lam)
+        assert np.allclose(np.array(xdot).ravel(), xdot_ref, rtol=0, atol=1e-14)
+        assert np.allclose(np.array(lamdot).ravel(), lamdot_ref, rtol=0, atol=1e-13)
+        assert np.allclose(sysq.control(x, lam), -Rinv @ G.T @ lam, rtol=0, atol=1e-15)
+
+
+def test_singular_quaternion_tpbvp_converges_and_unreachable_target_raises():
+    sysq = quaternion_system()
+    sh = Shooter(sysq)
+    x_o = np.array([0.9, 0.1, -0.3, 0.2])
+    x_o /= np.linalg.norm(x_o)
+    lam_true = np.array([5.0, -40.0, 20.0, 60.0])
+    T = 0.05
+    x_f = sh.phi(x_o, lam_true, T)
+    assert abs(np.linalg.norm(x_f) - 1.0) < 1e-11  # the flow keeps |q| = 1
+    for K in (1, 3):
+        sol = sh.solve_tpbvp(x_o, x_f, T, segments=K)
+        assert np.max(np.abs(sh.phi(x_o, sol.lam_o, T) - x_f)) <= 1e-10
+        # the solution is unique only up to lam along x_o: compare in the range of M
+        P = sysq.M(x_o) @ np.linalg.pinv(sysq.M(x_o))
+        assert np.max(np.abs(P @ (sol.lam_o - lam_true))) < 1e-6 * np.max(np.abs(lam_true))
+    with pytest.raises(ShootingNotConverged) as err:
+        sh.solve_tpbvp(x_o, 1.05 * x_f, T)  # off the unit sphere: no lam reaches it
+    assert isinstance(err.value, GdnmpcError)
+    assert err.value.residual > 1e-3
+    assert sysq.preserves_norm(np.random.default_rng(0).standard_normal((4, 4)))
+    assert not linear_system(*random_linear(0)[:4]).preserves_norm(np.ones((1, 3)))
+
+
+def test_taylor_expand_matches_closed_forms():
+    x = ca.SX.sym("x", 2)
+    xb = np.array([0.3, -0.2])
+    # exp(s), s = x0 + 2 x1: the total-degree-N polynomial is the 1-D Taylor polynomial in s
+    f = ca.exp(x[0] + 2 * x[1])
+    N = 4
+    p = ca.Function("p", [x], [taylor_expand(f, x, xb, N)])
+    sb = xb[0] + 2 * xb[1]
+    for pt in ([0.5, 0.1], [-0.4, 0.3]):
+        s = pt[0] + 2 * pt[1]
+        ref = math.exp(sb) * sum((s - sb) ** k / math.factorial(k) for k in range(N + 1))
+        assert abs(float(p(pt)) - ref) < 1e-13
+    # x0^2 x1 to order 2 around (1, 2), by hand: with d = x - (1, 2),
+    # x0^2 x1 = 2 + 4 d0 + d1 + 2 d0^2 + 2 d0 d1 + d0^2 d1, drop the cubic term
+    g = x[0] ** 2 * x[1]
+    q = ca.Function("q", [x], [taylor_expand(ca.vertcat(g, g), x, [1.0, 2.0], 2)])
+    d0, d1 = 0.7 - 1.0, 2.4 - 2.0
+    hand = 2 + 4 * d0 + d1 + 2 * d0 ** 2 + 2 * d0 * d1
+    assert np.allclose(np.array(q([0.7, 2.4])).ravel(), [hand, hand], atol=1e-14, rtol=0)
+    # order >= degree reproduces the polynomial
+    r = ca.Function("r", [x], [taylor_expand(g, x, [1.0, 2.0], 3)])
+    assert abs(float(r([0.7, 2.4])) - 0.7 ** 2 * 2.4) < 1e-14
+
+
+def test_from_model_splits_f_into_F_and_G_and_folds_parameters():
+    # f = [x1, -c sin(x0) + b u0 cos(x0)], parameters c, b: F = [x1, -c sin x0], G = [0; b cos x0]
+    ast = {
+        "f": [("name", "w"),
+              ("add", ("neg", ("mul", ("name", "c"), ("call", "sin", (("name", "th"),)))),
+               ("mul", ("mul", ("name", "b"), ("name", "tau")), ("call", "cos", (("name", "th"),))))],
+        "parameters": {"c": 9.81, "b": 2.0},
+    }
+    model = SimpleNamespace(dynamics_ast=ast, nx=2, nu=1, states=("th", "w"), inputs=("tau",),
+                            parameters=(("c", 9.81), ("b", 2.0)),
+                            Q=np.eye(2), R=np.eye(1), Q_f=np.eye(2))
+    s = System.from_model(model)
+    pt = np.array([0.4, -1.3])
+    assert np.allclose(s.f(pt), [-1.3, -9.81 * math.sin(0.4)], atol=1e-15, rtol=0)
+    assert np.allclose(s.g(pt), [[0.0], [2.0 * math.cos(0.4)]], atol=1e-15, rtol=0)
+    # F/G form with a bare number, pi and division
+    ast2 = {"F": [0, ("div", ("pi",), ("num", "4"))], "G": [[("num", "1")], [("name", "th")]]}
+    model2 = SimpleNamespace(**{**model.__dict__, "dynamics_ast": ast2, "parameters": ()})
+    s2 = System.from_model(model2)
+    assert np.allclose(s2.f(pt), [0.0, math.pi / 4]) and np.allclose(s2.g(pt), [[1.0], [0.4]])
+    with pytest.raises(ReferenceError):
+        fold(("call", "eval", (("num", "1"),)), {})
+    with pytest.raises(ReferenceError):
+        fold(("name", "os"), {})
+
+
+def test_plant_integrator_zero_order_hold_matches_closed_form():
+    # xdot = A x + B u with u held: x(Ts) = e^{A Ts} x + int_0^Ts e^{As} ds B u
+    A, B, Q, R, rng = random_linear(5)
+    step = plant_integrator(linear_system(A, B, Q, R), 0.05)
+    x, u = rng.standard_normal(3), rng.standard_normal(2)
+    aug = np.zeros((5, 5))
+    aug[:3, :3], aug[:3, 3:] = A, B
+    E = expm(aug * 0.05)
+    ref = E[:3, :3] @ x + E[:3, 3:] @ u
+    assert np.max(np.abs(step(x, u) - ref)) < 1e-10  # cvodes at 1e-12 local tolerance
