@@ -101,8 +101,16 @@ class _Ctx:
             line = node_or_line.start_mark.line + 1
         return SpecError(message, file=self.filename, key=key or None, line=line)
 
+    def check_tag(self, node, key: str) -> None:
+        """Explicit tags (!!python/..., !!set, ...) on lists and mappings are refused."""
+        default = {yaml.MappingNode: "tag:yaml.org,2002:map",
+                   yaml.SequenceNode: "tag:yaml.org,2002:seq"}.get(type(node))
+        if default is not None and node.tag != default:
+            raise self.error(key, node, f"YAML tag {node.tag!r} is not allowed in a spec")
+
     def scalar(self, node, key: str) -> Any:
         """A YAML scalar as str, int, float, bool or None."""
+        self.check_tag(node, key)
         if not isinstance(node, yaml.ScalarNode):
             kind = "a list" if isinstance(node, yaml.SequenceNode) else "a mapping"
             raise self.error(key, node, f"expected a single value, got {kind}")
@@ -120,6 +128,7 @@ class _Ctx:
 
     def mapping(self, node, key: str, allowed: tuple[str, ...] | None) -> dict:
         """{name: (key_node, value_node)}; duplicate and unknown keys are errors."""
+        self.check_tag(node, key)
         if not isinstance(node, yaml.MappingNode):
             raise self.error(key, node, "expected a mapping (key: value lines)")
         out: dict[str, tuple] = {}
@@ -141,6 +150,7 @@ class _Ctx:
         return out
 
     def sequence(self, node, key: str, length: int | None = None, what: str = "items"):
+        self.check_tag(node, key)
         if not isinstance(node, yaml.SequenceNode):
             want = f"a list of {length} {what}" if length is not None else f"a list of {what}"
             raise self.error(key, node, f"expected {want}")
@@ -154,8 +164,11 @@ class _Ctx:
 
 def _check_name(ctx: _Ctx, name: Any, key: str, node) -> str:
     if not isinstance(name, str):
-        hint = " (YAML reads yes/no/on/off/true/false as booleans: quote it)" \
-            if isinstance(name, bool) else ""
+        hint = ""
+        if isinstance(name, bool):
+            hint = " (YAML reads yes/no/on/off/true/false as booleans: quote it)"
+        elif name is None:
+            hint = " (YAML reads null/Null/NULL/~ as nothing: quote it)"
         raise ctx.error(key, node, f"expected a name, got {name!r}{hint}")
     if not name.isascii():
         raise ctx.error(key, node, f"name {name!r} is not ASCII; names must match "
@@ -264,6 +277,7 @@ def _integer(ctx, node, key, lo: int, hi: int, what: str) -> int:
 
 def _weight(ctx: _Ctx, node, key: str, size: int, params: dict, label: str) -> sp.ImmutableMatrix:
     """list of `size` numbers = diagonal; `size` lists of `size` numbers = full."""
+    ctx.check_tag(node, key)
     if not isinstance(node, yaml.SequenceNode):
         raise ctx.error(key, node, f"{label} must be a list of {size} numbers (diagonal) "
                         f"or {size} lists of {size} numbers (full matrix)")
@@ -427,13 +441,17 @@ def load_spec_text(text: str, filename: str = "<spec>", *, sha256: str | None = 
         sha256 = hashlib.sha256(text.encode("utf-8", "surrogatepass")).hexdigest()
     if len(text) > MAX_FILE_BYTES:
         raise SpecError(f"spec is larger than {MAX_FILE_BYTES} characters", file=filename)
-    loader = _Loader(text)
-    ctx = _Ctx(filename, loader)
+    loader = None
     try:
         try:
+            loader = _Loader(text)
+            ctx = _Ctx(filename, loader)
             root = loader.get_single_node()
         except SpecError as exc:
             raise SpecError(exc.reason, file=filename, line=exc.line) from None
+        except yaml.reader.ReaderError as exc:
+            raise SpecError(f"not valid YAML: character {chr(exc.character)!r} is not allowed "
+                            "in YAML text", file=filename) from None
         except yaml.MarkedYAMLError as exc:
             line = exc.problem_mark.line + 1 if exc.problem_mark else None
             raise SpecError(f"not valid YAML: {exc.problem or exc}", file=filename,
@@ -444,7 +462,8 @@ def load_spec_text(text: str, filename: str = "<spec>", *, sha256: str | None = 
             raise SpecError("spec is empty", file=filename)
         return _build(ctx, root, filename, sha256)
     finally:
-        loader.dispose()
+        if loader is not None:
+            loader.dispose()
 
 
 def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
@@ -524,7 +543,7 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
     cost = sections["cost"]
     for k in ("Q", "R"):
         if k not in cost:
-            raise ctx.error(f"cost.{k}", top["cost"][1], f"missing required key 'cost.{k}'")
+            raise ctx.error(f"cost.{k}", top["cost"][0], f"missing required key 'cost.{k}'")
     Q = _weight(ctx, cost["Q"][1], "cost.Q", n, params, "Q")
     _definiteness(ctx, Q, "cost.Q", cost["Q"][1], "Q", strict=False)
     R = _weight(ctx, cost["R"][1], "cost.R", m, params, "R")
@@ -538,7 +557,7 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
     # expansion and series
     ex = sections["expansion"]
     if "order" not in ex:
-        raise ctx.error("expansion.order", top["expansion"][1],
+        raise ctx.error("expansion.order", top["expansion"][0],
                         "missing required key 'expansion.order' (N, the Taylor order)")
     N = _integer(ctx, ex["order"][1], "expansion.order", 1, MAX_TAYLOR_ORDER,
                  "expansion.order (N)")
@@ -550,7 +569,7 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
         x_bar = tuple(sp.Integer(0) for _ in range(n))
     se = sections["series"]
     if "order" not in se:
-        raise ctx.error("series.order", top["series"][1],
+        raise ctx.error("series.order", top["series"][0],
                         "missing required key 'series.order' (M, the power-series terms)")
     M = _integer(ctx, se["order"][1], "series.order", 1, MAX_SERIES_ORDER, "series.order (M)")
 
@@ -558,7 +577,7 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
     co = sections["controller"]
     for k in ("sample_time", "step_size"):
         if k not in co:
-            raise ctx.error(f"controller.{k}", top["controller"][1],
+            raise ctx.error(f"controller.{k}", top["controller"][0],
                             f"missing required key 'controller.{k}'")
     ts = _positive_float(ctx, co["sample_time"][1], "controller.sample_time", params)
     mu = _positive_float(ctx, co["step_size"][1], "controller.step_size", params)
