@@ -156,8 +156,8 @@ def linear_program(algorithm: str = "series", order: int = 5, name: str = "linea
 
 def linear_matrices():
     A = np.array([[0.0, 1.0, 0.0], [-2.0, -0.7, 0.3], [0.0, 0.25, -1.5]])
-    B = np.array([[0.0, 0.0], [1.0, 0.0], [0.5, 2.0]])
-    return A, B, np.array([1.0, 0.5, 2.0]), np.array([2.0, 0.5]), np.array([1.0, 1.0, 3.0])
+    B = np.array([[0.0, 0.0], [1.0, 0.0], [0.3, 1.0]])
+    return A, B, np.array([1.0, 0.5, 2.0]), np.array([0.5, 0.5]), np.array([1.0, 1.0, 3.0])
 
 
 PROGRAMS = {
@@ -166,3 +166,97 @@ PROGRAMS = {
     "linear3": lambda: linear_program("series"),
     "linear3_simple": lambda: linear_program("simplified", name="linear3_simple"),
 }
+
+
+# ---------------------------------------------------------------------------------------
+# References shared by the emitter tests (interp is the semantics; the loops below are
+# the controller semantics of the brief, written out by hand)
+
+import functools  # noqa: E402
+import importlib.util  # noqa: E402
+import itertools  # noqa: E402
+
+from gdnmpc_gen import interp  # noqa: E402
+
+_counter = itertools.count()
+
+
+def assert_close(got, want, rtol, what=""):
+    """|got - want| <= rtol (|want| + max|want|): relative, with the array's own magnitude
+    as the floor so that exact zeros do not demand exact bits."""
+    got, want = np.asarray(got, dtype=float), np.asarray(want, dtype=float)
+    assert got.shape == want.shape, (what, got.shape, want.shape)
+    scale = float(np.max(np.abs(want))) if want.size else 0.0
+    err = np.abs(got - want)
+    bound = rtol * (np.abs(want) + scale)
+    bad = np.argwhere(~(err <= bound))
+    assert bad.size == 0, f"{what}: max rel err {np.max(err / (np.abs(want) + scale + 1e-300)):.3g} > {rtol}"
+
+
+def kernel(program, name, **inputs):
+    k = program.kernel(name)
+    return interp.run_kernel(k, **inputs)[k.outputs[0].name]
+
+
+@functools.lru_cache(maxsize=None)
+def reference_values(fixture: str, n: int = 200, seed: int = 7):
+    """n seeded random inputs and interp's outputs for every generated function."""
+    program = PROGRAMS[fixture]()
+    rng = np.random.default_rng(seed)
+    nx = program.nx
+    rows = []
+    for _ in range(n):
+        x, lam, xf, xr = (rng.uniform(-1, 1, nx) for _ in range(4))
+        t = float(rng.uniform(0, program.sample_time))
+        ser = interp.run_series(program.series, x, lam)
+        rows.append(dict(x=x, lam=lam, x_f=xf, x_ref=xr, t=t,
+                         F=kernel(program, "F", x=x), G=kernel(program, "G", x=x),
+                         M=kernel(program, "M", x=x), control=kernel(program, "control", x=x, lam=lam),
+                         descent=kernel(program, "descent", x_o=x, x_f=xf, x_ref=xr),
+                         a=ser["a"], b=ser["b"], c=ser["c"],
+                         sx=interp.evaluate_series(ser["a"], t), slam=interp.evaluate_series(ser["b"], t)))
+    return program, rows
+
+
+def reference_steps(program, lam0, measurements, references, step_size=None):
+    """Controller.step by hand: x_o = previous measurement (the current one first);
+    lam += mu descent(x_o, x_meas, x_ref); u = control(x_meas, lam) or, for series, the
+    mean over [0, Ts] of u(t) = sum_k c[k] t^k, i.e. sum_k c[k] Ts^k / (k+1)."""
+    mu = program.step_size if step_size is None else step_size
+    lam = np.array(lam0, dtype=float)
+    prev, out = None, []
+    Ts = program.sample_time
+    for xm, xr in zip(measurements, references):
+        x_o = xm if prev is None else prev
+        lam = lam + mu * kernel(program, "descent", x_o=x_o, x_f=xm, x_ref=xr)
+        if program.algorithm == "series":
+            c = interp.run_series(program.series, xm, lam)["c"]
+            u = sum(c[k] * Ts ** k / (k + 1) for k in range(c.shape[0]))
+            at = sum(c[k] * (0.3 * Ts) ** k for k in range(c.shape[0]))
+        else:
+            u = kernel(program, "control", x=xm, lam=lam)
+            at = u
+        prev = np.array(xm, dtype=float)
+        out.append((u, lam.copy(), at))
+    return out
+
+
+def reference_offline(program, x0, x_target, lam_start, step_size, tolerance, max_iterations):
+    """Algorithm 1 by hand: (converged, lam, iterations)."""
+    lam = np.zeros(program.nx) if lam_start is None else np.array(lam_start, dtype=float)
+    for it in range(max_iterations):
+        a = interp.run_series(program.series, x0, lam)["a"]
+        x_f = sum(a[k] * program.sample_time ** k for k in range(a.shape[0]))
+        d = kernel(program, "descent", x_o=x0, x_f=x_f, x_ref=x_target)
+        if np.linalg.norm(d) < tolerance:
+            return True, lam, it
+        lam = lam + step_size * d
+    return False, lam, max_iterations
+
+
+def load_module(path):
+    """Import a generated Python file under a unique name."""
+    spec = importlib.util.spec_from_file_location(f"gen_{next(_counter)}", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod

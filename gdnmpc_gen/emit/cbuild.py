@@ -1,0 +1,194 @@
+"""Build generated C with the system compiler and call it from Python (tests, validate).
+
+`build_shared` compiles `<name>.c` into a shared library with the strict warning flags
+and loads it with ctypes; `CController`-style access goes through `CModule`, which reads
+the dimensions from the generated header and mirrors the controller struct.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import re
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import EmitError
+
+STRICT_FLAGS = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2")
+
+
+def _run(cmd: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    try:
+        proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=300)
+    except FileNotFoundError as e:
+        raise EmitError(f"compiler not found: {cmd[0]}") from e
+    if proc.returncode != 0 or proc.stderr.strip():
+        raise EmitError(f"{' '.join(cmd)} failed (exit {proc.returncode}):\n{proc.stderr}{proc.stdout}")
+    return proc
+
+
+def build_shared(c_dir, name: str, cc: str = "gcc", use_float: bool = False,
+                 workdir=None) -> ctypes.CDLL:
+    """Compile DIR/c/<name>.c to a shared library in workdir (a fresh temp dir if None)
+    and load it. Any compiler output at all (a warning) is an EmitError."""
+    c_dir = Path(c_dir)
+    workdir = Path(workdir) if workdir is not None else Path(tempfile.mkdtemp(prefix="gdnmpc-c-"))
+    workdir.mkdir(parents=True, exist_ok=True)
+    tag = f"{name}_{Path(cc).name}_{'f' if use_float else 'd'}"
+    out = workdir / f"lib{tag}.so"
+    cmd = [cc, *STRICT_FLAGS, "-fPIC", "-shared"]
+    if use_float:
+        cmd.append(f"-D{name.upper()}_USE_FLOAT")
+    cmd += [str((c_dir / f"{name}.c").resolve()), "-o", str(out)]
+    _run(cmd, workdir)
+    return ctypes.CDLL(str(out))
+
+
+def run_selftest(c_dir, name: str, cc: str = "gcc", use_float: bool = False,
+                 workdir=None) -> str:
+    """Build and run DIR/c/test_<name>.c the way the vendored Makefile does (in a copy, so
+    DIR stays clean); returns its output, raises EmitError on a warning or a failure."""
+    c_dir = Path(c_dir)
+    work = Path(workdir) if workdir is not None else Path(tempfile.mkdtemp(prefix="gdnmpc-t-"))
+    work = work / f"selftest_{Path(cc).name}_{'f' if use_float else 'd'}"
+    if work.exists():
+        shutil.rmtree(work)
+    shutil.copytree(c_dir, work)
+    flags = list(STRICT_FLAGS) + ([f"-D{name.upper()}_USE_FLOAT"] if use_float else [])
+    _run([cc, *flags, f"{name}.c", f"test_{name}.c", "-o", f"test_{name}"], work)
+    proc = subprocess.run([str(work / f"test_{name}")], cwd=work, capture_output=True, text=True,
+                          timeout=300)
+    if proc.returncode != 0:
+        raise EmitError(f"self-test of {name} failed:\n{proc.stdout}{proc.stderr}")
+    return proc.stdout
+
+
+def header_constants(c_dir, name: str) -> dict[str, int]:
+    text = (Path(c_dir) / f"{name}.h").read_text()
+    P = name.upper()
+    found = {}
+    for key in ("NX", "NU", "SERIES_ORDER"):
+        m = re.search(rf"^#define {P}_{key} (\d+)$", text, re.M)
+        if not m:
+            raise EmitError(f"{name}.h: no {P}_{key}")
+        found[key] = int(m.group(1))
+    found["series"] = f"#define {P}_ALGORITHM_SERIES 1" in text
+    return found
+
+
+class CModule:
+    """numpy-in, numpy-out access to a generated C library (same call shapes as the
+    generated Python module). Return codes are returned, not raised."""
+
+    def __init__(self, lib: ctypes.CDLL, c_dir, name: str, use_float: bool = False):
+        self.lib, self.name = lib, name
+        k = header_constants(c_dir, name)
+        self.nx, self.nu, self.order, self.is_series = k["NX"], k["NU"], k["SERIES_ORDER"], k["series"]
+        self.real = ctypes.c_float if use_float else ctypes.c_double
+        self.dtype = np.float32 if use_float else np.float64
+        fields = [("lam", self.real * self.nx), ("x_prev", self.real * self.nx),
+                  ("u", self.real * self.nu)]
+        if self.is_series:
+            fields.append(("coef", self.real * ((self.order + 1) * self.nu)))
+        fields += [("step_size", self.real), ("started", ctypes.c_int)]
+        self.Controller = type(f"{name}_controller_t", (ctypes.Structure,), {"_fields_": fields})
+        size = self._fn("controller_size", ctypes.c_size_t)()
+        if size != ctypes.sizeof(self.Controller):
+            raise EmitError(f"controller struct mirror is {ctypes.sizeof(self.Controller)} bytes, "
+                            f"C says {size}")
+
+    def _fn(self, fname: str, restype=None):
+        f = getattr(self.lib, f"{self.name}_{fname}")
+        f.restype = restype
+        return f
+
+    def _in(self, v, n=None):
+        a = np.ascontiguousarray(v, dtype=self.dtype).reshape(-1)
+        if n is not None and a.size != n:
+            raise ValueError(f"expected {n} values, got {a.size}")
+        return a
+
+    def _ptr(self, a):
+        return None if a is None else a.ctypes.data_as(ctypes.POINTER(self.real))
+
+    def _call(self, fname, inputs, sizes):
+        ins = [self._in(v) for v in inputs]
+        outs = [np.zeros(n, dtype=self.dtype) for n in sizes]
+        self._fn(fname)(*[self._ptr(a) for a in ins + outs])
+        return outs
+
+    def F(self, x):
+        return self._call("F", [x], [self.nx])[0]
+
+    def G(self, x):
+        return self._call("G", [x], [self.nx * self.nu])[0].reshape(self.nx, self.nu)
+
+    def M(self, x):
+        return self._call("M", [x], [self.nx * self.nx])[0].reshape(self.nx, self.nx)
+
+    def control(self, x, lam):
+        return self._call("control", [x, lam], [self.nu])[0]
+
+    def descent(self, x_o, x_f, x_ref):
+        return self._call("descent", [x_o, x_f, x_ref], [self.nx])[0]
+
+    def series_coefficients(self, x0, lam0):
+        m1 = self.order + 1
+        a, b = self._call("series_coefficients", [x0, lam0], [m1 * self.nx, m1 * self.nx])
+        return a.reshape(m1, self.nx), b.reshape(m1, self.nx)
+
+    def input_coefficients(self, x0, lam0):
+        m1 = self.order + 1
+        return self._call("input_coefficients", [x0, lam0], [m1 * self.nu])[0].reshape(m1, self.nu)
+
+    def series(self, x0, lam0, t):
+        x, lam = np.zeros(self.nx, self.dtype), np.zeros(self.nx, self.dtype)
+        a0, b0 = self._in(x0), self._in(lam0)
+        f = self._fn("series")
+        f(self._ptr(a0), self._ptr(b0), self.real(t), self._ptr(x), self._ptr(lam))
+        return x, lam
+
+    def offline_init_ex(self, x0, x_target, lam_start, step_size, tolerance, max_iterations):
+        """(status, lam, iterations)."""
+        lam = np.zeros(self.nx, self.dtype)
+        it = ctypes.c_long(-1)
+        a, b = self._in(x0), self._in(x_target)
+        s = None if lam_start is None else self._in(lam_start)
+        f = self._fn("offline_init_ex", ctypes.c_int)
+        rc = f(self._ptr(a), self._ptr(b), self._ptr(s), self.real(step_size), self.real(tolerance),
+               ctypes.c_long(max_iterations), self._ptr(lam), ctypes.byref(it))
+        return rc, lam, it.value
+
+    def offline_init(self, x0, x_target, lam_start=None):
+        lam = np.zeros(self.nx, self.dtype)
+        a, b = self._in(x0), self._in(x_target)
+        s = None if lam_start is None else self._in(lam_start)
+        rc = self._fn("offline_init", ctypes.c_int)(self._ptr(a), self._ptr(b), self._ptr(s), self._ptr(lam))
+        return rc, lam
+
+    # controller -------------------------------------------------------------------------
+    def controller(self):
+        return self.Controller()
+
+    def controller_init(self, c, lam0=None):
+        s = None if lam0 is None else self._in(lam0)
+        return self._fn("controller_init", ctypes.c_int)(ctypes.byref(c) if c is not None else None,
+                                                          self._ptr(s))
+
+    def controller_step(self, c, x_meas, x_ref):
+        """(rc, u)."""
+        u = np.zeros(self.nu, self.dtype)
+        xm = None if x_meas is None else self._in(x_meas)
+        xr = None if x_ref is None else self._in(x_ref)
+        rc = self._fn("controller_step", ctypes.c_int)(ctypes.byref(c), self._ptr(xm), self._ptr(xr),
+                                                        self._ptr(u))
+        return rc, u
+
+    def controller_input_at(self, c, t):
+        u = np.zeros(self.nu, self.dtype)
+        rc = self._fn("controller_input_at", ctypes.c_int)(ctypes.byref(c), self.real(t), self._ptr(u))
+        return rc, u

@@ -1,0 +1,204 @@
+"""The generated C (built with gcc and clang, strict flags) against the IR interpreter."""
+
+from __future__ import annotations
+
+import ctypes
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from gdnmpc_gen import compiler
+from gdnmpc_gen.emit import cbuild
+from gdnmpc_gen.errors import EmitError
+from ir_fixtures import PROGRAMS, assert_close, reference_offline, reference_steps, reference_values
+
+FIXTURES = sorted(PROGRAMS)
+COMPILERS = ["gcc", "clang"]
+
+
+def need(cc):
+    if shutil.which(cc) is None:
+        pytest.skip(f"{cc} is not installed (apt-get install -y {cc})")
+
+
+@pytest.fixture(scope="module")
+def generated(tmp_path_factory):
+    out = {}
+    for name in FIXTURES:
+        program = PROGRAMS[name]()
+        d = tmp_path_factory.mktemp(name) / "out"
+        compiler.write_atomic(compiler.render(program), d)
+        out[name] = (program, d / "c")
+    return out
+
+
+@pytest.fixture(scope="module")
+def libs(generated, tmp_path_factory):
+    cache = {}
+
+    def get(fixture, cc="gcc", use_float=False):
+        key = (fixture, cc, use_float)
+        if key not in cache:
+            need(cc)
+            program, c_dir = generated[fixture]
+            lib = cbuild.build_shared(c_dir, program.name, cc=cc, use_float=use_float,
+                                      workdir=tmp_path_factory.mktemp("lib"))
+            cache[key] = cbuild.CModule(lib, c_dir, program.name, use_float=use_float)
+        return cache[key]
+    return get
+
+
+@pytest.mark.parametrize("use_float", [False, True], ids=["double", "float"])
+@pytest.mark.parametrize("cc", COMPILERS)
+@pytest.mark.parametrize("fixture", FIXTURES)
+def test_selftest_builds_without_warning_and_passes(generated, tmp_path, fixture, cc, use_float):
+    need(cc)
+    program, c_dir = generated[fixture]
+    out = cbuild.run_selftest(c_dir, program.name, cc=cc, use_float=use_float, workdir=tmp_path)
+    last = out.strip().splitlines()[-1]
+    passed = int(last.split()[0])
+    assert last == f"{passed} passed, 0 failed" and passed >= 40
+
+
+def test_vendored_makefile_and_cmake(generated, tmp_path):
+    program, c_dir = generated["damped_series"]
+    work = tmp_path / "vendor"
+    shutil.copytree(c_dir, work)
+    make = subprocess.run(["make", "-s", "CC=gcc"], cwd=work, capture_output=True, text=True)
+    assert make.returncode == 0, make.stderr
+    assert make.stdout.strip().endswith("passed, 0 failed") and (work / "libdamped_series.a").exists()
+    make = subprocess.run(["make", "-s", "float", "CC=clang" if shutil.which("clang") else "CC=gcc"],
+                          cwd=work, capture_output=True, text=True)
+    assert make.returncode == 0 and make.stdout.strip().endswith("passed, 0 failed"), make.stdout + make.stderr
+    if shutil.which("cmake") is None:
+        pytest.skip("cmake is not installed")
+    build = tmp_path / "build"
+    for cmd in (["cmake", "-S", str(work), "-B", str(build)], ["cmake", "--build", str(build)],
+                ["ctest", "--test-dir", str(build), "--output-on-failure"]):
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_header_compiles_as_cplusplus(generated, tmp_path):
+    if shutil.which("g++") is None:
+        pytest.skip("g++ is not installed")
+    program, c_dir = generated["linear3"]
+    src = tmp_path / "use.cpp"
+    src.write_text('#include "linear3.h"\nint main() { linear3_controller_t c;\n'
+                   '  return linear3_controller_init(&c, 0) + (int)linear3_controller_size() * 0; }\n')
+    r = subprocess.run(["g++", "-std=c++11", "-Wall", "-Wextra", "-Werror", "-pedantic", "-fsyntax-only",
+                        "-I", str(c_dir), str(src)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+
+
+def test_library_has_only_prefixed_symbols_and_no_mutable_globals(libs, generated):
+    program, c_dir = generated["damped"]
+    libs("damped")
+    obj = c_dir.parent / "nm.o"
+    subprocess.run(["gcc", "-std=c99", "-O2", "-c", str(c_dir / "damped.c"), "-o", str(obj)], check=True)
+    nm = subprocess.run(["nm", str(obj)], capture_output=True, text=True, check=True).stdout
+    syms = [line.split() for line in nm.splitlines() if line.strip()]
+    defined = [s[-1] for s in syms if len(s) == 3 and s[1] in "TtDdBbRr" and not s[-1].startswith(".")]
+    assert defined and all(s.startswith("damped_") for s in defined), defined
+    assert not [s for s in syms if len(s) == 3 and s[1] in "DdBb"], "mutable global state"
+    undefined = [s[-1] for s in syms if s[0] == "U"]
+    assert undefined == [], f"needs {undefined} (libm or libc at link time)"
+
+
+@pytest.mark.parametrize("cc,use_float,rtol", [("gcc", False, 1e-12), ("clang", False, 1e-12),
+                                              ("gcc", True, 1e-5)], ids=["gcc", "clang", "gcc-float"])
+@pytest.mark.parametrize("fixture", FIXTURES)
+def test_functions_match_interp(libs, fixture, cc, use_float, rtol):
+    lib = libs(fixture, cc, use_float)
+    program, rows = reference_values(fixture)
+    for r in rows:
+        assert_close(lib.F(r["x"]), r["F"], rtol, "F")
+        assert_close(lib.G(r["x"]), r["G"], rtol, "G")
+        assert_close(lib.M(r["x"]), r["M"], rtol, "M")
+        assert_close(lib.control(r["x"], r["lam"]), r["control"], rtol, "control")
+        assert_close(lib.descent(r["x"], r["x_f"], r["x_ref"]), r["descent"], rtol, "descent")
+        a, b = lib.series_coefficients(r["x"], r["lam"])
+        assert_close(a, r["a"], rtol, "a")
+        assert_close(b, r["b"], rtol, "b")
+        assert_close(lib.input_coefficients(r["x"], r["lam"]), r["c"], rtol, "c")
+        x, lam = lib.series(r["x"], r["lam"], r["t"])
+        assert_close(x, r["sx"], rtol, "series x")
+        assert_close(lam, r["slam"], rtol, "series lam")
+
+
+@pytest.mark.parametrize("use_float,rtol", [(False, 1e-12), (True, 1e-5)], ids=["double", "float"])
+@pytest.mark.parametrize("fixture", FIXTURES)
+def test_controller_sequence_matches_hand_loop(libs, fixture, use_float, rtol):
+    lib, program = libs(fixture, "gcc", use_float), PROGRAMS[fixture]()
+    rng = np.random.default_rng(5)
+    xs, rs = rng.uniform(-1, 1, (25, program.nx)), rng.uniform(-1, 1, (25, program.nx))
+    lam0 = rng.uniform(-0.5, 0.5, program.nx)
+    want = reference_steps(program, lam0, xs, rs, step_size=0.7)
+    c = lib.controller()
+    assert lib.controller_init(c, lam0) == 0
+    assert c.step_size == pytest.approx(program.step_size, rel=1e-7) and c.started == 0
+    c.step_size = 0.7
+    for x, r, (u, lam, at) in zip(xs, rs, want):
+        rc, got = lib.controller_step(c, x, r)
+        assert rc == 0
+        assert_close(got, u, rtol, "u")
+        assert_close(np.array(c.lam[:]), lam, rtol, "lam")
+        rc, got = lib.controller_input_at(c, 0.3 * program.sample_time)
+        assert rc == 0
+        assert_close(got, at, rtol, "input_at")
+
+
+def test_controller_rejects_null_and_nonfinite_and_keeps_state(libs):
+    lib = libs("damped_series")
+    assert lib.controller_init(None) != 0
+    c = lib.controller()
+    assert lib.controller_init(c, [np.nan, 0.0]) != 0
+    assert lib.controller_init(c) == 0 and list(c.lam) == [0.0, 0.0]
+    assert lib.controller_input_at(c, 0.0)[0] != 0  # nothing to hold before the first step
+    assert lib.controller_step(c, [0.1, 0.2], [0.0, 0.0])[0] == 0
+    saved = bytes(c)
+    for x, r in (([np.nan, 0.0], [0.0, 0.0]), ([0.0, np.inf], [0.0, 0.0]), ([0.0, 0.0], [-np.inf, 0.0]),
+                 (None, [0.0, 0.0]), ([0.0, 0.0], None)):
+        assert lib.controller_step(c, x, r)[0] != 0
+        assert bytes(c) == saved
+    c.step_size = float("nan")
+    saved = bytes(c)
+    assert lib.controller_step(c, [0.1, 0.2], [0.0, 0.0])[0] != 0  # non-finite result
+    assert bytes(c) == saved
+    assert lib.controller_input_at(c, float("nan"))[0] != 0
+
+
+@pytest.mark.parametrize("fixture", ["damped", "linear3"])
+def test_offline_init_converged_and_not(libs, fixture):
+    lib, program = libs(fixture), PROGRAMS[fixture]()
+    x0 = np.array([0.2, -0.1, 0.3][: program.nx])
+    target = lib.series(x0, np.array([0.5, -0.8, 0.4][: program.nx]), program.sample_time)[0]
+    ok, lam_ref, it_ref = reference_offline(program, x0, target, None, program.step_size, 1e-9, 3000)
+    assert ok
+    rc, lam, it = lib.offline_init_ex(x0, target, None, program.step_size, 1e-9, 3000)
+    assert rc == 0 and it == it_ref
+    assert_close(lam, lam_ref, 1e-9, "converged lam")
+    rc, lam = lib.offline_init(x0, target)  # the spec's settings: tolerance 1e-9 or 1e-8
+    assert rc == 0
+    start = np.full(program.nx, 0.1)
+    ok, lam_ref, _ = reference_offline(program, x0, target, start, program.step_size, 1e-9, 2)
+    rc, lam, it = lib.offline_init_ex(x0, target, start, program.step_size, 1e-9, 2)
+    assert not ok and (rc, it) == (1, 2)
+    assert_close(lam, lam_ref, 1e-12, "last lam")
+    assert lib.offline_init_ex(x0, [np.nan] * program.nx, None, 1.0, 1e-9, 2)[0] == -1
+    assert lib.offline_init_ex(x0, target, None, 1.0, -1.0, 2)[0] == -1
+    # A step size far too large diverges: reported as not converged with a finite lam.
+    rc, lam, it = lib.offline_init_ex(x0, target, None, 1e200, 1e-12, 50)
+    assert rc == 1 and np.all(np.isfinite(lam)) and it < 50
+
+
+def test_build_failure_is_an_emit_error(generated, tmp_path):
+    program, c_dir = generated["damped"]
+    broken = tmp_path / "c"
+    shutil.copytree(c_dir, broken)
+    (broken / "damped.c").write_text((broken / "damped.c").read_text() + "\nstatic int unused_thing;\n")
+    with pytest.raises(EmitError, match="unused"):
+        cbuild.build_shared(broken, "damped", workdir=tmp_path / "w")
+    assert isinstance(ctypes.CDLL, type)
