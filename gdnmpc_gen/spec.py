@@ -210,7 +210,7 @@ def _ast(ctx: _Ctx, node, key: str) -> tuple:
     try:
         return expr.to_ast(value)
     except expr.ExprError as exc:
-        raise ctx.error(key, node, f"{exc.reason}; in {value!r}") from None
+        raise ctx.error(key, node, f"{exc.reason}; in {_short(value)}") from None
 
 
 def _check_names(ctx: _Ctx, ast, key: str, node, allowed: dict[str, str], text) -> None:
@@ -218,7 +218,7 @@ def _check_names(ctx: _Ctx, ast, key: str, node, allowed: dict[str, str], text) 
     for name in sorted(expr.names(ast)):
         if name not in allowed:
             listed = ", ".join(sorted(allowed)) or "(none)"
-            raise ctx.error(key, node, f"unknown name {name!r} in {text!r}; allowed here: "
+            raise ctx.error(key, node, f"unknown name {name!r} in {_short(text)}; allowed here: "
                             f"{listed} (plus pi and the functions "
                             f"{' '.join(expr.FUNCTIONS)})")
 
@@ -227,12 +227,18 @@ def _sympy(ctx: _Ctx, ast, env: dict, key: str, node, text) -> sp.Expr:
     try:
         value = expr.to_sympy(ast, env)
     except expr.ExprError as exc:
-        raise ctx.error(key, node, f"{exc.reason}; in {text!r}") from None
+        raise ctx.error(key, node, f"{exc.reason}; in {_short(text)}") from None
     if value.has(sp.zoo, sp.oo, -sp.oo, sp.nan):
-        raise ctx.error(key, node, f"{text!r} is not finite (division by zero or log(0)?)")
+        raise ctx.error(key, node, f"{_short(text)} is not finite (division by zero or log(0)?)")
     if value.has(sp.I):
-        raise ctx.error(key, node, f"{text!r} is not real")
+        raise ctx.error(key, node, f"{_short(text)} is not real")
     return value
+
+
+def _short(text) -> str:
+    """The offending text, quoted, cut to a readable length."""
+    r = repr(text)
+    return r if len(r) <= 80 else r[:60] + " ... " + r[-15:]
 
 
 def _text(ctx: _Ctx, node, key: str):
@@ -248,9 +254,9 @@ def _constant(ctx: _Ctx, node, key: str, params: dict, params_ast: dict | None =
     try:
         num = complex(sp.N(value, 30))
     except (TypeError, ValueError):
-        raise ctx.error(key, node, f"{text!r} is not a number") from None
+        raise ctx.error(key, node, f"{_short(text)} is not a number") from None
     if num.imag != 0 or not math.isfinite(num.real):
-        raise ctx.error(key, node, f"{text!r} is not a finite real number")
+        raise ctx.error(key, node, f"{_short(text)} is not a finite real number")
     return value, ast
 
 
@@ -344,7 +350,7 @@ def _dynamics(ctx, top, states, inputs, params, params_float):
         for name in sorted(expr.names(ast)):
             if roles is roles_x and name in inputs:
                 raise ctx.error(key, node, f"input {name!r} cannot appear in {key.split('.')[1][0]}"
-                                f" ({text!r}); F and G depend on states and parameters only "
+                                f" ({_short(text)}); F and G depend on states and parameters only "
                                 "(write the whole right-hand side as f: to have it split)")
         _check_names(ctx, ast, key, node, roles, text)
         return ast, _sympy(ctx, ast, env_, key, node, text)
@@ -413,7 +419,8 @@ def _user(e, xs, us, states, inputs) -> str:
     """An internal expression printed with the user's names."""
     sub = {s: sp.Symbol(nm) for s, nm in zip(xs, states)}
     sub.update({s: sp.Symbol(nm) for s, nm in zip(us, inputs)})
-    return str(e.xreplace(sub))
+    out = str(e.xreplace(sub))
+    return out if len(out) <= 80 else out[:60] + " ... " + out[-15:]
 
 
 # --- the whole spec -----------------------------------------------------------------
