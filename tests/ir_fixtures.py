@@ -175,6 +175,7 @@ PROGRAMS = {
 import functools  # noqa: E402
 import importlib.util  # noqa: E402
 import itertools  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 from gdnmpc_gen import interp  # noqa: E402
 
@@ -198,15 +199,31 @@ def kernel(program, name, **inputs):
     return interp.run_kernel(k, **inputs)[k.outputs[0].name]
 
 
+SPEC_DIR = Path(__file__).resolve().parent.parent / "specs"
+SPEC_KEYS = [f"spec:{p.stem}" for p in sorted(SPEC_DIR.glob("*.yaml"))]
+
+
+@functools.lru_cache(maxsize=None)
+def program_for(key: str) -> ir.Program:
+    """A fixture by name, or `spec:<stem>` built from specs/<stem>.yaml by the real pipeline."""
+    if key in PROGRAMS:
+        return PROGRAMS[key]()
+    from gdnmpc_gen import compiler
+    return compiler.build_program(SPEC_DIR / f"{key.split(':', 1)[1]}.yaml")
+
+
 @functools.lru_cache(maxsize=None)
 def reference_values(fixture: str, n: int = 200, seed: int = 7):
-    """n seeded random inputs and interp's outputs for every generated function."""
-    program = PROGRAMS[fixture]()
+    """n seeded random inputs (states within 1 of x-bar) and interp's outputs for every
+    generated function."""
+    program = program_for(fixture)
     rng = np.random.default_rng(seed)
     nx = program.nx
+    xbar = np.array(program.x_bar, dtype=float) if program.x_bar else np.zeros(nx)
     rows = []
     for _ in range(n):
         x, lam, xf, xr = (rng.uniform(-1, 1, nx) for _ in range(4))
+        x, xf, xr = x + xbar, xf + xbar, xr + xbar
         t = float(rng.uniform(0, program.sample_time))
         ser = interp.run_series(program.series, x, lam)
         rows.append(dict(x=x, lam=lam, x_f=xf, x_ref=xr, t=t,

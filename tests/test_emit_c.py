@@ -12,9 +12,11 @@ import pytest
 from gdnmpc_gen import compiler
 from gdnmpc_gen.emit import cbuild
 from gdnmpc_gen.errors import EmitError
-from ir_fixtures import PROGRAMS, assert_close, reference_offline, reference_steps, reference_values
+from ir_fixtures import (PROGRAMS, SPEC_KEYS, assert_close, program_for, reference_offline, reference_steps,
+                         reference_values)
 
 FIXTURES = sorted(PROGRAMS)
+ALL = FIXTURES + SPEC_KEYS  # hand-built programs, then every spec in specs/
 COMPILERS = ["gcc", "clang"]
 
 
@@ -23,15 +25,23 @@ def need(cc):
         pytest.skip(f"{cc} is not installed (apt-get install -y {cc})")
 
 
+class _Generated(dict):
+    def __init__(self, factory):
+        super().__init__()
+        self.factory = factory
+
+    def __missing__(self, key):
+        program = program_for(key)
+        d = self.factory.mktemp(key.replace(":", "_")) / "out"
+        compiler.write_atomic(compiler.render(program), d)
+        self[key] = (program, d / "c")
+        return self[key]
+
+
 @pytest.fixture(scope="module")
 def generated(tmp_path_factory):
-    out = {}
-    for name in FIXTURES:
-        program = PROGRAMS[name]()
-        d = tmp_path_factory.mktemp(name) / "out"
-        compiler.write_atomic(compiler.render(program), d)
-        out[name] = (program, d / "c")
-    return out
+    """key -> (program, DIR/c), rendered on first use."""
+    return _Generated(tmp_path_factory)
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +62,7 @@ def libs(generated, tmp_path_factory):
 
 @pytest.mark.parametrize("use_float", [False, True], ids=["double", "float"])
 @pytest.mark.parametrize("cc", COMPILERS)
-@pytest.mark.parametrize("fixture", FIXTURES)
+@pytest.mark.parametrize("fixture", ALL)
 def test_selftest_builds_without_warning_and_passes(generated, tmp_path, fixture, cc, use_float):
     need(cc)
     program, c_dir = generated[fixture]
@@ -109,7 +119,7 @@ def test_library_has_only_prefixed_symbols_and_no_mutable_globals(libs, generate
 
 @pytest.mark.parametrize("cc,use_float,rtol", [("gcc", False, 1e-12), ("clang", False, 1e-12),
                                               ("gcc", True, 1e-5)], ids=["gcc", "clang", "gcc-float"])
-@pytest.mark.parametrize("fixture", FIXTURES)
+@pytest.mark.parametrize("fixture", ALL)
 def test_functions_match_interp(libs, fixture, cc, use_float, rtol):
     lib = libs(fixture, cc, use_float)
     program, rows = reference_values(fixture)
@@ -129,11 +139,13 @@ def test_functions_match_interp(libs, fixture, cc, use_float, rtol):
 
 
 @pytest.mark.parametrize("use_float,rtol", [(False, 1e-12), (True, 1e-5)], ids=["double", "float"])
-@pytest.mark.parametrize("fixture", FIXTURES)
+@pytest.mark.parametrize("fixture", ALL)
 def test_controller_sequence_matches_hand_loop(libs, fixture, use_float, rtol):
-    lib, program = libs(fixture, "gcc", use_float), PROGRAMS[fixture]()
+    lib, program = libs(fixture, "gcc", use_float), program_for(fixture)
     rng = np.random.default_rng(5)
-    xs, rs = rng.uniform(-1, 1, (25, program.nx)), rng.uniform(-1, 1, (25, program.nx))
+    xbar = np.array(program.x_bar) if program.x_bar else 0.0
+    xs = xbar + rng.uniform(-0.5, 0.5, (25, program.nx))
+    rs = xbar + rng.uniform(-0.5, 0.5, (25, program.nx))
     lam0 = rng.uniform(-0.5, 0.5, program.nx)
     want = reference_steps(program, lam0, xs, rs, step_size=0.7)
     c = lib.controller()

@@ -8,24 +8,33 @@ import numpy as np
 import pytest
 
 from gdnmpc_gen import compiler
-from ir_fixtures import (PROGRAMS, assert_close, linear_matrices, load_module, reference_offline,
-                         reference_steps, reference_values)
+from ir_fixtures import (PROGRAMS, SPEC_KEYS, assert_close, linear_matrices, load_module, program_for,
+                         reference_offline, reference_steps, reference_values)
 
 FIXTURES = sorted(PROGRAMS)
+ALL = FIXTURES + SPEC_KEYS  # hand-built programs, then every spec in specs/
+
+
+class _Modules(dict):
+    def __init__(self, factory):
+        super().__init__()
+        self.factory = factory
+
+    def __missing__(self, key):
+        program = program_for(key)
+        d = self.factory.mktemp(key.replace(":", "_"))
+        compiler.write_atomic(compiler.render(program), d / "out")
+        self[key] = load_module(d / "out" / "python" / f"{program.name}.py")
+        return self[key]
 
 
 @pytest.fixture(scope="module")
 def modules(tmp_path_factory):
-    out = {}
-    for name in FIXTURES:
-        program = PROGRAMS[name]()
-        d = tmp_path_factory.mktemp(name)
-        compiler.write_atomic(compiler.render(program), d / "out")
-        out[name] = load_module(d / "out" / "python" / f"{program.name}.py")
-    return out
+    """key -> imported generated module, rendered on first use."""
+    return _Modules(tmp_path_factory)
 
 
-@pytest.mark.parametrize("fixture", FIXTURES)
+@pytest.mark.parametrize("fixture", ALL)
 def test_functions_match_interp(modules, fixture):
     mod = modules[fixture]
     program, rows = reference_values(fixture)
@@ -68,11 +77,13 @@ def test_constants_and_names(modules):
     assert mod.X_BAR == (0.0, 0.0)
 
 
-@pytest.mark.parametrize("fixture", FIXTURES)
+@pytest.mark.parametrize("fixture", ALL)
 def test_controller_sequence_matches_hand_loop(modules, fixture):
-    mod, program = modules[fixture], PROGRAMS[fixture]()
+    mod, program = modules[fixture], program_for(fixture)
     rng = np.random.default_rng(3)
-    xs, rs = rng.uniform(-1, 1, (25, program.nx)), rng.uniform(-1, 1, (25, program.nx))
+    xbar = np.array(program.x_bar) if program.x_bar else 0.0
+    xs = xbar + rng.uniform(-0.5, 0.5, (25, program.nx))
+    rs = xbar + rng.uniform(-0.5, 0.5, (25, program.nx))
     lam0 = rng.uniform(-0.5, 0.5, program.nx)
     want = reference_steps(program, lam0, xs, rs, step_size=0.7)
     c = mod.Controller(lam0)

@@ -44,10 +44,18 @@ def template_dir() -> Path:
 def environment(directory: Path | None = None) -> jinja2.Environment:
     """Strict (a missing variable is an error, not an empty string), no HTML escaping, and
     whitespace control so templates can be indented like the code they produce."""
-    return jinja2.Environment(
+    env = jinja2.Environment(
         loader=jinja2.FileSystemLoader(str(directory or template_dir())),
         undefined=jinja2.StrictUndefined, trim_blocks=True, lstrip_blocks=True,
         keep_trailing_newline=True, autoescape=False)
+    env.filters["ccomment"] = c_comment
+    env.filters["pycomment"] = lambda text: " ".join(str(text).split())
+    return env
+
+
+def c_comment(text: str) -> str:
+    """User text (a description, a doc) safe inside a C block comment, on one line."""
+    return " ".join(str(text).split()).replace("*/", "* /").replace("/*", "/ *")
 
 
 def render_template(env: jinja2.Environment, template: str, context: dict) -> str:
@@ -175,6 +183,13 @@ def check_program(program: ir.Program) -> None:
         ir.verify(s)
     except ValueError as e:
         raise EmitError(f"malformed IR: {e}") from e
+    for stmt in s.body:
+        ops = [src for _, src in stmt.terms] if isinstance(stmt, ir.Lin) else \
+            [stmt.a, stmt.b] if isinstance(stmt, ir.Mul) else [stmt.src]
+        for op in ops:
+            if not (isinstance(op, ir.Temp) or isinstance(op, ir.Elem) and op.arg in ("x", "lam")):
+                raise EmitError(f"series kernel: operand {op} (constants belong in Lin.const, "
+                                "inputs are the series x and lam)")
     if program.algorithm not in ("simplified", "series"):
         raise EmitError(f"unknown algorithm {program.algorithm!r}")
     if not re.fullmatch(r"[a-z][a-z0-9_]*", program.name):
