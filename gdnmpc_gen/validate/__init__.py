@@ -1,0 +1,101 @@
+"""`gdnmpc-gen validate`: the generated code against an independent CasADi reference.
+
+The spec is compiled into a temporary directory (or an already generated directory is
+taken as given, `generated_dir=`), the Python module is imported from its file and the C
+is built with the system compiler; both are then treated as black boxes (checks.py).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from ..errors import GdnmpcError
+
+__all__ = ["command", "load_generated_python"]
+
+
+def load_generated_python(path, name: str):
+    """Import a generated module from its file, under a private name so that two
+    validations in one process never share module state."""
+    path = Path(path)
+    if not path.is_file():
+        raise GdnmpcError(f"generated Python module not found: {path}")
+    modname = f"_gdnmpc_validate_{name}_{abs(hash(str(path.resolve())))}_{time.monotonic_ns()}"
+    spec = importlib.util.spec_from_file_location(modname, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _progress(enabled: bool):
+    start = time.perf_counter()
+
+    def say(msg: str) -> None:
+        if enabled:
+            print(f"validate [{time.perf_counter() - start:5.1f}s] {msg}", file=sys.stderr, flush=True)
+
+    return say
+
+
+def command(spec_path, *, as_json: bool = False, report_dir=None, seed=None, samples=None,
+            generated_dir=None, progress: bool = True) -> int:
+    """Run every check; exit code 0 all pass, 1 any check fails, 2 bad spec.
+
+    `generated_dir` validates an existing output directory (DIR/python/<name>.py and
+    DIR/c/<name>.c) instead of compiling the spec afresh: the hook the tests use to
+    show that a deliberately broken controller is caught."""
+    from . import checks, report
+    from ..spec import load_spec
+
+    t0 = time.perf_counter()
+    say = _progress(progress)
+    try:
+        model = load_spec(spec_path)
+    except GdnmpcError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if seed is not None or samples is not None:
+        v = model.validation
+        model = dataclasses.replace(model, validation=dataclasses.replace(
+            v, seed=v.seed if seed is None else int(seed),
+            samples=v.samples if samples is None else int(samples)))
+    with tempfile.TemporaryDirectory(prefix="gdnmpc-validate-") as tmp:
+        if generated_dir is None:
+            from ..compiler import compile_spec
+            say("compiling the spec")
+            try:
+                compile_spec(spec_path, Path(tmp) / "gen")
+            except GdnmpcError as e:
+                print(f"error: {e}", file=sys.stderr)
+                return 2
+            gen = Path(tmp) / "gen"
+        else:
+            gen = Path(generated_dir)
+        py = load_generated_python(gen / "python" / f"{model.name}.py", model.name)
+        c_mod, c_err = None, ""
+        say("building the generated C")
+        try:
+            from ..emit.cbuild import CModule, build_shared
+            lib = build_shared(gen / "c", model.name, cc="gcc", use_float=False,
+                               workdir=Path(tmp) / "build")
+            c_mod = CModule(lib, gen / "c", model.name)
+        except (GdnmpcError, OSError, AttributeError, KeyError) as e:
+            c_err = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        ctx = checks.Context(model=model, py=py, c=c_mod, c_error=c_err, progress=say,
+                             seed=model.validation.seed, samples=model.validation.samples)
+        results = checks.run_all(ctx)
+    doc = report.summary(model, results, seconds=time.perf_counter() - t0,
+                         generated_dir=None if generated_dir is None else str(generated_dir))
+    if report_dir is not None:
+        written = report.write_report(report_dir, doc, results)
+        say(f"report written: {', '.join(str(p) for p in written)}")
+    if as_json:
+        print(report.to_json(doc))
+    else:
+        print(report.table(doc))
+    return 0 if doc["passed"] else 1

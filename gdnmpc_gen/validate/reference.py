@@ -307,7 +307,7 @@ class Shooter:
 
     # -- the TPBVP ----------------------------------------------------------------------
     def solve_tpbvp(self, x_o, x_f, T: float, *, lam_guess=None, segments: int = 1,
-                    tol: float = 1e-10, max_iterations: int = 60) -> TPBVPSolution:
+                    tol: float = 1e-10, max_iterations: int = 60, basis=None) -> TPBVPSolution:
         """lam_o with phi(x_o, lam_o, T) = x_f, by Gauss-Newton with a minimum-norm
         (pseudo-inverse) step and backtracking; `segments` > 1 is multiple shooting.
 
@@ -315,22 +315,28 @@ class Shooter:
         moves nothing, and phi stays on the sphere); starting from lam_guess (zeros by
         default) the null-space part of lam stays near its start. Converged means
         |phi(lam_o) - x_f|_inf <= tol * max(1, |x_f|_inf), re-measured by single shooting
-        over the whole horizon; otherwise ShootingNotConverged."""
+        over the whole horizon; otherwise ShootingNotConverged.
+
+        `basis` (n x r, orthonormal columns) restricts lam_o to lam_guess + basis @ alpha:
+        with the range of M(x_o) this is the subspace Algorithm 1 moves in, and it takes
+        away the weakly determined directions of an under-actuated map."""
         n = self.sys.n
         x_o = np.asarray(x_o, dtype=float)
         x_f = np.asarray(x_f, dtype=float)
         lam0 = np.zeros(n) if lam_guess is None else np.asarray(lam_guess, dtype=float)
+        V = np.eye(n) if basis is None else np.asarray(basis, dtype=float).reshape(n, -1)
+        r0 = V.shape[1]
         K = int(segments)
         if K < 1:
             raise ReferenceError("segments must be >= 1")
         h = T / K
         bound = tol * max(1.0, float(np.max(np.abs(x_f))))
 
-        # unknowns w = [lam_0, z_1, ..., z_{K-1}], z_k = (x_k, lam_k) at t = k h
+        # unknowns w = [alpha, z_1, ..., z_{K-1}], z_k = (x_k, lam_k) at t = k h
         def unpack(w):
-            zs = [np.concatenate([x_o, w[:n]])]
+            zs = [np.concatenate([x_o, lam0 + V @ w[:r0]])]
             for k in range(1, K):
-                zs.append(w[n + 2 * n * (k - 1): n + 2 * n * k])
+                zs.append(w[r0 + 2 * n * (k - 1): r0 + 2 * n * k])
             return zs
 
         def residual(w, with_jac):
@@ -350,12 +356,12 @@ class Shooter:
                     blk = np.zeros((r.size, nw))
                     Jk = Jz[:n] if last else Jz
                     if k == 0:
-                        blk[:, :n] = Jk[:, n:]
+                        blk[:, :r0] = Jk[:, n:] @ V
                     else:
-                        c0 = n + 2 * n * (k - 1)
+                        c0 = r0 + 2 * n * (k - 1)
                         blk[:, c0:c0 + 2 * n] = Jk
                     if not last:
-                        c1 = n + 2 * n * k
+                        c1 = r0 + 2 * n * k
                         blk[:, c1:c1 + 2 * n] -= np.eye(2 * n)
                     rows.append(blk)
             r = np.concatenate(res)
@@ -364,7 +370,7 @@ class Shooter:
         # initial nodes from a forward roll-out of the guess, so that they lie on any
         # invariant manifold of the flow (an interpolated x off the unit sphere makes
         # the linearised equations inconsistent); interpolation if the roll-out fails
-        w = [lam0]
+        w = [np.zeros(r0)]
         z = np.concatenate([x_o, lam0])
         for k in range(1, K):
             try:
@@ -407,7 +413,7 @@ class Shooter:
                 r, J = residual(w, True)
         except RuntimeError:
             pass  # the flow blew up at an accepted iterate: judged below like any miss
-        lam_o = w[:n].copy()
+        lam_o = lam0 + V @ w[:r0]
         try:
             final = norm(self.phi(x_o, lam_o, T) - x_f)
         except (RuntimeError, ReferenceError):

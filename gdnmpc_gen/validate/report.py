@@ -1,0 +1,145 @@
+"""Output of `validate`: a terminal table, machine-readable JSON, PNG plots."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def _clean(v: Any) -> Any:
+    """JSON-safe: numpy to Python, non-finite floats to strings ("inf", "nan")."""
+    if isinstance(v, dict):
+        return {str(k): _clean(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_clean(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return _clean(v.tolist())
+    if isinstance(v, (np.floating, float)):
+        f = float(v)
+        return f if math.isfinite(f) else str(f)
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    if isinstance(v, (np.bool_,)):
+        return bool(v)
+    return v
+
+
+def summary(model, results: list[dict], *, seconds: float, generated_dir: str | None = None) -> dict:
+    return _clean({
+        "spec": model.source, "name": model.name,
+        "passed": all(r["passed"] for r in results),
+        "seconds": round(seconds, 3),
+        "generated_dir": generated_dir,
+        "checks": [{k: v for k, v in r.items() if k != "plot"} for r in results],
+    })
+
+
+def to_json(doc: dict) -> str:
+    return json.dumps(doc, indent=2, sort_keys=False)
+
+
+def _fmt(x: float) -> str:
+    if not isinstance(x, (int, float)) or not math.isfinite(x):
+        return str(x)
+    return f"{x:.3e}"
+
+
+def table(doc: dict) -> str:
+    """The terminal view: one row per check and a verdict line."""
+    rows = [("check", "figure", "tolerance", "result")]
+    for r in doc["checks"]:
+        rows.append((r["name"], _fmt(r["figure"]), _fmt(r["tolerance"]),
+                     "PASS" if r["passed"] else "FAIL"))
+    w = [max(len(row[i]) for row in rows) for i in range(4)]
+    lines = ["  ".join(c.ljust(w[i]) for i, c in enumerate(row)).rstrip() for row in rows]
+    lines.insert(1, "  ".join("-" * x for x in w))
+    for r in doc["checks"]:
+        if not r["passed"] and r.get("note"):
+            lines.append(f"  {r['name']}: {r['note']}")
+    cl = next((r for r in doc["checks"] if r["name"] == "closed_loop"), None)
+    if cl and cl.get("figures", {}).get("cost_ratio") is not None:
+        f = cl["figures"]
+        lines.append(f"closed loop: J(ours)/J(NMPC) = {_fmt(f['cost_ratio'])}, "
+                     f"time/step ours {_fmt(f['time_per_step_s'])} s, NMPC {_fmt(f['time_per_step_nmpc_s'])} s")
+    nfail = sum(not r["passed"] for r in doc["checks"])
+    lines.append(f"{doc['name']}: " + ("all checks passed" if nfail == 0 else
+                                      f"{nfail} check(s) FAILED") + f" in {doc['seconds']:.1f} s")
+    return "\n".join(lines)
+
+
+def write_report(report_dir, doc: dict, results: list[dict]) -> list[Path]:
+    """summary.json plus PNG plots (series error vs t and M, closed loop, TPBVP)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(report_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written = [out / "summary.json"]
+    written[0].write_text(to_json(doc) + "\n")
+    by = {r["name"]: r for r in results}
+
+    def floor(v):
+        return np.maximum(np.asarray(v, dtype=float), 1e-17)
+
+    s = by.get("series", {}).get("plot")
+    if s:
+        fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+        ax[0].semilogy(s["t"], floor(s["err_t"]), "o-")
+        ax[0].set_xlabel("t [s]")
+        ax[0].set_ylabel("relative error vs truncated PMP")
+        ax[0].set_title("series error against t (sample 0)")
+        ax[1].semilogy(s["orders"], floor(s["err_m"]), "o-")
+        ax[1].set_xlabel("series terms kept (order)")
+        ax[1].set_title("series error at Ts against M")
+        for a in ax:
+            a.grid(True, which="both", alpha=0.3)
+        fig.tight_layout()
+        written.append(out / "series_error.png")
+        fig.savefig(written[-1], dpi=100)
+        plt.close(fig)
+    c = by.get("closed_loop", {}).get("plot")
+    if c:
+        n = len(c["states"])
+        fig, ax = plt.subplots(n, 1, figsize=(9, 2.2 * n), sharex=True, squeeze=False)
+        x, xn, ref = np.array(c["x"]), np.array(c["x_nmpc"]), np.array(c["ref"])
+        for i in range(n):
+            a = ax[i, 0]
+            a.plot(np.array(c["t"][:len(ref)]), ref[:len(c["t"]), i] if len(ref) >= len(c["t"]) else ref[:, i],
+                   "k:", label="reference")
+            a.plot(c["t"], x[:, i], label="gdnmpc (ours)")
+            a.plot(c["t_nmpc"], xn[:, i], "--", label="CasADi NMPC")
+            a.set_ylabel(c["states"][i])
+            a.grid(True, alpha=0.3)
+        ax[0, 0].legend(loc="best", fontsize=8)
+        ax[-1, 0].set_xlabel("t [s]")
+        fig.tight_layout()
+        written.append(out / "closed_loop.png")
+        fig.savefig(written[-1], dpi=100)
+        plt.close(fig)
+    p = by.get("tpbvp", {}).get("plot")
+    if p:
+        fig, ax = plt.subplots(figsize=(7, 4))
+        if p["residuals"]:
+            ax.semilogy(range(len(p["residuals"])), floor(p["residuals"]), "o", label="|phi(lam*) - x_f| (CasADi)")
+        if p["differences"]:
+            ax.semilogy(range(len(p["differences"])), floor(p["differences"]), "s",
+                        label="lam offline_init vs CasADi, truncated model (range M)")
+        if p.get("differences_exact"):
+            ax.semilogy(range(len(p["differences_exact"])), floor(p["differences_exact"]), "d",
+                        label="lam offline_init vs CasADi, exact model (range M)")
+        if p["hits"]:
+            ax.semilogy(range(len(p["hits"])), floor(p["hits"]), "^", label="miss of offline lam on exact phi")
+        ax.set_xlabel("sample")
+        ax.set_title("TPBVP at T = Ts")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        written.append(out / "tpbvp.png")
+        fig.savefig(written[-1], dpi=100)
+        plt.close(fig)
+    return written
