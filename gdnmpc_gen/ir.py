@@ -243,3 +243,82 @@ def flops(kernel: Kernel | SeriesKernel) -> int:
 def size(kernel: Kernel | SeriesKernel) -> int:
     """Number of statements: the size of the generated code, independent of M."""
     return len(kernel.body)
+
+
+# ---------------------------------------------------------------------------------------
+# IR-to-IR passes (language-neutral, so every emitter gets them)
+
+
+def _uses(stmts) -> dict[int, int]:
+    count: dict[int, int] = {}
+    for s in stmts:
+        for op in _operands(s):
+            if isinstance(op, Temp):
+                count[op.id] = count.get(op.id, 0) + 1
+    return count
+
+
+def fold_scalings(stmts: tuple[Stmt, ...]) -> tuple[Stmt, ...]:
+    """`t = sum c_i s_i; y = a t + b` with t used once becomes `y = b + sum (a c_i) s_i`.
+
+    Staged lowering (u = -R^-1 w, w = G^T lam) leaves such chains; folding saves a
+    multiplication where it does not turn unit coefficients into products. Valid in
+    series kernels too: both statements act coefficient-wise."""
+    uses = _uses(stmts)
+    defs: dict[int, Stmt] = {}
+    out: list[Stmt] = []
+    dropped: set[int] = set()
+    for s in stmts:
+        if isinstance(s, Lin) and len(s.terms) == 1 and isinstance(s.terms[0][1], Temp):
+            a, t = s.terms[0]
+            d = defs.get(t.id)
+            if isinstance(d, Lin) and uses.get(t.id) == 1:
+                folded = Lin(s.dst, s.const + a * d.const, tuple((a * c, op) for c, op in d.terms))
+                if _lin_flops(folded) < _lin_flops(d) + _lin_flops(s):
+                    s = folded
+                    dropped.add(t.id)
+        if isinstance(s, (Lin, Mul)):
+            defs[s.dst] = s
+        out.append(s)
+    return tuple(s for s in out if not (isinstance(s, (Lin, Mul)) and s.dst in dropped))
+
+
+def _rename(op: Operand, new: dict[int, int]) -> Operand:
+    return Temp(new[op.id]) if isinstance(op, Temp) else op
+
+
+def compact(stmts: tuple[Stmt, ...], *extra: tuple[Stmt, ...]) -> tuple[int, tuple[Stmt, ...], ...]:
+    """Drop dead temporaries and renumber the rest 0..n-1 in definition order.
+
+    `extra` are sub-lists of `stmts` (a SeriesKernel's `final`) renamed the same way.
+    Returns (ntemps, stmts, *extra)."""
+    live: set[int] = set()
+    for s in reversed(stmts):
+        if isinstance(s, (Lin, Mul)) and s.dst not in live:
+            continue
+        for op in _operands(s):
+            if isinstance(op, Temp):
+                live.add(op.id)
+    new: dict[int, int] = {}
+    for s in stmts:
+        if isinstance(s, (Lin, Mul)) and s.dst in live:
+            new[s.dst] = len(new)
+
+    def rewrite(seq):
+        res = []
+        for s in seq:
+            if isinstance(s, (Lin, Mul)):
+                if s.dst not in live:
+                    continue
+                if isinstance(s, Lin):
+                    s = Lin(new[s.dst], s.const, tuple((c, _rename(op, new)) for c, op in s.terms))
+                else:
+                    s = Mul(new[s.dst], _rename(s.a, new), _rename(s.b, new))
+            elif isinstance(s, Store):
+                s = Store(s.arg, s.index, _rename(s.src, new))
+            else:
+                s = Rate(s.arg, s.index, _rename(s.src, new))
+            res.append(s)
+        return tuple(res)
+
+    return (len(new), rewrite(stmts)) + tuple(rewrite(e) for e in extra)

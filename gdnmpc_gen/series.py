@@ -51,14 +51,16 @@ def series_kernel(pmp: PMP, order: int) -> ir.SeriesKernel:
     u_ops = stage_inputs(b, pmp)
     xdot = [b.operand(e) for e in pmp.xdot]
     lamdot = [b.operand(e) for e in pmp.lamdot]
-    ops = list(b.stmts)
-    body = (ops + [ir.Rate("x", i, op) for i, op in enumerate(xdot)]
-            + [ir.Rate("lam", i, op) for i, op in enumerate(lamdot)]
-            + [ir.Store("c", j, op) for j, op in enumerate(u_ops)])
-    final = _needed(ops, u_ops) + tuple(ir.Store("c", j, op) for j, op in enumerate(u_ops))
+    stores = tuple(ir.Store("c", j, op) for j, op in enumerate(u_ops))
+    body = ir.fold_scalings(tuple(b.stmts) + tuple(ir.Rate("x", i, op) for i, op in enumerate(xdot))
+                            + tuple(ir.Rate("lam", i, op) for i, op in enumerate(lamdot)) + stores)
+    ops = [s for s in body if isinstance(s, (ir.Lin, ir.Mul))]
+    stores = tuple(s for s in body if isinstance(s, ir.Store))
+    final = _needed(ops, [s.src for s in stores]) + stores
+    ntemps, body, final = ir.compact(body, final)
     kernel = ir.SeriesKernel(
         name="series_coefficients",
         doc="Power-series coefficients of x(t), lam(t) and u(t) of the PMP system (6)-(7).",
-        order=order, nx=n, nu=m, body=tuple(body), final=final, ntemps=b.ntemps)
+        order=order, nx=n, nu=m, body=body, final=final, ntemps=ntemps)
     ir.verify(kernel)
     return kernel

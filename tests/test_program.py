@@ -75,3 +75,23 @@ def test_quadrotor_kernels_exploit_linear_g():
     assert all(isinstance(s, ir.Store) for s in P.kernel("F").body)   # F = 0: nothing to compute
     # G~ linear: control needs exactly the 12 products x_k lam_i of G^T lam
     assert sum(isinstance(s, ir.Mul) for s in P.kernel("control").body) == 12
+
+
+def test_fold_and_compact_preserve_semantics_and_save_flops():
+    X = ir.Tensor("x", (2,))
+    Y = ir.Tensor("y", (2,))
+    x0, x1 = ir.Elem("x", 0), ir.Elem("x", 1)
+    body = (ir.Mul(0, x0, x1),                                  # t0 = x0 x1
+            ir.Lin(1, 0.0, ((0.5, ir.Temp(0)), (-0.5, x0))),    # t1 = (t0 - x0) / 2
+            ir.Lin(2, 1.0, ((-0.1, ir.Temp(1)),)),              # t2 = 1 - t1 / 10: foldable
+            ir.Mul(3, x1, x1),                                  # dead
+            ir.Store("y", 0, ir.Temp(2)), ir.Store("y", 1, ir.Temp(0)))
+    before = ir.Kernel("k", "", (X,), (Y,), body, 4)
+    ntemps, folded = ir.compact(ir.fold_scalings(body))
+    after = ir.Kernel("k", "", (X,), (Y,), folded, ntemps)
+    ir.verify(after)
+    assert ntemps == 2 and ir.flops(after) < ir.flops(before)
+    for x in ([0.3, -1.2], [2.0, 0.5]):
+        hand = [1 - (x[0] * x[1] - x[0]) / 20, x[0] * x[1]]
+        np.testing.assert_allclose(interp.run_kernel(after, x=x)["y"], hand, rtol=1e-15)
+        np.testing.assert_allclose(interp.run_kernel(before, x=x)["y"], hand, rtol=1e-15)
