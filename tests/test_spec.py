@@ -656,3 +656,15 @@ def test_random_text(text):
         assert e.file == FILE and e.reason
     except GdnmpcError as e:  # pragma: no cover - would be a wrong error type
         pytest.fail(f"not a SpecError: {e!r}")
+
+
+def test_docs_example_is_a_valid_spec():
+    """The annotated example in docs/spec-format.md loads and is the shipped pendulum."""
+    import re
+    doc = (SPECS_DIR.parent / "docs" / "spec-format.md").read_text()
+    block = re.search(r"```yaml\n(.*?)```", doc, re.S).group(1)
+    m = load_spec_text(block, "spec-format.md")
+    ref = load_spec(SPECS_DIR / "damped_pendulum.yaml")
+    assert (m.F, m.G, m.R, m.taylor_order, m.series_order) == (
+        ref.F, ref.G, ref.R, ref.taylor_order, ref.series_order)
+    assert m.validation.tolerances == (("closed_loop", 1e-2),)
