@@ -625,7 +625,7 @@ _yaml_value = st.recursive(_yaml_scalar, lambda inner: st.one_of(
                     max_size=4)), max_leaves=12)
 _top = st.dictionaries(
     st.sampled_from(["name", "states", "inputs", "parameters", "dynamics", "cost",
-                     "expansion", "series", "controller", "validation", "cots"]),
+                     "expansion", "series", "controller", "validation"]),
     _yaml_value, max_size=11)
 
 
