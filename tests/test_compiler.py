@@ -63,7 +63,7 @@ print(h.hexdigest())
 
 
 def test_output_is_independent_of_hash_seed():
-    script = _HASH_SCRIPT.format(tests=str(ROOT / "tests"), specs=[str(s) for s in SPECS[:1]])
+    script = _HASH_SCRIPT.format(tests=str(ROOT / "tests"), specs=[str(s) for s in SPECS])
     digests = set()
     for seed in ("0", "4242"):
         env = dict(os.environ, PYTHONHASHSEED=seed)

@@ -214,3 +214,19 @@ def test_build_failure_is_an_emit_error(generated, tmp_path):
     with pytest.raises(EmitError, match="unused"):
         cbuild.build_shared(broken, "damped", workdir=tmp_path / "w")
     assert isinstance(ctypes.CDLL, type)
+
+
+PARANOID = ["-Wconversion", "-Wdouble-promotion", "-Wshadow", "-Wstrict-prototypes", "-Wmissing-prototypes",
+            "-Wcast-qual", "-Wfloat-equal"]
+
+
+@pytest.mark.parametrize("cc", COMPILERS)
+@pytest.mark.parametrize("fixture", ALL)
+def test_library_is_clean_under_firmware_warnings(generated, fixture, cc, tmp_path):
+    """Beyond the required flags: what embedded projects commonly add (float and double)."""
+    need(cc)
+    program, c_dir = generated[fixture]
+    for define in ([], [f"-D{program.name.upper()}_USE_FLOAT"]):
+        r = subprocess.run([cc, *cbuild.STRICT_FLAGS, *PARANOID, *define, "-c", str(c_dir / f"{program.name}.c"),
+                            "-o", str(tmp_path / "x.o")], capture_output=True, text=True)
+        assert r.returncode == 0 and not r.stderr.strip(), r.stderr

@@ -78,8 +78,10 @@ void coupled_tanks_descent(const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT x_
     (void)x_o;
     const coupled_tanks_real_t t0 = x_f[0] - x_ref[0];
     const coupled_tanks_real_t t1 = x_f[1] - x_ref[1];
-    d[0] = t0;
-    d[1] = t1;
+    const coupled_tanks_real_t t2 = t0;
+    const coupled_tanks_real_t t3 = t1;
+    d[0] = t2;
+    d[1] = t3;
 }
 
 /* Taylor integrator of the PMP system (6)-(7), compact form: the body runs once per order

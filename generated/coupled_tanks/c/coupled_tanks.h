@@ -48,7 +48,8 @@ typedef COUPLED_TANKS_REAL coupled_tanks_real_t;
 #define COUPLED_TANKS_MAX_ITERATIONS 100000L
 #define COUPLED_TANKS_ALGORITHM_SIMPLIFIED 1
 #define COUPLED_TANKS_ALGORITHM "simplified"
-/* Temporaries of the series kernel, and the largest stack use of one call (bytes). */
+/* Temporaries of the series kernel, and the arrays on the stack of the deepest call
+ * (offline_init -> series -> series kernel), in bytes; add O(NX) scalars. */
 #define COUPLED_TANKS_SERIES_NTEMPS 18
 #define COUPLED_TANKS_STACK_BYTES ((COUPLED_TANKS_SERIES_NTEMPS + 2 * COUPLED_TANKS_NX + COUPLED_TANKS_NU) * (COUPLED_TANKS_SERIES_ORDER + 1) * sizeof(coupled_tanks_real_t))
 

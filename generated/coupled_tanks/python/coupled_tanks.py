@@ -115,8 +115,10 @@ def _descent(x_o, x_f, x_ref):
     _d = [0.0] * 2
     t0 = _x_f[0] - _x_ref[0]
     t1 = _x_f[1] - _x_ref[1]
-    _d[0] = t0
-    _d[1] = t1
+    t2 = t0
+    t3 = t1
+    _d[0] = t2
+    _d[1] = t3
     return _d
 
 

@@ -61,17 +61,19 @@ void damped_pendulum_M(const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT x,
 void damped_pendulum_control(const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT x, const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT lam, damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT u)
 {
     (void)x;
-    const damped_pendulum_real_t t0 = -DAMPED_PENDULUM_R(4.0) * lam[1];
-    u[0] = t0;
+    const damped_pendulum_real_t t0 = DAMPED_PENDULUM_R(4.0) * lam[1];
+    const damped_pendulum_real_t t1 = -t0;
+    u[0] = t1;
 }
 
 /* d = M(x_o) Q_f (x_f - x_ref); Algorithms 1-3 step lam <- lam + mu d. */
 void damped_pendulum_descent(const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT x_o, const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT x_f, const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT x_ref, damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT d)
 {
     (void)x_o;
-    const damped_pendulum_real_t t0 = DAMPED_PENDULUM_R(16.0) * x_f[1] - DAMPED_PENDULUM_R(16.0) * x_ref[1];
+    const damped_pendulum_real_t t0 = x_f[1] - x_ref[1];
+    const damped_pendulum_real_t t1 = DAMPED_PENDULUM_R(16.0) * t0;
     d[0] = DAMPED_PENDULUM_R(0.0);
-    d[1] = t0;
+    d[1] = t1;
 }
 
 /* Taylor integrator of the PMP system (6)-(7), compact form: the body runs once per order
@@ -95,55 +97,57 @@ static void damped_pendulum_series_kernel(const damped_pendulum_real_t *DAMPED_P
         b[i] = lam0[i];
     }
     for (k = 0; k < DAMPED_PENDULUM_SERIES_ORDER; ++k) {
-        s[0][k] = -DAMPED_PENDULUM_R(4.0) * b[(k) * DAMPED_PENDULUM_NX + 1];
+        s[0][k] = DAMPED_PENDULUM_R(4.0) * b[(k) * DAMPED_PENDULUM_NX + 1];
+        s[1][k] = -s[0][k];
         {
             damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
             for (j = 0; j <= k; ++j) {
                 acc += a[(j) * DAMPED_PENDULUM_NX + 0] * a[(k - j) * DAMPED_PENDULUM_NX + 0];
-            }
-            s[1][k] = acc;
-        }
-        {
-            damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[1][j] * s[1][k - j];
             }
             s[2][k] = acc;
         }
         {
             damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[2][j] * a[(k - j) * DAMPED_PENDULUM_NX + 0];
+                acc += s[2][j] * s[2][k - j];
             }
             s[3][k] = acc;
         }
         {
             damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[1][j] * a[(k - j) * DAMPED_PENDULUM_NX + 0];
+                acc += s[3][j] * a[(k - j) * DAMPED_PENDULUM_NX + 0];
             }
             s[4][k] = acc;
         }
-        s[5][k] = DAMPED_PENDULUM_R(4.0) * s[0][k] - DAMPED_PENDULUM_R(19.62) * a[(k) * DAMPED_PENDULUM_NX + 0] - DAMPED_PENDULUM_R(0.1635) * s[3][k] - DAMPED_PENDULUM_R(0.4) * a[(k) * DAMPED_PENDULUM_NX + 1] + DAMPED_PENDULUM_R(3.27) * s[4][k];
-        s[6][k] = (k == 0 ? -DAMPED_PENDULUM_R(19.62) : DAMPED_PENDULUM_R(0.0)) - DAMPED_PENDULUM_R(0.8175) * s[2][k] + DAMPED_PENDULUM_R(9.81) * s[1][k];
         {
             damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * DAMPED_PENDULUM_NX + 1] * s[6][k - j];
+                acc += s[2][j] * a[(k - j) * DAMPED_PENDULUM_NX + 0];
             }
-            s[7][k] = acc;
+            s[5][k] = acc;
         }
-        s[8][k] = -a[(k) * DAMPED_PENDULUM_NX + 0] - s[7][k];
-        s[9][k] = -b[(k) * DAMPED_PENDULUM_NX + 0] - DAMPED_PENDULUM_R(0.1) * a[(k) * DAMPED_PENDULUM_NX + 1] + DAMPED_PENDULUM_R(0.4) * b[(k) * DAMPED_PENDULUM_NX + 1];
+        s[6][k] = DAMPED_PENDULUM_R(4.0) * s[1][k] - DAMPED_PENDULUM_R(19.62) * a[(k) * DAMPED_PENDULUM_NX + 0] - DAMPED_PENDULUM_R(0.1635) * s[4][k] - DAMPED_PENDULUM_R(0.4) * a[(k) * DAMPED_PENDULUM_NX + 1] + DAMPED_PENDULUM_R(3.27) * s[5][k];
+        s[7][k] = (k == 0 ? -DAMPED_PENDULUM_R(19.62) : DAMPED_PENDULUM_R(0.0)) - DAMPED_PENDULUM_R(0.8175) * s[3][k] + DAMPED_PENDULUM_R(9.81) * s[2][k];
+        {
+            damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * DAMPED_PENDULUM_NX + 1] * s[7][k - j];
+            }
+            s[8][k] = acc;
+        }
+        s[9][k] = -a[(k) * DAMPED_PENDULUM_NX + 0] - s[8][k];
+        s[10][k] = -b[(k) * DAMPED_PENDULUM_NX + 0] - DAMPED_PENDULUM_R(0.1) * a[(k) * DAMPED_PENDULUM_NX + 1] + DAMPED_PENDULUM_R(0.4) * b[(k) * DAMPED_PENDULUM_NX + 1];
         a[(k + 1) * DAMPED_PENDULUM_NX + 0] = a[(k) * DAMPED_PENDULUM_NX + 1] / (damped_pendulum_real_t)(k + 1);
-        a[(k + 1) * DAMPED_PENDULUM_NX + 1] = s[5][k] / (damped_pendulum_real_t)(k + 1);
-        b[(k + 1) * DAMPED_PENDULUM_NX + 0] = s[8][k] / (damped_pendulum_real_t)(k + 1);
-        b[(k + 1) * DAMPED_PENDULUM_NX + 1] = s[9][k] / (damped_pendulum_real_t)(k + 1);
-        c[k * DAMPED_PENDULUM_NU + 0] = s[0][k];
+        a[(k + 1) * DAMPED_PENDULUM_NX + 1] = s[6][k] / (damped_pendulum_real_t)(k + 1);
+        b[(k + 1) * DAMPED_PENDULUM_NX + 0] = s[9][k] / (damped_pendulum_real_t)(k + 1);
+        b[(k + 1) * DAMPED_PENDULUM_NX + 1] = s[10][k] / (damped_pendulum_real_t)(k + 1);
+        c[k * DAMPED_PENDULUM_NU + 0] = s[1][k];
     }
     k = DAMPED_PENDULUM_SERIES_ORDER;
-    s[0][k] = -DAMPED_PENDULUM_R(4.0) * b[(k) * DAMPED_PENDULUM_NX + 1];
-    c[k * DAMPED_PENDULUM_NU + 0] = s[0][k];
+    s[0][k] = DAMPED_PENDULUM_R(4.0) * b[(k) * DAMPED_PENDULUM_NX + 1];
+    s[1][k] = -s[0][k];
+    c[k * DAMPED_PENDULUM_NU + 0] = s[1][k];
 }
 
 void damped_pendulum_series_coefficients(const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT x0, const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT lam0,

@@ -48,8 +48,9 @@ typedef DAMPED_PENDULUM_REAL damped_pendulum_real_t;
 #define DAMPED_PENDULUM_MAX_ITERATIONS 100000L
 #define DAMPED_PENDULUM_ALGORITHM_SIMPLIFIED 1
 #define DAMPED_PENDULUM_ALGORITHM "simplified"
-/* Temporaries of the series kernel, and the largest stack use of one call (bytes). */
-#define DAMPED_PENDULUM_SERIES_NTEMPS 10
+/* Temporaries of the series kernel, and the arrays on the stack of the deepest call
+ * (offline_init -> series -> series kernel), in bytes; add O(NX) scalars. */
+#define DAMPED_PENDULUM_SERIES_NTEMPS 11
 #define DAMPED_PENDULUM_STACK_BYTES ((DAMPED_PENDULUM_SERIES_NTEMPS + 2 * DAMPED_PENDULUM_NX + DAMPED_PENDULUM_NU) * (DAMPED_PENDULUM_SERIES_ORDER + 1) * sizeof(damped_pendulum_real_t))
 
 /* Expansion point x-bar of the Taylor model (states: theta, omega). */

@@ -25,7 +25,7 @@ SERIES_ORDER = 6
 X_BAR = (0.0, 0.0)
 
 _M1 = SERIES_ORDER + 1
-_NTEMPS = 10
+_NTEMPS = 11
 
 __all__ = ["NX", "NU", "STATES", "INPUTS", "SAMPLE_TIME", "STEP_SIZE", "TOLERANCE", "MAX_ITERATIONS",
            "ALGORITHM", "TAYLOR_ORDER", "SERIES_ORDER", "X_BAR", "NotConverged", "F", "G", "M",
@@ -97,8 +97,9 @@ def _M(x):
 def _control(x, lam):
     _lam = lam.tolist()
     _u = [0.0] * 1
-    t0 = -4.0 * _lam[1]
-    _u[0] = t0
+    t0 = 4.0 * _lam[1]
+    t1 = -t0
+    _u[0] = t1
     return _u
 
 
@@ -106,9 +107,10 @@ def _descent(x_o, x_f, x_ref):
     _x_f = x_f.tolist()
     _x_ref = x_ref.tolist()
     _d = [0.0] * 2
-    t0 = 16.0 * _x_f[1] - 16.0 * _x_ref[1]
+    t0 = _x_f[1] - _x_ref[1]
+    t1 = 16.0 * t0
     _d[0] = 0.0
-    _d[1] = t0
+    _d[1] = t1
     return _d
 
 
@@ -149,24 +151,26 @@ def _series_kernel(x0, lam0):
     a[0] = x0
     b[0] = lam0
     for k in range(SERIES_ORDER):
-        s[0, k] = -4.0 * b[k, 1]
-        s[1, k] = np.dot(a[:k + 1, 0], a[k::-1, 0])
-        s[2, k] = np.dot(s[1, :k + 1], s[1, k::-1])
-        s[3, k] = np.dot(s[2, :k + 1], a[k::-1, 0])
-        s[4, k] = np.dot(s[1, :k + 1], a[k::-1, 0])
-        s[5, k] = 4.0 * s[0, k] - 19.62 * a[k, 0] - 0.1635 * s[3, k] - 0.4 * a[k, 1] + 3.27 * s[4, k]
-        s[6, k] = (-19.62 if k == 0 else 0.0) - 0.8175 * s[2, k] + 9.81 * s[1, k]
-        s[7, k] = np.dot(b[:k + 1, 1], s[6, k::-1])
-        s[8, k] = -a[k, 0] - s[7, k]
-        s[9, k] = -b[k, 0] - 0.1 * a[k, 1] + 0.4 * b[k, 1]
+        s[0, k] = 4.0 * b[k, 1]
+        s[1, k] = -s[0, k]
+        s[2, k] = np.dot(a[:k + 1, 0], a[k::-1, 0])
+        s[3, k] = np.dot(s[2, :k + 1], s[2, k::-1])
+        s[4, k] = np.dot(s[3, :k + 1], a[k::-1, 0])
+        s[5, k] = np.dot(s[2, :k + 1], a[k::-1, 0])
+        s[6, k] = 4.0 * s[1, k] - 19.62 * a[k, 0] - 0.1635 * s[4, k] - 0.4 * a[k, 1] + 3.27 * s[5, k]
+        s[7, k] = (-19.62 if k == 0 else 0.0) - 0.8175 * s[3, k] + 9.81 * s[2, k]
+        s[8, k] = np.dot(b[:k + 1, 1], s[7, k::-1])
+        s[9, k] = -a[k, 0] - s[8, k]
+        s[10, k] = -b[k, 0] - 0.1 * a[k, 1] + 0.4 * b[k, 1]
         a[k + 1, 0] = a[k, 1] / (k + 1)
-        a[k + 1, 1] = s[5, k] / (k + 1)
-        b[k + 1, 0] = s[8, k] / (k + 1)
-        b[k + 1, 1] = s[9, k] / (k + 1)
-        c[k, 0] = s[0, k]
+        a[k + 1, 1] = s[6, k] / (k + 1)
+        b[k + 1, 0] = s[9, k] / (k + 1)
+        b[k + 1, 1] = s[10, k] / (k + 1)
+        c[k, 0] = s[1, k]
     k = SERIES_ORDER
-    s[0, k] = -4.0 * b[k, 1]
-    c[k, 0] = s[0, k]
+    s[0, k] = 4.0 * b[k, 1]
+    s[1, k] = -s[0, k]
+    c[k, 0] = s[1, k]
     return a, b, c
 
 

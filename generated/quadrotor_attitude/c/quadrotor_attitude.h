@@ -48,7 +48,8 @@ typedef QUADROTOR_ATTITUDE_REAL quadrotor_attitude_real_t;
 #define QUADROTOR_ATTITUDE_MAX_ITERATIONS 100000L
 #define QUADROTOR_ATTITUDE_ALGORITHM_SIMPLIFIED 1
 #define QUADROTOR_ATTITUDE_ALGORITHM "simplified"
-/* Temporaries of the series kernel, and the largest stack use of one call (bytes). */
+/* Temporaries of the series kernel, and the arrays on the stack of the deepest call
+ * (offline_init -> series -> series kernel), in bytes; add O(NX) scalars. */
 #define QUADROTOR_ATTITUDE_SERIES_NTEMPS 47
 #define QUADROTOR_ATTITUDE_STACK_BYTES ((QUADROTOR_ATTITUDE_SERIES_NTEMPS + 2 * QUADROTOR_ATTITUDE_NX + QUADROTOR_ATTITUDE_NU) * (QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * sizeof(quadrotor_attitude_real_t))
 
