@@ -306,7 +306,8 @@ def _definiteness(ctx: _Ctx, mat: sp.ImmutableMatrix, key: str, node, label: str
                   strict: bool) -> None:
     for i in range(mat.rows):
         for j in range(i + 1, mat.cols):
-            if sp.simplify(mat[i, j] - mat[j, i]) != 0:
+            d = mat[i, j] - mat[j, i]
+            if d != 0 and abs(complex(sp.N(d))) > 1e-14 * (1 + abs(complex(sp.N(mat[i, j])))):
                 raise ctx.error(key, node, f"{label} must be symmetric: entry [{i}][{j}] = "
                                 f"{mat[i, j]} but [{j}][{i}] = {mat[j, i]}")
     eig = np.linalg.eigvalsh(np.array(mat.evalf(), dtype=float))
