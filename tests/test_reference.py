@@ -220,3 +220,23 @@ def test_plant_integrator_zero_order_hold_matches_closed_form():
     E = expm(aug * 0.05)
     ref = E[:3, :3] @ x + E[:3, 3:] @ u
     assert np.max(np.abs(step(x, u) - ref)) < 1e-10  # cvodes at 1e-12 local tolerance
+
+
+def test_tpbvp_restricted_to_a_basis_matches_least_squares_closed_form():
+    # under-actuated double integrator with damping: M = B R^-1 B' has rank 1; with
+    # lam_o = V alpha the closed form is alpha = (Phi12 V)^+ (x_f - Phi11 x_o)
+    A = np.array([[0.0, 1.0], [-2.0, -0.3]])
+    B = np.array([[0.0], [1.5]])
+    Q, R = np.diag([1.0, 0.2]), np.array([[0.7]])
+    V = np.array([[0.0], [1.0]])
+    sh = Shooter(linear_system(A, B, Q, R))
+    x_o, T = np.array([0.3, -0.1]), 0.4
+    S = B @ np.linalg.inv(R) @ B.T
+    Phi = expm(np.block([[A, -S], [-Q, -A.T]]) * T)
+    lam_true = V @ np.array([2.5])
+    x_f = Phi[:2, :2] @ x_o + Phi[:2, 2:] @ lam_true
+    alpha = np.linalg.lstsq(Phi[:2, 2:] @ V, x_f - Phi[:2, :2] @ x_o, rcond=None)[0]
+    for K in (1, 2):
+        sol = sh.solve_tpbvp(x_o, x_f, T, basis=V, segments=K)
+        assert np.max(np.abs(sol.lam_o - V @ alpha)) < 1e-9
+        assert sol.lam_o[0] == 0.0  # never leaves the basis

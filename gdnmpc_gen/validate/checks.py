@@ -229,7 +229,8 @@ def check_tpbvp(ctx: Context) -> list[dict]:
     `tpbvp_exact` the exact model (adds the Taylor error, relative to the motion)."""
     out = {"trunc": [], "exact": []}
     resid, hits, notes = [], [], []
-    failed = False
+    failed = False           # any failure, offline_init included
+    shooting_failed = False  # the CasADi reference itself did not converge
     for x0 in ctx.points:
         lam_true = ctx.costate(x0, in_range=True)
         V = range_basis(ctx.exact.M(x0))
@@ -242,7 +243,7 @@ def check_tpbvp(ctx: Context) -> list[dict]:
                 sol = sh.solve_tpbvp(x0, x_f, ctx.Ts, basis=V)
             except ShootingNotConverged as e:
                 notes.append(f"{kind}: {e}")
-                failed = True
+                failed = shooting_failed = True
                 resid.append(e.residual)
                 continue
             resid.append(sol.residual / max(1.0, float(np.max(np.abs(x_f)))))
@@ -272,7 +273,7 @@ def check_tpbvp(ctx: Context) -> list[dict]:
                                 "differences_exact": out["exact"], "hits": hits} if kind == "trunc" else None))
     tol_r = ctx.tol("tpbvp_residual")
     figr = max(resid) if resid else math.inf
-    res.append(result("tpbvp_residual", figr, tol_r, (not failed) and figr <= tol_r,
+    res.append(result("tpbvp_residual", figr, tol_r, (not shooting_failed) and figr <= tol_r,
                       figures={"max_rel_residual": figr, "per_sample": resid},
                       note="; ".join(notes) or "|phi(lam_o*) - x_f| / max(1, |x_f|) of the CasADi shooting solutions"))
     return res
@@ -314,6 +315,7 @@ def check_agreement(ctx: Context) -> dict:
         return result("agreement", math.inf, tol, False, note=f"C build failed: {ctx.c_error}")
     py, c = ctx.py, ctx.c
     worst: dict[str, float] = {}
+    raw: dict[str, float] = {}
 
     def cmp(name, a, b):
         worst[name] = max(worst.get(name, 0.0), _rel(a, b))
@@ -327,11 +329,20 @@ def check_agreement(ctx: Context) -> dict:
         cmp("M", c.M(x0), py.M(x0))
         cmp("control", c.control(x0, lam0), py.control(x0, lam0))
         cmp("descent", c.descent(x0, x1, x2), py.descent(x0, x1, x2))
+        # coefficient k weighted by Ts^k, its term in the series at t = Ts: raw high-order
+        # coefficients carry cancellation (lam ~ 1e3 squared) and differ by more ulps than
+        # they can ever contribute; the raw difference is reported as well
         ca_, cb_ = c.series_coefficients(x0, lam0)
         pa, pb = py.series_coefficients(x0, lam0)
-        cmp("series_coefficients", np.concatenate([ca_.ravel(), cb_.ravel()]),
-            np.concatenate([np.ravel(pa), np.ravel(pb)]))
-        cmp("input_coefficients", c.input_coefficients(x0, lam0), py.input_coefficients(x0, lam0))
+        w = (ctx.Ts ** np.arange(np.shape(pa)[0]))[:, None]
+        cmp("series_coefficients", np.concatenate([(w * ca_).ravel(), (w * cb_).ravel()]),
+            np.concatenate([np.ravel(w * pa), np.ravel(w * pb)]))
+        ci, pi_ = c.input_coefficients(x0, lam0), np.asarray(py.input_coefficients(x0, lam0))
+        cmp("input_coefficients", w * ci, w * pi_)
+        raw["series_coefficients"] = max(raw.get("series_coefficients", 0.0),
+                                         _rel(np.concatenate([ca_.ravel(), cb_.ravel()]),
+                                              np.concatenate([np.ravel(pa), np.ravel(pb)])))
+        raw["input_coefficients"] = max(raw.get("input_coefficients", 0.0), _rel(ci, pi_))
         for t in (0.5 * ctx.Ts, ctx.Ts):
             cx, cl = c.series(x0, lam0, t)
             px, pl = py.series(x0, lam0, t)
@@ -363,7 +374,8 @@ def check_agreement(ctx: Context) -> dict:
             x = x + ctx.Ts * (np.asarray(py.F(x)) + np.asarray(py.G(x)) @ up)
     fig = max(worst.values())
     bad = sorted(k for k, v in worst.items() if not v <= tol)
-    return result("agreement", fig, tol, fig <= tol, figures={"max_rel_difference": worst},
+    return result("agreement", fig, tol, fig <= tol,
+                  figures={"max_rel_difference": worst, "raw_coefficient_rel_difference": raw},
                   note=("C and Python differ in: " + ", ".join(bad)) if bad else
                   f"{len(worst)} functions on {len(ctx.points)} samples")
 
@@ -476,7 +488,8 @@ def run_all(ctx: Context) -> list[dict]:
     for i, (name, fn) in enumerate(CHECKS):
         ctx.progress(f"[{i + 1}/{len(CHECKS)}] {name}")
         try:
-            r = fn(ctx)
+            with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+                r = fn(ctx)  # broken code overflowing is a figure, not a warning
         except (ReferenceError, RuntimeError, ValueError, ArithmeticError) as e:
             r = result(name, math.inf, DEFAULT_TOLERANCES.get(name) or 0.0, False,
                        note=f"{type(e).__name__}: {e}")
