@@ -115,12 +115,14 @@ def test_quadrotor_round_trip():
 def test_coupled_tanks_round_trip():
     m = load_spec(SPECS_DIR / "coupled_tanks.yaml")
     h1, h2 = state_symbols(2)
-    A, a1, a2, k, g = (sp.Rational(1, 1000), sp.Rational(5, 100000), sp.Rational(8, 100000),
-                       sp.Rational(1, 10000), sp.Rational(981, 100))
+    A, a1, a2, k, g = (sp.Rational(1, 1000), sp.Rational(4, 10000), sp.Rational(5, 10000),
+                       sp.Rational(5, 10000), sp.Rational(981, 100))
     F = sp.Matrix([-a1 * sp.sqrt(2 * g * h1) / A,
                    (a1 * sp.sqrt(2 * g * h1) - a2 * sp.sqrt(2 * g * h2)) / A])
     assert sp.simplify(m.F - F) == sp.zeros(2, 1)
     assert m.G == sp.diag(k / A, k / A)
+    assert m.R == sp.diag(sp.Rational(1, 4), sp.Rational(1, 4))
+    assert m.G * m.R.inv() * m.G.T == sp.eye(2)      # M = I, as the spec's comment says
     assert m.x_bar == (sp.Rational(1, 2), sp.Rational(1, 2))
     assert m.validation.reference == (("num", "0.55"), ("num", "0.45"))
     # the operating point is reachable: the steady inputs are positive
