@@ -152,3 +152,12 @@ def test_samples_lie_on_the_unit_sphere_only_for_norm_preserving_dynamics(genera
     ctx2 = checks.Context(model=pend, py=py, seed=3, samples=5)  # py unused by the sampler
     assert not ctx2.on_sphere
     assert np.all(np.abs(ctx2.points) <= 0.2)
+
+
+def test_generated_module_that_does_not_import_fails_with_exit_1(short_spec, generated, capsys, tmp_path):
+    broken = tmp_path / "broken"
+    shutil.copytree(generated, broken)
+    _patch(broken / "python" / f"{NAME}.py", "def _F(x):", "def _F(x)")  # a syntax error
+    rc, doc = run(short_spec, capsys, generated_dir=broken)
+    assert rc == 1
+    assert failed(doc) == {"import"} and "SyntaxError" in doc["checks"][0]["note"]

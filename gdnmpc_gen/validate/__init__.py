@@ -76,7 +76,10 @@ def command(spec_path, *, as_json: bool = False, report_dir=None, seed=None, sam
             gen = Path(tmp) / "gen"
         else:
             gen = Path(generated_dir)
-        py = load_generated_python(gen / "python" / f"{model.name}.py", model.name)
+        try:
+            py = load_generated_python(gen / "python" / f"{model.name}.py", model.name)
+        except Exception as e:  # noqa: BLE001 - broken generated code is a failed check
+            py, import_error = None, f"{type(e).__name__}: {e}"
         c_mod, c_err = None, ""
         say("building the generated C")
         try:
@@ -86,9 +89,13 @@ def command(spec_path, *, as_json: bool = False, report_dir=None, seed=None, sam
             c_mod = CModule(lib, gen / "c", model.name)
         except (GdnmpcError, OSError, AttributeError, KeyError) as e:
             c_err = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        ctx = checks.Context(model=model, py=py, c=c_mod, c_error=c_err, progress=say,
-                             seed=model.validation.seed, samples=model.validation.samples)
-        results = checks.run_all(ctx)
+        if py is None:
+            results = [checks.result("import", float("inf"), 0.0, False,
+                                     note=f"generated Python module does not import: {import_error}")]
+        else:
+            ctx = checks.Context(model=model, py=py, c=c_mod, c_error=c_err, progress=say,
+                                 seed=model.validation.seed, samples=model.validation.samples)
+            results = checks.run_all(ctx)
     doc = report.summary(model, results, seconds=time.perf_counter() - t0,
                          generated_dir=None if generated_dir is None else str(generated_dir))
     if report_dir is not None:

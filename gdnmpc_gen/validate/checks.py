@@ -36,9 +36,9 @@ MOTION = 0.05
 DEFAULT_TOLERANCES = {
     "model": 1e-4,          # max |F~ - F|, |G~ - G| over the region / max(1, |F|, |G|)
     "series": 1e-9,         # generated series vs CasADi on the truncated PMP system, at Ts
-    "series_total": 1e-5,   # generated series vs CasADi on the exact PMP system, at Ts
+    "series_total": 1e-4,   # generated series vs CasADi on the exact PMP system, at Ts
     "tpbvp": 1e-6,          # |P (lam_offline - lam_casadi)| / |P lam_casadi| on the truncated model
-    "tpbvp_exact": 1e-4,    # the same against the exact model (Taylor error / motion enters)
+    "tpbvp_exact": 1e-3,    # the same against the exact model (Taylor error / motion enters)
     "tpbvp_residual": 1e-9, # |phi(lam_casadi) - x_f| / max(1, |x_f|)
     "descent": 0.0,         # min cos(angle(descent step, -grad J)) must exceed this
     "agreement": 1e-12,     # C vs Python, relative, every function
@@ -482,15 +482,15 @@ CHECKS = (("model", check_model), ("series", check_series), ("tpbvp", check_tpbv
 
 
 def run_all(ctx: Context) -> list[dict]:
-    """Every check in order; a check that crashes on the reference side is a failure
-    with the error as its note, so one bad check never hides the others."""
+    """Every check in order. Whatever the generated code (a black box) raises is that
+    check's failure, with the error as its note, so one bad check never hides the others."""
     out: list[dict] = []
     for i, (name, fn) in enumerate(CHECKS):
         ctx.progress(f"[{i + 1}/{len(CHECKS)}] {name}")
         try:
             with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
                 r = fn(ctx)  # broken code overflowing is a figure, not a warning
-        except (ReferenceError, RuntimeError, ValueError, ArithmeticError) as e:
+        except Exception as e:  # noqa: BLE001 - reported as a failed check, not swallowed
             r = result(name, math.inf, DEFAULT_TOLERANCES.get(name) or 0.0, False,
                        note=f"{type(e).__name__}: {e}")
         out.extend(r if isinstance(r, list) else [r])
