@@ -161,3 +161,18 @@ def test_generated_module_that_does_not_import_fails_with_exit_1(short_spec, gen
     rc, doc = run(short_spec, capsys, generated_dir=broken)
     assert rc == 1
     assert failed(doc) == {"import"} and "SyntaxError" in doc["checks"][0]["note"]
+
+
+def test_spec_tolerances_are_applied_and_unknown_keys_rejected(short_spec, generated, capsys, tmp_path):
+    text = short_spec.read_text()
+    assert "  seed: 0\n" in text
+    tight = tmp_path / f"{NAME}.yaml"
+    # a closed-loop bound below the measured tracking error must fail that check alone
+    tight.write_text(text.replace("  seed: 0\n", "  seed: 0\n  tolerances: {closed_loop: 1.0e-6}\n"))
+    rc, doc = run(tight, capsys, generated_dir=generated, samples=2)
+    cl = next(c for c in doc["checks"] if c["name"] == "closed_loop")
+    assert rc == 1 and failed(doc) == {"closed_loop"} and cl["tolerance"] == 1e-6
+    typo = tmp_path / "typo.yaml"
+    typo.write_text(text.replace("  seed: 0\n", "  seed: 0\n  tolerances: {seris: 1.0e-6}\n"))
+    assert command(typo, generated_dir=generated, progress=False) == 2
+    assert "validation.tolerances.seris: no such check" in capsys.readouterr().err
