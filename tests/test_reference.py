@@ -240,3 +240,29 @@ def test_tpbvp_restricted_to_a_basis_matches_least_squares_closed_form():
         sol = sh.solve_tpbvp(x_o, x_f, T, basis=V, segments=K)
         assert np.max(np.abs(sol.lam_o - V @ alpha)) < 1e-9
         assert sol.lam_o[0] == 0.0  # never leaves the basis
+
+
+def test_fold_handles_deep_expressions_and_matches_a_hand_sum():
+    # a 3000-term left-deep sum x + 1*x + 2*x ... (recursion would overflow), = x (1 + sum k)
+    ast = ("name", "x")
+    for k in range(1, 3000):
+        ast = ("add", ast, ("mul", ("num", str(k)), ("name", "x")))
+    x = ca.SX.sym("x")
+    f = ca.Function("f", [x], [fold(ast, {"x": x})])
+    assert float(f(0.5)) == 0.5 * (1 + sum(range(1, 3000)))
+
+
+@pytest.mark.parametrize("fn, args, ref", [
+    ("sin", (0.3,), math.sin(0.3)), ("cos", (0.3,), math.cos(0.3)), ("tan", (0.3,), math.tan(0.3)),
+    ("asin", (0.3,), math.asin(0.3)), ("acos", (0.3,), math.acos(0.3)), ("atan", (0.3,), math.atan(0.3)),
+    ("atan2", (-0.3, -0.7), math.atan2(-0.3, -0.7)), ("sinh", (0.3,), math.sinh(0.3)),
+    ("cosh", (0.3,), math.cosh(0.3)), ("tanh", (0.3,), math.tanh(0.3)), ("exp", (0.3,), math.exp(0.3)),
+    ("log", (0.3,), math.log(0.3)), ("sqrt", (0.3,), math.sqrt(0.3)), ("abs", (-0.3,), 0.3),
+])
+def test_every_whitelisted_function_folds_to_its_math_value(fn, args, ref):
+    syms = [ca.SX.sym(f"a{i}") for i in range(len(args))]
+    ast = ("call", fn, tuple(("name", f"a{i}") for i in range(len(args))))
+    f = ca.Function("f", syms, [fold(ast, {f"a{i}": s for i, s in enumerate(syms)})])
+    assert abs(float(f(*args)) - ref) <= 1e-15 * max(1.0, abs(ref))
+    # power and pi too: pi ** 2 / 2
+    assert abs(float(fold(("div", ("pow", ("pi",), ("num", "2")), ("num", "2")), {})) - math.pi ** 2 / 2) < 1e-15

@@ -28,7 +28,7 @@ import casadi as ca
 import numpy as np
 
 from .nmpc import NMPC
-from .reference import (ReferenceError, Shooter, ShootingNotConverged, System, fold,
+from .reference import (Shooter, ShootingNotConverged, System, fold,
                         plant_integrator)
 
 MOTION = 0.05

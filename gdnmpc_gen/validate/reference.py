@@ -20,11 +20,12 @@ from typing import Any, Callable, Mapping, Sequence
 import casadi as ca
 import numpy as np
 
+from .. import expr
 from ..errors import GdnmpcError
 
 __all__ = [
     "ReferenceError", "ShootingNotConverged", "casadi_lib", "fold", "System",
-    "Shooter", "TPBVPSolution", "taylor_expand",
+    "Shooter", "TPBVPSolution", "taylor_expand", "plant_integrator", "quiet_stderr",
 ]
 
 
@@ -85,39 +86,24 @@ def casadi_lib() -> dict[str, Any]:
 
 
 _LIB = casadi_lib()
-_BINARY = ("add", "sub", "mul", "div", "pow")
 
 
 def fold(ast, env: Mapping[str, Any]):
-    """Fold an expression AST (docs/architecture.md, "Expression AST") with CasADi.
-
-    Our own fold rather than ``expr.evaluate`` so that the reference depends on nothing
-    but the fixed AST format; numbers may also appear bare (the spec allows ``0``)."""
+    """Fold an expression AST (docs/architecture.md, "Expression AST") into CasADi with
+    ``expr.evaluate`` (iterative, so a 5000-term sum does not hit the recursion limit);
+    numbers may also appear bare (the spec allows ``0``)."""
     if isinstance(ast, bool):
         raise ReferenceError(f"not an expression: {ast!r}")
     if isinstance(ast, (int, float)):
         return float(ast)
     if not isinstance(ast, tuple) or not ast:
         raise ReferenceError(f"not an expression AST: {ast!r}")
-    kind = ast[0]
-    if kind == "num":
-        return _num(ast[1])
-    if kind == "name":
-        if ast[1] not in env:
-            raise ReferenceError(f"unknown name {ast[1]!r} in expression")
-        return env[ast[1]]
-    if kind == "pi":
-        return math.pi
-    if kind == "neg":
-        return -fold(ast[1], env)
-    if kind in _BINARY:
-        return _LIB[kind](fold(ast[1], env), fold(ast[2], env))
-    if kind == "call":
-        fn, args = ast[1], ast[2]
-        if fn not in _LIB or fn in _BINARY or fn in ("num", "pi", "neg"):
-            raise ReferenceError(f"unknown function {fn!r} in expression")
-        return _LIB[fn](*[fold(a, env) for a in args])
-    raise ReferenceError(f"unknown AST node {kind!r}")
+    try:
+        return expr.evaluate(ast, env, _LIB)
+    except expr.ExprError as e:
+        raise ReferenceError(f"cannot build the reference: {e}") from e
+    except (KeyError, IndexError, TypeError) as e:
+        raise ReferenceError(f"malformed expression AST {ast!r}: {e!r}") from e
 
 
 # --------------------------------------------------------------------------------------
