@@ -277,3 +277,59 @@ def load_module(path):
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+# ---------------------------------------------------------------------------------------
+# Random programs: any well-formed IR, not just what the symbolic stage happens to emit
+
+import random  # noqa: E402
+
+_COEFS = (1.0, -1.0, 0.5, -2.25, 3.0, 1e-3, -0.0, 0.1, 1.0 / 3.0)
+
+
+def _coef(r: random.Random) -> float:
+    return r.choice(_COEFS) if r.random() < 0.7 else r.uniform(-2.0, 2.0)
+
+
+def _random_body(r, pool, ntemp0, allow_const, size):
+    stmts, t = [], ntemp0
+    pool = list(pool)
+    for _ in range(size):
+        ops = pool + ([Const(_coef(r))] if allow_const else [])
+        if r.random() < 0.45 and pool:
+            stmts.append(Mul(t, r.choice(ops), r.choice(pool)))
+        else:
+            terms = tuple((_coef(r), r.choice(ops)) for _ in range(r.randint(0, 4)))
+            stmts.append(Lin(t, _coef(r) if r.random() < 0.5 else 0.0, terms))
+        pool.append(Temp(t))
+        t += 1
+    return stmts, pool, t
+
+
+def random_program(seed: int, algorithm: str | None = None) -> ir.Program:
+    r = random.Random(seed)
+    nx, nu, order = r.randint(1, 4), r.randint(1, 3), r.randint(0, 5)
+    name = f"rnd{seed % 1000}"
+
+    def kernel(kname, inputs, outputs):
+        pool = [Elem(a, i) for a, n in inputs for i in range(n)]
+        body, pool, nt = _random_body(r, pool, 0, True, r.randint(0, 10))
+        for out, n in outputs:
+            body += [Store(out, i, r.choice(pool + [Const(_coef(r))])) for i in range(n)]
+        return Kernel(kname, f"random {kname}", tuple(Tensor(a, (n,)) for a, n in inputs),
+                      tuple(Tensor(o, (n,)) for o, n in outputs), tuple(body), nt)
+
+    kernels = (kernel("F", [("x", nx)], [("f", nx)]), kernel("G", [("x", nx)], [("g", nx * nu)]),
+               kernel("M", [("x", nx)], [("m", nx * nx)]),
+               kernel("control", [("x", nx), ("lam", nx)], [("u", nu)]),
+               kernel("descent", [("x_o", nx), ("x_f", nx), ("x_ref", nx)], [("d", nx)]))
+    pool = [Elem(a, i) for a in ("x", "lam") for i in range(nx)]
+    body, pool, nt = _random_body(r, pool, 0, False, r.randint(1, 12))
+    body += [Store("c", j, r.choice(pool)) for j in range(nu)]
+    final = tuple(body)
+    rates = [Rate(a, i, r.choice(pool)) for a in ("x", "lam") for i in range(nx)]
+    r.shuffle(rates)
+    body += rates
+    series = SeriesKernel("series", "random series", order, nx, nu, tuple(body), final, nt)
+    return _program(name, tuple(f"s{i}" for i in range(nx)), tuple(f"i{j}" for j in range(nu)), kernels,
+                    series, algorithm or r.choice(("simplified", "series")), sample_time=0.1, step_size=0.5)

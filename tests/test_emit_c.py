@@ -8,12 +8,13 @@ import subprocess
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
 
-from gdnmpc_gen import compiler
+from gdnmpc_gen import compiler, interp
 from gdnmpc_gen.emit import cbuild
 from gdnmpc_gen.errors import EmitError
-from ir_fixtures import (PROGRAMS, SPEC_KEYS, assert_close, program_for, reference_offline, reference_steps,
-                         reference_values)
+from ir_fixtures import (PROGRAMS, SPEC_KEYS, assert_close, kernel, program_for, random_program, reference_offline,
+                         reference_steps, reference_values)
 
 FIXTURES = sorted(PROGRAMS)
 ALL = FIXTURES + SPEC_KEYS  # hand-built programs, then every spec in specs/
@@ -230,3 +231,28 @@ def test_library_is_clean_under_firmware_warnings(generated, fixture, cc, tmp_pa
         r = subprocess.run([cc, *cbuild.STRICT_FLAGS, *PARANOID, *define, "-c", str(c_dir / f"{program.name}.c"),
                             "-o", str(tmp_path / "x.o")], capture_output=True, text=True)
         assert r.returncode == 0 and not r.stderr.strip(), r.stderr
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 10**6))
+def test_random_programs_compile_cleanly_and_match_interp(seed, tmp_path):
+    """Any well-formed IR (M = 0 included, dead temps, unused arguments, -0.0 and constants
+    in stores): no warning under the strict flags, and the library agrees with interp."""
+    program = random_program(seed)
+    out = tmp_path / f"r{seed}"
+    compiler.write_atomic(compiler.render(program), out)
+    cbuild.run_selftest(out / "c", program.name, workdir=out)
+    lib = cbuild.CModule(cbuild.build_shared(out / "c", program.name, workdir=out), out / "c", program.name)
+    rng = np.random.default_rng(seed)
+    for _ in range(20):
+        x, lam, xf, xr = (rng.uniform(-1, 1, program.nx) for _ in range(4))
+        assert_close(lib.F(x), kernel(program, "F", x=x), 1e-12, "F")
+        assert_close(lib.G(x).reshape(-1), kernel(program, "G", x=x), 1e-12, "G")
+        assert_close(lib.M(x).reshape(-1), kernel(program, "M", x=x), 1e-12, "M")
+        assert_close(lib.control(x, lam), kernel(program, "control", x=x, lam=lam), 1e-12, "control")
+        assert_close(lib.descent(x, xf, xr), kernel(program, "descent", x_o=x, x_f=xf, x_ref=xr), 1e-12, "d")
+        ser = interp.run_series(program.series, x, lam)
+        a, b = lib.series_coefficients(x, lam)
+        assert_close(a, ser["a"], 1e-12, "a")
+        assert_close(b, ser["b"], 1e-12, "b")
+        assert_close(lib.input_coefficients(x, lam), ser["c"], 1e-12, "c")

@@ -6,10 +6,11 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
 
-from gdnmpc_gen import compiler
-from ir_fixtures import (PROGRAMS, SPEC_KEYS, assert_close, linear_matrices, load_module, program_for,
-                         reference_offline, reference_steps, reference_values)
+from gdnmpc_gen import compiler, interp
+from ir_fixtures import (PROGRAMS, SPEC_KEYS, assert_close, kernel, linear_matrices, load_module, program_for,
+                         random_program, reference_offline, reference_steps, reference_values)
 
 FIXTURES = sorted(PROGRAMS)
 ALL = FIXTURES + SPEC_KEYS  # hand-built programs, then every spec in specs/
@@ -149,3 +150,25 @@ def test_offline_init_converged_and_not(modules, fixture):
     assert not ok and info.value.iterations == 2 == it_ref
     assert_close(info.value.lam, lam_ref, 1e-12, "last lam")
     assert isinstance(info.value, RuntimeError)
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 10**6))
+def test_random_programs_match_interp(seed, tmp_path):
+    """Any well-formed IR (M = 0, negative constants as operands, dead temps) renders to a
+    module that agrees with interp."""
+    program = random_program(seed)
+    compiler.write_atomic(compiler.render(program), tmp_path / "o")
+    mod = load_module(tmp_path / "o" / "python" / f"{program.name}.py")
+    rng = np.random.default_rng(seed)
+    for _ in range(10):
+        x, lam, xf, xr = (rng.uniform(-1, 1, program.nx) for _ in range(4))
+        for name in ("F", "G", "M"):
+            assert_close(getattr(mod, name)(x).reshape(-1), kernel(program, name, x=x).reshape(-1), 1e-12, name)
+        assert_close(mod.control(x, lam), kernel(program, "control", x=x, lam=lam), 1e-12, "control")
+        assert_close(mod.descent(x, xf, xr), kernel(program, "descent", x_o=x, x_f=xf, x_ref=xr), 1e-12, "d")
+        ser = interp.run_series(program.series, x, lam)
+        a, b = mod.series_coefficients(x, lam)
+        assert_close(a, ser["a"], 1e-12, "a")
+        assert_close(b, ser["b"], 1e-12, "b")
+        assert_close(mod.input_coefficients(x, lam), ser["c"], 1e-12, "c")

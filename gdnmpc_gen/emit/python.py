@@ -34,7 +34,8 @@ class PyPrinter:
     # straight-line kernels ----------------------------------------------------------------
     def _op(self, op: ir.Operand) -> str:
         if isinstance(op, ir.Const):
-            return self.lit(op.value)
+            text = self.lit(op.value)
+            return f"({text})" if text.startswith("-") else text
         if isinstance(op, ir.Temp):
             return f"t{op.id}"
         return f"_{op.arg}[{op.index}]"

@@ -76,7 +76,7 @@ static void test_case_0(void)
     static const double c[] = { -2.214215853246232, -1.3139561266893174, 20.375147383720464, 6.648644207014326, -28.40554462582701, -8.590830404710797, 15.727222822411298 };
     static const double sx[] = { -0.17334335265091116, 0.1192062070570248 };
     static const double slam[] = { -0.08455981403605381, 0.5545922684349167 };
-    damped_pendulum_real_t o1[7 * DAMPED_PENDULUM_NX], o2[7 * DAMPED_PENDULUM_NX], o3[7 * DAMPED_PENDULUM_NU];
+    damped_pendulum_real_t o1[14], o2[7 * DAMPED_PENDULUM_NX], o3[7 * DAMPED_PENDULUM_NU];
     damped_pendulum_F(x, o1);
     check("F", o1, f, DAMPED_PENDULUM_NX);
     damped_pendulum_G(x, o1);
@@ -113,7 +113,7 @@ static void test_case_1(void)
     static const double c[] = { 3.726808771770921, 3.8396007127193297, -32.896827832901195, -15.332706588212211, 49.52827689438531, 24.381836297680408, -36.00716128276712 };
     static const double sx[] = { 0.31069518187091844, 0.18414748131253417 };
     static const double slam[] = { 0.45623902321038057, -0.9377348959365186 };
-    damped_pendulum_real_t o1[7 * DAMPED_PENDULUM_NX], o2[7 * DAMPED_PENDULUM_NX], o3[7 * DAMPED_PENDULUM_NU];
+    damped_pendulum_real_t o1[14], o2[7 * DAMPED_PENDULUM_NX], o3[7 * DAMPED_PENDULUM_NU];
     damped_pendulum_F(x, o1);
     check("F", o1, f, DAMPED_PENDULUM_NX);
     damped_pendulum_G(x, o1);
@@ -150,7 +150,7 @@ static void test_case_2(void)
     static const double c[] = { -0.8261586724607382, 3.168846659027649, 9.779078626170552, -7.489462336982175, -15.096053184033185, 1.8129600084315391, -0.05527822514655495 };
     static const double sx[] = { -0.40515793347273193, 0.04196442657724059 };
     static const double slam[] = { 0.9156838259823026, 0.19837498456236818 };
-    damped_pendulum_real_t o1[7 * DAMPED_PENDULUM_NX], o2[7 * DAMPED_PENDULUM_NX], o3[7 * DAMPED_PENDULUM_NU];
+    damped_pendulum_real_t o1[14], o2[7 * DAMPED_PENDULUM_NX], o3[7 * DAMPED_PENDULUM_NU];
     damped_pendulum_F(x, o1);
     check("F", o1, f, DAMPED_PENDULUM_NX);
     damped_pendulum_G(x, o1);
