@@ -29,7 +29,7 @@ def snapshot(d: Path) -> dict[str, bytes]:
 def test_every_file_has_the_header_and_the_manifest_hashes_them():
     program = PROGRAMS["damped_series"]()
     files = compiler.render(program)
-    assert sorted(files) == ["c/CMakeLists.txt", "c/Makefile", "c/damped_series.c", "c/damped_series.h",
+    assert sorted(files) == ["c/CMakeLists.txt", "c/Makefile", "c/README.md", "c/damped_series.c", "c/damped_series.h",
                              "c/test_damped_series.c", "manifest.json", "python/damped_series.py"]
     sha = hashlib.sha256(b"damped_series.yaml").hexdigest()
     for path, data in files.items():

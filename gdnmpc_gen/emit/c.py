@@ -206,4 +206,5 @@ TARGET = Target("c", context, (
     ("c/test.c.j2", "c/test_{name}.c"),
     ("c/Makefile.j2", "c/Makefile"),
     ("c/CMakeLists.txt.j2", "c/CMakeLists.txt"),
+    ("c/README.md.j2", "c/README.md"),
 ))
