@@ -14,6 +14,10 @@ import sympy as sp
 
 ALGORITHMS = ("simplified", "series")
 
+#: The checks of `gdnmpc-gen validate`, the keys `validation.tolerances` accepts.
+VALIDATION_CHECKS = ("model", "series", "series_total", "tpbvp", "tpbvp_exact", "tpbvp_residual",
+                     "descent", "agreement", "closed_loop")
+
 
 def state_symbols(n: int) -> tuple[sp.Symbol, ...]:
     return tuple(sp.Symbol(f"x{i}", real=True) for i in range(n))

@@ -22,7 +22,7 @@ import yaml
 
 from . import expr
 from .errors import SpecError
-from .model import (ALGORITHMS, ControllerSettings, Model, Origin, ValidationSettings,
+from .model import (ALGORITHMS, VALIDATION_CHECKS, ControllerSettings, Model, Origin, ValidationSettings,
                     input_symbols, state_symbols)
 
 MAX_FILE_BYTES = 1_000_000
@@ -649,7 +649,7 @@ def _validation(ctx: _Ctx, va: dict, n: int, params: dict, params_ast: dict):
         reference = tuple(refs)
     tols = []
     if "tolerances" in va:
-        tmap = ctx.mapping(va["tolerances"][1], "validation.tolerances", None)
+        tmap = ctx.mapping(va["tolerances"][1], "validation.tolerances", VALIDATION_CHECKS)
         for check, (_, tv) in tmap.items():
             tols.append((check, _positive_float(ctx, tv, f"validation.tolerances.{check}",
                                                 params)))

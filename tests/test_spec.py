@@ -532,13 +532,13 @@ def test_validation_section_errors(extra, key, line, msg):
 
 def test_validation_section_values():
     m = load(BASE + "validation:\n  radius: [0.1, 0.3]\n  samples: 3\n  seed: 7\n"
-             "  duration: 2\n  reference: [k*sin(t), 0]\n  tolerances: {x: 1e-6}\n")
+             "  duration: 2\n  reference: [k*sin(t), 0]\n  tolerances: {series: 1e-6}\n")
     v = m.validation
     assert (v.radius, v.samples, v.seed, v.duration) == ((0.1, 0.3), 3, 7, 2.0)
     # parameters are substituted into the reference: only t stays free
     assert expr.names(v.reference[0]) == {"t"}
     assert expr.evaluate(v.reference[0], {"t": 0.5}, FLOAT_LIB) == pytest.approx(2 * math.sin(0.5))
-    assert v.tolerance("x", 1.0) == 1e-6 and v.tolerance("y", 1.0) == 1.0
+    assert v.tolerance("series", 1.0) == 1e-6 and v.tolerance("model", 1.0) == 1.0
 
 
 def test_file_errors(tmp_path):
@@ -670,3 +670,12 @@ def test_docs_example_is_a_valid_spec():
     assert (m.F, m.G, m.R, m.taylor_order, m.series_order) == (
         ref.F, ref.G, ref.R, ref.taylor_order, ref.series_order)
     assert m.validation.tolerances == (("closed_loop", 1e-2),)
+
+
+def test_unknown_tolerance_key_is_rejected_at_load_time():
+    text = (SPECS_DIR / "coupled_tanks.yaml").read_text()
+    text = text.replace("validation:\n", "validation:\n  tolerances: {seires: 1.0e-9}\n", 1)
+    with pytest.raises(SpecError) as err:
+        load_spec_text(text, "tanks.yaml")
+    msg = str(err.value)
+    assert "tanks.yaml:" in msg and "validation.tolerances" in msg and "seires" in msg and "series_total" in msg

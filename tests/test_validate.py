@@ -175,4 +175,5 @@ def test_spec_tolerances_are_applied_and_unknown_keys_rejected(short_spec, gener
     typo = tmp_path / "typo.yaml"
     typo.write_text(text.replace("  seed: 0\n", "  seed: 0\n  tolerances: {seris: 1.0e-6}\n"))
     assert command(typo, generated_dir=generated, progress=False) == 2
-    assert "validation.tolerances.seris: no such check" in capsys.readouterr().err
+    msg = capsys.readouterr().err
+    assert "key 'validation.tolerances.seris'" in msg and "unknown key 'seris'" in msg

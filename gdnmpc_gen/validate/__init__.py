@@ -59,11 +59,6 @@ def command(spec_path, *, as_json: bool = False, report_dir=None, seed=None, sam
     except GdnmpcError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    unknown = sorted(k for k, _ in model.validation.tolerances if k not in checks.DEFAULT_TOLERANCES)
-    if unknown:
-        print(f"error: {model.source}: validation.tolerances.{unknown[0]}: no such check "
-              f"(known: {', '.join(checks.DEFAULT_TOLERANCES)})", file=sys.stderr)
-        return 2
     if seed is not None or samples is not None:
         v = model.validation
         model = dataclasses.replace(model, validation=dataclasses.replace(

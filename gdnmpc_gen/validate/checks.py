@@ -31,6 +31,8 @@ from .nmpc import NMPC
 from .reference import (Shooter, ShootingNotConverged, System, fold,
                         plant_integrator)
 
+from ..model import VALIDATION_CHECKS  # noqa: E402
+
 MOTION = 0.05
 
 DEFAULT_TOLERANCES = {
@@ -44,6 +46,8 @@ DEFAULT_TOLERANCES = {
     "agreement": 1e-12,     # C vs Python, relative, every function
     "closed_loop": None,    # absolute max |x - x_ref|_inf over the run; default: max radius
 }
+
+assert tuple(DEFAULT_TOLERANCES) == VALIDATION_CHECKS  # the spec loader accepts exactly these keys
 
 NMPC_HORIZON = 20
 
