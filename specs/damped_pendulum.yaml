@@ -24,6 +24,7 @@ series:
 controller:
   sample_time: 0.01
   step_size: 0.05
+  algorithm: series     # Algorithm 2: u(t) follows the power series over each Ts
 validation:
   radius: [0.2, 0.2]
   samples: 4

@@ -36,7 +36,7 @@ def build_shared(c_dir, name: str, cc: str = "gcc", use_float: bool = False,
     """Compile DIR/c/<name>.c to a shared library in workdir (a fresh temp dir if None)
     and load it. Any compiler output at all (a warning) is an EmitError."""
     c_dir = Path(c_dir)
-    workdir = Path(workdir) if workdir is not None else Path(tempfile.mkdtemp(prefix="gdnmpc-c-"))
+    workdir = Path(workdir).resolve() if workdir is not None else Path(tempfile.mkdtemp(prefix="gdnmpc-c-"))
     workdir.mkdir(parents=True, exist_ok=True)
     tag = f"{name}_{Path(cc).name}_{'f' if use_float else 'd'}"
     out = workdir / f"lib{tag}.so"
