@@ -302,7 +302,7 @@ def _fmt(v, spec=".1f") -> str:
 
 
 def table(rows: list[dict], callgrind: bool) -> str:
-    head = (f"{'controller':<26} {'n':>3} {'m':>2} {'flops':>6} {'lines .c':>8} "
+    head = (f"{'controller':<26} {'n':>3} {'m':>2} {'alg':>10} {'flops':>6} {'lines .c':>8} "
             f"{'ns -O2':>8} {'ns -O3n':>8}" + (f" {'instr -O2':>10}" if callgrind else ""))
     out = [head, "-" * len(head)]
     for r in rows:
@@ -316,7 +316,8 @@ def table(rows: list[dict], callgrind: bool) -> str:
             sp = ".2f" if kind == "ratio" else ".1f"
             n = "" if kind else str(r["nx"])
             m = "" if kind else str(r["nu"])
-            line = (f"{label:<26} {n:>3} {m:>2} {_fmt(fl, 'd'):>6} {_fmt(lc, 'd'):>8} "
+            alg = "" if kind else ("hand" if label.endswith("(hand)") else r["algorithm"])
+            line = (f"{label:<26} {n:>3} {m:>2} {alg:>10} {_fmt(fl, 'd'):>6} {_fmt(lc, 'd'):>8} "
                     f"{_fmt(r.get(a), sp):>8} {_fmt(r.get(b), sp):>8}")
             if callgrind:
                 line += f" {_fmt(r.get(c), sp):>10}"
@@ -328,8 +329,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true", help="machine-readable output")
     ap.add_argument("--steps", type=int, default=2000, help="measurements in the sequence")
-    ap.add_argument("--repeats", type=int, default=9, help="timed repeats; the best is kept")
-    ap.add_argument("--passes", type=int, default=20, help="passes over the sequence per repeat")
+    ap.add_argument("--repeats", type=int, default=31, help="timed repeats; the best is kept")
+    ap.add_argument("--passes", type=int, default=5, help="passes over the sequence per repeat")
     ap.add_argument("--no-callgrind", action="store_true", help="skip valgrind even if present")
     ap.add_argument("--keep", action="store_true", help="keep the temp dir and print its path")
     args = ap.parse_args(argv)
