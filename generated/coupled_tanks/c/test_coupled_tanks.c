@@ -189,6 +189,7 @@ static void test_controller(void)
     coupled_tanks_controller_t c, saved;
     coupled_tanks_real_t u[COUPLED_TANKS_NU], bad[COUPLED_TANKS_NX];
     int i;
+    memset(&c, 0, sizeof c); /* padding too: the memcmp below compares whole structs */
     expect("controller_init(NULL) fails", coupled_tanks_controller_init(NULL, lam_init) != 0);
     expect("controller_init", coupled_tanks_controller_init(&c, lam_init) == 0);
     expect("input_at before the first step fails", coupled_tanks_controller_input_at(&c, COUPLED_TANKS_R(0.0), u) != 0);

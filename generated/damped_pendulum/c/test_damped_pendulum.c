@@ -192,6 +192,7 @@ static void test_controller(void)
     damped_pendulum_controller_t c, saved;
     damped_pendulum_real_t u[DAMPED_PENDULUM_NU], bad[DAMPED_PENDULUM_NX];
     int i;
+    memset(&c, 0, sizeof c); /* padding too: the memcmp below compares whole structs */
     expect("controller_init(NULL) fails", damped_pendulum_controller_init(NULL, lam_init) != 0);
     expect("controller_init", damped_pendulum_controller_init(&c, lam_init) == 0);
     expect("input_at before the first step fails", damped_pendulum_controller_input_at(&c, DAMPED_PENDULUM_R(0.0), u) != 0);

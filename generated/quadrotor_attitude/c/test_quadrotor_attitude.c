@@ -189,6 +189,7 @@ static void test_controller(void)
     quadrotor_attitude_controller_t c, saved;
     quadrotor_attitude_real_t u[QUADROTOR_ATTITUDE_NU], bad[QUADROTOR_ATTITUDE_NX];
     int i;
+    memset(&c, 0, sizeof c); /* padding too: the memcmp below compares whole structs */
     expect("controller_init(NULL) fails", quadrotor_attitude_controller_init(NULL, lam_init) != 0);
     expect("controller_init", quadrotor_attitude_controller_init(&c, lam_init) == 0);
     expect("input_at before the first step fails", quadrotor_attitude_controller_input_at(&c, QUADROTOR_ATTITUDE_R(0.0), u) != 0);
