@@ -302,48 +302,12 @@ def test_valgrind_check_fires_on_planted_bug(tmp_path):
     assert "ERROR SUMMARY: 0 errors" not in proc.stderr
 
 
-# The generated self-test memcmp()s two controller structs (test_controller: "state
-# unchanged on failure"); their padding bytes were never written, so memcheck reports a
-# branch on uninitialised bytes inside memcmp. That is a defect of the self-test template,
-# not of the controller: this suppression covers exactly that call, and the unsuppressed
-# run below is an expected failure until the template zeroes the struct (memset) first.
-PADDING_SUPPRESSION = """{
-   selftest-memcmp-of-struct-padding
-   Memcheck:Cond
-   fun:*cmp
-   fun:test_controller
-   fun:main
-}
-"""
-
-
-def _valgrind_selftest(generated, spec, tmp_path, suppress: bool):
-    c_dir, name = _c_dir(generated, spec)
-    exe = _build_selftest(c_dir, name, tmp_path, STRICT + ["-O0", "-g"])
-    opts = [VALGRIND, "--error-exitcode=3", "--leak-check=full"]
-    if suppress:
-        supp = tmp_path / "padding.supp"
-        supp.write_text(PADDING_SUPPRESSION)
-        opts.append(f"--suppressions={supp}")
-    return _run(exe, prefix=opts)
-
-
 @needs_valgrind
 @pytest.mark.parametrize("spec", IDS)
 def test_selftest_clean_under_valgrind(generated, spec, tmp_path):
-    proc = _valgrind_selftest(generated, spec, tmp_path, suppress=True)
+    c_dir, name = _c_dir(generated, spec)
+    exe = _build_selftest(c_dir, name, tmp_path, STRICT + ["-O0", "-g"])
+    proc = _run(exe, prefix=[VALGRIND, "--error-exitcode=3", "--leak-check=full"])
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    m = re.search(r"ERROR SUMMARY: 0 errors from 0 contexts \(suppressed: (\d+) from (\d+)\)", proc.stderr)
-    assert m, proc.stderr
-    assert int(m.group(2)) <= 1          # only the one known memcmp, nothing else hidden
-    assert "All heap blocks were freed" in proc.stderr or "in use at exit: 0 bytes" in proc.stderr
+    assert "ERROR SUMMARY: 0 errors from 0 contexts (suppressed: 0 from 0)" in proc.stderr, proc.stderr
     assert _selftest_count(proc.stdout) > 10
-
-
-@needs_valgrind
-@pytest.mark.xfail(reason="self-test template memcmp()s controller structs with uninitialised "
-                          "padding (test_controller, 'state unchanged on failure')", strict=False)
-@pytest.mark.parametrize("spec", IDS)
-def test_selftest_clean_under_valgrind_unsuppressed(generated, spec, tmp_path):
-    proc = _valgrind_selftest(generated, spec, tmp_path, suppress=False)
-    assert proc.returncode == 0 and "ERROR SUMMARY: 0 errors" in proc.stderr, proc.stderr
