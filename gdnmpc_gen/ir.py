@@ -322,3 +322,23 @@ def compact(stmts: tuple[Stmt, ...], *extra: tuple[Stmt, ...]) -> tuple[int, tup
         return tuple(res)
 
     return (len(new), rewrite(stmts)) + tuple(rewrite(e) for e in extra)
+
+
+def factor_common(stmts: tuple[Stmt, ...], first_temp: int) -> tuple[tuple[Stmt, ...], int]:
+    """`y = c a + c b - c d` becomes `t = a + b - d; y = c t`: one multiplication instead of
+    one per term. A C compiler may not do this itself (it re-associates floating point
+    only under -ffast-math). New temporaries are numbered from `first_temp`; returns the
+    statements and the next free temporary number."""
+    out: list[Stmt] = []
+    nxt = first_temp
+    for s in stmts:
+        if isinstance(s, Lin) and len(s.terms) >= 2:
+            mags = {abs(c) for c, _ in s.terms}
+            if len(mags) == 1 and (scale := mags.pop()) != 1.0:
+                unit = Lin(nxt, s.const / scale, tuple((c / scale, op) for c, op in s.terms))
+                if _lin_flops(unit) + 1 < _lin_flops(s):
+                    out += [unit, Lin(s.dst, 0.0, ((scale, Temp(nxt)),))]
+                    nxt += 1
+                    continue
+        out.append(s)
+    return tuple(out), nxt

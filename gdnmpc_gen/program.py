@@ -15,7 +15,8 @@ def _kernel(name: str, doc: str, inputs: list[tuple[ir.Tensor, tuple]], b: Build
     body = list(b.stmts)
     for tensor, exprs in outputs:
         body += [ir.Store(tensor.name, i, op) for i, op in enumerate(exprs)]
-    ntemps, body = ir.compact(ir.fold_scalings(tuple(body)))
+    body, _ = ir.factor_common(ir.fold_scalings(tuple(body)), b.ntemps)
+    ntemps, body = ir.compact(body)
     k = ir.Kernel(name=name, doc=doc, inputs=tuple(t for t, _ in inputs),
                   outputs=tuple(t for t, _ in outputs), body=body, ntemps=ntemps)
     ir.verify(k)

@@ -54,6 +54,7 @@ def series_kernel(pmp: PMP, order: int) -> ir.SeriesKernel:
     stores = tuple(ir.Store("c", j, op) for j, op in enumerate(u_ops))
     body = ir.fold_scalings(tuple(b.stmts) + tuple(ir.Rate("x", i, op) for i, op in enumerate(xdot))
                             + tuple(ir.Rate("lam", i, op) for i, op in enumerate(lamdot)) + stores)
+    body, _ = ir.factor_common(body, b.ntemps)
     ops = [s for s in body if isinstance(s, (ir.Lin, ir.Mul))]
     stores = tuple(s for s in body if isinstance(s, ir.Store))
     final = _needed(ops, [s.src for s in stores]) + stores

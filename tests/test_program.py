@@ -95,3 +95,19 @@ def test_fold_and_compact_preserve_semantics_and_save_flops():
         hand = [1 - (x[0] * x[1] - x[0]) / 20, x[0] * x[1]]
         np.testing.assert_allclose(interp.run_kernel(after, x=x)["y"], hand, rtol=1e-15)
         np.testing.assert_allclose(interp.run_kernel(before, x=x)["y"], hand, rtol=1e-15)
+
+
+def test_factor_common_keeps_values_and_saves_multiplications():
+    X = ir.Tensor("x", (3,))
+    Y = ir.Tensor("y", (1,))
+    x = [ir.Elem("x", i) for i in range(3)]
+    body = (ir.Lin(0, 0.25, ((0.05, x[0]), (-0.05, x[1]), (0.05, x[2]))), ir.Store("y", 0, ir.Temp(0)))
+    before = ir.Kernel("k", "", (X,), (Y,), body, 1)
+    factored, top = ir.factor_common(body, 1)
+    after = ir.Kernel("k", "", (X,), (Y,), factored, top)
+    ir.verify(after)
+    assert ir.flops(after) == 1 + 3 < ir.flops(before) == 3 + 3
+    for xv in ([0.3, -1.2, 2.0], [1e3, 1e-3, -7.0]):
+        hand = 0.25 + 0.05 * (xv[0] - xv[1] + xv[2])
+        assert interp.run_kernel(after, x=xv)["y"][0] == pytest.approx(hand, rel=1e-15)
+        assert interp.run_kernel(before, x=xv)["y"][0] == pytest.approx(hand, rel=1e-15)

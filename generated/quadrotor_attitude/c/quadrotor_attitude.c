@@ -117,12 +117,15 @@ void quadrotor_attitude_control(const quadrotor_attitude_real_t *QUADROTOR_ATTIT
     const quadrotor_attitude_real_t t9 = lam[3] * x[0];
     const quadrotor_attitude_real_t t10 = lam[0] * x[3];
     const quadrotor_attitude_real_t t11 = lam[2] * x[1];
-    const quadrotor_attitude_real_t t12 = -QUADROTOR_ATTITUDE_R(0.05) * t0 - QUADROTOR_ATTITUDE_R(0.05) * t1 + QUADROTOR_ATTITUDE_R(0.05) * t2 + QUADROTOR_ATTITUDE_R(0.05) * t3;
-    const quadrotor_attitude_real_t t13 = -QUADROTOR_ATTITUDE_R(0.03333333333333333) * t4 - QUADROTOR_ATTITUDE_R(0.03333333333333333) * t5 + QUADROTOR_ATTITUDE_R(0.03333333333333333) * t6 + QUADROTOR_ATTITUDE_R(0.03333333333333333) * t7;
-    const quadrotor_attitude_real_t t14 = -QUADROTOR_ATTITUDE_R(0.025) * t8 - QUADROTOR_ATTITUDE_R(0.025) * t9 + QUADROTOR_ATTITUDE_R(0.025) * t10 + QUADROTOR_ATTITUDE_R(0.025) * t11;
-    u[0] = t12;
-    u[1] = t13;
-    u[2] = t14;
+    const quadrotor_attitude_real_t t12 = -t0 - t1 + t2 + t3;
+    const quadrotor_attitude_real_t t13 = QUADROTOR_ATTITUDE_R(0.05) * t12;
+    const quadrotor_attitude_real_t t14 = -t4 - t5 + t6 + t7;
+    const quadrotor_attitude_real_t t15 = QUADROTOR_ATTITUDE_R(0.03333333333333333) * t14;
+    const quadrotor_attitude_real_t t16 = -t8 - t9 + t10 + t11;
+    const quadrotor_attitude_real_t t17 = QUADROTOR_ATTITUDE_R(0.025) * t16;
+    u[0] = t13;
+    u[1] = t15;
+    u[2] = t17;
 }
 
 /* d = M(x_o) Q_f (x_f - x_ref); Algorithms 1-3 step lam <- lam + mu d. */
@@ -144,29 +147,36 @@ void quadrotor_attitude_descent(const quadrotor_attitude_real_t *QUADROTOR_ATTIT
     const quadrotor_attitude_real_t t13 = t3 * x_o[0];
     const quadrotor_attitude_real_t t14 = t0 * x_o[3];
     const quadrotor_attitude_real_t t15 = t2 * x_o[1];
-    const quadrotor_attitude_real_t t16 = QUADROTOR_ATTITUDE_R(0.05) * t4 + QUADROTOR_ATTITUDE_R(0.05) * t5 - QUADROTOR_ATTITUDE_R(0.05) * t6 - QUADROTOR_ATTITUDE_R(0.05) * t7;
-    const quadrotor_attitude_real_t t17 = QUADROTOR_ATTITUDE_R(0.03333333333333333) * t8 + QUADROTOR_ATTITUDE_R(0.03333333333333333) * t9 - QUADROTOR_ATTITUDE_R(0.03333333333333333) * t10 - QUADROTOR_ATTITUDE_R(0.03333333333333333) * t11;
-    const quadrotor_attitude_real_t t18 = QUADROTOR_ATTITUDE_R(0.025) * t12 + QUADROTOR_ATTITUDE_R(0.025) * t13 - QUADROTOR_ATTITUDE_R(0.025) * t14 - QUADROTOR_ATTITUDE_R(0.025) * t15;
-    const quadrotor_attitude_real_t t19 = t16 * x_o[1];
-    const quadrotor_attitude_real_t t20 = t17 * x_o[2];
-    const quadrotor_attitude_real_t t21 = t18 * x_o[3];
-    const quadrotor_attitude_real_t t22 = -QUADROTOR_ATTITUDE_R(0.5) * t19 - QUADROTOR_ATTITUDE_R(0.5) * t20 - QUADROTOR_ATTITUDE_R(0.5) * t21;
-    const quadrotor_attitude_real_t t23 = t16 * x_o[0];
-    const quadrotor_attitude_real_t t24 = t18 * x_o[2];
-    const quadrotor_attitude_real_t t25 = t17 * x_o[3];
-    const quadrotor_attitude_real_t t26 = QUADROTOR_ATTITUDE_R(0.5) * t23 + QUADROTOR_ATTITUDE_R(0.5) * t24 - QUADROTOR_ATTITUDE_R(0.5) * t25;
-    const quadrotor_attitude_real_t t27 = t16 * x_o[3];
-    const quadrotor_attitude_real_t t28 = t17 * x_o[0];
-    const quadrotor_attitude_real_t t29 = t18 * x_o[1];
-    const quadrotor_attitude_real_t t30 = QUADROTOR_ATTITUDE_R(0.5) * t27 + QUADROTOR_ATTITUDE_R(0.5) * t28 - QUADROTOR_ATTITUDE_R(0.5) * t29;
-    const quadrotor_attitude_real_t t31 = t17 * x_o[1];
-    const quadrotor_attitude_real_t t32 = t18 * x_o[0];
-    const quadrotor_attitude_real_t t33 = t16 * x_o[2];
-    const quadrotor_attitude_real_t t34 = QUADROTOR_ATTITUDE_R(0.5) * t31 + QUADROTOR_ATTITUDE_R(0.5) * t32 - QUADROTOR_ATTITUDE_R(0.5) * t33;
-    d[0] = t22;
-    d[1] = t26;
-    d[2] = t30;
-    d[3] = t34;
+    const quadrotor_attitude_real_t t16 = t4 + t5 - t6 - t7;
+    const quadrotor_attitude_real_t t17 = QUADROTOR_ATTITUDE_R(0.05) * t16;
+    const quadrotor_attitude_real_t t18 = t8 + t9 - t10 - t11;
+    const quadrotor_attitude_real_t t19 = QUADROTOR_ATTITUDE_R(0.03333333333333333) * t18;
+    const quadrotor_attitude_real_t t20 = t12 + t13 - t14 - t15;
+    const quadrotor_attitude_real_t t21 = QUADROTOR_ATTITUDE_R(0.025) * t20;
+    const quadrotor_attitude_real_t t22 = t17 * x_o[1];
+    const quadrotor_attitude_real_t t23 = t19 * x_o[2];
+    const quadrotor_attitude_real_t t24 = t21 * x_o[3];
+    const quadrotor_attitude_real_t t25 = -t22 - t23 - t24;
+    const quadrotor_attitude_real_t t26 = QUADROTOR_ATTITUDE_R(0.5) * t25;
+    const quadrotor_attitude_real_t t27 = t17 * x_o[0];
+    const quadrotor_attitude_real_t t28 = t21 * x_o[2];
+    const quadrotor_attitude_real_t t29 = t19 * x_o[3];
+    const quadrotor_attitude_real_t t30 = t27 + t28 - t29;
+    const quadrotor_attitude_real_t t31 = QUADROTOR_ATTITUDE_R(0.5) * t30;
+    const quadrotor_attitude_real_t t32 = t17 * x_o[3];
+    const quadrotor_attitude_real_t t33 = t19 * x_o[0];
+    const quadrotor_attitude_real_t t34 = t21 * x_o[1];
+    const quadrotor_attitude_real_t t35 = t32 + t33 - t34;
+    const quadrotor_attitude_real_t t36 = QUADROTOR_ATTITUDE_R(0.5) * t35;
+    const quadrotor_attitude_real_t t37 = t19 * x_o[1];
+    const quadrotor_attitude_real_t t38 = t21 * x_o[0];
+    const quadrotor_attitude_real_t t39 = t17 * x_o[2];
+    const quadrotor_attitude_real_t t40 = t37 + t38 - t39;
+    const quadrotor_attitude_real_t t41 = QUADROTOR_ATTITUDE_R(0.5) * t40;
+    d[0] = t26;
+    d[1] = t31;
+    d[2] = t36;
+    d[3] = t41;
 }
 
 /* Taylor integrator of the PMP system (6)-(7), compact form: the body runs once per order
@@ -274,196 +284,203 @@ static void quadrotor_attitude_series_kernel(const quadrotor_attitude_real_t *QU
             }
             s[11][k] = acc;
         }
-        s[12][k] = -QUADROTOR_ATTITUDE_R(0.05) * s[0][k] - QUADROTOR_ATTITUDE_R(0.05) * s[1][k] + QUADROTOR_ATTITUDE_R(0.05) * s[2][k] + QUADROTOR_ATTITUDE_R(0.05) * s[3][k];
-        s[13][k] = -QUADROTOR_ATTITUDE_R(0.03333333333333333) * s[4][k] - QUADROTOR_ATTITUDE_R(0.03333333333333333) * s[5][k] + QUADROTOR_ATTITUDE_R(0.03333333333333333) * s[6][k] + QUADROTOR_ATTITUDE_R(0.03333333333333333) * s[7][k];
-        s[14][k] = -QUADROTOR_ATTITUDE_R(0.025) * s[8][k] - QUADROTOR_ATTITUDE_R(0.025) * s[9][k] + QUADROTOR_ATTITUDE_R(0.025) * s[10][k] + QUADROTOR_ATTITUDE_R(0.025) * s[11][k];
+        s[12][k] = -s[0][k] - s[1][k] + s[2][k] + s[3][k];
+        s[13][k] = QUADROTOR_ATTITUDE_R(0.05) * s[12][k];
+        s[14][k] = -s[4][k] - s[5][k] + s[6][k] + s[7][k];
+        s[15][k] = QUADROTOR_ATTITUDE_R(0.03333333333333333) * s[14][k];
+        s[16][k] = -s[8][k] - s[9][k] + s[10][k] + s[11][k];
+        s[17][k] = QUADROTOR_ATTITUDE_R(0.025) * s[16][k];
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[12][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
+                acc += s[13][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
             }
-            s[15][k] = acc;
+            s[18][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[13][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
-            }
-            s[16][k] = acc;
-        }
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[14][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
-            }
-            s[17][k] = acc;
-        }
-        s[18][k] = -QUADROTOR_ATTITUDE_R(0.5) * s[15][k] - QUADROTOR_ATTITUDE_R(0.5) * s[16][k] - QUADROTOR_ATTITUDE_R(0.5) * s[17][k];
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[12][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
+                acc += s[15][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
             }
             s[19][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[14][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
+                acc += s[17][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
             }
             s[20][k] = acc;
         }
+        s[21][k] = -s[18][k] - s[19][k] - s[20][k];
+        s[22][k] = QUADROTOR_ATTITUDE_R(0.5) * s[21][k];
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[13][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
-            }
-            s[21][k] = acc;
-        }
-        s[22][k] = QUADROTOR_ATTITUDE_R(0.5) * s[19][k] + QUADROTOR_ATTITUDE_R(0.5) * s[20][k] - QUADROTOR_ATTITUDE_R(0.5) * s[21][k];
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[12][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
+                acc += s[13][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
             }
             s[23][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[13][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
+                acc += s[17][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
             }
             s[24][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[14][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
+                acc += s[15][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
             }
             s[25][k] = acc;
         }
-        s[26][k] = QUADROTOR_ATTITUDE_R(0.5) * s[23][k] + QUADROTOR_ATTITUDE_R(0.5) * s[24][k] - QUADROTOR_ATTITUDE_R(0.5) * s[25][k];
+        s[26][k] = s[23][k] + s[24][k] - s[25][k];
+        s[27][k] = QUADROTOR_ATTITUDE_R(0.5) * s[26][k];
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[13][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
-            }
-            s[27][k] = acc;
-        }
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[14][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
+                acc += s[13][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
             }
             s[28][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[12][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
+                acc += s[15][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
             }
             s[29][k] = acc;
         }
-        s[30][k] = QUADROTOR_ATTITUDE_R(0.5) * s[27][k] + QUADROTOR_ATTITUDE_R(0.5) * s[28][k] - QUADROTOR_ATTITUDE_R(0.5) * s[29][k];
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * s[12][k - j];
+                acc += s[17][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
             }
-            s[31][k] = acc;
+            s[30][k] = acc;
         }
+        s[31][k] = s[28][k] + s[29][k] - s[30][k];
+        s[32][k] = QUADROTOR_ATTITUDE_R(0.5) * s[31][k];
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * s[13][k - j];
-            }
-            s[32][k] = acc;
-        }
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * s[14][k - j];
+                acc += s[15][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
             }
             s[33][k] = acc;
         }
-        s[34][k] = -a[(k) * QUADROTOR_ATTITUDE_NX + 0] - QUADROTOR_ATTITUDE_R(0.5) * s[31][k] - QUADROTOR_ATTITUDE_R(0.5) * s[32][k] - QUADROTOR_ATTITUDE_R(0.5) * s[33][k];
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * s[12][k - j];
+                acc += s[17][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
+            }
+            s[34][k] = acc;
+        }
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[13][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
             }
             s[35][k] = acc;
         }
+        s[36][k] = s[33][k] + s[34][k] - s[35][k];
+        s[37][k] = QUADROTOR_ATTITUDE_R(0.5) * s[36][k];
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * s[14][k - j];
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * s[13][k - j];
             }
-            s[36][k] = acc;
+            s[38][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * s[13][k - j];
-            }
-            s[37][k] = acc;
-        }
-        s[38][k] = -a[(k) * QUADROTOR_ATTITUDE_NX + 1] + QUADROTOR_ATTITUDE_R(0.5) * s[35][k] + QUADROTOR_ATTITUDE_R(0.5) * s[36][k] - QUADROTOR_ATTITUDE_R(0.5) * s[37][k];
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * s[13][k - j];
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * s[15][k - j];
             }
             s[39][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * s[12][k - j];
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * s[17][k - j];
             }
             s[40][k] = acc;
         }
+        s[41][k] = -a[(k) * QUADROTOR_ATTITUDE_NX + 0] - QUADROTOR_ATTITUDE_R(0.5) * s[38][k] - QUADROTOR_ATTITUDE_R(0.5) * s[39][k] - QUADROTOR_ATTITUDE_R(0.5) * s[40][k];
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * s[14][k - j];
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * s[13][k - j];
             }
-            s[41][k] = acc;
+            s[42][k] = acc;
         }
-        s[42][k] = -a[(k) * QUADROTOR_ATTITUDE_NX + 2] + QUADROTOR_ATTITUDE_R(0.5) * s[39][k] + QUADROTOR_ATTITUDE_R(0.5) * s[40][k] - QUADROTOR_ATTITUDE_R(0.5) * s[41][k];
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * s[14][k - j];
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * s[17][k - j];
             }
             s[43][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * s[13][k - j];
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * s[15][k - j];
             }
             s[44][k] = acc;
+        }
+        s[45][k] = -a[(k) * QUADROTOR_ATTITUDE_NX + 1] + QUADROTOR_ATTITUDE_R(0.5) * s[42][k] + QUADROTOR_ATTITUDE_R(0.5) * s[43][k] - QUADROTOR_ATTITUDE_R(0.5) * s[44][k];
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * s[15][k - j];
+            }
+            s[46][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * s[12][k - j];
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * s[13][k - j];
             }
-            s[45][k] = acc;
+            s[47][k] = acc;
         }
-        s[46][k] = -a[(k) * QUADROTOR_ATTITUDE_NX + 3] + QUADROTOR_ATTITUDE_R(0.5) * s[43][k] + QUADROTOR_ATTITUDE_R(0.5) * s[44][k] - QUADROTOR_ATTITUDE_R(0.5) * s[45][k];
-        a[(k + 1) * QUADROTOR_ATTITUDE_NX + 0] = s[18][k] / (quadrotor_attitude_real_t)(k + 1);
-        a[(k + 1) * QUADROTOR_ATTITUDE_NX + 1] = s[22][k] / (quadrotor_attitude_real_t)(k + 1);
-        a[(k + 1) * QUADROTOR_ATTITUDE_NX + 2] = s[26][k] / (quadrotor_attitude_real_t)(k + 1);
-        a[(k + 1) * QUADROTOR_ATTITUDE_NX + 3] = s[30][k] / (quadrotor_attitude_real_t)(k + 1);
-        b[(k + 1) * QUADROTOR_ATTITUDE_NX + 0] = s[34][k] / (quadrotor_attitude_real_t)(k + 1);
-        b[(k + 1) * QUADROTOR_ATTITUDE_NX + 1] = s[38][k] / (quadrotor_attitude_real_t)(k + 1);
-        b[(k + 1) * QUADROTOR_ATTITUDE_NX + 2] = s[42][k] / (quadrotor_attitude_real_t)(k + 1);
-        b[(k + 1) * QUADROTOR_ATTITUDE_NX + 3] = s[46][k] / (quadrotor_attitude_real_t)(k + 1);
-        c[k * QUADROTOR_ATTITUDE_NU + 0] = s[12][k];
-        c[k * QUADROTOR_ATTITUDE_NU + 1] = s[13][k];
-        c[k * QUADROTOR_ATTITUDE_NU + 2] = s[14][k];
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * s[17][k - j];
+            }
+            s[48][k] = acc;
+        }
+        s[49][k] = -a[(k) * QUADROTOR_ATTITUDE_NX + 2] + QUADROTOR_ATTITUDE_R(0.5) * s[46][k] + QUADROTOR_ATTITUDE_R(0.5) * s[47][k] - QUADROTOR_ATTITUDE_R(0.5) * s[48][k];
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * s[17][k - j];
+            }
+            s[50][k] = acc;
+        }
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * s[15][k - j];
+            }
+            s[51][k] = acc;
+        }
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * s[13][k - j];
+            }
+            s[52][k] = acc;
+        }
+        s[53][k] = -a[(k) * QUADROTOR_ATTITUDE_NX + 3] + QUADROTOR_ATTITUDE_R(0.5) * s[50][k] + QUADROTOR_ATTITUDE_R(0.5) * s[51][k] - QUADROTOR_ATTITUDE_R(0.5) * s[52][k];
+        a[(k + 1) * QUADROTOR_ATTITUDE_NX + 0] = s[22][k] / (quadrotor_attitude_real_t)(k + 1);
+        a[(k + 1) * QUADROTOR_ATTITUDE_NX + 1] = s[27][k] / (quadrotor_attitude_real_t)(k + 1);
+        a[(k + 1) * QUADROTOR_ATTITUDE_NX + 2] = s[32][k] / (quadrotor_attitude_real_t)(k + 1);
+        a[(k + 1) * QUADROTOR_ATTITUDE_NX + 3] = s[37][k] / (quadrotor_attitude_real_t)(k + 1);
+        b[(k + 1) * QUADROTOR_ATTITUDE_NX + 0] = s[41][k] / (quadrotor_attitude_real_t)(k + 1);
+        b[(k + 1) * QUADROTOR_ATTITUDE_NX + 1] = s[45][k] / (quadrotor_attitude_real_t)(k + 1);
+        b[(k + 1) * QUADROTOR_ATTITUDE_NX + 2] = s[49][k] / (quadrotor_attitude_real_t)(k + 1);
+        b[(k + 1) * QUADROTOR_ATTITUDE_NX + 3] = s[53][k] / (quadrotor_attitude_real_t)(k + 1);
+        c[k * QUADROTOR_ATTITUDE_NU + 0] = s[13][k];
+        c[k * QUADROTOR_ATTITUDE_NU + 1] = s[15][k];
+        c[k * QUADROTOR_ATTITUDE_NU + 2] = s[17][k];
     }
     k = QUADROTOR_ATTITUDE_SERIES_ORDER;
     {
@@ -550,12 +567,15 @@ static void quadrotor_attitude_series_kernel(const quadrotor_attitude_real_t *QU
         }
         s[11][k] = acc;
     }
-    s[12][k] = -QUADROTOR_ATTITUDE_R(0.05) * s[0][k] - QUADROTOR_ATTITUDE_R(0.05) * s[1][k] + QUADROTOR_ATTITUDE_R(0.05) * s[2][k] + QUADROTOR_ATTITUDE_R(0.05) * s[3][k];
-    s[13][k] = -QUADROTOR_ATTITUDE_R(0.03333333333333333) * s[4][k] - QUADROTOR_ATTITUDE_R(0.03333333333333333) * s[5][k] + QUADROTOR_ATTITUDE_R(0.03333333333333333) * s[6][k] + QUADROTOR_ATTITUDE_R(0.03333333333333333) * s[7][k];
-    s[14][k] = -QUADROTOR_ATTITUDE_R(0.025) * s[8][k] - QUADROTOR_ATTITUDE_R(0.025) * s[9][k] + QUADROTOR_ATTITUDE_R(0.025) * s[10][k] + QUADROTOR_ATTITUDE_R(0.025) * s[11][k];
-    c[k * QUADROTOR_ATTITUDE_NU + 0] = s[12][k];
-    c[k * QUADROTOR_ATTITUDE_NU + 1] = s[13][k];
-    c[k * QUADROTOR_ATTITUDE_NU + 2] = s[14][k];
+    s[12][k] = -s[0][k] - s[1][k] + s[2][k] + s[3][k];
+    s[13][k] = QUADROTOR_ATTITUDE_R(0.05) * s[12][k];
+    s[14][k] = -s[4][k] - s[5][k] + s[6][k] + s[7][k];
+    s[15][k] = QUADROTOR_ATTITUDE_R(0.03333333333333333) * s[14][k];
+    s[16][k] = -s[8][k] - s[9][k] + s[10][k] + s[11][k];
+    s[17][k] = QUADROTOR_ATTITUDE_R(0.025) * s[16][k];
+    c[k * QUADROTOR_ATTITUDE_NU + 0] = s[13][k];
+    c[k * QUADROTOR_ATTITUDE_NU + 1] = s[15][k];
+    c[k * QUADROTOR_ATTITUDE_NU + 2] = s[17][k];
 }
 
 void quadrotor_attitude_series_coefficients(const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT x0, const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT lam0,

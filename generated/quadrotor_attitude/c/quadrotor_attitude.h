@@ -50,7 +50,7 @@ typedef QUADROTOR_ATTITUDE_REAL quadrotor_attitude_real_t;
 #define QUADROTOR_ATTITUDE_ALGORITHM "simplified"
 /* Temporaries of the series kernel, and the arrays on the stack of the deepest call
  * (offline_init -> series -> series kernel), in bytes; add O(NX) scalars. */
-#define QUADROTOR_ATTITUDE_SERIES_NTEMPS 47
+#define QUADROTOR_ATTITUDE_SERIES_NTEMPS 54
 #define QUADROTOR_ATTITUDE_STACK_BYTES ((QUADROTOR_ATTITUDE_SERIES_NTEMPS + 2 * QUADROTOR_ATTITUDE_NX + QUADROTOR_ATTITUDE_NU) * (QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * sizeof(quadrotor_attitude_real_t))
 
 /* Expansion point x-bar of the Taylor model (states: q0, q1, q2, q3). */
