@@ -29,6 +29,7 @@ generated: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python bench/derivation.py
+	$(BIN)/python bench/step.py
 
 clean:
 	rm -rf $(VENV) out build dist
