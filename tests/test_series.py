@@ -1,6 +1,7 @@
 """series.py: the recurrence kernel against SymPy's own series (repeated differentiation
 of the ODE) and against CasADi cvodes integration of the truncated PMP equations."""
 
+import dataclasses
 import math
 import sys
 from pathlib import Path
@@ -15,6 +16,7 @@ from models import make_model, pendulum_model, quaternion_model  # noqa: E402
 
 from gdnmpc_gen import interp, ir, pmp, program, taylor  # noqa: E402
 from gdnmpc_gen.model import state_symbols  # noqa: E402
+from gdnmpc_gen.spec import load_spec  # noqa: E402
 
 
 def _truncated_pmp(model):
@@ -63,20 +65,24 @@ def test_coefficients_match_repeated_differentiation(make, x0, lam0):
     assert np.allclose(interp.evaluate_series(out["c"], t), u_t, rtol=1e-12, atol=1e-15)
 
 
-def _quaternion_case():
-    model = quaternion_model(M=8)
-    x0 = np.array([0.9, 0.3, -0.2, 0.25]); x0 /= np.linalg.norm(x0)
-    lam0 = np.array([40.0, -120.0, 90.0, 60.0])  # inputs of a few rad/s
-    return model, x0, lam0
+QUAD_SPEC = Path(__file__).resolve().parents[1] / "specs" / "quadrotor_attitude.yaml"
+
+
+def _quadrotor(M):
+    """specs/quadrotor_attitude.yaml with series order M."""
+    return dataclasses.replace(load_spec(QUAD_SPEC), series_order=M)
 
 
 def test_quadrotor_series_at_ts_matches_cvodes_and_error_falls_with_m():
-    base, x0, lam0 = _quaternion_case()
+    base = load_spec(QUAD_SPEC)
+    x0 = np.array([0.9, 0.3, -0.2, 0.25]); x0 /= np.linalg.norm(x0)
+    lam0 = np.array([40.0, -120.0, 90.0, 60.0])  # inputs of a few rad/s
     p, syms, rhs = _truncated_pmp(base)
     Ts = base.controller.sample_time
+    assert Ts == 0.001
     y_ts = integrate(syms, rhs, np.r_[x0, lam0], Ts, tol=1e-13)
     for M in (6, 8):
-        P = program.build(quaternion_model(M=M))
+        P = program.build(_quadrotor(M))
         out = interp.run_series(P.series, x0, lam0)
         y = np.r_[interp.evaluate_series(out["a"], Ts), interp.evaluate_series(out["b"], Ts)]
         assert np.linalg.norm(y - y_ts) / np.linalg.norm(y_ts) <= 1e-10
@@ -85,7 +91,7 @@ def test_quadrotor_series_at_ts_matches_cvodes_and_error_falls_with_m():
     y_T = integrate(syms, rhs, np.r_[x0, lam0], T, tol=1e-13)
     errs = []
     for M in (2, 4, 6, 8):
-        P = program.build(quaternion_model(M=M))
+        P = program.build(_quadrotor(M))
         out = interp.run_series(P.series, x0, lam0)
         y = np.r_[interp.evaluate_series(out["a"], T), interp.evaluate_series(out["b"], T)]
         errs.append(np.linalg.norm(y - y_T) / np.linalg.norm(y_T))
