@@ -127,6 +127,17 @@ def live_body(stmts: tuple, roots: tuple[type, ...]) -> list:
     return keep
 
 
+def series_parts(series: ir.SeriesKernel) -> tuple[list, list]:
+    """The live series body split for one loop `for k = 0..M: first; if k == M break; rest`.
+
+    `first` is what `final` lists (u's statements, closed under their dependencies, so it
+    never needs anything from `rest`); running it once more at k = M completes u[M]
+    without a second copy of those statements in the generated code."""
+    live = live_body(series.body, (ir.Store, ir.Rate))
+    fin = set(series.final)
+    return [s for s in live if s in fin], [s for s in live if s not in fin]
+
+
 def lin_expr(s: ir.Lin, operand: Callable, lit: Callable, const: str | None = None) -> str:
     """acc = const; acc += coef * v, left to right, as interp does, so results agree to the
     last bit; coefficients +-1 print as plain +- (exact)."""

@@ -12,7 +12,7 @@ import numpy as np
 
 from .. import interp, ir
 from ..errors import EmitError
-from . import Target, float_literal, header_lines, lin_expr, live_body, used_args
+from . import Target, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
 
 
 class CPrinter:
@@ -86,13 +86,9 @@ class CPrinter:
         return {"temps": any(isinstance(s, (ir.Lin, ir.Mul)) for s in stmts),
                 "mul": any(isinstance(s, ir.Mul) for s in stmts)}
 
-    def series_stmts(self, final: bool, indent: str) -> str:
-        live = self.series_live()
-        if final:
-            fin = set(self.program.series.final)
-            stmts = [s for s in live if s in fin and not isinstance(s, ir.Rate)]
-        else:
-            stmts = live
+    def series_stmts(self, part: str, indent: str) -> str:
+        """`part` is "first" or "rest" (see emit.series_parts)."""
+        stmts = series_parts(self.program.series)[part == "rest"]
         P, lines = self.P, []
         for s in stmts:
             if isinstance(s, ir.Lin):

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from .. import ir
 from ..errors import EmitError
-from . import Target, float_literal, header_lines, lin_expr, live_body, used_args
+from . import Target, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
 
 
 class PyPrinter:
@@ -71,13 +71,9 @@ class PyPrinter:
             return f"s[{op.id}, {sl}]"
         return self._sop(op, sl)
 
-    def series_stmts(self, final: bool, indent: str) -> str:
-        live = live_body(self.program.series.body, (ir.Store, ir.Rate))
-        if final:
-            fin = set(self.program.series.final)
-            stmts = [s for s in live if s in fin and not isinstance(s, ir.Rate)]
-        else:
-            stmts = live
+    def series_stmts(self, part: str, indent: str) -> str:
+        """`part` is "first" or "rest" (see emit.series_parts)."""
+        stmts = series_parts(self.program.series)[part == "rest"]
         lines = []
         for s in stmts:
             if isinstance(s, ir.Lin):

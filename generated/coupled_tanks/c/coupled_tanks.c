@@ -85,8 +85,8 @@ void coupled_tanks_descent(const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT x_
 }
 
 /* Taylor integrator of the PMP system (6)-(7), compact form: the body runs once per order
- * k = 0..M-1 on the k-th coefficients (Lin coefficient-wise, Mul as a Cauchy product,
- * Rate closing x[k+1] = xdot[k] / (k+1)); the final part runs at k = M for u[M]. */
+ * k on the k-th coefficients (Lin coefficient-wise, Mul as a Cauchy product, Rate closing
+ * x[k+1] = xdot[k] / (k+1)); at k = M only the input's part runs, to complete u[M]. */
 static void coupled_tanks_series_kernel(const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT x0, const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT lam0,
     coupled_tanks_real_t *COUPLED_TANKS_RESTRICT a, coupled_tanks_real_t *COUPLED_TANKS_RESTRICT b, coupled_tanks_real_t *COUPLED_TANKS_RESTRICT c)
 {
@@ -104,9 +104,14 @@ static void coupled_tanks_series_kernel(const coupled_tanks_real_t *COUPLED_TANK
         a[i] = x0[i];
         b[i] = lam0[i];
     }
-    for (k = 0; k < COUPLED_TANKS_SERIES_ORDER; ++k) {
+    for (k = 0; ; ++k) {
         s[0][k] = -COUPLED_TANKS_R(2.0) * b[(k) * COUPLED_TANKS_NX + 0];
         s[1][k] = -COUPLED_TANKS_R(2.0) * b[(k) * COUPLED_TANKS_NX + 1];
+        c[k * COUPLED_TANKS_NU + 0] = s[0][k];
+        c[k * COUPLED_TANKS_NU + 1] = s[1][k];
+        if (k == COUPLED_TANKS_SERIES_ORDER) {
+            break;
+        }
         s[2][k] = (k == 0 ? -COUPLED_TANKS_R(0.5) : COUPLED_TANKS_R(0.0)) + a[(k) * COUPLED_TANKS_NX + 0];
         {
             coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
@@ -169,14 +174,7 @@ static void coupled_tanks_series_kernel(const coupled_tanks_real_t *COUPLED_TANK
         a[(k + 1) * COUPLED_TANKS_NX + 1] = s[9][k] / (coupled_tanks_real_t)(k + 1);
         b[(k + 1) * COUPLED_TANKS_NX + 0] = s[14][k] / (coupled_tanks_real_t)(k + 1);
         b[(k + 1) * COUPLED_TANKS_NX + 1] = s[17][k] / (coupled_tanks_real_t)(k + 1);
-        c[k * COUPLED_TANKS_NU + 0] = s[0][k];
-        c[k * COUPLED_TANKS_NU + 1] = s[1][k];
     }
-    k = COUPLED_TANKS_SERIES_ORDER;
-    s[0][k] = -COUPLED_TANKS_R(2.0) * b[(k) * COUPLED_TANKS_NX + 0];
-    s[1][k] = -COUPLED_TANKS_R(2.0) * b[(k) * COUPLED_TANKS_NX + 1];
-    c[k * COUPLED_TANKS_NU + 0] = s[0][k];
-    c[k * COUPLED_TANKS_NU + 1] = s[1][k];
 }
 
 void coupled_tanks_series_coefficients(const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT x0, const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT lam0,

@@ -77,8 +77,8 @@ void damped_pendulum_descent(const damped_pendulum_real_t *DAMPED_PENDULUM_RESTR
 }
 
 /* Taylor integrator of the PMP system (6)-(7), compact form: the body runs once per order
- * k = 0..M-1 on the k-th coefficients (Lin coefficient-wise, Mul as a Cauchy product,
- * Rate closing x[k+1] = xdot[k] / (k+1)); the final part runs at k = M for u[M]. */
+ * k on the k-th coefficients (Lin coefficient-wise, Mul as a Cauchy product, Rate closing
+ * x[k+1] = xdot[k] / (k+1)); at k = M only the input's part runs, to complete u[M]. */
 static void damped_pendulum_series_kernel(const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT x0, const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT lam0,
     damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT a, damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT b, damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT c)
 {
@@ -96,9 +96,13 @@ static void damped_pendulum_series_kernel(const damped_pendulum_real_t *DAMPED_P
         a[i] = x0[i];
         b[i] = lam0[i];
     }
-    for (k = 0; k < DAMPED_PENDULUM_SERIES_ORDER; ++k) {
+    for (k = 0; ; ++k) {
         s[0][k] = DAMPED_PENDULUM_R(4.0) * b[(k) * DAMPED_PENDULUM_NX + 1];
         s[1][k] = -s[0][k];
+        c[k * DAMPED_PENDULUM_NU + 0] = s[1][k];
+        if (k == DAMPED_PENDULUM_SERIES_ORDER) {
+            break;
+        }
         {
             damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
             for (j = 0; j <= k; ++j) {
@@ -142,12 +146,7 @@ static void damped_pendulum_series_kernel(const damped_pendulum_real_t *DAMPED_P
         a[(k + 1) * DAMPED_PENDULUM_NX + 1] = s[6][k] / (damped_pendulum_real_t)(k + 1);
         b[(k + 1) * DAMPED_PENDULUM_NX + 0] = s[9][k] / (damped_pendulum_real_t)(k + 1);
         b[(k + 1) * DAMPED_PENDULUM_NX + 1] = s[10][k] / (damped_pendulum_real_t)(k + 1);
-        c[k * DAMPED_PENDULUM_NU + 0] = s[1][k];
     }
-    k = DAMPED_PENDULUM_SERIES_ORDER;
-    s[0][k] = DAMPED_PENDULUM_R(4.0) * b[(k) * DAMPED_PENDULUM_NX + 1];
-    s[1][k] = -s[0][k];
-    c[k * DAMPED_PENDULUM_NU + 0] = s[1][k];
 }
 
 void damped_pendulum_series_coefficients(const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT x0, const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT lam0,

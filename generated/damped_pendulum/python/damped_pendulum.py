@@ -143,16 +143,19 @@ def descent(x_o, x_f, x_ref):
 
 def _series_kernel(x0, lam0):
     """Taylor integrator of the PMP system (6)-(7): the body runs once per order k on the
-    k-th coefficients (Cauchy products by np.dot), the final part at k = M for u[M]."""
+    k-th coefficients (Cauchy products by np.dot); at k = M only u's part runs."""
     a = np.zeros((_M1, NX))
     b = np.zeros((_M1, NX))
     c = np.zeros((_M1, NU))
     s = np.zeros((_NTEMPS, _M1))
     a[0] = x0
     b[0] = lam0
-    for k in range(SERIES_ORDER):
+    for k in range(SERIES_ORDER + 1):
         s[0, k] = 4.0 * b[k, 1]
         s[1, k] = -s[0, k]
+        c[k, 0] = s[1, k]
+        if k == SERIES_ORDER:
+            break
         s[2, k] = np.dot(a[:k + 1, 0], a[k::-1, 0])
         s[3, k] = np.dot(s[2, :k + 1], s[2, k::-1])
         s[4, k] = np.dot(s[3, :k + 1], a[k::-1, 0])
@@ -166,11 +169,6 @@ def _series_kernel(x0, lam0):
         a[k + 1, 1] = s[6, k] / (k + 1)
         b[k + 1, 0] = s[9, k] / (k + 1)
         b[k + 1, 1] = s[10, k] / (k + 1)
-        c[k, 0] = s[1, k]
-    k = SERIES_ORDER
-    s[0, k] = 4.0 * b[k, 1]
-    s[1, k] = -s[0, k]
-    c[k, 0] = s[1, k]
     return a, b, c
 
 

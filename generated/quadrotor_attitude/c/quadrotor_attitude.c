@@ -180,8 +180,8 @@ void quadrotor_attitude_descent(const quadrotor_attitude_real_t *QUADROTOR_ATTIT
 }
 
 /* Taylor integrator of the PMP system (6)-(7), compact form: the body runs once per order
- * k = 0..M-1 on the k-th coefficients (Lin coefficient-wise, Mul as a Cauchy product,
- * Rate closing x[k+1] = xdot[k] / (k+1)); the final part runs at k = M for u[M]. */
+ * k on the k-th coefficients (Lin coefficient-wise, Mul as a Cauchy product, Rate closing
+ * x[k+1] = xdot[k] / (k+1)); at k = M only the input's part runs, to complete u[M]. */
 static void quadrotor_attitude_series_kernel(const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT x0, const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT lam0,
     quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT a, quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT b, quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT c)
 {
@@ -199,7 +199,7 @@ static void quadrotor_attitude_series_kernel(const quadrotor_attitude_real_t *QU
         a[i] = x0[i];
         b[i] = lam0[i];
     }
-    for (k = 0; k < QUADROTOR_ATTITUDE_SERIES_ORDER; ++k) {
+    for (k = 0; ; ++k) {
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
@@ -290,6 +290,12 @@ static void quadrotor_attitude_series_kernel(const quadrotor_attitude_real_t *QU
         s[15][k] = QUADROTOR_ATTITUDE_R(0.03333333333333333) * s[14][k];
         s[16][k] = -s[8][k] - s[9][k] + s[10][k] + s[11][k];
         s[17][k] = QUADROTOR_ATTITUDE_R(0.025) * s[16][k];
+        c[k * QUADROTOR_ATTITUDE_NU + 0] = s[13][k];
+        c[k * QUADROTOR_ATTITUDE_NU + 1] = s[15][k];
+        c[k * QUADROTOR_ATTITUDE_NU + 2] = s[17][k];
+        if (k == QUADROTOR_ATTITUDE_SERIES_ORDER) {
+            break;
+        }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
@@ -478,104 +484,7 @@ static void quadrotor_attitude_series_kernel(const quadrotor_attitude_real_t *QU
         b[(k + 1) * QUADROTOR_ATTITUDE_NX + 1] = s[45][k] / (quadrotor_attitude_real_t)(k + 1);
         b[(k + 1) * QUADROTOR_ATTITUDE_NX + 2] = s[49][k] / (quadrotor_attitude_real_t)(k + 1);
         b[(k + 1) * QUADROTOR_ATTITUDE_NX + 3] = s[53][k] / (quadrotor_attitude_real_t)(k + 1);
-        c[k * QUADROTOR_ATTITUDE_NU + 0] = s[13][k];
-        c[k * QUADROTOR_ATTITUDE_NU + 1] = s[15][k];
-        c[k * QUADROTOR_ATTITUDE_NU + 2] = s[17][k];
     }
-    k = QUADROTOR_ATTITUDE_SERIES_ORDER;
-    {
-        quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-        for (j = 0; j <= k; ++j) {
-            acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
-        }
-        s[0][k] = acc;
-    }
-    {
-        quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-        for (j = 0; j <= k; ++j) {
-            acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
-        }
-        s[1][k] = acc;
-    }
-    {
-        quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-        for (j = 0; j <= k; ++j) {
-            acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
-        }
-        s[2][k] = acc;
-    }
-    {
-        quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-        for (j = 0; j <= k; ++j) {
-            acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
-        }
-        s[3][k] = acc;
-    }
-    {
-        quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-        for (j = 0; j <= k; ++j) {
-            acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
-        }
-        s[4][k] = acc;
-    }
-    {
-        quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-        for (j = 0; j <= k; ++j) {
-            acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
-        }
-        s[5][k] = acc;
-    }
-    {
-        quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-        for (j = 0; j <= k; ++j) {
-            acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
-        }
-        s[6][k] = acc;
-    }
-    {
-        quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-        for (j = 0; j <= k; ++j) {
-            acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
-        }
-        s[7][k] = acc;
-    }
-    {
-        quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-        for (j = 0; j <= k; ++j) {
-            acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
-        }
-        s[8][k] = acc;
-    }
-    {
-        quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-        for (j = 0; j <= k; ++j) {
-            acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
-        }
-        s[9][k] = acc;
-    }
-    {
-        quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-        for (j = 0; j <= k; ++j) {
-            acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
-        }
-        s[10][k] = acc;
-    }
-    {
-        quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-        for (j = 0; j <= k; ++j) {
-            acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
-        }
-        s[11][k] = acc;
-    }
-    s[12][k] = -s[0][k] - s[1][k] + s[2][k] + s[3][k];
-    s[13][k] = QUADROTOR_ATTITUDE_R(0.05) * s[12][k];
-    s[14][k] = -s[4][k] - s[5][k] + s[6][k] + s[7][k];
-    s[15][k] = QUADROTOR_ATTITUDE_R(0.03333333333333333) * s[14][k];
-    s[16][k] = -s[8][k] - s[9][k] + s[10][k] + s[11][k];
-    s[17][k] = QUADROTOR_ATTITUDE_R(0.025) * s[16][k];
-    c[k * QUADROTOR_ATTITUDE_NU + 0] = s[13][k];
-    c[k * QUADROTOR_ATTITUDE_NU + 1] = s[15][k];
-    c[k * QUADROTOR_ATTITUDE_NU + 2] = s[17][k];
 }
 
 void quadrotor_attitude_series_coefficients(const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT x0, const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT lam0,

@@ -252,14 +252,14 @@ def descent(x_o, x_f, x_ref):
 
 def _series_kernel(x0, lam0):
     """Taylor integrator of the PMP system (6)-(7): the body runs once per order k on the
-    k-th coefficients (Cauchy products by np.dot), the final part at k = M for u[M]."""
+    k-th coefficients (Cauchy products by np.dot); at k = M only u's part runs."""
     a = np.zeros((_M1, NX))
     b = np.zeros((_M1, NX))
     c = np.zeros((_M1, NU))
     s = np.zeros((_NTEMPS, _M1))
     a[0] = x0
     b[0] = lam0
-    for k in range(SERIES_ORDER):
+    for k in range(SERIES_ORDER + 1):
         s[0, k] = np.dot(b[:k + 1, 1], a[k::-1, 0])
         s[1, k] = np.dot(b[:k + 1, 2], a[k::-1, 3])
         s[2, k] = np.dot(b[:k + 1, 0], a[k::-1, 1])
@@ -278,6 +278,11 @@ def _series_kernel(x0, lam0):
         s[15, k] = 0.03333333333333333 * s[14, k]
         s[16, k] = -s[8, k] - s[9, k] + s[10, k] + s[11, k]
         s[17, k] = 0.025 * s[16, k]
+        c[k, 0] = s[13, k]
+        c[k, 1] = s[15, k]
+        c[k, 2] = s[17, k]
+        if k == SERIES_ORDER:
+            break
         s[18, k] = np.dot(s[13, :k + 1], a[k::-1, 1])
         s[19, k] = np.dot(s[15, :k + 1], a[k::-1, 2])
         s[20, k] = np.dot(s[17, :k + 1], a[k::-1, 3])
@@ -322,31 +327,6 @@ def _series_kernel(x0, lam0):
         b[k + 1, 1] = s[45, k] / (k + 1)
         b[k + 1, 2] = s[49, k] / (k + 1)
         b[k + 1, 3] = s[53, k] / (k + 1)
-        c[k, 0] = s[13, k]
-        c[k, 1] = s[15, k]
-        c[k, 2] = s[17, k]
-    k = SERIES_ORDER
-    s[0, k] = np.dot(b[:k + 1, 1], a[k::-1, 0])
-    s[1, k] = np.dot(b[:k + 1, 2], a[k::-1, 3])
-    s[2, k] = np.dot(b[:k + 1, 0], a[k::-1, 1])
-    s[3, k] = np.dot(b[:k + 1, 3], a[k::-1, 2])
-    s[4, k] = np.dot(b[:k + 1, 2], a[k::-1, 0])
-    s[5, k] = np.dot(b[:k + 1, 3], a[k::-1, 1])
-    s[6, k] = np.dot(b[:k + 1, 0], a[k::-1, 2])
-    s[7, k] = np.dot(b[:k + 1, 1], a[k::-1, 3])
-    s[8, k] = np.dot(b[:k + 1, 1], a[k::-1, 2])
-    s[9, k] = np.dot(b[:k + 1, 3], a[k::-1, 0])
-    s[10, k] = np.dot(b[:k + 1, 0], a[k::-1, 3])
-    s[11, k] = np.dot(b[:k + 1, 2], a[k::-1, 1])
-    s[12, k] = -s[0, k] - s[1, k] + s[2, k] + s[3, k]
-    s[13, k] = 0.05 * s[12, k]
-    s[14, k] = -s[4, k] - s[5, k] + s[6, k] + s[7, k]
-    s[15, k] = 0.03333333333333333 * s[14, k]
-    s[16, k] = -s[8, k] - s[9, k] + s[10, k] + s[11, k]
-    s[17, k] = 0.025 * s[16, k]
-    c[k, 0] = s[13, k]
-    c[k, 1] = s[15, k]
-    c[k, 2] = s[17, k]
     return a, b, c
 
 
