@@ -1,15 +1,15 @@
 """Multivariate Taylor polynomial of total degree N around x-bar (paper eq. 13).
 
-Polynomial entries take an exact path (expansion in d = x - x-bar, terms of total
-degree > N dropped), so an entry of degree <= N comes back unchanged. Other entries are
-expanded from their partial derivatives at x-bar; an entry whose derivatives are not
+Polynomial entries of degree <= N take an exact path (expansion in d = x - x-bar), so
+they come back unchanged. Other entries (higher-degree polynomials included: expanding
+them first could blow up) are expanded from their partial derivatives at x-bar; an entry whose derivatives are not
 finite and real there (log at 0, sqrt at 0, abs at 0, ...) is rejected, because its
 Taylor series does not exist and the controller's model would be meaningless.
 """
 
 from __future__ import annotations
 
-from math import factorial
+from math import comb, factorial
 
 import sympy as sp
 
@@ -21,9 +21,37 @@ DIGITS = 30
 
 _NON_ANALYTIC_AT_ZERO = (sp.Abs, sp.sign, sp.Heaviside)
 
+#: Most monomials one Taylor polynomial may have, C(free states + N, N): a hostile or
+#: careless spec (many states in one entry, high N) is refused instead of hanging.
+MAX_MONOMIALS = 5000
+
 
 class NotAnalytic(ValueError):
     """Internal: raised by `taylor_polynomial`; `expand_model` adds the spec location."""
+
+
+class TooLarge(ValueError):
+    """Internal: the expansion would exceed MAX_MONOMIALS."""
+
+
+def degree_bound(expr: sp.Expr, xs) -> int | None:
+    """An upper bound of the total degree of a polynomial, read off the tree without
+    expanding it (expanding (x0 + ... + x9)**40 to find its degree would hang);
+    None for a non-polynomial node."""
+    if not expr.has(*xs):
+        return 0
+    if expr.is_Symbol:
+        return 1
+    if expr.is_Add:
+        parts = [degree_bound(a, xs) for a in expr.args]
+        return None if None in parts else max(parts)
+    if expr.is_Mul:
+        parts = [degree_bound(a, xs) for a in expr.args]
+        return None if None in parts else sum(parts)
+    if expr.is_Pow and expr.exp.is_Integer and expr.exp >= 0:
+        d = degree_bound(expr.base, xs)
+        return None if d is None else d * int(expr.exp)
+    return None
 
 
 def _shifted(xs, x_bar):
@@ -70,7 +98,12 @@ def taylor_polynomial(expr: sp.Expr, xs, x_bar, order: int) -> sp.Expr:
     free = [x for x in xs if x in expr.free_symbols]
     if not free:
         return _number(expr) if expr.is_number else expr
-    if expr.is_polynomial(*free):
+    size = comb(len(free) + order, order)
+    if size > MAX_MONOMIALS:
+        raise TooLarge(f"its Taylor polynomial in {len(free)} states to order {order} could have "
+                       f"{size} terms (at most {MAX_MONOMIALS}); lower expansion.order or split the entry")
+    bound = degree_bound(expr, free)
+    if bound is not None and bound <= order:
         poly = sp.Poly(sp.expand(expr.subs(to_d)), *[ds[xs.index(x)] for x in free])
         kept = sp.Add(*(_number(c) * sp.Mul(*(g ** e for g, e in zip(poly.gens, mono)))
                         for mono, c in poly.terms() if sum(mono) <= order))
@@ -104,10 +137,11 @@ def expand_model(model: Model) -> tuple[sp.ImmutableMatrix, sp.ImmutableMatrix]:
     def one(expr, *entry):
         try:
             return taylor_polynomial(expr, xs, model.x_bar, model.taylor_order)
-        except NotAnalytic as exc:
+        except (NotAnalytic, TooLarge) as exc:
             origin = model.origin(*entry)
-            raise SpecError(f"not analytic at the expansion point x-bar = {list(model.x_bar)}: {exc}",
-                            file=model.source, key=origin.key if origin else f"dynamics.{entry[0]}",
+            what = (f"not analytic at the expansion point x-bar = {list(model.x_bar)}: {exc}"
+                    if isinstance(exc, NotAnalytic) else f"too large to expand: {exc}")
+            raise SpecError(what, file=model.source, key=origin.key if origin else f"dynamics.{entry[0]}",
                             line=origin.line if origin else None) from None
 
     F = sp.ImmutableMatrix(model.nx, 1, [one(model.F[i], "F", i) for i in range(model.nx)])

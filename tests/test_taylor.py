@@ -79,3 +79,24 @@ def test_pendulum_model_error_falls_with_n_within_the_taylor_remainder():
     for N in (1, 3, 5):
         assert errors[N + 1] < 0.2 * errors[N - 1]
     assert errors[-1] < 1e-5
+
+
+def test_high_power_polynomial_is_truncated_without_expanding_it():
+    """(x0 + ... + x9)**40 would expand to C(49, 9) ~ 2e9 terms; the derivative path
+    gives the truncated polynomial directly. At x-bar = 1/10 each: s = 1 + d, d = sum dx,
+    so the Taylor polynomial of order 2 is 1 + 40 d + 780 d^2 (binomial, by hand)."""
+    xs = state_symbols(10)
+    s = sum(xs)
+    out = taylor.taylor_polynomial(s ** 40, xs, (sp.Rational(1, 10),) * 10, 2)
+    d = s - 1
+    assert sp.expand(out - (1 + 40 * d + 780 * d ** 2)) == 0
+
+
+def test_expansion_too_large_is_a_spec_error_naming_the_entry():
+    xs = state_symbols(40)
+    m = make_model([sp.sin(sum(xs))] + [0] * 39, [[1]] * 40, N=6)
+    m = m.__class__(**{**m.__dict__, "origins": ((("F", 0), Origin("dynamics.F[0]", 9)),)})
+    with pytest.raises(SpecError) as err:
+        taylor.expand_model(m)
+    msg = str(err.value)
+    assert "dynamics.F[0]" in msg and ":9" in msg and "too large" in msg and "40 states to order 6" in msg
