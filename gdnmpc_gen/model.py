@@ -59,6 +59,7 @@ class ValidationSettings:
     duration: float                    # closed-loop horizon in seconds
     reference: tuple[Any, ...] | None  # x_ref(t): expression ASTs in `t` (see expr.py), or None
     tolerances: tuple[tuple[str, float], ...] = ()
+    nmpc_horizon: int | None = None    # steps of the validation NMPC baseline; None: automatic
 
     def tolerance(self, check: str, default: float) -> float:
         return dict(self.tolerances).get(check, default)

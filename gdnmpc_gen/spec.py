@@ -34,6 +34,7 @@ MAX_ITERATIONS_CAP = 10 ** 9
 MAX_NAME_CHARS = 64
 MAX_SPEC_NAME_CHARS = 40
 MAX_SAMPLES = 100_000
+MAX_NMPC_HORIZON = 1000
 
 TOP_KEYS = ("name", "description", "states", "inputs", "parameters", "dynamics", "cost",
             "expansion", "series", "controller", "validation")
@@ -43,7 +44,8 @@ SECTION_KEYS = {
     "expansion": ("order", "point"),
     "series": ("order",),
     "controller": ("sample_time", "step_size", "tolerance", "max_iterations", "algorithm"),
-    "validation": ("radius", "samples", "seed", "duration", "reference", "tolerances"),
+    "validation": ("radius", "samples", "seed", "duration", "reference", "tolerances",
+                   "nmpc_horizon"),
 }
 REQUIRED_TOP = ("name", "states", "inputs", "dynamics", "cost", "expansion", "series",
                 "controller")
@@ -653,5 +655,9 @@ def _validation(ctx: _Ctx, va: dict, n: int, params: dict, params_ast: dict):
         for check, (_, tv) in tmap.items():
             tols.append((check, _positive_float(ctx, tv, f"validation.tolerances.{check}",
                                                 params)))
+    nmpc_horizon = (_integer(ctx, va["nmpc_horizon"][1], "validation.nmpc_horizon", 1,
+                             MAX_NMPC_HORIZON, "validation.nmpc_horizon (NMPC baseline steps)")
+                    if "nmpc_horizon" in va else None)
     return ValidationSettings(radius=radius, samples=samples, seed=seed, duration=duration,
-                              reference=reference, tolerances=tuple(tols))
+                              reference=reference, tolerances=tuple(tols),
+                              nmpc_horizon=nmpc_horizon)

@@ -27,7 +27,7 @@ from typing import Any, Callable
 import casadi as ca
 import numpy as np
 
-from .nmpc import NMPC
+from .nmpc import NMPC, TrackingReference, tracking_cost
 from .reference import (Shooter, ShootingNotConverged, System, fold,
                         plant_integrator)
 
@@ -48,8 +48,6 @@ DEFAULT_TOLERANCES = {
 }
 
 assert tuple(DEFAULT_TOLERANCES) == VALIDATION_CHECKS  # the spec loader accepts exactly these keys
-
-NMPC_HORIZON = 20
 
 
 def result(name: str, figure: float, tolerance: float, passed: bool, *, figures=None,
@@ -129,8 +127,10 @@ class Context:
         lmax = float(np.max(np.linalg.eigvalsh(M @ self.exact.Q_f @ M)))
         return 1.0 / (self.Ts * lmax) if lmax > 0 else 0.0
 
-    def reference(self) -> Callable[[float], np.ndarray]:
-        """x_ref(t): the spec's expressions of t, or a default sine about x-bar."""
+    def reference_expr(self) -> tuple[ca.SX, ca.SX]:
+        """(t, x_ref(t)) in CasADi: the spec's expressions of t, or a default sine about
+        x-bar (projected onto the sphere |x| = |x-bar| for norm-preserving systems, in the
+        expression itself so that its t-derivative stays exact)."""
         t = ca.SX.sym("t")
         ref = self.model.validation.reference
         if ref is not None:
@@ -141,16 +141,15 @@ class Context:
             D = float(self.model.validation.duration)
             e0 = np.zeros(self.exact.n)
             e0[np.argmax(self.radius)] = 0.5 * float(np.max(self.radius))
-            expr = ca.DM(self.x_bar) + ca.DM(e0) * ca.sin(2 * math.pi * t / D)
-        fun = ca.Function("x_ref", [t], [expr])
-        scale = np.linalg.norm(self.x_bar)
-        sphere = self.on_sphere and ref is None
+            expr = ca.SX(ca.DM(self.x_bar)) + ca.DM(e0) * ca.sin(2 * math.pi * t / D)
+            if self.on_sphere:
+                expr = expr * (float(np.linalg.norm(self.x_bar)) / ca.norm_2(expr))
+        return t, expr
 
-        def x_ref(tt: float) -> np.ndarray:
-            r = np.array(fun(tt)).reshape(-1)
-            return r * (scale / np.linalg.norm(r)) if sphere else r
-
-        return x_ref
+    def reference(self) -> TrackingReference:
+        """x_ref(t), xdot_ref(t) and the feed-forward u_ref(t) on the exact model."""
+        t, expr = self.reference_expr()
+        return TrackingReference(self.exact, t, expr)
 
 
 # --------------------------------------------------------------------------------------
@@ -385,17 +384,22 @@ def check_agreement(ctx: Context) -> dict:
 
 
 def check_closed_loop(ctx: Context) -> dict:
-    """(f) the generated controller on the exact plant vs a CasADi NMPC, same reference.
+    """(f) the generated controller on the exact plant vs a CasADi tracking NMPC, same
+    reference, same Q, R, Q_f.
 
     Passes when the tracking error stays bounded by the tolerance (default: the
     validation radius) over the whole run: Algorithm 3 is integral action on lam and, on
     an undamped plant, oscillates with constant amplitude (interface.md section 5), so
-    matching the NMPC is not the criterion; MAE, cost ratio and times are reported."""
+    matching the NMPC is not the criterion. Reported for both runs: MAE per state, max
+    error, the NMPC's own tracking cost (input measured from the feed-forward u_ref, see
+    nmpc.py) and its ratio, the paper's cost (absolute input) and its ratio, time/step."""
     Ts = ctx.Ts
     steps = max(1, int(round(float(ctx.model.validation.duration) / Ts)))
-    x_ref = ctx.reference()
-    times = Ts * np.arange(steps + 1 + NMPC_HORIZON)
-    refs = np.array([x_ref(t) for t in times])
+    mpc = NMPC.for_model(ctx.model, ctx.exact)
+    N = mpc.N
+    track = ctx.reference()
+    times = Ts * np.arange(steps + 1 + N)
+    refs, urefs = track.sample(times)
     plant = plant_integrator(ctx.exact, Ts)
     Q, R = ctx.exact.Q, ctx.exact.R
     x0 = refs[0].copy()
@@ -415,7 +419,7 @@ def check_closed_loop(ctx: Context) -> dict:
                 break
             if k % max(1, steps // 10) == 0:
                 ctx.progress(f"closed loop {k}/{steps}")
-        return np.array(xs), np.array(us), np.array(dts)
+        return np.array(xs), np.array(us).reshape(len(us), ctx.exact.m), np.array(dts)
 
     # ours: Algorithm 1 for lam0 with the spec's own settings (x0 = x_ref(0), as in the paper)
     try:
@@ -436,24 +440,28 @@ def check_closed_loop(ctx: Context) -> dict:
         note.append(f"generated controller failed: {e}")
         xs, us, dts = np.array([x0]), np.zeros((0, ctx.exact.m)), np.zeros(0)
 
-    mpc = NMPC(ctx.exact, Ts, NMPC_HORIZON)
-
     def nmpc(k, x):
-        return mpc.step(x, refs[k:k + NMPC_HORIZON + 1].T)
+        return mpc.step(x, refs[k:k + N + 1].T, urefs[k:k + N].T)
 
-    ctx.progress("closed loop: NMPC baseline")
+    ctx.progress(f"closed loop: NMPC baseline ({N} steps)")
     xs_n, us_n, dts_n = run(nmpc)
 
     def stats(xs_, us_):
         k = len(us_)
+        if not k:
+            return math.inf, math.inf, np.full(ctx.exact.n, np.inf), math.inf, np.zeros((0, ctx.exact.n))
         e = xs_[:k] - refs[:k]
-        J = Ts * float(np.sum(np.einsum("ki,ij,kj->k", e, Q, e) + np.einsum("ki,ij,kj->k", us_, R, us_)))
-        mae = np.mean(np.abs(xs_[1:k + 1] - refs[1:k + 1]), axis=0) if k else np.full(ctx.exact.n, np.inf)
-        emax = float(np.max(np.abs(xs_[1:k + 1] - refs[1:k + 1]))) if k else math.inf
-        return J, mae, emax, e
+        J_paper = Ts * float(np.sum(np.einsum("ki,ij,kj->k", e, Q, e) + np.einsum("ki,ij,kj->k", us_, R, us_)))
+        J_track = tracking_cost(Q, R, mpc.P, Ts, xs_[:k + 1], refs[:k + 1], us_, urefs[:k])
+        mae = np.mean(np.abs(xs_[1:k + 1] - refs[1:k + 1]), axis=0)
+        emax = float(np.max(np.abs(xs_[1:k + 1] - refs[1:k + 1])))
+        return J_track, J_paper, mae, emax, e
 
-    J_o, mae_o, emax_o, e_o = stats(xs, us)
-    J_n, mae_n, emax_n, _ = stats(xs_n, us_n)
+    def ratio(a, b):
+        return a / b if b > 0 else (1.0 if a == b == 0 else math.inf)
+
+    J_o, P_o, mae_o, emax_o, e_o = stats(xs, us)
+    J_n, P_n, mae_n, emax_n, _ = stats(xs_n, us_n)
     half = len(e_o) // 2
     if len(e_o) >= 4:
         late = float(np.max(np.abs(e_o[half:])))
@@ -469,10 +477,13 @@ def check_closed_loop(ctx: Context) -> dict:
         "closed_loop", emax_o, tol, passed,
         figures={"max_abs_error": emax_o, "max_abs_error_nmpc": emax_n,
                  "mae": dict(zip(names, mae_o.tolist())), "mae_nmpc": dict(zip(names, mae_n.tolist())),
-                 "cost": J_o, "cost_nmpc": J_n, "cost_ratio": J_o / J_n if J_n > 0 else math.inf,
+                 "tracking_cost": J_o, "tracking_cost_nmpc": J_n, "cost_ratio": ratio(J_o, J_n),
+                 "paper_cost": P_o, "paper_cost_nmpc": P_n, "paper_cost_ratio": ratio(P_o, P_n),
                  "time_per_step_s": float(np.mean(dts)) if len(dts) else math.nan,
                  "time_per_step_nmpc_s": float(np.mean(dts_n)) if len(dts_n) else math.nan,
-                 "steps": steps, "nmpc_horizon": NMPC_HORIZON,
+                 "steps": steps, "nmpc_horizon": N, "nmpc_horizon_s": N * Ts,
+                 "nmpc_terminal_weight": "N Ts Q_f",
+                 "max_abs_u_ref": float(np.max(np.abs(urefs[:steps]), initial=0.0)),
                  "reference": "spec" if ctx.model.validation.reference is not None else "default sine"},
         note="; ".join(note),
         plot={"t": (Ts * np.arange(len(xs))).tolist(), "x": xs.tolist(),

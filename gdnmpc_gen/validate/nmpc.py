@@ -1,25 +1,106 @@
-"""A conventional NMPC baseline in CasADi: multiple shooting, RK4, IPOPT.
+"""A conventional tracking NMPC baseline in CasADi: multiple shooting, RK4, IPOPT.
 
-It answers "what would a standard solver do with the same model and weights", so the
-closed-loop check can put the generated controller's cost and tracking next to it.
-Tracking cost over the horizon (times t_i + k Ts):
+It answers "what would an acados/CasADi user write with the same model and weights", so
+the closed-loop check can put the generated controller's cost and tracking next to it.
+Over the horizon (times t_i + k Ts) it minimises
 
-    J = sum_{k<N} Ts (e_k' Q e_k + u_k' R u_k) + e_N' Q_f e_N,   e_k = x_k - x_ref(t_i + k Ts)
+    J = Ts sum_{k<N} (e_k' Q e_k + d_k' R d_k) + e_N' P e_N,
+    e_k = x_k - x_ref(t_i + k Ts),   d_k = u_k - u_ref(t_i + k Ts),
 
-i.e. the paper's running cost about the reference instead of about 0, plus the
-boundary-value weight Q_f of eq. (9) on the last node. The model is the EXACT system
-(reference.System), discretised with `substeps` RK4 steps per sample under a held input.
+i.e. the paper's running cost about the reference, with the input measured from the
+feed-forward u_ref that holds the reference on the exact model (`feedforward`): with the
+absolute input in the cost, a plant that needs a non-zero input to hold its state (the
+tanks' pumps) is let drift to save input, and a large R freezes the quadrotor.
+
+Terminal weight P = N Ts Q_f by default: the cost of holding the final error for one more
+horizon, weighted with the spec's boundary-value weight Q_f (eq. 9; the identity unless
+the spec says otherwise, Q's scale in the shipped specs). It approximates the cost-to-go
+without a Riccati solve, which has no stabilisable solution for the unit quaternion (the
+norm direction cannot be moved). The model is the EXACT system (reference.System),
+discretised with `substeps` RK4 steps per sample under a held input.
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import casadi as ca
 import numpy as np
 
 from .reference import ReferenceError, System
+
+#: automatic horizon: max(MIN_STEPS Ts, HORIZON_FRACTION duration), at most MAX_STEPS steps
+MIN_STEPS = 20
+MAX_STEPS = 60
+HORIZON_FRACTION = 0.1
+
+
+def horizon_steps(Ts: float, duration: float, override: int | None = None) -> int:
+    """The NMPC horizon in samples: the spec's `validation.nmpc_horizon` when given, else
+    long enough to matter (a tenth of the run, at least 20 samples), capped so that the
+    baseline stays a few seconds per validation."""
+    if override is not None:
+        return int(override)
+    return int(min(MAX_STEPS, max(MIN_STEPS, round(HORIZON_FRACTION * float(duration) / float(Ts)))))
+
+
+def feedforward(system: System, x_ref, xdot_ref, *, rcond: float = 1e-10) -> np.ndarray:
+    """u_ref with G(x_ref) u = xdot_ref - F(x_ref) in the least-squares sense, R-weighted
+    minimum norm among the least-squares solutions: u = R^-1 G' (G R^-1 G')^+ b.
+
+    (With v = R^(1/2) u this is the pseudo-inverse solution of G R^(-1/2) v = b.) For a
+    fully actuated or consistent reference (the quaternion: xdot_ref tangent to the
+    sphere) it holds the reference exactly; otherwise it is the best the inputs can do."""
+    x_ref = np.asarray(x_ref, dtype=float)
+    b = np.asarray(xdot_ref, dtype=float) - system.f(x_ref)
+    G = system.g(x_ref)
+    Ri = system.R_inv
+    return Ri @ G.T @ (np.linalg.pinv(G @ Ri @ G.T, rcond=rcond, hermitian=True) @ b)
+
+
+class TrackingReference:
+    """x_ref(t), xdot_ref(t) (CasADi differentiation in t) and u_ref(t) of one expression."""
+
+    def __init__(self, system: System, t: ca.SX, expr):
+        expr = ca.reshape(ca.SX(expr), -1, 1)
+        if expr.numel() != system.n:
+            raise ReferenceError(f"reference has {expr.numel()} entries, the system {system.n} states")
+        self.system = system
+        self._fun = ca.Function("x_ref", [t], [expr, ca.jacobian(expr, t)])
+
+    def x(self, t: float) -> np.ndarray:
+        return np.array(self._fun(float(t))[0]).reshape(-1)
+
+    def xdot(self, t: float) -> np.ndarray:
+        return np.array(self._fun(float(t))[1]).reshape(-1)
+
+    def u(self, t: float) -> np.ndarray:
+        r, rd = self._fun(float(t))
+        return feedforward(self.system, np.array(r).reshape(-1), np.array(rd).reshape(-1))
+
+    def sample(self, times) -> tuple[np.ndarray, np.ndarray]:
+        """(x_ref, u_ref) at each time, shapes (len, n) and (len, m)."""
+        xs, us = [], []
+        for tt in times:
+            r, rd = self._fun(float(tt))
+            r, rd = np.array(r).reshape(-1), np.array(rd).reshape(-1)
+            xs.append(r)
+            us.append(feedforward(self.system, r, rd))
+        return np.array(xs).reshape(len(xs), self.system.n), np.array(us).reshape(len(us), self.system.m)
+
+
+def tracking_cost(Q, R, P, Ts: float, xs, refs, us, urefs) -> float:
+    """Ts sum_k (e'Qe + d'Rd) over the K inputs + e_K' P e_K: the NMPC's own objective,
+    evaluated on a whole closed-loop run (xs has K+1 rows)."""
+    xs, refs, us, urefs = (np.asarray(a, dtype=float) for a in (xs, refs, us, urefs))
+    K = len(us)
+    e = xs[:K] - refs[:K]
+    d = us - urefs[:K]
+    J = Ts * float(np.sum(np.einsum("ki,ij,kj->k", e, Q, e)) + np.sum(np.einsum("ki,ij,kj->k", d, R, d)))
+    eK = xs[K] - refs[K]
+    return J + float(eK @ P @ eK)
 
 
 @dataclass
@@ -48,32 +129,37 @@ def rk4_step(system: System, substeps: int, Ts: float) -> ca.Function:
 
 
 class NMPC:
-    """Receding-horizon tracking NMPC; `step(x, refs)` returns the first input."""
+    """Receding-horizon tracking NMPC; `step(x, refs, urefs)` returns the first input."""
 
-    def __init__(self, system: System, Ts: float, horizon: int = 20, *, substeps: int = 1,
-                 tol: float = 1e-8, max_iter: int = 200):
+    def __init__(self, system: System, Ts: float, horizon: int = MIN_STEPS, *, substeps: int = 1,
+                 terminal_weight=None, tol: float = 1e-8, max_iter: int = 200):
         if horizon < 1:
             raise ReferenceError("NMPC horizon must be >= 1")
-        n, m, N = system.n, system.m, horizon
+        n, m, N = system.n, system.m, int(horizon)
         self.n, self.m, self.N, self.Ts = n, m, N, float(Ts)
+        self.Q, self.R = np.asarray(system.Q, float), np.asarray(system.R, float)
+        self.P = (N * self.Ts * np.asarray(system.Q_f, float) if terminal_weight is None
+                  else np.asarray(terminal_weight, float).reshape(n, n))
         step = rk4_step(system, substeps, Ts)
         U = ca.SX.sym("U", m, N)
         X = ca.SX.sym("X", n, N)          # x_1 .. x_N
         x0 = ca.SX.sym("x0", n)
         ref = ca.SX.sym("ref", n, N + 1)  # x_ref at t_i + k Ts, k = 0..N
-        Q, R, Qf = ca.DM(system.Q), ca.DM(system.R), ca.DM(system.Q_f)
+        uref = ca.SX.sym("uref", m, N)    # u_ref at t_i + k Ts, k = 0..N-1
+        Q, R, P = ca.DM(self.Q), ca.DM(self.R), ca.DM(self.P)
         J = 0
         g = []
         xk = x0
         for k in range(N):
             e = xk - ref[:, k]
-            J = J + Ts * (ca.dot(e, Q @ e) + ca.dot(U[:, k], R @ U[:, k]))
+            d = U[:, k] - uref[:, k]
+            J = J + Ts * (ca.dot(e, Q @ e) + ca.dot(d, R @ d))
             g.append(X[:, k] - step(xk, U[:, k]))
             xk = X[:, k]
         eN = xk - ref[:, N]
-        J = J + ca.dot(eN, Qf @ eN)
+        J = J + ca.dot(eN, P @ eN)
         w = ca.vertcat(ca.vec(U), ca.vec(X))
-        p = ca.vertcat(x0, ca.vec(ref))
+        p = ca.vertcat(x0, ca.vec(ref), ca.vec(uref))
         opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
                 "ipopt.tol": tol, "ipopt.max_iter": max_iter}
         self._solver = ca.nlpsol("nmpc", "ipopt", {"x": w, "p": p, "f": J, "g": ca.vertcat(*g)}, opts)
@@ -82,20 +168,32 @@ class NMPC:
         self._lam_g = None
         self.stats = NMPCStats()
 
-    def solve(self, x, refs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Optimal (U (m, N), X (n, N), cost) from state x with refs (n, N+1)."""
+    @classmethod
+    def for_model(cls, model, system: System | None = None, **kw) -> "NMPC":
+        """The baseline `validate` runs for a spec: exact system, the spec's Ts, Q, R, Q_f
+        and horizon (`validation.nmpc_horizon`, else `horizon_steps`)."""
+        system = System.from_model(model) if system is None else system
+        Ts = float(model.controller.sample_time)
+        v = model.validation
+        N = horizon_steps(Ts, float(v.duration), getattr(v, "nmpc_horizon", None))
+        return cls(system, Ts, N, **kw)
+
+    def solve(self, x, refs, urefs=None) -> tuple[np.ndarray, np.ndarray, float]:
+        """Optimal (U (m, N), X (n, N), cost) from state x with refs (n, N+1) and the
+        feed-forward urefs (m, N; zeros when None: the absolute input is penalised)."""
         n, m, N = self.n, self.m, self.N
         x = np.asarray(x, dtype=float)
         refs = np.asarray(refs, dtype=float).reshape(n, N + 1)
+        urefs = np.zeros((m, N)) if urefs is None else np.asarray(urefs, dtype=float).reshape(m, N)
         if self._w is None:
-            # cold start: zero input, state held
-            w0 = np.concatenate([np.zeros(m * N), np.tile(x, N)])
+            # cold start: the feed-forward input, state held
+            w0 = np.concatenate([urefs.T.ravel(), np.tile(x, N)])
         else:
             # warm start: previous solution shifted by one sample
             Uo = self._w[:m * N].reshape(N, m)
             Xo = self._w[m * N:].reshape(N, n)
             w0 = np.concatenate([np.vstack([Uo[1:], Uo[-1:]]).ravel(), np.vstack([Xo[1:], Xo[-1:]]).ravel()])
-        args = {"x0": w0, "p": np.concatenate([x, refs.T.ravel()]), "lbg": 0, "ubg": 0}
+        args = {"x0": w0, "p": np.concatenate([x, refs.T.ravel(), urefs.T.ravel()]), "lbg": 0, "ubg": 0}
         if self._lam_g is not None:
             args["lam_g0"] = self._lam_g
         t0 = time.perf_counter()
@@ -110,6 +208,24 @@ class NMPC:
         X = w[m * N:].reshape(N, n).T
         return U, X, float(sol["f"])
 
-    def step(self, x, refs) -> np.ndarray:
+    def step(self, x, refs, urefs=None) -> np.ndarray:
         """The input to hold over the next sample."""
-        return self.solve(x, refs)[0][:, 0]
+        return self.solve(x, refs, urefs)[0][:, 0]
+
+
+def closed_loop(mpc: NMPC, plant: Callable, x0, refs, urefs, steps: int):
+    """Run the NMPC on `plant(x, u)` for `steps` samples; refs (steps+N+1, n), urefs
+    (steps+N, m). Returns (xs (steps+1, n), us (steps, m))."""
+    N = mpc.N
+    xs, us = [np.asarray(x0, dtype=float)], []
+    for k in range(steps):
+        u = mpc.step(xs[-1], refs[k:k + N + 1].T, urefs[k:k + N].T)
+        us.append(u)
+        xs.append(np.asarray(plant(xs[-1], u), dtype=float))
+        if not np.all(np.isfinite(xs[-1])):
+            break
+    return np.array(xs), np.array(us)
+
+
+__all__ = ["NMPC", "NMPCStats", "TrackingReference", "closed_loop", "feedforward",
+           "horizon_steps", "rk4_step", "tracking_cost"]

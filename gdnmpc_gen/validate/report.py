@@ -63,7 +63,10 @@ def table(doc: dict) -> str:
     cl = next((r for r in doc["checks"] if r["name"] == "closed_loop"), None)
     if cl and cl.get("figures", {}).get("cost_ratio") is not None:
         f = cl["figures"]
-        lines.append(f"closed loop: J(ours)/J(NMPC) = {_fmt(f['cost_ratio'])}, "
+        lines.append(f"closed loop: tracking J(ours)/J(NMPC) = {_fmt(f['cost_ratio'])}, "
+                     f"paper cost ratio {_fmt(f.get('paper_cost_ratio', math.nan))}, "
+                     f"max error ours {_fmt(f['max_abs_error'])}, NMPC {_fmt(f['max_abs_error_nmpc'])} "
+                     f"({f.get('nmpc_horizon', '?')}-step horizon), "
                      f"time/step ours {_fmt(f['time_per_step_s'])} s, NMPC {_fmt(f['time_per_step_nmpc_s'])} s")
     nfail = sum(not r["passed"] for r in doc["checks"])
     lines.append(f"{doc['name']}: " + ("all checks passed" if nfail == 0 else
