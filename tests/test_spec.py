@@ -679,3 +679,16 @@ def test_unknown_tolerance_key_is_rejected_at_load_time():
         load_spec_text(text, "tanks.yaml")
     msg = str(err.value)
     assert "tanks.yaml:" in msg and "validation.tolerances" in msg and "seires" in msg and "series_total" in msg
+
+
+def test_nmpc_horizon_must_be_an_integer_in_range():
+    text = (SPECS_DIR / "coupled_tanks.yaml").read_text()
+    for bad, shown in (("0", "got 0"), ("1001", "got 1001"), ("2.5", "got 2.5"), ("ten", "got 'ten'")):
+        with pytest.raises(SpecError) as err:
+            load_spec_text(text.replace("validation:\n", f"validation:\n  nmpc_horizon: {bad}\n", 1),
+                           "tanks.yaml")
+        msg = str(err.value)
+        assert "tanks.yaml:" in msg and "validation.nmpc_horizon" in msg, msg
+        assert "between 1 and 1000" in msg and shown in msg, msg
+    ok = load_spec_text(text.replace("validation:\n", "validation:\n  nmpc_horizon: 1000\n", 1), "t.yaml")
+    assert ok.validation.nmpc_horizon == 1000

@@ -472,6 +472,8 @@ def check_closed_loop(ctx: Context) -> dict:
     passed = (not diverged) and bool(finished) and emax_o <= tol
     if mpc.stats.failures:
         note.append(f"IPOPT reported {mpc.stats.failures} unsuccessful solves")
+    if J_n == 0.0:
+        note.append("the NMPC holds the reference exactly (tracking cost 0), so the cost ratio is inf")
     names = list(ctx.model.states)
     return result(
         "closed_loop", emax_o, tol, passed,
