@@ -283,6 +283,22 @@ def fold_scalings(stmts: tuple[Stmt, ...]) -> tuple[Stmt, ...]:
     return tuple(s for s in out if not (isinstance(s, (Lin, Mul)) and s.dst in dropped))
 
 
+def live(stmts, roots: tuple[type, ...] = (Store, Rate)) -> list[Stmt]:
+    """The statements of type `roots` and every Lin/Mul they depend on, in program order
+    (backward liveness). Everything else is dead code."""
+    need: set[int] = set()
+    keep: list[Stmt] = []
+    for s in reversed(stmts):
+        if isinstance(s, (Lin, Mul)) and s.dst not in need:
+            continue
+        if not isinstance(s, (Lin, Mul)) and not isinstance(s, roots):
+            continue
+        keep.append(s)
+        need.update(op.id for op in _operands(s) if isinstance(op, Temp))
+    keep.reverse()
+    return keep
+
+
 def _rename(op: Operand, new: dict[int, int]) -> Operand:
     return Temp(new[op.id]) if isinstance(op, Temp) else op
 
@@ -292,23 +308,17 @@ def compact(stmts: tuple[Stmt, ...], *extra: tuple[Stmt, ...]) -> tuple[int, tup
 
     `extra` are sub-lists of `stmts` (a SeriesKernel's `final`) renamed the same way.
     Returns (ntemps, stmts, *extra)."""
-    live: set[int] = set()
-    for s in reversed(stmts):
-        if isinstance(s, (Lin, Mul)) and s.dst not in live:
-            continue
-        for op in _operands(s):
-            if isinstance(op, Temp):
-                live.add(op.id)
+    alive = {s.dst for s in live(stmts) if isinstance(s, (Lin, Mul))}
     new: dict[int, int] = {}
     for s in stmts:
-        if isinstance(s, (Lin, Mul)) and s.dst in live:
+        if isinstance(s, (Lin, Mul)) and s.dst in alive:
             new[s.dst] = len(new)
 
     def rewrite(seq):
         res = []
         for s in seq:
             if isinstance(s, (Lin, Mul)):
-                if s.dst not in live:
+                if s.dst not in alive:
                     continue
                 if isinstance(s, Lin):
                     s = Lin(new[s.dst], s.const, tuple((c, _rename(op, new)) for c, op in s.terms))

@@ -21,18 +21,6 @@ from .decompose import Builder
 from .pmp import PMP
 
 
-def _needed(stmts: list[ir.Stmt], roots: list[ir.Operand]) -> tuple[ir.Stmt, ...]:
-    """The statements `roots` depend on, in program order."""
-    want = {op.id for op in roots if isinstance(op, ir.Temp)}
-    keep = []
-    for s in reversed(stmts):
-        if isinstance(s, (ir.Lin, ir.Mul)) and s.dst in want:
-            keep.append(s)
-            srcs = [src for _, src in s.terms] if isinstance(s, ir.Lin) else [s.a, s.b]
-            want.update(op.id for op in srcs if isinstance(op, ir.Temp))
-    return tuple(reversed(keep))
-
-
 def stage_inputs(b: Builder, pmp: PMP) -> list[ir.Operand]:
     """Lower u* = -R^-1 (G~^T lam) in two stages and bind the input symbols to it."""
     m = len(pmp.u)
@@ -55,9 +43,7 @@ def series_kernel(pmp: PMP, order: int) -> ir.SeriesKernel:
     body = ir.fold_scalings(tuple(b.stmts) + tuple(ir.Rate("x", i, op) for i, op in enumerate(xdot))
                             + tuple(ir.Rate("lam", i, op) for i, op in enumerate(lamdot)) + stores)
     body, _ = ir.factor_common(body, b.ntemps)
-    ops = [s for s in body if isinstance(s, (ir.Lin, ir.Mul))]
-    stores = tuple(s for s in body if isinstance(s, ir.Store))
-    final = _needed(ops, [s.src for s in stores]) + stores
+    final = tuple(ir.live(body, (ir.Store,)))  # u's statements: all that runs at k = M
     ntemps, body, final = ir.compact(body, final)
     kernel = ir.SeriesKernel(
         name="series_coefficients",

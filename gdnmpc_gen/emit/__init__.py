@@ -109,22 +109,8 @@ def float_literal(value: float) -> str:
 
 
 def live_body(stmts: tuple, roots: tuple[type, ...]) -> list:
-    """Statements that contribute to a root (Store, Rate): dead temporaries would be
-    `-Wunused` errors in C. Backward liveness; order preserved."""
-    live: set[int] = set()
-    keep = []
-    for s in reversed(stmts):
-        if isinstance(s, (ir.Lin, ir.Mul)):
-            if s.dst not in live:
-                continue
-        elif not isinstance(s, roots):
-            continue
-        keep.append(s)
-        ops = [src for _, src in s.terms] if isinstance(s, ir.Lin) else \
-            [s.a, s.b] if isinstance(s, ir.Mul) else [s.src]
-        live.update(o.id for o in ops if isinstance(o, ir.Temp))
-    keep.reverse()
-    return keep
+    """Dead temporaries would be `-Wunused` errors in C: render only what `ir.live` keeps."""
+    return ir.live(stmts, roots)
 
 
 def series_parts(series: ir.SeriesKernel) -> tuple[list, list]:
