@@ -1,7 +1,7 @@
 """The paper's quadrotor study (section IV-C, Table I, figures 2-5) next to baselines.
 
     .venv/bin/python examples/quadrotor_study.py out/study [--inner-loop] [--img-dir docs/img]
-                                                           [--acados-python PATH]
+                                                           [--acados-dir DIR]
 
 Compiles specs/quadrotor_attitude.yaml into OUT_DIR/gen (and an `algorithm: series` copy
 into OUT_DIR/gen_series) and runs, on the demo's reference manoeuvre (3 s, Ts = 1 ms) and
@@ -13,8 +13,8 @@ rates held over Ts):
   P          the classic quaternion P loop w = 2 K sign(qe0) vec(qe), qe = q^-1 (x) q_ref
   P+ff       the same plus the reference's body rate rotated into the body frame
   NMPC       validate/nmpc.py's CasADi/IPOPT tracking NMPC, feed-forward u_ref
-  acados     acados SQP-RTI, only with --acados-python (a separate interpreter that has
-             acados_template; it cannot share this venv's casadi, see docs/quadrotor-study.md)
+  acados     acados SQP-RTI, only with --acados-dir (acados_template plus the compiled
+             acados libraries; see docs/quadrotor-study.md for where they came from)
 
 With --inner-loop the plant also has the paper's rate loop (section IV-B): after feedback
 linearisation the body rates obey dw/dt = k_r (w_cmd - w); ours and P are run both ways.
@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import shutil
 import subprocess
 import sys
@@ -54,6 +55,7 @@ NAME = "quadrotor_attitude"
 K_P = 10.0           # P-loop gain, 1/s (ours' linearised loop rings at 5.6-11.2 rad/s)
 K_R = 50.0           # inner rate loop, 1/s
 NMPC_STEPS = 20      # 20 ms horizon
+Q_SCALES = (1.0, 1e4)   # NMPC state weight: the spec's Q, and Q x 1e4 (feedback rate ~ P/(4R + P N Ts) ~ 5-10 1/s)
 SUBSTEPS = 10        # attitude sub-intervals per Ts under the inner loop
 KICK_T = 1.5
 TOL_C_PY = 1e-9
@@ -196,14 +198,15 @@ def metrics(xs, refs, us, dts):
     return {"table": rows, "rms_input": [float(v) for v in rms],
             "rms_input_total": float(np.sqrt(np.mean(np.sum(us ** 2, axis=1)))),
             "max_abs_input": float(np.max(np.abs(us))),
-            "mean_call_us": float(np.mean(dts) * 1e6),
+            "mean_call_us": float(np.mean(dts) * 1e6), "median_call_us": float(np.median(dts) * 1e6),
             "quat_err_rms": float(np.sqrt(np.mean(np.sum((xs - refs) ** 2, axis=1))))}
 
 
-def recovery(xs, refs, Ts, deg=2.0):
-    """Seconds after the kick until the roll error stays below `deg` (None: never)."""
+def recovery(xs, xs_nominal, Ts, deg=2.0):
+    """Seconds after the kick until roll stays within `deg` of the same controller's
+    unperturbed run (None: never): the kick's own effect, apart from the tracking error."""
     ang = np.array([quaternion_to_euler(q) for q in xs])
-    ref = np.array([quaternion_to_euler(q) for q in refs])
+    ref = np.array([quaternion_to_euler(q) for q in xs_nominal])
     err = np.degrees(np.abs(ang[:, 0] - ref[:, 0]))
     k0 = int(round(KICK_T / Ts))
     above = np.nonzero(err[k0:] >= deg)[0]
@@ -222,36 +225,8 @@ import numpy as np
 import casadi as ca
 from acados_template import AcadosOcp, AcadosOcpSolver, AcadosModel
 d = json.load(open(sys.argv[1]))
-Ts, N, Q, R = d["Ts"], d["N"], np.diag(d["Q"]), np.diag(d["R"])
-x = ca.SX.sym("x", 4); u = ca.SX.sym("u", 3)
-q0, q1, q2, q3 = x[0], x[1], x[2], x[3]
-G = 0.5 * ca.vertcat(ca.horzcat(-q1, -q2, -q3), ca.horzcat(q0, -q3, q2),
-                     ca.horzcat(q3, q0, -q1), ca.horzcat(-q2, q1, q0))
-m = AcadosModel(); m.name = "quad_att"; m.x = x; m.u = u
-m.f_expl_expr = G @ u; m.xdot = ca.SX.sym("xdot", 4); m.f_impl_expr = m.xdot - G @ u
-ocp = AcadosOcp(); ocp.model = m
-ocp.solver_options.N_horizon = N
-ocp.solver_options.tf = N * Ts
-ocp.cost.cost_type = "LINEAR_LS"; ocp.cost.cost_type_e = "LINEAR_LS"
-ocp.cost.W = Ts * 2 * np.block([[Q, np.zeros((4, 3))], [np.zeros((3, 4)), R]])
-ocp.cost.W_e = 2 * N * Ts * np.eye(4)
-ocp.cost.Vx = np.vstack([np.eye(4), np.zeros((3, 4))]); ocp.cost.Vu = np.vstack([np.zeros((4, 3)), np.eye(3)])
-ocp.cost.Vx_e = np.eye(4)
-ocp.cost.yref = np.zeros(7); ocp.cost.yref_e = np.zeros(4)
-ocp.constraints.x0 = np.array(d["x0"])
-ocp.solver_options.qp_solver = "PARTIAL_CONDENSING_HPIPM"
-ocp.solver_options.hessian_approx = "GAUSS_NEWTON"
-ocp.solver_options.integrator_type = "ERK"
-ocp.solver_options.sim_method_num_stages = 4
-ocp.solver_options.sim_method_num_steps = 1
-ocp.solver_options.nlp_solver_type = "SQP_RTI"
-ocp.code_export_directory = d["dir"] + "/c_generated_code"
-solver = AcadosOcpSolver(ocp, json_file=d["dir"] + "/acados_ocp.json", verbose=False)
+Ts, N = d["Ts"], d["N"]
 R_ = np.array(d["refs"]); U_ = np.array(d["urefs"])
-for k in range(N + 1):
-    solver.set(k, "x", R_[k])
-for k in range(N):
-    solver.set(k, "u", U_[k])
 def flow(q, w, T):
     p, qq, r = w
     Om = np.array([[0, -p, -qq, -r], [p, 0, r, -qq], [qq, -r, 0, p], [r, qq, -p, 0]])
@@ -261,39 +236,88 @@ def flow(q, w, T):
     s = nw * T / 2
     q = (math.cos(s) * np.eye(4) + math.sin(s) / nw * Om) @ q
     return q / np.linalg.norm(q)
+def build(scale):
+    Q, R = scale * np.diag(d["Q"]), np.diag(d["R"])
+    x = ca.SX.sym("x", 4); u = ca.SX.sym("u", 3)
+    q0, q1, q2, q3 = x[0], x[1], x[2], x[3]
+    G = 0.5 * ca.vertcat(ca.horzcat(-q1, -q2, -q3), ca.horzcat(q0, -q3, q2),
+                         ca.horzcat(q3, q0, -q1), ca.horzcat(-q2, q1, q0))
+    m = AcadosModel(); m.name = "quad_att_q%d" % int(scale); m.x = x; m.u = u
+    m.f_expl_expr = G @ u; m.xdot = ca.SX.sym("xdot", 4); m.f_impl_expr = m.xdot - G @ u
+    ocp = AcadosOcp(); ocp.model = m
+    ocp.dims.N = N   # this acados version; newer ones: solver_options.N_horizon
+    ocp.solver_options.tf = N * Ts
+    ocp.cost.cost_type = "LINEAR_LS"; ocp.cost.cost_type_e = "LINEAR_LS"
+    # acados: stage cost 1/2 |y - yref|_W^2 scaled by the step Ts, terminal unscaled, so
+    # W = 2 diag(Q, R), W_e = 2 P with P = N Ts Q_f reproduce validate/nmpc.py's objective
+    ocp.cost.W = 2 * np.block([[Q, np.zeros((4, 3))], [np.zeros((3, 4)), R]])
+    ocp.cost.W_e = 2 * N * Ts * scale * np.diag(d["Q_f"])
+    ocp.cost.Vx = np.vstack([np.eye(4), np.zeros((3, 4))]); ocp.cost.Vu = np.vstack([np.zeros((4, 3)), np.eye(3)])
+    ocp.cost.Vx_e = np.eye(4)
+    ocp.cost.yref = np.zeros(7); ocp.cost.yref_e = np.zeros(4)
+    ocp.constraints.x0 = np.array(d["x0"])
+    ocp.solver_options.qp_solver = "PARTIAL_CONDENSING_HPIPM"
+    ocp.solver_options.hessian_approx = "GAUSS_NEWTON"
+    ocp.solver_options.integrator_type = "ERK"
+    ocp.solver_options.sim_method_num_stages = 4
+    ocp.solver_options.sim_method_num_steps = 1
+    ocp.solver_options.nlp_solver_type = "SQP_RTI"
+    ocp.code_export_directory = d["dir"] + "/c_generated_code_q%d" % int(scale)
+    return AcadosOcpSolver(ocp, json_file=d["dir"] + "/acados_ocp_q%d.json" % int(scale), verbose=False)
+def guess(solver):
+    for j in range(N + 1):
+        solver.set(j, "x", R_[j])
+    for j in range(N):
+        solver.set(j, "u", U_[j])
 out = {}
-for case in ("nominal", "perturbed"):
-    xq = R_[0].copy(); xs, us, dts, fails = [], [], [], 0
-    for k in range(d["n"]):
-        if case == "perturbed" and k == d["kick_k"]:
-            xq = flow(xq, (math.radians(20) / Ts, 0.0, 0.0), Ts)
-        t0 = time.perf_counter()
-        for j in range(N):
-            solver.set(j, "yref", np.concatenate([R_[k + j], U_[k + j]]))
-        solver.set(N, "yref", R_[k + N])
-        uk = solver.solve_for_x0(xq, fail_on_nonzero_status=False)
-        dts.append(time.perf_counter() - t0)
-        if solver.get_status() not in (0, 2):
-            fails += 1
-        xs.append(xq.tolist()); us.append(np.asarray(uk).tolist())
-        xq = flow(xq, np.asarray(uk), Ts)
-    out[case] = {"xs": xs, "us": us, "dts": dts, "failures": fails}
+for scale in d["scales"]:
+    solver = build(scale)
+    for case in ("nominal", "perturbed"):
+        guess(solver)
+        xq = R_[0].copy(); xs, us, dts, fails, tot = [], [], [], 0, []
+        for k in range(d["n"]):
+            if case == "perturbed" and k == d["kick_k"]:
+                xq = flow(xq, (math.radians(20) / Ts, 0.0, 0.0), Ts)
+            t0 = time.perf_counter()
+            for j in range(N):
+                solver.set(j, "yref", np.concatenate([R_[k + j], U_[k + j]]))
+            solver.set(N, "yref", R_[k + N])
+            solver.set(0, "lbx", xq); solver.set(0, "ubx", xq)
+            status = solver.solve()
+            uk = solver.get(0, "u")
+            dts.append(time.perf_counter() - t0)
+            tot.append(float(np.asarray(solver.get_stats("time_tot")).ravel()[0]))
+            if status not in (0, 2):
+                fails += 1
+            xs.append(xq.tolist()); us.append(np.asarray(uk).tolist())
+            xq = flow(xq, np.asarray(uk), Ts)
+        out["%g/%s" % (scale, case)] = {"xs": xs, "us": us, "dts": dts, "failures": fails, "time_tot": tot}
 json.dump(out, open(d["dir"] + "/result.json", "w"))
 '''
 
 
-def run_acados(python, out, Ts, N, n, spec_model):
-    d = out / "acados"
+def run_acados(acados_dir, out, Ts, N, n, spec_model):
+    """Run ACADOS_RUNNER in a child of this interpreter with acados_template (and the
+    compiled acados libraries, DIR/install) from `acados_dir` on its path; this venv's
+    casadi generates the model functions."""
+    acados_dir = Path(acados_dir).resolve()
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(acados_dir) + os.pathsep + env.get("PYTHONPATH", "")
+    env["ACADOS_SOURCE_DIR"] = str(acados_dir / "install")
+    env["ACADOS_PYTHON_INTERFACE_PATH"] = str(acados_dir / "acados_template")
+    env["LD_LIBRARY_PATH"] = str(acados_dir / "install" / "lib") + os.pathsep + env.get("LD_LIBRARY_PATH", "")
+    d = (out / "acados").resolve()
     d.mkdir(parents=True, exist_ok=True)
     times = np.arange(n + N + 1) * Ts
     cfg = {"Ts": Ts, "N": N, "n": n, "kick_k": int(round(KICK_T / Ts)), "dir": str(d.resolve()),
            "Q": np.diag(np.array(spec_model.Q.tolist(), float)).tolist(),
+           "Q_f": np.diag(np.array(spec_model.Q_f.tolist(), float)).tolist(), "scales": list(Q_SCALES),
            "R": np.diag(np.array(spec_model.R.tolist(), float)).tolist(),
            "x0": q_ref(0.0).tolist(),
            "refs": [q_ref(t).tolist() for t in times], "urefs": [body_rate_ref(t).tolist() for t in times]}
     (d / "config.json").write_text(json.dumps(cfg))
     (d / "runner.py").write_text(ACADOS_RUNNER)
-    r = subprocess.run([python, str(d / "runner.py"), str(d / "config.json")], cwd=d,
+    r = subprocess.run([sys.executable, str(d / "runner.py"), str(d / "config.json")], cwd=d, env=env,
                        capture_output=True, text=True, timeout=600)
     if r.returncode != 0:
         raise StudyFailure(f"acados runner failed:\n{r.stdout[-2000:]}\n{r.stderr[-3000:]}")
@@ -318,17 +342,22 @@ def md_row(label, m, extra=""):
         cells.append(f"{math.degrees(t[a]['min_rad']):.1f} / {math.degrees(t[a]['max_rad']):.1f} / "
                      f"**{math.degrees(t[a]['mae_rad']):.2f}**")
     rms = ", ".join(f"{v:.2f}" for v in m["rms_input"])
-    return f"| {label} | " + " | ".join(cells) + f" | {rms} | {m['mean_call_us']:.1f} |{extra}"
+    return (f"| {label} | " + " | ".join(cells)
+            + f" | {rms} | {m['mean_call_us']:.1f} ({m['median_call_us']:.1f}) |{extra}")
 
 
 def main(argv=None) -> int:
+    global K_R
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("out_dir")
     ap.add_argument("--inner-loop", action="store_true", help="also run ours and P with the rate loop")
     ap.add_argument("--img-dir", default=None, help="also copy the PNGs here")
-    ap.add_argument("--acados-python", default=None, help="an interpreter with acados_template")
+    ap.add_argument("--acados-dir", default=None,
+                    help="a directory holding acados_template/ and the built acados in install/")
     ap.add_argument("--no-series", action="store_true")
+    ap.add_argument("--k-r", type=float, default=K_R, help=f"inner rate-loop bandwidth, 1/s ({K_R:g})")
     args = ap.parse_args(argv)
+    K_R = args.k_r
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
@@ -359,8 +388,12 @@ def main(argv=None) -> int:
         controllers[label] = generated_c(cm)
     controllers[f"P (K={K_P:g})"] = p_loop(K_P)
     controllers[f"P+ff (K={K_P:g})"] = p_loop(K_P, feedforward_rate=True)
-    nmpc_make, nmpc_holder = nmpc_controller(system, Ts, NMPC_STEPS, n_steps)
-    controllers[f"NMPC (N={NMPC_STEPS})"] = nmpc_make
+    nmpc_holders = {}
+    for scale in Q_SCALES:
+        sys_s = system if scale == 1.0 else System(system.x, system.F, system.G, scale * system.Q,
+                                                     system.R, scale * system.Q_f)
+        label = f"NMPC (N={NMPC_STEPS}{'' if scale == 1.0 else f', Q x {scale:g}'})"
+        controllers[label], nmpc_holders[label] = nmpc_controller(sys_s, Ts, NMPC_STEPS, n_steps)
 
     results, runs, failures = {}, {}, []
     cases = [("nominal", False, False), ("perturbed", True, False)]
@@ -376,10 +409,11 @@ def main(argv=None) -> int:
                 failures.append(f"{label} [{case}]: {type(e).__name__}: {e}")
                 continue
             m = metrics(xs, refs, us, dts)
-            if perturb:
-                m["roll_recovery_s"] = recovery(xs, refs, Ts)
+            base = {"perturbed": "nominal", "inner-perturbed": "inner"}.get(case)
+            if base and (label, base) in runs:
+                m["roll_recovery_s"] = recovery(xs, runs[(label, base)][0], Ts)
             if label.startswith("NMPC"):
-                st = nmpc_holder["mpc"].stats
+                st = nmpc_holders[label]["mpc"].stats
                 m["ipopt_mean_us"] = st.mean_time * 1e6
                 m["solver_failures"] = st.failures
                 if st.failures:
@@ -401,28 +435,36 @@ def main(argv=None) -> int:
             if case == "nominal":
                 results[label][case]["python_mean_call_us"] = (time.perf_counter() - t0) / len(xs) * 1e6
             gaps[f"{label} [{case}]"] = float(np.max(np.abs(us_py - us_c)))
-    bad = {k: v for k, v in gaps.items() if not v <= TOL_C_PY}
+    bad = {k: v for k, v in gaps.items() if k.startswith("ours") and not v <= TOL_C_PY}
     if bad:
         failures.append(f"generated C and Python disagree by more than {TOL_C_PY:g}: {bad}")
 
     # -- acados --------------------------------------------------------------------------
-    acados_note = "not run (no --acados-python)"
-    if args.acados_python:
+    acados_note = "not run (no --acados-dir)"
+    if args.acados_dir:
         try:
             t0 = time.perf_counter()
-            res = run_acados(args.acados_python, out, Ts, NMPC_STEPS, n_steps, model)
-            label = f"acados RTI (N={NMPC_STEPS})"
-            for case, r in res.items():
+            res = run_acados(args.acados_dir, out, Ts, NMPC_STEPS, n_steps, model)
+            for key, r in res.items():
+                scale, case = key.split("/")
+                label = f"acados RTI (N={NMPC_STEPS}{'' if float(scale) == 1.0 else f', Q x {scale}'})"
                 xs, us, dts = np.array(r["xs"]), np.array(r["us"]), np.array(r["dts"])
                 refs = np.array([q_ref(k * Ts) for k in range(n_steps)])
                 if not (np.all(np.isfinite(xs)) and np.all(np.isfinite(us))):
                     raise StudyFailure(f"acados [{case}]: non-finite trajectory")
                 m = metrics(xs, refs, us, dts)
                 m["solver_failures"] = r["failures"]
+                m["acados_time_tot_us"] = float(np.mean(r["time_tot"]) * 1e6)
+                if r["failures"]:
+                    failures.append(f"{label} [{case}]: {r['failures']} solves with a bad status")
                 if case == "perturbed":
-                    m["roll_recovery_s"] = recovery(xs, refs, Ts)
+                    m["roll_recovery_s"] = recovery(xs, np.array(res[f"{scale}/nominal"]["xs"]), Ts)
                 results.setdefault(label, {})[case] = m
                 runs[(label, case)] = (xs, refs, us)
+            for case in ("nominal", "perturbed"):
+                a, b = runs.get((f"acados RTI (N={NMPC_STEPS})", case)), runs.get((f"NMPC (N={NMPC_STEPS})", case))
+                if a is not None and b is not None:
+                    gaps[f"acados vs IPOPT NMPC, state [{case}]"] = float(np.max(np.abs(a[0] - b[0])))
             acados_note = f"ran in {time.perf_counter() - t0:.1f} s (incl. code generation and build)"
         except Exception as e:  # noqa: BLE001
             failures.append(f"acados: {type(e).__name__}: {e}")
@@ -434,15 +476,16 @@ def main(argv=None) -> int:
     for case, _, _ in cases:
         print(f"\n=== {case} ===")
         print("| controller | roll min / max / MAE (deg) | pitch min / max / MAE (deg) | "
-              "yaw min / max / MAE (deg) | RMS p, q, r (rad/s) | us/call |")
-        print("|---|---|---|---|---|---|")
+              "yaw min / max / MAE (deg) | RMS p, q, r (rad/s) | us/call mean (median) |"
+              + (" roll back within 2 deg of its unperturbed run after (s) |" if "perturbed" in case else ""))
+        print("|---|---|---|---|---|---|" + ("---|" if "perturbed" in case else ""))
         for label, per in results.items():
             if case in per:
                 m = per[case]
                 extra = ""
                 if "roll_recovery_s" in m:
                     rr = m["roll_recovery_s"]
-                    extra = f" roll < 2 deg after {rr:.3f} s |" if rr is not None else " roll error never < 2 deg |"
+                    extra = (f" {rr:.3f} |" if rr is not None else " never |")
                 print(md_row(label, m, extra))
     print("\nTable I analogue (nominal, ideal rates):")
     for label, per in results.items():
@@ -455,7 +498,9 @@ def main(argv=None) -> int:
                   f"C via ctypes {nm['mean_call_us']:.1f} us/call")
         if "ipopt_mean_us" in nm:
             print(f"{label}: IPOPT solve alone {nm['ipopt_mean_us']:.0f} us/call")
-    print(f"generated C vs Python max |du|: " + ", ".join(f"{k} {v:.1e}" for k, v in gaps.items()))
+        if "acados_time_tot_us" in nm:
+            print(f"{label}: acados time_tot {nm['acados_time_tot_us']:.0f} us/call")
+    print(f"generated C vs Python max |du| (and acados vs IPOPT max |dx|): " + ", ".join(f"{k} {v:.1e}" for k, v in gaps.items()))
 
     (out / "study.json").write_text(json.dumps(
         {"Ts": Ts, "K_P": K_P, "k_r": K_R, "nmpc_horizon": NMPC_STEPS, "results": results,
