@@ -519,7 +519,13 @@ def plot(out, runs, Ts, cases, img_dir):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     labels = list(dict.fromkeys(l for l, _ in runs))
-    colors = dict(zip(labels, plt.rcParams["axes.prop_cycle"].by_key()["color"]))
+
+    def style(l):
+        """Pairs that should coincide share a colour, the second one dashed (on top)."""
+        col = ("tab:blue" if l.startswith("ours") else "tab:red" if l.startswith("P+ff") else
+               "tab:green" if l.startswith("P") else "tab:brown" if "Q x" in l else "tab:purple")
+        dashed = l.startswith("ours-series") or l.startswith("acados")
+        return {"color": col, "ls": "--" if dashed else "-", "lw": 1.0 if dashed else 1.6}
     written = []
 
     def save(fig, name):
@@ -536,17 +542,25 @@ def plot(out, runs, Ts, cases, img_dir):
         sel = [l for l in labels if (l, case) in runs]
         if not sel:
             return
-        nplots = {"quat": 4, "euler": 3, "input": 3}[kind]
-        fig, axes = plt.subplots(nplots, 1, figsize=(9, 1.9 * nplots + 0.6), sharex=True)
+        base = {"perturbed": "nominal", "inner-perturbed": "inner"}.get(case)
+        nplots = {"quat": 4, "euler": 3, "input": 3}[kind] + (1 if base else 0)
+        fig, axes = plt.subplots(nplots, 1, figsize=(9, 1.9 * nplots + 0.6), sharex=not base)
         _, refs, _ = runs[(sel[0], case)]
         t = np.arange(len(refs)) * Ts
         ref_e = euler(refs)
         for l in sel:
             xs, _, us = runs[(l, case)]
             y = {"quat": xs, "euler": euler(xs), "input": us}[kind]
-            for i, ax in enumerate(axes):
-                ax.plot(t, y[:, i], color=colors[l], lw=1.0, label=l)
-        for i, ax in enumerate(axes):
+            for i, ax in enumerate(axes[:y.shape[1]]):
+                ax.plot(t, y[:, i], label=l, **style(l))
+        if base:
+            for l in sel:
+                if (l, base) in runs:
+                    d = euler(runs[(l, case)][0])[:, 0] - euler(runs[(l, base)][0])[:, 0]
+                    axes[-1].plot(t, d, label=l, **style(l))
+            axes[-1].set_ylabel("roll: kicked -\nunkicked (deg)")
+            axes[-1].set_xlim(1.4, 2.4)
+        for i, ax in enumerate(axes[:nplots - (1 if base else 0)]):
             if kind == "quat":
                 ax.plot(t, refs[:, i], "k:", lw=1.2, label="reference")
                 ax.set_ylabel(f"q{i}")
@@ -558,6 +572,8 @@ def plot(out, runs, Ts, cases, img_dir):
             ax.grid(alpha=0.3)
         axes[0].legend(fontsize=7, ncol=4, loc="upper right")
         axes[0].set_title(title)
+        for ax in axes[-1:]:
+            ax.grid(alpha=0.3)
         axes[-1].set_xlabel("t (s)")
         save(fig, name)
 
