@@ -33,12 +33,23 @@ def load_generated_python(path, name: str):
 
 
 def _progress(enabled: bool):
+    """On a terminal one line that updates in place; in a CI log one line per step."""
     start = time.perf_counter()
+    tty = sys.stderr.isatty()
 
     def say(msg: str) -> None:
         if enabled:
-            print(f"validate [{time.perf_counter() - start:5.1f}s] {msg}", file=sys.stderr, flush=True)
+            line = f"validate [{time.perf_counter() - start:5.1f}s] {msg}"
+            if tty:
+                print(f"\r\033[K{line}", end="", file=sys.stderr, flush=True)
+            else:
+                print(line, file=sys.stderr, flush=True)
 
+    def done() -> None:
+        if enabled and tty:
+            print("\r\033[K", end="", file=sys.stderr, flush=True)
+
+    say.done = done
     return say
 
 
@@ -100,7 +111,9 @@ def command(spec_path, *, as_json: bool = False, report_dir=None, seed=None, sam
                          generated_dir=None if generated_dir is None else str(generated_dir))
     if report_dir is not None:
         written = report.write_report(report_dir, doc, results)
-        say(f"report written: {', '.join(str(p) for p in written)}")
+        say.done()
+        print(f"report written: {', '.join(str(p) for p in written)}", file=sys.stderr)
+    say.done()
     if as_json:
         print(report.to_json(doc))
     else:
