@@ -45,15 +45,17 @@ def quaternion_to_euler(q):
 
 
 def flow(q, w, T):
-    """Exact kinematics for constant body rates w over T."""
+    """Exact solution of the kinematics qdot = 1/2 Omega(w) q for constant body rates w
+    over T: Omega is skew with Omega^2 = -|w|^2 I, so exp(Omega T / 2) = cos(s) I +
+    sin(s)/|w| Omega with s = |w| T / 2. The matrix is orthogonal, so |q| is kept without
+    renormalising (tests/test_closed_loop.py checks this and the flow against cvodes)."""
     p, qq, r = w
-    Om = np.array([[0, -p, -qq, -r], [p, 0, r, -qq], [qq, -r, 0, p], [r, qq, -p, 0]])
+    Om = np.array([[0, -p, -qq, -r], [p, 0, r, -qq], [qq, -r, 0, p], [r, qq, -p, 0]], dtype=float)
     nw = math.sqrt(p * p + qq * qq + r * r)
     if nw == 0.0:
-        return q.copy()
+        return np.array(q, dtype=float)
     s = nw * T / 2
-    q = (math.cos(s) * np.eye(4) + math.sin(s) / nw * Om) @ q
-    return q / np.linalg.norm(q)
+    return (math.cos(s) * np.eye(4) + math.sin(s) / nw * Om) @ q
 
 
 def reference(t):

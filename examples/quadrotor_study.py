@@ -227,15 +227,7 @@ from acados_template import AcadosOcp, AcadosOcpSolver, AcadosModel
 d = json.load(open(sys.argv[1]))
 Ts, N = d["Ts"], d["N"]
 R_ = np.array(d["refs"]); U_ = np.array(d["urefs"])
-def flow(q, w, T):
-    p, qq, r = w
-    Om = np.array([[0, -p, -qq, -r], [p, 0, r, -qq], [qq, -r, 0, p], [r, qq, -p, 0]])
-    nw = math.sqrt(p * p + qq * qq + r * r)
-    if nw == 0.0:
-        return q.copy()
-    s = nw * T / 2
-    q = (math.cos(s) * np.eye(4) + math.sin(s) / nw * Om) @ q
-    return q / np.linalg.norm(q)
+from quadrotor_demo import flow   # the same exact plant (examples/ is on PYTHONPATH)
 def build(scale):
     Q, R = scale * np.diag(d["Q"]), np.diag(d["R"])
     x = ca.SX.sym("x", 4); u = ca.SX.sym("u", 3)
@@ -302,7 +294,8 @@ def run_acados(acados_dir, out, Ts, N, n, spec_model):
     casadi generates the model functions."""
     acados_dir = Path(acados_dir).resolve()
     env = dict(os.environ)
-    env["PYTHONPATH"] = str(acados_dir) + os.pathsep + env.get("PYTHONPATH", "")
+    env["PYTHONPATH"] = os.pathsep.join([str(acados_dir), str(Path(__file__).resolve().parent),
+                                         env.get("PYTHONPATH", "")])
     env["ACADOS_SOURCE_DIR"] = str(acados_dir / "install")
     env["ACADOS_PYTHON_INTERFACE_PATH"] = str(acados_dir / "acados_template")
     env["LD_LIBRARY_PATH"] = str(acados_dir / "install" / "lib") + os.pathsep + env.get("LD_LIBRARY_PATH", "")

@@ -16,6 +16,9 @@ import sympy as sp
 sys.path.insert(0, str(Path(__file__).parent))
 from casadi_util import integrate, to_casadi  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+from quadrotor_demo import flow  # noqa: E402  (the plant of `make demo`, tested here)
+
 from gdnmpc_gen import compiler  # noqa: E402
 from gdnmpc_gen.emit import cbuild  # noqa: E402
 from gdnmpc_gen.spec import load_spec  # noqa: E402
@@ -41,19 +44,6 @@ def quad(tmp_path_factory):
     return py, cbuild.CModule(lib, out / "c", "quadrotor_attitude")
 
 
-def quaternion_flow(q, w, T):
-    """Exact solution of the kinematics qdot = 1/2 Omega(w) q for a constant rate w over T:
-    Omega is skew with Omega^2 = -|w|^2 I, so exp(Omega T / 2) = cos(s) I + sin(s)/|w| Omega,
-    s = |w| T / 2 (a closed form, independent of the controller's model)."""
-    p, qq, r = w
-    Om = np.array([[0, -p, -qq, -r], [p, 0, r, -qq], [qq, -r, 0, p], [r, qq, -p, 0]], dtype=float)
-    nw = math.sqrt(p * p + qq * qq + r * r)
-    if nw == 0.0:
-        return np.array(q, dtype=float)
-    s = nw * T / 2
-    return (math.cos(s) * np.eye(4) + math.sin(s) / nw * Om) @ q
-
-
 def test_quaternion_flow_matches_cvodes():
     model = load_spec(QUAD)
     u = sp.symbols("w0:3")
@@ -62,7 +52,7 @@ def test_quaternion_flow_matches_cvodes():
     q0 = np.array([0.9, 0.3, -0.2, 0.25]); q0 /= np.linalg.norm(q0)
     frozen = [e.subs(dict(zip(u, w))) for e in rhs]
     ref = integrate(model.x, frozen, q0, 0.4)
-    np.testing.assert_allclose(quaternion_flow(q0, w, 0.4), ref, rtol=1e-11, atol=1e-12)
+    np.testing.assert_allclose(flow(q0, w, 0.4), ref, rtol=1e-11, atol=1e-12)
 
 
 def _run_quad(py, c, x_ref, steps, x0=(1.0, 0.0, 0.0, 0.0)):
@@ -77,8 +67,8 @@ def _run_quad(py, c, x_ref, steps, x0=(1.0, 0.0, 0.0, 0.0)):
         u_py = ctl.step(x_py, x_ref)
         rc, u_c = c.controller_step(cc, x_c, x_ref)
         assert rc == 0
-        x_py = quaternion_flow(x_py, u_py, Ts)
-        x_c = quaternion_flow(x_c, u_c, Ts)
+        x_py = flow(x_py, u_py, Ts)
+        x_c = flow(x_c, u_c, Ts)
         traj_py.append(x_py.copy())
         traj_c.append(x_c.copy())
     return np.array(traj_py), np.array(traj_c)
