@@ -32,7 +32,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from gdnmpc_gen import compiler, ir  # noqa: E402
+from gdnmpc_gen import compiler, emit, ir  # noqa: E402
 from gdnmpc_gen.errors import GdnmpcError  # noqa: E402
 
 SPECS = sorted((ROOT / "specs").glob("*.yaml")) + [ROOT / "bench" / "specs" / "quadrotor12.yaml"]
@@ -146,10 +146,6 @@ int main(int argc, char **argv)
         static double ug[NSTEP * NU], uh[NSTEP * NU];
         double worst = 0.0, umax = 0.0;
         int i;
-        if (quadrotor_hand_size() != sizeof(quadrotor_hand_t)) {{
-            printf("error hand struct mirror\n");
-            return 2;
-        }}
         if (isnan(pass_gen(ug)) || isnan(pass_hand(uh))) {{
             printf("error failed step\n");
             return 2;
@@ -190,16 +186,7 @@ int main(int argc, char **argv)
 }}
 """
 
-HAND_DECL = """#define HAVE_HAND 1
-typedef struct {
-    double lam[4];
-    double x_prev[4];
-    int started;
-} quadrotor_hand_t;
-size_t quadrotor_hand_size(void);
-void quadrotor_hand_init(quadrotor_hand_t *c);
-int quadrotor_hand_step(quadrotor_hand_t *c, const double x[4], const double x_ref[4], double u[3]);
-"""
+HAND_DECL = '#define HAVE_HAND 1\n#include "quadrotor_step.h"\n'
 
 HAND_PASS = r"""static double pass_hand(double *u_out)
 {
@@ -253,7 +240,7 @@ def bench_spec(spec: Path, work: Path, steps: int, repeats: int, passes: int,
                callgrind: bool) -> dict:
     P = compiler.build_program(spec)
     out = work / P.name
-    compiler.write_atomic(compiler.render(P), out)
+    compiler.write_atomic(emit.render(P), out)
     c_dir = out / "c"
     name = P.name
     flops = ir.flops(P.kernel("descent")) + ir.flops(P.kernel("control"))
@@ -264,6 +251,7 @@ def bench_spec(spec: Path, work: Path, steps: int, repeats: int, passes: int,
     hand = name == HAND_SPEC
     if hand:
         shutil.copy(HAND, c_dir / HAND.name)
+        shutil.copy(HAND.with_suffix(".h"), c_dir / HAND.with_suffix(".h").name)
     (c_dir / "bench_step.c").write_text(HARNESS.format(
         name=name, P=name.upper(), steps=steps, xs=_c_array("xs", xs), xr=_c_array("xr", xr),
         hand_decl=HAND_DECL if hand else "#define HAVE_HAND 0",

@@ -24,7 +24,8 @@
  * C99, no allocation, no mutable globals.
  */
 #include <math.h>
-#include <stddef.h>
+
+#include "quadrotor_step.h"
 
 /* R = diag(10, 15, 20), mu = 200 (specs/quadrotor_attitude.yaml). */
 #define HAND_MU 200.0
@@ -35,21 +36,6 @@
 #define HAND_V1 (1.0 / 30.0)
 #define HAND_V2 (1.0 / 40.0)
 
-/* Mirrored in the harness bench/step.py writes; checked through quadrotor_hand_size(). */
-typedef struct {
-    double lam[4];
-    double x_prev[4];
-    int started;
-} quadrotor_hand_t;
-
-size_t quadrotor_hand_size(void);
-void quadrotor_hand_init(quadrotor_hand_t *c);
-int quadrotor_hand_step(quadrotor_hand_t *c, const double x[4], const double x_ref[4], double u[3]);
-
-size_t quadrotor_hand_size(void)
-{
-    return sizeof(quadrotor_hand_t);
-}
 
 void quadrotor_hand_init(quadrotor_hand_t *c)
 {
