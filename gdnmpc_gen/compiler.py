@@ -16,11 +16,6 @@ from . import emit, ir
 from .errors import EmitError
 
 
-def render(program: ir.Program) -> dict[str, bytes]:
-    """All generated files of a program (relative path -> bytes), manifest included."""
-    return emit.render(program)
-
-
 def build_program(spec_path) -> ir.Program:
     from . import program as program_mod
     from .spec import load_spec
@@ -31,7 +26,7 @@ def compile_spec(spec_path, out_dir=None) -> list[Path]:
     """Compile a spec into out_dir (default generated/<name>); returns the written paths."""
     program = build_program(spec_path)
     out = Path(out_dir) if out_dir is not None else Path("generated") / program.name
-    return write_atomic(render(program), out)
+    return write_atomic(emit.render(program), out)
 
 
 def _owned(out: Path) -> bool:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from gdnmpc_gen import compiler, interp
+from gdnmpc_gen import compiler, emit, interp
 from gdnmpc_gen.emit import cbuild
 from gdnmpc_gen.errors import EmitError
 from ir_fixtures import (PROGRAMS, SPEC_KEYS, assert_close, kernel, program_for, random_program, reference_offline,
@@ -34,7 +34,7 @@ class _Generated(dict):
     def __missing__(self, key):
         program = program_for(key)
         d = self.factory.mktemp(key.replace(":", "_")) / "out"
-        compiler.write_atomic(compiler.render(program), d)
+        compiler.write_atomic(emit.render(program), d)
         self[key] = (program, d / "c")
         return self[key]
 
@@ -240,7 +240,7 @@ def test_random_programs_compile_cleanly_and_match_interp(seed, tmp_path):
     in stores): no warning under the strict flags, and the library agrees with interp."""
     program = random_program(seed)
     out = tmp_path / f"r{seed}"
-    compiler.write_atomic(compiler.render(program), out)
+    compiler.write_atomic(emit.render(program), out)
     cbuild.run_selftest(out / "c", program.name, workdir=out)
     lib = cbuild.CModule(cbuild.build_shared(out / "c", program.name, workdir=out), out / "c", program.name)
     rng = np.random.default_rng(seed)

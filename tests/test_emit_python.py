@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from gdnmpc_gen import compiler, interp
+from gdnmpc_gen import compiler, emit, interp
 from ir_fixtures import (PROGRAMS, SPEC_KEYS, assert_close, kernel, linear_matrices, load_module, program_for,
                          random_program, reference_offline, reference_steps, reference_values)
 
@@ -24,7 +24,7 @@ class _Modules(dict):
     def __missing__(self, key):
         program = program_for(key)
         d = self.factory.mktemp(key.replace(":", "_"))
-        compiler.write_atomic(compiler.render(program), d / "out")
+        compiler.write_atomic(emit.render(program), d / "out")
         self[key] = load_module(d / "out" / "python" / f"{program.name}.py")
         return self[key]
 
@@ -158,7 +158,7 @@ def test_random_programs_match_interp(seed, tmp_path):
     """Any well-formed IR (M = 0, negative constants as operands, dead temps) renders to a
     module that agrees with interp."""
     program = random_program(seed)
-    compiler.write_atomic(compiler.render(program), tmp_path / "o")
+    compiler.write_atomic(emit.render(program), tmp_path / "o")
     mod = load_module(tmp_path / "o" / "python" / f"{program.name}.py")
     rng = np.random.default_rng(seed)
     for _ in range(10):

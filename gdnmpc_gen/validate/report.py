@@ -110,10 +110,10 @@ def write_report(report_dir, doc: dict, results: list[dict]) -> list[Path]:
         n = len(c["states"])
         fig, ax = plt.subplots(n, 1, figsize=(9, 2.2 * n), sharex=True, squeeze=False)
         x, xn, ref = np.array(c["x"]), np.array(c["x_nmpc"]), np.array(c["ref"])
+        k = min(len(ref), len(c["t"]))
         for i in range(n):
             a = ax[i, 0]
-            a.plot(np.array(c["t"][:len(ref)]), ref[:len(c["t"]), i] if len(ref) >= len(c["t"]) else ref[:, i],
-                   "k:", label="reference")
+            a.plot(c["t"][:k], ref[:k, i], "k:", label="reference")
             a.plot(c["t"], x[:, i], label="gdnmpc (ours)")
             a.plot(c["t_nmpc"], xn[:, i], "--", label="CasADi NMPC")
             a.set_ylabel(c["states"][i])
