@@ -91,6 +91,14 @@ def check(spec: Path) -> None:
                f"{len(m.parameters)} parameters, dynamics {form}, N={m.taylor_order}, "
                f"M={m.series_order}, Ts={m.controller.sample_time:g} s, "
                f"algorithm {m.controller.algorithm}")
+    from .pmp import safe_step_size
+    safe = safe_step_size(m)
+    mu = float(m.controller.step_size)
+    click.echo(f"step size: mu = {mu:g}; largest safe mu at x-bar 1/(Ts lambda_max(M Q_f M)) = {safe:.4g}")
+    if mu > safe:
+        click.echo(f"warning: controller.step_size = {mu:g} exceeds the largest safe step {safe:.4g} "
+                   f"at x-bar" + (" and twice it, where Algorithm 1 diverges" if mu > 2 * safe else "")
+                   + "; `validate` checks the whole region", err=True)
 
 
 @main.command()
@@ -141,8 +149,10 @@ def compile(spec: Path, out_dir: Path | None) -> None:  # noqa: A001 - the comma
 @click.option("--seed", type=int, default=None, help="override validation.seed")
 @click.option("--samples", type=click.IntRange(min=1), default=None,
               help="override validation.samples")
+@click.option("--budget", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="override validation.budget: seconds each check may take")
 def validate(spec: Path, as_json: bool, report_dir: Path | None, seed: int | None,
-             samples: int | None) -> None:
+             samples: int | None, budget: float | None) -> None:
     """Check generated code against a CasADi reference; exit 1 on a miss."""
     module = _lazy("validate", "validate")
     command = getattr(module, "command", None)
@@ -150,7 +160,7 @@ def validate(spec: Path, as_json: bool, report_dir: Path | None, seed: int | Non
         _fail("validate: not implemented yet")
     try:
         code = command(spec, as_json=as_json, report_dir=report_dir, seed=seed,
-                       samples=samples)
+                       samples=samples, budget=budget)
     except GdnmpcError as exc:
         _fail(str(exc))
     sys.exit(int(code))

@@ -16,7 +16,7 @@ ALGORITHMS = ("simplified", "series")
 
 #: The checks of `gdnmpc-gen validate`, the keys `validation.tolerances` accepts.
 VALIDATION_CHECKS = ("model", "series", "series_total", "tpbvp", "tpbvp_exact", "tpbvp_residual",
-                     "descent", "agreement", "closed_loop")
+                     "descent", "agreement", "closed_loop", "closed_loop_nmpc", "closed_loop_nothing")
 
 
 def state_symbols(n: int) -> tuple[sp.Symbol, ...]:
@@ -60,6 +60,9 @@ class ValidationSettings:
     reference: tuple[Any, ...] | None  # x_ref(t): expression ASTs in `t` (see expr.py), or None
     tolerances: tuple[tuple[str, float], ...] = ()
     nmpc_horizon: int | None = None    # steps of the validation NMPC baseline; None: automatic
+    initial_state: tuple[float, ...] | None = None  # an extra closed-loop start, given by the user
+    starts: int = 2                    # seeded closed-loop starts drawn off the reference
+    budget: float = 120.0              # seconds each check may take before it reports `timed out`
 
     def tolerance(self, check: str, default: float) -> float:
         return dict(self.tolerances).get(check, default)

@@ -73,3 +73,17 @@ def derive(model: Model, F: sp.ImmutableMatrix, G: sp.ImmutableMatrix) -> PMP:
     return PMP(x=x, lam=lam, u=u, F=sp.ImmutableMatrix(F), G=sp.ImmutableMatrix(G),
                Q=sp.ImmutableMatrix(Q), R_inv=R_inv, Q_f=sp.ImmutableMatrix(model.Q_f), H=H,
                GT_lam=GT_lam, u_star=u_star, xdot=xdot, lamdot=lamdot)
+
+
+def safe_step_size(model: Model) -> float:
+    """1/(Ts lambda_max(M Q_f M)) at x-bar: the largest mu whose descent step cannot
+    overshoot on the linearised map x_f ~ x_o - Ts M lam (the iteration matrix is
+    I - mu Ts M Q_f M; beyond twice this Algorithm 1 diverges). inf when no input acts."""
+    import numpy as np
+
+    at = dict(zip(model.x, model.x_bar))
+    num = lambda A: np.array(sp.N(A, 20).tolist(), dtype=float)  # noqa: E731
+    G = num(model.G.subs(at))
+    M = G @ np.linalg.inv(num(model.R)) @ G.T
+    lam_max = float(np.max(np.linalg.eigvalsh(M @ num(model.Q_f) @ M)))
+    return 1.0 / (float(model.controller.sample_time) * lam_max) if lam_max > 0 else float("inf")

@@ -35,6 +35,9 @@ MAX_NAME_CHARS = 64
 MAX_SPEC_NAME_CHARS = 40
 MAX_SAMPLES = 100_000
 MAX_NMPC_HORIZON = 1000
+MAX_STARTS = 100
+DEFAULT_STARTS = 2
+DEFAULT_BUDGET = 120.0   # seconds per validate check
 
 TOP_KEYS = ("name", "description", "states", "inputs", "parameters", "dynamics", "cost",
             "expansion", "series", "controller", "validation")
@@ -45,7 +48,7 @@ SECTION_KEYS = {
     "series": ("order",),
     "controller": ("sample_time", "step_size", "tolerance", "max_iterations", "algorithm"),
     "validation": ("radius", "samples", "seed", "duration", "reference", "tolerances",
-                   "nmpc_horizon"),
+                   "nmpc_horizon", "initial_state", "starts", "budget"),
 }
 REQUIRED_TOP = ("name", "states", "inputs", "dynamics", "cost", "expansion", "series",
                 "controller")
@@ -658,6 +661,22 @@ def _validation(ctx: _Ctx, va: dict, n: int, params: dict, params_ast: dict):
     nmpc_horizon = (_integer(ctx, va["nmpc_horizon"][1], "validation.nmpc_horizon", 1,
                              MAX_NMPC_HORIZON, "validation.nmpc_horizon (NMPC baseline steps)")
                     if "nmpc_horizon" in va else None)
+    initial_state = None
+    if "initial_state" in va:
+        items = ctx.sequence(va["initial_state"][1], "validation.initial_state", n,
+                             "numbers (one per state)")
+        initial_state = tuple(float(_constant(ctx, it, f"validation.initial_state[{i}]", params)[0])
+                              for i, it in enumerate(items))
+    starts = (_integer(ctx, va["starts"][1], "validation.starts", 0, MAX_STARTS,
+                       "validation.starts (closed-loop runs from off-reference states)")
+              if "starts" in va else DEFAULT_STARTS)
+    if starts == 0 and initial_state is None:
+        raise ctx.error("validation.starts", va["starts"][1],
+                        "validation.starts may be 0 only when validation.initial_state is given "
+                        "(the closed-loop check needs at least one start)")
+    budget = (_positive_float(ctx, va["budget"][1], "validation.budget", params)
+              if "budget" in va else DEFAULT_BUDGET)
     return ValidationSettings(radius=radius, samples=samples, seed=seed, duration=duration,
                               reference=reference, tolerances=tuple(tols),
-                              nmpc_horizon=nmpc_horizon)
+                              nmpc_horizon=nmpc_horizon, initial_state=initial_state,
+                              starts=starts, budget=budget)

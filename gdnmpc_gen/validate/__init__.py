@@ -54,7 +54,7 @@ def _progress(enabled: bool):
 
 
 def command(spec_path, *, as_json: bool = False, report_dir=None, seed=None, samples=None,
-            generated_dir=None, progress: bool = True) -> int:
+            budget=None, generated_dir=None, progress: bool = True) -> int:
     """Run every check; exit code 0 all pass, 1 any check fails, 2 bad spec.
 
     `generated_dir` validates an existing output directory (DIR/python/<name>.py and
@@ -70,11 +70,12 @@ def command(spec_path, *, as_json: bool = False, report_dir=None, seed=None, sam
     except GdnmpcError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    if seed is not None or samples is not None:
+    if seed is not None or samples is not None or budget is not None:
         v = model.validation
         model = dataclasses.replace(model, validation=dataclasses.replace(
             v, seed=v.seed if seed is None else int(seed),
-            samples=v.samples if samples is None else int(samples)))
+            samples=v.samples if samples is None else int(samples),
+            budget=v.budget if budget is None else float(budget)))
     with tempfile.TemporaryDirectory(prefix="gdnmpc-validate-") as tmp:
         if generated_dir is None:
             from ..compiler import compile_spec
@@ -107,8 +108,11 @@ def command(spec_path, *, as_json: bool = False, report_dir=None, seed=None, sam
             ctx = checks.Context(model=model, py=py, c=c_mod, c_error=c_err, progress=say,
                                  seed=model.validation.seed, samples=model.validation.samples)
             results = checks.run_all(ctx)
+            guidance = checks.step_size_guidance(ctx)
     doc = report.summary(model, results, seconds=time.perf_counter() - t0,
                          generated_dir=None if generated_dir is None else str(generated_dir))
+    if py is not None:
+        doc["step_size"] = report._clean(guidance)
     if report_dir is not None:
         written = report.write_report(report_dir, doc, results)
         say.done()

@@ -27,13 +27,18 @@ from typing import Any, Callable
 import casadi as ca
 import numpy as np
 
-from .nmpc import NMPC, TrackingReference, tracking_cost
-from .reference import (Shooter, ShootingNotConverged, System, fold,
+from .nmpc import NMPC, TrackingReference, feedforward, tracking_cost
+from .reference import (ReferenceError, Shooter, ShootingNotConverged, System, fold,
                         plant_integrator)
 
 from ..model import VALIDATION_CHECKS  # noqa: E402
 
 MOTION = 0.05
+TAIL = 0.2        # closed loop: the error is judged over the last 20 % of the run
+DIVERGED = 10.0   # closed loop: |x - x_ref| beyond 10 x max(start error, radius) is divergence
+CHUNK = 20000     # offline_init iterations between two budget checks
+TPBVP_ITERATIONS = 200000   # Algorithm 1 at the safe step size, to a 1e-9 relative lam
+AGREEMENT_ITERATIONS = 500  # offline_init iterations compared between C and Python
 
 DEFAULT_TOLERANCES = {
     "model": 1e-4,          # max |F~ - F|, |G~ - G| over the region / max(1, |F|, |G|)
@@ -44,8 +49,14 @@ DEFAULT_TOLERANCES = {
     "tpbvp_residual": 1e-9, # |phi(lam_casadi) - x_f| / max(1, |x_f|)
     "descent": 0.0,         # min cos(angle(descent step, -grad J)) must exceed this
     "agreement": 1e-12,     # C vs Python, relative, every function
-    "closed_loop": None,    # absolute max |x - x_ref|_inf over the run; default: max radius
+    "closed_loop": 1.0,     # per start: RMS |e|_Q over the last TAIL of the run / over the first, strict
+    "closed_loop_nmpc": math.inf,   # per start: tracking cost / the NMPC's (not gated unless set)
+    "closed_loop_nothing": 1.0,     # per start: tracking cost / min(u = 0, feed-forward alone), strict
 }
+
+
+class CheckTimedOut(Exception):
+    """A check ran past its budget (validation.budget); carries what it was doing."""
 
 assert tuple(DEFAULT_TOLERANCES) == VALIDATION_CHECKS  # the spec loader accepts exactly these keys
 
@@ -97,6 +108,61 @@ class Context:
         self.on_sphere = bool(np.linalg.norm(self.x_bar) > 0 and self.exact.preserves_norm(probe))
         self.points = self.draw(self.samples)
 
+    deadline: float | None = None
+    doing: str = ""
+
+    def tick(self, doing: str = "") -> None:
+        """Called in every loop of a check: past the deadline the check stops with
+        `timed out`, reporting the last thing it was doing."""
+        if doing:
+            self.doing = doing
+        if self.deadline is not None and time.perf_counter() > self.deadline:
+            raise CheckTimedOut(self.doing)
+
+    def offline_init(self, x0, target, *, step_size=None, tolerance=None, max_iterations=None):
+        """Algorithm 1 (the generated C when it built, else the Python) in chunks of CHUNK
+        iterations with a budget check between them. Returns (lam, "" or why not)."""
+        mu = float(self.py.STEP_SIZE if step_size is None else step_size)
+        eps = float(self.py.TOLERANCE if tolerance is None else tolerance)
+        left = int(self.py.MAX_ITERATIONS if max_iterations is None else max_iterations)
+        lam, done = None, 0
+        while left > 0:
+            self.tick()
+            k = min(CHUNK, left)
+            if self.c is not None:
+                rc, lam_new, it = self.c.offline_init_ex(x0, target, lam, mu, eps, k)
+                lam_new = np.asarray(lam_new, dtype=float)
+                if rc < 0:
+                    return np.zeros(self.exact.n), "offline_init rejected its input"
+                converged = rc == 0
+            else:
+                try:
+                    lam_new, converged = np.asarray(self.py.offline_init(
+                        x0, target, lam, step_size=mu, tolerance=eps, max_iterations=k)), True
+                except RuntimeError as e:  # NotConverged
+                    lam_new, converged = np.asarray(getattr(e, "lam", np.full(self.exact.n, np.nan))), False
+            if not np.all(np.isfinite(lam_new)):
+                return np.zeros(self.exact.n), f"offline_init diverged (mu = {mu:g})"
+            lam, left, done = lam_new, left - k, done + k
+            if converged:
+                return lam, ""
+        return lam, f"offline_init did not converge in {done} iterations (mu = {mu:g})"
+
+    def closed_loop_starts(self, x_ref0) -> list[tuple[str, np.ndarray]]:
+        """`validation.initial_state`, then `validation.starts` seeded states off x_ref(0)."""
+        v = self.model.validation
+        rng = np.random.default_rng([self.seed, 7])  # its own stream: the other checks' draws stay put
+        out = []
+        if v.initial_state is not None:
+            out.append(("validation.initial_state", np.array(v.initial_state, dtype=float)))
+        for i in range(int(v.starts)):
+            s = rng.uniform(0.5, 1.0, self.exact.n) * rng.choice([-1.0, 1.0], self.exact.n)
+            x0 = np.asarray(x_ref0, dtype=float) + self.radius * s
+            if self.on_sphere:
+                x0 = x0 * (np.linalg.norm(x_ref0) / np.linalg.norm(x0))
+            out.append((f"seeded start {i + 1}", x0))
+        return out
+
     def tol(self, check: str) -> float:
         default = DEFAULT_TOLERANCES[check]
         if default is None:
@@ -127,29 +193,55 @@ class Context:
         lmax = float(np.max(np.linalg.eigvalsh(M @ self.exact.Q_f @ M)))
         return 1.0 / (self.Ts * lmax) if lmax > 0 else 0.0
 
-    def reference_expr(self) -> tuple[ca.SX, ca.SX]:
-        """(t, x_ref(t)) in CasADi: the spec's expressions of t, or a default sine about
-        x-bar (projected onto the sphere |x| = |x-bar| for norm-preserving systems, in the
-        expression itself so that its t-derivative stays exact)."""
+    def reference(self) -> tuple[TrackingReference, str]:
+        """x_ref(t), xdot_ref(t), the feed-forward u_ref(t) on the exact model, and a line
+        saying which reference it is. The spec's `validation.reference` when given (with a
+        note when the plant cannot follow it); otherwise the equilibrium nearest x-bar,
+        held constant with its feed-forward input, which every plant can follow."""
         t = ca.SX.sym("t")
         ref = self.model.validation.reference
         if ref is not None:
             env = {"t": t}
             env.update({k: float(v) for k, v in dict(self.model.parameters).items()})
-            expr = ca.vertcat(*[ca.SX(fold(e, env)) for e in ref])
-        else:
+            track = TrackingReference(self.exact, t, ca.vertcat(*[ca.SX(fold(e, env)) for e in ref]))
             D = float(self.model.validation.duration)
-            e0 = np.zeros(self.exact.n)
-            e0[np.argmax(self.radius)] = 0.5 * float(np.max(self.radius))
-            expr = ca.SX(ca.DM(self.x_bar)) + ca.DM(e0) * ca.sin(2 * math.pi * t / D)
-            if self.on_sphere:
-                expr = expr * (float(np.linalg.norm(self.x_bar)) / ca.norm_2(expr))
-        return t, expr
+            worst = 0.0
+            for tt in np.linspace(0.0, D, 21):
+                x, xd = track.x(tt), track.xdot(tt)
+                miss = xd - self.exact.f(x) - self.exact.g(x) @ track.u(tt)
+                worst = max(worst, float(np.max(np.abs(miss))) / max(1.0, float(np.max(np.abs(xd)))))
+            kind = "validation.reference (spec)"
+            if worst > 1e-6:
+                kind += (f"; NOT a trajectory of the plant: max |xdot_ref - F - G u_ref| = {worst:.3g} "
+                         "(relative), no controller can track it exactly")
+            return track, kind
+        x_e, u_e, miss = equilibrium(self.exact, self.x_bar)
+        if miss > 1e-8:
+            raise ReferenceError(
+                f"no equilibrium found near x-bar (residual {miss:.3g}): give validation.reference, "
+                "a trajectory the plant can follow")
+        track = TrackingReference(self.exact, t, ca.SX(ca.DM(x_e)) + 0 * t)
+        return track, ("equilibrium nearest x-bar, x_e = [" + ", ".join(f"{v:.6g}" for v in x_e)
+                       + "], held with u_e = [" + ", ".join(f"{v:.6g}" for v in u_e) + "]")
 
-    def reference(self) -> TrackingReference:
-        """x_ref(t), xdot_ref(t) and the feed-forward u_ref(t) on the exact model."""
-        t, expr = self.reference_expr()
-        return TrackingReference(self.exact, t, expr)
+
+def equilibrium(system: System, x_bar, *, iterations: int = 50) -> tuple[np.ndarray, np.ndarray, float]:
+    """(x_e, u_e, residual) with F(x_e) + G(x_e) u_e = 0, x_e nearest x_bar: x_bar itself
+    when an input holds it, else Gauss-Newton with minimum-norm steps in (x, u) from
+    (x_bar, feed-forward), which stays near the start."""
+    x = np.asarray(x_bar, dtype=float).copy()
+    u = feedforward(system, x, np.zeros(system.n))
+    J = ca.Function("J", [system.x, system.u], [ca.jacobian(system.F + system.G @ system.u,
+                                                            ca.vertcat(system.x, system.u))])
+    scale = max(1.0, float(np.max(np.abs(system.f(x)))))
+    for _ in range(iterations):
+        r = system.f(x) + system.g(x) @ u
+        if float(np.max(np.abs(r))) <= 1e-13 * scale:
+            break
+        dz = -np.linalg.pinv(np.array(J(x, u)), rcond=1e-12) @ r
+        x, u = x + dz[:system.n], u + dz[system.n:]
+    r = system.f(x) + system.g(x) @ u
+    return x, u, float(np.max(np.abs(r))) / scale
 
 
 # --------------------------------------------------------------------------------------
@@ -250,11 +342,11 @@ def check_tpbvp(ctx: Context) -> list[dict]:
                 resid.append(e.residual)
                 continue
             resid.append(sol.residual / max(1.0, float(np.max(np.abs(x_f)))))
-            try:
-                lam_off = np.asarray(ctx.py.offline_init(x0, x_f, step_size=mu, tolerance=eps,
-                                                         max_iterations=200000))
-            except RuntimeError as e:  # the generated NotConverged is a RuntimeError
-                notes.append(f"offline_init ({kind}): {e}")
+            ctx.tick(f"tpbvp, {kind} model, sample {len(out[kind]) + 1}/{len(ctx.points)}")
+            lam_off, why = ctx.offline_init(x0, x_f, step_size=mu, tolerance=eps,
+                                            max_iterations=TPBVP_ITERATIONS)
+            if why:
+                notes.append(f"offline_init ({kind}): {why}")
                 failed = True
                 continue
             P = V @ V.T
@@ -350,12 +442,16 @@ def check_agreement(ctx: Context) -> dict:
             cx, cl = c.series(x0, lam0, t)
             px, pl = py.series(x0, lam0, t)
             cmp("series", np.concatenate([cx, cl]), np.concatenate([px, pl]))
-        # offline_init with the spec's own settings on a reachable target
+        # offline_init with the spec's own mu and tolerance on a reachable target, the same
+        # bounded number of iterations in both (agreement of the iteration, not of its
+        # convergence: the tpbvp check runs it to the end)
+        ctx.tick("agreement")
         target = ctx.sh_exact.phi(x0, ctx.costate(x0, in_range=True), ctx.Ts)
+        iters = min(int(py.MAX_ITERATIONS), AGREEMENT_ITERATIONS)
         rc, lam_c, _ = c.offline_init_ex(x0, target, None, float(py.STEP_SIZE),
-                                         float(py.TOLERANCE), int(py.MAX_ITERATIONS))
+                                         float(py.TOLERANCE), iters)
         try:
-            lam_p = py.offline_init(x0, target)
+            lam_p = py.offline_init(x0, target, max_iterations=iters)
             ok_p = True
         except RuntimeError as e:
             lam_p, ok_p = getattr(e, "lam", np.full(ctx.exact.n, np.nan)), False
@@ -383,114 +479,172 @@ def check_agreement(ctx: Context) -> dict:
                   f"{len(worst)} functions on {len(ctx.points)} samples")
 
 
-def check_closed_loop(ctx: Context) -> dict:
-    """(f) the generated controller on the exact plant vs a CasADi tracking NMPC, same
-    reference, same Q, R, Q_f.
+def _stats(ctx: Context, P, xs, us, refs, urefs) -> dict:
+    """Error and cost figures of one closed-loop run (xs has len(us) + 1 rows)."""
+    k = len(us)
+    d = xs[:k + 1] - refs[:k + 1]
+    # |e|_Q = sqrt(e'Qe): the user's weights say which errors matter and how they compare
+    # across units (a pendulum trades angle for rate; an inf-norm would call that growth)
+    e = np.sqrt(np.maximum(np.einsum("ki,ij,kj->k", d, ctx.exact.Q, d), 0.0)) if k else np.array([math.inf])
+    w = max(1, int(math.ceil(TAIL * k)))
+    head, tail = (e[:w], e[-w:]) if k else (e, e)
+    rms = lambda v: float(np.sqrt(np.mean(np.square(v))))  # noqa: E731
+    J = (tracking_cost(ctx.exact.Q, ctx.exact.R, P, ctx.Ts, xs[:k + 1], refs[:k + 1], us, urefs[:k])
+         if k else math.inf)
+    d = xs[1:k + 1] - refs[1:k + 1]
+    E = ctx.Ts * float(np.sum(np.einsum("ki,ij,kj->k", d, ctx.exact.Q, d))) if k else math.inf
+    return {"start_error": float(e[0]) if k else math.inf, "error_cost": E if math.isfinite(E) else math.inf,
+            "peak_error": float(np.max(e)), "tail_error": float(np.max(tail)),
+            "head_rms": rms(head), "tail_rms": rms(tail),
+            "final_error": float(e[-1]), "cost": float(J) if math.isfinite(J) else math.inf,
+            "mae": np.mean(np.abs(xs[1:k + 1] - refs[1:k + 1]), axis=0) if k else None}
 
-    Passes when the tracking error stays bounded by the tolerance (default: the
-    validation radius) over the whole run: Algorithm 3 is integral action on lam and, on
-    an undamped plant, oscillates with constant amplitude (interface.md section 5), so
-    matching the NMPC is not the criterion. Reported for both runs: MAE per state, max
-    error, the NMPC's own tracking cost (input measured from the feed-forward u_ref, see
-    nmpc.py) and its ratio, the paper's cost (absolute input) and its ratio, time/step."""
+
+def check_closed_loop(ctx: Context) -> dict:
+    """(f) the generated controller on the exact plant, started OFF the reference, next to
+    a CasADi tracking NMPC and next to doing nothing, same reference, same Q, R, Q_f.
+
+    Starts: `validation.initial_state` (when given) and `validation.starts` seeded states
+    x_ref(0) + s r, r = the validation radius, each |s_i| in [0.5, 1] with a random sign
+    (projected onto the sphere for norm-preserving systems). Per start the run passes when
+
+    * every step returns an input (no exception, nothing non-finite) and the state stays
+      finite and within DIVERGED times max(start error, radius) of the reference;
+    * the error comes down: the RMS of |x - x_ref|_Q = sqrt(e'Qe) over the last TAIL of the
+      run is below `closed_loop` (default 1: it must come down at all; 0.5 asks that it
+      halves) times its RMS over the first TAIL (equal windows, so an oscillation's phase
+      does not decide);
+    * it is not worse than doing nothing: its error cost Ts sum e'Qe is below
+      `closed_loop_nothing` (default 1) times the better of u = 0 and the feed-forward
+      u_ref alone (the error, not the NMPC objective: with the input in the cost, doing
+      nothing is cheap whenever R >> Q, and the question is whether the loop helps);
+    * when the spec sets `closed_loop_nmpc`, its tracking cost (the NMPC's own objective,
+      nmpc.tracking_cost) is at most that many times the NMPC's.
+
+    The figure is the worst tail/start error ratio over the starts."""
     Ts = ctx.Ts
     steps = max(1, int(round(float(ctx.model.validation.duration) / Ts)))
     mpc = NMPC.for_model(ctx.model, ctx.exact)
     N = mpc.N
-    track = ctx.reference()
-    times = Ts * np.arange(steps + 1 + N)
-    refs, urefs = track.sample(times)
+    track, ref_kind = ctx.reference()
+    refs, urefs = track.sample(Ts * np.arange(steps + 1 + N))
     plant = plant_integrator(ctx.exact, Ts)
-    Q, R = ctx.exact.Q, ctx.exact.R
-    x0 = refs[0].copy()
-    note = []
+    radius = float(np.max(ctx.radius))
+    notes: list[str] = []
 
-    def run(policy):
+    # lam0: Algorithm 1 on the reference, as the paper starts (x0 = x_ref(0)); the plant
+    # then starts off the reference, so lam0 is a warm start, not a fit to the start
+    lam0, info = ctx.offline_init(refs[0], refs[1])
+    if info:
+        notes.append(f"lam0: {info}; started from lam = 0")
+
+    def run(policy, x0, label):
         xs, us, dts = [x0.copy()], [], []
-        x = x0.copy()
+        x, why = x0.copy(), ""
+        bound = DIVERGED * max(float(np.max(np.abs(x0 - refs[0]))), radius)
         for k in range(steps):
+            ctx.tick(f"closed loop, {label}, step {k}/{steps}")
             t0 = time.perf_counter()
-            u = np.asarray(policy(k, x), dtype=float)
+            try:
+                u = np.asarray(policy(k, x), dtype=float).reshape(ctx.exact.m)
+            except (ValueError, RuntimeError, ArithmeticError) as e:
+                why = f"step {k} failed: {e}"
+                break
             dts.append(time.perf_counter() - t0)
+            if not np.all(np.isfinite(u)):
+                why = f"step {k} returned a non-finite input"
+                break
             x = plant(x, u)
             us.append(u)
             xs.append(x)
-            if not np.all(np.isfinite(x)):
+            if not np.all(np.isfinite(x)) or float(np.max(np.abs(x - refs[k + 1]))) > bound:
+                why = f"diverged at t = {(k + 1) * Ts:.4g} s (|x - x_ref| > {bound:.3g})"
                 break
-            if k % max(1, steps // 10) == 0:
-                ctx.progress(f"closed loop {k}/{steps}")
-        return np.array(xs), np.array(us).reshape(len(us), ctx.exact.m), np.array(dts)
+        return np.array(xs), np.array(us).reshape(len(us), ctx.exact.m), np.array(dts), why
 
-    # ours: Algorithm 1 for lam0 with the spec's own settings (x0 = x_ref(0), as in the paper)
-    try:
-        lam0 = ctx.py.offline_init(x0, refs[1])
-    except RuntimeError as e:
-        lam0 = None
-        note.append(f"offline_init did not converge for lam0 ({e}); started from lam = 0")
-    ctrl = ctx.py.Controller(lam0)
-
-    def ours(k, x):
-        return ctrl.step(x, refs[k])
-
-    diverged = False
-    try:
-        xs, us, dts = run(ours)
-    except (ValueError, RuntimeError) as e:
-        diverged = True
-        note.append(f"generated controller failed: {e}")
-        xs, us, dts = np.array([x0]), np.zeros((0, ctx.exact.m)), np.zeros(0)
-
-    def nmpc(k, x):
-        return mpc.step(x, refs[k:k + N + 1].T, urefs[k:k + N].T)
-
-    ctx.progress(f"closed loop: NMPC baseline ({N} steps)")
-    xs_n, us_n, dts_n = run(nmpc)
-
-    def stats(xs_, us_):
-        k = len(us_)
-        if not k:
-            return math.inf, math.inf, np.full(ctx.exact.n, np.inf), math.inf, np.zeros((0, ctx.exact.n))
-        e = xs_[:k] - refs[:k]
-        J_paper = Ts * float(np.sum(np.einsum("ki,ij,kj->k", e, Q, e) + np.einsum("ki,ij,kj->k", us_, R, us_)))
-        J_track = tracking_cost(Q, R, mpc.P, Ts, xs_[:k + 1], refs[:k + 1], us_, urefs[:k])
-        mae = np.mean(np.abs(xs_[1:k + 1] - refs[1:k + 1]), axis=0)
-        emax = float(np.max(np.abs(xs_[1:k + 1] - refs[1:k + 1])))
-        return J_track, J_paper, mae, emax, e
-
-    def ratio(a, b):
-        return a / b if b > 0 else (1.0 if a == b == 0 else math.inf)
-
-    J_o, P_o, mae_o, emax_o, e_o = stats(xs, us)
-    J_n, P_n, mae_n, emax_n, _ = stats(xs_n, us_n)
-    half = len(e_o) // 2
-    if len(e_o) >= 4:
-        late = float(np.max(np.abs(e_o[half:])))
-        early = float(np.max(np.abs(e_o[1:half]))) if half > 1 else late
-        note.append(f"max error second half / first half = {late / max(early, 1e-300):.3g}")
-    tol = ctx.tol("closed_loop")
-    finished = len(us) == steps and np.all(np.isfinite(xs))
-    passed = (not diverged) and bool(finished) and emax_o <= tol
+    starts = ctx.closed_loop_starts(refs[0])
+    tol, tol_nothing, tol_nmpc = ctx.tol("closed_loop"), ctx.tol("closed_loop_nothing"), ctx.tol("closed_loop_nmpc")
+    per_start, worst, plot, all_pass = [], 0.0, None, True
+    dts_o, dts_n = [], []
+    for si, (label, x0) in enumerate(starts):
+        ctrl = ctx.py.Controller(lam0)
+        xs, us, dts, why = run(lambda k, x: ctrl.step(x, refs[k]), x0, f"start {si + 1}/{len(starts)} ours")
+        dts_o.extend(dts)
+        mpc._w = mpc._lam_g = None  # every start from a cold NMPC
+        xs_n, us_n, dts2, why_n = run(lambda k, x: mpc.step(x, refs[k:k + N + 1].T, urefs[k:k + N].T),
+                                      x0, f"start {si + 1}/{len(starts)} NMPC")
+        dts_n.extend(dts2)
+        xs_z, us_z, _, _ = run(lambda k, x: np.zeros(ctx.exact.m), x0, f"start {si + 1} u = 0")
+        xs_f, us_f, _, _ = run(lambda k, x: urefs[k], x0, f"start {si + 1} feed-forward")
+        so, sn = _stats(ctx, mpc.P, xs, us, refs, urefs), _stats(ctx, mpc.P, xs_n, us_n, refs, urefs)
+        sz, sf = _stats(ctx, mpc.P, xs_z, us_z, refs, urefs), _stats(ctx, mpc.P, xs_f, us_f, refs, urefs)
+        # a do-nothing run cut short by divergence pays for the rest at its last error
+        for st, x_ in ((sz, xs_z), (sf, xs_f)):
+            if len(x_) < steps + 1:
+                st["cost"] = st["error_cost"] = math.inf
+        finished = not why and len(us) == steps
+        e0 = so["start_error"]
+        h = so["head_rms"]
+        decay = (so["tail_rms"] / h if h > 0 else (0.0 if so["tail_rms"] == 0 else math.inf)) if finished else math.inf
+        nothing = min(sz["error_cost"], sf["error_cost"])
+        r_nothing = (so["error_cost"] / nothing if nothing > 0 else
+                     (1.0 if so["error_cost"] == 0 else math.inf))
+        r_nmpc = so["cost"] / sn["cost"] if sn["cost"] > 0 else (1.0 if so["cost"] == 0 else math.inf)
+        if not finished:
+            r_nothing = r_nmpc = math.inf
+        fails = []
+        if not finished:
+            fails.append(why or "did not finish")
+        if not decay < tol:
+            fails.append(f"error did not come down: RMS last/first {TAIL:.0%} = {decay:.3g} > {tol:g}")
+        if not r_nothing < tol_nothing:
+            fails.append(f"worse than doing nothing: J/J_nothing = {r_nothing:.3g}")
+        if not r_nmpc <= tol_nmpc:
+            fails.append(f"J/J_NMPC = {r_nmpc:.3g} > {tol_nmpc:g}")
+        ok = not fails
+        all_pass &= ok
+        worst = max(worst, decay)
+        per_start.append({
+            "start": label, "x0": x0.tolist(), "passed": ok, "why": "; ".join(fails),
+            "start_error": e0, "tail_error": so["tail_error"], "peak_error": so["peak_error"],
+            "tail_over_head_rms": decay, "head_rms": so["head_rms"], "tail_rms": so["tail_rms"],
+            "tail_error_nmpc": sn["tail_error"], "tail_error_zero_input": sz["tail_error"],
+            "tail_error_feedforward": sf["tail_error"],
+            "cost": so["cost"], "cost_nmpc": sn["cost"],
+            "error_cost": so["error_cost"], "error_cost_nmpc": sn["error_cost"],
+            "error_cost_zero_input": sz["error_cost"], "error_cost_feedforward": sf["error_cost"], "cost_ratio_nmpc": r_nmpc, "cost_ratio_nothing": r_nothing,
+            "nmpc_failed": why_n,
+            "mae": None if so["mae"] is None else dict(zip(ctx.model.states, so["mae"].tolist())),
+            "mae_nmpc": None if sn["mae"] is None else dict(zip(ctx.model.states, sn["mae"].tolist()))})
+        if not ok:
+            notes.append(f"{label}: " + "; ".join(fails))
+        if plot is None or (not ok and plot.get("passed", True)):
+            plot = {"t": (Ts * np.arange(len(xs))).tolist(), "x": xs.tolist(),
+                    "t_nmpc": (Ts * np.arange(len(xs_n))).tolist(), "x_nmpc": xs_n.tolist(),
+                    "t_zero": (Ts * np.arange(len(xs_z))).tolist(), "x_zero": xs_z.tolist(),
+                    "ref": refs[:steps + 1].tolist(), "states": list(ctx.model.states),
+                    "start": label, "passed": ok}
     if mpc.stats.failures:
-        note.append(f"IPOPT reported {mpc.stats.failures} unsuccessful solves")
-    if J_n == 0.0:
-        note.append("the NMPC holds the reference exactly (tracking cost 0), so the cost ratio is inf")
-    names = list(ctx.model.states)
+        notes.append(f"IPOPT reported {mpc.stats.failures} unsuccessful solves")
+    first = per_start[0]
     return result(
-        "closed_loop", emax_o, tol, passed,
-        figures={"max_abs_error": emax_o, "max_abs_error_nmpc": emax_n,
-                 "mae": dict(zip(names, mae_o.tolist())), "mae_nmpc": dict(zip(names, mae_n.tolist())),
-                 "tracking_cost": J_o, "tracking_cost_nmpc": J_n, "cost_ratio": ratio(J_o, J_n),
-                 "paper_cost": P_o, "paper_cost_nmpc": P_n, "paper_cost_ratio": ratio(P_o, P_n),
-                 "time_per_step_s": float(np.mean(dts)) if len(dts) else math.nan,
-                 "time_per_step_nmpc_s": float(np.mean(dts_n)) if len(dts_n) else math.nan,
+        "closed_loop", worst, tol, all_pass,
+        figures={"criterion": (f"per start: no failed step and no divergence; "
+                               f"RMS |e|_Q over the last {TAIL:.0%} < {tol:g} x over the first {TAIL:.0%}; error cost Ts sum e'Qe < {tol_nothing:g} x "
+                               f"min(u = 0, feed-forward alone)"
+                               + (f"; cost <= {tol_nmpc:g} x NMPC" if math.isfinite(tol_nmpc) else "")),
+                 "reference": ref_kind, "starts": per_start,
+                 "max_abs_error": max(s["peak_error"] for s in per_start),
+                 "max_abs_error_nmpc": max(s["tail_error_nmpc"] for s in per_start),
+                 "cost_ratio": max(s["cost_ratio_nmpc"] for s in per_start),
+                 "cost_ratio_nothing": max(s["cost_ratio_nothing"] for s in per_start),
+                 "mae": first["mae"], "mae_nmpc": first["mae_nmpc"],
+                 "time_per_step_s": float(np.mean(dts_o)) if dts_o else math.nan,
+                 "time_per_step_nmpc_s": float(np.mean(dts_n)) if dts_n else math.nan,
                  "steps": steps, "nmpc_horizon": N, "nmpc_horizon_s": N * Ts,
                  "nmpc_terminal_weight": "N Ts Q_f",
-                 "max_abs_u_ref": float(np.max(np.abs(urefs[:steps]), initial=0.0)),
-                 "reference": "spec" if ctx.model.validation.reference is not None else "default sine"},
-        note="; ".join(note),
-        plot={"t": (Ts * np.arange(len(xs))).tolist(), "x": xs.tolist(),
-              "t_nmpc": (Ts * np.arange(len(xs_n))).tolist(), "x_nmpc": xs_n.tolist(),
-              "ref": refs[:steps + 1].tolist(), "states": names})
+                 "max_abs_u_ref": float(np.max(np.abs(urefs[:steps]), initial=0.0))},
+        note="; ".join(notes), plot=plot)
 
 
 CHECKS = (("model", check_model), ("series", check_series), ("tpbvp", check_tpbvp),
@@ -499,16 +653,46 @@ CHECKS = (("model", check_model), ("series", check_series), ("tpbvp", check_tpbv
 
 
 def run_all(ctx: Context) -> list[dict]:
-    """Every check in order. Whatever the generated code (a black box) raises is that
-    check's failure, with the error as its note, so one bad check never hides the others."""
+    """Every check in order, each within `validation.budget` seconds. Whatever the
+    generated code (a black box) raises is that check's failure, with the error as its
+    note, so one bad check never hides the others; a check past its budget reports
+    `timed out` with what it was doing."""
     out: list[dict] = []
+    budget = float(ctx.model.validation.budget)
     for i, (name, fn) in enumerate(CHECKS):
         ctx.progress(f"[{i + 1}/{len(CHECKS)}] {name}")
+        t0 = time.perf_counter()
+        ctx.deadline, ctx.doing = t0 + budget, ""
         try:
             with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
                 r = fn(ctx)  # broken code overflowing is a figure, not a warning
+        except CheckTimedOut as e:
+            r = result(name, math.inf, DEFAULT_TOLERANCES.get(name) or 0.0, False,
+                       figures={"timed_out": True, "budget_s": budget},
+                       note=f"timed out after {budget:g} s (validation.budget); it was at: {e}")
         except Exception as e:  # noqa: BLE001 - reported as a failed check, not swallowed
             r = result(name, math.inf, DEFAULT_TOLERANCES.get(name) or 0.0, False,
                        note=f"{type(e).__name__}: {e}")
-        out.extend(r if isinstance(r, list) else [r])
+        finally:
+            ctx.deadline = None
+        for rr in (r if isinstance(r, list) else [r]):
+            rr["seconds"] = round(time.perf_counter() - t0, 3)
+            out.append(rr)
+    return out
+
+
+def step_size_guidance(ctx: Context) -> dict:
+    """The largest mu for which a gradient step cannot overshoot anywhere in the region,
+    1/(Ts max lambda_max(M Q_f M)) over the samples, next to the spec's. Beyond twice it
+    Algorithm 1 diverges on the linearised map; Algorithm 3's loop rings beyond it."""
+    lam_max = max(float(np.max(np.linalg.eigvalsh(ctx.exact.M(x) @ ctx.exact.Q_f @ ctx.exact.M(x))))
+                  for x in np.vstack([ctx.x_bar[None, :], ctx.points]))
+    safe = 1.0 / (ctx.Ts * lam_max) if lam_max > 0 else math.inf
+    mu = float(ctx.model.controller.step_size)
+    out = {"safe_step_size": safe, "divergent_step_size": 2 * safe, "step_size": mu,
+           "warning": ""}
+    if mu > safe:
+        out["warning"] = (f"controller.step_size = {mu:g} exceeds the largest safe step "
+                          f"1/(Ts lambda_max(M Q_f M)) = {safe:.4g} over the validation region"
+                          + (" (and 2x that, where Algorithm 1 diverges)" if mu > 2 * safe else ""))
     return out

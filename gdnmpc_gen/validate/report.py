@@ -61,13 +61,29 @@ def table(doc: dict) -> str:
         if not r["passed"] and r.get("note"):
             lines.append(f"  {r['name']}: {r['note']}")
     cl = next((r for r in doc["checks"] if r["name"] == "closed_loop"), None)
-    if cl and cl.get("figures", {}).get("cost_ratio") is not None:
+    if cl and cl.get("figures", {}).get("starts"):
         f = cl["figures"]
-        lines.append(f"closed loop: tracking J(ours)/J(NMPC) = {_fmt(f['cost_ratio'])}, "
-                     f"paper cost ratio {_fmt(f.get('paper_cost_ratio', math.nan))}, "
-                     f"max error ours {_fmt(f['max_abs_error'])}, NMPC {_fmt(f['max_abs_error_nmpc'])} "
-                     f"({f.get('nmpc_horizon', '?')}-step horizon), "
-                     f"time/step ours {_fmt(f['time_per_step_s'])} s, NMPC {_fmt(f['time_per_step_nmpc_s'])} s")
+        lines.append(f"closed loop: reference {f['reference']}")
+        lines.append(f"  pass per start: {f['criterion']}")
+        head = ("start", "|e0|_Q", "last/first", "tail ours", "tail NMPC", "tail u=0",
+                "tail ff", "E/E_nothing", "J/J_NMPC", "result")
+        rows = [head] + [(s["start"], _fmt(s["start_error"]), _fmt(s["tail_over_head_rms"]),
+                          _fmt(s["tail_error"]), _fmt(s["tail_error_nmpc"]),
+                          _fmt(s["tail_error_zero_input"]), _fmt(s["tail_error_feedforward"]),
+                          _fmt(s["cost_ratio_nothing"]), _fmt(s["cost_ratio_nmpc"]),
+                          "PASS" if s["passed"] else "FAIL") for s in f["starts"]]
+        w = [max(len(r[i]) for r in rows) for i in range(len(head))]
+        lines.extend("  " + "  ".join(c.ljust(w[i]) for i, c in enumerate(r)).rstrip() for r in rows)
+        lines.append("  (|e|_Q = sqrt(e'Qe); tail = max over the last 20 %; E = Ts sum e'Qe; "
+                     "J = the NMPC's objective)")
+        lines.append(f"  time/step ours {_fmt(f['time_per_step_s'])} s, NMPC {_fmt(f['time_per_step_nmpc_s'])} s "
+                     f"({f.get('nmpc_horizon', '?')}-step horizon)")
+    g = doc.get("step_size")
+    if g:
+        lines.append(f"step size: mu = {_fmt(g['step_size'])}, largest safe 1/(Ts lambda_max(M Q_f M)) "
+                     f"over the region = {_fmt(g['safe_step_size'])}")
+        if g.get("warning"):
+            lines.append(f"warning: {g['warning']}")
     nfail = sum(not r["passed"] for r in doc["checks"])
     lines.append(f"{doc['name']}: " + ("all checks passed" if nfail == 0 else
                                       f"{nfail} check(s) FAILED") + f" in {doc['seconds']:.1f} s")
@@ -116,9 +132,12 @@ def write_report(report_dir, doc: dict, results: list[dict]) -> list[Path]:
             a.plot(c["t"][:k], ref[:k, i], "k:", label="reference")
             a.plot(c["t"], x[:, i], label="gdnmpc (ours)")
             a.plot(c["t_nmpc"], xn[:, i], "--", label="CasADi NMPC")
+            if c.get("x_zero"):
+                a.plot(c["t_zero"], np.array(c["x_zero"])[:, i], ":", color="grey", label="u = 0")
             a.set_ylabel(c["states"][i])
             a.grid(True, alpha=0.3)
         ax[0, 0].legend(loc="best", fontsize=8)
+        ax[0, 0].set_title(f"closed loop from {c.get('start', 'the start')}")
         ax[-1, 0].set_xlabel("t [s]")
         fig.tight_layout()
         written.append(out / "closed_loop.png")
