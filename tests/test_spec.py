@@ -669,7 +669,9 @@ def test_docs_example_is_a_valid_spec():
     ref = load_spec(SPECS_DIR / "damped_pendulum.yaml")
     assert (m.F, m.G, m.R, m.taylor_order, m.series_order) == (
         ref.F, ref.G, ref.R, ref.taylor_order, ref.series_order)
-    assert m.validation.tolerances == (("closed_loop", 1e-2),)
+    assert m.validation.tolerances == (("closed_loop", 0.5),)
+    assert m.validation.initial_state == (0.1, 0.0) and m.validation.starts == 2
+    assert m.validation.budget == 120.0
 
 
 def test_unknown_tolerance_key_is_rejected_at_load_time():
