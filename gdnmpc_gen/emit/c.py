@@ -188,12 +188,51 @@ def golden(program: ir.Program, samples: int = 3) -> dict:
                              lam=lam_off, max_iterations=iters))
 
 
+# ---------------------------------------------------------------------------------------
+# A conservative stack bound for controller_step, from the IR
+
+# Per call frame on the deepest path: saved registers, return address, alignment and the
+# frame's int/pointer scalars and spilled sub-expressions, in pointer-sized words.
+# Cortex-M4F saves at most r4-r11, lr and s16-s31 (25 words); x86-64 at most six
+# registers and the return address (7 words). 32 words cover either with room to spare.
+STEP_FRAME_WORDS = 32
+
+
+def step_stack(program: ir.Program) -> dict:
+    """Terms of `<NAME>_STEP_STACK_BYTES` = reals * sizeof(real_t) + frames * words *
+    sizeof(void *), a bound on the stack of `controller_step` and everything it calls.
+
+    It mirrors the call tree of source.c.j2's controller_step. `reals` sums, over every
+    function in that tree (so it holds even when the compiler inlines them all into one
+    frame without sharing slots), its arrays and one slot per live temporary of a
+    straight-line kernel (every `const real_t tN` spilled, as at -O0). `frames` is the
+    depth of the deepest call chain, each frame allowed STEP_FRAME_WORDS words.
+    tools/embedded.py and tests/test_embedded.py measure the real figure (-fstack-usage
+    along the call graph) and fail if it exceeds the bound."""
+    nx, nu, m1 = program.nx, program.nu, program.series_order + 1
+
+    def temps(name: str) -> int:
+        return sum(isinstance(s, (ir.Lin, ir.Mul))
+                   for s in live_body(program.kernel(name).body, (ir.Store,)))
+
+    reals = 2 * nx + nu + temps("descent")          # d, lam_new, u_new; descent's temporaries
+    if program.algorithm == "series":
+        reals += m1 * nu + 1                         # coef and the mean's accumulator
+        reals += 2 * m1 * nx                         # input_coefficients: a, b
+        reals += max(1, program.series.ntemps) * m1 + 1  # series kernel: s, Cauchy accumulator
+        frames = 4                                   # step -> input_coefficients -> kernel -> memset
+    else:
+        reals += temps("control")
+        frames = 2                                   # step -> descent or control
+    return dict(reals=reals, frames=frames, words=STEP_FRAME_WORDS)
+
+
 def context(program: ir.Program) -> dict:
     pr = CPrinter(program)
     return dict(program=program, pr=pr, p=pr.p, P=pr.P, real=pr.real, header=header_lines(program),
                 kernels=[program.kernel(n) for n in ("F", "G", "M", "control", "descent")],
                 golden=golden(program), series_uses=pr.series_uses(),
-                ntemps=max(1, program.series.ntemps))
+                ntemps=max(1, program.series.ntemps), step_stack=step_stack(program))
 
 
 TARGET = Target("c", context, (

@@ -52,6 +52,9 @@ typedef COUPLED_TANKS_REAL coupled_tanks_real_t;
  * (offline_init -> series -> series kernel), in bytes; add O(NX) scalars. */
 #define COUPLED_TANKS_SERIES_NTEMPS 18
 #define COUPLED_TANKS_STACK_BYTES ((COUPLED_TANKS_SERIES_NTEMPS + 2 * COUPLED_TANKS_NX + COUPLED_TANKS_NU) * (COUPLED_TANKS_SERIES_ORDER + 1) * sizeof(coupled_tanks_real_t))
+/* A conservative bound on the stack of coupled_tanks_controller_step and all it calls, in bytes:
+ * its arrays and kernel temporaries, plus 32 words per frame of the deepest call chain. */
+#define COUPLED_TANKS_STEP_STACK_BYTES (12 * sizeof(coupled_tanks_real_t) + 2 * 32 * sizeof(void *))
 
 /* Expansion point x-bar of the Taylor model (states: h1, h2). */
 #define COUPLED_TANKS_X_BAR { COUPLED_TANKS_R(0.5), COUPLED_TANKS_R(0.5) }

@@ -52,6 +52,9 @@ typedef DAMPED_PENDULUM_REAL damped_pendulum_real_t;
  * (offline_init -> series -> series kernel), in bytes; add O(NX) scalars. */
 #define DAMPED_PENDULUM_SERIES_NTEMPS 11
 #define DAMPED_PENDULUM_STACK_BYTES ((DAMPED_PENDULUM_SERIES_NTEMPS + 2 * DAMPED_PENDULUM_NX + DAMPED_PENDULUM_NU) * (DAMPED_PENDULUM_SERIES_ORDER + 1) * sizeof(damped_pendulum_real_t))
+/* A conservative bound on the stack of damped_pendulum_controller_step and all it calls, in bytes:
+ * its arrays and kernel temporaries, plus 32 words per frame of the deepest call chain. */
+#define DAMPED_PENDULUM_STEP_STACK_BYTES (121 * sizeof(damped_pendulum_real_t) + 4 * 32 * sizeof(void *))
 
 /* Expansion point x-bar of the Taylor model (states: theta, omega). */
 #define DAMPED_PENDULUM_X_BAR { DAMPED_PENDULUM_R(0.0), DAMPED_PENDULUM_R(0.0) }

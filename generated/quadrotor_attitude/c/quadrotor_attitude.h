@@ -52,6 +52,9 @@ typedef QUADROTOR_ATTITUDE_REAL quadrotor_attitude_real_t;
  * (offline_init -> series -> series kernel), in bytes; add O(NX) scalars. */
 #define QUADROTOR_ATTITUDE_SERIES_NTEMPS 54
 #define QUADROTOR_ATTITUDE_STACK_BYTES ((QUADROTOR_ATTITUDE_SERIES_NTEMPS + 2 * QUADROTOR_ATTITUDE_NX + QUADROTOR_ATTITUDE_NU) * (QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * sizeof(quadrotor_attitude_real_t))
+/* A conservative bound on the stack of quadrotor_attitude_controller_step and all it calls, in bytes:
+ * its arrays and kernel temporaries, plus 32 words per frame of the deepest call chain. */
+#define QUADROTOR_ATTITUDE_STEP_STACK_BYTES (71 * sizeof(quadrotor_attitude_real_t) + 2 * 32 * sizeof(void *))
 
 /* Expansion point x-bar of the Taylor model (states: q0, q1, q2, q3). */
 #define QUADROTOR_ATTITUDE_X_BAR { QUADROTOR_ATTITUDE_R(1.0), QUADROTOR_ATTITUDE_R(0.0), QUADROTOR_ATTITUDE_R(0.0), QUADROTOR_ATTITUDE_R(0.0) }

@@ -1,0 +1,319 @@
+"""`make embedded`: the float build of every spec in specs/ on a Cortex-M4F under QEMU.
+
+For each spec: `gdnmpc-gen compile`, then with arm-none-eabi-gcc (-mcpu=cortex-m4 -mthumb
+-mfpu=fpv4-sp-d16 -mfloat-abi=hard -O2 -D<NAME>_USE_FLOAT, newlib with semihosting:
+rdimon.specs, and this folder's embedded/startup.c and embedded/mps2_an386.ld) build the
+generated self-test, run it on `qemu-system-arm -M mps2-an386` (a Cortex-M4 board) and print
+one line: PASS/FAIL, .text/.data/.bss of the controller object (arm-none-eabi-size,
+Berkeley format: .text includes .rodata) and the worst stack of <name>_controller_step
+against the header's <NAME>_STEP_STACK_BYTES.
+
+Stack method: the controller object is compiled with -fstack-usage -fcallgraph-info=su, so
+GCC writes every function's frame size (static, i.e. fixed: no alloca or VLA) and the call
+edges of the translation unit into <name>.ci. The worst stack of controller_step is the
+largest sum of frame sizes along a call path from it (a cycle is an error). Callees outside
+the object (memset and memmove, which GCC emits for zeroing and copying loops) are newlib
+assembly without .su files: they are measured from the linked self-test's disassembly (the
+bytes of every push/vpush/stmdb/sub sp in the function, summed over the whole function, so
+branches count as if all taken) and must be leaves (no bl/blx). A callee that can be
+measured neither way makes the spec FAIL. The bound is read from the header for the target
+ABI by compiling `char probe[<NAME>_STEP_STACK_BYTES];` and reading its size with nm.
+
+Usage: python tools/embedded.py [--out DIR] [--json FILE] [SPEC ...]   (exit 1 on any FAIL)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+HERE = Path(__file__).resolve().parent / "embedded"
+ARCH = ["-mcpu=cortex-m4", "-mthumb", "-mfpu=fpv4-sp-d16", "-mfloat-abi=hard"]
+STRICT = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic"]
+CFLAGS = [*ARCH, "-O2", *STRICT]
+QEMU = ["qemu-system-arm", "-M", "mps2-an386", "-nographic", "-monitor", "none", "-serial", "none",
+        "-semihosting-config", "enable=on,target=native", "-kernel"]
+TOOLS = ("arm-none-eabi-gcc", "arm-none-eabi-size", "arm-none-eabi-nm", "arm-none-eabi-objdump",
+         "qemu-system-arm")
+SELFTEST_OK = re.compile(r"^(\d+) passed, (\d+) failed$", re.M)
+QEMU_TIMEOUT = 30.0
+
+
+def missing_tools() -> list[str]:
+    return [t for t in TOOLS if shutil.which(t) is None]
+
+
+def _run(cmd: list, cwd: Path | None = None, timeout: float = 120.0) -> subprocess.CompletedProcess:
+    return subprocess.run([str(c) for c in cmd], cwd=cwd, capture_output=True, text=True, timeout=timeout)
+
+
+def _check(cmd: list, cwd: Path | None = None) -> str:
+    proc = _run(cmd, cwd)
+    if proc.returncode != 0 or proc.stderr.strip():
+        raise RuntimeError(f"{' '.join(map(str, cmd))} failed:\n{proc.stdout}{proc.stderr}")
+    return proc.stdout
+
+
+# ---------------------------------------------------------------------------------------
+# Call graph and stack (pure functions on tool output; tests feed them hand-written text)
+
+@dataclass
+class CallGraph:
+    frames: dict = field(default_factory=dict)     # function -> (bytes, qualifier)
+    edges: dict = field(default_factory=dict)      # function -> [callee, ...]
+    external: set = field(default_factory=set)     # callees without a frame (not in the TU)
+
+
+_NODE = re.compile(r'node: \{ title: "([^"]+)" label: "([^"]*)"')
+_EDGE = re.compile(r'edge: \{ sourcename: "([^"]+)" targetname: "([^"]+)"')
+_FRAME = re.compile(r"\\n(\d+) bytes \((static|dynamic|dynamic,bounded)\)")
+
+
+def _short(title: str) -> str:
+    """GCC titles static functions "file.c:name" and external ones "name"."""
+    return title.rsplit(":", 1)[-1]
+
+
+def parse_callgraph(text: str) -> CallGraph:
+    """The VCG file of -fcallgraph-info=su."""
+    g = CallGraph()
+    for title, label in _NODE.findall(text):
+        m = _FRAME.search(label)
+        if m:
+            g.frames[_short(title)] = (int(m.group(1)), m.group(2))
+        else:
+            g.external.add(_short(title))
+    for src, dst in _EDGE.findall(text):
+        callees = g.edges.setdefault(_short(src), [])
+        if _short(dst) not in callees:
+            callees.append(_short(dst))
+    return g
+
+
+def worst_stack(g: CallGraph, root: str, leaf_bytes: dict | None = None) -> tuple[int, list[str]]:
+    """Largest sum of frames along a call path from root, and that path. leaf_bytes gives
+    the stack of external callees (measured elsewhere); any other unknown callee, a
+    dynamic frame or a cycle raises ValueError."""
+    leaf_bytes = leaf_bytes or {}
+
+    def visit(fn: str, stack: tuple) -> tuple[int, list[str]]:
+        if fn in stack:
+            raise ValueError(f"recursion: {' -> '.join(stack + (fn,))}")
+        if fn in g.frames:
+            size, qual = g.frames[fn]
+            if qual != "static":
+                raise ValueError(f"{fn} has a {qual} frame: no static bound")
+        elif fn in leaf_bytes:
+            return leaf_bytes[fn], [fn]
+        else:
+            raise ValueError(f"stack of {fn} (called from {stack[-1] if stack else '?'}) is unknown")
+        best, path = 0, []
+        for callee in g.edges.get(fn, []):
+            b, p = visit(callee, stack + (fn,))
+            if b > best:
+                best, path = b, p
+        return size + best, [fn] + path
+
+    return visit(root, ())
+
+
+_INSN = re.compile(r"^\s*[0-9a-f]+:\s+(?:[0-9a-f]{4}\s?){1,2}\s+(\S+)\s*(.*)$")
+
+
+def _reglist_words(text: str) -> int:
+    """Registers in "{r4, r5, lr}" or "{s16-s31}" or "{d8-d15}", in 32-bit words."""
+    inner = text[text.index("{") + 1:text.index("}")]
+    words = 0
+    for part in inner.split(","):
+        part = part.strip()
+        per = 2 if part.startswith("d") else 1
+        if "-" in part:
+            lo, hi = (int(re.sub(r"\D", "", p)) for p in part.split("-"))
+            words += per * (hi - lo + 1)
+        else:
+            words += per
+    return words
+
+
+def leaf_stack_from_disassembly(text: str, fn: str) -> int:
+    """Bytes a leaf function can push, from `objdump -d --disassemble=fn` (Thumb-2)."""
+    total, seen = 0, False
+    for line in text.splitlines():
+        m = _INSN.match(line)
+        if not m:
+            continue
+        seen = True
+        op, args = m.group(1), m.group(2)
+        base = op.split(".")[0]
+        if base in ("bl", "blx"):
+            raise ValueError(f"{fn} is not a leaf: {line.strip()}")
+        if base in ("push", "vpush"):
+            total += 4 * _reglist_words(args)
+        elif base in ("stmdb", "stmfd", "vstmdb") and args.startswith("sp!"):
+            total += 4 * _reglist_words(args)
+        elif base in ("sub", "subw") and re.match(r"sp,\s*(sp,\s*)?#\d+", args):
+            total += int(re.search(r"#(\d+)", args).group(1))
+        elif re.search(r"\[sp, #-(\d+)\]!", args):
+            total += int(re.search(r"\[sp, #-(\d+)\]!", args).group(1))
+        elif re.match(r"sp,", args) and base not in ("cmp", "mov", "add", "ldr", "ldm", "pop", "vpop"):
+            raise ValueError(f"{fn}: cannot bound '{line.strip()}'")
+    if not seen:
+        raise ValueError(f"{fn}: no instructions in the disassembly")
+    return total
+
+
+# ---------------------------------------------------------------------------------------
+# One spec
+
+@dataclass
+class Result:
+    spec: str
+    name: str = ""
+    ok: bool = False
+    tests: int = 0
+    text: int = 0
+    data: int = 0
+    bss: int = 0
+    stack: int = 0
+    stack_bound: int = 0
+    stack_path: list = field(default_factory=list)
+    undefined: list = field(default_factory=list)
+    seconds: float = 0.0
+    error: str = ""
+
+    def line(self) -> str:
+        if not self.name:
+            return f"FAIL {self.spec}: {self.error}"
+        verdict = "PASS" if self.ok else "FAIL"
+        s = (f"{verdict} {self.name:<20} text {self.text:6d}  data {self.data:3d}  bss {self.bss:3d}  "
+             f"step stack {self.stack:5d} <= {self.stack_bound:5d} B  self-test {self.tests} checks")
+        return s + (f"  ({self.error})" if self.error else "")
+
+
+def generate(spec: Path, out: Path) -> tuple[Path, str]:
+    """gdnmpc-gen compile SPEC -o OUT; returns (OUT/c, name)."""
+    exe = Path(sys.executable).with_name("gdnmpc-gen")
+    cmd = [exe] if exe.exists() else [sys.executable, "-c", "from gdnmpc_gen.cli import main; main()"]
+    _check([*cmd, "compile", spec, "-o", out])
+    (header,) = sorted((out / "c").glob("*.h"))
+    return out / "c", header.stem
+
+
+def size_of(obj: Path, size_tool: str = "arm-none-eabi-size") -> tuple[int, int, int]:
+    lines = _check([size_tool, obj]).splitlines()
+    text, data, bss = (int(v) for v in lines[1].split()[:3])
+    return text, data, bss
+
+
+def stack_bound(c_dir: Path, name: str, work: Path, cc: str = "arm-none-eabi-gcc",
+                nm: str = "arm-none-eabi-nm", flags: list | None = None) -> int:
+    """<NAME>_STEP_STACK_BYTES as the target's compiler evaluates it."""
+    probe = work / "stack_probe.c"
+    probe.write_text(f'#include "{name}.h"\nchar {name}_stack_probe[{name.upper()}_STEP_STACK_BYTES];\n')
+    obj = work / "stack_probe.o"
+    _check([cc, *(CFLAGS if flags is None else flags), f"-I{c_dir}", "-c", probe, "-o", obj])
+    for line in _check([nm, "-S", obj]).splitlines():
+        parts = line.split()
+        if parts[-1] == f"{name}_stack_probe":
+            return int(parts[1], 16)
+    raise RuntimeError("stack probe symbol not found")
+
+
+def measure_step_stack(ci: Path, name: str, elf: Path | None = None,
+                       objdump: str = "arm-none-eabi-objdump") -> tuple[int, list[str]]:
+    g = parse_callgraph(ci.read_text())
+    leaves = {}
+    for ext in sorted(g.external):
+        if elf is None:
+            continue
+        dis = _check([objdump, "-d", f"--disassemble={ext}", elf])
+        leaves[ext] = leaf_stack_from_disassembly(dis, ext)
+    return worst_stack(g, f"{name}_controller_step", leaves)
+
+
+def run_spec(spec: Path, out: Path) -> Result:
+    res = Result(spec=spec.stem)
+    t0 = time.monotonic()
+    try:
+        c_dir, name = generate(spec, out / spec.stem)
+        res.name = name
+        work = out / spec.stem / "arm"
+        work.mkdir(parents=True, exist_ok=True)
+        float_flag = f"-D{name.upper()}_USE_FLOAT"
+        obj = work / f"{name}.o"
+        _check(["arm-none-eabi-gcc", *CFLAGS, float_flag, "-fstack-usage", "-fcallgraph-info=su",
+                "-c", c_dir / f"{name}.c", "-o", obj], cwd=work)
+        _check(["arm-none-eabi-gcc", *CFLAGS, float_flag, f"-I{c_dir}", "-c", c_dir / f"test_{name}.c",
+                "-o", work / f"test_{name}.o"], cwd=work)
+        _check(["arm-none-eabi-gcc", *CFLAGS, "-c", HERE / "startup.c", "-o", work / "startup.o"], cwd=work)
+        elf = work / f"test_{name}.elf"
+        _check(["arm-none-eabi-gcc", *ARCH, "--specs=rdimon.specs", "-nostartfiles",
+                "-T", HERE / "mps2_an386.ld", "-Wl,--gc-sections", work / "startup.o",
+                work / f"test_{name}.o", obj, "-o", elf], cwd=work)
+        res.text, res.data, res.bss = size_of(obj)
+        res.undefined = sorted(l.split()[-1] for l in _check(["arm-none-eabi-nm", "-u", obj]).splitlines())
+        res.stack, res.stack_path = measure_step_stack(work / f"{name}.ci", name, elf)
+        res.stack_bound = stack_bound(c_dir, name, work, flags=[*CFLAGS, float_flag])
+        proc = _run([*QEMU, elf], timeout=QEMU_TIMEOUT)
+        (work / "qemu.log").write_text(proc.stdout + proc.stderr)
+        m = SELFTEST_OK.search(proc.stdout)
+        problems = []
+        if proc.returncode != 0 or not m or m.group(2) != "0":
+            problems.append(f"self-test exit {proc.returncode}: {proc.stdout.strip()[-300:]}")
+        else:
+            res.tests = int(m.group(1))
+        if res.stack > res.stack_bound:
+            problems.append(f"stack {res.stack} > {name.upper()}_STEP_STACK_BYTES = {res.stack_bound}")
+        libm = [u for u in res.undefined if u not in ("memset", "memmove", "memcpy")]
+        if libm:
+            problems.append(f"controller needs {', '.join(libm)}")
+        if res.data or res.bss:
+            problems.append("controller has writable data")
+        res.error = "; ".join(problems)
+        res.ok = not problems
+    except (RuntimeError, ValueError, subprocess.TimeoutExpired) as e:
+        lines = str(e).strip().splitlines()
+        res.error = " | ".join(lines[:1] + lines[1:][-3:]) if lines else type(e).__name__
+        res.ok = False
+    res.seconds = round(time.monotonic() - t0, 2)
+    return res
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("specs", nargs="*", type=Path, help="default: every specs/*.yaml")
+    ap.add_argument("--out", type=Path, default=REPO / "out" / "embedded")
+    ap.add_argument("--json", type=Path, help="also write the results as JSON")
+    args = ap.parse_args(argv)
+    missing = missing_tools()
+    if missing:
+        print("embedded: missing " + ", ".join(missing) +
+              " (apt-get install -y gcc-arm-none-eabi libnewlib-arm-none-eabi qemu-system-arm)")
+        return 2
+    specs = args.specs or sorted((REPO / "specs").glob("*.yaml"))
+    gcc = _check(["arm-none-eabi-gcc", "-dumpversion"]).strip()
+    qemu = _check(["qemu-system-arm", "--version"]).splitlines()[0]
+    print(f"Cortex-M4F float build (arm-none-eabi-gcc {gcc}, {' '.join(CFLAGS)}), "
+          f"self-tests on {qemu}, mps2-an386")
+    results = []
+    for spec in specs:
+        res = run_spec(spec.resolve(), args.out.resolve())
+        results.append(res)
+        print(res.line(), flush=True)
+    if args.json:
+        args.json.write_text(json.dumps([asdict(r) for r in results], indent=2) + "\n")
+    failed = [r for r in results if not r.ok]
+    print(f"{len(results) - len(failed)} of {len(results)} specs passed")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
