@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test install generated bench clean
+.PHONY: demo test install generated bench embedded clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -26,6 +26,11 @@ test: $(STAMP)
 # Regenerate the committed golden output after a reviewed template change.
 generated: $(STAMP)
 	for s in specs/*.yaml; do $(BIN)/gdnmpc-gen compile $$s -o generated/$$(basename $$s .yaml) || exit 1; done
+
+# Every spec's float self-test on a Cortex-M4F under QEMU, with code size and stack
+# (needs gcc-arm-none-eabi, libnewlib-arm-none-eabi, qemu-system-arm; see docs/embedded.md).
+embedded: $(STAMP)
+	$(BIN)/python tools/embedded.py
 
 bench: $(STAMP)
 	$(BIN)/python bench/derivation.py

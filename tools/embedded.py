@@ -239,6 +239,26 @@ def measure_step_stack(ci: Path, name: str, elf: Path | None = None,
     return worst_stack(g, f"{name}_controller_step", leaves)
 
 
+def link_firmware(objects: list[Path], elf: Path) -> Path:
+    """objects + startup.c + newlib/librdimon -> an ELF QEMU's mps2-an386 boots from 0."""
+    startup = elf.parent / "startup.o"
+    _check(["arm-none-eabi-gcc", *CFLAGS, "-c", HERE / "startup.c", "-o", startup])
+    _check(["arm-none-eabi-gcc", *ARCH, "--specs=rdimon.specs", "-nostartfiles",
+            "-T", HERE / "mps2_an386.ld", "-Wl,--gc-sections", startup, *objects, "-o", elf])
+    return elf
+
+
+def run_on_qemu(elf: Path, timeout: float = QEMU_TIMEOUT) -> tuple[int, str]:
+    """(exit status of main, semihosting output); newlib's exit reports the status through
+    SYS_EXIT_EXTENDED, so QEMU exits with it. A timeout is status -1."""
+    try:
+        proc = _run([*QEMU, elf], timeout=timeout)
+    except subprocess.TimeoutExpired as e:
+        out = e.stdout.decode() if isinstance(e.stdout, bytes) else (e.stdout or "")
+        return -1, out + f"\n(timed out after {timeout} s)"
+    return proc.returncode, proc.stdout + proc.stderr
+
+
 def run_spec(spec: Path, out: Path) -> Result:
     res = Result(spec=spec.stem)
     t0 = time.monotonic()
@@ -253,21 +273,17 @@ def run_spec(spec: Path, out: Path) -> Result:
                 "-c", c_dir / f"{name}.c", "-o", obj], cwd=work)
         _check(["arm-none-eabi-gcc", *CFLAGS, float_flag, f"-I{c_dir}", "-c", c_dir / f"test_{name}.c",
                 "-o", work / f"test_{name}.o"], cwd=work)
-        _check(["arm-none-eabi-gcc", *CFLAGS, "-c", HERE / "startup.c", "-o", work / "startup.o"], cwd=work)
-        elf = work / f"test_{name}.elf"
-        _check(["arm-none-eabi-gcc", *ARCH, "--specs=rdimon.specs", "-nostartfiles",
-                "-T", HERE / "mps2_an386.ld", "-Wl,--gc-sections", work / "startup.o",
-                work / f"test_{name}.o", obj, "-o", elf], cwd=work)
+        elf = link_firmware([work / f"test_{name}.o", obj], work / f"test_{name}.elf")
         res.text, res.data, res.bss = size_of(obj)
         res.undefined = sorted(l.split()[-1] for l in _check(["arm-none-eabi-nm", "-u", obj]).splitlines())
         res.stack, res.stack_path = measure_step_stack(work / f"{name}.ci", name, elf)
         res.stack_bound = stack_bound(c_dir, name, work, flags=[*CFLAGS, float_flag])
-        proc = _run([*QEMU, elf], timeout=QEMU_TIMEOUT)
-        (work / "qemu.log").write_text(proc.stdout + proc.stderr)
-        m = SELFTEST_OK.search(proc.stdout)
+        rc, stdout = run_on_qemu(elf)
+        (work / "qemu.log").write_text(stdout)
+        m = SELFTEST_OK.search(stdout)
         problems = []
-        if proc.returncode != 0 or not m or m.group(2) != "0":
-            problems.append(f"self-test exit {proc.returncode}: {proc.stdout.strip()[-300:]}")
+        if rc != 0 or not m or m.group(2) != "0":
+            problems.append(f"self-test exit {rc}: {stdout.strip()[-300:]}")
         else:
             res.tests = int(m.group(1))
         if res.stack > res.stack_bound:
