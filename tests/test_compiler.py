@@ -30,7 +30,7 @@ def test_every_file_has_the_header_and_the_manifest_hashes_them():
     program = PROGRAMS["damped_series"]()
     files = emit.render(program)
     assert sorted(files) == ["c/CMakeLists.txt", "c/Makefile", "c/README.md", "c/damped_series.c", "c/damped_series.h",
-                             "c/test_damped_series.c", "manifest.json", "python/damped_series.py"]
+                             "c/damped_series.hpp", "c/test_damped_series.c", "manifest.json", "python/damped_series.py"]
     sha = hashlib.sha256(b"damped_series.yaml").hexdigest()
     for path, data in files.items():
         if path == "manifest.json":

@@ -238,6 +238,7 @@ def context(program: ir.Program) -> dict:
 TARGET = Target("c", context, (
     ("c/header.h.j2", "c/{name}.h"),
     ("c/source.c.j2", "c/{name}.c"),
+    ("c/wrapper.hpp.j2", "c/{name}.hpp"),
     ("c/test.c.j2", "c/test_{name}.c"),
     ("c/Makefile.j2", "c/Makefile"),
     ("c/CMakeLists.txt.j2", "c/CMakeLists.txt"),
