@@ -218,11 +218,19 @@ def test_make_embedded_passes_every_spec(tmp_path, capsys):
         assert 1000 < r["text"] < 8000, s                      # a few KiB of Thumb-2
         assert set(r["undefined"]) <= {"memset", "memmove", "memcpy"}, s   # no libm
         assert r["stack"] <= r["stack_bound"], s
+        assert r["stack_painted"] <= r["stack"], s               # what the run used, at most the static figure
+        program = spec_program(s)
+        coef = (program.series_order + 1) * program.nu if program.algorithm == "series" else 0
+        # lam, x_prev, u, [coef,] step_size in float, and the int started
+        assert r["state"] == (2 * program.nx + program.nu + coef + 1) * 4 + 4, s
         assert r["stack_path"][0] == f"{r['name']}_controller_step"
         terms = emit_c.step_stack(spec_program(s))
         assert r["stack_bound"] == terms["reals"] * 4 + terms["frames"] * terms["words"] * 4
     # Algorithm 2 carries the series arrays through the kernel: the deepest stack
     pend = results["damped_pendulum"]
     assert pend["stack_path"][-2:] == ["damped_pendulum_series_kernel", "memset"]
+    assert pend["stack_painted"] > 0 and results["quadrotor_attitude"]["stack_painted"] > 0
+    assert {s: r["state"] for s, r in results.items()} == {
+        "coupled_tanks": 32, "damped_pendulum": 56, "quadrotor_attitude": 52}
     assert pend["stack"] > max(results["quadrotor_attitude"]["stack"], results["coupled_tanks"]["stack"])
     assert elapsed < 60

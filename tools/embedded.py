@@ -17,7 +17,10 @@ assembly without .su files: they are measured from the linked self-test's disass
 bytes of every push/vpush/stmdb/sub sp in the function, summed over the whole function, so
 branches count as if all taken) and must be leaves (no bl/blx). A callee that can be
 measured neither way makes the spec FAIL. The bound is read from the header for the target
-ABI by compiling `char probe[<NAME>_STEP_STACK_BYTES];` and reading its size with nm.
+ABI by compiling `char probe[<NAME>_STEP_STACK_BYTES];` and reading its size with nm (the
+controller state, sizeof(<name>_controller_t), the same way). As a cross-check of the static
+figure, a second firmware paints 16 KiB below the stack pointer, calls controller_step three
+times and reports the deepest word it changed; painted > static also makes the spec FAIL.
 
 Usage: python tools/embedded.py [--out DIR] [--json FILE] [SPEC ...]   (exit 1 on any FAIL)
 """
@@ -185,6 +188,8 @@ class Result:
     stack: int = 0
     stack_bound: int = 0
     stack_path: list = field(default_factory=list)
+    stack_painted: int = 0
+    state: int = 0
     undefined: list = field(default_factory=list)
     seconds: float = 0.0
     error: str = ""
@@ -193,8 +198,9 @@ class Result:
         if not self.name:
             return f"FAIL {self.spec}: {self.error}"
         verdict = "PASS" if self.ok else "FAIL"
-        s = (f"{verdict} {self.name:<20} text {self.text:6d}  data {self.data:3d}  bss {self.bss:3d}  "
-             f"step stack {self.stack:5d} <= {self.stack_bound:5d} B  self-test {self.tests} checks")
+        s = (f"{verdict} {self.name:<20} text {self.text:5d}  data {self.data}  bss {self.bss}  "
+             f"state {self.state:3d}  step stack {self.stack:4d} (painted {self.stack_painted:4d}) "
+             f"<= {self.stack_bound:4d} B  self-test {self.tests} checks")
         return s + (f"  ({self.error})" if self.error else "")
 
 
@@ -213,18 +219,91 @@ def size_of(obj: Path, size_tool: str = "arm-none-eabi-size") -> tuple[int, int,
     return text, data, bss
 
 
-def stack_bound(c_dir: Path, name: str, work: Path, cc: str = "arm-none-eabi-gcc",
-                nm: str = "arm-none-eabi-nm", flags: list | None = None) -> int:
-    """<NAME>_STEP_STACK_BYTES as the target's compiler evaluates it."""
-    probe = work / "stack_probe.c"
-    probe.write_text(f'#include "{name}.h"\nchar {name}_stack_probe[{name.upper()}_STEP_STACK_BYTES];\n')
-    obj = work / "stack_probe.o"
+def probe_size(c_dir: Path, name: str, expr: str, work: Path, cc: str = "arm-none-eabi-gcc",
+               nm: str = "arm-none-eabi-nm", flags: list | None = None) -> int:
+    """The value of a constant expression of the generated header as the target's compiler
+    evaluates it: the size of `char probe[expr]`, read with nm."""
+    probe = work / "probe.c"
+    probe.write_text(f'#include "{name}.h"\nchar {name}_probe[{expr}];\n')
+    obj = work / "probe.o"
     _check([cc, *(CFLAGS if flags is None else flags), f"-I{c_dir}", "-c", probe, "-o", obj])
     for line in _check([nm, "-S", obj]).splitlines():
         parts = line.split()
-        if parts[-1] == f"{name}_stack_probe":
+        if parts[-1] == f"{name}_probe":
             return int(parts[1], 16)
-    raise RuntimeError("stack probe symbol not found")
+    raise RuntimeError("probe symbol not found")
+
+
+def stack_bound(c_dir: Path, name: str, work: Path, cc: str = "arm-none-eabi-gcc",
+                nm: str = "arm-none-eabi-nm", flags: list | None = None) -> int:
+    """<NAME>_STEP_STACK_BYTES for the target ABI."""
+    return probe_size(c_dir, name, f"{name.upper()}_STEP_STACK_BYTES", work, cc, nm, flags)
+
+
+# Stack painting on the target: fill 16 KiB below the stack pointer with a pattern, call
+# controller_step through a volatile function pointer (so it is a real call), and find the
+# lowest word it changed. Two steps: the first (x_o = x_meas) and a later one.
+PAINT = r"""
+#include "{p}.h"
+
+#include <stdio.h>
+
+#define WORDS 4096u
+#define PATTERN 0xA5C3E187ul
+
+static {p}_controller_t ctl;
+static int (*volatile step)({p}_controller_t *, const {p}_real_t *, const {p}_real_t *, {p}_real_t *) =
+    {p}_controller_step;
+
+static unsigned long painted_call(const {p}_real_t *x, const {p}_real_t *r, {p}_real_t *u, int *rc)
+{{
+    volatile unsigned long *sp, *w;
+    __asm__ volatile("mov %0, sp" : "=r"(sp));
+    for (w = sp - WORDS; w < sp; ++w) {{
+        *w = PATTERN;
+    }}
+    *rc = step(&ctl, x, r, u);
+    for (w = sp - WORDS; w < sp && *w == PATTERN; ++w) {{
+    }}
+    return (unsigned long)(sp - w) * sizeof *w;
+}}
+
+int main(void)
+{{
+    static const {p}_real_t x_bar[{P}_NX] = {P}_X_BAR;
+    {p}_real_t x[{P}_NX], r[{P}_NX], u[{P}_NU];
+    unsigned long used, most = 0;
+    int i, k, rc, bad = 0;
+    bad |= {p}_controller_init(&ctl, NULL);
+    for (k = 0; k < 3; ++k) {{
+        for (i = 0; i < {P}_NX; ++i) {{
+            x[i] = x_bar[i] + {P}_R(0.01) * ({p}_real_t)(i + k);
+            r[i] = x_bar[i] + {P}_R(0.02);
+        }}
+        used = painted_call(x, r, u, &rc);
+        bad |= rc;
+        if (used > most) {{
+            most = used;
+        }}
+    }}
+    printf("step stack painted %lu\n", most);
+    return bad != 0;
+}}
+"""
+
+
+def painted_stack(c_dir: Path, name: str, obj: Path, work: Path, float_flag: str) -> int:
+    """controller_step's stack as the target really uses it (QEMU, stack painting)."""
+    src = work / f"paint_{name}.c"
+    src.write_text(PAINT.format(p=name, P=name.upper()))
+    pobj = work / f"paint_{name}.o"
+    _check(["arm-none-eabi-gcc", *CFLAGS, float_flag, f"-I{c_dir}", "-c", src, "-o", pobj])
+    elf = link_firmware([pobj, obj], work / f"paint_{name}.elf")
+    rc, out = run_on_qemu(elf)
+    m = re.search(r"^step stack painted (\d+)$", out, re.M)
+    if rc != 0 or not m:
+        raise RuntimeError(f"stack painting run failed (exit {rc}): {out.strip()[-300:]}")
+    return int(m.group(1))
 
 
 def measure_step_stack(ci: Path, name: str, elf: Path | None = None,
@@ -278,6 +357,8 @@ def run_spec(spec: Path, out: Path) -> Result:
         res.undefined = sorted(l.split()[-1] for l in _check(["arm-none-eabi-nm", "-u", obj]).splitlines())
         res.stack, res.stack_path = measure_step_stack(work / f"{name}.ci", name, elf)
         res.stack_bound = stack_bound(c_dir, name, work, flags=[*CFLAGS, float_flag])
+        res.state = probe_size(c_dir, name, f"sizeof({name}_controller_t)", work, flags=[*CFLAGS, float_flag])
+        res.stack_painted = painted_stack(c_dir, name, obj, work, float_flag)
         rc, stdout = run_on_qemu(elf)
         (work / "qemu.log").write_text(stdout)
         m = SELFTEST_OK.search(stdout)
@@ -288,6 +369,8 @@ def run_spec(spec: Path, out: Path) -> Result:
             res.tests = int(m.group(1))
         if res.stack > res.stack_bound:
             problems.append(f"stack {res.stack} > {name.upper()}_STEP_STACK_BYTES = {res.stack_bound}")
+        if res.stack_painted > res.stack:
+            problems.append(f"painted stack {res.stack_painted} > static {res.stack}: the call graph missed a frame")
         libm = [u for u in res.undefined if u not in ("memset", "memmove", "memcpy")]
         if libm:
             problems.append(f"controller needs {', '.join(libm)}")
