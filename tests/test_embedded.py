@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from gdnmpc_gen import compiler, ir
+from gdnmpc_gen import compiler, emit, ir
 from gdnmpc_gen.emit import c as emit_c
 
 REPO = Path(__file__).resolve().parents[1]
@@ -117,15 +117,32 @@ def test_step_stack_terms_by_hand():
         reals=5 + live_temps(pend, "descent") + 7 + 1 + 28 + 7 * nt + 1, frames=4, words=32)
 
 
+def host_program(key: str) -> ir.Program:
+    """`spec:<stem>`, a hand-built fixture of ir_fixtures, or `random:<seed>`."""
+    from ir_fixtures import program_for, random_program
+    if key.startswith("random:"):
+        seed = int(key.split(":")[1])
+        return random_program(seed, "series" if seed % 2 else "simplified")
+    return program_for(key)
+
+
+HOST_KEYS = [f"spec:{s}" for s in IDS] + ["damped", "damped_series", "linear3", "linear3_simple"] + \
+    [f"random:{seed}" for seed in range(6)]
+
+
 @pytest.fixture(scope="module")
 def generated(tmp_path_factory):
-    out = {}
-    for spec in SPEC_FILES:
-        d = tmp_path_factory.mktemp(spec.stem).resolve() / "out"
-        compiler.compile_spec(spec, d)
-        (header,) = sorted((d / "c").glob("*.h"))
-        out[spec.stem] = (d / "c", header.stem)
-    return out
+    """key -> (DIR/c, name, program), rendered on first use."""
+    cache = {}
+
+    def get(key):
+        if key not in cache:
+            program = host_program(key)
+            d = tmp_path_factory.mktemp(key.replace(":", "_")).resolve() / "out"
+            compiler.write_atomic(emit.render(program), d)
+            cache[key] = (d / "c", program.name, program)
+        return cache[key]
+    return get
 
 
 PLANTED = """
@@ -166,11 +183,12 @@ HOST_FLAGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic"]
 
 @needs_gcc
 @pytest.mark.parametrize("variant", ["-O0 double", "-O2 double", "-O0 float", "-O2 float"])
-@pytest.mark.parametrize("spec", IDS)
-def test_step_stack_within_bound_on_host(generated, spec, variant, tmp_path):
-    """x86-64: the same measurement (no memset/memmove calls: loop distribution off, so
-    the call graph is closed) against the macro as the host compiler evaluates it."""
-    c_dir, name = generated[spec]
+@pytest.mark.parametrize("key", HOST_KEYS)
+def test_step_stack_within_bound_on_host(generated, key, variant, tmp_path):
+    """x86-64, every spec, the hand-built IR fixtures and random programs: the same
+    measurement (no memset/memmove calls: loop distribution off, so the call graph is
+    closed) against the macro as the host compiler evaluates it."""
+    c_dir, name, program = generated(key)
     opt, prec = variant.split()
     flags = [*HOST_FLAGS, opt] + ([f"-D{name.upper()}_USE_FLOAT"] if prec == "float" else [])
     subprocess.run(["gcc", *flags, "-fno-tree-loop-distribute-patterns", "-fstack-usage",
@@ -178,11 +196,13 @@ def test_step_stack_within_bound_on_host(generated, spec, variant, tmp_path):
                    capture_output=True)
     stack, path = embedded.measure_step_stack(tmp_path / f"{name}.ci", name)
     bound = embedded.stack_bound(c_dir, name, tmp_path, cc="gcc", nm="nm", flags=flags)
-    terms = emit_c.step_stack(spec_program(spec))
+    terms = emit_c.step_stack(program)
     real = 4 if prec == "float" else 8
     assert bound == terms["reals"] * real + terms["frames"] * terms["words"] * 8
     assert path[0] == f"{name}_controller_step"
-    assert 0 < stack <= bound, (stack, bound, path)
+    assert stack <= bound, (stack, bound, path)
+    if opt == "-O0":     # nothing kept in registers: the step's own arrays at least
+        assert stack >= (2 * program.nx + program.nu) * real
 
 
 # ---------------------------------------------------------------------------------------
