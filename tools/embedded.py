@@ -51,7 +51,14 @@ QEMU_TIMEOUT = 30.0
 
 
 def missing_tools() -> list[str]:
-    return [t for t in TOOLS if shutil.which(t) is None]
+    """Tools (and newlib's semihosting specs) not found; empty when everything is there."""
+    missing = [t for t in TOOLS if shutil.which(t) is None]
+    if "arm-none-eabi-gcc" not in missing:
+        specs = subprocess.run(["arm-none-eabi-gcc", "-print-file-name=rdimon.specs"], capture_output=True,
+                               text=True).stdout.strip()
+        if not Path(specs).is_file():
+            missing.append("newlib (rdimon.specs)")
+    return missing
 
 
 def _run(cmd: list, cwd: Path | None = None, timeout: float = 120.0) -> subprocess.CompletedProcess:
