@@ -138,11 +138,13 @@ def compile(spec: Path, out_dir: Path | None) -> None:  # noqa: A001 - the comma
 @click.option("--json", "as_json", is_flag=True, help="print the report as JSON")
 @click.option("--report", "report_dir", type=click.Path(file_okay=False, path_type=Path),
               help="write a report (plots, JSON) into this directory")
+@click.option("--junit", "junit_file", type=click.Path(dir_okay=False, path_type=Path),
+              help="also write the checks as JUnit XML to this file (for CI test reports)")
 @click.option("--seed", type=int, default=None, help="override validation.seed")
 @click.option("--samples", type=click.IntRange(min=1), default=None,
               help="override validation.samples")
-def validate(spec: Path, as_json: bool, report_dir: Path | None, seed: int | None,
-             samples: int | None) -> None:
+def validate(spec: Path, as_json: bool, report_dir: Path | None, junit_file: Path | None,
+             seed: int | None, samples: int | None) -> None:
     """Check generated code against a CasADi reference; exit 1 on a miss."""
     module = _lazy("validate", "validate")
     command = getattr(module, "command", None)
@@ -150,7 +152,7 @@ def validate(spec: Path, as_json: bool, report_dir: Path | None, seed: int | Non
         _fail("validate: not implemented yet")
     try:
         code = command(spec, as_json=as_json, report_dir=report_dir, seed=seed,
-                       samples=samples)
+                       samples=samples, junit=junit_file)
     except GdnmpcError as exc:
         _fail(str(exc))
     sys.exit(int(code))

@@ -54,12 +54,13 @@ def _progress(enabled: bool):
 
 
 def command(spec_path, *, as_json: bool = False, report_dir=None, seed=None, samples=None,
-            generated_dir=None, progress: bool = True) -> int:
+            generated_dir=None, progress: bool = True, junit=None) -> int:
     """Run every check; exit code 0 all pass, 1 any check fails, 2 bad spec.
 
     `generated_dir` validates an existing output directory (DIR/python/<name>.py and
     DIR/c/<name>.c) instead of compiling the spec afresh: the hook the tests use to
-    show that a deliberately broken controller is caught."""
+    show that a deliberately broken controller is caught. `junit` is a file to write the
+    checks to as JUnit XML (report.junit)."""
     from . import checks, report
     from ..spec import load_spec
 
@@ -109,6 +110,8 @@ def command(spec_path, *, as_json: bool = False, report_dir=None, seed=None, sam
             results = checks.run_all(ctx)
     doc = report.summary(model, results, seconds=time.perf_counter() - t0,
                          generated_dir=None if generated_dir is None else str(generated_dir))
+    if junit is not None:
+        report.write_junit(junit, doc)
     if report_dir is not None:
         written = report.write_report(report_dir, doc, results)
         say.done()

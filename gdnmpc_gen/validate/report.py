@@ -146,3 +146,65 @@ def write_report(report_dir, doc: dict, results: list[dict]) -> list[Path]:
         fig.savefig(written[-1], dpi=100)
         plt.close(fig)
     return written
+
+
+# --- JUnit XML ----------------------------------------------------------------------
+
+def _junit_num(x: Any) -> str:
+    """A figure or tolerance for a JUnit message: %.3e, or the text of inf/nan."""
+    if isinstance(x, bool) or not isinstance(x, (int, float)):
+        return str(x)
+    return _fmt(float(x))
+
+
+def junit(doc: dict) -> str:
+    """The summary document (see `summary`) as JUnit XML.
+
+    One <testsuite> named after the spec, one <testcase> per check (classname
+    `gdnmpc_validate.<name>`), the figure and tolerance in the <system-out> of every case
+    and in the `message` of a <failure> element for each failed check, so GitLab, Jenkins
+    and GitHub test reporters show what was measured against what bound."""
+    import xml.etree.ElementTree as ET
+
+    checks = doc["checks"]
+    nfail = sum(not c["passed"] for c in checks)
+    seconds = f"{float(doc.get('seconds', 0.0)):.3f}"
+    root = ET.Element("testsuites", {"name": "gdnmpc-gen validate", "tests": str(len(checks)),
+                                     "failures": str(nfail), "errors": "0", "time": seconds})
+    suite = ET.SubElement(root, "testsuite", {
+        "name": str(doc["name"]), "tests": str(len(checks)), "failures": str(nfail),
+        "errors": "0", "skipped": "0", "time": seconds})
+    props = ET.SubElement(suite, "properties")
+    for k in ("spec", "name", "generated_dir"):
+        if doc.get(k) is not None:
+            ET.SubElement(props, "property", {"name": k, "value": str(doc[k])})
+    for c in checks:
+        case = ET.SubElement(suite, "testcase", {"classname": f"gdnmpc_validate.{doc['name']}",
+                                                 "name": str(c["name"])})
+        fig, tol = _junit_num(c["figure"]), _junit_num(c["tolerance"])
+        verdict = "PASS" if c["passed"] else "FAIL"
+        text = f"{c['name']}: figure {fig}, tolerance {tol}: {verdict}"
+        if c.get("note"):
+            text += f"; {c['note']}"
+        figures = c.get("figures") or {}
+        details = "\n".join(f"{k} = {v}" for k, v in figures.items()
+                            if not isinstance(v, (list, dict)))
+        if not c["passed"]:
+            fail = ET.SubElement(case, "failure", {
+                "message": f"check {c['name']} failed: figure {fig}, tolerance {tol}"
+                           + (f"; {c['note']}" if c.get("note") else ""),
+                "type": "ValidationCheckFailed"})
+            fail.text = text + ("\n" + details if details else "")
+        out = ET.SubElement(case, "system-out")
+        out.text = text + ("\n" + details if details else "")
+    ET.indent(root)
+    return ('<?xml version="1.0" encoding="UTF-8"?>\n'
+            + ET.tostring(root, encoding="unicode") + "\n")
+
+
+def write_junit(path, doc: dict) -> Path:
+    """Write `junit(doc)` to `path` (parent directories are created)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(junit(doc), encoding="utf-8")
+    return p
