@@ -16,6 +16,7 @@ from . import __version__
 from .errors import GdnmpcError
 
 STARTER = """\
+{modeline}
 # gdnmpc-gen spec: xdot = F(x) + G(x) u, written here in the f: form.
 # Check it with `gdnmpc-gen check {file}`, compile with `gdnmpc-gen compile {file}`.
 name: {name}                  # [a-z][a-z0-9_]*: prefixes every generated symbol
@@ -97,12 +98,19 @@ def check(spec: Path) -> None:
 @click.argument("name")
 @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path),
               help="file to write (default NAME.yaml)")
-def init(name: str, output: Path | None) -> None:
+@click.option("--schema", "schema_at", default=None, metavar="PATH_OR_URL",
+              help="where the spec's `# yaml-language-server: $schema=` line points (default "
+                   "gdnmpc-spec.schema.json next to the spec, written there if absent)")
+def init(name: str, output: Path | None, schema_at: str | None) -> None:
     """Write a commented starter spec called NAME (never overwrites)."""
+    from . import schema as schema_mod
     if not re.fullmatch(r"[a-z][a-z0-9_]{0,39}", name):
         _fail(f"init: NAME {name!r} must match [a-z][a-z0-9_]* (at most 40 characters)")
+    if schema_at is not None and (not schema_at.strip() or any(c in schema_at for c in "\r\n")):
+        _fail("init: --schema must be a path or URL on one line")
     out = output or Path(f"{name}.yaml")
-    text = STARTER.format(name=name, file=out)
+    text = STARTER.format(name=name, file=out,
+                          modeline=schema_mod.modeline(schema_at or schema_mod.DEFAULT_FILE))
     from .spec import load_spec_text
     try:
         load_spec_text(text, str(out))
@@ -116,6 +124,33 @@ def init(name: str, output: Path | None) -> None:
     except OSError as exc:
         _fail(f"init: cannot write {out}: {exc.strerror}")
     click.echo(f"wrote {out}")
+    if schema_at is None:
+        sfile = out.parent / schema_mod.DEFAULT_FILE
+        try:
+            with open(sfile, "x", encoding="utf-8") as fh:
+                fh.write(schema_mod.text())
+            click.echo(f"wrote {sfile}")
+        except FileExistsError:
+            pass   # an existing schema (maybe from another version) is the user's to refresh
+        except OSError as exc:
+            _fail(f"init: cannot write {sfile}: {exc.strerror}")
+
+
+@main.command()
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path),
+              help="file to write (default: standard output)")
+def schema(output: Path | None) -> None:
+    """Print (or write) the JSON Schema (draft 2020-12) of a spec, for editors and CI."""
+    from . import schema as schema_mod
+    text = schema_mod.text()
+    if output is None:
+        click.echo(text, nl=False)
+        return
+    try:
+        output.write_text(text, encoding="utf-8")
+    except OSError as exc:
+        _fail(f"schema: cannot write {output}: {exc.strerror}")
+    click.echo(f"wrote {output}")
 
 
 @main.command()

@@ -36,19 +36,111 @@ MAX_SPEC_NAME_CHARS = 40
 MAX_SAMPLES = 100_000
 MAX_NMPC_HORIZON = 1000
 
-TOP_KEYS = ("name", "description", "states", "inputs", "parameters", "dynamics", "cost",
-            "expansion", "series", "controller", "validation")
-SECTION_KEYS = {
-    "dynamics": ("F", "G", "f"),
-    "cost": ("Q", "R", "Q_f"),
-    "expansion": ("order", "point"),
-    "series": ("order",),
-    "controller": ("sample_time", "step_size", "tolerance", "max_iterations", "algorithm"),
-    "validation": ("radius", "samples", "seed", "duration", "reference", "tolerances",
-                   "nmpc_horizon"),
-}
-REQUIRED_TOP = ("name", "states", "inputs", "dynamics", "cost", "expansion", "series",
-                "controller")
+# --- the key table: what the loader accepts, and what `gdnmpc-gen schema` emits ------
+#
+# Every key of a spec, its kind, whether it is required, its default and its range live
+# here once. The loader reads the known/required keys, integer ranges, defaults and
+# choices from this table (`KEY[...]`), and `schema.py` generates the JSON Schema from the
+# same rows, so the two cannot drift. Kinds (their JSON Schema is in schema.py):
+#   spec_name    [a-z][a-z0-9_]*, at most MAX_SPEC_NAME_CHARS, not a keyword
+#   text         free text
+#   names        list of lo..hi unique names (the name rules of _check_name)
+#   constants    mapping name -> number or constant expression (parameters)
+#   expressions  mapping name -> expression, in order (definitions)
+#   section      mapping of the keys below it
+#   expr_list    list of expressions
+#   expr_rows    list of rows (lists) of expressions
+#   weight       list of constants (diagonal) or list of rows of constants
+#   const_list   list of constants
+#   integer      YAML integer lo..hi
+#   positive     constant > 0
+#   nonnegative_or_list  constant >= 0, or a list of them
+#   choice       one of `choices`
+#   tolerances   mapping check name (one of `choices`) -> positive constant
+
+from dataclasses import dataclass as _dataclass
+
+
+@_dataclass(frozen=True)
+class Key:
+    path: str                 # dotted key path, e.g. "controller.sample_time"
+    kind: str
+    doc: str
+    required: bool = False
+    default: Any = None       # the value the loader uses when the key is absent
+    lo: Any = None            # integer range, or item count of `names`
+    hi: Any = None
+    choices: tuple = ()
+    label: str = ""           # how messages name the value, e.g. "expansion.order (N)"
+    hint: str = ""            # appended to the missing-required-key message
+
+    @property
+    def section(self) -> str:
+        return self.path.rpartition(".")[0]
+
+    @property
+    def name(self) -> str:
+        return self.path.rpartition(".")[2]
+
+
+KEYS: tuple[Key, ...] = (
+    Key("name", "spec_name", "prefixes every generated C symbol and names the Python module",
+        required=True),
+    Key("description", "text", "free text, copied into the generated headers", default=""),
+    Key("states", "names", "state names; n = len(states)", required=True, lo=1, hi=MAX_STATES),
+    Key("inputs", "names", "input names; m = len(inputs)", required=True, lo=1, hi=MAX_INPUTS),
+    Key("parameters", "constants", "name: number (or constant expression), substituted "
+        "exactly into every expression", default={}),
+    Key("dynamics", "section", "xdot = F(x) + G(x) u: either f, or F and G", required=True),
+    Key("dynamics.F", "expr_list", "n expressions of states and parameters"),
+    Key("dynamics.G", "expr_rows", "n rows of m expressions of states and parameters"),
+    Key("dynamics.f", "expr_list", "n expressions of states, inputs and parameters, affine "
+        "in the inputs; split by the tool into F + G u"),
+    Key("cost", "section", "weights of the quadratic cost", required=True),
+    Key("cost.Q", "weight", "n numbers (diagonal) or n rows of n; symmetric PSD",
+        required=True),
+    Key("cost.R", "weight", "m numbers (diagonal) or m rows of m; symmetric positive "
+        "definite", required=True),
+    Key("cost.Q_f", "weight", "final-state weight, n numbers or n rows of n; symmetric PSD; "
+        "default identity"),
+    Key("expansion", "section", "the Taylor expansion of F and G", required=True),
+    Key("expansion.order", "integer", "N, total Taylor degree of F and G", required=True,
+        lo=1, hi=MAX_TAYLOR_ORDER, label="expansion.order (N)", hint=" (N, the Taylor order)"),
+    Key("expansion.point", "const_list", "x-bar, n numbers; default zeros"),
+    Key("series", "section", "the power series of the PMP flow", required=True),
+    Key("series.order", "integer", "M, power-series terms", required=True, lo=1,
+        hi=MAX_SERIES_ORDER, label="series.order (M)", hint=" (M, the power-series terms)"),
+    Key("controller", "section", "settings of the generated controller", required=True),
+    Key("controller.sample_time", "positive", "Ts in seconds", required=True),
+    Key("controller.step_size", "positive", "mu, the gradient-descent step", required=True),
+    Key("controller.tolerance", "positive", "epsilon of the offline descent (Algorithm 1)",
+        default=1e-3),
+    Key("controller.max_iterations", "integer", "iteration cap of the offline descent",
+        default=100000, lo=1, hi=MAX_ITERATIONS_CAP, label="max_iterations"),
+    Key("controller.algorithm", "choice", "simplified: input held over the sample; series: "
+        "input power series", default="simplified", choices=ALGORITHMS),
+    Key("validation", "section", "how `gdnmpc-gen validate` checks the generated code",
+        default={}),
+    Key("validation.radius", "nonnegative_or_list", "half-width of the box of initial "
+        "states around x-bar: one number for all states or n numbers", default=0.1),
+    Key("validation.samples", "integer", "number of sample points", default=6, lo=1,
+        hi=MAX_SAMPLES, label="validation.samples"),
+    Key("validation.seed", "integer", "seed of the sampler", default=0, lo=0, hi=2 ** 32 - 1,
+        label="validation.seed"),
+    Key("validation.duration", "positive", "closed-loop horizon in seconds", default=1.0),
+    Key("validation.reference", "expr_list", "x_ref(t): n expressions of t and parameters"),
+    Key("validation.tolerances", "tolerances", "check name -> positive bound",
+        default={}, choices=VALIDATION_CHECKS),
+    Key("validation.nmpc_horizon", "integer", "steps of the NMPC baseline; default "
+        "max(20, 0.1 duration / Ts) capped at 60", lo=1, hi=MAX_NMPC_HORIZON,
+        label="validation.nmpc_horizon (NMPC baseline steps)"),
+)
+KEY: dict[str, Key] = {k.path: k for k in KEYS}
+
+TOP_KEYS = tuple(k.path for k in KEYS if not k.section)
+SECTION_KEYS = {s: tuple(k.name for k in KEYS if k.section == s)
+                for s in TOP_KEYS if KEY[s].kind == "section"}
+REQUIRED_TOP = tuple(k.path for k in KEYS if not k.section and k.required)
 
 C_KEYWORDS = frozenset("""
 auto break case char const continue default do double else enum extern float for goto if
@@ -191,11 +283,12 @@ def _check_name(ctx: _Ctx, name: Any, key: str, node) -> str:
     return name
 
 
-def _name_list(ctx: _Ctx, top: dict, section: str, cap: int) -> tuple[list[str], list]:
+def _name_list(ctx: _Ctx, top: dict, section: str) -> tuple[list[str], list]:
+    cap_lo, cap = KEY[section].lo, KEY[section].hi
     knode, vnode = top[section]
     items = ctx.sequence(vnode, section, what="names")
-    if not items:
-        raise ctx.error(section, vnode, f"{section} needs at least 1 name")
+    if len(items) < cap_lo:
+        raise ctx.error(section, vnode, f"{section} needs at least {cap_lo} name")
     if len(items) > cap:
         raise ctx.error(section, vnode, f"at most {cap} {section} are supported, "
                         f"got {len(items)}")
@@ -279,6 +372,29 @@ def _integer(ctx, node, key, lo: int, hi: int, what: str) -> int:
     if not lo <= value <= hi:
         raise ctx.error(key, node, f"{what} must be between {lo} and {hi}, got {value}")
     return value
+
+
+def _require(ctx: _Ctx, top: dict, section: str, sec: dict) -> None:
+    """The table's required keys of `section` are present."""
+    for k in KEYS:
+        if k.section == section and k.required and k.name not in sec:
+            raise ctx.error(k.path, top[section][0], f"missing required key {k.path!r}{k.hint}")
+
+
+def _int_key(ctx: _Ctx, sec: dict, path: str) -> int | None:
+    """An integer key with the table's range and default."""
+    k = KEY[path]
+    if k.name not in sec:
+        return k.default
+    return _integer(ctx, sec[k.name][1], path, k.lo, k.hi, k.label or path)
+
+
+def _positive_key(ctx: _Ctx, sec: dict, path: str, params: dict) -> float:
+    """A constant > 0 with the table's default."""
+    k = KEY[path]
+    if k.name not in sec:
+        return k.default
+    return _positive_float(ctx, sec[k.name][1], path, params)
 
 
 # --- matrices -----------------------------------------------------------------------
@@ -504,8 +620,8 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
             raise ctx.error("description", top["description"][1], "description must be text")
         description = d or ""
 
-    states, snodes = _name_list(ctx, top, "states", MAX_STATES)
-    inputs, inodes = _name_list(ctx, top, "inputs", MAX_INPUTS)
+    states, snodes = _name_list(ctx, top, "states")
+    inputs, inodes = _name_list(ctx, top, "inputs")
     n, m = len(states), len(inputs)
 
     # parameters
@@ -551,9 +667,7 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
 
     # cost
     cost = sections["cost"]
-    for k in ("Q", "R"):
-        if k not in cost:
-            raise ctx.error(f"cost.{k}", top["cost"][0], f"missing required key 'cost.{k}'")
+    _require(ctx, top, "cost", cost)
     Q = _weight(ctx, cost["Q"][1], "cost.Q", n, params, "Q")
     _definiteness(ctx, Q, "cost.Q", cost["Q"][1], "Q", strict=False)
     R = _weight(ctx, cost["R"][1], "cost.R", m, params, "R")
@@ -566,11 +680,8 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
 
     # expansion and series
     ex = sections["expansion"]
-    if "order" not in ex:
-        raise ctx.error("expansion.order", top["expansion"][0],
-                        "missing required key 'expansion.order' (N, the Taylor order)")
-    N = _integer(ctx, ex["order"][1], "expansion.order", 1, MAX_TAYLOR_ORDER,
-                 "expansion.order (N)")
+    _require(ctx, top, "expansion", ex)
+    N = _int_key(ctx, ex, "expansion.order")
     if "point" in ex:
         pts = ctx.sequence(ex["point"][1], "expansion.point", n, "numbers (one per state)")
         x_bar = tuple(_constant(ctx, nd, f"expansion.point[{i}]", params)[0]
@@ -578,30 +689,23 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
     else:
         x_bar = tuple(sp.Integer(0) for _ in range(n))
     se = sections["series"]
-    if "order" not in se:
-        raise ctx.error("series.order", top["series"][0],
-                        "missing required key 'series.order' (M, the power-series terms)")
-    M = _integer(ctx, se["order"][1], "series.order", 1, MAX_SERIES_ORDER, "series.order (M)")
+    _require(ctx, top, "series", se)
+    M = _int_key(ctx, se, "series.order")
 
     # controller
     co = sections["controller"]
-    for k in ("sample_time", "step_size"):
-        if k not in co:
-            raise ctx.error(f"controller.{k}", top["controller"][0],
-                            f"missing required key 'controller.{k}'")
-    ts = _positive_float(ctx, co["sample_time"][1], "controller.sample_time", params)
-    mu = _positive_float(ctx, co["step_size"][1], "controller.step_size", params)
-    eps = (_positive_float(ctx, co["tolerance"][1], "controller.tolerance", params)
-           if "tolerance" in co else 1e-3)
-    iters = (_integer(ctx, co["max_iterations"][1], "controller.max_iterations", 1,
-                      MAX_ITERATIONS_CAP, "max_iterations")
-             if "max_iterations" in co else 100000)
-    algorithm = "simplified"
+    _require(ctx, top, "controller", co)
+    ts = _positive_key(ctx, co, "controller.sample_time", params)
+    mu = _positive_key(ctx, co, "controller.step_size", params)
+    eps = _positive_key(ctx, co, "controller.tolerance", params)
+    iters = _int_key(ctx, co, "controller.max_iterations")
+    algo_key = KEY["controller.algorithm"]
+    algorithm = algo_key.default
     if "algorithm" in co:
         algorithm = ctx.scalar(co["algorithm"][1], "controller.algorithm")
-        if algorithm not in ALGORITHMS:
+        if algorithm not in algo_key.choices:
             raise ctx.error("controller.algorithm", co["algorithm"][1],
-                            f"algorithm must be one of {', '.join(ALGORITHMS)}, got "
+                            f"algorithm must be one of {', '.join(algo_key.choices)}, got "
                             f"{algorithm!r}")
     controller = ControllerSettings(ts, mu, eps, iters, algorithm)
 
@@ -616,7 +720,7 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
 
 
 def _validation(ctx: _Ctx, va: dict, n: int, params: dict, params_ast: dict):
-    radius: tuple[float, ...] = (0.1,) * n
+    radius: tuple[float, ...] = (KEY["validation.radius"].default,) * n
     if "radius" in va:
         node = va["radius"][1]
         if isinstance(node, yaml.SequenceNode):
@@ -626,12 +730,9 @@ def _validation(ctx: _Ctx, va: dict, n: int, params: dict, params_ast: dict):
         else:
             radius = (_positive_float(ctx, node, "validation.radius", params,
                                       strict=False),) * n
-    samples = (_integer(ctx, va["samples"][1], "validation.samples", 1, MAX_SAMPLES,
-                        "validation.samples") if "samples" in va else 6)
-    seed = (_integer(ctx, va["seed"][1], "validation.seed", 0, 2 ** 32 - 1,
-                     "validation.seed") if "seed" in va else 0)
-    duration = (_positive_float(ctx, va["duration"][1], "validation.duration", params)
-                if "duration" in va else 1.0)
+    samples = _int_key(ctx, va, "validation.samples")
+    seed = _int_key(ctx, va, "validation.seed")
+    duration = _positive_key(ctx, va, "validation.duration", params)
     reference = None
     if "reference" in va:
         items = ctx.sequence(va["reference"][1], "validation.reference", n,
@@ -651,13 +752,12 @@ def _validation(ctx: _Ctx, va: dict, n: int, params: dict, params_ast: dict):
         reference = tuple(refs)
     tols = []
     if "tolerances" in va:
-        tmap = ctx.mapping(va["tolerances"][1], "validation.tolerances", VALIDATION_CHECKS)
+        tmap = ctx.mapping(va["tolerances"][1], "validation.tolerances",
+                           KEY["validation.tolerances"].choices)
         for check, (_, tv) in tmap.items():
             tols.append((check, _positive_float(ctx, tv, f"validation.tolerances.{check}",
                                                 params)))
-    nmpc_horizon = (_integer(ctx, va["nmpc_horizon"][1], "validation.nmpc_horizon", 1,
-                             MAX_NMPC_HORIZON, "validation.nmpc_horizon (NMPC baseline steps)")
-                    if "nmpc_horizon" in va else None)
+    nmpc_horizon = _int_key(ctx, va, "validation.nmpc_horizon")
     return ValidationSettings(radius=radius, samples=samples, seed=seed, duration=duration,
                               reference=reference, tolerances=tuple(tols),
                               nmpc_horizon=nmpc_horizon)
