@@ -35,6 +35,9 @@ MAX_NAME_CHARS = 64
 MAX_SPEC_NAME_CHARS = 40
 MAX_SAMPLES = 100_000
 MAX_NMPC_HORIZON = 1000
+MAX_DEFINITIONS = 200
+MAX_INLINED_NODES = 4 * expr.MAX_NODES   # an expression after definitions are inlined
+MAX_INLINED_DEPTH = 2 * expr.MAX_DEPTH
 
 # --- the key table: what the loader accepts, and what `gdnmpc-gen schema` emits ------
 #
@@ -91,6 +94,10 @@ KEYS: tuple[Key, ...] = (
     Key("inputs", "names", "input names; m = len(inputs)", required=True, lo=1, hi=MAX_INPUTS),
     Key("parameters", "constants", "name: number (or constant expression), substituted "
         "exactly into every expression", default={}),
+    Key("definitions", "expressions", "name: expression of states, inputs, parameters and "
+        "earlier definitions, evaluated in order and inlined wherever the name is used "
+        "(dynamics, and constants and validation.reference when it uses parameters only)",
+        default={}, hi=MAX_DEFINITIONS),
     Key("dynamics", "section", "xdot = F(x) + G(x) u: either f, or F and G", required=True),
     Key("dynamics.F", "expr_list", "n expressions of states and parameters"),
     Key("dynamics.G", "expr_rows", "n rows of m expressions of states and parameters"),
@@ -188,6 +195,10 @@ class _Ctx:
     def __init__(self, filename: str, loader: _Loader):
         self.filename = filename
         self.loader = loader
+        # definitions: name -> AST with earlier definitions inlined (only states, inputs
+        # and parameters left); roles: name -> 'state' | 'input' | 'parameter'
+        self.definitions: dict[str, tuple] = {}
+        self.roles: dict[str, str] = {}
 
     def error(self, key: str | None, node_or_line, message: str) -> SpecError:
         line = node_or_line
@@ -311,11 +322,112 @@ def _ast(ctx: _Ctx, node, key: str) -> tuple:
 def _check_names(ctx: _Ctx, ast, key: str, node, allowed: dict[str, str], text) -> None:
     """allowed: name -> role, e.g. {'q0': 'state'}; unknown names list what is allowed."""
     for name in sorted(expr.names(ast)):
+        if name not in allowed and name in ctx.definitions:
+            dep = next((d for d in sorted(expr.names(ctx.definitions[name]))
+                        if allowed.get(d) != ctx.roles.get(d)), "?")
+            listed = ", ".join(sorted(allowed)) or "(none)"
+            raise ctx.error(key, node, f"definition {name!r} depends on {ctx.roles.get(dep, 'name')} "
+                            f"{dep!r}, which cannot appear here (in {_short(text)}); allowed "
+                            f"here: {listed}")
         if name not in allowed:
             listed = ", ".join(sorted(allowed)) or "(none)"
             raise ctx.error(key, node, f"unknown name {name!r} in {_short(text)}; allowed here: "
                             f"{listed} (plus pi and the functions "
                             f"{' '.join(expr.FUNCTIONS)})")
+
+
+def _with_definitions(ctx: _Ctx, allowed: dict[str, str]) -> dict[str, str]:
+    """`allowed` plus every definition that depends on allowed names only."""
+    out = dict(allowed)
+    for name, ast in ctx.definitions.items():
+        if name not in out and all(allowed.get(d) == ctx.roles.get(d) for d in expr.names(ast)):
+            out[name] = "definition"
+    return out
+
+
+def _inline(ctx: _Ctx, ast, key: str, node, text):
+    """`ast` with every definition replaced by its (already inlined) AST; the result is
+    bounded in nodes and depth, counted with multiplicity, so chains of definitions cannot
+    blow up the later stages."""
+    if not ctx.definitions or not (expr.names(ast) & ctx.definitions.keys()):
+        return ast
+    out = expr.substitute(ast, ctx.definitions)
+    size, depth = _tree_size(out)
+    if size > MAX_INLINED_NODES:
+        raise ctx.error(key, node, f"expression has more than {MAX_INLINED_NODES} nodes once "
+                        f"its definitions are inlined; in {_short(text)}")
+    if depth > MAX_INLINED_DEPTH:
+        raise ctx.error(key, node, f"expression is nested deeper than {MAX_INLINED_DEPTH} "
+                        f"levels once its definitions are inlined; in {_short(text)}")
+    return out
+
+
+def _tree_size(ast) -> tuple[int, int]:
+    """(nodes, depth) of an AST whose subtrees may be shared, without recursion."""
+    memo: dict[int, tuple[int, int]] = {}
+    stack = [(ast, False)]
+    while stack:
+        node, ready = stack.pop()
+        if id(node) in memo:
+            continue
+        kind = node[0]
+        kids = () if kind in ("num", "name", "pi") else (node[2] if kind == "call" else node[1:])
+        if not ready and kids:
+            stack.append((node, True))
+            stack.extend((k, False) for k in kids if id(k) not in memo)
+            continue
+        sizes = [memo[id(k)] for k in kids]
+        memo[id(node)] = (1 + sum(a for a, _ in sizes), 1 + max((b for _, b in sizes), default=0))
+    return memo[id(ast)]
+
+
+def _definitions(ctx: _Ctx, top: dict, states, inputs, params: dict, seen: dict) -> None:
+    """Parse `definitions:` in order into ctx.definitions (ASTs with earlier definitions
+    inlined). A definition may use states, inputs, parameters and earlier definitions;
+    where it may be used follows from what it depends on (see _with_definitions)."""
+    if "definitions" not in top:
+        return
+    dnode = top["definitions"][1]
+    if isinstance(dnode, yaml.ScalarNode) and ctx.scalar(dnode, "definitions") is None:
+        return
+    dmap = ctx.mapping(dnode, "definitions", None)
+    cap = KEY["definitions"].hi
+    if len(dmap) > cap:
+        raise ctx.error("definitions", top["definitions"][0],
+                        f"at most {cap} definitions are supported, got {len(dmap)}")
+    xs, us = state_symbols(len(states)), input_symbols(len(inputs))
+    env = dict(params)
+    env.update(zip(states, xs))
+    env.update(zip(inputs, us))
+    later = set(dmap)
+    for dname, (dk, dv) in dmap.items():
+        key = f"definitions.{dname}"
+        _check_name(ctx, dname, key, dk)
+        if dname == TIME_NAME:
+            raise ctx.error(key, dk, "definition name 't' is reserved for the time variable "
+                            "of validation.reference")
+        if dname in seen:
+            raise ctx.error(key, dk, f"duplicate name {dname!r}: already used in {seen[dname]}")
+        later.discard(dname)
+        ast = _ast(ctx, dv, key)
+        text = _text(ctx, dv, key)
+        used = expr.names(ast)
+        if dname in used:
+            raise ctx.error(key, dv, f"definition {dname!r} refers to itself in {_short(text)}")
+        ahead = sorted(used & later)
+        if ahead:
+            raise ctx.error(key, dv, f"definition {dname!r} uses {ahead[0]!r}, which is defined "
+                            f"after it (definitions are evaluated in order: move "
+                            f"{ahead[0]!r} above {dname!r})")
+        allowed = {p: "parameter" for p in params}
+        allowed.update({x: "state" for x in states})
+        allowed.update({u: "input" for u in inputs})
+        allowed.update({d: "definition" for d in ctx.definitions})
+        _check_names(ctx, ast, key, dv, allowed, text)
+        inlined = _inline(ctx, ast, key, dv, text)
+        _sympy(ctx, inlined, env, key, dv, text)
+        ctx.definitions[dname] = inlined
+        seen[dname] = key
 
 
 def _sympy(ctx: _Ctx, ast, env: dict, key: str, node, text) -> sp.Expr:
@@ -344,7 +456,9 @@ def _constant(ctx: _Ctx, node, key: str, params: dict, params_ast: dict | None =
     """A number or constant expression (of parameters and pi) -> (exact value, ast)."""
     ast = _ast(ctx, node, key)
     text = _text(ctx, node, key)
-    _check_names(ctx, ast, key, node, {p: "parameter" for p in params}, text)
+    _check_names(ctx, ast, key, node, _with_definitions(ctx, {p: "parameter" for p in params}),
+                 text)
+    ast = _inline(ctx, ast, key, node, text)
     value = _sympy(ctx, ast, params, key, node, text)
     try:
         num = complex(sp.N(value, 30))
@@ -471,11 +585,19 @@ def _dynamics(ctx, top, states, inputs, params, params_float):
                 raise ctx.error(key, node, f"input {name!r} cannot appear in {key.split('.')[1][0]}"
                                 f" ({_short(text)}); F and G depend on states and parameters only "
                                 "(write the whole right-hand side as f: to have it split)")
-        _check_names(ctx, ast, key, node, roles, text)
+            dep = sorted(expr.names(ctx.definitions.get(name, ("num", "0")))
+                         & set(inputs)) if roles is roles_x else []
+            if dep:
+                raise ctx.error(key, node, f"definition {name!r} uses input {dep[0]!r}, so it "
+                                f"cannot appear in {key.split('.')[1][0]} ({_short(text)}); F "
+                                "and G depend on states and parameters only (write the whole "
+                                "right-hand side as f: to have it split)")
+        _check_names(ctx, ast, key, node, _with_definitions(ctx, roles), text)
+        ast = _inline(ctx, ast, key, node, text)
         return ast, _sympy(ctx, ast, env_, key, node, text)
 
     common = {"parameters": dict(params_float), "states": list(states),
-              "inputs": list(inputs)}
+              "inputs": list(inputs), "definitions": dict(ctx.definitions)}
     if has_fg:
         for k in ("F", "G"):
             if k not in sec:
@@ -662,6 +784,9 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
                 raise ctx.error(key, nodes_[i], f"duplicate name {nm!r}: already used in "
                                 f"{seen[nm]}")
             seen[nm] = kind if kind == "parameters" else f"{kind}[{i}]"
+    ctx.roles = {**{p: "parameter" for p in params}, **{x: "state" for x in states},
+                 **{u: "input" for u in inputs}}
+    _definitions(ctx, top, states, inputs, params, seen)
 
     F, G, dyn_ast, origins = _dynamics(ctx, top, states, inputs, params, params_float)
 
@@ -738,7 +863,7 @@ def _validation(ctx: _Ctx, va: dict, n: int, params: dict, params_ast: dict):
         items = ctx.sequence(va["reference"][1], "validation.reference", n,
                              "expressions of t (one per state)")
         refs = []
-        allowed = {p: "parameter" for p in params}
+        allowed = _with_definitions(ctx, {p: "parameter" for p in params})
         allowed[TIME_NAME] = "time"
         env = dict(params)
         env[TIME_NAME] = sp.Symbol(TIME_NAME, real=True)
@@ -747,6 +872,7 @@ def _validation(ctx: _Ctx, va: dict, n: int, params: dict, params_ast: dict):
             ast = _ast(ctx, nd, key)
             text = _text(ctx, nd, key)
             _check_names(ctx, ast, key, nd, allowed, text)
+            ast = _inline(ctx, ast, key, nd, text)
             _sympy(ctx, ast, env, key, nd, text)
             refs.append(expr.substitute(ast, params_ast))
         reference = tuple(refs)

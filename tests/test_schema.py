@@ -58,6 +58,15 @@ def test_every_shipped_spec_validates(validator, path):
     assert errors(validator, data) == []
 
 
+DATA_SPECS = sorted((SPECS_DIR.parent / "tests" / "data").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("path", DATA_SPECS, ids=[p.stem for p in DATA_SPECS])
+def test_test_data_specs_with_definitions_validate(validator, path):
+    spec.load_spec(path)
+    assert errors(validator, yaml.safe_load(path.read_text())) == []
+
+
 def test_docs_example_and_starter_validate(validator):
     doc = (SPECS_DIR.parent / "docs" / "spec-format.md").read_text()
     blocks = re.findall(r"```yaml\n(.*?)```", doc, re.S)
@@ -122,6 +131,10 @@ MUTATIONS = [
     (("dynamics", "f"), DELETE, "dynamics", ("dynamics",)),
     (("controller", "step_size"), DELETE, "controller.step_size", ("controller",)),
     (("name",), DELETE, "name", ()),
+    (("definitions",), ["k1"], "definitions", ("definitions",)),
+    (("definitions",), {"int": "2*m"}, "definitions.int", ("definitions",)),
+    (("definitions",), {"k1": [1, 2]}, "definitions.k1", ("definitions", "k1")),
+    (("definitions",), {"k1": "m; import os"}, "definitions.k1", ("definitions", "k1")),
     (("validation", "samples"), 0, "validation.samples", ("validation", "samples")),
     (("validation", "radius"), -0.1, "validation.radius", ("validation", "radius")),
     (("validation", "reference"), "0.2*sin(t)", "validation.reference",
