@@ -71,7 +71,9 @@ def _kind(key: spec.Key) -> dict[str, Any]:
                                             {"not": {"const": spec.TIME_NAME}}]},
                 "additionalProperties": {"$ref": "#/$defs/constant"}}
     if k == "expressions":
-        return {"type": ["object", "null"], "propertyNames": {"$ref": "#/$defs/name"},
+        return {"type": ["object", "null"], "maxProperties": key.hi,
+                "propertyNames": {"allOf": [{"$ref": "#/$defs/name"},
+                                            {"not": {"const": spec.TIME_NAME}}]},
                 "additionalProperties": {"$ref": "#/$defs/expression"}}
     if k == "section":
         sub = [s for s in spec.KEYS if s.section == key.path]

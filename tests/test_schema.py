@@ -134,6 +134,8 @@ MUTATIONS = [
     (("definitions",), ["k1"], "definitions", ("definitions",)),
     (("definitions",), {"int": "2*m"}, "definitions.int", ("definitions",)),
     (("definitions",), {"k1": [1, 2]}, "definitions.k1", ("definitions", "k1")),
+    (("definitions",), {"t": "2*m"}, "definitions.t", ("definitions",)),
+    (("definitions",), {f"c{i}": i for i in range(201)}, "definitions", ("definitions",)),
     (("definitions",), {"k1": "m; import os"}, "definitions.k1", ("definitions", "k1")),
     (("validation", "samples"), 0, "validation.samples", ("validation", "samples")),
     (("validation", "radius"), -0.1, "validation.radius", ("validation", "radius")),
