@@ -13,6 +13,7 @@ import keyword
 import math
 import re
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -61,10 +62,7 @@ MAX_INLINED_DEPTH = 2 * expr.MAX_DEPTH
 #   choice       one of `choices`
 #   tolerances   mapping check name (one of `choices`) -> positive constant
 
-from dataclasses import dataclass as _dataclass
-
-
-@_dataclass(frozen=True)
+@dataclass(frozen=True)
 class Key:
     path: str                 # dotted key path, e.g. "controller.sample_time"
     kind: str
@@ -326,9 +324,9 @@ def _check_names(ctx: _Ctx, ast, key: str, node, allowed: dict[str, str], text) 
             dep = next((d for d in sorted(expr.names(ctx.definitions[name]))
                         if allowed.get(d) != ctx.roles.get(d)), "?")
             listed = ", ".join(sorted(allowed)) or "(none)"
-            raise ctx.error(key, node, f"definition {name!r} depends on {ctx.roles.get(dep, 'name')} "
-                            f"{dep!r}, which cannot appear here (in {_short(text)}); allowed "
-                            f"here: {listed}")
+            role = ctx.roles.get(dep, "name")
+            raise ctx.error(key, node, f"definition {name!r} depends on {role} {dep!r}, which "
+                            f"cannot appear here (in {_short(text)}); allowed here: {listed}")
         if name not in allowed:
             listed = ", ".join(sorted(allowed)) or "(none)"
             raise ctx.error(key, node, f"unknown name {name!r} in {_short(text)}; allowed here: "
@@ -585,8 +583,8 @@ def _dynamics(ctx, top, states, inputs, params, params_float):
                 raise ctx.error(key, node, f"input {name!r} cannot appear in {key.split('.')[1][0]}"
                                 f" ({_short(text)}); F and G depend on states and parameters only "
                                 "(write the whole right-hand side as f: to have it split)")
-            dep = sorted(expr.names(ctx.definitions.get(name, ("num", "0")))
-                         & set(inputs)) if roles is roles_x else []
+            dep = (sorted(expr.names(ctx.definitions[name]) & set(inputs))
+                   if roles is roles_x and name in ctx.definitions else [])
             if dep:
                 raise ctx.error(key, node, f"definition {name!r} uses input {dep[0]!r}, so it "
                                 f"cannot appear in {key.split('.')[1][0]} ({_short(text)}); F "

@@ -1,4 +1,6 @@
 # Uses definitions:; tests/test_definitions.py compiles it next to the hand-inlined twin
+# Not tuned for closed-loop validation (hover needs a large thrust at x-bar = 0): it is
+# here for the compile-equivalence test only.
 name: hexa
 description: Planar hexacopter, rotor thrusts as inputs
 states: [y, vy, z, vz, phi, p]
