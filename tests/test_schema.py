@@ -237,3 +237,21 @@ def test_init_points_editors_at_the_schema(tmp_path, validator):
     assert r.exit_code == 0
     assert (tmp_path / "arm.yaml").read_text().splitlines()[0] == \
         f"# yaml-language-server: $schema={url}"
+
+
+def test_verdicts_are_the_same_under_draft_07_semantics(validator):
+    """Editors' YAML language server validated with draft-07 semantics until 2026 ($ref
+    siblings ignored, $defs resolved as a plain JSON pointer). The schema keeps to
+    keywords that mean the same in both drafts: every shipped spec and every mutation gets
+    the same verdict, and errors at the same place, from a draft-07 validator."""
+    d7 = jsonschema.Draft7Validator(schema.schema())
+    instances = [yaml.safe_load(p.read_text()) for p in SPEC_FILES + DATA_SPECS]
+    for path, value, _key, _where in MUTATIONS:
+        bad = yaml.safe_load(BASE.read_text())
+        _set(bad, path, value)
+        instances.append(bad)
+    assert len(instances) == len(SPEC_FILES) + len(DATA_SPECS) + len(MUTATIONS)
+    for inst in instances:
+        e12, e7 = errors(validator, inst), errors(d7, inst)
+        assert bool(e12) == bool(e7)
+        assert [tuple(e.absolute_path) for e in e12] == [tuple(e.absolute_path) for e in e7]
