@@ -121,7 +121,10 @@ def _kind(key: spec.Key) -> dict[str, Any]:
 
 def _property(key: spec.Key) -> dict[str, Any]:
     out = {"description": key.doc + (" (required)" if key.required else "")}
-    out.update(_kind(key))
+    kind = _kind(key)
+    if "$ref" in kind:   # draft-07 readers ignore a $ref's siblings: keep the description
+        kind = {"allOf": [kind]}
+    out.update(kind)
     if key.default is not None and not key.required:
         out["default"] = key.default
     return out
