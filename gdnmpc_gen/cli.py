@@ -16,6 +16,7 @@ from . import __version__
 from .errors import GdnmpcError
 
 STARTER = """\
+{modeline}
 # gdnmpc-gen spec: xdot = F(x) + G(x) u, written here in the f: form.
 # Check it with `gdnmpc-gen check {file}`, compile with `gdnmpc-gen compile {file}`.
 name: {name}                  # [a-z][a-z0-9_]*: prefixes every generated symbol
@@ -87,8 +88,10 @@ def check(spec: Path) -> None:
     except GdnmpcError as exc:
         _fail(str(exc))
     form = "f" if "f" in (m.dynamics_ast or {}) else "F, G"
+    ndefs = len((m.dynamics_ast or {}).get("definitions") or {})
+    defs = f"{ndefs} definition{'s' if ndefs != 1 else ''}, " if ndefs else ""
     click.echo(f"{spec}: ok: {m.name}: {m.nx} states, {m.nu} inputs, "
-               f"{len(m.parameters)} parameters, dynamics {form}, N={m.taylor_order}, "
+               f"{len(m.parameters)} parameters, {defs}dynamics {form}, N={m.taylor_order}, "
                f"M={m.series_order}, Ts={m.controller.sample_time:g} s, "
                f"algorithm {m.controller.algorithm}")
     from .pmp import safe_step_size
@@ -105,12 +108,19 @@ def check(spec: Path) -> None:
 @click.argument("name")
 @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path),
               help="file to write (default NAME.yaml)")
-def init(name: str, output: Path | None) -> None:
+@click.option("--schema", "schema_at", default=None, metavar="PATH_OR_URL",
+              help="where the spec's `# yaml-language-server: $schema=` line points (default "
+                   "gdnmpc-spec.schema.json next to the spec, written there if absent)")
+def init(name: str, output: Path | None, schema_at: str | None) -> None:
     """Write a commented starter spec called NAME (never overwrites)."""
+    from . import schema as schema_mod
     if not re.fullmatch(r"[a-z][a-z0-9_]{0,39}", name):
         _fail(f"init: NAME {name!r} must match [a-z][a-z0-9_]* (at most 40 characters)")
+    if schema_at is not None and (not schema_at.strip() or any(c in schema_at for c in "\r\n")):
+        _fail("init: --schema must be a path or URL on one line")
     out = output or Path(f"{name}.yaml")
-    text = STARTER.format(name=name, file=out)
+    text = STARTER.format(name=name, file=out,
+                          modeline=schema_mod.modeline(schema_at or schema_mod.DEFAULT_FILE))
     from .spec import load_spec_text
     try:
         load_spec_text(text, str(out))
@@ -124,6 +134,33 @@ def init(name: str, output: Path | None) -> None:
     except OSError as exc:
         _fail(f"init: cannot write {out}: {exc.strerror}")
     click.echo(f"wrote {out}")
+    if schema_at is None:
+        sfile = out.parent / schema_mod.DEFAULT_FILE
+        try:
+            with open(sfile, "x", encoding="utf-8") as fh:
+                fh.write(schema_mod.text())
+            click.echo(f"wrote {sfile}")
+        except FileExistsError:
+            pass   # an existing schema (maybe from another version) is the user's to refresh
+        except OSError as exc:
+            _fail(f"init: cannot write {sfile}: {exc.strerror}")
+
+
+@main.command()
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path),
+              help="file to write (default: standard output)")
+def schema(output: Path | None) -> None:
+    """Print (or write) the JSON Schema (draft 2020-12) of a spec, for editors and CI."""
+    from . import schema as schema_mod
+    text = schema_mod.text()
+    if output is None:
+        click.echo(text, nl=False)
+        return
+    try:
+        output.write_text(text, encoding="utf-8")
+    except OSError as exc:
+        _fail(f"schema: cannot write {output}: {exc.strerror}")
+    click.echo(f"wrote {output}")
 
 
 @main.command()
@@ -146,13 +183,15 @@ def compile(spec: Path, out_dir: Path | None) -> None:  # noqa: A001 - the comma
 @click.option("--json", "as_json", is_flag=True, help="print the report as JSON")
 @click.option("--report", "report_dir", type=click.Path(file_okay=False, path_type=Path),
               help="write a report (plots, JSON) into this directory")
+@click.option("--junit", "junit_file", type=click.Path(dir_okay=False, path_type=Path),
+              help="also write the checks as JUnit XML to this file (for CI test reports)")
 @click.option("--seed", type=int, default=None, help="override validation.seed")
 @click.option("--samples", type=click.IntRange(min=1), default=None,
               help="override validation.samples")
 @click.option("--budget", type=click.FloatRange(min=0, min_open=True), default=None,
               help="override validation.budget: seconds each check may take")
-def validate(spec: Path, as_json: bool, report_dir: Path | None, seed: int | None,
-             samples: int | None, budget: float | None) -> None:
+def validate(spec: Path, as_json: bool, report_dir: Path | None, junit_file: Path | None,
+             seed: int | None, samples: int | None, budget: float | None) -> None:
     """Check generated code against a CasADi reference; exit 1 on a miss."""
     module = _lazy("validate", "validate")
     command = getattr(module, "command", None)
@@ -160,7 +199,7 @@ def validate(spec: Path, as_json: bool, report_dir: Path | None, seed: int | Non
         _fail("validate: not implemented yet")
     try:
         code = command(spec, as_json=as_json, report_dir=report_dir, seed=seed,
-                       samples=samples, budget=budget)
+                       samples=samples, budget=budget, junit=junit_file)
     except GdnmpcError as exc:
         _fail(str(exc))
     sys.exit(int(code))

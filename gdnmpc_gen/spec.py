@@ -13,6 +13,7 @@ import keyword
 import math
 import re
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -36,22 +37,122 @@ MAX_SPEC_NAME_CHARS = 40
 MAX_SAMPLES = 100_000
 MAX_NMPC_HORIZON = 1000
 MAX_STARTS = 100
-DEFAULT_STARTS = 2
-DEFAULT_BUDGET = 120.0   # seconds per validate check
+MAX_DEFINITIONS = 200
+MAX_INLINED_NODES = 4 * expr.MAX_NODES   # an expression after definitions are inlined
+MAX_INLINED_DEPTH = 2 * expr.MAX_DEPTH
 
-TOP_KEYS = ("name", "description", "states", "inputs", "parameters", "dynamics", "cost",
-            "expansion", "series", "controller", "validation")
-SECTION_KEYS = {
-    "dynamics": ("F", "G", "f"),
-    "cost": ("Q", "R", "Q_f"),
-    "expansion": ("order", "point"),
-    "series": ("order",),
-    "controller": ("sample_time", "step_size", "tolerance", "max_iterations", "algorithm"),
-    "validation": ("radius", "samples", "seed", "duration", "reference", "tolerances",
-                   "nmpc_horizon", "initial_state", "starts", "budget"),
-}
-REQUIRED_TOP = ("name", "states", "inputs", "dynamics", "cost", "expansion", "series",
-                "controller")
+# --- the key table: what the loader accepts, and what `gdnmpc-gen schema` emits ------
+#
+# Every key of a spec, its kind, whether it is required, its default and its range live
+# here once. The loader reads the known/required keys, integer ranges, defaults and
+# choices from this table (`KEY[...]`), and `schema.py` generates the JSON Schema from the
+# same rows, so the two cannot drift. Kinds (their JSON Schema is in schema.py):
+#   spec_name    [a-z][a-z0-9_]*, at most MAX_SPEC_NAME_CHARS, not a keyword
+#   text         free text
+#   names        list of lo..hi unique names (the name rules of _check_name)
+#   constants    mapping name -> number or constant expression (parameters)
+#   expressions  mapping name -> expression, in order (definitions)
+#   section      mapping of the keys below it
+#   expr_list    list of expressions
+#   expr_rows    list of rows (lists) of expressions
+#   weight       list of constants (diagonal) or list of rows of constants
+#   const_list   list of constants
+#   integer      YAML integer lo..hi
+#   positive     constant > 0
+#   nonnegative_or_list  constant >= 0, or a list of them
+#   choice       one of `choices`
+#   tolerances   mapping check name (one of `choices`) -> positive constant
+
+@dataclass(frozen=True)
+class Key:
+    path: str                 # dotted key path, e.g. "controller.sample_time"
+    kind: str
+    doc: str
+    required: bool = False
+    default: Any = None       # the value the loader uses when the key is absent
+    lo: Any = None            # integer range, or item count of `names`
+    hi: Any = None
+    choices: tuple = ()
+    label: str = ""           # how messages name the value, e.g. "expansion.order (N)"
+    hint: str = ""            # appended to the missing-required-key message
+
+    @property
+    def section(self) -> str:
+        return self.path.rpartition(".")[0]
+
+    @property
+    def name(self) -> str:
+        return self.path.rpartition(".")[2]
+
+
+KEYS: tuple[Key, ...] = (
+    Key("name", "spec_name", "prefixes every generated C symbol and names the Python module",
+        required=True),
+    Key("description", "text", "free text, copied into the generated headers", default=""),
+    Key("states", "names", "state names; n = len(states)", required=True, lo=1, hi=MAX_STATES),
+    Key("inputs", "names", "input names; m = len(inputs)", required=True, lo=1, hi=MAX_INPUTS),
+    Key("parameters", "constants", "name: number (or constant expression), substituted "
+        "exactly into every expression", default={}),
+    Key("definitions", "expressions", "name: expression of states, inputs, parameters and "
+        "earlier definitions, evaluated in order and inlined wherever the name is used "
+        "(dynamics, and constants and validation.reference when it uses parameters only)",
+        default={}, hi=MAX_DEFINITIONS),
+    Key("dynamics", "section", "xdot = F(x) + G(x) u: either f, or F and G", required=True),
+    Key("dynamics.F", "expr_list", "n expressions of states and parameters"),
+    Key("dynamics.G", "expr_rows", "n rows of m expressions of states and parameters"),
+    Key("dynamics.f", "expr_list", "n expressions of states, inputs and parameters, affine "
+        "in the inputs; split by the tool into F + G u"),
+    Key("cost", "section", "weights of the quadratic cost", required=True),
+    Key("cost.Q", "weight", "n numbers (diagonal) or n rows of n; symmetric PSD",
+        required=True),
+    Key("cost.R", "weight", "m numbers (diagonal) or m rows of m; symmetric positive "
+        "definite", required=True),
+    Key("cost.Q_f", "weight", "final-state weight, n numbers or n rows of n; symmetric PSD; "
+        "default identity"),
+    Key("expansion", "section", "the Taylor expansion of F and G", required=True),
+    Key("expansion.order", "integer", "N, total Taylor degree of F and G", required=True,
+        lo=1, hi=MAX_TAYLOR_ORDER, label="expansion.order (N)", hint=" (N, the Taylor order)"),
+    Key("expansion.point", "const_list", "x-bar, n numbers; default zeros"),
+    Key("series", "section", "the power series of the PMP flow", required=True),
+    Key("series.order", "integer", "M, power-series terms", required=True, lo=1,
+        hi=MAX_SERIES_ORDER, label="series.order (M)", hint=" (M, the power-series terms)"),
+    Key("controller", "section", "settings of the generated controller", required=True),
+    Key("controller.sample_time", "positive", "Ts in seconds", required=True),
+    Key("controller.step_size", "positive", "mu, the gradient-descent step", required=True),
+    Key("controller.tolerance", "positive", "epsilon of the offline descent (Algorithm 1)",
+        default=1e-3),
+    Key("controller.max_iterations", "integer", "iteration cap of the offline descent",
+        default=100000, lo=1, hi=MAX_ITERATIONS_CAP, label="max_iterations"),
+    Key("controller.algorithm", "choice", "simplified: input held over the sample; series: "
+        "input power series", default="simplified", choices=ALGORITHMS),
+    Key("validation", "section", "how `gdnmpc-gen validate` checks the generated code",
+        default={}),
+    Key("validation.radius", "nonnegative_or_list", "half-width of the box of initial "
+        "states around x-bar: one number for all states or n numbers", default=0.1),
+    Key("validation.samples", "integer", "number of sample points", default=6, lo=1,
+        hi=MAX_SAMPLES, label="validation.samples"),
+    Key("validation.seed", "integer", "seed of the sampler", default=0, lo=0, hi=2 ** 32 - 1,
+        label="validation.seed"),
+    Key("validation.duration", "positive", "closed-loop horizon in seconds", default=1.0),
+    Key("validation.reference", "expr_list", "x_ref(t): n expressions of t and parameters"),
+    Key("validation.tolerances", "tolerances", "check name -> positive bound",
+        default={}, choices=VALIDATION_CHECKS),
+    Key("validation.nmpc_horizon", "integer", "steps of the NMPC baseline; default "
+        "max(20, 0.1 duration / Ts) capped at 60", lo=1, hi=MAX_NMPC_HORIZON,
+        label="validation.nmpc_horizon (NMPC baseline steps)"),
+    Key("validation.initial_state", "const_list", "an extra closed-loop start, n numbers"),
+    Key("validation.starts", "integer", "seeded closed-loop starts off the reference, "
+        "x_ref(0) + s radius with |s_i| in [0.5, 1], after initial_state when given", default=2,
+        lo=1, hi=MAX_STARTS, label="validation.starts (closed-loop runs from off-reference states)"),
+    Key("validation.budget", "positive", "seconds each validate check may take before it "
+        "reports `timed out`", default=120.0),
+)
+KEY: dict[str, Key] = {k.path: k for k in KEYS}
+
+TOP_KEYS = tuple(k.path for k in KEYS if not k.section)
+SECTION_KEYS = {s: tuple(k.name for k in KEYS if k.section == s)
+                for s in TOP_KEYS if KEY[s].kind == "section"}
+REQUIRED_TOP = tuple(k.path for k in KEYS if not k.section and k.required)
 
 C_KEYWORDS = frozenset("""
 auto break case char const continue default do double else enum extern float for goto if
@@ -99,6 +200,10 @@ class _Ctx:
     def __init__(self, filename: str, loader: _Loader):
         self.filename = filename
         self.loader = loader
+        # definitions: name -> AST with earlier definitions inlined (only states, inputs
+        # and parameters left); roles: name -> 'state' | 'input' | 'parameter'
+        self.definitions: dict[str, tuple] = {}
+        self.roles: dict[str, str] = {}
 
     def error(self, key: str | None, node_or_line, message: str) -> SpecError:
         line = node_or_line
@@ -194,11 +299,12 @@ def _check_name(ctx: _Ctx, name: Any, key: str, node) -> str:
     return name
 
 
-def _name_list(ctx: _Ctx, top: dict, section: str, cap: int) -> tuple[list[str], list]:
+def _name_list(ctx: _Ctx, top: dict, section: str) -> tuple[list[str], list]:
+    cap_lo, cap = KEY[section].lo, KEY[section].hi
     knode, vnode = top[section]
     items = ctx.sequence(vnode, section, what="names")
-    if not items:
-        raise ctx.error(section, vnode, f"{section} needs at least 1 name")
+    if len(items) < cap_lo:
+        raise ctx.error(section, vnode, f"{section} needs at least {cap_lo} name")
     if len(items) > cap:
         raise ctx.error(section, vnode, f"at most {cap} {section} are supported, "
                         f"got {len(items)}")
@@ -221,11 +327,112 @@ def _ast(ctx: _Ctx, node, key: str) -> tuple:
 def _check_names(ctx: _Ctx, ast, key: str, node, allowed: dict[str, str], text) -> None:
     """allowed: name -> role, e.g. {'q0': 'state'}; unknown names list what is allowed."""
     for name in sorted(expr.names(ast)):
+        if name not in allowed and name in ctx.definitions:
+            dep = next((d for d in sorted(expr.names(ctx.definitions[name]))
+                        if allowed.get(d) != ctx.roles.get(d)), "?")
+            listed = ", ".join(sorted(allowed)) or "(none)"
+            role = ctx.roles.get(dep, "name")
+            raise ctx.error(key, node, f"definition {name!r} depends on {role} {dep!r}, which "
+                            f"cannot appear here (in {_short(text)}); allowed here: {listed}")
         if name not in allowed:
             listed = ", ".join(sorted(allowed)) or "(none)"
             raise ctx.error(key, node, f"unknown name {name!r} in {_short(text)}; allowed here: "
                             f"{listed} (plus pi and the functions "
                             f"{' '.join(expr.FUNCTIONS)})")
+
+
+def _with_definitions(ctx: _Ctx, allowed: dict[str, str]) -> dict[str, str]:
+    """`allowed` plus every definition that depends on allowed names only."""
+    out = dict(allowed)
+    for name, ast in ctx.definitions.items():
+        if name not in out and all(allowed.get(d) == ctx.roles.get(d) for d in expr.names(ast)):
+            out[name] = "definition"
+    return out
+
+
+def _inline(ctx: _Ctx, ast, key: str, node, text):
+    """`ast` with every definition replaced by its (already inlined) AST; the result is
+    bounded in nodes and depth, counted with multiplicity, so chains of definitions cannot
+    blow up the later stages."""
+    if not ctx.definitions or not (expr.names(ast) & ctx.definitions.keys()):
+        return ast
+    out = expr.substitute(ast, ctx.definitions)
+    size, depth = _tree_size(out)
+    if size > MAX_INLINED_NODES:
+        raise ctx.error(key, node, f"expression has more than {MAX_INLINED_NODES} nodes once "
+                        f"its definitions are inlined; in {_short(text)}")
+    if depth > MAX_INLINED_DEPTH:
+        raise ctx.error(key, node, f"expression is nested deeper than {MAX_INLINED_DEPTH} "
+                        f"levels once its definitions are inlined; in {_short(text)}")
+    return out
+
+
+def _tree_size(ast) -> tuple[int, int]:
+    """(nodes, depth) of an AST whose subtrees may be shared, without recursion."""
+    memo: dict[int, tuple[int, int]] = {}
+    stack = [(ast, False)]
+    while stack:
+        node, ready = stack.pop()
+        if id(node) in memo:
+            continue
+        kind = node[0]
+        kids = () if kind in ("num", "name", "pi") else (node[2] if kind == "call" else node[1:])
+        if not ready and kids:
+            stack.append((node, True))
+            stack.extend((k, False) for k in kids if id(k) not in memo)
+            continue
+        sizes = [memo[id(k)] for k in kids]
+        memo[id(node)] = (1 + sum(a for a, _ in sizes), 1 + max((b for _, b in sizes), default=0))
+    return memo[id(ast)]
+
+
+def _definitions(ctx: _Ctx, top: dict, states, inputs, params: dict, seen: dict) -> None:
+    """Parse `definitions:` in order into ctx.definitions (ASTs with earlier definitions
+    inlined). A definition may use states, inputs, parameters and earlier definitions;
+    where it may be used follows from what it depends on (see _with_definitions)."""
+    if "definitions" not in top:
+        return
+    dnode = top["definitions"][1]
+    if isinstance(dnode, yaml.ScalarNode) and ctx.scalar(dnode, "definitions") is None:
+        return
+    dmap = ctx.mapping(dnode, "definitions", None)
+    cap = KEY["definitions"].hi
+    if len(dmap) > cap:
+        raise ctx.error("definitions", top["definitions"][0],
+                        f"at most {cap} definitions are supported, got {len(dmap)}")
+    xs, us = state_symbols(len(states)), input_symbols(len(inputs))
+    env = dict(params)
+    env.update(zip(states, xs))
+    env.update(zip(inputs, us))
+    later = set(dmap)
+    for dname, (dk, dv) in dmap.items():
+        key = f"definitions.{dname}"
+        _check_name(ctx, dname, key, dk)
+        if dname == TIME_NAME:
+            raise ctx.error(key, dk, "definition name 't' is reserved for the time variable "
+                            "of validation.reference")
+        if dname in seen:
+            raise ctx.error(key, dk, f"duplicate name {dname!r}: already used in {seen[dname]}")
+        later.discard(dname)
+        ast = _ast(ctx, dv, key)
+        text = _text(ctx, dv, key)
+        used = expr.names(ast)
+        if dname in used:
+            raise ctx.error(key, dv, f"definition {dname!r} refers to itself in {_short(text)}")
+        ahead = sorted(used & later)
+        if ahead:
+            raise ctx.error(key, dv, f"definition {dname!r} uses {ahead[0]!r}, which is defined "
+                            f"after it (definitions are evaluated in order: move "
+                            f"{ahead[0]!r} above {dname!r})")
+        allowed = {p: "parameter" for p in params}
+        allowed.update({x: "state" for x in states})
+        allowed.update({u: "input" for u in inputs})
+        allowed.update({d: "definition" for d in ctx.definitions})
+        _check_names(ctx, ast, key, dv, allowed, text)
+        inlined = _inline(ctx, ast, key, dv, text)
+        _sympy(ctx, inlined, env, key, dv, text)
+        ctx.definitions[dname] = inlined
+        seen[dname] = key
 
 
 def _sympy(ctx: _Ctx, ast, env: dict, key: str, node, text) -> sp.Expr:
@@ -254,7 +461,9 @@ def _constant(ctx: _Ctx, node, key: str, params: dict, params_ast: dict | None =
     """A number or constant expression (of parameters and pi) -> (exact value, ast)."""
     ast = _ast(ctx, node, key)
     text = _text(ctx, node, key)
-    _check_names(ctx, ast, key, node, {p: "parameter" for p in params}, text)
+    _check_names(ctx, ast, key, node, _with_definitions(ctx, {p: "parameter" for p in params}),
+                 text)
+    ast = _inline(ctx, ast, key, node, text)
     value = _sympy(ctx, ast, params, key, node, text)
     try:
         num = complex(sp.N(value, 30))
@@ -282,6 +491,29 @@ def _integer(ctx, node, key, lo: int, hi: int, what: str) -> int:
     if not lo <= value <= hi:
         raise ctx.error(key, node, f"{what} must be between {lo} and {hi}, got {value}")
     return value
+
+
+def _require(ctx: _Ctx, top: dict, section: str, sec: dict) -> None:
+    """The table's required keys of `section` are present."""
+    for k in KEYS:
+        if k.section == section and k.required and k.name not in sec:
+            raise ctx.error(k.path, top[section][0], f"missing required key {k.path!r}{k.hint}")
+
+
+def _int_key(ctx: _Ctx, sec: dict, path: str) -> int | None:
+    """An integer key with the table's range and default."""
+    k = KEY[path]
+    if k.name not in sec:
+        return k.default
+    return _integer(ctx, sec[k.name][1], path, k.lo, k.hi, k.label or path)
+
+
+def _positive_key(ctx: _Ctx, sec: dict, path: str, params: dict) -> float:
+    """A constant > 0 with the table's default."""
+    k = KEY[path]
+    if k.name not in sec:
+        return k.default
+    return _positive_float(ctx, sec[k.name][1], path, params)
 
 
 # --- matrices -----------------------------------------------------------------------
@@ -358,11 +590,19 @@ def _dynamics(ctx, top, states, inputs, params, params_float):
                 raise ctx.error(key, node, f"input {name!r} cannot appear in {key.split('.')[1][0]}"
                                 f" ({_short(text)}); F and G depend on states and parameters only "
                                 "(write the whole right-hand side as f: to have it split)")
-        _check_names(ctx, ast, key, node, roles, text)
+            dep = (sorted(expr.names(ctx.definitions[name]) & set(inputs))
+                   if roles is roles_x and name in ctx.definitions else [])
+            if dep:
+                raise ctx.error(key, node, f"definition {name!r} uses input {dep[0]!r}, so it "
+                                f"cannot appear in {key.split('.')[1][0]} ({_short(text)}); F "
+                                "and G depend on states and parameters only (write the whole "
+                                "right-hand side as f: to have it split)")
+        _check_names(ctx, ast, key, node, _with_definitions(ctx, roles), text)
+        ast = _inline(ctx, ast, key, node, text)
         return ast, _sympy(ctx, ast, env_, key, node, text)
 
     common = {"parameters": dict(params_float), "states": list(states),
-              "inputs": list(inputs)}
+              "inputs": list(inputs), "definitions": dict(ctx.definitions)}
     if has_fg:
         for k in ("F", "G"):
             if k not in sec:
@@ -507,8 +747,8 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
             raise ctx.error("description", top["description"][1], "description must be text")
         description = d or ""
 
-    states, snodes = _name_list(ctx, top, "states", MAX_STATES)
-    inputs, inodes = _name_list(ctx, top, "inputs", MAX_INPUTS)
+    states, snodes = _name_list(ctx, top, "states")
+    inputs, inodes = _name_list(ctx, top, "inputs")
     n, m = len(states), len(inputs)
 
     # parameters
@@ -549,14 +789,15 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
                 raise ctx.error(key, nodes_[i], f"duplicate name {nm!r}: already used in "
                                 f"{seen[nm]}")
             seen[nm] = kind if kind == "parameters" else f"{kind}[{i}]"
+    ctx.roles = {**{p: "parameter" for p in params}, **{x: "state" for x in states},
+                 **{u: "input" for u in inputs}}
+    _definitions(ctx, top, states, inputs, params, seen)
 
     F, G, dyn_ast, origins = _dynamics(ctx, top, states, inputs, params, params_float)
 
     # cost
     cost = sections["cost"]
-    for k in ("Q", "R"):
-        if k not in cost:
-            raise ctx.error(f"cost.{k}", top["cost"][0], f"missing required key 'cost.{k}'")
+    _require(ctx, top, "cost", cost)
     Q = _weight(ctx, cost["Q"][1], "cost.Q", n, params, "Q")
     _definiteness(ctx, Q, "cost.Q", cost["Q"][1], "Q", strict=False)
     R = _weight(ctx, cost["R"][1], "cost.R", m, params, "R")
@@ -569,11 +810,8 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
 
     # expansion and series
     ex = sections["expansion"]
-    if "order" not in ex:
-        raise ctx.error("expansion.order", top["expansion"][0],
-                        "missing required key 'expansion.order' (N, the Taylor order)")
-    N = _integer(ctx, ex["order"][1], "expansion.order", 1, MAX_TAYLOR_ORDER,
-                 "expansion.order (N)")
+    _require(ctx, top, "expansion", ex)
+    N = _int_key(ctx, ex, "expansion.order")
     if "point" in ex:
         pts = ctx.sequence(ex["point"][1], "expansion.point", n, "numbers (one per state)")
         x_bar = tuple(_constant(ctx, nd, f"expansion.point[{i}]", params)[0]
@@ -581,30 +819,23 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
     else:
         x_bar = tuple(sp.Integer(0) for _ in range(n))
     se = sections["series"]
-    if "order" not in se:
-        raise ctx.error("series.order", top["series"][0],
-                        "missing required key 'series.order' (M, the power-series terms)")
-    M = _integer(ctx, se["order"][1], "series.order", 1, MAX_SERIES_ORDER, "series.order (M)")
+    _require(ctx, top, "series", se)
+    M = _int_key(ctx, se, "series.order")
 
     # controller
     co = sections["controller"]
-    for k in ("sample_time", "step_size"):
-        if k not in co:
-            raise ctx.error(f"controller.{k}", top["controller"][0],
-                            f"missing required key 'controller.{k}'")
-    ts = _positive_float(ctx, co["sample_time"][1], "controller.sample_time", params)
-    mu = _positive_float(ctx, co["step_size"][1], "controller.step_size", params)
-    eps = (_positive_float(ctx, co["tolerance"][1], "controller.tolerance", params)
-           if "tolerance" in co else 1e-3)
-    iters = (_integer(ctx, co["max_iterations"][1], "controller.max_iterations", 1,
-                      MAX_ITERATIONS_CAP, "max_iterations")
-             if "max_iterations" in co else 100000)
-    algorithm = "simplified"
+    _require(ctx, top, "controller", co)
+    ts = _positive_key(ctx, co, "controller.sample_time", params)
+    mu = _positive_key(ctx, co, "controller.step_size", params)
+    eps = _positive_key(ctx, co, "controller.tolerance", params)
+    iters = _int_key(ctx, co, "controller.max_iterations")
+    algo_key = KEY["controller.algorithm"]
+    algorithm = algo_key.default
     if "algorithm" in co:
         algorithm = ctx.scalar(co["algorithm"][1], "controller.algorithm")
-        if algorithm not in ALGORITHMS:
+        if algorithm not in algo_key.choices:
             raise ctx.error("controller.algorithm", co["algorithm"][1],
-                            f"algorithm must be one of {', '.join(ALGORITHMS)}, got "
+                            f"algorithm must be one of {', '.join(algo_key.choices)}, got "
                             f"{algorithm!r}")
     controller = ControllerSettings(ts, mu, eps, iters, algorithm)
 
@@ -619,7 +850,7 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
 
 
 def _validation(ctx: _Ctx, va: dict, n: int, params: dict, params_ast: dict):
-    radius: tuple[float, ...] = (0.1,) * n
+    radius: tuple[float, ...] = (KEY["validation.radius"].default,) * n
     if "radius" in va:
         node = va["radius"][1]
         if isinstance(node, yaml.SequenceNode):
@@ -629,18 +860,15 @@ def _validation(ctx: _Ctx, va: dict, n: int, params: dict, params_ast: dict):
         else:
             radius = (_positive_float(ctx, node, "validation.radius", params,
                                       strict=False),) * n
-    samples = (_integer(ctx, va["samples"][1], "validation.samples", 1, MAX_SAMPLES,
-                        "validation.samples") if "samples" in va else 6)
-    seed = (_integer(ctx, va["seed"][1], "validation.seed", 0, 2 ** 32 - 1,
-                     "validation.seed") if "seed" in va else 0)
-    duration = (_positive_float(ctx, va["duration"][1], "validation.duration", params)
-                if "duration" in va else 1.0)
+    samples = _int_key(ctx, va, "validation.samples")
+    seed = _int_key(ctx, va, "validation.seed")
+    duration = _positive_key(ctx, va, "validation.duration", params)
     reference = None
     if "reference" in va:
         items = ctx.sequence(va["reference"][1], "validation.reference", n,
                              "expressions of t (one per state)")
         refs = []
-        allowed = {p: "parameter" for p in params}
+        allowed = _with_definitions(ctx, {p: "parameter" for p in params})
         allowed[TIME_NAME] = "time"
         env = dict(params)
         env[TIME_NAME] = sp.Symbol(TIME_NAME, real=True)
@@ -649,33 +877,26 @@ def _validation(ctx: _Ctx, va: dict, n: int, params: dict, params_ast: dict):
             ast = _ast(ctx, nd, key)
             text = _text(ctx, nd, key)
             _check_names(ctx, ast, key, nd, allowed, text)
+            ast = _inline(ctx, ast, key, nd, text)
             _sympy(ctx, ast, env, key, nd, text)
             refs.append(expr.substitute(ast, params_ast))
         reference = tuple(refs)
     tols = []
     if "tolerances" in va:
-        tmap = ctx.mapping(va["tolerances"][1], "validation.tolerances", VALIDATION_CHECKS)
+        tmap = ctx.mapping(va["tolerances"][1], "validation.tolerances",
+                           KEY["validation.tolerances"].choices)
         for check, (_, tv) in tmap.items():
             tols.append((check, _positive_float(ctx, tv, f"validation.tolerances.{check}",
                                                 params)))
-    nmpc_horizon = (_integer(ctx, va["nmpc_horizon"][1], "validation.nmpc_horizon", 1,
-                             MAX_NMPC_HORIZON, "validation.nmpc_horizon (NMPC baseline steps)")
-                    if "nmpc_horizon" in va else None)
+    nmpc_horizon = _int_key(ctx, va, "validation.nmpc_horizon")
     initial_state = None
     if "initial_state" in va:
         items = ctx.sequence(va["initial_state"][1], "validation.initial_state", n,
                              "numbers (one per state)")
         initial_state = tuple(float(_constant(ctx, it, f"validation.initial_state[{i}]", params)[0])
                               for i, it in enumerate(items))
-    starts = (_integer(ctx, va["starts"][1], "validation.starts", 0, MAX_STARTS,
-                       "validation.starts (closed-loop runs from off-reference states)")
-              if "starts" in va else DEFAULT_STARTS)
-    if starts == 0 and initial_state is None:
-        raise ctx.error("validation.starts", va["starts"][1],
-                        "validation.starts may be 0 only when validation.initial_state is given "
-                        "(the closed-loop check needs at least one start)")
-    budget = (_positive_float(ctx, va["budget"][1], "validation.budget", params)
-              if "budget" in va else DEFAULT_BUDGET)
+    starts = _int_key(ctx, va, "validation.starts")
+    budget = _positive_key(ctx, va, "validation.budget", params)
     return ValidationSettings(radius=radius, samples=samples, seed=seed, duration=duration,
                               reference=reference, tolerances=tuple(tols),
                               nmpc_horizon=nmpc_horizon, initial_state=initial_state,

@@ -192,6 +192,7 @@ def test_validation_keys_are_checked_by_the_loader(tmp_path):
     base = PENDULUM.split("validation:")[0]
     for extra, key in (("validation:\n  initial_state: [0.1]\n", "validation.initial_state"),
                        ("validation:\n  starts: 0\n", "validation.starts"),
+                       ("validation:\n  starts: 101\n", "validation.starts"),
                        ("validation:\n  budget: 0\n", "validation.budget"),
                        ("validation:\n  tolerances: {closed_loop_nmpc: -1}\n",
                         "validation.tolerances.closed_loop_nmpc")):
