@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import sympy as sp
 
 from .model import Model, costate_symbols, input_symbols, state_symbols
+from .taylor import numeric
 
 
 @dataclass(frozen=True)
@@ -57,7 +58,8 @@ def derive(model: Model, F: sp.ImmutableMatrix, G: sp.ImmutableMatrix) -> PMP:
     n, m = model.nx, model.nu
     x, lam, u = state_symbols(n), costate_symbols(n), input_symbols(m)
     X, L, U = sp.Matrix(x), sp.Matrix(lam), sp.Matrix(u)
-    Q, R = sp.Matrix(model.Q), sp.Matrix(model.R)
+    # weights as exact rationals or Floats (cost.Q: [pi, sqrt(2)] is allowed; see taylor.numeric)
+    Q, R = sp.Matrix(model.Q).applyfunc(numeric), sp.Matrix(model.R).applyfunc(numeric)
     H = (sp.Rational(1, 2) * (X.T * Q * X + U.T * R * U) + L.T * (F + G * U))[0, 0]
 
     dH_du = [sp.diff(H, uj) for uj in u]
@@ -66,10 +68,10 @@ def derive(model: Model, F: sp.ImmutableMatrix, G: sp.ImmutableMatrix) -> PMP:
     hess = sp.Matrix(m, m, lambda i, j: sp.diff(dH_du[i], u[j]))
     if hess != R:  # H must be quadratic in u with Hessian R: a derivation bug otherwise
         raise AssertionError("d2H/du2 != R")
-    R_inv = sp.ImmutableMatrix(R.inv())
+    R_inv = sp.ImmutableMatrix(R.inv().applyfunc(numeric))
     u_star = tuple(-sum((R_inv[j, l] * GT_lam[l] for l in range(m)), sp.Integer(0)) for j in range(m))
     xdot = tuple(sp.diff(H, li) for li in lam)
     lamdot = tuple(-sp.diff(H, xi) for xi in x)
     return PMP(x=x, lam=lam, u=u, F=sp.ImmutableMatrix(F), G=sp.ImmutableMatrix(G),
-               Q=sp.ImmutableMatrix(Q), R_inv=R_inv, Q_f=sp.ImmutableMatrix(model.Q_f), H=H,
+               Q=sp.ImmutableMatrix(Q), R_inv=R_inv, Q_f=sp.ImmutableMatrix(model.Q_f).applyfunc(numeric), H=H,
                GT_lam=GT_lam, u_star=u_star, xdot=xdot, lamdot=lamdot)

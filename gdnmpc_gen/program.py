@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import math
+
 import sympy as sp
 
 from . import __version__, ir, pmp as pmp_mod, taylor
 from .decompose import Builder
+from .errors import SpecError
 from .model import Model
 from .series import series_kernel, stage_inputs
 
@@ -73,10 +76,37 @@ def scalar_kernels(p: pmp_mod.PMP) -> tuple[ir.Kernel, ...]:
     return (F, G, M, control, descent)
 
 
+def _numbers(k) -> list[float]:
+    out = []
+    for s in k.body:
+        if isinstance(s, ir.Lin):
+            out += [s.const] + [c for c, _ in s.terms]
+        ops = [src for _, src in s.terms] if isinstance(s, ir.Lin) else \
+            [s.a, s.b] if isinstance(s, ir.Mul) else [s.src]
+        out += [o.value for o in ops if isinstance(o, ir.Const)]
+    return out
+
+
+def _check_finite(model: Model, kernels, series) -> None:
+    """A coefficient past the double range (G = 1e200 gives M = 1e400) is the spec's
+    scaling, reported as such instead of a non-finite constant in a template."""
+    for k in (*kernels, series):
+        bad = [v for v in _numbers(k) if not math.isfinite(v)]
+        if bad:
+            what = {"F": "F~", "G": "G~", "M": "M = G~ R^-1 G~^T", "control": "u = -R^-1 G~^T lam",
+                    "descent": "the descent direction M Q_f (x_f - x_ref)"}.get(k.name, "the PMP equations")
+            raise SpecError(f"a coefficient of {what} exceeds the double range (about 1.8e308): "
+                            "the model is badly scaled; rescale the units so states and inputs "
+                            "are of order 1 (and cost.Q, cost.R, cost.Q_f with them)",
+                            file=model.source, key="dynamics")
+
+
 def build(model: Model) -> ir.Program:
     Ft, Gt = taylor.expand_model(model)
     p = pmp_mod.derive(model, Ft, Gt)
     c = model.controller
+    kernels, series = scalar_kernels(p), series_kernel(p, model.series_order)
+    _check_finite(model, kernels, series)
     return ir.Program(
         name=model.name, description=model.description, tool_version=__version__,
         source=model.source, source_sha256=model.source_sha256,
@@ -84,5 +114,5 @@ def build(model: Model) -> ir.Program:
         taylor_order=model.taylor_order, series_order=model.series_order,
         sample_time=float(c.sample_time), step_size=float(c.step_size), tolerance=float(c.tolerance),
         max_iterations=int(c.max_iterations), algorithm=c.algorithm,
-        kernels=scalar_kernels(p), series=series_kernel(p, model.series_order),
+        kernels=kernels, series=series,
         x_bar=tuple(float(v) for v in model.x_bar))

@@ -9,6 +9,7 @@ Taylor series does not exist and the controller's model would be meaningless.
 
 from __future__ import annotations
 
+import math
 from math import comb, factorial
 
 import sympy as sp
@@ -32,6 +33,10 @@ class NotAnalytic(ValueError):
 
 class TooLarge(ValueError):
     """Internal: the expansion would exceed MAX_MONOMIALS."""
+
+
+class OutOfRange(TooLarge):
+    """Internal: a Taylor coefficient is finite but past the double range."""
 
 
 def degree_bound(expr: sp.Expr, xs) -> int | None:
@@ -71,6 +76,19 @@ def _number(c: sp.Expr) -> sp.Expr:
     if v.has(sp.zoo, sp.nan, sp.oo, -sp.oo) or not v.is_real:
         raise NotAnalytic("a derivative is not finite and real at x-bar")
     return sp.Float(v, DIGITS)
+
+
+def numeric(expr: sp.Expr) -> sp.Expr:
+    """Every constant sub-expression (pi, sqrt(2), exp(1), pi/4 inside x - x-bar) as a
+    DIGITS-digit Float, rationals kept exact: the IR lowering reads numbers only, and an
+    exact irrational would reach it as a symbol-like factor."""
+    if expr.is_Rational or expr.is_Float:
+        return expr
+    if expr.is_number:
+        return _number(expr)
+    if not expr.args:
+        return expr
+    return expr.func(*(numeric(a) for a in expr.args))
 
 
 def _check_kinks(expr: sp.Expr, at: dict) -> None:
@@ -136,11 +154,18 @@ def expand_model(model: Model) -> tuple[sp.ImmutableMatrix, sp.ImmutableMatrix]:
 
     def one(expr, *entry):
         try:
-            return taylor_polynomial(expr, xs, model.x_bar, model.taylor_order)
+            poly = numeric(taylor_polynomial(expr, xs, model.x_bar, model.taylor_order))
+            huge = [c for c in poly.atoms(sp.Number) if not math.isfinite(float(c))]
+            if huge:
+                raise OutOfRange(f"its Taylor coefficient {sp.N(max(huge, key=abs), 4)} at x-bar exceeds the double "
+                               "range (about 1.8e308): the model is badly scaled; rescale the units so "
+                               "states and inputs are of order 1")
+            return poly
         except (NotAnalytic, TooLarge) as exc:
             origin = model.origin(*entry)
             what = (f"not analytic at the expansion point x-bar = {list(model.x_bar)}: {exc}"
-                    if isinstance(exc, NotAnalytic) else f"too large to expand: {exc}")
+                    if isinstance(exc, NotAnalytic) else str(exc) if isinstance(exc, OutOfRange)
+                    else f"too large to expand: {exc}")
             raise SpecError(what, file=model.source, key=origin.key if origin else f"dynamics.{entry[0]}",
                             line=origin.line if origin else None) from None
 
