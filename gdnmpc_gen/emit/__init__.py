@@ -50,6 +50,7 @@ def environment(directory: Path | None = None) -> jinja2.Environment:
         keep_trailing_newline=True, autoescape=False)
     env.filters["ccomment"] = c_comment
     env.filters["pycomment"] = lambda text: " ".join(str(text).split())
+    env.filters["float_text"] = lambda v: f"{float(v):.6g}"  # short, for comments
     return env
 
 

@@ -141,19 +141,149 @@ def reference_step(program: ir.Program, state: dict, x_meas, x_ref) -> np.ndarra
 
 def reference_offline(program: ir.Program, x0, x_target, lam_start, step_size, tolerance,
                       max_iterations) -> tuple[int, np.ndarray, int]:
+    status, lam, it, _ = _offline_iterates(program, x0, x_target, lam_start, step_size, tolerance,
+                                           max_iterations)
+    return status, lam, it
+
+
+def _offline_iterates(program, x0, x_target, lam_start, step_size, tolerance, max_iterations):
+    """Algorithm 1 on the interpreter: (status, last lam, iterations, |d| of every iterate)."""
     lam = np.array(lam_start, dtype=float)
+    norms = []
     for it in range(max_iterations):
         a = interp.run_series(program.series, x0, lam)
         xf = interp.evaluate_series(a["a"], program.sample_time)
         d = _kernel(program, "descent", x_o=x0, x_f=xf, x_ref=x_target)
+        norms.append(float(np.sqrt(np.dot(d, d))))
         if float(np.dot(d, d)) < tolerance * tolerance:
-            return 0, lam, it
+            return 0, lam, it, norms
         lam = lam + step_size * d
-    return 1, lam, max_iterations
+    return 1, lam, max_iterations, norms
+
+
+def safe_step_size(program: ir.Program, x0) -> float:
+    """1 / (Ts lambda_max(M Q_f M)) at x0, read off the IR (column j of M Q_f is
+    descent(x0, e_j, 0)). Near x0 the offline map is lam <- lam - mu Ts M Q_f M (lam -
+    lam*), so this step contracts every mode instead of overshooting; inf when M = 0."""
+    nx = program.nx
+    M = _kernel(program, "M", x=x0).reshape(nx, nx)
+    MQf = np.column_stack([_kernel(program, "descent", x_o=x0, x_f=e, x_ref=np.zeros(nx))
+                           for e in np.eye(nx)])
+    S = MQf @ M
+    lmax = float(np.max(np.linalg.eigvalsh(0.5 * (S + S.T))))
+    return 1.0 / (program.sample_time * lmax) if lmax > 0.0 else float("inf")
+
+
+#: Iterations of the self-test's offline_init case: the same iterates are compared, not a
+#: converged result, so a slowly converging mode does not make the case long.
+OFFLINE_ITERATIONS = 3
+
+#: Largest growth of the residual |d| from one iterate to the next that the offline case
+#: accepts: round-off then grows at most 1.5^3 times, so a float build follows the same
+#: iterates. The safe step of a PMP program contracts (growth < 1); a diverging one grows
+#: by orders of magnitude per iterate.
+MAX_RESIDUAL_GROWTH = 1.5
+
+
+def golden_offline(program: ir.Program, rng) -> dict:
+    """The offline_init case: a reachable target x_t = phi(x0, lam*) and a step that
+    contracts (the spec's mu when it is safe, else 1/(Ts lambda_max), halved while the
+    residual grows), so single precision follows the same iterates as the interpreter.
+    A spec's own mu may diverge (offline_init then reports it); golden vectors taken from a
+    diverging iteration would test round-off, not the code."""
+    nx = program.nx
+    xbar = np.array(program.x_bar, dtype=float) if program.x_bar else np.zeros(nx)
+    x0 = xbar + rng.uniform(-0.5, 0.5, nx)
+    lam_star, lam_start = rng.uniform(-0.1, 0.1, nx), rng.uniform(-0.1, 0.1, nx)
+    x_target = interp.evaluate_series(interp.run_series(program.series, x0, lam_star)["a"],
+                                      program.sample_time)
+    interp.run_series(program.series, x0, lam_start)  # an overflow here is the model's, not the step's
+    safe = safe_step_size(program, x0)
+    step = min(program.step_size, safe)
+    norms: list = []
+    for _ in range(8):
+        try:
+            norms = _offline_iterates(program, x0, x_target, lam_start, step, 0.0,
+                                      OFFLINE_ITERATIONS + 1)[3]
+        except FloatingPointError:  # diverged past the double range: a smaller step
+            norms = [float("inf")]
+        if all(np.isfinite(norms)) and all(b <= a * MAX_RESIDUAL_GROWTH
+                                           for a, b in zip(norms, norms[1:])):
+            break
+        step *= 0.5
+    else:
+        a = interp.run_series(program.series, x0, lam_start)["a"]
+        terms = np.abs(a).max(axis=1) * program.sample_time ** np.arange(a.shape[0])
+        why = (f"the power series grows with its order over one sample time there (|a_k| Ts^k = "
+               f"{terms[0]:.3g} at k = 0, {terms[-1]:.3g} at k = {a.shape[0] - 1}), so "
+               f"controller.sample_time is beyond its radius of convergence"
+               if terms[-1] > terms[0] else "the model is strongly nonlinear over one sample time")
+        raise GoldenError(f"the self-test's offline_init case diverges at every step size tried, "
+                          f"from min(mu, 1/(Ts lambda_max(M Q_f M))) = {min(program.step_size, safe):.6g} "
+                          f"down to {step * 2:.3g}, at the sampled point x0 = {_short(x0)}: {why}; "
+                          f"the model is probably badly scaled: lower controller.sample_time or "
+                          f"rescale states and inputs to order 1", "controller.sample_time")
+    status, lam, it = reference_offline(program, x0, x_target, lam_start, step, 0.0,
+                                        OFFLINE_ITERATIONS)
+    return dict(x0=x0, x_target=x_target, lam_start=lam_start, iterations=it, status=status,
+                lam=lam, max_iterations=OFFLINE_ITERATIONS, step_size=step, lam_star=lam_star,
+                safe_text=f"{safe:.6g}" if np.isfinite(safe) else "inf (M = 0)")
+
+
+def _short(v) -> str:
+    return "[" + ", ".join(f"{float(x):.4g}" for x in np.asarray(v).reshape(-1)) + "]"
+
+
+class GoldenError(EmitError):
+    """A self-test case that cannot be computed; `key` is the spec key to look at."""
+
+    def __init__(self, message: str, key: str):
+        super().__init__(message)
+        self.key = key
 
 
 def golden(program: ir.Program, samples: int = 3) -> dict:
-    """Deterministic inputs near x-bar (a fixed-seed PCG64 stream) and interp's outputs."""
+    """Deterministic inputs near x-bar (a fixed-seed PCG64 stream) and interp's outputs.
+
+    Floating-point overflow raises here (np.errstate, for this computation only) instead
+    of printing numpy warnings and leaving NaN in the self-test; it becomes a SpecError
+    that names the sampled point and the likely cause."""
+    where = ["the self-test vectors"]
+    try:
+        with np.errstate(over="raise", invalid="raise", divide="raise"):
+            out = _golden(program, samples, where)
+        bad = [k for k, v in _arrays(out) if not np.all(np.isfinite(v))]
+        if bad:
+            raise FloatingPointError(f"non-finite {bad[0]}")
+        return out
+    except FloatingPointError as exc:
+        from ..errors import SpecError
+        xbar = np.array(program.x_bar, dtype=float) if program.x_bar else np.zeros(program.nx)
+        raise SpecError(
+            f"numeric overflow ({exc}) while computing the C self-test vectors, in {where[0]} "
+            f"near expansion.point = {_short(xbar)}: the model is probably badly scaled (states, "
+            f"inputs or parameters of very different magnitudes, here |x-bar| up to "
+            f"{float(np.max(np.abs(xbar), initial=0.0)):.3g}, make the power series of order "
+            f"{program.series_order} grow past the double range); rescale the units so states "
+            f"and inputs are of order 1, or lower series.order or controller.sample_time",
+            file=program.source, key="dynamics") from None
+    except GoldenError as exc:
+        from ..errors import SpecError
+        raise SpecError(str(exc), file=program.source, key=exc.key) from None
+
+
+def _arrays(obj, prefix=""):
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            yield from _arrays(v, f"{prefix}{k}.")
+    elif isinstance(obj, (list, tuple)):
+        for i, v in enumerate(obj):
+            yield from _arrays(v, f"{prefix}{i}.")
+    elif isinstance(obj, (np.ndarray, float)):
+        yield prefix.rstrip("."), np.asarray(obj, dtype=float)
+
+
+def _golden(program: ir.Program, samples: int, where: list) -> dict:
     rng = np.random.default_rng(20261212)
     nx = program.nx
     xbar = np.array(program.x_bar, dtype=float) if program.x_bar else np.zeros(nx)
@@ -162,6 +292,7 @@ def golden(program: ir.Program, samples: int = 3) -> dict:
     for i in range(samples):
         x, lam, xf, xr = vec(), rng.uniform(-1, 1, nx), vec(), vec()
         t = program.sample_time * (i + 1) / samples
+        where[0] = f"F, G, M and the power series at the sampled point x = {_short(x)}, lam = {_short(lam)}"
         ser = interp.run_series(program.series, x, lam)
         cases.append(dict(
             x=x, lam=lam, x_f=xf, x_ref=xr, t=t,
@@ -175,17 +306,15 @@ def golden(program: ir.Program, samples: int = 3) -> dict:
     steps = []
     for _ in range(3):
         xm, xr = vec(), vec()
+        where[0] = f"controller_step at the sampled measurement x = {_short(xm)}"
         u = reference_step(program, state, xm, xr)
         at = None
         if program.algorithm == "series":
             at = interp.evaluate_series(state["coef"], 0.5 * program.sample_time)
         steps.append(dict(x_meas=xm, x_ref=xr, u=u, lam=state["lam"].copy(), input_at=at))
-    x0, xt = vec(), vec()
-    iters = 3
-    status, lam_off, it = reference_offline(program, x0, xt, lam0, program.step_size, 0.0, iters)
-    return dict(cases=cases, lam0=lam0, steps=steps,
-                offline=dict(x0=x0, x_target=xt, lam_start=lam0, iterations=it, status=status,
-                             lam=lam_off, max_iterations=iters))
+    where[0] = "the offline_init case (series at a sampled x0 near x-bar, lam in [-0.1, 0.1])"
+    offline = golden_offline(program, rng)
+    return dict(cases=cases, lam0=lam0, steps=steps, offline=offline)
 
 
 def context(program: ir.Program) -> dict:

@@ -215,17 +215,21 @@ static void test_controller(void)
     expect("controller_size", coupled_tanks_controller_size() == sizeof(coupled_tanks_controller_t));
 }
 
+/* offline_init: 3 iterations towards a reachable target (the series endpoint of a known
+ * lam), compared iterate for iterate. Step size 10: the smaller of mu and the safe step
+ * 1/(Ts lambda_max(M Q_f M)) = 100 at x0, halved until the residual stops growing, so
+ * single precision follows the same iterates (a diverging iteration would test round-off). */
 static void test_offline(void)
 {
     static const coupled_tanks_real_t x0[] = { COUPLED_TANKS_R(0.04342163065709759), COUPLED_TANKS_R(0.0865322009141064) };
-    static const coupled_tanks_real_t xt[] = { COUPLED_TANKS_R(0.3276009488346179), COUPLED_TANKS_R(0.5481023899864789) };
-    static const coupled_tanks_real_t lam_start[] = { -COUPLED_TANKS_R(0.08938255797487982), COUPLED_TANKS_R(0.04547285850613497) };
-    static const double want[] = { -7.911920095126037, -12.531560611193074 };
-    static const double start[] = { -0.08938255797487982, 0.04547285850613497 };
+    static const coupled_tanks_real_t xt[] = { COUPLED_TANKS_R(0.03891757701951433), COUPLED_TANKS_R(0.08403429372993262) };
+    static const coupled_tanks_real_t lam_start[] = { COUPLED_TANKS_R(0.07992963085952617), COUPLED_TANKS_R(0.043041611914561156) };
+    static const double want[] = { 0.049013246652890294, 0.033677253292271614 };
+    static const double start[] = { 0.07992963085952617, 0.043041611914561156 };
     coupled_tanks_real_t lam[COUPLED_TANKS_NX];
     long it = -1;
     int rc;
-    rc = coupled_tanks_offline_init_ex(x0, xt, lam_start, COUPLED_TANKS_STEP_SIZE, COUPLED_TANKS_R(0.0), 3L, lam, &it);
+    rc = coupled_tanks_offline_init_ex(x0, xt, lam_start, COUPLED_TANKS_R(10.0), COUPLED_TANKS_R(0.0), 3L, lam, &it);
     expect("offline_init_ex reports non-convergence", rc == 1 && it == 3L);
     check("offline_init_ex lam", lam, want, COUPLED_TANKS_NX);
     rc = coupled_tanks_offline_init_ex(x0, xt, lam_start, COUPLED_TANKS_STEP_SIZE, COUPLED_TANKS_R(1e30), 5L, lam, &it);

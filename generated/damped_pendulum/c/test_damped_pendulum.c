@@ -224,17 +224,21 @@ static void test_controller(void)
     expect("controller_size", damped_pendulum_controller_size() == sizeof(damped_pendulum_controller_t));
 }
 
+/* offline_init: 3 iterations towards a reachable target (the series endpoint of a known
+ * lam), compared iterate for iterate. Step size 0.05: the smaller of mu and the safe step
+ * 1/(Ts lambda_max(M Q_f M)) = 0.390625 at x0, halved until the residual stops growing, so
+ * single precision follows the same iterates (a diverging iteration would test round-off). */
 static void test_offline(void)
 {
     static const damped_pendulum_real_t x0[] = { -DAMPED_PENDULUM_R(0.4565783693429024), -DAMPED_PENDULUM_R(0.4134677990858936) };
-    static const damped_pendulum_real_t xt[] = { -DAMPED_PENDULUM_R(0.17239905116538212), DAMPED_PENDULUM_R(0.048102389986478866) };
-    static const damped_pendulum_real_t lam_start[] = { -DAMPED_PENDULUM_R(0.08938255797487982), DAMPED_PENDULUM_R(0.04547285850613497) };
-    static const double want[] = { -0.08938255797487982, -0.7561513322692247 };
-    static const double start[] = { -0.08938255797487982, 0.04547285850613497 };
+    static const damped_pendulum_real_t xt[] = { -DAMPED_PENDULUM_R(0.46027960179740257), -DAMPED_PENDULUM_R(0.32674726256204983) };
+    static const damped_pendulum_real_t lam_start[] = { DAMPED_PENDULUM_R(0.07992963085952617), DAMPED_PENDULUM_R(0.043041611914561156) };
+    static const double want[] = { 0.07992963085952617, 0.031978668609817955 };
+    static const double start[] = { 0.07992963085952617, 0.043041611914561156 };
     damped_pendulum_real_t lam[DAMPED_PENDULUM_NX];
     long it = -1;
     int rc;
-    rc = damped_pendulum_offline_init_ex(x0, xt, lam_start, DAMPED_PENDULUM_STEP_SIZE, DAMPED_PENDULUM_R(0.0), 3L, lam, &it);
+    rc = damped_pendulum_offline_init_ex(x0, xt, lam_start, DAMPED_PENDULUM_R(0.05), DAMPED_PENDULUM_R(0.0), 3L, lam, &it);
     expect("offline_init_ex reports non-convergence", rc == 1 && it == 3L);
     check("offline_init_ex lam", lam, want, DAMPED_PENDULUM_NX);
     rc = damped_pendulum_offline_init_ex(x0, xt, lam_start, DAMPED_PENDULUM_STEP_SIZE, DAMPED_PENDULUM_R(1e30), 5L, lam, &it);

@@ -215,17 +215,21 @@ static void test_controller(void)
     expect("controller_size", quadrotor_attitude_controller_size() == sizeof(quadrotor_attitude_controller_t));
 }
 
+/* offline_init: 3 iterations towards a reachable target (the series endpoint of a known
+ * lam), compared iterate for iterate. Step size 200: the smaller of mu and the safe step
+ * 1/(Ts lambda_max(M Q_f M)) = 597331 at x0, halved until the residual stops growing, so
+ * single precision follows the same iterates (a diverging iteration would test round-off). */
 static void test_offline(void)
 {
     static const quadrotor_attitude_real_t x0[] = { QUADROTOR_ATTITUDE_R(1.1695358258597905), QUADROTOR_ATTITUDE_R(0.15409087594292958), -QUADROTOR_ATTITUDE_R(0.4888738193643364), QUADROTOR_ATTITUDE_R(0.07798473604989242) };
-    static const quadrotor_attitude_real_t xt[] = { QUADROTOR_ATTITUDE_R(1.3201561863662914), -QUADROTOR_ATTITUDE_R(0.1378905017531541), QUADROTOR_ATTITUDE_R(0.14142168007561728), QUADROTOR_ATTITUDE_R(0.39732894522183027) };
-    static const quadrotor_attitude_real_t lam_start[] = { QUADROTOR_ATTITUDE_R(0.021341167456694926), QUADROTOR_ATTITUDE_R(0.0024588808517141125), QUADROTOR_ATTITUDE_R(0.041972051758377316), -QUADROTOR_ATTITUDE_R(0.08272053559448733) };
-    static const double want[] = { -4.423753011545214, 4.980037718322433, -9.62360947871533, -3.8469488388046322 };
-    static const double start[] = { 0.021341167456694926, 0.0024588808517141125, 0.041972051758377316, -0.08272053559448733 };
+    static const quadrotor_attitude_real_t xt[] = { QUADROTOR_ATTITUDE_R(1.1695352744978627), QUADROTOR_ATTITUDE_R(0.15409160267138253), -QUADROTOR_ATTITUDE_R(0.4888751658874584), QUADROTOR_ATTITUDE_R(0.07798312769394865) };
+    static const quadrotor_attitude_real_t lam_start[] = { -QUADROTOR_ATTITUDE_R(0.04356926240003667), -QUADROTOR_ATTITUDE_R(0.07954219671214631), -QUADROTOR_ATTITUDE_R(0.006548294064939911), -QUADROTOR_ATTITUDE_R(0.06111070970738211) };
+    static const double want[] = { -0.0435668997880681, -0.07947097723595631, -0.006510332521227134, -0.06104889025016686 };
+    static const double start[] = { -0.04356926240003667, -0.07954219671214631, -0.006548294064939911, -0.06111070970738211 };
     quadrotor_attitude_real_t lam[QUADROTOR_ATTITUDE_NX];
     long it = -1;
     int rc;
-    rc = quadrotor_attitude_offline_init_ex(x0, xt, lam_start, QUADROTOR_ATTITUDE_STEP_SIZE, QUADROTOR_ATTITUDE_R(0.0), 3L, lam, &it);
+    rc = quadrotor_attitude_offline_init_ex(x0, xt, lam_start, QUADROTOR_ATTITUDE_R(200.0), QUADROTOR_ATTITUDE_R(0.0), 3L, lam, &it);
     expect("offline_init_ex reports non-convergence", rc == 1 && it == 3L);
     check("offline_init_ex lam", lam, want, QUADROTOR_ATTITUDE_NX);
     rc = quadrotor_attitude_offline_init_ex(x0, xt, lam_start, QUADROTOR_ATTITUDE_STEP_SIZE, QUADROTOR_ATTITUDE_R(1e30), 5L, lam, &it);
