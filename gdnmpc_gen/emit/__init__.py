@@ -188,6 +188,14 @@ def check_program(program: ir.Program) -> None:
             if not (isinstance(op, ir.Temp) or isinstance(op, ir.Elem) and op.arg in ("x", "lam")):
                 raise EmitError(f"series kernel: operand {op} (constants belong in Lin.const, "
                                 "inputs are the series x and lam)")
+    for k in (*program.kernels, s):
+        for stmt in k.body:
+            nums = ([stmt.const] + [c for c, _ in stmt.terms]) if isinstance(stmt, ir.Lin) else []
+            ops = [src for _, src in stmt.terms] if isinstance(stmt, ir.Lin) else \
+                [stmt.a, stmt.b] if isinstance(stmt, ir.Mul) else [stmt.src]
+            nums += [o.value for o in ops if isinstance(o, ir.Const)]
+            if not all(math.isfinite(v) for v in nums):
+                raise EmitError(f"kernel {k.name}: non-finite constant in the program")
     if program.algorithm not in ("simplified", "series"):
         raise EmitError(f"unknown algorithm {program.algorithm!r}")
     if not re.fullmatch(r"[a-z][a-z0-9_]*", program.name):

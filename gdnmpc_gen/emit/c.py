@@ -193,13 +193,13 @@ def golden_offline(program: ir.Program, rng) -> dict:
     diverging iteration would test round-off, not the code."""
     nx = program.nx
     xbar = np.array(program.x_bar, dtype=float) if program.x_bar else np.zeros(nx)
-    x0 = xbar + rng.uniform(-0.5, 0.5, nx)
-    lam_star, lam_start = rng.uniform(-0.1, 0.1, nx), rng.uniform(-0.1, 0.1, nx)
-    x_target = interp.evaluate_series(interp.run_series(program.series, x0, lam_star)["a"],
-                                      program.sample_time)
+    x0 = single(xbar + rng.uniform(-0.5, 0.5, nx))
+    lam_star, lam_start = rng.uniform(-0.1, 0.1, nx), single(rng.uniform(-0.1, 0.1, nx))
+    x_target = single(interp.evaluate_series(interp.run_series(program.series, x0, lam_star)["a"],
+                                             program.sample_time))
     interp.run_series(program.series, x0, lam_start)  # an overflow here is the model's, not the step's
     safe = safe_step_size(program, x0)
-    step = min(program.step_size, safe)
+    step = float(single(min(program.step_size, safe)))
     norms: list = []
     for _ in range(8):
         try:
@@ -230,6 +230,14 @@ def golden_offline(program: ir.Program, rng) -> dict:
                 safe_text=f"{safe:.6g}" if np.isfinite(safe) else "inf (M = 0)")
 
 
+def single(v):
+    """Values exactly representable in single precision: the self-test's inputs are
+    `real_t` literals, so a float build then sees the same inputs as the interpreter and
+    is tested on its arithmetic, not on the rounding of x = 1370.4 to 1370.40002."""
+    with np.errstate(over="ignore"):
+        return np.asarray(v, dtype=float).astype(np.float32).astype(float)
+
+
 def _short(v) -> str:
     return "[" + ", ".join(f"{float(x):.4g}" for x in np.asarray(v).reshape(-1)) + "]"
 
@@ -254,7 +262,8 @@ def golden(program: ir.Program, samples: int = 3) -> dict:
             out = _golden(program, samples, where)
         bad = [k for k, v in _arrays(out) if not np.all(np.isfinite(v))]
         if bad:
-            raise FloatingPointError(f"non-finite {bad[0]}")
+            where[0] = f"the self-test value {bad[0]}"
+            raise FloatingPointError("a non-finite result")
         return out
     except FloatingPointError as exc:
         from ..errors import SpecError
@@ -287,11 +296,11 @@ def _golden(program: ir.Program, samples: int, where: list) -> dict:
     rng = np.random.default_rng(20261212)
     nx = program.nx
     xbar = np.array(program.x_bar, dtype=float) if program.x_bar else np.zeros(nx)
-    vec = lambda: xbar + rng.uniform(-0.5, 0.5, nx)  # noqa: E731
+    vec = lambda: single(xbar + rng.uniform(-0.5, 0.5, nx))  # noqa: E731
     cases = []
     for i in range(samples):
-        x, lam, xf, xr = vec(), rng.uniform(-1, 1, nx), vec(), vec()
-        t = program.sample_time * (i + 1) / samples
+        x, lam, xf, xr = vec(), single(rng.uniform(-1, 1, nx)), vec(), vec()
+        t = float(single(program.sample_time * (i + 1) / samples))
         where[0] = f"F, G, M and the power series at the sampled point x = {_short(x)}, lam = {_short(lam)}"
         ser = interp.run_series(program.series, x, lam)
         cases.append(dict(
@@ -301,7 +310,7 @@ def _golden(program: ir.Program, samples: int, where: list) -> dict:
             d=_kernel(program, "descent", x_o=x, x_f=xf, x_ref=xr),
             a=ser["a"], b=ser["b"], c=ser["c"],
             sx=interp.evaluate_series(ser["a"], t), slam=interp.evaluate_series(ser["b"], t)))
-    lam0 = rng.uniform(-0.1, 0.1, nx)
+    lam0 = single(rng.uniform(-0.1, 0.1, nx))
     state = dict(lam=lam0.copy(), started=False, step_size=program.step_size)
     steps = []
     for _ in range(3):

@@ -62,20 +62,20 @@ static void expect(const char *what, int cond)
 
 static void test_case_0(void)
 {
-    static const damped_pendulum_real_t x[] = { -DAMPED_PENDULUM_R(0.17377143768945413), DAMPED_PENDULUM_R(0.13763508591678975) };
-    static const damped_pendulum_real_t lam[] = { -DAMPED_PENDULUM_R(0.12083095493938512), DAMPED_PENDULUM_R(0.553553963311558) };
-    static const damped_pendulum_real_t x_f[] = { DAMPED_PENDULUM_R(0.2622107316982196), DAMPED_PENDULUM_R(0.4623247851284489) };
-    static const damped_pendulum_real_t x_ref[] = { -DAMPED_PENDULUM_R(0.4916062446337973), -DAMPED_PENDULUM_R(0.05356637629385652) };
-    static const double f[] = { 0.13763508591678975, 3.337208836780548 };
+    static const damped_pendulum_real_t x[] = { -DAMPED_PENDULUM_R(0.1737714409828186), DAMPED_PENDULUM_R(0.13763508200645447) };
+    static const damped_pendulum_real_t lam[] = { -DAMPED_PENDULUM_R(0.1208309531211853), DAMPED_PENDULUM_R(0.5535539388656616) };
+    static const damped_pendulum_real_t x_f[] = { DAMPED_PENDULUM_R(0.2622107267379761), DAMPED_PENDULUM_R(0.4623247981071472) };
+    static const damped_pendulum_real_t x_ref[] = { -DAMPED_PENDULUM_R(0.4916062355041504), -DAMPED_PENDULUM_R(0.053566377609968185) };
+    static const double f[] = { 0.13763508200645447, 3.3372089019873616 };
     static const double g[] = { 0.0, 4.0 };
     static const double m[] = { 0.0, 0.0, 0.0, 16.0 };
-    static const double u[] = { -2.214215853246232 };
-    static const double d[] = { 0.0, 8.254258582756886 };
-    static const double a[] = { -0.17377143768945413, 0.13763508591678975, 0.13763508591678975, -5.519654576204381, -2.7598272881021906, -2.853847160450861, -0.9512823868169537, 45.31410973689913, 11.328527434224782, 7.037235327497353, 1.4074470654994706, -69.66701375323854, -11.611168958873089, -6.323218936594835 };
-    static const double b[] = { -0.12083095493938512, 0.553553963311558, 10.870934762149602, 0.32848903167232935, 3.2343531329337845, -5.093786845930116, -33.601820020218355, -1.6621610517535814, -8.601707076055531, 7.101386156456752, 31.41661864941188, 2.147707601177699, -2.5767812932881022, -3.9318057056028244 };
-    static const double c[] = { -2.214215853246232, -1.3139561266893174, 20.375147383720464, 6.648644207014326, -28.40554462582701, -8.590830404710797, 15.727222822411298 };
-    static const double sx[] = { -0.17334335265091116, 0.1192062070570248 };
-    static const double slam[] = { -0.08455981403605381, 0.5545922684349167 };
+    static const double u[] = { -2.2142157554626465 };
+    static const double d[] = { 0.0, 8.254258811473846 };
+    static const double a[] = { -0.1737714409828186, 0.13763508200645447, 0.13763508200645447, -5.519654119863224, -2.759827059931612, -2.8538471235234018, -0.9512823745078006, 45.31410711853098, 11.328526779632744, 7.0372352353586525, 1.4074470470717304, -69.66700982998525, -11.611168304997541, -6.323219077346365 };
+    static const double b[] = { -0.1208309531211853, 0.5535539388656616, 10.870934286853574, 0.3284890204668045, 3.2343530178295077, -5.093786633340265, -33.6018185200167, -1.6621609862710913, -8.60170679198738, 7.101385853413791, 31.416617842473187, 2.1477075219634063, -2.5767793126356167, -3.93180564178155 };
+    static const double c[] = { -2.2142157554626465, -1.313956081867218, 20.37514653336106, 6.648643945084365, -28.405543413655163, -8.590830087853625, 15.7272225671262 };
+    static const double sx[] = { -0.1733433559451528, 0.11920620422120957 };
+    static const double slam[] = { -0.08455981292430417, 0.5545922439778016 };
     damped_pendulum_real_t o1[14], o2[7 * DAMPED_PENDULUM_NX], o3[7 * DAMPED_PENDULUM_NU];
     damped_pendulum_F(x, o1);
     check("F", o1, f, DAMPED_PENDULUM_NX);
@@ -92,27 +92,27 @@ static void test_case_0(void)
     check("series_coefficients b", o2, b, 7 * DAMPED_PENDULUM_NX);
     damped_pendulum_input_coefficients(x, lam, o3);
     check("input_coefficients", o3, c, 7 * DAMPED_PENDULUM_NU);
-    damped_pendulum_series(x, lam, DAMPED_PENDULUM_R(0.0033333333333333335), o1, o2);
+    damped_pendulum_series(x, lam, DAMPED_PENDULUM_R(0.0033333334140479565), o1, o2);
     check("series x", o1, sx, DAMPED_PENDULUM_NX);
     check("series lam", o2, slam, DAMPED_PENDULUM_NX);
 }
 
 static void test_case_1(void)
 {
-    static const damped_pendulum_real_t x[] = { DAMPED_PENDULUM_R(0.3096656569176216), DAMPED_PENDULUM_R(0.12476949155289296) };
-    static const damped_pendulum_real_t lam[] = { DAMPED_PENDULUM_R(0.574742351847451), -DAMPED_PENDULUM_R(0.9317021929427303) };
-    static const damped_pendulum_real_t x_f[] = { -DAMPED_PENDULUM_R(0.17758603420132069), -DAMPED_PENDULUM_R(0.09519943827738275) };
-    static const damped_pendulum_real_t x_ref[] = { DAMPED_PENDULUM_R(0.2710726781703303), -DAMPED_PENDULUM_R(0.28675291295398997) };
-    static const double f[] = { 0.12476949155289296, -6.028911842288404 };
+    static const damped_pendulum_real_t x[] = { DAMPED_PENDULUM_R(0.30966565012931824), DAMPED_PENDULUM_R(0.12476949393749237) };
+    static const damped_pendulum_real_t lam[] = { DAMPED_PENDULUM_R(0.5747423768043518), -DAMPED_PENDULUM_R(0.931702196598053) };
+    static const damped_pendulum_real_t x_f[] = { -DAMPED_PENDULUM_R(0.17758603394031525), -DAMPED_PENDULUM_R(0.09519943594932556) };
+    static const damped_pendulum_real_t x_ref[] = { DAMPED_PENDULUM_R(0.2710726857185364), -DAMPED_PENDULUM_R(0.2867529094219208) };
+    static const double f[] = { 0.12476949393749237, -6.028911716390519 };
     static const double g[] = { 0.0, 4.0 };
     static const double m[] = { 0.0, 0.0, 0.0, 16.0 };
-    static const double u[] = { 3.726808771770921 };
-    static const double d[] = { 0.0, 3.0648555948257155 };
-    static const double a[] = { 0.3096656569176216, 0.12476949155289296, 0.12476949155289296, 8.87832324479528, 4.43916162239764, 4.737764965661112, 1.5792549885537042, -72.1298820552589, -18.032470513814726, -14.668179447407287, -2.933635889481457, 120.33602150517848, 20.056003584196414, 25.97659534854218 };
-    static const double b[] = { 0.574742351847451, -0.9317021929427303, -17.72020631220206, -0.9599001781798324, -8.68362365443515, 8.224206958225299, 58.27453575873242, 3.833176647053053, 26.991285627402707, -12.382069223596327, -68.48252770443658, -6.095459074420102, -38.462172767185045, 9.00179032069178 };
-    static const double c[] = { 3.726808771770921, 3.8396007127193297, -32.896827832901195, -15.332706588212211, 49.52827689438531, 24.381836297680408, -36.00716128276712 };
-    static const double sx[] = { 0.31069518187091844, 0.18414748131253417 };
-    static const double slam[] = { 0.45623902321038057, -0.9377348959365186 };
+    static const double u[] = { 3.726808786392212 };
+    static const double d[] = { 0.0, 3.0648555755615234 };
+    static const double a[] = { 0.30966565012931824, 0.12476949393749237, 0.12476949393749237, 8.878323429178328, 4.439161714589164, 4.737765117232313, 1.5792550390774378, -72.12988289679019, -18.032470724197548, -14.66817995709173, -2.9336359914183463, 120.33602290596696, 20.05600381766116, 25.97659642430531 };
+    static const double b[] = { 0.5747423768043518, -0.931702196598053, -17.720206411532395, -0.9599002048373222, -8.683623923542985, 8.224206993339816, 58.274536094813755, 3.8331767363852265, 26.99128638730544, -12.382069277645162, -68.4825261608823, -6.0954592205308655, -38.462171793101845, 9.001790030345543 };
+    static const double c[] = { 3.726808786392212, 3.8396008193492888, -32.896827973359265, -15.332706945540906, 49.528277110580646, 24.381836882123462, -36.00716012138217 };
+    static const double sx[] = { 0.3106951751323512, 0.18414748637470352 };
+    static const double slam[] = { 0.45623904461522913, -0.937734899905145 };
     damped_pendulum_real_t o1[14], o2[7 * DAMPED_PENDULUM_NX], o3[7 * DAMPED_PENDULUM_NU];
     damped_pendulum_F(x, o1);
     check("F", o1, f, DAMPED_PENDULUM_NX);
@@ -129,27 +129,27 @@ static void test_case_1(void)
     check("series_coefficients b", o2, b, 7 * DAMPED_PENDULUM_NX);
     damped_pendulum_input_coefficients(x, lam, o3);
     check("input_coefficients", o3, c, 7 * DAMPED_PENDULUM_NU);
-    damped_pendulum_series(x, lam, DAMPED_PENDULUM_R(0.006666666666666667), o1, o2);
+    damped_pendulum_series(x, lam, DAMPED_PENDULUM_R(0.006666666828095913), o1, o2);
     check("series x", o1, sx, DAMPED_PENDULUM_NX);
     check("series lam", o2, slam, DAMPED_PENDULUM_NX);
 }
 
 static void test_case_2(void)
 {
-    static const damped_pendulum_real_t x[] = { -DAMPED_PENDULUM_R(0.40535225812706954), -DAMPED_PENDULUM_R(0.002917521240948573) };
-    static const damped_pendulum_real_t lam[] = { DAMPED_PENDULUM_R(0.875119284127081), DAMPED_PENDULUM_R(0.20653966811518454) };
-    static const damped_pendulum_real_t x_f[] = { DAMPED_PENDULUM_R(0.34331364675375653), -DAMPED_PENDULUM_R(0.10157337993765136) };
-    static const damped_pendulum_real_t x_ref[] = { DAMPED_PENDULUM_R(0.12775725551570982), -DAMPED_PENDULUM_R(0.21757839536616574) };
-    static const double f[] = { -0.002917521240948573, 7.738173787725092 };
+    static const damped_pendulum_real_t x[] = { -DAMPED_PENDULUM_R(0.40535226464271545), -DAMPED_PENDULUM_R(0.0029175211675465107) };
+    static const damped_pendulum_real_t lam[] = { DAMPED_PENDULUM_R(0.8751192688941956), DAMPED_PENDULUM_R(0.20653966069221497) };
+    static const damped_pendulum_real_t x_f[] = { DAMPED_PENDULUM_R(0.34331363439559937), -DAMPED_PENDULUM_R(0.10157337784767151) };
+    static const damped_pendulum_real_t x_ref[] = { DAMPED_PENDULUM_R(0.1277572512626648), -DAMPED_PENDULUM_R(0.21757839620113373) };
+    static const double f[] = { -0.0029175211675465107, 7.738173905174033 };
     static const double g[] = { 0.0, 4.0 };
     static const double m[] = { 0.0, 0.0, 0.0, 16.0 };
-    static const double u[] = { -0.8261586724607382 };
-    static const double d[] = { 0.0, 1.85608024685623 };
-    static const double a[] = { -0.40535225812706954, -0.002917521240948573, -0.002917521240948573, 4.433539097882139, 2.2167695489410697, 5.4772872227132705, 1.82576240757109, -1.014466315727838, -0.2536165789319595, -15.605217509391458, -3.1210435018782916, -13.706737629380703, -2.2844562715634504, 6.2610250752245244 };
-    static const double b[] = { 0.875119284127081, 0.20653966811518454, 4.129300737394297, -0.7922116647569123, -7.142733337625014, -2.444769656542638, -14.245660318762182, 1.8723655842455438, 5.3363270798818885, 3.774013296008296, 1.106460424375084, -0.4532400021078848, 1.4430414861173213, 0.013819556286638737 };
-    static const double c[] = { -0.8261586724607382, 3.168846659027649, 9.779078626170552, -7.489462336982175, -15.096053184033185, 1.8129600084315391, -0.05527822514655495 };
-    static const double sx[] = { -0.40515793347273193, 0.04196442657724059 };
-    static const double slam[] = { 0.9156838259823026, 0.19837498456236818 };
+    static const double u[] = { -0.8261586427688599 };
+    static const double d[] = { 0.0, 1.8560802936553955 };
+    static const double a[] = { -0.40535226464271545, -0.0029175211675465107, -0.0029175211675465107, 4.433539334098594, 2.216769667049297, 5.477287076683873, 1.8257623588946243, -1.014467286219197, -0.25361682155479925, -15.60521704655713, -3.121043409311426, -13.706737006824431, -2.284456167804072, 6.26102435547218 };
+    static const double b[] = { 0.8751192688941956, 0.20653966069221497, 4.129300599662841, -0.7922116525005549, -7.142733207098767, -2.444769597036461, -14.24565992119773, 1.8723655535385983, 5.336326715005617, 3.774013217808772, 1.1064596434159895, -0.4532399446452791, 1.4430429684378023, 0.013819679901390347 };
+    static const double c[] = { -0.8261586427688599, 3.1688466100022197, 9.779078388145845, -7.489462214154393, -15.096052871235088, 1.8129597785811165, -0.05527871960556139 };
+    static const double sx[] = { -0.4051579399852639, 0.04196442798186194 };
+    static const double slam[] = { 0.9156838084954594, 0.19837497745575447 };
     damped_pendulum_real_t o1[14], o2[7 * DAMPED_PENDULUM_NX], o3[7 * DAMPED_PENDULUM_NU];
     damped_pendulum_F(x, o1);
     check("F", o1, f, DAMPED_PENDULUM_NX);
@@ -166,29 +166,29 @@ static void test_case_2(void)
     check("series_coefficients b", o2, b, 7 * DAMPED_PENDULUM_NX);
     damped_pendulum_input_coefficients(x, lam, o3);
     check("input_coefficients", o3, c, 7 * DAMPED_PENDULUM_NU);
-    damped_pendulum_series(x, lam, DAMPED_PENDULUM_R(0.01), o1, o2);
+    damped_pendulum_series(x, lam, DAMPED_PENDULUM_R(0.009999999776482582), o1, o2);
     check("series x", o1, sx, DAMPED_PENDULUM_NX);
     check("series lam", o2, slam, DAMPED_PENDULUM_NX);
 }
 
 static void test_controller(void)
 {
-    static const damped_pendulum_real_t lam_init[] = { -DAMPED_PENDULUM_R(0.08938255797487982), DAMPED_PENDULUM_R(0.04547285850613497) };
-    static const damped_pendulum_real_t x_meas0[] = { -DAMPED_PENDULUM_R(0.4543029234125271), -DAMPED_PENDULUM_R(0.22255335640219542) };
-    static const damped_pendulum_real_t x_ref0[] = { DAMPED_PENDULUM_R(0.15159435187585402), -DAMPED_PENDULUM_R(0.21533419533511722) };
-    static const double u0[] = { -0.1612126656584572 };
-    static const double lam_want0[] = { -0.08938255797487982, 0.039697529652472405 };
-    static const double at0[] = { -0.16124473222004976 };
-    static const damped_pendulum_real_t x_meas1[] = { DAMPED_PENDULUM_R(0.04439447004318997), DAMPED_PENDULUM_R(0.4900006338745905) };
-    static const damped_pendulum_real_t x_ref1[] = { DAMPED_PENDULUM_R(0.2553770867095081), -DAMPED_PENDULUM_R(0.10313554355556298) };
-    static const double u1[] = { -2.0611456712882767 };
-    static const double lam_want1[] = { -0.08938255797487982, 0.5142064715965952 };
-    static const double at1[] = { -2.0612963121021877 };
-    static const damped_pendulum_real_t x_meas2[] = { -DAMPED_PENDULUM_R(0.06420067227399395), -DAMPED_PENDULUM_R(0.3121124735927061) };
-    static const damped_pendulum_real_t x_ref2[] = { -DAMPED_PENDULUM_R(0.333233540313306), -DAMPED_PENDULUM_R(0.16879770176470776) };
-    static const double u2[] = { -1.603340534439254 };
-    static const double lam_want2[] = { -0.08938255797487982, 0.3995546541341965 };
-    static const double at2[] = { -1.6034624878779153 };
+    static const damped_pendulum_real_t lam_init[] = { -DAMPED_PENDULUM_R(0.08938255906105042), DAMPED_PENDULUM_R(0.04547286033630371) };
+    static const damped_pendulum_real_t x_meas0[] = { -DAMPED_PENDULUM_R(0.45430293679237366), -DAMPED_PENDULUM_R(0.22255335748195648) };
+    static const damped_pendulum_real_t x_ref0[] = { DAMPED_PENDULUM_R(0.1515943557024002), -DAMPED_PENDULUM_R(0.2153341919183731) };
+    static const double u0[] = { -0.16121265859980358 };
+    static const double lam_want0[] = { -0.08938255906105042, 0.03969752788543701 };
+    static const double at0[] = { -0.16124472516146013 };
+    static const damped_pendulum_real_t x_meas1[] = { DAMPED_PENDULUM_R(0.04439447075128555), DAMPED_PENDULUM_R(0.4900006353855133) };
+    static const damped_pendulum_real_t x_ref1[] = { DAMPED_PENDULUM_R(0.2553770840167999), -DAMPED_PENDULUM_R(0.10313554108142853) };
+    static const double u1[] = { -2.0611456611394714 };
+    static const double lam_want1[] = { -0.08938255906105042, 0.5142064690589905 };
+    static const double at1[] = { -2.061296301952578 };
+    static const damped_pendulum_real_t x_meas2[] = { -DAMPED_PENDULUM_R(0.06420066952705383), -DAMPED_PENDULUM_R(0.3121124804019928) };
+    static const damped_pendulum_real_t x_ref2[] = { -DAMPED_PENDULUM_R(0.3332335352897644), -DAMPED_PENDULUM_R(0.16879770159721375) };
+    static const double u2[] = { -1.60334050194366 };
+    static const double lam_want2[] = { -0.08938255906105042, 0.3995546460151672 };
+    static const double at2[] = { -1.6034624553797856 };
     damped_pendulum_controller_t c, saved;
     damped_pendulum_real_t u[DAMPED_PENDULUM_NU], bad[DAMPED_PENDULUM_NX];
     int i;
@@ -230,15 +230,15 @@ static void test_controller(void)
  * single precision follows the same iterates (a diverging iteration would test round-off). */
 static void test_offline(void)
 {
-    static const damped_pendulum_real_t x0[] = { -DAMPED_PENDULUM_R(0.4565783693429024), -DAMPED_PENDULUM_R(0.4134677990858936) };
-    static const damped_pendulum_real_t xt[] = { -DAMPED_PENDULUM_R(0.46027960179740257), -DAMPED_PENDULUM_R(0.32674726256204983) };
-    static const damped_pendulum_real_t lam_start[] = { DAMPED_PENDULUM_R(0.07992963085952617), DAMPED_PENDULUM_R(0.043041611914561156) };
-    static const double want[] = { 0.07992963085952617, 0.031978668609817955 };
-    static const double start[] = { 0.07992963085952617, 0.043041611914561156 };
+    static const damped_pendulum_real_t x0[] = { -DAMPED_PENDULUM_R(0.4565783739089966), -DAMPED_PENDULUM_R(0.41346779465675354) };
+    static const damped_pendulum_real_t xt[] = { -DAMPED_PENDULUM_R(0.4602796137332916), -DAMPED_PENDULUM_R(0.32674726843833923) };
+    static const damped_pendulum_real_t lam_start[] = { DAMPED_PENDULUM_R(0.07992962747812271), DAMPED_PENDULUM_R(0.04304161295294762) };
+    static const double want[] = { 0.07992962747812271, 0.03197869249723721 };
+    static const double start[] = { 0.07992962747812271, 0.04304161295294762 };
     damped_pendulum_real_t lam[DAMPED_PENDULUM_NX];
     long it = -1;
     int rc;
-    rc = damped_pendulum_offline_init_ex(x0, xt, lam_start, DAMPED_PENDULUM_R(0.05), DAMPED_PENDULUM_R(0.0), 3L, lam, &it);
+    rc = damped_pendulum_offline_init_ex(x0, xt, lam_start, DAMPED_PENDULUM_R(0.05000000074505806), DAMPED_PENDULUM_R(0.0), 3L, lam, &it);
     expect("offline_init_ex reports non-convergence", rc == 1 && it == 3L);
     check("offline_init_ex lam", lam, want, DAMPED_PENDULUM_NX);
     rc = damped_pendulum_offline_init_ex(x0, xt, lam_start, DAMPED_PENDULUM_STEP_SIZE, DAMPED_PENDULUM_R(1e30), 5L, lam, &it);
