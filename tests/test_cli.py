@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
+import numpy as np
 import pytest
 from click.testing import CliRunner
 
@@ -118,3 +120,92 @@ def test_compile_and_validate_bad_spec_exit_2(write_spec):
 def test_usage_error_exits_2():
     r = runner().invoke(cli.main, ["check"])
     assert r.exit_code == 2 and "Missing argument" in r.stderr
+
+
+DATA = Path(__file__).resolve().parent / "data"
+
+
+def _compile_subprocess(spec: Path, out: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "gdnmpc_gen.cli", "compile", str(spec), "-o", str(out)],
+                          capture_output=True, text=True, cwd=spec.parent, timeout=300)
+
+
+def test_badly_scaled_cstr_compiles_without_numpy_warnings(tmp_path):
+    """GRAMPC's CSTR in its own units once failed with numpy overflow warnings and 'non-finite
+    constant nan' (the self-test's offline_init diverged at mu = 10); its golden step is
+    min(mu, 1/(Ts lambda_max(M Q_f M))) with M from the exact G(x0) (G is affine in x, so
+    G~ = G): cA0 - cA, -cB, theta0 - theta for u1 and gamma for u2."""
+    from gdnmpc_gen.compiler import build_program
+    from gdnmpc_gen.emit import c as c_emit
+    p = _compile_subprocess(DATA / "cstr_grampc.yaml", tmp_path / "out")
+    assert p.returncode == 0, p.stderr
+    assert "Warning" not in p.stderr and p.stderr == ""
+    off = c_emit.golden(build_program(DATA / "cstr_grampc.yaml"))["offline"]
+    cA, cB, th, _ = off["x0"]
+    G = np.array([[5.1e3 - cA, 0.0], [-cB, 0.0], [104.9 - th, 0.0], [0.0, 0.1]])
+    M = G @ G.T                                   # R = I, Q_f = I
+    safe = 1.0 / (2.7777777777777777e-4 * np.linalg.eigvalsh(M @ M).max())
+    assert off["step_size"] == pytest.approx(float(np.float32(min(10.0, safe))), rel=1e-6)
+    assert off["step_size"] < 1e-10                 # mu = 10 would overshoot by ~1e11
+
+
+def _variant(tmp_path: Path, order: int, R: str) -> Path:
+    text = (DATA / "cstr_grampc.yaml").read_text()
+    text = text.replace("  order: 6\n", f"  order: {order}\n").replace("R: [1, 1]", f"R: {R}")
+    spec = tmp_path / "cstr_variant.yaml"
+    spec.write_text(text)
+    return spec
+
+
+def test_compile_overflow_is_a_spec_error_naming_point_and_scaling(tmp_path):
+    """The CSTR at series order 40 with R = 1e-6: its power series at a sampled point passes
+    1.8e308. Exit 2, a SpecError naming key, point and cause; no numpy warning; no output."""
+    spec = _variant(tmp_path, 40, "[1.0e-6, 1.0e-6]")
+    p = _compile_subprocess(spec, tmp_path / "out")
+    assert p.returncode == 2
+    assert "RuntimeWarning" not in p.stderr and "Traceback" not in p.stderr
+    msg = p.stderr.strip()
+    assert msg.startswith(f"{spec}, key 'dynamics': numeric overflow"), msg
+    assert "at the sampled point x = [" in msg and "badly scaled" in msg and "rescale the units" in msg
+    assert "near expansion.point = [1370, 950, 110, 108.6]" in msg
+    # the point printed is within the golden vectors' +-0.5 box around x-bar
+    point = [float(v) for v in msg.split("sampled point x = [")[1].split("]")[0].split(", ")]
+    assert np.all(np.abs(np.array(point) - [1370, 950, 110, 108.6]) <= 0.5 + 1e-9)
+    assert not (tmp_path / "out").exists()
+
+
+def test_series_diverging_over_one_sample_is_a_spec_error(tmp_path):
+    """Order 20: no overflow, but |a_k| Ts^k grows with k, so no step size makes the offline
+    case converge; the message names controller.sample_time and the series' growth."""
+    spec = _variant(tmp_path, 20, "[1.0e-6, 1.0e-6]")
+    r = runner().invoke(cli.main, ["compile", str(spec), "-o", str(tmp_path / "out")])
+    assert r.exit_code == 2
+    msg = r.stderr.strip()
+    assert msg.startswith(f"{spec}, key 'controller.sample_time': the self-test's offline_init case diverges")
+    assert "beyond its radius of convergence" in msg and "badly scaled" in msg
+    grow = msg.split("|a_k| Ts^k = ")[1]
+    first, last = float(grow.split(" at k = 0, ")[0]), float(grow.split(" at k = 0, ")[1].split(" at")[0])
+    assert first == pytest.approx(1370, abs=0.6) and last > 1e10 * first
+    assert not (tmp_path / "out").exists()
+
+
+def test_coefficients_past_the_double_range_are_spec_errors(write_spec, tmp_path):
+    """exp(800 x) at x-bar = 1, N = 2: the largest Taylor coefficient is 800^2/2 e^800
+    = 8.724e352 (log10: 2 log10(800) - log10(2) + 800 / ln 10); G = 1e200 gives M = 1e400."""
+    import math
+    base = ("name: big\nstates: [x]\ninputs: [u]\n{dyn}\ncost: {{Q: [1], R: [1]}}\n"
+            "expansion: {{order: {N}, point: [{xb}]}}\nseries: {{order: 3}}\n"
+            "controller: {{sample_time: 0.01, step_size: 1}}\n")
+    spec = write_spec(base.format(dyn="dynamics: {F: [exp(800*x)], G: [[1]]}", N=2, xb=1), "big2.yaml")
+    r = runner().invoke(cli.main, ["compile", str(spec), "-o", str(tmp_path / "o1")])
+    assert r.exit_code == 2
+    log10 = 2 * math.log10(800) - math.log10(2) + 800 / math.log(10)
+    want = f"{10 ** (log10 - math.floor(log10)):.3f}E+{math.floor(log10)}"
+    assert r.stderr.strip() == (f"{spec}:4, key 'dynamics.F[0]': its Taylor coefficient {want} at x-bar "
+                                "exceeds the double range (about 1.8e308): the model is badly scaled; "
+                                "rescale the units so states and inputs are of order 1")
+    spec = write_spec(base.format(dyn="dynamics: {F: [-x], G: [[1.0e200]]}", N=1, xb=0), "big.yaml")
+    r = runner().invoke(cli.main, ["compile", str(spec), "-o", str(tmp_path / "o2")])
+    assert r.exit_code == 2
+    assert r.stderr.startswith(f"{spec}, key 'dynamics': a coefficient of M = G~ R^-1 G~^T exceeds the double range")
+    assert not (tmp_path / "o1").exists() and not (tmp_path / "o2").exists()

@@ -11,6 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hypothesis import given, strategies as st
 
@@ -178,3 +179,48 @@ def test_generated_golden_output_is_up_to_date(spec, tmp_path):
             diff += difflib.unified_diff(a, b, f"generated/{spec.stem}/{path}", f"new/{path}")
         pytest.fail("generated output is stale: run `make generated` and review the diff\n"
                     + "".join(diff[:200]))
+
+
+IRRATIONAL = """\
+name: irrational
+states: [th, om]
+inputs: [u]
+parameters: {g: 9.81, c: pi/3}
+dynamics:
+  F: [om, -g*sin(th) - c*om]
+  G: [[0], [1]]
+cost: {Q: [pi, sqrt(2)], R: [exp(1)], Q_f: [sqrt(3), 1]}
+expansion: {order: 2, point: [pi/4, 0]}
+series: {order: 3}
+controller: {sample_time: pi/1000, step_size: 10*pi, tolerance: 1.0e-3}
+"""
+
+
+def test_irrational_constants_compile_to_the_hand_calculation(tmp_path):
+    """pi, sqrt(2), exp(1) in Q, R, Q_f, expansion.point, parameters and controller
+    numbers: once 'internal: not a polynomial after the Taylor step: pi'."""
+    from math import cos, e, pi, sin, sqrt
+
+    from ir_fixtures import load_module
+    spec = tmp_path / "irrational.yaml"
+    spec.write_text(IRRATIONAL)
+    compiler.compile_spec(spec, tmp_path / "out")
+    mod = load_module(tmp_path / "out" / "python" / "irrational.py")
+    assert mod.SAMPLE_TIME == pi / 1000 and mod.STEP_SIZE == 10 * pi
+    assert mod.X_BAR == pytest.approx((pi / 4, 0.0), abs=0, rel=1e-15)
+    th, om, lam = 0.9, 0.2, np.array([0.3, -0.7])
+    g, c, s, d = 9.81, pi / 3, sin(pi / 4), 0.9 - pi / 4   # sin = cos at pi/4
+    # F~: second-order Taylor polynomial of -g sin(th) at pi/4, by hand
+    F = np.array([om, -g * (s + cos(pi / 4) * d - s * d * d / 2) - c * om])
+    np.testing.assert_allclose(mod.F([th, om]), F, rtol=1e-14)
+    np.testing.assert_allclose(mod.G([th, om]), [[0.0], [1.0]], rtol=0, atol=0)
+    np.testing.assert_allclose(mod.M([th, om]), [[0.0, 0.0], [0.0, 1 / e]], rtol=1e-15)
+    u = -lam[1] / e
+    np.testing.assert_allclose(mod.control([th, om], lam), [u], rtol=1e-15)
+    np.testing.assert_allclose(mod.descent([th, om], [1.0, 2.0], [0.5, 0.25]), [0.0, 1.75 / e], rtol=1e-15)
+    # a1 = F~ + G u; b1 = -(Q x + (dF~/dx)^T lam) with Q = diag(pi, sqrt(2))
+    a, b = mod.series_coefficients([th, om], lam)
+    np.testing.assert_allclose(a[1], F + np.array([0.0, u]), rtol=1e-14)
+    dF21 = -g * (cos(pi / 4) - s * d)
+    np.testing.assert_allclose(b[1], [-(pi * th + dF21 * lam[1]), -(sqrt(2) * om + lam[0] - c * lam[1])],
+                               rtol=1e-14)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import ctypes
 import shutil
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -256,3 +257,67 @@ def test_random_programs_compile_cleanly_and_match_interp(seed, tmp_path):
         assert_close(a, ser["a"], 1e-12, "a")
         assert_close(b, ser["b"], 1e-12, "b")
         assert_close(lib.input_coefficients(x, lam), ser["c"], 1e-12, "c")
+
+
+# ---------------------------------------------------------------------------------------
+# A 12-state spec whose own step size diverges offline (AutoGenU's hexacopter)
+
+HEXACOPTER = Path(__file__).resolve().parent / "data" / "hexacopter.yaml"
+
+
+@pytest.fixture(scope="module")
+def hexacopter(tmp_path_factory):
+    out = tmp_path_factory.mktemp("hexacopter") / "out"
+    compiler.compile_spec(HEXACOPTER, out)
+    return compiler.build_program(HEXACOPTER), out
+
+
+@pytest.mark.parametrize("use_float", [False, True], ids=["double", "float"])
+@pytest.mark.parametrize("cc", COMPILERS)
+def test_hexacopter_selftest_passes_in_float_and_double(hexacopter, tmp_path, cc, use_float):
+    """`make float` once failed here: its golden offline_init came from 3 iterations at the
+    spec's mu = 100, which multiply the residual by ~1e7 each."""
+    need(cc)
+    program, out = hexacopter
+    text = cbuild.run_selftest(out / "c", program.name, cc=cc, use_float=use_float, workdir=tmp_path)
+    assert text.strip().endswith("52 passed, 0 failed")
+
+
+def test_hexacopter_golden_offline_case_contracts_where_the_specs_mu_diverges(hexacopter):
+    """M by hand at hover (x-bar: all rotors push straight up): M[8][8] = 6/(m^2 r) and
+    M[9][9] = 3 (l/Ixx)^2 / r (the roll row's thrust weights -1/2, -1, -1/2, 1/2, 1, 1/2).
+    At x0 the golden step is 1/(Ts lambda_max(M Q_f M)) from the generated module's M, the
+    residual falls at every iterate, while at mu = 100 it grows by orders of magnitude."""
+    from ir_fixtures import load_module
+    from gdnmpc_gen.emit import c as c_emit
+    program, out = hexacopter
+    mod = load_module(out / "python" / "hexacopter.py")
+    m, l, Ixx, r, Ts = 1.44, 0.23, 0.0348, 0.01, 0.01
+    Mbar = mod.M(mod.X_BAR)
+    assert Mbar[8, 8] == pytest.approx(6 / (m * m * r), rel=1e-14)
+    assert Mbar[9, 9] == pytest.approx(3 * (l / Ixx) ** 2 / r, rel=1e-14)
+    off = c_emit.golden(program)["offline"]
+    Qf = np.diag([1, 1, 1, 0.01, 0.01, 0, 0.01, 0.01, 0.01, 0.1, 0.1, 0.001])
+    M0 = mod.M(off["x0"])
+    safe = 1.0 / (Ts * np.linalg.eigvalsh(M0 @ Qf @ M0).max())
+    assert off["step_size"] == pytest.approx(float(np.float32(safe)), rel=1e-6)
+    assert safe < 1e-4 < 100
+
+    def residuals(step):
+        lam, out_ = off["lam_start"].copy(), []
+        for _ in range(4):
+            xf = mod.series(off["x0"], lam, Ts)[0]
+            d = mod.descent(off["x0"], xf, off["x_target"])
+            out_.append(float(np.linalg.norm(d)))
+            lam = lam + step * d
+        return out_, lam
+
+    good, _ = residuals(off["step_size"])
+    assert all(b < a for a, b in zip(good, good[1:]))
+    bad, _ = residuals(100.0)
+    assert all(b > 1e3 * a for a, b in zip(bad, bad[1:]))
+    # the golden lam is the Python module's third iterate (another printer of the same IR)
+    lam = off["lam_start"].copy()
+    for _ in range(3):
+        lam = lam + off["step_size"] * mod.descent(off["x0"], mod.series(off["x0"], lam, Ts)[0], off["x_target"])
+    assert_close(off["lam"], lam, 1e-12, "golden offline lam")
