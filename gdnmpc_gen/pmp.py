@@ -63,7 +63,7 @@ def derive(model: Model, F: sp.ImmutableMatrix, G: sp.ImmutableMatrix) -> PMP:
     H = (sp.Rational(1, 2) * (X.T * Q * X + U.T * R * U) + L.T * (F + G * U))[0, 0]
 
     dH_du = [sp.diff(H, uj) for uj in u]
-    at_zero = {uj: 0 for uj in u}
+    at_zero = {uj: sp.Integer(0) for uj in u}  # a plain 0 would come back as a Python int
     GT_lam = tuple(d.xreplace(at_zero) for d in dH_du)
     hess = sp.Matrix(m, m, lambda i, j: sp.diff(dH_du[i], u[j]))
     if hess != R:  # H must be quadratic in u with Hessian R: a derivation bug otherwise

@@ -224,3 +224,19 @@ def test_irrational_constants_compile_to_the_hand_calculation(tmp_path):
     dF21 = -g * (cos(pi / 4) - s * d)
     np.testing.assert_allclose(b[1], [-(pi * th + dF21 * lam[1]), -(sqrt(2) * om + lam[0] - c * lam[1])],
                                rtol=1e-14)
+
+
+def test_an_input_the_taylor_model_loses_compiles_with_M_zero(write_spec, tmp_path):
+    """G = [x^3, 0] at x-bar = 0 with N = 2: G~ = 0, so dH/du = R u and u* = 0 (this once
+    crashed: 'int' object has no attribute 'is_Number'). M = 0 by hand; F~ = [y, -x]."""
+    from ir_fixtures import load_module
+    spec = write_spec("name: lost\nstates: [x, y]\ninputs: [u]\n"
+                      "dynamics: {F: [y, -x + x**3], G: [[x**3], [0]]}\ncost: {Q: [1, 1], R: [1]}\n"
+                      "expansion: {order: 2}\nseries: {order: 3}\n"
+                      "controller: {sample_time: 0.01, step_size: 1}\n", "lost.yaml")
+    compiler.compile_spec(spec, tmp_path / "out")
+    mod = load_module(tmp_path / "out" / "python" / "lost.py")
+    x = [0.3, -0.2]
+    np.testing.assert_array_equal(mod.M(x), np.zeros((2, 2)))
+    np.testing.assert_array_equal(mod.control(x, [1.0, 2.0]), [0.0])
+    np.testing.assert_allclose(mod.F(x), [-0.2, -0.3], rtol=1e-15)
