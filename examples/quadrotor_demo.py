@@ -166,6 +166,8 @@ def main(out_dir: str) -> None:
     ax.set_title("inputs (rad/s)")
     ax.legend(fontsize=7)
     axes.flat[8].axis("off")
+    for i in (5, 6, 7):  # the lowest visible plot of each column (time is shared)
+        axes.flat[i].set_xlabel("t [s]")
     axes.flat[0].legend(fontsize=7)
     axes.flat[4].legend(fontsize=7)
     fig.tight_layout()

@@ -567,7 +567,8 @@ def plot(out, runs, Ts, cases, img_dir):
         axes[0].set_title(title)
         for ax in axes[-1:]:
             ax.grid(alpha=0.3)
-        axes[-1].set_xlabel("t (s)")
+        for ax in (axes if base else axes[-1:]):  # without a shared x axis, label every one
+            ax.set_xlabel("t [s]")
         save(fig, name)
 
     overlay("nominal", "quaternion vs reference (cf. paper fig. 2)", "fig2_quaternion", "quat")

@@ -1,6 +1,6 @@
 """Command line: click wiring only; every command is one call into the package.
 
-Exit codes (interface.md section 2): 0 success, 1 validation failed, 2 bad spec or usage.
+Exit codes (docs/api.md section 2): 0 success, 1 validation failed, 2 bad spec or usage.
 """
 
 from __future__ import annotations

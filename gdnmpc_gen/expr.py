@@ -2,7 +2,7 @@
 
 Spec text is never handed to Python (`eval`, `sympify`, `parse_expr` would run it): a
 small tokenizer and a recursive-descent parser accept exactly the grammar of
-interface.md section 1 and produce the tuple AST of docs/architecture.md. Everything is
+docs/api.md section 1 and produce the tuple AST of docs/architecture.md. Everything is
 bounded (length, nesting, node count, literal size) so hostile text fails fast with a
 message instead of hanging or blowing the Python stack.
 """

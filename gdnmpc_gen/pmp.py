@@ -12,7 +12,7 @@ H(x, lam, u) = 1/2 (x^T Q x + u^T R u) + lam^T (F~(x) + G~(x) u).
   power-series recurrences cheap.
 
 The descent direction of Algorithms 1-3, with the paper's two slips corrected (see
-interface.md section 5): eq. (3) gives d(xdot)/d(lam) = -M with M = G~ R^-1 G~^T
+docs/api.md section 5): eq. (3) gives d(xdot)/d(lam) = -M with M = G~ R^-1 G~^T
 (not G^T R^-1 G as eq. (12) prints), so over a short interval dx_f/dlam_o ~ -Ts M and
 grad J ~ -2 Ts M Q_f (x_f - x_ref). Descent is therefore lam <- lam + mu d with
 d = M(x_o) Q_f (x_f - x_ref), the constant 2 Ts folded into mu.

@@ -1,6 +1,6 @@
 """Closed loop on the real plant: generated Python and C controllers give the same
 trajectory, the undamped quaternion loop oscillates as the linearised loop predicts
-(interface.md section 5), and a plant with damping of its own converges."""
+(docs/api.md section 5), and a plant with damping of its own converges."""
 
 from __future__ import annotations
 
@@ -85,7 +85,7 @@ def test_python_and_c_give_the_same_trajectory_over_3000_steps(quad):
 
 def _linear_prediction(m, Ts, mu, e0, steps):
     """Per mode of M (eigenvalue m): lam_k = lam_{k-1} + mu m e_k, e_{k+1} = e_k - Ts m lam_k
-    (derived in interface.md section 5). Returns the error sequence and the period in samples
+    (derived in docs/api.md section 5). Returns the error sequence and the period in samples
     from cos(w) = 1 - Ts mu m^2 / 2 (the loop matrix has determinant 1)."""
     e, lam, out = e0, 0.0, []
     for _ in range(steps):
@@ -101,7 +101,7 @@ def _zero_crossings(s):
 
 
 def test_undamped_loop_oscillates_with_the_predicted_period_and_envelope(quad):
-    """F = 0: the linearised loop (interface.md section 5) has determinant 1, so it predicts
+    """F = 0: the linearised loop (docs/api.md section 5) has determinant 1, so it predicts
     an undamped oscillation; the period is measured against it. The measured amplitude
     decays slowly instead of staying constant, and the test pins down why: the descent
     step d = M(x_prev) e is orthogonal to the previous state, not to the current one, so

@@ -1,5 +1,5 @@
 """The generated C under AddressSanitizer, UBSan and valgrind, and its "no allocation, no
-global mutable state" promise (interface.md section 4) checked on the source and on the
+global mutable state" promise (docs/api.md section 4) checked on the source and on the
 object file.
 
 Each checker is first shown to fire on a small hand-written C file with the defect, so a

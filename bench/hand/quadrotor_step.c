@@ -5,11 +5,11 @@
  *
  * Written the way a careful firmware engineer would: G(x) = 1/2 H(x) with H the signed
  * permutation of the quaternion below (the kinematics' sign in the last entry, see
- * interface.md section 5), and the 1/2 factors and R^-1 folded into constants:
+ * docs/api.md section 5), and the 1/2 factors and R^-1 folded into constants:
  *
  *   e   = x - x_ref
  *   d   = G(x_o) R^-1 G(x_o)^T e = H(x_o) (W .* (H(x_o)^T e)),  W_k = 1/(4 R_k)
- *   lam = lam + mu d                              (descent sign of interface.md section 5)
+ *   lam = lam + mu d                              (descent sign of gdnmpc-gen docs/api.md section 5)
  *   u   = -R^-1 G(x)^T lam = -(V .* (H(x)^T lam)),     V_k = 1/(2 R_k)
  *
  * with x_o the previous measurement (the current one on the first call). It keeps the

@@ -307,7 +307,9 @@ def check_descent(ctx: Context) -> dict:
     return result("descent", fig, tol, passed,
                   figures={"min_cos_to_minus_grad": fig, "max_J_ratio_corrected_sign": max(ratios),
                            "min_J_ratio_paper_sign": min(paper), "per_sample_J_ratio": ratios},
-                  note=("J(lam + h d)/J(lam) < 1 on every sample with h = 0.1/(Ts lmax(M Qf M)); "
+                  note=("passes when cos > tol and J ratio < 1: figure = min over samples of "
+                        "cos(d, -grad J) and J(lam + h d)/J(lam) < 1 on every sample with "
+                        "h = 0.1/(Ts lmax(M Qf M)); "
                         f"the paper's literal sign gives ratio >= {min(paper):.3g}"))
 
 

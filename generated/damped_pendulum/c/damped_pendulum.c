@@ -216,7 +216,7 @@ int damped_pendulum_offline_init_ex(const damped_pendulum_real_t x0[], const dam
             status = 0;
             break;
         }
-        /* Descent with the paper's sign corrected (interface.md section 5): since
+        /* Descent with the paper's sign corrected (gdnmpc-gen docs/api.md section 5): since
          * dx_f/dlam ~ -Ts M, grad J ~ -2 Ts M Q_f (x_f - x_ref), so lam moves by +mu d,
          * d = M(x0) Q_f (x_f - x_target); the paper's lam - mu d drives x_f away. */
         for (i = 0; i < DAMPED_PENDULUM_NX; ++i) {
@@ -273,7 +273,7 @@ int damped_pendulum_controller_step(damped_pendulum_controller_t *c, const dampe
     /* M is evaluated at the previous measurement x_o (the current one on the first call). */
     x_o = c->started ? c->x_prev : x_meas;
     damped_pendulum_descent(x_o, x_meas, x_ref, d);
-    /* Sign corrected (interface.md section 5): lam <- lam + mu M(x_o) Q_f (x_f - x_ref),
+    /* Sign corrected (gdnmpc-gen docs/api.md section 5): lam <- lam + mu M(x_o) Q_f (x_f - x_ref),
      * the paper's "lam - mu grad J" pushes the state away from the reference. */
     for (i = 0; i < DAMPED_PENDULUM_NX; ++i) {
         lam_new[i] = c->lam[i] + c->step_size * d[i];

@@ -245,7 +245,7 @@ def control(x, lam):
 
 def descent(x_o, x_f, x_ref):
     """M(x_o) Q_f (x_f - x_ref): minus the gradient of (9) up to the factor 2 Ts folded
-    into the step size (interface.md section 5; the paper's sign is wrong)."""
+    into the step size (gdnmpc-gen docs/api.md section 5; the paper's sign is wrong)."""
     return np.array(_descent(_vector(x_o, NX, "x_o"), _vector(x_f, NX, "x_f"),
                              _vector(x_ref, NX, "x_ref")))
 
@@ -376,7 +376,7 @@ def offline_init(x0, x_target, lam_start=None, *, step_size=None, tolerance=None
             raise NotConverged(f"offline_init diverged after {it} iterations", lam, it)
         if norm2 < tol * tol:
             return lam
-        # Sign corrected (interface.md section 5): dx_f/dlam ~ -Ts M, so descent on (9)
+        # Sign corrected (gdnmpc-gen docs/api.md section 5): dx_f/dlam ~ -Ts M, so descent on (9)
         # moves lam by +mu M Q_f (x_f - x_target); the paper's minus sign diverges.
         lam = lam + mu * d
     raise NotConverged(f"offline_init: |grad J| >= {tol} after {n_max} iterations", lam, n_max)
@@ -407,7 +407,7 @@ class Controller:
         r = _vector(x_ref, NX, "x_ref")
         # M is evaluated at the previous measurement x_o (the current one on the first call).
         x_o = self.x_prev if self.x_prev is not None else x
-        # Sign corrected (interface.md section 5): lam <- lam + mu M(x_o) Q_f (x_f - x_ref).
+        # Sign corrected (gdnmpc-gen docs/api.md section 5): lam <- lam + mu M(x_o) Q_f (x_f - x_ref).
         lam = self.lam + float(self.step_size) * np.array(_descent(x_o, x, r))
         coef = None
         u = np.array(_control(x, lam))
