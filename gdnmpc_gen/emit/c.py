@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from .. import interp, ir
-from ..errors import EmitError
+from ..errors import EmitError, SpecError
 from . import Target, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
 
 
@@ -185,7 +185,7 @@ OFFLINE_ITERATIONS = 3
 MAX_RESIDUAL_GROWTH = 1.5
 
 
-def golden_offline(program: ir.Program, rng) -> dict:
+def golden_offline(program: ir.Program, rng, where: list | None = None) -> dict:
     """The offline_init case: a reachable target x_t = phi(x0, lam*) and a step that
     contracts (the spec's mu when it is safe, else 1/(Ts lambda_max), halved while the
     residual grows), so single precision follows the same iterates as the interpreter.
@@ -195,6 +195,8 @@ def golden_offline(program: ir.Program, rng) -> dict:
     xbar = np.array(program.x_bar, dtype=float) if program.x_bar else np.zeros(nx)
     x0 = single(xbar + rng.uniform(-0.5, 0.5, nx))
     lam_star, lam_start = rng.uniform(-0.1, 0.1, nx), single(rng.uniform(-0.1, 0.1, nx))
+    if where is not None:
+        where[0] = f"the offline_init case's power series at the sampled point x0 = {_short(x0)}"
     x_target = single(interp.evaluate_series(interp.run_series(program.series, x0, lam_star)["a"],
                                              program.sample_time))
     interp.run_series(program.series, x0, lam_start)  # an overflow here is the model's, not the step's
@@ -266,7 +268,6 @@ def golden(program: ir.Program, samples: int = 3) -> dict:
             raise FloatingPointError("a non-finite result")
         return out
     except FloatingPointError as exc:
-        from ..errors import SpecError
         xbar = np.array(program.x_bar, dtype=float) if program.x_bar else np.zeros(program.nx)
         raise SpecError(
             f"numeric overflow ({exc}) while computing the C self-test vectors, in {where[0]} "
@@ -277,7 +278,6 @@ def golden(program: ir.Program, samples: int = 3) -> dict:
             f"and inputs are of order 1, or lower series.order or controller.sample_time",
             file=program.source, key="dynamics") from None
     except GoldenError as exc:
-        from ..errors import SpecError
         raise SpecError(str(exc), file=program.source, key=exc.key) from None
 
 
@@ -321,8 +321,7 @@ def _golden(program: ir.Program, samples: int, where: list) -> dict:
         if program.algorithm == "series":
             at = interp.evaluate_series(state["coef"], 0.5 * program.sample_time)
         steps.append(dict(x_meas=xm, x_ref=xr, u=u, lam=state["lam"].copy(), input_at=at))
-    where[0] = "the offline_init case (series at a sampled x0 near x-bar, lam in [-0.1, 0.1])"
-    offline = golden_offline(program, rng)
+    offline = golden_offline(program, rng, where)
     return dict(cases=cases, lam0=lam0, steps=steps, offline=offline)
 
 
