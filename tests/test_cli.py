@@ -147,6 +147,12 @@ def test_badly_scaled_cstr_compiles_without_numpy_warnings(tmp_path):
     safe = 1.0 / (2.7777777777777777e-4 * np.linalg.eigvalsh(M @ M).max())
     assert off["step_size"] == pytest.approx(float(np.float32(min(10.0, safe))), rel=1e-6)
     assert off["step_size"] < 1e-10                 # mu = 10 would overshoot by ~1e11
+    # single precision too: the self-test's inputs are float-representable, so x ~ 1370 is
+    # not rounded before x_f - x_ref (the first failure of `make float` here)
+    from gdnmpc_gen.emit import cbuild
+    for use_float in (False, True):
+        text = cbuild.run_selftest(tmp_path / "out" / "c", "cstr_grampc", use_float=use_float, workdir=tmp_path)
+        assert text.strip().endswith("52 passed, 0 failed")
 
 
 def _variant(tmp_path: Path, order: int, R: str) -> Path:
