@@ -168,6 +168,7 @@ def main(out_dir: str) -> None:
     axes.flat[8].axis("off")
     for i in (5, 6, 7):  # the lowest visible plot of each column (time is shared)
         axes.flat[i].set_xlabel("t [s]")
+        axes.flat[i].tick_params(labelbottom=True)
     axes.flat[0].legend(fontsize=7)
     axes.flat[4].legend(fontsize=7)
     fig.tight_layout()
