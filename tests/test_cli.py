@@ -145,7 +145,7 @@ def test_badly_scaled_cstr_compiles_without_numpy_warnings(tmp_path):
     G = np.array([[5.1e3 - cA, 0.0], [-cB, 0.0], [104.9 - th, 0.0], [0.0, 0.1]])
     M = G @ G.T                                   # R = I, Q_f = I
     safe = 1.0 / (2.7777777777777777e-4 * np.linalg.eigvalsh(M @ M).max())
-    assert off["step_size"] == pytest.approx(float(np.float32(min(10.0, safe))), rel=1e-6)
+    assert 0.9 * safe < off["step_size"] <= safe   # safe, rounded down to two digits
     assert off["step_size"] < 1e-10                 # mu = 10 would overshoot by ~1e11
     # single precision too: the self-test's inputs are float-representable, so x ~ 1370 is
     # not rounded before x_f - x_ref (the first failure of `make float` here)

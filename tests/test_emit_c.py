@@ -300,7 +300,7 @@ def test_hexacopter_golden_offline_case_contracts_where_the_specs_mu_diverges(he
     Qf = np.diag([1, 1, 1, 0.01, 0.01, 0, 0.01, 0.01, 0.01, 0.1, 0.1, 0.001])
     M0 = mod.M(off["x0"])
     safe = 1.0 / (Ts * np.linalg.eigvalsh(M0 @ Qf @ M0).max())
-    assert off["step_size"] == pytest.approx(float(np.float32(safe)), rel=1e-6)
+    assert 0.9 * safe < off["step_size"] <= safe   # safe, rounded down to two digits
     assert safe < 1e-4 < 100
 
     def residuals(step):

@@ -216,9 +216,10 @@ static void test_controller(void)
 }
 
 /* offline_init: 3 iterations towards a reachable target (the series endpoint of a known
- * lam), compared iterate for iterate. Step size 10: the smaller of mu and the safe step
- * 1/(Ts lambda_max(M Q_f M)) = 100 at x0, halved until the residual stops growing, so
- * single precision follows the same iterates (a diverging iteration would test round-off). */
+ * lam), compared iterate for iterate. Step size 10: mu, or where mu is larger the safe
+ * step 1/(Ts lambda_max(M Q_f M)) at x0 (about 1e+02) rounded down to two digits, halved until
+ * the residual stops growing: single precision follows the same iterates (a diverging iteration would
+ * test round-off). */
 static void test_offline(void)
 {
     static const coupled_tanks_real_t x0[] = { COUPLED_TANKS_R(0.043421629816293716), COUPLED_TANKS_R(0.08653219789266586) };

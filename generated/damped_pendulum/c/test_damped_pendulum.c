@@ -225,9 +225,10 @@ static void test_controller(void)
 }
 
 /* offline_init: 3 iterations towards a reachable target (the series endpoint of a known
- * lam), compared iterate for iterate. Step size 0.05: the smaller of mu and the safe step
- * 1/(Ts lambda_max(M Q_f M)) = 0.390625 at x0, halved until the residual stops growing, so
- * single precision follows the same iterates (a diverging iteration would test round-off). */
+ * lam), compared iterate for iterate. Step size 0.05: mu, or where mu is larger the safe
+ * step 1/(Ts lambda_max(M Q_f M)) at x0 (about 0.39) rounded down to two digits, halved until
+ * the residual stops growing: single precision follows the same iterates (a diverging iteration would
+ * test round-off). */
 static void test_offline(void)
 {
     static const damped_pendulum_real_t x0[] = { -DAMPED_PENDULUM_R(0.4565783739089966), -DAMPED_PENDULUM_R(0.41346779465675354) };

@@ -216,9 +216,10 @@ static void test_controller(void)
 }
 
 /* offline_init: 3 iterations towards a reachable target (the series endpoint of a known
- * lam), compared iterate for iterate. Step size 200: the smaller of mu and the safe step
- * 1/(Ts lambda_max(M Q_f M)) = 597331 at x0, halved until the residual stops growing, so
- * single precision follows the same iterates (a diverging iteration would test round-off). */
+ * lam), compared iterate for iterate. Step size 200: mu, or where mu is larger the safe
+ * step 1/(Ts lambda_max(M Q_f M)) at x0 (about 5.9e+05) rounded down to two digits, halved until
+ * the residual stops growing: single precision follows the same iterates (a diverging iteration would
+ * test round-off). */
 static void test_offline(void)
 {
     static const quadrotor_attitude_real_t x0[] = { QUADROTOR_ATTITUDE_R(1.1695358753204346), QUADROTOR_ATTITUDE_R(0.15409088134765625), -QUADROTOR_ATTITUDE_R(0.48887380957603455), QUADROTOR_ATTITUDE_R(0.07798473536968231) };
