@@ -12,7 +12,7 @@ H(x, lam, u) = 1/2 (x^T Q x + u^T R u) + lam^T (F~(x) + G~(x) u).
   power-series recurrences cheap.
 
 The descent direction of Algorithms 1-3, with the paper's two slips corrected (see
-interface.md section 5): eq. (3) gives d(xdot)/d(lam) = -M with M = G~ R^-1 G~^T
+docs/api.md section 5): eq. (3) gives d(xdot)/d(lam) = -M with M = G~ R^-1 G~^T
 (not G^T R^-1 G as eq. (12) prints), so over a short interval dx_f/dlam_o ~ -Ts M and
 grad J ~ -2 Ts M Q_f (x_f - x_ref). Descent is therefore lam <- lam + mu d with
 d = M(x_o) Q_f (x_f - x_ref), the constant 2 Ts folded into mu.
@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import sympy as sp
 
 from .model import Model, costate_symbols, input_symbols, state_symbols
+from .taylor import numeric
 
 
 @dataclass(frozen=True)
@@ -57,21 +58,22 @@ def derive(model: Model, F: sp.ImmutableMatrix, G: sp.ImmutableMatrix) -> PMP:
     n, m = model.nx, model.nu
     x, lam, u = state_symbols(n), costate_symbols(n), input_symbols(m)
     X, L, U = sp.Matrix(x), sp.Matrix(lam), sp.Matrix(u)
-    Q, R = sp.Matrix(model.Q), sp.Matrix(model.R)
+    # weights as exact rationals or Floats (cost.Q: [pi, sqrt(2)] is allowed; see taylor.numeric)
+    Q, R = sp.Matrix(model.Q).applyfunc(numeric), sp.Matrix(model.R).applyfunc(numeric)
     H = (sp.Rational(1, 2) * (X.T * Q * X + U.T * R * U) + L.T * (F + G * U))[0, 0]
 
     dH_du = [sp.diff(H, uj) for uj in u]
-    at_zero = {uj: 0 for uj in u}
+    at_zero = {uj: sp.Integer(0) for uj in u}  # a plain 0 would come back as a Python int
     GT_lam = tuple(d.xreplace(at_zero) for d in dH_du)
     hess = sp.Matrix(m, m, lambda i, j: sp.diff(dH_du[i], u[j]))
     if hess != R:  # H must be quadratic in u with Hessian R: a derivation bug otherwise
         raise AssertionError("d2H/du2 != R")
-    R_inv = sp.ImmutableMatrix(R.inv())
+    R_inv = sp.ImmutableMatrix(R.inv().applyfunc(numeric))
     u_star = tuple(-sum((R_inv[j, l] * GT_lam[l] for l in range(m)), sp.Integer(0)) for j in range(m))
     xdot = tuple(sp.diff(H, li) for li in lam)
     lamdot = tuple(-sp.diff(H, xi) for xi in x)
     return PMP(x=x, lam=lam, u=u, F=sp.ImmutableMatrix(F), G=sp.ImmutableMatrix(G),
-               Q=sp.ImmutableMatrix(Q), R_inv=R_inv, Q_f=sp.ImmutableMatrix(model.Q_f), H=H,
+               Q=sp.ImmutableMatrix(Q), R_inv=R_inv, Q_f=sp.ImmutableMatrix(model.Q_f).applyfunc(numeric), H=H,
                GT_lam=GT_lam, u_star=u_star, xdot=xdot, lamdot=lamdot)
 
 

@@ -62,20 +62,20 @@ static void expect(const char *what, int cond)
 
 static void test_case_0(void)
 {
-    static const coupled_tanks_real_t x[] = { COUPLED_TANKS_R(0.32622856231054587), COUPLED_TANKS_R(0.6376350859167897) };
-    static const coupled_tanks_real_t lam[] = { -COUPLED_TANKS_R(0.12083095493938512), COUPLED_TANKS_R(0.553553963311558) };
-    static const coupled_tanks_real_t x_f[] = { COUPLED_TANKS_R(0.7622107316982196), COUPLED_TANKS_R(0.9623247851284489) };
-    static const coupled_tanks_real_t x_ref[] = { COUPLED_TANKS_R(0.008393755366202682), COUPLED_TANKS_R(0.4464336237061435) };
-    static const double f[] = { -1.012926881803564, -0.7558703953920765 };
+    static const coupled_tanks_real_t x[] = { COUPLED_TANKS_R(0.3262285590171814), COUPLED_TANKS_R(0.6376351118087769) };
+    static const coupled_tanks_real_t lam[] = { -COUPLED_TANKS_R(0.1208309531211853), COUPLED_TANKS_R(0.5535539388656616) };
+    static const coupled_tanks_real_t x_f[] = { COUPLED_TANKS_R(0.7622107267379761), COUPLED_TANKS_R(0.9623247981071472) };
+    static const coupled_tanks_real_t x_ref[] = { COUPLED_TANKS_R(0.008393755182623863), COUPLED_TANKS_R(0.4464336335659027) };
+    static const double f[] = { -1.0129268767736384, -0.7558704365413886 };
     static const double g[] = { 0.5, 0.0, 0.0, 0.5 };
     static const double m[] = { 1.0, 0.0, 0.0, 1.0 };
-    static const double u[] = { 0.24166190987877023, -1.107107926623116 };
-    static const double d[] = { 0.7538169763320169, 0.5158911614223054 };
-    static const double a[] = { 0.32622856231054587, 0.6376350859167897, -0.8920959268641789, -1.3094243587036345, 1.359350315337681, 0.16479305512807496, -0.017332824826950265, 0.2647478718736657, 0.1017096289447006, 0.4532575145937198, 0.14945122665105276, -0.36894463561564245, 0.5013680453288968, -0.7696494167841049 };
-    static const double b[] = { -0.12083095493938512, 0.553553963311558, -1.3562105664143354, 0.13457407484883677, -1.2657106154631244, 1.081791644560555, -2.246933843743497, 1.2173331401672667, -1.145192054553591, 0.6403797857699495, -0.3305369488165881, 0.9665451316152911, 0.7928676178463507, 0.7229765927803866 };
-    static const double c[] = { 0.24166190987877023, -1.107107926623116, 2.7124211328286707, -0.26914814969767353, 2.5314212309262487, -2.16358328912111, 4.493867687486994, -2.4346662803345334, 2.290384109107182, -1.280759571539899, 0.6610738976331763, -1.9330902632305822, -1.5857352356927015, -1.4459531855607732 };
-    static const double sx[] = { 0.3232700124840537, 0.6332721789496717 };
-    static const double slam[] = { -0.1253658036400045, 0.5540146086340865 };
+    static const double u[] = { 0.2416619062423706, -1.1071078777313232 };
+    static const double d[] = { 0.7538169715553522, 0.5158911645412445 };
+    static const double a[] = { 0.3262285590171814, 0.6376351118087769, -0.8920959236524529, -1.3094243754070503, 1.3593502960983326, 0.16479308743158283, -0.017332851446948194, 0.26474785627570113, 0.10170960633647659, 0.45325754802350443, 0.14945122366885472, -0.3689446379654481, 0.5013680302460729, -0.7696493631990752 };
+    static const double b[] = { -0.1208309531211853, 0.5535539388656616, -1.3562105272411784, 0.1345740016771122, -1.2657105152871209, 1.081791545722286, -2.2469336913255473, 1.217333024628645, -1.1451919554022092, 0.6403795905170612, -0.3305369446048288, 0.9665449855008188, 0.79286753869801, 0.7229764485157881 };
+    static const double c[] = { 0.2416619062423706, -1.1071078777313232, 2.712421054482357, -0.2691480033542244, 2.5314210305742417, -2.163583091444572, 4.493867382651095, -2.43466604925729, 2.2903839108044184, -1.2807591810341223, 0.6610738892096576, -1.9330899710016376, -1.58573507739602, -1.4459528970315763 };
+    static const double sx[] = { 0.32327000912990644, 0.6332722046807389 };
+    static const double slam[] = { -0.1253658018002619, 0.5540145839546293 };
     coupled_tanks_real_t o1[14], o2[7 * COUPLED_TANKS_NX], o3[7 * COUPLED_TANKS_NU];
     coupled_tanks_F(x, o1);
     check("F", o1, f, COUPLED_TANKS_NX);
@@ -92,27 +92,27 @@ static void test_case_0(void)
     check("series_coefficients b", o2, b, 7 * COUPLED_TANKS_NX);
     coupled_tanks_input_coefficients(x, lam, o3);
     check("input_coefficients", o3, c, 7 * COUPLED_TANKS_NU);
-    coupled_tanks_series(x, lam, COUPLED_TANKS_R(0.0033333333333333335), o1, o2);
+    coupled_tanks_series(x, lam, COUPLED_TANKS_R(0.0033333334140479565), o1, o2);
     check("series x", o1, sx, COUPLED_TANKS_NX);
     check("series lam", o2, slam, COUPLED_TANKS_NX);
 }
 
 static void test_case_1(void)
 {
-    static const coupled_tanks_real_t x[] = { COUPLED_TANKS_R(0.8096656569176216), COUPLED_TANKS_R(0.624769491552893) };
-    static const coupled_tanks_real_t lam[] = { COUPLED_TANKS_R(0.574742351847451), -COUPLED_TANKS_R(0.9317021929427303) };
-    static const coupled_tanks_real_t x_f[] = { COUPLED_TANKS_R(0.3224139657986793), COUPLED_TANKS_R(0.40480056172261725) };
-    static const coupled_tanks_real_t x_ref[] = { COUPLED_TANKS_R(0.7710726781703303), COUPLED_TANKS_R(0.21324708704601003) };
-    static const double f[] = { -1.599329594708606, -0.151442386139233 };
+    static const coupled_tanks_real_t x[] = { COUPLED_TANKS_R(0.8096656799316406), COUPLED_TANKS_R(0.6247695088386536) };
+    static const coupled_tanks_real_t lam[] = { COUPLED_TANKS_R(0.5747423768043518), -COUPLED_TANKS_R(0.931702196598053) };
+    static const coupled_tanks_real_t x_f[] = { COUPLED_TANKS_R(0.32241395115852356), COUPLED_TANKS_R(0.40480056405067444) };
+    static const coupled_tanks_real_t x_ref[] = { COUPLED_TANKS_R(0.7710726857185364), COUPLED_TANKS_R(0.21324709057807922) };
+    static const double f[] = { -1.5993296187601735, -0.1514423864125365 };
     static const double g[] = { 0.5, 0.0, 0.0, 0.5 };
     static const double m[] = { 1.0, 0.0, 0.0, 1.0 };
-    static const double u[] = { -1.149484703694902, 1.8634043858854605 };
-    static const double d[] = { -0.448658712371651, 0.19155347467660722 };
-    static const double a[] = { 0.8096656569176216, 0.624769491552893, -2.174071946556057, 0.7802598068034973, 0.7536959633829357, -0.7171020411855985, -1.073771871470078, 1.0936367142300194, 0.4141487734097802, -2.3219551139725074, -2.536694567646882, 2.5316630410912184, 1.0171919656918478, -3.809614003856362 };
-    static const double b[] = { 0.574742351847451, -0.9317021929427303, 0.7646944280482945, -1.935879613106695, 2.643867868280089, -1.3960694085915915, 5.756865358454974, -0.5848421979445487, 5.788901684143479, -0.38261975642598484, 8.254439129966878, -0.11278483408934496, 10.170503054154484, 0.11521815531336281 };
-    static const double c[] = { -1.149484703694902, 1.8634043858854605, -1.529388856096589, 3.87175922621339, -5.287735736560178, 2.792138817183183, -11.513730716909947, 1.1696843958890975, -11.577803368286958, 0.7652395128519697, -16.508878259933756, 0.22556966817868992, -20.341006108308967, -0.23043631062672562 };
-    static const double sx[] = { 0.7952050241690811, 0.6299396718833534 };
-    static const double slam[] = { 0.5799595372220414, -0.9446702786032234 };
+    static const double u[] = { -1.1494847536087036, 1.863404393196106 };
+    static const double d[] = { -0.4486587345600128, 0.19155347347259521 };
+    static const double a[] = { 0.8096656799316406, 0.6247695088386536, -2.174071995564525, 0.7802598101855167, 0.7536959848644442, -0.7171020570165281, -1.0737719072888618, 1.0936367876963706, 0.41414889703469315, -2.3219552736578635, -2.536694732863313, 2.531663250639842, 1.0171921756737339, -3.809614272402596 };
+    static const double b[] = { 0.5747423768043518, -0.931702196598053, 0.7646944318524161, -1.9358796197554502, 2.6438677598861835, -1.3960694251439114, 5.756865468801981, -0.5848422227864898, 5.788901675793758, -0.3826197720858647, 8.254439088043744, -0.1127848446526544, 10.170503269604605, 0.1152181819070243 };
+    static const double c[] = { -1.1494847536087036, 1.863404393196106, -1.5293888637048323, 3.8717592395109004, -5.287735519772367, 2.792138850287823, -11.513730937603961, 1.1696844455729796, -11.577803351587516, 0.7652395441717293, -16.50887817608749, 0.2255696893053088, -20.34100653920921, -0.2304363638140486 };
+    static const double sx[] = { 0.7952050465079618, 0.629939689315415 };
+    static const double slam[] = { 0.5799595623287779, -0.9446702826191393 };
     coupled_tanks_real_t o1[14], o2[7 * COUPLED_TANKS_NX], o3[7 * COUPLED_TANKS_NU];
     coupled_tanks_F(x, o1);
     check("F", o1, f, COUPLED_TANKS_NX);
@@ -129,27 +129,27 @@ static void test_case_1(void)
     check("series_coefficients b", o2, b, 7 * COUPLED_TANKS_NX);
     coupled_tanks_input_coefficients(x, lam, o3);
     check("input_coefficients", o3, c, 7 * COUPLED_TANKS_NU);
-    coupled_tanks_series(x, lam, COUPLED_TANKS_R(0.006666666666666667), o1, o2);
+    coupled_tanks_series(x, lam, COUPLED_TANKS_R(0.006666666828095913), o1, o2);
     check("series x", o1, sx, COUPLED_TANKS_NX);
     check("series lam", o2, slam, COUPLED_TANKS_NX);
 }
 
 static void test_case_2(void)
 {
-    static const coupled_tanks_real_t x[] = { COUPLED_TANKS_R(0.09464774187293046), COUPLED_TANKS_R(0.4970824787590514) };
-    static const coupled_tanks_real_t lam[] = { COUPLED_TANKS_R(0.875119284127081), COUPLED_TANKS_R(0.20653966811518454) };
-    static const coupled_tanks_real_t x_f[] = { COUPLED_TANKS_R(0.8433136467537565), COUPLED_TANKS_R(0.39842662006234864) };
-    static const coupled_tanks_real_t x_ref[] = { COUPLED_TANKS_R(0.6277572555157098), COUPLED_TANKS_R(0.28242160463383426) };
-    static const double f[] = { -0.600347744975518, -0.9611225744784 };
+    static const coupled_tanks_real_t x[] = { COUPLED_TANKS_R(0.09464774280786514), COUPLED_TANKS_R(0.4970824718475342) };
+    static const coupled_tanks_real_t lam[] = { COUPLED_TANKS_R(0.8751192688941956), COUPLED_TANKS_R(0.20653966069221497) };
+    static const coupled_tanks_real_t x_f[] = { COUPLED_TANKS_R(0.8433136343955994), COUPLED_TANKS_R(0.3984266221523285) };
+    static const coupled_tanks_real_t x_ref[] = { COUPLED_TANKS_R(0.6277572512626648), COUPLED_TANKS_R(0.28242161870002747) };
+    static const double f[] = { -0.6003477469103263, -0.961122561688121 };
     static const double g[] = { 0.5, 0.0, 0.0, 0.5 };
     static const double m[] = { 1.0, 0.0, 0.0, 1.0 };
-    static const double u[] = { -1.750238568254162, -0.4130793362303691 };
-    static const double d[] = { 0.2155563912380467, 0.11600501542851438 };
-    static const double a[] = { 0.09464774187293046, 0.4970824787590514, -1.475467029102599, -1.1676622425935843, 0.8822337852025101, -0.5233811316430922, -0.8077327676958963, 0.0213167068833832, -1.0135409511526232, 0.3571928350272866, -0.4631669069733368, -0.4227843566159131, 0.3775069883593902, -1.4474675313446015 };
-    static const double b[] = { 0.875119284127081, 0.20653966811518454, 1.288949872437034, -0.1726840587265973, 3.619521471404262, 0.638712687623856, 4.1238455906952, 0.6801016841589825, 5.193255604586052, 0.5288158276756473, 6.3296044293019476, 0.7607781354481628, 7.412485718792752, 1.1458295009449764 };
-    static const double c[] = { -1.750238568254162, -0.4130793362303691, -2.577899744874068, 0.3453681174531946, -7.239042942808524, -1.277425375247712, -8.2476911813904, -1.360203368317965, -10.386511209172104, -1.0576316553512946, -12.659208858603895, -1.5215562708963255, -14.824971437585504, -2.2916590018899528 };
-    static const double sx[] = { 0.07998047704630833, 0.4853535430648606 };
-    static const double slam[] = { 0.8883749114171113, 0.20487738426374702 };
+    static const double u[] = { -1.7502385377883911, -0.41307932138442993 };
+    static const double d[] = { 0.21555638313293457, 0.11600500345230103 };
+    static const double a[] = { 0.09464774280786514, 0.4970824718475342, -1.4754670158045218, -1.1676622223803361, 0.882233778943993, -0.5233811242214247, -0.8077327635399282, 0.02131672061701532, -1.0135409306072454, 0.3571928186660638, -0.46316688929952876, -0.42278436359399524, 0.37750697148150564, -1.4474674871075164 };
+    static const double b[] = { 0.8751192688941956, 0.20653966069221497, 1.2889498536043635, -0.1726840612187544, 3.619521415878609, 0.6387126683890199, 4.123845506196042, 0.6801016548207238, 5.193255494002137, 0.5288157976225463, 6.329604266033105, 0.7607780907753467, 7.412485502231227, 1.1458294381823515 };
+    static const double c[] = { -1.7502385377883911, -0.41307932138442993, -2.577899707208727, 0.3453681224375088, -7.239042831757218, -1.2774253367780397, -8.247691012392083, -1.3602033096414476, -10.386510988004273, -1.0576315952450925, -12.65920853206621, -1.5215561815506935, -14.824971004462453, -2.291658876364703 };
+    static const double sx[] = { 0.07998047843950605, 0.4853535366195624 };
+    static const double slam[] = { 0.8883748956856966, 0.2048773768495993 };
     coupled_tanks_real_t o1[14], o2[7 * COUPLED_TANKS_NX], o3[7 * COUPLED_TANKS_NU];
     coupled_tanks_F(x, o1);
     check("F", o1, f, COUPLED_TANKS_NX);
@@ -166,26 +166,26 @@ static void test_case_2(void)
     check("series_coefficients b", o2, b, 7 * COUPLED_TANKS_NX);
     coupled_tanks_input_coefficients(x, lam, o3);
     check("input_coefficients", o3, c, 7 * COUPLED_TANKS_NU);
-    coupled_tanks_series(x, lam, COUPLED_TANKS_R(0.01), o1, o2);
+    coupled_tanks_series(x, lam, COUPLED_TANKS_R(0.009999999776482582), o1, o2);
     check("series x", o1, sx, COUPLED_TANKS_NX);
     check("series lam", o2, slam, COUPLED_TANKS_NX);
 }
 
 static void test_controller(void)
 {
-    static const coupled_tanks_real_t lam_init[] = { -COUPLED_TANKS_R(0.08938255797487982), COUPLED_TANKS_R(0.04547285850613497) };
-    static const coupled_tanks_real_t x_meas0[] = { COUPLED_TANKS_R(0.04569707658747291), COUPLED_TANKS_R(0.2774466435978046) };
-    static const coupled_tanks_real_t x_ref0[] = { COUPLED_TANKS_R(0.651594351875854), COUPLED_TANKS_R(0.2846658046648828) };
-    static const double u0[] = { 12.296710621717382, 0.05343750432929417 };
-    static const double lam_want0[] = { -6.148355310858691, -0.026718752164647086 };
-    static const coupled_tanks_real_t x_meas1[] = { COUPLED_TANKS_R(0.54439447004319), COUPLED_TANKS_R(0.9900006338745905) };
-    static const coupled_tanks_real_t x_ref1[] = { COUPLED_TANKS_R(0.7553770867095081), COUPLED_TANKS_R(0.396864456444437) };
-    static const double u1[] = { 16.516362955043746, -11.809286044273776 };
-    static const double lam_want1[] = { -8.258181477521873, 5.904643022136888 };
-    static const coupled_tanks_real_t x_meas2[] = { COUPLED_TANKS_R(0.43579932772600605), COUPLED_TANKS_R(0.1878875264072939) };
-    static const coupled_tanks_real_t x_ref2[] = { COUPLED_TANKS_R(0.166766459686694), COUPLED_TANKS_R(0.33120229823529224) };
-    static const double u2[] = { 11.135705594257505, -8.94299060771381 };
-    static const double lam_want2[] = { -5.567852797128753, 4.471495303856905 };
+    static const coupled_tanks_real_t lam_init[] = { -COUPLED_TANKS_R(0.08938255906105042), COUPLED_TANKS_R(0.04547286033630371) };
+    static const coupled_tanks_real_t x_meas0[] = { COUPLED_TANKS_R(0.04569707810878754), COUPLED_TANKS_R(0.2774466574192047) };
+    static const coupled_tanks_real_t x_ref0[] = { COUPLED_TANKS_R(0.651594340801239), COUPLED_TANKS_R(0.2846657931804657) };
+    static const double u0[] = { 12.29671037197113, 0.053436994552612305 };
+    static const double lam_want0[] = { -6.148355185985565, -0.026718497276306152 };
+    static const coupled_tanks_real_t x_meas1[] = { COUPLED_TANKS_R(0.5443944931030273), COUPLED_TANKS_R(0.9900006055831909) };
+    static const coupled_tanks_real_t x_ref1[] = { COUPLED_TANKS_R(0.7553771138191223), COUPLED_TANKS_R(0.3968644440174103) };
+    static const double u1[] = { 16.51636278629303, -11.809286236763 };
+    static const double lam_want1[] = { -8.258181393146515, 5.9046431183815 };
+    static const coupled_tanks_real_t x_meas2[] = { COUPLED_TANKS_R(0.43579933047294617), COUPLED_TANKS_R(0.1878875195980072) };
+    static const coupled_tanks_real_t x_ref2[] = { COUPLED_TANKS_R(0.1667664647102356), COUPLED_TANKS_R(0.33120229840278625) };
+    static const double u2[] = { 11.135705471038818, -8.94299066066742 };
+    static const double lam_want2[] = { -5.567852735519409, 4.47149533033371 };
     coupled_tanks_controller_t c, saved;
     coupled_tanks_real_t u[COUPLED_TANKS_NU], bad[COUPLED_TANKS_NX];
     int i;
@@ -215,17 +215,22 @@ static void test_controller(void)
     expect("controller_size", coupled_tanks_controller_size() == sizeof(coupled_tanks_controller_t));
 }
 
+/* offline_init: 3 iterations towards a reachable target (the series endpoint of a known
+ * lam), compared iterate for iterate. Step size 10: mu, or where mu is larger the safe
+ * step 1/(Ts lambda_max(M Q_f M)) at x0 (about 1e+02) rounded down to two digits, halved until
+ * the residual stops growing: single precision follows the same iterates (a diverging iteration would
+ * test round-off). */
 static void test_offline(void)
 {
-    static const coupled_tanks_real_t x0[] = { COUPLED_TANKS_R(0.04342163065709759), COUPLED_TANKS_R(0.0865322009141064) };
-    static const coupled_tanks_real_t xt[] = { COUPLED_TANKS_R(0.3276009488346179), COUPLED_TANKS_R(0.5481023899864789) };
-    static const coupled_tanks_real_t lam_start[] = { -COUPLED_TANKS_R(0.08938255797487982), COUPLED_TANKS_R(0.04547285850613497) };
-    static const double want[] = { -7.911920095126037, -12.531560611193074 };
-    static const double start[] = { -0.08938255797487982, 0.04547285850613497 };
+    static const coupled_tanks_real_t x0[] = { COUPLED_TANKS_R(0.043421629816293716), COUPLED_TANKS_R(0.08653219789266586) };
+    static const coupled_tanks_real_t xt[] = { COUPLED_TANKS_R(0.038917575031518936), COUPLED_TANKS_R(0.08403429388999939) };
+    static const coupled_tanks_real_t lam_start[] = { COUPLED_TANKS_R(0.07992962747812271), COUPLED_TANKS_R(0.04304161295294762) };
+    static const double want[] = { 0.04901327568157221, 0.033677169421777176 };
+    static const double start[] = { 0.07992962747812271, 0.04304161295294762 };
     coupled_tanks_real_t lam[COUPLED_TANKS_NX];
     long it = -1;
     int rc;
-    rc = coupled_tanks_offline_init_ex(x0, xt, lam_start, COUPLED_TANKS_STEP_SIZE, COUPLED_TANKS_R(0.0), 3L, lam, &it);
+    rc = coupled_tanks_offline_init_ex(x0, xt, lam_start, COUPLED_TANKS_R(10.0), COUPLED_TANKS_R(0.0), 3L, lam, &it);
     expect("offline_init_ex reports non-convergence", rc == 1 && it == 3L);
     check("offline_init_ex lam", lam, want, COUPLED_TANKS_NX);
     rc = coupled_tanks_offline_init_ex(x0, xt, lam_start, COUPLED_TANKS_STEP_SIZE, COUPLED_TANKS_R(1e30), 5L, lam, &it);
