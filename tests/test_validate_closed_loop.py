@@ -97,8 +97,8 @@ def test_default_reference_is_an_equilibrium_with_its_feed_forward(tmp_path):
     assert miss < 1e-14
     # cart-pole expanded about a moving state (dy = 0.1): no input holds it, the nearest
     # equilibrium has the cart at rest and the pole upright with zero force
-    text = CARTPOLE.read_text().replace("point: [0, 3.141592653589793, 0, 0]",
-                                        "point: [0, 3.141592653589793, 0.1, 0]")
+    text = CARTPOLE.read_text().replace("point: [0, pi, 0, 0]",
+                                        "point: [0, pi, 0.1, 0]")
     cp = load_spec_text(text, "cp.yaml")
     x_e, u_e, miss = checks.equilibrium(System.from_model(cp), [0, math.pi, 0.1, 0])
     assert miss < 1e-12
@@ -201,3 +201,18 @@ def test_validation_keys_are_checked_by_the_loader(tmp_path):
         assert f"key '{key}'" in str(e.value)
     m = load_spec_text(base + "validation:\n  tolerances: {closed_loop_nmpc: 100}\n", "p.yaml")
     assert m.validation.tolerance("closed_loop_nmpc", math.inf) == 100
+
+
+def test_a_plant_that_runs_away_is_a_diverged_start_not_a_crash(capsys):
+    # tests/data/hexacopter.yaml keeps AutoGenU's mu = 100, 1.7e7 x the safe step: lam0
+    # does not converge and the first input throws the plant out of cvodes' reach. That
+    # is a diverged start with its time, reported per start, and every other check still
+    # gives its figure (agreement used to crash on an explicit Euler step of the model)
+    rc, doc = run(ROOT / "tests" / "data" / "hexacopter.yaml", capsys)
+    by = by_name(doc)
+    assert rc == 1 and "closed_loop" in failed(doc)
+    assert by["agreement"]["passed"] and by["agreement"]["figure"] < 1e-12
+    for s in by["closed_loop"]["figures"]["starts"]:
+        assert "the plant integration failed" in s["why"]
+        assert math.isfinite(s["start_error"]) and s["start_error"] > 0
+    assert doc["step_size"]["warning"].startswith("controller.step_size = 100 exceeds")

@@ -472,7 +472,10 @@ def check_agreement(ctx: Context) -> dict:
             cmp("controller_step", uc, up)
             if rc != 0:
                 worst["controller_step_status"] = math.inf
-            x = x + ctx.Ts * (np.asarray(py.F(x)) + np.asarray(py.G(x)) @ up)
+            # the next measurement from the region, not an Euler step of the model: the
+            # comparison needs finite states, and a badly scaled model (the CSTR in its
+            # own units) leaves the finite numbers in a few explicit steps
+            x = ctx.draw(1)[0]
     fig = max(worst.values())
     bad = sorted(k for k, v in worst.items() if not v <= tol)
     return result("agreement", fig, tol, fig <= tol,
@@ -487,7 +490,7 @@ def _stats(ctx: Context, P, xs, us, refs, urefs) -> dict:
     d = xs[:k + 1] - refs[:k + 1]
     # |e|_Q = sqrt(e'Qe): the user's weights say which errors matter and how they compare
     # across units (a pendulum trades angle for rate; an inf-norm would call that growth)
-    e = np.sqrt(np.maximum(np.einsum("ki,ij,kj->k", d, ctx.exact.Q, d), 0.0)) if k else np.array([math.inf])
+    e = np.sqrt(np.maximum(np.einsum("ki,ij,kj->k", d, ctx.exact.Q, d), 0.0))
     w = max(1, int(math.ceil(TAIL * k)))
     head, tail = (e[:w], e[-w:]) if k else (e, e)
     rms = lambda v: float(np.sqrt(np.mean(np.square(v))))  # noqa: E731
@@ -495,8 +498,9 @@ def _stats(ctx: Context, P, xs, us, refs, urefs) -> dict:
          if k else math.inf)
     d = xs[1:k + 1] - refs[1:k + 1]
     E = ctx.Ts * float(np.sum(np.einsum("ki,ij,kj->k", d, ctx.exact.Q, d))) if k else math.inf
-    return {"start_error": float(e[0]) if k else math.inf, "error_cost": E if math.isfinite(E) else math.inf,
-            "peak_error": float(np.max(e)), "tail_error": float(np.max(tail)),
+    return {"start_error": float(e[0]), "error_cost": E if math.isfinite(E) else math.inf,
+            "peak_error": float(np.max(e)) if k else math.inf,
+            "tail_error": float(np.max(tail)) if k else math.inf,
             "head_rms": rms(head), "tail_rms": rms(tail),
             "final_error": float(e[-1]), "cost": float(J) if math.isfinite(J) else math.inf,
             "mae": np.mean(np.abs(xs[1:k + 1] - refs[1:k + 1]), axis=0) if k else None}
@@ -556,7 +560,11 @@ def check_closed_loop(ctx: Context) -> dict:
             if not np.all(np.isfinite(u)):
                 why = f"step {k} returned a non-finite input"
                 break
-            x = plant(x, u)
+            try:
+                x = plant(x, u)
+            except RuntimeError:  # cvodes gave up: the state ran away within the sample
+                why = f"diverged at t = {(k + 1) * Ts:.4g} s (the plant integration failed)"
+                break
             us.append(u)
             xs.append(x)
             if not np.all(np.isfinite(x)) or float(np.max(np.abs(x - refs[k + 1]))) > bound:

@@ -21,7 +21,7 @@ cost:
   R: [1]
 expansion:
   order: 3
-  point: [0, 3.141592653589793, 0, 0]
+  point: [0, pi, 0, 0]
 series:
   order: 6
 controller:
