@@ -38,15 +38,17 @@ def run_kernel(kernel: ir.Kernel, **inputs) -> dict[str, np.ndarray]:
     return {t.name: outputs[t.name].reshape(t.shape) for t in kernel.outputs}
 
 
-def run_series(kernel: ir.SeriesKernel, x0, lam0) -> dict[str, np.ndarray]:
-    """Coefficients a (M+1, NX), b (M+1, NX), c (M+1, NU)."""
-    M, nx, nu = kernel.order, kernel.nx, kernel.nu
-    a = np.zeros((M + 1, nx))
-    b = np.zeros((M + 1, nx))
-    c = np.zeros((M + 1, nu))
-    a[0] = np.asarray(x0, dtype=float)
-    b[0] = np.asarray(lam0, dtype=float)
-    states = {"x": a, "lam": b}
+def run_series(kernel: ir.SeriesKernel, *init, **named) -> dict[str, np.ndarray]:
+    """Every declared output (for the PMP kernel a (M+1, NX), b (M+1, NX), c (M+1, NU)) from
+    the declared inputs (positional in declaration order, or by name)."""
+    M = kernel.order
+    given = dict(zip((t.name for t in kernel.inputs), init))
+    given.update(named)
+    outs = {t.name: np.zeros(t.shape) for t in kernel.outputs}
+    states = {}
+    for v in kernel.series:
+        outs[v.coef][0] = np.asarray(given[v.init], dtype=float).reshape(-1)
+        states[v.name] = outs[v.coef]
     temps = np.zeros((kernel.ntemps, M + 1))
 
     def coeffs(op: ir.Operand) -> np.ndarray:
@@ -69,13 +71,221 @@ def run_series(kernel: ir.SeriesKernel, x0, lam0) -> dict[str, np.ndarray]:
                 if k < M:
                     states[s.arg][k + 1, s.index] = coeffs(s.src)[k] / (k + 1)
             elif isinstance(s, ir.Store):
-                c[k, s.index] = coeffs(s.src)[k]
-    return {"a": a, "b": b, "c": c}
+                outs[s.arg][k, s.index] = coeffs(s.src)[k]
+    return {t.name: outs[t.name] for t in kernel.outputs}
 
 
-def evaluate_series(coef: np.ndarray, t: float) -> np.ndarray:
-    """sum_k coef[k] t^k by Horner's rule, row-wise."""
+def evaluate_series(coef: np.ndarray, t: float, mean: bool = False) -> np.ndarray:
+    """sum_k coef[k] t^k by Horner's rule, row-wise (``mean``: coef[k] / (k+1), the mean
+    over [0, t]), in the order the printers use."""
     acc = np.zeros(coef.shape[1:])
-    for row in coef[::-1]:
-        acc = acc * t + row
+    for k in range(coef.shape[0] - 1, -1, -1):
+        acc = acc * t + (coef[k] / (k + 1) if mean else coef[k])
     return acc
+
+
+# ---------------------------------------------------------------------------------------
+# Procedures: a whole controller step, offline_init, input_at
+
+
+class _Break(Exception):
+    pass
+
+
+class _Return(Exception):
+    def __init__(self, code):
+        self.code = code
+
+
+def _solve(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, int]:
+    """Gaussian elimination with partial pivoting, in the order the printers use."""
+    n = b.size
+    A = A.reshape(n, n).astype(float).copy()
+    x = b.astype(float).copy()
+    for j in range(n):
+        p = j + int(np.argmax(np.abs(A[j:, j])))
+        if A[p, j] == 0.0 or not np.isfinite(A[p, j]):
+            return x, 1
+        if p != j:
+            A[[j, p]] = A[[p, j]]
+            x[[j, p]] = x[[p, j]]
+        for i in range(j + 1, n):
+            f = A[i, j] / A[j, j]
+            for l in range(j, n):
+                A[i, l] -= f * A[j, l]
+            x[i] -= f * x[j]
+    for j in range(n - 1, -1, -1):
+        acc = x[j]
+        for l in range(j + 1, n):
+            acc -= A[j, l] * x[l]
+        x[j] = acc / A[j, j]
+    return x, 0 if np.all(np.isfinite(x)) else 1
+
+
+def run_procedure(program: ir.Program, proc: ir.Procedure | str, state: dict | None = None,
+                  **args) -> tuple[int, dict]:
+    """Execute a procedure. `state` (a dict of the controller's fields, numpy arrays and
+    floats) is changed in place only as the procedure says; `args` are its inputs (an
+    optional one may be None or absent). Returns (status, outputs by name)."""
+    if isinstance(proc, str):
+        proc = program.procedure(proc)
+    env: dict = {}
+    present: dict = {}
+    for a in proc.args:
+        v = a.var
+        if a.intent == "in":
+            val = args.get(v.name)
+            present[v.name] = val is not None
+            if val is None:
+                if not a.optional:
+                    return -1, {}
+                continue
+            arr = np.array(val, dtype=float).reshape(-1) if v.shape else float(val)
+            if v.shape and arr.size != program.size(v):
+                raise ValueError(f"{v.name}: expected {program.size(v)} values")
+            if not np.all(np.isfinite(arr)) and v.dtype == "real":
+                return -1, {}
+            env[v.name] = arr
+        else:
+            present[v.name] = args.get(v.name, True) is not None
+            env[v.name] = np.zeros(program.size(v)) if v.shape else 0
+    for v in proc.locals:
+        env[v.name] = np.zeros(program.size(v)) if v.shape else 0.0
+    state = state if state is not None else {}
+    shapes = {a.var.name: a.var for a in proc.args}
+    shapes.update({v.name: v for v in proc.locals})
+    shapes.update({"c." + f.var.name: f.var for f in program.state})
+
+    def get(name):
+        return state[name[2:]] if name.startswith("c.") else env[name]
+
+    def put(name, value):
+        if name.startswith("c."):
+            state[name[2:]] = value
+        else:
+            env[name] = value
+
+    def scal(op):
+        if isinstance(op, ir.Const):
+            return op.value
+        if isinstance(op, ir.Setting):
+            return float(program.setting(op.name))
+        return get(op)
+
+    def cond(c) -> bool:
+        if isinstance(c, ir.Finite):
+            return all(bool(np.all(np.isfinite(get(n)))) for n in c.names)
+        if isinstance(c, ir.Less):
+            return scal(c.a) < scal(c.b)
+        if isinstance(c, ir.Flag):
+            return get(c.name) != 0
+        if isinstance(c, ir.Present):
+            return present[c.name]
+        if isinstance(c, ir.Not):
+            return not cond(c.a)
+        if isinstance(c, ir.Or):
+            return cond(c.a) or cond(c.b)
+        raise TypeError(c)
+
+    def shape2(name):
+        v = shapes[name] if name in shapes else None
+        return tuple(program.dim(d) for d in v.shape)
+
+    def block(ops):
+        for op in ops:
+            if isinstance(op, ir.Call):
+                k = program.kernel(op.kernel)
+                ins = {t.name: get(n) for t, n in zip(k.inputs, op.args)}
+                res = run_kernel(k, **ins) if isinstance(k, ir.Kernel) else run_series(k, **ins)
+                for t, n in zip(k.outputs, op.args[len(k.inputs):]):
+                    put(n, np.array(res[t.name], dtype=float).reshape(-1))
+            elif isinstance(op, ir.Axpy):
+                put(op.dst, get(op.a) + scal(op.alpha) * get(op.b))
+            elif isinstance(op, ir.Copy):
+                put(op.dst, np.array(get(op.src), dtype=float))
+            elif isinstance(op, ir.Fill):
+                put(op.dst, np.full(program.size(shapes[op.dst]), float(op.value)))
+            elif isinstance(op, ir.Horner):
+                coef = get(op.coef).reshape(shape2(op.coef))
+                put(op.dst, evaluate_series(coef, scal(op.t), op.mean))
+            elif isinstance(op, ir.Dot):
+                put(op.dst, float(np.dot(get(op.a), get(op.b))))
+            elif isinstance(op, ir.Assign):
+                v = scal(op.value) if op.factor is None else scal(op.value) * scal(op.factor)
+                put(op.dst, v if shapes[op.dst].dtype == "real" else int(v))
+            elif isinstance(op, ir.Choose):
+                env[op.dst] = get(op.a) if cond(op.cond) else get(op.b)
+            elif isinstance(op, ir.Clamp):
+                put(op.dst, np.minimum(np.maximum(get(op.dst), get(op.lo)), get(op.hi)))
+            elif isinstance(op, ir.Solve):
+                x, st = _solve(get(op.A), get(op.b))
+                put(op.x, x)
+                put(op.status, st)
+            elif isinstance(op, ir.If):
+                block(op.then if cond(op.cond) else op.orelse)
+            elif isinstance(op, ir.Loop):
+                n = int(scal(op.count))
+                put(op.counter, 0)
+                while get(op.counter) < n:
+                    try:
+                        block(op.body)
+                    except _Break:
+                        break
+                    put(op.counter, get(op.counter) + 1)
+            elif isinstance(op, ir.Break):
+                raise _Break()
+            elif isinstance(op, ir.Return):
+                raise _Return(op.code)
+            else:
+                raise TypeError(f"unknown statement {op!r}")
+
+    try:
+        with np.errstate(over="ignore", invalid="ignore"):  # a diverging iteration is reported, not warned
+            block(proc.body)
+    except _Return as r:
+        code = r.code
+    else:  # pragma: no cover - verify_procedure requires a final Return
+        raise RuntimeError(f"{proc.name}: no Return")
+    outs = {a.var.name: env[a.var.name] for a in proc.args if a.intent == "out"}
+    return code, outs
+
+
+class Controller:
+    """The controller on the interpreter: the reference the C and Python controllers are
+    tested against. `state` holds the fields of the generated struct."""
+
+    def __init__(self, program: ir.Program, lam0=None):
+        self.program = program
+        self.state: dict = {}
+        code, _ = run_procedure(program, "controller_init", self.state, lam0=lam0)
+        if code != 0:
+            raise ValueError(f"controller_init: status {code}")
+
+    def __getattr__(self, name):
+        state = self.__dict__.get("state", {})
+        if name in state:
+            return state[name]
+        raise AttributeError(name)
+
+    def step(self, x_meas, x_ref) -> tuple[int, np.ndarray]:
+        """(status, u); on a non-zero status the state is unchanged."""
+        work = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in self.state.items()}
+        code, out = run_procedure(self.program, "controller_step", work, x_meas=x_meas, x_ref=x_ref)
+        if code == 0:
+            self.state = work
+        return code, out.get("u")
+
+    def input_at(self, t) -> tuple[int, np.ndarray]:
+        code, out = run_procedure(self.program, "controller_input_at", dict(self.state), t=t)
+        return code, out.get("u")
+
+
+def offline_init(program: ir.Program, x0, x_target, lam_start=None, step_size=None, tolerance=None,
+                 max_iterations=None) -> tuple[int, np.ndarray, int]:
+    """Algorithm 1 on the interpreter: (status, lam, iterations)."""
+    code, out = run_procedure(
+        program, "offline_init_ex", x0=x0, x_target=x_target, lam_start=lam_start,
+        step_size=program.step_size if step_size is None else step_size,
+        tolerance=program.tolerance if tolerance is None else tolerance,
+        max_iterations=program.max_iterations if max_iterations is None else max_iterations)
+    return code, out.get("lam"), out.get("iterations")

@@ -101,33 +101,269 @@ class Kernel:
 
 
 @dataclass(frozen=True)
+class SeriesVar:
+    """A series the kernel integrates: ``Elem(name, i)`` in the body is its coefficient
+    series, ``init`` (an input, (n,)) its value at t = 0, ``coef`` (an output, (M+1, n))
+    its coefficients, ``Rate(name, i, src)`` closes coef[k+1] = src[k] / (k+1)."""
+    name: str
+    init: str
+    coef: str
+    size: int
+
+
+@dataclass(frozen=True)
 class SeriesKernel:
-    """Coefficients of x(t), lam(t) (outputs ``a``, ``b``: (M+1, NX)) and of the input
-    u(t) (output ``c``: (M+1, NU)) from x(0) = x0, lam(0) = lam0 (inputs, ``Elem('x0', i)``
-    only appears in the initial condition; the body refers to the series as
-    ``Elem('x', i)`` and ``Elem('lam', i)``)."""
+    """A Taylor integrator over declared series (``series``: x from x0 into a, lam from
+    lam0 into b for the PMP system). ``inputs`` are the initial values, ``outputs`` the
+    coefficient arrays (M+1, n): the series' own and those written by ``Store`` (u's
+    series c). A kernel of forward sensitivities is another SeriesKernel with its own
+    declaration; nothing downstream fixes the names or the count."""
     name: str
     doc: str
     order: int
-    nx: int
-    nu: int
+    inputs: tuple[Tensor, ...]
+    outputs: tuple[Tensor, ...]
+    series: tuple[SeriesVar, ...]
     body: tuple[Stmt, ...]
     final: tuple[Stmt, ...]
     ntemps: int
 
-    @property
-    def inputs(self) -> tuple[Tensor, ...]:
-        return (Tensor("x0", (self.nx,)), Tensor("lam0", (self.nx,)))
+    def stored(self) -> tuple[Tensor, ...]:
+        """Outputs written by Store (not the coefficient arrays of a series)."""
+        own = {v.coef for v in self.series}
+        return tuple(t for t in self.outputs if t.name not in own)
 
-    @property
-    def outputs(self) -> tuple[Tensor, ...]:
-        m1 = self.order + 1
-        return (Tensor("a", (m1, self.nx)), Tensor("b", (m1, self.nx)), Tensor("c", (m1, self.nu)))
+
+def pmp_series(name: str, doc: str, order: int, nx: int, nu: int, body, final, ntemps) -> SeriesKernel:
+    """The PMP system's kernel: x(0) = x0, lam(0) = lam0 in; a, b (M+1, NX), c (M+1, NU) out."""
+    m1 = order + 1
+    return SeriesKernel(
+        name=name, doc=doc, order=order,
+        inputs=(Tensor("x0", (nx,)), Tensor("lam0", (nx,))),
+        outputs=(Tensor("a", (m1, nx)), Tensor("b", (m1, nx)), Tensor("c", (m1, nu))),
+        series=(SeriesVar("x", "x0", "a", nx), SeriesVar("lam", "lam0", "b", nx)),
+        body=tuple(body), final=tuple(final), ntemps=ntemps)
+
+
+# ---------------------------------------------------------------------------------------
+# The procedural layer: each controller algorithm once, as data
+#
+# A Procedure is a function of the generated API (controller_step, offline_init_ex, ...)
+# written in a handful of statements over named vectors and scalars: kernel calls, vector
+# updates, Horner evaluation of a series, a small dense solve, clamps, loops, branches and
+# return codes. interp executes it; each printer renders it; templates only frame it.
+#
+# Names: an argument, a local, or ``c.<field>`` for a field of the controller state.
+# Dimensions are symbolic ("NX", "NU", "M1" = M + 1) or integers, resolved by
+# `Program.dim`, so printers write `<NAME>_NX` rather than a number.
+
+Dim = Union[int, str]
+
+
+@dataclass(frozen=True)
+class Var:
+    """A vector (shape (n,) or a row-major (r, n) block) or a scalar (shape ()).
+    dtype: "real", "int" (C int: flags, codes) or "long" (C long: counts)."""
+    name: str
+    shape: tuple[Dim, ...] = ()
+    dtype: str = "real"
+    doc: str = ""
+
+
+@dataclass(frozen=True)
+class Arg:
+    """A procedure argument. ``intent`` "in" or "out"; an "in" vector or real scalar is
+    checked finite on entry (-1 otherwise), a pointer checked non-NULL unless
+    ``optional`` (then `Present(name)` tells whether it was given)."""
+    var: Var
+    intent: str = "in"
+    optional: bool = False
+
+
+@dataclass(frozen=True)
+class Field:
+    """A field of the controller state (the C struct, the Python Controller's attributes).
+    ``tunable``: a user may write it between steps (documented in the struct)."""
+    var: Var
+    tunable: bool = False
+
+
+@dataclass(frozen=True)
+class Setting:
+    """A compile-time setting of the Program (``sample_time``, ``step_size``, ...)."""
+    name: str
+
+
+Scalar = Union[str, Const, Setting]
+
+
+# conditions
+@dataclass(frozen=True)
+class Finite:
+    names: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class Less:
+    a: Scalar
+    b: Scalar
+
+
+@dataclass(frozen=True)
+class Flag:
+    """A non-zero int scalar."""
+    name: str
+
+
+@dataclass(frozen=True)
+class Present:
+    name: str
+
+
+@dataclass(frozen=True)
+class Not:
+    a: "Cond"
+
+
+@dataclass(frozen=True)
+class Or:
+    a: "Cond"
+    b: "Cond"
+
+
+Cond = Union[Finite, Less, Flag, Present, Not, Or]
+
+
+# statements
+@dataclass(frozen=True)
+class Call:
+    """Call a kernel: ``args`` name its declared inputs, then its outputs, in order."""
+    kernel: str
+    args: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class Axpy:
+    """dst = a + alpha b (vectors of one size; dst may be a)."""
+    dst: str
+    a: str
+    alpha: Scalar
+    b: str
+
+
+@dataclass(frozen=True)
+class Copy:
+    dst: str
+    src: str
+
+
+@dataclass(frozen=True)
+class Fill:
+    dst: str
+    value: float = 0.0
+
+
+@dataclass(frozen=True)
+class Horner:
+    """dst[i] = sum_k coef[k][i] t^k by Horner's rule; with ``mean``, sum_k coef[k][i]
+    t^k / (k+1), the mean of the series over [0, t]. coef is (M1, n)."""
+    dst: str
+    coef: str
+    t: Scalar
+    mean: bool = False
+
+
+@dataclass(frozen=True)
+class Dot:
+    """Scalar dst = a . b."""
+    dst: str
+    a: str
+    b: str
+
+
+@dataclass(frozen=True)
+class Assign:
+    """Scalar dst = value, or value * factor."""
+    dst: str
+    value: Scalar
+    factor: Scalar | None = None
+
+
+@dataclass(frozen=True)
+class Choose:
+    """dst names `a` if cond else `b` (an alias: nothing is copied). dst is a local."""
+    dst: str
+    cond: Cond
+    a: str
+    b: str
+
+
+@dataclass(frozen=True)
+class Clamp:
+    """dst = min(max(dst, lo), hi) element-wise (lo, hi vectors of dst's size)."""
+    dst: str
+    lo: str
+    hi: str
+
+
+@dataclass(frozen=True)
+class Solve:
+    """x = A^-1 b for a small dense (n, n) A (Gaussian elimination, partial pivoting, on
+    copies: A and b are unchanged); ``status`` (int local) is set to 0, or 1 when a pivot
+    is zero or the result non-finite."""
+    x: str
+    A: str
+    b: str
+    status: str
+
+
+@dataclass(frozen=True)
+class If:
+    cond: Cond
+    then: tuple["Op", ...]
+    orelse: tuple["Op", ...] = ()
+
+
+@dataclass(frozen=True)
+class Loop:
+    """for (counter = 0; counter < count; ++counter) body; counter keeps its value after a
+    Break (and equals count after a full run)."""
+    counter: str
+    count: Scalar
+    body: tuple["Op", ...]
+
+
+@dataclass(frozen=True)
+class Break:
+    pass
+
+
+@dataclass(frozen=True)
+class Return:
+    code: int
+
+
+Op = Union[Call, Axpy, Copy, Fill, Horner, Dot, Assign, Choose, Clamp, Solve, If, Loop, Break, Return]
+
+
+@dataclass(frozen=True)
+class Procedure:
+    """A function of the generated API returning an int status. ``state`` is "none", "read"
+    or "write": whether it takes the controller (`c`) and may change it. ``codes`` maps
+    each non-zero status to its meaning (the Python wrappers raise with it)."""
+    name: str
+    doc: str
+    args: tuple[Arg, ...]
+    locals: tuple[Var, ...]
+    body: tuple[Op, ...]
+    state: str = "none"
+    codes: tuple[tuple[int, str], ...] = ()
 
 
 @dataclass(frozen=True)
 class Program:
-    """Everything an emitter needs: the kernels and plain-number settings."""
+    """Everything an emitter needs: the kernels, the controller state and procedures, and
+    plain-number settings."""
     name: str
     description: str
     tool_version: str
@@ -145,6 +381,8 @@ class Program:
     kernels: tuple[Kernel, ...]
     series: SeriesKernel
     x_bar: tuple[float, ...] = field(default=())
+    state: tuple[Field, ...] = field(default=())
+    procedures: tuple[Procedure, ...] = field(default=())
 
     @property
     def nx(self) -> int:
@@ -154,10 +392,30 @@ class Program:
     def nu(self) -> int:
         return len(self.inputs)
 
-    def kernel(self, name: str) -> Kernel:
-        for k in self.kernels:
+    def dim(self, d: Dim) -> int:
+        if isinstance(d, int):
+            return d
+        return {"NX": self.nx, "NU": self.nu, "M1": self.series_order + 1}[d]
+
+    def size(self, var: Var) -> int:
+        n = 1
+        for d in var.shape:
+            n *= self.dim(d)
+        return n
+
+    def setting(self, name: str) -> float:
+        return getattr(self, name)
+
+    def kernel(self, name: str) -> Kernel | SeriesKernel:
+        for k in self.kernels + (self.series,):
             if k.name == name:
                 return k
+        raise KeyError(name)
+
+    def procedure(self, name: str) -> Procedure:
+        for p in self.procedures:
+            if p.name == name:
+                return p
         raise KeyError(name)
 
 
@@ -174,15 +432,28 @@ def _operands(stmt: Stmt) -> tuple[Operand, ...]:
 
 
 def verify(kernel: Kernel | SeriesKernel) -> None:
-    """Raise ValueError unless every temporary is defined once, before use, and every
-    output element is written exactly once (a malformed IR is a compiler bug)."""
+    """Raise ValueError unless every temporary is defined once, before use, every operand
+    names a declared input (in a SeriesKernel: a declared series) and every output element
+    is written exactly once (a malformed IR is a compiler bug). Read off the declaration."""
     defined: set[int] = set()
     if isinstance(kernel, Kernel):
         inputs = {t.name: t.size for t in kernel.inputs}
         outputs = {t.name: t.size for t in kernel.outputs}
     else:
-        inputs = {"x": kernel.nx, "lam": kernel.nx}
-        outputs = {"c": kernel.nu}
+        declared_in = {t.name: t for t in kernel.inputs}
+        declared_out = {t.name: t for t in kernel.outputs}
+        m1 = kernel.order + 1
+        for v in kernel.series:
+            if declared_in.get(v.init) is None or declared_in[v.init].shape != (v.size,):
+                raise ValueError(f"{kernel.name}: series {v.name}: input {v.init} must be ({v.size},)")
+            if declared_out.get(v.coef) is None or declared_out[v.coef].shape != (m1, v.size):
+                raise ValueError(f"{kernel.name}: series {v.name}: output {v.coef} must be ({m1}, {v.size})")
+        inputs = {v.name: v.size for v in kernel.series}
+        outputs = {}
+        for t in kernel.stored():
+            if len(t.shape) != 2 or t.shape[0] != m1:
+                raise ValueError(f"{kernel.name}: stored output {t.name} must be ({m1}, n)")
+            outputs[t.name] = t.shape[1]
     written: dict[str, set[int]] = {name: set() for name in outputs}
     rates: set[tuple[str, int]] = set()
     for stmt in kernel.body:
@@ -191,6 +462,9 @@ def verify(kernel: Kernel | SeriesKernel) -> None:
                 raise ValueError(f"{kernel.name}: temp {op.id} used before definition")
             if isinstance(op, Elem) and (op.arg not in inputs or not 0 <= op.index < inputs[op.arg]):
                 raise ValueError(f"{kernel.name}: bad input element {op}")
+            if isinstance(op, Const) and isinstance(kernel, SeriesKernel):
+                raise ValueError(f"{kernel.name}: series kernel: operand {op} (constants "
+                                 "belong in Lin.const)")
         if isinstance(stmt, (Lin, Mul)):
             if stmt.dst in defined or not 0 <= stmt.dst < kernel.ntemps:
                 raise ValueError(f"{kernel.name}: temp {stmt.dst} defined twice or out of range")
@@ -200,17 +474,189 @@ def verify(kernel: Kernel | SeriesKernel) -> None:
                 raise ValueError(f"{kernel.name}: bad or repeated store {stmt.arg}[{stmt.index}]")
             written[stmt.arg].add(stmt.index)
         elif isinstance(stmt, Rate):
+            if isinstance(kernel, Kernel):
+                raise ValueError(f"{kernel.name}: Rate in a straight-line kernel")
             rates.add((stmt.arg, stmt.index))
     for name, size in outputs.items():
         if written[name] != set(range(size)):
             raise ValueError(f"{kernel.name}: output {name} not fully written")
     if isinstance(kernel, SeriesKernel):
-        want = {(a, i) for a in ("x", "lam") for i in range(kernel.nx)}
+        want = {(v.name, i) for v in kernel.series for i in range(v.size)}
         if rates != want:
-            raise ValueError(f"{kernel.name}: every state and costate needs exactly one Rate")
+            raise ValueError(f"{kernel.name}: every element of every series needs exactly one Rate")
         body = set(kernel.body)
         if not set(kernel.final) <= body:
             raise ValueError(f"{kernel.name}: final must be a sub-list of body")
+
+
+def _cond_names(c) -> list[tuple[str, str]]:
+    """(name, role) pairs a condition reads; role "vector", "scalar", "flag" or "present"."""
+    if isinstance(c, Finite):
+        return [(n, "any") for n in c.names]
+    if isinstance(c, Less):
+        return [(n, "scalar") for n in (c.a, c.b) if isinstance(n, str)]
+    if isinstance(c, Flag):
+        return [(c.name, "scalar")]
+    if isinstance(c, Present):
+        return [(c.name, "present")]
+    if isinstance(c, Not):
+        return _cond_names(c.a)
+    if isinstance(c, Or):
+        return _cond_names(c.a) + _cond_names(c.b)
+    raise ValueError(f"unknown condition {c!r}")
+
+
+def verify_procedure(program: "Program", proc: Procedure) -> None:
+    """Raise ValueError unless every name is declared (argument, local or `c.<field>` of a
+    procedure that takes the state), shapes agree with the kernels' declarations and the
+    statements' rules, only "write" procedures write the state, nothing writes an input,
+    Break sits inside a Loop, and the body ends in a Return."""
+    where = f"procedure {proc.name}"
+    vars_: dict[str, Var] = {}
+    intents: dict[str, Arg] = {}
+    for a in proc.args:
+        vars_[a.var.name] = a.var
+        intents[a.var.name] = a
+        if a.intent not in ("in", "out"):
+            raise ValueError(f"{where}: bad intent {a.intent!r}")
+    for v in proc.locals:
+        if v.name in vars_:
+            raise ValueError(f"{where}: {v.name} declared twice")
+        vars_[v.name] = v
+    if proc.state not in ("none", "read", "write"):
+        raise ValueError(f"{where}: bad state {proc.state!r}")
+    if proc.state != "none":
+        for f in program.state:
+            vars_["c." + f.var.name] = f.var
+    aliases = {}
+
+    def var(name) -> Var:
+        if name in aliases:
+            return aliases[name]
+        if name not in vars_:
+            raise ValueError(f"{where}: undeclared {name!r}")
+        return vars_[name]
+
+    def size(name) -> int:
+        return program.size(var(name))
+
+    def vector(name):
+        if var(name).shape == ():
+            raise ValueError(f"{where}: {name} is a scalar, a vector is needed")
+
+    def scalar(op):
+        if isinstance(op, Setting):
+            program.setting(op.name)
+        elif isinstance(op, str) and var(op).shape != ():
+            raise ValueError(f"{where}: {op} is not a scalar")
+
+    def written(name):
+        v = var(name)
+        if name in aliases:
+            raise ValueError(f"{where}: {name} is an alias, read-only")
+        if name.startswith("c.") and proc.state != "write":
+            raise ValueError(f"{where}: writes {name} without state='write'")
+        a = intents.get(name)
+        if a is not None and a.intent == "in":
+            raise ValueError(f"{where}: writes input {name}")
+        return v
+
+    def cond(c):
+        for n, role in _cond_names(c):
+            if role == "present":
+                if n not in intents or not intents[n].optional:
+                    raise ValueError(f"{where}: Present({n}) of a non-optional argument")
+            else:
+                var(n)
+
+    def block(ops, in_loop):
+        for op in ops:
+            if isinstance(op, Call):
+                k = program.kernel(op.kernel)
+                sig = k.inputs + k.outputs
+                if len(op.args) != len(sig):
+                    raise ValueError(f"{where}: {op.kernel} takes {len(sig)} arguments")
+                for i, (name, t) in enumerate(zip(op.args, sig)):
+                    if size(name) != t.size:
+                        raise ValueError(f"{where}: {op.kernel} argument {t.name}: {name} has "
+                                         f"{size(name)} elements, {t.size} declared")
+                    if i >= len(k.inputs):
+                        written(name)
+                outs = op.args[len(k.inputs):]
+                if len(set(outs)) != len(outs) or set(outs) & set(op.args[:len(k.inputs)]):
+                    raise ValueError(f"{where}: {op.kernel}: outputs must not alias")
+            elif isinstance(op, (Axpy, Copy)):
+                srcs = (op.a, op.b) if isinstance(op, Axpy) else (op.src,)
+                written(op.dst)
+                for n in (op.dst,) + srcs:
+                    vector(n)
+                    if size(n) != size(op.dst):
+                        raise ValueError(f"{where}: size mismatch {op.dst} / {n}")
+                if isinstance(op, Axpy):
+                    scalar(op.alpha)
+                    if op.b == op.dst:
+                        raise ValueError(f"{where}: Axpy dst must not be b")
+                elif op.src == op.dst:
+                    raise ValueError(f"{where}: Copy onto itself")
+            elif isinstance(op, Fill):
+                vector(op.dst)
+                written(op.dst)
+            elif isinstance(op, Horner):
+                written(op.dst)
+                vector(op.dst)
+                shape = var(op.coef).shape
+                if len(shape) != 2 or program.dim(shape[0]) != program.series_order + 1 \
+                        or program.dim(shape[1]) != size(op.dst):
+                    raise ValueError(f"{where}: Horner: {op.coef} is not (M1, size of {op.dst})")
+                scalar(op.t)
+            elif isinstance(op, Dot):
+                written(op.dst)
+                scalar(op.dst)
+                if size(op.a) != size(op.b):
+                    raise ValueError(f"{where}: Dot size mismatch")
+            elif isinstance(op, Assign):
+                written(op.dst)
+                scalar(op.dst)
+                scalar(op.value)
+                if op.factor is not None:
+                    scalar(op.factor)
+            elif isinstance(op, Choose):
+                cond(op.cond)
+                if op.dst in vars_ or op.dst in aliases or size(op.a) != size(op.b):
+                    raise ValueError(f"{where}: Choose {op.dst}: new name, equal sizes")
+                aliases[op.dst] = var(op.a)
+            elif isinstance(op, Clamp):
+                written(op.dst)
+                if not size(op.lo) == size(op.hi) == size(op.dst):
+                    raise ValueError(f"{where}: Clamp size mismatch")
+            elif isinstance(op, Solve):
+                written(op.x)
+                written(op.status)
+                n = size(op.x)
+                if size(op.b) != n or size(op.A) != n * n or var(op.status).dtype != "int":
+                    raise ValueError(f"{where}: Solve shapes")
+            elif isinstance(op, If):
+                cond(op.cond)
+                block(op.then, in_loop)
+                block(op.orelse, in_loop)
+            elif isinstance(op, Loop):
+                written(op.counter)
+                if var(op.counter).dtype == "real":
+                    raise ValueError(f"{where}: loop counter {op.counter} must be an integer")
+                scalar(op.count)
+                block(op.body, True)
+            elif isinstance(op, Break):
+                if not in_loop:
+                    raise ValueError(f"{where}: Break outside a Loop")
+            elif isinstance(op, Return):
+                if not isinstance(op.code, int):
+                    raise ValueError(f"{where}: return code {op.code!r}")
+            else:
+                raise ValueError(f"{where}: unknown statement {op!r}")
+
+    block(proc.body, False)
+    if not proc.body or not isinstance(proc.body[-1], Return):
+        raise ValueError(f"{where}: must end with a Return")
 
 
 def _lin_flops(stmt: Lin) -> int:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sympy as sp
 
-from . import __version__, ir, pmp as pmp_mod, taylor
+from . import __version__, algorithms, ir, pmp as pmp_mod, taylor
 from .decompose import Builder
 from .model import Model
 from .series import series_kernel, stage_inputs
@@ -77,7 +77,7 @@ def build(model: Model) -> ir.Program:
     Ft, Gt = taylor.expand_model(model)
     p = pmp_mod.derive(model, Ft, Gt)
     c = model.controller
-    return ir.Program(
+    return algorithms.attach(ir.Program(
         name=model.name, description=model.description, tool_version=__version__,
         source=model.source, source_sha256=model.source_sha256,
         states=model.states, inputs=model.inputs,
@@ -85,4 +85,4 @@ def build(model: Model) -> ir.Program:
         sample_time=float(c.sample_time), step_size=float(c.step_size), tolerance=float(c.tolerance),
         max_iterations=int(c.max_iterations), algorithm=c.algorithm,
         kernels=scalar_kernels(p), series=series_kernel(p, model.series_order),
-        x_bar=tuple(float(v) for v in model.x_bar))
+        x_bar=tuple(float(v) for v in model.x_bar)))

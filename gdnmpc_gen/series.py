@@ -45,9 +45,8 @@ def series_kernel(pmp: PMP, order: int) -> ir.SeriesKernel:
     body, _ = ir.factor_common(body, b.ntemps)
     final = tuple(ir.live(body, (ir.Store,)))  # u's statements: all that runs at k = M
     ntemps, body, final = ir.compact(body, final)
-    kernel = ir.SeriesKernel(
-        name="series_coefficients",
-        doc="Power-series coefficients of x(t), lam(t) and u(t) of the PMP system (6)-(7).",
-        order=order, nx=n, nu=m, body=body, final=final, ntemps=ntemps)
+    kernel = ir.pmp_series(
+        "series_kernel", "Power-series coefficients of x(t), lam(t) and u(t) of the PMP system (6)-(7).",
+        order, n, m, body, final, ntemps)
     ir.verify(kernel)
     return kernel

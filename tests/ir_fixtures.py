@@ -12,8 +12,8 @@ import hashlib
 
 import numpy as np
 
-from gdnmpc_gen import __version__, ir
-from gdnmpc_gen.ir import Const, Elem, Kernel, Lin, Mul, Rate, SeriesKernel, Store, Temp, Tensor
+from gdnmpc_gen import __version__, algorithms, ir
+from gdnmpc_gen.ir import Const, Elem, Kernel, Lin, Mul, Rate, Store, Temp, Tensor, pmp_series
 
 T = Temp
 
@@ -23,10 +23,11 @@ def _program(name, states, inputs, kernels, series, algorithm, **kw) -> ir.Progr
     settings = dict(taylor_order=2, series_order=series.order, sample_time=0.05, step_size=3.0,
                     tolerance=1e-9, max_iterations=2000, x_bar=tuple(0.0 for _ in states))
     settings.update(kw)
-    prog = ir.Program(name=name, description=f"hand-built fixture {name}", tool_version=__version__,
-                      source=src, source_sha256=hashlib.sha256(src.encode()).hexdigest(),
-                      states=tuple(states), inputs=tuple(inputs), algorithm=algorithm,
-                      kernels=tuple(kernels), series=series, **settings)
+    prog = algorithms.attach(ir.Program(
+        name=name, description=f"hand-built fixture {name}", tool_version=__version__,
+        source=src, source_sha256=hashlib.sha256(src.encode()).hexdigest(),
+        states=tuple(states), inputs=tuple(inputs), algorithm=algorithm,
+        kernels=tuple(kernels), series=series, **settings))
     for k in prog.kernels:
         ir.verify(k)
     ir.verify(prog.series)
@@ -94,7 +95,7 @@ def damped_program(algorithm: str = "simplified", order: int = 6, name: str = "d
         Lin(9, 0.0, ((-1.0, x(1)), (-1.0, lam(0)), (0.5, lam(1)))),
         Rate("lam", 1, T(9)),
     )
-    series = SeriesKernel("series", "PMP power series", order, 2, 1, body, body[:4], 10)
+    series = pmp_series("series_kernel", "PMP power series", order, 2, 1, body, body[:4], 10)
     return _program(name, ("pos", "vel"), ("force",), (F, G, M, control, descent), series, algorithm)
 
 
@@ -149,7 +150,7 @@ def linear_program(algorithm: str = "series", order: int = 5, name: str = "linea
         sb.append(_lin_row(t, list(qrow) + list(-A[:, i]), xs + lams))
         sb.append(Rate("lam", i, T(t)))
         t += 1
-    series = SeriesKernel("series", "PMP power series", order, n, m, tuple(sb), final, t)
+    series = pmp_series("series_kernel", "PMP power series", order, n, m, tuple(sb), final, t)
     return _program(name, ("a", "b", "c"), ("u", "v"), (F, G, Mk, control, descent), series, algorithm,
                     sample_time=0.02, step_size=5.0, tolerance=1e-8, max_iterations=5000)
 
@@ -235,40 +236,28 @@ def reference_values(fixture: str, n: int = 200, seed: int = 7):
     return program, rows
 
 
-def reference_steps(program, lam0, measurements, references, step_size=None):
-    """Controller.step by hand: x_o = previous measurement (the current one first);
-    lam += mu descent(x_o, x_meas, x_ref); u = control(x_meas, lam) or, for series, the
-    mean over [0, Ts] of u(t) = sum_k c[k] t^k, i.e. sum_k c[k] Ts^k / (k+1)."""
-    mu = program.step_size if step_size is None else step_size
-    lam = np.array(lam0, dtype=float)
-    prev, out = None, []
-    Ts = program.sample_time
+def interp_steps(program, lam0, measurements, references, step_size=None, at_fraction=0.3):
+    """The controller on the interpreter (the reference for C and Python): per step
+    (u, lam, input_at(at_fraction Ts)). interp's procedures are checked against closed
+    forms in tests/test_interp.py."""
+    ctl = interp.Controller(program, lam0)
+    if step_size is not None:
+        ctl.state["step_size"] = float(step_size)
+    out = []
     for xm, xr in zip(measurements, references):
-        x_o = xm if prev is None else prev
-        lam = lam + mu * kernel(program, "descent", x_o=x_o, x_f=xm, x_ref=xr)
-        if program.algorithm == "series":
-            c = interp.run_series(program.series, xm, lam)["c"]
-            u = sum(c[k] * Ts ** k / (k + 1) for k in range(c.shape[0]))
-            at = sum(c[k] * (0.3 * Ts) ** k for k in range(c.shape[0]))
-        else:
-            u = kernel(program, "control", x=xm, lam=lam)
-            at = u
-        prev = np.array(xm, dtype=float)
-        out.append((u, lam.copy(), at))
+        code, u = ctl.step(xm, xr)
+        assert code == 0, code
+        code, at = ctl.input_at(at_fraction * program.sample_time)
+        assert code == 0, code
+        out.append((u, ctl.lam.copy(), at))
     return out
 
 
-def reference_offline(program, x0, x_target, lam_start, step_size, tolerance, max_iterations):
-    """Algorithm 1 by hand: (converged, lam, iterations)."""
-    lam = np.zeros(program.nx) if lam_start is None else np.array(lam_start, dtype=float)
-    for it in range(max_iterations):
-        a = interp.run_series(program.series, x0, lam)["a"]
-        x_f = sum(a[k] * program.sample_time ** k for k in range(a.shape[0]))
-        d = kernel(program, "descent", x_o=x0, x_f=x_f, x_ref=x_target)
-        if np.linalg.norm(d) < tolerance:
-            return True, lam, it
-        lam = lam + step_size * d
-    return False, lam, max_iterations
+def interp_offline(program, x0, x_target, lam_start, step_size, tolerance, max_iterations):
+    """Algorithm 1 on the interpreter: (converged, lam, iterations)."""
+    status, lam, it = interp.offline_init(program, x0, x_target, lam_start, step_size, tolerance,
+                                          max_iterations)
+    return status == 0, lam, it
 
 
 def load_module(path):
@@ -330,6 +319,6 @@ def random_program(seed: int, algorithm: str | None = None) -> ir.Program:
     rates = [Rate(a, i, r.choice(pool)) for a in ("x", "lam") for i in range(nx)]
     r.shuffle(rates)
     body += rates
-    series = SeriesKernel("series", "random series", order, nx, nu, tuple(body), final, nt)
+    series = pmp_series("series_kernel", "random series", order, nx, nu, tuple(body), final, nt)
     return _program(name, tuple(f"s{i}" for i in range(nx)), tuple(f"i{j}" for j in range(nu)), kernels,
                     series, algorithm or r.choice(("simplified", "series")), sample_time=0.1, step_size=0.5)

@@ -156,6 +156,25 @@ def test_malformed_programs_are_rejected():
                                                   ir.Store("f", 1, ir.Const(0.0))))
     with pytest.raises(EmitError, match="non-finite constant"):
         emit.render(dataclasses.replace(p, kernels=(inf,) + p.kernels[1:]))
+    # procedures: verify_procedure reads names, shapes and intents off the declarations
+    step = p.procedure("controller_step")
+    for body, why in (((ir.Copy("x_meas", "d"), ir.Return(0)), "writes input x_meas"),
+                      ((ir.Break(), ir.Return(0)), "Break outside a Loop"),
+                      ((ir.Copy("u", "nowhere"), ir.Return(0)), "undeclared 'nowhere'"),
+                      ((ir.Copy("u", "d"), ir.Return(0)), "size mismatch"),
+                      ((ir.Call("descent", ("x_meas", "x_ref", "d")),), "takes 4 arguments"),
+                      ((ir.Copy("u", "u_new"),), "must end with a Return")):
+        bad = dataclasses.replace(step, body=body)
+        procs = tuple(bad if q.name == step.name else q for q in p.procedures)
+        with pytest.raises(EmitError, match=why):
+            emit.render(dataclasses.replace(p, procedures=procs))
+    init = dataclasses.replace(p.procedure("controller_input_at"),
+                               body=(ir.Fill("c.u"), ir.Return(0)))
+    with pytest.raises(EmitError, match="without state='write'"):
+        emit.render(dataclasses.replace(p, procedures=tuple(
+            init if q.name == init.name else q for q in p.procedures)))
+    with pytest.raises(EmitError, match="no procedure 'offline_init_ex'"):
+        emit.render(dataclasses.replace(p, procedures=p.procedures[:3]))
 
 
 @given(st.floats(allow_nan=False, allow_infinity=False))

@@ -13,8 +13,8 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 from gdnmpc_gen import compiler, emit, interp
 from gdnmpc_gen.emit import cbuild
 from gdnmpc_gen.errors import EmitError
-from ir_fixtures import (PROGRAMS, SPEC_KEYS, assert_close, kernel, program_for, random_program, reference_offline,
-                         reference_steps, reference_values)
+from ir_fixtures import (PROGRAMS, SPEC_KEYS, assert_close, kernel, program_for, random_program, interp_offline,
+                         interp_steps, reference_values)
 
 FIXTURES = sorted(PROGRAMS)
 ALL = FIXTURES + SPEC_KEYS  # hand-built programs, then every spec in specs/
@@ -141,14 +141,14 @@ def test_functions_match_interp(libs, fixture, cc, use_float, rtol):
 
 @pytest.mark.parametrize("use_float,rtol", [(False, 1e-12), (True, 1e-5)], ids=["double", "float"])
 @pytest.mark.parametrize("fixture", ALL)
-def test_controller_sequence_matches_hand_loop(libs, fixture, use_float, rtol):
+def test_controller_sequence_matches_interp(libs, fixture, use_float, rtol):
     lib, program = libs(fixture, "gcc", use_float), program_for(fixture)
     rng = np.random.default_rng(5)
     xbar = np.array(program.x_bar) if program.x_bar else 0.0
-    xs = xbar + rng.uniform(-0.5, 0.5, (25, program.nx))
-    rs = xbar + rng.uniform(-0.5, 0.5, (25, program.nx))
+    xs = xbar + rng.uniform(-0.5, 0.5, (200, program.nx))
+    rs = xbar + rng.uniform(-0.5, 0.5, (200, program.nx))
     lam0 = rng.uniform(-0.5, 0.5, program.nx)
-    want = reference_steps(program, lam0, xs, rs, step_size=0.7)
+    want = interp_steps(program, lam0, xs, rs, step_size=0.7)
     c = lib.controller()
     assert lib.controller_init(c, lam0) == 0
     assert c.step_size == pytest.approx(program.step_size, rel=1e-7) and c.started == 0
@@ -188,7 +188,7 @@ def test_offline_init_converged_and_not(libs, fixture):
     lib, program = libs(fixture), PROGRAMS[fixture]()
     x0 = np.array([0.2, -0.1, 0.3][: program.nx])
     target = lib.series(x0, np.array([0.5, -0.8, 0.4][: program.nx]), program.sample_time)[0]
-    ok, lam_ref, it_ref = reference_offline(program, x0, target, None, program.step_size, 1e-9, 3000)
+    ok, lam_ref, it_ref = interp_offline(program, x0, target, None, program.step_size, 1e-9, 3000)
     assert ok
     rc, lam, it = lib.offline_init_ex(x0, target, None, program.step_size, 1e-9, 3000)
     assert rc == 0 and it == it_ref
@@ -196,7 +196,7 @@ def test_offline_init_converged_and_not(libs, fixture):
     rc, lam = lib.offline_init(x0, target)  # the spec's settings: tolerance 1e-9 or 1e-8
     assert rc == 0
     start = np.full(program.nx, 0.1)
-    ok, lam_ref, _ = reference_offline(program, x0, target, start, program.step_size, 1e-9, 2)
+    ok, lam_ref, _ = interp_offline(program, x0, target, start, program.step_size, 1e-9, 2)
     rc, lam, it = lib.offline_init_ex(x0, target, start, program.step_size, 1e-9, 2)
     assert not ok and (rc, it) == (1, 2)
     assert_close(lam, lam_ref, 1e-12, "last lam")
@@ -256,3 +256,19 @@ def test_random_programs_compile_cleanly_and_match_interp(seed, tmp_path):
         assert_close(a, ser["a"], 1e-12, "a")
         assert_close(b, ser["b"], 1e-12, "b")
         assert_close(lib.input_coefficients(x, lam), ser["c"], 1e-12, "c")
+
+
+def test_controller_layout_is_reported_by_the_library(libs):
+    """cbuild builds the ctypes struct from `<name>_controller_field`; the offsets by hand
+    for damped_series (double, NX 2, NU 1, M 6): lam 0, x_prev 16, u 32, coef 40 (7 reals),
+    step_size 96, started 104, size 112 (int padded to the double alignment)."""
+    lib = libs("damped_series")
+    names = [n for n, _ in lib.Controller._fields_]
+    assert names == [f.var.name for f in PROGRAMS["damped_series"]().state]
+    assert [getattr(lib.Controller, n).offset for n in names] == [0, 16, 32, 40, 96, 104]
+    assert ctypes.sizeof(lib.Controller) == 112
+    f = lib.lib.damped_series_controller_field
+    assert f(6, ctypes.byref(ctypes.c_size_t()), ctypes.byref(ctypes.c_size_t()),
+             ctypes.byref(ctypes.c_char())) is None
+    flt = libs("damped_series", "gcc", True)
+    assert [getattr(flt.Controller, n).offset for n in names] == [0, 8, 16, 20, 48, 52]

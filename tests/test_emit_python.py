@@ -10,7 +10,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 
 from gdnmpc_gen import compiler, emit, interp
 from ir_fixtures import (PROGRAMS, SPEC_KEYS, assert_close, kernel, linear_matrices, load_module, program_for,
-                         random_program, reference_offline, reference_steps, reference_values)
+                         random_program, interp_offline, interp_steps, reference_values)
 
 FIXTURES = sorted(PROGRAMS)
 ALL = FIXTURES + SPEC_KEYS  # hand-built programs, then every spec in specs/
@@ -79,14 +79,14 @@ def test_constants_and_names(modules):
 
 
 @pytest.mark.parametrize("fixture", ALL)
-def test_controller_sequence_matches_hand_loop(modules, fixture):
+def test_controller_sequence_matches_interp(modules, fixture):
     mod, program = modules[fixture], program_for(fixture)
     rng = np.random.default_rng(3)
     xbar = np.array(program.x_bar) if program.x_bar else 0.0
-    xs = xbar + rng.uniform(-0.5, 0.5, (25, program.nx))
-    rs = xbar + rng.uniform(-0.5, 0.5, (25, program.nx))
+    xs = xbar + rng.uniform(-0.5, 0.5, (200, program.nx))
+    rs = xbar + rng.uniform(-0.5, 0.5, (200, program.nx))
     lam0 = rng.uniform(-0.5, 0.5, program.nx)
-    want = reference_steps(program, lam0, xs, rs, step_size=0.7)
+    want = interp_steps(program, lam0, xs, rs, step_size=0.7)
     c = mod.Controller(lam0)
     assert c.step_size == program.step_size
     c.step_size = 0.7
@@ -138,7 +138,7 @@ def test_offline_init_converged_and_not(modules, fixture):
     x0 = np.array([0.2, -0.1, 0.3][: program.nx])
     # A reachable target: where the plant goes in Ts from x0 with some costate.
     target = mod.series(x0, np.array([0.5, -0.8, 0.4][: program.nx]), mod.SAMPLE_TIME)[0]
-    ok, lam_ref, it_ref = reference_offline(program, x0, target, None, program.step_size, 1e-9, 3000)
+    ok, lam_ref, it_ref = interp_offline(program, x0, target, None, program.step_size, 1e-9, 3000)
     assert ok and it_ref > 2
     lam = mod.offline_init(x0, target, tolerance=1e-9, max_iterations=3000)
     assert_close(lam, lam_ref, 1e-9, "converged lam")
@@ -146,7 +146,7 @@ def test_offline_init_converged_and_not(modules, fixture):
     assert np.linalg.norm(mod.descent(x0, x_f, target)) < 1e-9
     with pytest.raises(mod.NotConverged) as info:
         mod.offline_init(x0, target, tolerance=1e-9, max_iterations=2)
-    ok, lam_ref, it_ref = reference_offline(program, x0, target, None, program.step_size, 1e-9, 2)
+    ok, lam_ref, it_ref = interp_offline(program, x0, target, None, program.step_size, 1e-9, 2)
     assert not ok and info.value.iterations == 2 == it_ref
     assert_close(info.value.lam, lam_ref, 1e-12, "last lam")
     assert isinstance(info.value, RuntimeError)

@@ -174,19 +174,24 @@ def check_program(program: ir.Program) -> None:
         except ValueError as e:
             raise EmitError(f"malformed IR: {e}") from e
     s = program.series
-    if (s.nx, s.nu) != (program.nx, program.nu) or s.order != program.series_order:
-        raise EmitError("series kernel dimensions disagree with the program")
+    m1, nx, nu = program.series_order + 1, program.nx, program.nu
+    want = ((("x0", (nx,)), ("lam0", (nx,))), (("a", (m1, nx)), ("b", (m1, nx)), ("c", (m1, nu))))
+    got = (tuple((t.name, t.shape) for t in s.inputs), tuple((t.name, t.shape) for t in s.outputs))
+    if got != want or s.order != program.series_order:
+        raise EmitError(f"series kernel: declared {got}, the API needs {want} at order M")
     try:
         ir.verify(s)
     except ValueError as e:
         raise EmitError(f"malformed IR: {e}") from e
-    for stmt in s.body:
-        ops = [src for _, src in stmt.terms] if isinstance(stmt, ir.Lin) else \
-            [stmt.a, stmt.b] if isinstance(stmt, ir.Mul) else [stmt.src]
-        for op in ops:
-            if not (isinstance(op, ir.Temp) or isinstance(op, ir.Elem) and op.arg in ("x", "lam")):
-                raise EmitError(f"series kernel: operand {op} (constants belong in Lin.const, "
-                                "inputs are the series x and lam)")
+    names = {p.name for p in program.procedures}
+    for need in ("controller_init", "controller_step", "controller_input_at", "offline_init_ex"):
+        if need not in names:
+            raise EmitError(f"program {program.name} has no procedure {need!r}")
+    for proc in program.procedures:
+        try:
+            ir.verify_procedure(program, proc)
+        except (ValueError, KeyError) as e:
+            raise EmitError(f"malformed procedure: {e}") from e
     if program.algorithm not in ("simplified", "series"):
         raise EmitError(f"unknown algorithm {program.algorithm!r}")
     if not re.fullmatch(r"[a-z][a-z0-9_]*", program.name):

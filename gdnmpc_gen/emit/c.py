@@ -12,7 +12,8 @@ import numpy as np
 
 from .. import interp, ir
 from ..errors import EmitError
-from . import Target, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
+from . import Target, c_comment, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
+from .proc import ProcPrinter, walk
 
 
 class CPrinter:
@@ -68,50 +69,353 @@ class CPrinter:
                 raise EmitError(f"kernel {k.name}: {type(s).__name__} in a straight-line kernel")
         return "\n".join(indent + line for line in lines)
 
-    # series kernel ----------------------------------------------------------------------
-    def _sop(self, op: ir.Operand, idx: str) -> str:
+    # series kernels ---------------------------------------------------------------------
+    def _sop(self, k: ir.SeriesKernel, op: ir.Operand, idx: str) -> str:
         if isinstance(op, ir.Temp):
             return f"s[{op.id}][{idx}]"
-        if isinstance(op, ir.Elem) and op.arg in ("x", "lam"):
-            arr = "a" if op.arg == "x" else "b"
-            return f"{arr}[({idx}) * {self.P}_NX + {op.index}]"
+        for v in k.series:
+            if isinstance(op, ir.Elem) and op.arg == v.name:
+                return f"{v.coef}[({idx}) * {v.size} + {op.index}]"
         raise EmitError(f"series kernel: operand {op} (constants belong in Lin.const, "
-                        "inputs are the series x and lam)")
+                        "operands are the declared series)")
 
-    def series_live(self) -> list:
-        return live_body(self.program.series.body, (ir.Store, ir.Rate))
+    def series_signature(self, k: ir.SeriesKernel) -> str:
+        r = f"{self.P}_RESTRICT"
+        args = [f"const {self.real} *{r} {t.name}" for t in k.inputs]
+        args += [f"{self.real} *{r} {t.name}" for t in k.outputs]
+        return f"static void {self.p}_{k.name}({', '.join(args)})"
 
-    def series_uses(self) -> dict:
-        stmts = self.series_live()
-        return {"temps": any(isinstance(s, (ir.Lin, ir.Mul)) for s in stmts),
-                "mul": any(isinstance(s, ir.Mul) for s in stmts)}
-
-    def series_stmts(self, part: str, indent: str) -> str:
-        """`part` is "first" or "rest" (see emit.series_parts)."""
-        stmts = series_parts(self.program.series)[part == "rest"]
+    def series_stmts(self, k: ir.SeriesKernel, stmts, indent: str) -> str:
         P, lines = self.P, []
+        rate = {v.name: v for v in k.series}
+        width = {t.name: t.shape[1] for t in k.outputs}
         for s in stmts:
             if isinstance(s, ir.Lin):
                 const = None
                 if s.const != 0.0:
                     const = f"(k == 0 ? {self.lit(s.const)} : {P}_R(0.0))"
-                expr = lin_expr(s, lambda o: self._sop(o, "k"), self.lit, const)
+                expr = lin_expr(s, lambda o: self._sop(k, o, "k"), self.lit, const)
                 lines.append(f"s[{s.dst}][k] = {expr};")
             elif isinstance(s, ir.Mul):
                 lines += ["{",
                           f"    {self.real} acc = {P}_R(0.0);",
                           "    for (j = 0; j <= k; ++j) {",
-                          f"        acc += {self._sop(s.a, 'j')} * {self._sop(s.b, 'k - j')};",
+                          f"        acc += {self._sop(k, s.a, 'j')} * {self._sop(k, s.b, 'k - j')};",
                           "    }",
                           f"    s[{s.dst}][k] = acc;",
                           "}"]
             elif isinstance(s, ir.Rate):
-                arr = "a" if s.arg == "x" else "b"
-                lines.append(f"{arr}[(k + 1) * {P}_NX + {s.index}] = "
-                             f"{self._sop(s.src, 'k')} / ({self.real})(k + 1);")
+                v = rate[s.arg]
+                lines.append(f"{v.coef}[(k + 1) * {v.size} + {s.index}] = "
+                             f"{self._sop(k, s.src, 'k')} / ({self.real})(k + 1);")
             elif isinstance(s, ir.Store):
-                lines.append(f"c[k * {P}_NU + {s.index}] = {self._sop(s.src, 'k')};")
+                lines.append(f"{s.arg}[k * {width[s.arg]} + {s.index}] = {self._sop(k, s.src, 'k')};")
         return "\n".join(indent + line for line in lines)
+
+    def series_function(self, k: ir.SeriesKernel) -> str:
+        """Compact form: the body runs once per order k on the k-th coefficients (Lin
+        coefficient-wise, Mul as a Cauchy product, Rate closing coef[k+1] = src[k] / (k+1));
+        at k = M only `final` runs (see emit.series_parts), to complete the stored series."""
+        P = self.P
+        m1 = f"({P}_SERIES_ORDER + 1)"
+        live = live_body(k.body, (ir.Store, ir.Rate))
+        first, rest = series_parts(k)
+        lines = [self.series_signature(k), "{"]
+        if any(isinstance(s, (ir.Lin, ir.Mul)) for s in live):
+            lines.append(f"    {self.real} s[{max(1, k.ntemps)}][{m1}];")
+        lines.append("    int i, k;" if k.outputs else "    int k;")
+        if any(isinstance(s, ir.Mul) for s in live):
+            lines.append("    int j;")
+        for t in k.outputs:
+            lines += [f"    for (i = 0; i < {m1} * {t.shape[1]}; ++i) {{",
+                      f"        {t.name}[i] = {P}_R(0.0);", "    }"]
+        for v in k.series:
+            lines += [f"    for (i = 0; i < {v.size}; ++i) {{", f"        {v.coef}[i] = {v.init}[i];", "    }"]
+        lines += ["    for (k = 0; ; ++k) {", self.series_stmts(k, first, "        "),
+                  f"        if (k == {P}_SERIES_ORDER) {{", "            break;", "        }",
+                  self.series_stmts(k, rest, "        "), "    }", "}"]
+        return "\n".join(line for line in lines if line != "")
+
+    @staticmethod
+    def comment(text: str, width: int = 96) -> str:
+        """A C block comment, wrapped."""
+        import textwrap
+        lines = textwrap.wrap(c_comment(text), width - 3) or [""]
+        if len(lines) == 1:
+            return f"/* {lines[0]} */"
+        return "\n".join([f"/* {lines[0]}"] + [f" * {line}" for line in lines[1:]]) + " */"
+
+    def proc_doc(self, proc: ir.Procedure) -> str:
+        codes = "; ".join(f"{code}: {text}" for code, text in proc.codes)
+        return self.comment(f"{proc.doc} Returns 0 on success" + (f"; {codes}." if codes else "."))
+
+    # controller state -------------------------------------------------------------------
+    def field_count(self, f: ir.Field) -> str:
+        dims = {"NX": f"{self.P}_NX", "NU": f"{self.P}_NU", "M1": f"({self.P}_SERIES_ORDER + 1)"}
+        return " * ".join(dims.get(d, str(d)) for d in f.var.shape) or "1"
+
+    def field_kind(self, f: ir.Field) -> str:
+        kind = {"real": "r", "int": "i", "long": "l"}[f.var.dtype]
+        return kind.upper() if f.var.shape else kind
+
+    def field_decl(self, f: ir.Field) -> str:
+        t = {"real": self.real, "int": "int", "long": "long"}[f.var.dtype]
+        decl = f"{t} {f.var.name}" + (f"[{self.field_count(f)}]" if f.var.shape else "") + ";"
+        doc = f.var.doc + ("; tunable" if f.tunable else "")
+        return f"{decl:<40} /* {c_comment(doc)} */" if doc else decl
+
+    def procedures(self) -> list["CProc"]:
+        return [CProc(self, proc) for proc in self.program.procedures]
+
+
+# ---------------------------------------------------------------------------------------
+# Procedures (the controller algorithms) -> C functions
+
+
+class CProc(ProcPrinter):
+    """One `ir.Procedure` as a C function returning int. Vector statements become loops
+    over `i` (no allocation, no libm: isfinite is a macro)."""
+
+    def __init__(self, pr: CPrinter, proc: ir.Procedure):
+        super().__init__(pr.program, proc)
+        self.pr, self.P, self.real = pr, pr.P, pr.real
+
+    # names, sizes, literals -------------------------------------------------------------
+    def dim(self, d) -> str:
+        if isinstance(d, int):
+            return str(d)
+        return {"NX": f"{self.P}_NX", "NU": f"{self.P}_NU", "M1": f"({self.P}_SERIES_ORDER + 1)"}[d]
+
+    def n(self, name: str) -> str:
+        return " * ".join(self.dim(d) for d in self.var(name).shape)
+
+    def ref(self, name: str) -> str:
+        if self.is_state(name):
+            return f"c->{name[2:]}"
+        if self.is_out_scalar(name):
+            return f"*{name}"
+        return name
+
+    def ctype(self, dtype: str) -> str:
+        return {"real": self.real, "int": "int", "long": "long"}[dtype]
+
+    def scalar(self, op, dtype: str = "real") -> str:
+        if isinstance(op, ir.Const):
+            if dtype != "real":
+                return str(int(op.value))
+            text = self.pr.lit(op.value)
+            return f"({text})" if text.startswith("-") else text
+        if isinstance(op, ir.Setting):
+            return f"{self.P}_{op.name.upper()}"
+        return self.ref(op)
+
+    # signature and prologue -------------------------------------------------------------
+    def signature(self) -> str:
+        p = self.pr.p
+        args = []
+        if self.proc.state != "none":
+            const = "const " if self.proc.state == "read" else ""
+            args.append(f"{const}{p}_controller_t *c")
+        for a in self.proc.args:
+            t = self.ctype(a.var.dtype)
+            if a.var.shape == ():
+                args.append(f"{t} {a.var.name}" if a.intent == "in" else f"{t} *{a.var.name}")
+            else:
+                args.append(f"{'const ' if a.intent == 'in' else ''}{t} {a.var.name}[]")
+        return "\n".join(_wrap(f"int {p}_{self.proc.name}(", args, ", ", ")", 4))
+
+    def prologue(self) -> list[str]:
+        """-1 on a NULL pointer or a non-finite input, before anything is written."""
+        p, checks = self.pr.p, []
+        if self.proc.state != "none":
+            checks.append("!c")
+        for a in self.proc.args:
+            v = a.var
+            pointer = v.shape != () or a.intent == "out"
+            if pointer and not a.optional:
+                checks.append(f"!{v.name}")
+        for a in self.proc.args:
+            v = a.var
+            if a.intent != "in" or v.dtype != "real":
+                continue
+            if v.shape == ():
+                checks.append(f"!isfinite({v.name})")
+            elif a.optional:
+                checks.append(f"({v.name} && !{p}_all_finite({v.name}, {self.n(v.name)}))")
+            else:
+                checks.append(f"!{p}_all_finite({v.name}, {self.n(v.name)})")
+        if not checks:
+            return []
+        return [*_wrap("if (", checks, " || ", ") {", 8), "    return -1;", "}"]
+
+    def function(self) -> str:
+        proc, lines = self.proc, []
+        for v in proc.locals:
+            t = self.ctype(v.dtype)
+            lines.append(f"{t} {v.name}[{self.n(v.name)}];" if v.shape else f"{t} {v.name};")
+        for name, v in self.aliases.items():
+            lines.append(f"const {self.ctype(v.dtype)} *{name};")
+        loops = [op for op in walk(proc.body) if isinstance(op, (ir.Axpy, ir.Fill, ir.Horner, ir.Dot, ir.Clamp,
+                                                                   ir.Solve))]
+        idx = ["i"] if loops else []
+        if any(isinstance(op, ir.Horner) for op in loops):
+            idx.append("k")
+        if any(isinstance(op, ir.Solve) for op in loops):
+            idx += ["j", "l", "piv"]
+        if idx:
+            lines.append(f"int {', '.join(idx)};")
+        unused = [a.var.name for a in proc.args if a.var.name not in self.used
+                  and not (a.intent == "in" and a.var.dtype == "real") and a.optional]
+        lines += [f"(void){n};" for n in unused]
+        lines += self.prologue()
+        body = ["    " + line for line in lines] + self.lines(proc.body)
+        return "\n".join([self.signature(), "{", *body, "}"])
+
+    # conditions -------------------------------------------------------------------------
+    def cond(self, c) -> str:
+        p = self.pr.p
+        if isinstance(c, ir.Finite):
+            parts = [f"isfinite({self.ref(n)})" if self.var(n).shape == ()
+                     else f"{p}_all_finite({self.ref(n)}, {self.n(n)})" for n in c.names]
+            return " && ".join(parts) if len(parts) == 1 else "(" + " && ".join(parts) + ")"
+        if isinstance(c, ir.Less):
+            t = "real" if self.dtype(c.a) == self.dtype(c.b) == "real" else "int"
+            return f"{self.scalar(c.a, t)} < {self.scalar(c.b, t)}"
+        if isinstance(c, ir.Flag):
+            return self.ref(c.name)
+        if isinstance(c, ir.Present):
+            return c.name
+        if isinstance(c, ir.Not):
+            if isinstance(c.a, ir.Finite) and len(c.a.names) > 1:
+                return " || ".join("!" + self.cond(ir.Finite((n,))) for n in c.a.names)
+            inner = self.cond(c.a)
+            return f"!{inner}" if isinstance(c.a, (ir.Flag, ir.Present, ir.Finite)) else f"!({inner})"
+        if isinstance(c, ir.Or):
+            return f"{self.cond(c.a)} || {self.cond(c.b)}"
+        raise EmitError(f"unknown condition {c!r}")
+
+    # statements -------------------------------------------------------------------------
+    def _for(self, n: str, body: list[str]) -> list[str]:
+        return [f"for (i = 0; i < {n}; ++i) {{", *("    " + b for b in body), "}"]
+
+    def op_Call(self, op, depth):
+        return [f"{self.pr.p}_{op.kernel}({', '.join(self.ref(a) for a in op.args)});"]
+
+    def op_Axpy(self, op, depth):
+        d, a, b = self.ref(op.dst), self.ref(op.a), self.ref(op.b)
+        return self._for(self.n(op.dst), [f"{d}[i] = {a}[i] + {self.scalar(op.alpha)} * {b}[i];"])
+
+    def op_Copy(self, op, depth):
+        return [f"{self.pr.p}_copy({self.ref(op.dst)}, {self.ref(op.src)}, {self.n(op.dst)});"]
+
+    def op_Fill(self, op, depth):
+        return self._for(self.n(op.dst), [f"{self.ref(op.dst)}[i] = {self.pr.lit(op.value)};"])
+
+    def op_Horner(self, op, depth):
+        n, coef = self.n(op.dst), self.ref(op.coef)
+        term = f"{coef}[k * {n} + i]" + (f" / ({self.real})(k + 1)" if op.mean else "")
+        return self._for(n, [f"{self.real} acc = {self.P}_R(0.0);",
+                             f"for (k = {self.P}_SERIES_ORDER; k >= 0; --k) {{",
+                             f"    acc = acc * {self.scalar(op.t)} + {term};",
+                             "}",
+                             f"{self.ref(op.dst)}[i] = acc;"])
+
+    def op_Dot(self, op, depth):
+        d = self.ref(op.dst)
+        return [f"{d} = {self.P}_R(0.0);",
+                *self._for(self.n(op.a), [f"{d} += {self.ref(op.a)}[i] * {self.ref(op.b)}[i];"])]
+
+    def op_Assign(self, op, depth):
+        t = self.var(op.dst).dtype
+        v = self.scalar(op.value, t)
+        if op.factor is not None:
+            v += f" * {self.scalar(op.factor, t)}"
+        return [f"{self.ref(op.dst)} = {v};"]
+
+    def op_Choose(self, op, depth):
+        return [f"{op.dst} = {self.cond(op.cond)} ? {self.ref(op.a)} : {self.ref(op.b)};"]
+
+    def op_Clamp(self, op, depth):
+        d, lo, hi = self.ref(op.dst), self.ref(op.lo), self.ref(op.hi)
+        return self._for(self.n(op.dst), [f"if ({d}[i] < {lo}[i]) {{", f"    {d}[i] = {lo}[i];",
+                                          f"}} else if ({d}[i] > {hi}[i]) {{", f"    {d}[i] = {hi}[i];", "}"])
+
+    def op_Solve(self, op, depth):
+        """Gaussian elimination with partial pivoting on copies (as interp._solve)."""
+        n = self.size(op.x)
+        x, A, b, st, R = self.ref(op.x), self.ref(op.A), self.ref(op.b), self.ref(op.status), self.real
+        zero = f"{self.P}_R(0.0)"
+        return [
+            "{",
+            f"    {R} w[{n} * {n}], f, acc;",
+            f"    for (i = 0; i < {n} * {n}; ++i) {{", f"        w[i] = {A}[i];", "    }",
+            f"    for (i = 0; i < {n}; ++i) {{", f"        {x}[i] = {b}[i];", "    }",
+            f"    {st} = 0;",
+            f"    for (j = 0; j < {n} && {st} == 0; ++j) {{",
+            "        piv = j;",
+            f"        for (i = j + 1; i < {n}; ++i) {{",
+            f"            if ((w[i * {n} + j] < {zero} ? -w[i * {n} + j] : w[i * {n} + j]) >"
+            f" (w[piv * {n} + j] < {zero} ? -w[piv * {n} + j] : w[piv * {n} + j])) {{",
+            "                piv = i;", "            }", "        }",
+            f"        if (!(w[piv * {n} + j] < {zero} || w[piv * {n} + j] > {zero})"
+            f" || !isfinite(w[piv * {n} + j])) {{",
+            f"            {st} = 1;", "            break;", "        }",
+            "        if (piv != j) {",
+            f"            for (l = 0; l < {n}; ++l) {{",
+            f"                f = w[j * {n} + l];", f"                w[j * {n} + l] = w[piv * {n} + l];",
+            f"                w[piv * {n} + l] = f;", "            }",
+            f"            f = {x}[j];", f"            {x}[j] = {x}[piv];", f"            {x}[piv] = f;",
+            "        }",
+            f"        for (i = j + 1; i < {n}; ++i) {{",
+            f"            f = w[i * {n} + j] / w[j * {n} + j];",
+            f"            for (l = j; l < {n}; ++l) {{",
+            f"                w[i * {n} + l] -= f * w[j * {n} + l];", "            }",
+            f"            {x}[i] -= f * {x}[j];", "        }",
+            "    }",
+            f"    for (j = {n} - 1; j >= 0 && {st} == 0; --j) {{",
+            f"        acc = {x}[j];",
+            f"        for (l = j + 1; l < {n}; ++l) {{", f"            acc -= w[j * {n} + l] * {x}[l];", "        }",
+            f"        {x}[j] = acc / w[j * {n} + j];",
+            "    }",
+            f"    if ({st} == 0 && !{self.pr.p}_all_finite({x}, {n})) {{", f"        {st} = 1;", "    }",
+            "}",
+        ]
+
+    def op_If(self, op, depth):
+        out = _wrap("if (", self.cond(op.cond).split(" || "), " || ", ") {", 8)
+        out += self.lines(op.then, 1)
+        if op.orelse:
+            out += ["} else {", *self.lines(op.orelse, 1)]
+        return out + ["}"]
+
+    def op_Loop(self, op, depth):
+        c = self.ref(op.counter)
+        t = self.var(op.counter).dtype
+        return [f"for ({c} = 0; {c} < {self.scalar(op.count, t)}; ++{c}) {{", *self.lines(op.body, 1), "}"]
+
+    def op_Break(self, op, depth):
+        return ["break;"]
+
+    def op_Return(self, op, depth):
+        return [f"return {op.code};"]
+
+
+def _wrap(head: str, parts: list[str], sep: str, tail: str, cont: int, width: int = 100) -> list[str]:
+    """head + parts joined by sep + tail, broken past `width`: an operator separator
+    (" || ") starts the continuation line, a comma ends the broken one."""
+    lines, cur = [], head
+    for i, part in enumerate(parts):
+        if i and len(cur) + len(sep) + len(part) > width:
+            if sep.strip() == ",":
+                lines.append(cur + ",")
+                cur = " " * cont + part
+            else:
+                lines.append(cur)
+                cur = " " * cont + sep.strip() + " " + part
+        else:
+            cur += (sep if i else "") + part
+    lines.append(cur + tail)
+    return lines
 
 
 # ---------------------------------------------------------------------------------------
@@ -121,35 +425,6 @@ class CPrinter:
 def _kernel(program: ir.Program, name: str, **inputs) -> np.ndarray:
     k = program.kernel(name)
     return interp.run_kernel(k, **inputs)[k.outputs[0].name].reshape(-1)
-
-
-def reference_step(program: ir.Program, state: dict, x_meas, x_ref) -> np.ndarray:
-    """Controller.step semantics on the interpreter (mutates `state`)."""
-    x_o = state["x_prev"] if state["started"] else x_meas
-    lam = state["lam"] + state["step_size"] * _kernel(program, "descent", x_o=x_o, x_f=x_meas,
-                                                      x_ref=x_ref)
-    if program.algorithm == "series":
-        c = interp.run_series(program.series, x_meas, lam)["c"]
-        w = c / np.arange(1, c.shape[0] + 1)[:, None]
-        u = interp.evaluate_series(w, program.sample_time)
-        state["coef"] = c
-    else:
-        u = _kernel(program, "control", x=x_meas, lam=lam)
-    state.update(lam=lam, x_prev=np.array(x_meas, dtype=float), started=True, u=u)
-    return u
-
-
-def reference_offline(program: ir.Program, x0, x_target, lam_start, step_size, tolerance,
-                      max_iterations) -> tuple[int, np.ndarray, int]:
-    lam = np.array(lam_start, dtype=float)
-    for it in range(max_iterations):
-        a = interp.run_series(program.series, x0, lam)
-        xf = interp.evaluate_series(a["a"], program.sample_time)
-        d = _kernel(program, "descent", x_o=x0, x_f=xf, x_ref=x_target)
-        if float(np.dot(d, d)) < tolerance * tolerance:
-            return 0, lam, it
-        lam = lam + step_size * d
-    return 1, lam, max_iterations
 
 
 def golden(program: ir.Program, samples: int = 3) -> dict:
@@ -171,18 +446,20 @@ def golden(program: ir.Program, samples: int = 3) -> dict:
             a=ser["a"], b=ser["b"], c=ser["c"],
             sx=interp.evaluate_series(ser["a"], t), slam=interp.evaluate_series(ser["b"], t)))
     lam0 = rng.uniform(-0.1, 0.1, nx)
-    state = dict(lam=lam0.copy(), started=False, step_size=program.step_size)
+    ctl = interp.Controller(program, lam0)
     steps = []
     for _ in range(3):
         xm, xr = vec(), vec()
-        u = reference_step(program, state, xm, xr)
+        code, u = ctl.step(xm, xr)
+        if code != 0:
+            raise EmitError(f"golden vectors: the interpreter's controller_step failed ({code})")
         at = None
         if program.algorithm == "series":
-            at = interp.evaluate_series(state["coef"], 0.5 * program.sample_time)
-        steps.append(dict(x_meas=xm, x_ref=xr, u=u, lam=state["lam"].copy(), input_at=at))
+            at = ctl.input_at(0.5 * program.sample_time)[1]
+        steps.append(dict(x_meas=xm, x_ref=xr, u=u, lam=ctl.lam.copy(), input_at=at))
     x0, xt = vec(), vec()
     iters = 3
-    status, lam_off, it = reference_offline(program, x0, xt, lam0, program.step_size, 0.0, iters)
+    status, lam_off, it = interp.offline_init(program, x0, xt, lam0, program.step_size, 0.0, iters)
     return dict(cases=cases, lam0=lam0, steps=steps,
                 offline=dict(x0=x0, x_target=xt, lam_start=lam0, iterations=it, status=status,
                              lam=lam_off, max_iterations=iters))
@@ -192,7 +469,7 @@ def context(program: ir.Program) -> dict:
     pr = CPrinter(program)
     return dict(program=program, pr=pr, p=pr.p, P=pr.P, real=pr.real, header=header_lines(program),
                 kernels=[program.kernel(n) for n in ("F", "G", "M", "control", "descent")],
-                golden=golden(program), series_uses=pr.series_uses(),
+                procedures=pr.procedures(), golden=golden(program),
                 ntemps=max(1, program.series.ntemps))
 
 

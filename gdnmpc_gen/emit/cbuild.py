@@ -2,7 +2,8 @@
 
 `build_shared` compiles `<name>.c` into a shared library with the strict warning flags
 and loads it with ctypes; `CController`-style access goes through `CModule`, which reads
-the dimensions from the generated header and mirrors the controller struct.
+the dimensions from the generated header and the controller struct's layout from the
+library itself (`<name>_controller_field`).
 """
 
 from __future__ import annotations
@@ -71,13 +72,44 @@ def header_constants(c_dir, name: str) -> dict[str, int]:
     text = (Path(c_dir) / f"{name}.h").read_text()
     P = name.upper()
     found = {}
-    for key in ("NX", "NU", "SERIES_ORDER"):
+    for key in ("NX", "NU", "SERIES_ORDER", "CONTROLLER_NFIELDS"):
         m = re.search(rf"^#define {P}_{key} (\d+)$", text, re.M)
         if not m:
             raise EmitError(f"{name}.h: no {P}_{key}")
         found[key] = int(m.group(1))
-    found["series"] = f"#define {P}_ALGORITHM_SERIES 1" in text
     return found
+
+
+def controller_struct(lib: ctypes.CDLL, name: str, nfields: int, real) -> type:
+    """A ctypes Structure built from the library's own report of its layout
+    (`<name>_controller_field`), so no struct is mirrored by hand; offsets and size are
+    checked against what C says."""
+    fn = getattr(lib, f"{name}_controller_field")
+    fn.restype = ctypes.c_char_p
+    fn.argtypes = [ctypes.c_int, ctypes.POINTER(ctypes.c_size_t), ctypes.POINTER(ctypes.c_size_t),
+                   ctypes.POINTER(ctypes.c_char)]
+    kinds = {b"r": real, b"i": ctypes.c_int, b"l": ctypes.c_long}  # upper case: an array
+    fields, offsets = [], []
+    for i in range(nfields):
+        off, count, kind = ctypes.c_size_t(), ctypes.c_size_t(), ctypes.c_char()
+        fname = fn(i, ctypes.byref(off), ctypes.byref(count), ctypes.byref(kind))
+        if fname is None:
+            raise EmitError(f"{name}_controller_field({i}) is NULL, the header says {nfields} fields")
+        base = kinds[kind.value.lower()]
+        fields.append((fname.decode(), base * count.value if kind.value.isupper() else base))
+        offsets.append(off.value)
+    if fn(nfields, ctypes.byref(ctypes.c_size_t()), ctypes.byref(ctypes.c_size_t()),
+          ctypes.byref(ctypes.c_char())) is not None:
+        raise EmitError(f"{name}_controller_field reports more than {nfields} fields")
+    struct = type(f"{name}_controller_t", (ctypes.Structure,), {"_fields_": fields})
+    size = getattr(lib, f"{name}_controller_size")
+    size.restype = ctypes.c_size_t
+    for (fname, _), off in zip(fields, offsets):
+        if getattr(struct, fname).offset != off:
+            raise EmitError(f"controller field {fname}: ctypes offset {getattr(struct, fname).offset}, C says {off}")
+    if ctypes.sizeof(struct) != size():
+        raise EmitError(f"controller struct is {ctypes.sizeof(struct)} bytes in ctypes, C says {size()}")
+    return struct
 
 
 class CModule:
@@ -87,19 +119,10 @@ class CModule:
     def __init__(self, lib: ctypes.CDLL, c_dir, name: str, use_float: bool = False):
         self.lib, self.name = lib, name
         k = header_constants(c_dir, name)
-        self.nx, self.nu, self.order, self.is_series = k["NX"], k["NU"], k["SERIES_ORDER"], k["series"]
+        self.nx, self.nu, self.order = k["NX"], k["NU"], k["SERIES_ORDER"]
         self.real = ctypes.c_float if use_float else ctypes.c_double
         self.dtype = np.float32 if use_float else np.float64
-        fields = [("lam", self.real * self.nx), ("x_prev", self.real * self.nx),
-                  ("u", self.real * self.nu)]
-        if self.is_series:
-            fields.append(("coef", self.real * ((self.order + 1) * self.nu)))
-        fields += [("step_size", self.real), ("started", ctypes.c_int)]
-        self.Controller = type(f"{name}_controller_t", (ctypes.Structure,), {"_fields_": fields})
-        size = self._fn("controller_size", ctypes.c_size_t)()
-        if size != ctypes.sizeof(self.Controller):
-            raise EmitError(f"controller struct mirror is {ctypes.sizeof(self.Controller)} bytes, "
-                            f"C says {size}")
+        self.Controller = controller_struct(lib, name, k["CONTROLLER_NFIELDS"], self.real)
 
     def _fn(self, fname: str, restype=None):
         f = getattr(self.lib, f"{self.name}_{fname}")

@@ -11,6 +11,7 @@ from __future__ import annotations
 from .. import ir
 from ..errors import EmitError
 from . import Target, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
+from .proc import ProcPrinter, walk
 
 
 class PyPrinter:
@@ -57,47 +58,202 @@ class PyPrinter:
                 raise EmitError(f"kernel {k.name}: {type(s).__name__} in a straight-line kernel")
         return "\n".join(indent + line for line in lines)
 
-    # series kernel ----------------------------------------------------------------------
-    def _sop(self, op: ir.Operand, idx: str) -> str:
+    # series kernels ---------------------------------------------------------------------
+    def _sop(self, k: ir.SeriesKernel, op: ir.Operand, idx: str) -> str:
         if isinstance(op, ir.Temp):
             return f"s[{op.id}, {idx}]"
-        if isinstance(op, ir.Elem) and op.arg in ("x", "lam"):
-            return f"{'a' if op.arg == 'x' else 'b'}[{idx}, {op.index}]"
+        for v in k.series:
+            if isinstance(op, ir.Elem) and op.arg == v.name:
+                return f"{v.coef}[{idx}, {op.index}]"
         raise EmitError(f"series kernel: operand {op} (constants belong in Lin.const, "
-                        "inputs are the series x and lam)")
+                        "operands are the declared series)")
 
-    def _ser(self, op: ir.Operand, sl: str) -> str:
-        if isinstance(op, ir.Temp):
-            return f"s[{op.id}, {sl}]"
-        return self._sop(op, sl)
-
-    def series_stmts(self, part: str, indent: str) -> str:
-        """`part` is "first" or "rest" (see emit.series_parts)."""
-        stmts = series_parts(self.program.series)[part == "rest"]
+    def series_stmts(self, k: ir.SeriesKernel, stmts, indent: str) -> str:
         lines = []
+        rate = {v.name: v for v in k.series}
         for s in stmts:
             if isinstance(s, ir.Lin):
                 const = None
                 if s.const != 0.0:
                     const = f"({self.lit(s.const)} if k == 0 else 0.0)"
-                lines.append(f"s[{s.dst}, k] = {lin_expr(s, lambda o: self._sop(o, 'k'), self.lit, const)}")
+                lines.append(f"s[{s.dst}, k] = {lin_expr(s, lambda o: self._sop(k, o, 'k'), self.lit, const)}")
             elif isinstance(s, ir.Mul):
-                lines.append(f"s[{s.dst}, k] = np.dot({self._ser(s.a, ':k + 1')}, {self._ser(s.b, 'k::-1')})")
+                lines.append(f"s[{s.dst}, k] = np.dot({self._sop(k, s.a, ':k + 1')}, {self._sop(k, s.b, 'k::-1')})")
             elif isinstance(s, ir.Rate):
-                arr = "a" if s.arg == "x" else "b"
-                lines.append(f"{arr}[k + 1, {s.index}] = {self._sop(s.src, 'k')} / (k + 1)")
+                lines.append(f"{rate[s.arg].coef}[k + 1, {s.index}] = {self._sop(k, s.src, 'k')} / (k + 1)")
             elif isinstance(s, ir.Store):
-                lines.append(f"c[k, {s.index}] = {self._sop(s.src, 'k')}")
+                lines.append(f"{s.arg}[k, {s.index}] = {self._sop(k, s.src, 'k')}")
         if not lines:
             lines.append("pass")
         return "\n".join(indent + line for line in lines)
+
+    def series_function(self, k: ir.SeriesKernel) -> str:
+        """The body runs once per order k on the k-th coefficients (Cauchy products by
+        np.dot on slices, as interp); at k = M only `final` runs."""
+        first, rest = series_parts(k)
+        ins = ", ".join(t.name for t in k.inputs)
+        lines = [f"def _{k.name}({ins}):", f'    """{k.doc}"""']
+        lines += [f"    {t.name} = np.zeros({t.shape!r})" for t in k.outputs]
+        lines.append(f"    s = np.zeros(({max(1, k.ntemps)}, {k.order + 1}))")
+        lines += [f"    {v.coef}[0] = {v.init}" for v in k.series]
+        lines += [f"    for k in range({k.order + 1}):", self.series_stmts(k, first, "        "),
+                  f"        if k == {k.order}:", "            break", self.series_stmts(k, rest, "        ")]
+        lines.append(f"    return {', '.join(t.name for t in k.outputs)}")
+        return "\n".join(lines)
+
+    def codes(self, proc: str) -> str:
+        return repr(dict(self.program.procedure(proc).codes))
+
+    def procedures(self) -> list["PyProc"]:
+        return [PyProc(self, proc) for proc in self.program.procedures]
+
+
+class PyProc(ProcPrinter):
+    """One `ir.Procedure` as a Python function `_name([c,] args...)` returning
+    (status, *outputs). Vectors are numpy arrays, rebound (never changed in place), so an
+    early return leaves the state as it was. Inputs are checked by `_vector`/`_scalar`
+    (ValueError with the argument's name)."""
+
+    def __init__(self, pr: PyPrinter, proc: ir.Procedure):
+        super().__init__(pr.program, proc)
+        self.pr = pr
+        self.outs = [a.var.name for a in proc.args if a.intent == "out"]
+
+    def dim(self, d) -> str:
+        return str(d) if isinstance(d, int) else {"NX": "NX", "NU": "NU", "M1": "_M1"}[d]
+
+    def shape(self, name: str) -> str:
+        dims = [self.dim(d) for d in self.var(name).shape]
+        return dims[0] if len(dims) == 1 else "(" + ", ".join(dims) + ")"
+
+    def ref(self, name: str) -> str:
+        return name
+
+    def scalar(self, op, dtype: str = "real") -> str:
+        if isinstance(op, ir.Const):
+            return str(int(op.value)) if dtype != "real" else self.pr.lit(op.value)
+        if isinstance(op, ir.Setting):
+            return op.name.upper()
+        if self.is_state(op) and self.var(op).dtype == "real":
+            return f"float({op})"
+        return op
+
+    def signature(self) -> str:
+        args = (["c"] if self.proc.state != "none" else []) + [a.var.name for a in self.proc.args
+                                                                if a.intent == "in"]
+        return f"def _{self.proc.name}({', '.join(args)}):"
+
+    def prologue(self) -> list[str]:
+        out = []
+        for a in self.proc.args:
+            v = a.var
+            if a.intent == "out":
+                out.append(f"{v.name} = None")
+                continue
+            if v.shape:
+                check = f'{v.name} = _vector({v.name}, {self.shape(v.name)}, "{v.name}")'
+            elif v.dtype == "real":
+                check = f'{v.name} = _scalar({v.name}, "{v.name}")'
+            else:
+                check = f"{v.name} = int({v.name})"
+            out += [f"if {v.name} is not None:", "    " + check] if a.optional else [check]
+        return out
+
+    def function(self) -> str:
+        lines = ["    " + line for line in self.prologue()] + self.lines(self.proc.body)
+        return "\n".join([self.signature(), f'    """{self.proc.doc}"""', *lines])
+
+    # conditions -------------------------------------------------------------------------
+    def cond(self, c) -> str:
+        if isinstance(c, ir.Finite):
+            parts = [f"np.all(np.isfinite({n}))" for n in c.names]
+            return " and ".join(parts) if len(parts) == 1 else "(" + " and ".join(parts) + ")"
+        if isinstance(c, ir.Less):
+            t = "real" if self.dtype(c.a) == self.dtype(c.b) == "real" else "int"
+            return f"{self.scalar(c.a, t)} < {self.scalar(c.b, t)}"
+        if isinstance(c, ir.Flag):
+            return c.name
+        if isinstance(c, ir.Present):
+            return "True" if self.args[c.name].intent == "out" else f"{c.name} is not None"
+        if isinstance(c, ir.Not):
+            inner = self.cond(c.a)
+            return f"not {inner}" if isinstance(c.a, (ir.Flag, ir.Finite)) else f"not ({inner})"
+        if isinstance(c, ir.Or):
+            return f"{self.cond(c.a)} or {self.cond(c.b)}"
+        raise EmitError(f"unknown condition {c!r}")
+
+    # statements -------------------------------------------------------------------------
+    def op_Call(self, op, depth):
+        k = self.program.kernel(op.kernel)
+        ins = ", ".join(op.args[: len(k.inputs)])
+        outs = op.args[len(k.inputs):]
+        if isinstance(k, ir.SeriesKernel):
+            return [f"{', '.join(outs)} = _{k.name}({ins})"]
+        lines = [f"{', '.join(outs)} = _{k.name}({ins})"]
+        for name, t in zip(outs, k.outputs):
+            shape = "" if len(t.shape) == 1 else f".reshape({t.shape!r})"
+            lines.append(f"{name} = np.array({name}){shape}")
+        return lines
+
+    def op_Axpy(self, op, depth):
+        return [f"{op.dst} = {op.a} + {self.scalar(op.alpha)} * {op.b}"]
+
+    def op_Copy(self, op, depth):
+        return [f"{op.dst} = np.array({op.src}, dtype=np.float64)"]
+
+    def op_Fill(self, op, depth):
+        return [f"{op.dst} = np.full({self.shape(op.dst)}, {self.pr.lit(op.value)})"]
+
+    def op_Horner(self, op, depth):
+        coef = op.coef + (" / _K1" if op.mean else "")
+        return [f"{op.dst} = _horner({coef}, {self.scalar(op.t)})"]
+
+    def op_Dot(self, op, depth):
+        return [f"{op.dst} = float(np.dot({op.a}, {op.b}))"]
+
+    def op_Assign(self, op, depth):
+        t = self.var(op.dst).dtype
+        v = self.scalar(op.value, t)
+        if op.factor is not None:
+            v += f" * {self.scalar(op.factor, t)}"
+        return [f"{op.dst} = {v}"]
+
+    def op_Choose(self, op, depth):
+        return [f"{op.dst} = {op.a} if {self.cond(op.cond)} else {op.b}"]
+
+    def op_Clamp(self, op, depth):
+        return [f"{op.dst} = np.minimum(np.maximum({op.dst}, {op.lo}), {op.hi})"]
+
+    def op_Solve(self, op, depth):
+        return [f"{op.x}, {op.status} = _solve({op.A}, {op.b})"]
+
+    def op_If(self, op, depth):
+        text = self.cond(op.cond)
+        if text == "True":
+            return self.lines(op.then, 0)
+        out = [f"if {text}:", *self.lines(op.then, 1)]
+        if op.orelse:
+            out += ["else:", *self.lines(op.orelse, 1)]
+        return out
+
+    def op_Loop(self, op, depth):
+        c = op.counter
+        return [f"{c} = 0", f"while {c} < {self.scalar(op.count, 'int')}:", *self.lines(op.body, 1),
+                f"    {c} += 1"]
+
+    def op_Break(self, op, depth):
+        return ["break"]
+
+    def op_Return(self, op, depth):
+        return [f"return {', '.join([str(op.code)] + self.outs)}"]
 
 
 def context(program: ir.Program) -> dict:
     pr = PyPrinter(program)
     return dict(program=program, pr=pr, header=header_lines(program),
                 kernels=[program.kernel(n) for n in ("F", "G", "M", "control", "descent")],
-                ntemps=max(1, program.series.ntemps),
+                procedures=pr.procedures(), needs_solve=any(
+                    isinstance(op, ir.Solve) for p in program.procedures for op in walk(p.body)),
                 x_bar=tuple(program.x_bar) if program.x_bar else (0.0,) * program.nx)
 
 

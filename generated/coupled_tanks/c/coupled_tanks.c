@@ -84,35 +84,36 @@ void coupled_tanks_descent(const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT x_
     d[1] = t3;
 }
 
-/* Taylor integrator of the PMP system (6)-(7), compact form: the body runs once per order
- * k on the k-th coefficients (Lin coefficient-wise, Mul as a Cauchy product, Rate closing
- * x[k+1] = xdot[k] / (k+1)); at k = M only the input's part runs, to complete u[M]. */
-static void coupled_tanks_series_kernel(const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT x0, const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT lam0,
-    coupled_tanks_real_t *COUPLED_TANKS_RESTRICT a, coupled_tanks_real_t *COUPLED_TANKS_RESTRICT b, coupled_tanks_real_t *COUPLED_TANKS_RESTRICT c)
+/* Power-series coefficients of x(t), lam(t) and u(t) of the PMP system (6)-(7). */
+static void coupled_tanks_series_kernel(const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT x0, const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT lam0, coupled_tanks_real_t *COUPLED_TANKS_RESTRICT a, coupled_tanks_real_t *COUPLED_TANKS_RESTRICT b, coupled_tanks_real_t *COUPLED_TANKS_RESTRICT c)
 {
-    coupled_tanks_real_t s[COUPLED_TANKS_SERIES_NTEMPS][COUPLED_TANKS_SERIES_ORDER + 1];
+    coupled_tanks_real_t s[18][(COUPLED_TANKS_SERIES_ORDER + 1)];
     int i, k;
     int j;
-    for (i = 0; i < (COUPLED_TANKS_SERIES_ORDER + 1) * COUPLED_TANKS_NX; ++i) {
+    for (i = 0; i < (COUPLED_TANKS_SERIES_ORDER + 1) * 2; ++i) {
         a[i] = COUPLED_TANKS_R(0.0);
+    }
+    for (i = 0; i < (COUPLED_TANKS_SERIES_ORDER + 1) * 2; ++i) {
         b[i] = COUPLED_TANKS_R(0.0);
     }
-    for (i = 0; i < (COUPLED_TANKS_SERIES_ORDER + 1) * COUPLED_TANKS_NU; ++i) {
+    for (i = 0; i < (COUPLED_TANKS_SERIES_ORDER + 1) * 2; ++i) {
         c[i] = COUPLED_TANKS_R(0.0);
     }
-    for (i = 0; i < COUPLED_TANKS_NX; ++i) {
+    for (i = 0; i < 2; ++i) {
         a[i] = x0[i];
+    }
+    for (i = 0; i < 2; ++i) {
         b[i] = lam0[i];
     }
     for (k = 0; ; ++k) {
-        s[0][k] = -COUPLED_TANKS_R(2.0) * b[(k) * COUPLED_TANKS_NX + 0];
-        s[1][k] = -COUPLED_TANKS_R(2.0) * b[(k) * COUPLED_TANKS_NX + 1];
-        c[k * COUPLED_TANKS_NU + 0] = s[0][k];
-        c[k * COUPLED_TANKS_NU + 1] = s[1][k];
+        s[0][k] = -COUPLED_TANKS_R(2.0) * b[(k) * 2 + 0];
+        s[1][k] = -COUPLED_TANKS_R(2.0) * b[(k) * 2 + 1];
+        c[k * 2 + 0] = s[0][k];
+        c[k * 2 + 1] = s[1][k];
         if (k == COUPLED_TANKS_SERIES_ORDER) {
             break;
         }
-        s[2][k] = (k == 0 ? -COUPLED_TANKS_R(0.5) : COUPLED_TANKS_R(0.0)) + a[(k) * COUPLED_TANKS_NX + 0];
+        s[2][k] = (k == 0 ? -COUPLED_TANKS_R(0.5) : COUPLED_TANKS_R(0.0)) + a[(k) * 2 + 0];
         {
             coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
             for (j = 0; j <= k; ++j) {
@@ -127,8 +128,8 @@ static void coupled_tanks_series_kernel(const coupled_tanks_real_t *COUPLED_TANK
             }
             s[4][k] = acc;
         }
-        s[5][k] = (k == 0 ? -COUPLED_TANKS_R(0.626418390534633) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(0.5) * s[0][k] + COUPLED_TANKS_R(0.626418390534633) * s[3][k] - COUPLED_TANKS_R(1.252836781069266) * a[(k) * COUPLED_TANKS_NX + 0] - COUPLED_TANKS_R(0.626418390534633) * s[4][k];
-        s[6][k] = (k == 0 ? -COUPLED_TANKS_R(0.5) : COUPLED_TANKS_R(0.0)) + a[(k) * COUPLED_TANKS_NX + 1];
+        s[5][k] = (k == 0 ? -COUPLED_TANKS_R(0.626418390534633) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(0.5) * s[0][k] + COUPLED_TANKS_R(0.626418390534633) * s[3][k] - COUPLED_TANKS_R(1.252836781069266) * a[(k) * 2 + 0] - COUPLED_TANKS_R(0.626418390534633) * s[4][k];
+        s[6][k] = (k == 0 ? -COUPLED_TANKS_R(0.5) : COUPLED_TANKS_R(0.0)) + a[(k) * 2 + 1];
         {
             coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
             for (j = 0; j <= k; ++j) {
@@ -143,37 +144,37 @@ static void coupled_tanks_series_kernel(const coupled_tanks_real_t *COUPLED_TANK
             }
             s[8][k] = acc;
         }
-        s[9][k] = (k == 0 ? -COUPLED_TANKS_R(0.15660459763365825) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(0.5) * s[1][k] + COUPLED_TANKS_R(1.252836781069266) * a[(k) * COUPLED_TANKS_NX + 0] + COUPLED_TANKS_R(0.7830229881682913) * s[7][k] + COUPLED_TANKS_R(0.626418390534633) * s[4][k] - COUPLED_TANKS_R(0.626418390534633) * s[3][k] - COUPLED_TANKS_R(0.7830229881682913) * s[8][k] - COUPLED_TANKS_R(1.5660459763365826) * a[(k) * COUPLED_TANKS_NX + 1];
-        s[10][k] = (k == 0 ? -COUPLED_TANKS_R(1.879255171603899) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(1.252836781069266) * a[(k) * COUPLED_TANKS_NX + 0] - COUPLED_TANKS_R(1.879255171603899) * s[3][k];
+        s[9][k] = (k == 0 ? -COUPLED_TANKS_R(0.15660459763365825) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(0.5) * s[1][k] + COUPLED_TANKS_R(1.252836781069266) * a[(k) * 2 + 0] + COUPLED_TANKS_R(0.7830229881682913) * s[7][k] + COUPLED_TANKS_R(0.626418390534633) * s[4][k] - COUPLED_TANKS_R(0.626418390534633) * s[3][k] - COUPLED_TANKS_R(0.7830229881682913) * s[8][k] - COUPLED_TANKS_R(1.5660459763365826) * a[(k) * 2 + 1];
+        s[10][k] = (k == 0 ? -COUPLED_TANKS_R(1.879255171603899) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(1.252836781069266) * a[(k) * 2 + 0] - COUPLED_TANKS_R(1.879255171603899) * s[3][k];
         {
             coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * COUPLED_TANKS_NX + 0] * s[10][k - j];
+                acc += b[(j) * 2 + 0] * s[10][k - j];
             }
             s[11][k] = acc;
         }
-        s[12][k] = (k == 0 ? COUPLED_TANKS_R(1.879255171603899) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(1.879255171603899) * s[3][k] - COUPLED_TANKS_R(1.252836781069266) * a[(k) * COUPLED_TANKS_NX + 0];
+        s[12][k] = (k == 0 ? COUPLED_TANKS_R(1.879255171603899) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(1.879255171603899) * s[3][k] - COUPLED_TANKS_R(1.252836781069266) * a[(k) * 2 + 0];
         {
             coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * COUPLED_TANKS_NX + 1] * s[12][k - j];
+                acc += b[(j) * 2 + 1] * s[12][k - j];
             }
             s[13][k] = acc;
         }
-        s[14][k] = -a[(k) * COUPLED_TANKS_NX + 0] - s[11][k] - s[13][k];
-        s[15][k] = (k == 0 ? -COUPLED_TANKS_R(2.3490689645048737) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(1.5660459763365826) * a[(k) * COUPLED_TANKS_NX + 1] - COUPLED_TANKS_R(2.3490689645048737) * s[7][k];
+        s[14][k] = -a[(k) * 2 + 0] - s[11][k] - s[13][k];
+        s[15][k] = (k == 0 ? -COUPLED_TANKS_R(2.3490689645048737) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(1.5660459763365826) * a[(k) * 2 + 1] - COUPLED_TANKS_R(2.3490689645048737) * s[7][k];
         {
             coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * COUPLED_TANKS_NX + 1] * s[15][k - j];
+                acc += b[(j) * 2 + 1] * s[15][k - j];
             }
             s[16][k] = acc;
         }
-        s[17][k] = -a[(k) * COUPLED_TANKS_NX + 1] - s[16][k];
-        a[(k + 1) * COUPLED_TANKS_NX + 0] = s[5][k] / (coupled_tanks_real_t)(k + 1);
-        a[(k + 1) * COUPLED_TANKS_NX + 1] = s[9][k] / (coupled_tanks_real_t)(k + 1);
-        b[(k + 1) * COUPLED_TANKS_NX + 0] = s[14][k] / (coupled_tanks_real_t)(k + 1);
-        b[(k + 1) * COUPLED_TANKS_NX + 1] = s[17][k] / (coupled_tanks_real_t)(k + 1);
+        s[17][k] = -a[(k) * 2 + 1] - s[16][k];
+        a[(k + 1) * 2 + 0] = s[5][k] / (coupled_tanks_real_t)(k + 1);
+        a[(k + 1) * 2 + 1] = s[9][k] / (coupled_tanks_real_t)(k + 1);
+        b[(k + 1) * 2 + 0] = s[14][k] / (coupled_tanks_real_t)(k + 1);
+        b[(k + 1) * 2 + 1] = s[17][k] / (coupled_tanks_real_t)(k + 1);
     }
 }
 
@@ -216,63 +217,21 @@ void coupled_tanks_series(const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT x0,
     coupled_tanks_horner(b, COUPLED_TANKS_NX, t, lam);
 }
 
-int coupled_tanks_offline_init_ex(const coupled_tanks_real_t x0[], const coupled_tanks_real_t x_target[], const coupled_tanks_real_t lam_start[],
-    coupled_tanks_real_t step_size, coupled_tanks_real_t tolerance, long max_iterations, coupled_tanks_real_t lam[], long *iterations)
-{
-    coupled_tanks_real_t cur[COUPLED_TANKS_NX], x_f[COUPLED_TANKS_NX], lam_f[COUPLED_TANKS_NX], d[COUPLED_TANKS_NX];
-    long it;
-    int i, status = 1;
-    if (!x0 || !x_target || !lam || max_iterations < 0 || !isfinite(step_size) || !isfinite(tolerance)
-        || tolerance < COUPLED_TANKS_R(0.0) || !coupled_tanks_all_finite(x0, COUPLED_TANKS_NX)
-        || !coupled_tanks_all_finite(x_target, COUPLED_TANKS_NX) || (lam_start && !coupled_tanks_all_finite(lam_start, COUPLED_TANKS_NX))) {
-        return -1;
-    }
-    for (i = 0; i < COUPLED_TANKS_NX; ++i) {
-        cur[i] = lam_start ? lam_start[i] : COUPLED_TANKS_R(0.0);
-    }
-    for (it = 0; it < max_iterations; ++it) {
-        coupled_tanks_real_t norm2 = COUPLED_TANKS_R(0.0);
-        coupled_tanks_series(x0, cur, COUPLED_TANKS_SAMPLE_TIME, x_f, lam_f);
-        coupled_tanks_descent(x0, x_f, x_target, d);
-        for (i = 0; i < COUPLED_TANKS_NX; ++i) {
-            norm2 += d[i] * d[i];
-        }
-        if (!isfinite(norm2)) {
-            break; /* diverged: report the last finite iterate as not converged */
-        }
-        if (norm2 < tolerance * tolerance) {
-            status = 0;
-            break;
-        }
-        /* Descent with the paper's sign corrected (interface.md section 5): since
-         * dx_f/dlam ~ -Ts M, grad J ~ -2 Ts M Q_f (x_f - x_ref), so lam moves by +mu d,
-         * d = M(x0) Q_f (x_f - x_target); the paper's lam - mu d drives x_f away. */
-        for (i = 0; i < COUPLED_TANKS_NX; ++i) {
-            cur[i] += step_size * d[i];
-        }
-    }
-    coupled_tanks_copy(lam, cur, COUPLED_TANKS_NX);
-    if (iterations) {
-        *iterations = it;
-    }
-    return status;
-}
-
-int coupled_tanks_offline_init(const coupled_tanks_real_t x0[], const coupled_tanks_real_t x_target[], const coupled_tanks_real_t lam_start[],
-    coupled_tanks_real_t lam[])
-{
-    return coupled_tanks_offline_init_ex(x0, x_target, lam_start, COUPLED_TANKS_STEP_SIZE, COUPLED_TANKS_TOLERANCE,
-        COUPLED_TANKS_MAX_ITERATIONS, lam, NULL);
-}
-
+/* Start the controller from lam0 (zeros if NULL). */
 int coupled_tanks_controller_init(coupled_tanks_controller_t *c, const coupled_tanks_real_t lam0[])
 {
     int i;
     if (!c || (lam0 && !coupled_tanks_all_finite(lam0, COUPLED_TANKS_NX))) {
         return -1;
     }
+    if (lam0) {
+        coupled_tanks_copy(c->lam, lam0, COUPLED_TANKS_NX);
+    } else {
+        for (i = 0; i < COUPLED_TANKS_NX; ++i) {
+            c->lam[i] = COUPLED_TANKS_R(0.0);
+        }
+    }
     for (i = 0; i < COUPLED_TANKS_NX; ++i) {
-        c->lam[i] = lam0 ? lam0[i] : COUPLED_TANKS_R(0.0);
         c->x_prev[i] = COUPLED_TANKS_R(0.0);
     }
     for (i = 0; i < COUPLED_TANKS_NU; ++i) {
@@ -283,27 +242,28 @@ int coupled_tanks_controller_init(coupled_tanks_controller_t *c, const coupled_t
     return 0;
 }
 
-int coupled_tanks_controller_step(coupled_tanks_controller_t *c, const coupled_tanks_real_t x_meas[], const coupled_tanks_real_t x_ref[],
-    coupled_tanks_real_t u[])
+/* One sample: update lam from the measurement and this instant's reference, and return the
+ * input to hold for the next Ts. */
+int coupled_tanks_controller_step(coupled_tanks_controller_t *c, const coupled_tanks_real_t x_meas[],
+    const coupled_tanks_real_t x_ref[], coupled_tanks_real_t u[])
 {
-    coupled_tanks_real_t d[COUPLED_TANKS_NX], lam_new[COUPLED_TANKS_NX], u_new[COUPLED_TANKS_NU];
+    coupled_tanks_real_t d[COUPLED_TANKS_NX];
+    coupled_tanks_real_t lam_new[COUPLED_TANKS_NX];
+    coupled_tanks_real_t u_new[COUPLED_TANKS_NU];
     const coupled_tanks_real_t *x_o;
     int i;
     if (!c || !x_meas || !x_ref || !u || !coupled_tanks_all_finite(x_meas, COUPLED_TANKS_NX)
-        || !coupled_tanks_all_finite(x_ref, COUPLED_TANKS_NX)) {
+            || !coupled_tanks_all_finite(x_ref, COUPLED_TANKS_NX)) {
         return -1;
     }
-    /* M is evaluated at the previous measurement x_o (the current one on the first call). */
     x_o = c->started ? c->x_prev : x_meas;
     coupled_tanks_descent(x_o, x_meas, x_ref, d);
-    /* Sign corrected (interface.md section 5): lam <- lam + mu M(x_o) Q_f (x_f - x_ref),
-     * the paper's "lam - mu grad J" pushes the state away from the reference. */
     for (i = 0; i < COUPLED_TANKS_NX; ++i) {
         lam_new[i] = c->lam[i] + c->step_size * d[i];
     }
-    /* Algorithm 3: u = -R^-1 G~^T(x) lam, held for Ts. */
     coupled_tanks_control(x_meas, lam_new, u_new);
-    if (!coupled_tanks_all_finite(lam_new, COUPLED_TANKS_NX) || !coupled_tanks_all_finite(u_new, COUPLED_TANKS_NU)) {
+    if (!coupled_tanks_all_finite(lam_new, COUPLED_TANKS_NX)
+            || !coupled_tanks_all_finite(u_new, COUPLED_TANKS_NU)) {
         return -2;
     }
     coupled_tanks_copy(c->lam, lam_new, COUPLED_TANKS_NX);
@@ -314,17 +274,133 @@ int coupled_tanks_controller_step(coupled_tanks_controller_t *c, const coupled_t
     return 0;
 }
 
-int coupled_tanks_controller_input_at(const coupled_tanks_controller_t *c, coupled_tanks_real_t t, coupled_tanks_real_t u[])
+/* u(t) for t in [0, Ts] after the last step. */
+int coupled_tanks_controller_input_at(const coupled_tanks_controller_t *c, coupled_tanks_real_t t,
+    coupled_tanks_real_t u[])
 {
-    if (!c || !u || !c->started || !isfinite(t)) {
+    if (!c || !u || !isfinite(t)) {
         return -1;
     }
-    (void)t;
+    if (!c->started) {
+        return -1;
+    }
     coupled_tanks_copy(u, c->u, COUPLED_TANKS_NU);
     return 0;
+}
+
+/* Algorithm 1: gradient descent on the series map phi from lam_start (zeros if NULL), at most
+ * max_iterations updates; *iterations (if not NULL) the updates done. Where M(x0) is rank-
+ * deficient the part of lam in its null space keeps its start value. */
+int coupled_tanks_offline_init_ex(const coupled_tanks_real_t x0[],
+    const coupled_tanks_real_t x_target[], const coupled_tanks_real_t lam_start[],
+    coupled_tanks_real_t step_size, coupled_tanks_real_t tolerance, long max_iterations,
+    coupled_tanks_real_t lam[], long *iterations)
+{
+    coupled_tanks_real_t cur[COUPLED_TANKS_NX];
+    coupled_tanks_real_t a[(COUPLED_TANKS_SERIES_ORDER + 1) * COUPLED_TANKS_NX];
+    coupled_tanks_real_t b[(COUPLED_TANKS_SERIES_ORDER + 1) * COUPLED_TANKS_NX];
+    coupled_tanks_real_t cs[(COUPLED_TANKS_SERIES_ORDER + 1) * COUPLED_TANKS_NU];
+    coupled_tanks_real_t x_f[COUPLED_TANKS_NX];
+    coupled_tanks_real_t d[COUPLED_TANKS_NX];
+    coupled_tanks_real_t norm2;
+    coupled_tanks_real_t tol2;
+    long it;
+    int status;
+    int i, k;
+    if (!x0 || !x_target || !lam || !coupled_tanks_all_finite(x0, COUPLED_TANKS_NX)
+            || !coupled_tanks_all_finite(x_target, COUPLED_TANKS_NX)
+            || (lam_start && !coupled_tanks_all_finite(lam_start, COUPLED_TANKS_NX))
+            || !isfinite(step_size) || !isfinite(tolerance)) {
+        return -1;
+    }
+    if (tolerance < COUPLED_TANKS_R(0.0) || max_iterations < 0) {
+        return -1;
+    }
+    if (lam_start) {
+        coupled_tanks_copy(cur, lam_start, COUPLED_TANKS_NX);
+    } else {
+        for (i = 0; i < COUPLED_TANKS_NX; ++i) {
+            cur[i] = COUPLED_TANKS_R(0.0);
+        }
+    }
+    status = 1;
+    tol2 = tolerance * tolerance;
+    for (it = 0; it < max_iterations; ++it) {
+        coupled_tanks_series_kernel(x0, cur, a, b, cs);
+        for (i = 0; i < COUPLED_TANKS_NX; ++i) {
+            coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
+            for (k = COUPLED_TANKS_SERIES_ORDER; k >= 0; --k) {
+                acc = acc * COUPLED_TANKS_SAMPLE_TIME + a[k * COUPLED_TANKS_NX + i];
+            }
+            x_f[i] = acc;
+        }
+        coupled_tanks_descent(x0, x_f, x_target, d);
+        norm2 = COUPLED_TANKS_R(0.0);
+        for (i = 0; i < COUPLED_TANKS_NX; ++i) {
+            norm2 += d[i] * d[i];
+        }
+        if (!isfinite(norm2)) {
+            break;
+        }
+        if (norm2 < tol2) {
+            status = 0;
+            break;
+        }
+        for (i = 0; i < COUPLED_TANKS_NX; ++i) {
+            cur[i] = cur[i] + step_size * d[i];
+        }
+    }
+    coupled_tanks_copy(lam, cur, COUPLED_TANKS_NX);
+    if (iterations) {
+        *iterations = it;
+    }
+    if (status) {
+        return 1;
+    }
+    return 0;
+}
+
+int coupled_tanks_offline_init(const coupled_tanks_real_t x0[], const coupled_tanks_real_t x_target[], const coupled_tanks_real_t lam_start[],
+    coupled_tanks_real_t lam[])
+{
+    return coupled_tanks_offline_init_ex(x0, x_target, lam_start, COUPLED_TANKS_STEP_SIZE, COUPLED_TANKS_TOLERANCE,
+        COUPLED_TANKS_MAX_ITERATIONS, lam, NULL);
 }
 
 size_t coupled_tanks_controller_size(void)
 {
     return sizeof(coupled_tanks_controller_t);
+}
+
+const char *coupled_tanks_controller_field(int i, size_t *offset, size_t *count, char *kind)
+{
+    switch (i) {
+    case 0:
+        *offset = offsetof(coupled_tanks_controller_t, lam);
+        *count = COUPLED_TANKS_NX;
+        *kind = 'R';
+        return "lam";
+    case 1:
+        *offset = offsetof(coupled_tanks_controller_t, x_prev);
+        *count = COUPLED_TANKS_NX;
+        *kind = 'R';
+        return "x_prev";
+    case 2:
+        *offset = offsetof(coupled_tanks_controller_t, u);
+        *count = COUPLED_TANKS_NU;
+        *kind = 'R';
+        return "u";
+    case 3:
+        *offset = offsetof(coupled_tanks_controller_t, step_size);
+        *count = 1;
+        *kind = 'r';
+        return "step_size";
+    case 4:
+        *offset = offsetof(coupled_tanks_controller_t, started);
+        *count = 1;
+        *kind = 'i';
+        return "started";
+    default:
+        return NULL;
+    }
 }

@@ -78,30 +78,47 @@ void coupled_tanks_input_coefficients(const coupled_tanks_real_t *COUPLED_TANKS_
 void coupled_tanks_series(const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT x0, const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT lam0, coupled_tanks_real_t t,
     coupled_tanks_real_t *COUPLED_TANKS_RESTRICT x, coupled_tanks_real_t *COUPLED_TANKS_RESTRICT lam);
 
-/* Algorithm 1: gradient descent on the series map phi from lam_start (zeros if NULL).
- * 0: converged; 1: not converged (or diverged), lam = last finite iterate; -1: bad input.
- * Where M(x0) is rank-deficient the part of lam in its null space keeps its start value. */
-int coupled_tanks_offline_init(const coupled_tanks_real_t x0[], const coupled_tanks_real_t x_target[], const coupled_tanks_real_t lam_start[],
-    coupled_tanks_real_t lam[]);
-int coupled_tanks_offline_init_ex(const coupled_tanks_real_t x0[], const coupled_tanks_real_t x_target[], const coupled_tanks_real_t lam_start[],
-    coupled_tanks_real_t step_size, coupled_tanks_real_t tolerance, long max_iterations, coupled_tanks_real_t lam[], long *iterations);
-
 typedef struct {
-    coupled_tanks_real_t lam[COUPLED_TANKS_NX];     /* costate, updated by every step */
-    coupled_tanks_real_t x_prev[COUPLED_TANKS_NX];  /* previous measurement x_o */
-    coupled_tanks_real_t u[COUPLED_TANKS_NU];       /* input returned by the last step */
-    coupled_tanks_real_t step_size;           /* mu, initialised to COUPLED_TANKS_STEP_SIZE; tunable */
-    int started;                /* 0 until the first successful step */
+    coupled_tanks_real_t lam[COUPLED_TANKS_NX]; /* costate, updated by every step */
+    coupled_tanks_real_t x_prev[COUPLED_TANKS_NX]; /* previous measurement x_o */
+    coupled_tanks_real_t u[COUPLED_TANKS_NU]; /* input returned by the last step */
+    coupled_tanks_real_t step_size;          /* mu, initialised to the spec's step_size; tunable */
+    int started;                             /* 0 until the first successful step */
 } coupled_tanks_controller_t;
 
-/* All return 0 on success, non-zero on a NULL pointer or a non-finite input or result;
- * on failure the controller is left unchanged. */
+/* The procedures return 0 on success and non-zero on a NULL pointer or a non-finite input
+ * or result; on failure the controller is left unchanged. */
+/* Start the controller from lam0 (zeros if NULL). Returns 0 on success; -1: bad input (NULL or
+ * non-finite). */
 int coupled_tanks_controller_init(coupled_tanks_controller_t *c, const coupled_tanks_real_t lam0[]);
-int coupled_tanks_controller_step(coupled_tanks_controller_t *c, const coupled_tanks_real_t x_meas[], const coupled_tanks_real_t x_ref[],
+/* One sample: update lam from the measurement and this instant's reference, and return the
+ * input to hold for the next Ts. Returns 0 on success; -1: bad input (NULL or non-finite); -2:
+ * non-finite result (step_size too large?). */
+int coupled_tanks_controller_step(coupled_tanks_controller_t *c, const coupled_tanks_real_t x_meas[],
+    const coupled_tanks_real_t x_ref[], coupled_tanks_real_t u[]);
+/* u(t) for t in [0, Ts] after the last step. Returns 0 on success; -1: no step has been taken
+ * yet. */
+int coupled_tanks_controller_input_at(const coupled_tanks_controller_t *c, coupled_tanks_real_t t,
     coupled_tanks_real_t u[]);
-/* u(t) for t in [0, Ts] after the last step (constant: Algorithm 3 holds u). */
-int coupled_tanks_controller_input_at(const coupled_tanks_controller_t *c, coupled_tanks_real_t t, coupled_tanks_real_t u[]);
+/* Algorithm 1: gradient descent on the series map phi from lam_start (zeros if NULL), at most
+ * max_iterations updates; *iterations (if not NULL) the updates done. Where M(x0) is rank-
+ * deficient the part of lam in its null space keeps its start value. Returns 0 on success; -1:
+ * bad input; 1: not converged (or diverged): lam is the last finite iterate. */
+int coupled_tanks_offline_init_ex(const coupled_tanks_real_t x0[],
+    const coupled_tanks_real_t x_target[], const coupled_tanks_real_t lam_start[],
+    coupled_tanks_real_t step_size, coupled_tanks_real_t tolerance, long max_iterations,
+    coupled_tanks_real_t lam[], long *iterations);
+/* Algorithm 1 with the spec's step size, tolerance and iteration cap. 0: converged;
+ * 1: not converged (or diverged), lam = last finite iterate; -1: bad input. Where M(x0)
+ * is rank-deficient the part of lam in its null space keeps its start value. */
+int coupled_tanks_offline_init(const coupled_tanks_real_t x0[], const coupled_tanks_real_t x_target[], const coupled_tanks_real_t lam_start[],
+    coupled_tanks_real_t lam[]);
 size_t coupled_tanks_controller_size(void);
+/* The struct's layout, for FFI users (no struct mirrored by hand): field i < COUPLED_TANKS_CONTROLLER_NFIELDS
+ * has this name, byte offset, element count and kind ('r' coupled_tanks_real_t, 'i' int, 'l' long; upper
+ * case for an array of them); NULL for any other i. */
+#define COUPLED_TANKS_CONTROLLER_NFIELDS 5
+const char *coupled_tanks_controller_field(int i, size_t *offset, size_t *count, char *kind);
 
 #ifdef __cplusplus
 }

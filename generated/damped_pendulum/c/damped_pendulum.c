@@ -76,37 +76,38 @@ void damped_pendulum_descent(const damped_pendulum_real_t *DAMPED_PENDULUM_RESTR
     d[1] = t1;
 }
 
-/* Taylor integrator of the PMP system (6)-(7), compact form: the body runs once per order
- * k on the k-th coefficients (Lin coefficient-wise, Mul as a Cauchy product, Rate closing
- * x[k+1] = xdot[k] / (k+1)); at k = M only the input's part runs, to complete u[M]. */
-static void damped_pendulum_series_kernel(const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT x0, const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT lam0,
-    damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT a, damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT b, damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT c)
+/* Power-series coefficients of x(t), lam(t) and u(t) of the PMP system (6)-(7). */
+static void damped_pendulum_series_kernel(const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT x0, const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT lam0, damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT a, damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT b, damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT c)
 {
-    damped_pendulum_real_t s[DAMPED_PENDULUM_SERIES_NTEMPS][DAMPED_PENDULUM_SERIES_ORDER + 1];
+    damped_pendulum_real_t s[11][(DAMPED_PENDULUM_SERIES_ORDER + 1)];
     int i, k;
     int j;
-    for (i = 0; i < (DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NX; ++i) {
+    for (i = 0; i < (DAMPED_PENDULUM_SERIES_ORDER + 1) * 2; ++i) {
         a[i] = DAMPED_PENDULUM_R(0.0);
+    }
+    for (i = 0; i < (DAMPED_PENDULUM_SERIES_ORDER + 1) * 2; ++i) {
         b[i] = DAMPED_PENDULUM_R(0.0);
     }
-    for (i = 0; i < (DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NU; ++i) {
+    for (i = 0; i < (DAMPED_PENDULUM_SERIES_ORDER + 1) * 1; ++i) {
         c[i] = DAMPED_PENDULUM_R(0.0);
     }
-    for (i = 0; i < DAMPED_PENDULUM_NX; ++i) {
+    for (i = 0; i < 2; ++i) {
         a[i] = x0[i];
+    }
+    for (i = 0; i < 2; ++i) {
         b[i] = lam0[i];
     }
     for (k = 0; ; ++k) {
-        s[0][k] = DAMPED_PENDULUM_R(4.0) * b[(k) * DAMPED_PENDULUM_NX + 1];
+        s[0][k] = DAMPED_PENDULUM_R(4.0) * b[(k) * 2 + 1];
         s[1][k] = -s[0][k];
-        c[k * DAMPED_PENDULUM_NU + 0] = s[1][k];
+        c[k * 1 + 0] = s[1][k];
         if (k == DAMPED_PENDULUM_SERIES_ORDER) {
             break;
         }
         {
             damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += a[(j) * DAMPED_PENDULUM_NX + 0] * a[(k - j) * DAMPED_PENDULUM_NX + 0];
+                acc += a[(j) * 2 + 0] * a[(k - j) * 2 + 0];
             }
             s[2][k] = acc;
         }
@@ -120,32 +121,32 @@ static void damped_pendulum_series_kernel(const damped_pendulum_real_t *DAMPED_P
         {
             damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[3][j] * a[(k - j) * DAMPED_PENDULUM_NX + 0];
+                acc += s[3][j] * a[(k - j) * 2 + 0];
             }
             s[4][k] = acc;
         }
         {
             damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[2][j] * a[(k - j) * DAMPED_PENDULUM_NX + 0];
+                acc += s[2][j] * a[(k - j) * 2 + 0];
             }
             s[5][k] = acc;
         }
-        s[6][k] = DAMPED_PENDULUM_R(4.0) * s[1][k] - DAMPED_PENDULUM_R(19.62) * a[(k) * DAMPED_PENDULUM_NX + 0] - DAMPED_PENDULUM_R(0.1635) * s[4][k] - DAMPED_PENDULUM_R(0.4) * a[(k) * DAMPED_PENDULUM_NX + 1] + DAMPED_PENDULUM_R(3.27) * s[5][k];
+        s[6][k] = DAMPED_PENDULUM_R(4.0) * s[1][k] - DAMPED_PENDULUM_R(19.62) * a[(k) * 2 + 0] - DAMPED_PENDULUM_R(0.1635) * s[4][k] - DAMPED_PENDULUM_R(0.4) * a[(k) * 2 + 1] + DAMPED_PENDULUM_R(3.27) * s[5][k];
         s[7][k] = (k == 0 ? -DAMPED_PENDULUM_R(19.62) : DAMPED_PENDULUM_R(0.0)) - DAMPED_PENDULUM_R(0.8175) * s[3][k] + DAMPED_PENDULUM_R(9.81) * s[2][k];
         {
             damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * DAMPED_PENDULUM_NX + 1] * s[7][k - j];
+                acc += b[(j) * 2 + 1] * s[7][k - j];
             }
             s[8][k] = acc;
         }
-        s[9][k] = -a[(k) * DAMPED_PENDULUM_NX + 0] - s[8][k];
-        s[10][k] = -b[(k) * DAMPED_PENDULUM_NX + 0] - DAMPED_PENDULUM_R(0.1) * a[(k) * DAMPED_PENDULUM_NX + 1] + DAMPED_PENDULUM_R(0.4) * b[(k) * DAMPED_PENDULUM_NX + 1];
-        a[(k + 1) * DAMPED_PENDULUM_NX + 0] = a[(k) * DAMPED_PENDULUM_NX + 1] / (damped_pendulum_real_t)(k + 1);
-        a[(k + 1) * DAMPED_PENDULUM_NX + 1] = s[6][k] / (damped_pendulum_real_t)(k + 1);
-        b[(k + 1) * DAMPED_PENDULUM_NX + 0] = s[9][k] / (damped_pendulum_real_t)(k + 1);
-        b[(k + 1) * DAMPED_PENDULUM_NX + 1] = s[10][k] / (damped_pendulum_real_t)(k + 1);
+        s[9][k] = -a[(k) * 2 + 0] - s[8][k];
+        s[10][k] = -b[(k) * 2 + 0] - DAMPED_PENDULUM_R(0.1) * a[(k) * 2 + 1] + DAMPED_PENDULUM_R(0.4) * b[(k) * 2 + 1];
+        a[(k + 1) * 2 + 0] = a[(k) * 2 + 1] / (damped_pendulum_real_t)(k + 1);
+        a[(k + 1) * 2 + 1] = s[6][k] / (damped_pendulum_real_t)(k + 1);
+        b[(k + 1) * 2 + 0] = s[9][k] / (damped_pendulum_real_t)(k + 1);
+        b[(k + 1) * 2 + 1] = s[10][k] / (damped_pendulum_real_t)(k + 1);
     }
 }
 
@@ -188,63 +189,22 @@ void damped_pendulum_series(const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRI
     damped_pendulum_horner(b, DAMPED_PENDULUM_NX, t, lam);
 }
 
-int damped_pendulum_offline_init_ex(const damped_pendulum_real_t x0[], const damped_pendulum_real_t x_target[], const damped_pendulum_real_t lam_start[],
-    damped_pendulum_real_t step_size, damped_pendulum_real_t tolerance, long max_iterations, damped_pendulum_real_t lam[], long *iterations)
-{
-    damped_pendulum_real_t cur[DAMPED_PENDULUM_NX], x_f[DAMPED_PENDULUM_NX], lam_f[DAMPED_PENDULUM_NX], d[DAMPED_PENDULUM_NX];
-    long it;
-    int i, status = 1;
-    if (!x0 || !x_target || !lam || max_iterations < 0 || !isfinite(step_size) || !isfinite(tolerance)
-        || tolerance < DAMPED_PENDULUM_R(0.0) || !damped_pendulum_all_finite(x0, DAMPED_PENDULUM_NX)
-        || !damped_pendulum_all_finite(x_target, DAMPED_PENDULUM_NX) || (lam_start && !damped_pendulum_all_finite(lam_start, DAMPED_PENDULUM_NX))) {
-        return -1;
-    }
-    for (i = 0; i < DAMPED_PENDULUM_NX; ++i) {
-        cur[i] = lam_start ? lam_start[i] : DAMPED_PENDULUM_R(0.0);
-    }
-    for (it = 0; it < max_iterations; ++it) {
-        damped_pendulum_real_t norm2 = DAMPED_PENDULUM_R(0.0);
-        damped_pendulum_series(x0, cur, DAMPED_PENDULUM_SAMPLE_TIME, x_f, lam_f);
-        damped_pendulum_descent(x0, x_f, x_target, d);
-        for (i = 0; i < DAMPED_PENDULUM_NX; ++i) {
-            norm2 += d[i] * d[i];
-        }
-        if (!isfinite(norm2)) {
-            break; /* diverged: report the last finite iterate as not converged */
-        }
-        if (norm2 < tolerance * tolerance) {
-            status = 0;
-            break;
-        }
-        /* Descent with the paper's sign corrected (interface.md section 5): since
-         * dx_f/dlam ~ -Ts M, grad J ~ -2 Ts M Q_f (x_f - x_ref), so lam moves by +mu d,
-         * d = M(x0) Q_f (x_f - x_target); the paper's lam - mu d drives x_f away. */
-        for (i = 0; i < DAMPED_PENDULUM_NX; ++i) {
-            cur[i] += step_size * d[i];
-        }
-    }
-    damped_pendulum_copy(lam, cur, DAMPED_PENDULUM_NX);
-    if (iterations) {
-        *iterations = it;
-    }
-    return status;
-}
-
-int damped_pendulum_offline_init(const damped_pendulum_real_t x0[], const damped_pendulum_real_t x_target[], const damped_pendulum_real_t lam_start[],
-    damped_pendulum_real_t lam[])
-{
-    return damped_pendulum_offline_init_ex(x0, x_target, lam_start, DAMPED_PENDULUM_STEP_SIZE, DAMPED_PENDULUM_TOLERANCE,
-        DAMPED_PENDULUM_MAX_ITERATIONS, lam, NULL);
-}
-
-int damped_pendulum_controller_init(damped_pendulum_controller_t *c, const damped_pendulum_real_t lam0[])
+/* Start the controller from lam0 (zeros if NULL). */
+int damped_pendulum_controller_init(damped_pendulum_controller_t *c,
+    const damped_pendulum_real_t lam0[])
 {
     int i;
     if (!c || (lam0 && !damped_pendulum_all_finite(lam0, DAMPED_PENDULUM_NX))) {
         return -1;
     }
+    if (lam0) {
+        damped_pendulum_copy(c->lam, lam0, DAMPED_PENDULUM_NX);
+    } else {
+        for (i = 0; i < DAMPED_PENDULUM_NX; ++i) {
+            c->lam[i] = DAMPED_PENDULUM_R(0.0);
+        }
+    }
     for (i = 0; i < DAMPED_PENDULUM_NX; ++i) {
-        c->lam[i] = lam0 ? lam0[i] : DAMPED_PENDULUM_R(0.0);
         c->x_prev[i] = DAMPED_PENDULUM_R(0.0);
     }
     for (i = 0; i < DAMPED_PENDULUM_NU; ++i) {
@@ -258,37 +218,39 @@ int damped_pendulum_controller_init(damped_pendulum_controller_t *c, const dampe
     return 0;
 }
 
-int damped_pendulum_controller_step(damped_pendulum_controller_t *c, const damped_pendulum_real_t x_meas[], const damped_pendulum_real_t x_ref[],
+/* One sample: update lam from the measurement and this instant's reference, and return the
+ * input to hold for the next Ts. */
+int damped_pendulum_controller_step(damped_pendulum_controller_t *c,
+    const damped_pendulum_real_t x_meas[], const damped_pendulum_real_t x_ref[],
     damped_pendulum_real_t u[])
 {
-    damped_pendulum_real_t d[DAMPED_PENDULUM_NX], lam_new[DAMPED_PENDULUM_NX], u_new[DAMPED_PENDULUM_NU];
+    damped_pendulum_real_t d[DAMPED_PENDULUM_NX];
+    damped_pendulum_real_t lam_new[DAMPED_PENDULUM_NX];
+    damped_pendulum_real_t u_new[DAMPED_PENDULUM_NU];
+    damped_pendulum_real_t a[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NX];
+    damped_pendulum_real_t b[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NX];
     damped_pendulum_real_t coef[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NU];
-    int j, k;
     const damped_pendulum_real_t *x_o;
-    int i;
+    int i, k;
     if (!c || !x_meas || !x_ref || !u || !damped_pendulum_all_finite(x_meas, DAMPED_PENDULUM_NX)
-        || !damped_pendulum_all_finite(x_ref, DAMPED_PENDULUM_NX)) {
+            || !damped_pendulum_all_finite(x_ref, DAMPED_PENDULUM_NX)) {
         return -1;
     }
-    /* M is evaluated at the previous measurement x_o (the current one on the first call). */
     x_o = c->started ? c->x_prev : x_meas;
     damped_pendulum_descent(x_o, x_meas, x_ref, d);
-    /* Sign corrected (interface.md section 5): lam <- lam + mu M(x_o) Q_f (x_f - x_ref),
-     * the paper's "lam - mu grad J" pushes the state away from the reference. */
     for (i = 0; i < DAMPED_PENDULUM_NX; ++i) {
         lam_new[i] = c->lam[i] + c->step_size * d[i];
     }
-    /* Algorithm 2: u(t) = sum_k coef[k] t^k over [0, Ts]; hold its mean,
-     * sum_k coef[k] Ts^k / (k + 1). */
-    damped_pendulum_input_coefficients(x_meas, lam_new, coef);
-    for (j = 0; j < DAMPED_PENDULUM_NU; ++j) {
+    damped_pendulum_series_kernel(x_meas, lam_new, a, b, coef);
+    for (i = 0; i < DAMPED_PENDULUM_NU; ++i) {
         damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
         for (k = DAMPED_PENDULUM_SERIES_ORDER; k >= 0; --k) {
-            acc = acc * DAMPED_PENDULUM_SAMPLE_TIME + coef[k * DAMPED_PENDULUM_NU + j] / (damped_pendulum_real_t)(k + 1);
+            acc = acc * DAMPED_PENDULUM_SAMPLE_TIME + coef[k * DAMPED_PENDULUM_NU + i] / (damped_pendulum_real_t)(k + 1);
         }
-        u_new[j] = acc;
+        u_new[i] = acc;
     }
-    if (!damped_pendulum_all_finite(lam_new, DAMPED_PENDULUM_NX) || !damped_pendulum_all_finite(u_new, DAMPED_PENDULUM_NU)) {
+    if (!damped_pendulum_all_finite(lam_new, DAMPED_PENDULUM_NX)
+            || !damped_pendulum_all_finite(u_new, DAMPED_PENDULUM_NU)) {
         return -2;
     }
     damped_pendulum_copy(c->lam, lam_new, DAMPED_PENDULUM_NX);
@@ -300,16 +262,145 @@ int damped_pendulum_controller_step(damped_pendulum_controller_t *c, const dampe
     return 0;
 }
 
-int damped_pendulum_controller_input_at(const damped_pendulum_controller_t *c, damped_pendulum_real_t t, damped_pendulum_real_t u[])
+/* u(t) for t in [0, Ts] after the last step. */
+int damped_pendulum_controller_input_at(const damped_pendulum_controller_t *c,
+    damped_pendulum_real_t t, damped_pendulum_real_t u[])
 {
-    if (!c || !u || !c->started || !isfinite(t)) {
+    int i, k;
+    if (!c || !u || !isfinite(t)) {
         return -1;
     }
-    damped_pendulum_horner(c->coef, DAMPED_PENDULUM_NU, t, u);
+    if (!c->started) {
+        return -1;
+    }
+    for (i = 0; i < DAMPED_PENDULUM_NU; ++i) {
+        damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
+        for (k = DAMPED_PENDULUM_SERIES_ORDER; k >= 0; --k) {
+            acc = acc * t + c->coef[k * DAMPED_PENDULUM_NU + i];
+        }
+        u[i] = acc;
+    }
     return 0;
+}
+
+/* Algorithm 1: gradient descent on the series map phi from lam_start (zeros if NULL), at most
+ * max_iterations updates; *iterations (if not NULL) the updates done. Where M(x0) is rank-
+ * deficient the part of lam in its null space keeps its start value. */
+int damped_pendulum_offline_init_ex(const damped_pendulum_real_t x0[],
+    const damped_pendulum_real_t x_target[], const damped_pendulum_real_t lam_start[],
+    damped_pendulum_real_t step_size, damped_pendulum_real_t tolerance, long max_iterations,
+    damped_pendulum_real_t lam[], long *iterations)
+{
+    damped_pendulum_real_t cur[DAMPED_PENDULUM_NX];
+    damped_pendulum_real_t a[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NX];
+    damped_pendulum_real_t b[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NX];
+    damped_pendulum_real_t cs[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NU];
+    damped_pendulum_real_t x_f[DAMPED_PENDULUM_NX];
+    damped_pendulum_real_t d[DAMPED_PENDULUM_NX];
+    damped_pendulum_real_t norm2;
+    damped_pendulum_real_t tol2;
+    long it;
+    int status;
+    int i, k;
+    if (!x0 || !x_target || !lam || !damped_pendulum_all_finite(x0, DAMPED_PENDULUM_NX)
+            || !damped_pendulum_all_finite(x_target, DAMPED_PENDULUM_NX)
+            || (lam_start && !damped_pendulum_all_finite(lam_start, DAMPED_PENDULUM_NX))
+            || !isfinite(step_size) || !isfinite(tolerance)) {
+        return -1;
+    }
+    if (tolerance < DAMPED_PENDULUM_R(0.0) || max_iterations < 0) {
+        return -1;
+    }
+    if (lam_start) {
+        damped_pendulum_copy(cur, lam_start, DAMPED_PENDULUM_NX);
+    } else {
+        for (i = 0; i < DAMPED_PENDULUM_NX; ++i) {
+            cur[i] = DAMPED_PENDULUM_R(0.0);
+        }
+    }
+    status = 1;
+    tol2 = tolerance * tolerance;
+    for (it = 0; it < max_iterations; ++it) {
+        damped_pendulum_series_kernel(x0, cur, a, b, cs);
+        for (i = 0; i < DAMPED_PENDULUM_NX; ++i) {
+            damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
+            for (k = DAMPED_PENDULUM_SERIES_ORDER; k >= 0; --k) {
+                acc = acc * DAMPED_PENDULUM_SAMPLE_TIME + a[k * DAMPED_PENDULUM_NX + i];
+            }
+            x_f[i] = acc;
+        }
+        damped_pendulum_descent(x0, x_f, x_target, d);
+        norm2 = DAMPED_PENDULUM_R(0.0);
+        for (i = 0; i < DAMPED_PENDULUM_NX; ++i) {
+            norm2 += d[i] * d[i];
+        }
+        if (!isfinite(norm2)) {
+            break;
+        }
+        if (norm2 < tol2) {
+            status = 0;
+            break;
+        }
+        for (i = 0; i < DAMPED_PENDULUM_NX; ++i) {
+            cur[i] = cur[i] + step_size * d[i];
+        }
+    }
+    damped_pendulum_copy(lam, cur, DAMPED_PENDULUM_NX);
+    if (iterations) {
+        *iterations = it;
+    }
+    if (status) {
+        return 1;
+    }
+    return 0;
+}
+
+int damped_pendulum_offline_init(const damped_pendulum_real_t x0[], const damped_pendulum_real_t x_target[], const damped_pendulum_real_t lam_start[],
+    damped_pendulum_real_t lam[])
+{
+    return damped_pendulum_offline_init_ex(x0, x_target, lam_start, DAMPED_PENDULUM_STEP_SIZE, DAMPED_PENDULUM_TOLERANCE,
+        DAMPED_PENDULUM_MAX_ITERATIONS, lam, NULL);
 }
 
 size_t damped_pendulum_controller_size(void)
 {
     return sizeof(damped_pendulum_controller_t);
+}
+
+const char *damped_pendulum_controller_field(int i, size_t *offset, size_t *count, char *kind)
+{
+    switch (i) {
+    case 0:
+        *offset = offsetof(damped_pendulum_controller_t, lam);
+        *count = DAMPED_PENDULUM_NX;
+        *kind = 'R';
+        return "lam";
+    case 1:
+        *offset = offsetof(damped_pendulum_controller_t, x_prev);
+        *count = DAMPED_PENDULUM_NX;
+        *kind = 'R';
+        return "x_prev";
+    case 2:
+        *offset = offsetof(damped_pendulum_controller_t, u);
+        *count = DAMPED_PENDULUM_NU;
+        *kind = 'R';
+        return "u";
+    case 3:
+        *offset = offsetof(damped_pendulum_controller_t, coef);
+        *count = (DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NU;
+        *kind = 'R';
+        return "coef";
+    case 4:
+        *offset = offsetof(damped_pendulum_controller_t, step_size);
+        *count = 1;
+        *kind = 'r';
+        return "step_size";
+    case 5:
+        *offset = offsetof(damped_pendulum_controller_t, started);
+        *count = 1;
+        *kind = 'i';
+        return "started";
+    default:
+        return NULL;
+    }
 }

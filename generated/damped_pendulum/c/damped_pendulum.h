@@ -78,31 +78,50 @@ void damped_pendulum_input_coefficients(const damped_pendulum_real_t *DAMPED_PEN
 void damped_pendulum_series(const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT x0, const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT lam0, damped_pendulum_real_t t,
     damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT x, damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT lam);
 
-/* Algorithm 1: gradient descent on the series map phi from lam_start (zeros if NULL).
- * 0: converged; 1: not converged (or diverged), lam = last finite iterate; -1: bad input.
- * Where M(x0) is rank-deficient the part of lam in its null space keeps its start value. */
-int damped_pendulum_offline_init(const damped_pendulum_real_t x0[], const damped_pendulum_real_t x_target[], const damped_pendulum_real_t lam_start[],
-    damped_pendulum_real_t lam[]);
-int damped_pendulum_offline_init_ex(const damped_pendulum_real_t x0[], const damped_pendulum_real_t x_target[], const damped_pendulum_real_t lam_start[],
-    damped_pendulum_real_t step_size, damped_pendulum_real_t tolerance, long max_iterations, damped_pendulum_real_t lam[], long *iterations);
-
 typedef struct {
-    damped_pendulum_real_t lam[DAMPED_PENDULUM_NX];     /* costate, updated by every step */
-    damped_pendulum_real_t x_prev[DAMPED_PENDULUM_NX];  /* previous measurement x_o */
-    damped_pendulum_real_t u[DAMPED_PENDULUM_NU];       /* input returned by the last step */
-    damped_pendulum_real_t coef[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NU];  /* series of u(t) over the current sample */
-    damped_pendulum_real_t step_size;           /* mu, initialised to DAMPED_PENDULUM_STEP_SIZE; tunable */
-    int started;                /* 0 until the first successful step */
+    damped_pendulum_real_t lam[DAMPED_PENDULUM_NX]; /* costate, updated by every step */
+    damped_pendulum_real_t x_prev[DAMPED_PENDULUM_NX]; /* previous measurement x_o */
+    damped_pendulum_real_t u[DAMPED_PENDULUM_NU]; /* input returned by the last step */
+    damped_pendulum_real_t coef[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NU]; /* series of u(t) over the current sample */
+    damped_pendulum_real_t step_size;        /* mu, initialised to the spec's step_size; tunable */
+    int started;                             /* 0 until the first successful step */
 } damped_pendulum_controller_t;
 
-/* All return 0 on success, non-zero on a NULL pointer or a non-finite input or result;
- * on failure the controller is left unchanged. */
-int damped_pendulum_controller_init(damped_pendulum_controller_t *c, const damped_pendulum_real_t lam0[]);
-int damped_pendulum_controller_step(damped_pendulum_controller_t *c, const damped_pendulum_real_t x_meas[], const damped_pendulum_real_t x_ref[],
+/* The procedures return 0 on success and non-zero on a NULL pointer or a non-finite input
+ * or result; on failure the controller is left unchanged. */
+/* Start the controller from lam0 (zeros if NULL). Returns 0 on success; -1: bad input (NULL or
+ * non-finite). */
+int damped_pendulum_controller_init(damped_pendulum_controller_t *c,
+    const damped_pendulum_real_t lam0[]);
+/* One sample: update lam from the measurement and this instant's reference, and return the
+ * input to hold for the next Ts. Returns 0 on success; -1: bad input (NULL or non-finite); -2:
+ * non-finite result (step_size too large?). */
+int damped_pendulum_controller_step(damped_pendulum_controller_t *c,
+    const damped_pendulum_real_t x_meas[], const damped_pendulum_real_t x_ref[],
     damped_pendulum_real_t u[]);
-/* u(t) for t in [0, Ts] after the last step (the series of Algorithm 2). */
-int damped_pendulum_controller_input_at(const damped_pendulum_controller_t *c, damped_pendulum_real_t t, damped_pendulum_real_t u[]);
+/* u(t) for t in [0, Ts] after the last step. Returns 0 on success; -1: no step has been taken
+ * yet. */
+int damped_pendulum_controller_input_at(const damped_pendulum_controller_t *c,
+    damped_pendulum_real_t t, damped_pendulum_real_t u[]);
+/* Algorithm 1: gradient descent on the series map phi from lam_start (zeros if NULL), at most
+ * max_iterations updates; *iterations (if not NULL) the updates done. Where M(x0) is rank-
+ * deficient the part of lam in its null space keeps its start value. Returns 0 on success; -1:
+ * bad input; 1: not converged (or diverged): lam is the last finite iterate. */
+int damped_pendulum_offline_init_ex(const damped_pendulum_real_t x0[],
+    const damped_pendulum_real_t x_target[], const damped_pendulum_real_t lam_start[],
+    damped_pendulum_real_t step_size, damped_pendulum_real_t tolerance, long max_iterations,
+    damped_pendulum_real_t lam[], long *iterations);
+/* Algorithm 1 with the spec's step size, tolerance and iteration cap. 0: converged;
+ * 1: not converged (or diverged), lam = last finite iterate; -1: bad input. Where M(x0)
+ * is rank-deficient the part of lam in its null space keeps its start value. */
+int damped_pendulum_offline_init(const damped_pendulum_real_t x0[], const damped_pendulum_real_t x_target[], const damped_pendulum_real_t lam_start[],
+    damped_pendulum_real_t lam[]);
 size_t damped_pendulum_controller_size(void);
+/* The struct's layout, for FFI users (no struct mirrored by hand): field i < DAMPED_PENDULUM_CONTROLLER_NFIELDS
+ * has this name, byte offset, element count and kind ('r' damped_pendulum_real_t, 'i' int, 'l' long; upper
+ * case for an array of them); NULL for any other i. */
+#define DAMPED_PENDULUM_CONTROLLER_NFIELDS 6
+const char *damped_pendulum_controller_field(int i, size_t *offset, size_t *count, char *kind);
 
 #ifdef __cplusplus
 }

@@ -179,108 +179,109 @@ void quadrotor_attitude_descent(const quadrotor_attitude_real_t *QUADROTOR_ATTIT
     d[3] = t41;
 }
 
-/* Taylor integrator of the PMP system (6)-(7), compact form: the body runs once per order
- * k on the k-th coefficients (Lin coefficient-wise, Mul as a Cauchy product, Rate closing
- * x[k+1] = xdot[k] / (k+1)); at k = M only the input's part runs, to complete u[M]. */
-static void quadrotor_attitude_series_kernel(const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT x0, const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT lam0,
-    quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT a, quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT b, quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT c)
+/* Power-series coefficients of x(t), lam(t) and u(t) of the PMP system (6)-(7). */
+static void quadrotor_attitude_series_kernel(const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT x0, const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT lam0, quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT a, quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT b, quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT c)
 {
-    quadrotor_attitude_real_t s[QUADROTOR_ATTITUDE_SERIES_NTEMPS][QUADROTOR_ATTITUDE_SERIES_ORDER + 1];
+    quadrotor_attitude_real_t s[54][(QUADROTOR_ATTITUDE_SERIES_ORDER + 1)];
     int i, k;
     int j;
-    for (i = 0; i < (QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * QUADROTOR_ATTITUDE_NX; ++i) {
+    for (i = 0; i < (QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * 4; ++i) {
         a[i] = QUADROTOR_ATTITUDE_R(0.0);
+    }
+    for (i = 0; i < (QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * 4; ++i) {
         b[i] = QUADROTOR_ATTITUDE_R(0.0);
     }
-    for (i = 0; i < (QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * QUADROTOR_ATTITUDE_NU; ++i) {
+    for (i = 0; i < (QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * 3; ++i) {
         c[i] = QUADROTOR_ATTITUDE_R(0.0);
     }
-    for (i = 0; i < QUADROTOR_ATTITUDE_NX; ++i) {
+    for (i = 0; i < 4; ++i) {
         a[i] = x0[i];
+    }
+    for (i = 0; i < 4; ++i) {
         b[i] = lam0[i];
     }
     for (k = 0; ; ++k) {
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
+                acc += b[(j) * 4 + 1] * a[(k - j) * 4 + 0];
             }
             s[0][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
+                acc += b[(j) * 4 + 2] * a[(k - j) * 4 + 3];
             }
             s[1][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
+                acc += b[(j) * 4 + 0] * a[(k - j) * 4 + 1];
             }
             s[2][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
+                acc += b[(j) * 4 + 3] * a[(k - j) * 4 + 2];
             }
             s[3][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
+                acc += b[(j) * 4 + 2] * a[(k - j) * 4 + 0];
             }
             s[4][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
+                acc += b[(j) * 4 + 3] * a[(k - j) * 4 + 1];
             }
             s[5][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
+                acc += b[(j) * 4 + 0] * a[(k - j) * 4 + 2];
             }
             s[6][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
+                acc += b[(j) * 4 + 1] * a[(k - j) * 4 + 3];
             }
             s[7][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
+                acc += b[(j) * 4 + 1] * a[(k - j) * 4 + 2];
             }
             s[8][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
+                acc += b[(j) * 4 + 3] * a[(k - j) * 4 + 0];
             }
             s[9][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
+                acc += b[(j) * 4 + 0] * a[(k - j) * 4 + 3];
             }
             s[10][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
+                acc += b[(j) * 4 + 2] * a[(k - j) * 4 + 1];
             }
             s[11][k] = acc;
         }
@@ -290,30 +291,30 @@ static void quadrotor_attitude_series_kernel(const quadrotor_attitude_real_t *QU
         s[15][k] = QUADROTOR_ATTITUDE_R(0.03333333333333333) * s[14][k];
         s[16][k] = -s[8][k] - s[9][k] + s[10][k] + s[11][k];
         s[17][k] = QUADROTOR_ATTITUDE_R(0.025) * s[16][k];
-        c[k * QUADROTOR_ATTITUDE_NU + 0] = s[13][k];
-        c[k * QUADROTOR_ATTITUDE_NU + 1] = s[15][k];
-        c[k * QUADROTOR_ATTITUDE_NU + 2] = s[17][k];
+        c[k * 3 + 0] = s[13][k];
+        c[k * 3 + 1] = s[15][k];
+        c[k * 3 + 2] = s[17][k];
         if (k == QUADROTOR_ATTITUDE_SERIES_ORDER) {
             break;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[13][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
+                acc += s[13][j] * a[(k - j) * 4 + 1];
             }
             s[18][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[15][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
+                acc += s[15][j] * a[(k - j) * 4 + 2];
             }
             s[19][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[17][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
+                acc += s[17][j] * a[(k - j) * 4 + 3];
             }
             s[20][k] = acc;
         }
@@ -322,21 +323,21 @@ static void quadrotor_attitude_series_kernel(const quadrotor_attitude_real_t *QU
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[13][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
+                acc += s[13][j] * a[(k - j) * 4 + 0];
             }
             s[23][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[17][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
+                acc += s[17][j] * a[(k - j) * 4 + 2];
             }
             s[24][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[15][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
+                acc += s[15][j] * a[(k - j) * 4 + 3];
             }
             s[25][k] = acc;
         }
@@ -345,21 +346,21 @@ static void quadrotor_attitude_series_kernel(const quadrotor_attitude_real_t *QU
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[13][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
+                acc += s[13][j] * a[(k - j) * 4 + 3];
             }
             s[28][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[15][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
+                acc += s[15][j] * a[(k - j) * 4 + 0];
             }
             s[29][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[17][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
+                acc += s[17][j] * a[(k - j) * 4 + 1];
             }
             s[30][k] = acc;
         }
@@ -368,21 +369,21 @@ static void quadrotor_attitude_series_kernel(const quadrotor_attitude_real_t *QU
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[15][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
+                acc += s[15][j] * a[(k - j) * 4 + 1];
             }
             s[33][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[17][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
+                acc += s[17][j] * a[(k - j) * 4 + 0];
             }
             s[34][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[13][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
+                acc += s[13][j] * a[(k - j) * 4 + 2];
             }
             s[35][k] = acc;
         }
@@ -391,99 +392,99 @@ static void quadrotor_attitude_series_kernel(const quadrotor_attitude_real_t *QU
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * s[13][k - j];
+                acc += b[(j) * 4 + 1] * s[13][k - j];
             }
             s[38][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * s[15][k - j];
+                acc += b[(j) * 4 + 2] * s[15][k - j];
             }
             s[39][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * s[17][k - j];
+                acc += b[(j) * 4 + 3] * s[17][k - j];
             }
             s[40][k] = acc;
         }
-        s[41][k] = -a[(k) * QUADROTOR_ATTITUDE_NX + 0] - QUADROTOR_ATTITUDE_R(0.5) * s[38][k] - QUADROTOR_ATTITUDE_R(0.5) * s[39][k] - QUADROTOR_ATTITUDE_R(0.5) * s[40][k];
+        s[41][k] = -a[(k) * 4 + 0] - QUADROTOR_ATTITUDE_R(0.5) * s[38][k] - QUADROTOR_ATTITUDE_R(0.5) * s[39][k] - QUADROTOR_ATTITUDE_R(0.5) * s[40][k];
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * s[13][k - j];
+                acc += b[(j) * 4 + 0] * s[13][k - j];
             }
             s[42][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * s[17][k - j];
+                acc += b[(j) * 4 + 2] * s[17][k - j];
             }
             s[43][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * s[15][k - j];
+                acc += b[(j) * 4 + 3] * s[15][k - j];
             }
             s[44][k] = acc;
         }
-        s[45][k] = -a[(k) * QUADROTOR_ATTITUDE_NX + 1] + QUADROTOR_ATTITUDE_R(0.5) * s[42][k] + QUADROTOR_ATTITUDE_R(0.5) * s[43][k] - QUADROTOR_ATTITUDE_R(0.5) * s[44][k];
+        s[45][k] = -a[(k) * 4 + 1] + QUADROTOR_ATTITUDE_R(0.5) * s[42][k] + QUADROTOR_ATTITUDE_R(0.5) * s[43][k] - QUADROTOR_ATTITUDE_R(0.5) * s[44][k];
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * s[15][k - j];
+                acc += b[(j) * 4 + 0] * s[15][k - j];
             }
             s[46][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * s[13][k - j];
+                acc += b[(j) * 4 + 3] * s[13][k - j];
             }
             s[47][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * s[17][k - j];
+                acc += b[(j) * 4 + 1] * s[17][k - j];
             }
             s[48][k] = acc;
         }
-        s[49][k] = -a[(k) * QUADROTOR_ATTITUDE_NX + 2] + QUADROTOR_ATTITUDE_R(0.5) * s[46][k] + QUADROTOR_ATTITUDE_R(0.5) * s[47][k] - QUADROTOR_ATTITUDE_R(0.5) * s[48][k];
+        s[49][k] = -a[(k) * 4 + 2] + QUADROTOR_ATTITUDE_R(0.5) * s[46][k] + QUADROTOR_ATTITUDE_R(0.5) * s[47][k] - QUADROTOR_ATTITUDE_R(0.5) * s[48][k];
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * s[17][k - j];
+                acc += b[(j) * 4 + 0] * s[17][k - j];
             }
             s[50][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * s[15][k - j];
+                acc += b[(j) * 4 + 1] * s[15][k - j];
             }
             s[51][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * s[13][k - j];
+                acc += b[(j) * 4 + 2] * s[13][k - j];
             }
             s[52][k] = acc;
         }
-        s[53][k] = -a[(k) * QUADROTOR_ATTITUDE_NX + 3] + QUADROTOR_ATTITUDE_R(0.5) * s[50][k] + QUADROTOR_ATTITUDE_R(0.5) * s[51][k] - QUADROTOR_ATTITUDE_R(0.5) * s[52][k];
-        a[(k + 1) * QUADROTOR_ATTITUDE_NX + 0] = s[22][k] / (quadrotor_attitude_real_t)(k + 1);
-        a[(k + 1) * QUADROTOR_ATTITUDE_NX + 1] = s[27][k] / (quadrotor_attitude_real_t)(k + 1);
-        a[(k + 1) * QUADROTOR_ATTITUDE_NX + 2] = s[32][k] / (quadrotor_attitude_real_t)(k + 1);
-        a[(k + 1) * QUADROTOR_ATTITUDE_NX + 3] = s[37][k] / (quadrotor_attitude_real_t)(k + 1);
-        b[(k + 1) * QUADROTOR_ATTITUDE_NX + 0] = s[41][k] / (quadrotor_attitude_real_t)(k + 1);
-        b[(k + 1) * QUADROTOR_ATTITUDE_NX + 1] = s[45][k] / (quadrotor_attitude_real_t)(k + 1);
-        b[(k + 1) * QUADROTOR_ATTITUDE_NX + 2] = s[49][k] / (quadrotor_attitude_real_t)(k + 1);
-        b[(k + 1) * QUADROTOR_ATTITUDE_NX + 3] = s[53][k] / (quadrotor_attitude_real_t)(k + 1);
+        s[53][k] = -a[(k) * 4 + 3] + QUADROTOR_ATTITUDE_R(0.5) * s[50][k] + QUADROTOR_ATTITUDE_R(0.5) * s[51][k] - QUADROTOR_ATTITUDE_R(0.5) * s[52][k];
+        a[(k + 1) * 4 + 0] = s[22][k] / (quadrotor_attitude_real_t)(k + 1);
+        a[(k + 1) * 4 + 1] = s[27][k] / (quadrotor_attitude_real_t)(k + 1);
+        a[(k + 1) * 4 + 2] = s[32][k] / (quadrotor_attitude_real_t)(k + 1);
+        a[(k + 1) * 4 + 3] = s[37][k] / (quadrotor_attitude_real_t)(k + 1);
+        b[(k + 1) * 4 + 0] = s[41][k] / (quadrotor_attitude_real_t)(k + 1);
+        b[(k + 1) * 4 + 1] = s[45][k] / (quadrotor_attitude_real_t)(k + 1);
+        b[(k + 1) * 4 + 2] = s[49][k] / (quadrotor_attitude_real_t)(k + 1);
+        b[(k + 1) * 4 + 3] = s[53][k] / (quadrotor_attitude_real_t)(k + 1);
     }
 }
 
@@ -526,63 +527,22 @@ void quadrotor_attitude_series(const quadrotor_attitude_real_t *QUADROTOR_ATTITU
     quadrotor_attitude_horner(b, QUADROTOR_ATTITUDE_NX, t, lam);
 }
 
-int quadrotor_attitude_offline_init_ex(const quadrotor_attitude_real_t x0[], const quadrotor_attitude_real_t x_target[], const quadrotor_attitude_real_t lam_start[],
-    quadrotor_attitude_real_t step_size, quadrotor_attitude_real_t tolerance, long max_iterations, quadrotor_attitude_real_t lam[], long *iterations)
-{
-    quadrotor_attitude_real_t cur[QUADROTOR_ATTITUDE_NX], x_f[QUADROTOR_ATTITUDE_NX], lam_f[QUADROTOR_ATTITUDE_NX], d[QUADROTOR_ATTITUDE_NX];
-    long it;
-    int i, status = 1;
-    if (!x0 || !x_target || !lam || max_iterations < 0 || !isfinite(step_size) || !isfinite(tolerance)
-        || tolerance < QUADROTOR_ATTITUDE_R(0.0) || !quadrotor_attitude_all_finite(x0, QUADROTOR_ATTITUDE_NX)
-        || !quadrotor_attitude_all_finite(x_target, QUADROTOR_ATTITUDE_NX) || (lam_start && !quadrotor_attitude_all_finite(lam_start, QUADROTOR_ATTITUDE_NX))) {
-        return -1;
-    }
-    for (i = 0; i < QUADROTOR_ATTITUDE_NX; ++i) {
-        cur[i] = lam_start ? lam_start[i] : QUADROTOR_ATTITUDE_R(0.0);
-    }
-    for (it = 0; it < max_iterations; ++it) {
-        quadrotor_attitude_real_t norm2 = QUADROTOR_ATTITUDE_R(0.0);
-        quadrotor_attitude_series(x0, cur, QUADROTOR_ATTITUDE_SAMPLE_TIME, x_f, lam_f);
-        quadrotor_attitude_descent(x0, x_f, x_target, d);
-        for (i = 0; i < QUADROTOR_ATTITUDE_NX; ++i) {
-            norm2 += d[i] * d[i];
-        }
-        if (!isfinite(norm2)) {
-            break; /* diverged: report the last finite iterate as not converged */
-        }
-        if (norm2 < tolerance * tolerance) {
-            status = 0;
-            break;
-        }
-        /* Descent with the paper's sign corrected (interface.md section 5): since
-         * dx_f/dlam ~ -Ts M, grad J ~ -2 Ts M Q_f (x_f - x_ref), so lam moves by +mu d,
-         * d = M(x0) Q_f (x_f - x_target); the paper's lam - mu d drives x_f away. */
-        for (i = 0; i < QUADROTOR_ATTITUDE_NX; ++i) {
-            cur[i] += step_size * d[i];
-        }
-    }
-    quadrotor_attitude_copy(lam, cur, QUADROTOR_ATTITUDE_NX);
-    if (iterations) {
-        *iterations = it;
-    }
-    return status;
-}
-
-int quadrotor_attitude_offline_init(const quadrotor_attitude_real_t x0[], const quadrotor_attitude_real_t x_target[], const quadrotor_attitude_real_t lam_start[],
-    quadrotor_attitude_real_t lam[])
-{
-    return quadrotor_attitude_offline_init_ex(x0, x_target, lam_start, QUADROTOR_ATTITUDE_STEP_SIZE, QUADROTOR_ATTITUDE_TOLERANCE,
-        QUADROTOR_ATTITUDE_MAX_ITERATIONS, lam, NULL);
-}
-
-int quadrotor_attitude_controller_init(quadrotor_attitude_controller_t *c, const quadrotor_attitude_real_t lam0[])
+/* Start the controller from lam0 (zeros if NULL). */
+int quadrotor_attitude_controller_init(quadrotor_attitude_controller_t *c,
+    const quadrotor_attitude_real_t lam0[])
 {
     int i;
     if (!c || (lam0 && !quadrotor_attitude_all_finite(lam0, QUADROTOR_ATTITUDE_NX))) {
         return -1;
     }
+    if (lam0) {
+        quadrotor_attitude_copy(c->lam, lam0, QUADROTOR_ATTITUDE_NX);
+    } else {
+        for (i = 0; i < QUADROTOR_ATTITUDE_NX; ++i) {
+            c->lam[i] = QUADROTOR_ATTITUDE_R(0.0);
+        }
+    }
     for (i = 0; i < QUADROTOR_ATTITUDE_NX; ++i) {
-        c->lam[i] = lam0 ? lam0[i] : QUADROTOR_ATTITUDE_R(0.0);
         c->x_prev[i] = QUADROTOR_ATTITUDE_R(0.0);
     }
     for (i = 0; i < QUADROTOR_ATTITUDE_NU; ++i) {
@@ -593,27 +553,29 @@ int quadrotor_attitude_controller_init(quadrotor_attitude_controller_t *c, const
     return 0;
 }
 
-int quadrotor_attitude_controller_step(quadrotor_attitude_controller_t *c, const quadrotor_attitude_real_t x_meas[], const quadrotor_attitude_real_t x_ref[],
+/* One sample: update lam from the measurement and this instant's reference, and return the
+ * input to hold for the next Ts. */
+int quadrotor_attitude_controller_step(quadrotor_attitude_controller_t *c,
+    const quadrotor_attitude_real_t x_meas[], const quadrotor_attitude_real_t x_ref[],
     quadrotor_attitude_real_t u[])
 {
-    quadrotor_attitude_real_t d[QUADROTOR_ATTITUDE_NX], lam_new[QUADROTOR_ATTITUDE_NX], u_new[QUADROTOR_ATTITUDE_NU];
+    quadrotor_attitude_real_t d[QUADROTOR_ATTITUDE_NX];
+    quadrotor_attitude_real_t lam_new[QUADROTOR_ATTITUDE_NX];
+    quadrotor_attitude_real_t u_new[QUADROTOR_ATTITUDE_NU];
     const quadrotor_attitude_real_t *x_o;
     int i;
     if (!c || !x_meas || !x_ref || !u || !quadrotor_attitude_all_finite(x_meas, QUADROTOR_ATTITUDE_NX)
-        || !quadrotor_attitude_all_finite(x_ref, QUADROTOR_ATTITUDE_NX)) {
+            || !quadrotor_attitude_all_finite(x_ref, QUADROTOR_ATTITUDE_NX)) {
         return -1;
     }
-    /* M is evaluated at the previous measurement x_o (the current one on the first call). */
     x_o = c->started ? c->x_prev : x_meas;
     quadrotor_attitude_descent(x_o, x_meas, x_ref, d);
-    /* Sign corrected (interface.md section 5): lam <- lam + mu M(x_o) Q_f (x_f - x_ref),
-     * the paper's "lam - mu grad J" pushes the state away from the reference. */
     for (i = 0; i < QUADROTOR_ATTITUDE_NX; ++i) {
         lam_new[i] = c->lam[i] + c->step_size * d[i];
     }
-    /* Algorithm 3: u = -R^-1 G~^T(x) lam, held for Ts. */
     quadrotor_attitude_control(x_meas, lam_new, u_new);
-    if (!quadrotor_attitude_all_finite(lam_new, QUADROTOR_ATTITUDE_NX) || !quadrotor_attitude_all_finite(u_new, QUADROTOR_ATTITUDE_NU)) {
+    if (!quadrotor_attitude_all_finite(lam_new, QUADROTOR_ATTITUDE_NX)
+            || !quadrotor_attitude_all_finite(u_new, QUADROTOR_ATTITUDE_NU)) {
         return -2;
     }
     quadrotor_attitude_copy(c->lam, lam_new, QUADROTOR_ATTITUDE_NX);
@@ -624,17 +586,133 @@ int quadrotor_attitude_controller_step(quadrotor_attitude_controller_t *c, const
     return 0;
 }
 
-int quadrotor_attitude_controller_input_at(const quadrotor_attitude_controller_t *c, quadrotor_attitude_real_t t, quadrotor_attitude_real_t u[])
+/* u(t) for t in [0, Ts] after the last step. */
+int quadrotor_attitude_controller_input_at(const quadrotor_attitude_controller_t *c,
+    quadrotor_attitude_real_t t, quadrotor_attitude_real_t u[])
 {
-    if (!c || !u || !c->started || !isfinite(t)) {
+    if (!c || !u || !isfinite(t)) {
         return -1;
     }
-    (void)t;
+    if (!c->started) {
+        return -1;
+    }
     quadrotor_attitude_copy(u, c->u, QUADROTOR_ATTITUDE_NU);
     return 0;
+}
+
+/* Algorithm 1: gradient descent on the series map phi from lam_start (zeros if NULL), at most
+ * max_iterations updates; *iterations (if not NULL) the updates done. Where M(x0) is rank-
+ * deficient the part of lam in its null space keeps its start value. */
+int quadrotor_attitude_offline_init_ex(const quadrotor_attitude_real_t x0[],
+    const quadrotor_attitude_real_t x_target[], const quadrotor_attitude_real_t lam_start[],
+    quadrotor_attitude_real_t step_size, quadrotor_attitude_real_t tolerance, long max_iterations,
+    quadrotor_attitude_real_t lam[], long *iterations)
+{
+    quadrotor_attitude_real_t cur[QUADROTOR_ATTITUDE_NX];
+    quadrotor_attitude_real_t a[(QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * QUADROTOR_ATTITUDE_NX];
+    quadrotor_attitude_real_t b[(QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * QUADROTOR_ATTITUDE_NX];
+    quadrotor_attitude_real_t cs[(QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * QUADROTOR_ATTITUDE_NU];
+    quadrotor_attitude_real_t x_f[QUADROTOR_ATTITUDE_NX];
+    quadrotor_attitude_real_t d[QUADROTOR_ATTITUDE_NX];
+    quadrotor_attitude_real_t norm2;
+    quadrotor_attitude_real_t tol2;
+    long it;
+    int status;
+    int i, k;
+    if (!x0 || !x_target || !lam || !quadrotor_attitude_all_finite(x0, QUADROTOR_ATTITUDE_NX)
+            || !quadrotor_attitude_all_finite(x_target, QUADROTOR_ATTITUDE_NX)
+            || (lam_start && !quadrotor_attitude_all_finite(lam_start, QUADROTOR_ATTITUDE_NX))
+            || !isfinite(step_size) || !isfinite(tolerance)) {
+        return -1;
+    }
+    if (tolerance < QUADROTOR_ATTITUDE_R(0.0) || max_iterations < 0) {
+        return -1;
+    }
+    if (lam_start) {
+        quadrotor_attitude_copy(cur, lam_start, QUADROTOR_ATTITUDE_NX);
+    } else {
+        for (i = 0; i < QUADROTOR_ATTITUDE_NX; ++i) {
+            cur[i] = QUADROTOR_ATTITUDE_R(0.0);
+        }
+    }
+    status = 1;
+    tol2 = tolerance * tolerance;
+    for (it = 0; it < max_iterations; ++it) {
+        quadrotor_attitude_series_kernel(x0, cur, a, b, cs);
+        for (i = 0; i < QUADROTOR_ATTITUDE_NX; ++i) {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (k = QUADROTOR_ATTITUDE_SERIES_ORDER; k >= 0; --k) {
+                acc = acc * QUADROTOR_ATTITUDE_SAMPLE_TIME + a[k * QUADROTOR_ATTITUDE_NX + i];
+            }
+            x_f[i] = acc;
+        }
+        quadrotor_attitude_descent(x0, x_f, x_target, d);
+        norm2 = QUADROTOR_ATTITUDE_R(0.0);
+        for (i = 0; i < QUADROTOR_ATTITUDE_NX; ++i) {
+            norm2 += d[i] * d[i];
+        }
+        if (!isfinite(norm2)) {
+            break;
+        }
+        if (norm2 < tol2) {
+            status = 0;
+            break;
+        }
+        for (i = 0; i < QUADROTOR_ATTITUDE_NX; ++i) {
+            cur[i] = cur[i] + step_size * d[i];
+        }
+    }
+    quadrotor_attitude_copy(lam, cur, QUADROTOR_ATTITUDE_NX);
+    if (iterations) {
+        *iterations = it;
+    }
+    if (status) {
+        return 1;
+    }
+    return 0;
+}
+
+int quadrotor_attitude_offline_init(const quadrotor_attitude_real_t x0[], const quadrotor_attitude_real_t x_target[], const quadrotor_attitude_real_t lam_start[],
+    quadrotor_attitude_real_t lam[])
+{
+    return quadrotor_attitude_offline_init_ex(x0, x_target, lam_start, QUADROTOR_ATTITUDE_STEP_SIZE, QUADROTOR_ATTITUDE_TOLERANCE,
+        QUADROTOR_ATTITUDE_MAX_ITERATIONS, lam, NULL);
 }
 
 size_t quadrotor_attitude_controller_size(void)
 {
     return sizeof(quadrotor_attitude_controller_t);
+}
+
+const char *quadrotor_attitude_controller_field(int i, size_t *offset, size_t *count, char *kind)
+{
+    switch (i) {
+    case 0:
+        *offset = offsetof(quadrotor_attitude_controller_t, lam);
+        *count = QUADROTOR_ATTITUDE_NX;
+        *kind = 'R';
+        return "lam";
+    case 1:
+        *offset = offsetof(quadrotor_attitude_controller_t, x_prev);
+        *count = QUADROTOR_ATTITUDE_NX;
+        *kind = 'R';
+        return "x_prev";
+    case 2:
+        *offset = offsetof(quadrotor_attitude_controller_t, u);
+        *count = QUADROTOR_ATTITUDE_NU;
+        *kind = 'R';
+        return "u";
+    case 3:
+        *offset = offsetof(quadrotor_attitude_controller_t, step_size);
+        *count = 1;
+        *kind = 'r';
+        return "step_size";
+    case 4:
+        *offset = offsetof(quadrotor_attitude_controller_t, started);
+        *count = 1;
+        *kind = 'i';
+        return "started";
+    default:
+        return NULL;
+    }
 }

@@ -78,30 +78,49 @@ void quadrotor_attitude_input_coefficients(const quadrotor_attitude_real_t *QUAD
 void quadrotor_attitude_series(const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT x0, const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT lam0, quadrotor_attitude_real_t t,
     quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT x, quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT lam);
 
-/* Algorithm 1: gradient descent on the series map phi from lam_start (zeros if NULL).
- * 0: converged; 1: not converged (or diverged), lam = last finite iterate; -1: bad input.
- * Where M(x0) is rank-deficient the part of lam in its null space keeps its start value. */
-int quadrotor_attitude_offline_init(const quadrotor_attitude_real_t x0[], const quadrotor_attitude_real_t x_target[], const quadrotor_attitude_real_t lam_start[],
-    quadrotor_attitude_real_t lam[]);
-int quadrotor_attitude_offline_init_ex(const quadrotor_attitude_real_t x0[], const quadrotor_attitude_real_t x_target[], const quadrotor_attitude_real_t lam_start[],
-    quadrotor_attitude_real_t step_size, quadrotor_attitude_real_t tolerance, long max_iterations, quadrotor_attitude_real_t lam[], long *iterations);
-
 typedef struct {
-    quadrotor_attitude_real_t lam[QUADROTOR_ATTITUDE_NX];     /* costate, updated by every step */
-    quadrotor_attitude_real_t x_prev[QUADROTOR_ATTITUDE_NX];  /* previous measurement x_o */
-    quadrotor_attitude_real_t u[QUADROTOR_ATTITUDE_NU];       /* input returned by the last step */
-    quadrotor_attitude_real_t step_size;           /* mu, initialised to QUADROTOR_ATTITUDE_STEP_SIZE; tunable */
-    int started;                /* 0 until the first successful step */
+    quadrotor_attitude_real_t lam[QUADROTOR_ATTITUDE_NX]; /* costate, updated by every step */
+    quadrotor_attitude_real_t x_prev[QUADROTOR_ATTITUDE_NX]; /* previous measurement x_o */
+    quadrotor_attitude_real_t u[QUADROTOR_ATTITUDE_NU]; /* input returned by the last step */
+    quadrotor_attitude_real_t step_size;     /* mu, initialised to the spec's step_size; tunable */
+    int started;                             /* 0 until the first successful step */
 } quadrotor_attitude_controller_t;
 
-/* All return 0 on success, non-zero on a NULL pointer or a non-finite input or result;
- * on failure the controller is left unchanged. */
-int quadrotor_attitude_controller_init(quadrotor_attitude_controller_t *c, const quadrotor_attitude_real_t lam0[]);
-int quadrotor_attitude_controller_step(quadrotor_attitude_controller_t *c, const quadrotor_attitude_real_t x_meas[], const quadrotor_attitude_real_t x_ref[],
+/* The procedures return 0 on success and non-zero on a NULL pointer or a non-finite input
+ * or result; on failure the controller is left unchanged. */
+/* Start the controller from lam0 (zeros if NULL). Returns 0 on success; -1: bad input (NULL or
+ * non-finite). */
+int quadrotor_attitude_controller_init(quadrotor_attitude_controller_t *c,
+    const quadrotor_attitude_real_t lam0[]);
+/* One sample: update lam from the measurement and this instant's reference, and return the
+ * input to hold for the next Ts. Returns 0 on success; -1: bad input (NULL or non-finite); -2:
+ * non-finite result (step_size too large?). */
+int quadrotor_attitude_controller_step(quadrotor_attitude_controller_t *c,
+    const quadrotor_attitude_real_t x_meas[], const quadrotor_attitude_real_t x_ref[],
     quadrotor_attitude_real_t u[]);
-/* u(t) for t in [0, Ts] after the last step (constant: Algorithm 3 holds u). */
-int quadrotor_attitude_controller_input_at(const quadrotor_attitude_controller_t *c, quadrotor_attitude_real_t t, quadrotor_attitude_real_t u[]);
+/* u(t) for t in [0, Ts] after the last step. Returns 0 on success; -1: no step has been taken
+ * yet. */
+int quadrotor_attitude_controller_input_at(const quadrotor_attitude_controller_t *c,
+    quadrotor_attitude_real_t t, quadrotor_attitude_real_t u[]);
+/* Algorithm 1: gradient descent on the series map phi from lam_start (zeros if NULL), at most
+ * max_iterations updates; *iterations (if not NULL) the updates done. Where M(x0) is rank-
+ * deficient the part of lam in its null space keeps its start value. Returns 0 on success; -1:
+ * bad input; 1: not converged (or diverged): lam is the last finite iterate. */
+int quadrotor_attitude_offline_init_ex(const quadrotor_attitude_real_t x0[],
+    const quadrotor_attitude_real_t x_target[], const quadrotor_attitude_real_t lam_start[],
+    quadrotor_attitude_real_t step_size, quadrotor_attitude_real_t tolerance, long max_iterations,
+    quadrotor_attitude_real_t lam[], long *iterations);
+/* Algorithm 1 with the spec's step size, tolerance and iteration cap. 0: converged;
+ * 1: not converged (or diverged), lam = last finite iterate; -1: bad input. Where M(x0)
+ * is rank-deficient the part of lam in its null space keeps its start value. */
+int quadrotor_attitude_offline_init(const quadrotor_attitude_real_t x0[], const quadrotor_attitude_real_t x_target[], const quadrotor_attitude_real_t lam_start[],
+    quadrotor_attitude_real_t lam[]);
 size_t quadrotor_attitude_controller_size(void);
+/* The struct's layout, for FFI users (no struct mirrored by hand): field i < QUADROTOR_ATTITUDE_CONTROLLER_NFIELDS
+ * has this name, byte offset, element count and kind ('r' quadrotor_attitude_real_t, 'i' int, 'l' long; upper
+ * case for an array of them); NULL for any other i. */
+#define QUADROTOR_ATTITUDE_CONTROLLER_NFIELDS 5
+const char *quadrotor_attitude_controller_field(int i, size_t *offset, size_t *count, char *kind);
 
 #ifdef __cplusplus
 }

@@ -25,7 +25,8 @@ SERIES_ORDER = 8
 X_BAR = (1.0, 0.0, 0.0, 0.0)
 
 _M1 = SERIES_ORDER + 1
-_NTEMPS = 54
+_K1 = np.arange(1, _M1 + 1, dtype=np.float64)[:, None]  # k + 1, for the mean of a series
+_STEP_CODES = {-1: 'bad input (NULL or non-finite)', -2: 'non-finite result (step_size too large?)'}
 
 __all__ = ["NX", "NU", "STATES", "INPUTS", "SAMPLE_TIME", "STEP_SIZE", "TOLERANCE", "MAX_ITERATIONS",
            "ALGORITHM", "TAYLOR_ORDER", "SERIES_ORDER", "X_BAR", "NotConverged", "F", "G", "M",
@@ -43,13 +44,14 @@ class NotConverged(RuntimeError):
 
 
 def _vector(value, n, what):
-    """A fresh finite float64 vector of length n, or ValueError."""
+    """A fresh finite float64 array of shape (n,) (or n, a tuple), or ValueError."""
     try:
         v = np.array(value, dtype=np.float64)
     except (TypeError, ValueError) as e:
         raise ValueError(f"{what}: not a numeric array ({e})") from None
-    if v.shape != (n,):
-        raise ValueError(f"{what}: expected shape ({n},), got {v.shape}")
+    shape = n if isinstance(n, tuple) else (n,)
+    if v.shape != shape:
+        raise ValueError(f"{what}: expected shape {shape}, got {v.shape}")
     if not np.all(np.isfinite(v)):
         raise ValueError(f"{what}: non-finite value {v.tolist()}")
     return v
@@ -251,15 +253,14 @@ def descent(x_o, x_f, x_ref):
 
 
 def _series_kernel(x0, lam0):
-    """Taylor integrator of the PMP system (6)-(7): the body runs once per order k on the
-    k-th coefficients (Cauchy products by np.dot); at k = M only u's part runs."""
-    a = np.zeros((_M1, NX))
-    b = np.zeros((_M1, NX))
-    c = np.zeros((_M1, NU))
-    s = np.zeros((_NTEMPS, _M1))
+    """Power-series coefficients of x(t), lam(t) and u(t) of the PMP system (6)-(7)."""
+    a = np.zeros((9, 4))
+    b = np.zeros((9, 4))
+    c = np.zeros((9, 3))
+    s = np.zeros((54, 9))
     a[0] = x0
     b[0] = lam0
-    for k in range(SERIES_ORDER + 1):
+    for k in range(9):
         s[0, k] = np.dot(b[:k + 1, 1], a[k::-1, 0])
         s[1, k] = np.dot(b[:k + 1, 2], a[k::-1, 3])
         s[2, k] = np.dot(b[:k + 1, 0], a[k::-1, 1])
@@ -281,7 +282,7 @@ def _series_kernel(x0, lam0):
         c[k, 0] = s[13, k]
         c[k, 1] = s[15, k]
         c[k, 2] = s[17, k]
-        if k == SERIES_ORDER:
+        if k == 8:
             break
         s[18, k] = np.dot(s[13, :k + 1], a[k::-1, 1])
         s[19, k] = np.dot(s[15, :k + 1], a[k::-1, 2])
@@ -355,70 +356,136 @@ def series(x0, lam0, t):
     return _horner(a, t), _horner(b, t)
 
 
+# The controller algorithms, rendered from the IR's procedures (gdnmpc_gen/algorithms.py):
+# each returns (status, *outputs); the wrappers below turn a non-zero status into an exception.
+
+
+def _controller_init(c, lam0):
+    """Start the controller from lam0 (zeros if NULL)."""
+    if lam0 is not None:
+        lam0 = _vector(lam0, NX, "lam0")
+    if lam0 is not None:
+        c.lam = np.array(lam0, dtype=np.float64)
+    else:
+        c.lam = np.full(NX, 0.0)
+    c.x_prev = np.full(NX, 0.0)
+    c.u = np.full(NU, 0.0)
+    c.step_size = STEP_SIZE
+    c.started = 0
+    return 0
+
+
+def _controller_step(c, x_meas, x_ref):
+    """One sample: update lam from the measurement and this instant's reference, and return the input to hold for the next Ts."""
+    x_meas = _vector(x_meas, NX, "x_meas")
+    x_ref = _vector(x_ref, NX, "x_ref")
+    u = None
+    x_o = c.x_prev if c.started else x_meas
+    d = _descent(x_o, x_meas, x_ref)
+    d = np.array(d)
+    lam_new = c.lam + float(c.step_size) * d
+    u_new = _control(x_meas, lam_new)
+    u_new = np.array(u_new)
+    if not (np.all(np.isfinite(lam_new)) and np.all(np.isfinite(u_new))):
+        return -2, u
+    c.lam = np.array(lam_new, dtype=np.float64)
+    c.x_prev = np.array(x_meas, dtype=np.float64)
+    c.u = np.array(u_new, dtype=np.float64)
+    c.started = 1
+    u = np.array(u_new, dtype=np.float64)
+    return 0, u
+
+
+def _controller_input_at(c, t):
+    """u(t) for t in [0, Ts] after the last step."""
+    t = _scalar(t, "t")
+    u = None
+    if not c.started:
+        return -1, u
+    u = np.array(c.u, dtype=np.float64)
+    return 0, u
+
+
+def _offline_init_ex(x0, x_target, lam_start, step_size, tolerance, max_iterations):
+    """Algorithm 1: gradient descent on the series map phi from lam_start (zeros if NULL), at most max_iterations updates; *iterations (if not NULL) the updates done. Where M(x0) is rank-deficient the part of lam in its null space keeps its start value."""
+    x0 = _vector(x0, NX, "x0")
+    x_target = _vector(x_target, NX, "x_target")
+    if lam_start is not None:
+        lam_start = _vector(lam_start, NX, "lam_start")
+    step_size = _scalar(step_size, "step_size")
+    tolerance = _scalar(tolerance, "tolerance")
+    max_iterations = int(max_iterations)
+    lam = None
+    iterations = None
+    if tolerance < 0.0 or max_iterations < 0:
+        return -1, lam, iterations
+    if lam_start is not None:
+        cur = np.array(lam_start, dtype=np.float64)
+    else:
+        cur = np.full(NX, 0.0)
+    status = 1
+    tol2 = tolerance * tolerance
+    it = 0
+    while it < max_iterations:
+        a, b, cs = _series_kernel(x0, cur)
+        x_f = _horner(a, SAMPLE_TIME)
+        d = _descent(x0, x_f, x_target)
+        d = np.array(d)
+        norm2 = float(np.dot(d, d))
+        if not np.all(np.isfinite(norm2)):
+            break
+        if norm2 < tol2:
+            status = 0
+            break
+        cur = cur + step_size * d
+        it += 1
+    lam = np.array(cur, dtype=np.float64)
+    iterations = it
+    if status:
+        return 1, lam, iterations
+    return 0, lam, iterations
+
+
 def offline_init(x0, x_target, lam_start=None, *, step_size=None, tolerance=None, max_iterations=None):
     """Algorithm 1: gradient descent on the series map phi(lam) = x(Ts), from lam_start
     (zeros by default: deterministic, not the paper's random seed). Raises NotConverged
     after max_iterations updates, never returns silently. Where M(x0) is rank-deficient
     (NU < NX) the part of lam in the null space of M keeps its start value."""
-    x0 = _vector(x0, NX, "x0")
-    x_target = _vector(x_target, NX, "x_target")
-    lam = np.zeros(NX) if lam_start is None else _vector(lam_start, NX, "lam_start")
-    mu = STEP_SIZE if step_size is None else _scalar(step_size, "step_size")
-    tol = TOLERANCE if tolerance is None else _scalar(tolerance, "tolerance")
+    mu = STEP_SIZE if step_size is None else step_size
+    tol = TOLERANCE if tolerance is None else tolerance
     n_max = MAX_ITERATIONS if max_iterations is None else int(max_iterations)
-    if tol < 0.0 or n_max < 0:
+    status, lam, it = _offline_init_ex(x0, x_target, lam_start, mu, tol, n_max)
+    if status < 0:
         raise ValueError("tolerance and max_iterations must be >= 0")
-    for it in range(n_max):
-        a, _, _ = _series_kernel(x0, lam)
-        d = np.array(_descent(x0, _horner(a, SAMPLE_TIME), x_target))
-        norm2 = float(np.dot(d, d))
-        if not np.isfinite(norm2):
+    if status > 0:
+        if it < n_max:
             raise NotConverged(f"offline_init diverged after {it} iterations", lam, it)
-        if norm2 < tol * tol:
-            return lam
-        # Sign corrected (interface.md section 5): dx_f/dlam ~ -Ts M, so descent on (9)
-        # moves lam by +mu M Q_f (x_f - x_target); the paper's minus sign diverges.
-        lam = lam + mu * d
-    raise NotConverged(f"offline_init: |grad J| >= {tol} after {n_max} iterations", lam, n_max)
+        raise NotConverged(f"offline_init: |grad J| >= {tol} after {n_max} iterations", lam, n_max)
+    return lam
 
 
 class Controller:
     """The online controller (Algorithm 3: input held constant).
 
+    Its attributes are the fields of the C struct: lam, x_prev, u, step_size, started.
     `.lam` is the costate, `.step_size` the gain mu (defaults to STEP_SIZE, tunable).
     A failed step (bad input or non-finite result) raises ValueError and changes nothing.
     """
 
     def __init__(self, lam0=None):
-        self.lam = np.zeros(NX) if lam0 is None else _vector(lam0, NX, "lam0")
-        self.step_size = STEP_SIZE
-        self.x_prev = None
-        self.u = None
-        self.coef = None
-
-    @property
-    def started(self):
-        return self.x_prev is not None
+        _controller_init(self, lam0)
 
     def step(self, x_meas, x_ref):
         """One sample: update lam from the measurement and this instant's reference, and
         return the input to hold for the next Ts."""
-        x = _vector(x_meas, NX, "x_meas")
-        r = _vector(x_ref, NX, "x_ref")
-        # M is evaluated at the previous measurement x_o (the current one on the first call).
-        x_o = self.x_prev if self.x_prev is not None else x
-        # Sign corrected (interface.md section 5): lam <- lam + mu M(x_o) Q_f (x_f - x_ref).
-        lam = self.lam + float(self.step_size) * np.array(_descent(x_o, x, r))
-        coef = None
-        u = np.array(_control(x, lam))
-        if not (np.all(np.isfinite(lam)) and np.all(np.isfinite(u))):
-            raise ValueError("controller step: non-finite result (step_size too large?)")
-        self.lam, self.x_prev, self.u, self.coef = lam, x, u, coef
-        return u.copy()
+        status, u = _controller_step(self, x_meas, x_ref)
+        if status:
+            raise ValueError(f"controller step: {_STEP_CODES[status]}")
+        return u
 
     def input_at(self, t):
         """u(t) over the current sample, t in [0, Ts] (constant: the held input)."""
-        t = _scalar(t, "t")
-        if self.u is None:
+        status, u = _controller_input_at(self, t)
+        if status:
             raise RuntimeError("input_at: no step has been taken yet")
-        return self.u.copy()
+        return u

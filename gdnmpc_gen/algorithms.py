@@ -1,0 +1,170 @@
+"""The paper's algorithms, each written once as IR procedures (ir.Procedure).
+
+interp executes these, the C and Python printers render them, the templates only frame
+them (header, struct, wrappers, docs). An algorithm is a pair (state fields, step
+statements); `attach` adds the controller state and every procedure to a Program.
+
+* Algorithm 3 (``simplified``): lam <- lam + mu M(x_o) Q_f (x - x_ref), u = -R^-1 G~^T(x) lam,
+  held for Ts.
+* Algorithm 2 (``series``): the same update, then the power series of u(t) over the
+  sample from (x, lam); the held input is its mean over [0, Ts], `input_at(t)` the series.
+* Algorithm 1 (``offline_init``): gradient descent on the series map phi(lam) = x(Ts).
+
+The sign of the update is corrected (interface.md section 5): since dx_f/dlam ~ -Ts M,
+grad J ~ -2 Ts M Q_f (x_f - x_ref), so lam moves by +mu d; the paper's "lam - mu grad J"
+pushes the state away from the reference.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from . import ir
+from .ir import (Arg, Assign, Axpy, Break, Call, Choose, Const, Copy, Dot, Field, Fill, Finite, Flag,
+                 Horner, If, Less, Loop, Not, Or, Present, Procedure, Return, Setting, Var)
+
+NX, NU, M1 = ("NX",), ("NU",), ("M1", "NU")
+
+ALGORITHMS = ("simplified", "series")
+
+# Fields every controller has, in struct order; an algorithm appends its own after `u`.
+BASE_STATE = (
+    Field(Var("lam", NX, doc="costate, updated by every step")),
+    Field(Var("x_prev", NX, doc="previous measurement x_o")),
+    Field(Var("u", NU, doc="input returned by the last step")),
+)
+TAIL_STATE = (
+    Field(Var("step_size", (), doc="mu, initialised to the spec's step_size"), tunable=True),
+    Field(Var("started", (), "int", doc="0 until the first successful step")),
+)
+
+STEP_CODES = ((-1, "bad input (NULL or non-finite)"),
+              (-2, "non-finite result (step_size too large?)"))
+
+
+def _simplified_input(series_kernel: str):
+    """Algorithm 3: u = -R^-1 G~^T(x) lam, held for Ts."""
+    locals_ = ()
+    ops = (Call("control", ("x_meas", "lam_new", "u_new")),)
+    return (), locals_, ops, (), (Copy("u", "c.u"),)
+
+
+def _series_input(series_kernel: str):
+    """Algorithm 2: u(t) = sum_k coef[k] t^k over [0, Ts]; hold its mean
+    sum_k coef[k] Ts^k / (k + 1)."""
+    fields = (Field(Var("coef", M1, doc="series of u(t) over the current sample")),)
+    locals_ = (Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("coef", M1))
+    ops = (Call(series_kernel, ("x_meas", "lam_new", "a", "b", "coef")),
+           Horner("u_new", "coef", Setting("sample_time"), mean=True))
+    return fields, locals_, ops, (Copy("c.coef", "coef"),), (Horner("u", "c.coef", "t"),)
+
+
+INPUT_RULES = {"simplified": _simplified_input, "series": _series_input}
+
+
+def state(program: ir.Program) -> tuple[Field, ...]:
+    extra = INPUT_RULES[program.algorithm](program.series.name)[0]
+    return BASE_STATE + extra + TAIL_STATE
+
+
+def controller_init(fields: tuple[Field, ...]) -> Procedure:
+    """lam from lam0 (zeros when NULL/None), every other field zero, step_size the spec's."""
+    body: list = [If(Present("lam0"), (Copy("c.lam", "lam0"),), (Fill("c.lam"),))]
+    for f in fields:
+        v = f.var
+        if v.name == "lam":
+            continue
+        if v.name == "step_size":
+            body.append(Assign("c.step_size", Setting("step_size")))
+        elif v.shape == ():
+            body.append(Assign("c." + v.name, Const(0.0)))
+        else:
+            body.append(Fill("c." + v.name))
+    body.append(Return(0))
+    return Procedure("controller_init", "Start the controller from lam0 (zeros if NULL).",
+                     (Arg(Var("lam0", NX), optional=True),), (), tuple(body), state="write",
+                     codes=((-1, "bad input (NULL or non-finite)"),))
+
+
+def controller_step(program: ir.Program) -> Procedure:
+    _, locals_, input_ops, commit, _ = INPUT_RULES[program.algorithm](program.series.name)
+    body = (
+        # M is evaluated at the previous measurement x_o (the current one on the first call).
+        Choose("x_o", Flag("c.started"), "c.x_prev", "x_meas"),
+        Call("descent", ("x_o", "x_meas", "x_ref", "d")),
+        # lam <- lam + mu M(x_o) Q_f (x_f - x_ref), the sign corrected.
+        Axpy("lam_new", "c.lam", "c.step_size", "d"),
+        *input_ops,
+        If(Not(Finite(("lam_new", "u_new"))), (Return(-2),)),
+        Copy("c.lam", "lam_new"),
+        Copy("c.x_prev", "x_meas"),
+        Copy("c.u", "u_new"),
+        *commit,
+        Assign("c.started", Const(1.0)),
+        Copy("u", "u_new"),
+        Return(0),
+    )
+    return Procedure(
+        "controller_step", "One sample: update lam from the measurement and this instant's "
+        "reference, and return the input to hold for the next Ts.",
+        (Arg(Var("x_meas", NX)), Arg(Var("x_ref", NX)), Arg(Var("u", NU), "out")),
+        (Var("d", NX), Var("lam_new", NX), Var("u_new", NU)) + locals_, body, state="write",
+        codes=STEP_CODES)
+
+
+def controller_input_at(program: ir.Program) -> Procedure:
+    ops = INPUT_RULES[program.algorithm](program.series.name)[4]
+    return Procedure(
+        "controller_input_at", "u(t) for t in [0, Ts] after the last step.",
+        (Arg(Var("t", ())), Arg(Var("u", NU), "out")), (),
+        (If(Not(Flag("c.started")), (Return(-1),)), *ops, Return(0)), state="read",
+        codes=((-1, "no step has been taken yet"),))
+
+
+def offline_init(program: ir.Program) -> Procedure:
+    """Algorithm 1 from lam_start (zeros if absent). 0 converged; 1 not converged (or
+    diverged: the last finite iterate is returned); -1 bad input."""
+    body = (
+        If(Or(Less("tolerance", Const(0.0)), Less("max_iterations", Const(0.0))), (Return(-1),)),
+        If(Present("lam_start"), (Copy("cur", "lam_start"),), (Fill("cur"),)),
+        Assign("status", Const(1.0)),
+        Assign("tol2", "tolerance", "tolerance"),
+        Loop("it", "max_iterations", (
+            Call(program.series.name, ("x0", "cur", "a", "b", "cs")),
+            Horner("x_f", "a", Setting("sample_time")),
+            Call("descent", ("x0", "x_f", "x_target", "d")),
+            Dot("norm2", "d", "d"),
+            If(Not(Finite(("norm2",))), (Break(),)),  # diverged: keep the last finite iterate
+            If(Less("norm2", "tol2"), (Assign("status", Const(0.0)), Break())),
+            Axpy("cur", "cur", "step_size", "d"),
+        )),
+        Copy("lam", "cur"),
+        If(Present("iterations"), (Assign("iterations", "it"),)),
+        If(Flag("status"), (Return(1),)),
+        Return(0),
+    )
+    return Procedure(
+        "offline_init_ex", "Algorithm 1: gradient descent on the series map phi from lam_start (zeros "
+        "if NULL), at most max_iterations updates; *iterations (if not NULL) the updates done. "
+        "Where M(x0) is rank-deficient the part of lam in its null space keeps its start value.",
+        (Arg(Var("x0", NX)), Arg(Var("x_target", NX)), Arg(Var("lam_start", NX), optional=True),
+         Arg(Var("step_size", ())), Arg(Var("tolerance", ())), Arg(Var("max_iterations", (), "long")),
+         Arg(Var("lam", NX), "out"), Arg(Var("iterations", (), "long"), "out", optional=True)),
+        (Var("cur", NX), Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("cs", M1),
+         Var("x_f", NX), Var("d", NX), Var("norm2", ()), Var("tol2", ()), Var("it", (), "long"),
+         Var("status", (), "int")),
+        body, codes=((-1, "bad input"), (1, "not converged (or diverged): lam is the last finite iterate")))
+
+
+def attach(program: ir.Program) -> ir.Program:
+    """The program with its controller state and procedures, each verified."""
+    if program.algorithm not in INPUT_RULES:
+        raise ValueError(f"unknown algorithm {program.algorithm!r}")
+    fields = state(program)
+    with_state = dataclasses.replace(program, state=fields)
+    procs = (controller_init(fields), controller_step(with_state), controller_input_at(with_state),
+             offline_init(with_state))
+    out = dataclasses.replace(with_state, procedures=procs)
+    for p in procs:
+        ir.verify_procedure(out, p)
+    return out

@@ -1,0 +1,87 @@
+"""What the C and Python printers of an `ir.Procedure` share: name resolution (arguments,
+locals, aliases, `c.<field>`), scalar types, and the walk over the statements. A target
+subclasses `ProcPrinter` and says how each statement and condition reads in its language.
+"""
+
+from __future__ import annotations
+
+from .. import ir
+
+
+class ProcPrinter:
+    indent_unit = "    "
+
+    def __init__(self, program: ir.Program, proc: ir.Procedure):
+        self.program, self.proc = program, proc
+        self.vars: dict[str, ir.Var] = {a.var.name: a.var for a in proc.args}
+        self.vars.update({v.name: v for v in proc.locals})
+        self.vars.update({"c." + f.var.name: f.var for f in program.state})
+        self.args = {a.var.name: a for a in proc.args}
+        self.aliases: dict[str, ir.Var] = {}
+        for op in walk(proc.body):
+            if isinstance(op, ir.Choose):
+                self.aliases[op.dst] = self.vars[op.a]
+        self.used = used_names(proc)
+
+    # names and types --------------------------------------------------------------------
+    def var(self, name: str) -> ir.Var:
+        return self.aliases.get(name) or self.vars[name]
+
+    def size(self, name: str) -> int:
+        return self.program.size(self.var(name))
+
+    def dtype(self, op) -> str:
+        if isinstance(op, str):
+            return self.var(op).dtype
+        return "real"
+
+    def is_state(self, name: str) -> bool:
+        return name.startswith("c.")
+
+    def is_out_scalar(self, name: str) -> bool:
+        a = self.args.get(name)
+        return a is not None and a.intent == "out" and a.var.shape == ()
+
+    # the walk ---------------------------------------------------------------------------
+    def lines(self, ops, depth: int = 1) -> list[str]:
+        out: list[str] = []
+        pad = self.indent_unit * depth
+        for op in ops:
+            method = getattr(self, "op_" + type(op).__name__)
+            out += [pad + line for line in method(op, depth)]
+        return out
+
+
+def walk(ops):
+    """Every statement, nested ones included, in program order."""
+    for op in ops:
+        yield op
+        if isinstance(op, ir.If):
+            yield from walk(op.then)
+            yield from walk(op.orelse)
+        elif isinstance(op, ir.Loop):
+            yield from walk(op.body)
+
+
+def _cond_names(c) -> list[str]:
+    return [n for n, _ in ir._cond_names(c)]
+
+
+def used_names(proc: ir.Procedure) -> set[str]:
+    """Every name a statement or condition of the body reads or writes."""
+    names: set[str] = set()
+    for op in walk(proc.body):
+        for f in ("dst", "a", "b", "src", "coef", "t", "alpha", "value", "factor", "lo", "hi",
+                  "x", "A", "status", "counter", "count"):
+            v = getattr(op, f, None)
+            if isinstance(v, str):
+                names.add(v)
+        if isinstance(op, ir.Call):
+            names.update(op.args)
+        if isinstance(op, (ir.If, ir.Choose)):
+            names.update(_cond_names(op.cond))
+    return names
+
+
+def needs(proc: ir.Procedure, *kinds: type) -> bool:
+    return any(isinstance(op, kinds) for op in walk(proc.body))

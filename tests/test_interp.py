@@ -1,0 +1,205 @@
+"""interp's procedures (the controller algorithms as IR) against closed forms.
+
+interp is the reference the C and Python controllers are tested against
+(tests/test_emit_c.py, test_emit_python.py), so here it is checked against references
+that share nothing with the IR: matrix formulas for the linear fixture, the hand-derived
+formulas of the damped fixture (tests/ir_fixtures.py docstring), numpy.linalg.solve.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from gdnmpc_gen import compiler, emit, interp, ir
+from gdnmpc_gen.emit import cbuild
+from ir_fixtures import PROGRAMS, assert_close, linear_matrices, load_module
+
+
+def _linear():
+    A, B, q, r, qf = linear_matrices()
+    Rinv = np.diag(1.0 / r)
+    M = B @ Rinv @ B.T
+    H = np.block([[A, -M], [-np.diag(q), -A.T]])
+    return A, B, q, r, qf, Rinv, M, H
+
+
+def _series_coefs(H, z0, order):
+    """z_k = H^k z0 / k!: the Taylor coefficients of z' = H z."""
+    out, zk = [], np.array(z0, dtype=float)
+    for k in range(order + 1):
+        out.append(zk / math.factorial(k))
+        zk = H @ zk
+    return np.array(out)
+
+
+def _sequence(nx, n=40, seed=11):
+    rng = np.random.default_rng(seed)
+    return rng.uniform(-0.5, 0.5, (n, nx)), rng.uniform(-0.5, 0.5, (n, nx)), rng.uniform(-0.3, 0.3, nx)
+
+
+def test_simplified_step_is_integral_action_in_closed_form():
+    """Algorithm 3 on a linear plant: lam_k = lam_{k-1} + mu M Q_f (x_k - r_k), u_k = -R^-1 B^T lam_k."""
+    P = PROGRAMS["linear3_simple"]()
+    _, B, _, _, qf, Rinv, M, _ = _linear()
+    xs, rs, lam0 = _sequence(3)
+    ctl = interp.Controller(P, lam0)
+    lam = lam0.copy()
+    for x, r in zip(xs, rs):
+        lam = lam + P.step_size * M @ np.diag(qf) @ (x - r)
+        code, u = ctl.step(x, r)
+        assert code == 0
+        assert_close(ctl.lam, lam, 1e-13, "lam")
+        assert_close(u, -Rinv @ B.T @ lam, 1e-13, "u")
+        assert_close(ctl.input_at(0.7 * P.sample_time)[1], u, 0.0, "held input")
+
+
+def test_series_step_holds_the_mean_of_the_closed_form_input():
+    """Algorithm 2: u(t) = -R^-1 B^T lam(t) with (x, lam) from the matrix exponential series;
+    the held input is sum_k c_k Ts^k / (k+1), input_at(t) = sum_k c_k t^k."""
+    P = PROGRAMS["linear3"]()
+    _, B, _, _, qf, Rinv, M, H = _linear()
+    xs, rs, lam0 = _sequence(3)
+    ctl = interp.Controller(P, lam0)
+    lam, Ts = lam0.copy(), P.sample_time
+    for x, r in zip(xs, rs):
+        lam = lam + P.step_size * M @ np.diag(qf) @ (x - r)
+        z = _series_coefs(H, np.r_[x, lam], P.series_order)
+        c = (-Rinv @ B.T @ z[:, 3:].T).T
+        code, u = ctl.step(x, r)
+        assert code == 0
+        assert_close(u, sum(c[k] * Ts ** k / (k + 1) for k in range(len(c))), 1e-13, "zoh mean")
+        t = 0.4 * Ts
+        assert_close(ctl.input_at(t)[1], sum(c[k] * t ** k for k in range(len(c))), 1e-13, "u(t)")
+
+
+def test_step_evaluates_M_at_the_previous_measurement():
+    """Damped fixture by hand: d = (0, g(x_o)^2 (x1 - r1)), g = 1 + 0.2 x_o0, u = -0.5 g(x) lam1;
+    x_o is the previous measurement (the current one first)."""
+    P = PROGRAMS["damped"]()
+    xs, rs, lam0 = _sequence(2, n=10)
+    ctl = interp.Controller(P, lam0)
+    lam, prev = lam0.copy(), None
+    for x, r in zip(xs, rs):
+        xo = x if prev is None else prev
+        g_o = 1.0 + 0.2 * xo[0]
+        lam = lam + P.step_size * np.array([0.0, g_o ** 2 * (x[1] - r[1])])
+        code, u = ctl.step(x, r)
+        assert code == 0
+        assert_close(ctl.lam, lam, 1e-13, "lam")
+        assert_close(u, [-0.5 * (1.0 + 0.2 * x[0]) * lam[1]], 1e-13, "u")
+        prev = x
+
+
+def test_failed_steps_leave_the_state_unchanged():
+    P = PROGRAMS["damped_series"]()
+    ctl = interp.Controller(P)
+    assert ctl.input_at(0.0)[0] == -1  # nothing to hold before the first step
+    assert ctl.step([0.1, 0.2], [0.0, 0.0])[0] == 0
+    saved = {k: np.array(v, copy=True) for k, v in ctl.state.items()}
+    assert ctl.step([np.nan, 0.0], [0.0, 0.0])[0] == -1
+    assert ctl.step([0.0, 0.0], [np.inf, 0.0])[0] == -1
+    ctl.state["step_size"] = float("nan")
+    saved["step_size"] = np.array(float("nan"))
+    assert ctl.step([0.1, 0.2], [0.0, 0.0])[0] == -2
+    for k, v in saved.items():
+        np.testing.assert_array_equal(ctl.state[k], v)
+    with pytest.raises(ValueError):
+        interp.Controller(P, [np.nan, 0.0])
+
+
+def test_offline_init_is_the_matrix_iteration():
+    """Algorithm 1 on the linear fixture: phi(lam) = E_x x0 + E_l lam with E from the
+    truncated exponential series, so lam_{j+1} = lam_j + mu W (phi(lam_j) - target),
+    W = M Q_f, stopping at |W (phi - target)| < tol."""
+    P = PROGRAMS["linear3"]()
+    *_, qf, _, M, H = _linear()
+    Ts, n = P.sample_time, 3
+    E = sum(np.linalg.matrix_power(H * Ts, k) / math.factorial(k) for k in range(P.series_order + 1))
+    Ex, El = E[:n, :n], E[:n, n:]
+    W = M @ np.diag(qf)
+    x0 = np.array([0.2, -0.1, 0.3])
+    target = Ex @ x0 + El @ np.array([0.5, -0.8, 0.4])
+    for tol, cap in ((1e-9, 5000), (1e-9, 2), (0.0, 3)):
+        lam, it, ok = np.zeros(n), 0, False
+        while it < cap:
+            d = W @ (Ex @ x0 + El @ lam - target)
+            if np.dot(d, d) < tol * tol:
+                ok = True
+                break
+            lam = lam + P.step_size * d
+            it += 1
+        status, got, iters = interp.offline_init(P, x0, target, None, P.step_size, tol, cap)
+        assert (status, iters) == (0 if ok else 1, it)
+        assert_close(got, lam, 1e-10, "lam")
+    assert interp.offline_init(P, x0, target, None, 1.0, -1.0, 3)[0] == -1
+    assert interp.offline_init(P, x0, [np.nan] * 3, None, 1.0, 1e-9, 3)[0] == -1
+    status, lam, it = interp.offline_init(P, x0, target, None, 1e200, 1e-12, 50)
+    assert status == 1 and it < 50 and np.all(np.isfinite(lam))  # diverged: last finite iterate
+
+
+# ---------------------------------------------------------------------------------------
+# Solve and Clamp: not used by Algorithms 1-3 yet (Newton will), checked in all three
+
+
+def _solve_program():
+    """linear3 with one more procedure: x = clamp(A^-1 b, lo, hi), status 1 when singular."""
+    P = PROGRAMS["linear3"]()
+    proc = ir.Procedure(
+        "solve_demo", "x = clamp(A^-1 b, lo, hi).",
+        (ir.Arg(ir.Var("A", ("NX", "NX"))), ir.Arg(ir.Var("b", ("NX",))), ir.Arg(ir.Var("lo", ("NX",))),
+         ir.Arg(ir.Var("hi", ("NX",))), ir.Arg(ir.Var("x", ("NX",)), "out")),
+        (ir.Var("st", (), "int"),),
+        (ir.Solve("x", "A", "b", "st"), ir.If(ir.Flag("st"), (ir.Return(1),)),
+         ir.Clamp("x", "lo", "hi"), ir.Return(0)))
+    out = dataclasses.replace(P, procedures=P.procedures + (proc,))
+    ir.verify_procedure(out, proc)
+    return out
+
+
+CASES = [
+    (np.array([[0.0, 2.0, 1.0], [1.0, -1.0, 0.5], [3.0, 0.2, -2.0]]), np.array([1.0, -2.0, 0.5])),  # needs pivoting
+    (np.array([[4.0, 1.0, 0.0], [1.0, 3.0, 1.0], [0.0, 1.0, 2.0]]), np.array([0.3, 0.1, -0.7])),
+]
+
+
+def test_solve_and_clamp_in_interp_c_and_python(tmp_path):
+    P = _solve_program()
+    compiler.write_atomic(emit.render(P), tmp_path / "o")
+    mod = load_module(tmp_path / "o" / "python" / f"{P.name}.py")
+    lib = cbuild.build_shared(tmp_path / "o" / "c", P.name, workdir=tmp_path / "w")
+    fn = lib[f"{P.name}_solve_demo"]
+    fn.restype = ctypes.c_int
+    dp = ctypes.POINTER(ctypes.c_double)
+
+    def c_call(A, b, lo, hi):
+        arrs = [np.ascontiguousarray(v, dtype=float).reshape(-1) for v in (A, b, lo, hi)]
+        x = np.zeros(3)
+        rc = fn(*[a.ctypes.data_as(dp) for a in arrs], x.ctypes.data_as(dp))
+        return rc, x
+
+    big = np.full(3, 1e9)
+    for A, b in CASES:
+        want = np.linalg.solve(A, b)
+        code, out = interp.run_procedure(P, "solve_demo", A=A, b=b, lo=-big, hi=big)
+        assert code == 0
+        assert_close(out["x"], want, 1e-14, "interp solve")
+        rc, x = c_call(A, b, -big, big)
+        assert rc == 0
+        assert_close(x, want, 1e-14, "C solve")
+        rc, x = mod._solve_demo(A, b, -big, big)
+        assert rc == 0
+        assert_close(x, want, 1e-14, "Python solve")
+        lo, hi = np.full(3, -0.1), np.full(3, 0.1)
+        clipped = np.clip(want, lo, hi)
+        assert_close(interp.run_procedure(P, "solve_demo", A=A, b=b, lo=lo, hi=hi)[1]["x"], clipped, 1e-14)
+        assert_close(c_call(A, b, lo, hi)[1], clipped, 1e-14, "C clamp")
+        assert_close(mod._solve_demo(A, b, lo, hi)[1], clipped, 1e-14, "Python clamp")
+    singular = np.array([[1.0, 2.0, 3.0], [2.0, 4.0, 6.0], [0.0, 1.0, 1.0]])
+    assert interp.run_procedure(P, "solve_demo", A=singular, b=np.ones(3), lo=-big, hi=big)[0] == 1
+    assert c_call(singular, np.ones(3), -big, big)[0] == 1
+    assert mod._solve_demo(singular, np.ones(3), -big, big)[0] == 1
