@@ -49,6 +49,8 @@ def run_series(kernel: ir.SeriesKernel, *init, **named) -> dict[str, np.ndarray]
     for v in kernel.series:
         outs[v.coef][0] = np.asarray(given[v.init], dtype=float).reshape(-1)
         states[v.name] = outs[v.coef]
+    for g in kernel.given:
+        states[g.name] = np.asarray(given[g.init], dtype=float).reshape(M + 1, g.size)
     temps = np.zeros((kernel.ntemps, M + 1))
 
     def coeffs(op: ir.Operand) -> np.ndarray:

@@ -127,11 +127,18 @@ class SeriesKernel:
     body: tuple[Stmt, ...]
     final: tuple[Stmt, ...]
     ntemps: int
+    given: tuple[SeriesVar, ...] = ()
 
     def stored(self) -> tuple[Tensor, ...]:
         """Outputs written by Store (not the coefficient arrays of a series)."""
         own = {v.coef for v in self.series}
         return tuple(t for t in self.outputs if t.name not in own)
+
+    def operands(self) -> dict[str, tuple[str, int]]:
+        """Series name -> (array holding its coefficients, width): integrated and given."""
+        out = {v.name: (v.coef, v.size) for v in self.series}
+        out.update({g.name: (g.init, g.size) for g in self.given})
+        return out
 
 
 def pmp_series(name: str, doc: str, order: int, nx: int, nu: int, body, final, ntemps) -> SeriesKernel:
@@ -448,7 +455,10 @@ def verify(kernel: Kernel | SeriesKernel) -> None:
                 raise ValueError(f"{kernel.name}: series {v.name}: input {v.init} must be ({v.size},)")
             if declared_out.get(v.coef) is None or declared_out[v.coef].shape != (m1, v.size):
                 raise ValueError(f"{kernel.name}: series {v.name}: output {v.coef} must be ({m1}, {v.size})")
-        inputs = {v.name: v.size for v in kernel.series}
+        for g in kernel.given:
+            if declared_in.get(g.init) is None or declared_in[g.init].shape != (m1, g.size):
+                raise ValueError(f"{kernel.name}: given series {g.name}: input {g.init} must be ({m1}, {g.size})")
+        inputs = {v.name: v.size for v in kernel.series + kernel.given}
         outputs = {}
         for t in kernel.stored():
             if len(t.shape) != 2 or t.shape[0] != m1:

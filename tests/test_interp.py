@@ -203,3 +203,87 @@ def test_solve_and_clamp_in_interp_c_and_python(tmp_path):
     assert interp.run_procedure(P, "solve_demo", A=singular, b=np.ones(3), lo=-big, hi=big)[0] == 1
     assert c_call(singular, np.ones(3), -big, big)[0] == 1
     assert mod._solve_demo(singular, np.ones(3), -big, big)[0] == 1
+
+
+# ---------------------------------------------------------------------------------------
+# A kernel of forward sensitivities is just another kernel (issue 10 builds on this)
+
+
+def _damped_sensitivity_program():
+    """damped + `sens`: the tangent of its PMP recurrences along (dx0, dl0), reading the
+    primal series a, b as given series. Differentiated by hand from the fixture's
+    equations (tests/ir_fixtures.py): g = 1 + 0.2 x0, u = -0.5 g lam1,
+    du = -0.5 (0.2 dx0 lam1 + g dl1);
+    d(xdot1) = -dx0 - 0.5 dx1 + 0.2 x0 dx0 + 0.2 dx0 u + g du;
+    d(lamdot0) = -dx0 + dl1 - 0.2 (dx0 lam1 + x0 dl1) + 0.1 (0.2 dx0 lam1^2 + 2 g lam1 dl1);
+    d(lamdot1) = -dx1 - dl0 + 0.5 dl1."""
+    from gdnmpc_gen.ir import Elem, Lin, Mul, Rate, SeriesKernel, SeriesVar, Store, Temp as T, Tensor
+    P = PROGRAMS["damped_series"]()
+    m1 = P.series_order + 1
+    x, lam = (lambda i: Elem("x", i)), (lambda i: Elem("lam", i))
+    dx, dl = (lambda i: Elem("dx", i)), (lambda i: Elem("dl", i))
+    body = (
+        Lin(0, 1.0, ((0.2, x(0)),)), Mul(1, T(0), lam(1)), Lin(2, 0.0, ((-0.5, T(1)),)),
+        Mul(3, dx(0), lam(1)), Mul(4, T(0), dl(1)), Lin(5, 0.0, ((-0.1, T(3)), (-0.5, T(4)))),
+        Store("dc", 0, T(5)),
+        Rate("dx", 0, dx(1)),
+        Mul(6, x(0), dx(0)), Mul(7, dx(0), T(2)), Mul(8, T(0), T(5)),
+        Lin(9, 0.0, ((-1.0, dx(0)), (-0.5, dx(1)), (0.2, T(6)), (0.2, T(7)), (1.0, T(8)))),
+        Rate("dx", 1, T(9)),
+        Mul(10, x(0), dl(1)), Mul(11, T(3), lam(1)), Mul(12, T(1), dl(1)),
+        Lin(13, 0.0, ((-1.0, dx(0)), (1.0, dl(1)), (-0.2, T(3)), (-0.2, T(10)), (0.02, T(11)), (0.2, T(12)))),
+        Rate("dl", 0, T(13)),
+        Lin(14, 0.0, ((-1.0, dx(1)), (-1.0, dl(0)), (0.5, dl(1)))),
+        Rate("dl", 1, T(14)),
+    )
+    final = tuple(body[i] for i in (0, 3, 4, 5, 6))
+    sens = SeriesKernel(
+        "sens", "Forward sensitivities of the damped fixture's series along (dx0, dl0).",
+        P.series_order,
+        inputs=(Tensor("a", (m1, 2)), Tensor("b", (m1, 2)), Tensor("dx0", (2,)), Tensor("dl0", (2,))),
+        outputs=(Tensor("da", (m1, 2)), Tensor("db", (m1, 2)), Tensor("dc", (m1, 1))),
+        series=(SeriesVar("dx", "dx0", "da", 2), SeriesVar("dl", "dl0", "db", 2)),
+        given=(SeriesVar("x", "a", "a", 2), SeriesVar("lam", "b", "b", 2)),
+        body=body, final=final, ntemps=15)
+    ir.verify(sens)
+    V = lambda n, shape=("NX",): ir.Var(n, shape)  # noqa: E731
+    proc = ir.Procedure(
+        "sensitivity", "Series of x, lam and their tangent along (v_x, v_l).",
+        (ir.Arg(V("x0")), ir.Arg(V("lam0")), ir.Arg(V("v_x")), ir.Arg(V("v_l")),
+         ir.Arg(V("da", ("M1", "NX")), "out"), ir.Arg(V("db", ("M1", "NX")), "out"),
+         ir.Arg(V("dc", ("M1", "NU")), "out")),
+        (V("a", ("M1", "NX")), V("b", ("M1", "NX")), V("c", ("M1", "NU"))),
+        (ir.Call(P.series.name, ("x0", "lam0", "a", "b", "c")),
+         ir.Call("sens", ("a", "b", "v_x", "v_l", "da", "db", "dc")), ir.Return(0)))
+    out = dataclasses.replace(P, kernels=P.kernels + (sens,), procedures=P.procedures + (proc,))
+    ir.verify_procedure(out, proc)
+    return out
+
+
+def test_sensitivity_kernel_matches_finite_differences_in_interp_c_and_python(tmp_path):
+    P = _damped_sensitivity_program()
+    compiler.write_atomic(emit.render(P), tmp_path / "o")
+    mod = load_module(tmp_path / "o" / "python" / f"{P.name}.py")
+    lib = cbuild.build_shared(tmp_path / "o" / "c", P.name, workdir=tmp_path / "w")
+    fn = lib[f"{P.name}_sensitivity"]
+    fn.restype = ctypes.c_int
+    dp = ctypes.POINTER(ctypes.c_double)
+    m1 = P.series_order + 1
+    x0, lam0, h = np.array([0.3, -0.2]), np.array([0.5, -0.7]), 1e-6
+    for vx, vl in (([1.0, 0.0], [0.0, 0.0]), ([0.0, 0.0], [0.0, 1.0]), ([0.3, -0.4], [0.7, 0.2])):
+        vx, vl = np.array(vx), np.array(vl)
+        plus = interp.run_series(P.series, x0 + h * vx, lam0 + h * vl)
+        minus = interp.run_series(P.series, x0 - h * vx, lam0 - h * vl)
+        fd = {k: (plus[k] - minus[k]) / (2 * h) for k in ("a", "b", "c")}
+        code, out = interp.run_procedure(P, "sensitivity", x0=x0, lam0=lam0, v_x=vx, v_l=vl)
+        assert code == 0
+        for k, d in (("a", "da"), ("b", "db"), ("c", "dc")):
+            assert_close(out[d].reshape(fd[k].shape), fd[k], 1e-7, f"interp {d}")
+        ins = [np.ascontiguousarray(v, dtype=float) for v in (x0, lam0, vx, vl)]
+        da, db, dc = np.zeros(m1 * 2), np.zeros(m1 * 2), np.zeros(m1)
+        assert fn(*[a.ctypes.data_as(dp) for a in ins + [da, db, dc]]) == 0
+        rc, pda, pdb, pdc = mod._sensitivity(x0, lam0, vx, vl)
+        assert rc == 0
+        for got_c, got_py, d in ((da, pda, "da"), (db, pdb, "db"), (dc, pdc, "dc")):
+            assert_close(got_c, out[d], 1e-12, f"C {d}")
+            assert_close(np.reshape(got_py, -1), out[d], 1e-12, f"Python {d}")

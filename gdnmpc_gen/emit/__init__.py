@@ -160,6 +160,15 @@ EXPECTED_KERNELS = {
 }
 
 
+def called_series(program: ir.Program) -> list[ir.SeriesKernel]:
+    """The PMP series kernel (the API's series functions wrap it) and every other series
+    kernel a procedure calls (they are static in C: an uncalled one would be a warning)."""
+    from .proc import walk
+    called = {op.kernel for proc in program.procedures for op in walk(proc.body) if isinstance(op, ir.Call)}
+    return [program.series] + [k for k in program.kernels
+                               if isinstance(k, ir.SeriesKernel) and k.name in called]
+
+
 def check_program(program: ir.Program) -> None:
     """The generated API fixes kernel names and signatures; refuse anything else early."""
     for name, (ins, outs) in EXPECTED_KERNELS.items():
@@ -183,6 +192,11 @@ def check_program(program: ir.Program) -> None:
         ir.verify(s)
     except ValueError as e:
         raise EmitError(f"malformed IR: {e}") from e
+    for k in program.kernels:
+        try:
+            ir.verify(k)
+        except ValueError as e:
+            raise EmitError(f"malformed IR: {e}") from e
     names = {p.name for p in program.procedures}
     for need in ("controller_init", "controller_step", "controller_input_at", "offline_init_ex"):
         if need not in names:

@@ -12,7 +12,7 @@ import numpy as np
 
 from .. import interp, ir
 from ..errors import EmitError
-from . import Target, c_comment, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
+from . import Target, called_series, c_comment, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
 from .proc import ProcPrinter, walk
 
 
@@ -73,9 +73,10 @@ class CPrinter:
     def _sop(self, k: ir.SeriesKernel, op: ir.Operand, idx: str) -> str:
         if isinstance(op, ir.Temp):
             return f"s[{op.id}][{idx}]"
-        for v in k.series:
-            if isinstance(op, ir.Elem) and op.arg == v.name:
-                return f"{v.coef}[({idx}) * {v.size} + {op.index}]"
+        arrays = k.operands()
+        if isinstance(op, ir.Elem) and op.arg in arrays:
+            arr, width = arrays[op.arg]
+            return f"{arr}[({idx}) * {width} + {op.index}]"
         raise EmitError(f"series kernel: operand {op} (constants belong in Lin.const, "
                         "operands are the declared series)")
 
@@ -468,7 +469,8 @@ def golden(program: ir.Program, samples: int = 3) -> dict:
 def context(program: ir.Program) -> dict:
     pr = CPrinter(program)
     return dict(program=program, pr=pr, p=pr.p, P=pr.P, real=pr.real, header=header_lines(program),
-                kernels=[program.kernel(n) for n in ("F", "G", "M", "control", "descent")],
+                kernels=[k for k in program.kernels if isinstance(k, ir.Kernel)],
+                series_kernels=called_series(program),
                 procedures=pr.procedures(), golden=golden(program),
                 ntemps=max(1, program.series.ntemps))
 

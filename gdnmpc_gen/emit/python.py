@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from .. import ir
 from ..errors import EmitError
-from . import Target, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
+from . import Target, called_series, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
 from .proc import ProcPrinter, walk
 
 
@@ -62,9 +62,9 @@ class PyPrinter:
     def _sop(self, k: ir.SeriesKernel, op: ir.Operand, idx: str) -> str:
         if isinstance(op, ir.Temp):
             return f"s[{op.id}, {idx}]"
-        for v in k.series:
-            if isinstance(op, ir.Elem) and op.arg == v.name:
-                return f"{v.coef}[{idx}, {op.index}]"
+        arrays = k.operands()
+        if isinstance(op, ir.Elem) and op.arg in arrays:
+            return f"{arrays[op.arg][0]}[{idx}, {op.index}]"
         raise EmitError(f"series kernel: operand {op} (constants belong in Lin.const, "
                         "operands are the declared series)")
 
@@ -96,6 +96,7 @@ class PyPrinter:
         lines += [f"    {t.name} = np.zeros({t.shape!r})" for t in k.outputs]
         lines.append(f"    s = np.zeros(({max(1, k.ntemps)}, {k.order + 1}))")
         lines += [f"    {v.coef}[0] = {v.init}" for v in k.series]
+        lines += [f"    {g.init} = np.reshape({g.init}, ({k.order + 1}, {g.size}))" for g in k.given]
         lines += [f"    for k in range({k.order + 1}):", self.series_stmts(k, first, "        "),
                   f"        if k == {k.order}:", "            break", self.series_stmts(k, rest, "        ")]
         lines.append(f"    return {', '.join(t.name for t in k.outputs)}")
@@ -251,7 +252,8 @@ class PyProc(ProcPrinter):
 def context(program: ir.Program) -> dict:
     pr = PyPrinter(program)
     return dict(program=program, pr=pr, header=header_lines(program),
-                kernels=[program.kernel(n) for n in ("F", "G", "M", "control", "descent")],
+                kernels=[k for k in program.kernels if isinstance(k, ir.Kernel)],
+                series_kernels=called_series(program),
                 procedures=pr.procedures(), needs_solve=any(
                     isinstance(op, ir.Solve) for p in program.procedures for op in walk(p.body)),
                 x_bar=tuple(program.x_bar) if program.x_bar else (0.0,) * program.nx)
