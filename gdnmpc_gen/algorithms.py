@@ -20,7 +20,7 @@ from __future__ import annotations
 import dataclasses
 
 from . import ir
-from .ir import (Arg, Assign, Axpy, Break, Call, Choose, Const, Copy, Dot, Field, Fill, Finite, Flag,
+from .ir import (SPD, Arg, Assign, Axpy, Break, Call, Choose, Const, Copy, Dot, Field, Fill, Finite, Flag,
                  Horner, If, Less, Loop, Not, Or, Present, Procedure, Return, Setting, Var)
 
 NX, NU, M1 = ("NX",), ("NU",), ("M1", "NU")
@@ -42,19 +42,31 @@ STEP_CODES = ((-1, "bad input (NULL or non-finite)"),
               (-2, "non-finite result (step_size too large?)"))
 
 
-def _simplified_input(series_kernel: str):
+def call(program: ir.Program, kernel: str, *args: str, theta: str = "c.theta") -> Call:
+    """Call `kernel` with `args` (its declared inputs, then outputs, in order), passing
+    `theta` where the kernel declares the runtime-parameter coefficients."""
+    k = program.kernel(kernel)
+    slots = [t.name == "theta" for t in k.inputs] + [False] * len(k.outputs)
+    given = iter(args)
+    full = tuple(theta if is_theta else next(given) for is_theta in slots)
+    if next(given, None) is not None:
+        raise ValueError(f"{kernel}: too many arguments")
+    return Call(kernel, full)
+
+
+def _simplified_input(program: ir.Program):
     """Algorithm 3: u = -R^-1 G~^T(x) lam, held for Ts."""
     locals_ = ()
-    ops = (Call("control", ("x_meas", "lam_new", "u_new")),)
+    ops = (call(program, "control", "x_meas", "lam_new", "u_new"),)
     return (), locals_, ops, (), (Copy("u", "c.u"),)
 
 
-def _series_input(series_kernel: str):
+def _series_input(program: ir.Program):
     """Algorithm 2: u(t) = sum_k coef[k] t^k over [0, Ts]; hold its mean
     sum_k coef[k] Ts^k / (k + 1)."""
     fields = (Field(Var("coef", M1, doc="series of u(t) over the current sample")),)
     locals_ = (Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("coef", M1))
-    ops = (Call(series_kernel, ("x_meas", "lam_new", "a", "b", "coef")),
+    ops = (call(program, program.series.name, "x_meas", "lam_new", "a", "b", "coef"),
            Horner("u_new", "coef", Setting("sample_time"), mean=True))
     return fields, locals_, ops, (Copy("c.coef", "coef"),), (Horner("u", "c.coef", "t"),)
 
@@ -62,17 +74,30 @@ def _series_input(series_kernel: str):
 INPUT_RULES = {"simplified": _simplified_input, "series": _series_input}
 
 
+PARAMETER_STATE = (
+    Field(Var("p", ("NP",), doc="runtime parameters (PARAMETER_NAMES order); set_parameters")),
+    Field(Var("theta", ("NTH",), doc="coefficients that depend on them, computed when they are set")),
+)
+
+
 def state(program: ir.Program) -> tuple[Field, ...]:
-    extra = INPUT_RULES[program.algorithm](program.series.name)[0]
-    return BASE_STATE + extra + TAIL_STATE
+    extra = INPUT_RULES[program.algorithm](program)[0]
+    return BASE_STATE + extra + TAIL_STATE + (PARAMETER_STATE if program.parameters else ())
 
 
-def controller_init(fields: tuple[Field, ...]) -> Procedure:
-    """lam from lam0 (zeros when NULL/None), every other field zero, step_size the spec's."""
+def controller_init(program: ir.Program, fields: tuple[Field, ...]) -> Procedure:
+    """lam from lam0 (zeros when NULL/None), every other field zero, step_size the spec's,
+    runtime parameters the spec's values and theta computed from them."""
     body: list = [If(Present("lam0"), (Copy("c.lam", "lam0"),), (Fill("c.lam"),))]
+    locals_: tuple = ()
     for f in fields:
         v = f.var
-        if v.name == "lam":
+        if v.name in ("lam", "theta"):
+            continue
+        if v.name == "p":
+            body += [Fill("c.p", values=tuple(val for _, val in program.parameters)),
+                     call(program, "parameters", "c.p", "c.theta", "r")]
+            locals_ = (Var("r", ("NU", "NU")),)
             continue
         if v.name == "step_size":
             body.append(Assign("c.step_size", Setting("step_size")))
@@ -82,16 +107,16 @@ def controller_init(fields: tuple[Field, ...]) -> Procedure:
             body.append(Fill("c." + v.name))
     body.append(Return(0))
     return Procedure("controller_init", "Start the controller from lam0 (zeros if NULL).",
-                     (Arg(Var("lam0", NX), optional=True),), (), tuple(body), state="write",
+                     (Arg(Var("lam0", NX), optional=True),), locals_, tuple(body), state="write",
                      codes=((-1, "bad input (NULL or non-finite)"),))
 
 
 def controller_step(program: ir.Program) -> Procedure:
-    _, locals_, input_ops, commit, _ = INPUT_RULES[program.algorithm](program.series.name)
+    _, locals_, input_ops, commit, _ = INPUT_RULES[program.algorithm](program)
     body = (
         # M is evaluated at the previous measurement x_o (the current one on the first call).
         Choose("x_o", Flag("c.started"), "c.x_prev", "x_meas"),
-        Call("descent", ("x_o", "x_meas", "x_ref", "d")),
+        call(program, "descent", "x_o", "x_meas", "x_ref", "d"),
         # lam <- lam + mu M(x_o) Q_f (x_f - x_ref), the sign corrected.
         Axpy("lam_new", "c.lam", "c.step_size", "d"),
         *input_ops,
@@ -113,7 +138,7 @@ def controller_step(program: ir.Program) -> Procedure:
 
 
 def controller_input_at(program: ir.Program) -> Procedure:
-    ops = INPUT_RULES[program.algorithm](program.series.name)[4]
+    ops = INPUT_RULES[program.algorithm](program)[4]
     return Procedure(
         "controller_input_at", "u(t) for t in [0, Ts] after the last step.",
         (Arg(Var("t", ())), Arg(Var("u", NU), "out")), (),
@@ -124,15 +149,22 @@ def controller_input_at(program: ir.Program) -> Procedure:
 def offline_init(program: ir.Program) -> Procedure:
     """Algorithm 1 from lam_start (zeros if absent). 0 converged; 1 not converged (or
     diverged: the last finite iterate is returned); -1 bad input."""
+    theta: tuple = ()
+    extra: tuple = ()
+    if program.parameters:  # at the spec's values
+        theta = (Fill("pv", values=tuple(v for _, v in program.parameters)),
+                 call(program, "parameters", "pv", "theta", "r"))
+        extra = (Var("pv", ("NP",)), Var("theta", ("NTH",)), Var("r", ("NU", "NU")))
     body = (
         If(Or(Less("tolerance", Const(0.0)), Less("max_iterations", Const(0.0))), (Return(-1),)),
+        *theta,
         If(Present("lam_start"), (Copy("cur", "lam_start"),), (Fill("cur"),)),
         Assign("status", Const(1.0)),
         Assign("tol2", "tolerance", "tolerance"),
         Loop("it", "max_iterations", (
-            Call(program.series.name, ("x0", "cur", "a", "b", "cs")),
+            call(program, program.series.name, "x0", "cur", "a", "b", "cs", theta="theta"),
             Horner("x_f", "a", Setting("sample_time")),
-            Call("descent", ("x0", "x_f", "x_target", "d")),
+            call(program, "descent", "x0", "x_f", "x_target", "d", theta="theta"),
             Dot("norm2", "d", "d"),
             If(Not(Finite(("norm2",))), (Break(),)),  # diverged: keep the last finite iterate
             If(Less("norm2", "tol2"), (Assign("status", Const(0.0)), Break())),
@@ -152,8 +184,25 @@ def offline_init(program: ir.Program) -> Procedure:
          Arg(Var("lam", NX), "out"), Arg(Var("iterations", (), "long"), "out", optional=True)),
         (Var("cur", NX), Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("cs", M1),
          Var("x_f", NX), Var("d", NX), Var("norm2", ()), Var("tol2", ()), Var("it", (), "long"),
-         Var("status", (), "int")),
+         Var("status", (), "int")) + extra,
         body, codes=((-1, "bad input"), (1, "not converged (or diverged): lam is the last finite iterate")))
+
+
+def set_parameters(program: ir.Program) -> Procedure:
+    """New runtime parameters: theta recomputed from them, nothing else; the controller is
+    unchanged unless R stays positive definite and every coefficient finite."""
+    return Procedure(
+        "controller_set_parameters", "Set the runtime parameters p (PARAMETER_NAMES order) and "
+        "recompute the coefficients that depend on them.",
+        (Arg(Var("p", ("NP",))),), (Var("theta", ("NTH",)), Var("r", ("NU", "NU")), Var("st", (), "int")),
+        (call(program, "parameters", "p", "theta", "r"),
+         SPD("r", "st"),
+         If(Flag("st"), (Return(-2),)),
+         If(Not(Finite(("theta",))), (Return(-3),)),
+         Copy("c.p", "p"), Copy("c.theta", "theta"), Return(0)),
+        state="write",
+        codes=((-1, "bad input (NULL or non-finite)"), (-2, "R is not symmetric positive definite"),
+               (-3, "a coefficient is not finite")))
 
 
 def attach(program: ir.Program) -> ir.Program:
@@ -162,8 +211,10 @@ def attach(program: ir.Program) -> ir.Program:
         raise ValueError(f"unknown algorithm {program.algorithm!r}")
     fields = state(program)
     with_state = dataclasses.replace(program, state=fields)
-    procs = (controller_init(fields), controller_step(with_state), controller_input_at(with_state),
-             offline_init(with_state))
+    procs = (controller_init(with_state, fields), controller_step(with_state),
+             controller_input_at(with_state), offline_init(with_state))
+    if program.parameters:
+        procs += (set_parameters(with_state),)
     out = dataclasses.replace(with_state, procedures=procs)
     for p in procs:
         ir.verify_procedure(out, p)

@@ -28,9 +28,11 @@ class Builder:
     constant series (a Lin with no terms), because Cauchy products act on series.
     """
 
-    def __init__(self, leaves: dict[sp.Symbol, ir.Operand], *, series: bool = False):
+    def __init__(self, leaves: dict[sp.Symbol, ir.Operand], *, series: bool = False,
+                 coefficients=None):
         self.leaves = dict(leaves)
         self.series = series
+        self.coefficients = coefficients  # a Coefficients (program.py): runtime-parameter slots
         self.stmts: list[ir.Stmt] = []
         self.ntemps = 0
         self._memo: dict[sp.Expr, ir.Operand] = {}
@@ -79,7 +81,17 @@ class Builder:
         self.leaves[symbol] = op
         return op
 
+    def div(self, a: ir.Operand, b: ir.Operand) -> ir.Operand:
+        key = ("div", a, b)
+        if key not in self._products:
+            dst = self._new()
+            self.stmts.append(ir.Div(dst, a, b))
+            self._products[key] = ir.Temp(dst)
+        return self._products[key]
+
     def operand(self, expr: sp.Expr) -> ir.Operand:
+        if self.coefficients is not None:
+            expr = self.coefficients.split(expr)
         if expr in self._memo:
             return self._memo[expr]
         op = self._lower(expr)
@@ -90,6 +102,8 @@ class Builder:
         if expr.is_Number:
             return self.lin(_real(expr), []) if self.series else ir.Const(_real(expr))
         if expr.is_Symbol:
+            if self.coefficients is not None and expr in self.coefficients.index:
+                return ir.Elem("theta", self.coefficients.index[expr])
             if expr not in self.leaves:
                 raise DerivationError(f"internal: symbol {expr} has no value in this kernel")
             return self.leaves[expr]
@@ -121,4 +135,7 @@ class Builder:
             half = self.operand(sp.Pow(expr.base, e // 2))
             sq = self.mul(half, half)
             return self.mul(sq, self.operand(expr.base)) if e % 2 else sq
-        raise DerivationError(f"internal: not a polynomial after the Taylor step: {expr}")
+        if expr.is_Pow and expr.exp.is_Integer and expr.exp < 0 and not self.series:
+            # only in the parameter kernel (a rational function of the runtime parameters)
+            return self.div(ir.Const(1.0), self.operand(sp.Pow(expr.base, -expr.exp)))
+        raise DerivationError(f"not a polynomial after the Taylor step: {expr}")

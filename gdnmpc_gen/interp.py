@@ -31,6 +31,9 @@ def run_kernel(kernel: ir.Kernel, **inputs) -> dict[str, np.ndarray]:
             temps[s.dst] = acc
         elif isinstance(s, ir.Mul):
             temps[s.dst] = _value(s.a, temps, arrays) * _value(s.b, temps, arrays)
+        elif isinstance(s, ir.Div):
+            with np.errstate(divide="ignore", invalid="ignore"):  # IEEE, as C: inf or nan
+                temps[s.dst] = float(np.float64(_value(s.a, temps, arrays)) / _value(s.b, temps, arrays))
         elif isinstance(s, ir.Store):
             outputs[s.arg][s.index] = _value(s.src, temps, arrays)
         else:
@@ -51,6 +54,10 @@ def run_series(kernel: ir.SeriesKernel, *init, **named) -> dict[str, np.ndarray]
         states[v.name] = outs[v.coef]
     for g in kernel.given:
         states[g.name] = np.asarray(given[g.init], dtype=float).reshape(M + 1, g.size)
+    for t in kernel.scalars():  # constants over t: the series (value, 0, 0, ...)
+        const = np.zeros((M + 1, t.size))
+        const[0] = np.asarray(given[t.name], dtype=float).reshape(-1)
+        states[t.name] = const
     temps = np.zeros((kernel.ntemps, M + 1))
 
     def coeffs(op: ir.Operand) -> np.ndarray:
@@ -122,6 +129,30 @@ def _solve(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, int]:
             acc -= A[j, l] * x[l]
         x[j] = acc / A[j, j]
     return x, 0 if np.all(np.isfinite(x)) else 1
+
+
+def _spd(A: np.ndarray) -> int:
+    """0 if A (flat, n*n) is symmetric positive definite by its LDL^T pivots, else 1."""
+    n = int(round(A.size ** 0.5))
+    A = A.reshape(n, n)
+    L = np.zeros((n, n))
+    d = np.zeros(n)
+    for j in range(n):
+        for i in range(j):
+            if A[i, j] != A[j, i]:
+                return 1
+        acc = A[j, j]
+        for k in range(j):
+            acc -= L[j, k] * L[j, k] * d[k]
+        if not acc > 0.0:
+            return 1
+        d[j] = acc
+        for i in range(j + 1, n):
+            acc = A[i, j]
+            for k in range(j):
+                acc -= L[i, k] * L[j, k] * d[k]
+            L[i, j] = acc / d[j]
+    return 0
 
 
 def run_procedure(program: ir.Program, proc: ir.Procedure | str, state: dict | None = None,
@@ -206,7 +237,10 @@ def run_procedure(program: ir.Program, proc: ir.Procedure | str, state: dict | N
             elif isinstance(op, ir.Copy):
                 put(op.dst, np.array(get(op.src), dtype=float))
             elif isinstance(op, ir.Fill):
-                put(op.dst, np.full(program.size(shapes[op.dst]), float(op.value)))
+                put(op.dst, np.array(op.values, dtype=float) if op.values
+                    else np.full(program.size(shapes[op.dst]), float(op.value)))
+            elif isinstance(op, ir.SPD):
+                put(op.status, _spd(get(op.A)))
             elif isinstance(op, ir.Horner):
                 coef = get(op.coef).reshape(shape2(op.coef))
                 put(op.dst, evaluate_series(coef, scal(op.t), op.mean))

@@ -58,6 +58,15 @@ class Mul:
 
 
 @dataclass(frozen=True)
+class Div:
+    """dst = a / b (straight-line kernels only: the parameter kernel, run when runtime
+    parameters are set, never in a step)."""
+    dst: int
+    a: Operand
+    b: Operand
+
+
+@dataclass(frozen=True)
 class Store:
     """arg[index] = src (inside a SeriesKernel: the k-th coefficient of output `arg`)."""
     arg: str
@@ -73,7 +82,8 @@ class Rate:
     src: Operand
 
 
-Stmt = Union[Lin, Mul, Store, Rate]
+Stmt = Union[Lin, Mul, Div, Store, Rate]
+DEFS = (Lin, Mul, Div)  # statements that define a temporary
 
 
 @dataclass(frozen=True)
@@ -133,6 +143,13 @@ class SeriesKernel:
         """Outputs written by Store (not the coefficient arrays of a series)."""
         own = {v.coef for v in self.series}
         return tuple(t for t in self.outputs if t.name not in own)
+
+    def scalars(self) -> tuple[Tensor, ...]:
+        """Inputs that are neither an initial value nor a given series: constants over t
+        (the runtime-parameter coefficients theta). ``Elem(name, i)`` of one is the constant
+        series (value, 0, 0, ...)."""
+        used = {v.init for v in self.series + self.given}
+        return tuple(t for t in self.inputs if t.name not in used)
 
     def operands(self) -> dict[str, tuple[str, int]]:
         """Series name -> (array holding its coefficients, width): integrated and given."""
@@ -266,8 +283,18 @@ class Copy:
 
 @dataclass(frozen=True)
 class Fill:
+    """dst = value everywhere, or dst = values element by element."""
     dst: str
     value: float = 0.0
+    values: tuple[float, ...] = ()
+
+
+@dataclass(frozen=True)
+class SPD:
+    """status (int) = 0 if the (n, n) matrix A is symmetric positive definite (every pivot
+    of its LDL^T factorisation > 0, no square root), else 1."""
+    A: str
+    status: str
 
 
 @dataclass(frozen=True)
@@ -350,7 +377,7 @@ class Return:
     code: int
 
 
-Op = Union[Call, Axpy, Copy, Fill, Horner, Dot, Assign, Choose, Clamp, Solve, If, Loop, Break, Return]
+Op = Union[Call, Axpy, Copy, Fill, Horner, Dot, Assign, Choose, Clamp, Solve, SPD, If, Loop, Break, Return]
 
 
 @dataclass(frozen=True)
@@ -390,6 +417,10 @@ class Program:
     x_bar: tuple[float, ...] = field(default=())
     state: tuple[Field, ...] = field(default=())
     procedures: tuple[Procedure, ...] = field(default=())
+    # runtime parameters (spec order, spec values) and the size of theta, the coefficients
+    # that depend on them (computed by the kernel `parameters`); empty / 0 without any
+    parameters: tuple[tuple[str, float], ...] = field(default=())
+    ntheta: int = 0
 
     @property
     def nx(self) -> int:
@@ -402,7 +433,8 @@ class Program:
     def dim(self, d: Dim) -> int:
         if isinstance(d, int):
             return d
-        return {"NX": self.nx, "NU": self.nu, "M1": self.series_order + 1}[d]
+        return {"NX": self.nx, "NU": self.nu, "M1": self.series_order + 1,
+                "NP": len(self.parameters), "NTH": self.ntheta}[d]
 
     def size(self, var: Var) -> int:
         n = 1
@@ -433,7 +465,7 @@ class Program:
 def _operands(stmt: Stmt) -> tuple[Operand, ...]:
     if isinstance(stmt, Lin):
         return tuple(src for _, src in stmt.terms)
-    if isinstance(stmt, Mul):
+    if isinstance(stmt, (Mul, Div)):
         return (stmt.a, stmt.b)
     return (stmt.src,)
 
@@ -459,6 +491,10 @@ def verify(kernel: Kernel | SeriesKernel) -> None:
             if declared_in.get(g.init) is None or declared_in[g.init].shape != (m1, g.size):
                 raise ValueError(f"{kernel.name}: given series {g.name}: input {g.init} must be ({m1}, {g.size})")
         inputs = {v.name: v.size for v in kernel.series + kernel.given}
+        for t in kernel.scalars():
+            if len(t.shape) != 1 or t.name in inputs:
+                raise ValueError(f"{kernel.name}: constant input {t.name} must be a vector with its own name")
+            inputs[t.name] = t.size
         outputs = {}
         for t in kernel.stored():
             if len(t.shape) != 2 or t.shape[0] != m1:
@@ -475,7 +511,9 @@ def verify(kernel: Kernel | SeriesKernel) -> None:
             if isinstance(op, Const) and isinstance(kernel, SeriesKernel):
                 raise ValueError(f"{kernel.name}: series kernel: operand {op} (constants "
                                  "belong in Lin.const)")
-        if isinstance(stmt, (Lin, Mul)):
+        if isinstance(stmt, Div) and isinstance(kernel, SeriesKernel):
+            raise ValueError(f"{kernel.name}: Div in a series kernel")
+        if isinstance(stmt, DEFS):
             if stmt.dst in defined or not 0 <= stmt.dst < kernel.ntemps:
                 raise ValueError(f"{kernel.name}: temp {stmt.dst} defined twice or out of range")
             defined.add(stmt.dst)
@@ -611,6 +649,13 @@ def verify_procedure(program: "Program", proc: Procedure) -> None:
             elif isinstance(op, Fill):
                 vector(op.dst)
                 written(op.dst)
+                if op.values and len(op.values) != size(op.dst):
+                    raise ValueError(f"{where}: Fill {op.dst}: {len(op.values)} values")
+            elif isinstance(op, SPD):
+                written(op.status)
+                n = int(round(size(op.A) ** 0.5))
+                if n * n != size(op.A) or var(op.status).dtype != "int":
+                    raise ValueError(f"{where}: SPD needs a square matrix and an int status")
             elif isinstance(op, Horner):
                 written(op.dst)
                 vector(op.dst)
@@ -678,7 +723,7 @@ def _lin_flops(stmt: Lin) -> int:
 def flops(kernel: Kernel | SeriesKernel) -> int:
     """Floating-point operations of one call (multiplications and additions)."""
     if isinstance(kernel, Kernel):
-        return sum(_lin_flops(s) if isinstance(s, Lin) else 1 if isinstance(s, Mul) else 0
+        return sum(_lin_flops(s) if isinstance(s, Lin) else 1 if isinstance(s, (Mul, Div)) else 0
                    for s in kernel.body)
     total = 0
     for k in range(kernel.order + 1):
@@ -690,7 +735,11 @@ def flops(kernel: Kernel | SeriesKernel) -> int:
                     f -= 1
                 total += f
             elif isinstance(s, Mul):
-                total += 2 * k + 1
+                scal = {t.name for t in kernel.scalars()}
+                if any(isinstance(o, Elem) and o.arg in scal for o in (s.a, s.b)):
+                    total += 1
+                else:
+                    total += 2 * k + 1
             elif isinstance(s, Rate) and k < kernel.order:
                 total += 1
     return total
@@ -733,10 +782,10 @@ def fold_scalings(stmts: tuple[Stmt, ...]) -> tuple[Stmt, ...]:
                 if _lin_flops(folded) < _lin_flops(d) + _lin_flops(s):
                     s = folded
                     dropped.add(t.id)
-        if isinstance(s, (Lin, Mul)):
+        if isinstance(s, DEFS):
             defs[s.dst] = s
         out.append(s)
-    return tuple(s for s in out if not (isinstance(s, (Lin, Mul)) and s.dst in dropped))
+    return tuple(s for s in out if not (isinstance(s, DEFS) and s.dst in dropped))
 
 
 def live(stmts, roots: tuple[type, ...] = (Store, Rate)) -> list[Stmt]:
@@ -745,9 +794,9 @@ def live(stmts, roots: tuple[type, ...] = (Store, Rate)) -> list[Stmt]:
     need: set[int] = set()
     keep: list[Stmt] = []
     for s in reversed(stmts):
-        if isinstance(s, (Lin, Mul)) and s.dst not in need:
+        if isinstance(s, DEFS) and s.dst not in need:
             continue
-        if not isinstance(s, (Lin, Mul)) and not isinstance(s, roots):
+        if not isinstance(s, DEFS) and not isinstance(s, roots):
             continue
         keep.append(s)
         need.update(op.id for op in _operands(s) if isinstance(op, Temp))
@@ -764,22 +813,22 @@ def compact(stmts: tuple[Stmt, ...], *extra: tuple[Stmt, ...]) -> tuple[int, tup
 
     `extra` are sub-lists of `stmts` (a SeriesKernel's `final`) renamed the same way.
     Returns (ntemps, stmts, *extra)."""
-    alive = {s.dst for s in live(stmts) if isinstance(s, (Lin, Mul))}
+    alive = {s.dst for s in live(stmts) if isinstance(s, DEFS)}
     new: dict[int, int] = {}
     for s in stmts:
-        if isinstance(s, (Lin, Mul)) and s.dst in alive:
+        if isinstance(s, DEFS) and s.dst in alive:
             new[s.dst] = len(new)
 
     def rewrite(seq):
         res = []
         for s in seq:
-            if isinstance(s, (Lin, Mul)):
+            if isinstance(s, DEFS):
                 if s.dst not in alive:
                     continue
                 if isinstance(s, Lin):
                     s = Lin(new[s.dst], s.const, tuple((c, _rename(op, new)) for c, op in s.terms))
                 else:
-                    s = Mul(new[s.dst], _rename(s.a, new), _rename(s.b, new))
+                    s = type(s)(new[s.dst], _rename(s.a, new), _rename(s.b, new))
             elif isinstance(s, Store):
                 s = Store(s.arg, s.index, _rename(s.src, new))
             else:

@@ -16,7 +16,7 @@ ALGORITHMS = ("simplified", "series")
 
 #: The checks of `gdnmpc-gen validate`, the keys `validation.tolerances` accepts.
 VALIDATION_CHECKS = ("model", "series", "series_total", "tpbvp", "tpbvp_exact", "tpbvp_residual",
-                     "descent", "agreement", "closed_loop")
+                     "descent", "agreement", "closed_loop", "parameters")
 
 
 def state_symbols(n: int) -> tuple[sp.Symbol, ...]:
@@ -90,6 +90,24 @@ class Model:
     # {'F': [...], 'G': [[...]]} or {'f': [...]}, with parameters as {'name': value}.
     dynamics_ast: Any = field(default=None, compare=False, repr=False)
     origins: tuple[tuple[tuple, Origin], ...] = field(default=(), compare=False, repr=False)
+    # Runtime parameters (spec order): (name, symbol p<i> standing for it in F, G, Q, R,
+    # Q_f, spec value). Empty when every parameter is a compile-time constant.
+    runtime: tuple[tuple[str, sp.Symbol, float], ...] = ()
+
+    def at(self, values: dict[str, float] | None = None) -> "Model":
+        """This model with its runtime parameters replaced by numbers (the spec's values,
+        updated by `values`, by name): the model a spec with those values baked in gives.
+        `parameters` and the dynamics AST's parameters are updated too."""
+        import dataclasses
+        vals = {name: v for name, _, v in self.runtime}
+        vals.update(values or {})
+        sub = {sym: sp.Rational(repr(float(vals[name]))) for name, sym, _ in self.runtime}
+        mats = {k: sp.ImmutableMatrix(getattr(self, k).xreplace(sub)) for k in ("F", "G", "Q", "R", "Q_f")}
+        params = tuple((n, float(vals.get(n, v))) for n, v in self.parameters)
+        ast = self.dynamics_ast
+        if isinstance(ast, dict) and "parameters" in ast:
+            ast = dict(ast, parameters=dict(params))
+        return dataclasses.replace(self, parameters=params, runtime=(), dynamics_ast=ast, **mats)
 
     @property
     def nx(self) -> int:

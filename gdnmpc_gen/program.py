@@ -2,12 +2,60 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import sympy as sp
 
 from . import __version__, algorithms, ir, pmp as pmp_mod, taylor
 from .decompose import Builder
+from .errors import DerivationError
 from .model import Model
 from .series import series_kernel, stage_inputs
+
+
+class Coefficients:
+    """Runtime parameters: every coefficient of the model's polynomials that depends on
+    them becomes a slot theta[k], computed from the parameters by the `parameters` kernel
+    (when they are set, never per step); the step's kernels read theta as an input.
+
+    `split(expr)`: expr (a polynomial in states, costates, ... with coefficients in the
+    parameter symbols) with each such coefficient replaced by a slot symbol. Slots are
+    shared between kernels and deduplicated up to sign."""
+
+    def __init__(self, symbols):
+        self.symbols = frozenset(symbols)
+        self.slots: list[sp.Expr] = []
+        self.index: dict[sp.Symbol, int] = {}
+        self._by_expr: dict[sp.Expr, sp.Symbol] = {}
+
+    @property
+    def active(self) -> bool:
+        return bool(self.symbols)
+
+    def _slot(self, c: sp.Expr) -> sp.Expr:
+        if c in self._by_expr:
+            return self._by_expr[c]
+        if -c in self._by_expr:
+            return -self._by_expr[-c]
+        sym = sp.Symbol(f"theta{len(self.slots)}", real=True)
+        self.index[sym] = len(self.slots)
+        self.slots.append(c)
+        self._by_expr[c] = sym
+        return sym
+
+    def split(self, expr: sp.Expr) -> sp.Expr:
+        if not self.symbols or not (expr.free_symbols & self.symbols):
+            return expr
+        gens = sorted(expr.free_symbols - self.symbols, key=str)
+        if not gens:
+            return self._slot(expr)
+        poly = sp.Poly(sp.expand(expr), *gens)
+        out = sp.Integer(0)
+        for mono, c in poly.terms():
+            c = sp.sympify(c)
+            coef = self._slot(c) if c.free_symbols & self.symbols else c
+            out += coef * sp.Mul(*(g ** e for g, e in zip(gens, mono)))
+        return out
 
 
 def _kernel(name: str, doc: str, inputs: list[tuple[ir.Tensor, tuple]], b: Builder,
@@ -17,34 +65,40 @@ def _kernel(name: str, doc: str, inputs: list[tuple[ir.Tensor, tuple]], b: Build
         body += [ir.Store(tensor.name, i, op) for i, op in enumerate(exprs)]
     body, _ = ir.factor_common(ir.fold_scalings(tuple(body)), b.ntemps)
     ntemps, body = ir.compact(body)
+    if b.coefficients is not None and b.coefficients.active:
+        inputs = list(inputs) + [(THETA_PLACEHOLDER, ())]
     k = ir.Kernel(name=name, doc=doc, inputs=tuple(t for t, _ in inputs),
                   outputs=tuple(t for t, _ in outputs), body=body, ntemps=ntemps)
     ir.verify(k)
     return k
 
 
+# theta's size is known once every kernel is lowered; `build` fixes it afterwards.
+THETA_PLACEHOLDER = ir.Tensor("theta", (1 << 20,), "coefficients that depend on runtime parameters")
+
+
 def _leaves(*pairs: tuple[str, tuple]) -> dict:
     return {s: ir.Elem(arg, i) for arg, syms in pairs for i, s in enumerate(syms)}
 
 
-def scalar_kernels(p: pmp_mod.PMP) -> tuple[ir.Kernel, ...]:
+def scalar_kernels(p: pmp_mod.PMP, coefs: Coefficients | None = None) -> tuple[ir.Kernel, ...]:
     n, m = len(p.x), len(p.u)
     X = ir.Tensor("x", (n,))
 
-    b = Builder(_leaves(("x", p.x)))
+    b = Builder(_leaves(("x", p.x)), coefficients=coefs)
     F = _kernel("F", "F~(x): drift of the Taylor model.", [(X, p.x)], b,
                 [(ir.Tensor("f", (n,)), [b.operand(e) for e in p.F])])
 
-    b = Builder(_leaves(("x", p.x)))
+    b = Builder(_leaves(("x", p.x)), coefficients=coefs)
     G = _kernel("G", "G~(x): input matrix of the Taylor model, row-major (NX, NU).", [(X, p.x)], b,
                 [(ir.Tensor("g", (n, m)), [b.operand(p.G[i, j]) for i in range(n) for j in range(m)])])
 
-    b = Builder(_leaves(("x", p.x)))
+    b = Builder(_leaves(("x", p.x)), coefficients=coefs)
     Mx = p.M()
     M = _kernel("M", "M(x) = G~ R^-1 G~^T, row-major (NX, NX).", [(X, p.x)], b,
                 [(ir.Tensor("m", (n, n)), [b.operand(Mx[i, j]) for i in range(n) for j in range(n)])])
 
-    b = Builder(_leaves(("x", p.x), ("lam", p.lam)))
+    b = Builder(_leaves(("x", p.x), ("lam", p.lam)), coefficients=coefs)
     u = stage_inputs(b, p)
     control = _kernel("control", "u = -R^-1 G~^T(x) lam (eq. 5).",
                       [(X, p.x), (ir.Tensor("lam", (n,)), p.lam)], b, [(ir.Tensor("u", (m,)), u)])
@@ -53,7 +107,7 @@ def scalar_kernels(p: pmp_mod.PMP) -> tuple[ir.Kernel, ...]:
     # right to left so M is never formed (see pmp.py for the sign).
     xf = tuple(sp.Symbol(f"xf{i}") for i in range(n))
     xr = tuple(sp.Symbol(f"xr{i}") for i in range(n))
-    b = Builder(_leaves(("x_o", p.x), ("x_f", xf), ("x_ref", xr)))
+    b = Builder(_leaves(("x_o", p.x), ("x_f", xf), ("x_ref", xr)), coefficients=coefs)
     e = [sp.Symbol(f"e{i}") for i in range(n)]
     for i in range(n):
         b.define(e[i], xf[i] - xr[i])
@@ -73,10 +127,48 @@ def scalar_kernels(p: pmp_mod.PMP) -> tuple[ir.Kernel, ...]:
     return (F, G, M, control, descent)
 
 
+def parameter_kernel(model: Model, coefs: Coefficients, p: pmp_mod.PMP) -> ir.Kernel:
+    """theta (every runtime-dependent coefficient) and R, row-major, from the parameters:
+    run by set_parameters and controller_init, never by a step."""
+    from .errors import SpecError
+    syms = [sym for _, sym, _ in model.runtime]
+    b = Builder({sym: ir.Elem("p", i) for i, sym in enumerate(syms)})
+    m = model.nu
+    try:
+        theta = [b.operand(c) for c in coefs.slots]
+        R = [b.operand(sp.sympify(model.R[i, j])) for i in range(m) for j in range(m)]
+    except DerivationError as e:
+        raise SpecError(f"runtime parameters may enter the model only through + - * / and "
+                        f"integer powers (set_parameters runs without libm): {e}",
+                        file=model.source, key="parameters") from None
+    return _kernel("parameters", "theta (coefficients that depend on the runtime parameters) and R "
+                   "from the parameters p.", [(ir.Tensor("p", (len(syms),)), ())], b,
+                   [(ir.Tensor("theta", (len(theta),)), theta), (ir.Tensor("r", (m, m)), R)])
+
+
+def _fix_theta(k, n: int):
+    if not any(t.name == "theta" for t in k.inputs):
+        return k
+    inputs = tuple(ir.Tensor("theta", (n,), THETA_PLACEHOLDER.doc) if t.name == "theta" else t
+                   for t in k.inputs)
+    k = dataclasses.replace(k, inputs=inputs)
+    ir.verify(k)
+    return k
+
+
 def build(model: Model) -> ir.Program:
     Ft, Gt = taylor.expand_model(model)
     p = pmp_mod.derive(model, Ft, Gt)
     c = model.controller
+    coefs = Coefficients(sym for _, sym, _ in model.runtime)
+    kernels = scalar_kernels(p, coefs)
+    series = series_kernel(p, model.series_order, coefs)
+    if coefs.active:
+        if not coefs.slots:  # declared runtime but used nowhere: keep theta non-empty
+            coefs.slots.append(sp.Integer(0))
+        n = len(coefs.slots)
+        kernels = tuple(_fix_theta(k, n) for k in kernels) + (parameter_kernel(model, coefs, p),)
+        series = _fix_theta(series, n)
     return algorithms.attach(ir.Program(
         name=model.name, description=model.description, tool_version=__version__,
         source=model.source, source_sha256=model.source_sha256,
@@ -84,5 +176,7 @@ def build(model: Model) -> ir.Program:
         taylor_order=model.taylor_order, series_order=model.series_order,
         sample_time=float(c.sample_time), step_size=float(c.step_size), tolerance=float(c.tolerance),
         max_iterations=int(c.max_iterations), algorithm=c.algorithm,
-        kernels=scalar_kernels(p), series=series_kernel(p, model.series_order),
-        x_bar=tuple(float(v) for v in model.x_bar)))
+        kernels=kernels, series=series,
+        x_bar=tuple(float(v) for v in model.x_bar),
+        parameters=tuple((name, float(v)) for name, _, v in model.runtime),
+        ntheta=len(coefs.slots)))

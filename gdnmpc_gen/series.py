@@ -14,6 +14,8 @@ of costates (no products at all), a diagonal R keeps u_j a single term.
 
 from __future__ import annotations
 
+import dataclasses
+
 import sympy as sp
 
 from . import ir
@@ -31,11 +33,11 @@ def stage_inputs(b: Builder, pmp: PMP) -> list[ir.Operand]:
             for j in range(m)]
 
 
-def series_kernel(pmp: PMP, order: int) -> ir.SeriesKernel:
+def series_kernel(pmp: PMP, order: int, coefs=None) -> ir.SeriesKernel:
     n, m = len(pmp.x), len(pmp.u)
     leaves = {xi: ir.Elem("x", i) for i, xi in enumerate(pmp.x)}
     leaves.update({li: ir.Elem("lam", i) for i, li in enumerate(pmp.lam)})
-    b = Builder(leaves, series=True)
+    b = Builder(leaves, series=True, coefficients=coefs)
     u_ops = stage_inputs(b, pmp)
     xdot = [b.operand(e) for e in pmp.xdot]
     lamdot = [b.operand(e) for e in pmp.lamdot]
@@ -48,5 +50,8 @@ def series_kernel(pmp: PMP, order: int) -> ir.SeriesKernel:
     kernel = ir.pmp_series(
         "series_kernel", "Power-series coefficients of x(t), lam(t) and u(t) of the PMP system (6)-(7).",
         order, n, m, body, final, ntemps)
+    if coefs is not None and coefs.active:
+        from .program import THETA_PLACEHOLDER
+        kernel = dataclasses.replace(kernel, inputs=kernel.inputs + (THETA_PLACEHOLDER,))
     ir.verify(kernel)
     return kernel

@@ -283,8 +283,15 @@ def _integer(ctx, node, key, lo: int, hi: int, what: str) -> int:
 
 # --- matrices -----------------------------------------------------------------------
 
-def _weight(ctx: _Ctx, node, key: str, size: int, params: dict, label: str) -> sp.ImmutableMatrix:
-    """list of `size` numbers = diagonal; `size` lists of `size` numbers = full."""
+def _weight(ctx: _Ctx, node, key: str, size: int, params: dict, label: str,
+            sym: dict | None = None) -> sp.ImmutableMatrix:
+    """list of `size` numbers = diagonal; `size` lists of `size` numbers = full. With `sym`
+    (parameters, runtime ones as symbols) the entries are expressions of those symbols,
+    each checked to be a finite number at the spec's values first."""
+    def entry(it, k):
+        value = _constant(ctx, it, k, params)[0]
+        return value if sym is None else _sympy(ctx, _ast(ctx, it, k), sym, k, it, _text(ctx, it, k))
+
     ctx.check_tag(node, key)
     if not isinstance(node, yaml.SequenceNode):
         raise ctx.error(key, node, f"{label} must be a list of {size} numbers (diagonal) "
@@ -294,13 +301,12 @@ def _weight(ctx: _Ctx, node, key: str, size: int, params: dict, label: str) -> s
         raise ctx.error(key, node, f"{label} must have {size} entries (diagonal) or {size} "
                         f"rows, got {len(items)}")
     if all(isinstance(it, yaml.ScalarNode) for it in items):
-        diag = [_constant(ctx, it, f"{key}[{i}]", params)[0] for i, it in enumerate(items)]
+        diag = [entry(it, f"{key}[{i}]") for i, it in enumerate(items)]
         return sp.ImmutableMatrix(sp.diag(*diag))
     rows = []
     for i, row in enumerate(items):
         cells = ctx.sequence(row, f"{key}[{i}]", size, "numbers")
-        rows.append([_constant(ctx, c, f"{key}[{i}][{j}]", params)[0]
-                     for j, c in enumerate(cells)])
+        rows.append([entry(c, f"{key}[{i}][{j}]") for j, c in enumerate(cells)])
     return sp.ImmutableMatrix(rows)
 
 
@@ -513,6 +519,7 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
     params_float: dict[str, float] = {}
     params_ast: dict[str, tuple] = {}
     pnodes: dict[str, Any] = {}
+    runtime_names: list[str] = []
     if "parameters" in top and not (isinstance(top["parameters"][1], yaml.ScalarNode)
                                     and ctx.scalar(top["parameters"][1], "parameters") is None):
         pmap = ctx.mapping(top["parameters"][1], "parameters", None)
@@ -522,6 +529,19 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
             if pname == TIME_NAME:
                 raise ctx.error(key, pk, "parameter name 't' is reserved for the time "
                                 "variable of validation.reference")
+            runtime = False
+            if isinstance(pv, yaml.MappingNode):
+                pm = ctx.mapping(pv, key, ("value", "runtime"))
+                if "value" not in pm:
+                    raise ctx.error(key, pv, f"parameter {pname!r}: a mapping needs 'value' "
+                                    "(and optionally 'runtime: true')")
+                if "runtime" in pm:
+                    runtime = ctx.scalar(pm["runtime"][1], f"{key}.runtime")
+                    if not isinstance(runtime, bool):
+                        raise ctx.error(f"{key}.runtime", pm["runtime"][1],
+                                        f"runtime must be true or false, got {runtime!r}")
+                pv = pm["value"][1]
+                key = f"{key}.value"
             raw = ctx.scalar(pv, key)
             if isinstance(raw, bool) or raw is None or (
                     not isinstance(raw, (int, float, str))):
@@ -537,6 +557,8 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
             value, _ = _constant(ctx, pv, key, {})
             params[pname], params_float[pname], params_ast[pname] = value, float(value), ast
             pnodes[pname] = pk
+            if runtime:
+                runtime_names.append(pname)
     seen: dict[str, str] = {}
     for kind, names_, nodes_ in (("states", states, snodes), ("inputs", inputs, inodes),
                                  ("parameters", list(params), [pnodes[p] for p in params])):
@@ -547,7 +569,13 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
                                 f"{seen[nm]}")
             seen[nm] = kind if kind == "parameters" else f"{kind}[{i}]"
 
-    F, G, dyn_ast, origins = _dynamics(ctx, top, states, inputs, params, params_float)
+    # Runtime parameters stay symbols p0, p1, ... in F, G, Q, R, Q_f (spec order); every
+    # check below is made at their spec values, and every other key sees only those values.
+    runtime = tuple((nm, sp.Symbol(f"p{i}", real=True), params_float[nm])
+                    for i, nm in enumerate(runtime_names))
+    params_sym = dict(params)
+    params_sym.update({nm: sym for nm, sym, _ in runtime})
+    F, G, dyn_ast, origins = _dynamics(ctx, top, states, inputs, params_sym, params_float)
 
     # cost
     cost = sections["cost"]
@@ -558,9 +586,14 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
     _definiteness(ctx, Q, "cost.Q", cost["Q"][1], "Q", strict=False)
     R = _weight(ctx, cost["R"][1], "cost.R", m, params, "R")
     _definiteness(ctx, R, "cost.R", cost["R"][1], "R", strict=True)
+    if runtime:
+        Q = _weight(ctx, cost["Q"][1], "cost.Q", n, params, "Q", params_sym)
+        R = _weight(ctx, cost["R"][1], "cost.R", m, params, "R", params_sym)
     if "Q_f" in cost:
         Q_f = _weight(ctx, cost["Q_f"][1], "cost.Q_f", n, params, "Q_f")
         _definiteness(ctx, Q_f, "cost.Q_f", cost["Q_f"][1], "Q_f", strict=False)
+        if runtime:
+            Q_f = _weight(ctx, cost["Q_f"][1], "cost.Q_f", n, params, "Q_f", params_sym)
     else:
         Q_f = sp.ImmutableMatrix(sp.eye(n))
 
@@ -612,7 +645,8 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
         states=tuple(states), inputs=tuple(inputs),
         parameters=tuple(params_float.items()),
         F=F, G=G, Q=Q, R=R, Q_f=Q_f, taylor_order=N, x_bar=x_bar, series_order=M,
-        controller=controller, validation=validation, dynamics_ast=dyn_ast, origins=origins)
+        controller=controller, validation=validation, dynamics_ast=dyn_ast, origins=origins,
+        runtime=runtime)
 
 
 def _validation(ctx: _Ctx, va: dict, n: int, params: dict, params_ast: dict):

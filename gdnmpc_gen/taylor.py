@@ -66,6 +66,10 @@ def _number(c: sp.Expr) -> sp.Expr:
     if c.is_Rational:
         return c
     if not c.is_number:
+        if c.free_symbols and all(str(sym).startswith("p") for sym in c.free_symbols):
+            # a function of runtime parameters: kept symbolic (recomputed when they are set),
+            # its numbers rounded as any other coefficient's
+            return c.xreplace({n: _number(n) for n in c.atoms(sp.Number) if not n.is_Rational})
         raise NotAnalytic(f"coefficient {c} is not a number")
     v = sp.N(c, DIGITS)
     if v.has(sp.zoo, sp.nan, sp.oo, -sp.oo) or not v.is_real:

@@ -196,8 +196,24 @@ def assert_close(got, want, rtol, what=""):
 
 
 def kernel(program, name, **inputs):
+    """A kernel's first output on interp (theta: the spec's parameter values by default)."""
     k = program.kernel(name)
+    if any(t.name == "theta" for t in k.inputs) and "theta" not in inputs:
+        inputs["theta"] = theta0(program)
     return interp.run_kernel(k, **inputs)[k.outputs[0].name]
+
+
+def theta0(program):
+    from gdnmpc_gen.emit.c import theta0 as t0
+    return t0(program)
+
+
+def series_at(program, x0, lam0, theta=None):
+    """interp's PMP series (theta: the spec's parameter values by default)."""
+    extra = {}
+    if program.parameters:
+        extra["theta"] = theta0(program) if theta is None else theta
+    return interp.run_series(program.series, x0, lam0, **extra)
 
 
 SPEC_DIR = Path(__file__).resolve().parent.parent / "specs"
@@ -226,7 +242,7 @@ def reference_values(fixture: str, n: int = 200, seed: int = 7):
         x, lam, xf, xr = (rng.uniform(-1, 1, nx) for _ in range(4))
         x, xf, xr = x + xbar, xf + xbar, xr + xbar
         t = float(rng.uniform(0, program.sample_time))
-        ser = interp.run_series(program.series, x, lam)
+        ser = series_at(program, x, lam)
         rows.append(dict(x=x, lam=lam, x_f=xf, x_ref=xr, t=t,
                          F=kernel(program, "F", x=x), G=kernel(program, "G", x=x),
                          M=kernel(program, "M", x=x), control=kernel(program, "control", x=x, lam=lam),

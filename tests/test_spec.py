@@ -148,7 +148,39 @@ def test_every_shipped_spec_loads(spec_path):
     import hashlib
     assert m.source_sha256 == hashlib.sha256(spec_path.read_bytes()).hexdigest()
     assert m.F.shape == (m.nx, 1) and m.G.shape == (m.nx, m.nu)
-    assert set().union(*(e.free_symbols for e in m.G)) <= set(state_symbols(m.nx))
+    runtime = {sym for _, sym, _ in m.runtime}
+    assert set().union(*(e.free_symbols for e in m.G)) <= set(state_symbols(m.nx)) | runtime
+
+
+def test_runtime_parameters_stay_symbols_and_fold_to_the_baked_model():
+    """pendulum_runtime: m, l, r are symbols p0, p1, p2 in F, G and R; `at` folds them and
+    gives exactly damped_pendulum's model (same m, l, g, b), and at other values the model
+    written by hand."""
+    rt = load_spec(SPECS_DIR / "pendulum_runtime.yaml")
+    assert [(n, str(s), v) for n, s, v in rt.runtime] == [("m", "p0", 1.0), ("l", "p1", 0.5), ("r", "p2", 1.0)]
+    p0, p1, p2 = (s for _, s, _ in rt.runtime)
+    assert rt.R == sp.Matrix([[p2]]) and rt.G == sp.Matrix([[0], [1 / (p0 * p1 ** 2)]])
+    baked = load_spec(SPECS_DIR / "damped_pendulum.yaml")
+    at = rt.at()
+    assert (at.F, at.G, at.R, at.Q, at.Q_f) == (baked.F, baked.G, baked.R, baked.Q, baked.Q_f)
+    th, om = state_symbols(2)
+    other = rt.at({"m": 2.0, "l": 0.25, "r": 3.0})
+    assert other.G == sp.Matrix([[0], [8]]) and other.R == sp.Matrix([[3]])
+    assert sp.simplify(other.F[1] - (-sp.Rational(981, 25) * sp.sin(th) - sp.Rational(4, 5) * om)) == 0
+    assert dict(other.parameters)["m"] == 2.0 and other.runtime == ()
+
+
+@pytest.mark.parametrize("text,why", [
+    ("m: {value: 1.0, runtime: yes please}", "runtime must be true or false"),
+    ("m: {runtime: true}", "needs 'value'"),
+    ("m: {value: 1.0, runtime: true, unit: kg}", "unit"),
+])
+def test_runtime_parameter_errors(tmp_path, text, why):
+    body = (SPECS_DIR / "pendulum_runtime.yaml").read_text().replace("m: {value: 1.0, runtime: true}   # kg", text)
+    path = tmp_path / "bad.yaml"
+    path.write_text(body)
+    with pytest.raises(SpecError, match=why):
+        load_spec(path)
 
 
 # --- the f: split -----------------------------------------------------------------
@@ -196,7 +228,7 @@ FLOAT_LIB = {
                          ids=lambda p: getattr(p, "stem", p))
 def test_dynamics_ast_rebuilds_original_equations(path):
     """F + G u from SymPy equals the spec's own ASTs evaluated in plain floats."""
-    m = load(SPLIT) if path == "SPLIT" else load_spec(path)
+    m = load(SPLIT) if path == "SPLIT" else load_spec(path).at()  # runtime parameters at their values
     d = m.dynamics_ast
     rng = random.Random(1)
     xs, us = state_symbols(m.nx), input_symbols(m.nu)

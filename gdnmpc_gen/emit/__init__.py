@@ -124,6 +124,16 @@ def series_parts(series: ir.SeriesKernel) -> tuple[list, list]:
     return [s for s in live if s in fin], [s for s in live if s not in fin]
 
 
+def series_scaling(k: ir.SeriesKernel, s: ir.Mul):
+    """(constant operand, series operand) when a series Mul scales a series by a constant
+    input (its Cauchy product is one multiplication per order), else None."""
+    scal = {t.name for t in k.scalars()}
+    for c, other in ((s.a, s.b), (s.b, s.a)):
+        if isinstance(c, ir.Elem) and c.arg in scal:
+            return c, other
+    return None
+
+
 def lin_expr(s: ir.Lin, operand: Callable, lit: Callable, const: str | None = None) -> str:
     """acc = const; acc += coef * v, left to right, as interp does, so results agree to the
     last bit; coefficients +-1 print as plain +- (exact)."""
@@ -146,7 +156,7 @@ def used_args(stmts) -> set[str]:
     names = set()
     for s in stmts:
         ops = [src for _, src in s.terms] if isinstance(s, ir.Lin) else \
-            [s.a, s.b] if isinstance(s, ir.Mul) else [s.src]
+            [s.a, s.b] if isinstance(s, (ir.Mul, ir.Div)) else [s.src]
         names.update(o.arg for o in ops if isinstance(o, ir.Elem))
     return names
 
@@ -176,7 +186,10 @@ def check_program(program: ir.Program) -> None:
             k = program.kernel(name)
         except KeyError:
             raise EmitError(f"program {program.name} has no kernel {name!r}") from None
-        if tuple(t.name for t in k.inputs) != ins or tuple(t.name for t in k.outputs) != outs:
+        declared = tuple(t.name for t in k.inputs)
+        if program.parameters:  # the runtime-parameter coefficients come last
+            ins = ins + ("theta",)
+        if declared != ins or tuple(t.name for t in k.outputs) != outs:
             raise EmitError(f"kernel {name}: expected inputs {ins} and outputs {outs}")
         try:
             ir.verify(k)
@@ -185,6 +198,8 @@ def check_program(program: ir.Program) -> None:
     s = program.series
     m1, nx, nu = program.series_order + 1, program.nx, program.nu
     want = ((("x0", (nx,)), ("lam0", (nx,))), (("a", (m1, nx)), ("b", (m1, nx)), ("c", (m1, nu))))
+    if program.parameters:
+        want = (want[0] + (("theta", (program.ntheta,)),), want[1])
     got = (tuple((t.name, t.shape) for t in s.inputs), tuple((t.name, t.shape) for t in s.outputs))
     if got != want or s.order != program.series_order:
         raise EmitError(f"series kernel: declared {got}, the API needs {want} at order M")

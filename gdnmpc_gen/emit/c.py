@@ -12,8 +12,16 @@ import numpy as np
 
 from .. import interp, ir
 from ..errors import EmitError
-from . import Target, called_series, c_comment, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
+from . import Target, called_series, series_scaling, c_comment, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
 from .proc import ProcPrinter, walk
+
+
+def c_dim(P: str, d) -> str:
+    """A symbolic dimension of the IR as the header's macro."""
+    if isinstance(d, int):
+        return str(d)
+    return {"NX": f"{P}_NX", "NU": f"{P}_NU", "M1": f"({P}_SERIES_ORDER + 1)", "NP": f"{P}_NP",
+            "NTH": f"{P}_NTHETA"}[d]
 
 
 class CPrinter:
@@ -48,11 +56,41 @@ class CPrinter:
             return f"t{op.id}"
         return f"{op.arg}[{op.index}]"
 
-    def signature(self, k: ir.Kernel) -> str:
+    def fname(self, name: str) -> str:
+        """C name of a kernel: `<name>_<kernel>`, with `_theta` when it reads the runtime
+        coefficients (the plain name is then the API wrapper at the spec's values)."""
+        k = self.program.kernel(name)
+        theta = isinstance(k, ir.Kernel) and any(t.name == "theta" for t in k.inputs)
+        return f"{self.p}_{name}" + ("_theta" if theta else "")
+
+    def signature(self, k: ir.Kernel, api: bool = False) -> str:
+        """The kernel's signature (api: the wrapper's, without theta)."""
         r = f"{self.P}_RESTRICT"
-        args = [f"const {self.real} *{r} {t.name}" for t in k.inputs]
+        ins = [t for t in k.inputs if not (api and t.name == "theta")]
+        args = [f"const {self.real} *{r} {t.name}" for t in ins]
         args += [f"{self.real} *{r} {t.name}" for t in k.outputs]
-        return f"void {self.p}_{k.name}({', '.join(args)})"
+        name = f"{self.p}_{k.name}" if api else self.fname(k.name)
+        return f"void {name}({', '.join(args)})"
+
+    def has_theta(self, k) -> bool:
+        return any(t.name == "theta" for t in k.inputs)
+
+    def api_wrapper(self, k: ir.Kernel) -> str:
+        """`<name>_<kernel>` at the spec's parameter values."""
+        args = ", ".join(f"{self.p}_theta0" if t.name == "theta" else t.name for t in k.inputs + k.outputs)
+        return f"{self.signature(k, api=True)}\n{{\n    {self.fname(k.name)}({args});\n}}"
+
+    def series_call(self, *args: str) -> str:
+        """A call of the PMP series kernel at the spec's parameter values."""
+        k = self.program.series
+        given = iter(args)
+        full = [f"{self.p}_theta0" if t.name == "theta" else next(given) for t in k.inputs]
+        full += list(given)
+        return f"{self.p}_{k.name}({', '.join(full)});"
+
+    def theta0(self) -> list[float]:
+        """theta at the spec's parameter values, computed by interp at compile time."""
+        return theta0(self.program)
 
     def kernel_body(self, k: ir.Kernel, indent: str = "    ") -> str:
         stmts = live_body(k.body, (ir.Store,))
@@ -63,6 +101,8 @@ class CPrinter:
                 lines.append(f"const {self.real} t{s.dst} = {lin_expr(s, self._op, self.lit)};")
             elif isinstance(s, ir.Mul):
                 lines.append(f"const {self.real} t{s.dst} = {self._op(s.a)} * {self._op(s.b)};")
+            elif isinstance(s, ir.Div):
+                lines.append(f"const {self.real} t{s.dst} = {self._op(s.a)} / {self._op(s.b)};")
             elif isinstance(s, ir.Store):
                 lines.append(f"{s.arg}[{s.index}] = {self._op(s.src)};")
             else:
@@ -77,6 +117,8 @@ class CPrinter:
         if isinstance(op, ir.Elem) and op.arg in arrays:
             arr, width = arrays[op.arg]
             return f"{arr}[({idx}) * {width} + {op.index}]"
+        if isinstance(op, ir.Elem) and op.arg in {t.name for t in k.scalars()}:
+            return f"({idx} == 0 ? {op.arg}[{op.index}] : {self.P}_R(0.0))"
         raise EmitError(f"series kernel: operand {op} (constants belong in Lin.const, "
                         "operands are the declared series)")
 
@@ -97,6 +139,9 @@ class CPrinter:
                     const = f"(k == 0 ? {self.lit(s.const)} : {P}_R(0.0))"
                 expr = lin_expr(s, lambda o: self._sop(k, o, "k"), self.lit, const)
                 lines.append(f"s[{s.dst}][k] = {expr};")
+            elif isinstance(s, ir.Mul) and series_scaling(k, s):
+                c, other = series_scaling(k, s)
+                lines.append(f"s[{s.dst}][k] = {c.arg}[{c.index}] * {self._sop(k, other, 'k')};")
             elif isinstance(s, ir.Mul):
                 lines += ["{",
                           f"    {self.real} acc = {P}_R(0.0);",
@@ -125,8 +170,10 @@ class CPrinter:
         if any(isinstance(s, (ir.Lin, ir.Mul)) for s in live):
             lines.append(f"    {self.real} s[{max(1, k.ntemps)}][{m1}];")
         lines.append("    int i, k;" if k.outputs else "    int k;")
-        if any(isinstance(s, ir.Mul) for s in live):
+        if any(isinstance(s, ir.Mul) and not series_scaling(k, s) for s in live):
             lines.append("    int j;")
+        used = used_args(live)
+        lines += [f"    (void){t.name};" for t in k.scalars() if t.name not in used]
         for t in k.outputs:
             lines += [f"    for (i = 0; i < {m1} * {t.shape[1]}; ++i) {{",
                       f"        {t.name}[i] = {P}_R(0.0);", "    }"]
@@ -152,8 +199,7 @@ class CPrinter:
 
     # controller state -------------------------------------------------------------------
     def field_count(self, f: ir.Field) -> str:
-        dims = {"NX": f"{self.P}_NX", "NU": f"{self.P}_NU", "M1": f"({self.P}_SERIES_ORDER + 1)"}
-        return " * ".join(dims.get(d, str(d)) for d in f.var.shape) or "1"
+        return " * ".join(c_dim(self.P, d) for d in f.var.shape) or "1"
 
     def field_kind(self, f: ir.Field) -> str:
         kind = {"real": "r", "int": "i", "long": "l"}[f.var.dtype]
@@ -185,7 +231,7 @@ class CProc(ProcPrinter):
     def dim(self, d) -> str:
         if isinstance(d, int):
             return str(d)
-        return {"NX": f"{self.P}_NX", "NU": f"{self.P}_NU", "M1": f"({self.P}_SERIES_ORDER + 1)"}[d]
+        return c_dim(self.P, d)
 
     def n(self, name: str) -> str:
         return " * ".join(self.dim(d) for d in self.var(name).shape)
@@ -256,13 +302,16 @@ class CProc(ProcPrinter):
             lines.append(f"{t} {v.name}[{self.n(v.name)}];" if v.shape else f"{t} {v.name};")
         for name, v in self.aliases.items():
             lines.append(f"const {self.ctype(v.dtype)} *{name};")
-        loops = [op for op in walk(proc.body) if isinstance(op, (ir.Axpy, ir.Fill, ir.Horner, ir.Dot, ir.Clamp,
-                                                                   ir.Solve))]
+        loops = [op for op in walk(proc.body) if isinstance(op, (ir.Axpy, ir.Horner, ir.Dot, ir.Clamp,
+                                                                   ir.Solve, ir.SPD))
+                 or isinstance(op, ir.Fill) and not op.values]
         idx = ["i"] if loops else []
         if any(isinstance(op, ir.Horner) for op in loops):
             idx.append("k")
+        if any(isinstance(op, (ir.Solve, ir.SPD)) for op in loops):
+            idx += ["j", "l"]
         if any(isinstance(op, ir.Solve) for op in loops):
-            idx += ["j", "l", "piv"]
+            idx += ["piv"]
         if idx:
             lines.append(f"int {', '.join(idx)};")
         unused = [a.var.name for a in proc.args if a.var.name not in self.used
@@ -300,7 +349,7 @@ class CProc(ProcPrinter):
         return [f"for (i = 0; i < {n}; ++i) {{", *("    " + b for b in body), "}"]
 
     def op_Call(self, op, depth):
-        return [f"{self.pr.p}_{op.kernel}({', '.join(self.ref(a) for a in op.args)});"]
+        return [f"{self.pr.fname(op.kernel)}({', '.join(self.ref(a) for a in op.args)});"]
 
     def op_Axpy(self, op, depth):
         d, a, b = self.ref(op.dst), self.ref(op.a), self.ref(op.b)
@@ -310,7 +359,35 @@ class CProc(ProcPrinter):
         return [f"{self.pr.p}_copy({self.ref(op.dst)}, {self.ref(op.src)}, {self.n(op.dst)});"]
 
     def op_Fill(self, op, depth):
+        if op.values:
+            return [f"{self.ref(op.dst)}[{i}] = {self.pr.lit(v)};" for i, v in enumerate(op.values)]
         return self._for(self.n(op.dst), [f"{self.ref(op.dst)}[i] = {self.pr.lit(op.value)};"])
+
+    def op_SPD(self, op, depth):
+        """LDL^T pivots, as interp._spd (no square root, so no libm)."""
+        n = int(round(self.size(op.A) ** 0.5))
+        A, st, R, zero = self.ref(op.A), self.ref(op.status), self.real, f"{self.P}_R(0.0)"
+        return [
+            "{",
+            f"    {R} L[{n} * {n}], dd[{n}], acc;",
+            f"    {st} = 0;",
+            f"    for (j = 0; j < {n} && {st} == 0; ++j) {{",
+            "        for (i = 0; i < j; ++i) {",
+            f"            if ({A}[i * {n} + j] < {A}[j * {n} + i] || {A}[i * {n} + j] > {A}[j * {n} + i]) {{",
+            f"                {st} = 1;", "            }", "        }",
+            f"        acc = {A}[j * {n} + j];",
+            "        for (l = 0; l < j; ++l) {",
+            f"            acc -= L[j * {n} + l] * L[j * {n} + l] * dd[l];", "        }",
+            f"        if (!(acc > {zero})) {{", f"            {st} = 1;", "            break;", "        }",
+            "        dd[j] = acc;",
+            f"        for (i = j + 1; i < {n}; ++i) {{",
+            f"            acc = {A}[i * {n} + j];",
+            "            for (l = 0; l < j; ++l) {",
+            f"                acc -= L[i * {n} + l] * L[j * {n} + l] * dd[l];", "            }",
+            f"            L[i * {n} + j] = acc / dd[j];", "        }",
+            "    }",
+            "}",
+        ]
 
     def op_Horner(self, op, depth):
         n, coef = self.n(op.dst), self.ref(op.coef)
@@ -423,8 +500,17 @@ def _wrap(head: str, parts: list[str], sep: str, tail: str, cont: int, width: in
 # Golden vectors for the self-test, computed by the IR interpreter at compile time
 
 
+def theta0(program: ir.Program) -> list[float]:
+    if not program.parameters:
+        return []
+    k = program.kernel("parameters")
+    return list(interp.run_kernel(k, p=[v for _, v in program.parameters])["theta"])
+
+
 def _kernel(program: ir.Program, name: str, **inputs) -> np.ndarray:
     k = program.kernel(name)
+    if any(t.name == "theta" for t in k.inputs):
+        inputs["theta"] = theta0(program)
     return interp.run_kernel(k, **inputs)[k.outputs[0].name].reshape(-1)
 
 
@@ -438,7 +524,7 @@ def golden(program: ir.Program, samples: int = 3) -> dict:
     for i in range(samples):
         x, lam, xf, xr = vec(), rng.uniform(-1, 1, nx), vec(), vec()
         t = program.sample_time * (i + 1) / samples
-        ser = interp.run_series(program.series, x, lam)
+        ser = interp.run_series(program.series, x, lam, *([theta0(program)] if program.parameters else []))
         cases.append(dict(
             x=x, lam=lam, x_f=xf, x_ref=xr, t=t,
             f=_kernel(program, "F", x=x), g=_kernel(program, "G", x=x), m=_kernel(program, "M", x=x),
@@ -470,6 +556,7 @@ def context(program: ir.Program) -> dict:
     pr = CPrinter(program)
     return dict(program=program, pr=pr, p=pr.p, P=pr.P, real=pr.real, header=header_lines(program),
                 kernels=[k for k in program.kernels if isinstance(k, ir.Kernel)],
+                api_kernels=[program.kernel(n) for n in ("F", "G", "M", "control", "descent")],
                 series_kernels=called_series(program),
                 procedures=pr.procedures(), golden=golden(program),
                 ntemps=max(1, program.series.ntemps))

@@ -77,6 +77,9 @@ def header_constants(c_dir, name: str) -> dict[str, int]:
         if not m:
             raise EmitError(f"{name}.h: no {P}_{key}")
         found[key] = int(m.group(1))
+    for key in ("NP", "NTHETA"):  # only with runtime parameters
+        m = re.search(rf"^#define {P}_{key} (\d+)$", text, re.M)
+        found[key] = int(m.group(1)) if m else 0
     return found
 
 
@@ -123,6 +126,7 @@ class CModule:
         self.real = ctypes.c_float if use_float else ctypes.c_double
         self.dtype = np.float32 if use_float else np.float64
         self.Controller = controller_struct(lib, name, k["CONTROLLER_NFIELDS"], self.real)
+        self.np, self.ntheta = k["NP"], k["NTHETA"]
 
     def _fn(self, fname: str, restype=None):
         f = getattr(self.lib, f"{self.name}_{fname}")
@@ -210,6 +214,19 @@ class CModule:
         rc = self._fn("controller_step", ctypes.c_int)(ctypes.byref(c), self._ptr(xm), self._ptr(xr),
                                                         self._ptr(u))
         return rc, u
+
+    def controller_set_parameters(self, c, p):
+        """rc (0, or non-zero with the controller unchanged)."""
+        a = None if p is None else self._in(p)
+        return self._fn("controller_set_parameters", ctypes.c_int)(
+            ctypes.byref(c) if c is not None else None, self._ptr(a))
+
+    def with_theta(self, name: str, theta, *inputs):
+        """`<name>_<kernel>_theta(inputs..., theta, outputs)` at given coefficients (e.g. a
+        controller's c.theta); returns the single output, flat."""
+        sizes = {"F": self.nx, "G": self.nx * self.nu, "M": self.nx * self.nx, "control": self.nu,
+                 "descent": self.nx}
+        return self._call(f"{name}_theta", [*inputs, theta], [sizes[name]])[0]
 
     def controller_input_at(self, c, t):
         u = np.zeros(self.nu, self.dtype)

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 from .. import ir
 from ..errors import EmitError
-from . import Target, called_series, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
+from . import Target, called_series, series_scaling, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
+from .c import theta0
 from .proc import ProcPrinter, walk
 
 
@@ -52,6 +53,8 @@ class PyPrinter:
                 lines.append(f"t{s.dst} = {lin_expr(s, self._op, self.lit)}")
             elif isinstance(s, ir.Mul):
                 lines.append(f"t{s.dst} = {self._op(s.a)} * {self._op(s.b)}")
+            elif isinstance(s, ir.Div):
+                lines.append(f"t{s.dst} = _div({self._op(s.a)}, {self._op(s.b)})")
             elif isinstance(s, ir.Store):
                 lines.append(f"_{s.arg}[{s.index}] = {self._op(s.src)}")
             else:
@@ -65,6 +68,8 @@ class PyPrinter:
         arrays = k.operands()
         if isinstance(op, ir.Elem) and op.arg in arrays:
             return f"{arrays[op.arg][0]}[{idx}, {op.index}]"
+        if isinstance(op, ir.Elem) and op.arg in {t.name for t in k.scalars()}:
+            return f"({op.arg}[{op.index}] if {idx} == 0 else 0.0)"
         raise EmitError(f"series kernel: operand {op} (constants belong in Lin.const, "
                         "operands are the declared series)")
 
@@ -77,6 +82,9 @@ class PyPrinter:
                 if s.const != 0.0:
                     const = f"({self.lit(s.const)} if k == 0 else 0.0)"
                 lines.append(f"s[{s.dst}, k] = {lin_expr(s, lambda o: self._sop(k, o, 'k'), self.lit, const)}")
+            elif isinstance(s, ir.Mul) and series_scaling(k, s):
+                c, other = series_scaling(k, s)
+                lines.append(f"s[{s.dst}, k] = {c.arg}[{c.index}] * {self._sop(k, other, 'k')}")
             elif isinstance(s, ir.Mul):
                 lines.append(f"s[{s.dst}, k] = np.dot({self._sop(k, s.a, ':k + 1')}, {self._sop(k, s.b, 'k::-1')})")
             elif isinstance(s, ir.Rate):
@@ -121,7 +129,8 @@ class PyProc(ProcPrinter):
         self.outs = [a.var.name for a in proc.args if a.intent == "out"]
 
     def dim(self, d) -> str:
-        return str(d) if isinstance(d, int) else {"NX": "NX", "NU": "NU", "M1": "_M1"}[d]
+        return str(d) if isinstance(d, int) else {"NX": "NX", "NU": "NU", "M1": "_M1", "NP": "NP",
+                                                  "NTH": "_NTHETA"}[d]
 
     def shape(self, name: str) -> str:
         dims = [self.dim(d) for d in self.var(name).shape]
@@ -203,7 +212,12 @@ class PyProc(ProcPrinter):
         return [f"{op.dst} = np.array({op.src}, dtype=np.float64)"]
 
     def op_Fill(self, op, depth):
+        if op.values:
+            return [f"{op.dst} = np.array({self.pr.floats(op.values)})"]
         return [f"{op.dst} = np.full({self.shape(op.dst)}, {self.pr.lit(op.value)})"]
+
+    def op_SPD(self, op, depth):
+        return [f"{op.status} = _spd({op.A})"]
 
     def op_Horner(self, op, depth):
         coef = op.coef + (" / _K1" if op.mean else "")
@@ -256,7 +270,9 @@ def context(program: ir.Program) -> dict:
                 series_kernels=called_series(program),
                 procedures=pr.procedures(), needs_solve=any(
                     isinstance(op, ir.Solve) for p in program.procedures for op in walk(p.body)),
-                x_bar=tuple(program.x_bar) if program.x_bar else (0.0,) * program.nx)
+                x_bar=tuple(program.x_bar) if program.x_bar else (0.0,) * program.nx,
+                pk=", parameters=None" if program.parameters else "",
+                th=", _theta(parameters)" if program.parameters else "", theta0=theta0(program))
 
 
 TARGET = Target("python", context, (("python/module.py.j2", "python/{name}.py"),))

@@ -66,7 +66,7 @@ def command(spec_path, *, as_json: bool = False, report_dir=None, seed=None, sam
     t0 = time.perf_counter()
     say = _progress(progress)
     try:
-        model = load_spec(spec_path)
+        model = load_spec(spec_path).at()  # runtime parameters at their spec values
     except GdnmpcError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -45,6 +45,7 @@ DEFAULT_TOLERANCES = {
     "descent": 0.0,         # min cos(angle(descent step, -grad J)) must exceed this
     "agreement": 1e-12,     # C vs Python, relative, every function
     "closed_loop": None,    # absolute max |x - x_ref|_inf over the run; default: max radius
+    "parameters": 1.0,      # model and closed_loop at perturbed runtime parameters: max figure / its tolerance
 }
 
 assert tuple(DEFAULT_TOLERANCES) == VALIDATION_CHECKS  # the spec loader accepts exactly these keys
@@ -493,9 +494,67 @@ def check_closed_loop(ctx: Context) -> dict:
               "ref": refs[:steps + 1].tolist(), "states": names})
 
 
+# --------------------------------------------------------------------------------------
+# Runtime parameters
+
+#: Each runtime parameter is multiplied by this for the perturbed set.
+PARAMETER_PERTURBATION = 1.2
+
+
+class _AtParameters:
+    """The generated Python module seen at other runtime-parameter values: its model
+    functions with `parameters=`, its Controller through `set_parameters`. offline_init
+    (only the closed loop's initial costate) stays at the spec's values."""
+
+    def __init__(self, py, values: dict):
+        self._py, self._values = py, dict(values)
+
+    def __getattr__(self, name):
+        fn = getattr(self._py, name)
+        if name in ("F", "G", "M", "control", "descent", "series_coefficients", "input_coefficients", "series"):
+            return lambda *args: fn(*args, parameters=self._values)
+        return fn
+
+    def Controller(self, lam0=None):  # noqa: N802 - mirrors the module's class
+        ctl = self._py.Controller(lam0)
+        ctl.set_parameters(self._values)
+        return ctl
+
+
+def check_parameters(ctx: Context) -> list[dict]:
+    """(g) with runtime parameters: the model and closed-loop checks again, at each runtime
+    parameter times PARAMETER_PERTURBATION, set through set_parameters / parameters=, against
+    the exact model at those values. Nothing (no row) for a spec without runtime parameters."""
+    import dataclasses
+
+    from ..spec import load_spec
+    rt = load_spec(ctx.model.source)
+    if not rt.runtime:
+        return []
+    values = {name: v * PARAMETER_PERTURBATION for name, _, v in rt.runtime}
+    model = dataclasses.replace(rt.at(values), validation=ctx.model.validation)
+    ctx.progress("parameters: checks at the perturbed set")
+    sub = Context(model=model, py=_AtParameters(ctx.py, values), progress=ctx.progress,
+                  seed=ctx.seed, samples=ctx.samples)
+    parts = [check_model(sub), check_closed_loop(sub)]
+
+    def ratio(r):
+        if r["tolerance"] > 0:
+            return r["figure"] / r["tolerance"]
+        return 0.0 if r["passed"] else math.inf
+
+    fig = max(ratio(r) for r in parts)
+    tol = ctx.tol("parameters")
+    return [result("parameters", fig, tol, all(r["passed"] for r in parts) and fig <= tol,
+                   figures={"values": values, **{f"{r['name']}_figure": r["figure"] for r in parts},
+                            **{f"{r['name']}_tolerance": r["tolerance"] for r in parts}},
+                   note=f"model and closed_loop at {values} (spec values x {PARAMETER_PERTURBATION}); "
+                        "figure: the larger figure / tolerance")]
+
+
 CHECKS = (("model", check_model), ("series", check_series), ("tpbvp", check_tpbvp),
           ("descent", check_descent), ("agreement", check_agreement),
-          ("closed_loop", check_closed_loop))
+          ("closed_loop", check_closed_loop), ("parameters", check_parameters))
 
 
 def run_all(ctx: Context) -> list[dict]:

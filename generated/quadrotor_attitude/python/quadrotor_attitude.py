@@ -23,6 +23,7 @@ ALGORITHM = "simplified"
 TAYLOR_ORDER = 3
 SERIES_ORDER = 8
 X_BAR = (1.0, 0.0, 0.0, 0.0)
+PARAMETERS = ()
 
 _M1 = SERIES_ORDER + 1
 _K1 = np.arange(1, _M1 + 1, dtype=np.float64)[:, None]  # k + 1, for the mean of a series
@@ -31,7 +32,7 @@ _STEP_CODES = {-1: 'bad input (NULL or non-finite)', -2: 'non-finite result (ste
 __all__ = ["NX", "NU", "STATES", "INPUTS", "SAMPLE_TIME", "STEP_SIZE", "TOLERANCE", "MAX_ITERATIONS",
            "ALGORITHM", "TAYLOR_ORDER", "SERIES_ORDER", "X_BAR", "NotConverged", "F", "G", "M",
            "control", "descent", "series_coefficients", "input_coefficients", "series",
-           "offline_init", "Controller"]
+           "offline_init", "Controller", "PARAMETERS"]
 
 
 class NotConverged(RuntimeError):
@@ -472,8 +473,18 @@ class Controller:
     A failed step (bad input or non-finite result) raises ValueError and changes nothing.
     """
 
-    def __init__(self, lam0=None):
+    def __init__(self, lam0=None, parameters=None):
         _controller_init(self, lam0)
+        if parameters is not None:
+            self.set_parameters(parameters)
+
+    def set_parameters(self, values):
+        """New runtime parameters: a mapping by name (the others keep their value) or a
+        sequence in PARAMETERS order. The coefficients that depend on them are recomputed
+        here, never in a step. ValueError (and nothing changed) on a non-finite value, an R
+        that is not positive definite or a non-finite coefficient."""
+        if len(values):
+            raise ValueError("this model has no runtime parameters")
 
     def step(self, x_meas, x_ref):
         """One sample: update lam from the measurement and this instant's reference, and

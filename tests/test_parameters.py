@@ -1,0 +1,200 @@
+"""Runtime parameters: set_parameters gives what recompiling with the values baked in gives.
+
+specs/pendulum_runtime.yaml has its mass m, length l and input weight r as runtime
+parameters. The reference is the same spec with other values written in as plain numbers
+(folded at compile time by SymPy, exactly): after set_parameters with those values the
+generated C and Python must give the same F, G, M, control, descent, series and the same
+inputs over 1000 closed-loop steps, to 1e-12 relative; bad values are rejected with the
+controller unchanged.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gdnmpc_gen import compiler
+from gdnmpc_gen.emit import cbuild
+from ir_fixtures import assert_close, load_module
+
+SPEC = Path(__file__).resolve().parent.parent / "specs" / "pendulum_runtime.yaml"
+NEW = {"m": 1.7, "l": 0.35, "r": 2.5}
+
+
+def _text(algorithm: str, baked: dict | None) -> str:
+    text = SPEC.read_text().replace("algorithm: simplified", f"algorithm: {algorithm}")
+    if baked:
+        for name, v in baked.items():
+            text, n = re.subn(rf"^  {name}: \{{value: [^}}]*\}}", f"  {name}: {v!r}", text, flags=re.M)
+            assert n == 1
+    return text
+
+
+def _build(tmp, algorithm, baked=None):
+    path = tmp / f"{algorithm}_{'baked' if baked else 'rt'}.yaml"
+    path.write_text(_text(algorithm, baked).replace("name: pendulum_runtime",
+                                                     f"name: pend_{'b' if baked else 'r'}"))
+    out = tmp / path.stem
+    compiler.compile_spec(path, out)
+    name = f"pend_{'b' if baked else 'r'}"
+    py = load_module(out / "python" / f"{name}.py")
+    lib = cbuild.CModule(cbuild.build_shared(out / "c", name, workdir=tmp / f"w_{path.stem}"), out / "c", name)
+    return py, lib
+
+
+def _plant(x, u, Ts, p):
+    """The exact pendulum at parameters p (RK4, 10 substeps): m l^2 th'' = -m g l sin th - b th' + tau."""
+    m, l, g, b = p["m"], p["l"], 9.81, 0.1
+
+    def f(z):
+        return np.array([z[1], -g / l * math.sin(z[0]) - b / (m * l * l) * z[1] + u[0] / (m * l * l)])
+    h = Ts / 10
+    for _ in range(10):
+        k1 = f(x)
+        k2 = f(x + h / 2 * k1)
+        k3 = f(x + h / 2 * k2)
+        k4 = f(x + h * k3)
+        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x
+
+
+@pytest.fixture(scope="module", params=["simplified", "series"])
+def pair(request, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp(request.param)
+    return request.param, _build(tmp, request.param), _build(tmp, request.param, NEW)
+
+
+def test_model_functions_with_parameters_match_the_baked_spec(pair):
+    _, (py, lib), (pyb, libb) = pair
+    assert py.PARAMETERS == ("m", "l", "r") and py.PARAMETER_VALUES == (1.0, 0.5, 1.0)
+    rng = np.random.default_rng(2)
+    c = lib.controller()
+    assert lib.controller_init(c) == 0 and lib.controller_set_parameters(c, [NEW[k] for k in py.PARAMETERS]) == 0
+    theta = np.array(c.theta[:])
+    seq = [NEW[k] for k in py.PARAMETERS]
+    for _ in range(50):
+        x, lam, xf, xr = (rng.uniform(-0.3, 0.3, 2) for _ in range(4))
+        for name, args in (("F", (x,)), ("G", (x,)), ("M", (x,)), ("control", (x, lam)),
+                           ("descent", (x, xf, xr))):
+            want = getattr(pyb, name)(*args)
+            assert_close(getattr(py, name)(*args, parameters=NEW), want, 1e-12, f"py {name}")
+            assert_close(getattr(py, name)(*args, parameters=seq), want, 1e-12, f"py {name} (sequence)")
+            assert_close(lib.with_theta(name, theta, *args), np.reshape(getattr(libb, name)(*args), -1),
+                         1e-12, f"C {name}")
+        a, b = py.series_coefficients(x, lam, parameters=NEW)
+        ab, bb = pyb.series_coefficients(x, lam)
+        assert_close(a, ab, 1e-12, "a")
+        assert_close(b, bb, 1e-12, "b")
+        assert_close(py.input_coefficients(x, lam, parameters=NEW), pyb.input_coefficients(x, lam), 1e-12, "c")
+        # without parameters= the module functions are the spec's values: damped_pendulum's model
+        assert_close(py.series(x, lam, 0.004)[0], py.series(x, lam, 0.004, parameters={"m": 1.0})[0], 0.0)
+
+
+def test_closed_loop_after_set_parameters_matches_the_baked_spec(pair):
+    """1000 steps on the exact plant at the new values, each controller in its own loop."""
+    algorithm, (py, lib), (pyb, libb) = pair
+    Ts = py.SAMPLE_TIME
+    ref = np.array([0.0, 0.0])
+    runs = {}
+    ctl_set = py.Controller()
+    ctl_set.set_parameters(NEW)
+    c = lib.controller()
+    assert lib.controller_init(c) == 0
+    assert lib.controller_set_parameters(c, [NEW[k] for k in py.PARAMETERS]) == 0
+    cb = libb.controller()
+    assert libb.controller_init(cb) == 0
+    policies = {"py": ctl_set.step, "py_ctor": py.Controller(parameters=NEW).step, "py_baked": pyb.Controller().step,
+                "c": lambda x, r: lib.controller_step(c, x, r)[1],
+                "c_baked": lambda x, r: libb.controller_step(cb, x, r)[1]}
+    for label, step in policies.items():
+        x, us = np.array([0.2, 0.0]), []
+        for _ in range(1000):
+            u = np.asarray(step(x, ref), dtype=float)
+            us.append(u)
+            x = _plant(x, u, Ts, NEW)
+        runs[label] = np.array(us)
+        assert np.all(np.isfinite(runs[label]))
+    assert np.max(np.abs(runs["py_baked"])) > 1e-3  # the loop does something
+    for label in ("py", "py_ctor"):
+        assert_close(runs[label], runs["py_baked"], 1e-12, label)
+    assert_close(runs["c"], runs["c_baked"], 1e-12, "C")
+    assert_close(runs["c"], runs["py_baked"], 1e-12, "C vs Python")
+    # the parameters matter: the same loop at the spec's values gives other inputs
+    fresh, x, us = py.Controller(), np.array([0.2, 0.0]), []
+    for _ in range(50):
+        us.append(fresh.step(x, ref))
+        x = _plant(x, us[-1], Ts, NEW)
+    assert np.max(np.abs(np.array(us) - runs["py_baked"][:50])) > 1e-3 * np.max(np.abs(runs["py_baked"][:50]))
+
+
+@pytest.mark.parametrize("values,code", [({"m": float("nan")}, -1), ({"r": float("inf")}, -1),
+                                         ({"r": -1.0}, -2), ({"r": 0.0}, -2), ({"m": 0.0}, -3)])
+def test_bad_parameters_are_rejected_and_change_nothing(pair, values, code):
+    _, (py, lib), _ = pair
+    p = dict(zip(py.PARAMETERS, py.PARAMETER_VALUES))
+    p.update(values)
+    vec = [p[k] for k in py.PARAMETERS]
+    c = lib.controller()
+    assert lib.controller_init(c) == 0 and lib.controller_step(c, [0.1, 0.2], [0.0, 0.0])[0] == 0
+    saved = bytes(c)
+    assert lib.controller_set_parameters(c, vec) == code
+    assert bytes(c) == saved
+    assert lib.controller_set_parameters(c, None) != 0 and lib.controller_set_parameters(None, vec) != 0
+    ctl = py.Controller()
+    ctl.step([0.1, 0.2], [0.0, 0.0])
+    before = {k: np.array(v, copy=True) for k, v in vars(ctl).items()}
+    with pytest.raises(ValueError):
+        ctl.set_parameters(values)
+    with pytest.raises(ValueError):
+        ctl.set_parameters(vec)
+    for k, v in before.items():
+        np.testing.assert_array_equal(getattr(ctl, k), v)
+    with pytest.raises(ValueError):
+        py.F([0.1, 0.2], parameters=values)
+    with pytest.raises(ValueError, match="unknown parameter"):
+        ctl.set_parameters({"g": 9.0})  # a compile-time constant is not settable
+
+
+def test_set_parameters_costs_nothing_per_step(pair):
+    """The step reads theta, it never recomputes it: in the generated C and Python only
+    controller_init and set_parameters call the kernel `parameters`."""
+    _, (py, _), _ = pair
+    out = Path(py.__file__).resolve().parent.parent
+    c_src = (out / "c" / f"{py.__name__ and Path(py.__file__).stem}.c").read_text()
+    callers = re.findall(r"^int (\w+)\(.*?^}", c_src, flags=re.M | re.S)
+    bodies = dict(re.findall(r"^int (\w+)\((.*?)^}", c_src, flags=re.M | re.S))
+    calling = sorted(n for n, body in bodies.items() if "_parameters(p" in body or "_parameters(c->p" in body
+                     or "_parameters(pv" in body)
+    assert callers and calling == sorted(f"{Path(py.__file__).stem}_{n}" for n in
+                                         ("controller_init", "controller_set_parameters", "offline_init_ex"))
+    import inspect
+    src = inspect.getsource(py._controller_step) + inspect.getsource(py._controller_input_at)
+    assert "_parameters(" not in src
+
+
+def test_validate_checks_the_perturbed_parameters_and_catches_ignored_ones(tmp_path):
+    """`validate`'s parameters check reruns model and closed_loop at the spec's runtime
+    values x 1.2 against the exact model there; a module whose `parameters=` is ignored
+    (F, G at the spec's values) fails it, and specs without runtime parameters get no row."""
+    from gdnmpc_gen.spec import load_spec
+    from gdnmpc_gen.validate import checks
+    compiler.compile_spec(SPEC, tmp_path / "o")
+    py = load_module(tmp_path / "o" / "python" / "pendulum_runtime.py")
+    model = load_spec(SPEC).at()
+    ctx = checks.Context(model=model, py=py, seed=0, samples=2)
+    (good,) = checks.check_parameters(ctx)
+    assert good["passed"] and good["figures"]["values"] == {"m": 1.2, "l": 0.6, "r": 1.2}
+    assert good["figures"]["model_figure"] < 1e-4
+
+    class Ignoring:
+        def __getattr__(self, name):
+            fn = getattr(py, name)
+            return (lambda *a, parameters=None: fn(*a)) if name in ("F", "G") else fn
+    (bad,) = checks.check_parameters(checks.Context(model=model, py=Ignoring(), seed=0, samples=2))
+    assert not bad["passed"] and bad["figures"]["model_figure"] > 1e-2
+    pend = load_spec(SPEC.parent / "damped_pendulum.yaml")
+    assert checks.check_parameters(checks.Context(model=pend, py=py, seed=0, samples=2)) == []
