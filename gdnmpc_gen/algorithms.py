@@ -99,8 +99,8 @@ def controller_init(program: ir.Program, fields: tuple[Field, ...]) -> Procedure
                      call(program, "parameters", "c.p", "c.theta", "r")]
             locals_ = (Var("r", ("NU", "NU")),)
             continue
-        if v.name == "step_size":
-            body.append(Assign("c.step_size", Setting("step_size")))
+        if v.shape == () and v.name in dict(program.settings):  # a tunable setting
+            body.append(Assign("c." + v.name, Setting(v.name)))
         elif v.shape == ():
             body.append(Assign("c." + v.name, Const(0.0)))
         else:

@@ -407,11 +407,10 @@ class Program:
     inputs: tuple[str, ...]
     taylor_order: int
     series_order: int
-    sample_time: float
-    step_size: float
-    tolerance: float
-    max_iterations: int
-    algorithm: str
+    # The controller settings (model.CONTROLLER_SETTINGS: sample_time, step_size, tolerance,
+    # max_iterations, algorithm, ...), in header order, read as attributes
+    # (`program.sample_time`). A float is a real setting, an int a count, a str a choice.
+    settings: tuple[tuple[str, Union[float, int, str]], ...]
     kernels: tuple[Kernel, ...]
     series: SeriesKernel
     x_bar: tuple[float, ...] = field(default=())
@@ -442,8 +441,14 @@ class Program:
             n *= self.dim(d)
         return n
 
-    def setting(self, name: str) -> float:
-        return getattr(self, name)
+    def __getattr__(self, name):
+        for k, v in self.__dict__.get("settings", ()):
+            if k == name:
+                return v
+        raise AttributeError(name)
+
+    def setting(self, name: str):
+        return dict(self.settings)[name]
 
     def kernel(self, name: str) -> Kernel | SeriesKernel:
         for k in self.kernels + (self.series,):

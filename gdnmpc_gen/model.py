@@ -42,12 +42,68 @@ class Origin:
 
 
 @dataclass(frozen=True)
+class SettingSpec:
+    """One key of the spec's `controller:` section: how spec.py reads it (kind, default,
+    range) and what it means. The value reaches `ir.Program.settings`, the header
+    (`<NAME>_<KEY>`), the Python module (`<KEY>`) and the manifest without further code.
+    kind: "positive" (a number > 0, may use parameters), "int" (lo..hi) or "choice"."""
+    key: str
+    kind: str
+    default: Any
+    doc: str
+    lo: int = 0
+    hi: int = 0
+    choices: tuple[str, ...] = ()
+
+
+#: The controller settings, in header order. Adding one is an entry here (and its use in
+#: algorithms.py, and a line of docs/spec-format.md): see docs/architecture.md.
+CONTROLLER_SETTINGS = (
+    SettingSpec("sample_time", "positive", None, "Ts, seconds"),
+    SettingSpec("step_size", "positive", None, "mu, the gradient step of Algorithms 1-3"),
+    SettingSpec("tolerance", "positive", 1e-3, "epsilon, stop criterion of Algorithm 1"),
+    SettingSpec("max_iterations", "int", 100000, "cap on Algorithm 1", lo=1, hi=10 ** 9),
+    SettingSpec("algorithm", "choice", "simplified", "simplified (Algorithm 3) | series (Algorithm 2)",
+                choices=ALGORITHMS),
+)
+
+
 class ControllerSettings:
-    sample_time: float
-    step_size: float
-    tolerance: float
-    max_iterations: int
-    algorithm: str  # one of ALGORITHMS
+    """The values of CONTROLLER_SETTINGS by key (`.sample_time`, ...), immutable."""
+
+    def __init__(self, *args, **values):
+        keys = [s.key for s in CONTROLLER_SETTINGS]
+        values.update(zip(keys, args))
+        unknown = set(values) - set(keys)
+        if unknown:
+            raise TypeError(f"unknown controller settings {sorted(unknown)}")
+        full = []
+        for s in CONTROLLER_SETTINGS:
+            if s.key not in values and s.default is None:
+                raise TypeError(f"controller setting {s.key} is required")
+            full.append((s.key, values.get(s.key, s.default)))
+        object.__setattr__(self, "_items", tuple(full))
+
+    def __getattr__(self, name):
+        for k, v in self.__dict__.get("_items", ()):
+            if k == name:
+                return v
+        raise AttributeError(name)
+
+    def __setattr__(self, name, value):
+        raise AttributeError("ControllerSettings is immutable")
+
+    def items(self) -> tuple[tuple[str, Any], ...]:
+        return self._items
+
+    def __eq__(self, other):
+        return isinstance(other, ControllerSettings) and self._items == other._items
+
+    def __hash__(self):
+        return hash(self._items)
+
+    def __repr__(self):
+        return "ControllerSettings(" + ", ".join(f"{k}={v!r}" for k, v in self._items) + ")"
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,7 @@ import yaml
 
 from . import expr
 from .errors import SpecError
-from .model import (ALGORITHMS, VALIDATION_CHECKS, ControllerSettings, Model, Origin, ValidationSettings,
+from .model import (ALGORITHMS, CONTROLLER_SETTINGS, VALIDATION_CHECKS, ControllerSettings, Model, Origin, ValidationSettings,
                     input_symbols, state_symbols)
 
 MAX_FILE_BYTES = 1_000_000
@@ -43,7 +43,7 @@ SECTION_KEYS = {
     "cost": ("Q", "R", "Q_f"),
     "expansion": ("order", "point"),
     "series": ("order",),
-    "controller": ("sample_time", "step_size", "tolerance", "max_iterations", "algorithm"),
+    "controller": tuple(s.key for s in CONTROLLER_SETTINGS),
     "validation": ("radius", "samples", "seed", "duration", "reference", "tolerances",
                    "nmpc_horizon"),
 }
@@ -616,27 +616,27 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
                         "missing required key 'series.order' (M, the power-series terms)")
     M = _integer(ctx, se["order"][1], "series.order", 1, MAX_SERIES_ORDER, "series.order (M)")
 
-    # controller
+    # controller: every key of model.CONTROLLER_SETTINGS, read by its kind
     co = sections["controller"]
-    for k in ("sample_time", "step_size"):
-        if k not in co:
-            raise ctx.error(f"controller.{k}", top["controller"][0],
-                            f"missing required key 'controller.{k}'")
-    ts = _positive_float(ctx, co["sample_time"][1], "controller.sample_time", params)
-    mu = _positive_float(ctx, co["step_size"][1], "controller.step_size", params)
-    eps = (_positive_float(ctx, co["tolerance"][1], "controller.tolerance", params)
-           if "tolerance" in co else 1e-3)
-    iters = (_integer(ctx, co["max_iterations"][1], "controller.max_iterations", 1,
-                      MAX_ITERATIONS_CAP, "max_iterations")
-             if "max_iterations" in co else 100000)
-    algorithm = "simplified"
-    if "algorithm" in co:
-        algorithm = ctx.scalar(co["algorithm"][1], "controller.algorithm")
-        if algorithm not in ALGORITHMS:
-            raise ctx.error("controller.algorithm", co["algorithm"][1],
-                            f"algorithm must be one of {', '.join(ALGORITHMS)}, got "
-                            f"{algorithm!r}")
-    controller = ControllerSettings(ts, mu, eps, iters, algorithm)
+    values = {}
+    for st in CONTROLLER_SETTINGS:
+        key = f"controller.{st.key}"
+        if st.key not in co:
+            if st.default is None:
+                raise ctx.error(key, top["controller"][0], f"missing required key '{key}'")
+            values[st.key] = st.default
+            continue
+        node = co[st.key][1]
+        if st.kind == "positive":
+            values[st.key] = _positive_float(ctx, node, key, params)
+        elif st.kind == "int":
+            values[st.key] = _integer(ctx, node, key, st.lo, st.hi, st.key)
+        else:
+            v = ctx.scalar(node, key)
+            if v not in st.choices:
+                raise ctx.error(key, node, f"{st.key} must be one of {', '.join(st.choices)}, got {v!r}")
+            values[st.key] = v
+    controller = ControllerSettings(**values)
 
     validation = _validation(ctx, sections.get("validation", {}), n, params, params_ast)
 

@@ -13,6 +13,7 @@ import hashlib
 import numpy as np
 
 from gdnmpc_gen import __version__, algorithms, ir
+from gdnmpc_gen.model import ControllerSettings
 from gdnmpc_gen.ir import Const, Elem, Kernel, Lin, Mul, Rate, Store, Temp, Tensor, pmp_series
 
 T = Temp
@@ -20,13 +21,14 @@ T = Temp
 
 def _program(name, states, inputs, kernels, series, algorithm, **kw) -> ir.Program:
     src = f"{name}.yaml"
-    settings = dict(taylor_order=2, series_order=series.order, sample_time=0.05, step_size=3.0,
-                    tolerance=1e-9, max_iterations=2000, x_bar=tuple(0.0 for _ in states))
+    controller = dict(sample_time=0.05, step_size=3.0, tolerance=1e-9, max_iterations=2000, algorithm=algorithm)
+    controller.update({k: kw.pop(k) for k in list(kw) if k in controller})
+    settings = dict(taylor_order=2, series_order=series.order, x_bar=tuple(0.0 for _ in states))
     settings.update(kw)
     prog = algorithms.attach(ir.Program(
         name=name, description=f"hand-built fixture {name}", tool_version=__version__,
         source=src, source_sha256=hashlib.sha256(src.encode()).hexdigest(),
-        states=tuple(states), inputs=tuple(inputs), algorithm=algorithm,
+        states=tuple(states), inputs=tuple(inputs), settings=ControllerSettings(**controller).items(),
         kernels=tuple(kernels), series=series, **settings))
     for k in prog.kernels:
         ir.verify(k)

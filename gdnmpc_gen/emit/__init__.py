@@ -270,10 +270,9 @@ def manifest(program: ir.Program, files: dict[str, bytes]) -> bytes:
         "settings": {
             "nx": program.nx, "nu": program.nu, "states": list(program.states),
             "inputs": list(program.inputs), "taylor_order": program.taylor_order,
-            "series_order": program.series_order, "sample_time": program.sample_time,
-            "step_size": program.step_size, "tolerance": program.tolerance,
-            "max_iterations": program.max_iterations, "algorithm": program.algorithm,
+            "series_order": program.series_order, **dict(program.settings),
             "x_bar": [float(v) for v in program.x_bar],
+            **({"parameters": dict(program.parameters)} if program.parameters else {}),
         },
         "files": {p: hashlib.sha256(b).hexdigest() for p, b in sorted(files.items())},
     }

@@ -184,6 +184,20 @@ class CPrinter:
                   self.series_stmts(k, rest, "        "), "    }", "}"]
         return "\n".join(line for line in lines if line != "")
 
+    def setting_defines(self) -> list[str]:
+        """`<NAME>_<KEY>` for every controller setting: a real in the cast macro, a count
+        as a long, a choice as a string plus `<NAME>_<KEY>_<VALUE> 1` for #if."""
+        out = []
+        for key, v in self.program.settings:
+            K = f"{self.P}_{key.upper()}"
+            if isinstance(v, str):
+                out += [f"#define {K}_{v.upper()} 1", f'#define {K} "{v}"']
+            elif isinstance(v, int) and not isinstance(v, bool):
+                out.append(f"#define {K} {v}L")
+            else:
+                out.append(f"#define {K} {self.lit(v)}")
+        return out
+
     @staticmethod
     def comment(text: str, width: int = 96) -> str:
         """A C block comment, wrapped."""

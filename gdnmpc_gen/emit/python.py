@@ -28,6 +28,14 @@ class PyPrinter:
         items = [self.lit(v) for v in values]
         return "(" + ", ".join(items) + ("," if len(items) == 1 else "") + ")"
 
+    def value(self, v) -> str:
+        """A setting as a Python literal."""
+        if isinstance(v, str):
+            return repr(v).replace("'", '"')
+        if isinstance(v, int) and not isinstance(v, bool):
+            return str(v)
+        return self.lit(v)
+
     @staticmethod
     def strings(values) -> str:
         items = [repr(str(v)) for v in values]

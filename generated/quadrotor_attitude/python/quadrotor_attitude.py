@@ -29,8 +29,9 @@ _M1 = SERIES_ORDER + 1
 _K1 = np.arange(1, _M1 + 1, dtype=np.float64)[:, None]  # k + 1, for the mean of a series
 _STEP_CODES = {-1: 'bad input (NULL or non-finite)', -2: 'non-finite result (step_size too large?)'}
 
-__all__ = ["NX", "NU", "STATES", "INPUTS", "SAMPLE_TIME", "STEP_SIZE", "TOLERANCE", "MAX_ITERATIONS",
-           "ALGORITHM", "TAYLOR_ORDER", "SERIES_ORDER", "X_BAR", "NotConverged", "F", "G", "M",
+__all__ = ["NX", "NU", "STATES", "INPUTS",
+           "SAMPLE_TIME", "STEP_SIZE", "TOLERANCE", "MAX_ITERATIONS", "ALGORITHM",
+           "TAYLOR_ORDER", "SERIES_ORDER", "X_BAR", "NotConverged", "F", "G", "M",
            "control", "descent", "series_coefficients", "input_coefficients", "series",
            "offline_init", "Controller", "PARAMETERS"]
 
