@@ -149,15 +149,8 @@ def controller_input_at(program: ir.Program) -> Procedure:
 def offline_init(program: ir.Program) -> Procedure:
     """Algorithm 1 from lam_start (zeros if absent). 0 converged; 1 not converged (or
     diverged: the last finite iterate is returned); -1 bad input."""
-    theta: tuple = ()
-    extra: tuple = ()
-    if program.parameters:  # at the spec's values
-        theta = (Fill("pv", values=tuple(v for _, v in program.parameters)),
-                 call(program, "parameters", "pv", "theta", "r"))
-        extra = (Var("pv", ("NP",)), Var("theta", ("NTH",)), Var("r", ("NU", "NU")))
     body = (
         If(Or(Less("tolerance", Const(0.0)), Less("max_iterations", Const(0.0))), (Return(-1),)),
-        *theta,
         If(Present("lam_start"), (Copy("cur", "lam_start"),), (Fill("cur"),)),
         Assign("status", Const(1.0)),
         Assign("tol2", "tolerance", "tolerance"),
@@ -175,16 +168,19 @@ def offline_init(program: ir.Program) -> Procedure:
         If(Flag("status"), (Return(1),)),
         Return(0),
     )
+    # With runtime parameters it takes their coefficients theta (c->theta of a controller;
+    # the frame's offline_init_ex passes the spec's), without it is offline_init_ex itself.
+    theta_arg = (Arg(Var("theta", ("NTH",))),) if program.parameters else ()
     return Procedure(
-        "offline_init_ex", "Algorithm 1: gradient descent on the series map phi from lam_start (zeros "
+        "offline_init_theta" if program.parameters else "offline_init_ex", "Algorithm 1: gradient descent on the series map phi from lam_start (zeros "
         "if NULL), at most max_iterations updates; *iterations (if not NULL) the updates done. "
         "Where M(x0) is rank-deficient the part of lam in its null space keeps its start value.",
         (Arg(Var("x0", NX)), Arg(Var("x_target", NX)), Arg(Var("lam_start", NX), optional=True),
          Arg(Var("step_size", ())), Arg(Var("tolerance", ())), Arg(Var("max_iterations", (), "long")),
-         Arg(Var("lam", NX), "out"), Arg(Var("iterations", (), "long"), "out", optional=True)),
+         *theta_arg, Arg(Var("lam", NX), "out"), Arg(Var("iterations", (), "long"), "out", optional=True)),
         (Var("cur", NX), Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("cs", M1),
          Var("x_f", NX), Var("d", NX), Var("norm2", ()), Var("tol2", ()), Var("it", (), "long"),
-         Var("status", (), "int")) + extra,
+         Var("status", (), "int")),
         body, codes=((-1, "bad input"), (1, "not converged (or diverged): lam is the last finite iterate")))
 
 

@@ -74,6 +74,11 @@ def run_series(kernel: ir.SeriesKernel, *init, **named) -> dict[str, np.ndarray]
                 for coef, src in s.terms:
                     acc += coef * coeffs(src)[k]
                 temps[s.dst, k] = acc
+            elif isinstance(s, ir.Mul) and s.a == s.b:  # Cauchy square: each pair once
+                a = coeffs(s.a)
+                h = (k + 1) // 2
+                acc = 2.0 * float(np.dot(a[:h], a[k:k - h:-1])) if h else 0.0
+                temps[s.dst, k] = acc + a[k // 2] * a[k // 2] if k % 2 == 0 else acc
             elif isinstance(s, ir.Mul):
                 temps[s.dst, k] = float(np.dot(coeffs(s.a)[: k + 1], coeffs(s.b)[k::-1]))
             elif isinstance(s, ir.Rate):
@@ -317,10 +322,16 @@ class Controller:
 
 
 def offline_init(program: ir.Program, x0, x_target, lam_start=None, step_size=None, tolerance=None,
-                 max_iterations=None) -> tuple[int, np.ndarray, int]:
-    """Algorithm 1 on the interpreter: (status, lam, iterations)."""
+                 max_iterations=None, parameters=None) -> tuple[int, np.ndarray, int]:
+    """Algorithm 1 on the interpreter: (status, lam, iterations); `parameters` (runtime
+    ones, PARAMETERS order) default to the spec's values."""
+    extra = {}
+    if program.parameters:
+        p = [v for _, v in program.parameters] if parameters is None else parameters
+        extra["theta"] = run_kernel(program.kernel("parameters"), p=p)["theta"]
     code, out = run_procedure(
-        program, "offline_init_ex", x0=x0, x_target=x_target, lam_start=lam_start,
+        program, "offline_init_theta" if program.parameters else "offline_init_ex", **extra,
+        x0=x0, x_target=x_target, lam_start=lam_start,
         step_size=program.step_size if step_size is None else step_size,
         tolerance=program.tolerance if tolerance is None else tolerance,
         max_iterations=program.max_iterations if max_iterations is None else max_iterations)

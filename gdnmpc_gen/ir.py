@@ -8,7 +8,8 @@ Two kinds of kernel, both in three-address form over real numbers:
 * ``SeriesKernel``: a Taylor integrator (Jorba & Zou, heyoka). Every temporary is a
   power series truncated at order M, stored as M+1 coefficients. The body runs once per
   order k = 0..M-1: ``Lin`` acts coefficient-wise (its constant only at k = 0), ``Mul``
-  is the Cauchy product c[k] = sum_j a[j] b[k-j], and ``Rate`` closes the recurrence
+  is the Cauchy product c[k] = sum_j a[j] b[k-j] (``Mul(d, a, a)`` a Cauchy square,
+  2 sum_{j < k-j} a[j] a[k-j] + a[k/2]^2: about half the products), and ``Rate`` closes the recurrence
   x[k+1] = xdot[k] / (k+1). ``final`` (a sub-list of the body) runs once more at k = M to
   complete the input series u[M].
 
@@ -743,6 +744,9 @@ def flops(kernel: Kernel | SeriesKernel) -> int:
                 scal = {t.name for t in kernel.scalars()}
                 if any(isinstance(o, Elem) and o.arg in scal for o in (s.a, s.b)):
                     total += 1
+                elif s.a == s.b:  # Cauchy square: (k+1)//2 products and sums, doubled, + the middle term
+                    h = (k + 1) // 2
+                    total += 2 * h + (2 if k % 2 == 0 else 0)
                 else:
                     total += 2 * k + 1
             elif isinstance(s, Rate) and k < kernel.order:

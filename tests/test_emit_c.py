@@ -118,8 +118,11 @@ def test_library_has_only_prefixed_symbols_and_no_mutable_globals(libs, generate
     assert undefined == [], f"needs {undefined} (libm or libc at link time)"
 
 
+# float: the series recurrences amplify single-precision rounding at |x - x-bar| ~ 1 to a few
+# hundred eps (coupled_tanks' b: 9.0e-6 with full Cauchy products, 1.4e-5 with the Cauchy
+# square, which rounds in another order), so 3e-5 there; double stays at 1e-12.
 @pytest.mark.parametrize("cc,use_float,rtol", [("gcc", False, 1e-12), ("clang", False, 1e-12),
-                                              ("gcc", True, 1e-5)], ids=["gcc", "clang", "gcc-float"])
+                                              ("gcc", True, 3e-5)], ids=["gcc", "clang", "gcc-float"])
 @pytest.mark.parametrize("fixture", ALL)
 def test_functions_match_interp(libs, fixture, cc, use_float, rtol):
     lib = libs(fixture, cc, use_float)

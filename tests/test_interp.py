@@ -287,3 +287,36 @@ def test_sensitivity_kernel_matches_finite_differences_in_interp_c_and_python(tm
         for got_c, got_py, d in ((da, pda, "da"), (db, pdb, "db"), (dc, pdc, "dc")):
             assert_close(got_c, out[d], 1e-12, f"C {d}")
             assert_close(np.reshape(got_py, -1), out[d], 1e-12, f"Python {d}")
+
+
+def test_cauchy_square_matches_the_riccati_closed_form(tmp_path):
+    """y' = y^2, y(0) = y0 has y(t) = y0 / (1 - y0 t): coefficients y0^(k+1). The kernel is
+    one Mul(t, y, y), a Cauchy square, in interp, C and Python."""
+    from gdnmpc_gen.ir import Elem, Mul, Rate, SeriesKernel, SeriesVar, Temp, Tensor
+    P = PROGRAMS["linear3"]()
+    m1 = P.series_order + 1
+    ric = SeriesKernel("riccati", "y' = y^2", P.series_order, inputs=(Tensor("y0", (1,)),),
+                       outputs=(Tensor("yc", (m1, 1)),), series=(SeriesVar("y", "y0", "yc", 1),),
+                       body=(Mul(0, Elem("y", 0), Elem("y", 0)), Rate("y", 0, Temp(0))), final=(), ntemps=1)
+    ir.verify(ric)
+    proc = ir.Procedure("riccati_demo", "y series.", (ir.Arg(ir.Var("y0", (1,))), ir.Arg(ir.Var("yc", ("M1", 1)), "out")),
+                        (), (ir.Call("riccati", ("y0", "yc")), ir.Return(0)))
+    P = dataclasses.replace(P, kernels=P.kernels + (ric,), procedures=P.procedures + (proc,))
+    y0 = 0.7
+    want = np.array([[y0 ** (k + 1)] for k in range(m1)])
+    assert_close(interp.run_series(ric, [y0])["yc"], want, 1e-15, "interp")
+    M = P.series_order  # flops of the square: sum_k 2 ((k+1)//2) + 2 [k even], vs 2k+1 for a product
+    assert ir.flops(ric) == sum(2 * ((k + 1) // 2) + (2 if k % 2 == 0 else 0) + 1 for k in range(M)) \
+        < sum(2 * k + 1 + 1 for k in range(M))
+    compiler.write_atomic(emit.render(P), tmp_path / "o")
+    mod = load_module(tmp_path / "o" / "python" / f"{P.name}.py")
+    rc, yc = mod._riccati_demo([y0])
+    assert rc == 0
+    assert_close(yc, want, 1e-15, "Python")
+    lib = cbuild.build_shared(tmp_path / "o" / "c", P.name, workdir=tmp_path / "w")
+    fn = lib[f"{P.name}_riccati_demo"]
+    fn.restype = ctypes.c_int
+    dp = ctypes.POINTER(ctypes.c_double)
+    a, out = np.array([y0]), np.zeros(m1)
+    assert fn(a.ctypes.data_as(dp), out.ctypes.data_as(dp)) == 0
+    assert_close(out, want.reshape(-1), 1e-15, "C")

@@ -94,6 +94,41 @@ def test_model_functions_with_parameters_match_the_baked_spec(pair):
         assert_close(py.series(x, lam, 0.004)[0], py.series(x, lam, 0.004, parameters={"m": 1.0})[0], 0.0)
 
 
+def test_offline_init_with_parameters_matches_the_baked_spec(pair):
+    """Algorithm 1 at the new values: Python `parameters=`, C offline_init_theta with a
+    controller's theta, against the baked spec's offline_init (same iterations, same lam)."""
+    import ctypes
+    _, (py, lib), (pyb, libb) = pair
+    x0 = np.array([0.1, -0.2])
+    target = pyb.series(x0, np.array([0.3, -0.5]), pyb.SAMPLE_TIME)[0]
+    for cap in (3, 40):
+        with pytest.raises(pyb.NotConverged) as wb:
+            pyb.offline_init(x0, target, tolerance=0.0, max_iterations=cap)
+        with pytest.raises(py.NotConverged) as wr:
+            py.offline_init(x0, target, tolerance=0.0, max_iterations=cap, parameters=NEW)
+        assert wr.value.iterations == wb.value.iterations == cap
+        assert_close(wr.value.lam, wb.value.lam, 1e-12, "py lam")
+        c = lib.controller()
+        assert lib.controller_init(c) == 0 and lib.controller_set_parameters(c, [NEW[k] for k in py.PARAMETERS]) == 0
+        lam, it = np.zeros(2), ctypes.c_long(-1)
+        dp = ctypes.POINTER(ctypes.c_double)
+        f = lib.lib.pend_r_offline_init_theta
+        f.restype = ctypes.c_int
+        ins = [np.ascontiguousarray(v, dtype=float) for v in (x0, target)]
+        theta = np.array(c.theta[:])
+        rc = f(ins[0].ctypes.data_as(dp), ins[1].ctypes.data_as(dp), None, ctypes.c_double(pyb.STEP_SIZE),
+               ctypes.c_double(0.0), ctypes.c_long(cap), theta.ctypes.data_as(dp), lam.ctypes.data_as(dp),
+               ctypes.byref(it))
+        rcb, lamb, itb = libb.offline_init_ex(x0, target, None, pyb.STEP_SIZE, 0.0, cap)
+        assert (rc, it.value) == (rcb, itb) == (1, cap)
+        assert_close(lam, lamb, 1e-12, "C lam")
+    # without parameters: the spec's values, as offline_init_ex in C
+    rc, lam0, _ = lib.offline_init_ex(x0, target, None, py.STEP_SIZE, 0.0, 3)
+    with pytest.raises(py.NotConverged) as w0:
+        py.offline_init(x0, target, tolerance=0.0, max_iterations=3)
+    assert_close(lam0, w0.value.lam, 1e-12, "spec values")
+
+
 def test_closed_loop_after_set_parameters_matches_the_baked_spec(pair):
     """1000 steps on the exact plant at the new values, each controller in its own loop."""
     algorithm, (py, lib), (pyb, libb) = pair
@@ -170,7 +205,7 @@ def test_set_parameters_costs_nothing_per_step(pair):
     calling = sorted(n for n, body in bodies.items() if "_parameters(p" in body or "_parameters(c->p" in body
                      or "_parameters(pv" in body)
     assert callers and calling == sorted(f"{Path(py.__file__).stem}_{n}" for n in
-                                         ("controller_init", "controller_set_parameters", "offline_init_ex"))
+                                         ("controller_init", "controller_set_parameters"))
     import inspect
     src = inspect.getsource(py._controller_step) + inspect.getsource(py._controller_input_at)
     assert "_parameters(" not in src

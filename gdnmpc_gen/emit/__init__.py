@@ -213,7 +213,8 @@ def check_program(program: ir.Program) -> None:
         except ValueError as e:
             raise EmitError(f"malformed IR: {e}") from e
     names = {p.name for p in program.procedures}
-    for need in ("controller_init", "controller_step", "controller_input_at", "offline_init_ex"):
+    offline = "offline_init_theta" if program.parameters else "offline_init_ex"
+    for need in ("controller_init", "controller_step", "controller_input_at", offline):
         if need not in names:
             raise EmitError(f"program {program.name} has no procedure {need!r}")
     for proc in program.procedures:

@@ -142,6 +142,19 @@ class CPrinter:
             elif isinstance(s, ir.Mul) and series_scaling(k, s):
                 c, other = series_scaling(k, s)
                 lines.append(f"s[{s.dst}][k] = {c.arg}[{c.index}] * {self._sop(k, other, 'k')};")
+            elif isinstance(s, ir.Mul) and s.a == s.b:
+                # Cauchy square: 2 sum_{j < k - j} a_j a_{k-j} (+ a_{k/2}^2), half the products
+                lines += ["{",
+                          f"    {self.real} acc = {P}_R(0.0);",
+                          "    for (j = 0; 2 * j < k; ++j) {",
+                          f"        acc += {self._sop(k, s.a, 'j')} * {self._sop(k, s.a, 'k - j')};",
+                          "    }",
+                          "    acc = acc + acc;",
+                          "    if (k % 2 == 0) {",
+                          f"        acc += {self._sop(k, s.a, 'k / 2')} * {self._sop(k, s.a, 'k / 2')};",
+                          "    }",
+                          f"    s[{s.dst}][k] = acc;",
+                          "}"]
             elif isinstance(s, ir.Mul):
                 lines += ["{",
                           f"    {self.real} acc = {P}_R(0.0);",

@@ -93,6 +93,11 @@ class PyPrinter:
             elif isinstance(s, ir.Mul) and series_scaling(k, s):
                 c, other = series_scaling(k, s)
                 lines.append(f"s[{s.dst}, k] = {c.arg}[{c.index}] * {self._sop(k, other, 'k')}")
+            elif isinstance(s, ir.Mul) and s.a == s.b:  # Cauchy square, as interp
+                a = lambda sl: self._sop(k, s.a, sl)  # noqa: E731
+                lines += ["h = (k + 1) // 2",
+                          f"acc = 2.0 * float(np.dot({a(':h')}, {a('k:k - h:-1')})) if h else 0.0",
+                          f"s[{s.dst}, k] = acc + {a('k // 2')} * {a('k // 2')} if k % 2 == 0 else acc"]
             elif isinstance(s, ir.Mul):
                 lines.append(f"s[{s.dst}, k] = np.dot({self._sop(k, s.a, ':k + 1')}, {self._sop(k, s.b, 'k::-1')})")
             elif isinstance(s, ir.Rate):

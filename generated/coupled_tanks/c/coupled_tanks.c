@@ -116,8 +116,12 @@ static void coupled_tanks_series_kernel(const coupled_tanks_real_t *COUPLED_TANK
         s[2][k] = (k == 0 ? -COUPLED_TANKS_R(0.5) : COUPLED_TANKS_R(0.0)) + a[(k) * 2 + 0];
         {
             coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
-            for (j = 0; j <= k; ++j) {
+            for (j = 0; 2 * j < k; ++j) {
                 acc += s[2][j] * s[2][k - j];
+            }
+            acc = acc + acc;
+            if (k % 2 == 0) {
+                acc += s[2][k / 2] * s[2][k / 2];
             }
             s[3][k] = acc;
         }
@@ -132,8 +136,12 @@ static void coupled_tanks_series_kernel(const coupled_tanks_real_t *COUPLED_TANK
         s[6][k] = (k == 0 ? -COUPLED_TANKS_R(0.5) : COUPLED_TANKS_R(0.0)) + a[(k) * 2 + 1];
         {
             coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
-            for (j = 0; j <= k; ++j) {
+            for (j = 0; 2 * j < k; ++j) {
                 acc += s[6][j] * s[6][k - j];
+            }
+            acc = acc + acc;
+            if (k % 2 == 0) {
+                acc += s[6][k / 2] * s[6][k / 2];
             }
             s[7][k] = acc;
         }

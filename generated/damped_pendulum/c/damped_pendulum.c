@@ -106,15 +106,23 @@ static void damped_pendulum_series_kernel(const damped_pendulum_real_t *DAMPED_P
         }
         {
             damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
-            for (j = 0; j <= k; ++j) {
+            for (j = 0; 2 * j < k; ++j) {
                 acc += a[(j) * 2 + 0] * a[(k - j) * 2 + 0];
+            }
+            acc = acc + acc;
+            if (k % 2 == 0) {
+                acc += a[(k / 2) * 2 + 0] * a[(k / 2) * 2 + 0];
             }
             s[2][k] = acc;
         }
         {
             damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
-            for (j = 0; j <= k; ++j) {
+            for (j = 0; 2 * j < k; ++j) {
                 acc += s[2][j] * s[2][k - j];
+            }
+            acc = acc + acc;
+            if (k % 2 == 0) {
+                acc += s[2][k / 2] * s[2][k / 2];
             }
             s[3][k] = acc;
         }

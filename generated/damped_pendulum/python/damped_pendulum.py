@@ -159,8 +159,12 @@ def _series_kernel(x0, lam0):
         c[k, 0] = s[1, k]
         if k == 6:
             break
-        s[2, k] = np.dot(a[:k + 1, 0], a[k::-1, 0])
-        s[3, k] = np.dot(s[2, :k + 1], s[2, k::-1])
+        h = (k + 1) // 2
+        acc = 2.0 * float(np.dot(a[:h, 0], a[k:k - h:-1, 0])) if h else 0.0
+        s[2, k] = acc + a[k // 2, 0] * a[k // 2, 0] if k % 2 == 0 else acc
+        h = (k + 1) // 2
+        acc = 2.0 * float(np.dot(s[2, :h], s[2, k:k - h:-1])) if h else 0.0
+        s[3, k] = acc + s[2, k // 2] * s[2, k // 2] if k % 2 == 0 else acc
         s[4, k] = np.dot(s[3, :k + 1], a[k::-1, 0])
         s[5, k] = np.dot(s[2, :k + 1], a[k::-1, 0])
         s[6, k] = 4.0 * s[1, k] - 19.62 * a[k, 0] - 0.1635 * s[4, k] - 0.4 * a[k, 1] + 3.27 * s[5, k]

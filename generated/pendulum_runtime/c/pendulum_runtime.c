@@ -175,15 +175,23 @@ static void pendulum_runtime_series_kernel(const pendulum_runtime_real_t *PENDUL
         }
         {
             pendulum_runtime_real_t acc = PENDULUM_RUNTIME_R(0.0);
-            for (j = 0; j <= k; ++j) {
+            for (j = 0; 2 * j < k; ++j) {
                 acc += a[(j) * 2 + 0] * a[(k - j) * 2 + 0];
+            }
+            acc = acc + acc;
+            if (k % 2 == 0) {
+                acc += a[(k / 2) * 2 + 0] * a[(k / 2) * 2 + 0];
             }
             s[2][k] = acc;
         }
         {
             pendulum_runtime_real_t acc = PENDULUM_RUNTIME_R(0.0);
-            for (j = 0; j <= k; ++j) {
+            for (j = 0; 2 * j < k; ++j) {
                 acc += s[2][j] * s[2][k - j];
+            }
+            acc = acc + acc;
+            if (k % 2 == 0) {
+                acc += s[2][k / 2] * s[2][k / 2];
             }
             s[3][k] = acc;
         }
@@ -354,10 +362,10 @@ int pendulum_runtime_controller_input_at(const pendulum_runtime_controller_t *c,
 /* Algorithm 1: gradient descent on the series map phi from lam_start (zeros if NULL), at most
  * max_iterations updates; *iterations (if not NULL) the updates done. Where M(x0) is rank-
  * deficient the part of lam in its null space keeps its start value. */
-int pendulum_runtime_offline_init_ex(const pendulum_runtime_real_t x0[],
+int pendulum_runtime_offline_init_theta(const pendulum_runtime_real_t x0[],
     const pendulum_runtime_real_t x_target[], const pendulum_runtime_real_t lam_start[],
     pendulum_runtime_real_t step_size, pendulum_runtime_real_t tolerance, long max_iterations,
-    pendulum_runtime_real_t lam[], long *iterations)
+    const pendulum_runtime_real_t theta[], pendulum_runtime_real_t lam[], long *iterations)
 {
     pendulum_runtime_real_t cur[PENDULUM_RUNTIME_NX];
     pendulum_runtime_real_t a[(PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NX];
@@ -369,23 +377,17 @@ int pendulum_runtime_offline_init_ex(const pendulum_runtime_real_t x0[],
     pendulum_runtime_real_t tol2;
     long it;
     int status;
-    pendulum_runtime_real_t pv[PENDULUM_RUNTIME_NP];
-    pendulum_runtime_real_t theta[PENDULUM_RUNTIME_NTHETA];
-    pendulum_runtime_real_t r[PENDULUM_RUNTIME_NU * PENDULUM_RUNTIME_NU];
     int i, k;
-    if (!x0 || !x_target || !lam || !pendulum_runtime_all_finite(x0, PENDULUM_RUNTIME_NX)
+    if (!x0 || !x_target || !theta || !lam || !pendulum_runtime_all_finite(x0, PENDULUM_RUNTIME_NX)
             || !pendulum_runtime_all_finite(x_target, PENDULUM_RUNTIME_NX)
             || (lam_start && !pendulum_runtime_all_finite(lam_start, PENDULUM_RUNTIME_NX))
-            || !isfinite(step_size) || !isfinite(tolerance)) {
+            || !isfinite(step_size) || !isfinite(tolerance)
+            || !pendulum_runtime_all_finite(theta, PENDULUM_RUNTIME_NTHETA)) {
         return -1;
     }
     if (tolerance < PENDULUM_RUNTIME_R(0.0) || max_iterations < 0) {
         return -1;
     }
-    pv[0] = PENDULUM_RUNTIME_R(1.0);
-    pv[1] = PENDULUM_RUNTIME_R(0.5);
-    pv[2] = PENDULUM_RUNTIME_R(1.0);
-    pendulum_runtime_parameters(pv, theta, r);
     if (lam_start) {
         pendulum_runtime_copy(cur, lam_start, PENDULUM_RUNTIME_NX);
     } else {
@@ -479,6 +481,13 @@ int pendulum_runtime_controller_set_parameters(pendulum_runtime_controller_t *c,
     pendulum_runtime_copy(c->p, p, PENDULUM_RUNTIME_NP);
     pendulum_runtime_copy(c->theta, theta, PENDULUM_RUNTIME_NTHETA);
     return 0;
+}
+
+int pendulum_runtime_offline_init_ex(const pendulum_runtime_real_t x0[], const pendulum_runtime_real_t x_target[], const pendulum_runtime_real_t lam_start[],
+    pendulum_runtime_real_t step_size, pendulum_runtime_real_t tolerance, long max_iterations, pendulum_runtime_real_t lam[], long *iterations)
+{
+    return pendulum_runtime_offline_init_theta(x0, x_target, lam_start, step_size, tolerance, max_iterations,
+        pendulum_runtime_theta0, lam, iterations);
 }
 
 int pendulum_runtime_offline_init(const pendulum_runtime_real_t x0[], const pendulum_runtime_real_t x_target[], const pendulum_runtime_real_t lam_start[],

@@ -126,15 +126,18 @@ int pendulum_runtime_controller_input_at(const pendulum_runtime_controller_t *c,
  * max_iterations updates; *iterations (if not NULL) the updates done. Where M(x0) is rank-
  * deficient the part of lam in its null space keeps its start value. Returns 0 on success; -1:
  * bad input; 1: not converged (or diverged): lam is the last finite iterate. */
-int pendulum_runtime_offline_init_ex(const pendulum_runtime_real_t x0[],
+int pendulum_runtime_offline_init_theta(const pendulum_runtime_real_t x0[],
     const pendulum_runtime_real_t x_target[], const pendulum_runtime_real_t lam_start[],
     pendulum_runtime_real_t step_size, pendulum_runtime_real_t tolerance, long max_iterations,
-    pendulum_runtime_real_t lam[], long *iterations);
+    const pendulum_runtime_real_t theta[], pendulum_runtime_real_t lam[], long *iterations);
 /* Set the runtime parameters p (PARAMETER_NAMES order) and recompute the coefficients that
  * depend on them. Returns 0 on success; -1: bad input (NULL or non-finite); -2: R is not
  * symmetric positive definite; -3: a coefficient is not finite. */
 int pendulum_runtime_controller_set_parameters(pendulum_runtime_controller_t *c,
     const pendulum_runtime_real_t p[]);
+/* offline_init_theta at the spec's parameter values. */
+int pendulum_runtime_offline_init_ex(const pendulum_runtime_real_t x0[], const pendulum_runtime_real_t x_target[], const pendulum_runtime_real_t lam_start[],
+    pendulum_runtime_real_t step_size, pendulum_runtime_real_t tolerance, long max_iterations, pendulum_runtime_real_t lam[], long *iterations);
 /* Algorithm 1 with the spec's step size, tolerance and iteration cap. 0: converged;
  * 1: not converged (or diverged), lam = last finite iterate; -1: bad input. Where M(x0)
  * is rank-deficient the part of lam in its null space keeps its start value. */

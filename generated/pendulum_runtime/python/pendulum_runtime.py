@@ -270,8 +270,12 @@ def _series_kernel(x0, lam0, theta):
         c[k, 0] = s[1, k]
         if k == 6:
             break
-        s[2, k] = np.dot(a[:k + 1, 0], a[k::-1, 0])
-        s[3, k] = np.dot(s[2, :k + 1], s[2, k::-1])
+        h = (k + 1) // 2
+        acc = 2.0 * float(np.dot(a[:h, 0], a[k:k - h:-1, 0])) if h else 0.0
+        s[2, k] = acc + a[k // 2, 0] * a[k // 2, 0] if k % 2 == 0 else acc
+        h = (k + 1) // 2
+        acc = 2.0 * float(np.dot(s[2, :h], s[2, k:k - h:-1])) if h else 0.0
+        s[3, k] = acc + s[2, k // 2] * s[2, k // 2] if k % 2 == 0 else acc
         s[4, k] = np.dot(s[3, :k + 1], a[k::-1, 0])
         s[5, k] = theta[0] * s[4, k]
         s[6, k] = np.dot(s[2, :k + 1], a[k::-1, 0])
@@ -374,7 +378,7 @@ def _controller_input_at(c, t):
     return 0, u
 
 
-def _offline_init_ex(x0, x_target, lam_start, step_size, tolerance, max_iterations):
+def _offline_init_theta(x0, x_target, lam_start, step_size, tolerance, max_iterations, theta):
     """Algorithm 1: gradient descent on the series map phi from lam_start (zeros if NULL), at most max_iterations updates; *iterations (if not NULL) the updates done. Where M(x0) is rank-deficient the part of lam in its null space keeps its start value."""
     x0 = _vector(x0, NX, "x0")
     x_target = _vector(x_target, NX, "x_target")
@@ -383,14 +387,11 @@ def _offline_init_ex(x0, x_target, lam_start, step_size, tolerance, max_iteratio
     step_size = _scalar(step_size, "step_size")
     tolerance = _scalar(tolerance, "tolerance")
     max_iterations = int(max_iterations)
+    theta = _vector(theta, _NTHETA, "theta")
     lam = None
     iterations = None
     if tolerance < 0.0 or max_iterations < 0:
         return -1, lam, iterations
-    pv = np.array((1.0, 0.5, 1.0))
-    theta, r = _parameters(pv)
-    theta = np.array(theta)
-    r = np.array(r).reshape((1, 1))
     if lam_start is not None:
         cur = np.array(lam_start, dtype=np.float64)
     else:
@@ -434,7 +435,7 @@ def _controller_set_parameters(c, p):
     return 0
 
 
-def offline_init(x0, x_target, lam_start=None, *, step_size=None, tolerance=None, max_iterations=None):
+def offline_init(x0, x_target, lam_start=None, *, step_size=None, tolerance=None, max_iterations=None, parameters=None):
     """Algorithm 1: gradient descent on the series map phi(lam) = x(Ts), from lam_start
     (zeros by default: deterministic, not the paper's random seed). Raises NotConverged
     after max_iterations updates, never returns silently. Where M(x0) is rank-deficient
@@ -442,7 +443,7 @@ def offline_init(x0, x_target, lam_start=None, *, step_size=None, tolerance=None
     mu = STEP_SIZE if step_size is None else step_size
     tol = TOLERANCE if tolerance is None else tolerance
     n_max = MAX_ITERATIONS if max_iterations is None else int(max_iterations)
-    status, lam, it = _offline_init_ex(x0, x_target, lam_start, mu, tol, n_max)
+    status, lam, it = _offline_init_theta(x0, x_target, lam_start, mu, tol, n_max, _theta(parameters))
     if status < 0:
         raise ValueError("tolerance and max_iterations must be >= 0")
     if status > 0:
