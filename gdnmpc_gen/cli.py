@@ -5,7 +5,6 @@ Exit codes (interface.md section 2): 0 success, 1 validation failed, 2 bad spec 
 
 from __future__ import annotations
 
-import importlib
 import re
 import sys
 from pathlib import Path
@@ -61,16 +60,6 @@ def _fail(message: str) -> None:
     sys.exit(2)
 
 
-def _lazy(module: str, command: str):
-    """Import a pipeline module only when its command runs (it may not exist yet)."""
-    try:
-        return importlib.import_module(f"gdnmpc_gen.{module}")
-    except ImportError as exc:
-        if exc.name and exc.name.startswith(f"gdnmpc_gen.{module}"):
-            _fail(f"{command}: not implemented yet")
-        raise
-
-
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="gdnmpc-gen")
 def main() -> None:
@@ -124,7 +113,7 @@ def init(name: str, output: Path | None) -> None:
               help="output directory (default generated/<name>)")
 def compile(spec: Path, out_dir: Path | None) -> None:  # noqa: A001 - the command's name
     """Generate C and Python for SPEC."""
-    compiler = _lazy("compiler", "compile")
+    from . import compiler  # imported by the command: SymPy only when compiling
     try:
         files = compiler.compile_spec(spec, out_dir)
     except GdnmpcError as exc:
@@ -144,10 +133,7 @@ def compile(spec: Path, out_dir: Path | None) -> None:  # noqa: A001 - the comma
 def validate(spec: Path, as_json: bool, report_dir: Path | None, seed: int | None,
              samples: int | None) -> None:
     """Check generated code against a CasADi reference; exit 1 on a miss."""
-    module = _lazy("validate", "validate")
-    command = getattr(module, "command", None)
-    if command is None:
-        _fail("validate: not implemented yet")
+    from .validate import command  # imported by the command: CasADi only when validating
     try:
         code = command(spec, as_json=as_json, report_dir=report_dir, seed=seed,
                        samples=samples)

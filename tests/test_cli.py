@@ -98,21 +98,21 @@ def test_init_rejects_bad_name(tmp_path):
     assert not (tmp_path / "x.yaml").exists()
 
 
-def test_missing_pipeline_module_says_not_implemented(capsys):
-    with pytest.raises(SystemExit) as info:
-        cli._lazy("no_such_module_xyz", "frobnicate")
-    assert info.value.code == 2
-    assert capsys.readouterr().err.strip() == "frobnicate: not implemented yet"
+def test_every_command_is_implemented():
+    """No "not implemented yet" scaffolding: compile and validate import their stage."""
+    assert not hasattr(cli, "_lazy")
+    for cmd in ("check", "init", "compile", "validate"):
+        r = runner().invoke(cli.main, [cmd, "--help"])
+        assert r.exit_code == 0 and "not implemented" not in r.output
 
 
 def test_compile_and_validate_bad_spec_exit_2(write_spec):
-    """Whatever stage compile/validate reach, a bad spec is exit 2 with the loader message
-    (or 'not implemented yet' while the stage is missing)."""
+    """Whatever stage compile/validate reach, a bad spec is exit 2 with the loader message."""
     path = write_spec(BAD, "bad.yaml")
     for args in (["compile", str(path)], ["validate", str(path)]):
         r = runner().invoke(cli.main, args)
         assert r.exit_code == 2, (args, r.output, r.exception)
-        assert ("unknown name 'y'" in r.stderr) or ("not implemented yet" in r.stderr)
+        assert "unknown name 'y'" in r.stderr
 
 
 def test_usage_error_exits_2():
