@@ -25,8 +25,6 @@ from .ir import (SPD, Arg, Assign, Axpy, Break, Call, Choose, Const, Copy, Dot, 
 
 NX, NU, M1 = ("NX",), ("NU",), ("M1", "NU")
 
-ALGORITHMS = ("simplified", "series")
-
 # Fields every controller has, in struct order; an algorithm appends its own after `u`.
 BASE_STATE = (
     Field(Var("lam", NX, doc="costate, updated by every step")),
@@ -71,7 +69,14 @@ def _series_input(program: ir.Program):
     return fields, locals_, ops, (Copy("c.coef", "coef"),), (Horner("u", "c.coef", "t"),)
 
 
+#: algorithm -> its input rule, returning (extra state fields, extra locals of the step,
+#: statements from lam_new to u_new, extra commits, input_at statements). Adding an
+#: algorithm: a rule here, its name in model.ALGORITHMS, a line in docs/spec-format.md.
 INPUT_RULES = {"simplified": _simplified_input, "series": _series_input}
+
+#: How the generated docs describe each algorithm: (the controller, input_at).
+DESCRIPTIONS = {"simplified": ("Algorithm 3: input held constant", "constant: the held input"),
+                "series": ("Algorithm 2: series input", "the series")}
 
 
 PARAMETER_STATE = (
@@ -130,8 +135,8 @@ def controller_step(program: ir.Program) -> Procedure:
         Return(0),
     )
     return Procedure(
-        "controller_step", "One sample: update lam from the measurement and this instant's "
-        "reference, and return the input to hold for the next Ts.",
+        "controller_step", f"One sample ({DESCRIPTIONS[program.algorithm][0]}): update lam from "
+        "the measurement and this instant's reference, and return the input to hold for the next Ts.",
         (Arg(Var("x_meas", NX)), Arg(Var("x_ref", NX)), Arg(Var("u", NU), "out")),
         (Var("d", NX), Var("lam_new", NX), Var("u_new", NU)) + locals_, body, state="write",
         codes=STEP_CODES)
@@ -140,7 +145,8 @@ def controller_step(program: ir.Program) -> Procedure:
 def controller_input_at(program: ir.Program) -> Procedure:
     ops = INPUT_RULES[program.algorithm](program)[4]
     return Procedure(
-        "controller_input_at", "u(t) for t in [0, Ts] after the last step.",
+        "controller_input_at", f"u(t) for t in [0, Ts] after the last step "
+        f"({DESCRIPTIONS[program.algorithm][1]}).",
         (Arg(Var("t", ())), Arg(Var("u", NU), "out")), (),
         (If(Not(Flag("c.started")), (Return(-1),)), *ops, Return(0)), state="read",
         codes=((-1, "no step has been taken yet"),))
@@ -204,7 +210,7 @@ def set_parameters(program: ir.Program) -> Procedure:
 def attach(program: ir.Program) -> ir.Program:
     """The program with its controller state and procedures, each verified."""
     if program.algorithm not in INPUT_RULES:
-        raise ValueError(f"unknown algorithm {program.algorithm!r}")
+        raise ValueError(f"unknown algorithm {program.algorithm!r} (algorithms.INPUT_RULES)")
     fields = state(program)
     with_state = dataclasses.replace(program, state=fields)
     procs = (controller_init(with_state, fields), controller_step(with_state),

@@ -222,8 +222,6 @@ def check_program(program: ir.Program) -> None:
             ir.verify_procedure(program, proc)
         except (ValueError, KeyError) as e:
             raise EmitError(f"malformed procedure: {e}") from e
-    if program.algorithm not in ("simplified", "series"):
-        raise EmitError(f"unknown algorithm {program.algorithm!r}")
     if not re.fullmatch(r"[a-z][a-z0-9_]*", program.name):
         raise EmitError(f"model name {program.name!r} is not a C identifier")
 
@@ -253,7 +251,8 @@ def render(program: ir.Program, env: jinja2.Environment | None = None,
     env = env or environment()
     out: dict[str, bytes] = {}
     for target in selected or targets():
-        context = target.context(program)
+        from ..algorithms import DESCRIPTIONS
+        context = dict(target.context(program), descriptions=DESCRIPTIONS.get(program.algorithm, ("", "")))
         for template, path in target.files:
             text = render_template(env, template, context)
             out[path.format(name=program.name)] = text.encode("utf-8")

@@ -250,8 +250,8 @@ int coupled_tanks_controller_init(coupled_tanks_controller_t *c, const coupled_t
     return 0;
 }
 
-/* One sample: update lam from the measurement and this instant's reference, and return the
- * input to hold for the next Ts. */
+/* One sample (Algorithm 3: input held constant): update lam from the measurement and this
+ * instant's reference, and return the input to hold for the next Ts. */
 int coupled_tanks_controller_step(coupled_tanks_controller_t *c, const coupled_tanks_real_t x_meas[],
     const coupled_tanks_real_t x_ref[], coupled_tanks_real_t u[])
 {
@@ -282,7 +282,7 @@ int coupled_tanks_controller_step(coupled_tanks_controller_t *c, const coupled_t
     return 0;
 }
 
-/* u(t) for t in [0, Ts] after the last step. */
+/* u(t) for t in [0, Ts] after the last step (constant: the held input). */
 int coupled_tanks_controller_input_at(const coupled_tanks_controller_t *c, coupled_tanks_real_t t,
     coupled_tanks_real_t u[])
 {

@@ -91,13 +91,13 @@ typedef struct {
 /* Start the controller from lam0 (zeros if NULL). Returns 0 on success; -1: bad input (NULL or
  * non-finite). */
 int coupled_tanks_controller_init(coupled_tanks_controller_t *c, const coupled_tanks_real_t lam0[]);
-/* One sample: update lam from the measurement and this instant's reference, and return the
- * input to hold for the next Ts. Returns 0 on success; -1: bad input (NULL or non-finite); -2:
- * non-finite result (step_size too large?). */
+/* One sample (Algorithm 3: input held constant): update lam from the measurement and this
+ * instant's reference, and return the input to hold for the next Ts. Returns 0 on success; -1:
+ * bad input (NULL or non-finite); -2: non-finite result (step_size too large?). */
 int coupled_tanks_controller_step(coupled_tanks_controller_t *c, const coupled_tanks_real_t x_meas[],
     const coupled_tanks_real_t x_ref[], coupled_tanks_real_t u[]);
-/* u(t) for t in [0, Ts] after the last step. Returns 0 on success; -1: no step has been taken
- * yet. */
+/* u(t) for t in [0, Ts] after the last step (constant: the held input). Returns 0 on success;
+ * -1: no step has been taken yet. */
 int coupled_tanks_controller_input_at(const coupled_tanks_controller_t *c, coupled_tanks_real_t t,
     coupled_tanks_real_t u[]);
 /* Algorithm 1: gradient descent on the series map phi from lam_start (zeros if NULL), at most

@@ -240,7 +240,7 @@ def _controller_init(c, lam0):
 
 
 def _controller_step(c, x_meas, x_ref):
-    """One sample: update lam from the measurement and this instant's reference, and return the input to hold for the next Ts."""
+    """One sample (Algorithm 3: input held constant): update lam from the measurement and this instant's reference, and return the input to hold for the next Ts."""
     x_meas = _vector(x_meas, NX, "x_meas")
     x_ref = _vector(x_ref, NX, "x_ref")
     u = None
@@ -261,7 +261,7 @@ def _controller_step(c, x_meas, x_ref):
 
 
 def _controller_input_at(c, t):
-    """u(t) for t in [0, Ts] after the last step."""
+    """u(t) for t in [0, Ts] after the last step (constant: the held input)."""
     t = _scalar(t, "t")
     u = None
     if not c.started:

@@ -226,8 +226,8 @@ int damped_pendulum_controller_init(damped_pendulum_controller_t *c,
     return 0;
 }
 
-/* One sample: update lam from the measurement and this instant's reference, and return the
- * input to hold for the next Ts. */
+/* One sample (Algorithm 2: series input): update lam from the measurement and this instant's
+ * reference, and return the input to hold for the next Ts. */
 int damped_pendulum_controller_step(damped_pendulum_controller_t *c,
     const damped_pendulum_real_t x_meas[], const damped_pendulum_real_t x_ref[],
     damped_pendulum_real_t u[])
@@ -270,7 +270,7 @@ int damped_pendulum_controller_step(damped_pendulum_controller_t *c,
     return 0;
 }
 
-/* u(t) for t in [0, Ts] after the last step. */
+/* u(t) for t in [0, Ts] after the last step (the series). */
 int damped_pendulum_controller_input_at(const damped_pendulum_controller_t *c,
     damped_pendulum_real_t t, damped_pendulum_real_t u[])
 {

@@ -93,14 +93,14 @@ typedef struct {
  * non-finite). */
 int damped_pendulum_controller_init(damped_pendulum_controller_t *c,
     const damped_pendulum_real_t lam0[]);
-/* One sample: update lam from the measurement and this instant's reference, and return the
- * input to hold for the next Ts. Returns 0 on success; -1: bad input (NULL or non-finite); -2:
- * non-finite result (step_size too large?). */
+/* One sample (Algorithm 2: series input): update lam from the measurement and this instant's
+ * reference, and return the input to hold for the next Ts. Returns 0 on success; -1: bad input
+ * (NULL or non-finite); -2: non-finite result (step_size too large?). */
 int damped_pendulum_controller_step(damped_pendulum_controller_t *c,
     const damped_pendulum_real_t x_meas[], const damped_pendulum_real_t x_ref[],
     damped_pendulum_real_t u[]);
-/* u(t) for t in [0, Ts] after the last step. Returns 0 on success; -1: no step has been taken
- * yet. */
+/* u(t) for t in [0, Ts] after the last step (the series). Returns 0 on success; -1: no step has
+ * been taken yet. */
 int damped_pendulum_controller_input_at(const damped_pendulum_controller_t *c,
     damped_pendulum_real_t t, damped_pendulum_real_t u[]);
 /* Algorithm 1: gradient descent on the series map phi from lam_start (zeros if NULL), at most

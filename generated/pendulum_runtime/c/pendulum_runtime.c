@@ -312,8 +312,8 @@ int pendulum_runtime_controller_init(pendulum_runtime_controller_t *c,
     return 0;
 }
 
-/* One sample: update lam from the measurement and this instant's reference, and return the
- * input to hold for the next Ts. */
+/* One sample (Algorithm 3: input held constant): update lam from the measurement and this
+ * instant's reference, and return the input to hold for the next Ts. */
 int pendulum_runtime_controller_step(pendulum_runtime_controller_t *c,
     const pendulum_runtime_real_t x_meas[], const pendulum_runtime_real_t x_ref[],
     pendulum_runtime_real_t u[])
@@ -345,7 +345,7 @@ int pendulum_runtime_controller_step(pendulum_runtime_controller_t *c,
     return 0;
 }
 
-/* u(t) for t in [0, Ts] after the last step. */
+/* u(t) for t in [0, Ts] after the last step (constant: the held input). */
 int pendulum_runtime_controller_input_at(const pendulum_runtime_controller_t *c,
     pendulum_runtime_real_t t, pendulum_runtime_real_t u[])
 {

@@ -112,14 +112,14 @@ typedef struct {
  * non-finite). */
 int pendulum_runtime_controller_init(pendulum_runtime_controller_t *c,
     const pendulum_runtime_real_t lam0[]);
-/* One sample: update lam from the measurement and this instant's reference, and return the
- * input to hold for the next Ts. Returns 0 on success; -1: bad input (NULL or non-finite); -2:
- * non-finite result (step_size too large?). */
+/* One sample (Algorithm 3: input held constant): update lam from the measurement and this
+ * instant's reference, and return the input to hold for the next Ts. Returns 0 on success; -1:
+ * bad input (NULL or non-finite); -2: non-finite result (step_size too large?). */
 int pendulum_runtime_controller_step(pendulum_runtime_controller_t *c,
     const pendulum_runtime_real_t x_meas[], const pendulum_runtime_real_t x_ref[],
     pendulum_runtime_real_t u[]);
-/* u(t) for t in [0, Ts] after the last step. Returns 0 on success; -1: no step has been taken
- * yet. */
+/* u(t) for t in [0, Ts] after the last step (constant: the held input). Returns 0 on success;
+ * -1: no step has been taken yet. */
 int pendulum_runtime_controller_input_at(const pendulum_runtime_controller_t *c,
     pendulum_runtime_real_t t, pendulum_runtime_real_t u[]);
 /* Algorithm 1: gradient descent on the series map phi from lam_start (zeros if NULL), at most

@@ -553,8 +553,8 @@ int quadrotor_attitude_controller_init(quadrotor_attitude_controller_t *c,
     return 0;
 }
 
-/* One sample: update lam from the measurement and this instant's reference, and return the
- * input to hold for the next Ts. */
+/* One sample (Algorithm 3: input held constant): update lam from the measurement and this
+ * instant's reference, and return the input to hold for the next Ts. */
 int quadrotor_attitude_controller_step(quadrotor_attitude_controller_t *c,
     const quadrotor_attitude_real_t x_meas[], const quadrotor_attitude_real_t x_ref[],
     quadrotor_attitude_real_t u[])
@@ -586,7 +586,7 @@ int quadrotor_attitude_controller_step(quadrotor_attitude_controller_t *c,
     return 0;
 }
 
-/* u(t) for t in [0, Ts] after the last step. */
+/* u(t) for t in [0, Ts] after the last step (constant: the held input). */
 int quadrotor_attitude_controller_input_at(const quadrotor_attitude_controller_t *c,
     quadrotor_attitude_real_t t, quadrotor_attitude_real_t u[])
 {
