@@ -233,3 +233,12 @@ def test_validate_checks_the_perturbed_parameters_and_catches_ignored_ones(tmp_p
     assert not bad["passed"] and bad["figures"]["model_figure"] > 1e-2
     pend = load_spec(SPEC.parent / "damped_pendulum.yaml")
     assert checks.check_parameters(checks.Context(model=pend, py=py, seed=0, samples=2)) == []
+
+
+def test_a_function_of_a_runtime_parameter_is_refused(tmp_path):
+    """sin(theta + l) has Taylor coefficients sin(l), cos(l): set_parameters would need libm."""
+    from gdnmpc_gen.errors import SpecError
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(SPEC.read_text().replace("-g/l*sin(theta)", "-g/l*sin(theta + l)"))
+    with pytest.raises(SpecError, match="only through \\+ - \\* / and integer powers"):
+        compiler.build_program(bad)
