@@ -242,3 +242,17 @@ def test_a_function_of_a_runtime_parameter_is_refused(tmp_path):
     bad.write_text(SPEC.read_text().replace("-g/l*sin(theta)", "-g/l*sin(theta + l)"))
     with pytest.raises(SpecError, match="only through \\+ - \\* / and integer powers"):
         compiler.build_program(bad)
+
+
+def test_set_parameters_needs_no_libm(tmp_path):
+    """The parameter kernel uses + - * / only: the object file has no undefined symbol."""
+    import shutil
+    import subprocess
+    if shutil.which("nm") is None:
+        pytest.skip("nm is not installed")
+    compiler.compile_spec(SPEC, tmp_path / "o")
+    obj = tmp_path / "x.o"
+    subprocess.run(["gcc", *cbuild.STRICT_FLAGS, "-c", str(tmp_path / "o" / "c" / "pendulum_runtime.c"), "-o", str(obj)],
+                   check=True)
+    nm = subprocess.run(["nm", str(obj)], capture_output=True, text=True, check=True).stdout
+    assert [line for line in nm.splitlines() if line.split()[0] == "U"] == []

@@ -574,7 +574,12 @@ def golden(program: ir.Program, samples: int = 3) -> dict:
     x0, xt = vec(), vec()
     iters = 3
     status, lam_off, it = interp.offline_init(program, x0, xt, lam0, program.step_size, 0.0, iters)
-    return dict(cases=cases, lam0=lam0, steps=steps,
+    params = None
+    if program.parameters:  # set_parameters at the spec's values x 1.1
+        p_new = [1.1 * v for _, v in program.parameters]
+        params = dict(p=p_new, theta0=theta0(program),
+                      theta=interp.run_kernel(program.kernel("parameters"), p=p_new)["theta"])
+    return dict(cases=cases, lam0=lam0, steps=steps, parameters=params,
                 offline=dict(x0=x0, x_target=xt, lam_start=lam0, iterations=it, status=status,
                              lam=lam_off, max_iterations=iters))
 

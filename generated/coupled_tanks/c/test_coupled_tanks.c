@@ -234,6 +234,7 @@ static void test_offline(void)
     expect("offline_init NULL x0 rejected", coupled_tanks_offline_init(NULL, xt, NULL, lam) == -1);
 }
 
+
 int main(void)
 {
     test_case_0();

@@ -234,6 +234,31 @@ static void test_offline(void)
     expect("offline_init NULL x0 rejected", pendulum_runtime_offline_init(NULL, xt, NULL, lam) == -1);
 }
 
+
+static void test_parameters(void)
+{
+    static const pendulum_runtime_real_t p_new[] = { PENDULUM_RUNTIME_R(1.1), PENDULUM_RUNTIME_R(0.55), PENDULUM_RUNTIME_R(1.1) };
+    static const double theta_new[] = { -0.14863636363636365, 2.9727272727272727, -17.836363636363636, -0.3005259203606311, 3.0052592036063106, 8.210529891691305, -0.9090909090909091, 0.7431818181818182, -8.918181818181818 };
+    static const double theta0[] = { -0.1635, 3.27, -19.62, -0.4, 4.0, 16.0, -1.0, 0.8175, -9.81 };
+    pendulum_runtime_controller_t c, saved;
+    pendulum_runtime_real_t bad[PENDULUM_RUNTIME_NP];
+    int i;
+    memset(&c, 0, sizeof c);
+    memset(&saved, 0, sizeof saved);
+    expect("controller_init", pendulum_runtime_controller_init(&c, NULL) == 0);
+    check("theta at the spec's values", c.theta, theta0, PENDULUM_RUNTIME_NTHETA);
+    expect("set_parameters", pendulum_runtime_controller_set_parameters(&c, p_new) == 0);
+    check("theta after set_parameters", c.theta, theta_new, PENDULUM_RUNTIME_NTHETA);
+    memcpy(&saved, &c, sizeof c);
+    for (i = 0; i < PENDULUM_RUNTIME_NP; ++i) {
+        bad[i] = p_new[i];
+    }
+    bad[0] = (pendulum_runtime_real_t)NAN;
+    expect("NaN parameter rejected", pendulum_runtime_controller_set_parameters(&c, bad) != 0);
+    expect("NULL parameters rejected", pendulum_runtime_controller_set_parameters(&c, NULL) != 0);
+    expect("state unchanged on a rejected parameter", memcmp(&saved, &c, sizeof c) == 0);
+}
+
 int main(void)
 {
     test_case_0();
@@ -241,6 +266,7 @@ int main(void)
     test_case_2();
     test_controller();
     test_offline();
+    test_parameters();
     printf("%d passed, %d failed\n", passed, failed);
     return failed != 0;
 }
