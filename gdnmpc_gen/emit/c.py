@@ -116,22 +116,29 @@ class CPrinter:
         arrays = k.operands()
         if isinstance(op, ir.Elem) and op.arg in arrays:
             arr, width = arrays[op.arg]
-            return f"{arr}[({idx}) * {width} + {op.index}]"
+            return f"{arr}[({idx}) * {self.width(k, arr, width)} + {op.index}]"
         if isinstance(op, ir.Elem) and op.arg in {t.name for t in k.scalars()}:
             return f"({idx} == 0 ? {op.arg}[{op.index}] : {self.P}_R(0.0))"
         raise EmitError(f"series kernel: operand {op} (constants belong in Lin.const, "
                         "operands are the declared series)")
 
+    def width(self, k: ir.SeriesKernel, array: str, size: int) -> str:
+        """Row width of a coefficient array: the header's macro for the PMP kernel's
+        a, b (NX) and c (NU), the number otherwise."""
+        if k is self.program.series and array in ("a", "b", "c"):
+            return f"{self.P}_NU" if array == "c" else f"{self.P}_NX"
+        return str(size)
+
     def series_signature(self, k: ir.SeriesKernel) -> str:
         r = f"{self.P}_RESTRICT"
         args = [f"const {self.real} *{r} {t.name}" for t in k.inputs]
         args += [f"{self.real} *{r} {t.name}" for t in k.outputs]
-        return f"static void {self.p}_{k.name}({', '.join(args)})"
+        return "\n".join(_wrap(f"static void {self.p}_{k.name}(", args, ", ", ")", 4, 120))
 
     def series_stmts(self, k: ir.SeriesKernel, stmts, indent: str) -> str:
         P, lines = self.P, []
         rate = {v.name: v for v in k.series}
-        width = {t.name: t.shape[1] for t in k.outputs}
+        width = {t.name: self.width(k, t.name, t.shape[1]) for t in k.outputs}
         for s in stmts:
             if isinstance(s, ir.Lin):
                 const = None
@@ -165,7 +172,7 @@ class CPrinter:
                           "}"]
             elif isinstance(s, ir.Rate):
                 v = rate[s.arg]
-                lines.append(f"{v.coef}[(k + 1) * {v.size} + {s.index}] = "
+                lines.append(f"{v.coef}[(k + 1) * {self.width(k, v.coef, v.size)} + {s.index}] = "
                              f"{self._sop(k, s.src, 'k')} / ({self.real})(k + 1);")
             elif isinstance(s, ir.Store):
                 lines.append(f"{s.arg}[k * {width[s.arg]} + {s.index}] = {self._sop(k, s.src, 'k')};")
@@ -181,17 +188,19 @@ class CPrinter:
         first, rest = series_parts(k)
         lines = [self.series_signature(k), "{"]
         if any(isinstance(s, (ir.Lin, ir.Mul)) for s in live):
-            lines.append(f"    {self.real} s[{max(1, k.ntemps)}][{m1}];")
+            nt = f"{P}_SERIES_NTEMPS" if k is self.program.series else str(max(1, k.ntemps))
+            lines.append(f"    {self.real} s[{nt}][{P}_SERIES_ORDER + 1];")
         lines.append("    int i, k;" if k.outputs else "    int k;")
         if any(isinstance(s, ir.Mul) and not series_scaling(k, s) for s in live):
             lines.append("    int j;")
         used = used_args(live)
         lines += [f"    (void){t.name};" for t in k.scalars() if t.name not in used]
         for t in k.outputs:
-            lines += [f"    for (i = 0; i < {m1} * {t.shape[1]}; ++i) {{",
+            lines += [f"    for (i = 0; i < {m1} * {self.width(k, t.name, t.shape[1])}; ++i) {{",
                       f"        {t.name}[i] = {P}_R(0.0);", "    }"]
         for v in k.series:
-            lines += [f"    for (i = 0; i < {v.size}; ++i) {{", f"        {v.coef}[i] = {v.init}[i];", "    }"]
+            lines += [f"    for (i = 0; i < {self.width(k, v.coef, v.size)}; ++i) {{",
+                      f"        {v.coef}[i] = {v.init}[i];", "    }"]
         lines += ["    for (k = 0; ; ++k) {", self.series_stmts(k, first, "        "),
                   f"        if (k == {P}_SERIES_ORDER) {{", "            break;", "        }",
                   self.series_stmts(k, rest, "        "), "    }", "}"]

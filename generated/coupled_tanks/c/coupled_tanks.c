@@ -84,36 +84,41 @@ void coupled_tanks_descent(const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT x_
     d[1] = t3;
 }
 
-/* Power-series coefficients of x(t), lam(t) and u(t) of the PMP system (6)-(7). */
-static void coupled_tanks_series_kernel(const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT x0, const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT lam0, coupled_tanks_real_t *COUPLED_TANKS_RESTRICT a, coupled_tanks_real_t *COUPLED_TANKS_RESTRICT b, coupled_tanks_real_t *COUPLED_TANKS_RESTRICT c)
+/* Power-series coefficients of x(t), lam(t) and u(t) of the PMP system (6)-(7).
+ * Compact form: the body runs once per order k on the k-th coefficients (Lin
+ * coefficient-wise, Mul as a Cauchy product, a square pairwise, Rate closing
+ * x[k+1] = xdot[k] / (k+1)); at k = M only the stored series' part runs. */
+static void coupled_tanks_series_kernel(const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT x0,
+    const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT lam0, coupled_tanks_real_t *COUPLED_TANKS_RESTRICT a,
+    coupled_tanks_real_t *COUPLED_TANKS_RESTRICT b, coupled_tanks_real_t *COUPLED_TANKS_RESTRICT c)
 {
-    coupled_tanks_real_t s[18][(COUPLED_TANKS_SERIES_ORDER + 1)];
+    coupled_tanks_real_t s[COUPLED_TANKS_SERIES_NTEMPS][COUPLED_TANKS_SERIES_ORDER + 1];
     int i, k;
     int j;
-    for (i = 0; i < (COUPLED_TANKS_SERIES_ORDER + 1) * 2; ++i) {
+    for (i = 0; i < (COUPLED_TANKS_SERIES_ORDER + 1) * COUPLED_TANKS_NX; ++i) {
         a[i] = COUPLED_TANKS_R(0.0);
     }
-    for (i = 0; i < (COUPLED_TANKS_SERIES_ORDER + 1) * 2; ++i) {
+    for (i = 0; i < (COUPLED_TANKS_SERIES_ORDER + 1) * COUPLED_TANKS_NX; ++i) {
         b[i] = COUPLED_TANKS_R(0.0);
     }
-    for (i = 0; i < (COUPLED_TANKS_SERIES_ORDER + 1) * 2; ++i) {
+    for (i = 0; i < (COUPLED_TANKS_SERIES_ORDER + 1) * COUPLED_TANKS_NU; ++i) {
         c[i] = COUPLED_TANKS_R(0.0);
     }
-    for (i = 0; i < 2; ++i) {
+    for (i = 0; i < COUPLED_TANKS_NX; ++i) {
         a[i] = x0[i];
     }
-    for (i = 0; i < 2; ++i) {
+    for (i = 0; i < COUPLED_TANKS_NX; ++i) {
         b[i] = lam0[i];
     }
     for (k = 0; ; ++k) {
-        s[0][k] = -COUPLED_TANKS_R(2.0) * b[(k) * 2 + 0];
-        s[1][k] = -COUPLED_TANKS_R(2.0) * b[(k) * 2 + 1];
-        c[k * 2 + 0] = s[0][k];
-        c[k * 2 + 1] = s[1][k];
+        s[0][k] = -COUPLED_TANKS_R(2.0) * b[(k) * COUPLED_TANKS_NX + 0];
+        s[1][k] = -COUPLED_TANKS_R(2.0) * b[(k) * COUPLED_TANKS_NX + 1];
+        c[k * COUPLED_TANKS_NU + 0] = s[0][k];
+        c[k * COUPLED_TANKS_NU + 1] = s[1][k];
         if (k == COUPLED_TANKS_SERIES_ORDER) {
             break;
         }
-        s[2][k] = (k == 0 ? -COUPLED_TANKS_R(0.5) : COUPLED_TANKS_R(0.0)) + a[(k) * 2 + 0];
+        s[2][k] = (k == 0 ? -COUPLED_TANKS_R(0.5) : COUPLED_TANKS_R(0.0)) + a[(k) * COUPLED_TANKS_NX + 0];
         {
             coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
             for (j = 0; 2 * j < k; ++j) {
@@ -132,8 +137,8 @@ static void coupled_tanks_series_kernel(const coupled_tanks_real_t *COUPLED_TANK
             }
             s[4][k] = acc;
         }
-        s[5][k] = (k == 0 ? -COUPLED_TANKS_R(0.626418390534633) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(0.5) * s[0][k] + COUPLED_TANKS_R(0.626418390534633) * s[3][k] - COUPLED_TANKS_R(1.252836781069266) * a[(k) * 2 + 0] - COUPLED_TANKS_R(0.626418390534633) * s[4][k];
-        s[6][k] = (k == 0 ? -COUPLED_TANKS_R(0.5) : COUPLED_TANKS_R(0.0)) + a[(k) * 2 + 1];
+        s[5][k] = (k == 0 ? -COUPLED_TANKS_R(0.626418390534633) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(0.5) * s[0][k] + COUPLED_TANKS_R(0.626418390534633) * s[3][k] - COUPLED_TANKS_R(1.252836781069266) * a[(k) * COUPLED_TANKS_NX + 0] - COUPLED_TANKS_R(0.626418390534633) * s[4][k];
+        s[6][k] = (k == 0 ? -COUPLED_TANKS_R(0.5) : COUPLED_TANKS_R(0.0)) + a[(k) * COUPLED_TANKS_NX + 1];
         {
             coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
             for (j = 0; 2 * j < k; ++j) {
@@ -152,37 +157,37 @@ static void coupled_tanks_series_kernel(const coupled_tanks_real_t *COUPLED_TANK
             }
             s[8][k] = acc;
         }
-        s[9][k] = (k == 0 ? -COUPLED_TANKS_R(0.15660459763365825) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(0.5) * s[1][k] + COUPLED_TANKS_R(1.252836781069266) * a[(k) * 2 + 0] + COUPLED_TANKS_R(0.7830229881682913) * s[7][k] + COUPLED_TANKS_R(0.626418390534633) * s[4][k] - COUPLED_TANKS_R(0.626418390534633) * s[3][k] - COUPLED_TANKS_R(0.7830229881682913) * s[8][k] - COUPLED_TANKS_R(1.5660459763365826) * a[(k) * 2 + 1];
-        s[10][k] = (k == 0 ? -COUPLED_TANKS_R(1.879255171603899) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(1.252836781069266) * a[(k) * 2 + 0] - COUPLED_TANKS_R(1.879255171603899) * s[3][k];
+        s[9][k] = (k == 0 ? -COUPLED_TANKS_R(0.15660459763365825) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(0.5) * s[1][k] + COUPLED_TANKS_R(1.252836781069266) * a[(k) * COUPLED_TANKS_NX + 0] + COUPLED_TANKS_R(0.7830229881682913) * s[7][k] + COUPLED_TANKS_R(0.626418390534633) * s[4][k] - COUPLED_TANKS_R(0.626418390534633) * s[3][k] - COUPLED_TANKS_R(0.7830229881682913) * s[8][k] - COUPLED_TANKS_R(1.5660459763365826) * a[(k) * COUPLED_TANKS_NX + 1];
+        s[10][k] = (k == 0 ? -COUPLED_TANKS_R(1.879255171603899) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(1.252836781069266) * a[(k) * COUPLED_TANKS_NX + 0] - COUPLED_TANKS_R(1.879255171603899) * s[3][k];
         {
             coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 2 + 0] * s[10][k - j];
+                acc += b[(j) * COUPLED_TANKS_NX + 0] * s[10][k - j];
             }
             s[11][k] = acc;
         }
-        s[12][k] = (k == 0 ? COUPLED_TANKS_R(1.879255171603899) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(1.879255171603899) * s[3][k] - COUPLED_TANKS_R(1.252836781069266) * a[(k) * 2 + 0];
+        s[12][k] = (k == 0 ? COUPLED_TANKS_R(1.879255171603899) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(1.879255171603899) * s[3][k] - COUPLED_TANKS_R(1.252836781069266) * a[(k) * COUPLED_TANKS_NX + 0];
         {
             coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 2 + 1] * s[12][k - j];
+                acc += b[(j) * COUPLED_TANKS_NX + 1] * s[12][k - j];
             }
             s[13][k] = acc;
         }
-        s[14][k] = -a[(k) * 2 + 0] - s[11][k] - s[13][k];
-        s[15][k] = (k == 0 ? -COUPLED_TANKS_R(2.3490689645048737) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(1.5660459763365826) * a[(k) * 2 + 1] - COUPLED_TANKS_R(2.3490689645048737) * s[7][k];
+        s[14][k] = -a[(k) * COUPLED_TANKS_NX + 0] - s[11][k] - s[13][k];
+        s[15][k] = (k == 0 ? -COUPLED_TANKS_R(2.3490689645048737) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(1.5660459763365826) * a[(k) * COUPLED_TANKS_NX + 1] - COUPLED_TANKS_R(2.3490689645048737) * s[7][k];
         {
             coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 2 + 1] * s[15][k - j];
+                acc += b[(j) * COUPLED_TANKS_NX + 1] * s[15][k - j];
             }
             s[16][k] = acc;
         }
-        s[17][k] = -a[(k) * 2 + 1] - s[16][k];
-        a[(k + 1) * 2 + 0] = s[5][k] / (coupled_tanks_real_t)(k + 1);
-        a[(k + 1) * 2 + 1] = s[9][k] / (coupled_tanks_real_t)(k + 1);
-        b[(k + 1) * 2 + 0] = s[14][k] / (coupled_tanks_real_t)(k + 1);
-        b[(k + 1) * 2 + 1] = s[17][k] / (coupled_tanks_real_t)(k + 1);
+        s[17][k] = -a[(k) * COUPLED_TANKS_NX + 1] - s[16][k];
+        a[(k + 1) * COUPLED_TANKS_NX + 0] = s[5][k] / (coupled_tanks_real_t)(k + 1);
+        a[(k + 1) * COUPLED_TANKS_NX + 1] = s[9][k] / (coupled_tanks_real_t)(k + 1);
+        b[(k + 1) * COUPLED_TANKS_NX + 0] = s[14][k] / (coupled_tanks_real_t)(k + 1);
+        b[(k + 1) * COUPLED_TANKS_NX + 1] = s[17][k] / (coupled_tanks_real_t)(k + 1);
     }
 }
 

@@ -76,42 +76,47 @@ void damped_pendulum_descent(const damped_pendulum_real_t *DAMPED_PENDULUM_RESTR
     d[1] = t1;
 }
 
-/* Power-series coefficients of x(t), lam(t) and u(t) of the PMP system (6)-(7). */
-static void damped_pendulum_series_kernel(const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT x0, const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT lam0, damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT a, damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT b, damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT c)
+/* Power-series coefficients of x(t), lam(t) and u(t) of the PMP system (6)-(7).
+ * Compact form: the body runs once per order k on the k-th coefficients (Lin
+ * coefficient-wise, Mul as a Cauchy product, a square pairwise, Rate closing
+ * x[k+1] = xdot[k] / (k+1)); at k = M only the stored series' part runs. */
+static void damped_pendulum_series_kernel(const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT x0,
+    const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT lam0, damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT a,
+    damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT b, damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT c)
 {
-    damped_pendulum_real_t s[11][(DAMPED_PENDULUM_SERIES_ORDER + 1)];
+    damped_pendulum_real_t s[DAMPED_PENDULUM_SERIES_NTEMPS][DAMPED_PENDULUM_SERIES_ORDER + 1];
     int i, k;
     int j;
-    for (i = 0; i < (DAMPED_PENDULUM_SERIES_ORDER + 1) * 2; ++i) {
+    for (i = 0; i < (DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NX; ++i) {
         a[i] = DAMPED_PENDULUM_R(0.0);
     }
-    for (i = 0; i < (DAMPED_PENDULUM_SERIES_ORDER + 1) * 2; ++i) {
+    for (i = 0; i < (DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NX; ++i) {
         b[i] = DAMPED_PENDULUM_R(0.0);
     }
-    for (i = 0; i < (DAMPED_PENDULUM_SERIES_ORDER + 1) * 1; ++i) {
+    for (i = 0; i < (DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NU; ++i) {
         c[i] = DAMPED_PENDULUM_R(0.0);
     }
-    for (i = 0; i < 2; ++i) {
+    for (i = 0; i < DAMPED_PENDULUM_NX; ++i) {
         a[i] = x0[i];
     }
-    for (i = 0; i < 2; ++i) {
+    for (i = 0; i < DAMPED_PENDULUM_NX; ++i) {
         b[i] = lam0[i];
     }
     for (k = 0; ; ++k) {
-        s[0][k] = DAMPED_PENDULUM_R(4.0) * b[(k) * 2 + 1];
+        s[0][k] = DAMPED_PENDULUM_R(4.0) * b[(k) * DAMPED_PENDULUM_NX + 1];
         s[1][k] = -s[0][k];
-        c[k * 1 + 0] = s[1][k];
+        c[k * DAMPED_PENDULUM_NU + 0] = s[1][k];
         if (k == DAMPED_PENDULUM_SERIES_ORDER) {
             break;
         }
         {
             damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
             for (j = 0; 2 * j < k; ++j) {
-                acc += a[(j) * 2 + 0] * a[(k - j) * 2 + 0];
+                acc += a[(j) * DAMPED_PENDULUM_NX + 0] * a[(k - j) * DAMPED_PENDULUM_NX + 0];
             }
             acc = acc + acc;
             if (k % 2 == 0) {
-                acc += a[(k / 2) * 2 + 0] * a[(k / 2) * 2 + 0];
+                acc += a[(k / 2) * DAMPED_PENDULUM_NX + 0] * a[(k / 2) * DAMPED_PENDULUM_NX + 0];
             }
             s[2][k] = acc;
         }
@@ -129,32 +134,32 @@ static void damped_pendulum_series_kernel(const damped_pendulum_real_t *DAMPED_P
         {
             damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[3][j] * a[(k - j) * 2 + 0];
+                acc += s[3][j] * a[(k - j) * DAMPED_PENDULUM_NX + 0];
             }
             s[4][k] = acc;
         }
         {
             damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[2][j] * a[(k - j) * 2 + 0];
+                acc += s[2][j] * a[(k - j) * DAMPED_PENDULUM_NX + 0];
             }
             s[5][k] = acc;
         }
-        s[6][k] = DAMPED_PENDULUM_R(4.0) * s[1][k] - DAMPED_PENDULUM_R(19.62) * a[(k) * 2 + 0] - DAMPED_PENDULUM_R(0.1635) * s[4][k] - DAMPED_PENDULUM_R(0.4) * a[(k) * 2 + 1] + DAMPED_PENDULUM_R(3.27) * s[5][k];
+        s[6][k] = DAMPED_PENDULUM_R(4.0) * s[1][k] - DAMPED_PENDULUM_R(19.62) * a[(k) * DAMPED_PENDULUM_NX + 0] - DAMPED_PENDULUM_R(0.1635) * s[4][k] - DAMPED_PENDULUM_R(0.4) * a[(k) * DAMPED_PENDULUM_NX + 1] + DAMPED_PENDULUM_R(3.27) * s[5][k];
         s[7][k] = (k == 0 ? -DAMPED_PENDULUM_R(19.62) : DAMPED_PENDULUM_R(0.0)) - DAMPED_PENDULUM_R(0.8175) * s[3][k] + DAMPED_PENDULUM_R(9.81) * s[2][k];
         {
             damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 2 + 1] * s[7][k - j];
+                acc += b[(j) * DAMPED_PENDULUM_NX + 1] * s[7][k - j];
             }
             s[8][k] = acc;
         }
-        s[9][k] = -a[(k) * 2 + 0] - s[8][k];
-        s[10][k] = -b[(k) * 2 + 0] - DAMPED_PENDULUM_R(0.1) * a[(k) * 2 + 1] + DAMPED_PENDULUM_R(0.4) * b[(k) * 2 + 1];
-        a[(k + 1) * 2 + 0] = a[(k) * 2 + 1] / (damped_pendulum_real_t)(k + 1);
-        a[(k + 1) * 2 + 1] = s[6][k] / (damped_pendulum_real_t)(k + 1);
-        b[(k + 1) * 2 + 0] = s[9][k] / (damped_pendulum_real_t)(k + 1);
-        b[(k + 1) * 2 + 1] = s[10][k] / (damped_pendulum_real_t)(k + 1);
+        s[9][k] = -a[(k) * DAMPED_PENDULUM_NX + 0] - s[8][k];
+        s[10][k] = -b[(k) * DAMPED_PENDULUM_NX + 0] - DAMPED_PENDULUM_R(0.1) * a[(k) * DAMPED_PENDULUM_NX + 1] + DAMPED_PENDULUM_R(0.4) * b[(k) * DAMPED_PENDULUM_NX + 1];
+        a[(k + 1) * DAMPED_PENDULUM_NX + 0] = a[(k) * DAMPED_PENDULUM_NX + 1] / (damped_pendulum_real_t)(k + 1);
+        a[(k + 1) * DAMPED_PENDULUM_NX + 1] = s[6][k] / (damped_pendulum_real_t)(k + 1);
+        b[(k + 1) * DAMPED_PENDULUM_NX + 0] = s[9][k] / (damped_pendulum_real_t)(k + 1);
+        b[(k + 1) * DAMPED_PENDULUM_NX + 1] = s[10][k] / (damped_pendulum_real_t)(k + 1);
     }
 }
 

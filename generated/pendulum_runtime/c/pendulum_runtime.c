@@ -145,42 +145,48 @@ void pendulum_runtime_descent(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RE
 {
     pendulum_runtime_descent_theta(x_o, x_f, x_ref, pendulum_runtime_theta0, d);
 }
-/* Power-series coefficients of x(t), lam(t) and u(t) of the PMP system (6)-(7). */
-static void pendulum_runtime_series_kernel(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x0, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam0, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT theta, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT a, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT b, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT c)
+/* Power-series coefficients of x(t), lam(t) and u(t) of the PMP system (6)-(7).
+ * Compact form: the body runs once per order k on the k-th coefficients (Lin
+ * coefficient-wise, Mul as a Cauchy product, a square pairwise, Rate closing
+ * x[k+1] = xdot[k] / (k+1)); at k = M only the stored series' part runs. */
+static void pendulum_runtime_series_kernel(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x0,
+    const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam0,
+    const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT theta, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT a,
+    pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT b, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT c)
 {
-    pendulum_runtime_real_t s[20][(PENDULUM_RUNTIME_SERIES_ORDER + 1)];
+    pendulum_runtime_real_t s[PENDULUM_RUNTIME_SERIES_NTEMPS][PENDULUM_RUNTIME_SERIES_ORDER + 1];
     int i, k;
     int j;
-    for (i = 0; i < (PENDULUM_RUNTIME_SERIES_ORDER + 1) * 2; ++i) {
+    for (i = 0; i < (PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NX; ++i) {
         a[i] = PENDULUM_RUNTIME_R(0.0);
     }
-    for (i = 0; i < (PENDULUM_RUNTIME_SERIES_ORDER + 1) * 2; ++i) {
+    for (i = 0; i < (PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NX; ++i) {
         b[i] = PENDULUM_RUNTIME_R(0.0);
     }
-    for (i = 0; i < (PENDULUM_RUNTIME_SERIES_ORDER + 1) * 1; ++i) {
+    for (i = 0; i < (PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NU; ++i) {
         c[i] = PENDULUM_RUNTIME_R(0.0);
     }
-    for (i = 0; i < 2; ++i) {
+    for (i = 0; i < PENDULUM_RUNTIME_NX; ++i) {
         a[i] = x0[i];
     }
-    for (i = 0; i < 2; ++i) {
+    for (i = 0; i < PENDULUM_RUNTIME_NX; ++i) {
         b[i] = lam0[i];
     }
     for (k = 0; ; ++k) {
-        s[0][k] = theta[4] * b[(k) * 2 + 1];
+        s[0][k] = theta[4] * b[(k) * PENDULUM_RUNTIME_NX + 1];
         s[1][k] = theta[6] * s[0][k];
-        c[k * 1 + 0] = s[1][k];
+        c[k * PENDULUM_RUNTIME_NU + 0] = s[1][k];
         if (k == PENDULUM_RUNTIME_SERIES_ORDER) {
             break;
         }
         {
             pendulum_runtime_real_t acc = PENDULUM_RUNTIME_R(0.0);
             for (j = 0; 2 * j < k; ++j) {
-                acc += a[(j) * 2 + 0] * a[(k - j) * 2 + 0];
+                acc += a[(j) * PENDULUM_RUNTIME_NX + 0] * a[(k - j) * PENDULUM_RUNTIME_NX + 0];
             }
             acc = acc + acc;
             if (k % 2 == 0) {
-                acc += a[(k / 2) * 2 + 0] * a[(k / 2) * 2 + 0];
+                acc += a[(k / 2) * PENDULUM_RUNTIME_NX + 0] * a[(k / 2) * PENDULUM_RUNTIME_NX + 0];
             }
             s[2][k] = acc;
         }
@@ -198,7 +204,7 @@ static void pendulum_runtime_series_kernel(const pendulum_runtime_real_t *PENDUL
         {
             pendulum_runtime_real_t acc = PENDULUM_RUNTIME_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[3][j] * a[(k - j) * 2 + 0];
+                acc += s[3][j] * a[(k - j) * PENDULUM_RUNTIME_NX + 0];
             }
             s[4][k] = acc;
         }
@@ -206,17 +212,17 @@ static void pendulum_runtime_series_kernel(const pendulum_runtime_real_t *PENDUL
         {
             pendulum_runtime_real_t acc = PENDULUM_RUNTIME_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[2][j] * a[(k - j) * 2 + 0];
+                acc += s[2][j] * a[(k - j) * PENDULUM_RUNTIME_NX + 0];
             }
             s[6][k] = acc;
         }
         s[7][k] = theta[1] * s[6][k];
-        s[8][k] = theta[2] * a[(k) * 2 + 0];
-        s[9][k] = theta[3] * a[(k) * 2 + 1];
+        s[8][k] = theta[2] * a[(k) * PENDULUM_RUNTIME_NX + 0];
+        s[9][k] = theta[3] * a[(k) * PENDULUM_RUNTIME_NX + 1];
         s[10][k] = theta[4] * s[1][k];
         s[11][k] = s[5][k] + s[7][k] + s[8][k] + s[9][k] + s[10][k];
-        s[12][k] = theta[2] * b[(k) * 2 + 1];
-        s[13][k] = theta[7] * b[(k) * 2 + 1];
+        s[12][k] = theta[2] * b[(k) * PENDULUM_RUNTIME_NX + 1];
+        s[13][k] = theta[7] * b[(k) * PENDULUM_RUNTIME_NX + 1];
         {
             pendulum_runtime_real_t acc = PENDULUM_RUNTIME_R(0.0);
             for (j = 0; j <= k; ++j) {
@@ -224,7 +230,7 @@ static void pendulum_runtime_series_kernel(const pendulum_runtime_real_t *PENDUL
             }
             s[14][k] = acc;
         }
-        s[15][k] = theta[8] * b[(k) * 2 + 1];
+        s[15][k] = theta[8] * b[(k) * PENDULUM_RUNTIME_NX + 1];
         {
             pendulum_runtime_real_t acc = PENDULUM_RUNTIME_R(0.0);
             for (j = 0; j <= k; ++j) {
@@ -232,13 +238,13 @@ static void pendulum_runtime_series_kernel(const pendulum_runtime_real_t *PENDUL
             }
             s[16][k] = acc;
         }
-        s[17][k] = -a[(k) * 2 + 0] - s[12][k] + s[14][k] + s[16][k];
-        s[18][k] = theta[3] * b[(k) * 2 + 1];
-        s[19][k] = -b[(k) * 2 + 0] - PENDULUM_RUNTIME_R(0.1) * a[(k) * 2 + 1] - s[18][k];
-        a[(k + 1) * 2 + 0] = a[(k) * 2 + 1] / (pendulum_runtime_real_t)(k + 1);
-        a[(k + 1) * 2 + 1] = s[11][k] / (pendulum_runtime_real_t)(k + 1);
-        b[(k + 1) * 2 + 0] = s[17][k] / (pendulum_runtime_real_t)(k + 1);
-        b[(k + 1) * 2 + 1] = s[19][k] / (pendulum_runtime_real_t)(k + 1);
+        s[17][k] = -a[(k) * PENDULUM_RUNTIME_NX + 0] - s[12][k] + s[14][k] + s[16][k];
+        s[18][k] = theta[3] * b[(k) * PENDULUM_RUNTIME_NX + 1];
+        s[19][k] = -b[(k) * PENDULUM_RUNTIME_NX + 0] - PENDULUM_RUNTIME_R(0.1) * a[(k) * PENDULUM_RUNTIME_NX + 1] - s[18][k];
+        a[(k + 1) * PENDULUM_RUNTIME_NX + 0] = a[(k) * PENDULUM_RUNTIME_NX + 1] / (pendulum_runtime_real_t)(k + 1);
+        a[(k + 1) * PENDULUM_RUNTIME_NX + 1] = s[11][k] / (pendulum_runtime_real_t)(k + 1);
+        b[(k + 1) * PENDULUM_RUNTIME_NX + 0] = s[17][k] / (pendulum_runtime_real_t)(k + 1);
+        b[(k + 1) * PENDULUM_RUNTIME_NX + 1] = s[19][k] / (pendulum_runtime_real_t)(k + 1);
     }
 }
 

@@ -179,109 +179,115 @@ void quadrotor_attitude_descent(const quadrotor_attitude_real_t *QUADROTOR_ATTIT
     d[3] = t41;
 }
 
-/* Power-series coefficients of x(t), lam(t) and u(t) of the PMP system (6)-(7). */
-static void quadrotor_attitude_series_kernel(const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT x0, const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT lam0, quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT a, quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT b, quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT c)
+/* Power-series coefficients of x(t), lam(t) and u(t) of the PMP system (6)-(7).
+ * Compact form: the body runs once per order k on the k-th coefficients (Lin
+ * coefficient-wise, Mul as a Cauchy product, a square pairwise, Rate closing
+ * x[k+1] = xdot[k] / (k+1)); at k = M only the stored series' part runs. */
+static void quadrotor_attitude_series_kernel(const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT x0,
+    const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT lam0,
+    quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT a, quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT b,
+    quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT c)
 {
-    quadrotor_attitude_real_t s[54][(QUADROTOR_ATTITUDE_SERIES_ORDER + 1)];
+    quadrotor_attitude_real_t s[QUADROTOR_ATTITUDE_SERIES_NTEMPS][QUADROTOR_ATTITUDE_SERIES_ORDER + 1];
     int i, k;
     int j;
-    for (i = 0; i < (QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * 4; ++i) {
+    for (i = 0; i < (QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * QUADROTOR_ATTITUDE_NX; ++i) {
         a[i] = QUADROTOR_ATTITUDE_R(0.0);
     }
-    for (i = 0; i < (QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * 4; ++i) {
+    for (i = 0; i < (QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * QUADROTOR_ATTITUDE_NX; ++i) {
         b[i] = QUADROTOR_ATTITUDE_R(0.0);
     }
-    for (i = 0; i < (QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * 3; ++i) {
+    for (i = 0; i < (QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * QUADROTOR_ATTITUDE_NU; ++i) {
         c[i] = QUADROTOR_ATTITUDE_R(0.0);
     }
-    for (i = 0; i < 4; ++i) {
+    for (i = 0; i < QUADROTOR_ATTITUDE_NX; ++i) {
         a[i] = x0[i];
     }
-    for (i = 0; i < 4; ++i) {
+    for (i = 0; i < QUADROTOR_ATTITUDE_NX; ++i) {
         b[i] = lam0[i];
     }
     for (k = 0; ; ++k) {
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 4 + 1] * a[(k - j) * 4 + 0];
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
             }
             s[0][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 4 + 2] * a[(k - j) * 4 + 3];
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
             }
             s[1][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 4 + 0] * a[(k - j) * 4 + 1];
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
             }
             s[2][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 4 + 3] * a[(k - j) * 4 + 2];
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
             }
             s[3][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 4 + 2] * a[(k - j) * 4 + 0];
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
             }
             s[4][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 4 + 3] * a[(k - j) * 4 + 1];
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
             }
             s[5][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 4 + 0] * a[(k - j) * 4 + 2];
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
             }
             s[6][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 4 + 1] * a[(k - j) * 4 + 3];
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
             }
             s[7][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 4 + 1] * a[(k - j) * 4 + 2];
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
             }
             s[8][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 4 + 3] * a[(k - j) * 4 + 0];
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
             }
             s[9][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 4 + 0] * a[(k - j) * 4 + 3];
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
             }
             s[10][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 4 + 2] * a[(k - j) * 4 + 1];
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
             }
             s[11][k] = acc;
         }
@@ -291,30 +297,30 @@ static void quadrotor_attitude_series_kernel(const quadrotor_attitude_real_t *QU
         s[15][k] = QUADROTOR_ATTITUDE_R(0.03333333333333333) * s[14][k];
         s[16][k] = -s[8][k] - s[9][k] + s[10][k] + s[11][k];
         s[17][k] = QUADROTOR_ATTITUDE_R(0.025) * s[16][k];
-        c[k * 3 + 0] = s[13][k];
-        c[k * 3 + 1] = s[15][k];
-        c[k * 3 + 2] = s[17][k];
+        c[k * QUADROTOR_ATTITUDE_NU + 0] = s[13][k];
+        c[k * QUADROTOR_ATTITUDE_NU + 1] = s[15][k];
+        c[k * QUADROTOR_ATTITUDE_NU + 2] = s[17][k];
         if (k == QUADROTOR_ATTITUDE_SERIES_ORDER) {
             break;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[13][j] * a[(k - j) * 4 + 1];
+                acc += s[13][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
             }
             s[18][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[15][j] * a[(k - j) * 4 + 2];
+                acc += s[15][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
             }
             s[19][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[17][j] * a[(k - j) * 4 + 3];
+                acc += s[17][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
             }
             s[20][k] = acc;
         }
@@ -323,21 +329,21 @@ static void quadrotor_attitude_series_kernel(const quadrotor_attitude_real_t *QU
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[13][j] * a[(k - j) * 4 + 0];
+                acc += s[13][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
             }
             s[23][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[17][j] * a[(k - j) * 4 + 2];
+                acc += s[17][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
             }
             s[24][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[15][j] * a[(k - j) * 4 + 3];
+                acc += s[15][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
             }
             s[25][k] = acc;
         }
@@ -346,21 +352,21 @@ static void quadrotor_attitude_series_kernel(const quadrotor_attitude_real_t *QU
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[13][j] * a[(k - j) * 4 + 3];
+                acc += s[13][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
             }
             s[28][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[15][j] * a[(k - j) * 4 + 0];
+                acc += s[15][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
             }
             s[29][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[17][j] * a[(k - j) * 4 + 1];
+                acc += s[17][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
             }
             s[30][k] = acc;
         }
@@ -369,21 +375,21 @@ static void quadrotor_attitude_series_kernel(const quadrotor_attitude_real_t *QU
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[15][j] * a[(k - j) * 4 + 1];
+                acc += s[15][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
             }
             s[33][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[17][j] * a[(k - j) * 4 + 0];
+                acc += s[17][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
             }
             s[34][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[13][j] * a[(k - j) * 4 + 2];
+                acc += s[13][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
             }
             s[35][k] = acc;
         }
@@ -392,99 +398,99 @@ static void quadrotor_attitude_series_kernel(const quadrotor_attitude_real_t *QU
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 4 + 1] * s[13][k - j];
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * s[13][k - j];
             }
             s[38][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 4 + 2] * s[15][k - j];
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * s[15][k - j];
             }
             s[39][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 4 + 3] * s[17][k - j];
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * s[17][k - j];
             }
             s[40][k] = acc;
         }
-        s[41][k] = -a[(k) * 4 + 0] - QUADROTOR_ATTITUDE_R(0.5) * s[38][k] - QUADROTOR_ATTITUDE_R(0.5) * s[39][k] - QUADROTOR_ATTITUDE_R(0.5) * s[40][k];
+        s[41][k] = -a[(k) * QUADROTOR_ATTITUDE_NX + 0] - QUADROTOR_ATTITUDE_R(0.5) * s[38][k] - QUADROTOR_ATTITUDE_R(0.5) * s[39][k] - QUADROTOR_ATTITUDE_R(0.5) * s[40][k];
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 4 + 0] * s[13][k - j];
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * s[13][k - j];
             }
             s[42][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 4 + 2] * s[17][k - j];
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * s[17][k - j];
             }
             s[43][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 4 + 3] * s[15][k - j];
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * s[15][k - j];
             }
             s[44][k] = acc;
         }
-        s[45][k] = -a[(k) * 4 + 1] + QUADROTOR_ATTITUDE_R(0.5) * s[42][k] + QUADROTOR_ATTITUDE_R(0.5) * s[43][k] - QUADROTOR_ATTITUDE_R(0.5) * s[44][k];
+        s[45][k] = -a[(k) * QUADROTOR_ATTITUDE_NX + 1] + QUADROTOR_ATTITUDE_R(0.5) * s[42][k] + QUADROTOR_ATTITUDE_R(0.5) * s[43][k] - QUADROTOR_ATTITUDE_R(0.5) * s[44][k];
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 4 + 0] * s[15][k - j];
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * s[15][k - j];
             }
             s[46][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 4 + 3] * s[13][k - j];
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * s[13][k - j];
             }
             s[47][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 4 + 1] * s[17][k - j];
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * s[17][k - j];
             }
             s[48][k] = acc;
         }
-        s[49][k] = -a[(k) * 4 + 2] + QUADROTOR_ATTITUDE_R(0.5) * s[46][k] + QUADROTOR_ATTITUDE_R(0.5) * s[47][k] - QUADROTOR_ATTITUDE_R(0.5) * s[48][k];
+        s[49][k] = -a[(k) * QUADROTOR_ATTITUDE_NX + 2] + QUADROTOR_ATTITUDE_R(0.5) * s[46][k] + QUADROTOR_ATTITUDE_R(0.5) * s[47][k] - QUADROTOR_ATTITUDE_R(0.5) * s[48][k];
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 4 + 0] * s[17][k - j];
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * s[17][k - j];
             }
             s[50][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 4 + 1] * s[15][k - j];
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * s[15][k - j];
             }
             s[51][k] = acc;
         }
         {
             quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 4 + 2] * s[13][k - j];
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * s[13][k - j];
             }
             s[52][k] = acc;
         }
-        s[53][k] = -a[(k) * 4 + 3] + QUADROTOR_ATTITUDE_R(0.5) * s[50][k] + QUADROTOR_ATTITUDE_R(0.5) * s[51][k] - QUADROTOR_ATTITUDE_R(0.5) * s[52][k];
-        a[(k + 1) * 4 + 0] = s[22][k] / (quadrotor_attitude_real_t)(k + 1);
-        a[(k + 1) * 4 + 1] = s[27][k] / (quadrotor_attitude_real_t)(k + 1);
-        a[(k + 1) * 4 + 2] = s[32][k] / (quadrotor_attitude_real_t)(k + 1);
-        a[(k + 1) * 4 + 3] = s[37][k] / (quadrotor_attitude_real_t)(k + 1);
-        b[(k + 1) * 4 + 0] = s[41][k] / (quadrotor_attitude_real_t)(k + 1);
-        b[(k + 1) * 4 + 1] = s[45][k] / (quadrotor_attitude_real_t)(k + 1);
-        b[(k + 1) * 4 + 2] = s[49][k] / (quadrotor_attitude_real_t)(k + 1);
-        b[(k + 1) * 4 + 3] = s[53][k] / (quadrotor_attitude_real_t)(k + 1);
+        s[53][k] = -a[(k) * QUADROTOR_ATTITUDE_NX + 3] + QUADROTOR_ATTITUDE_R(0.5) * s[50][k] + QUADROTOR_ATTITUDE_R(0.5) * s[51][k] - QUADROTOR_ATTITUDE_R(0.5) * s[52][k];
+        a[(k + 1) * QUADROTOR_ATTITUDE_NX + 0] = s[22][k] / (quadrotor_attitude_real_t)(k + 1);
+        a[(k + 1) * QUADROTOR_ATTITUDE_NX + 1] = s[27][k] / (quadrotor_attitude_real_t)(k + 1);
+        a[(k + 1) * QUADROTOR_ATTITUDE_NX + 2] = s[32][k] / (quadrotor_attitude_real_t)(k + 1);
+        a[(k + 1) * QUADROTOR_ATTITUDE_NX + 3] = s[37][k] / (quadrotor_attitude_real_t)(k + 1);
+        b[(k + 1) * QUADROTOR_ATTITUDE_NX + 0] = s[41][k] / (quadrotor_attitude_real_t)(k + 1);
+        b[(k + 1) * QUADROTOR_ATTITUDE_NX + 1] = s[45][k] / (quadrotor_attitude_real_t)(k + 1);
+        b[(k + 1) * QUADROTOR_ATTITUDE_NX + 2] = s[49][k] / (quadrotor_attitude_real_t)(k + 1);
+        b[(k + 1) * QUADROTOR_ATTITUDE_NX + 3] = s[53][k] / (quadrotor_attitude_real_t)(k + 1);
     }
 }
 
