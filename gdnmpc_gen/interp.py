@@ -1,7 +1,9 @@
 """Executable reference semantics of the IR, in numpy.
 
 Every emitter is tested against this: if the C or Python output disagrees with
-`run`, the emitter is wrong (the IR itself is tested against SymPy and CasADi).
+`run_kernel`, `run_series` or `run_procedure` (a whole controller_step, offline_init_ex,
+input_at, set_parameters), the emitter is wrong. The IR itself is tested against SymPy and
+CasADi (kernels) and against closed forms (procedures: tests/test_interp.py).
 """
 
 from __future__ import annotations

@@ -1,9 +1,12 @@
-"""C99 printer: IR kernels -> function bodies, plus the self-test's golden vectors.
+"""C99 printer: IR kernels and procedures -> functions, plus the self-test's golden vectors.
 
 Straight-line kernels become `const` locals (dead ones dropped, unused arguments voided,
-so `-Wall -Wextra -Werror` holds for any program); the series kernel becomes one compact
+so `-Wall -Wextra -Werror` holds for any program); a series kernel becomes one compact
 loop over the order k (heyoka's compact mode) with the temporaries' coefficients in a
-local array, so code size does not grow with M.
+local array, so code size does not grow with M. A procedure (`CProc`, the controller
+algorithms of algorithms.py) becomes an int function: the argument checks, then its
+statements as loops over `i`; nothing is allocated and nothing needs libm. The golden
+vectors are interp's, for kernels and whole procedures alike.
 """
 
 from __future__ import annotations

@@ -524,7 +524,9 @@ class _AtParameters:
 def check_parameters(ctx: Context) -> list[dict]:
     """(g) with runtime parameters: the model and closed-loop checks again, at each runtime
     parameter times PARAMETER_PERTURBATION, set through set_parameters / parameters=, against
-    the exact model at those values. Nothing (no row) for a spec without runtime parameters."""
+    the exact model at those values, and 20 steps of the C controller after
+    controller_set_parameters against the Python one. Nothing (no row) for a spec without
+    runtime parameters."""
     import dataclasses
 
     from ..spec import load_spec
@@ -537,6 +539,17 @@ def check_parameters(ctx: Context) -> list[dict]:
     sub = Context(model=model, py=_AtParameters(ctx.py, values), progress=ctx.progress,
                   seed=ctx.seed, samples=ctx.samples)
     parts = [check_model(sub), check_closed_loop(sub)]
+    if ctx.c is not None:  # the C controller through controller_set_parameters, against Python's
+        pvec = [values[name] for name, _, _ in rt.runtime]
+        cc, pc = ctx.c.controller(), ctx.py.Controller()
+        pc.set_parameters(values)
+        worst = 0.0 if ctx.c.controller_init(cc) == 0 and ctx.c.controller_set_parameters(cc, pvec) == 0 \
+            else math.inf
+        for x in sub.draw(20):
+            rc, u_c = ctx.c.controller_step(cc, x, sub.x_bar)
+            worst = max(worst, math.inf if rc else _rel(u_c, pc.step(x, sub.x_bar)))
+        tol_a = ctx.tol("agreement")
+        parts.append(result("agreement", worst, tol_a, worst <= tol_a))
 
     def ratio(r):
         if r["tolerance"] > 0:
@@ -548,8 +561,8 @@ def check_parameters(ctx: Context) -> list[dict]:
     return [result("parameters", fig, tol, all(r["passed"] for r in parts) and fig <= tol,
                    figures={"values": values, **{f"{r['name']}_figure": r["figure"] for r in parts},
                             **{f"{r['name']}_tolerance": r["tolerance"] for r in parts}},
-                   note=f"model and closed_loop at {values} (spec values x {PARAMETER_PERTURBATION}); "
-                        "figure: the larger figure / tolerance")]
+                   note=f"model, closed_loop and C/Python agreement at {values} (spec values x "
+                        f"{PARAMETER_PERTURBATION}); figure: the largest figure / its tolerance")]
 
 
 CHECKS = (("model", check_model), ("series", check_series), ("tpbvp", check_tpbvp),
