@@ -866,3 +866,98 @@ def factor_common(stmts: tuple[Stmt, ...], first_temp: int) -> tuple[tuple[Stmt,
                     continue
         out.append(s)
     return tuple(out), nxt
+
+
+def tangent(kernel: SeriesKernel, name: str, directions: int = 1) -> SeriesKernel:
+    """Forward sensitivities of a series kernel, as another series kernel (the Jacobian
+    columns of issue 10's Newton step): for `directions` tangent directions at once, the
+    coefficients of d(series)/d(initial values) along each, exact for the truncated model.
+
+    The primal series become given series (inputs named as the primal outputs: a, b), the
+    tangent ones are integrated from inputs d<init> ((directions * n,), direction j at
+    j n .. j n + n - 1) into outputs d<coef> ((M+1, directions * n)), and every stored
+    output s gets d<s>. Constant inputs (theta) keep their name and have no tangent. The
+    body is the primal's Lin/Mul (recomputing the primal temporaries from the given
+    series) followed, statement by statement, by its tangent: d(Lin) is the Lin of the
+    tangents, d(a b) = da b + a db, d(a a) = 2 a da, Rate and Store carry over."""
+    m1 = kernel.order + 1
+    sizes = {v.name: v.size for v in kernel.series}
+    scalars = {t.name for t in kernel.scalars()}
+    ntemps = kernel.ntemps
+    body: list[Stmt] = []
+    tan: dict[tuple[int, int], Operand | None] = {}
+
+    def new() -> int:
+        nonlocal ntemps
+        ntemps += 1
+        return ntemps - 1
+
+    def d(op: Operand, j: int):
+        if isinstance(op, Temp):
+            return tan.get((op.id, j))
+        if isinstance(op, Elem) and op.arg in sizes:
+            return Elem("d" + op.arg, j * sizes[op.arg] + op.index)
+        return None  # a constant (Const, theta): no tangent
+
+    def zero() -> Operand:
+        t = new()
+        body.append(Lin(t, 0.0, ()))
+        return Temp(t)
+
+    for s in kernel.body:
+        if isinstance(s, (Lin, Mul)):
+            body.append(s)
+        for j in range(directions):
+            if isinstance(s, Lin):
+                terms = tuple((c, d(op, j)) for c, op in s.terms if d(op, j) is not None)
+                if terms:
+                    t = new()
+                    body.append(Lin(t, 0.0, terms))
+                    tan[(s.dst, j)] = Temp(t)
+                else:
+                    tan[(s.dst, j)] = None
+            elif isinstance(s, Mul):
+                da, db = d(s.a, j), d(s.b, j)
+                parts = []
+                if s.a == s.b:
+                    if da is not None:
+                        t = new()
+                        body.append(Mul(t, s.a, da))
+                        parts.append((2.0, Temp(t)))
+                else:
+                    for x, dy in ((s.a, db), (s.b, da)):
+                        if dy is not None:
+                            t = new()
+                            body.append(Mul(t, x, dy))
+                            parts.append((1.0, Temp(t)))
+                if len(parts) == 1 and parts[0][0] == 1.0:
+                    tan[(s.dst, j)] = parts[0][1]
+                elif parts:
+                    t = new()
+                    body.append(Lin(t, 0.0, tuple(parts)))
+                    tan[(s.dst, j)] = Temp(t)
+                else:
+                    tan[(s.dst, j)] = None
+            elif isinstance(s, Rate):
+                src = d(s.src, j)
+                body.append(Rate("d" + s.arg, j * sizes[s.arg] + s.index, src if src is not None else zero()))
+            elif isinstance(s, Store):
+                width = next(t.shape[1] for t in kernel.outputs if t.name == s.arg)
+                src = d(s.src, j)
+                body.append(Store("d" + s.arg, j * width + s.index, src if src is not None else zero()))
+    final = tuple(live(body, (Store,)))
+    nt, body_c, final_c = compact(tuple(body), final)
+    inputs = tuple(Tensor(v.coef, (m1, v.size)) for v in kernel.series)
+    inputs += tuple(Tensor("d" + v.init, (directions * v.size,)) for v in kernel.series)
+    inputs += tuple(t for t in kernel.inputs if t.name in scalars)
+    outputs = tuple(Tensor("d" + v.coef, (m1, directions * v.size)) for v in kernel.series)
+    outputs += tuple(Tensor("d" + t.name, (m1, directions * t.shape[1])) for t in kernel.stored())
+    k = SeriesKernel(
+        name=name, doc=f"Forward sensitivities of {kernel.name} along {directions} direction(s).",
+        order=kernel.order, inputs=inputs, outputs=outputs,
+        series=tuple(SeriesVar("d" + v.name, "d" + v.init, "d" + v.coef, directions * v.size)
+                     for v in kernel.series),
+        body=body_c, final=final_c, ntemps=max(nt, 1),
+        given=tuple(SeriesVar(v.name, v.coef, v.coef, v.size) for v in kernel.series))
+    verify(k)
+    return k

@@ -320,3 +320,64 @@ def test_cauchy_square_matches_the_riccati_closed_form(tmp_path):
     a, out = np.array([y0]), np.zeros(m1)
     assert fn(a.ctypes.data_as(dp), out.ctypes.data_as(dp)) == 0
     assert_close(out, want.reshape(-1), 1e-15, "C")
+
+
+@pytest.mark.parametrize("key", ["damped_series", "linear3", "spec:quadrotor_attitude", "spec:pendulum_runtime"])
+def test_generated_tangent_kernel_is_the_jacobian_in_interp_c_and_python(key, tmp_path):
+    """ir.tangent(series, NX directions): d(a_k, b_k, c_k)/d lam0, the columns of the
+    shooting map's Jacobian, against central differences of interp's primal series; the
+    kernel is called from a procedure and rendered in C and Python."""
+    from gdnmpc_gen import algorithms
+    from ir_fixtures import program_for, series_at
+    P = program_for(key)
+    n, m, m1 = P.nx, P.nu, P.series_order + 1
+    T = ir.tangent(P.series, "jacobian", n)
+    V = ir.Var
+    locals_ = [V("a", ("M1", "NX")), V("b", ("M1", "NX")), V("c", ("M1", "NU")), V("dx0", (n * n,)),
+               V("dl0", (n * n,)), V("dc", ("M1", n * m))]
+    pre = []
+    if P.parameters:
+        locals_ += [V("pv", ("NP",)), V("theta", ("NTH",)), V("r", ("NU", "NU"))]
+        P1 = dataclasses.replace(P, kernels=P.kernels + (T,))
+        pre = [ir.Fill("pv", values=tuple(v for _, v in P.parameters)),
+               algorithms.call(P1, "parameters", "pv", "theta", "r")]
+    P = dataclasses.replace(P, kernels=P.kernels + (T,))
+    body = pre + [
+        algorithms.call(P, P.series.name, "x0", "lam0", "a", "b", "c", theta="theta"),
+        ir.Fill("dx0"), ir.Fill("dl0", values=tuple(np.eye(n).reshape(-1))),
+        algorithms.call(P, "jacobian", "a", "b", "dx0", "dl0", "da", "db", "dc", theta="theta"),
+        ir.Return(0)]
+    proc = ir.Procedure("jacobian_demo", "d(a, b)/d lam0.",
+                        (ir.Arg(V("x0", ("NX",))), ir.Arg(V("lam0", ("NX",))),
+                         ir.Arg(V("da", ("M1", n * n)), "out"), ir.Arg(V("db", ("M1", n * n)), "out")),
+                        tuple(locals_), tuple(body))
+    P = dataclasses.replace(P, procedures=P.procedures + (proc,))
+    ir.verify_procedure(P, proc)
+    rng = np.random.default_rng(4)
+    xbar = np.array(P.x_bar) if P.x_bar else np.zeros(n)
+    x0, lam0 = xbar + rng.uniform(-0.2, 0.2, n), rng.uniform(-0.5, 0.5, n)
+    code, out = interp.run_procedure(P, "jacobian_demo", x0=x0, lam0=lam0)
+    assert code == 0
+    da, db = out["da"].reshape(m1, n * n), out["db"].reshape(m1, n * n)
+    h = 1e-6
+    for j in range(n):
+        e = np.eye(n)[j] * h
+        plus, minus = series_at(P, x0, lam0 + e), series_at(P, x0, lam0 - e)
+        for k, got in (("a", da), ("b", db)):
+            fd = (plus[k] - minus[k]) / (2 * h)
+            assert_close(got[:, j * n:(j + 1) * n], fd, 1e-6, f"d{k}/dlam0_{j}")
+    compiler.write_atomic(emit.render(P), tmp_path / "o")
+    mod = load_module(tmp_path / "o" / "python" / f"{P.name}.py")
+    rc, pda, pdb = mod._jacobian_demo(x0, lam0)
+    assert rc == 0
+    assert_close(np.reshape(pda, -1), out["da"], 1e-12, "Python da")
+    assert_close(np.reshape(pdb, -1), out["db"], 1e-12, "Python db")
+    lib = cbuild.build_shared(tmp_path / "o" / "c", P.name, workdir=tmp_path / "w")
+    fn = lib[f"{P.name}_jacobian_demo"]
+    fn.restype = ctypes.c_int
+    dp = ctypes.POINTER(ctypes.c_double)
+    cda, cdb = np.zeros(m1 * n * n), np.zeros(m1 * n * n)
+    ins = [np.ascontiguousarray(v, dtype=float) for v in (x0, lam0)]
+    assert fn(*[v.ctypes.data_as(dp) for v in ins + [cda, cdb]]) == 0
+    assert_close(cda, out["da"], 1e-12, "C da")
+    assert_close(cdb, out["db"], 1e-12, "C db")

@@ -198,6 +198,7 @@ class CPrinter:
             lines.append("    int j;")
         used = used_args(live)
         lines += [f"    (void){t.name};" for t in k.scalars() if t.name not in used]
+        lines += [f"    (void){g.init};" for g in k.given if g.name not in used]
         for t in k.outputs:
             lines += [f"    for (i = 0; i < {m1} * {self.width(k, t.name, t.shape[1])}; ++i) {{",
                       f"        {t.name}[i] = {P}_R(0.0);", "    }"]
