@@ -134,6 +134,34 @@ def series_scaling(k: ir.SeriesKernel, s: ir.Mul):
     return None
 
 
+class SeriesStatements:
+    """The walk over a series kernel's statements both printers share: which form each
+    statement takes (a Lin, a scaling by a constant input, a Cauchy square, a Cauchy
+    product, a Rate, a Store); a printer says how each form reads (`s_lin`, `s_scale`,
+    `s_square`, `s_mul`, `s_rate`, `s_store`, each a list of lines) and what an empty
+    block is."""
+    empty: list[str] = []
+
+    def series_stmts(self, k: ir.SeriesKernel, stmts, indent: str) -> str:
+        rate = {v.name: v for v in k.series}
+        lines: list[str] = []
+        for s in stmts:
+            if isinstance(s, ir.Lin):
+                lines += self.s_lin(k, s)
+            elif isinstance(s, ir.Mul) and series_scaling(k, s):
+                lines += self.s_scale(k, s, *series_scaling(k, s))
+            elif isinstance(s, ir.Mul) and s.a == s.b:
+                lines += self.s_square(k, s)
+            elif isinstance(s, ir.Mul):
+                lines += self.s_mul(k, s)
+            elif isinstance(s, ir.Rate):
+                lines += self.s_rate(k, s, rate[s.arg])
+            elif isinstance(s, ir.Store):
+                width = next(t.shape[1] for t in k.outputs if t.name == s.arg)
+                lines += self.s_store(k, s, width)
+        return "\n".join(indent + line for line in (lines or self.empty))
+
+
 def lin_expr(s: ir.Lin, operand: Callable, lit: Callable, const: str | None = None) -> str:
     """acc = const; acc += coef * v, left to right, as interp does, so results agree to the
     last bit; coefficients +-1 print as plain +- (exact)."""

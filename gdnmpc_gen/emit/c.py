@@ -15,7 +15,7 @@ import numpy as np
 
 from .. import interp, ir
 from ..errors import EmitError
-from . import Target, called_series, series_scaling, c_comment, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
+from . import SeriesStatements, Target, called_series, series_scaling, c_comment, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
 from .proc import ProcPrinter, walk
 
 
@@ -27,7 +27,7 @@ def c_dim(P: str, d) -> str:
             "NTH": f"{P}_NTHETA"}[d]
 
 
-class CPrinter:
+class CPrinter(SeriesStatements):
     def __init__(self, program: ir.Program):
         self.program = program
         self.p = program.name
@@ -138,48 +138,35 @@ class CPrinter:
         args += [f"{self.real} *{r} {t.name}" for t in k.outputs]
         return "\n".join(_wrap(f"static void {self.p}_{k.name}(", args, ", ", ")", 4, 120))
 
-    def series_stmts(self, k: ir.SeriesKernel, stmts, indent: str) -> str:
-        P, lines = self.P, []
-        rate = {v.name: v for v in k.series}
-        width = {t.name: self.width(k, t.name, t.shape[1]) for t in k.outputs}
-        for s in stmts:
-            if isinstance(s, ir.Lin):
-                const = None
-                if s.const != 0.0:
-                    const = f"(k == 0 ? {self.lit(s.const)} : {P}_R(0.0))"
-                expr = lin_expr(s, lambda o: self._sop(k, o, "k"), self.lit, const)
-                lines.append(f"s[{s.dst}][k] = {expr};")
-            elif isinstance(s, ir.Mul) and series_scaling(k, s):
-                c, other = series_scaling(k, s)
-                lines.append(f"s[{s.dst}][k] = {c.arg}[{c.index}] * {self._sop(k, other, 'k')};")
-            elif isinstance(s, ir.Mul) and s.a == s.b:
-                # Cauchy square: 2 sum_{j < k - j} a_j a_{k-j} (+ a_{k/2}^2), half the products
-                lines += ["{",
-                          f"    {self.real} acc = {P}_R(0.0);",
-                          "    for (j = 0; 2 * j < k; ++j) {",
-                          f"        acc += {self._sop(k, s.a, 'j')} * {self._sop(k, s.a, 'k - j')};",
-                          "    }",
-                          "    acc = acc + acc;",
-                          "    if (k % 2 == 0) {",
-                          f"        acc += {self._sop(k, s.a, 'k / 2')} * {self._sop(k, s.a, 'k / 2')};",
-                          "    }",
-                          f"    s[{s.dst}][k] = acc;",
-                          "}"]
-            elif isinstance(s, ir.Mul):
-                lines += ["{",
-                          f"    {self.real} acc = {P}_R(0.0);",
-                          "    for (j = 0; j <= k; ++j) {",
-                          f"        acc += {self._sop(k, s.a, 'j')} * {self._sop(k, s.b, 'k - j')};",
-                          "    }",
-                          f"    s[{s.dst}][k] = acc;",
-                          "}"]
-            elif isinstance(s, ir.Rate):
-                v = rate[s.arg]
-                lines.append(f"{v.coef}[(k + 1) * {self.width(k, v.coef, v.size)} + {s.index}] = "
-                             f"{self._sop(k, s.src, 'k')} / ({self.real})(k + 1);")
-            elif isinstance(s, ir.Store):
-                lines.append(f"{s.arg}[k * {width[s.arg]} + {s.index}] = {self._sop(k, s.src, 'k')};")
-        return "\n".join(indent + line for line in lines)
+    # the forms of emit.SeriesStatements
+    def s_lin(self, k, s):
+        const = None
+        if s.const != 0.0:
+            const = f"(k == 0 ? {self.lit(s.const)} : {self.P}_R(0.0))"
+        return [f"s[{s.dst}][k] = {lin_expr(s, lambda o: self._sop(k, o, 'k'), self.lit, const)};"]
+
+    def s_scale(self, k, s, c, other):
+        return [f"s[{s.dst}][k] = {c.arg}[{c.index}] * {self._sop(k, other, 'k')};"]
+
+    def s_square(self, k, s):
+        """2 sum_{j < k - j} a_j a_{k-j} (+ a_{k/2}^2): half the products."""
+        a = lambda i: self._sop(k, s.a, i)  # noqa: E731
+        return ["{", f"    {self.real} acc = {self.P}_R(0.0);", "    for (j = 0; 2 * j < k; ++j) {",
+                f"        acc += {a('j')} * {a('k - j')};", "    }", "    acc = acc + acc;",
+                "    if (k % 2 == 0) {", f"        acc += {a('k / 2')} * {a('k / 2')};", "    }",
+                f"    s[{s.dst}][k] = acc;", "}"]
+
+    def s_mul(self, k, s):
+        return ["{", f"    {self.real} acc = {self.P}_R(0.0);", "    for (j = 0; j <= k; ++j) {",
+                f"        acc += {self._sop(k, s.a, 'j')} * {self._sop(k, s.b, 'k - j')};", "    }",
+                f"    s[{s.dst}][k] = acc;", "}"]
+
+    def s_rate(self, k, s, v):
+        return [f"{v.coef}[(k + 1) * {self.width(k, v.coef, v.size)} + {s.index}] = "
+                f"{self._sop(k, s.src, 'k')} / ({self.real})(k + 1);"]
+
+    def s_store(self, k, s, width):
+        return [f"{s.arg}[k * {self.width(k, s.arg, width)} + {s.index}] = {self._sop(k, s.src, 'k')};"]
 
     def series_function(self, k: ir.SeriesKernel) -> str:
         """Compact form: the body runs once per order k on the k-th coefficients (Lin

@@ -10,12 +10,12 @@ from __future__ import annotations
 
 from .. import ir
 from ..errors import EmitError
-from . import Target, called_series, series_scaling, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
+from . import SeriesStatements, Target, called_series, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
 from .c import theta0
 from .proc import ProcPrinter, walk
 
 
-class PyPrinter:
+class PyPrinter(SeriesStatements):
     def __init__(self, program: ir.Program):
         self.program = program
 
@@ -81,32 +81,33 @@ class PyPrinter:
         raise EmitError(f"series kernel: operand {op} (constants belong in Lin.const, "
                         "operands are the declared series)")
 
-    def series_stmts(self, k: ir.SeriesKernel, stmts, indent: str) -> str:
-        lines = []
-        rate = {v.name: v for v in k.series}
-        for s in stmts:
-            if isinstance(s, ir.Lin):
-                const = None
-                if s.const != 0.0:
-                    const = f"({self.lit(s.const)} if k == 0 else 0.0)"
-                lines.append(f"s[{s.dst}, k] = {lin_expr(s, lambda o: self._sop(k, o, 'k'), self.lit, const)}")
-            elif isinstance(s, ir.Mul) and series_scaling(k, s):
-                c, other = series_scaling(k, s)
-                lines.append(f"s[{s.dst}, k] = {c.arg}[{c.index}] * {self._sop(k, other, 'k')}")
-            elif isinstance(s, ir.Mul) and s.a == s.b:  # Cauchy square, as interp
-                a = lambda sl: self._sop(k, s.a, sl)  # noqa: E731
-                lines += ["h = (k + 1) // 2",
-                          f"acc = 2.0 * float(np.dot({a(':h')}, {a('k:k - h:-1')})) if h else 0.0",
-                          f"s[{s.dst}, k] = acc + {a('k // 2')} * {a('k // 2')} if k % 2 == 0 else acc"]
-            elif isinstance(s, ir.Mul):
-                lines.append(f"s[{s.dst}, k] = np.dot({self._sop(k, s.a, ':k + 1')}, {self._sop(k, s.b, 'k::-1')})")
-            elif isinstance(s, ir.Rate):
-                lines.append(f"{rate[s.arg].coef}[k + 1, {s.index}] = {self._sop(k, s.src, 'k')} / (k + 1)")
-            elif isinstance(s, ir.Store):
-                lines.append(f"{s.arg}[k, {s.index}] = {self._sop(k, s.src, 'k')}")
-        if not lines:
-            lines.append("pass")
-        return "\n".join(indent + line for line in lines)
+    # the forms of emit.SeriesStatements
+    empty = ["pass"]
+
+    def s_lin(self, k, s):
+        const = None
+        if s.const != 0.0:
+            const = f"({self.lit(s.const)} if k == 0 else 0.0)"
+        return [f"s[{s.dst}, k] = {lin_expr(s, lambda o: self._sop(k, o, 'k'), self.lit, const)}"]
+
+    def s_scale(self, k, s, c, other):
+        return [f"s[{s.dst}, k] = {c.arg}[{c.index}] * {self._sop(k, other, 'k')}"]
+
+    def s_square(self, k, s):
+        """As interp: the pairs by one np.dot, doubled, plus the middle term."""
+        a = lambda sl: self._sop(k, s.a, sl)  # noqa: E731
+        return ["h = (k + 1) // 2",
+                f"acc = 2.0 * float(np.dot({a(':h')}, {a('k:k - h:-1')})) if h else 0.0",
+                f"s[{s.dst}, k] = acc + {a('k // 2')} * {a('k // 2')} if k % 2 == 0 else acc"]
+
+    def s_mul(self, k, s):
+        return [f"s[{s.dst}, k] = np.dot({self._sop(k, s.a, ':k + 1')}, {self._sop(k, s.b, 'k::-1')})"]
+
+    def s_rate(self, k, s, v):
+        return [f"{v.coef}[k + 1, {s.index}] = {self._sop(k, s.src, 'k')} / (k + 1)"]
+
+    def s_store(self, k, s, width):
+        return [f"{s.arg}[k, {s.index}] = {self._sop(k, s.src, 'k')}"]
 
     def series_function(self, k: ir.SeriesKernel) -> str:
         """The body runs once per order k on the k-th coefficients (Cauchy products by
