@@ -178,7 +178,8 @@ def offline_init(program: ir.Program) -> Procedure:
     # the frame's offline_init_ex passes the spec's), without it is offline_init_ex itself.
     theta_arg = (Arg(Var("theta", ("NTH",))),) if program.parameters else ()
     return Procedure(
-        "offline_init_theta" if program.parameters else "offline_init_ex", "Algorithm 1: gradient descent on the series map phi from lam_start (zeros "
+        "offline_init_theta" if program.parameters else "offline_init_ex",
+        "Algorithm 1: gradient descent on the series map phi from lam_start (zeros "
         "if NULL), at most max_iterations updates; *iterations (if not NULL) the updates done. "
         "Where M(x0) is rank-deficient the part of lam in its null space keeps its start value.",
         (Arg(Var("x0", NX)), Arg(Var("x_target", NX)), Arg(Var("lam_start", NX), optional=True),
