@@ -83,6 +83,8 @@ def safe_step_size(model: Model) -> float:
     I - mu Ts M Q_f M; beyond twice this Algorithm 1 diverges). inf when no input acts."""
     import numpy as np
 
+    if model.runtime:  # at the spec's values of the runtime parameters
+        model = model.at()
     at = dict(zip(model.x, model.x_bar))
     num = lambda A: np.array(sp.N(A, 20).tolist(), dtype=float)  # noqa: E731
     G = num(model.G.subs(at))

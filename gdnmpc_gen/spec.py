@@ -23,7 +23,7 @@ import yaml
 
 from . import expr
 from .errors import SpecError
-from .model import (ALGORITHMS, VALIDATION_CHECKS, ControllerSettings, Model, Origin, ValidationSettings,
+from .model import (ALGORITHMS, CONTROLLER_SETTINGS, VALIDATION_CHECKS, ControllerSettings, Model, Origin, ValidationSettings,
                     input_symbols, state_symbols)
 
 MAX_FILE_BYTES = 1_000_000
@@ -85,6 +85,10 @@ class Key:
         return self.path.rpartition(".")[2]
 
 
+#: the kinds of model.CONTROLLER_SETTINGS (one table for the controller section, read by
+#: the loader, the IR and the schema alike) in this table's words
+_SETTING_KIND = {"positive": "positive", "int": "integer", "choice": "choice"}
+
 KEYS: tuple[Key, ...] = (
     Key("name", "spec_name", "prefixes every generated C symbol and names the Python module",
         required=True),
@@ -117,14 +121,10 @@ KEYS: tuple[Key, ...] = (
     Key("series.order", "integer", "M, power-series terms", required=True, lo=1,
         hi=MAX_SERIES_ORDER, label="series.order (M)", hint=" (M, the power-series terms)"),
     Key("controller", "section", "settings of the generated controller", required=True),
-    Key("controller.sample_time", "positive", "Ts in seconds", required=True),
-    Key("controller.step_size", "positive", "mu, the gradient-descent step", required=True),
-    Key("controller.tolerance", "positive", "epsilon of the offline descent (Algorithm 1)",
-        default=1e-3),
-    Key("controller.max_iterations", "integer", "iteration cap of the offline descent",
-        default=100000, lo=1, hi=MAX_ITERATIONS_CAP, label="max_iterations"),
-    Key("controller.algorithm", "choice", "simplified: input held over the sample; series: "
-        "input power series", default="simplified", choices=ALGORITHMS),
+    *(Key(f"controller.{st.key}", _SETTING_KIND[st.kind], st.doc, required=st.default is None,
+          default=st.default, lo=st.lo if st.kind == "int" else None,
+          hi=st.hi if st.kind == "int" else None, choices=st.choices, label=st.key)
+      for st in CONTROLLER_SETTINGS),
     Key("validation", "section", "how `gdnmpc-gen validate` checks the generated code",
         default={}),
     Key("validation.radius", "nonnegative_or_list", "half-width of the box of initial "
@@ -518,8 +518,15 @@ def _positive_key(ctx: _Ctx, sec: dict, path: str, params: dict) -> float:
 
 # --- matrices -----------------------------------------------------------------------
 
-def _weight(ctx: _Ctx, node, key: str, size: int, params: dict, label: str) -> sp.ImmutableMatrix:
-    """list of `size` numbers = diagonal; `size` lists of `size` numbers = full."""
+def _weight(ctx: _Ctx, node, key: str, size: int, params: dict, label: str,
+            sym: dict | None = None) -> sp.ImmutableMatrix:
+    """list of `size` numbers = diagonal; `size` lists of `size` numbers = full. With `sym`
+    (parameters, runtime ones as symbols) the entries are expressions of those symbols,
+    each checked to be a finite number at the spec's values first."""
+    def entry(it, k):
+        value = _constant(ctx, it, k, params)[0]
+        return value if sym is None else _sympy(ctx, _ast(ctx, it, k), sym, k, it, _text(ctx, it, k))
+
     ctx.check_tag(node, key)
     if not isinstance(node, yaml.SequenceNode):
         raise ctx.error(key, node, f"{label} must be a list of {size} numbers (diagonal) "
@@ -529,13 +536,12 @@ def _weight(ctx: _Ctx, node, key: str, size: int, params: dict, label: str) -> s
         raise ctx.error(key, node, f"{label} must have {size} entries (diagonal) or {size} "
                         f"rows, got {len(items)}")
     if all(isinstance(it, yaml.ScalarNode) for it in items):
-        diag = [_constant(ctx, it, f"{key}[{i}]", params)[0] for i, it in enumerate(items)]
+        diag = [entry(it, f"{key}[{i}]") for i, it in enumerate(items)]
         return sp.ImmutableMatrix(sp.diag(*diag))
     rows = []
     for i, row in enumerate(items):
         cells = ctx.sequence(row, f"{key}[{i}]", size, "numbers")
-        rows.append([_constant(ctx, c, f"{key}[{i}][{j}]", params)[0]
-                     for j, c in enumerate(cells)])
+        rows.append([entry(c, f"{key}[{i}][{j}]") for j, c in enumerate(cells)])
     return sp.ImmutableMatrix(rows)
 
 
@@ -756,6 +762,7 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
     params_float: dict[str, float] = {}
     params_ast: dict[str, tuple] = {}
     pnodes: dict[str, Any] = {}
+    runtime_names: list[str] = []
     if "parameters" in top and not (isinstance(top["parameters"][1], yaml.ScalarNode)
                                     and ctx.scalar(top["parameters"][1], "parameters") is None):
         pmap = ctx.mapping(top["parameters"][1], "parameters", None)
@@ -765,6 +772,19 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
             if pname == TIME_NAME:
                 raise ctx.error(key, pk, "parameter name 't' is reserved for the time "
                                 "variable of validation.reference")
+            runtime = False
+            if isinstance(pv, yaml.MappingNode):
+                pm = ctx.mapping(pv, key, ("value", "runtime"))
+                if "value" not in pm:
+                    raise ctx.error(key, pv, f"parameter {pname!r}: a mapping needs 'value' "
+                                    "(and optionally 'runtime: true')")
+                if "runtime" in pm:
+                    runtime = ctx.scalar(pm["runtime"][1], f"{key}.runtime")
+                    if not isinstance(runtime, bool):
+                        raise ctx.error(f"{key}.runtime", pm["runtime"][1],
+                                        f"runtime must be true or false, got {runtime!r}")
+                pv = pm["value"][1]
+                key = f"{key}.value"
             raw = ctx.scalar(pv, key)
             if isinstance(raw, bool) or raw is None or (
                     not isinstance(raw, (int, float, str))):
@@ -780,6 +800,8 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
             value, _ = _constant(ctx, pv, key, {})
             params[pname], params_float[pname], params_ast[pname] = value, float(value), ast
             pnodes[pname] = pk
+            if runtime:
+                runtime_names.append(pname)
     seen: dict[str, str] = {}
     for kind, names_, nodes_ in (("states", states, snodes), ("inputs", inputs, inodes),
                                  ("parameters", list(params), [pnodes[p] for p in params])):
@@ -793,7 +815,13 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
                  **{u: "input" for u in inputs}}
     _definitions(ctx, top, states, inputs, params, seen)
 
-    F, G, dyn_ast, origins = _dynamics(ctx, top, states, inputs, params, params_float)
+    # Runtime parameters stay symbols p0, p1, ... in F, G, Q, R, Q_f (spec order); every
+    # check below is made at their spec values, and every other key sees only those values.
+    runtime = tuple((nm, sp.Symbol(f"p{i}", real=True), params_float[nm])
+                    for i, nm in enumerate(runtime_names))
+    params_sym = dict(params)
+    params_sym.update({nm: sym for nm, sym, _ in runtime})
+    F, G, dyn_ast, origins = _dynamics(ctx, top, states, inputs, params_sym, params_float)
 
     # cost
     cost = sections["cost"]
@@ -802,9 +830,14 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
     _definiteness(ctx, Q, "cost.Q", cost["Q"][1], "Q", strict=False)
     R = _weight(ctx, cost["R"][1], "cost.R", m, params, "R")
     _definiteness(ctx, R, "cost.R", cost["R"][1], "R", strict=True)
+    if runtime:
+        Q = _weight(ctx, cost["Q"][1], "cost.Q", n, params, "Q", params_sym)
+        R = _weight(ctx, cost["R"][1], "cost.R", m, params, "R", params_sym)
     if "Q_f" in cost:
         Q_f = _weight(ctx, cost["Q_f"][1], "cost.Q_f", n, params, "Q_f")
         _definiteness(ctx, Q_f, "cost.Q_f", cost["Q_f"][1], "Q_f", strict=False)
+        if runtime:
+            Q_f = _weight(ctx, cost["Q_f"][1], "cost.Q_f", n, params, "Q_f", params_sym)
     else:
         Q_f = sp.ImmutableMatrix(sp.eye(n))
 
@@ -822,22 +855,28 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
     _require(ctx, top, "series", se)
     M = _int_key(ctx, se, "series.order")
 
-    # controller
+    # controller: every key of model.CONTROLLER_SETTINGS, read by its kind
     co = sections["controller"]
     _require(ctx, top, "controller", co)
-    ts = _positive_key(ctx, co, "controller.sample_time", params)
-    mu = _positive_key(ctx, co, "controller.step_size", params)
-    eps = _positive_key(ctx, co, "controller.tolerance", params)
-    iters = _int_key(ctx, co, "controller.max_iterations")
-    algo_key = KEY["controller.algorithm"]
-    algorithm = algo_key.default
-    if "algorithm" in co:
-        algorithm = ctx.scalar(co["algorithm"][1], "controller.algorithm")
-        if algorithm not in algo_key.choices:
-            raise ctx.error("controller.algorithm", co["algorithm"][1],
-                            f"algorithm must be one of {', '.join(algo_key.choices)}, got "
-                            f"{algorithm!r}")
-    controller = ControllerSettings(ts, mu, eps, iters, algorithm)
+    values = {}
+    for st in CONTROLLER_SETTINGS:
+        key = f"controller.{st.key}"
+        if st.key not in co:
+            if st.default is None:
+                raise ctx.error(key, top["controller"][0], f"missing required key '{key}'")
+            values[st.key] = st.default
+            continue
+        node = co[st.key][1]
+        if st.kind == "positive":
+            values[st.key] = _positive_float(ctx, node, key, params)
+        elif st.kind == "int":
+            values[st.key] = _integer(ctx, node, key, st.lo, st.hi, st.key)
+        else:
+            v = ctx.scalar(node, key)
+            if v not in st.choices:
+                raise ctx.error(key, node, f"{st.key} must be one of {', '.join(st.choices)}, got {v!r}")
+            values[st.key] = v
+    controller = ControllerSettings(**values)
 
     validation = _validation(ctx, sections.get("validation", {}), n, params, params_ast)
 
@@ -846,7 +885,8 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
         states=tuple(states), inputs=tuple(inputs),
         parameters=tuple(params_float.items()),
         F=F, G=G, Q=Q, R=R, Q_f=Q_f, taylor_order=N, x_bar=x_bar, series_order=M,
-        controller=controller, validation=validation, dynamics_ast=dyn_ast, origins=origins)
+        controller=controller, validation=validation, dynamics_ast=dyn_ast, origins=origins,
+        runtime=runtime)
 
 
 def _validation(ctx: _Ctx, va: dict, n: int, params: dict, params_ast: dict):

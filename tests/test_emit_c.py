@@ -14,8 +14,8 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 from gdnmpc_gen import compiler, emit, interp
 from gdnmpc_gen.emit import cbuild
 from gdnmpc_gen.errors import EmitError
-from ir_fixtures import (PROGRAMS, SPEC_KEYS, assert_close, kernel, program_for, random_program, reference_offline,
-                         reference_steps, reference_values)
+from ir_fixtures import (PROGRAMS, SPEC_KEYS, assert_close, kernel, program_for, random_program, interp_offline,
+                         interp_steps, reference_values)
 
 FIXTURES = sorted(PROGRAMS)
 ALL = FIXTURES + SPEC_KEYS  # hand-built programs, then every spec in specs/
@@ -119,8 +119,11 @@ def test_library_has_only_prefixed_symbols_and_no_mutable_globals(libs, generate
     assert undefined == [], f"needs {undefined} (libm or libc at link time)"
 
 
+# float: the series recurrences amplify single-precision rounding at |x - x-bar| ~ 1 to a few
+# hundred eps (coupled_tanks' b: 9.0e-6 with full Cauchy products, 1.4e-5 with the Cauchy
+# square, which rounds in another order), so 3e-5 there; double stays at 1e-12.
 @pytest.mark.parametrize("cc,use_float,rtol", [("gcc", False, 1e-12), ("clang", False, 1e-12),
-                                              ("gcc", True, 1e-5)], ids=["gcc", "clang", "gcc-float"])
+                                              ("gcc", True, 3e-5)], ids=["gcc", "clang", "gcc-float"])
 @pytest.mark.parametrize("fixture", ALL)
 def test_functions_match_interp(libs, fixture, cc, use_float, rtol):
     lib = libs(fixture, cc, use_float)
@@ -142,14 +145,14 @@ def test_functions_match_interp(libs, fixture, cc, use_float, rtol):
 
 @pytest.mark.parametrize("use_float,rtol", [(False, 1e-12), (True, 1e-5)], ids=["double", "float"])
 @pytest.mark.parametrize("fixture", ALL)
-def test_controller_sequence_matches_hand_loop(libs, fixture, use_float, rtol):
+def test_controller_sequence_matches_interp(libs, fixture, use_float, rtol):
     lib, program = libs(fixture, "gcc", use_float), program_for(fixture)
     rng = np.random.default_rng(5)
     xbar = np.array(program.x_bar) if program.x_bar else 0.0
-    xs = xbar + rng.uniform(-0.5, 0.5, (25, program.nx))
-    rs = xbar + rng.uniform(-0.5, 0.5, (25, program.nx))
+    xs = xbar + rng.uniform(-0.5, 0.5, (200, program.nx))
+    rs = xbar + rng.uniform(-0.5, 0.5, (200, program.nx))
     lam0 = rng.uniform(-0.5, 0.5, program.nx)
-    want = reference_steps(program, lam0, xs, rs, step_size=0.7)
+    want = interp_steps(program, lam0, xs, rs, step_size=0.7)
     c = lib.controller()
     assert lib.controller_init(c, lam0) == 0
     assert c.step_size == pytest.approx(program.step_size, rel=1e-7) and c.started == 0
@@ -189,7 +192,7 @@ def test_offline_init_converged_and_not(libs, fixture):
     lib, program = libs(fixture), PROGRAMS[fixture]()
     x0 = np.array([0.2, -0.1, 0.3][: program.nx])
     target = lib.series(x0, np.array([0.5, -0.8, 0.4][: program.nx]), program.sample_time)[0]
-    ok, lam_ref, it_ref = reference_offline(program, x0, target, None, program.step_size, 1e-9, 3000)
+    ok, lam_ref, it_ref = interp_offline(program, x0, target, None, program.step_size, 1e-9, 3000)
     assert ok
     rc, lam, it = lib.offline_init_ex(x0, target, None, program.step_size, 1e-9, 3000)
     assert rc == 0 and it == it_ref
@@ -197,7 +200,7 @@ def test_offline_init_converged_and_not(libs, fixture):
     rc, lam = lib.offline_init(x0, target)  # the spec's settings: tolerance 1e-9 or 1e-8
     assert rc == 0
     start = np.full(program.nx, 0.1)
-    ok, lam_ref, _ = reference_offline(program, x0, target, start, program.step_size, 1e-9, 2)
+    ok, lam_ref, _ = interp_offline(program, x0, target, start, program.step_size, 1e-9, 2)
     rc, lam, it = lib.offline_init_ex(x0, target, start, program.step_size, 1e-9, 2)
     assert not ok and (rc, it) == (1, 2)
     assert_close(lam, lam_ref, 1e-12, "last lam")
@@ -321,3 +324,19 @@ def test_hexacopter_golden_offline_case_contracts_where_the_specs_mu_diverges(he
     for _ in range(3):
         lam = lam + off["step_size"] * mod.descent(off["x0"], mod.series(off["x0"], lam, Ts)[0], off["x_target"])
     assert_close(off["lam"], lam, 1e-12, "golden offline lam")
+
+
+def test_controller_layout_is_reported_by_the_library(libs):
+    """cbuild builds the ctypes struct from `<name>_controller_field`; the offsets by hand
+    for damped_series (double, NX 2, NU 1, M 6): lam 0, x_prev 16, u 32, coef 40 (7 reals),
+    step_size 96, started 104, size 112 (int padded to the double alignment)."""
+    lib = libs("damped_series")
+    names = [n for n, _ in lib.Controller._fields_]
+    assert names == [f.var.name for f in PROGRAMS["damped_series"]().state]
+    assert [getattr(lib.Controller, n).offset for n in names] == [0, 16, 32, 40, 96, 104]
+    assert ctypes.sizeof(lib.Controller) == 112
+    f = lib.lib.damped_series_controller_field
+    assert f(6, ctypes.byref(ctypes.c_size_t()), ctypes.byref(ctypes.c_size_t()),
+             ctypes.byref(ctypes.c_char())) is None
+    flt = libs("damped_series", "gcc", True)
+    assert [getattr(flt.Controller, n).offset for n in names] == [0, 8, 16, 20, 48, 52]

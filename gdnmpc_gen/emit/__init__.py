@@ -125,6 +125,44 @@ def series_parts(series: ir.SeriesKernel) -> tuple[list, list]:
     return [s for s in live if s in fin], [s for s in live if s not in fin]
 
 
+def series_scaling(k: ir.SeriesKernel, s: ir.Mul):
+    """(constant operand, series operand) when a series Mul scales a series by a constant
+    input (its Cauchy product is one multiplication per order), else None."""
+    scal = {t.name for t in k.scalars()}
+    for c, other in ((s.a, s.b), (s.b, s.a)):
+        if isinstance(c, ir.Elem) and c.arg in scal:
+            return c, other
+    return None
+
+
+class SeriesStatements:
+    """The walk over a series kernel's statements both printers share: which form each
+    statement takes (a Lin, a scaling by a constant input, a Cauchy square, a Cauchy
+    product, a Rate, a Store); a printer says how each form reads (`s_lin`, `s_scale`,
+    `s_square`, `s_mul`, `s_rate`, `s_store`, each a list of lines) and what an empty
+    block is."""
+    empty: list[str] = []
+
+    def series_stmts(self, k: ir.SeriesKernel, stmts, indent: str) -> str:
+        rate = {v.name: v for v in k.series}
+        lines: list[str] = []
+        for s in stmts:
+            if isinstance(s, ir.Lin):
+                lines += self.s_lin(k, s)
+            elif isinstance(s, ir.Mul) and series_scaling(k, s):
+                lines += self.s_scale(k, s, *series_scaling(k, s))
+            elif isinstance(s, ir.Mul) and s.a == s.b:
+                lines += self.s_square(k, s)
+            elif isinstance(s, ir.Mul):
+                lines += self.s_mul(k, s)
+            elif isinstance(s, ir.Rate):
+                lines += self.s_rate(k, s, rate[s.arg])
+            elif isinstance(s, ir.Store):
+                width = next(t.shape[1] for t in k.outputs if t.name == s.arg)
+                lines += self.s_store(k, s, width)
+        return "\n".join(indent + line for line in (lines or self.empty))
+
+
 def lin_expr(s: ir.Lin, operand: Callable, lit: Callable, const: str | None = None) -> str:
     """acc = const; acc += coef * v, left to right, as interp does, so results agree to the
     last bit; coefficients +-1 print as plain +- (exact)."""
@@ -147,7 +185,7 @@ def used_args(stmts) -> set[str]:
     names = set()
     for s in stmts:
         ops = [src for _, src in s.terms] if isinstance(s, ir.Lin) else \
-            [s.a, s.b] if isinstance(s, ir.Mul) else [s.src]
+            [s.a, s.b] if isinstance(s, (ir.Mul, ir.Div)) else [s.src]
         names.update(o.arg for o in ops if isinstance(o, ir.Elem))
     return names
 
@@ -161,6 +199,15 @@ EXPECTED_KERNELS = {
 }
 
 
+def called_series(program: ir.Program) -> list[ir.SeriesKernel]:
+    """The PMP series kernel (the API's series functions wrap it) and every other series
+    kernel a procedure calls (they are static in C: an uncalled one would be a warning)."""
+    from .proc import walk
+    called = {op.kernel for proc in program.procedures for op in walk(proc.body) if isinstance(op, ir.Call)}
+    return [program.series] + [k for k in program.kernels
+                               if isinstance(k, ir.SeriesKernel) and k.name in called]
+
+
 def check_program(program: ir.Program) -> None:
     """The generated API fixes kernel names and signatures; refuse anything else early."""
     for name, (ins, outs) in EXPECTED_KERNELS.items():
@@ -168,36 +215,46 @@ def check_program(program: ir.Program) -> None:
             k = program.kernel(name)
         except KeyError:
             raise EmitError(f"program {program.name} has no kernel {name!r}") from None
-        if tuple(t.name for t in k.inputs) != ins or tuple(t.name for t in k.outputs) != outs:
+        declared = tuple(t.name for t in k.inputs)
+        if program.parameters:  # the runtime-parameter coefficients come last
+            ins = ins + ("theta",)
+        if declared != ins or tuple(t.name for t in k.outputs) != outs:
             raise EmitError(f"kernel {name}: expected inputs {ins} and outputs {outs}")
         try:
             ir.verify(k)
         except ValueError as e:
             raise EmitError(f"malformed IR: {e}") from e
     s = program.series
-    if (s.nx, s.nu) != (program.nx, program.nu) or s.order != program.series_order:
-        raise EmitError("series kernel dimensions disagree with the program")
+    m1, nx, nu = program.series_order + 1, program.nx, program.nu
+    want = ((("x0", (nx,)), ("lam0", (nx,))), (("a", (m1, nx)), ("b", (m1, nx)), ("c", (m1, nu))))
+    if program.parameters:
+        want = (want[0] + (("theta", (program.ntheta,)),), want[1])
+    got = (tuple((t.name, t.shape) for t in s.inputs), tuple((t.name, t.shape) for t in s.outputs))
+    if got != want or s.order != program.series_order:
+        raise EmitError(f"series kernel: declared {got}, the API needs {want} at order M")
     try:
         ir.verify(s)
     except ValueError as e:
         raise EmitError(f"malformed IR: {e}") from e
-    for stmt in s.body:
-        ops = [src for _, src in stmt.terms] if isinstance(stmt, ir.Lin) else \
-            [stmt.a, stmt.b] if isinstance(stmt, ir.Mul) else [stmt.src]
-        for op in ops:
-            if not (isinstance(op, ir.Temp) or isinstance(op, ir.Elem) and op.arg in ("x", "lam")):
-                raise EmitError(f"series kernel: operand {op} (constants belong in Lin.const, "
-                                "inputs are the series x and lam)")
+    for k in program.kernels:
+        try:
+            ir.verify(k)
+        except ValueError as e:
+            raise EmitError(f"malformed IR: {e}") from e
+    names = {p.name for p in program.procedures}
+    offline = "offline_init_theta" if program.parameters else "offline_init_ex"
+    for need in ("controller_init", "controller_step", "controller_input_at", offline):
+        if need not in names:
+            raise EmitError(f"program {program.name} has no procedure {need!r}")
+    for proc in program.procedures:
+        try:
+            ir.verify_procedure(program, proc)
+        except (ValueError, KeyError) as e:
+            raise EmitError(f"malformed procedure: {e}") from e
     for k in (*program.kernels, s):
         for stmt in k.body:
-            nums = ([stmt.const] + [c for c, _ in stmt.terms]) if isinstance(stmt, ir.Lin) else []
-            ops = [src for _, src in stmt.terms] if isinstance(stmt, ir.Lin) else \
-                [stmt.a, stmt.b] if isinstance(stmt, ir.Mul) else [stmt.src]
-            nums += [o.value for o in ops if isinstance(o, ir.Const)]
-            if not all(math.isfinite(v) for v in nums):
+            if not all(math.isfinite(v) for v in ir.numbers(stmt)):
                 raise EmitError(f"kernel {k.name}: non-finite constant in the program")
-    if program.algorithm not in ("simplified", "series"):
-        raise EmitError(f"unknown algorithm {program.algorithm!r}")
     if not re.fullmatch(r"[a-z][a-z0-9_]*", program.name):
         raise EmitError(f"model name {program.name!r} is not a C identifier")
 
@@ -227,7 +284,8 @@ def render(program: ir.Program, env: jinja2.Environment | None = None,
     env = env or environment()
     out: dict[str, bytes] = {}
     for target in selected or targets():
-        context = target.context(program)
+        from ..algorithms import DESCRIPTIONS
+        context = dict(target.context(program), descriptions=DESCRIPTIONS.get(program.algorithm, ("", "")))
         for template, path in target.files:
             text = render_template(env, template, context)
             out[path.format(name=program.name)] = text.encode("utf-8")
@@ -245,10 +303,9 @@ def manifest(program: ir.Program, files: dict[str, bytes]) -> bytes:
         "settings": {
             "nx": program.nx, "nu": program.nu, "states": list(program.states),
             "inputs": list(program.inputs), "taylor_order": program.taylor_order,
-            "series_order": program.series_order, "sample_time": program.sample_time,
-            "step_size": program.step_size, "tolerance": program.tolerance,
-            "max_iterations": program.max_iterations, "algorithm": program.algorithm,
+            "series_order": program.series_order, **dict(program.settings),
             "x_bar": [float(v) for v in program.x_bar],
+            **({"parameters": dict(program.parameters)} if program.parameters else {}),
         },
         "files": {p: hashlib.sha256(b).hexdigest() for p, b in sorted(files.items())},
     }

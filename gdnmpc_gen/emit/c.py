@@ -1,9 +1,12 @@
-"""C99 printer: IR kernels -> function bodies, plus the self-test's golden vectors.
+"""C99 printer: IR kernels and procedures -> functions, plus the self-test's golden vectors.
 
 Straight-line kernels become `const` locals (dead ones dropped, unused arguments voided,
-so `-Wall -Wextra -Werror` holds for any program); the series kernel becomes one compact
+so `-Wall -Wextra -Werror` holds for any program); a series kernel becomes one compact
 loop over the order k (heyoka's compact mode) with the temporaries' coefficients in a
-local array, so code size does not grow with M.
+local array, so code size does not grow with M. A procedure (`CProc`, the controller
+algorithms of algorithms.py) becomes an int function: the argument checks, then its
+statements as loops over `i`; nothing is allocated and nothing needs libm. The golden
+vectors are interp's, for kernels and whole procedures alike.
 """
 
 from __future__ import annotations
@@ -14,10 +17,19 @@ import numpy as np
 
 from .. import interp, ir
 from ..errors import EmitError, SpecError
-from . import Target, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
+from . import SeriesStatements, Target, called_series, series_scaling, c_comment, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
+from .proc import ProcPrinter, walk
 
 
-class CPrinter:
+def c_dim(P: str, d) -> str:
+    """A symbolic dimension of the IR as the header's macro."""
+    if isinstance(d, int):
+        return str(d)
+    return {"NX": f"{P}_NX", "NU": f"{P}_NU", "M1": f"({P}_SERIES_ORDER + 1)", "NP": f"{P}_NP",
+            "NTH": f"{P}_NTHETA"}[d]
+
+
+class CPrinter(SeriesStatements):
     def __init__(self, program: ir.Program):
         self.program = program
         self.p = program.name
@@ -49,11 +61,41 @@ class CPrinter:
             return f"t{op.id}"
         return f"{op.arg}[{op.index}]"
 
-    def signature(self, k: ir.Kernel) -> str:
+    def fname(self, name: str) -> str:
+        """C name of a kernel: `<name>_<kernel>`, with `_theta` when it reads the runtime
+        coefficients (the plain name is then the API wrapper at the spec's values)."""
+        k = self.program.kernel(name)
+        theta = isinstance(k, ir.Kernel) and any(t.name == "theta" for t in k.inputs)
+        return f"{self.p}_{name}" + ("_theta" if theta else "")
+
+    def signature(self, k: ir.Kernel, api: bool = False) -> str:
+        """The kernel's signature (api: the wrapper's, without theta)."""
         r = f"{self.P}_RESTRICT"
-        args = [f"const {self.real} *{r} {t.name}" for t in k.inputs]
+        ins = [t for t in k.inputs if not (api and t.name == "theta")]
+        args = [f"const {self.real} *{r} {t.name}" for t in ins]
         args += [f"{self.real} *{r} {t.name}" for t in k.outputs]
-        return f"void {self.p}_{k.name}({', '.join(args)})"
+        name = f"{self.p}_{k.name}" if api else self.fname(k.name)
+        return f"void {name}({', '.join(args)})"
+
+    def has_theta(self, k) -> bool:
+        return any(t.name == "theta" for t in k.inputs)
+
+    def api_wrapper(self, k: ir.Kernel) -> str:
+        """`<name>_<kernel>` at the spec's parameter values."""
+        args = ", ".join(f"{self.p}_theta0" if t.name == "theta" else t.name for t in k.inputs + k.outputs)
+        return f"{self.signature(k, api=True)}\n{{\n    {self.fname(k.name)}({args});\n}}"
+
+    def series_call(self, *args: str) -> str:
+        """A call of the PMP series kernel at the spec's parameter values."""
+        k = self.program.series
+        given = iter(args)
+        full = [f"{self.p}_theta0" if t.name == "theta" else next(given) for t in k.inputs]
+        full += list(given)
+        return f"{self.p}_{k.name}({', '.join(full)});"
+
+    def theta0(self) -> list[float]:
+        """theta at the spec's parameter values, computed by interp at compile time."""
+        return theta0(self.program)
 
     def kernel_body(self, k: ir.Kernel, indent: str = "    ") -> str:
         stmts = live_body(k.body, (ir.Store,))
@@ -64,97 +106,454 @@ class CPrinter:
                 lines.append(f"const {self.real} t{s.dst} = {lin_expr(s, self._op, self.lit)};")
             elif isinstance(s, ir.Mul):
                 lines.append(f"const {self.real} t{s.dst} = {self._op(s.a)} * {self._op(s.b)};")
+            elif isinstance(s, ir.Div):
+                lines.append(f"const {self.real} t{s.dst} = {self._op(s.a)} / {self._op(s.b)};")
             elif isinstance(s, ir.Store):
                 lines.append(f"{s.arg}[{s.index}] = {self._op(s.src)};")
             else:
                 raise EmitError(f"kernel {k.name}: {type(s).__name__} in a straight-line kernel")
         return "\n".join(indent + line for line in lines)
 
-    # series kernel ----------------------------------------------------------------------
-    def _sop(self, op: ir.Operand, idx: str) -> str:
+    # series kernels ---------------------------------------------------------------------
+    def _sop(self, k: ir.SeriesKernel, op: ir.Operand, idx: str) -> str:
         if isinstance(op, ir.Temp):
             return f"s[{op.id}][{idx}]"
-        if isinstance(op, ir.Elem) and op.arg in ("x", "lam"):
-            arr = "a" if op.arg == "x" else "b"
-            return f"{arr}[({idx}) * {self.P}_NX + {op.index}]"
+        arrays = k.operands()
+        if isinstance(op, ir.Elem) and op.arg in arrays:
+            arr, width = arrays[op.arg]
+            return f"{arr}[({idx}) * {self.width(k, arr, width)} + {op.index}]"
+        if isinstance(op, ir.Elem) and op.arg in {t.name for t in k.scalars()}:
+            return f"({idx} == 0 ? {op.arg}[{op.index}] : {self.P}_R(0.0))"
         raise EmitError(f"series kernel: operand {op} (constants belong in Lin.const, "
-                        "inputs are the series x and lam)")
+                        "operands are the declared series)")
 
-    def series_live(self) -> list:
-        return live_body(self.program.series.body, (ir.Store, ir.Rate))
+    def width(self, k: ir.SeriesKernel, array: str, size: int) -> str:
+        """Row width of a coefficient array: the header's macro for the PMP kernel's
+        a, b (NX) and c (NU), the number otherwise."""
+        if k is self.program.series and array in ("a", "b", "c"):
+            return f"{self.P}_NU" if array == "c" else f"{self.P}_NX"
+        return str(size)
 
-    def series_uses(self) -> dict:
-        stmts = self.series_live()
-        return {"temps": any(isinstance(s, (ir.Lin, ir.Mul)) for s in stmts),
-                "mul": any(isinstance(s, ir.Mul) for s in stmts)}
+    def series_signature(self, k: ir.SeriesKernel) -> str:
+        r = f"{self.P}_RESTRICT"
+        args = [f"const {self.real} *{r} {t.name}" for t in k.inputs]
+        args += [f"{self.real} *{r} {t.name}" for t in k.outputs]
+        return "\n".join(_wrap(f"static void {self.p}_{k.name}(", args, ", ", ")", 4, 120))
 
-    def series_stmts(self, part: str, indent: str) -> str:
-        """`part` is "first" or "rest" (see emit.series_parts)."""
-        stmts = series_parts(self.program.series)[part == "rest"]
-        P, lines = self.P, []
-        for s in stmts:
-            if isinstance(s, ir.Lin):
-                const = None
-                if s.const != 0.0:
-                    const = f"(k == 0 ? {self.lit(s.const)} : {P}_R(0.0))"
-                expr = lin_expr(s, lambda o: self._sop(o, "k"), self.lit, const)
-                lines.append(f"s[{s.dst}][k] = {expr};")
-            elif isinstance(s, ir.Mul):
-                lines += ["{",
-                          f"    {self.real} acc = {P}_R(0.0);",
-                          "    for (j = 0; j <= k; ++j) {",
-                          f"        acc += {self._sop(s.a, 'j')} * {self._sop(s.b, 'k - j')};",
-                          "    }",
-                          f"    s[{s.dst}][k] = acc;",
-                          "}"]
-            elif isinstance(s, ir.Rate):
-                arr = "a" if s.arg == "x" else "b"
-                lines.append(f"{arr}[(k + 1) * {P}_NX + {s.index}] = "
-                             f"{self._sop(s.src, 'k')} / ({self.real})(k + 1);")
-            elif isinstance(s, ir.Store):
-                lines.append(f"c[k * {P}_NU + {s.index}] = {self._sop(s.src, 'k')};")
-        return "\n".join(indent + line for line in lines)
+    # the forms of emit.SeriesStatements
+    def s_lin(self, k, s):
+        const = None
+        if s.const != 0.0:
+            const = f"(k == 0 ? {self.lit(s.const)} : {self.P}_R(0.0))"
+        return [f"s[{s.dst}][k] = {lin_expr(s, lambda o: self._sop(k, o, 'k'), self.lit, const)};"]
+
+    def s_scale(self, k, s, c, other):
+        return [f"s[{s.dst}][k] = {c.arg}[{c.index}] * {self._sop(k, other, 'k')};"]
+
+    def s_square(self, k, s):
+        """2 sum_{j < k - j} a_j a_{k-j} (+ a_{k/2}^2): half the products."""
+        a = lambda i: self._sop(k, s.a, i)  # noqa: E731
+        return ["{", f"    {self.real} acc = {self.P}_R(0.0);", "    for (j = 0; 2 * j < k; ++j) {",
+                f"        acc += {a('j')} * {a('k - j')};", "    }", "    acc = acc + acc;",
+                "    if (k % 2 == 0) {", f"        acc += {a('k / 2')} * {a('k / 2')};", "    }",
+                f"    s[{s.dst}][k] = acc;", "}"]
+
+    def s_mul(self, k, s):
+        return ["{", f"    {self.real} acc = {self.P}_R(0.0);", "    for (j = 0; j <= k; ++j) {",
+                f"        acc += {self._sop(k, s.a, 'j')} * {self._sop(k, s.b, 'k - j')};", "    }",
+                f"    s[{s.dst}][k] = acc;", "}"]
+
+    def s_rate(self, k, s, v):
+        return [f"{v.coef}[(k + 1) * {self.width(k, v.coef, v.size)} + {s.index}] = "
+                f"{self._sop(k, s.src, 'k')} / ({self.real})(k + 1);"]
+
+    def s_store(self, k, s, width):
+        return [f"{s.arg}[k * {self.width(k, s.arg, width)} + {s.index}] = {self._sop(k, s.src, 'k')};"]
+
+    def series_function(self, k: ir.SeriesKernel) -> str:
+        """Compact form: the body runs once per order k on the k-th coefficients (Lin
+        coefficient-wise, Mul as a Cauchy product, Rate closing coef[k+1] = src[k] / (k+1));
+        at k = M only `final` runs (see emit.series_parts), to complete the stored series."""
+        P = self.P
+        m1 = f"({P}_SERIES_ORDER + 1)"
+        live = live_body(k.body, (ir.Store, ir.Rate))
+        first, rest = series_parts(k)
+        lines = [self.series_signature(k), "{"]
+        if any(isinstance(s, (ir.Lin, ir.Mul)) for s in live):
+            nt = f"{P}_SERIES_NTEMPS" if k is self.program.series else str(max(1, k.ntemps))
+            lines.append(f"    {self.real} s[{nt}][{P}_SERIES_ORDER + 1];")
+        lines.append("    int i, k;" if k.outputs else "    int k;")
+        if any(isinstance(s, ir.Mul) and not series_scaling(k, s) for s in live):
+            lines.append("    int j;")
+        used = used_args(live)
+        lines += [f"    (void){t.name};" for t in k.scalars() if t.name not in used]
+        lines += [f"    (void){g.init};" for g in k.given if g.name not in used]
+        for t in k.outputs:
+            lines += [f"    for (i = 0; i < {m1} * {self.width(k, t.name, t.shape[1])}; ++i) {{",
+                      f"        {t.name}[i] = {P}_R(0.0);", "    }"]
+        for v in k.series:
+            lines += [f"    for (i = 0; i < {self.width(k, v.coef, v.size)}; ++i) {{",
+                      f"        {v.coef}[i] = {v.init}[i];", "    }"]
+        lines += ["    for (k = 0; ; ++k) {", self.series_stmts(k, first, "        "),
+                  f"        if (k == {P}_SERIES_ORDER) {{", "            break;", "        }",
+                  self.series_stmts(k, rest, "        "), "    }", "}"]
+        return "\n".join(line for line in lines if line != "")
+
+    def setting_defines(self) -> list[str]:
+        """`<NAME>_<KEY>` for every controller setting: a real in the cast macro, a count
+        as a long, a choice as a string plus `<NAME>_<KEY>_<VALUE> 1` for #if."""
+        out = []
+        for key, v in self.program.settings:
+            K = f"{self.P}_{key.upper()}"
+            if isinstance(v, str):
+                out += [f"#define {K}_{v.upper()} 1", f'#define {K} "{v}"']
+            elif isinstance(v, int) and not isinstance(v, bool):
+                out.append(f"#define {K} {v}L")
+            else:
+                out.append(f"#define {K} {self.lit(v)}")
+        return out
+
+    @staticmethod
+    def comment(text: str, width: int = 96) -> str:
+        """A C block comment, wrapped."""
+        import textwrap
+        lines = textwrap.wrap(c_comment(text), width - 3) or [""]
+        if len(lines) == 1:
+            return f"/* {lines[0]} */"
+        return "\n".join([f"/* {lines[0]}"] + [f" * {line}" for line in lines[1:]]) + " */"
+
+    def proc_doc(self, proc: ir.Procedure) -> str:
+        codes = "; ".join(f"{code}: {text}" for code, text in proc.codes)
+        return self.comment(f"{proc.doc} Returns 0 on success" + (f"; {codes}." if codes else "."))
+
+    # controller state -------------------------------------------------------------------
+    def field_count(self, f: ir.Field) -> str:
+        return " * ".join(c_dim(self.P, d) for d in f.var.shape) or "1"
+
+    def field_kind(self, f: ir.Field) -> str:
+        kind = {"real": "r", "int": "i", "long": "l"}[f.var.dtype]
+        return kind.upper() if f.var.shape else kind
+
+    def field_decl(self, f: ir.Field) -> str:
+        t = {"real": self.real, "int": "int", "long": "long"}[f.var.dtype]
+        decl = f"{t} {f.var.name}" + (f"[{self.field_count(f)}]" if f.var.shape else "") + ";"
+        doc = f.var.doc + ("; tunable" if f.tunable else "")
+        return f"{decl:<40} /* {c_comment(doc)} */" if doc else decl
+
+    def procedures(self) -> list["CProc"]:
+        return [CProc(self, proc) for proc in self.program.procedures]
+
+
+# ---------------------------------------------------------------------------------------
+# Procedures (the controller algorithms) -> C functions
+
+
+class CProc(ProcPrinter):
+    """One `ir.Procedure` as a C function returning int. Vector statements become loops
+    over `i` (no allocation, no libm: isfinite is a macro)."""
+
+    def __init__(self, pr: CPrinter, proc: ir.Procedure):
+        super().__init__(pr.program, proc)
+        self.pr, self.P, self.real = pr, pr.P, pr.real
+
+    # names, sizes, literals -------------------------------------------------------------
+    def dim(self, d) -> str:
+        if isinstance(d, int):
+            return str(d)
+        return c_dim(self.P, d)
+
+    def n(self, name: str) -> str:
+        return " * ".join(self.dim(d) for d in self.var(name).shape)
+
+    def ref(self, name: str) -> str:
+        if self.is_state(name):
+            return f"c->{name[2:]}"
+        if self.is_out_scalar(name):
+            return f"*{name}"
+        return name
+
+    def ctype(self, dtype: str) -> str:
+        return {"real": self.real, "int": "int", "long": "long"}[dtype]
+
+    def scalar(self, op, dtype: str = "real") -> str:
+        if isinstance(op, ir.Const):
+            if dtype != "real":
+                return str(int(op.value))
+            text = self.pr.lit(op.value)
+            return f"({text})" if text.startswith("-") else text
+        if isinstance(op, ir.Setting):
+            return f"{self.P}_{op.name.upper()}"
+        return self.ref(op)
+
+    # signature and prologue -------------------------------------------------------------
+    def signature(self) -> str:
+        p = self.pr.p
+        args = []
+        if self.proc.state != "none":
+            const = "const " if self.proc.state == "read" else ""
+            args.append(f"{const}{p}_controller_t *c")
+        for a in self.proc.args:
+            t = self.ctype(a.var.dtype)
+            if a.var.shape == ():
+                args.append(f"{t} {a.var.name}" if a.intent == "in" else f"{t} *{a.var.name}")
+            else:
+                args.append(f"{'const ' if a.intent == 'in' else ''}{t} {a.var.name}[]")
+        return "\n".join(_wrap(f"int {p}_{self.proc.name}(", args, ", ", ")", 4))
+
+    def prologue(self) -> list[str]:
+        """-1 on a NULL pointer or a non-finite input, before anything is written."""
+        p, checks = self.pr.p, []
+        if self.proc.state != "none":
+            checks.append("!c")
+        for a in self.proc.args:
+            v = a.var
+            pointer = v.shape != () or a.intent == "out"
+            if pointer and not a.optional:
+                checks.append(f"!{v.name}")
+        for a in self.proc.args:
+            v = a.var
+            if a.intent != "in" or v.dtype != "real":
+                continue
+            if v.shape == ():
+                checks.append(f"!isfinite({v.name})")
+            elif a.optional:
+                checks.append(f"({v.name} && !{p}_all_finite({v.name}, {self.n(v.name)}))")
+            else:
+                checks.append(f"!{p}_all_finite({v.name}, {self.n(v.name)})")
+        if not checks:
+            return []
+        return [*_wrap("if (", checks, " || ", ") {", 8), "    return -1;", "}"]
+
+    def function(self) -> str:
+        proc, lines = self.proc, []
+        for v in proc.locals:
+            t = self.ctype(v.dtype)
+            lines.append(f"{t} {v.name}[{self.n(v.name)}];" if v.shape else f"{t} {v.name};")
+        for name, v in self.aliases.items():
+            lines.append(f"const {self.ctype(v.dtype)} *{name};")
+        loops = [op for op in walk(proc.body) if isinstance(op, (ir.Axpy, ir.Horner, ir.Dot, ir.Clamp,
+                                                                   ir.Solve, ir.SPD))
+                 or isinstance(op, ir.Fill) and not op.values]
+        idx = ["i"] if loops else []
+        if any(isinstance(op, ir.Horner) for op in loops):
+            idx.append("k")
+        if any(isinstance(op, (ir.Solve, ir.SPD)) for op in loops):
+            idx += ["j", "l"]
+        if any(isinstance(op, ir.Solve) for op in loops):
+            idx += ["piv"]
+        if idx:
+            lines.append(f"int {', '.join(idx)};")
+        unused = [a.var.name for a in proc.args if a.var.name not in self.used
+                  and not (a.intent == "in" and a.var.dtype == "real") and a.optional]
+        lines += [f"(void){n};" for n in unused]
+        lines += self.prologue()
+        body = ["    " + line for line in lines] + self.lines(proc.body)
+        return "\n".join([self.signature(), "{", *body, "}"])
+
+    # conditions -------------------------------------------------------------------------
+    def cond(self, c) -> str:
+        p = self.pr.p
+        if isinstance(c, ir.Finite):
+            parts = [f"isfinite({self.ref(n)})" if self.var(n).shape == ()
+                     else f"{p}_all_finite({self.ref(n)}, {self.n(n)})" for n in c.names]
+            return " && ".join(parts) if len(parts) == 1 else "(" + " && ".join(parts) + ")"
+        if isinstance(c, ir.Less):
+            t = "real" if self.dtype(c.a) == self.dtype(c.b) == "real" else "int"
+            return f"{self.scalar(c.a, t)} < {self.scalar(c.b, t)}"
+        if isinstance(c, ir.Flag):
+            return self.ref(c.name)
+        if isinstance(c, ir.Present):
+            return c.name
+        if isinstance(c, ir.Not):
+            if isinstance(c.a, ir.Finite) and len(c.a.names) > 1:
+                return " || ".join("!" + self.cond(ir.Finite((n,))) for n in c.a.names)
+            inner = self.cond(c.a)
+            return f"!{inner}" if isinstance(c.a, (ir.Flag, ir.Present, ir.Finite)) else f"!({inner})"
+        if isinstance(c, ir.Or):
+            return f"{self.cond(c.a)} || {self.cond(c.b)}"
+        raise EmitError(f"unknown condition {c!r}")
+
+    # statements -------------------------------------------------------------------------
+    def _for(self, n: str, body: list[str]) -> list[str]:
+        return [f"for (i = 0; i < {n}; ++i) {{", *("    " + b for b in body), "}"]
+
+    def op_Call(self, op, depth):
+        return [f"{self.pr.fname(op.kernel)}({', '.join(self.ref(a) for a in op.args)});"]
+
+    def op_Axpy(self, op, depth):
+        d, a, b = self.ref(op.dst), self.ref(op.a), self.ref(op.b)
+        return self._for(self.n(op.dst), [f"{d}[i] = {a}[i] + {self.scalar(op.alpha)} * {b}[i];"])
+
+    def op_Copy(self, op, depth):
+        return [f"{self.pr.p}_copy({self.ref(op.dst)}, {self.ref(op.src)}, {self.n(op.dst)});"]
+
+    def op_Fill(self, op, depth):
+        if op.values:
+            return [f"{self.ref(op.dst)}[{i}] = {self.pr.lit(v)};" for i, v in enumerate(op.values)]
+        return self._for(self.n(op.dst), [f"{self.ref(op.dst)}[i] = {self.pr.lit(op.value)};"])
+
+    def op_SPD(self, op, depth):
+        """LDL^T pivots, as interp._spd (no square root, so no libm)."""
+        n = int(round(self.size(op.A) ** 0.5))
+        A, st, R, zero = self.ref(op.A), self.ref(op.status), self.real, f"{self.P}_R(0.0)"
+        return [
+            "{",
+            f"    {R} L[{n} * {n}], dd[{n}], acc;",
+            f"    {st} = 0;",
+            f"    for (j = 0; j < {n} && {st} == 0; ++j) {{",
+            "        for (i = 0; i < j; ++i) {",
+            f"            if ({A}[i * {n} + j] < {A}[j * {n} + i] || {A}[i * {n} + j] > {A}[j * {n} + i]) {{",
+            f"                {st} = 1;", "            }", "        }",
+            f"        acc = {A}[j * {n} + j];",
+            "        for (l = 0; l < j; ++l) {",
+            f"            acc -= L[j * {n} + l] * L[j * {n} + l] * dd[l];", "        }",
+            f"        if (!(acc > {zero})) {{", f"            {st} = 1;", "            break;", "        }",
+            "        dd[j] = acc;",
+            f"        for (i = j + 1; i < {n}; ++i) {{",
+            f"            acc = {A}[i * {n} + j];",
+            "            for (l = 0; l < j; ++l) {",
+            f"                acc -= L[i * {n} + l] * L[j * {n} + l] * dd[l];", "            }",
+            f"            L[i * {n} + j] = acc / dd[j];", "        }",
+            "    }",
+            "}",
+        ]
+
+    def op_Horner(self, op, depth):
+        n, coef = self.n(op.dst), self.ref(op.coef)
+        term = f"{coef}[k * {n} + i]" + (f" / ({self.real})(k + 1)" if op.mean else "")
+        return self._for(n, [f"{self.real} acc = {self.P}_R(0.0);",
+                             f"for (k = {self.P}_SERIES_ORDER; k >= 0; --k) {{",
+                             f"    acc = acc * {self.scalar(op.t)} + {term};",
+                             "}",
+                             f"{self.ref(op.dst)}[i] = acc;"])
+
+    def op_Dot(self, op, depth):
+        d = self.ref(op.dst)
+        return [f"{d} = {self.P}_R(0.0);",
+                *self._for(self.n(op.a), [f"{d} += {self.ref(op.a)}[i] * {self.ref(op.b)}[i];"])]
+
+    def op_Assign(self, op, depth):
+        t = self.var(op.dst).dtype
+        v = self.scalar(op.value, t)
+        if op.factor is not None:
+            v += f" * {self.scalar(op.factor, t)}"
+        return [f"{self.ref(op.dst)} = {v};"]
+
+    def op_Choose(self, op, depth):
+        return [f"{op.dst} = {self.cond(op.cond)} ? {self.ref(op.a)} : {self.ref(op.b)};"]
+
+    def op_Clamp(self, op, depth):
+        d, lo, hi = self.ref(op.dst), self.ref(op.lo), self.ref(op.hi)
+        return self._for(self.n(op.dst), [f"if ({d}[i] < {lo}[i]) {{", f"    {d}[i] = {lo}[i];",
+                                          f"}} else if ({d}[i] > {hi}[i]) {{", f"    {d}[i] = {hi}[i];", "}"])
+
+    def op_Solve(self, op, depth):
+        """Gaussian elimination with partial pivoting on copies (as interp._solve)."""
+        n = self.size(op.x)
+        x, A, b, st, R = self.ref(op.x), self.ref(op.A), self.ref(op.b), self.ref(op.status), self.real
+        zero = f"{self.P}_R(0.0)"
+        return [
+            "{",
+            f"    {R} w[{n} * {n}], f, acc;",
+            f"    for (i = 0; i < {n} * {n}; ++i) {{", f"        w[i] = {A}[i];", "    }",
+            f"    for (i = 0; i < {n}; ++i) {{", f"        {x}[i] = {b}[i];", "    }",
+            f"    {st} = 0;",
+            f"    for (j = 0; j < {n} && {st} == 0; ++j) {{",
+            "        piv = j;",
+            f"        for (i = j + 1; i < {n}; ++i) {{",
+            f"            if ((w[i * {n} + j] < {zero} ? -w[i * {n} + j] : w[i * {n} + j]) >"
+            f" (w[piv * {n} + j] < {zero} ? -w[piv * {n} + j] : w[piv * {n} + j])) {{",
+            "                piv = i;", "            }", "        }",
+            f"        if (!(w[piv * {n} + j] < {zero} || w[piv * {n} + j] > {zero})"
+            f" || !isfinite(w[piv * {n} + j])) {{",
+            f"            {st} = 1;", "            break;", "        }",
+            "        if (piv != j) {",
+            f"            for (l = 0; l < {n}; ++l) {{",
+            f"                f = w[j * {n} + l];", f"                w[j * {n} + l] = w[piv * {n} + l];",
+            f"                w[piv * {n} + l] = f;", "            }",
+            f"            f = {x}[j];", f"            {x}[j] = {x}[piv];", f"            {x}[piv] = f;",
+            "        }",
+            f"        for (i = j + 1; i < {n}; ++i) {{",
+            f"            f = w[i * {n} + j] / w[j * {n} + j];",
+            f"            for (l = j; l < {n}; ++l) {{",
+            f"                w[i * {n} + l] -= f * w[j * {n} + l];", "            }",
+            f"            {x}[i] -= f * {x}[j];", "        }",
+            "    }",
+            f"    for (j = {n} - 1; j >= 0 && {st} == 0; --j) {{",
+            f"        acc = {x}[j];",
+            f"        for (l = j + 1; l < {n}; ++l) {{", f"            acc -= w[j * {n} + l] * {x}[l];", "        }",
+            f"        {x}[j] = acc / w[j * {n} + j];",
+            "    }",
+            f"    if ({st} == 0 && !{self.pr.p}_all_finite({x}, {n})) {{", f"        {st} = 1;", "    }",
+            "}",
+        ]
+
+    def op_If(self, op, depth):
+        out = _wrap("if (", self.cond(op.cond).split(" || "), " || ", ") {", 8)
+        out += self.lines(op.then, 1)
+        if op.orelse:
+            out += ["} else {", *self.lines(op.orelse, 1)]
+        return out + ["}"]
+
+    def op_Loop(self, op, depth):
+        c = self.ref(op.counter)
+        t = self.var(op.counter).dtype
+        return [f"for ({c} = 0; {c} < {self.scalar(op.count, t)}; ++{c}) {{", *self.lines(op.body, 1), "}"]
+
+    def op_Break(self, op, depth):
+        return ["break;"]
+
+    def op_Return(self, op, depth):
+        return [f"return {op.code};"]
+
+
+def _wrap(head: str, parts: list[str], sep: str, tail: str, cont: int, width: int = 100) -> list[str]:
+    """head + parts joined by sep + tail, broken past `width`: an operator separator
+    (" || ") starts the continuation line, a comma ends the broken one."""
+    lines, cur = [], head
+    for i, part in enumerate(parts):
+        if i and len(cur) + len(sep) + len(part) > width:
+            if sep.strip() == ",":
+                lines.append(cur + ",")
+                cur = " " * cont + part
+            else:
+                lines.append(cur)
+                cur = " " * cont + sep.strip() + " " + part
+        else:
+            cur += (sep if i else "") + part
+    lines.append(cur + tail)
+    return lines
 
 
 # ---------------------------------------------------------------------------------------
 # Golden vectors for the self-test, computed by the IR interpreter at compile time
 
 
+def theta0(program: ir.Program) -> list[float]:
+    if not program.parameters:
+        return []
+    k = program.kernel("parameters")
+    return list(interp.run_kernel(k, p=[v for _, v in program.parameters])["theta"])
+
+
 def _kernel(program: ir.Program, name: str, **inputs) -> np.ndarray:
     k = program.kernel(name)
+    if any(t.name == "theta" for t in k.inputs):
+        inputs["theta"] = theta0(program)
     return interp.run_kernel(k, **inputs)[k.outputs[0].name].reshape(-1)
 
 
-def reference_step(program: ir.Program, state: dict, x_meas, x_ref) -> np.ndarray:
-    """Controller.step semantics on the interpreter (mutates `state`)."""
-    x_o = state["x_prev"] if state["started"] else x_meas
-    lam = state["lam"] + state["step_size"] * _kernel(program, "descent", x_o=x_o, x_f=x_meas,
-                                                      x_ref=x_ref)
-    if program.algorithm == "series":
-        c = interp.run_series(program.series, x_meas, lam)["c"]
-        w = c / np.arange(1, c.shape[0] + 1)[:, None]
-        u = interp.evaluate_series(w, program.sample_time)
-        state["coef"] = c
-    else:
-        u = _kernel(program, "control", x=x_meas, lam=lam)
-    state.update(lam=lam, x_prev=np.array(x_meas, dtype=float), started=True, u=u)
-    return u
-
-
-def reference_offline(program: ir.Program, x0, x_target, lam_start, step_size, tolerance,
-                      max_iterations) -> tuple[int, np.ndarray, int]:
-    status, lam, it, _ = _offline_iterates(program, x0, x_target, lam_start, step_size, tolerance,
-                                           max_iterations)
-    return status, lam, it
+def _series(program: ir.Program, x0, lam) -> dict:
+    return interp.run_series(program.series, x0, lam, *([theta0(program)] if program.parameters else []))
 
 
 def _offline_iterates(program, x0, x_target, lam_start, step_size, tolerance, max_iterations):
-    """Algorithm 1 on the interpreter: (status, last lam, iterations, |d| of every iterate)."""
+    """|d| of every iterate of Algorithm 1 (the growth test of the golden step; the golden
+    result itself is interp.offline_init, the procedure every printer renders)."""
     lam = np.array(lam_start, dtype=float)
     norms = []
     for it in range(max_iterations):
-        a = interp.run_series(program.series, x0, lam)
-        xf = interp.evaluate_series(a["a"], program.sample_time)
+        xf = interp.evaluate_series(_series(program, x0, lam)["a"], program.sample_time)
         d = _kernel(program, "descent", x_o=x0, x_f=xf, x_ref=x_target)
         norms.append(float(np.sqrt(np.dot(d, d))))
         if float(np.dot(d, d)) < tolerance * tolerance:
@@ -199,9 +598,8 @@ def golden_offline(program: ir.Program, rng, where: list | None = None) -> dict:
     lam_star, lam_start = rng.uniform(-0.1, 0.1, nx), single(rng.uniform(-0.1, 0.1, nx))
     if where is not None:
         where[0] = f"the offline_init case's power series at the sampled point x0 = {_short(x0)}"
-    x_target = single(interp.evaluate_series(interp.run_series(program.series, x0, lam_star)["a"],
-                                             program.sample_time))
-    interp.run_series(program.series, x0, lam_start)  # an overflow here is the model's, not the step's
+    x_target = single(interp.evaluate_series(_series(program, x0, lam_star)["a"], program.sample_time))
+    _series(program, x0, lam_start)  # an overflow here is the model's, not the step's
     safe = safe_step_size(program, x0)
     step = float(single(program.step_size if program.step_size <= safe else _two_digits_down(safe)))
     norms: list = []
@@ -216,7 +614,7 @@ def golden_offline(program: ir.Program, rng, where: list | None = None) -> dict:
             break
         step *= 0.5
     else:
-        a = interp.run_series(program.series, x0, lam_start)["a"]
+        a = _series(program, x0, lam_start)["a"]
         terms = np.abs(a).max(axis=1) * program.sample_time ** np.arange(a.shape[0])
         why = (f"the power series grows with its order over one sample time there (|a_k| Ts^k = "
                f"{terms[0]:.3g} at k = 0, {terms[-1]:.3g} at k = {a.shape[0] - 1}), so "
@@ -227,8 +625,8 @@ def golden_offline(program: ir.Program, rng, where: list | None = None) -> dict:
                           f"down to {step * 2:.3g}, at the sampled point x0 = {_short(x0)}: {why}; "
                           f"the model is probably badly scaled: lower controller.sample_time or "
                           f"rescale states and inputs to order 1", "controller.sample_time")
-    status, lam, it = reference_offline(program, x0, x_target, lam_start, step, 0.0,
-                                        OFFLINE_ITERATIONS)
+    status, lam, it = interp.offline_init(program, x0, x_target, lam_start, step, 0.0,
+                                          OFFLINE_ITERATIONS)
     return dict(x0=x0, x_target=x_target, lam_start=lam_start, iterations=it, status=status,
                 lam=lam, max_iterations=OFFLINE_ITERATIONS, step_size=step, lam_star=lam_star,
                 safe_text=f"{_two_digits_down(safe):.2g}" if np.isfinite(safe) else "inf (M = 0)")
@@ -313,7 +711,7 @@ def _golden(program: ir.Program, samples: int, where: list) -> dict:
         x, lam, xf, xr = vec(), single(rng.uniform(-1, 1, nx)), vec(), vec()
         t = float(single(program.sample_time * (i + 1) / samples))
         where[0] = f"F, G, M and the power series at the sampled point x = {_short(x)}, lam = {_short(lam)}"
-        ser = interp.run_series(program.series, x, lam)
+        ser = _series(program, x, lam)
         cases.append(dict(
             x=x, lam=lam, x_f=xf, x_ref=xr, t=t,
             f=_kernel(program, "F", x=x), g=_kernel(program, "G", x=x), m=_kernel(program, "M", x=x),
@@ -322,18 +720,25 @@ def _golden(program: ir.Program, samples: int, where: list) -> dict:
             a=ser["a"], b=ser["b"], c=ser["c"],
             sx=interp.evaluate_series(ser["a"], t), slam=interp.evaluate_series(ser["b"], t)))
     lam0 = single(rng.uniform(-0.1, 0.1, nx))
-    state = dict(lam=lam0.copy(), started=False, step_size=program.step_size)
+    ctl = interp.Controller(program, lam0)
     steps = []
     for _ in range(3):
         xm, xr = vec(), vec()
         where[0] = f"controller_step at the sampled measurement x = {_short(xm)}"
-        u = reference_step(program, state, xm, xr)
+        code, u = ctl.step(xm, xr)
+        if code != 0:
+            raise EmitError(f"golden vectors: the interpreter's controller_step failed ({code})")
         at = None
         if program.algorithm == "series":
-            at = interp.evaluate_series(state["coef"], 0.5 * program.sample_time)
-        steps.append(dict(x_meas=xm, x_ref=xr, u=u, lam=state["lam"].copy(), input_at=at))
+            at = ctl.input_at(0.5 * program.sample_time)[1]
+        steps.append(dict(x_meas=xm, x_ref=xr, u=u, lam=ctl.lam.copy(), input_at=at))
     offline = golden_offline(program, rng, where)
-    return dict(cases=cases, lam0=lam0, steps=steps, offline=offline)
+    params = None
+    if program.parameters:  # set_parameters at the spec's values x 1.1
+        p_new = [1.1 * v for _, v in program.parameters]
+        params = dict(p=p_new, theta0=theta0(program),
+                      theta=interp.run_kernel(program.kernel("parameters"), p=p_new)["theta"])
+    return dict(cases=cases, lam0=lam0, steps=steps, parameters=params, offline=offline)
 
 
 # ---------------------------------------------------------------------------------------
@@ -350,36 +755,43 @@ def step_stack(program: ir.Program) -> dict:
     """Terms of `<NAME>_STEP_STACK_BYTES` = reals * sizeof(real_t) + frames * words *
     sizeof(void *), a bound on the stack of `controller_step` and everything it calls.
 
-    It mirrors the call tree of source.c.j2's controller_step. `reals` sums, over every
-    function in that tree (so it holds even when the compiler inlines them all into one
-    frame without sharing slots), its arrays and one slot per live temporary of a
-    straight-line kernel (every `const real_t tN` spilled, as at -O0). `frames` is the
-    depth of the deepest call chain, each frame allowed STEP_FRAME_WORDS words.
+    Read off the controller_step procedure (algorithms.py): `reals` sums its real locals
+    and, over every kernel it calls (so it holds even when the compiler inlines them all
+    into one frame without sharing slots), one slot per live temporary of a straight-line
+    kernel (every `const real_t tN` spilled, as at -O0) or a series kernel's temporaries'
+    coefficients and accumulator. `frames`: the deepest call chain.
     tools/embedded.py and tests/test_embedded.py measure the real figure (-fstack-usage
     along the call graph) and fail if it exceeds the bound."""
-    nx, nu, m1 = program.nx, program.nu, program.series_order + 1
+    proc = program.procedure("controller_step")
+    m1 = program.series_order + 1
 
-    def temps(name: str) -> int:
-        return sum(isinstance(s, (ir.Lin, ir.Mul))
-                   for s in live_body(program.kernel(name).body, (ir.Store,)))
+    def size(v) -> int:
+        n = 1
+        for d in v.shape:
+            n *= program.dim(d)
+        return n
 
-    reals = 2 * nx + nu + temps("descent")          # d, lam_new, u_new; descent's temporaries
-    if program.algorithm == "series":
-        reals += m1 * nu + 1                         # coef and the mean's accumulator
-        reals += 2 * m1 * nx                         # input_coefficients: a, b
-        reals += max(1, program.series.ntemps) * m1 + 1  # series kernel: s, Cauchy accumulator
-        frames = 4                                   # step -> input_coefficients -> kernel -> memset
-    else:
-        reals += temps("control")
-        frames = 2                                   # step -> descent or control
-    return dict(reals=reals, frames=frames, words=STEP_FRAME_WORDS)
+    reals = sum(size(v) for v in proc.locals if v.dtype == "real")
+    called = {op.kernel for op in walk(proc.body) if isinstance(op, ir.Call)}
+    series = False
+    for name in sorted(called):
+        k = program.kernel(name)
+        if isinstance(k, ir.SeriesKernel):
+            reals += max(1, k.ntemps) * m1 + 1
+            series = True
+        else:
+            reals += sum(isinstance(s, ir.DEFS) for s in live_body(k.body, (ir.Store,)))
+    # step -> straight-line kernel; or step -> series kernel -> memset, with one to spare
+    return dict(reals=reals, frames=4 if series else 2, words=STEP_FRAME_WORDS)
 
 
 def context(program: ir.Program) -> dict:
     pr = CPrinter(program)
     return dict(program=program, pr=pr, p=pr.p, P=pr.P, real=pr.real, header=header_lines(program),
-                kernels=[program.kernel(n) for n in ("F", "G", "M", "control", "descent")],
-                golden=golden(program), series_uses=pr.series_uses(),
+                kernels=[k for k in program.kernels if isinstance(k, ir.Kernel)],
+                api_kernels=[program.kernel(n) for n in ("F", "G", "M", "control", "descent")],
+                series_kernels=called_series(program),
+                procedures=pr.procedures(), golden=golden(program),
                 ntemps=max(1, program.series.ntemps), step_stack=step_stack(program))
 
 

@@ -52,6 +52,7 @@ DEFAULT_TOLERANCES = {
     "closed_loop": 1.0,     # per start: RMS |e|_Q over the last TAIL of the run / over the first, strict
     "closed_loop_nmpc": math.inf,   # per start: tracking cost / the NMPC's (not gated unless set)
     "closed_loop_nothing": 1.0,     # per start: tracking cost / min(u = 0, feed-forward alone), strict
+    "parameters": 1.0,      # model and closed_loop at perturbed runtime parameters: max figure / its tolerance
 }
 
 
@@ -657,9 +658,80 @@ def check_closed_loop(ctx: Context) -> dict:
         note="; ".join(notes), plot=plot)
 
 
+# --------------------------------------------------------------------------------------
+# Runtime parameters
+
+#: Each runtime parameter is multiplied by this for the perturbed set.
+PARAMETER_PERTURBATION = 1.2
+
+
+class _AtParameters:
+    """The generated Python module seen at other runtime-parameter values: its model
+    functions with `parameters=`, its Controller through `set_parameters`. offline_init
+    (only the closed loop's initial costate) stays at the spec's values."""
+
+    def __init__(self, py, values: dict):
+        self._py, self._values = py, dict(values)
+
+    def __getattr__(self, name):
+        fn = getattr(self._py, name)
+        if name in ("F", "G", "M", "control", "descent", "series_coefficients", "input_coefficients", "series"):
+            return lambda *args: fn(*args, parameters=self._values)
+        return fn
+
+    def Controller(self, lam0=None):  # noqa: N802 - mirrors the module's class
+        ctl = self._py.Controller(lam0)
+        ctl.set_parameters(self._values)
+        return ctl
+
+
+def check_parameters(ctx: Context) -> list[dict]:
+    """(g) with runtime parameters: the model and closed-loop checks again, at each runtime
+    parameter times PARAMETER_PERTURBATION, set through set_parameters / parameters=, against
+    the exact model at those values, and 20 steps of the C controller after
+    controller_set_parameters against the Python one. Nothing (no row) for a spec without
+    runtime parameters."""
+    import dataclasses
+
+    from ..spec import load_spec
+    rt = load_spec(ctx.model.source)
+    if not rt.runtime:
+        return []
+    values = {name: v * PARAMETER_PERTURBATION for name, _, v in rt.runtime}
+    model = dataclasses.replace(rt.at(values), validation=ctx.model.validation)
+    ctx.progress("parameters: checks at the perturbed set")
+    sub = Context(model=model, py=_AtParameters(ctx.py, values), progress=ctx.progress,
+                  seed=ctx.seed, samples=ctx.samples)
+    parts = [check_model(sub), check_closed_loop(sub)]
+    if ctx.c is not None:  # the C controller through controller_set_parameters, against Python's
+        pvec = [values[name] for name, _, _ in rt.runtime]
+        cc, pc = ctx.c.controller(), ctx.py.Controller()
+        pc.set_parameters(values)
+        worst = 0.0 if ctx.c.controller_init(cc) == 0 and ctx.c.controller_set_parameters(cc, pvec) == 0 \
+            else math.inf
+        for x in sub.draw(20):
+            rc, u_c = ctx.c.controller_step(cc, x, sub.x_bar)
+            worst = max(worst, math.inf if rc else _rel(u_c, pc.step(x, sub.x_bar)))
+        tol_a = ctx.tol("agreement")
+        parts.append(result("agreement", worst, tol_a, worst <= tol_a))
+
+    def ratio(r):
+        if r["tolerance"] > 0:
+            return r["figure"] / r["tolerance"]
+        return 0.0 if r["passed"] else math.inf
+
+    fig = max(ratio(r) for r in parts)
+    tol = ctx.tol("parameters")
+    return [result("parameters", fig, tol, all(r["passed"] for r in parts) and fig <= tol,
+                   figures={"values": values, **{f"{r['name']}_figure": r["figure"] for r in parts},
+                            **{f"{r['name']}_tolerance": r["tolerance"] for r in parts}},
+                   note=f"model, closed_loop and C/Python agreement at {values} (spec values x "
+                        f"{PARAMETER_PERTURBATION}); figure: the largest figure / its tolerance")]
+
+
 CHECKS = (("model", check_model), ("series", check_series), ("tpbvp", check_tpbvp),
           ("descent", check_descent), ("agreement", check_agreement),
-          ("closed_loop", check_closed_loop))
+          ("closed_loop", check_closed_loop), ("parameters", check_parameters))
 
 
 def run_all(ctx: Context) -> list[dict]:
