@@ -213,6 +213,9 @@ class PyProc(ProcPrinter):
         outs = op.args[len(k.inputs):]
         if isinstance(k, ir.SeriesKernel):
             return [f"{', '.join(outs)} = _{k.name}({ins})"]
+        if len(outs) == 1:
+            shape = "" if len(k.outputs[0].shape) == 1 else f".reshape({k.outputs[0].shape!r})"
+            return [f"{outs[0]} = np.array(_{k.name}({ins})){shape}"]
         lines = [f"{', '.join(outs)} = _{k.name}({ins})"]
         for name, t in zip(outs, k.outputs):
             shape = "" if len(t.shape) == 1 else f".reshape({t.shape!r})"
@@ -223,7 +226,12 @@ class PyProc(ProcPrinter):
         return [f"{op.dst} = {op.a} + {self.scalar(op.alpha)} * {op.b}"]
 
     def op_Copy(self, op, depth):
-        return [f"{op.dst} = np.array({op.src}, dtype=np.float64)"]
+        """Arrays are only ever rebound, never changed in place (every statement makes a new
+        one, inputs are fresh copies by _vector), so a copy is only needed for what is handed
+        to the caller."""
+        if op.dst in self.outs:
+            return [f"{op.dst} = np.array({op.src}, dtype=np.float64)"]
+        return [f"{op.dst} = {op.src}"]
 
     def op_Fill(self, op, depth):
         if op.values:
