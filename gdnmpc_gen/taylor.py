@@ -59,14 +59,14 @@ def _shifted(xs, x_bar):
     return ds, {x: xb + d for x, xb, d in zip(xs, x_bar, ds)}, {d: x - xb for x, xb, d in zip(xs, x_bar, ds)}
 
 
-def _number(c: sp.Expr) -> sp.Expr:
+def _number(c: sp.Expr, params=frozenset()) -> sp.Expr:
     """An exact rational stays exact; anything else becomes a DIGITS-digit Float."""
     if c.has(sp.zoo, sp.nan, sp.oo, -sp.oo):
         raise NotAnalytic("a derivative is infinite or undefined at x-bar")
     if c.is_Rational:
         return c
     if not c.is_number:
-        if c.free_symbols and all(str(sym).startswith("p") for sym in c.free_symbols):
+        if c.free_symbols and c.free_symbols <= params:
             # a function of runtime parameters: kept symbolic (recomputed when they are set),
             # its numbers rounded as any other coefficient's
             return c.xreplace({n: _number(n) for n in c.atoms(sp.Number) if not n.is_Rational})
@@ -94,14 +94,15 @@ def _multi_indices(nvars: int, degree: int):
             yield (first,) + rest
 
 
-def taylor_polynomial(expr: sp.Expr, xs, x_bar, order: int) -> sp.Expr:
-    """Taylor polynomial of `expr` (in the symbols `xs`) of total degree `order` at `x_bar`."""
+def taylor_polynomial(expr: sp.Expr, xs, x_bar, order: int, params=frozenset()) -> sp.Expr:
+    """Taylor polynomial of `expr` (in the symbols `xs`) of total degree `order` at `x_bar`;
+    its coefficients may be expressions of the runtime-parameter symbols `params`."""
     expr = sp.sympify(expr)  # an Expr already; never user text
     ds, to_d, to_x = _shifted(xs, x_bar)
     at = {x: xb for x, xb in zip(xs, x_bar)}
     free = [x for x in xs if x in expr.free_symbols]
     if not free:
-        return _number(expr) if expr.is_number else expr
+        return _number(expr, params) if expr.is_number else expr
     size = comb(len(free) + order, order)
     if size > MAX_MONOMIALS:
         raise TooLarge(f"its Taylor polynomial in {len(free)} states to order {order} could have "
@@ -109,7 +110,7 @@ def taylor_polynomial(expr: sp.Expr, xs, x_bar, order: int) -> sp.Expr:
     bound = degree_bound(expr, free)
     if bound is not None and bound <= order:
         poly = sp.Poly(sp.expand(expr.subs(to_d)), *[ds[xs.index(x)] for x in free])
-        kept = sp.Add(*(_number(c) * sp.Mul(*(g ** e for g, e in zip(poly.gens, mono)))
+        kept = sp.Add(*(_number(c, params) * sp.Mul(*(g ** e for g, e in zip(poly.gens, mono)))
                         for mono, c in poly.terms() if sum(mono) <= order))
         return kept.subs(to_x)
     _check_kinks(expr, at)
@@ -122,7 +123,7 @@ def taylor_polynomial(expr: sp.Expr, xs, x_bar, order: int) -> sp.Expr:
                 i = next(j for j, a in enumerate(alpha) if a > 0)
                 parent = alpha[:i] + (alpha[i] - 1,) + alpha[i + 1:]
                 cache[alpha] = sp.diff(cache[parent], free[i])
-            value = _number(cache[alpha].subs(at))
+            value = _number(cache[alpha].subs(at), params)
             if value == 0:
                 continue
             denom = 1
@@ -140,7 +141,8 @@ def expand_model(model: Model) -> tuple[sp.ImmutableMatrix, sp.ImmutableMatrix]:
 
     def one(expr, *entry):
         try:
-            return taylor_polynomial(expr, xs, model.x_bar, model.taylor_order)
+            return taylor_polynomial(expr, xs, model.x_bar, model.taylor_order,
+                                     frozenset(sym for _, sym, _ in model.runtime))
         except (NotAnalytic, TooLarge) as exc:
             origin = model.origin(*entry)
             what = (f"not analytic at the expansion point x-bar = {list(model.x_bar)}: {exc}"

@@ -100,3 +100,16 @@ def test_expansion_too_large_is_a_spec_error_naming_the_entry():
         taylor.expand_model(m)
     msg = str(err.value)
     assert "dynamics.F[0]" in msg and ":9" in msg and "too large" in msg and "40 states to order 6" in msg
+
+
+def test_runtime_parameters_stay_in_the_coefficients():
+    """sin(l x)/m to order 3 at 0 is l x / m - l^3 x^3 / (6 m) (by hand); at x-bar = 1 the
+    coefficients are sin(l)/m, l cos(l)/m, ...: kept as expressions of the symbols."""
+    x0 = sp.Symbol("x0", real=True)
+    m, l = sp.symbols("p0 p1", real=True)
+    out = taylor.taylor_polynomial(sp.sin(l * x0) / m, (x0,), (0,), 3, frozenset({m, l}))
+    assert sp.simplify(out - (l * x0 / m - l ** 3 * x0 ** 3 / (6 * m))) == 0
+    out1 = taylor.taylor_polynomial(sp.sin(l * x0) / m, (x0,), (1,), 1, frozenset({m, l}))
+    assert sp.simplify(out1 - (sp.sin(l) / m + l * sp.cos(l) / m * (x0 - 1))) == 0
+    with pytest.raises(taylor.NotAnalytic):  # a symbol that is not a runtime parameter
+        taylor.taylor_polynomial(sp.sin(l * x0) / m, (x0,), (1,), 1)
