@@ -172,8 +172,9 @@ PROGRAMS = {
 
 
 # ---------------------------------------------------------------------------------------
-# References shared by the emitter tests (interp is the semantics; the loops below are
-# the controller semantics of the brief, written out by hand)
+# References shared by the emitter tests: interp, for kernels and whole procedures (the
+# controller algorithms of algorithms.py; interp itself is checked against closed forms
+# in tests/test_interp.py)
 
 import functools  # noqa: E402
 import importlib.util  # noqa: E402
