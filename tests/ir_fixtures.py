@@ -8,6 +8,7 @@ the unused-argument paths of the C printer).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 
 import numpy as np
@@ -225,11 +226,23 @@ SPEC_KEYS = [f"spec:{p.stem}" for p in sorted(SPEC_DIR.glob("*.yaml"))]
 
 @functools.lru_cache(maxsize=None)
 def program_for(key: str) -> ir.Program:
-    """A fixture by name, or `spec:<stem>` built from specs/<stem>.yaml by the real pipeline."""
+    """A fixture by name, or `spec:<stem>` built from specs/<stem>.yaml by the real pipeline;
+    `spec:<stem>@<algorithm>` is that spec with the other algorithm."""
     if key in PROGRAMS:
         return PROGRAMS[key]()
     from gdnmpc_gen import compiler
-    return compiler.build_program(SPEC_DIR / f"{key.split(':', 1)[1]}.yaml")
+    stem, _, algorithm = key.split(":", 1)[1].partition("@")
+    program = compiler.build_program(SPEC_DIR / f"{stem}.yaml")
+    if algorithm:
+        settings = tuple((k, algorithm if k == "algorithm" else v) for k, v in program.settings)
+        program = algorithms.attach(dataclasses.replace(program, settings=settings, name=f"{program.name}_alt"))
+    return program
+
+
+#: every spec with the other algorithm too (the default is simplified), for the controller
+#: tests: each algorithm on each spec
+SPEC_ALT_KEYS = [f"spec:{p.stem}@{'simplified' if 'algorithm: series' in p.read_text() else 'series'}"
+                 for p in sorted(SPEC_DIR.glob("*.yaml"))]
 
 
 @functools.lru_cache(maxsize=None)

@@ -13,7 +13,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 from gdnmpc_gen import compiler, emit, interp
 from gdnmpc_gen.emit import cbuild
 from gdnmpc_gen.errors import EmitError
-from ir_fixtures import (PROGRAMS, SPEC_KEYS, assert_close, kernel, program_for, random_program, interp_offline,
+from ir_fixtures import (PROGRAMS, SPEC_ALT_KEYS, SPEC_KEYS, assert_close, kernel, program_for, random_program, interp_offline,
                          interp_steps, reference_values)
 
 FIXTURES = sorted(PROGRAMS)
@@ -143,7 +143,7 @@ def test_functions_match_interp(libs, fixture, cc, use_float, rtol):
 
 
 @pytest.mark.parametrize("use_float,rtol", [(False, 1e-12), (True, 1e-5)], ids=["double", "float"])
-@pytest.mark.parametrize("fixture", ALL)
+@pytest.mark.parametrize("fixture", ALL + SPEC_ALT_KEYS)  # each algorithm on each spec
 def test_controller_sequence_matches_interp(libs, fixture, use_float, rtol):
     lib, program = libs(fixture, "gcc", use_float), program_for(fixture)
     rng = np.random.default_rng(5)

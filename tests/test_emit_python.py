@@ -9,7 +9,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 from gdnmpc_gen import compiler, emit, interp
-from ir_fixtures import (PROGRAMS, SPEC_KEYS, assert_close, kernel, linear_matrices, load_module, program_for,
+from ir_fixtures import (PROGRAMS, SPEC_ALT_KEYS, SPEC_KEYS, assert_close, kernel, linear_matrices, load_module, program_for,
                          random_program, interp_offline, interp_steps, reference_values)
 
 FIXTURES = sorted(PROGRAMS)
@@ -78,7 +78,7 @@ def test_constants_and_names(modules):
     assert mod.X_BAR == (0.0, 0.0)
 
 
-@pytest.mark.parametrize("fixture", ALL)
+@pytest.mark.parametrize("fixture", ALL + SPEC_ALT_KEYS)  # each algorithm on each spec
 def test_controller_sequence_matches_interp(modules, fixture):
     mod, program = modules[fixture], program_for(fixture)
     rng = np.random.default_rng(3)
