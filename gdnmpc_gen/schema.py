@@ -69,7 +69,13 @@ def _kind(key: spec.Key) -> dict[str, Any]:
         return {"type": ["object", "null"],
                 "propertyNames": {"allOf": [{"$ref": "#/$defs/name"},
                                             {"not": {"const": spec.TIME_NAME}}]},
-                "additionalProperties": {"$ref": "#/$defs/constant"}}
+                "additionalProperties": {"anyOf": [
+                    {"$ref": "#/$defs/constant"},
+                    {"type": "object", "required": ["value"], "additionalProperties": False,
+                     "description": "a runtime parameter: set at run time through "
+                                    "set_parameters, starting from value",
+                     "properties": {"value": {"$ref": "#/$defs/constant"},
+                                    "runtime": {"type": "boolean"}}}]}}
     if k == "expressions":
         return {"type": ["object", "null"], "maxProperties": key.hi,
                 "propertyNames": {"allOf": [{"$ref": "#/$defs/name"},

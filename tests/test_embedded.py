@@ -230,7 +230,8 @@ def test_make_embedded_passes_every_spec(tmp_path, capsys):
     assert f"{len(IDS)} of {len(IDS)} specs passed" in printed
     # the self-tests' own counts of golden-vector checks, as on the host
     assert {s: r["tests"] for s, r in results.items()} == {
-        "coupled_tanks": 52, "damped_pendulum": 58, "quadrotor_attitude": 52}
+        "coupled_tanks": 52, "damped_pendulum": 58, "quadrotor_attitude": 52,
+        "pendulum_runtime": 59}   # + set_parameters at the spec values x 1.1
     for s, r in results.items():
         assert r["ok"] and r["error"] == "", s
         assert f"PASS {s}" in printed
@@ -241,8 +242,10 @@ def test_make_embedded_passes_every_spec(tmp_path, capsys):
         assert r["stack_painted"] <= r["stack"], s               # what the run used, at most the static figure
         program = spec_program(s)
         coef = (program.series_order + 1) * program.nu if program.algorithm == "series" else 0
-        # lam, x_prev, u, [coef,] step_size in float, and the int started
-        assert r["state"] == (2 * program.nx + program.nu + coef + 1) * 4 + 4, s
+        # lam, x_prev, u, [coef,] step_size in float, the int started, and with runtime
+        # parameters p (NP) and theta (the coefficients that depend on them)
+        runtime = len(program.parameters) + program.ntheta if program.parameters else 0
+        assert r["state"] == (2 * program.nx + program.nu + coef + 1 + runtime) * 4 + 4, s
         assert r["stack_path"][0] == f"{r['name']}_controller_step"
         terms = emit_c.step_stack(spec_program(s))
         assert r["stack_bound"] == terms["reals"] * 4 + terms["frames"] * terms["words"] * 4
