@@ -254,6 +254,8 @@ def test_make_embedded_passes_every_spec(tmp_path, capsys):
     assert pend["stack_path"][-2:] == ["damped_pendulum_series_kernel", "memset"]
     assert pend["stack_painted"] > 0 and results["quadrotor_attitude"]["stack_painted"] > 0
     assert {s: r["state"] for s, r in results.items()} == {
-        "coupled_tanks": 32, "damped_pendulum": 56, "quadrotor_attitude": 52}
+        "coupled_tanks": 32, "damped_pendulum": 56, "quadrotor_attitude": 52,
+        # lam 2, x_prev 2, u 1, step_size 1, p 3 (m, l, r), theta 9: 18 floats + started
+        "pendulum_runtime": 18 * 4 + 4}
     assert pend["stack"] > max(results["quadrotor_attitude"]["stack"], results["coupled_tanks"]["stack"])
     assert elapsed < 60
