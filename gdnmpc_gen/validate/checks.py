@@ -702,6 +702,7 @@ def check_parameters(ctx: Context) -> list[dict]:
     ctx.progress("parameters: checks at the perturbed set")
     sub = Context(model=model, py=_AtParameters(ctx.py, values), progress=ctx.progress,
                   seed=ctx.seed, samples=ctx.samples)
+    sub.deadline = ctx.deadline  # the sub-checks share this check's budget
     parts = [check_model(sub), check_closed_loop(sub)]
     if ctx.c is not None:  # the C controller through controller_set_parameters, against Python's
         pvec = [values[name] for name, _, _ in rt.runtime]
