@@ -135,9 +135,36 @@ int main()
     }}
     same("offline_init", lam_w, lam_c, {P}_NX);
     std::printf("offline_init %d\\n", rc_w);
+{params}
     std::printf("%d mismatches\\n", mismatches);
     return mismatches != 0;
 }}
+"""
+
+PARAMS = """\
+    {{
+        /* set_parameters through the wrapper and the C API: the same state, byte for byte */
+        const w::Parameters pw{{{{ {p_new} }}}};
+        w::Controller cw;
+        {p}_controller_t cc;
+        std::memset(&cc, 0, sizeof cc);
+        if (cw.init(lam0) != 0 || {p}_controller_init(&cc, lam0.data()) != 0
+            || cw.set_parameters(pw) != 0 || {p}_controller_set_parameters(&cc, pw.data()) != 0
+            || std::memcmp(&cc, &cw.c_state(), sizeof cc) != 0) {{
+            std::printf("MISMATCH set_parameters\\n");
+            ++mismatches;
+        }}
+        std::array<w::real_t, {P}_NTHETA> theta{{}};
+        std::memcpy(theta.data(), cw.c_state().theta, sizeof theta);
+        show("theta", theta);
+        w::Parameters bad = pw;
+        bad[0] = std::numeric_limits<w::real_t>::infinity();
+        const {p}_controller_t saved = cw.c_state();
+        if (cw.set_parameters(bad) == 0 || std::memcmp(&saved, &cw.c_state(), sizeof saved) != 0) {{
+            std::printf("MISMATCH set_parameters inf\\n");
+            ++mismatches;
+        }}
+    }}
 """
 
 STEP = """\
@@ -174,9 +201,11 @@ def _source(name: str, program, gold: dict) -> str:
     cs = gold["cases"][0]
     steps = "".join(STEP.format(p=name, P=name.upper(), i=i, x_meas=_hex(st["x_meas"]), x_ref=_hex(st["x_ref"]))
                     for i, st in enumerate(gold["steps"]))
+    params = (PARAMS.format(p=name, P=name.upper(), p_new=_hex(gold["parameters"]["p"]))
+              if program.parameters else "")
     return PROGRAM.format(p=name, P=name.upper(), nx=program.nx, nu=program.nu, x=_hex(cs["x"]),
                           lam=_hex(cs["lam"]), x_f=_hex(cs["x_f"]), x_ref=_hex(cs["x_ref"]),
-                          lam0=_hex(gold["lam0"]), steps=steps)
+                          lam0=_hex(gold["lam0"]), steps=steps, params=params)
 
 
 def _parse(stdout: str) -> dict[str, np.ndarray]:
@@ -216,6 +245,8 @@ def test_wrapper_agrees_with_the_c_api_bit_for_bit(generated, spec, cxx, precisi
         want["input_at"] = gold["steps"][-1]["input_at"]
     else:                                   # Algorithm 3 holds the last step's input
         want["input_at"] = gold["steps"][-1]["u"]
+    if program.parameters:  # the interpreter's theta at the new parameters
+        want["theta"] = gold["parameters"]["theta"]
     tol = 1e-5 if precision == "float" else 1e-12
     assert sorted(got) == sorted(want)
     for key, w in want.items():

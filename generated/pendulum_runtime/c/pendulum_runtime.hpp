@@ -26,6 +26,8 @@ using State = std::array<real_t, NX>;            // x, lam (theta, omega)
 using Input = std::array<real_t, NU>;            // u (tau)
 using GMatrix = std::array<real_t, NX * NU>;     // G~(x), row-major NX x NU
 using MMatrix = std::array<real_t, NX * NX>;     // M(x) = G~ R^-1 G~^T, row-major
+constexpr std::size_t NP = PENDULUM_RUNTIME_NP;
+using Parameters = std::array<real_t, NP>;       // runtime parameters (m, l, r)
 
 /* Drift F~(x) of the Taylor model. */
 inline State F(const State &x)
@@ -102,6 +104,13 @@ public:
     bool started() const noexcept { return c_.started != 0; }
     real_t step_size() const noexcept { return c_.step_size; }
     void set_step_size(real_t mu) noexcept { c_.step_size = mu; }
+
+    /* 0, or non-zero with the state unchanged on a non-finite value, an R that is not
+     * positive definite or a non-finite coefficient (controller_set_parameters). */
+    int set_parameters(const Parameters &p) noexcept
+    {
+        return pendulum_runtime_controller_set_parameters(&c_, p.data());
+    }
 
     /* The C state, for code that mixes both APIs. */
     const pendulum_runtime_controller_t &c_state() const noexcept { return c_; }
