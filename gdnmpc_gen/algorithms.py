@@ -10,6 +10,13 @@ statements); `attach` adds the controller state and every procedure to a Program
   sample from (x, lam); the held input is its mean over [0, Ts], `input_at(t)` the series.
 * Algorithm 1 (``offline_init``): gradient descent on the series map phi(lam) = x(Ts).
 
+With input limits (spec section ``constraints``, docs/limits.md) every input a step or
+`input_at` returns is the minimiser of the Hamiltonian over the box (`project`): the clamp
+of the unconstrained u* for a diagonal R, the exact R-metric projection (`ir.ProjectBox`)
+for a full one. Anti-windup is conditional integration (`anti_windup_descent`): the part
+of the descent step that would push an input already at or beyond its bound further out
+is dropped before lam integrates it.
+
 The sign of the update is corrected (interface.md section 5): since dx_f/dlam ~ -Ts M,
 grad J ~ -2 Ts M Q_f (x_f - x_ref), so lam moves by +mu d; the paper's "lam - mu grad J"
 pushes the state away from the reference.
@@ -20,8 +27,8 @@ from __future__ import annotations
 import dataclasses
 
 from . import ir
-from .ir import (Arg, Assign, Axpy, Break, Call, Choose, Const, Copy, Dot, Field, Fill, Finite, Flag,
-                 Horner, If, Less, Loop, Not, Or, Present, Procedure, Return, Setting, Var)
+from .ir import (Arg, Assign, Axpy, Break, Call, Choose, Clamp, Const, Copy, Dot, Field, Fill, Finite, Flag,
+                 Freeze, Horner, If, Less, Loop, Not, Or, Present, Procedure, ProjectBox, Return, Setting, Var)
 
 NX, NU, M1 = ("NX",), ("NU",), ("M1", "NU")
 
@@ -42,28 +49,103 @@ STEP_CODES = ((-1, "bad input (NULL or non-finite)"),
               (-2, "non-finite result (step_size too large?)"))
 
 
-def _simplified_input(series_kernel: str):
-    """Algorithm 3: u = -R^-1 G~^T(x) lam, held for Ts."""
-    locals_ = ()
-    ops = (Call("control", ("x_meas", "lam_new", "u_new")),)
+# --- input limits -------------------------------------------------------------------
+
+def limited(program: ir.Program) -> bool:
+    return bool(program.limits)
+
+
+def _has(program: ir.Program, kernel: str) -> bool:
+    try:
+        program.kernel(kernel)
+        return True
+    except KeyError:
+        return False
+
+
+def limit_locals(program: ir.Program) -> tuple[Var, ...]:
+    """The locals `project` and `anti_windup_descent` use (u_lo, u_hi, and R for a full R)."""
+    if not limited(program):
+        return ()
+    out = (Var("u_lo", NU), Var("u_hi", NU))
+    return out + ((Var("r", ("NU", "NU")),) if _has(program, "input_weight") else ())
+
+
+def load_limits(program: ir.Program) -> tuple:
+    """u_lo, u_hi (and r) from the program's constants; once per procedure, first."""
+    if not limited(program):
+        return ()
+    ops = (Call("limits", ("u_lo", "u_hi")),)
+    return ops + ((Call("input_weight", ("r",)),) if _has(program, "input_weight") else ())
+
+
+def project(program: ir.Program, dst: str, src: str) -> tuple:
+    """dst = the minimiser of H over the box given src, the unconstrained u* (dst may be
+    src for a diagonal R). H(u) = H(u*) + 1/2 (u - u*)^T R (u - u*), so this is the
+    R-metric projection of u* on the box: the clamp when R is diagonal, `ProjectBox`
+    otherwise. Needs `load_limits` before it. Newton's shooting map can call this per
+    sub-interval the same way."""
+    if not limited(program):
+        return () if dst == src else (Copy(dst, src),)
+    if _has(program, "input_weight"):
+        if dst == src:
+            raise ValueError("project: a full R needs dst != src")
+        return (ProjectBox(dst, src, "r", "u_lo", "u_hi"),)
+    return ((Copy(dst, src),) if dst != src else ()) + (Clamp(dst, "u_lo", "u_hi"),)
+
+
+def anti_windup_descent(program: ir.Program, x_o: str, x_meas: str, x_ref: str, d: str) -> tuple:
+    """d = the descent step with conditional integration. In input coordinates the step is
+    z = R^-1 G~^T(x_o) Q_f (x_meas - x_ref) (d = G~(x_o) z); lam += mu d moves the
+    unconstrained input v = -R^-1 G~^T(x) lam by mu dv, dv = -R^-1 G~^T(x) d. Entries of z
+    whose input is at or beyond a bound (v at x_meas from the current lam) with dv
+    pushing it further out are zeroed (`Freeze`) and d rebuilt from the rest; lam then
+    integrates nothing along the saturated directions (docs/limits.md has the linearised
+    argument). Locals: z, v, dv (NU)."""
+    return (Call("input_descent", (x_o, x_meas, x_ref, "z")),
+            Call("lift", (x_o, "z", d)),
+            Call("control", (x_meas, "c.lam", "v")),
+            Call("control", (x_meas, d, "dv")),
+            Freeze("z", "v", "dv", "u_lo", "u_hi"),
+            Call("lift", (x_o, "z", d)))
+
+
+def _simplified_input(program: ir.Program):
+    """Algorithm 3: u = -R^-1 G~^T(x) lam, held for Ts (over the box: its projection)."""
+    if limited(program):
+        locals_ = (Var("u_free", NU),)
+        ops = (Call("control", ("x_meas", "lam_new", "u_free")), *project(program, "u_new", "u_free"))
+    else:
+        locals_ = ()
+        ops = (Call("control", ("x_meas", "lam_new", "u_new")),)
     return (), locals_, ops, (), (Copy("u", "c.u"),)
 
 
-def _series_input(series_kernel: str):
+def _series_input(program: ir.Program):
     """Algorithm 2: u(t) = sum_k coef[k] t^k over [0, Ts]; hold its mean
-    sum_k coef[k] Ts^k / (k + 1)."""
+    sum_k coef[k] Ts^k / (k + 1). Over a box: the projection of the mean is held, and
+    input_at projects u(t) (both inside the box; the mean of the projected series would
+    need quadrature)."""
     fields = (Field(Var("coef", M1, doc="series of u(t) over the current sample")),)
     locals_ = (Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("coef", M1))
-    ops = (Call(series_kernel, ("x_meas", "lam_new", "a", "b", "coef")),
-           Horner("u_new", "coef", Setting("sample_time"), mean=True))
-    return fields, locals_, ops, (Copy("c.coef", "coef"),), (Horner("u", "c.coef", "t"),)
+    name = program.series.name
+    if limited(program):
+        locals_ += (Var("u_free", NU),)
+        ops = (Call(name, ("x_meas", "lam_new", "a", "b", "coef")),
+               Horner("u_free", "coef", Setting("sample_time"), mean=True), *project(program, "u_new", "u_free"))
+        at = (*load_limits(program), Horner("u_free", "c.coef", "t"), *project(program, "u", "u_free"))
+    else:
+        ops = (Call(name, ("x_meas", "lam_new", "a", "b", "coef")),
+               Horner("u_new", "coef", Setting("sample_time"), mean=True))
+        at = (Horner("u", "c.coef", "t"),)
+    return fields, locals_, ops, (Copy("c.coef", "coef"),), at
 
 
 INPUT_RULES = {"simplified": _simplified_input, "series": _series_input}
 
 
 def state(program: ir.Program) -> tuple[Field, ...]:
-    extra = INPUT_RULES[program.algorithm](program.series.name)[0]
+    extra = INPUT_RULES[program.algorithm](program)[0]
     return BASE_STATE + extra + TAIL_STATE
 
 
@@ -87,11 +169,17 @@ def controller_init(fields: tuple[Field, ...]) -> Procedure:
 
 
 def controller_step(program: ir.Program) -> Procedure:
-    _, locals_, input_ops, commit, _ = INPUT_RULES[program.algorithm](program.series.name)
+    _, locals_, input_ops, commit, _ = INPUT_RULES[program.algorithm](program)
+    descent: tuple = (Call("descent", ("x_o", "x_meas", "x_ref", "d")),)
+    if limited(program) and program.limits[2]:
+        descent = anti_windup_descent(program, "x_o", "x_meas", "x_ref", "d")
+        locals_ += (Var("z", NU), Var("v", NU), Var("dv", NU))
+    locals_ += limit_locals(program)
     body = (
+        *load_limits(program),
         # M is evaluated at the previous measurement x_o (the current one on the first call).
         Choose("x_o", Flag("c.started"), "c.x_prev", "x_meas"),
-        Call("descent", ("x_o", "x_meas", "x_ref", "d")),
+        *descent,
         # lam <- lam + mu M(x_o) Q_f (x_f - x_ref), the sign corrected.
         Axpy("lam_new", "c.lam", "c.step_size", "d"),
         *input_ops,
@@ -113,10 +201,13 @@ def controller_step(program: ir.Program) -> Procedure:
 
 
 def controller_input_at(program: ir.Program) -> Procedure:
-    ops = INPUT_RULES[program.algorithm](program.series.name)[4]
+    ops = INPUT_RULES[program.algorithm](program)[4]
+    locals_ = ()
+    if limited(program) and program.algorithm == "series":
+        locals_ = limit_locals(program) + (Var("u_free", NU),)
     return Procedure(
         "controller_input_at", "u(t) for t in [0, Ts] after the last step.",
-        (Arg(Var("t", ())), Arg(Var("u", NU), "out")), (),
+        (Arg(Var("t", ())), Arg(Var("u", NU), "out")), locals_,
         (If(Not(Flag("c.started")), (Return(-1),)), *ops, Return(0)), state="read",
         codes=((-1, "no step has been taken yet"),))
 

@@ -124,6 +124,76 @@ def _solve(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, int]:
     return x, 0 if np.all(np.isfinite(x)) else 1
 
 
+def project_box(W: np.ndarray, c: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """argmin over lo <= v <= hi of (v - c)^T W (v - c) by the primal active-set method of
+    `ir.ProjectBox`, in the order the printers use (scalar loops, left to right)."""
+    n = c.size
+    W = np.asarray(W, dtype=float).reshape(n, n)
+    u = np.zeros(n)
+    s = [0] * n  # 0 free, -1 at lo, +1 at hi (the working set)
+    for i in range(n):
+        if c[i] <= lo[i]:
+            u[i], s[i] = lo[i], -1
+        elif c[i] >= hi[i]:
+            u[i], s[i] = hi[i], 1
+        else:
+            u[i] = c[i]
+    for _ in range(4 * n + 4):
+        A, rhs = np.zeros((n, n)), np.zeros(n)
+        for i in range(n):
+            if s[i] == 0:
+                acc = 0.0
+                for j in range(n):
+                    acc += W[i, j] * (u[j] - c[j])
+                rhs[i] = -acc
+                for j in range(n):
+                    if s[j] == 0:
+                        A[i, j] = W[i, j]
+            else:
+                A[i, i] = 1.0
+        p, st = _solve(A, rhs)
+        if st:
+            break
+        alpha, bl, side = 1.0, -1, 0
+        for i in range(n):
+            if s[i] == 0:
+                if p[i] < 0.0 and u[i] + p[i] < lo[i]:
+                    a = (lo[i] - u[i]) / p[i]
+                    if a < alpha:
+                        alpha, bl, side = a, i, -1
+                elif p[i] > 0.0 and u[i] + p[i] > hi[i]:
+                    a = (hi[i] - u[i]) / p[i]
+                    if a < alpha:
+                        alpha, bl, side = a, i, 1
+        for i in range(n):
+            if s[i] == 0:
+                u[i] = u[i] + alpha * p[i]
+        if bl >= 0:
+            u[bl] = lo[bl] if side < 0 else hi[bl]
+            s[bl] = side
+            continue
+        worst, wi = 0.0, -1
+        for i in range(n):
+            if s[i] != 0:
+                acc = 0.0
+                for j in range(n):
+                    acc += W[i, j] * (u[j] - c[j])
+                viol = -acc if s[i] < 0 else acc
+                if viol > worst:
+                    worst, wi = viol, i
+        if wi < 0:
+            break
+        s[wi] = 0
+    return np.minimum(np.maximum(u, lo), hi)
+
+
+def freeze(z: np.ndarray, value: np.ndarray, change: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """`ir.Freeze`: z with the entries that would push a saturated input further out zeroed."""
+    out = np.array(z, dtype=float)
+    out[((value >= hi) & (change > 0.0)) | ((value <= lo) & (change < 0.0))] = 0.0
+    return out
+
+
 def run_procedure(program: ir.Program, proc: ir.Procedure | str, state: dict | None = None,
                   **args) -> tuple[int, dict]:
     """Execute a procedure. `state` (a dict of the controller's fields, numpy arrays and
@@ -219,6 +289,10 @@ def run_procedure(program: ir.Program, proc: ir.Procedure | str, state: dict | N
                 env[op.dst] = get(op.a) if cond(op.cond) else get(op.b)
             elif isinstance(op, ir.Clamp):
                 put(op.dst, np.minimum(np.maximum(get(op.dst), get(op.lo)), get(op.hi)))
+            elif isinstance(op, ir.ProjectBox):
+                put(op.dst, project_box(get(op.weight), get(op.src), get(op.lo), get(op.hi)))
+            elif isinstance(op, ir.Freeze):
+                put(op.dst, freeze(get(op.dst), get(op.value), get(op.change), get(op.lo), get(op.hi)))
             elif isinstance(op, ir.Solve):
                 x, st = _solve(get(op.A), get(op.b))
                 put(op.x, x)

@@ -314,6 +314,38 @@ class Clamp:
 
 
 @dataclass(frozen=True)
+class ProjectBox:
+    """dst = argmin over lo <= v <= hi of (v - src)^T W (v - src), W (n, n) symmetric
+    positive definite (``weight``, row-major): the minimiser of the Hamiltonian over the
+    input box when src is the unconstrained u* and W = R (H is quadratic in u with Hessian
+    R, so H(u) - H(u*) = 1/2 (u - u*)^T R (u - u*)). Exact, by a primal active-set method:
+    start from the clamp of src with the clamped entries in the working set; each
+    iteration solves the equality-constrained problem on the free entries (Gaussian
+    elimination, as `Solve`), steps to it or to the first bound in the way (which joins the
+    working set), and at a subspace minimiser releases the bound whose multiplier has the
+    wrong sign (the largest violation), stopping when none has. The iterate is feasible
+    throughout; at most 4 n + 4 iterations (then the last feasible iterate); a final clamp
+    keeps rounding inside the box. dst must not be src."""
+    dst: str
+    src: str
+    weight: str
+    lo: str
+    hi: str
+
+
+@dataclass(frozen=True)
+class Freeze:
+    """Conditional integration (anti-windup): dst[i] = 0 wherever value[i] >= hi[i] and
+    change[i] > 0, or value[i] <= lo[i] and change[i] < 0, i.e. where an update would push
+    an input already at or beyond a bound further out. All five of one size."""
+    dst: str
+    value: str
+    change: str
+    lo: str
+    hi: str
+
+
+@dataclass(frozen=True)
 class Solve:
     """x = A^-1 b for a small dense (n, n) A (Gaussian elimination, partial pivoting, on
     copies: A and b are unchanged); ``status`` (int local) is set to 0, or 1 when a pivot
@@ -350,7 +382,8 @@ class Return:
     code: int
 
 
-Op = Union[Call, Axpy, Copy, Fill, Horner, Dot, Assign, Choose, Clamp, Solve, If, Loop, Break, Return]
+Op = Union[Call, Axpy, Copy, Fill, Horner, Dot, Assign, Choose, Clamp, ProjectBox, Freeze, Solve, If, Loop,
+           Break, Return]
 
 
 @dataclass(frozen=True)
@@ -390,6 +423,9 @@ class Program:
     x_bar: tuple[float, ...] = field(default=())
     state: tuple[Field, ...] = field(default=())
     procedures: tuple[Procedure, ...] = field(default=())
+    # the input box (u_min, u_max, anti_windup) of the spec's constraints (+-inf: no
+    # bound), () without one; the procedures read it through the kernel `limits`
+    limits: tuple = field(default=())
 
     @property
     def nx(self) -> int:
@@ -639,6 +675,17 @@ def verify_procedure(program: "Program", proc: Procedure) -> None:
                 written(op.dst)
                 if not size(op.lo) == size(op.hi) == size(op.dst):
                     raise ValueError(f"{where}: Clamp size mismatch")
+            elif isinstance(op, ProjectBox):
+                written(op.dst)
+                n = size(op.dst)
+                if not size(op.src) == size(op.lo) == size(op.hi) == n or size(op.weight) != n * n:
+                    raise ValueError(f"{where}: ProjectBox shapes")
+                if op.src == op.dst:
+                    raise ValueError(f"{where}: ProjectBox dst must not be src")
+            elif isinstance(op, Freeze):
+                written(op.dst)
+                if not size(op.value) == size(op.change) == size(op.lo) == size(op.hi) == size(op.dst):
+                    raise ValueError(f"{where}: Freeze size mismatch")
             elif isinstance(op, Solve):
                 written(op.x)
                 written(op.status)

@@ -66,6 +66,15 @@ class ValidationSettings:
 
 
 @dataclass(frozen=True)
+class InputLimits:
+    """The box u_min <= u <= u_max of spec section `constraints:` (+-inf: no bound), and
+    whether lam stops integrating along a saturated input (conditional integration)."""
+    u_min: tuple[float, ...]
+    u_max: tuple[float, ...]
+    anti_windup: bool = True
+
+
+@dataclass(frozen=True)
 class Model:
     """A spec after validation. Matrices are SymPy ImmutableMatrix with exact numbers."""
     name: str
@@ -90,6 +99,7 @@ class Model:
     # {'F': [...], 'G': [[...]]} or {'f': [...]}, with parameters as {'name': value}.
     dynamics_ast: Any = field(default=None, compare=False, repr=False)
     origins: tuple[tuple[tuple, Origin], ...] = field(default=(), compare=False, repr=False)
+    limits: InputLimits | None = None  # spec section constraints:, None without one
 
     @property
     def nx(self) -> int:

@@ -22,8 +22,8 @@ import yaml
 
 from . import expr
 from .errors import SpecError
-from .model import (ALGORITHMS, VALIDATION_CHECKS, ControllerSettings, Model, Origin, ValidationSettings,
-                    input_symbols, state_symbols)
+from .model import (ALGORITHMS, VALIDATION_CHECKS, ControllerSettings, InputLimits, Model, Origin,
+                    ValidationSettings, input_symbols, state_symbols)
 
 MAX_FILE_BYTES = 1_000_000
 MAX_STATES = 64
@@ -37,7 +37,7 @@ MAX_SAMPLES = 100_000
 MAX_NMPC_HORIZON = 1000
 
 TOP_KEYS = ("name", "description", "states", "inputs", "parameters", "dynamics", "cost",
-            "expansion", "series", "controller", "validation")
+            "expansion", "series", "controller", "validation", "constraints")
 SECTION_KEYS = {
     "dynamics": ("F", "G", "f"),
     "cost": ("Q", "R", "Q_f"),
@@ -46,6 +46,7 @@ SECTION_KEYS = {
     "controller": ("sample_time", "step_size", "tolerance", "max_iterations", "algorithm"),
     "validation": ("radius", "samples", "seed", "duration", "reference", "tolerances",
                    "nmpc_horizon"),
+    "constraints": ("u_min", "u_max", "anti_windup"),
 }
 REQUIRED_TOP = ("name", "states", "inputs", "dynamics", "cost", "expansion", "series",
                 "controller")
@@ -606,13 +607,58 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
     controller = ControllerSettings(ts, mu, eps, iters, algorithm)
 
     validation = _validation(ctx, sections.get("validation", {}), n, params, params_ast)
+    limits = _constraints(ctx, sections["constraints"], inputs, params) if "constraints" in top else None
 
     return Model(
         name=name, description=description, source=filename, source_sha256=sha256,
         states=tuple(states), inputs=tuple(inputs),
         parameters=tuple(params_float.items()),
         F=F, G=G, Q=Q, R=R, Q_f=Q_f, taylor_order=N, x_bar=x_bar, series_order=M,
-        controller=controller, validation=validation, dynamics_ast=dyn_ast, origins=origins)
+        controller=controller, validation=validation, dynamics_ast=dyn_ast, origins=origins,
+        limits=limits)
+
+
+_INF_TEXT = {"inf": math.inf, "+inf": math.inf, "-inf": -math.inf}
+
+
+def _bound(ctx: _Ctx, node, key: str, params: dict, sign: float) -> float:
+    """One entry of u_min (sign -1) or u_max (+1): null, inf/-inf (or YAML .inf) for no
+    bound, else a constant expression of parameters."""
+    raw = ctx.scalar(node, key)
+    if raw is None:
+        return sign * math.inf
+    if isinstance(raw, float) and math.isinf(raw):
+        return raw
+    if isinstance(raw, str) and raw.strip().lower() in _INF_TEXT:
+        return _INF_TEXT[raw.strip().lower()]
+    return float(_constant(ctx, node, key, params)[0])
+
+
+def _constraints(ctx: _Ctx, sec: dict, inputs: list[str], params: dict) -> InputLimits:
+    """constraints: {u_min: [...], u_max: [...], anti_windup: true}: a box on the inputs,
+    one entry per input (null or +-inf: none); u_min < u_max entry by entry."""
+    m = len(inputs)
+    lo, hi = [-math.inf] * m, [math.inf] * m
+    nodes = {}
+    for k, sign, out in (("u_min", -1.0, lo), ("u_max", 1.0, hi)):
+        if k not in sec:
+            continue
+        items = ctx.sequence(sec[k][1], f"constraints.{k}", m, "bounds (one per input; null for none)")
+        for j, nd in enumerate(items):
+            out[j] = _bound(ctx, nd, f"constraints.{k}[{j}]", params, sign)
+            nodes[(k, j)] = nd
+    for j in range(m):
+        if not lo[j] < hi[j] or lo[j] == math.inf or hi[j] == -math.inf:
+            key = "u_max" if ("u_max", j) in nodes else "u_min"
+            raise ctx.error(f"constraints.{key}[{j}]", nodes[(key, j)],
+                            f"input {inputs[j]!r}: u_min = {lo[j]:g} must be below u_max = {hi[j]:g}")
+    anti_windup = True
+    if "anti_windup" in sec:
+        anti_windup = ctx.scalar(sec["anti_windup"][1], "constraints.anti_windup")
+        if not isinstance(anti_windup, bool):
+            raise ctx.error("constraints.anti_windup", sec["anti_windup"][1],
+                            f"anti_windup must be true or false, got {anti_windup!r}")
+    return InputLimits(tuple(lo), tuple(hi), anti_windup)
 
 
 def _validation(ctx: _Ctx, va: dict, n: int, params: dict, params_ast: dict):

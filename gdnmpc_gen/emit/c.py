@@ -257,11 +257,11 @@ class CProc(ProcPrinter):
         for name, v in self.aliases.items():
             lines.append(f"const {self.ctype(v.dtype)} *{name};")
         loops = [op for op in walk(proc.body) if isinstance(op, (ir.Axpy, ir.Fill, ir.Horner, ir.Dot, ir.Clamp,
-                                                                   ir.Solve))]
+                                                                   ir.Solve, ir.ProjectBox, ir.Freeze))]
         idx = ["i"] if loops else []
         if any(isinstance(op, ir.Horner) for op in loops):
             idx.append("k")
-        if any(isinstance(op, ir.Solve) for op in loops):
+        if any(isinstance(op, (ir.Solve, ir.ProjectBox)) for op in loops):
             idx += ["j", "l", "piv"]
         if idx:
             lines.append(f"int {', '.join(idx)};")
@@ -343,44 +343,129 @@ class CProc(ProcPrinter):
 
     def op_Solve(self, op, depth):
         """Gaussian elimination with partial pivoting on copies (as interp._solve)."""
-        n = self.size(op.x)
-        x, A, b, st, R = self.ref(op.x), self.ref(op.A), self.ref(op.b), self.ref(op.status), self.real
+        return ["{", *("    " + line for line in self._solve_lines(
+            self.size(op.x), self.ref(op.x), self.ref(op.A), self.ref(op.b), self.ref(op.status))), "}"]
+
+    def _solve_lines(self, n, x, A, b, st) -> list[str]:
+        """x = A^-1 b by Gaussian elimination with partial pivoting on a copy w of A; st = 0,
+        or 1 on a zero pivot or a non-finite result. Uses i, j, l, piv of the function."""
+        R = self.real
         zero = f"{self.P}_R(0.0)"
         return [
-            "{",
-            f"    {R} w[{n} * {n}], f, acc;",
-            f"    for (i = 0; i < {n} * {n}; ++i) {{", f"        w[i] = {A}[i];", "    }",
-            f"    for (i = 0; i < {n}; ++i) {{", f"        {x}[i] = {b}[i];", "    }",
-            f"    {st} = 0;",
-            f"    for (j = 0; j < {n} && {st} == 0; ++j) {{",
-            "        piv = j;",
-            f"        for (i = j + 1; i < {n}; ++i) {{",
-            f"            if ((w[i * {n} + j] < {zero} ? -w[i * {n} + j] : w[i * {n} + j]) >"
+            f"{R} w[{n} * {n}], f, acc;",
+            f"for (i = 0; i < {n} * {n}; ++i) {{", f"    w[i] = {A}[i];", "}",
+            f"for (i = 0; i < {n}; ++i) {{", f"    {x}[i] = {b}[i];", "}",
+            f"{st} = 0;",
+            f"for (j = 0; j < {n} && {st} == 0; ++j) {{",
+            "    piv = j;",
+            f"    for (i = j + 1; i < {n}; ++i) {{",
+            f"        if ((w[i * {n} + j] < {zero} ? -w[i * {n} + j] : w[i * {n} + j]) >"
             f" (w[piv * {n} + j] < {zero} ? -w[piv * {n} + j] : w[piv * {n} + j])) {{",
-            "                piv = i;", "            }", "        }",
-            f"        if (!(w[piv * {n} + j] < {zero} || w[piv * {n} + j] > {zero})"
+            "            piv = i;", "        }", "    }",
+            f"    if (!(w[piv * {n} + j] < {zero} || w[piv * {n} + j] > {zero})"
             f" || !isfinite(w[piv * {n} + j])) {{",
-            f"            {st} = 1;", "            break;", "        }",
-            "        if (piv != j) {",
-            f"            for (l = 0; l < {n}; ++l) {{",
-            f"                f = w[j * {n} + l];", f"                w[j * {n} + l] = w[piv * {n} + l];",
-            f"                w[piv * {n} + l] = f;", "            }",
-            f"            f = {x}[j];", f"            {x}[j] = {x}[piv];", f"            {x}[piv] = f;",
+            f"        {st} = 1;", "        break;", "    }",
+            "    if (piv != j) {",
+            f"        for (l = 0; l < {n}; ++l) {{",
+            f"            f = w[j * {n} + l];", f"            w[j * {n} + l] = w[piv * {n} + l];",
+            f"            w[piv * {n} + l] = f;", "        }",
+            f"        f = {x}[j];", f"        {x}[j] = {x}[piv];", f"        {x}[piv] = f;",
+            "    }",
+            f"    for (i = j + 1; i < {n}; ++i) {{",
+            f"        f = w[i * {n} + j] / w[j * {n} + j];",
+            f"        for (l = j; l < {n}; ++l) {{",
+            f"            w[i * {n} + l] -= f * w[j * {n} + l];", "        }",
+            f"        {x}[i] -= f * {x}[j];", "    }",
+            "}",
+            f"for (j = {n} - 1; j >= 0 && {st} == 0; --j) {{",
+            f"    acc = {x}[j];",
+            f"    for (l = j + 1; l < {n}; ++l) {{", f"        acc -= w[j * {n} + l] * {x}[l];", "    }",
+            f"    {x}[j] = acc / w[j * {n} + j];",
+            "}",
+            f"if ({st} == 0 && !{self.pr.p}_all_finite({x}, {n})) {{", f"    {st} = 1;", "}",
+        ]
+
+    def op_ProjectBox(self, op, depth):
+        """The primal active-set method of ir.ProjectBox, statement for statement as
+        interp.project_box (scalar loops, left to right)."""
+        n = self.size(op.dst)
+        u, c, W, lo, hi, R = (self.ref(op.dst), self.ref(op.src), self.ref(op.weight), self.ref(op.lo),
+                              self.ref(op.hi), self.real)
+        zero, one = f"{self.P}_R(0.0)", f"{self.P}_R(1.0)"
+        grad = [f"acc_ = {zero};",
+                f"for (j = 0; j < {n}; ++j) {{", f"    acc_ += {W}[i * {n} + j] * ({u}[j] - {c}[j]);", "}"]
+        body = [
+            f"{R} A_[{n} * {n}], rhs_[{n}], p_[{n}], acc_, alpha_, a_, worst_;",
+            f"int s_[{n}], it_, bl_, side_, wi_, st_;",
+            f"for (i = 0; i < {n}; ++i) {{",
+            f"    s_[i] = 0;",
+            f"    if ({c}[i] <= {lo}[i]) {{", f"        {u}[i] = {lo}[i];", "        s_[i] = -1;",
+            f"    }} else if ({c}[i] >= {hi}[i]) {{", f"        {u}[i] = {hi}[i];", "        s_[i] = 1;",
+            "    } else {", f"        {u}[i] = {c}[i];", "    }",
+            "}",
+            f"for (it_ = 0; it_ < 4 * {n} + 4; ++it_) {{",
+            f"    for (i = 0; i < {n}; ++i) {{",
+            f"        for (j = 0; j < {n}; ++j) {{", f"            A_[i * {n} + j] = {zero};", "        }",
+            f"        rhs_[i] = {zero};",
+            "        if (s_[i] == 0) {",
+            *("            " + g for g in grad),
+            "            rhs_[i] = -acc_;",
+            f"            for (j = 0; j < {n}; ++j) {{",
+            "                if (s_[j] == 0) {", f"                    A_[i * {n} + j] = {W}[i * {n} + j];",
+            "                }", "            }",
+            "        } else {", f"            A_[i * {n} + i] = {one};", "        }",
+            "    }",
+            "    {",
+            *("        " + line for line in self._solve_lines(n, "p_", "A_", "rhs_", "st_")),
+            "    }",
+            "    if (st_) {", "        break;", "    }",
+            f"    alpha_ = {one};", "    bl_ = -1;", "    side_ = 0;",
+            f"    for (i = 0; i < {n}; ++i) {{",
+            "        if (s_[i] == 0) {",
+            f"            if (p_[i] < {zero} && {u}[i] + p_[i] < {lo}[i]) {{",
+            f"                a_ = ({lo}[i] - {u}[i]) / p_[i];",
+            "                if (a_ < alpha_) {", "                    alpha_ = a_;", "                    bl_ = i;",
+            "                    side_ = -1;", "                }",
+            f"            }} else if (p_[i] > {zero} && {u}[i] + p_[i] > {hi}[i]) {{",
+            f"                a_ = ({hi}[i] - {u}[i]) / p_[i];",
+            "                if (a_ < alpha_) {", "                    alpha_ = a_;", "                    bl_ = i;",
+            "                    side_ = 1;", "                }",
+            "            }",
             "        }",
-            f"        for (i = j + 1; i < {n}; ++i) {{",
-            f"            f = w[i * {n} + j] / w[j * {n} + j];",
-            f"            for (l = j; l < {n}; ++l) {{",
-            f"                w[i * {n} + l] -= f * w[j * {n} + l];", "            }",
-            f"            {x}[i] -= f * {x}[j];", "        }",
             "    }",
-            f"    for (j = {n} - 1; j >= 0 && {st} == 0; --j) {{",
-            f"        acc = {x}[j];",
-            f"        for (l = j + 1; l < {n}; ++l) {{", f"            acc -= w[j * {n} + l] * {x}[l];", "        }",
-            f"        {x}[j] = acc / w[j * {n} + j];",
+            f"    for (i = 0; i < {n}; ++i) {{",
+            "        if (s_[i] == 0) {", f"            {u}[i] = {u}[i] + alpha_ * p_[i];", "        }",
             "    }",
-            f"    if ({st} == 0 && !{self.pr.p}_all_finite({x}, {n})) {{", f"        {st} = 1;", "    }",
+            "    if (bl_ >= 0) {",
+            f"        {u}[bl_] = side_ < 0 ? {lo}[bl_] : {hi}[bl_];",
+            "        s_[bl_] = side_;", "        continue;",
+            "    }",
+            f"    worst_ = {zero};", "    wi_ = -1;",
+            f"    for (i = 0; i < {n}; ++i) {{",
+            "        if (s_[i] != 0) {",
+            *("            " + g for g in grad),
+            "            if (s_[i] < 0) {", "                acc_ = -acc_;", "            }",
+            "            if (acc_ > worst_) {", "                worst_ = acc_;", "                wi_ = i;",
+            "            }",
+            "        }",
+            "    }",
+            "    if (wi_ < 0) {", "        break;", "    }",
+            "    s_[wi_] = 0;",
+            "}",
+            f"for (i = 0; i < {n}; ++i) {{",
+            f"    if ({u}[i] < {lo}[i]) {{", f"        {u}[i] = {lo}[i];",
+            f"    }} else if ({u}[i] > {hi}[i]) {{", f"        {u}[i] = {hi}[i];", "    }",
             "}",
         ]
+        return ["{", *("    " + line for line in body), "}"]
+
+    def op_Freeze(self, op, depth):
+        z, v, dv, lo, hi = (self.ref(op.dst), self.ref(op.value), self.ref(op.change), self.ref(op.lo),
+                            self.ref(op.hi))
+        zero = f"{self.P}_R(0.0)"
+        return self._for(self.n(op.dst), [
+            f"if (({v}[i] >= {hi}[i] && {dv}[i] > {zero}) || ({v}[i] <= {lo}[i] && {dv}[i] < {zero})) {{",
+            f"    {z}[i] = {zero};", "}"])
 
     def op_If(self, op, depth):
         out = _wrap("if (", self.cond(op.cond).split(" || "), " || ", ") {", 8)

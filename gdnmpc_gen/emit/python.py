@@ -27,6 +27,12 @@ class PyPrinter:
         items = [self.lit(v) for v in values]
         return "(" + ", ".join(items) + ("," if len(items) == 1 else "") + ")"
 
+    def bounds(self, values) -> str:
+        """A tuple of bounds, +-inf as float("inf")."""
+        items = [self.lit(v) if abs(v) != float("inf") else ('-float("inf")' if v < 0 else 'float("inf")')
+                 for v in values]
+        return "(" + ", ".join(items) + ("," if len(items) == 1 else "") + ")"
+
     @staticmethod
     def strings(values) -> str:
         items = [repr(str(v)) for v in values]
@@ -225,6 +231,13 @@ class PyProc(ProcPrinter):
     def op_Clamp(self, op, depth):
         return [f"{op.dst} = np.minimum(np.maximum({op.dst}, {op.lo}), {op.hi})"]
 
+    def op_ProjectBox(self, op, depth):
+        return [f"{op.dst} = _project_box({op.weight}, {op.src}, {op.lo}, {op.hi})"]
+
+    def op_Freeze(self, op, depth):
+        return [f"{op.dst} = np.where((({op.value} >= {op.hi}) & ({op.change} > 0.0)) | "
+                f"(({op.value} <= {op.lo}) & ({op.change} < 0.0)), 0.0, {op.dst})"]
+
     def op_Solve(self, op, depth):
         return [f"{op.x}, {op.status} = _solve({op.A}, {op.b})"]
 
@@ -249,13 +262,81 @@ class PyProc(ProcPrinter):
         return [f"return {', '.join([str(op.code)] + self.outs)}"]
 
 
+PROJECT_BOX = '''def _project_box(W, c, lo, hi):
+    """argmin over lo <= v <= hi of (v - c)^T W (v - c): the primal active-set method of
+    the IR's ProjectBox (exact; feasible throughout; at most 4 n + 4 iterations)."""
+    n = c.size
+    W = np.asarray(W, dtype=np.float64).reshape(n, n)
+    u = np.zeros(n)
+    s = [0] * n
+    for i in range(n):
+        if c[i] <= lo[i]:
+            u[i], s[i] = lo[i], -1
+        elif c[i] >= hi[i]:
+            u[i], s[i] = hi[i], 1
+        else:
+            u[i] = c[i]
+    for _ in range(4 * n + 4):
+        A, rhs = np.zeros((n, n)), np.zeros(n)
+        for i in range(n):
+            if s[i] == 0:
+                acc = 0.0
+                for j in range(n):
+                    acc += W[i, j] * (u[j] - c[j])
+                rhs[i] = -acc
+                for j in range(n):
+                    if s[j] == 0:
+                        A[i, j] = W[i, j]
+            else:
+                A[i, i] = 1.0
+        p, st = _solve(A, rhs)
+        if st:
+            break
+        alpha, bl, side = 1.0, -1, 0
+        for i in range(n):
+            if s[i] == 0:
+                if p[i] < 0.0 and u[i] + p[i] < lo[i]:
+                    a = (lo[i] - u[i]) / p[i]
+                    if a < alpha:
+                        alpha, bl, side = a, i, -1
+                elif p[i] > 0.0 and u[i] + p[i] > hi[i]:
+                    a = (hi[i] - u[i]) / p[i]
+                    if a < alpha:
+                        alpha, bl, side = a, i, 1
+        for i in range(n):
+            if s[i] == 0:
+                u[i] = u[i] + alpha * p[i]
+        if bl >= 0:
+            u[bl] = lo[bl] if side < 0 else hi[bl]
+            s[bl] = side
+            continue
+        worst, wi = 0.0, -1
+        for i in range(n):
+            if s[i] != 0:
+                acc = 0.0
+                for j in range(n):
+                    acc += W[i, j] * (u[j] - c[j])
+                viol = -acc if s[i] < 0 else acc
+                if viol > worst:
+                    worst, wi = viol, i
+        if wi < 0:
+            break
+        s[wi] = 0
+    return np.minimum(np.maximum(u, lo), hi)
+
+'''
+
+
 def context(program: ir.Program) -> dict:
     pr = PyPrinter(program)
+    ops = [op for p in program.procedures for op in walk(p.body)]
+    box = any(isinstance(op, ir.ProjectBox) for op in ops)
     return dict(program=program, pr=pr, header=header_lines(program),
                 kernels=[k for k in program.kernels if isinstance(k, ir.Kernel)],
                 series_kernels=called_series(program),
-                procedures=pr.procedures(), needs_solve=any(
-                    isinstance(op, ir.Solve) for p in program.procedures for op in walk(p.body)),
+                procedures=pr.procedures(), needs_solve=box or any(isinstance(op, ir.Solve) for op in ops),
+                helpers=PROJECT_BOX if box else "",
+                limits=program.limits,
                 x_bar=tuple(program.x_bar) if program.x_bar else (0.0,) * program.nx)
 
 
