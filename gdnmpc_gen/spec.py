@@ -22,8 +22,8 @@ import yaml
 
 from . import expr
 from .errors import SpecError
-from .model import (ALGORITHMS, VALIDATION_CHECKS, ControllerSettings, InputLimits, Model, Origin,
-                    ValidationSettings, input_symbols, state_symbols)
+from .model import (ALGORITHMS, CONTROLLER_SETTINGS, VALIDATION_CHECKS, ControllerSettings, InputLimits, Model,
+                    Origin, ValidationSettings, input_symbols, state_symbols)
 
 MAX_FILE_BYTES = 1_000_000
 MAX_STATES = 64
@@ -43,7 +43,7 @@ SECTION_KEYS = {
     "cost": ("Q", "R", "Q_f"),
     "expansion": ("order", "point"),
     "series": ("order",),
-    "controller": ("sample_time", "step_size", "tolerance", "max_iterations", "algorithm"),
+    "controller": tuple(s.key for s in CONTROLLER_SETTINGS),
     "validation": ("radius", "samples", "seed", "duration", "reference", "tolerances",
                    "nmpc_horizon"),
     "constraints": ("u_min", "u_max", "anti_windup"),
@@ -284,8 +284,15 @@ def _integer(ctx, node, key, lo: int, hi: int, what: str) -> int:
 
 # --- matrices -----------------------------------------------------------------------
 
-def _weight(ctx: _Ctx, node, key: str, size: int, params: dict, label: str) -> sp.ImmutableMatrix:
-    """list of `size` numbers = diagonal; `size` lists of `size` numbers = full."""
+def _weight(ctx: _Ctx, node, key: str, size: int, params: dict, label: str,
+            sym: dict | None = None) -> sp.ImmutableMatrix:
+    """list of `size` numbers = diagonal; `size` lists of `size` numbers = full. With `sym`
+    (parameters, runtime ones as symbols) the entries are expressions of those symbols,
+    each checked to be a finite number at the spec's values first."""
+    def entry(it, k):
+        value = _constant(ctx, it, k, params)[0]
+        return value if sym is None else _sympy(ctx, _ast(ctx, it, k), sym, k, it, _text(ctx, it, k))
+
     ctx.check_tag(node, key)
     if not isinstance(node, yaml.SequenceNode):
         raise ctx.error(key, node, f"{label} must be a list of {size} numbers (diagonal) "
@@ -295,13 +302,12 @@ def _weight(ctx: _Ctx, node, key: str, size: int, params: dict, label: str) -> s
         raise ctx.error(key, node, f"{label} must have {size} entries (diagonal) or {size} "
                         f"rows, got {len(items)}")
     if all(isinstance(it, yaml.ScalarNode) for it in items):
-        diag = [_constant(ctx, it, f"{key}[{i}]", params)[0] for i, it in enumerate(items)]
+        diag = [entry(it, f"{key}[{i}]") for i, it in enumerate(items)]
         return sp.ImmutableMatrix(sp.diag(*diag))
     rows = []
     for i, row in enumerate(items):
         cells = ctx.sequence(row, f"{key}[{i}]", size, "numbers")
-        rows.append([_constant(ctx, c, f"{key}[{i}][{j}]", params)[0]
-                     for j, c in enumerate(cells)])
+        rows.append([entry(c, f"{key}[{i}][{j}]") for j, c in enumerate(cells)])
     return sp.ImmutableMatrix(rows)
 
 
@@ -514,6 +520,7 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
     params_float: dict[str, float] = {}
     params_ast: dict[str, tuple] = {}
     pnodes: dict[str, Any] = {}
+    runtime_names: list[str] = []
     if "parameters" in top and not (isinstance(top["parameters"][1], yaml.ScalarNode)
                                     and ctx.scalar(top["parameters"][1], "parameters") is None):
         pmap = ctx.mapping(top["parameters"][1], "parameters", None)
@@ -523,6 +530,19 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
             if pname == TIME_NAME:
                 raise ctx.error(key, pk, "parameter name 't' is reserved for the time "
                                 "variable of validation.reference")
+            runtime = False
+            if isinstance(pv, yaml.MappingNode):
+                pm = ctx.mapping(pv, key, ("value", "runtime"))
+                if "value" not in pm:
+                    raise ctx.error(key, pv, f"parameter {pname!r}: a mapping needs 'value' "
+                                    "(and optionally 'runtime: true')")
+                if "runtime" in pm:
+                    runtime = ctx.scalar(pm["runtime"][1], f"{key}.runtime")
+                    if not isinstance(runtime, bool):
+                        raise ctx.error(f"{key}.runtime", pm["runtime"][1],
+                                        f"runtime must be true or false, got {runtime!r}")
+                pv = pm["value"][1]
+                key = f"{key}.value"
             raw = ctx.scalar(pv, key)
             if isinstance(raw, bool) or raw is None or (
                     not isinstance(raw, (int, float, str))):
@@ -538,6 +558,8 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
             value, _ = _constant(ctx, pv, key, {})
             params[pname], params_float[pname], params_ast[pname] = value, float(value), ast
             pnodes[pname] = pk
+            if runtime:
+                runtime_names.append(pname)
     seen: dict[str, str] = {}
     for kind, names_, nodes_ in (("states", states, snodes), ("inputs", inputs, inodes),
                                  ("parameters", list(params), [pnodes[p] for p in params])):
@@ -548,7 +570,13 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
                                 f"{seen[nm]}")
             seen[nm] = kind if kind == "parameters" else f"{kind}[{i}]"
 
-    F, G, dyn_ast, origins = _dynamics(ctx, top, states, inputs, params, params_float)
+    # Runtime parameters stay symbols p0, p1, ... in F, G, Q, R, Q_f (spec order); every
+    # check below is made at their spec values, and every other key sees only those values.
+    runtime = tuple((nm, sp.Symbol(f"p{i}", real=True), params_float[nm])
+                    for i, nm in enumerate(runtime_names))
+    params_sym = dict(params)
+    params_sym.update({nm: sym for nm, sym, _ in runtime})
+    F, G, dyn_ast, origins = _dynamics(ctx, top, states, inputs, params_sym, params_float)
 
     # cost
     cost = sections["cost"]
@@ -559,9 +587,14 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
     _definiteness(ctx, Q, "cost.Q", cost["Q"][1], "Q", strict=False)
     R = _weight(ctx, cost["R"][1], "cost.R", m, params, "R")
     _definiteness(ctx, R, "cost.R", cost["R"][1], "R", strict=True)
+    if runtime:
+        Q = _weight(ctx, cost["Q"][1], "cost.Q", n, params, "Q", params_sym)
+        R = _weight(ctx, cost["R"][1], "cost.R", m, params, "R", params_sym)
     if "Q_f" in cost:
         Q_f = _weight(ctx, cost["Q_f"][1], "cost.Q_f", n, params, "Q_f")
         _definiteness(ctx, Q_f, "cost.Q_f", cost["Q_f"][1], "Q_f", strict=False)
+        if runtime:
+            Q_f = _weight(ctx, cost["Q_f"][1], "cost.Q_f", n, params, "Q_f", params_sym)
     else:
         Q_f = sp.ImmutableMatrix(sp.eye(n))
 
@@ -584,30 +617,31 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
                         "missing required key 'series.order' (M, the power-series terms)")
     M = _integer(ctx, se["order"][1], "series.order", 1, MAX_SERIES_ORDER, "series.order (M)")
 
-    # controller
+    # controller: every key of model.CONTROLLER_SETTINGS, read by its kind
     co = sections["controller"]
-    for k in ("sample_time", "step_size"):
-        if k not in co:
-            raise ctx.error(f"controller.{k}", top["controller"][0],
-                            f"missing required key 'controller.{k}'")
-    ts = _positive_float(ctx, co["sample_time"][1], "controller.sample_time", params)
-    mu = _positive_float(ctx, co["step_size"][1], "controller.step_size", params)
-    eps = (_positive_float(ctx, co["tolerance"][1], "controller.tolerance", params)
-           if "tolerance" in co else 1e-3)
-    iters = (_integer(ctx, co["max_iterations"][1], "controller.max_iterations", 1,
-                      MAX_ITERATIONS_CAP, "max_iterations")
-             if "max_iterations" in co else 100000)
-    algorithm = "simplified"
-    if "algorithm" in co:
-        algorithm = ctx.scalar(co["algorithm"][1], "controller.algorithm")
-        if algorithm not in ALGORITHMS:
-            raise ctx.error("controller.algorithm", co["algorithm"][1],
-                            f"algorithm must be one of {', '.join(ALGORITHMS)}, got "
-                            f"{algorithm!r}")
-    controller = ControllerSettings(ts, mu, eps, iters, algorithm)
+    values = {}
+    for st in CONTROLLER_SETTINGS:
+        key = f"controller.{st.key}"
+        if st.key not in co:
+            if st.default is None:
+                raise ctx.error(key, top["controller"][0], f"missing required key '{key}'")
+            values[st.key] = st.default
+            continue
+        node = co[st.key][1]
+        if st.kind == "positive":
+            values[st.key] = _positive_float(ctx, node, key, params)
+        elif st.kind == "int":
+            values[st.key] = _integer(ctx, node, key, st.lo, st.hi, st.key)
+        else:
+            v = ctx.scalar(node, key)
+            if v not in st.choices:
+                raise ctx.error(key, node, f"{st.key} must be one of {', '.join(st.choices)}, got {v!r}")
+            values[st.key] = v
+    controller = ControllerSettings(**values)
 
     validation = _validation(ctx, sections.get("validation", {}), n, params, params_ast)
-    limits = _constraints(ctx, sections["constraints"], inputs, params) if "constraints" in top else None
+    limits = (_constraints(ctx, sections["constraints"], inputs, params, params_sym)
+              if "constraints" in top else None)
 
     return Model(
         name=name, description=description, source=filename, source_sha256=sha256,
@@ -615,37 +649,41 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
         parameters=tuple(params_float.items()),
         F=F, G=G, Q=Q, R=R, Q_f=Q_f, taylor_order=N, x_bar=x_bar, series_order=M,
         controller=controller, validation=validation, dynamics_ast=dyn_ast, origins=origins,
-        limits=limits)
+        runtime=runtime, limits=limits)
 
 
 _INF_TEXT = {"inf": math.inf, "+inf": math.inf, "-inf": -math.inf}
 
 
-def _bound(ctx: _Ctx, node, key: str, params: dict, sign: float) -> float:
-    """One entry of u_min (sign -1) or u_max (+1): null, inf/-inf (or YAML .inf) for no
-    bound, else a constant expression of parameters."""
+def _bound(ctx: _Ctx, node, key: str, params: dict, params_sym: dict, sign: float):
+    """One entry of u_min (sign -1) or u_max (+1) -> (value at the spec's parameter values,
+    expression in the runtime-parameter symbols or None): null, inf/-inf (or YAML .inf)
+    for no bound, else a constant expression of parameters (runtime ones included)."""
     raw = ctx.scalar(node, key)
     if raw is None:
-        return sign * math.inf
+        return sign * math.inf, None
     if isinstance(raw, float) and math.isinf(raw):
-        return raw
+        return raw, None
     if isinstance(raw, str) and raw.strip().lower() in _INF_TEXT:
-        return _INF_TEXT[raw.strip().lower()]
-    return float(_constant(ctx, node, key, params)[0])
+        return _INF_TEXT[raw.strip().lower()], None
+    value = float(_constant(ctx, node, key, params)[0])
+    return value, _sympy(ctx, _ast(ctx, node, key), params_sym, key, node, _text(ctx, node, key))
 
 
-def _constraints(ctx: _Ctx, sec: dict, inputs: list[str], params: dict) -> InputLimits:
+def _constraints(ctx: _Ctx, sec: dict, inputs: list[str], params: dict, params_sym: dict) -> InputLimits:
     """constraints: {u_min: [...], u_max: [...], anti_windup: true}: a box on the inputs,
-    one entry per input (null or +-inf: none); u_min < u_max entry by entry."""
+    one entry per input (null or +-inf: none); u_min < u_max entry by entry (at the
+    spec's values of runtime parameters)."""
     m = len(inputs)
     lo, hi = [-math.inf] * m, [math.inf] * m
+    exprs = {"u_min": [None] * m, "u_max": [None] * m}
     nodes = {}
     for k, sign, out in (("u_min", -1.0, lo), ("u_max", 1.0, hi)):
         if k not in sec:
             continue
         items = ctx.sequence(sec[k][1], f"constraints.{k}", m, "bounds (one per input; null for none)")
         for j, nd in enumerate(items):
-            out[j] = _bound(ctx, nd, f"constraints.{k}[{j}]", params, sign)
+            out[j], exprs[k][j] = _bound(ctx, nd, f"constraints.{k}[{j}]", params, params_sym, sign)
             nodes[(k, j)] = nd
     for j in range(m):
         if not lo[j] < hi[j] or lo[j] == math.inf or hi[j] == -math.inf:
@@ -658,7 +696,7 @@ def _constraints(ctx: _Ctx, sec: dict, inputs: list[str], params: dict) -> Input
         if not isinstance(anti_windup, bool):
             raise ctx.error("constraints.anti_windup", sec["anti_windup"][1],
                             f"anti_windup must be true or false, got {anti_windup!r}")
-    return InputLimits(tuple(lo), tuple(hi), anti_windup)
+    return InputLimits(tuple(lo), tuple(hi), anti_windup, tuple(exprs["u_min"]), tuple(exprs["u_max"]))
 
 
 def _validation(ctx: _Ctx, va: dict, n: int, params: dict, params_ast: dict):

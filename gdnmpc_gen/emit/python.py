@@ -10,7 +10,8 @@ from __future__ import annotations
 
 from .. import ir
 from ..errors import EmitError
-from . import Target, called_series, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
+from . import Target, called_series, series_scaling, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
+from .c import theta0
 from .proc import ProcPrinter, walk
 
 
@@ -32,6 +33,14 @@ class PyPrinter:
         items = [self.lit(v) if abs(v) != float("inf") else ('-float("inf")' if v < 0 else 'float("inf")')
                  for v in values]
         return "(" + ", ".join(items) + ("," if len(items) == 1 else "") + ")"
+
+    def value(self, v) -> str:
+        """A setting as a Python literal."""
+        if isinstance(v, str):
+            return repr(v).replace("'", '"')
+        if isinstance(v, int) and not isinstance(v, bool):
+            return str(v)
+        return self.lit(v)
 
     @staticmethod
     def strings(values) -> str:
@@ -58,6 +67,8 @@ class PyPrinter:
                 lines.append(f"t{s.dst} = {lin_expr(s, self._op, self.lit)}")
             elif isinstance(s, ir.Mul):
                 lines.append(f"t{s.dst} = {self._op(s.a)} * {self._op(s.b)}")
+            elif isinstance(s, ir.Div):
+                lines.append(f"t{s.dst} = _div({self._op(s.a)}, {self._op(s.b)})")
             elif isinstance(s, ir.Store):
                 lines.append(f"_{s.arg}[{s.index}] = {self._op(s.src)}")
             else:
@@ -71,6 +82,8 @@ class PyPrinter:
         arrays = k.operands()
         if isinstance(op, ir.Elem) and op.arg in arrays:
             return f"{arrays[op.arg][0]}[{idx}, {op.index}]"
+        if isinstance(op, ir.Elem) and op.arg in {t.name for t in k.scalars()}:
+            return f"({op.arg}[{op.index}] if {idx} == 0 else 0.0)"
         raise EmitError(f"series kernel: operand {op} (constants belong in Lin.const, "
                         "operands are the declared series)")
 
@@ -83,6 +96,9 @@ class PyPrinter:
                 if s.const != 0.0:
                     const = f"({self.lit(s.const)} if k == 0 else 0.0)"
                 lines.append(f"s[{s.dst}, k] = {lin_expr(s, lambda o: self._sop(k, o, 'k'), self.lit, const)}")
+            elif isinstance(s, ir.Mul) and series_scaling(k, s):
+                c, other = series_scaling(k, s)
+                lines.append(f"s[{s.dst}, k] = {c.arg}[{c.index}] * {self._sop(k, other, 'k')}")
             elif isinstance(s, ir.Mul):
                 lines.append(f"s[{s.dst}, k] = np.dot({self._sop(k, s.a, ':k + 1')}, {self._sop(k, s.b, 'k::-1')})")
             elif isinstance(s, ir.Rate):
@@ -127,7 +143,8 @@ class PyProc(ProcPrinter):
         self.outs = [a.var.name for a in proc.args if a.intent == "out"]
 
     def dim(self, d) -> str:
-        return str(d) if isinstance(d, int) else {"NX": "NX", "NU": "NU", "M1": "_M1"}[d]
+        return str(d) if isinstance(d, int) else {"NX": "NX", "NU": "NU", "M1": "_M1", "NP": "NP",
+                                                  "NTH": "_NTHETA"}[d]
 
     def shape(self, name: str) -> str:
         dims = [self.dim(d) for d in self.var(name).shape]
@@ -209,7 +226,12 @@ class PyProc(ProcPrinter):
         return [f"{op.dst} = np.array({op.src}, dtype=np.float64)"]
 
     def op_Fill(self, op, depth):
+        if op.values:
+            return [f"{op.dst} = np.array({self.pr.floats(op.values)})"]
         return [f"{op.dst} = np.full({self.shape(op.dst)}, {self.pr.lit(op.value)})"]
+
+    def op_SPD(self, op, depth):
+        return [f"{op.status} = _spd({op.A})"]
 
     def op_Horner(self, op, depth):
         coef = op.coef + (" / _K1" if op.mean else "")
@@ -337,7 +359,9 @@ def context(program: ir.Program) -> dict:
                 procedures=pr.procedures(), needs_solve=box or any(isinstance(op, ir.Solve) for op in ops),
                 helpers=PROJECT_BOX if box else "",
                 limits=program.limits,
-                x_bar=tuple(program.x_bar) if program.x_bar else (0.0,) * program.nx)
+                x_bar=tuple(program.x_bar) if program.x_bar else (0.0,) * program.nx,
+                pk=", parameters=None" if program.parameters else "",
+                th=", _theta(parameters)" if program.parameters else "", theta0=theta0(program))
 
 
 TARGET = Target("python", context, (("python/module.py.j2", "python/{name}.py"),))
