@@ -33,8 +33,6 @@ from .ir import (SPD, Arg, Assign, Axpy, Break, Call, Choose, Clamp, Const, Copy
 
 NX, NU, M1 = ("NX",), ("NU",), ("M1", "NU")
 
-ALGORITHMS = ("simplified", "series")
-
 # Fields every controller has, in struct order; an algorithm appends its own after `u`.
 BASE_STATE = (
     Field(Var("lam", NX, doc="costate, updated by every step")),
@@ -154,7 +152,14 @@ def _series_input(program: ir.Program):
     return fields, locals_, ops, (Copy("c.coef", "coef"),), at
 
 
+#: algorithm -> its input rule, returning (extra state fields, extra locals of the step,
+#: statements from lam_new to u_new, extra commits, input_at statements). Adding an
+#: algorithm: a rule here, its name in model.ALGORITHMS, a line in docs/spec-format.md.
 INPUT_RULES = {"simplified": _simplified_input, "series": _series_input}
+
+#: How the generated docs describe each algorithm: (the controller, input_at).
+DESCRIPTIONS = {"simplified": ("Algorithm 3: input held constant", "constant: the held input"),
+                "series": ("Algorithm 2: series input", "the series")}
 
 
 PARAMETER_STATE = (
@@ -219,8 +224,8 @@ def controller_step(program: ir.Program) -> Procedure:
         Return(0),
     )
     return Procedure(
-        "controller_step", "One sample: update lam from the measurement and this instant's "
-        "reference, and return the input to hold for the next Ts.",
+        "controller_step", f"One sample ({DESCRIPTIONS[program.algorithm][0]}): update lam from "
+        "the measurement and this instant's reference, and return the input to hold for the next Ts.",
         (Arg(Var("x_meas", NX)), Arg(Var("x_ref", NX)), Arg(Var("u", NU), "out")),
         (Var("d", NX), Var("lam_new", NX), Var("u_new", NU)) + locals_, body, state="write",
         codes=STEP_CODES)
@@ -232,7 +237,8 @@ def controller_input_at(program: ir.Program) -> Procedure:
     if limited(program) and program.algorithm == "series":
         locals_ = limit_locals(program) + (Var("u_free", NU),)
     return Procedure(
-        "controller_input_at", "u(t) for t in [0, Ts] after the last step.",
+        "controller_input_at", f"u(t) for t in [0, Ts] after the last step "
+        f"({DESCRIPTIONS[program.algorithm][1]}).",
         (Arg(Var("t", ())), Arg(Var("u", NU), "out")), locals_,
         (If(Not(Flag("c.started")), (Return(-1),)), *ops, Return(0)), state="read",
         codes=((-1, "no step has been taken yet"),))
@@ -241,15 +247,8 @@ def controller_input_at(program: ir.Program) -> Procedure:
 def offline_init(program: ir.Program) -> Procedure:
     """Algorithm 1 from lam_start (zeros if absent). 0 converged; 1 not converged (or
     diverged: the last finite iterate is returned); -1 bad input."""
-    theta: tuple = ()
-    extra: tuple = ()
-    if program.parameters:  # at the spec's values
-        theta = (Fill("pv", values=tuple(v for _, v in program.parameters)),
-                 call(program, "parameters", "pv", "theta", "r"))
-        extra = (Var("pv", ("NP",)), Var("theta", ("NTH",)), Var("r", ("NU", "NU")))
     body = (
         If(Or(Less("tolerance", Const(0.0)), Less("max_iterations", Const(0.0))), (Return(-1),)),
-        *theta,
         If(Present("lam_start"), (Copy("cur", "lam_start"),), (Fill("cur"),)),
         Assign("status", Const(1.0)),
         Assign("tol2", "tolerance", "tolerance"),
@@ -267,16 +266,19 @@ def offline_init(program: ir.Program) -> Procedure:
         If(Flag("status"), (Return(1),)),
         Return(0),
     )
+    # With runtime parameters it takes their coefficients theta (c->theta of a controller;
+    # the frame's offline_init_ex passes the spec's), without it is offline_init_ex itself.
+    theta_arg = (Arg(Var("theta", ("NTH",))),) if program.parameters else ()
     return Procedure(
-        "offline_init_ex", "Algorithm 1: gradient descent on the series map phi from lam_start (zeros "
+        "offline_init_theta" if program.parameters else "offline_init_ex", "Algorithm 1: gradient descent on the series map phi from lam_start (zeros "
         "if NULL), at most max_iterations updates; *iterations (if not NULL) the updates done. "
         "Where M(x0) is rank-deficient the part of lam in its null space keeps its start value.",
         (Arg(Var("x0", NX)), Arg(Var("x_target", NX)), Arg(Var("lam_start", NX), optional=True),
          Arg(Var("step_size", ())), Arg(Var("tolerance", ())), Arg(Var("max_iterations", (), "long")),
-         Arg(Var("lam", NX), "out"), Arg(Var("iterations", (), "long"), "out", optional=True)),
+         *theta_arg, Arg(Var("lam", NX), "out"), Arg(Var("iterations", (), "long"), "out", optional=True)),
         (Var("cur", NX), Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("cs", M1),
          Var("x_f", NX), Var("d", NX), Var("norm2", ()), Var("tol2", ()), Var("it", (), "long"),
-         Var("status", (), "int")) + extra,
+         Var("status", (), "int")),
         body, codes=((-1, "bad input"), (1, "not converged (or diverged): lam is the last finite iterate")))
 
 
@@ -300,7 +302,7 @@ def set_parameters(program: ir.Program) -> Procedure:
 def attach(program: ir.Program) -> ir.Program:
     """The program with its controller state and procedures, each verified."""
     if program.algorithm not in INPUT_RULES:
-        raise ValueError(f"unknown algorithm {program.algorithm!r}")
+        raise ValueError(f"unknown algorithm {program.algorithm!r} (algorithms.INPUT_RULES)")
     fields = state(program)
     with_state = dataclasses.replace(program, state=fields)
     procs = (controller_init(with_state, fields), controller_step(with_state),

@@ -169,11 +169,15 @@ def _series_kernel(x0, lam0):
         if k == 6:
             break
         s[2, k] = (-0.5 if k == 0 else 0.0) + a[k, 0]
-        s[3, k] = np.dot(s[2, :k + 1], s[2, k::-1])
+        h = (k + 1) // 2
+        acc = 2.0 * float(np.dot(s[2, :h], s[2, k:k - h:-1])) if h else 0.0
+        s[3, k] = acc + s[2, k // 2] * s[2, k // 2] if k % 2 == 0 else acc
         s[4, k] = np.dot(s[3, :k + 1], s[2, k::-1])
         s[5, k] = (-0.626418390534633 if k == 0 else 0.0) + 0.5 * s[0, k] + 0.626418390534633 * s[3, k] - 1.252836781069266 * a[k, 0] - 0.626418390534633 * s[4, k]
         s[6, k] = (-0.5 if k == 0 else 0.0) + a[k, 1]
-        s[7, k] = np.dot(s[6, :k + 1], s[6, k::-1])
+        h = (k + 1) // 2
+        acc = 2.0 * float(np.dot(s[6, :h], s[6, k:k - h:-1])) if h else 0.0
+        s[7, k] = acc + s[6, k // 2] * s[6, k // 2] if k % 2 == 0 else acc
         s[8, k] = np.dot(s[7, :k + 1], s[6, k::-1])
         s[9, k] = (-0.15660459763365825 if k == 0 else 0.0) + 0.5 * s[1, k] + 1.252836781069266 * a[k, 0] + 0.7830229881682913 * s[7, k] + 0.626418390534633 * s[4, k] - 0.626418390534633 * s[3, k] - 0.7830229881682913 * s[8, k] - 1.5660459763365826 * a[k, 1]
         s[10, k] = (-1.879255171603899 if k == 0 else 0.0) + 1.252836781069266 * a[k, 0] - 1.879255171603899 * s[3, k]
@@ -236,7 +240,7 @@ def _controller_init(c, lam0):
 
 
 def _controller_step(c, x_meas, x_ref):
-    """One sample: update lam from the measurement and this instant's reference, and return the input to hold for the next Ts."""
+    """One sample (Algorithm 3: input held constant): update lam from the measurement and this instant's reference, and return the input to hold for the next Ts."""
     x_meas = _vector(x_meas, NX, "x_meas")
     x_ref = _vector(x_ref, NX, "x_ref")
     u = None
@@ -257,7 +261,7 @@ def _controller_step(c, x_meas, x_ref):
 
 
 def _controller_input_at(c, t):
-    """u(t) for t in [0, Ts] after the last step."""
+    """u(t) for t in [0, Ts] after the last step (constant: the held input)."""
     t = _scalar(t, "t")
     u = None
     if not c.started:

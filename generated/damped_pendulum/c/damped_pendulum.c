@@ -106,15 +106,23 @@ static void damped_pendulum_series_kernel(const damped_pendulum_real_t *DAMPED_P
         }
         {
             damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
-            for (j = 0; j <= k; ++j) {
+            for (j = 0; 2 * j < k; ++j) {
                 acc += a[(j) * 2 + 0] * a[(k - j) * 2 + 0];
+            }
+            acc = acc + acc;
+            if (k % 2 == 0) {
+                acc += a[(k / 2) * 2 + 0] * a[(k / 2) * 2 + 0];
             }
             s[2][k] = acc;
         }
         {
             damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
-            for (j = 0; j <= k; ++j) {
+            for (j = 0; 2 * j < k; ++j) {
                 acc += s[2][j] * s[2][k - j];
+            }
+            acc = acc + acc;
+            if (k % 2 == 0) {
+                acc += s[2][k / 2] * s[2][k / 2];
             }
             s[3][k] = acc;
         }
@@ -218,8 +226,8 @@ int damped_pendulum_controller_init(damped_pendulum_controller_t *c,
     return 0;
 }
 
-/* One sample: update lam from the measurement and this instant's reference, and return the
- * input to hold for the next Ts. */
+/* One sample (Algorithm 2: series input): update lam from the measurement and this instant's
+ * reference, and return the input to hold for the next Ts. */
 int damped_pendulum_controller_step(damped_pendulum_controller_t *c,
     const damped_pendulum_real_t x_meas[], const damped_pendulum_real_t x_ref[],
     damped_pendulum_real_t u[])
@@ -262,7 +270,7 @@ int damped_pendulum_controller_step(damped_pendulum_controller_t *c,
     return 0;
 }
 
-/* u(t) for t in [0, Ts] after the last step. */
+/* u(t) for t in [0, Ts] after the last step (the series). */
 int damped_pendulum_controller_input_at(const damped_pendulum_controller_t *c,
     damped_pendulum_real_t t, damped_pendulum_real_t u[])
 {

@@ -112,29 +112,32 @@ typedef struct {
  * non-finite). */
 int pendulum_runtime_controller_init(pendulum_runtime_controller_t *c,
     const pendulum_runtime_real_t lam0[]);
-/* One sample: update lam from the measurement and this instant's reference, and return the
- * input to hold for the next Ts. Returns 0 on success; -1: bad input (NULL or non-finite); -2:
- * non-finite result (step_size too large?). */
+/* One sample (Algorithm 3: input held constant): update lam from the measurement and this
+ * instant's reference, and return the input to hold for the next Ts. Returns 0 on success; -1:
+ * bad input (NULL or non-finite); -2: non-finite result (step_size too large?). */
 int pendulum_runtime_controller_step(pendulum_runtime_controller_t *c,
     const pendulum_runtime_real_t x_meas[], const pendulum_runtime_real_t x_ref[],
     pendulum_runtime_real_t u[]);
-/* u(t) for t in [0, Ts] after the last step. Returns 0 on success; -1: no step has been taken
- * yet. */
+/* u(t) for t in [0, Ts] after the last step (constant: the held input). Returns 0 on success;
+ * -1: no step has been taken yet. */
 int pendulum_runtime_controller_input_at(const pendulum_runtime_controller_t *c,
     pendulum_runtime_real_t t, pendulum_runtime_real_t u[]);
 /* Algorithm 1: gradient descent on the series map phi from lam_start (zeros if NULL), at most
  * max_iterations updates; *iterations (if not NULL) the updates done. Where M(x0) is rank-
  * deficient the part of lam in its null space keeps its start value. Returns 0 on success; -1:
  * bad input; 1: not converged (or diverged): lam is the last finite iterate. */
-int pendulum_runtime_offline_init_ex(const pendulum_runtime_real_t x0[],
+int pendulum_runtime_offline_init_theta(const pendulum_runtime_real_t x0[],
     const pendulum_runtime_real_t x_target[], const pendulum_runtime_real_t lam_start[],
     pendulum_runtime_real_t step_size, pendulum_runtime_real_t tolerance, long max_iterations,
-    pendulum_runtime_real_t lam[], long *iterations);
+    const pendulum_runtime_real_t theta[], pendulum_runtime_real_t lam[], long *iterations);
 /* Set the runtime parameters p (PARAMETER_NAMES order) and recompute the coefficients that
  * depend on them. Returns 0 on success; -1: bad input (NULL or non-finite); -2: R is not
  * symmetric positive definite; -3: a coefficient is not finite. */
 int pendulum_runtime_controller_set_parameters(pendulum_runtime_controller_t *c,
     const pendulum_runtime_real_t p[]);
+/* offline_init_theta at the spec's parameter values. */
+int pendulum_runtime_offline_init_ex(const pendulum_runtime_real_t x0[], const pendulum_runtime_real_t x_target[], const pendulum_runtime_real_t lam_start[],
+    pendulum_runtime_real_t step_size, pendulum_runtime_real_t tolerance, long max_iterations, pendulum_runtime_real_t lam[], long *iterations);
 /* Algorithm 1 with the spec's step size, tolerance and iteration cap. 0: converged;
  * 1: not converged (or diverged), lam = last finite iterate; -1: bad input. Where M(x0)
  * is rank-deficient the part of lam in its null space keeps its start value. */
