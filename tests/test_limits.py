@@ -313,3 +313,51 @@ def test_cstr_inputs_stay_inside_grampcs_bounds(tmp_path_factory):
     # units (185 mol/m^3) at t = 0.2 h where the anti-windup run is 0.04 above
     assert errs_n[int(0.2 / aw.py.SAMPLE_TIME) - 1, 0] < -0.3
     assert abs(errs[int(0.2 / aw.py.SAMPLE_TIME) - 1, 0]) < 0.1
+
+
+# --- validate with bounds -----------------------------------------------------------------
+
+def test_validate_closed_loop_and_nmpc_take_the_box(tmp_path_factory):
+    """A roll reference 1.2 sin(4 t) asks for rates up to 2.4 rad/s; the box is 2: both the
+    generated controller and the IPOPT NMPC saturate and neither leaves the box."""
+    from gdnmpc_gen.validate import checks
+    from gdnmpc_gen.validate.limits import bound_figures
+    from gdnmpc_gen.validate.nmpc import NMPC
+    g = compile_spec(tmp_path_factory, "quadrotor_limited", (
+        ("    - cos(0.15*sin(2*t))\n    - sin(0.15*sin(2*t))", "    - cos(0.6*sin(4*t))\n    - sin(0.6*sin(4*t))"),
+        ("  duration: 1.0", "  duration: 0.5")))
+    mpc = NMPC.for_model(g.model)
+    assert mpc.u_min.tolist() == [-2.0] * 3 and mpc.u_max.tolist() == [2.0] * 3
+    ctx = checks.Context(model=g.model, py=g.py, samples=1)
+    r = checks.check_closed_loop(ctx)
+    f = r["figures"]
+    assert f["max_bound_violation"] == 0.0 and f["nmpc_max_bound_violation"] == 0.0
+    assert f["saturation_time_s"] > 0.02 and f["nmpc_saturation_time_s"] > 0.02
+    # the figures by hand on a made-up run: one sample 0.5 beyond, two at a bound
+    hand = bound_figures([[0.0, 2.5], [2.0, 0.0], [-2.0, 0.0], [0.1, 0.1]],
+                         (np.array([-2.0, -2.0]), np.array([2.0, 2.0])), 0.01)
+    assert hand == {"max_bound_violation": 0.5, "saturation_time_s": 0.03}
+
+
+def test_bounds_may_be_runtime_parameters(tmp_path_factory):
+    """u_max = umax * k / 2 with umax a runtime parameter (k = 2 compile time): the box
+    follows set_parameters in C and Python; a step to a far reference saturates at it."""
+    text = (BASE.replace("parameters: {k: 2}", "parameters:\n  k: 2\n  umax: {value: 1.0, runtime: true}")
+            + "constraints:\n  u_min: [-umax]\n  u_max: [umax*k/2]\n")
+    path = tmp_path_factory.mktemp("runtime_box") / "box.yaml"
+    path.write_text(text)
+    g = Generated(path, path.parent / "out")
+    assert g.model.limits.u_max == (1.0,)
+    ctl = g.py.Controller()
+    cc = g.c.controller()
+    assert g.c.controller_init(cc) == 0
+    for values, want in (([1.0], 1.0), ([0.3], 0.3), ([2.5], 2.5)):
+        if values != [1.0]:
+            ctl.set_parameters(values)
+            assert g.c.controller_set_parameters(cc, values) == 0
+        for _ in range(60):   # lam keeps integrating only until the demand reaches the bound
+            u = ctl.step([0.0], [100.0])
+            rc, uc = g.c.controller_step(cc, [0.0], [100.0])
+            assert rc == 0 and uc.tolist() == u.tolist()
+        assert u[0] == want
+        assert ctl.step([0.0], [-100.0])[0] >= -values[0]

@@ -27,6 +27,7 @@ from typing import Any, Callable
 import casadi as ca
 import numpy as np
 
+from .limits import bound_figures, input_bounds
 from .nmpc import NMPC, TrackingReference, tracking_cost
 from .reference import (Shooter, ShootingNotConverged, System, fold,
                         plant_integrator)
@@ -471,6 +472,12 @@ def check_closed_loop(ctx: Context) -> dict:
     tol = ctx.tol("closed_loop")
     finished = len(us) == steps and np.all(np.isfinite(xs))
     passed = (not diverged) and bool(finished) and emax_o <= tol
+    # input limits: both runs take the spec's box; ours must never leave it (0 exactly)
+    bounds = input_bounds(ctx.model)
+    limit_figs = {**bound_figures(us, bounds, Ts), **bound_figures(us_n, bounds, Ts, at_bound=1e-6, prefix="nmpc_")}
+    if limit_figs.get("max_bound_violation", 0.0) > 0.0:
+        passed = False
+        note.append(f"an input left the box by {limit_figs['max_bound_violation']:.3g}")
     if mpc.stats.failures:
         note.append(f"IPOPT reported {mpc.stats.failures} unsuccessful solves")
     if J_n == 0.0:
@@ -487,7 +494,8 @@ def check_closed_loop(ctx: Context) -> dict:
                  "steps": steps, "nmpc_horizon": N, "nmpc_horizon_s": N * Ts,
                  "nmpc_terminal_weight": "N Ts Q_f",
                  "max_abs_u_ref": float(np.max(np.abs(urefs[:steps]), initial=0.0)),
-                 "reference": "spec" if ctx.model.validation.reference is not None else "default sine"},
+                 "reference": "spec" if ctx.model.validation.reference is not None else "default sine",
+                 **limit_figs},
         note="; ".join(note),
         plot={"t": (Ts * np.arange(len(xs))).tolist(), "x": xs.tolist(),
               "t_nmpc": (Ts * np.arange(len(xs_n))).tolist(), "x_nmpc": xs_n.tolist(),

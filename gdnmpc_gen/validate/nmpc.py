@@ -132,7 +132,7 @@ class NMPC:
     """Receding-horizon tracking NMPC; `step(x, refs, urefs)` returns the first input."""
 
     def __init__(self, system: System, Ts: float, horizon: int = MIN_STEPS, *, substeps: int = 1,
-                 terminal_weight=None, tol: float = 1e-8, max_iter: int = 200):
+                 terminal_weight=None, tol: float = 1e-8, max_iter: int = 200, u_min=None, u_max=None):
         if horizon < 1:
             raise ReferenceError("NMPC horizon must be >= 1")
         n, m, N = system.n, system.m, int(horizon)
@@ -162,6 +162,12 @@ class NMPC:
         p = ca.vertcat(x0, ca.vec(ref), ca.vec(uref))
         opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
                 "ipopt.tol": tol, "ipopt.max_iter": max_iter}
+        # input box (spec section constraints): lbx/ubx on every U[:, k], X free; IPOPT's
+        # final point is projected onto the original bounds (honor_original_bounds)
+        self.u_min = np.full(m, -np.inf) if u_min is None else np.asarray(u_min, float).reshape(m)
+        self.u_max = np.full(m, np.inf) if u_max is None else np.asarray(u_max, float).reshape(m)
+        self._lbx = np.concatenate([np.tile(self.u_min, N), np.full(n * N, -np.inf)])
+        self._ubx = np.concatenate([np.tile(self.u_max, N), np.full(n * N, np.inf)])
         self._solver = ca.nlpsol("nmpc", "ipopt", {"x": w, "p": p, "f": J, "g": ca.vertcat(*g)}, opts)
         self._step = step
         self._w = None
@@ -176,6 +182,10 @@ class NMPC:
         Ts = float(model.controller.sample_time)
         v = model.validation
         N = horizon_steps(Ts, float(v.duration), getattr(v, "nmpc_horizon", None))
+        limits = getattr(model, "limits", None)
+        if limits is not None:
+            kw.setdefault("u_min", limits.u_min)
+            kw.setdefault("u_max", limits.u_max)
         return cls(system, Ts, N, **kw)
 
     def solve(self, x, refs, urefs=None) -> tuple[np.ndarray, np.ndarray, float]:
@@ -187,13 +197,14 @@ class NMPC:
         urefs = np.zeros((m, N)) if urefs is None else np.asarray(urefs, dtype=float).reshape(m, N)
         if self._w is None:
             # cold start: the feed-forward input, state held
-            w0 = np.concatenate([urefs.T.ravel(), np.tile(x, N)])
+            w0 = np.concatenate([np.clip(urefs.T, self.u_min, self.u_max).ravel(), np.tile(x, N)])
         else:
             # warm start: previous solution shifted by one sample
             Uo = self._w[:m * N].reshape(N, m)
             Xo = self._w[m * N:].reshape(N, n)
             w0 = np.concatenate([np.vstack([Uo[1:], Uo[-1:]]).ravel(), np.vstack([Xo[1:], Xo[-1:]]).ravel()])
-        args = {"x0": w0, "p": np.concatenate([x, refs.T.ravel(), urefs.T.ravel()]), "lbg": 0, "ubg": 0}
+        args = {"x0": w0, "p": np.concatenate([x, refs.T.ravel(), urefs.T.ravel()]), "lbg": 0, "ubg": 0,
+                "lbx": self._lbx, "ubx": self._ubx}
         if self._lam_g is not None:
             args["lam_g0"] = self._lam_g
         t0 = time.perf_counter()
