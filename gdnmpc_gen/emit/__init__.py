@@ -273,6 +273,9 @@ def manifest(program: ir.Program, files: dict[str, bytes]) -> bytes:
             "series_order": program.series_order, **dict(program.settings),
             "x_bar": [float(v) for v in program.x_bar],
             **({"parameters": dict(program.parameters)} if program.parameters else {}),
+            **({"constraints": {"u_min": [v if math.isfinite(v) else None for v in program.limits[0]],
+                                "u_max": [v if math.isfinite(v) else None for v in program.limits[1]],
+                                "anti_windup": bool(program.limits[2])}} if program.limits else {}),
         },
         "files": {p: hashlib.sha256(b).hexdigest() for p, b in sorted(files.items())},
     }

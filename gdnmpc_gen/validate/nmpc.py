@@ -161,9 +161,10 @@ class NMPC:
         w = ca.vertcat(ca.vec(U), ca.vec(X))
         p = ca.vertcat(x0, ca.vec(ref), ca.vec(uref))
         opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
-                "ipopt.tol": tol, "ipopt.max_iter": max_iter}
+                "ipopt.tol": tol, "ipopt.max_iter": max_iter, "ipopt.honor_original_bounds": "yes"}
         # input box (spec section constraints): lbx/ubx on every U[:, k], X free; IPOPT's
-        # final point is projected onto the original bounds (honor_original_bounds)
+        # final point is projected onto the original bounds (honor_original_bounds, no
+        # longer the default since Ipopt 3.14: bound_relax_factor widens the box by 1e-8)
         self.u_min = np.full(m, -np.inf) if u_min is None else np.asarray(u_min, float).reshape(m)
         self.u_max = np.full(m, np.inf) if u_max is None else np.asarray(u_max, float).reshape(m)
         self._lbx = np.concatenate([np.tile(self.u_min, N), np.full(n * N, -np.inf)])
