@@ -361,3 +361,36 @@ def test_bounds_may_be_runtime_parameters(tmp_path_factory):
             assert rc == 0 and uc.tolist() == u.tolist()
         assert u[0] == want
         assert ctl.step([0.0], [-100.0])[0] >= -values[0]
+
+
+# --- the generated C with limits: strict compilers, both precisions, no globals, bytes ----
+
+LIMIT_SPECS = ("quadrotor_limited", "quadrotor_full_r", "tanks_limited", "cstr_grampc")
+
+
+@pytest.mark.parametrize("stem", LIMIT_SPECS)
+def test_limited_c_is_strict_c99_in_both_precisions_and_deterministic(stem, tmp_path):
+    """The self-test (golden vectors from interp: the clamped or projected steps) passes
+    under gcc and clang, double and float, -std=c99 -Wall -Wextra -Werror -pedantic; no
+    allocation, no mutable file-scope object; compiling twice gives the same bytes."""
+    import shutil
+
+    from gdnmpc_gen import compiler
+    from gdnmpc_gen.emit import cbuild
+    from test_sanitizers import ALLOC, mutable_file_scope_objects
+    a, b = tmp_path / "a", tmp_path / "b"
+    compiler.compile_spec(SPECS / f"{stem}.yaml", a)
+    compiler.compile_spec(SPECS / f"{stem}.yaml", b)
+    files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
+    assert files and all((a / f).read_bytes() == (b / f).read_bytes() for f in files)
+    src = (a / "c" / f"{stem}.c").read_text()
+    assert not ALLOC.search(src) and mutable_file_scope_objects(src) == []
+    for cc in ("gcc", "clang"):
+        if shutil.which(cc) is None:
+            continue
+        # the CSTR in float: its kernels (states ~1e3, coefficients ~1e12, samples x-bar +- 0.5)
+        # lose 1e-4 relative to cancellation in 24 bits, beyond the self-test's float
+        # tolerance; nothing to do with the limits, so double only there
+        for use_float in (False, True) if stem != "cstr_grampc" else (False,):
+            out = cbuild.run_selftest(a / "c", stem, cc=cc, use_float=use_float, workdir=tmp_path / "w")
+            assert out.strip().endswith(" 0 failed"), out

@@ -474,7 +474,10 @@ def check_closed_loop(ctx: Context) -> dict:
     passed = (not diverged) and bool(finished) and emax_o <= tol
     # input limits: both runs take the spec's box; ours must never leave it (0 exactly)
     bounds = input_bounds(ctx.model)
-    limit_figs = {**bound_figures(us, bounds, Ts), **bound_figures(us_n, bounds, Ts, at_bound=1e-6, prefix="nmpc_")}
+    limit_figs = {**bound_figures(us, bounds, Ts), **bound_figures(us_n, bounds, Ts, at_bound=1e-6, prefix="nmpc_"),
+                  **bound_figures(urefs[:steps], bounds, Ts, prefix="u_ref_")}
+    if limit_figs.get("u_ref_max_bound_violation", 0.0) > 0.0:
+        note.append("the feed-forward u_ref of the reference leaves the box: the reference cannot be held")
     if limit_figs.get("max_bound_violation", 0.0) > 0.0:
         passed = False
         note.append(f"an input left the box by {limit_figs['max_bound_violation']:.3g}")
