@@ -1,9 +1,12 @@
-"""C99 printer: IR kernels -> function bodies, plus the self-test's golden vectors.
+"""C99 printer: IR kernels and procedures -> functions, plus the self-test's golden vectors.
 
 Straight-line kernels become `const` locals (dead ones dropped, unused arguments voided,
-so `-Wall -Wextra -Werror` holds for any program); the series kernel becomes one compact
+so `-Wall -Wextra -Werror` holds for any program); a series kernel becomes one compact
 loop over the order k (heyoka's compact mode) with the temporaries' coefficients in a
-local array, so code size does not grow with M.
+local array, so code size does not grow with M. A procedure (`CProc`, the controller
+algorithms of algorithms.py) becomes an int function: the argument checks, then its
+statements as loops over `i`; nothing is allocated and nothing needs libm. The golden
+vectors are interp's, for kernels and whole procedures alike.
 """
 
 from __future__ import annotations
@@ -12,7 +15,7 @@ import numpy as np
 
 from .. import interp, ir
 from ..errors import EmitError
-from . import Target, called_series, series_scaling, c_comment, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
+from . import SeriesStatements, Target, called_series, series_scaling, c_comment, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
 from .proc import ProcPrinter, walk
 
 
@@ -24,7 +27,7 @@ def c_dim(P: str, d) -> str:
             "NTH": f"{P}_NTHETA"}[d]
 
 
-class CPrinter:
+class CPrinter(SeriesStatements):
     def __init__(self, program: ir.Program):
         self.program = program
         self.p = program.name
@@ -116,60 +119,54 @@ class CPrinter:
         arrays = k.operands()
         if isinstance(op, ir.Elem) and op.arg in arrays:
             arr, width = arrays[op.arg]
-            return f"{arr}[({idx}) * {width} + {op.index}]"
+            return f"{arr}[({idx}) * {self.width(k, arr, width)} + {op.index}]"
         if isinstance(op, ir.Elem) and op.arg in {t.name for t in k.scalars()}:
             return f"({idx} == 0 ? {op.arg}[{op.index}] : {self.P}_R(0.0))"
         raise EmitError(f"series kernel: operand {op} (constants belong in Lin.const, "
                         "operands are the declared series)")
 
+    def width(self, k: ir.SeriesKernel, array: str, size: int) -> str:
+        """Row width of a coefficient array: the header's macro for the PMP kernel's
+        a, b (NX) and c (NU), the number otherwise."""
+        if k is self.program.series and array in ("a", "b", "c"):
+            return f"{self.P}_NU" if array == "c" else f"{self.P}_NX"
+        return str(size)
+
     def series_signature(self, k: ir.SeriesKernel) -> str:
         r = f"{self.P}_RESTRICT"
         args = [f"const {self.real} *{r} {t.name}" for t in k.inputs]
         args += [f"{self.real} *{r} {t.name}" for t in k.outputs]
-        return f"static void {self.p}_{k.name}({', '.join(args)})"
+        return "\n".join(_wrap(f"static void {self.p}_{k.name}(", args, ", ", ")", 4, 120))
 
-    def series_stmts(self, k: ir.SeriesKernel, stmts, indent: str) -> str:
-        P, lines = self.P, []
-        rate = {v.name: v for v in k.series}
-        width = {t.name: t.shape[1] for t in k.outputs}
-        for s in stmts:
-            if isinstance(s, ir.Lin):
-                const = None
-                if s.const != 0.0:
-                    const = f"(k == 0 ? {self.lit(s.const)} : {P}_R(0.0))"
-                expr = lin_expr(s, lambda o: self._sop(k, o, "k"), self.lit, const)
-                lines.append(f"s[{s.dst}][k] = {expr};")
-            elif isinstance(s, ir.Mul) and series_scaling(k, s):
-                c, other = series_scaling(k, s)
-                lines.append(f"s[{s.dst}][k] = {c.arg}[{c.index}] * {self._sop(k, other, 'k')};")
-            elif isinstance(s, ir.Mul) and s.a == s.b:
-                # Cauchy square: 2 sum_{j < k - j} a_j a_{k-j} (+ a_{k/2}^2), half the products
-                lines += ["{",
-                          f"    {self.real} acc = {P}_R(0.0);",
-                          "    for (j = 0; 2 * j < k; ++j) {",
-                          f"        acc += {self._sop(k, s.a, 'j')} * {self._sop(k, s.a, 'k - j')};",
-                          "    }",
-                          "    acc = acc + acc;",
-                          "    if (k % 2 == 0) {",
-                          f"        acc += {self._sop(k, s.a, 'k / 2')} * {self._sop(k, s.a, 'k / 2')};",
-                          "    }",
-                          f"    s[{s.dst}][k] = acc;",
-                          "}"]
-            elif isinstance(s, ir.Mul):
-                lines += ["{",
-                          f"    {self.real} acc = {P}_R(0.0);",
-                          "    for (j = 0; j <= k; ++j) {",
-                          f"        acc += {self._sop(k, s.a, 'j')} * {self._sop(k, s.b, 'k - j')};",
-                          "    }",
-                          f"    s[{s.dst}][k] = acc;",
-                          "}"]
-            elif isinstance(s, ir.Rate):
-                v = rate[s.arg]
-                lines.append(f"{v.coef}[(k + 1) * {v.size} + {s.index}] = "
-                             f"{self._sop(k, s.src, 'k')} / ({self.real})(k + 1);")
-            elif isinstance(s, ir.Store):
-                lines.append(f"{s.arg}[k * {width[s.arg]} + {s.index}] = {self._sop(k, s.src, 'k')};")
-        return "\n".join(indent + line for line in lines)
+    # the forms of emit.SeriesStatements
+    def s_lin(self, k, s):
+        const = None
+        if s.const != 0.0:
+            const = f"(k == 0 ? {self.lit(s.const)} : {self.P}_R(0.0))"
+        return [f"s[{s.dst}][k] = {lin_expr(s, lambda o: self._sop(k, o, 'k'), self.lit, const)};"]
+
+    def s_scale(self, k, s, c, other):
+        return [f"s[{s.dst}][k] = {c.arg}[{c.index}] * {self._sop(k, other, 'k')};"]
+
+    def s_square(self, k, s):
+        """2 sum_{j < k - j} a_j a_{k-j} (+ a_{k/2}^2): half the products."""
+        a = lambda i: self._sop(k, s.a, i)  # noqa: E731
+        return ["{", f"    {self.real} acc = {self.P}_R(0.0);", "    for (j = 0; 2 * j < k; ++j) {",
+                f"        acc += {a('j')} * {a('k - j')};", "    }", "    acc = acc + acc;",
+                "    if (k % 2 == 0) {", f"        acc += {a('k / 2')} * {a('k / 2')};", "    }",
+                f"    s[{s.dst}][k] = acc;", "}"]
+
+    def s_mul(self, k, s):
+        return ["{", f"    {self.real} acc = {self.P}_R(0.0);", "    for (j = 0; j <= k; ++j) {",
+                f"        acc += {self._sop(k, s.a, 'j')} * {self._sop(k, s.b, 'k - j')};", "    }",
+                f"    s[{s.dst}][k] = acc;", "}"]
+
+    def s_rate(self, k, s, v):
+        return [f"{v.coef}[(k + 1) * {self.width(k, v.coef, v.size)} + {s.index}] = "
+                f"{self._sop(k, s.src, 'k')} / ({self.real})(k + 1);"]
+
+    def s_store(self, k, s, width):
+        return [f"{s.arg}[k * {self.width(k, s.arg, width)} + {s.index}] = {self._sop(k, s.src, 'k')};"]
 
     def series_function(self, k: ir.SeriesKernel) -> str:
         """Compact form: the body runs once per order k on the k-th coefficients (Lin
@@ -181,17 +178,20 @@ class CPrinter:
         first, rest = series_parts(k)
         lines = [self.series_signature(k), "{"]
         if any(isinstance(s, (ir.Lin, ir.Mul)) for s in live):
-            lines.append(f"    {self.real} s[{max(1, k.ntemps)}][{m1}];")
+            nt = f"{P}_SERIES_NTEMPS" if k is self.program.series else str(max(1, k.ntemps))
+            lines.append(f"    {self.real} s[{nt}][{P}_SERIES_ORDER + 1];")
         lines.append("    int i, k;" if k.outputs else "    int k;")
         if any(isinstance(s, ir.Mul) and not series_scaling(k, s) for s in live):
             lines.append("    int j;")
         used = used_args(live)
         lines += [f"    (void){t.name};" for t in k.scalars() if t.name not in used]
+        lines += [f"    (void){g.init};" for g in k.given if g.name not in used]
         for t in k.outputs:
-            lines += [f"    for (i = 0; i < {m1} * {t.shape[1]}; ++i) {{",
+            lines += [f"    for (i = 0; i < {m1} * {self.width(k, t.name, t.shape[1])}; ++i) {{",
                       f"        {t.name}[i] = {P}_R(0.0);", "    }"]
         for v in k.series:
-            lines += [f"    for (i = 0; i < {v.size}; ++i) {{", f"        {v.coef}[i] = {v.init}[i];", "    }"]
+            lines += [f"    for (i = 0; i < {self.width(k, v.coef, v.size)}; ++i) {{",
+                      f"        {v.coef}[i] = {v.init}[i];", "    }"]
         lines += ["    for (k = 0; ; ++k) {", self.series_stmts(k, first, "        "),
                   f"        if (k == {P}_SERIES_ORDER) {{", "            break;", "        }",
                   self.series_stmts(k, rest, "        "), "    }", "}"]
@@ -659,7 +659,12 @@ def golden(program: ir.Program, samples: int = 3) -> dict:
     x0, xt = vec(), vec()
     iters = 3
     status, lam_off, it = interp.offline_init(program, x0, xt, lam0, program.step_size, 0.0, iters)
-    return dict(cases=cases, lam0=lam0, steps=steps,
+    params = None
+    if program.parameters:  # set_parameters at the spec's values x 1.1
+        p_new = [1.1 * v for _, v in program.parameters]
+        params = dict(p=p_new, theta0=theta0(program),
+                      theta=interp.run_kernel(program.kernel("parameters"), p=p_new)["theta"])
+    return dict(cases=cases, lam0=lam0, steps=steps, parameters=params,
                 offline=dict(x0=x0, x_target=xt, lam_start=lam0, iterations=it, status=status,
                              lam=lam_off, max_iterations=iters))
 
