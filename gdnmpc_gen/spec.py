@@ -642,6 +642,9 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
     validation = _validation(ctx, sections.get("validation", {}), n, params, params_ast)
     limits = (_constraints(ctx, sections["constraints"], inputs, params, params_sym)
               if "constraints" in top else None)
+    if limits is not None:
+        _reference_inside(ctx, top["constraints"][0], limits, F, G, validation.reference, inputs,
+                          {sym: params_float[nm] for nm, sym in params_sym.items() if isinstance(sym, sp.Symbol)})
 
     return Model(
         name=name, description=description, source=filename, source_sha256=sha256,
@@ -697,6 +700,27 @@ def _constraints(ctx: _Ctx, sec: dict, inputs: list[str], params: dict, params_s
             raise ctx.error("constraints.anti_windup", sec["anti_windup"][1],
                             f"anti_windup must be true or false, got {anti_windup!r}")
     return InputLimits(tuple(lo), tuple(hi), anti_windup, tuple(exprs["u_min"]), tuple(exprs["u_max"]))
+
+
+def _reference_inside(ctx: _Ctx, node, limits: InputLimits, F, G, reference, inputs, runtime: dict) -> None:
+    """u_ref inside the box: a constant validation.reference that is an equilibrium of the
+    model is held by u = the least-squares solution of G u = -F there; that u must lie in
+    the box (a time-varying reference may ask for more than the box: validate reports it)."""
+    if reference is None or any(expr.names(a) for a in reference):
+        return
+    n = len(reference)
+    xs = state_symbols(n)
+    sub = dict(runtime)
+    sub.update({x: float(expr.to_sympy(a, {})) for x, a in zip(xs, reference)})
+    Fv = np.array(F.xreplace(sub).evalf(), dtype=float).reshape(n)
+    Gv = np.array(G.xreplace(sub).evalf(), dtype=float).reshape(n, len(inputs))
+    u, *_ = np.linalg.lstsq(Gv, -Fv, rcond=None)
+    if np.linalg.norm(Gv @ u + Fv) > 1e-9 * (1.0 + np.linalg.norm(Fv)):
+        return   # not an equilibrium: no input holds it
+    for j, name in enumerate(inputs):
+        if not limits.u_min[j] <= u[j] <= limits.u_max[j]:
+            raise ctx.error("constraints", node, f"validation.reference is held by {name} = {u[j]:.6g}, "
+                            f"outside [{limits.u_min[j]:g}, {limits.u_max[j]:g}] (u_ref must lie inside the box)")
 
 
 def _validation(ctx: _Ctx, va: dict, n: int, params: dict, params_ast: dict):

@@ -394,3 +394,19 @@ def test_limited_c_is_strict_c99_in_both_precisions_and_deterministic(stem, tmp_
         for use_float in (False, True) if stem != "cstr_grampc" else (False,):
             out = cbuild.run_selftest(a / "c", stem, cc=cc, use_float=use_float, workdir=tmp_path / "w")
             assert out.strip().endswith(" 0 failed"), out
+
+
+def test_a_constant_reference_must_be_held_inside_the_box(tmp_path):
+    """The tanks at (0.55, 0.45) m are held by u1 = a1 sqrt(2 g h1) / k1 = 2.628 V (by hand:
+    4e-4 * sqrt(2 * 9.81 * 0.55) / 5e-4): a box with u1 <= 2.5 cannot hold the reference."""
+    text = (SPECS / "tanks_limited.yaml").read_text()
+    u1 = 4e-4 * math.sqrt(2 * 9.81 * 0.55) / 5e-4
+    assert load_spec_text(text).limits.u_max == (3.0, 3.0)
+    with pytest.raises(SpecError) as info:
+        load_spec_text(text.replace("  u_max: [3, 3]", "  u_max: [2.5, 3]"), "t.yaml")
+    e = info.value
+    assert e.key == "constraints" and e.line == text.splitlines().index("constraints:") + 1
+    assert f"u1 = {u1:.6g}, outside [0, 2.5]" in e.reason
+    # a time-varying reference may ask for more than the box (validate reports it)
+    quad = (SPECS / "quadrotor_limited.yaml").read_text().replace("[2, 2, 2]", "[0.01, 0.01, 0.01]")
+    assert load_spec_text(quad.replace("[-2, -2, -2]", "[-0.01, -0.01, -0.01]")).limits is not None
