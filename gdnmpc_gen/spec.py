@@ -712,8 +712,13 @@ def _reference_inside(ctx: _Ctx, node, limits: InputLimits, F, G, reference, inp
     xs = state_symbols(n)
     sub = dict(runtime)
     sub.update({x: float(expr.to_sympy(a, {})) for x, a in zip(xs, reference)})
-    Fv = np.array(F.xreplace(sub).evalf(), dtype=float).reshape(n)
-    Gv = np.array(G.xreplace(sub).evalf(), dtype=float).reshape(n, len(inputs))
+    try:
+        Fv = np.array(F.xreplace(sub).evalf(), dtype=float).reshape(n)
+        Gv = np.array(G.xreplace(sub).evalf(), dtype=float).reshape(n, len(inputs))
+    except (TypeError, ValueError, ArithmeticError):
+        return   # not a real number there (sqrt of a negative level, ...): nothing to hold
+    if not (np.all(np.isfinite(Fv)) and np.all(np.isfinite(Gv))):
+        return
     u, *_ = np.linalg.lstsq(Gv, -Fv, rcond=None)
     if np.linalg.norm(Gv @ u + Fv) > 1e-9 * (1.0 + np.linalg.norm(Fv)):
         return   # not an equilibrium: no input holds it
