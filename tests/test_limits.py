@@ -410,3 +410,33 @@ def test_a_constant_reference_must_be_held_inside_the_box(tmp_path):
     # a time-varying reference may ask for more than the box (validate reports it)
     quad = (SPECS / "quadrotor_limited.yaml").read_text().replace("[2, 2, 2]", "[0.01, 0.01, 0.01]")
     assert load_spec_text(quad.replace("[-2, -2, -2]", "[-0.01, -0.01, -0.01]")).limits is not None
+
+
+def test_constraints_section_never_tracebacks_on_hostile_entries():
+    """Seeded fuzz of the constraints section: any entry text ends in a model or in the
+    tool's own SpecError, never another exception."""
+    from hypothesis import HealthCheck, given, seed, settings
+    from hypothesis import strategies as st
+    from gdnmpc_gen.errors import GdnmpcError
+
+    atoms = st.sampled_from(["1", "-1", "k", "x", "inf", "-inf", ".inf", "null", "~", "nan", ".nan", "1/0",
+                             "1e400", "-1e400", "sqrt(-1)", "log(0)", "k**k**k", "[1]", "{a: 1}", "true",
+                             "'2'", "!!python/object:os.system", "&a 1", "*a", "u", "pi", "exp(k)"])
+    entry = st.one_of(atoms, st.text(alphabet="0123456789+-*/().ekinfu ", max_size=12))
+
+    @seed(11)
+    @settings(max_examples=300, deadline=None, suppress_health_check=list(HealthCheck))
+    @given(st.lists(entry, min_size=0, max_size=2), st.lists(entry, min_size=0, max_size=2),
+           st.sampled_from(["", "  anti_windup: true\n", "  anti_windup: maybe\n"]))
+    def fuzz(lo, hi, aw):
+        text = BASE + "constraints:\n"
+        text += f"  u_min: [{', '.join(lo)}]\n" if lo else ""
+        text += f"  u_max: [{', '.join(hi)}]\n" if hi else ""
+        text += aw or ("" if lo or hi else "  anti_windup: false\n")
+        try:
+            m = load_spec_text(text)
+        except GdnmpcError:
+            return
+        assert all(a < b for a, b in zip(m.limits.u_min, m.limits.u_max))
+
+    fuzz()
