@@ -440,3 +440,26 @@ def test_constraints_section_never_tracebacks_on_hostile_entries():
         assert all(a < b for a, b in zip(m.limits.u_min, m.limits.u_max))
 
     fuzz()
+
+
+@pytest.mark.parametrize("stem", LIMIT_SPECS)
+def test_limited_selftest_is_clean_under_asan_ubsan_and_valgrind(stem, tmp_path):
+    """The self-test's controller steps run the clamp, ProjectBox (quadrotor_full_r) and
+    Freeze; ASan + UBSan for every limit spec, valgrind for the full-R one."""
+    import shutil
+
+    import test_sanitizers as ts
+    from gdnmpc_gen import compiler
+    if ts.GCC is None:
+        pytest.skip("gcc not installed")
+    out = tmp_path / "out"
+    compiler.compile_spec(SPECS / f"{stem}.yaml", out)
+    exe = ts._build_selftest(out / "c", stem, tmp_path, ts.SAN_FLAGS)
+    proc = ts._run(exe, ts.SAN_ENV)
+    assert proc.returncode == 0 and not ts.SAN_REPORT.search(proc.stdout + proc.stderr), proc.stderr
+    assert ts._selftest_count(proc.stdout) > 10
+    if stem == "quadrotor_full_r" and shutil.which("valgrind"):
+        (tmp_path / "vg").mkdir()
+        exe = ts._build_selftest(out / "c", stem, tmp_path / "vg", ts.STRICT + ["-O0", "-g"])
+        proc = ts._run(exe, prefix=[ts.VALGRIND, "--error-exitcode=3", "--leak-check=full"])
+        assert proc.returncode == 0 and "ERROR SUMMARY: 0 errors from 0 contexts" in proc.stderr, proc.stderr
