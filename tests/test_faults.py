@@ -234,8 +234,44 @@ def replay(gens, runs, tmp_path_factory):
         inp.write_text(_replay_input(g, fs.PLANTS[name], fs.PLANTS[name].cases[i], sub))
         src = work / f"harness_{g.name}.c"
         src.write_text(HARNESS.replace("UNAME", g.name.upper()).replace("NAME", g.name))
-        cases.append((g, src, inp, _expected(sub)))
+        cases.append((g, src, inp, _expected(sub), 0.0))
+    # full R, series input: the exact box projection (ProjectBox) in C, saturated for a while,
+    # with a NaN burst; recorded from the Python controller on the exact flow
+    g = compile_spec(tmp_path_factory, "quadrotor_full_r")
+    ctl, Ts = g.py.Controller(), g.py.SAMPLE_TIME
+    xr = np.array([math.cos(0.6), 0.0, math.sin(0.6) * 0.6, math.sin(0.6) * 0.8])
+    x, u_hold = np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3)
+    lines, want, at_bound = [" ".join(["0.0"] * 4)], [], 0
+    for k in range(1500):
+        meas = np.full(4, np.nan) if 500 <= k < 520 else x
+        lines.append(" ".join(repr(float(v)) for v in list(meas) + list(xr)))
+        try:
+            u_hold = ctl.step(meas, xr)
+            want.append("0 " + " ".join(f"{float(v):.17g}" for v in u_hold))
+            at_bound += int(np.any(np.abs(u_hold[:1]) == 1.5) or u_hold[2] == 1.0)
+        except ValueError:
+            want.append("-1")
+        x = flow(x, u_hold, Ts)
+    assert at_bound > 50
+    inp = work / "full_r.txt"
+    inp.write_text("\n".join(lines) + "\n")
+    src = work / f"harness_{g.name}.c"
+    src.write_text(HARNESS.replace("UNAME", g.name.upper()).replace("NAME", g.name))
+    # series input: the Cauchy products are np.dot in Python, a loop in C: last-bit differences
+    cases.append((g, src, inp, want, 1e-14))
     return work, cases
+
+
+def _same_output(stdout: str, want: list[str], atol: float) -> None:
+    got = stdout.splitlines()
+    assert len(got) == len(want)
+    if atol == 0.0:
+        assert got == want
+        return
+    for a, b in zip(got, want):
+        fa, fb = a.split(), b.split()
+        assert fa[0] == fb[0] and len(fa) == len(fb), (a, b)
+        np.testing.assert_allclose([float(v) for v in fa[1:]], [float(v) for v in fb[1:]], rtol=0, atol=atol)
 
 
 def _build(g, src, work, flags, tag):
@@ -253,23 +289,23 @@ def test_c_fault_replay_is_clean_under_asan_ubsan_and_matches_python(replay):
     work, cases = replay
     env = {"ASAN_OPTIONS": "detect_leaks=1:abort_on_error=1", "UBSAN_OPTIONS": "halt_on_error=1:print_stacktrace=1"}
     import os
-    for g, src, inp, want in cases:
+    for g, src, inp, want, atol in cases:
         exe = _build(g, src, work, ["-O1", "-g", "-fsanitize=address,undefined", "-fno-omit-frame-pointer",
                                     "-fsanitize=float-cast-overflow"], "san")
         proc = subprocess.run([str(exe), str(inp)], capture_output=True, text=True, timeout=300,
                               env=dict(os.environ, **env))
         assert proc.returncode == 0, proc.stderr[-2000:]
         assert "runtime error" not in proc.stderr and "Sanitizer" not in proc.stderr
-        assert proc.stdout.splitlines() == want
+        _same_output(proc.stdout, want, atol)
 
 
 @pytest.mark.skipif(VALGRIND is None or GCC is None, reason="valgrind (or gcc) not installed")
 def test_c_fault_replay_is_clean_under_valgrind(replay):
     work, cases = replay
-    for g, src, inp, want in cases[::2]:     # one per plant: the NaN bursts
+    for g, src, inp, want, atol in cases[::2]:     # the NaN bursts: quaternion, tanks, full R
         exe = _build(g, src, work, ["-O0", "-g"], "vg")
         proc = subprocess.run([VALGRIND, "--error-exitcode=3", "--leak-check=full", str(exe), str(inp)],
                               capture_output=True, text=True, timeout=600)
         assert proc.returncode == 0, proc.stderr[-2000:]
         assert "ERROR SUMMARY: 0 errors from 0 contexts" in proc.stderr
-        assert proc.stdout.splitlines() == want
+        _same_output(proc.stdout, want, atol)
