@@ -27,7 +27,7 @@ from __future__ import annotations
 import dataclasses
 
 from . import ir
-from .ir import (SPD, Arg, Assign, Axpy, Break, Call, Choose, Clamp, Const, Copy, Dot, Field, Fill, Finite,
+from .ir import (SPD, Arg, BoxCheck, Assign, Axpy, Break, Call, Choose, Clamp, Const, Copy, Dot, Field, Fill, Finite,
                  Flag, Freeze, Horner, If, Less, Loop, Not, Or, Present, Procedure, ProjectBox, Return, Setting,
                  Var)
 
@@ -286,18 +286,28 @@ def offline_init(program: ir.Program) -> Procedure:
 def set_parameters(program: ir.Program) -> Procedure:
     """New runtime parameters: theta recomputed from them, nothing else; the controller is
     unchanged unless R stays positive definite and every coefficient finite."""
+    box: tuple = ()
+    box_locals: tuple = ()
+    codes = ((-1, "bad input (NULL or non-finite)"), (-2, "R is not symmetric positive definite"),
+             (-3, "a coefficient is not finite"))
+    if limited(program) and any(t.name == "theta" for t in program.kernel("limits").inputs):
+        # bounds that are runtime parameters: the new box must stay ordered
+        box = (call(program, "limits", "u_lo", "u_hi", theta="theta"), BoxCheck("u_lo", "u_hi", "st"),
+               If(Flag("st"), (Return(-4),)))
+        box_locals = (Var("u_lo", NU), Var("u_hi", NU))
+        codes += ((-4, "u_min < u_max does not hold at these parameters"),)
     return Procedure(
         "controller_set_parameters", "Set the runtime parameters p (PARAMETER_NAMES order) and "
         "recompute the coefficients that depend on them.",
-        (Arg(Var("p", ("NP",))),), (Var("theta", ("NTH",)), Var("r", ("NU", "NU")), Var("st", (), "int")),
+        (Arg(Var("p", ("NP",))),), (Var("theta", ("NTH",)), Var("r", ("NU", "NU")), Var("st", (), "int"))
+        + box_locals,
         (call(program, "parameters", "p", "theta", "r"),
          SPD("r", "st"),
          If(Flag("st"), (Return(-2),)),
          If(Not(Finite(("theta",))), (Return(-3),)),
+         *box,
          Copy("c.p", "p"), Copy("c.theta", "theta"), Return(0)),
-        state="write",
-        codes=((-1, "bad input (NULL or non-finite)"), (-2, "R is not symmetric positive definite"),
-               (-3, "a coefficient is not finite")))
+        state="write", codes=codes)
 
 
 def attach(program: ir.Program) -> ir.Program:

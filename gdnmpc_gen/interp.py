@@ -334,6 +334,8 @@ def run_procedure(program: ir.Program, proc: ir.Procedure | str, state: dict | N
                 put(op.dst, project_box(get(op.weight), get(op.src), get(op.lo), get(op.hi)))
             elif isinstance(op, ir.Freeze):
                 put(op.dst, freeze(get(op.dst), get(op.value), get(op.change), get(op.lo), get(op.hi)))
+            elif isinstance(op, ir.BoxCheck):
+                put(op.status, 0 if bool(np.all(get(op.lo) < get(op.hi))) else 1)
             elif isinstance(op, ir.Solve):
                 x, st = _solve(get(op.A), get(op.b))
                 put(op.x, x)

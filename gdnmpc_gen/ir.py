@@ -374,6 +374,14 @@ class Freeze:
 
 
 @dataclass(frozen=True)
+class BoxCheck:
+    """status (int) = 0 if lo[i] < hi[i] for every i, else 1 (a box set at run time)."""
+    lo: str
+    hi: str
+    status: str
+
+
+@dataclass(frozen=True)
 class Solve:
     """x = A^-1 b for a small dense (n, n) A (Gaussian elimination, partial pivoting, on
     copies: A and b are unchanged); ``status`` (int local) is set to 0, or 1 when a pivot
@@ -410,8 +418,8 @@ class Return:
     code: int
 
 
-Op = Union[Call, Axpy, Copy, Fill, Horner, Dot, Assign, Choose, Clamp, ProjectBox, Freeze, Solve, SPD, If,
-           Loop, Break, Return]
+Op = Union[Call, Axpy, Copy, Fill, Horner, Dot, Assign, Choose, Clamp, ProjectBox, Freeze, BoxCheck, Solve, SPD,
+           If, Loop, Break, Return]
 
 
 @dataclass(frozen=True)
@@ -737,6 +745,10 @@ def verify_procedure(program: "Program", proc: Procedure) -> None:
                 written(op.dst)
                 if not size(op.value) == size(op.change) == size(op.lo) == size(op.hi) == size(op.dst):
                     raise ValueError(f"{where}: Freeze size mismatch")
+            elif isinstance(op, BoxCheck):
+                written(op.status)
+                if size(op.lo) != size(op.hi) or var(op.status).dtype != "int":
+                    raise ValueError(f"{where}: BoxCheck shapes")
             elif isinstance(op, Solve):
                 written(op.x)
                 written(op.status)

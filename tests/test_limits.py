@@ -361,6 +361,12 @@ def test_bounds_may_be_runtime_parameters(tmp_path_factory):
             assert rc == 0 and uc.tolist() == u.tolist()
         assert u[0] == want
         assert ctl.step([0.0], [-100.0])[0] >= -values[0]
+    # an empty box (umax = -1: u_min = 1 > u_max = -1) is refused, nothing changes
+    p_before = bytes(memoryview(cc))
+    assert g.c.controller_set_parameters(cc, [-1.0]) == -4 and bytes(memoryview(cc)) == p_before
+    with pytest.raises(ValueError, match="u_min < u_max"):
+        ctl.set_parameters([-1.0])
+    assert ctl.p.tolist() == [2.5]
 
 
 # --- the generated C with limits: strict compilers, both precisions, no globals, bytes ----

@@ -330,7 +330,7 @@ class CProc(ProcPrinter):
         for name, v in self.aliases.items():
             lines.append(f"const {self.ctype(v.dtype)} *{name};")
         loops = [op for op in walk(proc.body) if isinstance(op, (ir.Axpy, ir.Horner, ir.Dot, ir.Clamp,
-                                                                   ir.Solve, ir.SPD, ir.ProjectBox, ir.Freeze))
+                                                                   ir.Solve, ir.SPD, ir.ProjectBox, ir.Freeze, ir.BoxCheck))
                  or isinstance(op, ir.Fill) and not op.values]
         idx = ["i"] if loops else []
         if any(isinstance(op, ir.Horner) for op in loops):
@@ -562,6 +562,11 @@ class CProc(ProcPrinter):
             "}",
         ]
         return ["{", *("    " + line for line in body), "}"]
+
+    def op_BoxCheck(self, op, depth):
+        st = self.ref(op.status)
+        return [f"{st} = 0;", *self._for(self.n(op.lo), [
+            f"if (!({self.ref(op.lo)}[i] < {self.ref(op.hi)}[i])) {{", f"    {st} = 1;", "}"])]
 
     def op_Freeze(self, op, depth):
         z, v, dv, lo, hi = (self.ref(op.dst), self.ref(op.value), self.ref(op.change), self.ref(op.lo),

@@ -270,6 +270,9 @@ class PyProc(ProcPrinter):
     def op_ProjectBox(self, op, depth):
         return [f"{op.dst} = _project_box({op.weight}, {op.src}, {op.lo}, {op.hi})"]
 
+    def op_BoxCheck(self, op, depth):
+        return [f"{op.status} = 0 if bool(np.all({op.lo} < {op.hi})) else 1"]
+
     def op_Freeze(self, op, depth):
         return [f"{op.dst} = np.where((({op.value} >= {op.hi}) & ({op.change} > 0.0)) | "
                 f"(({op.value} <= {op.lo}) & ({op.change} < 0.0)), 0.0, {op.dst})"]
