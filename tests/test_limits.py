@@ -371,7 +371,7 @@ def test_bounds_may_be_runtime_parameters(tmp_path_factory):
 
 # --- the generated C with limits: strict compilers, both precisions, no globals, bytes ----
 
-LIMIT_SPECS = ("quadrotor_limited", "quadrotor_full_r", "tanks_limited", "cstr_grampc")
+LIMIT_SPECS = ("quadrotor_limited", "quadrotor_full_r", "tanks_limited", "cstr_grampc", "box_runtime")
 
 
 @pytest.mark.parametrize("stem", LIMIT_SPECS)
