@@ -10,6 +10,13 @@ statements); `attach` adds the controller state and every procedure to a Program
   sample from (x, lam); the held input is its mean over [0, Ts], `input_at(t)` the series.
 * Algorithm 1 (``offline_init``): gradient descent on the series map phi(lam) = x(Ts).
 
+With input limits (spec section ``constraints``, docs/limits.md) every input a step or
+`input_at` returns is the minimiser of the Hamiltonian over the box (`project`): the clamp
+of the unconstrained u* for a diagonal R, the exact R-metric projection (`ir.ProjectBox`)
+for a full one. Anti-windup is conditional integration (`anti_windup_descent`): the part
+of the descent step that would push an input already at or beyond its bound further out
+is dropped before lam integrates it.
+
 The sign of the update is corrected (docs/api.md section 5): since dx_f/dlam ~ -Ts M,
 grad J ~ -2 Ts M Q_f (x_f - x_ref), so lam moves by +mu d; the paper's "lam - mu grad J"
 pushes the state away from the reference.
@@ -20,8 +27,9 @@ from __future__ import annotations
 import dataclasses
 
 from . import ir
-from .ir import (SPD, Arg, Assign, Axpy, Break, Call, Choose, Const, Copy, Dot, Field, Fill, Finite, Flag,
-                 Horner, If, Less, Loop, Not, Or, Present, Procedure, Return, Setting, Var)
+from .ir import (SPD, Arg, BoxCheck, Assign, Axpy, Break, Call, Choose, Clamp, Const, Copy, Dot, Field, Fill, Finite,
+                 Flag, Freeze, Horner, If, Less, Loop, Not, Or, Present, Procedure, ProjectBox, Return, Setting,
+                 Var)
 
 NX, NU, M1 = ("NX",), ("NU",), ("M1", "NU")
 
@@ -52,21 +60,96 @@ def call(program: ir.Program, kernel: str, *args: str, theta: str = "c.theta") -
     return Call(kernel, full)
 
 
+# --- input limits -------------------------------------------------------------------
+
+def limited(program: ir.Program) -> bool:
+    return bool(program.limits)
+
+
+def _has(program: ir.Program, kernel: str) -> bool:
+    try:
+        program.kernel(kernel)
+        return True
+    except KeyError:
+        return False
+
+
+def limit_locals(program: ir.Program) -> tuple[Var, ...]:
+    """The locals `project` and `anti_windup_descent` use (u_lo, u_hi, and R for a full R)."""
+    if not limited(program):
+        return ()
+    out = (Var("u_lo", NU), Var("u_hi", NU))
+    return out + ((Var("r", ("NU", "NU")),) if _has(program, "input_weight") else ())
+
+
+def load_limits(program: ir.Program) -> tuple:
+    """u_lo, u_hi (and r) from the program's constants; once per procedure, first."""
+    if not limited(program):
+        return ()
+    ops = (call(program, "limits", "u_lo", "u_hi"),)
+    return ops + ((call(program, "input_weight", "r"),) if _has(program, "input_weight") else ())
+
+
+def project(program: ir.Program, dst: str, src: str) -> tuple:
+    """dst = the minimiser of H over the box given src, the unconstrained u* (dst may be
+    src for a diagonal R). H(u) = H(u*) + 1/2 (u - u*)^T R (u - u*), so this is the
+    R-metric projection of u* on the box: the clamp when R is diagonal, `ProjectBox`
+    otherwise. Needs `load_limits` before it. Newton's shooting map can call this per
+    sub-interval the same way."""
+    if not limited(program):
+        return () if dst == src else (Copy(dst, src),)
+    if _has(program, "input_weight"):
+        if dst == src:
+            raise ValueError("project: a full R needs dst != src")
+        return (ProjectBox(dst, src, "r", "u_lo", "u_hi"),)
+    return ((Copy(dst, src),) if dst != src else ()) + (Clamp(dst, "u_lo", "u_hi"),)
+
+
+def anti_windup_descent(program: ir.Program, x_o: str, x_meas: str, x_ref: str, d: str) -> tuple:
+    """d = the descent step with conditional integration. In input coordinates the step is
+    z = R^-1 G~^T(x_o) Q_f (x_meas - x_ref) (d = G~(x_o) z); lam += mu d moves the
+    unconstrained input v = -R^-1 G~^T(x) lam by mu dv, dv = -R^-1 G~^T(x) d. Entries of z
+    whose input is at or beyond a bound (v at x_meas from the current lam) with dv
+    pushing it further out are zeroed (`Freeze`) and d rebuilt from the rest; lam then
+    integrates nothing along the saturated directions (docs/limits.md has the linearised
+    argument). Locals: z, v, dv (NU)."""
+    return (call(program, "input_descent", x_o, x_meas, x_ref, "z"),
+            call(program, "lift", x_o, "z", d),
+            call(program, "control", x_meas, "c.lam", "v"),
+            call(program, "control", x_meas, d, "dv"),
+            Freeze("z", "v", "dv", "u_lo", "u_hi"),
+            call(program, "lift", x_o, "z", d))
+
+
 def _simplified_input(program: ir.Program):
-    """Algorithm 3: u = -R^-1 G~^T(x) lam, held for Ts."""
-    locals_ = ()
-    ops = (call(program, "control", "x_meas", "lam_new", "u_new"),)
+    """Algorithm 3: u = -R^-1 G~^T(x) lam, held for Ts (over the box: its projection)."""
+    if limited(program):
+        locals_ = (Var("u_free", NU),)
+        ops = (call(program, "control", "x_meas", "lam_new", "u_free"), *project(program, "u_new", "u_free"))
+    else:
+        locals_ = ()
+        ops = (call(program, "control", "x_meas", "lam_new", "u_new"),)
     return (), locals_, ops, (), (Copy("u", "c.u"),)
 
 
 def _series_input(program: ir.Program):
     """Algorithm 2: u(t) = sum_k coef[k] t^k over [0, Ts]; hold its mean
-    sum_k coef[k] Ts^k / (k + 1)."""
+    sum_k coef[k] Ts^k / (k + 1). Over a box: the projection of the mean is held, and
+    input_at projects u(t) (both inside the box; the mean of the projected series would
+    need quadrature)."""
     fields = (Field(Var("coef", M1, doc="series of u(t) over the current sample")),)
     locals_ = (Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("coef", M1))
-    ops = (call(program, program.series.name, "x_meas", "lam_new", "a", "b", "coef"),
-           Horner("u_new", "coef", Setting("sample_time"), mean=True))
-    return fields, locals_, ops, (Copy("c.coef", "coef"),), (Horner("u", "c.coef", "t"),)
+    name = program.series.name
+    if limited(program):
+        locals_ += (Var("u_free", NU),)
+        ops = (call(program, name, "x_meas", "lam_new", "a", "b", "coef"),
+               Horner("u_free", "coef", Setting("sample_time"), mean=True), *project(program, "u_new", "u_free"))
+        at = (*load_limits(program), Horner("u_free", "c.coef", "t"), *project(program, "u", "u_free"))
+    else:
+        ops = (call(program, name, "x_meas", "lam_new", "a", "b", "coef"),
+               Horner("u_new", "coef", Setting("sample_time"), mean=True))
+        at = (Horner("u", "c.coef", "t"),)
+    return fields, locals_, ops, (Copy("c.coef", "coef"),), at
 
 
 #: algorithm -> its input rule, returning (extra state fields, extra locals of the step,
@@ -118,10 +201,16 @@ def controller_init(program: ir.Program, fields: tuple[Field, ...]) -> Procedure
 
 def controller_step(program: ir.Program) -> Procedure:
     _, locals_, input_ops, commit, _ = INPUT_RULES[program.algorithm](program)
+    descent: tuple = (call(program, "descent", "x_o", "x_meas", "x_ref", "d"),)
+    if limited(program) and program.limits[2]:
+        descent = anti_windup_descent(program, "x_o", "x_meas", "x_ref", "d")
+        locals_ += (Var("z", NU), Var("v", NU), Var("dv", NU))
+    locals_ += limit_locals(program)
     body = (
+        *load_limits(program),
         # M is evaluated at the previous measurement x_o (the current one on the first call).
         Choose("x_o", Flag("c.started"), "c.x_prev", "x_meas"),
-        call(program, "descent", "x_o", "x_meas", "x_ref", "d"),
+        *descent,
         # lam <- lam + mu M(x_o) Q_f (x_f - x_ref), the sign corrected.
         Axpy("lam_new", "c.lam", "c.step_size", "d"),
         *input_ops,
@@ -144,10 +233,13 @@ def controller_step(program: ir.Program) -> Procedure:
 
 def controller_input_at(program: ir.Program) -> Procedure:
     ops = INPUT_RULES[program.algorithm](program)[4]
+    locals_ = ()
+    if limited(program) and program.algorithm == "series":
+        locals_ = limit_locals(program) + (Var("u_free", NU),)
     return Procedure(
         "controller_input_at", f"u(t) for t in [0, Ts] after the last step "
         f"({DESCRIPTIONS[program.algorithm][1]}).",
-        (Arg(Var("t", ())), Arg(Var("u", NU), "out")), (),
+        (Arg(Var("t", ())), Arg(Var("u", NU), "out")), locals_,
         (If(Not(Flag("c.started")), (Return(-1),)), *ops, Return(0)), state="read",
         codes=((-1, "no step has been taken yet"),))
 
@@ -194,18 +286,28 @@ def offline_init(program: ir.Program) -> Procedure:
 def set_parameters(program: ir.Program) -> Procedure:
     """New runtime parameters: theta recomputed from them, nothing else; the controller is
     unchanged unless R stays positive definite and every coefficient finite."""
+    box: tuple = ()
+    box_locals: tuple = ()
+    codes = ((-1, "bad input (NULL or non-finite)"), (-2, "R is not symmetric positive definite"),
+             (-3, "a coefficient is not finite"))
+    if limited(program) and any(t.name == "theta" for t in program.kernel("limits").inputs):
+        # bounds that are runtime parameters: the new box must stay ordered
+        box = (call(program, "limits", "u_lo", "u_hi", theta="theta"), BoxCheck("u_lo", "u_hi", "st"),
+               If(Flag("st"), (Return(-4),)))
+        box_locals = (Var("u_lo", NU), Var("u_hi", NU))
+        codes += ((-4, "u_min < u_max does not hold at these parameters"),)
     return Procedure(
         "controller_set_parameters", "Set the runtime parameters p (PARAMETER_NAMES order) and "
         "recompute the coefficients that depend on them.",
-        (Arg(Var("p", ("NP",))),), (Var("theta", ("NTH",)), Var("r", ("NU", "NU")), Var("st", (), "int")),
+        (Arg(Var("p", ("NP",))),), (Var("theta", ("NTH",)), Var("r", ("NU", "NU")), Var("st", (), "int"))
+        + box_locals,
         (call(program, "parameters", "p", "theta", "r"),
          SPD("r", "st"),
          If(Flag("st"), (Return(-2),)),
          If(Not(Finite(("theta",))), (Return(-3),)),
+         *box,
          Copy("c.p", "p"), Copy("c.theta", "theta"), Return(0)),
-        state="write",
-        codes=((-1, "bad input (NULL or non-finite)"), (-2, "R is not symmetric positive definite"),
-               (-3, "a coefficient is not finite")))
+        state="write", codes=codes)
 
 
 def attach(program: ir.Program) -> ir.Program:

@@ -126,6 +126,19 @@ class ValidationSettings:
 
 
 @dataclass(frozen=True)
+class InputLimits:
+    """The box u_min <= u <= u_max of spec section `constraints:` (+-inf: no bound), and
+    whether lam stops integrating along a saturated input (conditional integration)."""
+    u_min: tuple[float, ...]
+    u_max: tuple[float, ...]
+    anti_windup: bool = True
+    # the finite bounds as SymPy expressions (runtime parameters as symbols; None where
+    # the bound is missing): what the kernel `limits` computes
+    u_min_expr: tuple = field(default=(), compare=False)
+    u_max_expr: tuple = field(default=(), compare=False)
+
+
+@dataclass(frozen=True)
 class Model:
     """A spec after validation. Matrices are SymPy ImmutableMatrix with exact numbers."""
     name: str
@@ -150,6 +163,7 @@ class Model:
     # {'F': [...], 'G': [[...]]} or {'f': [...]}, with parameters as {'name': value}.
     dynamics_ast: Any = field(default=None, compare=False, repr=False)
     origins: tuple[tuple[tuple, Origin], ...] = field(default=(), compare=False, repr=False)
+    limits: InputLimits | None = None  # spec section constraints:, None without one
     # Runtime parameters (spec order): (name, symbol p<i> standing for it in F, G, Q, R,
     # Q_f, spec value). Empty when every parameter is a compile-time constant.
     runtime: tuple[tuple[str, sp.Symbol, float], ...] = ()
@@ -167,7 +181,15 @@ class Model:
         ast = self.dynamics_ast
         if isinstance(ast, dict) and "parameters" in ast:
             ast = dict(ast, parameters=dict(params))
-        return dataclasses.replace(self, parameters=params, runtime=(), dynamics_ast=ast, **mats)
+        limits = self.limits
+        if limits is not None and sub:
+            def at(exprs, vals):
+                if not exprs:
+                    return vals
+                return tuple(v if e is None else float(sp.sympify(e).xreplace(sub)) for e, v in zip(exprs, vals))
+            limits = dataclasses.replace(limits, u_min=at(limits.u_min_expr, limits.u_min),
+                                         u_max=at(limits.u_max_expr, limits.u_max))
+        return dataclasses.replace(self, parameters=params, runtime=(), dynamics_ast=ast, limits=limits, **mats)
 
     @property
     def nx(self) -> int:

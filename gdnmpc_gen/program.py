@@ -142,6 +142,76 @@ def _check_finite(model: Model, kernels, series) -> None:
                             file=model.source, key="dynamics")
 
 
+#: Stands for a missing bound in the kernel `limits`: the largest finite float, so that a
+#: float build holds it exactly and no generated constant is infinite.
+NO_BOUND = 3.4028234663852886e38
+
+
+def _input_descent(p: pmp_mod.PMP, b: Builder, xf, xr) -> list:
+    """z = R^-1 G~^T(x_o) Q_f (x_f - x_ref), staged right to left: the descent step in
+    input coordinates (d = G~(x_o) z)."""
+    n, m = len(p.x), len(p.u)
+    e = [sp.Symbol(f"e{i}") for i in range(n)]
+    for i in range(n):
+        b.define(e[i], xf[i] - xr[i])
+    v = [sp.Symbol(f"v{i}") for i in range(n)]
+    for i in range(n):
+        b.define(v[i], sum((p.Q_f[i, j] * e[j] for j in range(n)), sp.Integer(0)))
+    w = [sp.Symbol(f"w{l}") for l in range(m)]
+    for l in range(m):
+        b.define(w[l], sum((p.G[i, l] * v[i] for i in range(n)), sp.Integer(0)))
+    return [sum((p.R_inv[j, l] * w[l] for l in range(m)), sp.Integer(0)) for j in range(m)]
+
+
+def limit_kernels(p: pmp_mod.PMP, model: Model, coefs: Coefficients | None = None) -> tuple[ir.Kernel, ...]:
+    """For a spec with constraints: `limits` (the box; a missing bound is +-NO_BOUND),
+    `input_weight` (R, only when it is not diagonal: the box projection needs it),
+    `input_descent` (z, the descent step in input coordinates) and `lift` (d = G~(x) z),
+    which the anti-windup rule of algorithms.py works with. Bounds and R may depend on
+    runtime parameters: those kernels then read theta like every other."""
+    lim = model.limits
+    if lim is None:
+        return ()
+    n, m = len(p.x), len(p.u)
+    b = Builder({}, coefficients=coefs)
+
+    def bound(expr, value, sign):
+        if expr is None or not math.isfinite(value):
+            return ir.Const(sign * NO_BOUND)
+        return b.operand(sp.sympify(expr))
+
+    lo_e = lim.u_min_expr or (None,) * m
+    hi_e = lim.u_max_expr or (None,) * m
+    lo = [bound(e, v, -1.0) if lim.u_min_expr else ir.Const(float(max(v, -NO_BOUND)))
+          for e, v in zip(lo_e, lim.u_min)]
+    hi = [bound(e, v, 1.0) if lim.u_max_expr else ir.Const(float(min(v, NO_BOUND)))
+          for e, v in zip(hi_e, lim.u_max)]
+    out = [_kernel("limits", "The input box u_min <= u <= u_max of the spec (a missing bound is "
+                   f"+-{NO_BOUND!r}, the largest float).", [], b,
+                   [(ir.Tensor("u_min", (m,)), lo), (ir.Tensor("u_max", (m,)), hi)])]
+    R = sp.Matrix(model.R)
+    if any(R[i, j] != 0 for i in range(m) for j in range(m) if i != j):
+        b = Builder({}, coefficients=coefs)
+        out.append(_kernel("input_weight", "R, row-major (NU, NU): the metric of the box projection.", [], b,
+                           [(ir.Tensor("r", (m, m)), [b.operand(sp.sympify(R[i, j]))
+                                                     for i in range(m) for j in range(m)])]))
+    xf = tuple(sp.Symbol(f"xf{i}") for i in range(n))
+    xr = tuple(sp.Symbol(f"xr{i}") for i in range(n))
+    b = Builder(_leaves(("x_o", p.x), ("x_f", xf), ("x_ref", xr)), coefficients=coefs)
+    z = [b.operand(zj) for zj in _input_descent(p, b, xf, xr)]
+    out.append(_kernel("input_descent", "z = R^-1 G~^T(x_o) Q_f (x_f - x_ref): the descent step in input "
+                       "coordinates (descent = G~(x_o) z).",
+                       [(ir.Tensor("x_o", (n,)), p.x), (ir.Tensor("x_f", (n,)), xf),
+                        (ir.Tensor("x_ref", (n,)), xr)], b, [(ir.Tensor("z", (m,)), z)]))
+    zs = tuple(sp.Symbol(f"z{j}") for j in range(m))
+    b = Builder(_leaves(("x", p.x), ("z", zs)), coefficients=coefs)
+    d = [b.operand(sum((p.G[i, j] * zs[j] for j in range(m)), sp.Integer(0))) for i in range(n)]
+    out.append(_kernel("lift", "d = G~(x) z: an input-space step as a costate step.",
+                       [(ir.Tensor("x", (n,)), p.x), (ir.Tensor("z", (m,)), zs)], b,
+                       [(ir.Tensor("d", (n,)), d)]))
+    return tuple(out)
+
+
 def parameter_kernel(model: Model, coefs: Coefficients, p: pmp_mod.PMP) -> ir.Kernel:
     """theta (every runtime-dependent coefficient) and R, row-major, from the parameters:
     run by set_parameters and controller_init, never by a step."""
@@ -176,7 +246,7 @@ def build(model: Model) -> ir.Program:
     p = pmp_mod.derive(model, Ft, Gt)
     c = model.controller
     coefs = Coefficients(sym for _, sym, _ in model.runtime)
-    kernels = scalar_kernels(p, coefs)
+    kernels = scalar_kernels(p, coefs) + limit_kernels(p, model, coefs)
     series = series_kernel(p, model.series_order, coefs)
     _check_finite(model, kernels, series)
     if coefs.active:
@@ -194,4 +264,7 @@ def build(model: Model) -> ir.Program:
         kernels=kernels, series=series,
         x_bar=tuple(float(v) for v in model.x_bar),
         parameters=tuple((name, float(v)) for name, _, v in model.runtime),
-        ntheta=len(coefs.slots)))
+        ntheta=len(coefs.slots),
+        limits=() if model.limits is None else (model.limits.u_min, model.limits.u_max,
+                                                 model.limits.anti_windup)))
+

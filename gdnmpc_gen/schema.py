@@ -117,6 +117,12 @@ def _kind(key: spec.Key) -> dict[str, Any]:
         return {"anyOf": [{"$ref": "#/$defs/nonnegative"},
                           {"type": "array", "items": {"$ref": "#/$defs/nonnegative"},
                            "minItems": 1, "maxItems": spec.MAX_STATES}]}
+    if k == "bound_list":
+        return {"type": "array", "minItems": 1, "maxItems": spec.MAX_INPUTS,
+                "items": {"anyOf": [{"$ref": "#/$defs/constant"}, {"type": "null"},
+                                    {"enum": ["inf", "-inf", "+inf"]}]}}
+    if k == "boolean":
+        return {"type": "boolean"}
     if k == "choice":
         return {"enum": list(key.choices)}
     if k == "tolerances":

@@ -23,8 +23,8 @@ import yaml
 
 from . import expr
 from .errors import SpecError
-from .model import (ALGORITHMS, CONTROLLER_SETTINGS, VALIDATION_CHECKS, ControllerSettings, Model, Origin, ValidationSettings,
-                    input_symbols, state_symbols)
+from .model import (ALGORITHMS, CONTROLLER_SETTINGS, VALIDATION_CHECKS, ControllerSettings, InputLimits, Model,
+                    Origin, ValidationSettings, input_symbols, state_symbols)
 
 MAX_FILE_BYTES = 1_000_000
 MAX_STATES = 64
@@ -62,6 +62,8 @@ MAX_INLINED_DEPTH = 2 * expr.MAX_DEPTH
 #   nonnegative_or_list  constant >= 0, or a list of them
 #   choice       one of `choices`
 #   tolerances   mapping check name (one of `choices`) -> positive constant
+#   bound_list   list of constants, null or +-inf (an input box side)
+#   boolean      YAML true or false
 
 @dataclass(frozen=True)
 class Key:
@@ -146,6 +148,14 @@ KEYS: tuple[Key, ...] = (
         lo=1, hi=MAX_STARTS, label="validation.starts (closed-loop runs from off-reference states)"),
     Key("validation.budget", "positive", "seconds each validate check may take before it "
         "reports `timed out`", default=120.0),
+    Key("constraints", "section", "input limits: a box u_min <= u <= u_max (docs/limits.md)",
+        default={}),
+    Key("constraints.u_min", "bound_list", "lower bounds, one per input: a number or an "
+        "expression of parameters (runtime ones included); null or -inf for none"),
+    Key("constraints.u_max", "bound_list", "upper bounds, one per input: a number or an "
+        "expression of parameters (runtime ones included); null or inf for none"),
+    Key("constraints.anti_windup", "boolean", "conditional integration of lam along saturated "
+        "inputs", default=True),
 )
 KEY: dict[str, Key] = {k.path: k for k in KEYS}
 
@@ -879,6 +889,11 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
     controller = ControllerSettings(**values)
 
     validation = _validation(ctx, sections.get("validation", {}), n, params, params_ast)
+    limits = (_constraints(ctx, sections["constraints"], inputs, params, params_sym)
+              if "constraints" in top else None)
+    if limits is not None:
+        _reference_inside(ctx, top["constraints"][0], limits, F, G, validation.reference, inputs,
+                          {sym: params_float[nm] for nm, sym in params_sym.items() if isinstance(sym, sp.Symbol)})
 
     return Model(
         name=name, description=description, source=filename, source_sha256=sha256,
@@ -886,7 +901,80 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
         parameters=tuple(params_float.items()),
         F=F, G=G, Q=Q, R=R, Q_f=Q_f, taylor_order=N, x_bar=x_bar, series_order=M,
         controller=controller, validation=validation, dynamics_ast=dyn_ast, origins=origins,
-        runtime=runtime)
+        runtime=runtime, limits=limits)
+
+
+_INF_TEXT = {"inf": math.inf, "+inf": math.inf, "-inf": -math.inf}
+
+
+def _bound(ctx: _Ctx, node, key: str, params: dict, params_sym: dict, sign: float):
+    """One entry of u_min (sign -1) or u_max (+1) -> (value at the spec's parameter values,
+    expression in the runtime-parameter symbols or None): null, inf/-inf (or YAML .inf)
+    for no bound, else a constant expression of parameters (runtime ones included)."""
+    raw = ctx.scalar(node, key)
+    if raw is None:
+        return sign * math.inf, None
+    if isinstance(raw, float) and math.isinf(raw):
+        return raw, None
+    if isinstance(raw, str) and raw.strip().lower() in _INF_TEXT:
+        return _INF_TEXT[raw.strip().lower()], None
+    value = float(_constant(ctx, node, key, params)[0])
+    return value, _sympy(ctx, _ast(ctx, node, key), params_sym, key, node, _text(ctx, node, key))
+
+
+def _constraints(ctx: _Ctx, sec: dict, inputs: list[str], params: dict, params_sym: dict) -> InputLimits:
+    """constraints: {u_min: [...], u_max: [...], anti_windup: true}: a box on the inputs,
+    one entry per input (null or +-inf: none); u_min < u_max entry by entry (at the
+    spec's values of runtime parameters)."""
+    m = len(inputs)
+    lo, hi = [-math.inf] * m, [math.inf] * m
+    exprs = {"u_min": [None] * m, "u_max": [None] * m}
+    nodes = {}
+    for k, sign, out in (("u_min", -1.0, lo), ("u_max", 1.0, hi)):
+        if k not in sec:
+            continue
+        items = ctx.sequence(sec[k][1], f"constraints.{k}", m, "bounds (one per input; null for none)")
+        for j, nd in enumerate(items):
+            out[j], exprs[k][j] = _bound(ctx, nd, f"constraints.{k}[{j}]", params, params_sym, sign)
+            nodes[(k, j)] = nd
+    for j in range(m):
+        if not lo[j] < hi[j] or lo[j] == math.inf or hi[j] == -math.inf:
+            key = "u_max" if ("u_max", j) in nodes else "u_min"
+            raise ctx.error(f"constraints.{key}[{j}]", nodes[(key, j)],
+                            f"input {inputs[j]!r}: u_min = {lo[j]:g} must be below u_max = {hi[j]:g}")
+    anti_windup = True
+    if "anti_windup" in sec:
+        anti_windup = ctx.scalar(sec["anti_windup"][1], "constraints.anti_windup")
+        if not isinstance(anti_windup, bool):
+            raise ctx.error("constraints.anti_windup", sec["anti_windup"][1],
+                            f"anti_windup must be true or false, got {anti_windup!r}")
+    return InputLimits(tuple(lo), tuple(hi), anti_windup, tuple(exprs["u_min"]), tuple(exprs["u_max"]))
+
+
+def _reference_inside(ctx: _Ctx, node, limits: InputLimits, F, G, reference, inputs, runtime: dict) -> None:
+    """u_ref inside the box: a constant validation.reference that is an equilibrium of the
+    model is held by u = the least-squares solution of G u = -F there; that u must lie in
+    the box (a time-varying reference may ask for more than the box: validate reports it)."""
+    if reference is None or any(expr.names(a) for a in reference):
+        return
+    n = len(reference)
+    xs = state_symbols(n)
+    sub = dict(runtime)
+    sub.update({x: float(expr.to_sympy(a, {})) for x, a in zip(xs, reference)})
+    try:
+        Fv = np.array(F.xreplace(sub).evalf(), dtype=float).reshape(n)
+        Gv = np.array(G.xreplace(sub).evalf(), dtype=float).reshape(n, len(inputs))
+    except (TypeError, ValueError, ArithmeticError):
+        return   # not a real number there (sqrt of a negative level, ...): nothing to hold
+    if not (np.all(np.isfinite(Fv)) and np.all(np.isfinite(Gv))):
+        return
+    u, *_ = np.linalg.lstsq(Gv, -Fv, rcond=None)
+    if np.linalg.norm(Gv @ u + Fv) > 1e-9 * (1.0 + np.linalg.norm(Fv)):
+        return   # not an equilibrium: no input holds it
+    for j, name in enumerate(inputs):
+        if not limits.u_min[j] <= u[j] <= limits.u_max[j]:
+            raise ctx.error("constraints", node, f"validation.reference is held by {name} = {u[j]:.6g}, "
+                            f"outside [{limits.u_min[j]:g}, {limits.u_max[j]:g}] (u_ref must lie inside the box)")
 
 
 def _validation(ctx: _Ctx, va: dict, n: int, params: dict, params_ast: dict):

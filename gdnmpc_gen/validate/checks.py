@@ -27,6 +27,7 @@ from typing import Any, Callable
 import casadi as ca
 import numpy as np
 
+from .limits import bound_figures, input_bounds
 from .nmpc import NMPC, TrackingReference, feedforward, tracking_cost
 from .reference import (ReferenceError, Shooter, ShootingNotConverged, System, fold,
                         plant_integrator)
@@ -573,6 +574,14 @@ def check_closed_loop(ctx: Context) -> dict:
                 break
         return np.array(xs), np.array(us).reshape(len(us), ctx.exact.m), np.array(dts), why
 
+    bounds = input_bounds(ctx.model)
+
+    def clip(u):
+        return u if bounds is None else np.clip(u, bounds[0], bounds[1])
+
+    u_ref_figs = bound_figures(urefs[:steps], bounds, Ts, prefix="u_ref_")
+    if u_ref_figs.get("u_ref_max_bound_violation", 0.0) > 0.0:
+        notes.append("the feed-forward u_ref of the reference leaves the box: the reference cannot be held")
     starts = ctx.closed_loop_starts(refs[0])
     tol, tol_nothing, tol_nmpc = ctx.tol("closed_loop"), ctx.tol("closed_loop_nothing"), ctx.tol("closed_loop_nmpc")
     per_start, worst, plot, all_pass = [], 0.0, None, True
@@ -585,8 +594,9 @@ def check_closed_loop(ctx: Context) -> dict:
         xs_n, us_n, dts2, why_n = run(lambda k, x: mpc.step(x, refs[k:k + N + 1].T, urefs[k:k + N].T),
                                       x0, f"start {si + 1}/{len(starts)} NMPC")
         dts_n.extend(dts2)
-        xs_z, us_z, _, _ = run(lambda k, x: np.zeros(ctx.exact.m), x0, f"start {si + 1} u = 0")
-        xs_f, us_f, _, _ = run(lambda k, x: urefs[k], x0, f"start {si + 1} feed-forward")
+        # doing nothing inside the box: u = 0 and the feed-forward, each clipped to it
+        xs_z, us_z, _, _ = run(lambda k, x: clip(np.zeros(ctx.exact.m)), x0, f"start {si + 1} u = 0")
+        xs_f, us_f, _, _ = run(lambda k, x: clip(urefs[k]), x0, f"start {si + 1} feed-forward")
         so, sn = _stats(ctx, mpc.P, xs, us, refs, urefs), _stats(ctx, mpc.P, xs_n, us_n, refs, urefs)
         sz, sf = _stats(ctx, mpc.P, xs_z, us_z, refs, urefs), _stats(ctx, mpc.P, xs_f, us_f, refs, urefs)
         # a do-nothing run cut short by divergence pays for the rest at its last error
@@ -603,7 +613,11 @@ def check_closed_loop(ctx: Context) -> dict:
         r_nmpc = so["cost"] / sn["cost"] if sn["cost"] > 0 else (1.0 if so["cost"] == 0 else math.inf)
         if not finished:
             r_nothing = r_nmpc = math.inf
+        # input limits: ours must never leave the box (0 exactly); the NMPC has them as bounds
+        bf = {**bound_figures(us, bounds, Ts), **bound_figures(us_n, bounds, Ts, at_bound=1e-6, prefix="nmpc_")}
         fails = []
+        if bf.get("max_bound_violation", 0.0) > 0.0:
+            fails.append(f"an input left the box by {bf['max_bound_violation']:.3g}")
         if not finished:
             fails.append(why or "did not finish")
         if not decay < tol:
@@ -624,7 +638,7 @@ def check_closed_loop(ctx: Context) -> dict:
             "cost": so["cost"], "cost_nmpc": sn["cost"],
             "error_cost": so["error_cost"], "error_cost_nmpc": sn["error_cost"],
             "error_cost_zero_input": sz["error_cost"], "error_cost_feedforward": sf["error_cost"], "cost_ratio_nmpc": r_nmpc, "cost_ratio_nothing": r_nothing,
-            "nmpc_failed": why_n,
+            "nmpc_failed": why_n, **bf,
             "mae": None if so["mae"] is None else dict(zip(ctx.model.states, so["mae"].tolist())),
             "mae_nmpc": None if sn["mae"] is None else dict(zip(ctx.model.states, sn["mae"].tolist()))})
         if not ok:
@@ -654,7 +668,13 @@ def check_closed_loop(ctx: Context) -> dict:
                  "time_per_step_nmpc_s": float(np.mean(dts_n)) if dts_n else math.nan,
                  "steps": steps, "nmpc_horizon": N, "nmpc_horizon_s": N * Ts,
                  "nmpc_terminal_weight": "N Ts Q_f",
-                 "max_abs_u_ref": float(np.max(np.abs(urefs[:steps]), initial=0.0))},
+                 "max_abs_u_ref": float(np.max(np.abs(urefs[:steps]), initial=0.0)),
+                 **u_ref_figs,
+                 **({"max_bound_violation": max(s["max_bound_violation"] for s in per_start),
+                     "saturation_time_s": max(s["saturation_time_s"] for s in per_start),
+                     "nmpc_max_bound_violation": max(s["nmpc_max_bound_violation"] for s in per_start),
+                     "nmpc_saturation_time_s": max(s["nmpc_saturation_time_s"] for s in per_start)}
+                    if bounds is not None else {})},
         note="; ".join(notes), plot=plot)
 
 
