@@ -21,11 +21,11 @@ import dataclasses
 
 from . import ir
 from .ir import (Arg, Assign, Axpy, Break, Call, Choose, Const, Copy, Dot, Field, Fill, Finite, Flag,
-                 Horner, If, Less, Loop, Not, Or, Present, Procedure, Return, Setting, Var)
+                 Horner, If, Less, Loop, Not, Or, Present, Procedure, Return, Setting, Solve, Var)
 
 NX, NU, M1 = ("NX",), ("NU",), ("M1", "NU")
 
-ALGORITHMS = ("simplified", "series")
+ALGORITHMS = ("simplified", "series", "newton")
 
 # Fields every controller has, in struct order; an algorithm appends its own after `u`.
 BASE_STATE = (
@@ -156,8 +156,148 @@ def offline_init(program: ir.Program) -> Procedure:
         body, codes=((-1, "bad input"), (1, "not converged (or diverged): lam is the last finite iterate")))
 
 
+# ---------------------------------------------------------------------------------------
+# Algorithm newton (docs/newton.md): the tracking TPBVP over the horizon T per sample, by
+# Newton on the series shooting map lam0 -> res(x(T), lam(T)), warm-started.
+
+NEWTON_STATE = (
+    Field(Var("coef", M1, doc="series of u(t) over the current sample")),
+    Field(Var("lam_next", NX, doc="warm start of the next step: lam(Ts) of the last solution")),
+    Field(Var("u_ref", NU, doc="input offset of the tracking cost (cost.u_ref)"), tunable=True),
+    Field(Var("residual", (), doc="squared norm of the terminal residual after the last step")),
+)
+NEWTON_CODES = ((-1, "bad input (NULL or non-finite)"),
+                (-2, "non-finite result"),
+                (-3, "singular Newton system"))
+
+
+def newton_locals(program: ir.Program) -> tuple[Var, ...]:
+    n2 = program.nx * program.nx
+    return (Var("xs", NX), Var("ls", NX), Var("sx", (n2,)), Var("sl", (n2,)),
+            Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("cs", M1),
+            Var("da", ("M1", n2)), Var("db", ("M1", n2)), Var("res", NX), Var("jac", (n2,)),
+            Var("A", (n2,)), Var("g", NX), Var("dlam", NX), Var("it", (), "int"),
+            Var("seg", (), "int"), Var("st", (), "int"))
+
+
+def shoot(lam: str, x0: str, r: str, uref: str, tangent: bool) -> tuple:
+    """xs, ls (and the tangent block sx, sl) at T from (x0, lam) over the sub-intervals:
+    the series restarted at each sub-interval's end, the tangent block chained through."""
+    ops = [Copy("xs", x0), Copy("ls", lam)]
+    seg = [Call("newton_series", ("xs", "ls", r, uref, "a", "b", "cs"))]
+    if tangent:
+        ops.append(Call("newton_start", ("sx", "sl")))
+        seg.append(Call("newton_tangent", ("a", "b", r, uref, "sx", "sl", "da", "db")))
+    h = Setting("sub_interval")
+    seg += [Horner("xs", "a", h), Horner("ls", "b", h)]
+    if tangent:
+        seg += [Horner("sx", "da", h), Horner("sl", "db", h)]
+    ops.append(Loop("seg", Setting("intervals"), tuple(seg)))
+    return tuple(ops)
+
+
+def newton_iteration(cur: str, x0: str, r: str, uref: str) -> tuple:
+    """One Newton step on cur: (J^T J + eps I) dlam = -J^T res, cur += dlam."""
+    return shoot(cur, x0, r, uref, True) + (
+        Call("newton_residual", ("xs", "ls", r, "res")),
+        Call("newton_jacobian", ("sx", "sl", "jac")),
+        Call("newton_normal", ("jac", "res", "A", "g")),
+        Solve("dlam", "A", "g", "st"),
+        If(Flag("st"), (Return(-3),)),
+        Axpy(cur, cur, Const(1.0), "dlam"),
+    )
+
+
+def newton_residual(cur: str, x0: str, r: str, uref: str, out: str) -> tuple:
+    return shoot(cur, x0, r, uref, False) + (Call("newton_residual", ("xs", "ls", r, "res")),
+                                             Dot(out, "res", "res"))
+
+
+def newton_init(fields) -> Procedure:
+    body: list = [If(Present("lam0"), (Copy("c.lam", "lam0"),), (Fill("c.lam"),)),
+                  Copy("c.lam_next", "c.lam")]
+    for f in fields:
+        v = f.var
+        if v.name in ("lam", "lam_next"):
+            continue
+        if v.name == "u_ref":
+            body.append(Call("newton_uref", ("c.u_ref",)))
+        elif v.name == "step_size":
+            body.append(Assign("c.step_size", Setting("step_size")))
+        elif v.shape == ():
+            body.append(Assign("c." + v.name, Const(0.0)))
+        else:
+            body.append(Fill("c." + v.name))
+    body.append(Return(0))
+    return Procedure("controller_init", "Start the controller from lam0 (zeros if NULL), u_ref "
+                     "from the spec.", (Arg(Var("lam0", NX), optional=True),), (), tuple(body),
+                     state="write", codes=((-1, "bad input (NULL or non-finite)"),))
+
+
+def newton_step(program: ir.Program) -> Procedure:
+    body = (
+        # warm start: lam(Ts) of the last solution (lam0 from init on the first call)
+        Copy("cur", "c.lam_next"),
+        Loop("it", Setting("newton_iterations"), newton_iteration("cur", "x_meas", "x_ref", "c.u_ref")),
+        *newton_residual("cur", "x_meas", "x_ref", "c.u_ref", "res2"),
+        Call("newton_series", ("x_meas", "cur", "x_ref", "c.u_ref", "a", "b", "coef")),
+        Horner("u_new", "coef", Setting("sample_time"), mean=True),
+        Horner("next", "b", Setting("sample_time")),
+        If(Not(Finite(("cur", "u_new", "next", "res2", "coef"))), (Return(-2),)),
+        Copy("c.lam", "cur"),
+        Copy("c.lam_next", "next"),
+        Copy("c.x_prev", "x_meas"),
+        Copy("c.u", "u_new"),
+        Copy("c.coef", "coef"),
+        Assign("c.residual", "res2"),
+        Assign("c.started", Const(1.0)),
+        Copy("u", "u_new"),
+        Return(0),
+    )
+    return Procedure(
+        "controller_step", "One sample of algorithm newton: newton_iterations Newton steps on the "
+        "tracking TPBVP over the horizon from x_meas to the target x_ref (held over the horizon), "
+        "warm-started; returns the mean over the next Ts of the solution's input.",
+        (Arg(Var("x_meas", NX)), Arg(Var("x_ref", NX)), Arg(Var("u", NU), "out")),
+        newton_locals(program) + (Var("cur", NX), Var("res2", ()), Var("u_new", NU), Var("next", NX),
+                                  Var("coef", M1)),
+        body, state="write", codes=NEWTON_CODES)
+
+
+def newton_solve(program: ir.Program) -> Procedure:
+    body = (
+        If(Less("iterations", Const(0.0)), (Return(-1),)),
+        If(Present("lam_start"), (Copy("cur", "lam_start"),), (Fill("cur"),)),
+        Loop("it", "iterations", newton_iteration("cur", "x0", "x_ref", "u_ref")),
+        *newton_residual("cur", "x0", "x_ref", "u_ref", "res2"),
+        If(Not(Finite(("cur", "res2"))), (Return(-2),)),
+        Copy("lam", "cur"),
+        Assign("residual", "res2"),
+        Return(0),
+    )
+    return Procedure(
+        "newton_solve", "The tracking TPBVP from x0 to x_ref over the horizon: `iterations` Newton "
+        "steps from lam_start (zeros if NULL); lam its lam0, *residual the squared norm of the "
+        "terminal residual at lam.",
+        (Arg(Var("x0", NX)), Arg(Var("x_ref", NX)), Arg(Var("u_ref", NU)),
+         Arg(Var("lam_start", NX), optional=True), Arg(Var("iterations", (), "long")),
+         Arg(Var("lam", NX), "out"), Arg(Var("residual", ()), "out")),
+        newton_locals(program) + (Var("cur", NX), Var("res2", ())), body,
+        codes=((-1, "bad input"), (-2, "non-finite result"), (-3, "singular Newton system")))
+
+
 def attach(program: ir.Program) -> ir.Program:
     """The program with its controller state and procedures, each verified."""
+    if program.algorithm == "newton":
+        fields = BASE_STATE + NEWTON_STATE + TAIL_STATE
+        with_state = dataclasses.replace(program, state=fields)
+        procs = (newton_init(fields), newton_step(with_state),
+                 controller_input_at(dataclasses.replace(with_state, algorithm="series")),
+                 offline_init(with_state), newton_solve(with_state))
+        out = dataclasses.replace(with_state, procedures=procs)
+        for p in procs:
+            ir.verify_procedure(out, p)
+        return out
     if program.algorithm not in INPUT_RULES:
         raise ValueError(f"unknown algorithm {program.algorithm!r}")
     fields = state(program)

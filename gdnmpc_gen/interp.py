@@ -51,6 +51,9 @@ def run_series(kernel: ir.SeriesKernel, *init, **named) -> dict[str, np.ndarray]
         states[v.name] = outs[v.coef]
     for g in kernel.given:
         states[g.name] = np.asarray(given[g.init], dtype=float).reshape(M + 1, g.size)
+    for q in kernel.params:  # a constant series: the value at k = 0, zero after
+        states[q.name] = np.zeros((M + 1, q.size))
+        states[q.name][0] = np.asarray(given[q.init], dtype=float).reshape(-1)
     temps = np.zeros((kernel.ntemps, M + 1))
 
     def coeffs(op: ir.Operand) -> np.ndarray:

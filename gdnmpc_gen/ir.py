@@ -128,6 +128,7 @@ class SeriesKernel:
     final: tuple[Stmt, ...]
     ntemps: int
     given: tuple[SeriesVar, ...] = ()
+    params: tuple[SeriesVar, ...] = ()
 
     def stored(self) -> tuple[Tensor, ...]:
         """Outputs written by Store (not the coefficient arrays of a series)."""
@@ -139,6 +140,15 @@ class SeriesKernel:
         out = {v.name: (v.coef, v.size) for v in self.series}
         out.update({g.name: (g.init, g.size) for g in self.given})
         return out
+
+    def param(self, op: Operand) -> SeriesVar | None:
+        """The declared parameter `op` reads, if any: a constant series (input[i] at k = 0,
+        zero after), allowed only as a term of a Lin (a reference r, an input offset)."""
+        if isinstance(op, Elem):
+            for p in self.params:
+                if p.name == op.arg:
+                    return p
+        return None
 
 
 def pmp_series(name: str, doc: str, order: int, nx: int, nu: int, body, final, ntemps) -> SeriesKernel:
@@ -390,6 +400,9 @@ class Program:
     x_bar: tuple[float, ...] = field(default=())
     state: tuple[Field, ...] = field(default=())
     procedures: tuple[Procedure, ...] = field(default=())
+    # further compile-time settings an algorithm declares (name, value): an int value is an
+    # integer constant in the generated code, a float a real one (`newton_iterations`, ...)
+    extra: tuple[tuple[str, float | int], ...] = field(default=())
 
     @property
     def nx(self) -> int:
@@ -411,6 +424,9 @@ class Program:
         return n
 
     def setting(self, name: str) -> float:
+        extra = dict(self.extra)
+        if name in extra:
+            return extra[name]
         return getattr(self, name)
 
     def kernel(self, name: str) -> Kernel | SeriesKernel:
@@ -458,7 +474,10 @@ def verify(kernel: Kernel | SeriesKernel) -> None:
         for g in kernel.given:
             if declared_in.get(g.init) is None or declared_in[g.init].shape != (m1, g.size):
                 raise ValueError(f"{kernel.name}: given series {g.name}: input {g.init} must be ({m1}, {g.size})")
-        inputs = {v.name: v.size for v in kernel.series + kernel.given}
+        for q in kernel.params:
+            if declared_in.get(q.init) is None or declared_in[q.init].shape != (q.size,):
+                raise ValueError(f"{kernel.name}: parameter {q.name}: input {q.init} must be ({q.size},)")
+        inputs = {v.name: v.size for v in kernel.series + kernel.given + kernel.params}
         outputs = {}
         for t in kernel.stored():
             if len(t.shape) != 2 or t.shape[0] != m1:
@@ -475,6 +494,8 @@ def verify(kernel: Kernel | SeriesKernel) -> None:
             if isinstance(op, Const) and isinstance(kernel, SeriesKernel):
                 raise ValueError(f"{kernel.name}: series kernel: operand {op} (constants "
                                  "belong in Lin.const)")
+            if isinstance(kernel, SeriesKernel) and not isinstance(stmt, Lin) and kernel.param(op):
+                raise ValueError(f"{kernel.name}: parameter {op} outside a Lin")
         if isinstance(stmt, (Lin, Mul)):
             if stmt.dst in defined or not 0 <= stmt.dst < kernel.ntemps:
                 raise ValueError(f"{kernel.name}: temp {stmt.dst} defined twice or out of range")

@@ -12,7 +12,7 @@ from typing import Any
 
 import sympy as sp
 
-ALGORITHMS = ("simplified", "series")
+ALGORITHMS = ("simplified", "series", "newton")
 
 #: The checks of `gdnmpc-gen validate`, the keys `validation.tolerances` accepts.
 VALIDATION_CHECKS = ("model", "series", "series_total", "tpbvp", "tpbvp_exact", "tpbvp_residual",
@@ -48,6 +48,12 @@ class ControllerSettings:
     tolerance: float
     max_iterations: int
     algorithm: str  # one of ALGORITHMS
+    # algorithm newton (docs/newton.md): horizon T in seconds (None: 10 Ts), Newton steps
+    # per sample, sub-intervals K (None: automatic), terminal condition "weight" or "hard"
+    horizon: float | None = None
+    newton_iterations: int = 1
+    intervals: int | None = None
+    terminal: str = "weight"
 
 
 @dataclass(frozen=True)
@@ -85,6 +91,9 @@ class Model:
     series_order: int        # M
     controller: ControllerSettings
     validation: ValidationSettings
+    # cost.u_ref: the input the tracking cost of algorithm newton penalises u about (exact
+    # numbers, NU of them; zeros when the spec has none)
+    u_ref: tuple[sp.Expr, ...] | None = None
     # The parsed spec expressions (expr.py ASTs), so that the validation reference can be
     # built from the original equations without going through SymPy. Either
     # {'F': [...], 'G': [[...]]} or {'f': [...]}, with parameters as {'name': value}.

@@ -73,3 +73,56 @@ def derive(model: Model, F: sp.ImmutableMatrix, G: sp.ImmutableMatrix) -> PMP:
     return PMP(x=x, lam=lam, u=u, F=sp.ImmutableMatrix(F), G=sp.ImmutableMatrix(G),
                Q=sp.ImmutableMatrix(Q), R_inv=R_inv, Q_f=sp.ImmutableMatrix(model.Q_f), H=H,
                GT_lam=GT_lam, u_star=u_star, xdot=xdot, lamdot=lamdot)
+
+
+# ---------------------------------------------------------------------------------------
+# The tracking OCP of algorithm newton (docs/newton.md); Algorithms 1-3 keep the paper's cost.
+
+
+@dataclass(frozen=True)
+class Tracking:
+    """H = 1/2 (x - r)^T Q (x - r) + 1/2 (u - u_ref)^T R (u - u_ref) + lam^T (F~ + G~ u),
+    with the reference r and the input offset u_ref symbols (kernel inputs, so one kernel
+    serves every reference). u* = u_ref - R^-1 G~^T lam; lamdot = -dH/dx at u fixed, then
+    u = u* (envelope theorem, as `derive`)."""
+    x: tuple[sp.Symbol, ...]
+    lam: tuple[sp.Symbol, ...]
+    u: tuple[sp.Symbol, ...]
+    r: tuple[sp.Symbol, ...]
+    u_ref: tuple[sp.Symbol, ...]
+    G: sp.ImmutableMatrix
+    Q: sp.ImmutableMatrix
+    R_inv: sp.ImmutableMatrix
+    Q_f: sp.ImmutableMatrix
+    H: sp.Expr
+    GT_lam: tuple[sp.Expr, ...]
+    u_star: tuple[sp.Expr, ...]  # in x, lam, u_ref
+    xdot: tuple[sp.Expr, ...]    # in x, u
+    lamdot: tuple[sp.Expr, ...]  # in x, lam, u, r
+
+
+def derive_tracking(model: Model, F: sp.ImmutableMatrix, G: sp.ImmutableMatrix) -> Tracking:
+    n, m = model.nx, model.nu
+    x, lam, u = state_symbols(n), costate_symbols(n), input_symbols(m)
+    r = tuple(sp.Symbol(f"r{i}", real=True) for i in range(n))
+    ur = tuple(sp.Symbol(f"ur{j}", real=True) for j in range(m))
+    X, L, U, Rv, Uv = sp.Matrix(x), sp.Matrix(lam), sp.Matrix(u), sp.Matrix(r), sp.Matrix(ur)
+    Q, R = sp.Matrix(model.Q), sp.Matrix(model.R)
+    E, D = X - Rv, U - Uv
+    H = (sp.Rational(1, 2) * (E.T * Q * E + D.T * R * D) + L.T * (F + G * U))[0, 0]
+    R_inv = sp.ImmutableMatrix(R.inv())
+    GT_lam = tuple((G.T * L)[j] for j in range(m))
+    u_star = tuple(ur[j] - sum((R_inv[j, l] * GT_lam[l] for l in range(m)), sp.Integer(0))
+                   for j in range(m))
+    dH_du = [sp.expand(sp.diff(H, uj)) for uj in u]
+    at_star = dict(zip(u, u_star))
+    if any(sp.expand(d.xreplace(at_star)) != 0 for d in dH_du):  # a derivation bug otherwise
+        raise AssertionError("dH/du != 0 at u*")
+    xdot = tuple(sp.diff(H, li) for li in lam)
+    # -dH/dx with the quadratic term written Q (x - r) unexpanded in r, so r enters the
+    # recurrences only through sums (kernel parameters are constant series in a Lin)
+    lamdot = tuple(sp.expand(-(Q * E)[i]) - sp.expand(sp.diff((L.T * (F + G * U))[0, 0], x[i]))
+                   for i in range(n))
+    return Tracking(x=x, lam=lam, u=u, r=r, u_ref=ur, G=sp.ImmutableMatrix(G),
+                    Q=sp.ImmutableMatrix(Q), R_inv=R_inv, Q_f=sp.ImmutableMatrix(model.Q_f), H=H,
+                    GT_lam=GT_lam, u_star=u_star, xdot=xdot, lamdot=lamdot)

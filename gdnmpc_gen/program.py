@@ -77,6 +77,10 @@ def build(model: Model) -> ir.Program:
     Ft, Gt = taylor.expand_model(model)
     p = pmp_mod.derive(model, Ft, Gt)
     c = model.controller
+    kernels, extra = scalar_kernels(p), ()
+    if c.algorithm == "newton":
+        more, extra = build_newton(model, Ft, Gt, p)
+        kernels += more
     return algorithms.attach(ir.Program(
         name=model.name, description=model.description, tool_version=__version__,
         source=model.source, source_sha256=model.source_sha256,
@@ -84,5 +88,122 @@ def build(model: Model) -> ir.Program:
         taylor_order=model.taylor_order, series_order=model.series_order,
         sample_time=float(c.sample_time), step_size=float(c.step_size), tolerance=float(c.tolerance),
         max_iterations=int(c.max_iterations), algorithm=c.algorithm,
-        kernels=scalar_kernels(p), series=series_kernel(p, model.series_order),
-        x_bar=tuple(float(v) for v in model.x_bar)))
+        kernels=kernels, series=series_kernel(p, model.series_order),
+        x_bar=tuple(float(v) for v in model.x_bar), extra=extra))
+
+
+# ---------------------------------------------------------------------------------------
+# Algorithm newton (docs/newton.md)
+
+#: relative damping delta of the Newton system (J^T J + delta tr(J^T J)/NX I) dlam = -J^T res
+NEWTON_DAMPING = 1e-10
+#: per sub-interval bound on the first neglected series term, relative (the estimate that
+#: chooses the number of sub-intervals when the spec does not)
+INTERVAL_TOLERANCE = 1e-10
+
+
+def hamiltonian_rate(tr: pmp_mod.Tracking, F, G, x_bar, u_ref) -> float:
+    """Largest |eigenvalue| of the tracking PMP system linearised at (x-bar, lam = 0,
+    u = u_ref): [[A, -B R^-1 B^T], [-Q, -A^T]], A = d(F~ + G~ u_ref)/dx, B = G~(x-bar)."""
+    import numpy as np
+    n = len(tr.x)
+    at = dict(zip(tr.x, x_bar))
+    f = sp.Matrix(F) + sp.Matrix(G) * sp.Matrix(u_ref)
+    A = np.array(f.jacobian(sp.Matrix(tr.x)).xreplace(at).evalf(), dtype=float).reshape(n, n)
+    B = np.array(sp.Matrix(G).xreplace(at).evalf(), dtype=float).reshape(n, -1)
+    Rinv = np.array(tr.R_inv.evalf(), dtype=float)
+    Q = np.array(tr.Q.evalf(), dtype=float)
+    Hm = np.block([[A, -B @ Rinv @ B.T], [-Q, -A.T]])
+    return float(np.max(np.abs(np.linalg.eigvals(Hm)))) if Hm.size else 0.0
+
+
+def newton_intervals(rate: float, horizon: float, sample_time: float, order: int) -> int:
+    """K sub-intervals so that the linearised estimate (rate h)^(M+1) / (M+1)! of the first
+    neglected term stays below INTERVAL_TOLERANCE, h = T / K; at most T / Ts (the held
+    input is the mean over the first sub-interval, which must cover Ts)."""
+    import math
+    reach = (INTERVAL_TOLERANCE * math.factorial(order + 1)) ** (1.0 / (order + 1))
+    k = max(1, math.ceil(horizon * rate / reach - 1e-9))
+    return max(1, min(k, int(math.floor(horizon / sample_time * (1 + 1e-12)))))
+
+
+def newton_kernels(model: Model, tr: pmp_mod.Tracking) -> tuple[ir.Kernel, ...]:
+    """Straight-line kernels of the Newton step: the start of the tangent block, the
+    terminal residual and its Jacobian, the damped normal equations, the input offset."""
+    n, m = len(tr.x), len(tr.u)
+    hard = model.controller.terminal == "hard"
+    NN = ir.Tensor
+
+    b = Builder({})
+    start = _kernel("newton_start", "Tangent block at t = 0: d x0/d lam0 = 0, d lam0/d lam0 = I.", [], b,
+                    [(NN("sa0", (n * n,)), [ir.Const(0.0)] * (n * n)),
+                     (NN("sb0", (n * n,)), [ir.Const(1.0 if i == j else 0.0) for i in range(n) for j in range(n)])])
+
+    ur = model.u_ref or (sp.Integer(0),) * m
+    b = Builder({})
+    uref = _kernel("newton_uref", "cost.u_ref: the input the tracking cost penalises u about.", [], b,
+                   [(NN("uref", (m,)), [ir.Const(float(v)) for v in ur])])
+
+    xs = tuple(sp.Symbol(f"x{i}") for i in range(n))
+    ls = tuple(sp.Symbol(f"l{i}") for i in range(n))
+    rs = tuple(sp.Symbol(f"r{i}") for i in range(n))
+    b = Builder(_leaves(("x", xs), ("lam", ls), ("r", rs)))
+    Qf = tr.Q_f
+    if hard:
+        res = [b.operand(xs[i] - rs[i]) for i in range(n)]
+        what = "x(T) - r (hard terminal)"
+    else:
+        res = [b.operand(ls[i] - sum((Qf[i, j] * (xs[j] - rs[j]) for j in range(n)), sp.Integer(0)))
+               for i in range(n)]
+        what = "lam(T) - Q_f (x(T) - r) (terminal weight)"
+    residual = _kernel("newton_residual", f"Terminal residual {what}.",
+                       [(NN("x", (n,)), xs), (NN("lam", (n,)), ls), (NN("r", (n,)), rs)], b,
+                       [(NN("res", (n,)), res)])
+
+    sx = tuple(sp.Symbol(f"sx{i}") for i in range(n * n))
+    sl = tuple(sp.Symbol(f"sl{i}") for i in range(n * n))
+    b = Builder(_leaves(("sx", sx), ("sl", sl)))
+    if hard:
+        jac = [b.operand(sx[i]) for i in range(n * n)]
+    else:
+        jac = [b.operand(sl[i * n + j] - sum((Qf[i, k] * sx[k * n + j] for k in range(n)), sp.Integer(0)))
+               for i in range(n) for j in range(n)]
+    jacobian = _kernel("newton_jacobian", "d res / d lam0 from the tangent block at T, row-major (NX, NX).",
+                       [(NN("sx", (n * n,)), sx), (NN("sl", (n * n,)), sl)], b, [(NN("jac", (n * n,)), jac)])
+
+    J = tuple(sp.Symbol(f"j{i}") for i in range(n * n))
+    rr = tuple(sp.Symbol(f"e{i}") for i in range(n))
+    b = Builder(_leaves(("jac", J), ("res", rr)))
+    jtj = {}
+    for i in range(n):
+        for j in range(i, n):
+            s = sp.Symbol(f"n{i}_{j}")
+            b.define(s, sum((J[k * n + i] * J[k * n + j] for k in range(n)), sp.Integer(0)))
+            jtj[i, j] = jtj[j, i] = s
+    eps = sp.Symbol("eps")
+    b.define(eps, sp.Float(NEWTON_DAMPING / n, 17) * sum((jtj[i, i] for i in range(n)), sp.Integer(0)))
+    A = [b.operand(jtj[i, j] + (eps if i == j else 0)) for i in range(n) for j in range(n)]
+    g = [b.operand(-sum((J[k * n + i] * rr[k] for k in range(n)), sp.Integer(0))) for i in range(n)]
+    normal = _kernel("newton_normal", f"Damped normal equations A = J^T J + ({NEWTON_DAMPING:g} tr(J^T J) / NX) I, "
+                     "g = -J^T res (row-major A).",
+                     [(NN("jac", (n * n,)), J), (NN("res", (n,)), rr)], b,
+                     [(NN("A", (n * n,)), A), (NN("g", (n,)), g)])
+    return (start, uref, residual, jacobian, normal)
+
+
+def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP) -> tuple[tuple, tuple]:
+    """(kernels, extra settings) of algorithm newton."""
+    from .series import newton_series_kernel, tangent_kernel
+    c = model.controller
+    tr = pmp_mod.derive_tracking(model, Ft, Gt)
+    prim = newton_series_kernel(tr, model.series_order)
+    tang = tangent_kernel(prim, model.nx)
+    horizon = float(c.horizon) if c.horizon is not None else 10.0 * float(c.sample_time)
+    if c.intervals is not None:
+        k = int(c.intervals)
+    else:
+        rate = hamiltonian_rate(tr, Ft, Gt, model.x_bar, model.u_ref or (0,) * model.nu)
+        k = newton_intervals(rate, horizon, float(c.sample_time), model.series_order)
+    extra = (("horizon", horizon), ("intervals", k), ("sub_interval", horizon / k),
+             ("newton_iterations", int(c.newton_iterations)), ("newton_damping", NEWTON_DAMPING))
+    return (prim, tang) + newton_kernels(model, tr), extra

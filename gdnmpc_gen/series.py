@@ -50,3 +50,156 @@ def series_kernel(pmp: PMP, order: int) -> ir.SeriesKernel:
         order, n, m, body, final, ntemps)
     ir.verify(kernel)
     return kernel
+
+
+# ---------------------------------------------------------------------------------------
+# Algorithm newton (docs/newton.md): the tracking PMP system's kernel and its tangent
+
+
+def newton_series_kernel(tr, order: int) -> ir.SeriesKernel:
+    """The tracking PMP system (pmp.Tracking) as a series kernel: x0, lam0, r, u_ref in
+    (r, u_ref parameters: constant series), a, b, c out, as the PMP kernel."""
+    n, m = len(tr.x), len(tr.u)
+    leaves = {xi: ir.Elem("x", i) for i, xi in enumerate(tr.x)}
+    leaves.update({li: ir.Elem("lam", i) for i, li in enumerate(tr.lam)})
+    leaves.update({ri: ir.Elem("r", i) for i, ri in enumerate(tr.r)})
+    leaves.update({uj: ir.Elem("uref", j) for j, uj in enumerate(tr.u_ref)})
+    b = Builder(leaves, series=True)
+    w = [sp.Symbol(f"w{l}") for l in range(m)]
+    for wl, expr in zip(w, tr.GT_lam):
+        b.define(wl, expr)
+    u_ops = []
+    for j in range(m):
+        # u_j = u_ref_j - (R^-1 w)_j, always a temporary (a parameter may not be a factor)
+        op = b.operand(-sum((tr.R_inv[j, l] * w[l] for l in range(m)), sp.Integer(0)))
+        op = b.lin(0.0, [(1.0, ir.Elem("uref", j)), (1.0, op)])
+        if isinstance(op, ir.Elem):  # a bare parameter: copy it into a temporary
+            dst = b._new()
+            b.stmts.append(ir.Lin(dst, 0.0, ((1.0, op),)))
+            op = ir.Temp(dst)
+        b.leaves[tr.u[j]] = op
+        u_ops.append(op)
+    xdot = [b.operand(e) for e in tr.xdot]
+    lamdot = [b.operand(e) for e in tr.lamdot]
+    stores = tuple(ir.Store("c", j, op) for j, op in enumerate(u_ops))
+    body = ir.fold_scalings(tuple(b.stmts) + tuple(ir.Rate("x", i, op) for i, op in enumerate(xdot))
+                            + tuple(ir.Rate("lam", i, op) for i, op in enumerate(lamdot)) + stores)
+    body, _ = ir.factor_common(body, b.ntemps)
+    final = tuple(ir.live(body, (ir.Store,)))
+    ntemps, body, final = ir.compact(body, final)
+    m1 = order + 1
+    kernel = ir.SeriesKernel(
+        name="newton_series",
+        doc="Power series of x(t), lam(t), u(t) of the tracking PMP system (algorithm newton) "
+            "from x0, lam0, the reference r and the input offset uref.",
+        order=order,
+        inputs=(ir.Tensor("x0", (n,)), ir.Tensor("lam0", (n,)), ir.Tensor("r", (n,)),
+                ir.Tensor("uref", (m,))),
+        outputs=(ir.Tensor("a", (m1, n)), ir.Tensor("b", (m1, n)), ir.Tensor("c", (m1, m))),
+        series=(ir.SeriesVar("x", "x0", "a", n), ir.SeriesVar("lam", "lam0", "b", n)),
+        params=(ir.SeriesVar("r", "r", "r", n), ir.SeriesVar("uref", "uref", "uref", m)),
+        body=body, final=final, ntemps=ntemps)
+    ir.verify(kernel)
+    return kernel
+
+
+def tangent_kernel(primal: ir.SeriesKernel, ndir: int, name: str = "newton_tangent") -> ir.SeriesKernel:
+    """Forward-mode differentiation of a series kernel's body, statement by statement, along
+    `ndir` directions at once (the columns of an (n, ndir) block): a Lin's tangent is the
+    Lin of the tangents (its constant and parameter terms drop), a Mul's is d(ab) = da b + a db
+    (two more Cauchy products), a Rate's closes the tangent series. The primal series are
+    read as given series (the primal kernel's outputs) and its temporaries recomputed.
+    Tangent series dx, dl of width n*ndir (row-major (n, ndir)): inputs sx0, sl0 (their
+    values at t = 0), outputs da, db (M+1, n*ndir). Exact for the truncated model."""
+    sv = {v.name: v for v in primal.series}
+    tname = {v.name: "d" + v.name for v in primal.series}
+    body: list[ir.Stmt] = []
+    nt = [0]
+
+    def new() -> int:
+        nt[0] += 1
+        return nt[0] - 1
+
+    prim: dict[int, int] = {}   # primal temp -> temp here
+    tan: dict[tuple[int, int], ir.Operand] = {}  # (primal temp, direction) -> tangent operand
+    zero: list[ir.Operand] = []
+
+    def p(op):
+        return ir.Temp(prim[op.id]) if isinstance(op, ir.Temp) else op
+
+    def d(op, j):
+        if isinstance(op, ir.Temp):
+            return tan.get((op.id, j))
+        if isinstance(op, ir.Elem) and op.arg in sv:
+            return ir.Elem(tname[op.arg], op.index * ndir + j)
+        return None  # a parameter
+
+    def lin(terms):
+        terms = [(c, o) for c, o in terms if o is not None]
+        if not terms:
+            return None
+        if len(terms) == 1 and terms[0][0] == 1.0:
+            return terms[0][1]
+        t = new()
+        body.append(ir.Lin(t, 0.0, tuple(terms)))
+        return ir.Temp(t)
+
+    def zero_op():
+        if not zero:
+            t = new()
+            body.append(ir.Lin(t, 0.0, ()))
+            zero.append(ir.Temp(t))
+        return zero[0]
+
+    rates: list[ir.Stmt] = []
+    for s in primal.body:
+        if isinstance(s, ir.Lin):
+            t = new()
+            body.append(ir.Lin(t, s.const, tuple((c, p(o)) for c, o in s.terms)))
+            prim[s.dst] = t
+            for j in range(ndir):
+                v = lin([(c, d(o, j)) for c, o in s.terms])
+                if v is not None:
+                    tan[(s.dst, j)] = v
+        elif isinstance(s, ir.Mul):
+            t = new()
+            body.append(ir.Mul(t, p(s.a), p(s.b)))
+            prim[s.dst] = t
+            for j in range(ndir):
+                parts = []
+                da, db = d(s.a, j), d(s.b, j)
+                if da is not None:
+                    k = new()
+                    body.append(ir.Mul(k, da, p(s.b)))
+                    parts.append((1.0, ir.Temp(k)))
+                if db is not None:
+                    k = new()
+                    body.append(ir.Mul(k, p(s.a), db))
+                    parts.append((1.0, ir.Temp(k)))
+                v = lin(parts)
+                if v is not None:
+                    tan[(s.dst, j)] = v
+        elif isinstance(s, ir.Rate):
+            for j in range(ndir):
+                src = d(s.src, j)
+                rates.append(ir.Rate(tname[s.arg], s.index * ndir + j, src if src is not None else zero_op()))
+    body += rates
+    ntemps, stmts = ir.compact(tuple(body))
+    m1 = primal.order + 1
+    series = tuple(ir.SeriesVar(tname[v.name], "s" + v.coef + "0", "d" + v.coef, v.size * ndir)
+                   for v in primal.series)
+    given = tuple(ir.SeriesVar(v.name, v.coef, v.coef, v.size) for v in primal.series)
+    kernel = ir.SeriesKernel(
+        name=name,
+        doc=f"Forward sensitivities of {primal.name} along {ndir} directions: the series of "
+            "d x(t)/d (x0, lam0) . S and d lam(t)/d (x0, lam0) . S from their values sa0, sb0 at "
+            "t = 0 (row-major (NX, directions)), given the primal series a, b.",
+        order=primal.order,
+        inputs=tuple(ir.Tensor(v.coef, (m1, v.size)) for v in primal.series)
+        + tuple(t for t in primal.inputs if t.name in {q.init for q in primal.params})
+        + tuple(ir.Tensor(v.init, (v.size,)) for v in series),
+        outputs=tuple(ir.Tensor(v.coef, (m1, v.size)) for v in series),
+        series=series, given=given, params=primal.params,
+        body=stmts, final=(), ntemps=ntemps)
+    ir.verify(kernel)
+    return kernel

@@ -40,10 +40,11 @@ TOP_KEYS = ("name", "description", "states", "inputs", "parameters", "dynamics",
             "expansion", "series", "controller", "validation")
 SECTION_KEYS = {
     "dynamics": ("F", "G", "f"),
-    "cost": ("Q", "R", "Q_f"),
+    "cost": ("Q", "R", "Q_f", "u_ref"),
     "expansion": ("order", "point"),
     "series": ("order",),
-    "controller": ("sample_time", "step_size", "tolerance", "max_iterations", "algorithm"),
+    "controller": ("sample_time", "step_size", "tolerance", "max_iterations", "algorithm",
+                   "horizon", "newton_iterations", "intervals", "terminal"),
     "validation": ("radius", "samples", "seed", "duration", "reference", "tolerances",
                    "nmpc_horizon"),
 }
@@ -563,6 +564,7 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
         _definiteness(ctx, Q_f, "cost.Q_f", cost["Q_f"][1], "Q_f", strict=False)
     else:
         Q_f = sp.ImmutableMatrix(sp.eye(n))
+    u_ref = _u_ref(ctx, cost, m, params)
 
     # expansion and series
     ex = sections["expansion"]
@@ -603,7 +605,7 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
             raise ctx.error("controller.algorithm", co["algorithm"][1],
                             f"algorithm must be one of {', '.join(ALGORITHMS)}, got "
                             f"{algorithm!r}")
-    controller = ControllerSettings(ts, mu, eps, iters, algorithm)
+    controller = ControllerSettings(ts, mu, eps, iters, algorithm, *_newton_keys(ctx, co, ts, params))
 
     validation = _validation(ctx, sections.get("validation", {}), n, params, params_ast)
 
@@ -612,7 +614,49 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
         states=tuple(states), inputs=tuple(inputs),
         parameters=tuple(params_float.items()),
         F=F, G=G, Q=Q, R=R, Q_f=Q_f, taylor_order=N, x_bar=x_bar, series_order=M,
-        controller=controller, validation=validation, dynamics_ast=dyn_ast, origins=origins)
+        controller=controller, validation=validation, u_ref=u_ref, dynamics_ast=dyn_ast,
+        origins=origins)
+
+
+# --- algorithm newton (docs/newton.md): its own keys, read here only -----------------
+
+MAX_NEWTON_ITERATIONS = 100
+MAX_INTERVALS = 1000
+TERMINALS = ("weight", "hard")
+
+
+def _u_ref(ctx: _Ctx, cost: dict, m: int, params: dict):
+    """cost.u_ref: NU constant expressions (of parameters), or None."""
+    if "u_ref" not in cost:
+        return None
+    items = ctx.sequence(cost["u_ref"][1], "cost.u_ref", m, "numbers (one per input)")
+    return tuple(_constant(ctx, nd, f"cost.u_ref[{j}]", params)[0] for j, nd in enumerate(items))
+
+
+def _newton_keys(ctx: _Ctx, co: dict, ts: float, params: dict):
+    """controller.horizon (>= sample_time), newton_iterations, intervals, terminal."""
+    horizon = None
+    if "horizon" in co:
+        horizon = _positive_float(ctx, co["horizon"][1], "controller.horizon", params)
+        if horizon < ts * (1 - 1e-12):
+            raise ctx.error("controller.horizon", co["horizon"][1],
+                            f"horizon must be >= sample_time ({ts}), got {horizon}")
+    iters = (_integer(ctx, co["newton_iterations"][1], "controller.newton_iterations", 1,
+                      MAX_NEWTON_ITERATIONS, "newton_iterations")
+             if "newton_iterations" in co else 1)
+    intervals = (_integer(ctx, co["intervals"][1], "controller.intervals", 1, MAX_INTERVALS,
+                          "intervals") if "intervals" in co else None)
+    if intervals is not None and (horizon or 10 * ts) / intervals < ts * (1 - 1e-12):
+        raise ctx.error("controller.intervals", co["intervals"][1],
+                        "intervals must leave sub-intervals >= sample_time (horizon / intervals "
+                        ">= sample_time: the held input is the mean over the first one)")
+    terminal = "weight"
+    if "terminal" in co:
+        terminal = ctx.scalar(co["terminal"][1], "controller.terminal")
+        if terminal not in TERMINALS:
+            raise ctx.error("controller.terminal", co["terminal"][1],
+                            f"terminal must be one of {', '.join(TERMINALS)}, got {terminal!r}")
+    return horizon, iters, intervals, terminal
 
 
 def _validation(ctx: _Ctx, va: dict, n: int, params: dict, params_ast: dict):

@@ -436,8 +436,16 @@ def test_not_finite_and_not_real():
      "max_iterations must be between 1 and 1000000000, got 0"),
     ("step_size: 1", "step_size: 1\n  max_iterations: 1000000001", "controller.max_iterations",
      21, "must be between 1 and 1000000000"),
-    ("step_size: 1", "step_size: 1\n  algorithm: newton", "controller.algorithm", 21,
-     "algorithm must be one of simplified, series, got 'newton'"),
+    ("step_size: 1", "step_size: 1\n  algorithm: gauss", "controller.algorithm", 21,
+     "algorithm must be one of simplified, series, newton, got 'gauss'"),
+    ("step_size: 1", "step_size: 1\n  horizon: 0.0001", "controller.horizon", 21,
+     "horizon must be >= sample_time"),
+    ("step_size: 1", "step_size: 1\n  terminal: soft", "controller.terminal", 21,
+     "terminal must be one of weight, hard, got 'soft'"),
+    ("step_size: 1", "step_size: 1\n  newton_iterations: 0", "controller.newton_iterations", 21,
+     "must be between 1 and 100"),
+    ("step_size: 1", "step_size: 1\n  horizon: 0.01\n  intervals: 20", "controller.intervals", 22,
+     "intervals must leave sub-intervals >= sample_time"),
 ])
 def test_controller_settings(old, new, key, line, msg):
     check(err(edit(old, new)), key, line, msg)

@@ -206,7 +206,7 @@ def check_program(program: ir.Program) -> None:
             ir.verify_procedure(program, proc)
         except (ValueError, KeyError) as e:
             raise EmitError(f"malformed procedure: {e}") from e
-    if program.algorithm not in ("simplified", "series"):
+    if program.algorithm not in ("simplified", "series", "newton"):
         raise EmitError(f"unknown algorithm {program.algorithm!r}")
     if not re.fullmatch(r"[a-z][a-z0-9_]*", program.name):
         raise EmitError(f"model name {program.name!r} is not a C identifier")
@@ -259,6 +259,7 @@ def manifest(program: ir.Program, files: dict[str, bytes]) -> bytes:
             "step_size": program.step_size, "tolerance": program.tolerance,
             "max_iterations": program.max_iterations, "algorithm": program.algorithm,
             "x_bar": [float(v) for v in program.x_bar],
+            **{name: value for name, value in program.extra},
         },
         "files": {p: hashlib.sha256(b).hexdigest() for p, b in sorted(files.items())},
     }

@@ -73,6 +73,9 @@ class CPrinter:
     def _sop(self, k: ir.SeriesKernel, op: ir.Operand, idx: str) -> str:
         if isinstance(op, ir.Temp):
             return f"s[{op.id}][{idx}]"
+        q = k.param(op)
+        if q is not None:  # a constant series (only ever a Lin term, at index k)
+            return f"({idx} == 0 ? {q.init}[{op.index}] : {self.P}_R(0.0))"
         arrays = k.operands()
         if isinstance(op, ir.Elem) and op.arg in arrays:
             arr, width = arrays[op.arg]
@@ -122,9 +125,13 @@ class CPrinter:
         live = live_body(k.body, (ir.Store, ir.Rate))
         first, rest = series_parts(k)
         lines = [self.series_signature(k), "{"]
+        arrays = {v.name: v.init for v in k.given + k.params}
+        read = {arrays[n] for n in used_args(live) if n in arrays} | {v.init for v in k.series}
+        unused = [t.name for t in k.inputs if t.name not in read]
         if any(isinstance(s, (ir.Lin, ir.Mul)) for s in live):
             lines.append(f"    {self.real} s[{max(1, k.ntemps)}][{m1}];")
         lines.append("    int i, k;" if k.outputs else "    int k;")
+        lines += [f"    (void){n};" for n in unused]
         if any(isinstance(s, ir.Mul) for s in live):
             lines.append("    int j;")
         for t in k.outputs:
@@ -455,7 +462,7 @@ def golden(program: ir.Program, samples: int = 3) -> dict:
         if code != 0:
             raise EmitError(f"golden vectors: the interpreter's controller_step failed ({code})")
         at = None
-        if program.algorithm == "series":
+        if program.algorithm in ("series", "newton"):
             at = ctl.input_at(0.5 * program.sample_time)[1]
         steps.append(dict(x_meas=xm, x_ref=xr, u=u, lam=ctl.lam.copy(), input_at=at))
     x0, xt = vec(), vec()

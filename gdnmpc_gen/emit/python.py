@@ -62,6 +62,9 @@ class PyPrinter:
     def _sop(self, k: ir.SeriesKernel, op: ir.Operand, idx: str) -> str:
         if isinstance(op, ir.Temp):
             return f"s[{op.id}, {idx}]"
+        q = k.param(op)
+        if q is not None:  # a constant series (only ever a Lin term, at index k)
+            return f"({q.init}[{op.index}] if {idx} == 0 else 0.0)"
         arrays = k.operands()
         if isinstance(op, ir.Elem) and op.arg in arrays:
             return f"{arrays[op.arg][0]}[{idx}, {op.index}]"
