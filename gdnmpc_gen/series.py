@@ -14,6 +14,8 @@ of costates (no products at all), a diagonal R keeps u_j a single term.
 
 from __future__ import annotations
 
+import dataclasses
+
 import sympy as sp
 
 from . import ir
@@ -31,11 +33,11 @@ def stage_inputs(b: Builder, pmp: PMP) -> list[ir.Operand]:
             for j in range(m)]
 
 
-def series_kernel(pmp: PMP, order: int) -> ir.SeriesKernel:
+def series_kernel(pmp: PMP, order: int, coefs=None) -> ir.SeriesKernel:
     n, m = len(pmp.x), len(pmp.u)
     leaves = {xi: ir.Elem("x", i) for i, xi in enumerate(pmp.x)}
     leaves.update({li: ir.Elem("lam", i) for i, li in enumerate(pmp.lam)})
-    b = Builder(leaves, series=True)
+    b = Builder(leaves, series=True, coefficients=coefs)
     u_ops = stage_inputs(b, pmp)
     xdot = [b.operand(e) for e in pmp.xdot]
     lamdot = [b.operand(e) for e in pmp.lamdot]
@@ -48,6 +50,9 @@ def series_kernel(pmp: PMP, order: int) -> ir.SeriesKernel:
     kernel = ir.pmp_series(
         "series_kernel", "Power-series coefficients of x(t), lam(t) and u(t) of the PMP system (6)-(7).",
         order, n, m, body, final, ntemps)
+    if coefs is not None and coefs.active:
+        from .program import THETA_PLACEHOLDER
+        kernel = dataclasses.replace(kernel, inputs=kernel.inputs + (THETA_PLACEHOLDER,))
     ir.verify(kernel)
     return kernel
 
@@ -58,7 +63,7 @@ def series_kernel(pmp: PMP, order: int) -> ir.SeriesKernel:
 
 def newton_series_kernel(tr, order: int) -> ir.SeriesKernel:
     """The tracking PMP system (pmp.Tracking) as a series kernel: x0, lam0, r, u_ref in
-    (r, u_ref parameters: constant series), a, b, c out, as the PMP kernel."""
+    (r, u_ref constant inputs: constant series), a, b, c out, as the PMP kernel."""
     n, m = len(tr.x), len(tr.u)
     leaves = {xi: ir.Elem("x", i) for i, xi in enumerate(tr.x)}
     leaves.update({li: ir.Elem("lam", i) for i, li in enumerate(tr.lam)})
@@ -70,13 +75,9 @@ def newton_series_kernel(tr, order: int) -> ir.SeriesKernel:
         b.define(wl, expr)
     u_ops = []
     for j in range(m):
-        # u_j = u_ref_j - (R^-1 w)_j, always a temporary (a parameter may not be a factor)
+        # u_j = u_ref_j - (R^-1 w)_j
         op = b.operand(-sum((tr.R_inv[j, l] * w[l] for l in range(m)), sp.Integer(0)))
         op = b.lin(0.0, [(1.0, ir.Elem("uref", j)), (1.0, op)])
-        if isinstance(op, ir.Elem):  # a bare parameter: copy it into a temporary
-            dst = b._new()
-            b.stmts.append(ir.Lin(dst, 0.0, ((1.0, op),)))
-            op = ir.Temp(dst)
         b.leaves[tr.u[j]] = op
         u_ops.append(op)
     xdot = [b.operand(e) for e in tr.xdot]
@@ -97,7 +98,6 @@ def newton_series_kernel(tr, order: int) -> ir.SeriesKernel:
                 ir.Tensor("uref", (m,))),
         outputs=(ir.Tensor("a", (m1, n)), ir.Tensor("b", (m1, n)), ir.Tensor("c", (m1, m))),
         series=(ir.SeriesVar("x", "x0", "a", n), ir.SeriesVar("lam", "lam0", "b", n)),
-        params=(ir.SeriesVar("r", "r", "r", n), ir.SeriesVar("uref", "uref", "uref", m)),
         body=body, final=final, ntemps=ntemps)
     ir.verify(kernel)
     return kernel
@@ -132,7 +132,7 @@ def tangent_kernel(primal: ir.SeriesKernel, ndir: int, name: str = "newton_tange
             return tan.get((op.id, j))
         if isinstance(op, ir.Elem) and op.arg in sv:
             return ir.Elem(tname[op.arg], op.index * ndir + j)
-        return None  # a parameter
+        return None  # a constant input (r, u_ref): no tangent
 
     def lin(terms):
         terms = [(c, o) for c, o in terms if o is not None]
@@ -196,10 +196,10 @@ def tangent_kernel(primal: ir.SeriesKernel, ndir: int, name: str = "newton_tange
             "t = 0 (row-major (NX, directions)), given the primal series a, b.",
         order=primal.order,
         inputs=tuple(ir.Tensor(v.coef, (m1, v.size)) for v in primal.series)
-        + tuple(t for t in primal.inputs if t.name in {q.init for q in primal.params})
+        + primal.scalars()
         + tuple(ir.Tensor(v.init, (v.size,)) for v in series),
         outputs=tuple(ir.Tensor(v.coef, (m1, v.size)) for v in series),
-        series=series, given=given, params=primal.params,
+        series=series, given=given,
         body=stmts, final=(), ntemps=ntemps)
     ir.verify(kernel)
     return kernel
