@@ -208,8 +208,9 @@ def newton_locals(program: ir.Program) -> tuple[Var, ...]:
     return (Var("xs", NX), Var("ls", NX), Var("sx", (n2,)), Var("sl", (n2,)),
             Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("cs", M1),
             Var("da", ("M1", n2)), Var("db", ("M1", n2)), Var("res", NX), Var("jac", (n2,)),
-            Var("A", (n2,)), Var("g", NX), Var("dlam", NX), Var("it", (), "int"),
-            Var("seg", (), "int"), Var("st", (), "int"))
+            Var("A", (n2,)), Var("g", NX), Var("dlam", NX), Var("trial", NX), Var("it", (), "long"),
+            Var("seg", (), "int"), Var("ls_it", (), "int"), Var("st", (), "int"), Var("ok", (), "int"),
+            Var("alpha", ()), Var("r2", ()), Var("r2t", ()), Var("nit", (), "long"))
 
 
 def shoot(lam: str, x0: str, r: str, uref: str, tangent: bool) -> tuple:
@@ -229,14 +230,25 @@ def shoot(lam: str, x0: str, r: str, uref: str, tangent: bool) -> tuple:
 
 
 def newton_iteration(cur: str, x0: str, r: str, uref: str) -> tuple:
-    """One Newton step on cur: (J^T J + eps I) dlam = -J^T res, cur += dlam."""
+    """One damped Newton step on cur: (J^T J + eps I) dlam = -J^T res, then a backtracking
+    line search on |res|^2 (halving alpha from 1, at most line_search_steps times): cur moves
+    only to a point with a smaller (finite) residual; r2 is |res|^2 at cur afterwards."""
     return shoot(cur, x0, r, uref, True) + (
         Call("newton_residual", ("xs", "ls", r, "res")),
+        Dot("r2", "res", "res"),
         Call("newton_jacobian", ("sx", "sl", "jac")),
         Call("newton_normal", ("jac", "res", "A", "g")),
         Solve("dlam", "A", "g", "st"),
         If(Flag("st"), (Return(-3),)),
-        Axpy(cur, cur, Const(1.0), "dlam"),
+        Assign("alpha", Const(1.0)),
+        Assign("ok", Const(0.0)),
+        Loop("ls_it", Setting("line_search_steps"), (
+            Axpy("trial", cur, "alpha", "dlam"),
+            *newton_residual("trial", x0, r, uref, "r2t"),
+            If(Less("r2t", "r2"), (Assign("ok", Const(1.0)), Break())),
+            Assign("alpha", "alpha", Const(0.5)),
+        )),
+        If(Flag("ok"), (Copy(cur, "trial"), Assign("r2", "r2t"))),
     )
 
 
@@ -268,20 +280,23 @@ def newton_init(fields) -> Procedure:
 
 def newton_step(program: ir.Program) -> Procedure:
     body = (
-        # warm start: lam(Ts) of the last solution (lam0 from init on the first call)
+        # warm start: lam(Ts) of the last solution (lam0 from init on the first call, which
+        # iterates first_iterations times: a cold start needs more than one step)
         Copy("cur", "c.lam_next"),
-        Loop("it", Setting("newton_iterations"), newton_iteration("cur", "x_meas", "x_ref", "c.u_ref")),
-        *newton_residual("cur", "x_meas", "x_ref", "c.u_ref", "res2"),
+        If(Flag("c.started"), (Assign("nit", Setting("newton_iterations")),),
+           (Assign("nit", Setting("first_iterations")),)),
+        Assign("r2", Const(0.0)),
+        Loop("it", "nit", newton_iteration("cur", "x_meas", "x_ref", "c.u_ref")),
         Call("newton_series", ("x_meas", "cur", "x_ref", "c.u_ref", "a", "b", "coef")),
         Horner("u_new", "coef", Setting("sample_time"), mean=True),
         Horner("next", "b", Setting("sample_time")),
-        If(Not(Finite(("cur", "u_new", "next", "res2", "coef"))), (Return(-2),)),
+        If(Not(Finite(("cur", "u_new", "next", "r2", "coef"))), (Return(-2),)),
         Copy("c.lam", "cur"),
         Copy("c.lam_next", "next"),
         Copy("c.x_prev", "x_meas"),
         Copy("c.u", "u_new"),
         Copy("c.coef", "coef"),
-        Assign("c.residual", "res2"),
+        Assign("c.residual", "r2"),
         Assign("c.started", Const(1.0)),
         Copy("u", "u_new"),
         Return(0),
@@ -291,8 +306,7 @@ def newton_step(program: ir.Program) -> Procedure:
         "tracking TPBVP over the horizon from x_meas to the target x_ref (held over the horizon), "
         "warm-started; returns the mean over the next Ts of the solution's input.",
         (Arg(Var("x_meas", NX)), Arg(Var("x_ref", NX)), Arg(Var("u", NU), "out")),
-        newton_locals(program) + (Var("cur", NX), Var("res2", ()), Var("u_new", NU), Var("next", NX),
-                                  Var("coef", M1)),
+        newton_locals(program) + (Var("cur", NX), Var("u_new", NU), Var("next", NX), Var("coef", M1)),
         body, state="write", codes=NEWTON_CODES)
 
 
@@ -301,10 +315,10 @@ def newton_solve(program: ir.Program) -> Procedure:
         If(Less("iterations", Const(0.0)), (Return(-1),)),
         If(Present("lam_start"), (Copy("cur", "lam_start"),), (Fill("cur"),)),
         Loop("it", "iterations", newton_iteration("cur", "x0", "x_ref", "u_ref")),
-        *newton_residual("cur", "x0", "x_ref", "u_ref", "res2"),
-        If(Not(Finite(("cur", "res2"))), (Return(-2),)),
+        *newton_residual("cur", "x0", "x_ref", "u_ref", "r2"),
+        If(Not(Finite(("cur", "r2"))), (Return(-2),)),
         Copy("lam", "cur"),
-        Assign("residual", "res2"),
+        Assign("residual", "r2"),
         Return(0),
     )
     return Procedure(
@@ -314,7 +328,7 @@ def newton_solve(program: ir.Program) -> Procedure:
         (Arg(Var("x0", NX)), Arg(Var("x_ref", NX)), Arg(Var("u_ref", NU)),
          Arg(Var("lam_start", NX), optional=True), Arg(Var("iterations", (), "long")),
          Arg(Var("lam", NX), "out"), Arg(Var("residual", ()), "out")),
-        newton_locals(program) + (Var("cur", NX), Var("res2", ())), body,
+        newton_locals(program) + (Var("cur", NX),), body,
         codes=((-1, "bad input"), (-2, "non-finite result"), (-3, "singular Newton system")))
 def set_parameters(program: ir.Program) -> Procedure:
     """New runtime parameters: theta recomputed from them, nothing else; the controller is

@@ -99,6 +99,8 @@ class Builder:
         return op
 
     def _lower(self, expr: sp.Expr) -> ir.Operand:
+        if expr.is_number and not expr.is_Number:  # pi, sqrt(3), ...: a constant (x-bar = pi)
+            expr = sp.Float(sp.N(expr, 30), 17)
         if expr.is_Number:
             return self.lin(_real(expr), []) if self.series else ir.Const(_real(expr))
         if expr.is_Symbol:

@@ -196,6 +196,9 @@ NEWTON_DAMPING = 1e-10
 #: per sub-interval bound on the first neglected series term, relative (the estimate that
 #: chooses the number of sub-intervals when the spec does not)
 INTERVAL_TOLERANCE = 1e-10
+#: Newton steps of the first sample (a cold start), and the line search's halvings
+FIRST_ITERATIONS = 30
+LINE_SEARCH_STEPS = 30
 
 
 def hamiltonian_rate(tr: pmp_mod.Tracking, F, G, x_bar, u_ref) -> float:
@@ -301,5 +304,6 @@ def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP) -> tuple[tuple, tuple]:
         rate = hamiltonian_rate(tr, Ft, Gt, model.x_bar, model.u_ref or (0,) * model.nu)
         k = newton_intervals(rate, horizon, float(c.sample_time), model.series_order)
     extra = (("horizon", horizon), ("intervals", k), ("sub_interval", horizon / k),
-             ("newton_iterations", int(c.newton_iterations)), ("newton_damping", NEWTON_DAMPING))
+             ("newton_iterations", int(c.newton_iterations)), ("first_iterations", FIRST_ITERATIONS),
+             ("line_search_steps", LINE_SEARCH_STEPS), ("newton_damping", NEWTON_DAMPING))
     return (prim, tang) + newton_kernels(model, tr), extra

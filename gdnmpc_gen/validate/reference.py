@@ -425,3 +425,118 @@ def plant_integrator(system: System, Ts: float, *, abstol: float = 1e-12,
         return np.array(I(x0=np.asarray(x, float), p=np.asarray(u_val, float))["xf"]).reshape(n)
 
     return step
+
+
+# --------------------------------------------------------------------------------------
+# The tracking TPBVP of algorithm newton (docs/newton.md), built from the System alone
+
+class TrackingShooter:
+    """The tracking PMP flow of a System with cvodes: running cost 1/2 (x - r)'Q(x - r) +
+    1/2 (u - u_ref)'R(u - u_ref), u* = u_ref - R^-1 G'lam, lamdot = -dH/dx at u*, and the
+    residual lam(T) - Q_f (x(T) - r) ("weight") or x(T) - r ("hard"). Derived with CasADi's
+    own differentiation, independent of pmp.py and the IR."""
+
+    def __init__(self, system: System, r, u_ref, terminal: str = "weight", *,
+                 abstol: float = 1e-13, reltol: float = 1e-13):
+        s = system
+        self.sys, self.terminal = s, terminal
+        self.r = np.asarray(r, dtype=float).reshape(s.n)
+        self.u_ref = np.asarray(u_ref, dtype=float).reshape(s.m)
+        r_, ur = ca.DM(self.r), ca.DM(self.u_ref)
+        e, d = s.x - r_, s.u - ur
+        H = (0.5 * ca.dot(e, ca.DM(s.Q) @ e) + 0.5 * ca.dot(d, ca.DM(s.R) @ d)
+             + ca.dot(s.lam, s.F + s.G @ s.u))
+        u_star = ur - ca.DM(s.R_inv) @ s.G.T @ s.lam
+        at_u = lambda v: ca.substitute(v, s.u, u_star)  # noqa: E731
+        self.u_fun = ca.Function("u_track", [s.x, s.lam], [u_star])
+        z = ca.vertcat(s.x, s.lam)
+        T = ca.SX.sym("T")
+        ode = T * ca.vertcat(at_u(ca.jacobian(H, s.lam).T), at_u(-ca.jacobian(H, s.x).T))
+        opts = {"abstol": abstol, "reltol": reltol, "max_num_steps": 200000}
+        self._int = ca.integrator("track_flow", "cvodes", {"x": z, "p": T, "ode": ode}, 0.0, 1.0, opts)
+        Z, P = ca.MX.sym("Z", 2 * s.n), ca.MX.sym("P")
+        zf = self._int(x0=Z, p=P)["xf"]
+        self._flow = ca.Function("flow", [Z, P], [zf])
+        self._flow_jac = ca.Function("flow_jac", [Z, P], [zf, ca.jacobian(zf, Z)])
+
+    def flow(self, x0, lam0, T: float, with_jac: bool = False):
+        """z(T) = (x(T), lam(T)) and, with_jac, dz(T)/dz(0) (cvodes forward sensitivities)."""
+        z0 = np.concatenate([np.asarray(x0, dtype=float), np.asarray(lam0, dtype=float)])
+        with quiet_stderr():
+            if with_jac:
+                zf, J = self._flow_jac(z0, T)
+                return np.array(zf).reshape(-1), np.array(J)
+            return np.array(self._flow(z0, T)).reshape(-1), None
+
+    def residual(self, zT) -> tuple[np.ndarray, np.ndarray]:
+        """(res, d res / d z(T))."""
+        n = self.sys.n
+        if self.terminal == "hard":
+            return zT[:n] - self.r, np.hstack([np.eye(n), np.zeros((n, n))])
+        return zT[n:] - self.sys.Q_f @ (zT[:n] - self.r), np.hstack([-self.sys.Q_f, np.eye(n)])
+
+    def solve(self, x0, T: float, *, lam_guess=None, segments: int = 8, tol: float = 1e-13,
+              max_iterations: int = 50) -> tuple[np.ndarray, float]:
+        """lam0 of the TPBVP by multiple shooting (`segments` nodes, Gauss-Newton with a
+        least-squares step and backtracking on the residual's norm): (lam0, |res|_inf by
+        single shooting over T at lam0)."""
+        n, K = self.sys.n, int(segments)
+        h = T / K
+        x0 = np.asarray(x0, dtype=float)
+        lam = np.zeros(n) if lam_guess is None else np.asarray(lam_guess, dtype=float)
+        w = [lam]
+        z = np.concatenate([x0, lam])
+        for _ in range(1, K):
+            z, _ = self.flow(z[:n], z[n:], h)
+            w.append(z)
+        w = np.concatenate(w)
+
+        def F(w, jac):
+            zs = [np.concatenate([x0, w[:n]])] + [w[n + 2 * n * (k - 1): n + 2 * n * k] for k in range(1, K)]
+            res, rows = [], []
+            for k, zk in enumerate(zs):
+                zf, Jz = self.flow(zk[:n], zk[n:], h, jac)
+                last = k == K - 1
+                if last:
+                    r, dr = self.residual(zf)
+                else:
+                    r = zf - zs[k + 1]
+                res.append(r)
+                if jac:
+                    blk = np.zeros((r.size, w.size))
+                    Jk = dr @ Jz if last else Jz
+                    if k == 0:
+                        blk[:, :n] = Jk[:, n:]
+                    else:
+                        c0 = n + 2 * n * (k - 1)
+                        blk[:, c0:c0 + 2 * n] = Jk
+                    if not last:
+                        c1 = n + 2 * n * k
+                        blk[:, c1:c1 + 2 * n] -= np.eye(2 * n)
+                    rows.append(blk)
+            return np.concatenate(res), (np.vstack(rows) if jac else None)
+
+        def norm(r):
+            return float(np.max(np.abs(r))) if np.all(np.isfinite(r)) else math.inf
+
+        r, J = F(w, True)
+        for _ in range(max_iterations):
+            if norm(r) <= tol:
+                break
+            step = -np.linalg.lstsq(J, r, rcond=1e-12)[0]
+            alpha = 1.0
+            for _ in range(30):
+                try:
+                    r_try, _ = F(w + alpha * step, False)
+                except RuntimeError:
+                    r_try = np.full_like(r, np.inf)
+                if norm(r_try) < norm(r):
+                    break
+                alpha *= 0.5
+            else:
+                break
+            w = w + alpha * step
+            r, J = F(w, True)
+        lam0 = w[:n]
+        zT, _ = self.flow(x0, lam0, T)
+        return lam0, norm(self.residual(zT)[0])
