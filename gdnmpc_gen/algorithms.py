@@ -210,7 +210,7 @@ def newton_locals(program: ir.Program) -> tuple[Var, ...]:
             Var("da", ("M1", n2)), Var("db", ("M1", n2)), Var("res", NX), Var("jac", (n2,)),
             Var("A", (n2,)), Var("g", NX), Var("dlam", NX), Var("trial", NX), Var("it", (), "long"),
             Var("seg", (), "int"), Var("ls_it", (), "int"), Var("st", (), "int"), Var("ok", (), "int"),
-            Var("alpha", ()), Var("r2", ()), Var("r2t", ()), Var("nit", (), "long"))
+            Var("alpha", ()), Var("r2", ()), Var("r2t", ()))
 
 
 def shoot(lam: str, x0: str, r: str, uref: str, tangent: bool) -> tuple:
@@ -238,6 +238,7 @@ def newton_iteration(cur: str, x0: str, r: str, uref: str) -> tuple:
         Dot("r2", "res", "res"),
         Call("newton_jacobian", ("sx", "sl", "jac")),
         Call("newton_normal", ("jac", "res", "A", "g")),
+        If(Not(Finite(("A", "g"))), (Return(-2),)),
         Solve("dlam", "A", "g", "st"),
         If(Flag("st"), (Return(-3),)),
         Assign("alpha", Const(1.0)),
@@ -306,7 +307,8 @@ def newton_step(program: ir.Program) -> Procedure:
         "tracking TPBVP over the horizon from x_meas to the target x_ref (held over the horizon), "
         "warm-started; returns the mean over the next Ts of the solution's input.",
         (Arg(Var("x_meas", NX)), Arg(Var("x_ref", NX)), Arg(Var("u", NU), "out")),
-        newton_locals(program) + (Var("cur", NX), Var("u_new", NU), Var("next", NX), Var("coef", M1)),
+        newton_locals(program) + (Var("cur", NX), Var("u_new", NU), Var("next", NX), Var("coef", M1),
+                                  Var("nit", (), "long")),
         body, state="write", codes=NEWTON_CODES)
 
 

@@ -195,7 +195,7 @@ def build(model: Model) -> ir.Program:
 NEWTON_DAMPING = 1e-10
 #: per sub-interval bound on the first neglected series term, relative (the estimate that
 #: chooses the number of sub-intervals when the spec does not)
-INTERVAL_TOLERANCE = 1e-10
+INTERVAL_TOLERANCE = 1e-12
 #: Newton steps of the first sample (a cold start), and the line search's halvings
 FIRST_ITERATIONS = 30
 LINE_SEARCH_STEPS = 30

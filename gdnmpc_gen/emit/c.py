@@ -516,6 +516,26 @@ def _kernel(program: ir.Program, name: str, **inputs) -> np.ndarray:
     return interp.run_kernel(k, **inputs)[k.outputs[0].name].reshape(-1)
 
 
+def newton_conditioning(program: ir.Program, x0, r, lam0, u_ref) -> str:
+    """Condition number of the Newton Jacobian at a solution (interp), rounded up to a power
+    of ten, as text: how much rounding the self-test must allow in lam and u."""
+    n = program.nx
+    xs, ls = np.array(x0, float), np.array(lam0, float)
+    sx, sl = np.zeros(n * n), np.eye(n).reshape(-1)
+    h = program.setting("sub_interval")
+    for _ in range(program.setting("intervals")):
+        pr = interp.run_series(program.kernel("newton_series"), xs, ls, r, u_ref)
+        tg = interp.run_series(program.kernel("newton_tangent"), pr["a"], pr["b"], r, u_ref, sx, sl)
+        xs, ls = interp.evaluate_series(pr["a"], h), interp.evaluate_series(pr["b"], h)
+        sx, sl = interp.evaluate_series(tg["da"], h), interp.evaluate_series(tg["db"], h)
+    jac = interp.run_kernel(program.kernel("newton_jacobian"), sx=sx, sl=sl)["jac"].reshape(n, n)
+    with np.errstate(all="ignore"):
+        cond = float(np.linalg.cond(jac))
+    if not np.isfinite(cond) or cond > 1e300:
+        cond = 1e300
+    return f"1e{max(0, int(np.ceil(np.log10(max(cond, 1.0)))))}"
+
+
 def golden(program: ir.Program, samples: int = 3) -> dict:
     """Deterministic inputs near x-bar (a fixed-seed PCG64 stream) and interp's outputs."""
     rng = np.random.default_rng(20261212)
@@ -537,15 +557,19 @@ def golden(program: ir.Program, samples: int = 3) -> dict:
     lam0 = rng.uniform(-0.1, 0.1, nx)
     ctl = interp.Controller(program, lam0)
     steps = []
+    # newton solves a TPBVP over its whole horizon per step: a start 0.5 away is a target
+    # no horizon need reach (and an unstable plant's flow may overflow); 0.05 is the test
+    near = (lambda: xbar + rng.uniform(-0.05, 0.05, nx)) if program.algorithm == "newton" else vec
     for _ in range(3):
-        xm, xr = vec(), vec()
+        xm, xr = near(), near()
         code, u = ctl.step(xm, xr)
         if code != 0:
             raise EmitError(f"golden vectors: the interpreter's controller_step failed ({code})")
         at = None
         if program.algorithm in ("series", "newton"):
             at = ctl.input_at(0.5 * program.sample_time)[1]
-        steps.append(dict(x_meas=xm, x_ref=xr, u=u, lam=ctl.lam.copy(), input_at=at))
+        factor = newton_conditioning(program, xm, xr, ctl.lam, ctl.u_ref) if program.algorithm == "newton" else 1
+        steps.append(dict(x_meas=xm, x_ref=xr, u=u, lam=ctl.lam.copy(), input_at=at, factor=factor))
     x0, xt = vec(), vec()
     iters = 3
     status, lam_off, it = interp.offline_init(program, x0, xt, lam0, program.step_size, 0.0, iters)

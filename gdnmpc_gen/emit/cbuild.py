@@ -197,6 +197,16 @@ class CModule:
         rc = self._fn("offline_init", ctypes.c_int)(self._ptr(a), self._ptr(b), self._ptr(s), self._ptr(lam))
         return rc, lam
 
+    def newton_solve(self, x0, x_ref, u_ref, lam_start, iterations):
+        """Algorithm newton's TPBVP solve: (status, lam0, squared residual norm)."""
+        lam, res = np.zeros(self.nx, self.dtype), self.real(0.0)
+        ins = [self._in(v) for v in (x0, x_ref, u_ref)]
+        s = None if lam_start is None else self._in(lam_start)
+        rc = self._fn("newton_solve", ctypes.c_int)(*[self._ptr(v) for v in ins], self._ptr(s),
+                                                     ctypes.c_long(iterations), self._ptr(lam),
+                                                     ctypes.byref(res))
+        return rc, lam, res.value
+
     # controller -------------------------------------------------------------------------
     def controller(self):
         return self.Controller()

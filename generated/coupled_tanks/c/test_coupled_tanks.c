@@ -26,7 +26,9 @@ static double mag(double v)
     return v < 0.0 ? -v : v;
 }
 
-static void check(const char *what, const coupled_tanks_real_t *got, const double *want, int n)
+/* got == want to TOL, relative to the largest |want|, times `factor` (the conditioning of
+ * an iterative solution: rounding differences are amplified by it). */
+static void check_scaled(const char *what, const coupled_tanks_real_t *got, const double *want, int n, double factor)
 {
     double scale = 0.0;
     int i, ok = 1;
@@ -37,7 +39,7 @@ static void check(const char *what, const coupled_tanks_real_t *got, const doubl
     }
     for (i = 0; i < n; ++i) {
         double g = (double)got[i];
-        if (!(mag(g - want[i]) <= TOL * (mag(want[i]) + scale))) {
+        if (!(mag(g - want[i]) <= factor * TOL * (mag(want[i]) + scale))) {
             printf("FAIL %s[%d]: got %.17g want %.17g\n", what, i, g, want[i]);
             ok = 0;
             break;
@@ -48,6 +50,11 @@ static void check(const char *what, const coupled_tanks_real_t *got, const doubl
     } else {
         ++failed;
     }
+}
+
+static void check(const char *what, const coupled_tanks_real_t *got, const double *want, int n)
+{
+    check_scaled(what, got, want, n, 1.0);
 }
 
 static void expect(const char *what, int cond)
@@ -194,14 +201,14 @@ static void test_controller(void)
     expect("controller_init", coupled_tanks_controller_init(&c, lam_init) == 0);
     expect("input_at before the first step fails", coupled_tanks_controller_input_at(&c, COUPLED_TANKS_R(0.0), u) != 0);
     expect("controller_step 0", coupled_tanks_controller_step(&c, x_meas0, x_ref0, u) == 0);
-    check("controller u 0", u, u0, COUPLED_TANKS_NU);
-    check("controller lam 0", c.lam, lam_want0, COUPLED_TANKS_NX);
+    check_scaled("controller u 0", u, u0, COUPLED_TANKS_NU, 1);
+    check_scaled("controller lam 0", c.lam, lam_want0, COUPLED_TANKS_NX, 1);
     expect("controller_step 1", coupled_tanks_controller_step(&c, x_meas1, x_ref1, u) == 0);
-    check("controller u 1", u, u1, COUPLED_TANKS_NU);
-    check("controller lam 1", c.lam, lam_want1, COUPLED_TANKS_NX);
+    check_scaled("controller u 1", u, u1, COUPLED_TANKS_NU, 1);
+    check_scaled("controller lam 1", c.lam, lam_want1, COUPLED_TANKS_NX, 1);
     expect("controller_step 2", coupled_tanks_controller_step(&c, x_meas2, x_ref2, u) == 0);
-    check("controller u 2", u, u2, COUPLED_TANKS_NU);
-    check("controller lam 2", c.lam, lam_want2, COUPLED_TANKS_NX);
+    check_scaled("controller u 2", u, u2, COUPLED_TANKS_NU, 1);
+    check_scaled("controller lam 2", c.lam, lam_want2, COUPLED_TANKS_NX, 1);
     memcpy(&saved, &c, sizeof c);
     for (i = 0; i < COUPLED_TANKS_NX; ++i) {
         bad[i] = x_meas0[i];

@@ -347,7 +347,8 @@ class Controller:
     def step(self, x_meas, x_ref):
         """One sample: update lam from the measurement and this instant's reference, and
         return the input to hold for the next Ts."""
-        status, u = _controller_step(self, x_meas, x_ref)
+        with np.errstate(over="ignore", invalid="ignore"):  # a non-finite result is reported
+            status, u = _controller_step(self, x_meas, x_ref)
         if status:
             raise ValueError(f"controller step: {_STEP_CODES[status]}")
         return u

@@ -1,0 +1,295 @@
+"""algorithm newton (docs/newton.md): the tangent kernel against finite differences and
+cvodes forward sensitivities, the Newton solve against a CasADi multiple-shooting solution of
+the same tracking TPBVP and against the closed form of a linear-quadratic problem, the
+generated C and Python against the interpreter, failures that change nothing, and the closed
+loops of issue 10 on the exact plants (cvodes)."""
+
+from __future__ import annotations
+
+import ctypes
+import importlib.util
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gdnmpc_gen import compiler, interp, program
+from gdnmpc_gen.emit import cbuild
+from gdnmpc_gen.errors import DerivationError
+from gdnmpc_gen.spec import load_spec, load_spec_text
+from gdnmpc_gen.validate.reference import System, TrackingShooter, plant_integrator
+
+ROOT = Path(__file__).resolve().parents[1]
+SPECS = sorted((ROOT / "specs").glob("*.yaml"))
+CARTPOLE = ROOT / "tests" / "specs" / "cartpole_newton.yaml"
+HEXA = ROOT / "tests" / "specs" / "hexacopter_newton.yaml"
+QUAD = ROOT / "specs" / "quadrotor_attitude.yaml"
+PEND = ROOT / "specs" / "pendulum_newton.yaml"
+
+
+def newton_text(path: Path, **keys) -> str:
+    """The spec's text with algorithm newton and the given controller keys."""
+    text = re.sub(r"^  algorithm:.*\n", "", path.read_text(), flags=re.M)
+    for k in keys:
+        text = re.sub(rf"^  {k}:.*\n", "", text, flags=re.M)
+    extra = "".join(f"  {k}: {v}\n" for k, v in {"algorithm": "newton", **keys}.items())
+    return text.replace("controller:\n", "controller:\n" + extra, 1)
+
+
+def build(path: Path, **keys):
+    model = load_spec_text(newton_text(path, **keys), path.name)
+    return model, program.build(model)
+
+
+def rel(a, b) -> float:
+    return float(np.max(np.abs(np.asarray(a) - np.asarray(b))) / max(1e-300, np.max(np.abs(b))))
+
+
+def u_ref_of(model) -> np.ndarray:
+    return np.array([float(v) for v in (model.u_ref or [0] * model.nu)])
+
+
+# ---------------------------------------------------------------------------------------
+# Sensitivity kernels, generated for every spec
+
+
+TANGENT_SPECS = [p for p in SPECS if p.stem != "pendulum_runtime"] + [CARTPOLE, HEXA]
+
+
+@pytest.mark.parametrize("path", TANGENT_SPECS, ids=[p.stem for p in TANGENT_SPECS])
+def test_tangent_kernel_matches_central_differences(path):
+    model, P = build(path)
+    n = model.nx
+    prim, tang = P.kernel("newton_series"), P.kernel("newton_tangent")
+    rng = np.random.default_rng(7)
+    xb = np.array(P.x_bar)
+    x0, l0, r = xb + 0.1 * rng.uniform(-1, 1, n), 0.3 * rng.uniform(-1, 1, n), xb + 0.1 * rng.uniform(-1, 1, n)
+    ur = u_ref_of(model) + 0.1 * rng.uniform(-1, 1, model.nu)
+    Sx, Sl = rng.uniform(-1, 1, (n, n)), rng.uniform(-1, 1, (n, n))  # any block of directions
+    base = interp.run_series(prim, x0, l0, r, ur)
+    out = interp.run_series(tang, base["a"], base["b"], r, ur, Sx.reshape(-1), Sl.reshape(-1))
+    da, db = out["da"].reshape(-1, n, n), out["db"].reshape(-1, n, n)
+    h = 1e-6
+    for j in range(n):
+        p = interp.run_series(prim, x0 + h * Sx[:, j], l0 + h * Sl[:, j], r, ur)
+        m = interp.run_series(prim, x0 - h * Sx[:, j], l0 - h * Sl[:, j], r, ur)
+        for got, key in ((da, "a"), (db, "b")):
+            fd = (p[key] - m[key]) / (2 * h)
+            assert np.max(np.abs(got[:, :, j] - fd)) <= 1e-7 * (1 + np.max(np.abs(fd))), (path.stem, key, j)
+
+
+def test_newton_refuses_runtime_parameters():
+    with pytest.raises(DerivationError, match="runtime parameters"):
+        build(ROOT / "specs" / "pendulum_runtime.yaml")
+
+
+@pytest.mark.parametrize("path,keys", [(PEND, {}), (QUAD, {"horizon": 0.005, "terminal": "hard"}),
+                                       (CARTPOLE, {})], ids=["pendulum", "quaternion", "cartpole"])
+def test_tangent_block_matches_cvodes_forward_sensitivities(path, keys):
+    """Over half a sub-interval the chained series tangent is cvodes' d z(h) / d lam0 of the
+    truncated tracking PMP system (CasADi differentiates the flow itself)."""
+    model, P = build(path, **keys)
+    n = model.nx
+    rng = np.random.default_rng(3)
+    xb = np.array(P.x_bar)
+    x0, l0, r = xb + 0.05 * rng.uniform(-1, 1, n), 0.5 * rng.uniform(-1, 1, n), xb + 0.05 * rng.uniform(-1, 1, n)
+    ur = u_ref_of(model)
+    S = System.from_model(model).truncated(list(P.x_bar), model.taylor_order)
+    sh = TrackingShooter(S, r, ur, model.controller.terminal)
+    h = 0.5 * P.setting("sub_interval")
+    base = interp.run_series(P.kernel("newton_series"), x0, l0, r, ur)
+    out = interp.run_series(P.kernel("newton_tangent"), base["a"], base["b"], r, ur, np.zeros(n * n),
+                            np.eye(n).reshape(-1))
+    zf, J = sh.flow(x0, l0, h, True)
+    assert rel(interp.evaluate_series(base["a"], h), zf[:n]) < 1e-10
+    assert rel(interp.evaluate_series(out["da"], h).reshape(n, n), J[:n, n:]) < 1e-9
+    assert rel(interp.evaluate_series(out["db"], h).reshape(n, n), J[n:, n:]) < 1e-9
+
+
+# ---------------------------------------------------------------------------------------
+# The Newton solve
+
+
+def _cmodule(P, tmp_path):
+    from gdnmpc_gen import emit
+    out = tmp_path / P.name
+    compiler.write_atomic(emit.render(P), out)
+    lib = cbuild.build_shared(out / "c", P.name, workdir=tmp_path / "lib")
+    spec = importlib.util.spec_from_file_location(P.name + "_newton_test", out / "python" / f"{P.name}.py")
+    py = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(py)
+    return cbuild.CModule(lib, out / "c", P.name), py
+
+
+@pytest.mark.parametrize("path,keys,segments", [
+    (PEND, {"terminal": "weight"}, 8), (PEND, {"terminal": "hard"}, 8),
+    (QUAD, {"horizon": 0.005, "terminal": "hard"}, 1), (QUAD, {"horizon": 0.02, "terminal": "weight"}, 1),
+    (CARTPOLE, {}, 12),
+], ids=["pendulum-weight", "pendulum-hard", "quaternion-hard", "quaternion-weight-20ms", "cartpole-hard"])
+def test_newton_solve_matches_casadi_shooting(path, keys, segments, tmp_path):
+    """lam0 after iterating the generated Newton (C) to convergence is CasADi's shooting
+    solution of the same TPBVP on the truncated model, to 1e-8 relative in the reachable
+    range (the unit quaternion's map is singular: lam0 along the null space of d res/d lam0
+    moves nothing, so it is compared after projecting that direction out). Multiple
+    shooting where the flow is unstable, single shooting for the singular quaternion map
+    (its continuity equations would be singular too)."""
+    model, P = build(path, **keys)
+    c, _ = _cmodule(P, tmp_path)
+    n = model.nx
+    rng = np.random.default_rng(11)
+    xb = np.array(P.x_bar)
+    x0, r = xb + 0.05 * rng.uniform(-1, 1, n), xb + 0.05 * rng.uniform(-1, 1, n)
+    if path == QUAD:  # unit quaternions: the reachable set
+        x0, r = x0 / np.linalg.norm(x0), r / np.linalg.norm(r)
+    ur = u_ref_of(model)
+    # a cold start from zeros: the damped, line-searched iteration converges linearly at
+    # first on the cart-pole (lam0 ~ 5e3), quadratically at the end
+    rc, lam, res2 = c.newton_solve(x0, r, ur, None, 200)
+    assert rc == 0 and res2 < 1e-24
+    S = System.from_model(model).truncated(list(P.x_bar), model.taylor_order)
+    sh = TrackingShooter(S, r, ur, model.controller.terminal)
+    T = P.setting("horizon")
+    # CasADi's multiple shooting from zeros stalls on the cart-pole (|res| 0.03 after its
+    # iterations); started 10 % off ours it converges on its own to its own solution
+    guess = 0.9 * lam if path == CARTPOLE else None
+    want, res = sh.solve(x0, T, segments=segments, lam_guess=guess)
+    assert res < 1e-9
+    # the reachable range: right singular vectors of cvodes' d res / d lam0 at the solution
+    zf, J = sh.flow(x0, want, T, True)
+    _, dres = sh.residual(zf)
+    _, sv, Vt = np.linalg.svd(dres @ J[:, n:])
+    V = Vt[sv > 1e-9 * sv[0]].T
+    assert rel(V.T @ lam, V.T @ want) < 1e-8, (lam, want, sv)
+
+
+def _expm(A: np.ndarray) -> np.ndarray:
+    """exp(A) by scaling and squaring of a 30-term Taylor sum (independent of the IR)."""
+    s = max(0, int(np.ceil(np.log2(max(1.0, np.abs(A).sum(axis=1).max())))) + 4)
+    B, E, term = A / 2 ** s, np.eye(len(A)), np.eye(len(A))
+    for k in range(1, 30):
+        term = term @ B / k
+        E = E + term
+    for _ in range(s):
+        E = E @ E
+    return E
+
+
+LQ = """
+name: lq
+states: [p, v]
+inputs: [f]
+dynamics:
+  F: [v, -0.4*p - 0.3*v]
+  G: [[0], [2]]
+cost: {Q: [3, 0.5], R: [0.7], Q_f: [[2, 0.5], [0.5, 1]], u_ref: [0.25]}
+expansion: {order: 1}
+series: {order: 14}
+controller: {sample_time: 0.05, step_size: 1, algorithm: newton, horizon: 1.5, terminal: TERMINAL}
+"""
+
+
+@pytest.mark.parametrize("terminal", ["weight", "hard"])
+def test_linear_quadratic_problem_matches_the_hamiltonian_exponential(terminal, tmp_path):
+    """xdot = A x + B u, quadratic cost: z = (x, lam, 1) obeys zdot = H z with the affine
+    Hamiltonian matrix, so lam0 solves one linear equation with exp(H T); the shooting map
+    is affine, so one Newton step from zeros already lands there (up to the damping)."""
+    model = load_spec_text(LQ.replace("TERMINAL", terminal), "lq.yaml")
+    P = program.build(model)
+    A, B = np.array([[0, 1], [-0.4, -0.3]]), np.array([[0.0], [2.0]])
+    Q, R, Qf = np.diag([3, 0.5]), np.array([[0.7]]), np.array([[2, 0.5], [0.5, 1]])
+    ur, r, x0, T = np.array([0.25]), np.array([0.4, -0.1]), np.array([-0.3, 0.2]), 1.5
+    Rinv = np.linalg.inv(R)
+    H = np.zeros((5, 5))
+    H[:2, :2], H[:2, 2:4], H[:2, 4] = A, -B @ Rinv @ B.T, B @ ur
+    H[2:4, :2], H[2:4, 2:4], H[2:4, 4] = -Q, -A.T, Q @ r
+    E = _expm(H * T)
+    C = np.hstack([np.eye(2), np.zeros((2, 2))]) if terminal == "hard" else np.hstack([-Qf, np.eye(2)])
+    off = (-r if terminal == "hard" else Qf @ r)
+    # C (E[:4, :2] x0 + E[:4, 2:4] lam0 + E[:4, 4]) + off = 0
+    want = np.linalg.solve(C @ E[:4, 2:4], -(C @ (E[:4, :2] @ x0 + E[:4, 4]) + off))
+    code, out = interp.run_procedure(P, "newton_solve", x0=x0, x_ref=r, u_ref=ur, lam_start=None, iterations=1)
+    assert code == 0 and rel(out["lam"], want) < 1e-8
+    code, out = interp.run_procedure(P, "newton_solve", x0=x0, x_ref=r, u_ref=ur, lam_start=None, iterations=3)
+    assert code == 0 and rel(out["lam"], want) < 1e-11
+    c, py = _cmodule(P, tmp_path)
+    rc, lam, _ = c.newton_solve(x0, r, ur, None, 3)
+    assert rc == 0 and rel(lam, want) < 1e-11
+    rc, lam, _ = py._newton_solve(x0, r, ur, None, 3)
+    assert rc == 0 and rel(lam, want) < 1e-11
+
+
+def test_c_and_python_steps_match_the_interpreter_and_failures_change_nothing(tmp_path):
+    model, P = build(PEND)
+    c, py = _cmodule(P, tmp_path)
+    ref, ctl, pc = interp.Controller(P), c.controller(), py.Controller()
+    assert c.controller_init(ctl) == 0
+    x, r = np.array([0.05, -0.1]), np.array([0.3, 0.0])
+    for k in range(20):
+        code, u = ref.step(x, r)
+        rc, uc = c.controller_step(ctl, x, r)
+        up = pc.step(x, r)
+        assert code == 0 and rc == 0
+        assert rel(uc, u) < 1e-10 and rel(up, u) < 1e-12
+        assert rel(np.array(ctl.lam), ref.lam) < 1e-10 and rel(pc.lam, ref.lam) < 1e-12
+        assert abs(ctl.residual - ref.residual) <= 1e-20 + 1e-6 * ref.residual
+        x = x + 0.01 * np.array([x[1], -19.62 * x[0] + 4 * u[0]])  # any trajectory will do
+    saved = bytes(ctl)
+    assert c.controller_step(ctl, [np.nan, 0.0], r)[0] == -1
+    assert c.controller_step(ctl, [1e300, 1e300], r)[0] == -2  # overflows inside the shooting
+    assert bytes(ctl) == saved
+    lam = pc.lam.copy()
+    with pytest.raises(ValueError, match="non-finite result"):
+        pc.step([1e300, 1e300], r)
+    assert np.array_equal(pc.lam, lam)
+    assert ref.step([1e300, 1e300], r)[0] == -2
+
+
+# ---------------------------------------------------------------------------------------
+# Closed loops of issue 10 on the exact plants
+
+
+def closed_loop(path, x0, r, seconds, tmp_path, **keys):
+    """Run the generated C controller on the exact plant (cvodes, ZOH): errors, inputs,
+    residuals per step and the number of failed steps."""
+    model, P = build(path, **keys)
+    c, _ = _cmodule(P, tmp_path)
+    plant = plant_integrator(System.from_model(model), P.sample_time)
+    ctl = c.controller()
+    assert c.controller_init(ctl) == 0
+    x, errs, us, res, failed = np.array(x0, float), [], [], [], 0
+    for _ in range(int(round(seconds / P.sample_time))):
+        rc, u = c.controller_step(ctl, x, r)
+        failed += rc != 0
+        us.append(np.abs(u).max())
+        res.append(ctl.residual)
+        x = plant(x, u)
+        errs.append(np.abs(x - r).max())
+    return np.array(errs), np.array(us), np.array(res), failed
+
+
+def test_pendulum_reaches_the_set_point_algorithm_3_cannot(tmp_path):
+    """0.3 rad against gravity (u_ref the holding torque), T = 0.5 s, Ts = 10 ms, hard terminal."""
+    errs, us, res, failed = closed_loop(PEND, [0.0, 0.0], np.array([0.3, 0.0]), 3.0, tmp_path)
+    assert failed == 0
+    assert errs[int(0.8 * len(errs)):].max() <= 1e-3
+    assert errs[-1] <= 5e-4
+    assert us.max() < 2.5
+
+
+def test_quaternion_reaches_a_constant_target_and_stays(tmp_path):
+    """0.8 rad roll step, T = 5 ms, Ts = 1 ms, hard terminal: to 1e-6 and held there."""
+    r = np.array([np.cos(0.4), np.sin(0.4), 0.0, 0.0])
+    errs, us, res, failed = closed_loop(QUAD, [1.0, 0.0, 0.0, 0.0], r, 0.3, tmp_path,
+                                        horizon=0.005, terminal="hard")
+    assert failed == 0
+    assert errs[100:].max() <= 1e-6 and errs[-1] <= 1e-9  # from 0.1 s on
+    assert us.max() < 200
+
+
+def test_cartpole_is_held_upright(tmp_path):
+    """AutoGenU's cart-pole from 0.25 rad off: T = 0.5 s, Ts = 10 ms, Q = Q_f, hard terminal."""
+    r = np.array([0.0, np.pi, 0.0, 0.0])
+    errs, us, res, failed = closed_loop(CARTPOLE, [0.0, np.pi - 0.25, 0.0, 0.0], r, 5.0, tmp_path)
+    assert failed == 0
+    assert errs[int(0.8 * len(errs)):].max() <= 1e-3
