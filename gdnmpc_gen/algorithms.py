@@ -25,8 +25,6 @@ from .ir import (SPD, Arg, Assign, Axpy, Break, Call, Choose, Const, Copy, Dot, 
 
 NX, NU, M1 = ("NX",), ("NU",), ("M1", "NU")
 
-ALGORITHMS = ("simplified", "series", "newton")
-
 # Fields every controller has, in struct order; an algorithm appends its own after `u`.
 BASE_STATE = (
     Field(Var("lam", NX, doc="costate, updated by every step")),
@@ -71,7 +69,16 @@ def _series_input(program: ir.Program):
     return fields, locals_, ops, (Copy("c.coef", "coef"),), (Horner("u", "c.coef", "t"),)
 
 
+#: algorithm -> its input rule, returning (extra state fields, extra locals of the step,
+#: statements from lam_new to u_new, extra commits, input_at statements). Adding an
+#: algorithm: a rule here, its name in model.ALGORITHMS, a line in docs/spec-format.md.
 INPUT_RULES = {"simplified": _simplified_input, "series": _series_input}
+
+#: How the generated docs describe each algorithm: (the controller, input_at).
+DESCRIPTIONS = {"simplified": ("Algorithm 3: input held constant", "constant: the held input"),
+                "series": ("Algorithm 2: series input", "the series"),
+                "newton": ("the tracking TPBVP over the horizon by Newton, docs/newton.md",
+                           "the series of the solution's input")}
 
 
 PARAMETER_STATE = (
@@ -99,8 +106,8 @@ def controller_init(program: ir.Program, fields: tuple[Field, ...]) -> Procedure
                      call(program, "parameters", "c.p", "c.theta", "r")]
             locals_ = (Var("r", ("NU", "NU")),)
             continue
-        if v.name == "step_size":
-            body.append(Assign("c.step_size", Setting("step_size")))
+        if v.shape == () and v.name in dict(program.settings):  # a tunable setting
+            body.append(Assign("c." + v.name, Setting(v.name)))
         elif v.shape == ():
             body.append(Assign("c." + v.name, Const(0.0)))
         else:
@@ -130,8 +137,8 @@ def controller_step(program: ir.Program) -> Procedure:
         Return(0),
     )
     return Procedure(
-        "controller_step", "One sample: update lam from the measurement and this instant's "
-        "reference, and return the input to hold for the next Ts.",
+        "controller_step", f"One sample ({DESCRIPTIONS[program.algorithm][0]}): update lam from "
+        "the measurement and this instant's reference, and return the input to hold for the next Ts.",
         (Arg(Var("x_meas", NX)), Arg(Var("x_ref", NX)), Arg(Var("u", NU), "out")),
         (Var("d", NX), Var("lam_new", NX), Var("u_new", NU)) + locals_, body, state="write",
         codes=STEP_CODES)
@@ -140,7 +147,8 @@ def controller_step(program: ir.Program) -> Procedure:
 def controller_input_at(program: ir.Program) -> Procedure:
     ops = INPUT_RULES[program.algorithm](program)[4]
     return Procedure(
-        "controller_input_at", "u(t) for t in [0, Ts] after the last step.",
+        "controller_input_at", f"u(t) for t in [0, Ts] after the last step "
+        f"({DESCRIPTIONS[program.algorithm][1]}).",
         (Arg(Var("t", ())), Arg(Var("u", NU), "out")), (),
         (If(Not(Flag("c.started")), (Return(-1),)), *ops, Return(0)), state="read",
         codes=((-1, "no step has been taken yet"),))
@@ -149,15 +157,8 @@ def controller_input_at(program: ir.Program) -> Procedure:
 def offline_init(program: ir.Program) -> Procedure:
     """Algorithm 1 from lam_start (zeros if absent). 0 converged; 1 not converged (or
     diverged: the last finite iterate is returned); -1 bad input."""
-    theta: tuple = ()
-    extra: tuple = ()
-    if program.parameters:  # at the spec's values
-        theta = (Fill("pv", values=tuple(v for _, v in program.parameters)),
-                 call(program, "parameters", "pv", "theta", "r"))
-        extra = (Var("pv", ("NP",)), Var("theta", ("NTH",)), Var("r", ("NU", "NU")))
     body = (
         If(Or(Less("tolerance", Const(0.0)), Less("max_iterations", Const(0.0))), (Return(-1),)),
-        *theta,
         If(Present("lam_start"), (Copy("cur", "lam_start"),), (Fill("cur"),)),
         Assign("status", Const(1.0)),
         Assign("tol2", "tolerance", "tolerance"),
@@ -175,16 +176,20 @@ def offline_init(program: ir.Program) -> Procedure:
         If(Flag("status"), (Return(1),)),
         Return(0),
     )
+    # With runtime parameters it takes their coefficients theta (c->theta of a controller;
+    # the frame's offline_init_ex passes the spec's), without it is offline_init_ex itself.
+    theta_arg = (Arg(Var("theta", ("NTH",))),) if program.parameters else ()
     return Procedure(
-        "offline_init_ex", "Algorithm 1: gradient descent on the series map phi from lam_start (zeros "
+        "offline_init_theta" if program.parameters else "offline_init_ex",
+        "Algorithm 1: gradient descent on the series map phi from lam_start (zeros "
         "if NULL), at most max_iterations updates; *iterations (if not NULL) the updates done. "
         "Where M(x0) is rank-deficient the part of lam in its null space keeps its start value.",
         (Arg(Var("x0", NX)), Arg(Var("x_target", NX)), Arg(Var("lam_start", NX), optional=True),
          Arg(Var("step_size", ())), Arg(Var("tolerance", ())), Arg(Var("max_iterations", (), "long")),
-         Arg(Var("lam", NX), "out"), Arg(Var("iterations", (), "long"), "out", optional=True)),
+         *theta_arg, Arg(Var("lam", NX), "out"), Arg(Var("iterations", (), "long"), "out", optional=True)),
         (Var("cur", NX), Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("cs", M1),
          Var("x_f", NX), Var("d", NX), Var("norm2", ()), Var("tol2", ()), Var("it", (), "long"),
-         Var("status", (), "int")) + extra,
+         Var("status", (), "int")),
         body, codes=((-1, "bad input"), (1, "not converged (or diverged): lam is the last finite iterate")))
 
 
@@ -207,7 +212,8 @@ def newton_locals(program: ir.Program) -> tuple[Var, ...]:
     n2 = program.nx * program.nx
     return (Var("xs", NX), Var("ls", NX), Var("sx", (n2,)), Var("sl", (n2,)),
             Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("cs", M1),
-            Var("da", ("M1", n2)), Var("db", ("M1", n2)), Var("res", NX), Var("jac", (n2,)),
+            Var("da", ("M1", n2)), Var("db", ("M1", n2)), Var("dcs", ("M1", program.nx * program.nu)),
+            Var("res", NX), Var("jac", (n2,)),
             Var("A", (n2,)), Var("g", NX), Var("dlam", NX), Var("trial", NX), Var("it", (), "long"),
             Var("seg", (), "int"), Var("ls_it", (), "int"), Var("st", (), "int"), Var("ok", (), "int"),
             Var("alpha", ()), Var("r2", ()), Var("r2t", ()))
@@ -220,7 +226,7 @@ def shoot(lam: str, x0: str, r: str, uref: str, tangent: bool) -> tuple:
     seg = [Call("newton_series", ("xs", "ls", r, uref, "a", "b", "cs"))]
     if tangent:
         ops.append(Call("newton_start", ("sx", "sl")))
-        seg.append(Call("newton_tangent", ("a", "b", r, uref, "sx", "sl", "da", "db")))
+        seg.append(Call("newton_tangent", ("a", "b", "sx", "sl", r, uref, "da", "db", "dcs")))
     h = Setting("sub_interval")
     seg += [Horner("xs", "a", h), Horner("ls", "b", h)]
     if tangent:
@@ -312,6 +318,14 @@ def newton_step(program: ir.Program) -> Procedure:
         body, state="write", codes=NEWTON_CODES)
 
 
+def newton_input_at() -> Procedure:
+    return Procedure(
+        "controller_input_at", f"u(t) for t in [0, Ts] after the last step ({DESCRIPTIONS['newton'][1]}).",
+        (Arg(Var("t", ())), Arg(Var("u", NU), "out")), (),
+        (If(Not(Flag("c.started")), (Return(-1),)), Horner("u", "c.coef", "t"), Return(0)), state="read",
+        codes=((-1, "no step has been taken yet"),))
+
+
 def newton_solve(program: ir.Program) -> Procedure:
     body = (
         If(Less("iterations", Const(0.0)), (Return(-1),)),
@@ -355,14 +369,14 @@ def attach(program: ir.Program) -> ir.Program:
         fields = BASE_STATE + NEWTON_STATE + TAIL_STATE
         with_state = dataclasses.replace(program, state=fields)
         procs = (newton_init(fields), newton_step(with_state),
-                 controller_input_at(dataclasses.replace(with_state, algorithm="series")),
+                 newton_input_at(),
                  offline_init(with_state), newton_solve(with_state))
         out = dataclasses.replace(with_state, procedures=procs)
         for p in procs:
             ir.verify_procedure(out, p)
         return out
     if program.algorithm not in INPUT_RULES:
-        raise ValueError(f"unknown algorithm {program.algorithm!r}")
+        raise ValueError(f"unknown algorithm {program.algorithm!r} (algorithms.INPUT_RULES)")
     fields = state(program)
     with_state = dataclasses.replace(program, state=fields)
     procs = (controller_init(with_state, fields), controller_step(with_state),

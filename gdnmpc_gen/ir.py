@@ -8,7 +8,8 @@ Two kinds of kernel, both in three-address form over real numbers:
 * ``SeriesKernel``: a Taylor integrator (Jorba & Zou, heyoka). Every temporary is a
   power series truncated at order M, stored as M+1 coefficients. The body runs once per
   order k = 0..M-1: ``Lin`` acts coefficient-wise (its constant only at k = 0), ``Mul``
-  is the Cauchy product c[k] = sum_j a[j] b[k-j], and ``Rate`` closes the recurrence
+  is the Cauchy product c[k] = sum_j a[j] b[k-j] (``Mul(d, a, a)`` a Cauchy square,
+  2 sum_{j < k-j} a[j] a[k-j] + a[k/2]^2: about half the products), and ``Rate`` closes the recurrence
   x[k+1] = xdot[k] / (k+1). ``final`` (a sub-list of the body) runs once more at k = M to
   complete the input series u[M].
 
@@ -407,19 +408,15 @@ class Program:
     inputs: tuple[str, ...]
     taylor_order: int
     series_order: int
-    sample_time: float
-    step_size: float
-    tolerance: float
-    max_iterations: int
-    algorithm: str
+    # The controller settings (model.CONTROLLER_SETTINGS: sample_time, step_size, tolerance,
+    # max_iterations, algorithm, ...), in header order, read as attributes
+    # (`program.sample_time`). A float is a real setting, an int a count, a str a choice.
+    settings: tuple[tuple[str, Union[float, int, str]], ...]
     kernels: tuple[Kernel, ...]
     series: SeriesKernel
     x_bar: tuple[float, ...] = field(default=())
     state: tuple[Field, ...] = field(default=())
     procedures: tuple[Procedure, ...] = field(default=())
-    # further compile-time settings an algorithm declares (name, value): an int value is an
-    # integer constant in the generated code, a float a real one (`newton_iterations`, ...)
-    extra: tuple[tuple[str, float | int], ...] = field(default=())
     # runtime parameters (spec order, spec values) and the size of theta, the coefficients
     # that depend on them (computed by the kernel `parameters`); empty / 0 without any
     parameters: tuple[tuple[str, float], ...] = field(default=())
@@ -445,11 +442,14 @@ class Program:
             n *= self.dim(d)
         return n
 
-    def setting(self, name: str) -> float:
-        extra = dict(self.extra)
-        if name in extra:
-            return extra[name]
-        return getattr(self, name)
+    def __getattr__(self, name):
+        for k, v in self.__dict__.get("settings", ()):
+            if k == name:
+                return v
+        raise AttributeError(name)
+
+    def setting(self, name: str):
+        return dict(self.settings)[name]
 
     def kernel(self, name: str) -> Kernel | SeriesKernel:
         for k in self.kernels + (self.series,):
@@ -744,6 +744,9 @@ def flops(kernel: Kernel | SeriesKernel) -> int:
                 scal = {t.name for t in kernel.scalars()}
                 if any(isinstance(o, Elem) and o.arg in scal for o in (s.a, s.b)):
                     total += 1
+                elif s.a == s.b:  # Cauchy square: (k+1)//2 products and sums, doubled, + the middle term
+                    h = (k + 1) // 2
+                    total += 2 * h + (2 if k % 2 == 0 else 0)
                 else:
                     total += 2 * k + 1
             elif isinstance(s, Rate) and k < kernel.order:
@@ -863,3 +866,98 @@ def factor_common(stmts: tuple[Stmt, ...], first_temp: int) -> tuple[tuple[Stmt,
                     continue
         out.append(s)
     return tuple(out), nxt
+
+
+def tangent(kernel: SeriesKernel, name: str, directions: int = 1) -> SeriesKernel:
+    """Forward sensitivities of a series kernel, as another series kernel (the Jacobian
+    columns of issue 10's Newton step): for `directions` tangent directions at once, the
+    coefficients of d(series)/d(initial values) along each, exact for the truncated model.
+
+    The primal series become given series (inputs named as the primal outputs: a, b), the
+    tangent ones are integrated from inputs d<init> ((directions * n,), direction j at
+    j n .. j n + n - 1) into outputs d<coef> ((M+1, directions * n)), and every stored
+    output s gets d<s>. Constant inputs (theta) keep their name and have no tangent. The
+    body is the primal's Lin/Mul (recomputing the primal temporaries from the given
+    series) followed, statement by statement, by its tangent: d(Lin) is the Lin of the
+    tangents, d(a b) = da b + a db, d(a a) = 2 a da, Rate and Store carry over."""
+    m1 = kernel.order + 1
+    sizes = {v.name: v.size for v in kernel.series}
+    scalars = {t.name for t in kernel.scalars()}
+    ntemps = kernel.ntemps
+    body: list[Stmt] = []
+    tan: dict[tuple[int, int], Operand | None] = {}
+
+    def new() -> int:
+        nonlocal ntemps
+        ntemps += 1
+        return ntemps - 1
+
+    def d(op: Operand, j: int):
+        if isinstance(op, Temp):
+            return tan.get((op.id, j))
+        if isinstance(op, Elem) and op.arg in sizes:
+            return Elem("d" + op.arg, j * sizes[op.arg] + op.index)
+        return None  # a constant (Const, theta): no tangent
+
+    def zero() -> Operand:
+        t = new()
+        body.append(Lin(t, 0.0, ()))
+        return Temp(t)
+
+    for s in kernel.body:
+        if isinstance(s, (Lin, Mul)):
+            body.append(s)
+        for j in range(directions):
+            if isinstance(s, Lin):
+                terms = tuple((c, d(op, j)) for c, op in s.terms if d(op, j) is not None)
+                if terms:
+                    t = new()
+                    body.append(Lin(t, 0.0, terms))
+                    tan[(s.dst, j)] = Temp(t)
+                else:
+                    tan[(s.dst, j)] = None
+            elif isinstance(s, Mul):
+                da, db = d(s.a, j), d(s.b, j)
+                parts = []
+                if s.a == s.b:
+                    if da is not None:
+                        t = new()
+                        body.append(Mul(t, s.a, da))
+                        parts.append((2.0, Temp(t)))
+                else:
+                    for x, dy in ((s.a, db), (s.b, da)):
+                        if dy is not None:
+                            t = new()
+                            body.append(Mul(t, x, dy))
+                            parts.append((1.0, Temp(t)))
+                if len(parts) == 1 and parts[0][0] == 1.0:
+                    tan[(s.dst, j)] = parts[0][1]
+                elif parts:
+                    t = new()
+                    body.append(Lin(t, 0.0, tuple(parts)))
+                    tan[(s.dst, j)] = Temp(t)
+                else:
+                    tan[(s.dst, j)] = None
+            elif isinstance(s, Rate):
+                src = d(s.src, j)
+                body.append(Rate("d" + s.arg, j * sizes[s.arg] + s.index, src if src is not None else zero()))
+            elif isinstance(s, Store):
+                width = next(t.shape[1] for t in kernel.outputs if t.name == s.arg)
+                src = d(s.src, j)
+                body.append(Store("d" + s.arg, j * width + s.index, src if src is not None else zero()))
+    final = tuple(live(body, (Store,)))
+    nt, body_c, final_c = compact(tuple(body), final)
+    inputs = tuple(Tensor(v.coef, (m1, v.size)) for v in kernel.series)
+    inputs += tuple(Tensor("d" + v.init, (directions * v.size,)) for v in kernel.series)
+    inputs += tuple(t for t in kernel.inputs if t.name in scalars)
+    outputs = tuple(Tensor("d" + v.coef, (m1, directions * v.size)) for v in kernel.series)
+    outputs += tuple(Tensor("d" + t.name, (m1, directions * t.shape[1])) for t in kernel.stored())
+    k = SeriesKernel(
+        name=name, doc=f"Forward sensitivities of {kernel.name} along {directions} direction(s).",
+        order=kernel.order, inputs=inputs, outputs=outputs,
+        series=tuple(SeriesVar("d" + v.name, "d" + v.init, "d" + v.coef, directions * v.size)
+                     for v in kernel.series),
+        body=body_c, final=final_c, ntemps=max(nt, 1),
+        given=tuple(SeriesVar(v.name, v.coef, v.coef, v.size) for v in kernel.series))
+    verify(k)
+    return k

@@ -9,7 +9,7 @@ import sympy as sp
 from . import __version__, algorithms, ir, pmp as pmp_mod, taylor
 from .decompose import Builder
 from .errors import DerivationError
-from .model import Model
+from .model import NEWTON_SETTINGS, Model
 from .series import series_kernel, stage_inputs
 
 
@@ -169,23 +169,22 @@ def build(model: Model) -> ir.Program:
         n = len(coefs.slots)
         kernels = tuple(_fix_theta(k, n) for k in kernels) + (parameter_kernel(model, coefs, p),)
         series = _fix_theta(series, n)
-    extra = ()
+    settings = tuple((k, v) for k, v in c.items() if k not in NEWTON_SETTINGS)
     if c.algorithm == "newton":
         if coefs.active:
             raise DerivationError("algorithm newton does not take runtime parameters yet")
-        more, extra = build_newton(model, Ft, Gt, p)
+        more, settings = build_newton(model, Ft, Gt, p)
         kernels += more
     return algorithms.attach(ir.Program(
         name=model.name, description=model.description, tool_version=__version__,
         source=model.source, source_sha256=model.source_sha256,
         states=model.states, inputs=model.inputs,
         taylor_order=model.taylor_order, series_order=model.series_order,
-        sample_time=float(c.sample_time), step_size=float(c.step_size), tolerance=float(c.tolerance),
-        max_iterations=int(c.max_iterations), algorithm=c.algorithm,
+        settings=settings,
         kernels=kernels, series=series,
         x_bar=tuple(float(v) for v in model.x_bar),
         parameters=tuple((name, float(v)) for name, _, v in model.runtime),
-        ntheta=len(coefs.slots), extra=extra))
+        ntheta=len(coefs.slots)))
 
 
 # ---------------------------------------------------------------------------------------
@@ -262,12 +261,14 @@ def newton_kernels(model: Model, tr: pmp_mod.Tracking) -> tuple[ir.Kernel, ...]:
     sx = tuple(sp.Symbol(f"sx{i}") for i in range(n * n))
     sl = tuple(sp.Symbol(f"sl{i}") for i in range(n * n))
     b = Builder(_leaves(("sx", sx), ("sl", sl)))
+    # the tangent block is direction-major (ir.tangent): sx[j NX + k] = d x_k(T) / d lam0_j
     if hard:
-        jac = [b.operand(sx[i]) for i in range(n * n)]
+        jac = [b.operand(sx[j * n + i]) for i in range(n) for j in range(n)]
     else:
-        jac = [b.operand(sl[i * n + j] - sum((Qf[i, k] * sx[k * n + j] for k in range(n)), sp.Integer(0)))
+        jac = [b.operand(sl[j * n + i] - sum((Qf[i, k] * sx[j * n + k] for k in range(n)), sp.Integer(0)))
                for i in range(n) for j in range(n)]
-    jacobian = _kernel("newton_jacobian", "d res / d lam0 from the tangent block at T, row-major (NX, NX).",
+    jacobian = _kernel("newton_jacobian", "d res / d lam0, row-major (NX, NX), from the tangent block at T "
+                       "(direction-major: sx[j NX + k] = d x_k / d lam0_j).",
                        [(NN("sx", (n * n,)), sx), (NN("sl", (n * n,)), sl)], b, [(NN("jac", (n * n,)), jac)])
 
     J = tuple(sp.Symbol(f"j{i}") for i in range(n * n))
@@ -291,19 +292,20 @@ def newton_kernels(model: Model, tr: pmp_mod.Tracking) -> tuple[ir.Kernel, ...]:
 
 
 def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP) -> tuple[tuple, tuple]:
-    """(kernels, extra settings) of algorithm newton."""
-    from .series import newton_series_kernel, tangent_kernel
+    """(kernels, settings) of algorithm newton: the spec's settings with the number of
+    sub-intervals resolved, and the derived ones its procedures read."""
+    from .series import newton_series_kernel
     c = model.controller
     tr = pmp_mod.derive_tracking(model, Ft, Gt)
     prim = newton_series_kernel(tr, model.series_order)
-    tang = tangent_kernel(prim, model.nx)
-    horizon = float(c.horizon) if c.horizon is not None else 10.0 * float(c.sample_time)
-    if c.intervals is not None:
+    tang = ir.tangent(prim, "newton_tangent", model.nx)
+    horizon = float(c.horizon)
+    if c.intervals:
         k = int(c.intervals)
     else:
         rate = hamiltonian_rate(tr, Ft, Gt, model.x_bar, model.u_ref or (0,) * model.nu)
         k = newton_intervals(rate, horizon, float(c.sample_time), model.series_order)
-    extra = (("horizon", horizon), ("intervals", k), ("sub_interval", horizon / k),
-             ("newton_iterations", int(c.newton_iterations)), ("first_iterations", FIRST_ITERATIONS),
-             ("line_search_steps", LINE_SEARCH_STEPS), ("newton_damping", NEWTON_DAMPING))
-    return (prim, tang) + newton_kernels(model, tr), extra
+    settings = tuple((key, k if key == "intervals" else v) for key, v in c.items())
+    settings += (("sub_interval", horizon / k), ("first_iterations", FIRST_ITERATIONS),
+                 ("line_search_steps", LINE_SEARCH_STEPS), ("newton_damping", NEWTON_DAMPING))
+    return (prim, tang) + newton_kernels(model, tr), settings

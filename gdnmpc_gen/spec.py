@@ -22,7 +22,7 @@ import yaml
 
 from . import expr
 from .errors import SpecError
-from .model import (ALGORITHMS, VALIDATION_CHECKS, ControllerSettings, Model, Origin, ValidationSettings,
+from .model import (ALGORITHMS, CONTROLLER_SETTINGS, VALIDATION_CHECKS, ControllerSettings, Model, Origin, ValidationSettings,
                     input_symbols, state_symbols)
 
 MAX_FILE_BYTES = 1_000_000
@@ -43,8 +43,7 @@ SECTION_KEYS = {
     "cost": ("Q", "R", "Q_f", "u_ref"),
     "expansion": ("order", "point"),
     "series": ("order",),
-    "controller": ("sample_time", "step_size", "tolerance", "max_iterations", "algorithm",
-                   "horizon", "newton_iterations", "intervals", "terminal"),
+    "controller": tuple(s.key for s in CONTROLLER_SETTINGS),
     "validation": ("radius", "samples", "seed", "duration", "reference", "tolerances",
                    "nmpc_horizon"),
 }
@@ -618,27 +617,28 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
                         "missing required key 'series.order' (M, the power-series terms)")
     M = _integer(ctx, se["order"][1], "series.order", 1, MAX_SERIES_ORDER, "series.order (M)")
 
-    # controller
+    # controller: every key of model.CONTROLLER_SETTINGS, read by its kind
     co = sections["controller"]
-    for k in ("sample_time", "step_size"):
-        if k not in co:
-            raise ctx.error(f"controller.{k}", top["controller"][0],
-                            f"missing required key 'controller.{k}'")
-    ts = _positive_float(ctx, co["sample_time"][1], "controller.sample_time", params)
-    mu = _positive_float(ctx, co["step_size"][1], "controller.step_size", params)
-    eps = (_positive_float(ctx, co["tolerance"][1], "controller.tolerance", params)
-           if "tolerance" in co else 1e-3)
-    iters = (_integer(ctx, co["max_iterations"][1], "controller.max_iterations", 1,
-                      MAX_ITERATIONS_CAP, "max_iterations")
-             if "max_iterations" in co else 100000)
-    algorithm = "simplified"
-    if "algorithm" in co:
-        algorithm = ctx.scalar(co["algorithm"][1], "controller.algorithm")
-        if algorithm not in ALGORITHMS:
-            raise ctx.error("controller.algorithm", co["algorithm"][1],
-                            f"algorithm must be one of {', '.join(ALGORITHMS)}, got "
-                            f"{algorithm!r}")
-    controller = ControllerSettings(ts, mu, eps, iters, algorithm, *_newton_keys(ctx, co, ts, params))
+    values = {}
+    for st in CONTROLLER_SETTINGS:
+        key = f"controller.{st.key}"
+        if st.key not in co:
+            if st.default is None:
+                raise ctx.error(key, top["controller"][0], f"missing required key '{key}'")
+            values[st.key] = st.default
+            continue
+        node = co[st.key][1]
+        if st.kind == "positive":
+            values[st.key] = _positive_float(ctx, node, key, params)
+        elif st.kind == "int":
+            values[st.key] = _integer(ctx, node, key, st.lo, st.hi, st.key)
+        else:
+            v = ctx.scalar(node, key)
+            if v not in st.choices:
+                raise ctx.error(key, node, f"{st.key} must be one of {', '.join(st.choices)}, got {v!r}")
+            values[st.key] = v
+    _newton_checks(ctx, co, values)
+    controller = ControllerSettings(**values)
 
     validation = _validation(ctx, sections.get("validation", {}), n, params, params_ast)
 
@@ -653,9 +653,6 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
 
 # --- algorithm newton (docs/newton.md): its own keys, read here only -----------------
 
-MAX_NEWTON_ITERATIONS = 100
-MAX_INTERVALS = 1000
-TERMINALS = ("weight", "hard")
 
 
 def _u_ref(ctx: _Ctx, cost: dict, m: int, params: dict):
@@ -666,30 +663,20 @@ def _u_ref(ctx: _Ctx, cost: dict, m: int, params: dict):
     return tuple(_constant(ctx, nd, f"cost.u_ref[{j}]", params)[0] for j, nd in enumerate(items))
 
 
-def _newton_keys(ctx: _Ctx, co: dict, ts: float, params: dict):
-    """controller.horizon (>= sample_time), newton_iterations, intervals, terminal."""
-    horizon = None
-    if "horizon" in co:
-        horizon = _positive_float(ctx, co["horizon"][1], "controller.horizon", params)
-        if horizon < ts * (1 - 1e-12):
-            raise ctx.error("controller.horizon", co["horizon"][1],
-                            f"horizon must be >= sample_time ({ts}), got {horizon}")
-    iters = (_integer(ctx, co["newton_iterations"][1], "controller.newton_iterations", 1,
-                      MAX_NEWTON_ITERATIONS, "newton_iterations")
-             if "newton_iterations" in co else 1)
-    intervals = (_integer(ctx, co["intervals"][1], "controller.intervals", 1, MAX_INTERVALS,
-                          "intervals") if "intervals" in co else None)
-    if intervals is not None and (horizon or 10 * ts) / intervals < ts * (1 - 1e-12):
+def _newton_checks(ctx: _Ctx, co: dict, values: dict) -> None:
+    """horizon >= sample_time (0, the default: 10 sample times, resolved here) and
+    sub-intervals no shorter than a sample (the held input is the mean over the first)."""
+    ts = values["sample_time"]
+    if values["horizon"] == 0.0:
+        values["horizon"] = 10.0 * ts
+    elif values["horizon"] < ts * (1 - 1e-12):
+        raise ctx.error("controller.horizon", co["horizon"][1],
+                        f"horizon must be >= sample_time ({ts}), got {values['horizon']}")
+    k = values["intervals"]
+    if k and values["horizon"] / k < ts * (1 - 1e-12):
         raise ctx.error("controller.intervals", co["intervals"][1],
                         "intervals must leave sub-intervals >= sample_time (horizon / intervals "
                         ">= sample_time: the held input is the mean over the first one)")
-    terminal = "weight"
-    if "terminal" in co:
-        terminal = ctx.scalar(co["terminal"][1], "controller.terminal")
-        if terminal not in TERMINALS:
-            raise ctx.error("controller.terminal", co["terminal"][1],
-                            f"terminal must be one of {', '.join(TERMINALS)}, got {terminal!r}")
-    return horizon, iters, intervals, terminal
 
 
 def _validation(ctx: _Ctx, va: dict, n: int, params: dict, params_ast: dict):

@@ -13,7 +13,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 from gdnmpc_gen import compiler, emit, interp
 from gdnmpc_gen.emit import cbuild
 from gdnmpc_gen.errors import EmitError
-from ir_fixtures import (PROGRAMS, SPEC_KEYS, assert_close, kernel, program_for, random_program, interp_offline,
+from ir_fixtures import (PROGRAMS, SPEC_ALT_KEYS, SPEC_KEYS, assert_close, kernel, program_for, random_program, interp_offline,
                          interp_steps, reference_values)
 
 FIXTURES = sorted(PROGRAMS)
@@ -118,8 +118,11 @@ def test_library_has_only_prefixed_symbols_and_no_mutable_globals(libs, generate
     assert undefined == [], f"needs {undefined} (libm or libc at link time)"
 
 
+# float: the series recurrences amplify single-precision rounding at |x - x-bar| ~ 1 to a few
+# hundred eps (coupled_tanks' b: 9.0e-6 with full Cauchy products, 1.4e-5 with the Cauchy
+# square, which rounds in another order), so 3e-5 there; double stays at 1e-12.
 @pytest.mark.parametrize("cc,use_float,rtol", [("gcc", False, 1e-12), ("clang", False, 1e-12),
-                                              ("gcc", True, 1e-5)], ids=["gcc", "clang", "gcc-float"])
+                                              ("gcc", True, 3e-5)], ids=["gcc", "clang", "gcc-float"])
 @pytest.mark.parametrize("fixture", ALL)
 def test_functions_match_interp(libs, fixture, cc, use_float, rtol):
     lib = libs(fixture, cc, use_float)
@@ -140,7 +143,7 @@ def test_functions_match_interp(libs, fixture, cc, use_float, rtol):
 
 
 @pytest.mark.parametrize("use_float,rtol", [(False, 1e-12), (True, 1e-5)], ids=["double", "float"])
-@pytest.mark.parametrize("fixture", ALL)
+@pytest.mark.parametrize("fixture", ALL + SPEC_ALT_KEYS)  # each algorithm on each spec
 def test_controller_sequence_matches_interp(libs, fixture, use_float, rtol):
     lib, program = libs(fixture, "gcc", use_float), program_for(fixture)
     rng = np.random.default_rng(5)

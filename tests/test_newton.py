@@ -68,8 +68,11 @@ def test_tangent_kernel_matches_central_differences(path):
     ur = u_ref_of(model) + 0.1 * rng.uniform(-1, 1, model.nu)
     Sx, Sl = rng.uniform(-1, 1, (n, n)), rng.uniform(-1, 1, (n, n))  # any block of directions
     base = interp.run_series(prim, x0, l0, r, ur)
-    out = interp.run_series(tang, base["a"], base["b"], r, ur, Sx.reshape(-1), Sl.reshape(-1))
-    da, db = out["da"].reshape(-1, n, n), out["db"].reshape(-1, n, n)
+    # direction-major blocks (ir.tangent): direction j is S[:, j], at j n .. j n + n - 1
+    out = interp.run_series(tang, a=base["a"], b=base["b"], dx0=Sx.T.reshape(-1), dlam0=Sl.T.reshape(-1),
+                            r=r, uref=ur)
+    da = out["da"].reshape(-1, n, n).transpose(0, 2, 1)  # [k, i, j] = d a_k[i] along S[:, j]
+    db = out["db"].reshape(-1, n, n).transpose(0, 2, 1)
     h = 1e-6
     for j in range(n):
         p = interp.run_series(prim, x0 + h * Sx[:, j], l0 + h * Sl[:, j], r, ur)
@@ -99,12 +102,12 @@ def test_tangent_block_matches_cvodes_forward_sensitivities(path, keys):
     sh = TrackingShooter(S, r, ur, model.controller.terminal)
     h = 0.5 * P.setting("sub_interval")
     base = interp.run_series(P.kernel("newton_series"), x0, l0, r, ur)
-    out = interp.run_series(P.kernel("newton_tangent"), base["a"], base["b"], r, ur, np.zeros(n * n),
-                            np.eye(n).reshape(-1))
+    out = interp.run_series(P.kernel("newton_tangent"), a=base["a"], b=base["b"], dx0=np.zeros(n * n),
+                            dlam0=np.eye(n).reshape(-1), r=r, uref=ur)
     zf, J = sh.flow(x0, l0, h, True)
     assert rel(interp.evaluate_series(base["a"], h), zf[:n]) < 1e-10
-    assert rel(interp.evaluate_series(out["da"], h).reshape(n, n), J[:n, n:]) < 1e-9
-    assert rel(interp.evaluate_series(out["db"], h).reshape(n, n), J[n:, n:]) < 1e-9
+    assert rel(interp.evaluate_series(out["da"], h).reshape(n, n).T, J[:n, n:]) < 1e-9
+    assert rel(interp.evaluate_series(out["db"], h).reshape(n, n).T, J[n:, n:]) < 1e-9
 
 
 # ---------------------------------------------------------------------------------------

@@ -134,6 +134,34 @@ def series_scaling(k: ir.SeriesKernel, s: ir.Mul):
     return None
 
 
+class SeriesStatements:
+    """The walk over a series kernel's statements both printers share: which form each
+    statement takes (a Lin, a scaling by a constant input, a Cauchy square, a Cauchy
+    product, a Rate, a Store); a printer says how each form reads (`s_lin`, `s_scale`,
+    `s_square`, `s_mul`, `s_rate`, `s_store`, each a list of lines) and what an empty
+    block is."""
+    empty: list[str] = []
+
+    def series_stmts(self, k: ir.SeriesKernel, stmts, indent: str) -> str:
+        rate = {v.name: v for v in k.series}
+        lines: list[str] = []
+        for s in stmts:
+            if isinstance(s, ir.Lin):
+                lines += self.s_lin(k, s)
+            elif isinstance(s, ir.Mul) and series_scaling(k, s):
+                lines += self.s_scale(k, s, *series_scaling(k, s))
+            elif isinstance(s, ir.Mul) and s.a == s.b:
+                lines += self.s_square(k, s)
+            elif isinstance(s, ir.Mul):
+                lines += self.s_mul(k, s)
+            elif isinstance(s, ir.Rate):
+                lines += self.s_rate(k, s, rate[s.arg])
+            elif isinstance(s, ir.Store):
+                width = next(t.shape[1] for t in k.outputs if t.name == s.arg)
+                lines += self.s_store(k, s, width)
+        return "\n".join(indent + line for line in (lines or self.empty))
+
+
 def lin_expr(s: ir.Lin, operand: Callable, lit: Callable, const: str | None = None) -> str:
     """acc = const; acc += coef * v, left to right, as interp does, so results agree to the
     last bit; coefficients +-1 print as plain +- (exact)."""
@@ -213,7 +241,8 @@ def check_program(program: ir.Program) -> None:
         except ValueError as e:
             raise EmitError(f"malformed IR: {e}") from e
     names = {p.name for p in program.procedures}
-    for need in ("controller_init", "controller_step", "controller_input_at", "offline_init_ex"):
+    offline = "offline_init_theta" if program.parameters else "offline_init_ex"
+    for need in ("controller_init", "controller_step", "controller_input_at", offline):
         if need not in names:
             raise EmitError(f"program {program.name} has no procedure {need!r}")
     for proc in program.procedures:
@@ -221,8 +250,6 @@ def check_program(program: ir.Program) -> None:
             ir.verify_procedure(program, proc)
         except (ValueError, KeyError) as e:
             raise EmitError(f"malformed procedure: {e}") from e
-    if program.algorithm not in ("simplified", "series", "newton"):
-        raise EmitError(f"unknown algorithm {program.algorithm!r}")
     if not re.fullmatch(r"[a-z][a-z0-9_]*", program.name):
         raise EmitError(f"model name {program.name!r} is not a C identifier")
 
@@ -252,7 +279,8 @@ def render(program: ir.Program, env: jinja2.Environment | None = None,
     env = env or environment()
     out: dict[str, bytes] = {}
     for target in selected or targets():
-        context = target.context(program)
+        from ..algorithms import DESCRIPTIONS
+        context = dict(target.context(program), descriptions=DESCRIPTIONS.get(program.algorithm, ("", "")))
         for template, path in target.files:
             text = render_template(env, template, context)
             out[path.format(name=program.name)] = text.encode("utf-8")
@@ -270,11 +298,9 @@ def manifest(program: ir.Program, files: dict[str, bytes]) -> bytes:
         "settings": {
             "nx": program.nx, "nu": program.nu, "states": list(program.states),
             "inputs": list(program.inputs), "taylor_order": program.taylor_order,
-            "series_order": program.series_order, "sample_time": program.sample_time,
-            "step_size": program.step_size, "tolerance": program.tolerance,
-            "max_iterations": program.max_iterations, "algorithm": program.algorithm,
+            "series_order": program.series_order, **dict(program.settings),
             "x_bar": [float(v) for v in program.x_bar],
-            **{name: value for name, value in program.extra},
+            **({"parameters": dict(program.parameters)} if program.parameters else {}),
         },
         "files": {p: hashlib.sha256(b).hexdigest() for p, b in sorted(files.items())},
     }

@@ -10,12 +10,12 @@ from __future__ import annotations
 
 from .. import ir
 from ..errors import EmitError
-from . import Target, called_series, series_scaling, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
+from . import SeriesStatements, Target, called_series, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
 from .c import theta0
 from .proc import ProcPrinter, walk
 
 
-class PyPrinter:
+class PyPrinter(SeriesStatements):
     def __init__(self, program: ir.Program):
         self.program = program
 
@@ -27,6 +27,14 @@ class PyPrinter:
         """A tuple literal of floats (a 1-tuple keeps its comma)."""
         items = [self.lit(v) for v in values]
         return "(" + ", ".join(items) + ("," if len(items) == 1 else "") + ")"
+
+    def value(self, v) -> str:
+        """A setting as a Python literal."""
+        if isinstance(v, str):
+            return repr(v).replace("'", '"')
+        if isinstance(v, int) and not isinstance(v, bool):
+            return str(v)
+        return self.lit(v)
 
     @staticmethod
     def strings(values) -> str:
@@ -73,27 +81,33 @@ class PyPrinter:
         raise EmitError(f"series kernel: operand {op} (constants belong in Lin.const, "
                         "operands are the declared series)")
 
-    def series_stmts(self, k: ir.SeriesKernel, stmts, indent: str) -> str:
-        lines = []
-        rate = {v.name: v for v in k.series}
-        for s in stmts:
-            if isinstance(s, ir.Lin):
-                const = None
-                if s.const != 0.0:
-                    const = f"({self.lit(s.const)} if k == 0 else 0.0)"
-                lines.append(f"s[{s.dst}, k] = {lin_expr(s, lambda o: self._sop(k, o, 'k'), self.lit, const)}")
-            elif isinstance(s, ir.Mul) and series_scaling(k, s):
-                c, other = series_scaling(k, s)
-                lines.append(f"s[{s.dst}, k] = {c.arg}[{c.index}] * {self._sop(k, other, 'k')}")
-            elif isinstance(s, ir.Mul):
-                lines.append(f"s[{s.dst}, k] = np.dot({self._sop(k, s.a, ':k + 1')}, {self._sop(k, s.b, 'k::-1')})")
-            elif isinstance(s, ir.Rate):
-                lines.append(f"{rate[s.arg].coef}[k + 1, {s.index}] = {self._sop(k, s.src, 'k')} / (k + 1)")
-            elif isinstance(s, ir.Store):
-                lines.append(f"{s.arg}[k, {s.index}] = {self._sop(k, s.src, 'k')}")
-        if not lines:
-            lines.append("pass")
-        return "\n".join(indent + line for line in lines)
+    # the forms of emit.SeriesStatements
+    empty = ["pass"]
+
+    def s_lin(self, k, s):
+        const = None
+        if s.const != 0.0:
+            const = f"({self.lit(s.const)} if k == 0 else 0.0)"
+        return [f"s[{s.dst}, k] = {lin_expr(s, lambda o: self._sop(k, o, 'k'), self.lit, const)}"]
+
+    def s_scale(self, k, s, c, other):
+        return [f"s[{s.dst}, k] = {c.arg}[{c.index}] * {self._sop(k, other, 'k')}"]
+
+    def s_square(self, k, s):
+        """As interp: the pairs by one np.dot, doubled, plus the middle term."""
+        a = lambda sl: self._sop(k, s.a, sl)  # noqa: E731
+        return ["h = (k + 1) // 2",
+                f"acc = 2.0 * float(np.dot({a(':h')}, {a('k:k - h:-1')})) if h else 0.0",
+                f"s[{s.dst}, k] = acc + {a('k // 2')} * {a('k // 2')} if k % 2 == 0 else acc"]
+
+    def s_mul(self, k, s):
+        return [f"s[{s.dst}, k] = np.dot({self._sop(k, s.a, ':k + 1')}, {self._sop(k, s.b, 'k::-1')})"]
+
+    def s_rate(self, k, s, v):
+        return [f"{v.coef}[k + 1, {s.index}] = {self._sop(k, s.src, 'k')} / (k + 1)"]
+
+    def s_store(self, k, s, width):
+        return [f"{s.arg}[k, {s.index}] = {self._sop(k, s.src, 'k')}"]
 
     def series_function(self, k: ir.SeriesKernel) -> str:
         """The body runs once per order k on the k-th coefficients (Cauchy products by
@@ -199,6 +213,9 @@ class PyProc(ProcPrinter):
         outs = op.args[len(k.inputs):]
         if isinstance(k, ir.SeriesKernel):
             return [f"{', '.join(outs)} = _{k.name}({ins})"]
+        if len(outs) == 1:
+            shape = "" if len(k.outputs[0].shape) == 1 else f".reshape({k.outputs[0].shape!r})"
+            return [f"{outs[0]} = np.array(_{k.name}({ins})){shape}"]
         lines = [f"{', '.join(outs)} = _{k.name}({ins})"]
         for name, t in zip(outs, k.outputs):
             shape = "" if len(t.shape) == 1 else f".reshape({t.shape!r})"
@@ -209,7 +226,12 @@ class PyProc(ProcPrinter):
         return [f"{op.dst} = {op.a} + {self.scalar(op.alpha)} * {op.b}"]
 
     def op_Copy(self, op, depth):
-        return [f"{op.dst} = np.array({op.src}, dtype=np.float64)"]
+        """Arrays are only ever rebound, never changed in place (every statement makes a new
+        one, inputs are fresh copies by _vector), so a copy is only needed for what is handed
+        to the caller."""
+        if op.dst in self.outs:
+            return [f"{op.dst} = np.array({op.src}, dtype=np.float64)"]
+        return [f"{op.dst} = {op.src}"]
 
     def op_Fill(self, op, depth):
         if op.values:

@@ -29,8 +29,9 @@ _M1 = SERIES_ORDER + 1
 _K1 = np.arange(1, _M1 + 1, dtype=np.float64)[:, None]  # k + 1, for the mean of a series
 _STEP_CODES = {-1: 'bad input (NULL or non-finite)', -2: 'non-finite result (step_size too large?)'}
 
-__all__ = ["NX", "NU", "STATES", "INPUTS", "SAMPLE_TIME", "STEP_SIZE", "TOLERANCE", "MAX_ITERATIONS",
-           "ALGORITHM", "TAYLOR_ORDER", "SERIES_ORDER", "X_BAR", "NotConverged", "F", "G", "M",
+__all__ = ["NX", "NU", "STATES", "INPUTS",
+           "SAMPLE_TIME", "STEP_SIZE", "TOLERANCE", "MAX_ITERATIONS", "ALGORITHM",
+           "TAYLOR_ORDER", "SERIES_ORDER", "X_BAR", "NotConverged", "F", "G", "M",
            "control", "descent", "series_coefficients", "input_coefficients", "series",
            "offline_init", "Controller", "PARAMETERS"]
 
@@ -168,11 +169,15 @@ def _series_kernel(x0, lam0):
         if k == 6:
             break
         s[2, k] = (-0.5 if k == 0 else 0.0) + a[k, 0]
-        s[3, k] = np.dot(s[2, :k + 1], s[2, k::-1])
+        h = (k + 1) // 2
+        acc = 2.0 * float(np.dot(s[2, :h], s[2, k:k - h:-1])) if h else 0.0
+        s[3, k] = acc + s[2, k // 2] * s[2, k // 2] if k % 2 == 0 else acc
         s[4, k] = np.dot(s[3, :k + 1], s[2, k::-1])
         s[5, k] = (-0.626418390534633 if k == 0 else 0.0) + 0.5 * s[0, k] + 0.626418390534633 * s[3, k] - 1.252836781069266 * a[k, 0] - 0.626418390534633 * s[4, k]
         s[6, k] = (-0.5 if k == 0 else 0.0) + a[k, 1]
-        s[7, k] = np.dot(s[6, :k + 1], s[6, k::-1])
+        h = (k + 1) // 2
+        acc = 2.0 * float(np.dot(s[6, :h], s[6, k:k - h:-1])) if h else 0.0
+        s[7, k] = acc + s[6, k // 2] * s[6, k // 2] if k % 2 == 0 else acc
         s[8, k] = np.dot(s[7, :k + 1], s[6, k::-1])
         s[9, k] = (-0.15660459763365825 if k == 0 else 0.0) + 0.5 * s[1, k] + 1.252836781069266 * a[k, 0] + 0.7830229881682913 * s[7, k] + 0.626418390534633 * s[4, k] - 0.626418390534633 * s[3, k] - 0.7830229881682913 * s[8, k] - 1.5660459763365826 * a[k, 1]
         s[10, k] = (-1.879255171603899 if k == 0 else 0.0) + 1.252836781069266 * a[k, 0] - 1.879255171603899 * s[3, k]
@@ -224,7 +229,7 @@ def _controller_init(c, lam0):
     if lam0 is not None:
         lam0 = _vector(lam0, NX, "lam0")
     if lam0 is not None:
-        c.lam = np.array(lam0, dtype=np.float64)
+        c.lam = lam0
     else:
         c.lam = np.full(NX, 0.0)
     c.x_prev = np.full(NX, 0.0)
@@ -235,28 +240,26 @@ def _controller_init(c, lam0):
 
 
 def _controller_step(c, x_meas, x_ref):
-    """One sample: update lam from the measurement and this instant's reference, and return the input to hold for the next Ts."""
+    """One sample (Algorithm 3: input held constant): update lam from the measurement and this instant's reference, and return the input to hold for the next Ts."""
     x_meas = _vector(x_meas, NX, "x_meas")
     x_ref = _vector(x_ref, NX, "x_ref")
     u = None
     x_o = c.x_prev if c.started else x_meas
-    d = _descent(x_o, x_meas, x_ref)
-    d = np.array(d)
+    d = np.array(_descent(x_o, x_meas, x_ref))
     lam_new = c.lam + float(c.step_size) * d
-    u_new = _control(x_meas, lam_new)
-    u_new = np.array(u_new)
+    u_new = np.array(_control(x_meas, lam_new))
     if not (np.all(np.isfinite(lam_new)) and np.all(np.isfinite(u_new))):
         return -2, u
-    c.lam = np.array(lam_new, dtype=np.float64)
-    c.x_prev = np.array(x_meas, dtype=np.float64)
-    c.u = np.array(u_new, dtype=np.float64)
+    c.lam = lam_new
+    c.x_prev = x_meas
+    c.u = u_new
     c.started = 1
     u = np.array(u_new, dtype=np.float64)
     return 0, u
 
 
 def _controller_input_at(c, t):
-    """u(t) for t in [0, Ts] after the last step."""
+    """u(t) for t in [0, Ts] after the last step (constant: the held input)."""
     t = _scalar(t, "t")
     u = None
     if not c.started:
@@ -279,7 +282,7 @@ def _offline_init_ex(x0, x_target, lam_start, step_size, tolerance, max_iteratio
     if tolerance < 0.0 or max_iterations < 0:
         return -1, lam, iterations
     if lam_start is not None:
-        cur = np.array(lam_start, dtype=np.float64)
+        cur = lam_start
     else:
         cur = np.full(NX, 0.0)
     status = 1
@@ -288,8 +291,7 @@ def _offline_init_ex(x0, x_target, lam_start, step_size, tolerance, max_iteratio
     while it < max_iterations:
         a, b, cs = _series_kernel(x0, cur)
         x_f = _horner(a, SAMPLE_TIME)
-        d = _descent(x0, x_f, x_target)
-        d = np.array(d)
+        d = np.array(_descent(x0, x_f, x_target))
         norm2 = float(np.dot(d, d))
         if not np.all(np.isfinite(norm2)):
             break

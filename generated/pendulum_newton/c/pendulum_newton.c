@@ -105,13 +105,13 @@ void pendulum_newton_newton_residual(const pendulum_newton_real_t *PENDULUM_NEWT
     res[1] = t1;
 }
 
-/* d res / d lam0 from the tangent block at T, row-major (NX, NX). */
+/* d res / d lam0, row-major (NX, NX), from the tangent block at T (direction-major: sx[j NX + k] = d x_k / d lam0_j). */
 void pendulum_newton_newton_jacobian(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT sx, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT sl, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT jac)
 {
     (void)sl;
     jac[0] = sx[0];
-    jac[1] = sx[1];
-    jac[2] = sx[2];
+    jac[1] = sx[2];
+    jac[2] = sx[1];
     jac[3] = sx[3];
 }
 
@@ -145,84 +145,104 @@ void pendulum_newton_newton_normal(const pendulum_newton_real_t *PENDULUM_NEWTON
     g[1] = t18;
 }
 
-/* Power-series coefficients of x(t), lam(t) and u(t) of the PMP system (6)-(7). */
-static void pendulum_newton_series_kernel(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT x0, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT lam0, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT a, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT b, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT c)
+/* Power-series coefficients of x(t), lam(t) and u(t) of the PMP system (6)-(7).
+ * Compact form: the body runs once per order k on the k-th coefficients (Lin
+ * coefficient-wise, Mul as a Cauchy product, a square pairwise, Rate closing
+ * x[k+1] = xdot[k] / (k+1)); at k = M only the stored series' part runs. */
+static void pendulum_newton_series_kernel(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT x0,
+    const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT lam0, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT a,
+    pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT b, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT c)
 {
-    pendulum_newton_real_t s[11][(PENDULUM_NEWTON_SERIES_ORDER + 1)];
+    pendulum_newton_real_t s[PENDULUM_NEWTON_SERIES_NTEMPS][PENDULUM_NEWTON_SERIES_ORDER + 1];
     int i, k;
     int j;
-    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 2; ++i) {
+    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX; ++i) {
         a[i] = PENDULUM_NEWTON_R(0.0);
     }
-    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 2; ++i) {
+    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX; ++i) {
         b[i] = PENDULUM_NEWTON_R(0.0);
     }
-    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 1; ++i) {
+    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU; ++i) {
         c[i] = PENDULUM_NEWTON_R(0.0);
     }
-    for (i = 0; i < 2; ++i) {
+    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
         a[i] = x0[i];
     }
-    for (i = 0; i < 2; ++i) {
+    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
         b[i] = lam0[i];
     }
     for (k = 0; ; ++k) {
-        s[0][k] = PENDULUM_NEWTON_R(4.0) * b[(k) * 2 + 1];
+        s[0][k] = PENDULUM_NEWTON_R(4.0) * b[(k) * PENDULUM_NEWTON_NX + 1];
         s[1][k] = -s[0][k];
-        c[k * 1 + 0] = s[1][k];
+        c[k * PENDULUM_NEWTON_NU + 0] = s[1][k];
         if (k == PENDULUM_NEWTON_SERIES_ORDER) {
             break;
         }
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += a[(j) * 2 + 0] * a[(k - j) * 2 + 0];
+            for (j = 0; 2 * j < k; ++j) {
+                acc += a[(j) * PENDULUM_NEWTON_NX + 0] * a[(k - j) * PENDULUM_NEWTON_NX + 0];
+            }
+            acc = acc + acc;
+            if (k % 2 == 0) {
+                acc += a[(k / 2) * PENDULUM_NEWTON_NX + 0] * a[(k / 2) * PENDULUM_NEWTON_NX + 0];
             }
             s[2][k] = acc;
         }
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
+            for (j = 0; 2 * j < k; ++j) {
                 acc += s[2][j] * s[2][k - j];
+            }
+            acc = acc + acc;
+            if (k % 2 == 0) {
+                acc += s[2][k / 2] * s[2][k / 2];
             }
             s[3][k] = acc;
         }
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[3][j] * a[(k - j) * 2 + 0];
+                acc += s[3][j] * a[(k - j) * PENDULUM_NEWTON_NX + 0];
             }
             s[4][k] = acc;
         }
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[2][j] * a[(k - j) * 2 + 0];
+                acc += s[2][j] * a[(k - j) * PENDULUM_NEWTON_NX + 0];
             }
             s[5][k] = acc;
         }
-        s[6][k] = PENDULUM_NEWTON_R(4.0) * s[1][k] - PENDULUM_NEWTON_R(19.62) * a[(k) * 2 + 0] - PENDULUM_NEWTON_R(0.1635) * s[4][k] - PENDULUM_NEWTON_R(0.4) * a[(k) * 2 + 1] + PENDULUM_NEWTON_R(3.27) * s[5][k];
+        s[6][k] = PENDULUM_NEWTON_R(4.0) * s[1][k] - PENDULUM_NEWTON_R(19.62) * a[(k) * PENDULUM_NEWTON_NX + 0] - PENDULUM_NEWTON_R(0.1635) * s[4][k] - PENDULUM_NEWTON_R(0.4) * a[(k) * PENDULUM_NEWTON_NX + 1] + PENDULUM_NEWTON_R(3.27) * s[5][k];
         s[7][k] = (k == 0 ? -PENDULUM_NEWTON_R(19.62) : PENDULUM_NEWTON_R(0.0)) - PENDULUM_NEWTON_R(0.8175) * s[3][k] + PENDULUM_NEWTON_R(9.81) * s[2][k];
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 2 + 1] * s[7][k - j];
+                acc += b[(j) * PENDULUM_NEWTON_NX + 1] * s[7][k - j];
             }
             s[8][k] = acc;
         }
-        s[9][k] = -a[(k) * 2 + 0] - s[8][k];
-        s[10][k] = -b[(k) * 2 + 0] - PENDULUM_NEWTON_R(0.1) * a[(k) * 2 + 1] + PENDULUM_NEWTON_R(0.4) * b[(k) * 2 + 1];
-        a[(k + 1) * 2 + 0] = a[(k) * 2 + 1] / (pendulum_newton_real_t)(k + 1);
-        a[(k + 1) * 2 + 1] = s[6][k] / (pendulum_newton_real_t)(k + 1);
-        b[(k + 1) * 2 + 0] = s[9][k] / (pendulum_newton_real_t)(k + 1);
-        b[(k + 1) * 2 + 1] = s[10][k] / (pendulum_newton_real_t)(k + 1);
+        s[9][k] = -a[(k) * PENDULUM_NEWTON_NX + 0] - s[8][k];
+        s[10][k] = -b[(k) * PENDULUM_NEWTON_NX + 0] - PENDULUM_NEWTON_R(0.1) * a[(k) * PENDULUM_NEWTON_NX + 1] + PENDULUM_NEWTON_R(0.4) * b[(k) * PENDULUM_NEWTON_NX + 1];
+        a[(k + 1) * PENDULUM_NEWTON_NX + 0] = a[(k) * PENDULUM_NEWTON_NX + 1] / (pendulum_newton_real_t)(k + 1);
+        a[(k + 1) * PENDULUM_NEWTON_NX + 1] = s[6][k] / (pendulum_newton_real_t)(k + 1);
+        b[(k + 1) * PENDULUM_NEWTON_NX + 0] = s[9][k] / (pendulum_newton_real_t)(k + 1);
+        b[(k + 1) * PENDULUM_NEWTON_NX + 1] = s[10][k] / (pendulum_newton_real_t)(k + 1);
     }
 }
 
-/* Power series of x(t), lam(t), u(t) of the tracking PMP system (algorithm newton) from x0, lam0, the reference r and the input offset uref. */
-static void pendulum_newton_newton_series(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT x0, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT lam0, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT r, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT uref, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT a, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT b, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT c)
+/* Power series of x(t), lam(t), u(t) of the tracking PMP system (algorithm newton) from x0, lam0, the reference r and the input offset uref.
+ * Compact form: the body runs once per order k on the k-th coefficients (Lin
+ * coefficient-wise, Mul as a Cauchy product, a square pairwise, Rate closing
+ * x[k+1] = xdot[k] / (k+1)); at k = M only the stored series' part runs. */
+static void pendulum_newton_newton_series(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT x0,
+    const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT lam0,
+    const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT r,
+    const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT uref, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT a,
+    pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT b, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT c)
 {
-    pendulum_newton_real_t s[12][(PENDULUM_NEWTON_SERIES_ORDER + 1)];
+    pendulum_newton_real_t s[12][PENDULUM_NEWTON_SERIES_ORDER + 1];
     int i, k;
     int j;
     for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 2; ++i) {
@@ -250,15 +270,23 @@ static void pendulum_newton_newton_series(const pendulum_newton_real_t *PENDULUM
         }
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
+            for (j = 0; 2 * j < k; ++j) {
                 acc += a[(j) * 2 + 0] * a[(k - j) * 2 + 0];
+            }
+            acc = acc + acc;
+            if (k % 2 == 0) {
+                acc += a[(k / 2) * 2 + 0] * a[(k / 2) * 2 + 0];
             }
             s[3][k] = acc;
         }
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
+            for (j = 0; 2 * j < k; ++j) {
                 acc += s[3][j] * s[3][k - j];
+            }
+            acc = acc + acc;
+            if (k % 2 == 0) {
+                acc += s[3][k / 2] * s[3][k / 2];
             }
             s[4][k] = acc;
         }
@@ -300,10 +328,18 @@ static void pendulum_newton_newton_series(const pendulum_newton_real_t *PENDULUM
     }
 }
 
-/* Forward sensitivities of newton_series along 2 directions: the series of d x(t)/d (x0, lam0) . S and d lam(t)/d (x0, lam0) . S from their values sa0, sb0 at t = 0 (row-major (NX, directions)), given the primal series a, b. */
-static void pendulum_newton_newton_tangent(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT a, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT b, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT r, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT uref, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT sa0, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT sb0, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT da, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT db)
+/* Forward sensitivities of newton_series along 2 direction(s).
+ * Compact form: the body runs once per order k on the k-th coefficients (Lin
+ * coefficient-wise, Mul as a Cauchy product, a square pairwise, Rate closing
+ * x[k+1] = xdot[k] / (k+1)); at k = M only the stored series' part runs. */
+static void pendulum_newton_newton_tangent(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT a,
+    const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT b, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT dx0,
+    const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT dlam0,
+    const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT r,
+    const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT uref, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT da,
+    pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT db, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT dc)
 {
-    pendulum_newton_real_t s[48][(PENDULUM_NEWTON_SERIES_ORDER + 1)];
+    pendulum_newton_real_t s[46][PENDULUM_NEWTON_SERIES_ORDER + 1];
     int i, k;
     int j;
     (void)r;
@@ -314,228 +350,215 @@ static void pendulum_newton_newton_tangent(const pendulum_newton_real_t *PENDULU
     for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 4; ++i) {
         db[i] = PENDULUM_NEWTON_R(0.0);
     }
-    for (i = 0; i < 4; ++i) {
-        da[i] = sa0[i];
+    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 2; ++i) {
+        dc[i] = PENDULUM_NEWTON_R(0.0);
     }
     for (i = 0; i < 4; ++i) {
-        db[i] = sb0[i];
+        da[i] = dx0[i];
+    }
+    for (i = 0; i < 4; ++i) {
+        db[i] = dlam0[i];
     }
     for (k = 0; ; ++k) {
-        if (k == PENDULUM_NEWTON_SERIES_ORDER) {
-            break;
-        }
-        s[0][k] = PENDULUM_NEWTON_R(4.0) * db[(k) * 4 + 2];
+        s[0][k] = PENDULUM_NEWTON_R(4.0) * db[(k) * 4 + 1];
         s[1][k] = PENDULUM_NEWTON_R(4.0) * db[(k) * 4 + 3];
         s[2][k] = -s[0][k];
         s[3][k] = -s[1][k];
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += a[(j) * 2 + 0] * a[(k - j) * 2 + 0];
-            }
-            s[4][k] = acc;
+        s[4][k] = s[2][k];
+        s[5][k] = s[3][k];
+        dc[k * 2 + 0] = s[4][k];
+        dc[k * 2 + 1] = s[5][k];
+        if (k == PENDULUM_NEWTON_SERIES_ORDER) {
+            break;
         }
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += da[(j) * 4 + 0] * a[(k - j) * 2 + 0];
+            for (j = 0; 2 * j < k; ++j) {
+                acc += a[(j) * 2 + 0] * a[(k - j) * 2 + 0];
             }
-            s[5][k] = acc;
+            acc = acc + acc;
+            if (k % 2 == 0) {
+                acc += a[(k / 2) * 2 + 0] * a[(k / 2) * 2 + 0];
+            }
+            s[6][k] = acc;
         }
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
                 acc += a[(j) * 2 + 0] * da[(k - j) * 4 + 0];
             }
-            s[6][k] = acc;
+            s[7][k] = acc;
         }
-        s[7][k] = s[5][k] + s[6][k];
+        s[8][k] = PENDULUM_NEWTON_R(2.0) * s[7][k];
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += da[(j) * 4 + 1] * a[(k - j) * 2 + 0];
-            }
-            s[8][k] = acc;
-        }
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += a[(j) * 2 + 0] * da[(k - j) * 4 + 1];
+                acc += a[(j) * 2 + 0] * da[(k - j) * 4 + 2];
             }
             s[9][k] = acc;
         }
-        s[10][k] = s[8][k] + s[9][k];
+        s[10][k] = PENDULUM_NEWTON_R(2.0) * s[9][k];
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[4][j] * s[4][k - j];
+            for (j = 0; 2 * j < k; ++j) {
+                acc += s[6][j] * s[6][k - j];
+            }
+            acc = acc + acc;
+            if (k % 2 == 0) {
+                acc += s[6][k / 2] * s[6][k / 2];
             }
             s[11][k] = acc;
         }
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[7][j] * s[4][k - j];
+                acc += s[6][j] * s[8][k - j];
             }
             s[12][k] = acc;
         }
+        s[13][k] = PENDULUM_NEWTON_R(2.0) * s[12][k];
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[4][j] * s[7][k - j];
+                acc += s[6][j] * s[10][k - j];
             }
-            s[13][k] = acc;
+            s[14][k] = acc;
         }
-        s[14][k] = s[12][k] + s[13][k];
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[10][j] * s[4][k - j];
-            }
-            s[15][k] = acc;
-        }
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[4][j] * s[10][k - j];
-            }
-            s[16][k] = acc;
-        }
-        s[17][k] = s[15][k] + s[16][k];
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[14][j] * a[(k - j) * 2 + 0];
-            }
-            s[18][k] = acc;
-        }
+        s[15][k] = PENDULUM_NEWTON_R(2.0) * s[14][k];
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
                 acc += s[11][j] * da[(k - j) * 4 + 0];
             }
+            s[16][k] = acc;
+        }
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += a[(j) * 2 + 0] * s[13][k - j];
+            }
+            s[17][k] = acc;
+        }
+        s[18][k] = s[16][k] + s[17][k];
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[11][j] * da[(k - j) * 4 + 2];
+            }
             s[19][k] = acc;
         }
-        s[20][k] = s[18][k] + s[19][k];
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[17][j] * a[(k - j) * 2 + 0];
+                acc += a[(j) * 2 + 0] * s[15][k - j];
             }
-            s[21][k] = acc;
+            s[20][k] = acc;
         }
+        s[21][k] = s[19][k] + s[20][k];
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[11][j] * da[(k - j) * 4 + 1];
+                acc += s[6][j] * da[(k - j) * 4 + 0];
             }
             s[22][k] = acc;
         }
-        s[23][k] = s[21][k] + s[22][k];
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[7][j] * a[(k - j) * 2 + 0];
+                acc += a[(j) * 2 + 0] * s[8][k - j];
             }
-            s[24][k] = acc;
+            s[23][k] = acc;
         }
+        s[24][k] = s[22][k] + s[23][k];
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[4][j] * da[(k - j) * 4 + 0];
+                acc += s[6][j] * da[(k - j) * 4 + 2];
             }
             s[25][k] = acc;
         }
-        s[26][k] = s[24][k] + s[25][k];
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[10][j] * a[(k - j) * 2 + 0];
+                acc += a[(j) * 2 + 0] * s[10][k - j];
             }
-            s[27][k] = acc;
+            s[26][k] = acc;
+        }
+        s[27][k] = s[25][k] + s[26][k];
+        s[28][k] = PENDULUM_NEWTON_R(4.0) * s[4][k] - PENDULUM_NEWTON_R(19.62) * da[(k) * 4 + 0] - PENDULUM_NEWTON_R(0.1635) * s[18][k] - PENDULUM_NEWTON_R(0.4) * da[(k) * 4 + 1] + PENDULUM_NEWTON_R(3.27) * s[24][k];
+        s[29][k] = PENDULUM_NEWTON_R(4.0) * s[5][k] - PENDULUM_NEWTON_R(19.62) * da[(k) * 4 + 2] - PENDULUM_NEWTON_R(0.1635) * s[21][k] - PENDULUM_NEWTON_R(0.4) * da[(k) * 4 + 3] + PENDULUM_NEWTON_R(3.27) * s[27][k];
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * 2 + 1] * s[8][k - j];
+            }
+            s[30][k] = acc;
         }
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[4][j] * da[(k - j) * 4 + 1];
+                acc += s[6][j] * db[(k - j) * 4 + 1];
             }
-            s[28][k] = acc;
+            s[31][k] = acc;
         }
-        s[29][k] = s[27][k] + s[28][k];
-        s[30][k] = PENDULUM_NEWTON_R(4.0) * s[2][k] - PENDULUM_NEWTON_R(19.62) * da[(k) * 4 + 0] - PENDULUM_NEWTON_R(0.1635) * s[20][k] - PENDULUM_NEWTON_R(0.4) * da[(k) * 4 + 2] + PENDULUM_NEWTON_R(3.27) * s[26][k];
-        s[31][k] = PENDULUM_NEWTON_R(4.0) * s[3][k] - PENDULUM_NEWTON_R(19.62) * da[(k) * 4 + 1] - PENDULUM_NEWTON_R(0.1635) * s[23][k] - PENDULUM_NEWTON_R(0.4) * da[(k) * 4 + 3] + PENDULUM_NEWTON_R(3.27) * s[29][k];
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += db[(j) * 4 + 2] * s[4][k - j];
-            }
-            s[32][k] = acc;
-        }
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 2 + 1] * s[7][k - j];
-            }
-            s[33][k] = acc;
-        }
-        s[34][k] = s[32][k] + s[33][k];
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += db[(j) * 4 + 3] * s[4][k - j];
-            }
-            s[35][k] = acc;
-        }
+        s[32][k] = s[30][k] + s[31][k];
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
                 acc += b[(j) * 2 + 1] * s[10][k - j];
             }
+            s[33][k] = acc;
+        }
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[6][j] * db[(k - j) * 4 + 3];
+            }
+            s[34][k] = acc;
+        }
+        s[35][k] = s[33][k] + s[34][k];
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * 2 + 1] * s[13][k - j];
+            }
             s[36][k] = acc;
         }
-        s[37][k] = s[35][k] + s[36][k];
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += db[(j) * 4 + 2] * s[11][k - j];
+                acc += s[11][j] * db[(k - j) * 4 + 1];
             }
-            s[38][k] = acc;
+            s[37][k] = acc;
         }
+        s[38][k] = s[36][k] + s[37][k];
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 2 + 1] * s[14][k - j];
+                acc += b[(j) * 2 + 1] * s[15][k - j];
             }
             s[39][k] = acc;
         }
-        s[40][k] = s[38][k] + s[39][k];
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += db[(j) * 4 + 3] * s[11][k - j];
+                acc += s[11][j] * db[(k - j) * 4 + 3];
             }
-            s[41][k] = acc;
+            s[40][k] = acc;
         }
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 2 + 1] * s[17][k - j];
-            }
-            s[42][k] = acc;
-        }
-        s[43][k] = s[41][k] + s[42][k];
-        s[44][k] = -da[(k) * 4 + 0] + PENDULUM_NEWTON_R(19.62) * db[(k) * 4 + 2] - PENDULUM_NEWTON_R(9.81) * s[34][k] + PENDULUM_NEWTON_R(0.8175) * s[40][k];
-        s[45][k] = -da[(k) * 4 + 1] + PENDULUM_NEWTON_R(19.62) * db[(k) * 4 + 3] - PENDULUM_NEWTON_R(9.81) * s[37][k] + PENDULUM_NEWTON_R(0.8175) * s[43][k];
-        s[46][k] = -db[(k) * 4 + 0] - PENDULUM_NEWTON_R(0.1) * da[(k) * 4 + 2] + PENDULUM_NEWTON_R(0.4) * db[(k) * 4 + 2];
-        s[47][k] = -db[(k) * 4 + 1] - PENDULUM_NEWTON_R(0.1) * da[(k) * 4 + 3] + PENDULUM_NEWTON_R(0.4) * db[(k) * 4 + 3];
-        da[(k + 1) * 4 + 0] = da[(k) * 4 + 2] / (pendulum_newton_real_t)(k + 1);
-        da[(k + 1) * 4 + 1] = da[(k) * 4 + 3] / (pendulum_newton_real_t)(k + 1);
-        da[(k + 1) * 4 + 2] = s[30][k] / (pendulum_newton_real_t)(k + 1);
-        da[(k + 1) * 4 + 3] = s[31][k] / (pendulum_newton_real_t)(k + 1);
-        db[(k + 1) * 4 + 0] = s[44][k] / (pendulum_newton_real_t)(k + 1);
-        db[(k + 1) * 4 + 1] = s[45][k] / (pendulum_newton_real_t)(k + 1);
-        db[(k + 1) * 4 + 2] = s[46][k] / (pendulum_newton_real_t)(k + 1);
-        db[(k + 1) * 4 + 3] = s[47][k] / (pendulum_newton_real_t)(k + 1);
+        s[41][k] = s[39][k] + s[40][k];
+        s[42][k] = -da[(k) * 4 + 0] + PENDULUM_NEWTON_R(19.62) * db[(k) * 4 + 1] - PENDULUM_NEWTON_R(9.81) * s[32][k] + PENDULUM_NEWTON_R(0.8175) * s[38][k];
+        s[43][k] = -da[(k) * 4 + 2] + PENDULUM_NEWTON_R(19.62) * db[(k) * 4 + 3] - PENDULUM_NEWTON_R(9.81) * s[35][k] + PENDULUM_NEWTON_R(0.8175) * s[41][k];
+        s[44][k] = -db[(k) * 4 + 0] - PENDULUM_NEWTON_R(0.1) * da[(k) * 4 + 1] + PENDULUM_NEWTON_R(0.4) * db[(k) * 4 + 1];
+        s[45][k] = -db[(k) * 4 + 2] - PENDULUM_NEWTON_R(0.1) * da[(k) * 4 + 3] + PENDULUM_NEWTON_R(0.4) * db[(k) * 4 + 3];
+        da[(k + 1) * 4 + 0] = da[(k) * 4 + 1] / (pendulum_newton_real_t)(k + 1);
+        da[(k + 1) * 4 + 2] = da[(k) * 4 + 3] / (pendulum_newton_real_t)(k + 1);
+        da[(k + 1) * 4 + 1] = s[28][k] / (pendulum_newton_real_t)(k + 1);
+        da[(k + 1) * 4 + 3] = s[29][k] / (pendulum_newton_real_t)(k + 1);
+        db[(k + 1) * 4 + 0] = s[42][k] / (pendulum_newton_real_t)(k + 1);
+        db[(k + 1) * 4 + 2] = s[43][k] / (pendulum_newton_real_t)(k + 1);
+        db[(k + 1) * 4 + 1] = s[44][k] / (pendulum_newton_real_t)(k + 1);
+        db[(k + 1) * 4 + 3] = s[45][k] / (pendulum_newton_real_t)(k + 1);
     }
 }
 
@@ -626,6 +649,7 @@ int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
     pendulum_newton_real_t cs[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
     pendulum_newton_real_t da[(PENDULUM_NEWTON_SERIES_ORDER + 1) * 4];
     pendulum_newton_real_t db[(PENDULUM_NEWTON_SERIES_ORDER + 1) * 4];
+    pendulum_newton_real_t dcs[(PENDULUM_NEWTON_SERIES_ORDER + 1) * 2];
     pendulum_newton_real_t res[PENDULUM_NEWTON_NX];
     pendulum_newton_real_t jac[4];
     pendulum_newton_real_t A[4];
@@ -663,7 +687,7 @@ int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
         pendulum_newton_newton_start(sx, sl);
         for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
             pendulum_newton_newton_series(xs, ls, x_ref, c->u_ref, a, b, cs);
-            pendulum_newton_newton_tangent(a, b, x_ref, c->u_ref, sx, sl, da, db);
+            pendulum_newton_newton_tangent(a, b, sx, sl, x_ref, c->u_ref, da, db, dcs);
             for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
                 pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
                 for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
@@ -828,7 +852,7 @@ int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
     return 0;
 }
 
-/* u(t) for t in [0, Ts] after the last step. */
+/* u(t) for t in [0, Ts] after the last step (the series of the solution's input). */
 int pendulum_newton_controller_input_at(const pendulum_newton_controller_t *c,
     pendulum_newton_real_t t, pendulum_newton_real_t u[])
 {
@@ -938,6 +962,7 @@ int pendulum_newton_newton_solve(const pendulum_newton_real_t x0[],
     pendulum_newton_real_t cs[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
     pendulum_newton_real_t da[(PENDULUM_NEWTON_SERIES_ORDER + 1) * 4];
     pendulum_newton_real_t db[(PENDULUM_NEWTON_SERIES_ORDER + 1) * 4];
+    pendulum_newton_real_t dcs[(PENDULUM_NEWTON_SERIES_ORDER + 1) * 2];
     pendulum_newton_real_t res[PENDULUM_NEWTON_NX];
     pendulum_newton_real_t jac[4];
     pendulum_newton_real_t A[4];
@@ -977,7 +1002,7 @@ int pendulum_newton_newton_solve(const pendulum_newton_real_t x0[],
         pendulum_newton_newton_start(sx, sl);
         for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
             pendulum_newton_newton_series(xs, ls, x_ref, u_ref, a, b, cs);
-            pendulum_newton_newton_tangent(a, b, x_ref, u_ref, sx, sl, da, db);
+            pendulum_newton_newton_tangent(a, b, sx, sl, x_ref, u_ref, da, db, dcs);
             for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
                 pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
                 for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {

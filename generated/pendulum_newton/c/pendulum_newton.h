@@ -49,11 +49,13 @@ typedef PENDULUM_NEWTON_REAL pendulum_newton_real_t;
 #define PENDULUM_NEWTON_ALGORITHM_NEWTON 1
 #define PENDULUM_NEWTON_ALGORITHM "newton"
 #define PENDULUM_NEWTON_HORIZON PENDULUM_NEWTON_R(0.5)
-#define PENDULUM_NEWTON_INTERVALS 12
+#define PENDULUM_NEWTON_NEWTON_ITERATIONS 1L
+#define PENDULUM_NEWTON_INTERVALS 12L
+#define PENDULUM_NEWTON_TERMINAL_HARD 1
+#define PENDULUM_NEWTON_TERMINAL "hard"
 #define PENDULUM_NEWTON_SUB_INTERVAL PENDULUM_NEWTON_R(0.041666666666666664)
-#define PENDULUM_NEWTON_NEWTON_ITERATIONS 1
-#define PENDULUM_NEWTON_FIRST_ITERATIONS 30
-#define PENDULUM_NEWTON_LINE_SEARCH_STEPS 30
+#define PENDULUM_NEWTON_FIRST_ITERATIONS 30L
+#define PENDULUM_NEWTON_LINE_SEARCH_STEPS 30L
 #define PENDULUM_NEWTON_NEWTON_DAMPING PENDULUM_NEWTON_R(1e-10)
 /* Temporaries of the series kernel, and the arrays on the stack of the deepest call
  * (offline_init -> series -> series kernel), in bytes; add O(NX) scalars. */
@@ -79,7 +81,7 @@ void pendulum_newton_newton_start(pendulum_newton_real_t *PENDULUM_NEWTON_RESTRI
 void pendulum_newton_newton_uref(pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT uref);
 /* Terminal residual x(T) - r (hard terminal). */
 void pendulum_newton_newton_residual(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT x, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT lam, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT r, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT res);
-/* d res / d lam0 from the tangent block at T, row-major (NX, NX). */
+/* d res / d lam0, row-major (NX, NX), from the tangent block at T (direction-major: sx[j NX + k] = d x_k / d lam0_j). */
 void pendulum_newton_newton_jacobian(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT sx, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT sl, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT jac);
 /* Damped normal equations A = J^T J + (1e-10 tr(J^T J) / NX) I, g = -J^T res (row-major A). */
 void pendulum_newton_newton_normal(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT jac, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT res, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT A, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT g);
@@ -120,8 +122,8 @@ int pendulum_newton_controller_init(pendulum_newton_controller_t *c,
 int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
     const pendulum_newton_real_t x_meas[], const pendulum_newton_real_t x_ref[],
     pendulum_newton_real_t u[]);
-/* u(t) for t in [0, Ts] after the last step. Returns 0 on success; -1: no step has been taken
- * yet. */
+/* u(t) for t in [0, Ts] after the last step (the series of the solution's input). Returns 0 on
+ * success; -1: no step has been taken yet. */
 int pendulum_newton_controller_input_at(const pendulum_newton_controller_t *c,
     pendulum_newton_real_t t, pendulum_newton_real_t u[]);
 /* Algorithm 1: gradient descent on the series map phi from lam_start (zeros if NULL), at most

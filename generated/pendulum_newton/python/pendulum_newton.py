@@ -20,24 +20,26 @@ STEP_SIZE = 0.05
 TOLERANCE = 0.001
 MAX_ITERATIONS = 100000
 ALGORITHM = "newton"
-TAYLOR_ORDER = 5
-SERIES_ORDER = 8
-X_BAR = (0.0, 0.0)
 HORIZON = 0.5
-INTERVALS = 12
-SUB_INTERVAL = 0.041666666666666664
 NEWTON_ITERATIONS = 1
+INTERVALS = 12
+TERMINAL = "hard"
+SUB_INTERVAL = 0.041666666666666664
 FIRST_ITERATIONS = 30
 LINE_SEARCH_STEPS = 30
 NEWTON_DAMPING = 1e-10
+TAYLOR_ORDER = 5
+SERIES_ORDER = 8
+X_BAR = (0.0, 0.0)
 PARAMETERS = ()
 
 _M1 = SERIES_ORDER + 1
 _K1 = np.arange(1, _M1 + 1, dtype=np.float64)[:, None]  # k + 1, for the mean of a series
 _STEP_CODES = {-1: 'bad input (NULL or non-finite)', -2: 'non-finite result', -3: 'singular Newton system'}
 
-__all__ = ["NX", "NU", "STATES", "INPUTS", "SAMPLE_TIME", "STEP_SIZE", "TOLERANCE", "MAX_ITERATIONS",
-           "ALGORITHM", "TAYLOR_ORDER", "SERIES_ORDER", "X_BAR", "NotConverged", "F", "G", "M",
+__all__ = ["NX", "NU", "STATES", "INPUTS",
+           "SAMPLE_TIME", "STEP_SIZE", "TOLERANCE", "MAX_ITERATIONS", "ALGORITHM", "HORIZON", "NEWTON_ITERATIONS", "INTERVALS", "TERMINAL", "SUB_INTERVAL", "FIRST_ITERATIONS", "LINE_SEARCH_STEPS", "NEWTON_DAMPING",
+           "TAYLOR_ORDER", "SERIES_ORDER", "X_BAR", "NotConverged", "F", "G", "M",
            "control", "descent", "series_coefficients", "input_coefficients", "series",
            "offline_init", "Controller", "PARAMETERS"]
 
@@ -159,8 +161,8 @@ def _newton_jacobian(sx, sl):
     _sx = sx.tolist()
     _jac = [0.0] * 4
     _jac[0] = _sx[0]
-    _jac[1] = _sx[1]
-    _jac[2] = _sx[2]
+    _jac[1] = _sx[2]
+    _jac[2] = _sx[1]
     _jac[3] = _sx[3]
     return _jac
 
@@ -239,8 +241,12 @@ def _series_kernel(x0, lam0):
         c[k, 0] = s[1, k]
         if k == 8:
             break
-        s[2, k] = np.dot(a[:k + 1, 0], a[k::-1, 0])
-        s[3, k] = np.dot(s[2, :k + 1], s[2, k::-1])
+        h = (k + 1) // 2
+        acc = 2.0 * float(np.dot(a[:h, 0], a[k:k - h:-1, 0])) if h else 0.0
+        s[2, k] = acc + a[k // 2, 0] * a[k // 2, 0] if k % 2 == 0 else acc
+        h = (k + 1) // 2
+        acc = 2.0 * float(np.dot(s[2, :h], s[2, k:k - h:-1])) if h else 0.0
+        s[3, k] = acc + s[2, k // 2] * s[2, k // 2] if k % 2 == 0 else acc
         s[4, k] = np.dot(s[3, :k + 1], a[k::-1, 0])
         s[5, k] = np.dot(s[2, :k + 1], a[k::-1, 0])
         s[6, k] = 4.0 * s[1, k] - 19.62 * a[k, 0] - 0.1635 * s[4, k] - 0.4 * a[k, 1] + 3.27 * s[5, k]
@@ -270,8 +276,12 @@ def _newton_series(x0, lam0, r, uref):
         c[k, 0] = s[2, k]
         if k == 8:
             break
-        s[3, k] = np.dot(a[:k + 1, 0], a[k::-1, 0])
-        s[4, k] = np.dot(s[3, :k + 1], s[3, k::-1])
+        h = (k + 1) // 2
+        acc = 2.0 * float(np.dot(a[:h, 0], a[k:k - h:-1, 0])) if h else 0.0
+        s[3, k] = acc + a[k // 2, 0] * a[k // 2, 0] if k % 2 == 0 else acc
+        h = (k + 1) // 2
+        acc = 2.0 * float(np.dot(s[3, :h], s[3, k:k - h:-1])) if h else 0.0
+        s[4, k] = acc + s[3, k // 2] * s[3, k // 2] if k % 2 == 0 else acc
         s[5, k] = np.dot(s[4, :k + 1], a[k::-1, 0])
         s[6, k] = np.dot(s[3, :k + 1], a[k::-1, 0])
         s[7, k] = 4.0 * s[2, k] - 19.62 * a[k, 0] - 0.1635 * s[5, k] - 0.4 * a[k, 1] + 3.27 * s[6, k]
@@ -286,76 +296,80 @@ def _newton_series(x0, lam0, r, uref):
     return a, b, c
 
 
-def _newton_tangent(a, b, r, uref, sa0, sb0):
-    """Forward sensitivities of newton_series along 2 directions: the series of d x(t)/d (x0, lam0) . S and d lam(t)/d (x0, lam0) . S from their values sa0, sb0 at t = 0 (row-major (NX, directions)), given the primal series a, b."""
+def _newton_tangent(a, b, dx0, dlam0, r, uref):
+    """Forward sensitivities of newton_series along 2 direction(s)."""
     da = np.zeros((9, 4))
     db = np.zeros((9, 4))
-    s = np.zeros((48, 9))
-    da[0] = sa0
-    db[0] = sb0
+    dc = np.zeros((9, 2))
+    s = np.zeros((46, 9))
+    da[0] = dx0
+    db[0] = dlam0
     a = np.reshape(a, (9, 2))
     b = np.reshape(b, (9, 2))
     for k in range(9):
-        pass
-        if k == 8:
-            break
-        s[0, k] = 4.0 * db[k, 2]
+        s[0, k] = 4.0 * db[k, 1]
         s[1, k] = 4.0 * db[k, 3]
         s[2, k] = -s[0, k]
         s[3, k] = -s[1, k]
-        s[4, k] = np.dot(a[:k + 1, 0], a[k::-1, 0])
-        s[5, k] = np.dot(da[:k + 1, 0], a[k::-1, 0])
-        s[6, k] = np.dot(a[:k + 1, 0], da[k::-1, 0])
-        s[7, k] = s[5, k] + s[6, k]
-        s[8, k] = np.dot(da[:k + 1, 1], a[k::-1, 0])
-        s[9, k] = np.dot(a[:k + 1, 0], da[k::-1, 1])
-        s[10, k] = s[8, k] + s[9, k]
-        s[11, k] = np.dot(s[4, :k + 1], s[4, k::-1])
-        s[12, k] = np.dot(s[7, :k + 1], s[4, k::-1])
-        s[13, k] = np.dot(s[4, :k + 1], s[7, k::-1])
-        s[14, k] = s[12, k] + s[13, k]
-        s[15, k] = np.dot(s[10, :k + 1], s[4, k::-1])
-        s[16, k] = np.dot(s[4, :k + 1], s[10, k::-1])
-        s[17, k] = s[15, k] + s[16, k]
-        s[18, k] = np.dot(s[14, :k + 1], a[k::-1, 0])
-        s[19, k] = np.dot(s[11, :k + 1], da[k::-1, 0])
-        s[20, k] = s[18, k] + s[19, k]
-        s[21, k] = np.dot(s[17, :k + 1], a[k::-1, 0])
-        s[22, k] = np.dot(s[11, :k + 1], da[k::-1, 1])
-        s[23, k] = s[21, k] + s[22, k]
-        s[24, k] = np.dot(s[7, :k + 1], a[k::-1, 0])
-        s[25, k] = np.dot(s[4, :k + 1], da[k::-1, 0])
-        s[26, k] = s[24, k] + s[25, k]
-        s[27, k] = np.dot(s[10, :k + 1], a[k::-1, 0])
-        s[28, k] = np.dot(s[4, :k + 1], da[k::-1, 1])
-        s[29, k] = s[27, k] + s[28, k]
-        s[30, k] = 4.0 * s[2, k] - 19.62 * da[k, 0] - 0.1635 * s[20, k] - 0.4 * da[k, 2] + 3.27 * s[26, k]
-        s[31, k] = 4.0 * s[3, k] - 19.62 * da[k, 1] - 0.1635 * s[23, k] - 0.4 * da[k, 3] + 3.27 * s[29, k]
-        s[32, k] = np.dot(db[:k + 1, 2], s[4, k::-1])
-        s[33, k] = np.dot(b[:k + 1, 1], s[7, k::-1])
-        s[34, k] = s[32, k] + s[33, k]
-        s[35, k] = np.dot(db[:k + 1, 3], s[4, k::-1])
-        s[36, k] = np.dot(b[:k + 1, 1], s[10, k::-1])
-        s[37, k] = s[35, k] + s[36, k]
-        s[38, k] = np.dot(db[:k + 1, 2], s[11, k::-1])
-        s[39, k] = np.dot(b[:k + 1, 1], s[14, k::-1])
-        s[40, k] = s[38, k] + s[39, k]
-        s[41, k] = np.dot(db[:k + 1, 3], s[11, k::-1])
-        s[42, k] = np.dot(b[:k + 1, 1], s[17, k::-1])
-        s[43, k] = s[41, k] + s[42, k]
-        s[44, k] = -da[k, 0] + 19.62 * db[k, 2] - 9.81 * s[34, k] + 0.8175 * s[40, k]
-        s[45, k] = -da[k, 1] + 19.62 * db[k, 3] - 9.81 * s[37, k] + 0.8175 * s[43, k]
-        s[46, k] = -db[k, 0] - 0.1 * da[k, 2] + 0.4 * db[k, 2]
-        s[47, k] = -db[k, 1] - 0.1 * da[k, 3] + 0.4 * db[k, 3]
-        da[k + 1, 0] = da[k, 2] / (k + 1)
-        da[k + 1, 1] = da[k, 3] / (k + 1)
-        da[k + 1, 2] = s[30, k] / (k + 1)
-        da[k + 1, 3] = s[31, k] / (k + 1)
-        db[k + 1, 0] = s[44, k] / (k + 1)
-        db[k + 1, 1] = s[45, k] / (k + 1)
-        db[k + 1, 2] = s[46, k] / (k + 1)
-        db[k + 1, 3] = s[47, k] / (k + 1)
-    return da, db
+        s[4, k] = s[2, k]
+        s[5, k] = s[3, k]
+        dc[k, 0] = s[4, k]
+        dc[k, 1] = s[5, k]
+        if k == 8:
+            break
+        h = (k + 1) // 2
+        acc = 2.0 * float(np.dot(a[:h, 0], a[k:k - h:-1, 0])) if h else 0.0
+        s[6, k] = acc + a[k // 2, 0] * a[k // 2, 0] if k % 2 == 0 else acc
+        s[7, k] = np.dot(a[:k + 1, 0], da[k::-1, 0])
+        s[8, k] = 2.0 * s[7, k]
+        s[9, k] = np.dot(a[:k + 1, 0], da[k::-1, 2])
+        s[10, k] = 2.0 * s[9, k]
+        h = (k + 1) // 2
+        acc = 2.0 * float(np.dot(s[6, :h], s[6, k:k - h:-1])) if h else 0.0
+        s[11, k] = acc + s[6, k // 2] * s[6, k // 2] if k % 2 == 0 else acc
+        s[12, k] = np.dot(s[6, :k + 1], s[8, k::-1])
+        s[13, k] = 2.0 * s[12, k]
+        s[14, k] = np.dot(s[6, :k + 1], s[10, k::-1])
+        s[15, k] = 2.0 * s[14, k]
+        s[16, k] = np.dot(s[11, :k + 1], da[k::-1, 0])
+        s[17, k] = np.dot(a[:k + 1, 0], s[13, k::-1])
+        s[18, k] = s[16, k] + s[17, k]
+        s[19, k] = np.dot(s[11, :k + 1], da[k::-1, 2])
+        s[20, k] = np.dot(a[:k + 1, 0], s[15, k::-1])
+        s[21, k] = s[19, k] + s[20, k]
+        s[22, k] = np.dot(s[6, :k + 1], da[k::-1, 0])
+        s[23, k] = np.dot(a[:k + 1, 0], s[8, k::-1])
+        s[24, k] = s[22, k] + s[23, k]
+        s[25, k] = np.dot(s[6, :k + 1], da[k::-1, 2])
+        s[26, k] = np.dot(a[:k + 1, 0], s[10, k::-1])
+        s[27, k] = s[25, k] + s[26, k]
+        s[28, k] = 4.0 * s[4, k] - 19.62 * da[k, 0] - 0.1635 * s[18, k] - 0.4 * da[k, 1] + 3.27 * s[24, k]
+        s[29, k] = 4.0 * s[5, k] - 19.62 * da[k, 2] - 0.1635 * s[21, k] - 0.4 * da[k, 3] + 3.27 * s[27, k]
+        s[30, k] = np.dot(b[:k + 1, 1], s[8, k::-1])
+        s[31, k] = np.dot(s[6, :k + 1], db[k::-1, 1])
+        s[32, k] = s[30, k] + s[31, k]
+        s[33, k] = np.dot(b[:k + 1, 1], s[10, k::-1])
+        s[34, k] = np.dot(s[6, :k + 1], db[k::-1, 3])
+        s[35, k] = s[33, k] + s[34, k]
+        s[36, k] = np.dot(b[:k + 1, 1], s[13, k::-1])
+        s[37, k] = np.dot(s[11, :k + 1], db[k::-1, 1])
+        s[38, k] = s[36, k] + s[37, k]
+        s[39, k] = np.dot(b[:k + 1, 1], s[15, k::-1])
+        s[40, k] = np.dot(s[11, :k + 1], db[k::-1, 3])
+        s[41, k] = s[39, k] + s[40, k]
+        s[42, k] = -da[k, 0] + 19.62 * db[k, 1] - 9.81 * s[32, k] + 0.8175 * s[38, k]
+        s[43, k] = -da[k, 2] + 19.62 * db[k, 3] - 9.81 * s[35, k] + 0.8175 * s[41, k]
+        s[44, k] = -db[k, 0] - 0.1 * da[k, 1] + 0.4 * db[k, 1]
+        s[45, k] = -db[k, 2] - 0.1 * da[k, 3] + 0.4 * db[k, 3]
+        da[k + 1, 0] = da[k, 1] / (k + 1)
+        da[k + 1, 2] = da[k, 3] / (k + 1)
+        da[k + 1, 1] = s[28, k] / (k + 1)
+        da[k + 1, 3] = s[29, k] / (k + 1)
+        db[k + 1, 0] = s[42, k] / (k + 1)
+        db[k + 1, 2] = s[43, k] / (k + 1)
+        db[k + 1, 1] = s[44, k] / (k + 1)
+        db[k + 1, 3] = s[45, k] / (k + 1)
+    return da, db, dc
 
 
 def _horner(coef, t):
@@ -418,15 +432,14 @@ def _controller_init(c, lam0):
     if lam0 is not None:
         lam0 = _vector(lam0, NX, "lam0")
     if lam0 is not None:
-        c.lam = np.array(lam0, dtype=np.float64)
+        c.lam = lam0
     else:
         c.lam = np.full(NX, 0.0)
-    c.lam_next = np.array(c.lam, dtype=np.float64)
+    c.lam_next = c.lam
     c.x_prev = np.full(NX, 0.0)
     c.u = np.full(NU, 0.0)
     c.coef = np.full((_M1, NU), 0.0)
-    c.u_ref = _newton_uref()
-    c.u_ref = np.array(c.u_ref)
+    c.u_ref = np.array(_newton_uref())
     c.residual = 0.0
     c.step_size = STEP_SIZE
     c.started = 0
@@ -438,7 +451,7 @@ def _controller_step(c, x_meas, x_ref):
     x_meas = _vector(x_meas, NX, "x_meas")
     x_ref = _vector(x_ref, NX, "x_ref")
     u = None
-    cur = np.array(c.lam_next, dtype=np.float64)
+    cur = c.lam_next
     if c.started:
         nit = NEWTON_ITERATIONS
     else:
@@ -446,25 +459,23 @@ def _controller_step(c, x_meas, x_ref):
     r2 = 0.0
     it = 0
     while it < nit:
-        xs = np.array(x_meas, dtype=np.float64)
-        ls = np.array(cur, dtype=np.float64)
+        xs = x_meas
+        ls = cur
         sx, sl = _newton_start()
         sx = np.array(sx)
         sl = np.array(sl)
         seg = 0
         while seg < INTERVALS:
             a, b, cs = _newton_series(xs, ls, x_ref, c.u_ref)
-            da, db = _newton_tangent(a, b, x_ref, c.u_ref, sx, sl)
+            da, db, dcs = _newton_tangent(a, b, sx, sl, x_ref, c.u_ref)
             xs = _horner(a, SUB_INTERVAL)
             ls = _horner(b, SUB_INTERVAL)
             sx = _horner(da, SUB_INTERVAL)
             sl = _horner(db, SUB_INTERVAL)
             seg += 1
-        res = _newton_residual(xs, ls, x_ref)
-        res = np.array(res)
+        res = np.array(_newton_residual(xs, ls, x_ref))
         r2 = float(np.dot(res, res))
-        jac = _newton_jacobian(sx, sl)
-        jac = np.array(jac)
+        jac = np.array(_newton_jacobian(sx, sl))
         A, g = _newton_normal(jac, res)
         A = np.array(A)
         g = np.array(g)
@@ -478,16 +489,15 @@ def _controller_step(c, x_meas, x_ref):
         ls_it = 0
         while ls_it < LINE_SEARCH_STEPS:
             trial = cur + alpha * dlam
-            xs = np.array(x_meas, dtype=np.float64)
-            ls = np.array(trial, dtype=np.float64)
+            xs = x_meas
+            ls = trial
             seg = 0
             while seg < INTERVALS:
                 a, b, cs = _newton_series(xs, ls, x_ref, c.u_ref)
                 xs = _horner(a, SUB_INTERVAL)
                 ls = _horner(b, SUB_INTERVAL)
                 seg += 1
-            res = _newton_residual(xs, ls, x_ref)
-            res = np.array(res)
+            res = np.array(_newton_residual(xs, ls, x_ref))
             r2t = float(np.dot(res, res))
             if r2t < r2:
                 ok = 1
@@ -495,7 +505,7 @@ def _controller_step(c, x_meas, x_ref):
             alpha = alpha * 0.5
             ls_it += 1
         if ok:
-            cur = np.array(trial, dtype=np.float64)
+            cur = trial
             r2 = r2t
         it += 1
     a, b, coef = _newton_series(x_meas, cur, x_ref, c.u_ref)
@@ -503,11 +513,11 @@ def _controller_step(c, x_meas, x_ref):
     next = _horner(b, SAMPLE_TIME)
     if not (np.all(np.isfinite(cur)) and np.all(np.isfinite(u_new)) and np.all(np.isfinite(next)) and np.all(np.isfinite(r2)) and np.all(np.isfinite(coef))):
         return -2, u
-    c.lam = np.array(cur, dtype=np.float64)
-    c.lam_next = np.array(next, dtype=np.float64)
-    c.x_prev = np.array(x_meas, dtype=np.float64)
-    c.u = np.array(u_new, dtype=np.float64)
-    c.coef = np.array(coef, dtype=np.float64)
+    c.lam = cur
+    c.lam_next = next
+    c.x_prev = x_meas
+    c.u = u_new
+    c.coef = coef
     c.residual = r2
     c.started = 1
     u = np.array(u_new, dtype=np.float64)
@@ -515,7 +525,7 @@ def _controller_step(c, x_meas, x_ref):
 
 
 def _controller_input_at(c, t):
-    """u(t) for t in [0, Ts] after the last step."""
+    """u(t) for t in [0, Ts] after the last step (the series of the solution's input)."""
     t = _scalar(t, "t")
     u = None
     if not c.started:
@@ -538,7 +548,7 @@ def _offline_init_ex(x0, x_target, lam_start, step_size, tolerance, max_iteratio
     if tolerance < 0.0 or max_iterations < 0:
         return -1, lam, iterations
     if lam_start is not None:
-        cur = np.array(lam_start, dtype=np.float64)
+        cur = lam_start
     else:
         cur = np.full(NX, 0.0)
     status = 1
@@ -547,8 +557,7 @@ def _offline_init_ex(x0, x_target, lam_start, step_size, tolerance, max_iteratio
     while it < max_iterations:
         a, b, cs = _series_kernel(x0, cur)
         x_f = _horner(a, SAMPLE_TIME)
-        d = _descent(x0, x_f, x_target)
-        d = np.array(d)
+        d = np.array(_descent(x0, x_f, x_target))
         norm2 = float(np.dot(d, d))
         if not np.all(np.isfinite(norm2)):
             break
@@ -577,30 +586,28 @@ def _newton_solve(x0, x_ref, u_ref, lam_start, iterations):
     if iterations < 0:
         return -1, lam, residual
     if lam_start is not None:
-        cur = np.array(lam_start, dtype=np.float64)
+        cur = lam_start
     else:
         cur = np.full(NX, 0.0)
     it = 0
     while it < iterations:
-        xs = np.array(x0, dtype=np.float64)
-        ls = np.array(cur, dtype=np.float64)
+        xs = x0
+        ls = cur
         sx, sl = _newton_start()
         sx = np.array(sx)
         sl = np.array(sl)
         seg = 0
         while seg < INTERVALS:
             a, b, cs = _newton_series(xs, ls, x_ref, u_ref)
-            da, db = _newton_tangent(a, b, x_ref, u_ref, sx, sl)
+            da, db, dcs = _newton_tangent(a, b, sx, sl, x_ref, u_ref)
             xs = _horner(a, SUB_INTERVAL)
             ls = _horner(b, SUB_INTERVAL)
             sx = _horner(da, SUB_INTERVAL)
             sl = _horner(db, SUB_INTERVAL)
             seg += 1
-        res = _newton_residual(xs, ls, x_ref)
-        res = np.array(res)
+        res = np.array(_newton_residual(xs, ls, x_ref))
         r2 = float(np.dot(res, res))
-        jac = _newton_jacobian(sx, sl)
-        jac = np.array(jac)
+        jac = np.array(_newton_jacobian(sx, sl))
         A, g = _newton_normal(jac, res)
         A = np.array(A)
         g = np.array(g)
@@ -614,16 +621,15 @@ def _newton_solve(x0, x_ref, u_ref, lam_start, iterations):
         ls_it = 0
         while ls_it < LINE_SEARCH_STEPS:
             trial = cur + alpha * dlam
-            xs = np.array(x0, dtype=np.float64)
-            ls = np.array(trial, dtype=np.float64)
+            xs = x0
+            ls = trial
             seg = 0
             while seg < INTERVALS:
                 a, b, cs = _newton_series(xs, ls, x_ref, u_ref)
                 xs = _horner(a, SUB_INTERVAL)
                 ls = _horner(b, SUB_INTERVAL)
                 seg += 1
-            res = _newton_residual(xs, ls, x_ref)
-            res = np.array(res)
+            res = np.array(_newton_residual(xs, ls, x_ref))
             r2t = float(np.dot(res, res))
             if r2t < r2:
                 ok = 1
@@ -631,19 +637,18 @@ def _newton_solve(x0, x_ref, u_ref, lam_start, iterations):
             alpha = alpha * 0.5
             ls_it += 1
         if ok:
-            cur = np.array(trial, dtype=np.float64)
+            cur = trial
             r2 = r2t
         it += 1
-    xs = np.array(x0, dtype=np.float64)
-    ls = np.array(cur, dtype=np.float64)
+    xs = x0
+    ls = cur
     seg = 0
     while seg < INTERVALS:
         a, b, cs = _newton_series(xs, ls, x_ref, u_ref)
         xs = _horner(a, SUB_INTERVAL)
         ls = _horner(b, SUB_INTERVAL)
         seg += 1
-    res = _newton_residual(xs, ls, x_ref)
-    res = np.array(res)
+    res = np.array(_newton_residual(xs, ls, x_ref))
     r2 = float(np.dot(res, res))
     if not (np.all(np.isfinite(cur)) and np.all(np.isfinite(r2))):
         return -2, lam, residual
@@ -671,7 +676,7 @@ def offline_init(x0, x_target, lam_start=None, *, step_size=None, tolerance=None
 
 
 class Controller:
-    """The online controller (Algorithm 3: input held constant).
+    """The online controller (the tracking TPBVP over the horizon by Newton, docs/newton.md).
 
     Its attributes are the fields of the C struct: lam, x_prev, u, coef, lam_next, u_ref, residual, step_size, started.
     `.lam` is the costate, `.step_size` the gain mu (defaults to STEP_SIZE, tunable).
@@ -701,7 +706,7 @@ class Controller:
         return u
 
     def input_at(self, t):
-        """u(t) over the current sample, t in [0, Ts] (constant: the held input)."""
+        """u(t) over the current sample, t in [0, Ts] (the series of the solution's input)."""
         status, u = _controller_input_at(self, t)
         if status:
             raise RuntimeError("input_at: no step has been taken yet")

@@ -145,52 +145,66 @@ void pendulum_runtime_descent(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RE
 {
     pendulum_runtime_descent_theta(x_o, x_f, x_ref, pendulum_runtime_theta0, d);
 }
-/* Power-series coefficients of x(t), lam(t) and u(t) of the PMP system (6)-(7). */
-static void pendulum_runtime_series_kernel(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x0, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam0, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT theta, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT a, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT b, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT c)
+/* Power-series coefficients of x(t), lam(t) and u(t) of the PMP system (6)-(7).
+ * Compact form: the body runs once per order k on the k-th coefficients (Lin
+ * coefficient-wise, Mul as a Cauchy product, a square pairwise, Rate closing
+ * x[k+1] = xdot[k] / (k+1)); at k = M only the stored series' part runs. */
+static void pendulum_runtime_series_kernel(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x0,
+    const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam0,
+    const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT theta, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT a,
+    pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT b, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT c)
 {
-    pendulum_runtime_real_t s[20][(PENDULUM_RUNTIME_SERIES_ORDER + 1)];
+    pendulum_runtime_real_t s[PENDULUM_RUNTIME_SERIES_NTEMPS][PENDULUM_RUNTIME_SERIES_ORDER + 1];
     int i, k;
     int j;
-    for (i = 0; i < (PENDULUM_RUNTIME_SERIES_ORDER + 1) * 2; ++i) {
+    for (i = 0; i < (PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NX; ++i) {
         a[i] = PENDULUM_RUNTIME_R(0.0);
     }
-    for (i = 0; i < (PENDULUM_RUNTIME_SERIES_ORDER + 1) * 2; ++i) {
+    for (i = 0; i < (PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NX; ++i) {
         b[i] = PENDULUM_RUNTIME_R(0.0);
     }
-    for (i = 0; i < (PENDULUM_RUNTIME_SERIES_ORDER + 1) * 1; ++i) {
+    for (i = 0; i < (PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NU; ++i) {
         c[i] = PENDULUM_RUNTIME_R(0.0);
     }
-    for (i = 0; i < 2; ++i) {
+    for (i = 0; i < PENDULUM_RUNTIME_NX; ++i) {
         a[i] = x0[i];
     }
-    for (i = 0; i < 2; ++i) {
+    for (i = 0; i < PENDULUM_RUNTIME_NX; ++i) {
         b[i] = lam0[i];
     }
     for (k = 0; ; ++k) {
-        s[0][k] = theta[4] * b[(k) * 2 + 1];
+        s[0][k] = theta[4] * b[(k) * PENDULUM_RUNTIME_NX + 1];
         s[1][k] = theta[6] * s[0][k];
-        c[k * 1 + 0] = s[1][k];
+        c[k * PENDULUM_RUNTIME_NU + 0] = s[1][k];
         if (k == PENDULUM_RUNTIME_SERIES_ORDER) {
             break;
         }
         {
             pendulum_runtime_real_t acc = PENDULUM_RUNTIME_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += a[(j) * 2 + 0] * a[(k - j) * 2 + 0];
+            for (j = 0; 2 * j < k; ++j) {
+                acc += a[(j) * PENDULUM_RUNTIME_NX + 0] * a[(k - j) * PENDULUM_RUNTIME_NX + 0];
+            }
+            acc = acc + acc;
+            if (k % 2 == 0) {
+                acc += a[(k / 2) * PENDULUM_RUNTIME_NX + 0] * a[(k / 2) * PENDULUM_RUNTIME_NX + 0];
             }
             s[2][k] = acc;
         }
         {
             pendulum_runtime_real_t acc = PENDULUM_RUNTIME_R(0.0);
-            for (j = 0; j <= k; ++j) {
+            for (j = 0; 2 * j < k; ++j) {
                 acc += s[2][j] * s[2][k - j];
+            }
+            acc = acc + acc;
+            if (k % 2 == 0) {
+                acc += s[2][k / 2] * s[2][k / 2];
             }
             s[3][k] = acc;
         }
         {
             pendulum_runtime_real_t acc = PENDULUM_RUNTIME_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[3][j] * a[(k - j) * 2 + 0];
+                acc += s[3][j] * a[(k - j) * PENDULUM_RUNTIME_NX + 0];
             }
             s[4][k] = acc;
         }
@@ -198,17 +212,17 @@ static void pendulum_runtime_series_kernel(const pendulum_runtime_real_t *PENDUL
         {
             pendulum_runtime_real_t acc = PENDULUM_RUNTIME_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[2][j] * a[(k - j) * 2 + 0];
+                acc += s[2][j] * a[(k - j) * PENDULUM_RUNTIME_NX + 0];
             }
             s[6][k] = acc;
         }
         s[7][k] = theta[1] * s[6][k];
-        s[8][k] = theta[2] * a[(k) * 2 + 0];
-        s[9][k] = theta[3] * a[(k) * 2 + 1];
+        s[8][k] = theta[2] * a[(k) * PENDULUM_RUNTIME_NX + 0];
+        s[9][k] = theta[3] * a[(k) * PENDULUM_RUNTIME_NX + 1];
         s[10][k] = theta[4] * s[1][k];
         s[11][k] = s[5][k] + s[7][k] + s[8][k] + s[9][k] + s[10][k];
-        s[12][k] = theta[2] * b[(k) * 2 + 1];
-        s[13][k] = theta[7] * b[(k) * 2 + 1];
+        s[12][k] = theta[2] * b[(k) * PENDULUM_RUNTIME_NX + 1];
+        s[13][k] = theta[7] * b[(k) * PENDULUM_RUNTIME_NX + 1];
         {
             pendulum_runtime_real_t acc = PENDULUM_RUNTIME_R(0.0);
             for (j = 0; j <= k; ++j) {
@@ -216,7 +230,7 @@ static void pendulum_runtime_series_kernel(const pendulum_runtime_real_t *PENDUL
             }
             s[14][k] = acc;
         }
-        s[15][k] = theta[8] * b[(k) * 2 + 1];
+        s[15][k] = theta[8] * b[(k) * PENDULUM_RUNTIME_NX + 1];
         {
             pendulum_runtime_real_t acc = PENDULUM_RUNTIME_R(0.0);
             for (j = 0; j <= k; ++j) {
@@ -224,13 +238,13 @@ static void pendulum_runtime_series_kernel(const pendulum_runtime_real_t *PENDUL
             }
             s[16][k] = acc;
         }
-        s[17][k] = -a[(k) * 2 + 0] - s[12][k] + s[14][k] + s[16][k];
-        s[18][k] = theta[3] * b[(k) * 2 + 1];
-        s[19][k] = -b[(k) * 2 + 0] - PENDULUM_RUNTIME_R(0.1) * a[(k) * 2 + 1] - s[18][k];
-        a[(k + 1) * 2 + 0] = a[(k) * 2 + 1] / (pendulum_runtime_real_t)(k + 1);
-        a[(k + 1) * 2 + 1] = s[11][k] / (pendulum_runtime_real_t)(k + 1);
-        b[(k + 1) * 2 + 0] = s[17][k] / (pendulum_runtime_real_t)(k + 1);
-        b[(k + 1) * 2 + 1] = s[19][k] / (pendulum_runtime_real_t)(k + 1);
+        s[17][k] = -a[(k) * PENDULUM_RUNTIME_NX + 0] - s[12][k] + s[14][k] + s[16][k];
+        s[18][k] = theta[3] * b[(k) * PENDULUM_RUNTIME_NX + 1];
+        s[19][k] = -b[(k) * PENDULUM_RUNTIME_NX + 0] - PENDULUM_RUNTIME_R(0.1) * a[(k) * PENDULUM_RUNTIME_NX + 1] - s[18][k];
+        a[(k + 1) * PENDULUM_RUNTIME_NX + 0] = a[(k) * PENDULUM_RUNTIME_NX + 1] / (pendulum_runtime_real_t)(k + 1);
+        a[(k + 1) * PENDULUM_RUNTIME_NX + 1] = s[11][k] / (pendulum_runtime_real_t)(k + 1);
+        b[(k + 1) * PENDULUM_RUNTIME_NX + 0] = s[17][k] / (pendulum_runtime_real_t)(k + 1);
+        b[(k + 1) * PENDULUM_RUNTIME_NX + 1] = s[19][k] / (pendulum_runtime_real_t)(k + 1);
     }
 }
 
@@ -304,8 +318,8 @@ int pendulum_runtime_controller_init(pendulum_runtime_controller_t *c,
     return 0;
 }
 
-/* One sample: update lam from the measurement and this instant's reference, and return the
- * input to hold for the next Ts. */
+/* One sample (Algorithm 3: input held constant): update lam from the measurement and this
+ * instant's reference, and return the input to hold for the next Ts. */
 int pendulum_runtime_controller_step(pendulum_runtime_controller_t *c,
     const pendulum_runtime_real_t x_meas[], const pendulum_runtime_real_t x_ref[],
     pendulum_runtime_real_t u[])
@@ -337,7 +351,7 @@ int pendulum_runtime_controller_step(pendulum_runtime_controller_t *c,
     return 0;
 }
 
-/* u(t) for t in [0, Ts] after the last step. */
+/* u(t) for t in [0, Ts] after the last step (constant: the held input). */
 int pendulum_runtime_controller_input_at(const pendulum_runtime_controller_t *c,
     pendulum_runtime_real_t t, pendulum_runtime_real_t u[])
 {
@@ -354,10 +368,10 @@ int pendulum_runtime_controller_input_at(const pendulum_runtime_controller_t *c,
 /* Algorithm 1: gradient descent on the series map phi from lam_start (zeros if NULL), at most
  * max_iterations updates; *iterations (if not NULL) the updates done. Where M(x0) is rank-
  * deficient the part of lam in its null space keeps its start value. */
-int pendulum_runtime_offline_init_ex(const pendulum_runtime_real_t x0[],
+int pendulum_runtime_offline_init_theta(const pendulum_runtime_real_t x0[],
     const pendulum_runtime_real_t x_target[], const pendulum_runtime_real_t lam_start[],
     pendulum_runtime_real_t step_size, pendulum_runtime_real_t tolerance, long max_iterations,
-    pendulum_runtime_real_t lam[], long *iterations)
+    const pendulum_runtime_real_t theta[], pendulum_runtime_real_t lam[], long *iterations)
 {
     pendulum_runtime_real_t cur[PENDULUM_RUNTIME_NX];
     pendulum_runtime_real_t a[(PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NX];
@@ -369,23 +383,17 @@ int pendulum_runtime_offline_init_ex(const pendulum_runtime_real_t x0[],
     pendulum_runtime_real_t tol2;
     long it;
     int status;
-    pendulum_runtime_real_t pv[PENDULUM_RUNTIME_NP];
-    pendulum_runtime_real_t theta[PENDULUM_RUNTIME_NTHETA];
-    pendulum_runtime_real_t r[PENDULUM_RUNTIME_NU * PENDULUM_RUNTIME_NU];
     int i, k;
-    if (!x0 || !x_target || !lam || !pendulum_runtime_all_finite(x0, PENDULUM_RUNTIME_NX)
+    if (!x0 || !x_target || !theta || !lam || !pendulum_runtime_all_finite(x0, PENDULUM_RUNTIME_NX)
             || !pendulum_runtime_all_finite(x_target, PENDULUM_RUNTIME_NX)
             || (lam_start && !pendulum_runtime_all_finite(lam_start, PENDULUM_RUNTIME_NX))
-            || !isfinite(step_size) || !isfinite(tolerance)) {
+            || !isfinite(step_size) || !isfinite(tolerance)
+            || !pendulum_runtime_all_finite(theta, PENDULUM_RUNTIME_NTHETA)) {
         return -1;
     }
     if (tolerance < PENDULUM_RUNTIME_R(0.0) || max_iterations < 0) {
         return -1;
     }
-    pv[0] = PENDULUM_RUNTIME_R(1.0);
-    pv[1] = PENDULUM_RUNTIME_R(0.5);
-    pv[2] = PENDULUM_RUNTIME_R(1.0);
-    pendulum_runtime_parameters(pv, theta, r);
     if (lam_start) {
         pendulum_runtime_copy(cur, lam_start, PENDULUM_RUNTIME_NX);
     } else {
@@ -479,6 +487,13 @@ int pendulum_runtime_controller_set_parameters(pendulum_runtime_controller_t *c,
     pendulum_runtime_copy(c->p, p, PENDULUM_RUNTIME_NP);
     pendulum_runtime_copy(c->theta, theta, PENDULUM_RUNTIME_NTHETA);
     return 0;
+}
+
+int pendulum_runtime_offline_init_ex(const pendulum_runtime_real_t x0[], const pendulum_runtime_real_t x_target[], const pendulum_runtime_real_t lam_start[],
+    pendulum_runtime_real_t step_size, pendulum_runtime_real_t tolerance, long max_iterations, pendulum_runtime_real_t lam[], long *iterations)
+{
+    return pendulum_runtime_offline_init_theta(x0, x_target, lam_start, step_size, tolerance, max_iterations,
+        pendulum_runtime_theta0, lam, iterations);
 }
 
 int pendulum_runtime_offline_init(const pendulum_runtime_real_t x0[], const pendulum_runtime_real_t x_target[], const pendulum_runtime_real_t lam_start[],

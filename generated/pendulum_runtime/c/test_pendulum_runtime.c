@@ -78,7 +78,7 @@ static void test_case_0(void)
     static const double m[] = { 0.0, 0.0, 0.0, 16.0 };
     static const double u[] = { -2.214215853246232 };
     static const double d[] = { 0.0, 8.254258582756886 };
-    static const double a[] = { -0.17377143768945413, 0.13763508591678975, 0.13763508591678975, -5.519654576204381, -2.7598272881021906, -2.8538471604508615, -0.9512823868169539, 45.31410973689913, 11.328527434224782, 7.037235327497355, 1.407447065499471, -69.66701375323854, -11.611168958873089, -6.323218936594837 };
+    static const double a[] = { -0.17377143768945413, 0.13763508591678975, 0.13763508591678975, -5.519654576204381, -2.7598272881021906, -2.8538471604508615, -0.9512823868169539, 45.31410973689913, 11.328527434224782, 7.037235327497355, 1.407447065499471, -69.66701375323854, -11.611168958873089, -6.323218936594838 };
     static const double b[] = { -0.12083095493938512, 0.553553963311558, 10.870934762149602, 0.32848903167232935, 3.234353132933785, -5.093786845930116, -33.601820020218355, -1.6621610517535819, -8.601707076055533, 7.101386156456752, 31.416618649411884, 2.147707601177699, -2.5767812932881022, -3.931805705602825 };
     static const double c[] = { -2.214215853246232, -1.3139561266893174, 20.375147383720464, 6.6486442070143275, -28.40554462582701, -8.590830404710797, 15.7272228224113 };
     static const double sx[] = { -0.17334335265091116, 0.1192062070570248 };
@@ -115,8 +115,8 @@ static void test_case_1(void)
     static const double m[] = { 0.0, 0.0, 0.0, 16.0 };
     static const double u[] = { 3.726808771770921 };
     static const double d[] = { 0.0, 3.0648555948257155 };
-    static const double a[] = { 0.3096656569176216, 0.12476949155289296, 0.12476949155289296, 8.87832324479528, 4.43916162239764, 4.737764965661112, 1.5792549885537042, -72.1298820552589, -18.032470513814726, -14.668179447407287, -2.933635889481457, 120.33602150517845, 20.056003584196407, 25.97659534854218 };
-    static const double b[] = { 0.574742351847451, -0.9317021929427303, -17.72020631220206, -0.9599001781798324, -8.683623654435149, 8.224206958225299, 58.27453575873241, 3.8331766470530524, 26.991285627402704, -12.382069223596325, -68.48252770443655, -6.095459074420101, -38.462172767185045, 9.001790320691777 };
+    static const double a[] = { 0.3096656569176216, 0.12476949155289296, 0.12476949155289296, 8.87832324479528, 4.43916162239764, 4.737764965661112, 1.5792549885537042, -72.1298820552589, -18.032470513814726, -14.668179447407287, -2.933635889481457, 120.33602150517845, 20.056003584196407, 25.976595348542176 };
+    static const double b[] = { 0.574742351847451, -0.9317021929427303, -17.72020631220206, -0.9599001781798324, -8.683623654435149, 8.224206958225299, 58.27453575873241, 3.8331766470530524, 26.991285627402704, -12.382069223596325, -68.48252770443655, -6.095459074420101, -38.462172767185024, 9.001790320691777 };
     static const double c[] = { 3.726808771770921, 3.8396007127193297, -32.896827832901195, -15.33270658821221, 49.5282768943853, 24.381836297680405, -36.00716128276711 };
     static const double sx[] = { 0.31069518187091844, 0.18414748131253417 };
     static const double slam[] = { 0.45623902321038057, -0.9377348959365186 };
@@ -241,6 +241,31 @@ static void test_offline(void)
     expect("offline_init NULL x0 rejected", pendulum_runtime_offline_init(NULL, xt, NULL, lam) == -1);
 }
 
+
+static void test_parameters(void)
+{
+    static const pendulum_runtime_real_t p_new[] = { PENDULUM_RUNTIME_R(1.1), PENDULUM_RUNTIME_R(0.55), PENDULUM_RUNTIME_R(1.1) };
+    static const double theta_new[] = { -0.14863636363636365, 2.9727272727272727, -17.836363636363636, -0.3005259203606311, 3.0052592036063106, 8.210529891691305, -0.9090909090909091, 0.7431818181818182, -8.918181818181818 };
+    static const double theta0[] = { -0.1635, 3.27, -19.62, -0.4, 4.0, 16.0, -1.0, 0.8175, -9.81 };
+    pendulum_runtime_controller_t c, saved;
+    pendulum_runtime_real_t bad[PENDULUM_RUNTIME_NP];
+    int i;
+    memset(&c, 0, sizeof c);
+    memset(&saved, 0, sizeof saved);
+    expect("controller_init", pendulum_runtime_controller_init(&c, NULL) == 0);
+    check("theta at the spec's values", c.theta, theta0, PENDULUM_RUNTIME_NTHETA);
+    expect("set_parameters", pendulum_runtime_controller_set_parameters(&c, p_new) == 0);
+    check("theta after set_parameters", c.theta, theta_new, PENDULUM_RUNTIME_NTHETA);
+    memcpy(&saved, &c, sizeof c);
+    for (i = 0; i < PENDULUM_RUNTIME_NP; ++i) {
+        bad[i] = p_new[i];
+    }
+    bad[0] = (pendulum_runtime_real_t)NAN;
+    expect("NaN parameter rejected", pendulum_runtime_controller_set_parameters(&c, bad) != 0);
+    expect("NULL parameters rejected", pendulum_runtime_controller_set_parameters(&c, NULL) != 0);
+    expect("state unchanged on a rejected parameter", memcmp(&saved, &c, sizeof c) == 0);
+}
+
 int main(void)
 {
     test_case_0();
@@ -248,6 +273,7 @@ int main(void)
     test_case_2();
     test_controller();
     test_offline();
+    test_parameters();
     printf("%d passed, %d failed\n", passed, failed);
     return failed != 0;
 }

@@ -35,8 +35,9 @@ _M1 = SERIES_ORDER + 1
 _K1 = np.arange(1, _M1 + 1, dtype=np.float64)[:, None]  # k + 1, for the mean of a series
 _STEP_CODES = {-1: 'bad input (NULL or non-finite)', -2: 'non-finite result (step_size too large?)'}
 
-__all__ = ["NX", "NU", "STATES", "INPUTS", "SAMPLE_TIME", "STEP_SIZE", "TOLERANCE", "MAX_ITERATIONS",
-           "ALGORITHM", "TAYLOR_ORDER", "SERIES_ORDER", "X_BAR", "NotConverged", "F", "G", "M",
+__all__ = ["NX", "NU", "STATES", "INPUTS",
+           "SAMPLE_TIME", "STEP_SIZE", "TOLERANCE", "MAX_ITERATIONS", "ALGORITHM",
+           "TAYLOR_ORDER", "SERIES_ORDER", "X_BAR", "NotConverged", "F", "G", "M",
            "control", "descent", "series_coefficients", "input_coefficients", "series",
            "offline_init", "Controller", "PARAMETERS"]
 
@@ -269,8 +270,12 @@ def _series_kernel(x0, lam0, theta):
         c[k, 0] = s[1, k]
         if k == 6:
             break
-        s[2, k] = np.dot(a[:k + 1, 0], a[k::-1, 0])
-        s[3, k] = np.dot(s[2, :k + 1], s[2, k::-1])
+        h = (k + 1) // 2
+        acc = 2.0 * float(np.dot(a[:h, 0], a[k:k - h:-1, 0])) if h else 0.0
+        s[2, k] = acc + a[k // 2, 0] * a[k // 2, 0] if k % 2 == 0 else acc
+        h = (k + 1) // 2
+        acc = 2.0 * float(np.dot(s[2, :h], s[2, k:k - h:-1])) if h else 0.0
+        s[3, k] = acc + s[2, k // 2] * s[2, k // 2] if k % 2 == 0 else acc
         s[4, k] = np.dot(s[3, :k + 1], a[k::-1, 0])
         s[5, k] = theta[0] * s[4, k]
         s[6, k] = np.dot(s[2, :k + 1], a[k::-1, 0])
@@ -328,7 +333,7 @@ def _controller_init(c, lam0):
     if lam0 is not None:
         lam0 = _vector(lam0, NX, "lam0")
     if lam0 is not None:
-        c.lam = np.array(lam0, dtype=np.float64)
+        c.lam = lam0
     else:
         c.lam = np.full(NX, 0.0)
     c.x_prev = np.full(NX, 0.0)
@@ -343,28 +348,26 @@ def _controller_init(c, lam0):
 
 
 def _controller_step(c, x_meas, x_ref):
-    """One sample: update lam from the measurement and this instant's reference, and return the input to hold for the next Ts."""
+    """One sample (Algorithm 3: input held constant): update lam from the measurement and this instant's reference, and return the input to hold for the next Ts."""
     x_meas = _vector(x_meas, NX, "x_meas")
     x_ref = _vector(x_ref, NX, "x_ref")
     u = None
     x_o = c.x_prev if c.started else x_meas
-    d = _descent(x_o, x_meas, x_ref, c.theta)
-    d = np.array(d)
+    d = np.array(_descent(x_o, x_meas, x_ref, c.theta))
     lam_new = c.lam + float(c.step_size) * d
-    u_new = _control(x_meas, lam_new, c.theta)
-    u_new = np.array(u_new)
+    u_new = np.array(_control(x_meas, lam_new, c.theta))
     if not (np.all(np.isfinite(lam_new)) and np.all(np.isfinite(u_new))):
         return -2, u
-    c.lam = np.array(lam_new, dtype=np.float64)
-    c.x_prev = np.array(x_meas, dtype=np.float64)
-    c.u = np.array(u_new, dtype=np.float64)
+    c.lam = lam_new
+    c.x_prev = x_meas
+    c.u = u_new
     c.started = 1
     u = np.array(u_new, dtype=np.float64)
     return 0, u
 
 
 def _controller_input_at(c, t):
-    """u(t) for t in [0, Ts] after the last step."""
+    """u(t) for t in [0, Ts] after the last step (constant: the held input)."""
     t = _scalar(t, "t")
     u = None
     if not c.started:
@@ -373,7 +376,7 @@ def _controller_input_at(c, t):
     return 0, u
 
 
-def _offline_init_ex(x0, x_target, lam_start, step_size, tolerance, max_iterations):
+def _offline_init_theta(x0, x_target, lam_start, step_size, tolerance, max_iterations, theta):
     """Algorithm 1: gradient descent on the series map phi from lam_start (zeros if NULL), at most max_iterations updates; *iterations (if not NULL) the updates done. Where M(x0) is rank-deficient the part of lam in its null space keeps its start value."""
     x0 = _vector(x0, NX, "x0")
     x_target = _vector(x_target, NX, "x_target")
@@ -382,16 +385,13 @@ def _offline_init_ex(x0, x_target, lam_start, step_size, tolerance, max_iteratio
     step_size = _scalar(step_size, "step_size")
     tolerance = _scalar(tolerance, "tolerance")
     max_iterations = int(max_iterations)
+    theta = _vector(theta, _NTHETA, "theta")
     lam = None
     iterations = None
     if tolerance < 0.0 or max_iterations < 0:
         return -1, lam, iterations
-    pv = np.array((1.0, 0.5, 1.0))
-    theta, r = _parameters(pv)
-    theta = np.array(theta)
-    r = np.array(r).reshape((1, 1))
     if lam_start is not None:
-        cur = np.array(lam_start, dtype=np.float64)
+        cur = lam_start
     else:
         cur = np.full(NX, 0.0)
     status = 1
@@ -400,8 +400,7 @@ def _offline_init_ex(x0, x_target, lam_start, step_size, tolerance, max_iteratio
     while it < max_iterations:
         a, b, cs = _series_kernel(x0, cur, theta)
         x_f = _horner(a, SAMPLE_TIME)
-        d = _descent(x0, x_f, x_target, theta)
-        d = np.array(d)
+        d = np.array(_descent(x0, x_f, x_target, theta))
         norm2 = float(np.dot(d, d))
         if not np.all(np.isfinite(norm2)):
             break
@@ -428,12 +427,12 @@ def _controller_set_parameters(c, p):
         return -2
     if not np.all(np.isfinite(theta)):
         return -3
-    c.p = np.array(p, dtype=np.float64)
-    c.theta = np.array(theta, dtype=np.float64)
+    c.p = p
+    c.theta = theta
     return 0
 
 
-def offline_init(x0, x_target, lam_start=None, *, step_size=None, tolerance=None, max_iterations=None):
+def offline_init(x0, x_target, lam_start=None, *, step_size=None, tolerance=None, max_iterations=None, parameters=None):
     """Algorithm 1: gradient descent on the series map phi(lam) = x(Ts), from lam_start
     (zeros by default: deterministic, not the paper's random seed). Raises NotConverged
     after max_iterations updates, never returns silently. Where M(x0) is rank-deficient
@@ -441,7 +440,7 @@ def offline_init(x0, x_target, lam_start=None, *, step_size=None, tolerance=None
     mu = STEP_SIZE if step_size is None else step_size
     tol = TOLERANCE if tolerance is None else tolerance
     n_max = MAX_ITERATIONS if max_iterations is None else int(max_iterations)
-    status, lam, it = _offline_init_ex(x0, x_target, lam_start, mu, tol, n_max)
+    status, lam, it = _offline_init_theta(x0, x_target, lam_start, mu, tol, n_max, _theta(parameters))
     if status < 0:
         raise ValueError("tolerance and max_iterations must be >= 0")
     if status > 0:

@@ -29,8 +29,9 @@ _M1 = SERIES_ORDER + 1
 _K1 = np.arange(1, _M1 + 1, dtype=np.float64)[:, None]  # k + 1, for the mean of a series
 _STEP_CODES = {-1: 'bad input (NULL or non-finite)', -2: 'non-finite result (step_size too large?)'}
 
-__all__ = ["NX", "NU", "STATES", "INPUTS", "SAMPLE_TIME", "STEP_SIZE", "TOLERANCE", "MAX_ITERATIONS",
-           "ALGORITHM", "TAYLOR_ORDER", "SERIES_ORDER", "X_BAR", "NotConverged", "F", "G", "M",
+__all__ = ["NX", "NU", "STATES", "INPUTS",
+           "SAMPLE_TIME", "STEP_SIZE", "TOLERANCE", "MAX_ITERATIONS", "ALGORITHM",
+           "TAYLOR_ORDER", "SERIES_ORDER", "X_BAR", "NotConverged", "F", "G", "M",
            "control", "descent", "series_coefficients", "input_coefficients", "series",
            "offline_init", "Controller", "PARAMETERS"]
 
@@ -366,7 +367,7 @@ def _controller_init(c, lam0):
     if lam0 is not None:
         lam0 = _vector(lam0, NX, "lam0")
     if lam0 is not None:
-        c.lam = np.array(lam0, dtype=np.float64)
+        c.lam = lam0
     else:
         c.lam = np.full(NX, 0.0)
     c.x_prev = np.full(NX, 0.0)
@@ -377,28 +378,26 @@ def _controller_init(c, lam0):
 
 
 def _controller_step(c, x_meas, x_ref):
-    """One sample: update lam from the measurement and this instant's reference, and return the input to hold for the next Ts."""
+    """One sample (Algorithm 3: input held constant): update lam from the measurement and this instant's reference, and return the input to hold for the next Ts."""
     x_meas = _vector(x_meas, NX, "x_meas")
     x_ref = _vector(x_ref, NX, "x_ref")
     u = None
     x_o = c.x_prev if c.started else x_meas
-    d = _descent(x_o, x_meas, x_ref)
-    d = np.array(d)
+    d = np.array(_descent(x_o, x_meas, x_ref))
     lam_new = c.lam + float(c.step_size) * d
-    u_new = _control(x_meas, lam_new)
-    u_new = np.array(u_new)
+    u_new = np.array(_control(x_meas, lam_new))
     if not (np.all(np.isfinite(lam_new)) and np.all(np.isfinite(u_new))):
         return -2, u
-    c.lam = np.array(lam_new, dtype=np.float64)
-    c.x_prev = np.array(x_meas, dtype=np.float64)
-    c.u = np.array(u_new, dtype=np.float64)
+    c.lam = lam_new
+    c.x_prev = x_meas
+    c.u = u_new
     c.started = 1
     u = np.array(u_new, dtype=np.float64)
     return 0, u
 
 
 def _controller_input_at(c, t):
-    """u(t) for t in [0, Ts] after the last step."""
+    """u(t) for t in [0, Ts] after the last step (constant: the held input)."""
     t = _scalar(t, "t")
     u = None
     if not c.started:
@@ -421,7 +420,7 @@ def _offline_init_ex(x0, x_target, lam_start, step_size, tolerance, max_iteratio
     if tolerance < 0.0 or max_iterations < 0:
         return -1, lam, iterations
     if lam_start is not None:
-        cur = np.array(lam_start, dtype=np.float64)
+        cur = lam_start
     else:
         cur = np.full(NX, 0.0)
     status = 1
@@ -430,8 +429,7 @@ def _offline_init_ex(x0, x_target, lam_start, step_size, tolerance, max_iteratio
     while it < max_iterations:
         a, b, cs = _series_kernel(x0, cur)
         x_f = _horner(a, SAMPLE_TIME)
-        d = _descent(x0, x_f, x_target)
-        d = np.array(d)
+        d = np.array(_descent(x0, x_f, x_target))
         norm2 = float(np.dot(d, d))
         if not np.all(np.isfinite(norm2)):
             break
