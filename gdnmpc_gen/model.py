@@ -16,7 +16,7 @@ ALGORITHMS = ("simplified", "series", "newton")
 
 #: The checks of `gdnmpc-gen validate`, the keys `validation.tolerances` accepts.
 VALIDATION_CHECKS = ("model", "series", "series_total", "tpbvp", "tpbvp_exact", "tpbvp_residual",
-                     "descent", "agreement", "closed_loop", "parameters")
+                     "descent", "agreement", "closed_loop", "parameters", "newton_tpbvp")
 
 
 def state_symbols(n: int) -> tuple[sp.Symbol, ...]:

@@ -146,6 +146,8 @@ def test_functions_match_interp(libs, fixture, cc, use_float, rtol):
 @pytest.mark.parametrize("fixture", ALL + SPEC_ALT_KEYS)  # each algorithm on each spec
 def test_controller_sequence_matches_interp(libs, fixture, use_float, rtol):
     lib, program = libs(fixture, "gcc", use_float), program_for(fixture)
+    if use_float and program.algorithm == "newton":
+        rtol *= 10.0  # a Newton solve amplifies rounding by cond(J) (~10 for pendulum_newton)
     rng = np.random.default_rng(5)
     xbar = np.array(program.x_bar) if program.x_bar else 0.0
     xs = xbar + rng.uniform(-0.5, 0.5, (200, program.nx))

@@ -296,3 +296,22 @@ def test_cartpole_is_held_upright(tmp_path):
     errs, us, res, failed = closed_loop(CARTPOLE, [0.0, np.pi - 0.25, 0.0, 0.0], r, 5.0, tmp_path)
     assert failed == 0
     assert errs[int(0.8 * len(errs)):].max() <= 1e-3
+
+
+def test_validate_reports_newton_tpbvp_against_casadi(tmp_path, capsys):
+    """`gdnmpc-gen validate` on specs/pendulum_newton.yaml: the newton_tpbvp row (the
+    generated solve against CasADi's shooting, in the reachable range) and the closed-loop
+    per-sample residual; every other check passes too."""
+    import json
+
+    from gdnmpc_gen.validate import command
+    spec = tmp_path / "pendulum_newton.yaml"
+    spec.write_text(PEND.read_text().replace("duration: 1.0", "duration: 0.2"))
+    rc = command(spec, as_json=True, progress=False)
+    doc = json.loads(capsys.readouterr().out)
+    by = {c["name"]: c for c in doc["checks"]}
+    assert rc == 0, [c for c in doc["checks"] if not c["passed"]]
+    row = by["newton_tpbvp"]
+    assert row["passed"] and row["figure"] < 1e-8
+    assert row["figures"]["closed_loop_failed_steps"] == 0
+    assert row["figures"]["closed_loop_residual_max"] < 1e-3

@@ -28,7 +28,7 @@ import casadi as ca
 import numpy as np
 
 from .nmpc import NMPC, TrackingReference, tracking_cost
-from .reference import (Shooter, ShootingNotConverged, System, fold,
+from .reference import (Shooter, ShootingNotConverged, System, TrackingShooter, fold,
                         plant_integrator)
 
 from ..model import VALIDATION_CHECKS  # noqa: E402
@@ -46,6 +46,7 @@ DEFAULT_TOLERANCES = {
     "agreement": 1e-12,     # C vs Python, relative, every function
     "closed_loop": None,    # absolute max |x - x_ref|_inf over the run; default: max radius
     "parameters": 1.0,      # model and closed_loop at perturbed runtime parameters: max figure / its tolerance
+    "newton_tpbvp": 1e-8,   # algorithm newton: |P (lam0_generated - lam0_casadi)| / |P lam0_casadi|, truncated model
 }
 
 assert tuple(DEFAULT_TOLERANCES) == VALIDATION_CHECKS  # the spec loader accepts exactly these keys
@@ -565,9 +566,82 @@ def check_parameters(ctx: Context) -> list[dict]:
                         f"{PARAMETER_PERTURBATION}); figure: the largest figure / its tolerance")]
 
 
+def check_newton_tpbvp(ctx: Context) -> list[dict]:
+    """(h) algorithm newton: lam0 after iterating the generated Newton solve (C when built,
+    else Python) to convergence, from sample points to x-bar, equals CasADi's shooting
+    solution of the same tracking TPBVP (same horizon, cost, u_ref, terminal condition) on
+    the truncated model, compared in the reachable range (the right singular vectors of
+    CasADi's d res / d lam0 above 1e-9 of the largest: the unit quaternion's map is
+    singular). CasADi starts from zeros (multiple shooting over the generated program's
+    sub-intervals, at least 4); where it does not converge from there it starts 10 % off
+    the generated solution (noted). Also reported: the closed-loop per-sample residual
+    |res| after the configured newton_iterations, 20 steps from the first sample point
+    towards x-bar on the exact plant. Nothing (no row) for the other algorithms."""
+    py = ctx.py
+    if getattr(py, "ALGORITHM", None) != "newton":
+        return []
+    T, terminal, K = float(py.HORIZON), str(py.TERMINAL), int(py.INTERVALS)
+    u_ref = np.array(py.Controller().u_ref, dtype=float)
+    n = ctx.exact.n
+
+    def solve(x0, r):
+        if ctx.c is not None:
+            rc, lam, res2 = ctx.c.newton_solve(x0, r, u_ref, None, 60)
+            if rc != 0:
+                raise RuntimeError(f"newton_solve returned {rc}")
+            return np.asarray(lam, float), float(res2)
+        return py.newton_solve(x0, r, u_ref, None, 60)
+
+    worst, notes, figs = 0.0, [], {}
+    k = max(2, min(ctx.samples, 4))
+    for i, x0 in enumerate(ctx.points[:k]):
+        r = ctx.x_bar
+        lam, res2 = solve(x0, r)
+        sh = TrackingShooter(ctx.trunc, r, u_ref, terminal)
+        want, cres = sh.solve(x0, T, segments=max(4, K))
+        if not cres <= 1e-9:
+            want, cres = sh.solve(x0, T, segments=max(4, K), lam_guess=0.9 * lam)
+            notes.append(f"point {i}: CasADi from 0.9 lam0")
+        if not cres <= 1e-9:
+            worst = math.inf
+            notes.append(f"point {i}: CasADi shooting did not converge (|res| {cres:.2e})")
+            continue
+        zf, J = sh.flow(x0, want, T, True)
+        _, dres = sh.residual(zf)
+        _, sv, Vt = np.linalg.svd(dres @ J[:, n:])
+        V = Vt[sv > 1e-9 * sv[0]].T
+        worst = max(worst, _rel(V.T @ lam, V.T @ want))
+        figs[f"residual_{i}"] = math.sqrt(max(res2, 0.0))
+    # the closed loop: |res| after the configured iterations, per sample
+    plant = plant_integrator(ctx.exact, ctx.Ts)
+    per_step, failed = [], 0
+    x = np.array(ctx.points[0], float)
+    if ctx.c is not None:
+        cc = ctx.c.controller()
+        ctx.c.controller_init(cc)
+        for _ in range(20):
+            rc, u = ctx.c.controller_step(cc, x, ctx.x_bar)
+            failed += rc != 0
+            per_step.append(math.sqrt(max(float(cc.residual), 0.0)))
+            x = plant(x, u)
+    else:
+        ctl = py.Controller()
+        for _ in range(20):
+            u = ctl.step(x, ctx.x_bar)
+            per_step.append(math.sqrt(max(float(ctl.residual), 0.0)))
+            x = plant(x, u)
+    figs.update({"closed_loop_residual_median": float(np.median(per_step)),
+                 "closed_loop_residual_max": float(np.max(per_step)), "closed_loop_failed_steps": failed,
+                 "horizon": T, "intervals": K, "terminal": terminal})
+    tol = ctx.tol("newton_tpbvp")
+    return [result("newton_tpbvp", worst, tol, worst <= tol and failed == 0, figures=figs,
+                   note="; ".join(notes) or f"{k} TPBVPs from sample points to x-bar")]
+
+
 CHECKS = (("model", check_model), ("series", check_series), ("tpbvp", check_tpbvp),
           ("descent", check_descent), ("agreement", check_agreement),
-          ("closed_loop", check_closed_loop), ("parameters", check_parameters))
+          ("closed_loop", check_closed_loop), ("parameters", check_parameters),
+          ("newton_tpbvp", check_newton_tpbvp))
 
 
 def run_all(ctx: Context) -> list[dict]:
