@@ -35,9 +35,10 @@ sys.path.insert(0, str(ROOT))
 from gdnmpc_gen import compiler, emit, ir  # noqa: E402
 from gdnmpc_gen.errors import GdnmpcError  # noqa: E402
 
-SPECS = sorted((ROOT / "specs").glob("*.yaml")) + [ROOT / "bench" / "specs" / "quadrotor12.yaml"]
+SPECS = sorted((ROOT / "specs").glob("*.yaml")) + [ROOT / "bench" / "specs" / "quadrotor12.yaml",
+                                                   ROOT / "bench" / "specs" / "quadrotor_newton.yaml"]
+UNIT_QUATERNION = (HAND_SPEC := "quadrotor_attitude", "quadrotor_newton")
 HAND = ROOT / "bench" / "hand" / "quadrotor_step.c"
-HAND_SPEC = "quadrotor_attitude"
 # Flops of bench/hand/quadrotor_step.c, counted by hand from its source:
 # e 4, v = W.*H^T e 3*8, lam += mu H v 4*7, u = -V.*H^T lam 3*8.
 HAND_FLOPS = 4 + 3 * 8 + 4 * 7 + 3 * 8
@@ -66,7 +67,7 @@ def sequence(P, steps: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     amp = 0.05 * scale
     xs = xbar + amp * np.sin(freq * k + phase) + 0.002 * scale * rng.standard_normal((steps, nx))
     xr = xbar + 0.5 * amp * np.sin(0.5 * freq * k) + np.zeros((steps, nx))
-    if P.name == HAND_SPEC:
+    if P.name in UNIT_QUATERNION:
         xs /= np.linalg.norm(xs, axis=1, keepdims=True)
         xr /= np.linalg.norm(xr, axis=1, keepdims=True)
     return xs, xr
@@ -246,6 +247,8 @@ def bench_spec(spec: Path, work: Path, steps: int, repeats: int, passes: int,
     flops = ir.flops(P.kernel("descent")) + ir.flops(P.kernel("control"))
     if P.algorithm == "series":
         flops += ir.flops(P.series)
+    if P.algorithm == "newton":
+        flops = newton_flops(P)
     lines = {ext: len((c_dir / f"{name}.{ext}").read_text().splitlines()) for ext in ("c", "h")}
     xs, xr = sequence(P, steps)
     hand = name == HAND_SPEC
@@ -283,6 +286,25 @@ def bench_spec(spec: Path, work: Path, steps: int, repeats: int, passes: int,
     if hand:
         row["hand_flops_per_step"] = HAND_FLOPS
     return row
+
+
+def newton_flops(P) -> int:
+    """Flops of one warm-started newton step on its usual path (the full Newton step taken,
+    one line-search evaluation), read off the IR: per iteration K sub-intervals of series +
+    tangent kernels and their Horner evaluations (2 M flops per coefficient column), the
+    residual, Jacobian and normal-equation kernels, Gaussian elimination (2/3 n^3 + 2 n^2)
+    and one residual shooting (K series + Horner); then the final series, the mean input
+    and lam(Ts)."""
+    n, m, M = P.nx, P.nu, P.series_order
+    K, iters = P.setting("intervals"), P.setting("newton_iterations")
+    f = lambda name: ir.flops(P.kernel(name))  # noqa: E731
+    horner = lambda cols: 2 * M * cols  # noqa: E731
+    shoot = K * (f("newton_series") + horner(2 * n))
+    tangent = K * (f("newton_tangent") + horner(2 * n * n))
+    solve = (2 * n ** 3) // 3 + 2 * n * n
+    per_it = shoot + tangent + 2 * f("newton_residual") + f("newton_jacobian") + f("newton_normal") \
+        + solve + shoot + 2 * n
+    return iters * per_it + f("newton_series") + horner(m) + horner(n)
 
 
 def _fmt(v, spec=".1f") -> str:
