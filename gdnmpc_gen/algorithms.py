@@ -214,9 +214,11 @@ def newton_locals(program: ir.Program) -> tuple[Var, ...]:
             Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("cs", M1),
             Var("da", ("M1", n2)), Var("db", ("M1", n2)), Var("dcs", ("M1", program.nx * program.nu)),
             Var("res", NX), Var("jac", (n2,)),
-            Var("A", (n2,)), Var("g", NX), Var("dlam", NX), Var("trial", NX), Var("it", (), "long"),
+            Var("A", (n2,)), Var("g", NX), Var("dlam", NX), Var("trial", NX), Var("mres", NX),
+            Var("it", (), "long"),
             Var("seg", (), "int"), Var("ls_it", (), "int"), Var("st", (), "int"), Var("ok", (), "int"),
-            Var("alpha", ()), Var("r2", ()), Var("r2t", ()))
+            Var("alpha", ()), Var("r2", ()), Var("r2t", ()), Var("r2q", ()), Var("d2", ()),
+            Var("c2", ()), Var("lim", ()))
 
 
 def shoot(lam: str, x0: str, r: str, uref: str, tangent: bool) -> tuple:
@@ -236,24 +238,46 @@ def shoot(lam: str, x0: str, r: str, uref: str, tangent: bool) -> tuple:
 
 
 def newton_iteration(cur: str, x0: str, r: str, uref: str) -> tuple:
-    """One damped Newton step on cur: (J^T J + eps I) dlam = -J^T res, then a backtracking
-    line search on |res|^2 (halving alpha from 1, at most line_search_steps times): cur moves
-    only to a point with a smaller (finite) residual; r2 is |res|^2 at cur afterwards."""
+    """One Newton step on cur. First the plain step J dlam = -res (Gaussian elimination on J
+    itself: no squaring of its condition number), taken if it is no longer than
+    1e6 (1 + |lam0|) and at least halves |res|; otherwise
+    (J singular, as the unit quaternion's, or the step does not help) the damped step
+    (J^T J + eps I) dlam = -J^T res with a backtracking line search on |res|^2 (halving
+    alpha from 1, at most line_search_steps times). cur moves only to a point with a
+    smaller (finite) residual; r2 is |res|^2 at cur afterwards."""
     return shoot(cur, x0, r, uref, True) + (
         Call("newton_residual", ("xs", "ls", r, "res")),
         Dot("r2", "res", "res"),
         Call("newton_jacobian", ("sx", "sl", "jac")),
         Call("newton_normal", ("jac", "res", "A", "g")),
         If(Not(Finite(("A", "g"))), (Return(-2),)),
-        Solve("dlam", "A", "g", "st"),
-        If(Flag("st"), (Return(-3),)),
-        Assign("alpha", Const(1.0)),
+        Fill("mres"),
+        Axpy("mres", "mres", Const(-1.0), "res"),
         Assign("ok", Const(0.0)),
-        Loop("ls_it", Setting("line_search_steps"), (
-            Axpy("trial", cur, "alpha", "dlam"),
+        Solve("dlam", "jac", "mres", "st"),
+        # a step longer than 1e6 (1 + |lam0|) is a (near-)singular J's: refused
+        Dot("d2", "dlam", "dlam"),
+        Dot("c2", cur, cur),
+        Assign("lim", "c2", Const(1e12)),
+        If(Or(Flag("st"), Not(Or(Less("d2", Const(1e12)), Less("d2", "lim")))), (Assign("st", Const(1.0)),)),
+        If(Not(Flag("st")), (
+            Axpy("trial", cur, Const(1.0), "dlam"),
             *newton_residual("trial", x0, r, uref, "r2t"),
-            If(Less("r2t", "r2"), (Assign("ok", Const(1.0)), Break())),
-            Assign("alpha", "alpha", Const(0.5)),
+            # a sufficient decrease (|res| halved): a near-singular J's huge step along its
+            # null space lowers |res| by rounding only, and is refused
+            Assign("r2q", "r2", Const(0.25)),
+            If(Less("r2t", "r2q"), (Assign("ok", Const(1.0)),)),
+        )),
+        If(Not(Flag("ok")), (
+            Solve("dlam", "A", "g", "st"),
+            If(Flag("st"), (Return(-3),)),
+            Assign("alpha", Const(1.0)),
+            Loop("ls_it", Setting("line_search_steps"), (
+                Axpy("trial", cur, "alpha", "dlam"),
+                *newton_residual("trial", x0, r, uref, "r2t"),
+                If(Less("r2t", "r2"), (Assign("ok", Const(1.0)), Break())),
+                Assign("alpha", "alpha", Const(0.5)),
+            )),
         )),
         If(Flag("ok"), (Copy(cur, "trial"), Assign("r2", "r2t"))),
     )

@@ -656,6 +656,7 @@ int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
     pendulum_newton_real_t g[PENDULUM_NEWTON_NX];
     pendulum_newton_real_t dlam[PENDULUM_NEWTON_NX];
     pendulum_newton_real_t trial[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t mres[PENDULUM_NEWTON_NX];
     long it;
     int seg;
     int ls_it;
@@ -664,6 +665,10 @@ int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
     pendulum_newton_real_t alpha;
     pendulum_newton_real_t r2;
     pendulum_newton_real_t r2t;
+    pendulum_newton_real_t r2q;
+    pendulum_newton_real_t d2;
+    pendulum_newton_real_t c2;
+    pendulum_newton_real_t lim;
     pendulum_newton_real_t cur[PENDULUM_NEWTON_NX];
     pendulum_newton_real_t u_new[PENDULUM_NEWTON_NU];
     pendulum_newton_real_t next[PENDULUM_NEWTON_NX];
@@ -727,13 +732,20 @@ int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
         if (!pendulum_newton_all_finite(A, 4) || !pendulum_newton_all_finite(g, PENDULUM_NEWTON_NX)) {
             return -2;
         }
+        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+            mres[i] = PENDULUM_NEWTON_R(0.0);
+        }
+        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+            mres[i] = mres[i] + (-PENDULUM_NEWTON_R(1.0)) * res[i];
+        }
+        ok = 0;
         {
             pendulum_newton_real_t w[2 * 2], f, acc;
             for (i = 0; i < 2 * 2; ++i) {
-                w[i] = A[i];
+                w[i] = jac[i];
             }
             for (i = 0; i < 2; ++i) {
-                dlam[i] = g[i];
+                dlam[i] = mres[i];
             }
             st = 0;
             for (j = 0; j < 2 && st == 0; ++j) {
@@ -776,14 +788,21 @@ int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
                 st = 1;
             }
         }
-        if (st) {
-            return -3;
+        d2 = PENDULUM_NEWTON_R(0.0);
+        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+            d2 += dlam[i] * dlam[i];
         }
-        alpha = PENDULUM_NEWTON_R(1.0);
-        ok = 0;
-        for (ls_it = 0; ls_it < PENDULUM_NEWTON_LINE_SEARCH_STEPS; ++ls_it) {
+        c2 = PENDULUM_NEWTON_R(0.0);
+        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+            c2 += cur[i] * cur[i];
+        }
+        lim = c2 * PENDULUM_NEWTON_R(1000000000000.0);
+        if (st || !(d2 < PENDULUM_NEWTON_R(1000000000000.0) || d2 < lim)) {
+            st = 1;
+        }
+        if (!st) {
             for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                trial[i] = cur[i] + alpha * dlam[i];
+                trial[i] = cur[i] + PENDULUM_NEWTON_R(1.0) * dlam[i];
             }
             pendulum_newton_copy(xs, x_meas, PENDULUM_NEWTON_NX);
             pendulum_newton_copy(ls, trial, PENDULUM_NEWTON_NX);
@@ -809,11 +828,99 @@ int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
             for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
                 r2t += res[i] * res[i];
             }
-            if (r2t < r2) {
+            r2q = r2 * PENDULUM_NEWTON_R(0.25);
+            if (r2t < r2q) {
                 ok = 1;
-                break;
             }
-            alpha = alpha * PENDULUM_NEWTON_R(0.5);
+        }
+        if (!ok) {
+            {
+                pendulum_newton_real_t w[2 * 2], f, acc;
+                for (i = 0; i < 2 * 2; ++i) {
+                    w[i] = A[i];
+                }
+                for (i = 0; i < 2; ++i) {
+                    dlam[i] = g[i];
+                }
+                st = 0;
+                for (j = 0; j < 2 && st == 0; ++j) {
+                    piv = j;
+                    for (i = j + 1; i < 2; ++i) {
+                        if ((w[i * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[i * 2 + j] : w[i * 2 + j]) > (w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[piv * 2 + j] : w[piv * 2 + j])) {
+                            piv = i;
+                        }
+                    }
+                    if (!(w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) || w[piv * 2 + j] > PENDULUM_NEWTON_R(0.0)) || !isfinite(w[piv * 2 + j])) {
+                        st = 1;
+                        break;
+                    }
+                    if (piv != j) {
+                        for (l = 0; l < 2; ++l) {
+                            f = w[j * 2 + l];
+                            w[j * 2 + l] = w[piv * 2 + l];
+                            w[piv * 2 + l] = f;
+                        }
+                        f = dlam[j];
+                        dlam[j] = dlam[piv];
+                        dlam[piv] = f;
+                    }
+                    for (i = j + 1; i < 2; ++i) {
+                        f = w[i * 2 + j] / w[j * 2 + j];
+                        for (l = j; l < 2; ++l) {
+                            w[i * 2 + l] -= f * w[j * 2 + l];
+                        }
+                        dlam[i] -= f * dlam[j];
+                    }
+                }
+                for (j = 2 - 1; j >= 0 && st == 0; --j) {
+                    acc = dlam[j];
+                    for (l = j + 1; l < 2; ++l) {
+                        acc -= w[j * 2 + l] * dlam[l];
+                    }
+                    dlam[j] = acc / w[j * 2 + j];
+                }
+                if (st == 0 && !pendulum_newton_all_finite(dlam, 2)) {
+                    st = 1;
+                }
+            }
+            if (st) {
+                return -3;
+            }
+            alpha = PENDULUM_NEWTON_R(1.0);
+            for (ls_it = 0; ls_it < PENDULUM_NEWTON_LINE_SEARCH_STEPS; ++ls_it) {
+                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                    trial[i] = cur[i] + alpha * dlam[i];
+                }
+                pendulum_newton_copy(xs, x_meas, PENDULUM_NEWTON_NX);
+                pendulum_newton_copy(ls, trial, PENDULUM_NEWTON_NX);
+                for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
+                    pendulum_newton_newton_series(xs, ls, x_ref, c->u_ref, a, b, cs);
+                    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                        pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+                        for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                            acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + a[k * PENDULUM_NEWTON_NX + i];
+                        }
+                        xs[i] = acc;
+                    }
+                    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                        pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+                        for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                            acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + b[k * PENDULUM_NEWTON_NX + i];
+                        }
+                        ls[i] = acc;
+                    }
+                }
+                pendulum_newton_newton_residual(xs, ls, x_ref, res);
+                r2t = PENDULUM_NEWTON_R(0.0);
+                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                    r2t += res[i] * res[i];
+                }
+                if (r2t < r2) {
+                    ok = 1;
+                    break;
+                }
+                alpha = alpha * PENDULUM_NEWTON_R(0.5);
+            }
         }
         if (ok) {
             pendulum_newton_copy(cur, trial, PENDULUM_NEWTON_NX);
@@ -969,6 +1076,7 @@ int pendulum_newton_newton_solve(const pendulum_newton_real_t x0[],
     pendulum_newton_real_t g[PENDULUM_NEWTON_NX];
     pendulum_newton_real_t dlam[PENDULUM_NEWTON_NX];
     pendulum_newton_real_t trial[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t mres[PENDULUM_NEWTON_NX];
     long it;
     int seg;
     int ls_it;
@@ -977,6 +1085,10 @@ int pendulum_newton_newton_solve(const pendulum_newton_real_t x0[],
     pendulum_newton_real_t alpha;
     pendulum_newton_real_t r2;
     pendulum_newton_real_t r2t;
+    pendulum_newton_real_t r2q;
+    pendulum_newton_real_t d2;
+    pendulum_newton_real_t c2;
+    pendulum_newton_real_t lim;
     pendulum_newton_real_t cur[PENDULUM_NEWTON_NX];
     int i, k, j, l, piv;
     if (!x0 || !x_ref || !u_ref || !lam || !residual
@@ -1042,13 +1154,20 @@ int pendulum_newton_newton_solve(const pendulum_newton_real_t x0[],
         if (!pendulum_newton_all_finite(A, 4) || !pendulum_newton_all_finite(g, PENDULUM_NEWTON_NX)) {
             return -2;
         }
+        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+            mres[i] = PENDULUM_NEWTON_R(0.0);
+        }
+        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+            mres[i] = mres[i] + (-PENDULUM_NEWTON_R(1.0)) * res[i];
+        }
+        ok = 0;
         {
             pendulum_newton_real_t w[2 * 2], f, acc;
             for (i = 0; i < 2 * 2; ++i) {
-                w[i] = A[i];
+                w[i] = jac[i];
             }
             for (i = 0; i < 2; ++i) {
-                dlam[i] = g[i];
+                dlam[i] = mres[i];
             }
             st = 0;
             for (j = 0; j < 2 && st == 0; ++j) {
@@ -1091,14 +1210,21 @@ int pendulum_newton_newton_solve(const pendulum_newton_real_t x0[],
                 st = 1;
             }
         }
-        if (st) {
-            return -3;
+        d2 = PENDULUM_NEWTON_R(0.0);
+        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+            d2 += dlam[i] * dlam[i];
         }
-        alpha = PENDULUM_NEWTON_R(1.0);
-        ok = 0;
-        for (ls_it = 0; ls_it < PENDULUM_NEWTON_LINE_SEARCH_STEPS; ++ls_it) {
+        c2 = PENDULUM_NEWTON_R(0.0);
+        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+            c2 += cur[i] * cur[i];
+        }
+        lim = c2 * PENDULUM_NEWTON_R(1000000000000.0);
+        if (st || !(d2 < PENDULUM_NEWTON_R(1000000000000.0) || d2 < lim)) {
+            st = 1;
+        }
+        if (!st) {
             for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                trial[i] = cur[i] + alpha * dlam[i];
+                trial[i] = cur[i] + PENDULUM_NEWTON_R(1.0) * dlam[i];
             }
             pendulum_newton_copy(xs, x0, PENDULUM_NEWTON_NX);
             pendulum_newton_copy(ls, trial, PENDULUM_NEWTON_NX);
@@ -1124,11 +1250,99 @@ int pendulum_newton_newton_solve(const pendulum_newton_real_t x0[],
             for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
                 r2t += res[i] * res[i];
             }
-            if (r2t < r2) {
+            r2q = r2 * PENDULUM_NEWTON_R(0.25);
+            if (r2t < r2q) {
                 ok = 1;
-                break;
             }
-            alpha = alpha * PENDULUM_NEWTON_R(0.5);
+        }
+        if (!ok) {
+            {
+                pendulum_newton_real_t w[2 * 2], f, acc;
+                for (i = 0; i < 2 * 2; ++i) {
+                    w[i] = A[i];
+                }
+                for (i = 0; i < 2; ++i) {
+                    dlam[i] = g[i];
+                }
+                st = 0;
+                for (j = 0; j < 2 && st == 0; ++j) {
+                    piv = j;
+                    for (i = j + 1; i < 2; ++i) {
+                        if ((w[i * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[i * 2 + j] : w[i * 2 + j]) > (w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[piv * 2 + j] : w[piv * 2 + j])) {
+                            piv = i;
+                        }
+                    }
+                    if (!(w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) || w[piv * 2 + j] > PENDULUM_NEWTON_R(0.0)) || !isfinite(w[piv * 2 + j])) {
+                        st = 1;
+                        break;
+                    }
+                    if (piv != j) {
+                        for (l = 0; l < 2; ++l) {
+                            f = w[j * 2 + l];
+                            w[j * 2 + l] = w[piv * 2 + l];
+                            w[piv * 2 + l] = f;
+                        }
+                        f = dlam[j];
+                        dlam[j] = dlam[piv];
+                        dlam[piv] = f;
+                    }
+                    for (i = j + 1; i < 2; ++i) {
+                        f = w[i * 2 + j] / w[j * 2 + j];
+                        for (l = j; l < 2; ++l) {
+                            w[i * 2 + l] -= f * w[j * 2 + l];
+                        }
+                        dlam[i] -= f * dlam[j];
+                    }
+                }
+                for (j = 2 - 1; j >= 0 && st == 0; --j) {
+                    acc = dlam[j];
+                    for (l = j + 1; l < 2; ++l) {
+                        acc -= w[j * 2 + l] * dlam[l];
+                    }
+                    dlam[j] = acc / w[j * 2 + j];
+                }
+                if (st == 0 && !pendulum_newton_all_finite(dlam, 2)) {
+                    st = 1;
+                }
+            }
+            if (st) {
+                return -3;
+            }
+            alpha = PENDULUM_NEWTON_R(1.0);
+            for (ls_it = 0; ls_it < PENDULUM_NEWTON_LINE_SEARCH_STEPS; ++ls_it) {
+                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                    trial[i] = cur[i] + alpha * dlam[i];
+                }
+                pendulum_newton_copy(xs, x0, PENDULUM_NEWTON_NX);
+                pendulum_newton_copy(ls, trial, PENDULUM_NEWTON_NX);
+                for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
+                    pendulum_newton_newton_series(xs, ls, x_ref, u_ref, a, b, cs);
+                    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                        pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+                        for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                            acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + a[k * PENDULUM_NEWTON_NX + i];
+                        }
+                        xs[i] = acc;
+                    }
+                    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                        pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+                        for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                            acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + b[k * PENDULUM_NEWTON_NX + i];
+                        }
+                        ls[i] = acc;
+                    }
+                }
+                pendulum_newton_newton_residual(xs, ls, x_ref, res);
+                r2t = PENDULUM_NEWTON_R(0.0);
+                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                    r2t += res[i] * res[i];
+                }
+                if (r2t < r2) {
+                    ok = 1;
+                    break;
+                }
+                alpha = alpha * PENDULUM_NEWTON_R(0.5);
+            }
         }
         if (ok) {
             pendulum_newton_copy(cur, trial, PENDULUM_NEWTON_NX);

@@ -481,14 +481,17 @@ def _controller_step(c, x_meas, x_ref):
         g = np.array(g)
         if not (np.all(np.isfinite(A)) and np.all(np.isfinite(g))):
             return -2, u
-        dlam, st = _solve(A, g)
-        if st:
-            return -3, u
-        alpha = 1.0
+        mres = np.full(NX, 0.0)
+        mres = mres + -1.0 * res
         ok = 0
-        ls_it = 0
-        while ls_it < LINE_SEARCH_STEPS:
-            trial = cur + alpha * dlam
+        dlam, st = _solve(jac, mres)
+        d2 = float(np.dot(dlam, dlam))
+        c2 = float(np.dot(cur, cur))
+        lim = c2 * 1000000000000.0
+        if st or not (d2 < 1000000000000.0 or d2 < lim):
+            st = 1
+        if not st:
+            trial = cur + 1.0 * dlam
             xs = x_meas
             ls = trial
             seg = 0
@@ -499,11 +502,32 @@ def _controller_step(c, x_meas, x_ref):
                 seg += 1
             res = np.array(_newton_residual(xs, ls, x_ref))
             r2t = float(np.dot(res, res))
-            if r2t < r2:
+            r2q = r2 * 0.25
+            if r2t < r2q:
                 ok = 1
-                break
-            alpha = alpha * 0.5
-            ls_it += 1
+        if not ok:
+            dlam, st = _solve(A, g)
+            if st:
+                return -3, u
+            alpha = 1.0
+            ls_it = 0
+            while ls_it < LINE_SEARCH_STEPS:
+                trial = cur + alpha * dlam
+                xs = x_meas
+                ls = trial
+                seg = 0
+                while seg < INTERVALS:
+                    a, b, cs = _newton_series(xs, ls, x_ref, c.u_ref)
+                    xs = _horner(a, SUB_INTERVAL)
+                    ls = _horner(b, SUB_INTERVAL)
+                    seg += 1
+                res = np.array(_newton_residual(xs, ls, x_ref))
+                r2t = float(np.dot(res, res))
+                if r2t < r2:
+                    ok = 1
+                    break
+                alpha = alpha * 0.5
+                ls_it += 1
         if ok:
             cur = trial
             r2 = r2t
@@ -613,14 +637,17 @@ def _newton_solve(x0, x_ref, u_ref, lam_start, iterations):
         g = np.array(g)
         if not (np.all(np.isfinite(A)) and np.all(np.isfinite(g))):
             return -2, lam, residual
-        dlam, st = _solve(A, g)
-        if st:
-            return -3, lam, residual
-        alpha = 1.0
+        mres = np.full(NX, 0.0)
+        mres = mres + -1.0 * res
         ok = 0
-        ls_it = 0
-        while ls_it < LINE_SEARCH_STEPS:
-            trial = cur + alpha * dlam
+        dlam, st = _solve(jac, mres)
+        d2 = float(np.dot(dlam, dlam))
+        c2 = float(np.dot(cur, cur))
+        lim = c2 * 1000000000000.0
+        if st or not (d2 < 1000000000000.0 or d2 < lim):
+            st = 1
+        if not st:
+            trial = cur + 1.0 * dlam
             xs = x0
             ls = trial
             seg = 0
@@ -631,11 +658,32 @@ def _newton_solve(x0, x_ref, u_ref, lam_start, iterations):
                 seg += 1
             res = np.array(_newton_residual(xs, ls, x_ref))
             r2t = float(np.dot(res, res))
-            if r2t < r2:
+            r2q = r2 * 0.25
+            if r2t < r2q:
                 ok = 1
-                break
-            alpha = alpha * 0.5
-            ls_it += 1
+        if not ok:
+            dlam, st = _solve(A, g)
+            if st:
+                return -3, lam, residual
+            alpha = 1.0
+            ls_it = 0
+            while ls_it < LINE_SEARCH_STEPS:
+                trial = cur + alpha * dlam
+                xs = x0
+                ls = trial
+                seg = 0
+                while seg < INTERVALS:
+                    a, b, cs = _newton_series(xs, ls, x_ref, u_ref)
+                    xs = _horner(a, SUB_INTERVAL)
+                    ls = _horner(b, SUB_INTERVAL)
+                    seg += 1
+                res = np.array(_newton_residual(xs, ls, x_ref))
+                r2t = float(np.dot(res, res))
+                if r2t < r2:
+                    ok = 1
+                    break
+                alpha = alpha * 0.5
+                ls_it += 1
         if ok:
             cur = trial
             r2 = r2t
