@@ -280,6 +280,7 @@ def newton_iteration(cur: str, x0: str, r: str, uref: str) -> tuple:
             )),
         )),
         If(Flag("ok"), (Copy(cur, "trial"), Assign("r2", "r2t"))),
+        If(Less("r2", Const(1e-30)), (Break(),)),  # converged (|res| < 1e-15): the rest is rounding
     )
 
 

@@ -926,6 +926,9 @@ int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
             pendulum_newton_copy(cur, trial, PENDULUM_NEWTON_NX);
             r2 = r2t;
         }
+        if (r2 < PENDULUM_NEWTON_R(1e-30)) {
+            break;
+        }
     }
     pendulum_newton_newton_series(x_meas, cur, x_ref, c->u_ref, a, b, coef);
     for (i = 0; i < PENDULUM_NEWTON_NU; ++i) {
@@ -1347,6 +1350,9 @@ int pendulum_newton_newton_solve(const pendulum_newton_real_t x0[],
         if (ok) {
             pendulum_newton_copy(cur, trial, PENDULUM_NEWTON_NX);
             r2 = r2t;
+        }
+        if (r2 < PENDULUM_NEWTON_R(1e-30)) {
+            break;
         }
     }
     pendulum_newton_copy(xs, x0, PENDULUM_NEWTON_NX);

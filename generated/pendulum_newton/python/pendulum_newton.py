@@ -531,6 +531,8 @@ def _controller_step(c, x_meas, x_ref):
         if ok:
             cur = trial
             r2 = r2t
+        if r2 < 1e-30:
+            break
         it += 1
     a, b, coef = _newton_series(x_meas, cur, x_ref, c.u_ref)
     u_new = _horner(coef / _K1, SAMPLE_TIME)
@@ -687,6 +689,8 @@ def _newton_solve(x0, x_ref, u_ref, lam_start, iterations):
         if ok:
             cur = trial
             r2 = r2t
+        if r2 < 1e-30:
+            break
         it += 1
     xs = x0
     ls = cur
