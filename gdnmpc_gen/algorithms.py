@@ -214,7 +214,7 @@ def newton_locals(program: ir.Program) -> tuple[Var, ...]:
             Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("cs", M1),
             Var("da", ("M1", n2)), Var("db", ("M1", n2)), Var("dcs", ("M1", program.nx * program.nu)),
             Var("res", NX), Var("jac", (n2,)),
-            Var("A", (n2,)), Var("g", NX), Var("dlam", NX), Var("trial", NX), Var("mres", NX),
+            Var("A", (n2,)), Var("g", NX), Var("dlam", NX), Var("trial", NX), Var("mres", NX), Var("dls", NX),
             Var("it", (), "long"),
             Var("seg", (), "int"), Var("ls_it", (), "int"), Var("st", (), "int"), Var("ok", (), "int"),
             Var("alpha", ()), Var("r2", ()), Var("r2t", ()), Var("r2q", ()), Var("d2", ()),
@@ -239,8 +239,8 @@ def shoot(lam: str, x0: str, r: str, uref: str, tangent: bool) -> tuple:
 
 def newton_iteration(cur: str, x0: str, r: str, uref: str) -> tuple:
     """One Newton step on cur. First the plain step J dlam = -res (Gaussian elimination on J
-    itself: no squaring of its condition number), taken if it is no longer than
-    1e6 (1 + |lam0|) and at least halves |res|; otherwise
+    itself: no squaring of its condition number), taken if it is at most 10 times longer
+    than the damped step below and at least halves |res|; otherwise
     (J singular, as the unit quaternion's, or the step does not help) the damped step
     (J^T J + eps I) dlam = -J^T res with a backtracking line search on |res|^2 (halving
     alpha from 1, at most line_search_steps times). cur moves only to a point with a
@@ -254,12 +254,15 @@ def newton_iteration(cur: str, x0: str, r: str, uref: str) -> tuple:
         Fill("mres"),
         Axpy("mres", "mres", Const(-1.0), "res"),
         Assign("ok", Const(0.0)),
+        Solve("dls", "A", "g", "st"),
+        If(Flag("st"), (Return(-3),)),
         Solve("dlam", "jac", "mres", "st"),
-        # a step longer than 1e6 (1 + |lam0|) is a (near-)singular J's: refused
+        # a plain step more than 10 times longer than the damped one is a (near-)singular
+        # J's (a component along its null space): refused
         Dot("d2", "dlam", "dlam"),
-        Dot("c2", cur, cur),
-        Assign("lim", "c2", Const(1e12)),
-        If(Or(Flag("st"), Not(Or(Less("d2", Const(1e12)), Less("d2", "lim")))), (Assign("st", Const(1.0)),)),
+        Dot("c2", "dls", "dls"),
+        Assign("lim", "c2", Const(100.0)),
+        If(Or(Flag("st"), Less("lim", "d2")), (Assign("st", Const(1.0)),)),
         If(Not(Flag("st")), (
             Axpy("trial", cur, Const(1.0), "dlam"),
             *newton_residual("trial", x0, r, uref, "r2t"),
@@ -269,8 +272,7 @@ def newton_iteration(cur: str, x0: str, r: str, uref: str) -> tuple:
             If(Less("r2t", "r2q"), (Assign("ok", Const(1.0)),)),
         )),
         If(Not(Flag("ok")), (
-            Solve("dlam", "A", "g", "st"),
-            If(Flag("st"), (Return(-3),)),
+            Copy("dlam", "dls"),
             Assign("alpha", Const(1.0)),
             Loop("ls_it", Setting("line_search_steps"), (
                 Axpy("trial", cur, "alpha", "dlam"),

@@ -191,7 +191,7 @@ def build(model: Model) -> ir.Program:
 # Algorithm newton (docs/newton.md)
 
 #: relative damping delta of the Newton system (J^T J + delta tr(J^T J)/NX I) dlam = -J^T res
-NEWTON_DAMPING = 1e-10
+NEWTON_DAMPING = 1e-14
 #: per sub-interval bound on the first neglected series term, relative (the estimate that
 #: chooses the number of sub-intervals when the spec does not)
 INTERVAL_TOLERANCE = 1e-12

@@ -115,7 +115,7 @@ void pendulum_newton_newton_jacobian(const pendulum_newton_real_t *PENDULUM_NEWT
     jac[3] = sx[3];
 }
 
-/* Damped normal equations A = J^T J + (1e-10 tr(J^T J) / NX) I, g = -J^T res (row-major A). */
+/* Damped normal equations A = J^T J + (1e-14 tr(J^T J) / NX) I, g = -J^T res (row-major A). */
 void pendulum_newton_newton_normal(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT jac, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT res, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT A, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT g)
 {
     const pendulum_newton_real_t t0 = jac[0] * jac[0];
@@ -128,7 +128,7 @@ void pendulum_newton_newton_normal(const pendulum_newton_real_t *PENDULUM_NEWTON
     const pendulum_newton_real_t t7 = jac[3] * jac[3];
     const pendulum_newton_real_t t8 = t6 + t7;
     const pendulum_newton_real_t t9 = t2 + t8;
-    const pendulum_newton_real_t t10 = PENDULUM_NEWTON_R(5e-11) * t9;
+    const pendulum_newton_real_t t10 = PENDULUM_NEWTON_R(5e-15) * t9;
     const pendulum_newton_real_t t11 = t10 + t2;
     const pendulum_newton_real_t t12 = t10 + t8;
     const pendulum_newton_real_t t13 = res[0] * jac[0];
@@ -657,6 +657,7 @@ int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
     pendulum_newton_real_t dlam[PENDULUM_NEWTON_NX];
     pendulum_newton_real_t trial[PENDULUM_NEWTON_NX];
     pendulum_newton_real_t mres[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t dls[PENDULUM_NEWTON_NX];
     long it;
     int seg;
     int ls_it;
@@ -742,6 +743,58 @@ int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
         {
             pendulum_newton_real_t w[2 * 2], f, acc;
             for (i = 0; i < 2 * 2; ++i) {
+                w[i] = A[i];
+            }
+            for (i = 0; i < 2; ++i) {
+                dls[i] = g[i];
+            }
+            st = 0;
+            for (j = 0; j < 2 && st == 0; ++j) {
+                piv = j;
+                for (i = j + 1; i < 2; ++i) {
+                    if ((w[i * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[i * 2 + j] : w[i * 2 + j]) > (w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[piv * 2 + j] : w[piv * 2 + j])) {
+                        piv = i;
+                    }
+                }
+                if (!(w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) || w[piv * 2 + j] > PENDULUM_NEWTON_R(0.0)) || !isfinite(w[piv * 2 + j])) {
+                    st = 1;
+                    break;
+                }
+                if (piv != j) {
+                    for (l = 0; l < 2; ++l) {
+                        f = w[j * 2 + l];
+                        w[j * 2 + l] = w[piv * 2 + l];
+                        w[piv * 2 + l] = f;
+                    }
+                    f = dls[j];
+                    dls[j] = dls[piv];
+                    dls[piv] = f;
+                }
+                for (i = j + 1; i < 2; ++i) {
+                    f = w[i * 2 + j] / w[j * 2 + j];
+                    for (l = j; l < 2; ++l) {
+                        w[i * 2 + l] -= f * w[j * 2 + l];
+                    }
+                    dls[i] -= f * dls[j];
+                }
+            }
+            for (j = 2 - 1; j >= 0 && st == 0; --j) {
+                acc = dls[j];
+                for (l = j + 1; l < 2; ++l) {
+                    acc -= w[j * 2 + l] * dls[l];
+                }
+                dls[j] = acc / w[j * 2 + j];
+            }
+            if (st == 0 && !pendulum_newton_all_finite(dls, 2)) {
+                st = 1;
+            }
+        }
+        if (st) {
+            return -3;
+        }
+        {
+            pendulum_newton_real_t w[2 * 2], f, acc;
+            for (i = 0; i < 2 * 2; ++i) {
                 w[i] = jac[i];
             }
             for (i = 0; i < 2; ++i) {
@@ -794,10 +847,10 @@ int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
         }
         c2 = PENDULUM_NEWTON_R(0.0);
         for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            c2 += cur[i] * cur[i];
+            c2 += dls[i] * dls[i];
         }
-        lim = c2 * PENDULUM_NEWTON_R(1000000000000.0);
-        if (st || !(d2 < PENDULUM_NEWTON_R(1000000000000.0) || d2 < lim)) {
+        lim = c2 * PENDULUM_NEWTON_R(100.0);
+        if (st || lim < d2) {
             st = 1;
         }
         if (!st) {
@@ -834,58 +887,7 @@ int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
             }
         }
         if (!ok) {
-            {
-                pendulum_newton_real_t w[2 * 2], f, acc;
-                for (i = 0; i < 2 * 2; ++i) {
-                    w[i] = A[i];
-                }
-                for (i = 0; i < 2; ++i) {
-                    dlam[i] = g[i];
-                }
-                st = 0;
-                for (j = 0; j < 2 && st == 0; ++j) {
-                    piv = j;
-                    for (i = j + 1; i < 2; ++i) {
-                        if ((w[i * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[i * 2 + j] : w[i * 2 + j]) > (w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[piv * 2 + j] : w[piv * 2 + j])) {
-                            piv = i;
-                        }
-                    }
-                    if (!(w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) || w[piv * 2 + j] > PENDULUM_NEWTON_R(0.0)) || !isfinite(w[piv * 2 + j])) {
-                        st = 1;
-                        break;
-                    }
-                    if (piv != j) {
-                        for (l = 0; l < 2; ++l) {
-                            f = w[j * 2 + l];
-                            w[j * 2 + l] = w[piv * 2 + l];
-                            w[piv * 2 + l] = f;
-                        }
-                        f = dlam[j];
-                        dlam[j] = dlam[piv];
-                        dlam[piv] = f;
-                    }
-                    for (i = j + 1; i < 2; ++i) {
-                        f = w[i * 2 + j] / w[j * 2 + j];
-                        for (l = j; l < 2; ++l) {
-                            w[i * 2 + l] -= f * w[j * 2 + l];
-                        }
-                        dlam[i] -= f * dlam[j];
-                    }
-                }
-                for (j = 2 - 1; j >= 0 && st == 0; --j) {
-                    acc = dlam[j];
-                    for (l = j + 1; l < 2; ++l) {
-                        acc -= w[j * 2 + l] * dlam[l];
-                    }
-                    dlam[j] = acc / w[j * 2 + j];
-                }
-                if (st == 0 && !pendulum_newton_all_finite(dlam, 2)) {
-                    st = 1;
-                }
-            }
-            if (st) {
-                return -3;
-            }
+            pendulum_newton_copy(dlam, dls, PENDULUM_NEWTON_NX);
             alpha = PENDULUM_NEWTON_R(1.0);
             for (ls_it = 0; ls_it < PENDULUM_NEWTON_LINE_SEARCH_STEPS; ++ls_it) {
                 for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
@@ -1080,6 +1082,7 @@ int pendulum_newton_newton_solve(const pendulum_newton_real_t x0[],
     pendulum_newton_real_t dlam[PENDULUM_NEWTON_NX];
     pendulum_newton_real_t trial[PENDULUM_NEWTON_NX];
     pendulum_newton_real_t mres[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t dls[PENDULUM_NEWTON_NX];
     long it;
     int seg;
     int ls_it;
@@ -1167,6 +1170,58 @@ int pendulum_newton_newton_solve(const pendulum_newton_real_t x0[],
         {
             pendulum_newton_real_t w[2 * 2], f, acc;
             for (i = 0; i < 2 * 2; ++i) {
+                w[i] = A[i];
+            }
+            for (i = 0; i < 2; ++i) {
+                dls[i] = g[i];
+            }
+            st = 0;
+            for (j = 0; j < 2 && st == 0; ++j) {
+                piv = j;
+                for (i = j + 1; i < 2; ++i) {
+                    if ((w[i * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[i * 2 + j] : w[i * 2 + j]) > (w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[piv * 2 + j] : w[piv * 2 + j])) {
+                        piv = i;
+                    }
+                }
+                if (!(w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) || w[piv * 2 + j] > PENDULUM_NEWTON_R(0.0)) || !isfinite(w[piv * 2 + j])) {
+                    st = 1;
+                    break;
+                }
+                if (piv != j) {
+                    for (l = 0; l < 2; ++l) {
+                        f = w[j * 2 + l];
+                        w[j * 2 + l] = w[piv * 2 + l];
+                        w[piv * 2 + l] = f;
+                    }
+                    f = dls[j];
+                    dls[j] = dls[piv];
+                    dls[piv] = f;
+                }
+                for (i = j + 1; i < 2; ++i) {
+                    f = w[i * 2 + j] / w[j * 2 + j];
+                    for (l = j; l < 2; ++l) {
+                        w[i * 2 + l] -= f * w[j * 2 + l];
+                    }
+                    dls[i] -= f * dls[j];
+                }
+            }
+            for (j = 2 - 1; j >= 0 && st == 0; --j) {
+                acc = dls[j];
+                for (l = j + 1; l < 2; ++l) {
+                    acc -= w[j * 2 + l] * dls[l];
+                }
+                dls[j] = acc / w[j * 2 + j];
+            }
+            if (st == 0 && !pendulum_newton_all_finite(dls, 2)) {
+                st = 1;
+            }
+        }
+        if (st) {
+            return -3;
+        }
+        {
+            pendulum_newton_real_t w[2 * 2], f, acc;
+            for (i = 0; i < 2 * 2; ++i) {
                 w[i] = jac[i];
             }
             for (i = 0; i < 2; ++i) {
@@ -1219,10 +1274,10 @@ int pendulum_newton_newton_solve(const pendulum_newton_real_t x0[],
         }
         c2 = PENDULUM_NEWTON_R(0.0);
         for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            c2 += cur[i] * cur[i];
+            c2 += dls[i] * dls[i];
         }
-        lim = c2 * PENDULUM_NEWTON_R(1000000000000.0);
-        if (st || !(d2 < PENDULUM_NEWTON_R(1000000000000.0) || d2 < lim)) {
+        lim = c2 * PENDULUM_NEWTON_R(100.0);
+        if (st || lim < d2) {
             st = 1;
         }
         if (!st) {
@@ -1259,58 +1314,7 @@ int pendulum_newton_newton_solve(const pendulum_newton_real_t x0[],
             }
         }
         if (!ok) {
-            {
-                pendulum_newton_real_t w[2 * 2], f, acc;
-                for (i = 0; i < 2 * 2; ++i) {
-                    w[i] = A[i];
-                }
-                for (i = 0; i < 2; ++i) {
-                    dlam[i] = g[i];
-                }
-                st = 0;
-                for (j = 0; j < 2 && st == 0; ++j) {
-                    piv = j;
-                    for (i = j + 1; i < 2; ++i) {
-                        if ((w[i * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[i * 2 + j] : w[i * 2 + j]) > (w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[piv * 2 + j] : w[piv * 2 + j])) {
-                            piv = i;
-                        }
-                    }
-                    if (!(w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) || w[piv * 2 + j] > PENDULUM_NEWTON_R(0.0)) || !isfinite(w[piv * 2 + j])) {
-                        st = 1;
-                        break;
-                    }
-                    if (piv != j) {
-                        for (l = 0; l < 2; ++l) {
-                            f = w[j * 2 + l];
-                            w[j * 2 + l] = w[piv * 2 + l];
-                            w[piv * 2 + l] = f;
-                        }
-                        f = dlam[j];
-                        dlam[j] = dlam[piv];
-                        dlam[piv] = f;
-                    }
-                    for (i = j + 1; i < 2; ++i) {
-                        f = w[i * 2 + j] / w[j * 2 + j];
-                        for (l = j; l < 2; ++l) {
-                            w[i * 2 + l] -= f * w[j * 2 + l];
-                        }
-                        dlam[i] -= f * dlam[j];
-                    }
-                }
-                for (j = 2 - 1; j >= 0 && st == 0; --j) {
-                    acc = dlam[j];
-                    for (l = j + 1; l < 2; ++l) {
-                        acc -= w[j * 2 + l] * dlam[l];
-                    }
-                    dlam[j] = acc / w[j * 2 + j];
-                }
-                if (st == 0 && !pendulum_newton_all_finite(dlam, 2)) {
-                    st = 1;
-                }
-            }
-            if (st) {
-                return -3;
-            }
+            pendulum_newton_copy(dlam, dls, PENDULUM_NEWTON_NX);
             alpha = PENDULUM_NEWTON_R(1.0);
             for (ls_it = 0; ls_it < PENDULUM_NEWTON_LINE_SEARCH_STEPS; ++ls_it) {
                 for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {

@@ -56,7 +56,7 @@ typedef PENDULUM_NEWTON_REAL pendulum_newton_real_t;
 #define PENDULUM_NEWTON_SUB_INTERVAL PENDULUM_NEWTON_R(0.041666666666666664)
 #define PENDULUM_NEWTON_FIRST_ITERATIONS 30L
 #define PENDULUM_NEWTON_LINE_SEARCH_STEPS 30L
-#define PENDULUM_NEWTON_NEWTON_DAMPING PENDULUM_NEWTON_R(1e-10)
+#define PENDULUM_NEWTON_NEWTON_DAMPING PENDULUM_NEWTON_R(1e-14)
 /* Temporaries of the series kernel, and the arrays on the stack of the deepest call
  * (offline_init -> series -> series kernel), in bytes; add O(NX) scalars. */
 #define PENDULUM_NEWTON_SERIES_NTEMPS 11
@@ -83,7 +83,7 @@ void pendulum_newton_newton_uref(pendulum_newton_real_t *PENDULUM_NEWTON_RESTRIC
 void pendulum_newton_newton_residual(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT x, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT lam, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT r, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT res);
 /* d res / d lam0, row-major (NX, NX), from the tangent block at T (direction-major: sx[j NX + k] = d x_k / d lam0_j). */
 void pendulum_newton_newton_jacobian(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT sx, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT sl, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT jac);
-/* Damped normal equations A = J^T J + (1e-10 tr(J^T J) / NX) I, g = -J^T res (row-major A). */
+/* Damped normal equations A = J^T J + (1e-14 tr(J^T J) / NX) I, g = -J^T res (row-major A). */
 void pendulum_newton_newton_normal(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT jac, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT res, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT A, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT g);
 
 /* Power-series coefficients of x(t) and lam(t) from x(0) = x0, lam(0) = lam0:

@@ -27,7 +27,7 @@ TERMINAL = "hard"
 SUB_INTERVAL = 0.041666666666666664
 FIRST_ITERATIONS = 30
 LINE_SEARCH_STEPS = 30
-NEWTON_DAMPING = 1e-10
+NEWTON_DAMPING = 1e-14
 TAYLOR_ORDER = 5
 SERIES_ORDER = 8
 X_BAR = (0.0, 0.0)
@@ -182,7 +182,7 @@ def _newton_normal(jac, res):
     t7 = _jac[3] * _jac[3]
     t8 = t6 + t7
     t9 = t2 + t8
-    t10 = 5e-11 * t9
+    t10 = 5e-15 * t9
     t11 = t10 + t2
     t12 = t10 + t8
     t13 = _res[0] * _jac[0]
@@ -484,11 +484,14 @@ def _controller_step(c, x_meas, x_ref):
         mres = np.full(NX, 0.0)
         mres = mres + -1.0 * res
         ok = 0
+        dls, st = _solve(A, g)
+        if st:
+            return -3, u
         dlam, st = _solve(jac, mres)
         d2 = float(np.dot(dlam, dlam))
-        c2 = float(np.dot(cur, cur))
-        lim = c2 * 1000000000000.0
-        if st or not (d2 < 1000000000000.0 or d2 < lim):
+        c2 = float(np.dot(dls, dls))
+        lim = c2 * 100.0
+        if st or lim < d2:
             st = 1
         if not st:
             trial = cur + 1.0 * dlam
@@ -506,9 +509,7 @@ def _controller_step(c, x_meas, x_ref):
             if r2t < r2q:
                 ok = 1
         if not ok:
-            dlam, st = _solve(A, g)
-            if st:
-                return -3, u
+            dlam = dls
             alpha = 1.0
             ls_it = 0
             while ls_it < LINE_SEARCH_STEPS:
@@ -642,11 +643,14 @@ def _newton_solve(x0, x_ref, u_ref, lam_start, iterations):
         mres = np.full(NX, 0.0)
         mres = mres + -1.0 * res
         ok = 0
+        dls, st = _solve(A, g)
+        if st:
+            return -3, lam, residual
         dlam, st = _solve(jac, mres)
         d2 = float(np.dot(dlam, dlam))
-        c2 = float(np.dot(cur, cur))
-        lim = c2 * 1000000000000.0
-        if st or not (d2 < 1000000000000.0 or d2 < lim):
+        c2 = float(np.dot(dls, dls))
+        lim = c2 * 100.0
+        if st or lim < d2:
             st = 1
         if not st:
             trial = cur + 1.0 * dlam
@@ -664,9 +668,7 @@ def _newton_solve(x0, x_ref, u_ref, lam_start, iterations):
             if r2t < r2q:
                 ok = 1
         if not ok:
-            dlam, st = _solve(A, g)
-            if st:
-                return -3, lam, residual
+            dlam = dls
             alpha = 1.0
             ls_it = 0
             while ls_it < LINE_SEARCH_STEPS:
