@@ -27,9 +27,9 @@ from __future__ import annotations
 import dataclasses
 
 from . import ir
-from .ir import (SPD, Arg, BoxCheck, Assign, Axpy, Break, Call, Choose, Clamp, Const, Copy, Dot, Field, Fill, Finite,
-                 Flag, Freeze, Horner, If, Less, Loop, Not, Or, Present, Procedure, ProjectBox, Return, Setting,
-                 Var)
+from .ir import (SPD, Arg, Assign, Axpy, BoxCheck, Break, Call, Choose, Clamp, Const, Copy, Dot,
+                 Field, Fill, Finite, Flag, Freeze, Horner, If, Less, Loop, Not, Or, Present,
+                 Procedure, ProjectBox, Return, Setting, Solve, Var)
 
 NX, NU, M1 = ("NX",), ("NU",), ("M1", "NU")
 
@@ -159,7 +159,9 @@ INPUT_RULES = {"simplified": _simplified_input, "series": _series_input}
 
 #: How the generated docs describe each algorithm: (the controller, input_at).
 DESCRIPTIONS = {"simplified": ("Algorithm 3: input held constant", "constant: the held input"),
-                "series": ("Algorithm 2: series input", "the series")}
+                "series": ("Algorithm 2: series input", "the series"),
+                "newton": ("the tracking TPBVP over the horizon by Newton, docs/newton.md",
+                           "the series of the solution's input")}
 
 
 PARAMETER_STATE = (
@@ -283,6 +285,186 @@ def offline_init(program: ir.Program) -> Procedure:
         body, codes=((-1, "bad input"), (1, "not converged (or diverged): lam is the last finite iterate")))
 
 
+# ---------------------------------------------------------------------------------------
+# Algorithm newton (docs/newton.md): the tracking TPBVP over the horizon T per sample, by
+# Newton on the series shooting map lam0 -> res(x(T), lam(T)), warm-started.
+
+NEWTON_STATE = (
+    Field(Var("coef", M1, doc="series of u(t) over the current sample")),
+    Field(Var("lam_next", NX, doc="warm start of the next step: lam(Ts) of the last solution")),
+    Field(Var("u_ref", NU, doc="input offset of the tracking cost (cost.u_ref)"), tunable=True),
+    Field(Var("residual", (), doc="squared norm of the terminal residual after the last step")),
+)
+NEWTON_CODES = ((-1, "bad input (NULL or non-finite)"),
+                (-2, "non-finite result"),
+                (-3, "singular Newton system"))
+
+
+def newton_locals(program: ir.Program) -> tuple[Var, ...]:
+    n2 = program.nx * program.nx
+    return (Var("xs", NX), Var("ls", NX), Var("sx", (n2,)), Var("sl", (n2,)),
+            Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("cs", M1),
+            Var("da", ("M1", n2)), Var("db", ("M1", n2)), Var("dcs", ("M1", program.nx * program.nu)),
+            Var("res", NX), Var("jac", (n2,)),
+            Var("A", (n2,)), Var("g", NX), Var("dlam", NX), Var("trial", NX), Var("mres", NX), Var("dls", NX),
+            Var("it", (), "long"),
+            Var("seg", (), "int"), Var("ls_it", (), "int"), Var("st", (), "int"), Var("ok", (), "int"),
+            Var("alpha", ()), Var("r2", ()), Var("r2t", ()), Var("r2q", ()), Var("d2", ()),
+            Var("c2", ()), Var("lim", ()))
+
+
+def shoot(lam: str, x0: str, r: str, uref: str, tangent: bool) -> tuple:
+    """xs, ls (and the tangent block sx, sl) at T from (x0, lam) over the sub-intervals:
+    the series restarted at each sub-interval's end, the tangent block chained through."""
+    ops = [Copy("xs", x0), Copy("ls", lam)]
+    seg = [Call("newton_series", ("xs", "ls", r, uref, "a", "b", "cs"))]
+    if tangent:
+        ops.append(Call("newton_start", ("sx", "sl")))
+        seg.append(Call("newton_tangent", ("a", "b", "sx", "sl", r, uref, "da", "db", "dcs")))
+    h = Setting("sub_interval")
+    seg += [Horner("xs", "a", h), Horner("ls", "b", h)]
+    if tangent:
+        seg += [Horner("sx", "da", h), Horner("sl", "db", h)]
+    ops.append(Loop("seg", Setting("intervals"), tuple(seg)))
+    return tuple(ops)
+
+
+def newton_iteration(cur: str, x0: str, r: str, uref: str) -> tuple:
+    """One Newton step on cur. First the plain step J dlam = -res (Gaussian elimination on J
+    itself: no squaring of its condition number), taken if it is at most 10 times longer
+    than the damped step below and at least halves |res|; otherwise
+    (J singular, as the unit quaternion's, or the step does not help) the damped step
+    (J^T J + eps I) dlam = -J^T res with a backtracking line search on |res|^2 (halving
+    alpha from 1, at most line_search_steps times). cur moves only to a point with a
+    smaller (finite) residual; r2 is |res|^2 at cur afterwards."""
+    return shoot(cur, x0, r, uref, True) + (
+        Call("newton_residual", ("xs", "ls", r, "res")),
+        Dot("r2", "res", "res"),
+        Call("newton_jacobian", ("sx", "sl", "jac")),
+        Call("newton_normal", ("jac", "res", "A", "g")),
+        If(Not(Finite(("A", "g"))), (Return(-2),)),
+        Fill("mres"),
+        Axpy("mres", "mres", Const(-1.0), "res"),
+        Assign("ok", Const(0.0)),
+        Solve("dls", "A", "g", "st"),
+        If(Flag("st"), (Return(-3),)),
+        Solve("dlam", "jac", "mres", "st"),
+        # a plain step more than 10 times longer than the damped one is a (near-)singular
+        # J's (a component along its null space): refused
+        Dot("d2", "dlam", "dlam"),
+        Dot("c2", "dls", "dls"),
+        Assign("lim", "c2", Const(100.0)),
+        If(Or(Flag("st"), Less("lim", "d2")), (Assign("st", Const(1.0)),)),
+        If(Not(Flag("st")), (
+            Axpy("trial", cur, Const(1.0), "dlam"),
+            *newton_residual("trial", x0, r, uref, "r2t"),
+            # a sufficient decrease (|res| halved): a near-singular J's huge step along its
+            # null space lowers |res| by rounding only, and is refused
+            Assign("r2q", "r2", Const(0.25)),
+            If(Less("r2t", "r2q"), (Assign("ok", Const(1.0)),)),
+        )),
+        If(Not(Flag("ok")), (
+            Copy("dlam", "dls"),
+            Assign("alpha", Const(1.0)),
+            Loop("ls_it", Setting("line_search_steps"), (
+                Axpy("trial", cur, "alpha", "dlam"),
+                *newton_residual("trial", x0, r, uref, "r2t"),
+                If(Less("r2t", "r2"), (Assign("ok", Const(1.0)), Break())),
+                Assign("alpha", "alpha", Const(0.5)),
+            )),
+        )),
+        If(Flag("ok"), (Copy(cur, "trial"), Assign("r2", "r2t"))),
+        If(Less("r2", Const(1e-30)), (Break(),)),  # converged (|res| < 1e-15): the rest is rounding
+    )
+
+
+def newton_residual(cur: str, x0: str, r: str, uref: str, out: str) -> tuple:
+    return shoot(cur, x0, r, uref, False) + (Call("newton_residual", ("xs", "ls", r, "res")),
+                                             Dot(out, "res", "res"))
+
+
+def newton_init(fields) -> Procedure:
+    body: list = [If(Present("lam0"), (Copy("c.lam", "lam0"),), (Fill("c.lam"),)),
+                  Copy("c.lam_next", "c.lam")]
+    for f in fields:
+        v = f.var
+        if v.name in ("lam", "lam_next"):
+            continue
+        if v.name == "u_ref":
+            body.append(Call("newton_uref", ("c.u_ref",)))
+        elif v.name == "step_size":
+            body.append(Assign("c.step_size", Setting("step_size")))
+        elif v.shape == ():
+            body.append(Assign("c." + v.name, Const(0.0)))
+        else:
+            body.append(Fill("c." + v.name))
+    body.append(Return(0))
+    return Procedure("controller_init", "Start the controller from lam0 (zeros if NULL), u_ref "
+                     "from the spec.", (Arg(Var("lam0", NX), optional=True),), (), tuple(body),
+                     state="write", codes=((-1, "bad input (NULL or non-finite)"),))
+
+
+def newton_step(program: ir.Program) -> Procedure:
+    body = (
+        # warm start: lam(Ts) of the last solution (lam0 from init on the first call, which
+        # iterates first_iterations times: a cold start needs more than one step)
+        Copy("cur", "c.lam_next"),
+        If(Flag("c.started"), (Assign("nit", Setting("newton_iterations")),),
+           (Assign("nit", Setting("first_iterations")),)),
+        Assign("r2", Const(0.0)),
+        Loop("it", "nit", newton_iteration("cur", "x_meas", "x_ref", "c.u_ref")),
+        Call("newton_series", ("x_meas", "cur", "x_ref", "c.u_ref", "a", "b", "coef")),
+        Horner("u_new", "coef", Setting("sample_time"), mean=True),
+        Horner("next", "b", Setting("sample_time")),
+        If(Not(Finite(("cur", "u_new", "next", "r2", "coef"))), (Return(-2),)),
+        Copy("c.lam", "cur"),
+        Copy("c.lam_next", "next"),
+        Copy("c.x_prev", "x_meas"),
+        Copy("c.u", "u_new"),
+        Copy("c.coef", "coef"),
+        Assign("c.residual", "r2"),
+        Assign("c.started", Const(1.0)),
+        Copy("u", "u_new"),
+        Return(0),
+    )
+    return Procedure(
+        "controller_step", "One sample of algorithm newton: newton_iterations Newton steps on the "
+        "tracking TPBVP over the horizon from x_meas to the target x_ref (held over the horizon), "
+        "warm-started; returns the mean over the next Ts of the solution's input.",
+        (Arg(Var("x_meas", NX)), Arg(Var("x_ref", NX)), Arg(Var("u", NU), "out")),
+        newton_locals(program) + (Var("cur", NX), Var("u_new", NU), Var("next", NX), Var("coef", M1),
+                                  Var("nit", (), "long")),
+        body, state="write", codes=NEWTON_CODES)
+
+
+def newton_input_at() -> Procedure:
+    return Procedure(
+        "controller_input_at", f"u(t) for t in [0, Ts] after the last step ({DESCRIPTIONS['newton'][1]}).",
+        (Arg(Var("t", ())), Arg(Var("u", NU), "out")), (),
+        (If(Not(Flag("c.started")), (Return(-1),)), Horner("u", "c.coef", "t"), Return(0)), state="read",
+        codes=((-1, "no step has been taken yet"),))
+
+
+def newton_solve(program: ir.Program) -> Procedure:
+    body = (
+        If(Less("iterations", Const(0.0)), (Return(-1),)),
+        If(Present("lam_start"), (Copy("cur", "lam_start"),), (Fill("cur"),)),
+        Loop("it", "iterations", newton_iteration("cur", "x0", "x_ref", "u_ref")),
+        *newton_residual("cur", "x0", "x_ref", "u_ref", "r2"),
+        If(Not(Finite(("cur", "r2"))), (Return(-2),)),
+        Copy("lam", "cur"),
+        Assign("residual", "r2"),
+        Return(0),
+    )
+    return Procedure(
+        "newton_solve", "The tracking TPBVP from x0 to x_ref over the horizon: `iterations` Newton "
+        "steps from lam_start (zeros if NULL); lam its lam0, *residual the squared norm of the "
+        "terminal residual at lam.",
+        (Arg(Var("x0", NX)), Arg(Var("x_ref", NX)), Arg(Var("u_ref", NU)),
+         Arg(Var("lam_start", NX), optional=True), Arg(Var("iterations", (), "long")),
+         Arg(Var("lam", NX), "out"), Arg(Var("residual", ()), "out")),
+        newton_locals(program) + (Var("cur", NX),), body,
+        codes=((-1, "bad input"), (-2, "non-finite result"), (-3, "singular Newton system")))
 def set_parameters(program: ir.Program) -> Procedure:
     """New runtime parameters: theta recomputed from them, nothing else; the controller is
     unchanged unless R stays positive definite and every coefficient finite."""
@@ -312,6 +494,16 @@ def set_parameters(program: ir.Program) -> Procedure:
 
 def attach(program: ir.Program) -> ir.Program:
     """The program with its controller state and procedures, each verified."""
+    if program.algorithm == "newton":
+        fields = BASE_STATE + NEWTON_STATE + TAIL_STATE
+        with_state = dataclasses.replace(program, state=fields)
+        procs = (newton_init(fields), newton_step(with_state),
+                 newton_input_at(),
+                 offline_init(with_state), newton_solve(with_state))
+        out = dataclasses.replace(with_state, procedures=procs)
+        for p in procs:
+            ir.verify_procedure(out, p)
+        return out
     if program.algorithm not in INPUT_RULES:
         raise ValueError(f"unknown algorithm {program.algorithm!r} (algorithms.INPUT_RULES)")
     fields = state(program)

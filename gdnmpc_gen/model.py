@@ -12,12 +12,12 @@ from typing import Any
 
 import sympy as sp
 
-ALGORITHMS = ("simplified", "series")
+ALGORITHMS = ("simplified", "series", "newton")
 
 #: The checks of `gdnmpc-gen validate`, the keys `validation.tolerances` accepts.
 VALIDATION_CHECKS = ("model", "series", "series_total", "tpbvp", "tpbvp_exact", "tpbvp_residual",
                      "descent", "agreement", "closed_loop", "closed_loop_nmpc", "closed_loop_nothing",
-                     "parameters")
+                     "parameters", "newton_tpbvp")
 
 
 def state_symbols(n: int) -> tuple[sp.Symbol, ...]:
@@ -64,9 +64,18 @@ CONTROLLER_SETTINGS = (
     SettingSpec("step_size", "positive", None, "mu, the gradient step of Algorithms 1-3"),
     SettingSpec("tolerance", "positive", 1e-3, "epsilon, stop criterion of Algorithm 1"),
     SettingSpec("max_iterations", "int", 100000, "cap on Algorithm 1", lo=1, hi=10 ** 9),
-    SettingSpec("algorithm", "choice", "simplified", "simplified (Algorithm 3) | series (Algorithm 2)",
-                choices=ALGORITHMS),
+    SettingSpec("algorithm", "choice", "simplified", "simplified (Algorithm 3) | series (Algorithm 2) "
+                "| newton (the tracking TPBVP over a horizon, docs/newton.md)", choices=ALGORITHMS),
+    # algorithm newton only (spec.py checks them together; program.py resolves the automatic
+    # values and leaves them out of the other algorithms' programs)
+    SettingSpec("horizon", "positive", 0.0, "T, seconds, >= sample_time (0: 10 sample times)"),
+    SettingSpec("newton_iterations", "int", 1, "Newton steps per sample, warm-started", lo=1, hi=100),
+    SettingSpec("intervals", "int", 0, "sub-intervals of the horizon (0: automatic)", lo=0, hi=1000),
+    SettingSpec("terminal", "choice", "weight", "weight: lam(T) = Q_f (x(T) - r) | hard: x(T) = r",
+                choices=("weight", "hard")),
 )
+#: the settings only algorithm newton reads
+NEWTON_SETTINGS = ("horizon", "newton_iterations", "intervals", "terminal")
 
 
 class ControllerSettings:
@@ -158,6 +167,9 @@ class Model:
     series_order: int        # M
     controller: ControllerSettings
     validation: ValidationSettings
+    # cost.u_ref: the input the tracking cost of algorithm newton penalises u about (exact
+    # numbers, NU of them; zeros when the spec has none)
+    u_ref: tuple[sp.Expr, ...] | None = None
     # The parsed spec expressions (expr.py ASTs), so that the validation reference can be
     # built from the original equations without going through SymPy. Either
     # {'F': [...], 'G': [[...]]} or {'f': [...]}, with parameters as {'name': value}.

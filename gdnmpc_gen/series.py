@@ -55,3 +55,49 @@ def series_kernel(pmp: PMP, order: int, coefs=None) -> ir.SeriesKernel:
         kernel = dataclasses.replace(kernel, inputs=kernel.inputs + (THETA_PLACEHOLDER,))
     ir.verify(kernel)
     return kernel
+
+
+# ---------------------------------------------------------------------------------------
+# Algorithm newton (docs/newton.md): the tracking PMP system's kernel and its tangent
+
+
+def newton_series_kernel(tr, order: int) -> ir.SeriesKernel:
+    """The tracking PMP system (pmp.Tracking) as a series kernel: x0, lam0, r, u_ref in
+    (r, u_ref constant inputs: constant series), a, b, c out, as the PMP kernel."""
+    n, m = len(tr.x), len(tr.u)
+    leaves = {xi: ir.Elem("x", i) for i, xi in enumerate(tr.x)}
+    leaves.update({li: ir.Elem("lam", i) for i, li in enumerate(tr.lam)})
+    leaves.update({ri: ir.Elem("r", i) for i, ri in enumerate(tr.r)})
+    leaves.update({uj: ir.Elem("uref", j) for j, uj in enumerate(tr.u_ref)})
+    b = Builder(leaves, series=True)
+    w = [sp.Symbol(f"w{l}") for l in range(m)]
+    for wl, expr in zip(w, tr.GT_lam):
+        b.define(wl, expr)
+    u_ops = []
+    for j in range(m):
+        # u_j = u_ref_j - (R^-1 w)_j
+        op = b.operand(-sum((tr.R_inv[j, l] * w[l] for l in range(m)), sp.Integer(0)))
+        op = b.lin(0.0, [(1.0, ir.Elem("uref", j)), (1.0, op)])
+        b.leaves[tr.u[j]] = op
+        u_ops.append(op)
+    xdot = [b.operand(e) for e in tr.xdot]
+    lamdot = [b.operand(e) for e in tr.lamdot]
+    stores = tuple(ir.Store("c", j, op) for j, op in enumerate(u_ops))
+    body = ir.fold_scalings(tuple(b.stmts) + tuple(ir.Rate("x", i, op) for i, op in enumerate(xdot))
+                            + tuple(ir.Rate("lam", i, op) for i, op in enumerate(lamdot)) + stores)
+    body, _ = ir.factor_common(body, b.ntemps)
+    final = tuple(ir.live(body, (ir.Store,)))
+    ntemps, body, final = ir.compact(body, final)
+    m1 = order + 1
+    kernel = ir.SeriesKernel(
+        name="newton_series",
+        doc="Power series of x(t), lam(t), u(t) of the tracking PMP system (algorithm newton) "
+            "from x0, lam0, the reference r and the input offset uref.",
+        order=order,
+        inputs=(ir.Tensor("x0", (n,)), ir.Tensor("lam0", (n,)), ir.Tensor("r", (n,)),
+                ir.Tensor("uref", (m,))),
+        outputs=(ir.Tensor("a", (m1, n)), ir.Tensor("b", (m1, n)), ir.Tensor("c", (m1, m))),
+        series=(ir.SeriesVar("x", "x0", "a", n), ir.SeriesVar("lam", "lam0", "b", n)),
+        body=body, final=final, ntemps=ntemps)
+    ir.verify(kernel)
+    return kernel

@@ -115,6 +115,8 @@ KEYS: tuple[Key, ...] = (
         "definite", required=True),
     Key("cost.Q_f", "weight", "final-state weight, n numbers or n rows of n; symmetric PSD; "
         "default identity"),
+    Key("cost.u_ref", "const_list", "algorithm newton: the input R penalises u about, m "
+        "numbers or expressions of parameters (e.g. a hover thrust); default zeros"),
     Key("expansion", "section", "the Taylor expansion of F and G", required=True),
     Key("expansion.order", "integer", "N, total Taylor degree of F and G", required=True,
         lo=1, hi=MAX_TAYLOR_ORDER, label="expansion.order (N)", hint=" (N, the Taylor order)"),
@@ -850,6 +852,7 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
             Q_f = _weight(ctx, cost["Q_f"][1], "cost.Q_f", n, params, "Q_f", params_sym)
     else:
         Q_f = sp.ImmutableMatrix(sp.eye(n))
+    u_ref = _u_ref(ctx, cost, m, params)
 
     # expansion and series
     ex = sections["expansion"]
@@ -886,6 +889,7 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
             if v not in st.choices:
                 raise ctx.error(key, node, f"{st.key} must be one of {', '.join(st.choices)}, got {v!r}")
             values[st.key] = v
+    _newton_checks(ctx, co, values)
     controller = ControllerSettings(**values)
 
     validation = _validation(ctx, sections.get("validation", {}), n, params, params_ast)
@@ -900,8 +904,8 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
         states=tuple(states), inputs=tuple(inputs),
         parameters=tuple(params_float.items()),
         F=F, G=G, Q=Q, R=R, Q_f=Q_f, taylor_order=N, x_bar=x_bar, series_order=M,
-        controller=controller, validation=validation, dynamics_ast=dyn_ast, origins=origins,
-        runtime=runtime, limits=limits)
+        controller=controller, validation=validation, u_ref=u_ref, dynamics_ast=dyn_ast,
+        origins=origins, runtime=runtime, limits=limits)
 
 
 _INF_TEXT = {"inf": math.inf, "+inf": math.inf, "-inf": -math.inf}
@@ -975,6 +979,34 @@ def _reference_inside(ctx: _Ctx, node, limits: InputLimits, F, G, reference, inp
         if not limits.u_min[j] <= u[j] <= limits.u_max[j]:
             raise ctx.error("constraints", node, f"validation.reference is held by {name} = {u[j]:.6g}, "
                             f"outside [{limits.u_min[j]:g}, {limits.u_max[j]:g}] (u_ref must lie inside the box)")
+
+
+# --- algorithm newton (docs/newton.md): its own keys, read here only -----------------
+
+
+
+def _u_ref(ctx: _Ctx, cost: dict, m: int, params: dict):
+    """cost.u_ref: NU constant expressions (of parameters), or None."""
+    if "u_ref" not in cost:
+        return None
+    items = ctx.sequence(cost["u_ref"][1], "cost.u_ref", m, "numbers (one per input)")
+    return tuple(_constant(ctx, nd, f"cost.u_ref[{j}]", params)[0] for j, nd in enumerate(items))
+
+
+def _newton_checks(ctx: _Ctx, co: dict, values: dict) -> None:
+    """horizon >= sample_time (0, the default: 10 sample times, resolved here) and
+    sub-intervals no shorter than a sample (the held input is the mean over the first)."""
+    ts = values["sample_time"]
+    if values["horizon"] == 0.0:
+        values["horizon"] = 10.0 * ts
+    elif values["horizon"] < ts * (1 - 1e-12):
+        raise ctx.error("controller.horizon", co["horizon"][1],
+                        f"horizon must be >= sample_time ({ts}), got {values['horizon']}")
+    k = values["intervals"]
+    if k and values["horizon"] / k < ts * (1 - 1e-12):
+        raise ctx.error("controller.intervals", co["intervals"][1],
+                        "intervals must leave sub-intervals >= sample_time (horizon / intervals "
+                        ">= sample_time: the held input is the mean over the first one)")
 
 
 def _validation(ctx: _Ctx, va: dict, n: int, params: dict, params_ast: dict):
