@@ -231,21 +231,26 @@ def test_make_embedded_passes_every_spec(tmp_path, capsys):
     # the self-tests' own counts of golden-vector checks, as on the host
     assert {s: r["tests"] for s, r in results.items()} == {
         "coupled_tanks": 52, "damped_pendulum": 58, "quadrotor_attitude": 52,
-        "pendulum_runtime": 59}   # + set_parameters at the spec values x 1.1
+        "pendulum_runtime": 59,   # + set_parameters at the spec values x 1.1
+        "pendulum_newton": 58}
     for s, r in results.items():
         assert r["ok"] and r["error"] == "", s
         assert f"PASS {s}" in printed
         assert r["data"] == 0 and r["bss"] == 0, s              # no mutable globals
-        assert 1000 < r["text"] < 8000, s                      # a few KiB of Thumb-2
+        program = spec_program(s)
+        # a few KiB of Thumb-2; newton's step (series, tangent, solves, line search) ~10 KiB
+        assert 1000 < r["text"] < (16000 if program.algorithm == "newton" else 8000), s
         assert set(r["undefined"]) <= {"memset", "memmove", "memcpy"}, s   # no libm
         assert r["stack"] <= r["stack_bound"], s
         assert r["stack_painted"] <= r["stack"], s               # what the run used, at most the static figure
         program = spec_program(s)
-        coef = (program.series_order + 1) * program.nu if program.algorithm == "series" else 0
+        coef = (program.series_order + 1) * program.nu if program.algorithm in ("series", "newton") else 0
         # lam, x_prev, u, [coef,] step_size in float, the int started, and with runtime
         # parameters p (NP) and theta (the coefficients that depend on them)
         runtime = len(program.parameters) + program.ntheta if program.parameters else 0
-        assert r["state"] == (2 * program.nx + program.nu + coef + 1 + runtime) * 4 + 4, s
+        # newton keeps the warm start lam_next (NX), u_ref (NU) and the residual
+        newton = program.nx + program.nu + 1 if program.algorithm == "newton" else 0
+        assert r["state"] == (2 * program.nx + program.nu + coef + 1 + runtime + newton) * 4 + 4, s
         assert r["stack_path"][0] == f"{r['name']}_controller_step"
         terms = emit_c.step_stack(spec_program(s))
         assert r["stack_bound"] == terms["reals"] * 4 + terms["frames"] * terms["words"] * 4
@@ -256,6 +261,8 @@ def test_make_embedded_passes_every_spec(tmp_path, capsys):
     assert {s: r["state"] for s, r in results.items()} == {
         "coupled_tanks": 32, "damped_pendulum": 56, "quadrotor_attitude": 52,
         # lam 2, x_prev 2, u 1, step_size 1, p 3 (m, l, r), theta 9: 18 floats + started
-        "pendulum_runtime": 18 * 4 + 4}
+        "pendulum_runtime": 18 * 4 + 4,
+        # lam 2, x_prev 2, u 1, coef 9 (M = 8), lam_next 2, u_ref 1, residual, step_size
+        "pendulum_newton": 19 * 4 + 4}
     assert pend["stack"] > max(results["quadrotor_attitude"]["stack"], results["coupled_tanks"]["stack"])
     assert elapsed < 60

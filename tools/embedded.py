@@ -110,8 +110,8 @@ def parse_callgraph(text: str) -> CallGraph:
 
 def worst_stack(g: CallGraph, root: str, leaf_bytes: dict | None = None) -> tuple[int, list[str]]:
     """Largest sum of frames along a call path from root, and that path. leaf_bytes gives
-    the stack of external callees (measured elsewhere); any other unknown callee, a
-    dynamic frame or a cycle raises ValueError."""
+    the stack of external callees (measured elsewhere); any other unknown callee, an
+    unbounded dynamic frame or a cycle raises ValueError."""
     leaf_bytes = leaf_bytes or {}
 
     def visit(fn: str, stack: tuple) -> tuple[int, list[str]]:
@@ -119,7 +119,10 @@ def worst_stack(g: CallGraph, root: str, leaf_bytes: dict | None = None) -> tupl
             raise ValueError(f"recursion: {' -> '.join(stack + (fn,))}")
         if fn in g.frames:
             size, qual = g.frames[fn]
-            if qual != "static":
+            # "dynamic,bounded": the frame grows by a bounded amount that GCC has included
+            # in `size` (x86-64 pushes the stack-passed arguments of a call with more than
+            # six, as newton's tangent kernel takes); only an unbounded frame has no bound
+            if qual not in ("static", "dynamic,bounded"):
                 raise ValueError(f"{fn} has a {qual} frame: no static bound")
         elif fn in leaf_bytes:
             return leaf_bytes[fn], [fn]
