@@ -289,12 +289,12 @@ def bench_spec(spec: Path, work: Path, steps: int, repeats: int, passes: int,
 
 
 def newton_flops(P) -> int:
-    """Flops of one warm-started newton step on its usual path (the full Newton step taken,
-    one line-search evaluation), read off the IR: per iteration K sub-intervals of series +
-    tangent kernels and their Horner evaluations (2 M flops per coefficient column), the
-    residual, Jacobian and normal-equation kernels, Gaussian elimination (2/3 n^3 + 2 n^2)
-    and one residual shooting (K series + Horner); then the final series, the mean input
-    and lam(Ts)."""
+    """Flops of one warm-started newton step on its usual path (the plain Newton step taken
+    after one trial), read off the IR: per iteration K sub-intervals of series + tangent
+    kernels and their Horner evaluations (2 M flops per coefficient column), the residual,
+    Jacobian and normal-equation kernels, two Gaussian eliminations (damped and plain, each
+    2/3 n^3 + 2 n^2), the step-length norms and one residual shooting (K series + Horner);
+    then the final series, the mean input and lam(Ts)."""
     n, m, M = P.nx, P.nu, P.series_order
     K, iters = P.setting("intervals"), P.setting("newton_iterations")
     f = lambda name: ir.flops(P.kernel(name))  # noqa: E731
@@ -303,7 +303,7 @@ def newton_flops(P) -> int:
     tangent = K * (f("newton_tangent") + horner(2 * n * n))
     solve = (2 * n ** 3) // 3 + 2 * n * n
     per_it = shoot + tangent + 2 * f("newton_residual") + f("newton_jacobian") + f("newton_normal") \
-        + solve + shoot + 2 * n
+        + 2 * solve + shoot + 6 * n
     return iters * per_it + f("newton_series") + horner(m) + horner(n)
 
 

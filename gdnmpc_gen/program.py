@@ -190,7 +190,9 @@ def build(model: Model) -> ir.Program:
 # ---------------------------------------------------------------------------------------
 # Algorithm newton (docs/newton.md)
 
-#: relative damping delta of the Newton system (J^T J + delta tr(J^T J)/NX I) dlam = -J^T res
+#: relative damping delta of the damped Newton system (J^T J + delta tr(J^T J)/NX I) dlam =
+#: -J^T res (docs/newton.md: small enough to resolve J up to cond ~1e7, large enough to keep
+#: the singular quaternion map's system regular)
 NEWTON_DAMPING = 1e-14
 #: per sub-interval bound on the first neglected series term, relative (the estimate that
 #: chooses the number of sub-intervals when the spec does not)
