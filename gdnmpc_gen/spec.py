@@ -895,6 +895,12 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
     validation = _validation(ctx, sections.get("validation", {}), n, params, params_ast)
     limits = (_constraints(ctx, sections["constraints"], inputs, params, params_sym)
               if "constraints" in top else None)
+    if limits is not None and values["algorithm"] == "newton":
+        # the box inside newton's shooting map (per sub-interval, with the switching of
+        # the series) is not built yet: refuse rather than ignore the limits
+        raise ctx.error("constraints", top["constraints"][0],
+                        "input limits are not supported with algorithm newton yet "
+                        "(docs/limits.md: simplified and series take them)")
     if limits is not None:
         _reference_inside(ctx, top["constraints"][0], limits, F, G, validation.reference, inputs,
                           {sym: params_float[nm] for nm, sym in params_sym.items() if isinstance(sym, sp.Symbol)})

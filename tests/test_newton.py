@@ -306,7 +306,8 @@ def test_validate_reports_newton_tpbvp_against_casadi(tmp_path, capsys):
 
     from gdnmpc_gen.validate import command
     spec = tmp_path / "pendulum_newton.yaml"
-    spec.write_text(PEND.read_text().replace("duration: 1.0", "duration: 0.2"))
+    # the whole second: the closed loop judges the last fifth against the first
+    spec.write_text(PEND.read_text())
     rc = command(spec, as_json=True, progress=False)
     doc = json.loads(capsys.readouterr().out)
     by = {c["name"]: c for c in doc["checks"]}
@@ -315,3 +316,18 @@ def test_validate_reports_newton_tpbvp_against_casadi(tmp_path, capsys):
     assert row["passed"] and row["figure"] < 1e-8
     assert row["figures"]["closed_loop_failed_steps"] == 0
     assert row["figures"]["closed_loop_residual_max"] < 1e-3
+    # a real NMPC: the error falls tenfold where Algorithm 2 on the same pendulum barely
+    # moves it (docs/validate.md), at under twice the IPOPT NMPC's tracking cost
+    for s in by["closed_loop"]["figures"]["starts"]:
+        assert s["tail_over_head_rms"] < 0.2 and s["cost_ratio_nmpc"] < 2.5
+
+
+def test_newton_refuses_input_limits_instead_of_ignoring_them():
+    """Limits inside the shooting map are not built (docs/limits.md): a spec with both is
+    a spec error naming the constraints section, not a controller that leaves the box."""
+    from gdnmpc_gen.errors import SpecError
+    from gdnmpc_gen.spec import load_spec_text
+    text = PEND.read_text() + "\nconstraints:\n  u_min: [-1]\n  u_max: [1]\n"
+    with pytest.raises(SpecError) as e:
+        load_spec_text(text, "pn.yaml")
+    assert e.value.key == "constraints" and "not supported with algorithm newton" in str(e.value)

@@ -118,7 +118,7 @@ MUTATIONS = [
     (("controller", "sample_time"), -1, "controller.sample_time",
      ("controller", "sample_time")),
     (("controller", "step_size"), 0, "controller.step_size", ("controller", "step_size")),
-    (("controller", "algorithm"), "newton", "controller.algorithm",
+    (("controller", "algorithm"), "gradient", "controller.algorithm",
      ("controller", "algorithm")),
     (("controller", "max_iterations"), 0, "controller.max_iterations",
      ("controller", "max_iterations")),
@@ -169,6 +169,9 @@ def test_integer_ranges_agree_with_the_loader(validator, key):
     for value, ok in ((key.lo, True), (key.hi, True), (key.lo - 1, False), (key.hi + 1, False)):
         data = yaml.safe_load(BASE.read_text())
         data.setdefault(section, {})[name] = value
+        if key.path == "controller.intervals":
+            # a cross-key rule the schema cannot state: horizon / intervals >= sample_time
+            data["controller"]["horizon"] = key.hi * data["controller"]["sample_time"]
         assert (errors(validator, data) == []) is ok, (key.path, value)
         text = yaml.safe_dump(data, sort_keys=False)
         if ok:
