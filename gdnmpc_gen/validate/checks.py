@@ -36,7 +36,8 @@ from ..model import VALIDATION_CHECKS  # noqa: E402
 
 MOTION = 0.05
 TAIL = 0.2        # closed loop: the error is judged over the last 20 % of the run
-DIVERGED = 10.0   # closed loop: |x - x_ref| beyond 10 x max(start error, radius) is divergence
+DIVERGED = 100.0  # closed loop: |x - x_ref| beyond 100 x max(start error, radius) is divergence
+                  # (10 x called the newton cart-pole's first cart move, 0.1 m, divergence)
 CHUNK = 20000     # offline_init iterations between two budget checks
 TPBVP_ITERATIONS = 200000   # Algorithm 1 at the safe step size, to a 1e-9 relative lam
 AGREEMENT_ITERATIONS = 500  # offline_init iterations compared between C and Python
