@@ -8,7 +8,9 @@ interpreter does.
 
 from __future__ import annotations
 
-from .. import ir
+import inspect
+
+from .. import interp, ir
 from ..errors import EmitError
 from . import SeriesStatements, Target, called_series, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
 from .c import theta0
@@ -301,69 +303,14 @@ class PyProc(ProcPrinter):
         return [f"return {', '.join([str(op.code)] + self.outs)}"]
 
 
-PROJECT_BOX = '''def _project_box(W, c, lo, hi):
-    """argmin over lo <= v <= hi of (v - c)^T W (v - c): the primal active-set method of
-    the IR's ProjectBox (exact; feasible throughout; at most 4 n + 4 iterations)."""
-    n = c.size
-    W = np.asarray(W, dtype=np.float64).reshape(n, n)
-    u = np.zeros(n)
-    s = [0] * n
-    for i in range(n):
-        if c[i] <= lo[i]:
-            u[i], s[i] = lo[i], -1
-        elif c[i] >= hi[i]:
-            u[i], s[i] = hi[i], 1
-        else:
-            u[i] = c[i]
-    for _ in range(4 * n + 4):
-        A, rhs = np.zeros((n, n)), np.zeros(n)
-        for i in range(n):
-            if s[i] == 0:
-                acc = 0.0
-                for j in range(n):
-                    acc += W[i, j] * (u[j] - c[j])
-                rhs[i] = -acc
-                for j in range(n):
-                    if s[j] == 0:
-                        A[i, j] = W[i, j]
-            else:
-                A[i, i] = 1.0
-        p, st = _solve(A, rhs)
-        if st:
-            break
-        alpha, bl, side = 1.0, -1, 0
-        for i in range(n):
-            if s[i] == 0:
-                if p[i] < 0.0 and u[i] + p[i] < lo[i]:
-                    a = (lo[i] - u[i]) / p[i]
-                    if a < alpha:
-                        alpha, bl, side = a, i, -1
-                elif p[i] > 0.0 and u[i] + p[i] > hi[i]:
-                    a = (hi[i] - u[i]) / p[i]
-                    if a < alpha:
-                        alpha, bl, side = a, i, 1
-        for i in range(n):
-            if s[i] == 0:
-                u[i] = u[i] + alpha * p[i]
-        if bl >= 0:
-            u[bl] = lo[bl] if side < 0 else hi[bl]
-            s[bl] = side
-            continue
-        worst, wi = 0.0, -1
-        for i in range(n):
-            if s[i] != 0:
-                acc = 0.0
-                for j in range(n):
-                    acc += W[i, j] * (u[j] - c[j])
-                viol = -acc if s[i] < 0 else acc
-                if viol > worst:
-                    worst, wi = viol, i
-        if wi < 0:
-            break
-        s[wi] = 0
-    return np.minimum(np.maximum(u, lo), hi)
+def _helper_source(fn, name: str) -> str:
+    """A helper of the generated module as the interpreter's own source (renamed): the box
+    projection is written once, in interp.py, the reference the printers are tested on."""
+    src = inspect.getsource(fn)
+    return src.replace(f"def {fn.__name__}(", f"def {name}(", 1)
 
-'''
+
+PROJECT_BOX = _helper_source(interp.project_box, "_project_box")
 
 
 def context(program: ir.Program) -> dict:
