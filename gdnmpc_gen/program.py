@@ -109,18 +109,9 @@ def scalar_kernels(p: pmp_mod.PMP, coefs: Coefficients | None = None) -> tuple[i
     xf = tuple(sp.Symbol(f"xf{i}") for i in range(n))
     xr = tuple(sp.Symbol(f"xr{i}") for i in range(n))
     b = Builder(_leaves(("x_o", p.x), ("x_f", xf), ("x_ref", xr)), coefficients=coefs)
-    e = [sp.Symbol(f"e{i}") for i in range(n)]
-    for i in range(n):
-        b.define(e[i], xf[i] - xr[i])
-    v = [sp.Symbol(f"v{i}") for i in range(n)]
-    for i in range(n):
-        b.define(v[i], sum((p.Q_f[i, j] * e[j] for j in range(n)), sp.Integer(0)))
-    w = [sp.Symbol(f"w{l}") for l in range(m)]
-    for l in range(m):
-        b.define(w[l], sum((p.G[i, l] * v[i] for i in range(n)), sp.Integer(0)))
     z = [sp.Symbol(f"z{l}") for l in range(m)]
-    for j in range(m):
-        b.define(z[j], sum((p.R_inv[j, l] * w[l] for l in range(m)), sp.Integer(0)))
+    for j, zj in enumerate(_input_descent(p, b, xf, xr)):
+        b.define(z[j], zj)
     d = [b.operand(sum((p.G[i, j] * z[j] for j in range(m)), sp.Integer(0))) for i in range(n)]
     descent = _kernel("descent", "d = M(x_o) Q_f (x_f - x_ref); Algorithms 1-3 step lam <- lam + mu d.",
                       [(ir.Tensor("x_o", (n,)), p.x), (ir.Tensor("x_f", (n,)), xf),
@@ -149,7 +140,8 @@ NO_BOUND = 3.4028234663852886e38
 
 def _input_descent(p: pmp_mod.PMP, b: Builder, xf, xr) -> list:
     """z = R^-1 G~^T(x_o) Q_f (x_f - x_ref), staged right to left: the descent step in
-    input coordinates (d = G~(x_o) z)."""
+    input coordinates (d = G~(x_o) z). The kernels `descent` and `input_descent` (the
+    anti-windup rule's) both build on it."""
     n, m = len(p.x), len(p.u)
     e = [sp.Symbol(f"e{i}") for i in range(n)]
     for i in range(n):
