@@ -243,6 +243,45 @@ class TPBVPSolution:
     segments: int
 
 
+def multiple_shooting(x_o, lam_base, V, K: int, segment, terminal):
+    """The residual of a K-segment multiple-shooting TPBVP and its Jacobian, as a function
+    F(w, with_jac) -> (r, J or None) of the unknowns w = [alpha, z_1, ..., z_{K-1}]:
+    lam_o = lam_base + V alpha, z_k = (x_k, lam_k) the node at t = k h. `segment(z,
+    with_jac)` flows one segment -> (z_f, dz_f/dz or None); `terminal(z_T)` -> (r, dr/dz_T)
+    the boundary condition at the end. Continuity rows z_f(k) - z_{k+1} between nodes.
+    Shared by the Algorithm-1 TPBVP (Shooter) and newton's tracking TPBVP (TrackingShooter)."""
+    x_o = np.asarray(x_o, dtype=float)
+    n, r0 = x_o.size, V.shape[1]
+
+    def F(w, with_jac):
+        zs = [np.concatenate([x_o, lam_base + V @ w[:r0]])]
+        zs += [w[r0 + 2 * n * (k - 1): r0 + 2 * n * k] for k in range(1, K)]
+        res, rows = [], []
+        for k, z in enumerate(zs):
+            zf, Jz = segment(z, with_jac)
+            last = k == K - 1
+            if last:
+                r, dr = terminal(zf)
+            else:
+                r = zf - zs[k + 1]
+            res.append(r)
+            if with_jac:
+                blk = np.zeros((r.size, w.size))
+                Jk = dr @ Jz if last else Jz
+                if k == 0:
+                    blk[:, :r0] = Jk[:, n:] @ V
+                else:
+                    c0 = r0 + 2 * n * (k - 1)
+                    blk[:, c0:c0 + 2 * n] = Jk
+                if not last:
+                    c1 = r0 + 2 * n * k
+                    blk[:, c1:c1 + 2 * n] -= np.eye(2 * n)
+                rows.append(blk)
+        return np.concatenate(res), (np.vstack(rows) if with_jac else None)
+
+    return F
+
+
 class Shooter:
     """The PMP flow of a System with cvodes, the shooting map phi and the TPBVP solver.
 
@@ -318,40 +357,15 @@ class Shooter:
         h = T / K
         bound = tol * max(1.0, float(np.max(np.abs(x_f))))
 
-        # unknowns w = [alpha, z_1, ..., z_{K-1}], z_k = (x_k, lam_k) at t = k h
-        def unpack(w):
-            zs = [np.concatenate([x_o, lam0 + V @ w[:r0]])]
-            for k in range(1, K):
-                zs.append(w[r0 + 2 * n * (k - 1): r0 + 2 * n * k])
-            return zs
+        def segment(z, with_jac):
+            if with_jac:
+                return self._segment(z, h)
+            with quiet_stderr():
+                return np.array(self._flow(z, h)).reshape(-1), None
 
-        def residual(w, with_jac):
-            zs = unpack(w)
-            res, rows = [], []
-            nw = w.size
-            for k, z in enumerate(zs):
-                if with_jac:
-                    zf, Jz = self._segment(z, h)
-                else:
-                    with quiet_stderr():
-                        zf, Jz = np.array(self._flow(z, h)).reshape(-1), None
-                last = k == K - 1
-                r = zf[:n] - x_f if last else zf - zs[k + 1]
-                res.append(r)
-                if with_jac:
-                    blk = np.zeros((r.size, nw))
-                    Jk = Jz[:n] if last else Jz
-                    if k == 0:
-                        blk[:, :r0] = Jk[:, n:] @ V
-                    else:
-                        c0 = r0 + 2 * n * (k - 1)
-                        blk[:, c0:c0 + 2 * n] = Jk
-                    if not last:
-                        c1 = r0 + 2 * n * k
-                        blk[:, c1:c1 + 2 * n] -= np.eye(2 * n)
-                    rows.append(blk)
-            r = np.concatenate(res)
-            return r, (np.vstack(rows) if with_jac else None)
+        terminal_jac = np.hstack([np.eye(n), np.zeros((n, n))])
+        residual = multiple_shooting(x_o, lam0, V, K, segment,
+                                     lambda zf: (zf[:n] - x_f, terminal_jac))
 
         # initial nodes from a forward roll-out of the guess, so that they lie on any
         # invariant manifold of the flow (an interpolated x off the unit sphere makes
@@ -491,30 +505,8 @@ class TrackingShooter:
             w.append(z)
         w = np.concatenate(w)
 
-        def F(w, jac):
-            zs = [np.concatenate([x0, w[:n]])] + [w[n + 2 * n * (k - 1): n + 2 * n * k] for k in range(1, K)]
-            res, rows = [], []
-            for k, zk in enumerate(zs):
-                zf, Jz = self.flow(zk[:n], zk[n:], h, jac)
-                last = k == K - 1
-                if last:
-                    r, dr = self.residual(zf)
-                else:
-                    r = zf - zs[k + 1]
-                res.append(r)
-                if jac:
-                    blk = np.zeros((r.size, w.size))
-                    Jk = dr @ Jz if last else Jz
-                    if k == 0:
-                        blk[:, :n] = Jk[:, n:]
-                    else:
-                        c0 = n + 2 * n * (k - 1)
-                        blk[:, c0:c0 + 2 * n] = Jk
-                    if not last:
-                        c1 = n + 2 * n * k
-                        blk[:, c1:c1 + 2 * n] -= np.eye(2 * n)
-                    rows.append(blk)
-            return np.concatenate(res), (np.vstack(rows) if jac else None)
+        F = multiple_shooting(x0, np.zeros(n), np.eye(n), K,
+                              lambda z, jac: self.flow(z[:n], z[n:], h, jac), self.residual)
 
         def norm(r):
             return float(np.max(np.abs(r))) if np.all(np.isfinite(r)) else math.inf
