@@ -115,9 +115,9 @@ class _Return(Exception):
 
 def _solve(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, int]:
     """Gaussian elimination with partial pivoting, in the order the printers use."""
-    n = b.size
+    n = int(round(A.size ** 0.5))
     A = A.reshape(n, n).astype(float).copy()
-    x = b.astype(float).copy()
+    x = b.astype(float).reshape(n, -1).copy()  # r right-hand sides
     for j in range(n):
         p = j + int(np.argmax(np.abs(A[j:, j])))
         if A[p, j] == 0.0 or not np.isfinite(A[p, j]):
@@ -131,11 +131,22 @@ def _solve(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, int]:
                 A[i, l] -= f * A[j, l]
             x[i] -= f * x[j]
     for j in range(n - 1, -1, -1):
-        acc = x[j]
+        acc = x[j].copy()
         for l in range(j + 1, n):
             acc -= A[j, l] * x[l]
         x[j] = acc / A[j, j]
-    return x, 0 if np.all(np.isfinite(x)) else 1
+    return x.reshape(-1), 0 if np.all(np.isfinite(x)) else 1
+
+
+def matmul(a: np.ndarray, b: np.ndarray, rows: int, cols: int, trans_a: bool, trans_b: bool) -> np.ndarray:
+    """op(a) op(b) of ir.MatMul, summed left to right over the inner index (as the C loop)."""
+    inner = a.size // rows
+    A = a.reshape(inner, rows).T if trans_a else a.reshape(rows, inner)
+    B = b.reshape(cols, inner).T if trans_b else b.reshape(inner, cols)
+    out = np.zeros((rows, cols))
+    for l in range(inner):
+        out += np.outer(A[:, l], B[l, :])
+    return out.reshape(-1)
 
 
 def _spd(A: np.ndarray) -> int:
@@ -322,7 +333,7 @@ def run_procedure(program: ir.Program, proc: ir.Procedure | str, state: dict | N
                 coef = get(op.coef).reshape(shape2(op.coef))
                 put(op.dst, evaluate_series(coef, scal(op.t), op.mean))
             elif isinstance(op, ir.Dot):
-                put(op.dst, float(np.dot(get(op.a), get(op.b))))
+                put(op.dst, (float(get(op.dst)) if op.add else 0.0) + float(np.dot(get(op.a), get(op.b))))
             elif isinstance(op, ir.Assign):
                 v = scal(op.value) if op.factor is None else scal(op.value) * scal(op.factor)
                 put(op.dst, v if shapes[op.dst].dtype == "real" else int(v))
@@ -340,6 +351,25 @@ def run_procedure(program: ir.Program, proc: ir.Procedure | str, state: dict | N
                 x, st = _solve(get(op.A), get(op.b))
                 put(op.x, x)
                 put(op.status, st)
+            elif isinstance(op, ir.MatMul):
+                rows = op.rows
+                prod = op.sign * matmul(get(op.a), get(op.b), rows, program.size(shapes[op.dst]) // rows,
+                                        op.trans_a, op.trans_b)
+                put(op.dst, prod if op.add is None else get(op.add) + prod)
+            elif isinstance(op, ir.Transpose):
+                src = get(op.src)
+                put(op.dst, src.reshape(op.rows, -1).T.reshape(-1).copy())
+            elif isinstance(op, ir.GetRow):
+                blk = get(op.src)
+                rows, cols = shape2(op.src)
+                i = rows - 1 - int(get(op.index)) if op.reverse else int(get(op.index))
+                put(op.dst, blk.reshape(rows, cols)[i].copy())
+            elif isinstance(op, ir.PutRow):
+                rows, cols = shape2(op.dst)
+                i = rows - 1 - int(get(op.index)) if op.reverse else int(get(op.index))
+                new = np.array(get(op.dst), dtype=float).reshape(rows, cols).copy()
+                new[i] = get(op.src)
+                put(op.dst, new.reshape(-1))
             elif isinstance(op, ir.If):
                 block(op.then if cond(op.cond) else op.orelse)
             elif isinstance(op, ir.Loop):

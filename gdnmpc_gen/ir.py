@@ -320,10 +320,11 @@ class Horner:
 
 @dataclass(frozen=True)
 class Dot:
-    """Scalar dst = a . b."""
+    """Scalar dst = a . b; with ``add``, dst = dst + a . b (a sum of squares over blocks)."""
     dst: str
     a: str
     b: str
+    add: bool = False
 
 
 @dataclass(frozen=True)
@@ -395,11 +396,57 @@ class BoxCheck:
 class Solve:
     """x = A^-1 b for a small dense (n, n) A (Gaussian elimination, partial pivoting, on
     copies: A and b are unchanged); ``status`` (int local) is set to 0, or 1 when a pivot
-    is zero or the result non-finite."""
+    is zero or the result non-finite. b (and x) may be an (n, r) row-major block: r
+    right-hand sides on one factorisation (the multiple-shooting sweep's W^-1 [Y y])."""
     x: str
     A: str
     b: str
     status: str
+
+
+@dataclass(frozen=True)
+class MatMul:
+    """dst = [add] + sign op(a) op(b), row-major: op(a) is (rows, inner), a^T when trans_a
+    (a stored (inner, rows)); op(b) is (inner, cols), b^T when trans_b; inner = size(a) /
+    rows, cols = size(dst) / rows (a vector is one column). dst must not be a or b; add,
+    of dst's size, may be dst. The small dense blocks of the multiple-shooting sweep."""
+    dst: str
+    a: str
+    b: str
+    rows: int
+    trans_a: bool = False
+    trans_b: bool = False
+    add: str | None = None
+    sign: float = 1.0
+
+
+@dataclass(frozen=True)
+class Transpose:
+    """dst (cols, rows) = src^T for a row-major src (rows, cols); dst must not be src."""
+    dst: str
+    src: str
+    rows: int
+
+
+@dataclass(frozen=True)
+class GetRow:
+    """dst = row `index` of src, a (rows, size of dst) block; with ``reverse`` the row
+    rows - 1 - index (a backward sweep over nodes with a forward loop counter). index is
+    an integer scalar (a loop counter)."""
+    dst: str
+    src: str
+    index: str
+    reverse: bool = False
+
+
+@dataclass(frozen=True)
+class PutRow:
+    """Row `index` (``reverse``: rows - 1 - index) of dst, a (rows, size of src) block, =
+    src; the rest of dst unchanged."""
+    dst: str
+    src: str
+    index: str
+    reverse: bool = False
 
 
 @dataclass(frozen=True)
@@ -429,6 +476,7 @@ class Return:
 
 
 Op = Union[Call, Axpy, Copy, Fill, Horner, Dot, Assign, Choose, Clamp, ProjectBox, Freeze, BoxCheck, Solve, SPD,
+           MatMul, Transpose, GetRow, PutRow,
            If, Loop, Break, Return]
 
 
@@ -762,9 +810,38 @@ def verify_procedure(program: "Program", proc: Procedure) -> None:
             elif isinstance(op, Solve):
                 written(op.x)
                 written(op.status)
-                n = size(op.x)
-                if size(op.b) != n or size(op.A) != n * n or var(op.status).dtype != "int":
+                n = int(round(size(op.A) ** 0.5))
+                if n * n != size(op.A) or size(op.b) != size(op.x) or size(op.x) % n \
+                        or var(op.status).dtype != "int":
                     raise ValueError(f"{where}: Solve shapes")
+                if op.x in (op.A, op.b):
+                    raise ValueError(f"{where}: Solve x must not be A or b")
+            elif isinstance(op, MatMul):
+                written(op.dst)
+                rows = op.rows
+                if rows < 1 or size(op.a) % rows or size(op.dst) % rows:
+                    raise ValueError(f"{where}: MatMul {op.dst}: {rows} rows do not divide a or dst")
+                inner, cols = size(op.a) // rows, size(op.dst) // rows
+                if size(op.b) != inner * cols:
+                    raise ValueError(f"{where}: MatMul {op.dst}: b has {size(op.b)} elements, "
+                                     f"{inner} x {cols} needed")
+                if op.dst in (op.a, op.b):
+                    raise ValueError(f"{where}: MatMul dst must not be a or b")
+                if op.add is not None and size(op.add) != size(op.dst):
+                    raise ValueError(f"{where}: MatMul add size mismatch")
+            elif isinstance(op, Transpose):
+                written(op.dst)
+                if op.rows < 1 or size(op.src) % op.rows or size(op.src) != size(op.dst) or op.dst == op.src:
+                    raise ValueError(f"{where}: Transpose shapes")
+            elif isinstance(op, (GetRow, PutRow)):
+                block2 = op.src if isinstance(op, GetRow) else op.dst
+                row = op.dst if isinstance(op, GetRow) else op.src
+                written(op.dst)
+                shape = var(block2).shape
+                if len(shape) != 2 or program.dim(shape[1]) != size(row):
+                    raise ValueError(f"{where}: {type(op).__name__}: {block2} is not (rows, size of {row})")
+                if var(op.index).shape != () or var(op.index).dtype == "real":
+                    raise ValueError(f"{where}: {type(op).__name__} index {op.index} must be an integer scalar")
             elif isinstance(op, If):
                 cond(op.cond)
                 block(op.then, in_loop)

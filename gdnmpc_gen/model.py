@@ -73,9 +73,14 @@ CONTROLLER_SETTINGS = (
     SettingSpec("intervals", "int", 0, "sub-intervals of the horizon (0: automatic)", lo=0, hi=1000),
     SettingSpec("terminal", "choice", "weight", "weight: lam(T) = Q_f (x(T) - r) | hard: x(T) = r",
                 choices=("weight", "hard")),
+    SettingSpec("shooting", "choice", "auto", "single: Newton on lam0 | multiple: nodes (x_k, lam_k) with "
+                "a Riccati-type sweep | auto: multiple when the linearised growth exp(rho T) of the "
+                "tangent block exceeds exp(10) (docs/newton.md)", choices=("auto", "single", "multiple")),
+    SettingSpec("nodes", "int", 0, "multiple-shooting nodes, a divisor of intervals (0: automatic, "
+                "growth exp(rho h) <= 100 per node segment)", lo=0, hi=1000),
 )
 #: the settings only algorithm newton reads
-NEWTON_SETTINGS = ("horizon", "newton_iterations", "intervals", "terminal")
+NEWTON_SETTINGS = ("horizon", "newton_iterations", "intervals", "terminal", "shooting", "nodes")
 
 
 class ControllerSettings:

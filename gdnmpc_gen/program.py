@@ -281,6 +281,13 @@ INTERVAL_TOLERANCE = 1e-12
 #: Newton steps of the first sample (a cold start), and the line search's halvings
 FIRST_ITERATIONS = 30
 LINE_SEARCH_STEPS = 30
+#: shooting "auto" picks multiple shooting when rho T, the log of the linearised growth of
+#: the tangent block over the horizon, exceeds this (docs/newton.md: every single-shooting
+#: target has rho T <= 2.4; the hexacopter at T = 1 s, rho T = 36, stalls)
+MULTIPLE_SHOOTING_RATE = 10.0
+#: multiple shooting: the fewest nodes such that the linearised growth exp(rho h_node) per
+#: node segment stays below this (each segment a whole number of sub-intervals)
+NODE_GROWTH = 100.0
 
 
 def hamiltonian_rate(tr: pmp_mod.Tracking, F, G, x_bar, u_ref) -> float:
@@ -308,7 +315,19 @@ def newton_intervals(rate: float, horizon: float, sample_time: float, order: int
     return max(1, min(k, int(math.floor(horizon / sample_time * (1 + 1e-12)))))
 
 
-def newton_kernels(model: Model, tr: pmp_mod.Tracking) -> tuple[ir.Kernel, ...]:
+def newton_nodes(rate: float, horizon: float, intervals: int) -> int:
+    """Multiple-shooting nodes: the smallest divisor N of the sub-intervals K with
+    rate T / N <= ln(NODE_GROWTH), so that every node segment is K / N whole sub-intervals
+    and its tangent block grows at most ~NODE_GROWTH (K if none)."""
+    import math
+    need = rate * horizon / math.log(NODE_GROWTH)
+    for n in range(1, intervals + 1):
+        if intervals % n == 0 and n >= need - 1e-9:
+            return n
+    return intervals
+
+
+def newton_kernels(model: Model, tr: pmp_mod.Tracking, multiple: bool = False) -> tuple[ir.Kernel, ...]:
     """Straight-line kernels of the Newton step: the start of the tangent block, the
     terminal residual and its Jacobian, the damped normal equations, the input offset."""
     n, m = len(tr.x), len(tr.u)
@@ -371,7 +390,13 @@ def newton_kernels(model: Model, tr: pmp_mod.Tracking) -> tuple[ir.Kernel, ...]:
                      "g = -J^T res (row-major A).",
                      [(NN("jac", (n * n,)), J), (NN("res", (n,)), rr)], b,
                      [(NN("A", (n * n,)), A), (NN("g", (n,)), g)])
-    return (start, uref, residual, jacobian, normal)
+    out = (start, uref, residual, jacobian, normal)
+    if multiple and not hard:
+        b = Builder({})
+        out += (_kernel("newton_qf", "Q_f, row-major (NX, NX): the multiple-shooting sweep's terminal relation "
+                        "dlam(T) = Q_f dx(T) - res.", [], b,
+                        [(NN("qf", (n * n,)), [ir.Const(float(Qf[i, j])) for i in range(n) for j in range(n)])]),)
+    return out
 
 
 def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP) -> tuple[tuple, tuple]:
@@ -383,12 +408,25 @@ def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP) -> tuple[tuple, tuple]:
     prim = newton_series_kernel(tr, model.series_order)
     tang = ir.tangent(prim, "newton_tangent", model.nx)
     horizon = float(c.horizon)
+    rate = hamiltonian_rate(tr, Ft, Gt, model.x_bar, model.u_ref or (0,) * model.nu)
     if c.intervals:
         k = int(c.intervals)
     else:
-        rate = hamiltonian_rate(tr, Ft, Gt, model.x_bar, model.u_ref or (0,) * model.nu)
         k = newton_intervals(rate, horizon, float(c.sample_time), model.series_order)
-    settings = tuple((key, k if key == "intervals" else v) for key, v in c.items())
+    shooting = c.shooting
+    if shooting == "auto":
+        shooting = "multiple" if rate * horizon > MULTIPLE_SHOOTING_RATE else "single"
+    nodes = 1
+    if shooting == "multiple":
+        nodes = int(c.nodes) or newton_nodes(rate, horizon, k)
+        if k % nodes:
+            raise SpecError(f"controller.nodes = {nodes} must divide the {k} sub-intervals (controller."
+                            f"intervals{'' if c.intervals else ', automatic here'})",
+                            file=model.source, key="controller.nodes")
+    resolved = {"intervals": k, "shooting": shooting, "nodes": nodes}
+    settings = tuple((key, resolved.get(key, v)) for key, v in c.items())
     settings += (("sub_interval", horizon / k), ("first_iterations", FIRST_ITERATIONS),
                  ("line_search_steps", LINE_SEARCH_STEPS), ("newton_damping", NEWTON_DAMPING))
-    return (prim, tang) + newton_kernels(model, tr), settings
+    if shooting == "multiple":
+        settings += (("segment_intervals", k // nodes),)
+    return (prim, tang) + newton_kernels(model, tr, multiple=shooting == "multiple"), settings

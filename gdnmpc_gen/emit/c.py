@@ -333,12 +333,13 @@ class CProc(ProcPrinter):
         for name, v in self.aliases.items():
             lines.append(f"const {self.ctype(v.dtype)} *{name};")
         loops = [op for op in walk(proc.body) if isinstance(op, (ir.Axpy, ir.Horner, ir.Dot, ir.Clamp,
-                                                                   ir.Solve, ir.SPD, ir.ProjectBox, ir.Freeze, ir.BoxCheck))
+                                                                   ir.Solve, ir.SPD, ir.ProjectBox, ir.Freeze, ir.BoxCheck,
+                                                                   ir.MatMul, ir.Transpose, ir.GetRow, ir.PutRow))
                  or isinstance(op, ir.Fill) and not op.values]
         idx = ["i"] if loops else []
         if any(isinstance(op, ir.Horner) for op in loops):
             idx.append("k")
-        if any(isinstance(op, (ir.Solve, ir.SPD, ir.ProjectBox)) for op in loops):
+        if any(isinstance(op, (ir.Solve, ir.SPD, ir.ProjectBox, ir.MatMul, ir.Transpose)) for op in loops):
             idx += ["j", "l"]
         if any(isinstance(op, (ir.Solve, ir.ProjectBox)) for op in loops):
             idx += ["piv"]
@@ -430,7 +431,7 @@ class CProc(ProcPrinter):
 
     def op_Dot(self, op, depth):
         d = self.ref(op.dst)
-        return [f"{d} = {self.P}_R(0.0);",
+        return [*([] if op.add else [f"{d} = {self.P}_R(0.0);"]),
                 *self._for(self.n(op.a), [f"{d} += {self.ref(op.a)}[i] * {self.ref(op.b)}[i];"])]
 
     def op_Assign(self, op, depth):
@@ -450,8 +451,104 @@ class CProc(ProcPrinter):
 
     def op_Solve(self, op, depth):
         """Gaussian elimination with partial pivoting on copies (as interp._solve)."""
+        n = int(round(self.size(op.A) ** 0.5))
+        r = self.size(op.x) // n
+        if r > 1:
+            return ["{", *("    " + line for line in self._solve_block_lines(
+                n, r, self.ref(op.x), self.ref(op.A), self.ref(op.b), self.ref(op.status))), "}"]
         return ["{", *("    " + line for line in self._solve_lines(
-            self.size(op.x), self.ref(op.x), self.ref(op.A), self.ref(op.b), self.ref(op.status))), "}"]
+            n, self.ref(op.x), self.ref(op.A), self.ref(op.b), self.ref(op.status))), "}"]
+
+    def _solve_block_lines(self, n, r, x, A, b, st) -> list[str]:
+        """x (n, r) = A^-1 b (n, r) as _solve_lines, every row operation on all r columns;
+        the back substitution runs column by column (piv is its column index)."""
+        R = self.real
+        zero = f"{self.P}_R(0.0)"
+        return [
+            f"{R} w[{n} * {n}], f, acc;",
+            f"for (i = 0; i < {n} * {n}; ++i) {{", f"    w[i] = {A}[i];", "}",
+            f"for (i = 0; i < {n} * {r}; ++i) {{", f"    {x}[i] = {b}[i];", "}",
+            f"{st} = 0;",
+            f"for (j = 0; j < {n} && {st} == 0; ++j) {{",
+            "    piv = j;",
+            f"    for (i = j + 1; i < {n}; ++i) {{",
+            f"        if ((w[i * {n} + j] < {zero} ? -w[i * {n} + j] : w[i * {n} + j]) >"
+            f" (w[piv * {n} + j] < {zero} ? -w[piv * {n} + j] : w[piv * {n} + j])) {{",
+            "            piv = i;", "        }", "    }",
+            f"    if (!(w[piv * {n} + j] < {zero} || w[piv * {n} + j] > {zero})"
+            f" || !isfinite(w[piv * {n} + j])) {{",
+            f"        {st} = 1;", "        break;", "    }",
+            "    if (piv != j) {",
+            f"        for (l = 0; l < {n}; ++l) {{",
+            f"            f = w[j * {n} + l];", f"            w[j * {n} + l] = w[piv * {n} + l];",
+            f"            w[piv * {n} + l] = f;", "        }",
+            f"        for (l = 0; l < {r}; ++l) {{",
+            f"            f = {x}[j * {r} + l];", f"            {x}[j * {r} + l] = {x}[piv * {r} + l];",
+            f"            {x}[piv * {r} + l] = f;", "        }",
+            "    }",
+            f"    for (i = j + 1; i < {n}; ++i) {{",
+            f"        f = w[i * {n} + j] / w[j * {n} + j];",
+            f"        for (l = j; l < {n}; ++l) {{",
+            f"            w[i * {n} + l] -= f * w[j * {n} + l];", "        }",
+            f"        for (l = 0; l < {r}; ++l) {{",
+            f"            {x}[i * {r} + l] -= f * {x}[j * {r} + l];", "        }",
+            "    }",
+            "}",
+            f"for (j = {n} - 1; j >= 0 && {st} == 0; --j) {{",
+            f"    for (piv = 0; piv < {r}; ++piv) {{",
+            f"        acc = {x}[j * {r} + piv];",
+            f"        for (l = j + 1; l < {n}; ++l) {{", f"            acc -= w[j * {n} + l] * {x}[l * {r} + piv];",
+            "        }",
+            f"        {x}[j * {r} + piv] = acc / w[j * {n} + j];",
+            "    }",
+            "}",
+            f"if ({st} == 0 && !{self.pr.p}_all_finite({x}, {n} * {r})) {{", f"    {st} = 1;", "}",
+        ]
+
+    def op_MatMul(self, op, depth):
+        """Inner products summed left to right (as interp.matmul)."""
+        rows = op.rows
+        inner, cols = self.size(op.a) // rows, self.size(op.dst) // rows
+        a = f"{self.ref(op.a)}[l * {rows} + i]" if op.trans_a else f"{self.ref(op.a)}[i * {inner} + l]"
+        b = f"{self.ref(op.b)}[j * {inner} + l]" if op.trans_b else f"{self.ref(op.b)}[l * {cols} + j]"
+        out = f"{self.ref(op.dst)}[i * {cols} + j]"
+        if op.add is None:
+            value = "acc" if op.sign == 1.0 else f"{self.scalar(ir.Const(op.sign))} * acc"
+        else:
+            add = f"{self.ref(op.add)}[i * {cols} + j]"
+            value = (f"{add} + acc" if op.sign == 1.0 else f"{add} - acc" if op.sign == -1.0
+                     else f"{add} + {self.scalar(ir.Const(op.sign))} * acc")
+        return [f"for (i = 0; i < {rows}; ++i) {{",
+                f"    for (j = 0; j < {cols}; ++j) {{",
+                f"        {self.real} acc = {self.P}_R(0.0);",
+                f"        for (l = 0; l < {inner}; ++l) {{",
+                f"            acc += {a} * {b};",
+                "        }",
+                f"        {out} = {value};",
+                "    }",
+                "}"]
+
+    def op_Transpose(self, op, depth):
+        rows = op.rows
+        cols = self.size(op.src) // rows
+        return [f"for (i = 0; i < {rows}; ++i) {{",
+                f"    for (j = 0; j < {cols}; ++j) {{",
+                f"        {self.ref(op.dst)}[j * {rows} + i] = {self.ref(op.src)}[i * {cols} + j];",
+                "    }",
+                "}"]
+
+    def _row(self, block: str, op) -> tuple[str, str]:
+        rows, cols = (self.dim(d) for d in self.var(block).shape)
+        idx = self.ref(op.index)
+        return (f"({rows} - 1 - {idx})" if op.reverse else idx), cols
+
+    def op_GetRow(self, op, depth):
+        row, cols = self._row(op.src, op)
+        return self._for(cols, [f"{self.ref(op.dst)}[i] = {self.ref(op.src)}[{row} * {cols} + i];"])
+
+    def op_PutRow(self, op, depth):
+        row, cols = self._row(op.dst, op)
+        return self._for(cols, [f"{self.ref(op.dst)}[{row} * {cols} + i] = {self.ref(op.src)}[i];"])
 
     def _solve_lines(self, n, x, A, b, st) -> list[str]:
         """x = A^-1 b by Gaussian elimination with partial pivoting on a copy w of A; st = 0,

@@ -72,7 +72,7 @@ def used_names(proc: ir.Procedure) -> set[str]:
     names: set[str] = set()
     for op in walk(proc.body):
         for f in ("dst", "a", "b", "src", "coef", "t", "alpha", "value", "factor", "lo", "hi",
-                  "x", "A", "status", "counter", "count", "weight", "change"):
+                  "x", "A", "status", "counter", "count", "weight", "change", "add", "index"):
             v = getattr(op, f, None)
             if isinstance(v, str):
                 names.add(v)

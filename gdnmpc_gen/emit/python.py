@@ -254,6 +254,8 @@ class PyProc(ProcPrinter):
         return [f"{op.dst} = _horner({coef}, {self.scalar(op.t)})"]
 
     def op_Dot(self, op, depth):
+        if op.add:
+            return [f"{op.dst} = {op.dst} + float(np.dot({op.a}, {op.b}))"]
         return [f"{op.dst} = float(np.dot({op.a}, {op.b}))"]
 
     def op_Assign(self, op, depth):
@@ -281,6 +283,34 @@ class PyProc(ProcPrinter):
 
     def op_Solve(self, op, depth):
         return [f"{op.x}, {op.status} = _solve({op.A}, {op.b})"]
+
+    def op_MatMul(self, op, depth):
+        rows = op.rows
+        inner, cols = self.size(op.a) // rows, self.size(op.dst) // rows
+        a = f"{op.a}.reshape({inner}, {rows}).T" if op.trans_a else f"{op.a}.reshape({rows}, {inner})"
+        b = f"{op.b}.reshape({cols}, {inner}).T" if op.trans_b else f"{op.b}.reshape({inner}, {cols})"
+        prod = f"({a} @ {b}).reshape(-1)"
+        if op.sign != 1.0:
+            prod = f"{self.pr.lit(op.sign)} * {prod}"
+        return [f"{op.dst} = {prod}" if op.add is None else f"{op.dst} = {op.add} + {prod}"]
+
+    def op_Transpose(self, op, depth):
+        return [f"{op.dst} = {op.src}.reshape({op.rows}, -1).T.reshape(-1)"]
+
+    def _row(self, block: str, op) -> tuple[str, int]:
+        rows, cols = (self.program.dim(d) for d in self.var(block).shape)
+        return (f"({rows - 1} - {op.index})" if op.reverse else op.index), cols
+
+    def op_GetRow(self, op, depth):
+        row, cols = self._row(op.src, op)
+        return [f"{op.dst} = {op.src}.reshape(-1)[{row} * {cols}:({row} + 1) * {cols}]"]
+
+    def op_PutRow(self, op, depth):
+        """A new array of dst's (rows, cols) shape (arrays are only ever rebound)."""
+        row, cols = self._row(op.dst, op)
+        d = f"{op.dst}.reshape(-1)"
+        return [f"{op.dst} = np.concatenate(({d}[:{row} * {cols}], {op.src}, {d}[({row} + 1) * {cols}:]))"
+                f".reshape({self.shape(op.dst)})"]
 
     def op_If(self, op, depth):
         text = self.cond(op.cond)
