@@ -533,6 +533,7 @@ def ms_merit(X: str, L: str, r: str, uref: str, out: str, nodes: int) -> tuple:
     """out = sum over nodes of |d_k|^2 plus |res|^2 at the end (no tangents)."""
     return (
         Assign(out, Const(0.0)),
+        Fill("ex"), Fill("el"),  # set by node 0's pass before any use
         Loop("nd", Const(float(nodes)), (
             GetRow("zx", X, "nd"), GetRow("zl", L, "nd"),
             If(Not(Less("nd", Const(1.0))), (
@@ -627,6 +628,9 @@ def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
     return (
         Call("newton_start", ("zero", "eye")),
         Assign("r2", Const(0.0)),
+        # set by the first (last-node) pass before any use; zeroed so no compiler has to see it
+        Fill("Pm"), Fill("pv"), Fill("zx1"), Fill("zl1"),
+        Fill("RM"), Fill("rv"), Fill("FM"), Fill("fw"), Fill("dX"), Fill("dL"),  # written row by row
         Loop("nd", Const(float(nodes)), back),
         If(Not(Finite(("RM", "rv", "FM", "fw"))), (Return(-2),)),
         *first,
@@ -658,7 +662,7 @@ def ms_cold_nodes(program: ir.Program, x0: str, lam: str, r: str, uref: str) -> 
     that overflows."""
     nodes = program.setting("nodes")
     return (
-        Copy("xs", x0), Copy("ls", lam),
+        Copy("xs", x0), Copy("ls", lam), Fill("X"), Fill("L"),
         Loop("nd", Const(float(nodes)), (
             PutRow("X", "xs", "nd"), PutRow("L", "ls", "nd"),
             Loop("seg", Setting("segment_intervals"), segment(r, uref)))),
@@ -685,6 +689,7 @@ def ms_step(program: ir.Program) -> Procedure:
         GetRow("cur", "L", "nd"),
         Call("newton_series", ("x_meas", "cur", "x_ref", "c.u_ref", "a", "b", "coef")),
         Horner("u_new", "coef", Setting("sample_time"), mean=True),
+        Fill("TX"), Fill("TL"),
         Loop("nd", Const(float(nodes)), (
             GetRow("zx", "X", "nd"), GetRow("zl", "L", "nd"),
             Call("newton_series", ("zx", "zl", "x_ref", "c.u_ref", "a", "b", "cs")),
