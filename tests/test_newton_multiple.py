@@ -286,11 +286,12 @@ def test_failures_change_nothing_and_match_the_interpreter(tmp_path):
 
 
 def test_auto_shooting_picks_multiple_only_for_the_hexacopter():
-    """rho T = 36 for the hexacopter at 1 s (multiple, 10 nodes of 10 sub-intervals);
-    <= 2.4 for the pendulum, the cart-pole and the quaternion (single, unchanged)."""
-    _, P = build(HEXA, terminal="weight")
+    """rho T = 36 for the hexacopter at 1 s (multiple, 10 nodes of 2 of its 20 sub-intervals:
+    36 / ln(100) = 7.9 nodes at least, 10 the next divisor of 20); <= 2.4 for the pendulum,
+    the cart-pole and the quaternion (single, unchanged)."""
+    _, P = build(HEXA)
     assert P.setting("shooting") == "multiple"
-    assert (P.setting("nodes"), P.setting("segment_intervals")) == (10, 10)
+    assert (P.setting("nodes"), P.setting("segment_intervals")) == (10, 2)
     for path, keys in ((PEND, {}), (CARTPOLE, {}), (QUAD, {"horizon": 0.005})):
         _, P = build(path, **keys)
         assert P.setting("shooting") == "single"
@@ -302,10 +303,52 @@ def test_auto_shooting_picks_multiple_only_for_the_hexacopter():
 # AutoGenU's hexacopter: the climb
 
 
-def test_hexacopter_multiple_shooting_converges_where_single_shooting_stalls():
+def _c_only(P, tmp_path, monkeypatch, opt="-O0"):
+    """The C source and header alone (no self-test, so no golden vectors: the interpreter
+    needs minutes for the hexacopter's), built at `opt` (gcc -O2 takes minutes on its
+    1.4 MB source, -O0 seconds)."""
+    from gdnmpc_gen.algorithms import DESCRIPTIONS
+    from gdnmpc_gen.emit import c as c_emit
+    monkeypatch.setattr(c_emit, "golden", lambda program, samples=3: None)
+    env = emit.environment()
+    ctx = dict(c_emit.context(P), descriptions=DESCRIPTIONS["newton"])
+    files = {path.format(name=P.name): emit.render_template(env, tpl, ctx).encode()
+             for tpl, path in c_emit.TARGET.files[:2]}
+    out = tmp_path / P.name
+    compiler.write_atomic(files, out)
+    lib = cbuild.build_shared(out / "c", P.name, workdir=tmp_path / "lib", opt=opt)
+    return cbuild.CModule(lib, out / "c", P.name)
+
+
+def test_hexacopter_climbs_half_a_metre_to_hover_in_c(tmp_path, monkeypatch):
+    """AutoGenU's hexacopter, 4.5 m -> 5 m hover, T = 1 s, Ts = 10 ms, its weights, Q_f = Q,
+    multiple shooting (10 nodes), generated C on the exact plant (cvodes): no failed step,
+    max |x - r|_inf over all 12 states <= 1e-3 over the last 20 % of 3 s (measured 8.8e-4;
+    position alone 4.2e-4), every per-sample merit after one step below 1e-26."""
+    model, P = build(HEXA)
+    c = _c_only(P, tmp_path, monkeypatch)
+    plant = plant_integrator(System.from_model(model), P.sample_time)
+    ctl = c.controller()
+    assert c.controller_init(ctl) == 0
+    x, r = np.array([0, 0, 4.5] + [0] * 9, float), np.array([0, 0, 5.0] + [0] * 9, float)
+    errs, pos, res, failed = [], [], [], 0
+    for _ in range(300):
+        rc, u = c.controller_step(ctl, x, r)
+        failed += rc != 0
+        res.append(ctl.residual)
+        x = plant(x, u)
+        errs.append(np.abs(x - r).max())
+        pos.append(np.abs(x[:3] - r[:3]).max())
+    assert failed == 0
+    assert max(errs[240:]) <= 1e-3 and max(pos[240:]) <= 5e-4
+    assert max(res) < 1e-26
+
+
+def test_hexacopter_multiple_shooting_converges_in_one_step():
     """The climb TPBVP (4.5 m -> 5 m hover, T = 1 s, weight terminal Q_f = Q) from zeros:
-    multiple shooting reaches merit < 1e-27 in one structured step (interp)."""
-    model, P = build(HEXA, terminal="weight")
+    multiple shooting reaches merit < 1e-27 in one structured step (interp), where single
+    shooting stalled at |res|^2 2.4e-7 (docs/newton.md)."""
+    model, P = build(HEXA)
     x0 = np.array([0, 0, 4.5] + [0] * 9, float)
     r = np.array([0, 0, 5.0] + [0] * 9, float)
     code, out = interp.run_procedure(P, "newton_solve", x0=x0, x_ref=r, u_ref=u_ref_of(model),

@@ -853,6 +853,8 @@ def newton_conditioning(program: ir.Program, x0, r, lam0, u_ref) -> str:
     """Condition number of the Newton Jacobian at a solution (interp), rounded up to a power
     of ten, as text: how much rounding the self-test must allow in lam and u."""
     n = program.nx
+    if program.setting("shooting") == "multiple":
+        return _cond_text(np.linalg.cond(_stacked_jacobian(program, x0, r, lam0, u_ref)))
     xs, ls = np.array(x0, float), np.array(lam0, float)
     sx, sl = np.zeros(n * n), np.eye(n).reshape(-1)
     h = program.setting("sub_interval")
@@ -864,10 +866,49 @@ def newton_conditioning(program: ir.Program, x0, r, lam0, u_ref) -> str:
         sx, sl = interp.evaluate_series(tg["da"], h), interp.evaluate_series(tg["db"], h)
     jac = interp.run_kernel(program.kernel("newton_jacobian"), sx=sx, sl=sl)["jac"].reshape(n, n)
     with np.errstate(all="ignore"):
-        cond = float(np.linalg.cond(jac))
+        return _cond_text(np.linalg.cond(jac))
+
+
+def _cond_text(cond) -> str:
+    cond = float(cond)
     if not np.isfinite(cond) or cond > 1e300:
         cond = 1e300
     return f"1e{max(0, int(np.ceil(np.log10(max(cond, 1.0)))))}"
+
+
+def _stacked_jacobian(program: ir.Program, x0, r, lam0, u_ref) -> np.ndarray:
+    """Multiple shooting's stacked Newton matrix at the nodes of one forward integration
+    from (x0, lam0) (a converged solution's nodes): unknowns lam_0, z_1..z_{N-1}; rows the
+    continuity defects, then the terminal residual (its Jacobian from newton_jacobian)."""
+    n, N = program.nx, program.setting("nodes")
+    h, S = program.setting("sub_interval"), program.setting("segment_intervals")
+    size = n * (2 * N - 1)
+    J = np.zeros((size, size))
+    col = lambda k: slice(0, n) if k == 0 else slice(n + 2 * n * (k - 1), n + 2 * n * k)  # noqa: E731
+    xs, ls = np.array(x0, float), np.array(lam0, float)
+    half = n * n
+    for k in range(N):
+        sx = np.concatenate([np.eye(n).reshape(-1), np.zeros(half)])
+        sl = np.concatenate([np.zeros(half), np.eye(n).reshape(-1)])
+        for _ in range(S):
+            pr = interp.run_series(program.kernel("newton_series"), xs, ls, r, u_ref)
+            ends = [interp.run_series(program.kernel("newton_tangent"), a=pr["a"], b=pr["b"], dx0=sx[p],
+                                      dlam0=sl[p], r=r, uref=u_ref) for p in (slice(0, half), slice(half, None))]
+            sx = np.concatenate([interp.evaluate_series(e["da"], h) for e in ends])
+            sl = np.concatenate([interp.evaluate_series(e["db"], h) for e in ends])
+            xs, ls = interp.evaluate_series(pr["a"], h), interp.evaluate_series(pr["b"], h)
+        Phi = np.hstack([sx.reshape(2 * n, n), sl.reshape(2 * n, n)]).T
+        block = Phi[:, n:] if k == 0 else Phi
+        if k < N - 1:
+            J[2 * n * k:2 * n * (k + 1), col(k)] = block
+            J[2 * n * k:2 * n * (k + 1), col(k + 1)] = -np.eye(2 * n)
+        else:
+            E = np.hstack([interp.run_kernel(program.kernel("newton_jacobian"), sx=np.eye(n).reshape(-1),
+                                             sl=np.zeros(half))["jac"].reshape(n, n),
+                           interp.run_kernel(program.kernel("newton_jacobian"), sx=np.zeros(half),
+                                             sl=np.eye(n).reshape(-1))["jac"].reshape(n, n)])
+            J[size - n:, col(k)] = E @ block
+    return J
 
 
 def golden(program: ir.Program, samples: int = 3) -> dict:
@@ -964,6 +1005,13 @@ def _golden(program: ir.Program, samples: int, where: list) -> dict:
 STEP_FRAME_WORDS = 32
 
 
+def _var(proc: ir.Procedure, program: ir.Program, name: str) -> ir.Var:
+    for v in proc.locals + tuple(a.var for a in proc.args):
+        if v.name == name:
+            return v
+    return next(f.var for f in program.state if "c." + f.var.name == name)
+
+
 def step_stack(program: ir.Program) -> dict:
     """Terms of `<NAME>_STEP_STACK_BYTES` = reals * sizeof(real_t) + frames * words *
     sizeof(void *), a bound on the stack of `controller_step` and everything it calls.
@@ -985,6 +1033,11 @@ def step_stack(program: ir.Program) -> dict:
         return n
 
     reals = sum(size(v) for v in proc.locals if v.dtype == "real")
+    # the inline blocks' own arrays: a Solve's working copy w (n x n) with f, acc (their
+    # scopes are disjoint, but -O0 need not share slots: each counted)
+    for op in walk(proc.body):
+        if isinstance(op, ir.Solve):
+            reals += program.size(_var(proc, program, op.A)) + 2
     called = {op.kernel for op in walk(proc.body) if isinstance(op, ir.Call)}
     series = False
     for name in sorted(called):

@@ -33,15 +33,16 @@ def _run(cmd: list[str], cwd: Path) -> subprocess.CompletedProcess:
 
 
 def build_shared(c_dir, name: str, cc: str = "gcc", use_float: bool = False,
-                 workdir=None) -> ctypes.CDLL:
+                 workdir=None, opt: str = "-O2") -> ctypes.CDLL:
     """Compile DIR/c/<name>.c to a shared library in workdir (a fresh temp dir if None)
-    and load it. Any compiler output at all (a warning) is an EmitError."""
+    and load it. Any compiler output at all (a warning) is an EmitError. `opt` replaces
+    -O2 (the hexacopter's 1.4 MB source takes gcc -O2 minutes, -O0 seconds)."""
     c_dir = Path(c_dir)
     workdir = Path(workdir).resolve() if workdir is not None else Path(tempfile.mkdtemp(prefix="gdnmpc-c-"))
     workdir.mkdir(parents=True, exist_ok=True)
     tag = f"{name}_{Path(cc).name}_{'f' if use_float else 'd'}"
     out = workdir / f"lib{tag}.so"
-    cmd = [cc, *STRICT_FLAGS, "-fPIC", "-shared"]
+    cmd = [cc, *(opt if f == "-O2" else f for f in STRICT_FLAGS), "-fPIC", "-shared"]
     if use_float:
         cmd.append(f"-D{name.upper()}_USE_FLOAT")
     cmd += [str((c_dir / f"{name}.c").resolve()), "-o", str(out)]

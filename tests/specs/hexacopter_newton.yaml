@@ -44,7 +44,12 @@ controller:
   step_size: 5.0e-07
   algorithm: newton
   horizon: 1.0
-  terminal: hard
+  # weight (Q_f = Q): the hard terminal asks x(T) = r for the yaw too, which the yaw torque
+  # (k = 1.6e-9) cannot reach in 1 s (docs/newton.md, multiple shooting)
+  terminal: weight
+  # rho T = 36 > 10: multiple shooting (automatic), 10 nodes of 2 sub-intervals; h = 50 ms
+  # (the automatic estimate caps at h = Ts: 5x the cost for the same closed loop to 3 digits)
+  intervals: 20
 validation:
   radius: 0.05
   samples: 3
