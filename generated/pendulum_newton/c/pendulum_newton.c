@@ -694,20 +694,6 @@ int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
         for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
             pendulum_newton_newton_series(xs, ls, x_ref, c->u_ref, a, b, cs);
             pendulum_newton_newton_tangent(a, b, sx, sl, x_ref, c->u_ref, da, db, dcs);
-            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                    acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + a[k * PENDULUM_NEWTON_NX + i];
-                }
-                xs[i] = acc;
-            }
-            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                    acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + b[k * PENDULUM_NEWTON_NX + i];
-                }
-                ls[i] = acc;
-            }
             for (i = 0; i < 4; ++i) {
                 pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
                 for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
@@ -721,6 +707,20 @@ int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
                     acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + db[k * 4 + i];
                 }
                 sl[i] = acc;
+            }
+            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                    acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + a[k * PENDULUM_NEWTON_NX + i];
+                }
+                xs[i] = acc;
+            }
+            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                    acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + b[k * PENDULUM_NEWTON_NX + i];
+                }
+                ls[i] = acc;
             }
         }
         pendulum_newton_newton_residual(xs, ls, x_ref, res);
@@ -1121,20 +1121,6 @@ int pendulum_newton_newton_solve(const pendulum_newton_real_t x0[],
         for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
             pendulum_newton_newton_series(xs, ls, x_ref, u_ref, a, b, cs);
             pendulum_newton_newton_tangent(a, b, sx, sl, x_ref, u_ref, da, db, dcs);
-            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                    acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + a[k * PENDULUM_NEWTON_NX + i];
-                }
-                xs[i] = acc;
-            }
-            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                    acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + b[k * PENDULUM_NEWTON_NX + i];
-                }
-                ls[i] = acc;
-            }
             for (i = 0; i < 4; ++i) {
                 pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
                 for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
@@ -1148,6 +1134,20 @@ int pendulum_newton_newton_solve(const pendulum_newton_real_t x0[],
                     acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + db[k * 4 + i];
                 }
                 sl[i] = acc;
+            }
+            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                    acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + a[k * PENDULUM_NEWTON_NX + i];
+                }
+                xs[i] = acc;
+            }
+            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                    acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + b[k * PENDULUM_NEWTON_NX + i];
+                }
+                ls[i] = acc;
             }
         }
         pendulum_newton_newton_residual(xs, ls, x_ref, res);

@@ -53,6 +53,9 @@ typedef PENDULUM_NEWTON_REAL pendulum_newton_real_t;
 #define PENDULUM_NEWTON_INTERVALS 12L
 #define PENDULUM_NEWTON_TERMINAL_HARD 1
 #define PENDULUM_NEWTON_TERMINAL "hard"
+#define PENDULUM_NEWTON_SHOOTING_SINGLE 1
+#define PENDULUM_NEWTON_SHOOTING "single"
+#define PENDULUM_NEWTON_NODES 1L
 #define PENDULUM_NEWTON_SUB_INTERVAL PENDULUM_NEWTON_R(0.041666666666666664)
 #define PENDULUM_NEWTON_FIRST_ITERATIONS 30L
 #define PENDULUM_NEWTON_LINE_SEARCH_STEPS 30L
@@ -63,7 +66,7 @@ typedef PENDULUM_NEWTON_REAL pendulum_newton_real_t;
 #define PENDULUM_NEWTON_STACK_BYTES ((PENDULUM_NEWTON_SERIES_NTEMPS + 2 * PENDULUM_NEWTON_NX + PENDULUM_NEWTON_NU) * (PENDULUM_NEWTON_SERIES_ORDER + 1) * sizeof(pendulum_newton_real_t))
 /* A conservative bound on the stack of pendulum_newton_controller_step and all it calls, in bytes:
  * its arrays and kernel temporaries, plus 32 words per frame of the deepest call chain. */
-#define PENDULUM_NEWTON_STEP_STACK_BYTES (733 * sizeof(pendulum_newton_real_t) + 4 * 32 * sizeof(void *))
+#define PENDULUM_NEWTON_STEP_STACK_BYTES (745 * sizeof(pendulum_newton_real_t) + 4 * 32 * sizeof(void *))
 
 /* Expansion point x-bar of the Taylor model (states: theta, omega). */
 #define PENDULUM_NEWTON_X_BAR { PENDULUM_NEWTON_R(0.0), PENDULUM_NEWTON_R(0.0) }

@@ -24,6 +24,8 @@ HORIZON = 0.5
 NEWTON_ITERATIONS = 1
 INTERVALS = 12
 TERMINAL = "hard"
+SHOOTING = "single"
+NODES = 1
 SUB_INTERVAL = 0.041666666666666664
 FIRST_ITERATIONS = 30
 LINE_SEARCH_STEPS = 30
@@ -38,7 +40,7 @@ _K1 = np.arange(1, _M1 + 1, dtype=np.float64)[:, None]  # k + 1, for the mean of
 _STEP_CODES = {-1: 'bad input (NULL or non-finite)', -2: 'non-finite result', -3: 'singular Newton system'}
 
 __all__ = ["NX", "NU", "STATES", "INPUTS",
-           "SAMPLE_TIME", "STEP_SIZE", "TOLERANCE", "MAX_ITERATIONS", "ALGORITHM", "HORIZON", "NEWTON_ITERATIONS", "INTERVALS", "TERMINAL", "SUB_INTERVAL", "FIRST_ITERATIONS", "LINE_SEARCH_STEPS", "NEWTON_DAMPING",
+           "SAMPLE_TIME", "STEP_SIZE", "TOLERANCE", "MAX_ITERATIONS", "ALGORITHM", "HORIZON", "NEWTON_ITERATIONS", "INTERVALS", "TERMINAL", "SHOOTING", "NODES", "SUB_INTERVAL", "FIRST_ITERATIONS", "LINE_SEARCH_STEPS", "NEWTON_DAMPING",
            "TAYLOR_ORDER", "SERIES_ORDER", "X_BAR", "NotConverged", "F", "G", "M",
            "control", "descent", "series_coefficients", "input_coefficients", "series",
            "offline_init", "Controller", "PARAMETERS", "newton_solve"]
@@ -400,9 +402,9 @@ def series(x0, lam0, t):
 def _solve(A, b):
     """Gaussian elimination with partial pivoting on copies; (x, 0) or (x, 1) on a zero
     pivot or a non-finite result."""
-    n = b.size
+    n = int(round(np.size(A) ** 0.5))
     w = np.array(A, dtype=np.float64).reshape(n, n)
-    x = np.array(b, dtype=np.float64)
+    x = np.array(b, dtype=np.float64).reshape(n, -1)  # r right-hand sides
     for j in range(n):
         p = j + int(np.argmax(np.abs(w[j:, j])))
         if w[p, j] == 0.0 or not np.isfinite(w[p, j]):
@@ -416,11 +418,11 @@ def _solve(A, b):
                 w[i, l] -= f * w[j, l]
             x[i] -= f * x[j]
     for j in range(n - 1, -1, -1):
-        acc = x[j]
+        acc = x[j].copy()
         for l in range(j + 1, n):
             acc -= w[j, l] * x[l]
         x[j] = acc / w[j, j]
-    return x, 0 if np.all(np.isfinite(x)) else 1
+    return x.reshape(-1), 0 if np.all(np.isfinite(x)) else 1
 
 
 # The controller algorithms, rendered from the IR's procedures (gdnmpc_gen/algorithms.py):
@@ -468,10 +470,10 @@ def _controller_step(c, x_meas, x_ref):
         while seg < INTERVALS:
             a, b, cs = _newton_series(xs, ls, x_ref, c.u_ref)
             da, db, dcs = _newton_tangent(a, b, sx, sl, x_ref, c.u_ref)
-            xs = _horner(a, SUB_INTERVAL)
-            ls = _horner(b, SUB_INTERVAL)
             sx = _horner(da, SUB_INTERVAL)
             sl = _horner(db, SUB_INTERVAL)
+            xs = _horner(a, SUB_INTERVAL)
+            ls = _horner(b, SUB_INTERVAL)
             seg += 1
         res = np.array(_newton_residual(xs, ls, x_ref))
         r2 = float(np.dot(res, res))
@@ -627,10 +629,10 @@ def _newton_solve(x0, x_ref, u_ref, lam_start, iterations):
         while seg < INTERVALS:
             a, b, cs = _newton_series(xs, ls, x_ref, u_ref)
             da, db, dcs = _newton_tangent(a, b, sx, sl, x_ref, u_ref)
-            xs = _horner(a, SUB_INTERVAL)
-            ls = _horner(b, SUB_INTERVAL)
             sx = _horner(da, SUB_INTERVAL)
             sl = _horner(db, SUB_INTERVAL)
+            xs = _horner(a, SUB_INTERVAL)
+            ls = _horner(b, SUB_INTERVAL)
             seg += 1
         res = np.array(_newton_residual(xs, ls, x_ref))
         r2 = float(np.dot(res, res))
