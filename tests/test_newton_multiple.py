@@ -354,3 +354,22 @@ def test_hexacopter_multiple_shooting_converges_in_one_step():
     code, out = interp.run_procedure(P, "newton_solve", x0=x0, x_ref=r, u_ref=u_ref_of(model),
                                      lam_start=None, iterations=1)
     assert code == 0 and out["residual"] < 1e-27
+
+
+def test_validate_checks_the_multiple_shooting_solve_against_casadi(tmp_path, capsys):
+    """`gdnmpc-gen validate` on the pendulum with shooting: multiple (4 nodes): the
+    newton_tpbvp row compares the generated solve's lam0 with CasADi's shooting solution of
+    the same TPBVP (to 1e-8) and says which shooting it checked."""
+    import json
+
+    from gdnmpc_gen.validate import command
+    spec = tmp_path / "pendulum_newton.yaml"
+    spec.write_text(newton_text(PEND, shooting="multiple", nodes=4))
+    rc = command(spec, as_json=True, progress=False)
+    doc = json.loads(capsys.readouterr().out)
+    by = {c["name"]: c for c in doc["checks"]}
+    row = by["newton_tpbvp"]
+    assert row["passed"] and row["figure"] < 1e-8, row
+    assert row["figures"]["shooting"] == "multiple" and row["figures"]["nodes"] == 4
+    assert row["figures"]["closed_loop_failed_steps"] == 0
+    assert rc == 0, [c for c in doc["checks"] if not c["passed"]]

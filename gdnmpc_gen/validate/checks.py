@@ -762,7 +762,9 @@ def check_newton_tpbvp(ctx: Context) -> list[dict]:
     sub-intervals, at least 4); where it does not converge from there it starts 10 % off
     the generated solution (noted). Also reported: the closed-loop per-sample residual
     |res| after the configured newton_iterations, 20 steps from the first sample point
-    towards x-bar on the exact plant. Nothing (no row) for the other algorithms."""
+    towards x-bar on the exact plant. Multiple shooting (SHOOTING "multiple") is checked the
+    same way: its lam0 is node 0's costate, its residual the merit over every node's
+    continuity defect and the terminal residual. Nothing (no row) for the other algorithms."""
     py = ctx.py
     if getattr(py, "ALGORITHM", None) != "newton":
         return []
@@ -818,7 +820,8 @@ def check_newton_tpbvp(ctx: Context) -> list[dict]:
             x = plant(x, u)
     figs.update({"closed_loop_residual_median": float(np.median(per_step)),
                  "closed_loop_residual_max": float(np.max(per_step)), "closed_loop_failed_steps": failed,
-                 "horizon": T, "intervals": K, "terminal": terminal})
+                 "horizon": T, "intervals": K, "terminal": terminal,
+                 "shooting": str(getattr(py, "SHOOTING", "single")), "nodes": int(getattr(py, "NODES", 1))})
     tol = ctx.tol("newton_tpbvp")
     return [result("newton_tpbvp", worst, tol, worst <= tol and failed == 0, figures=figs,
                    note="; ".join(notes) or f"{k} TPBVPs from sample points to x-bar")]
