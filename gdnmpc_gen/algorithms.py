@@ -652,7 +652,10 @@ def ms_iteration(program: ir.Program, r: str, uref: str) -> tuple:
             If(Less("r2t", "r2"), (Assign("ok", Const(1.0)), Break())),
             Assign("alpha", "alpha", Const(0.5)),
         )),
-        If(Flag("ok"), (Copy("X", "TX"), Copy("L", "TL"), Assign("r2", "r2t"))),
+        # no decrease at all: the next iteration would repeat this one exactly (the
+        # rounding floor of the merit, ~1e-29 for the hexacopter's 240 residuals)
+        If(Not(Flag("ok")), (Break(),)),
+        Copy("X", "TX"), Copy("L", "TL"), Assign("r2", "r2t"),
         If(Less("r2", Const(1e-30)), (Break(),)),
     )
 

@@ -978,7 +978,14 @@ def _golden(program: ir.Program, samples: int, where: list) -> dict:
     for _ in range(3):
         xm, xr = near(), near()
         where[0] = f"controller_step at the sampled measurement x = {_short(xm)}"
-        code, u = ctl.step(xm, xr)
+        if program.algorithm == "newton":
+            # the Newton step guards its own overflow (a line-search trial or a cold start's
+            # forward integration that overflows is refused, a non-finite result is -2),
+            # as in C; what it returns is checked finite below
+            with np.errstate(over="ignore", invalid="ignore"):
+                code, u = ctl.step(xm, xr)
+        else:
+            code, u = ctl.step(xm, xr)
         if code != 0:
             raise EmitError(f"golden vectors: the interpreter's controller_step failed ({code})")
         at = None
