@@ -373,3 +373,32 @@ def test_validate_checks_the_multiple_shooting_solve_against_casadi(tmp_path, ca
     assert row["figures"]["shooting"] == "multiple" and row["figures"]["nodes"] == 4
     assert row["figures"]["closed_loop_failed_steps"] == 0
     assert rc == 0, [c for c in doc["checks"] if not c["passed"]]
+
+
+@pytest.mark.parametrize("variant", ["-O0 double", "-O2 float"])
+def test_step_stack_bound_holds_for_multiple_shooting(variant, tmp_path):
+    """<NAME>_STEP_STACK_BYTES (the node and relation blocks, the Solve working copies) is
+    above gcc's measured stack of controller_step along its call graph (as
+    tests/test_embedded.py measures every spec)."""
+    import subprocess
+
+    from test_embedded import HOST_FLAGS, embedded
+
+    from gdnmpc_gen.emit import c as emit_c
+    model, P = build(PEND, shooting="multiple", intervals=12, nodes=4)
+    out = tmp_path / P.name
+    compiler.write_atomic(emit.render(P), out)
+    c_dir, name = out / "c", P.name
+    opt, prec = variant.split()
+    flags = [*HOST_FLAGS, opt] + ([f"-D{name.upper()}_USE_FLOAT"] if prec == "float" else [])
+    subprocess.run(["gcc", *flags, "-fno-tree-loop-distribute-patterns", "-fstack-usage",
+                    "-fcallgraph-info=su", "-c", str(c_dir / f"{name}.c")], cwd=tmp_path, check=True,
+                   capture_output=True)
+    stack, path = embedded.measure_step_stack(tmp_path / f"{name}.ci", name)
+    bound = embedded.stack_bound(c_dir, name, tmp_path, cc="gcc", nm="nm", flags=flags)
+    terms = emit_c.step_stack(P)
+    real = 4 if prec == "float" else 8
+    assert bound == terms["reals"] * real + terms["frames"] * terms["words"] * 8
+    assert stack <= bound, (stack, bound, path)
+    if opt == "-O0":  # the node blocks alone: X, L, dX, dL, TX, TL (N, NX) and RM, FM (N, NX^2)
+        assert stack >= (6 * 4 * 2 + 2 * 4 * 4) * real

@@ -849,12 +849,13 @@ class GoldenError(EmitError):
         self.key = key
 
 
-def newton_conditioning(program: ir.Program, x0, r, lam0, u_ref) -> str:
+def newton_conditioning(program: ir.Program, x0, r, lam0, u_ref, nodes=None) -> str:
     """Condition number of the Newton Jacobian at a solution (interp), rounded up to a power
     of ten, as text: how much rounding the self-test must allow in lam and u."""
     n = program.nx
     if program.setting("shooting") == "multiple":
-        return _cond_text(np.linalg.cond(_stacked_jacobian(program, x0, r, lam0, u_ref)))
+        with np.errstate(all="ignore"):
+            return _cond_text(np.linalg.cond(_stacked_jacobian(program, r, u_ref, *nodes)))
     xs, ls = np.array(x0, float), np.array(lam0, float)
     sx, sl = np.zeros(n * n), np.eye(n).reshape(-1)
     h = program.setting("sub_interval")
@@ -876,18 +877,20 @@ def _cond_text(cond) -> str:
     return f"1e{max(0, int(np.ceil(np.log10(max(cond, 1.0)))))}"
 
 
-def _stacked_jacobian(program: ir.Program, x0, r, lam0, u_ref) -> np.ndarray:
-    """Multiple shooting's stacked Newton matrix at the nodes of one forward integration
-    from (x0, lam0) (a converged solution's nodes): unknowns lam_0, z_1..z_{N-1}; rows the
-    continuity defects, then the terminal residual (its Jacobian from newton_jacobian)."""
+def _stacked_jacobian(program: ir.Program, r, u_ref, node_x, node_lam) -> np.ndarray:
+    """Multiple shooting's stacked Newton matrix at the nodes (node_x, node_lam), (N, NX)
+    each (a controller's, the solution shifted by Ts; a forward integration over the whole
+    horizon would overflow where the flow is unstable): unknowns lam_0, z_1..z_{N-1}; rows
+    the continuity defects, then the terminal residual (its Jacobian from newton_jacobian)."""
     n, N = program.nx, program.setting("nodes")
+    node_x, node_lam = np.reshape(node_x, (N, n)), np.reshape(node_lam, (N, n))
     h, S = program.setting("sub_interval"), program.setting("segment_intervals")
     size = n * (2 * N - 1)
     J = np.zeros((size, size))
     col = lambda k: slice(0, n) if k == 0 else slice(n + 2 * n * (k - 1), n + 2 * n * k)  # noqa: E731
-    xs, ls = np.array(x0, float), np.array(lam0, float)
     half = n * n
     for k in range(N):
+        xs, ls = np.array(node_x[k], float), np.array(node_lam[k], float)
         sx = np.concatenate([np.eye(n).reshape(-1), np.zeros(half)])
         sl = np.concatenate([np.zeros(half), np.eye(n).reshape(-1)])
         for _ in range(S):
@@ -991,7 +994,10 @@ def _golden(program: ir.Program, samples: int, where: list) -> dict:
         at = None
         if program.algorithm in ("series", "newton"):
             at = ctl.input_at(0.5 * program.sample_time)[1]
-        factor = newton_conditioning(program, xm, xr, ctl.lam, ctl.u_ref) if program.algorithm == "newton" else 1
+        nodes = (ctl.node_x, ctl.node_lam) if program.algorithm == "newton" and \
+            program.setting("shooting") == "multiple" else None
+        factor = newton_conditioning(program, xm, xr, ctl.lam, ctl.u_ref, nodes) \
+            if program.algorithm == "newton" else 1
         steps.append(dict(x_meas=xm, x_ref=xr, u=u, lam=ctl.lam.copy(), input_at=at, factor=factor))
     offline = golden_offline(program, rng, where)
     params = None
