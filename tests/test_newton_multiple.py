@@ -402,3 +402,18 @@ def test_step_stack_bound_holds_for_multiple_shooting(variant, tmp_path):
     assert stack <= bound, (stack, bound, path)
     if opt == "-O0":  # the node blocks alone: X, L, dX, dL, TX, TL (N, NX) and RM, FM (N, NX^2)
         assert stack >= (6 * 4 * 2 + 2 * 4 * 4) * real
+
+
+@pytest.mark.parametrize("cc", ["gcc", "clang"])
+def test_self_test_passes_in_double_and_float(cc, tmp_path):
+    """The generated self-test (golden vectors from interp, its tolerance scaled by the
+    stacked system's condition number) under -Wall -Wextra -Werror -pedantic."""
+    import shutil
+    if shutil.which(cc) is None:
+        pytest.skip(f"{cc} not installed")
+    _, P = build(PEND, shooting="multiple", intervals=12, nodes=4)
+    out = tmp_path / P.name
+    compiler.write_atomic(emit.render(P), out)
+    for use_float in (False, True):
+        text = cbuild.run_selftest(out / "c", P.name, cc=cc, use_float=use_float, workdir=tmp_path)
+        assert "FAIL" not in text and "passed" in text.lower(), text
