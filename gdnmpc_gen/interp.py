@@ -121,7 +121,7 @@ def _solve(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, int]:
     for j in range(n):
         p = j + int(np.argmax(np.abs(A[j:, j])))
         if A[p, j] == 0.0 or not np.isfinite(A[p, j]):
-            return x, 1
+            return x.reshape(-1), 1
         if p != j:
             A[[j, p]] = A[[p, j]]
             x[[j, p]] = x[[p, j]]

@@ -408,7 +408,7 @@ def _solve(A, b):
     for j in range(n):
         p = j + int(np.argmax(np.abs(w[j:, j])))
         if w[p, j] == 0.0 or not np.isfinite(w[p, j]):
-            return x, 1
+            return x.reshape(-1), 1
         if p != j:
             w[[j, p]] = w[[p, j]]
             x[[j, p]] = x[[p, j]]
