@@ -575,9 +575,9 @@ def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
             Fill("pv"), Axpy("pv", "pv", Const(-1.0), "res"),
             Fill("dxv"), Fill("dlv"),
         ), (
-            # d_k = phi_k(z_k) - z_{k+1} (the weight form's d_x, d_lam; swapped for hard)
-            Axpy(ddep if hard else dfree, "xs", Const(-1.0), "zx1"),
-            Axpy(dfree if hard else ddep, "ls", Const(-1.0), "zl1"),
+            # d_k = phi_k(z_k) - z_{k+1}
+            Axpy("dxv", "xs", Const(-1.0), "zx1"),
+            Axpy("dlv", "ls", Const(-1.0), "zl1"),
             Dot("r2", "dxv", "dxv", add=True), Dot("r2", "dlv", "dlv", add=True),
         )),
         # dlam_k = P_k dx_k + p_k from dlam_{k+1} = P dx_{k+1} + p and dz_{k+1} = Phi dz_k + d:
