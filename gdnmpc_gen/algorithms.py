@@ -383,12 +383,17 @@ def newton_residual(cur: str, x0: str, r: str, uref: str, out: str) -> tuple:
                                              Dot(out, "res", "res"))
 
 
-def newton_init(fields) -> Procedure:
+def newton_init(fields, program: ir.Program | None = None) -> Procedure:
     body: list = [If(Present("lam0"), (Copy("c.lam", "lam0"),), (Fill("c.lam"),)),
                   Copy("c.lam_next", "c.lam")]
+    locals_: tuple = ()
+    if program is not None and program.parameters:  # theta first: u_ref may read it
+        body += [Fill("c.p", values=tuple(val for _, val in program.parameters)),
+                 Call("parameters", ("c.p", "c.theta", "r"))]
+        locals_ = (Var("r", ("NU", "NU")),)
     for f in fields:
         v = f.var
-        if v.name in ("lam", "lam_next"):
+        if v.name in ("lam", "lam_next", "p", "theta"):
             continue
         if v.name == "u_ref":
             body.append(Call("newton_uref", ("c.u_ref",)))
@@ -400,7 +405,7 @@ def newton_init(fields) -> Procedure:
             body.append(Fill("c." + v.name))
     body.append(Return(0))
     return Procedure("controller_init", "Start the controller from lam0 (zeros if NULL), u_ref "
-                     "from the spec.", (Arg(Var("lam0", NX), optional=True),), (), tuple(body),
+                     "from the spec.", (Arg(Var("lam0", NX), optional=True),), locals_, tuple(body),
                      state="write", codes=((-1, "bad input (NULL or non-finite)"),))
 
 
@@ -478,9 +483,19 @@ def set_parameters(program: ir.Program) -> Procedure:
                If(Flag("st"), (Return(-4),)))
         box_locals = (Var("u_lo", NU), Var("u_hi", NU))
         codes += ((-4, "u_min < u_max does not hold at these parameters"),)
+    uref: tuple = ()
+    uref_commit: tuple = ()
+    doc = ""
+    if program.algorithm == "newton" and any(t.name == "theta" for t in program.kernel("newton_uref").inputs):
+        # a cost.u_ref of the parameters (a hover thrust m g / 6) follows them; the warm
+        # start (lam, lam_next) is kept: the next step's Newton iterations correct it
+        uref = (call(program, "newton_uref", "u_ref", theta="theta"), If(Not(Finite(("u_ref",))), (Return(-3),)))
+        uref_commit = (Copy("c.u_ref", "u_ref"),)
+        box_locals += (Var("u_ref", NU),)
+        doc = " c.u_ref is reset to cost.u_ref at the new values."
     return Procedure(
         "controller_set_parameters", "Set the runtime parameters p (PARAMETER_NAMES order) and "
-        "recompute the coefficients that depend on them.",
+        "recompute the coefficients that depend on them." + doc,
         (Arg(Var("p", ("NP",))),), (Var("theta", ("NTH",)), Var("r", ("NU", "NU")), Var("st", (), "int"))
         + box_locals,
         (call(program, "parameters", "p", "theta", "r"),
@@ -488,18 +503,63 @@ def set_parameters(program: ir.Program) -> Procedure:
          If(Flag("st"), (Return(-2),)),
          If(Not(Finite(("theta",))), (Return(-3),)),
          *box,
-         Copy("c.p", "p"), Copy("c.theta", "theta"), Return(0)),
+         *uref,
+         Copy("c.p", "p"), Copy("c.theta", "theta"), *uref_commit, Return(0)),
         state="write", codes=codes)
+
+
+def bind_theta(program: ir.Program, proc: Procedure) -> Procedure:
+    """`proc` with theta passed to every kernel that declares it and was called without it
+    (newton's procedures are written without runtime parameters): a procedure on the
+    controller passes c.theta; one without a controller (newton_solve) takes theta as an
+    argument before its outputs and is renamed <name>_theta, as offline_init_theta (the
+    frame's <name> passes the spec's values). Nothing changes without runtime parameters."""
+    if not program.parameters:
+        return proc
+    used = [False]
+    name = "c.theta" if proc.state != "none" else "theta"
+
+    def fix(ops):
+        out = []
+        for op in ops:
+            if isinstance(op, Call):
+                k = program.kernel(op.kernel)
+                slots = [t.name == "theta" for t in k.inputs] + [False] * len(k.outputs)
+                if any(slots) and len(op.args) == len(slots) - sum(slots):
+                    given = iter(op.args)
+                    op = Call(op.kernel, tuple(name if t else next(given) for t in slots))
+                    used[0] = True
+            elif isinstance(op, If):
+                op = If(op.cond, fix(op.then), fix(op.orelse))
+            elif isinstance(op, Loop):
+                op = Loop(op.counter, op.count, fix(op.body))
+            out.append(op)
+        return tuple(out)
+
+    body = fix(proc.body)
+    if not used[0]:
+        return proc
+    if proc.state != "none":
+        return dataclasses.replace(proc, body=body)
+    if any(a.var.name == "theta" for a in proc.args):
+        return dataclasses.replace(proc, body=body)
+    first_out = next((i for i, a in enumerate(proc.args) if a.intent == "out"), len(proc.args))
+    args = proc.args[:first_out] + (Arg(Var("theta", ("NTH",))),) + proc.args[first_out:]
+    return dataclasses.replace(proc, name=proc.name + "_theta", args=args, body=body,
+                               doc=proc.doc + " theta: the runtime-parameter coefficients (c->theta of a controller).")
 
 
 def attach(program: ir.Program) -> ir.Program:
     """The program with its controller state and procedures, each verified."""
     if program.algorithm == "newton":
-        fields = BASE_STATE + NEWTON_STATE + TAIL_STATE
+        fields = BASE_STATE + NEWTON_STATE + TAIL_STATE + (PARAMETER_STATE if program.parameters else ())
         with_state = dataclasses.replace(program, state=fields)
-        procs = (newton_init(fields), newton_step(with_state),
+        procs = (newton_init(fields, with_state), newton_step(with_state),
                  newton_input_at(),
                  offline_init(with_state), newton_solve(with_state))
+        if program.parameters:
+            procs += (set_parameters(with_state),)
+        procs = tuple(bind_theta(with_state, p) for p in procs)
         out = dataclasses.replace(with_state, procedures=procs)
         for p in procs:
             ir.verify_procedure(out, p)

@@ -168,7 +168,8 @@ class Model:
     controller: ControllerSettings
     validation: ValidationSettings
     # cost.u_ref: the input the tracking cost of algorithm newton penalises u about (exact
-    # numbers, NU of them; zeros when the spec has none)
+    # numbers, NU of them, or expressions of the runtime-parameter symbols; None when the
+    # spec has none)
     u_ref: tuple[sp.Expr, ...] | None = None
     # The parsed spec expressions (expr.py ASTs), so that the validation reference can be
     # built from the original equations without going through SymPy. Either
@@ -201,7 +202,11 @@ class Model:
                 return tuple(v if e is None else float(sp.sympify(e).xreplace(sub)) for e, v in zip(exprs, vals))
             limits = dataclasses.replace(limits, u_min=at(limits.u_min_expr, limits.u_min),
                                          u_max=at(limits.u_max_expr, limits.u_max))
-        return dataclasses.replace(self, parameters=params, runtime=(), dynamics_ast=ast, limits=limits, **mats)
+        u_ref = self.u_ref
+        if u_ref is not None and sub:
+            u_ref = tuple(sp.sympify(v).xreplace(sub) for v in u_ref)
+        return dataclasses.replace(self, parameters=params, runtime=(), dynamics_ast=ast, limits=limits,
+                                   u_ref=u_ref, **mats)
 
     @property
     def nx(self) -> int:

@@ -241,18 +241,16 @@ def build(model: Model) -> ir.Program:
     kernels = scalar_kernels(p, coefs) + limit_kernels(p, model, coefs)
     series = series_kernel(p, model.series_order, coefs)
     _check_finite(model, kernels, series)
+    settings = tuple((k, v) for k, v in c.items() if k not in NEWTON_SETTINGS)
+    if c.algorithm == "newton":  # before theta's size is fixed: its kernels add slots
+        more, settings = build_newton(model, Ft, Gt, p, coefs)
+        kernels += more
     if coefs.active:
         if not coefs.slots:  # declared runtime but used nowhere: keep theta non-empty
             coefs.slots.append(sp.Integer(0))
         n = len(coefs.slots)
         kernels = tuple(_fix_theta(k, n) for k in kernels) + (parameter_kernel(model, coefs, p),)
         series = _fix_theta(series, n)
-    settings = tuple((k, v) for k, v in c.items() if k not in NEWTON_SETTINGS)
-    if c.algorithm == "newton":
-        if coefs.active:
-            raise DerivationError("algorithm newton does not take runtime parameters yet")
-        more, settings = build_newton(model, Ft, Gt, p)
-        kernels += more
     return algorithms.attach(ir.Program(
         name=model.name, description=model.description, tool_version=__version__,
         source=model.source, source_sha256=model.source_sha256,
@@ -308,12 +306,19 @@ def newton_intervals(rate: float, horizon: float, sample_time: float, order: int
     return max(1, min(k, int(math.floor(horizon / sample_time * (1 + 1e-12)))))
 
 
-def newton_kernels(model: Model, tr: pmp_mod.Tracking) -> tuple[ir.Kernel, ...]:
+def newton_kernels(model: Model, tr: pmp_mod.Tracking, coefs: Coefficients | None = None) -> tuple[ir.Kernel, ...]:
     """Straight-line kernels of the Newton step: the start of the tangent block, the
-    terminal residual and its Jacobian, the damped normal equations, the input offset."""
+    terminal residual and its Jacobian, the damped normal equations, the input offset.
+    With runtime parameters, newton_uref (a u_ref of them) and the weight terminal's
+    residual and Jacobian (a Q_f of them) read theta; the others never do."""
     n, m = len(tr.x), len(tr.u)
     hard = model.controller.terminal == "hard"
     NN = ir.Tensor
+
+    def depends(exprs) -> Coefficients | None:
+        if coefs is None or not coefs.active:
+            return None
+        return coefs if any(sp.sympify(e).free_symbols & coefs.symbols for e in exprs) else None
 
     b = Builder({})
     start = _kernel("newton_start", "Tangent block at t = 0: d x0/d lam0 = 0, d lam0/d lam0 = I.", [], b,
@@ -321,15 +326,16 @@ def newton_kernels(model: Model, tr: pmp_mod.Tracking) -> tuple[ir.Kernel, ...]:
                      (NN("sb0", (n * n,)), [ir.Const(1.0 if i == j else 0.0) for i in range(n) for j in range(n)])])
 
     ur = model.u_ref or (sp.Integer(0),) * m
-    b = Builder({})
+    b = Builder({}, coefficients=depends(ur))
     uref = _kernel("newton_uref", "cost.u_ref: the input the tracking cost penalises u about.", [], b,
-                   [(NN("uref", (m,)), [ir.Const(float(v)) for v in ur])])
+                   [(NN("uref", (m,)), [b.operand(sp.sympify(v)) for v in ur])])
 
     xs = tuple(sp.Symbol(f"x{i}") for i in range(n))
     ls = tuple(sp.Symbol(f"l{i}") for i in range(n))
     rs = tuple(sp.Symbol(f"r{i}") for i in range(n))
-    b = Builder(_leaves(("x", xs), ("lam", ls), ("r", rs)))
     Qf = tr.Q_f
+    qf = None if hard else depends(Qf)
+    b = Builder(_leaves(("x", xs), ("lam", ls), ("r", rs)), coefficients=qf)
     if hard:
         res = [b.operand(xs[i] - rs[i]) for i in range(n)]
         what = "x(T) - r (hard terminal)"
@@ -343,7 +349,7 @@ def newton_kernels(model: Model, tr: pmp_mod.Tracking) -> tuple[ir.Kernel, ...]:
 
     sx = tuple(sp.Symbol(f"sx{i}") for i in range(n * n))
     sl = tuple(sp.Symbol(f"sl{i}") for i in range(n * n))
-    b = Builder(_leaves(("sx", sx), ("sl", sl)))
+    b = Builder(_leaves(("sx", sx), ("sl", sl)), coefficients=qf)
     # the tangent block is direction-major (ir.tangent): sx[j NX + k] = d x_k(T) / d lam0_j
     if hard:
         jac = [b.operand(sx[j * n + i]) for i in range(n) for j in range(n)]
@@ -374,21 +380,28 @@ def newton_kernels(model: Model, tr: pmp_mod.Tracking) -> tuple[ir.Kernel, ...]:
     return (start, uref, residual, jacobian, normal)
 
 
-def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP) -> tuple[tuple, tuple]:
+def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP, coefs: Coefficients | None = None) -> tuple[tuple, tuple]:
     """(kernels, settings) of algorithm newton: the spec's settings with the number of
-    sub-intervals resolved, and the derived ones its procedures read."""
+    sub-intervals resolved, and the derived ones its procedures read. With runtime
+    parameters (`coefs`) the kernels read theta as the others do; the automatic number of
+    sub-intervals is chosen at the spec's values."""
     from .series import newton_series_kernel
     c = model.controller
     tr = pmp_mod.derive_tracking(model, Ft, Gt)
-    prim = newton_series_kernel(tr, model.series_order)
+    prim = newton_series_kernel(tr, model.series_order, coefs)
     tang = ir.tangent(prim, "newton_tangent", model.nx)
     horizon = float(c.horizon)
     if c.intervals:
         k = int(c.intervals)
     else:
-        rate = hamiltonian_rate(tr, Ft, Gt, model.x_bar, model.u_ref or (0,) * model.nu)
+        at, F0, G0 = model, Ft, Gt
+        if model.runtime:  # the rate at the spec's values of the runtime parameters
+            sub = {sym: sp.Rational(repr(float(v))) for _, sym, v in model.runtime}
+            at, F0, G0 = model.at(), Ft.xreplace(sub), Gt.xreplace(sub)
+        rate = hamiltonian_rate(pmp_mod.derive_tracking(at, F0, G0) if model.runtime else tr, F0, G0,
+                                at.x_bar, at.u_ref or (0,) * model.nu)
         k = newton_intervals(rate, horizon, float(c.sample_time), model.series_order)
     settings = tuple((key, k if key == "intervals" else v) for key, v in c.items())
     settings += (("sub_interval", horizon / k), ("first_iterations", FIRST_ITERATIONS),
                  ("line_search_steps", LINE_SEARCH_STEPS), ("newton_damping", NEWTON_DAMPING))
-    return (prim, tang) + newton_kernels(model, tr), settings
+    return (prim, tang) + newton_kernels(model, tr, coefs), settings

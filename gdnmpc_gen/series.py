@@ -61,15 +61,16 @@ def series_kernel(pmp: PMP, order: int, coefs=None) -> ir.SeriesKernel:
 # Algorithm newton (docs/newton.md): the tracking PMP system's kernel and its tangent
 
 
-def newton_series_kernel(tr, order: int) -> ir.SeriesKernel:
+def newton_series_kernel(tr, order: int, coefs=None) -> ir.SeriesKernel:
     """The tracking PMP system (pmp.Tracking) as a series kernel: x0, lam0, r, u_ref in
-    (r, u_ref constant inputs: constant series), a, b, c out, as the PMP kernel."""
+    (r, u_ref constant inputs: constant series), a, b, c out, as the PMP kernel; theta
+    last with runtime parameters (`coefs`), as series_kernel."""
     n, m = len(tr.x), len(tr.u)
     leaves = {xi: ir.Elem("x", i) for i, xi in enumerate(tr.x)}
     leaves.update({li: ir.Elem("lam", i) for i, li in enumerate(tr.lam)})
     leaves.update({ri: ir.Elem("r", i) for i, ri in enumerate(tr.r)})
     leaves.update({uj: ir.Elem("uref", j) for j, uj in enumerate(tr.u_ref)})
-    b = Builder(leaves, series=True)
+    b = Builder(leaves, series=True, coefficients=coefs)
     w = [sp.Symbol(f"w{l}") for l in range(m)]
     for wl, expr in zip(w, tr.GT_lam):
         b.define(wl, expr)
@@ -99,5 +100,8 @@ def newton_series_kernel(tr, order: int) -> ir.SeriesKernel:
         outputs=(ir.Tensor("a", (m1, n)), ir.Tensor("b", (m1, n)), ir.Tensor("c", (m1, m))),
         series=(ir.SeriesVar("x", "x0", "a", n), ir.SeriesVar("lam", "lam0", "b", n)),
         body=body, final=final, ntemps=ntemps)
+    if coefs is not None and coefs.active:
+        from .program import THETA_PLACEHOLDER
+        kernel = dataclasses.replace(kernel, inputs=kernel.inputs + (THETA_PLACEHOLDER,))
     ir.verify(kernel)
     return kernel

@@ -852,7 +852,7 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
             Q_f = _weight(ctx, cost["Q_f"][1], "cost.Q_f", n, params, "Q_f", params_sym)
     else:
         Q_f = sp.ImmutableMatrix(sp.eye(n))
-    u_ref = _u_ref(ctx, cost, m, params)
+    u_ref = _u_ref(ctx, cost, m, params, params_sym if runtime else None)
 
     # expansion and series
     ex = sections["expansion"]
@@ -991,12 +991,23 @@ def _reference_inside(ctx: _Ctx, node, limits: InputLimits, F, G, reference, inp
 
 
 
-def _u_ref(ctx: _Ctx, cost: dict, m: int, params: dict):
-    """cost.u_ref: NU constant expressions (of parameters), or None."""
+def _u_ref(ctx: _Ctx, cost: dict, m: int, params: dict, params_sym: dict | None = None):
+    """cost.u_ref: NU constant expressions (of parameters), or None. Checked at the spec's
+    values; with runtime parameters (params_sym) the entries stay expressions of their
+    symbols (a hover thrust m g / 6 follows set_parameters)."""
     if "u_ref" not in cost:
         return None
     items = ctx.sequence(cost["u_ref"][1], "cost.u_ref", m, "numbers (one per input)")
-    return tuple(_constant(ctx, nd, f"cost.u_ref[{j}]", params)[0] for j, nd in enumerate(items))
+    values = tuple(_constant(ctx, nd, f"cost.u_ref[{j}]", params)[0] for j, nd in enumerate(items))
+    if params_sym is None:
+        return values
+    out = []
+    for j, nd in enumerate(items):
+        key = f"cost.u_ref[{j}]"
+        text = _text(ctx, nd, key)
+        ast = _inline(ctx, _ast(ctx, nd, key), key, nd, text)
+        out.append(_sympy(ctx, ast, params_sym, key, nd, text))
+    return tuple(out)
 
 
 def _newton_checks(ctx: _Ctx, co: dict, values: dict) -> None:

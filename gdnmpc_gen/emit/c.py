@@ -752,24 +752,35 @@ class GoldenError(EmitError):
         self.key = key
 
 
-def newton_conditioning(program: ir.Program, x0, r, lam0, u_ref) -> str:
-    """Condition number of the Newton Jacobian at a solution (interp), rounded up to a power
-    of ten, as text: how much rounding the self-test must allow in lam and u."""
+def newton_jacobian_cond(program: ir.Program, x0, r, lam0, u_ref, theta=None) -> float:
+    """cond(J) of the Newton Jacobian d res / d lam0 at (x0, r, lam0, u_ref) by interp (theta:
+    the runtime-parameter coefficients, the spec's by default); 1e300 when singular."""
     n = program.nx
+    if program.parameters and theta is None:
+        theta = theta0(program)
+    extra = {"theta": theta} if program.parameters else {}
     xs, ls = np.array(x0, float), np.array(lam0, float)
     sx, sl = np.zeros(n * n), np.eye(n).reshape(-1)
     h = program.setting("sub_interval")
+
+    def kw(name):
+        return {k: v for k, v in extra.items() if any(t.name == k for t in program.kernel(name).inputs)}
     for _ in range(program.setting("intervals")):
-        pr = interp.run_series(program.kernel("newton_series"), xs, ls, r, u_ref)
+        pr = interp.run_series(program.kernel("newton_series"), x0=xs, lam0=ls, r=r, uref=u_ref, **kw("newton_series"))
         tg = interp.run_series(program.kernel("newton_tangent"), a=pr["a"], b=pr["b"], dx0=sx, dlam0=sl,
-                               r=r, uref=u_ref)
+                               r=r, uref=u_ref, **kw("newton_tangent"))
         xs, ls = interp.evaluate_series(pr["a"], h), interp.evaluate_series(pr["b"], h)
         sx, sl = interp.evaluate_series(tg["da"], h), interp.evaluate_series(tg["db"], h)
-    jac = interp.run_kernel(program.kernel("newton_jacobian"), sx=sx, sl=sl)["jac"].reshape(n, n)
+    jac = interp.run_kernel(program.kernel("newton_jacobian"), sx=sx, sl=sl, **kw("newton_jacobian"))["jac"]
     with np.errstate(all="ignore"):
-        cond = float(np.linalg.cond(jac))
-    if not np.isfinite(cond) or cond > 1e300:
-        cond = 1e300
+        cond = float(np.linalg.cond(jac.reshape(n, n)))
+    return cond if np.isfinite(cond) and cond <= 1e300 else 1e300
+
+
+def newton_conditioning(program: ir.Program, x0, r, lam0, u_ref, theta=None) -> str:
+    """Condition number of the Newton Jacobian at a solution (interp), rounded up to a power
+    of ten, as text: how much rounding the self-test must allow in lam and u."""
+    cond = newton_jacobian_cond(program, x0, r, lam0, u_ref, theta)
     return f"1e{max(0, int(np.ceil(np.log10(max(cond, 1.0)))))}"
 
 
