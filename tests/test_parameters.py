@@ -256,3 +256,170 @@ def test_set_parameters_needs_no_libm(tmp_path):
                    check=True)
     nm = subprocess.run(["nm", str(obj)], capture_output=True, text=True, check=True).stdout
     assert [line for line in nm.splitlines() if line.split()[0] == "U"] == []
+
+
+# ---------------------------------------------------------------------------------------
+# Algorithm newton with runtime parameters (docs/newton.md, "Runtime parameters")
+
+NEWTON_SPEC = Path(__file__).resolve().parent / "specs" / "pendulum_newton_runtime.yaml"
+NEWTON_VALUES = {"m": 1.0, "l": 0.5, "r": 1.0, "q": 1.0}   # the spec's
+NEWTON_NEW = {"m": 1.4, "l": 0.45, "r": 2.0, "q": 3.0}
+NEWTON_STEPS = 220
+
+
+def _newton_build(tmp, terminal: str, baked: dict | None, tag: str):
+    text = NEWTON_SPEC.read_text().replace("terminal: hard", f"terminal: {terminal}")
+    for name, v in (baked or {}).items():
+        text, n = re.subn(rf"^  {name}: \{{value: [^}}]*\}}", f"  {name}: {v!r}", text, flags=re.M)
+        assert n == 1
+    name = f"pnr_{tag}"
+    path = tmp / f"{name}.yaml"
+    path.write_text(text.replace("name: pendulum_newton_runtime", f"name: {name}"))
+    compiler.compile_spec(path, tmp / name)
+    py = load_module(tmp / name / "python" / f"{name}.py")
+    lib = cbuild.CModule(cbuild.build_shared(tmp / name / "c", name, workdir=tmp / f"w_{name}"), tmp / name / "c", name)
+    return py, lib
+
+
+@pytest.fixture(scope="module", params=["hard", "weight"])
+def newton_set(request, tmp_path_factory):
+    """The runtime spec and the same spec baked at its own values and at NEWTON_NEW."""
+    tmp = tmp_path_factory.mktemp(f"newton_{request.param}")
+    t = request.param[0]
+    return (request.param, _newton_build(tmp, request.param, None, f"{t}r"),
+            _newton_build(tmp, request.param, NEWTON_VALUES, f"{t}s"),
+            _newton_build(tmp, request.param, NEWTON_NEW, f"{t}n"))
+
+
+def _newton_loop(step, p, steps=NEWTON_STEPS, x=(0.0, 0.0)):
+    """Closed loop on the exact pendulum at parameters p, x_ref = (0.3, 0)."""
+    x, us = np.array(x, dtype=float), []
+    for _ in range(steps):
+        u = np.asarray(step(x, np.array([0.3, 0.0])), dtype=float)
+        us.append(u)
+        x = _plant(x, u, 0.01, p)
+    return np.array(us), x
+
+
+def test_newton_with_runtime_parameters_equals_the_baked_spec(newton_set):
+    """220 closed-loop steps: the runtime spec at its own values equals the spec with them
+    baked in, and after set_parameters(NEW) equals the spec baked at NEW, in C and Python,
+    to 1e-12; the loop reaches the target (so the comparison is of a working controller)."""
+    terminal, (py, lib), (pys, libs), (pyn, libn) = newton_set
+    assert py.PARAMETERS == ("m", "l", "r", "q") and py.HORIZON == pyn.HORIZON == 0.5
+    new = [NEWTON_NEW[k] for k in py.PARAMETERS]
+    for values, pyb, libb, label in ((NEWTON_VALUES, pys, libs, "spec values"), (NEWTON_NEW, pyn, libn, "new values")):
+        c, cb = lib.controller(), libb.controller()
+        assert lib.controller_init(c) == 0 and libb.controller_init(cb) == 0
+        ctl = py.Controller()
+        if values is NEWTON_NEW:
+            assert lib.controller_set_parameters(c, new) == 0
+            ctl.set_parameters(NEWTON_NEW)
+        # u_ref = m g l sin(0.3), the holding torque at the values in force
+        want_uref = values["m"] * 9.81 * values["l"] * math.sin(0.3)
+        assert_close(np.array(c.u_ref[:]), [want_uref], 1e-14, f"C u_ref at {label}")
+        assert_close(ctl.u_ref, [want_uref], 1e-14, f"py u_ref at {label}")
+        runs = {}
+        for tag, step in (("py", ctl.step), ("py_baked", pyb.Controller().step),
+                          ("c", lambda x, r: lib.controller_step(c, x, r)[1]),
+                          ("c_baked", lambda x, r: libb.controller_step(cb, x, r)[1])):
+            runs[tag], x_end = _newton_loop(step, values)
+            assert np.all(np.isfinite(runs[tag]))
+            if terminal == "hard":
+                assert abs(x_end[0] - 0.3) < 1e-3, (tag, label, x_end)
+        assert_close(runs["py"], runs["py_baked"], 1e-12, f"python, {terminal}, {label}")
+        assert_close(runs["c"], runs["c_baked"], 1e-12, f"C, {terminal}, {label}")
+        assert_close(runs["c"], runs["py"], 1e-12, f"C vs Python, {terminal}, {label}")
+        assert np.max(np.abs(runs["py_baked"])) > 0.5
+    # the parameters matter: at the spec's values the inputs differ from those at NEW
+    a = _newton_loop(pys.Controller().step, NEWTON_NEW, 50)[0]
+    b = _newton_loop(pyn.Controller().step, NEWTON_NEW, 50)[0]
+    assert np.max(np.abs(a - b)) > 1e-2
+
+
+NEWTON_FIELDS = ("lam", "lam_next", "x_prev", "u", "coef", "residual", "started", "step_size", "u_ref")
+
+
+def test_newton_set_parameters_mid_run_keeps_the_warm_start(newton_set):
+    """Run 60 steps at the spec's values, then set_parameters(NEW): the warm start (lam,
+    lam_next) and the rest of the state are kept, u_ref becomes m g l sin(0.3) at NEW, and
+    the next 160 steps equal those of the spec baked at NEW started from that same state
+    (C and Python, 1e-12)."""
+    terminal, (py, lib), _, (pyn, libn) = newton_set
+    ctl = py.Controller()
+    c = lib.controller()
+    assert lib.controller_init(c) == 0
+    _, x_py = _newton_loop(ctl.step, NEWTON_VALUES, 60)
+    _, x_c = _newton_loop(lambda x, r: lib.controller_step(c, x, r)[1], NEWTON_VALUES, 60)
+    kept = {k: np.array(getattr(ctl, k), copy=True) for k in NEWTON_FIELDS if k != "u_ref"}
+    kept_c = {k: np.array(getattr(c, k)[:] if hasattr(getattr(c, k), "__len__") else getattr(c, k))
+              for k in NEWTON_FIELDS if k != "u_ref"}
+    ctl.set_parameters(NEWTON_NEW)
+    assert lib.controller_set_parameters(c, [NEWTON_NEW[k] for k in py.PARAMETERS]) == 0
+    for k, v in kept.items():
+        np.testing.assert_array_equal(getattr(ctl, k), v, err_msg=k)
+    for k, v in kept_c.items():
+        got = getattr(c, k)
+        np.testing.assert_array_equal(np.array(got[:] if hasattr(got, "__len__") else got), v, err_msg=k)
+    want_uref = NEWTON_NEW["m"] * 9.81 * NEWTON_NEW["l"] * math.sin(0.3)
+    assert_close(ctl.u_ref, [want_uref], 1e-14, "u_ref")
+    # the baked spec from the same state
+    twin = pyn.Controller()
+    for k in NEWTON_FIELDS:
+        setattr(twin, k, np.array(getattr(ctl, k), copy=True) if np.ndim(getattr(ctl, k)) else getattr(ctl, k))
+    cb = libn.controller()
+    assert libn.controller_init(cb) == 0
+    for k in NEWTON_FIELDS:
+        src = getattr(c, k)
+        if hasattr(src, "__len__"):
+            getattr(cb, k)[:] = src[:]
+        else:
+            setattr(cb, k, src)
+    got, _ = _newton_loop(ctl.step, NEWTON_NEW, 160, x_py)
+    want, _ = _newton_loop(twin.step, NEWTON_NEW, 160, x_py)
+    assert_close(got, want, 1e-12, f"python after set_parameters, {terminal}")
+    got_c, _ = _newton_loop(lambda x, r: lib.controller_step(c, x, r)[1], NEWTON_NEW, 160, x_c)
+    want_c, _ = _newton_loop(lambda x, r: libn.controller_step(cb, x, r)[1], NEWTON_NEW, 160, x_c)
+    assert_close(got_c, want_c, 1e-12, f"C after set_parameters, {terminal}")
+    assert_close(got_c, got, 1e-12, "C vs Python after set_parameters")
+
+
+def test_newton_solve_and_bad_parameters(newton_set):
+    """newton_solve(parameters=NEW) (Python) and newton_solve_theta with a controller's theta
+    (C) equal the baked spec's newton_solve; bad values are refused with the state unchanged."""
+    import ctypes
+    terminal, (py, lib), _, (pyn, libn) = newton_set
+    x0, xr = np.array([0.1, -0.1]), np.array([0.3, 0.0])
+    lam_b, res_b = pyn.newton_solve(x0, xr, iterations=30)
+    lam_p, res_p = py.newton_solve(x0, xr, iterations=30, parameters=NEWTON_NEW)
+    assert res_b < 1e-20
+    assert_close(lam_p, lam_b, 1e-12, "py newton_solve")
+    c = lib.controller()
+    assert lib.controller_init(c) == 0
+    assert lib.controller_set_parameters(c, [NEWTON_NEW[k] for k in py.PARAMETERS]) == 0
+    dp = ctypes.POINTER(ctypes.c_double)
+    theta, uref = np.array(c.theta[:]), np.array(c.u_ref[:])
+    lam, res = np.zeros(2), ctypes.c_double(0.0)
+    f = lib.lib.pnr_hr_newton_solve_theta if terminal == "hard" else lib.lib.pnr_wr_newton_solve_theta
+    f.restype = ctypes.c_int
+    ins = [np.ascontiguousarray(v, dtype=float) for v in (x0, xr, uref)]
+    rc = f(*(v.ctypes.data_as(dp) for v in ins), None, ctypes.c_long(30), theta.ctypes.data_as(dp),
+           lam.ctypes.data_as(dp), ctypes.byref(res))
+    assert rc == 0
+    assert_close(lam, lam_b, 1e-12, "C newton_solve_theta")
+    rc, lam_s, _ = lib.newton_solve(x0, xr, [NEWTON_VALUES["m"] * 9.81 * 0.5 * math.sin(0.3)], None, 30)
+    assert rc == 0 and np.max(np.abs(lam_s - lam_b)) > 1e-3  # the frame is at the spec's values
+    # bad values: refused, nothing changed
+    assert lib.controller_step(c, x0, xr)[0] == 0
+    ctl = py.Controller(parameters=NEWTON_NEW)
+    ctl.step(x0, xr)
+    for values, code in (({"m": float("nan")}, -1), ({"r": -1.0}, -2), ({"m": 0.0}, -3)):
+        p = dict(NEWTON_NEW, **values)
+        saved = bytes(c)
+        assert lib.controller_set_parameters(c, [p[k] for k in py.PARAMETERS]) == code
+        assert bytes(c) == saved
+        before = {k: np.array(v, copy=True) for k, v in vars(ctl).items()}
+        with pytest.raises(ValueError):
+            ctl.set_parameters(values)
+        for k, v in before.items():
+            np.testing.assert_array_equal(getattr(ctl, k), v)

@@ -33,6 +33,7 @@ controller:
   algorithm: newton
   horizon: 0.5
   terminal: hard
+  intervals: 12             # fixed: the automatic count is chosen at the spec's values (docs/newton.md)
 validation:
   radius: [0.2, 0.2]
   samples: 4
