@@ -423,3 +423,35 @@ def test_newton_solve_and_bad_parameters(newton_set):
             ctl.set_parameters(values)
         for k, v in before.items():
             np.testing.assert_array_equal(getattr(ctl, k), v)
+
+
+def test_validate_passes_on_the_newton_runtime_spec_and_catches_ignored_parameters(tmp_path):
+    """`gdnmpc-gen validate` on tests/specs/pendulum_newton_runtime.yaml passes, its parameters
+    check reruns newton_tpbvp at the perturbed values (lam0 against CasADi there, 1e-8), and a
+    module whose newton_solve ignores `parameters=` fails that sub-check."""
+    import json
+
+    from click.testing import CliRunner
+
+    from gdnmpc_gen.cli import main
+    from gdnmpc_gen.spec import load_spec
+    from gdnmpc_gen.validate import checks
+    res = CliRunner().invoke(main, ["validate", str(NEWTON_SPEC), "--json"])
+    assert res.exit_code == 0, res.output
+    report = json.loads(res.output[res.output.index("{"):])
+    rows = {c["name"]: c for c in report["checks"]}
+    assert rows["newton_tpbvp"]["passed"] and rows["newton_tpbvp"]["figure"] < 1e-8
+    figs = rows["parameters"]["figures"]
+    assert rows["parameters"]["passed"] and figs["newton_tpbvp_figure"] < 1e-8
+    assert figs["values"] == {"m": 1.2, "l": 0.6, "r": 1.2, "q": 1.2}
+
+    compiler.compile_spec(NEWTON_SPEC, tmp_path / "o")
+    py = load_module(tmp_path / "o" / "python" / "pendulum_newton_runtime.py")
+
+    class Ignoring:
+        def __getattr__(self, name):
+            fn = getattr(py, name)
+            return (lambda *a, parameters=None: fn(*a)) if name == "newton_solve" else fn
+    model = load_spec(NEWTON_SPEC).at()
+    (bad,) = checks.check_parameters(checks.Context(model=model, py=Ignoring(), seed=0, samples=2))
+    assert not bad["passed"] and bad["figures"]["newton_tpbvp_figure"] > 1e-3

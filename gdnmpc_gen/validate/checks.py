@@ -697,7 +697,8 @@ class _AtParameters:
 
     def __getattr__(self, name):
         fn = getattr(self._py, name)
-        if name in ("F", "G", "M", "control", "descent", "series_coefficients", "input_coefficients", "series"):
+        if name in ("F", "G", "M", "control", "descent", "series_coefficients", "input_coefficients", "series",
+                    "newton_solve"):
             return lambda *args: fn(*args, parameters=self._values)
         return fn
 
@@ -710,9 +711,10 @@ class _AtParameters:
 def check_parameters(ctx: Context) -> list[dict]:
     """(g) with runtime parameters: the model and closed-loop checks again, at each runtime
     parameter times PARAMETER_PERTURBATION, set through set_parameters / parameters=, against
-    the exact model at those values, and 20 steps of the C controller after
-    controller_set_parameters against the Python one. Nothing (no row) for a spec without
-    runtime parameters."""
+    the exact model at those values (algorithm newton: newton_tpbvp too, newton_solve with
+    parameters= against CasADi on the truncated model there), and 20 steps of the C
+    controller after controller_set_parameters against the Python one. Nothing (no row)
+    for a spec without runtime parameters."""
     import dataclasses
 
     from ..spec import load_spec
@@ -726,6 +728,8 @@ def check_parameters(ctx: Context) -> list[dict]:
                   seed=ctx.seed, samples=ctx.samples)
     sub.deadline = ctx.deadline  # the sub-checks share this check's budget
     parts = [check_model(sub), check_closed_loop(sub)]
+    if getattr(ctx.py, "ALGORITHM", None) == "newton":  # the TPBVP solve at those values too
+        parts += check_newton_tpbvp(sub)
     if ctx.c is not None:  # the C controller through controller_set_parameters, against Python's
         pvec = [values[name] for name, _, _ in rt.runtime]
         cc, pc = ctx.c.controller(), ctx.py.Controller()
@@ -748,7 +752,7 @@ def check_parameters(ctx: Context) -> list[dict]:
     return [result("parameters", fig, tol, all(r["passed"] for r in parts) and fig <= tol,
                    figures={"values": values, **{f"{r['name']}_figure": r["figure"] for r in parts},
                             **{f"{r['name']}_tolerance": r["tolerance"] for r in parts}},
-                   note=f"model, closed_loop and C/Python agreement at {values} (spec values x "
+                   note=f"{', '.join(r['name'] for r in parts)} at {values} (spec values x "
                         f"{PARAMETER_PERTURBATION}); figure: the largest figure / its tolerance")]
 
 
