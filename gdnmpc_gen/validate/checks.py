@@ -417,6 +417,9 @@ def check_agreement(ctx: Context) -> dict:
     py, c = ctx.py, ctx.c
     worst: dict[str, float] = {}
     raw: dict[str, float] = {}
+    newton = getattr(py, "ALGORITHM", None) == "newton"
+    conds: list[float] = []
+    unscaled = 0.0
 
     def cmp(name, a, b):
         worst[name] = max(worst.get(name, 0.0), _rel(a, b))
@@ -473,7 +476,18 @@ def check_agreement(ctx: Context) -> dict:
             r = ctx.draw(1)[0]
             up = ctrl_p.step(x, r)
             rc, uc = c.controller_step(cc, x, r)
-            cmp("controller_step", uc, up)
+            if newton:
+                # a Newton solve amplifies rounding by cond(J): both solves are right to
+                # eps cond(J), so the difference is compared to tol x cond(J) (as the C
+                # self-test), cond(J) by CasADi at Python's solution, rounded up to 10^k
+                cond = newton_jacobian_cond(ctx, x, r, ctrl_p.lam, ctrl_p.u_ref)
+                factor = 10.0 ** max(0, math.ceil(math.log10(max(cond, 1.0)))) if math.isfinite(cond) else math.inf
+                conds.append(cond)
+                d = _rel(uc, up)
+                unscaled = max(unscaled, d)
+                worst["controller_step"] = max(worst.get("controller_step", 0.0), d / factor)
+            else:
+                cmp("controller_step", uc, up)
             if rc != 0:
                 worst["controller_step_status"] = math.inf
             # the next measurement from the region, not an Euler step of the model: the
@@ -482,10 +496,30 @@ def check_agreement(ctx: Context) -> dict:
             x = ctx.draw(1)[0]
     fig = max(worst.values())
     bad = sorted(k for k, v in worst.items() if not v <= tol)
-    return result("agreement", fig, tol, fig <= tol,
-                  figures={"max_rel_difference": worst, "raw_coefficient_rel_difference": raw},
-                  note=("C and Python differ in: " + ", ".join(bad)) if bad else
-                  f"{len(worst)} functions on {len(ctx.points)} samples")
+    figs = {"max_rel_difference": worst, "raw_coefficient_rel_difference": raw}
+    note = f"{len(worst)} functions on {len(ctx.points)} samples"
+    if newton:
+        figs.update({"newton_cond_max": float(max(conds, default=0.0)),
+                     "newton_cond_min": float(min(conds, default=0.0)),
+                     "controller_step_unscaled": unscaled})
+        note += (f"; controller_step: difference / cond(J) (cond(J) {min(conds, default=0.0):.2g} .. "
+                 f"{max(conds, default=0.0):.2g}, rounded up to 10^k; unscaled {unscaled:.2g})")
+    return result("agreement", fig, tol, fig <= tol, figures=figs,
+                  note=("C and Python differ in: " + ", ".join(bad)) if bad else note)
+
+
+def newton_jacobian_cond(ctx: Context, x0, r, lam0, u_ref) -> float:
+    """cond(J), J = d res / d lam0 of the tracking TPBVP from x0 to r at lam0 (CasADi,
+    cvodes sensitivities on the truncated model, the spec's horizon and terminal): the
+    factor by which a Newton solve amplifies rounding. inf if singular."""
+    py = ctx.py
+    sh = TrackingShooter(ctx.trunc, r, u_ref, str(py.TERMINAL))
+    zf, J = sh.flow(np.asarray(x0, float), np.asarray(lam0, float), float(py.HORIZON), True)
+    _, dres = sh.residual(zf)
+    n = ctx.exact.n
+    with np.errstate(all="ignore"):
+        cond = float(np.linalg.cond(dres @ J[:, n:]))
+    return cond if math.isfinite(cond) else math.inf
 
 
 def _stats(ctx: Context, P, xs, us, refs, urefs) -> dict:
