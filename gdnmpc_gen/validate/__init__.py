@@ -66,11 +66,21 @@ def command(spec_path, *, as_json: bool = False, report_dir=None, seed=None, sam
 
     t0 = time.perf_counter()
     say = _progress(progress)
+    def spec_error(e: GdnmpcError) -> int:
+        """Exit 2; with --junit a report of one failed case naming the error, so a CI test
+        view shows why nothing was checked instead of missing the file."""
+        print(f"error: {e}", file=sys.stderr)
+        if junit is not None:
+            report.write_junit(junit, {
+                "spec": str(spec_path), "name": Path(spec_path).stem, "passed": False,
+                "seconds": round(time.perf_counter() - t0, 3), "generated_dir": None,
+                "checks": [checks.result("spec", float("inf"), 0.0, False, note=f"{type(e).__name__}: {e}")]})
+        return 2
+
     try:
         model = load_spec(spec_path).at()  # runtime parameters at their spec values
     except GdnmpcError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return spec_error(e)
     if seed is not None or samples is not None or budget is not None:
         v = model.validation
         model = dataclasses.replace(model, validation=dataclasses.replace(
@@ -84,8 +94,7 @@ def command(spec_path, *, as_json: bool = False, report_dir=None, seed=None, sam
             try:
                 compile_spec(spec_path, Path(tmp) / "gen")
             except GdnmpcError as e:
-                print(f"error: {e}", file=sys.stderr)
-                return 2
+                return spec_error(e)
             gen = Path(tmp) / "gen"
         else:
             gen = Path(generated_dir)
