@@ -32,3 +32,21 @@ def test_validate_junit_on_a_spec_that_does_not_load(tmp_path):
     assert fail is not None and "SpecError" in fail.get("message") and "controller.sample_time" in fail.get("message")
     # the same error the command prints
     assert "controller.sample_time" in res.output
+
+
+def test_the_reference_error_does_not_shadow_the_builtin():
+    """validate/reference.py's error is CasadiReferenceError (a GdnmpcError, raised on a
+    malformed AST as before); no name of the module shadows a Python builtin."""
+    import builtins
+
+    import pytest
+
+    from gdnmpc_gen.errors import GdnmpcError
+    from gdnmpc_gen.validate import checks, nmpc, reference
+    for mod in (reference, nmpc, checks):
+        assert not [n for n in vars(mod) if n in vars(builtins) and not n.startswith("__")
+                    and vars(mod)[n] is not vars(builtins)[n]], mod.__name__
+    assert issubclass(reference.CasadiReferenceError, GdnmpcError)
+    assert issubclass(reference.ShootingNotConverged, reference.CasadiReferenceError)
+    with pytest.raises(reference.CasadiReferenceError, match="malformed expression AST"):
+        reference.fold(("bogus",), {})

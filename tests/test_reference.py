@@ -11,7 +11,7 @@ import pytest
 
 from gdnmpc_gen.errors import GdnmpcError
 from gdnmpc_gen.validate.reference import (
-    ReferenceError, Shooter, ShootingNotConverged, System, fold, plant_integrator,
+    CasadiReferenceError, Shooter, ShootingNotConverged, System, fold, plant_integrator,
     taylor_expand,
 )
 
@@ -204,9 +204,9 @@ def test_from_model_splits_f_into_F_and_G_and_folds_parameters():
     model2 = SimpleNamespace(**{**model.__dict__, "dynamics_ast": ast2, "parameters": ()})
     s2 = System.from_model(model2)
     assert np.allclose(s2.f(pt), [0.0, math.pi / 4]) and np.allclose(s2.g(pt), [[1.0], [0.4]])
-    with pytest.raises(ReferenceError):
+    with pytest.raises(CasadiReferenceError):
         fold(("call", "eval", (("num", "1"),)), {})
-    with pytest.raises(ReferenceError):
+    with pytest.raises(CasadiReferenceError):
         fold(("name", "os"), {})
 
 

@@ -29,7 +29,7 @@ import numpy as np
 
 from .limits import bound_figures, input_bounds
 from .nmpc import NMPC, TrackingReference, feedforward, tracking_cost
-from .reference import (ReferenceError, Shooter, ShootingNotConverged, System, TrackingShooter, fold,
+from .reference import (CasadiReferenceError, Shooter, ShootingNotConverged, System, TrackingShooter, fold,
                         plant_integrator)
 
 from ..model import VALIDATION_CHECKS  # noqa: E402
@@ -221,7 +221,7 @@ class Context:
             return track, kind
         x_e, u_e, miss = equilibrium(self.exact, self.x_bar)
         if miss > 1e-8:
-            raise ReferenceError(
+            raise CasadiReferenceError(
                 f"no equilibrium found near x-bar (residual {miss:.3g}): give validation.reference, "
                 "a trajectory the plant can follow")
         track = TrackingReference(self.exact, t, ca.SX(ca.DM(x_e)) + 0 * t)

@@ -29,7 +29,7 @@ from typing import Callable
 import casadi as ca
 import numpy as np
 
-from .reference import ReferenceError, System
+from .reference import CasadiReferenceError, System
 
 #: automatic horizon: max(MIN_STEPS Ts, HORIZON_FRACTION duration), at most MAX_STEPS steps
 MIN_STEPS = 20
@@ -66,7 +66,7 @@ class TrackingReference:
     def __init__(self, system: System, t: ca.SX, expr):
         expr = ca.reshape(ca.SX(expr), -1, 1)
         if expr.numel() != system.n:
-            raise ReferenceError(f"reference has {expr.numel()} entries, the system {system.n} states")
+            raise CasadiReferenceError(f"reference has {expr.numel()} entries, the system {system.n} states")
         self.system = system
         self._fun = ca.Function("x_ref", [t], [expr, ca.jacobian(expr, t)])
 
@@ -134,7 +134,7 @@ class NMPC:
     def __init__(self, system: System, Ts: float, horizon: int = MIN_STEPS, *, substeps: int = 1,
                  terminal_weight=None, tol: float = 1e-8, max_iter: int = 200, u_min=None, u_max=None):
         if horizon < 1:
-            raise ReferenceError("NMPC horizon must be >= 1")
+            raise CasadiReferenceError("NMPC horizon must be >= 1")
         n, m, N = system.n, system.m, int(horizon)
         self.n, self.m, self.N, self.Ts = n, m, N, float(Ts)
         self.Q, self.R = np.asarray(system.Q, float), np.asarray(system.R, float)

@@ -24,16 +24,16 @@ from .. import expr
 from ..errors import GdnmpcError
 
 __all__ = [
-    "ReferenceError", "ShootingNotConverged", "casadi_lib", "fold", "System",
+    "CasadiReferenceError", "ShootingNotConverged", "casadi_lib", "fold", "System",
     "Shooter", "TPBVPSolution", "taylor_expand", "plant_integrator", "quiet_stderr",
 ]
 
 
-class ReferenceError(GdnmpcError):
+class CasadiReferenceError(GdnmpcError):
     """The CasADi reference could not be built or evaluated (e.g. a malformed AST)."""
 
 
-class ShootingNotConverged(ReferenceError):
+class ShootingNotConverged(CasadiReferenceError):
     """The TPBVP solver did not reach its residual tolerance; carries the last iterate
     so a caller can report how far off it was, but it is never returned as a solution."""
 
@@ -93,17 +93,17 @@ def fold(ast, env: Mapping[str, Any]):
     ``expr.evaluate`` (iterative, so a 5000-term sum does not hit the recursion limit);
     numbers may also appear bare (the spec allows ``0``)."""
     if isinstance(ast, bool):
-        raise ReferenceError(f"not an expression: {ast!r}")
+        raise CasadiReferenceError(f"not an expression: {ast!r}")
     if isinstance(ast, (int, float)):
         return float(ast)
     if not isinstance(ast, tuple) or not ast:
-        raise ReferenceError(f"not an expression AST: {ast!r}")
+        raise CasadiReferenceError(f"not an expression AST: {ast!r}")
     try:
         return expr.evaluate(ast, env, _LIB)
     except expr.ExprError as e:
-        raise ReferenceError(f"cannot build the reference: {e}") from e
+        raise CasadiReferenceError(f"cannot build the reference: {e}") from e
     except (KeyError, IndexError, TypeError) as e:
-        raise ReferenceError(f"malformed expression AST {ast!r}: {e!r}") from e
+        raise CasadiReferenceError(f"malformed expression AST {ast!r}: {e!r}") from e
 
 
 # --------------------------------------------------------------------------------------
@@ -138,7 +138,7 @@ def _matrix(a, n: int, name: str) -> np.ndarray:
     if m.ndim == 1:
         m = np.diag(m)
     if m.shape != (n, n):
-        raise ReferenceError(f"{name} must be {n}x{n}, got {m.shape}")
+        raise CasadiReferenceError(f"{name} must be {n}x{n}, got {m.shape}")
     return m
 
 
@@ -178,7 +178,7 @@ class System:
         """The exact system of a validated spec, from its original expression ASTs."""
         ast = model.dynamics_ast
         if ast is None:
-            raise ReferenceError("the model carries no dynamics ASTs to build the reference from")
+            raise CasadiReferenceError("the model carries no dynamics ASTs to build the reference from")
         n, m = model.nx, model.nu
         x = ca.SX.sym("x", n)
         u = ca.SX.sym("u", m)
@@ -200,7 +200,7 @@ class System:
             rows = [ca.horzcat(*[ca.SX(fold(e, env)) for e in row]) for row in ast["G"]]
             G = ca.vertcat(*rows) if rows else ca.SX(n, 0)
         if F.numel() != n or G.shape != (n, m):
-            raise ReferenceError(f"dynamics shape F {F.shape}, G {G.shape} does not match n={n}, m={m}")
+            raise CasadiReferenceError(f"dynamics shape F {F.shape}, G {G.shape} does not match n={n}, m={m}")
         num = lambda M: np.array(M.tolist(), dtype=float)  # noqa: E731
         return cls(x, F, G, num(model.Q), num(model.R), num(model.Q_f))
 
@@ -311,7 +311,7 @@ class Shooter:
         with quiet_stderr():
             zf = np.array(self._flow(np.concatenate([x_o, lam_o]), T)).reshape(2 * n)
         if not np.all(np.isfinite(zf)):
-            raise ReferenceError("the PMP flow left the finite numbers")
+            raise CasadiReferenceError("the PMP flow left the finite numbers")
         return zf[:n], zf[n:]
 
     def phi(self, x_o, lam_o, T: float) -> np.ndarray:
@@ -353,7 +353,7 @@ class Shooter:
         r0 = V.shape[1]
         K = int(segments)
         if K < 1:
-            raise ReferenceError("segments must be >= 1")
+            raise CasadiReferenceError("segments must be >= 1")
         h = T / K
         bound = tol * max(1.0, float(np.max(np.abs(x_f))))
 
@@ -416,7 +416,7 @@ class Shooter:
         lam_o = lam0 + V @ w[:r0]
         try:
             final = norm(self.phi(x_o, lam_o, T) - x_f)
-        except (RuntimeError, ReferenceError):
+        except (RuntimeError, CasadiReferenceError):
             final = math.inf
         if not final <= bound:
             raise ShootingNotConverged(
