@@ -276,10 +276,35 @@ class _Ctx:
         if not isinstance(node, yaml.SequenceNode):
             want = f"a list of {length} {what}" if length is not None else f"a list of {what}"
             raise self.error(key, node, f"expected {want}")
+        self._split_call(node, key)
         if length is not None and len(node.value) != length:
             raise self.error(key, node, f"expected a list of {length} {what}, "
                              f"got {len(node.value)}")
         return node.value
+
+
+    def _split_call(self, node, key: str) -> None:
+        """YAML splits a flow list at every comma, so an unquoted atan2(y, x) inside
+        [...] arrives as 'atan2(y' and 'x)': say so (and how to fix it) instead of a
+        wrong count or a parse error of half an expression."""
+        if not node.flow_style:
+            return
+        items = node.value
+        for i, it in enumerate(items):
+            if not (isinstance(it, yaml.ScalarNode) and it.style is None and isinstance(it.value, str)):
+                continue
+            depth = it.value.count("(") - it.value.count(")")
+            if depth > 0:
+                j = i + 1
+                while j < len(items) and depth > 0 and isinstance(items[j], yaml.ScalarNode):
+                    depth += items[j].value.count("(") - items[j].value.count(")")
+                    j += 1
+                parts = [str(x.value) for x in items[i:j]]
+                whole = ", ".join(parts)
+                raise self.error(key, it, f"YAML split the unquoted expression {whole!r} at its "
+                                 f"comma{'s' if len(parts) > 2 else ''} (a flow list [...] separates "
+                                 f"items at every comma, so it read {parts!r}); quote it: "
+                                 f'"{whole}", or write the list as a block list (one "- item" per line)')
 
 
 # --- names --------------------------------------------------------------------------
@@ -543,6 +568,7 @@ def _weight(ctx: _Ctx, node, key: str, size: int, params: dict, label: str,
     if not isinstance(node, yaml.SequenceNode):
         raise ctx.error(key, node, f"{label} must be a list of {size} numbers (diagonal) "
                         f"or {size} lists of {size} numbers (full matrix)")
+    ctx._split_call(node, key)
     items = node.value
     if len(items) != size:
         raise ctx.error(key, node, f"{label} must have {size} entries (diagonal) or {size} "

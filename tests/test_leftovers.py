@@ -50,3 +50,34 @@ def test_the_reference_error_does_not_shadow_the_builtin():
     assert issubclass(reference.ShootingNotConverged, reference.CasadiReferenceError)
     with pytest.raises(reference.CasadiReferenceError, match="malformed expression AST"):
         reference.fold(("bogus",), {})
+
+
+def test_an_unquoted_atan2_in_a_flow_list_is_explained(tmp_path):
+    """Before: 'expected a list of 2 expressions (one per state), got 3'. Now the message
+    names the key and the line, shows the two halves and says to quote; quoted, it loads
+    and equals the block-list spelling."""
+    import re
+
+    import pytest
+
+    from gdnmpc_gen.errors import SpecError
+    from gdnmpc_gen.spec import load_spec
+    src = (ROOT / "specs" / "damped_pendulum.yaml").read_text()
+    block = "  f:\n    - omega\n    - -g/l*sin(theta) - b/(m*l**2)*omega + tau/(m*l**2)"
+    assert block in src
+    bad = tmp_path / "flow.yaml"
+    bad.write_text(src.replace(block, "  f: [atan2(omega, 1), -g/l*sin(theta) + tau]"))
+    with pytest.raises(SpecError) as e:
+        load_spec(bad)
+    msg = str(e.value)
+    assert "dynamics.f" in msg and "flow.yaml:13" in msg and "'atan2(omega', '1)'" in msg
+    assert re.search(r'quote it: "atan2\(omega, 1\)"', msg)
+    r = tmp_path / "r.yaml"
+    r.write_text(src.replace("R: [1]", "R: [atan2(1, 2)]"))
+    with pytest.raises(SpecError, match=r"cost.R.*'atan2\(1', '2\)'.*quote it"):
+        load_spec(r)
+    good = tmp_path / "quoted.yaml"
+    good.write_text(src.replace(block, '  f: ["atan2(omega, 1)", -g/l*sin(theta) + tau]'))
+    ref = tmp_path / "block.yaml"
+    ref.write_text(src.replace(block, "  f:\n    - atan2(omega, 1)\n    - -g/l*sin(theta) + tau"))
+    assert load_spec(good).F == load_spec(ref).F and load_spec(good).G == load_spec(ref).G
