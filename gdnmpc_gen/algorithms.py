@@ -216,7 +216,9 @@ def controller_step(program: ir.Program) -> Procedure:
         # lam <- lam + mu M(x_o) Q_f (x_f - x_ref), the sign corrected.
         Axpy("lam_new", "c.lam", "c.step_size", "d"),
         *input_ops,
-        If(Not(Finite(("lam_new", "u_new"))), (Return(-2),)),
+        # an overflow anywhere (u_free too: the box would clamp an infinite input back to
+        # a finite one) fails the step, the controller unchanged
+        If(Not(Finite(("lam_new", "u_new") + (("u_free",) if limited(program) else ()))), (Return(-2),)),
         Copy("c.lam", "lam_new"),
         Copy("c.x_prev", "x_meas"),
         Copy("c.u", "u_new"),

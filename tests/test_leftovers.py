@@ -7,6 +7,8 @@ from __future__ import annotations
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
+import numpy as np
+import pytest
 from click.testing import CliRunner
 
 from gdnmpc_gen import cli
@@ -81,3 +83,75 @@ def test_an_unquoted_atan2_in_a_flow_list_is_explained(tmp_path):
     ref = tmp_path / "block.yaml"
     ref.write_text(src.replace(block, "  f:\n    - atan2(omega, 1)\n    - -g/l*sin(theta) + tau"))
     assert load_spec(good).F == load_spec(ref).F and load_spec(good).G == load_spec(ref).G
+
+
+HUGE_SPECS = {"series": ROOT / "specs" / "damped_pendulum.yaml",
+              "simplified": ROOT / "specs" / "quadrotor_attitude.yaml",
+              "newton": ROOT / "specs" / "pendulum_newton.yaml",
+              "limited": ROOT / "tests" / "specs" / "tanks_limited.yaml"}
+
+
+def _c_state(c) -> dict:
+    return {name: np.array(getattr(c, name)[:] if hasattr(getattr(c, name), "__len__") else [getattr(c, name)],
+                           dtype=float) for name, _ in c._fields_}
+
+
+@pytest.mark.parametrize("kind", sorted(HUGE_SPECS))
+def test_a_huge_finite_measurement_never_gives_a_non_finite_output(kind, tmp_path):
+    """A finite measurement is accepted whatever its size (the controller knows no range of
+    the plant), so the rule is about the result: a step either returns 0 with a finite
+    input and a finite state, or (an overflow inside, including an unconstrained input that
+    the box would clamp back) a non-zero code / ValueError with the controller unchanged,
+    in C and Python alike. Checked for each entry at +-1e308, 1e200, 1e154, 1e30; where it
+    returns 0 for Algorithm 3 the input is u = control(x, lam + mu descent(x_o, x, x_ref))
+    of the module's own model functions."""
+    import warnings
+
+    from gdnmpc_gen import compiler
+    from gdnmpc_gen.emit import cbuild
+    from gdnmpc_gen.spec import load_spec
+    from ir_fixtures import load_module
+    spec = HUGE_SPECS[kind]
+    model = load_spec(spec)
+    compiler.compile_spec(spec, tmp_path / "o")
+    py = load_module(tmp_path / "o" / "python" / f"{model.name}.py")
+    lib = cbuild.CModule(cbuild.build_shared(tmp_path / "o" / "c", model.name, workdir=tmp_path / "w"),
+                         tmp_path / "o" / "c", model.name)
+    xbar = np.array([float(v) for v in model.x_bar])
+    xref = xbar + 0.01
+    codes = {"c": [], "py": []}
+    for big in (1e308, -1e308, 1e200, 1e154, 1e30):
+        for i in range(model.nx):
+            x = xbar.copy()
+            x[i] = big
+            c = lib.controller()
+            assert lib.controller_init(c) == 0 and lib.controller_step(c, xbar, xref)[0] == 0
+            saved, lam_before = bytes(c), np.array(c.lam[:])
+            rc, u = lib.controller_step(c, x, xref)
+            codes["c"].append(rc)
+            if rc == 0:
+                assert np.all(np.isfinite(u)), (big, i, u)
+                assert all(np.all(np.isfinite(v)) for v in _c_state(c).values()), (big, i)
+                if kind == "simplified":
+                    want = py.control(x, lam_before + py.STEP_SIZE * py.descent(xbar, x, xref))
+                    np.testing.assert_allclose(u, want, rtol=1e-13, atol=0)
+            else:
+                assert rc == -2 and bytes(c) == saved, (big, i, rc)
+            ctl = py.Controller()
+            ctl.step(xbar, xref)
+            before = {k: np.array(v, copy=True) for k, v in vars(ctl).items()}
+            with warnings.catch_warnings():
+                warnings.simplefilter("error")  # no numpy warning either
+                try:
+                    up = ctl.step(x, xref)
+                    codes["py"].append(0)
+                    assert np.all(np.isfinite(up))
+                    assert all(np.all(np.isfinite(v)) for v in vars(ctl).values())
+                    if rc == 0:
+                        np.testing.assert_allclose(up, u, rtol=1e-12, atol=0)
+                except ValueError:
+                    codes["py"].append(-2)
+                    for k, v in before.items():
+                        np.testing.assert_array_equal(getattr(ctl, k), v)
+    assert codes["c"] == codes["py"]
+    assert -2 in codes["c"]  # an overflow is reached and refused, for every algorithm
