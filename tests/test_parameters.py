@@ -455,3 +455,39 @@ def test_validate_passes_on_the_newton_runtime_spec_and_catches_ignored_paramete
     model = load_spec(NEWTON_SPEC).at()
     (bad,) = checks.check_parameters(checks.Context(model=model, py=Ignoring(), seed=0, samples=2))
     assert not bad["passed"] and bad["figures"]["newton_tpbvp_figure"] > 1e-3
+
+
+def test_c_series_api_theta_variants_match_python_parameters(pair):
+    """series_coefficients_theta, input_coefficients_theta and series_theta (C, at a
+    controller's theta after set_parameters) equal Python's series functions with
+    parameters= and the baked spec's plain ones, to 1e-12; the plain C ones stay at the
+    spec's values."""
+    import ctypes
+    _, (py, lib), (pyb, _) = pair
+    c = lib.controller()
+    assert lib.controller_init(c) == 0 and lib.controller_set_parameters(c, [NEW[k] for k in py.PARAMETERS]) == 0
+    theta = np.array(c.theta[:])
+    m1, nx = py.SERIES_ORDER + 1, py.NX
+    rng = np.random.default_rng(5)
+    dp = ctypes.POINTER(ctypes.c_double)
+    for _ in range(10):
+        x, lam = rng.uniform(-0.3, 0.3, 2), rng.uniform(-0.5, 0.5, 2)
+        a, b = lib._call("series_coefficients_theta", [x, lam, theta], [m1 * nx, m1 * nx])
+        pa, pb = py.series_coefficients(x, lam, parameters=NEW)
+        ba, bb = pyb.series_coefficients(x, lam)
+        assert_close(a.reshape(m1, nx), pa, 1e-12, "a")
+        assert_close(b.reshape(m1, nx), pb, 1e-12, "b")
+        assert_close(pa, ba, 1e-12, "a baked")
+        (ci,) = lib._call("input_coefficients_theta", [x, lam, theta], [m1 * py.NU])
+        assert_close(ci.reshape(m1, py.NU), py.input_coefficients(x, lam, parameters=NEW), 1e-12, "c")
+        xs, ls = np.zeros(nx), np.zeros(nx)
+        f = getattr(lib.lib, f"{lib.name}_series_theta")
+        ins = [np.ascontiguousarray(v, dtype=float) for v in (x, lam, theta)]
+        f(ins[0].ctypes.data_as(dp), ins[1].ctypes.data_as(dp), ctypes.c_double(0.007), ins[2].ctypes.data_as(dp),
+          xs.ctypes.data_as(dp), ls.ctypes.data_as(dp))
+        px, pl = py.series(x, lam, 0.007, parameters=NEW)
+        assert_close(np.concatenate([xs, ls]), np.concatenate([px, pl]), 1e-12, "series")
+        # the plain C functions: the spec's values
+        sa, _ = lib.series_coefficients(x, lam)
+        assert_close(sa, py.series_coefficients(x, lam)[0], 1e-12, "plain a")
+        assert np.max(np.abs(sa - pa)) > 1e-6
