@@ -248,19 +248,31 @@ static void pendulum_runtime_series_kernel(const pendulum_runtime_real_t *PENDUL
     }
 }
 
+void pendulum_runtime_series_coefficients_theta(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x0, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam0,
+    const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT theta, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT a, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT b)
+{
+    pendulum_runtime_real_t c[(PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NU];
+    pendulum_runtime_series_kernel(x0, lam0, theta, a, b, c);
+}
+
+void pendulum_runtime_input_coefficients_theta(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x0, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam0,
+    const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT theta, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT c)
+{
+    pendulum_runtime_real_t a[(PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NX];
+    pendulum_runtime_real_t b[(PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NX];
+    pendulum_runtime_series_kernel(x0, lam0, theta, a, b, c);
+}
+
 void pendulum_runtime_series_coefficients(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x0, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam0,
     pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT a, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT b)
 {
-    pendulum_runtime_real_t c[(PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NU];
-    pendulum_runtime_series_kernel(x0, lam0, pendulum_runtime_theta0, a, b, c);
+    pendulum_runtime_series_coefficients_theta(x0, lam0, pendulum_runtime_theta0, a, b);
 }
 
 void pendulum_runtime_input_coefficients(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x0, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam0,
     pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT c)
 {
-    pendulum_runtime_real_t a[(PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NX];
-    pendulum_runtime_real_t b[(PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NX];
-    pendulum_runtime_series_kernel(x0, lam0, pendulum_runtime_theta0, a, b, c);
+    pendulum_runtime_input_coefficients_theta(x0, lam0, pendulum_runtime_theta0, c);
 }
 
 /* sum_k coef[k][i] t^k by Horner's rule; coef is (M+1, n). */
@@ -276,15 +288,21 @@ static void pendulum_runtime_horner(const pendulum_runtime_real_t *PENDULUM_RUNT
     }
 }
 
-void pendulum_runtime_series(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x0, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam0, pendulum_runtime_real_t t,
-    pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam)
+void pendulum_runtime_series_theta(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x0, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam0, pendulum_runtime_real_t t,
+    const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT theta, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam)
 {
     pendulum_runtime_real_t a[(PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NX];
     pendulum_runtime_real_t b[(PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NX];
     pendulum_runtime_real_t c[(PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NU];
-    pendulum_runtime_series_kernel(x0, lam0, pendulum_runtime_theta0, a, b, c);
+    pendulum_runtime_series_kernel(x0, lam0, theta, a, b, c);
     pendulum_runtime_horner(a, PENDULUM_RUNTIME_NX, t, x);
     pendulum_runtime_horner(b, PENDULUM_RUNTIME_NX, t, lam);
+}
+
+void pendulum_runtime_series(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x0, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam0, pendulum_runtime_real_t t,
+    pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam)
+{
+    pendulum_runtime_series_theta(x0, lam0, t, pendulum_runtime_theta0, x, lam);
 }
 
 /* Start the controller from lam0 (zeros if NULL). */

@@ -98,6 +98,14 @@ void pendulum_runtime_input_coefficients(const pendulum_runtime_real_t *PENDULUM
 /* The truncated series evaluated at t. */
 void pendulum_runtime_series(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x0, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam0, pendulum_runtime_real_t t,
     pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam);
+/* The same three at given coefficients theta (c->theta of a controller; the plain ones
+ * pass the spec's values). */
+void pendulum_runtime_series_coefficients_theta(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x0, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam0,
+    const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT theta, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT a, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT b);
+void pendulum_runtime_input_coefficients_theta(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x0, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam0,
+    const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT theta, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT c);
+void pendulum_runtime_series_theta(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x0, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam0, pendulum_runtime_real_t t,
+    const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT theta, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam);
 
 typedef struct {
     pendulum_runtime_real_t lam[PENDULUM_RUNTIME_NX]; /* costate, updated by every step */
