@@ -511,9 +511,10 @@ def check_agreement(ctx: Context) -> dict:
 def newton_jacobian_cond(ctx: Context, x0, r, lam0, u_ref) -> float:
     """cond(J), J = d res / d lam0 of the tracking TPBVP from x0 to r at lam0 (CasADi,
     cvodes sensitivities on the truncated model, the spec's horizon and terminal): the
-    factor by which a Newton solve amplifies rounding. inf if singular."""
+    factor by which a Newton solve amplifies rounding. inf if singular. cvodes at 1e-10
+    (a scale factor needs two digits; 4x faster than the 1e-13 of the solution checks)."""
     py = ctx.py
-    sh = TrackingShooter(ctx.trunc, r, u_ref, str(py.TERMINAL))
+    sh = TrackingShooter(ctx.trunc, r, u_ref, str(py.TERMINAL), abstol=1e-10, reltol=1e-10)
     zf, J = sh.flow(np.asarray(x0, float), np.asarray(lam0, float), float(py.HORIZON), True)
     _, dres = sh.residual(zf)
     n = ctx.exact.n
