@@ -16,7 +16,6 @@ import pytest
 
 from gdnmpc_gen import compiler, interp, program
 from gdnmpc_gen.emit import cbuild
-from gdnmpc_gen.errors import DerivationError
 from gdnmpc_gen.spec import load_spec, load_spec_text
 from gdnmpc_gen.validate.reference import System, TrackingShooter, plant_integrator
 
@@ -82,9 +81,30 @@ def test_tangent_kernel_matches_central_differences(path):
             assert np.max(np.abs(got[:, :, j] - fd)) <= 1e-7 * (1 + np.max(np.abs(fd))), (path.stem, key, j)
 
 
-def test_newton_refuses_runtime_parameters():
-    with pytest.raises(DerivationError, match="runtime parameters"):
-        build(ROOT / "specs" / "pendulum_runtime.yaml")
+def test_newton_with_runtime_parameters_reads_theta_in_series_and_tangent():
+    """pendulum_runtime with algorithm newton builds (no longer refused): newton_series and
+    newton_tangent take theta, and the tangent at a controller's theta after new values
+    equals central differences of the series at that theta (tests/test_parameters.py has
+    the closed loops against the baked spec)."""
+    from gdnmpc_gen.emit.c import theta0
+    model, P = build(ROOT / "specs" / "pendulum_runtime.yaml")
+    prim, tang = P.kernel("newton_series"), P.kernel("newton_tangent")
+    assert [t.name for t in prim.inputs][-1] == "theta" and "theta" in [t.name for t in tang.inputs]
+    theta = interp.run_kernel(P.kernel("parameters"), p=[1.7, 0.35, 2.5])["theta"]
+    assert np.max(np.abs(theta - np.array(theta0(P)))) > 1e-3
+    rng = np.random.default_rng(4)
+    x0, l0, r, ur = rng.uniform(-0.2, 0.2, 2), rng.uniform(-0.5, 0.5, 2), rng.uniform(-0.2, 0.2, 2), np.zeros(1)
+    base = interp.run_series(prim, x0, l0, r, ur, theta)
+    S = np.eye(2)
+    out = interp.run_series(tang, a=base["a"], b=base["b"], dx0=np.zeros(4), dlam0=S.reshape(-1), r=r, uref=ur,
+                            theta=theta)
+    da = out["da"].reshape(-1, 2, 2)  # [k, j, i] = d a_k[i] / d lam0_j
+    h = 1e-6
+    for j in range(2):
+        p = interp.run_series(prim, x0, l0 + h * S[j], r, ur, theta)["a"]
+        m = interp.run_series(prim, x0, l0 - h * S[j], r, ur, theta)["a"]
+        fd = (p - m) / (2 * h)
+        assert np.max(np.abs(da[:, j, :] - fd)) <= 1e-7 * (1 + np.max(np.abs(fd))), j
 
 
 @pytest.mark.parametrize("path,keys", [(PEND, {}), (QUAD, {"horizon": 0.005, "terminal": "hard"}),
