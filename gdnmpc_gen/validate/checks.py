@@ -481,7 +481,7 @@ def check_agreement(ctx: Context) -> dict:
                 # eps cond(J), so the difference is compared to tol x cond(J) (as the C
                 # self-test), cond(J) by CasADi at Python's solution, rounded up to 10^k
                 cond = newton_jacobian_cond(ctx, x, r, ctrl_p.lam, ctrl_p.u_ref)
-                factor = 10.0 ** max(0, math.ceil(math.log10(max(cond, 1.0)))) if math.isfinite(cond) else math.inf
+                factor = cond_factor(cond)
                 conds.append(cond)
                 d = _rel(uc, up)
                 unscaled = max(unscaled, d)
@@ -506,6 +506,11 @@ def check_agreement(ctx: Context) -> dict:
                  f"{max(conds, default=0.0):.2g}, rounded up to 10^k; unscaled {unscaled:.2g})")
     return result("agreement", fig, tol, fig <= tol, figures=figs,
                   note=("C and Python differ in: " + ", ".join(bad)) if bad else note)
+
+
+def cond_factor(cond: float) -> float:
+    """cond(J) rounded up to a power of ten (>= 1), as the C self-test's factor."""
+    return 10.0 ** max(0, math.ceil(math.log10(max(cond, 1.0)))) if math.isfinite(cond) else math.inf
 
 
 def newton_jacobian_cond(ctx: Context, x0, r, lam0, u_ref) -> float:
@@ -771,9 +776,13 @@ def check_parameters(ctx: Context) -> list[dict]:
         pc.set_parameters(values)
         worst = 0.0 if ctx.c.controller_init(cc) == 0 and ctx.c.controller_set_parameters(cc, pvec) == 0 \
             else math.inf
+        newton = getattr(ctx.py, "ALGORITHM", None) == "newton"
         for x in sub.draw(20):
             rc, u_c = ctx.c.controller_step(cc, x, sub.x_bar)
-            worst = max(worst, math.inf if rc else _rel(u_c, pc.step(x, sub.x_bar)))
+            d = math.inf if rc else _rel(u_c, pc.step(x, sub.x_bar))
+            if newton and math.isfinite(d):  # as check_agreement: the solve's rounding x cond(J)
+                d /= cond_factor(newton_jacobian_cond(sub, x, sub.x_bar, pc.lam, pc.u_ref))
+            worst = max(worst, d)
         tol_a = ctx.tol("agreement")
         parts.append(result("agreement", worst, tol_a, worst <= tol_a))
 
