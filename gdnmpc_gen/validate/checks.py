@@ -420,6 +420,7 @@ def check_agreement(ctx: Context) -> dict:
     newton = getattr(py, "ALGORITHM", None) == "newton"
     conds: list[float] = []
     unscaled = 0.0
+    chain = newton_chain(py) if newton else 1.0
 
     def cmp(name, a, b):
         worst[name] = max(worst.get(name, 0.0), _rel(a, b))
@@ -477,11 +478,13 @@ def check_agreement(ctx: Context) -> dict:
             up = ctrl_p.step(x, r)
             rc, uc = c.controller_step(cc, x, r)
             if newton:
-                # a Newton solve amplifies rounding by cond(J): both solves are right to
-                # eps cond(J), so the difference is compared to tol x cond(J) (as the C
-                # self-test), cond(J) by CasADi at Python's solution, rounded up to 10^k
+                # a Newton solve amplifies the rounding of its residual by cond(J): both
+                # solves are right to that, so the difference is compared to tol x cond(J)
+                # (cond(J) by CasADi at Python's solution, rounded up to 10^k, as the C
+                # self-test) x sqrt(K (M+1)): the residual is the end of K chained series of
+                # M+1 terms, whose rounding errors add up like a random walk
                 cond = newton_jacobian_cond(ctx, x, r, ctrl_p.lam, ctrl_p.u_ref)
-                factor = cond_factor(cond)
+                factor = cond_factor(cond) * chain
                 conds.append(cond)
                 d = _rel(uc, up)
                 unscaled = max(unscaled, d)
@@ -501,11 +504,18 @@ def check_agreement(ctx: Context) -> dict:
     if newton:
         figs.update({"newton_cond_max": float(max(conds, default=0.0)),
                      "newton_cond_min": float(min(conds, default=0.0)),
-                     "controller_step_unscaled": unscaled})
-        note += (f"; controller_step: difference / cond(J) (cond(J) {min(conds, default=0.0):.2g} .. "
-                 f"{max(conds, default=0.0):.2g}, rounded up to 10^k; unscaled {unscaled:.2g})")
+                     "newton_chain_factor": chain, "controller_step_unscaled": unscaled})
+        note += (f"; controller_step: difference / (cond(J) sqrt(K (M+1))) (cond(J) {min(conds, default=0.0):.2g} "
+                 f".. {max(conds, default=0.0):.2g}, rounded up to 10^k; sqrt(K (M+1)) = {chain:.3g}; "
+                 f"unscaled {unscaled:.2g})")
     return result("agreement", fig, tol, fig <= tol, figures=figs,
                   note=("C and Python differ in: " + ", ".join(bad)) if bad else note)
+
+
+def newton_chain(py) -> float:
+    """sqrt(K (M+1)): how rounding grows along newton's residual, K sub-intervals of a
+    series of M+1 terms each, chained (errors of random sign add up like a random walk)."""
+    return math.sqrt(int(py.INTERVALS) * (int(py.SERIES_ORDER) + 1))
 
 
 def cond_factor(cond: float) -> float:
@@ -781,7 +791,7 @@ def check_parameters(ctx: Context) -> list[dict]:
             rc, u_c = ctx.c.controller_step(cc, x, sub.x_bar)
             d = math.inf if rc else _rel(u_c, pc.step(x, sub.x_bar))
             if newton and math.isfinite(d):  # as check_agreement: the solve's rounding x cond(J)
-                d /= cond_factor(newton_jacobian_cond(sub, x, sub.x_bar, pc.lam, pc.u_ref))
+                d /= cond_factor(newton_jacobian_cond(sub, x, sub.x_bar, pc.lam, pc.u_ref)) * newton_chain(ctx.py)
             worst = max(worst, d)
         tol_a = ctx.tol("agreement")
         parts.append(result("agreement", worst, tol_a, worst <= tol_a))
