@@ -849,31 +849,41 @@ class GoldenError(EmitError):
         self.key = key
 
 
-def newton_conditioning(program: ir.Program, x0, r, lam0, u_ref, nodes=None) -> str:
-    """Condition number of the Newton Jacobian at a solution (interp), rounded up to a power
-    of ten, as text: how much rounding the self-test must allow in lam and u."""
+def newton_jacobian_cond(program: ir.Program, x0, r, lam0, u_ref, theta=None) -> float:
+    """cond(J) of the Newton Jacobian d res / d lam0 at (x0, r, lam0, u_ref) by interp (theta:
+    the runtime-parameter coefficients, the spec's by default); 1e300 when singular."""
     n = program.nx
-    if program.setting("shooting") == "multiple":
-        with np.errstate(all="ignore"):
-            return _cond_text(np.linalg.cond(_stacked_jacobian(program, r, u_ref, *nodes)))
+    if program.parameters and theta is None:
+        theta = theta0(program)
+    extra = {"theta": theta} if program.parameters else {}
     xs, ls = np.array(x0, float), np.array(lam0, float)
     sx, sl = np.zeros(n * n), np.eye(n).reshape(-1)
     h = program.setting("sub_interval")
+
+    def kw(name):
+        return {k: v for k, v in extra.items() if any(t.name == k for t in program.kernel(name).inputs)}
     for _ in range(program.setting("intervals")):
-        pr = interp.run_series(program.kernel("newton_series"), xs, ls, r, u_ref)
+        pr = interp.run_series(program.kernel("newton_series"), x0=xs, lam0=ls, r=r, uref=u_ref, **kw("newton_series"))
         tg = interp.run_series(program.kernel("newton_tangent"), a=pr["a"], b=pr["b"], dx0=sx, dlam0=sl,
-                               r=r, uref=u_ref)
+                               r=r, uref=u_ref, **kw("newton_tangent"))
         xs, ls = interp.evaluate_series(pr["a"], h), interp.evaluate_series(pr["b"], h)
         sx, sl = interp.evaluate_series(tg["da"], h), interp.evaluate_series(tg["db"], h)
-    jac = interp.run_kernel(program.kernel("newton_jacobian"), sx=sx, sl=sl)["jac"].reshape(n, n)
+    jac = interp.run_kernel(program.kernel("newton_jacobian"), sx=sx, sl=sl, **kw("newton_jacobian"))["jac"]
     with np.errstate(all="ignore"):
-        return _cond_text(np.linalg.cond(jac))
+        cond = float(np.linalg.cond(jac.reshape(n, n)))
+    return cond if np.isfinite(cond) and cond <= 1e300 else 1e300
 
 
-def _cond_text(cond) -> str:
-    cond = float(cond)
-    if not np.isfinite(cond) or cond > 1e300:
-        cond = 1e300
+def newton_conditioning(program: ir.Program, x0, r, lam0, u_ref, theta=None, nodes=None) -> str:
+    """Condition number of the Newton Jacobian at a solution (interp), rounded up to a power
+    of ten, as text: how much rounding the self-test must allow in lam and u. Multiple
+    shooting: the stacked system's at the controller's `nodes` (node_x, node_lam)."""
+    if program.setting("shooting") == "multiple":
+        with np.errstate(all="ignore"):
+            cond = float(np.linalg.cond(_stacked_jacobian(program, r, u_ref, *nodes)))
+        cond = cond if np.isfinite(cond) and cond <= 1e300 else 1e300
+    else:
+        cond = newton_jacobian_cond(program, x0, r, lam0, u_ref, theta)
     return f"1e{max(0, int(np.ceil(np.log10(max(cond, 1.0)))))}"
 
 
@@ -996,7 +1006,7 @@ def _golden(program: ir.Program, samples: int, where: list) -> dict:
             at = ctl.input_at(0.5 * program.sample_time)[1]
         nodes = (ctl.node_x, ctl.node_lam) if program.algorithm == "newton" and \
             program.setting("shooting") == "multiple" else None
-        factor = newton_conditioning(program, xm, xr, ctl.lam, ctl.u_ref, nodes) \
+        factor = newton_conditioning(program, xm, xr, ctl.lam, ctl.u_ref, nodes=nodes) \
             if program.algorithm == "newton" else 1
         steps.append(dict(x_meas=xm, x_ref=xr, u=u, lam=ctl.lam.copy(), input_at=at, factor=factor))
     offline = golden_offline(program, rng, where)

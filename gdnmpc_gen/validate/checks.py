@@ -29,7 +29,7 @@ import numpy as np
 
 from .limits import bound_figures, input_bounds
 from .nmpc import NMPC, TrackingReference, feedforward, tracking_cost
-from .reference import (ReferenceError, Shooter, ShootingNotConverged, System, TrackingShooter, fold,
+from .reference import (CasadiReferenceError, Shooter, ShootingNotConverged, System, TrackingShooter, fold,
                         plant_integrator)
 
 from ..model import VALIDATION_CHECKS  # noqa: E402
@@ -221,7 +221,7 @@ class Context:
             return track, kind
         x_e, u_e, miss = equilibrium(self.exact, self.x_bar)
         if miss > 1e-8:
-            raise ReferenceError(
+            raise CasadiReferenceError(
                 f"no equilibrium found near x-bar (residual {miss:.3g}): give validation.reference, "
                 "a trajectory the plant can follow")
         track = TrackingReference(self.exact, t, ca.SX(ca.DM(x_e)) + 0 * t)
@@ -417,6 +417,10 @@ def check_agreement(ctx: Context) -> dict:
     py, c = ctx.py, ctx.c
     worst: dict[str, float] = {}
     raw: dict[str, float] = {}
+    newton = getattr(py, "ALGORITHM", None) == "newton"
+    conds: list[float] = []
+    unscaled = 0.0
+    chain = newton_chain(py) if newton else 1.0
 
     def cmp(name, a, b):
         worst[name] = max(worst.get(name, 0.0), _rel(a, b))
@@ -473,7 +477,20 @@ def check_agreement(ctx: Context) -> dict:
             r = ctx.draw(1)[0]
             up = ctrl_p.step(x, r)
             rc, uc = c.controller_step(cc, x, r)
-            cmp("controller_step", uc, up)
+            if newton:
+                # a Newton solve amplifies the rounding of its residual by cond(J): both
+                # solves are right to that, so the difference is compared to tol x cond(J)
+                # (cond(J) by CasADi at Python's solution, rounded up to 10^k, as the C
+                # self-test) x sqrt(K (M+1)): the residual is the end of K chained series of
+                # M+1 terms, whose rounding errors add up like a random walk
+                cond = newton_jacobian_cond(ctx, x, r, ctrl_p.lam, ctrl_p.u_ref)
+                factor = cond_factor(cond) * chain
+                conds.append(cond)
+                d = _rel(uc, up)
+                unscaled = max(unscaled, d)
+                worst["controller_step"] = max(worst.get("controller_step", 0.0), d / factor)
+            else:
+                cmp("controller_step", uc, up)
             if rc != 0:
                 worst["controller_step_status"] = math.inf
             # the next measurement from the region, not an Euler step of the model: the
@@ -482,10 +499,43 @@ def check_agreement(ctx: Context) -> dict:
             x = ctx.draw(1)[0]
     fig = max(worst.values())
     bad = sorted(k for k, v in worst.items() if not v <= tol)
-    return result("agreement", fig, tol, fig <= tol,
-                  figures={"max_rel_difference": worst, "raw_coefficient_rel_difference": raw},
-                  note=("C and Python differ in: " + ", ".join(bad)) if bad else
-                  f"{len(worst)} functions on {len(ctx.points)} samples")
+    figs = {"max_rel_difference": worst, "raw_coefficient_rel_difference": raw}
+    note = f"{len(worst)} functions on {len(ctx.points)} samples"
+    if newton:
+        figs.update({"newton_cond_max": float(max(conds, default=0.0)),
+                     "newton_cond_min": float(min(conds, default=0.0)),
+                     "newton_chain_factor": chain, "controller_step_unscaled": unscaled})
+        note += (f"; controller_step: difference / (cond(J) sqrt(K (M+1))) (cond(J) {min(conds, default=0.0):.2g} "
+                 f".. {max(conds, default=0.0):.2g}, rounded up to 10^k; sqrt(K (M+1)) = {chain:.3g}; "
+                 f"unscaled {unscaled:.2g})")
+    return result("agreement", fig, tol, fig <= tol, figures=figs,
+                  note=("C and Python differ in: " + ", ".join(bad)) if bad else note)
+
+
+def newton_chain(py) -> float:
+    """sqrt(K (M+1)): how rounding grows along newton's residual, K sub-intervals of a
+    series of M+1 terms each, chained (errors of random sign add up like a random walk)."""
+    return math.sqrt(int(py.INTERVALS) * (int(py.SERIES_ORDER) + 1))
+
+
+def cond_factor(cond: float) -> float:
+    """cond(J) rounded up to a power of ten (>= 1), as the C self-test's factor."""
+    return 10.0 ** max(0, math.ceil(math.log10(max(cond, 1.0)))) if math.isfinite(cond) else math.inf
+
+
+def newton_jacobian_cond(ctx: Context, x0, r, lam0, u_ref) -> float:
+    """cond(J), J = d res / d lam0 of the tracking TPBVP from x0 to r at lam0 (CasADi,
+    cvodes sensitivities on the truncated model, the spec's horizon and terminal): the
+    factor by which a Newton solve amplifies rounding. inf if singular. cvodes at 1e-10
+    (a scale factor needs two digits; 4x faster than the 1e-13 of the solution checks)."""
+    py = ctx.py
+    sh = TrackingShooter(ctx.trunc, r, u_ref, str(py.TERMINAL), abstol=1e-10, reltol=1e-10)
+    zf, J = sh.flow(np.asarray(x0, float), np.asarray(lam0, float), float(py.HORIZON), True)
+    _, dres = sh.residual(zf)
+    n = ctx.exact.n
+    with np.errstate(all="ignore"):
+        cond = float(np.linalg.cond(dres @ J[:, n:]))
+    return cond if math.isfinite(cond) else math.inf
 
 
 def _stats(ctx: Context, P, xs, us, refs, urefs) -> dict:
@@ -697,7 +747,8 @@ class _AtParameters:
 
     def __getattr__(self, name):
         fn = getattr(self._py, name)
-        if name in ("F", "G", "M", "control", "descent", "series_coefficients", "input_coefficients", "series"):
+        if name in ("F", "G", "M", "control", "descent", "series_coefficients", "input_coefficients", "series",
+                    "newton_solve"):
             return lambda *args: fn(*args, parameters=self._values)
         return fn
 
@@ -710,9 +761,10 @@ class _AtParameters:
 def check_parameters(ctx: Context) -> list[dict]:
     """(g) with runtime parameters: the model and closed-loop checks again, at each runtime
     parameter times PARAMETER_PERTURBATION, set through set_parameters / parameters=, against
-    the exact model at those values, and 20 steps of the C controller after
-    controller_set_parameters against the Python one. Nothing (no row) for a spec without
-    runtime parameters."""
+    the exact model at those values (algorithm newton: newton_tpbvp too, newton_solve with
+    parameters= against CasADi on the truncated model there), and 20 steps of the C
+    controller after controller_set_parameters against the Python one. Nothing (no row)
+    for a spec without runtime parameters."""
     import dataclasses
 
     from ..spec import load_spec
@@ -726,15 +778,21 @@ def check_parameters(ctx: Context) -> list[dict]:
                   seed=ctx.seed, samples=ctx.samples)
     sub.deadline = ctx.deadline  # the sub-checks share this check's budget
     parts = [check_model(sub), check_closed_loop(sub)]
+    if getattr(ctx.py, "ALGORITHM", None) == "newton":  # the TPBVP solve at those values too
+        parts += check_newton_tpbvp(sub)
     if ctx.c is not None:  # the C controller through controller_set_parameters, against Python's
         pvec = [values[name] for name, _, _ in rt.runtime]
         cc, pc = ctx.c.controller(), ctx.py.Controller()
         pc.set_parameters(values)
         worst = 0.0 if ctx.c.controller_init(cc) == 0 and ctx.c.controller_set_parameters(cc, pvec) == 0 \
             else math.inf
+        newton = getattr(ctx.py, "ALGORITHM", None) == "newton"
         for x in sub.draw(20):
             rc, u_c = ctx.c.controller_step(cc, x, sub.x_bar)
-            worst = max(worst, math.inf if rc else _rel(u_c, pc.step(x, sub.x_bar)))
+            d = math.inf if rc else _rel(u_c, pc.step(x, sub.x_bar))
+            if newton and math.isfinite(d):  # as check_agreement: the solve's rounding x cond(J)
+                d /= cond_factor(newton_jacobian_cond(sub, x, sub.x_bar, pc.lam, pc.u_ref)) * newton_chain(ctx.py)
+            worst = max(worst, d)
         tol_a = ctx.tol("agreement")
         parts.append(result("agreement", worst, tol_a, worst <= tol_a))
 
@@ -748,7 +806,7 @@ def check_parameters(ctx: Context) -> list[dict]:
     return [result("parameters", fig, tol, all(r["passed"] for r in parts) and fig <= tol,
                    figures={"values": values, **{f"{r['name']}_figure": r["figure"] for r in parts},
                             **{f"{r['name']}_tolerance": r["tolerance"] for r in parts}},
-                   note=f"model, closed_loop and C/Python agreement at {values} (spec values x "
+                   note=f"{', '.join(r['name'] for r in parts)} at {values} (spec values x "
                         f"{PARAMETER_PERTURBATION}); figure: the largest figure / its tolerance")]
 
 
