@@ -498,7 +498,7 @@ def ms_state(program: ir.Program) -> tuple[Field, ...]:
 def ms_locals(program: ir.Program) -> tuple[Var, ...]:
     n, nodes = program.nx, program.setting("nodes")
     n2 = n * n
-    blocks = tuple(Var(name, (nodes, "NX")) for name in ("X", "L", "dX", "dL", "TX", "TL"))
+    blocks = tuple(Var(name, (nodes, "NX")) for name in ("X", "L", "dX", "dL", "TX", "TL", "BX", "BL"))
     rel = (Var("RM", (nodes, n2)), Var("rv", (nodes, "NX")), Var("FM", (nodes, n2)), Var("fw", (nodes, "NX")))
     mats = tuple(Var(name, (n2,)) for name in ("eye", "zero", "sxa", "sla", "sxb", "slb", "Am", "Bm", "Cm",
                                                 "Dm", "Pm", "Wm", "Ym", "Pk", "Fm", "jac", "A"))
@@ -510,7 +510,8 @@ def ms_locals(program: ir.Program) -> tuple[Var, ...]:
         Var("da", ("M1", n2)), Var("db", ("M1", n2)), Var("dcs", ("M1", n * program.nu)),
         Var("it", (), "long"), Var("nd", (), "int"), Var("seg", (), "int"), Var("ls_it", (), "int"),
         Var("st", (), "int"), Var("ok", (), "int"),
-        Var("alpha", ()), Var("r2", ()), Var("r2t", ()), Var("d2", ()), Var("c2", ()), Var("lim", ()))
+        Var("alpha", ()), Var("r2", ()), Var("r2t", ()), Var("d2", ()), Var("c2", ()), Var("lim", ()),
+        Var("rbest", ()), Var("wd", ()))
 
 
 def _names(ops) -> set[str]:
@@ -645,26 +646,53 @@ def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
     )
 
 
+#: multiple shooting's watchdog: full Newton steps that raise the merit accepted at most
+#: this many times in a row (a doubling counter up to 2^3) before a return to the best nodes
+WATCHDOG = 8.0
+
+
 def ms_iteration(program: ir.Program, r: str, uref: str) -> tuple:
-    """One Newton step on the nodes (X, L): the structured step, then a backtracking line
-    search on the merit (every residual squared, halving alpha from 1): the nodes move only
-    to a point of smaller finite merit; r2 is the merit at (X, L) afterwards."""
+    """One Newton step on the nodes (X, L): the structured step, taken in full where it
+    lowers the merit (every residual squared) or, non-monotone (a watchdog), up to three
+    times in a row where it does not; otherwise a backtracking line search from the best
+    nodes seen (BX, BL: merit rbest), halving alpha from 1. r2 is the merit at (X, L)
+    afterwards; ms_best restores the best nodes at the end. Why: a large first step on the
+    quaternion's singular map raises the costate defects before it converges (docs/newton.md)."""
     nodes = program.setting("nodes")
     return ms_sweep(program, "X", "L", r, uref) + (
+        If(Or(Less("it", Const(1.0)), Less("r2", "rbest")), (
+            Copy("BX", "X"), Copy("BL", "L"), Assign("rbest", "r2"), Assign("wd", Const(1.0)))),
         Assign("ok", Const(0.0)),
-        Assign("alpha", Const(1.0)),
-        Loop("ls_it", Setting("line_search_steps"), (
-            Axpy("TX", "X", "alpha", "dX"), Axpy("TL", "L", "alpha", "dL"),
-            *ms_merit("TX", "TL", r, uref, "r2t", nodes),
-            If(Less("r2t", "r2"), (Assign("ok", Const(1.0)), Break())),
-            Assign("alpha", "alpha", Const(0.5)),
-        )),
+        Axpy("TX", "X", Const(1.0), "dX"), Axpy("TL", "L", Const(1.0), "dL"),
+        *ms_merit("TX", "TL", r, uref, "r2t", nodes),
+        If(Less("r2t", "r2"), (Assign("ok", Const(1.0)),)),
+        If(Not(Flag("ok")), (
+            If(Less("wd", Const(WATCHDOG)), (
+                If(Finite(("r2t",)), (Assign("ok", Const(1.0)), Assign("wd", "wd", Const(2.0)))),)),)),
+        If(Not(Flag("ok")), (
+            # back to the best nodes (their step recomputed), then the monotone line search
+            If(Less("rbest", "r2"), (
+                Copy("X", "BX"), Copy("L", "BL"),
+                *ms_sweep(program, "X", "L", r, uref),
+                Assign("wd", Const(WATCHDOG)))),
+            Assign("alpha", Const(1.0)),
+            Loop("ls_it", Setting("line_search_steps"), (
+                Axpy("TX", "X", "alpha", "dX"), Axpy("TL", "L", "alpha", "dL"),
+                *ms_merit("TX", "TL", r, uref, "r2t", nodes),
+                If(Less("r2t", "r2"), (Assign("ok", Const(1.0)), Break())),
+                Assign("alpha", "alpha", Const(0.5)),
+            )))),
         # no decrease at all: the next iteration would repeat this one exactly (the
         # rounding floor of the merit, ~1e-29 for the hexacopter's 240 residuals)
         If(Not(Flag("ok")), (Break(),)),
         Copy("X", "TX"), Copy("L", "TL"), Assign("r2", "r2t"),
         If(Less("r2", Const(1e-30)), (Break(),)),
     )
+
+
+def ms_best() -> tuple:
+    """After the iterations: the best nodes seen, where the watchdog left worse ones."""
+    return (If(Less("rbest", "r2"), (Copy("X", "BX"), Copy("L", "BL"), Assign("r2", "rbest"))),)
 
 
 def ms_cold_nodes(program: ir.Program, x0: str, lam: str, r: str, uref: str) -> tuple:
@@ -693,8 +721,10 @@ def ms_step(program: ir.Program) -> Procedure:
             *ms_cold_nodes(program, "x_meas", "c.lam_next", "x_ref", "c.u_ref"),
             Assign("nit", Setting("first_iterations")),
         )),
-        Assign("r2", Const(0.0)),
+        Assign("r2", Const(0.0)), Assign("rbest", Const(0.0)), Assign("wd", Const(1.0)),
+        Copy("BX", "X"), Copy("BL", "L"),
         Loop("it", "nit", ms_iteration(program, "x_ref", "c.u_ref")),
+        *ms_best(),
         Assign("nd", Const(0.0)),
         GetRow("cur", "L", "nd"),
         Call("newton_series", ("x_meas", "cur", "x_ref", "c.u_ref", "a", "b", "coef")),
@@ -737,7 +767,10 @@ def ms_solve(program: ir.Program) -> Procedure:
         If(Less("iterations", Const(0.0)), (Return(-1),)),
         If(Present("lam_start"), (Copy("cur", "lam_start"),), (Fill("cur"),)),
         *ms_cold_nodes(program, "x0", "cur", "x_ref", "u_ref"),
+        Assign("r2", Const(0.0)), Assign("rbest", Const(0.0)), Assign("wd", Const(1.0)),
+        Copy("BX", "X"), Copy("BL", "L"),
         Loop("it", "iterations", ms_iteration(program, "x_ref", "u_ref")),
+        *ms_best(),
         *ms_merit("X", "L", "x_ref", "u_ref", "r2", nodes),
         Assign("nd", Const(0.0)),
         GetRow("cur", "L", "nd"),

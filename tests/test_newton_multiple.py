@@ -419,3 +419,20 @@ def test_self_test_passes_in_double_and_float(cc, tmp_path):
     for use_float in (False, True):
         text = cbuild.run_selftest(out / "c", P.name, cc=cc, use_float=use_float, workdir=tmp_path)
         assert "FAIL" not in text and "passed" in text.lower(), text
+
+
+def test_quaternion_hard_terminal_converges_in_the_reachable_range():
+    """The unit quaternion's singular map (lam along q moves nothing), hard terminal, 2 nodes:
+    the full structured steps raise the merit before they converge (0.158, 2.3e4, 13, ...);
+    the watchdog accepts them, so multiple shooting converges where a monotone line search
+    stalled at 0.154. lam0 equals single shooting's in the reachable range (the
+    null direction at x0 = (1, 0, 0, 0) is e_0)."""
+    x0, r = np.array([1.0, 0, 0, 0]), np.array([np.cos(0.4), np.sin(0.4), 0, 0])
+    lams = []
+    for shooting, extra in (("single", {}), ("multiple", {"nodes": 2})):
+        model, P = build(QUAD, horizon=0.02, terminal="hard", intervals=4, shooting=shooting, **extra)
+        code, out = interp.run_procedure(P, "newton_solve", x0=x0, x_ref=r, u_ref=u_ref_of(model),
+                                         lam_start=None, iterations=20)
+        assert code == 0 and out["residual"] < 1e-24, (shooting, out["residual"])
+        lams.append(out["lam"])
+    assert rel(lams[1][1:], lams[0][1:]) < 1e-8
