@@ -1,6 +1,6 @@
 """Cost of one online controller step of the generated C, against a hand-written step.
 
-    .venv/bin/python bench/step.py [--json] [--steps N] [--repeats R] [--no-callgrind]
+    .venv/bin/python bench/step.py [--json] [--steps N] [--repeats R] [--no-callgrind] [--only NAME]
 
 For each spec in specs/ and bench/specs/quadrotor12.yaml: compile it into a temp dir,
 write a C harness there that runs `<name>_controller_step` over N precomputed
@@ -290,21 +290,25 @@ def bench_spec(spec: Path, work: Path, steps: int, repeats: int, passes: int,
 
 def newton_flops(P) -> int:
     """Flops of one warm-started newton step on its usual path (the plain Newton step taken
-    after one trial), read off the IR: per iteration K sub-intervals of series + tangent
-    kernels and their Horner evaluations (2 M flops per coefficient column), the residual,
+    after one trial), read off the IR: per iteration K sub-intervals of the tangent kernel
+    (fused with the primal series; with a lower jacobian_order plus the primal series
+    kernel) and their Horner evaluations (2 M flops per coefficient column), the residual,
     Jacobian and normal-equation kernels, two Gaussian eliminations (damped and plain, each
-    2/3 n^3 + 2 n^2), the step-length norms and one residual shooting (K series + Horner);
-    then the final series, the mean input and lam(Ts)."""
+    2/3 n^3 + 2 n^2), the step-length norms and one trial shooting (K series + Horner);
+    the first sub-interval's lam(Ts) kept by both shootings, then the mean input."""
     n, m, M = P.nx, P.nu, P.series_order
     K, iters = P.setting("intervals"), P.setting("newton_iterations")
     f = lambda name: ir.flops(P.kernel(name))  # noqa: E731
-    horner = lambda cols: 2 * M * cols  # noqa: E731
+    horner = lambda cols, order=M: 2 * order * cols  # noqa: E731
+    tk = P.kernel("newton_tangent")
     shoot = K * (f("newton_series") + horner(2 * n))
-    tangent = K * (f("newton_tangent") + horner(2 * n * n))
+    tangent = K * (f("newton_tangent") + horner(2 * n * n, tk.order) + horner(2 * n))
+    if tk.order != M:
+        tangent += K * f("newton_series")
     solve = (2 * n ** 3) // 3 + 2 * n * n
-    per_it = shoot + tangent + 2 * f("newton_residual") + f("newton_jacobian") + f("newton_normal") \
-        + 2 * solve + shoot + 6 * n
-    return iters * per_it + f("newton_series") + horner(m) + horner(n)
+    per_it = tangent + 2 * f("newton_residual") + f("newton_jacobian") + f("newton_normal") \
+        + 2 * solve + shoot + 6 * n + 2 * horner(n)
+    return iters * per_it + horner(m)
 
 
 def _fmt(v, spec=".1f") -> str:
@@ -343,11 +347,14 @@ def main(argv=None) -> int:
     ap.add_argument("--passes", type=int, default=5, help="passes over the sequence per repeat")
     ap.add_argument("--no-callgrind", action="store_true", help="skip valgrind even if present")
     ap.add_argument("--keep", action="store_true", help="keep the temp dir and print its path")
+    ap.add_argument("--only", action="append", default=None, metavar="NAME",
+                    help="only the spec(s) whose file stem is NAME (repeatable)")
     args = ap.parse_args(argv)
+    specs = [s for s in SPECS if args.only is None or s.stem in args.only]
     callgrind = not args.no_callgrind and shutil.which("valgrind") is not None
     work = Path(tempfile.mkdtemp(prefix="gdnmpc-bench-")).resolve()
     try:
-        rows = [bench_spec(s, work, args.steps, args.repeats, args.passes, callgrind) for s in SPECS]
+        rows = [bench_spec(s, work, args.steps, args.repeats, args.passes, callgrind) for s in specs]
     finally:
         if args.keep:
             print(f"kept {work}", file=sys.stderr)

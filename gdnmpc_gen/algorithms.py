@@ -300,11 +300,19 @@ NEWTON_CODES = ((-1, "bad input (NULL or non-finite)"),
                 (-3, "singular Newton system"))
 
 
+def jacobian_rows(program: ir.Program) -> int:
+    """Coefficient rows of the tangent block's series: jacobian_order + 1."""
+    return program.kernel("newton_tangent").order + 1
+
+
 def newton_locals(program: ir.Program) -> tuple[Var, ...]:
     n2 = program.nx * program.nx
+    mj = jacobian_rows(program)
+    low = mj != program.series_order + 1
+    jac_series = (Var("ja", (mj, "NX")), Var("jb", (mj, "NX")), Var("jc", (mj, "NU"))) if low else ()
     return (Var("xs", NX), Var("ls", NX), Var("sx", (n2,)), Var("sl", (n2,)),
-            Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("cs", M1),
-            Var("da", ("M1", n2)), Var("db", ("M1", n2)), Var("dcs", ("M1", program.nx * program.nu)),
+            Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("cs", M1), *jac_series,
+            Var("da", (mj, n2)), Var("db", (mj, n2)), Var("dcs", (mj, program.nx * program.nu)),
             Var("res", NX), Var("jac", (n2,)),
             Var("A", (n2,)), Var("g", NX), Var("dlam", NX), Var("trial", NX), Var("mres", NX), Var("dls", NX),
             Var("it", (), "long"),
@@ -313,14 +321,28 @@ def newton_locals(program: ir.Program) -> tuple[Var, ...]:
             Var("c2", ()), Var("lim", ()))
 
 
-def shoot(lam: str, x0: str, r: str, uref: str, tangent: bool) -> tuple:
+def shoot(lam: str, x0: str, r: str, uref: str, tangent: bool, keep: tuple | None = None,
+          low: bool = False) -> tuple:
     """xs, ls (and the tangent block sx, sl) at T from (x0, lam) over the sub-intervals:
-    the series restarted at each sub-interval's end, the tangent block chained through."""
+    the series restarted at each sub-interval's end, the tangent block chained through.
+    With the tangent, one call of the fused kernel gives both series (`low`: the Jacobian
+    at a lower order, jacobian_order, so the primal series is a call of its own).
+    `keep` = (coef, next): the first sub-interval's u series and lam(Ts), what the step
+    applies and warm-starts from, so the accepted point needs no shooting of its own."""
     ops = [Copy("xs", x0), Copy("ls", lam)]
-    seg = [Call("newton_series", ("xs", "ls", r, uref, "a", "b", "cs"))]
-    if tangent:
+    series = Call("newton_series", ("xs", "ls", r, uref, "a", "b", "cs"))
+    if not tangent:
+        seg = [series]
+    elif low:
         ops.append(Call("newton_start", ("sx", "sl")))
-        seg.append(Call("newton_tangent", ("a", "b", "sx", "sl", r, uref, "da", "db", "dcs")))
+        seg = [series, Call("newton_tangent", ("xs", "ls", r, uref, "sx", "sl", "ja", "jb", "jc",
+                                               "da", "db", "dcs"))]
+    else:
+        ops.append(Call("newton_start", ("sx", "sl")))
+        seg = [Call("newton_tangent", ("xs", "ls", r, uref, "sx", "sl", "a", "b", "cs", "da", "db", "dcs"))]
+    if keep:
+        seg.append(If(Less("seg", Const(1.0)), (Copy(keep[0], "cs"),
+                                                 Horner(keep[1], "b", Setting("sample_time")))))
     h = Setting("sub_interval")
     seg += [Horner("xs", "a", h), Horner("ls", "b", h)]
     if tangent:
@@ -329,15 +351,21 @@ def shoot(lam: str, x0: str, r: str, uref: str, tangent: bool) -> tuple:
     return tuple(ops)
 
 
-def newton_iteration(cur: str, x0: str, r: str, uref: str) -> tuple:
+def newton_iteration(cur: str, x0: str, r: str, uref: str, keep: bool = False, low: bool = False) -> tuple:
     """One Newton step on cur. First the plain step J dlam = -res (Gaussian elimination on J
     itself: no squaring of its condition number), taken if it is at most 10 times longer
     than the damped step below and at least halves |res|; otherwise
     (J singular, as the unit quaternion's, or the step does not help) the damped step
     (J^T J + eps I) dlam = -J^T res with a backtracking line search on |res|^2 (halving
     alpha from 1, at most line_search_steps times). cur moves only to a point with a
-    smaller (finite) residual; r2 is |res|^2 at cur afterwards."""
-    return shoot(cur, x0, r, uref, True) + (
+    smaller (finite) residual; r2 is |res|^2 at cur afterwards. `keep`: coef and next
+    hold the first sub-interval's u series and lam(Ts) at cur afterwards (coef_t, next_t
+    those of the last trial)."""
+    at_cur, at_trial = (("coef", "next"), ("coef_t", "next_t")) if keep else (None, None)
+    accept = (Copy(cur, "trial"), Assign("r2", "r2t"))
+    if keep:
+        accept += (Copy("coef", "coef_t"), Copy("next", "next_t"))
+    return shoot(cur, x0, r, uref, True, at_cur, low) + (
         Call("newton_residual", ("xs", "ls", r, "res")),
         Dot("r2", "res", "res"),
         Call("newton_jacobian", ("sx", "sl", "jac")),
@@ -357,7 +385,7 @@ def newton_iteration(cur: str, x0: str, r: str, uref: str) -> tuple:
         If(Or(Flag("st"), Less("lim", "d2")), (Assign("st", Const(1.0)),)),
         If(Not(Flag("st")), (
             Axpy("trial", cur, Const(1.0), "dlam"),
-            *newton_residual("trial", x0, r, uref, "r2t"),
+            *newton_residual("trial", x0, r, uref, "r2t", at_trial),
             # a sufficient decrease (|res| halved): a near-singular J's huge step along its
             # null space lowers |res| by rounding only, and is refused
             Assign("r2q", "r2", Const(0.25)),
@@ -368,18 +396,18 @@ def newton_iteration(cur: str, x0: str, r: str, uref: str) -> tuple:
             Assign("alpha", Const(1.0)),
             Loop("ls_it", Setting("line_search_steps"), (
                 Axpy("trial", cur, "alpha", "dlam"),
-                *newton_residual("trial", x0, r, uref, "r2t"),
+                *newton_residual("trial", x0, r, uref, "r2t", at_trial),
                 If(Less("r2t", "r2"), (Assign("ok", Const(1.0)), Break())),
                 Assign("alpha", "alpha", Const(0.5)),
             )),
         )),
-        If(Flag("ok"), (Copy(cur, "trial"), Assign("r2", "r2t"))),
+        If(Flag("ok"), accept),
         If(Less("r2", Const(1e-30)), (Break(),)),  # converged (|res| < 1e-15): the rest is rounding
     )
 
 
-def newton_residual(cur: str, x0: str, r: str, uref: str, out: str) -> tuple:
-    return shoot(cur, x0, r, uref, False) + (Call("newton_residual", ("xs", "ls", r, "res")),
+def newton_residual(cur: str, x0: str, r: str, uref: str, out: str, keep: tuple | None = None) -> tuple:
+    return shoot(cur, x0, r, uref, False, keep) + (Call("newton_residual", ("xs", "ls", r, "res")),
                                              Dot(out, "res", "res"))
 
 
@@ -405,6 +433,7 @@ def newton_init(fields) -> Procedure:
 
 
 def newton_step(program: ir.Program) -> Procedure:
+    low = jacobian_rows(program) != program.series_order + 1
     body = (
         # warm start: lam(Ts) of the last solution (lam0 from init on the first call, which
         # iterates first_iterations times: a cold start needs more than one step)
@@ -412,10 +441,10 @@ def newton_step(program: ir.Program) -> Procedure:
         If(Flag("c.started"), (Assign("nit", Setting("newton_iterations")),),
            (Assign("nit", Setting("first_iterations")),)),
         Assign("r2", Const(0.0)),
-        Loop("it", "nit", newton_iteration("cur", "x_meas", "x_ref", "c.u_ref")),
-        Call("newton_series", ("x_meas", "cur", "x_ref", "c.u_ref", "a", "b", "coef")),
+        Fill("coef"), Fill("next"), Fill("coef_t"), Fill("next_t"),  # (written by the first shooting)
+        # every iteration leaves coef, next those of cur: no shooting of the accepted point
+        Loop("it", "nit", newton_iteration("cur", "x_meas", "x_ref", "c.u_ref", keep=True, low=low)),
         Horner("u_new", "coef", Setting("sample_time"), mean=True),
-        Horner("next", "b", Setting("sample_time")),
         If(Not(Finite(("cur", "u_new", "next", "r2", "coef"))), (Return(-2),)),
         Copy("c.lam", "cur"),
         Copy("c.lam_next", "next"),
@@ -433,7 +462,7 @@ def newton_step(program: ir.Program) -> Procedure:
         "warm-started; returns the mean over the next Ts of the solution's input.",
         (Arg(Var("x_meas", NX)), Arg(Var("x_ref", NX)), Arg(Var("u", NU), "out")),
         newton_locals(program) + (Var("cur", NX), Var("u_new", NU), Var("next", NX), Var("coef", M1),
-                                  Var("nit", (), "long")),
+                                  Var("next_t", NX), Var("coef_t", M1), Var("nit", (), "long")),
         body, state="write", codes=NEWTON_CODES)
 
 
@@ -449,7 +478,8 @@ def newton_solve(program: ir.Program) -> Procedure:
     body = (
         If(Less("iterations", Const(0.0)), (Return(-1),)),
         If(Present("lam_start"), (Copy("cur", "lam_start"),), (Fill("cur"),)),
-        Loop("it", "iterations", newton_iteration("cur", "x0", "x_ref", "u_ref")),
+        Loop("it", "iterations", newton_iteration("cur", "x0", "x_ref", "u_ref",
+                                                  low=jacobian_rows(program) != program.series_order + 1)),
         *newton_residual("cur", "x0", "x_ref", "u_ref", "r2"),
         If(Not(Finite(("cur", "r2"))), (Return(-2),)),
         Copy("lam", "cur"),

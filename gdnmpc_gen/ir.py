@@ -720,9 +720,9 @@ def verify_procedure(program: "Program", proc: Procedure) -> None:
                 written(op.dst)
                 vector(op.dst)
                 shape = var(op.coef).shape
-                if len(shape) != 2 or program.dim(shape[0]) != program.series_order + 1 \
+                if len(shape) != 2 or program.dim(shape[0]) < 1 \
                         or program.dim(shape[1]) != size(op.dst):
-                    raise ValueError(f"{where}: Horner: {op.coef} is not (M1, size of {op.dst})")
+                    raise ValueError(f"{where}: Horner: {op.coef} is not (rows, size of {op.dst})")
                 scalar(op.t)
             elif isinstance(op, Dot):
                 written(op.dst)
@@ -937,7 +937,7 @@ def factor_common(stmts: tuple[Stmt, ...], first_temp: int) -> tuple[tuple[Stmt,
     return tuple(out), nxt
 
 
-def tangent(kernel: SeriesKernel, name: str, directions: int = 1) -> SeriesKernel:
+def tangent(kernel: SeriesKernel, name: str, directions: int = 1, fused: bool = False) -> SeriesKernel:
     """Forward sensitivities of a series kernel, as another series kernel (the Jacobian
     columns of issue 10's Newton step): for `directions` tangent directions at once, the
     coefficients of d(series)/d(initial values) along each, exact for the truncated model.
@@ -948,7 +948,11 @@ def tangent(kernel: SeriesKernel, name: str, directions: int = 1) -> SeriesKerne
     output s gets d<s>. Constant inputs (theta) keep their name and have no tangent. The
     body is the primal's Lin/Mul (recomputing the primal temporaries from the given
     series) followed, statement by statement, by its tangent: d(Lin) is the Lin of the
-    tangents, d(a b) = da b + a db, d(a a) = 2 a da, Rate and Store carry over."""
+    tangents, d(a b) = da b + a db, d(a a) = 2 a da, Rate and Store carry over.
+
+    ``fused``: the primal series are integrated in the same kernel instead of given (its
+    inputs and outputs first, as the primal's, then the tangent ones): one call gives both,
+    and a tangent of a lower-order copy of the primal is a kernel of its own."""
     m1 = kernel.order + 1
     sizes = {v.name: v.size for v in kernel.series}
     scalars = {t.name for t in kernel.scalars()}
@@ -974,7 +978,7 @@ def tangent(kernel: SeriesKernel, name: str, directions: int = 1) -> SeriesKerne
         return Temp(t)
 
     for s in kernel.body:
-        if isinstance(s, (Lin, Mul)):
+        if fused or isinstance(s, (Lin, Mul)):
             body.append(s)
         for j in range(directions):
             if isinstance(s, Lin):
@@ -1016,17 +1020,22 @@ def tangent(kernel: SeriesKernel, name: str, directions: int = 1) -> SeriesKerne
                 body.append(Store("d" + s.arg, j * width + s.index, src if src is not None else zero()))
     final = tuple(live(body, (Store,)))
     nt, body_c, final_c = compact(tuple(body), final)
-    inputs = tuple(Tensor(v.coef, (m1, v.size)) for v in kernel.series)
-    inputs += tuple(Tensor("d" + v.init, (directions * v.size,)) for v in kernel.series)
-    inputs += tuple(t for t in kernel.inputs if t.name in scalars)
+    d_inputs = tuple(Tensor("d" + v.init, (directions * v.size,)) for v in kernel.series)
     outputs = tuple(Tensor("d" + v.coef, (m1, directions * v.size)) for v in kernel.series)
     outputs += tuple(Tensor("d" + t.name, (m1, directions * t.shape[1])) for t in kernel.stored())
+    d_series = tuple(SeriesVar("d" + v.name, "d" + v.init, "d" + v.coef, directions * v.size)
+                     for v in kernel.series)
+    if fused:
+        inputs, outputs = kernel.inputs + d_inputs, kernel.outputs + outputs
+        series, given = kernel.series + d_series, ()
+    else:
+        inputs = tuple(Tensor(v.coef, (m1, v.size)) for v in kernel.series) + d_inputs
+        inputs += tuple(t for t in kernel.inputs if t.name in scalars)
+        series, given = d_series, tuple(SeriesVar(v.name, v.coef, v.coef, v.size) for v in kernel.series)
     k = SeriesKernel(
-        name=name, doc=f"Forward sensitivities of {kernel.name} along {directions} direction(s).",
-        order=kernel.order, inputs=inputs, outputs=outputs,
-        series=tuple(SeriesVar("d" + v.name, "d" + v.init, "d" + v.coef, directions * v.size)
-                     for v in kernel.series),
-        body=body_c, final=final_c, ntemps=max(nt, 1),
-        given=tuple(SeriesVar(v.name, v.coef, v.coef, v.size) for v in kernel.series))
+        name=name, doc=f"Forward sensitivities of {kernel.name} along {directions} direction(s)"
+        + (f", with its own series (order {kernel.order})." if fused else "."),
+        order=kernel.order, inputs=inputs, outputs=outputs, series=series,
+        body=body_c, final=final_c, ntemps=max(nt, 1), given=given)
     verify(k)
     return k

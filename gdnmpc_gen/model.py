@@ -73,9 +73,11 @@ CONTROLLER_SETTINGS = (
     SettingSpec("intervals", "int", 0, "sub-intervals of the horizon (0: automatic)", lo=0, hi=1000),
     SettingSpec("terminal", "choice", "weight", "weight: lam(T) = Q_f (x(T) - r) | hard: x(T) = r",
                 choices=("weight", "hard")),
+    SettingSpec("jacobian_order", "int", 0, "series order of the Newton Jacobian's sensitivities "
+                "(0: series.order; lower: an inexact Jacobian, same converged solution)", lo=0, hi=40),
 )
 #: the settings only algorithm newton reads
-NEWTON_SETTINGS = ("horizon", "newton_iterations", "intervals", "terminal")
+NEWTON_SETTINGS = ("horizon", "newton_iterations", "intervals", "terminal", "jacobian_order")
 
 
 class ControllerSettings:

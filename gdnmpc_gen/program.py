@@ -381,14 +381,19 @@ def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP) -> tuple[tuple, tuple]:
     c = model.controller
     tr = pmp_mod.derive_tracking(model, Ft, Gt)
     prim = newton_series_kernel(tr, model.series_order)
-    tang = ir.tangent(prim, "newton_tangent", model.nx)
+    # the Jacobian's sensitivities with their own series (one call per sub-interval); at a
+    # lower jacobian_order (an inexact Jacobian) of a lower-order copy of the primal
+    jo = int(c.jacobian_order) or model.series_order
+    tang = ir.tangent(prim if jo == model.series_order else newton_series_kernel(tr, jo),
+                      "newton_tangent", model.nx, fused=True)
     horizon = float(c.horizon)
     if c.intervals:
         k = int(c.intervals)
     else:
         rate = hamiltonian_rate(tr, Ft, Gt, model.x_bar, model.u_ref or (0,) * model.nu)
         k = newton_intervals(rate, horizon, float(c.sample_time), model.series_order)
-    settings = tuple((key, k if key == "intervals" else v) for key, v in c.items())
+    settings = tuple((key, k if key == "intervals" else jo if key == "jacobian_order" else v)
+                     for key, v in c.items())
     settings += (("sub_interval", horizon / k), ("first_iterations", FIRST_ITERATIONS),
                  ("line_search_steps", LINE_SEARCH_STEPS), ("newton_damping", NEWTON_DAMPING))
     return (prim, tang) + newton_kernels(model, tr), settings

@@ -889,7 +889,7 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
             if v not in st.choices:
                 raise ctx.error(key, node, f"{st.key} must be one of {', '.join(st.choices)}, got {v!r}")
             values[st.key] = v
-    _newton_checks(ctx, co, values)
+    _newton_checks(ctx, co, values, M)
     controller = ControllerSettings(**values)
 
     validation = _validation(ctx, sections.get("validation", {}), n, params, params_ast)
@@ -999,7 +999,7 @@ def _u_ref(ctx: _Ctx, cost: dict, m: int, params: dict):
     return tuple(_constant(ctx, nd, f"cost.u_ref[{j}]", params)[0] for j, nd in enumerate(items))
 
 
-def _newton_checks(ctx: _Ctx, co: dict, values: dict) -> None:
+def _newton_checks(ctx: _Ctx, co: dict, values: dict, order: int) -> None:
     """horizon >= sample_time (0, the default: 10 sample times, resolved here) and
     sub-intervals no shorter than a sample (the held input is the mean over the first)."""
     ts = values["sample_time"]
@@ -1008,6 +1008,10 @@ def _newton_checks(ctx: _Ctx, co: dict, values: dict) -> None:
     elif values["horizon"] < ts * (1 - 1e-12):
         raise ctx.error("controller.horizon", co["horizon"][1],
                         f"horizon must be >= sample_time ({ts}), got {values['horizon']}")
+    jo = values["jacobian_order"]
+    if jo > order:
+        raise ctx.error("controller.jacobian_order", co["jacobian_order"][1],
+                        f"jacobian_order must be <= series.order ({order}), got {jo}")
     k = values["intervals"]
     if k and values["horizon"] / k < ts * (1 - 1e-12):
         raise ctx.error("controller.intervals", co["intervals"][1],

@@ -69,8 +69,10 @@ def test_tangent_kernel_matches_central_differences(path):
     Sx, Sl = rng.uniform(-1, 1, (n, n)), rng.uniform(-1, 1, (n, n))  # any block of directions
     base = interp.run_series(prim, x0, l0, r, ur)
     # direction-major blocks (ir.tangent): direction j is S[:, j], at j n .. j n + n - 1
-    out = interp.run_series(tang, a=base["a"], b=base["b"], dx0=Sx.T.reshape(-1), dlam0=Sl.T.reshape(-1),
-                            r=r, uref=ur)
+    out = interp.run_series(tang, x0=x0, lam0=l0, r=r, uref=ur, dx0=Sx.T.reshape(-1), dlam0=Sl.T.reshape(-1))
+    # the fused kernel integrates the primal series itself: the same coefficients
+    for key in ("a", "b", "c"):
+        assert np.array_equal(out[key], base[key]), (path.stem, key)
     da = out["da"].reshape(-1, n, n).transpose(0, 2, 1)  # [k, i, j] = d a_k[i] along S[:, j]
     db = out["db"].reshape(-1, n, n).transpose(0, 2, 1)
     h = 1e-6
@@ -102,8 +104,8 @@ def test_tangent_block_matches_cvodes_forward_sensitivities(path, keys):
     sh = TrackingShooter(S, r, ur, model.controller.terminal)
     h = 0.5 * P.setting("sub_interval")
     base = interp.run_series(P.kernel("newton_series"), x0, l0, r, ur)
-    out = interp.run_series(P.kernel("newton_tangent"), a=base["a"], b=base["b"], dx0=np.zeros(n * n),
-                            dlam0=np.eye(n).reshape(-1), r=r, uref=ur)
+    out = interp.run_series(P.kernel("newton_tangent"), x0=x0, lam0=l0, r=r, uref=ur, dx0=np.zeros(n * n),
+                            dlam0=np.eye(n).reshape(-1))
     zf, J = sh.flow(x0, l0, h, True)
     assert rel(interp.evaluate_series(base["a"], h), zf[:n]) < 1e-10
     assert rel(interp.evaluate_series(out["da"], h).reshape(n, n).T, J[:n, n:]) < 1e-9
@@ -164,6 +166,45 @@ def test_newton_solve_matches_casadi_shooting(path, keys, segments, tmp_path):
     _, sv, Vt = np.linalg.svd(dres @ J[:, n:])
     V = Vt[sv > 1e-9 * sv[0]].T
     assert rel(V.T @ lam, V.T @ want) < 1e-8, (lam, want, sv)
+
+
+def test_lower_jacobian_order_is_the_leading_coefficients_and_converges_to_the_same_solution(tmp_path):
+    """controller.jacobian_order < series.order: the tangent kernel of the lower-order series
+    gives exactly the leading rows of the full tangent series (Taylor coefficients do not
+    depend on where the series is cut), and Newton with that inexact Jacobian converges to
+    the full-Jacobian solution (the residual is the full-order map's)."""
+    keys = {"horizon": 0.02, "terminal": "weight"}
+    _, full = build(QUAD, **keys)
+    _, low = build(QUAD, jacobian_order=3, **keys)
+    assert low.kernel("newton_tangent").order == 3 and low.setting("jacobian_order") == 3
+    n = 4
+    rng = np.random.default_rng(5)
+    x0 = np.array(full.x_bar) + 0.1 * rng.uniform(-1, 1, n)
+    x0 /= np.linalg.norm(x0)
+    r = np.array([np.cos(0.2), np.sin(0.2), 0.0, 0.0])
+    l0 = rng.uniform(-1, 1, n)
+    args = dict(x0=x0, lam0=l0, r=r, uref=np.zeros(3), dx0=np.zeros(n * n), dlam0=np.eye(n).reshape(-1))
+    a, b = interp.run_series(full.kernel("newton_tangent"), **args), interp.run_series(low.kernel("newton_tangent"), **args)
+    for key in ("da", "db", "dc", "a", "b"):
+        assert np.array_equal(b[key], a[key][:4]), key
+    want = interp.run_procedure(full, "newton_solve", x0=x0, x_ref=r, u_ref=np.zeros(3), iterations=30)[1]["lam"]
+    code, out = interp.run_procedure(low, "newton_solve", x0=x0, x_ref=r, u_ref=np.zeros(3), iterations=30)
+    assert code == 0 and out["residual"] < 1e-26 and rel(out["lam"], want) < 1e-12
+    c, py = _cmodule(low, tmp_path)
+    rc, lam, res2 = c.newton_solve(x0, r, np.zeros(3), None, 30)
+    assert rc == 0 and res2 < 1e-26 and rel(lam, want) < 1e-12
+    ctl, pc, ref = c.controller(), py.Controller(), interp.Controller(low)
+    assert c.controller_init(ctl) == 0
+    for k in range(5):
+        code, u = ref.step(x0, r)
+        rc, uc = c.controller_step(ctl, x0, r)
+        assert code == 0 and rc == 0 and rel(uc, u) < 1e-10 and rel(pc.step(x0, r), u) < 1e-12
+
+
+def test_jacobian_order_above_the_series_order_is_refused():
+    from gdnmpc_gen.errors import SpecError
+    with pytest.raises(SpecError, match="jacobian_order must be <= series.order"):
+        build(QUAD, jacobian_order=9)
 
 
 def _expm(A: np.ndarray) -> np.ndarray:

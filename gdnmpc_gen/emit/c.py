@@ -175,14 +175,16 @@ class CPrinter(SeriesStatements):
         coefficient-wise, Mul as a Cauchy product, Rate closing coef[k+1] = src[k] / (k+1));
         at k = M only `final` runs (see emit.series_parts), to complete the stored series."""
         P = self.P
-        m1 = f"({P}_SERIES_ORDER + 1)"
+        # a kernel at another order than the spec's series (a lower-order Jacobian) spells it out
+        order = f"{P}_SERIES_ORDER" if k.order == self.program.series_order else str(k.order)
+        m1 = f"({order} + 1)"
         live = live_body(k.body, (ir.Store, ir.Rate))
         first, rest = series_parts(k)
         lines = [self.series_signature(k), "{"]
         unread = [g.init for g in k.given if g.name not in used_args(live)]
         if any(isinstance(s, (ir.Lin, ir.Mul)) for s in live):
             nt = f"{P}_SERIES_NTEMPS" if k is self.program.series else str(max(1, k.ntemps))
-            lines.append(f"    {self.real} s[{nt}][{P}_SERIES_ORDER + 1];")
+            lines.append(f"    {self.real} s[{nt}][{order} + 1];")
         lines.append("    int i, k;" if k.outputs else "    int k;")
         if any(isinstance(s, ir.Mul) and not series_scaling(k, s) for s in live):
             lines.append("    int j;")
@@ -196,7 +198,7 @@ class CPrinter(SeriesStatements):
             lines += [f"    for (i = 0; i < {self.width(k, v.coef, v.size)}; ++i) {{",
                       f"        {v.coef}[i] = {v.init}[i];", "    }"]
         lines += ["    for (k = 0; ; ++k) {", self.series_stmts(k, first, "        "),
-                  f"        if (k == {P}_SERIES_ORDER) {{", "            break;", "        }",
+                  f"        if (k == {order}) {{", "            break;", "        }",
                   self.series_stmts(k, rest, "        "), "    }", "}"]
         return "\n".join(line for line in lines if line != "")
 
@@ -422,8 +424,10 @@ class CProc(ProcPrinter):
     def op_Horner(self, op, depth):
         n, coef = self.n(op.dst), self.ref(op.coef)
         term = f"{coef}[k * {n} + i]" + (f" / ({self.real})(k + 1)" if op.mean else "")
+        rows = self.program.dim(self.var(op.coef).shape[0])
+        top = f"{self.P}_SERIES_ORDER" if rows == self.program.series_order + 1 else str(rows - 1)
         return self._for(n, [f"{self.real} acc = {self.P}_R(0.0);",
-                             f"for (k = {self.P}_SERIES_ORDER; k >= 0; --k) {{",
+                             f"for (k = {top}; k >= 0; --k) {{",
                              f"    acc = acc * {self.scalar(op.t)} + {term};",
                              "}",
                              f"{self.ref(op.dst)}[i] = acc;"])
@@ -761,8 +765,8 @@ def newton_conditioning(program: ir.Program, x0, r, lam0, u_ref) -> str:
     h = program.setting("sub_interval")
     for _ in range(program.setting("intervals")):
         pr = interp.run_series(program.kernel("newton_series"), xs, ls, r, u_ref)
-        tg = interp.run_series(program.kernel("newton_tangent"), a=pr["a"], b=pr["b"], dx0=sx, dlam0=sl,
-                               r=r, uref=u_ref)
+        tg = interp.run_series(program.kernel("newton_tangent"), x0=xs, lam0=ls, r=r, uref=u_ref,
+                               dx0=sx, dlam0=sl)
         xs, ls = interp.evaluate_series(pr["a"], h), interp.evaluate_series(pr["b"], h)
         sx, sl = interp.evaluate_series(tg["da"], h), interp.evaluate_series(tg["db"], h)
     jac = interp.run_kernel(program.kernel("newton_jacobian"), sx=sx, sl=sl)["jac"].reshape(n, n)
