@@ -29,7 +29,7 @@ import dataclasses
 from . import ir
 from .ir import (SPD, Arg, Assign, Axpy, BoxCheck, Break, Call, Choose, Clamp, Const, Copy, Dot,
                  Field, Fill, Finite, Flag, Freeze, Horner, If, Less, Loop, Not, Or, Present,
-                 Procedure, ProjectBox, Return, Setting, Solve, Var)
+                 Procedure, ProjectBox, Return, Row, Setting, Solve, Var)
 
 NX, NU, M1 = ("NX",), ("NU",), ("M1", "NU")
 
@@ -321,24 +321,20 @@ def newton_locals(program: ir.Program) -> tuple[Var, ...]:
             Var("c2", ()), Var("lim", ()))
 
 
-def shoot(lam: str, x0: str, r: str, uref: str, tangent: bool, keep: tuple | None = None,
-          low: bool = False) -> tuple:
-    """xs, ls (and the tangent block sx, sl) at T from (x0, lam) over the sub-intervals:
-    the series restarted at each sub-interval's end, the tangent block chained through.
-    With the tangent, one call of the fused kernel gives both series (`low`: the Jacobian
-    at a lower order, jacobian_order, so the primal series is a call of its own).
-    `keep` = (coef, next): the first sub-interval's u series and lam(Ts), what the step
-    applies and warm-starts from, so the accepted point needs no shooting of its own."""
-    ops = [Copy("xs", x0), Copy("ls", lam)]
+def segment(r: str, uref: str, tangent: bool, keep: tuple | None = None, low: bool = False) -> list:
+    """The ops of one sub-interval from (xs, ls) (and the tangent block sx, sl), with the
+    running cost's reference r over it: the series (with the tangent, one call of the
+    fused kernel gives both; `low`: the Jacobian at a lower order, jacobian_order, so the
+    primal series is a call of its own), then xs, ls (sx, sl) at its end. `keep` = (coef,
+    next): the first sub-interval's u series and lam(Ts), what the step applies and
+    warm-starts from, so the accepted point needs no shooting of its own."""
     series = Call("newton_series", ("xs", "ls", r, uref, "a", "b", "cs"))
     if not tangent:
         seg = [series]
     elif low:
-        ops.append(Call("newton_start", ("sx", "sl")))
         seg = [series, Call("newton_tangent", ("xs", "ls", r, uref, "sx", "sl", "ja", "jb", "jc",
                                                "da", "db", "dcs"))]
     else:
-        ops.append(Call("newton_start", ("sx", "sl")))
         seg = [Call("newton_tangent", ("xs", "ls", r, uref, "sx", "sl", "a", "b", "cs", "da", "db", "dcs"))]
     if keep:
         seg.append(If(Less("seg", Const(1.0)), (Copy(keep[0], "cs"),
@@ -347,11 +343,26 @@ def shoot(lam: str, x0: str, r: str, uref: str, tangent: bool, keep: tuple | Non
     seg += [Horner("xs", "a", h), Horner("ls", "b", h)]
     if tangent:
         seg += [Horner("sx", "da", h), Horner("sl", "db", h)]
-    ops.append(Loop("seg", Setting("intervals"), tuple(seg)))
+    return seg
+
+
+def shoot(lam: str, x0: str, r: str, uref: str, tangent: bool, keep: tuple | None = None,
+          low: bool = False, preview: str | None = None) -> tuple:
+    """xs, ls (and the tangent block sx, sl) at T from (x0, lam) over the sub-intervals:
+    the series restarted at each sub-interval's end, the tangent block chained through.
+    The reference of sub-interval k is r (the simple form) or, with `preview` (the
+    reference at the K + 1 nodes t + j T/K), the midpoint mean of nodes k and k + 1 (rs)."""
+    ops = [Copy("xs", x0), Copy("ls", lam)]
+    if tangent:
+        ops.append(Call("newton_start", ("sx", "sl")))
+    pick = (Row("rs", preview, "seg", mean=True),) if preview else ()
+    body = segment("rs" if preview else r, uref, tangent, keep, low)
+    ops.append(Loop("seg", Setting("intervals"), (*pick, *body)))
     return tuple(ops)
 
 
-def newton_iteration(cur: str, x0: str, r: str, uref: str, keep: bool = False, low: bool = False) -> tuple:
+def newton_iteration(cur: str, x0: str, r: str, uref: str, keep: bool = False, low: bool = False,
+                     preview: str | None = None) -> tuple:
     """One Newton step on cur. First the plain step J dlam = -res (Gaussian elimination on J
     itself: no squaring of its condition number), taken if it is at most 10 times longer
     than the damped step below and at least halves |res|; otherwise
@@ -365,7 +376,7 @@ def newton_iteration(cur: str, x0: str, r: str, uref: str, keep: bool = False, l
     accept = (Copy(cur, "trial"), Assign("r2", "r2t"))
     if keep:
         accept += (Copy("coef", "coef_t"), Copy("next", "next_t"))
-    return shoot(cur, x0, r, uref, True, at_cur, low) + (
+    return shoot(cur, x0, r, uref, True, at_cur, low, preview) + (
         Call("newton_residual", ("xs", "ls", r, "res")),
         Dot("r2", "res", "res"),
         Call("newton_jacobian", ("sx", "sl", "jac")),
@@ -385,7 +396,7 @@ def newton_iteration(cur: str, x0: str, r: str, uref: str, keep: bool = False, l
         If(Or(Flag("st"), Less("lim", "d2")), (Assign("st", Const(1.0)),)),
         If(Not(Flag("st")), (
             Axpy("trial", cur, Const(1.0), "dlam"),
-            *newton_residual("trial", x0, r, uref, "r2t", at_trial),
+            *newton_residual("trial", x0, r, uref, "r2t", at_trial, preview),
             # a sufficient decrease (|res| halved): a near-singular J's huge step along its
             # null space lowers |res| by rounding only, and is refused
             Assign("r2q", "r2", Const(0.25)),
@@ -396,7 +407,7 @@ def newton_iteration(cur: str, x0: str, r: str, uref: str, keep: bool = False, l
             Assign("alpha", Const(1.0)),
             Loop("ls_it", Setting("line_search_steps"), (
                 Axpy("trial", cur, "alpha", "dlam"),
-                *newton_residual("trial", x0, r, uref, "r2t", at_trial),
+                *newton_residual("trial", x0, r, uref, "r2t", at_trial, preview),
                 If(Less("r2t", "r2"), (Assign("ok", Const(1.0)), Break())),
                 Assign("alpha", "alpha", Const(0.5)),
             )),
@@ -406,8 +417,9 @@ def newton_iteration(cur: str, x0: str, r: str, uref: str, keep: bool = False, l
     )
 
 
-def newton_residual(cur: str, x0: str, r: str, uref: str, out: str, keep: tuple | None = None) -> tuple:
-    return shoot(cur, x0, r, uref, False, keep) + (Call("newton_residual", ("xs", "ls", r, "res")),
+def newton_residual(cur: str, x0: str, r: str, uref: str, out: str, keep: tuple | None = None,
+                    preview: str | None = None) -> tuple:
+    return shoot(cur, x0, r, uref, False, keep, preview=preview) + (Call("newton_residual", ("xs", "ls", r, "res")),
                                              Dot(out, "res", "res"))
 
 
@@ -432,8 +444,20 @@ def newton_init(fields) -> Procedure:
                      state="write", codes=((-1, "bad input (NULL or non-finite)"),))
 
 
-def newton_step(program: ir.Program) -> Procedure:
+def _preview(program: ir.Program, preview: bool, ref: str):
+    """(reference arg shape, ops picking the terminal node, terminal reference name, extra
+    locals, preview name) of the simple (x_ref the target at T, held over the horizon) or
+    the preview form (x_ref the reference at the K + 1 sub-interval nodes, node K at T)."""
+    if not preview:
+        return NX, (), ref, (), None
+    k1 = program.setting("intervals") + 1
+    return ((k1, "NX"), (Row("r_end", ref, Setting("intervals")),), "r_end",
+            (Var("r_end", NX), Var("rs", NX)), ref)
+
+
+def newton_step(program: ir.Program, preview: bool = False) -> Procedure:
     low = jacobian_rows(program) != program.series_order + 1
+    shape, pick, r, extra, nodes = _preview(program, preview, "x_ref")
     body = (
         # warm start: lam(Ts) of the last solution (lam0 from init on the first call, which
         # iterates first_iterations times: a cold start needs more than one step)
@@ -441,9 +465,10 @@ def newton_step(program: ir.Program) -> Procedure:
         If(Flag("c.started"), (Assign("nit", Setting("newton_iterations")),),
            (Assign("nit", Setting("first_iterations")),)),
         Assign("r2", Const(0.0)),
+        *pick,
         Fill("coef"), Fill("next"), Fill("coef_t"), Fill("next_t"),  # (written by the first shooting)
         # every iteration leaves coef, next those of cur: no shooting of the accepted point
-        Loop("it", "nit", newton_iteration("cur", "x_meas", "x_ref", "c.u_ref", keep=True, low=low)),
+        Loop("it", "nit", newton_iteration("cur", "x_meas", r, "c.u_ref", keep=True, low=low, preview=nodes)),
         Horner("u_new", "coef", Setting("sample_time"), mean=True),
         If(Not(Finite(("cur", "u_new", "next", "r2", "coef"))), (Return(-2),)),
         Copy("c.lam", "cur"),
@@ -456,13 +481,21 @@ def newton_step(program: ir.Program) -> Procedure:
         Copy("u", "u_new"),
         Return(0),
     )
+    if preview:
+        name, doc = "controller_step_preview", (
+            "One sample of algorithm newton, the preview form: as controller_step, with x_ref the "
+            "reference at the INTERVALS + 1 sub-interval nodes t + j HORIZON / INTERVALS (row j); "
+            "sub-interval k's running cost tracks the mean of nodes k and k + 1, the terminal "
+            "condition node INTERVALS.")
+    else:
+        name, doc = "controller_step", (
+            "One sample of algorithm newton: newton_iterations Newton steps on the "
+            "tracking TPBVP over the horizon from x_meas to the target x_ref (held over the horizon), "
+            "warm-started; returns the mean over the next Ts of the solution's input.")
     return Procedure(
-        "controller_step", "One sample of algorithm newton: newton_iterations Newton steps on the "
-        "tracking TPBVP over the horizon from x_meas to the target x_ref (held over the horizon), "
-        "warm-started; returns the mean over the next Ts of the solution's input.",
-        (Arg(Var("x_meas", NX)), Arg(Var("x_ref", NX)), Arg(Var("u", NU), "out")),
+        name, doc, (Arg(Var("x_meas", NX)), Arg(Var("x_ref", shape)), Arg(Var("u", NU), "out")),
         newton_locals(program) + (Var("cur", NX), Var("u_new", NU), Var("next", NX), Var("coef", M1),
-                                  Var("next_t", NX), Var("coef_t", M1), Var("nit", (), "long")),
+                                  Var("next_t", NX), Var("coef_t", M1), Var("nit", (), "long")) + extra,
         body, state="write", codes=NEWTON_CODES)
 
 
@@ -474,26 +507,32 @@ def newton_input_at() -> Procedure:
         codes=((-1, "no step has been taken yet"),))
 
 
-def newton_solve(program: ir.Program) -> Procedure:
+def newton_solve(program: ir.Program, preview: bool = False) -> Procedure:
+    shape, pick, r, extra, nodes = _preview(program, preview, "x_ref")
     body = (
         If(Less("iterations", Const(0.0)), (Return(-1),)),
         If(Present("lam_start"), (Copy("cur", "lam_start"),), (Fill("cur"),)),
-        Loop("it", "iterations", newton_iteration("cur", "x0", "x_ref", "u_ref",
+        *pick,
+        Loop("it", "iterations", newton_iteration("cur", "x0", r, "u_ref", preview=nodes,
                                                   low=jacobian_rows(program) != program.series_order + 1)),
-        *newton_residual("cur", "x0", "x_ref", "u_ref", "r2"),
+        *newton_residual("cur", "x0", r, "u_ref", "r2", preview=nodes),
         If(Not(Finite(("cur", "r2"))), (Return(-2),)),
         Copy("lam", "cur"),
         Assign("residual", "r2"),
         Return(0),
     )
+    doc = ("The tracking TPBVP from x0 to x_ref over the horizon: `iterations` Newton "
+           "steps from lam_start (zeros if NULL); lam its lam0, *residual the squared norm of the "
+           "terminal residual at lam.")
+    if preview:
+        doc += (" Preview form: x_ref the reference at the INTERVALS + 1 sub-interval nodes "
+                "(as controller_step_preview).")
     return Procedure(
-        "newton_solve", "The tracking TPBVP from x0 to x_ref over the horizon: `iterations` Newton "
-        "steps from lam_start (zeros if NULL); lam its lam0, *residual the squared norm of the "
-        "terminal residual at lam.",
-        (Arg(Var("x0", NX)), Arg(Var("x_ref", NX)), Arg(Var("u_ref", NU)),
+        "newton_solve_preview" if preview else "newton_solve", doc,
+        (Arg(Var("x0", NX)), Arg(Var("x_ref", shape)), Arg(Var("u_ref", NU)),
          Arg(Var("lam_start", NX), optional=True), Arg(Var("iterations", (), "long")),
          Arg(Var("lam", NX), "out"), Arg(Var("residual", ()), "out")),
-        newton_locals(program) + (Var("cur", NX),), body,
+        newton_locals(program) + (Var("cur", NX),) + extra, body,
         codes=((-1, "bad input"), (-2, "non-finite result"), (-3, "singular Newton system")))
 def set_parameters(program: ir.Program) -> Procedure:
     """New runtime parameters: theta recomputed from them, nothing else; the controller is
@@ -529,7 +568,8 @@ def attach(program: ir.Program) -> ir.Program:
         with_state = dataclasses.replace(program, state=fields)
         procs = (newton_init(fields), newton_step(with_state),
                  newton_input_at(),
-                 offline_init(with_state), newton_solve(with_state))
+                 offline_init(with_state), newton_solve(with_state),
+                 newton_step(with_state, preview=True), newton_solve(with_state, preview=True))
         out = dataclasses.replace(with_state, procedures=procs)
         for p in procs:
             ir.verify_procedure(out, p)

@@ -321,6 +321,11 @@ def run_procedure(program: ir.Program, proc: ir.Procedure | str, state: dict | N
             elif isinstance(op, ir.Horner):
                 coef = get(op.coef).reshape(shape2(op.coef))
                 put(op.dst, evaluate_series(coef, scal(op.t), op.mean))
+            elif isinstance(op, ir.Row):
+                n, i = program.size(shapes[op.dst]), int(scal(op.index))
+                src = get(op.src)
+                row = src[i * n:(i + 1) * n]
+                put(op.dst, 0.5 * (row + src[(i + 1) * n:(i + 2) * n]) if op.mean else np.array(row, dtype=float))
             elif isinstance(op, ir.Dot):
                 put(op.dst, float(np.dot(get(op.a), get(op.b))))
             elif isinstance(op, ir.Assign):
@@ -390,6 +395,14 @@ class Controller:
         """(status, u); on a non-zero status the state is unchanged."""
         work = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in self.state.items()}
         code, out = run_procedure(self.program, "controller_step", work, x_meas=x_meas, x_ref=x_ref)
+        if code == 0:
+            self.state = work
+        return code, out.get("u")
+
+    def step_preview(self, x_meas, x_ref) -> tuple[int, np.ndarray]:
+        """The preview form (algorithm newton): x_ref at the sub-interval nodes."""
+        work = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in self.state.items()}
+        code, out = run_procedure(self.program, "controller_step_preview", work, x_meas=x_meas, x_ref=x_ref)
         if code == 0:
             self.state = work
         return code, out.get("u")

@@ -319,6 +319,17 @@ class Horner:
 
 
 @dataclass(frozen=True)
+class Row:
+    """dst = row `index` of src, read as rows of size(dst) (index an int scalar: a loop
+    counter, a setting); with ``mean``, (row index + row index+1) / 2, the midpoint mean of
+    two nodes (a reference over the horizon given at its nodes)."""
+    dst: str
+    src: str
+    index: Scalar
+    mean: bool = False
+
+
+@dataclass(frozen=True)
 class Dot:
     """Scalar dst = a . b."""
     dst: str
@@ -428,7 +439,7 @@ class Return:
     code: int
 
 
-Op = Union[Call, Axpy, Copy, Fill, Horner, Dot, Assign, Choose, Clamp, ProjectBox, Freeze, BoxCheck, Solve, SPD,
+Op = Union[Call, Axpy, Copy, Fill, Horner, Row, Dot, Assign, Choose, Clamp, ProjectBox, Freeze, BoxCheck, Solve, SPD,
            If, Loop, Break, Return]
 
 
@@ -716,6 +727,13 @@ def verify_procedure(program: "Program", proc: Procedure) -> None:
                 n = int(round(size(op.A) ** 0.5))
                 if n * n != size(op.A) or var(op.status).dtype != "int":
                     raise ValueError(f"{where}: SPD needs a square matrix and an int status")
+            elif isinstance(op, Row):
+                written(op.dst)
+                vector(op.dst)
+                vector(op.src)
+                if size(op.src) % size(op.dst) or size(op.src) < (2 if op.mean else 1) * size(op.dst):
+                    raise ValueError(f"{where}: Row: {op.src} is not rows of size({op.dst})")
+                scalar(op.index)
             elif isinstance(op, Horner):
                 written(op.dst)
                 vector(op.dst)

@@ -207,6 +207,75 @@ def test_jacobian_order_above_the_series_order_is_refused():
         build(QUAD, jacobian_order=9)
 
 
+def test_constant_preview_is_the_simple_form_exactly(tmp_path):
+    """The preview form with every node equal to x_ref is the simple form bit for bit
+    (the midpoint mean of two equal nodes is that node), in C, Python and interp."""
+    model, P = build(PEND, intervals=4)
+    c, py = _cmodule(P, tmp_path)
+    K = P.setting("intervals")
+    nodes = lambda r: np.tile(r, K + 1)  # noqa: E731
+    ref, refp = interp.Controller(P), interp.Controller(P)
+    cs, cp = c.controller(), c.controller()
+    assert c.controller_init(cs) == 0 and c.controller_init(cp) == 0
+    ps, pp = py.Controller(), py.Controller()
+    x, r = np.array([0.05, -0.1]), np.array([0.3, 0.0])
+    for k in range(12):
+        r = np.array([0.3 + 0.01 * k, 0.02])
+        rc1, u1 = c.controller_step(cs, x, r)
+        rc2, u2 = c.controller_step_preview(cp, x, nodes(r))
+        assert rc1 == 0 and rc2 == 0 and np.array_equal(u1, u2) and bytes(cs) == bytes(cp)
+        assert np.array_equal(ps.step(x, r), pp.step_preview(x, nodes(r).reshape(K + 1, 2)))
+        code, ui = ref.step(x, r)
+        code2, ui2 = refp.step_preview(x, nodes(r))
+        assert code == code2 == 0 and np.array_equal(ui, ui2) and rel(ui, u1) < 1e-10
+        x = x + 0.01 * np.array([x[1], -19.62 * x[0] + 4 * u1[0]])
+    rc, lam1, _ = c.newton_solve(x, r, np.zeros(1), None, 20)
+    rc2, lam2, _ = c.newton_solve(x, nodes(r), np.zeros(1), None, 20)
+    assert rc == rc2 == 0 and np.array_equal(lam1, lam2)
+    saved = bytes(cp)
+    assert c.controller_step_preview(cp, x, np.full((K + 1) * 2, np.nan))[0] == -1 and bytes(cp) == saved
+
+
+@pytest.mark.parametrize("terminal", ["hard", "weight"])
+def test_preview_solve_matches_casadi_with_the_piecewise_reference(terminal, tmp_path):
+    """newton_solve_preview's lam0 is the solution of the TPBVP whose running cost tracks,
+    on sub-interval k, the mean of nodes k and k + 1, with the terminal condition at node K:
+    solved here independently by Newton on cvodes' chained flows and sensitivities
+    (TrackingShooter per sub-interval, truncated model), to 1e-8."""
+    model, P = build(PEND, intervals=12, terminal=terminal)
+    c, py = _cmodule(P, tmp_path)
+    n, K, T = 2, P.setting("intervals"), P.setting("horizon")
+    h = T / K
+    t = np.linspace(0.0, T, K + 1)
+    nodes = np.stack([0.3 * np.sin(3 * t), 0.9 * np.cos(3 * t)], axis=1)  # any reference
+    x0, ur = np.array([0.05, -0.1]), np.zeros(1)
+    rc, lam, res2 = c.newton_solve(x0, nodes, ur, None, 60)
+    assert rc == 0 and res2 < 1e-24
+    lam_py, _ = py.newton_solve(x0, nodes, ur, None, 60)
+    assert rel(lam_py, lam) < 1e-10
+    S = System.from_model(model).truncated(list(P.x_bar), model.taylor_order)
+    shooters = [TrackingShooter(S, 0.5 * (nodes[k] + nodes[k + 1]), ur, terminal) for k in range(K)]
+    Qf = np.array(S.Q_f, float)
+
+    def residual(l0):
+        z, J = np.concatenate([x0, l0]), np.eye(2 * n)
+        for sh in shooters:
+            z, Jk = sh.flow(z[:n], z[n:], h, True)
+            J = Jk @ J
+        if terminal == "hard":
+            return z[:n] - nodes[K], J[:n, n:]
+        return z[n:] - Qf @ (z[:n] - nodes[K]), J[n:, n:] - Qf @ J[:n, n:]
+    want = 0.9 * lam  # started off ours, it converges to its own solution
+    for _ in range(20):
+        res, J = residual(want)
+        want = want - np.linalg.solve(J, res)
+    assert np.max(np.abs(residual(want)[0])) < 1e-11
+    assert rel(lam, want) < 1e-8
+    # the piecewise reference matters: the simple form (node K held) is another solution
+    rc, lam_simple, _ = c.newton_solve(x0, nodes[K], ur, None, 60)
+    assert rel(lam_simple, want) > 1e-3
+
+
 def _expm(A: np.ndarray) -> np.ndarray:
     """exp(A) by scaling and squaring of a 30-term Taylor sum (independent of the IR)."""
     s = max(0, int(np.ceil(np.log2(max(1.0, np.abs(A).sum(axis=1).max())))) + 4)

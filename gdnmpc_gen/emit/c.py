@@ -334,7 +334,7 @@ class CProc(ProcPrinter):
             lines.append(f"{t} {v.name}[{self.n(v.name)}];" if v.shape else f"{t} {v.name};")
         for name, v in self.aliases.items():
             lines.append(f"const {self.ctype(v.dtype)} *{name};")
-        loops = [op for op in walk(proc.body) if isinstance(op, (ir.Axpy, ir.Horner, ir.Dot, ir.Clamp,
+        loops = [op for op in walk(proc.body) if isinstance(op, (ir.Axpy, ir.Horner, ir.Row, ir.Dot, ir.Clamp,
                                                                    ir.Solve, ir.SPD, ir.ProjectBox, ir.Freeze, ir.BoxCheck))
                  or isinstance(op, ir.Fill) and not op.values]
         idx = ["i"] if loops else []
@@ -431,6 +431,15 @@ class CProc(ProcPrinter):
                              f"    acc = acc * {self.scalar(op.t)} + {term};",
                              "}",
                              f"{self.ref(op.dst)}[i] = acc;"])
+
+    def op_Row(self, op, depth):
+        n, d, src = self.n(op.dst), self.ref(op.dst), self.ref(op.src)
+        at = f"(long)({self.scalar(op.index, 'long')}) * {n}"
+        if op.mean:
+            body = f"{d}[i] = {self.P}_R(0.5) * ({src}[{at} + i] + {src}[{at} + {n} + i]);"
+        else:
+            body = f"{d}[i] = {src}[{at} + i];"
+        return self._for(n, [body])
 
     def op_Dot(self, op, depth):
         d = self.ref(op.dst)

@@ -198,11 +198,14 @@ class CModule:
         return rc, lam
 
     def newton_solve(self, x0, x_ref, u_ref, lam_start, iterations):
-        """Algorithm newton's TPBVP solve: (status, lam0, squared residual norm)."""
+        """Algorithm newton's TPBVP solve: (status, lam0, squared residual norm); x_ref of
+        more than NX values is the preview form (newton_solve_preview: the reference at the
+        sub-interval nodes)."""
         lam, res = np.zeros(self.nx, self.dtype), self.real(0.0)
-        ins = [self._in(v) for v in (x0, x_ref, u_ref)]
+        preview = np.size(x_ref) != self.nx
+        ins = [self._in(x0), self._in(x_ref, np.size(x_ref)), self._in(u_ref)]
         s = None if lam_start is None else self._in(lam_start)
-        rc = self._fn("newton_solve", ctypes.c_int)(*[self._ptr(v) for v in ins], self._ptr(s),
+        rc = self._fn("newton_solve_preview" if preview else "newton_solve", ctypes.c_int)(*[self._ptr(v) for v in ins], self._ptr(s),
                                                      ctypes.c_long(iterations), self._ptr(lam),
                                                      ctypes.byref(res))
         return rc, lam, res.value
@@ -223,6 +226,15 @@ class CModule:
         xr = None if x_ref is None else self._in(x_ref)
         rc = self._fn("controller_step", ctypes.c_int)(ctypes.byref(c), self._ptr(xm), self._ptr(xr),
                                                         self._ptr(u))
+        return rc, u
+
+    def controller_step_preview(self, c, x_meas, x_ref):
+        """(rc, u); x_ref the reference at the sub-interval nodes ((INTERVALS + 1) NX values)."""
+        u = np.zeros(self.nu, self.dtype)
+        xm = None if x_meas is None else self._in(x_meas)
+        xr = None if x_ref is None else self._in(x_ref, np.size(x_ref))
+        rc = self._fn("controller_step_preview", ctypes.c_int)(ctypes.byref(c), self._ptr(xm), self._ptr(xr),
+                                                                self._ptr(u))
         return rc, u
 
     def controller_set_parameters(self, c, p):

@@ -253,6 +253,15 @@ class PyProc(ProcPrinter):
         coef = op.coef + (" / _K1" if op.mean else "")
         return [f"{op.dst} = _horner({coef}, {self.scalar(op.t)})"]
 
+    def op_Row(self, op, depth):
+        n = self.size(op.dst)
+        i = f"int({self.scalar(op.index, 'long')})"
+        src = f"np.ravel({op.src})"
+        row = f"{src}[{i} * {n}:({i} + 1) * {n}]"
+        if op.mean:
+            return [f"{op.dst} = 0.5 * ({row} + {src}[({i} + 1) * {n}:({i} + 2) * {n}])"]
+        return [f"{op.dst} = np.array({row}, dtype=np.float64)"]
+
     def op_Dot(self, op, depth):
         return [f"{op.dst} = float(np.dot({op.a}, {op.b}))"]
 

@@ -328,22 +328,32 @@ static void pendulum_newton_newton_series(const pendulum_newton_real_t *PENDULUM
     }
 }
 
-/* Forward sensitivities of newton_series along 2 direction(s).
+/* Forward sensitivities of newton_series along 2 direction(s), with its own series (order 8).
  * Compact form: the body runs once per order k on the k-th coefficients (Lin
  * coefficient-wise, Mul as a Cauchy product, a square pairwise, Rate closing
  * x[k+1] = xdot[k] / (k+1)); at k = M only the stored series' part runs. */
-static void pendulum_newton_newton_tangent(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT a,
-    const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT b, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT dx0,
-    const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT dlam0,
+static void pendulum_newton_newton_tangent(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT x0,
+    const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT lam0,
     const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT r,
-    const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT uref, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT da,
-    pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT db, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT dc)
+    const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT uref,
+    const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT dx0,
+    const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT dlam0, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT a,
+    pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT b, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT c,
+    pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT da, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT db,
+    pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT dc)
 {
-    pendulum_newton_real_t s[46][PENDULUM_NEWTON_SERIES_ORDER + 1];
+    pendulum_newton_real_t s[56][PENDULUM_NEWTON_SERIES_ORDER + 1];
     int i, k;
     int j;
-    (void)r;
-    (void)uref;
+    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 2; ++i) {
+        a[i] = PENDULUM_NEWTON_R(0.0);
+    }
+    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 2; ++i) {
+        b[i] = PENDULUM_NEWTON_R(0.0);
+    }
+    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 1; ++i) {
+        c[i] = PENDULUM_NEWTON_R(0.0);
+    }
     for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 4; ++i) {
         da[i] = PENDULUM_NEWTON_R(0.0);
     }
@@ -353,6 +363,12 @@ static void pendulum_newton_newton_tangent(const pendulum_newton_real_t *PENDULU
     for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 2; ++i) {
         dc[i] = PENDULUM_NEWTON_R(0.0);
     }
+    for (i = 0; i < 2; ++i) {
+        a[i] = x0[i];
+    }
+    for (i = 0; i < 2; ++i) {
+        b[i] = lam0[i];
+    }
     for (i = 0; i < 4; ++i) {
         da[i] = dx0[i];
     }
@@ -360,14 +376,18 @@ static void pendulum_newton_newton_tangent(const pendulum_newton_real_t *PENDULU
         db[i] = dlam0[i];
     }
     for (k = 0; ; ++k) {
-        s[0][k] = PENDULUM_NEWTON_R(4.0) * db[(k) * 4 + 1];
-        s[1][k] = PENDULUM_NEWTON_R(4.0) * db[(k) * 4 + 3];
-        s[2][k] = -s[0][k];
-        s[3][k] = -s[1][k];
-        s[4][k] = s[2][k];
-        s[5][k] = s[3][k];
-        dc[k * 2 + 0] = s[4][k];
-        dc[k * 2 + 1] = s[5][k];
+        s[0][k] = PENDULUM_NEWTON_R(4.0) * b[(k) * 2 + 1];
+        s[1][k] = PENDULUM_NEWTON_R(4.0) * db[(k) * 4 + 1];
+        s[2][k] = PENDULUM_NEWTON_R(4.0) * db[(k) * 4 + 3];
+        s[3][k] = -s[0][k];
+        s[4][k] = -s[1][k];
+        s[5][k] = -s[2][k];
+        s[6][k] = (k == 0 ? uref[0] : PENDULUM_NEWTON_R(0.0)) + s[3][k];
+        s[7][k] = s[4][k];
+        s[8][k] = s[5][k];
+        c[k * 1 + 0] = s[6][k];
+        dc[k * 2 + 0] = s[7][k];
+        dc[k * 2 + 1] = s[8][k];
         if (k == PENDULUM_NEWTON_SERIES_ORDER) {
             break;
         }
@@ -380,185 +400,220 @@ static void pendulum_newton_newton_tangent(const pendulum_newton_real_t *PENDULU
             if (k % 2 == 0) {
                 acc += a[(k / 2) * 2 + 0] * a[(k / 2) * 2 + 0];
             }
-            s[6][k] = acc;
+            s[9][k] = acc;
         }
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
                 acc += a[(j) * 2 + 0] * da[(k - j) * 4 + 0];
             }
-            s[7][k] = acc;
+            s[10][k] = acc;
         }
-        s[8][k] = PENDULUM_NEWTON_R(2.0) * s[7][k];
+        s[11][k] = PENDULUM_NEWTON_R(2.0) * s[10][k];
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
                 acc += a[(j) * 2 + 0] * da[(k - j) * 4 + 2];
-            }
-            s[9][k] = acc;
-        }
-        s[10][k] = PENDULUM_NEWTON_R(2.0) * s[9][k];
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; 2 * j < k; ++j) {
-                acc += s[6][j] * s[6][k - j];
-            }
-            acc = acc + acc;
-            if (k % 2 == 0) {
-                acc += s[6][k / 2] * s[6][k / 2];
-            }
-            s[11][k] = acc;
-        }
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[6][j] * s[8][k - j];
             }
             s[12][k] = acc;
         }
         s[13][k] = PENDULUM_NEWTON_R(2.0) * s[12][k];
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[6][j] * s[10][k - j];
+            for (j = 0; 2 * j < k; ++j) {
+                acc += s[9][j] * s[9][k - j];
+            }
+            acc = acc + acc;
+            if (k % 2 == 0) {
+                acc += s[9][k / 2] * s[9][k / 2];
             }
             s[14][k] = acc;
         }
-        s[15][k] = PENDULUM_NEWTON_R(2.0) * s[14][k];
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[11][j] * da[(k - j) * 4 + 0];
+                acc += s[9][j] * s[11][k - j];
             }
-            s[16][k] = acc;
+            s[15][k] = acc;
         }
+        s[16][k] = PENDULUM_NEWTON_R(2.0) * s[15][k];
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += a[(j) * 2 + 0] * s[13][k - j];
+                acc += s[9][j] * s[13][k - j];
             }
             s[17][k] = acc;
         }
-        s[18][k] = s[16][k] + s[17][k];
+        s[18][k] = PENDULUM_NEWTON_R(2.0) * s[17][k];
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[11][j] * da[(k - j) * 4 + 2];
+                acc += s[14][j] * a[(k - j) * 2 + 0];
             }
             s[19][k] = acc;
         }
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += a[(j) * 2 + 0] * s[15][k - j];
+                acc += s[14][j] * da[(k - j) * 4 + 0];
             }
             s[20][k] = acc;
         }
-        s[21][k] = s[19][k] + s[20][k];
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[6][j] * da[(k - j) * 4 + 0];
+                acc += a[(j) * 2 + 0] * s[16][k - j];
             }
-            s[22][k] = acc;
+            s[21][k] = acc;
         }
+        s[22][k] = s[20][k] + s[21][k];
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += a[(j) * 2 + 0] * s[8][k - j];
+                acc += s[14][j] * da[(k - j) * 4 + 2];
             }
             s[23][k] = acc;
         }
-        s[24][k] = s[22][k] + s[23][k];
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[6][j] * da[(k - j) * 4 + 2];
+                acc += a[(j) * 2 + 0] * s[18][k - j];
             }
-            s[25][k] = acc;
+            s[24][k] = acc;
         }
+        s[25][k] = s[23][k] + s[24][k];
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += a[(j) * 2 + 0] * s[10][k - j];
+                acc += s[9][j] * a[(k - j) * 2 + 0];
             }
             s[26][k] = acc;
         }
-        s[27][k] = s[25][k] + s[26][k];
-        s[28][k] = PENDULUM_NEWTON_R(4.0) * s[4][k] - PENDULUM_NEWTON_R(19.62) * da[(k) * 4 + 0] - PENDULUM_NEWTON_R(0.1635) * s[18][k] - PENDULUM_NEWTON_R(0.4) * da[(k) * 4 + 1] + PENDULUM_NEWTON_R(3.27) * s[24][k];
-        s[29][k] = PENDULUM_NEWTON_R(4.0) * s[5][k] - PENDULUM_NEWTON_R(19.62) * da[(k) * 4 + 2] - PENDULUM_NEWTON_R(0.1635) * s[21][k] - PENDULUM_NEWTON_R(0.4) * da[(k) * 4 + 3] + PENDULUM_NEWTON_R(3.27) * s[27][k];
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 2 + 1] * s[8][k - j];
+                acc += s[9][j] * da[(k - j) * 4 + 0];
+            }
+            s[27][k] = acc;
+        }
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += a[(j) * 2 + 0] * s[11][k - j];
+            }
+            s[28][k] = acc;
+        }
+        s[29][k] = s[27][k] + s[28][k];
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[9][j] * da[(k - j) * 4 + 2];
             }
             s[30][k] = acc;
         }
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[6][j] * db[(k - j) * 4 + 1];
+                acc += a[(j) * 2 + 0] * s[13][k - j];
             }
             s[31][k] = acc;
         }
         s[32][k] = s[30][k] + s[31][k];
+        s[33][k] = PENDULUM_NEWTON_R(4.0) * s[6][k] - PENDULUM_NEWTON_R(19.62) * a[(k) * 2 + 0] - PENDULUM_NEWTON_R(0.1635) * s[19][k] - PENDULUM_NEWTON_R(0.4) * a[(k) * 2 + 1] + PENDULUM_NEWTON_R(3.27) * s[26][k];
+        s[34][k] = PENDULUM_NEWTON_R(4.0) * s[7][k] - PENDULUM_NEWTON_R(19.62) * da[(k) * 4 + 0] - PENDULUM_NEWTON_R(0.1635) * s[22][k] - PENDULUM_NEWTON_R(0.4) * da[(k) * 4 + 1] + PENDULUM_NEWTON_R(3.27) * s[29][k];
+        s[35][k] = PENDULUM_NEWTON_R(4.0) * s[8][k] - PENDULUM_NEWTON_R(19.62) * da[(k) * 4 + 2] - PENDULUM_NEWTON_R(0.1635) * s[25][k] - PENDULUM_NEWTON_R(0.4) * da[(k) * 4 + 3] + PENDULUM_NEWTON_R(3.27) * s[32][k];
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 2 + 1] * s[10][k - j];
-            }
-            s[33][k] = acc;
-        }
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[6][j] * db[(k - j) * 4 + 3];
-            }
-            s[34][k] = acc;
-        }
-        s[35][k] = s[33][k] + s[34][k];
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 2 + 1] * s[13][k - j];
+                acc += b[(j) * 2 + 1] * s[9][k - j];
             }
             s[36][k] = acc;
         }
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[11][j] * db[(k - j) * 4 + 1];
+                acc += b[(j) * 2 + 1] * s[11][k - j];
             }
             s[37][k] = acc;
         }
-        s[38][k] = s[36][k] + s[37][k];
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 2 + 1] * s[15][k - j];
+                acc += s[9][j] * db[(k - j) * 4 + 1];
             }
-            s[39][k] = acc;
+            s[38][k] = acc;
         }
+        s[39][k] = s[37][k] + s[38][k];
         {
             pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
             for (j = 0; j <= k; ++j) {
-                acc += s[11][j] * db[(k - j) * 4 + 3];
+                acc += b[(j) * 2 + 1] * s[13][k - j];
             }
             s[40][k] = acc;
         }
-        s[41][k] = s[39][k] + s[40][k];
-        s[42][k] = -da[(k) * 4 + 0] + PENDULUM_NEWTON_R(19.62) * db[(k) * 4 + 1] - PENDULUM_NEWTON_R(9.81) * s[32][k] + PENDULUM_NEWTON_R(0.8175) * s[38][k];
-        s[43][k] = -da[(k) * 4 + 2] + PENDULUM_NEWTON_R(19.62) * db[(k) * 4 + 3] - PENDULUM_NEWTON_R(9.81) * s[35][k] + PENDULUM_NEWTON_R(0.8175) * s[41][k];
-        s[44][k] = -db[(k) * 4 + 0] - PENDULUM_NEWTON_R(0.1) * da[(k) * 4 + 1] + PENDULUM_NEWTON_R(0.4) * db[(k) * 4 + 1];
-        s[45][k] = -db[(k) * 4 + 2] - PENDULUM_NEWTON_R(0.1) * da[(k) * 4 + 3] + PENDULUM_NEWTON_R(0.4) * db[(k) * 4 + 3];
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[9][j] * db[(k - j) * 4 + 3];
+            }
+            s[41][k] = acc;
+        }
+        s[42][k] = s[40][k] + s[41][k];
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * 2 + 1] * s[14][k - j];
+            }
+            s[43][k] = acc;
+        }
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * 2 + 1] * s[16][k - j];
+            }
+            s[44][k] = acc;
+        }
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[14][j] * db[(k - j) * 4 + 1];
+            }
+            s[45][k] = acc;
+        }
+        s[46][k] = s[44][k] + s[45][k];
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * 2 + 1] * s[18][k - j];
+            }
+            s[47][k] = acc;
+        }
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[14][j] * db[(k - j) * 4 + 3];
+            }
+            s[48][k] = acc;
+        }
+        s[49][k] = s[47][k] + s[48][k];
+        s[50][k] = (k == 0 ? r[0] : PENDULUM_NEWTON_R(0.0)) - a[(k) * 2 + 0] + PENDULUM_NEWTON_R(19.62) * b[(k) * 2 + 1] - PENDULUM_NEWTON_R(9.81) * s[36][k] + PENDULUM_NEWTON_R(0.8175) * s[43][k];
+        s[51][k] = -da[(k) * 4 + 0] + PENDULUM_NEWTON_R(19.62) * db[(k) * 4 + 1] - PENDULUM_NEWTON_R(9.81) * s[39][k] + PENDULUM_NEWTON_R(0.8175) * s[46][k];
+        s[52][k] = -da[(k) * 4 + 2] + PENDULUM_NEWTON_R(19.62) * db[(k) * 4 + 3] - PENDULUM_NEWTON_R(9.81) * s[42][k] + PENDULUM_NEWTON_R(0.8175) * s[49][k];
+        s[53][k] = -b[(k) * 2 + 0] - PENDULUM_NEWTON_R(0.1) * a[(k) * 2 + 1] + PENDULUM_NEWTON_R(0.1) * (k == 0 ? r[1] : PENDULUM_NEWTON_R(0.0)) + PENDULUM_NEWTON_R(0.4) * b[(k) * 2 + 1];
+        s[54][k] = -db[(k) * 4 + 0] - PENDULUM_NEWTON_R(0.1) * da[(k) * 4 + 1] + PENDULUM_NEWTON_R(0.4) * db[(k) * 4 + 1];
+        s[55][k] = -db[(k) * 4 + 2] - PENDULUM_NEWTON_R(0.1) * da[(k) * 4 + 3] + PENDULUM_NEWTON_R(0.4) * db[(k) * 4 + 3];
+        a[(k + 1) * 2 + 0] = a[(k) * 2 + 1] / (pendulum_newton_real_t)(k + 1);
         da[(k + 1) * 4 + 0] = da[(k) * 4 + 1] / (pendulum_newton_real_t)(k + 1);
         da[(k + 1) * 4 + 2] = da[(k) * 4 + 3] / (pendulum_newton_real_t)(k + 1);
-        da[(k + 1) * 4 + 1] = s[28][k] / (pendulum_newton_real_t)(k + 1);
-        da[(k + 1) * 4 + 3] = s[29][k] / (pendulum_newton_real_t)(k + 1);
-        db[(k + 1) * 4 + 0] = s[42][k] / (pendulum_newton_real_t)(k + 1);
-        db[(k + 1) * 4 + 2] = s[43][k] / (pendulum_newton_real_t)(k + 1);
-        db[(k + 1) * 4 + 1] = s[44][k] / (pendulum_newton_real_t)(k + 1);
-        db[(k + 1) * 4 + 3] = s[45][k] / (pendulum_newton_real_t)(k + 1);
+        a[(k + 1) * 2 + 1] = s[33][k] / (pendulum_newton_real_t)(k + 1);
+        da[(k + 1) * 4 + 1] = s[34][k] / (pendulum_newton_real_t)(k + 1);
+        da[(k + 1) * 4 + 3] = s[35][k] / (pendulum_newton_real_t)(k + 1);
+        b[(k + 1) * 2 + 0] = s[50][k] / (pendulum_newton_real_t)(k + 1);
+        db[(k + 1) * 4 + 0] = s[51][k] / (pendulum_newton_real_t)(k + 1);
+        db[(k + 1) * 4 + 2] = s[52][k] / (pendulum_newton_real_t)(k + 1);
+        b[(k + 1) * 2 + 1] = s[53][k] / (pendulum_newton_real_t)(k + 1);
+        db[(k + 1) * 4 + 1] = s[54][k] / (pendulum_newton_real_t)(k + 1);
+        db[(k + 1) * 4 + 3] = s[55][k] / (pendulum_newton_real_t)(k + 1);
     }
 }
 
@@ -647,9 +702,9 @@ int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
     pendulum_newton_real_t a[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX];
     pendulum_newton_real_t b[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX];
     pendulum_newton_real_t cs[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
-    pendulum_newton_real_t da[(PENDULUM_NEWTON_SERIES_ORDER + 1) * 4];
-    pendulum_newton_real_t db[(PENDULUM_NEWTON_SERIES_ORDER + 1) * 4];
-    pendulum_newton_real_t dcs[(PENDULUM_NEWTON_SERIES_ORDER + 1) * 2];
+    pendulum_newton_real_t da[9 * 4];
+    pendulum_newton_real_t db[9 * 4];
+    pendulum_newton_real_t dcs[9 * 2];
     pendulum_newton_real_t res[PENDULUM_NEWTON_NX];
     pendulum_newton_real_t jac[4];
     pendulum_newton_real_t A[4];
@@ -674,6 +729,8 @@ int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
     pendulum_newton_real_t u_new[PENDULUM_NEWTON_NU];
     pendulum_newton_real_t next[PENDULUM_NEWTON_NX];
     pendulum_newton_real_t coef[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
+    pendulum_newton_real_t next_t[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t coef_t[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
     long nit;
     int i, k, j, l, piv;
     if (!c || !x_meas || !x_ref || !u || !pendulum_newton_all_finite(x_meas, PENDULUM_NEWTON_NX)
@@ -687,13 +744,34 @@ int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
         nit = PENDULUM_NEWTON_FIRST_ITERATIONS;
     }
     r2 = PENDULUM_NEWTON_R(0.0);
+    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU; ++i) {
+        coef[i] = PENDULUM_NEWTON_R(0.0);
+    }
+    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+        next[i] = PENDULUM_NEWTON_R(0.0);
+    }
+    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU; ++i) {
+        coef_t[i] = PENDULUM_NEWTON_R(0.0);
+    }
+    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+        next_t[i] = PENDULUM_NEWTON_R(0.0);
+    }
     for (it = 0; it < nit; ++it) {
         pendulum_newton_copy(xs, x_meas, PENDULUM_NEWTON_NX);
         pendulum_newton_copy(ls, cur, PENDULUM_NEWTON_NX);
         pendulum_newton_newton_start(sx, sl);
         for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
-            pendulum_newton_newton_series(xs, ls, x_ref, c->u_ref, a, b, cs);
-            pendulum_newton_newton_tangent(a, b, sx, sl, x_ref, c->u_ref, da, db, dcs);
+            pendulum_newton_newton_tangent(xs, ls, x_ref, c->u_ref, sx, sl, a, b, cs, da, db, dcs);
+            if (seg < 1) {
+                pendulum_newton_copy(coef, cs, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
+                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                    pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+                    for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                        acc = acc * PENDULUM_NEWTON_SAMPLE_TIME + b[k * PENDULUM_NEWTON_NX + i];
+                    }
+                    next[i] = acc;
+                }
+            }
             for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
                 pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
                 for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
@@ -861,6 +939,16 @@ int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
             pendulum_newton_copy(ls, trial, PENDULUM_NEWTON_NX);
             for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
                 pendulum_newton_newton_series(xs, ls, x_ref, c->u_ref, a, b, cs);
+                if (seg < 1) {
+                    pendulum_newton_copy(coef_t, cs, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
+                    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                        pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+                        for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                            acc = acc * PENDULUM_NEWTON_SAMPLE_TIME + b[k * PENDULUM_NEWTON_NX + i];
+                        }
+                        next_t[i] = acc;
+                    }
+                }
                 for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
                     pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
                     for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
@@ -897,6 +985,16 @@ int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
                 pendulum_newton_copy(ls, trial, PENDULUM_NEWTON_NX);
                 for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
                     pendulum_newton_newton_series(xs, ls, x_ref, c->u_ref, a, b, cs);
+                    if (seg < 1) {
+                        pendulum_newton_copy(coef_t, cs, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
+                        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+                            for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                                acc = acc * PENDULUM_NEWTON_SAMPLE_TIME + b[k * PENDULUM_NEWTON_NX + i];
+                            }
+                            next_t[i] = acc;
+                        }
+                    }
                     for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
                         pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
                         for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
@@ -927,25 +1025,19 @@ int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
         if (ok) {
             pendulum_newton_copy(cur, trial, PENDULUM_NEWTON_NX);
             r2 = r2t;
+            pendulum_newton_copy(coef, coef_t, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
+            pendulum_newton_copy(next, next_t, PENDULUM_NEWTON_NX);
         }
         if (r2 < PENDULUM_NEWTON_R(1e-30)) {
             break;
         }
     }
-    pendulum_newton_newton_series(x_meas, cur, x_ref, c->u_ref, a, b, coef);
     for (i = 0; i < PENDULUM_NEWTON_NU; ++i) {
         pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
         for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
             acc = acc * PENDULUM_NEWTON_SAMPLE_TIME + coef[k * PENDULUM_NEWTON_NU + i] / (pendulum_newton_real_t)(k + 1);
         }
         u_new[i] = acc;
-    }
-    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-        pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-        for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-            acc = acc * PENDULUM_NEWTON_SAMPLE_TIME + b[k * PENDULUM_NEWTON_NX + i];
-        }
-        next[i] = acc;
     }
     if (!pendulum_newton_all_finite(cur, PENDULUM_NEWTON_NX)
             || !pendulum_newton_all_finite(u_new, PENDULUM_NEWTON_NU)
@@ -1072,9 +1164,9 @@ int pendulum_newton_newton_solve(const pendulum_newton_real_t x0[],
     pendulum_newton_real_t a[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX];
     pendulum_newton_real_t b[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX];
     pendulum_newton_real_t cs[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
-    pendulum_newton_real_t da[(PENDULUM_NEWTON_SERIES_ORDER + 1) * 4];
-    pendulum_newton_real_t db[(PENDULUM_NEWTON_SERIES_ORDER + 1) * 4];
-    pendulum_newton_real_t dcs[(PENDULUM_NEWTON_SERIES_ORDER + 1) * 2];
+    pendulum_newton_real_t da[9 * 4];
+    pendulum_newton_real_t db[9 * 4];
+    pendulum_newton_real_t dcs[9 * 2];
     pendulum_newton_real_t res[PENDULUM_NEWTON_NX];
     pendulum_newton_real_t jac[4];
     pendulum_newton_real_t A[4];
@@ -1119,8 +1211,7 @@ int pendulum_newton_newton_solve(const pendulum_newton_real_t x0[],
         pendulum_newton_copy(ls, cur, PENDULUM_NEWTON_NX);
         pendulum_newton_newton_start(sx, sl);
         for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
-            pendulum_newton_newton_series(xs, ls, x_ref, u_ref, a, b, cs);
-            pendulum_newton_newton_tangent(a, b, sx, sl, x_ref, u_ref, da, db, dcs);
+            pendulum_newton_newton_tangent(xs, ls, x_ref, u_ref, sx, sl, a, b, cs, da, db, dcs);
             for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
                 pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
                 for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
@@ -1379,6 +1470,740 @@ int pendulum_newton_newton_solve(const pendulum_newton_real_t x0[],
         }
     }
     pendulum_newton_newton_residual(xs, ls, x_ref, res);
+    r2 = PENDULUM_NEWTON_R(0.0);
+    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+        r2 += res[i] * res[i];
+    }
+    if (!pendulum_newton_all_finite(cur, PENDULUM_NEWTON_NX) || !isfinite(r2)) {
+        return -2;
+    }
+    pendulum_newton_copy(lam, cur, PENDULUM_NEWTON_NX);
+    *residual = r2;
+    return 0;
+}
+
+/* One sample of algorithm newton, the preview form: as controller_step, with x_ref the
+ * reference at the INTERVALS + 1 sub-interval nodes t + j HORIZON / INTERVALS (row j); sub-
+ * interval k's running cost tracks the mean of nodes k and k + 1, the terminal condition node
+ * INTERVALS. */
+int pendulum_newton_controller_step_preview(pendulum_newton_controller_t *c,
+    const pendulum_newton_real_t x_meas[], const pendulum_newton_real_t x_ref[],
+    pendulum_newton_real_t u[])
+{
+    pendulum_newton_real_t xs[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t ls[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t sx[4];
+    pendulum_newton_real_t sl[4];
+    pendulum_newton_real_t a[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t b[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t cs[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
+    pendulum_newton_real_t da[9 * 4];
+    pendulum_newton_real_t db[9 * 4];
+    pendulum_newton_real_t dcs[9 * 2];
+    pendulum_newton_real_t res[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t jac[4];
+    pendulum_newton_real_t A[4];
+    pendulum_newton_real_t g[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t dlam[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t trial[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t mres[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t dls[PENDULUM_NEWTON_NX];
+    long it;
+    int seg;
+    int ls_it;
+    int st;
+    int ok;
+    pendulum_newton_real_t alpha;
+    pendulum_newton_real_t r2;
+    pendulum_newton_real_t r2t;
+    pendulum_newton_real_t r2q;
+    pendulum_newton_real_t d2;
+    pendulum_newton_real_t c2;
+    pendulum_newton_real_t lim;
+    pendulum_newton_real_t cur[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t u_new[PENDULUM_NEWTON_NU];
+    pendulum_newton_real_t next[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t coef[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
+    pendulum_newton_real_t next_t[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t coef_t[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
+    long nit;
+    pendulum_newton_real_t r_end[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t rs[PENDULUM_NEWTON_NX];
+    int i, k, j, l, piv;
+    if (!c || !x_meas || !x_ref || !u || !pendulum_newton_all_finite(x_meas, PENDULUM_NEWTON_NX)
+            || !pendulum_newton_all_finite(x_ref, 13 * PENDULUM_NEWTON_NX)) {
+        return -1;
+    }
+    pendulum_newton_copy(cur, c->lam_next, PENDULUM_NEWTON_NX);
+    if (c->started) {
+        nit = PENDULUM_NEWTON_NEWTON_ITERATIONS;
+    } else {
+        nit = PENDULUM_NEWTON_FIRST_ITERATIONS;
+    }
+    r2 = PENDULUM_NEWTON_R(0.0);
+    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+        r_end[i] = x_ref[(long)(PENDULUM_NEWTON_INTERVALS) * PENDULUM_NEWTON_NX + i];
+    }
+    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU; ++i) {
+        coef[i] = PENDULUM_NEWTON_R(0.0);
+    }
+    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+        next[i] = PENDULUM_NEWTON_R(0.0);
+    }
+    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU; ++i) {
+        coef_t[i] = PENDULUM_NEWTON_R(0.0);
+    }
+    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+        next_t[i] = PENDULUM_NEWTON_R(0.0);
+    }
+    for (it = 0; it < nit; ++it) {
+        pendulum_newton_copy(xs, x_meas, PENDULUM_NEWTON_NX);
+        pendulum_newton_copy(ls, cur, PENDULUM_NEWTON_NX);
+        pendulum_newton_newton_start(sx, sl);
+        for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
+            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                rs[i] = PENDULUM_NEWTON_R(0.5) * (x_ref[(long)(seg) * PENDULUM_NEWTON_NX + i] + x_ref[(long)(seg) * PENDULUM_NEWTON_NX + PENDULUM_NEWTON_NX + i]);
+            }
+            pendulum_newton_newton_tangent(xs, ls, rs, c->u_ref, sx, sl, a, b, cs, da, db, dcs);
+            if (seg < 1) {
+                pendulum_newton_copy(coef, cs, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
+                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                    pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+                    for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                        acc = acc * PENDULUM_NEWTON_SAMPLE_TIME + b[k * PENDULUM_NEWTON_NX + i];
+                    }
+                    next[i] = acc;
+                }
+            }
+            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                    acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + a[k * PENDULUM_NEWTON_NX + i];
+                }
+                xs[i] = acc;
+            }
+            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                    acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + b[k * PENDULUM_NEWTON_NX + i];
+                }
+                ls[i] = acc;
+            }
+            for (i = 0; i < 4; ++i) {
+                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                    acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + da[k * 4 + i];
+                }
+                sx[i] = acc;
+            }
+            for (i = 0; i < 4; ++i) {
+                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                    acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + db[k * 4 + i];
+                }
+                sl[i] = acc;
+            }
+        }
+        pendulum_newton_newton_residual(xs, ls, r_end, res);
+        r2 = PENDULUM_NEWTON_R(0.0);
+        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+            r2 += res[i] * res[i];
+        }
+        pendulum_newton_newton_jacobian(sx, sl, jac);
+        pendulum_newton_newton_normal(jac, res, A, g);
+        if (!pendulum_newton_all_finite(A, 4) || !pendulum_newton_all_finite(g, PENDULUM_NEWTON_NX)) {
+            return -2;
+        }
+        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+            mres[i] = PENDULUM_NEWTON_R(0.0);
+        }
+        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+            mres[i] = mres[i] + (-PENDULUM_NEWTON_R(1.0)) * res[i];
+        }
+        ok = 0;
+        {
+            pendulum_newton_real_t w[2 * 2], f, acc;
+            for (i = 0; i < 2 * 2; ++i) {
+                w[i] = A[i];
+            }
+            for (i = 0; i < 2; ++i) {
+                dls[i] = g[i];
+            }
+            st = 0;
+            for (j = 0; j < 2 && st == 0; ++j) {
+                piv = j;
+                for (i = j + 1; i < 2; ++i) {
+                    if ((w[i * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[i * 2 + j] : w[i * 2 + j]) > (w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[piv * 2 + j] : w[piv * 2 + j])) {
+                        piv = i;
+                    }
+                }
+                if (!(w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) || w[piv * 2 + j] > PENDULUM_NEWTON_R(0.0)) || !isfinite(w[piv * 2 + j])) {
+                    st = 1;
+                    break;
+                }
+                if (piv != j) {
+                    for (l = 0; l < 2; ++l) {
+                        f = w[j * 2 + l];
+                        w[j * 2 + l] = w[piv * 2 + l];
+                        w[piv * 2 + l] = f;
+                    }
+                    f = dls[j];
+                    dls[j] = dls[piv];
+                    dls[piv] = f;
+                }
+                for (i = j + 1; i < 2; ++i) {
+                    f = w[i * 2 + j] / w[j * 2 + j];
+                    for (l = j; l < 2; ++l) {
+                        w[i * 2 + l] -= f * w[j * 2 + l];
+                    }
+                    dls[i] -= f * dls[j];
+                }
+            }
+            for (j = 2 - 1; j >= 0 && st == 0; --j) {
+                acc = dls[j];
+                for (l = j + 1; l < 2; ++l) {
+                    acc -= w[j * 2 + l] * dls[l];
+                }
+                dls[j] = acc / w[j * 2 + j];
+            }
+            if (st == 0 && !pendulum_newton_all_finite(dls, 2)) {
+                st = 1;
+            }
+        }
+        if (st) {
+            return -3;
+        }
+        {
+            pendulum_newton_real_t w[2 * 2], f, acc;
+            for (i = 0; i < 2 * 2; ++i) {
+                w[i] = jac[i];
+            }
+            for (i = 0; i < 2; ++i) {
+                dlam[i] = mres[i];
+            }
+            st = 0;
+            for (j = 0; j < 2 && st == 0; ++j) {
+                piv = j;
+                for (i = j + 1; i < 2; ++i) {
+                    if ((w[i * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[i * 2 + j] : w[i * 2 + j]) > (w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[piv * 2 + j] : w[piv * 2 + j])) {
+                        piv = i;
+                    }
+                }
+                if (!(w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) || w[piv * 2 + j] > PENDULUM_NEWTON_R(0.0)) || !isfinite(w[piv * 2 + j])) {
+                    st = 1;
+                    break;
+                }
+                if (piv != j) {
+                    for (l = 0; l < 2; ++l) {
+                        f = w[j * 2 + l];
+                        w[j * 2 + l] = w[piv * 2 + l];
+                        w[piv * 2 + l] = f;
+                    }
+                    f = dlam[j];
+                    dlam[j] = dlam[piv];
+                    dlam[piv] = f;
+                }
+                for (i = j + 1; i < 2; ++i) {
+                    f = w[i * 2 + j] / w[j * 2 + j];
+                    for (l = j; l < 2; ++l) {
+                        w[i * 2 + l] -= f * w[j * 2 + l];
+                    }
+                    dlam[i] -= f * dlam[j];
+                }
+            }
+            for (j = 2 - 1; j >= 0 && st == 0; --j) {
+                acc = dlam[j];
+                for (l = j + 1; l < 2; ++l) {
+                    acc -= w[j * 2 + l] * dlam[l];
+                }
+                dlam[j] = acc / w[j * 2 + j];
+            }
+            if (st == 0 && !pendulum_newton_all_finite(dlam, 2)) {
+                st = 1;
+            }
+        }
+        d2 = PENDULUM_NEWTON_R(0.0);
+        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+            d2 += dlam[i] * dlam[i];
+        }
+        c2 = PENDULUM_NEWTON_R(0.0);
+        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+            c2 += dls[i] * dls[i];
+        }
+        lim = c2 * PENDULUM_NEWTON_R(100.0);
+        if (st || lim < d2) {
+            st = 1;
+        }
+        if (!st) {
+            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                trial[i] = cur[i] + PENDULUM_NEWTON_R(1.0) * dlam[i];
+            }
+            pendulum_newton_copy(xs, x_meas, PENDULUM_NEWTON_NX);
+            pendulum_newton_copy(ls, trial, PENDULUM_NEWTON_NX);
+            for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
+                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                    rs[i] = PENDULUM_NEWTON_R(0.5) * (x_ref[(long)(seg) * PENDULUM_NEWTON_NX + i] + x_ref[(long)(seg) * PENDULUM_NEWTON_NX + PENDULUM_NEWTON_NX + i]);
+                }
+                pendulum_newton_newton_series(xs, ls, rs, c->u_ref, a, b, cs);
+                if (seg < 1) {
+                    pendulum_newton_copy(coef_t, cs, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
+                    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                        pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+                        for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                            acc = acc * PENDULUM_NEWTON_SAMPLE_TIME + b[k * PENDULUM_NEWTON_NX + i];
+                        }
+                        next_t[i] = acc;
+                    }
+                }
+                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                    pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+                    for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                        acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + a[k * PENDULUM_NEWTON_NX + i];
+                    }
+                    xs[i] = acc;
+                }
+                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                    pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+                    for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                        acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + b[k * PENDULUM_NEWTON_NX + i];
+                    }
+                    ls[i] = acc;
+                }
+            }
+            pendulum_newton_newton_residual(xs, ls, r_end, res);
+            r2t = PENDULUM_NEWTON_R(0.0);
+            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                r2t += res[i] * res[i];
+            }
+            r2q = r2 * PENDULUM_NEWTON_R(0.25);
+            if (r2t < r2q) {
+                ok = 1;
+            }
+        }
+        if (!ok) {
+            pendulum_newton_copy(dlam, dls, PENDULUM_NEWTON_NX);
+            alpha = PENDULUM_NEWTON_R(1.0);
+            for (ls_it = 0; ls_it < PENDULUM_NEWTON_LINE_SEARCH_STEPS; ++ls_it) {
+                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                    trial[i] = cur[i] + alpha * dlam[i];
+                }
+                pendulum_newton_copy(xs, x_meas, PENDULUM_NEWTON_NX);
+                pendulum_newton_copy(ls, trial, PENDULUM_NEWTON_NX);
+                for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
+                    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                        rs[i] = PENDULUM_NEWTON_R(0.5) * (x_ref[(long)(seg) * PENDULUM_NEWTON_NX + i] + x_ref[(long)(seg) * PENDULUM_NEWTON_NX + PENDULUM_NEWTON_NX + i]);
+                    }
+                    pendulum_newton_newton_series(xs, ls, rs, c->u_ref, a, b, cs);
+                    if (seg < 1) {
+                        pendulum_newton_copy(coef_t, cs, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
+                        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+                            for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                                acc = acc * PENDULUM_NEWTON_SAMPLE_TIME + b[k * PENDULUM_NEWTON_NX + i];
+                            }
+                            next_t[i] = acc;
+                        }
+                    }
+                    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                        pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+                        for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                            acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + a[k * PENDULUM_NEWTON_NX + i];
+                        }
+                        xs[i] = acc;
+                    }
+                    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                        pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+                        for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                            acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + b[k * PENDULUM_NEWTON_NX + i];
+                        }
+                        ls[i] = acc;
+                    }
+                }
+                pendulum_newton_newton_residual(xs, ls, r_end, res);
+                r2t = PENDULUM_NEWTON_R(0.0);
+                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                    r2t += res[i] * res[i];
+                }
+                if (r2t < r2) {
+                    ok = 1;
+                    break;
+                }
+                alpha = alpha * PENDULUM_NEWTON_R(0.5);
+            }
+        }
+        if (ok) {
+            pendulum_newton_copy(cur, trial, PENDULUM_NEWTON_NX);
+            r2 = r2t;
+            pendulum_newton_copy(coef, coef_t, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
+            pendulum_newton_copy(next, next_t, PENDULUM_NEWTON_NX);
+        }
+        if (r2 < PENDULUM_NEWTON_R(1e-30)) {
+            break;
+        }
+    }
+    for (i = 0; i < PENDULUM_NEWTON_NU; ++i) {
+        pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+        for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+            acc = acc * PENDULUM_NEWTON_SAMPLE_TIME + coef[k * PENDULUM_NEWTON_NU + i] / (pendulum_newton_real_t)(k + 1);
+        }
+        u_new[i] = acc;
+    }
+    if (!pendulum_newton_all_finite(cur, PENDULUM_NEWTON_NX)
+            || !pendulum_newton_all_finite(u_new, PENDULUM_NEWTON_NU)
+            || !pendulum_newton_all_finite(next, PENDULUM_NEWTON_NX) || !isfinite(r2)
+            || !pendulum_newton_all_finite(coef, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU)) {
+        return -2;
+    }
+    pendulum_newton_copy(c->lam, cur, PENDULUM_NEWTON_NX);
+    pendulum_newton_copy(c->lam_next, next, PENDULUM_NEWTON_NX);
+    pendulum_newton_copy(c->x_prev, x_meas, PENDULUM_NEWTON_NX);
+    pendulum_newton_copy(c->u, u_new, PENDULUM_NEWTON_NU);
+    pendulum_newton_copy(c->coef, coef, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
+    c->residual = r2;
+    c->started = 1;
+    pendulum_newton_copy(u, u_new, PENDULUM_NEWTON_NU);
+    return 0;
+}
+
+/* The tracking TPBVP from x0 to x_ref over the horizon: `iterations` Newton steps from
+ * lam_start (zeros if NULL); lam its lam0, *residual the squared norm of the terminal residual
+ * at lam. Preview form: x_ref the reference at the INTERVALS + 1 sub-interval nodes (as
+ * controller_step_preview). */
+int pendulum_newton_newton_solve_preview(const pendulum_newton_real_t x0[],
+    const pendulum_newton_real_t x_ref[], const pendulum_newton_real_t u_ref[],
+    const pendulum_newton_real_t lam_start[], long iterations, pendulum_newton_real_t lam[],
+    pendulum_newton_real_t *residual)
+{
+    pendulum_newton_real_t xs[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t ls[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t sx[4];
+    pendulum_newton_real_t sl[4];
+    pendulum_newton_real_t a[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t b[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t cs[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
+    pendulum_newton_real_t da[9 * 4];
+    pendulum_newton_real_t db[9 * 4];
+    pendulum_newton_real_t dcs[9 * 2];
+    pendulum_newton_real_t res[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t jac[4];
+    pendulum_newton_real_t A[4];
+    pendulum_newton_real_t g[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t dlam[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t trial[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t mres[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t dls[PENDULUM_NEWTON_NX];
+    long it;
+    int seg;
+    int ls_it;
+    int st;
+    int ok;
+    pendulum_newton_real_t alpha;
+    pendulum_newton_real_t r2;
+    pendulum_newton_real_t r2t;
+    pendulum_newton_real_t r2q;
+    pendulum_newton_real_t d2;
+    pendulum_newton_real_t c2;
+    pendulum_newton_real_t lim;
+    pendulum_newton_real_t cur[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t r_end[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t rs[PENDULUM_NEWTON_NX];
+    int i, k, j, l, piv;
+    if (!x0 || !x_ref || !u_ref || !lam || !residual
+            || !pendulum_newton_all_finite(x0, PENDULUM_NEWTON_NX)
+            || !pendulum_newton_all_finite(x_ref, 13 * PENDULUM_NEWTON_NX)
+            || !pendulum_newton_all_finite(u_ref, PENDULUM_NEWTON_NU)
+            || (lam_start && !pendulum_newton_all_finite(lam_start, PENDULUM_NEWTON_NX))) {
+        return -1;
+    }
+    if (iterations < 0) {
+        return -1;
+    }
+    if (lam_start) {
+        pendulum_newton_copy(cur, lam_start, PENDULUM_NEWTON_NX);
+    } else {
+        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+            cur[i] = PENDULUM_NEWTON_R(0.0);
+        }
+    }
+    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+        r_end[i] = x_ref[(long)(PENDULUM_NEWTON_INTERVALS) * PENDULUM_NEWTON_NX + i];
+    }
+    for (it = 0; it < iterations; ++it) {
+        pendulum_newton_copy(xs, x0, PENDULUM_NEWTON_NX);
+        pendulum_newton_copy(ls, cur, PENDULUM_NEWTON_NX);
+        pendulum_newton_newton_start(sx, sl);
+        for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
+            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                rs[i] = PENDULUM_NEWTON_R(0.5) * (x_ref[(long)(seg) * PENDULUM_NEWTON_NX + i] + x_ref[(long)(seg) * PENDULUM_NEWTON_NX + PENDULUM_NEWTON_NX + i]);
+            }
+            pendulum_newton_newton_tangent(xs, ls, rs, u_ref, sx, sl, a, b, cs, da, db, dcs);
+            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                    acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + a[k * PENDULUM_NEWTON_NX + i];
+                }
+                xs[i] = acc;
+            }
+            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                    acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + b[k * PENDULUM_NEWTON_NX + i];
+                }
+                ls[i] = acc;
+            }
+            for (i = 0; i < 4; ++i) {
+                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                    acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + da[k * 4 + i];
+                }
+                sx[i] = acc;
+            }
+            for (i = 0; i < 4; ++i) {
+                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                    acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + db[k * 4 + i];
+                }
+                sl[i] = acc;
+            }
+        }
+        pendulum_newton_newton_residual(xs, ls, r_end, res);
+        r2 = PENDULUM_NEWTON_R(0.0);
+        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+            r2 += res[i] * res[i];
+        }
+        pendulum_newton_newton_jacobian(sx, sl, jac);
+        pendulum_newton_newton_normal(jac, res, A, g);
+        if (!pendulum_newton_all_finite(A, 4) || !pendulum_newton_all_finite(g, PENDULUM_NEWTON_NX)) {
+            return -2;
+        }
+        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+            mres[i] = PENDULUM_NEWTON_R(0.0);
+        }
+        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+            mres[i] = mres[i] + (-PENDULUM_NEWTON_R(1.0)) * res[i];
+        }
+        ok = 0;
+        {
+            pendulum_newton_real_t w[2 * 2], f, acc;
+            for (i = 0; i < 2 * 2; ++i) {
+                w[i] = A[i];
+            }
+            for (i = 0; i < 2; ++i) {
+                dls[i] = g[i];
+            }
+            st = 0;
+            for (j = 0; j < 2 && st == 0; ++j) {
+                piv = j;
+                for (i = j + 1; i < 2; ++i) {
+                    if ((w[i * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[i * 2 + j] : w[i * 2 + j]) > (w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[piv * 2 + j] : w[piv * 2 + j])) {
+                        piv = i;
+                    }
+                }
+                if (!(w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) || w[piv * 2 + j] > PENDULUM_NEWTON_R(0.0)) || !isfinite(w[piv * 2 + j])) {
+                    st = 1;
+                    break;
+                }
+                if (piv != j) {
+                    for (l = 0; l < 2; ++l) {
+                        f = w[j * 2 + l];
+                        w[j * 2 + l] = w[piv * 2 + l];
+                        w[piv * 2 + l] = f;
+                    }
+                    f = dls[j];
+                    dls[j] = dls[piv];
+                    dls[piv] = f;
+                }
+                for (i = j + 1; i < 2; ++i) {
+                    f = w[i * 2 + j] / w[j * 2 + j];
+                    for (l = j; l < 2; ++l) {
+                        w[i * 2 + l] -= f * w[j * 2 + l];
+                    }
+                    dls[i] -= f * dls[j];
+                }
+            }
+            for (j = 2 - 1; j >= 0 && st == 0; --j) {
+                acc = dls[j];
+                for (l = j + 1; l < 2; ++l) {
+                    acc -= w[j * 2 + l] * dls[l];
+                }
+                dls[j] = acc / w[j * 2 + j];
+            }
+            if (st == 0 && !pendulum_newton_all_finite(dls, 2)) {
+                st = 1;
+            }
+        }
+        if (st) {
+            return -3;
+        }
+        {
+            pendulum_newton_real_t w[2 * 2], f, acc;
+            for (i = 0; i < 2 * 2; ++i) {
+                w[i] = jac[i];
+            }
+            for (i = 0; i < 2; ++i) {
+                dlam[i] = mres[i];
+            }
+            st = 0;
+            for (j = 0; j < 2 && st == 0; ++j) {
+                piv = j;
+                for (i = j + 1; i < 2; ++i) {
+                    if ((w[i * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[i * 2 + j] : w[i * 2 + j]) > (w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[piv * 2 + j] : w[piv * 2 + j])) {
+                        piv = i;
+                    }
+                }
+                if (!(w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) || w[piv * 2 + j] > PENDULUM_NEWTON_R(0.0)) || !isfinite(w[piv * 2 + j])) {
+                    st = 1;
+                    break;
+                }
+                if (piv != j) {
+                    for (l = 0; l < 2; ++l) {
+                        f = w[j * 2 + l];
+                        w[j * 2 + l] = w[piv * 2 + l];
+                        w[piv * 2 + l] = f;
+                    }
+                    f = dlam[j];
+                    dlam[j] = dlam[piv];
+                    dlam[piv] = f;
+                }
+                for (i = j + 1; i < 2; ++i) {
+                    f = w[i * 2 + j] / w[j * 2 + j];
+                    for (l = j; l < 2; ++l) {
+                        w[i * 2 + l] -= f * w[j * 2 + l];
+                    }
+                    dlam[i] -= f * dlam[j];
+                }
+            }
+            for (j = 2 - 1; j >= 0 && st == 0; --j) {
+                acc = dlam[j];
+                for (l = j + 1; l < 2; ++l) {
+                    acc -= w[j * 2 + l] * dlam[l];
+                }
+                dlam[j] = acc / w[j * 2 + j];
+            }
+            if (st == 0 && !pendulum_newton_all_finite(dlam, 2)) {
+                st = 1;
+            }
+        }
+        d2 = PENDULUM_NEWTON_R(0.0);
+        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+            d2 += dlam[i] * dlam[i];
+        }
+        c2 = PENDULUM_NEWTON_R(0.0);
+        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+            c2 += dls[i] * dls[i];
+        }
+        lim = c2 * PENDULUM_NEWTON_R(100.0);
+        if (st || lim < d2) {
+            st = 1;
+        }
+        if (!st) {
+            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                trial[i] = cur[i] + PENDULUM_NEWTON_R(1.0) * dlam[i];
+            }
+            pendulum_newton_copy(xs, x0, PENDULUM_NEWTON_NX);
+            pendulum_newton_copy(ls, trial, PENDULUM_NEWTON_NX);
+            for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
+                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                    rs[i] = PENDULUM_NEWTON_R(0.5) * (x_ref[(long)(seg) * PENDULUM_NEWTON_NX + i] + x_ref[(long)(seg) * PENDULUM_NEWTON_NX + PENDULUM_NEWTON_NX + i]);
+                }
+                pendulum_newton_newton_series(xs, ls, rs, u_ref, a, b, cs);
+                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                    pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+                    for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                        acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + a[k * PENDULUM_NEWTON_NX + i];
+                    }
+                    xs[i] = acc;
+                }
+                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                    pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+                    for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                        acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + b[k * PENDULUM_NEWTON_NX + i];
+                    }
+                    ls[i] = acc;
+                }
+            }
+            pendulum_newton_newton_residual(xs, ls, r_end, res);
+            r2t = PENDULUM_NEWTON_R(0.0);
+            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                r2t += res[i] * res[i];
+            }
+            r2q = r2 * PENDULUM_NEWTON_R(0.25);
+            if (r2t < r2q) {
+                ok = 1;
+            }
+        }
+        if (!ok) {
+            pendulum_newton_copy(dlam, dls, PENDULUM_NEWTON_NX);
+            alpha = PENDULUM_NEWTON_R(1.0);
+            for (ls_it = 0; ls_it < PENDULUM_NEWTON_LINE_SEARCH_STEPS; ++ls_it) {
+                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                    trial[i] = cur[i] + alpha * dlam[i];
+                }
+                pendulum_newton_copy(xs, x0, PENDULUM_NEWTON_NX);
+                pendulum_newton_copy(ls, trial, PENDULUM_NEWTON_NX);
+                for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
+                    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                        rs[i] = PENDULUM_NEWTON_R(0.5) * (x_ref[(long)(seg) * PENDULUM_NEWTON_NX + i] + x_ref[(long)(seg) * PENDULUM_NEWTON_NX + PENDULUM_NEWTON_NX + i]);
+                    }
+                    pendulum_newton_newton_series(xs, ls, rs, u_ref, a, b, cs);
+                    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                        pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+                        for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                            acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + a[k * PENDULUM_NEWTON_NX + i];
+                        }
+                        xs[i] = acc;
+                    }
+                    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                        pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+                        for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                            acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + b[k * PENDULUM_NEWTON_NX + i];
+                        }
+                        ls[i] = acc;
+                    }
+                }
+                pendulum_newton_newton_residual(xs, ls, r_end, res);
+                r2t = PENDULUM_NEWTON_R(0.0);
+                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                    r2t += res[i] * res[i];
+                }
+                if (r2t < r2) {
+                    ok = 1;
+                    break;
+                }
+                alpha = alpha * PENDULUM_NEWTON_R(0.5);
+            }
+        }
+        if (ok) {
+            pendulum_newton_copy(cur, trial, PENDULUM_NEWTON_NX);
+            r2 = r2t;
+        }
+        if (r2 < PENDULUM_NEWTON_R(1e-30)) {
+            break;
+        }
+    }
+    pendulum_newton_copy(xs, x0, PENDULUM_NEWTON_NX);
+    pendulum_newton_copy(ls, cur, PENDULUM_NEWTON_NX);
+    for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
+        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+            rs[i] = PENDULUM_NEWTON_R(0.5) * (x_ref[(long)(seg) * PENDULUM_NEWTON_NX + i] + x_ref[(long)(seg) * PENDULUM_NEWTON_NX + PENDULUM_NEWTON_NX + i]);
+        }
+        pendulum_newton_newton_series(xs, ls, rs, u_ref, a, b, cs);
+        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + a[k * PENDULUM_NEWTON_NX + i];
+            }
+            xs[i] = acc;
+        }
+        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + b[k * PENDULUM_NEWTON_NX + i];
+            }
+            ls[i] = acc;
+        }
+    }
+    pendulum_newton_newton_residual(xs, ls, r_end, res);
     r2 = PENDULUM_NEWTON_R(0.0);
     for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
         r2 += res[i] * res[i];

@@ -53,6 +53,7 @@ typedef PENDULUM_NEWTON_REAL pendulum_newton_real_t;
 #define PENDULUM_NEWTON_INTERVALS 12L
 #define PENDULUM_NEWTON_TERMINAL_HARD 1
 #define PENDULUM_NEWTON_TERMINAL "hard"
+#define PENDULUM_NEWTON_JACOBIAN_ORDER 8L
 #define PENDULUM_NEWTON_SUB_INTERVAL PENDULUM_NEWTON_R(0.041666666666666664)
 #define PENDULUM_NEWTON_FIRST_ITERATIONS 30L
 #define PENDULUM_NEWTON_LINE_SEARCH_STEPS 30L
@@ -63,7 +64,7 @@ typedef PENDULUM_NEWTON_REAL pendulum_newton_real_t;
 #define PENDULUM_NEWTON_STACK_BYTES ((PENDULUM_NEWTON_SERIES_NTEMPS + 2 * PENDULUM_NEWTON_NX + PENDULUM_NEWTON_NU) * (PENDULUM_NEWTON_SERIES_ORDER + 1) * sizeof(pendulum_newton_real_t))
 /* A conservative bound on the stack of pendulum_newton_controller_step and all it calls, in bytes:
  * its arrays and kernel temporaries, plus 32 words per frame of the deepest call chain. */
-#define PENDULUM_NEWTON_STEP_STACK_BYTES (733 * sizeof(pendulum_newton_real_t) + 4 * 32 * sizeof(void *))
+#define PENDULUM_NEWTON_STEP_STACK_BYTES (834 * sizeof(pendulum_newton_real_t) + 4 * 32 * sizeof(void *))
 
 /* Expansion point x-bar of the Taylor model (states: theta, omega). */
 #define PENDULUM_NEWTON_X_BAR { PENDULUM_NEWTON_R(0.0), PENDULUM_NEWTON_R(0.0) }
@@ -142,6 +143,23 @@ int pendulum_newton_offline_init_ex(const pendulum_newton_real_t x0[],
  * at lam. Returns 0 on success; -1: bad input; -2: non-finite result; -3: singular Newton
  * system. */
 int pendulum_newton_newton_solve(const pendulum_newton_real_t x0[],
+    const pendulum_newton_real_t x_ref[], const pendulum_newton_real_t u_ref[],
+    const pendulum_newton_real_t lam_start[], long iterations, pendulum_newton_real_t lam[],
+    pendulum_newton_real_t *residual);
+/* One sample of algorithm newton, the preview form: as controller_step, with x_ref the
+ * reference at the INTERVALS + 1 sub-interval nodes t + j HORIZON / INTERVALS (row j); sub-
+ * interval k's running cost tracks the mean of nodes k and k + 1, the terminal condition node
+ * INTERVALS. Returns 0 on success; -1: bad input (NULL or non-finite); -2: non-finite result;
+ * -3: singular Newton system. */
+int pendulum_newton_controller_step_preview(pendulum_newton_controller_t *c,
+    const pendulum_newton_real_t x_meas[], const pendulum_newton_real_t x_ref[],
+    pendulum_newton_real_t u[]);
+/* The tracking TPBVP from x0 to x_ref over the horizon: `iterations` Newton steps from
+ * lam_start (zeros if NULL); lam its lam0, *residual the squared norm of the terminal residual
+ * at lam. Preview form: x_ref the reference at the INTERVALS + 1 sub-interval nodes (as
+ * controller_step_preview). Returns 0 on success; -1: bad input; -2: non-finite result; -3:
+ * singular Newton system. */
+int pendulum_newton_newton_solve_preview(const pendulum_newton_real_t x0[],
     const pendulum_newton_real_t x_ref[], const pendulum_newton_real_t u_ref[],
     const pendulum_newton_real_t lam_start[], long iterations, pendulum_newton_real_t lam[],
     pendulum_newton_real_t *residual);

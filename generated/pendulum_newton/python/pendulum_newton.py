@@ -24,6 +24,7 @@ HORIZON = 0.5
 NEWTON_ITERATIONS = 1
 INTERVALS = 12
 TERMINAL = "hard"
+JACOBIAN_ORDER = 8
 SUB_INTERVAL = 0.041666666666666664
 FIRST_ITERATIONS = 30
 LINE_SEARCH_STEPS = 30
@@ -38,7 +39,7 @@ _K1 = np.arange(1, _M1 + 1, dtype=np.float64)[:, None]  # k + 1, for the mean of
 _STEP_CODES = {-1: 'bad input (NULL or non-finite)', -2: 'non-finite result', -3: 'singular Newton system'}
 
 __all__ = ["NX", "NU", "STATES", "INPUTS",
-           "SAMPLE_TIME", "STEP_SIZE", "TOLERANCE", "MAX_ITERATIONS", "ALGORITHM", "HORIZON", "NEWTON_ITERATIONS", "INTERVALS", "TERMINAL", "SUB_INTERVAL", "FIRST_ITERATIONS", "LINE_SEARCH_STEPS", "NEWTON_DAMPING",
+           "SAMPLE_TIME", "STEP_SIZE", "TOLERANCE", "MAX_ITERATIONS", "ALGORITHM", "HORIZON", "NEWTON_ITERATIONS", "INTERVALS", "TERMINAL", "JACOBIAN_ORDER", "SUB_INTERVAL", "FIRST_ITERATIONS", "LINE_SEARCH_STEPS", "NEWTON_DAMPING",
            "TAYLOR_ORDER", "SERIES_ORDER", "X_BAR", "NotConverged", "F", "G", "M",
            "control", "descent", "series_coefficients", "input_coefficients", "series",
            "offline_init", "Controller", "PARAMETERS", "newton_solve"]
@@ -296,80 +297,98 @@ def _newton_series(x0, lam0, r, uref):
     return a, b, c
 
 
-def _newton_tangent(a, b, dx0, dlam0, r, uref):
-    """Forward sensitivities of newton_series along 2 direction(s)."""
+def _newton_tangent(x0, lam0, r, uref, dx0, dlam0):
+    """Forward sensitivities of newton_series along 2 direction(s), with its own series (order 8)."""
+    a = np.zeros((9, 2))
+    b = np.zeros((9, 2))
+    c = np.zeros((9, 1))
     da = np.zeros((9, 4))
     db = np.zeros((9, 4))
     dc = np.zeros((9, 2))
-    s = np.zeros((46, 9))
+    s = np.zeros((56, 9))
+    a[0] = x0
+    b[0] = lam0
     da[0] = dx0
     db[0] = dlam0
-    a = np.reshape(a, (9, 2))
-    b = np.reshape(b, (9, 2))
     for k in range(9):
-        s[0, k] = 4.0 * db[k, 1]
-        s[1, k] = 4.0 * db[k, 3]
-        s[2, k] = -s[0, k]
-        s[3, k] = -s[1, k]
-        s[4, k] = s[2, k]
-        s[5, k] = s[3, k]
-        dc[k, 0] = s[4, k]
-        dc[k, 1] = s[5, k]
+        s[0, k] = 4.0 * b[k, 1]
+        s[1, k] = 4.0 * db[k, 1]
+        s[2, k] = 4.0 * db[k, 3]
+        s[3, k] = -s[0, k]
+        s[4, k] = -s[1, k]
+        s[5, k] = -s[2, k]
+        s[6, k] = (uref[0] if k == 0 else 0.0) + s[3, k]
+        s[7, k] = s[4, k]
+        s[8, k] = s[5, k]
+        c[k, 0] = s[6, k]
+        dc[k, 0] = s[7, k]
+        dc[k, 1] = s[8, k]
         if k == 8:
             break
         h = (k + 1) // 2
         acc = 2.0 * float(np.dot(a[:h, 0], a[k:k - h:-1, 0])) if h else 0.0
-        s[6, k] = acc + a[k // 2, 0] * a[k // 2, 0] if k % 2 == 0 else acc
-        s[7, k] = np.dot(a[:k + 1, 0], da[k::-1, 0])
-        s[8, k] = 2.0 * s[7, k]
-        s[9, k] = np.dot(a[:k + 1, 0], da[k::-1, 2])
-        s[10, k] = 2.0 * s[9, k]
-        h = (k + 1) // 2
-        acc = 2.0 * float(np.dot(s[6, :h], s[6, k:k - h:-1])) if h else 0.0
-        s[11, k] = acc + s[6, k // 2] * s[6, k // 2] if k % 2 == 0 else acc
-        s[12, k] = np.dot(s[6, :k + 1], s[8, k::-1])
+        s[9, k] = acc + a[k // 2, 0] * a[k // 2, 0] if k % 2 == 0 else acc
+        s[10, k] = np.dot(a[:k + 1, 0], da[k::-1, 0])
+        s[11, k] = 2.0 * s[10, k]
+        s[12, k] = np.dot(a[:k + 1, 0], da[k::-1, 2])
         s[13, k] = 2.0 * s[12, k]
-        s[14, k] = np.dot(s[6, :k + 1], s[10, k::-1])
-        s[15, k] = 2.0 * s[14, k]
-        s[16, k] = np.dot(s[11, :k + 1], da[k::-1, 0])
-        s[17, k] = np.dot(a[:k + 1, 0], s[13, k::-1])
-        s[18, k] = s[16, k] + s[17, k]
-        s[19, k] = np.dot(s[11, :k + 1], da[k::-1, 2])
-        s[20, k] = np.dot(a[:k + 1, 0], s[15, k::-1])
-        s[21, k] = s[19, k] + s[20, k]
-        s[22, k] = np.dot(s[6, :k + 1], da[k::-1, 0])
-        s[23, k] = np.dot(a[:k + 1, 0], s[8, k::-1])
-        s[24, k] = s[22, k] + s[23, k]
-        s[25, k] = np.dot(s[6, :k + 1], da[k::-1, 2])
-        s[26, k] = np.dot(a[:k + 1, 0], s[10, k::-1])
-        s[27, k] = s[25, k] + s[26, k]
-        s[28, k] = 4.0 * s[4, k] - 19.62 * da[k, 0] - 0.1635 * s[18, k] - 0.4 * da[k, 1] + 3.27 * s[24, k]
-        s[29, k] = 4.0 * s[5, k] - 19.62 * da[k, 2] - 0.1635 * s[21, k] - 0.4 * da[k, 3] + 3.27 * s[27, k]
-        s[30, k] = np.dot(b[:k + 1, 1], s[8, k::-1])
-        s[31, k] = np.dot(s[6, :k + 1], db[k::-1, 1])
+        h = (k + 1) // 2
+        acc = 2.0 * float(np.dot(s[9, :h], s[9, k:k - h:-1])) if h else 0.0
+        s[14, k] = acc + s[9, k // 2] * s[9, k // 2] if k % 2 == 0 else acc
+        s[15, k] = np.dot(s[9, :k + 1], s[11, k::-1])
+        s[16, k] = 2.0 * s[15, k]
+        s[17, k] = np.dot(s[9, :k + 1], s[13, k::-1])
+        s[18, k] = 2.0 * s[17, k]
+        s[19, k] = np.dot(s[14, :k + 1], a[k::-1, 0])
+        s[20, k] = np.dot(s[14, :k + 1], da[k::-1, 0])
+        s[21, k] = np.dot(a[:k + 1, 0], s[16, k::-1])
+        s[22, k] = s[20, k] + s[21, k]
+        s[23, k] = np.dot(s[14, :k + 1], da[k::-1, 2])
+        s[24, k] = np.dot(a[:k + 1, 0], s[18, k::-1])
+        s[25, k] = s[23, k] + s[24, k]
+        s[26, k] = np.dot(s[9, :k + 1], a[k::-1, 0])
+        s[27, k] = np.dot(s[9, :k + 1], da[k::-1, 0])
+        s[28, k] = np.dot(a[:k + 1, 0], s[11, k::-1])
+        s[29, k] = s[27, k] + s[28, k]
+        s[30, k] = np.dot(s[9, :k + 1], da[k::-1, 2])
+        s[31, k] = np.dot(a[:k + 1, 0], s[13, k::-1])
         s[32, k] = s[30, k] + s[31, k]
-        s[33, k] = np.dot(b[:k + 1, 1], s[10, k::-1])
-        s[34, k] = np.dot(s[6, :k + 1], db[k::-1, 3])
-        s[35, k] = s[33, k] + s[34, k]
-        s[36, k] = np.dot(b[:k + 1, 1], s[13, k::-1])
-        s[37, k] = np.dot(s[11, :k + 1], db[k::-1, 1])
-        s[38, k] = s[36, k] + s[37, k]
-        s[39, k] = np.dot(b[:k + 1, 1], s[15, k::-1])
-        s[40, k] = np.dot(s[11, :k + 1], db[k::-1, 3])
-        s[41, k] = s[39, k] + s[40, k]
-        s[42, k] = -da[k, 0] + 19.62 * db[k, 1] - 9.81 * s[32, k] + 0.8175 * s[38, k]
-        s[43, k] = -da[k, 2] + 19.62 * db[k, 3] - 9.81 * s[35, k] + 0.8175 * s[41, k]
-        s[44, k] = -db[k, 0] - 0.1 * da[k, 1] + 0.4 * db[k, 1]
-        s[45, k] = -db[k, 2] - 0.1 * da[k, 3] + 0.4 * db[k, 3]
+        s[33, k] = 4.0 * s[6, k] - 19.62 * a[k, 0] - 0.1635 * s[19, k] - 0.4 * a[k, 1] + 3.27 * s[26, k]
+        s[34, k] = 4.0 * s[7, k] - 19.62 * da[k, 0] - 0.1635 * s[22, k] - 0.4 * da[k, 1] + 3.27 * s[29, k]
+        s[35, k] = 4.0 * s[8, k] - 19.62 * da[k, 2] - 0.1635 * s[25, k] - 0.4 * da[k, 3] + 3.27 * s[32, k]
+        s[36, k] = np.dot(b[:k + 1, 1], s[9, k::-1])
+        s[37, k] = np.dot(b[:k + 1, 1], s[11, k::-1])
+        s[38, k] = np.dot(s[9, :k + 1], db[k::-1, 1])
+        s[39, k] = s[37, k] + s[38, k]
+        s[40, k] = np.dot(b[:k + 1, 1], s[13, k::-1])
+        s[41, k] = np.dot(s[9, :k + 1], db[k::-1, 3])
+        s[42, k] = s[40, k] + s[41, k]
+        s[43, k] = np.dot(b[:k + 1, 1], s[14, k::-1])
+        s[44, k] = np.dot(b[:k + 1, 1], s[16, k::-1])
+        s[45, k] = np.dot(s[14, :k + 1], db[k::-1, 1])
+        s[46, k] = s[44, k] + s[45, k]
+        s[47, k] = np.dot(b[:k + 1, 1], s[18, k::-1])
+        s[48, k] = np.dot(s[14, :k + 1], db[k::-1, 3])
+        s[49, k] = s[47, k] + s[48, k]
+        s[50, k] = (r[0] if k == 0 else 0.0) - a[k, 0] + 19.62 * b[k, 1] - 9.81 * s[36, k] + 0.8175 * s[43, k]
+        s[51, k] = -da[k, 0] + 19.62 * db[k, 1] - 9.81 * s[39, k] + 0.8175 * s[46, k]
+        s[52, k] = -da[k, 2] + 19.62 * db[k, 3] - 9.81 * s[42, k] + 0.8175 * s[49, k]
+        s[53, k] = -b[k, 0] - 0.1 * a[k, 1] + 0.1 * (r[1] if k == 0 else 0.0) + 0.4 * b[k, 1]
+        s[54, k] = -db[k, 0] - 0.1 * da[k, 1] + 0.4 * db[k, 1]
+        s[55, k] = -db[k, 2] - 0.1 * da[k, 3] + 0.4 * db[k, 3]
+        a[k + 1, 0] = a[k, 1] / (k + 1)
         da[k + 1, 0] = da[k, 1] / (k + 1)
         da[k + 1, 2] = da[k, 3] / (k + 1)
-        da[k + 1, 1] = s[28, k] / (k + 1)
-        da[k + 1, 3] = s[29, k] / (k + 1)
-        db[k + 1, 0] = s[42, k] / (k + 1)
-        db[k + 1, 2] = s[43, k] / (k + 1)
-        db[k + 1, 1] = s[44, k] / (k + 1)
-        db[k + 1, 3] = s[45, k] / (k + 1)
-    return da, db, dc
+        a[k + 1, 1] = s[33, k] / (k + 1)
+        da[k + 1, 1] = s[34, k] / (k + 1)
+        da[k + 1, 3] = s[35, k] / (k + 1)
+        b[k + 1, 0] = s[50, k] / (k + 1)
+        db[k + 1, 0] = s[51, k] / (k + 1)
+        db[k + 1, 2] = s[52, k] / (k + 1)
+        b[k + 1, 1] = s[53, k] / (k + 1)
+        db[k + 1, 1] = s[54, k] / (k + 1)
+        db[k + 1, 3] = s[55, k] / (k + 1)
+    return a, b, c, da, db, dc
 
 
 def _horner(coef, t):
@@ -457,6 +476,10 @@ def _controller_step(c, x_meas, x_ref):
     else:
         nit = FIRST_ITERATIONS
     r2 = 0.0
+    coef = np.full((_M1, NU), 0.0)
+    next = np.full(NX, 0.0)
+    coef_t = np.full((_M1, NU), 0.0)
+    next_t = np.full(NX, 0.0)
     it = 0
     while it < nit:
         xs = x_meas
@@ -466,8 +489,10 @@ def _controller_step(c, x_meas, x_ref):
         sl = np.array(sl)
         seg = 0
         while seg < INTERVALS:
-            a, b, cs = _newton_series(xs, ls, x_ref, c.u_ref)
-            da, db, dcs = _newton_tangent(a, b, sx, sl, x_ref, c.u_ref)
+            a, b, cs, da, db, dcs = _newton_tangent(xs, ls, x_ref, c.u_ref, sx, sl)
+            if seg < 1:
+                coef = cs
+                next = _horner(b, SAMPLE_TIME)
             xs = _horner(a, SUB_INTERVAL)
             ls = _horner(b, SUB_INTERVAL)
             sx = _horner(da, SUB_INTERVAL)
@@ -500,6 +525,9 @@ def _controller_step(c, x_meas, x_ref):
             seg = 0
             while seg < INTERVALS:
                 a, b, cs = _newton_series(xs, ls, x_ref, c.u_ref)
+                if seg < 1:
+                    coef_t = cs
+                    next_t = _horner(b, SAMPLE_TIME)
                 xs = _horner(a, SUB_INTERVAL)
                 ls = _horner(b, SUB_INTERVAL)
                 seg += 1
@@ -519,6 +547,9 @@ def _controller_step(c, x_meas, x_ref):
                 seg = 0
                 while seg < INTERVALS:
                     a, b, cs = _newton_series(xs, ls, x_ref, c.u_ref)
+                    if seg < 1:
+                        coef_t = cs
+                        next_t = _horner(b, SAMPLE_TIME)
                     xs = _horner(a, SUB_INTERVAL)
                     ls = _horner(b, SUB_INTERVAL)
                     seg += 1
@@ -532,12 +563,12 @@ def _controller_step(c, x_meas, x_ref):
         if ok:
             cur = trial
             r2 = r2t
+            coef = coef_t
+            next = next_t
         if r2 < 1e-30:
             break
         it += 1
-    a, b, coef = _newton_series(x_meas, cur, x_ref, c.u_ref)
     u_new = _horner(coef / _K1, SAMPLE_TIME)
-    next = _horner(b, SAMPLE_TIME)
     if not (np.all(np.isfinite(cur)) and np.all(np.isfinite(u_new)) and np.all(np.isfinite(next)) and np.all(np.isfinite(r2)) and np.all(np.isfinite(coef))):
         return -2, u
     c.lam = cur
@@ -625,8 +656,7 @@ def _newton_solve(x0, x_ref, u_ref, lam_start, iterations):
         sl = np.array(sl)
         seg = 0
         while seg < INTERVALS:
-            a, b, cs = _newton_series(xs, ls, x_ref, u_ref)
-            da, db, dcs = _newton_tangent(a, b, sx, sl, x_ref, u_ref)
+            a, b, cs, da, db, dcs = _newton_tangent(xs, ls, x_ref, u_ref, sx, sl)
             xs = _horner(a, SUB_INTERVAL)
             ls = _horner(b, SUB_INTERVAL)
             sx = _horner(da, SUB_INTERVAL)
@@ -711,14 +741,253 @@ def _newton_solve(x0, x_ref, u_ref, lam_start, iterations):
     return 0, lam, residual
 
 
+def _controller_step_preview(c, x_meas, x_ref):
+    """One sample of algorithm newton, the preview form: as controller_step, with x_ref the reference at the INTERVALS + 1 sub-interval nodes t + j HORIZON / INTERVALS (row j); sub-interval k's running cost tracks the mean of nodes k and k + 1, the terminal condition node INTERVALS."""
+    x_meas = _vector(x_meas, NX, "x_meas")
+    x_ref = _vector(x_ref, (13, NX), "x_ref")
+    u = None
+    cur = c.lam_next
+    if c.started:
+        nit = NEWTON_ITERATIONS
+    else:
+        nit = FIRST_ITERATIONS
+    r2 = 0.0
+    r_end = np.array(np.ravel(x_ref)[int(INTERVALS) * 2:(int(INTERVALS) + 1) * 2], dtype=np.float64)
+    coef = np.full((_M1, NU), 0.0)
+    next = np.full(NX, 0.0)
+    coef_t = np.full((_M1, NU), 0.0)
+    next_t = np.full(NX, 0.0)
+    it = 0
+    while it < nit:
+        xs = x_meas
+        ls = cur
+        sx, sl = _newton_start()
+        sx = np.array(sx)
+        sl = np.array(sl)
+        seg = 0
+        while seg < INTERVALS:
+            rs = 0.5 * (np.ravel(x_ref)[int(seg) * 2:(int(seg) + 1) * 2] + np.ravel(x_ref)[(int(seg) + 1) * 2:(int(seg) + 2) * 2])
+            a, b, cs, da, db, dcs = _newton_tangent(xs, ls, rs, c.u_ref, sx, sl)
+            if seg < 1:
+                coef = cs
+                next = _horner(b, SAMPLE_TIME)
+            xs = _horner(a, SUB_INTERVAL)
+            ls = _horner(b, SUB_INTERVAL)
+            sx = _horner(da, SUB_INTERVAL)
+            sl = _horner(db, SUB_INTERVAL)
+            seg += 1
+        res = np.array(_newton_residual(xs, ls, r_end))
+        r2 = float(np.dot(res, res))
+        jac = np.array(_newton_jacobian(sx, sl))
+        A, g = _newton_normal(jac, res)
+        A = np.array(A)
+        g = np.array(g)
+        if not (np.all(np.isfinite(A)) and np.all(np.isfinite(g))):
+            return -2, u
+        mres = np.full(NX, 0.0)
+        mres = mres + -1.0 * res
+        ok = 0
+        dls, st = _solve(A, g)
+        if st:
+            return -3, u
+        dlam, st = _solve(jac, mres)
+        d2 = float(np.dot(dlam, dlam))
+        c2 = float(np.dot(dls, dls))
+        lim = c2 * 100.0
+        if st or lim < d2:
+            st = 1
+        if not st:
+            trial = cur + 1.0 * dlam
+            xs = x_meas
+            ls = trial
+            seg = 0
+            while seg < INTERVALS:
+                rs = 0.5 * (np.ravel(x_ref)[int(seg) * 2:(int(seg) + 1) * 2] + np.ravel(x_ref)[(int(seg) + 1) * 2:(int(seg) + 2) * 2])
+                a, b, cs = _newton_series(xs, ls, rs, c.u_ref)
+                if seg < 1:
+                    coef_t = cs
+                    next_t = _horner(b, SAMPLE_TIME)
+                xs = _horner(a, SUB_INTERVAL)
+                ls = _horner(b, SUB_INTERVAL)
+                seg += 1
+            res = np.array(_newton_residual(xs, ls, r_end))
+            r2t = float(np.dot(res, res))
+            r2q = r2 * 0.25
+            if r2t < r2q:
+                ok = 1
+        if not ok:
+            dlam = dls
+            alpha = 1.0
+            ls_it = 0
+            while ls_it < LINE_SEARCH_STEPS:
+                trial = cur + alpha * dlam
+                xs = x_meas
+                ls = trial
+                seg = 0
+                while seg < INTERVALS:
+                    rs = 0.5 * (np.ravel(x_ref)[int(seg) * 2:(int(seg) + 1) * 2] + np.ravel(x_ref)[(int(seg) + 1) * 2:(int(seg) + 2) * 2])
+                    a, b, cs = _newton_series(xs, ls, rs, c.u_ref)
+                    if seg < 1:
+                        coef_t = cs
+                        next_t = _horner(b, SAMPLE_TIME)
+                    xs = _horner(a, SUB_INTERVAL)
+                    ls = _horner(b, SUB_INTERVAL)
+                    seg += 1
+                res = np.array(_newton_residual(xs, ls, r_end))
+                r2t = float(np.dot(res, res))
+                if r2t < r2:
+                    ok = 1
+                    break
+                alpha = alpha * 0.5
+                ls_it += 1
+        if ok:
+            cur = trial
+            r2 = r2t
+            coef = coef_t
+            next = next_t
+        if r2 < 1e-30:
+            break
+        it += 1
+    u_new = _horner(coef / _K1, SAMPLE_TIME)
+    if not (np.all(np.isfinite(cur)) and np.all(np.isfinite(u_new)) and np.all(np.isfinite(next)) and np.all(np.isfinite(r2)) and np.all(np.isfinite(coef))):
+        return -2, u
+    c.lam = cur
+    c.lam_next = next
+    c.x_prev = x_meas
+    c.u = u_new
+    c.coef = coef
+    c.residual = r2
+    c.started = 1
+    u = np.array(u_new, dtype=np.float64)
+    return 0, u
+
+
+def _newton_solve_preview(x0, x_ref, u_ref, lam_start, iterations):
+    """The tracking TPBVP from x0 to x_ref over the horizon: `iterations` Newton steps from lam_start (zeros if NULL); lam its lam0, *residual the squared norm of the terminal residual at lam. Preview form: x_ref the reference at the INTERVALS + 1 sub-interval nodes (as controller_step_preview)."""
+    x0 = _vector(x0, NX, "x0")
+    x_ref = _vector(x_ref, (13, NX), "x_ref")
+    u_ref = _vector(u_ref, NU, "u_ref")
+    if lam_start is not None:
+        lam_start = _vector(lam_start, NX, "lam_start")
+    iterations = int(iterations)
+    lam = None
+    residual = None
+    if iterations < 0:
+        return -1, lam, residual
+    if lam_start is not None:
+        cur = lam_start
+    else:
+        cur = np.full(NX, 0.0)
+    r_end = np.array(np.ravel(x_ref)[int(INTERVALS) * 2:(int(INTERVALS) + 1) * 2], dtype=np.float64)
+    it = 0
+    while it < iterations:
+        xs = x0
+        ls = cur
+        sx, sl = _newton_start()
+        sx = np.array(sx)
+        sl = np.array(sl)
+        seg = 0
+        while seg < INTERVALS:
+            rs = 0.5 * (np.ravel(x_ref)[int(seg) * 2:(int(seg) + 1) * 2] + np.ravel(x_ref)[(int(seg) + 1) * 2:(int(seg) + 2) * 2])
+            a, b, cs, da, db, dcs = _newton_tangent(xs, ls, rs, u_ref, sx, sl)
+            xs = _horner(a, SUB_INTERVAL)
+            ls = _horner(b, SUB_INTERVAL)
+            sx = _horner(da, SUB_INTERVAL)
+            sl = _horner(db, SUB_INTERVAL)
+            seg += 1
+        res = np.array(_newton_residual(xs, ls, r_end))
+        r2 = float(np.dot(res, res))
+        jac = np.array(_newton_jacobian(sx, sl))
+        A, g = _newton_normal(jac, res)
+        A = np.array(A)
+        g = np.array(g)
+        if not (np.all(np.isfinite(A)) and np.all(np.isfinite(g))):
+            return -2, lam, residual
+        mres = np.full(NX, 0.0)
+        mres = mres + -1.0 * res
+        ok = 0
+        dls, st = _solve(A, g)
+        if st:
+            return -3, lam, residual
+        dlam, st = _solve(jac, mres)
+        d2 = float(np.dot(dlam, dlam))
+        c2 = float(np.dot(dls, dls))
+        lim = c2 * 100.0
+        if st or lim < d2:
+            st = 1
+        if not st:
+            trial = cur + 1.0 * dlam
+            xs = x0
+            ls = trial
+            seg = 0
+            while seg < INTERVALS:
+                rs = 0.5 * (np.ravel(x_ref)[int(seg) * 2:(int(seg) + 1) * 2] + np.ravel(x_ref)[(int(seg) + 1) * 2:(int(seg) + 2) * 2])
+                a, b, cs = _newton_series(xs, ls, rs, u_ref)
+                xs = _horner(a, SUB_INTERVAL)
+                ls = _horner(b, SUB_INTERVAL)
+                seg += 1
+            res = np.array(_newton_residual(xs, ls, r_end))
+            r2t = float(np.dot(res, res))
+            r2q = r2 * 0.25
+            if r2t < r2q:
+                ok = 1
+        if not ok:
+            dlam = dls
+            alpha = 1.0
+            ls_it = 0
+            while ls_it < LINE_SEARCH_STEPS:
+                trial = cur + alpha * dlam
+                xs = x0
+                ls = trial
+                seg = 0
+                while seg < INTERVALS:
+                    rs = 0.5 * (np.ravel(x_ref)[int(seg) * 2:(int(seg) + 1) * 2] + np.ravel(x_ref)[(int(seg) + 1) * 2:(int(seg) + 2) * 2])
+                    a, b, cs = _newton_series(xs, ls, rs, u_ref)
+                    xs = _horner(a, SUB_INTERVAL)
+                    ls = _horner(b, SUB_INTERVAL)
+                    seg += 1
+                res = np.array(_newton_residual(xs, ls, r_end))
+                r2t = float(np.dot(res, res))
+                if r2t < r2:
+                    ok = 1
+                    break
+                alpha = alpha * 0.5
+                ls_it += 1
+        if ok:
+            cur = trial
+            r2 = r2t
+        if r2 < 1e-30:
+            break
+        it += 1
+    xs = x0
+    ls = cur
+    seg = 0
+    while seg < INTERVALS:
+        rs = 0.5 * (np.ravel(x_ref)[int(seg) * 2:(int(seg) + 1) * 2] + np.ravel(x_ref)[(int(seg) + 1) * 2:(int(seg) + 2) * 2])
+        a, b, cs = _newton_series(xs, ls, rs, u_ref)
+        xs = _horner(a, SUB_INTERVAL)
+        ls = _horner(b, SUB_INTERVAL)
+        seg += 1
+    res = np.array(_newton_residual(xs, ls, r_end))
+    r2 = float(np.dot(res, res))
+    if not (np.all(np.isfinite(cur)) and np.all(np.isfinite(r2))):
+        return -2, lam, residual
+    lam = np.array(cur, dtype=np.float64)
+    residual = r2
+    return 0, lam, residual
+
+
 def newton_solve(x0, x_ref, u_ref=None, lam_start=None, iterations=20):
     """Algorithm newton's TPBVP from x0 to x_ref over HORIZON: `iterations` damped Newton
     steps from lam_start (zeros by default); u_ref defaults to the spec's cost.u_ref.
+    x_ref: the target at the end of the horizon (NX values), or the preview form, the
+    reference at the INTERVALS + 1 sub-interval nodes ((INTERVALS + 1, NX) values).
     Returns (lam0, squared norm of the terminal residual); ValueError on a failure."""
     if u_ref is None:
         u_ref = Controller().u_ref
+    solve = _newton_solve if np.size(x_ref) == NX else _newton_solve_preview
     with np.errstate(over="ignore", invalid="ignore"):
-        status, lam, residual = _newton_solve(x0, x_ref, u_ref, lam_start, int(iterations))
+        status, lam, residual = solve(x0, x_ref, u_ref, lam_start, int(iterations))
     if status:
         raise ValueError(f"newton_solve: {dict({-1: 'bad input', -2: 'non-finite result', -3: 'singular Newton system'})[status]}")
     return lam, residual
@@ -768,6 +1037,15 @@ class Controller:
         return the input to hold for the next Ts."""
         with np.errstate(over="ignore", invalid="ignore"):  # a non-finite result is reported
             status, u = _controller_step(self, x_meas, x_ref)
+        if status:
+            raise ValueError(f"controller step: {_STEP_CODES[status]}")
+        return u
+
+    def step_preview(self, x_meas, x_ref):
+        """One sample, the preview form: x_ref is the reference at the INTERVALS + 1
+        sub-interval nodes t + j HORIZON / INTERVALS ((INTERVALS + 1, NX) values, row j)."""
+        with np.errstate(over="ignore", invalid="ignore"):
+            status, u = _controller_step_preview(self, x_meas, x_ref)
         if status:
             raise ValueError(f"controller step: {_STEP_CODES[status]}")
         return u
