@@ -191,7 +191,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None, help="work directory (default: a temp dir, removed)")
     ap.add_argument("--intervals", type=int, default=study.NEWTON_INTERVALS)
     ap.add_argument("--order", type=int, default=None, help="series order M (the spec's)")
-    ap.add_argument("--jacobian-order", type=int, default=None)
+    ap.add_argument("--jacobian-order", type=int, default=study.NEWTON_JACOBIAN_ORDER,
+                    help="controller.jacobian_order (the study's; 0: M, the exact Jacobian)")
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)

@@ -11,8 +11,9 @@ rates held over Ts):
   ours       the generated C controller, Algorithm 3 (the shipped spec)
   ours-ser   the generated C controller, Algorithm 2 (`algorithm: series`, ZOH mean of u)
   ours-newton the generated C controller, `algorithm: newton` (docs/newton.md): the tracking
-             TPBVP over a 20 ms horizon with a hard terminal condition, one Newton step per
-             sample; its x_ref is the reference at the end of the horizon, q_ref(t + T)
+             TPBVP over a 20 ms horizon of acados RTI's problem (Q x 1e4, terminal weight
+             N Ts Q_f x 1e4), one Newton step per sample, the preview form (q_ref at the
+             sub-interval nodes) with u_ref = the reference body rate
   P          the classic quaternion P loop w = 2 K sign(qe0) vec(qe), qe = q^-1 (x) q_ref
   P+ff       the same plus the reference's body rate rotated into the body frame
   NMPC       validate/nmpc.py's CasADi/IPOPT tracking NMPC, feed-forward u_ref
@@ -57,7 +58,8 @@ from gdnmpc_gen.validate.reference import System  # noqa: E402
 SPEC = ROOT / "specs" / "quadrotor_attitude.yaml"
 NAME = "quadrotor_attitude"
 NEWTON_HORIZON = 0.02  # s: ours-newton's horizon (issue 10's 20 ms)
-NEWTON_INTERVALS = 4   # its sub-intervals: the preview reference at t + j T/K, j = 0..K
+NEWTON_INTERVALS = 1   # its sub-intervals: the preview reference at t + j T/K, j = 0..K
+NEWTON_JACOBIAN_ORDER = 3  # controller.jacobian_order (bench/newton_order.py, docs/newton.md)
 NEWTON_Q_SCALE = 1e4   # the problem acados RTI (Q x 1e4) solves: Q x 1e4, terminal N Ts Q_f x 1e4
 K_P = 10.0           # P-loop gain, 1/s (ours' linearised loop rings at 5.6-11.2 rad/s)
 K_R = 50.0           # inner rate loop, 1/s
@@ -143,8 +145,9 @@ def simulate(step, Ts, *, perturb=False, inner=False):
 
 def preview(t, horizon, intervals):
     """ours-newton's reference: q_ref at the sub-interval nodes t + j T/K (the preview
-    form), and the feed-forward u_ref = the reference body rate at mid-horizon (held over
-    it: the tracking cost penalises u - u_ref, as acados' yref does per stage)."""
+    form), and the feed-forward u_ref = the reference body rate now, held over the horizon
+    (acados' first stage's yref; the rate at mid-horizon instead gave 14x the roll MAE:
+    the first input is pulled toward a rate 10 ms ahead)."""
     nodes = np.array([q_ref(t + j * horizon / intervals) for j in range(intervals + 1)])
     return nodes, body_rate_ref(t)
 
@@ -342,7 +345,7 @@ def run_acados(acados_dir, out, Ts, N, n, spec_model, scales=Q_SCALES, cases=("n
 
 # ---------------------------------------------------------------------------------------
 
-def write_newton_spec(path, intervals=NEWTON_INTERVALS, order=None, jacobian_order=None):
+def write_newton_spec(path, intervals=NEWTON_INTERVALS, order=None, jacobian_order=NEWTON_JACOBIAN_ORDER):
     """The shipped spec with algorithm newton on the problem acados RTI (N = 20, Q x 1e4)
     solves, in this method's cost 1/2 int (e'Qe + d'Rd) + 1/2 e(T)'Q_f e(T): acados'
     objective sum_k Ts (e'Q'e + d'Rd) + e_N' (N Ts Q_f') e_N is twice that with
@@ -395,8 +398,8 @@ def main(argv=None) -> int:
     ap.add_argument("--newton-intervals", type=int, default=NEWTON_INTERVALS,
                     help=f"ours-newton's sub-intervals K (preview nodes; {NEWTON_INTERVALS})")
     ap.add_argument("--newton-order", type=int, default=None, help="its series order M (the spec's)")
-    ap.add_argument("--newton-jacobian-order", type=int, default=None,
-                    help="its controller.jacobian_order (default: M, the exact Jacobian)")
+    ap.add_argument("--newton-jacobian-order", type=int, default=NEWTON_JACOBIAN_ORDER,
+                    help=f"its controller.jacobian_order ({NEWTON_JACOBIAN_ORDER}; 0: M, the exact Jacobian)")
     ap.add_argument("--k-r", type=float, default=K_R, help=f"inner rate-loop bandwidth, 1/s ({K_R:g})")
     args = ap.parse_args(argv)
     K_R = args.k_r

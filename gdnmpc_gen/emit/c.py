@@ -11,6 +11,7 @@ vectors are interp's, for kernels and whole procedures alike.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -19,6 +20,12 @@ from .. import interp, ir
 from ..errors import EmitError, SpecError
 from . import SeriesStatements, Target, called_series, series_scaling, c_comment, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
 from .proc import ProcPrinter, walk
+
+#: A series kernel with at most this many Cauchy-product terms per call is written out per
+#: order (CPrinter.series_unrolled); a larger one keeps the compact loop, whose code stays
+#: a few KB (an unrolled 14k-term tangent would be ~100 KB of straight-line code, past the
+#: instruction cache).
+UNROLL_TERMS = 4000
 
 
 def c_dim(P: str, d) -> str:
@@ -170,7 +177,77 @@ class CPrinter(SeriesStatements):
     def s_store(self, k, s, width):
         return [f"{s.arg}[k * {self.width(k, s.arg, width)} + {s.index}] = {self._sop(k, s.src, 'k')};"]
 
+    def series_terms(self, k: ir.SeriesKernel) -> int:
+        """Products of one call (the Cauchy products' terms over k = 0..M): the size of the
+        unrolled form."""
+        m1 = k.order + 1
+        live = live_body(k.body, (ir.Store, ir.Rate))
+        return sum(m1 if series_scaling(k, s) else m1 * (m1 + 1) // 2
+                   for s in live if isinstance(s, ir.Mul))
+
+    def series_unrolled(self, k: ir.SeriesKernel) -> str:
+        """Unrolled form, for small kernels (series_terms <= UNROLL_TERMS): the compact
+        form's statements written out per order with literal indices (each Cauchy product
+        one expression summed in the loop's order, so the results are the compact form's to
+        the bit): no loop or index arithmetic, which is most of the compact form's
+        instructions at low orders (the quaternion newton step: 4 instructions per flop)."""
+        P, R = self.P, self.real
+        live = live_body(k.body, (ir.Store, ir.Rate))
+        first, rest = series_parts(k)
+        rate = {v.name: v for v in k.series}
+        lines = [self.series_signature(k), "{"]
+        if any(isinstance(s, (ir.Lin, ir.Mul)) for s in live):
+            nt = f"{P}_SERIES_NTEMPS" if k is self.program.series else str(max(1, k.ntemps))
+            lines.append(f"    {R} s[{nt}][{k.order + 1}];")
+        lines.append("    int i;")
+        used = used_args(live)
+        lines += [f"    (void){t.name};" for t in k.scalars() if t.name not in used]
+        lines += [f"    (void){g.init};" for g in k.given if g.name not in used]
+        m1 = f"({k.order} + 1)"
+        for t in k.outputs:
+            lines += [f"    for (i = 0; i < {m1} * {self.width(k, t.name, t.shape[1])}; ++i) {{",
+                      f"        {t.name}[i] = {P}_R(0.0);", "    }"]
+        for v in k.series:
+            lines += [f"    for (i = 0; i < {self.width(k, v.coef, v.size)}; ++i) {{",
+                      f"        {v.coef}[i] = {v.init}[i];", "    }"]
+        for order in range(k.order + 1):
+            op = lambda o, j: self._sop(k, o, str(j))  # noqa: E731
+            for st in (first if order == k.order else first + rest):
+                if isinstance(st, ir.Lin):
+                    lin = st if order == 0 else dataclasses.replace(st, const=0.0)
+                    expr = lin_expr(lin, lambda o: op(o, order), self.lit)
+                    lines.append(f"    s[{st.dst}][{order}] = {expr};")
+                elif isinstance(st, ir.Mul) and series_scaling(k, st):
+                    c, other = series_scaling(k, st)
+                    lines.append(f"    s[{st.dst}][{order}] = {c.arg}[{c.index}] * {op(other, order)};")
+                elif isinstance(st, ir.Mul) and st.a == st.b:
+                    half = [f"{op(st.a, j)} * {op(st.a, order - j)}" for j in range(order + 1) if 2 * j < order]
+                    mid = f" + {op(st.a, order // 2)} * {op(st.a, order // 2)}" if order % 2 == 0 else ""
+                    if half:
+                        lines += ["    {", f"        {R} acc = {' + '.join(half)};",
+                                  f"        s[{st.dst}][{order}] = (acc + acc){mid};", "    }"]
+                    else:
+                        lines.append(f"    s[{st.dst}][{order}] = {mid[3:]};")
+                elif isinstance(st, ir.Mul):
+                    terms = [f"{op(st.a, j)} * {op(st.b, order - j)}" for j in range(order + 1)]
+                    lines.append(f"    s[{st.dst}][{order}] = {' + '.join(terms)};")
+                elif isinstance(st, ir.Rate):
+                    v = rate[st.arg]
+                    lines.append(f"    {v.coef}[{(order + 1)} * {self.width(k, v.coef, v.size)} + {st.index}] = "
+                                 f"{op(st.src, order)} / ({R}){order + 1};")
+                elif isinstance(st, ir.Store):
+                    width = next(t.shape[1] for t in k.outputs if t.name == st.arg)
+                    lines.append(f"    {st.arg}[{order} * {self.width(k, st.arg, width)} + {st.index}] = "
+                                 f"{op(st.src, order)};")
+        lines.append("}")
+        return "\n".join(lines)
+
     def series_function(self, k: ir.SeriesKernel) -> str:
+        if self.series_terms(k) <= UNROLL_TERMS:
+            return self.series_unrolled(k)
+        return self.series_compact(k)
+
+    def series_compact(self, k: ir.SeriesKernel) -> str:
         """Compact form: the body runs once per order k on the k-th coefficients (Lin
         coefficient-wise, Mul as a Cauchy product, Rate closing coef[k+1] = src[k] / (k+1));
         at k = M only `final` runs (see emit.series_parts), to complete the stored series."""
