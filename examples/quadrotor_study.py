@@ -355,7 +355,7 @@ def write_newton_spec(path, intervals=NEWTON_INTERVALS, order=None, jacobian_ord
     doc["cost"]["Q"] = [NEWTON_Q_SCALE * v for v in doc["cost"]["Q"]]
     doc["cost"]["Q_f"] = [NEWTON_HORIZON * NEWTON_Q_SCALE * v for v in doc["cost"]["Q_f"]]
     doc["controller"].update(algorithm="newton", horizon=NEWTON_HORIZON, terminal="weight",
-                             intervals=intervals)
+                             intervals=intervals, series_form="unrolled")
     if order:
         doc["series"]["order"] = order
     if jacobian_order:

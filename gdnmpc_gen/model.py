@@ -75,9 +75,12 @@ CONTROLLER_SETTINGS = (
                 choices=("weight", "hard")),
     SettingSpec("jacobian_order", "int", 0, "series order of the Newton Jacobian's sensitivities "
                 "(0: series.order; lower: an inexact Jacobian, same converged solution)", lo=0, hi=40),
+    SettingSpec("series_form", "choice", "compact", "compact: the C series kernels loop over the order | "
+                "unrolled: written out per order (fewer instructions, code O(M^2) terms)",
+                choices=("compact", "unrolled")),
 )
 #: the settings only algorithm newton reads
-NEWTON_SETTINGS = ("horizon", "newton_iterations", "intervals", "terminal", "jacobian_order")
+NEWTON_SETTINGS = ("horizon", "newton_iterations", "intervals", "terminal", "jacobian_order", "series_form")
 
 
 class ControllerSettings:

@@ -238,8 +238,9 @@ def test_make_embedded_passes_every_spec(tmp_path, capsys):
         assert f"PASS {s}" in printed
         assert r["data"] == 0 and r["bss"] == 0, s              # no mutable globals
         program = spec_program(s)
-        # a few KiB of Thumb-2; newton's step (series, tangent, solves, line search) ~10 KiB
-        assert 1000 < r["text"] < (16000 if program.algorithm == "newton" else 8000), s
+        # a few KiB of Thumb-2; newton's step (series, tangent, solves, line search) ~10 KiB,
+        # ~16 KiB with its preview form (controller_step_preview, newton_solve_preview)
+        assert 1000 < r["text"] < (20000 if program.algorithm == "newton" else 8000), s
         assert set(r["undefined"]) <= {"memset", "memmove", "memcpy"}, s   # no libm
         assert r["stack"] <= r["stack_bound"], s
         assert r["stack_painted"] <= r["stack"], s               # what the run used, at most the static figure

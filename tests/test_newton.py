@@ -201,6 +201,29 @@ def test_lower_jacobian_order_is_the_leading_coefficients_and_converges_to_the_s
         assert code == 0 and rc == 0 and rel(uc, u) < 1e-10 and rel(pc.step(x0, r), u) < 1e-12
 
 
+def test_unrolled_series_form_is_the_compact_form_to_the_bit(tmp_path):
+    """controller.series_form: unrolled writes the series kernels out per order: the same
+    sums in the same order as the compact loop, so the C controllers agree bit for bit."""
+    keys = {"horizon": 0.02, "terminal": "weight", "jacobian_order": 3}
+    _, Pc = build(QUAD, **keys)
+    _, Pu = build(QUAD, series_form="unrolled", **keys)
+    (tmp_path / "c").mkdir()
+    (tmp_path / "u").mkdir()
+    cc, _ = _cmodule(Pc, tmp_path / "c")
+    cu, _ = _cmodule(Pu, tmp_path / "u")
+    src = (tmp_path / "u" / Pu.name / "c" / f"{Pu.name}.c").read_text()
+    assert "for (k = 0; ; ++k)" not in src  # every series kernel of this spec is unrolled
+    a, b = cc.controller(), cu.controller()
+    assert cc.controller_init(a) == 0 and cu.controller_init(b) == 0
+    x, r = np.array([1.0, 0.0, 0.0, 0.0]), np.array([np.cos(0.2), np.sin(0.2), 0.0, 0.0])
+    for _ in range(10):
+        ra, ua = cc.controller_step(a, x, r)
+        rb, ub = cu.controller_step(b, x, r)
+        assert ra == rb == 0 and np.array_equal(ua, ub) and bytes(a) == bytes(b)
+        x = x + 0.001 * 0.5 * np.array([-x[1:] @ ua, x[0] * ua[0], x[0] * ua[1], x[0] * ua[2]])
+        x /= np.linalg.norm(x)
+
+
 def test_jacobian_order_above_the_series_order_is_refused():
     from gdnmpc_gen.errors import SpecError
     with pytest.raises(SpecError, match="jacobian_order must be <= series.order"):

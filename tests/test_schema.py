@@ -172,6 +172,9 @@ def test_integer_ranges_agree_with_the_loader(validator, key):
         if key.path == "controller.intervals":
             # a cross-key rule the schema cannot state: horizon / intervals >= sample_time
             data["controller"]["horizon"] = key.hi * data["controller"]["sample_time"]
+        if key.path == "controller.jacobian_order":
+            # a cross-key rule the schema cannot state: jacobian_order <= series.order
+            data["series"]["order"] = max(data["series"]["order"], key.hi)
         assert (errors(validator, data) == []) is ok, (key.path, value)
         text = yaml.safe_dump(data, sort_keys=False)
         if ok:

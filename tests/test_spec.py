@@ -478,6 +478,8 @@ def test_not_finite_and_not_real():
      "must be between 1 and 100"),
     ("step_size: 1", "step_size: 1\n  horizon: 0.01\n  intervals: 20", "controller.intervals", 22,
      "intervals must leave sub-intervals >= sample_time"),
+    ("step_size: 1", "step_size: 1\n  algorithm: newton\n  jacobian_order: 9", "controller.jacobian_order", 22,
+     "jacobian_order must be <= series.order (6), got 9"),
 ])
 def test_controller_settings(old, new, key, line, msg):
     check(err(edit(old, new)), key, line, msg)

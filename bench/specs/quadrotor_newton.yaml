@@ -1,5 +1,9 @@
 # algorithm newton on the paper's quaternion kinematics (bench/step.py: the C step cost with
-# a 20 ms horizon, issue 10); the rest is specs/quadrotor_attitude.yaml.
+# a 20 ms horizon, issue 10), on the problem of the paper study's ours-newton row and of
+# acados RTI (Q x 1e4): Q x 1e4, terminal weight N Ts Q_f x 1e4 = 200, one sub-interval,
+# Jacobian at order 3 (examples/quadrotor_study.write_newton_spec writes the same problem;
+# bench/compare_nmpc.py times it against acados and IPOPT on the study's closed loop).
+# The rest is specs/quadrotor_attitude.yaml.
 # The paper's section IV example: quaternion attitude kinematics driven by body rates.
 # G follows the kinematics dq/dt = 1/2 q (x) [0, p, q, r]; the paper's printed G has a
 # sign slip in its last entry (G[3][2] must be +q0/2, which keeps |q| constant).
@@ -16,9 +20,9 @@ dynamics:
     - [ q3/2,  q0/2, -q1/2]
     - [-q2/2,  q1/2,  q0/2]
 cost:
-  Q: [1, 1, 1, 1]          # the paper gives no Q; identity as in interface.md
+  Q: [10000, 10000, 10000, 10000]
   R: [10, 15, 20]
-  Q_f: [1, 1, 1, 1]
+  Q_f: [200, 200, 200, 200]
 expansion:
   order: 3
   point: [1, 0, 0, 0]
@@ -31,7 +35,10 @@ controller:
   max_iterations: 100000
   algorithm: newton
   horizon: 0.02
-  terminal: hard
+  terminal: weight
+  intervals: 1
+  jacobian_order: 3
+  series_form: unrolled
 validation:
   radius: 0.2
   samples: 6

@@ -3,7 +3,9 @@
 Straight-line kernels become `const` locals (dead ones dropped, unused arguments voided,
 so `-Wall -Wextra -Werror` holds for any program); a series kernel becomes one compact
 loop over the order k (heyoka's compact mode) with the temporaries' coefficients in a
-local array, so code size does not grow with M. A procedure (`CProc`, the controller
+local array, so code size does not grow with M, or, with `series_form: unrolled` and at
+most UNROLL_TERMS Cauchy-product terms, the same statements written out per order with literal indices
+(the same sums in the same order, about 2.5x fewer instructions). A procedure (`CProc`, the controller
 algorithms of algorithms.py) becomes an int function: the argument checks, then its
 statements as loops over `i`; nothing is allocated and nothing needs libm. The golden
 vectors are interp's, for kernels and whole procedures alike.
@@ -21,10 +23,11 @@ from ..errors import EmitError, SpecError
 from . import SeriesStatements, Target, called_series, series_scaling, c_comment, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
 from .proc import ProcPrinter, walk
 
-#: A series kernel with at most this many Cauchy-product terms per call is written out per
-#: order (CPrinter.series_unrolled); a larger one keeps the compact loop, whose code stays
-#: a few KB (an unrolled 14k-term tangent would be ~100 KB of straight-line code, past the
-#: instruction cache).
+#: With `controller.series_form: unrolled`, a series kernel with at most this many
+#: Cauchy-product terms per call is written out per order (CPrinter.series_unrolled); a
+#: larger one keeps the compact loop, whose code stays a few KB (an unrolled 14k-term
+#: tangent would be ~100 KB of straight-line code, past the instruction cache). Opt-in:
+#: the unrolled pendulum_newton tangent (1170 terms) is 34 KB of Thumb-2 against ~4 KB.
 UNROLL_TERMS = 4000
 
 
@@ -198,7 +201,7 @@ class CPrinter(SeriesStatements):
         lines = [self.series_signature(k), "{"]
         if any(isinstance(s, (ir.Lin, ir.Mul)) for s in live):
             nt = f"{P}_SERIES_NTEMPS" if k is self.program.series else str(max(1, k.ntemps))
-            lines.append(f"    {R} s[{nt}][{k.order + 1}];")
+            lines += [f"    {R} s[{nt}][{k.order + 1}];", "    (void)s;  /* (at M = 0 a final temporary may go unread) */"]
         lines.append("    int i;")
         used = used_args(live)
         lines += [f"    (void){t.name};" for t in k.scalars() if t.name not in used]
@@ -243,7 +246,9 @@ class CPrinter(SeriesStatements):
         return "\n".join(lines)
 
     def series_function(self, k: ir.SeriesKernel) -> str:
-        if self.series_terms(k) <= UNROLL_TERMS:
+        """`controller.series_form: unrolled` (newton): the unrolled form up to UNROLL_TERMS."""
+        form = dict(self.program.settings).get("series_form", "compact")
+        if form == "unrolled" and self.series_terms(k) <= UNROLL_TERMS:
             return self.series_unrolled(k)
         return self.series_compact(k)
 

@@ -92,15 +92,16 @@ static void coupled_tanks_series_kernel(const coupled_tanks_real_t *COUPLED_TANK
     const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT lam0, coupled_tanks_real_t *COUPLED_TANKS_RESTRICT a,
     coupled_tanks_real_t *COUPLED_TANKS_RESTRICT b, coupled_tanks_real_t *COUPLED_TANKS_RESTRICT c)
 {
-    coupled_tanks_real_t s[COUPLED_TANKS_SERIES_NTEMPS][7];
-    int i;
-    for (i = 0; i < (6 + 1) * COUPLED_TANKS_NX; ++i) {
+    coupled_tanks_real_t s[COUPLED_TANKS_SERIES_NTEMPS][COUPLED_TANKS_SERIES_ORDER + 1];
+    int i, k;
+    int j;
+    for (i = 0; i < (COUPLED_TANKS_SERIES_ORDER + 1) * COUPLED_TANKS_NX; ++i) {
         a[i] = COUPLED_TANKS_R(0.0);
     }
-    for (i = 0; i < (6 + 1) * COUPLED_TANKS_NX; ++i) {
+    for (i = 0; i < (COUPLED_TANKS_SERIES_ORDER + 1) * COUPLED_TANKS_NX; ++i) {
         b[i] = COUPLED_TANKS_R(0.0);
     }
-    for (i = 0; i < (6 + 1) * COUPLED_TANKS_NU; ++i) {
+    for (i = 0; i < (COUPLED_TANKS_SERIES_ORDER + 1) * COUPLED_TANKS_NU; ++i) {
         c[i] = COUPLED_TANKS_R(0.0);
     }
     for (i = 0; i < COUPLED_TANKS_NX; ++i) {
@@ -109,184 +110,85 @@ static void coupled_tanks_series_kernel(const coupled_tanks_real_t *COUPLED_TANK
     for (i = 0; i < COUPLED_TANKS_NX; ++i) {
         b[i] = lam0[i];
     }
-    s[0][0] = -COUPLED_TANKS_R(2.0) * b[(0) * COUPLED_TANKS_NX + 0];
-    s[1][0] = -COUPLED_TANKS_R(2.0) * b[(0) * COUPLED_TANKS_NX + 1];
-    c[0 * COUPLED_TANKS_NU + 0] = s[0][0];
-    c[0 * COUPLED_TANKS_NU + 1] = s[1][0];
-    s[2][0] = -COUPLED_TANKS_R(0.5) + a[(0) * COUPLED_TANKS_NX + 0];
-    s[3][0] = s[2][0] * s[2][0];
-    s[4][0] = s[3][0] * s[2][0];
-    s[5][0] = -COUPLED_TANKS_R(0.626418390534633) + COUPLED_TANKS_R(0.5) * s[0][0] + COUPLED_TANKS_R(0.626418390534633) * s[3][0] - COUPLED_TANKS_R(1.252836781069266) * a[(0) * COUPLED_TANKS_NX + 0] - COUPLED_TANKS_R(0.626418390534633) * s[4][0];
-    s[6][0] = -COUPLED_TANKS_R(0.5) + a[(0) * COUPLED_TANKS_NX + 1];
-    s[7][0] = s[6][0] * s[6][0];
-    s[8][0] = s[7][0] * s[6][0];
-    s[9][0] = -COUPLED_TANKS_R(0.15660459763365825) + COUPLED_TANKS_R(0.5) * s[1][0] + COUPLED_TANKS_R(1.252836781069266) * a[(0) * COUPLED_TANKS_NX + 0] + COUPLED_TANKS_R(0.7830229881682913) * s[7][0] + COUPLED_TANKS_R(0.626418390534633) * s[4][0] - COUPLED_TANKS_R(0.626418390534633) * s[3][0] - COUPLED_TANKS_R(0.7830229881682913) * s[8][0] - COUPLED_TANKS_R(1.5660459763365826) * a[(0) * COUPLED_TANKS_NX + 1];
-    s[10][0] = -COUPLED_TANKS_R(1.879255171603899) + COUPLED_TANKS_R(1.252836781069266) * a[(0) * COUPLED_TANKS_NX + 0] - COUPLED_TANKS_R(1.879255171603899) * s[3][0];
-    s[11][0] = b[(0) * COUPLED_TANKS_NX + 0] * s[10][0];
-    s[12][0] = COUPLED_TANKS_R(1.879255171603899) + COUPLED_TANKS_R(1.879255171603899) * s[3][0] - COUPLED_TANKS_R(1.252836781069266) * a[(0) * COUPLED_TANKS_NX + 0];
-    s[13][0] = b[(0) * COUPLED_TANKS_NX + 1] * s[12][0];
-    s[14][0] = -a[(0) * COUPLED_TANKS_NX + 0] - s[11][0] - s[13][0];
-    s[15][0] = -COUPLED_TANKS_R(2.3490689645048737) + COUPLED_TANKS_R(1.5660459763365826) * a[(0) * COUPLED_TANKS_NX + 1] - COUPLED_TANKS_R(2.3490689645048737) * s[7][0];
-    s[16][0] = b[(0) * COUPLED_TANKS_NX + 1] * s[15][0];
-    s[17][0] = -a[(0) * COUPLED_TANKS_NX + 1] - s[16][0];
-    a[1 * COUPLED_TANKS_NX + 0] = s[5][0] / (coupled_tanks_real_t)1;
-    a[1 * COUPLED_TANKS_NX + 1] = s[9][0] / (coupled_tanks_real_t)1;
-    b[1 * COUPLED_TANKS_NX + 0] = s[14][0] / (coupled_tanks_real_t)1;
-    b[1 * COUPLED_TANKS_NX + 1] = s[17][0] / (coupled_tanks_real_t)1;
-    s[0][1] = -COUPLED_TANKS_R(2.0) * b[(1) * COUPLED_TANKS_NX + 0];
-    s[1][1] = -COUPLED_TANKS_R(2.0) * b[(1) * COUPLED_TANKS_NX + 1];
-    c[1 * COUPLED_TANKS_NU + 0] = s[0][1];
-    c[1 * COUPLED_TANKS_NU + 1] = s[1][1];
-    s[2][1] = a[(1) * COUPLED_TANKS_NX + 0];
-    {
-        coupled_tanks_real_t acc = s[2][0] * s[2][1];
-        s[3][1] = (acc + acc);
+    for (k = 0; ; ++k) {
+        s[0][k] = -COUPLED_TANKS_R(2.0) * b[(k) * COUPLED_TANKS_NX + 0];
+        s[1][k] = -COUPLED_TANKS_R(2.0) * b[(k) * COUPLED_TANKS_NX + 1];
+        c[k * COUPLED_TANKS_NU + 0] = s[0][k];
+        c[k * COUPLED_TANKS_NU + 1] = s[1][k];
+        if (k == COUPLED_TANKS_SERIES_ORDER) {
+            break;
+        }
+        s[2][k] = (k == 0 ? -COUPLED_TANKS_R(0.5) : COUPLED_TANKS_R(0.0)) + a[(k) * COUPLED_TANKS_NX + 0];
+        {
+            coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
+            for (j = 0; 2 * j < k; ++j) {
+                acc += s[2][j] * s[2][k - j];
+            }
+            acc = acc + acc;
+            if (k % 2 == 0) {
+                acc += s[2][k / 2] * s[2][k / 2];
+            }
+            s[3][k] = acc;
+        }
+        {
+            coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[3][j] * s[2][k - j];
+            }
+            s[4][k] = acc;
+        }
+        s[5][k] = (k == 0 ? -COUPLED_TANKS_R(0.626418390534633) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(0.5) * s[0][k] + COUPLED_TANKS_R(0.626418390534633) * s[3][k] - COUPLED_TANKS_R(1.252836781069266) * a[(k) * COUPLED_TANKS_NX + 0] - COUPLED_TANKS_R(0.626418390534633) * s[4][k];
+        s[6][k] = (k == 0 ? -COUPLED_TANKS_R(0.5) : COUPLED_TANKS_R(0.0)) + a[(k) * COUPLED_TANKS_NX + 1];
+        {
+            coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
+            for (j = 0; 2 * j < k; ++j) {
+                acc += s[6][j] * s[6][k - j];
+            }
+            acc = acc + acc;
+            if (k % 2 == 0) {
+                acc += s[6][k / 2] * s[6][k / 2];
+            }
+            s[7][k] = acc;
+        }
+        {
+            coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[7][j] * s[6][k - j];
+            }
+            s[8][k] = acc;
+        }
+        s[9][k] = (k == 0 ? -COUPLED_TANKS_R(0.15660459763365825) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(0.5) * s[1][k] + COUPLED_TANKS_R(1.252836781069266) * a[(k) * COUPLED_TANKS_NX + 0] + COUPLED_TANKS_R(0.7830229881682913) * s[7][k] + COUPLED_TANKS_R(0.626418390534633) * s[4][k] - COUPLED_TANKS_R(0.626418390534633) * s[3][k] - COUPLED_TANKS_R(0.7830229881682913) * s[8][k] - COUPLED_TANKS_R(1.5660459763365826) * a[(k) * COUPLED_TANKS_NX + 1];
+        s[10][k] = (k == 0 ? -COUPLED_TANKS_R(1.879255171603899) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(1.252836781069266) * a[(k) * COUPLED_TANKS_NX + 0] - COUPLED_TANKS_R(1.879255171603899) * s[3][k];
+        {
+            coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * COUPLED_TANKS_NX + 0] * s[10][k - j];
+            }
+            s[11][k] = acc;
+        }
+        s[12][k] = (k == 0 ? COUPLED_TANKS_R(1.879255171603899) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(1.879255171603899) * s[3][k] - COUPLED_TANKS_R(1.252836781069266) * a[(k) * COUPLED_TANKS_NX + 0];
+        {
+            coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * COUPLED_TANKS_NX + 1] * s[12][k - j];
+            }
+            s[13][k] = acc;
+        }
+        s[14][k] = -a[(k) * COUPLED_TANKS_NX + 0] - s[11][k] - s[13][k];
+        s[15][k] = (k == 0 ? -COUPLED_TANKS_R(2.3490689645048737) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(1.5660459763365826) * a[(k) * COUPLED_TANKS_NX + 1] - COUPLED_TANKS_R(2.3490689645048737) * s[7][k];
+        {
+            coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * COUPLED_TANKS_NX + 1] * s[15][k - j];
+            }
+            s[16][k] = acc;
+        }
+        s[17][k] = -a[(k) * COUPLED_TANKS_NX + 1] - s[16][k];
+        a[(k + 1) * COUPLED_TANKS_NX + 0] = s[5][k] / (coupled_tanks_real_t)(k + 1);
+        a[(k + 1) * COUPLED_TANKS_NX + 1] = s[9][k] / (coupled_tanks_real_t)(k + 1);
+        b[(k + 1) * COUPLED_TANKS_NX + 0] = s[14][k] / (coupled_tanks_real_t)(k + 1);
+        b[(k + 1) * COUPLED_TANKS_NX + 1] = s[17][k] / (coupled_tanks_real_t)(k + 1);
     }
-    s[4][1] = s[3][0] * s[2][1] + s[3][1] * s[2][0];
-    s[5][1] = COUPLED_TANKS_R(0.5) * s[0][1] + COUPLED_TANKS_R(0.626418390534633) * s[3][1] - COUPLED_TANKS_R(1.252836781069266) * a[(1) * COUPLED_TANKS_NX + 0] - COUPLED_TANKS_R(0.626418390534633) * s[4][1];
-    s[6][1] = a[(1) * COUPLED_TANKS_NX + 1];
-    {
-        coupled_tanks_real_t acc = s[6][0] * s[6][1];
-        s[7][1] = (acc + acc);
-    }
-    s[8][1] = s[7][0] * s[6][1] + s[7][1] * s[6][0];
-    s[9][1] = COUPLED_TANKS_R(0.5) * s[1][1] + COUPLED_TANKS_R(1.252836781069266) * a[(1) * COUPLED_TANKS_NX + 0] + COUPLED_TANKS_R(0.7830229881682913) * s[7][1] + COUPLED_TANKS_R(0.626418390534633) * s[4][1] - COUPLED_TANKS_R(0.626418390534633) * s[3][1] - COUPLED_TANKS_R(0.7830229881682913) * s[8][1] - COUPLED_TANKS_R(1.5660459763365826) * a[(1) * COUPLED_TANKS_NX + 1];
-    s[10][1] = COUPLED_TANKS_R(1.252836781069266) * a[(1) * COUPLED_TANKS_NX + 0] - COUPLED_TANKS_R(1.879255171603899) * s[3][1];
-    s[11][1] = b[(0) * COUPLED_TANKS_NX + 0] * s[10][1] + b[(1) * COUPLED_TANKS_NX + 0] * s[10][0];
-    s[12][1] = COUPLED_TANKS_R(1.879255171603899) * s[3][1] - COUPLED_TANKS_R(1.252836781069266) * a[(1) * COUPLED_TANKS_NX + 0];
-    s[13][1] = b[(0) * COUPLED_TANKS_NX + 1] * s[12][1] + b[(1) * COUPLED_TANKS_NX + 1] * s[12][0];
-    s[14][1] = -a[(1) * COUPLED_TANKS_NX + 0] - s[11][1] - s[13][1];
-    s[15][1] = COUPLED_TANKS_R(1.5660459763365826) * a[(1) * COUPLED_TANKS_NX + 1] - COUPLED_TANKS_R(2.3490689645048737) * s[7][1];
-    s[16][1] = b[(0) * COUPLED_TANKS_NX + 1] * s[15][1] + b[(1) * COUPLED_TANKS_NX + 1] * s[15][0];
-    s[17][1] = -a[(1) * COUPLED_TANKS_NX + 1] - s[16][1];
-    a[2 * COUPLED_TANKS_NX + 0] = s[5][1] / (coupled_tanks_real_t)2;
-    a[2 * COUPLED_TANKS_NX + 1] = s[9][1] / (coupled_tanks_real_t)2;
-    b[2 * COUPLED_TANKS_NX + 0] = s[14][1] / (coupled_tanks_real_t)2;
-    b[2 * COUPLED_TANKS_NX + 1] = s[17][1] / (coupled_tanks_real_t)2;
-    s[0][2] = -COUPLED_TANKS_R(2.0) * b[(2) * COUPLED_TANKS_NX + 0];
-    s[1][2] = -COUPLED_TANKS_R(2.0) * b[(2) * COUPLED_TANKS_NX + 1];
-    c[2 * COUPLED_TANKS_NU + 0] = s[0][2];
-    c[2 * COUPLED_TANKS_NU + 1] = s[1][2];
-    s[2][2] = a[(2) * COUPLED_TANKS_NX + 0];
-    {
-        coupled_tanks_real_t acc = s[2][0] * s[2][2];
-        s[3][2] = (acc + acc) + s[2][1] * s[2][1];
-    }
-    s[4][2] = s[3][0] * s[2][2] + s[3][1] * s[2][1] + s[3][2] * s[2][0];
-    s[5][2] = COUPLED_TANKS_R(0.5) * s[0][2] + COUPLED_TANKS_R(0.626418390534633) * s[3][2] - COUPLED_TANKS_R(1.252836781069266) * a[(2) * COUPLED_TANKS_NX + 0] - COUPLED_TANKS_R(0.626418390534633) * s[4][2];
-    s[6][2] = a[(2) * COUPLED_TANKS_NX + 1];
-    {
-        coupled_tanks_real_t acc = s[6][0] * s[6][2];
-        s[7][2] = (acc + acc) + s[6][1] * s[6][1];
-    }
-    s[8][2] = s[7][0] * s[6][2] + s[7][1] * s[6][1] + s[7][2] * s[6][0];
-    s[9][2] = COUPLED_TANKS_R(0.5) * s[1][2] + COUPLED_TANKS_R(1.252836781069266) * a[(2) * COUPLED_TANKS_NX + 0] + COUPLED_TANKS_R(0.7830229881682913) * s[7][2] + COUPLED_TANKS_R(0.626418390534633) * s[4][2] - COUPLED_TANKS_R(0.626418390534633) * s[3][2] - COUPLED_TANKS_R(0.7830229881682913) * s[8][2] - COUPLED_TANKS_R(1.5660459763365826) * a[(2) * COUPLED_TANKS_NX + 1];
-    s[10][2] = COUPLED_TANKS_R(1.252836781069266) * a[(2) * COUPLED_TANKS_NX + 0] - COUPLED_TANKS_R(1.879255171603899) * s[3][2];
-    s[11][2] = b[(0) * COUPLED_TANKS_NX + 0] * s[10][2] + b[(1) * COUPLED_TANKS_NX + 0] * s[10][1] + b[(2) * COUPLED_TANKS_NX + 0] * s[10][0];
-    s[12][2] = COUPLED_TANKS_R(1.879255171603899) * s[3][2] - COUPLED_TANKS_R(1.252836781069266) * a[(2) * COUPLED_TANKS_NX + 0];
-    s[13][2] = b[(0) * COUPLED_TANKS_NX + 1] * s[12][2] + b[(1) * COUPLED_TANKS_NX + 1] * s[12][1] + b[(2) * COUPLED_TANKS_NX + 1] * s[12][0];
-    s[14][2] = -a[(2) * COUPLED_TANKS_NX + 0] - s[11][2] - s[13][2];
-    s[15][2] = COUPLED_TANKS_R(1.5660459763365826) * a[(2) * COUPLED_TANKS_NX + 1] - COUPLED_TANKS_R(2.3490689645048737) * s[7][2];
-    s[16][2] = b[(0) * COUPLED_TANKS_NX + 1] * s[15][2] + b[(1) * COUPLED_TANKS_NX + 1] * s[15][1] + b[(2) * COUPLED_TANKS_NX + 1] * s[15][0];
-    s[17][2] = -a[(2) * COUPLED_TANKS_NX + 1] - s[16][2];
-    a[3 * COUPLED_TANKS_NX + 0] = s[5][2] / (coupled_tanks_real_t)3;
-    a[3 * COUPLED_TANKS_NX + 1] = s[9][2] / (coupled_tanks_real_t)3;
-    b[3 * COUPLED_TANKS_NX + 0] = s[14][2] / (coupled_tanks_real_t)3;
-    b[3 * COUPLED_TANKS_NX + 1] = s[17][2] / (coupled_tanks_real_t)3;
-    s[0][3] = -COUPLED_TANKS_R(2.0) * b[(3) * COUPLED_TANKS_NX + 0];
-    s[1][3] = -COUPLED_TANKS_R(2.0) * b[(3) * COUPLED_TANKS_NX + 1];
-    c[3 * COUPLED_TANKS_NU + 0] = s[0][3];
-    c[3 * COUPLED_TANKS_NU + 1] = s[1][3];
-    s[2][3] = a[(3) * COUPLED_TANKS_NX + 0];
-    {
-        coupled_tanks_real_t acc = s[2][0] * s[2][3] + s[2][1] * s[2][2];
-        s[3][3] = (acc + acc);
-    }
-    s[4][3] = s[3][0] * s[2][3] + s[3][1] * s[2][2] + s[3][2] * s[2][1] + s[3][3] * s[2][0];
-    s[5][3] = COUPLED_TANKS_R(0.5) * s[0][3] + COUPLED_TANKS_R(0.626418390534633) * s[3][3] - COUPLED_TANKS_R(1.252836781069266) * a[(3) * COUPLED_TANKS_NX + 0] - COUPLED_TANKS_R(0.626418390534633) * s[4][3];
-    s[6][3] = a[(3) * COUPLED_TANKS_NX + 1];
-    {
-        coupled_tanks_real_t acc = s[6][0] * s[6][3] + s[6][1] * s[6][2];
-        s[7][3] = (acc + acc);
-    }
-    s[8][3] = s[7][0] * s[6][3] + s[7][1] * s[6][2] + s[7][2] * s[6][1] + s[7][3] * s[6][0];
-    s[9][3] = COUPLED_TANKS_R(0.5) * s[1][3] + COUPLED_TANKS_R(1.252836781069266) * a[(3) * COUPLED_TANKS_NX + 0] + COUPLED_TANKS_R(0.7830229881682913) * s[7][3] + COUPLED_TANKS_R(0.626418390534633) * s[4][3] - COUPLED_TANKS_R(0.626418390534633) * s[3][3] - COUPLED_TANKS_R(0.7830229881682913) * s[8][3] - COUPLED_TANKS_R(1.5660459763365826) * a[(3) * COUPLED_TANKS_NX + 1];
-    s[10][3] = COUPLED_TANKS_R(1.252836781069266) * a[(3) * COUPLED_TANKS_NX + 0] - COUPLED_TANKS_R(1.879255171603899) * s[3][3];
-    s[11][3] = b[(0) * COUPLED_TANKS_NX + 0] * s[10][3] + b[(1) * COUPLED_TANKS_NX + 0] * s[10][2] + b[(2) * COUPLED_TANKS_NX + 0] * s[10][1] + b[(3) * COUPLED_TANKS_NX + 0] * s[10][0];
-    s[12][3] = COUPLED_TANKS_R(1.879255171603899) * s[3][3] - COUPLED_TANKS_R(1.252836781069266) * a[(3) * COUPLED_TANKS_NX + 0];
-    s[13][3] = b[(0) * COUPLED_TANKS_NX + 1] * s[12][3] + b[(1) * COUPLED_TANKS_NX + 1] * s[12][2] + b[(2) * COUPLED_TANKS_NX + 1] * s[12][1] + b[(3) * COUPLED_TANKS_NX + 1] * s[12][0];
-    s[14][3] = -a[(3) * COUPLED_TANKS_NX + 0] - s[11][3] - s[13][3];
-    s[15][3] = COUPLED_TANKS_R(1.5660459763365826) * a[(3) * COUPLED_TANKS_NX + 1] - COUPLED_TANKS_R(2.3490689645048737) * s[7][3];
-    s[16][3] = b[(0) * COUPLED_TANKS_NX + 1] * s[15][3] + b[(1) * COUPLED_TANKS_NX + 1] * s[15][2] + b[(2) * COUPLED_TANKS_NX + 1] * s[15][1] + b[(3) * COUPLED_TANKS_NX + 1] * s[15][0];
-    s[17][3] = -a[(3) * COUPLED_TANKS_NX + 1] - s[16][3];
-    a[4 * COUPLED_TANKS_NX + 0] = s[5][3] / (coupled_tanks_real_t)4;
-    a[4 * COUPLED_TANKS_NX + 1] = s[9][3] / (coupled_tanks_real_t)4;
-    b[4 * COUPLED_TANKS_NX + 0] = s[14][3] / (coupled_tanks_real_t)4;
-    b[4 * COUPLED_TANKS_NX + 1] = s[17][3] / (coupled_tanks_real_t)4;
-    s[0][4] = -COUPLED_TANKS_R(2.0) * b[(4) * COUPLED_TANKS_NX + 0];
-    s[1][4] = -COUPLED_TANKS_R(2.0) * b[(4) * COUPLED_TANKS_NX + 1];
-    c[4 * COUPLED_TANKS_NU + 0] = s[0][4];
-    c[4 * COUPLED_TANKS_NU + 1] = s[1][4];
-    s[2][4] = a[(4) * COUPLED_TANKS_NX + 0];
-    {
-        coupled_tanks_real_t acc = s[2][0] * s[2][4] + s[2][1] * s[2][3];
-        s[3][4] = (acc + acc) + s[2][2] * s[2][2];
-    }
-    s[4][4] = s[3][0] * s[2][4] + s[3][1] * s[2][3] + s[3][2] * s[2][2] + s[3][3] * s[2][1] + s[3][4] * s[2][0];
-    s[5][4] = COUPLED_TANKS_R(0.5) * s[0][4] + COUPLED_TANKS_R(0.626418390534633) * s[3][4] - COUPLED_TANKS_R(1.252836781069266) * a[(4) * COUPLED_TANKS_NX + 0] - COUPLED_TANKS_R(0.626418390534633) * s[4][4];
-    s[6][4] = a[(4) * COUPLED_TANKS_NX + 1];
-    {
-        coupled_tanks_real_t acc = s[6][0] * s[6][4] + s[6][1] * s[6][3];
-        s[7][4] = (acc + acc) + s[6][2] * s[6][2];
-    }
-    s[8][4] = s[7][0] * s[6][4] + s[7][1] * s[6][3] + s[7][2] * s[6][2] + s[7][3] * s[6][1] + s[7][4] * s[6][0];
-    s[9][4] = COUPLED_TANKS_R(0.5) * s[1][4] + COUPLED_TANKS_R(1.252836781069266) * a[(4) * COUPLED_TANKS_NX + 0] + COUPLED_TANKS_R(0.7830229881682913) * s[7][4] + COUPLED_TANKS_R(0.626418390534633) * s[4][4] - COUPLED_TANKS_R(0.626418390534633) * s[3][4] - COUPLED_TANKS_R(0.7830229881682913) * s[8][4] - COUPLED_TANKS_R(1.5660459763365826) * a[(4) * COUPLED_TANKS_NX + 1];
-    s[10][4] = COUPLED_TANKS_R(1.252836781069266) * a[(4) * COUPLED_TANKS_NX + 0] - COUPLED_TANKS_R(1.879255171603899) * s[3][4];
-    s[11][4] = b[(0) * COUPLED_TANKS_NX + 0] * s[10][4] + b[(1) * COUPLED_TANKS_NX + 0] * s[10][3] + b[(2) * COUPLED_TANKS_NX + 0] * s[10][2] + b[(3) * COUPLED_TANKS_NX + 0] * s[10][1] + b[(4) * COUPLED_TANKS_NX + 0] * s[10][0];
-    s[12][4] = COUPLED_TANKS_R(1.879255171603899) * s[3][4] - COUPLED_TANKS_R(1.252836781069266) * a[(4) * COUPLED_TANKS_NX + 0];
-    s[13][4] = b[(0) * COUPLED_TANKS_NX + 1] * s[12][4] + b[(1) * COUPLED_TANKS_NX + 1] * s[12][3] + b[(2) * COUPLED_TANKS_NX + 1] * s[12][2] + b[(3) * COUPLED_TANKS_NX + 1] * s[12][1] + b[(4) * COUPLED_TANKS_NX + 1] * s[12][0];
-    s[14][4] = -a[(4) * COUPLED_TANKS_NX + 0] - s[11][4] - s[13][4];
-    s[15][4] = COUPLED_TANKS_R(1.5660459763365826) * a[(4) * COUPLED_TANKS_NX + 1] - COUPLED_TANKS_R(2.3490689645048737) * s[7][4];
-    s[16][4] = b[(0) * COUPLED_TANKS_NX + 1] * s[15][4] + b[(1) * COUPLED_TANKS_NX + 1] * s[15][3] + b[(2) * COUPLED_TANKS_NX + 1] * s[15][2] + b[(3) * COUPLED_TANKS_NX + 1] * s[15][1] + b[(4) * COUPLED_TANKS_NX + 1] * s[15][0];
-    s[17][4] = -a[(4) * COUPLED_TANKS_NX + 1] - s[16][4];
-    a[5 * COUPLED_TANKS_NX + 0] = s[5][4] / (coupled_tanks_real_t)5;
-    a[5 * COUPLED_TANKS_NX + 1] = s[9][4] / (coupled_tanks_real_t)5;
-    b[5 * COUPLED_TANKS_NX + 0] = s[14][4] / (coupled_tanks_real_t)5;
-    b[5 * COUPLED_TANKS_NX + 1] = s[17][4] / (coupled_tanks_real_t)5;
-    s[0][5] = -COUPLED_TANKS_R(2.0) * b[(5) * COUPLED_TANKS_NX + 0];
-    s[1][5] = -COUPLED_TANKS_R(2.0) * b[(5) * COUPLED_TANKS_NX + 1];
-    c[5 * COUPLED_TANKS_NU + 0] = s[0][5];
-    c[5 * COUPLED_TANKS_NU + 1] = s[1][5];
-    s[2][5] = a[(5) * COUPLED_TANKS_NX + 0];
-    {
-        coupled_tanks_real_t acc = s[2][0] * s[2][5] + s[2][1] * s[2][4] + s[2][2] * s[2][3];
-        s[3][5] = (acc + acc);
-    }
-    s[4][5] = s[3][0] * s[2][5] + s[3][1] * s[2][4] + s[3][2] * s[2][3] + s[3][3] * s[2][2] + s[3][4] * s[2][1] + s[3][5] * s[2][0];
-    s[5][5] = COUPLED_TANKS_R(0.5) * s[0][5] + COUPLED_TANKS_R(0.626418390534633) * s[3][5] - COUPLED_TANKS_R(1.252836781069266) * a[(5) * COUPLED_TANKS_NX + 0] - COUPLED_TANKS_R(0.626418390534633) * s[4][5];
-    s[6][5] = a[(5) * COUPLED_TANKS_NX + 1];
-    {
-        coupled_tanks_real_t acc = s[6][0] * s[6][5] + s[6][1] * s[6][4] + s[6][2] * s[6][3];
-        s[7][5] = (acc + acc);
-    }
-    s[8][5] = s[7][0] * s[6][5] + s[7][1] * s[6][4] + s[7][2] * s[6][3] + s[7][3] * s[6][2] + s[7][4] * s[6][1] + s[7][5] * s[6][0];
-    s[9][5] = COUPLED_TANKS_R(0.5) * s[1][5] + COUPLED_TANKS_R(1.252836781069266) * a[(5) * COUPLED_TANKS_NX + 0] + COUPLED_TANKS_R(0.7830229881682913) * s[7][5] + COUPLED_TANKS_R(0.626418390534633) * s[4][5] - COUPLED_TANKS_R(0.626418390534633) * s[3][5] - COUPLED_TANKS_R(0.7830229881682913) * s[8][5] - COUPLED_TANKS_R(1.5660459763365826) * a[(5) * COUPLED_TANKS_NX + 1];
-    s[10][5] = COUPLED_TANKS_R(1.252836781069266) * a[(5) * COUPLED_TANKS_NX + 0] - COUPLED_TANKS_R(1.879255171603899) * s[3][5];
-    s[11][5] = b[(0) * COUPLED_TANKS_NX + 0] * s[10][5] + b[(1) * COUPLED_TANKS_NX + 0] * s[10][4] + b[(2) * COUPLED_TANKS_NX + 0] * s[10][3] + b[(3) * COUPLED_TANKS_NX + 0] * s[10][2] + b[(4) * COUPLED_TANKS_NX + 0] * s[10][1] + b[(5) * COUPLED_TANKS_NX + 0] * s[10][0];
-    s[12][5] = COUPLED_TANKS_R(1.879255171603899) * s[3][5] - COUPLED_TANKS_R(1.252836781069266) * a[(5) * COUPLED_TANKS_NX + 0];
-    s[13][5] = b[(0) * COUPLED_TANKS_NX + 1] * s[12][5] + b[(1) * COUPLED_TANKS_NX + 1] * s[12][4] + b[(2) * COUPLED_TANKS_NX + 1] * s[12][3] + b[(3) * COUPLED_TANKS_NX + 1] * s[12][2] + b[(4) * COUPLED_TANKS_NX + 1] * s[12][1] + b[(5) * COUPLED_TANKS_NX + 1] * s[12][0];
-    s[14][5] = -a[(5) * COUPLED_TANKS_NX + 0] - s[11][5] - s[13][5];
-    s[15][5] = COUPLED_TANKS_R(1.5660459763365826) * a[(5) * COUPLED_TANKS_NX + 1] - COUPLED_TANKS_R(2.3490689645048737) * s[7][5];
-    s[16][5] = b[(0) * COUPLED_TANKS_NX + 1] * s[15][5] + b[(1) * COUPLED_TANKS_NX + 1] * s[15][4] + b[(2) * COUPLED_TANKS_NX + 1] * s[15][3] + b[(3) * COUPLED_TANKS_NX + 1] * s[15][2] + b[(4) * COUPLED_TANKS_NX + 1] * s[15][1] + b[(5) * COUPLED_TANKS_NX + 1] * s[15][0];
-    s[17][5] = -a[(5) * COUPLED_TANKS_NX + 1] - s[16][5];
-    a[6 * COUPLED_TANKS_NX + 0] = s[5][5] / (coupled_tanks_real_t)6;
-    a[6 * COUPLED_TANKS_NX + 1] = s[9][5] / (coupled_tanks_real_t)6;
-    b[6 * COUPLED_TANKS_NX + 0] = s[14][5] / (coupled_tanks_real_t)6;
-    b[6 * COUPLED_TANKS_NX + 1] = s[17][5] / (coupled_tanks_real_t)6;
-    s[0][6] = -COUPLED_TANKS_R(2.0) * b[(6) * COUPLED_TANKS_NX + 0];
-    s[1][6] = -COUPLED_TANKS_R(2.0) * b[(6) * COUPLED_TANKS_NX + 1];
-    c[6 * COUPLED_TANKS_NU + 0] = s[0][6];
-    c[6 * COUPLED_TANKS_NU + 1] = s[1][6];
 }
 
 void coupled_tanks_series_coefficients(const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT x0, const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT lam0,

@@ -84,15 +84,16 @@ static void damped_pendulum_series_kernel(const damped_pendulum_real_t *DAMPED_P
     const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT lam0, damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT a,
     damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT b, damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT c)
 {
-    damped_pendulum_real_t s[DAMPED_PENDULUM_SERIES_NTEMPS][7];
-    int i;
-    for (i = 0; i < (6 + 1) * DAMPED_PENDULUM_NX; ++i) {
+    damped_pendulum_real_t s[DAMPED_PENDULUM_SERIES_NTEMPS][DAMPED_PENDULUM_SERIES_ORDER + 1];
+    int i, k;
+    int j;
+    for (i = 0; i < (DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NX; ++i) {
         a[i] = DAMPED_PENDULUM_R(0.0);
     }
-    for (i = 0; i < (6 + 1) * DAMPED_PENDULUM_NX; ++i) {
+    for (i = 0; i < (DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NX; ++i) {
         b[i] = DAMPED_PENDULUM_R(0.0);
     }
-    for (i = 0; i < (6 + 1) * DAMPED_PENDULUM_NU; ++i) {
+    for (i = 0; i < (DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NU; ++i) {
         c[i] = DAMPED_PENDULUM_R(0.0);
     }
     for (i = 0; i < DAMPED_PENDULUM_NX; ++i) {
@@ -101,135 +102,65 @@ static void damped_pendulum_series_kernel(const damped_pendulum_real_t *DAMPED_P
     for (i = 0; i < DAMPED_PENDULUM_NX; ++i) {
         b[i] = lam0[i];
     }
-    s[0][0] = DAMPED_PENDULUM_R(4.0) * b[(0) * DAMPED_PENDULUM_NX + 1];
-    s[1][0] = -s[0][0];
-    c[0 * DAMPED_PENDULUM_NU + 0] = s[1][0];
-    s[2][0] = a[(0) * DAMPED_PENDULUM_NX + 0] * a[(0) * DAMPED_PENDULUM_NX + 0];
-    s[3][0] = s[2][0] * s[2][0];
-    s[4][0] = s[3][0] * a[(0) * DAMPED_PENDULUM_NX + 0];
-    s[5][0] = s[2][0] * a[(0) * DAMPED_PENDULUM_NX + 0];
-    s[6][0] = DAMPED_PENDULUM_R(4.0) * s[1][0] - DAMPED_PENDULUM_R(19.62) * a[(0) * DAMPED_PENDULUM_NX + 0] - DAMPED_PENDULUM_R(0.1635) * s[4][0] - DAMPED_PENDULUM_R(0.4) * a[(0) * DAMPED_PENDULUM_NX + 1] + DAMPED_PENDULUM_R(3.27) * s[5][0];
-    s[7][0] = -DAMPED_PENDULUM_R(19.62) - DAMPED_PENDULUM_R(0.8175) * s[3][0] + DAMPED_PENDULUM_R(9.81) * s[2][0];
-    s[8][0] = b[(0) * DAMPED_PENDULUM_NX + 1] * s[7][0];
-    s[9][0] = -a[(0) * DAMPED_PENDULUM_NX + 0] - s[8][0];
-    s[10][0] = -b[(0) * DAMPED_PENDULUM_NX + 0] - DAMPED_PENDULUM_R(0.1) * a[(0) * DAMPED_PENDULUM_NX + 1] + DAMPED_PENDULUM_R(0.4) * b[(0) * DAMPED_PENDULUM_NX + 1];
-    a[1 * DAMPED_PENDULUM_NX + 0] = a[(0) * DAMPED_PENDULUM_NX + 1] / (damped_pendulum_real_t)1;
-    a[1 * DAMPED_PENDULUM_NX + 1] = s[6][0] / (damped_pendulum_real_t)1;
-    b[1 * DAMPED_PENDULUM_NX + 0] = s[9][0] / (damped_pendulum_real_t)1;
-    b[1 * DAMPED_PENDULUM_NX + 1] = s[10][0] / (damped_pendulum_real_t)1;
-    s[0][1] = DAMPED_PENDULUM_R(4.0) * b[(1) * DAMPED_PENDULUM_NX + 1];
-    s[1][1] = -s[0][1];
-    c[1 * DAMPED_PENDULUM_NU + 0] = s[1][1];
-    {
-        damped_pendulum_real_t acc = a[(0) * DAMPED_PENDULUM_NX + 0] * a[(1) * DAMPED_PENDULUM_NX + 0];
-        s[2][1] = (acc + acc);
+    for (k = 0; ; ++k) {
+        s[0][k] = DAMPED_PENDULUM_R(4.0) * b[(k) * DAMPED_PENDULUM_NX + 1];
+        s[1][k] = -s[0][k];
+        c[k * DAMPED_PENDULUM_NU + 0] = s[1][k];
+        if (k == DAMPED_PENDULUM_SERIES_ORDER) {
+            break;
+        }
+        {
+            damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
+            for (j = 0; 2 * j < k; ++j) {
+                acc += a[(j) * DAMPED_PENDULUM_NX + 0] * a[(k - j) * DAMPED_PENDULUM_NX + 0];
+            }
+            acc = acc + acc;
+            if (k % 2 == 0) {
+                acc += a[(k / 2) * DAMPED_PENDULUM_NX + 0] * a[(k / 2) * DAMPED_PENDULUM_NX + 0];
+            }
+            s[2][k] = acc;
+        }
+        {
+            damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
+            for (j = 0; 2 * j < k; ++j) {
+                acc += s[2][j] * s[2][k - j];
+            }
+            acc = acc + acc;
+            if (k % 2 == 0) {
+                acc += s[2][k / 2] * s[2][k / 2];
+            }
+            s[3][k] = acc;
+        }
+        {
+            damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[3][j] * a[(k - j) * DAMPED_PENDULUM_NX + 0];
+            }
+            s[4][k] = acc;
+        }
+        {
+            damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[2][j] * a[(k - j) * DAMPED_PENDULUM_NX + 0];
+            }
+            s[5][k] = acc;
+        }
+        s[6][k] = DAMPED_PENDULUM_R(4.0) * s[1][k] - DAMPED_PENDULUM_R(19.62) * a[(k) * DAMPED_PENDULUM_NX + 0] - DAMPED_PENDULUM_R(0.1635) * s[4][k] - DAMPED_PENDULUM_R(0.4) * a[(k) * DAMPED_PENDULUM_NX + 1] + DAMPED_PENDULUM_R(3.27) * s[5][k];
+        s[7][k] = (k == 0 ? -DAMPED_PENDULUM_R(19.62) : DAMPED_PENDULUM_R(0.0)) - DAMPED_PENDULUM_R(0.8175) * s[3][k] + DAMPED_PENDULUM_R(9.81) * s[2][k];
+        {
+            damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * DAMPED_PENDULUM_NX + 1] * s[7][k - j];
+            }
+            s[8][k] = acc;
+        }
+        s[9][k] = -a[(k) * DAMPED_PENDULUM_NX + 0] - s[8][k];
+        s[10][k] = -b[(k) * DAMPED_PENDULUM_NX + 0] - DAMPED_PENDULUM_R(0.1) * a[(k) * DAMPED_PENDULUM_NX + 1] + DAMPED_PENDULUM_R(0.4) * b[(k) * DAMPED_PENDULUM_NX + 1];
+        a[(k + 1) * DAMPED_PENDULUM_NX + 0] = a[(k) * DAMPED_PENDULUM_NX + 1] / (damped_pendulum_real_t)(k + 1);
+        a[(k + 1) * DAMPED_PENDULUM_NX + 1] = s[6][k] / (damped_pendulum_real_t)(k + 1);
+        b[(k + 1) * DAMPED_PENDULUM_NX + 0] = s[9][k] / (damped_pendulum_real_t)(k + 1);
+        b[(k + 1) * DAMPED_PENDULUM_NX + 1] = s[10][k] / (damped_pendulum_real_t)(k + 1);
     }
-    {
-        damped_pendulum_real_t acc = s[2][0] * s[2][1];
-        s[3][1] = (acc + acc);
-    }
-    s[4][1] = s[3][0] * a[(1) * DAMPED_PENDULUM_NX + 0] + s[3][1] * a[(0) * DAMPED_PENDULUM_NX + 0];
-    s[5][1] = s[2][0] * a[(1) * DAMPED_PENDULUM_NX + 0] + s[2][1] * a[(0) * DAMPED_PENDULUM_NX + 0];
-    s[6][1] = DAMPED_PENDULUM_R(4.0) * s[1][1] - DAMPED_PENDULUM_R(19.62) * a[(1) * DAMPED_PENDULUM_NX + 0] - DAMPED_PENDULUM_R(0.1635) * s[4][1] - DAMPED_PENDULUM_R(0.4) * a[(1) * DAMPED_PENDULUM_NX + 1] + DAMPED_PENDULUM_R(3.27) * s[5][1];
-    s[7][1] = -DAMPED_PENDULUM_R(0.8175) * s[3][1] + DAMPED_PENDULUM_R(9.81) * s[2][1];
-    s[8][1] = b[(0) * DAMPED_PENDULUM_NX + 1] * s[7][1] + b[(1) * DAMPED_PENDULUM_NX + 1] * s[7][0];
-    s[9][1] = -a[(1) * DAMPED_PENDULUM_NX + 0] - s[8][1];
-    s[10][1] = -b[(1) * DAMPED_PENDULUM_NX + 0] - DAMPED_PENDULUM_R(0.1) * a[(1) * DAMPED_PENDULUM_NX + 1] + DAMPED_PENDULUM_R(0.4) * b[(1) * DAMPED_PENDULUM_NX + 1];
-    a[2 * DAMPED_PENDULUM_NX + 0] = a[(1) * DAMPED_PENDULUM_NX + 1] / (damped_pendulum_real_t)2;
-    a[2 * DAMPED_PENDULUM_NX + 1] = s[6][1] / (damped_pendulum_real_t)2;
-    b[2 * DAMPED_PENDULUM_NX + 0] = s[9][1] / (damped_pendulum_real_t)2;
-    b[2 * DAMPED_PENDULUM_NX + 1] = s[10][1] / (damped_pendulum_real_t)2;
-    s[0][2] = DAMPED_PENDULUM_R(4.0) * b[(2) * DAMPED_PENDULUM_NX + 1];
-    s[1][2] = -s[0][2];
-    c[2 * DAMPED_PENDULUM_NU + 0] = s[1][2];
-    {
-        damped_pendulum_real_t acc = a[(0) * DAMPED_PENDULUM_NX + 0] * a[(2) * DAMPED_PENDULUM_NX + 0];
-        s[2][2] = (acc + acc) + a[(1) * DAMPED_PENDULUM_NX + 0] * a[(1) * DAMPED_PENDULUM_NX + 0];
-    }
-    {
-        damped_pendulum_real_t acc = s[2][0] * s[2][2];
-        s[3][2] = (acc + acc) + s[2][1] * s[2][1];
-    }
-    s[4][2] = s[3][0] * a[(2) * DAMPED_PENDULUM_NX + 0] + s[3][1] * a[(1) * DAMPED_PENDULUM_NX + 0] + s[3][2] * a[(0) * DAMPED_PENDULUM_NX + 0];
-    s[5][2] = s[2][0] * a[(2) * DAMPED_PENDULUM_NX + 0] + s[2][1] * a[(1) * DAMPED_PENDULUM_NX + 0] + s[2][2] * a[(0) * DAMPED_PENDULUM_NX + 0];
-    s[6][2] = DAMPED_PENDULUM_R(4.0) * s[1][2] - DAMPED_PENDULUM_R(19.62) * a[(2) * DAMPED_PENDULUM_NX + 0] - DAMPED_PENDULUM_R(0.1635) * s[4][2] - DAMPED_PENDULUM_R(0.4) * a[(2) * DAMPED_PENDULUM_NX + 1] + DAMPED_PENDULUM_R(3.27) * s[5][2];
-    s[7][2] = -DAMPED_PENDULUM_R(0.8175) * s[3][2] + DAMPED_PENDULUM_R(9.81) * s[2][2];
-    s[8][2] = b[(0) * DAMPED_PENDULUM_NX + 1] * s[7][2] + b[(1) * DAMPED_PENDULUM_NX + 1] * s[7][1] + b[(2) * DAMPED_PENDULUM_NX + 1] * s[7][0];
-    s[9][2] = -a[(2) * DAMPED_PENDULUM_NX + 0] - s[8][2];
-    s[10][2] = -b[(2) * DAMPED_PENDULUM_NX + 0] - DAMPED_PENDULUM_R(0.1) * a[(2) * DAMPED_PENDULUM_NX + 1] + DAMPED_PENDULUM_R(0.4) * b[(2) * DAMPED_PENDULUM_NX + 1];
-    a[3 * DAMPED_PENDULUM_NX + 0] = a[(2) * DAMPED_PENDULUM_NX + 1] / (damped_pendulum_real_t)3;
-    a[3 * DAMPED_PENDULUM_NX + 1] = s[6][2] / (damped_pendulum_real_t)3;
-    b[3 * DAMPED_PENDULUM_NX + 0] = s[9][2] / (damped_pendulum_real_t)3;
-    b[3 * DAMPED_PENDULUM_NX + 1] = s[10][2] / (damped_pendulum_real_t)3;
-    s[0][3] = DAMPED_PENDULUM_R(4.0) * b[(3) * DAMPED_PENDULUM_NX + 1];
-    s[1][3] = -s[0][3];
-    c[3 * DAMPED_PENDULUM_NU + 0] = s[1][3];
-    {
-        damped_pendulum_real_t acc = a[(0) * DAMPED_PENDULUM_NX + 0] * a[(3) * DAMPED_PENDULUM_NX + 0] + a[(1) * DAMPED_PENDULUM_NX + 0] * a[(2) * DAMPED_PENDULUM_NX + 0];
-        s[2][3] = (acc + acc);
-    }
-    {
-        damped_pendulum_real_t acc = s[2][0] * s[2][3] + s[2][1] * s[2][2];
-        s[3][3] = (acc + acc);
-    }
-    s[4][3] = s[3][0] * a[(3) * DAMPED_PENDULUM_NX + 0] + s[3][1] * a[(2) * DAMPED_PENDULUM_NX + 0] + s[3][2] * a[(1) * DAMPED_PENDULUM_NX + 0] + s[3][3] * a[(0) * DAMPED_PENDULUM_NX + 0];
-    s[5][3] = s[2][0] * a[(3) * DAMPED_PENDULUM_NX + 0] + s[2][1] * a[(2) * DAMPED_PENDULUM_NX + 0] + s[2][2] * a[(1) * DAMPED_PENDULUM_NX + 0] + s[2][3] * a[(0) * DAMPED_PENDULUM_NX + 0];
-    s[6][3] = DAMPED_PENDULUM_R(4.0) * s[1][3] - DAMPED_PENDULUM_R(19.62) * a[(3) * DAMPED_PENDULUM_NX + 0] - DAMPED_PENDULUM_R(0.1635) * s[4][3] - DAMPED_PENDULUM_R(0.4) * a[(3) * DAMPED_PENDULUM_NX + 1] + DAMPED_PENDULUM_R(3.27) * s[5][3];
-    s[7][3] = -DAMPED_PENDULUM_R(0.8175) * s[3][3] + DAMPED_PENDULUM_R(9.81) * s[2][3];
-    s[8][3] = b[(0) * DAMPED_PENDULUM_NX + 1] * s[7][3] + b[(1) * DAMPED_PENDULUM_NX + 1] * s[7][2] + b[(2) * DAMPED_PENDULUM_NX + 1] * s[7][1] + b[(3) * DAMPED_PENDULUM_NX + 1] * s[7][0];
-    s[9][3] = -a[(3) * DAMPED_PENDULUM_NX + 0] - s[8][3];
-    s[10][3] = -b[(3) * DAMPED_PENDULUM_NX + 0] - DAMPED_PENDULUM_R(0.1) * a[(3) * DAMPED_PENDULUM_NX + 1] + DAMPED_PENDULUM_R(0.4) * b[(3) * DAMPED_PENDULUM_NX + 1];
-    a[4 * DAMPED_PENDULUM_NX + 0] = a[(3) * DAMPED_PENDULUM_NX + 1] / (damped_pendulum_real_t)4;
-    a[4 * DAMPED_PENDULUM_NX + 1] = s[6][3] / (damped_pendulum_real_t)4;
-    b[4 * DAMPED_PENDULUM_NX + 0] = s[9][3] / (damped_pendulum_real_t)4;
-    b[4 * DAMPED_PENDULUM_NX + 1] = s[10][3] / (damped_pendulum_real_t)4;
-    s[0][4] = DAMPED_PENDULUM_R(4.0) * b[(4) * DAMPED_PENDULUM_NX + 1];
-    s[1][4] = -s[0][4];
-    c[4 * DAMPED_PENDULUM_NU + 0] = s[1][4];
-    {
-        damped_pendulum_real_t acc = a[(0) * DAMPED_PENDULUM_NX + 0] * a[(4) * DAMPED_PENDULUM_NX + 0] + a[(1) * DAMPED_PENDULUM_NX + 0] * a[(3) * DAMPED_PENDULUM_NX + 0];
-        s[2][4] = (acc + acc) + a[(2) * DAMPED_PENDULUM_NX + 0] * a[(2) * DAMPED_PENDULUM_NX + 0];
-    }
-    {
-        damped_pendulum_real_t acc = s[2][0] * s[2][4] + s[2][1] * s[2][3];
-        s[3][4] = (acc + acc) + s[2][2] * s[2][2];
-    }
-    s[4][4] = s[3][0] * a[(4) * DAMPED_PENDULUM_NX + 0] + s[3][1] * a[(3) * DAMPED_PENDULUM_NX + 0] + s[3][2] * a[(2) * DAMPED_PENDULUM_NX + 0] + s[3][3] * a[(1) * DAMPED_PENDULUM_NX + 0] + s[3][4] * a[(0) * DAMPED_PENDULUM_NX + 0];
-    s[5][4] = s[2][0] * a[(4) * DAMPED_PENDULUM_NX + 0] + s[2][1] * a[(3) * DAMPED_PENDULUM_NX + 0] + s[2][2] * a[(2) * DAMPED_PENDULUM_NX + 0] + s[2][3] * a[(1) * DAMPED_PENDULUM_NX + 0] + s[2][4] * a[(0) * DAMPED_PENDULUM_NX + 0];
-    s[6][4] = DAMPED_PENDULUM_R(4.0) * s[1][4] - DAMPED_PENDULUM_R(19.62) * a[(4) * DAMPED_PENDULUM_NX + 0] - DAMPED_PENDULUM_R(0.1635) * s[4][4] - DAMPED_PENDULUM_R(0.4) * a[(4) * DAMPED_PENDULUM_NX + 1] + DAMPED_PENDULUM_R(3.27) * s[5][4];
-    s[7][4] = -DAMPED_PENDULUM_R(0.8175) * s[3][4] + DAMPED_PENDULUM_R(9.81) * s[2][4];
-    s[8][4] = b[(0) * DAMPED_PENDULUM_NX + 1] * s[7][4] + b[(1) * DAMPED_PENDULUM_NX + 1] * s[7][3] + b[(2) * DAMPED_PENDULUM_NX + 1] * s[7][2] + b[(3) * DAMPED_PENDULUM_NX + 1] * s[7][1] + b[(4) * DAMPED_PENDULUM_NX + 1] * s[7][0];
-    s[9][4] = -a[(4) * DAMPED_PENDULUM_NX + 0] - s[8][4];
-    s[10][4] = -b[(4) * DAMPED_PENDULUM_NX + 0] - DAMPED_PENDULUM_R(0.1) * a[(4) * DAMPED_PENDULUM_NX + 1] + DAMPED_PENDULUM_R(0.4) * b[(4) * DAMPED_PENDULUM_NX + 1];
-    a[5 * DAMPED_PENDULUM_NX + 0] = a[(4) * DAMPED_PENDULUM_NX + 1] / (damped_pendulum_real_t)5;
-    a[5 * DAMPED_PENDULUM_NX + 1] = s[6][4] / (damped_pendulum_real_t)5;
-    b[5 * DAMPED_PENDULUM_NX + 0] = s[9][4] / (damped_pendulum_real_t)5;
-    b[5 * DAMPED_PENDULUM_NX + 1] = s[10][4] / (damped_pendulum_real_t)5;
-    s[0][5] = DAMPED_PENDULUM_R(4.0) * b[(5) * DAMPED_PENDULUM_NX + 1];
-    s[1][5] = -s[0][5];
-    c[5 * DAMPED_PENDULUM_NU + 0] = s[1][5];
-    {
-        damped_pendulum_real_t acc = a[(0) * DAMPED_PENDULUM_NX + 0] * a[(5) * DAMPED_PENDULUM_NX + 0] + a[(1) * DAMPED_PENDULUM_NX + 0] * a[(4) * DAMPED_PENDULUM_NX + 0] + a[(2) * DAMPED_PENDULUM_NX + 0] * a[(3) * DAMPED_PENDULUM_NX + 0];
-        s[2][5] = (acc + acc);
-    }
-    {
-        damped_pendulum_real_t acc = s[2][0] * s[2][5] + s[2][1] * s[2][4] + s[2][2] * s[2][3];
-        s[3][5] = (acc + acc);
-    }
-    s[4][5] = s[3][0] * a[(5) * DAMPED_PENDULUM_NX + 0] + s[3][1] * a[(4) * DAMPED_PENDULUM_NX + 0] + s[3][2] * a[(3) * DAMPED_PENDULUM_NX + 0] + s[3][3] * a[(2) * DAMPED_PENDULUM_NX + 0] + s[3][4] * a[(1) * DAMPED_PENDULUM_NX + 0] + s[3][5] * a[(0) * DAMPED_PENDULUM_NX + 0];
-    s[5][5] = s[2][0] * a[(5) * DAMPED_PENDULUM_NX + 0] + s[2][1] * a[(4) * DAMPED_PENDULUM_NX + 0] + s[2][2] * a[(3) * DAMPED_PENDULUM_NX + 0] + s[2][3] * a[(2) * DAMPED_PENDULUM_NX + 0] + s[2][4] * a[(1) * DAMPED_PENDULUM_NX + 0] + s[2][5] * a[(0) * DAMPED_PENDULUM_NX + 0];
-    s[6][5] = DAMPED_PENDULUM_R(4.0) * s[1][5] - DAMPED_PENDULUM_R(19.62) * a[(5) * DAMPED_PENDULUM_NX + 0] - DAMPED_PENDULUM_R(0.1635) * s[4][5] - DAMPED_PENDULUM_R(0.4) * a[(5) * DAMPED_PENDULUM_NX + 1] + DAMPED_PENDULUM_R(3.27) * s[5][5];
-    s[7][5] = -DAMPED_PENDULUM_R(0.8175) * s[3][5] + DAMPED_PENDULUM_R(9.81) * s[2][5];
-    s[8][5] = b[(0) * DAMPED_PENDULUM_NX + 1] * s[7][5] + b[(1) * DAMPED_PENDULUM_NX + 1] * s[7][4] + b[(2) * DAMPED_PENDULUM_NX + 1] * s[7][3] + b[(3) * DAMPED_PENDULUM_NX + 1] * s[7][2] + b[(4) * DAMPED_PENDULUM_NX + 1] * s[7][1] + b[(5) * DAMPED_PENDULUM_NX + 1] * s[7][0];
-    s[9][5] = -a[(5) * DAMPED_PENDULUM_NX + 0] - s[8][5];
-    s[10][5] = -b[(5) * DAMPED_PENDULUM_NX + 0] - DAMPED_PENDULUM_R(0.1) * a[(5) * DAMPED_PENDULUM_NX + 1] + DAMPED_PENDULUM_R(0.4) * b[(5) * DAMPED_PENDULUM_NX + 1];
-    a[6 * DAMPED_PENDULUM_NX + 0] = a[(5) * DAMPED_PENDULUM_NX + 1] / (damped_pendulum_real_t)6;
-    a[6 * DAMPED_PENDULUM_NX + 1] = s[6][5] / (damped_pendulum_real_t)6;
-    b[6 * DAMPED_PENDULUM_NX + 0] = s[9][5] / (damped_pendulum_real_t)6;
-    b[6 * DAMPED_PENDULUM_NX + 1] = s[10][5] / (damped_pendulum_real_t)6;
-    s[0][6] = DAMPED_PENDULUM_R(4.0) * b[(6) * DAMPED_PENDULUM_NX + 1];
-    s[1][6] = -s[0][6];
-    c[6 * DAMPED_PENDULUM_NU + 0] = s[1][6];
 }
 
 void damped_pendulum_series_coefficients(const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT x0, const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT lam0,

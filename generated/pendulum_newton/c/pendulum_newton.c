@@ -153,15 +153,16 @@ static void pendulum_newton_series_kernel(const pendulum_newton_real_t *PENDULUM
     const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT lam0, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT a,
     pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT b, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT c)
 {
-    pendulum_newton_real_t s[PENDULUM_NEWTON_SERIES_NTEMPS][9];
-    int i;
-    for (i = 0; i < (8 + 1) * PENDULUM_NEWTON_NX; ++i) {
+    pendulum_newton_real_t s[PENDULUM_NEWTON_SERIES_NTEMPS][PENDULUM_NEWTON_SERIES_ORDER + 1];
+    int i, k;
+    int j;
+    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX; ++i) {
         a[i] = PENDULUM_NEWTON_R(0.0);
     }
-    for (i = 0; i < (8 + 1) * PENDULUM_NEWTON_NX; ++i) {
+    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX; ++i) {
         b[i] = PENDULUM_NEWTON_R(0.0);
     }
-    for (i = 0; i < (8 + 1) * PENDULUM_NEWTON_NU; ++i) {
+    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU; ++i) {
         c[i] = PENDULUM_NEWTON_R(0.0);
     }
     for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
@@ -170,179 +171,65 @@ static void pendulum_newton_series_kernel(const pendulum_newton_real_t *PENDULUM
     for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
         b[i] = lam0[i];
     }
-    s[0][0] = PENDULUM_NEWTON_R(4.0) * b[(0) * PENDULUM_NEWTON_NX + 1];
-    s[1][0] = -s[0][0];
-    c[0 * PENDULUM_NEWTON_NU + 0] = s[1][0];
-    s[2][0] = a[(0) * PENDULUM_NEWTON_NX + 0] * a[(0) * PENDULUM_NEWTON_NX + 0];
-    s[3][0] = s[2][0] * s[2][0];
-    s[4][0] = s[3][0] * a[(0) * PENDULUM_NEWTON_NX + 0];
-    s[5][0] = s[2][0] * a[(0) * PENDULUM_NEWTON_NX + 0];
-    s[6][0] = PENDULUM_NEWTON_R(4.0) * s[1][0] - PENDULUM_NEWTON_R(19.62) * a[(0) * PENDULUM_NEWTON_NX + 0] - PENDULUM_NEWTON_R(0.1635) * s[4][0] - PENDULUM_NEWTON_R(0.4) * a[(0) * PENDULUM_NEWTON_NX + 1] + PENDULUM_NEWTON_R(3.27) * s[5][0];
-    s[7][0] = -PENDULUM_NEWTON_R(19.62) - PENDULUM_NEWTON_R(0.8175) * s[3][0] + PENDULUM_NEWTON_R(9.81) * s[2][0];
-    s[8][0] = b[(0) * PENDULUM_NEWTON_NX + 1] * s[7][0];
-    s[9][0] = -a[(0) * PENDULUM_NEWTON_NX + 0] - s[8][0];
-    s[10][0] = -b[(0) * PENDULUM_NEWTON_NX + 0] - PENDULUM_NEWTON_R(0.1) * a[(0) * PENDULUM_NEWTON_NX + 1] + PENDULUM_NEWTON_R(0.4) * b[(0) * PENDULUM_NEWTON_NX + 1];
-    a[1 * PENDULUM_NEWTON_NX + 0] = a[(0) * PENDULUM_NEWTON_NX + 1] / (pendulum_newton_real_t)1;
-    a[1 * PENDULUM_NEWTON_NX + 1] = s[6][0] / (pendulum_newton_real_t)1;
-    b[1 * PENDULUM_NEWTON_NX + 0] = s[9][0] / (pendulum_newton_real_t)1;
-    b[1 * PENDULUM_NEWTON_NX + 1] = s[10][0] / (pendulum_newton_real_t)1;
-    s[0][1] = PENDULUM_NEWTON_R(4.0) * b[(1) * PENDULUM_NEWTON_NX + 1];
-    s[1][1] = -s[0][1];
-    c[1 * PENDULUM_NEWTON_NU + 0] = s[1][1];
-    {
-        pendulum_newton_real_t acc = a[(0) * PENDULUM_NEWTON_NX + 0] * a[(1) * PENDULUM_NEWTON_NX + 0];
-        s[2][1] = (acc + acc);
+    for (k = 0; ; ++k) {
+        s[0][k] = PENDULUM_NEWTON_R(4.0) * b[(k) * PENDULUM_NEWTON_NX + 1];
+        s[1][k] = -s[0][k];
+        c[k * PENDULUM_NEWTON_NU + 0] = s[1][k];
+        if (k == PENDULUM_NEWTON_SERIES_ORDER) {
+            break;
+        }
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; 2 * j < k; ++j) {
+                acc += a[(j) * PENDULUM_NEWTON_NX + 0] * a[(k - j) * PENDULUM_NEWTON_NX + 0];
+            }
+            acc = acc + acc;
+            if (k % 2 == 0) {
+                acc += a[(k / 2) * PENDULUM_NEWTON_NX + 0] * a[(k / 2) * PENDULUM_NEWTON_NX + 0];
+            }
+            s[2][k] = acc;
+        }
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; 2 * j < k; ++j) {
+                acc += s[2][j] * s[2][k - j];
+            }
+            acc = acc + acc;
+            if (k % 2 == 0) {
+                acc += s[2][k / 2] * s[2][k / 2];
+            }
+            s[3][k] = acc;
+        }
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[3][j] * a[(k - j) * PENDULUM_NEWTON_NX + 0];
+            }
+            s[4][k] = acc;
+        }
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[2][j] * a[(k - j) * PENDULUM_NEWTON_NX + 0];
+            }
+            s[5][k] = acc;
+        }
+        s[6][k] = PENDULUM_NEWTON_R(4.0) * s[1][k] - PENDULUM_NEWTON_R(19.62) * a[(k) * PENDULUM_NEWTON_NX + 0] - PENDULUM_NEWTON_R(0.1635) * s[4][k] - PENDULUM_NEWTON_R(0.4) * a[(k) * PENDULUM_NEWTON_NX + 1] + PENDULUM_NEWTON_R(3.27) * s[5][k];
+        s[7][k] = (k == 0 ? -PENDULUM_NEWTON_R(19.62) : PENDULUM_NEWTON_R(0.0)) - PENDULUM_NEWTON_R(0.8175) * s[3][k] + PENDULUM_NEWTON_R(9.81) * s[2][k];
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * PENDULUM_NEWTON_NX + 1] * s[7][k - j];
+            }
+            s[8][k] = acc;
+        }
+        s[9][k] = -a[(k) * PENDULUM_NEWTON_NX + 0] - s[8][k];
+        s[10][k] = -b[(k) * PENDULUM_NEWTON_NX + 0] - PENDULUM_NEWTON_R(0.1) * a[(k) * PENDULUM_NEWTON_NX + 1] + PENDULUM_NEWTON_R(0.4) * b[(k) * PENDULUM_NEWTON_NX + 1];
+        a[(k + 1) * PENDULUM_NEWTON_NX + 0] = a[(k) * PENDULUM_NEWTON_NX + 1] / (pendulum_newton_real_t)(k + 1);
+        a[(k + 1) * PENDULUM_NEWTON_NX + 1] = s[6][k] / (pendulum_newton_real_t)(k + 1);
+        b[(k + 1) * PENDULUM_NEWTON_NX + 0] = s[9][k] / (pendulum_newton_real_t)(k + 1);
+        b[(k + 1) * PENDULUM_NEWTON_NX + 1] = s[10][k] / (pendulum_newton_real_t)(k + 1);
     }
-    {
-        pendulum_newton_real_t acc = s[2][0] * s[2][1];
-        s[3][1] = (acc + acc);
-    }
-    s[4][1] = s[3][0] * a[(1) * PENDULUM_NEWTON_NX + 0] + s[3][1] * a[(0) * PENDULUM_NEWTON_NX + 0];
-    s[5][1] = s[2][0] * a[(1) * PENDULUM_NEWTON_NX + 0] + s[2][1] * a[(0) * PENDULUM_NEWTON_NX + 0];
-    s[6][1] = PENDULUM_NEWTON_R(4.0) * s[1][1] - PENDULUM_NEWTON_R(19.62) * a[(1) * PENDULUM_NEWTON_NX + 0] - PENDULUM_NEWTON_R(0.1635) * s[4][1] - PENDULUM_NEWTON_R(0.4) * a[(1) * PENDULUM_NEWTON_NX + 1] + PENDULUM_NEWTON_R(3.27) * s[5][1];
-    s[7][1] = -PENDULUM_NEWTON_R(0.8175) * s[3][1] + PENDULUM_NEWTON_R(9.81) * s[2][1];
-    s[8][1] = b[(0) * PENDULUM_NEWTON_NX + 1] * s[7][1] + b[(1) * PENDULUM_NEWTON_NX + 1] * s[7][0];
-    s[9][1] = -a[(1) * PENDULUM_NEWTON_NX + 0] - s[8][1];
-    s[10][1] = -b[(1) * PENDULUM_NEWTON_NX + 0] - PENDULUM_NEWTON_R(0.1) * a[(1) * PENDULUM_NEWTON_NX + 1] + PENDULUM_NEWTON_R(0.4) * b[(1) * PENDULUM_NEWTON_NX + 1];
-    a[2 * PENDULUM_NEWTON_NX + 0] = a[(1) * PENDULUM_NEWTON_NX + 1] / (pendulum_newton_real_t)2;
-    a[2 * PENDULUM_NEWTON_NX + 1] = s[6][1] / (pendulum_newton_real_t)2;
-    b[2 * PENDULUM_NEWTON_NX + 0] = s[9][1] / (pendulum_newton_real_t)2;
-    b[2 * PENDULUM_NEWTON_NX + 1] = s[10][1] / (pendulum_newton_real_t)2;
-    s[0][2] = PENDULUM_NEWTON_R(4.0) * b[(2) * PENDULUM_NEWTON_NX + 1];
-    s[1][2] = -s[0][2];
-    c[2 * PENDULUM_NEWTON_NU + 0] = s[1][2];
-    {
-        pendulum_newton_real_t acc = a[(0) * PENDULUM_NEWTON_NX + 0] * a[(2) * PENDULUM_NEWTON_NX + 0];
-        s[2][2] = (acc + acc) + a[(1) * PENDULUM_NEWTON_NX + 0] * a[(1) * PENDULUM_NEWTON_NX + 0];
-    }
-    {
-        pendulum_newton_real_t acc = s[2][0] * s[2][2];
-        s[3][2] = (acc + acc) + s[2][1] * s[2][1];
-    }
-    s[4][2] = s[3][0] * a[(2) * PENDULUM_NEWTON_NX + 0] + s[3][1] * a[(1) * PENDULUM_NEWTON_NX + 0] + s[3][2] * a[(0) * PENDULUM_NEWTON_NX + 0];
-    s[5][2] = s[2][0] * a[(2) * PENDULUM_NEWTON_NX + 0] + s[2][1] * a[(1) * PENDULUM_NEWTON_NX + 0] + s[2][2] * a[(0) * PENDULUM_NEWTON_NX + 0];
-    s[6][2] = PENDULUM_NEWTON_R(4.0) * s[1][2] - PENDULUM_NEWTON_R(19.62) * a[(2) * PENDULUM_NEWTON_NX + 0] - PENDULUM_NEWTON_R(0.1635) * s[4][2] - PENDULUM_NEWTON_R(0.4) * a[(2) * PENDULUM_NEWTON_NX + 1] + PENDULUM_NEWTON_R(3.27) * s[5][2];
-    s[7][2] = -PENDULUM_NEWTON_R(0.8175) * s[3][2] + PENDULUM_NEWTON_R(9.81) * s[2][2];
-    s[8][2] = b[(0) * PENDULUM_NEWTON_NX + 1] * s[7][2] + b[(1) * PENDULUM_NEWTON_NX + 1] * s[7][1] + b[(2) * PENDULUM_NEWTON_NX + 1] * s[7][0];
-    s[9][2] = -a[(2) * PENDULUM_NEWTON_NX + 0] - s[8][2];
-    s[10][2] = -b[(2) * PENDULUM_NEWTON_NX + 0] - PENDULUM_NEWTON_R(0.1) * a[(2) * PENDULUM_NEWTON_NX + 1] + PENDULUM_NEWTON_R(0.4) * b[(2) * PENDULUM_NEWTON_NX + 1];
-    a[3 * PENDULUM_NEWTON_NX + 0] = a[(2) * PENDULUM_NEWTON_NX + 1] / (pendulum_newton_real_t)3;
-    a[3 * PENDULUM_NEWTON_NX + 1] = s[6][2] / (pendulum_newton_real_t)3;
-    b[3 * PENDULUM_NEWTON_NX + 0] = s[9][2] / (pendulum_newton_real_t)3;
-    b[3 * PENDULUM_NEWTON_NX + 1] = s[10][2] / (pendulum_newton_real_t)3;
-    s[0][3] = PENDULUM_NEWTON_R(4.0) * b[(3) * PENDULUM_NEWTON_NX + 1];
-    s[1][3] = -s[0][3];
-    c[3 * PENDULUM_NEWTON_NU + 0] = s[1][3];
-    {
-        pendulum_newton_real_t acc = a[(0) * PENDULUM_NEWTON_NX + 0] * a[(3) * PENDULUM_NEWTON_NX + 0] + a[(1) * PENDULUM_NEWTON_NX + 0] * a[(2) * PENDULUM_NEWTON_NX + 0];
-        s[2][3] = (acc + acc);
-    }
-    {
-        pendulum_newton_real_t acc = s[2][0] * s[2][3] + s[2][1] * s[2][2];
-        s[3][3] = (acc + acc);
-    }
-    s[4][3] = s[3][0] * a[(3) * PENDULUM_NEWTON_NX + 0] + s[3][1] * a[(2) * PENDULUM_NEWTON_NX + 0] + s[3][2] * a[(1) * PENDULUM_NEWTON_NX + 0] + s[3][3] * a[(0) * PENDULUM_NEWTON_NX + 0];
-    s[5][3] = s[2][0] * a[(3) * PENDULUM_NEWTON_NX + 0] + s[2][1] * a[(2) * PENDULUM_NEWTON_NX + 0] + s[2][2] * a[(1) * PENDULUM_NEWTON_NX + 0] + s[2][3] * a[(0) * PENDULUM_NEWTON_NX + 0];
-    s[6][3] = PENDULUM_NEWTON_R(4.0) * s[1][3] - PENDULUM_NEWTON_R(19.62) * a[(3) * PENDULUM_NEWTON_NX + 0] - PENDULUM_NEWTON_R(0.1635) * s[4][3] - PENDULUM_NEWTON_R(0.4) * a[(3) * PENDULUM_NEWTON_NX + 1] + PENDULUM_NEWTON_R(3.27) * s[5][3];
-    s[7][3] = -PENDULUM_NEWTON_R(0.8175) * s[3][3] + PENDULUM_NEWTON_R(9.81) * s[2][3];
-    s[8][3] = b[(0) * PENDULUM_NEWTON_NX + 1] * s[7][3] + b[(1) * PENDULUM_NEWTON_NX + 1] * s[7][2] + b[(2) * PENDULUM_NEWTON_NX + 1] * s[7][1] + b[(3) * PENDULUM_NEWTON_NX + 1] * s[7][0];
-    s[9][3] = -a[(3) * PENDULUM_NEWTON_NX + 0] - s[8][3];
-    s[10][3] = -b[(3) * PENDULUM_NEWTON_NX + 0] - PENDULUM_NEWTON_R(0.1) * a[(3) * PENDULUM_NEWTON_NX + 1] + PENDULUM_NEWTON_R(0.4) * b[(3) * PENDULUM_NEWTON_NX + 1];
-    a[4 * PENDULUM_NEWTON_NX + 0] = a[(3) * PENDULUM_NEWTON_NX + 1] / (pendulum_newton_real_t)4;
-    a[4 * PENDULUM_NEWTON_NX + 1] = s[6][3] / (pendulum_newton_real_t)4;
-    b[4 * PENDULUM_NEWTON_NX + 0] = s[9][3] / (pendulum_newton_real_t)4;
-    b[4 * PENDULUM_NEWTON_NX + 1] = s[10][3] / (pendulum_newton_real_t)4;
-    s[0][4] = PENDULUM_NEWTON_R(4.0) * b[(4) * PENDULUM_NEWTON_NX + 1];
-    s[1][4] = -s[0][4];
-    c[4 * PENDULUM_NEWTON_NU + 0] = s[1][4];
-    {
-        pendulum_newton_real_t acc = a[(0) * PENDULUM_NEWTON_NX + 0] * a[(4) * PENDULUM_NEWTON_NX + 0] + a[(1) * PENDULUM_NEWTON_NX + 0] * a[(3) * PENDULUM_NEWTON_NX + 0];
-        s[2][4] = (acc + acc) + a[(2) * PENDULUM_NEWTON_NX + 0] * a[(2) * PENDULUM_NEWTON_NX + 0];
-    }
-    {
-        pendulum_newton_real_t acc = s[2][0] * s[2][4] + s[2][1] * s[2][3];
-        s[3][4] = (acc + acc) + s[2][2] * s[2][2];
-    }
-    s[4][4] = s[3][0] * a[(4) * PENDULUM_NEWTON_NX + 0] + s[3][1] * a[(3) * PENDULUM_NEWTON_NX + 0] + s[3][2] * a[(2) * PENDULUM_NEWTON_NX + 0] + s[3][3] * a[(1) * PENDULUM_NEWTON_NX + 0] + s[3][4] * a[(0) * PENDULUM_NEWTON_NX + 0];
-    s[5][4] = s[2][0] * a[(4) * PENDULUM_NEWTON_NX + 0] + s[2][1] * a[(3) * PENDULUM_NEWTON_NX + 0] + s[2][2] * a[(2) * PENDULUM_NEWTON_NX + 0] + s[2][3] * a[(1) * PENDULUM_NEWTON_NX + 0] + s[2][4] * a[(0) * PENDULUM_NEWTON_NX + 0];
-    s[6][4] = PENDULUM_NEWTON_R(4.0) * s[1][4] - PENDULUM_NEWTON_R(19.62) * a[(4) * PENDULUM_NEWTON_NX + 0] - PENDULUM_NEWTON_R(0.1635) * s[4][4] - PENDULUM_NEWTON_R(0.4) * a[(4) * PENDULUM_NEWTON_NX + 1] + PENDULUM_NEWTON_R(3.27) * s[5][4];
-    s[7][4] = -PENDULUM_NEWTON_R(0.8175) * s[3][4] + PENDULUM_NEWTON_R(9.81) * s[2][4];
-    s[8][4] = b[(0) * PENDULUM_NEWTON_NX + 1] * s[7][4] + b[(1) * PENDULUM_NEWTON_NX + 1] * s[7][3] + b[(2) * PENDULUM_NEWTON_NX + 1] * s[7][2] + b[(3) * PENDULUM_NEWTON_NX + 1] * s[7][1] + b[(4) * PENDULUM_NEWTON_NX + 1] * s[7][0];
-    s[9][4] = -a[(4) * PENDULUM_NEWTON_NX + 0] - s[8][4];
-    s[10][4] = -b[(4) * PENDULUM_NEWTON_NX + 0] - PENDULUM_NEWTON_R(0.1) * a[(4) * PENDULUM_NEWTON_NX + 1] + PENDULUM_NEWTON_R(0.4) * b[(4) * PENDULUM_NEWTON_NX + 1];
-    a[5 * PENDULUM_NEWTON_NX + 0] = a[(4) * PENDULUM_NEWTON_NX + 1] / (pendulum_newton_real_t)5;
-    a[5 * PENDULUM_NEWTON_NX + 1] = s[6][4] / (pendulum_newton_real_t)5;
-    b[5 * PENDULUM_NEWTON_NX + 0] = s[9][4] / (pendulum_newton_real_t)5;
-    b[5 * PENDULUM_NEWTON_NX + 1] = s[10][4] / (pendulum_newton_real_t)5;
-    s[0][5] = PENDULUM_NEWTON_R(4.0) * b[(5) * PENDULUM_NEWTON_NX + 1];
-    s[1][5] = -s[0][5];
-    c[5 * PENDULUM_NEWTON_NU + 0] = s[1][5];
-    {
-        pendulum_newton_real_t acc = a[(0) * PENDULUM_NEWTON_NX + 0] * a[(5) * PENDULUM_NEWTON_NX + 0] + a[(1) * PENDULUM_NEWTON_NX + 0] * a[(4) * PENDULUM_NEWTON_NX + 0] + a[(2) * PENDULUM_NEWTON_NX + 0] * a[(3) * PENDULUM_NEWTON_NX + 0];
-        s[2][5] = (acc + acc);
-    }
-    {
-        pendulum_newton_real_t acc = s[2][0] * s[2][5] + s[2][1] * s[2][4] + s[2][2] * s[2][3];
-        s[3][5] = (acc + acc);
-    }
-    s[4][5] = s[3][0] * a[(5) * PENDULUM_NEWTON_NX + 0] + s[3][1] * a[(4) * PENDULUM_NEWTON_NX + 0] + s[3][2] * a[(3) * PENDULUM_NEWTON_NX + 0] + s[3][3] * a[(2) * PENDULUM_NEWTON_NX + 0] + s[3][4] * a[(1) * PENDULUM_NEWTON_NX + 0] + s[3][5] * a[(0) * PENDULUM_NEWTON_NX + 0];
-    s[5][5] = s[2][0] * a[(5) * PENDULUM_NEWTON_NX + 0] + s[2][1] * a[(4) * PENDULUM_NEWTON_NX + 0] + s[2][2] * a[(3) * PENDULUM_NEWTON_NX + 0] + s[2][3] * a[(2) * PENDULUM_NEWTON_NX + 0] + s[2][4] * a[(1) * PENDULUM_NEWTON_NX + 0] + s[2][5] * a[(0) * PENDULUM_NEWTON_NX + 0];
-    s[6][5] = PENDULUM_NEWTON_R(4.0) * s[1][5] - PENDULUM_NEWTON_R(19.62) * a[(5) * PENDULUM_NEWTON_NX + 0] - PENDULUM_NEWTON_R(0.1635) * s[4][5] - PENDULUM_NEWTON_R(0.4) * a[(5) * PENDULUM_NEWTON_NX + 1] + PENDULUM_NEWTON_R(3.27) * s[5][5];
-    s[7][5] = -PENDULUM_NEWTON_R(0.8175) * s[3][5] + PENDULUM_NEWTON_R(9.81) * s[2][5];
-    s[8][5] = b[(0) * PENDULUM_NEWTON_NX + 1] * s[7][5] + b[(1) * PENDULUM_NEWTON_NX + 1] * s[7][4] + b[(2) * PENDULUM_NEWTON_NX + 1] * s[7][3] + b[(3) * PENDULUM_NEWTON_NX + 1] * s[7][2] + b[(4) * PENDULUM_NEWTON_NX + 1] * s[7][1] + b[(5) * PENDULUM_NEWTON_NX + 1] * s[7][0];
-    s[9][5] = -a[(5) * PENDULUM_NEWTON_NX + 0] - s[8][5];
-    s[10][5] = -b[(5) * PENDULUM_NEWTON_NX + 0] - PENDULUM_NEWTON_R(0.1) * a[(5) * PENDULUM_NEWTON_NX + 1] + PENDULUM_NEWTON_R(0.4) * b[(5) * PENDULUM_NEWTON_NX + 1];
-    a[6 * PENDULUM_NEWTON_NX + 0] = a[(5) * PENDULUM_NEWTON_NX + 1] / (pendulum_newton_real_t)6;
-    a[6 * PENDULUM_NEWTON_NX + 1] = s[6][5] / (pendulum_newton_real_t)6;
-    b[6 * PENDULUM_NEWTON_NX + 0] = s[9][5] / (pendulum_newton_real_t)6;
-    b[6 * PENDULUM_NEWTON_NX + 1] = s[10][5] / (pendulum_newton_real_t)6;
-    s[0][6] = PENDULUM_NEWTON_R(4.0) * b[(6) * PENDULUM_NEWTON_NX + 1];
-    s[1][6] = -s[0][6];
-    c[6 * PENDULUM_NEWTON_NU + 0] = s[1][6];
-    {
-        pendulum_newton_real_t acc = a[(0) * PENDULUM_NEWTON_NX + 0] * a[(6) * PENDULUM_NEWTON_NX + 0] + a[(1) * PENDULUM_NEWTON_NX + 0] * a[(5) * PENDULUM_NEWTON_NX + 0] + a[(2) * PENDULUM_NEWTON_NX + 0] * a[(4) * PENDULUM_NEWTON_NX + 0];
-        s[2][6] = (acc + acc) + a[(3) * PENDULUM_NEWTON_NX + 0] * a[(3) * PENDULUM_NEWTON_NX + 0];
-    }
-    {
-        pendulum_newton_real_t acc = s[2][0] * s[2][6] + s[2][1] * s[2][5] + s[2][2] * s[2][4];
-        s[3][6] = (acc + acc) + s[2][3] * s[2][3];
-    }
-    s[4][6] = s[3][0] * a[(6) * PENDULUM_NEWTON_NX + 0] + s[3][1] * a[(5) * PENDULUM_NEWTON_NX + 0] + s[3][2] * a[(4) * PENDULUM_NEWTON_NX + 0] + s[3][3] * a[(3) * PENDULUM_NEWTON_NX + 0] + s[3][4] * a[(2) * PENDULUM_NEWTON_NX + 0] + s[3][5] * a[(1) * PENDULUM_NEWTON_NX + 0] + s[3][6] * a[(0) * PENDULUM_NEWTON_NX + 0];
-    s[5][6] = s[2][0] * a[(6) * PENDULUM_NEWTON_NX + 0] + s[2][1] * a[(5) * PENDULUM_NEWTON_NX + 0] + s[2][2] * a[(4) * PENDULUM_NEWTON_NX + 0] + s[2][3] * a[(3) * PENDULUM_NEWTON_NX + 0] + s[2][4] * a[(2) * PENDULUM_NEWTON_NX + 0] + s[2][5] * a[(1) * PENDULUM_NEWTON_NX + 0] + s[2][6] * a[(0) * PENDULUM_NEWTON_NX + 0];
-    s[6][6] = PENDULUM_NEWTON_R(4.0) * s[1][6] - PENDULUM_NEWTON_R(19.62) * a[(6) * PENDULUM_NEWTON_NX + 0] - PENDULUM_NEWTON_R(0.1635) * s[4][6] - PENDULUM_NEWTON_R(0.4) * a[(6) * PENDULUM_NEWTON_NX + 1] + PENDULUM_NEWTON_R(3.27) * s[5][6];
-    s[7][6] = -PENDULUM_NEWTON_R(0.8175) * s[3][6] + PENDULUM_NEWTON_R(9.81) * s[2][6];
-    s[8][6] = b[(0) * PENDULUM_NEWTON_NX + 1] * s[7][6] + b[(1) * PENDULUM_NEWTON_NX + 1] * s[7][5] + b[(2) * PENDULUM_NEWTON_NX + 1] * s[7][4] + b[(3) * PENDULUM_NEWTON_NX + 1] * s[7][3] + b[(4) * PENDULUM_NEWTON_NX + 1] * s[7][2] + b[(5) * PENDULUM_NEWTON_NX + 1] * s[7][1] + b[(6) * PENDULUM_NEWTON_NX + 1] * s[7][0];
-    s[9][6] = -a[(6) * PENDULUM_NEWTON_NX + 0] - s[8][6];
-    s[10][6] = -b[(6) * PENDULUM_NEWTON_NX + 0] - PENDULUM_NEWTON_R(0.1) * a[(6) * PENDULUM_NEWTON_NX + 1] + PENDULUM_NEWTON_R(0.4) * b[(6) * PENDULUM_NEWTON_NX + 1];
-    a[7 * PENDULUM_NEWTON_NX + 0] = a[(6) * PENDULUM_NEWTON_NX + 1] / (pendulum_newton_real_t)7;
-    a[7 * PENDULUM_NEWTON_NX + 1] = s[6][6] / (pendulum_newton_real_t)7;
-    b[7 * PENDULUM_NEWTON_NX + 0] = s[9][6] / (pendulum_newton_real_t)7;
-    b[7 * PENDULUM_NEWTON_NX + 1] = s[10][6] / (pendulum_newton_real_t)7;
-    s[0][7] = PENDULUM_NEWTON_R(4.0) * b[(7) * PENDULUM_NEWTON_NX + 1];
-    s[1][7] = -s[0][7];
-    c[7 * PENDULUM_NEWTON_NU + 0] = s[1][7];
-    {
-        pendulum_newton_real_t acc = a[(0) * PENDULUM_NEWTON_NX + 0] * a[(7) * PENDULUM_NEWTON_NX + 0] + a[(1) * PENDULUM_NEWTON_NX + 0] * a[(6) * PENDULUM_NEWTON_NX + 0] + a[(2) * PENDULUM_NEWTON_NX + 0] * a[(5) * PENDULUM_NEWTON_NX + 0] + a[(3) * PENDULUM_NEWTON_NX + 0] * a[(4) * PENDULUM_NEWTON_NX + 0];
-        s[2][7] = (acc + acc);
-    }
-    {
-        pendulum_newton_real_t acc = s[2][0] * s[2][7] + s[2][1] * s[2][6] + s[2][2] * s[2][5] + s[2][3] * s[2][4];
-        s[3][7] = (acc + acc);
-    }
-    s[4][7] = s[3][0] * a[(7) * PENDULUM_NEWTON_NX + 0] + s[3][1] * a[(6) * PENDULUM_NEWTON_NX + 0] + s[3][2] * a[(5) * PENDULUM_NEWTON_NX + 0] + s[3][3] * a[(4) * PENDULUM_NEWTON_NX + 0] + s[3][4] * a[(3) * PENDULUM_NEWTON_NX + 0] + s[3][5] * a[(2) * PENDULUM_NEWTON_NX + 0] + s[3][6] * a[(1) * PENDULUM_NEWTON_NX + 0] + s[3][7] * a[(0) * PENDULUM_NEWTON_NX + 0];
-    s[5][7] = s[2][0] * a[(7) * PENDULUM_NEWTON_NX + 0] + s[2][1] * a[(6) * PENDULUM_NEWTON_NX + 0] + s[2][2] * a[(5) * PENDULUM_NEWTON_NX + 0] + s[2][3] * a[(4) * PENDULUM_NEWTON_NX + 0] + s[2][4] * a[(3) * PENDULUM_NEWTON_NX + 0] + s[2][5] * a[(2) * PENDULUM_NEWTON_NX + 0] + s[2][6] * a[(1) * PENDULUM_NEWTON_NX + 0] + s[2][7] * a[(0) * PENDULUM_NEWTON_NX + 0];
-    s[6][7] = PENDULUM_NEWTON_R(4.0) * s[1][7] - PENDULUM_NEWTON_R(19.62) * a[(7) * PENDULUM_NEWTON_NX + 0] - PENDULUM_NEWTON_R(0.1635) * s[4][7] - PENDULUM_NEWTON_R(0.4) * a[(7) * PENDULUM_NEWTON_NX + 1] + PENDULUM_NEWTON_R(3.27) * s[5][7];
-    s[7][7] = -PENDULUM_NEWTON_R(0.8175) * s[3][7] + PENDULUM_NEWTON_R(9.81) * s[2][7];
-    s[8][7] = b[(0) * PENDULUM_NEWTON_NX + 1] * s[7][7] + b[(1) * PENDULUM_NEWTON_NX + 1] * s[7][6] + b[(2) * PENDULUM_NEWTON_NX + 1] * s[7][5] + b[(3) * PENDULUM_NEWTON_NX + 1] * s[7][4] + b[(4) * PENDULUM_NEWTON_NX + 1] * s[7][3] + b[(5) * PENDULUM_NEWTON_NX + 1] * s[7][2] + b[(6) * PENDULUM_NEWTON_NX + 1] * s[7][1] + b[(7) * PENDULUM_NEWTON_NX + 1] * s[7][0];
-    s[9][7] = -a[(7) * PENDULUM_NEWTON_NX + 0] - s[8][7];
-    s[10][7] = -b[(7) * PENDULUM_NEWTON_NX + 0] - PENDULUM_NEWTON_R(0.1) * a[(7) * PENDULUM_NEWTON_NX + 1] + PENDULUM_NEWTON_R(0.4) * b[(7) * PENDULUM_NEWTON_NX + 1];
-    a[8 * PENDULUM_NEWTON_NX + 0] = a[(7) * PENDULUM_NEWTON_NX + 1] / (pendulum_newton_real_t)8;
-    a[8 * PENDULUM_NEWTON_NX + 1] = s[6][7] / (pendulum_newton_real_t)8;
-    b[8 * PENDULUM_NEWTON_NX + 0] = s[9][7] / (pendulum_newton_real_t)8;
-    b[8 * PENDULUM_NEWTON_NX + 1] = s[10][7] / (pendulum_newton_real_t)8;
-    s[0][8] = PENDULUM_NEWTON_R(4.0) * b[(8) * PENDULUM_NEWTON_NX + 1];
-    s[1][8] = -s[0][8];
-    c[8 * PENDULUM_NEWTON_NU + 0] = s[1][8];
 }
 
 /* Power series of x(t), lam(t), u(t) of the tracking PMP system (algorithm newton) from x0, lam0, the reference r and the input offset uref.
@@ -355,15 +242,16 @@ static void pendulum_newton_newton_series(const pendulum_newton_real_t *PENDULUM
     const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT uref, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT a,
     pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT b, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT c)
 {
-    pendulum_newton_real_t s[12][9];
-    int i;
-    for (i = 0; i < (8 + 1) * 2; ++i) {
+    pendulum_newton_real_t s[12][PENDULUM_NEWTON_SERIES_ORDER + 1];
+    int i, k;
+    int j;
+    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 2; ++i) {
         a[i] = PENDULUM_NEWTON_R(0.0);
     }
-    for (i = 0; i < (8 + 1) * 2; ++i) {
+    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 2; ++i) {
         b[i] = PENDULUM_NEWTON_R(0.0);
     }
-    for (i = 0; i < (8 + 1) * 1; ++i) {
+    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 1; ++i) {
         c[i] = PENDULUM_NEWTON_R(0.0);
     }
     for (i = 0; i < 2; ++i) {
@@ -372,188 +260,72 @@ static void pendulum_newton_newton_series(const pendulum_newton_real_t *PENDULUM
     for (i = 0; i < 2; ++i) {
         b[i] = lam0[i];
     }
-    s[0][0] = PENDULUM_NEWTON_R(4.0) * b[(0) * 2 + 1];
-    s[1][0] = -s[0][0];
-    s[2][0] = (0 == 0 ? uref[0] : PENDULUM_NEWTON_R(0.0)) + s[1][0];
-    c[0 * 1 + 0] = s[2][0];
-    s[3][0] = a[(0) * 2 + 0] * a[(0) * 2 + 0];
-    s[4][0] = s[3][0] * s[3][0];
-    s[5][0] = s[4][0] * a[(0) * 2 + 0];
-    s[6][0] = s[3][0] * a[(0) * 2 + 0];
-    s[7][0] = PENDULUM_NEWTON_R(4.0) * s[2][0] - PENDULUM_NEWTON_R(19.62) * a[(0) * 2 + 0] - PENDULUM_NEWTON_R(0.1635) * s[5][0] - PENDULUM_NEWTON_R(0.4) * a[(0) * 2 + 1] + PENDULUM_NEWTON_R(3.27) * s[6][0];
-    s[8][0] = b[(0) * 2 + 1] * s[3][0];
-    s[9][0] = b[(0) * 2 + 1] * s[4][0];
-    s[10][0] = (0 == 0 ? r[0] : PENDULUM_NEWTON_R(0.0)) - a[(0) * 2 + 0] + PENDULUM_NEWTON_R(19.62) * b[(0) * 2 + 1] - PENDULUM_NEWTON_R(9.81) * s[8][0] + PENDULUM_NEWTON_R(0.8175) * s[9][0];
-    s[11][0] = -b[(0) * 2 + 0] - PENDULUM_NEWTON_R(0.1) * a[(0) * 2 + 1] + PENDULUM_NEWTON_R(0.1) * (0 == 0 ? r[1] : PENDULUM_NEWTON_R(0.0)) + PENDULUM_NEWTON_R(0.4) * b[(0) * 2 + 1];
-    a[1 * 2 + 0] = a[(0) * 2 + 1] / (pendulum_newton_real_t)1;
-    a[1 * 2 + 1] = s[7][0] / (pendulum_newton_real_t)1;
-    b[1 * 2 + 0] = s[10][0] / (pendulum_newton_real_t)1;
-    b[1 * 2 + 1] = s[11][0] / (pendulum_newton_real_t)1;
-    s[0][1] = PENDULUM_NEWTON_R(4.0) * b[(1) * 2 + 1];
-    s[1][1] = -s[0][1];
-    s[2][1] = (1 == 0 ? uref[0] : PENDULUM_NEWTON_R(0.0)) + s[1][1];
-    c[1 * 1 + 0] = s[2][1];
-    {
-        pendulum_newton_real_t acc = a[(0) * 2 + 0] * a[(1) * 2 + 0];
-        s[3][1] = (acc + acc);
+    for (k = 0; ; ++k) {
+        s[0][k] = PENDULUM_NEWTON_R(4.0) * b[(k) * 2 + 1];
+        s[1][k] = -s[0][k];
+        s[2][k] = (k == 0 ? uref[0] : PENDULUM_NEWTON_R(0.0)) + s[1][k];
+        c[k * 1 + 0] = s[2][k];
+        if (k == PENDULUM_NEWTON_SERIES_ORDER) {
+            break;
+        }
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; 2 * j < k; ++j) {
+                acc += a[(j) * 2 + 0] * a[(k - j) * 2 + 0];
+            }
+            acc = acc + acc;
+            if (k % 2 == 0) {
+                acc += a[(k / 2) * 2 + 0] * a[(k / 2) * 2 + 0];
+            }
+            s[3][k] = acc;
+        }
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; 2 * j < k; ++j) {
+                acc += s[3][j] * s[3][k - j];
+            }
+            acc = acc + acc;
+            if (k % 2 == 0) {
+                acc += s[3][k / 2] * s[3][k / 2];
+            }
+            s[4][k] = acc;
+        }
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[4][j] * a[(k - j) * 2 + 0];
+            }
+            s[5][k] = acc;
+        }
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[3][j] * a[(k - j) * 2 + 0];
+            }
+            s[6][k] = acc;
+        }
+        s[7][k] = PENDULUM_NEWTON_R(4.0) * s[2][k] - PENDULUM_NEWTON_R(19.62) * a[(k) * 2 + 0] - PENDULUM_NEWTON_R(0.1635) * s[5][k] - PENDULUM_NEWTON_R(0.4) * a[(k) * 2 + 1] + PENDULUM_NEWTON_R(3.27) * s[6][k];
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * 2 + 1] * s[3][k - j];
+            }
+            s[8][k] = acc;
+        }
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * 2 + 1] * s[4][k - j];
+            }
+            s[9][k] = acc;
+        }
+        s[10][k] = (k == 0 ? r[0] : PENDULUM_NEWTON_R(0.0)) - a[(k) * 2 + 0] + PENDULUM_NEWTON_R(19.62) * b[(k) * 2 + 1] - PENDULUM_NEWTON_R(9.81) * s[8][k] + PENDULUM_NEWTON_R(0.8175) * s[9][k];
+        s[11][k] = -b[(k) * 2 + 0] - PENDULUM_NEWTON_R(0.1) * a[(k) * 2 + 1] + PENDULUM_NEWTON_R(0.1) * (k == 0 ? r[1] : PENDULUM_NEWTON_R(0.0)) + PENDULUM_NEWTON_R(0.4) * b[(k) * 2 + 1];
+        a[(k + 1) * 2 + 0] = a[(k) * 2 + 1] / (pendulum_newton_real_t)(k + 1);
+        a[(k + 1) * 2 + 1] = s[7][k] / (pendulum_newton_real_t)(k + 1);
+        b[(k + 1) * 2 + 0] = s[10][k] / (pendulum_newton_real_t)(k + 1);
+        b[(k + 1) * 2 + 1] = s[11][k] / (pendulum_newton_real_t)(k + 1);
     }
-    {
-        pendulum_newton_real_t acc = s[3][0] * s[3][1];
-        s[4][1] = (acc + acc);
-    }
-    s[5][1] = s[4][0] * a[(1) * 2 + 0] + s[4][1] * a[(0) * 2 + 0];
-    s[6][1] = s[3][0] * a[(1) * 2 + 0] + s[3][1] * a[(0) * 2 + 0];
-    s[7][1] = PENDULUM_NEWTON_R(4.0) * s[2][1] - PENDULUM_NEWTON_R(19.62) * a[(1) * 2 + 0] - PENDULUM_NEWTON_R(0.1635) * s[5][1] - PENDULUM_NEWTON_R(0.4) * a[(1) * 2 + 1] + PENDULUM_NEWTON_R(3.27) * s[6][1];
-    s[8][1] = b[(0) * 2 + 1] * s[3][1] + b[(1) * 2 + 1] * s[3][0];
-    s[9][1] = b[(0) * 2 + 1] * s[4][1] + b[(1) * 2 + 1] * s[4][0];
-    s[10][1] = (1 == 0 ? r[0] : PENDULUM_NEWTON_R(0.0)) - a[(1) * 2 + 0] + PENDULUM_NEWTON_R(19.62) * b[(1) * 2 + 1] - PENDULUM_NEWTON_R(9.81) * s[8][1] + PENDULUM_NEWTON_R(0.8175) * s[9][1];
-    s[11][1] = -b[(1) * 2 + 0] - PENDULUM_NEWTON_R(0.1) * a[(1) * 2 + 1] + PENDULUM_NEWTON_R(0.1) * (1 == 0 ? r[1] : PENDULUM_NEWTON_R(0.0)) + PENDULUM_NEWTON_R(0.4) * b[(1) * 2 + 1];
-    a[2 * 2 + 0] = a[(1) * 2 + 1] / (pendulum_newton_real_t)2;
-    a[2 * 2 + 1] = s[7][1] / (pendulum_newton_real_t)2;
-    b[2 * 2 + 0] = s[10][1] / (pendulum_newton_real_t)2;
-    b[2 * 2 + 1] = s[11][1] / (pendulum_newton_real_t)2;
-    s[0][2] = PENDULUM_NEWTON_R(4.0) * b[(2) * 2 + 1];
-    s[1][2] = -s[0][2];
-    s[2][2] = (2 == 0 ? uref[0] : PENDULUM_NEWTON_R(0.0)) + s[1][2];
-    c[2 * 1 + 0] = s[2][2];
-    {
-        pendulum_newton_real_t acc = a[(0) * 2 + 0] * a[(2) * 2 + 0];
-        s[3][2] = (acc + acc) + a[(1) * 2 + 0] * a[(1) * 2 + 0];
-    }
-    {
-        pendulum_newton_real_t acc = s[3][0] * s[3][2];
-        s[4][2] = (acc + acc) + s[3][1] * s[3][1];
-    }
-    s[5][2] = s[4][0] * a[(2) * 2 + 0] + s[4][1] * a[(1) * 2 + 0] + s[4][2] * a[(0) * 2 + 0];
-    s[6][2] = s[3][0] * a[(2) * 2 + 0] + s[3][1] * a[(1) * 2 + 0] + s[3][2] * a[(0) * 2 + 0];
-    s[7][2] = PENDULUM_NEWTON_R(4.0) * s[2][2] - PENDULUM_NEWTON_R(19.62) * a[(2) * 2 + 0] - PENDULUM_NEWTON_R(0.1635) * s[5][2] - PENDULUM_NEWTON_R(0.4) * a[(2) * 2 + 1] + PENDULUM_NEWTON_R(3.27) * s[6][2];
-    s[8][2] = b[(0) * 2 + 1] * s[3][2] + b[(1) * 2 + 1] * s[3][1] + b[(2) * 2 + 1] * s[3][0];
-    s[9][2] = b[(0) * 2 + 1] * s[4][2] + b[(1) * 2 + 1] * s[4][1] + b[(2) * 2 + 1] * s[4][0];
-    s[10][2] = (2 == 0 ? r[0] : PENDULUM_NEWTON_R(0.0)) - a[(2) * 2 + 0] + PENDULUM_NEWTON_R(19.62) * b[(2) * 2 + 1] - PENDULUM_NEWTON_R(9.81) * s[8][2] + PENDULUM_NEWTON_R(0.8175) * s[9][2];
-    s[11][2] = -b[(2) * 2 + 0] - PENDULUM_NEWTON_R(0.1) * a[(2) * 2 + 1] + PENDULUM_NEWTON_R(0.1) * (2 == 0 ? r[1] : PENDULUM_NEWTON_R(0.0)) + PENDULUM_NEWTON_R(0.4) * b[(2) * 2 + 1];
-    a[3 * 2 + 0] = a[(2) * 2 + 1] / (pendulum_newton_real_t)3;
-    a[3 * 2 + 1] = s[7][2] / (pendulum_newton_real_t)3;
-    b[3 * 2 + 0] = s[10][2] / (pendulum_newton_real_t)3;
-    b[3 * 2 + 1] = s[11][2] / (pendulum_newton_real_t)3;
-    s[0][3] = PENDULUM_NEWTON_R(4.0) * b[(3) * 2 + 1];
-    s[1][3] = -s[0][3];
-    s[2][3] = (3 == 0 ? uref[0] : PENDULUM_NEWTON_R(0.0)) + s[1][3];
-    c[3 * 1 + 0] = s[2][3];
-    {
-        pendulum_newton_real_t acc = a[(0) * 2 + 0] * a[(3) * 2 + 0] + a[(1) * 2 + 0] * a[(2) * 2 + 0];
-        s[3][3] = (acc + acc);
-    }
-    {
-        pendulum_newton_real_t acc = s[3][0] * s[3][3] + s[3][1] * s[3][2];
-        s[4][3] = (acc + acc);
-    }
-    s[5][3] = s[4][0] * a[(3) * 2 + 0] + s[4][1] * a[(2) * 2 + 0] + s[4][2] * a[(1) * 2 + 0] + s[4][3] * a[(0) * 2 + 0];
-    s[6][3] = s[3][0] * a[(3) * 2 + 0] + s[3][1] * a[(2) * 2 + 0] + s[3][2] * a[(1) * 2 + 0] + s[3][3] * a[(0) * 2 + 0];
-    s[7][3] = PENDULUM_NEWTON_R(4.0) * s[2][3] - PENDULUM_NEWTON_R(19.62) * a[(3) * 2 + 0] - PENDULUM_NEWTON_R(0.1635) * s[5][3] - PENDULUM_NEWTON_R(0.4) * a[(3) * 2 + 1] + PENDULUM_NEWTON_R(3.27) * s[6][3];
-    s[8][3] = b[(0) * 2 + 1] * s[3][3] + b[(1) * 2 + 1] * s[3][2] + b[(2) * 2 + 1] * s[3][1] + b[(3) * 2 + 1] * s[3][0];
-    s[9][3] = b[(0) * 2 + 1] * s[4][3] + b[(1) * 2 + 1] * s[4][2] + b[(2) * 2 + 1] * s[4][1] + b[(3) * 2 + 1] * s[4][0];
-    s[10][3] = (3 == 0 ? r[0] : PENDULUM_NEWTON_R(0.0)) - a[(3) * 2 + 0] + PENDULUM_NEWTON_R(19.62) * b[(3) * 2 + 1] - PENDULUM_NEWTON_R(9.81) * s[8][3] + PENDULUM_NEWTON_R(0.8175) * s[9][3];
-    s[11][3] = -b[(3) * 2 + 0] - PENDULUM_NEWTON_R(0.1) * a[(3) * 2 + 1] + PENDULUM_NEWTON_R(0.1) * (3 == 0 ? r[1] : PENDULUM_NEWTON_R(0.0)) + PENDULUM_NEWTON_R(0.4) * b[(3) * 2 + 1];
-    a[4 * 2 + 0] = a[(3) * 2 + 1] / (pendulum_newton_real_t)4;
-    a[4 * 2 + 1] = s[7][3] / (pendulum_newton_real_t)4;
-    b[4 * 2 + 0] = s[10][3] / (pendulum_newton_real_t)4;
-    b[4 * 2 + 1] = s[11][3] / (pendulum_newton_real_t)4;
-    s[0][4] = PENDULUM_NEWTON_R(4.0) * b[(4) * 2 + 1];
-    s[1][4] = -s[0][4];
-    s[2][4] = (4 == 0 ? uref[0] : PENDULUM_NEWTON_R(0.0)) + s[1][4];
-    c[4 * 1 + 0] = s[2][4];
-    {
-        pendulum_newton_real_t acc = a[(0) * 2 + 0] * a[(4) * 2 + 0] + a[(1) * 2 + 0] * a[(3) * 2 + 0];
-        s[3][4] = (acc + acc) + a[(2) * 2 + 0] * a[(2) * 2 + 0];
-    }
-    {
-        pendulum_newton_real_t acc = s[3][0] * s[3][4] + s[3][1] * s[3][3];
-        s[4][4] = (acc + acc) + s[3][2] * s[3][2];
-    }
-    s[5][4] = s[4][0] * a[(4) * 2 + 0] + s[4][1] * a[(3) * 2 + 0] + s[4][2] * a[(2) * 2 + 0] + s[4][3] * a[(1) * 2 + 0] + s[4][4] * a[(0) * 2 + 0];
-    s[6][4] = s[3][0] * a[(4) * 2 + 0] + s[3][1] * a[(3) * 2 + 0] + s[3][2] * a[(2) * 2 + 0] + s[3][3] * a[(1) * 2 + 0] + s[3][4] * a[(0) * 2 + 0];
-    s[7][4] = PENDULUM_NEWTON_R(4.0) * s[2][4] - PENDULUM_NEWTON_R(19.62) * a[(4) * 2 + 0] - PENDULUM_NEWTON_R(0.1635) * s[5][4] - PENDULUM_NEWTON_R(0.4) * a[(4) * 2 + 1] + PENDULUM_NEWTON_R(3.27) * s[6][4];
-    s[8][4] = b[(0) * 2 + 1] * s[3][4] + b[(1) * 2 + 1] * s[3][3] + b[(2) * 2 + 1] * s[3][2] + b[(3) * 2 + 1] * s[3][1] + b[(4) * 2 + 1] * s[3][0];
-    s[9][4] = b[(0) * 2 + 1] * s[4][4] + b[(1) * 2 + 1] * s[4][3] + b[(2) * 2 + 1] * s[4][2] + b[(3) * 2 + 1] * s[4][1] + b[(4) * 2 + 1] * s[4][0];
-    s[10][4] = (4 == 0 ? r[0] : PENDULUM_NEWTON_R(0.0)) - a[(4) * 2 + 0] + PENDULUM_NEWTON_R(19.62) * b[(4) * 2 + 1] - PENDULUM_NEWTON_R(9.81) * s[8][4] + PENDULUM_NEWTON_R(0.8175) * s[9][4];
-    s[11][4] = -b[(4) * 2 + 0] - PENDULUM_NEWTON_R(0.1) * a[(4) * 2 + 1] + PENDULUM_NEWTON_R(0.1) * (4 == 0 ? r[1] : PENDULUM_NEWTON_R(0.0)) + PENDULUM_NEWTON_R(0.4) * b[(4) * 2 + 1];
-    a[5 * 2 + 0] = a[(4) * 2 + 1] / (pendulum_newton_real_t)5;
-    a[5 * 2 + 1] = s[7][4] / (pendulum_newton_real_t)5;
-    b[5 * 2 + 0] = s[10][4] / (pendulum_newton_real_t)5;
-    b[5 * 2 + 1] = s[11][4] / (pendulum_newton_real_t)5;
-    s[0][5] = PENDULUM_NEWTON_R(4.0) * b[(5) * 2 + 1];
-    s[1][5] = -s[0][5];
-    s[2][5] = (5 == 0 ? uref[0] : PENDULUM_NEWTON_R(0.0)) + s[1][5];
-    c[5 * 1 + 0] = s[2][5];
-    {
-        pendulum_newton_real_t acc = a[(0) * 2 + 0] * a[(5) * 2 + 0] + a[(1) * 2 + 0] * a[(4) * 2 + 0] + a[(2) * 2 + 0] * a[(3) * 2 + 0];
-        s[3][5] = (acc + acc);
-    }
-    {
-        pendulum_newton_real_t acc = s[3][0] * s[3][5] + s[3][1] * s[3][4] + s[3][2] * s[3][3];
-        s[4][5] = (acc + acc);
-    }
-    s[5][5] = s[4][0] * a[(5) * 2 + 0] + s[4][1] * a[(4) * 2 + 0] + s[4][2] * a[(3) * 2 + 0] + s[4][3] * a[(2) * 2 + 0] + s[4][4] * a[(1) * 2 + 0] + s[4][5] * a[(0) * 2 + 0];
-    s[6][5] = s[3][0] * a[(5) * 2 + 0] + s[3][1] * a[(4) * 2 + 0] + s[3][2] * a[(3) * 2 + 0] + s[3][3] * a[(2) * 2 + 0] + s[3][4] * a[(1) * 2 + 0] + s[3][5] * a[(0) * 2 + 0];
-    s[7][5] = PENDULUM_NEWTON_R(4.0) * s[2][5] - PENDULUM_NEWTON_R(19.62) * a[(5) * 2 + 0] - PENDULUM_NEWTON_R(0.1635) * s[5][5] - PENDULUM_NEWTON_R(0.4) * a[(5) * 2 + 1] + PENDULUM_NEWTON_R(3.27) * s[6][5];
-    s[8][5] = b[(0) * 2 + 1] * s[3][5] + b[(1) * 2 + 1] * s[3][4] + b[(2) * 2 + 1] * s[3][3] + b[(3) * 2 + 1] * s[3][2] + b[(4) * 2 + 1] * s[3][1] + b[(5) * 2 + 1] * s[3][0];
-    s[9][5] = b[(0) * 2 + 1] * s[4][5] + b[(1) * 2 + 1] * s[4][4] + b[(2) * 2 + 1] * s[4][3] + b[(3) * 2 + 1] * s[4][2] + b[(4) * 2 + 1] * s[4][1] + b[(5) * 2 + 1] * s[4][0];
-    s[10][5] = (5 == 0 ? r[0] : PENDULUM_NEWTON_R(0.0)) - a[(5) * 2 + 0] + PENDULUM_NEWTON_R(19.62) * b[(5) * 2 + 1] - PENDULUM_NEWTON_R(9.81) * s[8][5] + PENDULUM_NEWTON_R(0.8175) * s[9][5];
-    s[11][5] = -b[(5) * 2 + 0] - PENDULUM_NEWTON_R(0.1) * a[(5) * 2 + 1] + PENDULUM_NEWTON_R(0.1) * (5 == 0 ? r[1] : PENDULUM_NEWTON_R(0.0)) + PENDULUM_NEWTON_R(0.4) * b[(5) * 2 + 1];
-    a[6 * 2 + 0] = a[(5) * 2 + 1] / (pendulum_newton_real_t)6;
-    a[6 * 2 + 1] = s[7][5] / (pendulum_newton_real_t)6;
-    b[6 * 2 + 0] = s[10][5] / (pendulum_newton_real_t)6;
-    b[6 * 2 + 1] = s[11][5] / (pendulum_newton_real_t)6;
-    s[0][6] = PENDULUM_NEWTON_R(4.0) * b[(6) * 2 + 1];
-    s[1][6] = -s[0][6];
-    s[2][6] = (6 == 0 ? uref[0] : PENDULUM_NEWTON_R(0.0)) + s[1][6];
-    c[6 * 1 + 0] = s[2][6];
-    {
-        pendulum_newton_real_t acc = a[(0) * 2 + 0] * a[(6) * 2 + 0] + a[(1) * 2 + 0] * a[(5) * 2 + 0] + a[(2) * 2 + 0] * a[(4) * 2 + 0];
-        s[3][6] = (acc + acc) + a[(3) * 2 + 0] * a[(3) * 2 + 0];
-    }
-    {
-        pendulum_newton_real_t acc = s[3][0] * s[3][6] + s[3][1] * s[3][5] + s[3][2] * s[3][4];
-        s[4][6] = (acc + acc) + s[3][3] * s[3][3];
-    }
-    s[5][6] = s[4][0] * a[(6) * 2 + 0] + s[4][1] * a[(5) * 2 + 0] + s[4][2] * a[(4) * 2 + 0] + s[4][3] * a[(3) * 2 + 0] + s[4][4] * a[(2) * 2 + 0] + s[4][5] * a[(1) * 2 + 0] + s[4][6] * a[(0) * 2 + 0];
-    s[6][6] = s[3][0] * a[(6) * 2 + 0] + s[3][1] * a[(5) * 2 + 0] + s[3][2] * a[(4) * 2 + 0] + s[3][3] * a[(3) * 2 + 0] + s[3][4] * a[(2) * 2 + 0] + s[3][5] * a[(1) * 2 + 0] + s[3][6] * a[(0) * 2 + 0];
-    s[7][6] = PENDULUM_NEWTON_R(4.0) * s[2][6] - PENDULUM_NEWTON_R(19.62) * a[(6) * 2 + 0] - PENDULUM_NEWTON_R(0.1635) * s[5][6] - PENDULUM_NEWTON_R(0.4) * a[(6) * 2 + 1] + PENDULUM_NEWTON_R(3.27) * s[6][6];
-    s[8][6] = b[(0) * 2 + 1] * s[3][6] + b[(1) * 2 + 1] * s[3][5] + b[(2) * 2 + 1] * s[3][4] + b[(3) * 2 + 1] * s[3][3] + b[(4) * 2 + 1] * s[3][2] + b[(5) * 2 + 1] * s[3][1] + b[(6) * 2 + 1] * s[3][0];
-    s[9][6] = b[(0) * 2 + 1] * s[4][6] + b[(1) * 2 + 1] * s[4][5] + b[(2) * 2 + 1] * s[4][4] + b[(3) * 2 + 1] * s[4][3] + b[(4) * 2 + 1] * s[4][2] + b[(5) * 2 + 1] * s[4][1] + b[(6) * 2 + 1] * s[4][0];
-    s[10][6] = (6 == 0 ? r[0] : PENDULUM_NEWTON_R(0.0)) - a[(6) * 2 + 0] + PENDULUM_NEWTON_R(19.62) * b[(6) * 2 + 1] - PENDULUM_NEWTON_R(9.81) * s[8][6] + PENDULUM_NEWTON_R(0.8175) * s[9][6];
-    s[11][6] = -b[(6) * 2 + 0] - PENDULUM_NEWTON_R(0.1) * a[(6) * 2 + 1] + PENDULUM_NEWTON_R(0.1) * (6 == 0 ? r[1] : PENDULUM_NEWTON_R(0.0)) + PENDULUM_NEWTON_R(0.4) * b[(6) * 2 + 1];
-    a[7 * 2 + 0] = a[(6) * 2 + 1] / (pendulum_newton_real_t)7;
-    a[7 * 2 + 1] = s[7][6] / (pendulum_newton_real_t)7;
-    b[7 * 2 + 0] = s[10][6] / (pendulum_newton_real_t)7;
-    b[7 * 2 + 1] = s[11][6] / (pendulum_newton_real_t)7;
-    s[0][7] = PENDULUM_NEWTON_R(4.0) * b[(7) * 2 + 1];
-    s[1][7] = -s[0][7];
-    s[2][7] = (7 == 0 ? uref[0] : PENDULUM_NEWTON_R(0.0)) + s[1][7];
-    c[7 * 1 + 0] = s[2][7];
-    {
-        pendulum_newton_real_t acc = a[(0) * 2 + 0] * a[(7) * 2 + 0] + a[(1) * 2 + 0] * a[(6) * 2 + 0] + a[(2) * 2 + 0] * a[(5) * 2 + 0] + a[(3) * 2 + 0] * a[(4) * 2 + 0];
-        s[3][7] = (acc + acc);
-    }
-    {
-        pendulum_newton_real_t acc = s[3][0] * s[3][7] + s[3][1] * s[3][6] + s[3][2] * s[3][5] + s[3][3] * s[3][4];
-        s[4][7] = (acc + acc);
-    }
-    s[5][7] = s[4][0] * a[(7) * 2 + 0] + s[4][1] * a[(6) * 2 + 0] + s[4][2] * a[(5) * 2 + 0] + s[4][3] * a[(4) * 2 + 0] + s[4][4] * a[(3) * 2 + 0] + s[4][5] * a[(2) * 2 + 0] + s[4][6] * a[(1) * 2 + 0] + s[4][7] * a[(0) * 2 + 0];
-    s[6][7] = s[3][0] * a[(7) * 2 + 0] + s[3][1] * a[(6) * 2 + 0] + s[3][2] * a[(5) * 2 + 0] + s[3][3] * a[(4) * 2 + 0] + s[3][4] * a[(3) * 2 + 0] + s[3][5] * a[(2) * 2 + 0] + s[3][6] * a[(1) * 2 + 0] + s[3][7] * a[(0) * 2 + 0];
-    s[7][7] = PENDULUM_NEWTON_R(4.0) * s[2][7] - PENDULUM_NEWTON_R(19.62) * a[(7) * 2 + 0] - PENDULUM_NEWTON_R(0.1635) * s[5][7] - PENDULUM_NEWTON_R(0.4) * a[(7) * 2 + 1] + PENDULUM_NEWTON_R(3.27) * s[6][7];
-    s[8][7] = b[(0) * 2 + 1] * s[3][7] + b[(1) * 2 + 1] * s[3][6] + b[(2) * 2 + 1] * s[3][5] + b[(3) * 2 + 1] * s[3][4] + b[(4) * 2 + 1] * s[3][3] + b[(5) * 2 + 1] * s[3][2] + b[(6) * 2 + 1] * s[3][1] + b[(7) * 2 + 1] * s[3][0];
-    s[9][7] = b[(0) * 2 + 1] * s[4][7] + b[(1) * 2 + 1] * s[4][6] + b[(2) * 2 + 1] * s[4][5] + b[(3) * 2 + 1] * s[4][4] + b[(4) * 2 + 1] * s[4][3] + b[(5) * 2 + 1] * s[4][2] + b[(6) * 2 + 1] * s[4][1] + b[(7) * 2 + 1] * s[4][0];
-    s[10][7] = (7 == 0 ? r[0] : PENDULUM_NEWTON_R(0.0)) - a[(7) * 2 + 0] + PENDULUM_NEWTON_R(19.62) * b[(7) * 2 + 1] - PENDULUM_NEWTON_R(9.81) * s[8][7] + PENDULUM_NEWTON_R(0.8175) * s[9][7];
-    s[11][7] = -b[(7) * 2 + 0] - PENDULUM_NEWTON_R(0.1) * a[(7) * 2 + 1] + PENDULUM_NEWTON_R(0.1) * (7 == 0 ? r[1] : PENDULUM_NEWTON_R(0.0)) + PENDULUM_NEWTON_R(0.4) * b[(7) * 2 + 1];
-    a[8 * 2 + 0] = a[(7) * 2 + 1] / (pendulum_newton_real_t)8;
-    a[8 * 2 + 1] = s[7][7] / (pendulum_newton_real_t)8;
-    b[8 * 2 + 0] = s[10][7] / (pendulum_newton_real_t)8;
-    b[8 * 2 + 1] = s[11][7] / (pendulum_newton_real_t)8;
-    s[0][8] = PENDULUM_NEWTON_R(4.0) * b[(8) * 2 + 1];
-    s[1][8] = -s[0][8];
-    s[2][8] = (8 == 0 ? uref[0] : PENDULUM_NEWTON_R(0.0)) + s[1][8];
-    c[8 * 1 + 0] = s[2][8];
 }
 
 /* Forward sensitivities of newton_series along 2 direction(s), with its own series (order 8).
@@ -570,24 +342,25 @@ static void pendulum_newton_newton_tangent(const pendulum_newton_real_t *PENDULU
     pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT da, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT db,
     pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT dc)
 {
-    pendulum_newton_real_t s[56][9];
-    int i;
-    for (i = 0; i < (8 + 1) * 2; ++i) {
+    pendulum_newton_real_t s[56][PENDULUM_NEWTON_SERIES_ORDER + 1];
+    int i, k;
+    int j;
+    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 2; ++i) {
         a[i] = PENDULUM_NEWTON_R(0.0);
     }
-    for (i = 0; i < (8 + 1) * 2; ++i) {
+    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 2; ++i) {
         b[i] = PENDULUM_NEWTON_R(0.0);
     }
-    for (i = 0; i < (8 + 1) * 1; ++i) {
+    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 1; ++i) {
         c[i] = PENDULUM_NEWTON_R(0.0);
     }
-    for (i = 0; i < (8 + 1) * 4; ++i) {
+    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 4; ++i) {
         da[i] = PENDULUM_NEWTON_R(0.0);
     }
-    for (i = 0; i < (8 + 1) * 4; ++i) {
+    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 4; ++i) {
         db[i] = PENDULUM_NEWTON_R(0.0);
     }
-    for (i = 0; i < (8 + 1) * 2; ++i) {
+    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 2; ++i) {
         dc[i] = PENDULUM_NEWTON_R(0.0);
     }
     for (i = 0; i < 2; ++i) {
@@ -602,628 +375,246 @@ static void pendulum_newton_newton_tangent(const pendulum_newton_real_t *PENDULU
     for (i = 0; i < 4; ++i) {
         db[i] = dlam0[i];
     }
-    s[0][0] = PENDULUM_NEWTON_R(4.0) * b[(0) * 2 + 1];
-    s[1][0] = PENDULUM_NEWTON_R(4.0) * db[(0) * 4 + 1];
-    s[2][0] = PENDULUM_NEWTON_R(4.0) * db[(0) * 4 + 3];
-    s[3][0] = -s[0][0];
-    s[4][0] = -s[1][0];
-    s[5][0] = -s[2][0];
-    s[6][0] = (0 == 0 ? uref[0] : PENDULUM_NEWTON_R(0.0)) + s[3][0];
-    s[7][0] = s[4][0];
-    s[8][0] = s[5][0];
-    c[0 * 1 + 0] = s[6][0];
-    dc[0 * 2 + 0] = s[7][0];
-    dc[0 * 2 + 1] = s[8][0];
-    s[9][0] = a[(0) * 2 + 0] * a[(0) * 2 + 0];
-    s[10][0] = a[(0) * 2 + 0] * da[(0) * 4 + 0];
-    s[11][0] = PENDULUM_NEWTON_R(2.0) * s[10][0];
-    s[12][0] = a[(0) * 2 + 0] * da[(0) * 4 + 2];
-    s[13][0] = PENDULUM_NEWTON_R(2.0) * s[12][0];
-    s[14][0] = s[9][0] * s[9][0];
-    s[15][0] = s[9][0] * s[11][0];
-    s[16][0] = PENDULUM_NEWTON_R(2.0) * s[15][0];
-    s[17][0] = s[9][0] * s[13][0];
-    s[18][0] = PENDULUM_NEWTON_R(2.0) * s[17][0];
-    s[19][0] = s[14][0] * a[(0) * 2 + 0];
-    s[20][0] = s[14][0] * da[(0) * 4 + 0];
-    s[21][0] = a[(0) * 2 + 0] * s[16][0];
-    s[22][0] = s[20][0] + s[21][0];
-    s[23][0] = s[14][0] * da[(0) * 4 + 2];
-    s[24][0] = a[(0) * 2 + 0] * s[18][0];
-    s[25][0] = s[23][0] + s[24][0];
-    s[26][0] = s[9][0] * a[(0) * 2 + 0];
-    s[27][0] = s[9][0] * da[(0) * 4 + 0];
-    s[28][0] = a[(0) * 2 + 0] * s[11][0];
-    s[29][0] = s[27][0] + s[28][0];
-    s[30][0] = s[9][0] * da[(0) * 4 + 2];
-    s[31][0] = a[(0) * 2 + 0] * s[13][0];
-    s[32][0] = s[30][0] + s[31][0];
-    s[33][0] = PENDULUM_NEWTON_R(4.0) * s[6][0] - PENDULUM_NEWTON_R(19.62) * a[(0) * 2 + 0] - PENDULUM_NEWTON_R(0.1635) * s[19][0] - PENDULUM_NEWTON_R(0.4) * a[(0) * 2 + 1] + PENDULUM_NEWTON_R(3.27) * s[26][0];
-    s[34][0] = PENDULUM_NEWTON_R(4.0) * s[7][0] - PENDULUM_NEWTON_R(19.62) * da[(0) * 4 + 0] - PENDULUM_NEWTON_R(0.1635) * s[22][0] - PENDULUM_NEWTON_R(0.4) * da[(0) * 4 + 1] + PENDULUM_NEWTON_R(3.27) * s[29][0];
-    s[35][0] = PENDULUM_NEWTON_R(4.0) * s[8][0] - PENDULUM_NEWTON_R(19.62) * da[(0) * 4 + 2] - PENDULUM_NEWTON_R(0.1635) * s[25][0] - PENDULUM_NEWTON_R(0.4) * da[(0) * 4 + 3] + PENDULUM_NEWTON_R(3.27) * s[32][0];
-    s[36][0] = b[(0) * 2 + 1] * s[9][0];
-    s[37][0] = b[(0) * 2 + 1] * s[11][0];
-    s[38][0] = s[9][0] * db[(0) * 4 + 1];
-    s[39][0] = s[37][0] + s[38][0];
-    s[40][0] = b[(0) * 2 + 1] * s[13][0];
-    s[41][0] = s[9][0] * db[(0) * 4 + 3];
-    s[42][0] = s[40][0] + s[41][0];
-    s[43][0] = b[(0) * 2 + 1] * s[14][0];
-    s[44][0] = b[(0) * 2 + 1] * s[16][0];
-    s[45][0] = s[14][0] * db[(0) * 4 + 1];
-    s[46][0] = s[44][0] + s[45][0];
-    s[47][0] = b[(0) * 2 + 1] * s[18][0];
-    s[48][0] = s[14][0] * db[(0) * 4 + 3];
-    s[49][0] = s[47][0] + s[48][0];
-    s[50][0] = (0 == 0 ? r[0] : PENDULUM_NEWTON_R(0.0)) - a[(0) * 2 + 0] + PENDULUM_NEWTON_R(19.62) * b[(0) * 2 + 1] - PENDULUM_NEWTON_R(9.81) * s[36][0] + PENDULUM_NEWTON_R(0.8175) * s[43][0];
-    s[51][0] = -da[(0) * 4 + 0] + PENDULUM_NEWTON_R(19.62) * db[(0) * 4 + 1] - PENDULUM_NEWTON_R(9.81) * s[39][0] + PENDULUM_NEWTON_R(0.8175) * s[46][0];
-    s[52][0] = -da[(0) * 4 + 2] + PENDULUM_NEWTON_R(19.62) * db[(0) * 4 + 3] - PENDULUM_NEWTON_R(9.81) * s[42][0] + PENDULUM_NEWTON_R(0.8175) * s[49][0];
-    s[53][0] = -b[(0) * 2 + 0] - PENDULUM_NEWTON_R(0.1) * a[(0) * 2 + 1] + PENDULUM_NEWTON_R(0.1) * (0 == 0 ? r[1] : PENDULUM_NEWTON_R(0.0)) + PENDULUM_NEWTON_R(0.4) * b[(0) * 2 + 1];
-    s[54][0] = -db[(0) * 4 + 0] - PENDULUM_NEWTON_R(0.1) * da[(0) * 4 + 1] + PENDULUM_NEWTON_R(0.4) * db[(0) * 4 + 1];
-    s[55][0] = -db[(0) * 4 + 2] - PENDULUM_NEWTON_R(0.1) * da[(0) * 4 + 3] + PENDULUM_NEWTON_R(0.4) * db[(0) * 4 + 3];
-    a[1 * 2 + 0] = a[(0) * 2 + 1] / (pendulum_newton_real_t)1;
-    da[1 * 4 + 0] = da[(0) * 4 + 1] / (pendulum_newton_real_t)1;
-    da[1 * 4 + 2] = da[(0) * 4 + 3] / (pendulum_newton_real_t)1;
-    a[1 * 2 + 1] = s[33][0] / (pendulum_newton_real_t)1;
-    da[1 * 4 + 1] = s[34][0] / (pendulum_newton_real_t)1;
-    da[1 * 4 + 3] = s[35][0] / (pendulum_newton_real_t)1;
-    b[1 * 2 + 0] = s[50][0] / (pendulum_newton_real_t)1;
-    db[1 * 4 + 0] = s[51][0] / (pendulum_newton_real_t)1;
-    db[1 * 4 + 2] = s[52][0] / (pendulum_newton_real_t)1;
-    b[1 * 2 + 1] = s[53][0] / (pendulum_newton_real_t)1;
-    db[1 * 4 + 1] = s[54][0] / (pendulum_newton_real_t)1;
-    db[1 * 4 + 3] = s[55][0] / (pendulum_newton_real_t)1;
-    s[0][1] = PENDULUM_NEWTON_R(4.0) * b[(1) * 2 + 1];
-    s[1][1] = PENDULUM_NEWTON_R(4.0) * db[(1) * 4 + 1];
-    s[2][1] = PENDULUM_NEWTON_R(4.0) * db[(1) * 4 + 3];
-    s[3][1] = -s[0][1];
-    s[4][1] = -s[1][1];
-    s[5][1] = -s[2][1];
-    s[6][1] = (1 == 0 ? uref[0] : PENDULUM_NEWTON_R(0.0)) + s[3][1];
-    s[7][1] = s[4][1];
-    s[8][1] = s[5][1];
-    c[1 * 1 + 0] = s[6][1];
-    dc[1 * 2 + 0] = s[7][1];
-    dc[1 * 2 + 1] = s[8][1];
-    {
-        pendulum_newton_real_t acc = a[(0) * 2 + 0] * a[(1) * 2 + 0];
-        s[9][1] = (acc + acc);
+    for (k = 0; ; ++k) {
+        s[0][k] = PENDULUM_NEWTON_R(4.0) * b[(k) * 2 + 1];
+        s[1][k] = PENDULUM_NEWTON_R(4.0) * db[(k) * 4 + 1];
+        s[2][k] = PENDULUM_NEWTON_R(4.0) * db[(k) * 4 + 3];
+        s[3][k] = -s[0][k];
+        s[4][k] = -s[1][k];
+        s[5][k] = -s[2][k];
+        s[6][k] = (k == 0 ? uref[0] : PENDULUM_NEWTON_R(0.0)) + s[3][k];
+        s[7][k] = s[4][k];
+        s[8][k] = s[5][k];
+        c[k * 1 + 0] = s[6][k];
+        dc[k * 2 + 0] = s[7][k];
+        dc[k * 2 + 1] = s[8][k];
+        if (k == PENDULUM_NEWTON_SERIES_ORDER) {
+            break;
+        }
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; 2 * j < k; ++j) {
+                acc += a[(j) * 2 + 0] * a[(k - j) * 2 + 0];
+            }
+            acc = acc + acc;
+            if (k % 2 == 0) {
+                acc += a[(k / 2) * 2 + 0] * a[(k / 2) * 2 + 0];
+            }
+            s[9][k] = acc;
+        }
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += a[(j) * 2 + 0] * da[(k - j) * 4 + 0];
+            }
+            s[10][k] = acc;
+        }
+        s[11][k] = PENDULUM_NEWTON_R(2.0) * s[10][k];
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += a[(j) * 2 + 0] * da[(k - j) * 4 + 2];
+            }
+            s[12][k] = acc;
+        }
+        s[13][k] = PENDULUM_NEWTON_R(2.0) * s[12][k];
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; 2 * j < k; ++j) {
+                acc += s[9][j] * s[9][k - j];
+            }
+            acc = acc + acc;
+            if (k % 2 == 0) {
+                acc += s[9][k / 2] * s[9][k / 2];
+            }
+            s[14][k] = acc;
+        }
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[9][j] * s[11][k - j];
+            }
+            s[15][k] = acc;
+        }
+        s[16][k] = PENDULUM_NEWTON_R(2.0) * s[15][k];
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[9][j] * s[13][k - j];
+            }
+            s[17][k] = acc;
+        }
+        s[18][k] = PENDULUM_NEWTON_R(2.0) * s[17][k];
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[14][j] * a[(k - j) * 2 + 0];
+            }
+            s[19][k] = acc;
+        }
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[14][j] * da[(k - j) * 4 + 0];
+            }
+            s[20][k] = acc;
+        }
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += a[(j) * 2 + 0] * s[16][k - j];
+            }
+            s[21][k] = acc;
+        }
+        s[22][k] = s[20][k] + s[21][k];
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[14][j] * da[(k - j) * 4 + 2];
+            }
+            s[23][k] = acc;
+        }
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += a[(j) * 2 + 0] * s[18][k - j];
+            }
+            s[24][k] = acc;
+        }
+        s[25][k] = s[23][k] + s[24][k];
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[9][j] * a[(k - j) * 2 + 0];
+            }
+            s[26][k] = acc;
+        }
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[9][j] * da[(k - j) * 4 + 0];
+            }
+            s[27][k] = acc;
+        }
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += a[(j) * 2 + 0] * s[11][k - j];
+            }
+            s[28][k] = acc;
+        }
+        s[29][k] = s[27][k] + s[28][k];
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[9][j] * da[(k - j) * 4 + 2];
+            }
+            s[30][k] = acc;
+        }
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += a[(j) * 2 + 0] * s[13][k - j];
+            }
+            s[31][k] = acc;
+        }
+        s[32][k] = s[30][k] + s[31][k];
+        s[33][k] = PENDULUM_NEWTON_R(4.0) * s[6][k] - PENDULUM_NEWTON_R(19.62) * a[(k) * 2 + 0] - PENDULUM_NEWTON_R(0.1635) * s[19][k] - PENDULUM_NEWTON_R(0.4) * a[(k) * 2 + 1] + PENDULUM_NEWTON_R(3.27) * s[26][k];
+        s[34][k] = PENDULUM_NEWTON_R(4.0) * s[7][k] - PENDULUM_NEWTON_R(19.62) * da[(k) * 4 + 0] - PENDULUM_NEWTON_R(0.1635) * s[22][k] - PENDULUM_NEWTON_R(0.4) * da[(k) * 4 + 1] + PENDULUM_NEWTON_R(3.27) * s[29][k];
+        s[35][k] = PENDULUM_NEWTON_R(4.0) * s[8][k] - PENDULUM_NEWTON_R(19.62) * da[(k) * 4 + 2] - PENDULUM_NEWTON_R(0.1635) * s[25][k] - PENDULUM_NEWTON_R(0.4) * da[(k) * 4 + 3] + PENDULUM_NEWTON_R(3.27) * s[32][k];
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * 2 + 1] * s[9][k - j];
+            }
+            s[36][k] = acc;
+        }
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * 2 + 1] * s[11][k - j];
+            }
+            s[37][k] = acc;
+        }
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[9][j] * db[(k - j) * 4 + 1];
+            }
+            s[38][k] = acc;
+        }
+        s[39][k] = s[37][k] + s[38][k];
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * 2 + 1] * s[13][k - j];
+            }
+            s[40][k] = acc;
+        }
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[9][j] * db[(k - j) * 4 + 3];
+            }
+            s[41][k] = acc;
+        }
+        s[42][k] = s[40][k] + s[41][k];
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * 2 + 1] * s[14][k - j];
+            }
+            s[43][k] = acc;
+        }
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * 2 + 1] * s[16][k - j];
+            }
+            s[44][k] = acc;
+        }
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[14][j] * db[(k - j) * 4 + 1];
+            }
+            s[45][k] = acc;
+        }
+        s[46][k] = s[44][k] + s[45][k];
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * 2 + 1] * s[18][k - j];
+            }
+            s[47][k] = acc;
+        }
+        {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[14][j] * db[(k - j) * 4 + 3];
+            }
+            s[48][k] = acc;
+        }
+        s[49][k] = s[47][k] + s[48][k];
+        s[50][k] = (k == 0 ? r[0] : PENDULUM_NEWTON_R(0.0)) - a[(k) * 2 + 0] + PENDULUM_NEWTON_R(19.62) * b[(k) * 2 + 1] - PENDULUM_NEWTON_R(9.81) * s[36][k] + PENDULUM_NEWTON_R(0.8175) * s[43][k];
+        s[51][k] = -da[(k) * 4 + 0] + PENDULUM_NEWTON_R(19.62) * db[(k) * 4 + 1] - PENDULUM_NEWTON_R(9.81) * s[39][k] + PENDULUM_NEWTON_R(0.8175) * s[46][k];
+        s[52][k] = -da[(k) * 4 + 2] + PENDULUM_NEWTON_R(19.62) * db[(k) * 4 + 3] - PENDULUM_NEWTON_R(9.81) * s[42][k] + PENDULUM_NEWTON_R(0.8175) * s[49][k];
+        s[53][k] = -b[(k) * 2 + 0] - PENDULUM_NEWTON_R(0.1) * a[(k) * 2 + 1] + PENDULUM_NEWTON_R(0.1) * (k == 0 ? r[1] : PENDULUM_NEWTON_R(0.0)) + PENDULUM_NEWTON_R(0.4) * b[(k) * 2 + 1];
+        s[54][k] = -db[(k) * 4 + 0] - PENDULUM_NEWTON_R(0.1) * da[(k) * 4 + 1] + PENDULUM_NEWTON_R(0.4) * db[(k) * 4 + 1];
+        s[55][k] = -db[(k) * 4 + 2] - PENDULUM_NEWTON_R(0.1) * da[(k) * 4 + 3] + PENDULUM_NEWTON_R(0.4) * db[(k) * 4 + 3];
+        a[(k + 1) * 2 + 0] = a[(k) * 2 + 1] / (pendulum_newton_real_t)(k + 1);
+        da[(k + 1) * 4 + 0] = da[(k) * 4 + 1] / (pendulum_newton_real_t)(k + 1);
+        da[(k + 1) * 4 + 2] = da[(k) * 4 + 3] / (pendulum_newton_real_t)(k + 1);
+        a[(k + 1) * 2 + 1] = s[33][k] / (pendulum_newton_real_t)(k + 1);
+        da[(k + 1) * 4 + 1] = s[34][k] / (pendulum_newton_real_t)(k + 1);
+        da[(k + 1) * 4 + 3] = s[35][k] / (pendulum_newton_real_t)(k + 1);
+        b[(k + 1) * 2 + 0] = s[50][k] / (pendulum_newton_real_t)(k + 1);
+        db[(k + 1) * 4 + 0] = s[51][k] / (pendulum_newton_real_t)(k + 1);
+        db[(k + 1) * 4 + 2] = s[52][k] / (pendulum_newton_real_t)(k + 1);
+        b[(k + 1) * 2 + 1] = s[53][k] / (pendulum_newton_real_t)(k + 1);
+        db[(k + 1) * 4 + 1] = s[54][k] / (pendulum_newton_real_t)(k + 1);
+        db[(k + 1) * 4 + 3] = s[55][k] / (pendulum_newton_real_t)(k + 1);
     }
-    s[10][1] = a[(0) * 2 + 0] * da[(1) * 4 + 0] + a[(1) * 2 + 0] * da[(0) * 4 + 0];
-    s[11][1] = PENDULUM_NEWTON_R(2.0) * s[10][1];
-    s[12][1] = a[(0) * 2 + 0] * da[(1) * 4 + 2] + a[(1) * 2 + 0] * da[(0) * 4 + 2];
-    s[13][1] = PENDULUM_NEWTON_R(2.0) * s[12][1];
-    {
-        pendulum_newton_real_t acc = s[9][0] * s[9][1];
-        s[14][1] = (acc + acc);
-    }
-    s[15][1] = s[9][0] * s[11][1] + s[9][1] * s[11][0];
-    s[16][1] = PENDULUM_NEWTON_R(2.0) * s[15][1];
-    s[17][1] = s[9][0] * s[13][1] + s[9][1] * s[13][0];
-    s[18][1] = PENDULUM_NEWTON_R(2.0) * s[17][1];
-    s[19][1] = s[14][0] * a[(1) * 2 + 0] + s[14][1] * a[(0) * 2 + 0];
-    s[20][1] = s[14][0] * da[(1) * 4 + 0] + s[14][1] * da[(0) * 4 + 0];
-    s[21][1] = a[(0) * 2 + 0] * s[16][1] + a[(1) * 2 + 0] * s[16][0];
-    s[22][1] = s[20][1] + s[21][1];
-    s[23][1] = s[14][0] * da[(1) * 4 + 2] + s[14][1] * da[(0) * 4 + 2];
-    s[24][1] = a[(0) * 2 + 0] * s[18][1] + a[(1) * 2 + 0] * s[18][0];
-    s[25][1] = s[23][1] + s[24][1];
-    s[26][1] = s[9][0] * a[(1) * 2 + 0] + s[9][1] * a[(0) * 2 + 0];
-    s[27][1] = s[9][0] * da[(1) * 4 + 0] + s[9][1] * da[(0) * 4 + 0];
-    s[28][1] = a[(0) * 2 + 0] * s[11][1] + a[(1) * 2 + 0] * s[11][0];
-    s[29][1] = s[27][1] + s[28][1];
-    s[30][1] = s[9][0] * da[(1) * 4 + 2] + s[9][1] * da[(0) * 4 + 2];
-    s[31][1] = a[(0) * 2 + 0] * s[13][1] + a[(1) * 2 + 0] * s[13][0];
-    s[32][1] = s[30][1] + s[31][1];
-    s[33][1] = PENDULUM_NEWTON_R(4.0) * s[6][1] - PENDULUM_NEWTON_R(19.62) * a[(1) * 2 + 0] - PENDULUM_NEWTON_R(0.1635) * s[19][1] - PENDULUM_NEWTON_R(0.4) * a[(1) * 2 + 1] + PENDULUM_NEWTON_R(3.27) * s[26][1];
-    s[34][1] = PENDULUM_NEWTON_R(4.0) * s[7][1] - PENDULUM_NEWTON_R(19.62) * da[(1) * 4 + 0] - PENDULUM_NEWTON_R(0.1635) * s[22][1] - PENDULUM_NEWTON_R(0.4) * da[(1) * 4 + 1] + PENDULUM_NEWTON_R(3.27) * s[29][1];
-    s[35][1] = PENDULUM_NEWTON_R(4.0) * s[8][1] - PENDULUM_NEWTON_R(19.62) * da[(1) * 4 + 2] - PENDULUM_NEWTON_R(0.1635) * s[25][1] - PENDULUM_NEWTON_R(0.4) * da[(1) * 4 + 3] + PENDULUM_NEWTON_R(3.27) * s[32][1];
-    s[36][1] = b[(0) * 2 + 1] * s[9][1] + b[(1) * 2 + 1] * s[9][0];
-    s[37][1] = b[(0) * 2 + 1] * s[11][1] + b[(1) * 2 + 1] * s[11][0];
-    s[38][1] = s[9][0] * db[(1) * 4 + 1] + s[9][1] * db[(0) * 4 + 1];
-    s[39][1] = s[37][1] + s[38][1];
-    s[40][1] = b[(0) * 2 + 1] * s[13][1] + b[(1) * 2 + 1] * s[13][0];
-    s[41][1] = s[9][0] * db[(1) * 4 + 3] + s[9][1] * db[(0) * 4 + 3];
-    s[42][1] = s[40][1] + s[41][1];
-    s[43][1] = b[(0) * 2 + 1] * s[14][1] + b[(1) * 2 + 1] * s[14][0];
-    s[44][1] = b[(0) * 2 + 1] * s[16][1] + b[(1) * 2 + 1] * s[16][0];
-    s[45][1] = s[14][0] * db[(1) * 4 + 1] + s[14][1] * db[(0) * 4 + 1];
-    s[46][1] = s[44][1] + s[45][1];
-    s[47][1] = b[(0) * 2 + 1] * s[18][1] + b[(1) * 2 + 1] * s[18][0];
-    s[48][1] = s[14][0] * db[(1) * 4 + 3] + s[14][1] * db[(0) * 4 + 3];
-    s[49][1] = s[47][1] + s[48][1];
-    s[50][1] = (1 == 0 ? r[0] : PENDULUM_NEWTON_R(0.0)) - a[(1) * 2 + 0] + PENDULUM_NEWTON_R(19.62) * b[(1) * 2 + 1] - PENDULUM_NEWTON_R(9.81) * s[36][1] + PENDULUM_NEWTON_R(0.8175) * s[43][1];
-    s[51][1] = -da[(1) * 4 + 0] + PENDULUM_NEWTON_R(19.62) * db[(1) * 4 + 1] - PENDULUM_NEWTON_R(9.81) * s[39][1] + PENDULUM_NEWTON_R(0.8175) * s[46][1];
-    s[52][1] = -da[(1) * 4 + 2] + PENDULUM_NEWTON_R(19.62) * db[(1) * 4 + 3] - PENDULUM_NEWTON_R(9.81) * s[42][1] + PENDULUM_NEWTON_R(0.8175) * s[49][1];
-    s[53][1] = -b[(1) * 2 + 0] - PENDULUM_NEWTON_R(0.1) * a[(1) * 2 + 1] + PENDULUM_NEWTON_R(0.1) * (1 == 0 ? r[1] : PENDULUM_NEWTON_R(0.0)) + PENDULUM_NEWTON_R(0.4) * b[(1) * 2 + 1];
-    s[54][1] = -db[(1) * 4 + 0] - PENDULUM_NEWTON_R(0.1) * da[(1) * 4 + 1] + PENDULUM_NEWTON_R(0.4) * db[(1) * 4 + 1];
-    s[55][1] = -db[(1) * 4 + 2] - PENDULUM_NEWTON_R(0.1) * da[(1) * 4 + 3] + PENDULUM_NEWTON_R(0.4) * db[(1) * 4 + 3];
-    a[2 * 2 + 0] = a[(1) * 2 + 1] / (pendulum_newton_real_t)2;
-    da[2 * 4 + 0] = da[(1) * 4 + 1] / (pendulum_newton_real_t)2;
-    da[2 * 4 + 2] = da[(1) * 4 + 3] / (pendulum_newton_real_t)2;
-    a[2 * 2 + 1] = s[33][1] / (pendulum_newton_real_t)2;
-    da[2 * 4 + 1] = s[34][1] / (pendulum_newton_real_t)2;
-    da[2 * 4 + 3] = s[35][1] / (pendulum_newton_real_t)2;
-    b[2 * 2 + 0] = s[50][1] / (pendulum_newton_real_t)2;
-    db[2 * 4 + 0] = s[51][1] / (pendulum_newton_real_t)2;
-    db[2 * 4 + 2] = s[52][1] / (pendulum_newton_real_t)2;
-    b[2 * 2 + 1] = s[53][1] / (pendulum_newton_real_t)2;
-    db[2 * 4 + 1] = s[54][1] / (pendulum_newton_real_t)2;
-    db[2 * 4 + 3] = s[55][1] / (pendulum_newton_real_t)2;
-    s[0][2] = PENDULUM_NEWTON_R(4.0) * b[(2) * 2 + 1];
-    s[1][2] = PENDULUM_NEWTON_R(4.0) * db[(2) * 4 + 1];
-    s[2][2] = PENDULUM_NEWTON_R(4.0) * db[(2) * 4 + 3];
-    s[3][2] = -s[0][2];
-    s[4][2] = -s[1][2];
-    s[5][2] = -s[2][2];
-    s[6][2] = (2 == 0 ? uref[0] : PENDULUM_NEWTON_R(0.0)) + s[3][2];
-    s[7][2] = s[4][2];
-    s[8][2] = s[5][2];
-    c[2 * 1 + 0] = s[6][2];
-    dc[2 * 2 + 0] = s[7][2];
-    dc[2 * 2 + 1] = s[8][2];
-    {
-        pendulum_newton_real_t acc = a[(0) * 2 + 0] * a[(2) * 2 + 0];
-        s[9][2] = (acc + acc) + a[(1) * 2 + 0] * a[(1) * 2 + 0];
-    }
-    s[10][2] = a[(0) * 2 + 0] * da[(2) * 4 + 0] + a[(1) * 2 + 0] * da[(1) * 4 + 0] + a[(2) * 2 + 0] * da[(0) * 4 + 0];
-    s[11][2] = PENDULUM_NEWTON_R(2.0) * s[10][2];
-    s[12][2] = a[(0) * 2 + 0] * da[(2) * 4 + 2] + a[(1) * 2 + 0] * da[(1) * 4 + 2] + a[(2) * 2 + 0] * da[(0) * 4 + 2];
-    s[13][2] = PENDULUM_NEWTON_R(2.0) * s[12][2];
-    {
-        pendulum_newton_real_t acc = s[9][0] * s[9][2];
-        s[14][2] = (acc + acc) + s[9][1] * s[9][1];
-    }
-    s[15][2] = s[9][0] * s[11][2] + s[9][1] * s[11][1] + s[9][2] * s[11][0];
-    s[16][2] = PENDULUM_NEWTON_R(2.0) * s[15][2];
-    s[17][2] = s[9][0] * s[13][2] + s[9][1] * s[13][1] + s[9][2] * s[13][0];
-    s[18][2] = PENDULUM_NEWTON_R(2.0) * s[17][2];
-    s[19][2] = s[14][0] * a[(2) * 2 + 0] + s[14][1] * a[(1) * 2 + 0] + s[14][2] * a[(0) * 2 + 0];
-    s[20][2] = s[14][0] * da[(2) * 4 + 0] + s[14][1] * da[(1) * 4 + 0] + s[14][2] * da[(0) * 4 + 0];
-    s[21][2] = a[(0) * 2 + 0] * s[16][2] + a[(1) * 2 + 0] * s[16][1] + a[(2) * 2 + 0] * s[16][0];
-    s[22][2] = s[20][2] + s[21][2];
-    s[23][2] = s[14][0] * da[(2) * 4 + 2] + s[14][1] * da[(1) * 4 + 2] + s[14][2] * da[(0) * 4 + 2];
-    s[24][2] = a[(0) * 2 + 0] * s[18][2] + a[(1) * 2 + 0] * s[18][1] + a[(2) * 2 + 0] * s[18][0];
-    s[25][2] = s[23][2] + s[24][2];
-    s[26][2] = s[9][0] * a[(2) * 2 + 0] + s[9][1] * a[(1) * 2 + 0] + s[9][2] * a[(0) * 2 + 0];
-    s[27][2] = s[9][0] * da[(2) * 4 + 0] + s[9][1] * da[(1) * 4 + 0] + s[9][2] * da[(0) * 4 + 0];
-    s[28][2] = a[(0) * 2 + 0] * s[11][2] + a[(1) * 2 + 0] * s[11][1] + a[(2) * 2 + 0] * s[11][0];
-    s[29][2] = s[27][2] + s[28][2];
-    s[30][2] = s[9][0] * da[(2) * 4 + 2] + s[9][1] * da[(1) * 4 + 2] + s[9][2] * da[(0) * 4 + 2];
-    s[31][2] = a[(0) * 2 + 0] * s[13][2] + a[(1) * 2 + 0] * s[13][1] + a[(2) * 2 + 0] * s[13][0];
-    s[32][2] = s[30][2] + s[31][2];
-    s[33][2] = PENDULUM_NEWTON_R(4.0) * s[6][2] - PENDULUM_NEWTON_R(19.62) * a[(2) * 2 + 0] - PENDULUM_NEWTON_R(0.1635) * s[19][2] - PENDULUM_NEWTON_R(0.4) * a[(2) * 2 + 1] + PENDULUM_NEWTON_R(3.27) * s[26][2];
-    s[34][2] = PENDULUM_NEWTON_R(4.0) * s[7][2] - PENDULUM_NEWTON_R(19.62) * da[(2) * 4 + 0] - PENDULUM_NEWTON_R(0.1635) * s[22][2] - PENDULUM_NEWTON_R(0.4) * da[(2) * 4 + 1] + PENDULUM_NEWTON_R(3.27) * s[29][2];
-    s[35][2] = PENDULUM_NEWTON_R(4.0) * s[8][2] - PENDULUM_NEWTON_R(19.62) * da[(2) * 4 + 2] - PENDULUM_NEWTON_R(0.1635) * s[25][2] - PENDULUM_NEWTON_R(0.4) * da[(2) * 4 + 3] + PENDULUM_NEWTON_R(3.27) * s[32][2];
-    s[36][2] = b[(0) * 2 + 1] * s[9][2] + b[(1) * 2 + 1] * s[9][1] + b[(2) * 2 + 1] * s[9][0];
-    s[37][2] = b[(0) * 2 + 1] * s[11][2] + b[(1) * 2 + 1] * s[11][1] + b[(2) * 2 + 1] * s[11][0];
-    s[38][2] = s[9][0] * db[(2) * 4 + 1] + s[9][1] * db[(1) * 4 + 1] + s[9][2] * db[(0) * 4 + 1];
-    s[39][2] = s[37][2] + s[38][2];
-    s[40][2] = b[(0) * 2 + 1] * s[13][2] + b[(1) * 2 + 1] * s[13][1] + b[(2) * 2 + 1] * s[13][0];
-    s[41][2] = s[9][0] * db[(2) * 4 + 3] + s[9][1] * db[(1) * 4 + 3] + s[9][2] * db[(0) * 4 + 3];
-    s[42][2] = s[40][2] + s[41][2];
-    s[43][2] = b[(0) * 2 + 1] * s[14][2] + b[(1) * 2 + 1] * s[14][1] + b[(2) * 2 + 1] * s[14][0];
-    s[44][2] = b[(0) * 2 + 1] * s[16][2] + b[(1) * 2 + 1] * s[16][1] + b[(2) * 2 + 1] * s[16][0];
-    s[45][2] = s[14][0] * db[(2) * 4 + 1] + s[14][1] * db[(1) * 4 + 1] + s[14][2] * db[(0) * 4 + 1];
-    s[46][2] = s[44][2] + s[45][2];
-    s[47][2] = b[(0) * 2 + 1] * s[18][2] + b[(1) * 2 + 1] * s[18][1] + b[(2) * 2 + 1] * s[18][0];
-    s[48][2] = s[14][0] * db[(2) * 4 + 3] + s[14][1] * db[(1) * 4 + 3] + s[14][2] * db[(0) * 4 + 3];
-    s[49][2] = s[47][2] + s[48][2];
-    s[50][2] = (2 == 0 ? r[0] : PENDULUM_NEWTON_R(0.0)) - a[(2) * 2 + 0] + PENDULUM_NEWTON_R(19.62) * b[(2) * 2 + 1] - PENDULUM_NEWTON_R(9.81) * s[36][2] + PENDULUM_NEWTON_R(0.8175) * s[43][2];
-    s[51][2] = -da[(2) * 4 + 0] + PENDULUM_NEWTON_R(19.62) * db[(2) * 4 + 1] - PENDULUM_NEWTON_R(9.81) * s[39][2] + PENDULUM_NEWTON_R(0.8175) * s[46][2];
-    s[52][2] = -da[(2) * 4 + 2] + PENDULUM_NEWTON_R(19.62) * db[(2) * 4 + 3] - PENDULUM_NEWTON_R(9.81) * s[42][2] + PENDULUM_NEWTON_R(0.8175) * s[49][2];
-    s[53][2] = -b[(2) * 2 + 0] - PENDULUM_NEWTON_R(0.1) * a[(2) * 2 + 1] + PENDULUM_NEWTON_R(0.1) * (2 == 0 ? r[1] : PENDULUM_NEWTON_R(0.0)) + PENDULUM_NEWTON_R(0.4) * b[(2) * 2 + 1];
-    s[54][2] = -db[(2) * 4 + 0] - PENDULUM_NEWTON_R(0.1) * da[(2) * 4 + 1] + PENDULUM_NEWTON_R(0.4) * db[(2) * 4 + 1];
-    s[55][2] = -db[(2) * 4 + 2] - PENDULUM_NEWTON_R(0.1) * da[(2) * 4 + 3] + PENDULUM_NEWTON_R(0.4) * db[(2) * 4 + 3];
-    a[3 * 2 + 0] = a[(2) * 2 + 1] / (pendulum_newton_real_t)3;
-    da[3 * 4 + 0] = da[(2) * 4 + 1] / (pendulum_newton_real_t)3;
-    da[3 * 4 + 2] = da[(2) * 4 + 3] / (pendulum_newton_real_t)3;
-    a[3 * 2 + 1] = s[33][2] / (pendulum_newton_real_t)3;
-    da[3 * 4 + 1] = s[34][2] / (pendulum_newton_real_t)3;
-    da[3 * 4 + 3] = s[35][2] / (pendulum_newton_real_t)3;
-    b[3 * 2 + 0] = s[50][2] / (pendulum_newton_real_t)3;
-    db[3 * 4 + 0] = s[51][2] / (pendulum_newton_real_t)3;
-    db[3 * 4 + 2] = s[52][2] / (pendulum_newton_real_t)3;
-    b[3 * 2 + 1] = s[53][2] / (pendulum_newton_real_t)3;
-    db[3 * 4 + 1] = s[54][2] / (pendulum_newton_real_t)3;
-    db[3 * 4 + 3] = s[55][2] / (pendulum_newton_real_t)3;
-    s[0][3] = PENDULUM_NEWTON_R(4.0) * b[(3) * 2 + 1];
-    s[1][3] = PENDULUM_NEWTON_R(4.0) * db[(3) * 4 + 1];
-    s[2][3] = PENDULUM_NEWTON_R(4.0) * db[(3) * 4 + 3];
-    s[3][3] = -s[0][3];
-    s[4][3] = -s[1][3];
-    s[5][3] = -s[2][3];
-    s[6][3] = (3 == 0 ? uref[0] : PENDULUM_NEWTON_R(0.0)) + s[3][3];
-    s[7][3] = s[4][3];
-    s[8][3] = s[5][3];
-    c[3 * 1 + 0] = s[6][3];
-    dc[3 * 2 + 0] = s[7][3];
-    dc[3 * 2 + 1] = s[8][3];
-    {
-        pendulum_newton_real_t acc = a[(0) * 2 + 0] * a[(3) * 2 + 0] + a[(1) * 2 + 0] * a[(2) * 2 + 0];
-        s[9][3] = (acc + acc);
-    }
-    s[10][3] = a[(0) * 2 + 0] * da[(3) * 4 + 0] + a[(1) * 2 + 0] * da[(2) * 4 + 0] + a[(2) * 2 + 0] * da[(1) * 4 + 0] + a[(3) * 2 + 0] * da[(0) * 4 + 0];
-    s[11][3] = PENDULUM_NEWTON_R(2.0) * s[10][3];
-    s[12][3] = a[(0) * 2 + 0] * da[(3) * 4 + 2] + a[(1) * 2 + 0] * da[(2) * 4 + 2] + a[(2) * 2 + 0] * da[(1) * 4 + 2] + a[(3) * 2 + 0] * da[(0) * 4 + 2];
-    s[13][3] = PENDULUM_NEWTON_R(2.0) * s[12][3];
-    {
-        pendulum_newton_real_t acc = s[9][0] * s[9][3] + s[9][1] * s[9][2];
-        s[14][3] = (acc + acc);
-    }
-    s[15][3] = s[9][0] * s[11][3] + s[9][1] * s[11][2] + s[9][2] * s[11][1] + s[9][3] * s[11][0];
-    s[16][3] = PENDULUM_NEWTON_R(2.0) * s[15][3];
-    s[17][3] = s[9][0] * s[13][3] + s[9][1] * s[13][2] + s[9][2] * s[13][1] + s[9][3] * s[13][0];
-    s[18][3] = PENDULUM_NEWTON_R(2.0) * s[17][3];
-    s[19][3] = s[14][0] * a[(3) * 2 + 0] + s[14][1] * a[(2) * 2 + 0] + s[14][2] * a[(1) * 2 + 0] + s[14][3] * a[(0) * 2 + 0];
-    s[20][3] = s[14][0] * da[(3) * 4 + 0] + s[14][1] * da[(2) * 4 + 0] + s[14][2] * da[(1) * 4 + 0] + s[14][3] * da[(0) * 4 + 0];
-    s[21][3] = a[(0) * 2 + 0] * s[16][3] + a[(1) * 2 + 0] * s[16][2] + a[(2) * 2 + 0] * s[16][1] + a[(3) * 2 + 0] * s[16][0];
-    s[22][3] = s[20][3] + s[21][3];
-    s[23][3] = s[14][0] * da[(3) * 4 + 2] + s[14][1] * da[(2) * 4 + 2] + s[14][2] * da[(1) * 4 + 2] + s[14][3] * da[(0) * 4 + 2];
-    s[24][3] = a[(0) * 2 + 0] * s[18][3] + a[(1) * 2 + 0] * s[18][2] + a[(2) * 2 + 0] * s[18][1] + a[(3) * 2 + 0] * s[18][0];
-    s[25][3] = s[23][3] + s[24][3];
-    s[26][3] = s[9][0] * a[(3) * 2 + 0] + s[9][1] * a[(2) * 2 + 0] + s[9][2] * a[(1) * 2 + 0] + s[9][3] * a[(0) * 2 + 0];
-    s[27][3] = s[9][0] * da[(3) * 4 + 0] + s[9][1] * da[(2) * 4 + 0] + s[9][2] * da[(1) * 4 + 0] + s[9][3] * da[(0) * 4 + 0];
-    s[28][3] = a[(0) * 2 + 0] * s[11][3] + a[(1) * 2 + 0] * s[11][2] + a[(2) * 2 + 0] * s[11][1] + a[(3) * 2 + 0] * s[11][0];
-    s[29][3] = s[27][3] + s[28][3];
-    s[30][3] = s[9][0] * da[(3) * 4 + 2] + s[9][1] * da[(2) * 4 + 2] + s[9][2] * da[(1) * 4 + 2] + s[9][3] * da[(0) * 4 + 2];
-    s[31][3] = a[(0) * 2 + 0] * s[13][3] + a[(1) * 2 + 0] * s[13][2] + a[(2) * 2 + 0] * s[13][1] + a[(3) * 2 + 0] * s[13][0];
-    s[32][3] = s[30][3] + s[31][3];
-    s[33][3] = PENDULUM_NEWTON_R(4.0) * s[6][3] - PENDULUM_NEWTON_R(19.62) * a[(3) * 2 + 0] - PENDULUM_NEWTON_R(0.1635) * s[19][3] - PENDULUM_NEWTON_R(0.4) * a[(3) * 2 + 1] + PENDULUM_NEWTON_R(3.27) * s[26][3];
-    s[34][3] = PENDULUM_NEWTON_R(4.0) * s[7][3] - PENDULUM_NEWTON_R(19.62) * da[(3) * 4 + 0] - PENDULUM_NEWTON_R(0.1635) * s[22][3] - PENDULUM_NEWTON_R(0.4) * da[(3) * 4 + 1] + PENDULUM_NEWTON_R(3.27) * s[29][3];
-    s[35][3] = PENDULUM_NEWTON_R(4.0) * s[8][3] - PENDULUM_NEWTON_R(19.62) * da[(3) * 4 + 2] - PENDULUM_NEWTON_R(0.1635) * s[25][3] - PENDULUM_NEWTON_R(0.4) * da[(3) * 4 + 3] + PENDULUM_NEWTON_R(3.27) * s[32][3];
-    s[36][3] = b[(0) * 2 + 1] * s[9][3] + b[(1) * 2 + 1] * s[9][2] + b[(2) * 2 + 1] * s[9][1] + b[(3) * 2 + 1] * s[9][0];
-    s[37][3] = b[(0) * 2 + 1] * s[11][3] + b[(1) * 2 + 1] * s[11][2] + b[(2) * 2 + 1] * s[11][1] + b[(3) * 2 + 1] * s[11][0];
-    s[38][3] = s[9][0] * db[(3) * 4 + 1] + s[9][1] * db[(2) * 4 + 1] + s[9][2] * db[(1) * 4 + 1] + s[9][3] * db[(0) * 4 + 1];
-    s[39][3] = s[37][3] + s[38][3];
-    s[40][3] = b[(0) * 2 + 1] * s[13][3] + b[(1) * 2 + 1] * s[13][2] + b[(2) * 2 + 1] * s[13][1] + b[(3) * 2 + 1] * s[13][0];
-    s[41][3] = s[9][0] * db[(3) * 4 + 3] + s[9][1] * db[(2) * 4 + 3] + s[9][2] * db[(1) * 4 + 3] + s[9][3] * db[(0) * 4 + 3];
-    s[42][3] = s[40][3] + s[41][3];
-    s[43][3] = b[(0) * 2 + 1] * s[14][3] + b[(1) * 2 + 1] * s[14][2] + b[(2) * 2 + 1] * s[14][1] + b[(3) * 2 + 1] * s[14][0];
-    s[44][3] = b[(0) * 2 + 1] * s[16][3] + b[(1) * 2 + 1] * s[16][2] + b[(2) * 2 + 1] * s[16][1] + b[(3) * 2 + 1] * s[16][0];
-    s[45][3] = s[14][0] * db[(3) * 4 + 1] + s[14][1] * db[(2) * 4 + 1] + s[14][2] * db[(1) * 4 + 1] + s[14][3] * db[(0) * 4 + 1];
-    s[46][3] = s[44][3] + s[45][3];
-    s[47][3] = b[(0) * 2 + 1] * s[18][3] + b[(1) * 2 + 1] * s[18][2] + b[(2) * 2 + 1] * s[18][1] + b[(3) * 2 + 1] * s[18][0];
-    s[48][3] = s[14][0] * db[(3) * 4 + 3] + s[14][1] * db[(2) * 4 + 3] + s[14][2] * db[(1) * 4 + 3] + s[14][3] * db[(0) * 4 + 3];
-    s[49][3] = s[47][3] + s[48][3];
-    s[50][3] = (3 == 0 ? r[0] : PENDULUM_NEWTON_R(0.0)) - a[(3) * 2 + 0] + PENDULUM_NEWTON_R(19.62) * b[(3) * 2 + 1] - PENDULUM_NEWTON_R(9.81) * s[36][3] + PENDULUM_NEWTON_R(0.8175) * s[43][3];
-    s[51][3] = -da[(3) * 4 + 0] + PENDULUM_NEWTON_R(19.62) * db[(3) * 4 + 1] - PENDULUM_NEWTON_R(9.81) * s[39][3] + PENDULUM_NEWTON_R(0.8175) * s[46][3];
-    s[52][3] = -da[(3) * 4 + 2] + PENDULUM_NEWTON_R(19.62) * db[(3) * 4 + 3] - PENDULUM_NEWTON_R(9.81) * s[42][3] + PENDULUM_NEWTON_R(0.8175) * s[49][3];
-    s[53][3] = -b[(3) * 2 + 0] - PENDULUM_NEWTON_R(0.1) * a[(3) * 2 + 1] + PENDULUM_NEWTON_R(0.1) * (3 == 0 ? r[1] : PENDULUM_NEWTON_R(0.0)) + PENDULUM_NEWTON_R(0.4) * b[(3) * 2 + 1];
-    s[54][3] = -db[(3) * 4 + 0] - PENDULUM_NEWTON_R(0.1) * da[(3) * 4 + 1] + PENDULUM_NEWTON_R(0.4) * db[(3) * 4 + 1];
-    s[55][3] = -db[(3) * 4 + 2] - PENDULUM_NEWTON_R(0.1) * da[(3) * 4 + 3] + PENDULUM_NEWTON_R(0.4) * db[(3) * 4 + 3];
-    a[4 * 2 + 0] = a[(3) * 2 + 1] / (pendulum_newton_real_t)4;
-    da[4 * 4 + 0] = da[(3) * 4 + 1] / (pendulum_newton_real_t)4;
-    da[4 * 4 + 2] = da[(3) * 4 + 3] / (pendulum_newton_real_t)4;
-    a[4 * 2 + 1] = s[33][3] / (pendulum_newton_real_t)4;
-    da[4 * 4 + 1] = s[34][3] / (pendulum_newton_real_t)4;
-    da[4 * 4 + 3] = s[35][3] / (pendulum_newton_real_t)4;
-    b[4 * 2 + 0] = s[50][3] / (pendulum_newton_real_t)4;
-    db[4 * 4 + 0] = s[51][3] / (pendulum_newton_real_t)4;
-    db[4 * 4 + 2] = s[52][3] / (pendulum_newton_real_t)4;
-    b[4 * 2 + 1] = s[53][3] / (pendulum_newton_real_t)4;
-    db[4 * 4 + 1] = s[54][3] / (pendulum_newton_real_t)4;
-    db[4 * 4 + 3] = s[55][3] / (pendulum_newton_real_t)4;
-    s[0][4] = PENDULUM_NEWTON_R(4.0) * b[(4) * 2 + 1];
-    s[1][4] = PENDULUM_NEWTON_R(4.0) * db[(4) * 4 + 1];
-    s[2][4] = PENDULUM_NEWTON_R(4.0) * db[(4) * 4 + 3];
-    s[3][4] = -s[0][4];
-    s[4][4] = -s[1][4];
-    s[5][4] = -s[2][4];
-    s[6][4] = (4 == 0 ? uref[0] : PENDULUM_NEWTON_R(0.0)) + s[3][4];
-    s[7][4] = s[4][4];
-    s[8][4] = s[5][4];
-    c[4 * 1 + 0] = s[6][4];
-    dc[4 * 2 + 0] = s[7][4];
-    dc[4 * 2 + 1] = s[8][4];
-    {
-        pendulum_newton_real_t acc = a[(0) * 2 + 0] * a[(4) * 2 + 0] + a[(1) * 2 + 0] * a[(3) * 2 + 0];
-        s[9][4] = (acc + acc) + a[(2) * 2 + 0] * a[(2) * 2 + 0];
-    }
-    s[10][4] = a[(0) * 2 + 0] * da[(4) * 4 + 0] + a[(1) * 2 + 0] * da[(3) * 4 + 0] + a[(2) * 2 + 0] * da[(2) * 4 + 0] + a[(3) * 2 + 0] * da[(1) * 4 + 0] + a[(4) * 2 + 0] * da[(0) * 4 + 0];
-    s[11][4] = PENDULUM_NEWTON_R(2.0) * s[10][4];
-    s[12][4] = a[(0) * 2 + 0] * da[(4) * 4 + 2] + a[(1) * 2 + 0] * da[(3) * 4 + 2] + a[(2) * 2 + 0] * da[(2) * 4 + 2] + a[(3) * 2 + 0] * da[(1) * 4 + 2] + a[(4) * 2 + 0] * da[(0) * 4 + 2];
-    s[13][4] = PENDULUM_NEWTON_R(2.0) * s[12][4];
-    {
-        pendulum_newton_real_t acc = s[9][0] * s[9][4] + s[9][1] * s[9][3];
-        s[14][4] = (acc + acc) + s[9][2] * s[9][2];
-    }
-    s[15][4] = s[9][0] * s[11][4] + s[9][1] * s[11][3] + s[9][2] * s[11][2] + s[9][3] * s[11][1] + s[9][4] * s[11][0];
-    s[16][4] = PENDULUM_NEWTON_R(2.0) * s[15][4];
-    s[17][4] = s[9][0] * s[13][4] + s[9][1] * s[13][3] + s[9][2] * s[13][2] + s[9][3] * s[13][1] + s[9][4] * s[13][0];
-    s[18][4] = PENDULUM_NEWTON_R(2.0) * s[17][4];
-    s[19][4] = s[14][0] * a[(4) * 2 + 0] + s[14][1] * a[(3) * 2 + 0] + s[14][2] * a[(2) * 2 + 0] + s[14][3] * a[(1) * 2 + 0] + s[14][4] * a[(0) * 2 + 0];
-    s[20][4] = s[14][0] * da[(4) * 4 + 0] + s[14][1] * da[(3) * 4 + 0] + s[14][2] * da[(2) * 4 + 0] + s[14][3] * da[(1) * 4 + 0] + s[14][4] * da[(0) * 4 + 0];
-    s[21][4] = a[(0) * 2 + 0] * s[16][4] + a[(1) * 2 + 0] * s[16][3] + a[(2) * 2 + 0] * s[16][2] + a[(3) * 2 + 0] * s[16][1] + a[(4) * 2 + 0] * s[16][0];
-    s[22][4] = s[20][4] + s[21][4];
-    s[23][4] = s[14][0] * da[(4) * 4 + 2] + s[14][1] * da[(3) * 4 + 2] + s[14][2] * da[(2) * 4 + 2] + s[14][3] * da[(1) * 4 + 2] + s[14][4] * da[(0) * 4 + 2];
-    s[24][4] = a[(0) * 2 + 0] * s[18][4] + a[(1) * 2 + 0] * s[18][3] + a[(2) * 2 + 0] * s[18][2] + a[(3) * 2 + 0] * s[18][1] + a[(4) * 2 + 0] * s[18][0];
-    s[25][4] = s[23][4] + s[24][4];
-    s[26][4] = s[9][0] * a[(4) * 2 + 0] + s[9][1] * a[(3) * 2 + 0] + s[9][2] * a[(2) * 2 + 0] + s[9][3] * a[(1) * 2 + 0] + s[9][4] * a[(0) * 2 + 0];
-    s[27][4] = s[9][0] * da[(4) * 4 + 0] + s[9][1] * da[(3) * 4 + 0] + s[9][2] * da[(2) * 4 + 0] + s[9][3] * da[(1) * 4 + 0] + s[9][4] * da[(0) * 4 + 0];
-    s[28][4] = a[(0) * 2 + 0] * s[11][4] + a[(1) * 2 + 0] * s[11][3] + a[(2) * 2 + 0] * s[11][2] + a[(3) * 2 + 0] * s[11][1] + a[(4) * 2 + 0] * s[11][0];
-    s[29][4] = s[27][4] + s[28][4];
-    s[30][4] = s[9][0] * da[(4) * 4 + 2] + s[9][1] * da[(3) * 4 + 2] + s[9][2] * da[(2) * 4 + 2] + s[9][3] * da[(1) * 4 + 2] + s[9][4] * da[(0) * 4 + 2];
-    s[31][4] = a[(0) * 2 + 0] * s[13][4] + a[(1) * 2 + 0] * s[13][3] + a[(2) * 2 + 0] * s[13][2] + a[(3) * 2 + 0] * s[13][1] + a[(4) * 2 + 0] * s[13][0];
-    s[32][4] = s[30][4] + s[31][4];
-    s[33][4] = PENDULUM_NEWTON_R(4.0) * s[6][4] - PENDULUM_NEWTON_R(19.62) * a[(4) * 2 + 0] - PENDULUM_NEWTON_R(0.1635) * s[19][4] - PENDULUM_NEWTON_R(0.4) * a[(4) * 2 + 1] + PENDULUM_NEWTON_R(3.27) * s[26][4];
-    s[34][4] = PENDULUM_NEWTON_R(4.0) * s[7][4] - PENDULUM_NEWTON_R(19.62) * da[(4) * 4 + 0] - PENDULUM_NEWTON_R(0.1635) * s[22][4] - PENDULUM_NEWTON_R(0.4) * da[(4) * 4 + 1] + PENDULUM_NEWTON_R(3.27) * s[29][4];
-    s[35][4] = PENDULUM_NEWTON_R(4.0) * s[8][4] - PENDULUM_NEWTON_R(19.62) * da[(4) * 4 + 2] - PENDULUM_NEWTON_R(0.1635) * s[25][4] - PENDULUM_NEWTON_R(0.4) * da[(4) * 4 + 3] + PENDULUM_NEWTON_R(3.27) * s[32][4];
-    s[36][4] = b[(0) * 2 + 1] * s[9][4] + b[(1) * 2 + 1] * s[9][3] + b[(2) * 2 + 1] * s[9][2] + b[(3) * 2 + 1] * s[9][1] + b[(4) * 2 + 1] * s[9][0];
-    s[37][4] = b[(0) * 2 + 1] * s[11][4] + b[(1) * 2 + 1] * s[11][3] + b[(2) * 2 + 1] * s[11][2] + b[(3) * 2 + 1] * s[11][1] + b[(4) * 2 + 1] * s[11][0];
-    s[38][4] = s[9][0] * db[(4) * 4 + 1] + s[9][1] * db[(3) * 4 + 1] + s[9][2] * db[(2) * 4 + 1] + s[9][3] * db[(1) * 4 + 1] + s[9][4] * db[(0) * 4 + 1];
-    s[39][4] = s[37][4] + s[38][4];
-    s[40][4] = b[(0) * 2 + 1] * s[13][4] + b[(1) * 2 + 1] * s[13][3] + b[(2) * 2 + 1] * s[13][2] + b[(3) * 2 + 1] * s[13][1] + b[(4) * 2 + 1] * s[13][0];
-    s[41][4] = s[9][0] * db[(4) * 4 + 3] + s[9][1] * db[(3) * 4 + 3] + s[9][2] * db[(2) * 4 + 3] + s[9][3] * db[(1) * 4 + 3] + s[9][4] * db[(0) * 4 + 3];
-    s[42][4] = s[40][4] + s[41][4];
-    s[43][4] = b[(0) * 2 + 1] * s[14][4] + b[(1) * 2 + 1] * s[14][3] + b[(2) * 2 + 1] * s[14][2] + b[(3) * 2 + 1] * s[14][1] + b[(4) * 2 + 1] * s[14][0];
-    s[44][4] = b[(0) * 2 + 1] * s[16][4] + b[(1) * 2 + 1] * s[16][3] + b[(2) * 2 + 1] * s[16][2] + b[(3) * 2 + 1] * s[16][1] + b[(4) * 2 + 1] * s[16][0];
-    s[45][4] = s[14][0] * db[(4) * 4 + 1] + s[14][1] * db[(3) * 4 + 1] + s[14][2] * db[(2) * 4 + 1] + s[14][3] * db[(1) * 4 + 1] + s[14][4] * db[(0) * 4 + 1];
-    s[46][4] = s[44][4] + s[45][4];
-    s[47][4] = b[(0) * 2 + 1] * s[18][4] + b[(1) * 2 + 1] * s[18][3] + b[(2) * 2 + 1] * s[18][2] + b[(3) * 2 + 1] * s[18][1] + b[(4) * 2 + 1] * s[18][0];
-    s[48][4] = s[14][0] * db[(4) * 4 + 3] + s[14][1] * db[(3) * 4 + 3] + s[14][2] * db[(2) * 4 + 3] + s[14][3] * db[(1) * 4 + 3] + s[14][4] * db[(0) * 4 + 3];
-    s[49][4] = s[47][4] + s[48][4];
-    s[50][4] = (4 == 0 ? r[0] : PENDULUM_NEWTON_R(0.0)) - a[(4) * 2 + 0] + PENDULUM_NEWTON_R(19.62) * b[(4) * 2 + 1] - PENDULUM_NEWTON_R(9.81) * s[36][4] + PENDULUM_NEWTON_R(0.8175) * s[43][4];
-    s[51][4] = -da[(4) * 4 + 0] + PENDULUM_NEWTON_R(19.62) * db[(4) * 4 + 1] - PENDULUM_NEWTON_R(9.81) * s[39][4] + PENDULUM_NEWTON_R(0.8175) * s[46][4];
-    s[52][4] = -da[(4) * 4 + 2] + PENDULUM_NEWTON_R(19.62) * db[(4) * 4 + 3] - PENDULUM_NEWTON_R(9.81) * s[42][4] + PENDULUM_NEWTON_R(0.8175) * s[49][4];
-    s[53][4] = -b[(4) * 2 + 0] - PENDULUM_NEWTON_R(0.1) * a[(4) * 2 + 1] + PENDULUM_NEWTON_R(0.1) * (4 == 0 ? r[1] : PENDULUM_NEWTON_R(0.0)) + PENDULUM_NEWTON_R(0.4) * b[(4) * 2 + 1];
-    s[54][4] = -db[(4) * 4 + 0] - PENDULUM_NEWTON_R(0.1) * da[(4) * 4 + 1] + PENDULUM_NEWTON_R(0.4) * db[(4) * 4 + 1];
-    s[55][4] = -db[(4) * 4 + 2] - PENDULUM_NEWTON_R(0.1) * da[(4) * 4 + 3] + PENDULUM_NEWTON_R(0.4) * db[(4) * 4 + 3];
-    a[5 * 2 + 0] = a[(4) * 2 + 1] / (pendulum_newton_real_t)5;
-    da[5 * 4 + 0] = da[(4) * 4 + 1] / (pendulum_newton_real_t)5;
-    da[5 * 4 + 2] = da[(4) * 4 + 3] / (pendulum_newton_real_t)5;
-    a[5 * 2 + 1] = s[33][4] / (pendulum_newton_real_t)5;
-    da[5 * 4 + 1] = s[34][4] / (pendulum_newton_real_t)5;
-    da[5 * 4 + 3] = s[35][4] / (pendulum_newton_real_t)5;
-    b[5 * 2 + 0] = s[50][4] / (pendulum_newton_real_t)5;
-    db[5 * 4 + 0] = s[51][4] / (pendulum_newton_real_t)5;
-    db[5 * 4 + 2] = s[52][4] / (pendulum_newton_real_t)5;
-    b[5 * 2 + 1] = s[53][4] / (pendulum_newton_real_t)5;
-    db[5 * 4 + 1] = s[54][4] / (pendulum_newton_real_t)5;
-    db[5 * 4 + 3] = s[55][4] / (pendulum_newton_real_t)5;
-    s[0][5] = PENDULUM_NEWTON_R(4.0) * b[(5) * 2 + 1];
-    s[1][5] = PENDULUM_NEWTON_R(4.0) * db[(5) * 4 + 1];
-    s[2][5] = PENDULUM_NEWTON_R(4.0) * db[(5) * 4 + 3];
-    s[3][5] = -s[0][5];
-    s[4][5] = -s[1][5];
-    s[5][5] = -s[2][5];
-    s[6][5] = (5 == 0 ? uref[0] : PENDULUM_NEWTON_R(0.0)) + s[3][5];
-    s[7][5] = s[4][5];
-    s[8][5] = s[5][5];
-    c[5 * 1 + 0] = s[6][5];
-    dc[5 * 2 + 0] = s[7][5];
-    dc[5 * 2 + 1] = s[8][5];
-    {
-        pendulum_newton_real_t acc = a[(0) * 2 + 0] * a[(5) * 2 + 0] + a[(1) * 2 + 0] * a[(4) * 2 + 0] + a[(2) * 2 + 0] * a[(3) * 2 + 0];
-        s[9][5] = (acc + acc);
-    }
-    s[10][5] = a[(0) * 2 + 0] * da[(5) * 4 + 0] + a[(1) * 2 + 0] * da[(4) * 4 + 0] + a[(2) * 2 + 0] * da[(3) * 4 + 0] + a[(3) * 2 + 0] * da[(2) * 4 + 0] + a[(4) * 2 + 0] * da[(1) * 4 + 0] + a[(5) * 2 + 0] * da[(0) * 4 + 0];
-    s[11][5] = PENDULUM_NEWTON_R(2.0) * s[10][5];
-    s[12][5] = a[(0) * 2 + 0] * da[(5) * 4 + 2] + a[(1) * 2 + 0] * da[(4) * 4 + 2] + a[(2) * 2 + 0] * da[(3) * 4 + 2] + a[(3) * 2 + 0] * da[(2) * 4 + 2] + a[(4) * 2 + 0] * da[(1) * 4 + 2] + a[(5) * 2 + 0] * da[(0) * 4 + 2];
-    s[13][5] = PENDULUM_NEWTON_R(2.0) * s[12][5];
-    {
-        pendulum_newton_real_t acc = s[9][0] * s[9][5] + s[9][1] * s[9][4] + s[9][2] * s[9][3];
-        s[14][5] = (acc + acc);
-    }
-    s[15][5] = s[9][0] * s[11][5] + s[9][1] * s[11][4] + s[9][2] * s[11][3] + s[9][3] * s[11][2] + s[9][4] * s[11][1] + s[9][5] * s[11][0];
-    s[16][5] = PENDULUM_NEWTON_R(2.0) * s[15][5];
-    s[17][5] = s[9][0] * s[13][5] + s[9][1] * s[13][4] + s[9][2] * s[13][3] + s[9][3] * s[13][2] + s[9][4] * s[13][1] + s[9][5] * s[13][0];
-    s[18][5] = PENDULUM_NEWTON_R(2.0) * s[17][5];
-    s[19][5] = s[14][0] * a[(5) * 2 + 0] + s[14][1] * a[(4) * 2 + 0] + s[14][2] * a[(3) * 2 + 0] + s[14][3] * a[(2) * 2 + 0] + s[14][4] * a[(1) * 2 + 0] + s[14][5] * a[(0) * 2 + 0];
-    s[20][5] = s[14][0] * da[(5) * 4 + 0] + s[14][1] * da[(4) * 4 + 0] + s[14][2] * da[(3) * 4 + 0] + s[14][3] * da[(2) * 4 + 0] + s[14][4] * da[(1) * 4 + 0] + s[14][5] * da[(0) * 4 + 0];
-    s[21][5] = a[(0) * 2 + 0] * s[16][5] + a[(1) * 2 + 0] * s[16][4] + a[(2) * 2 + 0] * s[16][3] + a[(3) * 2 + 0] * s[16][2] + a[(4) * 2 + 0] * s[16][1] + a[(5) * 2 + 0] * s[16][0];
-    s[22][5] = s[20][5] + s[21][5];
-    s[23][5] = s[14][0] * da[(5) * 4 + 2] + s[14][1] * da[(4) * 4 + 2] + s[14][2] * da[(3) * 4 + 2] + s[14][3] * da[(2) * 4 + 2] + s[14][4] * da[(1) * 4 + 2] + s[14][5] * da[(0) * 4 + 2];
-    s[24][5] = a[(0) * 2 + 0] * s[18][5] + a[(1) * 2 + 0] * s[18][4] + a[(2) * 2 + 0] * s[18][3] + a[(3) * 2 + 0] * s[18][2] + a[(4) * 2 + 0] * s[18][1] + a[(5) * 2 + 0] * s[18][0];
-    s[25][5] = s[23][5] + s[24][5];
-    s[26][5] = s[9][0] * a[(5) * 2 + 0] + s[9][1] * a[(4) * 2 + 0] + s[9][2] * a[(3) * 2 + 0] + s[9][3] * a[(2) * 2 + 0] + s[9][4] * a[(1) * 2 + 0] + s[9][5] * a[(0) * 2 + 0];
-    s[27][5] = s[9][0] * da[(5) * 4 + 0] + s[9][1] * da[(4) * 4 + 0] + s[9][2] * da[(3) * 4 + 0] + s[9][3] * da[(2) * 4 + 0] + s[9][4] * da[(1) * 4 + 0] + s[9][5] * da[(0) * 4 + 0];
-    s[28][5] = a[(0) * 2 + 0] * s[11][5] + a[(1) * 2 + 0] * s[11][4] + a[(2) * 2 + 0] * s[11][3] + a[(3) * 2 + 0] * s[11][2] + a[(4) * 2 + 0] * s[11][1] + a[(5) * 2 + 0] * s[11][0];
-    s[29][5] = s[27][5] + s[28][5];
-    s[30][5] = s[9][0] * da[(5) * 4 + 2] + s[9][1] * da[(4) * 4 + 2] + s[9][2] * da[(3) * 4 + 2] + s[9][3] * da[(2) * 4 + 2] + s[9][4] * da[(1) * 4 + 2] + s[9][5] * da[(0) * 4 + 2];
-    s[31][5] = a[(0) * 2 + 0] * s[13][5] + a[(1) * 2 + 0] * s[13][4] + a[(2) * 2 + 0] * s[13][3] + a[(3) * 2 + 0] * s[13][2] + a[(4) * 2 + 0] * s[13][1] + a[(5) * 2 + 0] * s[13][0];
-    s[32][5] = s[30][5] + s[31][5];
-    s[33][5] = PENDULUM_NEWTON_R(4.0) * s[6][5] - PENDULUM_NEWTON_R(19.62) * a[(5) * 2 + 0] - PENDULUM_NEWTON_R(0.1635) * s[19][5] - PENDULUM_NEWTON_R(0.4) * a[(5) * 2 + 1] + PENDULUM_NEWTON_R(3.27) * s[26][5];
-    s[34][5] = PENDULUM_NEWTON_R(4.0) * s[7][5] - PENDULUM_NEWTON_R(19.62) * da[(5) * 4 + 0] - PENDULUM_NEWTON_R(0.1635) * s[22][5] - PENDULUM_NEWTON_R(0.4) * da[(5) * 4 + 1] + PENDULUM_NEWTON_R(3.27) * s[29][5];
-    s[35][5] = PENDULUM_NEWTON_R(4.0) * s[8][5] - PENDULUM_NEWTON_R(19.62) * da[(5) * 4 + 2] - PENDULUM_NEWTON_R(0.1635) * s[25][5] - PENDULUM_NEWTON_R(0.4) * da[(5) * 4 + 3] + PENDULUM_NEWTON_R(3.27) * s[32][5];
-    s[36][5] = b[(0) * 2 + 1] * s[9][5] + b[(1) * 2 + 1] * s[9][4] + b[(2) * 2 + 1] * s[9][3] + b[(3) * 2 + 1] * s[9][2] + b[(4) * 2 + 1] * s[9][1] + b[(5) * 2 + 1] * s[9][0];
-    s[37][5] = b[(0) * 2 + 1] * s[11][5] + b[(1) * 2 + 1] * s[11][4] + b[(2) * 2 + 1] * s[11][3] + b[(3) * 2 + 1] * s[11][2] + b[(4) * 2 + 1] * s[11][1] + b[(5) * 2 + 1] * s[11][0];
-    s[38][5] = s[9][0] * db[(5) * 4 + 1] + s[9][1] * db[(4) * 4 + 1] + s[9][2] * db[(3) * 4 + 1] + s[9][3] * db[(2) * 4 + 1] + s[9][4] * db[(1) * 4 + 1] + s[9][5] * db[(0) * 4 + 1];
-    s[39][5] = s[37][5] + s[38][5];
-    s[40][5] = b[(0) * 2 + 1] * s[13][5] + b[(1) * 2 + 1] * s[13][4] + b[(2) * 2 + 1] * s[13][3] + b[(3) * 2 + 1] * s[13][2] + b[(4) * 2 + 1] * s[13][1] + b[(5) * 2 + 1] * s[13][0];
-    s[41][5] = s[9][0] * db[(5) * 4 + 3] + s[9][1] * db[(4) * 4 + 3] + s[9][2] * db[(3) * 4 + 3] + s[9][3] * db[(2) * 4 + 3] + s[9][4] * db[(1) * 4 + 3] + s[9][5] * db[(0) * 4 + 3];
-    s[42][5] = s[40][5] + s[41][5];
-    s[43][5] = b[(0) * 2 + 1] * s[14][5] + b[(1) * 2 + 1] * s[14][4] + b[(2) * 2 + 1] * s[14][3] + b[(3) * 2 + 1] * s[14][2] + b[(4) * 2 + 1] * s[14][1] + b[(5) * 2 + 1] * s[14][0];
-    s[44][5] = b[(0) * 2 + 1] * s[16][5] + b[(1) * 2 + 1] * s[16][4] + b[(2) * 2 + 1] * s[16][3] + b[(3) * 2 + 1] * s[16][2] + b[(4) * 2 + 1] * s[16][1] + b[(5) * 2 + 1] * s[16][0];
-    s[45][5] = s[14][0] * db[(5) * 4 + 1] + s[14][1] * db[(4) * 4 + 1] + s[14][2] * db[(3) * 4 + 1] + s[14][3] * db[(2) * 4 + 1] + s[14][4] * db[(1) * 4 + 1] + s[14][5] * db[(0) * 4 + 1];
-    s[46][5] = s[44][5] + s[45][5];
-    s[47][5] = b[(0) * 2 + 1] * s[18][5] + b[(1) * 2 + 1] * s[18][4] + b[(2) * 2 + 1] * s[18][3] + b[(3) * 2 + 1] * s[18][2] + b[(4) * 2 + 1] * s[18][1] + b[(5) * 2 + 1] * s[18][0];
-    s[48][5] = s[14][0] * db[(5) * 4 + 3] + s[14][1] * db[(4) * 4 + 3] + s[14][2] * db[(3) * 4 + 3] + s[14][3] * db[(2) * 4 + 3] + s[14][4] * db[(1) * 4 + 3] + s[14][5] * db[(0) * 4 + 3];
-    s[49][5] = s[47][5] + s[48][5];
-    s[50][5] = (5 == 0 ? r[0] : PENDULUM_NEWTON_R(0.0)) - a[(5) * 2 + 0] + PENDULUM_NEWTON_R(19.62) * b[(5) * 2 + 1] - PENDULUM_NEWTON_R(9.81) * s[36][5] + PENDULUM_NEWTON_R(0.8175) * s[43][5];
-    s[51][5] = -da[(5) * 4 + 0] + PENDULUM_NEWTON_R(19.62) * db[(5) * 4 + 1] - PENDULUM_NEWTON_R(9.81) * s[39][5] + PENDULUM_NEWTON_R(0.8175) * s[46][5];
-    s[52][5] = -da[(5) * 4 + 2] + PENDULUM_NEWTON_R(19.62) * db[(5) * 4 + 3] - PENDULUM_NEWTON_R(9.81) * s[42][5] + PENDULUM_NEWTON_R(0.8175) * s[49][5];
-    s[53][5] = -b[(5) * 2 + 0] - PENDULUM_NEWTON_R(0.1) * a[(5) * 2 + 1] + PENDULUM_NEWTON_R(0.1) * (5 == 0 ? r[1] : PENDULUM_NEWTON_R(0.0)) + PENDULUM_NEWTON_R(0.4) * b[(5) * 2 + 1];
-    s[54][5] = -db[(5) * 4 + 0] - PENDULUM_NEWTON_R(0.1) * da[(5) * 4 + 1] + PENDULUM_NEWTON_R(0.4) * db[(5) * 4 + 1];
-    s[55][5] = -db[(5) * 4 + 2] - PENDULUM_NEWTON_R(0.1) * da[(5) * 4 + 3] + PENDULUM_NEWTON_R(0.4) * db[(5) * 4 + 3];
-    a[6 * 2 + 0] = a[(5) * 2 + 1] / (pendulum_newton_real_t)6;
-    da[6 * 4 + 0] = da[(5) * 4 + 1] / (pendulum_newton_real_t)6;
-    da[6 * 4 + 2] = da[(5) * 4 + 3] / (pendulum_newton_real_t)6;
-    a[6 * 2 + 1] = s[33][5] / (pendulum_newton_real_t)6;
-    da[6 * 4 + 1] = s[34][5] / (pendulum_newton_real_t)6;
-    da[6 * 4 + 3] = s[35][5] / (pendulum_newton_real_t)6;
-    b[6 * 2 + 0] = s[50][5] / (pendulum_newton_real_t)6;
-    db[6 * 4 + 0] = s[51][5] / (pendulum_newton_real_t)6;
-    db[6 * 4 + 2] = s[52][5] / (pendulum_newton_real_t)6;
-    b[6 * 2 + 1] = s[53][5] / (pendulum_newton_real_t)6;
-    db[6 * 4 + 1] = s[54][5] / (pendulum_newton_real_t)6;
-    db[6 * 4 + 3] = s[55][5] / (pendulum_newton_real_t)6;
-    s[0][6] = PENDULUM_NEWTON_R(4.0) * b[(6) * 2 + 1];
-    s[1][6] = PENDULUM_NEWTON_R(4.0) * db[(6) * 4 + 1];
-    s[2][6] = PENDULUM_NEWTON_R(4.0) * db[(6) * 4 + 3];
-    s[3][6] = -s[0][6];
-    s[4][6] = -s[1][6];
-    s[5][6] = -s[2][6];
-    s[6][6] = (6 == 0 ? uref[0] : PENDULUM_NEWTON_R(0.0)) + s[3][6];
-    s[7][6] = s[4][6];
-    s[8][6] = s[5][6];
-    c[6 * 1 + 0] = s[6][6];
-    dc[6 * 2 + 0] = s[7][6];
-    dc[6 * 2 + 1] = s[8][6];
-    {
-        pendulum_newton_real_t acc = a[(0) * 2 + 0] * a[(6) * 2 + 0] + a[(1) * 2 + 0] * a[(5) * 2 + 0] + a[(2) * 2 + 0] * a[(4) * 2 + 0];
-        s[9][6] = (acc + acc) + a[(3) * 2 + 0] * a[(3) * 2 + 0];
-    }
-    s[10][6] = a[(0) * 2 + 0] * da[(6) * 4 + 0] + a[(1) * 2 + 0] * da[(5) * 4 + 0] + a[(2) * 2 + 0] * da[(4) * 4 + 0] + a[(3) * 2 + 0] * da[(3) * 4 + 0] + a[(4) * 2 + 0] * da[(2) * 4 + 0] + a[(5) * 2 + 0] * da[(1) * 4 + 0] + a[(6) * 2 + 0] * da[(0) * 4 + 0];
-    s[11][6] = PENDULUM_NEWTON_R(2.0) * s[10][6];
-    s[12][6] = a[(0) * 2 + 0] * da[(6) * 4 + 2] + a[(1) * 2 + 0] * da[(5) * 4 + 2] + a[(2) * 2 + 0] * da[(4) * 4 + 2] + a[(3) * 2 + 0] * da[(3) * 4 + 2] + a[(4) * 2 + 0] * da[(2) * 4 + 2] + a[(5) * 2 + 0] * da[(1) * 4 + 2] + a[(6) * 2 + 0] * da[(0) * 4 + 2];
-    s[13][6] = PENDULUM_NEWTON_R(2.0) * s[12][6];
-    {
-        pendulum_newton_real_t acc = s[9][0] * s[9][6] + s[9][1] * s[9][5] + s[9][2] * s[9][4];
-        s[14][6] = (acc + acc) + s[9][3] * s[9][3];
-    }
-    s[15][6] = s[9][0] * s[11][6] + s[9][1] * s[11][5] + s[9][2] * s[11][4] + s[9][3] * s[11][3] + s[9][4] * s[11][2] + s[9][5] * s[11][1] + s[9][6] * s[11][0];
-    s[16][6] = PENDULUM_NEWTON_R(2.0) * s[15][6];
-    s[17][6] = s[9][0] * s[13][6] + s[9][1] * s[13][5] + s[9][2] * s[13][4] + s[9][3] * s[13][3] + s[9][4] * s[13][2] + s[9][5] * s[13][1] + s[9][6] * s[13][0];
-    s[18][6] = PENDULUM_NEWTON_R(2.0) * s[17][6];
-    s[19][6] = s[14][0] * a[(6) * 2 + 0] + s[14][1] * a[(5) * 2 + 0] + s[14][2] * a[(4) * 2 + 0] + s[14][3] * a[(3) * 2 + 0] + s[14][4] * a[(2) * 2 + 0] + s[14][5] * a[(1) * 2 + 0] + s[14][6] * a[(0) * 2 + 0];
-    s[20][6] = s[14][0] * da[(6) * 4 + 0] + s[14][1] * da[(5) * 4 + 0] + s[14][2] * da[(4) * 4 + 0] + s[14][3] * da[(3) * 4 + 0] + s[14][4] * da[(2) * 4 + 0] + s[14][5] * da[(1) * 4 + 0] + s[14][6] * da[(0) * 4 + 0];
-    s[21][6] = a[(0) * 2 + 0] * s[16][6] + a[(1) * 2 + 0] * s[16][5] + a[(2) * 2 + 0] * s[16][4] + a[(3) * 2 + 0] * s[16][3] + a[(4) * 2 + 0] * s[16][2] + a[(5) * 2 + 0] * s[16][1] + a[(6) * 2 + 0] * s[16][0];
-    s[22][6] = s[20][6] + s[21][6];
-    s[23][6] = s[14][0] * da[(6) * 4 + 2] + s[14][1] * da[(5) * 4 + 2] + s[14][2] * da[(4) * 4 + 2] + s[14][3] * da[(3) * 4 + 2] + s[14][4] * da[(2) * 4 + 2] + s[14][5] * da[(1) * 4 + 2] + s[14][6] * da[(0) * 4 + 2];
-    s[24][6] = a[(0) * 2 + 0] * s[18][6] + a[(1) * 2 + 0] * s[18][5] + a[(2) * 2 + 0] * s[18][4] + a[(3) * 2 + 0] * s[18][3] + a[(4) * 2 + 0] * s[18][2] + a[(5) * 2 + 0] * s[18][1] + a[(6) * 2 + 0] * s[18][0];
-    s[25][6] = s[23][6] + s[24][6];
-    s[26][6] = s[9][0] * a[(6) * 2 + 0] + s[9][1] * a[(5) * 2 + 0] + s[9][2] * a[(4) * 2 + 0] + s[9][3] * a[(3) * 2 + 0] + s[9][4] * a[(2) * 2 + 0] + s[9][5] * a[(1) * 2 + 0] + s[9][6] * a[(0) * 2 + 0];
-    s[27][6] = s[9][0] * da[(6) * 4 + 0] + s[9][1] * da[(5) * 4 + 0] + s[9][2] * da[(4) * 4 + 0] + s[9][3] * da[(3) * 4 + 0] + s[9][4] * da[(2) * 4 + 0] + s[9][5] * da[(1) * 4 + 0] + s[9][6] * da[(0) * 4 + 0];
-    s[28][6] = a[(0) * 2 + 0] * s[11][6] + a[(1) * 2 + 0] * s[11][5] + a[(2) * 2 + 0] * s[11][4] + a[(3) * 2 + 0] * s[11][3] + a[(4) * 2 + 0] * s[11][2] + a[(5) * 2 + 0] * s[11][1] + a[(6) * 2 + 0] * s[11][0];
-    s[29][6] = s[27][6] + s[28][6];
-    s[30][6] = s[9][0] * da[(6) * 4 + 2] + s[9][1] * da[(5) * 4 + 2] + s[9][2] * da[(4) * 4 + 2] + s[9][3] * da[(3) * 4 + 2] + s[9][4] * da[(2) * 4 + 2] + s[9][5] * da[(1) * 4 + 2] + s[9][6] * da[(0) * 4 + 2];
-    s[31][6] = a[(0) * 2 + 0] * s[13][6] + a[(1) * 2 + 0] * s[13][5] + a[(2) * 2 + 0] * s[13][4] + a[(3) * 2 + 0] * s[13][3] + a[(4) * 2 + 0] * s[13][2] + a[(5) * 2 + 0] * s[13][1] + a[(6) * 2 + 0] * s[13][0];
-    s[32][6] = s[30][6] + s[31][6];
-    s[33][6] = PENDULUM_NEWTON_R(4.0) * s[6][6] - PENDULUM_NEWTON_R(19.62) * a[(6) * 2 + 0] - PENDULUM_NEWTON_R(0.1635) * s[19][6] - PENDULUM_NEWTON_R(0.4) * a[(6) * 2 + 1] + PENDULUM_NEWTON_R(3.27) * s[26][6];
-    s[34][6] = PENDULUM_NEWTON_R(4.0) * s[7][6] - PENDULUM_NEWTON_R(19.62) * da[(6) * 4 + 0] - PENDULUM_NEWTON_R(0.1635) * s[22][6] - PENDULUM_NEWTON_R(0.4) * da[(6) * 4 + 1] + PENDULUM_NEWTON_R(3.27) * s[29][6];
-    s[35][6] = PENDULUM_NEWTON_R(4.0) * s[8][6] - PENDULUM_NEWTON_R(19.62) * da[(6) * 4 + 2] - PENDULUM_NEWTON_R(0.1635) * s[25][6] - PENDULUM_NEWTON_R(0.4) * da[(6) * 4 + 3] + PENDULUM_NEWTON_R(3.27) * s[32][6];
-    s[36][6] = b[(0) * 2 + 1] * s[9][6] + b[(1) * 2 + 1] * s[9][5] + b[(2) * 2 + 1] * s[9][4] + b[(3) * 2 + 1] * s[9][3] + b[(4) * 2 + 1] * s[9][2] + b[(5) * 2 + 1] * s[9][1] + b[(6) * 2 + 1] * s[9][0];
-    s[37][6] = b[(0) * 2 + 1] * s[11][6] + b[(1) * 2 + 1] * s[11][5] + b[(2) * 2 + 1] * s[11][4] + b[(3) * 2 + 1] * s[11][3] + b[(4) * 2 + 1] * s[11][2] + b[(5) * 2 + 1] * s[11][1] + b[(6) * 2 + 1] * s[11][0];
-    s[38][6] = s[9][0] * db[(6) * 4 + 1] + s[9][1] * db[(5) * 4 + 1] + s[9][2] * db[(4) * 4 + 1] + s[9][3] * db[(3) * 4 + 1] + s[9][4] * db[(2) * 4 + 1] + s[9][5] * db[(1) * 4 + 1] + s[9][6] * db[(0) * 4 + 1];
-    s[39][6] = s[37][6] + s[38][6];
-    s[40][6] = b[(0) * 2 + 1] * s[13][6] + b[(1) * 2 + 1] * s[13][5] + b[(2) * 2 + 1] * s[13][4] + b[(3) * 2 + 1] * s[13][3] + b[(4) * 2 + 1] * s[13][2] + b[(5) * 2 + 1] * s[13][1] + b[(6) * 2 + 1] * s[13][0];
-    s[41][6] = s[9][0] * db[(6) * 4 + 3] + s[9][1] * db[(5) * 4 + 3] + s[9][2] * db[(4) * 4 + 3] + s[9][3] * db[(3) * 4 + 3] + s[9][4] * db[(2) * 4 + 3] + s[9][5] * db[(1) * 4 + 3] + s[9][6] * db[(0) * 4 + 3];
-    s[42][6] = s[40][6] + s[41][6];
-    s[43][6] = b[(0) * 2 + 1] * s[14][6] + b[(1) * 2 + 1] * s[14][5] + b[(2) * 2 + 1] * s[14][4] + b[(3) * 2 + 1] * s[14][3] + b[(4) * 2 + 1] * s[14][2] + b[(5) * 2 + 1] * s[14][1] + b[(6) * 2 + 1] * s[14][0];
-    s[44][6] = b[(0) * 2 + 1] * s[16][6] + b[(1) * 2 + 1] * s[16][5] + b[(2) * 2 + 1] * s[16][4] + b[(3) * 2 + 1] * s[16][3] + b[(4) * 2 + 1] * s[16][2] + b[(5) * 2 + 1] * s[16][1] + b[(6) * 2 + 1] * s[16][0];
-    s[45][6] = s[14][0] * db[(6) * 4 + 1] + s[14][1] * db[(5) * 4 + 1] + s[14][2] * db[(4) * 4 + 1] + s[14][3] * db[(3) * 4 + 1] + s[14][4] * db[(2) * 4 + 1] + s[14][5] * db[(1) * 4 + 1] + s[14][6] * db[(0) * 4 + 1];
-    s[46][6] = s[44][6] + s[45][6];
-    s[47][6] = b[(0) * 2 + 1] * s[18][6] + b[(1) * 2 + 1] * s[18][5] + b[(2) * 2 + 1] * s[18][4] + b[(3) * 2 + 1] * s[18][3] + b[(4) * 2 + 1] * s[18][2] + b[(5) * 2 + 1] * s[18][1] + b[(6) * 2 + 1] * s[18][0];
-    s[48][6] = s[14][0] * db[(6) * 4 + 3] + s[14][1] * db[(5) * 4 + 3] + s[14][2] * db[(4) * 4 + 3] + s[14][3] * db[(3) * 4 + 3] + s[14][4] * db[(2) * 4 + 3] + s[14][5] * db[(1) * 4 + 3] + s[14][6] * db[(0) * 4 + 3];
-    s[49][6] = s[47][6] + s[48][6];
-    s[50][6] = (6 == 0 ? r[0] : PENDULUM_NEWTON_R(0.0)) - a[(6) * 2 + 0] + PENDULUM_NEWTON_R(19.62) * b[(6) * 2 + 1] - PENDULUM_NEWTON_R(9.81) * s[36][6] + PENDULUM_NEWTON_R(0.8175) * s[43][6];
-    s[51][6] = -da[(6) * 4 + 0] + PENDULUM_NEWTON_R(19.62) * db[(6) * 4 + 1] - PENDULUM_NEWTON_R(9.81) * s[39][6] + PENDULUM_NEWTON_R(0.8175) * s[46][6];
-    s[52][6] = -da[(6) * 4 + 2] + PENDULUM_NEWTON_R(19.62) * db[(6) * 4 + 3] - PENDULUM_NEWTON_R(9.81) * s[42][6] + PENDULUM_NEWTON_R(0.8175) * s[49][6];
-    s[53][6] = -b[(6) * 2 + 0] - PENDULUM_NEWTON_R(0.1) * a[(6) * 2 + 1] + PENDULUM_NEWTON_R(0.1) * (6 == 0 ? r[1] : PENDULUM_NEWTON_R(0.0)) + PENDULUM_NEWTON_R(0.4) * b[(6) * 2 + 1];
-    s[54][6] = -db[(6) * 4 + 0] - PENDULUM_NEWTON_R(0.1) * da[(6) * 4 + 1] + PENDULUM_NEWTON_R(0.4) * db[(6) * 4 + 1];
-    s[55][6] = -db[(6) * 4 + 2] - PENDULUM_NEWTON_R(0.1) * da[(6) * 4 + 3] + PENDULUM_NEWTON_R(0.4) * db[(6) * 4 + 3];
-    a[7 * 2 + 0] = a[(6) * 2 + 1] / (pendulum_newton_real_t)7;
-    da[7 * 4 + 0] = da[(6) * 4 + 1] / (pendulum_newton_real_t)7;
-    da[7 * 4 + 2] = da[(6) * 4 + 3] / (pendulum_newton_real_t)7;
-    a[7 * 2 + 1] = s[33][6] / (pendulum_newton_real_t)7;
-    da[7 * 4 + 1] = s[34][6] / (pendulum_newton_real_t)7;
-    da[7 * 4 + 3] = s[35][6] / (pendulum_newton_real_t)7;
-    b[7 * 2 + 0] = s[50][6] / (pendulum_newton_real_t)7;
-    db[7 * 4 + 0] = s[51][6] / (pendulum_newton_real_t)7;
-    db[7 * 4 + 2] = s[52][6] / (pendulum_newton_real_t)7;
-    b[7 * 2 + 1] = s[53][6] / (pendulum_newton_real_t)7;
-    db[7 * 4 + 1] = s[54][6] / (pendulum_newton_real_t)7;
-    db[7 * 4 + 3] = s[55][6] / (pendulum_newton_real_t)7;
-    s[0][7] = PENDULUM_NEWTON_R(4.0) * b[(7) * 2 + 1];
-    s[1][7] = PENDULUM_NEWTON_R(4.0) * db[(7) * 4 + 1];
-    s[2][7] = PENDULUM_NEWTON_R(4.0) * db[(7) * 4 + 3];
-    s[3][7] = -s[0][7];
-    s[4][7] = -s[1][7];
-    s[5][7] = -s[2][7];
-    s[6][7] = (7 == 0 ? uref[0] : PENDULUM_NEWTON_R(0.0)) + s[3][7];
-    s[7][7] = s[4][7];
-    s[8][7] = s[5][7];
-    c[7 * 1 + 0] = s[6][7];
-    dc[7 * 2 + 0] = s[7][7];
-    dc[7 * 2 + 1] = s[8][7];
-    {
-        pendulum_newton_real_t acc = a[(0) * 2 + 0] * a[(7) * 2 + 0] + a[(1) * 2 + 0] * a[(6) * 2 + 0] + a[(2) * 2 + 0] * a[(5) * 2 + 0] + a[(3) * 2 + 0] * a[(4) * 2 + 0];
-        s[9][7] = (acc + acc);
-    }
-    s[10][7] = a[(0) * 2 + 0] * da[(7) * 4 + 0] + a[(1) * 2 + 0] * da[(6) * 4 + 0] + a[(2) * 2 + 0] * da[(5) * 4 + 0] + a[(3) * 2 + 0] * da[(4) * 4 + 0] + a[(4) * 2 + 0] * da[(3) * 4 + 0] + a[(5) * 2 + 0] * da[(2) * 4 + 0] + a[(6) * 2 + 0] * da[(1) * 4 + 0] + a[(7) * 2 + 0] * da[(0) * 4 + 0];
-    s[11][7] = PENDULUM_NEWTON_R(2.0) * s[10][7];
-    s[12][7] = a[(0) * 2 + 0] * da[(7) * 4 + 2] + a[(1) * 2 + 0] * da[(6) * 4 + 2] + a[(2) * 2 + 0] * da[(5) * 4 + 2] + a[(3) * 2 + 0] * da[(4) * 4 + 2] + a[(4) * 2 + 0] * da[(3) * 4 + 2] + a[(5) * 2 + 0] * da[(2) * 4 + 2] + a[(6) * 2 + 0] * da[(1) * 4 + 2] + a[(7) * 2 + 0] * da[(0) * 4 + 2];
-    s[13][7] = PENDULUM_NEWTON_R(2.0) * s[12][7];
-    {
-        pendulum_newton_real_t acc = s[9][0] * s[9][7] + s[9][1] * s[9][6] + s[9][2] * s[9][5] + s[9][3] * s[9][4];
-        s[14][7] = (acc + acc);
-    }
-    s[15][7] = s[9][0] * s[11][7] + s[9][1] * s[11][6] + s[9][2] * s[11][5] + s[9][3] * s[11][4] + s[9][4] * s[11][3] + s[9][5] * s[11][2] + s[9][6] * s[11][1] + s[9][7] * s[11][0];
-    s[16][7] = PENDULUM_NEWTON_R(2.0) * s[15][7];
-    s[17][7] = s[9][0] * s[13][7] + s[9][1] * s[13][6] + s[9][2] * s[13][5] + s[9][3] * s[13][4] + s[9][4] * s[13][3] + s[9][5] * s[13][2] + s[9][6] * s[13][1] + s[9][7] * s[13][0];
-    s[18][7] = PENDULUM_NEWTON_R(2.0) * s[17][7];
-    s[19][7] = s[14][0] * a[(7) * 2 + 0] + s[14][1] * a[(6) * 2 + 0] + s[14][2] * a[(5) * 2 + 0] + s[14][3] * a[(4) * 2 + 0] + s[14][4] * a[(3) * 2 + 0] + s[14][5] * a[(2) * 2 + 0] + s[14][6] * a[(1) * 2 + 0] + s[14][7] * a[(0) * 2 + 0];
-    s[20][7] = s[14][0] * da[(7) * 4 + 0] + s[14][1] * da[(6) * 4 + 0] + s[14][2] * da[(5) * 4 + 0] + s[14][3] * da[(4) * 4 + 0] + s[14][4] * da[(3) * 4 + 0] + s[14][5] * da[(2) * 4 + 0] + s[14][6] * da[(1) * 4 + 0] + s[14][7] * da[(0) * 4 + 0];
-    s[21][7] = a[(0) * 2 + 0] * s[16][7] + a[(1) * 2 + 0] * s[16][6] + a[(2) * 2 + 0] * s[16][5] + a[(3) * 2 + 0] * s[16][4] + a[(4) * 2 + 0] * s[16][3] + a[(5) * 2 + 0] * s[16][2] + a[(6) * 2 + 0] * s[16][1] + a[(7) * 2 + 0] * s[16][0];
-    s[22][7] = s[20][7] + s[21][7];
-    s[23][7] = s[14][0] * da[(7) * 4 + 2] + s[14][1] * da[(6) * 4 + 2] + s[14][2] * da[(5) * 4 + 2] + s[14][3] * da[(4) * 4 + 2] + s[14][4] * da[(3) * 4 + 2] + s[14][5] * da[(2) * 4 + 2] + s[14][6] * da[(1) * 4 + 2] + s[14][7] * da[(0) * 4 + 2];
-    s[24][7] = a[(0) * 2 + 0] * s[18][7] + a[(1) * 2 + 0] * s[18][6] + a[(2) * 2 + 0] * s[18][5] + a[(3) * 2 + 0] * s[18][4] + a[(4) * 2 + 0] * s[18][3] + a[(5) * 2 + 0] * s[18][2] + a[(6) * 2 + 0] * s[18][1] + a[(7) * 2 + 0] * s[18][0];
-    s[25][7] = s[23][7] + s[24][7];
-    s[26][7] = s[9][0] * a[(7) * 2 + 0] + s[9][1] * a[(6) * 2 + 0] + s[9][2] * a[(5) * 2 + 0] + s[9][3] * a[(4) * 2 + 0] + s[9][4] * a[(3) * 2 + 0] + s[9][5] * a[(2) * 2 + 0] + s[9][6] * a[(1) * 2 + 0] + s[9][7] * a[(0) * 2 + 0];
-    s[27][7] = s[9][0] * da[(7) * 4 + 0] + s[9][1] * da[(6) * 4 + 0] + s[9][2] * da[(5) * 4 + 0] + s[9][3] * da[(4) * 4 + 0] + s[9][4] * da[(3) * 4 + 0] + s[9][5] * da[(2) * 4 + 0] + s[9][6] * da[(1) * 4 + 0] + s[9][7] * da[(0) * 4 + 0];
-    s[28][7] = a[(0) * 2 + 0] * s[11][7] + a[(1) * 2 + 0] * s[11][6] + a[(2) * 2 + 0] * s[11][5] + a[(3) * 2 + 0] * s[11][4] + a[(4) * 2 + 0] * s[11][3] + a[(5) * 2 + 0] * s[11][2] + a[(6) * 2 + 0] * s[11][1] + a[(7) * 2 + 0] * s[11][0];
-    s[29][7] = s[27][7] + s[28][7];
-    s[30][7] = s[9][0] * da[(7) * 4 + 2] + s[9][1] * da[(6) * 4 + 2] + s[9][2] * da[(5) * 4 + 2] + s[9][3] * da[(4) * 4 + 2] + s[9][4] * da[(3) * 4 + 2] + s[9][5] * da[(2) * 4 + 2] + s[9][6] * da[(1) * 4 + 2] + s[9][7] * da[(0) * 4 + 2];
-    s[31][7] = a[(0) * 2 + 0] * s[13][7] + a[(1) * 2 + 0] * s[13][6] + a[(2) * 2 + 0] * s[13][5] + a[(3) * 2 + 0] * s[13][4] + a[(4) * 2 + 0] * s[13][3] + a[(5) * 2 + 0] * s[13][2] + a[(6) * 2 + 0] * s[13][1] + a[(7) * 2 + 0] * s[13][0];
-    s[32][7] = s[30][7] + s[31][7];
-    s[33][7] = PENDULUM_NEWTON_R(4.0) * s[6][7] - PENDULUM_NEWTON_R(19.62) * a[(7) * 2 + 0] - PENDULUM_NEWTON_R(0.1635) * s[19][7] - PENDULUM_NEWTON_R(0.4) * a[(7) * 2 + 1] + PENDULUM_NEWTON_R(3.27) * s[26][7];
-    s[34][7] = PENDULUM_NEWTON_R(4.0) * s[7][7] - PENDULUM_NEWTON_R(19.62) * da[(7) * 4 + 0] - PENDULUM_NEWTON_R(0.1635) * s[22][7] - PENDULUM_NEWTON_R(0.4) * da[(7) * 4 + 1] + PENDULUM_NEWTON_R(3.27) * s[29][7];
-    s[35][7] = PENDULUM_NEWTON_R(4.0) * s[8][7] - PENDULUM_NEWTON_R(19.62) * da[(7) * 4 + 2] - PENDULUM_NEWTON_R(0.1635) * s[25][7] - PENDULUM_NEWTON_R(0.4) * da[(7) * 4 + 3] + PENDULUM_NEWTON_R(3.27) * s[32][7];
-    s[36][7] = b[(0) * 2 + 1] * s[9][7] + b[(1) * 2 + 1] * s[9][6] + b[(2) * 2 + 1] * s[9][5] + b[(3) * 2 + 1] * s[9][4] + b[(4) * 2 + 1] * s[9][3] + b[(5) * 2 + 1] * s[9][2] + b[(6) * 2 + 1] * s[9][1] + b[(7) * 2 + 1] * s[9][0];
-    s[37][7] = b[(0) * 2 + 1] * s[11][7] + b[(1) * 2 + 1] * s[11][6] + b[(2) * 2 + 1] * s[11][5] + b[(3) * 2 + 1] * s[11][4] + b[(4) * 2 + 1] * s[11][3] + b[(5) * 2 + 1] * s[11][2] + b[(6) * 2 + 1] * s[11][1] + b[(7) * 2 + 1] * s[11][0];
-    s[38][7] = s[9][0] * db[(7) * 4 + 1] + s[9][1] * db[(6) * 4 + 1] + s[9][2] * db[(5) * 4 + 1] + s[9][3] * db[(4) * 4 + 1] + s[9][4] * db[(3) * 4 + 1] + s[9][5] * db[(2) * 4 + 1] + s[9][6] * db[(1) * 4 + 1] + s[9][7] * db[(0) * 4 + 1];
-    s[39][7] = s[37][7] + s[38][7];
-    s[40][7] = b[(0) * 2 + 1] * s[13][7] + b[(1) * 2 + 1] * s[13][6] + b[(2) * 2 + 1] * s[13][5] + b[(3) * 2 + 1] * s[13][4] + b[(4) * 2 + 1] * s[13][3] + b[(5) * 2 + 1] * s[13][2] + b[(6) * 2 + 1] * s[13][1] + b[(7) * 2 + 1] * s[13][0];
-    s[41][7] = s[9][0] * db[(7) * 4 + 3] + s[9][1] * db[(6) * 4 + 3] + s[9][2] * db[(5) * 4 + 3] + s[9][3] * db[(4) * 4 + 3] + s[9][4] * db[(3) * 4 + 3] + s[9][5] * db[(2) * 4 + 3] + s[9][6] * db[(1) * 4 + 3] + s[9][7] * db[(0) * 4 + 3];
-    s[42][7] = s[40][7] + s[41][7];
-    s[43][7] = b[(0) * 2 + 1] * s[14][7] + b[(1) * 2 + 1] * s[14][6] + b[(2) * 2 + 1] * s[14][5] + b[(3) * 2 + 1] * s[14][4] + b[(4) * 2 + 1] * s[14][3] + b[(5) * 2 + 1] * s[14][2] + b[(6) * 2 + 1] * s[14][1] + b[(7) * 2 + 1] * s[14][0];
-    s[44][7] = b[(0) * 2 + 1] * s[16][7] + b[(1) * 2 + 1] * s[16][6] + b[(2) * 2 + 1] * s[16][5] + b[(3) * 2 + 1] * s[16][4] + b[(4) * 2 + 1] * s[16][3] + b[(5) * 2 + 1] * s[16][2] + b[(6) * 2 + 1] * s[16][1] + b[(7) * 2 + 1] * s[16][0];
-    s[45][7] = s[14][0] * db[(7) * 4 + 1] + s[14][1] * db[(6) * 4 + 1] + s[14][2] * db[(5) * 4 + 1] + s[14][3] * db[(4) * 4 + 1] + s[14][4] * db[(3) * 4 + 1] + s[14][5] * db[(2) * 4 + 1] + s[14][6] * db[(1) * 4 + 1] + s[14][7] * db[(0) * 4 + 1];
-    s[46][7] = s[44][7] + s[45][7];
-    s[47][7] = b[(0) * 2 + 1] * s[18][7] + b[(1) * 2 + 1] * s[18][6] + b[(2) * 2 + 1] * s[18][5] + b[(3) * 2 + 1] * s[18][4] + b[(4) * 2 + 1] * s[18][3] + b[(5) * 2 + 1] * s[18][2] + b[(6) * 2 + 1] * s[18][1] + b[(7) * 2 + 1] * s[18][0];
-    s[48][7] = s[14][0] * db[(7) * 4 + 3] + s[14][1] * db[(6) * 4 + 3] + s[14][2] * db[(5) * 4 + 3] + s[14][3] * db[(4) * 4 + 3] + s[14][4] * db[(3) * 4 + 3] + s[14][5] * db[(2) * 4 + 3] + s[14][6] * db[(1) * 4 + 3] + s[14][7] * db[(0) * 4 + 3];
-    s[49][7] = s[47][7] + s[48][7];
-    s[50][7] = (7 == 0 ? r[0] : PENDULUM_NEWTON_R(0.0)) - a[(7) * 2 + 0] + PENDULUM_NEWTON_R(19.62) * b[(7) * 2 + 1] - PENDULUM_NEWTON_R(9.81) * s[36][7] + PENDULUM_NEWTON_R(0.8175) * s[43][7];
-    s[51][7] = -da[(7) * 4 + 0] + PENDULUM_NEWTON_R(19.62) * db[(7) * 4 + 1] - PENDULUM_NEWTON_R(9.81) * s[39][7] + PENDULUM_NEWTON_R(0.8175) * s[46][7];
-    s[52][7] = -da[(7) * 4 + 2] + PENDULUM_NEWTON_R(19.62) * db[(7) * 4 + 3] - PENDULUM_NEWTON_R(9.81) * s[42][7] + PENDULUM_NEWTON_R(0.8175) * s[49][7];
-    s[53][7] = -b[(7) * 2 + 0] - PENDULUM_NEWTON_R(0.1) * a[(7) * 2 + 1] + PENDULUM_NEWTON_R(0.1) * (7 == 0 ? r[1] : PENDULUM_NEWTON_R(0.0)) + PENDULUM_NEWTON_R(0.4) * b[(7) * 2 + 1];
-    s[54][7] = -db[(7) * 4 + 0] - PENDULUM_NEWTON_R(0.1) * da[(7) * 4 + 1] + PENDULUM_NEWTON_R(0.4) * db[(7) * 4 + 1];
-    s[55][7] = -db[(7) * 4 + 2] - PENDULUM_NEWTON_R(0.1) * da[(7) * 4 + 3] + PENDULUM_NEWTON_R(0.4) * db[(7) * 4 + 3];
-    a[8 * 2 + 0] = a[(7) * 2 + 1] / (pendulum_newton_real_t)8;
-    da[8 * 4 + 0] = da[(7) * 4 + 1] / (pendulum_newton_real_t)8;
-    da[8 * 4 + 2] = da[(7) * 4 + 3] / (pendulum_newton_real_t)8;
-    a[8 * 2 + 1] = s[33][7] / (pendulum_newton_real_t)8;
-    da[8 * 4 + 1] = s[34][7] / (pendulum_newton_real_t)8;
-    da[8 * 4 + 3] = s[35][7] / (pendulum_newton_real_t)8;
-    b[8 * 2 + 0] = s[50][7] / (pendulum_newton_real_t)8;
-    db[8 * 4 + 0] = s[51][7] / (pendulum_newton_real_t)8;
-    db[8 * 4 + 2] = s[52][7] / (pendulum_newton_real_t)8;
-    b[8 * 2 + 1] = s[53][7] / (pendulum_newton_real_t)8;
-    db[8 * 4 + 1] = s[54][7] / (pendulum_newton_real_t)8;
-    db[8 * 4 + 3] = s[55][7] / (pendulum_newton_real_t)8;
-    s[0][8] = PENDULUM_NEWTON_R(4.0) * b[(8) * 2 + 1];
-    s[1][8] = PENDULUM_NEWTON_R(4.0) * db[(8) * 4 + 1];
-    s[2][8] = PENDULUM_NEWTON_R(4.0) * db[(8) * 4 + 3];
-    s[3][8] = -s[0][8];
-    s[4][8] = -s[1][8];
-    s[5][8] = -s[2][8];
-    s[6][8] = (8 == 0 ? uref[0] : PENDULUM_NEWTON_R(0.0)) + s[3][8];
-    s[7][8] = s[4][8];
-    s[8][8] = s[5][8];
-    c[8 * 1 + 0] = s[6][8];
-    dc[8 * 2 + 0] = s[7][8];
-    dc[8 * 2 + 1] = s[8][8];
 }
 
 void pendulum_newton_series_coefficients(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT x0, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT lam0,

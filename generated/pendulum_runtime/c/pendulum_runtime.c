@@ -154,15 +154,16 @@ static void pendulum_runtime_series_kernel(const pendulum_runtime_real_t *PENDUL
     const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT theta, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT a,
     pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT b, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT c)
 {
-    pendulum_runtime_real_t s[PENDULUM_RUNTIME_SERIES_NTEMPS][7];
-    int i;
-    for (i = 0; i < (6 + 1) * PENDULUM_RUNTIME_NX; ++i) {
+    pendulum_runtime_real_t s[PENDULUM_RUNTIME_SERIES_NTEMPS][PENDULUM_RUNTIME_SERIES_ORDER + 1];
+    int i, k;
+    int j;
+    for (i = 0; i < (PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NX; ++i) {
         a[i] = PENDULUM_RUNTIME_R(0.0);
     }
-    for (i = 0; i < (6 + 1) * PENDULUM_RUNTIME_NX; ++i) {
+    for (i = 0; i < (PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NX; ++i) {
         b[i] = PENDULUM_RUNTIME_R(0.0);
     }
-    for (i = 0; i < (6 + 1) * PENDULUM_RUNTIME_NU; ++i) {
+    for (i = 0; i < (PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NU; ++i) {
         c[i] = PENDULUM_RUNTIME_R(0.0);
     }
     for (i = 0; i < PENDULUM_RUNTIME_NX; ++i) {
@@ -171,189 +172,80 @@ static void pendulum_runtime_series_kernel(const pendulum_runtime_real_t *PENDUL
     for (i = 0; i < PENDULUM_RUNTIME_NX; ++i) {
         b[i] = lam0[i];
     }
-    s[0][0] = theta[4] * b[(0) * PENDULUM_RUNTIME_NX + 1];
-    s[1][0] = theta[6] * s[0][0];
-    c[0 * PENDULUM_RUNTIME_NU + 0] = s[1][0];
-    s[2][0] = a[(0) * PENDULUM_RUNTIME_NX + 0] * a[(0) * PENDULUM_RUNTIME_NX + 0];
-    s[3][0] = s[2][0] * s[2][0];
-    s[4][0] = s[3][0] * a[(0) * PENDULUM_RUNTIME_NX + 0];
-    s[5][0] = theta[0] * s[4][0];
-    s[6][0] = s[2][0] * a[(0) * PENDULUM_RUNTIME_NX + 0];
-    s[7][0] = theta[1] * s[6][0];
-    s[8][0] = theta[2] * a[(0) * PENDULUM_RUNTIME_NX + 0];
-    s[9][0] = theta[3] * a[(0) * PENDULUM_RUNTIME_NX + 1];
-    s[10][0] = theta[4] * s[1][0];
-    s[11][0] = s[5][0] + s[7][0] + s[8][0] + s[9][0] + s[10][0];
-    s[12][0] = theta[2] * b[(0) * PENDULUM_RUNTIME_NX + 1];
-    s[13][0] = theta[7] * b[(0) * PENDULUM_RUNTIME_NX + 1];
-    s[14][0] = s[13][0] * s[3][0];
-    s[15][0] = theta[8] * b[(0) * PENDULUM_RUNTIME_NX + 1];
-    s[16][0] = s[15][0] * s[2][0];
-    s[17][0] = -a[(0) * PENDULUM_RUNTIME_NX + 0] - s[12][0] + s[14][0] + s[16][0];
-    s[18][0] = theta[3] * b[(0) * PENDULUM_RUNTIME_NX + 1];
-    s[19][0] = -b[(0) * PENDULUM_RUNTIME_NX + 0] - PENDULUM_RUNTIME_R(0.1) * a[(0) * PENDULUM_RUNTIME_NX + 1] - s[18][0];
-    a[1 * PENDULUM_RUNTIME_NX + 0] = a[(0) * PENDULUM_RUNTIME_NX + 1] / (pendulum_runtime_real_t)1;
-    a[1 * PENDULUM_RUNTIME_NX + 1] = s[11][0] / (pendulum_runtime_real_t)1;
-    b[1 * PENDULUM_RUNTIME_NX + 0] = s[17][0] / (pendulum_runtime_real_t)1;
-    b[1 * PENDULUM_RUNTIME_NX + 1] = s[19][0] / (pendulum_runtime_real_t)1;
-    s[0][1] = theta[4] * b[(1) * PENDULUM_RUNTIME_NX + 1];
-    s[1][1] = theta[6] * s[0][1];
-    c[1 * PENDULUM_RUNTIME_NU + 0] = s[1][1];
-    {
-        pendulum_runtime_real_t acc = a[(0) * PENDULUM_RUNTIME_NX + 0] * a[(1) * PENDULUM_RUNTIME_NX + 0];
-        s[2][1] = (acc + acc);
+    for (k = 0; ; ++k) {
+        s[0][k] = theta[4] * b[(k) * PENDULUM_RUNTIME_NX + 1];
+        s[1][k] = theta[6] * s[0][k];
+        c[k * PENDULUM_RUNTIME_NU + 0] = s[1][k];
+        if (k == PENDULUM_RUNTIME_SERIES_ORDER) {
+            break;
+        }
+        {
+            pendulum_runtime_real_t acc = PENDULUM_RUNTIME_R(0.0);
+            for (j = 0; 2 * j < k; ++j) {
+                acc += a[(j) * PENDULUM_RUNTIME_NX + 0] * a[(k - j) * PENDULUM_RUNTIME_NX + 0];
+            }
+            acc = acc + acc;
+            if (k % 2 == 0) {
+                acc += a[(k / 2) * PENDULUM_RUNTIME_NX + 0] * a[(k / 2) * PENDULUM_RUNTIME_NX + 0];
+            }
+            s[2][k] = acc;
+        }
+        {
+            pendulum_runtime_real_t acc = PENDULUM_RUNTIME_R(0.0);
+            for (j = 0; 2 * j < k; ++j) {
+                acc += s[2][j] * s[2][k - j];
+            }
+            acc = acc + acc;
+            if (k % 2 == 0) {
+                acc += s[2][k / 2] * s[2][k / 2];
+            }
+            s[3][k] = acc;
+        }
+        {
+            pendulum_runtime_real_t acc = PENDULUM_RUNTIME_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[3][j] * a[(k - j) * PENDULUM_RUNTIME_NX + 0];
+            }
+            s[4][k] = acc;
+        }
+        s[5][k] = theta[0] * s[4][k];
+        {
+            pendulum_runtime_real_t acc = PENDULUM_RUNTIME_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[2][j] * a[(k - j) * PENDULUM_RUNTIME_NX + 0];
+            }
+            s[6][k] = acc;
+        }
+        s[7][k] = theta[1] * s[6][k];
+        s[8][k] = theta[2] * a[(k) * PENDULUM_RUNTIME_NX + 0];
+        s[9][k] = theta[3] * a[(k) * PENDULUM_RUNTIME_NX + 1];
+        s[10][k] = theta[4] * s[1][k];
+        s[11][k] = s[5][k] + s[7][k] + s[8][k] + s[9][k] + s[10][k];
+        s[12][k] = theta[2] * b[(k) * PENDULUM_RUNTIME_NX + 1];
+        s[13][k] = theta[7] * b[(k) * PENDULUM_RUNTIME_NX + 1];
+        {
+            pendulum_runtime_real_t acc = PENDULUM_RUNTIME_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[13][j] * s[3][k - j];
+            }
+            s[14][k] = acc;
+        }
+        s[15][k] = theta[8] * b[(k) * PENDULUM_RUNTIME_NX + 1];
+        {
+            pendulum_runtime_real_t acc = PENDULUM_RUNTIME_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[15][j] * s[2][k - j];
+            }
+            s[16][k] = acc;
+        }
+        s[17][k] = -a[(k) * PENDULUM_RUNTIME_NX + 0] - s[12][k] + s[14][k] + s[16][k];
+        s[18][k] = theta[3] * b[(k) * PENDULUM_RUNTIME_NX + 1];
+        s[19][k] = -b[(k) * PENDULUM_RUNTIME_NX + 0] - PENDULUM_RUNTIME_R(0.1) * a[(k) * PENDULUM_RUNTIME_NX + 1] - s[18][k];
+        a[(k + 1) * PENDULUM_RUNTIME_NX + 0] = a[(k) * PENDULUM_RUNTIME_NX + 1] / (pendulum_runtime_real_t)(k + 1);
+        a[(k + 1) * PENDULUM_RUNTIME_NX + 1] = s[11][k] / (pendulum_runtime_real_t)(k + 1);
+        b[(k + 1) * PENDULUM_RUNTIME_NX + 0] = s[17][k] / (pendulum_runtime_real_t)(k + 1);
+        b[(k + 1) * PENDULUM_RUNTIME_NX + 1] = s[19][k] / (pendulum_runtime_real_t)(k + 1);
     }
-    {
-        pendulum_runtime_real_t acc = s[2][0] * s[2][1];
-        s[3][1] = (acc + acc);
-    }
-    s[4][1] = s[3][0] * a[(1) * PENDULUM_RUNTIME_NX + 0] + s[3][1] * a[(0) * PENDULUM_RUNTIME_NX + 0];
-    s[5][1] = theta[0] * s[4][1];
-    s[6][1] = s[2][0] * a[(1) * PENDULUM_RUNTIME_NX + 0] + s[2][1] * a[(0) * PENDULUM_RUNTIME_NX + 0];
-    s[7][1] = theta[1] * s[6][1];
-    s[8][1] = theta[2] * a[(1) * PENDULUM_RUNTIME_NX + 0];
-    s[9][1] = theta[3] * a[(1) * PENDULUM_RUNTIME_NX + 1];
-    s[10][1] = theta[4] * s[1][1];
-    s[11][1] = s[5][1] + s[7][1] + s[8][1] + s[9][1] + s[10][1];
-    s[12][1] = theta[2] * b[(1) * PENDULUM_RUNTIME_NX + 1];
-    s[13][1] = theta[7] * b[(1) * PENDULUM_RUNTIME_NX + 1];
-    s[14][1] = s[13][0] * s[3][1] + s[13][1] * s[3][0];
-    s[15][1] = theta[8] * b[(1) * PENDULUM_RUNTIME_NX + 1];
-    s[16][1] = s[15][0] * s[2][1] + s[15][1] * s[2][0];
-    s[17][1] = -a[(1) * PENDULUM_RUNTIME_NX + 0] - s[12][1] + s[14][1] + s[16][1];
-    s[18][1] = theta[3] * b[(1) * PENDULUM_RUNTIME_NX + 1];
-    s[19][1] = -b[(1) * PENDULUM_RUNTIME_NX + 0] - PENDULUM_RUNTIME_R(0.1) * a[(1) * PENDULUM_RUNTIME_NX + 1] - s[18][1];
-    a[2 * PENDULUM_RUNTIME_NX + 0] = a[(1) * PENDULUM_RUNTIME_NX + 1] / (pendulum_runtime_real_t)2;
-    a[2 * PENDULUM_RUNTIME_NX + 1] = s[11][1] / (pendulum_runtime_real_t)2;
-    b[2 * PENDULUM_RUNTIME_NX + 0] = s[17][1] / (pendulum_runtime_real_t)2;
-    b[2 * PENDULUM_RUNTIME_NX + 1] = s[19][1] / (pendulum_runtime_real_t)2;
-    s[0][2] = theta[4] * b[(2) * PENDULUM_RUNTIME_NX + 1];
-    s[1][2] = theta[6] * s[0][2];
-    c[2 * PENDULUM_RUNTIME_NU + 0] = s[1][2];
-    {
-        pendulum_runtime_real_t acc = a[(0) * PENDULUM_RUNTIME_NX + 0] * a[(2) * PENDULUM_RUNTIME_NX + 0];
-        s[2][2] = (acc + acc) + a[(1) * PENDULUM_RUNTIME_NX + 0] * a[(1) * PENDULUM_RUNTIME_NX + 0];
-    }
-    {
-        pendulum_runtime_real_t acc = s[2][0] * s[2][2];
-        s[3][2] = (acc + acc) + s[2][1] * s[2][1];
-    }
-    s[4][2] = s[3][0] * a[(2) * PENDULUM_RUNTIME_NX + 0] + s[3][1] * a[(1) * PENDULUM_RUNTIME_NX + 0] + s[3][2] * a[(0) * PENDULUM_RUNTIME_NX + 0];
-    s[5][2] = theta[0] * s[4][2];
-    s[6][2] = s[2][0] * a[(2) * PENDULUM_RUNTIME_NX + 0] + s[2][1] * a[(1) * PENDULUM_RUNTIME_NX + 0] + s[2][2] * a[(0) * PENDULUM_RUNTIME_NX + 0];
-    s[7][2] = theta[1] * s[6][2];
-    s[8][2] = theta[2] * a[(2) * PENDULUM_RUNTIME_NX + 0];
-    s[9][2] = theta[3] * a[(2) * PENDULUM_RUNTIME_NX + 1];
-    s[10][2] = theta[4] * s[1][2];
-    s[11][2] = s[5][2] + s[7][2] + s[8][2] + s[9][2] + s[10][2];
-    s[12][2] = theta[2] * b[(2) * PENDULUM_RUNTIME_NX + 1];
-    s[13][2] = theta[7] * b[(2) * PENDULUM_RUNTIME_NX + 1];
-    s[14][2] = s[13][0] * s[3][2] + s[13][1] * s[3][1] + s[13][2] * s[3][0];
-    s[15][2] = theta[8] * b[(2) * PENDULUM_RUNTIME_NX + 1];
-    s[16][2] = s[15][0] * s[2][2] + s[15][1] * s[2][1] + s[15][2] * s[2][0];
-    s[17][2] = -a[(2) * PENDULUM_RUNTIME_NX + 0] - s[12][2] + s[14][2] + s[16][2];
-    s[18][2] = theta[3] * b[(2) * PENDULUM_RUNTIME_NX + 1];
-    s[19][2] = -b[(2) * PENDULUM_RUNTIME_NX + 0] - PENDULUM_RUNTIME_R(0.1) * a[(2) * PENDULUM_RUNTIME_NX + 1] - s[18][2];
-    a[3 * PENDULUM_RUNTIME_NX + 0] = a[(2) * PENDULUM_RUNTIME_NX + 1] / (pendulum_runtime_real_t)3;
-    a[3 * PENDULUM_RUNTIME_NX + 1] = s[11][2] / (pendulum_runtime_real_t)3;
-    b[3 * PENDULUM_RUNTIME_NX + 0] = s[17][2] / (pendulum_runtime_real_t)3;
-    b[3 * PENDULUM_RUNTIME_NX + 1] = s[19][2] / (pendulum_runtime_real_t)3;
-    s[0][3] = theta[4] * b[(3) * PENDULUM_RUNTIME_NX + 1];
-    s[1][3] = theta[6] * s[0][3];
-    c[3 * PENDULUM_RUNTIME_NU + 0] = s[1][3];
-    {
-        pendulum_runtime_real_t acc = a[(0) * PENDULUM_RUNTIME_NX + 0] * a[(3) * PENDULUM_RUNTIME_NX + 0] + a[(1) * PENDULUM_RUNTIME_NX + 0] * a[(2) * PENDULUM_RUNTIME_NX + 0];
-        s[2][3] = (acc + acc);
-    }
-    {
-        pendulum_runtime_real_t acc = s[2][0] * s[2][3] + s[2][1] * s[2][2];
-        s[3][3] = (acc + acc);
-    }
-    s[4][3] = s[3][0] * a[(3) * PENDULUM_RUNTIME_NX + 0] + s[3][1] * a[(2) * PENDULUM_RUNTIME_NX + 0] + s[3][2] * a[(1) * PENDULUM_RUNTIME_NX + 0] + s[3][3] * a[(0) * PENDULUM_RUNTIME_NX + 0];
-    s[5][3] = theta[0] * s[4][3];
-    s[6][3] = s[2][0] * a[(3) * PENDULUM_RUNTIME_NX + 0] + s[2][1] * a[(2) * PENDULUM_RUNTIME_NX + 0] + s[2][2] * a[(1) * PENDULUM_RUNTIME_NX + 0] + s[2][3] * a[(0) * PENDULUM_RUNTIME_NX + 0];
-    s[7][3] = theta[1] * s[6][3];
-    s[8][3] = theta[2] * a[(3) * PENDULUM_RUNTIME_NX + 0];
-    s[9][3] = theta[3] * a[(3) * PENDULUM_RUNTIME_NX + 1];
-    s[10][3] = theta[4] * s[1][3];
-    s[11][3] = s[5][3] + s[7][3] + s[8][3] + s[9][3] + s[10][3];
-    s[12][3] = theta[2] * b[(3) * PENDULUM_RUNTIME_NX + 1];
-    s[13][3] = theta[7] * b[(3) * PENDULUM_RUNTIME_NX + 1];
-    s[14][3] = s[13][0] * s[3][3] + s[13][1] * s[3][2] + s[13][2] * s[3][1] + s[13][3] * s[3][0];
-    s[15][3] = theta[8] * b[(3) * PENDULUM_RUNTIME_NX + 1];
-    s[16][3] = s[15][0] * s[2][3] + s[15][1] * s[2][2] + s[15][2] * s[2][1] + s[15][3] * s[2][0];
-    s[17][3] = -a[(3) * PENDULUM_RUNTIME_NX + 0] - s[12][3] + s[14][3] + s[16][3];
-    s[18][3] = theta[3] * b[(3) * PENDULUM_RUNTIME_NX + 1];
-    s[19][3] = -b[(3) * PENDULUM_RUNTIME_NX + 0] - PENDULUM_RUNTIME_R(0.1) * a[(3) * PENDULUM_RUNTIME_NX + 1] - s[18][3];
-    a[4 * PENDULUM_RUNTIME_NX + 0] = a[(3) * PENDULUM_RUNTIME_NX + 1] / (pendulum_runtime_real_t)4;
-    a[4 * PENDULUM_RUNTIME_NX + 1] = s[11][3] / (pendulum_runtime_real_t)4;
-    b[4 * PENDULUM_RUNTIME_NX + 0] = s[17][3] / (pendulum_runtime_real_t)4;
-    b[4 * PENDULUM_RUNTIME_NX + 1] = s[19][3] / (pendulum_runtime_real_t)4;
-    s[0][4] = theta[4] * b[(4) * PENDULUM_RUNTIME_NX + 1];
-    s[1][4] = theta[6] * s[0][4];
-    c[4 * PENDULUM_RUNTIME_NU + 0] = s[1][4];
-    {
-        pendulum_runtime_real_t acc = a[(0) * PENDULUM_RUNTIME_NX + 0] * a[(4) * PENDULUM_RUNTIME_NX + 0] + a[(1) * PENDULUM_RUNTIME_NX + 0] * a[(3) * PENDULUM_RUNTIME_NX + 0];
-        s[2][4] = (acc + acc) + a[(2) * PENDULUM_RUNTIME_NX + 0] * a[(2) * PENDULUM_RUNTIME_NX + 0];
-    }
-    {
-        pendulum_runtime_real_t acc = s[2][0] * s[2][4] + s[2][1] * s[2][3];
-        s[3][4] = (acc + acc) + s[2][2] * s[2][2];
-    }
-    s[4][4] = s[3][0] * a[(4) * PENDULUM_RUNTIME_NX + 0] + s[3][1] * a[(3) * PENDULUM_RUNTIME_NX + 0] + s[3][2] * a[(2) * PENDULUM_RUNTIME_NX + 0] + s[3][3] * a[(1) * PENDULUM_RUNTIME_NX + 0] + s[3][4] * a[(0) * PENDULUM_RUNTIME_NX + 0];
-    s[5][4] = theta[0] * s[4][4];
-    s[6][4] = s[2][0] * a[(4) * PENDULUM_RUNTIME_NX + 0] + s[2][1] * a[(3) * PENDULUM_RUNTIME_NX + 0] + s[2][2] * a[(2) * PENDULUM_RUNTIME_NX + 0] + s[2][3] * a[(1) * PENDULUM_RUNTIME_NX + 0] + s[2][4] * a[(0) * PENDULUM_RUNTIME_NX + 0];
-    s[7][4] = theta[1] * s[6][4];
-    s[8][4] = theta[2] * a[(4) * PENDULUM_RUNTIME_NX + 0];
-    s[9][4] = theta[3] * a[(4) * PENDULUM_RUNTIME_NX + 1];
-    s[10][4] = theta[4] * s[1][4];
-    s[11][4] = s[5][4] + s[7][4] + s[8][4] + s[9][4] + s[10][4];
-    s[12][4] = theta[2] * b[(4) * PENDULUM_RUNTIME_NX + 1];
-    s[13][4] = theta[7] * b[(4) * PENDULUM_RUNTIME_NX + 1];
-    s[14][4] = s[13][0] * s[3][4] + s[13][1] * s[3][3] + s[13][2] * s[3][2] + s[13][3] * s[3][1] + s[13][4] * s[3][0];
-    s[15][4] = theta[8] * b[(4) * PENDULUM_RUNTIME_NX + 1];
-    s[16][4] = s[15][0] * s[2][4] + s[15][1] * s[2][3] + s[15][2] * s[2][2] + s[15][3] * s[2][1] + s[15][4] * s[2][0];
-    s[17][4] = -a[(4) * PENDULUM_RUNTIME_NX + 0] - s[12][4] + s[14][4] + s[16][4];
-    s[18][4] = theta[3] * b[(4) * PENDULUM_RUNTIME_NX + 1];
-    s[19][4] = -b[(4) * PENDULUM_RUNTIME_NX + 0] - PENDULUM_RUNTIME_R(0.1) * a[(4) * PENDULUM_RUNTIME_NX + 1] - s[18][4];
-    a[5 * PENDULUM_RUNTIME_NX + 0] = a[(4) * PENDULUM_RUNTIME_NX + 1] / (pendulum_runtime_real_t)5;
-    a[5 * PENDULUM_RUNTIME_NX + 1] = s[11][4] / (pendulum_runtime_real_t)5;
-    b[5 * PENDULUM_RUNTIME_NX + 0] = s[17][4] / (pendulum_runtime_real_t)5;
-    b[5 * PENDULUM_RUNTIME_NX + 1] = s[19][4] / (pendulum_runtime_real_t)5;
-    s[0][5] = theta[4] * b[(5) * PENDULUM_RUNTIME_NX + 1];
-    s[1][5] = theta[6] * s[0][5];
-    c[5 * PENDULUM_RUNTIME_NU + 0] = s[1][5];
-    {
-        pendulum_runtime_real_t acc = a[(0) * PENDULUM_RUNTIME_NX + 0] * a[(5) * PENDULUM_RUNTIME_NX + 0] + a[(1) * PENDULUM_RUNTIME_NX + 0] * a[(4) * PENDULUM_RUNTIME_NX + 0] + a[(2) * PENDULUM_RUNTIME_NX + 0] * a[(3) * PENDULUM_RUNTIME_NX + 0];
-        s[2][5] = (acc + acc);
-    }
-    {
-        pendulum_runtime_real_t acc = s[2][0] * s[2][5] + s[2][1] * s[2][4] + s[2][2] * s[2][3];
-        s[3][5] = (acc + acc);
-    }
-    s[4][5] = s[3][0] * a[(5) * PENDULUM_RUNTIME_NX + 0] + s[3][1] * a[(4) * PENDULUM_RUNTIME_NX + 0] + s[3][2] * a[(3) * PENDULUM_RUNTIME_NX + 0] + s[3][3] * a[(2) * PENDULUM_RUNTIME_NX + 0] + s[3][4] * a[(1) * PENDULUM_RUNTIME_NX + 0] + s[3][5] * a[(0) * PENDULUM_RUNTIME_NX + 0];
-    s[5][5] = theta[0] * s[4][5];
-    s[6][5] = s[2][0] * a[(5) * PENDULUM_RUNTIME_NX + 0] + s[2][1] * a[(4) * PENDULUM_RUNTIME_NX + 0] + s[2][2] * a[(3) * PENDULUM_RUNTIME_NX + 0] + s[2][3] * a[(2) * PENDULUM_RUNTIME_NX + 0] + s[2][4] * a[(1) * PENDULUM_RUNTIME_NX + 0] + s[2][5] * a[(0) * PENDULUM_RUNTIME_NX + 0];
-    s[7][5] = theta[1] * s[6][5];
-    s[8][5] = theta[2] * a[(5) * PENDULUM_RUNTIME_NX + 0];
-    s[9][5] = theta[3] * a[(5) * PENDULUM_RUNTIME_NX + 1];
-    s[10][5] = theta[4] * s[1][5];
-    s[11][5] = s[5][5] + s[7][5] + s[8][5] + s[9][5] + s[10][5];
-    s[12][5] = theta[2] * b[(5) * PENDULUM_RUNTIME_NX + 1];
-    s[13][5] = theta[7] * b[(5) * PENDULUM_RUNTIME_NX + 1];
-    s[14][5] = s[13][0] * s[3][5] + s[13][1] * s[3][4] + s[13][2] * s[3][3] + s[13][3] * s[3][2] + s[13][4] * s[3][1] + s[13][5] * s[3][0];
-    s[15][5] = theta[8] * b[(5) * PENDULUM_RUNTIME_NX + 1];
-    s[16][5] = s[15][0] * s[2][5] + s[15][1] * s[2][4] + s[15][2] * s[2][3] + s[15][3] * s[2][2] + s[15][4] * s[2][1] + s[15][5] * s[2][0];
-    s[17][5] = -a[(5) * PENDULUM_RUNTIME_NX + 0] - s[12][5] + s[14][5] + s[16][5];
-    s[18][5] = theta[3] * b[(5) * PENDULUM_RUNTIME_NX + 1];
-    s[19][5] = -b[(5) * PENDULUM_RUNTIME_NX + 0] - PENDULUM_RUNTIME_R(0.1) * a[(5) * PENDULUM_RUNTIME_NX + 1] - s[18][5];
-    a[6 * PENDULUM_RUNTIME_NX + 0] = a[(5) * PENDULUM_RUNTIME_NX + 1] / (pendulum_runtime_real_t)6;
-    a[6 * PENDULUM_RUNTIME_NX + 1] = s[11][5] / (pendulum_runtime_real_t)6;
-    b[6 * PENDULUM_RUNTIME_NX + 0] = s[17][5] / (pendulum_runtime_real_t)6;
-    b[6 * PENDULUM_RUNTIME_NX + 1] = s[19][5] / (pendulum_runtime_real_t)6;
-    s[0][6] = theta[4] * b[(6) * PENDULUM_RUNTIME_NX + 1];
-    s[1][6] = theta[6] * s[0][6];
-    c[6 * PENDULUM_RUNTIME_NU + 0] = s[1][6];
 }
 
 void pendulum_runtime_series_coefficients(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x0, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam0,

@@ -188,15 +188,16 @@ static void quadrotor_attitude_series_kernel(const quadrotor_attitude_real_t *QU
     quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT a, quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT b,
     quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT c)
 {
-    quadrotor_attitude_real_t s[QUADROTOR_ATTITUDE_SERIES_NTEMPS][9];
-    int i;
-    for (i = 0; i < (8 + 1) * QUADROTOR_ATTITUDE_NX; ++i) {
+    quadrotor_attitude_real_t s[QUADROTOR_ATTITUDE_SERIES_NTEMPS][QUADROTOR_ATTITUDE_SERIES_ORDER + 1];
+    int i, k;
+    int j;
+    for (i = 0; i < (QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * QUADROTOR_ATTITUDE_NX; ++i) {
         a[i] = QUADROTOR_ATTITUDE_R(0.0);
     }
-    for (i = 0; i < (8 + 1) * QUADROTOR_ATTITUDE_NX; ++i) {
+    for (i = 0; i < (QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * QUADROTOR_ATTITUDE_NX; ++i) {
         b[i] = QUADROTOR_ATTITUDE_R(0.0);
     }
-    for (i = 0; i < (8 + 1) * QUADROTOR_ATTITUDE_NU; ++i) {
+    for (i = 0; i < (QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * QUADROTOR_ATTITUDE_NU; ++i) {
         c[i] = QUADROTOR_ATTITUDE_R(0.0);
     }
     for (i = 0; i < QUADROTOR_ATTITUDE_NX; ++i) {
@@ -205,547 +206,292 @@ static void quadrotor_attitude_series_kernel(const quadrotor_attitude_real_t *QU
     for (i = 0; i < QUADROTOR_ATTITUDE_NX; ++i) {
         b[i] = lam0[i];
     }
-    s[0][0] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[1][0] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[2][0] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[3][0] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[4][0] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[5][0] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[6][0] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[7][0] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[8][0] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[9][0] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[10][0] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[11][0] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[12][0] = -s[0][0] - s[1][0] + s[2][0] + s[3][0];
-    s[13][0] = QUADROTOR_ATTITUDE_R(0.05) * s[12][0];
-    s[14][0] = -s[4][0] - s[5][0] + s[6][0] + s[7][0];
-    s[15][0] = QUADROTOR_ATTITUDE_R(0.03333333333333333) * s[14][0];
-    s[16][0] = -s[8][0] - s[9][0] + s[10][0] + s[11][0];
-    s[17][0] = QUADROTOR_ATTITUDE_R(0.025) * s[16][0];
-    c[0 * QUADROTOR_ATTITUDE_NU + 0] = s[13][0];
-    c[0 * QUADROTOR_ATTITUDE_NU + 1] = s[15][0];
-    c[0 * QUADROTOR_ATTITUDE_NU + 2] = s[17][0];
-    s[18][0] = s[13][0] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[19][0] = s[15][0] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[20][0] = s[17][0] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[21][0] = -s[18][0] - s[19][0] - s[20][0];
-    s[22][0] = QUADROTOR_ATTITUDE_R(0.5) * s[21][0];
-    s[23][0] = s[13][0] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[24][0] = s[17][0] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[25][0] = s[15][0] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[26][0] = s[23][0] + s[24][0] - s[25][0];
-    s[27][0] = QUADROTOR_ATTITUDE_R(0.5) * s[26][0];
-    s[28][0] = s[13][0] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[29][0] = s[15][0] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[30][0] = s[17][0] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[31][0] = s[28][0] + s[29][0] - s[30][0];
-    s[32][0] = QUADROTOR_ATTITUDE_R(0.5) * s[31][0];
-    s[33][0] = s[15][0] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[34][0] = s[17][0] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[35][0] = s[13][0] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[36][0] = s[33][0] + s[34][0] - s[35][0];
-    s[37][0] = QUADROTOR_ATTITUDE_R(0.5) * s[36][0];
-    s[38][0] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * s[13][0];
-    s[39][0] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * s[15][0];
-    s[40][0] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * s[17][0];
-    s[41][0] = -a[(0) * QUADROTOR_ATTITUDE_NX + 0] - QUADROTOR_ATTITUDE_R(0.5) * s[38][0] - QUADROTOR_ATTITUDE_R(0.5) * s[39][0] - QUADROTOR_ATTITUDE_R(0.5) * s[40][0];
-    s[42][0] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * s[13][0];
-    s[43][0] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * s[17][0];
-    s[44][0] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * s[15][0];
-    s[45][0] = -a[(0) * QUADROTOR_ATTITUDE_NX + 1] + QUADROTOR_ATTITUDE_R(0.5) * s[42][0] + QUADROTOR_ATTITUDE_R(0.5) * s[43][0] - QUADROTOR_ATTITUDE_R(0.5) * s[44][0];
-    s[46][0] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * s[15][0];
-    s[47][0] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * s[13][0];
-    s[48][0] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * s[17][0];
-    s[49][0] = -a[(0) * QUADROTOR_ATTITUDE_NX + 2] + QUADROTOR_ATTITUDE_R(0.5) * s[46][0] + QUADROTOR_ATTITUDE_R(0.5) * s[47][0] - QUADROTOR_ATTITUDE_R(0.5) * s[48][0];
-    s[50][0] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * s[17][0];
-    s[51][0] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * s[15][0];
-    s[52][0] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * s[13][0];
-    s[53][0] = -a[(0) * QUADROTOR_ATTITUDE_NX + 3] + QUADROTOR_ATTITUDE_R(0.5) * s[50][0] + QUADROTOR_ATTITUDE_R(0.5) * s[51][0] - QUADROTOR_ATTITUDE_R(0.5) * s[52][0];
-    a[1 * QUADROTOR_ATTITUDE_NX + 0] = s[22][0] / (quadrotor_attitude_real_t)1;
-    a[1 * QUADROTOR_ATTITUDE_NX + 1] = s[27][0] / (quadrotor_attitude_real_t)1;
-    a[1 * QUADROTOR_ATTITUDE_NX + 2] = s[32][0] / (quadrotor_attitude_real_t)1;
-    a[1 * QUADROTOR_ATTITUDE_NX + 3] = s[37][0] / (quadrotor_attitude_real_t)1;
-    b[1 * QUADROTOR_ATTITUDE_NX + 0] = s[41][0] / (quadrotor_attitude_real_t)1;
-    b[1 * QUADROTOR_ATTITUDE_NX + 1] = s[45][0] / (quadrotor_attitude_real_t)1;
-    b[1 * QUADROTOR_ATTITUDE_NX + 2] = s[49][0] / (quadrotor_attitude_real_t)1;
-    b[1 * QUADROTOR_ATTITUDE_NX + 3] = s[53][0] / (quadrotor_attitude_real_t)1;
-    s[0][1] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[1][1] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[2][1] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[3][1] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[4][1] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[5][1] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[6][1] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[7][1] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[8][1] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[9][1] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[10][1] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[11][1] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[12][1] = -s[0][1] - s[1][1] + s[2][1] + s[3][1];
-    s[13][1] = QUADROTOR_ATTITUDE_R(0.05) * s[12][1];
-    s[14][1] = -s[4][1] - s[5][1] + s[6][1] + s[7][1];
-    s[15][1] = QUADROTOR_ATTITUDE_R(0.03333333333333333) * s[14][1];
-    s[16][1] = -s[8][1] - s[9][1] + s[10][1] + s[11][1];
-    s[17][1] = QUADROTOR_ATTITUDE_R(0.025) * s[16][1];
-    c[1 * QUADROTOR_ATTITUDE_NU + 0] = s[13][1];
-    c[1 * QUADROTOR_ATTITUDE_NU + 1] = s[15][1];
-    c[1 * QUADROTOR_ATTITUDE_NU + 2] = s[17][1];
-    s[18][1] = s[13][0] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + s[13][1] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[19][1] = s[15][0] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + s[15][1] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[20][1] = s[17][0] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + s[17][1] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[21][1] = -s[18][1] - s[19][1] - s[20][1];
-    s[22][1] = QUADROTOR_ATTITUDE_R(0.5) * s[21][1];
-    s[23][1] = s[13][0] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + s[13][1] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[24][1] = s[17][0] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + s[17][1] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[25][1] = s[15][0] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + s[15][1] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[26][1] = s[23][1] + s[24][1] - s[25][1];
-    s[27][1] = QUADROTOR_ATTITUDE_R(0.5) * s[26][1];
-    s[28][1] = s[13][0] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + s[13][1] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[29][1] = s[15][0] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + s[15][1] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[30][1] = s[17][0] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + s[17][1] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[31][1] = s[28][1] + s[29][1] - s[30][1];
-    s[32][1] = QUADROTOR_ATTITUDE_R(0.5) * s[31][1];
-    s[33][1] = s[15][0] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + s[15][1] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[34][1] = s[17][0] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + s[17][1] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[35][1] = s[13][0] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + s[13][1] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[36][1] = s[33][1] + s[34][1] - s[35][1];
-    s[37][1] = QUADROTOR_ATTITUDE_R(0.5) * s[36][1];
-    s[38][1] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * s[13][1] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * s[13][0];
-    s[39][1] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * s[15][1] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * s[15][0];
-    s[40][1] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * s[17][1] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * s[17][0];
-    s[41][1] = -a[(1) * QUADROTOR_ATTITUDE_NX + 0] - QUADROTOR_ATTITUDE_R(0.5) * s[38][1] - QUADROTOR_ATTITUDE_R(0.5) * s[39][1] - QUADROTOR_ATTITUDE_R(0.5) * s[40][1];
-    s[42][1] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * s[13][1] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * s[13][0];
-    s[43][1] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * s[17][1] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * s[17][0];
-    s[44][1] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * s[15][1] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * s[15][0];
-    s[45][1] = -a[(1) * QUADROTOR_ATTITUDE_NX + 1] + QUADROTOR_ATTITUDE_R(0.5) * s[42][1] + QUADROTOR_ATTITUDE_R(0.5) * s[43][1] - QUADROTOR_ATTITUDE_R(0.5) * s[44][1];
-    s[46][1] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * s[15][1] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * s[15][0];
-    s[47][1] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * s[13][1] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * s[13][0];
-    s[48][1] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * s[17][1] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * s[17][0];
-    s[49][1] = -a[(1) * QUADROTOR_ATTITUDE_NX + 2] + QUADROTOR_ATTITUDE_R(0.5) * s[46][1] + QUADROTOR_ATTITUDE_R(0.5) * s[47][1] - QUADROTOR_ATTITUDE_R(0.5) * s[48][1];
-    s[50][1] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * s[17][1] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * s[17][0];
-    s[51][1] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * s[15][1] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * s[15][0];
-    s[52][1] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * s[13][1] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * s[13][0];
-    s[53][1] = -a[(1) * QUADROTOR_ATTITUDE_NX + 3] + QUADROTOR_ATTITUDE_R(0.5) * s[50][1] + QUADROTOR_ATTITUDE_R(0.5) * s[51][1] - QUADROTOR_ATTITUDE_R(0.5) * s[52][1];
-    a[2 * QUADROTOR_ATTITUDE_NX + 0] = s[22][1] / (quadrotor_attitude_real_t)2;
-    a[2 * QUADROTOR_ATTITUDE_NX + 1] = s[27][1] / (quadrotor_attitude_real_t)2;
-    a[2 * QUADROTOR_ATTITUDE_NX + 2] = s[32][1] / (quadrotor_attitude_real_t)2;
-    a[2 * QUADROTOR_ATTITUDE_NX + 3] = s[37][1] / (quadrotor_attitude_real_t)2;
-    b[2 * QUADROTOR_ATTITUDE_NX + 0] = s[41][1] / (quadrotor_attitude_real_t)2;
-    b[2 * QUADROTOR_ATTITUDE_NX + 1] = s[45][1] / (quadrotor_attitude_real_t)2;
-    b[2 * QUADROTOR_ATTITUDE_NX + 2] = s[49][1] / (quadrotor_attitude_real_t)2;
-    b[2 * QUADROTOR_ATTITUDE_NX + 3] = s[53][1] / (quadrotor_attitude_real_t)2;
-    s[0][2] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[1][2] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[2][2] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[3][2] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[4][2] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[5][2] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[6][2] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[7][2] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[8][2] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[9][2] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[10][2] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[11][2] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[12][2] = -s[0][2] - s[1][2] + s[2][2] + s[3][2];
-    s[13][2] = QUADROTOR_ATTITUDE_R(0.05) * s[12][2];
-    s[14][2] = -s[4][2] - s[5][2] + s[6][2] + s[7][2];
-    s[15][2] = QUADROTOR_ATTITUDE_R(0.03333333333333333) * s[14][2];
-    s[16][2] = -s[8][2] - s[9][2] + s[10][2] + s[11][2];
-    s[17][2] = QUADROTOR_ATTITUDE_R(0.025) * s[16][2];
-    c[2 * QUADROTOR_ATTITUDE_NU + 0] = s[13][2];
-    c[2 * QUADROTOR_ATTITUDE_NU + 1] = s[15][2];
-    c[2 * QUADROTOR_ATTITUDE_NU + 2] = s[17][2];
-    s[18][2] = s[13][0] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + s[13][1] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + s[13][2] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[19][2] = s[15][0] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + s[15][1] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + s[15][2] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[20][2] = s[17][0] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + s[17][1] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + s[17][2] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[21][2] = -s[18][2] - s[19][2] - s[20][2];
-    s[22][2] = QUADROTOR_ATTITUDE_R(0.5) * s[21][2];
-    s[23][2] = s[13][0] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + s[13][1] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + s[13][2] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[24][2] = s[17][0] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + s[17][1] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + s[17][2] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[25][2] = s[15][0] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + s[15][1] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + s[15][2] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[26][2] = s[23][2] + s[24][2] - s[25][2];
-    s[27][2] = QUADROTOR_ATTITUDE_R(0.5) * s[26][2];
-    s[28][2] = s[13][0] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + s[13][1] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + s[13][2] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[29][2] = s[15][0] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + s[15][1] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + s[15][2] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[30][2] = s[17][0] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + s[17][1] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + s[17][2] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[31][2] = s[28][2] + s[29][2] - s[30][2];
-    s[32][2] = QUADROTOR_ATTITUDE_R(0.5) * s[31][2];
-    s[33][2] = s[15][0] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + s[15][1] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + s[15][2] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[34][2] = s[17][0] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + s[17][1] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + s[17][2] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[35][2] = s[13][0] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + s[13][1] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + s[13][2] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[36][2] = s[33][2] + s[34][2] - s[35][2];
-    s[37][2] = QUADROTOR_ATTITUDE_R(0.5) * s[36][2];
-    s[38][2] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * s[13][2] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * s[13][1] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * s[13][0];
-    s[39][2] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * s[15][2] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * s[15][1] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * s[15][0];
-    s[40][2] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * s[17][2] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * s[17][1] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * s[17][0];
-    s[41][2] = -a[(2) * QUADROTOR_ATTITUDE_NX + 0] - QUADROTOR_ATTITUDE_R(0.5) * s[38][2] - QUADROTOR_ATTITUDE_R(0.5) * s[39][2] - QUADROTOR_ATTITUDE_R(0.5) * s[40][2];
-    s[42][2] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * s[13][2] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * s[13][1] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * s[13][0];
-    s[43][2] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * s[17][2] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * s[17][1] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * s[17][0];
-    s[44][2] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * s[15][2] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * s[15][1] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * s[15][0];
-    s[45][2] = -a[(2) * QUADROTOR_ATTITUDE_NX + 1] + QUADROTOR_ATTITUDE_R(0.5) * s[42][2] + QUADROTOR_ATTITUDE_R(0.5) * s[43][2] - QUADROTOR_ATTITUDE_R(0.5) * s[44][2];
-    s[46][2] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * s[15][2] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * s[15][1] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * s[15][0];
-    s[47][2] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * s[13][2] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * s[13][1] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * s[13][0];
-    s[48][2] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * s[17][2] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * s[17][1] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * s[17][0];
-    s[49][2] = -a[(2) * QUADROTOR_ATTITUDE_NX + 2] + QUADROTOR_ATTITUDE_R(0.5) * s[46][2] + QUADROTOR_ATTITUDE_R(0.5) * s[47][2] - QUADROTOR_ATTITUDE_R(0.5) * s[48][2];
-    s[50][2] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * s[17][2] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * s[17][1] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * s[17][0];
-    s[51][2] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * s[15][2] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * s[15][1] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * s[15][0];
-    s[52][2] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * s[13][2] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * s[13][1] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * s[13][0];
-    s[53][2] = -a[(2) * QUADROTOR_ATTITUDE_NX + 3] + QUADROTOR_ATTITUDE_R(0.5) * s[50][2] + QUADROTOR_ATTITUDE_R(0.5) * s[51][2] - QUADROTOR_ATTITUDE_R(0.5) * s[52][2];
-    a[3 * QUADROTOR_ATTITUDE_NX + 0] = s[22][2] / (quadrotor_attitude_real_t)3;
-    a[3 * QUADROTOR_ATTITUDE_NX + 1] = s[27][2] / (quadrotor_attitude_real_t)3;
-    a[3 * QUADROTOR_ATTITUDE_NX + 2] = s[32][2] / (quadrotor_attitude_real_t)3;
-    a[3 * QUADROTOR_ATTITUDE_NX + 3] = s[37][2] / (quadrotor_attitude_real_t)3;
-    b[3 * QUADROTOR_ATTITUDE_NX + 0] = s[41][2] / (quadrotor_attitude_real_t)3;
-    b[3 * QUADROTOR_ATTITUDE_NX + 1] = s[45][2] / (quadrotor_attitude_real_t)3;
-    b[3 * QUADROTOR_ATTITUDE_NX + 2] = s[49][2] / (quadrotor_attitude_real_t)3;
-    b[3 * QUADROTOR_ATTITUDE_NX + 3] = s[53][2] / (quadrotor_attitude_real_t)3;
-    s[0][3] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[1][3] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[2][3] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[3][3] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[4][3] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[5][3] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[6][3] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[7][3] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[8][3] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[9][3] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[10][3] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[11][3] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[12][3] = -s[0][3] - s[1][3] + s[2][3] + s[3][3];
-    s[13][3] = QUADROTOR_ATTITUDE_R(0.05) * s[12][3];
-    s[14][3] = -s[4][3] - s[5][3] + s[6][3] + s[7][3];
-    s[15][3] = QUADROTOR_ATTITUDE_R(0.03333333333333333) * s[14][3];
-    s[16][3] = -s[8][3] - s[9][3] + s[10][3] + s[11][3];
-    s[17][3] = QUADROTOR_ATTITUDE_R(0.025) * s[16][3];
-    c[3 * QUADROTOR_ATTITUDE_NU + 0] = s[13][3];
-    c[3 * QUADROTOR_ATTITUDE_NU + 1] = s[15][3];
-    c[3 * QUADROTOR_ATTITUDE_NU + 2] = s[17][3];
-    s[18][3] = s[13][0] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + s[13][1] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + s[13][2] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + s[13][3] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[19][3] = s[15][0] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + s[15][1] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + s[15][2] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + s[15][3] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[20][3] = s[17][0] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + s[17][1] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + s[17][2] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + s[17][3] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[21][3] = -s[18][3] - s[19][3] - s[20][3];
-    s[22][3] = QUADROTOR_ATTITUDE_R(0.5) * s[21][3];
-    s[23][3] = s[13][0] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + s[13][1] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + s[13][2] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + s[13][3] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[24][3] = s[17][0] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + s[17][1] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + s[17][2] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + s[17][3] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[25][3] = s[15][0] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + s[15][1] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + s[15][2] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + s[15][3] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[26][3] = s[23][3] + s[24][3] - s[25][3];
-    s[27][3] = QUADROTOR_ATTITUDE_R(0.5) * s[26][3];
-    s[28][3] = s[13][0] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + s[13][1] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + s[13][2] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + s[13][3] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[29][3] = s[15][0] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + s[15][1] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + s[15][2] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + s[15][3] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[30][3] = s[17][0] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + s[17][1] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + s[17][2] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + s[17][3] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[31][3] = s[28][3] + s[29][3] - s[30][3];
-    s[32][3] = QUADROTOR_ATTITUDE_R(0.5) * s[31][3];
-    s[33][3] = s[15][0] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + s[15][1] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + s[15][2] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + s[15][3] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[34][3] = s[17][0] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + s[17][1] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + s[17][2] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + s[17][3] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[35][3] = s[13][0] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + s[13][1] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + s[13][2] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + s[13][3] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[36][3] = s[33][3] + s[34][3] - s[35][3];
-    s[37][3] = QUADROTOR_ATTITUDE_R(0.5) * s[36][3];
-    s[38][3] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * s[13][3] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * s[13][2] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * s[13][1] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * s[13][0];
-    s[39][3] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * s[15][3] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * s[15][2] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * s[15][1] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * s[15][0];
-    s[40][3] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * s[17][3] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * s[17][2] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * s[17][1] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * s[17][0];
-    s[41][3] = -a[(3) * QUADROTOR_ATTITUDE_NX + 0] - QUADROTOR_ATTITUDE_R(0.5) * s[38][3] - QUADROTOR_ATTITUDE_R(0.5) * s[39][3] - QUADROTOR_ATTITUDE_R(0.5) * s[40][3];
-    s[42][3] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * s[13][3] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * s[13][2] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * s[13][1] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * s[13][0];
-    s[43][3] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * s[17][3] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * s[17][2] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * s[17][1] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * s[17][0];
-    s[44][3] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * s[15][3] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * s[15][2] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * s[15][1] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * s[15][0];
-    s[45][3] = -a[(3) * QUADROTOR_ATTITUDE_NX + 1] + QUADROTOR_ATTITUDE_R(0.5) * s[42][3] + QUADROTOR_ATTITUDE_R(0.5) * s[43][3] - QUADROTOR_ATTITUDE_R(0.5) * s[44][3];
-    s[46][3] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * s[15][3] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * s[15][2] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * s[15][1] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * s[15][0];
-    s[47][3] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * s[13][3] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * s[13][2] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * s[13][1] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * s[13][0];
-    s[48][3] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * s[17][3] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * s[17][2] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * s[17][1] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * s[17][0];
-    s[49][3] = -a[(3) * QUADROTOR_ATTITUDE_NX + 2] + QUADROTOR_ATTITUDE_R(0.5) * s[46][3] + QUADROTOR_ATTITUDE_R(0.5) * s[47][3] - QUADROTOR_ATTITUDE_R(0.5) * s[48][3];
-    s[50][3] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * s[17][3] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * s[17][2] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * s[17][1] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * s[17][0];
-    s[51][3] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * s[15][3] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * s[15][2] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * s[15][1] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * s[15][0];
-    s[52][3] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * s[13][3] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * s[13][2] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * s[13][1] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * s[13][0];
-    s[53][3] = -a[(3) * QUADROTOR_ATTITUDE_NX + 3] + QUADROTOR_ATTITUDE_R(0.5) * s[50][3] + QUADROTOR_ATTITUDE_R(0.5) * s[51][3] - QUADROTOR_ATTITUDE_R(0.5) * s[52][3];
-    a[4 * QUADROTOR_ATTITUDE_NX + 0] = s[22][3] / (quadrotor_attitude_real_t)4;
-    a[4 * QUADROTOR_ATTITUDE_NX + 1] = s[27][3] / (quadrotor_attitude_real_t)4;
-    a[4 * QUADROTOR_ATTITUDE_NX + 2] = s[32][3] / (quadrotor_attitude_real_t)4;
-    a[4 * QUADROTOR_ATTITUDE_NX + 3] = s[37][3] / (quadrotor_attitude_real_t)4;
-    b[4 * QUADROTOR_ATTITUDE_NX + 0] = s[41][3] / (quadrotor_attitude_real_t)4;
-    b[4 * QUADROTOR_ATTITUDE_NX + 1] = s[45][3] / (quadrotor_attitude_real_t)4;
-    b[4 * QUADROTOR_ATTITUDE_NX + 2] = s[49][3] / (quadrotor_attitude_real_t)4;
-    b[4 * QUADROTOR_ATTITUDE_NX + 3] = s[53][3] / (quadrotor_attitude_real_t)4;
-    s[0][4] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * a[(4) * QUADROTOR_ATTITUDE_NX + 0] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + b[(4) * QUADROTOR_ATTITUDE_NX + 1] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[1][4] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * a[(4) * QUADROTOR_ATTITUDE_NX + 3] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + b[(4) * QUADROTOR_ATTITUDE_NX + 2] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[2][4] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * a[(4) * QUADROTOR_ATTITUDE_NX + 1] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + b[(4) * QUADROTOR_ATTITUDE_NX + 0] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[3][4] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * a[(4) * QUADROTOR_ATTITUDE_NX + 2] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + b[(4) * QUADROTOR_ATTITUDE_NX + 3] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[4][4] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * a[(4) * QUADROTOR_ATTITUDE_NX + 0] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + b[(4) * QUADROTOR_ATTITUDE_NX + 2] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[5][4] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * a[(4) * QUADROTOR_ATTITUDE_NX + 1] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + b[(4) * QUADROTOR_ATTITUDE_NX + 3] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[6][4] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * a[(4) * QUADROTOR_ATTITUDE_NX + 2] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + b[(4) * QUADROTOR_ATTITUDE_NX + 0] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[7][4] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * a[(4) * QUADROTOR_ATTITUDE_NX + 3] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + b[(4) * QUADROTOR_ATTITUDE_NX + 1] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[8][4] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * a[(4) * QUADROTOR_ATTITUDE_NX + 2] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + b[(4) * QUADROTOR_ATTITUDE_NX + 1] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[9][4] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * a[(4) * QUADROTOR_ATTITUDE_NX + 0] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + b[(4) * QUADROTOR_ATTITUDE_NX + 3] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[10][4] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * a[(4) * QUADROTOR_ATTITUDE_NX + 3] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + b[(4) * QUADROTOR_ATTITUDE_NX + 0] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[11][4] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * a[(4) * QUADROTOR_ATTITUDE_NX + 1] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + b[(4) * QUADROTOR_ATTITUDE_NX + 2] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[12][4] = -s[0][4] - s[1][4] + s[2][4] + s[3][4];
-    s[13][4] = QUADROTOR_ATTITUDE_R(0.05) * s[12][4];
-    s[14][4] = -s[4][4] - s[5][4] + s[6][4] + s[7][4];
-    s[15][4] = QUADROTOR_ATTITUDE_R(0.03333333333333333) * s[14][4];
-    s[16][4] = -s[8][4] - s[9][4] + s[10][4] + s[11][4];
-    s[17][4] = QUADROTOR_ATTITUDE_R(0.025) * s[16][4];
-    c[4 * QUADROTOR_ATTITUDE_NU + 0] = s[13][4];
-    c[4 * QUADROTOR_ATTITUDE_NU + 1] = s[15][4];
-    c[4 * QUADROTOR_ATTITUDE_NU + 2] = s[17][4];
-    s[18][4] = s[13][0] * a[(4) * QUADROTOR_ATTITUDE_NX + 1] + s[13][1] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + s[13][2] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + s[13][3] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + s[13][4] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[19][4] = s[15][0] * a[(4) * QUADROTOR_ATTITUDE_NX + 2] + s[15][1] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + s[15][2] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + s[15][3] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + s[15][4] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[20][4] = s[17][0] * a[(4) * QUADROTOR_ATTITUDE_NX + 3] + s[17][1] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + s[17][2] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + s[17][3] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + s[17][4] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[21][4] = -s[18][4] - s[19][4] - s[20][4];
-    s[22][4] = QUADROTOR_ATTITUDE_R(0.5) * s[21][4];
-    s[23][4] = s[13][0] * a[(4) * QUADROTOR_ATTITUDE_NX + 0] + s[13][1] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + s[13][2] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + s[13][3] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + s[13][4] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[24][4] = s[17][0] * a[(4) * QUADROTOR_ATTITUDE_NX + 2] + s[17][1] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + s[17][2] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + s[17][3] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + s[17][4] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[25][4] = s[15][0] * a[(4) * QUADROTOR_ATTITUDE_NX + 3] + s[15][1] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + s[15][2] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + s[15][3] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + s[15][4] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[26][4] = s[23][4] + s[24][4] - s[25][4];
-    s[27][4] = QUADROTOR_ATTITUDE_R(0.5) * s[26][4];
-    s[28][4] = s[13][0] * a[(4) * QUADROTOR_ATTITUDE_NX + 3] + s[13][1] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + s[13][2] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + s[13][3] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + s[13][4] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[29][4] = s[15][0] * a[(4) * QUADROTOR_ATTITUDE_NX + 0] + s[15][1] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + s[15][2] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + s[15][3] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + s[15][4] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[30][4] = s[17][0] * a[(4) * QUADROTOR_ATTITUDE_NX + 1] + s[17][1] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + s[17][2] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + s[17][3] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + s[17][4] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[31][4] = s[28][4] + s[29][4] - s[30][4];
-    s[32][4] = QUADROTOR_ATTITUDE_R(0.5) * s[31][4];
-    s[33][4] = s[15][0] * a[(4) * QUADROTOR_ATTITUDE_NX + 1] + s[15][1] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + s[15][2] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + s[15][3] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + s[15][4] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[34][4] = s[17][0] * a[(4) * QUADROTOR_ATTITUDE_NX + 0] + s[17][1] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + s[17][2] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + s[17][3] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + s[17][4] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[35][4] = s[13][0] * a[(4) * QUADROTOR_ATTITUDE_NX + 2] + s[13][1] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + s[13][2] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + s[13][3] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + s[13][4] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[36][4] = s[33][4] + s[34][4] - s[35][4];
-    s[37][4] = QUADROTOR_ATTITUDE_R(0.5) * s[36][4];
-    s[38][4] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * s[13][4] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * s[13][3] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * s[13][2] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * s[13][1] + b[(4) * QUADROTOR_ATTITUDE_NX + 1] * s[13][0];
-    s[39][4] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * s[15][4] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * s[15][3] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * s[15][2] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * s[15][1] + b[(4) * QUADROTOR_ATTITUDE_NX + 2] * s[15][0];
-    s[40][4] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * s[17][4] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * s[17][3] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * s[17][2] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * s[17][1] + b[(4) * QUADROTOR_ATTITUDE_NX + 3] * s[17][0];
-    s[41][4] = -a[(4) * QUADROTOR_ATTITUDE_NX + 0] - QUADROTOR_ATTITUDE_R(0.5) * s[38][4] - QUADROTOR_ATTITUDE_R(0.5) * s[39][4] - QUADROTOR_ATTITUDE_R(0.5) * s[40][4];
-    s[42][4] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * s[13][4] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * s[13][3] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * s[13][2] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * s[13][1] + b[(4) * QUADROTOR_ATTITUDE_NX + 0] * s[13][0];
-    s[43][4] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * s[17][4] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * s[17][3] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * s[17][2] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * s[17][1] + b[(4) * QUADROTOR_ATTITUDE_NX + 2] * s[17][0];
-    s[44][4] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * s[15][4] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * s[15][3] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * s[15][2] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * s[15][1] + b[(4) * QUADROTOR_ATTITUDE_NX + 3] * s[15][0];
-    s[45][4] = -a[(4) * QUADROTOR_ATTITUDE_NX + 1] + QUADROTOR_ATTITUDE_R(0.5) * s[42][4] + QUADROTOR_ATTITUDE_R(0.5) * s[43][4] - QUADROTOR_ATTITUDE_R(0.5) * s[44][4];
-    s[46][4] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * s[15][4] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * s[15][3] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * s[15][2] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * s[15][1] + b[(4) * QUADROTOR_ATTITUDE_NX + 0] * s[15][0];
-    s[47][4] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * s[13][4] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * s[13][3] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * s[13][2] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * s[13][1] + b[(4) * QUADROTOR_ATTITUDE_NX + 3] * s[13][0];
-    s[48][4] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * s[17][4] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * s[17][3] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * s[17][2] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * s[17][1] + b[(4) * QUADROTOR_ATTITUDE_NX + 1] * s[17][0];
-    s[49][4] = -a[(4) * QUADROTOR_ATTITUDE_NX + 2] + QUADROTOR_ATTITUDE_R(0.5) * s[46][4] + QUADROTOR_ATTITUDE_R(0.5) * s[47][4] - QUADROTOR_ATTITUDE_R(0.5) * s[48][4];
-    s[50][4] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * s[17][4] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * s[17][3] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * s[17][2] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * s[17][1] + b[(4) * QUADROTOR_ATTITUDE_NX + 0] * s[17][0];
-    s[51][4] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * s[15][4] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * s[15][3] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * s[15][2] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * s[15][1] + b[(4) * QUADROTOR_ATTITUDE_NX + 1] * s[15][0];
-    s[52][4] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * s[13][4] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * s[13][3] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * s[13][2] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * s[13][1] + b[(4) * QUADROTOR_ATTITUDE_NX + 2] * s[13][0];
-    s[53][4] = -a[(4) * QUADROTOR_ATTITUDE_NX + 3] + QUADROTOR_ATTITUDE_R(0.5) * s[50][4] + QUADROTOR_ATTITUDE_R(0.5) * s[51][4] - QUADROTOR_ATTITUDE_R(0.5) * s[52][4];
-    a[5 * QUADROTOR_ATTITUDE_NX + 0] = s[22][4] / (quadrotor_attitude_real_t)5;
-    a[5 * QUADROTOR_ATTITUDE_NX + 1] = s[27][4] / (quadrotor_attitude_real_t)5;
-    a[5 * QUADROTOR_ATTITUDE_NX + 2] = s[32][4] / (quadrotor_attitude_real_t)5;
-    a[5 * QUADROTOR_ATTITUDE_NX + 3] = s[37][4] / (quadrotor_attitude_real_t)5;
-    b[5 * QUADROTOR_ATTITUDE_NX + 0] = s[41][4] / (quadrotor_attitude_real_t)5;
-    b[5 * QUADROTOR_ATTITUDE_NX + 1] = s[45][4] / (quadrotor_attitude_real_t)5;
-    b[5 * QUADROTOR_ATTITUDE_NX + 2] = s[49][4] / (quadrotor_attitude_real_t)5;
-    b[5 * QUADROTOR_ATTITUDE_NX + 3] = s[53][4] / (quadrotor_attitude_real_t)5;
-    s[0][5] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * a[(5) * QUADROTOR_ATTITUDE_NX + 0] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * a[(4) * QUADROTOR_ATTITUDE_NX + 0] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + b[(4) * QUADROTOR_ATTITUDE_NX + 1] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + b[(5) * QUADROTOR_ATTITUDE_NX + 1] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[1][5] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * a[(5) * QUADROTOR_ATTITUDE_NX + 3] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * a[(4) * QUADROTOR_ATTITUDE_NX + 3] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + b[(4) * QUADROTOR_ATTITUDE_NX + 2] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + b[(5) * QUADROTOR_ATTITUDE_NX + 2] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[2][5] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * a[(5) * QUADROTOR_ATTITUDE_NX + 1] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * a[(4) * QUADROTOR_ATTITUDE_NX + 1] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + b[(4) * QUADROTOR_ATTITUDE_NX + 0] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + b[(5) * QUADROTOR_ATTITUDE_NX + 0] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[3][5] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * a[(5) * QUADROTOR_ATTITUDE_NX + 2] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * a[(4) * QUADROTOR_ATTITUDE_NX + 2] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + b[(4) * QUADROTOR_ATTITUDE_NX + 3] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + b[(5) * QUADROTOR_ATTITUDE_NX + 3] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[4][5] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * a[(5) * QUADROTOR_ATTITUDE_NX + 0] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * a[(4) * QUADROTOR_ATTITUDE_NX + 0] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + b[(4) * QUADROTOR_ATTITUDE_NX + 2] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + b[(5) * QUADROTOR_ATTITUDE_NX + 2] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[5][5] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * a[(5) * QUADROTOR_ATTITUDE_NX + 1] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * a[(4) * QUADROTOR_ATTITUDE_NX + 1] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + b[(4) * QUADROTOR_ATTITUDE_NX + 3] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + b[(5) * QUADROTOR_ATTITUDE_NX + 3] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[6][5] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * a[(5) * QUADROTOR_ATTITUDE_NX + 2] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * a[(4) * QUADROTOR_ATTITUDE_NX + 2] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + b[(4) * QUADROTOR_ATTITUDE_NX + 0] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + b[(5) * QUADROTOR_ATTITUDE_NX + 0] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[7][5] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * a[(5) * QUADROTOR_ATTITUDE_NX + 3] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * a[(4) * QUADROTOR_ATTITUDE_NX + 3] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + b[(4) * QUADROTOR_ATTITUDE_NX + 1] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + b[(5) * QUADROTOR_ATTITUDE_NX + 1] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[8][5] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * a[(5) * QUADROTOR_ATTITUDE_NX + 2] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * a[(4) * QUADROTOR_ATTITUDE_NX + 2] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + b[(4) * QUADROTOR_ATTITUDE_NX + 1] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + b[(5) * QUADROTOR_ATTITUDE_NX + 1] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[9][5] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * a[(5) * QUADROTOR_ATTITUDE_NX + 0] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * a[(4) * QUADROTOR_ATTITUDE_NX + 0] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + b[(4) * QUADROTOR_ATTITUDE_NX + 3] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + b[(5) * QUADROTOR_ATTITUDE_NX + 3] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[10][5] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * a[(5) * QUADROTOR_ATTITUDE_NX + 3] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * a[(4) * QUADROTOR_ATTITUDE_NX + 3] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + b[(4) * QUADROTOR_ATTITUDE_NX + 0] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + b[(5) * QUADROTOR_ATTITUDE_NX + 0] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[11][5] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * a[(5) * QUADROTOR_ATTITUDE_NX + 1] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * a[(4) * QUADROTOR_ATTITUDE_NX + 1] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + b[(4) * QUADROTOR_ATTITUDE_NX + 2] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + b[(5) * QUADROTOR_ATTITUDE_NX + 2] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[12][5] = -s[0][5] - s[1][5] + s[2][5] + s[3][5];
-    s[13][5] = QUADROTOR_ATTITUDE_R(0.05) * s[12][5];
-    s[14][5] = -s[4][5] - s[5][5] + s[6][5] + s[7][5];
-    s[15][5] = QUADROTOR_ATTITUDE_R(0.03333333333333333) * s[14][5];
-    s[16][5] = -s[8][5] - s[9][5] + s[10][5] + s[11][5];
-    s[17][5] = QUADROTOR_ATTITUDE_R(0.025) * s[16][5];
-    c[5 * QUADROTOR_ATTITUDE_NU + 0] = s[13][5];
-    c[5 * QUADROTOR_ATTITUDE_NU + 1] = s[15][5];
-    c[5 * QUADROTOR_ATTITUDE_NU + 2] = s[17][5];
-    s[18][5] = s[13][0] * a[(5) * QUADROTOR_ATTITUDE_NX + 1] + s[13][1] * a[(4) * QUADROTOR_ATTITUDE_NX + 1] + s[13][2] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + s[13][3] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + s[13][4] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + s[13][5] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[19][5] = s[15][0] * a[(5) * QUADROTOR_ATTITUDE_NX + 2] + s[15][1] * a[(4) * QUADROTOR_ATTITUDE_NX + 2] + s[15][2] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + s[15][3] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + s[15][4] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + s[15][5] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[20][5] = s[17][0] * a[(5) * QUADROTOR_ATTITUDE_NX + 3] + s[17][1] * a[(4) * QUADROTOR_ATTITUDE_NX + 3] + s[17][2] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + s[17][3] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + s[17][4] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + s[17][5] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[21][5] = -s[18][5] - s[19][5] - s[20][5];
-    s[22][5] = QUADROTOR_ATTITUDE_R(0.5) * s[21][5];
-    s[23][5] = s[13][0] * a[(5) * QUADROTOR_ATTITUDE_NX + 0] + s[13][1] * a[(4) * QUADROTOR_ATTITUDE_NX + 0] + s[13][2] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + s[13][3] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + s[13][4] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + s[13][5] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[24][5] = s[17][0] * a[(5) * QUADROTOR_ATTITUDE_NX + 2] + s[17][1] * a[(4) * QUADROTOR_ATTITUDE_NX + 2] + s[17][2] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + s[17][3] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + s[17][4] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + s[17][5] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[25][5] = s[15][0] * a[(5) * QUADROTOR_ATTITUDE_NX + 3] + s[15][1] * a[(4) * QUADROTOR_ATTITUDE_NX + 3] + s[15][2] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + s[15][3] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + s[15][4] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + s[15][5] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[26][5] = s[23][5] + s[24][5] - s[25][5];
-    s[27][5] = QUADROTOR_ATTITUDE_R(0.5) * s[26][5];
-    s[28][5] = s[13][0] * a[(5) * QUADROTOR_ATTITUDE_NX + 3] + s[13][1] * a[(4) * QUADROTOR_ATTITUDE_NX + 3] + s[13][2] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + s[13][3] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + s[13][4] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + s[13][5] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[29][5] = s[15][0] * a[(5) * QUADROTOR_ATTITUDE_NX + 0] + s[15][1] * a[(4) * QUADROTOR_ATTITUDE_NX + 0] + s[15][2] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + s[15][3] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + s[15][4] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + s[15][5] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[30][5] = s[17][0] * a[(5) * QUADROTOR_ATTITUDE_NX + 1] + s[17][1] * a[(4) * QUADROTOR_ATTITUDE_NX + 1] + s[17][2] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + s[17][3] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + s[17][4] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + s[17][5] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[31][5] = s[28][5] + s[29][5] - s[30][5];
-    s[32][5] = QUADROTOR_ATTITUDE_R(0.5) * s[31][5];
-    s[33][5] = s[15][0] * a[(5) * QUADROTOR_ATTITUDE_NX + 1] + s[15][1] * a[(4) * QUADROTOR_ATTITUDE_NX + 1] + s[15][2] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + s[15][3] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + s[15][4] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + s[15][5] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[34][5] = s[17][0] * a[(5) * QUADROTOR_ATTITUDE_NX + 0] + s[17][1] * a[(4) * QUADROTOR_ATTITUDE_NX + 0] + s[17][2] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + s[17][3] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + s[17][4] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + s[17][5] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[35][5] = s[13][0] * a[(5) * QUADROTOR_ATTITUDE_NX + 2] + s[13][1] * a[(4) * QUADROTOR_ATTITUDE_NX + 2] + s[13][2] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + s[13][3] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + s[13][4] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + s[13][5] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[36][5] = s[33][5] + s[34][5] - s[35][5];
-    s[37][5] = QUADROTOR_ATTITUDE_R(0.5) * s[36][5];
-    s[38][5] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * s[13][5] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * s[13][4] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * s[13][3] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * s[13][2] + b[(4) * QUADROTOR_ATTITUDE_NX + 1] * s[13][1] + b[(5) * QUADROTOR_ATTITUDE_NX + 1] * s[13][0];
-    s[39][5] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * s[15][5] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * s[15][4] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * s[15][3] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * s[15][2] + b[(4) * QUADROTOR_ATTITUDE_NX + 2] * s[15][1] + b[(5) * QUADROTOR_ATTITUDE_NX + 2] * s[15][0];
-    s[40][5] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * s[17][5] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * s[17][4] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * s[17][3] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * s[17][2] + b[(4) * QUADROTOR_ATTITUDE_NX + 3] * s[17][1] + b[(5) * QUADROTOR_ATTITUDE_NX + 3] * s[17][0];
-    s[41][5] = -a[(5) * QUADROTOR_ATTITUDE_NX + 0] - QUADROTOR_ATTITUDE_R(0.5) * s[38][5] - QUADROTOR_ATTITUDE_R(0.5) * s[39][5] - QUADROTOR_ATTITUDE_R(0.5) * s[40][5];
-    s[42][5] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * s[13][5] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * s[13][4] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * s[13][3] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * s[13][2] + b[(4) * QUADROTOR_ATTITUDE_NX + 0] * s[13][1] + b[(5) * QUADROTOR_ATTITUDE_NX + 0] * s[13][0];
-    s[43][5] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * s[17][5] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * s[17][4] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * s[17][3] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * s[17][2] + b[(4) * QUADROTOR_ATTITUDE_NX + 2] * s[17][1] + b[(5) * QUADROTOR_ATTITUDE_NX + 2] * s[17][0];
-    s[44][5] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * s[15][5] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * s[15][4] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * s[15][3] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * s[15][2] + b[(4) * QUADROTOR_ATTITUDE_NX + 3] * s[15][1] + b[(5) * QUADROTOR_ATTITUDE_NX + 3] * s[15][0];
-    s[45][5] = -a[(5) * QUADROTOR_ATTITUDE_NX + 1] + QUADROTOR_ATTITUDE_R(0.5) * s[42][5] + QUADROTOR_ATTITUDE_R(0.5) * s[43][5] - QUADROTOR_ATTITUDE_R(0.5) * s[44][5];
-    s[46][5] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * s[15][5] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * s[15][4] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * s[15][3] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * s[15][2] + b[(4) * QUADROTOR_ATTITUDE_NX + 0] * s[15][1] + b[(5) * QUADROTOR_ATTITUDE_NX + 0] * s[15][0];
-    s[47][5] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * s[13][5] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * s[13][4] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * s[13][3] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * s[13][2] + b[(4) * QUADROTOR_ATTITUDE_NX + 3] * s[13][1] + b[(5) * QUADROTOR_ATTITUDE_NX + 3] * s[13][0];
-    s[48][5] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * s[17][5] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * s[17][4] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * s[17][3] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * s[17][2] + b[(4) * QUADROTOR_ATTITUDE_NX + 1] * s[17][1] + b[(5) * QUADROTOR_ATTITUDE_NX + 1] * s[17][0];
-    s[49][5] = -a[(5) * QUADROTOR_ATTITUDE_NX + 2] + QUADROTOR_ATTITUDE_R(0.5) * s[46][5] + QUADROTOR_ATTITUDE_R(0.5) * s[47][5] - QUADROTOR_ATTITUDE_R(0.5) * s[48][5];
-    s[50][5] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * s[17][5] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * s[17][4] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * s[17][3] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * s[17][2] + b[(4) * QUADROTOR_ATTITUDE_NX + 0] * s[17][1] + b[(5) * QUADROTOR_ATTITUDE_NX + 0] * s[17][0];
-    s[51][5] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * s[15][5] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * s[15][4] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * s[15][3] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * s[15][2] + b[(4) * QUADROTOR_ATTITUDE_NX + 1] * s[15][1] + b[(5) * QUADROTOR_ATTITUDE_NX + 1] * s[15][0];
-    s[52][5] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * s[13][5] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * s[13][4] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * s[13][3] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * s[13][2] + b[(4) * QUADROTOR_ATTITUDE_NX + 2] * s[13][1] + b[(5) * QUADROTOR_ATTITUDE_NX + 2] * s[13][0];
-    s[53][5] = -a[(5) * QUADROTOR_ATTITUDE_NX + 3] + QUADROTOR_ATTITUDE_R(0.5) * s[50][5] + QUADROTOR_ATTITUDE_R(0.5) * s[51][5] - QUADROTOR_ATTITUDE_R(0.5) * s[52][5];
-    a[6 * QUADROTOR_ATTITUDE_NX + 0] = s[22][5] / (quadrotor_attitude_real_t)6;
-    a[6 * QUADROTOR_ATTITUDE_NX + 1] = s[27][5] / (quadrotor_attitude_real_t)6;
-    a[6 * QUADROTOR_ATTITUDE_NX + 2] = s[32][5] / (quadrotor_attitude_real_t)6;
-    a[6 * QUADROTOR_ATTITUDE_NX + 3] = s[37][5] / (quadrotor_attitude_real_t)6;
-    b[6 * QUADROTOR_ATTITUDE_NX + 0] = s[41][5] / (quadrotor_attitude_real_t)6;
-    b[6 * QUADROTOR_ATTITUDE_NX + 1] = s[45][5] / (quadrotor_attitude_real_t)6;
-    b[6 * QUADROTOR_ATTITUDE_NX + 2] = s[49][5] / (quadrotor_attitude_real_t)6;
-    b[6 * QUADROTOR_ATTITUDE_NX + 3] = s[53][5] / (quadrotor_attitude_real_t)6;
-    s[0][6] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * a[(6) * QUADROTOR_ATTITUDE_NX + 0] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * a[(5) * QUADROTOR_ATTITUDE_NX + 0] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * a[(4) * QUADROTOR_ATTITUDE_NX + 0] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + b[(4) * QUADROTOR_ATTITUDE_NX + 1] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + b[(5) * QUADROTOR_ATTITUDE_NX + 1] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + b[(6) * QUADROTOR_ATTITUDE_NX + 1] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[1][6] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * a[(6) * QUADROTOR_ATTITUDE_NX + 3] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * a[(5) * QUADROTOR_ATTITUDE_NX + 3] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * a[(4) * QUADROTOR_ATTITUDE_NX + 3] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + b[(4) * QUADROTOR_ATTITUDE_NX + 2] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + b[(5) * QUADROTOR_ATTITUDE_NX + 2] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + b[(6) * QUADROTOR_ATTITUDE_NX + 2] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[2][6] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * a[(6) * QUADROTOR_ATTITUDE_NX + 1] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * a[(5) * QUADROTOR_ATTITUDE_NX + 1] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * a[(4) * QUADROTOR_ATTITUDE_NX + 1] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + b[(4) * QUADROTOR_ATTITUDE_NX + 0] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + b[(5) * QUADROTOR_ATTITUDE_NX + 0] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + b[(6) * QUADROTOR_ATTITUDE_NX + 0] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[3][6] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * a[(6) * QUADROTOR_ATTITUDE_NX + 2] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * a[(5) * QUADROTOR_ATTITUDE_NX + 2] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * a[(4) * QUADROTOR_ATTITUDE_NX + 2] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + b[(4) * QUADROTOR_ATTITUDE_NX + 3] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + b[(5) * QUADROTOR_ATTITUDE_NX + 3] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + b[(6) * QUADROTOR_ATTITUDE_NX + 3] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[4][6] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * a[(6) * QUADROTOR_ATTITUDE_NX + 0] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * a[(5) * QUADROTOR_ATTITUDE_NX + 0] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * a[(4) * QUADROTOR_ATTITUDE_NX + 0] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + b[(4) * QUADROTOR_ATTITUDE_NX + 2] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + b[(5) * QUADROTOR_ATTITUDE_NX + 2] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + b[(6) * QUADROTOR_ATTITUDE_NX + 2] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[5][6] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * a[(6) * QUADROTOR_ATTITUDE_NX + 1] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * a[(5) * QUADROTOR_ATTITUDE_NX + 1] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * a[(4) * QUADROTOR_ATTITUDE_NX + 1] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + b[(4) * QUADROTOR_ATTITUDE_NX + 3] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + b[(5) * QUADROTOR_ATTITUDE_NX + 3] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + b[(6) * QUADROTOR_ATTITUDE_NX + 3] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[6][6] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * a[(6) * QUADROTOR_ATTITUDE_NX + 2] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * a[(5) * QUADROTOR_ATTITUDE_NX + 2] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * a[(4) * QUADROTOR_ATTITUDE_NX + 2] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + b[(4) * QUADROTOR_ATTITUDE_NX + 0] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + b[(5) * QUADROTOR_ATTITUDE_NX + 0] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + b[(6) * QUADROTOR_ATTITUDE_NX + 0] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[7][6] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * a[(6) * QUADROTOR_ATTITUDE_NX + 3] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * a[(5) * QUADROTOR_ATTITUDE_NX + 3] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * a[(4) * QUADROTOR_ATTITUDE_NX + 3] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + b[(4) * QUADROTOR_ATTITUDE_NX + 1] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + b[(5) * QUADROTOR_ATTITUDE_NX + 1] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + b[(6) * QUADROTOR_ATTITUDE_NX + 1] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[8][6] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * a[(6) * QUADROTOR_ATTITUDE_NX + 2] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * a[(5) * QUADROTOR_ATTITUDE_NX + 2] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * a[(4) * QUADROTOR_ATTITUDE_NX + 2] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + b[(4) * QUADROTOR_ATTITUDE_NX + 1] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + b[(5) * QUADROTOR_ATTITUDE_NX + 1] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + b[(6) * QUADROTOR_ATTITUDE_NX + 1] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[9][6] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * a[(6) * QUADROTOR_ATTITUDE_NX + 0] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * a[(5) * QUADROTOR_ATTITUDE_NX + 0] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * a[(4) * QUADROTOR_ATTITUDE_NX + 0] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + b[(4) * QUADROTOR_ATTITUDE_NX + 3] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + b[(5) * QUADROTOR_ATTITUDE_NX + 3] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + b[(6) * QUADROTOR_ATTITUDE_NX + 3] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[10][6] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * a[(6) * QUADROTOR_ATTITUDE_NX + 3] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * a[(5) * QUADROTOR_ATTITUDE_NX + 3] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * a[(4) * QUADROTOR_ATTITUDE_NX + 3] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + b[(4) * QUADROTOR_ATTITUDE_NX + 0] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + b[(5) * QUADROTOR_ATTITUDE_NX + 0] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + b[(6) * QUADROTOR_ATTITUDE_NX + 0] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[11][6] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * a[(6) * QUADROTOR_ATTITUDE_NX + 1] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * a[(5) * QUADROTOR_ATTITUDE_NX + 1] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * a[(4) * QUADROTOR_ATTITUDE_NX + 1] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + b[(4) * QUADROTOR_ATTITUDE_NX + 2] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + b[(5) * QUADROTOR_ATTITUDE_NX + 2] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + b[(6) * QUADROTOR_ATTITUDE_NX + 2] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[12][6] = -s[0][6] - s[1][6] + s[2][6] + s[3][6];
-    s[13][6] = QUADROTOR_ATTITUDE_R(0.05) * s[12][6];
-    s[14][6] = -s[4][6] - s[5][6] + s[6][6] + s[7][6];
-    s[15][6] = QUADROTOR_ATTITUDE_R(0.03333333333333333) * s[14][6];
-    s[16][6] = -s[8][6] - s[9][6] + s[10][6] + s[11][6];
-    s[17][6] = QUADROTOR_ATTITUDE_R(0.025) * s[16][6];
-    c[6 * QUADROTOR_ATTITUDE_NU + 0] = s[13][6];
-    c[6 * QUADROTOR_ATTITUDE_NU + 1] = s[15][6];
-    c[6 * QUADROTOR_ATTITUDE_NU + 2] = s[17][6];
-    s[18][6] = s[13][0] * a[(6) * QUADROTOR_ATTITUDE_NX + 1] + s[13][1] * a[(5) * QUADROTOR_ATTITUDE_NX + 1] + s[13][2] * a[(4) * QUADROTOR_ATTITUDE_NX + 1] + s[13][3] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + s[13][4] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + s[13][5] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + s[13][6] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[19][6] = s[15][0] * a[(6) * QUADROTOR_ATTITUDE_NX + 2] + s[15][1] * a[(5) * QUADROTOR_ATTITUDE_NX + 2] + s[15][2] * a[(4) * QUADROTOR_ATTITUDE_NX + 2] + s[15][3] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + s[15][4] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + s[15][5] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + s[15][6] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[20][6] = s[17][0] * a[(6) * QUADROTOR_ATTITUDE_NX + 3] + s[17][1] * a[(5) * QUADROTOR_ATTITUDE_NX + 3] + s[17][2] * a[(4) * QUADROTOR_ATTITUDE_NX + 3] + s[17][3] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + s[17][4] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + s[17][5] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + s[17][6] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[21][6] = -s[18][6] - s[19][6] - s[20][6];
-    s[22][6] = QUADROTOR_ATTITUDE_R(0.5) * s[21][6];
-    s[23][6] = s[13][0] * a[(6) * QUADROTOR_ATTITUDE_NX + 0] + s[13][1] * a[(5) * QUADROTOR_ATTITUDE_NX + 0] + s[13][2] * a[(4) * QUADROTOR_ATTITUDE_NX + 0] + s[13][3] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + s[13][4] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + s[13][5] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + s[13][6] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[24][6] = s[17][0] * a[(6) * QUADROTOR_ATTITUDE_NX + 2] + s[17][1] * a[(5) * QUADROTOR_ATTITUDE_NX + 2] + s[17][2] * a[(4) * QUADROTOR_ATTITUDE_NX + 2] + s[17][3] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + s[17][4] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + s[17][5] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + s[17][6] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[25][6] = s[15][0] * a[(6) * QUADROTOR_ATTITUDE_NX + 3] + s[15][1] * a[(5) * QUADROTOR_ATTITUDE_NX + 3] + s[15][2] * a[(4) * QUADROTOR_ATTITUDE_NX + 3] + s[15][3] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + s[15][4] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + s[15][5] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + s[15][6] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[26][6] = s[23][6] + s[24][6] - s[25][6];
-    s[27][6] = QUADROTOR_ATTITUDE_R(0.5) * s[26][6];
-    s[28][6] = s[13][0] * a[(6) * QUADROTOR_ATTITUDE_NX + 3] + s[13][1] * a[(5) * QUADROTOR_ATTITUDE_NX + 3] + s[13][2] * a[(4) * QUADROTOR_ATTITUDE_NX + 3] + s[13][3] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + s[13][4] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + s[13][5] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + s[13][6] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[29][6] = s[15][0] * a[(6) * QUADROTOR_ATTITUDE_NX + 0] + s[15][1] * a[(5) * QUADROTOR_ATTITUDE_NX + 0] + s[15][2] * a[(4) * QUADROTOR_ATTITUDE_NX + 0] + s[15][3] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + s[15][4] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + s[15][5] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + s[15][6] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[30][6] = s[17][0] * a[(6) * QUADROTOR_ATTITUDE_NX + 1] + s[17][1] * a[(5) * QUADROTOR_ATTITUDE_NX + 1] + s[17][2] * a[(4) * QUADROTOR_ATTITUDE_NX + 1] + s[17][3] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + s[17][4] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + s[17][5] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + s[17][6] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[31][6] = s[28][6] + s[29][6] - s[30][6];
-    s[32][6] = QUADROTOR_ATTITUDE_R(0.5) * s[31][6];
-    s[33][6] = s[15][0] * a[(6) * QUADROTOR_ATTITUDE_NX + 1] + s[15][1] * a[(5) * QUADROTOR_ATTITUDE_NX + 1] + s[15][2] * a[(4) * QUADROTOR_ATTITUDE_NX + 1] + s[15][3] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + s[15][4] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + s[15][5] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + s[15][6] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[34][6] = s[17][0] * a[(6) * QUADROTOR_ATTITUDE_NX + 0] + s[17][1] * a[(5) * QUADROTOR_ATTITUDE_NX + 0] + s[17][2] * a[(4) * QUADROTOR_ATTITUDE_NX + 0] + s[17][3] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + s[17][4] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + s[17][5] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + s[17][6] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[35][6] = s[13][0] * a[(6) * QUADROTOR_ATTITUDE_NX + 2] + s[13][1] * a[(5) * QUADROTOR_ATTITUDE_NX + 2] + s[13][2] * a[(4) * QUADROTOR_ATTITUDE_NX + 2] + s[13][3] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + s[13][4] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + s[13][5] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + s[13][6] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[36][6] = s[33][6] + s[34][6] - s[35][6];
-    s[37][6] = QUADROTOR_ATTITUDE_R(0.5) * s[36][6];
-    s[38][6] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * s[13][6] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * s[13][5] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * s[13][4] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * s[13][3] + b[(4) * QUADROTOR_ATTITUDE_NX + 1] * s[13][2] + b[(5) * QUADROTOR_ATTITUDE_NX + 1] * s[13][1] + b[(6) * QUADROTOR_ATTITUDE_NX + 1] * s[13][0];
-    s[39][6] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * s[15][6] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * s[15][5] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * s[15][4] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * s[15][3] + b[(4) * QUADROTOR_ATTITUDE_NX + 2] * s[15][2] + b[(5) * QUADROTOR_ATTITUDE_NX + 2] * s[15][1] + b[(6) * QUADROTOR_ATTITUDE_NX + 2] * s[15][0];
-    s[40][6] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * s[17][6] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * s[17][5] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * s[17][4] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * s[17][3] + b[(4) * QUADROTOR_ATTITUDE_NX + 3] * s[17][2] + b[(5) * QUADROTOR_ATTITUDE_NX + 3] * s[17][1] + b[(6) * QUADROTOR_ATTITUDE_NX + 3] * s[17][0];
-    s[41][6] = -a[(6) * QUADROTOR_ATTITUDE_NX + 0] - QUADROTOR_ATTITUDE_R(0.5) * s[38][6] - QUADROTOR_ATTITUDE_R(0.5) * s[39][6] - QUADROTOR_ATTITUDE_R(0.5) * s[40][6];
-    s[42][6] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * s[13][6] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * s[13][5] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * s[13][4] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * s[13][3] + b[(4) * QUADROTOR_ATTITUDE_NX + 0] * s[13][2] + b[(5) * QUADROTOR_ATTITUDE_NX + 0] * s[13][1] + b[(6) * QUADROTOR_ATTITUDE_NX + 0] * s[13][0];
-    s[43][6] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * s[17][6] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * s[17][5] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * s[17][4] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * s[17][3] + b[(4) * QUADROTOR_ATTITUDE_NX + 2] * s[17][2] + b[(5) * QUADROTOR_ATTITUDE_NX + 2] * s[17][1] + b[(6) * QUADROTOR_ATTITUDE_NX + 2] * s[17][0];
-    s[44][6] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * s[15][6] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * s[15][5] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * s[15][4] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * s[15][3] + b[(4) * QUADROTOR_ATTITUDE_NX + 3] * s[15][2] + b[(5) * QUADROTOR_ATTITUDE_NX + 3] * s[15][1] + b[(6) * QUADROTOR_ATTITUDE_NX + 3] * s[15][0];
-    s[45][6] = -a[(6) * QUADROTOR_ATTITUDE_NX + 1] + QUADROTOR_ATTITUDE_R(0.5) * s[42][6] + QUADROTOR_ATTITUDE_R(0.5) * s[43][6] - QUADROTOR_ATTITUDE_R(0.5) * s[44][6];
-    s[46][6] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * s[15][6] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * s[15][5] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * s[15][4] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * s[15][3] + b[(4) * QUADROTOR_ATTITUDE_NX + 0] * s[15][2] + b[(5) * QUADROTOR_ATTITUDE_NX + 0] * s[15][1] + b[(6) * QUADROTOR_ATTITUDE_NX + 0] * s[15][0];
-    s[47][6] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * s[13][6] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * s[13][5] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * s[13][4] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * s[13][3] + b[(4) * QUADROTOR_ATTITUDE_NX + 3] * s[13][2] + b[(5) * QUADROTOR_ATTITUDE_NX + 3] * s[13][1] + b[(6) * QUADROTOR_ATTITUDE_NX + 3] * s[13][0];
-    s[48][6] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * s[17][6] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * s[17][5] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * s[17][4] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * s[17][3] + b[(4) * QUADROTOR_ATTITUDE_NX + 1] * s[17][2] + b[(5) * QUADROTOR_ATTITUDE_NX + 1] * s[17][1] + b[(6) * QUADROTOR_ATTITUDE_NX + 1] * s[17][0];
-    s[49][6] = -a[(6) * QUADROTOR_ATTITUDE_NX + 2] + QUADROTOR_ATTITUDE_R(0.5) * s[46][6] + QUADROTOR_ATTITUDE_R(0.5) * s[47][6] - QUADROTOR_ATTITUDE_R(0.5) * s[48][6];
-    s[50][6] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * s[17][6] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * s[17][5] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * s[17][4] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * s[17][3] + b[(4) * QUADROTOR_ATTITUDE_NX + 0] * s[17][2] + b[(5) * QUADROTOR_ATTITUDE_NX + 0] * s[17][1] + b[(6) * QUADROTOR_ATTITUDE_NX + 0] * s[17][0];
-    s[51][6] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * s[15][6] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * s[15][5] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * s[15][4] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * s[15][3] + b[(4) * QUADROTOR_ATTITUDE_NX + 1] * s[15][2] + b[(5) * QUADROTOR_ATTITUDE_NX + 1] * s[15][1] + b[(6) * QUADROTOR_ATTITUDE_NX + 1] * s[15][0];
-    s[52][6] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * s[13][6] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * s[13][5] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * s[13][4] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * s[13][3] + b[(4) * QUADROTOR_ATTITUDE_NX + 2] * s[13][2] + b[(5) * QUADROTOR_ATTITUDE_NX + 2] * s[13][1] + b[(6) * QUADROTOR_ATTITUDE_NX + 2] * s[13][0];
-    s[53][6] = -a[(6) * QUADROTOR_ATTITUDE_NX + 3] + QUADROTOR_ATTITUDE_R(0.5) * s[50][6] + QUADROTOR_ATTITUDE_R(0.5) * s[51][6] - QUADROTOR_ATTITUDE_R(0.5) * s[52][6];
-    a[7 * QUADROTOR_ATTITUDE_NX + 0] = s[22][6] / (quadrotor_attitude_real_t)7;
-    a[7 * QUADROTOR_ATTITUDE_NX + 1] = s[27][6] / (quadrotor_attitude_real_t)7;
-    a[7 * QUADROTOR_ATTITUDE_NX + 2] = s[32][6] / (quadrotor_attitude_real_t)7;
-    a[7 * QUADROTOR_ATTITUDE_NX + 3] = s[37][6] / (quadrotor_attitude_real_t)7;
-    b[7 * QUADROTOR_ATTITUDE_NX + 0] = s[41][6] / (quadrotor_attitude_real_t)7;
-    b[7 * QUADROTOR_ATTITUDE_NX + 1] = s[45][6] / (quadrotor_attitude_real_t)7;
-    b[7 * QUADROTOR_ATTITUDE_NX + 2] = s[49][6] / (quadrotor_attitude_real_t)7;
-    b[7 * QUADROTOR_ATTITUDE_NX + 3] = s[53][6] / (quadrotor_attitude_real_t)7;
-    s[0][7] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * a[(7) * QUADROTOR_ATTITUDE_NX + 0] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * a[(6) * QUADROTOR_ATTITUDE_NX + 0] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * a[(5) * QUADROTOR_ATTITUDE_NX + 0] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * a[(4) * QUADROTOR_ATTITUDE_NX + 0] + b[(4) * QUADROTOR_ATTITUDE_NX + 1] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + b[(5) * QUADROTOR_ATTITUDE_NX + 1] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + b[(6) * QUADROTOR_ATTITUDE_NX + 1] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + b[(7) * QUADROTOR_ATTITUDE_NX + 1] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[1][7] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * a[(7) * QUADROTOR_ATTITUDE_NX + 3] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * a[(6) * QUADROTOR_ATTITUDE_NX + 3] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * a[(5) * QUADROTOR_ATTITUDE_NX + 3] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * a[(4) * QUADROTOR_ATTITUDE_NX + 3] + b[(4) * QUADROTOR_ATTITUDE_NX + 2] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + b[(5) * QUADROTOR_ATTITUDE_NX + 2] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + b[(6) * QUADROTOR_ATTITUDE_NX + 2] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + b[(7) * QUADROTOR_ATTITUDE_NX + 2] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[2][7] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * a[(7) * QUADROTOR_ATTITUDE_NX + 1] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * a[(6) * QUADROTOR_ATTITUDE_NX + 1] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * a[(5) * QUADROTOR_ATTITUDE_NX + 1] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * a[(4) * QUADROTOR_ATTITUDE_NX + 1] + b[(4) * QUADROTOR_ATTITUDE_NX + 0] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + b[(5) * QUADROTOR_ATTITUDE_NX + 0] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + b[(6) * QUADROTOR_ATTITUDE_NX + 0] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + b[(7) * QUADROTOR_ATTITUDE_NX + 0] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[3][7] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * a[(7) * QUADROTOR_ATTITUDE_NX + 2] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * a[(6) * QUADROTOR_ATTITUDE_NX + 2] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * a[(5) * QUADROTOR_ATTITUDE_NX + 2] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * a[(4) * QUADROTOR_ATTITUDE_NX + 2] + b[(4) * QUADROTOR_ATTITUDE_NX + 3] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + b[(5) * QUADROTOR_ATTITUDE_NX + 3] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + b[(6) * QUADROTOR_ATTITUDE_NX + 3] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + b[(7) * QUADROTOR_ATTITUDE_NX + 3] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[4][7] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * a[(7) * QUADROTOR_ATTITUDE_NX + 0] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * a[(6) * QUADROTOR_ATTITUDE_NX + 0] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * a[(5) * QUADROTOR_ATTITUDE_NX + 0] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * a[(4) * QUADROTOR_ATTITUDE_NX + 0] + b[(4) * QUADROTOR_ATTITUDE_NX + 2] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + b[(5) * QUADROTOR_ATTITUDE_NX + 2] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + b[(6) * QUADROTOR_ATTITUDE_NX + 2] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + b[(7) * QUADROTOR_ATTITUDE_NX + 2] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[5][7] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * a[(7) * QUADROTOR_ATTITUDE_NX + 1] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * a[(6) * QUADROTOR_ATTITUDE_NX + 1] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * a[(5) * QUADROTOR_ATTITUDE_NX + 1] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * a[(4) * QUADROTOR_ATTITUDE_NX + 1] + b[(4) * QUADROTOR_ATTITUDE_NX + 3] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + b[(5) * QUADROTOR_ATTITUDE_NX + 3] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + b[(6) * QUADROTOR_ATTITUDE_NX + 3] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + b[(7) * QUADROTOR_ATTITUDE_NX + 3] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[6][7] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * a[(7) * QUADROTOR_ATTITUDE_NX + 2] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * a[(6) * QUADROTOR_ATTITUDE_NX + 2] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * a[(5) * QUADROTOR_ATTITUDE_NX + 2] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * a[(4) * QUADROTOR_ATTITUDE_NX + 2] + b[(4) * QUADROTOR_ATTITUDE_NX + 0] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + b[(5) * QUADROTOR_ATTITUDE_NX + 0] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + b[(6) * QUADROTOR_ATTITUDE_NX + 0] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + b[(7) * QUADROTOR_ATTITUDE_NX + 0] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[7][7] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * a[(7) * QUADROTOR_ATTITUDE_NX + 3] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * a[(6) * QUADROTOR_ATTITUDE_NX + 3] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * a[(5) * QUADROTOR_ATTITUDE_NX + 3] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * a[(4) * QUADROTOR_ATTITUDE_NX + 3] + b[(4) * QUADROTOR_ATTITUDE_NX + 1] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + b[(5) * QUADROTOR_ATTITUDE_NX + 1] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + b[(6) * QUADROTOR_ATTITUDE_NX + 1] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + b[(7) * QUADROTOR_ATTITUDE_NX + 1] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[8][7] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * a[(7) * QUADROTOR_ATTITUDE_NX + 2] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * a[(6) * QUADROTOR_ATTITUDE_NX + 2] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * a[(5) * QUADROTOR_ATTITUDE_NX + 2] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * a[(4) * QUADROTOR_ATTITUDE_NX + 2] + b[(4) * QUADROTOR_ATTITUDE_NX + 1] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + b[(5) * QUADROTOR_ATTITUDE_NX + 1] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + b[(6) * QUADROTOR_ATTITUDE_NX + 1] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + b[(7) * QUADROTOR_ATTITUDE_NX + 1] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[9][7] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * a[(7) * QUADROTOR_ATTITUDE_NX + 0] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * a[(6) * QUADROTOR_ATTITUDE_NX + 0] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * a[(5) * QUADROTOR_ATTITUDE_NX + 0] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * a[(4) * QUADROTOR_ATTITUDE_NX + 0] + b[(4) * QUADROTOR_ATTITUDE_NX + 3] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + b[(5) * QUADROTOR_ATTITUDE_NX + 3] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + b[(6) * QUADROTOR_ATTITUDE_NX + 3] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + b[(7) * QUADROTOR_ATTITUDE_NX + 3] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[10][7] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * a[(7) * QUADROTOR_ATTITUDE_NX + 3] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * a[(6) * QUADROTOR_ATTITUDE_NX + 3] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * a[(5) * QUADROTOR_ATTITUDE_NX + 3] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * a[(4) * QUADROTOR_ATTITUDE_NX + 3] + b[(4) * QUADROTOR_ATTITUDE_NX + 0] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + b[(5) * QUADROTOR_ATTITUDE_NX + 0] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + b[(6) * QUADROTOR_ATTITUDE_NX + 0] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + b[(7) * QUADROTOR_ATTITUDE_NX + 0] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[11][7] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * a[(7) * QUADROTOR_ATTITUDE_NX + 1] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * a[(6) * QUADROTOR_ATTITUDE_NX + 1] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * a[(5) * QUADROTOR_ATTITUDE_NX + 1] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * a[(4) * QUADROTOR_ATTITUDE_NX + 1] + b[(4) * QUADROTOR_ATTITUDE_NX + 2] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + b[(5) * QUADROTOR_ATTITUDE_NX + 2] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + b[(6) * QUADROTOR_ATTITUDE_NX + 2] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + b[(7) * QUADROTOR_ATTITUDE_NX + 2] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[12][7] = -s[0][7] - s[1][7] + s[2][7] + s[3][7];
-    s[13][7] = QUADROTOR_ATTITUDE_R(0.05) * s[12][7];
-    s[14][7] = -s[4][7] - s[5][7] + s[6][7] + s[7][7];
-    s[15][7] = QUADROTOR_ATTITUDE_R(0.03333333333333333) * s[14][7];
-    s[16][7] = -s[8][7] - s[9][7] + s[10][7] + s[11][7];
-    s[17][7] = QUADROTOR_ATTITUDE_R(0.025) * s[16][7];
-    c[7 * QUADROTOR_ATTITUDE_NU + 0] = s[13][7];
-    c[7 * QUADROTOR_ATTITUDE_NU + 1] = s[15][7];
-    c[7 * QUADROTOR_ATTITUDE_NU + 2] = s[17][7];
-    s[18][7] = s[13][0] * a[(7) * QUADROTOR_ATTITUDE_NX + 1] + s[13][1] * a[(6) * QUADROTOR_ATTITUDE_NX + 1] + s[13][2] * a[(5) * QUADROTOR_ATTITUDE_NX + 1] + s[13][3] * a[(4) * QUADROTOR_ATTITUDE_NX + 1] + s[13][4] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + s[13][5] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + s[13][6] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + s[13][7] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[19][7] = s[15][0] * a[(7) * QUADROTOR_ATTITUDE_NX + 2] + s[15][1] * a[(6) * QUADROTOR_ATTITUDE_NX + 2] + s[15][2] * a[(5) * QUADROTOR_ATTITUDE_NX + 2] + s[15][3] * a[(4) * QUADROTOR_ATTITUDE_NX + 2] + s[15][4] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + s[15][5] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + s[15][6] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + s[15][7] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[20][7] = s[17][0] * a[(7) * QUADROTOR_ATTITUDE_NX + 3] + s[17][1] * a[(6) * QUADROTOR_ATTITUDE_NX + 3] + s[17][2] * a[(5) * QUADROTOR_ATTITUDE_NX + 3] + s[17][3] * a[(4) * QUADROTOR_ATTITUDE_NX + 3] + s[17][4] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + s[17][5] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + s[17][6] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + s[17][7] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[21][7] = -s[18][7] - s[19][7] - s[20][7];
-    s[22][7] = QUADROTOR_ATTITUDE_R(0.5) * s[21][7];
-    s[23][7] = s[13][0] * a[(7) * QUADROTOR_ATTITUDE_NX + 0] + s[13][1] * a[(6) * QUADROTOR_ATTITUDE_NX + 0] + s[13][2] * a[(5) * QUADROTOR_ATTITUDE_NX + 0] + s[13][3] * a[(4) * QUADROTOR_ATTITUDE_NX + 0] + s[13][4] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + s[13][5] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + s[13][6] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + s[13][7] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[24][7] = s[17][0] * a[(7) * QUADROTOR_ATTITUDE_NX + 2] + s[17][1] * a[(6) * QUADROTOR_ATTITUDE_NX + 2] + s[17][2] * a[(5) * QUADROTOR_ATTITUDE_NX + 2] + s[17][3] * a[(4) * QUADROTOR_ATTITUDE_NX + 2] + s[17][4] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + s[17][5] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + s[17][6] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + s[17][7] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[25][7] = s[15][0] * a[(7) * QUADROTOR_ATTITUDE_NX + 3] + s[15][1] * a[(6) * QUADROTOR_ATTITUDE_NX + 3] + s[15][2] * a[(5) * QUADROTOR_ATTITUDE_NX + 3] + s[15][3] * a[(4) * QUADROTOR_ATTITUDE_NX + 3] + s[15][4] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + s[15][5] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + s[15][6] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + s[15][7] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[26][7] = s[23][7] + s[24][7] - s[25][7];
-    s[27][7] = QUADROTOR_ATTITUDE_R(0.5) * s[26][7];
-    s[28][7] = s[13][0] * a[(7) * QUADROTOR_ATTITUDE_NX + 3] + s[13][1] * a[(6) * QUADROTOR_ATTITUDE_NX + 3] + s[13][2] * a[(5) * QUADROTOR_ATTITUDE_NX + 3] + s[13][3] * a[(4) * QUADROTOR_ATTITUDE_NX + 3] + s[13][4] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + s[13][5] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + s[13][6] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + s[13][7] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[29][7] = s[15][0] * a[(7) * QUADROTOR_ATTITUDE_NX + 0] + s[15][1] * a[(6) * QUADROTOR_ATTITUDE_NX + 0] + s[15][2] * a[(5) * QUADROTOR_ATTITUDE_NX + 0] + s[15][3] * a[(4) * QUADROTOR_ATTITUDE_NX + 0] + s[15][4] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + s[15][5] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + s[15][6] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + s[15][7] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[30][7] = s[17][0] * a[(7) * QUADROTOR_ATTITUDE_NX + 1] + s[17][1] * a[(6) * QUADROTOR_ATTITUDE_NX + 1] + s[17][2] * a[(5) * QUADROTOR_ATTITUDE_NX + 1] + s[17][3] * a[(4) * QUADROTOR_ATTITUDE_NX + 1] + s[17][4] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + s[17][5] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + s[17][6] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + s[17][7] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[31][7] = s[28][7] + s[29][7] - s[30][7];
-    s[32][7] = QUADROTOR_ATTITUDE_R(0.5) * s[31][7];
-    s[33][7] = s[15][0] * a[(7) * QUADROTOR_ATTITUDE_NX + 1] + s[15][1] * a[(6) * QUADROTOR_ATTITUDE_NX + 1] + s[15][2] * a[(5) * QUADROTOR_ATTITUDE_NX + 1] + s[15][3] * a[(4) * QUADROTOR_ATTITUDE_NX + 1] + s[15][4] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + s[15][5] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + s[15][6] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + s[15][7] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[34][7] = s[17][0] * a[(7) * QUADROTOR_ATTITUDE_NX + 0] + s[17][1] * a[(6) * QUADROTOR_ATTITUDE_NX + 0] + s[17][2] * a[(5) * QUADROTOR_ATTITUDE_NX + 0] + s[17][3] * a[(4) * QUADROTOR_ATTITUDE_NX + 0] + s[17][4] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + s[17][5] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + s[17][6] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + s[17][7] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[35][7] = s[13][0] * a[(7) * QUADROTOR_ATTITUDE_NX + 2] + s[13][1] * a[(6) * QUADROTOR_ATTITUDE_NX + 2] + s[13][2] * a[(5) * QUADROTOR_ATTITUDE_NX + 2] + s[13][3] * a[(4) * QUADROTOR_ATTITUDE_NX + 2] + s[13][4] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + s[13][5] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + s[13][6] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + s[13][7] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[36][7] = s[33][7] + s[34][7] - s[35][7];
-    s[37][7] = QUADROTOR_ATTITUDE_R(0.5) * s[36][7];
-    s[38][7] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * s[13][7] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * s[13][6] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * s[13][5] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * s[13][4] + b[(4) * QUADROTOR_ATTITUDE_NX + 1] * s[13][3] + b[(5) * QUADROTOR_ATTITUDE_NX + 1] * s[13][2] + b[(6) * QUADROTOR_ATTITUDE_NX + 1] * s[13][1] + b[(7) * QUADROTOR_ATTITUDE_NX + 1] * s[13][0];
-    s[39][7] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * s[15][7] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * s[15][6] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * s[15][5] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * s[15][4] + b[(4) * QUADROTOR_ATTITUDE_NX + 2] * s[15][3] + b[(5) * QUADROTOR_ATTITUDE_NX + 2] * s[15][2] + b[(6) * QUADROTOR_ATTITUDE_NX + 2] * s[15][1] + b[(7) * QUADROTOR_ATTITUDE_NX + 2] * s[15][0];
-    s[40][7] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * s[17][7] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * s[17][6] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * s[17][5] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * s[17][4] + b[(4) * QUADROTOR_ATTITUDE_NX + 3] * s[17][3] + b[(5) * QUADROTOR_ATTITUDE_NX + 3] * s[17][2] + b[(6) * QUADROTOR_ATTITUDE_NX + 3] * s[17][1] + b[(7) * QUADROTOR_ATTITUDE_NX + 3] * s[17][0];
-    s[41][7] = -a[(7) * QUADROTOR_ATTITUDE_NX + 0] - QUADROTOR_ATTITUDE_R(0.5) * s[38][7] - QUADROTOR_ATTITUDE_R(0.5) * s[39][7] - QUADROTOR_ATTITUDE_R(0.5) * s[40][7];
-    s[42][7] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * s[13][7] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * s[13][6] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * s[13][5] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * s[13][4] + b[(4) * QUADROTOR_ATTITUDE_NX + 0] * s[13][3] + b[(5) * QUADROTOR_ATTITUDE_NX + 0] * s[13][2] + b[(6) * QUADROTOR_ATTITUDE_NX + 0] * s[13][1] + b[(7) * QUADROTOR_ATTITUDE_NX + 0] * s[13][0];
-    s[43][7] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * s[17][7] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * s[17][6] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * s[17][5] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * s[17][4] + b[(4) * QUADROTOR_ATTITUDE_NX + 2] * s[17][3] + b[(5) * QUADROTOR_ATTITUDE_NX + 2] * s[17][2] + b[(6) * QUADROTOR_ATTITUDE_NX + 2] * s[17][1] + b[(7) * QUADROTOR_ATTITUDE_NX + 2] * s[17][0];
-    s[44][7] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * s[15][7] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * s[15][6] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * s[15][5] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * s[15][4] + b[(4) * QUADROTOR_ATTITUDE_NX + 3] * s[15][3] + b[(5) * QUADROTOR_ATTITUDE_NX + 3] * s[15][2] + b[(6) * QUADROTOR_ATTITUDE_NX + 3] * s[15][1] + b[(7) * QUADROTOR_ATTITUDE_NX + 3] * s[15][0];
-    s[45][7] = -a[(7) * QUADROTOR_ATTITUDE_NX + 1] + QUADROTOR_ATTITUDE_R(0.5) * s[42][7] + QUADROTOR_ATTITUDE_R(0.5) * s[43][7] - QUADROTOR_ATTITUDE_R(0.5) * s[44][7];
-    s[46][7] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * s[15][7] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * s[15][6] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * s[15][5] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * s[15][4] + b[(4) * QUADROTOR_ATTITUDE_NX + 0] * s[15][3] + b[(5) * QUADROTOR_ATTITUDE_NX + 0] * s[15][2] + b[(6) * QUADROTOR_ATTITUDE_NX + 0] * s[15][1] + b[(7) * QUADROTOR_ATTITUDE_NX + 0] * s[15][0];
-    s[47][7] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * s[13][7] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * s[13][6] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * s[13][5] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * s[13][4] + b[(4) * QUADROTOR_ATTITUDE_NX + 3] * s[13][3] + b[(5) * QUADROTOR_ATTITUDE_NX + 3] * s[13][2] + b[(6) * QUADROTOR_ATTITUDE_NX + 3] * s[13][1] + b[(7) * QUADROTOR_ATTITUDE_NX + 3] * s[13][0];
-    s[48][7] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * s[17][7] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * s[17][6] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * s[17][5] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * s[17][4] + b[(4) * QUADROTOR_ATTITUDE_NX + 1] * s[17][3] + b[(5) * QUADROTOR_ATTITUDE_NX + 1] * s[17][2] + b[(6) * QUADROTOR_ATTITUDE_NX + 1] * s[17][1] + b[(7) * QUADROTOR_ATTITUDE_NX + 1] * s[17][0];
-    s[49][7] = -a[(7) * QUADROTOR_ATTITUDE_NX + 2] + QUADROTOR_ATTITUDE_R(0.5) * s[46][7] + QUADROTOR_ATTITUDE_R(0.5) * s[47][7] - QUADROTOR_ATTITUDE_R(0.5) * s[48][7];
-    s[50][7] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * s[17][7] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * s[17][6] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * s[17][5] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * s[17][4] + b[(4) * QUADROTOR_ATTITUDE_NX + 0] * s[17][3] + b[(5) * QUADROTOR_ATTITUDE_NX + 0] * s[17][2] + b[(6) * QUADROTOR_ATTITUDE_NX + 0] * s[17][1] + b[(7) * QUADROTOR_ATTITUDE_NX + 0] * s[17][0];
-    s[51][7] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * s[15][7] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * s[15][6] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * s[15][5] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * s[15][4] + b[(4) * QUADROTOR_ATTITUDE_NX + 1] * s[15][3] + b[(5) * QUADROTOR_ATTITUDE_NX + 1] * s[15][2] + b[(6) * QUADROTOR_ATTITUDE_NX + 1] * s[15][1] + b[(7) * QUADROTOR_ATTITUDE_NX + 1] * s[15][0];
-    s[52][7] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * s[13][7] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * s[13][6] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * s[13][5] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * s[13][4] + b[(4) * QUADROTOR_ATTITUDE_NX + 2] * s[13][3] + b[(5) * QUADROTOR_ATTITUDE_NX + 2] * s[13][2] + b[(6) * QUADROTOR_ATTITUDE_NX + 2] * s[13][1] + b[(7) * QUADROTOR_ATTITUDE_NX + 2] * s[13][0];
-    s[53][7] = -a[(7) * QUADROTOR_ATTITUDE_NX + 3] + QUADROTOR_ATTITUDE_R(0.5) * s[50][7] + QUADROTOR_ATTITUDE_R(0.5) * s[51][7] - QUADROTOR_ATTITUDE_R(0.5) * s[52][7];
-    a[8 * QUADROTOR_ATTITUDE_NX + 0] = s[22][7] / (quadrotor_attitude_real_t)8;
-    a[8 * QUADROTOR_ATTITUDE_NX + 1] = s[27][7] / (quadrotor_attitude_real_t)8;
-    a[8 * QUADROTOR_ATTITUDE_NX + 2] = s[32][7] / (quadrotor_attitude_real_t)8;
-    a[8 * QUADROTOR_ATTITUDE_NX + 3] = s[37][7] / (quadrotor_attitude_real_t)8;
-    b[8 * QUADROTOR_ATTITUDE_NX + 0] = s[41][7] / (quadrotor_attitude_real_t)8;
-    b[8 * QUADROTOR_ATTITUDE_NX + 1] = s[45][7] / (quadrotor_attitude_real_t)8;
-    b[8 * QUADROTOR_ATTITUDE_NX + 2] = s[49][7] / (quadrotor_attitude_real_t)8;
-    b[8 * QUADROTOR_ATTITUDE_NX + 3] = s[53][7] / (quadrotor_attitude_real_t)8;
-    s[0][8] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * a[(8) * QUADROTOR_ATTITUDE_NX + 0] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * a[(7) * QUADROTOR_ATTITUDE_NX + 0] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * a[(6) * QUADROTOR_ATTITUDE_NX + 0] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * a[(5) * QUADROTOR_ATTITUDE_NX + 0] + b[(4) * QUADROTOR_ATTITUDE_NX + 1] * a[(4) * QUADROTOR_ATTITUDE_NX + 0] + b[(5) * QUADROTOR_ATTITUDE_NX + 1] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + b[(6) * QUADROTOR_ATTITUDE_NX + 1] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + b[(7) * QUADROTOR_ATTITUDE_NX + 1] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + b[(8) * QUADROTOR_ATTITUDE_NX + 1] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[1][8] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * a[(8) * QUADROTOR_ATTITUDE_NX + 3] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * a[(7) * QUADROTOR_ATTITUDE_NX + 3] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * a[(6) * QUADROTOR_ATTITUDE_NX + 3] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * a[(5) * QUADROTOR_ATTITUDE_NX + 3] + b[(4) * QUADROTOR_ATTITUDE_NX + 2] * a[(4) * QUADROTOR_ATTITUDE_NX + 3] + b[(5) * QUADROTOR_ATTITUDE_NX + 2] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + b[(6) * QUADROTOR_ATTITUDE_NX + 2] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + b[(7) * QUADROTOR_ATTITUDE_NX + 2] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + b[(8) * QUADROTOR_ATTITUDE_NX + 2] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[2][8] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * a[(8) * QUADROTOR_ATTITUDE_NX + 1] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * a[(7) * QUADROTOR_ATTITUDE_NX + 1] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * a[(6) * QUADROTOR_ATTITUDE_NX + 1] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * a[(5) * QUADROTOR_ATTITUDE_NX + 1] + b[(4) * QUADROTOR_ATTITUDE_NX + 0] * a[(4) * QUADROTOR_ATTITUDE_NX + 1] + b[(5) * QUADROTOR_ATTITUDE_NX + 0] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + b[(6) * QUADROTOR_ATTITUDE_NX + 0] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + b[(7) * QUADROTOR_ATTITUDE_NX + 0] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + b[(8) * QUADROTOR_ATTITUDE_NX + 0] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[3][8] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * a[(8) * QUADROTOR_ATTITUDE_NX + 2] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * a[(7) * QUADROTOR_ATTITUDE_NX + 2] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * a[(6) * QUADROTOR_ATTITUDE_NX + 2] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * a[(5) * QUADROTOR_ATTITUDE_NX + 2] + b[(4) * QUADROTOR_ATTITUDE_NX + 3] * a[(4) * QUADROTOR_ATTITUDE_NX + 2] + b[(5) * QUADROTOR_ATTITUDE_NX + 3] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + b[(6) * QUADROTOR_ATTITUDE_NX + 3] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + b[(7) * QUADROTOR_ATTITUDE_NX + 3] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + b[(8) * QUADROTOR_ATTITUDE_NX + 3] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[4][8] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * a[(8) * QUADROTOR_ATTITUDE_NX + 0] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * a[(7) * QUADROTOR_ATTITUDE_NX + 0] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * a[(6) * QUADROTOR_ATTITUDE_NX + 0] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * a[(5) * QUADROTOR_ATTITUDE_NX + 0] + b[(4) * QUADROTOR_ATTITUDE_NX + 2] * a[(4) * QUADROTOR_ATTITUDE_NX + 0] + b[(5) * QUADROTOR_ATTITUDE_NX + 2] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + b[(6) * QUADROTOR_ATTITUDE_NX + 2] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + b[(7) * QUADROTOR_ATTITUDE_NX + 2] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + b[(8) * QUADROTOR_ATTITUDE_NX + 2] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[5][8] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * a[(8) * QUADROTOR_ATTITUDE_NX + 1] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * a[(7) * QUADROTOR_ATTITUDE_NX + 1] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * a[(6) * QUADROTOR_ATTITUDE_NX + 1] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * a[(5) * QUADROTOR_ATTITUDE_NX + 1] + b[(4) * QUADROTOR_ATTITUDE_NX + 3] * a[(4) * QUADROTOR_ATTITUDE_NX + 1] + b[(5) * QUADROTOR_ATTITUDE_NX + 3] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + b[(6) * QUADROTOR_ATTITUDE_NX + 3] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + b[(7) * QUADROTOR_ATTITUDE_NX + 3] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + b[(8) * QUADROTOR_ATTITUDE_NX + 3] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[6][8] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * a[(8) * QUADROTOR_ATTITUDE_NX + 2] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * a[(7) * QUADROTOR_ATTITUDE_NX + 2] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * a[(6) * QUADROTOR_ATTITUDE_NX + 2] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * a[(5) * QUADROTOR_ATTITUDE_NX + 2] + b[(4) * QUADROTOR_ATTITUDE_NX + 0] * a[(4) * QUADROTOR_ATTITUDE_NX + 2] + b[(5) * QUADROTOR_ATTITUDE_NX + 0] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + b[(6) * QUADROTOR_ATTITUDE_NX + 0] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + b[(7) * QUADROTOR_ATTITUDE_NX + 0] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + b[(8) * QUADROTOR_ATTITUDE_NX + 0] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[7][8] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * a[(8) * QUADROTOR_ATTITUDE_NX + 3] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * a[(7) * QUADROTOR_ATTITUDE_NX + 3] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * a[(6) * QUADROTOR_ATTITUDE_NX + 3] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * a[(5) * QUADROTOR_ATTITUDE_NX + 3] + b[(4) * QUADROTOR_ATTITUDE_NX + 1] * a[(4) * QUADROTOR_ATTITUDE_NX + 3] + b[(5) * QUADROTOR_ATTITUDE_NX + 1] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + b[(6) * QUADROTOR_ATTITUDE_NX + 1] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + b[(7) * QUADROTOR_ATTITUDE_NX + 1] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + b[(8) * QUADROTOR_ATTITUDE_NX + 1] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[8][8] = b[(0) * QUADROTOR_ATTITUDE_NX + 1] * a[(8) * QUADROTOR_ATTITUDE_NX + 2] + b[(1) * QUADROTOR_ATTITUDE_NX + 1] * a[(7) * QUADROTOR_ATTITUDE_NX + 2] + b[(2) * QUADROTOR_ATTITUDE_NX + 1] * a[(6) * QUADROTOR_ATTITUDE_NX + 2] + b[(3) * QUADROTOR_ATTITUDE_NX + 1] * a[(5) * QUADROTOR_ATTITUDE_NX + 2] + b[(4) * QUADROTOR_ATTITUDE_NX + 1] * a[(4) * QUADROTOR_ATTITUDE_NX + 2] + b[(5) * QUADROTOR_ATTITUDE_NX + 1] * a[(3) * QUADROTOR_ATTITUDE_NX + 2] + b[(6) * QUADROTOR_ATTITUDE_NX + 1] * a[(2) * QUADROTOR_ATTITUDE_NX + 2] + b[(7) * QUADROTOR_ATTITUDE_NX + 1] * a[(1) * QUADROTOR_ATTITUDE_NX + 2] + b[(8) * QUADROTOR_ATTITUDE_NX + 1] * a[(0) * QUADROTOR_ATTITUDE_NX + 2];
-    s[9][8] = b[(0) * QUADROTOR_ATTITUDE_NX + 3] * a[(8) * QUADROTOR_ATTITUDE_NX + 0] + b[(1) * QUADROTOR_ATTITUDE_NX + 3] * a[(7) * QUADROTOR_ATTITUDE_NX + 0] + b[(2) * QUADROTOR_ATTITUDE_NX + 3] * a[(6) * QUADROTOR_ATTITUDE_NX + 0] + b[(3) * QUADROTOR_ATTITUDE_NX + 3] * a[(5) * QUADROTOR_ATTITUDE_NX + 0] + b[(4) * QUADROTOR_ATTITUDE_NX + 3] * a[(4) * QUADROTOR_ATTITUDE_NX + 0] + b[(5) * QUADROTOR_ATTITUDE_NX + 3] * a[(3) * QUADROTOR_ATTITUDE_NX + 0] + b[(6) * QUADROTOR_ATTITUDE_NX + 3] * a[(2) * QUADROTOR_ATTITUDE_NX + 0] + b[(7) * QUADROTOR_ATTITUDE_NX + 3] * a[(1) * QUADROTOR_ATTITUDE_NX + 0] + b[(8) * QUADROTOR_ATTITUDE_NX + 3] * a[(0) * QUADROTOR_ATTITUDE_NX + 0];
-    s[10][8] = b[(0) * QUADROTOR_ATTITUDE_NX + 0] * a[(8) * QUADROTOR_ATTITUDE_NX + 3] + b[(1) * QUADROTOR_ATTITUDE_NX + 0] * a[(7) * QUADROTOR_ATTITUDE_NX + 3] + b[(2) * QUADROTOR_ATTITUDE_NX + 0] * a[(6) * QUADROTOR_ATTITUDE_NX + 3] + b[(3) * QUADROTOR_ATTITUDE_NX + 0] * a[(5) * QUADROTOR_ATTITUDE_NX + 3] + b[(4) * QUADROTOR_ATTITUDE_NX + 0] * a[(4) * QUADROTOR_ATTITUDE_NX + 3] + b[(5) * QUADROTOR_ATTITUDE_NX + 0] * a[(3) * QUADROTOR_ATTITUDE_NX + 3] + b[(6) * QUADROTOR_ATTITUDE_NX + 0] * a[(2) * QUADROTOR_ATTITUDE_NX + 3] + b[(7) * QUADROTOR_ATTITUDE_NX + 0] * a[(1) * QUADROTOR_ATTITUDE_NX + 3] + b[(8) * QUADROTOR_ATTITUDE_NX + 0] * a[(0) * QUADROTOR_ATTITUDE_NX + 3];
-    s[11][8] = b[(0) * QUADROTOR_ATTITUDE_NX + 2] * a[(8) * QUADROTOR_ATTITUDE_NX + 1] + b[(1) * QUADROTOR_ATTITUDE_NX + 2] * a[(7) * QUADROTOR_ATTITUDE_NX + 1] + b[(2) * QUADROTOR_ATTITUDE_NX + 2] * a[(6) * QUADROTOR_ATTITUDE_NX + 1] + b[(3) * QUADROTOR_ATTITUDE_NX + 2] * a[(5) * QUADROTOR_ATTITUDE_NX + 1] + b[(4) * QUADROTOR_ATTITUDE_NX + 2] * a[(4) * QUADROTOR_ATTITUDE_NX + 1] + b[(5) * QUADROTOR_ATTITUDE_NX + 2] * a[(3) * QUADROTOR_ATTITUDE_NX + 1] + b[(6) * QUADROTOR_ATTITUDE_NX + 2] * a[(2) * QUADROTOR_ATTITUDE_NX + 1] + b[(7) * QUADROTOR_ATTITUDE_NX + 2] * a[(1) * QUADROTOR_ATTITUDE_NX + 1] + b[(8) * QUADROTOR_ATTITUDE_NX + 2] * a[(0) * QUADROTOR_ATTITUDE_NX + 1];
-    s[12][8] = -s[0][8] - s[1][8] + s[2][8] + s[3][8];
-    s[13][8] = QUADROTOR_ATTITUDE_R(0.05) * s[12][8];
-    s[14][8] = -s[4][8] - s[5][8] + s[6][8] + s[7][8];
-    s[15][8] = QUADROTOR_ATTITUDE_R(0.03333333333333333) * s[14][8];
-    s[16][8] = -s[8][8] - s[9][8] + s[10][8] + s[11][8];
-    s[17][8] = QUADROTOR_ATTITUDE_R(0.025) * s[16][8];
-    c[8 * QUADROTOR_ATTITUDE_NU + 0] = s[13][8];
-    c[8 * QUADROTOR_ATTITUDE_NU + 1] = s[15][8];
-    c[8 * QUADROTOR_ATTITUDE_NU + 2] = s[17][8];
+    for (k = 0; ; ++k) {
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
+            }
+            s[0][k] = acc;
+        }
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
+            }
+            s[1][k] = acc;
+        }
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
+            }
+            s[2][k] = acc;
+        }
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
+            }
+            s[3][k] = acc;
+        }
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
+            }
+            s[4][k] = acc;
+        }
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
+            }
+            s[5][k] = acc;
+        }
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
+            }
+            s[6][k] = acc;
+        }
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
+            }
+            s[7][k] = acc;
+        }
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
+            }
+            s[8][k] = acc;
+        }
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
+            }
+            s[9][k] = acc;
+        }
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
+            }
+            s[10][k] = acc;
+        }
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
+            }
+            s[11][k] = acc;
+        }
+        s[12][k] = -s[0][k] - s[1][k] + s[2][k] + s[3][k];
+        s[13][k] = QUADROTOR_ATTITUDE_R(0.05) * s[12][k];
+        s[14][k] = -s[4][k] - s[5][k] + s[6][k] + s[7][k];
+        s[15][k] = QUADROTOR_ATTITUDE_R(0.03333333333333333) * s[14][k];
+        s[16][k] = -s[8][k] - s[9][k] + s[10][k] + s[11][k];
+        s[17][k] = QUADROTOR_ATTITUDE_R(0.025) * s[16][k];
+        c[k * QUADROTOR_ATTITUDE_NU + 0] = s[13][k];
+        c[k * QUADROTOR_ATTITUDE_NU + 1] = s[15][k];
+        c[k * QUADROTOR_ATTITUDE_NU + 2] = s[17][k];
+        if (k == QUADROTOR_ATTITUDE_SERIES_ORDER) {
+            break;
+        }
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[13][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
+            }
+            s[18][k] = acc;
+        }
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[15][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
+            }
+            s[19][k] = acc;
+        }
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[17][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
+            }
+            s[20][k] = acc;
+        }
+        s[21][k] = -s[18][k] - s[19][k] - s[20][k];
+        s[22][k] = QUADROTOR_ATTITUDE_R(0.5) * s[21][k];
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[13][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
+            }
+            s[23][k] = acc;
+        }
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[17][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
+            }
+            s[24][k] = acc;
+        }
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[15][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
+            }
+            s[25][k] = acc;
+        }
+        s[26][k] = s[23][k] + s[24][k] - s[25][k];
+        s[27][k] = QUADROTOR_ATTITUDE_R(0.5) * s[26][k];
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[13][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
+            }
+            s[28][k] = acc;
+        }
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[15][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
+            }
+            s[29][k] = acc;
+        }
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[17][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
+            }
+            s[30][k] = acc;
+        }
+        s[31][k] = s[28][k] + s[29][k] - s[30][k];
+        s[32][k] = QUADROTOR_ATTITUDE_R(0.5) * s[31][k];
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[15][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
+            }
+            s[33][k] = acc;
+        }
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[17][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
+            }
+            s[34][k] = acc;
+        }
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += s[13][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
+            }
+            s[35][k] = acc;
+        }
+        s[36][k] = s[33][k] + s[34][k] - s[35][k];
+        s[37][k] = QUADROTOR_ATTITUDE_R(0.5) * s[36][k];
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * s[13][k - j];
+            }
+            s[38][k] = acc;
+        }
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * s[15][k - j];
+            }
+            s[39][k] = acc;
+        }
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * s[17][k - j];
+            }
+            s[40][k] = acc;
+        }
+        s[41][k] = -a[(k) * QUADROTOR_ATTITUDE_NX + 0] - QUADROTOR_ATTITUDE_R(0.5) * s[38][k] - QUADROTOR_ATTITUDE_R(0.5) * s[39][k] - QUADROTOR_ATTITUDE_R(0.5) * s[40][k];
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * s[13][k - j];
+            }
+            s[42][k] = acc;
+        }
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * s[17][k - j];
+            }
+            s[43][k] = acc;
+        }
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * s[15][k - j];
+            }
+            s[44][k] = acc;
+        }
+        s[45][k] = -a[(k) * QUADROTOR_ATTITUDE_NX + 1] + QUADROTOR_ATTITUDE_R(0.5) * s[42][k] + QUADROTOR_ATTITUDE_R(0.5) * s[43][k] - QUADROTOR_ATTITUDE_R(0.5) * s[44][k];
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * s[15][k - j];
+            }
+            s[46][k] = acc;
+        }
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * s[13][k - j];
+            }
+            s[47][k] = acc;
+        }
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * s[17][k - j];
+            }
+            s[48][k] = acc;
+        }
+        s[49][k] = -a[(k) * QUADROTOR_ATTITUDE_NX + 2] + QUADROTOR_ATTITUDE_R(0.5) * s[46][k] + QUADROTOR_ATTITUDE_R(0.5) * s[47][k] - QUADROTOR_ATTITUDE_R(0.5) * s[48][k];
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * s[17][k - j];
+            }
+            s[50][k] = acc;
+        }
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * s[15][k - j];
+            }
+            s[51][k] = acc;
+        }
+        {
+            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+            for (j = 0; j <= k; ++j) {
+                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * s[13][k - j];
+            }
+            s[52][k] = acc;
+        }
+        s[53][k] = -a[(k) * QUADROTOR_ATTITUDE_NX + 3] + QUADROTOR_ATTITUDE_R(0.5) * s[50][k] + QUADROTOR_ATTITUDE_R(0.5) * s[51][k] - QUADROTOR_ATTITUDE_R(0.5) * s[52][k];
+        a[(k + 1) * QUADROTOR_ATTITUDE_NX + 0] = s[22][k] / (quadrotor_attitude_real_t)(k + 1);
+        a[(k + 1) * QUADROTOR_ATTITUDE_NX + 1] = s[27][k] / (quadrotor_attitude_real_t)(k + 1);
+        a[(k + 1) * QUADROTOR_ATTITUDE_NX + 2] = s[32][k] / (quadrotor_attitude_real_t)(k + 1);
+        a[(k + 1) * QUADROTOR_ATTITUDE_NX + 3] = s[37][k] / (quadrotor_attitude_real_t)(k + 1);
+        b[(k + 1) * QUADROTOR_ATTITUDE_NX + 0] = s[41][k] / (quadrotor_attitude_real_t)(k + 1);
+        b[(k + 1) * QUADROTOR_ATTITUDE_NX + 1] = s[45][k] / (quadrotor_attitude_real_t)(k + 1);
+        b[(k + 1) * QUADROTOR_ATTITUDE_NX + 2] = s[49][k] / (quadrotor_attitude_real_t)(k + 1);
+        b[(k + 1) * QUADROTOR_ATTITUDE_NX + 3] = s[53][k] / (quadrotor_attitude_real_t)(k + 1);
+    }
 }
 
 void quadrotor_attitude_series_coefficients(const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT x0, const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT lam0,
