@@ -46,7 +46,7 @@ def G(q):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--orders", default="3,4,5,6,8")
+    ap.add_argument("--orders", default="3,4,5,6,8,10")
     ap.add_argument("--reference", type=int, default=14)
     ap.add_argument("--intervals", type=int, default=1)
     args = ap.parse_args(argv)

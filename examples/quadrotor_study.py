@@ -59,7 +59,8 @@ SPEC = ROOT / "specs" / "quadrotor_attitude.yaml"
 NAME = "quadrotor_attitude"
 NEWTON_HORIZON = 0.02  # s: ours-newton's horizon (issue 10's 20 ms)
 NEWTON_INTERVALS = 1   # its sub-intervals: the preview reference at t + j T/K, j = 0..K
-NEWTON_JACOBIAN_ORDER = 3  # controller.jacobian_order (bench/newton_order.py, docs/newton.md)
+NEWTON_ORDER = 6       # its series.order and controller.jacobian_order: over 20 ms at Q x 1e4 the
+NEWTON_JACOBIAN_ORDER = 2  # order-6 solution's u is within 8.3e-7 rad/s of order 14's (bench/newton_order.py)
 NEWTON_Q_SCALE = 1e4   # the problem acados RTI (Q x 1e4) solves: Q x 1e4, terminal N Ts Q_f x 1e4
 K_P = 10.0           # P-loop gain, 1/s (ours' linearised loop rings at 5.6-11.2 rad/s)
 K_R = 50.0           # inner rate loop, 1/s
@@ -345,7 +346,7 @@ def run_acados(acados_dir, out, Ts, N, n, spec_model, scales=Q_SCALES, cases=("n
 
 # ---------------------------------------------------------------------------------------
 
-def write_newton_spec(path, intervals=NEWTON_INTERVALS, order=None, jacobian_order=NEWTON_JACOBIAN_ORDER):
+def write_newton_spec(path, intervals=NEWTON_INTERVALS, order=NEWTON_ORDER, jacobian_order=NEWTON_JACOBIAN_ORDER):
     """The shipped spec with algorithm newton on the problem acados RTI (N = 20, Q x 1e4)
     solves, in this method's cost 1/2 int (e'Qe + d'Rd) + 1/2 e(T)'Q_f e(T): acados'
     objective sum_k Ts (e'Q'e + d'Rd) + e_N' (N Ts Q_f') e_N is twice that with
@@ -397,7 +398,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-newton", action="store_true")
     ap.add_argument("--newton-intervals", type=int, default=NEWTON_INTERVALS,
                     help=f"ours-newton's sub-intervals K (preview nodes; {NEWTON_INTERVALS})")
-    ap.add_argument("--newton-order", type=int, default=None, help="its series order M (the spec's)")
+    ap.add_argument("--newton-order", type=int, default=NEWTON_ORDER, help=f"its series order M ({NEWTON_ORDER})")
     ap.add_argument("--newton-jacobian-order", type=int, default=NEWTON_JACOBIAN_ORDER,
                     help=f"its controller.jacobian_order ({NEWTON_JACOBIAN_ORDER}; 0: M, the exact Jacobian)")
     ap.add_argument("--k-r", type=float, default=K_R, help=f"inner rate-loop bandwidth, 1/s ({K_R:g})")
