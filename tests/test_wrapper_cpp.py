@@ -135,10 +135,28 @@ int main()
     }}
     same("offline_init", lam_w, lam_c, {P}_NX);
     std::printf("offline_init %d\\n", rc_w);
-{params}
+{params}{preview}
     std::printf("%d mismatches\\n", mismatches);
     return mismatches != 0;
 }}
+"""
+
+PREVIEW = """\
+    {{
+        /* newton's preview form with every node x_ref: the simple form's step, to the bit */
+        w::Controller a, b;
+        w::Controller::Preview nodes{{}};
+        for (std::size_t j = 0; j < nodes.size(); ++j) {{
+            nodes[j] = x_ref[j % {P}_NX];
+        }}
+        w::Input ua{{}}, ub{{}};
+        if (a.step(x, x_ref, ua) != 0 || b.step_preview(x, nodes, ub) != 0) {{
+            std::printf("MISMATCH preview status\\n");
+            ++mismatches;
+        }}
+        same("preview u", ub, ua.data(), {P}_NU);
+        same("preview lam", b.lam(), a.c_state().lam, {P}_NX);
+    }}
 """
 
 PARAMS = """\
@@ -203,9 +221,10 @@ def _source(name: str, program, gold: dict) -> str:
                     for i, st in enumerate(gold["steps"]))
     params = (PARAMS.format(p=name, P=name.upper(), p_new=_hex(gold["parameters"]["p"]))
               if program.parameters else "")
+    preview = PREVIEW.format(P=name.upper()) if program.algorithm == "newton" else ""
     return PROGRAM.format(p=name, P=name.upper(), nx=program.nx, nu=program.nu, x=_hex(cs["x"]),
                           lam=_hex(cs["lam"]), x_f=_hex(cs["x_f"]), x_ref=_hex(cs["x_ref"]),
-                          lam0=_hex(gold["lam0"]), steps=steps, params=params)
+                          lam0=_hex(gold["lam0"]), steps=steps, params=params, preview=preview)
 
 
 def _parse(stdout: str) -> dict[str, np.ndarray]:

@@ -94,6 +94,17 @@ public:
         return pendulum_newton_controller_step(&c_, x_meas.data(), x_ref.data(), u.data());
     }
 
+    /* The reference at the INTERVALS + 1 sub-interval nodes, node j (NX values) at
+     * t + j HORIZON / INTERVALS. */
+    using Preview = std::array<real_t, (PENDULUM_NEWTON_INTERVALS + 1) * PENDULUM_NEWTON_NX>;
+
+    /* One sample, the preview form (docs/newton.md): as step, with the reference over the
+     * horizon at the sub-interval nodes. */
+    int step_preview(const State &x_meas, const Preview &x_ref, Input &u) noexcept
+    {
+        return pendulum_newton_controller_step_preview(&c_, x_meas.data(), x_ref.data(), u.data());
+    }
+
     /* u(t) for t in [0, Ts] after the last step. */
     int input_at(real_t t, Input &u) const noexcept { return pendulum_newton_controller_input_at(&c_, t, u.data()); }
 
