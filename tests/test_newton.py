@@ -278,6 +278,27 @@ def test_constant_preview_is_the_simple_form_exactly(tmp_path):
     assert c.controller_step_preview(cp, x, np.full((K + 1) * 2, np.nan))[0] == -1 and bytes(cp) == saved
 
 
+def test_constant_preview_with_runtime_parameters_is_the_simple_form(tmp_path):
+    """With runtime parameters the preview procedures read theta too (newton_solve_preview
+    is newton_solve_preview_theta at the spec's values): constant nodes give the simple
+    form's lam0 and step bit for bit, in C and Python."""
+    P = compiler.build_program(ROOT / "tests" / "specs" / "pendulum_newton_runtime.yaml")
+    assert "newton_solve_preview_theta" in [p.name for p in P.procedures]
+    c, py = _cmodule(P, tmp_path)
+    K = P.setting("intervals")
+    x0, r, ur = np.array([0.05, -0.1]), np.array([0.3, 0.0]), np.array(py.Controller().u_ref)
+    rc1, lam1, _ = c.newton_solve(x0, r, ur, None, 20)
+    rc2, lam2, _ = c.newton_solve(x0, np.tile(r, K + 1), ur, None, 20)
+    assert rc1 == rc2 == 0 and np.array_equal(lam1, lam2)
+    la, _ = py.newton_solve(x0, r)
+    lb, _ = py.newton_solve(x0, np.tile(r, (K + 1, 1)))
+    assert np.array_equal(la, lb) and rel(la, lam1) < 1e-10
+    a, b = c.controller(), c.controller()
+    assert c.controller_init(a) == 0 and c.controller_init(b) == 0
+    (ra, ua), (rb, ub) = c.controller_step(a, x0, r), c.controller_step_preview(b, x0, np.tile(r, K + 1))
+    assert ra == rb == 0 and np.array_equal(ua, ub) and bytes(a) == bytes(b)
+
+
 @pytest.mark.parametrize("terminal", ["hard", "weight"])
 def test_preview_solve_matches_casadi_with_the_piecewise_reference(terminal, tmp_path):
     """newton_solve_preview's lam0 is the solution of the TPBVP whose running cost tracks,
