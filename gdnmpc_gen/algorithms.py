@@ -29,7 +29,7 @@ import dataclasses
 from . import ir
 from .ir import (SPD, Arg, Assign, Axpy, BoxCheck, Break, Call, Choose, Clamp, Const, Copy, Dot,
                  Field, Fill, Finite, Flag, Freeze, GetRow, Horner, If, Less, Loop, MatMul, Not, Or,
-                 Present, Procedure, ProjectBox, PutRow, Return, Setting, Solve, Transpose, Var)
+                 Present, Procedure, ProjectBox, PutRow, Return, Row, Setting, Solve, Transpose, Var)
 
 NX, NU, M1 = ("NX",), ("NU",), ("M1", "NU")
 
@@ -302,11 +302,19 @@ NEWTON_CODES = ((-1, "bad input (NULL or non-finite)"),
                 (-3, "singular Newton system"))
 
 
+def jacobian_rows(program: ir.Program) -> int:
+    """Coefficient rows of the tangent block's series: jacobian_order + 1."""
+    return program.kernel("newton_tangent").order + 1
+
+
 def newton_locals(program: ir.Program) -> tuple[Var, ...]:
     n2 = program.nx * program.nx
+    mj = jacobian_rows(program)
+    low = mj != program.series_order + 1
+    jac_series = (Var("ja", (mj, "NX")), Var("jb", (mj, "NX")), Var("jc", (mj, "NU"))) if low else ()
     return (Var("xs", NX), Var("ls", NX), Var("sx", (n2,)), Var("sl", (n2,)),
-            Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("cs", M1),
-            Var("da", ("M1", n2)), Var("db", ("M1", n2)), Var("dcs", ("M1", program.nx * program.nu)),
+            Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("cs", M1), *jac_series,
+            Var("da", (mj, n2)), Var("db", (mj, n2)), Var("dcs", (mj, program.nx * program.nu)),
             Var("res", NX), Var("jac", (n2,)),
             Var("A", (n2,)), Var("g", NX), Var("dlam", NX), Var("trial", NX), Var("mres", NX), Var("dls", NX),
             Var("it", (), "long"),
@@ -315,37 +323,72 @@ def newton_locals(program: ir.Program) -> tuple[Var, ...]:
             Var("c2", ()), Var("lim", ()))
 
 
-def segment(r: str, uref: str, tangents: tuple = ()) -> tuple:
-    """One sub-interval from (xs, ls), the op list single and multiple shooting share: the
-    series, each tangent block of `tangents` ((sx, sl) pairs, the block at the start,
-    replaced by the block at the end: chained through), and xs, ls restarted at its end."""
-    ops = [Call("newton_series", ("xs", "ls", r, uref, "a", "b", "cs"))]
+def segment(r: str, uref: str, tangent: bool, keep: tuple | None = None, low: bool = False,
+            seeds: tuple = (("sx", "sl"),)) -> list:
+    """The ops of one sub-interval from (xs, ls) (and the tangent block sx, sl), with the
+    running cost's reference r over it: the series (with the tangent, one call of the
+    fused kernel gives both; `low`: the Jacobian at a lower order, jacobian_order, so the
+    primal series is a call of its own), then xs, ls (sx, sl) at its end. `keep` = (coef,
+    next): the first sub-interval's u series and lam(Ts), what the step applies and
+    warm-starts from, so the accepted point needs no shooting of its own. `seeds`: the
+    tangent blocks carried (multiple shooting: (sxa, sla) and (sxb, slb), 2 NX directions;
+    the fused kernel once per block, the primal series recomputed alike)."""
+    series = Call("newton_series", ("xs", "ls", r, uref, "a", "b", "cs"))
+    if tangent and len(seeds) > 1:
+        h = Setting("sub_interval")
+        seg = []
+        for sx, sl in seeds:
+            seg += [Call("newton_tangent", ("xs", "ls", r, uref, sx, sl, "a", "b", "cs", "da", "db", "dcs")),
+                    Horner(sx, "da", h), Horner(sl, "db", h)]
+        return seg + [Horner("xs", "a", h), Horner("ls", "b", h)]
+    if not tangent:
+        seg = [series]
+    elif low:
+        seg = [series, Call("newton_tangent", ("xs", "ls", r, uref, "sx", "sl", "ja", "jb", "jc",
+                                               "da", "db", "dcs"))]
+    else:
+        seg = [Call("newton_tangent", ("xs", "ls", r, uref, "sx", "sl", "a", "b", "cs", "da", "db", "dcs"))]
+    if keep:
+        seg.append(If(Less("seg", Const(1.0)), (Copy(keep[0], "cs"),
+                                                 Horner(keep[1], "b", Setting("sample_time")))))
     h = Setting("sub_interval")
-    for sx, sl in tangents:
-        ops += [Call("newton_tangent", ("a", "b", sx, sl, r, uref, "da", "db", "dcs")),
-                Horner(sx, "da", h), Horner(sl, "db", h)]
-    return tuple(ops) + (Horner("xs", "a", h), Horner("ls", "b", h))
+    seg += [Horner("xs", "a", h), Horner("ls", "b", h)]
+    if tangent:
+        seg += [Horner("sx", "da", h), Horner("sl", "db", h)]
+    return seg
 
 
-def shoot(lam: str, x0: str, r: str, uref: str, tangent: bool) -> tuple:
+def shoot(lam: str, x0: str, r: str, uref: str, tangent: bool, keep: tuple | None = None,
+          low: bool = False, preview: str | None = None) -> tuple:
     """xs, ls (and the tangent block sx, sl) at T from (x0, lam) over the sub-intervals:
-    the series restarted at each sub-interval's end, the tangent block chained through."""
+    the series restarted at each sub-interval's end, the tangent block chained through.
+    The reference of sub-interval k is r (the simple form) or, with `preview` (the
+    reference at the K + 1 nodes t + j T/K), the midpoint mean of nodes k and k + 1 (rs)."""
     ops = [Copy("xs", x0), Copy("ls", lam)]
     if tangent:
         ops.append(Call("newton_start", ("sx", "sl")))
-    ops.append(Loop("seg", Setting("intervals"), segment(r, uref, (("sx", "sl"),) if tangent else ())))
+    pick = (Row("rs", preview, "seg", mean=True),) if preview else ()
+    body = segment("rs" if preview else r, uref, tangent, keep, low)
+    ops.append(Loop("seg", Setting("intervals"), (*pick, *body)))
     return tuple(ops)
 
 
-def newton_iteration(cur: str, x0: str, r: str, uref: str) -> tuple:
+def newton_iteration(cur: str, x0: str, r: str, uref: str, keep: bool = False, low: bool = False,
+                     preview: str | None = None) -> tuple:
     """One Newton step on cur. First the plain step J dlam = -res (Gaussian elimination on J
     itself: no squaring of its condition number), taken if it is at most 10 times longer
     than the damped step below and at least halves |res|; otherwise
     (J singular, as the unit quaternion's, or the step does not help) the damped step
     (J^T J + eps I) dlam = -J^T res with a backtracking line search on |res|^2 (halving
     alpha from 1, at most line_search_steps times). cur moves only to a point with a
-    smaller (finite) residual; r2 is |res|^2 at cur afterwards."""
-    return shoot(cur, x0, r, uref, True) + (
+    smaller (finite) residual; r2 is |res|^2 at cur afterwards. `keep`: coef and next
+    hold the first sub-interval's u series and lam(Ts) at cur afterwards (coef_t, next_t
+    those of the last trial)."""
+    at_cur, at_trial = (("coef", "next"), ("coef_t", "next_t")) if keep else (None, None)
+    accept = (Copy(cur, "trial"), Assign("r2", "r2t"))
+    if keep:
+        accept += (Copy("coef", "coef_t"), Copy("next", "next_t"))
+    return shoot(cur, x0, r, uref, True, at_cur, low, preview) + (
         Call("newton_residual", ("xs", "ls", r, "res")),
         Dot("r2", "res", "res"),
         Call("newton_jacobian", ("sx", "sl", "jac")),
@@ -365,7 +408,7 @@ def newton_iteration(cur: str, x0: str, r: str, uref: str) -> tuple:
         If(Or(Flag("st"), Less("lim", "d2")), (Assign("st", Const(1.0)),)),
         If(Not(Flag("st")), (
             Axpy("trial", cur, Const(1.0), "dlam"),
-            *newton_residual("trial", x0, r, uref, "r2t"),
+            *newton_residual("trial", x0, r, uref, "r2t", at_trial, preview),
             # a sufficient decrease (|res| halved): a near-singular J's huge step along its
             # null space lowers |res| by rounding only, and is refused
             Assign("r2q", "r2", Const(0.25)),
@@ -376,18 +419,19 @@ def newton_iteration(cur: str, x0: str, r: str, uref: str) -> tuple:
             Assign("alpha", Const(1.0)),
             Loop("ls_it", Setting("line_search_steps"), (
                 Axpy("trial", cur, "alpha", "dlam"),
-                *newton_residual("trial", x0, r, uref, "r2t"),
+                *newton_residual("trial", x0, r, uref, "r2t", at_trial, preview),
                 If(Less("r2t", "r2"), (Assign("ok", Const(1.0)), Break())),
                 Assign("alpha", "alpha", Const(0.5)),
             )),
         )),
-        If(Flag("ok"), (Copy(cur, "trial"), Assign("r2", "r2t"))),
+        If(Flag("ok"), accept),
         If(Less("r2", Const(1e-30)), (Break(),)),  # converged (|res| < 1e-15): the rest is rounding
     )
 
 
-def newton_residual(cur: str, x0: str, r: str, uref: str, out: str) -> tuple:
-    return shoot(cur, x0, r, uref, False) + (Call("newton_residual", ("xs", "ls", r, "res")),
+def newton_residual(cur: str, x0: str, r: str, uref: str, out: str, keep: tuple | None = None,
+                    preview: str | None = None) -> tuple:
+    return shoot(cur, x0, r, uref, False, keep, preview=preview) + (Call("newton_residual", ("xs", "ls", r, "res")),
                                              Dot(out, "res", "res"))
 
 
@@ -417,7 +461,20 @@ def newton_init(fields, program: ir.Program | None = None) -> Procedure:
                      state="write", codes=((-1, "bad input (NULL or non-finite)"),))
 
 
-def newton_step(program: ir.Program) -> Procedure:
+def _preview(program: ir.Program, preview: bool, ref: str):
+    """(reference arg shape, ops picking the terminal node, terminal reference name, extra
+    locals, preview name) of the simple (x_ref the target at T, held over the horizon) or
+    the preview form (x_ref the reference at the K + 1 sub-interval nodes, node K at T)."""
+    if not preview:
+        return NX, (), ref, (), None
+    k1 = program.setting("intervals") + 1
+    return ((k1, "NX"), (Row("r_end", ref, Setting("intervals")),), "r_end",
+            (Var("r_end", NX), Var("rs", NX)), ref)
+
+
+def newton_step(program: ir.Program, preview: bool = False) -> Procedure:
+    low = jacobian_rows(program) != program.series_order + 1
+    shape, pick, r, extra, nodes = _preview(program, preview, "x_ref")
     body = (
         # warm start: lam(Ts) of the last solution (lam0 from init on the first call, which
         # iterates first_iterations times: a cold start needs more than one step)
@@ -425,10 +482,11 @@ def newton_step(program: ir.Program) -> Procedure:
         If(Flag("c.started"), (Assign("nit", Setting("newton_iterations")),),
            (Assign("nit", Setting("first_iterations")),)),
         Assign("r2", Const(0.0)),
-        Loop("it", "nit", newton_iteration("cur", "x_meas", "x_ref", "c.u_ref")),
-        Call("newton_series", ("x_meas", "cur", "x_ref", "c.u_ref", "a", "b", "coef")),
+        *pick,
+        Fill("coef"), Fill("next"), Fill("coef_t"), Fill("next_t"),  # (written by the first shooting)
+        # every iteration leaves coef, next those of cur: no shooting of the accepted point
+        Loop("it", "nit", newton_iteration("cur", "x_meas", r, "c.u_ref", keep=True, low=low, preview=nodes)),
         Horner("u_new", "coef", Setting("sample_time"), mean=True),
-        Horner("next", "b", Setting("sample_time")),
         If(Not(Finite(("cur", "u_new", "next", "r2", "coef"))), (Return(-2),)),
         Copy("c.lam", "cur"),
         Copy("c.lam_next", "next"),
@@ -440,13 +498,21 @@ def newton_step(program: ir.Program) -> Procedure:
         Copy("u", "u_new"),
         Return(0),
     )
+    if preview:
+        name, doc = "controller_step_preview", (
+            "One sample of algorithm newton, the preview form: as controller_step, with x_ref the "
+            "reference at the INTERVALS + 1 sub-interval nodes t + j HORIZON / INTERVALS (row j); "
+            "sub-interval k's running cost tracks the mean of nodes k and k + 1, the terminal "
+            "condition node INTERVALS.")
+    else:
+        name, doc = "controller_step", (
+            "One sample of algorithm newton: newton_iterations Newton steps on the "
+            "tracking TPBVP over the horizon from x_meas to the target x_ref (held over the horizon), "
+            "warm-started; returns the mean over the next Ts of the solution's input.")
     return Procedure(
-        "controller_step", "One sample of algorithm newton: newton_iterations Newton steps on the "
-        "tracking TPBVP over the horizon from x_meas to the target x_ref (held over the horizon), "
-        "warm-started; returns the mean over the next Ts of the solution's input.",
-        (Arg(Var("x_meas", NX)), Arg(Var("x_ref", NX)), Arg(Var("u", NU), "out")),
+        name, doc, (Arg(Var("x_meas", NX)), Arg(Var("x_ref", shape)), Arg(Var("u", NU), "out")),
         newton_locals(program) + (Var("cur", NX), Var("u_new", NU), Var("next", NX), Var("coef", M1),
-                                  Var("nit", (), "long")),
+                                  Var("next_t", NX), Var("coef_t", M1), Var("nit", (), "long")) + extra,
         body, state="write", codes=NEWTON_CODES)
 
 
@@ -458,25 +524,32 @@ def newton_input_at() -> Procedure:
         codes=((-1, "no step has been taken yet"),))
 
 
-def newton_solve(program: ir.Program) -> Procedure:
+def newton_solve(program: ir.Program, preview: bool = False) -> Procedure:
+    shape, pick, r, extra, nodes = _preview(program, preview, "x_ref")
     body = (
         If(Less("iterations", Const(0.0)), (Return(-1),)),
         If(Present("lam_start"), (Copy("cur", "lam_start"),), (Fill("cur"),)),
-        Loop("it", "iterations", newton_iteration("cur", "x0", "x_ref", "u_ref")),
-        *newton_residual("cur", "x0", "x_ref", "u_ref", "r2"),
+        *pick,
+        Loop("it", "iterations", newton_iteration("cur", "x0", r, "u_ref", preview=nodes,
+                                                  low=jacobian_rows(program) != program.series_order + 1)),
+        *newton_residual("cur", "x0", r, "u_ref", "r2", preview=nodes),
         If(Not(Finite(("cur", "r2"))), (Return(-2),)),
         Copy("lam", "cur"),
         Assign("residual", "r2"),
         Return(0),
     )
+    doc = ("The tracking TPBVP from x0 to x_ref over the horizon: `iterations` Newton "
+           "steps from lam_start (zeros if NULL); lam its lam0, *residual the squared norm of the "
+           "terminal residual at lam.")
+    if preview:
+        doc += (" Preview form: x_ref the reference at the INTERVALS + 1 sub-interval nodes "
+                "(as controller_step_preview).")
     return Procedure(
-        "newton_solve", "The tracking TPBVP from x0 to x_ref over the horizon: `iterations` Newton "
-        "steps from lam_start (zeros if NULL); lam its lam0, *residual the squared norm of the "
-        "terminal residual at lam.",
-        (Arg(Var("x0", NX)), Arg(Var("x_ref", NX)), Arg(Var("u_ref", NU)),
+        "newton_solve_preview" if preview else "newton_solve", doc,
+        (Arg(Var("x0", NX)), Arg(Var("x_ref", shape)), Arg(Var("u_ref", NU)),
          Arg(Var("lam_start", NX), optional=True), Arg(Var("iterations", (), "long")),
          Arg(Var("lam", NX), "out"), Arg(Var("residual", ()), "out")),
-        newton_locals(program) + (Var("cur", NX),), body,
+        newton_locals(program) + (Var("cur", NX),) + extra, body,
         codes=((-1, "bad input"), (-2, "non-finite result"), (-3, "singular Newton system")))
 
 
@@ -548,7 +621,7 @@ def ms_merit(X: str, L: str, r: str, uref: str, out: str, nodes: int) -> tuple:
                 Axpy("dxv", "ex", Const(-1.0), "zx"), Axpy("dlv", "el", Const(-1.0), "zl"),
                 Dot(out, "dxv", "dxv", add=True), Dot(out, "dlv", "dlv", add=True))),
             Copy("xs", "zx"), Copy("ls", "zl"),
-            Loop("seg", Setting("segment_intervals"), segment(r, uref)),
+            Loop("seg", Setting("segment_intervals"), tuple(segment(r, uref, False))),
             Copy("ex", "xs"), Copy("el", "ls"))),
         Call("newton_residual", ("ex", "el", r, "res")),
         Dot(out, "res", "res", add=True),
@@ -573,7 +646,8 @@ def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
         GetRow("zx", X, "nd", reverse=True), GetRow("zl", L, "nd", reverse=True),
         Copy("xs", "zx"), Copy("ls", "zl"),
         Copy("sxa", "eye"), Copy("sla", "zero"), Copy("sxb", "zero"), Copy("slb", "eye"),
-        Loop("seg", Setting("segment_intervals"), segment(r, uref, (("sxa", "sla"), ("sxb", "slb")))),
+        Loop("seg", Setting("segment_intervals"),
+             tuple(segment(r, uref, True, seeds=(("sxa", "sla"), ("sxb", "slb"))))),
         *(Transpose(dst, src, n) for dst, src in blocks),
         If(Less("nd", Const(1.0)), (
             # the last node: the terminal relation at T, d = 0 (z_N is phi_{N-1}(z_{N-1}))
@@ -703,7 +777,7 @@ def ms_cold_nodes(program: ir.Program, x0: str, lam: str, r: str, uref: str) -> 
         Copy("xs", x0), Copy("ls", lam), Fill("X"), Fill("L"),
         Loop("nd", Const(float(nodes)), (
             PutRow("X", "xs", "nd"), PutRow("L", "ls", "nd"),
-            Loop("seg", Setting("segment_intervals"), segment(r, uref)))),
+            Loop("seg", Setting("segment_intervals"), tuple(segment(r, uref, False))))),
         If(Not(Finite(("X", "L"))), (
             Loop("nd", Const(float(nodes)), (PutRow("X", x0, "nd"), PutRow("L", lam, "nd"))),)),
     )
@@ -880,7 +954,8 @@ def attach(program: ir.Program) -> ir.Program:
         step, solve = (ms_step, ms_solve) if multiple else (newton_step, newton_solve)
         procs = (newton_init(fields, with_state), step(with_state),
                  newton_input_at(),
-                 offline_init(with_state), solve(with_state))
+                 offline_init(with_state), solve(with_state),
+                 *(() if multiple else (newton_step(with_state, preview=True), newton_solve(with_state, preview=True))))
         if program.parameters:
             procs += (set_parameters(with_state),)
         procs = tuple(bind_theta(with_state, p) for p in procs)

@@ -73,6 +73,11 @@ CONTROLLER_SETTINGS = (
     SettingSpec("intervals", "int", 0, "sub-intervals of the horizon (0: automatic)", lo=0, hi=1000),
     SettingSpec("terminal", "choice", "weight", "weight: lam(T) = Q_f (x(T) - r) | hard: x(T) = r",
                 choices=("weight", "hard")),
+    SettingSpec("jacobian_order", "int", 0, "series order of the Newton Jacobian's sensitivities "
+                "(0: series.order; lower: an inexact Jacobian, same converged solution)", lo=0, hi=40),
+    SettingSpec("series_form", "choice", "compact", "compact: the C series kernels loop over the order | "
+                "unrolled: written out per order (fewer instructions, code O(M^2) terms)",
+                choices=("compact", "unrolled")),
     SettingSpec("shooting", "choice", "auto", "single: Newton on lam0 | multiple: nodes (x_k, lam_k) with "
                 "a Riccati-type sweep | auto: multiple when the linearised growth exp(rho T) of the "
                 "tangent block exceeds exp(10) (docs/newton.md)", choices=("auto", "single", "multiple")),
@@ -80,7 +85,8 @@ CONTROLLER_SETTINGS = (
                 "growth exp(rho h) <= 100 per node segment)", lo=0, hi=1000),
 )
 #: the settings only algorithm newton reads
-NEWTON_SETTINGS = ("horizon", "newton_iterations", "intervals", "terminal", "shooting", "nodes")
+NEWTON_SETTINGS = ("horizon", "newton_iterations", "intervals", "terminal", "jacobian_order", "series_form",
+                   "shooting", "nodes")
 
 
 class ControllerSettings:

@@ -415,7 +415,11 @@ def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP, coefs: Coefficients | Non
     c = model.controller
     tr = pmp_mod.derive_tracking(model, Ft, Gt)
     prim = newton_series_kernel(tr, model.series_order, coefs)
-    tang = ir.tangent(prim, "newton_tangent", model.nx)
+    # the Jacobian's sensitivities with their own series (one call per sub-interval); at a
+    # lower jacobian_order (an inexact Jacobian) of a lower-order copy of the primal
+    jo = int(c.jacobian_order) or model.series_order
+    tang = ir.tangent(prim if jo == model.series_order else newton_series_kernel(tr, jo, coefs),
+                      "newton_tangent", model.nx, fused=True)
     horizon = float(c.horizon)
     at, F0, G0 = model, Ft, Gt
     if model.runtime:  # the rate at the spec's values of the runtime parameters
@@ -437,7 +441,7 @@ def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP, coefs: Coefficients | Non
             raise SpecError(f"controller.nodes = {nodes} must divide the {k} sub-intervals (controller."
                             f"intervals{'' if c.intervals else ', automatic here'})",
                             file=model.source, key="controller.nodes")
-    resolved = {"intervals": k, "shooting": shooting, "nodes": nodes}
+    resolved = {"intervals": k, "shooting": shooting, "nodes": nodes, "jacobian_order": jo}
     settings = tuple((key, resolved.get(key, v)) for key, v in c.items())
     settings += (("sub_interval", horizon / k), ("first_iterations", FIRST_ITERATIONS),
                  ("line_search_steps", LINE_SEARCH_STEPS), ("newton_damping", NEWTON_DAMPING))
@@ -445,5 +449,8 @@ def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP, coefs: Coefficients | Non
         if model.runtime:
             raise SpecError("multiple shooting does not take runtime parameters yet (use "
                             "shooting: single)", file=model.source, key="controller.shooting")
+        if jo != model.series_order:
+            raise SpecError("multiple shooting takes the exact Jacobian only (jacobian_order 0 or "
+                            "series.order)", file=model.source, key="controller.jacobian_order")
         settings += (("segment_intervals", k // nodes),)
     return (prim, tang) + newton_kernels(model, tr, coefs, multiple=shooting == "multiple"), settings

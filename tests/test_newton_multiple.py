@@ -136,7 +136,7 @@ def _segment_map(P, z, r, ur):
         base = interp.run_series(prim, xs, ls, r, ur)
         ends = []
         for part in (slice(0, half), slice(half, 2 * half)):
-            t = interp.run_series(tang, a=base["a"], b=base["b"], dx0=sx[part], dlam0=sl[part], r=r, uref=ur)
+            t = interp.run_series(tang, x0=xs, lam0=ls, dx0=sx[part], dlam0=sl[part], r=r, uref=ur)
             ends.append((interp.evaluate_series(t["da"], h), interp.evaluate_series(t["db"], h)))
         sx = np.concatenate([ends[0][0], ends[1][0]])
         sl = np.concatenate([ends[0][1], ends[1][1]])

@@ -253,6 +253,15 @@ class PyProc(ProcPrinter):
         coef = op.coef + (" / _K1" if op.mean else "")
         return [f"{op.dst} = _horner({coef}, {self.scalar(op.t)})"]
 
+    def op_Row(self, op, depth):
+        n = self.size(op.dst)
+        i = f"int({self.scalar(op.index, 'long')})"
+        src = f"np.ravel({op.src})"
+        row = f"{src}[{i} * {n}:({i} + 1) * {n}]"
+        if op.mean:
+            return [f"{op.dst} = 0.5 * ({row} + {src}[({i} + 1) * {n}:({i} + 2) * {n}])"]
+        return [f"{op.dst} = np.array({row}, dtype=np.float64)"]
+
     def op_Dot(self, op, depth):
         if op.add:
             return [f"{op.dst} = {op.dst} + float(np.dot({op.a}, {op.b}))"]
@@ -347,7 +356,8 @@ def context(program: ir.Program) -> dict:
     pr = PyPrinter(program)
     ops = [op for p in program.procedures for op in walk(p.body)]
     box = any(isinstance(op, ir.ProjectBox) for op in ops)
-    return dict(program=program, pr=pr, header=header_lines(program),
+    preview = any(p.name == "controller_step_preview" for p in program.procedures)
+    return dict(program=program, pr=pr, header=header_lines(program), preview=preview,
                 kernels=[k for k in program.kernels if isinstance(k, ir.Kernel)],
                 series_kernels=called_series(program),
                 procedures=pr.procedures(), needs_solve=box or any(isinstance(op, ir.Solve) for op in ops),
