@@ -302,34 +302,141 @@ NEWTON_CODES = ((-1, "bad input (NULL or non-finite)"),
 
 def newton_locals(program: ir.Program) -> tuple[Var, ...]:
     n2 = program.nx * program.nx
-    return (Var("xs", NX), Var("ls", NX), Var("sx", (n2,)), Var("sl", (n2,)),
-            Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("cs", M1),
-            Var("da", ("M1", n2)), Var("db", ("M1", n2)), Var("dcs", ("M1", program.nx * program.nu)),
-            Var("res", NX), Var("jac", (n2,)),
-            Var("A", (n2,)), Var("g", NX), Var("dlam", NX), Var("trial", NX), Var("mres", NX), Var("dls", NX),
-            Var("it", (), "long"),
-            Var("seg", (), "int"), Var("ls_it", (), "int"), Var("st", (), "int"), Var("ok", (), "int"),
-            Var("alpha", ()), Var("r2", ()), Var("r2t", ()), Var("r2q", ()), Var("d2", ()),
-            Var("c2", ()), Var("lim", ()))
+    out = (Var("xs", NX), Var("ls", NX), Var("sx", (n2,)), Var("sl", (n2,)),
+           Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("cs", M1),
+           Var("da", ("M1", n2)), Var("db", ("M1", n2)), Var("dcs", ("M1", program.nx * program.nu)),
+           Var("res", NX), Var("jac", (n2,)),
+           Var("A", (n2,)), Var("g", NX), Var("dlam", NX), Var("trial", NX), Var("mres", NX), Var("dls", NX),
+           Var("it", (), "long"),
+           Var("seg", (), "int"), Var("ls_it", (), "int"), Var("st", (), "int"), Var("ok", (), "int"),
+           Var("alpha", ()), Var("r2", ()), Var("r2t", ()), Var("r2q", ()), Var("d2", ()),
+           Var("c2", ()), Var("lim", ()))
+    if limited(program):
+        out += limit_locals(program) + (
+            Var("vs", M1), Var("dvs", ("M1", program.nx * program.nu)), Var("vt", NU),
+            Var("free", NU), Var("ubnd", NU), Var("ih", NU), Var("il", NU), Var("ih0", NU), Var("il0", NU),
+            Var("dih", NU), Var("pone", NU), Var("mone", NU), Var("um", NU), Var("usum", NU),
+            Var("rem", ()), Var("tp", ()), Var("ta", ()), Var("tb", ()), Var("tm", ()), Var("dt", ()),
+            Var("chg", ()), Var("chg2", ()), Var("sw", (), "int"),
+            Var("pc", (), "long"), Var("sq", (), "long"), Var("bi", (), "long"))
+    return out
 
 
-def shoot(lam: str, x0: str, r: str, uref: str, tangent: bool) -> tuple:
+def newton_box_start(program: ir.Program) -> tuple:
+    """Once per procedure, before any shooting: the box and the +-1 vectors `_side` uses."""
+    if not limited(program):
+        return ()
+    return load_limits(program) + (Fill("pone", 1.0), Fill("mone", -1.0))
+
+
+def _side(v: str, ih: str, il: str) -> tuple:
+    """Where v lies against the box, as two indicators: ih = 1 where v < hi, il = 1 where
+    v > lo (`Freeze` of a vector of ones: it zeroes where v is at or beyond hi and the
+    change is +1, or at or below lo and the change is -1). The pair changes exactly when
+    an input enters or leaves its bound."""
+    return (Fill(ih, 1.0), Freeze(ih, v, "pone", "u_lo", "u_hi"),
+            Fill(il, 1.0), Freeze(il, v, "mone", "u_lo", "u_hi"))
+
+
+def _active_set(v: str) -> tuple:
+    """The active set where the unconstrained minimiser is v: ih0, il0 (`_side`), free = 1
+    inside the box (ih0 and il0), ubnd = the clamp of v (a saturated input's bound, exact)."""
+    return _side(v, "ih0", "il0") + (Copy("free", "ih0"), Freeze("free", v, "mone", "u_lo", "u_hi"),
+                                      Copy("ubnd", v), Clamp("ubnd", "u_lo", "u_hi"))
+
+
+def _changed(t) -> tuple:
+    """chg > 0 iff the active set of v(t) (the unconstrained series vs at t) differs from
+    the piece's (ih0, il0)."""
+    return (Horner("vt", "vs", t), *_side("vt", "ih", "il"),
+            Axpy("dih", "ih", Const(-1.0), "ih0"), Dot("chg", "dih", "dih"),
+            Axpy("dih", "il", Const(-1.0), "il0"), Dot("chg2", "dih", "dih"),
+            Assign("chg", "chg", None, "chg2"))
+
+
+def segment(program: ir.Program, r: str, uref: str, tangent: bool, length, mean: bool = False) -> tuple:
+    """One sub-interval of the shooting map, from (xs, ls) (and the tangent block sx, sl)
+    over `length`: the series, then xs, ls (sx, sl) at its end. This is the per-segment
+    op list (shoot's loop body; multiple shooting reuses it).
+
+    With input limits the minimiser of H over the box makes the series only piecewise
+    analytic. The segment is then split at the switching times: the active set is decided
+    at the start (the clamp of the unconstrained v = u_ref - R^-1 G~^T lam: an input
+    beyond its bound is saturated there, a constant, the rest free), the series runs with
+    it (kernel inputs free, ubnd), and its unconstrained input series vs is sampled at
+    switch_samples points for the first change of the active set, located by
+    switch_bisections halvings; the series restarts there (from the Horner values, with
+    the active set of v at that point), at most `switches` times per segment, then the
+    last active set holds to the end (docs/limits.md gives the error). u*(t) is
+    continuous across a switch, so the chained tangent block needs no jump term; a
+    saturated input's tangent is 0. ``mean``: usum accumulates the integral of u over the
+    segment (the held input of newton_step)."""
+    h = length
+    if not limited(program):
+        seg = [Call("newton_series", ("xs", "ls", r, uref, "a", "b", "cs"))]
+        if tangent:
+            seg.append(Call("newton_tangent", ("a", "b", "sx", "sl", r, uref, "da", "db", "dcs")))
+        seg += [Horner("xs", "a", h), Horner("ls", "b", h)]
+        if tangent:
+            seg += [Horner("sx", "da", h), Horner("sl", "db", h)]
+        if mean:
+            seg += [Horner("um", "cs", h, mean=True), Axpy("usum", "usum", h, "um")]
+        return tuple(seg)
+    piece = [Call("newton_series", ("xs", "ls", r, uref, "free", "ubnd", "a", "b", "cs", "vs"))]
+    if tangent:
+        piece.append(Call("newton_tangent", ("a", "b", "sx", "sl", r, uref, "free", "ubnd",
+                                             "da", "db", "dcs", "dvs")))
+    piece += [
+        Assign("tp", "rem"),
+        Assign("sw", Const(0.0)),
+        If(Less("pc", Setting("switches")), (
+            # first sample at which the active set differs, then bisection on [ta, tb]
+            Assign("dt", "rem", Const(1.0 / program.setting("switch_samples"))),
+            Assign("tb", Const(0.0)),
+            Loop("sq", Setting("switch_samples"), (
+                Assign("ta", "tb"),
+                Assign("tb", "dt", None, "tb"),
+                *_changed("tb"),
+                If(Less(Const(0.0), "chg"), (Assign("sw", Const(1.0)), Break())),
+            )),
+            If(Flag("sw"), (
+                Loop("bi", Setting("switch_bisections"), (
+                    Assign("tm", "ta", Const(0.5)),
+                    Assign("tm", "tb", Const(0.5), "tm"),
+                    *_changed("tm"),
+                    If(Less(Const(0.0), "chg"), (Assign("tb", "tm"),), (Assign("ta", "tm"),)),
+                )),
+                Assign("tp", "tb"),
+            )),
+        )),
+        Horner("xs", "a", "tp"), Horner("ls", "b", "tp"),
+    ]
+    if tangent:
+        piece += [Horner("sx", "da", "tp"), Horner("sl", "db", "tp")]
+    if mean:
+        piece += [Horner("um", "cs", "tp", mean=True), Axpy("usum", "usum", "tp", "um")]
+    piece += [
+        If(Not(Flag("sw")), (Break(),)),
+        # restart at tb with the active set of v there (on the far side of the switch)
+        Horner("vt", "vs", "tb"), *_active_set("vt"),
+        Assign("rem", "tb", Const(-1.0), "rem"),
+    ]
+    return (Assign("rem", h), Call("newton_control", ("xs", "ls", uref, "vt")), *_active_set("vt"),
+            Loop("pc", Setting("pieces"), tuple(piece)))
+
+
+def shoot(program: ir.Program, lam: str, x0: str, r: str, uref: str, tangent: bool) -> tuple:
     """xs, ls (and the tangent block sx, sl) at T from (x0, lam) over the sub-intervals:
-    the series restarted at each sub-interval's end, the tangent block chained through."""
+    the series restarted at each sub-interval's end (`segment`), the tangent block chained
+    through."""
     ops = [Copy("xs", x0), Copy("ls", lam)]
-    seg = [Call("newton_series", ("xs", "ls", r, uref, "a", "b", "cs"))]
     if tangent:
         ops.append(Call("newton_start", ("sx", "sl")))
-        seg.append(Call("newton_tangent", ("a", "b", "sx", "sl", r, uref, "da", "db", "dcs")))
-    h = Setting("sub_interval")
-    seg += [Horner("xs", "a", h), Horner("ls", "b", h)]
-    if tangent:
-        seg += [Horner("sx", "da", h), Horner("sl", "db", h)]
-    ops.append(Loop("seg", Setting("intervals"), tuple(seg)))
+    ops.append(Loop("seg", Setting("intervals"), segment(program, r, uref, tangent, Setting("sub_interval"))))
     return tuple(ops)
 
 
-def newton_iteration(cur: str, x0: str, r: str, uref: str) -> tuple:
+def newton_iteration(program: ir.Program, cur: str, x0: str, r: str, uref: str) -> tuple:
     """One Newton step on cur. First the plain step J dlam = -res (Gaussian elimination on J
     itself: no squaring of its condition number), taken if it is at most 10 times longer
     than the damped step below and at least halves |res|; otherwise
@@ -337,7 +444,7 @@ def newton_iteration(cur: str, x0: str, r: str, uref: str) -> tuple:
     (J^T J + eps I) dlam = -J^T res with a backtracking line search on |res|^2 (halving
     alpha from 1, at most line_search_steps times). cur moves only to a point with a
     smaller (finite) residual; r2 is |res|^2 at cur afterwards."""
-    return shoot(cur, x0, r, uref, True) + (
+    return shoot(program, cur, x0, r, uref, True) + (
         Call("newton_residual", ("xs", "ls", r, "res")),
         Dot("r2", "res", "res"),
         Call("newton_jacobian", ("sx", "sl", "jac")),
@@ -357,7 +464,7 @@ def newton_iteration(cur: str, x0: str, r: str, uref: str) -> tuple:
         If(Or(Flag("st"), Less("lim", "d2")), (Assign("st", Const(1.0)),)),
         If(Not(Flag("st")), (
             Axpy("trial", cur, Const(1.0), "dlam"),
-            *newton_residual("trial", x0, r, uref, "r2t"),
+            *newton_residual(program, "trial", x0, r, uref, "r2t"),
             # a sufficient decrease (|res| halved): a near-singular J's huge step along its
             # null space lowers |res| by rounding only, and is refused
             Assign("r2q", "r2", Const(0.25)),
@@ -368,7 +475,7 @@ def newton_iteration(cur: str, x0: str, r: str, uref: str) -> tuple:
             Assign("alpha", Const(1.0)),
             Loop("ls_it", Setting("line_search_steps"), (
                 Axpy("trial", cur, "alpha", "dlam"),
-                *newton_residual("trial", x0, r, uref, "r2t"),
+                *newton_residual(program, "trial", x0, r, uref, "r2t"),
                 If(Less("r2t", "r2"), (Assign("ok", Const(1.0)), Break())),
                 Assign("alpha", "alpha", Const(0.5)),
             )),
@@ -378,8 +485,8 @@ def newton_iteration(cur: str, x0: str, r: str, uref: str) -> tuple:
     )
 
 
-def newton_residual(cur: str, x0: str, r: str, uref: str, out: str) -> tuple:
-    return shoot(cur, x0, r, uref, False) + (Call("newton_residual", ("xs", "ls", r, "res")),
+def newton_residual(program: ir.Program, cur: str, x0: str, r: str, uref: str, out: str) -> tuple:
+    return shoot(program, cur, x0, r, uref, False) + (Call("newton_residual", ("xs", "ls", r, "res")),
                                              Dot(out, "res", "res"))
 
 
@@ -404,18 +511,36 @@ def newton_init(fields) -> Procedure:
                      state="write", codes=((-1, "bad input (NULL or non-finite)"),))
 
 
+def newton_input(program: ir.Program) -> tuple:
+    """u_new, the held input: the mean over [0, Ts] of the solution's u(t); next = lam(Ts)
+    (the warm start); coef = u's series from t = 0. With input limits the mean is taken
+    piece by piece over the switches (`segment` with mean), clamped against rounding (so
+    it is in the box exactly), and coef is the first piece's series."""
+    ts = Setting("sample_time")
+    if not limited(program):
+        return (Call("newton_series", ("x_meas", "cur", "x_ref", "c.u_ref", "a", "b", "coef")),
+                Horner("u_new", "coef", ts, mean=True),
+                Horner("next", "b", ts))
+    return (Copy("xs", "x_meas"), Copy("ls", "cur"), Fill("usum"),
+            *segment(program, "x_ref", "c.u_ref", False, ts, mean=True),
+            Fill("u_new"), Axpy("u_new", "u_new", Const(1.0 / program.setting("sample_time")), "usum"),
+            Clamp("u_new", "u_lo", "u_hi"),
+            Copy("next", "ls"),
+            Call("newton_control", ("x_meas", "cur", "c.u_ref", "vt")), *_active_set("vt"),
+            Call("newton_series", ("x_meas", "cur", "x_ref", "c.u_ref", "free", "ubnd", "a", "b", "coef", "vs")))
+
+
 def newton_step(program: ir.Program) -> Procedure:
     body = (
+        *newton_box_start(program),
         # warm start: lam(Ts) of the last solution (lam0 from init on the first call, which
         # iterates first_iterations times: a cold start needs more than one step)
         Copy("cur", "c.lam_next"),
         If(Flag("c.started"), (Assign("nit", Setting("newton_iterations")),),
            (Assign("nit", Setting("first_iterations")),)),
         Assign("r2", Const(0.0)),
-        Loop("it", "nit", newton_iteration("cur", "x_meas", "x_ref", "c.u_ref")),
-        Call("newton_series", ("x_meas", "cur", "x_ref", "c.u_ref", "a", "b", "coef")),
-        Horner("u_new", "coef", Setting("sample_time"), mean=True),
-        Horner("next", "b", Setting("sample_time")),
+        Loop("it", "nit", newton_iteration(program, "cur", "x_meas", "x_ref", "c.u_ref")),
+        *newton_input(program),
         If(Not(Finite(("cur", "u_new", "next", "r2", "coef"))), (Return(-2),)),
         Copy("c.lam", "cur"),
         Copy("c.lam_next", "next"),
@@ -437,20 +562,25 @@ def newton_step(program: ir.Program) -> Procedure:
         body, state="write", codes=NEWTON_CODES)
 
 
-def newton_input_at() -> Procedure:
+def newton_input_at(program: ir.Program) -> Procedure:
+    at: tuple = (Horner("u", "c.coef", "t"),)
+    if limited(program):  # the first piece's series, clamped (exact up to the first switch)
+        at = (*load_limits(program), Horner("u_free", "c.coef", "t"), Copy("u", "u_free"), Clamp("u", "u_lo", "u_hi"))
     return Procedure(
         "controller_input_at", f"u(t) for t in [0, Ts] after the last step ({DESCRIPTIONS['newton'][1]}).",
-        (Arg(Var("t", ())), Arg(Var("u", NU), "out")), (),
-        (If(Not(Flag("c.started")), (Return(-1),)), Horner("u", "c.coef", "t"), Return(0)), state="read",
+        (Arg(Var("t", ())), Arg(Var("u", NU), "out")),
+        limit_locals(program) + ((Var("u_free", NU),) if limited(program) else ()),
+        (If(Not(Flag("c.started")), (Return(-1),)), *at, Return(0)), state="read",
         codes=((-1, "no step has been taken yet"),))
 
 
 def newton_solve(program: ir.Program) -> Procedure:
     body = (
         If(Less("iterations", Const(0.0)), (Return(-1),)),
+        *newton_box_start(program),
         If(Present("lam_start"), (Copy("cur", "lam_start"),), (Fill("cur"),)),
-        Loop("it", "iterations", newton_iteration("cur", "x0", "x_ref", "u_ref")),
-        *newton_residual("cur", "x0", "x_ref", "u_ref", "r2"),
+        Loop("it", "iterations", newton_iteration(program, "cur", "x0", "x_ref", "u_ref")),
+        *newton_residual(program, "cur", "x0", "x_ref", "u_ref", "r2"),
         If(Not(Finite(("cur", "r2"))), (Return(-2),)),
         Copy("lam", "cur"),
         Assign("residual", "r2"),
@@ -498,7 +628,7 @@ def attach(program: ir.Program) -> ir.Program:
         fields = BASE_STATE + NEWTON_STATE + TAIL_STATE
         with_state = dataclasses.replace(program, state=fields)
         procs = (newton_init(fields), newton_step(with_state),
-                 newton_input_at(),
+                 newton_input_at(with_state),
                  offline_init(with_state), newton_solve(with_state))
         out = dataclasses.replace(with_state, procedures=procs)
         for p in procs:

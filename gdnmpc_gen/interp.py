@@ -325,6 +325,8 @@ def run_procedure(program: ir.Program, proc: ir.Procedure | str, state: dict | N
                 put(op.dst, float(np.dot(get(op.a), get(op.b))))
             elif isinstance(op, ir.Assign):
                 v = scal(op.value) if op.factor is None else scal(op.value) * scal(op.factor)
+                if op.plus is not None:
+                    v = v + scal(op.plus)
                 put(op.dst, v if shapes[op.dst].dtype == "real" else int(v))
             elif isinstance(op, ir.Choose):
                 env[op.dst] = get(op.a) if cond(op.cond) else get(op.b)

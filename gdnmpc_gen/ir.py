@@ -328,10 +328,12 @@ class Dot:
 
 @dataclass(frozen=True)
 class Assign:
-    """Scalar dst = value, or value * factor."""
+    """Scalar dst = value, or value * factor; plus `plus` when given (newton's switching
+    times: a bisection needs a sum)."""
     dst: str
     value: Scalar
     factor: Scalar | None = None
+    plus: Scalar | None = None
 
 
 @dataclass(frozen=True)
@@ -735,6 +737,8 @@ def verify_procedure(program: "Program", proc: Procedure) -> None:
                 scalar(op.value)
                 if op.factor is not None:
                     scalar(op.factor)
+                if op.plus is not None:
+                    scalar(op.plus)
             elif isinstance(op, Choose):
                 cond(op.cond)
                 if op.dst in vars_ or op.dst in aliases or size(op.a) != size(op.b):

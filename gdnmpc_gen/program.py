@@ -281,6 +281,13 @@ INTERVAL_TOLERANCE = 1e-12
 #: Newton steps of the first sample (a cold start), and the line search's halvings
 FIRST_ITERATIONS = 30
 LINE_SEARCH_STEPS = 30
+#: With input limits (docs/limits.md, newton): per sub-interval at most SWITCHES_PER_INPUT
+#: NU restarts of the series at a switch of the active set, found by sampling the
+#: unconstrained input series at SWITCH_SAMPLES points, then SWITCH_BISECTIONS halvings
+#: (the switching time to h / SWITCH_SAMPLES / 2^40: its error enters x as its square)
+SWITCHES_PER_INPUT = 2
+SWITCH_SAMPLES = 8
+SWITCH_BISECTIONS = 40
 
 
 def hamiltonian_rate(tr: pmp_mod.Tracking, F, G, x_bar, u_ref) -> float:
@@ -371,7 +378,14 @@ def newton_kernels(model: Model, tr: pmp_mod.Tracking) -> tuple[ir.Kernel, ...]:
                      "g = -J^T res (row-major A).",
                      [(NN("jac", (n * n,)), J), (NN("res", (n,)), rr)], b,
                      [(NN("A", (n * n,)), A), (NN("g", (n,)), g)])
-    return (start, uref, residual, jacobian, normal)
+    out = (start, uref, residual, jacobian, normal)
+    if model.limits is not None:
+        b = Builder(_leaves(("x", tr.x), ("lam", tr.lam), ("uref", tr.u_ref)))
+        out += (_kernel("newton_control", "v = u_ref - R^-1 G~^T(x) lam: the unconstrained minimiser of the "
+                        "tracking Hamiltonian (its projection on the box is u*).",
+                        [(NN("x", (n,)), tr.x), (NN("lam", (n,)), tr.lam), (NN("uref", (m,)), tr.u_ref)], b,
+                        [(NN("v", (m,)), [b.operand(e) for e in tr.u_star])]),)
+    return out
 
 
 def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP) -> tuple[tuple, tuple]:
@@ -380,7 +394,7 @@ def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP) -> tuple[tuple, tuple]:
     from .series import newton_series_kernel
     c = model.controller
     tr = pmp_mod.derive_tracking(model, Ft, Gt)
-    prim = newton_series_kernel(tr, model.series_order)
+    prim = newton_series_kernel(tr, model.series_order, limited=model.limits is not None)
     tang = ir.tangent(prim, "newton_tangent", model.nx)
     horizon = float(c.horizon)
     if c.intervals:
@@ -391,4 +405,8 @@ def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP) -> tuple[tuple, tuple]:
     settings = tuple((key, k if key == "intervals" else v) for key, v in c.items())
     settings += (("sub_interval", horizon / k), ("first_iterations", FIRST_ITERATIONS),
                  ("line_search_steps", LINE_SEARCH_STEPS), ("newton_damping", NEWTON_DAMPING))
+    if model.limits is not None:
+        p_ = SWITCHES_PER_INPUT * model.nu
+        settings += (("switches", p_), ("pieces", p_ + 1), ("switch_samples", SWITCH_SAMPLES),
+                     ("switch_bisections", SWITCH_BISECTIONS))
     return (prim, tang) + newton_kernels(model, tr), settings

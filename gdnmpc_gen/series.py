@@ -61,9 +61,18 @@ def series_kernel(pmp: PMP, order: int, coefs=None) -> ir.SeriesKernel:
 # Algorithm newton (docs/newton.md): the tracking PMP system's kernel and its tangent
 
 
-def newton_series_kernel(tr, order: int) -> ir.SeriesKernel:
+def newton_series_kernel(tr, order: int, limited: bool = False) -> ir.SeriesKernel:
     """The tracking PMP system (pmp.Tracking) as a series kernel: x0, lam0, r, u_ref in
-    (r, u_ref constant inputs: constant series), a, b, c out, as the PMP kernel."""
+    (r, u_ref constant inputs: constant series), a, b, c out, as the PMP kernel.
+
+    ``limited`` (a box on the inputs, diagonal R; docs/limits.md, newton): two more
+    constant inputs, `free` (1 for an input inside the box, 0 for a saturated one) and
+    `ubnd` (the saturated input's bound), fixed over the series (one active set per
+    piece, decided by the procedure), and one more output `v`, the unconstrained
+    minimiser's series (what the procedure watches for the next switch). The input is
+    u_j = ubnd_j + free_j (v_j - ubnd_j): v_j where free, the bound where saturated; the
+    costate equation keeps the envelope form with that u (the box does not depend on x),
+    and the tangent of a saturated input is 0 (free_j = 0 scales it away)."""
     n, m = len(tr.x), len(tr.u)
     leaves = {xi: ir.Elem("x", i) for i, xi in enumerate(tr.x)}
     leaves.update({li: ir.Elem("lam", i) for i, li in enumerate(tr.lam)})
@@ -73,30 +82,37 @@ def newton_series_kernel(tr, order: int) -> ir.SeriesKernel:
     w = [sp.Symbol(f"w{l}") for l in range(m)]
     for wl, expr in zip(w, tr.GT_lam):
         b.define(wl, expr)
-    u_ops = []
+    u_ops, v_ops = [], []
     for j in range(m):
         # u_j = u_ref_j - (R^-1 w)_j
         op = b.operand(-sum((tr.R_inv[j, l] * w[l] for l in range(m)), sp.Integer(0)))
         op = b.lin(0.0, [(1.0, ir.Elem("uref", j)), (1.0, op)])
+        if limited:
+            v_ops.append(op)
+            gap = b.lin(0.0, [(1.0, op), (-1.0, ir.Elem("ubnd", j))])
+            op = b.lin(0.0, [(1.0, ir.Elem("ubnd", j)), (1.0, b.mul(ir.Elem("free", j), gap))])
         b.leaves[tr.u[j]] = op
         u_ops.append(op)
     xdot = [b.operand(e) for e in tr.xdot]
     lamdot = [b.operand(e) for e in tr.lamdot]
     stores = tuple(ir.Store("c", j, op) for j, op in enumerate(u_ops))
+    stores += tuple(ir.Store("v", j, op) for j, op in enumerate(v_ops))
     body = ir.fold_scalings(tuple(b.stmts) + tuple(ir.Rate("x", i, op) for i, op in enumerate(xdot))
                             + tuple(ir.Rate("lam", i, op) for i, op in enumerate(lamdot)) + stores)
     body, _ = ir.factor_common(body, b.ntemps)
     final = tuple(ir.live(body, (ir.Store,)))
     ntemps, body, final = ir.compact(body, final)
     m1 = order + 1
+    box_in = (ir.Tensor("free", (m,)), ir.Tensor("ubnd", (m,))) if limited else ()
+    box_out = (ir.Tensor("v", (m1, m)),) if limited else ()
     kernel = ir.SeriesKernel(
         name="newton_series",
         doc="Power series of x(t), lam(t), u(t) of the tracking PMP system (algorithm newton) "
             "from x0, lam0, the reference r and the input offset uref.",
         order=order,
         inputs=(ir.Tensor("x0", (n,)), ir.Tensor("lam0", (n,)), ir.Tensor("r", (n,)),
-                ir.Tensor("uref", (m,))),
-        outputs=(ir.Tensor("a", (m1, n)), ir.Tensor("b", (m1, n)), ir.Tensor("c", (m1, m))),
+                ir.Tensor("uref", (m,))) + box_in,
+        outputs=(ir.Tensor("a", (m1, n)), ir.Tensor("b", (m1, n)), ir.Tensor("c", (m1, m))) + box_out,
         series=(ir.SeriesVar("x", "x0", "a", n), ir.SeriesVar("lam", "lam0", "b", n)),
         body=body, final=final, ntemps=ntemps)
     ir.verify(kernel)

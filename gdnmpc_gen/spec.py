@@ -896,11 +896,7 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
     limits = (_constraints(ctx, sections["constraints"], inputs, params, params_sym)
               if "constraints" in top else None)
     if limits is not None and values["algorithm"] == "newton":
-        # the box inside newton's shooting map (per sub-interval, with the switching of
-        # the series) is not built yet: refuse rather than ignore the limits
-        raise ctx.error("constraints", top["constraints"][0],
-                        "input limits are not supported with algorithm newton yet "
-                        "(docs/limits.md: simplified and series take them)")
+        _newton_limits(ctx, top["constraints"][0], limits, R, u_ref, inputs)
     if limits is not None:
         _reference_inside(ctx, top["constraints"][0], limits, F, G, validation.reference, inputs,
                           {sym: params_float[nm] for nm, sym in params_sym.items() if isinstance(sym, sp.Symbol)})
@@ -997,6 +993,21 @@ def _u_ref(ctx: _Ctx, cost: dict, m: int, params: dict):
         return None
     items = ctx.sequence(cost["u_ref"][1], "cost.u_ref", m, "numbers (one per input)")
     return tuple(_constant(ctx, nd, f"cost.u_ref[{j}]", params)[0] for j, nd in enumerate(items))
+
+
+def _newton_limits(ctx: _Ctx, node, limits: InputLimits, R, u_ref, inputs) -> None:
+    """newton with a box: R diagonal (the saturated minimiser inside the series is the
+    clamp per input; a full R couples the free inputs to the saturated ones, not built)
+    and cost.u_ref inside the box (the tracking cost's rest input must be admissible)."""
+    m = len(inputs)
+    if any(R[i, j] != 0 for i in range(m) for j in range(m) if i != j):
+        raise ctx.error("constraints", node, "input limits with algorithm newton need a diagonal cost.R "
+                        "(docs/limits.md, newton)")
+    for j, name in enumerate(inputs):
+        v = 0.0 if u_ref is None else float(u_ref[j])
+        if not limits.u_min[j] <= v <= limits.u_max[j]:
+            raise ctx.error("constraints", node, f"cost.u_ref of {name} = {v:g} is outside "
+                            f"[{limits.u_min[j]:g}, {limits.u_max[j]:g}] (u_ref must lie inside the box)")
 
 
 def _newton_checks(ctx: _Ctx, co: dict, values: dict) -> None:

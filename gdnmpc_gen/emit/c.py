@@ -438,6 +438,8 @@ class CProc(ProcPrinter):
         v = self.scalar(op.value, t)
         if op.factor is not None:
             v += f" * {self.scalar(op.factor, t)}"
+        if op.plus is not None:
+            v += f" + {self.scalar(op.plus, t)}"
         return [f"{self.ref(op.dst)} = {v};"]
 
     def op_Choose(self, op, depth):

@@ -261,6 +261,8 @@ class PyProc(ProcPrinter):
         v = self.scalar(op.value, t)
         if op.factor is not None:
             v += f" * {self.scalar(op.factor, t)}"
+        if op.plus is not None:
+            v += f" + {self.scalar(op.plus, t)}"
         return [f"{op.dst} = {v}"]
 
     def op_Choose(self, op, depth):
