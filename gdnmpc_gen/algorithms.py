@@ -315,7 +315,7 @@ def newton_locals(program: ir.Program) -> tuple[Var, ...]:
         out += limit_locals(program) + (
             Var("vs", M1), Var("dvs", ("M1", program.nx * program.nu)), Var("vt", NU),
             Var("free", NU), Var("ubnd", NU), Var("ih", NU), Var("il", NU), Var("ih0", NU), Var("il0", NU),
-            Var("dih", NU), Var("pone", NU), Var("mone", NU), Var("um", NU), Var("usum", NU),
+            Var("dih", NU), Var("pone", NU), Var("mone", NU),
             Var("rem", ()), Var("tp", ()), Var("ta", ()), Var("tb", ()), Var("tm", ()), Var("dt", ()),
             Var("chg", ()), Var("chg2", ()), Var("sw", (), "int"),
             Var("pc", (), "long"), Var("sq", (), "long"), Var("bi", (), "long"))
@@ -485,6 +485,20 @@ def newton_iteration(program: ir.Program, cur: str, x0: str, r: str, uref: str) 
     )
 
 
+def newton_jacobian_procedure(program: ir.Program) -> Procedure:
+    """J = d res / d lam0 at (x0, lam0) by the shooting map's own ops (not emitted: the
+    self-test's conditioning estimate and the tests run it on interp)."""
+    return Procedure(
+        "newton_jacobian_at", "The Newton Jacobian and residual at lam0.",
+        (Arg(Var("x0", NX)), Arg(Var("lam0", NX)), Arg(Var("r", NX)), Arg(Var("uref", NU)),
+         Arg(Var("jac", (program.nx * program.nx,)), "out"), Arg(Var("res", NX), "out"),
+         Arg(Var("xT", NX), "out"), Arg(Var("lT", NX), "out")),
+        tuple(v for v in newton_locals(program) if v.name not in ("jac", "res")),
+        (*newton_box_start(program), *shoot(program, "lam0", "x0", "r", "uref", True),
+         Call("newton_residual", ("xs", "ls", "r", "res")), Call("newton_jacobian", ("sx", "sl", "jac")),
+         Copy("xT", "xs"), Copy("lT", "ls"), Return(0)))
+
+
 def newton_residual(program: ir.Program, cur: str, x0: str, r: str, uref: str, out: str) -> tuple:
     return shoot(program, cur, x0, r, uref, False) + (Call("newton_residual", ("xs", "ls", r, "res")),
                                              Dot(out, "res", "res"))
@@ -558,7 +572,8 @@ def newton_step(program: ir.Program) -> Procedure:
         "warm-started; returns the mean over the next Ts of the solution's input.",
         (Arg(Var("x_meas", NX)), Arg(Var("x_ref", NX)), Arg(Var("u", NU), "out")),
         newton_locals(program) + (Var("cur", NX), Var("u_new", NU), Var("next", NX), Var("coef", M1),
-                                  Var("nit", (), "long")),
+                                  Var("nit", (), "long"))
+        + ((Var("um", NU), Var("usum", NU)) if limited(program) else ()),
         body, state="write", codes=NEWTON_CODES)
 
 

@@ -761,13 +761,21 @@ def newton_conditioning(program: ir.Program, x0, r, lam0, u_ref) -> str:
     xs, ls = np.array(x0, float), np.array(lam0, float)
     sx, sl = np.zeros(n * n), np.eye(n).reshape(-1)
     h = program.setting("sub_interval")
-    for _ in range(program.setting("intervals")):
+    if program.limits:  # the shooting map with its switches: algorithms' own ops, run by interp
+        from .. import algorithms
+        proc = algorithms.newton_jacobian_procedure(program)
+        code, out = interp.run_procedure(program, proc, x0=xs, lam0=ls, r=np.asarray(r, float),
+                                         uref=np.asarray(u_ref, float))
+        sx = sl = None
+        jac = out["jac"].reshape(n, n)
+    for _ in range(0 if program.limits else program.setting("intervals")):
         pr = interp.run_series(program.kernel("newton_series"), xs, ls, r, u_ref)
         tg = interp.run_series(program.kernel("newton_tangent"), a=pr["a"], b=pr["b"], dx0=sx, dlam0=sl,
                                r=r, uref=u_ref)
         xs, ls = interp.evaluate_series(pr["a"], h), interp.evaluate_series(pr["b"], h)
         sx, sl = interp.evaluate_series(tg["da"], h), interp.evaluate_series(tg["db"], h)
-    jac = interp.run_kernel(program.kernel("newton_jacobian"), sx=sx, sl=sl)["jac"].reshape(n, n)
+    if not program.limits:
+        jac = interp.run_kernel(program.kernel("newton_jacobian"), sx=sx, sl=sl)["jac"].reshape(n, n)
     with np.errstate(all="ignore"):
         cond = float(np.linalg.cond(jac))
     if not np.isfinite(cond) or cond > 1e300:

@@ -783,7 +783,9 @@ def check_newton_tpbvp(ctx: Context) -> list[dict]:
     for i, x0 in enumerate(ctx.points[:k]):
         r = ctx.x_bar
         lam, res2 = solve(x0, r)
-        sh = TrackingShooter(ctx.trunc, r, u_ref, terminal)
+        # with a box: the same clipped minimiser inside CasADi's flow (docs/limits.md, newton)
+        sh = TrackingShooter(ctx.trunc, r, u_ref, terminal, u_min=getattr(py, "U_MIN", None),
+                             u_max=getattr(py, "U_MAX", None))
         want, cres = sh.solve(x0, T, segments=max(4, K))
         if not cres <= 1e-9:
             want, cres = sh.solve(x0, T, segments=max(4, K), lam_guess=0.9 * lam)

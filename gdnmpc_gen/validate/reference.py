@@ -448,10 +448,11 @@ class TrackingShooter:
     """The tracking PMP flow of a System with cvodes: running cost 1/2 (x - r)'Q(x - r) +
     1/2 (u - u_ref)'R(u - u_ref), u* = u_ref - R^-1 G'lam, lamdot = -dH/dx at u*, and the
     residual lam(T) - Q_f (x(T) - r) ("weight") or x(T) - r ("hard"). Derived with CasADi's
-    own differentiation, independent of pmp.py and the IR."""
+    own differentiation, independent of pmp.py and the IR. With u_min / u_max, u* is the
+    clip of that on the box (docs/limits.md, newton)."""
 
     def __init__(self, system: System, r, u_ref, terminal: str = "weight", *,
-                 abstol: float = 1e-13, reltol: float = 1e-13):
+                 abstol: float = 1e-13, reltol: float = 1e-13, u_min=None, u_max=None):
         s = system
         self.sys, self.terminal = s, terminal
         self.r = np.asarray(r, dtype=float).reshape(s.n)
@@ -461,6 +462,14 @@ class TrackingShooter:
         H = (0.5 * ca.dot(e, ca.DM(s.Q) @ e) + 0.5 * ca.dot(d, ca.DM(s.R) @ d)
              + ca.dot(s.lam, s.F + s.G @ s.u))
         u_star = ur - ca.DM(s.R_inv) @ s.G.T @ s.lam
+        if u_min is not None or u_max is not None:
+            # the minimiser over the box u_min <= u <= u_max (R diagonal, as the loader asks
+            # for newton: the clip per input); lamdot keeps -dH/dx at u fixed (the box does not
+            # depend on x). The flow is only piecewise smooth: cvodes resolves the kinks by
+            # its error control.
+            lo = np.full(s.m, -np.inf) if u_min is None else np.asarray(u_min, dtype=float)
+            hi = np.full(s.m, np.inf) if u_max is None else np.asarray(u_max, dtype=float)
+            u_star = ca.fmin(ca.fmax(u_star, ca.DM(np.maximum(lo, -1e300))), ca.DM(np.minimum(hi, 1e300)))
         at_u = lambda v: ca.substitute(v, s.u, u_star)  # noqa: E731
         self.u_fun = ca.Function("u_track", [s.x, s.lam], [u_star])
         z = ca.vertcat(s.x, s.lam)

@@ -1,0 +1,216 @@
+"""Input limits inside algorithm newton (issue 11, docs/limits.md "newton"): the loader,
+the piecewise (switched) shooting map against cvodes' flow of the clipped PMP system, its
+Jacobian against central differences, the C build, and the done-when closed loop (the
+quaternion with |rates| <= 2 rad/s, 50 ms horizon, 0.8 rad step plus a 20 deg kick) in C
+and Python."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import shutil
+
+import numpy as np
+import pytest
+
+from gdnmpc_gen import algorithms, compiler, interp, program
+from gdnmpc_gen.errors import SpecError
+from gdnmpc_gen.validate.reference import System, TrackingShooter
+
+from limits_util import SPECS, compile_spec, flow, load_spec, load_spec_text, roll_angle, roll_quaternion
+
+SPEC = SPECS / "quadrotor_newton_limited.yaml"
+
+
+def rel(a, b) -> float:
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    return float(np.max(np.abs(a - b)) / max(1.0, float(np.max(np.abs(b)))))
+
+
+# --- the loader -------------------------------------------------------------------------
+
+def test_newton_takes_constraints_with_a_diagonal_r_and_u_ref_inside():
+    text = SPEC.read_text()
+    assert load_spec_text(text).limits.u_max == (2.0, 2.0, 2.0)
+    with pytest.raises(SpecError) as info:
+        load_spec_text(text.replace("R: [10, 15, 20]", "R: [[10, 1, 0], [1, 15, 0], [0, 0, 20]]"))
+    assert info.value.key == "constraints" and "diagonal cost.R" in str(info.value)
+    with pytest.raises(SpecError) as info:
+        load_spec_text(text.replace("  Q: [1, 1, 1, 1]", "  Q: [1, 1, 1, 1]\n  u_ref: [0, 2.5, 0]"))
+    assert info.value.key == "constraints" and "u_ref" in str(info.value) and "2.5" in str(info.value)
+
+
+# --- the switched shooting map ------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def quad():
+    model = load_spec(SPEC)
+    P = program.build(model)
+    S = System.from_model(model).truncated(list(P.x_bar), model.taylor_order)
+    return model, P, S
+
+
+def _shoot(P, x0, lam0, r):
+    code, out = interp.run_procedure(P, algorithms.newton_jacobian_procedure(P), x0=x0, lam0=lam0, r=r,
+                                     uref=np.zeros(P.nu))
+    assert code == 0
+    return out
+
+
+def _switches(S, sh, x0, lam0, T, lo, hi, n=400):
+    """Switches of the active set along cvodes' trajectory (the reference's own u)."""
+    free = sh.u_fun
+    states, z = [], np.concatenate([x0, lam0])
+    for _ in range(n):
+        v = np.array(free(z[:S.n], z[S.n:])).reshape(-1)   # the clipped u (CasADi)
+        states.append(tuple((v >= hi - 1e-12).astype(int) - (v <= lo + 1e-12).astype(int)))
+        z, _ = sh.flow(z[:S.n], z[S.n:], T / n)
+    return sum(a != b for a, b in zip(states, states[1:]))
+
+
+# (x0, lam0, r): the largest demand starts at 2.03 rad/s (a seeded search over random
+# lam0 scaled to it, kept where cvodes' trajectory switches: 1 and 2 switches within the
+# 50 ms), and one with the roll demand at 25 rad/s, saturated throughout
+CASES = [
+    (np.array([0.99627315, 0.00216555, 0.05032187, -0.07002018]),
+     np.array([25.48374773, 39.91723246, -42.8768952, 42.03994805]), np.array([0.96748614, 0.25292404, 0.0, 0.0])),
+    (np.array([0.99858597, 0.03772472, 0.00419387, -0.03721989]),
+     np.array([53.55638875, -36.29221318, 59.29964607, 31.37413598]), np.array([0.99651132, -0.08345768, 0.0, 0.0])),
+    (np.array([1.0, 0.0, 0.0, 0.0]), np.array([0.0, -500.0, 0.0, 0.0]), roll_quaternion(0.8)),
+]
+SWITCHES = (1, 2, 0)
+
+
+@pytest.mark.parametrize("case", range(len(CASES)))
+def test_switched_shooting_map_matches_cvodes_with_the_clipped_minimiser(quad, case):
+    """x(T), lam(T) of the generated shooting map (series split at each switch of the
+    active set) against cvodes on the truncated tracking PMP system with u* = clip(u_ref -
+    R^-1 G~' lam) (CasADi fmin/fmax, tolerances 1e-13), over the whole 50 ms horizon."""
+    model, P, S = quad
+    x0, lam0, r = CASES[case]
+    lo, hi = np.full(3, -2.0), np.full(3, 2.0)
+    sh = TrackingShooter(S, r, np.zeros(3), "weight", u_min=lo, u_max=hi)
+    T = P.setting("horizon")
+    zf, _ = sh.flow(x0, lam0, T)
+    out = _shoot(P, x0, lam0, r)
+    # measured: 4.5e-13 .. 1.0e-12 (the series of order 8 over 50 ms, restarted at switches)
+    assert rel(out["xT"], zf[:4]) < 1e-9
+    assert rel(out["lT"], zf[4:]) < 1e-9
+    # the fallback (no split: the active set of the segment start over the whole segment)
+    # is off by 2.5e-5 .. 3.6e-5 where the case switches
+    P0 = dataclasses.replace(P, settings=tuple((k, 0 if k == "switches" else v) for k, v in P.settings))
+    off = rel(_shoot(P0, x0, lam0, r)["lT"], zf[4:])
+    assert (off > 1e-6) if SWITCHES[case] else (off < 1e-9)
+    assert _switches(S, sh, x0, lam0, T, lo, hi) == SWITCHES[case]   # the case does switch
+
+
+@pytest.mark.parametrize("case", range(len(CASES)))
+def test_jacobian_through_the_switches_matches_central_differences(quad, case):
+    """u* is continuous across a switch, so the chained tangent block (a saturated input's
+    tangent 0, no jump term) is d res / d lam0: against central differences of the
+    generated residual (step 1e-5 relative)."""
+    model, P, S = quad
+    x0, lam0, r = CASES[case]
+    out = _shoot(P, x0, lam0, r)
+    J = out["jac"].reshape(4, 4)
+    fd = np.zeros((4, 4))
+    for j in range(4):
+        e = np.zeros(4)
+        e[j] = 1e-5 * max(1.0, abs(lam0[j]))
+        fd[:, j] = (_shoot(P, x0, lam0 + e, r)["res"] - _shoot(P, x0, lam0 - e, r)["res"]) / (2 * e[j])
+    # measured 1.1e-9 .. 8.9e-9 relative to the largest entry (central differences: O(e^2)
+    # plus rounding / e)
+    assert np.max(np.abs(J - fd)) < 1e-6 * np.max(np.abs(fd))
+    if case == 2:   # everything at a bound: x(T) does not depend on lam0, J = dlam(T)/dlam0 regular
+        assert np.linalg.cond(J) < 10.0
+
+
+def test_c_is_deterministic_allocation_free_and_its_selftest_passes_in_double_and_float(tmp_path):
+    from gdnmpc_gen.emit import cbuild
+    from test_sanitizers import ALLOC, mutable_file_scope_objects
+    a, b = tmp_path / "a", tmp_path / "b"
+    compiler.compile_spec(SPEC, a)
+    compiler.compile_spec(SPEC, b)
+    files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
+    assert files and all((a / f).read_bytes() == (b / f).read_bytes() for f in files)
+    stem = "quadrotor_newton_limited"
+    src = (a / "c" / f"{stem}.c").read_text()
+    assert not ALLOC.search(src) and mutable_file_scope_objects(src) == []
+    for cc in ("gcc", "clang"):
+        if shutil.which(cc) is None:
+            continue
+        for use_float in (False, True):
+            out = cbuild.run_selftest(a / "c", stem, cc=cc, use_float=use_float, workdir=tmp_path / "w")
+            assert out.strip().endswith(" 0 failed"), out
+
+
+# --- the done-when closed loop -------------------------------------------------------------
+
+STEP, KICK = 0.8, math.radians(20)
+KICK_AT, STEPS = 1500, 3000      # Ts = 1 ms: kick at 1.5 s, 3 s in all
+
+
+def quaternion_run(g, steps=STEPS, kick_at=KICK_AT, nan_at=()):
+    """Python and C side by side on the exact kinematics (quadrotor_demo.flow: the closed
+    form, checked against cvodes in test_closed_loop), input held per sample: a 0.8 rad roll
+    step from the identity, a 20 deg roll kick at kick_at (the flow of 20 deg / Ts over
+    one Ts). Samples in nan_at measure NaN: both must refuse them (C -1, Python
+    ValueError) and leave the controller unchanged; the last input is held."""
+    Ts = g.py.SAMPLE_TIME
+    xr = roll_quaternion(STEP)
+    ctl = g.py.Controller()
+    cc = g.c.controller()
+    assert g.c.controller_init(cc) == 0
+    x = np.array([1.0, 0.0, 0.0, 0.0])
+    u = np.zeros(3)
+    err, us, diff, failed, refused = [], [], 0.0, 0, 0
+    for k in range(steps):
+        if k == kick_at:
+            x = flow(x, (KICK / Ts, 0.0, 0.0), Ts)
+        if k in nan_at:
+            bad = np.array([math.nan, 0.0, 0.0, 0.0])
+            with pytest.raises(ValueError):
+                ctl.step(bad, xr)
+            rc, _ = g.c.controller_step(cc, bad, xr)
+            refused += rc == -1
+        else:
+            u = ctl.step(x, xr)
+            rc, uc = g.c.controller_step(cc, x, xr)
+            failed += rc != 0
+            diff = max(diff, float(np.max(np.abs(u - uc))))
+        us.append(u)
+        x = flow(x, u, Ts)
+        err.append(float(np.max(np.abs(x - xr))))
+    return dict(err=np.array(err), u=np.array(us), diff=diff, failed=failed, refused=refused,
+                roll=roll_angle(x))
+
+
+@pytest.fixture(scope="module")
+def gen(tmp_path_factory):
+    return compile_spec(tmp_path_factory, "quadrotor_newton_limited")
+
+
+def test_done_when_step_and_kick_inside_the_box_and_settles(gen):
+    run = quaternion_run(gen)
+    # max |u| <= 2 exactly (the bound itself is reached: the step saturates p)
+    assert np.max(np.abs(run["u"])) <= 2.0
+    assert np.max(np.abs(run["u"])) == 2.0
+    assert run["failed"] == 0 and run["diff"] == 0.0          # no failed step; C == Python
+    # a pure roll moves at p <= 2 rad/s: 0.8 rad needs >= 0.4 s, and p saturates before it
+    assert np.sum(run["u"][:400, 0] == 2.0) > 300
+    # settles: measured max |x - x_ref| 2.2e-9 just before the kick, 3.1e-13 at 3 s
+    assert run["err"][KICK_AT - 1] <= 1e-6
+    assert run["err"][-1] <= 1e-6
+    # the kick saturates p again (at -2), then the loop recovers
+    assert np.min(run["u"][KICK_AT:KICK_AT + 50, 0]) == -2.0
+
+
+def test_nan_burst_is_refused_and_the_loop_recovers(gen):
+    """Fault (tests/test_faults.py style): a stuck sensor (NaN) for 0.1 s during the step's
+    saturated phase: every NaN sample refused in C and Python, the controller unchanged,
+    the last input held, and the loop still settles."""
+    burst = range(100, 200)
+    run = quaternion_run(gen, steps=1500, kick_at=-1, nan_at=burst)
+    assert run["refused"] == len(burst) and run["failed"] == 0 and run["diff"] == 0.0
+    assert np.max(np.abs(run["u"])) <= 2.0
+    assert run["err"][-1] <= 1e-6
