@@ -23,7 +23,7 @@ series:
   order: 8
 controller:
   sample_time: 0.001
-  step_size: 200
+  step_size: 100          # Algorithm 1 (offline_init) only: below 1/(Ts lambda_max(M Q_f M)) = 160
   tolerance: 1.0e-3
   max_iterations: 100000
   algorithm: newton
