@@ -34,6 +34,7 @@ PEND = ROOT / "specs" / "pendulum_newton.yaml"
 QUAD = ROOT / "specs" / "quadrotor_attitude.yaml"
 CART = ROOT / "tests" / "specs" / "cartpole_newton.yaml"
 HEXA = ROOT / "tests" / "specs" / "hexacopter_newton.yaml"
+QLIM = ROOT / "tests" / "specs" / "quadrotor_newton_limited.yaml"
 
 
 def text(path: Path, **keys) -> str:
@@ -44,7 +45,14 @@ def text(path: Path, **keys) -> str:
     return t.replace("controller:\n", "controller:\n" + extra, 1)
 
 
-def run(label, path, x0, r, seconds, work, **keys) -> dict:
+def roll_kick(x, Ts, angle=math.radians(20)):
+    """The 20 deg roll kick of tests/test_limits.py: the flow of angle / Ts over one Ts."""
+    s, c = math.sin(angle / 2), math.cos(angle / 2)
+    q0, q1, q2, q3 = x
+    return np.array([c * q0 - s * q1, c * q1 + s * q0, c * q2 + s * q3, c * q3 - s * q2])
+
+
+def run(label, path, x0, r, seconds, work, kick_at=None, **keys) -> dict:
     model = load_spec_text(text(path, **keys), path.name)
     P = program.build(model)
     out = work / f"{P.name}_{len(list(work.iterdir()))}"
@@ -59,7 +67,9 @@ def run(label, path, x0, r, seconds, work, **keys) -> dict:
     c.controller_init(ctl)
     x, r = np.array(x0, float), np.array(r, float)
     errs, us, res, failed, wall = [], [], [], 0, 0.0
-    for _ in range(int(round(seconds / P.sample_time))):
+    for k in range(int(round(seconds / P.sample_time))):
+        if kick_at is not None and k == int(round(kick_at / P.sample_time)):
+            x = roll_kick(x, P.sample_time)
         t0 = time.perf_counter()
         rc, u = c.controller_step(ctl, x, r)
         wall += time.perf_counter() - t0
@@ -74,7 +84,7 @@ def run(label, path, x0, r, seconds, work, **keys) -> dict:
     s = dict(P.settings)
     return {"case": label, "horizon": s["horizon"], "terminal": s["terminal"], "intervals": s["intervals"],
             "steps": n, "failed": failed, "max_err_last20": max(errs[int(0.8 * n):]), "final_err": errs[-1],
-            "peak_u": max(us), "res_median": float(np.median(res)), "res_max": max(res),
+            "peak_u": max(us), "peak_u_repr": repr(max(us)), "res_median": float(np.median(res)), "res_max": max(res),
             "us_per_step": 1e6 * wall / n}
 
 
@@ -99,6 +109,9 @@ def main(argv=None) -> int:
         run("cart-pole 0.25 rad off, weight Q_f = Q", CART, [0, math.pi - 0.25, 0, 0], up, 5.0, work,
             terminal="weight"),
         run("hexacopter climb 0.5 m, hard, 1 s", HEXA, [0, 0, 4.5] + [0] * 9, hover, 1.0, work),
+        # issue 11's done-when: |p|, |q|, |r| <= 2 rad/s, 50 ms, kick at 1.5 s (docs/limits.md)
+        run("quaternion |w|<=2, 0.8 rad + kick, 50 ms", QLIM, [1, 0, 0, 0], [math.cos(0.4), math.sin(0.4), 0, 0],
+            3.0, work, kick_at=1.5),
     ]
     if args.json:
         print(json.dumps(rows, indent=2))

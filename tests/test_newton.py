@@ -322,12 +322,15 @@ def test_validate_reports_newton_tpbvp_against_casadi(tmp_path, capsys):
         assert s["tail_over_head_rms"] < 0.2 and s["cost_ratio_nmpc"] < 2.5
 
 
-def test_newton_refuses_input_limits_instead_of_ignoring_them():
-    """Limits inside the shooting map are not built (docs/limits.md): a spec with both is
-    a spec error naming the constraints section, not a controller that leaves the box."""
+def test_newton_takes_input_limits_and_refuses_u_ref_outside_the_box():
+    """Limits inside the shooting map (docs/limits.md, newton; tests/test_limits_newton.py):
+    the pendulum with |u| <= 2 compiles (u_ref, the holding torque at 0.3 rad, is 1.45), and
+    a box that leaves u_ref outside is a spec error naming the constraints section."""
     from gdnmpc_gen.errors import SpecError
     from gdnmpc_gen.spec import load_spec_text
-    text = PEND.read_text() + "\nconstraints:\n  u_min: [-1]\n  u_max: [1]\n"
+    text = PEND.read_text() + "\nconstraints:\n  u_min: [-2]\n  u_max: [2]\n"
+    model = load_spec_text(text, "pn.yaml")
+    assert model.limits.u_max == (2.0,) and program.build(model).kernel("newton_control")
     with pytest.raises(SpecError) as e:
-        load_spec_text(text, "pn.yaml")
-    assert e.value.key == "constraints" and "not supported with algorithm newton" in str(e.value)
+        load_spec_text(text.replace("u_max: [2]", "u_max: [1]"), "pn.yaml")
+    assert e.value.key == "constraints" and "u_ref" in str(e.value)
