@@ -221,3 +221,44 @@ def test_nan_burst_is_refused_and_the_loop_recovers(gen):
     assert run["refused"] == len(burst) and run["failed"] == 0 and run["diff"] == 0.0
     assert np.max(np.abs(run["u"])) <= 2.0
     assert run["err"][-1] <= 1e-6
+
+
+# --- GRAMPC's CSTR with GRAMPC's bounds, algorithm newton -----------------------------------
+
+X0_GRAMPC = np.array([2020.0, 1070.0, 100.0, 97.1])      # GRAMPC's x0 and xdes
+XDES = np.array([1370.0, 950.0, 110.0, 108.6])
+CSTR_NEWTON = (
+    ("  algorithm: simplified", "  algorithm: newton\n  horizon: 0.005555555555555556   # GRAMPC's 20 s\n"
+                                "  terminal: weight"),
+    # u_ref: GRAMPC's udes (14.19 1/h, -1113.5 kJ/h), inside the box as the loader asks; R
+    # 1e-2 so that the box is active (with R = 1 the inputs stay near u_ref, inside)
+    ("  R: [1, 1]", "  R: [1.0e-2, 1.0e-2]\n  u_ref: [14.19, -1.1135]"),
+    ("name: cstr_grampc", "name: cstr_grampc_newton"),
+)
+
+
+def test_cstr_newton_stays_inside_grampcs_bounds(tmp_path_factory):
+    """0.1 h on cvodes from GRAMPC's x0: every input inside 3 <= q <= 35, -9 <= Qk <= 0
+    (C and Python), the lower flow bound active, no failed step."""
+    from gdnmpc_gen.validate.reference import plant_integrator
+    g = compile_spec(tmp_path_factory, "cstr_grampc", CSTR_NEWTON)
+    plant = plant_integrator(System.from_model(g.model), g.py.SAMPLE_TIME)
+    ctl = g.py.Controller()
+    cc = g.c.controller()
+    assert g.c.controller_init(cc) == 0
+    x, us, diff, failed = X0_GRAMPC.copy(), [], 0.0, 0
+    for _ in range(360):
+        u = ctl.step(x, XDES)
+        rc, uc = g.c.controller_step(cc, x, XDES)
+        failed += rc != 0
+        diff = max(diff, float(np.max(np.abs(u - uc))))
+        us += [u, uc]
+        x = plant(x, uc)
+    us = np.array(us)
+    assert failed == 0 and np.all(np.isfinite(x))
+    assert np.all(us[:, 0] >= 3.0) and np.all(us[:, 0] <= 35.0)
+    assert np.all(us[:, 1] >= -9.0) and np.all(us[:, 1] <= 0.0)
+    assert np.sum(us[:, 0] == 3.0) > 100          # q at its lower bound for a while
+    assert diff <= 1e-9 * 35.0
+    # the error falls (measured: cA off by 650 -> 330 mol/m^3 in 0.1 h)
+    assert abs(x[0] - XDES[0]) < 0.7 * abs(X0_GRAMPC[0] - XDES[0])
