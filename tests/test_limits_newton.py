@@ -144,7 +144,7 @@ def test_c_is_deterministic_allocation_free_and_its_selftest_passes_in_double_an
         # float: builds with -Werror and every newton check passes; the offline_init case
         # (Algorithm 1, not newton) does not: with Q_f = 1e4 its converged lam is set by
         # float rounding (lam moves by mu M Q_f (x_f - x_t), x_f - x_t carries 6e-8 of
-        # rounding), 7e-4 relative off double (docs/limits.md, newton: left)
+        # rounding), 2e-3 relative off double (docs/limits.md, newton: left)
         with pytest.raises(cbuild.EmitError) as info:
             cbuild.run_selftest(a / "c", stem, cc=cc, use_float=True, workdir=tmp_path / "w")
         fails = [ln for ln in str(info.value).splitlines() if ln.startswith("FAIL")]

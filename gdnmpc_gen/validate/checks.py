@@ -780,6 +780,11 @@ def check_newton_tpbvp(ctx: Context) -> list[dict]:
 
     worst, notes, figs = 0.0, [], {}
     k = max(2, min(ctx.samples, 4))
+    # CasADi's solution is trusted at |res| <= 1e-9 in the residual's own scale: the weight
+    # terminal's lam(T) - Q_f (x(T) - r) carries cvodes' error in x(T) times |Q_f| (with a box
+    # the flow has kinks, which cvodes resolves to ~1e-13: 4e-9 at Q_f = 1e4)
+    qf = float(np.max(np.abs(ctx.trunc.Q_f))) if terminal == "weight" else 1.0
+    trust = 1e-9 * max(1.0, qf)
     for i, x0 in enumerate(ctx.points[:k]):
         r = ctx.x_bar
         lam, res2 = solve(x0, r)
@@ -787,10 +792,10 @@ def check_newton_tpbvp(ctx: Context) -> list[dict]:
         sh = TrackingShooter(ctx.trunc, r, u_ref, terminal, u_min=getattr(py, "U_MIN", None),
                              u_max=getattr(py, "U_MAX", None))
         want, cres = sh.solve(x0, T, segments=max(4, K))
-        if not cres <= 1e-9:
+        if not cres <= trust:
             want, cres = sh.solve(x0, T, segments=max(4, K), lam_guess=0.9 * lam)
             notes.append(f"point {i}: CasADi from 0.9 lam0")
-        if not cres <= 1e-9:
+        if not cres <= trust:
             worst = math.inf
             notes.append(f"point {i}: CasADi shooting did not converge (|res| {cres:.2e})")
             continue
