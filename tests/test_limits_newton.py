@@ -185,6 +185,11 @@ def quaternion_run(g, steps=STEPS, kick_at=KICK_AT, nan_at=()):
             rc, uc = g.c.controller_step(cc, x, xr)
             failed += rc != 0
             diff = max(diff, float(np.max(np.abs(u - uc))))
+            if k % 50 == 0:   # input_at: the first piece's series, clamped (inside the box)
+                ua = ctl.input_at(0.5 * Ts)
+                rc, uac = g.c.controller_input_at(cc, 0.5 * Ts)
+                assert rc == 0 and np.max(np.abs(ua)) <= 2.0 and np.max(np.abs(uac)) <= 2.0
+                diff = max(diff, float(np.max(np.abs(ua - uac))))
         us.append(u)
         x = flow(x, u, Ts)
         err.append(float(np.max(np.abs(x - xr))))
