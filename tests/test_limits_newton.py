@@ -267,3 +267,27 @@ def test_cstr_newton_stays_inside_grampcs_bounds(tmp_path_factory):
     assert diff <= 1e-9 * 35.0
     # the error falls (measured: cA off by 650 -> 330 mol/m^3 in 0.1 h)
     assert abs(x[0] - XDES[0]) < 0.7 * abs(X0_GRAMPC[0] - XDES[0])
+
+
+def test_newton_solve_matches_casadi_shooting_of_the_clipped_tpbvp(gen, quad):
+    """lam0 of the generated Newton solve (C, iterated to convergence) against CasADi's
+    multiple shooting (8 nodes) of the same TPBVP with the clipped minimiser on the
+    truncated model, from starts where the solution saturates, to 1e-8 relative (the
+    unconstrained case: tests/test_newton.py)."""
+    model, P, S = quad
+    T = P.setting("horizon")
+    r = np.array([1.0, 0.0, 0.0, 0.0])
+    lo, hi = np.full(3, -2.0), np.full(3, 2.0)
+    starts = [roll_quaternion(0.3), np.array([0.97, 0.1, -0.15, 0.12]) / np.linalg.norm([0.97, 0.1, -0.15, 0.12])]
+    saturated = 0
+    for x0 in starts:
+        rc, lam, res2 = gen.c.newton_solve(x0, r, np.zeros(3), None, 60)
+        assert rc == 0 and res2 < 1e-20
+        sh = TrackingShooter(S, r, np.zeros(3), "weight", u_min=lo, u_max=hi)
+        want, cres = sh.solve(x0, T, segments=8)
+        assert cres < 1e-8          # measured 4.5e-9, 2.4e-9: cvodes' error in x(T) times Q_f = 1e4
+        # measured: 7.8e-12, 2.6e-12
+        assert rel(lam, want) < 1e-8
+        u0 = np.array(sh.u_fun(x0, want)).reshape(-1)
+        saturated += bool(np.any(np.abs(u0) == 2.0))
+    assert saturated == 2      # both solutions start at a bound (p at -2; all three inputs)
