@@ -210,7 +210,7 @@ def test_done_when_step_and_kick_inside_the_box_and_settles(gen):
     assert run["failed"] == 0 and run["diff"] == 0.0          # no failed step; C == Python
     # a pure roll moves at p <= 2 rad/s: 0.8 rad needs >= 0.4 s, and p saturates before it
     assert np.sum(run["u"][:400, 0] == 2.0) > 300
-    # settles: measured max |x - x_ref| 2.2e-9 just before the kick, 3.1e-13 at 3 s
+    # settles: measured max |x - x_ref| 2.2e-9 at 1.25 s (before the kick), 3.1e-13 at 3 s
     assert run["err"][KICK_AT - 1] <= 1e-6
     assert run["err"][-1] <= 1e-6
     # the kick saturates p again (at -2), then the loop recovers
