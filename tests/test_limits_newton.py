@@ -157,18 +157,19 @@ STEP, KICK = 0.8, math.radians(20)
 KICK_AT, STEPS = 1500, 3000      # Ts = 1 ms: kick at 1.5 s, 3 s in all
 
 
-def quaternion_run(g, steps=STEPS, kick_at=KICK_AT, nan_at=()):
+def quaternion_run(g, steps=STEPS, kick_at=KICK_AT, nan_at=(), x0=None, disturb=None):
     """Python and C side by side on the exact kinematics (quadrotor_demo.flow: the closed
     form, checked against cvodes in test_closed_loop), input held per sample: a 0.8 rad roll
     step from the identity, a 20 deg roll kick at kick_at (the flow of 20 deg / Ts over
     one Ts). Samples in nan_at measure NaN: both must refuse them (C -1, Python
-    ValueError) and leave the controller unchanged; the last input is held."""
+    ValueError) and leave the controller unchanged; the last input is held. disturb(k):
+    body rates the plant adds to the input at sample k (None: none)."""
     Ts = g.py.SAMPLE_TIME
     xr = roll_quaternion(STEP)
     ctl = g.py.Controller()
     cc = g.c.controller()
     assert g.c.controller_init(cc) == 0
-    x = np.array([1.0, 0.0, 0.0, 0.0])
+    x = np.array([1.0, 0.0, 0.0, 0.0]) if x0 is None else np.array(x0, dtype=float)
     u = np.zeros(3)
     err, us, diff, failed, refused = [], [], 0.0, 0, 0
     for k in range(steps):
@@ -191,7 +192,7 @@ def quaternion_run(g, steps=STEPS, kick_at=KICK_AT, nan_at=()):
                 assert rc == 0 and np.max(np.abs(ua)) <= 2.0 and np.max(np.abs(uac)) <= 2.0
                 diff = max(diff, float(np.max(np.abs(ua - uac))))
         us.append(u)
-        x = flow(x, u, Ts)
+        x = flow(x, u if disturb is None else u + disturb(k), Ts)
         err.append(float(np.max(np.abs(x - xr))))
     return dict(err=np.array(err), u=np.array(us), diff=diff, failed=failed, refused=refused,
                 roll=roll_angle(x))
@@ -207,7 +208,9 @@ def test_done_when_step_and_kick_inside_the_box_and_settles(gen):
     # max |u| <= 2 exactly (the bound itself is reached: the step saturates p)
     assert np.max(np.abs(run["u"])) <= 2.0
     assert np.max(np.abs(run["u"])) == 2.0
-    assert run["failed"] == 0 and run["diff"] == 0.0          # no failed step; C == Python
+    # no failed step; C == Python (measured bit-equal here; the Cauchy products are np.dot
+    # in Python, a loop in C, so 1e-12 of the 2 rad/s range is what is asserted)
+    assert run["failed"] == 0 and run["diff"] <= 2e-12
     # a pure roll moves at p <= 2 rad/s: 0.8 rad needs >= 0.4 s, and p saturates before it
     assert np.sum(run["u"][:400, 0] == 2.0) > 300
     # settles: measured max |x - x_ref| 2.2e-9 at 1.25 s (before the kick), 3.1e-13 at 3 s
@@ -223,7 +226,7 @@ def test_nan_burst_is_refused_and_the_loop_recovers(gen):
     the last input held, and the loop still settles."""
     burst = range(100, 200)
     run = quaternion_run(gen, steps=1500, kick_at=-1, nan_at=burst)
-    assert run["refused"] == len(burst) and run["failed"] == 0 and run["diff"] == 0.0
+    assert run["refused"] == len(burst) and run["failed"] == 0 and run["diff"] <= 2e-12
     assert np.max(np.abs(run["u"])) <= 2.0
     assert run["err"][-1] <= 1e-6
 
@@ -291,3 +294,17 @@ def test_newton_solve_matches_casadi_shooting_of_the_clipped_tpbvp(gen, quad):
         u0 = np.array(sh.u_fun(x0, want)).reshape(-1)
         saturated += bool(np.any(np.abs(u0) == 2.0))
     assert saturated == 2      # both solutions start at a bound (p at -2; all three inputs)
+
+
+def test_saturation_for_half_a_second_then_recovery(gen):
+    """Fault: holding at the target, a roll disturbance of -3 rad/s for 0.5 s (t = 0.2 ..
+    0.7 s) that the 2 rad/s roll input cannot cancel: p sits at +2 throughout, the roll
+    drifts 0.5 rad away; after it ends the loop comes back and settles to <= 1e-6 by 2 s."""
+    dist = np.array([-3.0, 0.0, 0.0])
+    run = quaternion_run(gen, steps=2000, kick_at=-1, x0=roll_quaternion(STEP),
+                         disturb=lambda k: dist if 200 <= k < 700 else 0.0 * dist)
+    assert run["failed"] == 0 and run["diff"] <= 2e-12    # measured 5.7e-15
+    assert np.max(np.abs(run["u"])) <= 2.0
+    assert np.all(run["u"][300:700, 0] == 2.0)          # saturated while the disturbance lasts
+    assert run["err"][699] > 0.2                       # the drift it could not stop
+    assert run["err"][-1] <= 1e-6
