@@ -308,3 +308,28 @@ def test_saturation_for_half_a_second_then_recovery(gen):
     assert np.all(run["u"][300:700, 0] == 2.0)          # saturated while the disturbance lasts
     assert run["err"][699] > 0.2                       # the drift it could not stop
     assert run["err"][-1] <= 1e-6
+
+
+def test_selftest_clean_under_asan_ubsan_and_valgrind(tmp_path):
+    """The newton-with-limits self-test (its golden steps run the switched shooting map)
+    under ASan + UBSan and under valgrind, as tests/test_sanitizers.py does for specs/."""
+    import test_sanitizers as ts
+    if ts.GCC is None:
+        pytest.skip("no gcc")
+    out = tmp_path / "out"
+    compiler.compile_spec(SPEC, out)
+    name = "quadrotor_newton_limited"
+    (tmp_path / "san").mkdir()
+    (tmp_path / "vg").mkdir()
+    # the 24k-flop tangent kernel exceeds gcc's -g variable-tracking limit (a note on stderr,
+    # which the helper refuses): tracking off, nothing else changes
+    exe = ts._build_selftest(out / "c", name, tmp_path / "san", ts.SAN_FLAGS + ["-fno-var-tracking-assignments"])
+    proc = ts._run(exe, ts.SAN_ENV)
+    assert proc.returncode == 0 and not ts.SAN_REPORT.search(proc.stdout + proc.stderr), proc.stderr
+    assert ts._selftest_count(proc.stdout) > 10
+    if ts.VALGRIND is None:
+        return
+    exe = ts._build_selftest(out / "c", name, tmp_path / "vg", ts.STRICT + ["-O0", "-g"])
+    proc = ts._run(exe, prefix=[ts.VALGRIND, "--error-exitcode=3", "--leak-check=full"])
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "ERROR SUMMARY: 0 errors from 0 contexts (suppressed: 0 from 0)" in proc.stderr, proc.stderr
