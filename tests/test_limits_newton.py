@@ -333,3 +333,22 @@ def test_selftest_clean_under_asan_ubsan_and_valgrind(tmp_path):
     proc = ts._run(exe, prefix=[ts.VALGRIND, "--error-exitcode=3", "--leak-check=full"])
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "ERROR SUMMARY: 0 errors from 0 contexts (suppressed: 0 from 0)" in proc.stderr, proc.stderr
+
+
+def test_runtime_parameters_with_a_box():
+    """newton with runtime parameters (tests/specs/pendulum_newton_runtime.yaml) and a box
+    |tau| <= 1.6: interp's steps stay inside it, and the same steps after set_parameters at
+    the spec's own values are unchanged (theta is what the box logic reads)."""
+    text = (SPECS / "pendulum_newton_runtime.yaml").read_text() + "\nconstraints:\n  u_min: [-1.6]\n  u_max: [1.6]\n"
+    P = program.build(load_spec_text(text, "pnr.yaml"))
+    assert {p.name for p in P.procedures} >= {"newton_solve_theta", "controller_set_parameters"}
+    a, b = interp.Controller(P), interp.Controller(P)
+    code, _ = interp.run_procedure(P, "controller_set_parameters", b.state, p=np.array([v for _, v in P.parameters]))
+    assert code == 0
+    x, at = np.zeros(2), 0     # the measurement held at rest: the box logic is what is tested
+    for _ in range(40):
+        ca, ua = a.step(x, np.array([0.3, 0.0]))
+        cb, ub = b.step(x, np.array([0.3, 0.0]))
+        assert ca == cb == 0 and np.array_equal(ua, ub) and abs(ua[0]) <= 1.6
+        at += ua[0] == 1.6
+    assert at == 40    # held at rest 0.3 rad below the target: the box is active throughout
