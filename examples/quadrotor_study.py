@@ -11,8 +11,9 @@ rates held over Ts):
   ours       the generated C controller, Algorithm 3 (the shipped spec)
   ours-ser   the generated C controller, Algorithm 2 (`algorithm: series`, ZOH mean of u)
   ours-newton the generated C controller, `algorithm: newton` (docs/newton.md): the tracking
-             TPBVP over a 20 ms horizon with a hard terminal condition, one Newton step per
-             sample; its x_ref is the reference at the end of the horizon, q_ref(t + T)
+             TPBVP over a 20 ms horizon of acados RTI's problem (Q x 1e4, terminal weight
+             N Ts Q_f x 1e4), one Newton step per sample, the preview form (q_ref at the
+             sub-interval nodes) with u_ref = the reference body rate
   P          the classic quaternion P loop w = 2 K sign(qe0) vec(qe), qe = q^-1 (x) q_ref
   P+ff       the same plus the reference's body rate rotated into the body frame
   NMPC       validate/nmpc.py's CasADi/IPOPT tracking NMPC, feed-forward u_ref
@@ -57,6 +58,10 @@ from gdnmpc_gen.validate.reference import System  # noqa: E402
 SPEC = ROOT / "specs" / "quadrotor_attitude.yaml"
 NAME = "quadrotor_attitude"
 NEWTON_HORIZON = 0.02  # s: ours-newton's horizon (issue 10's 20 ms)
+NEWTON_INTERVALS = 1   # its sub-intervals: the preview reference at t + j T/K, j = 0..K
+NEWTON_ORDER = 8       # its series.order and controller.jacobian_order: over 20 ms at Q x 1e4 the
+NEWTON_JACOBIAN_ORDER = 2  # order-8 solution's u is within 1.6e-8 rad/s of order 14's (bench/newton_order.py)
+NEWTON_Q_SCALE = 1e4   # the problem acados RTI (Q x 1e4) solves: Q x 1e4, terminal N Ts Q_f x 1e4
 K_P = 10.0           # P-loop gain, 1/s (ours' linearised loop rings at 5.6-11.2 rad/s)
 K_R = 50.0           # inner rate loop, 1/s
 NMPC_STEPS = 20      # 20 ms horizon
@@ -139,15 +144,30 @@ def simulate(step, Ts, *, perturb=False, inner=False):
 # ---------------------------------------------------------------------------------------
 # controllers: factories returning a fresh step(k, t, x)
 
-def generated_c(cm, lead=0.0):
-    """`lead`: the controller's x_ref is the reference that far ahead (newton: its horizon)."""
+def preview(t, horizon, intervals):
+    """ours-newton's reference: q_ref at the sub-interval nodes t + j T/K (the preview
+    form), and the feed-forward u_ref = the reference body rate now, held over the horizon
+    (acados' first stage's yref; the rate at mid-horizon instead gave 14x the roll MAE:
+    the first input is pulled toward a rate 10 ms ahead)."""
+    nodes = np.array([q_ref(t + j * horizon / intervals) for j in range(intervals + 1)])
+    return nodes, body_rate_ref(t)
+
+
+def generated_c(cm, newton=None):
+    """`newton` = (horizon, intervals): the preview form with the feed-forward u_ref."""
     def make():
         c = cm.controller()
         if cm.controller_init(c, None) != 0:
             raise StudyFailure("controller_init failed")
 
         def step(k, t, x):
-            rc, u = cm.controller_step(c, x, q_ref(t + lead))
+            if newton:
+                nodes, ur = preview(t, *newton)
+                for i, v in enumerate(ur):
+                    c.u_ref[i] = v
+                rc, u = cm.controller_step_preview(c, x, nodes)
+            else:
+                rc, u = cm.controller_step(c, x, q_ref(t))
             if rc != 0:
                 raise StudyFailure(f"controller_step returned {rc} at t = {t:.3f} s")
             return u
@@ -271,7 +291,7 @@ def guess(solver):
 out = {}
 for scale in d["scales"]:
     solver = build(scale)
-    for case in ("nominal", "perturbed"):
+    for case in d["cases"]:
         guess(solver)
         xq = R_[0].copy(); xs, us, dts, fails, tot = [], [], [], 0, []
         for k in range(d["n"]):
@@ -295,7 +315,7 @@ json.dump(out, open(d["dir"] + "/result.json", "w"))
 '''
 
 
-def run_acados(acados_dir, out, Ts, N, n, spec_model):
+def run_acados(acados_dir, out, Ts, N, n, spec_model, scales=Q_SCALES, cases=("nominal", "perturbed")):
     """Run ACADOS_RUNNER in a child of this interpreter with acados_template (and the
     compiled acados libraries, DIR/install) from `acados_dir` on its path; this venv's
     casadi generates the model functions."""
@@ -311,7 +331,7 @@ def run_acados(acados_dir, out, Ts, N, n, spec_model):
     times = np.arange(n + N + 1) * Ts
     cfg = {"Ts": Ts, "N": N, "n": n, "kick_k": int(round(KICK_T / Ts)), "dir": str(d.resolve()),
            "Q": np.diag(np.array(spec_model.Q.tolist(), float)).tolist(),
-           "Q_f": np.diag(np.array(spec_model.Q_f.tolist(), float)).tolist(), "scales": list(Q_SCALES),
+           "Q_f": np.diag(np.array(spec_model.Q_f.tolist(), float)).tolist(), "scales": list(scales), "cases": list(cases),
            "R": np.diag(np.array(spec_model.R.tolist(), float)).tolist(),
            "x0": q_ref(0.0).tolist(),
            "refs": [q_ref(t).tolist() for t in times], "urefs": [body_rate_ref(t).tolist() for t in times]}
@@ -325,6 +345,26 @@ def run_acados(acados_dir, out, Ts, N, n, spec_model):
 
 
 # ---------------------------------------------------------------------------------------
+
+def write_newton_spec(path, intervals=NEWTON_INTERVALS, order=NEWTON_ORDER, jacobian_order=NEWTON_JACOBIAN_ORDER):
+    """The shipped spec with algorithm newton on the problem acados RTI (N = 20, Q x 1e4)
+    solves, in this method's cost 1/2 int (e'Qe + d'Rd) + 1/2 e(T)'Q_f e(T): acados'
+    objective sum_k Ts (e'Q'e + d'Rd) + e_N' (N Ts Q_f') e_N is twice that with
+    Q = Q' = 1e4 Q and Q_f = N Ts 1e4 Q_f (a weight terminal, as its W_e)."""
+    doc = yaml.safe_load(SPEC.read_text())
+    doc["name"] = NAME
+    doc["cost"]["Q"] = [NEWTON_Q_SCALE * v for v in doc["cost"]["Q"]]
+    doc["cost"]["Q_f"] = [NEWTON_HORIZON * NEWTON_Q_SCALE * v for v in doc["cost"]["Q_f"]]
+    doc["controller"].update(algorithm="newton", horizon=NEWTON_HORIZON, terminal="weight",
+                             intervals=intervals, series_form="unrolled")
+    if order:
+        doc["series"]["order"] = order
+    if jacobian_order:
+        doc["controller"]["jacobian_order"] = jacobian_order
+    Path(path).write_text("# generated by examples/quadrotor_study.py: the shipped spec with "
+                          "algorithm: newton\n" + yaml.safe_dump(doc, sort_keys=False))
+    return Path(path)
+
 
 def fmt_table(label, m):
     lines = [f"{label}", f"  {'angle':<6} {'min rad':>8} {'min deg':>8} {'max rad':>8} {'max deg':>8} "
@@ -356,6 +396,11 @@ def main(argv=None) -> int:
                     help="a directory holding acados_template/ and the built acados in install/")
     ap.add_argument("--no-series", action="store_true")
     ap.add_argument("--no-newton", action="store_true")
+    ap.add_argument("--newton-intervals", type=int, default=NEWTON_INTERVALS,
+                    help=f"ours-newton's sub-intervals K (preview nodes; {NEWTON_INTERVALS})")
+    ap.add_argument("--newton-order", type=int, default=NEWTON_ORDER, help=f"its series order M ({NEWTON_ORDER})")
+    ap.add_argument("--newton-jacobian-order", type=int, default=NEWTON_JACOBIAN_ORDER,
+                    help=f"its controller.jacobian_order ({NEWTON_JACOBIAN_ORDER}; 0: M, the exact Jacobian)")
     ap.add_argument("--k-r", type=float, default=K_R, help=f"inner rate-loop bandwidth, 1/s ({K_R:g})")
     args = ap.parse_args(argv)
     K_R = args.k_r
@@ -373,11 +418,8 @@ def main(argv=None) -> int:
                                "algorithm: series\n" + yaml.safe_dump(doc, sort_keys=False))
         variants["ours-series"] = (series_spec, out / "gen_series")
     if not args.no_newton:
-        doc = yaml.safe_load(SPEC.read_text())
-        doc["controller"].update(algorithm="newton", horizon=NEWTON_HORIZON, terminal="hard")
-        newton_spec = out / "quadrotor_attitude_newton.yaml"
-        newton_spec.write_text("# generated by examples/quadrotor_study.py: the shipped spec with "
-                               "algorithm: newton\n" + yaml.safe_dump(doc, sort_keys=False))
+        newton_spec = write_newton_spec(out / "quadrotor_attitude_newton.yaml", args.newton_intervals,
+                                        args.newton_order, args.newton_jacobian_order)
         variants["ours-newton"] = (newton_spec, out / "gen_newton")
     gen = {}
     for label, (spec, d) in variants.items():
@@ -392,9 +434,10 @@ def main(argv=None) -> int:
     system = System.from_model(model)
 
     controllers = {}
-    leads = {label: (float(py.HORIZON) if py.ALGORITHM == "newton" else 0.0) for label, (py, _) in gen.items()}
+    newton = {label: ((float(py.HORIZON), int(py.INTERVALS)) if py.ALGORITHM == "newton" else None)
+              for label, (py, _) in gen.items()}
     for label, (py, cm) in gen.items():
-        controllers[label] = generated_c(cm, leads[label])
+        controllers[label] = generated_c(cm, newton[label])
     controllers[f"P (K={K_P:g})"] = p_loop(K_P)
     controllers[f"P+ff (K={K_P:g})"] = p_loop(K_P, feedforward_rate=True)
     nmpc_holders = {}
@@ -439,8 +482,14 @@ def main(argv=None) -> int:
                 continue
             xs, refs, us_c = runs[(label, case)]
             ctl = py.Controller()
+
+            def py_step(k, x, nw=newton[label]):
+                if not nw:
+                    return ctl.step(x, q_ref(k * Ts))
+                nodes, ctl.u_ref = preview(k * Ts, *nw)
+                return ctl.step_preview(x, nodes)
             t0 = time.perf_counter()
-            us_py = np.array([ctl.step(x, q_ref(k * Ts + leads[label])) for k, x in enumerate(xs)])
+            us_py = np.array([py_step(k, x) for k, x in enumerate(xs)])
             if case == "nominal":
                 results[label][case]["python_mean_call_us"] = (time.perf_counter() - t0) / len(xs) * 1e6
             # relative to the largest input (newton's kick response peaks at ~100 rad/s)

@@ -402,8 +402,16 @@ def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP, coefs: Coefficients | Non
     from .series import newton_series_kernel
     c = model.controller
     tr = pmp_mod.derive_tracking(model, Ft, Gt)
-    prim = newton_series_kernel(tr, model.series_order, coefs, limited=model.limits is not None)
-    tang = ir.tangent(prim, "newton_tangent", model.nx)
+    lim = model.limits is not None
+    prim = newton_series_kernel(tr, model.series_order, coefs, limited=lim)
+    # the Jacobian's sensitivities with their own series (one call per sub-interval); at a
+    # lower jacobian_order (an inexact Jacobian) of a lower-order copy of the primal
+    jo = int(c.jacobian_order) or model.series_order
+    if lim and jo != model.series_order:
+        raise DerivationError("controller.jacobian_order below series.order is not built with input limits "
+                              "(the switched shooting map uses the fused tangent; docs/limits.md)")
+    tang = ir.tangent(prim if jo == model.series_order else newton_series_kernel(tr, jo, coefs),
+                      "newton_tangent", model.nx, fused=True)
     horizon = float(c.horizon)
     if c.intervals:
         k = int(c.intervals)
@@ -415,7 +423,8 @@ def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP, coefs: Coefficients | Non
         rate = hamiltonian_rate(pmp_mod.derive_tracking(at, F0, G0) if model.runtime else tr, F0, G0,
                                 at.x_bar, at.u_ref or (0,) * model.nu)
         k = newton_intervals(rate, horizon, float(c.sample_time), model.series_order)
-    settings = tuple((key, k if key == "intervals" else v) for key, v in c.items())
+    settings = tuple((key, k if key == "intervals" else jo if key == "jacobian_order" else v)
+                     for key, v in c.items())
     settings += (("sub_interval", horizon / k), ("first_iterations", FIRST_ITERATIONS),
                  ("line_search_steps", LINE_SEARCH_STEPS), ("newton_damping", NEWTON_DAMPING))
     if model.limits is not None:

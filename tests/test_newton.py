@@ -68,8 +68,10 @@ def test_tangent_kernel_matches_central_differences(path):
     Sx, Sl = rng.uniform(-1, 1, (n, n)), rng.uniform(-1, 1, (n, n))  # any block of directions
     base = interp.run_series(prim, x0, l0, r, ur)
     # direction-major blocks (ir.tangent): direction j is S[:, j], at j n .. j n + n - 1
-    out = interp.run_series(tang, a=base["a"], b=base["b"], dx0=Sx.T.reshape(-1), dlam0=Sl.T.reshape(-1),
-                            r=r, uref=ur)
+    out = interp.run_series(tang, x0=x0, lam0=l0, r=r, uref=ur, dx0=Sx.T.reshape(-1), dlam0=Sl.T.reshape(-1))
+    # the fused kernel integrates the primal series itself: the same coefficients
+    for key in ("a", "b", "c"):
+        assert np.array_equal(out[key], base[key]), (path.stem, key)
     da = out["da"].reshape(-1, n, n).transpose(0, 2, 1)  # [k, i, j] = d a_k[i] along S[:, j]
     db = out["db"].reshape(-1, n, n).transpose(0, 2, 1)
     h = 1e-6
@@ -96,8 +98,7 @@ def test_newton_with_runtime_parameters_reads_theta_in_series_and_tangent():
     x0, l0, r, ur = rng.uniform(-0.2, 0.2, 2), rng.uniform(-0.5, 0.5, 2), rng.uniform(-0.2, 0.2, 2), np.zeros(1)
     base = interp.run_series(prim, x0, l0, r, ur, theta)
     S = np.eye(2)
-    out = interp.run_series(tang, a=base["a"], b=base["b"], dx0=np.zeros(4), dlam0=S.reshape(-1), r=r, uref=ur,
-                            theta=theta)
+    out = interp.run_series(tang, x0=x0, lam0=l0, r=r, uref=ur, theta=theta, dx0=np.zeros(4), dlam0=S.reshape(-1))
     da = out["da"].reshape(-1, 2, 2)  # [k, j, i] = d a_k[i] / d lam0_j
     h = 1e-6
     for j in range(2):
@@ -122,8 +123,8 @@ def test_tangent_block_matches_cvodes_forward_sensitivities(path, keys):
     sh = TrackingShooter(S, r, ur, model.controller.terminal)
     h = 0.5 * P.setting("sub_interval")
     base = interp.run_series(P.kernel("newton_series"), x0, l0, r, ur)
-    out = interp.run_series(P.kernel("newton_tangent"), a=base["a"], b=base["b"], dx0=np.zeros(n * n),
-                            dlam0=np.eye(n).reshape(-1), r=r, uref=ur)
+    out = interp.run_series(P.kernel("newton_tangent"), x0=x0, lam0=l0, r=r, uref=ur, dx0=np.zeros(n * n),
+                            dlam0=np.eye(n).reshape(-1))
     zf, J = sh.flow(x0, l0, h, True)
     assert rel(interp.evaluate_series(base["a"], h), zf[:n]) < 1e-10
     assert rel(interp.evaluate_series(out["da"], h).reshape(n, n).T, J[:n, n:]) < 1e-9
@@ -184,6 +185,158 @@ def test_newton_solve_matches_casadi_shooting(path, keys, segments, tmp_path):
     _, sv, Vt = np.linalg.svd(dres @ J[:, n:])
     V = Vt[sv > 1e-9 * sv[0]].T
     assert rel(V.T @ lam, V.T @ want) < 1e-8, (lam, want, sv)
+
+
+def test_lower_jacobian_order_is_the_leading_coefficients_and_converges_to_the_same_solution(tmp_path):
+    """controller.jacobian_order < series.order: the tangent kernel of the lower-order series
+    gives exactly the leading rows of the full tangent series (Taylor coefficients do not
+    depend on where the series is cut), and Newton with that inexact Jacobian converges to
+    the full-Jacobian solution (the residual is the full-order map's)."""
+    keys = {"horizon": 0.02, "terminal": "weight"}
+    _, full = build(QUAD, **keys)
+    _, low = build(QUAD, jacobian_order=3, **keys)
+    assert low.kernel("newton_tangent").order == 3 and low.setting("jacobian_order") == 3
+    n = 4
+    rng = np.random.default_rng(5)
+    x0 = np.array(full.x_bar) + 0.1 * rng.uniform(-1, 1, n)
+    x0 /= np.linalg.norm(x0)
+    r = np.array([np.cos(0.2), np.sin(0.2), 0.0, 0.0])
+    l0 = rng.uniform(-1, 1, n)
+    args = dict(x0=x0, lam0=l0, r=r, uref=np.zeros(3), dx0=np.zeros(n * n), dlam0=np.eye(n).reshape(-1))
+    a, b = interp.run_series(full.kernel("newton_tangent"), **args), interp.run_series(low.kernel("newton_tangent"), **args)
+    for key in ("da", "db", "dc", "a", "b"):
+        assert np.array_equal(b[key], a[key][:4]), key
+    want = interp.run_procedure(full, "newton_solve", x0=x0, x_ref=r, u_ref=np.zeros(3), iterations=30)[1]["lam"]
+    code, out = interp.run_procedure(low, "newton_solve", x0=x0, x_ref=r, u_ref=np.zeros(3), iterations=30)
+    assert code == 0 and out["residual"] < 1e-26 and rel(out["lam"], want) < 1e-12
+    c, py = _cmodule(low, tmp_path)
+    rc, lam, res2 = c.newton_solve(x0, r, np.zeros(3), None, 30)
+    assert rc == 0 and res2 < 1e-26 and rel(lam, want) < 1e-12
+    ctl, pc, ref = c.controller(), py.Controller(), interp.Controller(low)
+    assert c.controller_init(ctl) == 0
+    for k in range(5):
+        code, u = ref.step(x0, r)
+        rc, uc = c.controller_step(ctl, x0, r)
+        assert code == 0 and rc == 0 and rel(uc, u) < 1e-10 and rel(pc.step(x0, r), u) < 1e-12
+
+
+def test_unrolled_series_form_is_the_compact_form_to_the_bit(tmp_path):
+    """controller.series_form: unrolled writes the series kernels out per order: the same
+    sums in the same order as the compact loop, so the C controllers agree bit for bit."""
+    keys = {"horizon": 0.02, "terminal": "weight", "jacobian_order": 3}
+    _, Pc = build(QUAD, **keys)
+    _, Pu = build(QUAD, series_form="unrolled", **keys)
+    (tmp_path / "c").mkdir()
+    (tmp_path / "u").mkdir()
+    cc, _ = _cmodule(Pc, tmp_path / "c")
+    cu, _ = _cmodule(Pu, tmp_path / "u")
+    src = (tmp_path / "u" / Pu.name / "c" / f"{Pu.name}.c").read_text()
+    assert "for (k = 0; ; ++k)" not in src  # every series kernel of this spec is unrolled
+    a, b = cc.controller(), cu.controller()
+    assert cc.controller_init(a) == 0 and cu.controller_init(b) == 0
+    x, r = np.array([1.0, 0.0, 0.0, 0.0]), np.array([np.cos(0.2), np.sin(0.2), 0.0, 0.0])
+    for _ in range(10):
+        ra, ua = cc.controller_step(a, x, r)
+        rb, ub = cu.controller_step(b, x, r)
+        assert ra == rb == 0 and np.array_equal(ua, ub) and bytes(a) == bytes(b)
+        x = x + 0.001 * 0.5 * np.array([-x[1:] @ ua, x[0] * ua[0], x[0] * ua[1], x[0] * ua[2]])
+        x /= np.linalg.norm(x)
+
+
+def test_jacobian_order_above_the_series_order_is_refused():
+    from gdnmpc_gen.errors import SpecError
+    with pytest.raises(SpecError, match="jacobian_order must be <= series.order"):
+        build(QUAD, jacobian_order=9)
+
+
+def test_constant_preview_is_the_simple_form_exactly(tmp_path):
+    """The preview form with every node equal to x_ref is the simple form bit for bit
+    (the midpoint mean of two equal nodes is that node), in C, Python and interp."""
+    model, P = build(PEND, intervals=4)
+    c, py = _cmodule(P, tmp_path)
+    K = P.setting("intervals")
+    nodes = lambda r: np.tile(r, K + 1)  # noqa: E731
+    ref, refp = interp.Controller(P), interp.Controller(P)
+    cs, cp = c.controller(), c.controller()
+    assert c.controller_init(cs) == 0 and c.controller_init(cp) == 0
+    ps, pp = py.Controller(), py.Controller()
+    x, r = np.array([0.05, -0.1]), np.array([0.3, 0.0])
+    for k in range(12):
+        r = np.array([0.3 + 0.01 * k, 0.02])
+        rc1, u1 = c.controller_step(cs, x, r)
+        rc2, u2 = c.controller_step_preview(cp, x, nodes(r))
+        assert rc1 == 0 and rc2 == 0 and np.array_equal(u1, u2) and bytes(cs) == bytes(cp)
+        assert np.array_equal(ps.step(x, r), pp.step_preview(x, nodes(r).reshape(K + 1, 2)))
+        code, ui = ref.step(x, r)
+        code2, ui2 = refp.step_preview(x, nodes(r))
+        assert code == code2 == 0 and np.array_equal(ui, ui2) and rel(ui, u1) < 1e-10
+        x = x + 0.01 * np.array([x[1], -19.62 * x[0] + 4 * u1[0]])
+    rc, lam1, _ = c.newton_solve(x, r, np.zeros(1), None, 20)
+    rc2, lam2, _ = c.newton_solve(x, nodes(r), np.zeros(1), None, 20)
+    assert rc == rc2 == 0 and np.array_equal(lam1, lam2)
+    saved = bytes(cp)
+    assert c.controller_step_preview(cp, x, np.full((K + 1) * 2, np.nan))[0] == -1 and bytes(cp) == saved
+
+
+def test_constant_preview_with_runtime_parameters_is_the_simple_form(tmp_path):
+    """With runtime parameters the preview procedures read theta too (newton_solve_preview
+    is newton_solve_preview_theta at the spec's values): constant nodes give the simple
+    form's lam0 and step bit for bit, in C and Python."""
+    P = compiler.build_program(ROOT / "tests" / "specs" / "pendulum_newton_runtime.yaml")
+    assert "newton_solve_preview_theta" in [p.name for p in P.procedures]
+    c, py = _cmodule(P, tmp_path)
+    K = P.setting("intervals")
+    x0, r, ur = np.array([0.05, -0.1]), np.array([0.3, 0.0]), np.array(py.Controller().u_ref)
+    rc1, lam1, _ = c.newton_solve(x0, r, ur, None, 20)
+    rc2, lam2, _ = c.newton_solve(x0, np.tile(r, K + 1), ur, None, 20)
+    assert rc1 == rc2 == 0 and np.array_equal(lam1, lam2)
+    la, _ = py.newton_solve(x0, r)
+    lb, _ = py.newton_solve(x0, np.tile(r, (K + 1, 1)))
+    assert np.array_equal(la, lb) and rel(la, lam1) < 1e-10
+    a, b = c.controller(), c.controller()
+    assert c.controller_init(a) == 0 and c.controller_init(b) == 0
+    (ra, ua), (rb, ub) = c.controller_step(a, x0, r), c.controller_step_preview(b, x0, np.tile(r, K + 1))
+    assert ra == rb == 0 and np.array_equal(ua, ub) and bytes(a) == bytes(b)
+
+
+@pytest.mark.parametrize("terminal", ["hard", "weight"])
+def test_preview_solve_matches_casadi_with_the_piecewise_reference(terminal, tmp_path):
+    """newton_solve_preview's lam0 is the solution of the TPBVP whose running cost tracks,
+    on sub-interval k, the mean of nodes k and k + 1, with the terminal condition at node K:
+    solved here independently by Newton on cvodes' chained flows and sensitivities
+    (TrackingShooter per sub-interval, truncated model), to 1e-8."""
+    model, P = build(PEND, intervals=12, terminal=terminal)
+    c, py = _cmodule(P, tmp_path)
+    n, K, T = 2, P.setting("intervals"), P.setting("horizon")
+    h = T / K
+    t = np.linspace(0.0, T, K + 1)
+    nodes = np.stack([0.3 * np.sin(3 * t), 0.9 * np.cos(3 * t)], axis=1)  # any reference
+    x0, ur = np.array([0.05, -0.1]), np.zeros(1)
+    rc, lam, res2 = c.newton_solve(x0, nodes, ur, None, 60)
+    assert rc == 0 and res2 < 1e-24
+    lam_py, _ = py.newton_solve(x0, nodes, ur, None, 60)
+    assert rel(lam_py, lam) < 1e-10
+    S = System.from_model(model).truncated(list(P.x_bar), model.taylor_order)
+    shooters = [TrackingShooter(S, 0.5 * (nodes[k] + nodes[k + 1]), ur, terminal) for k in range(K)]
+    Qf = np.array(S.Q_f, float)
+
+    def residual(l0):
+        z, J = np.concatenate([x0, l0]), np.eye(2 * n)
+        for sh in shooters:
+            z, Jk = sh.flow(z[:n], z[n:], h, True)
+            J = Jk @ J
+        if terminal == "hard":
+            return z[:n] - nodes[K], J[:n, n:]
+        return z[n:] - Qf @ (z[:n] - nodes[K]), J[n:, n:] - Qf @ J[:n, n:]
+    want = 0.9 * lam  # started off ours, it converges to its own solution
+    for _ in range(20):
+        res, J = residual(want)
+        want = want - np.linalg.solve(J, res)
+    assert np.max(np.abs(residual(want)[0])) < 1e-11
+    assert rel(lam, want) < 1e-8
+    # the piecewise reference matters: the simple form (node K held) is another solution
+    rc, lam_simple, _ = c.newton_solve(x0, nodes[K], ur, None, 60)
+    assert rel(lam_simple, want) > 1e-3
 
 
 def _expm(A: np.ndarray) -> np.ndarray:

@@ -3,7 +3,9 @@
 Straight-line kernels become `const` locals (dead ones dropped, unused arguments voided,
 so `-Wall -Wextra -Werror` holds for any program); a series kernel becomes one compact
 loop over the order k (heyoka's compact mode) with the temporaries' coefficients in a
-local array, so code size does not grow with M. A procedure (`CProc`, the controller
+local array, so code size does not grow with M, or, with `series_form: unrolled` and at
+most UNROLL_TERMS Cauchy-product terms, the same statements written out per order with literal indices
+(the same sums in the same order, about 2.5x fewer instructions). A procedure (`CProc`, the controller
 algorithms of algorithms.py) becomes an int function: the argument checks, then its
 statements as loops over `i`; nothing is allocated and nothing needs libm. The golden
 vectors are interp's, for kernels and whole procedures alike.
@@ -11,6 +13,7 @@ vectors are interp's, for kernels and whole procedures alike.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -19,6 +22,13 @@ from .. import interp, ir
 from ..errors import EmitError, SpecError
 from . import SeriesStatements, Target, called_series, series_scaling, c_comment, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
 from .proc import ProcPrinter, walk
+
+#: With `controller.series_form: unrolled`, a series kernel with at most this many
+#: Cauchy-product terms per call is written out per order (CPrinter.series_unrolled); a
+#: larger one keeps the compact loop, whose code stays a few KB (an unrolled 14k-term
+#: tangent would be ~100 KB of straight-line code, past the instruction cache). Opt-in:
+#: the unrolled pendulum_newton tangent (1170 terms) is 34 KB of Thumb-2 against ~4 KB.
+UNROLL_TERMS = 4000
 
 
 def c_dim(P: str, d) -> str:
@@ -170,19 +180,93 @@ class CPrinter(SeriesStatements):
     def s_store(self, k, s, width):
         return [f"{s.arg}[k * {self.width(k, s.arg, width)} + {s.index}] = {self._sop(k, s.src, 'k')};"]
 
+    def series_terms(self, k: ir.SeriesKernel) -> int:
+        """Products of one call (the Cauchy products' terms over k = 0..M): the size of the
+        unrolled form."""
+        m1 = k.order + 1
+        live = live_body(k.body, (ir.Store, ir.Rate))
+        return sum(m1 if series_scaling(k, s) else m1 * (m1 + 1) // 2
+                   for s in live if isinstance(s, ir.Mul))
+
+    def series_unrolled(self, k: ir.SeriesKernel) -> str:
+        """Unrolled form, for small kernels (series_terms <= UNROLL_TERMS): the compact
+        form's statements written out per order with literal indices (each Cauchy product
+        one expression summed in the loop's order, so the results are the compact form's to
+        the bit): no loop or index arithmetic, which is most of the compact form's
+        instructions at low orders (the quaternion newton step: 4 instructions per flop)."""
+        P, R = self.P, self.real
+        live = live_body(k.body, (ir.Store, ir.Rate))
+        first, rest = series_parts(k)
+        rate = {v.name: v for v in k.series}
+        lines = [self.series_signature(k), "{"]
+        if any(isinstance(s, (ir.Lin, ir.Mul)) for s in live):
+            nt = f"{P}_SERIES_NTEMPS" if k is self.program.series else str(max(1, k.ntemps))
+            lines += [f"    {R} s[{nt}][{k.order + 1}];", "    (void)s;  /* (at M = 0 a final temporary may go unread) */"]
+        lines.append("    int i;")
+        used = used_args(live)
+        lines += [f"    (void){t.name};" for t in k.scalars() if t.name not in used]
+        lines += [f"    (void){g.init};" for g in k.given if g.name not in used]
+        m1 = f"({k.order} + 1)"
+        for t in k.outputs:
+            lines += [f"    for (i = 0; i < {m1} * {self.width(k, t.name, t.shape[1])}; ++i) {{",
+                      f"        {t.name}[i] = {P}_R(0.0);", "    }"]
+        for v in k.series:
+            lines += [f"    for (i = 0; i < {self.width(k, v.coef, v.size)}; ++i) {{",
+                      f"        {v.coef}[i] = {v.init}[i];", "    }"]
+        for order in range(k.order + 1):
+            op = lambda o, j: self._sop(k, o, str(j))  # noqa: E731
+            for st in (first if order == k.order else first + rest):
+                if isinstance(st, ir.Lin):
+                    lin = st if order == 0 else dataclasses.replace(st, const=0.0)
+                    expr = lin_expr(lin, lambda o: op(o, order), self.lit)
+                    lines.append(f"    s[{st.dst}][{order}] = {expr};")
+                elif isinstance(st, ir.Mul) and series_scaling(k, st):
+                    c, other = series_scaling(k, st)
+                    lines.append(f"    s[{st.dst}][{order}] = {c.arg}[{c.index}] * {op(other, order)};")
+                elif isinstance(st, ir.Mul) and st.a == st.b:
+                    half = [f"{op(st.a, j)} * {op(st.a, order - j)}" for j in range(order + 1) if 2 * j < order]
+                    mid = f" + {op(st.a, order // 2)} * {op(st.a, order // 2)}" if order % 2 == 0 else ""
+                    if half:
+                        lines += ["    {", f"        {R} acc = {' + '.join(half)};",
+                                  f"        s[{st.dst}][{order}] = (acc + acc){mid};", "    }"]
+                    else:
+                        lines.append(f"    s[{st.dst}][{order}] = {mid[3:]};")
+                elif isinstance(st, ir.Mul):
+                    terms = [f"{op(st.a, j)} * {op(st.b, order - j)}" for j in range(order + 1)]
+                    lines.append(f"    s[{st.dst}][{order}] = {' + '.join(terms)};")
+                elif isinstance(st, ir.Rate):
+                    v = rate[st.arg]
+                    lines.append(f"    {v.coef}[{(order + 1)} * {self.width(k, v.coef, v.size)} + {st.index}] = "
+                                 f"{op(st.src, order)} / ({R}){order + 1};")
+                elif isinstance(st, ir.Store):
+                    width = next(t.shape[1] for t in k.outputs if t.name == st.arg)
+                    lines.append(f"    {st.arg}[{order} * {self.width(k, st.arg, width)} + {st.index}] = "
+                                 f"{op(st.src, order)};")
+        lines.append("}")
+        return "\n".join(lines)
+
     def series_function(self, k: ir.SeriesKernel) -> str:
+        """`controller.series_form: unrolled` (newton): the unrolled form up to UNROLL_TERMS."""
+        form = dict(self.program.settings).get("series_form", "compact")
+        if form == "unrolled" and self.series_terms(k) <= UNROLL_TERMS:
+            return self.series_unrolled(k)
+        return self.series_compact(k)
+
+    def series_compact(self, k: ir.SeriesKernel) -> str:
         """Compact form: the body runs once per order k on the k-th coefficients (Lin
         coefficient-wise, Mul as a Cauchy product, Rate closing coef[k+1] = src[k] / (k+1));
         at k = M only `final` runs (see emit.series_parts), to complete the stored series."""
         P = self.P
-        m1 = f"({P}_SERIES_ORDER + 1)"
+        # a kernel at another order than the spec's series (a lower-order Jacobian) spells it out
+        order = f"{P}_SERIES_ORDER" if k.order == self.program.series_order else str(k.order)
+        m1 = f"({order} + 1)"
         live = live_body(k.body, (ir.Store, ir.Rate))
         first, rest = series_parts(k)
         lines = [self.series_signature(k), "{"]
         unread = [g.init for g in k.given if g.name not in used_args(live)]
         if any(isinstance(s, (ir.Lin, ir.Mul)) for s in live):
             nt = f"{P}_SERIES_NTEMPS" if k is self.program.series else str(max(1, k.ntemps))
-            lines.append(f"    {self.real} s[{nt}][{P}_SERIES_ORDER + 1];")
+            lines.append(f"    {self.real} s[{nt}][{order} + 1];")
         lines.append("    int i, k;" if k.outputs else "    int k;")
         if any(isinstance(s, ir.Mul) and not series_scaling(k, s) for s in live):
             lines.append("    int j;")
@@ -196,7 +280,7 @@ class CPrinter(SeriesStatements):
             lines += [f"    for (i = 0; i < {self.width(k, v.coef, v.size)}; ++i) {{",
                       f"        {v.coef}[i] = {v.init}[i];", "    }"]
         lines += ["    for (k = 0; ; ++k) {", self.series_stmts(k, first, "        "),
-                  f"        if (k == {P}_SERIES_ORDER) {{", "            break;", "        }",
+                  f"        if (k == {order}) {{", "            break;", "        }",
                   self.series_stmts(k, rest, "        "), "    }", "}"]
         return "\n".join(line for line in lines if line != "")
 
@@ -332,7 +416,7 @@ class CProc(ProcPrinter):
             lines.append(f"{t} {v.name}[{self.n(v.name)}];" if v.shape else f"{t} {v.name};")
         for name, v in self.aliases.items():
             lines.append(f"const {self.ctype(v.dtype)} *{name};")
-        loops = [op for op in walk(proc.body) if isinstance(op, (ir.Axpy, ir.Horner, ir.Dot, ir.Clamp,
+        loops = [op for op in walk(proc.body) if isinstance(op, (ir.Axpy, ir.Horner, ir.Row, ir.Dot, ir.Clamp,
                                                                    ir.Solve, ir.SPD, ir.ProjectBox, ir.Freeze, ir.BoxCheck))
                  or isinstance(op, ir.Fill) and not op.values]
         idx = ["i"] if loops else []
@@ -422,11 +506,22 @@ class CProc(ProcPrinter):
     def op_Horner(self, op, depth):
         n, coef = self.n(op.dst), self.ref(op.coef)
         term = f"{coef}[k * {n} + i]" + (f" / ({self.real})(k + 1)" if op.mean else "")
+        rows = self.program.dim(self.var(op.coef).shape[0])
+        top = f"{self.P}_SERIES_ORDER" if rows == self.program.series_order + 1 else str(rows - 1)
         return self._for(n, [f"{self.real} acc = {self.P}_R(0.0);",
-                             f"for (k = {self.P}_SERIES_ORDER; k >= 0; --k) {{",
+                             f"for (k = {top}; k >= 0; --k) {{",
                              f"    acc = acc * {self.scalar(op.t)} + {term};",
                              "}",
                              f"{self.ref(op.dst)}[i] = acc;"])
+
+    def op_Row(self, op, depth):
+        n, d, src = self.n(op.dst), self.ref(op.dst), self.ref(op.src)
+        at = f"(long)({self.scalar(op.index, 'long')}) * {n}"
+        if op.mean:
+            body = f"{d}[i] = {self.P}_R(0.5) * ({src}[{at} + i] + {src}[{at} + {n} + i]);"
+        else:
+            body = f"{d}[i] = {src}[{at} + i];"
+        return self._for(n, [body])
 
     def op_Dot(self, op, depth):
         d = self.ref(op.dst)
@@ -776,8 +871,8 @@ def newton_jacobian_cond(program: ir.Program, x0, r, lam0, u_ref, theta=None) ->
         return {k: v for k, v in extra.items() if any(t.name == k for t in program.kernel(name).inputs)}
     for _ in range(0 if program.limits else program.setting("intervals")):
         pr = interp.run_series(program.kernel("newton_series"), x0=xs, lam0=ls, r=r, uref=u_ref, **kw("newton_series"))
-        tg = interp.run_series(program.kernel("newton_tangent"), a=pr["a"], b=pr["b"], dx0=sx, dlam0=sl,
-                               r=r, uref=u_ref, **kw("newton_tangent"))
+        tg = interp.run_series(program.kernel("newton_tangent"), x0=xs, lam0=ls, r=r, uref=u_ref,
+                               dx0=sx, dlam0=sl, **kw("newton_tangent"))
         xs, ls = interp.evaluate_series(pr["a"], h), interp.evaluate_series(pr["b"], h)
         sx, sl = interp.evaluate_series(tg["da"], h), interp.evaluate_series(tg["db"], h)
     if jac is None:
