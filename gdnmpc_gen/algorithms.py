@@ -652,9 +652,8 @@ def newton_step(program: ir.Program, preview: bool = False) -> Procedure:
             "warm-started; returns the mean over the next Ts of the solution's input.")
     return Procedure(
         name, doc, (Arg(Var("x_meas", NX)), Arg(Var("x_ref", shape)), Arg(Var("u", NU), "out")),
-        newton_locals(program) + (Var("cur", NX), Var("u_new", NU), Var("next", NX), Var("coef", M1),
-                                  Var("nit", (), "long"))
-        + (() if limited(program) else (Var("next_t", NX), Var("coef_t", M1))) + extra,
+        newton_locals(program) + (Var("cur", NX), Var("u_new", NU), Var("next", NX), Var("coef", M1))
+        + (() if limited(program) else (Var("next_t", NX), Var("coef_t", M1))) + (Var("nit", (), "long"),) + extra,
         body, state="write", codes=NEWTON_CODES)
 
 

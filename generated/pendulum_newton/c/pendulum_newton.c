@@ -729,9 +729,9 @@ int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
     pendulum_newton_real_t u_new[PENDULUM_NEWTON_NU];
     pendulum_newton_real_t next[PENDULUM_NEWTON_NX];
     pendulum_newton_real_t coef[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
-    long nit;
     pendulum_newton_real_t next_t[PENDULUM_NEWTON_NX];
     pendulum_newton_real_t coef_t[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
+    long nit;
     int i, k, j, l, piv;
     if (!c || !x_meas || !x_ref || !u || !pendulum_newton_all_finite(x_meas, PENDULUM_NEWTON_NX)
             || !pendulum_newton_all_finite(x_ref, PENDULUM_NEWTON_NX)) {
@@ -1524,9 +1524,9 @@ int pendulum_newton_controller_step_preview(pendulum_newton_controller_t *c,
     pendulum_newton_real_t u_new[PENDULUM_NEWTON_NU];
     pendulum_newton_real_t next[PENDULUM_NEWTON_NX];
     pendulum_newton_real_t coef[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
-    long nit;
     pendulum_newton_real_t next_t[PENDULUM_NEWTON_NX];
     pendulum_newton_real_t coef_t[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
+    long nit;
     pendulum_newton_real_t r_end[PENDULUM_NEWTON_NX];
     pendulum_newton_real_t rs[PENDULUM_NEWTON_NX];
     int i, k, j, l, piv;
