@@ -279,6 +279,13 @@ INTERVAL_TOLERANCE = 1e-12
 #: Newton steps of the first sample (a cold start), and the line search's halvings
 FIRST_ITERATIONS = 30
 LINE_SEARCH_STEPS = 30
+#: With input limits (docs/limits.md, newton): per sub-interval at most SWITCHES_PER_INPUT
+#: NU restarts of the series at a switch of the active set, found by sampling the
+#: unconstrained input series at SWITCH_SAMPLES points, then SWITCH_BISECTIONS halvings
+#: (the switching time to h / SWITCH_SAMPLES / 2^40: its error enters x as its square)
+SWITCHES_PER_INPUT = 2
+SWITCH_SAMPLES = 8
+SWITCH_BISECTIONS = 40
 
 
 def hamiltonian_rate(tr: pmp_mod.Tracking, F, G, x_bar, u_ref) -> float:
@@ -377,7 +384,14 @@ def newton_kernels(model: Model, tr: pmp_mod.Tracking, coefs: Coefficients | Non
                      "g = -J^T res (row-major A).",
                      [(NN("jac", (n * n,)), J), (NN("res", (n,)), rr)], b,
                      [(NN("A", (n * n,)), A), (NN("g", (n,)), g)])
-    return (start, uref, residual, jacobian, normal)
+    out = (start, uref, residual, jacobian, normal)
+    if model.limits is not None:
+        b = Builder(_leaves(("x", tr.x), ("lam", tr.lam), ("uref", tr.u_ref)), coefficients=depends(tr.u_star))
+        out += (_kernel("newton_control", "v = u_ref - R^-1 G~^T(x) lam: the unconstrained minimiser of the "
+                        "tracking Hamiltonian (its projection on the box is u*).",
+                        [(NN("x", (n,)), tr.x), (NN("lam", (n,)), tr.lam), (NN("uref", (m,)), tr.u_ref)], b,
+                        [(NN("v", (m,)), [b.operand(e) for e in tr.u_star])]),)
+    return out
 
 
 def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP, coefs: Coefficients | None = None) -> tuple[tuple, tuple]:
@@ -388,10 +402,14 @@ def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP, coefs: Coefficients | Non
     from .series import newton_series_kernel
     c = model.controller
     tr = pmp_mod.derive_tracking(model, Ft, Gt)
-    prim = newton_series_kernel(tr, model.series_order, coefs)
+    lim = model.limits is not None
+    prim = newton_series_kernel(tr, model.series_order, coefs, limited=lim)
     # the Jacobian's sensitivities with their own series (one call per sub-interval); at a
     # lower jacobian_order (an inexact Jacobian) of a lower-order copy of the primal
     jo = int(c.jacobian_order) or model.series_order
+    if lim and jo != model.series_order:
+        raise DerivationError("controller.jacobian_order below series.order is not built with input limits "
+                              "(the switched shooting map uses the fused tangent; docs/limits.md)")
     tang = ir.tangent(prim if jo == model.series_order else newton_series_kernel(tr, jo, coefs),
                       "newton_tangent", model.nx, fused=True)
     horizon = float(c.horizon)
@@ -409,4 +427,8 @@ def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP, coefs: Coefficients | Non
                      for key, v in c.items())
     settings += (("sub_interval", horizon / k), ("first_iterations", FIRST_ITERATIONS),
                  ("line_search_steps", LINE_SEARCH_STEPS), ("newton_damping", NEWTON_DAMPING))
+    if model.limits is not None:
+        p_ = SWITCHES_PER_INPUT * model.nu
+        settings += (("switches", p_), ("pieces", p_ + 1), ("switch_samples", SWITCH_SAMPLES),
+                     ("switch_bisections", SWITCH_BISECTIONS))
     return (prim, tang) + newton_kernels(model, tr, coefs), settings

@@ -533,6 +533,8 @@ class CProc(ProcPrinter):
         v = self.scalar(op.value, t)
         if op.factor is not None:
             v += f" * {self.scalar(op.factor, t)}"
+        if op.plus is not None:
+            v += f" + {self.scalar(op.plus, t)}"
         return [f"{self.ref(op.dst)} = {v};"]
 
     def op_Choose(self, op, depth):
@@ -857,16 +859,24 @@ def newton_jacobian_cond(program: ir.Program, x0, r, lam0, u_ref, theta=None) ->
     xs, ls = np.array(x0, float), np.array(lam0, float)
     sx, sl = np.zeros(n * n), np.eye(n).reshape(-1)
     h = program.setting("sub_interval")
+    jac = None
+    if program.limits:  # the shooting map with its switches: algorithms' own ops, run by interp
+        from .. import algorithms
+        proc = algorithms.bind_theta(program, algorithms.newton_jacobian_procedure(program))
+        code, out = interp.run_procedure(program, proc, x0=xs, lam0=ls, r=np.asarray(r, float),
+                                         uref=np.asarray(u_ref, float), **extra)
+        jac = out["jac"]
 
     def kw(name):
         return {k: v for k, v in extra.items() if any(t.name == k for t in program.kernel(name).inputs)}
-    for _ in range(program.setting("intervals")):
+    for _ in range(0 if program.limits else program.setting("intervals")):
         pr = interp.run_series(program.kernel("newton_series"), x0=xs, lam0=ls, r=r, uref=u_ref, **kw("newton_series"))
         tg = interp.run_series(program.kernel("newton_tangent"), x0=xs, lam0=ls, r=r, uref=u_ref,
                                dx0=sx, dlam0=sl, **kw("newton_tangent"))
         xs, ls = interp.evaluate_series(pr["a"], h), interp.evaluate_series(pr["b"], h)
         sx, sl = interp.evaluate_series(tg["da"], h), interp.evaluate_series(tg["db"], h)
-    jac = interp.run_kernel(program.kernel("newton_jacobian"), sx=sx, sl=sl, **kw("newton_jacobian"))["jac"]
+    if jac is None:
+        jac = interp.run_kernel(program.kernel("newton_jacobian"), sx=sx, sl=sl, **kw("newton_jacobian"))["jac"]
     with np.errstate(all="ignore"):
         cond = float(np.linalg.cond(jac.reshape(n, n)))
     return cond if np.isfinite(cond) and cond <= 1e300 else 1e300
