@@ -37,6 +37,7 @@ PEND = ROOT / "specs" / "pendulum_newton.yaml"
 QUAD = ROOT / "specs" / "quadrotor_attitude.yaml"
 CART = ROOT / "tests" / "specs" / "cartpole_newton.yaml"
 HEXA = ROOT / "tests" / "specs" / "hexacopter_newton.yaml"
+QLIM = ROOT / "tests" / "specs" / "quadrotor_newton_limited.yaml"
 
 
 def text(path: Path, **keys) -> str:
@@ -47,7 +48,14 @@ def text(path: Path, **keys) -> str:
     return t.replace("controller:\n", "controller:\n" + extra, 1)
 
 
-def run(label, path, x0, r, seconds, work, position=None, opt="-O2", **keys) -> dict:
+def roll_kick(x, Ts, angle=math.radians(20)):
+    """The 20 deg roll kick of tests/test_limits.py: the flow of angle / Ts over one Ts."""
+    s, c = math.sin(angle / 2), math.cos(angle / 2)
+    q0, q1, q2, q3 = x
+    return np.array([c * q0 - s * q1, c * q1 + s * q0, c * q2 + s * q3, c * q3 - s * q2])
+
+
+def run(label, path, x0, r, seconds, work, kick_at=None, position=None, opt="-O2", **keys) -> dict:
     model = load_spec_text(text(path, **keys), path.name)
     P = program.build(model)
     out = work / f"{P.name}_{len(list(work.iterdir()))}"
@@ -62,7 +70,9 @@ def run(label, path, x0, r, seconds, work, position=None, opt="-O2", **keys) -> 
     c.controller_init(ctl)
     x, r = np.array(x0, float), np.array(r, float)
     errs, pos, us, res, failed, wall = [], [], [], [], 0, 0.0
-    for _ in range(int(round(seconds / P.sample_time))):
+    for k in range(int(round(seconds / P.sample_time))):
+        if kick_at is not None and k == int(round(kick_at / P.sample_time)):
+            x = roll_kick(x, P.sample_time)
         t0 = time.perf_counter()
         rc, u = c.controller_step(ctl, x, r)
         wall += time.perf_counter() - t0
@@ -81,7 +91,7 @@ def run(label, path, x0, r, seconds, work, position=None, opt="-O2", **keys) -> 
             "shooting": s.get("shooting", "single"), "nodes": s.get("nodes", 1),
             "steps": n, "failed": failed, "max_err_last20": max(errs[int(0.8 * n):]), "final_err": errs[-1],
             "max_pos_err_last20": max(pos[int(0.8 * n):]) if pos else None,
-            "peak_u": max(us), "res_median": float(np.median(res)), "res_max": max(res),
+            "peak_u": max(us), "peak_u_repr": repr(max(us)), "res_median": float(np.median(res)), "res_max": max(res),
             "us_per_step": 1e6 * wall / n}
 
 
@@ -115,6 +125,9 @@ def main(argv=None) -> int:
                                                                             terminal="hard")),
         ("hexacopter climb, single shooting", HEXA, climb, hover, 5.0, dict(position=slice(0, 3), opt="-O1",
                                                                             shooting="single")),
+        # issue 11's done-when: |p|, |q|, |r| <= 2 rad/s, 50 ms, kick at 1.5 s (docs/limits.md)
+        ("quaternion |w|<=2, 0.8 rad + kick, 50 ms", QLIM, [1, 0, 0, 0], [math.cos(0.4), math.sin(0.4), 0, 0],
+         3.0, dict(kick_at=1.5)),
     ]
     rows = [run(*c[:5], work, **c[5]) for c in cases if args.only in c[0]]
     if args.json:

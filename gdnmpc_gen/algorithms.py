@@ -320,7 +320,116 @@ def newton_locals(program: ir.Program) -> tuple[Var, ...]:
             Var("it", (), "long"),
             Var("seg", (), "int"), Var("ls_it", (), "int"), Var("st", (), "int"), Var("ok", (), "int"),
             Var("alpha", ()), Var("r2", ()), Var("r2t", ()), Var("r2q", ()), Var("d2", ()),
-            Var("c2", ()), Var("lim", ()))
+            Var("c2", ()), Var("lim", ())) + _limit_locals(program)
+
+
+def _limit_locals(program: ir.Program) -> tuple[Var, ...]:
+    if not limited(program):
+        return ()
+    return limit_locals(program) + (
+        Var("vs", M1), Var("dvs", ("M1", program.nx * program.nu)), Var("vt", NU),
+        Var("free", NU), Var("ubnd", NU), Var("ih", NU), Var("il", NU), Var("ih0", NU), Var("il0", NU),
+        Var("dih", NU), Var("pone", NU), Var("mone", NU),
+        Var("rem", ()), Var("tp", ()), Var("ta", ()), Var("tb", ()), Var("tm", ()), Var("dt", ()),
+        Var("chg", ()), Var("chg2", ()), Var("sw", (), "int"),
+        Var("pc", (), "long"), Var("sq", (), "long"), Var("bi", (), "long"))
+
+
+def newton_box_start(program: ir.Program) -> tuple:
+    """Once per procedure, before any shooting: the box and the +-1 vectors `_side` uses."""
+    if not limited(program):
+        return ()
+    # the kernel called without theta: bind_theta passes c.theta or newton_solve_theta's theta
+    return (Call("limits", ("u_lo", "u_hi")), Fill("pone", 1.0), Fill("mone", -1.0))
+
+
+def _side(v: str, ih: str, il: str) -> tuple:
+    """Where v lies against the box, as two indicators: ih = 1 where v < hi, il = 1 where
+    v > lo (`Freeze` of a vector of ones: it zeroes where v is at or beyond hi and the
+    change is +1, or at or below lo and the change is -1). The pair changes exactly when
+    an input enters or leaves its bound."""
+    return (Fill(ih, 1.0), Freeze(ih, v, "pone", "u_lo", "u_hi"),
+            Fill(il, 1.0), Freeze(il, v, "mone", "u_lo", "u_hi"))
+
+
+def _active_set(v: str) -> tuple:
+    """The active set where the unconstrained minimiser is v: ih0, il0 (`_side`), free = 1
+    inside the box (ih0 and il0), ubnd = the clamp of v (a saturated input's bound, exact)."""
+    return _side(v, "ih0", "il0") + (Copy("free", "ih0"), Freeze("free", v, "mone", "u_lo", "u_hi"),
+                                      Copy("ubnd", v), Clamp("ubnd", "u_lo", "u_hi"))
+
+
+def _changed(t) -> tuple:
+    """chg > 0 iff the active set of v(t) (the unconstrained series vs at t) differs from
+    the piece's (ih0, il0)."""
+    return (Horner("vt", "vs", t), *_side("vt", "ih", "il"),
+            Axpy("dih", "ih", Const(-1.0), "ih0"), Dot("chg", "dih", "dih"),
+            Axpy("dih", "il", Const(-1.0), "il0"), Dot("chg2", "dih", "dih"),
+            Assign("chg", "chg", None, "chg2"))
+
+
+def _by_name(program: ir.Program, kernel: str, names: dict) -> Call:
+    """A call of `kernel` with its declared tensors named through `names` (theta left out:
+    bind_theta passes it)."""
+    k = program.kernel(kernel)
+    return Call(kernel, tuple(names[t.name] for t in k.inputs + k.outputs if t.name != "theta"))
+
+
+def limited_segment(program: ir.Program, r: str, uref: str, tangent: bool, length, mean: bool = False) -> tuple:
+    """One sub-interval with input limits (docs/limits.md, newton), from (xs, ls) (and the
+    tangent block sx, sl) over `length`: the series is only piecewise analytic, so it is
+    split at the switching times. The active set is decided at the start (the clamp of the
+    unconstrained v = u_ref - R^-1 G~^T lam: an input beyond its bound is saturated there,
+    a constant, the rest free), the series runs with it (kernel inputs free, ubnd), and
+    its unconstrained input series vs is sampled at switch_samples points for the first
+    change of the active set, located by switch_bisections halvings; the series restarts
+    there (from the Horner values, with the active set of v at that point), at most
+    `switches` times per segment, then the last active set holds to the end. u*(t) is
+    continuous across a switch, so the chained tangent block needs no jump term; a
+    saturated input's tangent is 0. ``mean``: usum accumulates the integral of u over the
+    segment (the held input of newton_step)."""
+    h = length
+    names = {"x0": "xs", "lam0": "ls", "r": r, "uref": uref, "free": "free", "ubnd": "ubnd",
+             "dx0": "sx", "dlam0": "sl", "a": "a", "b": "b", "c": "cs", "v": "vs",
+             "da": "da", "db": "db", "dc": "dcs", "dv": "dvs"}
+    piece = [_by_name(program, "newton_tangent" if tangent else "newton_series", names)]
+    piece += [
+        Assign("tp", "rem"),
+        Assign("sw", Const(0.0)),
+        If(Less("pc", Setting("switches")), (
+            # first sample at which the active set differs, then bisection on [ta, tb]
+            Assign("dt", "rem", Const(1.0 / program.setting("switch_samples"))),
+            Assign("tb", Const(0.0)),
+            Loop("sq", Setting("switch_samples"), (
+                Assign("ta", "tb"),
+                Assign("tb", "dt", None, "tb"),
+                *_changed("tb"),
+                If(Less(Const(0.0), "chg"), (Assign("sw", Const(1.0)), Break())),
+            )),
+            If(Flag("sw"), (
+                Loop("bi", Setting("switch_bisections"), (
+                    Assign("tm", "ta", Const(0.5)),
+                    Assign("tm", "tb", Const(0.5), "tm"),
+                    *_changed("tm"),
+                    If(Less(Const(0.0), "chg"), (Assign("tb", "tm"),), (Assign("ta", "tm"),)),
+                )),
+                Assign("tp", "tb"),
+            )),
+        )),
+        Horner("xs", "a", "tp"), Horner("ls", "b", "tp"),
+    ]
+    if tangent:
+        piece += [Horner("sx", "da", "tp"), Horner("sl", "db", "tp")]
+    if mean:
+        piece += [Horner("um", "cs", "tp", mean=True), Axpy("usum", "usum", "tp", "um")]
+    piece += [
+        If(Not(Flag("sw")), (Break(),)),
+        # restart at tb with the active set of v there (on the far side of the switch)
+        Horner("vt", "vs", "tb"), *_active_set("vt"),
+        Assign("rem", "tb", Const(-1.0), "rem"),
+    ]
+    return (Assign("rem", h), Call("newton_control", ("xs", "ls", uref, "vt")), *_active_set("vt"),
+            Loop("pc", Setting("pieces"), tuple(piece)))
 
 
 def segment(r: str, uref: str, tangent: bool, keep: tuple | None = None, low: bool = False,
@@ -359,7 +468,7 @@ def segment(r: str, uref: str, tangent: bool, keep: tuple | None = None, low: bo
 
 
 def shoot(lam: str, x0: str, r: str, uref: str, tangent: bool, keep: tuple | None = None,
-          low: bool = False, preview: str | None = None) -> tuple:
+          low: bool = False, preview: str | None = None, program: ir.Program | None = None) -> tuple:
     """xs, ls (and the tangent block sx, sl) at T from (x0, lam) over the sub-intervals:
     the series restarted at each sub-interval's end, the tangent block chained through.
     The reference of sub-interval k is r (the simple form) or, with `preview` (the
@@ -368,13 +477,16 @@ def shoot(lam: str, x0: str, r: str, uref: str, tangent: bool, keep: tuple | Non
     if tangent:
         ops.append(Call("newton_start", ("sx", "sl")))
     pick = (Row("rs", preview, "seg", mean=True),) if preview else ()
-    body = segment("rs" if preview else r, uref, tangent, keep, low)
+    if program is not None and limited(program):   # the box: switched pieces (no keep, no low)
+        body = limited_segment(program, "rs" if preview else r, uref, tangent, Setting("sub_interval"))
+    else:
+        body = segment("rs" if preview else r, uref, tangent, keep, low)
     ops.append(Loop("seg", Setting("intervals"), (*pick, *body)))
     return tuple(ops)
 
 
 def newton_iteration(cur: str, x0: str, r: str, uref: str, keep: bool = False, low: bool = False,
-                     preview: str | None = None) -> tuple:
+                     preview: str | None = None, program: ir.Program | None = None) -> tuple:
     """One Newton step on cur. First the plain step J dlam = -res (Gaussian elimination on J
     itself: no squaring of its condition number), taken if it is at most 10 times longer
     than the damped step below and at least halves |res|; otherwise
@@ -388,7 +500,7 @@ def newton_iteration(cur: str, x0: str, r: str, uref: str, keep: bool = False, l
     accept = (Copy(cur, "trial"), Assign("r2", "r2t"))
     if keep:
         accept += (Copy("coef", "coef_t"), Copy("next", "next_t"))
-    return shoot(cur, x0, r, uref, True, at_cur, low, preview) + (
+    return shoot(cur, x0, r, uref, True, at_cur, low, preview, program) + (
         Call("newton_residual", ("xs", "ls", r, "res")),
         Dot("r2", "res", "res"),
         Call("newton_jacobian", ("sx", "sl", "jac")),
@@ -408,7 +520,7 @@ def newton_iteration(cur: str, x0: str, r: str, uref: str, keep: bool = False, l
         If(Or(Flag("st"), Less("lim", "d2")), (Assign("st", Const(1.0)),)),
         If(Not(Flag("st")), (
             Axpy("trial", cur, Const(1.0), "dlam"),
-            *newton_residual("trial", x0, r, uref, "r2t", at_trial, preview),
+            *newton_residual("trial", x0, r, uref, "r2t", at_trial, preview, program),
             # a sufficient decrease (|res| halved): a near-singular J's huge step along its
             # null space lowers |res| by rounding only, and is refused
             Assign("r2q", "r2", Const(0.25)),
@@ -419,7 +531,7 @@ def newton_iteration(cur: str, x0: str, r: str, uref: str, keep: bool = False, l
             Assign("alpha", Const(1.0)),
             Loop("ls_it", Setting("line_search_steps"), (
                 Axpy("trial", cur, "alpha", "dlam"),
-                *newton_residual("trial", x0, r, uref, "r2t", at_trial, preview),
+                *newton_residual("trial", x0, r, uref, "r2t", at_trial, preview, program),
                 If(Less("r2t", "r2"), (Assign("ok", Const(1.0)), Break())),
                 Assign("alpha", "alpha", Const(0.5)),
             )),
@@ -429,9 +541,23 @@ def newton_iteration(cur: str, x0: str, r: str, uref: str, keep: bool = False, l
     )
 
 
+def newton_jacobian_procedure(program: ir.Program) -> Procedure:
+    """J = d res / d lam0 at (x0, lam0) by the shooting map's own ops (not emitted: the
+    self-test's conditioning estimate and the tests run it on interp)."""
+    return Procedure(
+        "newton_jacobian_at", "The Newton Jacobian and residual at lam0.",
+        (Arg(Var("x0", NX)), Arg(Var("lam0", NX)), Arg(Var("r", NX)), Arg(Var("uref", NU)),
+         Arg(Var("jac", (program.nx * program.nx,)), "out"), Arg(Var("res", NX), "out"),
+         Arg(Var("xT", NX), "out"), Arg(Var("lT", NX), "out")),
+        tuple(v for v in newton_locals(program) if v.name not in ("jac", "res")),
+        (*newton_box_start(program), *shoot("lam0", "x0", "r", "uref", True, program=program),
+         Call("newton_residual", ("xs", "ls", "r", "res")), Call("newton_jacobian", ("sx", "sl", "jac")),
+         Copy("xT", "xs"), Copy("lT", "ls"), Return(0)))
+
+
 def newton_residual(cur: str, x0: str, r: str, uref: str, out: str, keep: tuple | None = None,
-                    preview: str | None = None) -> tuple:
-    return shoot(cur, x0, r, uref, False, keep, preview=preview) + (Call("newton_residual", ("xs", "ls", r, "res")),
+                    preview: str | None = None, program: ir.Program | None = None) -> tuple:
+    return shoot(cur, x0, r, uref, False, keep, preview=preview, program=program) + (Call("newton_residual", ("xs", "ls", r, "res")),
                                              Dot(out, "res", "res"))
 
 
@@ -461,6 +587,23 @@ def newton_init(fields, program: ir.Program | None = None) -> Procedure:
                      state="write", codes=((-1, "bad input (NULL or non-finite)"),))
 
 
+def newton_input(program: ir.Program, ref: str = "x_ref", ref_ops: tuple = ()) -> tuple:
+    """u_new, the held input: the mean over [0, Ts] of the solution's u(t); next = lam(Ts)
+    (the warm start); coef = u's series from t = 0 (ref: the first sub-interval's
+    reference). With input limits the mean is taken
+    piece by piece over the switches (`segment` with mean), clamped against rounding (so
+    it is in the box exactly), and coef is the first piece's series."""
+    ts = Setting("sample_time")
+    return (Copy("xs", "x_meas"), Copy("ls", "cur"), Fill("usum"),
+            *ref_ops, *limited_segment(program, ref, "c.u_ref", False, ts, mean=True),
+            Fill("u_new"), Axpy("u_new", "u_new", Const(1.0 / program.setting("sample_time")), "usum"),
+            Clamp("u_new", "u_lo", "u_hi"),
+            Copy("next", "ls"),
+            Call("newton_control", ("x_meas", "cur", "c.u_ref", "vt")), *_active_set("vt"),
+            _by_name(program, "newton_series", {"x0": "x_meas", "lam0": "cur", "r": ref, "uref": "c.u_ref", "free": "free",
+                                                 "ubnd": "ubnd", "a": "a", "b": "b", "c": "coef", "v": "vs"}))
+
+
 def _preview(program: ir.Program, preview: bool, ref: str):
     """(reference arg shape, ops picking the terminal node, terminal reference name, extra
     locals, preview name) of the simple (x_ref the target at T, held over the horizon) or
@@ -475,6 +618,17 @@ def _preview(program: ir.Program, preview: bool, ref: str):
 def newton_step(program: ir.Program, preview: bool = False) -> Procedure:
     low = jacobian_rows(program) != program.series_order + 1
     shape, pick, r, extra, nodes = _preview(program, preview, "x_ref")
+    if limited(program):   # the box (docs/limits.md, newton): the held input from its own shooting over Ts
+        first = ((Assign("seg", Const(0.0)), Row("rs", nodes, "seg", mean=True)), "rs") if preview else ((), "x_ref")
+        run = (*newton_box_start(program),
+               Loop("it", "nit", newton_iteration("cur", "x_meas", r, "c.u_ref", preview=nodes, program=program)),
+               *newton_input(program, first[1], first[0]))
+        extra += (Var("um", NU), Var("usum", NU))
+    else:
+        run = (Fill("coef"), Fill("next"), Fill("coef_t"), Fill("next_t"),  # (written by the first shooting)
+               # every iteration leaves coef, next those of cur: no shooting of the accepted point
+               Loop("it", "nit", newton_iteration("cur", "x_meas", r, "c.u_ref", keep=True, low=low, preview=nodes)),
+               Horner("u_new", "coef", Setting("sample_time"), mean=True))
     body = (
         # warm start: lam(Ts) of the last solution (lam0 from init on the first call, which
         # iterates first_iterations times: a cold start needs more than one step)
@@ -483,10 +637,7 @@ def newton_step(program: ir.Program, preview: bool = False) -> Procedure:
            (Assign("nit", Setting("first_iterations")),)),
         Assign("r2", Const(0.0)),
         *pick,
-        Fill("coef"), Fill("next"), Fill("coef_t"), Fill("next_t"),  # (written by the first shooting)
-        # every iteration leaves coef, next those of cur: no shooting of the accepted point
-        Loop("it", "nit", newton_iteration("cur", "x_meas", r, "c.u_ref", keep=True, low=low, preview=nodes)),
-        Horner("u_new", "coef", Setting("sample_time"), mean=True),
+        *run,
         If(Not(Finite(("cur", "u_new", "next", "r2", "coef"))), (Return(-2),)),
         Copy("c.lam", "cur"),
         Copy("c.lam_next", "next"),
@@ -511,16 +662,20 @@ def newton_step(program: ir.Program, preview: bool = False) -> Procedure:
             "warm-started; returns the mean over the next Ts of the solution's input.")
     return Procedure(
         name, doc, (Arg(Var("x_meas", NX)), Arg(Var("x_ref", shape)), Arg(Var("u", NU), "out")),
-        newton_locals(program) + (Var("cur", NX), Var("u_new", NU), Var("next", NX), Var("coef", M1),
-                                  Var("next_t", NX), Var("coef_t", M1), Var("nit", (), "long")) + extra,
+        newton_locals(program) + (Var("cur", NX), Var("u_new", NU), Var("next", NX), Var("coef", M1))
+        + (() if limited(program) else (Var("next_t", NX), Var("coef_t", M1))) + (Var("nit", (), "long"),) + extra,
         body, state="write", codes=NEWTON_CODES)
 
 
-def newton_input_at() -> Procedure:
+def newton_input_at(program: ir.Program) -> Procedure:
+    at: tuple = (Horner("u", "c.coef", "t"),)
+    if limited(program):  # the first piece's series, clamped (exact up to the first switch)
+        at = (*load_limits(program), Horner("u_free", "c.coef", "t"), Copy("u", "u_free"), Clamp("u", "u_lo", "u_hi"))
     return Procedure(
         "controller_input_at", f"u(t) for t in [0, Ts] after the last step ({DESCRIPTIONS['newton'][1]}).",
-        (Arg(Var("t", ())), Arg(Var("u", NU), "out")), (),
-        (If(Not(Flag("c.started")), (Return(-1),)), Horner("u", "c.coef", "t"), Return(0)), state="read",
+        (Arg(Var("t", ())), Arg(Var("u", NU), "out")),
+        limit_locals(program) + ((Var("u_free", NU),) if limited(program) else ()),
+        (If(Not(Flag("c.started")), (Return(-1),)), *at, Return(0)), state="read",
         codes=((-1, "no step has been taken yet"),))
 
 
@@ -528,11 +683,13 @@ def newton_solve(program: ir.Program, preview: bool = False) -> Procedure:
     shape, pick, r, extra, nodes = _preview(program, preview, "x_ref")
     body = (
         If(Less("iterations", Const(0.0)), (Return(-1),)),
+        *newton_box_start(program),
         If(Present("lam_start"), (Copy("cur", "lam_start"),), (Fill("cur"),)),
         *pick,
         Loop("it", "iterations", newton_iteration("cur", "x0", r, "u_ref", preview=nodes,
-                                                  low=jacobian_rows(program) != program.series_order + 1)),
-        *newton_residual("cur", "x0", r, "u_ref", "r2", preview=nodes),
+                                                  low=jacobian_rows(program) != program.series_order + 1,
+                                                  program=program)),
+        *newton_residual("cur", "x0", r, "u_ref", "r2", preview=nodes, program=program),
         If(Not(Finite(("cur", "r2"))), (Return(-2),)),
         Copy("lam", "cur"),
         Assign("residual", "r2"),
@@ -953,7 +1110,7 @@ def attach(program: ir.Program) -> ir.Program:
         with_state = dataclasses.replace(program, state=fields)
         step, solve = (ms_step, ms_solve) if multiple else (newton_step, newton_solve)
         procs = (newton_init(fields, with_state), step(with_state),
-                 newton_input_at(),
+                 newton_input_at(with_state),
                  offline_init(with_state), solve(with_state),
                  *(() if multiple else (newton_step(with_state, preview=True), newton_solve(with_state, preview=True))))
         if program.parameters:

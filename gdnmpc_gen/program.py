@@ -286,6 +286,13 @@ MULTIPLE_SHOOTING_RATE = 10.0
 #: multiple shooting: the fewest nodes such that the linearised growth exp(rho h_node) per
 #: node segment stays below this (each segment a whole number of sub-intervals)
 NODE_GROWTH = 100.0
+#: With input limits (docs/limits.md, newton): per sub-interval at most SWITCHES_PER_INPUT
+#: NU restarts of the series at a switch of the active set, found by sampling the
+#: unconstrained input series at SWITCH_SAMPLES points, then SWITCH_BISECTIONS halvings
+#: (the switching time to h / SWITCH_SAMPLES / 2^40: its error enters x as its square)
+SWITCHES_PER_INPUT = 2
+SWITCH_SAMPLES = 8
+SWITCH_BISECTIONS = 40
 
 
 def hamiltonian_rate(tr: pmp_mod.Tracking, F, G, x_bar, u_ref) -> float:
@@ -403,6 +410,12 @@ def newton_kernels(model: Model, tr: pmp_mod.Tracking, coefs: Coefficients | Non
         out += (_kernel("newton_qf", "Q_f, row-major (NX, NX): the multiple-shooting sweep's terminal relation "
                         "dlam(T) = Q_f dx(T) - res.", [], b,
                         [(NN("qf", (n * n,)), [ir.Const(float(Qf[i, j])) for i in range(n) for j in range(n)])]),)
+    if model.limits is not None:
+        b = Builder(_leaves(("x", tr.x), ("lam", tr.lam), ("uref", tr.u_ref)), coefficients=depends(tr.u_star))
+        out += (_kernel("newton_control", "v = u_ref - R^-1 G~^T(x) lam: the unconstrained minimiser of the "
+                        "tracking Hamiltonian (its projection on the box is u*).",
+                        [(NN("x", (n,)), tr.x), (NN("lam", (n,)), tr.lam), (NN("uref", (m,)), tr.u_ref)], b,
+                        [(NN("v", (m,)), [b.operand(e) for e in tr.u_star])]),)
     return out
 
 
@@ -414,10 +427,14 @@ def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP, coefs: Coefficients | Non
     from .series import newton_series_kernel
     c = model.controller
     tr = pmp_mod.derive_tracking(model, Ft, Gt)
-    prim = newton_series_kernel(tr, model.series_order, coefs)
+    lim = model.limits is not None
+    prim = newton_series_kernel(tr, model.series_order, coefs, limited=lim)
     # the Jacobian's sensitivities with their own series (one call per sub-interval); at a
     # lower jacobian_order (an inexact Jacobian) of a lower-order copy of the primal
     jo = int(c.jacobian_order) or model.series_order
+    if lim and jo != model.series_order:
+        raise DerivationError("controller.jacobian_order below series.order is not built with input limits "
+                              "(the switched shooting map uses the fused tangent; docs/limits.md)")
     tang = ir.tangent(prim if jo == model.series_order else newton_series_kernel(tr, jo, coefs),
                       "newton_tangent", model.nx, fused=True)
     horizon = float(c.horizon)
@@ -452,5 +469,12 @@ def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP, coefs: Coefficients | Non
         if jo != model.series_order:
             raise SpecError("multiple shooting takes the exact Jacobian only (jacobian_order 0 or "
                             "series.order)", file=model.source, key="controller.jacobian_order")
+        if model.limits is not None:
+            raise SpecError("multiple shooting does not take input limits yet (use shooting: single)",
+                            file=model.source, key="controller.shooting")
         settings += (("segment_intervals", k // nodes),)
+    if model.limits is not None:
+        p_ = SWITCHES_PER_INPUT * model.nu
+        settings += (("switches", p_), ("pieces", p_ + 1), ("switch_samples", SWITCH_SAMPLES),
+                     ("switch_bisections", SWITCH_BISECTIONS))
     return (prim, tang) + newton_kernels(model, tr, coefs, multiple=shooting == "multiple"), settings
