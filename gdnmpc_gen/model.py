@@ -78,9 +78,15 @@ CONTROLLER_SETTINGS = (
     SettingSpec("series_form", "choice", "compact", "compact: the C series kernels loop over the order | "
                 "unrolled: written out per order (fewer instructions, code O(M^2) terms)",
                 choices=("compact", "unrolled")),
+    SettingSpec("shooting", "choice", "auto", "single: Newton on lam0 | multiple: nodes (x_k, lam_k) with "
+                "a Riccati-type sweep | auto: multiple when the linearised growth exp(rho T) of the "
+                "tangent block exceeds exp(10) (docs/newton.md)", choices=("auto", "single", "multiple")),
+    SettingSpec("nodes", "int", 0, "multiple-shooting nodes, a divisor of intervals (0: automatic, "
+                "growth exp(rho h) <= 100 per node segment)", lo=0, hi=1000),
 )
 #: the settings only algorithm newton reads
-NEWTON_SETTINGS = ("horizon", "newton_iterations", "intervals", "terminal", "jacobian_order", "series_form")
+NEWTON_SETTINGS = ("horizon", "newton_iterations", "intervals", "terminal", "jacobian_order", "series_form",
+                   "shooting", "nodes")
 
 
 class ControllerSettings:

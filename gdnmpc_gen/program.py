@@ -279,6 +279,13 @@ INTERVAL_TOLERANCE = 1e-12
 #: Newton steps of the first sample (a cold start), and the line search's halvings
 FIRST_ITERATIONS = 30
 LINE_SEARCH_STEPS = 30
+#: shooting "auto" picks multiple shooting when rho T, the log of the linearised growth of
+#: the tangent block over the horizon, exceeds this (docs/newton.md: every single-shooting
+#: target has rho T <= 2.4; the hexacopter at T = 1 s, rho T = 36, stalls)
+MULTIPLE_SHOOTING_RATE = 10.0
+#: multiple shooting: the fewest nodes such that the linearised growth exp(rho h_node) per
+#: node segment stays below this (each segment a whole number of sub-intervals)
+NODE_GROWTH = 100.0
 #: With input limits (docs/limits.md, newton): per sub-interval at most SWITCHES_PER_INPUT
 #: NU restarts of the series at a switch of the active set, found by sampling the
 #: unconstrained input series at SWITCH_SAMPLES points, then SWITCH_BISECTIONS halvings
@@ -313,7 +320,20 @@ def newton_intervals(rate: float, horizon: float, sample_time: float, order: int
     return max(1, min(k, int(math.floor(horizon / sample_time * (1 + 1e-12)))))
 
 
-def newton_kernels(model: Model, tr: pmp_mod.Tracking, coefs: Coefficients | None = None) -> tuple[ir.Kernel, ...]:
+def newton_nodes(rate: float, horizon: float, intervals: int) -> int:
+    """Multiple-shooting nodes: the smallest divisor N of the sub-intervals K with
+    rate T / N <= ln(NODE_GROWTH), so that every node segment is K / N whole sub-intervals
+    and its tangent block grows at most ~NODE_GROWTH (K if none)."""
+    import math
+    need = rate * horizon / math.log(NODE_GROWTH)
+    for n in range(1, intervals + 1):
+        if intervals % n == 0 and n >= need - 1e-9:
+            return n
+    return intervals
+
+
+def newton_kernels(model: Model, tr: pmp_mod.Tracking, coefs: Coefficients | None = None,
+                   multiple: bool = False) -> tuple[ir.Kernel, ...]:
     """Straight-line kernels of the Newton step: the start of the tangent block, the
     terminal residual and its Jacobian, the damped normal equations, the input offset.
     With runtime parameters, newton_uref (a u_ref of them) and the weight terminal's
@@ -385,6 +405,11 @@ def newton_kernels(model: Model, tr: pmp_mod.Tracking, coefs: Coefficients | Non
                      [(NN("jac", (n * n,)), J), (NN("res", (n,)), rr)], b,
                      [(NN("A", (n * n,)), A), (NN("g", (n,)), g)])
     out = (start, uref, residual, jacobian, normal)
+    if multiple and not hard:
+        b = Builder({})
+        out += (_kernel("newton_qf", "Q_f, row-major (NX, NX): the multiple-shooting sweep's terminal relation "
+                        "dlam(T) = Q_f dx(T) - res.", [], b,
+                        [(NN("qf", (n * n,)), [ir.Const(float(Qf[i, j])) for i in range(n) for j in range(n)])]),)
     if model.limits is not None:
         b = Builder(_leaves(("x", tr.x), ("lam", tr.lam), ("uref", tr.u_ref)), coefficients=depends(tr.u_star))
         out += (_kernel("newton_control", "v = u_ref - R^-1 G~^T(x) lam: the unconstrained minimiser of the "
@@ -413,22 +438,43 @@ def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP, coefs: Coefficients | Non
     tang = ir.tangent(prim if jo == model.series_order else newton_series_kernel(tr, jo, coefs),
                       "newton_tangent", model.nx, fused=True)
     horizon = float(c.horizon)
+    at, F0, G0 = model, Ft, Gt
+    if model.runtime:  # the rate at the spec's values of the runtime parameters
+        sub = {sym: sp.Rational(repr(float(v))) for _, sym, v in model.runtime}
+        at, F0, G0 = model.at(), Ft.xreplace(sub), Gt.xreplace(sub)
+    rate = hamiltonian_rate(pmp_mod.derive_tracking(at, F0, G0) if model.runtime else tr, F0, G0,
+                            at.x_bar, at.u_ref or (0,) * model.nu)
     if c.intervals:
         k = int(c.intervals)
     else:
-        at, F0, G0 = model, Ft, Gt
-        if model.runtime:  # the rate at the spec's values of the runtime parameters
-            sub = {sym: sp.Rational(repr(float(v))) for _, sym, v in model.runtime}
-            at, F0, G0 = model.at(), Ft.xreplace(sub), Gt.xreplace(sub)
-        rate = hamiltonian_rate(pmp_mod.derive_tracking(at, F0, G0) if model.runtime else tr, F0, G0,
-                                at.x_bar, at.u_ref or (0,) * model.nu)
         k = newton_intervals(rate, horizon, float(c.sample_time), model.series_order)
-    settings = tuple((key, k if key == "intervals" else jo if key == "jacobian_order" else v)
-                     for key, v in c.items())
+    shooting = c.shooting
+    if shooting == "auto":
+        shooting = "multiple" if rate * horizon > MULTIPLE_SHOOTING_RATE else "single"
+    nodes = 1
+    if shooting == "multiple":
+        nodes = int(c.nodes) or newton_nodes(rate, horizon, k)
+        if k % nodes:
+            raise SpecError(f"controller.nodes = {nodes} must divide the {k} sub-intervals (controller."
+                            f"intervals{'' if c.intervals else ', automatic here'})",
+                            file=model.source, key="controller.nodes")
+    resolved = {"intervals": k, "shooting": shooting, "nodes": nodes, "jacobian_order": jo}
+    settings = tuple((key, resolved.get(key, v)) for key, v in c.items())
     settings += (("sub_interval", horizon / k), ("first_iterations", FIRST_ITERATIONS),
                  ("line_search_steps", LINE_SEARCH_STEPS), ("newton_damping", NEWTON_DAMPING))
+    if shooting == "multiple":
+        if model.runtime:
+            raise SpecError("multiple shooting does not take runtime parameters yet (use "
+                            "shooting: single)", file=model.source, key="controller.shooting")
+        if jo != model.series_order:
+            raise SpecError("multiple shooting takes the exact Jacobian only (jacobian_order 0 or "
+                            "series.order)", file=model.source, key="controller.jacobian_order")
+        if model.limits is not None:
+            raise SpecError("multiple shooting does not take input limits yet (use shooting: single)",
+                            file=model.source, key="controller.shooting")
+        settings += (("segment_intervals", k // nodes),)
     if model.limits is not None:
         p_ = SWITCHES_PER_INPUT * model.nu
         settings += (("switches", p_), ("pieces", p_ + 1), ("switch_samples", SWITCH_SAMPLES),
                      ("switch_bisections", SWITCH_BISECTIONS))
-    return (prim, tang) + newton_kernels(model, tr, coefs), settings
+    return (prim, tang) + newton_kernels(model, tr, coefs, multiple=shooting == "multiple"), settings

@@ -417,12 +417,13 @@ class CProc(ProcPrinter):
         for name, v in self.aliases.items():
             lines.append(f"const {self.ctype(v.dtype)} *{name};")
         loops = [op for op in walk(proc.body) if isinstance(op, (ir.Axpy, ir.Horner, ir.Row, ir.Dot, ir.Clamp,
-                                                                   ir.Solve, ir.SPD, ir.ProjectBox, ir.Freeze, ir.BoxCheck))
+                                                                   ir.Solve, ir.SPD, ir.ProjectBox, ir.Freeze, ir.BoxCheck,
+                                                                   ir.MatMul, ir.Transpose, ir.GetRow, ir.PutRow))
                  or isinstance(op, ir.Fill) and not op.values]
         idx = ["i"] if loops else []
         if any(isinstance(op, ir.Horner) for op in loops):
             idx.append("k")
-        if any(isinstance(op, (ir.Solve, ir.SPD, ir.ProjectBox)) for op in loops):
+        if any(isinstance(op, (ir.Solve, ir.SPD, ir.ProjectBox, ir.MatMul, ir.Transpose)) for op in loops):
             idx += ["j", "l"]
         if any(isinstance(op, (ir.Solve, ir.ProjectBox)) for op in loops):
             idx += ["piv"]
@@ -525,7 +526,7 @@ class CProc(ProcPrinter):
 
     def op_Dot(self, op, depth):
         d = self.ref(op.dst)
-        return [f"{d} = {self.P}_R(0.0);",
+        return [*([] if op.add else [f"{d} = {self.P}_R(0.0);"]),
                 *self._for(self.n(op.a), [f"{d} += {self.ref(op.a)}[i] * {self.ref(op.b)}[i];"])]
 
     def op_Assign(self, op, depth):
@@ -547,8 +548,104 @@ class CProc(ProcPrinter):
 
     def op_Solve(self, op, depth):
         """Gaussian elimination with partial pivoting on copies (as interp._solve)."""
+        n = int(round(self.size(op.A) ** 0.5))
+        r = self.size(op.x) // n
+        if r > 1:
+            return ["{", *("    " + line for line in self._solve_block_lines(
+                n, r, self.ref(op.x), self.ref(op.A), self.ref(op.b), self.ref(op.status))), "}"]
         return ["{", *("    " + line for line in self._solve_lines(
-            self.size(op.x), self.ref(op.x), self.ref(op.A), self.ref(op.b), self.ref(op.status))), "}"]
+            n, self.ref(op.x), self.ref(op.A), self.ref(op.b), self.ref(op.status))), "}"]
+
+    def _solve_block_lines(self, n, r, x, A, b, st) -> list[str]:
+        """x (n, r) = A^-1 b (n, r) as _solve_lines, every row operation on all r columns;
+        the back substitution runs column by column (piv is its column index)."""
+        R = self.real
+        zero = f"{self.P}_R(0.0)"
+        return [
+            f"{R} w[{n} * {n}], f, acc;",
+            f"for (i = 0; i < {n} * {n}; ++i) {{", f"    w[i] = {A}[i];", "}",
+            f"for (i = 0; i < {n} * {r}; ++i) {{", f"    {x}[i] = {b}[i];", "}",
+            f"{st} = 0;",
+            f"for (j = 0; j < {n} && {st} == 0; ++j) {{",
+            "    piv = j;",
+            f"    for (i = j + 1; i < {n}; ++i) {{",
+            f"        if ((w[i * {n} + j] < {zero} ? -w[i * {n} + j] : w[i * {n} + j]) >"
+            f" (w[piv * {n} + j] < {zero} ? -w[piv * {n} + j] : w[piv * {n} + j])) {{",
+            "            piv = i;", "        }", "    }",
+            f"    if (!(w[piv * {n} + j] < {zero} || w[piv * {n} + j] > {zero})"
+            f" || !isfinite(w[piv * {n} + j])) {{",
+            f"        {st} = 1;", "        break;", "    }",
+            "    if (piv != j) {",
+            f"        for (l = 0; l < {n}; ++l) {{",
+            f"            f = w[j * {n} + l];", f"            w[j * {n} + l] = w[piv * {n} + l];",
+            f"            w[piv * {n} + l] = f;", "        }",
+            f"        for (l = 0; l < {r}; ++l) {{",
+            f"            f = {x}[j * {r} + l];", f"            {x}[j * {r} + l] = {x}[piv * {r} + l];",
+            f"            {x}[piv * {r} + l] = f;", "        }",
+            "    }",
+            f"    for (i = j + 1; i < {n}; ++i) {{",
+            f"        f = w[i * {n} + j] / w[j * {n} + j];",
+            f"        for (l = j; l < {n}; ++l) {{",
+            f"            w[i * {n} + l] -= f * w[j * {n} + l];", "        }",
+            f"        for (l = 0; l < {r}; ++l) {{",
+            f"            {x}[i * {r} + l] -= f * {x}[j * {r} + l];", "        }",
+            "    }",
+            "}",
+            f"for (j = {n} - 1; j >= 0 && {st} == 0; --j) {{",
+            f"    for (piv = 0; piv < {r}; ++piv) {{",
+            f"        acc = {x}[j * {r} + piv];",
+            f"        for (l = j + 1; l < {n}; ++l) {{", f"            acc -= w[j * {n} + l] * {x}[l * {r} + piv];",
+            "        }",
+            f"        {x}[j * {r} + piv] = acc / w[j * {n} + j];",
+            "    }",
+            "}",
+            f"if ({st} == 0 && !{self.pr.p}_all_finite({x}, {n} * {r})) {{", f"    {st} = 1;", "}",
+        ]
+
+    def op_MatMul(self, op, depth):
+        """Inner products summed left to right (as interp.matmul)."""
+        rows = op.rows
+        inner, cols = self.size(op.a) // rows, self.size(op.dst) // rows
+        a = f"{self.ref(op.a)}[l * {rows} + i]" if op.trans_a else f"{self.ref(op.a)}[i * {inner} + l]"
+        b = f"{self.ref(op.b)}[j * {inner} + l]" if op.trans_b else f"{self.ref(op.b)}[l * {cols} + j]"
+        out = f"{self.ref(op.dst)}[i * {cols} + j]"
+        if op.add is None:
+            value = "acc" if op.sign == 1.0 else f"{self.scalar(ir.Const(op.sign))} * acc"
+        else:
+            add = f"{self.ref(op.add)}[i * {cols} + j]"
+            value = (f"{add} + acc" if op.sign == 1.0 else f"{add} - acc" if op.sign == -1.0
+                     else f"{add} + {self.scalar(ir.Const(op.sign))} * acc")
+        return [f"for (i = 0; i < {rows}; ++i) {{",
+                f"    for (j = 0; j < {cols}; ++j) {{",
+                f"        {self.real} acc = {self.P}_R(0.0);",
+                f"        for (l = 0; l < {inner}; ++l) {{",
+                f"            acc += {a} * {b};",
+                "        }",
+                f"        {out} = {value};",
+                "    }",
+                "}"]
+
+    def op_Transpose(self, op, depth):
+        rows = op.rows
+        cols = self.size(op.src) // rows
+        return [f"for (i = 0; i < {rows}; ++i) {{",
+                f"    for (j = 0; j < {cols}; ++j) {{",
+                f"        {self.ref(op.dst)}[j * {rows} + i] = {self.ref(op.src)}[i * {cols} + j];",
+                "    }",
+                "}"]
+
+    def _row(self, block: str, op) -> tuple[str, str]:
+        rows, cols = (self.dim(d) for d in self.var(block).shape)
+        idx = self.ref(op.index)
+        return (f"({rows} - 1 - {idx})" if op.reverse else idx), cols
+
+    def op_GetRow(self, op, depth):
+        row, cols = self._row(op.src, op)
+        return self._for(cols, [f"{self.ref(op.dst)}[i] = {self.ref(op.src)}[{row} * {cols} + i];"])
+
+    def op_PutRow(self, op, depth):
+        row, cols = self._row(op.dst, op)
+        return self._for(cols, [f"{self.ref(op.dst)}[{row} * {cols} + i] = {self.ref(op.src)}[i];"])
 
     def _solve_lines(self, n, x, A, b, st) -> list[str]:
         """x = A^-1 b by Gaussian elimination with partial pivoting on a copy w of A; st = 0,
@@ -882,11 +979,54 @@ def newton_jacobian_cond(program: ir.Program, x0, r, lam0, u_ref, theta=None) ->
     return cond if np.isfinite(cond) and cond <= 1e300 else 1e300
 
 
-def newton_conditioning(program: ir.Program, x0, r, lam0, u_ref, theta=None) -> str:
+def newton_conditioning(program: ir.Program, x0, r, lam0, u_ref, theta=None, nodes=None) -> str:
     """Condition number of the Newton Jacobian at a solution (interp), rounded up to a power
-    of ten, as text: how much rounding the self-test must allow in lam and u."""
-    cond = newton_jacobian_cond(program, x0, r, lam0, u_ref, theta)
+    of ten, as text: how much rounding the self-test must allow in lam and u. Multiple
+    shooting: the stacked system's at the controller's `nodes` (node_x, node_lam)."""
+    if program.setting("shooting") == "multiple":
+        with np.errstate(all="ignore"):
+            cond = float(np.linalg.cond(_stacked_jacobian(program, r, u_ref, *nodes)))
+        cond = cond if np.isfinite(cond) and cond <= 1e300 else 1e300
+    else:
+        cond = newton_jacobian_cond(program, x0, r, lam0, u_ref, theta)
     return f"1e{max(0, int(np.ceil(np.log10(max(cond, 1.0)))))}"
+
+
+def _stacked_jacobian(program: ir.Program, r, u_ref, node_x, node_lam) -> np.ndarray:
+    """Multiple shooting's stacked Newton matrix at the nodes (node_x, node_lam), (N, NX)
+    each (a controller's, the solution shifted by Ts; a forward integration over the whole
+    horizon would overflow where the flow is unstable): unknowns lam_0, z_1..z_{N-1}; rows
+    the continuity defects, then the terminal residual (its Jacobian from newton_jacobian)."""
+    n, N = program.nx, program.setting("nodes")
+    node_x, node_lam = np.reshape(node_x, (N, n)), np.reshape(node_lam, (N, n))
+    h, S = program.setting("sub_interval"), program.setting("segment_intervals")
+    size = n * (2 * N - 1)
+    J = np.zeros((size, size))
+    col = lambda k: slice(0, n) if k == 0 else slice(n + 2 * n * (k - 1), n + 2 * n * k)  # noqa: E731
+    half = n * n
+    for k in range(N):
+        xs, ls = np.array(node_x[k], float), np.array(node_lam[k], float)
+        sx = np.concatenate([np.eye(n).reshape(-1), np.zeros(half)])
+        sl = np.concatenate([np.zeros(half), np.eye(n).reshape(-1)])
+        for _ in range(S):
+            pr = interp.run_series(program.kernel("newton_series"), xs, ls, r, u_ref)
+            ends = [interp.run_series(program.kernel("newton_tangent"), x0=xs, lam0=ls, dx0=sx[p],
+                                      dlam0=sl[p], r=r, uref=u_ref) for p in (slice(0, half), slice(half, None))]
+            sx = np.concatenate([interp.evaluate_series(e["da"], h) for e in ends])
+            sl = np.concatenate([interp.evaluate_series(e["db"], h) for e in ends])
+            xs, ls = interp.evaluate_series(pr["a"], h), interp.evaluate_series(pr["b"], h)
+        Phi = np.hstack([sx.reshape(2 * n, n), sl.reshape(2 * n, n)]).T
+        block = Phi[:, n:] if k == 0 else Phi
+        if k < N - 1:
+            J[2 * n * k:2 * n * (k + 1), col(k)] = block
+            J[2 * n * k:2 * n * (k + 1), col(k + 1)] = -np.eye(2 * n)
+        else:
+            E = np.hstack([interp.run_kernel(program.kernel("newton_jacobian"), sx=np.eye(n).reshape(-1),
+                                             sl=np.zeros(half))["jac"].reshape(n, n),
+                           interp.run_kernel(program.kernel("newton_jacobian"), sx=np.zeros(half),
+                                             sl=np.eye(n).reshape(-1))["jac"].reshape(n, n)])
+            J[size - n:, col(k)] = E @ block
+    return J
 
 
 def golden(program: ir.Program, samples: int = 3) -> dict:
@@ -956,13 +1096,23 @@ def _golden(program: ir.Program, samples: int, where: list) -> dict:
     for _ in range(3):
         xm, xr = near(), near()
         where[0] = f"controller_step at the sampled measurement x = {_short(xm)}"
-        code, u = ctl.step(xm, xr)
+        if program.algorithm == "newton":
+            # the Newton step guards its own overflow (a line-search trial or a cold start's
+            # forward integration that overflows is refused, a non-finite result is -2),
+            # as in C; what it returns is checked finite below
+            with np.errstate(over="ignore", invalid="ignore"):
+                code, u = ctl.step(xm, xr)
+        else:
+            code, u = ctl.step(xm, xr)
         if code != 0:
             raise EmitError(f"golden vectors: the interpreter's controller_step failed ({code})")
         at = None
         if program.algorithm in ("series", "newton"):
             at = ctl.input_at(0.5 * program.sample_time)[1]
-        factor = newton_conditioning(program, xm, xr, ctl.lam, ctl.u_ref) if program.algorithm == "newton" else 1
+        nodes = (ctl.node_x, ctl.node_lam) if program.algorithm == "newton" and \
+            program.setting("shooting") == "multiple" else None
+        factor = newton_conditioning(program, xm, xr, ctl.lam, ctl.u_ref, nodes=nodes) \
+            if program.algorithm == "newton" else 1
         steps.append(dict(x_meas=xm, x_ref=xr, u=u, lam=ctl.lam.copy(), input_at=at, factor=factor))
     offline = golden_offline(program, rng, where)
     params = None
@@ -981,6 +1131,13 @@ def _golden(program: ir.Program, samples: int, where: list) -> dict:
 # Cortex-M4F saves at most r4-r11, lr and s16-s31 (25 words); x86-64 at most six
 # registers and the return address (7 words). 32 words cover either with room to spare.
 STEP_FRAME_WORDS = 32
+
+
+def _var(proc: ir.Procedure, program: ir.Program, name: str) -> ir.Var:
+    for v in proc.locals + tuple(a.var for a in proc.args):
+        if v.name == name:
+            return v
+    return next(f.var for f in program.state if "c." + f.var.name == name)
 
 
 def step_stack(program: ir.Program) -> dict:
@@ -1004,6 +1161,11 @@ def step_stack(program: ir.Program) -> dict:
         return n
 
     reals = sum(size(v) for v in proc.locals if v.dtype == "real")
+    # the inline blocks' own arrays: a Solve's working copy w (n x n) with f, acc (their
+    # scopes are disjoint, but -O0 need not share slots: each counted)
+    for op in walk(proc.body):
+        if isinstance(op, ir.Solve):
+            reals += program.size(_var(proc, program, op.A)) + 2
     called = {op.kernel for op in walk(proc.body) if isinstance(op, ir.Call)}
     series = False
     for name in sorted(called):
@@ -1024,7 +1186,8 @@ def context(program: ir.Program) -> dict:
                 api_kernels=[program.kernel(n) for n in ("F", "G", "M", "control", "descent")],
                 series_kernels=called_series(program),
                 procedures=pr.procedures(), golden=golden(program),
-                ntemps=max(1, program.series.ntemps), step_stack=step_stack(program))
+                ntemps=max(1, program.series.ntemps), step_stack=step_stack(program),
+                preview=any(p.name == "controller_step_preview" for p in program.procedures))
 
 
 TARGET = Target("c", context, (

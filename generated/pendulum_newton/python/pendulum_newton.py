@@ -26,6 +26,8 @@ INTERVALS = 12
 TERMINAL = "hard"
 JACOBIAN_ORDER = 8
 SERIES_FORM = "compact"
+SHOOTING = "single"
+NODES = 1
 SUB_INTERVAL = 0.041666666666666664
 FIRST_ITERATIONS = 30
 LINE_SEARCH_STEPS = 30
@@ -40,7 +42,7 @@ _K1 = np.arange(1, _M1 + 1, dtype=np.float64)[:, None]  # k + 1, for the mean of
 _STEP_CODES = {-1: 'bad input (NULL or non-finite)', -2: 'non-finite result', -3: 'singular Newton system'}
 
 __all__ = ["NX", "NU", "STATES", "INPUTS",
-           "SAMPLE_TIME", "STEP_SIZE", "TOLERANCE", "MAX_ITERATIONS", "ALGORITHM", "HORIZON", "NEWTON_ITERATIONS", "INTERVALS", "TERMINAL", "JACOBIAN_ORDER", "SERIES_FORM", "SUB_INTERVAL", "FIRST_ITERATIONS", "LINE_SEARCH_STEPS", "NEWTON_DAMPING",
+           "SAMPLE_TIME", "STEP_SIZE", "TOLERANCE", "MAX_ITERATIONS", "ALGORITHM", "HORIZON", "NEWTON_ITERATIONS", "INTERVALS", "TERMINAL", "JACOBIAN_ORDER", "SERIES_FORM", "SHOOTING", "NODES", "SUB_INTERVAL", "FIRST_ITERATIONS", "LINE_SEARCH_STEPS", "NEWTON_DAMPING",
            "TAYLOR_ORDER", "SERIES_ORDER", "X_BAR", "NotConverged", "F", "G", "M",
            "control", "descent", "series_coefficients", "input_coefficients", "series",
            "offline_init", "Controller", "PARAMETERS", "newton_solve"]
@@ -420,13 +422,13 @@ def series(x0, lam0, t):
 def _solve(A, b):
     """Gaussian elimination with partial pivoting on copies; (x, 0) or (x, 1) on a zero
     pivot or a non-finite result."""
-    n = b.size
+    n = int(round(np.size(A) ** 0.5))
     w = np.array(A, dtype=np.float64).reshape(n, n)
-    x = np.array(b, dtype=np.float64)
+    x = np.array(b, dtype=np.float64).reshape(n, -1)  # r right-hand sides
     for j in range(n):
         p = j + int(np.argmax(np.abs(w[j:, j])))
         if w[p, j] == 0.0 or not np.isfinite(w[p, j]):
-            return x, 1
+            return x.reshape(-1), 1
         if p != j:
             w[[j, p]] = w[[p, j]]
             x[[j, p]] = x[[p, j]]
@@ -436,11 +438,11 @@ def _solve(A, b):
                 w[i, l] -= f * w[j, l]
             x[i] -= f * x[j]
     for j in range(n - 1, -1, -1):
-        acc = x[j]
+        acc = x[j].copy()
         for l in range(j + 1, n):
             acc -= w[j, l] * x[l]
         x[j] = acc / w[j, j]
-    return x, 0 if np.all(np.isfinite(x)) else 1
+    return x.reshape(-1), 0 if np.all(np.isfinite(x)) else 1
 
 
 # The controller algorithms, rendered from the IR's procedures (gdnmpc_gen/algorithms.py):
