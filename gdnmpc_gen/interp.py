@@ -69,25 +69,44 @@ def run_series(kernel: ir.SeriesKernel, *init, **named) -> dict[str, np.ndarray]
             return states[op.arg][:, op.index]
         raise TypeError("constants in a series kernel live in Lin.const")
 
-    for k in range(M + 1):
-        for s in (kernel.body if k < M else kernel.final):
+    # Operands resolved to their coefficient rows once per call (views into the arrays
+    # above, which are only ever written in place), not once per order: the same
+    # arithmetic in the same order, without the per-order dispatch (newton's golden
+    # vectors run this tens of thousands of times).
+    def plan(body):
+        out = []
+        for s in body:
             if isinstance(s, ir.Lin):
-                acc = s.const if k == 0 else 0.0
-                for coef, src in s.terms:
-                    acc += coef * coeffs(src)[k]
-                temps[s.dst, k] = acc
-            elif isinstance(s, ir.Mul) and s.a == s.b:  # Cauchy square: each pair once
-                a = coeffs(s.a)
+                out.append((0, temps[s.dst], s.const, tuple((c, coeffs(src)) for c, src in s.terms)))
+            elif isinstance(s, ir.Mul) and s.a == s.b:
+                out.append((1, temps[s.dst], coeffs(s.a), None))
+            elif isinstance(s, ir.Mul):
+                out.append((2, temps[s.dst], coeffs(s.a), coeffs(s.b)))
+            elif isinstance(s, ir.Rate):
+                out.append((3, states[s.arg][:, s.index], coeffs(s.src), None))
+            elif isinstance(s, ir.Store):
+                out.append((4, outs[s.arg][:, s.index], coeffs(s.src), None))
+        return out
+
+    body, final = plan(kernel.body), plan(kernel.final)
+    for k in range(M + 1):
+        for kind, dst, a, b in (body if k < M else final):
+            if kind == 0:
+                acc = a if k == 0 else 0.0
+                for coef, src in b:
+                    acc += coef * src[k]
+                dst[k] = acc
+            elif kind == 1:  # Cauchy square: each pair once
                 h = (k + 1) // 2
                 acc = 2.0 * float(np.dot(a[:h], a[k:k - h:-1])) if h else 0.0
-                temps[s.dst, k] = acc + a[k // 2] * a[k // 2] if k % 2 == 0 else acc
-            elif isinstance(s, ir.Mul):
-                temps[s.dst, k] = float(np.dot(coeffs(s.a)[: k + 1], coeffs(s.b)[k::-1]))
-            elif isinstance(s, ir.Rate):
+                dst[k] = acc + a[k // 2] * a[k // 2] if k % 2 == 0 else acc
+            elif kind == 2:
+                dst[k] = float(np.dot(a[: k + 1], b[k::-1]))
+            elif kind == 3:
                 if k < M:
-                    states[s.arg][k + 1, s.index] = coeffs(s.src)[k] / (k + 1)
-            elif isinstance(s, ir.Store):
-                outs[s.arg][k, s.index] = coeffs(s.src)[k]
+                    dst[k + 1] = a[k] / (k + 1)
+            else:
+                dst[k] = a[k]
     return {t.name: outs[t.name] for t in kernel.outputs}
 
 
