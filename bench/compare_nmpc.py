@@ -157,7 +157,7 @@ def newton_row(out: Path, args) -> dict:
     (c_dir / "compare.c").write_text(HARNESS.format(
         name=study.NAME, P=study.NAME.upper(), steps=len(xs),
         arrays="\n".join(c_array(n, a) for n, a in (("xs", xs), ("nodes", nodes), ("ur", ur), ("us", us)))))
-    run(["gcc", *FLAGS, f"{study.NAME}.c", "compare.c", "-o", "compare", "-lm"], c_dir)
+    run(["gcc", *FLAGS, *args.opt.split(), f"{study.NAME}.c", "compare.c", "-o", "compare", "-lm"], c_dir)
     res = run(["./compare", "time", str(args.repeats)], c_dir)
     row = {"mean_us": field(res, "mean_ns") / 1e3, "median_us": field(res, "median_ns") / 1e3,
            "max_us": field(res, "max_ns") / 1e3,
@@ -204,6 +204,8 @@ def main(argv=None) -> int:
     ap.add_argument("--jacobian-order", type=int, default=study.NEWTON_JACOBIAN_ORDER,
                     help="controller.jacobian_order (the study's; 0: M, the exact Jacobian)")
     ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--opt", default="-O2", help="optimisation flags of the newton C step's build "
+                    "(appended after -O2; e.g. \"-O3 -march=native\")")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="gdnmpc-compare-"))

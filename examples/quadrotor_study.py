@@ -60,7 +60,9 @@ NAME = "quadrotor_attitude"
 NEWTON_HORIZON = 0.02  # s: ours-newton's horizon (issue 10's 20 ms)
 NEWTON_INTERVALS = 1   # its sub-intervals: the preview reference at t + j T/K, j = 0..K
 NEWTON_ORDER = 8       # its series.order and controller.jacobian_order: over 20 ms at Q x 1e4 the
-NEWTON_JACOBIAN_ORDER = 2  # order-8 solution's u is within 1.6e-8 rad/s of order 14's (bench/newton_order.py)
+NEWTON_JACOBIAN_ORDER = 1  # order-8 solution's u is within 1.6e-8 rad/s of order 14's (bench/newton_order.py);
+                           # a Jacobian at order 1 gives the same closed loop as order 2 to the
+                           # printed digits (docs/newton.md) at 16.5k instead of 19.6k instructions
 NEWTON_Q_SCALE = 1e4   # the problem acados RTI (Q x 1e4) solves: Q x 1e4, terminal N Ts Q_f x 1e4
 K_P = 10.0           # P-loop gain, 1/s (ours' linearised loop rings at 5.6-11.2 rad/s)
 K_R = 50.0           # inner rate loop, 1/s

@@ -1,7 +1,7 @@
 # algorithm newton on the paper's quaternion kinematics (bench/step.py: the C step cost with
 # a 20 ms horizon, issue 10), on the problem of the paper study's ours-newton row and of
 # acados RTI (Q x 1e4): Q x 1e4, terminal weight N Ts Q_f x 1e4 = 200, one sub-interval,
-# series order 8, Jacobian at order 2 (examples/quadrotor_study.write_newton_spec writes the same problem;
+# series order 8, Jacobian at order 1 (examples/quadrotor_study.write_newton_spec writes the same problem;
 # bench/compare_nmpc.py times it against acados and IPOPT on the study's closed loop).
 # The rest is specs/quadrotor_attitude.yaml.
 # The paper's section IV example: quaternion attitude kinematics driven by body rates.
@@ -37,7 +37,7 @@ controller:
   horizon: 0.02
   terminal: weight
   intervals: 1
-  jacobian_order: 2
+  jacobian_order: 1
   series_form: unrolled
 validation:
   radius: 0.2
