@@ -550,57 +550,8 @@ class CProc(ProcPrinter):
         """Gaussian elimination with partial pivoting on copies (as interp._solve)."""
         n = int(round(self.size(op.A) ** 0.5))
         r = self.size(op.x) // n
-        if r > 1:
-            return ["{", *("    " + line for line in self._solve_block_lines(
-                n, r, self.ref(op.x), self.ref(op.A), self.ref(op.b), self.ref(op.status))), "}"]
         return ["{", *("    " + line for line in self._solve_lines(
-            n, self.ref(op.x), self.ref(op.A), self.ref(op.b), self.ref(op.status))), "}"]
-
-    def _solve_block_lines(self, n, r, x, A, b, st) -> list[str]:
-        """x (n, r) = A^-1 b (n, r) as _solve_lines, every row operation on all r columns;
-        the back substitution runs column by column (piv is its column index)."""
-        R = self.real
-        zero = f"{self.P}_R(0.0)"
-        return [
-            f"{R} w[{n} * {n}], f, acc;",
-            f"for (i = 0; i < {n} * {n}; ++i) {{", f"    w[i] = {A}[i];", "}",
-            f"for (i = 0; i < {n} * {r}; ++i) {{", f"    {x}[i] = {b}[i];", "}",
-            f"{st} = 0;",
-            f"for (j = 0; j < {n} && {st} == 0; ++j) {{",
-            "    piv = j;",
-            f"    for (i = j + 1; i < {n}; ++i) {{",
-            f"        if ((w[i * {n} + j] < {zero} ? -w[i * {n} + j] : w[i * {n} + j]) >"
-            f" (w[piv * {n} + j] < {zero} ? -w[piv * {n} + j] : w[piv * {n} + j])) {{",
-            "            piv = i;", "        }", "    }",
-            f"    if (!(w[piv * {n} + j] < {zero} || w[piv * {n} + j] > {zero})"
-            f" || !isfinite(w[piv * {n} + j])) {{",
-            f"        {st} = 1;", "        break;", "    }",
-            "    if (piv != j) {",
-            f"        for (l = 0; l < {n}; ++l) {{",
-            f"            f = w[j * {n} + l];", f"            w[j * {n} + l] = w[piv * {n} + l];",
-            f"            w[piv * {n} + l] = f;", "        }",
-            f"        for (l = 0; l < {r}; ++l) {{",
-            f"            f = {x}[j * {r} + l];", f"            {x}[j * {r} + l] = {x}[piv * {r} + l];",
-            f"            {x}[piv * {r} + l] = f;", "        }",
-            "    }",
-            f"    for (i = j + 1; i < {n}; ++i) {{",
-            f"        f = w[i * {n} + j] / w[j * {n} + j];",
-            f"        for (l = j; l < {n}; ++l) {{",
-            f"            w[i * {n} + l] -= f * w[j * {n} + l];", "        }",
-            f"        for (l = 0; l < {r}; ++l) {{",
-            f"            {x}[i * {r} + l] -= f * {x}[j * {r} + l];", "        }",
-            "    }",
-            "}",
-            f"for (j = {n} - 1; j >= 0 && {st} == 0; --j) {{",
-            f"    for (piv = 0; piv < {r}; ++piv) {{",
-            f"        acc = {x}[j * {r} + piv];",
-            f"        for (l = j + 1; l < {n}; ++l) {{", f"            acc -= w[j * {n} + l] * {x}[l * {r} + piv];",
-            "        }",
-            f"        {x}[j * {r} + piv] = acc / w[j * {n} + j];",
-            "    }",
-            "}",
-            f"if ({st} == 0 && !{self.pr.p}_all_finite({x}, {n} * {r})) {{", f"    {st} = 1;", "}",
-        ]
+            n, self.ref(op.x), self.ref(op.A), self.ref(op.b), self.ref(op.status), r)), "}"]
 
     def op_MatMul(self, op, depth):
         """Inner products summed left to right (as interp.matmul)."""
@@ -647,15 +598,36 @@ class CProc(ProcPrinter):
         row, cols = self._row(op.dst, op)
         return self._for(cols, [f"{self.ref(op.dst)}[{row} * {cols} + i] = {self.ref(op.src)}[i];"])
 
-    def _solve_lines(self, n, x, A, b, st) -> list[str]:
+    def _solve_lines(self, n, x, A, b, st, r=1) -> list[str]:
         """x = A^-1 b by Gaussian elimination with partial pivoting on a copy w of A; st = 0,
-        or 1 on a zero pivot or a non-finite result. Uses i, j, l, piv of the function."""
+        or 1 on a zero pivot or a non-finite result. Uses i, j, l, piv of the function. With
+        r > 1 right-hand sides (x, b (n, r)) every row operation runs on all r columns and the
+        back substitution column by column (piv is its column index)."""
         R = self.real
         zero = f"{self.P}_R(0.0)"
+        if r == 1:
+            swap = [f"        f = {x}[j];", f"        {x}[j] = {x}[piv];", f"        {x}[piv] = f;"]
+            elim = [f"        {x}[i] -= f * {x}[j];"]
+            back = [f"    acc = {x}[j];",
+                    f"    for (l = j + 1; l < {n}; ++l) {{", f"        acc -= w[j * {n} + l] * {x}[l];", "    }",
+                    f"    {x}[j] = acc / w[j * {n} + j];"]
+        else:
+            swap = [f"        for (l = 0; l < {r}; ++l) {{",
+                    f"            f = {x}[j * {r} + l];", f"            {x}[j * {r} + l] = {x}[piv * {r} + l];",
+                    f"            {x}[piv * {r} + l] = f;", "        }"]
+            elim = [f"        for (l = 0; l < {r}; ++l) {{",
+                    f"            {x}[i * {r} + l] -= f * {x}[j * {r} + l];", "        }"]
+            back = [f"    for (piv = 0; piv < {r}; ++piv) {{",
+                    f"        acc = {x}[j * {r} + piv];",
+                    f"        for (l = j + 1; l < {n}; ++l) {{",
+                    f"            acc -= w[j * {n} + l] * {x}[l * {r} + piv];", "        }",
+                    f"        {x}[j * {r} + piv] = acc / w[j * {n} + j];",
+                    "    }"]
+        size = f"{n}" if r == 1 else f"{n} * {r}"
         return [
             f"{R} w[{n} * {n}], f, acc;",
             f"for (i = 0; i < {n} * {n}; ++i) {{", f"    w[i] = {A}[i];", "}",
-            f"for (i = 0; i < {n}; ++i) {{", f"    {x}[i] = {b}[i];", "}",
+            f"for (i = 0; i < {size}; ++i) {{", f"    {x}[i] = {b}[i];", "}",
             f"{st} = 0;",
             f"for (j = 0; j < {n} && {st} == 0; ++j) {{",
             "    piv = j;",
@@ -670,20 +642,19 @@ class CProc(ProcPrinter):
             f"        for (l = 0; l < {n}; ++l) {{",
             f"            f = w[j * {n} + l];", f"            w[j * {n} + l] = w[piv * {n} + l];",
             f"            w[piv * {n} + l] = f;", "        }",
-            f"        f = {x}[j];", f"        {x}[j] = {x}[piv];", f"        {x}[piv] = f;",
+            *swap,
             "    }",
             f"    for (i = j + 1; i < {n}; ++i) {{",
             f"        f = w[i * {n} + j] / w[j * {n} + j];",
             f"        for (l = j; l < {n}; ++l) {{",
             f"            w[i * {n} + l] -= f * w[j * {n} + l];", "        }",
-            f"        {x}[i] -= f * {x}[j];", "    }",
+            *elim,
+            "    }",
             "}",
             f"for (j = {n} - 1; j >= 0 && {st} == 0; --j) {{",
-            f"    acc = {x}[j];",
-            f"    for (l = j + 1; l < {n}; ++l) {{", f"        acc -= w[j * {n} + l] * {x}[l];", "    }",
-            f"    {x}[j] = acc / w[j * {n} + j];",
+            *back,
             "}",
-            f"if ({st} == 0 && !{self.pr.p}_all_finite({x}, {n})) {{", f"    {st} = 1;", "}",
+            f"if ({st} == 0 && !{self.pr.p}_all_finite({x}, {size})) {{", f"    {st} = 1;", "}",
         ]
 
     def op_ProjectBox(self, op, depth):
