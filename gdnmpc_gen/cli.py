@@ -83,9 +83,12 @@ def check(spec: Path) -> None:
                f"{len(m.parameters)} parameters, {defs}dynamics {form}, N={m.taylor_order}, "
                f"M={m.series_order}, Ts={m.controller.sample_time:g} s, "
                f"algorithm {m.controller.algorithm}")
+    mu = float(m.controller.step_size)
+    if m.controller.algorithm == "newton":  # mu is offline_init's only (docs/newton.md): no warning
+        click.echo(f"step size: mu = {mu:g} (algorithm newton: offline_init only; the controller steps by Newton)")
+        return
     from .pmp import safe_step_size
     safe = safe_step_size(m)
-    mu = float(m.controller.step_size)
     click.echo(f"step size: mu = {mu:g}; largest safe mu at x-bar 1/(Ts lambda_max(M Q_f M)) = {safe:.4g}")
     if mu > safe:
         click.echo(f"warning: controller.step_size = {mu:g} exceeds the largest safe step {safe:.4g} "
@@ -158,11 +161,21 @@ def schema(output: Path | None) -> None:
               help="output directory (default generated/<name>)")
 def compile(spec: Path, out_dir: Path | None) -> None:  # noqa: A001 - the command's name
     """Generate C and Python for SPEC."""
+    import warnings
+
     from . import compiler  # imported by the command: SymPy only when compiling
+    from .program import ShootingNote
     try:
-        files = compiler.compile_spec(spec, out_dir)
+        with warnings.catch_warnings(record=True) as notes:
+            warnings.simplefilter("always", ShootingNote)
+            files = compiler.compile_spec(spec, out_dir)
     except GdnmpcError as exc:
         _fail(str(exc))
+    for w in notes:  # the automatic choices compile made, and why (program.ShootingNote)
+        if issubclass(w.category, ShootingNote):
+            click.echo(f"note: {w.message}", err=True)
+        else:
+            warnings.showwarning(w.message, w.category, w.filename, w.lineno)
     for f in files:
         click.echo(str(f))
 

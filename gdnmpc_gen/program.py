@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 
 import sympy as sp
 
@@ -12,6 +13,7 @@ from .decompose import Builder
 from .errors import DerivationError, SpecError
 from .model import NEWTON_SETTINGS, Model
 from .series import series_kernel, stage_inputs
+from .spec import multiple_shooting_refusals
 
 
 class Coefficients:
@@ -283,6 +285,13 @@ LINE_SEARCH_STEPS = 30
 #: the tangent block over the horizon, exceeds this (docs/newton.md: every single-shooting
 #: target has rho T <= 2.4; the hexacopter at T = 1 s, rho T = 36, stalls)
 MULTIPLE_SHOOTING_RATE = 10.0
+
+
+class ShootingNote(UserWarning):
+    """compile's note that `shooting: auto` picked single shooting where rho T asks for
+    multiple, because multiple shooting does not take the spec's settings yet."""
+
+
 #: multiple shooting: the fewest nodes such that the linearised growth exp(rho h_node) per
 #: node segment stays below this (each segment a whole number of sub-intervals)
 NODE_GROWTH = 100.0
@@ -432,9 +441,10 @@ def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP, coefs: Coefficients | Non
     # the Jacobian's sensitivities with their own series (one call per sub-interval); at a
     # lower jacobian_order (an inexact Jacobian) of a lower-order copy of the primal
     jo = int(c.jacobian_order) or model.series_order
-    if lim and jo != model.series_order:
-        raise DerivationError("controller.jacobian_order below series.order is not built with input limits "
-                              "(the switched shooting map uses the fused tangent; docs/limits.md)")
+    if lim and jo != model.series_order:  # refused by the loader (spec._newton_combinations) first
+        raise SpecError("jacobian_order below series.order is not built with input limits "
+                        "(the switched shooting map uses the fused tangent; docs/limits.md)",
+                        file=model.source, key="controller.jacobian_order")
     tang = ir.tangent(prim if jo == model.series_order else newton_series_kernel(tr, jo, coefs),
                       "newton_tangent", model.nx, fused=True)
     horizon = float(c.horizon)
@@ -451,6 +461,16 @@ def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP, coefs: Coefficients | Non
     shooting = c.shooting
     if shooting == "auto":
         shooting = "multiple" if rate * horizon > MULTIPLE_SHOOTING_RATE else "single"
+        refused = multiple_shooting_refusals(limits=lim, runtime=bool(model.runtime), jacobian_order=jo,
+                                             series_order=model.series_order)
+        if shooting == "multiple" and refused:
+            # never a combination compile would refuse: single shooting, and say so
+            shooting = "single"
+            warnings.warn(ShootingNote(
+                f"{model.source}, key 'controller.shooting': auto picks single shooting: rho T = "
+                f"{rate * horizon:.3g} > {MULTIPLE_SHOOTING_RATE:g} asks for multiple shooting, which does not "
+                f"take {' or '.join(w for _, w in refused)} yet (single shooting may converge slowly over "
+                f"this horizon; docs/newton.md)"), stacklevel=2)
     nodes = 1
     if shooting == "multiple":
         nodes = int(c.nodes) or newton_nodes(rate, horizon, k)

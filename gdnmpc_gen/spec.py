@@ -924,6 +924,8 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
     if limits is not None and values["algorithm"] == "newton":
         _newton_limits(ctx, top["constraints"][0], limits, R, u_ref, inputs,
                        {sym: params_float[nm] for nm, sym in params_sym.items() if isinstance(sym, sp.Symbol)})
+    if values["algorithm"] == "newton":
+        _newton_combinations(ctx, co, values, M, limits is not None, bool(runtime))
     if limits is not None:
         _reference_inside(ctx, top["constraints"][0], limits, F, G, validation.reference, inputs,
                           {sym: params_float[nm] for nm, sym in params_sym.items() if isinstance(sym, sp.Symbol)})
@@ -1067,6 +1069,49 @@ def _newton_checks(ctx: _Ctx, co: dict, values: dict, order: int) -> None:
         raise ctx.error("controller.intervals", co["intervals"][1],
                         "intervals must leave sub-intervals >= sample_time (horizon / intervals "
                         ">= sample_time: the held input is the mean over the first one)")
+
+
+#: what multiple shooting does not take yet, for `_newton_combinations` and the automatic
+#: choice in program.build_newton (which then picks single shooting): name -> reason
+def multiple_shooting_refusals(*, limits: bool, runtime: bool, jacobian_order: int,
+                               series_order: int) -> list[tuple[str, str]]:
+    """(key, what) for every setting that multiple shooting does not take yet."""
+    out = []
+    if limits:
+        out.append(("constraints", "input limits"))
+    if runtime:
+        out.append(("parameters", "runtime parameters"))
+    if jacobian_order and jacobian_order != series_order:
+        out.append(("controller.jacobian_order", f"an inexact Jacobian (jacobian_order {jacobian_order} "
+                                                 f"below series.order {series_order})"))
+    return out
+
+
+def _newton_combinations(ctx: _Ctx, co: dict, values: dict, order: int, limits: bool, runtime: bool) -> None:
+    """The settings combinations algorithm newton does not build, refused here (so `check`
+    sees them) rather than at compile time: a lower jacobian_order with input limits; an
+    explicit `shooting: multiple` with input limits, runtime parameters or a lower
+    jacobian_order; explicit nodes that do not divide explicit intervals. (With
+    `shooting: auto` the compiler picks single shooting in the first cases.)"""
+    jo = values["jacobian_order"]
+    if limits and jo and jo != order:
+        raise ctx.error("controller.jacobian_order", co["jacobian_order"][1],
+                        f"jacobian_order {jo} below series.order ({order}) is not built with input limits "
+                        "(the switched shooting map uses the fused tangent; docs/limits.md): "
+                        "leave it out (0) or set it to series.order")
+    if values["shooting"] == "multiple":
+        refused = multiple_shooting_refusals(limits=limits, runtime=runtime, jacobian_order=jo,
+                                             series_order=order)
+        if refused:
+            what = " or ".join(w for _, w in refused)
+            raise ctx.error("controller.shooting", co["shooting"][1],
+                            f"multiple shooting does not take {what} yet (key "
+                            f"'{refused[0][0]}'): use shooting: single, or auto (picks single here)")
+        k, nodes = values["intervals"], values["nodes"]
+        if k and nodes and k % nodes:
+            raise ctx.error("controller.nodes", co["nodes"][1],
+                            f"nodes = {nodes} must divide controller.intervals = {k} (every node "
+                            "segment is a whole number of sub-intervals)")
 
 
 def _validation(ctx: _Ctx, va: dict, n: int, params: dict, params_ast: dict):

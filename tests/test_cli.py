@@ -215,3 +215,90 @@ def test_coefficients_past_the_double_range_are_spec_errors(write_spec, tmp_path
     assert r.exit_code == 2
     assert r.stderr.startswith(f"{spec}, key 'dynamics': a coefficient of M = G~ R^-1 G~^T exceeds the double range")
     assert not (tmp_path / "o1").exists() and not (tmp_path / "o2").exists()
+
+
+# --- check refuses what compile would (issue 16 item 4) -------------------------------
+
+DEMO = """\
+name: demo
+states: [x, v]
+inputs: [u]
+parameters:
+  k: 2.0
+dynamics:
+  F: [v, -k*x]
+  G:
+    - [0]
+    - [1]
+cost:
+  Q: [1, 1]
+  R: [1]
+expansion:
+  order: 3
+series:
+  order: 6
+controller:
+  sample_time: 0.01
+  step_size: 1000
+  algorithm: newton
+  horizon: 10
+"""
+BOX = "constraints: {u_min: [-1], u_max: [1]}\n"
+
+
+@pytest.mark.parametrize("extra,tail,key,line,msg", [
+    ("  shooting: multiple\n", BOX, "controller.shooting", 23, "multiple shooting does not take input limits yet"),
+    ("  shooting: multiple\n  jacobian_order: 3\n", "", "controller.shooting", 23,
+     "multiple shooting does not take an inexact Jacobian"),
+    ("  jacobian_order: 3\n", BOX, "controller.jacobian_order", 23,
+     "jacobian_order 3 below series.order (6) is not built with input limits"),
+    ("  shooting: multiple\n  intervals: 20\n  nodes: 3\n", "", "controller.nodes", 25,
+     "nodes = 3 must divide controller.intervals = 20"),
+])
+def test_check_refuses_newton_combinations_compile_would(write_spec, extra, tail, key, line, msg):
+    path = write_spec(DEMO + extra + tail, "combo.yaml")
+    r = runner().invoke(cli.main, ["check", str(path)])
+    assert r.exit_code == 2 and r.stdout == ""
+    assert r.stderr.startswith(f"{path}:{line}, key '{key}': "), r.stderr
+    assert msg in r.stderr
+
+
+def test_check_runtime_parameters_with_multiple_shooting(write_spec):
+    text = DEMO.replace("  k: 2.0", "  k: {value: 2.0, runtime: true}") + "  shooting: multiple\n"
+    path = write_spec(text, "runtime.yaml")
+    r = runner().invoke(cli.main, ["check", str(path)])
+    assert r.exit_code == 2
+    assert r.stderr.startswith(f"{path}:23, key 'controller.shooting': multiple shooting does not take "
+                               "runtime parameters yet")
+
+
+def test_check_step_size_warning_is_for_the_gradient_algorithms_only(write_spec):
+    """mu = 1000 is 10x the safe step 1/(Ts lambda_max(M Q_f M)) = 1/(0.01 * 1) = 100 (M =
+    G R^-1 G' = diag(0, 1), Q_f = I): algorithm simplified warns; newton, whose controller
+    does not take gradient steps (mu is offline_init's only), does not."""
+    newton = runner().invoke(cli.main, ["check", str(write_spec(DEMO, "newton.yaml"))])
+    assert newton.exit_code == 0 and newton.stderr == ""
+    assert "step size: mu = 1000 (algorithm newton: offline_init only" in newton.stdout
+    simple = DEMO.replace("  algorithm: newton\n  horizon: 10\n", "")
+    r = runner().invoke(cli.main, ["check", str(write_spec(simple, "simple.yaml"))])
+    assert r.exit_code == 0
+    assert "largest safe mu at x-bar 1/(Ts lambda_max(M Q_f M)) = 100\n" in r.stdout
+    assert r.stderr.startswith("warning: controller.step_size = 1000 exceeds the largest safe step 100 "
+                               "at x-bar and twice it")
+
+
+def test_compile_prints_the_automatic_shooting_choice(write_spec, monkeypatch, tmp_path):
+    """compile's note (program.ShootingNote) reaches stderr as one line; the choice itself
+    is tests/test_spec.py::test_auto_shooting_never_picks_a_refused_combination."""
+    import warnings
+
+    from gdnmpc_gen import compiler, program
+
+    def fake(spec, out_dir):
+        warnings.warn(program.ShootingNote(f"{spec}, key 'controller.shooting': auto picks single shooting"))
+        return [tmp_path / "x.c"]
+    monkeypatch.setattr(compiler, "compile_spec", fake)
+    path = write_spec(DEMO + BOX, "auto.yaml")
+    r = runner().invoke(cli.main, ["compile", str(path), "-o", str(tmp_path / "out")])
+    assert r.exit_code == 0 and r.stdout == f"{tmp_path / 'x.c'}\n"
+    assert r.stderr == f"note: {path}, key 'controller.shooting': auto picks single shooting\n"

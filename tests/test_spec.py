@@ -736,3 +736,71 @@ def test_nmpc_horizon_must_be_an_integer_in_range():
         assert "between 1 and 1000" in msg and shown in msg, msg
     ok = load_spec_text(text.replace("validation:\n", "validation:\n  nmpc_horizon: 1000\n", 1), "t.yaml")
     assert ok.validation.nmpc_horizon == 1000
+
+
+# --- algorithm newton: settings combinations compile would refuse are refused here ----
+
+NEWTON = edit("step_size: 1", "step_size: 1\n  algorithm: newton\n  horizon: 10")   # lines 21, 22
+BOX = "constraints: {u_min: [-1], u_max: [1]}\n"
+RUNTIME = ("parameters:\n  k: 2.0", "parameters:\n  k: {value: 2.0, runtime: true}")
+
+
+@pytest.mark.parametrize("extra,tail,key,line,msg", [
+    # a lower jacobian_order with a box (program.build_newton raised a DerivationError without a key)
+    ("\n  jacobian_order: 3", BOX, "controller.jacobian_order", 23,
+     "jacobian_order 3 below series.order (6) is not built with input limits"),
+    # an explicit multiple shooting with what it does not take (compile refused these)
+    ("\n  shooting: multiple", BOX, "controller.shooting", 23,
+     "multiple shooting does not take input limits yet (key 'constraints')"),
+    ("\n  shooting: multiple\n  jacobian_order: 3", "", "controller.shooting", 23,
+     "multiple shooting does not take an inexact Jacobian (jacobian_order 3 below series.order 6) yet"),
+    ("\n  shooting: multiple\n  intervals: 20\n  nodes: 3", "", "controller.nodes", 25,
+     "nodes = 3 must divide controller.intervals = 20"),
+])
+def test_newton_combinations_are_refused_by_the_loader(extra, tail, key, line, msg):
+    check(err(edit("horizon: 10", "horizon: 10" + extra, NEWTON) + tail), key, line, msg)
+
+
+def test_newton_multiple_shooting_with_runtime_parameters_is_refused_by_the_loader():
+    text = edit(*RUNTIME, edit("horizon: 10", "horizon: 10\n  shooting: multiple", NEWTON))
+    check(err(text), "controller.shooting", 23, "multiple shooting does not take runtime parameters yet")
+
+
+@pytest.mark.parametrize("extra,tail", [
+    ("\n  jacobian_order: 6", BOX),                       # = series.order: the exact Jacobian
+    ("\n  shooting: single\n  jacobian_order: 3", ""),
+    ("\n  shooting: multiple\n  intervals: 20\n  nodes: 4", ""),
+    ("\n  shooting: auto", BOX),                          # auto picks single (below)
+    ("\n  nodes: 3\n  intervals: 20", ""),                 # nodes are read by multiple shooting only
+])
+def test_newton_combinations_that_are_built_load(extra, tail):
+    load(edit("horizon: 10", "horizon: 10" + extra, NEWTON) + tail)
+
+
+def test_auto_shooting_never_picks_a_refused_combination():
+    """rho T of the demo oscillator over 10 s is above the multiple-shooting threshold, so
+    auto picks multiple; with a box (or runtime parameters) it must pick single, and say so."""
+    import warnings
+
+    import numpy as np
+
+    from gdnmpc_gen import program
+    # rho = the largest |eigenvalue| of [[A, -B R^-1 B'], [-Q, -A']] at x = 0 (by hand: A =
+    # [[0, 1], [-k, 0]], B = [0, 1]', Q = I, R = 1, k = 2), independent of program's SymPy
+    A = np.array([[0.0, 1.0], [-2.0, 0.0]])
+    B = np.array([[0.0], [1.0]])
+    H = np.block([[A, -B @ B.T], [-np.eye(2), -A.T]])
+    rho_t = 10 * max(abs(np.linalg.eigvals(H)))
+    assert rho_t > program.MULTIPLE_SHOOTING_RATE
+    text = edit("horizon: 10", "horizon: 10\n  intervals: 20", NEWTON)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", program.ShootingNote)   # none without a refused setting
+        assert dict(program.build(load(text)).settings)["shooting"] == "multiple"
+    for variant in (text + BOX, edit(*RUNTIME, text)):
+        with pytest.warns(program.ShootingNote) as rec:
+            s = dict(program.build(load(variant)).settings)
+        assert (s["shooting"], s["nodes"]) == ("single", 1)
+        note = str(rec[0].message)
+        assert note.startswith(f"{FILE}, key 'controller.shooting': auto picks single shooting: rho T = "
+                               f"{rho_t:.3g} > 10")
+        assert ("input limits" if "constraints" in variant else "runtime parameters") in note

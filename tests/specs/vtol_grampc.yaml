@@ -49,7 +49,7 @@ controller:
   algorithm: newton
   horizon: 2.5            # Thor
   terminal: weight
-  shooting: single        # the automatic choice picks multiple, which takes no box yet
+  shooting: single        # rho T = 25 > 10 asks for multiple shooting, which takes no box yet
 constraints:
   u_min: [0, -6]          # umin
   u_max: [3, 6]           # umax
