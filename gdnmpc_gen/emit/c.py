@@ -20,6 +20,7 @@ import numpy as np
 
 from .. import interp, ir
 from ..errors import EmitError, SpecError
+from ..conditioning import chain_factor, rounding_factor
 from . import SeriesStatements, Target, called_series, series_scaling, c_comment, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
 from .proc import ProcPrinter, walk
 
@@ -917,9 +918,10 @@ class GoldenError(EmitError):
         self.key = key
 
 
-def newton_jacobian_cond(program: ir.Program, x0, r, lam0, u_ref, theta=None) -> float:
-    """cond(J) of the Newton Jacobian d res / d lam0 at (x0, r, lam0, u_ref) by interp (theta:
-    the runtime-parameter coefficients, the spec's by default); 1e300 when singular."""
+def newton_jacobian_at(program: ir.Program, x0, r, lam0, u_ref, theta=None) -> tuple[np.ndarray, np.ndarray]:
+    """(J, res): the Newton Jacobian d res / d lam0 (NX, NX) and the terminal residual at
+    (x0, r, lam0, u_ref) by interp, single shooting (theta: the runtime-parameter
+    coefficients, the spec's by default)."""
     n = program.nx
     if program.parameters and theta is None:
         theta = theta0(program)
@@ -927,40 +929,82 @@ def newton_jacobian_cond(program: ir.Program, x0, r, lam0, u_ref, theta=None) ->
     xs, ls = np.array(x0, float), np.array(lam0, float)
     sx, sl = np.zeros(n * n), np.eye(n).reshape(-1)
     h = program.setting("sub_interval")
-    jac = None
     if program.limits:  # the shooting map with its switches: algorithms' own ops, run by interp
         from .. import algorithms
         proc = algorithms.bind_theta(program, algorithms.newton_jacobian_procedure(program))
         code, out = interp.run_procedure(program, proc, x0=xs, lam0=ls, r=np.asarray(r, float),
                                          uref=np.asarray(u_ref, float), **extra)
-        jac = out["jac"]
+        return out["jac"].reshape(n, n), out["res"]
 
     def kw(name):
         return {k: v for k, v in extra.items() if any(t.name == k for t in program.kernel(name).inputs)}
-    for _ in range(0 if program.limits else program.setting("intervals")):
+    for _ in range(program.setting("intervals")):
         pr = interp.run_series(program.kernel("newton_series"), x0=xs, lam0=ls, r=r, uref=u_ref, **kw("newton_series"))
         tg = interp.run_series(program.kernel("newton_tangent"), x0=xs, lam0=ls, r=r, uref=u_ref,
                                dx0=sx, dlam0=sl, **kw("newton_tangent"))
         xs, ls = interp.evaluate_series(pr["a"], h), interp.evaluate_series(pr["b"], h)
         sx, sl = interp.evaluate_series(tg["da"], h), interp.evaluate_series(tg["db"], h)
-    if jac is None:
-        jac = interp.run_kernel(program.kernel("newton_jacobian"), sx=sx, sl=sl, **kw("newton_jacobian"))["jac"]
+    jac = interp.run_kernel(program.kernel("newton_jacobian"), sx=sx, sl=sl, **kw("newton_jacobian"))["jac"]
+    res = interp.run_kernel(program.kernel("newton_residual"), x=xs, lam=ls, r=np.asarray(r, float),
+                            **kw("newton_residual"))["res"]
+    return jac.reshape(n, n), res
+
+
+def _cond(J: np.ndarray) -> float:
     with np.errstate(all="ignore"):
-        cond = float(np.linalg.cond(jac.reshape(n, n)))
+        cond = float(np.linalg.cond(J))
     return cond if np.isfinite(cond) and cond <= 1e300 else 1e300
 
 
-def newton_conditioning(program: ir.Program, x0, r, lam0, u_ref, theta=None, nodes=None) -> str:
-    """Condition number of the Newton Jacobian at a solution (interp), rounded up to a power
-    of ten, as text: how much rounding the self-test must allow in lam and u. Multiple
-    shooting: the stacked system's at the controller's `nodes` (node_x, node_lam)."""
+def newton_jacobian_cond(program: ir.Program, x0, r, lam0, u_ref, theta=None) -> float:
+    """cond(J) of the Newton Jacobian d res / d lam0 at (x0, r, lam0, u_ref) by interp (theta:
+    the runtime-parameter coefficients, the spec's by default); 1e300 when singular."""
+    return _cond(newton_jacobian_at(program, x0, r, lam0, u_ref, theta)[0])
+
+
+def newton_residual2(program: ir.Program, x0, r, lam0, u_ref, theta=None) -> float:
+    """|res|^2 of the shooting map at lam0 (interp's newton_solve with no iteration)."""
+    extra = {}
+    if program.parameters:
+        extra["theta"] = theta0(program) if theta is None else theta
+    name = "newton_solve_theta" if program.parameters else "newton_solve"
+    code, out = interp.run_procedure(program, name, x0=x0, x_ref=r, u_ref=u_ref, lam_start=lam0,
+                                     iterations=0, **extra)
+    return float(out["residual"]) if code == 0 else float("inf")
+
+
+def newton_probe(program: ir.Program, x0, r, lam0, u_ref) -> dict:
+    """The first Newton iteration a golden step takes from lam0, predicted on interp: cond(J),
+    |res|^2 at lam0, `contraction` |res(lam0 + dlam)| / |res(lam0)| of the plain step
+    J dlam = -res and `length` |dlam| / |dlam_damped| (the step takes the plain step when
+    length <= 10 and contraction < 1/2; algorithms.newton_iteration)."""
+    n = program.nx
+    lam0 = np.asarray(lam0, float)
+    J, res = newton_jacobian_at(program, x0, r, lam0, u_ref)
+    r2 = float(res @ res)
+    cond = _cond(J)
+    with np.errstate(all="ignore"):
+        try:
+            plain = np.linalg.solve(J, -res)
+            A = J.T @ J
+            A = A + program.setting("newton_damping") * np.trace(A) / n * np.eye(n)
+            damped = np.linalg.solve(A, -J.T @ res)
+        except np.linalg.LinAlgError:
+            return dict(cond=cond, r2=r2, contraction=float("inf"), length=float("inf"), correction=float("inf"))
+    correction = float(np.linalg.norm(plain) / max(np.linalg.norm(lam0), np.linalg.norm(lam0 + plain), 1e-300))
+    length = float(np.linalg.norm(plain) / max(np.linalg.norm(damped), 1e-300))
+    r2t = newton_residual2(program, x0, r, np.asarray(lam0, float) + plain, u_ref) if np.all(np.isfinite(plain)) \
+        else float("inf")
+    contraction = math.sqrt(r2t / r2) if r2 > 0.0 and np.isfinite(r2t) else (0.0 if r2 == 0.0 else float("inf"))
+    return dict(cond=cond, r2=r2, contraction=contraction, length=length, correction=correction)
+
+
+def newton_conditioning(program: ir.Program, x0, r, lam0, u_ref, theta=None, nodes=None) -> float:
+    """Condition number of the Newton Jacobian at a solution (interp). Multiple shooting: the
+    stacked system's at the controller's `nodes` (node_x, node_lam)."""
     if program.setting("shooting") == "multiple":
-        with np.errstate(all="ignore"):
-            cond = float(np.linalg.cond(_stacked_jacobian(program, r, u_ref, *nodes)))
-        cond = cond if np.isfinite(cond) and cond <= 1e300 else 1e300
-    else:
-        cond = newton_jacobian_cond(program, x0, r, lam0, u_ref, theta)
-    return f"1e{max(0, int(np.ceil(np.log10(max(cond, 1.0)))))}"
+        return _cond(_stacked_jacobian(program, r, u_ref, *nodes))
+    return newton_jacobian_cond(program, x0, r, lam0, u_ref, theta)
 
 
 def _stacked_jacobian(program: ir.Program, r, u_ref, node_x, node_lam) -> np.ndarray:
@@ -998,6 +1042,135 @@ def _stacked_jacobian(program: ir.Program, r, u_ref, node_x, node_lam) -> np.nda
                                              sl=np.eye(n).reshape(-1))["jac"].reshape(n, n)])
             J[size - n:, col(k)] = E @ block
     return J
+
+
+#: The self-test's relative tolerance per precision (templates/c/test.c.j2's TOL): about
+#: 9000 and 170 units of the last place of double and float.
+SELFTEST_TOL = {"double": 1e-12, "float": 1e-5}
+SELFTEST_TOL_TEXT = {"double": "1e-12", "float": "1e-5"}
+
+#: A golden Newton step is compared only where its iterations are Newton's own, far from
+#: every threshold that could flip on rounding (algorithms.newton_iteration): the plain step
+#: is taken when it at least halves |res| (contraction < 1/2) and is at most 10 times
+#: longer than the damped step; the golden step asks contraction <= 0.1 (a rounding of r2t
+#: by 25x to flip) and length <= 5 at every step's start.
+GOLDEN_CONTRACTION = 0.1
+GOLDEN_LENGTH = 5.0
+
+#: The cold start (the first step, first_iterations Newton steps) must end within this
+#: fraction of the double tolerance of the solution (its Newton correction |J^-1 res| /
+#: |lam|): the compared lam is then the solution, not an iterate on its way there.
+GOLDEN_CONVERGED = 1e-2
+
+#: The largest rounding factor the self-test accepts: double's tolerance is then 1e-4
+#: relative; beyond it the comparison would not tell a bug from rounding.
+MAX_DOUBLE_FACTOR = 1e8
+
+#: Float is checked on the controller where its tolerance (1e-5 x factor) stays <= 1e-2;
+#: beyond, the single-precision self-test says so and compares only what does not solve.
+MAX_FLOAT_FACTOR = 1e3
+
+#: The golden steps' (measurement, reference) offsets from x-bar: the spec's sampled ones
+#: first, then the same directions scaled down, with lam_init = 0, where the spec's are
+#: beyond the Newton iteration's contraction region (a box active over most of the
+#: horizon, a strongly nonlinear shooting map).
+GOLDEN_SCALES = (1.0, 0.1, 0.01, 0.001)
+
+
+def golden_newton_steps(program: ir.Program, xbar, lam0, pairs, where: list):
+    """(lam_init, steps) of algorithm newton's golden controller steps, well posed: every
+    step's first Newton iteration is predicted on interp (newton_probe) and must contract
+    by <= GOLDEN_CONTRACTION with the plain step (no line search, no branch near its
+    threshold), the cold start must end at its solution, and the tolerance factor is
+    cond(J) sqrt(K (M+1)) at the step (conditioning.rounding_factor, the agreement check's).
+
+    Why (measured on AutoGenU's pendubot, issue 16): the spec's sampled cold start stalls at
+    |res|^2 = 0.10 after its 30 iterations, each a damped step with a backtracking line
+    search along a valley of |res|^2 (the plain step raises it 10..1e5 times); there the
+    iteration map expands: the C and interp iterates, equal to 1e-9 after the first two
+    iterations (the only ones whose arithmetic differs), part by 1e-6 at iteration 12 and
+    2e-3 at iteration 20 (and -O0 alike), while cond(J) is 1e4..4e6: no tolerance follows
+    from cond(J) there, the compared lam is an iterate, not a solution. From offsets 10..1000
+    times smaller the same spec converges in a few plain Newton steps.
+
+    A spec for which no scale gives such steps is refused (SpecError naming the key)."""
+    nx, K, M = program.nx, program.setting("intervals"), program.series_order
+    multiple = program.setting("shooting") == "multiple"
+    tried = []
+    for scale in GOLDEN_SCALES:
+        lam_init = lam0 if scale == 1.0 else np.zeros(nx)
+        try:
+            steps, why = _newton_candidate(program, xbar, lam_init, scale, pairs, multiple, K, M, where)
+        except FloatingPointError as exc:
+            steps, why = None, f"overflow ({exc})"
+        if steps is not None:
+            return lam_init, steps
+        tried.append(f"offsets x {scale:g}: {why}")
+        if multiple:  # no probe for the node system: the spec's own offsets only
+            break
+    raise GoldenError(
+        "the self-test's controller steps are not well posed at any offset tried from "
+        f"expansion.point (measurement and reference within 0.05 x scale of it, lam_init = 0 below "
+        f"scale 1): {'; '.join(tried)}. A Newton solve whose first step does not contract (a box "
+        "active from the start, a shooting map that is not linear even that close to x-bar) or "
+        "whose cond(J) is that large differs between two implementations by more than rounding, "
+        "so no golden vector can test it: single shooting amplifies a start error like exp(rho T); "
+        "shorten controller.horizon (or use controller.shooting: multiple where the spec allows it, "
+        "or more controller.intervals)", "controller.horizon")
+
+
+def _newton_candidate(program, xbar, lam_init, scale, pairs, multiple, K, M, where):
+    """The golden steps at one offset scale, or (None, why not)."""
+    ctl = interp.Controller(program, lam_init)
+    steps = []
+    tol = SELFTEST_TOL["double"]
+    for k, (dm, dr) in enumerate(pairs):
+        xm, xr = (xbar + dm, xbar + dr) if scale == 1.0 else (single(xbar + scale * dm), single(xbar + scale * dr))
+        where[0] = f"controller_step at the sampled measurement x = {_short(xm)}"
+        probe = None
+        if not multiple:
+            probe = newton_probe(program, xm, xr, ctl.lam_next, ctl.u_ref)
+            start = rounding_factor(probe["cond"], K, M)
+            at_floor = probe["correction"] <= GOLDEN_CONVERGED * tol * start
+            if not at_floor and not (probe["contraction"] <= GOLDEN_CONTRACTION and probe["length"] <= GOLDEN_LENGTH):
+                return None, (f"step {k}'s first Newton iteration contracts |res| by "
+                              f"{probe['contraction']:.3g} (plain step {probe['length']:.3g} x the damped one) "
+                              f"from |res| = {math.sqrt(probe['r2']):.3g}")
+        # the Newton step guards its own overflow (a line-search trial or a cold start's
+        # forward integration that overflows is refused, a non-finite result is -2), as in
+        # C; what it returns is checked finite by golden()
+        with np.errstate(over="ignore", invalid="ignore"):
+            code, u = ctl.step(xm, xr)
+        if code != 0:
+            return None, f"step {k} returns {code} on interp"
+        at = ctl.input_at(0.5 * program.sample_time)[1]
+        if multiple:
+            cond = newton_conditioning(program, xm, xr, ctl.lam, ctl.u_ref, nodes=(ctl.node_x, ctl.node_lam))
+            correction = 0.0
+        else:
+            J, res = newton_jacobian_at(program, xm, xr, ctl.lam, ctl.u_ref)
+            cond = max(_cond(J), probe["cond"])
+            with np.errstate(all="ignore"):
+                try:
+                    correction = float(np.linalg.norm(np.linalg.solve(J, res)) / max(np.linalg.norm(ctl.lam), 1e-300))
+                except np.linalg.LinAlgError:
+                    correction = float("inf")
+        factor = rounding_factor(cond, K, M)
+        if not factor <= MAX_DOUBLE_FACTOR:
+            return None, (f"step {k}: cond(J) = {cond:.3g}, so cond(J) sqrt(K (M+1)) = "
+                          f"{cond * chain_factor(K, M):.3g} > {MAX_DOUBLE_FACTOR:.0e}")
+        if k == 0 and not multiple and not correction <= GOLDEN_CONVERGED * tol * factor:
+            return None, (f"the cold start ends {correction:.3g} (relative) from its solution, "
+                          f"|res| = {math.sqrt(ctl.residual):.3g}")
+        note = (f"cond(J) = {cond:.2g} at the step (interp), sqrt(K (M+1)) = sqrt({K} x {M + 1}) = "
+                f"{chain_factor(K, M):.3g}: factor {factor:.0e}")
+        if k == 0:
+            note += f"; the cold start ends {correction:.2g} from its solution" if not multiple else ""
+        steps.append(dict(x_meas=xm, x_ref=xr, u=u, lam=ctl.lam.copy(), input_at=at,
+                          factor=f"1e{int(round(math.log10(factor)))}", float_ok=factor <= MAX_FLOAT_FACTOR,
+                          note=note, scale=scale,
+                          contraction=None if probe is None else probe["contraction"]))
+    return steps, None
 
 
 def golden(program: ir.Program, samples: int = 3) -> dict:
@@ -1059,32 +1232,24 @@ def _golden(program: ir.Program, samples: int, where: list) -> dict:
             a=ser["a"], b=ser["b"], c=ser["c"],
             sx=interp.evaluate_series(ser["a"], t), slam=interp.evaluate_series(ser["b"], t)))
     lam0 = single(rng.uniform(-0.1, 0.1, nx))
-    ctl = interp.Controller(program, lam0)
-    steps = []
     # newton solves a TPBVP over its whole horizon per step: a start 0.5 away is a target
     # no horizon need reach (and an unstable plant's flow may overflow); 0.05 is the test
-    near = (lambda: xbar + rng.uniform(-0.05, 0.05, nx)) if program.algorithm == "newton" else vec
-    for _ in range(3):
-        xm, xr = near(), near()
-        where[0] = f"controller_step at the sampled measurement x = {_short(xm)}"
-        if program.algorithm == "newton":
-            # the Newton step guards its own overflow (a line-search trial or a cold start's
-            # forward integration that overflows is refused, a non-finite result is -2),
-            # as in C; what it returns is checked finite below
-            with np.errstate(over="ignore", invalid="ignore"):
-                code, u = ctl.step(xm, xr)
-        else:
+    spread = 0.05 if program.algorithm == "newton" else 0.5
+    pairs = [(rng.uniform(-spread, spread, nx), rng.uniform(-spread, spread, nx)) for _ in range(3)]
+    if program.algorithm == "newton":
+        lam0, steps = golden_newton_steps(program, xbar, lam0, pairs, where)
+    else:
+        ctl = interp.Controller(program, lam0)
+        steps = []
+        for dm, dr in pairs:
+            xm, xr = single(xbar + dm), single(xbar + dr)
+            where[0] = f"controller_step at the sampled measurement x = {_short(xm)}"
             code, u = ctl.step(xm, xr)
-        if code != 0:
-            raise EmitError(f"golden vectors: the interpreter's controller_step failed ({code})")
-        at = None
-        if program.algorithm in ("series", "newton"):
-            at = ctl.input_at(0.5 * program.sample_time)[1]
-        nodes = (ctl.node_x, ctl.node_lam) if program.algorithm == "newton" and \
-            program.setting("shooting") == "multiple" else None
-        factor = newton_conditioning(program, xm, xr, ctl.lam, ctl.u_ref, nodes=nodes) \
-            if program.algorithm == "newton" else 1
-        steps.append(dict(x_meas=xm, x_ref=xr, u=u, lam=ctl.lam.copy(), input_at=at, factor=factor))
+            if code != 0:
+                raise EmitError(f"golden vectors: the interpreter's controller_step failed ({code})")
+            at = ctl.input_at(0.5 * program.sample_time)[1] if program.algorithm == "series" else None
+            steps.append(dict(x_meas=xm, x_ref=xr, u=u, lam=ctl.lam.copy(), input_at=at, factor=1,
+                              note=None, float_ok=True))
     offline = golden_offline(program, rng, where)
     params = None
     if program.parameters:  # set_parameters at the spec's values x 1.1
@@ -1156,7 +1321,8 @@ def context(program: ir.Program) -> dict:
                 kernels=[k for k in program.kernels if isinstance(k, ir.Kernel)],
                 api_kernels=[program.kernel(n) for n in ("F", "G", "M", "control", "descent")],
                 series_kernels=called_series(program),
-                procedures=pr.procedures(), golden=golden(program),
+                procedures=pr.procedures(), golden=golden(program), tol=SELFTEST_TOL_TEXT,
+                contraction_max=GOLDEN_CONTRACTION, max_float_factor=f"{MAX_FLOAT_FACTOR:.0e}",
                 ntemps=max(1, program.series.ntemps), step_stack=step_stack(program),
                 preview=any(p.name == "controller_step_preview" for p in program.procedures))
 
