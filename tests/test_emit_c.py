@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ctypes
+import math
 import shutil
 import subprocess
 from pathlib import Path
@@ -342,3 +343,46 @@ def test_controller_layout_is_reported_by_the_library(libs):
              ctypes.byref(ctypes.c_char())) is None
     flt = libs("damped_series", "gcc", True)
     assert [getattr(flt.Controller, n).offset for n in names] == [0, 8, 16, 20, 48, 52]
+
+
+def test_newton_probe_predicts_the_plain_step_and_its_jacobian_is_the_maps():
+    """The golden steps' well-posedness test (emit/c.py newton_probe) against interp's own
+    Newton iteration and central differences: on the newton pendulum from lam = 0 at an
+    offset, the probe's contraction |res(lam + dlam)| / |res(lam)| is what newton_solve's
+    one iteration reaches (the plain step is taken: contraction < 1/2), and J (from the
+    tangent kernels) is the central difference of the residual map to 1e-6."""
+    from gdnmpc_gen.emit import c as c_emit
+    program = program_for("spec:pendulum_newton")
+    xbar = np.array(program.x_bar, float)
+    x0, r, lam = xbar + np.array([0.03, -0.02]), xbar, np.zeros(program.nx)
+    uref = np.asarray(interp.Controller(program, lam).u_ref, float)
+    probe = c_emit.newton_probe(program, x0, r, lam, uref)
+    assert probe["contraction"] < 0.1 and probe["length"] == pytest.approx(1.0, abs=1e-6)
+    code, out = interp.run_procedure(program, "newton_solve", x0=x0, x_ref=r, u_ref=uref, lam_start=lam,
+                                     iterations=1)
+    assert code == 0
+    assert math.sqrt(out["residual"]) == pytest.approx(probe["contraction"] * math.sqrt(probe["r2"]), rel=1e-9)
+    J, res = c_emit.newton_jacobian_at(program, x0, r, lam, uref)
+    h = 1e-6
+    fd = np.column_stack([(c_emit.newton_jacobian_at(program, x0, r, lam + h * e, uref)[1]
+                           - c_emit.newton_jacobian_at(program, x0, r, lam - h * e, uref)[1]) / (2 * h)
+                          for e in np.eye(program.nx)])
+    assert np.max(np.abs(fd - J)) <= 1e-6 * np.max(np.abs(J))
+    assert probe["cond"] == pytest.approx(np.linalg.cond(fd), rel=1e-5)
+
+
+def test_golden_newton_steps_say_their_factor_and_refuse_where_not_well_posed(monkeypatch):
+    """The factor written into the self-test is cond(J) sqrt(K (M+1)) rounded up (the
+    pendulum: cond 2.1, K = 12, M = 8: 2.1 x 10.4 -> 1e2, by hand); a spec whose golden
+    steps contract at no scale is a SpecError naming controller.horizon (here forced by
+    asking a contraction no Newton step reaches)."""
+    from gdnmpc_gen.emit import c as c_emit
+    from gdnmpc_gen.errors import SpecError
+    program = program_for("spec:pendulum_newton")
+    g = c_emit.golden(program)
+    assert [st["factor"] for st in g["steps"]] == ["1e2"] * 3 and all(st["scale"] == 1.0 for st in g["steps"])
+    assert all(st["contraction"] <= c_emit.GOLDEN_CONTRACTION for st in g["steps"])
+    monkeypatch.setattr(c_emit, "GOLDEN_CONTRACTION", 0.0)
+    with pytest.raises(SpecError) as info:
+        c_emit.golden(program)
+    assert info.value.key == "controller.horizon" and "offsets x 0.001" in str(info.value)

@@ -1119,9 +1119,35 @@ def golden_newton_steps(program: ir.Program, xbar, lam0, pairs, where: list):
         "or more controller.intervals)", "controller.horizon")
 
 
+def _cold_start_cut(program: ir.Program, xm, xr, lam_init) -> ir.Program:
+    """The program with first_iterations cut to the cold start's iterations to convergence
+    plus two: interp's golden cold start then skips the iterations at the rounding floor
+    (the convergence test |res| < 1e-15 is absolute, so they run all first_iterations, each
+    with a line search of line_search_steps shootings: most of a compile's time). Those
+    only move lam inside the ball of rounding around the solution that the tolerance factor
+    covers (the C runs them; the self-test's figure `largest difference` says how far).
+    Counted on interp's newton_solve one iteration at a time, until |res| stops halving."""
+    ref = np.asarray(xr, float)
+    uref = np.asarray(interp.Controller(program, lam_init).u_ref, float)
+    lam, r2 = np.asarray(lam_init, float), newton_residual2(program, xm, ref, lam_init, uref)
+    extra = {"theta": theta0(program)} if program.parameters else {}
+    name = "newton_solve_theta" if program.parameters else "newton_solve"
+    total = int(program.setting("first_iterations"))
+    for n in range(1, total + 1):
+        code, out = interp.run_procedure(program, name, x0=xm, x_ref=ref, u_ref=uref, lam_start=lam,
+                                         iterations=1, **extra)
+        if code != 0 or not float(out["residual"]) < 0.25 * r2 or float(out["residual"]) < 1e-30:
+            break
+        lam, r2 = out["lam"], float(out["residual"])
+    cut = min(total, n + 2)
+    return dataclasses.replace(program, settings=tuple((k, cut if k == "first_iterations" else v)
+                                                       for k, v in program.settings))
+
+
 def _newton_candidate(program, xbar, lam_init, scale, pairs, multiple, K, M, where):
     """The golden steps at one offset scale, or (None, why not)."""
-    ctl = interp.Controller(program, lam_init)
+    ctl = interp.Controller(_cold_start_cut(program, xbar + scale * pairs[0][0], xbar + scale * pairs[0][1], lam_init)
+                            if not multiple and scale != 1.0 else program, lam_init)
     steps = []
     tol = SELFTEST_TOL["double"]
     for k, (dm, dr) in enumerate(pairs):
