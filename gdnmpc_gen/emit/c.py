@@ -1144,6 +1144,10 @@ def _cold_start_cut(program: ir.Program, xm, xr, lam_init) -> ir.Program:
                                                        for k, v in program.settings))
 
 
+def _has(program: ir.Program, name: str) -> bool:
+    return any(k == name for k, _ in program.settings)
+
+
 def _newton_candidate(program, xbar, lam_init, scale, pairs, multiple, K, M, where):
     """The golden steps at one offset scale, or (None, why not)."""
     ctl = interp.Controller(_cold_start_cut(program, xbar + scale * pairs[0][0], xbar + scale * pairs[0][1], lam_init)
@@ -1182,6 +1186,19 @@ def _newton_candidate(program, xbar, lam_init, scale, pairs, multiple, K, M, whe
                 except np.linalg.LinAlgError:
                     correction = float("inf")
         factor = rounding_factor(cond, K, M)
+        merit_tol = float(program.setting("residual_tolerance")) ** 2 if _has(program, "residual_tolerance") else 1e-12
+        if multiple and not (factor <= MAX_DOUBLE_FACTOR and (k > 0 or ctl.residual <= merit_tol)):
+            # no probe for the node system, and a candidate costs minutes (the hexacopter's
+            # cold start): the steps are shipped but not compared, and the self-test says why
+            steps.append(dict(x_meas=xm, x_ref=xr, u=u, lam=ctl.lam.copy(), input_at=at, factor="1e0",
+                              float_ok=False, scale=scale, contraction=None, note=None,
+                              skip=(f"multiple shooting, step {k}: cond(J) of the node system = {cond:.2g} "
+                                    f"(cond(J) sqrt(K (M+1)) = {cond * chain_factor(K, M):.2g}, at most "
+                                    f"{MAX_DOUBLE_FACTOR:.0e} is compared), merit |res|^2 = {ctl.residual:.2g} "
+                                    f"after the step (converged: <= {merit_tol:.2g}): an unconverged or that "
+                                    "ill-conditioned solve differs between two implementations by more than "
+                                    "rounding, so the step and those after it are not compared")))
+            return steps, None
         if not factor <= MAX_DOUBLE_FACTOR:
             return None, (f"step {k}: cond(J) = {cond:.3g}, so cond(J) sqrt(K (M+1)) = "
                           f"{cond * chain_factor(K, M):.3g} > {MAX_DOUBLE_FACTOR:.0e}")
@@ -1194,7 +1211,7 @@ def _newton_candidate(program, xbar, lam_init, scale, pairs, multiple, K, M, whe
             note += f"; the cold start ends {correction:.2g} from its solution" if not multiple else ""
         steps.append(dict(x_meas=xm, x_ref=xr, u=u, lam=ctl.lam.copy(), input_at=at,
                           factor=f"1e{int(round(math.log10(factor)))}", float_ok=factor <= MAX_FLOAT_FACTOR,
-                          note=note, scale=scale,
+                          note=note, scale=scale, skip=None,
                           contraction=None if probe is None else probe["contraction"]))
     return steps, None
 
