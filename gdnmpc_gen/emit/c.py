@@ -1121,7 +1121,7 @@ def golden_newton_steps(program: ir.Program, xbar, lam0, pairs, where: list):
 
 def _cold_start_cut(program: ir.Program, xm, xr, lam_init) -> ir.Program:
     """The program with first_iterations cut to the cold start's iterations to convergence
-    plus two: interp's golden cold start then skips the iterations at the rounding floor
+    (the last one at the rounding floor): interp's golden cold start then skips the iterations at the rounding floor
     (the convergence test |res| < 1e-15 is absolute, so they run all first_iterations, each
     with a line search of line_search_steps shootings: most of a compile's time). Those
     only move lam inside the ball of rounding around the solution that the tolerance factor
@@ -1139,7 +1139,7 @@ def _cold_start_cut(program: ir.Program, xm, xr, lam_init) -> ir.Program:
         if code != 0 or not float(out["residual"]) < 0.25 * r2 or float(out["residual"]) < 1e-30:
             break
         lam, r2 = out["lam"], float(out["residual"])
-    cut = min(total, n + 2)
+    cut = min(total, n)
     return dataclasses.replace(program, settings=tuple((k, cut if k == "first_iterations" else v)
                                                        for k, v in program.settings))
 
@@ -1150,8 +1150,7 @@ def _has(program: ir.Program, name: str) -> bool:
 
 def _newton_candidate(program, xbar, lam_init, scale, pairs, multiple, K, M, where):
     """The golden steps at one offset scale, or (None, why not)."""
-    ctl = interp.Controller(_cold_start_cut(program, xbar + scale * pairs[0][0], xbar + scale * pairs[0][1], lam_init)
-                            if not multiple and scale != 1.0 else program, lam_init)
+    ctl = interp.Controller(program, lam_init)
     steps = []
     tol = SELFTEST_TOL["double"]
     for k, (dm, dr) in enumerate(pairs):
@@ -1166,6 +1165,8 @@ def _newton_candidate(program, xbar, lam_init, scale, pairs, multiple, K, M, whe
                 return None, (f"step {k}'s first Newton iteration contracts |res| by "
                               f"{probe['contraction']:.3g} (plain step {probe['length']:.3g} x the damped one) "
                               f"from |res| = {math.sqrt(probe['r2']):.3g}")
+        if k == 0 and not multiple and scale != 1.0:  # (the spec's own offsets: as before, all iterations)
+            ctl = interp.Controller(_cold_start_cut(program, xm, xr, lam_init), lam_init)
         # the Newton step guards its own overflow (a line-search trial or a cold start's
         # forward integration that overflows is refused, a non-finite result is -2), as in
         # C; what it returns is checked finite by golden()
@@ -1292,7 +1293,7 @@ def _golden(program: ir.Program, samples: int, where: list) -> dict:
                 raise EmitError(f"golden vectors: the interpreter's controller_step failed ({code})")
             at = ctl.input_at(0.5 * program.sample_time)[1] if program.algorithm == "series" else None
             steps.append(dict(x_meas=xm, x_ref=xr, u=u, lam=ctl.lam.copy(), input_at=at, factor=1,
-                              note=None, float_ok=True))
+                              note=None, float_ok=True, skip=None))
     offline = golden_offline(program, rng, where)
     params = None
     if program.parameters:  # set_parameters at the spec's values x 1.1
