@@ -1084,16 +1084,28 @@ def golden_newton_steps(program: ir.Program, xbar, lam0, pairs, where: list):
     threshold), the cold start must end at its solution, and the tolerance factor is
     cond(J) sqrt(K (M+1)) at the step (conditioning.rounding_factor, the agreement check's).
 
-    Why (measured on AutoGenU's pendubot, issue 16): the spec's sampled cold start stalls at
-    |res|^2 = 0.10 after its 30 iterations, each a damped step with a backtracking line
-    search along a valley of |res|^2 (the plain step raises it 10..1e5 times); there the
-    iteration map expands: the C and interp iterates, equal to 1e-9 after the first two
-    iterations (the only ones whose arithmetic differs), part by 1e-6 at iteration 12 and
-    2e-3 at iteration 20 (and -O0 alike), while cond(J) is 1e4..4e6: no tolerance follows
-    from cond(J) there, the compared lam is an iterate, not a solution. From offsets 10..1000
-    times smaller the same spec converges in a few plain Newton steps.
+    Why (measured on AutoGenU's pendubot, issue 16: `FAIL controller lam 0[0]: got -21.596
+    want -21.559`, the same at -O0): the cause is not rounding amplified by a converged but
+    ill-conditioned solve, nor a flipped threshold, but an unconverged iteration. The
+    golden cold start (lam_init drawn in +-0.1, offsets 0.05) is outside Newton's
+    contraction region: |res|^2 falls from 222 to 0.104 and stalls there (|res| = 0.32 after
+    the 30 first iterations); from iteration 11 on the plain trial raises |res|^2 by 1e2..2e5,
+    so every iteration is a damped step with a backtracking line search along a valley.
+    One iteration of C from interp's iterate differs from interp's by 7e-13..1e-9 relative in
+    iterations 0-4 (where their operation order differs) and not at all in most later ones;
+    chained, C and interp stay 1e-9 apart up to iteration 11, then the valley amplifies it:
+    1.6e-6 at iteration 12 (cond(J) 2.6e6 there), 8e-5 at 18, 6e-3 at 20, 1.7e-3 at 29, while
+    the cond(J) factor allowed 1e-12 x 1e7. No tolerance follows from cond(J) there: the
+    compared lam is an iterate, not a solution. GRAMPC's crane fails alike (intervals: 20:
+    |res|^2 2049 -> 38 and stalls, C and interp 2e-9 apart after one iteration, 3.7e-5 after
+    5, 0.31 after 13). From offsets 100 times smaller (lam_init = 0) the pendubot converges
+    in a few plain Newton steps and C equals interp to the last bit.
 
-    A spec for which no scale gives such steps is refused (SpecError naming the key)."""
+    A spec for which no scale gives such steps is refused (SpecError naming the key).
+    Multiple shooting: the spec's offsets only and no probe (a node system's candidate costs
+    minutes on interp); a step beyond MAX_DOUBLE_FACTOR, or a cold start whose merit is above
+    the convergence tolerance, is shipped but not compared, and the self-test says why
+    (AutoGenU's hexacopter: cond 2.5e9, merit 2.7e5 after its cold start)."""
     nx, K, M = program.nx, program.setting("intervals"), program.series_order
     multiple = program.setting("shooting") == "multiple"
     tried = []
