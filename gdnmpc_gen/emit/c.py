@@ -20,7 +20,7 @@ import numpy as np
 
 from .. import interp, ir
 from ..errors import EmitError, SpecError
-from ..conditioning import chain_factor, rounding_factor
+from ..conditioning import chain_factor, cond_factor, rounding_factor
 from . import SeriesStatements, Target, called_series, series_scaling, c_comment, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
 from .proc import ProcPrinter, walk
 
@@ -973,30 +973,76 @@ def newton_residual2(program: ir.Program, x0, r, lam0, u_ref, theta=None) -> flo
     return float(out["residual"]) if code == 0 else float("inf")
 
 
-def newton_probe(program: ir.Program, x0, r, lam0, u_ref) -> dict:
-    """The first Newton iteration a golden step takes from lam0, predicted on interp: cond(J),
-    |res|^2 at lam0, `contraction` |res(lam0 + dlam)| / |res(lam0)| of the plain step
-    J dlam = -res and `length` |dlam| / |dlam_damped| (the step takes the plain step when
-    length <= 10 and contraction < 1/2; algorithms.newton_iteration)."""
+def _steps(program: ir.Program, J: np.ndarray, res: np.ndarray):
+    """(plain, damped, length, path) of a Newton iteration at (J, res), as
+    algorithms.newton_iteration computes them: the plain step J dlam = -res, the damped
+    (J'J + eps I) dlam = -J'res, length = |plain| / |damped|, and the path the iteration takes
+    far from its threshold (plain where length <= GOLDEN_LENGTH, damped where the plain step
+    is refused by far, length >= GOLDEN_REFUSED; else None: the branch is near its threshold)."""
     n = program.nx
+    with np.errstate(all="ignore"):
+        A = J.T @ J
+        A = A + program.setting("newton_damping") * np.trace(A) / n * np.eye(n)
+        try:
+            damped = np.linalg.solve(A, -J.T @ res)
+        except np.linalg.LinAlgError:
+            damped = np.full(n, np.inf)
+        try:
+            plain = np.linalg.solve(J, -res)
+        except np.linalg.LinAlgError:
+            plain = np.full(n, np.inf)
+        length = float(np.linalg.norm(plain) / max(np.linalg.norm(damped), 1e-300))
+    if not np.isfinite(length):
+        length = float("inf")
+    path = "plain" if length <= GOLDEN_LENGTH else ("damped" if length >= GOLDEN_REFUSED else None)
+    return plain, damped, length, path
+
+
+def effective_cond(program: ir.Program, J: np.ndarray, path: str | None) -> float:
+    """The amplification of rounding by the step the iteration takes: cond(J) for the plain
+    step; for the damped step (a rank-deficient J, as the unit quaternion's, whose null
+    direction moves nothing) sigma_max over the smallest singular value the damping leaves
+    solved (sigma^2 above eps tr(J'J)/n; the directions below it are not moved at all)."""
+    if path != "damped":
+        return _cond(J)
+    with np.errstate(all="ignore"):
+        sv = np.linalg.svd(J, compute_uv=False)
+    if not np.all(np.isfinite(sv)) or sv[0] == 0.0:
+        return 1e300
+    floor = math.sqrt(program.setting("newton_damping") * float(np.sum(sv ** 2)) / program.nx)
+    kept = sv[sv >= floor]
+    return float(sv[0] / kept[-1])
+
+
+def newton_probe(program: ir.Program, x0, r, lam0, u_ref) -> dict:
+    """The first Newton iteration a golden step takes from lam0, predicted on interp: the
+    `path` it takes (see _steps), its effective cond(J), |res|^2 at lam0, `contraction`
+    |res(lam0 + dlam)| / |res(lam0)| of that step (the iteration accepts the plain step at
+    < 1/2, the damped one's full step at < 1), `length` |plain| / |damped| (the plain step is
+    refused beyond 10) and `correction` |dlam| / |lam| (how far lam0 is from the solution)."""
     lam0 = np.asarray(lam0, float)
     J, res = newton_jacobian_at(program, x0, r, lam0, u_ref)
     r2 = float(res @ res)
-    cond = _cond(J)
-    with np.errstate(all="ignore"):
-        try:
-            plain = np.linalg.solve(J, -res)
-            A = J.T @ J
-            A = A + program.setting("newton_damping") * np.trace(A) / n * np.eye(n)
-            damped = np.linalg.solve(A, -J.T @ res)
-        except np.linalg.LinAlgError:
-            return dict(cond=cond, r2=r2, contraction=float("inf"), length=float("inf"), correction=float("inf"))
-    correction = float(np.linalg.norm(plain) / max(np.linalg.norm(lam0), np.linalg.norm(lam0 + plain), 1e-300))
-    length = float(np.linalg.norm(plain) / max(np.linalg.norm(damped), 1e-300))
-    r2t = newton_residual2(program, x0, r, np.asarray(lam0, float) + plain, u_ref) if np.all(np.isfinite(plain)) \
-        else float("inf")
-    contraction = math.sqrt(r2t / r2) if r2 > 0.0 and np.isfinite(r2t) else (0.0 if r2 == 0.0 else float("inf"))
-    return dict(cond=cond, r2=r2, contraction=contraction, length=length, correction=correction)
+    plain, damped, length, path = _steps(program, J, res)
+    step = damped if path == "damped" else plain
+    cond = effective_cond(program, J, path)
+    if not np.all(np.isfinite(step)):
+        return dict(cond=cond, r2=r2, contraction=float("inf"), length=length, correction=float("inf"), path=path)
+    correction = float(np.linalg.norm(step) / max(np.linalg.norm(lam0), np.linalg.norm(lam0 + step), 1e-300))
+    r2t = newton_residual2(program, x0, r, lam0 + step, u_ref)
+    # the damped path's J is rank-deficient: the part of res outside range(J) is out of
+    # reach of any step (a least-squares floor); the contraction is that of the rest
+    floor2 = 0.0
+    if path == "damped":
+        U, sv, _ = np.linalg.svd(J)
+        cut = math.sqrt(program.setting("newton_damping") * float(np.sum(sv ** 2)) / program.nx)
+        reach = U[:, sv >= cut]
+        floor2 = max(0.0, r2 - float(np.sum((reach.T @ res) ** 2)))
+    if r2 - floor2 > 0.0 and np.isfinite(r2t):
+        contraction = math.sqrt(max(r2t - floor2, 0.0) / (r2 - floor2))
+    else:
+        contraction = 0.0 if np.isfinite(r2t) else float("inf")
+    return dict(cond=cond, r2=r2, contraction=contraction, length=length, correction=correction, path=path)
 
 
 def newton_conditioning(program: ir.Program, x0, r, lam0, u_ref, theta=None, nodes=None) -> float:
@@ -1053,9 +1099,11 @@ SELFTEST_TOL_TEXT = {"double": "1e-12", "float": "1e-5"}
 #: every threshold that could flip on rounding (algorithms.newton_iteration): the plain step
 #: is taken when it at least halves |res| (contraction < 1/2) and is at most 10 times
 #: longer than the damped step; the golden step asks contraction <= 0.1 (a rounding of r2t
-#: by 25x to flip) and length <= 5 at every step's start.
+#: by 25x to flip) and length <= 5 at every step's start, or (a rank-deficient J) a plain
+#: step refused by far (length >= 20) and a damped full step contracting by <= 0.1.
 GOLDEN_CONTRACTION = 0.1
 GOLDEN_LENGTH = 5.0
+GOLDEN_REFUSED = 20.0
 
 #: The cold start (the first step, first_iterations Newton steps) must end within this
 #: fraction of the double tolerance of the solution (its Newton correction |J^-1 res| /
@@ -1173,7 +1221,7 @@ def _newton_candidate(program, xbar, lam_init, scale, pairs, multiple, K, M, whe
             probe = newton_probe(program, xm, xr, ctl.lam_next, ctl.u_ref)
             start = rounding_factor(probe["cond"], K, M)
             at_floor = probe["correction"] <= GOLDEN_CONVERGED * tol * start
-            if not at_floor and not (probe["contraction"] <= GOLDEN_CONTRACTION and probe["length"] <= GOLDEN_LENGTH):
+            if not at_floor and not (probe["contraction"] <= GOLDEN_CONTRACTION and probe["path"] is not None):
                 return None, (f"step {k}'s first Newton iteration contracts |res| by "
                               f"{probe['contraction']:.3g} (plain step {probe['length']:.3g} x the damped one) "
                               f"from |res| = {math.sqrt(probe['r2']):.3g}")
@@ -1192,13 +1240,22 @@ def _newton_candidate(program, xbar, lam_init, scale, pairs, multiple, K, M, whe
             correction = 0.0
         else:
             J, res = newton_jacobian_at(program, xm, xr, ctl.lam, ctl.u_ref)
-            cond = max(_cond(J), probe["cond"])
+            plain, damped, _, path = _steps(program, J, res)
+            path = path or probe["path"]
+            cond = max(effective_cond(program, J, path), probe["cond"])
+            step = damped if path == "damped" else plain
             with np.errstate(all="ignore"):
-                try:
-                    correction = float(np.linalg.norm(np.linalg.solve(J, res)) / max(np.linalg.norm(ctl.lam), 1e-300))
-                except np.linalg.LinAlgError:
-                    correction = float("inf")
+                correction = float(np.linalg.norm(step) / max(np.linalg.norm(ctl.lam), 1e-300))
+            if not np.isfinite(correction):
+                correction = float("inf")
         factor = rounding_factor(cond, K, M)
+        if k == 0 and not multiple:
+            # the cold start iterates until its iterations run out: where |res| stops at a
+            # least-squares floor above rounding (a rank-deficient J's unreachable part), the
+            # line search's r2t < r2 compares numbers equal but for rounding and may go either
+            # way in C: both iterates stay within `correction` of the solution, so the
+            # tolerance covers it 1/GOLDEN_CONVERGED times over
+            factor = max(factor, cond_factor(correction / (GOLDEN_CONVERGED * tol)))
         merit_tol = float(program.setting("residual_tolerance")) ** 2 if _has(program, "residual_tolerance") else 1e-12
         if multiple and not (factor <= MAX_DOUBLE_FACTOR and (k > 0 or ctl.residual <= merit_tol)):
             # no probe for the node system, and a candidate costs minutes (the hexacopter's
@@ -1213,15 +1270,14 @@ def _newton_candidate(program, xbar, lam_init, scale, pairs, multiple, K, M, whe
                                     "rounding, so the step and those after it are not compared")))
             return steps, None
         if not factor <= MAX_DOUBLE_FACTOR:
-            return None, (f"step {k}: cond(J) = {cond:.3g}, so cond(J) sqrt(K (M+1)) = "
-                          f"{cond * chain_factor(K, M):.3g} > {MAX_DOUBLE_FACTOR:.0e}")
-        if k == 0 and not multiple and not correction <= GOLDEN_CONVERGED * tol * factor:
-            return None, (f"the cold start ends {correction:.3g} (relative) from its solution, "
-                          f"|res| = {math.sqrt(ctl.residual):.3g}")
+            return None, (f"step {k}: cond(J) = {cond:.3g}, cond(J) sqrt(K (M+1)) = "
+                          f"{cond * chain_factor(K, M):.3g}{f', the cold start {correction:.3g} from its solution' if k == 0 else ''}: "
+                          f"factor {factor:.0e} > {MAX_DOUBLE_FACTOR:.0e}")
         note = (f"cond(J) = {cond:.2g} at the step (interp), sqrt(K (M+1)) = sqrt({K} x {M + 1}) = "
                 f"{chain_factor(K, M):.3g}: factor {factor:.0e}")
         if k == 0:
-            note += f"; the cold start ends {correction:.2g} from its solution" if not multiple else ""
+            note += (f"; the cold start ends {correction:.2g} from its solution (|J^-1 res| / |lam|; the "
+                     f"factor is at least {1 / GOLDEN_CONVERGED:g} times that over TOL)") if not multiple else ""
         steps.append(dict(x_meas=xm, x_ref=xr, u=u, lam=ctl.lam.copy(), input_at=at,
                           factor=f"1e{int(round(math.log10(factor)))}", float_ok=factor <= MAX_FLOAT_FACTOR,
                           note=note, scale=scale, skip=None,
