@@ -1,9 +1,9 @@
 """Issue 16 item 2: the shipped self-test passes wherever compile succeeds. Every spec in
 specs/ and tests/specs is compiled (once per session) and its vendored C folder built and
 run with its own Makefile, `make` (double) and `make float`: each must exit 0 with every
-check line passed. The reference is the IR interpreter's golden vectors (gdnmpc_gen/emit/c.py),
-and the well-posedness of the golden Newton steps is checked against a hand calculation of
-the factor and an independent C-vs-interp replay below."""
+check line passed. The reference is the IR interpreter's golden vectors (gdnmpc_gen/emit/c.py);
+the tolerance factor of the Newton steps is checked against a hand calculation below, the
+well-posedness prediction against interp's own iteration in tests/test_emit_c.py."""
 
 from __future__ import annotations
 
@@ -11,7 +11,6 @@ import math
 import re
 import shutil
 import subprocess
-import time
 from pathlib import Path
 
 import pytest
@@ -30,13 +29,12 @@ LARGE_SOURCE = 600_000
 pytestmark = pytest.mark.skipif(shutil.which("make") is None or shutil.which("cc") is None,
                                 reason="needs make and cc")
 
-TIMES: dict = {}
-
 #: Specs compile refuses because their golden Newton steps cannot be made well posed: single
-#: shooting with rho T = 15 (GRAMPC's crane, Q_f = 0, T = 2 s) and 25 (the VTOL, T = 2.5 s)
-#: amplifies a start error of 5e-5 to |res| = 1..200, and a box saturates every trial
-#: trajectory: no first Newton iteration contracts at any offset tried (measured, in the
-#: message). The refusal is part of what is tested: its key and its figures.
+#: shooting with rho T = 15 (GRAMPC's crane, Q_f = 0, T = 2 s) and 25 (the VTOL, T = 2.5 s):
+#: at lam = 0 an x0 error of 1e-5 gives the crane |res| = 1.6 (cond(J) 3e6 at rest), 5e-5 the
+#: VTOL |res| = 224, and the box saturates the trial trajectories: no first Newton iteration
+#: contracts at any offset tried (measured, in the message). The refusal is what is tested
+#: here: its key and its figures.
 REFUSED = {"crane_grampc": "controller.horizon", "vtol_grampc": "controller.horizon"}
 
 #: `make float` fails on a check that is not a Newton step, the same on main before issue 16
@@ -55,14 +53,12 @@ def compiled(tmp_path_factory):
     def get(spec: Path):
         if spec not in cache:
             out = tmp_path_factory.mktemp(spec.stem) / "out"
-            t0 = time.perf_counter()
             try:
                 compiler.compile_spec(spec, out)
             except SpecError as exc:
                 cache[spec] = exc
             else:
                 cache[spec] = (next((out / "c").glob("test_*.c")).stem[len("test_"):], out)
-            TIMES[(spec.stem, "compile")] = time.perf_counter() - t0
         return cache[spec]
     return get
 
@@ -100,9 +96,7 @@ def test_vendored_selftest_passes(compiled, spec, precision):
         fails = [ln for ln in _make(c_dir, name, "float", check=False).splitlines() if ln.startswith("FAIL")]
         assert fails and all(ln.startswith(FLOAT_FAILS[spec.stem]) for ln in fails), fails
         return
-    t0 = time.perf_counter()
     text = _make(c_dir, name, "test" if precision == "double" else "float")
-    TIMES[(spec.stem, precision)] = time.perf_counter() - t0
     passed = _checks(text)
     source = (c_dir / f"test_{name}.c").read_text()
     steps = len(re.findall(r'check_scaled\("controller u \d', source))
