@@ -3,7 +3,8 @@ algorithm newton on the exact plant (CasADi cvodes, input held over each sample)
 
     .venv/bin/python bench/newton_targets.py [--json] [--only hexacopter]
 
-For each case: failed steps, the largest |x - x_ref|_inf over the last 20 % of the run and
+For each case: failed steps (a negative code), steps that did not converge (nc: code 1,
+|res| above tol, the spec's residual_tolerance), the largest |x - x_ref|_inf over the last 20 % of the run and
 at its end (all states; the hexacopter's position alone too), the peak |u|, the median and
 largest per-sample residual |res| after the configured Newton iterations (multiple
 shooting: the root of the merit over every node's defect and the terminal residual), and
@@ -69,14 +70,15 @@ def run(label, path, x0, r, seconds, work, kick_at=None, position=None, opt="-O2
     ctl = c.controller()
     c.controller_init(ctl)
     x, r = np.array(x0, float), np.array(r, float)
-    errs, pos, us, res, failed, wall = [], [], [], [], 0, 0.0
+    errs, pos, us, res, failed, unconverged, wall = [], [], [], [], 0, 0, 0.0
     for k in range(int(round(seconds / P.sample_time))):
         if kick_at is not None and k == int(round(kick_at / P.sample_time)):
             x = roll_kick(x, P.sample_time)
         t0 = time.perf_counter()
         rc, u = c.controller_step(ctl, x, r)
         wall += time.perf_counter() - t0
-        failed += rc != 0
+        failed += rc < 0
+        unconverged += rc == 1   # NOT_CONVERGED: |res| above RESIDUAL_TOLERANCE, u the best iterate's
         us.append(float(np.max(np.abs(u))))
         res.append(math.sqrt(max(float(ctl.residual), 0.0)))
         x = plant(x, u)
@@ -89,7 +91,8 @@ def run(label, path, x0, r, seconds, work, kick_at=None, position=None, opt="-O2
     s = dict(P.settings)
     return {"case": label, "opt": opt, "horizon": s["horizon"], "terminal": s["terminal"], "intervals": s["intervals"],
             "shooting": s.get("shooting", "single"), "nodes": s.get("nodes", 1),
-            "steps": n, "failed": failed, "max_err_last20": max(errs[int(0.8 * n):]), "final_err": errs[-1],
+            "steps": n, "failed": failed, "not_converged": unconverged,
+            "residual_tolerance": s["residual_tolerance"], "max_err_last20": max(errs[int(0.8 * n):]), "final_err": errs[-1],
             "max_pos_err_last20": max(pos[int(0.8 * n):]) if pos else None,
             "peak_u": max(us), "peak_u_repr": repr(max(us)), "res_median": float(np.median(res)), "res_max": max(res),
             "us_per_step": 1e6 * wall / n}
@@ -133,7 +136,7 @@ def main(argv=None) -> int:
     if args.json:
         print(json.dumps(rows, indent=2))
         return 0
-    head = (f"{'case':<40} {'T':>6} {'K':>3} {'N':>3} {'fail':>4} {'err last20%':>11} {'err final':>9} "
+    head = (f"{'case':<40} {'T':>6} {'K':>3} {'N':>3} {'fail':>4} {'nc':>4} {'tol':>7} {'err last20%':>11} {'err final':>9} "
             f"{'peak|u|':>8} {'|res| med':>9} {'|res| max':>9} {'us/step':>8}")
     print(head)
     print("-" * len(head))
@@ -143,7 +146,7 @@ def main(argv=None) -> int:
             continue
         nodes = r["nodes"] if r["shooting"] == "multiple" else "-"
         print(f"{r['case']:<40} {r['horizon']:>6g} {r['intervals']:>3d} {nodes:>3} {r['failed']:>4d} "
-              f"{r['max_err_last20']:>11.2e} {r['final_err']:>9.2e} {r['peak_u']:>8.3g} "
+              f"{r['not_converged']:>4d} {r['residual_tolerance']:>7.1e} {r['max_err_last20']:>11.2e} {r['final_err']:>9.2e} {r['peak_u']:>8.3g} "
               f"{r['res_median']:>9.1e} {r['res_max']:>9.1e} {r['us_per_step']:>8.1f}")
         if r["max_pos_err_last20"] is not None:
             print(f"{'':<40} position only: err last20% {r['max_pos_err_last20']:.2e}")

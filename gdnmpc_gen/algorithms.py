@@ -296,10 +296,31 @@ NEWTON_STATE = (
     Field(Var("lam_next", NX, doc="warm start of the next step: lam(Ts) of the last solution")),
     Field(Var("u_ref", NU, doc="input offset of the tracking cost (cost.u_ref)"), tunable=True),
     Field(Var("residual", (), doc="squared norm of the terminal residual after the last step")),
+    Field(Var("iterations", (), "int", doc="Newton iterations the last step ran")),
+    Field(Var("line_search_steps", (), "int", doc="trial points of the line search in the last step")),
 )
+#: a positive code is a warning (the step's u and state are the best iterate's, state
+#: advanced, as acados' MAXITER); a negative one a failure (state unchanged)
+NOT_CONVERGED = 1
 NEWTON_CODES = ((-1, "bad input (NULL or non-finite)"),
                 (-2, "non-finite result"),
-                (-3, "singular Newton system"))
+                (-3, "singular Newton system"),
+                (NOT_CONVERGED, "not converged: |res| after the iterations is above RESIDUAL_TOLERANCE; "
+                                "u and the state are the best iterate's"))
+#: a step's counters (locals), committed to the fields iterations, line_search_steps
+COUNTERS = (Var("nits", (), "int"), Var("nls", (), "int"))
+
+
+def _count(name: str, count: bool) -> tuple:
+    return (Assign(name, name, None, Const(1.0)),) if count else ()
+
+
+def convergence_verdict() -> tuple:
+    """The end of a newton step, after its state is committed: the counters, then 1 where
+    sqrt(r2) > residual_tolerance (r2 the squared residual, or multiple shooting's merit)."""
+    return (Assign("c.iterations", "nits"), Assign("c.line_search_steps", "nls"),
+            Assign("tol2", Setting("residual_tolerance"), Setting("residual_tolerance")),
+            If(Less("tol2", "r2"), (Return(NOT_CONVERGED),)))
 
 
 def jacobian_rows(program: ir.Program) -> int:
@@ -486,7 +507,8 @@ def shoot(lam: str, x0: str, r: str, uref: str, tangent: bool, keep: tuple | Non
 
 
 def newton_iteration(cur: str, x0: str, r: str, uref: str, keep: bool = False, low: bool = False,
-                     preview: str | None = None, program: ir.Program | None = None) -> tuple:
+                     preview: str | None = None, program: ir.Program | None = None,
+                     count: bool = False) -> tuple:
     """One Newton step on cur. First the plain step J dlam = -res (Gaussian elimination on J
     itself: no squaring of its condition number), taken if it is at most 10 times longer
     than the damped step below and at least halves |res|; otherwise
@@ -495,12 +517,12 @@ def newton_iteration(cur: str, x0: str, r: str, uref: str, keep: bool = False, l
     alpha from 1, at most line_search_steps times). cur moves only to a point with a
     smaller (finite) residual; r2 is |res|^2 at cur afterwards. `keep`: coef and next
     hold the first sub-interval's u series and lam(Ts) at cur afterwards (coef_t, next_t
-    those of the last trial)."""
+    those of the last trial). `count`: nits, nls count the iterations and line-search trials."""
     at_cur, at_trial = (("coef", "next"), ("coef_t", "next_t")) if keep else (None, None)
     accept = (Copy(cur, "trial"), Assign("r2", "r2t"))
     if keep:
         accept += (Copy("coef", "coef_t"), Copy("next", "next_t"))
-    return shoot(cur, x0, r, uref, True, at_cur, low, preview, program) + (
+    return _count("nits", count) + shoot(cur, x0, r, uref, True, at_cur, low, preview, program) + (
         Call("newton_residual", ("xs", "ls", r, "res")),
         Dot("r2", "res", "res"),
         Call("newton_jacobian", ("sx", "sl", "jac")),
@@ -530,6 +552,7 @@ def newton_iteration(cur: str, x0: str, r: str, uref: str, keep: bool = False, l
             Copy("dlam", "dls"),
             Assign("alpha", Const(1.0)),
             Loop("ls_it", Setting("line_search_steps"), (
+                *_count("nls", count),
                 Axpy("trial", cur, "alpha", "dlam"),
                 *newton_residual("trial", x0, r, uref, "r2t", at_trial, preview, program),
                 If(Less("r2t", "r2"), (Assign("ok", Const(1.0)), Break())),
@@ -621,13 +644,15 @@ def newton_step(program: ir.Program, preview: bool = False) -> Procedure:
     if limited(program):   # the box (docs/limits.md, newton): the held input from its own shooting over Ts
         first = ((Assign("seg", Const(0.0)), Row("rs", nodes, "seg", mean=True)), "rs") if preview else ((), "x_ref")
         run = (*newton_box_start(program),
-               Loop("it", "nit", newton_iteration("cur", "x_meas", r, "c.u_ref", preview=nodes, program=program)),
+               Loop("it", "nit", newton_iteration("cur", "x_meas", r, "c.u_ref", preview=nodes, program=program,
+                                                  count=True)),
                *newton_input(program, first[1], first[0]))
         extra += (Var("um", NU), Var("usum", NU))
     else:
         run = (Fill("coef"), Fill("next"), Fill("coef_t"), Fill("next_t"),  # (written by the first shooting)
                # every iteration leaves coef, next those of cur: no shooting of the accepted point
-               Loop("it", "nit", newton_iteration("cur", "x_meas", r, "c.u_ref", keep=True, low=low, preview=nodes)),
+               Loop("it", "nit", newton_iteration("cur", "x_meas", r, "c.u_ref", keep=True, low=low, preview=nodes,
+                                                  count=True)),
                Horner("u_new", "coef", Setting("sample_time"), mean=True))
     body = (
         # warm start: lam(Ts) of the last solution (lam0 from init on the first call, which
@@ -635,7 +660,7 @@ def newton_step(program: ir.Program, preview: bool = False) -> Procedure:
         Copy("cur", "c.lam_next"),
         If(Flag("c.started"), (Assign("nit", Setting("newton_iterations")),),
            (Assign("nit", Setting("first_iterations")),)),
-        Assign("r2", Const(0.0)),
+        Assign("r2", Const(0.0)), Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
         *pick,
         *run,
         If(Not(Finite(("cur", "u_new", "next", "r2", "coef"))), (Return(-2),)),
@@ -647,6 +672,7 @@ def newton_step(program: ir.Program, preview: bool = False) -> Procedure:
         Assign("c.residual", "r2"),
         Assign("c.started", Const(1.0)),
         Copy("u", "u_new"),
+        *convergence_verdict(),
         Return(0),
     )
     if preview:
@@ -663,7 +689,8 @@ def newton_step(program: ir.Program, preview: bool = False) -> Procedure:
     return Procedure(
         name, doc, (Arg(Var("x_meas", NX)), Arg(Var("x_ref", shape)), Arg(Var("u", NU), "out")),
         newton_locals(program) + (Var("cur", NX), Var("u_new", NU), Var("next", NX), Var("coef", M1))
-        + (() if limited(program) else (Var("next_t", NX), Var("coef_t", M1))) + (Var("nit", (), "long"),) + extra,
+        + (() if limited(program) else (Var("next_t", NX), Var("coef_t", M1)))
+        + (Var("nit", (), "long"), Var("tol2", ())) + COUNTERS + extra,
         body, state="write", codes=NEWTON_CODES)
 
 
@@ -882,7 +909,7 @@ def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
 WATCHDOG = 8.0
 
 
-def ms_iteration(program: ir.Program, r: str, uref: str) -> tuple:
+def ms_iteration(program: ir.Program, r: str, uref: str, count: bool = False) -> tuple:
     """One Newton step on the nodes (X, L): the structured step, taken in full where it
     lowers the merit (every residual squared) or, non-monotone (a watchdog), up to three
     times in a row where it does not; otherwise a backtracking line search from the best
@@ -890,7 +917,7 @@ def ms_iteration(program: ir.Program, r: str, uref: str) -> tuple:
     afterwards; ms_best restores the best nodes at the end. Why: a large first step on the
     quaternion's singular map raises the costate defects before it converges (docs/newton.md)."""
     nodes = program.setting("nodes")
-    return ms_sweep(program, "X", "L", r, uref) + (
+    return _count("nits", count) + ms_sweep(program, "X", "L", r, uref) + (
         If(Or(Less("it", Const(1.0)), Less("r2", "rbest")), (
             Copy("BX", "X"), Copy("BL", "L"), Assign("rbest", "r2"), Assign("wd", Const(1.0)))),
         Assign("ok", Const(0.0)),
@@ -908,6 +935,7 @@ def ms_iteration(program: ir.Program, r: str, uref: str) -> tuple:
                 Assign("wd", Const(WATCHDOG)))),
             Assign("alpha", Const(1.0)),
             Loop("ls_it", Setting("line_search_steps"), (
+                *_count("nls", count),
                 Axpy("TX", "X", "alpha", "dX"), Axpy("TL", "L", "alpha", "dL"),
                 *ms_merit("TX", "TL", r, uref, "r2t", nodes),
                 If(Less("r2t", "r2"), (Assign("ok", Const(1.0)), Break())),
@@ -953,8 +981,9 @@ def ms_step(program: ir.Program) -> Procedure:
             Assign("nit", Setting("first_iterations")),
         )),
         Assign("r2", Const(0.0)), Assign("rbest", Const(0.0)), Assign("wd", Const(1.0)),
+        Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
         Copy("BX", "X"), Copy("BL", "L"),
-        Loop("it", "nit", ms_iteration(program, "x_ref", "c.u_ref")),
+        Loop("it", "nit", ms_iteration(program, "x_ref", "c.u_ref", count=True)),
         *ms_best(),
         Assign("nd", Const(0.0)),
         GetRow("cur", "L", "nd"),
@@ -979,6 +1008,7 @@ def ms_step(program: ir.Program) -> Procedure:
         Assign("c.residual", "r2"),
         Assign("c.started", Const(1.0)),
         Copy("u", "u_new"),
+        *convergence_verdict(),
         Return(0),
     )
     return Procedure(
@@ -988,7 +1018,7 @@ def ms_step(program: ir.Program) -> Procedure:
         "solution's input.",
         (Arg(Var("x_meas", NX)), Arg(Var("x_ref", NX)), Arg(Var("u", NU), "out")),
         _only_used(ms_locals(program) + (Var("cur", NX), Var("u_new", NU), Var("next", NX), Var("coef", M1),
-                                         Var("nit", (), "long")), body),
+                                         Var("nit", (), "long"), Var("tol2", ())) + COUNTERS, body),
         body, state="write", codes=NEWTON_CODES)
 
 

@@ -443,10 +443,11 @@ class Controller:
         raise AttributeError(name)
 
     def step(self, x_meas, x_ref) -> tuple[int, np.ndarray]:
-        """(status, u); on a non-zero status the state is unchanged."""
+        """(status, u); on a negative status the state is unchanged (a positive one, newton's
+        NOT_CONVERGED, is a result: the procedure committed the best iterate first)."""
         work = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in self.state.items()}
         code, out = run_procedure(self.program, "controller_step", work, x_meas=x_meas, x_ref=x_ref)
-        if code == 0:
+        if code >= 0:
             self.state = work
         return code, out.get("u")
 
@@ -454,7 +455,7 @@ class Controller:
         """The preview form (algorithm newton): x_ref at the sub-interval nodes."""
         work = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in self.state.items()}
         code, out = run_procedure(self.program, "controller_step_preview", work, x_meas=x_meas, x_ref=x_ref)
-        if code == 0:
+        if code >= 0:
             self.state = work
         return code, out.get("u")
 

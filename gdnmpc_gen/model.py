@@ -83,10 +83,12 @@ CONTROLLER_SETTINGS = (
                 "tangent block exceeds exp(10) (docs/newton.md)", choices=("auto", "single", "multiple")),
     SettingSpec("nodes", "int", 0, "multiple-shooting nodes, a divisor of intervals (0: automatic, "
                 "growth exp(rho h) <= 100 per node segment)", lo=0, hi=1000),
+    SettingSpec("residual_tolerance", "positive", 0.0, "|res| above which a step returns NOT_CONVERGED "
+                "(1) with the best iterate's input (0: automatic, from the terminal's scaling)"),
 )
 #: the settings only algorithm newton reads
 NEWTON_SETTINGS = ("horizon", "newton_iterations", "intervals", "terminal", "jacobian_order", "series_form",
-                   "shooting", "nodes")
+                   "shooting", "nodes", "residual_tolerance")
 
 
 class ControllerSettings:

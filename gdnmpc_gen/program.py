@@ -293,6 +293,25 @@ NODE_GROWTH = 100.0
 SWITCHES_PER_INPUT = 2
 SWITCH_SAMPLES = 8
 SWITCH_BISECTIONS = 40
+#: controller.residual_tolerance 0 (automatic): this fraction of the residual's unit scale
+#: (residual_scale): a step whose |res| after its iterations is above it returns 1
+RESIDUAL_TOLERANCE = 1e-2
+
+
+def residual_scale(model: Model) -> float:
+    """The size of the terminal residual that one unit of state error makes: hard, res =
+    x(T) - r is a state error itself (1); weight, res = lam(T) - Q_f (x(T) - r) is a
+    costate, of the size of the terminal weight or, where that is smaller (Q_f = 0 as in
+    GRAMPC's crane), of the running weight integrated over the horizon, Q T. Largest
+    eigenvalue magnitudes (infinity-norm bounds, exact for diagonal weights), at the spec's
+    values of runtime parameters, never below 1."""
+    if model.controller.terminal == "hard":
+        return 1.0
+    at = model.at() if model.runtime else model
+
+    def norm(m) -> float:
+        return max((sum(abs(float(m[i, j])) for j in range(m.shape[1])) for i in range(m.shape[0])), default=0.0)
+    return max(1.0, norm(at.Q_f), norm(at.Q) * float(model.controller.horizon))
 
 
 def hamiltonian_rate(tr: pmp_mod.Tracking, F, G, x_bar, u_ref) -> float:
@@ -458,7 +477,9 @@ def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP, coefs: Coefficients | Non
             raise SpecError(f"controller.nodes = {nodes} must divide the {k} sub-intervals (controller."
                             f"intervals{'' if c.intervals else ', automatic here'})",
                             file=model.source, key="controller.nodes")
-    resolved = {"intervals": k, "shooting": shooting, "nodes": nodes, "jacobian_order": jo}
+    tol = float(c.residual_tolerance) or RESIDUAL_TOLERANCE * residual_scale(model)
+    resolved = {"intervals": k, "shooting": shooting, "nodes": nodes, "jacobian_order": jo,
+                "residual_tolerance": tol}
     settings = tuple((key, resolved.get(key, v)) for key, v in c.items())
     settings += (("sub_interval", horizon / k), ("first_iterations", FIRST_ITERATIONS),
                  ("line_search_steps", LINE_SEARCH_STEPS), ("newton_damping", NEWTON_DAMPING))

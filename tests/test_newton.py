@@ -425,18 +425,23 @@ def test_c_and_python_steps_match_the_interpreter_and_failures_change_nothing(tm
 # Closed loops of issue 10 on the exact plants
 
 
-def closed_loop(path, x0, r, seconds, tmp_path, **keys):
+def closed_loop(path, x0, r, seconds, tmp_path, unconverged=None, **keys):
     """Run the generated C controller on the exact plant (cvodes, ZOH): errors, inputs,
-    residuals per step and the number of failed steps."""
+    residuals per step and the number of failed steps: a negative code, or 1 (the solve did
+    not converge) at a step index not in `unconverged`. Every code 1 must be a residual
+    above the tolerance and every 0 one below (the code tells the truth about the field)."""
     model, P = build(path, **keys)
     c, _ = _cmodule(P, tmp_path)
     plant = plant_integrator(System.from_model(model), P.sample_time)
     ctl = c.controller()
     assert c.controller_init(ctl) == 0
     x, errs, us, res, failed = np.array(x0, float), [], [], [], 0
-    for _ in range(int(round(seconds / P.sample_time))):
+    tol = P.setting("residual_tolerance")
+    for k in range(int(round(seconds / P.sample_time))):
         rc, u = c.controller_step(ctl, x, r)
-        failed += rc != 0
+        if rc >= 0:
+            assert rc == (1 if ctl.residual > tol * tol else 0), (k, rc, ctl.residual, tol)
+        failed += rc < 0 or (rc == 1 and k not in (unconverged or ()))
         us.append(np.abs(u).max())
         res.append(ctl.residual)
         x = plant(x, u)
@@ -464,9 +469,14 @@ def test_quaternion_reaches_a_constant_target_and_stays(tmp_path):
 
 
 def test_cartpole_is_held_upright(tmp_path):
-    """AutoGenU's cart-pole from 0.25 rad off: T = 0.5 s, Ts = 10 ms, Q = Q_f, hard terminal."""
+    """AutoGenU's cart-pole from 0.25 rad off: T = 0.5 s, Ts = 10 ms, Q = Q_f, hard terminal.
+    The hard terminal from the cold start is not solved within the first samples (the cold
+    start's 30 iterations end at |res| = 1.45, one iteration per sample after: 43 steps say
+    NOT_CONVERGED, measured 2026-12-18, while the cart swings out 2.7 m); from 0.5 s on
+    every step converges."""
     r = np.array([0.0, np.pi, 0.0, 0.0])
-    errs, us, res, failed = closed_loop(CARTPOLE, [0.0, np.pi - 0.25, 0.0, 0.0], r, 5.0, tmp_path)
+    errs, us, res, failed = closed_loop(CARTPOLE, [0.0, np.pi - 0.25, 0.0, 0.0], r, 5.0, tmp_path,
+                                        unconverged=range(50))
     assert failed == 0
     assert errs[int(0.8 * len(errs)):].max() <= 1e-3
 

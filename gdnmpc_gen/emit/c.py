@@ -1075,7 +1075,7 @@ def _golden(program: ir.Program, samples: int, where: list) -> dict:
                 code, u = ctl.step(xm, xr)
         else:
             code, u = ctl.step(xm, xr)
-        if code != 0:
+        if code < 0:   # 1 (newton: not converged) is a result like any other: the C must say it too
             raise EmitError(f"golden vectors: the interpreter's controller_step failed ({code})")
         at = None
         if program.algorithm in ("series", "newton"):
@@ -1084,7 +1084,7 @@ def _golden(program: ir.Program, samples: int, where: list) -> dict:
             program.setting("shooting") == "multiple" else None
         factor = newton_conditioning(program, xm, xr, ctl.lam, ctl.u_ref, nodes=nodes) \
             if program.algorithm == "newton" else 1
-        steps.append(dict(x_meas=xm, x_ref=xr, u=u, lam=ctl.lam.copy(), input_at=at, factor=factor))
+        steps.append(dict(x_meas=xm, x_ref=xr, u=u, lam=ctl.lam.copy(), input_at=at, factor=factor, code=code))
     offline = golden_offline(program, rng, where)
     params = None
     if program.parameters:  # set_parameters at the spec's values x 1.1
