@@ -171,7 +171,7 @@ def quaternion_run(g, steps=STEPS, kick_at=KICK_AT, nan_at=(), x0=None, disturb=
     assert g.c.controller_init(cc) == 0
     x = np.array([1.0, 0.0, 0.0, 0.0]) if x0 is None else np.array(x0, dtype=float)
     u = np.zeros(3)
-    err, us, diff, failed, refused = [], [], 0.0, 0, 0
+    err, us, diff, failed, refused, unconverged = [], [], 0.0, 0, 0, []
     for k in range(steps):
         if k == kick_at:
             x = flow(x, (KICK / Ts, 0.0, 0.0), Ts)
@@ -184,7 +184,10 @@ def quaternion_run(g, steps=STEPS, kick_at=KICK_AT, nan_at=(), x0=None, disturb=
         else:
             u = ctl.step(x, xr)
             rc, uc = g.c.controller_step(cc, x, xr)
-            failed += rc != 0
+            assert rc == ctl.status   # C and Python tell the same
+            failed += rc < 0
+            if rc == 1:   # NOT_CONVERGED: its own list, each test says where it may happen
+                unconverged.append(k)
             diff = max(diff, float(np.max(np.abs(u - uc))))
             if k % 50 == 0:   # input_at: the first piece's series, clamped (inside the box)
                 ua = ctl.input_at(0.5 * Ts)
@@ -195,7 +198,7 @@ def quaternion_run(g, steps=STEPS, kick_at=KICK_AT, nan_at=(), x0=None, disturb=
         x = flow(x, u if disturb is None else u + disturb(k), Ts)
         err.append(float(np.max(np.abs(x - xr))))
     return dict(err=np.array(err), u=np.array(us), diff=diff, failed=failed, refused=refused,
-                roll=roll_angle(x))
+                roll=roll_angle(x), unconverged=unconverged)
 
 
 @pytest.fixture(scope="module")
@@ -211,6 +214,9 @@ def test_done_when_step_and_kick_inside_the_box_and_settles(gen):
     # no failed step; C == Python (measured bit-equal here; the Cauchy products are np.dot
     # in Python, a loop in C, so 1e-12 of the 2 rad/s range is what is asserted)
     assert run["failed"] == 0 and run["diff"] <= 2e-12
+    # the kick's own sample does not converge in one Newton step (|res| 1.1e3 against the
+    # automatic 1e2, bench/newton_targets.py) and says so; every other sample converges
+    assert run["unconverged"] == [KICK_AT]
     # a pure roll moves at p <= 2 rad/s: 0.8 rad needs >= 0.4 s, and p saturates before it
     assert np.sum(run["u"][:400, 0] == 2.0) > 300
     # settles: measured max |x - x_ref| 2.2e-9 at 1.25 s (before the kick), 3.1e-13 at 3 s
@@ -227,6 +233,7 @@ def test_nan_burst_is_refused_and_the_loop_recovers(gen):
     burst = range(100, 200)
     run = quaternion_run(gen, steps=1500, kick_at=-1, nan_at=burst)
     assert run["refused"] == len(burst) and run["failed"] == 0 and run["diff"] <= 2e-12
+    assert run["unconverged"] == []
     assert np.max(np.abs(run["u"])) <= 2.0
     assert run["err"][-1] <= 1e-6
 
@@ -304,6 +311,7 @@ def test_saturation_for_half_a_second_then_recovery(gen):
     run = quaternion_run(gen, steps=2000, kick_at=-1, x0=roll_quaternion(STEP),
                          disturb=lambda k: dist if 200 <= k < 700 else 0.0 * dist)
     assert run["failed"] == 0 and run["diff"] <= 2e-12    # measured 5.7e-15
+    assert run["unconverged"] == []
     assert np.max(np.abs(run["u"])) <= 2.0
     assert np.all(run["u"][300:700, 0] == 2.0)          # saturated while the disturbance lasts
     assert run["err"][699] > 0.2                       # the drift it could not stop
