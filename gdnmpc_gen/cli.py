@@ -191,5 +191,37 @@ def validate(spec: Path, as_json: bool, report_dir: Path | None, junit_file: Pat
     sys.exit(int(code))
 
 
+@main.command()
+@click.argument("spec", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=Path),
+              help="compile into this directory (default: a temporary one)")
+@click.option("--x0", default=None, metavar="X1,...,XN",
+              help="initial state (default validation.initial_state, else validate's first seeded start)")
+@click.option("--reference", default=None, metavar="EXPR,...",
+              help="x_ref(t): one expression of t and the parameters per state (default validation.reference)")
+@click.option("--duration", type=click.FloatRange(min=0, min_open=True), default=None, metavar="S",
+              help="seconds to simulate (default validation.duration)")
+@click.option("--disturbance", "disturbances", multiple=True, metavar="T:D1,...,DN",
+              help="at time T the state jumps by D (repeatable)")
+@click.option("--c", "backend", flag_value="c", default=True,
+              help="run the generated C through ctypes (default)")
+@click.option("--python", "backend", flag_value="python", help="run the generated Python module")
+@click.option("--plot", type=click.Path(dir_okay=False, path_type=Path), default=None, metavar="FILE.png",
+              help="write states against the reference and inputs against their bounds")
+@click.option("--csv", "csv_file", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              metavar="FILE", help="write one row per sample: t, x, x_ref, u, code")
+def simulate(spec: Path, out_dir: Path | None, x0: str | None, reference: str | None,
+             duration: float | None, disturbances: tuple[str, ...], backend: str,
+             plot: Path | None, csv_file: Path | None) -> None:
+    """Run the generated controller in closed loop on the exact model; exit 1 on a failed run."""
+    from . import simulate as sim  # imported by the command: CasADi only when simulating
+    try:
+        code = sim.command(spec, out_dir=out_dir, x0=x0, reference=reference, duration=duration,
+                           disturbances=disturbances, backend=backend, plot=plot, csv_file=csv_file)
+    except GdnmpcError as exc:
+        _fail(str(exc))
+    sys.exit(int(code))
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()
