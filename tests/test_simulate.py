@@ -152,3 +152,15 @@ def test_a_bad_spec_exits_2(tmp_path):
     bad.write_text(PEND_NEWTON.read_text().replace("sample_time: 0.01", "sample_time: -1"))
     code, out = simulate([bad, "--duration", "0.1"], tmp_path)
     assert code == 2 and "sample_time" in out
+
+
+@pytest.mark.parametrize("backend", ["--python", "--c"])
+def test_a_failed_step_exits_1_with_its_code(tmp_path, backend):
+    """From 1e8 rad/s the pendulum's Newton step overflows: every step returns -2 (non-finite
+    result), the zero input is held, the run is reported failed."""
+    code, out = simulate([PEND_NEWTON, backend, "--x0", "1e8,1e8", "--duration", "0.05",
+                          "--csv", tmp_path / "f.csv"], tmp_path)
+    assert code == 1, out
+    assert "FAILED steps, code -2 (non-finite result): 5" in out
+    _, got = read_csv(tmp_path / "f.csv")
+    assert np.all(got[:-1, 6] == -2) and np.all(got[:-1, 5] == 0.0)
