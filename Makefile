@@ -14,7 +14,9 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
-# The main job: compile the paper's example and simulate it in closed loop.
+# The main job: compile the paper's example and simulate it in closed loop, the paper's
+# Algorithm 3 beside newton on acados' problem (the script compiles that one into
+# out/quadrotor_attitude_newton); a Table I analogue and out/quadrotor_attitude/demo.png.
 demo: $(STAMP)
 	$(BIN)/gdnmpc-gen check specs/quadrotor_attitude.yaml
 	$(BIN)/gdnmpc-gen compile specs/quadrotor_attitude.yaml -o out/quadrotor_attitude
