@@ -130,7 +130,7 @@ def c_controller(cm, newton=None):
     c = cm.controller()
     if cm.controller_init(c, None) != 0:
         raise DemoFailure("controller_init failed")
-    stats = {"times": [], "not_converged": 0}
+    stats = {"times": [], "not_converged": 0, "not_converged_at": []}
 
     def step(x, r, t):
         if newton:
@@ -145,7 +145,9 @@ def c_controller(cm, newton=None):
         stats["times"].append(time.perf_counter() - t0)
         if rc < 0:
             raise DemoFailure(f"controller_step returned {rc} at t = {t:.3f} s")
-        stats["not_converged"] += rc == 1
+        if rc == 1:
+            stats["not_converged"] += 1
+            stats["not_converged_at"].append(round(t, 6))
         return u
     step.with_time = True
     step.stats = stats
@@ -242,7 +244,7 @@ def main(out_dir: str) -> int:
         rows, ang, ref = table(xs, refs)
         dts = np.array(st["times"])
         results.setdefault(label, {})["perturbed" if perturb else "nominal"] = {
-            "table": rows, "not_converged": int(st["not_converged"]),
+            "table": rows, "not_converged": int(st["not_converged"]), "not_converged_at_s": st["not_converged_at"],
             "step_median_us": float(np.median(dts) * 1e6), "step_mean_us": float(np.mean(dts) * 1e6),
             "step_worst_us": float(np.max(dts) * 1e6),
             "step_p99_us": float(np.percentile(dts, 99) * 1e6), "max_abs_input": float(np.max(np.abs(us)))}
@@ -255,7 +257,8 @@ def main(out_dir: str) -> int:
     cols = [("paper's Table I", PAPER_TABLE_I_DEG),
             ("Algorithm 3", deg_cells(results["Algorithm 3"]["nominal"]["table"])),
             ("newton", deg_cells(results["newton"]["nominal"]["table"]))]
-    print_table("\nTable I analogue, nominal run (reference: roll -60 / 60, pitch -65 / 45, yaw 0 deg)", cols)
+    print_table("\nTable I analogue, nominal run (reference: roll -60 / 60, pitch -65 / 45, yaw 0 deg; the "
+                "paper's\nreference comes from an xy path we do not have: its column compares in magnitude only)", cols)
     cols_p = [("Algorithm 3", deg_cells(results["Algorithm 3"]["perturbed"]["table"])),
               ("newton", deg_cells(results["newton"]["perturbed"]["table"]))]
     print_table(f"\nwith a 20 deg roll kick at t = {KICK_T:g} s", cols_p)
@@ -267,9 +270,11 @@ def main(out_dir: str) -> int:
     print("\nstep time of the generated C (one call through ctypes, nominal run; median / 99th percentile, us):")
     for label in ("Algorithm 3", "newton"):
         r = results[label]["nominal"]
-        nc = sum(results[label][c]["not_converged"] for c in ("nominal", "perturbed"))
+        nc = ", ".join(f"{c} {results[label][c]['not_converged']}"
+                       + (f" (t = {', '.join(f'{v:g}' for v in results[label][c]['not_converged_at_s'][:5])} s)"
+                          if results[label][c]["not_converged"] else "") for c in ("nominal", "perturbed"))
         print(f"  {label:<12} {r['step_median_us']:8.1f} / {r['step_p99_us']:8.1f}"
-              + (f"   not converged (code 1): {nc} step(s) over both runs" if label == "newton" else ""))
+              + (f"   not converged (code 1, the best iterate's input applied): {nc}" if label == "newton" else ""))
     print(f"generated Python replaying the C loop: Algorithm 3 max |du| = {gaps['Algorithm 3']:.2e} (3 s), "
           f"newton {gaps['newton']:.2e} relative (first {REPLAY_NEWTON} samples)")
 
