@@ -21,14 +21,34 @@ def _value(op: ir.Operand, temps: list, arrays: dict):
     return arrays[op.arg][op.index]
 
 
+def dot(a, b, start: float = 0.0) -> float:
+    """start + a[0] b[0] + a[1] b[1] + ..., summed left to right as the printers' loop
+    (`acc += a[i] * b[i]`): never np.dot, whose BLAS kernel sums in an order that depends
+    on the CPU (AVX-512 or not), which changed the last bits of golden vectors."""
+    acc = float(start)
+    for x, y in zip(np.asarray(a, dtype=float).reshape(-1).tolist(),
+                    np.asarray(b, dtype=float).reshape(-1).tolist()):
+        acc += x * y
+    return acc
+
+
 def run_kernel(kernel: ir.Kernel, **inputs) -> dict[str, np.ndarray]:
     arrays = {t.name: np.asarray(inputs[t.name], dtype=float).reshape(-1) for t in kernel.inputs}
     outputs = {t.name: np.full(t.size, np.nan) for t in kernel.outputs}
     temps: list = [None] * kernel.ntemps
     for s in kernel.body:
         if isinstance(s, ir.Lin):
-            acc = s.const
-            for coef, src in s.terms:
+            # emit.lin_expr's order: the constant (when non-zero) or the first term, then
+            # the terms left to right (a coefficient +-1 is exact either way)
+            terms = iter(s.terms)
+            if s.const != 0.0:
+                acc = s.const
+            elif s.terms:
+                coef, src = next(terms)
+                acc = coef * _value(src, temps, arrays)
+            else:
+                acc = 0.0
+            for coef, src in terms:
                 acc = acc + coef * _value(src, temps, arrays)
             temps[s.dst] = acc
         elif isinstance(s, ir.Mul):
@@ -45,69 +65,195 @@ def run_kernel(kernel: ir.Kernel, **inputs) -> dict[str, np.ndarray]:
 
 def run_series(kernel: ir.SeriesKernel, *init, **named) -> dict[str, np.ndarray]:
     """Every declared output (for the PMP kernel a (M+1, NX), b (M+1, NX), c (M+1, NU)) from
-    the declared inputs (positional in declaration order, or by name)."""
-    M = kernel.order
+    the declared inputs (positional in declaration order, or by name).
+
+    The arithmetic is the C printer's compact form (emit/c.py CPrinter.series_compact),
+    operation for operation: order k = 0..M in turn (at k = M only `final`); a Lin as
+    emit.lin_expr sums it; a scaling by a constant input one product c * x_k; a Cauchy
+    product acc = 0, acc += a_j b_(k-j) for j = 0..k; a Cauchy square acc = 0, acc +=
+    a_j a_(k-j) for 2j < k, acc + acc, + a_(k/2)^2 when k is even; a Rate x_(k+1) = s_k /
+    (k+1). Each sum is a chain of double additions in that order, so the result is the
+    same on every IEEE-754 machine (no BLAS, whose summation order depends on the CPU).
+    For speed the statements are compiled once per kernel into a Python function of
+    scalar floats (`_series_source`); tests/test_determinism.py checks it bit for bit
+    against a plain loop over the statements."""
     given = dict(zip((t.name for t in kernel.inputs), init))
     given.update(named)
-    outs = {t.name: np.zeros(t.shape) for t in kernel.outputs}
-    states = {}
-    for v in kernel.series:
-        outs[v.coef][0] = np.asarray(given[v.init], dtype=float).reshape(-1)
-        states[v.name] = outs[v.coef]
-    for g in kernel.given:
-        states[g.name] = np.asarray(given[g.init], dtype=float).reshape(M + 1, g.size)
-    for t in kernel.scalars():  # constants over t: the series (value, 0, 0, ...)
-        const = np.zeros((M + 1, t.size))
-        const[0] = np.asarray(given[t.name], dtype=float).reshape(-1)
-        states[t.name] = const
-    temps = np.zeros((kernel.ntemps, M + 1))
+    fn, names, sizes = _series_function(kernel)
+    args = []
+    for name, size in zip(names, sizes):
+        v = np.asarray(given[name], dtype=float).reshape(-1)
+        if v.size != size:
+            raise ValueError(f"{kernel.name}: input {name} has {v.size} values, expected {size}")
+        args.append(v.tolist())
+    vals = fn(*args)
+    out = {t.name: np.array(v, dtype=float).reshape(t.shape) for t, v in zip(kernel.outputs, vals)}
+    _float_errors(kernel, args, out)
+    return {t.name: out[t.name] for t in kernel.outputs}
 
-    def coeffs(op: ir.Operand) -> np.ndarray:
+
+def _float_errors(kernel, args, out) -> None:
+    """Python floats overflow silently to inf; numpy scalars (this interpreter's arithmetic
+    before) report it as np.errstate says, and callers rely on that (the golden vectors turn
+    an overflow into a SpecError naming the point). Report a non-finite result from finite
+    inputs the same way."""
+    err = np.geterr()
+    if err["over"] == "ignore" and err["invalid"] == "ignore":
+        return
+    if all(np.all(np.isfinite(v)) for v in out.values()) or \
+            not all(np.all(np.isfinite(a)) for a in args if a):
+        return
+    what = f"overflow encountered in the power series of {kernel.name}"
+    mode = err["over"] if err["over"] != "ignore" else err["invalid"]
+    if mode in ("raise", "call"):
+        raise FloatingPointError(what)
+    if mode in ("warn", "print", "log"):
+        import warnings
+        warnings.warn(what, RuntimeWarning, stacklevel=3)
+
+
+#: Compiled series kernels, newest last: id(kernel) -> (kernel, function, input names,
+#: sizes). The kernel is held so its id cannot be reused while the entry lives.
+_SERIES_CACHE: dict = {}
+_SERIES_CACHE_SIZE = 16
+
+#: Terms per Python expression: a longer left-deep sum is split into chained statements
+#: (the same additions in the same order) to keep the parser's recursion shallow.
+_CHUNK = 48
+
+
+def _series_function(kernel: ir.SeriesKernel):
+    hit = _SERIES_CACHE.get(id(kernel))
+    if hit is not None and hit[0] is kernel:
+        return hit[1:]
+    src, names, sizes = _series_source(kernel)
+    env = {"_inf": float("inf"), "_nan": float("nan")}
+    exec(compile(src, f"<interp series {kernel.name}>", "exec"), env)
+    entry = (kernel, env["_series"], names, sizes)
+    while len(_SERIES_CACHE) >= _SERIES_CACHE_SIZE:
+        _SERIES_CACHE.pop(next(iter(_SERIES_CACHE)))
+    _SERIES_CACHE[id(kernel)] = entry
+    return entry[1:]
+
+
+def _lit(v: float) -> str:
+    v = float(v)
+    if v != v:
+        return "_nan"
+    if v in (float("inf"), float("-inf")):
+        return "_inf" if v > 0 else "(-_inf)"
+    return f"({v!r})" if v < 0 or repr(v).startswith("-") else repr(v)
+
+
+def _series_source(kernel: ir.SeriesKernel) -> tuple[str, list, list]:
+    """Python source of `_series(*inputs)` for a series kernel: one statement per IR
+    statement and order, on local floats, in the order described in `run_series`. An
+    operand never written reads as 0.0, as the zero-initialised arrays of the C code."""
+    M = kernel.order
+    scal = {t.name for t in kernel.scalars()}
+    var = {v.name: v for v in kernel.series}
+    given = {g.name: g for g in kernel.given}
+    inputs = list(kernel.inputs)
+    names = [t.name for t in inputs]
+    sizes = []
+    cur: dict = {}  # (array key, index, order) -> local name holding the value
+    lines = [f"def _series({', '.join(f'i{n}' for n in range(len(inputs)))}):"]
+    count = [0]
+
+    def new() -> str:
+        count[0] += 1
+        return f"v{count[0]}"
+
+    def unpack(n: int, size: int) -> list[str]:
+        locs = [new() for _ in range(size)]
+        if size:
+            lines.append(f"    {', '.join(locs)}, = i{n}")
+        return locs
+
+    by_init = {v.init: v for v in kernel.series}
+    by_given = {g.init: g for g in kernel.given}
+    for n, t in enumerate(inputs):
+        if t.name in by_init:
+            v = by_init[t.name]
+            sizes.append(v.size)
+            for i, loc in enumerate(unpack(n, v.size)):
+                cur[("O", v.coef, i, 0)] = loc
+        elif t.name in by_given:
+            g = by_given[t.name]
+            sizes.append((M + 1) * g.size)
+            locs = unpack(n, (M + 1) * g.size)
+            for k in range(M + 1):
+                for i in range(g.size):
+                    cur[("G", g.name, i, k)] = locs[k * g.size + i]
+        else:
+            sizes.append(t.size)
+            for i, loc in enumerate(unpack(n, t.size)):
+                cur[("S", t.name, i, 0)] = loc
+
+    def key(op: ir.Operand, k: int):
         if isinstance(op, ir.Temp):
-            return temps[op.id]
+            return ("T", op.id, 0, k)
         if isinstance(op, ir.Elem):
-            return states[op.arg][:, op.index]
+            if op.arg in var:
+                return ("O", var[op.arg].coef, op.index, k)
+            if op.arg in given:
+                return ("G", op.arg, op.index, k)
+            if op.arg in scal:
+                return ("S", op.arg, op.index, k)
         raise TypeError("constants in a series kernel live in Lin.const")
 
-    # Operands resolved to their coefficient rows once per call (views into the arrays
-    # above, which are only ever written in place), not once per order: the same
-    # arithmetic in the same order, without the per-order dispatch (newton's golden
-    # vectors run this tens of thousands of times).
-    def plan(body):
-        out = []
-        for s in body:
-            if isinstance(s, ir.Lin):
-                out.append((0, temps[s.dst], s.const, tuple((c, coeffs(src)) for c, src in s.terms)))
-            elif isinstance(s, ir.Mul) and s.a == s.b:
-                out.append((1, temps[s.dst], coeffs(s.a), None))
-            elif isinstance(s, ir.Mul):
-                out.append((2, temps[s.dst], coeffs(s.a), coeffs(s.b)))
-            elif isinstance(s, ir.Rate):
-                out.append((3, states[s.arg][:, s.index], coeffs(s.src), None))
-            elif isinstance(s, ir.Store):
-                out.append((4, outs[s.arg][:, s.index], coeffs(s.src), None))
-        return out
+    def rd(op: ir.Operand, k: int) -> str:
+        return cur.get(key(op, k), "0.0")
 
-    body, final = plan(kernel.body), plan(kernel.final)
+    def chain(dst: str, head: str, terms: list[str]) -> None:
+        """dst = head + terms[0] + terms[1] + ..., left to right, in chunks."""
+        for i in range(0, max(1, len(terms)), _CHUNK):
+            lines.append(f"    {dst} = {' + '.join([head] + terms[i:i + _CHUNK])}")
+            head = dst
+
     for k in range(M + 1):
-        for kind, dst, a, b in (body if k < M else final):
-            if kind == 0:
-                acc = a if k == 0 else 0.0
-                for coef, src in b:
-                    acc += coef * src[k]
-                dst[k] = acc
-            elif kind == 1:  # Cauchy square: each pair once
-                h = (k + 1) // 2
-                acc = 2.0 * float(np.dot(a[:h], a[k:k - h:-1])) if h else 0.0
-                dst[k] = acc + a[k // 2] * a[k // 2] if k % 2 == 0 else acc
-            elif kind == 2:
-                dst[k] = float(np.dot(a[: k + 1], b[k::-1]))
-            elif kind == 3:
+        for s in (kernel.body if k < M else kernel.final):
+            if isinstance(s, ir.Lin):
+                terms = [rd(src, k) if coef == 1.0 else f"{_lit(coef)} * {rd(src, k)}"
+                         for coef, src in s.terms]
+                dst = new()
+                if s.const != 0.0:
+                    chain(dst, _lit(s.const) if k == 0 else "0.0", terms)
+                elif terms:
+                    chain(dst, terms[0], terms[1:])
+                else:
+                    lines.append(f"    {dst} = 0.0")
+                cur[("T", s.dst, 0, k)] = dst
+            elif isinstance(s, ir.Mul):
+                dst = new()
+                sc = next(((c, o) for c, o in ((s.a, s.b), (s.b, s.a))
+                           if isinstance(c, ir.Elem) and c.arg in scal), None)
+                if sc is not None:  # emit.series_scaling: one product per order
+                    lines.append(f"    {dst} = {rd(sc[0], 0)} * {rd(sc[1], k)}")
+                elif s.a == s.b:
+                    acc = new()
+                    chain(acc, "0.0", [f"{rd(s.a, j)} * {rd(s.a, k - j)}" for j in range(k + 1) if 2 * j < k])
+                    mid = f" + {rd(s.a, k // 2)} * {rd(s.a, k // 2)}" if k % 2 == 0 else ""
+                    lines.append(f"    {dst} = {acc} + {acc}{mid}")
+                else:
+                    chain(dst, "0.0", [f"{rd(s.a, j)} * {rd(s.b, k - j)}" for j in range(k + 1)])
+                cur[("T", s.dst, 0, k)] = dst
+            elif isinstance(s, ir.Rate):
                 if k < M:
-                    dst[k + 1] = a[k] / (k + 1)
+                    dst = new()
+                    lines.append(f"    {dst} = {rd(s.src, k)} / {float(k + 1)!r}")
+                    cur[("O", var[s.arg].coef, s.index, k + 1)] = dst
+            elif isinstance(s, ir.Store):
+                cur[("O", s.arg, s.index, k)] = rd(s.src, k)
             else:
-                dst[k] = a[k]
-    return {t.name: outs[t.name] for t in kernel.outputs}
+                raise TypeError(f"{type(s).__name__} is not allowed in a series kernel")
+    outs = []
+    for t in kernel.outputs:
+        rows, width = t.shape
+        outs.append("[" + ", ".join(cur.get(("O", t.name, i, k), "0.0")
+                                    for k in range(rows) for i in range(width)) + "]")
+    lines.append(f"    return ({', '.join(outs)},)")
+    return "\n".join(lines) + "\n", names, sizes
 
 
 def evaluate_series(coef: np.ndarray, t: float, mean: bool = False) -> np.ndarray:
@@ -357,7 +503,7 @@ def run_procedure(program: ir.Program, proc: ir.Procedure | str, state: dict | N
                 row = src[i * n:(i + 1) * n]
                 put(op.dst, 0.5 * (row + src[(i + 1) * n:(i + 2) * n]) if op.mean else np.array(row, dtype=float))
             elif isinstance(op, ir.Dot):
-                put(op.dst, (float(get(op.dst)) if op.add else 0.0) + float(np.dot(get(op.a), get(op.b))))
+                put(op.dst, dot(get(op.a), get(op.b), float(get(op.dst)) if op.add else 0.0))
             elif isinstance(op, ir.Assign):
                 v = scal(op.value) if op.factor is None else scal(op.value) * scal(op.factor)
                 if op.plus is not None:
