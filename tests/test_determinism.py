@@ -22,12 +22,23 @@ BIT FOR BIT (float.hex, so -0.0 and 0.0 differ):
   series function and the sums of interp are the reference's arithmetic through a whole
   Newton iteration, not only per kernel.
 
-The step-size choice, the conditioning factor 1e<k> and the SPD/cond numbers of emit/c.py
-are LAPACK's and are rounded before they are written (two significant digits, a power of
-ten), so they are not recomputed here. One spec costs about a second.
+The step-size choice and the conditioning factor 1e<k> of emit/c.py come from LAPACK
+(eigvalsh, cond) and are rounded before they are written (two significant digits down, a
+power of ten up), so they are not recomputed here. One spec costs about a second.
+
+And the claim itself, on one machine: `compile` of every spec renders the same bytes when
+OpenBLAS is forced onto another CPU's kernels (test_compile_bytes_do_not_depend_on_the_
+blas_kernel), which changed all five specs' golden vectors before.
 """
 
 from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -35,6 +46,8 @@ import pytest
 from gdnmpc_gen import compiler, interp, ir
 from gdnmpc_gen.emit import c as c_emit
 from conftest import SPEC_FILES
+
+ROOT = Path(__file__).resolve().parent.parent
 
 
 # ---------------------------------------------------------------------------------------
@@ -299,3 +312,44 @@ def test_no_blas_reduction_in_the_interpreter(monkeypatch):
         assert np.all(np.isfinite(lam)), program.name
         seen.add(program.algorithm)
     assert seen == {"simplified", "series", "newton"}
+
+
+_RENDER_SCRIPT = """
+import hashlib, json, sys
+import numpy as np
+from gdnmpc_gen import compiler, emit
+r = np.random.default_rng(1)
+a, b = r.uniform(-1, 1, 1000), r.uniform(-1, 1, 1000)
+out = {"dot": float(np.dot(a, b)).hex()}
+for spec in sys.argv[1:]:
+    h = hashlib.sha256()
+    for path, data in sorted(emit.render(compiler.build_program(spec)).items()):
+        h.update(path.encode()); h.update(data)
+    out[spec] = h.hexdigest()
+print(json.dumps(out))
+"""
+
+
+def _render_hashes(env_extra: dict) -> dict:
+    env = dict(os.environ, **env_extra)
+    p = subprocess.run([sys.executable, "-c", _RENDER_SCRIPT, *map(str, SPEC_FILES)], capture_output=True,
+                       text=True, env=env, cwd=ROOT, timeout=600)
+    assert p.returncode == 0, p.stderr
+    return json.loads(p.stdout)
+
+
+def test_compile_bytes_do_not_depend_on_the_blas_kernel():
+    """Another machine, simulated: numpy's OpenBLAS (DYNAMIC_ARCH) picks its kernels by CPU,
+    and OPENBLAS_CORETYPE forces another one (Prescott: SSE3, on every x86-64; ARMV8 on
+    arm64). Under it np.dot of a fixed pair of vectors gives other last bits (checked: the
+    switch is in effect), and before interp summed in its own order every spec in specs/
+    rendered other golden vectors (measured: all five). Every spec's rendered files must be
+    the same bytes under the default and the forced kernel."""
+    machine = platform.machine().lower()
+    forced = "Prescott" if machine in ("x86_64", "amd64") else "ARMV8" if machine in ("aarch64", "arm64") else None
+    if forced is None:
+        pytest.skip(f"no known OpenBLAS core type for {machine}")
+    default, other = _render_hashes({}), _render_hashes({"OPENBLAS_CORETYPE": forced})
+    if default.pop("dot") == other.pop("dot"):
+        pytest.skip(f"OPENBLAS_CORETYPE={forced} does not change np.dot here (numpy not on a DYNAMIC_ARCH OpenBLAS?)")
+    assert default == other
