@@ -76,13 +76,29 @@ def test_linear_tpbvp_single_shooting_matches_hamiltonian_transition():
 
 
 def test_linear_tpbvp_multiple_shooting_matches_hamiltonian_transition():
+    """Tolerances from the integrator's error, not from one machine's rounding. cvodes at
+    reltol = abstol = 1e-12 makes local errors of relative size ~1e-12, carried to T by the
+    transition matrix: a global error eps_int ~ 1e-12 |e^{HT}|_inf max_t |z(t)| (here 3.7e-9).
+    The solver converges on the segments' defects, then re-measures phi(lam_o) - x_f by one
+    integration over the whole horizon: two integrations' errors, a floor ~2 eps_int. Its
+    default 1e-10 max(1, |x_f|) = 1.5e-10 lies below that floor (met here on one machine by
+    cancellation, missed by 5.3e-10 on another, where LAPACK's lstsq step differs in the
+    last bits), so tol = 10 x the floor. lam_o is then within |Phi_12^-1|_inf (residual +
+    2 eps_int) of the closed form (x_f = Phi_11 x_o + Phi_12 lam_o), doubled for margin."""
     A, B, Q, R, rng = random_linear(2)
+    n = 3
     sh = Shooter(linear_system(A, B, Q, R))
     x_o, x_f, T = rng.standard_normal(3), rng.standard_normal(3), 3.0
     lam_ref = hamiltonian_lam(A, B, Q, R, x_o, x_f, T)
-    sol = sh.solve_tpbvp(x_o, x_f, T, segments=4)
+    H = np.block([[A, -B @ np.linalg.inv(R) @ B.T], [-Q, -A.T]])
+    Phi = expm(H * T)
+    z_max = max(np.max(np.abs(expm(H * t) @ np.r_[x_o, lam_ref])) for t in np.linspace(0.0, T, 61))
+    eps_int = 1e-12 * np.linalg.norm(Phi, np.inf) * z_max
+    tol = 10.0 * 2.0 * eps_int / max(1.0, np.max(np.abs(x_f)))
+    sol = sh.solve_tpbvp(x_o, x_f, T, segments=4, tol=tol)
     assert sol.segments == 4
-    assert np.max(np.abs(sol.lam_o - lam_ref)) <= 1e-9 * max(1.0, np.max(np.abs(lam_ref)))
+    lam_tol = 2.0 * np.linalg.norm(np.linalg.inv(Phi[:n, n:]), np.inf) * (sol.residual + 2.0 * eps_int)
+    assert np.max(np.abs(sol.lam_o - lam_ref)) <= lam_tol
 
 
 def test_linear_tpbvp_with_q_zero_matches_controllability_gramian():
