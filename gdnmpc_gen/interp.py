@@ -4,6 +4,15 @@ Every emitter is tested against this: if the C or Python output disagrees with
 `run_kernel`, `run_series` or `run_procedure` (a whole controller_step, offline_init_ex,
 input_at, set_parameters), the emitter is wrong. The IR itself is tested against SymPy and
 CasADi (kernels) and against closed forms (procedures: tests/test_interp.py).
+
+Its numbers are written into generated files (the self-test's golden vectors), so its
+arithmetic order is defined: every sum is a chain of double additions in the order the
+C printer sums (Lin as emit.lin_expr, Dot and MatMul left to right over the index, Cauchy
+products as CPrinter.series_compact, Horner from the top coefficient, Gaussian
+elimination as _solve_lines), on scalars or element-wise numpy operations, never a numpy
+or BLAS reduction (np.dot, @, np.sum, einsum, np.linalg), whose order depends on the CPU.
+IEEE-754 rounds each operation correctly, so `compile` writes the same bytes on every
+machine; tests/test_determinism.py checks it against an independent evaluator.
 """
 
 from __future__ import annotations
@@ -148,7 +157,9 @@ def _lit(v: float) -> str:
 def _series_source(kernel: ir.SeriesKernel) -> tuple[str, list, list]:
     """Python source of `_series(*inputs)` for a series kernel: one statement per IR
     statement and order, on local floats, in the order described in `run_series`. An
-    operand never written reads as 0.0, as the zero-initialised arrays of the C code."""
+    operand never written reads as 0.0, as the zero-initialised arrays of the C code. The
+    source holds only float literals (repr, exact) and names made here, never text from
+    the spec."""
     M = kernel.order
     scal = {t.name for t in kernel.scalars()}
     var = {v.name: v for v in kernel.series}
