@@ -31,8 +31,10 @@ cost:
 expansion:
   # The hanging rest at GRAMPC's xdes: s does not enter the model (any value is exact),
   # l = 2 m is the rope length at the start and the target (1/l is analytic there, radius
-  # 2 m), phi = 0 the load straight below. Order 3: sin, cos and 1/l to third order keep the
-  # model error below 1e-3 over |phi| <= 0.3, |l - 2| <= 0.3 (the swing of GRAMPC's 4 m move).
+  # 2 m), phi = 0 the load straight below. Order 3 (sin, cos and 1/l to third order): max
+  # |F~ - F|, |G~ - G| = 3.2e-4 over |phi| <= 0.2, |l - 2| <= 0.1, |dl|, |dphi| <= 0.3, and
+  # 7.9e-3 over 0.3, 0.3, 0.5 (2000 random points; order 4: 1.2e-3 there). GRAMPC's 4 m
+  # traverse at |u| <= 2 stays in the first box (the rope length is held by a_rope).
   order: 3
   point: [2, 0, 2, 0, 0, 0]
 series:

@@ -34,10 +34,12 @@ cost:
   R: [0.1]                # r
   Q_f: [1, 1, 0.1, 0.1]   # q_terminal
 expansion:
-  # Upright at rest, x_ref: the equilibrium the controller holds. Order 3: the 0.2 rad
-  # start and the catch swing stay within a few tenths of a radian of it, where sin and cos
-  # to third order err by < 1e-4 (|th|^5/120 at 0.4 rad); the rates enter polynomially
-  # (degree 2) and the mass matrix through cos(th2) only.
+  # Upright at rest, x_ref: the equilibrium the controller holds. Order 3: max |F~ - F|,
+  # |G~ - G| = 4.1e-3 over |th1 - pi|, |th2| <= 0.25, |rates| <= 1 (2000 random points),
+  # 5.7e-2 over 0.4 and 2 (order 5: 5.2e-4 there, but its compile fails: docs/newton.md,
+  # "Peer models"). With AutoGenU's weights the optimal catch from 0.2 rad swings much
+  # further (IPOPT on the exact model: |th1 - pi| up to 1.0 rad, rates up to 4.3 rad/s),
+  # outside this model: bench/peer_models.py holds 0.05 rad, not 0.1 or 0.2.
   order: 3
   point: [pi, 0, 0, 0]
 series:

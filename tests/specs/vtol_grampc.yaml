@@ -38,7 +38,9 @@ expansion:
   # The hover equilibrium at xdes. Only theta enters the model nonlinearly (sin, cos); x,
   # y and the rates enter linearly, so the point's x and y are immaterial. Order 4: sin
   # and cos of theta to fourth order err by < 3e-4 at |theta| = 0.5 (the circle's tilt is
-  # atan(0.25) = 0.245 rad; GRAMPC's set-point change tilts further: bench/peer_models.py).
+  # atan(0.25) = 0.245 rad). GRAMPC's set-point change is out of reach of any Taylor model
+  # about hover: its optimal path on the exact model tilts to 2.04 rad (IPOPT, docs/newton.md,
+  # "Peer models").
   order: 4
   point: [0, 0, yc, 0, 0, 0]
 series:
@@ -49,7 +51,8 @@ controller:
   algorithm: newton
   horizon: 2.5            # Thor
   terminal: weight
-  shooting: single        # rho T = 25 > 10 asks for multiple shooting, which takes no box yet
+  shooting: single        # rho T = 25 > 10 asks for multiple shooting, which takes no box yet;
+                          # single shooting does not converge over this horizon (docs/newton.md)
 constraints:
   u_min: [0, -6]          # umin
   u_max: [3, 6]           # umax
