@@ -68,7 +68,8 @@ def compiled(name: str, out_root: Path) -> Path:
     except (OSError, ValueError, KeyError):
         fresh = False
     if not fresh:
-        print(f"compiling {spec} to {out} ...", file=sys.stderr, flush=True)
+        print(f"compiling {spec.relative_to(ROOT) if spec.is_relative_to(ROOT) else spec} to {out} ...",
+              file=sys.stderr, flush=True)
         compiler.compile_spec(spec, out)
     return out
 
@@ -119,7 +120,8 @@ def run(label, name, x0, seconds, out_root, ref=None, preview=False, opt="-O2") 
         if not np.all(np.isfinite(x)) or errs[-1] > 1e3:
             break
     n = len(errs)
-    return {"case": label, "spec": str(spec_path(name, out_root)), "form": "preview" if preview else "simple",
+    sp_ = spec_path(name, out_root)
+    return {"case": label, "spec": str(sp_.relative_to(ROOT) if sp_.is_relative_to(ROOT) else sp_), "form": "preview" if preview else "simple",
             "horizon": T, "intervals": K, "shooting": settings.get("shooting"), "init": rc0,
             "steps": n, "of": steps, "failed": sum(v for k_, v in codes.items() if k_ != 0),
             "codes": {str(k_): v for k_, v in sorted(codes.items())},
