@@ -1091,27 +1091,28 @@ def _newton_combinations(ctx: _Ctx, co: dict, values: dict, order: int, limits: 
     """The settings combinations algorithm newton does not build, refused here (so `check`
     sees them) rather than at compile time: a lower jacobian_order with input limits; an
     explicit `shooting: multiple` with input limits, runtime parameters or a lower
-    jacobian_order; explicit nodes that do not divide explicit intervals. (With
-    `shooting: auto` the compiler picks single shooting in the first cases.)"""
+    jacobian_order; explicit nodes that do not divide explicit intervals wherever multiple
+    shooting may be picked. (With `shooting: auto` the compiler picks single shooting in
+    the first cases.)"""
     jo = values["jacobian_order"]
     if limits and jo and jo != order:
         raise ctx.error("controller.jacobian_order", co["jacobian_order"][1],
                         f"jacobian_order {jo} below series.order ({order}) is not built with input limits "
                         "(the switched shooting map uses the fused tangent; docs/limits.md): "
                         "leave it out (0) or set it to series.order")
-    if values["shooting"] == "multiple":
-        refused = multiple_shooting_refusals(limits=limits, runtime=runtime, jacobian_order=jo,
-                                             series_order=order)
-        if refused:
-            what = " or ".join(w for _, w in refused)
-            raise ctx.error("controller.shooting", co["shooting"][1],
-                            f"multiple shooting does not take {what} yet (key "
-                            f"'{refused[0][0]}'): use shooting: single, or auto (picks single here)")
-        k, nodes = values["intervals"], values["nodes"]
-        if k and nodes and k % nodes:
-            raise ctx.error("controller.nodes", co["nodes"][1],
-                            f"nodes = {nodes} must divide controller.intervals = {k} (every node "
-                            "segment is a whole number of sub-intervals)")
+    refused = multiple_shooting_refusals(limits=limits, runtime=runtime, jacobian_order=jo, series_order=order)
+    if values["shooting"] == "multiple" and refused:
+        what = " or ".join(w for _, w in refused)
+        raise ctx.error("controller.shooting", co["shooting"][1],
+                        f"multiple shooting does not take {what} yet (key "
+                        f"'{refused[0][0]}'): use shooting: single, or auto (picks single here)")
+    # nodes are read by multiple shooting, which auto may pick (not where it is refused)
+    k, nodes = values["intervals"], values["nodes"]
+    maybe_multiple = values["shooting"] == "multiple" or (values["shooting"] == "auto" and not refused)
+    if maybe_multiple and k and nodes and k % nodes:
+        raise ctx.error("controller.nodes", co["nodes"][1],
+                        f"nodes = {nodes} must divide controller.intervals = {k} (every node "
+                        "segment is a whole number of sub-intervals)")
 
 
 def _validation(ctx: _Ctx, va: dict, n: int, params: dict, params_ast: dict):

@@ -756,6 +756,8 @@ RUNTIME = ("parameters:\n  k: 2.0", "parameters:\n  k: {value: 2.0, runtime: tru
      "multiple shooting does not take an inexact Jacobian (jacobian_order 3 below series.order 6) yet"),
     ("\n  shooting: multiple\n  intervals: 20\n  nodes: 3", "", "controller.nodes", 25,
      "nodes = 3 must divide controller.intervals = 20"),
+    ("\n  intervals: 20\n  nodes: 3", "", "controller.nodes", 24,      # auto may pick multiple
+     "nodes = 3 must divide controller.intervals = 20"),
 ])
 def test_newton_combinations_are_refused_by_the_loader(extra, tail, key, line, msg):
     check(err(edit("horizon: 10", "horizon: 10" + extra, NEWTON) + tail), key, line, msg)
@@ -771,7 +773,8 @@ def test_newton_multiple_shooting_with_runtime_parameters_is_refused_by_the_load
     ("\n  shooting: single\n  jacobian_order: 3", ""),
     ("\n  shooting: multiple\n  intervals: 20\n  nodes: 4", ""),
     ("\n  shooting: auto", BOX),                          # auto picks single (below)
-    ("\n  nodes: 3\n  intervals: 20", ""),                 # nodes are read by multiple shooting only
+    ("\n  shooting: single\n  nodes: 3\n  intervals: 20", ""),   # nodes: multiple shooting's only
+    ("\n  nodes: 3\n  intervals: 20", BOX),             # auto picks single with a box
 ])
 def test_newton_combinations_that_are_built_load(extra, tail):
     load(edit("horizon: 10", "horizon: 10" + extra, NEWTON) + tail)
