@@ -5,8 +5,8 @@ held over each sample) through ctypes.
 
     .venv/bin/python bench/peer_models.py [--only NAME] [--json] [--out DIR]
 
-For each case: failed steps (controller_step returning non-zero; 1 = NOT_CONVERGED under
-the issue-16 contract), the final and the worst max_i |x_i - x_ref_i(t)| (the worst over
+For each case: failed steps (controller_step returning non-zero: 1 NOT_CONVERGED under
+the issue-16 contract, "of -" the negative codes alone), the final and the worst max_i |x_i - x_ref_i(t)| (the worst over
 the whole run and over its last 20 %), the peak |u|, the median and largest per-sample
 |res|^2 (the controller's `residual` field after the sample's Newton iterations), and the
 wall time per step. A spec is compiled again only when /tmp/<name>/manifest.json does not
@@ -58,13 +58,14 @@ def spec_path(name: str, out_root: Path) -> Path:
     return path
 
 
-def compiled(name: str, out_root: Path) -> Path:
-    """/tmp/<name> holding the spec's current generated code (compiled when stale)."""
+def compiled(name: str, out_root: Path, force: bool = False) -> Path:
+    """/tmp/<name> holding the spec's current generated code (compiled when stale, or
+    always with `force`: the manifest names the spec, not the tool's templates)."""
     spec = spec_path(name, out_root)
     out = out_root / name
     sha = hashlib.sha256(spec.read_bytes()).hexdigest()
     try:
-        fresh = json.loads((out / "manifest.json").read_text())["spec_sha256"] == sha
+        fresh = json.loads((out / "manifest.json").read_text())["spec_sha256"] == sha and not force
     except (OSError, ValueError, KeyError):
         fresh = False
     if not fresh:
@@ -85,11 +86,11 @@ def reference_function(model):
     return lambda tt: np.array(f(float(tt))).reshape(-1)
 
 
-def run(label, name, x0, seconds, out_root, ref=None, preview=False, opt="-O2") -> dict:
+def run(label, name, x0, seconds, out_root, ref=None, preview=False, opt="-O2", force=False) -> dict:
     """One closed loop; ref: a constant x_ref (list) or None for the spec's
     validation.reference as a function of t (the preview form when `preview`)."""
     model = load_spec(spec_path(name, out_root))
-    out = compiled(name, out_root)
+    out = compiled(name, out_root, force)
     settings = json.loads((out / "manifest.json").read_text())["settings"]
     Ts, T, K = settings["sample_time"], settings["horizon"], settings["intervals"]
     lib = cbuild.build_shared(out / "c", name, workdir=out / "lib", opt=opt)
@@ -127,7 +128,8 @@ def run(label, name, x0, seconds, out_root, ref=None, preview=False, opt="-O2") 
             "codes": {str(k_): v for k_, v in sorted(codes.items())},
             "final_err": errs[-1], "worst_err": max(errs), "worst_err_last20": max(errs[int(0.8 * n):]),
             "peak_u": max(us), "res2_median": float(np.median(res)), "res2_max": max(res),
-            "iterations_mean": float(np.mean(its)) if its else None, "us_per_step": 1e6 * wall / n}
+            "iterations_mean": float(np.mean(its)) if its else None, "us_per_step": 1e6 * wall / n,
+            "residual_tolerance": settings.get("residual_tolerance")}
 
 
 CASES = [
@@ -159,24 +161,27 @@ def main(argv=None) -> int:
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--only", default="", help="only the cases whose spec name or label contains this")
     ap.add_argument("--out", default="/tmp", help="where the specs are compiled (DIR/<name>)")
+    ap.add_argument("--recompile", action="store_true", help="compile every spec again (once per run)")
     args = ap.parse_args(argv)
-    rows = []
+    rows, done = [], set()
     for label, name, x0, seconds, kw in CASES:
         if args.only not in name and args.only not in label:
             continue
         if x0 is None:
             x0 = reference_function(load_spec(spec_path(name, Path(args.out))))(0.0)
-        rows.append(run(label, name, x0, seconds, Path(args.out), **kw))
+        rows.append(run(label, name, x0, seconds, Path(args.out), force=args.recompile and name not in done, **kw))
+        done.add(name)
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
     if args.json:
         print(json.dumps(rows, indent=2))
         return 0
-    head = (f"{'case':<38} {'T':>4} {'K':>4} {'steps':>6} {'fail':>5} {'err final':>9} {'err worst':>9} "
+    head = (f"{'case':<38} {'T':>4} {'K':>4} {'steps':>6} {'fail':>5} {'of -':>5} {'err final':>9} {'err worst':>9} "
             f"{'last 20%':>9} {'peak|u|':>7} {'res2 med':>9} {'res2 max':>9} {'us/step':>8}")
     print(head)
     print("-" * len(head))
     for r in rows:
-        print(f"{r['case']:<38} {r['horizon']:>4g} {r['intervals']:>4d} {r['steps']:>6d} {r['failed']:>5d} "
+        neg = sum(v for k_, v in r["codes"].items() if int(k_) < 0)
+        print(f"{r['case']:<38} {r['horizon']:>4g} {r['intervals']:>4d} {r['steps']:>6d} {r['failed']:>5d} {neg:>5d} "
               f"{r['final_err']:>9.2e} {r['worst_err']:>9.2e} {r['worst_err_last20']:>9.2e} {r['peak_u']:>7.3g} "
               f"{r['res2_median']:>9.1e} {r['res2_max']:>9.1e} {r['us_per_step']:>8.0f}")
     return 0
