@@ -117,7 +117,10 @@ def command(spec_path, *, as_json: bool = False, report_dir=None, seed=None, sam
         else:
             ctx = checks.Context(model=model, py=py, c=c_mod, c_error=c_err, progress=say,
                                  seed=model.validation.seed, samples=model.validation.samples)
-            results = checks.run_all(ctx)
+            # validation.budget is the whole run's: compiling and building count, and the
+            # report needs a moment at the end
+            budget = float(model.validation.budget)
+            results = checks.run_all(ctx, end=t0 + budget - min(3.0, 0.02 * budget))
             guidance = checks.step_size_guidance(ctx)
     doc = report.summary(model, results, seconds=time.perf_counter() - t0,
                          generated_dir=None if generated_dir is None else str(generated_dir))

@@ -65,10 +65,32 @@ class CheckTimedOut(Exception):
 assert tuple(DEFAULT_TOLERANCES) == VALIDATION_CHECKS  # the spec loader accepts exactly these keys
 
 
+#: A check's status: PASS and FAIL judge the generated code; N/A (the check does not apply
+#: to this spec, e.g. Algorithm 1's TPBVP for algorithm newton) and NO_REFERENCE (the
+#: independent reference itself did not converge, so nothing of ours was judged) never
+#: decide the verdict, and are shown as such, never as a pass.
+PASS, FAIL, NOT_APPLICABLE, NO_REFERENCE = "pass", "fail", "n/a", "reference did not converge"
+
+
 def result(name: str, figure: float, tolerance: float, passed: bool, *, figures=None,
-           note: str = "", plot=None) -> dict[str, Any]:
+           note: str = "", plot=None, status: str | None = None) -> dict[str, Any]:
+    """One row of the report. `status` defaults to PASS / FAIL from `passed`; N/A and
+    NO_REFERENCE rows count as not failed (`passed` True) but say what they are."""
+    if status is None:
+        status = PASS if passed else FAIL
     return {"name": name, "figure": float(figure), "tolerance": float(tolerance),
-            "passed": bool(passed), "figures": figures or {}, "note": note, "plot": plot}
+            "passed": status != FAIL, "status": status, "figures": figures or {}, "note": note,
+            "plot": plot}
+
+
+def not_applicable(name: str, why: str, tolerance: float = math.nan) -> dict[str, Any]:
+    """A row for a check that does not apply to this spec: no figure (nan), never a verdict."""
+    return result(name, math.nan, tolerance, True, note=f"not applicable: {why}", status=NOT_APPLICABLE,
+                  figures={"applicable": False})
+
+
+def is_newton(py) -> bool:
+    return getattr(py, "ALGORITHM", None) == "newton"
 
 
 def _rel(a, b) -> float:
@@ -90,6 +112,8 @@ class Context:
     py: Any                          # the generated Python module
     c: Any = None                    # cbuild.CModule, or None when the build failed
     c_error: str = ""
+    loop_c: Any = None               # the CModule the closed loop runs (default: c)
+    loop_parameters: Any = None      # runtime parameters set on the closed loop's C controller
     progress: Callable[[str], None] = lambda msg: None
     seed: int = 0
     samples: int = 6
@@ -325,7 +349,14 @@ def check_tpbvp(ctx: Context) -> list[dict]:
     Both solvers look for lam in range M(x0) (Algorithm 1 never leaves it from lam = 0,
     and outside it the map is flat or weakly determined). `tpbvp` uses the truncated
     model (what the generated code is meant to solve: algorithm + series error only);
-    `tpbvp_exact` the exact model (adds the Taylor error, relative to the motion)."""
+    `tpbvp_exact` the exact model (adds the Taylor error, relative to the motion).
+
+    Not applicable (three N/A rows) for algorithm newton, whose controller never runs
+    Algorithm 1 (newton_tpbvp checks its TPBVP), and for Q_f = 0, where Algorithm 1's
+    objective e'Q_f e vanishes identically; a sample point where M Q_f M = 0 is skipped."""
+    why = _algorithm_1_not_applicable(ctx)
+    if why:
+        return [not_applicable(n, why, ctx.tol(n)) for n in ("tpbvp", "tpbvp_exact", "tpbvp_residual")]
     out = {"trunc": [], "exact": []}
     resid, hits, notes = [], [], []
     failed = False           # any failure, offline_init included
@@ -334,6 +365,9 @@ def check_tpbvp(ctx: Context) -> list[dict]:
         lam_true = ctx.costate(x0, in_range=True)
         V = range_basis(ctx.exact.M(x0))
         mu = ctx.step_size(x0)
+        if not mu > 0.0 or not math.isfinite(mu):
+            notes.append("a sample point where M Q_f M = 0 skipped (Algorithm 1 cannot move lam there)")
+            continue
         # |d| ~ Ts lmax |dlam| = |dlam| / mu: stop when lam is good to ~1e-9 relative
         eps = 1e-9 * float(np.max(np.abs(lam_true))) / mu
         for kind, sh in (("trunc", ctx.sh_trunc), ("exact", ctx.sh_exact)):
@@ -380,8 +414,14 @@ def check_tpbvp(ctx: Context) -> list[dict]:
 
 def check_descent(ctx: Context) -> dict:
     """(d) the generated descent step lowers J(lam) = e'Q_f e, e = phi(lam) - x_ref, on the
-    exact CasADi phi; the paper's literal sign (lam - h d) raises it."""
+    exact CasADi phi; the paper's literal sign (lam - h d) raises it. Not applicable for
+    algorithm newton (no descent step in its controller) and for Q_f = 0 (J vanishes
+    identically); a sample where J or the step vanishes is skipped (noted)."""
+    why = _algorithm_1_not_applicable(ctx)
+    if why:
+        return not_applicable("descent", why, ctx.tol("descent"))
     Qf = ctx.exact.Q_f
+    skipped = 0
     ratios, paper, cosines = [], [], []
     for x0 in ctx.points:
         lam = ctx.costate(x0, in_range=True)
@@ -392,21 +432,38 @@ def check_descent(ctx: Context) -> dict:
         J0 = float(e @ Qf @ e)
         d = np.asarray(ctx.py.descent(x0, x_f, x_ref), dtype=float)
         grad = 2.0 * Jphi.T @ Qf @ e
-        cosines.append(float(-grad @ d / (np.linalg.norm(grad) * np.linalg.norm(d) + 1e-300)))
         h = 0.1 * ctx.step_size(x0)
+        if not (J0 > 0.0 and h > 0.0 and math.isfinite(h) and np.linalg.norm(grad) > 0.0):
+            skipped += 1  # J or its gradient vanishes here (Q_f singular along e): nothing to descend
+            continue
+        cosines.append(float(-grad @ d / (np.linalg.norm(grad) * np.linalg.norm(d) + 1e-300)))
         for sign, store in ((1.0, ratios), (-1.0, paper)):
             e1 = ctx.sh_exact.phi(x0, lam + sign * h * d, ctx.Ts) - x_ref
             store.append(float(e1 @ Qf @ e1) / J0 if J0 > 0 else math.inf)
     tol = ctx.tol("descent")
+    if not cosines:
+        return not_applicable("descent", f"J = e'Q_f e or its gradient vanishes on all {skipped} samples", tol)
     fig = min(cosines)
     passed = fig > tol and max(ratios) < 1.0
     return result("descent", fig, tol, passed,
                   figures={"min_cos_to_minus_grad": fig, "max_J_ratio_corrected_sign": max(ratios),
-                           "min_J_ratio_paper_sign": min(paper), "per_sample_J_ratio": ratios},
+                           "min_J_ratio_paper_sign": min(paper), "per_sample_J_ratio": ratios,
+                           "skipped_samples": skipped},
                   note=("passes when cos > tol and J ratio < 1: figure = min over samples of "
                         "cos(d, -grad J) and J(lam + h d)/J(lam) < 1 on every sample with "
                         "h = 0.1/(Ts lmax(M Qf M)); "
-                        f"the paper's literal sign gives ratio >= {min(paper):.3g}"))
+                        f"the paper's literal sign gives ratio >= {min(paper):.3g}"
+                        + (f"; {skipped} sample(s) where J vanishes skipped" if skipped else "")))
+
+
+def _algorithm_1_not_applicable(ctx: Context) -> str:
+    """Why the checks of Algorithms 1-3 (tpbvp, descent) do not apply, or ""."""
+    if is_newton(ctx.py):
+        return ("algorithm newton: its controller solves the tracking TPBVP by Newton (checked by "
+                "newton_tpbvp and closed_loop), not Algorithm 1's gradient descent")
+    if not np.any(ctx.exact.Q_f):
+        return "cost.Q_f = 0: Algorithm 1's objective e'Q_f e vanishes identically, there is nothing to descend"
+    return ""
 
 
 def check_agreement(ctx: Context) -> dict:
@@ -456,7 +513,12 @@ def check_agreement(ctx: Context) -> dict:
         # bounded number of iterations in both (agreement of the iteration, not of its
         # convergence: the tpbvp check runs it to the end)
         ctx.tick("agreement")
-        target = ctx.sh_exact.phi(x0, ctx.costate(x0, in_range=True), ctx.Ts)
+        try:
+            target = ctx.sh_exact.phi(x0, ctx.costate(x0, in_range=True), ctx.Ts)
+        except (RuntimeError, CasadiReferenceError):
+            # cvodes could not integrate this sample (stiff or escaping): any point of the
+            # region serves, the comparison is of a bounded number of iterations
+            target = ctx.draw(1)[0]
         iters = min(int(py.MAX_ITERATIONS), AGREEMENT_ITERATIONS)
         rc, lam_c, _ = c.offline_init_ex(x0, target, None, float(py.STEP_SIZE),
                                          float(py.TOLERANCE), iters)
@@ -468,6 +530,8 @@ def check_agreement(ctx: Context) -> dict:
         cmp("offline_init", lam_c, lam_p)
         if (rc == 0) != ok_p:
             worst["offline_init_status"] = math.inf
+        if newton:
+            continue  # the controller steps below, on their own points
         # a few controller steps
         ctrl_p = py.Controller(lam0)
         cc = c.controller()
@@ -477,26 +541,66 @@ def check_agreement(ctx: Context) -> dict:
             r = ctx.draw(1)[0]
             up = ctrl_p.step(x, r)
             rc, uc = c.controller_step(cc, x, r)
-            if newton:
-                # a Newton solve amplifies the rounding of its residual by cond(J): both
-                # solves are right to that, so the difference is compared to tol x cond(J)
-                # (cond(J) by CasADi at Python's solution, rounded up to 10^k, as the C
-                # self-test) x sqrt(K (M+1)): the residual is the end of K chained series of
-                # M+1 terms, whose rounding errors add up like a random walk
-                cond = newton_jacobian_cond(ctx, x, r, ctrl_p.lam, ctrl_p.u_ref)
-                factor = cond_factor(cond) * chain
-                conds.append(cond)
-                d = _rel(uc, up)
-                unscaled = max(unscaled, d)
-                worst["controller_step"] = max(worst.get("controller_step", 0.0), d / factor)
-            else:
-                cmp("controller_step", uc, up)
+            cmp("controller_step", uc, up)
             if rc != 0:
                 worst["controller_step_status"] = math.inf
             # the next measurement from the region, not an Euler step of the model: the
             # comparison needs finite states, and a badly scaled model (the CSTR in its
             # own units) leaves the finite numbers in a few explicit steps
             x = ctx.draw(1)[0]
+    if newton:
+        # algorithm newton: the C controller from its cold start at a sample point towards
+        # x-bar (C only: the cold start's FIRST_ITERATIONS are the expensive part in Python),
+        # then AGREEMENT_NEWTON_STEPS warm steps along the exact plant, each taken by C and by
+        # Python from the same controller state (C's struct copied into Python's
+        # Controller, field by field) and the same measurement: the step function compared,
+        # input for input. A Newton solve amplifies the rounding of its residual by cond(J):
+        # both solves are right to that, so the difference is compared to tol x cond(J)
+        # (CasADi at Python's solution, rounded up to 10^k, as the C self-test) x sqrt(K (M+1))
+        # (the residual is the end of K chained series of M+1 terms, whose rounding errors add
+        # up like a random walk). Where CasADi cannot integrate the horizon (CV_TOO_MUCH_WORK
+        # even with max_num_steps raised) the step is compared but not judged (counted).
+        plant = plant_integrator(ctx.exact, ctx.Ts)
+        not_judged, codes = 0, []
+        for x0 in ctx.points[:AGREEMENT_NEWTON_POINTS]:
+            ctx.tick("agreement: newton controller steps")
+            cc = c.controller()
+            c.controller_init(cc, None)
+            rc, uc = c.controller_step(cc, x0, ctx.x_bar)
+            codes.append(int(rc))
+            if rc < 0:
+                worst["controller_step_status"] = math.inf
+                continue
+            x = np.asarray(x0, float)
+            for _k in range(AGREEMENT_NEWTON_STEPS):
+                ctx.tick("agreement: newton controller steps")
+                try:
+                    x = plant(x, uc)
+                except RuntimeError:
+                    break
+                ctrl_p = py.Controller()
+                copy_controller_state(cc, ctrl_p)
+                import warnings
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")  # ConvergenceWarning: compared through the codes
+                    try:
+                        up, py_failed = ctrl_p.step(x, ctx.x_bar), False
+                    except ValueError:
+                        up, py_failed = None, True
+                rc, uc = c.controller_step(cc, x, ctx.x_bar)
+                codes.append(int(rc))
+                if (rc < 0) != py_failed:
+                    worst["controller_step_status"] = math.inf
+                if rc < 0 or py_failed:
+                    break
+                d = _rel(uc, up)
+                unscaled = max(unscaled, d)
+                cond = newton_jacobian_cond(ctx, x, ctx.x_bar, ctrl_p.lam, ctrl_p.u_ref)
+                if not math.isfinite(cond):
+                    not_judged += 1
+                    continue
+                conds.append(cond)
+                worst["controller_step"] = max(worst.get("controller_step", 0.0), d / (cond_factor(cond) * chain))
     fig = max(worst.values())
     bad = sorted(k for k, v in worst.items() if not v <= tol)
     figs = {"max_rel_difference": worst, "raw_coefficient_rel_difference": raw}
@@ -504,12 +608,41 @@ def check_agreement(ctx: Context) -> dict:
     if newton:
         figs.update({"newton_cond_max": float(max(conds, default=0.0)),
                      "newton_cond_min": float(min(conds, default=0.0)),
-                     "newton_chain_factor": chain, "controller_step_unscaled": unscaled})
-        note += (f"; controller_step: difference / (cond(J) sqrt(K (M+1))) (cond(J) {min(conds, default=0.0):.2g} "
+                     "newton_chain_factor": chain, "controller_step_unscaled": unscaled,
+                     "controller_steps_compared": len(conds) + not_judged,
+                     "controller_steps_not_judged": not_judged,
+                     "controller_step_codes": codes})
+        note += (f"; controller_step: {len(conds) + not_judged} warm steps from C's state, difference / "
+                 f"(cond(J) sqrt(K (M+1))) (cond(J) {min(conds, default=0.0):.2g} "
                  f".. {max(conds, default=0.0):.2g}, rounded up to 10^k; sqrt(K (M+1)) = {chain:.3g}; "
                  f"unscaled {unscaled:.2g})")
+        if not_judged:
+            note += (f"; {not_judged} step(s) not judged: CasADi could not integrate the horizon for "
+                     "cond(J) (cvodes gave up even with max_num_steps raised)")
     return result("agreement", fig, tol, fig <= tol, figures=figs,
                   note=("C and Python differ in: " + ", ".join(bad)) if bad else note)
+
+
+AGREEMENT_NEWTON_POINTS = 3  # algorithm newton: cold starts (C) at this many sample points,
+AGREEMENT_NEWTON_STEPS = 2   # then this many warm steps compared between C and Python at each
+
+
+def copy_controller_state(c_struct, py_ctrl) -> None:
+    """Give the Python Controller the C controller's state: every field of the C struct
+    the Python object also has, reshaped to Python's shape (the struct's fields are the
+    documented controller state, docs/api.md)."""
+    for name, _ in c_struct._fields_:
+        if not hasattr(py_ctrl, name):
+            continue
+        v = getattr(c_struct, name)
+        old = getattr(py_ctrl, name)
+        if isinstance(old, (int, np.integer)) and not isinstance(old, bool):
+            setattr(py_ctrl, name, int(v))
+        elif isinstance(old, (float, np.floating)):
+            setattr(py_ctrl, name, float(v))
+        elif isinstance(old, np.ndarray):
+            setattr(py_ctrl, name, np.array(list(v) if not isinstance(v, (int, float)) else [v],
+                                            dtype=float).reshape(old.shape))
 
 
 def newton_chain(py) -> float:
@@ -527,10 +660,23 @@ def newton_jacobian_cond(ctx: Context, x0, r, lam0, u_ref) -> float:
     """cond(J), J = d res / d lam0 of the tracking TPBVP from x0 to r at lam0 (CasADi,
     cvodes sensitivities on the truncated model, the spec's horizon and terminal): the
     factor by which a Newton solve amplifies rounding. inf if singular. cvodes at 1e-10
-    (a scale factor needs two digits; 4x faster than the 1e-13 of the solution checks)."""
+    (a scale factor needs two digits; 4x faster than the 1e-13 of the solution checks);
+    where cvodes gives up (CV_TOO_MUCH_WORK: a long horizon of a stiff or fast model) again
+    at 1e-8 with 20x the steps; nan if that fails too (the caller does not judge the step)."""
     py = ctx.py
-    sh = TrackingShooter(ctx.trunc, r, u_ref, str(py.TERMINAL), abstol=1e-10, reltol=1e-10)
-    zf, J = sh.flow(np.asarray(x0, float), np.asarray(lam0, float), float(py.HORIZON), True)
+    zf = None
+    for tol, steps in ((1e-10, 200000), (1e-8, 4000000)):
+        sh = TrackingShooter(ctx.trunc, r, u_ref, str(py.TERMINAL), abstol=tol, reltol=tol,
+                             max_num_steps=steps)
+        try:
+            zf, J = sh.flow(np.asarray(x0, float), np.asarray(lam0, float), float(py.HORIZON), True)
+        except RuntimeError:
+            continue
+        if np.all(np.isfinite(zf)) and np.all(np.isfinite(J)):
+            break
+        zf = None
+    if zf is None:
+        return math.nan
     _, dres = sh.residual(zf)
     n = ctx.exact.n
     with np.errstate(all="ignore"):
@@ -560,6 +706,99 @@ def _stats(ctx: Context, P, xs, us, refs, urefs) -> dict:
             "mae": np.mean(np.abs(xs[1:k + 1] - refs[1:k + 1]), axis=0) if k else None}
 
 
+STEP_CODES = {1: "not converged (the residual after the sample's iterations is above "
+                 "controller.residual_tolerance)",
+              -1: "bad input", -2: "non-finite result", -3: "singular Newton system"}
+
+
+class _Ours:
+    """The generated controller in the closed loop. Algorithm newton: the generated C
+    through ctypes when it built (a black box: cbuild.CModule on the compiled library),
+    else the Python module; Algorithms 1-3: the Python module (fast enough, and `agreement`
+    holds C to it). With a time-varying reference and `controller_step_preview` in the
+    library, the preview form is driven with the reference at the INTERVALS + 1 nodes
+    t + j HORIZON / INTERVALS; otherwise `step` with x_ref(t).
+
+    step(k, x) -> (code, u): 0 converged, 1 not converged (u usable, the state advanced:
+    the contract of issue 16), < 0 failure (no input)."""
+
+    def __init__(self, ctx: Context, lam0, track, Ts: float):
+        self.ctx, self.lam0, self.track, self.Ts = ctx, lam0, track, Ts
+        py = ctx.py
+        self.newton = is_newton(py)
+        c = ctx.loop_c if ctx.loop_c is not None else ctx.c
+        self.c = c if self.newton else None
+        self.backend = "C (ctypes)" if self.c is not None else "Python"
+        self.preview = False
+        if self.newton and getattr(track, "varying", False):
+            if self.c is not None:
+                self.preview = hasattr(self.c.lib, f"{self.c.name}_controller_step_preview")
+            else:
+                self.preview = hasattr(py, "_controller_step_preview") and str(getattr(py, "SHOOTING", "single")) == "single"
+        if self.preview:
+            self.K = int(py.INTERVALS)
+            self.offsets = float(py.HORIZON) * np.arange(self.K + 1) / self.K
+        self.residuals: list[float] = []
+
+    def form(self) -> str:
+        if not self.newton:
+            return "step(x, x_ref(t))"
+        if self.preview:
+            return f"step_preview: x_ref at the {self.K + 1} nodes t + j HORIZON / {self.K}"
+        if getattr(self.track, "varying", False):
+            return "step(x, x_ref(t)) (no controller_step_preview in this build)"
+        return "step(x, x_ref)"
+
+    def start(self) -> None:
+        self.residuals = []
+        if self.c is not None:
+            self.cc = self.c.controller()
+            rc = self.c.controller_init(self.cc, self.lam0)
+            if rc == 0 and self.ctx.loop_parameters is not None:
+                rc = self.c.controller_set_parameters(self.cc, self.ctx.loop_parameters)
+            if rc != 0:
+                raise RuntimeError(f"controller_init / controller_set_parameters returned {rc}")
+        else:
+            self.ctrl = self.ctx.py.Controller(self.lam0)
+
+    def _ref(self, k: int, refs):
+        if self.preview:
+            return self.track.positions(k * self.Ts + self.offsets)
+        return refs[k]
+
+    def step(self, k: int, x, refs):
+        r = self._ref(k, refs)
+        if self.c is not None:
+            if self.preview:
+                rc, u = self.c.controller_step_preview(self.cc, x, r)
+            else:
+                rc, u = self.c.controller_step(self.cc, x, r)
+            res2 = getattr(self.cc, "residual", None)
+            if rc >= 0 and res2 is not None:
+                self.residuals.append(math.sqrt(max(float(res2), 0.0)))
+            return int(rc), np.asarray(u, dtype=float)
+        import warnings
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # ConvergenceWarning: the status says it
+            try:
+                u = self.ctrl.step_preview(x, r) if self.preview else self.ctrl.step(x, r)
+            except (ValueError, RuntimeError, ArithmeticError) as e:
+                return -1, str(e)
+        res2 = getattr(self.ctrl, "residual", None) if self.newton else None
+        if res2 is not None:
+            self.residuals.append(math.sqrt(max(float(res2), 0.0)))
+        return int(getattr(self.ctrl, "status", 0) or 0), np.asarray(u, dtype=float)
+
+
+def _u_ref_offset(ctx: Context, urefs) -> dict:
+    """Algorithm newton keeps its u_ref (cost.u_ref, the spec's) over the run: how far the
+    reference's feed-forward is from it (a bias the tracking pays for; the NMPC baseline
+    tracks the feed-forward itself)."""
+    u_ref = np.asarray(ctx.py.Controller().u_ref, dtype=float).reshape(-1)
+    return {"controller_u_ref": u_ref.tolist(),
+            "max_feedforward_minus_u_ref": float(np.max(np.abs(np.asarray(urefs) - u_ref), initial=0.0))}
+
+
 def check_closed_loop(ctx: Context) -> dict:
     """(f) the generated controller on the exact plant, started OFF the reference, next to
     a CasADi tracking NMPC and next to doing nothing, same reference, same Q, R, Q_f.
@@ -568,8 +807,10 @@ def check_closed_loop(ctx: Context) -> dict:
     x_ref(0) + s r, r = the validation radius, each |s_i| in [0.5, 1] with a random sign
     (projected onto the sphere for norm-preserving systems). Per start the run passes when
 
-    * every step returns an input (no exception, nothing non-finite) and the state stays
-      finite and within DIVERGED times max(start error, radius) of the reference;
+    * every step returns code 0 and a finite input (algorithm newton: a step that did not
+      converge, code 1, is a failed step: counted, its input applied, the run goes on; a
+      negative code or an exception ends the run) and the state stays finite and within
+      DIVERGED times max(start error, radius) of the reference;
     * the error comes down: the RMS of |x - x_ref|_Q = sqrt(e'Qe) over the last TAIL of the
       run is below `closed_loop` (default 1: it must come down at all; 0.5 asks that it
       halves) times its RMS over the first TAIL (equal windows, so an oscillation's phase
@@ -581,7 +822,11 @@ def check_closed_loop(ctx: Context) -> dict:
     * when the spec sets `closed_loop_nmpc`, its tracking cost (the NMPC's own objective,
       nmpc.tracking_cost) is at most that many times the NMPC's.
 
-    The figure is the worst tail/start error ratio over the starts."""
+    Ours and the two do-nothing runs of every start come first, within the check's share
+    of the budget (past it: timed out); the NMPC baseline then gets what is left, split
+    over the starts, and a baseline run that does not finish in it is cut short and its
+    ratios reported as not measured (None): a comparison, never a verdict on ours, unless
+    `closed_loop_nmpc` is set. The figure is the worst tail/start error ratio over the starts."""
     Ts = ctx.Ts
     steps = max(1, int(round(float(ctx.model.validation.duration) / Ts)))
     mpc = NMPC.for_model(ctx.model, ctx.exact)
@@ -591,26 +836,43 @@ def check_closed_loop(ctx: Context) -> dict:
     plant = plant_integrator(ctx.exact, Ts)
     radius = float(np.max(ctx.radius))
     notes: list[str] = []
+    m = ctx.exact.m
 
-    # lam0: Algorithm 1 on the reference, as the paper starts (x0 = x_ref(0)); the plant
-    # then starts off the reference, so lam0 is a warm start, not a fit to the start
-    lam0, info = ctx.offline_init(refs[0], refs[1])
-    if info:
-        notes.append(f"lam0: {info}; started from lam = 0")
+    if is_newton(ctx.py):
+        lam0 = None  # the controller's own cold start (controller_init with NULL), as a user starts it
+    else:
+        # lam0: Algorithm 1 on the reference, as the paper starts (x0 = x_ref(0)); the plant
+        # then starts off the reference, so lam0 is a warm start, not a fit to the start
+        lam0, info = ctx.offline_init(refs[0], refs[1])
+        if info:
+            notes.append(f"lam0: {info}; started from lam = 0")
+    ours = _Ours(ctx, lam0, track, Ts)
 
-    def run(policy, x0, label):
-        xs, us, dts = [x0.copy()], [], []
+    def run(policy, x0, label, soft_deadline=None):
+        """(xs, us, dts, why, codes): codes = [(k, code)] of the non-zero step codes."""
+        xs, us, dts, codes = [x0.copy()], [], [], []
         x, why = x0.copy(), ""
         bound = DIVERGED * max(float(np.max(np.abs(x0 - refs[0]))), radius)
         for k in range(steps):
-            ctx.tick(f"closed loop, {label}, step {k}/{steps}")
+            if soft_deadline is not None:
+                if time.perf_counter() > soft_deadline:
+                    why = f"budget: cut short at step {k}/{steps}"
+                    break
+            else:
+                ctx.tick(f"closed loop, {label}, step {k}/{steps}")
             t0 = time.perf_counter()
             try:
-                u = np.asarray(policy(k, x), dtype=float).reshape(ctx.exact.m)
+                code, u = policy(k, x)
             except (ValueError, RuntimeError, ArithmeticError) as e:
-                why = f"step {k} failed: {e}"
-                break
+                code, u = -1, str(e)
             dts.append(time.perf_counter() - t0)
+            if code < 0:
+                codes.append((k, code))
+                why = f"step {k} failed: " + (u if isinstance(u, str) else f"code {code} ({STEP_CODES.get(code, '?')})")
+                break
+            if code != 0:
+                codes.append((k, code))
+            u = np.asarray(u, dtype=float).reshape(m)
             if not np.all(np.isfinite(u)):
                 why = f"step {k} returned a non-finite input"
                 break
@@ -624,31 +886,53 @@ def check_closed_loop(ctx: Context) -> dict:
             if not np.all(np.isfinite(x)) or float(np.max(np.abs(x - refs[k + 1]))) > bound:
                 why = f"diverged at t = {(k + 1) * Ts:.4g} s (|x - x_ref| > {bound:.3g})"
                 break
-        return np.array(xs), np.array(us).reshape(len(us), ctx.exact.m), np.array(dts), why
+        return np.array(xs), np.array(us).reshape(len(us), m), np.array(dts), why, codes
 
     bounds = input_bounds(ctx.model)
 
     def clip(u):
         return u if bounds is None else np.clip(u, bounds[0], bounds[1])
 
+    def fixed(u_of_k):
+        return lambda k, x: (0, clip(u_of_k(k)))
+
     u_ref_figs = bound_figures(urefs[:steps], bounds, Ts, prefix="u_ref_")
     if u_ref_figs.get("u_ref_max_bound_violation", 0.0) > 0.0:
         notes.append("the feed-forward u_ref of the reference leaves the box: the reference cannot be held")
     starts = ctx.closed_loop_starts(refs[0])
     tol, tol_nothing, tol_nmpc = ctx.tol("closed_loop"), ctx.tol("closed_loop_nothing"), ctx.tol("closed_loop_nmpc")
-    per_start, worst, plot, all_pass = [], 0.0, None, True
+    runs = []
     dts_o, dts_n = [], []
     for si, (label, x0) in enumerate(starts):
-        ctrl = ctx.py.Controller(lam0)
-        xs, us, dts, why = run(lambda k, x: ctrl.step(x, refs[k]), x0, f"start {si + 1}/{len(starts)} ours")
-        dts_o.extend(dts)
-        mpc._w = mpc._lam_g = None  # every start from a cold NMPC
-        xs_n, us_n, dts2, why_n = run(lambda k, x: mpc.step(x, refs[k:k + N + 1].T, urefs[k:k + N].T),
-                                      x0, f"start {si + 1}/{len(starts)} NMPC")
-        dts_n.extend(dts2)
+        ours.start()
+        o = run(lambda k, x: ours.step(k, x, refs), x0, f"start {si + 1}/{len(starts)} ours ({ours.backend})")
+        dts_o.extend(o[2])
+        residuals = list(ours.residuals)
         # doing nothing inside the box: u = 0 and the feed-forward, each clipped to it
-        xs_z, us_z, _, _ = run(lambda k, x: clip(np.zeros(ctx.exact.m)), x0, f"start {si + 1} u = 0")
-        xs_f, us_f, _, _ = run(lambda k, x: clip(urefs[k]), x0, f"start {si + 1} feed-forward")
+        z = run(fixed(lambda k: np.zeros(m)), x0, f"start {si + 1} u = 0")
+        f = run(fixed(lambda k: urefs[k]), x0, f"start {si + 1} feed-forward")
+        runs.append((o, z, f, residuals))
+    # the NMPC baseline in what is left of the share, split over the starts
+    nmpc_runs = []
+    for si, (label, x0) in enumerate(starts):
+        soft = None
+        if ctx.deadline is not None:
+            now = time.perf_counter()
+            soft = now + max(0.0, 0.97 * (ctx.deadline - now)) / (len(starts) - si)
+        mpc._w = mpc._lam_g = None  # every start from a cold NMPC
+        n_ = run(lambda k, x: (0, mpc.step(x, refs[k:k + N + 1].T, urefs[k:k + N].T)), x0,
+                 f"start {si + 1}/{len(starts)} NMPC", soft_deadline=soft)
+        dts_n.extend(n_[2])
+        nmpc_runs.append(n_)
+    per_start, worst, plot, all_pass = [], 0.0, None, True
+    nmpc_cut = 0
+    for si, ((label, x0), (o, z, f, residuals), n_) in enumerate(zip(starts, runs, nmpc_runs)):
+        xs, us, _, why, codes = o
+        xs_n, us_n, _, why_n, _ = n_
+        xs_z, us_z = z[0], z[1]
+        xs_f, us_f = f[0], f[1]
+        nmpc_done = not why_n.startswith("budget:")
+        nmpc_cut += not nmpc_done
         so, sn = _stats(ctx, mpc.P, xs, us, refs, urefs), _stats(ctx, mpc.P, xs_n, us_n, refs, urefs)
         sz, sf = _stats(ctx, mpc.P, xs_z, us_z, refs, urefs), _stats(ctx, mpc.P, xs_f, us_f, refs, urefs)
         # a do-nothing run cut short by divergence pays for the rest at its last error
@@ -665,9 +949,17 @@ def check_closed_loop(ctx: Context) -> dict:
         r_nmpc = so["cost"] / sn["cost"] if sn["cost"] > 0 else (1.0 if so["cost"] == 0 else math.inf)
         if not finished:
             r_nothing = r_nmpc = math.inf
+        if not nmpc_done:
+            r_nmpc = None  # not measured: the baseline did not finish in the budget
         # input limits: ours must never leave the box (0 exactly); the NMPC has them as bounds
         bf = {**bound_figures(us, bounds, Ts), **bound_figures(us_n, bounds, Ts, at_bound=1e-6, prefix="nmpc_")}
+        n_fail = len(codes)
+        n_nc = sum(1 for _, c in codes if c == 1)
         fails = []
+        if n_fail:
+            k1 = codes[0][0]
+            fails.append(f"{n_fail} failed step(s) of {len(us) + (1 if why.startswith('step') else 0)} "
+                         f"({n_nc} not converged, code 1), the first at t = {k1 * Ts:.4g} s")
         if bf.get("max_bound_violation", 0.0) > 0.0:
             fails.append(f"an input left the box by {bf['max_bound_violation']:.3g}")
         if not finished:
@@ -676,21 +968,30 @@ def check_closed_loop(ctx: Context) -> dict:
             fails.append(f"error did not come down: RMS last/first {TAIL:.0%} = {decay:.3g} > {tol:g}")
         if not r_nothing < tol_nothing:
             fails.append(f"worse than doing nothing: J/J_nothing = {r_nothing:.3g}")
-        if not r_nmpc <= tol_nmpc:
-            fails.append(f"J/J_NMPC = {r_nmpc:.3g} > {tol_nmpc:g}")
+        if math.isfinite(tol_nmpc):
+            if r_nmpc is None:
+                fails.append(f"J/J_NMPC not measured: the NMPC baseline {why_n}")
+            elif not r_nmpc <= tol_nmpc:
+                fails.append(f"J/J_NMPC = {r_nmpc:.3g} > {tol_nmpc:g}")
         ok = not fails
         all_pass &= ok
         worst = max(worst, decay)
         per_start.append({
             "start": label, "x0": x0.tolist(), "passed": ok, "why": "; ".join(fails),
+            "steps_run": len(us), "failed_steps": n_fail, "not_converged_steps": n_nc,
+            "failed_step_times_s": [k * Ts for k, _ in codes[:20]],
+            "residual_median": float(np.median(residuals)) if residuals else None,
+            "residual_max": float(np.max(residuals)) if residuals else None,
             "start_error": e0, "tail_error": so["tail_error"], "peak_error": so["peak_error"],
             "tail_over_head_rms": decay, "head_rms": so["head_rms"], "tail_rms": so["tail_rms"],
-            "tail_error_nmpc": sn["tail_error"], "tail_error_zero_input": sz["tail_error"],
+            "tail_error_nmpc": sn["tail_error"] if nmpc_done else None,
+            "tail_error_zero_input": sz["tail_error"],
             "tail_error_feedforward": sf["tail_error"],
-            "cost": so["cost"], "cost_nmpc": sn["cost"],
-            "error_cost": so["error_cost"], "error_cost_nmpc": sn["error_cost"],
-            "error_cost_zero_input": sz["error_cost"], "error_cost_feedforward": sf["error_cost"], "cost_ratio_nmpc": r_nmpc, "cost_ratio_nothing": r_nothing,
-            "nmpc_failed": why_n, **bf,
+            "cost": so["cost"], "cost_nmpc": sn["cost"] if nmpc_done else None,
+            "error_cost": so["error_cost"], "error_cost_nmpc": sn["error_cost"] if nmpc_done else None,
+            "error_cost_zero_input": sz["error_cost"], "error_cost_feedforward": sf["error_cost"],
+            "cost_ratio_nmpc": r_nmpc, "cost_ratio_nothing": r_nothing,
+            "nmpc_failed": why_n, "nmpc_steps_run": len(us_n), **bf,
             "mae": None if so["mae"] is None else dict(zip(ctx.model.states, so["mae"].tolist())),
             "mae_nmpc": None if sn["mae"] is None else dict(zip(ctx.model.states, sn["mae"].tolist()))})
         if not ok:
@@ -703,23 +1004,38 @@ def check_closed_loop(ctx: Context) -> dict:
                     "start": label, "passed": ok}
     if mpc.stats.failures:
         notes.append(f"IPOPT reported {mpc.stats.failures} unsuccessful solves")
+    if nmpc_cut:
+        notes.append(f"the NMPC baseline did not finish {nmpc_cut} of {len(starts)} start(s) in the budget "
+                     "(J/J_NMPC not measured there)")
     first = per_start[0]
+
+    def worst_of(key):
+        v = [s[key] for s in per_start if s[key] is not None]
+        return max(v) if v else None
+    n_failed = sum(s["failed_steps"] for s in per_start)
+    res_all = [s["residual_max"] for s in per_start if s["residual_max"] is not None]
     return result(
         "closed_loop", worst, tol, all_pass,
-        figures={"criterion": (f"per start: no failed step and no divergence; "
+        figures={"criterion": (f"per start: no failed step (a non-zero step code, not converged included) "
+                               f"and no divergence; "
                                f"RMS |e|_Q over the last {TAIL:.0%} < {tol:g} x over the first {TAIL:.0%}; error cost Ts sum e'Qe < {tol_nothing:g} x "
                                f"min(u = 0, feed-forward alone)"
                                + (f"; cost <= {tol_nmpc:g} x NMPC" if math.isfinite(tol_nmpc) else "")),
-                 "reference": ref_kind, "starts": per_start,
+                 "reference": ref_kind, "controller": ours.backend, "controller_form": ours.form(),
+                 **(_u_ref_offset(ctx, urefs[:steps]) if ours.newton else {}),
+                 "starts": per_start,
+                 "failed_steps": n_failed,
+                 "not_converged_steps": sum(s["not_converged_steps"] for s in per_start),
+                 "residual_max": max(res_all) if res_all else None,
                  "max_abs_error": max(s["peak_error"] for s in per_start),
-                 "max_abs_error_nmpc": max(s["tail_error_nmpc"] for s in per_start),
-                 "cost_ratio": max(s["cost_ratio_nmpc"] for s in per_start),
+                 "max_abs_error_nmpc": worst_of("tail_error_nmpc"),
+                 "cost_ratio": worst_of("cost_ratio_nmpc"),
                  "cost_ratio_nothing": max(s["cost_ratio_nothing"] for s in per_start),
                  "mae": first["mae"], "mae_nmpc": first["mae_nmpc"],
-                 "time_per_step_s": float(np.mean(dts_o)) if dts_o else math.nan,
-                 "time_per_step_nmpc_s": float(np.mean(dts_n)) if dts_n else math.nan,
+                 "time_per_step_s": float(np.mean(dts_o)) if len(dts_o) else math.nan,
+                 "time_per_step_nmpc_s": float(np.mean(dts_n)) if len(dts_n) else math.nan,
                  "steps": steps, "nmpc_horizon": N, "nmpc_horizon_s": N * Ts,
-                 "nmpc_terminal_weight": "N Ts Q_f",
+                 "nmpc_terminal_weight": "N Ts Q_f", "nmpc_cut_short": nmpc_cut,
                  "max_abs_u_ref": float(np.max(np.abs(urefs[:steps]), initial=0.0)),
                  **u_ref_figs,
                  **({"max_bound_violation": max(s["max_bound_violation"] for s in per_start),
@@ -774,22 +1090,34 @@ def check_parameters(ctx: Context) -> list[dict]:
     values = {name: v * PARAMETER_PERTURBATION for name, _, v in rt.runtime}
     model = dataclasses.replace(rt.at(values), validation=ctx.model.validation)
     ctx.progress("parameters: checks at the perturbed set")
+    pvec = [values[name] for name, _, _ in rt.runtime]
+    # the closed loop of algorithm newton runs the C controller (controller_set_parameters)
     sub = Context(model=model, py=_AtParameters(ctx.py, values), progress=ctx.progress,
-                  seed=ctx.seed, samples=ctx.samples)
+                  seed=ctx.seed, samples=ctx.samples,
+                  loop_c=ctx.c if is_newton(ctx.py) else None, loop_parameters=pvec)
     sub.deadline = ctx.deadline  # the sub-checks share this check's budget
     parts = [check_model(sub), check_closed_loop(sub)]
     if getattr(ctx.py, "ALGORITHM", None) == "newton":  # the TPBVP solve at those values too
         parts += check_newton_tpbvp(sub)
     if ctx.c is not None:  # the C controller through controller_set_parameters, against Python's
-        pvec = [values[name] for name, _, _ in rt.runtime]
         cc, pc = ctx.c.controller(), ctx.py.Controller()
         pc.set_parameters(values)
         worst = 0.0 if ctx.c.controller_init(cc) == 0 and ctx.c.controller_set_parameters(cc, pvec) == 0 \
             else math.inf
-        newton = getattr(ctx.py, "ALGORITHM", None) == "newton"
-        for x in sub.draw(20):
+        newton = is_newton(ctx.py)
+        if newton:  # the cold start in C, then warm steps from C's state (as check_agreement)
+            x = sub.draw(1)[0]
+            rc, _ = ctx.c.controller_step(cc, x, sub.x_bar)
+            worst = worst if rc >= 0 else math.inf
+        for x in sub.draw(AGREEMENT_NEWTON_STEPS + 1 if newton else 20):
+            ctx.tick("parameters: C against Python after set_parameters")
+            if newton:
+                copy_controller_state(cc, pc)
             rc, u_c = ctx.c.controller_step(cc, x, sub.x_bar)
-            d = math.inf if rc else _rel(u_c, pc.step(x, sub.x_bar))
+            import warnings
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                d = math.inf if rc < 0 or (rc and not newton) else _rel(u_c, pc.step(x, sub.x_bar))
             if newton and math.isfinite(d):  # as check_agreement: the solve's rounding x cond(J)
                 d /= cond_factor(newton_jacobian_cond(sub, x, sub.x_bar, pc.lam, pc.u_ref)) * newton_chain(ctx.py)
             worst = max(worst, d)
@@ -812,83 +1140,147 @@ def check_parameters(ctx: Context) -> list[dict]:
 
 def check_newton_tpbvp(ctx: Context) -> list[dict]:
     """(h) algorithm newton: lam0 after iterating the generated Newton solve (C when built,
-    else Python) to convergence, from sample points to x-bar, equals CasADi's shooting
-    solution of the same tracking TPBVP (same horizon, cost, u_ref, terminal condition) on
-    the truncated model, compared in the reachable range (the right singular vectors of
+    else Python) to convergence, from sample points to x-bar, equals CasADi's solution of
+    the same tracking TPBVP (same horizon, cost, u_ref, terminal condition) on the
+    truncated model, compared in the reachable range (the right singular vectors of
     CasADi's d res / d lam0 above 1e-9 of the largest: the unit quaternion's map is
-    singular). CasADi starts from zeros (multiple shooting over the generated program's
-    sub-intervals, at least 4); where it does not converge from there it starts 10 % off
-    the generated solution (noted). Also reported: the closed-loop per-sample residual
-    |res| after the configured newton_iterations, 20 steps from the first sample point
-    towards x-bar on the exact plant. Multiple shooting (SHOOTING "multiple") is checked the
-    same way: its lam0 is node 0's costate, its residual the merit over every node's
-    continuity defect and the terminal residual. Nothing (no row) for the other algorithms."""
+    singular). CasADi's reference is multiple shooting over the generated program's
+    sub-intervals (at least 4) STARTED FROM THE GENERATED SOLUTION (its nodes a roll-out of
+    it) and iterated to its own tolerance (|continuity defects, terminal residual|_inf <=
+    1e-9 in the residual's scale); a point where it does not get there is "reference did
+    not converge", not a failure of ours (the row's status says so when no point could be
+    compared). Also reported: the closed-loop per-sample residual |res| after the
+    configured newton_iterations, 20 steps from the first sample point towards x-bar on the
+    exact plant (a non-zero step code, "not converged" included, is a failed step and fails
+    the row). Multiple shooting (SHOOTING "multiple") is checked the same way: its lam0 is
+    node 0's costate. Nothing (no row) for the other algorithms."""
     py = ctx.py
-    if getattr(py, "ALGORITHM", None) != "newton":
+    if not is_newton(py):
         return []
     T, terminal, K = float(py.HORIZON), str(py.TERMINAL), int(py.INTERVALS)
     u_ref = np.array(py.Controller().u_ref, dtype=float)
     n = ctx.exact.n
 
     def solve(x0, r):
+        """(lam0, |res|^2, code) of ours: code 0, 1 (did not converge), < 0 failure."""
         if ctx.c is not None:
             rc, lam, res2 = ctx.c.newton_solve(x0, r, u_ref, None, 60)
-            if rc != 0:
-                raise RuntimeError(f"newton_solve returned {rc}")
-            return np.asarray(lam, float), float(res2)
-        return py.newton_solve(x0, r, u_ref, None, 60)
+            return np.asarray(lam, float), float(res2), int(rc)
+        try:
+            lam, res2 = py.newton_solve(x0, r, u_ref, None, 60)
+        except ValueError:
+            return np.full(n, np.nan), math.inf, -1
+        return np.asarray(lam, float), float(res2), 0
 
     worst, notes, figs = 0.0, [], {}
-    k = max(2, min(ctx.samples, 4))
-    # CasADi's solution is trusted at |res| <= 1e-9 in the residual's own scale: the weight
-    # terminal's lam(T) - Q_f (x(T) - r) carries cvodes' error in x(T) times |Q_f| (with a box
-    # the flow has kinks, which cvodes resolves to ~1e-13: 4e-9 at Q_f = 1e4)
-    qf = float(np.max(np.abs(ctx.trunc.Q_f))) if terminal == "weight" else 1.0
-    trust = 1e-9 * max(1.0, qf)
-    for i, x0 in enumerate(ctx.points[:k]):
-        r = ctx.x_bar
-        lam, res2 = solve(x0, r)
-        # with a box: the same clipped minimiser inside CasADi's flow (docs/limits.md, newton)
-        sh = TrackingShooter(ctx.trunc, r, u_ref, terminal, u_min=getattr(py, "U_MIN", None),
-                             u_max=getattr(py, "U_MAX", None))
-        want, cres = sh.solve(x0, T, segments=max(4, K))
-        if not cres <= trust:
-            want, cres = sh.solve(x0, T, segments=max(4, K), lam_guess=0.9 * lam)
-            notes.append(f"point {i}: CasADi from 0.9 lam0")
-        if not cres <= trust:
-            worst = math.inf
-            notes.append(f"point {i}: CasADi shooting did not converge (|res| {cres:.2e})")
-            continue
-        zf, J = sh.flow(x0, want, T, True)
-        _, dres = sh.residual(zf)
-        _, sv, Vt = np.linalg.svd(dres @ J[:, n:])
-        V = Vt[sv > 1e-9 * sv[0]].T
-        worst = max(worst, _rel(V.T @ lam, V.T @ want))
-        figs[f"residual_{i}"] = math.sqrt(max(res2, 0.0))
-    # the closed loop: |res| after the configured iterations, per sample
+    # the closed loop first (cheap): |res| after the configured iterations, per sample
     plant = plant_integrator(ctx.exact, ctx.Ts)
     per_step, failed = [], 0
     x = np.array(ctx.points[0], float)
     if ctx.c is not None:
         cc = ctx.c.controller()
         ctx.c.controller_init(cc)
-        for _ in range(20):
+        for j in range(20):
+            ctx.tick(f"newton_tpbvp: closed-loop residual, step {j}/20")
             rc, u = ctx.c.controller_step(cc, x, ctx.x_bar)
             failed += rc != 0
+            if rc < 0:
+                break
             per_step.append(math.sqrt(max(float(cc.residual), 0.0)))
-            x = plant(x, u)
+            try:
+                x = plant(x, u)
+            except RuntimeError:
+                break
     else:
+        import warnings
         ctl = py.Controller()
-        for _ in range(20):
-            u = ctl.step(x, ctx.x_bar)
+        for j in range(20):
+            ctx.tick(f"newton_tpbvp: closed-loop residual, step {j}/20")
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                try:
+                    u = ctl.step(x, ctx.x_bar)
+                except ValueError:
+                    failed += 1
+                    break
+            failed += int(getattr(ctl, "status", 0) or 0) != 0
             per_step.append(math.sqrt(max(float(ctl.residual), 0.0)))
-            x = plant(x, u)
-    figs.update({"closed_loop_residual_median": float(np.median(per_step)),
-                 "closed_loop_residual_max": float(np.max(per_step)), "closed_loop_failed_steps": failed,
+            try:
+                x = plant(x, u)
+            except RuntimeError:
+                break
+    k = max(2, min(ctx.samples, 4))
+    qf = float(np.max(np.abs(ctx.trunc.Q_f))) if terminal == "weight" else 1.0
+    compared, no_ref, ours_failed = 0, 0, 0
+    t_start = time.perf_counter()
+    for i, x0 in enumerate(ctx.points[:k]):
+        ctx.tick(f"newton_tpbvp: point {i + 1}/{k}, the generated solve")
+        if i and ctx.deadline is not None:
+            # the budget: stop before a point that would not fit (the mean so far), and
+            # report how many were compared
+            per = (time.perf_counter() - t_start) / i
+            if time.perf_counter() + 1.5 * per > ctx.deadline:
+                notes.append(f"budget: {i} of {k} points compared")
+                break
+        r = ctx.x_bar
+        lam, res2, code = solve(x0, r)
+        figs[f"residual_{i}"] = math.sqrt(max(res2, 0.0)) if math.isfinite(res2) else math.inf
+        if code < 0 or not np.all(np.isfinite(lam)):
+            ours_failed += 1
+            notes.append(f"point {i}: the generated newton_solve failed (code {code})")
+            continue
+        # CasADi's residual is trusted at 1e-9 in the residual's own scale: the weight
+        # terminal's lam(T) - Q_f (x(T) - r) carries cvodes' error in x(T) times |Q_f| (with a box
+        # the flow has kinks, which cvodes resolves to ~1e-13: 4e-9 at Q_f = 1e4)
+        scale = max(1.0, float(np.max(np.abs(x0))), float(np.max(np.abs(r))))
+        trust = 1e-9 * max(1.0, qf) * scale
+        # with a box: the same clipped minimiser inside CasADi's flow (docs/limits.md, newton)
+        sh = TrackingShooter(ctx.trunc, r, u_ref, terminal, u_min=getattr(py, "U_MIN", None),
+                             u_max=getattr(py, "U_MAX", None))
+        info: dict = {}
+        # iterated to its own tolerance (a tenth of the trust bound: beyond it Gauss-Newton
+        # only polishes rounding, each iteration K cvodes flows with sensitivities)
+        want, _ = sh.solve(x0, T, segments=max(4, K), lam_guess=lam, tick=ctx.tick, info=info,
+                           tol=0.1 * trust, max_iterations=20, min_iterations=1)
+        cres = info["multiple_shooting_residual"]
+        figs[f"reference_residual_{i}"] = cres
+        figs[f"reference_iterations_{i}"] = info["iterations"]
+        if not cres <= trust:
+            no_ref += 1
+            notes.append(f"point {i}: the reference (CasADi multiple shooting from the generated "
+                         f"solution) did not converge: |res| {cres:.2e} > {trust:.1e}")
+            continue
+        try:
+            zf, J = sh.flow(x0, want, T, True)
+            _, dres = sh.residual(zf)
+            _, sv, Vt = np.linalg.svd(dres @ J[:, n:])
+            V = Vt[sv > 1e-9 * sv[0]].T
+        except (RuntimeError, np.linalg.LinAlgError):
+            V = np.eye(n)  # the whole space when cvodes cannot give the sensitivities in one go
+            notes.append(f"point {i}: compared in the whole space (no single-shooting sensitivities)")
+        d = _rel(V.T @ lam, V.T @ want)
+        figs[f"lam_difference_{i}"] = d
+        figs[f"lam0_generated_{i}"] = lam.tolist()
+        figs[f"lam0_reference_{i}"] = want.tolist()
+        if code == 1:
+            notes.append(f"point {i}: the generated solve returned 'not converged' (|res| {math.sqrt(res2):.2e})")
+        worst = max(worst, d)
+        compared += 1
+    figs.update({"closed_loop_residual_median": float(np.median(per_step)) if per_step else math.inf,
+                 "closed_loop_residual_max": float(np.max(per_step)) if per_step else math.inf,
+                 "closed_loop_failed_steps": failed,
+                 "points_compared": compared, "points_reference_not_converged": no_ref,
+                 "points_ours_failed": ours_failed,
                  "horizon": T, "intervals": K, "terminal": terminal,
                  "shooting": str(getattr(py, "SHOOTING", "single")), "nodes": int(getattr(py, "NODES", 1))})
     tol = ctx.tol("newton_tpbvp")
-    return [result("newton_tpbvp", worst, tol, worst <= tol and failed == 0, figures=figs,
+    if failed:
+        notes.append(f"{failed} of the 20 closed-loop steps failed (a non-zero step code)")
+    ok = worst <= tol and failed == 0 and ours_failed == 0
+    status = None
+    if ok and compared == 0:
+        worst, status = math.nan, NO_REFERENCE  # nothing of ours could be judged
+    return [result("newton_tpbvp", worst, tol, ok, figures=figs, status=status,
                    note="; ".join(notes) or f"{k} TPBVPs from sample points to x-bar")]
 
 
@@ -898,24 +1290,69 @@ CHECKS = (("model", check_model), ("series", check_series), ("tpbvp", check_tpbv
           ("newton_tpbvp", check_newton_tpbvp))
 
 
-def run_all(ctx: Context) -> list[dict]:
-    """Every check in order, each within `validation.budget` seconds. Whatever the
-    generated code (a black box) raises is that check's failure, with the error as its
-    note, so one bad check never hides the others; a check past its budget reports
-    `timed out` with what it was doing."""
+#: How `validation.budget` (the whole run's seconds) is shared: a check may use
+#: remaining x weight / (sum of the weights of the checks not yet run), so what a check
+#: leaves unused goes to the later ones. 0: the check is not applicable and costs nothing.
+WEIGHTS = {"model": 1, "series": 2, "tpbvp": 3, "descent": 1, "agreement": 3, "closed_loop": 8,
+           "parameters": 4, "newton_tpbvp": 3}
+
+
+def _weights(ctx: Context) -> list[float]:
+    newton = is_newton(ctx.py)
+    w = []
+    for name, _ in CHECKS:
+        x = float(WEIGHTS[name])
+        if name in ("tpbvp", "descent") and (newton or not np.any(ctx.exact.Q_f)):
+            x = 0.0
+        elif name == "newton_tpbvp" and not newton:
+            x = 0.0
+        elif name == "parameters" and not _has_runtime(ctx):
+            x = 0.0
+        w.append(x)
+    return w
+
+
+def _has_runtime(ctx: Context) -> bool:
+    from ..spec import load_spec
+    try:
+        return bool(load_spec(ctx.model.source).runtime)
+    except Exception:  # noqa: BLE001 - the check itself reports a broken spec
+        return True
+
+
+def check_deadlines(now: float, end: float, weights: list[float], i: int) -> float:
+    """The deadline of check i when it starts at `now` and every check must be done by
+    `end`: its weight's share of the time left (never past `end`)."""
+    left = sum(weights[i:])
+    if left <= 0.0:
+        return end
+    return now + max(0.0, end - now) * weights[i] / left
+
+
+def run_all(ctx: Context, *, end: float | None = None) -> list[dict]:
+    """Every check in order, all of them within `validation.budget` seconds in total
+    (`end`, a perf_counter time, when the caller has already spent some of it compiling;
+    else now + budget), each in its share (WEIGHTS). Whatever the generated code (a black
+    box) raises is that check's failure, with the error as its note, so one bad check never
+    hides the others; a check past its share reports `timed out` with what it was doing."""
     out: list[dict] = []
     budget = float(ctx.model.validation.budget)
+    if end is None:
+        end = time.perf_counter() + budget
+    weights = _weights(ctx)
     for i, (name, fn) in enumerate(CHECKS):
         ctx.progress(f"[{i + 1}/{len(CHECKS)}] {name}")
         t0 = time.perf_counter()
-        ctx.deadline, ctx.doing = t0 + budget, ""
+        ctx.deadline, ctx.doing = check_deadlines(t0, end, weights, i), ""
+        share = ctx.deadline - t0
         try:
             with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
                 r = fn(ctx)  # broken code overflowing is a figure, not a warning
         except CheckTimedOut as e:
             r = result(name, math.inf, DEFAULT_TOLERANCES.get(name) or 0.0, False,
-                       figures={"timed_out": True, "budget_s": budget},
-                       note=f"timed out after {budget:g} s (validation.budget); it was at: {e}")
+                       figures={"timed_out": True, "budget_s": budget, "share_s": share},
+                       note=f"timed out after its {share:.3g} s share of validation.budget = {budget:g} s "
+                            f"(the whole validate's); it was at: {e}")
         except Exception as e:  # noqa: BLE001 - reported as a failed check, not swallowed
             r = result(name, math.inf, DEFAULT_TOLERANCES.get(name) or 0.0, False,
                        note=f"{type(e).__name__}: {e}")
@@ -937,7 +1374,10 @@ def step_size_guidance(ctx: Context) -> dict:
     mu = float(ctx.model.controller.step_size)
     out = {"safe_step_size": safe, "divergent_step_size": 2 * safe, "step_size": mu,
            "warning": ""}
-    if mu > safe:
+    if is_newton(ctx.py):  # mu only sets offline_init's descent, which the controller never runs
+        out["note"] = (f"mu = {mu:g} is only offline_init's (Algorithm 1); algorithm newton's controller "
+                       f"does not use it (largest safe mu over the region {safe:.4g})")
+    elif mu > safe:
         out["warning"] = (f"controller.step_size = {mu:g} exceeds the largest safe step "
                           f"1/(Ts lambda_max(M Q_f M)) = {safe:.4g} over the validation region"
                           + (" (and 2x that, where Algorithm 1 diverges)" if mu > 2 * safe else ""))

@@ -69,6 +69,19 @@ class TrackingReference:
             raise CasadiReferenceError(f"reference has {expr.numel()} entries, the system {system.n} states")
         self.system = system
         self._fun = ca.Function("x_ref", [t], [expr, ca.jacobian(expr, t)])
+        self._pos = ca.Function("x_ref_only", [t], [expr])
+        self._maps: dict[int, ca.Function] = {}
+        #: True when the reference moves (depends on t): the closed loop then drives
+        #: algorithm newton's preview form with it
+        self.varying = bool(ca.depends_on(expr, t))
+
+    def positions(self, times) -> np.ndarray:
+        """x_ref at each time, shape (len, n), in one CasADi call (the preview form's nodes)."""
+        times = np.asarray(times, dtype=float).reshape(-1)
+        k = times.size
+        if k not in self._maps:
+            self._maps[k] = self._pos.map(k)
+        return np.array(self._maps[k](times.reshape(1, k))).T.reshape(k, self.system.n)
 
     def x(self, t: float) -> np.ndarray:
         return np.array(self._fun(float(t))[0]).reshape(-1)

@@ -452,7 +452,8 @@ class TrackingShooter:
     clip of that on the box (docs/limits.md, newton)."""
 
     def __init__(self, system: System, r, u_ref, terminal: str = "weight", *,
-                 abstol: float = 1e-13, reltol: float = 1e-13, u_min=None, u_max=None):
+                 abstol: float = 1e-13, reltol: float = 1e-13, u_min=None, u_max=None,
+                 max_num_steps: int = 200000):
         s = system
         self.sys, self.terminal = s, terminal
         self.r = np.asarray(r, dtype=float).reshape(s.n)
@@ -475,7 +476,7 @@ class TrackingShooter:
         z = ca.vertcat(s.x, s.lam)
         T = ca.SX.sym("T")
         ode = T * ca.vertcat(at_u(ca.jacobian(H, s.lam).T), at_u(-ca.jacobian(H, s.x).T))
-        opts = {"abstol": abstol, "reltol": reltol, "max_num_steps": 200000}
+        opts = {"abstol": abstol, "reltol": reltol, "max_num_steps": int(max_num_steps)}
         self._int = ca.integrator("track_flow", "cvodes", {"x": z, "p": T, "ode": ode}, 0.0, 1.0, opts)
         Z, P = ca.MX.sym("Z", 2 * s.n), ca.MX.sym("P")
         zf = self._int(x0=Z, p=P)["xf"]
@@ -499,31 +500,55 @@ class TrackingShooter:
         return zT[n:] - self.sys.Q_f @ (zT[:n] - self.r), np.hstack([-self.sys.Q_f, np.eye(n)])
 
     def solve(self, x0, T: float, *, lam_guess=None, segments: int = 8, tol: float = 1e-13,
-              max_iterations: int = 50) -> tuple[np.ndarray, float]:
+              max_iterations: int = 50, tick: Callable[[str], None] | None = None,
+              info: dict | None = None, min_iterations: int = 0) -> tuple[np.ndarray, float]:
         """lam0 of the TPBVP by multiple shooting (`segments` nodes, Gauss-Newton with a
         least-squares step and backtracking on the residual's norm): (lam0, |res|_inf by
-        single shooting over T at lam0)."""
+        single shooting over T at lam0). The nodes start on a roll-out of lam_guess (zeros by
+        default; where the roll-out leaves cvodes' reach, the rest of the nodes hold the last
+        point reached). `tick(what)` is called before every flow (validate's budget: it may
+        raise to stop). `info`, when given, receives "multiple_shooting_residual" (|.|_inf of
+        the continuity defects and the terminal residual at the end), "iterations" and
+        "single_shooting_residual" (inf where cvodes cannot integrate the horizon in one go).
+        `min_iterations` Gauss-Newton steps are taken even below `tol` (each accepted unless it
+        takes the residual above max(its value, tol)): started from a candidate solution, the
+        first step is the linearised error of the candidate."""
         n, K = self.sys.n, int(segments)
         h = T / K
         x0 = np.asarray(x0, dtype=float)
         lam = np.zeros(n) if lam_guess is None else np.asarray(lam_guess, dtype=float)
+        tick = tick or (lambda what: None)
         w = [lam]
         z = np.concatenate([x0, lam])
-        for _ in range(1, K):
-            z, _ = self.flow(z[:n], z[n:], h)
+        for k in range(1, K):
+            tick(f"CasADi multiple shooting: roll-out, node {k}/{K}")
+            try:
+                z_new, _ = self.flow(z[:n], z[n:], h)
+                if np.all(np.isfinite(z_new)):
+                    z = z_new
+            except RuntimeError:
+                pass
             w.append(z)
         w = np.concatenate(w)
 
-        F = multiple_shooting(x0, np.zeros(n), np.eye(n), K,
-                              lambda z, jac: self.flow(z[:n], z[n:], h, jac), self.residual)
+        def seg(z, jac):
+            tick("CasADi multiple shooting")
+            return self.flow(z[:n], z[n:], h, jac)
+
+        F = multiple_shooting(x0, np.zeros(n), np.eye(n), K, seg, self.residual)
 
         def norm(r):
             return float(np.max(np.abs(r))) if np.all(np.isfinite(r)) else math.inf
 
-        r, J = F(w, True)
-        for _ in range(max_iterations):
-            if norm(r) <= tol:
+        it = 0
+        try:
+            r, J = F(w, True)
+        except RuntimeError:
+            r, J = np.full(2 * n * (K - 1) + n, np.inf), None
+        while J is not None and it < max_iterations:
+            if norm(r) <= tol and it >= min_iterations:
                 break
+            accept = max(norm(r), tol) if it < min_iterations else norm(r)
             step = -np.linalg.lstsq(J, r, rcond=1e-12)[0]
             alpha = 1.0
             for _ in range(30):
@@ -531,13 +556,24 @@ class TrackingShooter:
                     r_try, _ = F(w + alpha * step, False)
                 except RuntimeError:
                     r_try = np.full_like(r, np.inf)
-                if norm(r_try) < norm(r):
+                if norm(r_try) < accept or (it < min_iterations and norm(r_try) <= accept):
                     break
                 alpha *= 0.5
             else:
                 break
             w = w + alpha * step
-            r, J = F(w, True)
+            it += 1
+            try:
+                r, J = F(w, True)
+            except RuntimeError:
+                break
         lam0 = w[:n]
-        zT, _ = self.flow(x0, lam0, T)
-        return lam0, norm(self.residual(zT)[0])
+        try:
+            zT, _ = self.flow(x0, lam0, T)
+            single = norm(self.residual(zT)[0])
+        except RuntimeError:
+            single = math.inf
+        if info is not None:
+            info.update({"multiple_shooting_residual": norm(r), "iterations": it,
+                         "single_shooting_residual": single})
+        return lam0, single

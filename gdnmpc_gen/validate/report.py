@@ -43,27 +43,43 @@ def to_json(doc: dict) -> str:
 
 
 def _fmt(x: float) -> str:
+    if x is None:
+        return "n/a"
     if not isinstance(x, (int, float)) or not math.isfinite(x):
         return str(x)
     return f"{x:.3e}"
+
+
+#: the result column of the table per check status (checks.PASS, FAIL, NOT_APPLICABLE, NO_REFERENCE)
+VERDICT = {"pass": "PASS", "fail": "FAIL", "n/a": "N/A", "reference did not converge": "NO REFERENCE"}
+
+
+def _verdict(r: dict) -> str:
+    return VERDICT.get(r.get("status"), "PASS" if r["passed"] else "FAIL")
+
+
+def _fig(r: dict) -> str:
+    return "n/a" if r.get("status") == "n/a" else _fmt(r["figure"])
 
 
 def table(doc: dict) -> str:
     """The terminal view: one row per check and a verdict line."""
     rows = [("check", "figure", "tolerance", "result")]
     for r in doc["checks"]:
-        rows.append((r["name"], _fmt(r["figure"]), _fmt(r["tolerance"]),
-                     "PASS" if r["passed"] else "FAIL"))
+        rows.append((r["name"], _fig(r), _fmt(r["tolerance"]), _verdict(r)))
     w = [max(len(row[i]) for row in rows) for i in range(4)]
     lines = ["  ".join(c.ljust(w[i]) for i, c in enumerate(row)).rstrip() for row in rows]
     lines.insert(1, "  ".join("-" * x for x in w))
     for r in doc["checks"]:
-        if not r["passed"] and r.get("note"):
+        if (not r["passed"] or r.get("status") not in (None, "pass")) and r.get("note"):
             lines.append(f"  {r['name']}: {r['note']}")
     cl = next((r for r in doc["checks"] if r["name"] == "closed_loop"), None)
     if cl and cl.get("figures", {}).get("starts"):
         f = cl["figures"]
         lines.append(f"closed loop: reference {f['reference']}")
+        if f.get("controller"):
+            lines.append(f"  controller: {f['controller']}, {f.get('controller_form', '')}; "
+                         f"failed steps {f.get('failed_steps', 0)} (not converged {f.get('not_converged_steps', 0)})")
         lines.append(f"  pass per start: {f['criterion']}")
         head = ("start", "|e0|_Q", "last/first", "tail ours", "tail NMPC", "tail u=0",
                 "tail ff", "E/E_nothing", "J/J_NMPC", "result")
@@ -79,14 +95,19 @@ def table(doc: dict) -> str:
         lines.append(f"  time/step ours {_fmt(f['time_per_step_s'])} s, NMPC {_fmt(f['time_per_step_nmpc_s'])} s "
                      f"({f.get('nmpc_horizon', '?')}-step horizon)")
     g = doc.get("step_size")
-    if g:
+    if g and g.get("note"):
+        lines.append(f"step size: {g['note']}")
+    elif g:
         lines.append(f"step size: mu = {_fmt(g['step_size'])}, largest safe 1/(Ts lambda_max(M Q_f M)) "
                      f"over the region = {_fmt(g['safe_step_size'])}")
         if g.get("warning"):
             lines.append(f"warning: {g['warning']}")
     nfail = sum(not r["passed"] for r in doc["checks"])
+    other = [r for r in doc["checks"] if r["passed"] and r.get("status") not in (None, "pass")]
+    tail = (f" ({len(other)} not judged: " + ", ".join(f"{r['name']} {_verdict(r)}" for r in other) + ")"
+            if other else "")
     lines.append(f"{doc['name']}: " + ("all checks passed" if nfail == 0 else
-                                      f"{nfail} check(s) FAILED") + f" in {doc['seconds']:.1f} s")
+                                      f"{nfail} check(s) FAILED") + tail + f" in {doc['seconds']:.1f} s")
     return "\n".join(lines)
 
 
@@ -187,12 +208,13 @@ def junit(doc: dict) -> str:
 
     checks = doc["checks"]
     nfail = sum(not c["passed"] for c in checks)
+    nskip = sum(c["passed"] and c.get("status") not in (None, "pass") for c in checks)
     seconds = f"{float(doc.get('seconds', 0.0)):.3f}"
     root = ET.Element("testsuites", {"name": "gdnmpc-gen validate", "tests": str(len(checks)),
                                      "failures": str(nfail), "errors": "0", "time": seconds})
     suite = ET.SubElement(root, "testsuite", {
         "name": str(doc["name"]), "tests": str(len(checks)), "failures": str(nfail),
-        "errors": "0", "skipped": "0", "time": seconds})
+        "errors": "0", "skipped": str(nskip), "time": seconds})
     props = ET.SubElement(suite, "properties")
     for k in ("spec", "name", "generated_dir"):
         if doc.get(k) is not None:
@@ -201,7 +223,7 @@ def junit(doc: dict) -> str:
         case = ET.SubElement(suite, "testcase", {"classname": f"gdnmpc_validate.{doc['name']}",
                                                  "name": str(c["name"])})
         fig, tol = _junit_num(c["figure"]), _junit_num(c["tolerance"])
-        verdict = "PASS" if c["passed"] else "FAIL"
+        verdict = _verdict(c)
         text = f"{c['name']}: figure {fig}, tolerance {tol}: {verdict}"
         if c.get("note"):
             text += f"; {c['note']}"
@@ -214,6 +236,9 @@ def junit(doc: dict) -> str:
                            + (f"; {c['note']}" if c.get("note") else ""),
                 "type": "ValidationCheckFailed"})
             fail.text = text + ("\n" + details if details else "")
+        elif c.get("status") not in (None, "pass"):  # N/A, reference did not converge: not judged
+            ET.SubElement(case, "skipped", {"message": f"{c['name']}: {verdict}"
+                                            + (f"; {c['note']}" if c.get("note") else "")})
         out = ET.SubElement(case, "system-out")
         out.text = text + ("\n" + details if details else "")
     ET.indent(root)
