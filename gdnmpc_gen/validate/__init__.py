@@ -32,6 +32,42 @@ def load_generated_python(path, name: str):
     return module
 
 
+def _compile(spec_path, out: Path, *, timeout: float) -> bool:
+    """Compile the spec in a child process (`gdnmpc-gen compile`), so that a compile longer
+    than what is left of validation.budget is stopped at it: False then. A spec error is
+    raised as a GdnmpcError with compile's own message (file, key, line)."""
+    import os
+    import subprocess
+
+    pkg_root = str(Path(__file__).resolve().parents[2])
+    env = dict(os.environ)
+    env["PYTHONPATH"] = pkg_root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    try:
+        proc = subprocess.run([sys.executable, "-m", "gdnmpc_gen.cli", "compile", str(spec_path), "-o", str(out)],
+                              capture_output=True, text=True, env=env, timeout=max(1.0, timeout))
+    except subprocess.TimeoutExpired:
+        return False
+    if proc.returncode != 0:
+        msg = proc.stderr.strip() or proc.stdout.strip() or f"compile exited {proc.returncode}"
+        raise GdnmpcError(msg.removeprefix("error: "))
+    return True
+
+
+def _out_of_budget(model, budget: float, t0: float, *, as_json, junit, report_dir) -> int:
+    """Compiling took the whole budget: one failed row that says so, exit 1."""
+    from . import checks, report
+    results = [checks.result("compile", float("inf"), budget, False, figures={"timed_out": True, "budget_s": budget},
+                             note=f"timed out: compiling the spec did not finish within validation.budget = "
+                                  f"{budget:g} s (the whole validate's); no check was run")]
+    doc = report.summary(model, results, seconds=time.perf_counter() - t0)
+    if junit is not None:
+        report.write_junit(junit, doc)
+    if report_dir is not None:
+        report.write_report(report_dir, doc, results)
+    print(report.to_json(doc) if as_json else report.table(doc))
+    return 1
+
+
 def _progress(enabled: bool):
     """On a terminal one line that updates in place; in a CI log one line per step."""
     start = time.perf_counter()
@@ -87,14 +123,18 @@ def command(spec_path, *, as_json: bool = False, report_dir=None, seed=None, sam
             v, seed=v.seed if seed is None else int(seed),
             samples=v.samples if samples is None else int(samples),
             budget=v.budget if budget is None else float(budget)))
+    budget = float(model.validation.budget)
     with tempfile.TemporaryDirectory(prefix="gdnmpc-validate-") as tmp:
         if generated_dir is None:
-            from ..compiler import compile_spec
             say("compiling the spec")
             try:
-                compile_spec(spec_path, Path(tmp) / "gen")
+                finished = _compile(spec_path, Path(tmp) / "gen", timeout=t0 + budget - time.perf_counter())
             except GdnmpcError as e:
                 return spec_error(e)
+            if not finished:
+                say.done()
+                return _out_of_budget(model, budget, t0, as_json=as_json, junit=junit,
+                                      report_dir=report_dir)
             gen = Path(tmp) / "gen"
         else:
             gen = Path(generated_dir)
@@ -119,7 +159,6 @@ def command(spec_path, *, as_json: bool = False, report_dir=None, seed=None, sam
                                  seed=model.validation.seed, samples=model.validation.samples)
             # validation.budget is the whole run's: compiling and building count, and the
             # report needs a moment at the end
-            budget = float(model.validation.budget)
             results = checks.run_all(ctx, end=t0 + budget - min(3.0, 0.02 * budget))
             guidance = checks.step_size_guidance(ctx)
     doc = report.summary(model, results, seconds=time.perf_counter() - t0,

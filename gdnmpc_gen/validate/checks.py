@@ -30,7 +30,7 @@ import numpy as np
 from .limits import bound_figures, input_bounds
 from .nmpc import NMPC, TrackingReference, feedforward, tracking_cost
 from .reference import (CasadiReferenceError, Shooter, ShootingNotConverged, System, TrackingShooter, fold,
-                        plant_integrator)
+                        plant_grid_integrator, plant_integrator)
 
 from ..model import VALIDATION_CHECKS  # noqa: E402
 
@@ -561,9 +561,14 @@ def check_agreement(ctx: Context) -> dict:
         # up like a random walk). Where CasADi cannot integrate the horizon (CV_TOO_MUCH_WORK
         # even with max_num_steps raised) the step is compared but not judged (counted).
         plant = plant_integrator(ctx.exact, ctx.Ts)
-        not_judged, codes = 0, []
+        not_judged, codes, skipped = 0, [], 0
+        t_steps, n_steps = 0.0, 0
         for x0 in ctx.points[:AGREEMENT_NEWTON_POINTS]:
             ctx.tick("agreement: newton controller steps")
+            if n_steps and ctx.deadline is not None and \
+                    time.perf_counter() + 1.5 * AGREEMENT_NEWTON_STEPS * t_steps / n_steps > ctx.deadline:
+                skipped += 1  # the budget: a Python step (and its cond(J)) would not fit
+                continue
             cc = c.controller()
             c.controller_init(cc, None)
             rc, uc = c.controller_step(cc, x0, ctx.x_bar)
@@ -578,6 +583,7 @@ def check_agreement(ctx: Context) -> dict:
                     x = plant(x, uc)
                 except RuntimeError:
                     break
+                t_step = time.perf_counter()
                 ctrl_p = py.Controller()
                 copy_controller_state(cc, ctrl_p)
                 import warnings
@@ -596,7 +602,8 @@ def check_agreement(ctx: Context) -> dict:
                 d = _rel(uc, up)
                 unscaled = max(unscaled, d)
                 cond = newton_jacobian_cond(ctx, x, ctx.x_bar, ctrl_p.lam, ctrl_p.u_ref)
-                if not math.isfinite(cond):
+                t_steps, n_steps = t_steps + time.perf_counter() - t_step, n_steps + 1
+                if math.isnan(cond):
                     not_judged += 1
                     continue
                 conds.append(cond)
@@ -616,13 +623,18 @@ def check_agreement(ctx: Context) -> dict:
                  f"(cond(J) sqrt(K (M+1))) (cond(J) {min(conds, default=0.0):.2g} "
                  f".. {max(conds, default=0.0):.2g}, rounded up to 10^k; sqrt(K (M+1)) = {chain:.3g}; "
                  f"unscaled {unscaled:.2g})")
+        figs["controller_points_skipped_for_budget"] = skipped
         if not_judged:
             note += (f"; {not_judged} step(s) not judged: CasADi could not integrate the horizon for "
-                     "cond(J) (cvodes gave up even with max_num_steps raised)")
+                     "cond(J) (cvodes gave up)")
+        if skipped:
+            note += f"; budget: {skipped} of {AGREEMENT_NEWTON_POINTS} points' warm steps skipped"
     return result("agreement", fig, tol, fig <= tol, figures=figs,
                   note=("C and Python differ in: " + ", ".join(bad)) if bad else note)
 
 
+MISS = 1e6                   # newton_tpbvp: CasADi's |res| at the generated lam0 above MISS x its trust bound: not a solution
+REFERENCE_SEGMENTS = 16      # newton_tpbvp: CasADi's multiple shooting uses at most this many segments
 AGREEMENT_NEWTON_POINTS = 3  # algorithm newton: cold starts (C) at this many sample points,
 AGREEMENT_NEWTON_STEPS = 2   # then this many warm steps compared between C and Python at each
 
@@ -658,24 +670,22 @@ def cond_factor(cond: float) -> float:
 
 def newton_jacobian_cond(ctx: Context, x0, r, lam0, u_ref) -> float:
     """cond(J), J = d res / d lam0 of the tracking TPBVP from x0 to r at lam0 (CasADi,
-    cvodes sensitivities on the truncated model, the spec's horizon and terminal): the
-    factor by which a Newton solve amplifies rounding. inf if singular. cvodes at 1e-10
-    (a scale factor needs two digits; 4x faster than the 1e-13 of the solution checks);
-    where cvodes gives up (CV_TOO_MUCH_WORK: a long horizon of a stiff or fast model) again
-    at 1e-8 with 20x the steps; nan if that fails too (the caller does not judge the step)."""
+    cvodes sensitivities on the truncated model, the spec's horizon, terminal and input box):
+    the factor by which a Newton solve amplifies rounding. inf if singular. cvodes at 1e-10
+    (a scale factor needs two digits; 4x faster than the 1e-13 of the solution checks); nan
+    where cvodes gives up (CV_TOO_MUCH_WORK, a flow that leaves the finite numbers): the
+    caller then does not judge the step. Without the box the flow of a boxed spec is not the
+    generated one (u* unclipped: GRAMPC's crane, R = 0.05, escaped in finite time and cvodes
+    spent minutes before giving up)."""
     py = ctx.py
-    zf = None
-    for tol, steps in ((1e-10, 200000), (1e-8, 4000000)):
-        sh = TrackingShooter(ctx.trunc, r, u_ref, str(py.TERMINAL), abstol=tol, reltol=tol,
-                             max_num_steps=steps)
-        try:
-            zf, J = sh.flow(np.asarray(x0, float), np.asarray(lam0, float), float(py.HORIZON), True)
-        except RuntimeError:
-            continue
-        if np.all(np.isfinite(zf)) and np.all(np.isfinite(J)):
-            break
-        zf = None
-    if zf is None:
+    sh = TrackingShooter(ctx.trunc, r, u_ref, str(py.TERMINAL), abstol=1e-10, reltol=1e-10,
+                         u_min=getattr(py, "U_MIN", None), u_max=getattr(py, "U_MAX", None),
+                         max_num_steps=100000)
+    try:
+        zf, J = sh.flow(np.asarray(x0, float), np.asarray(lam0, float), float(py.HORIZON), True)
+    except RuntimeError:
+        return math.nan
+    if not (np.all(np.isfinite(zf)) and np.all(np.isfinite(J))):
         return math.nan
     _, dres = sh.residual(zf)
     n = ctx.exact.n
@@ -893,8 +903,28 @@ def check_closed_loop(ctx: Context) -> dict:
     def clip(u):
         return u if bounds is None else np.clip(u, bounds[0], bounds[1])
 
-    def fixed(u_of_k):
-        return lambda k, x: (0, clip(u_of_k(k)))
+    grid = None
+
+    def open_loop(us_all, x0, label):
+        """run() of a fixed input sequence, in one cvodes call (plant_grid_integrator); the
+        divergence test on the result; stepwise where cvodes gives up (to find where)."""
+        nonlocal grid
+        us_all = np.asarray(us_all, dtype=float).reshape(steps, m)
+        try:
+            if grid is None:
+                grid = plant_grid_integrator(ctx.exact, Ts, steps)
+            X = grid(x0, us_all)
+        except RuntimeError:
+            return run(lambda k, x: (0, us_all[k]), x0, label)
+        xs = np.vstack([x0[None, :], X])
+        bound = DIVERGED * max(float(np.max(np.abs(x0 - refs[0]))), radius)
+        bad = ~np.all(np.isfinite(xs), axis=1) | (np.max(np.abs(xs - refs[:steps + 1]), axis=1) > bound)
+        why = ""
+        if np.any(bad):
+            k = int(np.argmax(bad))
+            why = f"diverged at t = {k * Ts:.4g} s (|x - x_ref| > {bound:.3g})"
+            xs, us_all = xs[:k + 1], us_all[:k]
+        return xs, us_all, np.zeros(0), why, []
 
     u_ref_figs = bound_figures(urefs[:steps], bounds, Ts, prefix="u_ref_")
     if u_ref_figs.get("u_ref_max_bound_violation", 0.0) > 0.0:
@@ -903,14 +933,22 @@ def check_closed_loop(ctx: Context) -> dict:
     tol, tol_nothing, tol_nmpc = ctx.tol("closed_loop"), ctx.tol("closed_loop_nothing"), ctx.tol("closed_loop_nmpc")
     runs = []
     dts_o, dts_n = [], []
+    t_runs = time.perf_counter()
     for si, (label, x0) in enumerate(starts):
+        if si and ctx.deadline is not None and \
+                time.perf_counter() + 1.2 * (time.perf_counter() - t_runs) / si > ctx.deadline:
+            # the budget: another start would not fit (measured on those run); the verdict
+            # is on the starts run, and says so
+            notes.append(f"budget: {si} of {len(starts)} starts run")
+            starts = starts[:si]
+            break
         ours.start()
         o = run(lambda k, x: ours.step(k, x, refs), x0, f"start {si + 1}/{len(starts)} ours ({ours.backend})")
         dts_o.extend(o[2])
         residuals = list(ours.residuals)
         # doing nothing inside the box: u = 0 and the feed-forward, each clipped to it
-        z = run(fixed(lambda k: np.zeros(m)), x0, f"start {si + 1} u = 0")
-        f = run(fixed(lambda k: urefs[k]), x0, f"start {si + 1} feed-forward")
+        z = open_loop(np.tile(clip(np.zeros(m)), (steps, 1)), x0, f"start {si + 1} u = 0")
+        f = open_loop(np.array([clip(urefs[k]) for k in range(steps)]), x0, f"start {si + 1} feed-forward")
         runs.append((o, z, f, residuals))
     # the NMPC baseline in what is left of the share, split over the starts
     nmpc_runs = []
@@ -1211,7 +1249,7 @@ def check_newton_tpbvp(ctx: Context) -> list[dict]:
                 break
     k = max(2, min(ctx.samples, 4))
     qf = float(np.max(np.abs(ctx.trunc.Q_f))) if terminal == "weight" else 1.0
-    compared, no_ref, ours_failed = 0, 0, 0
+    compared, no_ref, ours_failed, ours_missed = 0, 0, 0, 0
     t_start = time.perf_counter()
     for i, x0 in enumerate(ctx.points[:k]):
         ctx.tick(f"newton_tpbvp: point {i + 1}/{k}, the generated solve")
@@ -1237,11 +1275,37 @@ def check_newton_tpbvp(ctx: Context) -> list[dict]:
         # with a box: the same clipped minimiser inside CasADi's flow (docs/limits.md, newton)
         sh = TrackingShooter(ctx.trunc, r, u_ref, terminal, u_min=getattr(py, "U_MIN", None),
                              u_max=getattr(py, "U_MAX", None))
+        # CasADi's residual AT the generated solution first (one flow): far above what any
+        # solution leaves, the generated lam0 is not a solution of the TPBVP, whatever the
+        # reference would converge to (GRAMPC's crane: |res| 3.2 where the generated solve
+        # stalled); no need to wait for a reference
+        try:
+            zT, _ = sh.flow(x0, lam, T)
+            at_ours = float(np.max(np.abs(sh.residual(zT)[0])))
+        except RuntimeError:
+            at_ours = math.nan
+        figs[f"reference_residual_at_generated_{i}"] = at_ours
+        if at_ours > MISS * trust:
+            worst = math.inf
+            ours_missed += 1
+            notes.append(f"point {i}: the generated lam0 misses the TPBVP: CasADi's |res| at it = {at_ours:.3g} "
+                         f"(the generated solve's own |res| = {figs[f'residual_{i}']:.3g}, code {code})")
+            continue
         info: dict = {}
         # iterated to its own tolerance (a tenth of the trust bound: beyond it Gauss-Newton
-        # only polishes rounding, each iteration K cvodes flows with sensitivities)
-        want, _ = sh.solve(x0, T, segments=max(4, K), lam_guess=lam, tick=ctx.tick, info=info,
-                           tol=0.1 * trust, max_iterations=20, min_iterations=1)
+        # only polishes rounding, each iteration one cvodes flow with sensitivities per
+        # segment); REFERENCE_SEGMENTS at most: the reference discretises the same continuous
+        # TPBVP, and 79 segments (GRAMPC's crane) cost 79 integrator calls per iteration
+        try:
+            want, _ = sh.solve(x0, T, segments=max(4, min(K, REFERENCE_SEGMENTS)), lam_guess=lam,
+                               tick=ctx.tick, info=info, tol=0.1 * trust, max_iterations=20,
+                               min_iterations=1)
+        except CheckTimedOut:
+            # the budget ran out inside CasADi's reference: what was compared stands; with
+            # nothing compared the row says the reference did not finish (not a failure of ours)
+            no_ref += 1
+            notes.append(f"budget: CasADi's reference did not finish at point {i} ({i} of {k} points compared)")
+            break
         cres = info["multiple_shooting_residual"]
         figs[f"reference_residual_{i}"] = cres
         figs[f"reference_iterations_{i}"] = info["iterations"]
@@ -1270,13 +1334,13 @@ def check_newton_tpbvp(ctx: Context) -> list[dict]:
                  "closed_loop_residual_max": float(np.max(per_step)) if per_step else math.inf,
                  "closed_loop_failed_steps": failed,
                  "points_compared": compared, "points_reference_not_converged": no_ref,
-                 "points_ours_failed": ours_failed,
+                 "points_ours_failed": ours_failed, "points_ours_missed": ours_missed,
                  "horizon": T, "intervals": K, "terminal": terminal,
                  "shooting": str(getattr(py, "SHOOTING", "single")), "nodes": int(getattr(py, "NODES", 1))})
     tol = ctx.tol("newton_tpbvp")
     if failed:
         notes.append(f"{failed} of the 20 closed-loop steps failed (a non-zero step code)")
-    ok = worst <= tol and failed == 0 and ours_failed == 0
+    ok = worst <= tol and failed == 0 and ours_failed == 0 and ours_missed == 0
     status = None
     if ok and compared == 0:
         worst, status = math.nan, NO_REFERENCE  # nothing of ours could be judged
@@ -1295,13 +1359,15 @@ CHECKS = (("model", check_model), ("series", check_series), ("tpbvp", check_tpbv
 #: leaves unused goes to the later ones. 0: the check is not applicable and costs nothing.
 WEIGHTS = {"model": 1, "series": 2, "tpbvp": 3, "descent": 1, "agreement": 3, "closed_loop": 8,
            "parameters": 4, "newton_tpbvp": 3}
+#: algorithm newton: the closed loop (thousands of C steps on cvodes) is what decides
+NEWTON_WEIGHTS = {**WEIGHTS, "agreement": 2, "closed_loop": 12}
 
 
 def _weights(ctx: Context) -> list[float]:
     newton = is_newton(ctx.py)
     w = []
     for name, _ in CHECKS:
-        x = float(WEIGHTS[name])
+        x = float((NEWTON_WEIGHTS if newton else WEIGHTS)[name])
         if name in ("tpbvp", "descent") and (newton or not np.any(ctx.exact.Q_f)):
             x = 0.0
         elif name == "newton_tpbvp" and not newton:

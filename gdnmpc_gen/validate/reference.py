@@ -25,7 +25,7 @@ from ..errors import GdnmpcError
 
 __all__ = [
     "CasadiReferenceError", "ShootingNotConverged", "casadi_lib", "fold", "System",
-    "Shooter", "TPBVPSolution", "taylor_expand", "plant_integrator", "quiet_stderr",
+    "Shooter", "TPBVPSolution", "taylor_expand", "plant_integrator", "plant_grid_integrator", "quiet_stderr",
 ]
 
 
@@ -439,6 +439,28 @@ def plant_integrator(system: System, Ts: float, *, abstol: float = 1e-12,
         return np.array(I(x0=np.asarray(x, float), p=np.asarray(u_val, float))["xf"]).reshape(n)
 
     return step
+
+
+def plant_grid_integrator(system: System, Ts: float, steps: int, *, abstol: float = 1e-12,
+                          reltol: float = 1e-12) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """The exact plant over `steps` samples under a given input sequence (zero-order hold,
+    `us` (steps, m)) in ONE cvodes call (CasADi's piecewise-constant controls on the output
+    grid): xs (steps, n), the state at the end of each sample. For open-loop runs (doing
+    nothing, the feed-forward alone): 5000 samples in milliseconds instead of seconds.
+    RuntimeError where cvodes gives up (the caller steps sample by sample to find where)."""
+    n = system.n
+    grid = (float(Ts) * np.arange(1, int(steps) + 1)).tolist()
+    u = ca.SX.sym("u_grid", system.m)
+    I = ca.integrator("plant_grid", "cvodes", {"x": system.x, "u": u, "ode": system.F + system.G @ u},
+                      0.0, grid, {"abstol": abstol, "reltol": reltol, "max_num_steps": 100000})
+
+    def run(x0, us):
+        us = np.asarray(us, float).reshape(int(steps), system.m)
+        with quiet_stderr():
+            xf = I(x0=np.asarray(x0, float), u=us.T)["xf"]
+        return np.array(xf).reshape(n, int(steps)).T
+
+    return run
 
 
 # --------------------------------------------------------------------------------------
