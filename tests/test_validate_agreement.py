@@ -75,12 +75,16 @@ def test_agreement_fails_on_a_planted_disagreement(pendulum):
 
 
 def test_agreement_on_the_ill_conditioned_cartpole_passes_scaled(tmp_path):
-    """The newton cart-pole (hard terminal): cond(J) ~ 1e5..1e6, C and Python differ by far
-    more than 1e-12 unscaled (up to 2.9e-6 in the full validate), yet by less than
-    1e-12 x cond(J) x sqrt(36 x 13): the check passes and says so."""
+    """The newton cart-pole (hard terminal): cond(J) ~ 1e5..1e6. Compared from cold starts
+    on both sides, C and Python differed by up to 2.9e-6 unscaled (30 iterations of rounding,
+    amplified by cond(J)); compared as the check now does, a warm step each from the same
+    controller state (C's struct copied into Python's Controller), they agree to the
+    scaled bound 1e-12 x cond(J) x sqrt(36 x 13), and the check passes and says so."""
     model, py, lib = _built(ROOT / "tests" / "specs" / "cartpole_newton.yaml", tmp_path)
     r = checks.check_agreement(checks.Context(model=model, py=py, c=lib, seed=0, samples=1))
     f = r["figures"]
     assert f["newton_cond_max"] > 1e4
-    assert f["controller_step_unscaled"] > 1e-12
+    assert f["controller_steps_compared"] == checks.AGREEMENT_NEWTON_STEPS  # one sample point
+    bound = 1e-12 * checks.cond_factor(f["newton_cond_max"]) * (36 * 13) ** 0.5
+    assert f["controller_step_unscaled"] <= bound
     assert r["passed"], r

@@ -161,13 +161,20 @@ def test_a_controller_worse_than_doing_nothing_fails(tmp_path, capsys):
     assert "did not come down" in note or "diverged" in note or "worse than doing nothing" in note
 
 
-def test_every_check_stops_at_its_budget(capsys):
+def test_every_check_stops_at_its_budget(capsys, tmp_path):
+    """validation.budget is the whole run's: compiling counts (a compile that does not fit is
+    stopped and is the one failed row), and every check that polls the deadline stops at
+    its share of what is left, saying so."""
     rc, doc = run(TANKS, capsys, budget=1e-6)
+    assert rc == 1 and [c["name"] for c in doc["checks"]] == ["compile"]
+    assert doc["checks"][0]["figures"]["timed_out"] and "compiling the spec did not finish" in doc["checks"][0]["note"]
+    compile_spec(TANKS, tmp_path / "gen")
+    rc, doc = run(TANKS, capsys, budget=1e-6, generated_dir=tmp_path / "gen")
     assert rc == 1
     timed = [c for c in doc["checks"] if c["figures"].get("timed_out")]
-    assert timed, doc["checks"]
+    assert {c["name"] for c in timed} >= {"tpbvp", "closed_loop"}, doc["checks"]
     for c in timed:
-        assert not c["passed"] and "timed out after 1e-06 s (validation.budget)" in c["note"]
+        assert not c["passed"] and "share of validation.budget = 1e-06 s (the whole validate's)" in c["note"]
 
 
 def test_step_size_guidance_matches_the_hand_value(tmp_path, capsys):
