@@ -272,3 +272,31 @@ def test_budget_shares_follow_the_weights_and_pass_on_what_is_left():
     assert checks.check_deadlines(36.0, 100.0, w, 2) == pytest.approx(36.0)
     assert checks.check_deadlines(36.0, 100.0, w, 3) == pytest.approx(100.0)
     assert checks.check_deadlines(120.0, 100.0, w, 3) == pytest.approx(120.0)  # past the end: no time
+
+
+def test_real_not_converged_codes_of_the_generated_c_fail_the_closed_loop(tmp_path):
+    """The same spec with controller.residual_tolerance 1e-300: the generated C returns 1
+    (NOT_CONVERGED) on every step whose |res| is not exactly 0 (the contract of issue 16), and
+    the closed loop counts exactly those steps as failed: the run goes on (the best
+    iterate's input), the check fails, and the controller's own residual field is reported."""
+    spec = tmp_path / "lin_qf0.yaml"
+    spec.write_text(SPEC.replace("  terminal: weight\n", "  terminal: weight\n  residual_tolerance: 1.0e-300\n"))
+    compile_spec(spec, tmp_path / "gen")
+    model = load_spec(spec).at()
+    py = load_generated_python(tmp_path / "gen" / "python" / "lin_qf0.py", "lin_qf0")
+    c = CModule(build_shared(tmp_path / "gen" / "c", "lin_qf0", workdir=tmp_path / "b"), tmp_path / "gen" / "c",
+                "lin_qf0")
+    codes = []
+
+    class Recording(_FailingC):
+        def controller_step(self, cc, x, r):
+            rc, u = self._c.controller_step(cc, x, r)
+            codes.append((rc, float(cc.residual)))
+            return rc, u
+    r = checks.check_closed_loop(checks.Context(model=model, py=py, c=Recording(c), seed=0, samples=2))
+    (s,) = r["figures"]["starts"]
+    want = sum(1 for rc, res2 in codes if res2 > 0.0)
+    assert want > 0 and all(rc == (1 if res2 > 0.0 else 0) for rc, res2 in codes)
+    assert s["not_converged_steps"] == s["failed_steps"] == want
+    assert s["steps_run"] == r["figures"]["steps"] and not r["passed"]
+    assert s["residual_max"] == pytest.approx(max(math.sqrt(res2) for _, res2 in codes), rel=1e-12)
