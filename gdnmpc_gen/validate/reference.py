@@ -418,6 +418,21 @@ class Shooter:
             final = norm(self.phi(x_o, lam_o, T) - x_f)
         except (RuntimeError, CasadiReferenceError):
             final = math.inf
+        # multiple shooting converged on its nodes, but the single-shooting re-measure over
+        # the whole horizon amplifies the nodes' rounding (an unstable flow, T = 3): a few
+        # single-shooting Gauss-Newton steps on alpha finish it, accepted only if they help
+        for _ in range(3 if K > 1 and math.isfinite(final) else 0):
+            if final <= bound:
+                break
+            try:
+                phi, Jl = self.phi_jacobian(x_o, lam_o, T)
+                trial = lam_o - V @ np.linalg.lstsq(Jl @ V, phi - x_f, rcond=1e-8)[0]
+                f_try = norm(self.phi(x_o, trial, T) - x_f)
+            except (RuntimeError, CasadiReferenceError):
+                break
+            if not f_try < final:
+                break
+            lam_o, final = trial, f_try
         if not final <= bound:
             raise ShootingNotConverged(
                 f"TPBVP shooting did not converge: |phi(lam_o) - x_f| = {final:.3e} > {bound:.3e} "
