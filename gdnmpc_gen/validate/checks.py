@@ -563,11 +563,14 @@ def check_agreement(ctx: Context) -> dict:
         plant = plant_integrator(ctx.exact, ctx.Ts)
         not_judged, codes, skipped = 0, [], 0
         t_steps, n_steps = 0.0, 0
+        def late(extra: float = 0.0) -> bool:
+            return ctx.deadline is not None and time.perf_counter() + extra > ctx.deadline
+
         for x0 in ctx.points[:AGREEMENT_NEWTON_POINTS]:
-            ctx.tick("agreement: newton controller steps")
-            if n_steps and ctx.deadline is not None and \
-                    time.perf_counter() + 1.5 * AGREEMENT_NEWTON_STEPS * t_steps / n_steps > ctx.deadline:
-                skipped += 1  # the budget: a Python step (and its cond(J)) would not fit
+            # the budget, softly: a point whose Python steps (and cond(J)) would not fit is
+            # skipped and counted, never the check timed out (the functions above stand)
+            if late(1.5 * AGREEMENT_NEWTON_STEPS * t_steps / n_steps if n_steps else 0.0):
+                skipped += 1
                 continue
             cc = c.controller()
             c.controller_init(cc, None)
@@ -578,7 +581,8 @@ def check_agreement(ctx: Context) -> dict:
                 continue
             x = np.asarray(x0, float)
             for _k in range(AGREEMENT_NEWTON_STEPS):
-                ctx.tick("agreement: newton controller steps")
+                if _k and late():
+                    break
                 try:
                     x = plant(x, uc)
                 except RuntimeError:
@@ -629,6 +633,8 @@ def check_agreement(ctx: Context) -> dict:
                      "cond(J) (cvodes gave up)")
         if skipped:
             note += f"; budget: {skipped} of {AGREEMENT_NEWTON_POINTS} points' warm steps skipped"
+        if not conds and not not_judged:
+            note += "; controller_step NOT compared (the budget ran out first)"
     return result("agreement", fig, tol, fig <= tol, figures=figs,
                   note=("C and Python differ in: " + ", ".join(bad)) if bad else note)
 
@@ -866,7 +872,8 @@ def check_closed_loop(ctx: Context) -> dict:
         for k in range(steps):
             if soft_deadline is not None:
                 if time.perf_counter() > soft_deadline:
-                    why = f"budget: cut short at step {k}/{steps}"
+                    why = (f"budget: cut short at step {k}/{steps} (the check's share of validation.budget "
+                           "ran out)")
                     break
             else:
                 ctx.tick(f"closed loop, {label}, step {k}/{steps}")
@@ -933,6 +940,7 @@ def check_closed_loop(ctx: Context) -> dict:
     tol, tol_nothing, tol_nmpc = ctx.tol("closed_loop"), ctx.tol("closed_loop_nothing"), ctx.tol("closed_loop_nmpc")
     runs = []
     dts_o, dts_n = [], []
+    cut_ours = 0
     t_runs = time.perf_counter()
     for si, (label, x0) in enumerate(starts):
         if si and ctx.deadline is not None and \
@@ -943,7 +951,12 @@ def check_closed_loop(ctx: Context) -> dict:
             starts = starts[:si]
             break
         ours.start()
-        o = run(lambda k, x: ours.step(k, x, refs), x0, f"start {si + 1}/{len(starts)} ours ({ours.backend})")
+        # at the deadline ours is cut short rather than the check timed out: the steps run
+        # are judged (their failed steps are a verdict), the cut run fails "did not finish"
+        o = run(lambda k, x: ours.step(k, x, refs), x0, f"start {si + 1}/{len(starts)} ours ({ours.backend})",
+                soft_deadline=ctx.deadline)
+        if o[3].startswith("budget:"):
+            cut_ours += 1
         dts_o.extend(o[2])
         residuals = list(ours.residuals)
         # doing nothing inside the box: u = 0 and the feed-forward, each clipped to it
@@ -1074,6 +1087,7 @@ def check_closed_loop(ctx: Context) -> dict:
                  "time_per_step_nmpc_s": float(np.mean(dts_n)) if len(dts_n) else math.nan,
                  "steps": steps, "nmpc_horizon": N, "nmpc_horizon_s": N * Ts,
                  "nmpc_terminal_weight": "N Ts Q_f", "nmpc_cut_short": nmpc_cut,
+                 "cut_short_by_budget": cut_ours, "starts_run": len(per_start),
                  "max_abs_u_ref": float(np.max(np.abs(urefs[:steps]), initial=0.0)),
                  **u_ref_figs,
                  **({"max_bound_violation": max(s["max_bound_violation"] for s in per_start),
