@@ -169,7 +169,7 @@ class _FailingC:
     `bad`, and records the references passed to the preview form."""
 
     def __init__(self, c, bad=(), code=1):
-        self._c, self.bad, self.code, self.calls, self.previews = c, set(bad), code, 0, []
+        self._c, self.bad, self.code, self.calls, self.previews, self.u_refs = c, set(bad), code, 0, [], []
 
     def __getattr__(self, name):
         return getattr(self._c, name)
@@ -181,6 +181,7 @@ class _FailingC:
 
     def controller_step_preview(self, cc, x, r):
         self.previews.append(np.array(r, dtype=float))
+        self.u_refs.append([float(v) for v in cc.u_ref])
         rc, u = self._c.controller_step_preview(cc, x, r)
         self.calls += 1
         return (self.code if self.calls in self.bad else rc), u
@@ -210,7 +211,9 @@ def test_closed_loop_runs_the_c_and_counts_a_step_that_did_not_converge(lin):
 
 def test_moving_reference_drives_the_preview_form_with_the_nodes(lin, tmp_path):
     """validation.reference 0.1 sin(2 t): every step hands the C controller_step_preview
-    the reference at t + j T / K, j = 0..K (by hand from the expression)."""
+    the reference at t + j T / K, j = 0..K, and sets its u_ref field to the mean over
+    t + j Ts, j = 0..T/Ts, of the feed-forward u = (x_ref' - a x_ref) / b (by hand from the
+    expression)."""
     _, _, model, py, c = lin
     import dataclasses
     text = SPEC + "  reference: [0.1*sin(2*t)]\n"
@@ -226,7 +229,14 @@ def test_moving_reference_drives_the_preview_form_with_the_nodes(lin, tmp_path):
     for k in (0, 7):
         want = 0.1 * np.sin(2 * (k * TS + T * np.arange(K + 1) / K))
         assert np.allclose(proxy.previews[k].ravel(), want, rtol=0, atol=1e-15)
-    assert r["figures"]["max_feedforward_minus_u_ref"] > 0.05  # u_ref stays the spec's 0
+    w = round(T / TS)
+    for k in (0, 7, 30):
+        t = k * TS + TS * np.arange(w + 1)
+        uff = (0.2 * np.cos(2 * t) - A * 0.1 * np.sin(2 * t)) / B
+        assert proxy.u_refs[k] == [pytest.approx(float(np.mean(uff)), rel=1e-12)]
+    assert "u_ref the feed-forward's mean" in r["figures"]["controller_form"]
+    # the spec's u_ref (0) is this far from the feed-forward
+    assert r["figures"]["max_feedforward_minus_u_ref"] == pytest.approx(0.2, rel=0.05)
 
 
 def test_agreement_never_dies_when_cvodes_gives_up(lin, monkeypatch):

@@ -755,12 +755,28 @@ class _Ours:
             self.K = int(py.INTERVALS)
             self.offsets = float(py.HORIZON) * np.arange(self.K + 1) / self.K
         self.residuals: list[float] = []
+        self.u_refs = None
+
+    def drive_u_ref(self, steps: int, bounds) -> None:
+        """The preview form's input reference: the controller's u_ref field (tunable, constant
+        over the horizon) set before every step to the mean over [t, t + HORIZON] of the
+        reference's feed-forward (clipped to the box), as the NMPC baseline tracks the
+        feed-forward; with the spec's constant u_ref a moving reference is tracked with a bias
+        (the pendulum's swing held towards its 0.3 rad torque: error ratio 0.45, not 0.07)."""
+        if not self.preview:
+            return
+        w = max(1, int(round(float(self.ctx.py.HORIZON) / self.Ts)))
+        _, uff = self.track.sample(self.Ts * np.arange(steps + w + 1))
+        c = np.vstack([np.zeros((1, uff.shape[1])), np.cumsum(uff, axis=0)])
+        mean = (c[w + 1:w + 1 + steps] - c[:steps]) / (w + 1)
+        self.u_refs = mean if bounds is None else np.clip(mean, bounds[0], bounds[1])
 
     def form(self) -> str:
         if not self.newton:
             return "step(x, x_ref(t))"
         if self.preview:
-            return f"step_preview: x_ref at the {self.K + 1} nodes t + j HORIZON / {self.K}"
+            return (f"step_preview: x_ref at the {self.K + 1} nodes t + j HORIZON / {self.K}"
+                    + ("; u_ref the feed-forward's mean over the horizon" if self.u_refs is not None else ""))
         if getattr(self.track, "varying", False):
             return "step(x, x_ref(t)) (no controller_step_preview in this build)"
         return "step(x, x_ref)"
@@ -784,6 +800,13 @@ class _Ours:
 
     def step(self, k: int, x, refs):
         r = self._ref(k, refs)
+        if self.u_refs is not None:
+            target = self.cc if self.c is not None else self.ctrl
+            if self.c is not None:
+                for j, v in enumerate(self.u_refs[k]):
+                    target.u_ref[j] = float(v)
+            else:
+                target.u_ref = np.array(self.u_refs[k], dtype=float)
         if self.c is not None:
             if self.preview:
                 rc, u = self.c.controller_step_preview(self.cc, x, r)
@@ -936,6 +959,7 @@ def check_closed_loop(ctx: Context) -> dict:
     u_ref_figs = bound_figures(urefs[:steps], bounds, Ts, prefix="u_ref_")
     if u_ref_figs.get("u_ref_max_bound_violation", 0.0) > 0.0:
         notes.append("the feed-forward u_ref of the reference leaves the box: the reference cannot be held")
+    ours.drive_u_ref(steps, bounds)
     starts = ctx.closed_loop_starts(refs[0])
     tol, tol_nothing, tol_nmpc = ctx.tol("closed_loop"), ctx.tol("closed_loop_nothing"), ctx.tol("closed_loop_nmpc")
     runs = []
