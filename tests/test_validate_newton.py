@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -118,16 +117,13 @@ def test_q_f_zero_newton_validates_with_numbers_against_the_closed_form(lin, cap
     # newton_tpbvp: the generated lam0 and CasADi's (started from it) both equal p(0) e0
     f = by["newton_tpbvp"]["figures"]
     p0 = riccati_p0()
-    x_bar = 0.0
-    for i in range(2):
-        lam_g, lam_r = f[f"lam0_generated_{i}"][0], f[f"lam0_reference_{i}"][0]
-        assert f[f"reference_iterations_{i}"] >= 1
-        # e0 from the lam: the sample point is not in the JSON, so compare the ratio
-        # lam0 / e0 through CasADi's own lam0 and the closed form's p(0)
-        assert lam_g == pytest.approx(lam_r, rel=1e-9, abs=1e-12)
+    # the same sample points as validate's (same seed, same draw order)
     ctx = checks.Context(model=lin[2], py=lin[3], c=lin[4], seed=0, samples=2)
     for i, x0 in enumerate(ctx.points[:2]):
-        assert f[f"lam0_generated_{i}"][0] == pytest.approx(p0 * (x0[0] - x_bar), rel=1e-8)
+        e0 = x0[0] - 0.0  # x-bar = 0
+        assert f[f"reference_iterations_{i}"] >= 1  # CasADi took its own step from ours
+        assert f[f"lam0_generated_{i}"][0] == pytest.approx(p0 * e0, rel=1e-8)
+        assert f[f"lam0_reference_{i}"][0] == pytest.approx(p0 * e0, rel=1e-8)
     # the closed loop (generated C on the exact plant): |e_k| = rho^k |e_0|, so the check's
     # RMS ratio of the last 20 % to the first is a function of rho alone
     cl = by["closed_loop"]["figures"]
