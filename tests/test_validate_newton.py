@@ -306,3 +306,5 @@ def test_real_not_converged_codes_of_the_generated_c_fail_the_closed_loop(tmp_pa
     assert s["not_converged_steps"] == s["failed_steps"] == want
     assert s["steps_run"] == r["figures"]["steps"] and not r["passed"]
     assert s["residual_max"] == pytest.approx(max(math.sqrt(res2) for _, res2 in codes), rel=1e-12)
+    # the controller's status fields (issue 16): Newton on this linear TPBVP takes one iteration
+    assert s["iterations_max"] == 1 and s["line_search_steps_max"] >= 0

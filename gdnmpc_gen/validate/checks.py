@@ -755,6 +755,8 @@ class _Ours:
             self.K = int(py.INTERVALS)
             self.offsets = float(py.HORIZON) * np.arange(self.K + 1) / self.K
         self.residuals: list[float] = []
+        self.iterations: list[int] = []
+        self.line_search: list[int] = []
         self.u_refs = None
 
     def drive_u_ref(self, steps: int, bounds) -> None:
@@ -782,7 +784,7 @@ class _Ours:
         return "step(x, x_ref)"
 
     def start(self) -> None:
-        self.residuals = []
+        self.residuals, self.iterations, self.line_search = [], [], []
         if self.c is not None:
             self.cc = self.c.controller()
             rc = self.c.controller_init(self.cc, self.lam0)
@@ -815,6 +817,9 @@ class _Ours:
             res2 = getattr(self.cc, "residual", None)
             if rc >= 0 and res2 is not None:
                 self.residuals.append(math.sqrt(max(float(res2), 0.0)))
+            if rc >= 0 and hasattr(self.cc, "iterations"):  # the status fields of issue 16
+                self.iterations.append(int(self.cc.iterations))
+                self.line_search.append(int(getattr(self.cc, "line_search_steps", 0)))
             return int(rc), np.asarray(u, dtype=float)
         import warnings
         with warnings.catch_warnings():
@@ -983,10 +988,12 @@ def check_closed_loop(ctx: Context) -> dict:
             cut_ours += 1
         dts_o.extend(o[2])
         residuals = list(ours.residuals)
+        status_fields = ({"iterations_max": max(ours.iterations), "line_search_steps_max": max(ours.line_search),
+                          "line_search_steps_total": sum(ours.line_search)} if ours.iterations else {})
         # doing nothing inside the box: u = 0 and the feed-forward, each clipped to it
         z = open_loop(np.tile(clip(np.zeros(m)), (steps, 1)), x0, f"start {si + 1} u = 0")
         f = open_loop(np.array([clip(urefs[k]) for k in range(steps)]), x0, f"start {si + 1} feed-forward")
-        runs.append((o, z, f, residuals))
+        runs.append((o, z, f, residuals, status_fields))
     # the NMPC baseline in what is left of the share, split over the starts
     nmpc_runs = []
     for si, (label, x0) in enumerate(starts):
@@ -1001,7 +1008,7 @@ def check_closed_loop(ctx: Context) -> dict:
         nmpc_runs.append(n_)
     per_start, worst, plot, all_pass = [], 0.0, None, True
     nmpc_cut = 0
-    for si, ((label, x0), (o, z, f, residuals), n_) in enumerate(zip(starts, runs, nmpc_runs)):
+    for si, ((label, x0), (o, z, f, residuals, status_fields), n_) in enumerate(zip(starts, runs, nmpc_runs)):
         xs, us, _, why, codes = o
         xs_n, us_n, _, why_n, _ = n_
         xs_z, us_z = z[0], z[1]
@@ -1056,7 +1063,7 @@ def check_closed_loop(ctx: Context) -> dict:
             "steps_run": len(us), "failed_steps": n_fail, "not_converged_steps": n_nc,
             "failed_step_times_s": [k * Ts for k, _ in codes[:20]],
             "residual_median": float(np.median(residuals)) if residuals else None,
-            "residual_max": float(np.max(residuals)) if residuals else None,
+            "residual_max": float(np.max(residuals)) if residuals else None, **status_fields,
             "start_error": e0, "tail_error": so["tail_error"], "peak_error": so["peak_error"],
             "tail_over_head_rms": decay, "head_rms": so["head_rms"], "tail_rms": so["tail_rms"],
             "tail_error_nmpc": sn["tail_error"] if nmpc_done else None,
