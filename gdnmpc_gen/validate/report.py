@@ -70,9 +70,11 @@ def table(doc: dict) -> str:
     w = [max(len(row[i]) for row in rows) for i in range(4)]
     lines = ["  ".join(c.ljust(w[i]) for i, c in enumerate(row)).rstrip() for row in rows]
     lines.insert(1, "  ".join("-" * x for x in w))
+    shown: dict[str, list[str]] = {}  # one line per note: the four Algorithm-1 rows share theirs
     for r in doc["checks"]:
         if (not r["passed"] or r.get("status") not in (None, "pass")) and r.get("note"):
-            lines.append(f"  {r['name']}: {r['note']}")
+            shown.setdefault(r["note"], []).append(r["name"])
+    lines.extend(f"  {', '.join(names)}: {note}" for note, names in shown.items())
     cl = next((r for r in doc["checks"] if r["name"] == "closed_loop"), None)
     if cl and cl.get("figures", {}).get("starts"):
         f = cl["figures"]
