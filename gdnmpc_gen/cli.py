@@ -191,7 +191,7 @@ def compile(spec: Path, out_dir: Path | None) -> None:  # noqa: A001 - the comma
 @click.option("--samples", type=click.IntRange(min=1), default=None,
               help="override validation.samples")
 @click.option("--budget", type=click.FloatRange(min=0, min_open=True), default=None,
-              help="override validation.budget: seconds each check may take")
+              help="override validation.budget: seconds the whole validate run may take (compile included)")
 def validate(spec: Path, as_json: bool, report_dir: Path | None, junit_file: Path | None,
              seed: int | None, samples: int | None, budget: float | None) -> None:
     """Check generated code against a CasADi reference; exit 1 on a miss."""

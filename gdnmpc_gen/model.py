@@ -141,7 +141,7 @@ class ValidationSettings:
     nmpc_horizon: int | None = None    # steps of the validation NMPC baseline; None: automatic
     initial_state: tuple[float, ...] | None = None  # an extra closed-loop start, given by the user
     starts: int = 2                    # seeded closed-loop starts drawn off the reference
-    budget: float = 120.0              # seconds each check may take before it reports `timed out`
+    budget: float = 120.0              # seconds the whole run may take (compile included; checks share it)
 
     def tolerance(self, check: str, default: float) -> float:
         return dict(self.tolerances).get(check, default)

@@ -148,8 +148,8 @@ KEYS: tuple[Key, ...] = (
     Key("validation.starts", "integer", "seeded closed-loop starts off the reference, "
         "x_ref(0) + s radius with |s_i| in [0.5, 1], after initial_state when given", default=2,
         lo=1, hi=MAX_STARTS, label="validation.starts (closed-loop runs from off-reference states)"),
-    Key("validation.budget", "positive", "seconds each validate check may take before it "
-        "reports `timed out`", default=120.0),
+    Key("validation.budget", "positive", "seconds the whole validate run may take, compile "
+        "included; the checks share what is left and one that runs short reports it", default=120.0),
     Key("constraints", "section", "input limits: a box u_min <= u <= u_max (docs/limits.md)",
         default={}),
     Key("constraints.u_min", "bound_list", "lower bounds, one per input: a number or an "

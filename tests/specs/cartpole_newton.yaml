@@ -37,5 +37,5 @@ controller:
 validation:
   radius: [0.01, 0.01, 0.01, 0.01]
   duration: 1.0
-  budget: 400         # s per check: agreement's 30 Python newton steps (a cold start of 30
-                      # Newton iterations per sample) take ~140 s on 2 shared cores
+  budget: 400         # s for the whole validate run (measured 52 s here, 2026-12-18: the
+                      # closed loop and agreement's cold start run the generated C)
