@@ -9,6 +9,8 @@ xdot = F~(x) + G~(x) u of `damped_pendulum`. Standalone: numpy and the standard 
 All arrays are float64; a wrong shape or a non-finite value raises ValueError.
 """
 
+import warnings
+
 import numpy as np
 
 NX = 2
@@ -33,7 +35,23 @@ __all__ = ["NX", "NU", "STATES", "INPUTS",
            "SAMPLE_TIME", "STEP_SIZE", "TOLERANCE", "MAX_ITERATIONS", "ALGORITHM",
            "TAYLOR_ORDER", "SERIES_ORDER", "X_BAR", "NotConverged", "F", "G", "M",
            "control", "descent", "series_coefficients", "input_coefficients", "series",
-           "offline_init", "Controller", "PARAMETERS"]
+           "offline_init", "Controller", "PARAMETERS", "ConvergenceWarning"]
+
+
+class ConvergenceWarning(UserWarning):
+    """A step whose solve did not converge (code > 0, e.g. newton's |res| above
+    RESIDUAL_TOLERANCE): its input is the best iterate's and the controller moved on;
+    `Controller.status` is the code. `warnings.simplefilter("error", ConvergenceWarning)`
+    makes it an exception."""
+
+
+def _step_status(self, status):
+    """Negative: ValueError, the state unchanged. Positive: a ConvergenceWarning."""
+    self.status = status
+    if status < 0:
+        raise ValueError(f"controller step: {_STEP_CODES[status]}")
+    if status > 0:
+        warnings.warn(f"controller step: {_STEP_CODES[status]}", ConvergenceWarning, stacklevel=3)
 
 
 class NotConverged(RuntimeError):
@@ -317,11 +335,14 @@ class Controller:
 
     Its attributes are the fields of the C struct: lam, x_prev, u, coef, step_size, started.
     `.lam` is the costate, `.step_size` the gain mu (defaults to STEP_SIZE, tunable).
-    A failed step (bad input or non-finite result) raises ValueError and changes nothing.
+    A failed step (bad input or non-finite result) raises ValueError and changes nothing;
+    a step that did not converge (a positive code) warns ConvergenceWarning and returns the
+    best iterate's input. `.status` is the last step's code.
     """
 
     def __init__(self, lam0=None, parameters=None):
         _controller_init(self, lam0)
+        self.status = 0
         if parameters is not None:
             self.set_parameters(parameters)
 
@@ -338,8 +359,7 @@ class Controller:
         return the input to hold for the next Ts."""
         with np.errstate(over="ignore", invalid="ignore"):  # a non-finite result is reported
             status, u = _controller_step(self, x_meas, x_ref)
-        if status:
-            raise ValueError(f"controller step: {_STEP_CODES[status]}")
+        _step_status(self, status)
         return u
 
     def input_at(self, t):

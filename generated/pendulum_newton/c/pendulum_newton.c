@@ -683,6 +683,8 @@ int pendulum_newton_controller_init(pendulum_newton_controller_t *c,
     }
     pendulum_newton_newton_uref(c->u_ref);
     c->residual = PENDULUM_NEWTON_R(0.0);
+    c->iterations = 0;
+    c->line_search_steps = 0;
     c->step_size = PENDULUM_NEWTON_STEP_SIZE;
     c->started = 0;
     return 0;
@@ -732,6 +734,9 @@ int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
     pendulum_newton_real_t next_t[PENDULUM_NEWTON_NX];
     pendulum_newton_real_t coef_t[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
     long nit;
+    pendulum_newton_real_t tol2;
+    int nits;
+    int nls;
     int i, k, j, l, piv;
     if (!c || !x_meas || !x_ref || !u || !pendulum_newton_all_finite(x_meas, PENDULUM_NEWTON_NX)
             || !pendulum_newton_all_finite(x_ref, PENDULUM_NEWTON_NX)) {
@@ -744,6 +749,8 @@ int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
         nit = PENDULUM_NEWTON_FIRST_ITERATIONS;
     }
     r2 = PENDULUM_NEWTON_R(0.0);
+    nits = 0;
+    nls = 0;
     for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU; ++i) {
         coef[i] = PENDULUM_NEWTON_R(0.0);
     }
@@ -757,6 +764,7 @@ int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
         next_t[i] = PENDULUM_NEWTON_R(0.0);
     }
     for (it = 0; it < nit; ++it) {
+        nits = nits + 1;
         pendulum_newton_copy(xs, x_meas, PENDULUM_NEWTON_NX);
         pendulum_newton_copy(ls, cur, PENDULUM_NEWTON_NX);
         pendulum_newton_newton_start(sx, sl);
@@ -978,6 +986,7 @@ int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
             pendulum_newton_copy(dlam, dls, PENDULUM_NEWTON_NX);
             alpha = PENDULUM_NEWTON_R(1.0);
             for (ls_it = 0; ls_it < PENDULUM_NEWTON_LINE_SEARCH_STEPS; ++ls_it) {
+                nls = nls + 1;
                 for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
                     trial[i] = cur[i] + alpha * dlam[i];
                 }
@@ -1053,6 +1062,12 @@ int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
     c->residual = r2;
     c->started = 1;
     pendulum_newton_copy(u, u_new, PENDULUM_NEWTON_NU);
+    c->iterations = nits;
+    c->line_search_steps = nls;
+    tol2 = PENDULUM_NEWTON_RESIDUAL_TOLERANCE * PENDULUM_NEWTON_RESIDUAL_TOLERANCE;
+    if (tol2 < r2) {
+        return 1;
+    }
     return 0;
 }
 
@@ -1527,6 +1542,9 @@ int pendulum_newton_controller_step_preview(pendulum_newton_controller_t *c,
     pendulum_newton_real_t next_t[PENDULUM_NEWTON_NX];
     pendulum_newton_real_t coef_t[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
     long nit;
+    pendulum_newton_real_t tol2;
+    int nits;
+    int nls;
     pendulum_newton_real_t r_end[PENDULUM_NEWTON_NX];
     pendulum_newton_real_t rs[PENDULUM_NEWTON_NX];
     int i, k, j, l, piv;
@@ -1541,6 +1559,8 @@ int pendulum_newton_controller_step_preview(pendulum_newton_controller_t *c,
         nit = PENDULUM_NEWTON_FIRST_ITERATIONS;
     }
     r2 = PENDULUM_NEWTON_R(0.0);
+    nits = 0;
+    nls = 0;
     for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
         r_end[i] = x_ref[(long)(PENDULUM_NEWTON_INTERVALS) * PENDULUM_NEWTON_NX + i];
     }
@@ -1557,6 +1577,7 @@ int pendulum_newton_controller_step_preview(pendulum_newton_controller_t *c,
         next_t[i] = PENDULUM_NEWTON_R(0.0);
     }
     for (it = 0; it < nit; ++it) {
+        nits = nits + 1;
         pendulum_newton_copy(xs, x_meas, PENDULUM_NEWTON_NX);
         pendulum_newton_copy(ls, cur, PENDULUM_NEWTON_NX);
         pendulum_newton_newton_start(sx, sl);
@@ -1784,6 +1805,7 @@ int pendulum_newton_controller_step_preview(pendulum_newton_controller_t *c,
             pendulum_newton_copy(dlam, dls, PENDULUM_NEWTON_NX);
             alpha = PENDULUM_NEWTON_R(1.0);
             for (ls_it = 0; ls_it < PENDULUM_NEWTON_LINE_SEARCH_STEPS; ++ls_it) {
+                nls = nls + 1;
                 for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
                     trial[i] = cur[i] + alpha * dlam[i];
                 }
@@ -1862,6 +1884,12 @@ int pendulum_newton_controller_step_preview(pendulum_newton_controller_t *c,
     c->residual = r2;
     c->started = 1;
     pendulum_newton_copy(u, u_new, PENDULUM_NEWTON_NU);
+    c->iterations = nits;
+    c->line_search_steps = nls;
+    tol2 = PENDULUM_NEWTON_RESIDUAL_TOLERANCE * PENDULUM_NEWTON_RESIDUAL_TOLERANCE;
+    if (tol2 < r2) {
+        return 1;
+    }
     return 0;
 }
 
@@ -2267,11 +2295,21 @@ const char *pendulum_newton_controller_field(int i, size_t *offset, size_t *coun
         *kind = 'r';
         return "residual";
     case 7:
+        *offset = offsetof(pendulum_newton_controller_t, iterations);
+        *count = 1;
+        *kind = 'i';
+        return "iterations";
+    case 8:
+        *offset = offsetof(pendulum_newton_controller_t, line_search_steps);
+        *count = 1;
+        *kind = 'i';
+        return "line_search_steps";
+    case 9:
         *offset = offsetof(pendulum_newton_controller_t, step_size);
         *count = 1;
         *kind = 'r';
         return "step_size";
-    case 8:
+    case 10:
         *offset = offsetof(pendulum_newton_controller_t, started);
         *count = 1;
         *kind = 'i';

@@ -59,17 +59,21 @@ typedef PENDULUM_NEWTON_REAL pendulum_newton_real_t;
 #define PENDULUM_NEWTON_SHOOTING_SINGLE 1
 #define PENDULUM_NEWTON_SHOOTING "single"
 #define PENDULUM_NEWTON_NODES 1L
+#define PENDULUM_NEWTON_RESIDUAL_TOLERANCE PENDULUM_NEWTON_R(0.01)
 #define PENDULUM_NEWTON_SUB_INTERVAL PENDULUM_NEWTON_R(0.041666666666666664)
 #define PENDULUM_NEWTON_FIRST_ITERATIONS 30L
 #define PENDULUM_NEWTON_LINE_SEARCH_STEPS 30L
 #define PENDULUM_NEWTON_NEWTON_DAMPING PENDULUM_NEWTON_R(1e-14)
+/* controller_step's warning code: the solve did not converge (sqrt(c->residual) above
+ * PENDULUM_NEWTON_RESIDUAL_TOLERANCE); u and the controller hold the best iterate. */
+#define PENDULUM_NEWTON_NOT_CONVERGED 1
 /* Temporaries of the series kernel, and the arrays on the stack of the deepest call
  * (offline_init -> series -> series kernel), in bytes; add O(NX) scalars. */
 #define PENDULUM_NEWTON_SERIES_NTEMPS 11
 #define PENDULUM_NEWTON_STACK_BYTES ((PENDULUM_NEWTON_SERIES_NTEMPS + 2 * PENDULUM_NEWTON_NX + PENDULUM_NEWTON_NU) * (PENDULUM_NEWTON_SERIES_ORDER + 1) * sizeof(pendulum_newton_real_t))
 /* A conservative bound on the stack of pendulum_newton_controller_step and all it calls, in bytes:
  * its arrays and kernel temporaries, plus 32 words per frame of the deepest call chain. */
-#define PENDULUM_NEWTON_STEP_STACK_BYTES (846 * sizeof(pendulum_newton_real_t) + 4 * 32 * sizeof(void *))
+#define PENDULUM_NEWTON_STEP_STACK_BYTES (847 * sizeof(pendulum_newton_real_t) + 4 * 32 * sizeof(void *))
 
 /* Expansion point x-bar of the Taylor model (states: theta, omega). */
 #define PENDULUM_NEWTON_X_BAR { PENDULUM_NEWTON_R(0.0), PENDULUM_NEWTON_R(0.0) }
@@ -114,6 +118,8 @@ typedef struct {
     pendulum_newton_real_t lam_next[PENDULUM_NEWTON_NX]; /* warm start of the next step: lam(Ts) of the last solution */
     pendulum_newton_real_t u_ref[PENDULUM_NEWTON_NU]; /* input offset of the tracking cost (cost.u_ref); tunable */
     pendulum_newton_real_t residual;         /* squared norm of the terminal residual after the last step */
+    int iterations;                          /* Newton iterations the last step ran */
+    int line_search_steps;                   /* trial points of the line search in the last step */
     pendulum_newton_real_t step_size;        /* mu, initialised to the spec's step_size; tunable */
     int started;                             /* 0 until the first successful step */
 } pendulum_newton_controller_t;
@@ -127,7 +133,8 @@ int pendulum_newton_controller_init(pendulum_newton_controller_t *c,
 /* One sample of algorithm newton: newton_iterations Newton steps on the tracking TPBVP over the
  * horizon from x_meas to the target x_ref (held over the horizon), warm-started; returns the
  * mean over the next Ts of the solution's input. Returns 0 on success; -1: bad input (NULL or
- * non-finite); -2: non-finite result; -3: singular Newton system. */
+ * non-finite); -2: non-finite result; -3: singular Newton system; 1: not converged: |res| after
+ * the iterations is above RESIDUAL_TOLERANCE; u and the state are the best iterate's. */
 int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
     const pendulum_newton_real_t x_meas[], const pendulum_newton_real_t x_ref[],
     pendulum_newton_real_t u[]);
@@ -155,7 +162,8 @@ int pendulum_newton_newton_solve(const pendulum_newton_real_t x0[],
  * reference at the INTERVALS + 1 sub-interval nodes t + j HORIZON / INTERVALS (row j); sub-
  * interval k's running cost tracks the mean of nodes k and k + 1, the terminal condition node
  * INTERVALS. Returns 0 on success; -1: bad input (NULL or non-finite); -2: non-finite result;
- * -3: singular Newton system. */
+ * -3: singular Newton system; 1: not converged: |res| after the iterations is above
+ * RESIDUAL_TOLERANCE; u and the state are the best iterate's. */
 int pendulum_newton_controller_step_preview(pendulum_newton_controller_t *c,
     const pendulum_newton_real_t x_meas[], const pendulum_newton_real_t x_ref[],
     pendulum_newton_real_t u[]);
@@ -177,7 +185,7 @@ size_t pendulum_newton_controller_size(void);
 /* The struct's layout, for FFI users (no struct mirrored by hand): field i < PENDULUM_NEWTON_CONTROLLER_NFIELDS
  * has this name, byte offset, element count and kind ('r' pendulum_newton_real_t, 'i' int, 'l' long; upper
  * case for an array of them); NULL for any other i. */
-#define PENDULUM_NEWTON_CONTROLLER_NFIELDS 9
+#define PENDULUM_NEWTON_CONTROLLER_NFIELDS 11
 const char *pendulum_newton_controller_field(int i, size_t *offset, size_t *count, char *kind);
 
 #ifdef __cplusplus

@@ -87,8 +87,9 @@ public:
     int init() noexcept { return pendulum_newton_controller_init(&c_, nullptr); }
     int init(const State &lam0) noexcept { return pendulum_newton_controller_init(&c_, lam0.data()); }
 
-    /* One sample: 0 and u written, or non-zero (NaN/inf input or result) with the
-     * controller and u unchanged. */
+    /* One sample: 0 and u written, or negative (NaN/inf input or result) with the
+     * controller and u unchanged, or PENDULUM_NEWTON_NOT_CONVERGED (1): u and the
+     * controller hold the best iterate, |res| above PENDULUM_NEWTON_RESIDUAL_TOLERANCE (status()). */
     int step(const State &x_meas, const State &x_ref, Input &u) noexcept
     {
         return pendulum_newton_controller_step(&c_, x_meas.data(), x_ref.data(), u.data());
@@ -113,6 +114,10 @@ public:
     bool started() const noexcept { return c_.started != 0; }
     real_t step_size() const noexcept { return c_.step_size; }
     void set_step_size(real_t mu) noexcept { c_.step_size = mu; }
+
+    /* The last step's solve: squared residual norm, Newton iterations, line-search trials. */
+    struct Status { real_t residual; int iterations; int line_search_steps; };
+    Status status() const noexcept { return Status{c_.residual, c_.iterations, c_.line_search_steps}; }
 
     /* The C state, for code that mixes both APIs. */
     const pendulum_newton_controller_t &c_state() const noexcept { return c_; }

@@ -9,6 +9,8 @@ xdot = F~(x) + G~(x) u of `pendulum_newton`. Standalone: numpy and the standard 
 All arrays are float64; a wrong shape or a non-finite value raises ValueError.
 """
 
+import warnings
+
 import numpy as np
 
 NX = 2
@@ -28,6 +30,7 @@ JACOBIAN_ORDER = 8
 SERIES_FORM = "compact"
 SHOOTING = "single"
 NODES = 1
+RESIDUAL_TOLERANCE = 0.01
 SUB_INTERVAL = 0.041666666666666664
 FIRST_ITERATIONS = 30
 LINE_SEARCH_STEPS = 30
@@ -39,13 +42,29 @@ PARAMETERS = ()
 
 _M1 = SERIES_ORDER + 1
 _K1 = np.arange(1, _M1 + 1, dtype=np.float64)[:, None]  # k + 1, for the mean of a series
-_STEP_CODES = {-1: 'bad input (NULL or non-finite)', -2: 'non-finite result', -3: 'singular Newton system'}
+_STEP_CODES = {-1: 'bad input (NULL or non-finite)', -2: 'non-finite result', -3: 'singular Newton system', 1: "not converged: |res| after the iterations is above RESIDUAL_TOLERANCE; u and the state are the best iterate's"}
 
 __all__ = ["NX", "NU", "STATES", "INPUTS",
-           "SAMPLE_TIME", "STEP_SIZE", "TOLERANCE", "MAX_ITERATIONS", "ALGORITHM", "HORIZON", "NEWTON_ITERATIONS", "INTERVALS", "TERMINAL", "JACOBIAN_ORDER", "SERIES_FORM", "SHOOTING", "NODES", "SUB_INTERVAL", "FIRST_ITERATIONS", "LINE_SEARCH_STEPS", "NEWTON_DAMPING",
+           "SAMPLE_TIME", "STEP_SIZE", "TOLERANCE", "MAX_ITERATIONS", "ALGORITHM", "HORIZON", "NEWTON_ITERATIONS", "INTERVALS", "TERMINAL", "JACOBIAN_ORDER", "SERIES_FORM", "SHOOTING", "NODES", "RESIDUAL_TOLERANCE", "SUB_INTERVAL", "FIRST_ITERATIONS", "LINE_SEARCH_STEPS", "NEWTON_DAMPING",
            "TAYLOR_ORDER", "SERIES_ORDER", "X_BAR", "NotConverged", "F", "G", "M",
            "control", "descent", "series_coefficients", "input_coefficients", "series",
-           "offline_init", "Controller", "PARAMETERS", "newton_solve"]
+           "offline_init", "Controller", "PARAMETERS", "ConvergenceWarning", "newton_solve"]
+
+
+class ConvergenceWarning(UserWarning):
+    """A step whose solve did not converge (code > 0, e.g. newton's |res| above
+    RESIDUAL_TOLERANCE): its input is the best iterate's and the controller moved on;
+    `Controller.status` is the code. `warnings.simplefilter("error", ConvergenceWarning)`
+    makes it an exception."""
+
+
+def _step_status(self, status):
+    """Negative: ValueError, the state unchanged. Positive: a ConvergenceWarning."""
+    self.status = status
+    if status < 0:
+        raise ValueError(f"controller step: {_STEP_CODES[status]}")
+    if status > 0:
+        warnings.warn(f"controller step: {_STEP_CODES[status]}", ConvergenceWarning, stacklevel=3)
 
 
 class NotConverged(RuntimeError):
@@ -463,6 +482,8 @@ def _controller_init(c, lam0):
     c.coef = np.full((_M1, NU), 0.0)
     c.u_ref = np.array(_newton_uref())
     c.residual = 0.0
+    c.iterations = 0
+    c.line_search_steps = 0
     c.step_size = STEP_SIZE
     c.started = 0
     return 0
@@ -479,12 +500,15 @@ def _controller_step(c, x_meas, x_ref):
     else:
         nit = FIRST_ITERATIONS
     r2 = 0.0
+    nits = 0
+    nls = 0
     coef = np.full((_M1, NU), 0.0)
     next = np.full(NX, 0.0)
     coef_t = np.full((_M1, NU), 0.0)
     next_t = np.full(NX, 0.0)
     it = 0
     while it < nit:
+        nits = nits + 1
         xs = x_meas
         ls = cur
         sx, sl = _newton_start()
@@ -544,6 +568,7 @@ def _controller_step(c, x_meas, x_ref):
             alpha = 1.0
             ls_it = 0
             while ls_it < LINE_SEARCH_STEPS:
+                nls = nls + 1
                 trial = cur + alpha * dlam
                 xs = x_meas
                 ls = trial
@@ -582,6 +607,11 @@ def _controller_step(c, x_meas, x_ref):
     c.residual = r2
     c.started = 1
     u = np.array(u_new, dtype=np.float64)
+    c.iterations = nits
+    c.line_search_steps = nls
+    tol2 = RESIDUAL_TOLERANCE * RESIDUAL_TOLERANCE
+    if tol2 < r2:
+        return 1, u
     return 0, u
 
 
@@ -755,6 +785,8 @@ def _controller_step_preview(c, x_meas, x_ref):
     else:
         nit = FIRST_ITERATIONS
     r2 = 0.0
+    nits = 0
+    nls = 0
     r_end = np.array(np.ravel(x_ref)[int(INTERVALS) * 2:(int(INTERVALS) + 1) * 2], dtype=np.float64)
     coef = np.full((_M1, NU), 0.0)
     next = np.full(NX, 0.0)
@@ -762,6 +794,7 @@ def _controller_step_preview(c, x_meas, x_ref):
     next_t = np.full(NX, 0.0)
     it = 0
     while it < nit:
+        nits = nits + 1
         xs = x_meas
         ls = cur
         sx, sl = _newton_start()
@@ -823,6 +856,7 @@ def _controller_step_preview(c, x_meas, x_ref):
             alpha = 1.0
             ls_it = 0
             while ls_it < LINE_SEARCH_STEPS:
+                nls = nls + 1
                 trial = cur + alpha * dlam
                 xs = x_meas
                 ls = trial
@@ -862,6 +896,11 @@ def _controller_step_preview(c, x_meas, x_ref):
     c.residual = r2
     c.started = 1
     u = np.array(u_new, dtype=np.float64)
+    c.iterations = nits
+    c.line_search_steps = nls
+    tol2 = RESIDUAL_TOLERANCE * RESIDUAL_TOLERANCE
+    if tol2 < r2:
+        return 1, u
     return 0, u
 
 
@@ -1017,13 +1056,16 @@ def offline_init(x0, x_target, lam_start=None, *, step_size=None, tolerance=None
 class Controller:
     """The online controller (the tracking TPBVP over the horizon by Newton, docs/newton.md).
 
-    Its attributes are the fields of the C struct: lam, x_prev, u, coef, lam_next, u_ref, residual, step_size, started.
+    Its attributes are the fields of the C struct: lam, x_prev, u, coef, lam_next, u_ref, residual, iterations, line_search_steps, step_size, started.
     `.lam` is the costate, `.step_size` the gain mu (defaults to STEP_SIZE, tunable).
-    A failed step (bad input or non-finite result) raises ValueError and changes nothing.
+    A failed step (bad input or non-finite result) raises ValueError and changes nothing;
+    a step that did not converge (a positive code) warns ConvergenceWarning and returns the
+    best iterate's input. `.status` is the last step's code.
     """
 
     def __init__(self, lam0=None, parameters=None):
         _controller_init(self, lam0)
+        self.status = 0
         if parameters is not None:
             self.set_parameters(parameters)
 
@@ -1040,8 +1082,7 @@ class Controller:
         return the input to hold for the next Ts."""
         with np.errstate(over="ignore", invalid="ignore"):  # a non-finite result is reported
             status, u = _controller_step(self, x_meas, x_ref)
-        if status:
-            raise ValueError(f"controller step: {_STEP_CODES[status]}")
+        _step_status(self, status)
         return u
 
     def step_preview(self, x_meas, x_ref):
@@ -1049,8 +1090,7 @@ class Controller:
         sub-interval nodes t + j HORIZON / INTERVALS ((INTERVALS + 1, NX) values, row j)."""
         with np.errstate(over="ignore", invalid="ignore"):
             status, u = _controller_step_preview(self, x_meas, x_ref)
-        if status:
-            raise ValueError(f"controller step: {_STEP_CODES[status]}")
+        _step_status(self, status)
         return u
 
     def input_at(self, t):

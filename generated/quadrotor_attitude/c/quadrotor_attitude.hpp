@@ -87,7 +87,7 @@ public:
     int init() noexcept { return quadrotor_attitude_controller_init(&c_, nullptr); }
     int init(const State &lam0) noexcept { return quadrotor_attitude_controller_init(&c_, lam0.data()); }
 
-    /* One sample: 0 and u written, or non-zero (NaN/inf input or result) with the
+    /* One sample: 0 and u written, or negative (NaN/inf input or result) with the
      * controller and u unchanged. */
     int step(const State &x_meas, const State &x_ref, Input &u) noexcept
     {
