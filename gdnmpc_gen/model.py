@@ -83,10 +83,12 @@ CONTROLLER_SETTINGS = (
                 "tangent block exceeds exp(10) (docs/newton.md)", choices=("auto", "single", "multiple")),
     SettingSpec("nodes", "int", 0, "multiple-shooting nodes, a divisor of intervals (0: automatic, "
                 "growth exp(rho h) <= 100 per node segment)", lo=0, hi=1000),
+    SettingSpec("residual_tolerance", "positive", 0.0, "|res| above which a step returns NOT_CONVERGED "
+                "(1) with the best iterate's input (0: automatic, from the terminal's scaling)"),
 )
 #: the settings only algorithm newton reads
 NEWTON_SETTINGS = ("horizon", "newton_iterations", "intervals", "terminal", "jacobian_order", "series_form",
-                   "shooting", "nodes")
+                   "shooting", "nodes", "residual_tolerance")
 
 
 class ControllerSettings:
@@ -139,7 +141,7 @@ class ValidationSettings:
     nmpc_horizon: int | None = None    # steps of the validation NMPC baseline; None: automatic
     initial_state: tuple[float, ...] | None = None  # an extra closed-loop start, given by the user
     starts: int = 2                    # seeded closed-loop starts drawn off the reference
-    budget: float = 120.0              # seconds each check may take before it reports `timed out`
+    budget: float = 120.0              # seconds the whole run may take (compile included; checks share it)
 
     def tolerance(self, check: str, default: float) -> float:
         return dict(self.tolerances).get(check, default)

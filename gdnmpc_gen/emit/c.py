@@ -1232,8 +1232,9 @@ def _newton_candidate(program, xbar, lam_init, scale, pairs, multiple, K, M, whe
         # C; what it returns is checked finite by golden()
         with np.errstate(over="ignore", invalid="ignore"):
             code, u = ctl.step(xm, xr)
-        if code != 0:
-            return None, f"step {k} returns {code} on interp"
+        if code != 0:  # 1: NOT_CONVERGED (|res| above controller.residual_tolerance): an iterate
+            return None, (f"step {k} returns {code}{' (not converged)' if code == 1 else ''} on interp, "
+                          f"|res| = {math.sqrt(ctl.residual) if code == 1 else float('nan'):.3g}")
         at = ctl.input_at(0.5 * program.sample_time)[1]
         if multiple:
             cond = newton_conditioning(program, xm, xr, ctl.lam, ctl.u_ref, nodes=(ctl.node_x, ctl.node_lam))
