@@ -1105,6 +1105,10 @@ GOLDEN_CONTRACTION = 0.1
 GOLDEN_LENGTH = 5.0
 GOLDEN_REFUSED = 20.0
 
+#: A golden step's status must be this far from controller.residual_tolerance (|res| at most
+#: a tenth or at least ten times it) for the self-test to expect it.
+GOLDEN_VERDICT = 10.0
+
 #: The cold start (the first step, first_iterations Newton steps) must end within this
 #: fraction of the double tolerance of the solution (its Newton correction |J^-1 res| /
 #: |lam|): the compared lam is then the solution, not an iterate on its way there.
@@ -1232,9 +1236,16 @@ def _newton_candidate(program, xbar, lam_init, scale, pairs, multiple, K, M, whe
         # C; what it returns is checked finite by golden()
         with np.errstate(over="ignore", invalid="ignore"):
             code, u = ctl.step(xm, xr)
-        if code != 0:  # 1: NOT_CONVERGED (|res| above controller.residual_tolerance): an iterate
-            return None, (f"step {k} returns {code}{' (not converged)' if code == 1 else ''} on interp, "
-                          f"|res| = {math.sqrt(ctl.residual) if code == 1 else float('nan'):.3g}")
+        if code not in (0, 1):
+            return None, f"step {k} returns {code} on interp"
+        if _has(program, "residual_tolerance") and not multiple:
+            # the code is a threshold test, sqrt(r2) > controller.residual_tolerance: compared
+            # only where rounding cannot flip it (1, NOT_CONVERGED, then says a tolerance
+            # below what a converged step reaches, as C will)
+            ratio = math.sqrt(ctl.residual) / float(program.setting("residual_tolerance"))
+            if 1.0 / GOLDEN_VERDICT < ratio < GOLDEN_VERDICT:
+                return None, (f"step {k}'s |res| = {math.sqrt(ctl.residual):.3g} is within {GOLDEN_VERDICT:g}x of "
+                              f"controller.residual_tolerance, so its status (0 or 1) may go either way")
         at = ctl.input_at(0.5 * program.sample_time)[1]
         if multiple:
             cond = newton_conditioning(program, xm, xr, ctl.lam, ctl.u_ref, nodes=(ctl.node_x, ctl.node_lam))
@@ -1261,7 +1272,7 @@ def _newton_candidate(program, xbar, lam_init, scale, pairs, multiple, K, M, whe
         if multiple and not (factor <= MAX_DOUBLE_FACTOR and (k > 0 or ctl.residual <= merit_tol)):
             # no probe for the node system, and a candidate costs minutes (the hexacopter's
             # cold start): the steps are shipped but not compared, and the self-test says why
-            steps.append(dict(x_meas=xm, x_ref=xr, u=u, lam=ctl.lam.copy(), input_at=at, factor="1e0",
+            steps.append(dict(x_meas=xm, x_ref=xr, u=u, lam=ctl.lam.copy(), input_at=at, factor="1e0", code=code,
                               float_ok=False, scale=scale, contraction=None, note=None,
                               skip=(f"multiple shooting, step {k}: cond(J) of the node system = {cond:.2g} "
                                     f"(cond(J) sqrt(K (M+1)) = {cond * chain_factor(K, M):.2g}, at most "
@@ -1279,7 +1290,7 @@ def _newton_candidate(program, xbar, lam_init, scale, pairs, multiple, K, M, whe
         if k == 0:
             note += (f"; the cold start ends {correction:.2g} from its solution (|J^-1 res| / |lam|; the "
                      f"factor is at least {1 / GOLDEN_CONVERGED:g} times that over TOL)") if not multiple else ""
-        steps.append(dict(x_meas=xm, x_ref=xr, u=u, lam=ctl.lam.copy(), input_at=at,
+        steps.append(dict(x_meas=xm, x_ref=xr, u=u, lam=ctl.lam.copy(), input_at=at, code=code,
                           factor=f"1e{int(round(math.log10(factor)))}", float_ok=factor <= MAX_FLOAT_FACTOR,
                           note=note, scale=scale, skip=None,
                           contraction=None if probe is None else probe["contraction"]))
