@@ -270,18 +270,18 @@ def reference_values(fixture: str, n: int = 200, seed: int = 7):
 
 def interp_steps(program, lam0, measurements, references, step_size=None, at_fraction=0.3):
     """The controller on the interpreter (the reference for C and Python): per step
-    (u, lam, input_at(at_fraction Ts)). interp's procedures are checked against closed
+    (u, lam, input_at(at_fraction Ts), code). interp's procedures are checked against closed
     forms in tests/test_interp.py."""
     ctl = interp.Controller(program, lam0)
     if step_size is not None:
         ctl.state["step_size"] = float(step_size)
     out = []
     for xm, xr in zip(measurements, references):
-        code, u = ctl.step(xm, xr)
-        assert code in (0, 1), code   # 1: newton not converged from a random start (a result too)
+        code0, u = ctl.step(xm, xr)
+        assert code0 in (0, 1), code0   # 1: newton not converged from a random start (a result too)
         code, at = ctl.input_at(at_fraction * program.sample_time)
         assert code == 0, code
-        out.append((u, ctl.lam.copy(), at))
+        out.append((u, ctl.lam.copy(), at, code0))
     return out
 
 

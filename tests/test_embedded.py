@@ -249,9 +249,11 @@ def test_make_embedded_passes_every_spec(tmp_path, capsys):
         # lam, x_prev, u, [coef,] step_size in float, the int started, and with runtime
         # parameters p (NP) and theta (the coefficients that depend on them)
         runtime = len(program.parameters) + program.ntheta if program.parameters else 0
-        # newton keeps the warm start lam_next (NX), u_ref (NU) and the residual
+        # newton keeps the warm start lam_next (NX), u_ref (NU) and the residual, and the
+        # ints iterations and line_search_steps (4 bytes each, as started)
         newton = program.nx + program.nu + 1 if program.algorithm == "newton" else 0
-        assert r["state"] == (2 * program.nx + program.nu + coef + 1 + runtime + newton) * 4 + 4, s
+        ints = 3 if program.algorithm == "newton" else 1
+        assert r["state"] == (2 * program.nx + program.nu + coef + 1 + runtime + newton) * 4 + 4 * ints, s
         assert r["stack_path"][0] == f"{r['name']}_controller_step"
         terms = emit_c.step_stack(spec_program(s))
         assert r["stack_bound"] == terms["reals"] * 4 + terms["frames"] * terms["words"] * 4

@@ -159,9 +159,9 @@ def test_controller_sequence_matches_interp(libs, fixture, use_float, rtol):
     assert lib.controller_init(c, lam0) == 0
     assert c.step_size == pytest.approx(program.step_size, rel=1e-7) and c.started == 0
     c.step_size = 0.7
-    for x, r, (u, lam, at) in zip(xs, rs, want):
+    for x, r, (u, lam, at, code) in zip(xs, rs, want):
         rc, got = lib.controller_step(c, x, r)
-        assert rc == 0
+        assert rc == code   # 1: newton from a random jump did not converge, on interp too
         assert_close(got, u, rtol, "u")
         assert_close(np.array(c.lam[:]), lam, rtol, "lam")
         rc, got = lib.controller_input_at(c, 0.3 * program.sample_time)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -90,8 +91,11 @@ def test_controller_sequence_matches_interp(modules, fixture):
     c = mod.Controller(lam0)
     assert c.step_size == program.step_size
     c.step_size = 0.7
-    for x, r, (u, lam, at) in zip(xs, rs, want):
-        assert_close(c.step(x, r), u, 1e-12, "u")
+    for x, r, (u, lam, at, code) in zip(xs, rs, want):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", getattr(mod, "ConvergenceWarning", UserWarning))
+            assert_close(c.step(x, r), u, 1e-12, "u")
+        assert c.status == code   # newton from random jumps: some steps do not converge, and say so
         assert_close(c.lam, lam, 1e-12, "lam")
         assert_close(c.input_at(0.3 * program.sample_time), at, 1e-12, "input_at")
 

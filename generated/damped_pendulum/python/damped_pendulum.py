@@ -46,10 +46,10 @@ class ConvergenceWarning(UserWarning):
 
 
 def _step_status(self, status):
-    """Negative: ValueError, the state unchanged. Positive: a ConvergenceWarning."""
-    self.status = status
+    """Negative: ValueError, nothing changed (`.status` neither). Positive: a ConvergenceWarning."""
     if status < 0:
         raise ValueError(f"controller step: {_STEP_CODES[status]}")
+    self.status = status
     if status > 0:
         warnings.warn(f"controller step: {_STEP_CODES[status]}", ConvergenceWarning, stacklevel=3)
 
@@ -337,7 +337,7 @@ class Controller:
     `.lam` is the costate, `.step_size` the gain mu (defaults to STEP_SIZE, tunable).
     A failed step (bad input or non-finite result) raises ValueError and changes nothing;
     a step that did not converge (a positive code) warns ConvergenceWarning and returns the
-    best iterate's input. `.status` is the last step's code.
+    best iterate's input. `.status` is the code of the last step that returned (0 or positive).
     """
 
     def __init__(self, lam0=None, parameters=None):
