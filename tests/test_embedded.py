@@ -265,7 +265,8 @@ def test_make_embedded_passes_every_spec(tmp_path, capsys):
         "coupled_tanks": 32, "damped_pendulum": 56, "quadrotor_attitude": 52,
         # lam 2, x_prev 2, u 1, step_size 1, p 3 (m, l, r), theta 9: 18 floats + started
         "pendulum_runtime": 18 * 4 + 4,
-        # lam 2, x_prev 2, u 1, coef 9 (M = 8), lam_next 2, u_ref 1, residual, step_size
-        "pendulum_newton": 19 * 4 + 4}
+        # lam 2, x_prev 2, u 1, coef 9 (M = 8), lam_next 2, u_ref 1, residual, step_size; the
+        # ints iterations, line_search_steps and started
+        "pendulum_newton": 19 * 4 + 3 * 4}
     assert pend["stack"] > max(results["quadrotor_attitude"]["stack"], results["coupled_tanks"]["stack"])
     assert elapsed < 60
