@@ -249,9 +249,11 @@ def test_make_embedded_passes_every_spec(tmp_path, capsys):
         # lam, x_prev, u, [coef,] step_size in float, the int started, and with runtime
         # parameters p (NP) and theta (the coefficients that depend on them)
         runtime = len(program.parameters) + program.ntheta if program.parameters else 0
-        # newton keeps the warm start lam_next (NX), u_ref (NU) and the residual
+        # newton keeps the warm start lam_next (NX), u_ref (NU) and the residual, and the
+        # ints iterations and line_search_steps (4 bytes each, as started)
         newton = program.nx + program.nu + 1 if program.algorithm == "newton" else 0
-        assert r["state"] == (2 * program.nx + program.nu + coef + 1 + runtime + newton) * 4 + 4, s
+        ints = 3 if program.algorithm == "newton" else 1
+        assert r["state"] == (2 * program.nx + program.nu + coef + 1 + runtime + newton) * 4 + 4 * ints, s
         assert r["stack_path"][0] == f"{r['name']}_controller_step"
         terms = emit_c.step_stack(spec_program(s))
         assert r["stack_bound"] == terms["reals"] * 4 + terms["frames"] * terms["words"] * 4
@@ -263,7 +265,8 @@ def test_make_embedded_passes_every_spec(tmp_path, capsys):
         "coupled_tanks": 32, "damped_pendulum": 56, "quadrotor_attitude": 52,
         # lam 2, x_prev 2, u 1, step_size 1, p 3 (m, l, r), theta 9: 18 floats + started
         "pendulum_runtime": 18 * 4 + 4,
-        # lam 2, x_prev 2, u 1, coef 9 (M = 8), lam_next 2, u_ref 1, residual, step_size
-        "pendulum_newton": 19 * 4 + 4}
+        # lam 2, x_prev 2, u 1, coef 9 (M = 8), lam_next 2, u_ref 1, residual, step_size; the
+        # ints iterations, line_search_steps and started
+        "pendulum_newton": 19 * 4 + 3 * 4}
     assert pend["stack"] > max(results["quadrotor_attitude"]["stack"], results["coupled_tanks"]["stack"])
     assert elapsed < 60
