@@ -8,6 +8,7 @@ well-posedness prediction against interp's own iteration in tests/test_emit_c.py
 from __future__ import annotations
 
 import math
+import platform
 import re
 import shutil
 import subprocess
@@ -118,3 +119,31 @@ def test_rounding_factor_by_hand():
     assert conditioning.cond_factor(1000.0) == 1000.0
     assert conditioning.cond_factor(0.3) == 1.0
     assert conditioning.cond_factor(math.inf) == math.inf
+
+
+def _fma_host() -> bool:
+    try:
+        return platform.machine() in ("x86_64", "AMD64") and " fma " in Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+
+
+NEWTON = [p for p in SPECS if re.search(r"^\s*algorithm:\s*newton\b", p.read_text(), re.M) and p.stem not in REFUSED]
+
+
+@pytest.mark.skipif(not _fma_host(), reason="needs an x86-64 host with FMA")
+@pytest.mark.parametrize("spec", NEWTON, ids=[f"{p.parent.name}/{p.stem}" for p in NEWTON])
+def test_newton_selftest_passes_with_fused_multiply_add(compiled, spec):
+    """The tolerance follows the error analysis, not the interpreter's operation order: built
+    with -mfma -ffp-contract=fast (a * b + c rounded once, as GCC does by default on aarch64
+    outside ISO mode), C no longer repeats interp's rounding and the steps must still agree to
+    cond(J) sqrt(K (M+1)) x 1e-12. On main before issue 16 AutoGenU's pendubot failed this
+    (lam 1[0]: got -17.318142 want -17.318904, an unconverged golden iterate)."""
+    name, out = compiled(spec)
+    c_dir = out / "c"
+    opt = "-O0" if (c_dir / f"{name}.c").stat().st_size > LARGE_SOURCE else "-O2"
+    subprocess.run(["make", "-s", "clean"], cwd=c_dir, capture_output=True, check=True)
+    proc = subprocess.run(["make", "-s", "test", f"CFLAGS=-std=c99 -Wall -Wextra -Werror -pedantic {opt} -mfma "
+                           "-ffp-contract=fast"], cwd=c_dir, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    _checks(proc.stdout)
