@@ -1282,9 +1282,9 @@ def _newton_candidate(program, xbar, lam_init, scale, pairs, multiple, K, M, whe
                                     "rounding, so the step and those after it are not compared")))
             return steps, None
         if not factor <= MAX_DOUBLE_FACTOR:
+            start = f", the cold start {correction:.3g} from its solution" if k == 0 else ""
             return None, (f"step {k}: cond(J) = {cond:.3g}, cond(J) sqrt(K (M+1)) = "
-                          f"{cond * chain_factor(K, M):.3g}{f', the cold start {correction:.3g} from its solution' if k == 0 else ''}: "
-                          f"factor {factor:.0e} > {MAX_DOUBLE_FACTOR:.0e}")
+                          f"{cond * chain_factor(K, M):.3g}{start}: factor {factor:.0e} > {MAX_DOUBLE_FACTOR:.0e}")
         note = (f"cond(J) = {cond:.2g} at the step (interp), sqrt(K (M+1)) = sqrt({K} x {M + 1}) = "
                 f"{chain_factor(K, M):.3g}: factor {factor:.0e}")
         if k == 0:
