@@ -164,15 +164,17 @@ def compile(spec: Path, out_dir: Path | None) -> None:  # noqa: A001 - the comma
     import warnings
 
     from . import compiler  # imported by the command: SymPy only when compiling
+    from .emit.c import SelfTestNote
     from .program import ShootingNote
     try:
         with warnings.catch_warnings(record=True) as notes:
             warnings.simplefilter("always", ShootingNote)
+            warnings.simplefilter("always", SelfTestNote)
             files = compiler.compile_spec(spec, out_dir)
     except GdnmpcError as exc:
         _fail(str(exc))
     for w in notes:  # the automatic choices compile made, and why (program.ShootingNote)
-        if issubclass(w.category, ShootingNote):
+        if issubclass(w.category, (ShootingNote, SelfTestNote)):
             click.echo(f"note: {w.message}", err=True)
         else:
             warnings.showwarning(w.message, w.category, w.filename, w.lineno)

@@ -12,10 +12,12 @@ import platform
 import re
 import shutil
 import subprocess
+import warnings
 from pathlib import Path
 
 import pytest
 
+from gdnmpc_gen.emit.c import SelfTestNote
 from gdnmpc_gen import compiler, conditioning
 from gdnmpc_gen.errors import SpecError
 
@@ -30,13 +32,14 @@ LARGE_SOURCE = 600_000
 pytestmark = pytest.mark.skipif(shutil.which("make") is None or shutil.which("cc") is None,
                                 reason="needs make and cc")
 
-#: Specs compile refuses because their golden Newton steps cannot be made well posed: single
-#: shooting with rho T = 15 (GRAMPC's crane, Q_f = 0, T = 2 s) and 25 (the VTOL, T = 2.5 s):
-#: at lam = 0 an x0 error of 1e-5 gives the crane |res| = 1.6 (cond(J) 3e6 at rest), 5e-5 the
-#: VTOL |res| = 224, and the box saturates the trial trajectories: no first Newton iteration
-#: contracts at any offset tried (measured, in the message). The refusal is what is tested
-#: here: its key and its figures.
-REFUSED = {"crane_grampc": "controller.horizon", "vtol_grampc": "controller.horizon"}
+#: Specs whose golden Newton steps cannot be made well posed: single shooting with rho T = 15
+#: (GRAMPC's crane, Q_f = 0, T = 2 s) and 25 (the VTOL, T = 2.5 s): at lam = 0 an x0 error of
+#: 1e-5 gives the crane |res| = 1.6 (cond(J) 3e6 at rest), 5e-5 the VTOL |res| = 224, and the
+#: box saturates the trial trajectories: no first Newton iteration contracts at any offset
+#: tried. Compile ships them with the steps not compared (as multiple shooting's ill-posed
+#: ones), says so as a note naming controller.horizon with the figures, and the self-test
+#: says why: what is tested here (their closed loops still run: validate judges them).
+UNCOMPARED = {"crane_grampc", "vtol_grampc"}
 
 #: `make float` fails on a check that is not a Newton step, the same on main before issue 16
 #: (left to its own issue; the test pins exactly which check, so a new failure still fails):
@@ -55,11 +58,14 @@ def compiled(tmp_path_factory):
         if spec not in cache:
             out = tmp_path_factory.mktemp(spec.stem) / "out"
             try:
-                compiler.compile_spec(spec, out)
+                with warnings.catch_warnings(record=True) as notes:
+                    warnings.simplefilter("always", SelfTestNote)
+                    compiler.compile_spec(spec, out)
             except SpecError as exc:
                 cache[spec] = exc
             else:
-                cache[spec] = (next((out / "c").glob("test_*.c")).stem[len("test_"):], out)
+                cache[spec] = (next((out / "c").glob("test_*.c")).stem[len("test_"):], out,
+                               [str(w.message) for w in notes if issubclass(w.category, SelfTestNote)])
         return cache[spec]
     return get
 
@@ -86,12 +92,13 @@ def _checks(out: str) -> int:
 @pytest.mark.parametrize("spec", SPECS, ids=[f"{p.parent.name}/{p.stem}" for p in SPECS])
 def test_vendored_selftest_passes(compiled, spec, precision):
     got = compiled(spec)
-    if spec.stem in REFUSED:
-        assert isinstance(got, SpecError), f"{spec.stem} compiles now: take it off REFUSED"
-        assert got.key == REFUSED[spec.stem] and "contracts |res| by" in str(got), str(got)
-        return
     assert not isinstance(got, SpecError), str(got)
-    name, out = got
+    name, out, notes = got
+    if spec.stem in UNCOMPARED:
+        assert len(notes) == 1 and "controller.horizon" in notes[0] and "contracts |res| by" in notes[0], notes
+        assert "Not compared: single shooting, step 0" in (out / "c" / f"test_{name}.c").read_text()
+    else:
+        assert notes == [], notes
     c_dir = out / "c"
     if precision == "float" and spec.stem in FLOAT_FAILS:
         fails = [ln for ln in _make(c_dir, name, "float", check=False).splitlines() if ln.startswith("FAIL")]
@@ -128,7 +135,7 @@ def _fma_host() -> bool:
         return False
 
 
-NEWTON = [p for p in SPECS if re.search(r"^\s*algorithm:\s*newton\b", p.read_text(), re.M) and p.stem not in REFUSED]
+NEWTON = [p for p in SPECS if re.search(r"^\s*algorithm:\s*newton\b", p.read_text(), re.M) and p.stem not in UNCOMPARED]
 
 
 @pytest.mark.skipif(not _fma_host(), reason="needs an x86-64 host with FMA")
@@ -139,7 +146,7 @@ def test_newton_selftest_passes_with_fused_multiply_add(compiled, spec):
     outside ISO mode), C no longer repeats interp's rounding and the steps must still agree to
     cond(J) sqrt(K (M+1)) x 1e-12. On main before issue 16 AutoGenU's pendubot failed this
     (lam 1[0]: got -17.318142 want -17.318904, an unconverged golden iterate)."""
-    name, out = compiled(spec)
+    name, out, _ = compiled(spec)
     c_dir = out / "c"
     opt = "-O0" if (c_dir / f"{name}.c").stat().st_size > LARGE_SOURCE else "-O2"
     subprocess.run(["make", "-s", "clean"], cwd=c_dir, capture_output=True, check=True)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 
 import numpy as np
 
@@ -1172,15 +1173,47 @@ def golden_newton_steps(program: ir.Program, xbar, lam0, pairs, where: list):
         tried.append(f"offsets x {scale:g}: {why}")
         if multiple:  # no probe for the node system: the spec's own offsets only
             break
-    raise GoldenError(
-        "the self-test's controller steps are not well posed at any offset tried from "
-        f"expansion.point (measurement and reference within 0.05 x scale of it, lam_init = 0 below "
-        f"scale 1): {'; '.join(tried)}. A Newton solve whose first step does not contract (a box "
-        "active from the start, a shooting map that is not linear even that close to x-bar) or "
-        "whose cond(J) is that large differs between two implementations by more than rounding, "
-        "so no golden vector can test it: single shooting amplifies a start error like exp(rho T); "
-        "shorten controller.horizon (or use controller.shooting: multiple where the spec allows it, "
-        "or more controller.intervals)", "controller.horizon")
+    why = ("the self-test's controller steps are not well posed at any offset tried from "
+           f"expansion.point (measurement and reference within 0.05 x scale of it, lam_init = 0 below "
+           f"scale 1): {'; '.join(tried)}. A Newton solve whose first step does not contract (a box "
+           "active from the start, a shooting map that is not linear even that close to x-bar) or "
+           "whose cond(J) is that large differs between two implementations by more than rounding, "
+           "so no golden vector can test it: single shooting amplifies a start error like exp(rho T); "
+           "shorten controller.horizon (or use controller.shooting: multiple where the spec allows it, "
+           "or more controller.intervals)")
+    # shipped, as multiple shooting's: the steps run (their codes are checked, 0 or 1) but
+    # their values are not compared, the self-test and compile say why and which key to change
+    # (GRAMPC's crane and VTOL: their closed loops still run, and validate judges them)
+    steps = _uncompared_steps(program, xbar, lam0, pairs, where, why)
+    if steps is None:
+        raise GoldenError(why, "controller.horizon")
+    warnings.warn(f"{program.name}: controller.horizon: the C self-test does not compare the "
+                  f"controller steps' values: {why}", SelfTestNote, stacklevel=2)
+    return lam0, steps
+
+
+class SelfTestNote(UserWarning):
+    """Compile shipped a self-test with uncompared controller steps, and says why (the CLI
+    prints it as a note)."""
+
+
+def _uncompared_steps(program, xbar, lam0, pairs, where, why):
+    """The golden steps at the spec's offsets, marked not compared, or None if interp
+    fails one (a negative code)."""
+    ctl = interp.Controller(program, lam0)
+    steps = []
+    for k, (dm, dr) in enumerate(pairs):
+        xm, xr = xbar + dm, xbar + dr
+        where[0] = f"controller_step at the sampled measurement x = {_short(xm)}"
+        with np.errstate(over="ignore", invalid="ignore"):
+            code, u = ctl.step(xm, xr)
+        if code not in (0, 1):
+            return None
+        steps.append(dict(x_meas=xm, x_ref=xr, u=u, lam=ctl.lam.copy(),
+                          input_at=ctl.input_at(0.5 * program.sample_time)[1], factor="1e0", code=code,
+                          float_ok=False, scale=1.0, contraction=None, note=None,
+                          skip=f"single shooting, step {k}: {why}"))
+    return steps
 
 
 def _cold_start_cut(program: ir.Program, xm, xr, lam_init) -> ir.Program:
