@@ -4,10 +4,12 @@
 # settings: N = 5, M = 8, algorithm = newton
 #
 # `make` builds libpendulum_newton.a and runs the self-test; `make float` does the same in
-# single precision. No libm is needed.
+# single precision. No libm is needed. `make OPT=-O0` lowers the optimisation only (a large
+# generated source builds in seconds at -O0 where -O2 takes minutes).
 CC ?= cc
 AR ?= ar
-CFLAGS ?= -std=c99 -Wall -Wextra -Werror -pedantic -O2
+OPT ?= -O2
+CFLAGS ?= -std=c99 -Wall -Wextra -Werror -pedantic $(OPT)
 
 .PHONY: all test float clean
 

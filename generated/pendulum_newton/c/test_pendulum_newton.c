@@ -5,7 +5,8 @@
  * settings: N = 5, M = 8, algorithm = newton
  *
  * Self-test: golden vectors computed by the gdnmpc-gen IR interpreter at compile time.
- * Tolerance: |got - want| <= tol * (|want| + max|want|), tol 1e-12 (1e-5 with PENDULUM_NEWTON_USE_FLOAT).
+ * Tolerance: |got - want| <= tol * (|want| + max|want|), tol 1e-12 (1e-5 with PENDULUM_NEWTON_USE_FLOAT),
+ * times a factor for what an iterative solve computes (the controller steps, below).
  */
 #include "pendulum_newton.h"
 
@@ -20,6 +21,7 @@
 #endif
 
 static int passed, failed;
+static double worst_step; /* the controller steps' largest |got - want| / tolerance */
 
 static double mag(double v)
 {
@@ -27,8 +29,9 @@ static double mag(double v)
 }
 
 /* got == want to TOL, relative to the largest |want|, times `factor` (the conditioning of
- * an iterative solution: rounding differences are amplified by it). */
-static void check_scaled(const char *what, const pendulum_newton_real_t *got, const double *want, int n, double factor)
+ * an iterative solution: rounding differences are amplified by it); `step`: a controller
+ * step's, whose largest |got - want| / tolerance is reported. */
+static void compare(const char *what, const pendulum_newton_real_t *got, const double *want, int n, double factor, int step)
 {
     double scale = 0.0;
     int i, ok = 1;
@@ -39,7 +42,11 @@ static void check_scaled(const char *what, const pendulum_newton_real_t *got, co
     }
     for (i = 0; i < n; ++i) {
         double g = (double)got[i];
-        if (!(mag(g - want[i]) <= factor * TOL * (mag(want[i]) + scale))) {
+        double bound = factor * TOL * (mag(want[i]) + scale);
+        if (step && bound > 0.0 && mag(g - want[i]) / bound > worst_step) {
+            worst_step = mag(g - want[i]) / bound;
+        }
+        if (!(mag(g - want[i]) <= bound)) {
             printf("FAIL %s[%d]: got %.17g want %.17g\n", what, i, g, want[i]);
             ok = 0;
             break;
@@ -52,9 +59,14 @@ static void check_scaled(const char *what, const pendulum_newton_real_t *got, co
     }
 }
 
+static void check_scaled(const char *what, const pendulum_newton_real_t *got, const double *want, int n, double factor)
+{
+    compare(what, got, want, n, factor, 1);
+}
+
 static void check(const char *what, const pendulum_newton_real_t *got, const double *want, int n)
 {
-    check_scaled(what, got, want, n, 1.0);
+    compare(what, got, want, n, 1.0, 0);
 }
 
 static void expect(const char *what, int cond)
@@ -178,6 +190,18 @@ static void test_case_2(void)
     check("series lam", o2, slam, PENDULUM_NEWTON_NX);
 }
 
+/* The controller steps solve a TPBVP by Newton (docs/newton.md): C and the interpreter agree
+ * to rounding amplified by the solve, cond(J) sqrt(K (M+1)) units of TOL (K sub-intervals of
+ * M+1 series terms chained into the residual, their rounding adding up like a random walk;
+ * cond(J) of the Newton Jacobian by interp at compile time, the product rounded up to a power
+ * of ten: gdnmpc_gen/conditioning.py). The golden steps are well posed by construction
+ * (gdnmpc_gen/emit/c.py, golden_newton_steps): every step's first iteration is a Newton
+ * step (plain, or damped where J is rank-deficient) contracting |res| by <= 0.1, far
+ * from the thresholds of the step's branches, the cold start ends at its solution.
+ * step 0: cond(J) = 2.1 at the step (interp), sqrt(K (M+1)) = sqrt(12 x 9) = 10.4: factor 1e+02; the cold start ends 8.2e-17 from its solution (|J^-1 res| / |lam|; the factor is at least 100 times that over TOL)
+ * step 1: cond(J) = 2.1 at the step (interp), sqrt(K (M+1)) = sqrt(12 x 9) = 10.4: factor 1e+02
+ * step 2: cond(J) = 2.1 at the step (interp), sqrt(K (M+1)) = sqrt(12 x 9) = 10.4: factor 1e+02
+ */
 static void test_controller(void)
 {
     static const pendulum_newton_real_t lam_init[] = { -PENDULUM_NEWTON_R(0.08938255906105042), PENDULUM_NEWTON_R(0.04547286033630371) };
@@ -204,20 +228,20 @@ static void test_controller(void)
     expect("controller_init", pendulum_newton_controller_init(&c, lam_init) == 0);
     expect("input_at before the first step fails", pendulum_newton_controller_input_at(&c, PENDULUM_NEWTON_R(0.0), u) != 0);
     expect("controller_step 0", pendulum_newton_controller_step(&c, x_meas0, x_ref0, u) == 0);
-    check_scaled("controller u 0", u, u0, PENDULUM_NEWTON_NU, 1e1);
-    check_scaled("controller lam 0", c.lam, lam_want0, PENDULUM_NEWTON_NX, 1e1);
+    check_scaled("controller u 0", u, u0, PENDULUM_NEWTON_NU, 1e2);
+    check_scaled("controller lam 0", c.lam, lam_want0, PENDULUM_NEWTON_NX, 1e2);
     expect("input_at 0", pendulum_newton_controller_input_at(&c, PENDULUM_NEWTON_R(0.005), u) == 0);
-    check_scaled("controller input_at 0", u, at0, PENDULUM_NEWTON_NU, 1e1);
+    check_scaled("controller input_at 0", u, at0, PENDULUM_NEWTON_NU, 1e2);
     expect("controller_step 1", pendulum_newton_controller_step(&c, x_meas1, x_ref1, u) == 0);
-    check_scaled("controller u 1", u, u1, PENDULUM_NEWTON_NU, 1e1);
-    check_scaled("controller lam 1", c.lam, lam_want1, PENDULUM_NEWTON_NX, 1e1);
+    check_scaled("controller u 1", u, u1, PENDULUM_NEWTON_NU, 1e2);
+    check_scaled("controller lam 1", c.lam, lam_want1, PENDULUM_NEWTON_NX, 1e2);
     expect("input_at 1", pendulum_newton_controller_input_at(&c, PENDULUM_NEWTON_R(0.005), u) == 0);
-    check_scaled("controller input_at 1", u, at1, PENDULUM_NEWTON_NU, 1e1);
+    check_scaled("controller input_at 1", u, at1, PENDULUM_NEWTON_NU, 1e2);
     expect("controller_step 2", pendulum_newton_controller_step(&c, x_meas2, x_ref2, u) == 0);
-    check_scaled("controller u 2", u, u2, PENDULUM_NEWTON_NU, 1e1);
-    check_scaled("controller lam 2", c.lam, lam_want2, PENDULUM_NEWTON_NX, 1e1);
+    check_scaled("controller u 2", u, u2, PENDULUM_NEWTON_NU, 1e2);
+    check_scaled("controller lam 2", c.lam, lam_want2, PENDULUM_NEWTON_NX, 1e2);
     expect("input_at 2", pendulum_newton_controller_input_at(&c, PENDULUM_NEWTON_R(0.005), u) == 0);
-    check_scaled("controller input_at 2", u, at2, PENDULUM_NEWTON_NU, 1e1);
+    check_scaled("controller input_at 2", u, at2, PENDULUM_NEWTON_NU, 1e2);
     memcpy(&saved, &c, sizeof c);
     for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
         bad[i] = x_meas0[i];
@@ -263,6 +287,7 @@ int main(void)
     test_case_2();
     test_controller();
     test_offline();
+    printf("controller steps: largest difference %.3g of the tolerance\n", worst_step);
     printf("%d passed, %d failed\n", passed, failed);
     return failed != 0;
 }

@@ -5,7 +5,8 @@
  * settings: N = 5, M = 6, algorithm = simplified
  *
  * Self-test: golden vectors computed by the gdnmpc-gen IR interpreter at compile time.
- * Tolerance: |got - want| <= tol * (|want| + max|want|), tol 1e-12 (1e-5 with PENDULUM_RUNTIME_USE_FLOAT).
+ * Tolerance: |got - want| <= tol * (|want| + max|want|), tol 1e-12 (1e-5 with PENDULUM_RUNTIME_USE_FLOAT),
+ * times a factor for what an iterative solve computes (the controller steps, below).
  */
 #include "pendulum_runtime.h"
 
@@ -20,6 +21,7 @@
 #endif
 
 static int passed, failed;
+static double worst_step; /* the controller steps' largest |got - want| / tolerance */
 
 static double mag(double v)
 {
@@ -27,8 +29,9 @@ static double mag(double v)
 }
 
 /* got == want to TOL, relative to the largest |want|, times `factor` (the conditioning of
- * an iterative solution: rounding differences are amplified by it). */
-static void check_scaled(const char *what, const pendulum_runtime_real_t *got, const double *want, int n, double factor)
+ * an iterative solution: rounding differences are amplified by it); `step`: a controller
+ * step's, whose largest |got - want| / tolerance is reported. */
+static void compare(const char *what, const pendulum_runtime_real_t *got, const double *want, int n, double factor, int step)
 {
     double scale = 0.0;
     int i, ok = 1;
@@ -39,7 +42,11 @@ static void check_scaled(const char *what, const pendulum_runtime_real_t *got, c
     }
     for (i = 0; i < n; ++i) {
         double g = (double)got[i];
-        if (!(mag(g - want[i]) <= factor * TOL * (mag(want[i]) + scale))) {
+        double bound = factor * TOL * (mag(want[i]) + scale);
+        if (step && bound > 0.0 && mag(g - want[i]) / bound > worst_step) {
+            worst_step = mag(g - want[i]) / bound;
+        }
+        if (!(mag(g - want[i]) <= bound)) {
             printf("FAIL %s[%d]: got %.17g want %.17g\n", what, i, g, want[i]);
             ok = 0;
             break;
@@ -52,9 +59,14 @@ static void check_scaled(const char *what, const pendulum_runtime_real_t *got, c
     }
 }
 
+static void check_scaled(const char *what, const pendulum_runtime_real_t *got, const double *want, int n, double factor)
+{
+    compare(what, got, want, n, factor, 1);
+}
+
 static void check(const char *what, const pendulum_runtime_real_t *got, const double *want, int n)
 {
-    check_scaled(what, got, want, n, 1.0);
+    compare(what, got, want, n, 1.0, 0);
 }
 
 static void expect(const char *what, int cond)
