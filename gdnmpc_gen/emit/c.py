@@ -1403,7 +1403,9 @@ def _golden(program: ir.Program, samples: int, where: list) -> dict:
             where[0] = f"controller_step at the sampled measurement x = {_short(xm)}"
             code, u = ctl.step(xm, xr)
             if code != 0:
-                raise EmitError(f"golden vectors: the interpreter's controller_step failed ({code})")
+                raise GoldenError(f"the self-test's controller step at {_short(xm)} (0.05 from "
+                                  f"expansion.point) fails on the interpreter ({code}: a non-finite "
+                                  f"result): lower controller.step_size", "controller.step_size")
             at = ctl.input_at(0.5 * program.sample_time)[1] if program.algorithm == "series" else None
             steps.append(dict(x_meas=xm, x_ref=xr, u=u, lam=ctl.lam.copy(), input_at=at, factor=1,
                               note=None, float_ok=True, skip=None))
