@@ -256,14 +256,13 @@ class _Controller:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", getattr(self.py, "ConvergenceWarning", UserWarning))
             t0 = time.perf_counter()
+            failed = 0
             try:
                 u = fn(x, r)
-            except ValueError:
-                u = None
+            except ValueError as exc:   # the module's StepError carries the code
+                u, failed = None, int(getattr(exc, "code", -1))
             dt = time.perf_counter() - t0
-        code = int(getattr(self.ctl, "status", 0 if u is not None else -1))
-        if u is None and code >= 0:
-            code = -1
+        code = failed if u is None else int(getattr(self.ctl, "status", 0))
         return code, (np.full(self.py.NU, np.nan) if u is None else np.asarray(u, dtype=float)), dt
 
 

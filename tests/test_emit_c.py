@@ -371,18 +371,19 @@ def test_newton_probe_predicts_the_plain_step_and_its_jacobian_is_the_maps():
     assert probe["cond"] == pytest.approx(np.linalg.cond(fd), rel=1e-5)
 
 
-def test_golden_newton_steps_say_their_factor_and_refuse_where_not_well_posed(monkeypatch):
+def test_golden_newton_steps_say_their_factor_and_are_not_compared_where_not_well_posed(monkeypatch):
     """The factor written into the self-test is cond(J) sqrt(K (M+1)) rounded up (the
     pendulum: cond 2.1, K = 12, M = 8: 2.1 x 10.4 -> 1e2, by hand); a spec whose golden
-    steps contract at no scale is a SpecError naming controller.horizon (here forced by
-    asking a contraction no Newton step reaches)."""
+    steps contract at no scale ships them uncompared with a note naming controller.horizon
+    (here forced by asking a contraction no Newton step reaches)."""
     from gdnmpc_gen.emit import c as c_emit
-    from gdnmpc_gen.errors import SpecError
     program = program_for("spec:pendulum_newton")
     g = c_emit.golden(program)
     assert [st["factor"] for st in g["steps"]] == ["1e2"] * 3 and all(st["scale"] == 1.0 for st in g["steps"])
     assert all(st["contraction"] <= c_emit.GOLDEN_CONTRACTION for st in g["steps"])
     monkeypatch.setattr(c_emit, "GOLDEN_CONTRACTION", 0.0)
-    with pytest.raises(SpecError) as info:
-        c_emit.golden(program)
-    assert info.value.key == "controller.horizon" and "offsets x 0.001" in str(info.value)
+    with pytest.warns(c_emit.SelfTestNote) as notes:
+        g = c_emit.golden(program)
+    # shipped, not compared: the note names the key and every scale tried; the steps say why
+    assert "controller.horizon" in str(notes[0].message) and "offsets x 0.001" in str(notes[0].message)
+    assert all(st["skip"] and st["skip"].startswith("single shooting, step") for st in g["steps"])

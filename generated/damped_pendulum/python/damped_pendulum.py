@@ -35,7 +35,7 @@ __all__ = ["NX", "NU", "STATES", "INPUTS",
            "SAMPLE_TIME", "STEP_SIZE", "TOLERANCE", "MAX_ITERATIONS", "ALGORITHM",
            "TAYLOR_ORDER", "SERIES_ORDER", "X_BAR", "NotConverged", "F", "G", "M",
            "control", "descent", "series_coefficients", "input_coefficients", "series",
-           "offline_init", "Controller", "PARAMETERS", "ConvergenceWarning"]
+           "offline_init", "Controller", "PARAMETERS", "ConvergenceWarning", "StepError"]
 
 
 class ConvergenceWarning(UserWarning):
@@ -45,10 +45,19 @@ class ConvergenceWarning(UserWarning):
     makes it an exception."""
 
 
+class StepError(ValueError):
+    """A step that failed (a negative code, `.code`); the controller is unchanged."""
+
+    def __init__(self, message, code):
+        super().__init__(message)
+        self.code = code
+
+
 def _step_status(self, status):
-    """Negative: ValueError, nothing changed (`.status` neither). Positive: a ConvergenceWarning."""
+    """Negative: StepError (a ValueError), nothing changed (`.status` neither). Positive: a
+    ConvergenceWarning."""
     if status < 0:
-        raise ValueError(f"controller step: {_STEP_CODES[status]}")
+        raise StepError(f"controller step: {_STEP_CODES[status]}", status)
     self.status = status
     if status > 0:
         warnings.warn(f"controller step: {_STEP_CODES[status]}", ConvergenceWarning, stacklevel=3)
