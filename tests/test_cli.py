@@ -12,6 +12,7 @@ from click.testing import CliRunner
 
 from gdnmpc_gen import __version__, cli
 from gdnmpc_gen.spec import load_spec
+from test_spec import BASE
 
 BAD = """\
 name: bad
@@ -219,30 +220,9 @@ def test_coefficients_past_the_double_range_are_spec_errors(write_spec, tmp_path
 
 # --- check refuses what compile would (issue 16 item 4) -------------------------------
 
-DEMO = """\
-name: demo
-states: [x, v]
-inputs: [u]
-parameters:
-  k: 2.0
-dynamics:
-  F: [v, -k*x]
-  G:
-    - [0]
-    - [1]
-cost:
-  Q: [1, 1]
-  R: [1]
-expansion:
-  order: 3
-series:
-  order: 6
-controller:
-  sample_time: 0.01
-  step_size: 1000
-  algorithm: newton
-  horizon: 10
-"""
+# test_spec's spec with algorithm newton, a step size only offline_init reads, a 10 s horizon
+DEMO = BASE.replace("  step_size: 1\n", "  step_size: 1000\n  algorithm: newton\n  horizon: 10\n")
+assert DEMO != BASE
 BOX = "constraints: {u_min: [-1], u_max: [1]}\n"
 
 
