@@ -29,6 +29,7 @@ import numpy as np
 
 from .limits import bound_figures, input_bounds
 from .nmpc import NMPC, TrackingReference, feedforward, tracking_cost
+from ..conditioning import chain_factor, cond_factor
 from .reference import (CasadiReferenceError, Shooter, ShootingNotConverged, System, TrackingShooter, fold,
                         plant_grid_integrator, plant_integrator)
 
@@ -664,14 +665,9 @@ def copy_controller_state(c_struct, py_ctrl) -> None:
 
 
 def newton_chain(py) -> float:
-    """sqrt(K (M+1)): how rounding grows along newton's residual, K sub-intervals of a
-    series of M+1 terms each, chained (errors of random sign add up like a random walk)."""
-    return math.sqrt(int(py.INTERVALS) * (int(py.SERIES_ORDER) + 1))
-
-
-def cond_factor(cond: float) -> float:
-    """cond(J) rounded up to a power of ten (>= 1), as the C self-test's factor."""
-    return 10.0 ** max(0, math.ceil(math.log10(max(cond, 1.0)))) if math.isfinite(cond) else math.inf
+    """sqrt(K (M+1)) of the generated module's settings (conditioning.chain_factor, the
+    self-test's own)."""
+    return chain_factor(py.INTERVALS, py.SERIES_ORDER)
 
 
 def newton_jacobian_cond(ctx: Context, x0, r, lam0, u_ref) -> float:
