@@ -1209,11 +1209,15 @@ def _uncompared_steps(program, xbar, lam0, pairs, where, why):
             code, u = ctl.step(xm, xr)
         if code not in (0, 1):
             return None
-        steps.append(dict(x_meas=xm, x_ref=xr, u=u, lam=ctl.lam.copy(),
-                          input_at=ctl.input_at(0.5 * program.sample_time)[1], factor="1e0", code=code,
-                          float_ok=False, scale=1.0, contraction=None, note=None,
-                          skip=f"single shooting, step {k}: {why}"))
+        steps.append(_uncompared(xm, xr, u, ctl, ctl.input_at(0.5 * program.sample_time)[1], code, 1.0,
+                                 f"single shooting, step {k}: {why}"))
     return steps
+
+
+def _uncompared(xm, xr, u, ctl, at, code, scale, why) -> dict:
+    """A golden step shipped but not compared (the self-test runs it and says why)."""
+    return dict(x_meas=xm, x_ref=xr, u=u, lam=ctl.lam.copy(), input_at=at, factor="1e0", code=code,
+                float_ok=False, scale=scale, contraction=None, note=None, skip=why)
 
 
 def _cold_start_cut(program: ir.Program, xm, xr, lam_init) -> ir.Program:
@@ -1239,10 +1243,6 @@ def _cold_start_cut(program: ir.Program, xm, xr, lam_init) -> ir.Program:
     cut = min(total, n)
     return dataclasses.replace(program, settings=tuple((k, cut if k == "first_iterations" else v)
                                                        for k, v in program.settings))
-
-
-def _has(program: ir.Program, name: str) -> bool:
-    return any(k == name for k, _ in program.settings)
 
 
 def _newton_candidate(program, xbar, lam_init, scale, pairs, multiple, K, M, where):
@@ -1271,7 +1271,7 @@ def _newton_candidate(program, xbar, lam_init, scale, pairs, multiple, K, M, whe
             code, u = ctl.step(xm, xr)
         if code not in (0, 1):
             return None, f"step {k} returns {code} on interp"
-        if _has(program, "residual_tolerance") and not multiple:
+        if not multiple:
             # the code is a threshold test, sqrt(r2) > controller.residual_tolerance: compared
             # only where rounding cannot flip it (1, NOT_CONVERGED, then says a tolerance
             # below what a converged step reaches, as C will)
@@ -1301,13 +1301,12 @@ def _newton_candidate(program, xbar, lam_init, scale, pairs, multiple, K, M, whe
             # way in C: both iterates stay within `correction` of the solution, so the
             # tolerance covers it 1/GOLDEN_CONVERGED times over
             factor = max(factor, cond_factor(correction / (GOLDEN_CONVERGED * tol)))
-        merit_tol = float(program.setting("residual_tolerance")) ** 2 if _has(program, "residual_tolerance") else 1e-12
+        merit_tol = float(program.setting("residual_tolerance")) ** 2   # every newton program has it
         if multiple and not (factor <= MAX_DOUBLE_FACTOR and (k > 0 or ctl.residual <= merit_tol)):
             # no probe for the node system, and a candidate costs minutes (the hexacopter's
             # cold start): the steps are shipped but not compared, and the self-test says why
-            steps.append(dict(x_meas=xm, x_ref=xr, u=u, lam=ctl.lam.copy(), input_at=at, factor="1e0", code=code,
-                              float_ok=False, scale=scale, contraction=None, note=None,
-                              skip=(f"multiple shooting, step {k}: cond(J) of the node system = {cond:.2g} "
+            steps.append(_uncompared(xm, xr, u, ctl, at, code, scale, (
+                                    f"multiple shooting, step {k}: cond(J) of the node system = {cond:.2g} "
                                     f"(cond(J) sqrt(K (M+1)) = {cond * chain_factor(K, M):.2g}, at most "
                                     f"{MAX_DOUBLE_FACTOR:.0e} is compared), merit |res|^2 = {ctl.residual:.2g} "
                                     f"after the step (converged: <= {merit_tol:.2g}): an unconverged or that "
