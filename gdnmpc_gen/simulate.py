@@ -254,7 +254,7 @@ class _Controller:
             return int(code), np.asarray(u, dtype=float), dt
         fn = self.ctl.step_preview if self.preview else self.ctl.step
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore", getattr(self.py, "ConvergenceWarning", UserWarning))
+            warnings.simplefilter("ignore", self.py.ConvergenceWarning)
             t0 = time.perf_counter()
             failed = 0
             try:
@@ -262,7 +262,7 @@ class _Controller:
             except ValueError as exc:   # the module's StepError carries the code
                 u, failed = None, int(getattr(exc, "code", -1))
             dt = time.perf_counter() - t0
-        code = failed if u is None else int(getattr(self.ctl, "status", 0))
+        code = failed if u is None else int(self.ctl.status)
         return code, (np.full(self.py.NU, np.nan) if u is None else np.asarray(u, dtype=float)), dt
 
 

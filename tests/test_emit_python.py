@@ -93,7 +93,7 @@ def test_controller_sequence_matches_interp(modules, fixture):
     c.step_size = 0.7
     for x, r, (u, lam, at, code) in zip(xs, rs, want):
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore", getattr(mod, "ConvergenceWarning", UserWarning))
+            warnings.simplefilter("ignore", mod.ConvergenceWarning)
             assert_close(c.step(x, r), u, 1e-12, "u")
         assert c.status == code   # newton from random jumps: some steps do not converge, and say so
         assert_close(c.lam, lam, 1e-12, "lam")
