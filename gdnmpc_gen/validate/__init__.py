@@ -54,7 +54,8 @@ def _compile(spec_path, out: Path, *, timeout: float) -> bool:
 
 
 def _out_of_budget(model, budget: float, t0: float, *, as_json, junit, report_dir) -> int:
-    """Compiling took the whole budget: one failed row that says so, exit 1."""
+    """Compiling took the whole budget (stopped, or finished past it): one failed row that
+    says so, exit 1."""
     from . import checks, report
     results = [checks.result("compile", float("inf"), budget, False, figures={"timed_out": True, "budget_s": budget},
                              note=f"timed out: compiling the spec did not finish within validation.budget = "
@@ -131,7 +132,9 @@ def command(spec_path, *, as_json: bool = False, report_dir=None, seed=None, sam
                 finished = _compile(spec_path, Path(tmp) / "gen", timeout=t0 + budget - time.perf_counter())
             except GdnmpcError as e:
                 return spec_error(e)
-            if not finished:
+            # a compile that finished but past the budget is out of it too: the verdict must
+            # not depend on whether the child process was quicker than its 1 s floor
+            if not finished or time.perf_counter() - t0 > budget:
                 say.done()
                 return _out_of_budget(model, budget, t0, as_json=as_json, junit=junit,
                                       report_dir=report_dir)
