@@ -29,7 +29,7 @@ import dataclasses
 from . import ir
 from .ir import (SPD, Arg, Assign, Axpy, BoxCheck, Break, Call, Choose, Clamp, Const, Copy, Dot,
                  Field, Fill, Finite, Flag, Freeze, GetRow, Horner, If, Less, Loop, MatMul, Not, Or,
-                 Present, Procedure, ProjectBox, PutRow, Return, Row, Setting, Solve, Transpose, Var)
+                 Invoke, Present, Procedure, ProjectBox, PutRow, Return, Row, Setting, Solve, Transpose, Var)
 
 NX, NU, M1 = ("NX",), ("NU",), ("M1", "NU")
 
@@ -396,7 +396,17 @@ def _by_name(program: ir.Program, kernel: str, names: dict) -> Call:
     return Call(kernel, tuple(names[t.name] for t in k.inputs + k.outputs if t.name != "theta"))
 
 
-def limited_segment(program: ir.Program, r: str, uref: str, tangent: bool, length, mean: bool = False) -> tuple:
+def subroutine(name: str, doc: str, args, body, pool, state: str = "none", codes=()) -> Procedure:
+    """An internal procedure: `args` (Var, intent) pairs, its locals the variables of
+    `pool` the body mentions and the arguments do not name."""
+    body = tuple(body)
+    names = {v.name for v, _ in args}
+    return Procedure(name, doc, tuple(Arg(v, intent) for v, intent in args),
+                     tuple(v for v in _only_used(pool, body) if v.name not in names), body,
+                     state=state, codes=codes, internal=True)
+
+
+def box_segment(program: ir.Program, tangent: bool) -> tuple:
     """One sub-interval with input limits (docs/limits.md, newton), from (xs, ls) (and the
     tangent block sx, sl) over `length`: the series is only piecewise analytic, so it is
     split at the switching times. The active set is decided at the start (the clamp of the
@@ -407,10 +417,9 @@ def limited_segment(program: ir.Program, r: str, uref: str, tangent: bool, lengt
     there (from the Horner values, with the active set of v at that point), at most
     `switches` times per segment, then the last active set holds to the end. u*(t) is
     continuous across a switch, so the chained tangent block needs no jump term; a
-    saturated input's tangent is 0. ``mean``: usum accumulates the integral of u over the
-    segment (the held input of newton_step)."""
-    h = length
-    names = {"x0": "xs", "lam0": "ls", "r": r, "uref": uref, "free": "free", "ubnd": "ubnd",
+    saturated input's tangent is 0. Without the tangent, usum accumulates the integral of
+    u over the segment (the held input of newton_step)."""
+    names = {"x0": "xs", "lam0": "ls", "r": "r", "uref": "uref", "free": "free", "ubnd": "ubnd",
              "dx0": "sx", "dlam0": "sl", "a": "a", "b": "b", "c": "cs", "v": "vs",
              "da": "da", "db": "db", "dc": "dcs", "dv": "dvs"}
     piece = [_by_name(program, "newton_tangent" if tangent else "newton_series", names)]
@@ -441,7 +450,7 @@ def limited_segment(program: ir.Program, r: str, uref: str, tangent: bool, lengt
     ]
     if tangent:
         piece += [Horner("sx", "da", "tp"), Horner("sl", "db", "tp")]
-    if mean:
+    else:
         piece += [Horner("um", "cs", "tp", mean=True), Axpy("usum", "usum", "tp", "um")]
     piece += [
         If(Not(Flag("sw")), (Break(),)),
@@ -449,8 +458,9 @@ def limited_segment(program: ir.Program, r: str, uref: str, tangent: bool, lengt
         Horner("vt", "vs", "tb"), *_active_set("vt"),
         Assign("rem", "tb", Const(-1.0), "rem"),
     ]
-    return (Assign("rem", h), Call("newton_control", ("xs", "ls", uref, "vt")), *_active_set("vt"),
-            Loop("pc", Setting("pieces"), tuple(piece)))
+    return (*newton_box_start(program), Assign("rem", "length"),
+            Call("newton_control", ("xs", "ls", "uref", "vt")), *_active_set("vt"),
+            Loop("pc", Setting("pieces"), tuple(piece)), Return(0))
 
 
 def segment(r: str, uref: str, tangent: bool, keep: tuple | None = None, low: bool = False,
@@ -488,42 +498,104 @@ def segment(r: str, uref: str, tangent: bool, keep: tuple | None = None, low: bo
     return seg
 
 
-def shoot(lam: str, x0: str, r: str, uref: str, tangent: bool, keep: tuple | None = None,
-          low: bool = False, preview: str | None = None, program: ir.Program | None = None) -> tuple:
+# The single-shooting subroutines (one copy each in the generated code). Every reference
+# is the preview form's (the INTERVALS + 1 nodes, sub-interval k tracking the mean of
+# nodes k and k + 1): the simple form passes its x_ref at every node, whose mean is x_ref
+# exactly ((a + a) / 2 = a in binary floating point), so both forms share one body.
+SHOOT, SHOOT_TANGENT, BOX, BOX_TANGENT = "shoot", "shoot_tangent", "box_segment", "box_segment_tangent"
+ITERATE, STEP_CORE, SOLVE_CORE = "newton_iterate", "newton_step_core", "newton_solve_core"
+
+
+def newton_pool(program: ir.Program) -> tuple[Var, ...]:
+    """Every variable the single-shooting procedures use; each takes what it mentions."""
+    k1 = program.setting("intervals") + 1
+    return newton_locals(program) + (
+        Var("cur", NX), Var("u_new", NU), Var("next", NX), Var("coef", M1), Var("next_t", NX),
+        Var("coef_t", M1), Var("nit", (), "long"), Var("tol2", ()), *COUNTERS, Var("r_end", NX),
+        Var("rs", NX), Var("um", NU), Var("usum", NU), Var("xr", (k1, "NX")), Var("code", (), "int"),
+        Var("length", ()))
+
+
+def _keeps(program: ir.Program) -> bool:
+    """Whether a shooting keeps the first sub-interval's u series and lam(Ts) (not with the
+    box: its held input comes from a shooting of its own over Ts)."""
+    return not limited(program)
+
+
+def shoot_procedure(program: ir.Program, tangent: bool) -> Procedure:
     """xs, ls (and the tangent block sx, sl) at T from (x0, lam) over the sub-intervals:
-    the series restarted at each sub-interval's end, the tangent block chained through.
-    The reference of sub-interval k is r (the simple form) or, with `preview` (the
-    reference at the K + 1 nodes t + j T/K), the midpoint mean of nodes k and k + 1 (rs)."""
-    ops = [Copy("xs", x0), Copy("ls", lam)]
+    the series restarted at each sub-interval's end, the tangent block chained through."""
+    n2 = program.nx * program.nx
+    pool = newton_pool(program)
+    ops = [Copy("xs", "x0"), Copy("ls", "lam")]
     if tangent:
         ops.append(Call("newton_start", ("sx", "sl")))
-    pick = (Row("rs", preview, "seg", mean=True),) if preview else ()
-    if program is not None and limited(program):   # the box: switched pieces (no keep, no low)
-        body = limited_segment(program, "rs" if preview else r, uref, tangent, Setting("sub_interval"))
+    pick = Row("rs", "xr", "seg", mean=True)
+    if limited(program):   # the box: switched pieces
+        if tangent:
+            body = (Assign("length", Setting("sub_interval")),
+                    Invoke(BOX_TANGENT, ("xs", "ls", "sx", "sl", "rs", "uref", "length")))
+        else:
+            ops.append(Fill("usum"))
+            body = (Assign("length", Setting("sub_interval")),
+                    Invoke(BOX, ("xs", "ls", "rs", "uref", "length", "usum")))
     else:
-        body = segment("rs" if preview else r, uref, tangent, keep, low)
-    ops.append(Loop("seg", Setting("intervals"), (*pick, *body)))
-    return tuple(ops)
+        low = jacobian_rows(program) != program.series_order + 1
+        body = tuple(segment("rs", "uref", tangent, ("coef", "next"), low))
+    ops.append(Loop("seg", Setting("intervals"), (pick, *body)))
+    args = [(Var("lam", NX), "in"), (Var("x0", NX), "in"), (Var("xr", (program.setting("intervals") + 1, "NX")), "in"),
+            (Var("uref", NU), "in"), (Var("xs", NX), "out"), (Var("ls", NX), "out")]
+    if tangent:
+        args += [(Var("sx", (n2,)), "out"), (Var("sl", (n2,)), "out")]
+    if _keeps(program):
+        args += [(Var("coef", M1), "out"), (Var("next", NX), "out")]
+    what = "and the tangent block " if tangent else ""
+    return subroutine(SHOOT_TANGENT if tangent else SHOOT,
+                      f"x(T), lam(T) {what}from (x0, lam) over the sub-intervals (reference xr at the nodes).",
+                      args, (*ops, Return(0)), pool)
 
 
-def newton_iteration(cur: str, x0: str, r: str, uref: str, keep: bool = False, low: bool = False,
-                     preview: str | None = None, program: ir.Program | None = None,
-                     count: bool = False) -> tuple:
+def box_procedure(program: ir.Program, tangent: bool) -> Procedure:
+    n2 = program.nx * program.nx
+    args = [(Var("xs", NX), "inout"), (Var("ls", NX), "inout")]
+    if tangent:
+        args += [(Var("sx", (n2,)), "inout"), (Var("sl", (n2,)), "inout")]
+    args += [(Var("r", NX), "in"), (Var("uref", NU), "in"), (Var("length", ()), "in")]
+    if not tangent:
+        args.append((Var("usum", NU), "inout"))
+    return subroutine(BOX_TANGENT if tangent else BOX, "One sub-interval over `length` with the input box, "
+                      "split at the switching times" + (" (with the tangent block)." if tangent else
+                                                        "; usum += the integral of u over it."),
+                      args, box_segment(program, tangent), newton_pool(program))
+
+
+def _shoot_args(program: ir.Program, lam: str, x0: str, xr: str, uref: str, tangent: bool, keep=()) -> tuple:
+    out = (lam, x0, xr, uref, "xs", "ls") + (("sx", "sl") if tangent else ())
+    return out + (tuple(keep) if _keeps(program) else ())
+
+
+def iterate_procedure(program: ir.Program) -> Procedure:
     """One Newton step on cur. First the plain step J dlam = -res (Gaussian elimination on J
     itself: no squaring of its condition number), taken if it is at most 10 times longer
     than the damped step below and at least halves |res|; otherwise
     (J singular, as the unit quaternion's, or the step does not help) the damped step
     (J^T J + eps I) dlam = -J^T res with a backtracking line search on |res|^2 (halving
     alpha from 1, at most line_search_steps times). cur moves only to a point with a
-    smaller (finite) residual; r2 is |res|^2 at cur afterwards. `keep`: coef and next
-    hold the first sub-interval's u series and lam(Ts) at cur afterwards (coef_t, next_t
-    those of the last trial). `count`: nits, nls count the iterations and line-search trials."""
-    at_cur, at_trial = (("coef", "next"), ("coef_t", "next_t")) if keep else (None, None)
-    accept = (Copy(cur, "trial"), Assign("r2", "r2t"))
+    smaller (finite) residual; r2 is |res|^2 at cur afterwards, coef and next the first
+    sub-interval's u series and lam(Ts) at cur (without the box). nits, nls count the
+    iterations and line-search trials. Returns 1 when converged (|res| < 1e-15: the rest
+    is rounding), -2 or -3 on a non-finite or singular system."""
+    keep = _keeps(program)
+    trial = (Invoke(SHOOT, _shoot_args(program, "trial", "x0", "xr", "uref", False, ("coef_t", "next_t"))),
+             Call("newton_residual", ("xs", "ls", "r_end", "res")), Dot("r2t", "res", "res"))
+    accept = (Copy("cur", "trial"), Assign("r2", "r2t"))
     if keep:
         accept += (Copy("coef", "coef_t"), Copy("next", "next_t"))
-    return _count("nits", count) + shoot(cur, x0, r, uref, True, at_cur, low, preview, program) + (
-        Call("newton_residual", ("xs", "ls", r, "res")),
+    body = (
+        *((Fill("coef_t"), Fill("next_t")) if keep else ()),  # (written by the trial shooting)
+        Assign("nits", "nits", None, Const(1.0)),
+        Invoke(SHOOT_TANGENT, _shoot_args(program, "cur", "x0", "xr", "uref", True, ("coef", "next"))),
+        Call("newton_residual", ("xs", "ls", "r_end", "res")),
         Dot("r2", "res", "res"),
         Call("newton_jacobian", ("sx", "sl", "jac")),
         Call("newton_normal", ("jac", "res", "A", "g")),
@@ -541,8 +613,8 @@ def newton_iteration(cur: str, x0: str, r: str, uref: str, keep: bool = False, l
         Assign("lim", "c2", Const(100.0)),
         If(Or(Flag("st"), Less("lim", "d2")), (Assign("st", Const(1.0)),)),
         If(Not(Flag("st")), (
-            Axpy("trial", cur, Const(1.0), "dlam"),
-            *newton_residual("trial", x0, r, uref, "r2t", at_trial, preview, program),
+            Axpy("trial", "cur", Const(1.0), "dlam"),
+            *trial,
             # a sufficient decrease (|res| halved): a near-singular J's huge step along its
             # null space lowers |res| by rounding only, and is refused
             Assign("r2q", "r2", Const(0.25)),
@@ -552,36 +624,54 @@ def newton_iteration(cur: str, x0: str, r: str, uref: str, keep: bool = False, l
             Copy("dlam", "dls"),
             Assign("alpha", Const(1.0)),
             Loop("ls_it", Setting("line_search_steps"), (
-                *_count("nls", count),
-                Axpy("trial", cur, "alpha", "dlam"),
-                *newton_residual("trial", x0, r, uref, "r2t", at_trial, preview, program),
+                Assign("nls", "nls", None, Const(1.0)),
+                Axpy("trial", "cur", "alpha", "dlam"),
+                *trial,
                 If(Less("r2t", "r2"), (Assign("ok", Const(1.0)), Break())),
                 Assign("alpha", "alpha", Const(0.5)),
             )),
         )),
         If(Flag("ok"), accept),
-        If(Less("r2", Const(1e-30)), (Break(),)),  # converged (|res| < 1e-15): the rest is rounding
+        If(Less("r2", Const(1e-30)), (Return(1),)),
+        Return(0),
     )
+    k1 = program.setting("intervals") + 1
+    args = [(Var("cur", NX), "inout"), (Var("x0", NX), "in"), (Var("xr", (k1, "NX")), "in"),
+            (Var("r_end", NX), "in"), (Var("uref", NU), "in"), (Var("r2", ()), "out"),
+            (Var("nits", (), "int"), "inout"), (Var("nls", (), "int"), "inout")]
+    if keep:
+        args += [(Var("coef", M1), "out"), (Var("next", NX), "out")]
+    return subroutine(ITERATE, iterate_procedure.__doc__.split(". First")[0] + ".", args, body,
+                      newton_pool(program))
+
+
+def _iterations(program: ir.Program, x0: str, uref: str, count: str) -> tuple:
+    """`count` Newton iterations on cur (iterate_procedure), stopping when converged."""
+    keep = ("coef", "next") if _keeps(program) else ()
+    return (Loop("it", count, (
+        Invoke(ITERATE, ("cur", x0, "xr", "r_end", uref, "r2", "nits", "nls", *keep), "code"),
+        If(Less("code", Const(0.0)), (Return("code"),)),
+        If(Flag("code"), (Break(),)))),)
 
 
 def newton_jacobian_procedure(program: ir.Program) -> Procedure:
     """J = d res / d lam0 at (x0, lam0) by the shooting map's own ops (not emitted: the
     self-test's conditioning estimate and the tests run it on interp)."""
-    return Procedure(
-        "newton_jacobian_at", "The Newton Jacobian and residual at lam0.",
-        (Arg(Var("x0", NX)), Arg(Var("lam0", NX)), Arg(Var("r", NX)), Arg(Var("uref", NU)),
-         Arg(Var("jac", (program.nx * program.nx,)), "out"), Arg(Var("res", NX), "out"),
-         Arg(Var("xT", NX), "out"), Arg(Var("lT", NX), "out")),
-        tuple(v for v in newton_locals(program) if v.name not in ("jac", "res")),
-        (*newton_box_start(program), *shoot("lam0", "x0", "r", "uref", True, program=program),
-         Call("newton_residual", ("xs", "ls", "r", "res")), Call("newton_jacobian", ("sx", "sl", "jac")),
-         Copy("xT", "xs"), Copy("lT", "ls"), Return(0)))
+    args = (Arg(Var("x0", NX)), Arg(Var("lam0", NX)), Arg(Var("r", NX)), Arg(Var("uref", NU)),
+            Arg(Var("jac", (program.nx * program.nx,)), "out"), Arg(Var("res", NX), "out"),
+            Arg(Var("xT", NX), "out"), Arg(Var("lT", NX), "out"))
+    body = (*_fill_nodes(program, "r"),
+            Invoke(SHOOT_TANGENT, _shoot_args(program, "lam0", "x0", "xr", "uref", True, ("coef", "next"))),
+            Call("newton_residual", ("xs", "ls", "r", "res")), Call("newton_jacobian", ("sx", "sl", "jac")),
+            Copy("xT", "xs"), Copy("lT", "ls"), Return(0))
+    names = {a.var.name for a in args}
+    return Procedure("newton_jacobian_at", "The Newton Jacobian and residual at lam0.", args,
+                     _only_used(tuple(v for v in newton_pool(program) if v.name not in names), body), body)
 
 
-def newton_residual(cur: str, x0: str, r: str, uref: str, out: str, keep: tuple | None = None,
-                    preview: str | None = None, program: ir.Program | None = None) -> tuple:
-    return shoot(cur, x0, r, uref, False, keep, preview=preview, program=program) + (Call("newton_residual", ("xs", "ls", r, "res")),
-                                             Dot(out, "res", "res"))
+def _fill_nodes(program: ir.Program, ref: str) -> tuple:
+    """xr = the simple form's reference, at every node."""
+    return (Loop("seg", Const(float(program.setting("intervals") + 1)), (PutRow("xr", ref, "seg"),)),)
 
 
 def newton_init(fields, program: ir.Program | None = None) -> Procedure:
@@ -610,49 +700,33 @@ def newton_init(fields, program: ir.Program | None = None) -> Procedure:
                      state="write", codes=((-1, "bad input (NULL or non-finite)"),))
 
 
-def newton_input(program: ir.Program, ref: str = "x_ref", ref_ops: tuple = ()) -> tuple:
+def newton_input(program: ir.Program) -> tuple:
     """u_new, the held input: the mean over [0, Ts] of the solution's u(t); next = lam(Ts)
-    (the warm start); coef = u's series from t = 0 (ref: the first sub-interval's
-    reference). With input limits the mean is taken
-    piece by piece over the switches (`segment` with mean), clamped against rounding (so
-    it is in the box exactly), and coef is the first piece's series."""
-    ts = Setting("sample_time")
+    (the warm start); coef = u's series from t = 0 (the first sub-interval's reference).
+    With input limits the mean is taken piece by piece over the switches (box_segment),
+    clamped against rounding (so it is in the box exactly), and coef is the first piece's
+    series."""
     return (Copy("xs", "x_meas"), Copy("ls", "cur"), Fill("usum"),
-            *ref_ops, *limited_segment(program, ref, "c.u_ref", False, ts, mean=True),
+            Assign("seg", Const(0.0)), Row("rs", "xr", "seg", mean=True),
+            Assign("length", Setting("sample_time")),
+            Invoke(BOX, ("xs", "ls", "rs", "c.u_ref", "length", "usum")),
             Fill("u_new"), Axpy("u_new", "u_new", Const(1.0 / program.setting("sample_time")), "usum"),
             Clamp("u_new", "u_lo", "u_hi"),
             Copy("next", "ls"),
             Call("newton_control", ("x_meas", "cur", "c.u_ref", "vt")), *_active_set("vt"),
-            _by_name(program, "newton_series", {"x0": "x_meas", "lam0": "cur", "r": ref, "uref": "c.u_ref", "free": "free",
+            _by_name(program, "newton_series", {"x0": "x_meas", "lam0": "cur", "r": "rs", "uref": "c.u_ref", "free": "free",
                                                  "ubnd": "ubnd", "a": "a", "b": "b", "c": "coef", "v": "vs"}))
 
 
-def _preview(program: ir.Program, preview: bool, ref: str):
-    """(reference arg shape, ops picking the terminal node, terminal reference name, extra
-    locals, preview name) of the simple (x_ref the target at T, held over the horizon) or
-    the preview form (x_ref the reference at the K + 1 sub-interval nodes, node K at T)."""
-    if not preview:
-        return NX, (), ref, (), None
-    k1 = program.setting("intervals") + 1
-    return ((k1, "NX"), (Row("r_end", ref, Setting("intervals")),), "r_end",
-            (Var("r_end", NX), Var("rs", NX)), ref)
-
-
-def newton_step(program: ir.Program, preview: bool = False) -> Procedure:
-    low = jacobian_rows(program) != program.series_order + 1
-    shape, pick, r, extra, nodes = _preview(program, preview, "x_ref")
+def step_core(program: ir.Program) -> Procedure:
+    """One sample of algorithm newton with the reference at the nodes (both forms)."""
     if limited(program):   # the box (docs/limits.md, newton): the held input from its own shooting over Ts
-        first = ((Assign("seg", Const(0.0)), Row("rs", nodes, "seg", mean=True)), "rs") if preview else ((), "x_ref")
-        run = (*newton_box_start(program),
-               Loop("it", "nit", newton_iteration("cur", "x_meas", r, "c.u_ref", preview=nodes, program=program,
-                                                  count=True)),
-               *newton_input(program, first[1], first[0]))
-        extra += (Var("um", NU), Var("usum", NU))
+        run = (*newton_box_start(program), *_iterations(program, "x_meas", "c.u_ref", "nit"),
+               *newton_input(program))
     else:
-        run = (Fill("coef"), Fill("next"), Fill("coef_t"), Fill("next_t"),  # (written by the first shooting)
+        run = (Fill("coef"), Fill("next"),  # (written by the first shooting)
                # every iteration leaves coef, next those of cur: no shooting of the accepted point
-               Loop("it", "nit", newton_iteration("cur", "x_meas", r, "c.u_ref", keep=True, low=low, preview=nodes,
-                                                  count=True)),
+               *_iterations(program, "x_meas", "c.u_ref", "nit"),
                Horner("u_new", "coef", Setting("sample_time"), mean=True))
     body = (
         # warm start: lam(Ts) of the last solution (lam0 from init on the first call, which
@@ -661,7 +735,7 @@ def newton_step(program: ir.Program, preview: bool = False) -> Procedure:
         If(Flag("c.started"), (Assign("nit", Setting("newton_iterations")),),
            (Assign("nit", Setting("first_iterations")),)),
         Assign("r2", Const(0.0)), Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
-        *pick,
+        Row("r_end", "xr", Setting("intervals")),
         *run,
         If(Not(Finite(("cur", "u_new", "next", "r2", "coef"))), (Return(-2),)),
         Copy("c.lam", "cur"),
@@ -675,23 +749,30 @@ def newton_step(program: ir.Program, preview: bool = False) -> Procedure:
         *convergence_verdict(),
         Return(0),
     )
+    k1 = program.setting("intervals") + 1
+    return subroutine(STEP_CORE, step_core.__doc__, [(Var("x_meas", NX), "in"), (Var("xr", (k1, "NX")), "in"),
+                                                     (Var("u", NU), "out")],
+                      body, newton_pool(program), state="write")
+
+
+def newton_step(program: ir.Program, preview: bool = False) -> Procedure:
+    k1 = program.setting("intervals") + 1
     if preview:
         name, doc = "controller_step_preview", (
             "One sample of algorithm newton, the preview form: as controller_step, with x_ref the "
             "reference at the INTERVALS + 1 sub-interval nodes t + j HORIZON / INTERVALS (row j); "
             "sub-interval k's running cost tracks the mean of nodes k and k + 1, the terminal "
             "condition node INTERVALS.")
+        body = (Invoke(STEP_CORE, ("x_meas", "x_ref", "u"), "code"), Return("code"))
     else:
         name, doc = "controller_step", (
             "One sample of algorithm newton: newton_iterations Newton steps on the "
             "tracking TPBVP over the horizon from x_meas to the target x_ref (held over the horizon), "
             "warm-started; returns the mean over the next Ts of the solution's input.")
+        body = (*_fill_nodes(program, "x_ref"), Invoke(STEP_CORE, ("x_meas", "xr", "u"), "code"), Return("code"))
     return Procedure(
-        name, doc, (Arg(Var("x_meas", NX)), Arg(Var("x_ref", shape)), Arg(Var("u", NU), "out")),
-        newton_locals(program) + (Var("cur", NX), Var("u_new", NU), Var("next", NX), Var("coef", M1))
-        + (() if limited(program) else (Var("next_t", NX), Var("coef_t", M1)))
-        + (Var("nit", (), "long"), Var("tol2", ())) + COUNTERS + extra,
-        body, state="write", codes=NEWTON_CODES)
+        name, doc, (Arg(Var("x_meas", NX)), Arg(Var("x_ref", (k1, "NX") if preview else NX)), Arg(Var("u", NU), "out")),
+        _only_used(newton_pool(program), body), body, state="write", codes=NEWTON_CODES)
 
 
 def newton_input_at(program: ir.Program) -> Procedure:
@@ -706,21 +787,40 @@ def newton_input_at(program: ir.Program) -> Procedure:
         codes=((-1, "no step has been taken yet"),))
 
 
-def newton_solve(program: ir.Program, preview: bool = False) -> Procedure:
-    shape, pick, r, extra, nodes = _preview(program, preview, "x_ref")
+SOLVE_CODES = ((-1, "bad input"), (-2, "non-finite result"), (-3, "singular Newton system"))
+
+
+def solve_core(program: ir.Program) -> Procedure:
+    """The tracking TPBVP with the reference at the nodes (both forms of newton_solve)."""
+    keep = ("coef", "next") if _keeps(program) else ()
     body = (
-        If(Less("iterations", Const(0.0)), (Return(-1),)),
         *newton_box_start(program),
-        If(Present("lam_start"), (Copy("cur", "lam_start"),), (Fill("cur"),)),
-        *pick,
-        Loop("it", "iterations", newton_iteration("cur", "x0", r, "u_ref", preview=nodes,
-                                                  low=jacobian_rows(program) != program.series_order + 1,
-                                                  program=program)),
-        *newton_residual("cur", "x0", r, "u_ref", "r2", preview=nodes, program=program),
+        Assign("r2", Const(0.0)), Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
+        Row("r_end", "xr", Setting("intervals")),
+        *_iterations(program, "x0", "u_ref", "iterations"),
+        Invoke(SHOOT, _shoot_args(program, "cur", "x0", "xr", "u_ref", False, keep)),
+        Call("newton_residual", ("xs", "ls", "r_end", "res")), Dot("r2", "res", "res"),
         If(Not(Finite(("cur", "r2"))), (Return(-2),)),
         Copy("lam", "cur"),
         Assign("residual", "r2"),
         Return(0),
+    )
+    k1 = program.setting("intervals") + 1
+    return subroutine(SOLVE_CORE, solve_core.__doc__, [
+        (Var("x0", NX), "in"), (Var("xr", (k1, "NX")), "in"), (Var("u_ref", NU), "in"), (Var("cur", NX), "inout"),
+        (Var("iterations", (), "long"), "in"), (Var("lam", NX), "out"), (Var("residual", ()), "out")],
+        body, newton_pool(program), codes=SOLVE_CODES)
+
+
+def newton_solve(program: ir.Program, preview: bool = False) -> Procedure:
+    k1 = program.setting("intervals") + 1
+    ref = "x_ref" if preview else "xr"
+    body = (
+        If(Less("iterations", Const(0.0)), (Return(-1),)),
+        If(Present("lam_start"), (Copy("cur", "lam_start"),), (Fill("cur"),)),
+        *(() if preview else _fill_nodes(program, "x_ref")),
+        Invoke(SOLVE_CORE, ("x0", ref, "u_ref", "cur", "iterations", "lam", "residual"), "code"),
+        Return("code"),
     )
     doc = ("The tracking TPBVP from x0 to x_ref over the horizon: `iterations` Newton "
            "steps from lam_start (zeros if NULL); lam its lam0, *residual the squared norm of the "
@@ -730,11 +830,17 @@ def newton_solve(program: ir.Program, preview: bool = False) -> Procedure:
                 "(as controller_step_preview).")
     return Procedure(
         "newton_solve_preview" if preview else "newton_solve", doc,
-        (Arg(Var("x0", NX)), Arg(Var("x_ref", shape)), Arg(Var("u_ref", NU)),
+        (Arg(Var("x0", NX)), Arg(Var("x_ref", (k1, "NX") if preview else NX)), Arg(Var("u_ref", NU)),
          Arg(Var("lam_start", NX), optional=True), Arg(Var("iterations", (), "long")),
          Arg(Var("lam", NX), "out"), Arg(Var("residual", ()), "out")),
-        newton_locals(program) + (Var("cur", NX),) + extra, body,
-        codes=((-1, "bad input"), (-2, "non-finite result"), (-3, "singular Newton system")))
+        _only_used(newton_pool(program), body), body, codes=SOLVE_CODES)
+
+
+def newton_subroutines(program: ir.Program) -> tuple[Procedure, ...]:
+    """Single shooting's subroutines, callees first."""
+    box = (box_procedure(program, False), box_procedure(program, True)) if limited(program) else ()
+    return (*box, shoot_procedure(program, False), shoot_procedure(program, True), iterate_procedure(program),
+            step_core(program), solve_core(program))
 
 
 # ---------------------------------------------------------------------------------------
@@ -805,7 +911,7 @@ def ms_merit(X: str, L: str, r: str, uref: str, out: str, nodes: int) -> tuple:
                 Axpy("dxv", "ex", Const(-1.0), "zx"), Axpy("dlv", "el", Const(-1.0), "zl"),
                 Dot(out, "dxv", "dxv", add=True), Dot(out, "dlv", "dlv", add=True))),
             Copy("xs", "zx"), Copy("ls", "zl"),
-            Loop("seg", Setting("segment_intervals"), tuple(segment(r, uref, False))),
+            Invoke(MS_SHOOT, ("xs", "ls", r, uref)),
             Copy("ex", "xs"), Copy("el", "ls"))),
         Call("newton_residual", ("ex", "el", r, "res")),
         Dot(out, "res", "res", add=True),
@@ -909,20 +1015,23 @@ def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
 WATCHDOG = 8.0
 
 
-def ms_iteration(program: ir.Program, r: str, uref: str, count: bool = False) -> tuple:
+def ms_iteration(program: ir.Program, r: str, uref: str) -> tuple:
     """One Newton step on the nodes (X, L): the structured step, taken in full where it
     lowers the merit (every residual squared) or, non-monotone (a watchdog), up to three
     times in a row where it does not; otherwise a backtracking line search from the best
     nodes seen (BX, BL: merit rbest), halving alpha from 1. r2 is the merit at (X, L)
     afterwards; ms_best restores the best nodes at the end. Why: a large first step on the
-    quaternion's singular map raises the costate defects before it converges (docs/newton.md)."""
-    nodes = program.setting("nodes")
-    return _count("nits", count) + ms_sweep(program, "X", "L", r, uref) + (
+    quaternion's singular map raises the costate defects before it converges (docs/newton.md).
+    Returns 1 when the iterations should stop (no decrease at all, or converged)."""
+    sweep = (Invoke(MS_SWEEP, ("X", "L", r, uref, "dX", "dL", "r2"), "st"),
+             If(Less("st", Const(0.0)), (Return("st"),)))
+    merit = Invoke(MS_MERIT, ("TX", "TL", r, uref, "r2t"))
+    return (Assign("nits", "nits", None, Const(1.0)), *sweep,
         If(Or(Less("it", Const(1.0)), Less("r2", "rbest")), (
             Copy("BX", "X"), Copy("BL", "L"), Assign("rbest", "r2"), Assign("wd", Const(1.0)))),
         Assign("ok", Const(0.0)),
         Axpy("TX", "X", Const(1.0), "dX"), Axpy("TL", "L", Const(1.0), "dL"),
-        *ms_merit("TX", "TL", r, uref, "r2t", nodes),
+        merit,
         If(Less("r2t", "r2"), (Assign("ok", Const(1.0)),)),
         If(Not(Flag("ok")), (
             If(Less("wd", Const(WATCHDOG)), (
@@ -931,21 +1040,22 @@ def ms_iteration(program: ir.Program, r: str, uref: str, count: bool = False) ->
             # back to the best nodes (their step recomputed), then the monotone line search
             If(Less("rbest", "r2"), (
                 Copy("X", "BX"), Copy("L", "BL"),
-                *ms_sweep(program, "X", "L", r, uref),
+                *sweep,
                 Assign("wd", Const(WATCHDOG)))),
             Assign("alpha", Const(1.0)),
             Loop("ls_it", Setting("line_search_steps"), (
-                *_count("nls", count),
+                Assign("nls", "nls", None, Const(1.0)),
                 Axpy("TX", "X", "alpha", "dX"), Axpy("TL", "L", "alpha", "dL"),
-                *ms_merit("TX", "TL", r, uref, "r2t", nodes),
+                merit,
                 If(Less("r2t", "r2"), (Assign("ok", Const(1.0)), Break())),
                 Assign("alpha", "alpha", Const(0.5)),
             )))),
         # no decrease at all: the next iteration would repeat this one exactly (the
         # rounding floor of the merit, ~1e-29 for the hexacopter's 240 residuals)
-        If(Not(Flag("ok")), (Break(),)),
+        If(Not(Flag("ok")), (Return(1),)),
         Copy("X", "TX"), Copy("L", "TL"), Assign("r2", "r2t"),
-        If(Less("r2", Const(1e-30)), (Break(),)),
+        If(Less("r2", Const(1e-30)), (Return(1),)),
+        Return(0),
     )
 
 
@@ -962,7 +1072,7 @@ def ms_cold_nodes(program: ir.Program, x0: str, lam: str, r: str, uref: str) -> 
         Copy("xs", x0), Copy("ls", lam), Fill("X"), Fill("L"),
         Loop("nd", Const(float(nodes)), (
             PutRow("X", "xs", "nd"), PutRow("L", "ls", "nd"),
-            Loop("seg", Setting("segment_intervals"), tuple(segment(r, uref, False))))),
+            Invoke(MS_SHOOT, ("xs", "ls", r, uref)))),
         If(Not(Finite(("X", "L"))), (
             Loop("nd", Const(float(nodes)), (PutRow("X", x0, "nd"), PutRow("L", lam, "nd"))),)),
     )
@@ -977,13 +1087,13 @@ def ms_step(program: ir.Program) -> Procedure:
             Assign("nd", Const(0.0)), PutRow("X", "x_meas", "nd"),
             Assign("nit", Setting("newton_iterations")),
         ), (
-            *ms_cold_nodes(program, "x_meas", "c.lam_next", "x_ref", "c.u_ref"),
+            Invoke(MS_COLD, ("x_meas", "c.lam_next", "x_ref", "c.u_ref", "X", "L")),
             Assign("nit", Setting("first_iterations")),
         )),
         Assign("r2", Const(0.0)), Assign("rbest", Const(0.0)), Assign("wd", Const(1.0)),
         Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
         Copy("BX", "X"), Copy("BL", "L"),
-        Loop("it", "nit", ms_iteration(program, "x_ref", "c.u_ref", count=True)),
+        *_ms_iterations("nit", "x_ref", "c.u_ref"),
         *ms_best(),
         Assign("nd", Const(0.0)),
         GetRow("cur", "L", "nd"),
@@ -1017,8 +1127,7 @@ def ms_step(program: ir.Program) -> Procedure:
         "x_ref, warm-started from the nodes shifted by Ts; returns the mean over the next Ts of the "
         "solution's input.",
         (Arg(Var("x_meas", NX)), Arg(Var("x_ref", NX)), Arg(Var("u", NU), "out")),
-        _only_used(ms_locals(program) + (Var("cur", NX), Var("u_new", NU), Var("next", NX), Var("coef", M1),
-                                         Var("nit", (), "long"), Var("tol2", ())) + COUNTERS, body),
+        _only_used(ms_pool(program), body),
         body, state="write", codes=NEWTON_CODES)
 
 
@@ -1027,12 +1136,13 @@ def ms_solve(program: ir.Program) -> Procedure:
     body = (
         If(Less("iterations", Const(0.0)), (Return(-1),)),
         If(Present("lam_start"), (Copy("cur", "lam_start"),), (Fill("cur"),)),
-        *ms_cold_nodes(program, "x0", "cur", "x_ref", "u_ref"),
+        Invoke(MS_COLD, ("x0", "cur", "x_ref", "u_ref", "X", "L")),
         Assign("r2", Const(0.0)), Assign("rbest", Const(0.0)), Assign("wd", Const(1.0)),
+        Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
         Copy("BX", "X"), Copy("BL", "L"),
-        Loop("it", "iterations", ms_iteration(program, "x_ref", "u_ref")),
+        *_ms_iterations("iterations", "x_ref", "u_ref"),
         *ms_best(),
-        *ms_merit("X", "L", "x_ref", "u_ref", "r2", nodes),
+        Invoke(MS_MERIT, ("X", "L", "x_ref", "u_ref", "r2")),
         Assign("nd", Const(0.0)),
         GetRow("cur", "L", "nd"),
         If(Not(Finite(("cur", "r2"))), (Return(-2),)),
@@ -1048,8 +1158,51 @@ def ms_solve(program: ir.Program) -> Procedure:
         (Arg(Var("x0", NX)), Arg(Var("x_ref", NX)), Arg(Var("u_ref", NU)),
          Arg(Var("lam_start", NX), optional=True), Arg(Var("iterations", (), "long")),
          Arg(Var("lam", NX), "out"), Arg(Var("residual", ()), "out")),
-        _only_used(ms_locals(program) + (Var("cur", NX),), body), body,
+        _only_used(ms_pool(program), body), body,
         codes=((-1, "bad input"), (-2, "non-finite result"), (-3, "singular Newton system")))
+
+
+MS_SHOOT, MS_MERIT, MS_SWEEP, MS_ITERATE, MS_COLD = "ms_shoot", "ms_merit", "ms_sweep", "ms_iterate", "ms_cold"
+
+
+def ms_pool(program: ir.Program) -> tuple[Var, ...]:
+    """Every variable the multiple-shooting procedures use; each takes what it mentions."""
+    return ms_locals(program) + (Var("cur", NX), Var("u_new", NU), Var("next", NX), Var("coef", M1),
+                                 Var("nit", (), "long"), Var("tol2", ()), *COUNTERS, Var("code", (), "int"))
+
+
+def _ms_iterations(count: str, r: str, uref: str) -> tuple:
+    return (Loop("it", count, (
+        Invoke(MS_ITERATE, ("X", "L", "BX", "BL", "rbest", "wd", "r2", "it", r, uref, "nits", "nls"), "code"),
+        If(Less("code", Const(0.0)), (Return("code"),)),
+        If(Flag("code"), (Break(),)))),)
+
+
+def ms_subroutines(program: ir.Program) -> tuple[Procedure, ...]:
+    """Multiple shooting's subroutines, callees first."""
+    nodes = program.setting("nodes")
+    pool = ms_pool(program)
+    blk = (nodes, "NX")
+    ref = [(Var("r", NX), "in"), (Var("uref", NU), "in")]
+    shoot = subroutine(MS_SHOOT, "(xs, ls) carried over one node segment (segment_intervals sub-intervals).",
+                       [(Var("xs", NX), "inout"), (Var("ls", NX), "inout"), *ref],
+                       (Loop("seg", Setting("segment_intervals"), tuple(segment("r", "uref", False))), Return(0)), pool)
+    merit = subroutine(MS_MERIT, ms_merit.__doc__, [(Var("X", blk), "in"), (Var("L", blk), "in"), *ref,
+                                                    (Var("r2", ()), "out")],
+                       (*ms_merit("X", "L", "r", "uref", "r2", nodes), Return(0)), pool)
+    sweep = subroutine(MS_SWEEP, ms_sweep.__doc__, [(Var("X", blk), "in"), (Var("L", blk), "in"), *ref,
+                                                    (Var("dX", blk), "out"), (Var("dL", blk), "out"),
+                                                    (Var("r2", ()), "out")],
+                       (*ms_sweep(program, "X", "L", "r", "uref"), Return(0)), pool)
+    iterate = subroutine(MS_ITERATE, ms_iteration.__doc__, [
+        (Var("X", blk), "inout"), (Var("L", blk), "inout"), (Var("BX", blk), "inout"), (Var("BL", blk), "inout"),
+        (Var("rbest", ()), "inout"), (Var("wd", ()), "inout"), (Var("r2", ()), "out"), (Var("it", (), "long"), "in"),
+        *ref, (Var("nits", (), "int"), "inout"), (Var("nls", (), "int"), "inout")],
+        ms_iteration(program, "r", "uref"), pool)
+    cold = subroutine(MS_COLD, ms_cold_nodes.__doc__, [(Var("x0", NX), "in"), (Var("lam", NX), "in"), *ref,
+                                                      (Var("X", blk), "out"), (Var("L", blk), "out")],
+                      (*ms_cold_nodes(program, "x0", "lam", "r", "uref"), Return(0)), pool)
+    return (shoot, merit, sweep, iterate, cold)
 
 
 def set_parameters(program: ir.Program) -> Procedure:
@@ -1111,6 +1264,13 @@ def bind_theta(program: ir.Program, proc: Procedure) -> Procedure:
                     given = iter(op.args)
                     op = Call(op.kernel, tuple(name if t else next(given) for t in slots))
                     used[0] = True
+            elif isinstance(op, Invoke):
+                callee = program.procedure(op.proc)
+                slots = [a.var.name == "theta" and callee.state == "none" for a in callee.args]
+                if any(slots) and len(op.args) == len(slots) - sum(slots):
+                    given = iter(op.args)
+                    op = Invoke(op.proc, tuple(name if t else next(given) for t in slots), op.status)
+                    used[0] = True
             elif isinstance(op, If):
                 op = If(op.cond, fix(op.then), fix(op.orelse))
             elif isinstance(op, Loop):
@@ -1127,6 +1287,8 @@ def bind_theta(program: ir.Program, proc: Procedure) -> Procedure:
         return dataclasses.replace(proc, body=body)
     first_out = next((i for i, a in enumerate(proc.args) if a.intent == "out"), len(proc.args))
     args = proc.args[:first_out] + (Arg(Var("theta", ("NTH",))),) + proc.args[first_out:]
+    if proc.internal:  # a subroutine keeps its name: its callers pass theta (above)
+        return dataclasses.replace(proc, args=args, body=body)
     return dataclasses.replace(proc, name=proc.name + "_theta", args=args, body=body,
                                doc=proc.doc + " theta: the runtime-parameter coefficients (c->theta of a controller).")
 
@@ -1139,13 +1301,21 @@ def attach(program: ir.Program) -> ir.Program:
             + (PARAMETER_STATE if program.parameters else ())
         with_state = dataclasses.replace(program, state=fields)
         step, solve = (ms_step, ms_solve) if multiple else (newton_step, newton_solve)
+        subs: tuple = ()
+        for sub in (ms_subroutines if multiple else newton_subroutines)(with_state):
+            # callees first: each bound to theta against those before it
+            subs += (bind_theta(dataclasses.replace(with_state, procedures=subs), sub),)
+        with_subs = dataclasses.replace(with_state, procedures=subs)
         procs = (newton_init(fields, with_state), step(with_state),
                  newton_input_at(with_state),
                  offline_init(with_state), solve(with_state),
                  *(() if multiple else (newton_step(with_state, preview=True), newton_solve(with_state, preview=True))))
         if program.parameters:
             procs += (set_parameters(with_state),)
-        procs = tuple(bind_theta(with_state, p) for p in procs)
+        procs = subs + tuple(bind_theta(with_subs, p) for p in procs)
+        clash = {p.name for p in procs} & {k.name for k in program.kernels + (program.series,)}
+        if clash:
+            raise ValueError(f"procedure and kernel names clash: {sorted(clash)}")
         out = dataclasses.replace(with_state, procedures=procs)
         for p in procs:
             ir.verify_procedure(out, p)

@@ -430,6 +430,11 @@ def run_procedure(program: ir.Program, proc: ir.Procedure | str, state: dict | N
     present: dict = {}
     for a in proc.args:
         v = a.var
+        if proc.internal:  # a subroutine: its caller's values, unchecked (as the C's)
+            val = args[v.name]
+            env[v.name] = np.array(val, dtype=float).reshape(-1) if v.shape else val
+            present[v.name] = True
+            continue
         if a.intent == "in":
             val = args.get(v.name)
             present[v.name] = val is not None
@@ -567,7 +572,16 @@ def run_procedure(program: ir.Program, proc: ir.Procedure | str, state: dict | N
             elif isinstance(op, ir.Break):
                 raise _Break()
             elif isinstance(op, ir.Return):
-                raise _Return(op.code)
+                raise _Return(get(op.code) if isinstance(op.code, str) else op.code)
+            elif isinstance(op, ir.Invoke):
+                callee = program.procedure(op.proc)
+                code, outs = run_procedure(program, callee, state if callee.state != "none" else None, **{
+                    a.var.name: get(n) for a, n in zip(callee.args, op.args)})
+                for a, n in zip(callee.args, op.args):
+                    if a.intent != "in":
+                        put(n, outs[a.var.name])
+                if op.status is not None:
+                    put(op.status, code)
             else:
                 raise TypeError(f"unknown statement {op!r}")
 
@@ -578,7 +592,7 @@ def run_procedure(program: ir.Program, proc: ir.Procedure | str, state: dict | N
         code = r.code
     else:  # pragma: no cover - verify_procedure requires a final Return
         raise RuntimeError(f"{proc.name}: no Return")
-    outs = {a.var.name: env[a.var.name] for a in proc.args if a.intent == "out"}
+    outs = {a.var.name: env[a.var.name] for a in proc.args if a.intent != "in"}
     return code, outs
 
 

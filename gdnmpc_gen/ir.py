@@ -485,19 +485,33 @@ class Break:
 
 @dataclass(frozen=True)
 class Return:
-    code: int
+    """Return `code`: an int, or the name of an int scalar (a subroutine's status passed on)."""
+    code: int | str
+
+
+@dataclass(frozen=True)
+class Invoke:
+    """Call the internal procedure `proc` (a subroutine: a static C function, a Python
+    function) with `args`, its declared arguments in order; an out or inout argument's
+    value is the callee's on return. ``status`` (an int local) receives its return code."""
+    proc: str
+    args: tuple[str, ...]
+    status: str | None = None
 
 
 Op = Union[Call, Axpy, Copy, Fill, Horner, Row, Dot, Assign, Choose, Clamp, ProjectBox, Freeze, BoxCheck, Solve, SPD,
            MatMul, Transpose, GetRow, PutRow,
-           If, Loop, Break, Return]
+           If, Loop, Break, Return, Invoke]
 
 
 @dataclass(frozen=True)
 class Procedure:
     """A function of the generated API returning an int status. ``state`` is "none", "read"
     or "write": whether it takes the controller (`c`) and may change it. ``codes`` maps
-    each non-zero status to its meaning (the Python wrappers raise with it)."""
+    each non-zero status to its meaning (the Python wrappers raise with it).
+    ``internal``: a subroutine of other procedures (`Invoke`), not part of the API: no
+    checks on entry, "inout" arguments allowed, one copy in the generated code however
+    often it is called; it takes the controller only if its callers do."""
     name: str
     doc: str
     args: tuple[Arg, ...]
@@ -505,6 +519,7 @@ class Procedure:
     body: tuple[Op, ...]
     state: str = "none"
     codes: tuple[tuple[int, str], ...] = ()
+    internal: bool = False
 
 
 @dataclass(frozen=True)
@@ -686,7 +701,7 @@ def verify_procedure(program: "Program", proc: Procedure) -> None:
     for a in proc.args:
         vars_[a.var.name] = a.var
         intents[a.var.name] = a
-        if a.intent not in ("in", "out"):
+        if a.intent not in (("in", "out", "inout") if proc.internal else ("in", "out")):
             raise ValueError(f"{where}: bad intent {a.intent!r}")
     for v in proc.locals:
         if v.name in vars_:
@@ -878,8 +893,40 @@ def verify_procedure(program: "Program", proc: Procedure) -> None:
                 if not in_loop:
                     raise ValueError(f"{where}: Break outside a Loop")
             elif isinstance(op, Return):
-                if not isinstance(op.code, int):
+                if isinstance(op.code, str):
+                    if var(op.code).shape != () or var(op.code).dtype != "int":
+                        raise ValueError(f"{where}: return code {op.code!r} is not an int scalar")
+                elif not isinstance(op.code, int):
                     raise ValueError(f"{where}: return code {op.code!r}")
+            elif isinstance(op, Invoke):
+                try:
+                    callee = program.procedure(op.proc)
+                except KeyError:
+                    raise ValueError(f"{where}: invokes unknown procedure {op.proc!r}") from None
+                if not callee.internal:
+                    raise ValueError(f"{where}: invokes {op.proc}, not an internal procedure")
+                rank = {"none": 0, "read": 1, "write": 2}
+                if rank[callee.state] > rank[proc.state]:
+                    raise ValueError(f"{where}: invokes {op.proc} (state={callee.state!r}) with state={proc.state!r}")
+                if len(op.args) != len(callee.args):
+                    raise ValueError(f"{where}: {op.proc} takes {len(callee.args)} arguments, "
+                                     f"{len(op.args)} given")
+                outs = []
+                for name, a in zip(op.args, callee.args):
+                    v = var(name)
+                    if (v.shape == ()) != (a.var.shape == ()) or size(name) != program.size(a.var) \
+                            or v.shape == () and v.dtype != a.var.dtype:
+                        raise ValueError(f"{where}: {op.proc} argument {a.var.name}: {name} does not match "
+                                         f"its declaration")
+                    if a.intent != "in":
+                        written(name)
+                        outs.append(name)
+                if len(set(outs)) != len(outs):
+                    raise ValueError(f"{where}: {op.proc}: out arguments must not alias")
+                if op.status is not None:
+                    written(op.status)
+                    if var(op.status).shape != () or var(op.status).dtype != "int":
+                        raise ValueError(f"{where}: {op.proc} status {op.status} must be an int scalar")
             else:
                 raise ValueError(f"{where}: unknown statement {op!r}")
 

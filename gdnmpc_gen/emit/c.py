@@ -327,8 +327,26 @@ class CPrinter(SeriesStatements):
         doc = f.var.doc + ("; tunable" if f.tunable else "")
         return f"{decl:<40} /* {c_comment(doc)} */" if doc else decl
 
-    def procedures(self) -> list["CProc"]:
-        return [CProc(self, proc) for proc in self.program.procedures]
+    def solve_size(self) -> int:
+        """The largest n of a Solve in the procedures (0: no solver function)."""
+        sizes = [int(round(self.program.size(CProc(self, p).var(op.A)) ** 0.5))
+                 for p in self.program.procedures for op in walk(p.body) if isinstance(op, ir.Solve)]
+        return max(sizes, default=0)
+
+    def solve_function(self) -> str:
+        """x = A^-1 b, (n, n) A and r right-hand sides, n <= solve_size(): one copy of the
+        Gaussian elimination for every Solve of the procedures (the row operations on all r
+        columns in the order of the r = 1 case, so the figures are those of interp._solve)."""
+        n_max = self.solve_size()
+        body = CProc(self, self.program.procedures[0])._solve_lines("n", "x", "A", "b", "*st", "r")
+        body[0] = f"{self.real} w[{n_max} * {n_max}], f, acc;"
+        body = ["int i, j, l, piv;", *body]
+        return "\n".join([f"static void {self.p}_solve(int n, int r, {self.real} x[], const {self.real} A[], "
+                          f"const {self.real} b[], int *st)", "{", *("    " + line for line in body), "}"])
+
+    def procedures(self, internal: bool = False) -> list["CProc"]:
+        """The API's procedures, or (internal) the subroutines they invoke, callees first."""
+        return [CProc(self, proc) for proc in self.program.procedures if proc.internal == internal]
 
 
 # ---------------------------------------------------------------------------------------
@@ -385,11 +403,15 @@ class CProc(ProcPrinter):
                 args.append(f"{t} {a.var.name}" if a.intent == "in" else f"{t} *{a.var.name}")
             else:
                 args.append(f"{'const ' if a.intent == 'in' else ''}{t} {a.var.name}[]")
-        return "\n".join(_wrap(f"int {p}_{self.proc.name}(", args, ", ", ")", 4))
+        head = f"static int {p}_{self.proc.name}(" if self.proc.internal else f"int {p}_{self.proc.name}("
+        return "\n".join(_wrap(head, args or ["void"], ", ", ")", 4))
 
     def prologue(self) -> list[str]:
-        """-1 on a NULL pointer or a non-finite input, before anything is written."""
+        """-1 on a NULL pointer or a non-finite input, before anything is written (a
+        subroutine's caller has checked)."""
         p, checks = self.pr.p, []
+        if self.proc.internal:
+            return []
         if self.proc.state != "none":
             checks.append("!c")
         for a in self.proc.args:
@@ -425,10 +447,12 @@ class CProc(ProcPrinter):
         idx = ["i"] if loops else []
         if any(isinstance(op, ir.Horner) for op in loops):
             idx.append("k")
-        if any(isinstance(op, (ir.Solve, ir.SPD, ir.ProjectBox, ir.MatMul, ir.Transpose)) for op in loops):
+        if any(isinstance(op, (ir.SPD, ir.ProjectBox, ir.MatMul, ir.Transpose)) for op in loops):
             idx += ["j", "l"]
-        if any(isinstance(op, (ir.Solve, ir.ProjectBox)) for op in loops):
+        if any(isinstance(op, ir.ProjectBox) for op in loops):
             idx += ["piv"]
+        if idx == ["i"] and all(isinstance(op, ir.Solve) for op in loops):
+            idx = []
         if idx:
             lines.append(f"int {', '.join(idx)};")
         unused = [a.var.name for a in proc.args if a.var.name not in self.used
@@ -549,11 +573,13 @@ class CProc(ProcPrinter):
                                           f"}} else if ({d}[i] > {hi}[i]) {{", f"    {d}[i] = {hi}[i];", "}"])
 
     def op_Solve(self, op, depth):
-        """Gaussian elimination with partial pivoting on copies (as interp._solve)."""
+        """Gaussian elimination with partial pivoting on copies (as interp._solve), by the
+        one solver function of the file (CPrinter.solve_function)."""
         n = int(round(self.size(op.A) ** 0.5))
         r = self.size(op.x) // n
-        return ["{", *("    " + line for line in self._solve_lines(
-            n, self.ref(op.x), self.ref(op.A), self.ref(op.b), self.ref(op.status), r)), "}"]
+        st = self.ref(op.status)
+        return [f"{self.pr.p}_solve({n}, {r}, {self.ref(op.x)}, {self.ref(op.A)}, {self.ref(op.b)}, "
+                f"{st if self.is_out_scalar(op.status) else '&' + st});"]
 
     def op_MatMul(self, op, depth):
         """Inner products summed left to right (as interp.matmul)."""
@@ -762,7 +788,26 @@ class CProc(ProcPrinter):
         return ["break;"]
 
     def op_Return(self, op, depth):
-        return [f"return {op.code};"]
+        return [f"return {self.ref(op.code) if isinstance(op.code, str) else op.code};"]
+
+    def op_Invoke(self, op, depth):
+        callee = self.program.procedure(op.proc)
+        args = ["c"] if callee.state != "none" else []
+        for name, a in zip(op.args, callee.args):
+            if a.var.shape != ():
+                args.append(self.ref(name))
+            elif a.intent == "in":
+                args.append(self.scalar(name, a.var.dtype))
+            elif self.is_out_scalar(name):
+                args.append(name)   # already a pointer
+            else:
+                args.append("&" + self.ref(name))
+        call = _wrap(f"{self.pr.p}_{op.proc}(", args, ", ", ");", 8)
+        if op.status is not None:
+            call[0] = f"{self.ref(op.status)} = " + call[0]
+        else:
+            call[0] = "(void)" + call[0]
+        return call
 
 
 def _wrap(head: str, parts: list[str], sep: str, tail: str, cont: int, width: int = 100) -> list[str]:
@@ -1479,7 +1524,7 @@ def context(program: ir.Program) -> dict:
                 kernels=[k for k in program.kernels if isinstance(k, ir.Kernel)],
                 api_kernels=[program.kernel(n) for n in ("F", "G", "M", "control", "descent")],
                 series_kernels=called_series(program),
-                procedures=pr.procedures(), golden=golden(program), tol=SELFTEST_TOL_TEXT,
+                procedures=pr.procedures(), subroutines=pr.procedures(internal=True), golden=golden(program), tol=SELFTEST_TOL_TEXT,
                 contraction_max=GOLDEN_CONTRACTION, max_float_factor=f"{MAX_FLOAT_FACTOR:.0e}",
                 ntemps=max(1, program.series.ntemps), step_stack=step_stack(program),
                 preview=any(p.name == "controller_step_preview" for p in program.procedures))

@@ -40,7 +40,7 @@ class ProcPrinter:
 
     def is_out_scalar(self, name: str) -> bool:
         a = self.args.get(name)
-        return a is not None and a.intent == "out" and a.var.shape == ()
+        return a is not None and a.intent != "in" and a.var.shape == ()
 
     # the walk ---------------------------------------------------------------------------
     def lines(self, ops, depth: int = 1) -> list[str]:
@@ -76,8 +76,12 @@ def used_names(proc: ir.Procedure) -> set[str]:
             v = getattr(op, f, None)
             if isinstance(v, str):
                 names.add(v)
-        if isinstance(op, ir.Call):
+        if isinstance(op, (ir.Call, ir.Invoke)):
             names.update(op.args)
+        if isinstance(op, ir.Invoke) and op.status:
+            names.add(op.status)
+        if isinstance(op, ir.Return) and isinstance(op.code, str):
+            names.add(op.code)
         if isinstance(op, (ir.If, ir.Choose)):
             names.update(_cond_names(op.cond))
     return names

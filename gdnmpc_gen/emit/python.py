@@ -148,7 +148,7 @@ class PyProc(ProcPrinter):
     def __init__(self, pr: PyPrinter, proc: ir.Procedure):
         super().__init__(pr.program, proc)
         self.pr = pr
-        self.outs = [a.var.name for a in proc.args if a.intent == "out"]
+        self.outs = [a.var.name for a in proc.args if a.intent != "in"]
 
     def dim(self, d) -> str:
         return str(d) if isinstance(d, int) else {"NX": "NX", "NU": "NU", "M1": "_M1", "NP": "NP",
@@ -172,7 +172,7 @@ class PyProc(ProcPrinter):
 
     def signature(self) -> str:
         args = (["c"] if self.proc.state != "none" else []) + [a.var.name for a in self.proc.args
-                                                                if a.intent == "in"]
+                                                                if a.intent != "out"]
         return f"def _{self.proc.name}({', '.join(args)}):"
 
     def prologue(self) -> list[str]:
@@ -181,6 +181,8 @@ class PyProc(ProcPrinter):
             v = a.var
             if a.intent == "out":
                 out.append(f"{v.name} = None")
+                continue
+            if self.proc.internal:  # a subroutine: its caller's values, checked there
                 continue
             if v.shape:
                 check = f'{v.name} = _vector({v.name}, {self.shape(v.name)}, "{v.name}")'
@@ -342,6 +344,15 @@ class PyProc(ProcPrinter):
 
     def op_Return(self, op, depth):
         return [f"return {', '.join([str(op.code)] + self.outs)}"]
+
+    def op_Invoke(self, op, depth):
+        callee = self.program.procedure(op.proc)
+        ins = (["c"] if callee.state != "none" else []) + [
+            self.scalar(n, a.var.dtype) if a.var.shape == () else n
+            for n, a in zip(op.args, callee.args) if a.intent != "out"]
+        outs = [n for n, a in zip(op.args, callee.args) if a.intent != "in"]
+        head = ", ".join([op.status or "_"] + outs)
+        return [f"{head} = _{op.proc}({', '.join(ins)})"]
 
 
 def _helper_source(fn, name: str) -> str:
