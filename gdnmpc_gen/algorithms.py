@@ -671,7 +671,7 @@ def newton_jacobian_procedure(program: ir.Program) -> Procedure:
 
 def _fill_nodes(program: ir.Program, ref: str) -> tuple:
     """xr = the simple form's reference, at every node."""
-    return (Loop("seg", Const(float(program.setting("intervals") + 1)), (PutRow("xr", ref, "seg"),)),)
+    return (Fill("xr"), Loop("seg", Const(float(program.setting("intervals") + 1)), (PutRow("xr", ref, "seg"),)))
 
 
 def newton_init(fields, program: ir.Program | None = None) -> Procedure:

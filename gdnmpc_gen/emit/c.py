@@ -1483,15 +1483,17 @@ def step_stack(program: ir.Program) -> dict:
     """Terms of `<NAME>_STEP_STACK_BYTES` = reals * sizeof(real_t) + frames * words *
     sizeof(void *), a bound on the stack of `controller_step` and everything it calls.
 
-    Read off the controller_step procedure (algorithms.py): `reals` sums its real locals
-    and, over every kernel it calls (so it holds even when the compiler inlines them all
-    into one frame without sharing slots), one slot per live temporary of a straight-line
-    kernel (every `const real_t tN` spilled, as at -O0) or a series kernel's temporaries'
-    coefficients and accumulator. `frames`: the deepest call chain.
+    Read off the IR from controller_step down (algorithms.py): `reals` sums a procedure's
+    real locals, the solver's working copy where it solves, and, over every kernel it calls
+    (so it holds even when the compiler inlines them all into one frame without sharing
+    slots), one slot per live temporary of a straight-line kernel (every `const real_t tN`
+    spilled, as at -O0) or a series kernel's temporaries' coefficients and accumulator;
+    plus, for every subroutine it invokes, that subroutine's own bound once per call site
+    (inlined copies need not share slots). `frames`: the deepest call chain.
     tools/embedded.py and tests/test_embedded.py measure the real figure (-fstack-usage
     along the call graph) and fail if it exceeds the bound."""
-    proc = program.procedure("controller_step")
     m1 = program.series_order + 1
+    solver = CPrinter(program).solve_size()
 
     def size(v) -> int:
         n = 1
@@ -1499,23 +1501,32 @@ def step_stack(program: ir.Program) -> dict:
             n *= program.dim(d)
         return n
 
-    reals = sum(size(v) for v in proc.locals if v.dtype == "real")
-    # the inline blocks' own arrays: a Solve's working copy w (n x n) with f, acc (their
-    # scopes are disjoint, but -O0 need not share slots: each counted)
-    for op in walk(proc.body):
-        if isinstance(op, ir.Solve):
-            reals += program.size(_var(proc, program, op.A)) + 2
-    called = {op.kernel for op in walk(proc.body) if isinstance(op, ir.Call)}
-    series = False
-    for name in sorted(called):
-        k = program.kernel(name)
-        if isinstance(k, ir.SeriesKernel):
-            reals += max(1, k.ntemps) * m1 + 1
-            series = True
-        else:
-            reals += sum(isinstance(s, ir.DEFS) for s in live_body(k.body, (ir.Store,)))
-    # step -> straight-line kernel; or step -> series kernel -> memset, with one to spare
-    return dict(reals=reals, frames=4 if series else 2, words=STEP_FRAME_WORDS)
+    def bound(proc: ir.Procedure) -> tuple[int, int, bool]:
+        reals = sum(size(v) for v in proc.locals if v.dtype == "real")
+        depth, series = 1, False
+        for op in walk(proc.body):
+            if isinstance(op, ir.Solve):   # the solver function's w, f, acc, per call site
+                reals += solver * solver + 2
+                depth = 2
+        called = {op.kernel for op in walk(proc.body) if isinstance(op, ir.Call)}
+        for name in sorted(called):
+            k = program.kernel(name)
+            if isinstance(k, ir.SeriesKernel):
+                reals += max(1, k.ntemps) * m1 + 1
+                depth, series = max(depth, 3), True   # -> series kernel -> memset
+            else:
+                reals += sum(isinstance(s, ir.DEFS) for s in live_body(k.body, (ir.Store,)))
+                depth = max(depth, 2)
+        for op in walk(proc.body):
+            if isinstance(op, ir.Invoke):
+                r, d, sr = bound(program.procedure(op.proc))
+                reals += r
+                depth, series = max(depth, 1 + d), series or sr
+        return reals, depth, series
+
+    reals, depth, series = bound(program.procedure("controller_step"))
+    # a series kernel's chain ends in memset: one frame to spare there
+    return dict(reals=reals, frames=depth + 1 if series else depth, words=STEP_FRAME_WORDS)
 
 
 def context(program: ir.Program) -> dict:

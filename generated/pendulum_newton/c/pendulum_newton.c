@@ -656,6 +656,421 @@ void pendulum_newton_series(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRI
     pendulum_newton_horner(b, PENDULUM_NEWTON_NX, t, lam);
 }
 
+static void pendulum_newton_solve(int n, int r, pendulum_newton_real_t x[], const pendulum_newton_real_t A[], const pendulum_newton_real_t b[], int *st)
+{
+    int i, j, l, piv;
+    pendulum_newton_real_t w[2 * 2], f, acc;
+    for (i = 0; i < n * n; ++i) {
+        w[i] = A[i];
+    }
+    for (i = 0; i < n * r; ++i) {
+        x[i] = b[i];
+    }
+    *st = 0;
+    for (j = 0; j < n && *st == 0; ++j) {
+        piv = j;
+        for (i = j + 1; i < n; ++i) {
+            if ((w[i * n + j] < PENDULUM_NEWTON_R(0.0) ? -w[i * n + j] : w[i * n + j]) > (w[piv * n + j] < PENDULUM_NEWTON_R(0.0) ? -w[piv * n + j] : w[piv * n + j])) {
+                piv = i;
+            }
+        }
+        if (!(w[piv * n + j] < PENDULUM_NEWTON_R(0.0) || w[piv * n + j] > PENDULUM_NEWTON_R(0.0)) || !isfinite(w[piv * n + j])) {
+            *st = 1;
+            break;
+        }
+        if (piv != j) {
+            for (l = 0; l < n; ++l) {
+                f = w[j * n + l];
+                w[j * n + l] = w[piv * n + l];
+                w[piv * n + l] = f;
+            }
+            for (l = 0; l < r; ++l) {
+                f = x[j * r + l];
+                x[j * r + l] = x[piv * r + l];
+                x[piv * r + l] = f;
+            }
+        }
+        for (i = j + 1; i < n; ++i) {
+            f = w[i * n + j] / w[j * n + j];
+            for (l = j; l < n; ++l) {
+                w[i * n + l] -= f * w[j * n + l];
+            }
+            for (l = 0; l < r; ++l) {
+                x[i * r + l] -= f * x[j * r + l];
+            }
+        }
+    }
+    for (j = n - 1; j >= 0 && *st == 0; --j) {
+        for (piv = 0; piv < r; ++piv) {
+            acc = x[j * r + piv];
+            for (l = j + 1; l < n; ++l) {
+                acc -= w[j * n + l] * x[l * r + piv];
+            }
+            x[j * r + piv] = acc / w[j * n + j];
+        }
+    }
+    if (*st == 0 && !pendulum_newton_all_finite(x, n * r)) {
+        *st = 1;
+    }
+}
+
+/* x(T), lam(T) from (x0, lam) over the sub-intervals (reference xr at the nodes). */
+static int pendulum_newton_shoot(const pendulum_newton_real_t lam[],
+    const pendulum_newton_real_t x0[], const pendulum_newton_real_t xr[],
+    const pendulum_newton_real_t uref[], pendulum_newton_real_t xs[], pendulum_newton_real_t ls[],
+    pendulum_newton_real_t coef[], pendulum_newton_real_t next[])
+{
+    pendulum_newton_real_t a[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t b[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t cs[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
+    int seg;
+    pendulum_newton_real_t rs[PENDULUM_NEWTON_NX];
+    int i, k;
+    pendulum_newton_copy(xs, x0, PENDULUM_NEWTON_NX);
+    pendulum_newton_copy(ls, lam, PENDULUM_NEWTON_NX);
+    for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
+        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+            rs[i] = PENDULUM_NEWTON_R(0.5) * (xr[(long)(seg) * PENDULUM_NEWTON_NX + i] + xr[(long)(seg) * PENDULUM_NEWTON_NX + PENDULUM_NEWTON_NX + i]);
+        }
+        pendulum_newton_newton_series(xs, ls, rs, uref, a, b, cs);
+        if (seg < 1) {
+            pendulum_newton_copy(coef, cs, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
+            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                    acc = acc * PENDULUM_NEWTON_SAMPLE_TIME + b[k * PENDULUM_NEWTON_NX + i];
+                }
+                next[i] = acc;
+            }
+        }
+        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + a[k * PENDULUM_NEWTON_NX + i];
+            }
+            xs[i] = acc;
+        }
+        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + b[k * PENDULUM_NEWTON_NX + i];
+            }
+            ls[i] = acc;
+        }
+    }
+    return 0;
+}
+
+/* x(T), lam(T) and the tangent block from (x0, lam) over the sub-intervals (reference xr at the
+ * nodes). */
+static int pendulum_newton_shoot_tangent(const pendulum_newton_real_t lam[],
+    const pendulum_newton_real_t x0[], const pendulum_newton_real_t xr[],
+    const pendulum_newton_real_t uref[], pendulum_newton_real_t xs[], pendulum_newton_real_t ls[],
+    pendulum_newton_real_t sx[], pendulum_newton_real_t sl[], pendulum_newton_real_t coef[],
+    pendulum_newton_real_t next[])
+{
+    pendulum_newton_real_t a[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t b[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t cs[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
+    pendulum_newton_real_t da[9 * 4];
+    pendulum_newton_real_t db[9 * 4];
+    pendulum_newton_real_t dcs[9 * 2];
+    int seg;
+    pendulum_newton_real_t rs[PENDULUM_NEWTON_NX];
+    int i, k;
+    pendulum_newton_copy(xs, x0, PENDULUM_NEWTON_NX);
+    pendulum_newton_copy(ls, lam, PENDULUM_NEWTON_NX);
+    pendulum_newton_newton_start(sx, sl);
+    for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
+        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+            rs[i] = PENDULUM_NEWTON_R(0.5) * (xr[(long)(seg) * PENDULUM_NEWTON_NX + i] + xr[(long)(seg) * PENDULUM_NEWTON_NX + PENDULUM_NEWTON_NX + i]);
+        }
+        pendulum_newton_newton_tangent(xs, ls, rs, uref, sx, sl, a, b, cs, da, db, dcs);
+        if (seg < 1) {
+            pendulum_newton_copy(coef, cs, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
+            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                    acc = acc * PENDULUM_NEWTON_SAMPLE_TIME + b[k * PENDULUM_NEWTON_NX + i];
+                }
+                next[i] = acc;
+            }
+        }
+        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + a[k * PENDULUM_NEWTON_NX + i];
+            }
+            xs[i] = acc;
+        }
+        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + b[k * PENDULUM_NEWTON_NX + i];
+            }
+            ls[i] = acc;
+        }
+        for (i = 0; i < 4; ++i) {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + da[k * 4 + i];
+            }
+            sx[i] = acc;
+        }
+        for (i = 0; i < 4; ++i) {
+            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+            for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+                acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + db[k * 4 + i];
+            }
+            sl[i] = acc;
+        }
+    }
+    return 0;
+}
+
+/* One Newton step on cur. */
+static int pendulum_newton_newton_iterate(pendulum_newton_real_t cur[],
+    const pendulum_newton_real_t x0[], const pendulum_newton_real_t xr[],
+    const pendulum_newton_real_t r_end[], const pendulum_newton_real_t uref[],
+    pendulum_newton_real_t *r2, int *nits, int *nls, pendulum_newton_real_t coef[],
+    pendulum_newton_real_t next[])
+{
+    pendulum_newton_real_t xs[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t ls[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t sx[4];
+    pendulum_newton_real_t sl[4];
+    pendulum_newton_real_t res[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t jac[4];
+    pendulum_newton_real_t A[4];
+    pendulum_newton_real_t g[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t dlam[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t trial[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t mres[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t dls[PENDULUM_NEWTON_NX];
+    int ls_it;
+    int st;
+    int ok;
+    pendulum_newton_real_t alpha;
+    pendulum_newton_real_t r2t;
+    pendulum_newton_real_t r2q;
+    pendulum_newton_real_t d2;
+    pendulum_newton_real_t c2;
+    pendulum_newton_real_t lim;
+    pendulum_newton_real_t next_t[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t coef_t[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
+    int i;
+    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU; ++i) {
+        coef_t[i] = PENDULUM_NEWTON_R(0.0);
+    }
+    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+        next_t[i] = PENDULUM_NEWTON_R(0.0);
+    }
+    *nits = *nits + 1;
+    (void)pendulum_newton_shoot_tangent(cur, x0, xr, uref, xs, ls, sx, sl, coef, next);
+    pendulum_newton_newton_residual(xs, ls, r_end, res);
+    *r2 = PENDULUM_NEWTON_R(0.0);
+    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+        *r2 += res[i] * res[i];
+    }
+    pendulum_newton_newton_jacobian(sx, sl, jac);
+    pendulum_newton_newton_normal(jac, res, A, g);
+    if (!pendulum_newton_all_finite(A, 4) || !pendulum_newton_all_finite(g, PENDULUM_NEWTON_NX)) {
+        return -2;
+    }
+    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+        mres[i] = PENDULUM_NEWTON_R(0.0);
+    }
+    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+        mres[i] = mres[i] + (-PENDULUM_NEWTON_R(1.0)) * res[i];
+    }
+    ok = 0;
+    pendulum_newton_solve(2, 1, dls, A, g, &st);
+    if (st) {
+        return -3;
+    }
+    pendulum_newton_solve(2, 1, dlam, jac, mres, &st);
+    d2 = PENDULUM_NEWTON_R(0.0);
+    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+        d2 += dlam[i] * dlam[i];
+    }
+    c2 = PENDULUM_NEWTON_R(0.0);
+    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+        c2 += dls[i] * dls[i];
+    }
+    lim = c2 * PENDULUM_NEWTON_R(100.0);
+    if (st || lim < d2) {
+        st = 1;
+    }
+    if (!st) {
+        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+            trial[i] = cur[i] + PENDULUM_NEWTON_R(1.0) * dlam[i];
+        }
+        (void)pendulum_newton_shoot(trial, x0, xr, uref, xs, ls, coef_t, next_t);
+        pendulum_newton_newton_residual(xs, ls, r_end, res);
+        r2t = PENDULUM_NEWTON_R(0.0);
+        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+            r2t += res[i] * res[i];
+        }
+        r2q = *r2 * PENDULUM_NEWTON_R(0.25);
+        if (r2t < r2q) {
+            ok = 1;
+        }
+    }
+    if (!ok) {
+        pendulum_newton_copy(dlam, dls, PENDULUM_NEWTON_NX);
+        alpha = PENDULUM_NEWTON_R(1.0);
+        for (ls_it = 0; ls_it < PENDULUM_NEWTON_LINE_SEARCH_STEPS; ++ls_it) {
+            *nls = *nls + 1;
+            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                trial[i] = cur[i] + alpha * dlam[i];
+            }
+            (void)pendulum_newton_shoot(trial, x0, xr, uref, xs, ls, coef_t, next_t);
+            pendulum_newton_newton_residual(xs, ls, r_end, res);
+            r2t = PENDULUM_NEWTON_R(0.0);
+            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+                r2t += res[i] * res[i];
+            }
+            if (r2t < *r2) {
+                ok = 1;
+                break;
+            }
+            alpha = alpha * PENDULUM_NEWTON_R(0.5);
+        }
+    }
+    if (ok) {
+        pendulum_newton_copy(cur, trial, PENDULUM_NEWTON_NX);
+        *r2 = r2t;
+        pendulum_newton_copy(coef, coef_t, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
+        pendulum_newton_copy(next, next_t, PENDULUM_NEWTON_NX);
+    }
+    if (*r2 < PENDULUM_NEWTON_R(1e-30)) {
+        return 1;
+    }
+    return 0;
+}
+
+/* One sample of algorithm newton with the reference at the nodes (both forms). */
+static int pendulum_newton_newton_step_core(pendulum_newton_controller_t *c,
+    const pendulum_newton_real_t x_meas[], const pendulum_newton_real_t xr[],
+    pendulum_newton_real_t u[])
+{
+    long it;
+    pendulum_newton_real_t r2;
+    pendulum_newton_real_t cur[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t u_new[PENDULUM_NEWTON_NU];
+    pendulum_newton_real_t next[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t coef[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
+    long nit;
+    pendulum_newton_real_t tol2;
+    int nits;
+    int nls;
+    pendulum_newton_real_t r_end[PENDULUM_NEWTON_NX];
+    int code;
+    int i, k;
+    pendulum_newton_copy(cur, c->lam_next, PENDULUM_NEWTON_NX);
+    if (c->started) {
+        nit = PENDULUM_NEWTON_NEWTON_ITERATIONS;
+    } else {
+        nit = PENDULUM_NEWTON_FIRST_ITERATIONS;
+    }
+    r2 = PENDULUM_NEWTON_R(0.0);
+    nits = 0;
+    nls = 0;
+    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+        r_end[i] = xr[(long)(PENDULUM_NEWTON_INTERVALS) * PENDULUM_NEWTON_NX + i];
+    }
+    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU; ++i) {
+        coef[i] = PENDULUM_NEWTON_R(0.0);
+    }
+    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+        next[i] = PENDULUM_NEWTON_R(0.0);
+    }
+    for (it = 0; it < nit; ++it) {
+        code = pendulum_newton_newton_iterate(cur, x_meas, xr, r_end, c->u_ref, &r2, &nits, &nls, coef, next);
+        if (code < 0) {
+            return code;
+        }
+        if (code) {
+            break;
+        }
+    }
+    for (i = 0; i < PENDULUM_NEWTON_NU; ++i) {
+        pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+        for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
+            acc = acc * PENDULUM_NEWTON_SAMPLE_TIME + coef[k * PENDULUM_NEWTON_NU + i] / (pendulum_newton_real_t)(k + 1);
+        }
+        u_new[i] = acc;
+    }
+    if (!pendulum_newton_all_finite(cur, PENDULUM_NEWTON_NX)
+            || !pendulum_newton_all_finite(u_new, PENDULUM_NEWTON_NU)
+            || !pendulum_newton_all_finite(next, PENDULUM_NEWTON_NX) || !isfinite(r2)
+            || !pendulum_newton_all_finite(coef, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU)) {
+        return -2;
+    }
+    pendulum_newton_copy(c->lam, cur, PENDULUM_NEWTON_NX);
+    pendulum_newton_copy(c->lam_next, next, PENDULUM_NEWTON_NX);
+    pendulum_newton_copy(c->x_prev, x_meas, PENDULUM_NEWTON_NX);
+    pendulum_newton_copy(c->u, u_new, PENDULUM_NEWTON_NU);
+    pendulum_newton_copy(c->coef, coef, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
+    c->residual = r2;
+    c->started = 1;
+    pendulum_newton_copy(u, u_new, PENDULUM_NEWTON_NU);
+    c->iterations = nits;
+    c->line_search_steps = nls;
+    tol2 = PENDULUM_NEWTON_RESIDUAL_TOLERANCE * PENDULUM_NEWTON_RESIDUAL_TOLERANCE;
+    if (tol2 < r2) {
+        return 1;
+    }
+    return 0;
+}
+
+/* The tracking TPBVP with the reference at the nodes (both forms of newton_solve). */
+static int pendulum_newton_newton_solve_core(const pendulum_newton_real_t x0[],
+    const pendulum_newton_real_t xr[], const pendulum_newton_real_t u_ref[],
+    pendulum_newton_real_t cur[], long iterations, pendulum_newton_real_t lam[],
+    pendulum_newton_real_t *residual)
+{
+    pendulum_newton_real_t xs[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t ls[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t res[PENDULUM_NEWTON_NX];
+    long it;
+    pendulum_newton_real_t r2;
+    pendulum_newton_real_t next[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t coef[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
+    int nits;
+    int nls;
+    pendulum_newton_real_t r_end[PENDULUM_NEWTON_NX];
+    int code;
+    int i;
+    r2 = PENDULUM_NEWTON_R(0.0);
+    nits = 0;
+    nls = 0;
+    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+        r_end[i] = xr[(long)(PENDULUM_NEWTON_INTERVALS) * PENDULUM_NEWTON_NX + i];
+    }
+    for (it = 0; it < iterations; ++it) {
+        code = pendulum_newton_newton_iterate(cur, x0, xr, r_end, u_ref, &r2, &nits, &nls, coef, next);
+        if (code < 0) {
+            return code;
+        }
+        if (code) {
+            break;
+        }
+    }
+    (void)pendulum_newton_shoot(cur, x0, xr, u_ref, xs, ls, coef, next);
+    pendulum_newton_newton_residual(xs, ls, r_end, res);
+    r2 = PENDULUM_NEWTON_R(0.0);
+    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+        r2 += res[i] * res[i];
+    }
+    if (!pendulum_newton_all_finite(cur, PENDULUM_NEWTON_NX) || !isfinite(r2)) {
+        return -2;
+    }
+    pendulum_newton_copy(lam, cur, PENDULUM_NEWTON_NX);
+    *residual = r2;
+    return 0;
+}
+
 /* Start the controller from lam0 (zeros if NULL), u_ref from the spec. */
 int pendulum_newton_controller_init(pendulum_newton_controller_t *c,
     const pendulum_newton_real_t lam0[])
@@ -697,378 +1112,24 @@ int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
     const pendulum_newton_real_t x_meas[], const pendulum_newton_real_t x_ref[],
     pendulum_newton_real_t u[])
 {
-    pendulum_newton_real_t xs[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t ls[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t sx[4];
-    pendulum_newton_real_t sl[4];
-    pendulum_newton_real_t a[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t b[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t cs[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
-    pendulum_newton_real_t da[9 * 4];
-    pendulum_newton_real_t db[9 * 4];
-    pendulum_newton_real_t dcs[9 * 2];
-    pendulum_newton_real_t res[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t jac[4];
-    pendulum_newton_real_t A[4];
-    pendulum_newton_real_t g[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t dlam[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t trial[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t mres[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t dls[PENDULUM_NEWTON_NX];
-    long it;
     int seg;
-    int ls_it;
-    int st;
-    int ok;
-    pendulum_newton_real_t alpha;
-    pendulum_newton_real_t r2;
-    pendulum_newton_real_t r2t;
-    pendulum_newton_real_t r2q;
-    pendulum_newton_real_t d2;
-    pendulum_newton_real_t c2;
-    pendulum_newton_real_t lim;
-    pendulum_newton_real_t cur[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t u_new[PENDULUM_NEWTON_NU];
-    pendulum_newton_real_t next[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t coef[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
-    pendulum_newton_real_t next_t[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t coef_t[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
-    long nit;
-    pendulum_newton_real_t tol2;
-    int nits;
-    int nls;
-    int i, k, j, l, piv;
+    pendulum_newton_real_t xr[13 * PENDULUM_NEWTON_NX];
+    int code;
+    int i;
     if (!c || !x_meas || !x_ref || !u || !pendulum_newton_all_finite(x_meas, PENDULUM_NEWTON_NX)
             || !pendulum_newton_all_finite(x_ref, PENDULUM_NEWTON_NX)) {
         return -1;
     }
-    pendulum_newton_copy(cur, c->lam_next, PENDULUM_NEWTON_NX);
-    if (c->started) {
-        nit = PENDULUM_NEWTON_NEWTON_ITERATIONS;
-    } else {
-        nit = PENDULUM_NEWTON_FIRST_ITERATIONS;
+    for (i = 0; i < 13 * PENDULUM_NEWTON_NX; ++i) {
+        xr[i] = PENDULUM_NEWTON_R(0.0);
     }
-    r2 = PENDULUM_NEWTON_R(0.0);
-    nits = 0;
-    nls = 0;
-    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU; ++i) {
-        coef[i] = PENDULUM_NEWTON_R(0.0);
-    }
-    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-        next[i] = PENDULUM_NEWTON_R(0.0);
-    }
-    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU; ++i) {
-        coef_t[i] = PENDULUM_NEWTON_R(0.0);
-    }
-    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-        next_t[i] = PENDULUM_NEWTON_R(0.0);
-    }
-    for (it = 0; it < nit; ++it) {
-        nits = nits + 1;
-        pendulum_newton_copy(xs, x_meas, PENDULUM_NEWTON_NX);
-        pendulum_newton_copy(ls, cur, PENDULUM_NEWTON_NX);
-        pendulum_newton_newton_start(sx, sl);
-        for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
-            pendulum_newton_newton_tangent(xs, ls, x_ref, c->u_ref, sx, sl, a, b, cs, da, db, dcs);
-            if (seg < 1) {
-                pendulum_newton_copy(coef, cs, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
-                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                    pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                    for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                        acc = acc * PENDULUM_NEWTON_SAMPLE_TIME + b[k * PENDULUM_NEWTON_NX + i];
-                    }
-                    next[i] = acc;
-                }
-            }
-            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                    acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + a[k * PENDULUM_NEWTON_NX + i];
-                }
-                xs[i] = acc;
-            }
-            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                    acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + b[k * PENDULUM_NEWTON_NX + i];
-                }
-                ls[i] = acc;
-            }
-            for (i = 0; i < 4; ++i) {
-                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                    acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + da[k * 4 + i];
-                }
-                sx[i] = acc;
-            }
-            for (i = 0; i < 4; ++i) {
-                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                    acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + db[k * 4 + i];
-                }
-                sl[i] = acc;
-            }
-        }
-        pendulum_newton_newton_residual(xs, ls, x_ref, res);
-        r2 = PENDULUM_NEWTON_R(0.0);
+    for (seg = 0; seg < 13; ++seg) {
         for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            r2 += res[i] * res[i];
-        }
-        pendulum_newton_newton_jacobian(sx, sl, jac);
-        pendulum_newton_newton_normal(jac, res, A, g);
-        if (!pendulum_newton_all_finite(A, 4) || !pendulum_newton_all_finite(g, PENDULUM_NEWTON_NX)) {
-            return -2;
-        }
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            mres[i] = PENDULUM_NEWTON_R(0.0);
-        }
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            mres[i] = mres[i] + (-PENDULUM_NEWTON_R(1.0)) * res[i];
-        }
-        ok = 0;
-        {
-            pendulum_newton_real_t w[2 * 2], f, acc;
-            for (i = 0; i < 2 * 2; ++i) {
-                w[i] = A[i];
-            }
-            for (i = 0; i < 2; ++i) {
-                dls[i] = g[i];
-            }
-            st = 0;
-            for (j = 0; j < 2 && st == 0; ++j) {
-                piv = j;
-                for (i = j + 1; i < 2; ++i) {
-                    if ((w[i * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[i * 2 + j] : w[i * 2 + j]) > (w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[piv * 2 + j] : w[piv * 2 + j])) {
-                        piv = i;
-                    }
-                }
-                if (!(w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) || w[piv * 2 + j] > PENDULUM_NEWTON_R(0.0)) || !isfinite(w[piv * 2 + j])) {
-                    st = 1;
-                    break;
-                }
-                if (piv != j) {
-                    for (l = 0; l < 2; ++l) {
-                        f = w[j * 2 + l];
-                        w[j * 2 + l] = w[piv * 2 + l];
-                        w[piv * 2 + l] = f;
-                    }
-                    f = dls[j];
-                    dls[j] = dls[piv];
-                    dls[piv] = f;
-                }
-                for (i = j + 1; i < 2; ++i) {
-                    f = w[i * 2 + j] / w[j * 2 + j];
-                    for (l = j; l < 2; ++l) {
-                        w[i * 2 + l] -= f * w[j * 2 + l];
-                    }
-                    dls[i] -= f * dls[j];
-                }
-            }
-            for (j = 2 - 1; j >= 0 && st == 0; --j) {
-                acc = dls[j];
-                for (l = j + 1; l < 2; ++l) {
-                    acc -= w[j * 2 + l] * dls[l];
-                }
-                dls[j] = acc / w[j * 2 + j];
-            }
-            if (st == 0 && !pendulum_newton_all_finite(dls, 2)) {
-                st = 1;
-            }
-        }
-        if (st) {
-            return -3;
-        }
-        {
-            pendulum_newton_real_t w[2 * 2], f, acc;
-            for (i = 0; i < 2 * 2; ++i) {
-                w[i] = jac[i];
-            }
-            for (i = 0; i < 2; ++i) {
-                dlam[i] = mres[i];
-            }
-            st = 0;
-            for (j = 0; j < 2 && st == 0; ++j) {
-                piv = j;
-                for (i = j + 1; i < 2; ++i) {
-                    if ((w[i * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[i * 2 + j] : w[i * 2 + j]) > (w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[piv * 2 + j] : w[piv * 2 + j])) {
-                        piv = i;
-                    }
-                }
-                if (!(w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) || w[piv * 2 + j] > PENDULUM_NEWTON_R(0.0)) || !isfinite(w[piv * 2 + j])) {
-                    st = 1;
-                    break;
-                }
-                if (piv != j) {
-                    for (l = 0; l < 2; ++l) {
-                        f = w[j * 2 + l];
-                        w[j * 2 + l] = w[piv * 2 + l];
-                        w[piv * 2 + l] = f;
-                    }
-                    f = dlam[j];
-                    dlam[j] = dlam[piv];
-                    dlam[piv] = f;
-                }
-                for (i = j + 1; i < 2; ++i) {
-                    f = w[i * 2 + j] / w[j * 2 + j];
-                    for (l = j; l < 2; ++l) {
-                        w[i * 2 + l] -= f * w[j * 2 + l];
-                    }
-                    dlam[i] -= f * dlam[j];
-                }
-            }
-            for (j = 2 - 1; j >= 0 && st == 0; --j) {
-                acc = dlam[j];
-                for (l = j + 1; l < 2; ++l) {
-                    acc -= w[j * 2 + l] * dlam[l];
-                }
-                dlam[j] = acc / w[j * 2 + j];
-            }
-            if (st == 0 && !pendulum_newton_all_finite(dlam, 2)) {
-                st = 1;
-            }
-        }
-        d2 = PENDULUM_NEWTON_R(0.0);
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            d2 += dlam[i] * dlam[i];
-        }
-        c2 = PENDULUM_NEWTON_R(0.0);
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            c2 += dls[i] * dls[i];
-        }
-        lim = c2 * PENDULUM_NEWTON_R(100.0);
-        if (st || lim < d2) {
-            st = 1;
-        }
-        if (!st) {
-            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                trial[i] = cur[i] + PENDULUM_NEWTON_R(1.0) * dlam[i];
-            }
-            pendulum_newton_copy(xs, x_meas, PENDULUM_NEWTON_NX);
-            pendulum_newton_copy(ls, trial, PENDULUM_NEWTON_NX);
-            for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
-                pendulum_newton_newton_series(xs, ls, x_ref, c->u_ref, a, b, cs);
-                if (seg < 1) {
-                    pendulum_newton_copy(coef_t, cs, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
-                    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                        pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                        for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                            acc = acc * PENDULUM_NEWTON_SAMPLE_TIME + b[k * PENDULUM_NEWTON_NX + i];
-                        }
-                        next_t[i] = acc;
-                    }
-                }
-                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                    pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                    for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                        acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + a[k * PENDULUM_NEWTON_NX + i];
-                    }
-                    xs[i] = acc;
-                }
-                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                    pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                    for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                        acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + b[k * PENDULUM_NEWTON_NX + i];
-                    }
-                    ls[i] = acc;
-                }
-            }
-            pendulum_newton_newton_residual(xs, ls, x_ref, res);
-            r2t = PENDULUM_NEWTON_R(0.0);
-            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                r2t += res[i] * res[i];
-            }
-            r2q = r2 * PENDULUM_NEWTON_R(0.25);
-            if (r2t < r2q) {
-                ok = 1;
-            }
-        }
-        if (!ok) {
-            pendulum_newton_copy(dlam, dls, PENDULUM_NEWTON_NX);
-            alpha = PENDULUM_NEWTON_R(1.0);
-            for (ls_it = 0; ls_it < PENDULUM_NEWTON_LINE_SEARCH_STEPS; ++ls_it) {
-                nls = nls + 1;
-                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                    trial[i] = cur[i] + alpha * dlam[i];
-                }
-                pendulum_newton_copy(xs, x_meas, PENDULUM_NEWTON_NX);
-                pendulum_newton_copy(ls, trial, PENDULUM_NEWTON_NX);
-                for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
-                    pendulum_newton_newton_series(xs, ls, x_ref, c->u_ref, a, b, cs);
-                    if (seg < 1) {
-                        pendulum_newton_copy(coef_t, cs, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
-                        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                            for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                                acc = acc * PENDULUM_NEWTON_SAMPLE_TIME + b[k * PENDULUM_NEWTON_NX + i];
-                            }
-                            next_t[i] = acc;
-                        }
-                    }
-                    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                        pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                        for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                            acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + a[k * PENDULUM_NEWTON_NX + i];
-                        }
-                        xs[i] = acc;
-                    }
-                    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                        pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                        for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                            acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + b[k * PENDULUM_NEWTON_NX + i];
-                        }
-                        ls[i] = acc;
-                    }
-                }
-                pendulum_newton_newton_residual(xs, ls, x_ref, res);
-                r2t = PENDULUM_NEWTON_R(0.0);
-                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                    r2t += res[i] * res[i];
-                }
-                if (r2t < r2) {
-                    ok = 1;
-                    break;
-                }
-                alpha = alpha * PENDULUM_NEWTON_R(0.5);
-            }
-        }
-        if (ok) {
-            pendulum_newton_copy(cur, trial, PENDULUM_NEWTON_NX);
-            r2 = r2t;
-            pendulum_newton_copy(coef, coef_t, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
-            pendulum_newton_copy(next, next_t, PENDULUM_NEWTON_NX);
-        }
-        if (r2 < PENDULUM_NEWTON_R(1e-30)) {
-            break;
+            xr[seg * PENDULUM_NEWTON_NX + i] = x_ref[i];
         }
     }
-    for (i = 0; i < PENDULUM_NEWTON_NU; ++i) {
-        pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-        for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-            acc = acc * PENDULUM_NEWTON_SAMPLE_TIME + coef[k * PENDULUM_NEWTON_NU + i] / (pendulum_newton_real_t)(k + 1);
-        }
-        u_new[i] = acc;
-    }
-    if (!pendulum_newton_all_finite(cur, PENDULUM_NEWTON_NX)
-            || !pendulum_newton_all_finite(u_new, PENDULUM_NEWTON_NU)
-            || !pendulum_newton_all_finite(next, PENDULUM_NEWTON_NX) || !isfinite(r2)
-            || !pendulum_newton_all_finite(coef, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU)) {
-        return -2;
-    }
-    pendulum_newton_copy(c->lam, cur, PENDULUM_NEWTON_NX);
-    pendulum_newton_copy(c->lam_next, next, PENDULUM_NEWTON_NX);
-    pendulum_newton_copy(c->x_prev, x_meas, PENDULUM_NEWTON_NX);
-    pendulum_newton_copy(c->u, u_new, PENDULUM_NEWTON_NU);
-    pendulum_newton_copy(c->coef, coef, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
-    c->residual = r2;
-    c->started = 1;
-    pendulum_newton_copy(u, u_new, PENDULUM_NEWTON_NU);
-    c->iterations = nits;
-    c->line_search_steps = nls;
-    tol2 = PENDULUM_NEWTON_RESIDUAL_TOLERANCE * PENDULUM_NEWTON_RESIDUAL_TOLERANCE;
-    if (tol2 < r2) {
-        return 1;
-    }
-    return 0;
+    code = pendulum_newton_newton_step_core(c, x_meas, xr, u);
+    return code;
 }
 
 /* u(t) for t in [0, Ts] after the last step (the series of the solution's input). */
@@ -1172,38 +1233,11 @@ int pendulum_newton_newton_solve(const pendulum_newton_real_t x0[],
     const pendulum_newton_real_t lam_start[], long iterations, pendulum_newton_real_t lam[],
     pendulum_newton_real_t *residual)
 {
-    pendulum_newton_real_t xs[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t ls[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t sx[4];
-    pendulum_newton_real_t sl[4];
-    pendulum_newton_real_t a[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t b[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t cs[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
-    pendulum_newton_real_t da[9 * 4];
-    pendulum_newton_real_t db[9 * 4];
-    pendulum_newton_real_t dcs[9 * 2];
-    pendulum_newton_real_t res[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t jac[4];
-    pendulum_newton_real_t A[4];
-    pendulum_newton_real_t g[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t dlam[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t trial[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t mres[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t dls[PENDULUM_NEWTON_NX];
-    long it;
     int seg;
-    int ls_it;
-    int st;
-    int ok;
-    pendulum_newton_real_t alpha;
-    pendulum_newton_real_t r2;
-    pendulum_newton_real_t r2t;
-    pendulum_newton_real_t r2q;
-    pendulum_newton_real_t d2;
-    pendulum_newton_real_t c2;
-    pendulum_newton_real_t lim;
     pendulum_newton_real_t cur[PENDULUM_NEWTON_NX];
-    int i, k, j, l, piv;
+    pendulum_newton_real_t xr[13 * PENDULUM_NEWTON_NX];
+    int code;
+    int i;
     if (!x0 || !x_ref || !u_ref || !lam || !residual
             || !pendulum_newton_all_finite(x0, PENDULUM_NEWTON_NX)
             || !pendulum_newton_all_finite(x_ref, PENDULUM_NEWTON_NX)
@@ -1221,280 +1255,16 @@ int pendulum_newton_newton_solve(const pendulum_newton_real_t x0[],
             cur[i] = PENDULUM_NEWTON_R(0.0);
         }
     }
-    for (it = 0; it < iterations; ++it) {
-        pendulum_newton_copy(xs, x0, PENDULUM_NEWTON_NX);
-        pendulum_newton_copy(ls, cur, PENDULUM_NEWTON_NX);
-        pendulum_newton_newton_start(sx, sl);
-        for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
-            pendulum_newton_newton_tangent(xs, ls, x_ref, u_ref, sx, sl, a, b, cs, da, db, dcs);
-            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                    acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + a[k * PENDULUM_NEWTON_NX + i];
-                }
-                xs[i] = acc;
-            }
-            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                    acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + b[k * PENDULUM_NEWTON_NX + i];
-                }
-                ls[i] = acc;
-            }
-            for (i = 0; i < 4; ++i) {
-                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                    acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + da[k * 4 + i];
-                }
-                sx[i] = acc;
-            }
-            for (i = 0; i < 4; ++i) {
-                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                    acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + db[k * 4 + i];
-                }
-                sl[i] = acc;
-            }
-        }
-        pendulum_newton_newton_residual(xs, ls, x_ref, res);
-        r2 = PENDULUM_NEWTON_R(0.0);
+    for (i = 0; i < 13 * PENDULUM_NEWTON_NX; ++i) {
+        xr[i] = PENDULUM_NEWTON_R(0.0);
+    }
+    for (seg = 0; seg < 13; ++seg) {
         for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            r2 += res[i] * res[i];
-        }
-        pendulum_newton_newton_jacobian(sx, sl, jac);
-        pendulum_newton_newton_normal(jac, res, A, g);
-        if (!pendulum_newton_all_finite(A, 4) || !pendulum_newton_all_finite(g, PENDULUM_NEWTON_NX)) {
-            return -2;
-        }
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            mres[i] = PENDULUM_NEWTON_R(0.0);
-        }
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            mres[i] = mres[i] + (-PENDULUM_NEWTON_R(1.0)) * res[i];
-        }
-        ok = 0;
-        {
-            pendulum_newton_real_t w[2 * 2], f, acc;
-            for (i = 0; i < 2 * 2; ++i) {
-                w[i] = A[i];
-            }
-            for (i = 0; i < 2; ++i) {
-                dls[i] = g[i];
-            }
-            st = 0;
-            for (j = 0; j < 2 && st == 0; ++j) {
-                piv = j;
-                for (i = j + 1; i < 2; ++i) {
-                    if ((w[i * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[i * 2 + j] : w[i * 2 + j]) > (w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[piv * 2 + j] : w[piv * 2 + j])) {
-                        piv = i;
-                    }
-                }
-                if (!(w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) || w[piv * 2 + j] > PENDULUM_NEWTON_R(0.0)) || !isfinite(w[piv * 2 + j])) {
-                    st = 1;
-                    break;
-                }
-                if (piv != j) {
-                    for (l = 0; l < 2; ++l) {
-                        f = w[j * 2 + l];
-                        w[j * 2 + l] = w[piv * 2 + l];
-                        w[piv * 2 + l] = f;
-                    }
-                    f = dls[j];
-                    dls[j] = dls[piv];
-                    dls[piv] = f;
-                }
-                for (i = j + 1; i < 2; ++i) {
-                    f = w[i * 2 + j] / w[j * 2 + j];
-                    for (l = j; l < 2; ++l) {
-                        w[i * 2 + l] -= f * w[j * 2 + l];
-                    }
-                    dls[i] -= f * dls[j];
-                }
-            }
-            for (j = 2 - 1; j >= 0 && st == 0; --j) {
-                acc = dls[j];
-                for (l = j + 1; l < 2; ++l) {
-                    acc -= w[j * 2 + l] * dls[l];
-                }
-                dls[j] = acc / w[j * 2 + j];
-            }
-            if (st == 0 && !pendulum_newton_all_finite(dls, 2)) {
-                st = 1;
-            }
-        }
-        if (st) {
-            return -3;
-        }
-        {
-            pendulum_newton_real_t w[2 * 2], f, acc;
-            for (i = 0; i < 2 * 2; ++i) {
-                w[i] = jac[i];
-            }
-            for (i = 0; i < 2; ++i) {
-                dlam[i] = mres[i];
-            }
-            st = 0;
-            for (j = 0; j < 2 && st == 0; ++j) {
-                piv = j;
-                for (i = j + 1; i < 2; ++i) {
-                    if ((w[i * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[i * 2 + j] : w[i * 2 + j]) > (w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[piv * 2 + j] : w[piv * 2 + j])) {
-                        piv = i;
-                    }
-                }
-                if (!(w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) || w[piv * 2 + j] > PENDULUM_NEWTON_R(0.0)) || !isfinite(w[piv * 2 + j])) {
-                    st = 1;
-                    break;
-                }
-                if (piv != j) {
-                    for (l = 0; l < 2; ++l) {
-                        f = w[j * 2 + l];
-                        w[j * 2 + l] = w[piv * 2 + l];
-                        w[piv * 2 + l] = f;
-                    }
-                    f = dlam[j];
-                    dlam[j] = dlam[piv];
-                    dlam[piv] = f;
-                }
-                for (i = j + 1; i < 2; ++i) {
-                    f = w[i * 2 + j] / w[j * 2 + j];
-                    for (l = j; l < 2; ++l) {
-                        w[i * 2 + l] -= f * w[j * 2 + l];
-                    }
-                    dlam[i] -= f * dlam[j];
-                }
-            }
-            for (j = 2 - 1; j >= 0 && st == 0; --j) {
-                acc = dlam[j];
-                for (l = j + 1; l < 2; ++l) {
-                    acc -= w[j * 2 + l] * dlam[l];
-                }
-                dlam[j] = acc / w[j * 2 + j];
-            }
-            if (st == 0 && !pendulum_newton_all_finite(dlam, 2)) {
-                st = 1;
-            }
-        }
-        d2 = PENDULUM_NEWTON_R(0.0);
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            d2 += dlam[i] * dlam[i];
-        }
-        c2 = PENDULUM_NEWTON_R(0.0);
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            c2 += dls[i] * dls[i];
-        }
-        lim = c2 * PENDULUM_NEWTON_R(100.0);
-        if (st || lim < d2) {
-            st = 1;
-        }
-        if (!st) {
-            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                trial[i] = cur[i] + PENDULUM_NEWTON_R(1.0) * dlam[i];
-            }
-            pendulum_newton_copy(xs, x0, PENDULUM_NEWTON_NX);
-            pendulum_newton_copy(ls, trial, PENDULUM_NEWTON_NX);
-            for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
-                pendulum_newton_newton_series(xs, ls, x_ref, u_ref, a, b, cs);
-                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                    pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                    for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                        acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + a[k * PENDULUM_NEWTON_NX + i];
-                    }
-                    xs[i] = acc;
-                }
-                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                    pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                    for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                        acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + b[k * PENDULUM_NEWTON_NX + i];
-                    }
-                    ls[i] = acc;
-                }
-            }
-            pendulum_newton_newton_residual(xs, ls, x_ref, res);
-            r2t = PENDULUM_NEWTON_R(0.0);
-            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                r2t += res[i] * res[i];
-            }
-            r2q = r2 * PENDULUM_NEWTON_R(0.25);
-            if (r2t < r2q) {
-                ok = 1;
-            }
-        }
-        if (!ok) {
-            pendulum_newton_copy(dlam, dls, PENDULUM_NEWTON_NX);
-            alpha = PENDULUM_NEWTON_R(1.0);
-            for (ls_it = 0; ls_it < PENDULUM_NEWTON_LINE_SEARCH_STEPS; ++ls_it) {
-                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                    trial[i] = cur[i] + alpha * dlam[i];
-                }
-                pendulum_newton_copy(xs, x0, PENDULUM_NEWTON_NX);
-                pendulum_newton_copy(ls, trial, PENDULUM_NEWTON_NX);
-                for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
-                    pendulum_newton_newton_series(xs, ls, x_ref, u_ref, a, b, cs);
-                    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                        pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                        for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                            acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + a[k * PENDULUM_NEWTON_NX + i];
-                        }
-                        xs[i] = acc;
-                    }
-                    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                        pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                        for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                            acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + b[k * PENDULUM_NEWTON_NX + i];
-                        }
-                        ls[i] = acc;
-                    }
-                }
-                pendulum_newton_newton_residual(xs, ls, x_ref, res);
-                r2t = PENDULUM_NEWTON_R(0.0);
-                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                    r2t += res[i] * res[i];
-                }
-                if (r2t < r2) {
-                    ok = 1;
-                    break;
-                }
-                alpha = alpha * PENDULUM_NEWTON_R(0.5);
-            }
-        }
-        if (ok) {
-            pendulum_newton_copy(cur, trial, PENDULUM_NEWTON_NX);
-            r2 = r2t;
-        }
-        if (r2 < PENDULUM_NEWTON_R(1e-30)) {
-            break;
+            xr[seg * PENDULUM_NEWTON_NX + i] = x_ref[i];
         }
     }
-    pendulum_newton_copy(xs, x0, PENDULUM_NEWTON_NX);
-    pendulum_newton_copy(ls, cur, PENDULUM_NEWTON_NX);
-    for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
-        pendulum_newton_newton_series(xs, ls, x_ref, u_ref, a, b, cs);
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + a[k * PENDULUM_NEWTON_NX + i];
-            }
-            xs[i] = acc;
-        }
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + b[k * PENDULUM_NEWTON_NX + i];
-            }
-            ls[i] = acc;
-        }
-    }
-    pendulum_newton_newton_residual(xs, ls, x_ref, res);
-    r2 = PENDULUM_NEWTON_R(0.0);
-    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-        r2 += res[i] * res[i];
-    }
-    if (!pendulum_newton_all_finite(cur, PENDULUM_NEWTON_NX) || !isfinite(r2)) {
-        return -2;
-    }
-    pendulum_newton_copy(lam, cur, PENDULUM_NEWTON_NX);
-    *residual = r2;
-    return 0;
+    code = pendulum_newton_newton_solve_core(x0, xr, u_ref, cur, iterations, lam, residual);
+    return code;
 }
 
 /* One sample of algorithm newton, the preview form: as controller_step, with x_ref the
@@ -1505,392 +1275,13 @@ int pendulum_newton_controller_step_preview(pendulum_newton_controller_t *c,
     const pendulum_newton_real_t x_meas[], const pendulum_newton_real_t x_ref[],
     pendulum_newton_real_t u[])
 {
-    pendulum_newton_real_t xs[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t ls[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t sx[4];
-    pendulum_newton_real_t sl[4];
-    pendulum_newton_real_t a[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t b[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t cs[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
-    pendulum_newton_real_t da[9 * 4];
-    pendulum_newton_real_t db[9 * 4];
-    pendulum_newton_real_t dcs[9 * 2];
-    pendulum_newton_real_t res[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t jac[4];
-    pendulum_newton_real_t A[4];
-    pendulum_newton_real_t g[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t dlam[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t trial[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t mres[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t dls[PENDULUM_NEWTON_NX];
-    long it;
-    int seg;
-    int ls_it;
-    int st;
-    int ok;
-    pendulum_newton_real_t alpha;
-    pendulum_newton_real_t r2;
-    pendulum_newton_real_t r2t;
-    pendulum_newton_real_t r2q;
-    pendulum_newton_real_t d2;
-    pendulum_newton_real_t c2;
-    pendulum_newton_real_t lim;
-    pendulum_newton_real_t cur[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t u_new[PENDULUM_NEWTON_NU];
-    pendulum_newton_real_t next[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t coef[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
-    pendulum_newton_real_t next_t[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t coef_t[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
-    long nit;
-    pendulum_newton_real_t tol2;
-    int nits;
-    int nls;
-    pendulum_newton_real_t r_end[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t rs[PENDULUM_NEWTON_NX];
-    int i, k, j, l, piv;
+    int code;
     if (!c || !x_meas || !x_ref || !u || !pendulum_newton_all_finite(x_meas, PENDULUM_NEWTON_NX)
             || !pendulum_newton_all_finite(x_ref, 13 * PENDULUM_NEWTON_NX)) {
         return -1;
     }
-    pendulum_newton_copy(cur, c->lam_next, PENDULUM_NEWTON_NX);
-    if (c->started) {
-        nit = PENDULUM_NEWTON_NEWTON_ITERATIONS;
-    } else {
-        nit = PENDULUM_NEWTON_FIRST_ITERATIONS;
-    }
-    r2 = PENDULUM_NEWTON_R(0.0);
-    nits = 0;
-    nls = 0;
-    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-        r_end[i] = x_ref[(long)(PENDULUM_NEWTON_INTERVALS) * PENDULUM_NEWTON_NX + i];
-    }
-    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU; ++i) {
-        coef[i] = PENDULUM_NEWTON_R(0.0);
-    }
-    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-        next[i] = PENDULUM_NEWTON_R(0.0);
-    }
-    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU; ++i) {
-        coef_t[i] = PENDULUM_NEWTON_R(0.0);
-    }
-    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-        next_t[i] = PENDULUM_NEWTON_R(0.0);
-    }
-    for (it = 0; it < nit; ++it) {
-        nits = nits + 1;
-        pendulum_newton_copy(xs, x_meas, PENDULUM_NEWTON_NX);
-        pendulum_newton_copy(ls, cur, PENDULUM_NEWTON_NX);
-        pendulum_newton_newton_start(sx, sl);
-        for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
-            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                rs[i] = PENDULUM_NEWTON_R(0.5) * (x_ref[(long)(seg) * PENDULUM_NEWTON_NX + i] + x_ref[(long)(seg) * PENDULUM_NEWTON_NX + PENDULUM_NEWTON_NX + i]);
-            }
-            pendulum_newton_newton_tangent(xs, ls, rs, c->u_ref, sx, sl, a, b, cs, da, db, dcs);
-            if (seg < 1) {
-                pendulum_newton_copy(coef, cs, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
-                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                    pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                    for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                        acc = acc * PENDULUM_NEWTON_SAMPLE_TIME + b[k * PENDULUM_NEWTON_NX + i];
-                    }
-                    next[i] = acc;
-                }
-            }
-            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                    acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + a[k * PENDULUM_NEWTON_NX + i];
-                }
-                xs[i] = acc;
-            }
-            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                    acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + b[k * PENDULUM_NEWTON_NX + i];
-                }
-                ls[i] = acc;
-            }
-            for (i = 0; i < 4; ++i) {
-                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                    acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + da[k * 4 + i];
-                }
-                sx[i] = acc;
-            }
-            for (i = 0; i < 4; ++i) {
-                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                    acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + db[k * 4 + i];
-                }
-                sl[i] = acc;
-            }
-        }
-        pendulum_newton_newton_residual(xs, ls, r_end, res);
-        r2 = PENDULUM_NEWTON_R(0.0);
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            r2 += res[i] * res[i];
-        }
-        pendulum_newton_newton_jacobian(sx, sl, jac);
-        pendulum_newton_newton_normal(jac, res, A, g);
-        if (!pendulum_newton_all_finite(A, 4) || !pendulum_newton_all_finite(g, PENDULUM_NEWTON_NX)) {
-            return -2;
-        }
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            mres[i] = PENDULUM_NEWTON_R(0.0);
-        }
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            mres[i] = mres[i] + (-PENDULUM_NEWTON_R(1.0)) * res[i];
-        }
-        ok = 0;
-        {
-            pendulum_newton_real_t w[2 * 2], f, acc;
-            for (i = 0; i < 2 * 2; ++i) {
-                w[i] = A[i];
-            }
-            for (i = 0; i < 2; ++i) {
-                dls[i] = g[i];
-            }
-            st = 0;
-            for (j = 0; j < 2 && st == 0; ++j) {
-                piv = j;
-                for (i = j + 1; i < 2; ++i) {
-                    if ((w[i * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[i * 2 + j] : w[i * 2 + j]) > (w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[piv * 2 + j] : w[piv * 2 + j])) {
-                        piv = i;
-                    }
-                }
-                if (!(w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) || w[piv * 2 + j] > PENDULUM_NEWTON_R(0.0)) || !isfinite(w[piv * 2 + j])) {
-                    st = 1;
-                    break;
-                }
-                if (piv != j) {
-                    for (l = 0; l < 2; ++l) {
-                        f = w[j * 2 + l];
-                        w[j * 2 + l] = w[piv * 2 + l];
-                        w[piv * 2 + l] = f;
-                    }
-                    f = dls[j];
-                    dls[j] = dls[piv];
-                    dls[piv] = f;
-                }
-                for (i = j + 1; i < 2; ++i) {
-                    f = w[i * 2 + j] / w[j * 2 + j];
-                    for (l = j; l < 2; ++l) {
-                        w[i * 2 + l] -= f * w[j * 2 + l];
-                    }
-                    dls[i] -= f * dls[j];
-                }
-            }
-            for (j = 2 - 1; j >= 0 && st == 0; --j) {
-                acc = dls[j];
-                for (l = j + 1; l < 2; ++l) {
-                    acc -= w[j * 2 + l] * dls[l];
-                }
-                dls[j] = acc / w[j * 2 + j];
-            }
-            if (st == 0 && !pendulum_newton_all_finite(dls, 2)) {
-                st = 1;
-            }
-        }
-        if (st) {
-            return -3;
-        }
-        {
-            pendulum_newton_real_t w[2 * 2], f, acc;
-            for (i = 0; i < 2 * 2; ++i) {
-                w[i] = jac[i];
-            }
-            for (i = 0; i < 2; ++i) {
-                dlam[i] = mres[i];
-            }
-            st = 0;
-            for (j = 0; j < 2 && st == 0; ++j) {
-                piv = j;
-                for (i = j + 1; i < 2; ++i) {
-                    if ((w[i * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[i * 2 + j] : w[i * 2 + j]) > (w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[piv * 2 + j] : w[piv * 2 + j])) {
-                        piv = i;
-                    }
-                }
-                if (!(w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) || w[piv * 2 + j] > PENDULUM_NEWTON_R(0.0)) || !isfinite(w[piv * 2 + j])) {
-                    st = 1;
-                    break;
-                }
-                if (piv != j) {
-                    for (l = 0; l < 2; ++l) {
-                        f = w[j * 2 + l];
-                        w[j * 2 + l] = w[piv * 2 + l];
-                        w[piv * 2 + l] = f;
-                    }
-                    f = dlam[j];
-                    dlam[j] = dlam[piv];
-                    dlam[piv] = f;
-                }
-                for (i = j + 1; i < 2; ++i) {
-                    f = w[i * 2 + j] / w[j * 2 + j];
-                    for (l = j; l < 2; ++l) {
-                        w[i * 2 + l] -= f * w[j * 2 + l];
-                    }
-                    dlam[i] -= f * dlam[j];
-                }
-            }
-            for (j = 2 - 1; j >= 0 && st == 0; --j) {
-                acc = dlam[j];
-                for (l = j + 1; l < 2; ++l) {
-                    acc -= w[j * 2 + l] * dlam[l];
-                }
-                dlam[j] = acc / w[j * 2 + j];
-            }
-            if (st == 0 && !pendulum_newton_all_finite(dlam, 2)) {
-                st = 1;
-            }
-        }
-        d2 = PENDULUM_NEWTON_R(0.0);
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            d2 += dlam[i] * dlam[i];
-        }
-        c2 = PENDULUM_NEWTON_R(0.0);
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            c2 += dls[i] * dls[i];
-        }
-        lim = c2 * PENDULUM_NEWTON_R(100.0);
-        if (st || lim < d2) {
-            st = 1;
-        }
-        if (!st) {
-            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                trial[i] = cur[i] + PENDULUM_NEWTON_R(1.0) * dlam[i];
-            }
-            pendulum_newton_copy(xs, x_meas, PENDULUM_NEWTON_NX);
-            pendulum_newton_copy(ls, trial, PENDULUM_NEWTON_NX);
-            for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
-                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                    rs[i] = PENDULUM_NEWTON_R(0.5) * (x_ref[(long)(seg) * PENDULUM_NEWTON_NX + i] + x_ref[(long)(seg) * PENDULUM_NEWTON_NX + PENDULUM_NEWTON_NX + i]);
-                }
-                pendulum_newton_newton_series(xs, ls, rs, c->u_ref, a, b, cs);
-                if (seg < 1) {
-                    pendulum_newton_copy(coef_t, cs, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
-                    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                        pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                        for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                            acc = acc * PENDULUM_NEWTON_SAMPLE_TIME + b[k * PENDULUM_NEWTON_NX + i];
-                        }
-                        next_t[i] = acc;
-                    }
-                }
-                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                    pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                    for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                        acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + a[k * PENDULUM_NEWTON_NX + i];
-                    }
-                    xs[i] = acc;
-                }
-                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                    pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                    for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                        acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + b[k * PENDULUM_NEWTON_NX + i];
-                    }
-                    ls[i] = acc;
-                }
-            }
-            pendulum_newton_newton_residual(xs, ls, r_end, res);
-            r2t = PENDULUM_NEWTON_R(0.0);
-            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                r2t += res[i] * res[i];
-            }
-            r2q = r2 * PENDULUM_NEWTON_R(0.25);
-            if (r2t < r2q) {
-                ok = 1;
-            }
-        }
-        if (!ok) {
-            pendulum_newton_copy(dlam, dls, PENDULUM_NEWTON_NX);
-            alpha = PENDULUM_NEWTON_R(1.0);
-            for (ls_it = 0; ls_it < PENDULUM_NEWTON_LINE_SEARCH_STEPS; ++ls_it) {
-                nls = nls + 1;
-                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                    trial[i] = cur[i] + alpha * dlam[i];
-                }
-                pendulum_newton_copy(xs, x_meas, PENDULUM_NEWTON_NX);
-                pendulum_newton_copy(ls, trial, PENDULUM_NEWTON_NX);
-                for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
-                    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                        rs[i] = PENDULUM_NEWTON_R(0.5) * (x_ref[(long)(seg) * PENDULUM_NEWTON_NX + i] + x_ref[(long)(seg) * PENDULUM_NEWTON_NX + PENDULUM_NEWTON_NX + i]);
-                    }
-                    pendulum_newton_newton_series(xs, ls, rs, c->u_ref, a, b, cs);
-                    if (seg < 1) {
-                        pendulum_newton_copy(coef_t, cs, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
-                        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                            for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                                acc = acc * PENDULUM_NEWTON_SAMPLE_TIME + b[k * PENDULUM_NEWTON_NX + i];
-                            }
-                            next_t[i] = acc;
-                        }
-                    }
-                    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                        pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                        for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                            acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + a[k * PENDULUM_NEWTON_NX + i];
-                        }
-                        xs[i] = acc;
-                    }
-                    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                        pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                        for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                            acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + b[k * PENDULUM_NEWTON_NX + i];
-                        }
-                        ls[i] = acc;
-                    }
-                }
-                pendulum_newton_newton_residual(xs, ls, r_end, res);
-                r2t = PENDULUM_NEWTON_R(0.0);
-                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                    r2t += res[i] * res[i];
-                }
-                if (r2t < r2) {
-                    ok = 1;
-                    break;
-                }
-                alpha = alpha * PENDULUM_NEWTON_R(0.5);
-            }
-        }
-        if (ok) {
-            pendulum_newton_copy(cur, trial, PENDULUM_NEWTON_NX);
-            r2 = r2t;
-            pendulum_newton_copy(coef, coef_t, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
-            pendulum_newton_copy(next, next_t, PENDULUM_NEWTON_NX);
-        }
-        if (r2 < PENDULUM_NEWTON_R(1e-30)) {
-            break;
-        }
-    }
-    for (i = 0; i < PENDULUM_NEWTON_NU; ++i) {
-        pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-        for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-            acc = acc * PENDULUM_NEWTON_SAMPLE_TIME + coef[k * PENDULUM_NEWTON_NU + i] / (pendulum_newton_real_t)(k + 1);
-        }
-        u_new[i] = acc;
-    }
-    if (!pendulum_newton_all_finite(cur, PENDULUM_NEWTON_NX)
-            || !pendulum_newton_all_finite(u_new, PENDULUM_NEWTON_NU)
-            || !pendulum_newton_all_finite(next, PENDULUM_NEWTON_NX) || !isfinite(r2)
-            || !pendulum_newton_all_finite(coef, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU)) {
-        return -2;
-    }
-    pendulum_newton_copy(c->lam, cur, PENDULUM_NEWTON_NX);
-    pendulum_newton_copy(c->lam_next, next, PENDULUM_NEWTON_NX);
-    pendulum_newton_copy(c->x_prev, x_meas, PENDULUM_NEWTON_NX);
-    pendulum_newton_copy(c->u, u_new, PENDULUM_NEWTON_NU);
-    pendulum_newton_copy(c->coef, coef, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
-    c->residual = r2;
-    c->started = 1;
-    pendulum_newton_copy(u, u_new, PENDULUM_NEWTON_NU);
-    c->iterations = nits;
-    c->line_search_steps = nls;
-    tol2 = PENDULUM_NEWTON_RESIDUAL_TOLERANCE * PENDULUM_NEWTON_RESIDUAL_TOLERANCE;
-    if (tol2 < r2) {
-        return 1;
-    }
-    return 0;
+    code = pendulum_newton_newton_step_core(c, x_meas, x_ref, u);
+    return code;
 }
 
 /* The tracking TPBVP from x0 to x_ref over the horizon: `iterations` Newton steps from
@@ -1902,40 +1293,9 @@ int pendulum_newton_newton_solve_preview(const pendulum_newton_real_t x0[],
     const pendulum_newton_real_t lam_start[], long iterations, pendulum_newton_real_t lam[],
     pendulum_newton_real_t *residual)
 {
-    pendulum_newton_real_t xs[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t ls[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t sx[4];
-    pendulum_newton_real_t sl[4];
-    pendulum_newton_real_t a[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t b[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t cs[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
-    pendulum_newton_real_t da[9 * 4];
-    pendulum_newton_real_t db[9 * 4];
-    pendulum_newton_real_t dcs[9 * 2];
-    pendulum_newton_real_t res[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t jac[4];
-    pendulum_newton_real_t A[4];
-    pendulum_newton_real_t g[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t dlam[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t trial[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t mres[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t dls[PENDULUM_NEWTON_NX];
-    long it;
-    int seg;
-    int ls_it;
-    int st;
-    int ok;
-    pendulum_newton_real_t alpha;
-    pendulum_newton_real_t r2;
-    pendulum_newton_real_t r2t;
-    pendulum_newton_real_t r2q;
-    pendulum_newton_real_t d2;
-    pendulum_newton_real_t c2;
-    pendulum_newton_real_t lim;
     pendulum_newton_real_t cur[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t r_end[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t rs[PENDULUM_NEWTON_NX];
-    int i, k, j, l, piv;
+    int code;
+    int i;
     if (!x0 || !x_ref || !u_ref || !lam || !residual
             || !pendulum_newton_all_finite(x0, PENDULUM_NEWTON_NX)
             || !pendulum_newton_all_finite(x_ref, 13 * PENDULUM_NEWTON_NX)
@@ -1953,295 +1313,8 @@ int pendulum_newton_newton_solve_preview(const pendulum_newton_real_t x0[],
             cur[i] = PENDULUM_NEWTON_R(0.0);
         }
     }
-    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-        r_end[i] = x_ref[(long)(PENDULUM_NEWTON_INTERVALS) * PENDULUM_NEWTON_NX + i];
-    }
-    for (it = 0; it < iterations; ++it) {
-        pendulum_newton_copy(xs, x0, PENDULUM_NEWTON_NX);
-        pendulum_newton_copy(ls, cur, PENDULUM_NEWTON_NX);
-        pendulum_newton_newton_start(sx, sl);
-        for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
-            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                rs[i] = PENDULUM_NEWTON_R(0.5) * (x_ref[(long)(seg) * PENDULUM_NEWTON_NX + i] + x_ref[(long)(seg) * PENDULUM_NEWTON_NX + PENDULUM_NEWTON_NX + i]);
-            }
-            pendulum_newton_newton_tangent(xs, ls, rs, u_ref, sx, sl, a, b, cs, da, db, dcs);
-            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                    acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + a[k * PENDULUM_NEWTON_NX + i];
-                }
-                xs[i] = acc;
-            }
-            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                    acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + b[k * PENDULUM_NEWTON_NX + i];
-                }
-                ls[i] = acc;
-            }
-            for (i = 0; i < 4; ++i) {
-                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                    acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + da[k * 4 + i];
-                }
-                sx[i] = acc;
-            }
-            for (i = 0; i < 4; ++i) {
-                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                    acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + db[k * 4 + i];
-                }
-                sl[i] = acc;
-            }
-        }
-        pendulum_newton_newton_residual(xs, ls, r_end, res);
-        r2 = PENDULUM_NEWTON_R(0.0);
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            r2 += res[i] * res[i];
-        }
-        pendulum_newton_newton_jacobian(sx, sl, jac);
-        pendulum_newton_newton_normal(jac, res, A, g);
-        if (!pendulum_newton_all_finite(A, 4) || !pendulum_newton_all_finite(g, PENDULUM_NEWTON_NX)) {
-            return -2;
-        }
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            mres[i] = PENDULUM_NEWTON_R(0.0);
-        }
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            mres[i] = mres[i] + (-PENDULUM_NEWTON_R(1.0)) * res[i];
-        }
-        ok = 0;
-        {
-            pendulum_newton_real_t w[2 * 2], f, acc;
-            for (i = 0; i < 2 * 2; ++i) {
-                w[i] = A[i];
-            }
-            for (i = 0; i < 2; ++i) {
-                dls[i] = g[i];
-            }
-            st = 0;
-            for (j = 0; j < 2 && st == 0; ++j) {
-                piv = j;
-                for (i = j + 1; i < 2; ++i) {
-                    if ((w[i * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[i * 2 + j] : w[i * 2 + j]) > (w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[piv * 2 + j] : w[piv * 2 + j])) {
-                        piv = i;
-                    }
-                }
-                if (!(w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) || w[piv * 2 + j] > PENDULUM_NEWTON_R(0.0)) || !isfinite(w[piv * 2 + j])) {
-                    st = 1;
-                    break;
-                }
-                if (piv != j) {
-                    for (l = 0; l < 2; ++l) {
-                        f = w[j * 2 + l];
-                        w[j * 2 + l] = w[piv * 2 + l];
-                        w[piv * 2 + l] = f;
-                    }
-                    f = dls[j];
-                    dls[j] = dls[piv];
-                    dls[piv] = f;
-                }
-                for (i = j + 1; i < 2; ++i) {
-                    f = w[i * 2 + j] / w[j * 2 + j];
-                    for (l = j; l < 2; ++l) {
-                        w[i * 2 + l] -= f * w[j * 2 + l];
-                    }
-                    dls[i] -= f * dls[j];
-                }
-            }
-            for (j = 2 - 1; j >= 0 && st == 0; --j) {
-                acc = dls[j];
-                for (l = j + 1; l < 2; ++l) {
-                    acc -= w[j * 2 + l] * dls[l];
-                }
-                dls[j] = acc / w[j * 2 + j];
-            }
-            if (st == 0 && !pendulum_newton_all_finite(dls, 2)) {
-                st = 1;
-            }
-        }
-        if (st) {
-            return -3;
-        }
-        {
-            pendulum_newton_real_t w[2 * 2], f, acc;
-            for (i = 0; i < 2 * 2; ++i) {
-                w[i] = jac[i];
-            }
-            for (i = 0; i < 2; ++i) {
-                dlam[i] = mres[i];
-            }
-            st = 0;
-            for (j = 0; j < 2 && st == 0; ++j) {
-                piv = j;
-                for (i = j + 1; i < 2; ++i) {
-                    if ((w[i * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[i * 2 + j] : w[i * 2 + j]) > (w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) ? -w[piv * 2 + j] : w[piv * 2 + j])) {
-                        piv = i;
-                    }
-                }
-                if (!(w[piv * 2 + j] < PENDULUM_NEWTON_R(0.0) || w[piv * 2 + j] > PENDULUM_NEWTON_R(0.0)) || !isfinite(w[piv * 2 + j])) {
-                    st = 1;
-                    break;
-                }
-                if (piv != j) {
-                    for (l = 0; l < 2; ++l) {
-                        f = w[j * 2 + l];
-                        w[j * 2 + l] = w[piv * 2 + l];
-                        w[piv * 2 + l] = f;
-                    }
-                    f = dlam[j];
-                    dlam[j] = dlam[piv];
-                    dlam[piv] = f;
-                }
-                for (i = j + 1; i < 2; ++i) {
-                    f = w[i * 2 + j] / w[j * 2 + j];
-                    for (l = j; l < 2; ++l) {
-                        w[i * 2 + l] -= f * w[j * 2 + l];
-                    }
-                    dlam[i] -= f * dlam[j];
-                }
-            }
-            for (j = 2 - 1; j >= 0 && st == 0; --j) {
-                acc = dlam[j];
-                for (l = j + 1; l < 2; ++l) {
-                    acc -= w[j * 2 + l] * dlam[l];
-                }
-                dlam[j] = acc / w[j * 2 + j];
-            }
-            if (st == 0 && !pendulum_newton_all_finite(dlam, 2)) {
-                st = 1;
-            }
-        }
-        d2 = PENDULUM_NEWTON_R(0.0);
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            d2 += dlam[i] * dlam[i];
-        }
-        c2 = PENDULUM_NEWTON_R(0.0);
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            c2 += dls[i] * dls[i];
-        }
-        lim = c2 * PENDULUM_NEWTON_R(100.0);
-        if (st || lim < d2) {
-            st = 1;
-        }
-        if (!st) {
-            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                trial[i] = cur[i] + PENDULUM_NEWTON_R(1.0) * dlam[i];
-            }
-            pendulum_newton_copy(xs, x0, PENDULUM_NEWTON_NX);
-            pendulum_newton_copy(ls, trial, PENDULUM_NEWTON_NX);
-            for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
-                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                    rs[i] = PENDULUM_NEWTON_R(0.5) * (x_ref[(long)(seg) * PENDULUM_NEWTON_NX + i] + x_ref[(long)(seg) * PENDULUM_NEWTON_NX + PENDULUM_NEWTON_NX + i]);
-                }
-                pendulum_newton_newton_series(xs, ls, rs, u_ref, a, b, cs);
-                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                    pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                    for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                        acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + a[k * PENDULUM_NEWTON_NX + i];
-                    }
-                    xs[i] = acc;
-                }
-                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                    pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                    for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                        acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + b[k * PENDULUM_NEWTON_NX + i];
-                    }
-                    ls[i] = acc;
-                }
-            }
-            pendulum_newton_newton_residual(xs, ls, r_end, res);
-            r2t = PENDULUM_NEWTON_R(0.0);
-            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                r2t += res[i] * res[i];
-            }
-            r2q = r2 * PENDULUM_NEWTON_R(0.25);
-            if (r2t < r2q) {
-                ok = 1;
-            }
-        }
-        if (!ok) {
-            pendulum_newton_copy(dlam, dls, PENDULUM_NEWTON_NX);
-            alpha = PENDULUM_NEWTON_R(1.0);
-            for (ls_it = 0; ls_it < PENDULUM_NEWTON_LINE_SEARCH_STEPS; ++ls_it) {
-                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                    trial[i] = cur[i] + alpha * dlam[i];
-                }
-                pendulum_newton_copy(xs, x0, PENDULUM_NEWTON_NX);
-                pendulum_newton_copy(ls, trial, PENDULUM_NEWTON_NX);
-                for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
-                    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                        rs[i] = PENDULUM_NEWTON_R(0.5) * (x_ref[(long)(seg) * PENDULUM_NEWTON_NX + i] + x_ref[(long)(seg) * PENDULUM_NEWTON_NX + PENDULUM_NEWTON_NX + i]);
-                    }
-                    pendulum_newton_newton_series(xs, ls, rs, u_ref, a, b, cs);
-                    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                        pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                        for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                            acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + a[k * PENDULUM_NEWTON_NX + i];
-                        }
-                        xs[i] = acc;
-                    }
-                    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                        pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                        for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                            acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + b[k * PENDULUM_NEWTON_NX + i];
-                        }
-                        ls[i] = acc;
-                    }
-                }
-                pendulum_newton_newton_residual(xs, ls, r_end, res);
-                r2t = PENDULUM_NEWTON_R(0.0);
-                for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                    r2t += res[i] * res[i];
-                }
-                if (r2t < r2) {
-                    ok = 1;
-                    break;
-                }
-                alpha = alpha * PENDULUM_NEWTON_R(0.5);
-            }
-        }
-        if (ok) {
-            pendulum_newton_copy(cur, trial, PENDULUM_NEWTON_NX);
-            r2 = r2t;
-        }
-        if (r2 < PENDULUM_NEWTON_R(1e-30)) {
-            break;
-        }
-    }
-    pendulum_newton_copy(xs, x0, PENDULUM_NEWTON_NX);
-    pendulum_newton_copy(ls, cur, PENDULUM_NEWTON_NX);
-    for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            rs[i] = PENDULUM_NEWTON_R(0.5) * (x_ref[(long)(seg) * PENDULUM_NEWTON_NX + i] + x_ref[(long)(seg) * PENDULUM_NEWTON_NX + PENDULUM_NEWTON_NX + i]);
-        }
-        pendulum_newton_newton_series(xs, ls, rs, u_ref, a, b, cs);
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + a[k * PENDULUM_NEWTON_NX + i];
-            }
-            xs[i] = acc;
-        }
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + b[k * PENDULUM_NEWTON_NX + i];
-            }
-            ls[i] = acc;
-        }
-    }
-    pendulum_newton_newton_residual(xs, ls, r_end, res);
-    r2 = PENDULUM_NEWTON_R(0.0);
-    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-        r2 += res[i] * res[i];
-    }
-    if (!pendulum_newton_all_finite(cur, PENDULUM_NEWTON_NX) || !isfinite(r2)) {
-        return -2;
-    }
-    pendulum_newton_copy(lam, cur, PENDULUM_NEWTON_NX);
-    *residual = r2;
-    return 0;
+    code = pendulum_newton_newton_solve_core(x0, x_ref, u_ref, cur, iterations, lam, residual);
+    return code;
 }
 
 int pendulum_newton_offline_init(const pendulum_newton_real_t x0[], const pendulum_newton_real_t x_target[], const pendulum_newton_real_t lam_start[],

@@ -477,6 +477,184 @@ def _solve(A, b):
 # each returns (status, *outputs); the wrappers below turn a non-zero status into an exception.
 
 
+def _shoot(lam, x0, xr, uref):
+    """x(T), lam(T) from (x0, lam) over the sub-intervals (reference xr at the nodes)."""
+    xs = None
+    ls = None
+    coef = None
+    next = None
+    xs = np.array(x0, dtype=np.float64)
+    ls = np.array(lam, dtype=np.float64)
+    seg = 0
+    while seg < INTERVALS:
+        rs = 0.5 * (np.ravel(xr)[int(seg) * 2:(int(seg) + 1) * 2] + np.ravel(xr)[(int(seg) + 1) * 2:(int(seg) + 2) * 2])
+        a, b, cs = _newton_series(xs, ls, rs, uref)
+        if seg < 1:
+            coef = np.array(cs, dtype=np.float64)
+            next = _horner(b, SAMPLE_TIME)
+        xs = _horner(a, SUB_INTERVAL)
+        ls = _horner(b, SUB_INTERVAL)
+        seg += 1
+    return 0, xs, ls, coef, next
+
+
+def _shoot_tangent(lam, x0, xr, uref):
+    """x(T), lam(T) and the tangent block from (x0, lam) over the sub-intervals (reference xr at the nodes)."""
+    xs = None
+    ls = None
+    sx = None
+    sl = None
+    coef = None
+    next = None
+    xs = np.array(x0, dtype=np.float64)
+    ls = np.array(lam, dtype=np.float64)
+    sx, sl = _newton_start()
+    sx = np.array(sx)
+    sl = np.array(sl)
+    seg = 0
+    while seg < INTERVALS:
+        rs = 0.5 * (np.ravel(xr)[int(seg) * 2:(int(seg) + 1) * 2] + np.ravel(xr)[(int(seg) + 1) * 2:(int(seg) + 2) * 2])
+        a, b, cs, da, db, dcs = _newton_tangent(xs, ls, rs, uref, sx, sl)
+        if seg < 1:
+            coef = np.array(cs, dtype=np.float64)
+            next = _horner(b, SAMPLE_TIME)
+        xs = _horner(a, SUB_INTERVAL)
+        ls = _horner(b, SUB_INTERVAL)
+        sx = _horner(da, SUB_INTERVAL)
+        sl = _horner(db, SUB_INTERVAL)
+        seg += 1
+    return 0, xs, ls, sx, sl, coef, next
+
+
+def _newton_iterate(cur, x0, xr, r_end, uref, nits, nls):
+    """One Newton step on cur."""
+    r2 = None
+    coef = None
+    next = None
+    coef_t = np.full((_M1, NU), 0.0)
+    next_t = np.full(NX, 0.0)
+    nits = nits + 1
+    _, xs, ls, sx, sl, coef, next = _shoot_tangent(cur, x0, xr, uref)
+    res = np.array(_newton_residual(xs, ls, r_end))
+    r2 = float(np.dot(res, res))
+    jac = np.array(_newton_jacobian(sx, sl))
+    A, g = _newton_normal(jac, res)
+    A = np.array(A)
+    g = np.array(g)
+    if not (np.all(np.isfinite(A)) and np.all(np.isfinite(g))):
+        return -2, cur, r2, nits, nls, coef, next
+    mres = np.full(NX, 0.0)
+    mres = mres + -1.0 * res
+    ok = 0
+    dls, st = _solve(A, g)
+    if st:
+        return -3, cur, r2, nits, nls, coef, next
+    dlam, st = _solve(jac, mres)
+    d2 = float(np.dot(dlam, dlam))
+    c2 = float(np.dot(dls, dls))
+    lim = c2 * 100.0
+    if st or lim < d2:
+        st = 1
+    if not st:
+        trial = cur + 1.0 * dlam
+        _, xs, ls, coef_t, next_t = _shoot(trial, x0, xr, uref)
+        res = np.array(_newton_residual(xs, ls, r_end))
+        r2t = float(np.dot(res, res))
+        r2q = r2 * 0.25
+        if r2t < r2q:
+            ok = 1
+    if not ok:
+        dlam = dls
+        alpha = 1.0
+        ls_it = 0
+        while ls_it < LINE_SEARCH_STEPS:
+            nls = nls + 1
+            trial = cur + alpha * dlam
+            _, xs, ls, coef_t, next_t = _shoot(trial, x0, xr, uref)
+            res = np.array(_newton_residual(xs, ls, r_end))
+            r2t = float(np.dot(res, res))
+            if r2t < r2:
+                ok = 1
+                break
+            alpha = alpha * 0.5
+            ls_it += 1
+    if ok:
+        cur = np.array(trial, dtype=np.float64)
+        r2 = r2t
+        coef = np.array(coef_t, dtype=np.float64)
+        next = np.array(next_t, dtype=np.float64)
+    if r2 < 1e-30:
+        return 1, cur, r2, nits, nls, coef, next
+    return 0, cur, r2, nits, nls, coef, next
+
+
+def _newton_step_core(c, x_meas, xr):
+    """One sample of algorithm newton with the reference at the nodes (both forms)."""
+    u = None
+    cur = c.lam_next
+    if c.started:
+        nit = NEWTON_ITERATIONS
+    else:
+        nit = FIRST_ITERATIONS
+    r2 = 0.0
+    nits = 0
+    nls = 0
+    r_end = np.array(np.ravel(xr)[int(INTERVALS) * 2:(int(INTERVALS) + 1) * 2], dtype=np.float64)
+    coef = np.full((_M1, NU), 0.0)
+    next = np.full(NX, 0.0)
+    it = 0
+    while it < nit:
+        code, cur, r2, nits, nls, coef, next = _newton_iterate(cur, x_meas, xr, r_end, c.u_ref, nits, nls)
+        if code < 0:
+            return code, u
+        if code:
+            break
+        it += 1
+    u_new = _horner(coef / _K1, SAMPLE_TIME)
+    if not (np.all(np.isfinite(cur)) and np.all(np.isfinite(u_new)) and np.all(np.isfinite(next)) and np.all(np.isfinite(r2)) and np.all(np.isfinite(coef))):
+        return -2, u
+    c.lam = cur
+    c.lam_next = next
+    c.x_prev = x_meas
+    c.u = u_new
+    c.coef = coef
+    c.residual = r2
+    c.started = 1
+    u = np.array(u_new, dtype=np.float64)
+    c.iterations = nits
+    c.line_search_steps = nls
+    tol2 = RESIDUAL_TOLERANCE * RESIDUAL_TOLERANCE
+    if tol2 < r2:
+        return 1, u
+    return 0, u
+
+
+def _newton_solve_core(x0, xr, u_ref, cur, iterations):
+    """The tracking TPBVP with the reference at the nodes (both forms of newton_solve)."""
+    lam = None
+    residual = None
+    r2 = 0.0
+    nits = 0
+    nls = 0
+    r_end = np.array(np.ravel(xr)[int(INTERVALS) * 2:(int(INTERVALS) + 1) * 2], dtype=np.float64)
+    it = 0
+    while it < iterations:
+        code, cur, r2, nits, nls, coef, next = _newton_iterate(cur, x0, xr, r_end, u_ref, nits, nls)
+        if code < 0:
+            return code, cur, lam, residual
+        if code:
+            break
+        it += 1
+    _, xs, ls, coef, next = _shoot(cur, x0, xr, u_ref)
+    res = np.array(_newton_residual(xs, ls, r_end))
+    r2 = float(np.dot(res, res))
+    if not (np.all(np.isfinite(cur)) and np.all(np.isfinite(r2))):
+        return -2, cur, lam, residual
+    lam = np.array(cur, dtype=np.float64)
+    residual = r2
+    return 0, cur, lam, residual
+
+
 def _controller_init(c, lam0):
     """Start the controller from lam0 (zeros if NULL), u_ref from the spec."""
     if lam0 is not None:
@@ -503,125 +681,13 @@ def _controller_step(c, x_meas, x_ref):
     x_meas = _vector(x_meas, NX, "x_meas")
     x_ref = _vector(x_ref, NX, "x_ref")
     u = None
-    cur = c.lam_next
-    if c.started:
-        nit = NEWTON_ITERATIONS
-    else:
-        nit = FIRST_ITERATIONS
-    r2 = 0.0
-    nits = 0
-    nls = 0
-    coef = np.full((_M1, NU), 0.0)
-    next = np.full(NX, 0.0)
-    coef_t = np.full((_M1, NU), 0.0)
-    next_t = np.full(NX, 0.0)
-    it = 0
-    while it < nit:
-        nits = nits + 1
-        xs = x_meas
-        ls = cur
-        sx, sl = _newton_start()
-        sx = np.array(sx)
-        sl = np.array(sl)
-        seg = 0
-        while seg < INTERVALS:
-            a, b, cs, da, db, dcs = _newton_tangent(xs, ls, x_ref, c.u_ref, sx, sl)
-            if seg < 1:
-                coef = cs
-                next = _horner(b, SAMPLE_TIME)
-            xs = _horner(a, SUB_INTERVAL)
-            ls = _horner(b, SUB_INTERVAL)
-            sx = _horner(da, SUB_INTERVAL)
-            sl = _horner(db, SUB_INTERVAL)
-            seg += 1
-        res = np.array(_newton_residual(xs, ls, x_ref))
-        r2 = float(np.dot(res, res))
-        jac = np.array(_newton_jacobian(sx, sl))
-        A, g = _newton_normal(jac, res)
-        A = np.array(A)
-        g = np.array(g)
-        if not (np.all(np.isfinite(A)) and np.all(np.isfinite(g))):
-            return -2, u
-        mres = np.full(NX, 0.0)
-        mres = mres + -1.0 * res
-        ok = 0
-        dls, st = _solve(A, g)
-        if st:
-            return -3, u
-        dlam, st = _solve(jac, mres)
-        d2 = float(np.dot(dlam, dlam))
-        c2 = float(np.dot(dls, dls))
-        lim = c2 * 100.0
-        if st or lim < d2:
-            st = 1
-        if not st:
-            trial = cur + 1.0 * dlam
-            xs = x_meas
-            ls = trial
-            seg = 0
-            while seg < INTERVALS:
-                a, b, cs = _newton_series(xs, ls, x_ref, c.u_ref)
-                if seg < 1:
-                    coef_t = cs
-                    next_t = _horner(b, SAMPLE_TIME)
-                xs = _horner(a, SUB_INTERVAL)
-                ls = _horner(b, SUB_INTERVAL)
-                seg += 1
-            res = np.array(_newton_residual(xs, ls, x_ref))
-            r2t = float(np.dot(res, res))
-            r2q = r2 * 0.25
-            if r2t < r2q:
-                ok = 1
-        if not ok:
-            dlam = dls
-            alpha = 1.0
-            ls_it = 0
-            while ls_it < LINE_SEARCH_STEPS:
-                nls = nls + 1
-                trial = cur + alpha * dlam
-                xs = x_meas
-                ls = trial
-                seg = 0
-                while seg < INTERVALS:
-                    a, b, cs = _newton_series(xs, ls, x_ref, c.u_ref)
-                    if seg < 1:
-                        coef_t = cs
-                        next_t = _horner(b, SAMPLE_TIME)
-                    xs = _horner(a, SUB_INTERVAL)
-                    ls = _horner(b, SUB_INTERVAL)
-                    seg += 1
-                res = np.array(_newton_residual(xs, ls, x_ref))
-                r2t = float(np.dot(res, res))
-                if r2t < r2:
-                    ok = 1
-                    break
-                alpha = alpha * 0.5
-                ls_it += 1
-        if ok:
-            cur = trial
-            r2 = r2t
-            coef = coef_t
-            next = next_t
-        if r2 < 1e-30:
-            break
-        it += 1
-    u_new = _horner(coef / _K1, SAMPLE_TIME)
-    if not (np.all(np.isfinite(cur)) and np.all(np.isfinite(u_new)) and np.all(np.isfinite(next)) and np.all(np.isfinite(r2)) and np.all(np.isfinite(coef))):
-        return -2, u
-    c.lam = cur
-    c.lam_next = next
-    c.x_prev = x_meas
-    c.u = u_new
-    c.coef = coef
-    c.residual = r2
-    c.started = 1
-    u = np.array(u_new, dtype=np.float64)
-    c.iterations = nits
-    c.line_search_steps = nls
-    tol2 = RESIDUAL_TOLERANCE * RESIDUAL_TOLERANCE
-    if tol2 < r2:
-        return 1, u
-    return 0, u
+    xr = np.full((13, NX), 0.0)
+    seg = 0
+    while seg < 13:
+        xr = np.concatenate((xr.reshape(-1)[:seg * 2], x_ref, xr.reshape(-1)[(seg + 1) * 2:])).reshape((13, NX))
+        seg += 1
+    code, u = _newton_step_core(c, x_meas, xr)
+    return code, u
 
 
 def _controller_input_at(c, t):
@@ -689,98 +755,13 @@ def _newton_solve(x0, x_ref, u_ref, lam_start, iterations):
         cur = lam_start
     else:
         cur = np.full(NX, 0.0)
-    it = 0
-    while it < iterations:
-        xs = x0
-        ls = cur
-        sx, sl = _newton_start()
-        sx = np.array(sx)
-        sl = np.array(sl)
-        seg = 0
-        while seg < INTERVALS:
-            a, b, cs, da, db, dcs = _newton_tangent(xs, ls, x_ref, u_ref, sx, sl)
-            xs = _horner(a, SUB_INTERVAL)
-            ls = _horner(b, SUB_INTERVAL)
-            sx = _horner(da, SUB_INTERVAL)
-            sl = _horner(db, SUB_INTERVAL)
-            seg += 1
-        res = np.array(_newton_residual(xs, ls, x_ref))
-        r2 = float(np.dot(res, res))
-        jac = np.array(_newton_jacobian(sx, sl))
-        A, g = _newton_normal(jac, res)
-        A = np.array(A)
-        g = np.array(g)
-        if not (np.all(np.isfinite(A)) and np.all(np.isfinite(g))):
-            return -2, lam, residual
-        mres = np.full(NX, 0.0)
-        mres = mres + -1.0 * res
-        ok = 0
-        dls, st = _solve(A, g)
-        if st:
-            return -3, lam, residual
-        dlam, st = _solve(jac, mres)
-        d2 = float(np.dot(dlam, dlam))
-        c2 = float(np.dot(dls, dls))
-        lim = c2 * 100.0
-        if st or lim < d2:
-            st = 1
-        if not st:
-            trial = cur + 1.0 * dlam
-            xs = x0
-            ls = trial
-            seg = 0
-            while seg < INTERVALS:
-                a, b, cs = _newton_series(xs, ls, x_ref, u_ref)
-                xs = _horner(a, SUB_INTERVAL)
-                ls = _horner(b, SUB_INTERVAL)
-                seg += 1
-            res = np.array(_newton_residual(xs, ls, x_ref))
-            r2t = float(np.dot(res, res))
-            r2q = r2 * 0.25
-            if r2t < r2q:
-                ok = 1
-        if not ok:
-            dlam = dls
-            alpha = 1.0
-            ls_it = 0
-            while ls_it < LINE_SEARCH_STEPS:
-                trial = cur + alpha * dlam
-                xs = x0
-                ls = trial
-                seg = 0
-                while seg < INTERVALS:
-                    a, b, cs = _newton_series(xs, ls, x_ref, u_ref)
-                    xs = _horner(a, SUB_INTERVAL)
-                    ls = _horner(b, SUB_INTERVAL)
-                    seg += 1
-                res = np.array(_newton_residual(xs, ls, x_ref))
-                r2t = float(np.dot(res, res))
-                if r2t < r2:
-                    ok = 1
-                    break
-                alpha = alpha * 0.5
-                ls_it += 1
-        if ok:
-            cur = trial
-            r2 = r2t
-        if r2 < 1e-30:
-            break
-        it += 1
-    xs = x0
-    ls = cur
+    xr = np.full((13, NX), 0.0)
     seg = 0
-    while seg < INTERVALS:
-        a, b, cs = _newton_series(xs, ls, x_ref, u_ref)
-        xs = _horner(a, SUB_INTERVAL)
-        ls = _horner(b, SUB_INTERVAL)
+    while seg < 13:
+        xr = np.concatenate((xr.reshape(-1)[:seg * 2], x_ref, xr.reshape(-1)[(seg + 1) * 2:])).reshape((13, NX))
         seg += 1
-    res = np.array(_newton_residual(xs, ls, x_ref))
-    r2 = float(np.dot(res, res))
-    if not (np.all(np.isfinite(cur)) and np.all(np.isfinite(r2))):
-        return -2, lam, residual
-    lam = np.array(cur, dtype=np.float64)
-    residual = r2
-    return 0, lam, residual
+    code, cur, lam, residual = _newton_solve_core(x0, xr, u_ref, cur, iterations)
+    return code, lam, residual
 
 
 def _controller_step_preview(c, x_meas, x_ref):
@@ -788,129 +769,8 @@ def _controller_step_preview(c, x_meas, x_ref):
     x_meas = _vector(x_meas, NX, "x_meas")
     x_ref = _vector(x_ref, (13, NX), "x_ref")
     u = None
-    cur = c.lam_next
-    if c.started:
-        nit = NEWTON_ITERATIONS
-    else:
-        nit = FIRST_ITERATIONS
-    r2 = 0.0
-    nits = 0
-    nls = 0
-    r_end = np.array(np.ravel(x_ref)[int(INTERVALS) * 2:(int(INTERVALS) + 1) * 2], dtype=np.float64)
-    coef = np.full((_M1, NU), 0.0)
-    next = np.full(NX, 0.0)
-    coef_t = np.full((_M1, NU), 0.0)
-    next_t = np.full(NX, 0.0)
-    it = 0
-    while it < nit:
-        nits = nits + 1
-        xs = x_meas
-        ls = cur
-        sx, sl = _newton_start()
-        sx = np.array(sx)
-        sl = np.array(sl)
-        seg = 0
-        while seg < INTERVALS:
-            rs = 0.5 * (np.ravel(x_ref)[int(seg) * 2:(int(seg) + 1) * 2] + np.ravel(x_ref)[(int(seg) + 1) * 2:(int(seg) + 2) * 2])
-            a, b, cs, da, db, dcs = _newton_tangent(xs, ls, rs, c.u_ref, sx, sl)
-            if seg < 1:
-                coef = cs
-                next = _horner(b, SAMPLE_TIME)
-            xs = _horner(a, SUB_INTERVAL)
-            ls = _horner(b, SUB_INTERVAL)
-            sx = _horner(da, SUB_INTERVAL)
-            sl = _horner(db, SUB_INTERVAL)
-            seg += 1
-        res = np.array(_newton_residual(xs, ls, r_end))
-        r2 = float(np.dot(res, res))
-        jac = np.array(_newton_jacobian(sx, sl))
-        A, g = _newton_normal(jac, res)
-        A = np.array(A)
-        g = np.array(g)
-        if not (np.all(np.isfinite(A)) and np.all(np.isfinite(g))):
-            return -2, u
-        mres = np.full(NX, 0.0)
-        mres = mres + -1.0 * res
-        ok = 0
-        dls, st = _solve(A, g)
-        if st:
-            return -3, u
-        dlam, st = _solve(jac, mres)
-        d2 = float(np.dot(dlam, dlam))
-        c2 = float(np.dot(dls, dls))
-        lim = c2 * 100.0
-        if st or lim < d2:
-            st = 1
-        if not st:
-            trial = cur + 1.0 * dlam
-            xs = x_meas
-            ls = trial
-            seg = 0
-            while seg < INTERVALS:
-                rs = 0.5 * (np.ravel(x_ref)[int(seg) * 2:(int(seg) + 1) * 2] + np.ravel(x_ref)[(int(seg) + 1) * 2:(int(seg) + 2) * 2])
-                a, b, cs = _newton_series(xs, ls, rs, c.u_ref)
-                if seg < 1:
-                    coef_t = cs
-                    next_t = _horner(b, SAMPLE_TIME)
-                xs = _horner(a, SUB_INTERVAL)
-                ls = _horner(b, SUB_INTERVAL)
-                seg += 1
-            res = np.array(_newton_residual(xs, ls, r_end))
-            r2t = float(np.dot(res, res))
-            r2q = r2 * 0.25
-            if r2t < r2q:
-                ok = 1
-        if not ok:
-            dlam = dls
-            alpha = 1.0
-            ls_it = 0
-            while ls_it < LINE_SEARCH_STEPS:
-                nls = nls + 1
-                trial = cur + alpha * dlam
-                xs = x_meas
-                ls = trial
-                seg = 0
-                while seg < INTERVALS:
-                    rs = 0.5 * (np.ravel(x_ref)[int(seg) * 2:(int(seg) + 1) * 2] + np.ravel(x_ref)[(int(seg) + 1) * 2:(int(seg) + 2) * 2])
-                    a, b, cs = _newton_series(xs, ls, rs, c.u_ref)
-                    if seg < 1:
-                        coef_t = cs
-                        next_t = _horner(b, SAMPLE_TIME)
-                    xs = _horner(a, SUB_INTERVAL)
-                    ls = _horner(b, SUB_INTERVAL)
-                    seg += 1
-                res = np.array(_newton_residual(xs, ls, r_end))
-                r2t = float(np.dot(res, res))
-                if r2t < r2:
-                    ok = 1
-                    break
-                alpha = alpha * 0.5
-                ls_it += 1
-        if ok:
-            cur = trial
-            r2 = r2t
-            coef = coef_t
-            next = next_t
-        if r2 < 1e-30:
-            break
-        it += 1
-    u_new = _horner(coef / _K1, SAMPLE_TIME)
-    if not (np.all(np.isfinite(cur)) and np.all(np.isfinite(u_new)) and np.all(np.isfinite(next)) and np.all(np.isfinite(r2)) and np.all(np.isfinite(coef))):
-        return -2, u
-    c.lam = cur
-    c.lam_next = next
-    c.x_prev = x_meas
-    c.u = u_new
-    c.coef = coef
-    c.residual = r2
-    c.started = 1
-    u = np.array(u_new, dtype=np.float64)
-    c.iterations = nits
-    c.line_search_steps = nls
-    tol2 = RESIDUAL_TOLERANCE * RESIDUAL_TOLERANCE
-    if tol2 < r2:
-        return 1, u
-    return 0, u
+    code, u = _newton_step_core(c, x_meas, x_ref)
+    return code, u
 
 
 def _newton_solve_preview(x0, x_ref, u_ref, lam_start, iterations):
@@ -929,103 +789,8 @@ def _newton_solve_preview(x0, x_ref, u_ref, lam_start, iterations):
         cur = lam_start
     else:
         cur = np.full(NX, 0.0)
-    r_end = np.array(np.ravel(x_ref)[int(INTERVALS) * 2:(int(INTERVALS) + 1) * 2], dtype=np.float64)
-    it = 0
-    while it < iterations:
-        xs = x0
-        ls = cur
-        sx, sl = _newton_start()
-        sx = np.array(sx)
-        sl = np.array(sl)
-        seg = 0
-        while seg < INTERVALS:
-            rs = 0.5 * (np.ravel(x_ref)[int(seg) * 2:(int(seg) + 1) * 2] + np.ravel(x_ref)[(int(seg) + 1) * 2:(int(seg) + 2) * 2])
-            a, b, cs, da, db, dcs = _newton_tangent(xs, ls, rs, u_ref, sx, sl)
-            xs = _horner(a, SUB_INTERVAL)
-            ls = _horner(b, SUB_INTERVAL)
-            sx = _horner(da, SUB_INTERVAL)
-            sl = _horner(db, SUB_INTERVAL)
-            seg += 1
-        res = np.array(_newton_residual(xs, ls, r_end))
-        r2 = float(np.dot(res, res))
-        jac = np.array(_newton_jacobian(sx, sl))
-        A, g = _newton_normal(jac, res)
-        A = np.array(A)
-        g = np.array(g)
-        if not (np.all(np.isfinite(A)) and np.all(np.isfinite(g))):
-            return -2, lam, residual
-        mres = np.full(NX, 0.0)
-        mres = mres + -1.0 * res
-        ok = 0
-        dls, st = _solve(A, g)
-        if st:
-            return -3, lam, residual
-        dlam, st = _solve(jac, mres)
-        d2 = float(np.dot(dlam, dlam))
-        c2 = float(np.dot(dls, dls))
-        lim = c2 * 100.0
-        if st or lim < d2:
-            st = 1
-        if not st:
-            trial = cur + 1.0 * dlam
-            xs = x0
-            ls = trial
-            seg = 0
-            while seg < INTERVALS:
-                rs = 0.5 * (np.ravel(x_ref)[int(seg) * 2:(int(seg) + 1) * 2] + np.ravel(x_ref)[(int(seg) + 1) * 2:(int(seg) + 2) * 2])
-                a, b, cs = _newton_series(xs, ls, rs, u_ref)
-                xs = _horner(a, SUB_INTERVAL)
-                ls = _horner(b, SUB_INTERVAL)
-                seg += 1
-            res = np.array(_newton_residual(xs, ls, r_end))
-            r2t = float(np.dot(res, res))
-            r2q = r2 * 0.25
-            if r2t < r2q:
-                ok = 1
-        if not ok:
-            dlam = dls
-            alpha = 1.0
-            ls_it = 0
-            while ls_it < LINE_SEARCH_STEPS:
-                trial = cur + alpha * dlam
-                xs = x0
-                ls = trial
-                seg = 0
-                while seg < INTERVALS:
-                    rs = 0.5 * (np.ravel(x_ref)[int(seg) * 2:(int(seg) + 1) * 2] + np.ravel(x_ref)[(int(seg) + 1) * 2:(int(seg) + 2) * 2])
-                    a, b, cs = _newton_series(xs, ls, rs, u_ref)
-                    xs = _horner(a, SUB_INTERVAL)
-                    ls = _horner(b, SUB_INTERVAL)
-                    seg += 1
-                res = np.array(_newton_residual(xs, ls, r_end))
-                r2t = float(np.dot(res, res))
-                if r2t < r2:
-                    ok = 1
-                    break
-                alpha = alpha * 0.5
-                ls_it += 1
-        if ok:
-            cur = trial
-            r2 = r2t
-        if r2 < 1e-30:
-            break
-        it += 1
-    xs = x0
-    ls = cur
-    seg = 0
-    while seg < INTERVALS:
-        rs = 0.5 * (np.ravel(x_ref)[int(seg) * 2:(int(seg) + 1) * 2] + np.ravel(x_ref)[(int(seg) + 1) * 2:(int(seg) + 2) * 2])
-        a, b, cs = _newton_series(xs, ls, rs, u_ref)
-        xs = _horner(a, SUB_INTERVAL)
-        ls = _horner(b, SUB_INTERVAL)
-        seg += 1
-    res = np.array(_newton_residual(xs, ls, r_end))
-    r2 = float(np.dot(res, res))
-    if not (np.all(np.isfinite(cur)) and np.all(np.isfinite(r2))):
-        return -2, lam, residual
-    lam = np.array(cur, dtype=np.float64)
-    residual = r2
-    return 0, lam, residual
+    code, cur, lam, residual = _newton_solve_core(x0, x_ref, u_ref, cur, iterations)
+    return code, lam, residual
 
 
 def newton_solve(x0, x_ref, u_ref=None, lam_start=None, iterations=20):
