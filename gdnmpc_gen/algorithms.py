@@ -311,10 +311,6 @@ NEWTON_CODES = ((-1, "bad input (NULL or non-finite)"),
 COUNTERS = (Var("nits", (), "int"), Var("nls", (), "int"))
 
 
-def _count(name: str, count: bool) -> tuple:
-    return (Assign(name, name, None, Const(1.0)),) if count else ()
-
-
 def convergence_verdict() -> tuple:
     """The end of a newton step, after its state is committed: the counters, then 1 where
     sqrt(r2) > residual_tolerance (r2 the squared residual, or multiple shooting's merit)."""
@@ -376,8 +372,13 @@ def _side(v: str, ih: str, il: str) -> tuple:
 def _active_set(v: str) -> tuple:
     """The active set where the unconstrained minimiser is v: ih0, il0 (`_side`), free = 1
     inside the box (ih0 and il0), ubnd = the clamp of v (a saturated input's bound, exact)."""
-    return _side(v, "ih0", "il0") + (Copy("free", "ih0"), Freeze("free", v, "mone", "u_lo", "u_hi"),
-                                      Copy("ubnd", v), Clamp("ubnd", "u_lo", "u_hi"))
+    return _side(v, "ih0", "il0")[2:] + _free_and_bound(v)
+
+
+def _free_and_bound(v: str) -> tuple:
+    """free, ubnd of `_active_set` (ih0 with them; il0 is only the switch search's)."""
+    return _side(v, "ih0", "il0")[:2] + (Copy("free", "ih0"), Freeze("free", v, "mone", "u_lo", "u_hi"),
+                                          Copy("ubnd", v), Clamp("ubnd", "u_lo", "u_hi"))
 
 
 def _changed(t) -> tuple:
@@ -504,6 +505,7 @@ def segment(r: str, uref: str, tangent: bool, keep: tuple | None = None, low: bo
 # exactly ((a + a) / 2 = a in binary floating point), so both forms share one body.
 SHOOT, SHOOT_TANGENT, BOX, BOX_TANGENT = "shoot", "shoot_tangent", "box_segment", "box_segment_tangent"
 ITERATE, STEP_CORE, SOLVE_CORE = "newton_iterate", "newton_step_core", "newton_solve_core"
+MERIT = "newton_merit"
 
 
 def newton_pool(program: ir.Program) -> tuple[Var, ...]:
@@ -586,8 +588,7 @@ def iterate_procedure(program: ir.Program) -> Procedure:
     iterations and line-search trials. Returns 1 when converged (|res| < 1e-15: the rest
     is rounding), -2 or -3 on a non-finite or singular system."""
     keep = _keeps(program)
-    trial = (Invoke(SHOOT, _shoot_args(program, "trial", "x0", "xr", "uref", False, ("coef_t", "next_t"))),
-             Call("newton_residual", ("xs", "ls", "r_end", "res")), Dot("r2t", "res", "res"))
+    trial = (Invoke(MERIT, ("trial", "x0", "xr", "r_end", "uref", "r2t") + (("coef_t", "next_t") if keep else ())),)
     accept = (Copy("cur", "trial"), Assign("r2", "r2t"))
     if keep:
         accept += (Copy("coef", "coef_t"), Copy("next", "next_t"))
@@ -643,6 +644,19 @@ def iterate_procedure(program: ir.Program) -> Procedure:
         args += [(Var("coef", M1), "out"), (Var("next", NX), "out")]
     return subroutine(ITERATE, iterate_procedure.__doc__.split(". First")[0] + ".", args, body,
                       newton_pool(program))
+
+
+def merit_procedure(program: ir.Program) -> Procedure:
+    """r2 = |res|^2 at lam, the line search's merit (and coef, next there, without the box)."""
+    keep = ("coef", "next") if _keeps(program) else ()
+    k1 = program.setting("intervals") + 1
+    args = [(Var("lam", NX), "in"), (Var("x0", NX), "in"), (Var("xr", (k1, "NX")), "in"), (Var("r_end", NX), "in"),
+            (Var("uref", NU), "in"), (Var("r2", ()), "out")]
+    args += [(Var("coef", M1), "out"), (Var("next", NX), "out")] if keep else []
+    return subroutine(MERIT, merit_procedure.__doc__, args, (
+        Invoke(SHOOT, _shoot_args(program, "lam", "x0", "xr", "uref", False, keep)),
+        Call("newton_residual", ("xs", "ls", "r_end", "res")), Dot("r2", "res", "res"), Return(0)),
+        newton_pool(program))
 
 
 def _iterations(program: ir.Program, x0: str, uref: str, count: str) -> tuple:
@@ -713,7 +727,7 @@ def newton_input(program: ir.Program) -> tuple:
             Fill("u_new"), Axpy("u_new", "u_new", Const(1.0 / program.setting("sample_time")), "usum"),
             Clamp("u_new", "u_lo", "u_hi"),
             Copy("next", "ls"),
-            Call("newton_control", ("x_meas", "cur", "c.u_ref", "vt")), *_active_set("vt"),
+            Call("newton_control", ("x_meas", "cur", "c.u_ref", "vt")), *_free_and_bound("vt"),
             _by_name(program, "newton_series", {"x0": "x_meas", "lam0": "cur", "r": "rs", "uref": "c.u_ref", "free": "free",
                                                  "ubnd": "ubnd", "a": "a", "b": "b", "c": "coef", "v": "vs"}))
 
@@ -794,12 +808,10 @@ def solve_core(program: ir.Program) -> Procedure:
     """The tracking TPBVP with the reference at the nodes (both forms of newton_solve)."""
     keep = ("coef", "next") if _keeps(program) else ()
     body = (
-        *newton_box_start(program),
         Assign("r2", Const(0.0)), Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
         Row("r_end", "xr", Setting("intervals")),
         *_iterations(program, "x0", "u_ref", "iterations"),
-        Invoke(SHOOT, _shoot_args(program, "cur", "x0", "xr", "u_ref", False, keep)),
-        Call("newton_residual", ("xs", "ls", "r_end", "res")), Dot("r2", "res", "res"),
+        Invoke(MERIT, ("cur", "x0", "xr", "r_end", "u_ref", "r2") + keep),
         If(Not(Finite(("cur", "r2"))), (Return(-2),)),
         Copy("lam", "cur"),
         Assign("residual", "r2"),
@@ -839,7 +851,8 @@ def newton_solve(program: ir.Program, preview: bool = False) -> Procedure:
 def newton_subroutines(program: ir.Program) -> tuple[Procedure, ...]:
     """Single shooting's subroutines, callees first."""
     box = (box_procedure(program, False), box_procedure(program, True)) if limited(program) else ()
-    return (*box, shoot_procedure(program, False), shoot_procedure(program, True), iterate_procedure(program),
+    return (*box, shoot_procedure(program, False), shoot_procedure(program, True), merit_procedure(program),
+            iterate_procedure(program),
             step_core(program), solve_core(program))
 
 

@@ -828,6 +828,25 @@ static int pendulum_newton_shoot_tangent(const pendulum_newton_real_t lam[],
     return 0;
 }
 
+/* r2 = |res|^2 at lam, the line search's merit (and coef, next there, without the box). */
+static int pendulum_newton_newton_merit(const pendulum_newton_real_t lam[],
+    const pendulum_newton_real_t x0[], const pendulum_newton_real_t xr[],
+    const pendulum_newton_real_t r_end[], const pendulum_newton_real_t uref[],
+    pendulum_newton_real_t *r2, pendulum_newton_real_t coef[], pendulum_newton_real_t next[])
+{
+    pendulum_newton_real_t xs[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t ls[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t res[PENDULUM_NEWTON_NX];
+    int i;
+    (void)pendulum_newton_shoot(lam, x0, xr, uref, xs, ls, coef, next);
+    pendulum_newton_newton_residual(xs, ls, r_end, res);
+    *r2 = PENDULUM_NEWTON_R(0.0);
+    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+        *r2 += res[i] * res[i];
+    }
+    return 0;
+}
+
 /* One Newton step on cur. */
 static int pendulum_newton_newton_iterate(pendulum_newton_real_t cur[],
     const pendulum_newton_real_t x0[], const pendulum_newton_real_t xr[],
@@ -905,12 +924,7 @@ static int pendulum_newton_newton_iterate(pendulum_newton_real_t cur[],
         for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
             trial[i] = cur[i] + PENDULUM_NEWTON_R(1.0) * dlam[i];
         }
-        (void)pendulum_newton_shoot(trial, x0, xr, uref, xs, ls, coef_t, next_t);
-        pendulum_newton_newton_residual(xs, ls, r_end, res);
-        r2t = PENDULUM_NEWTON_R(0.0);
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            r2t += res[i] * res[i];
-        }
+        (void)pendulum_newton_newton_merit(trial, x0, xr, r_end, uref, &r2t, coef_t, next_t);
         r2q = *r2 * PENDULUM_NEWTON_R(0.25);
         if (r2t < r2q) {
             ok = 1;
@@ -924,12 +938,7 @@ static int pendulum_newton_newton_iterate(pendulum_newton_real_t cur[],
             for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
                 trial[i] = cur[i] + alpha * dlam[i];
             }
-            (void)pendulum_newton_shoot(trial, x0, xr, uref, xs, ls, coef_t, next_t);
-            pendulum_newton_newton_residual(xs, ls, r_end, res);
-            r2t = PENDULUM_NEWTON_R(0.0);
-            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                r2t += res[i] * res[i];
-            }
+            (void)pendulum_newton_newton_merit(trial, x0, xr, r_end, uref, &r2t, coef_t, next_t);
             if (r2t < *r2) {
                 ok = 1;
                 break;
@@ -1030,9 +1039,6 @@ static int pendulum_newton_newton_solve_core(const pendulum_newton_real_t x0[],
     pendulum_newton_real_t cur[], long iterations, pendulum_newton_real_t lam[],
     pendulum_newton_real_t *residual)
 {
-    pendulum_newton_real_t xs[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t ls[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t res[PENDULUM_NEWTON_NX];
     long it;
     pendulum_newton_real_t r2;
     pendulum_newton_real_t next[PENDULUM_NEWTON_NX];
@@ -1057,12 +1063,7 @@ static int pendulum_newton_newton_solve_core(const pendulum_newton_real_t x0[],
             break;
         }
     }
-    (void)pendulum_newton_shoot(cur, x0, xr, u_ref, xs, ls, coef, next);
-    pendulum_newton_newton_residual(xs, ls, r_end, res);
-    r2 = PENDULUM_NEWTON_R(0.0);
-    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-        r2 += res[i] * res[i];
-    }
+    (void)pendulum_newton_newton_merit(cur, x0, xr, r_end, u_ref, &r2, coef, next);
     if (!pendulum_newton_all_finite(cur, PENDULUM_NEWTON_NX) || !isfinite(r2)) {
         return -2;
     }

@@ -73,7 +73,7 @@ typedef PENDULUM_NEWTON_REAL pendulum_newton_real_t;
 #define PENDULUM_NEWTON_STACK_BYTES ((PENDULUM_NEWTON_SERIES_NTEMPS + 2 * PENDULUM_NEWTON_NX + PENDULUM_NEWTON_NU) * (PENDULUM_NEWTON_SERIES_ORDER + 1) * sizeof(pendulum_newton_real_t))
 /* A conservative bound on the stack of pendulum_newton_controller_step and all it calls, in bytes:
  * its arrays and kernel temporaries, plus 32 words per frame of the deepest call chain. */
-#define PENDULUM_NEWTON_STEP_STACK_BYTES (1080 * sizeof(pendulum_newton_real_t) + 7 * 32 * sizeof(void *))
+#define PENDULUM_NEWTON_STEP_STACK_BYTES (1096 * sizeof(pendulum_newton_real_t) + 8 * 32 * sizeof(void *))
 
 /* Expansion point x-bar of the Taylor model (states: theta, omega). */
 #define PENDULUM_NEWTON_X_BAR { PENDULUM_NEWTON_R(0.0), PENDULUM_NEWTON_R(0.0) }

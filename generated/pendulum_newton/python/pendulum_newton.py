@@ -526,6 +526,17 @@ def _shoot_tangent(lam, x0, xr, uref):
     return 0, xs, ls, sx, sl, coef, next
 
 
+def _newton_merit(lam, x0, xr, r_end, uref):
+    """r2 = |res|^2 at lam, the line search's merit (and coef, next there, without the box)."""
+    r2 = None
+    coef = None
+    next = None
+    _, xs, ls, coef, next = _shoot(lam, x0, xr, uref)
+    res = np.array(_newton_residual(xs, ls, r_end))
+    r2 = float(np.dot(res, res))
+    return 0, r2, coef, next
+
+
 def _newton_iterate(cur, x0, xr, r_end, uref, nits, nls):
     """One Newton step on cur."""
     r2 = None
@@ -557,9 +568,7 @@ def _newton_iterate(cur, x0, xr, r_end, uref, nits, nls):
         st = 1
     if not st:
         trial = cur + 1.0 * dlam
-        _, xs, ls, coef_t, next_t = _shoot(trial, x0, xr, uref)
-        res = np.array(_newton_residual(xs, ls, r_end))
-        r2t = float(np.dot(res, res))
+        _, r2t, coef_t, next_t = _newton_merit(trial, x0, xr, r_end, uref)
         r2q = r2 * 0.25
         if r2t < r2q:
             ok = 1
@@ -570,9 +579,7 @@ def _newton_iterate(cur, x0, xr, r_end, uref, nits, nls):
         while ls_it < LINE_SEARCH_STEPS:
             nls = nls + 1
             trial = cur + alpha * dlam
-            _, xs, ls, coef_t, next_t = _shoot(trial, x0, xr, uref)
-            res = np.array(_newton_residual(xs, ls, r_end))
-            r2t = float(np.dot(res, res))
+            _, r2t, coef_t, next_t = _newton_merit(trial, x0, xr, r_end, uref)
             if r2t < r2:
                 ok = 1
                 break
@@ -645,9 +652,7 @@ def _newton_solve_core(x0, xr, u_ref, cur, iterations):
         if code:
             break
         it += 1
-    _, xs, ls, coef, next = _shoot(cur, x0, xr, u_ref)
-    res = np.array(_newton_residual(xs, ls, r_end))
-    r2 = float(np.dot(res, res))
+    _, r2, coef, next = _newton_merit(cur, x0, xr, r_end, u_ref)
     if not (np.all(np.isfinite(cur)) and np.all(np.isfinite(r2))):
         return -2, cur, lam, residual
     lam = np.array(cur, dtype=np.float64)
