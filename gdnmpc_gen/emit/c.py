@@ -327,6 +327,12 @@ class CPrinter(SeriesStatements):
         doc = f.var.doc + ("; tunable" if f.tunable else "")
         return f"{decl:<40} /* {c_comment(doc)} */" if doc else decl
 
+    def uses(self, kind: str) -> bool:
+        """Whether a procedure has a statement of `kind` (its helper function is printed)."""
+        cls = getattr(ir, kind)
+        return any(isinstance(op, cls) and not (kind == "Fill" and op.values)
+                   for p in self.program.procedures for op in walk(p.body))
+
     def solve_size(self) -> int:
         """The largest n of a Solve in the procedures (0: no solver function)."""
         sizes = [int(round(self.program.size(CProc(self, p).var(op.A)) ** 0.5))
@@ -440,19 +446,14 @@ class CProc(ProcPrinter):
             lines.append(f"{t} {v.name}[{self.n(v.name)}];" if v.shape else f"{t} {v.name};")
         for name, v in self.aliases.items():
             lines.append(f"const {self.ctype(v.dtype)} *{name};")
-        loops = [op for op in walk(proc.body) if isinstance(op, (ir.Axpy, ir.Horner, ir.Row, ir.Dot, ir.Clamp,
-                                                                   ir.Solve, ir.SPD, ir.ProjectBox, ir.Freeze, ir.BoxCheck,
-                                                                   ir.MatMul, ir.Transpose, ir.GetRow, ir.PutRow))
-                 or isinstance(op, ir.Fill) and not op.values]
+        loops = [op for op in walk(proc.body) if isinstance(op, (ir.Row, ir.Clamp, ir.SPD, ir.ProjectBox,
+                                                                   ir.Freeze, ir.BoxCheck, ir.MatMul, ir.Transpose,
+                                                                   ir.GetRow, ir.PutRow))]
         idx = ["i"] if loops else []
-        if any(isinstance(op, ir.Horner) for op in loops):
-            idx.append("k")
         if any(isinstance(op, (ir.SPD, ir.ProjectBox, ir.MatMul, ir.Transpose)) for op in loops):
             idx += ["j", "l"]
         if any(isinstance(op, ir.ProjectBox) for op in loops):
             idx += ["piv"]
-        if idx == ["i"] and all(isinstance(op, ir.Solve) for op in loops):
-            idx = []
         if idx:
             lines.append(f"int {', '.join(idx)};")
         unused = [a.var.name for a in proc.args if a.var.name not in self.used
@@ -494,7 +495,7 @@ class CProc(ProcPrinter):
 
     def op_Axpy(self, op, depth):
         d, a, b = self.ref(op.dst), self.ref(op.a), self.ref(op.b)
-        return self._for(self.n(op.dst), [f"{d}[i] = {a}[i] + {self.scalar(op.alpha)} * {b}[i];"])
+        return [f"{self.pr.p}_axpy({d}, {a}, {self.scalar(op.alpha)}, {b}, {self.n(op.dst)});"]
 
     def op_Copy(self, op, depth):
         return [f"{self.pr.p}_copy({self.ref(op.dst)}, {self.ref(op.src)}, {self.n(op.dst)});"]
@@ -502,7 +503,7 @@ class CProc(ProcPrinter):
     def op_Fill(self, op, depth):
         if op.values:
             return [f"{self.ref(op.dst)}[{i}] = {self.pr.lit(v)};" for i, v in enumerate(op.values)]
-        return self._for(self.n(op.dst), [f"{self.ref(op.dst)}[i] = {self.pr.lit(op.value)};"])
+        return [f"{self.pr.p}_fill({self.ref(op.dst)}, {self.pr.lit(op.value)}, {self.n(op.dst)});"]
 
     def op_SPD(self, op, depth):
         """LDL^T pivots, as interp._spd (no square root, so no libm)."""
@@ -532,14 +533,9 @@ class CProc(ProcPrinter):
 
     def op_Horner(self, op, depth):
         n, coef = self.n(op.dst), self.ref(op.coef)
-        term = f"{coef}[k * {n} + i]" + (f" / ({self.real})(k + 1)" if op.mean else "")
         rows = self.program.dim(self.var(op.coef).shape[0])
-        top = f"{self.P}_SERIES_ORDER" if rows == self.program.series_order + 1 else str(rows - 1)
-        return self._for(n, [f"{self.real} acc = {self.P}_R(0.0);",
-                             f"for (k = {top}; k >= 0; --k) {{",
-                             f"    acc = acc * {self.scalar(op.t)} + {term};",
-                             "}",
-                             f"{self.ref(op.dst)}[i] = acc;"])
+        m1 = f"{self.P}_SERIES_ORDER + 1" if rows == self.program.series_order + 1 else str(rows)
+        return [f"{self.pr.p}_horner({coef}, {m1}, {n}, {self.scalar(op.t)}, {int(op.mean)}, {self.ref(op.dst)});"]
 
     def op_Row(self, op, depth):
         n, d, src = self.n(op.dst), self.ref(op.dst), self.ref(op.src)
@@ -552,8 +548,8 @@ class CProc(ProcPrinter):
 
     def op_Dot(self, op, depth):
         d = self.ref(op.dst)
-        return [*([] if op.add else [f"{d} = {self.P}_R(0.0);"]),
-                *self._for(self.n(op.a), [f"{d} += {self.ref(op.a)}[i] * {self.ref(op.b)}[i];"])]
+        start = d if op.add else f"{self.P}_R(0.0)"
+        return [f"{d} = {self.pr.p}_dot({self.ref(op.a)}, {self.ref(op.b)}, {self.n(op.a)}, {start});"]
 
     def op_Assign(self, op, depth):
         t = self.var(op.dst).dtype

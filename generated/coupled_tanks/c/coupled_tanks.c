@@ -206,17 +206,46 @@ void coupled_tanks_input_coefficients(const coupled_tanks_real_t *COUPLED_TANKS_
     coupled_tanks_series_kernel(x0, lam0, a, b, c);
 }
 
-/* sum_k coef[k][i] t^k by Horner's rule; coef is (M+1, n). */
-static void coupled_tanks_horner(const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT coef, int n, coupled_tanks_real_t t, coupled_tanks_real_t *COUPLED_TANKS_RESTRICT out)
+/* sum_k coef[k][i] t^k by Horner's rule, coef (rows, n); mean: sum_k coef[k][i] t^k / (k + 1),
+ * the mean of the series over [0, t]. */
+static void coupled_tanks_horner(const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT coef, int rows, int n, coupled_tanks_real_t t, int mean,
+    coupled_tanks_real_t *COUPLED_TANKS_RESTRICT out)
 {
     int i, k;
     for (i = 0; i < n; ++i) {
         coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
-        for (k = COUPLED_TANKS_SERIES_ORDER; k >= 0; --k) {
-            acc = acc * t + coef[k * n + i];
+        for (k = rows - 1; k >= 0; --k) {
+            acc = acc * t + (mean ? coef[k * n + i] / (coupled_tanks_real_t)(k + 1) : coef[k * n + i]);
         }
         out[i] = acc;
     }
+}
+
+/* dst = a + alpha b (dst may be a) */
+static void coupled_tanks_axpy(coupled_tanks_real_t *dst, const coupled_tanks_real_t *a, coupled_tanks_real_t alpha, const coupled_tanks_real_t *b, int n)
+{
+    int i;
+    for (i = 0; i < n; ++i) {
+        dst[i] = a[i] + alpha * b[i];
+    }
+}
+
+static void coupled_tanks_fill(coupled_tanks_real_t *dst, coupled_tanks_real_t value, int n)
+{
+    int i;
+    for (i = 0; i < n; ++i) {
+        dst[i] = value;
+    }
+}
+
+/* acc + a . b, summed left to right */
+static coupled_tanks_real_t coupled_tanks_dot(const coupled_tanks_real_t *a, const coupled_tanks_real_t *b, int n, coupled_tanks_real_t acc)
+{
+    int i;
+    for (i = 0; i < n; ++i) {
+        acc += a[i] * b[i];
+    }
+    return acc;
 }
 
 void coupled_tanks_series(const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT x0, const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT lam0, coupled_tanks_real_t t,
@@ -226,30 +255,23 @@ void coupled_tanks_series(const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT x0,
     coupled_tanks_real_t b[(COUPLED_TANKS_SERIES_ORDER + 1) * COUPLED_TANKS_NX];
     coupled_tanks_real_t c[(COUPLED_TANKS_SERIES_ORDER + 1) * COUPLED_TANKS_NU];
     coupled_tanks_series_kernel(x0, lam0, a, b, c);
-    coupled_tanks_horner(a, COUPLED_TANKS_NX, t, x);
-    coupled_tanks_horner(b, COUPLED_TANKS_NX, t, lam);
+    coupled_tanks_horner(a, COUPLED_TANKS_SERIES_ORDER + 1, COUPLED_TANKS_NX, t, 0, x);
+    coupled_tanks_horner(b, COUPLED_TANKS_SERIES_ORDER + 1, COUPLED_TANKS_NX, t, 0, lam);
 }
 
 /* Start the controller from lam0 (zeros if NULL). */
 int coupled_tanks_controller_init(coupled_tanks_controller_t *c, const coupled_tanks_real_t lam0[])
 {
-    int i;
     if (!c || (lam0 && !coupled_tanks_all_finite(lam0, COUPLED_TANKS_NX))) {
         return -1;
     }
     if (lam0) {
         coupled_tanks_copy(c->lam, lam0, COUPLED_TANKS_NX);
     } else {
-        for (i = 0; i < COUPLED_TANKS_NX; ++i) {
-            c->lam[i] = COUPLED_TANKS_R(0.0);
-        }
+        coupled_tanks_fill(c->lam, COUPLED_TANKS_R(0.0), COUPLED_TANKS_NX);
     }
-    for (i = 0; i < COUPLED_TANKS_NX; ++i) {
-        c->x_prev[i] = COUPLED_TANKS_R(0.0);
-    }
-    for (i = 0; i < COUPLED_TANKS_NU; ++i) {
-        c->u[i] = COUPLED_TANKS_R(0.0);
-    }
+    coupled_tanks_fill(c->x_prev, COUPLED_TANKS_R(0.0), COUPLED_TANKS_NX);
+    coupled_tanks_fill(c->u, COUPLED_TANKS_R(0.0), COUPLED_TANKS_NU);
     c->step_size = COUPLED_TANKS_STEP_SIZE;
     c->started = 0;
     return 0;
@@ -264,16 +286,13 @@ int coupled_tanks_controller_step(coupled_tanks_controller_t *c, const coupled_t
     coupled_tanks_real_t lam_new[COUPLED_TANKS_NX];
     coupled_tanks_real_t u_new[COUPLED_TANKS_NU];
     const coupled_tanks_real_t *x_o;
-    int i;
     if (!c || !x_meas || !x_ref || !u || !coupled_tanks_all_finite(x_meas, COUPLED_TANKS_NX)
             || !coupled_tanks_all_finite(x_ref, COUPLED_TANKS_NX)) {
         return -1;
     }
     x_o = c->started ? c->x_prev : x_meas;
     coupled_tanks_descent(x_o, x_meas, x_ref, d);
-    for (i = 0; i < COUPLED_TANKS_NX; ++i) {
-        lam_new[i] = c->lam[i] + c->step_size * d[i];
-    }
+    coupled_tanks_axpy(lam_new, c->lam, c->step_size, d, COUPLED_TANKS_NX);
     coupled_tanks_control(x_meas, lam_new, u_new);
     if (!coupled_tanks_all_finite(lam_new, COUPLED_TANKS_NX)
             || !coupled_tanks_all_finite(u_new, COUPLED_TANKS_NU)) {
@@ -319,7 +338,6 @@ int coupled_tanks_offline_init_ex(const coupled_tanks_real_t x0[],
     coupled_tanks_real_t tol2;
     long it;
     int status;
-    int i, k;
     if (!x0 || !x_target || !lam || !coupled_tanks_all_finite(x0, COUPLED_TANKS_NX)
             || !coupled_tanks_all_finite(x_target, COUPLED_TANKS_NX)
             || (lam_start && !coupled_tanks_all_finite(lam_start, COUPLED_TANKS_NX))
@@ -332,26 +350,15 @@ int coupled_tanks_offline_init_ex(const coupled_tanks_real_t x0[],
     if (lam_start) {
         coupled_tanks_copy(cur, lam_start, COUPLED_TANKS_NX);
     } else {
-        for (i = 0; i < COUPLED_TANKS_NX; ++i) {
-            cur[i] = COUPLED_TANKS_R(0.0);
-        }
+        coupled_tanks_fill(cur, COUPLED_TANKS_R(0.0), COUPLED_TANKS_NX);
     }
     status = 1;
     tol2 = tolerance * tolerance;
     for (it = 0; it < max_iterations; ++it) {
         coupled_tanks_series_kernel(x0, cur, a, b, cs);
-        for (i = 0; i < COUPLED_TANKS_NX; ++i) {
-            coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
-            for (k = COUPLED_TANKS_SERIES_ORDER; k >= 0; --k) {
-                acc = acc * COUPLED_TANKS_SAMPLE_TIME + a[k * COUPLED_TANKS_NX + i];
-            }
-            x_f[i] = acc;
-        }
+        coupled_tanks_horner(a, COUPLED_TANKS_SERIES_ORDER + 1, COUPLED_TANKS_NX, COUPLED_TANKS_SAMPLE_TIME, 0, x_f);
         coupled_tanks_descent(x0, x_f, x_target, d);
-        norm2 = COUPLED_TANKS_R(0.0);
-        for (i = 0; i < COUPLED_TANKS_NX; ++i) {
-            norm2 += d[i] * d[i];
-        }
+        norm2 = coupled_tanks_dot(d, d, COUPLED_TANKS_NX, COUPLED_TANKS_R(0.0));
         if (!isfinite(norm2)) {
             break;
         }
@@ -359,9 +366,7 @@ int coupled_tanks_offline_init_ex(const coupled_tanks_real_t x0[],
             status = 0;
             break;
         }
-        for (i = 0; i < COUPLED_TANKS_NX; ++i) {
-            cur[i] = cur[i] + step_size * d[i];
-        }
+        coupled_tanks_axpy(cur, cur, step_size, d, COUPLED_TANKS_NX);
     }
     coupled_tanks_copy(lam, cur, COUPLED_TANKS_NX);
     if (iterations) {

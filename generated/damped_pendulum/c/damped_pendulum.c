@@ -178,17 +178,46 @@ void damped_pendulum_input_coefficients(const damped_pendulum_real_t *DAMPED_PEN
     damped_pendulum_series_kernel(x0, lam0, a, b, c);
 }
 
-/* sum_k coef[k][i] t^k by Horner's rule; coef is (M+1, n). */
-static void damped_pendulum_horner(const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT coef, int n, damped_pendulum_real_t t, damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT out)
+/* sum_k coef[k][i] t^k by Horner's rule, coef (rows, n); mean: sum_k coef[k][i] t^k / (k + 1),
+ * the mean of the series over [0, t]. */
+static void damped_pendulum_horner(const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT coef, int rows, int n, damped_pendulum_real_t t, int mean,
+    damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT out)
 {
     int i, k;
     for (i = 0; i < n; ++i) {
         damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
-        for (k = DAMPED_PENDULUM_SERIES_ORDER; k >= 0; --k) {
-            acc = acc * t + coef[k * n + i];
+        for (k = rows - 1; k >= 0; --k) {
+            acc = acc * t + (mean ? coef[k * n + i] / (damped_pendulum_real_t)(k + 1) : coef[k * n + i]);
         }
         out[i] = acc;
     }
+}
+
+/* dst = a + alpha b (dst may be a) */
+static void damped_pendulum_axpy(damped_pendulum_real_t *dst, const damped_pendulum_real_t *a, damped_pendulum_real_t alpha, const damped_pendulum_real_t *b, int n)
+{
+    int i;
+    for (i = 0; i < n; ++i) {
+        dst[i] = a[i] + alpha * b[i];
+    }
+}
+
+static void damped_pendulum_fill(damped_pendulum_real_t *dst, damped_pendulum_real_t value, int n)
+{
+    int i;
+    for (i = 0; i < n; ++i) {
+        dst[i] = value;
+    }
+}
+
+/* acc + a . b, summed left to right */
+static damped_pendulum_real_t damped_pendulum_dot(const damped_pendulum_real_t *a, const damped_pendulum_real_t *b, int n, damped_pendulum_real_t acc)
+{
+    int i;
+    for (i = 0; i < n; ++i) {
+        acc += a[i] * b[i];
+    }
+    return acc;
 }
 
 void damped_pendulum_series(const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT x0, const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT lam0, damped_pendulum_real_t t,
@@ -198,34 +227,25 @@ void damped_pendulum_series(const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRI
     damped_pendulum_real_t b[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NX];
     damped_pendulum_real_t c[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NU];
     damped_pendulum_series_kernel(x0, lam0, a, b, c);
-    damped_pendulum_horner(a, DAMPED_PENDULUM_NX, t, x);
-    damped_pendulum_horner(b, DAMPED_PENDULUM_NX, t, lam);
+    damped_pendulum_horner(a, DAMPED_PENDULUM_SERIES_ORDER + 1, DAMPED_PENDULUM_NX, t, 0, x);
+    damped_pendulum_horner(b, DAMPED_PENDULUM_SERIES_ORDER + 1, DAMPED_PENDULUM_NX, t, 0, lam);
 }
 
 /* Start the controller from lam0 (zeros if NULL). */
 int damped_pendulum_controller_init(damped_pendulum_controller_t *c,
     const damped_pendulum_real_t lam0[])
 {
-    int i;
     if (!c || (lam0 && !damped_pendulum_all_finite(lam0, DAMPED_PENDULUM_NX))) {
         return -1;
     }
     if (lam0) {
         damped_pendulum_copy(c->lam, lam0, DAMPED_PENDULUM_NX);
     } else {
-        for (i = 0; i < DAMPED_PENDULUM_NX; ++i) {
-            c->lam[i] = DAMPED_PENDULUM_R(0.0);
-        }
+        damped_pendulum_fill(c->lam, DAMPED_PENDULUM_R(0.0), DAMPED_PENDULUM_NX);
     }
-    for (i = 0; i < DAMPED_PENDULUM_NX; ++i) {
-        c->x_prev[i] = DAMPED_PENDULUM_R(0.0);
-    }
-    for (i = 0; i < DAMPED_PENDULUM_NU; ++i) {
-        c->u[i] = DAMPED_PENDULUM_R(0.0);
-    }
-    for (i = 0; i < (DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NU; ++i) {
-        c->coef[i] = DAMPED_PENDULUM_R(0.0);
-    }
+    damped_pendulum_fill(c->x_prev, DAMPED_PENDULUM_R(0.0), DAMPED_PENDULUM_NX);
+    damped_pendulum_fill(c->u, DAMPED_PENDULUM_R(0.0), DAMPED_PENDULUM_NU);
+    damped_pendulum_fill(c->coef, DAMPED_PENDULUM_R(0.0), (DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NU);
     c->step_size = DAMPED_PENDULUM_STEP_SIZE;
     c->started = 0;
     return 0;
@@ -244,24 +264,15 @@ int damped_pendulum_controller_step(damped_pendulum_controller_t *c,
     damped_pendulum_real_t b[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NX];
     damped_pendulum_real_t coef[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NU];
     const damped_pendulum_real_t *x_o;
-    int i, k;
     if (!c || !x_meas || !x_ref || !u || !damped_pendulum_all_finite(x_meas, DAMPED_PENDULUM_NX)
             || !damped_pendulum_all_finite(x_ref, DAMPED_PENDULUM_NX)) {
         return -1;
     }
     x_o = c->started ? c->x_prev : x_meas;
     damped_pendulum_descent(x_o, x_meas, x_ref, d);
-    for (i = 0; i < DAMPED_PENDULUM_NX; ++i) {
-        lam_new[i] = c->lam[i] + c->step_size * d[i];
-    }
+    damped_pendulum_axpy(lam_new, c->lam, c->step_size, d, DAMPED_PENDULUM_NX);
     damped_pendulum_series_kernel(x_meas, lam_new, a, b, coef);
-    for (i = 0; i < DAMPED_PENDULUM_NU; ++i) {
-        damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
-        for (k = DAMPED_PENDULUM_SERIES_ORDER; k >= 0; --k) {
-            acc = acc * DAMPED_PENDULUM_SAMPLE_TIME + coef[k * DAMPED_PENDULUM_NU + i] / (damped_pendulum_real_t)(k + 1);
-        }
-        u_new[i] = acc;
-    }
+    damped_pendulum_horner(coef, DAMPED_PENDULUM_SERIES_ORDER + 1, DAMPED_PENDULUM_NU, DAMPED_PENDULUM_SAMPLE_TIME, 1, u_new);
     if (!damped_pendulum_all_finite(lam_new, DAMPED_PENDULUM_NX)
             || !damped_pendulum_all_finite(u_new, DAMPED_PENDULUM_NU)) {
         return -2;
@@ -279,20 +290,13 @@ int damped_pendulum_controller_step(damped_pendulum_controller_t *c,
 int damped_pendulum_controller_input_at(const damped_pendulum_controller_t *c,
     damped_pendulum_real_t t, damped_pendulum_real_t u[])
 {
-    int i, k;
     if (!c || !u || !isfinite(t)) {
         return -1;
     }
     if (!c->started) {
         return -1;
     }
-    for (i = 0; i < DAMPED_PENDULUM_NU; ++i) {
-        damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
-        for (k = DAMPED_PENDULUM_SERIES_ORDER; k >= 0; --k) {
-            acc = acc * t + c->coef[k * DAMPED_PENDULUM_NU + i];
-        }
-        u[i] = acc;
-    }
+    damped_pendulum_horner(c->coef, DAMPED_PENDULUM_SERIES_ORDER + 1, DAMPED_PENDULUM_NU, t, 0, u);
     return 0;
 }
 
@@ -314,7 +318,6 @@ int damped_pendulum_offline_init_ex(const damped_pendulum_real_t x0[],
     damped_pendulum_real_t tol2;
     long it;
     int status;
-    int i, k;
     if (!x0 || !x_target || !lam || !damped_pendulum_all_finite(x0, DAMPED_PENDULUM_NX)
             || !damped_pendulum_all_finite(x_target, DAMPED_PENDULUM_NX)
             || (lam_start && !damped_pendulum_all_finite(lam_start, DAMPED_PENDULUM_NX))
@@ -327,26 +330,15 @@ int damped_pendulum_offline_init_ex(const damped_pendulum_real_t x0[],
     if (lam_start) {
         damped_pendulum_copy(cur, lam_start, DAMPED_PENDULUM_NX);
     } else {
-        for (i = 0; i < DAMPED_PENDULUM_NX; ++i) {
-            cur[i] = DAMPED_PENDULUM_R(0.0);
-        }
+        damped_pendulum_fill(cur, DAMPED_PENDULUM_R(0.0), DAMPED_PENDULUM_NX);
     }
     status = 1;
     tol2 = tolerance * tolerance;
     for (it = 0; it < max_iterations; ++it) {
         damped_pendulum_series_kernel(x0, cur, a, b, cs);
-        for (i = 0; i < DAMPED_PENDULUM_NX; ++i) {
-            damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
-            for (k = DAMPED_PENDULUM_SERIES_ORDER; k >= 0; --k) {
-                acc = acc * DAMPED_PENDULUM_SAMPLE_TIME + a[k * DAMPED_PENDULUM_NX + i];
-            }
-            x_f[i] = acc;
-        }
+        damped_pendulum_horner(a, DAMPED_PENDULUM_SERIES_ORDER + 1, DAMPED_PENDULUM_NX, DAMPED_PENDULUM_SAMPLE_TIME, 0, x_f);
         damped_pendulum_descent(x0, x_f, x_target, d);
-        norm2 = DAMPED_PENDULUM_R(0.0);
-        for (i = 0; i < DAMPED_PENDULUM_NX; ++i) {
-            norm2 += d[i] * d[i];
-        }
+        norm2 = damped_pendulum_dot(d, d, DAMPED_PENDULUM_NX, DAMPED_PENDULUM_R(0.0));
         if (!isfinite(norm2)) {
             break;
         }
@@ -354,9 +346,7 @@ int damped_pendulum_offline_init_ex(const damped_pendulum_real_t x0[],
             status = 0;
             break;
         }
-        for (i = 0; i < DAMPED_PENDULUM_NX; ++i) {
-            cur[i] = cur[i] + step_size * d[i];
-        }
+        damped_pendulum_axpy(cur, cur, step_size, d, DAMPED_PENDULUM_NX);
     }
     damped_pendulum_copy(lam, cur, DAMPED_PENDULUM_NX);
     if (iterations) {

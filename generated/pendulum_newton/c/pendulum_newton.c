@@ -632,17 +632,46 @@ void pendulum_newton_input_coefficients(const pendulum_newton_real_t *PENDULUM_N
     pendulum_newton_series_kernel(x0, lam0, a, b, c);
 }
 
-/* sum_k coef[k][i] t^k by Horner's rule; coef is (M+1, n). */
-static void pendulum_newton_horner(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT coef, int n, pendulum_newton_real_t t, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT out)
+/* sum_k coef[k][i] t^k by Horner's rule, coef (rows, n); mean: sum_k coef[k][i] t^k / (k + 1),
+ * the mean of the series over [0, t]. */
+static void pendulum_newton_horner(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT coef, int rows, int n, pendulum_newton_real_t t, int mean,
+    pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT out)
 {
     int i, k;
     for (i = 0; i < n; ++i) {
         pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-        for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-            acc = acc * t + coef[k * n + i];
+        for (k = rows - 1; k >= 0; --k) {
+            acc = acc * t + (mean ? coef[k * n + i] / (pendulum_newton_real_t)(k + 1) : coef[k * n + i]);
         }
         out[i] = acc;
     }
+}
+
+/* dst = a + alpha b (dst may be a) */
+static void pendulum_newton_axpy(pendulum_newton_real_t *dst, const pendulum_newton_real_t *a, pendulum_newton_real_t alpha, const pendulum_newton_real_t *b, int n)
+{
+    int i;
+    for (i = 0; i < n; ++i) {
+        dst[i] = a[i] + alpha * b[i];
+    }
+}
+
+static void pendulum_newton_fill(pendulum_newton_real_t *dst, pendulum_newton_real_t value, int n)
+{
+    int i;
+    for (i = 0; i < n; ++i) {
+        dst[i] = value;
+    }
+}
+
+/* acc + a . b, summed left to right */
+static pendulum_newton_real_t pendulum_newton_dot(const pendulum_newton_real_t *a, const pendulum_newton_real_t *b, int n, pendulum_newton_real_t acc)
+{
+    int i;
+    for (i = 0; i < n; ++i) {
+        acc += a[i] * b[i];
+    }
+    return acc;
 }
 
 void pendulum_newton_series(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT x0, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT lam0, pendulum_newton_real_t t,
@@ -652,8 +681,8 @@ void pendulum_newton_series(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRI
     pendulum_newton_real_t b[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX];
     pendulum_newton_real_t c[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
     pendulum_newton_series_kernel(x0, lam0, a, b, c);
-    pendulum_newton_horner(a, PENDULUM_NEWTON_NX, t, x);
-    pendulum_newton_horner(b, PENDULUM_NEWTON_NX, t, lam);
+    pendulum_newton_horner(a, PENDULUM_NEWTON_SERIES_ORDER + 1, PENDULUM_NEWTON_NX, t, 0, x);
+    pendulum_newton_horner(b, PENDULUM_NEWTON_SERIES_ORDER + 1, PENDULUM_NEWTON_NX, t, 0, lam);
 }
 
 static void pendulum_newton_solve(int n, int r, pendulum_newton_real_t x[], const pendulum_newton_real_t A[], const pendulum_newton_real_t b[], int *st)
@@ -725,7 +754,7 @@ static int pendulum_newton_shoot(const pendulum_newton_real_t lam[],
     pendulum_newton_real_t cs[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
     int seg;
     pendulum_newton_real_t rs[PENDULUM_NEWTON_NX];
-    int i, k;
+    int i;
     pendulum_newton_copy(xs, x0, PENDULUM_NEWTON_NX);
     pendulum_newton_copy(ls, lam, PENDULUM_NEWTON_NX);
     for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
@@ -735,28 +764,10 @@ static int pendulum_newton_shoot(const pendulum_newton_real_t lam[],
         pendulum_newton_newton_series(xs, ls, rs, uref, a, b, cs);
         if (seg < 1) {
             pendulum_newton_copy(coef, cs, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
-            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                    acc = acc * PENDULUM_NEWTON_SAMPLE_TIME + b[k * PENDULUM_NEWTON_NX + i];
-                }
-                next[i] = acc;
-            }
+            pendulum_newton_horner(b, PENDULUM_NEWTON_SERIES_ORDER + 1, PENDULUM_NEWTON_NX, PENDULUM_NEWTON_SAMPLE_TIME, 0, next);
         }
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + a[k * PENDULUM_NEWTON_NX + i];
-            }
-            xs[i] = acc;
-        }
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + b[k * PENDULUM_NEWTON_NX + i];
-            }
-            ls[i] = acc;
-        }
+        pendulum_newton_horner(a, PENDULUM_NEWTON_SERIES_ORDER + 1, PENDULUM_NEWTON_NX, PENDULUM_NEWTON_SUB_INTERVAL, 0, xs);
+        pendulum_newton_horner(b, PENDULUM_NEWTON_SERIES_ORDER + 1, PENDULUM_NEWTON_NX, PENDULUM_NEWTON_SUB_INTERVAL, 0, ls);
     }
     return 0;
 }
@@ -777,7 +788,7 @@ static int pendulum_newton_shoot_tangent(const pendulum_newton_real_t lam[],
     pendulum_newton_real_t dcs[9 * 2];
     int seg;
     pendulum_newton_real_t rs[PENDULUM_NEWTON_NX];
-    int i, k;
+    int i;
     pendulum_newton_copy(xs, x0, PENDULUM_NEWTON_NX);
     pendulum_newton_copy(ls, lam, PENDULUM_NEWTON_NX);
     pendulum_newton_newton_start(sx, sl);
@@ -788,42 +799,12 @@ static int pendulum_newton_shoot_tangent(const pendulum_newton_real_t lam[],
         pendulum_newton_newton_tangent(xs, ls, rs, uref, sx, sl, a, b, cs, da, db, dcs);
         if (seg < 1) {
             pendulum_newton_copy(coef, cs, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
-            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-                for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                    acc = acc * PENDULUM_NEWTON_SAMPLE_TIME + b[k * PENDULUM_NEWTON_NX + i];
-                }
-                next[i] = acc;
-            }
+            pendulum_newton_horner(b, PENDULUM_NEWTON_SERIES_ORDER + 1, PENDULUM_NEWTON_NX, PENDULUM_NEWTON_SAMPLE_TIME, 0, next);
         }
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + a[k * PENDULUM_NEWTON_NX + i];
-            }
-            xs[i] = acc;
-        }
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + b[k * PENDULUM_NEWTON_NX + i];
-            }
-            ls[i] = acc;
-        }
-        for (i = 0; i < 4; ++i) {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + da[k * 4 + i];
-            }
-            sx[i] = acc;
-        }
-        for (i = 0; i < 4; ++i) {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                acc = acc * PENDULUM_NEWTON_SUB_INTERVAL + db[k * 4 + i];
-            }
-            sl[i] = acc;
-        }
+        pendulum_newton_horner(a, PENDULUM_NEWTON_SERIES_ORDER + 1, PENDULUM_NEWTON_NX, PENDULUM_NEWTON_SUB_INTERVAL, 0, xs);
+        pendulum_newton_horner(b, PENDULUM_NEWTON_SERIES_ORDER + 1, PENDULUM_NEWTON_NX, PENDULUM_NEWTON_SUB_INTERVAL, 0, ls);
+        pendulum_newton_horner(da, PENDULUM_NEWTON_SERIES_ORDER + 1, 4, PENDULUM_NEWTON_SUB_INTERVAL, 0, sx);
+        pendulum_newton_horner(db, PENDULUM_NEWTON_SERIES_ORDER + 1, 4, PENDULUM_NEWTON_SUB_INTERVAL, 0, sl);
     }
     return 0;
 }
@@ -837,13 +818,9 @@ static int pendulum_newton_newton_merit(const pendulum_newton_real_t lam[],
     pendulum_newton_real_t xs[PENDULUM_NEWTON_NX];
     pendulum_newton_real_t ls[PENDULUM_NEWTON_NX];
     pendulum_newton_real_t res[PENDULUM_NEWTON_NX];
-    int i;
     (void)pendulum_newton_shoot(lam, x0, xr, uref, xs, ls, coef, next);
     pendulum_newton_newton_residual(xs, ls, r_end, res);
-    *r2 = PENDULUM_NEWTON_R(0.0);
-    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-        *r2 += res[i] * res[i];
-    }
+    *r2 = pendulum_newton_dot(res, res, PENDULUM_NEWTON_NX, PENDULUM_NEWTON_R(0.0));
     return 0;
 }
 
@@ -877,53 +854,33 @@ static int pendulum_newton_newton_iterate(pendulum_newton_real_t cur[],
     pendulum_newton_real_t lim;
     pendulum_newton_real_t next_t[PENDULUM_NEWTON_NX];
     pendulum_newton_real_t coef_t[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
-    int i;
-    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU; ++i) {
-        coef_t[i] = PENDULUM_NEWTON_R(0.0);
-    }
-    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-        next_t[i] = PENDULUM_NEWTON_R(0.0);
-    }
+    pendulum_newton_fill(coef_t, PENDULUM_NEWTON_R(0.0), (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
+    pendulum_newton_fill(next_t, PENDULUM_NEWTON_R(0.0), PENDULUM_NEWTON_NX);
     *nits = *nits + 1;
     (void)pendulum_newton_shoot_tangent(cur, x0, xr, uref, xs, ls, sx, sl, coef, next);
     pendulum_newton_newton_residual(xs, ls, r_end, res);
-    *r2 = PENDULUM_NEWTON_R(0.0);
-    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-        *r2 += res[i] * res[i];
-    }
+    *r2 = pendulum_newton_dot(res, res, PENDULUM_NEWTON_NX, PENDULUM_NEWTON_R(0.0));
     pendulum_newton_newton_jacobian(sx, sl, jac);
     pendulum_newton_newton_normal(jac, res, A, g);
     if (!pendulum_newton_all_finite(A, 4) || !pendulum_newton_all_finite(g, PENDULUM_NEWTON_NX)) {
         return -2;
     }
-    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-        mres[i] = PENDULUM_NEWTON_R(0.0);
-    }
-    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-        mres[i] = mres[i] + (-PENDULUM_NEWTON_R(1.0)) * res[i];
-    }
+    pendulum_newton_fill(mres, PENDULUM_NEWTON_R(0.0), PENDULUM_NEWTON_NX);
+    pendulum_newton_axpy(mres, mres, (-PENDULUM_NEWTON_R(1.0)), res, PENDULUM_NEWTON_NX);
     ok = 0;
     pendulum_newton_solve(2, 1, dls, A, g, &st);
     if (st) {
         return -3;
     }
     pendulum_newton_solve(2, 1, dlam, jac, mres, &st);
-    d2 = PENDULUM_NEWTON_R(0.0);
-    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-        d2 += dlam[i] * dlam[i];
-    }
-    c2 = PENDULUM_NEWTON_R(0.0);
-    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-        c2 += dls[i] * dls[i];
-    }
+    d2 = pendulum_newton_dot(dlam, dlam, PENDULUM_NEWTON_NX, PENDULUM_NEWTON_R(0.0));
+    c2 = pendulum_newton_dot(dls, dls, PENDULUM_NEWTON_NX, PENDULUM_NEWTON_R(0.0));
     lim = c2 * PENDULUM_NEWTON_R(100.0);
     if (st || lim < d2) {
         st = 1;
     }
     if (!st) {
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            trial[i] = cur[i] + PENDULUM_NEWTON_R(1.0) * dlam[i];
-        }
+        pendulum_newton_axpy(trial, cur, PENDULUM_NEWTON_R(1.0), dlam, PENDULUM_NEWTON_NX);
         (void)pendulum_newton_newton_merit(trial, x0, xr, r_end, uref, &r2t, coef_t, next_t);
         r2q = *r2 * PENDULUM_NEWTON_R(0.25);
         if (r2t < r2q) {
@@ -935,9 +892,7 @@ static int pendulum_newton_newton_iterate(pendulum_newton_real_t cur[],
         alpha = PENDULUM_NEWTON_R(1.0);
         for (ls_it = 0; ls_it < PENDULUM_NEWTON_LINE_SEARCH_STEPS; ++ls_it) {
             *nls = *nls + 1;
-            for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-                trial[i] = cur[i] + alpha * dlam[i];
-            }
+            pendulum_newton_axpy(trial, cur, alpha, dlam, PENDULUM_NEWTON_NX);
             (void)pendulum_newton_newton_merit(trial, x0, xr, r_end, uref, &r2t, coef_t, next_t);
             if (r2t < *r2) {
                 ok = 1;
@@ -975,7 +930,7 @@ static int pendulum_newton_newton_step_core(pendulum_newton_controller_t *c,
     int nls;
     pendulum_newton_real_t r_end[PENDULUM_NEWTON_NX];
     int code;
-    int i, k;
+    int i;
     pendulum_newton_copy(cur, c->lam_next, PENDULUM_NEWTON_NX);
     if (c->started) {
         nit = PENDULUM_NEWTON_NEWTON_ITERATIONS;
@@ -988,12 +943,8 @@ static int pendulum_newton_newton_step_core(pendulum_newton_controller_t *c,
     for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
         r_end[i] = xr[(long)(PENDULUM_NEWTON_INTERVALS) * PENDULUM_NEWTON_NX + i];
     }
-    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU; ++i) {
-        coef[i] = PENDULUM_NEWTON_R(0.0);
-    }
-    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-        next[i] = PENDULUM_NEWTON_R(0.0);
-    }
+    pendulum_newton_fill(coef, PENDULUM_NEWTON_R(0.0), (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
+    pendulum_newton_fill(next, PENDULUM_NEWTON_R(0.0), PENDULUM_NEWTON_NX);
     for (it = 0; it < nit; ++it) {
         code = pendulum_newton_newton_iterate(cur, x_meas, xr, r_end, c->u_ref, &r2, &nits, &nls, coef, next);
         if (code < 0) {
@@ -1003,13 +954,7 @@ static int pendulum_newton_newton_step_core(pendulum_newton_controller_t *c,
             break;
         }
     }
-    for (i = 0; i < PENDULUM_NEWTON_NU; ++i) {
-        pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-        for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-            acc = acc * PENDULUM_NEWTON_SAMPLE_TIME + coef[k * PENDULUM_NEWTON_NU + i] / (pendulum_newton_real_t)(k + 1);
-        }
-        u_new[i] = acc;
-    }
+    pendulum_newton_horner(coef, PENDULUM_NEWTON_SERIES_ORDER + 1, PENDULUM_NEWTON_NU, PENDULUM_NEWTON_SAMPLE_TIME, 1, u_new);
     if (!pendulum_newton_all_finite(cur, PENDULUM_NEWTON_NX)
             || !pendulum_newton_all_finite(u_new, PENDULUM_NEWTON_NU)
             || !pendulum_newton_all_finite(next, PENDULUM_NEWTON_NX) || !isfinite(r2)
@@ -1076,27 +1021,18 @@ static int pendulum_newton_newton_solve_core(const pendulum_newton_real_t x0[],
 int pendulum_newton_controller_init(pendulum_newton_controller_t *c,
     const pendulum_newton_real_t lam0[])
 {
-    int i;
     if (!c || (lam0 && !pendulum_newton_all_finite(lam0, PENDULUM_NEWTON_NX))) {
         return -1;
     }
     if (lam0) {
         pendulum_newton_copy(c->lam, lam0, PENDULUM_NEWTON_NX);
     } else {
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            c->lam[i] = PENDULUM_NEWTON_R(0.0);
-        }
+        pendulum_newton_fill(c->lam, PENDULUM_NEWTON_R(0.0), PENDULUM_NEWTON_NX);
     }
     pendulum_newton_copy(c->lam_next, c->lam, PENDULUM_NEWTON_NX);
-    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-        c->x_prev[i] = PENDULUM_NEWTON_R(0.0);
-    }
-    for (i = 0; i < PENDULUM_NEWTON_NU; ++i) {
-        c->u[i] = PENDULUM_NEWTON_R(0.0);
-    }
-    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU; ++i) {
-        c->coef[i] = PENDULUM_NEWTON_R(0.0);
-    }
+    pendulum_newton_fill(c->x_prev, PENDULUM_NEWTON_R(0.0), PENDULUM_NEWTON_NX);
+    pendulum_newton_fill(c->u, PENDULUM_NEWTON_R(0.0), PENDULUM_NEWTON_NU);
+    pendulum_newton_fill(c->coef, PENDULUM_NEWTON_R(0.0), (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
     pendulum_newton_newton_uref(c->u_ref);
     c->residual = PENDULUM_NEWTON_R(0.0);
     c->iterations = 0;
@@ -1121,9 +1057,7 @@ int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
             || !pendulum_newton_all_finite(x_ref, PENDULUM_NEWTON_NX)) {
         return -1;
     }
-    for (i = 0; i < 13 * PENDULUM_NEWTON_NX; ++i) {
-        xr[i] = PENDULUM_NEWTON_R(0.0);
-    }
+    pendulum_newton_fill(xr, PENDULUM_NEWTON_R(0.0), 13 * PENDULUM_NEWTON_NX);
     for (seg = 0; seg < 13; ++seg) {
         for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
             xr[seg * PENDULUM_NEWTON_NX + i] = x_ref[i];
@@ -1137,20 +1071,13 @@ int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
 int pendulum_newton_controller_input_at(const pendulum_newton_controller_t *c,
     pendulum_newton_real_t t, pendulum_newton_real_t u[])
 {
-    int i, k;
     if (!c || !u || !isfinite(t)) {
         return -1;
     }
     if (!c->started) {
         return -1;
     }
-    for (i = 0; i < PENDULUM_NEWTON_NU; ++i) {
-        pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-        for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-            acc = acc * t + c->coef[k * PENDULUM_NEWTON_NU + i];
-        }
-        u[i] = acc;
-    }
+    pendulum_newton_horner(c->coef, PENDULUM_NEWTON_SERIES_ORDER + 1, PENDULUM_NEWTON_NU, t, 0, u);
     return 0;
 }
 
@@ -1172,7 +1099,6 @@ int pendulum_newton_offline_init_ex(const pendulum_newton_real_t x0[],
     pendulum_newton_real_t tol2;
     long it;
     int status;
-    int i, k;
     if (!x0 || !x_target || !lam || !pendulum_newton_all_finite(x0, PENDULUM_NEWTON_NX)
             || !pendulum_newton_all_finite(x_target, PENDULUM_NEWTON_NX)
             || (lam_start && !pendulum_newton_all_finite(lam_start, PENDULUM_NEWTON_NX))
@@ -1185,26 +1111,15 @@ int pendulum_newton_offline_init_ex(const pendulum_newton_real_t x0[],
     if (lam_start) {
         pendulum_newton_copy(cur, lam_start, PENDULUM_NEWTON_NX);
     } else {
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            cur[i] = PENDULUM_NEWTON_R(0.0);
-        }
+        pendulum_newton_fill(cur, PENDULUM_NEWTON_R(0.0), PENDULUM_NEWTON_NX);
     }
     status = 1;
     tol2 = tolerance * tolerance;
     for (it = 0; it < max_iterations; ++it) {
         pendulum_newton_series_kernel(x0, cur, a, b, cs);
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (k = PENDULUM_NEWTON_SERIES_ORDER; k >= 0; --k) {
-                acc = acc * PENDULUM_NEWTON_SAMPLE_TIME + a[k * PENDULUM_NEWTON_NX + i];
-            }
-            x_f[i] = acc;
-        }
+        pendulum_newton_horner(a, PENDULUM_NEWTON_SERIES_ORDER + 1, PENDULUM_NEWTON_NX, PENDULUM_NEWTON_SAMPLE_TIME, 0, x_f);
         pendulum_newton_descent(x0, x_f, x_target, d);
-        norm2 = PENDULUM_NEWTON_R(0.0);
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            norm2 += d[i] * d[i];
-        }
+        norm2 = pendulum_newton_dot(d, d, PENDULUM_NEWTON_NX, PENDULUM_NEWTON_R(0.0));
         if (!isfinite(norm2)) {
             break;
         }
@@ -1212,9 +1127,7 @@ int pendulum_newton_offline_init_ex(const pendulum_newton_real_t x0[],
             status = 0;
             break;
         }
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            cur[i] = cur[i] + step_size * d[i];
-        }
+        pendulum_newton_axpy(cur, cur, step_size, d, PENDULUM_NEWTON_NX);
     }
     pendulum_newton_copy(lam, cur, PENDULUM_NEWTON_NX);
     if (iterations) {
@@ -1252,13 +1165,9 @@ int pendulum_newton_newton_solve(const pendulum_newton_real_t x0[],
     if (lam_start) {
         pendulum_newton_copy(cur, lam_start, PENDULUM_NEWTON_NX);
     } else {
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            cur[i] = PENDULUM_NEWTON_R(0.0);
-        }
+        pendulum_newton_fill(cur, PENDULUM_NEWTON_R(0.0), PENDULUM_NEWTON_NX);
     }
-    for (i = 0; i < 13 * PENDULUM_NEWTON_NX; ++i) {
-        xr[i] = PENDULUM_NEWTON_R(0.0);
-    }
+    pendulum_newton_fill(xr, PENDULUM_NEWTON_R(0.0), 13 * PENDULUM_NEWTON_NX);
     for (seg = 0; seg < 13; ++seg) {
         for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
             xr[seg * PENDULUM_NEWTON_NX + i] = x_ref[i];
@@ -1296,7 +1205,6 @@ int pendulum_newton_newton_solve_preview(const pendulum_newton_real_t x0[],
 {
     pendulum_newton_real_t cur[PENDULUM_NEWTON_NX];
     int code;
-    int i;
     if (!x0 || !x_ref || !u_ref || !lam || !residual
             || !pendulum_newton_all_finite(x0, PENDULUM_NEWTON_NX)
             || !pendulum_newton_all_finite(x_ref, 13 * PENDULUM_NEWTON_NX)
@@ -1310,9 +1218,7 @@ int pendulum_newton_newton_solve_preview(const pendulum_newton_real_t x0[],
     if (lam_start) {
         pendulum_newton_copy(cur, lam_start, PENDULUM_NEWTON_NX);
     } else {
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            cur[i] = PENDULUM_NEWTON_R(0.0);
-        }
+        pendulum_newton_fill(cur, PENDULUM_NEWTON_R(0.0), PENDULUM_NEWTON_NX);
     }
     code = pendulum_newton_newton_solve_core(x0, x_ref, u_ref, cur, iterations, lam, residual);
     return code;

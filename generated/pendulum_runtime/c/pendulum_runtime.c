@@ -275,17 +275,46 @@ void pendulum_runtime_input_coefficients(const pendulum_runtime_real_t *PENDULUM
     pendulum_runtime_input_coefficients_theta(x0, lam0, pendulum_runtime_theta0, c);
 }
 
-/* sum_k coef[k][i] t^k by Horner's rule; coef is (M+1, n). */
-static void pendulum_runtime_horner(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT coef, int n, pendulum_runtime_real_t t, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT out)
+/* sum_k coef[k][i] t^k by Horner's rule, coef (rows, n); mean: sum_k coef[k][i] t^k / (k + 1),
+ * the mean of the series over [0, t]. */
+static void pendulum_runtime_horner(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT coef, int rows, int n, pendulum_runtime_real_t t, int mean,
+    pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT out)
 {
     int i, k;
     for (i = 0; i < n; ++i) {
         pendulum_runtime_real_t acc = PENDULUM_RUNTIME_R(0.0);
-        for (k = PENDULUM_RUNTIME_SERIES_ORDER; k >= 0; --k) {
-            acc = acc * t + coef[k * n + i];
+        for (k = rows - 1; k >= 0; --k) {
+            acc = acc * t + (mean ? coef[k * n + i] / (pendulum_runtime_real_t)(k + 1) : coef[k * n + i]);
         }
         out[i] = acc;
     }
+}
+
+/* dst = a + alpha b (dst may be a) */
+static void pendulum_runtime_axpy(pendulum_runtime_real_t *dst, const pendulum_runtime_real_t *a, pendulum_runtime_real_t alpha, const pendulum_runtime_real_t *b, int n)
+{
+    int i;
+    for (i = 0; i < n; ++i) {
+        dst[i] = a[i] + alpha * b[i];
+    }
+}
+
+static void pendulum_runtime_fill(pendulum_runtime_real_t *dst, pendulum_runtime_real_t value, int n)
+{
+    int i;
+    for (i = 0; i < n; ++i) {
+        dst[i] = value;
+    }
+}
+
+/* acc + a . b, summed left to right */
+static pendulum_runtime_real_t pendulum_runtime_dot(const pendulum_runtime_real_t *a, const pendulum_runtime_real_t *b, int n, pendulum_runtime_real_t acc)
+{
+    int i;
+    for (i = 0; i < n; ++i) {
+        acc += a[i] * b[i];
+    }
+    return acc;
 }
 
 void pendulum_runtime_series_theta(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x0, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam0, pendulum_runtime_real_t t,
@@ -295,8 +324,8 @@ void pendulum_runtime_series_theta(const pendulum_runtime_real_t *PENDULUM_RUNTI
     pendulum_runtime_real_t b[(PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NX];
     pendulum_runtime_real_t c[(PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NU];
     pendulum_runtime_series_kernel(x0, lam0, theta, a, b, c);
-    pendulum_runtime_horner(a, PENDULUM_RUNTIME_NX, t, x);
-    pendulum_runtime_horner(b, PENDULUM_RUNTIME_NX, t, lam);
+    pendulum_runtime_horner(a, PENDULUM_RUNTIME_SERIES_ORDER + 1, PENDULUM_RUNTIME_NX, t, 0, x);
+    pendulum_runtime_horner(b, PENDULUM_RUNTIME_SERIES_ORDER + 1, PENDULUM_RUNTIME_NX, t, 0, lam);
 }
 
 void pendulum_runtime_series(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x0, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam0, pendulum_runtime_real_t t,
@@ -310,23 +339,16 @@ int pendulum_runtime_controller_init(pendulum_runtime_controller_t *c,
     const pendulum_runtime_real_t lam0[])
 {
     pendulum_runtime_real_t r[PENDULUM_RUNTIME_NU * PENDULUM_RUNTIME_NU];
-    int i;
     if (!c || (lam0 && !pendulum_runtime_all_finite(lam0, PENDULUM_RUNTIME_NX))) {
         return -1;
     }
     if (lam0) {
         pendulum_runtime_copy(c->lam, lam0, PENDULUM_RUNTIME_NX);
     } else {
-        for (i = 0; i < PENDULUM_RUNTIME_NX; ++i) {
-            c->lam[i] = PENDULUM_RUNTIME_R(0.0);
-        }
+        pendulum_runtime_fill(c->lam, PENDULUM_RUNTIME_R(0.0), PENDULUM_RUNTIME_NX);
     }
-    for (i = 0; i < PENDULUM_RUNTIME_NX; ++i) {
-        c->x_prev[i] = PENDULUM_RUNTIME_R(0.0);
-    }
-    for (i = 0; i < PENDULUM_RUNTIME_NU; ++i) {
-        c->u[i] = PENDULUM_RUNTIME_R(0.0);
-    }
+    pendulum_runtime_fill(c->x_prev, PENDULUM_RUNTIME_R(0.0), PENDULUM_RUNTIME_NX);
+    pendulum_runtime_fill(c->u, PENDULUM_RUNTIME_R(0.0), PENDULUM_RUNTIME_NU);
     c->step_size = PENDULUM_RUNTIME_STEP_SIZE;
     c->started = 0;
     c->p[0] = PENDULUM_RUNTIME_R(1.0);
@@ -346,16 +368,13 @@ int pendulum_runtime_controller_step(pendulum_runtime_controller_t *c,
     pendulum_runtime_real_t lam_new[PENDULUM_RUNTIME_NX];
     pendulum_runtime_real_t u_new[PENDULUM_RUNTIME_NU];
     const pendulum_runtime_real_t *x_o;
-    int i;
     if (!c || !x_meas || !x_ref || !u || !pendulum_runtime_all_finite(x_meas, PENDULUM_RUNTIME_NX)
             || !pendulum_runtime_all_finite(x_ref, PENDULUM_RUNTIME_NX)) {
         return -1;
     }
     x_o = c->started ? c->x_prev : x_meas;
     pendulum_runtime_descent_theta(x_o, x_meas, x_ref, c->theta, d);
-    for (i = 0; i < PENDULUM_RUNTIME_NX; ++i) {
-        lam_new[i] = c->lam[i] + c->step_size * d[i];
-    }
+    pendulum_runtime_axpy(lam_new, c->lam, c->step_size, d, PENDULUM_RUNTIME_NX);
     pendulum_runtime_control_theta(x_meas, lam_new, c->theta, u_new);
     if (!pendulum_runtime_all_finite(lam_new, PENDULUM_RUNTIME_NX)
             || !pendulum_runtime_all_finite(u_new, PENDULUM_RUNTIME_NU)) {
@@ -401,7 +420,6 @@ int pendulum_runtime_offline_init_theta(const pendulum_runtime_real_t x0[],
     pendulum_runtime_real_t tol2;
     long it;
     int status;
-    int i, k;
     if (!x0 || !x_target || !theta || !lam || !pendulum_runtime_all_finite(x0, PENDULUM_RUNTIME_NX)
             || !pendulum_runtime_all_finite(x_target, PENDULUM_RUNTIME_NX)
             || (lam_start && !pendulum_runtime_all_finite(lam_start, PENDULUM_RUNTIME_NX))
@@ -415,26 +433,15 @@ int pendulum_runtime_offline_init_theta(const pendulum_runtime_real_t x0[],
     if (lam_start) {
         pendulum_runtime_copy(cur, lam_start, PENDULUM_RUNTIME_NX);
     } else {
-        for (i = 0; i < PENDULUM_RUNTIME_NX; ++i) {
-            cur[i] = PENDULUM_RUNTIME_R(0.0);
-        }
+        pendulum_runtime_fill(cur, PENDULUM_RUNTIME_R(0.0), PENDULUM_RUNTIME_NX);
     }
     status = 1;
     tol2 = tolerance * tolerance;
     for (it = 0; it < max_iterations; ++it) {
         pendulum_runtime_series_kernel(x0, cur, theta, a, b, cs);
-        for (i = 0; i < PENDULUM_RUNTIME_NX; ++i) {
-            pendulum_runtime_real_t acc = PENDULUM_RUNTIME_R(0.0);
-            for (k = PENDULUM_RUNTIME_SERIES_ORDER; k >= 0; --k) {
-                acc = acc * PENDULUM_RUNTIME_SAMPLE_TIME + a[k * PENDULUM_RUNTIME_NX + i];
-            }
-            x_f[i] = acc;
-        }
+        pendulum_runtime_horner(a, PENDULUM_RUNTIME_SERIES_ORDER + 1, PENDULUM_RUNTIME_NX, PENDULUM_RUNTIME_SAMPLE_TIME, 0, x_f);
         pendulum_runtime_descent_theta(x0, x_f, x_target, theta, d);
-        norm2 = PENDULUM_RUNTIME_R(0.0);
-        for (i = 0; i < PENDULUM_RUNTIME_NX; ++i) {
-            norm2 += d[i] * d[i];
-        }
+        norm2 = pendulum_runtime_dot(d, d, PENDULUM_RUNTIME_NX, PENDULUM_RUNTIME_R(0.0));
         if (!isfinite(norm2)) {
             break;
         }
@@ -442,9 +449,7 @@ int pendulum_runtime_offline_init_theta(const pendulum_runtime_real_t x0[],
             status = 0;
             break;
         }
-        for (i = 0; i < PENDULUM_RUNTIME_NX; ++i) {
-            cur[i] = cur[i] + step_size * d[i];
-        }
+        pendulum_runtime_axpy(cur, cur, step_size, d, PENDULUM_RUNTIME_NX);
     }
     pendulum_runtime_copy(lam, cur, PENDULUM_RUNTIME_NX);
     if (iterations) {

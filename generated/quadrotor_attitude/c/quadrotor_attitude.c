@@ -509,17 +509,46 @@ void quadrotor_attitude_input_coefficients(const quadrotor_attitude_real_t *QUAD
     quadrotor_attitude_series_kernel(x0, lam0, a, b, c);
 }
 
-/* sum_k coef[k][i] t^k by Horner's rule; coef is (M+1, n). */
-static void quadrotor_attitude_horner(const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT coef, int n, quadrotor_attitude_real_t t, quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT out)
+/* sum_k coef[k][i] t^k by Horner's rule, coef (rows, n); mean: sum_k coef[k][i] t^k / (k + 1),
+ * the mean of the series over [0, t]. */
+static void quadrotor_attitude_horner(const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT coef, int rows, int n, quadrotor_attitude_real_t t, int mean,
+    quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT out)
 {
     int i, k;
     for (i = 0; i < n; ++i) {
         quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-        for (k = QUADROTOR_ATTITUDE_SERIES_ORDER; k >= 0; --k) {
-            acc = acc * t + coef[k * n + i];
+        for (k = rows - 1; k >= 0; --k) {
+            acc = acc * t + (mean ? coef[k * n + i] / (quadrotor_attitude_real_t)(k + 1) : coef[k * n + i]);
         }
         out[i] = acc;
     }
+}
+
+/* dst = a + alpha b (dst may be a) */
+static void quadrotor_attitude_axpy(quadrotor_attitude_real_t *dst, const quadrotor_attitude_real_t *a, quadrotor_attitude_real_t alpha, const quadrotor_attitude_real_t *b, int n)
+{
+    int i;
+    for (i = 0; i < n; ++i) {
+        dst[i] = a[i] + alpha * b[i];
+    }
+}
+
+static void quadrotor_attitude_fill(quadrotor_attitude_real_t *dst, quadrotor_attitude_real_t value, int n)
+{
+    int i;
+    for (i = 0; i < n; ++i) {
+        dst[i] = value;
+    }
+}
+
+/* acc + a . b, summed left to right */
+static quadrotor_attitude_real_t quadrotor_attitude_dot(const quadrotor_attitude_real_t *a, const quadrotor_attitude_real_t *b, int n, quadrotor_attitude_real_t acc)
+{
+    int i;
+    for (i = 0; i < n; ++i) {
+        acc += a[i] * b[i];
+    }
+    return acc;
 }
 
 void quadrotor_attitude_series(const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT x0, const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT lam0, quadrotor_attitude_real_t t,
@@ -529,31 +558,24 @@ void quadrotor_attitude_series(const quadrotor_attitude_real_t *QUADROTOR_ATTITU
     quadrotor_attitude_real_t b[(QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * QUADROTOR_ATTITUDE_NX];
     quadrotor_attitude_real_t c[(QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * QUADROTOR_ATTITUDE_NU];
     quadrotor_attitude_series_kernel(x0, lam0, a, b, c);
-    quadrotor_attitude_horner(a, QUADROTOR_ATTITUDE_NX, t, x);
-    quadrotor_attitude_horner(b, QUADROTOR_ATTITUDE_NX, t, lam);
+    quadrotor_attitude_horner(a, QUADROTOR_ATTITUDE_SERIES_ORDER + 1, QUADROTOR_ATTITUDE_NX, t, 0, x);
+    quadrotor_attitude_horner(b, QUADROTOR_ATTITUDE_SERIES_ORDER + 1, QUADROTOR_ATTITUDE_NX, t, 0, lam);
 }
 
 /* Start the controller from lam0 (zeros if NULL). */
 int quadrotor_attitude_controller_init(quadrotor_attitude_controller_t *c,
     const quadrotor_attitude_real_t lam0[])
 {
-    int i;
     if (!c || (lam0 && !quadrotor_attitude_all_finite(lam0, QUADROTOR_ATTITUDE_NX))) {
         return -1;
     }
     if (lam0) {
         quadrotor_attitude_copy(c->lam, lam0, QUADROTOR_ATTITUDE_NX);
     } else {
-        for (i = 0; i < QUADROTOR_ATTITUDE_NX; ++i) {
-            c->lam[i] = QUADROTOR_ATTITUDE_R(0.0);
-        }
+        quadrotor_attitude_fill(c->lam, QUADROTOR_ATTITUDE_R(0.0), QUADROTOR_ATTITUDE_NX);
     }
-    for (i = 0; i < QUADROTOR_ATTITUDE_NX; ++i) {
-        c->x_prev[i] = QUADROTOR_ATTITUDE_R(0.0);
-    }
-    for (i = 0; i < QUADROTOR_ATTITUDE_NU; ++i) {
-        c->u[i] = QUADROTOR_ATTITUDE_R(0.0);
-    }
+    quadrotor_attitude_fill(c->x_prev, QUADROTOR_ATTITUDE_R(0.0), QUADROTOR_ATTITUDE_NX);
+    quadrotor_attitude_fill(c->u, QUADROTOR_ATTITUDE_R(0.0), QUADROTOR_ATTITUDE_NU);
     c->step_size = QUADROTOR_ATTITUDE_STEP_SIZE;
     c->started = 0;
     return 0;
@@ -569,16 +591,13 @@ int quadrotor_attitude_controller_step(quadrotor_attitude_controller_t *c,
     quadrotor_attitude_real_t lam_new[QUADROTOR_ATTITUDE_NX];
     quadrotor_attitude_real_t u_new[QUADROTOR_ATTITUDE_NU];
     const quadrotor_attitude_real_t *x_o;
-    int i;
     if (!c || !x_meas || !x_ref || !u || !quadrotor_attitude_all_finite(x_meas, QUADROTOR_ATTITUDE_NX)
             || !quadrotor_attitude_all_finite(x_ref, QUADROTOR_ATTITUDE_NX)) {
         return -1;
     }
     x_o = c->started ? c->x_prev : x_meas;
     quadrotor_attitude_descent(x_o, x_meas, x_ref, d);
-    for (i = 0; i < QUADROTOR_ATTITUDE_NX; ++i) {
-        lam_new[i] = c->lam[i] + c->step_size * d[i];
-    }
+    quadrotor_attitude_axpy(lam_new, c->lam, c->step_size, d, QUADROTOR_ATTITUDE_NX);
     quadrotor_attitude_control(x_meas, lam_new, u_new);
     if (!quadrotor_attitude_all_finite(lam_new, QUADROTOR_ATTITUDE_NX)
             || !quadrotor_attitude_all_finite(u_new, QUADROTOR_ATTITUDE_NU)) {
@@ -624,7 +643,6 @@ int quadrotor_attitude_offline_init_ex(const quadrotor_attitude_real_t x0[],
     quadrotor_attitude_real_t tol2;
     long it;
     int status;
-    int i, k;
     if (!x0 || !x_target || !lam || !quadrotor_attitude_all_finite(x0, QUADROTOR_ATTITUDE_NX)
             || !quadrotor_attitude_all_finite(x_target, QUADROTOR_ATTITUDE_NX)
             || (lam_start && !quadrotor_attitude_all_finite(lam_start, QUADROTOR_ATTITUDE_NX))
@@ -637,26 +655,15 @@ int quadrotor_attitude_offline_init_ex(const quadrotor_attitude_real_t x0[],
     if (lam_start) {
         quadrotor_attitude_copy(cur, lam_start, QUADROTOR_ATTITUDE_NX);
     } else {
-        for (i = 0; i < QUADROTOR_ATTITUDE_NX; ++i) {
-            cur[i] = QUADROTOR_ATTITUDE_R(0.0);
-        }
+        quadrotor_attitude_fill(cur, QUADROTOR_ATTITUDE_R(0.0), QUADROTOR_ATTITUDE_NX);
     }
     status = 1;
     tol2 = tolerance * tolerance;
     for (it = 0; it < max_iterations; ++it) {
         quadrotor_attitude_series_kernel(x0, cur, a, b, cs);
-        for (i = 0; i < QUADROTOR_ATTITUDE_NX; ++i) {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (k = QUADROTOR_ATTITUDE_SERIES_ORDER; k >= 0; --k) {
-                acc = acc * QUADROTOR_ATTITUDE_SAMPLE_TIME + a[k * QUADROTOR_ATTITUDE_NX + i];
-            }
-            x_f[i] = acc;
-        }
+        quadrotor_attitude_horner(a, QUADROTOR_ATTITUDE_SERIES_ORDER + 1, QUADROTOR_ATTITUDE_NX, QUADROTOR_ATTITUDE_SAMPLE_TIME, 0, x_f);
         quadrotor_attitude_descent(x0, x_f, x_target, d);
-        norm2 = QUADROTOR_ATTITUDE_R(0.0);
-        for (i = 0; i < QUADROTOR_ATTITUDE_NX; ++i) {
-            norm2 += d[i] * d[i];
-        }
+        norm2 = quadrotor_attitude_dot(d, d, QUADROTOR_ATTITUDE_NX, QUADROTOR_ATTITUDE_R(0.0));
         if (!isfinite(norm2)) {
             break;
         }
@@ -664,9 +671,7 @@ int quadrotor_attitude_offline_init_ex(const quadrotor_attitude_real_t x0[],
             status = 0;
             break;
         }
-        for (i = 0; i < QUADROTOR_ATTITUDE_NX; ++i) {
-            cur[i] = cur[i] + step_size * d[i];
-        }
+        quadrotor_attitude_axpy(cur, cur, step_size, d, QUADROTOR_ATTITUDE_NX);
     }
     quadrotor_attitude_copy(lam, cur, QUADROTOR_ATTITUDE_NX);
     if (iterations) {
