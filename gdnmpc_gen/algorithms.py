@@ -890,26 +890,9 @@ def ms_locals(program: ir.Program) -> tuple[Var, ...]:
         Var("rbest", ()), Var("wd", ()))
 
 
-def _names(ops) -> set[str]:
-    """Every name the statements (nested ones too) and their conditions mention."""
-    out: set[str] = set()
-
-    def visit(x):
-        if isinstance(x, str):
-            out.add(x)
-        elif isinstance(x, (tuple, list)):
-            for y in x:
-                visit(y)
-        elif dataclasses.is_dataclass(x):
-            for f in dataclasses.fields(x):
-                visit(getattr(x, f.name))
-    visit(ops)
-    return out
-
-
 def _only_used(local_vars, body) -> tuple[Var, ...]:
     """The locals the body mentions (the C build refuses an unused variable)."""
-    used = _names(body)
+    used = ir.names(body)
     return tuple(v for v in local_vars if v.name in used)
 
 

@@ -504,6 +504,52 @@ Op = Union[Call, Axpy, Copy, Fill, Horner, Row, Dot, Assign, Choose, Clamp, Proj
            If, Loop, Break, Return, Invoke]
 
 
+#: The fields of each statement that name variables (the others name a kernel or a
+#: procedure, or hold numbers and flags): the one definition of "which names an op uses".
+NAME_FIELDS: dict[type, tuple[str, ...]] = {
+    Call: ("args",), Invoke: ("args", "status"), Axpy: ("dst", "a", "alpha", "b"), Copy: ("dst", "src"),
+    Fill: ("dst",), SPD: ("A", "status"), Horner: ("dst", "coef", "t"), Row: ("dst", "src", "index"),
+    Dot: ("dst", "a", "b"), Assign: ("dst", "value", "factor", "plus"), Choose: ("dst", "a", "b"),
+    Clamp: ("dst", "lo", "hi"), ProjectBox: ("dst", "src", "weight", "lo", "hi"),
+    Freeze: ("dst", "value", "change", "lo", "hi"), BoxCheck: ("lo", "hi", "status"),
+    Solve: ("x", "A", "b", "status"), MatMul: ("dst", "a", "b", "add"), Transpose: ("dst", "src"),
+    GetRow: ("dst", "src", "index"), PutRow: ("dst", "src", "index"), If: (), Loop: ("counter", "count"),
+    Break: (), Return: ("code",)}
+
+
+def walk(ops):
+    """Every statement, nested ones included, in program order."""
+    for op in ops:
+        yield op
+        if isinstance(op, If):
+            yield from walk(op.then)
+            yield from walk(op.orelse)
+        elif isinstance(op, Loop):
+            yield from walk(op.body)
+
+
+def op_names(op) -> set[str]:
+    """The variable names one statement mentions (its condition's too, not a nested body's)."""
+    out: set[str] = set()
+    for f in NAME_FIELDS[type(op)]:
+        v = getattr(op, f)
+        if isinstance(v, str):
+            out.add(v)
+        elif isinstance(v, tuple):
+            out.update(x for x in v if isinstance(x, str))
+    if isinstance(op, (If, Choose)):
+        out.update(n for n, _ in _cond_names(op.cond))
+    return out
+
+
+def names(ops) -> set[str]:
+    """Every variable name the statements, nested ones included, mention."""
+    out: set[str] = set()
+    for op in walk(ops):
+        out |= op_names(op)
+    return out
+
+
 @dataclass(frozen=True)
 class Procedure:
     """A function of the generated API returning an int status. ``state`` is "none", "read"

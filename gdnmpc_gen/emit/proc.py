@@ -52,39 +52,12 @@ class ProcPrinter:
         return out
 
 
-def walk(ops):
-    """Every statement, nested ones included, in program order."""
-    for op in ops:
-        yield op
-        if isinstance(op, ir.If):
-            yield from walk(op.then)
-            yield from walk(op.orelse)
-        elif isinstance(op, ir.Loop):
-            yield from walk(op.body)
-
-
-def _cond_names(c) -> list[str]:
-    return [n for n, _ in ir._cond_names(c)]
+walk = ir.walk
 
 
 def used_names(proc: ir.Procedure) -> set[str]:
     """Every name a statement or condition of the body reads or writes."""
-    names: set[str] = set()
-    for op in walk(proc.body):
-        for f in ("dst", "a", "b", "src", "coef", "t", "alpha", "value", "factor", "lo", "hi",
-                  "x", "A", "status", "counter", "count", "weight", "change", "add", "index"):
-            v = getattr(op, f, None)
-            if isinstance(v, str):
-                names.add(v)
-        if isinstance(op, (ir.Call, ir.Invoke)):
-            names.update(op.args)
-        if isinstance(op, ir.Invoke) and op.status:
-            names.add(op.status)
-        if isinstance(op, ir.Return) and isinstance(op.code, str):
-            names.add(op.code)
-        if isinstance(op, (ir.If, ir.Choose)):
-            names.update(_cond_names(op.cond))
-    return names
+    return ir.names(proc.body)
 
 
 def needs(proc: ir.Procedure, *kinds: type) -> bool:
