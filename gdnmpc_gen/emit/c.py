@@ -441,9 +441,10 @@ class CProc(ProcPrinter):
 
     def function(self) -> str:
         proc, lines = self.proc, []
-        for v in proc.locals:
-            t = self.ctype(v.dtype)
-            lines.append(f"{t} {v.name}[{self.n(v.name)}];" if v.shape else f"{t} {v.name};")
+        for dtype in ("real", "int", "long"):   # one declaration per type
+            decls = [f"{v.name}[{self.n(v.name)}]" if v.shape else v.name for v in proc.locals if v.dtype == dtype]
+            if decls:
+                lines += _wrap(f"{self.ctype(dtype)} ", decls, ", ", ";", 4)
         for name, v in self.aliases.items():
             lines.append(f"const {self.ctype(v.dtype)} *{name};")
         loops = [op for op in walk(proc.body) if isinstance(op, (ir.Row, ir.Clamp, ir.SPD, ir.ProjectBox,

@@ -282,9 +282,7 @@ int coupled_tanks_controller_init(coupled_tanks_controller_t *c, const coupled_t
 int coupled_tanks_controller_step(coupled_tanks_controller_t *c, const coupled_tanks_real_t x_meas[],
     const coupled_tanks_real_t x_ref[], coupled_tanks_real_t u[])
 {
-    coupled_tanks_real_t d[COUPLED_TANKS_NX];
-    coupled_tanks_real_t lam_new[COUPLED_TANKS_NX];
-    coupled_tanks_real_t u_new[COUPLED_TANKS_NU];
+    coupled_tanks_real_t d[COUPLED_TANKS_NX], lam_new[COUPLED_TANKS_NX], u_new[COUPLED_TANKS_NU];
     const coupled_tanks_real_t *x_o;
     if (!c || !x_meas || !x_ref || !u || !coupled_tanks_all_finite(x_meas, COUPLED_TANKS_NX)
             || !coupled_tanks_all_finite(x_ref, COUPLED_TANKS_NX)) {
@@ -328,16 +326,12 @@ int coupled_tanks_offline_init_ex(const coupled_tanks_real_t x0[],
     coupled_tanks_real_t step_size, coupled_tanks_real_t tolerance, long max_iterations,
     coupled_tanks_real_t lam[], long *iterations)
 {
-    coupled_tanks_real_t cur[COUPLED_TANKS_NX];
-    coupled_tanks_real_t a[(COUPLED_TANKS_SERIES_ORDER + 1) * COUPLED_TANKS_NX];
-    coupled_tanks_real_t b[(COUPLED_TANKS_SERIES_ORDER + 1) * COUPLED_TANKS_NX];
-    coupled_tanks_real_t cs[(COUPLED_TANKS_SERIES_ORDER + 1) * COUPLED_TANKS_NU];
-    coupled_tanks_real_t x_f[COUPLED_TANKS_NX];
-    coupled_tanks_real_t d[COUPLED_TANKS_NX];
-    coupled_tanks_real_t norm2;
-    coupled_tanks_real_t tol2;
-    long it;
+    coupled_tanks_real_t cur[COUPLED_TANKS_NX], a[(COUPLED_TANKS_SERIES_ORDER + 1) * COUPLED_TANKS_NX],
+        b[(COUPLED_TANKS_SERIES_ORDER + 1) * COUPLED_TANKS_NX],
+        cs[(COUPLED_TANKS_SERIES_ORDER + 1) * COUPLED_TANKS_NU], x_f[COUPLED_TANKS_NX],
+        d[COUPLED_TANKS_NX], norm2, tol2;
     int status;
+    long it;
     if (!x0 || !x_target || !lam || !coupled_tanks_all_finite(x0, COUPLED_TANKS_NX)
             || !coupled_tanks_all_finite(x_target, COUPLED_TANKS_NX)
             || (lam_start && !coupled_tanks_all_finite(lam_start, COUPLED_TANKS_NX))

@@ -257,12 +257,10 @@ int damped_pendulum_controller_step(damped_pendulum_controller_t *c,
     const damped_pendulum_real_t x_meas[], const damped_pendulum_real_t x_ref[],
     damped_pendulum_real_t u[])
 {
-    damped_pendulum_real_t d[DAMPED_PENDULUM_NX];
-    damped_pendulum_real_t lam_new[DAMPED_PENDULUM_NX];
-    damped_pendulum_real_t u_new[DAMPED_PENDULUM_NU];
-    damped_pendulum_real_t a[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NX];
-    damped_pendulum_real_t b[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NX];
-    damped_pendulum_real_t coef[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NU];
+    damped_pendulum_real_t d[DAMPED_PENDULUM_NX], lam_new[DAMPED_PENDULUM_NX], u_new[DAMPED_PENDULUM_NU],
+        a[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NX],
+        b[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NX],
+        coef[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NU];
     const damped_pendulum_real_t *x_o;
     if (!c || !x_meas || !x_ref || !u || !damped_pendulum_all_finite(x_meas, DAMPED_PENDULUM_NX)
             || !damped_pendulum_all_finite(x_ref, DAMPED_PENDULUM_NX)) {
@@ -308,16 +306,13 @@ int damped_pendulum_offline_init_ex(const damped_pendulum_real_t x0[],
     damped_pendulum_real_t step_size, damped_pendulum_real_t tolerance, long max_iterations,
     damped_pendulum_real_t lam[], long *iterations)
 {
-    damped_pendulum_real_t cur[DAMPED_PENDULUM_NX];
-    damped_pendulum_real_t a[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NX];
-    damped_pendulum_real_t b[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NX];
-    damped_pendulum_real_t cs[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NU];
-    damped_pendulum_real_t x_f[DAMPED_PENDULUM_NX];
-    damped_pendulum_real_t d[DAMPED_PENDULUM_NX];
-    damped_pendulum_real_t norm2;
-    damped_pendulum_real_t tol2;
-    long it;
+    damped_pendulum_real_t cur[DAMPED_PENDULUM_NX],
+        a[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NX],
+        b[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NX],
+        cs[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NU], x_f[DAMPED_PENDULUM_NX],
+        d[DAMPED_PENDULUM_NX], norm2, tol2;
     int status;
+    long it;
     if (!x0 || !x_target || !lam || !damped_pendulum_all_finite(x0, DAMPED_PENDULUM_NX)
             || !damped_pendulum_all_finite(x_target, DAMPED_PENDULUM_NX)
             || (lam_start && !damped_pendulum_all_finite(lam_start, DAMPED_PENDULUM_NX))

@@ -749,11 +749,10 @@ static int pendulum_newton_shoot(const pendulum_newton_real_t lam[],
     const pendulum_newton_real_t uref[], pendulum_newton_real_t xs[], pendulum_newton_real_t ls[],
     pendulum_newton_real_t coef[], pendulum_newton_real_t next[])
 {
-    pendulum_newton_real_t a[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t b[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t cs[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
+    pendulum_newton_real_t a[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX],
+        b[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX],
+        cs[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU], rs[PENDULUM_NEWTON_NX];
     int seg;
-    pendulum_newton_real_t rs[PENDULUM_NEWTON_NX];
     int i;
     pendulum_newton_copy(xs, x0, PENDULUM_NEWTON_NX);
     pendulum_newton_copy(ls, lam, PENDULUM_NEWTON_NX);
@@ -780,14 +779,11 @@ static int pendulum_newton_shoot_tangent(const pendulum_newton_real_t lam[],
     pendulum_newton_real_t sx[], pendulum_newton_real_t sl[], pendulum_newton_real_t coef[],
     pendulum_newton_real_t next[])
 {
-    pendulum_newton_real_t a[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t b[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t cs[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
-    pendulum_newton_real_t da[9 * 4];
-    pendulum_newton_real_t db[9 * 4];
-    pendulum_newton_real_t dcs[9 * 2];
+    pendulum_newton_real_t a[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX],
+        b[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX],
+        cs[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU], da[9 * 4], db[9 * 4], dcs[9 * 2],
+        rs[PENDULUM_NEWTON_NX];
     int seg;
-    pendulum_newton_real_t rs[PENDULUM_NEWTON_NX];
     int i;
     pendulum_newton_copy(xs, x0, PENDULUM_NEWTON_NX);
     pendulum_newton_copy(ls, lam, PENDULUM_NEWTON_NX);
@@ -815,9 +811,7 @@ static int pendulum_newton_newton_merit(const pendulum_newton_real_t lam[],
     const pendulum_newton_real_t r_end[], const pendulum_newton_real_t uref[],
     pendulum_newton_real_t *r2, pendulum_newton_real_t coef[], pendulum_newton_real_t next[])
 {
-    pendulum_newton_real_t xs[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t ls[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t res[PENDULUM_NEWTON_NX];
+    pendulum_newton_real_t xs[PENDULUM_NEWTON_NX], ls[PENDULUM_NEWTON_NX], res[PENDULUM_NEWTON_NX];
     (void)pendulum_newton_shoot(lam, x0, xr, uref, xs, ls, coef, next);
     pendulum_newton_newton_residual(xs, ls, r_end, res);
     *r2 = pendulum_newton_dot(res, res, PENDULUM_NEWTON_NX, PENDULUM_NEWTON_R(0.0));
@@ -831,29 +825,12 @@ static int pendulum_newton_newton_iterate(pendulum_newton_real_t cur[],
     pendulum_newton_real_t *r2, int *nits, int *nls, pendulum_newton_real_t coef[],
     pendulum_newton_real_t next[])
 {
-    pendulum_newton_real_t xs[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t ls[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t sx[4];
-    pendulum_newton_real_t sl[4];
-    pendulum_newton_real_t res[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t jac[4];
-    pendulum_newton_real_t A[4];
-    pendulum_newton_real_t g[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t dlam[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t trial[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t mres[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t dls[PENDULUM_NEWTON_NX];
-    int ls_it;
-    int st;
-    int ok;
-    pendulum_newton_real_t alpha;
-    pendulum_newton_real_t r2t;
-    pendulum_newton_real_t r2q;
-    pendulum_newton_real_t d2;
-    pendulum_newton_real_t c2;
-    pendulum_newton_real_t lim;
-    pendulum_newton_real_t next_t[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t coef_t[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
+    pendulum_newton_real_t xs[PENDULUM_NEWTON_NX], ls[PENDULUM_NEWTON_NX], sx[4], sl[4],
+        res[PENDULUM_NEWTON_NX], jac[4], A[4], g[PENDULUM_NEWTON_NX], dlam[PENDULUM_NEWTON_NX],
+        trial[PENDULUM_NEWTON_NX], mres[PENDULUM_NEWTON_NX], dls[PENDULUM_NEWTON_NX], alpha, r2t, r2q,
+        d2, c2, lim, next_t[PENDULUM_NEWTON_NX],
+        coef_t[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
+    int ls_it, st, ok;
     pendulum_newton_fill(coef_t, PENDULUM_NEWTON_R(0.0), (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
     pendulum_newton_fill(next_t, PENDULUM_NEWTON_R(0.0), PENDULUM_NEWTON_NX);
     *nits = *nits + 1;
@@ -918,18 +895,11 @@ static int pendulum_newton_newton_step_core(pendulum_newton_controller_t *c,
     const pendulum_newton_real_t x_meas[], const pendulum_newton_real_t xr[],
     pendulum_newton_real_t u[])
 {
-    long it;
-    pendulum_newton_real_t r2;
-    pendulum_newton_real_t cur[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t u_new[PENDULUM_NEWTON_NU];
-    pendulum_newton_real_t next[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t coef[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
-    long nit;
-    pendulum_newton_real_t tol2;
-    int nits;
-    int nls;
-    pendulum_newton_real_t r_end[PENDULUM_NEWTON_NX];
-    int code;
+    pendulum_newton_real_t r2, cur[PENDULUM_NEWTON_NX], u_new[PENDULUM_NEWTON_NU],
+        next[PENDULUM_NEWTON_NX], coef[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU], tol2,
+        r_end[PENDULUM_NEWTON_NX];
+    int nits, nls, code;
+    long it, nit;
     int i;
     pendulum_newton_copy(cur, c->lam_next, PENDULUM_NEWTON_NX);
     if (c->started) {
@@ -984,14 +954,10 @@ static int pendulum_newton_newton_solve_core(const pendulum_newton_real_t x0[],
     pendulum_newton_real_t cur[], long iterations, pendulum_newton_real_t lam[],
     pendulum_newton_real_t *residual)
 {
+    pendulum_newton_real_t r2, next[PENDULUM_NEWTON_NX],
+        coef[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU], r_end[PENDULUM_NEWTON_NX];
+    int nits, nls, code;
     long it;
-    pendulum_newton_real_t r2;
-    pendulum_newton_real_t next[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t coef[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
-    int nits;
-    int nls;
-    pendulum_newton_real_t r_end[PENDULUM_NEWTON_NX];
-    int code;
     int i;
     r2 = PENDULUM_NEWTON_R(0.0);
     nits = 0;
@@ -1049,9 +1015,8 @@ int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
     const pendulum_newton_real_t x_meas[], const pendulum_newton_real_t x_ref[],
     pendulum_newton_real_t u[])
 {
-    int seg;
     pendulum_newton_real_t xr[13 * PENDULUM_NEWTON_NX];
-    int code;
+    int seg, code;
     int i;
     if (!c || !x_meas || !x_ref || !u || !pendulum_newton_all_finite(x_meas, PENDULUM_NEWTON_NX)
             || !pendulum_newton_all_finite(x_ref, PENDULUM_NEWTON_NX)) {
@@ -1089,16 +1054,13 @@ int pendulum_newton_offline_init_ex(const pendulum_newton_real_t x0[],
     pendulum_newton_real_t step_size, pendulum_newton_real_t tolerance, long max_iterations,
     pendulum_newton_real_t lam[], long *iterations)
 {
-    pendulum_newton_real_t cur[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t a[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t b[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t cs[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
-    pendulum_newton_real_t x_f[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t d[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t norm2;
-    pendulum_newton_real_t tol2;
-    long it;
+    pendulum_newton_real_t cur[PENDULUM_NEWTON_NX],
+        a[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX],
+        b[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX],
+        cs[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU], x_f[PENDULUM_NEWTON_NX],
+        d[PENDULUM_NEWTON_NX], norm2, tol2;
     int status;
+    long it;
     if (!x0 || !x_target || !lam || !pendulum_newton_all_finite(x0, PENDULUM_NEWTON_NX)
             || !pendulum_newton_all_finite(x_target, PENDULUM_NEWTON_NX)
             || (lam_start && !pendulum_newton_all_finite(lam_start, PENDULUM_NEWTON_NX))
@@ -1147,10 +1109,8 @@ int pendulum_newton_newton_solve(const pendulum_newton_real_t x0[],
     const pendulum_newton_real_t lam_start[], long iterations, pendulum_newton_real_t lam[],
     pendulum_newton_real_t *residual)
 {
-    int seg;
-    pendulum_newton_real_t cur[PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t xr[13 * PENDULUM_NEWTON_NX];
-    int code;
+    pendulum_newton_real_t cur[PENDULUM_NEWTON_NX], xr[13 * PENDULUM_NEWTON_NX];
+    int seg, code;
     int i;
     if (!x0 || !x_ref || !u_ref || !lam || !residual
             || !pendulum_newton_all_finite(x0, PENDULUM_NEWTON_NX)

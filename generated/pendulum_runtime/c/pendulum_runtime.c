@@ -364,9 +364,8 @@ int pendulum_runtime_controller_step(pendulum_runtime_controller_t *c,
     const pendulum_runtime_real_t x_meas[], const pendulum_runtime_real_t x_ref[],
     pendulum_runtime_real_t u[])
 {
-    pendulum_runtime_real_t d[PENDULUM_RUNTIME_NX];
-    pendulum_runtime_real_t lam_new[PENDULUM_RUNTIME_NX];
-    pendulum_runtime_real_t u_new[PENDULUM_RUNTIME_NU];
+    pendulum_runtime_real_t d[PENDULUM_RUNTIME_NX], lam_new[PENDULUM_RUNTIME_NX],
+        u_new[PENDULUM_RUNTIME_NU];
     const pendulum_runtime_real_t *x_o;
     if (!c || !x_meas || !x_ref || !u || !pendulum_runtime_all_finite(x_meas, PENDULUM_RUNTIME_NX)
             || !pendulum_runtime_all_finite(x_ref, PENDULUM_RUNTIME_NX)) {
@@ -410,16 +409,13 @@ int pendulum_runtime_offline_init_theta(const pendulum_runtime_real_t x0[],
     pendulum_runtime_real_t step_size, pendulum_runtime_real_t tolerance, long max_iterations,
     const pendulum_runtime_real_t theta[], pendulum_runtime_real_t lam[], long *iterations)
 {
-    pendulum_runtime_real_t cur[PENDULUM_RUNTIME_NX];
-    pendulum_runtime_real_t a[(PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NX];
-    pendulum_runtime_real_t b[(PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NX];
-    pendulum_runtime_real_t cs[(PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NU];
-    pendulum_runtime_real_t x_f[PENDULUM_RUNTIME_NX];
-    pendulum_runtime_real_t d[PENDULUM_RUNTIME_NX];
-    pendulum_runtime_real_t norm2;
-    pendulum_runtime_real_t tol2;
-    long it;
+    pendulum_runtime_real_t cur[PENDULUM_RUNTIME_NX],
+        a[(PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NX],
+        b[(PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NX],
+        cs[(PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NU], x_f[PENDULUM_RUNTIME_NX],
+        d[PENDULUM_RUNTIME_NX], norm2, tol2;
     int status;
+    long it;
     if (!x0 || !x_target || !theta || !lam || !pendulum_runtime_all_finite(x0, PENDULUM_RUNTIME_NX)
             || !pendulum_runtime_all_finite(x_target, PENDULUM_RUNTIME_NX)
             || (lam_start && !pendulum_runtime_all_finite(lam_start, PENDULUM_RUNTIME_NX))
@@ -466,8 +462,7 @@ int pendulum_runtime_offline_init_theta(const pendulum_runtime_real_t x0[],
 int pendulum_runtime_controller_set_parameters(pendulum_runtime_controller_t *c,
     const pendulum_runtime_real_t p[])
 {
-    pendulum_runtime_real_t theta[PENDULUM_RUNTIME_NTHETA];
-    pendulum_runtime_real_t r[PENDULUM_RUNTIME_NU * PENDULUM_RUNTIME_NU];
+    pendulum_runtime_real_t theta[PENDULUM_RUNTIME_NTHETA], r[PENDULUM_RUNTIME_NU * PENDULUM_RUNTIME_NU];
     int st;
     int i, j, l;
     if (!c || !p || !pendulum_runtime_all_finite(p, PENDULUM_RUNTIME_NP)) {

@@ -587,9 +587,8 @@ int quadrotor_attitude_controller_step(quadrotor_attitude_controller_t *c,
     const quadrotor_attitude_real_t x_meas[], const quadrotor_attitude_real_t x_ref[],
     quadrotor_attitude_real_t u[])
 {
-    quadrotor_attitude_real_t d[QUADROTOR_ATTITUDE_NX];
-    quadrotor_attitude_real_t lam_new[QUADROTOR_ATTITUDE_NX];
-    quadrotor_attitude_real_t u_new[QUADROTOR_ATTITUDE_NU];
+    quadrotor_attitude_real_t d[QUADROTOR_ATTITUDE_NX], lam_new[QUADROTOR_ATTITUDE_NX],
+        u_new[QUADROTOR_ATTITUDE_NU];
     const quadrotor_attitude_real_t *x_o;
     if (!c || !x_meas || !x_ref || !u || !quadrotor_attitude_all_finite(x_meas, QUADROTOR_ATTITUDE_NX)
             || !quadrotor_attitude_all_finite(x_ref, QUADROTOR_ATTITUDE_NX)) {
@@ -633,16 +632,13 @@ int quadrotor_attitude_offline_init_ex(const quadrotor_attitude_real_t x0[],
     quadrotor_attitude_real_t step_size, quadrotor_attitude_real_t tolerance, long max_iterations,
     quadrotor_attitude_real_t lam[], long *iterations)
 {
-    quadrotor_attitude_real_t cur[QUADROTOR_ATTITUDE_NX];
-    quadrotor_attitude_real_t a[(QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * QUADROTOR_ATTITUDE_NX];
-    quadrotor_attitude_real_t b[(QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * QUADROTOR_ATTITUDE_NX];
-    quadrotor_attitude_real_t cs[(QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * QUADROTOR_ATTITUDE_NU];
-    quadrotor_attitude_real_t x_f[QUADROTOR_ATTITUDE_NX];
-    quadrotor_attitude_real_t d[QUADROTOR_ATTITUDE_NX];
-    quadrotor_attitude_real_t norm2;
-    quadrotor_attitude_real_t tol2;
-    long it;
+    quadrotor_attitude_real_t cur[QUADROTOR_ATTITUDE_NX],
+        a[(QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * QUADROTOR_ATTITUDE_NX],
+        b[(QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * QUADROTOR_ATTITUDE_NX],
+        cs[(QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * QUADROTOR_ATTITUDE_NU], x_f[QUADROTOR_ATTITUDE_NX],
+        d[QUADROTOR_ATTITUDE_NX], norm2, tol2;
     int status;
+    long it;
     if (!x0 || !x_target || !lam || !quadrotor_attitude_all_finite(x0, QUADROTOR_ATTITUDE_NX)
             || !quadrotor_attitude_all_finite(x_target, QUADROTOR_ATTITUDE_NX)
             || (lam_start && !quadrotor_attitude_all_finite(lam_start, QUADROTOR_ATTITUDE_NX))
