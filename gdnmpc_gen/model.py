@@ -58,7 +58,7 @@ class SettingSpec:
 
 
 #: The controller settings, in header order. Adding one is an entry here (and its use in
-#: algorithms.py, and a line of docs/spec-format.md): see docs/architecture.md.
+#: algorithms/paper.py, and a line of docs/spec-format.md): see docs/architecture.md.
 CONTROLLER_SETTINGS = (
     SettingSpec("sample_time", "positive", None, "Ts, seconds"),
     SettingSpec("step_size", "positive", None, "mu, the gradient step of Algorithms 1-3"),

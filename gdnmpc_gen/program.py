@@ -161,7 +161,7 @@ def limit_kernels(p: pmp_mod.PMP, model: Model, coefs: Coefficients | None = Non
     """For a spec with constraints: `limits` (the box; a missing bound is +-NO_BOUND),
     `input_weight` (R, only when it is not diagonal: the box projection needs it),
     `input_descent` (z, the descent step in input coordinates) and `lift` (d = G~(x) z),
-    which the anti-windup rule of algorithms.py works with. Bounds and R may depend on
+    which the anti-windup rule of algorithms/limits.py works with. Bounds and R may depend on
     runtime parameters: those kernels then read theta like every other."""
     lim = model.limits
     if lim is None:

@@ -174,7 +174,7 @@ PROGRAMS = {
 
 # ---------------------------------------------------------------------------------------
 # References shared by the emitter tests: interp, for kernels and whole procedures (the
-# controller algorithms of algorithms.py; interp itself is checked against closed forms
+# controller algorithms of algorithms/; interp itself is checked against closed forms
 # in tests/test_interp.py)
 
 import functools  # noqa: E402

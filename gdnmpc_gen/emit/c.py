@@ -6,7 +6,7 @@ loop over the order k (heyoka's compact mode) with the temporaries' coefficients
 local array, so code size does not grow with M, or, with `series_form: unrolled` and at
 most UNROLL_TERMS Cauchy-product terms, the same statements written out per order with literal indices
 (the same sums in the same order, about 2.5x fewer instructions). A procedure (`CProc`, the controller
-algorithms of algorithms.py) becomes an int function: the argument checks, then its
+algorithms of algorithms/) becomes an int function: the argument checks, then its
 statements as loops over `i`; nothing is allocated and nothing needs libm. The golden
 vectors are interp's, for kernels and whole procedures alike.
 """
@@ -1480,7 +1480,7 @@ def step_stack(program: ir.Program) -> dict:
     """Terms of `<NAME>_STEP_STACK_BYTES` = reals * sizeof(real_t) + frames * words *
     sizeof(void *), a bound on the stack of `controller_step` and everything it calls.
 
-    Read off the IR from controller_step down (algorithms.py): `reals` sums a procedure's
+    Read off the IR from controller_step down (algorithms/): `reals` sums a procedure's
     real locals, the solver's working copy where it solves, and, over every kernel it calls
     (so it holds even when the compiler inlines them all into one frame without sharing
     slots), one slot per live temporary of a straight-line kernel (every `const real_t tN`

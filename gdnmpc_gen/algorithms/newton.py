@@ -1,0 +1,473 @@
+"""Algorithm newton (docs/newton.md), single shooting: the tracking TPBVP over the horizon T
+per sample, by Newton on the series shooting map lam0 -> res(x(T), lam(T)), warm-started."""
+
+from __future__ import annotations
+
+from .. import ir
+from ..ir import (Arg, Assign, Axpy, Break, Call, Clamp, Const, Copy, Dot, Field, Fill, Finite, Flag, Horner, If,
+                   Less, Loop, Not, Or, Invoke, Present, Procedure, PutRow, Return, Row, Setting, Solve, Var)
+from .common import (M1, NU, NX, _by_name, _only_used, limited, subroutine)
+from .limits import (_free_and_bound, box_segment, limit_locals, load_limits, newton_box_start)
+from .paper import DESCRIPTIONS
+
+NEWTON_STATE = (
+    Field(Var("coef", M1, doc="series of u(t) over the current sample")),
+    Field(Var("lam_next", NX, doc="warm start of the next step: lam(Ts) of the last solution")),
+    Field(Var("u_ref", NU, doc="input offset of the tracking cost (cost.u_ref)"), tunable=True),
+    Field(Var("residual", (), doc="squared norm of the terminal residual after the last step")),
+    Field(Var("iterations", (), "int", doc="Newton iterations the last step ran")),
+    Field(Var("line_search_steps", (), "int", doc="trial points of the line search in the last step")),
+)
+
+
+#: a positive code is a warning (the step's u and state are the best iterate's, state
+#: advanced, as acados' MAXITER); a negative one a failure (state unchanged)
+NOT_CONVERGED = 1
+
+
+NEWTON_CODES = ((-1, "bad input (NULL or non-finite)"),
+                (-2, "non-finite result"),
+                (-3, "singular Newton system"),
+                (NOT_CONVERGED, "not converged: |res| after the iterations is above RESIDUAL_TOLERANCE; "
+                                "u and the state are the best iterate's"))
+
+
+#: a step's counters (locals), committed to the fields iterations, line_search_steps
+COUNTERS = (Var("nits", (), "int"), Var("nls", (), "int"))
+
+
+def convergence_verdict() -> tuple:
+    """The end of a newton step, after its state is committed: the counters, then 1 where
+    sqrt(r2) > residual_tolerance (r2 the squared residual, or multiple shooting's merit)."""
+    return (Assign("c.iterations", "nits"), Assign("c.line_search_steps", "nls"),
+            Assign("tol2", Setting("residual_tolerance"), Setting("residual_tolerance")),
+            If(Less("tol2", "r2"), (Return(NOT_CONVERGED),)))
+
+
+def jacobian_rows(program: ir.Program) -> int:
+    """Coefficient rows of the tangent block's series: jacobian_order + 1."""
+    return program.kernel("newton_tangent").order + 1
+
+
+def newton_locals(program: ir.Program) -> tuple[Var, ...]:
+    n2 = program.nx * program.nx
+    mj = jacobian_rows(program)
+    low = mj != program.series_order + 1
+    jac_series = (Var("ja", (mj, "NX")), Var("jb", (mj, "NX")), Var("jc", (mj, "NU"))) if low else ()
+    return (Var("xs", NX), Var("ls", NX), Var("sx", (n2,)), Var("sl", (n2,)),
+            Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("cs", M1), *jac_series,
+            Var("da", (mj, n2)), Var("db", (mj, n2)), Var("dcs", (mj, program.nx * program.nu)),
+            Var("res", NX), Var("jac", (n2,)),
+            Var("A", (n2,)), Var("g", NX), Var("dlam", NX), Var("trial", NX), Var("mres", NX), Var("dls", NX),
+            Var("it", (), "long"),
+            Var("seg", (), "int"), Var("ls_it", (), "int"), Var("st", (), "int"), Var("ok", (), "int"),
+            Var("alpha", ()), Var("r2", ()), Var("r2t", ()), Var("r2q", ()), Var("d2", ()),
+            Var("c2", ()), Var("lim", ())) + _limit_locals(program)
+
+
+def _limit_locals(program: ir.Program) -> tuple[Var, ...]:
+    if not limited(program):
+        return ()
+    return limit_locals(program) + (
+        Var("vs", M1), Var("dvs", ("M1", program.nx * program.nu)), Var("vt", NU),
+        Var("free", NU), Var("ubnd", NU), Var("ih", NU), Var("il", NU), Var("ih0", NU), Var("il0", NU),
+        Var("dih", NU), Var("pone", NU), Var("mone", NU),
+        Var("rem", ()), Var("tp", ()), Var("ta", ()), Var("tb", ()), Var("tm", ()), Var("dt", ()),
+        Var("chg", ()), Var("chg2", ()), Var("sw", (), "int"),
+        Var("pc", (), "long"), Var("sq", (), "long"), Var("bi", (), "long"))
+
+
+def segment(r: str, uref: str, tangent: bool, keep: tuple | None = None, low: bool = False,
+            seeds: tuple = (("sx", "sl"),)) -> list:
+    """The ops of one sub-interval from (xs, ls) (and the tangent block sx, sl), with the
+    running cost's reference r over it: the series (with the tangent, one call of the
+    fused kernel gives both; `low`: the Jacobian at a lower order, jacobian_order, so the
+    primal series is a call of its own), then xs, ls (sx, sl) at its end. `keep` = (coef,
+    next): the first sub-interval's u series and lam(Ts), what the step applies and
+    warm-starts from, so the accepted point needs no shooting of its own. `seeds`: the
+    tangent blocks carried (multiple shooting: (sxa, sla) and (sxb, slb), 2 NX directions;
+    the fused kernel once per block, the primal series recomputed alike)."""
+    series = Call("newton_series", ("xs", "ls", r, uref, "a", "b", "cs"))
+    if tangent and len(seeds) > 1:
+        h = Setting("sub_interval")
+        seg = []
+        for sx, sl in seeds:
+            seg += [Call("newton_tangent", ("xs", "ls", r, uref, sx, sl, "a", "b", "cs", "da", "db", "dcs")),
+                    Horner(sx, "da", h), Horner(sl, "db", h)]
+        return seg + [Horner("xs", "a", h), Horner("ls", "b", h)]
+    if not tangent:
+        seg = [series]
+    elif low:
+        seg = [series, Call("newton_tangent", ("xs", "ls", r, uref, "sx", "sl", "ja", "jb", "jc",
+                                               "da", "db", "dcs"))]
+    else:
+        seg = [Call("newton_tangent", ("xs", "ls", r, uref, "sx", "sl", "a", "b", "cs", "da", "db", "dcs"))]
+    if keep:
+        seg.append(If(Less("seg", Const(1.0)), (Copy(keep[0], "cs"),
+                                                 Horner(keep[1], "b", Setting("sample_time")))))
+    h = Setting("sub_interval")
+    seg += [Horner("xs", "a", h), Horner("ls", "b", h)]
+    if tangent:
+        seg += [Horner("sx", "da", h), Horner("sl", "db", h)]
+    return seg
+
+
+# The single-shooting subroutines (one copy each in the generated code). Every reference
+# is the preview form's (the INTERVALS + 1 nodes, sub-interval k tracking the mean of
+# nodes k and k + 1): the simple form passes its x_ref at every node, whose mean is x_ref
+# exactly ((a + a) / 2 = a in binary floating point), so both forms share one body.
+SHOOT, SHOOT_TANGENT, BOX, BOX_TANGENT = "shoot", "shoot_tangent", "box_segment", "box_segment_tangent"
+
+
+ITERATE, STEP_CORE, SOLVE_CORE = "newton_iterate", "newton_step_core", "newton_solve_core"
+
+
+MERIT = "newton_merit"
+
+
+def newton_pool(program: ir.Program) -> tuple[Var, ...]:
+    """Every variable the single-shooting procedures use; each takes what it mentions."""
+    k1 = program.setting("intervals") + 1
+    return newton_locals(program) + (
+        Var("cur", NX), Var("u_new", NU), Var("next", NX), Var("coef", M1), Var("next_t", NX),
+        Var("coef_t", M1), Var("nit", (), "long"), Var("tol2", ()), *COUNTERS, Var("r_end", NX),
+        Var("rs", NX), Var("um", NU), Var("usum", NU), Var("xr", (k1, "NX")), Var("code", (), "int"),
+        Var("length", ()))
+
+
+def _keeps(program: ir.Program) -> bool:
+    """Whether a shooting keeps the first sub-interval's u series and lam(Ts) (not with the
+    box: its held input comes from a shooting of its own over Ts)."""
+    return not limited(program)
+
+
+def shoot_procedure(program: ir.Program, tangent: bool) -> Procedure:
+    """xs, ls (and the tangent block sx, sl) at T from (x0, lam) over the sub-intervals:
+    the series restarted at each sub-interval's end, the tangent block chained through."""
+    n2 = program.nx * program.nx
+    pool = newton_pool(program)
+    ops = [Copy("xs", "x0"), Copy("ls", "lam")]
+    if tangent:
+        ops.append(Call("newton_start", ("sx", "sl")))
+    pick = Row("rs", "xr", "seg", mean=True)
+    if limited(program):   # the box: switched pieces
+        if tangent:
+            body = (Assign("length", Setting("sub_interval")),
+                    Invoke(BOX_TANGENT, ("xs", "ls", "sx", "sl", "rs", "uref", "length")))
+        else:
+            ops.append(Fill("usum"))
+            body = (Assign("length", Setting("sub_interval")),
+                    Invoke(BOX, ("xs", "ls", "rs", "uref", "length", "usum")))
+    else:
+        low = jacobian_rows(program) != program.series_order + 1
+        body = tuple(segment("rs", "uref", tangent, ("coef", "next"), low))
+    ops.append(Loop("seg", Setting("intervals"), (pick, *body)))
+    args = [(Var("lam", NX), "in"), (Var("x0", NX), "in"), (Var("xr", (program.setting("intervals") + 1, "NX")), "in"),
+            (Var("uref", NU), "in"), (Var("xs", NX), "out"), (Var("ls", NX), "out")]
+    if tangent:
+        args += [(Var("sx", (n2,)), "out"), (Var("sl", (n2,)), "out")]
+    if _keeps(program):
+        args += [(Var("coef", M1), "out"), (Var("next", NX), "out")]
+    what = "and the tangent block " if tangent else ""
+    return subroutine(SHOOT_TANGENT if tangent else SHOOT,
+                      f"x(T), lam(T) {what}from (x0, lam) over the sub-intervals (reference xr at the nodes).",
+                      args, (*ops, Return(0)), pool)
+
+
+def box_procedure(program: ir.Program, tangent: bool) -> Procedure:
+    n2 = program.nx * program.nx
+    args = [(Var("xs", NX), "inout"), (Var("ls", NX), "inout")]
+    if tangent:
+        args += [(Var("sx", (n2,)), "inout"), (Var("sl", (n2,)), "inout")]
+    args += [(Var("r", NX), "in"), (Var("uref", NU), "in"), (Var("length", ()), "in")]
+    if not tangent:
+        args.append((Var("usum", NU), "inout"))
+    return subroutine(BOX_TANGENT if tangent else BOX, "One sub-interval over `length` with the input box, "
+                      "split at the switching times" + (" (with the tangent block)." if tangent else
+                                                        "; usum += the integral of u over it."),
+                      args, box_segment(program, tangent), newton_pool(program))
+
+
+def _shoot_args(program: ir.Program, lam: str, x0: str, xr: str, uref: str, tangent: bool, keep=()) -> tuple:
+    out = (lam, x0, xr, uref, "xs", "ls") + (("sx", "sl") if tangent else ())
+    return out + (tuple(keep) if _keeps(program) else ())
+
+
+def iterate_procedure(program: ir.Program) -> Procedure:
+    """One Newton step on cur. First the plain step J dlam = -res (Gaussian elimination on J
+    itself: no squaring of its condition number), taken if it is at most 10 times longer
+    than the damped step below and at least halves |res|; otherwise
+    (J singular, as the unit quaternion's, or the step does not help) the damped step
+    (J^T J + eps I) dlam = -J^T res with a backtracking line search on |res|^2 (halving
+    alpha from 1, at most line_search_steps times). cur moves only to a point with a
+    smaller (finite) residual; r2 is |res|^2 at cur afterwards, coef and next the first
+    sub-interval's u series and lam(Ts) at cur (without the box). nits, nls count the
+    iterations and line-search trials. Returns 1 when converged (|res| < 1e-15: the rest
+    is rounding), -2 or -3 on a non-finite or singular system."""
+    keep = _keeps(program)
+    trial = (Invoke(MERIT, ("trial", "x0", "xr", "r_end", "uref", "r2t") + (("coef_t", "next_t") if keep else ())),)
+    accept = (Copy("cur", "trial"), Assign("r2", "r2t"))
+    if keep:
+        accept += (Copy("coef", "coef_t"), Copy("next", "next_t"))
+    body = (
+        *((Fill("coef_t"), Fill("next_t")) if keep else ()),  # (written by the trial shooting)
+        Assign("nits", "nits", None, Const(1.0)),
+        Invoke(SHOOT_TANGENT, _shoot_args(program, "cur", "x0", "xr", "uref", True, ("coef", "next"))),
+        Call("newton_residual", ("xs", "ls", "r_end", "res")),
+        Dot("r2", "res", "res"),
+        Call("newton_jacobian", ("sx", "sl", "jac")),
+        Call("newton_normal", ("jac", "res", "A", "g")),
+        If(Not(Finite(("A", "g"))), (Return(-2),)),
+        Fill("mres"),
+        Axpy("mres", "mres", Const(-1.0), "res"),
+        Assign("ok", Const(0.0)),
+        Solve("dls", "A", "g", "st"),
+        If(Flag("st"), (Return(-3),)),
+        Solve("dlam", "jac", "mres", "st"),
+        # a plain step more than 10 times longer than the damped one is a (near-)singular
+        # J's (a component along its null space): refused
+        Dot("d2", "dlam", "dlam"),
+        Dot("c2", "dls", "dls"),
+        Assign("lim", "c2", Const(100.0)),
+        If(Or(Flag("st"), Less("lim", "d2")), (Assign("st", Const(1.0)),)),
+        If(Not(Flag("st")), (
+            Axpy("trial", "cur", Const(1.0), "dlam"),
+            *trial,
+            # a sufficient decrease (|res| halved): a near-singular J's huge step along its
+            # null space lowers |res| by rounding only, and is refused
+            Assign("r2q", "r2", Const(0.25)),
+            If(Less("r2t", "r2q"), (Assign("ok", Const(1.0)),)),
+        )),
+        If(Not(Flag("ok")), (
+            Copy("dlam", "dls"),
+            Assign("alpha", Const(1.0)),
+            Loop("ls_it", Setting("line_search_steps"), (
+                Assign("nls", "nls", None, Const(1.0)),
+                Axpy("trial", "cur", "alpha", "dlam"),
+                *trial,
+                If(Less("r2t", "r2"), (Assign("ok", Const(1.0)), Break())),
+                Assign("alpha", "alpha", Const(0.5)),
+            )),
+        )),
+        If(Flag("ok"), accept),
+        If(Less("r2", Const(1e-30)), (Return(1),)),
+        Return(0),
+    )
+    k1 = program.setting("intervals") + 1
+    args = [(Var("cur", NX), "inout"), (Var("x0", NX), "in"), (Var("xr", (k1, "NX")), "in"),
+            (Var("r_end", NX), "in"), (Var("uref", NU), "in"), (Var("r2", ()), "out"),
+            (Var("nits", (), "int"), "inout"), (Var("nls", (), "int"), "inout")]
+    if keep:
+        args += [(Var("coef", M1), "out"), (Var("next", NX), "out")]
+    return subroutine(ITERATE, iterate_procedure.__doc__.split(". First")[0] + ".", args, body,
+                      newton_pool(program))
+
+
+def merit_procedure(program: ir.Program) -> Procedure:
+    """r2 = |res|^2 at lam, the line search's merit (and coef, next there, without the box)."""
+    keep = ("coef", "next") if _keeps(program) else ()
+    k1 = program.setting("intervals") + 1
+    args = [(Var("lam", NX), "in"), (Var("x0", NX), "in"), (Var("xr", (k1, "NX")), "in"), (Var("r_end", NX), "in"),
+            (Var("uref", NU), "in"), (Var("r2", ()), "out")]
+    args += [(Var("coef", M1), "out"), (Var("next", NX), "out")] if keep else []
+    return subroutine(MERIT, merit_procedure.__doc__, args, (
+        Invoke(SHOOT, _shoot_args(program, "lam", "x0", "xr", "uref", False, keep)),
+        Call("newton_residual", ("xs", "ls", "r_end", "res")), Dot("r2", "res", "res"), Return(0)),
+        newton_pool(program))
+
+
+def _iterations(program: ir.Program, x0: str, uref: str, count: str) -> tuple:
+    """`count` Newton iterations on cur (iterate_procedure), stopping when converged."""
+    keep = ("coef", "next") if _keeps(program) else ()
+    return (Loop("it", count, (
+        Invoke(ITERATE, ("cur", x0, "xr", "r_end", uref, "r2", "nits", "nls", *keep), "code"),
+        If(Less("code", Const(0.0)), (Return("code"),)),
+        If(Flag("code"), (Break(),)))),)
+
+
+def newton_jacobian_procedure(program: ir.Program) -> Procedure:
+    """J = d res / d lam0 at (x0, lam0) by the shooting map's own ops (not emitted: the
+    self-test's conditioning estimate and the tests run it on interp)."""
+    args = (Arg(Var("x0", NX)), Arg(Var("lam0", NX)), Arg(Var("r", NX)), Arg(Var("uref", NU)),
+            Arg(Var("jac", (program.nx * program.nx,)), "out"), Arg(Var("res", NX), "out"),
+            Arg(Var("xT", NX), "out"), Arg(Var("lT", NX), "out"))
+    body = (*_fill_nodes(program, "r"),
+            Invoke(SHOOT_TANGENT, _shoot_args(program, "lam0", "x0", "xr", "uref", True, ("coef", "next"))),
+            Call("newton_residual", ("xs", "ls", "r", "res")), Call("newton_jacobian", ("sx", "sl", "jac")),
+            Copy("xT", "xs"), Copy("lT", "ls"), Return(0))
+    names = {a.var.name for a in args}
+    return Procedure("newton_jacobian_at", "The Newton Jacobian and residual at lam0.", args,
+                     _only_used(tuple(v for v in newton_pool(program) if v.name not in names), body), body)
+
+
+def _fill_nodes(program: ir.Program, ref: str) -> tuple:
+    """xr = the simple form's reference, at every node."""
+    return (Fill("xr"), Loop("seg", Const(float(program.setting("intervals") + 1)), (PutRow("xr", ref, "seg"),)))
+
+
+def newton_init(fields, program: ir.Program | None = None) -> Procedure:
+    body: list = [If(Present("lam0"), (Copy("c.lam", "lam0"),), (Fill("c.lam"),)),
+                  Copy("c.lam_next", "c.lam")]
+    locals_: tuple = ()
+    if program is not None and program.parameters:  # theta first: u_ref may read it
+        body += [Fill("c.p", values=tuple(val for _, val in program.parameters)),
+                 Call("parameters", ("c.p", "c.theta", "r"))]
+        locals_ = (Var("r", ("NU", "NU")),)
+    for f in fields:
+        v = f.var
+        if v.name in ("lam", "lam_next", "p", "theta"):
+            continue
+        if v.name == "u_ref":
+            body.append(Call("newton_uref", ("c.u_ref",)))
+        elif v.name == "step_size":
+            body.append(Assign("c.step_size", Setting("step_size")))
+        elif v.shape == ():
+            body.append(Assign("c." + v.name, Const(0.0)))
+        else:
+            body.append(Fill("c." + v.name))
+    body.append(Return(0))
+    return Procedure("controller_init", "Start the controller from lam0 (zeros if NULL), u_ref "
+                     "from the spec.", (Arg(Var("lam0", NX), optional=True),), locals_, tuple(body),
+                     state="write", codes=((-1, "bad input (NULL or non-finite)"),))
+
+
+def newton_input(program: ir.Program) -> tuple:
+    """u_new, the held input: the mean over [0, Ts] of the solution's u(t); next = lam(Ts)
+    (the warm start); coef = u's series from t = 0 (the first sub-interval's reference).
+    With input limits the mean is taken piece by piece over the switches (box_segment),
+    clamped against rounding (so it is in the box exactly), and coef is the first piece's
+    series."""
+    return (Copy("xs", "x_meas"), Copy("ls", "cur"), Fill("usum"),
+            Assign("seg", Const(0.0)), Row("rs", "xr", "seg", mean=True),
+            Assign("length", Setting("sample_time")),
+            Invoke(BOX, ("xs", "ls", "rs", "c.u_ref", "length", "usum")),
+            Fill("u_new"), Axpy("u_new", "u_new", Const(1.0 / program.setting("sample_time")), "usum"),
+            Clamp("u_new", "u_lo", "u_hi"),
+            Copy("next", "ls"),
+            Call("newton_control", ("x_meas", "cur", "c.u_ref", "vt")), *_free_and_bound("vt"),
+            _by_name(program, "newton_series", {"x0": "x_meas", "lam0": "cur", "r": "rs", "uref": "c.u_ref", "free": "free",
+                                                 "ubnd": "ubnd", "a": "a", "b": "b", "c": "coef", "v": "vs"}))
+
+
+def step_core(program: ir.Program) -> Procedure:
+    """One sample of algorithm newton with the reference at the nodes (both forms)."""
+    if limited(program):   # the box (docs/limits.md, newton): the held input from its own shooting over Ts
+        run = (*newton_box_start(program), *_iterations(program, "x_meas", "c.u_ref", "nit"),
+               *newton_input(program))
+    else:
+        run = (Fill("coef"), Fill("next"),  # (written by the first shooting)
+               # every iteration leaves coef, next those of cur: no shooting of the accepted point
+               *_iterations(program, "x_meas", "c.u_ref", "nit"),
+               Horner("u_new", "coef", Setting("sample_time"), mean=True))
+    body = (
+        # warm start: lam(Ts) of the last solution (lam0 from init on the first call, which
+        # iterates first_iterations times: a cold start needs more than one step)
+        Copy("cur", "c.lam_next"),
+        If(Flag("c.started"), (Assign("nit", Setting("newton_iterations")),),
+           (Assign("nit", Setting("first_iterations")),)),
+        Assign("r2", Const(0.0)), Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
+        Row("r_end", "xr", Setting("intervals")),
+        *run,
+        If(Not(Finite(("cur", "u_new", "next", "r2", "coef"))), (Return(-2),)),
+        Copy("c.lam", "cur"),
+        Copy("c.lam_next", "next"),
+        Copy("c.x_prev", "x_meas"),
+        Copy("c.u", "u_new"),
+        Copy("c.coef", "coef"),
+        Assign("c.residual", "r2"),
+        Assign("c.started", Const(1.0)),
+        Copy("u", "u_new"),
+        *convergence_verdict(),
+        Return(0),
+    )
+    k1 = program.setting("intervals") + 1
+    return subroutine(STEP_CORE, step_core.__doc__, [(Var("x_meas", NX), "in"), (Var("xr", (k1, "NX")), "in"),
+                                                     (Var("u", NU), "out")],
+                      body, newton_pool(program), state="write")
+
+
+def newton_step(program: ir.Program, preview: bool = False) -> Procedure:
+    k1 = program.setting("intervals") + 1
+    if preview:
+        name, doc = "controller_step_preview", (
+            "One sample of algorithm newton, the preview form: as controller_step, with x_ref the "
+            "reference at the INTERVALS + 1 sub-interval nodes t + j HORIZON / INTERVALS (row j); "
+            "sub-interval k's running cost tracks the mean of nodes k and k + 1, the terminal "
+            "condition node INTERVALS.")
+        body = (Invoke(STEP_CORE, ("x_meas", "x_ref", "u"), "code"), Return("code"))
+    else:
+        name, doc = "controller_step", (
+            "One sample of algorithm newton: newton_iterations Newton steps on the "
+            "tracking TPBVP over the horizon from x_meas to the target x_ref (held over the horizon), "
+            "warm-started; returns the mean over the next Ts of the solution's input.")
+        body = (*_fill_nodes(program, "x_ref"), Invoke(STEP_CORE, ("x_meas", "xr", "u"), "code"), Return("code"))
+    return Procedure(
+        name, doc, (Arg(Var("x_meas", NX)), Arg(Var("x_ref", (k1, "NX") if preview else NX)), Arg(Var("u", NU), "out")),
+        _only_used(newton_pool(program), body), body, state="write", codes=NEWTON_CODES)
+
+
+def newton_input_at(program: ir.Program) -> Procedure:
+    at: tuple = (Horner("u", "c.coef", "t"),)
+    if limited(program):  # the first piece's series, clamped (exact up to the first switch)
+        at = (*load_limits(program), Horner("u_free", "c.coef", "t"), Copy("u", "u_free"), Clamp("u", "u_lo", "u_hi"))
+    return Procedure(
+        "controller_input_at", f"u(t) for t in [0, Ts] after the last step ({DESCRIPTIONS['newton'][1]}).",
+        (Arg(Var("t", ())), Arg(Var("u", NU), "out")),
+        limit_locals(program) + ((Var("u_free", NU),) if limited(program) else ()),
+        (If(Not(Flag("c.started")), (Return(-1),)), *at, Return(0)), state="read",
+        codes=((-1, "no step has been taken yet"),))
+
+
+SOLVE_CODES = ((-1, "bad input"), (-2, "non-finite result"), (-3, "singular Newton system"))
+
+
+def solve_core(program: ir.Program) -> Procedure:
+    """The tracking TPBVP with the reference at the nodes (both forms of newton_solve)."""
+    keep = ("coef", "next") if _keeps(program) else ()
+    body = (
+        Assign("r2", Const(0.0)), Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
+        Row("r_end", "xr", Setting("intervals")),
+        *_iterations(program, "x0", "u_ref", "iterations"),
+        Invoke(MERIT, ("cur", "x0", "xr", "r_end", "u_ref", "r2") + keep),
+        If(Not(Finite(("cur", "r2"))), (Return(-2),)),
+        Copy("lam", "cur"),
+        Assign("residual", "r2"),
+        Return(0),
+    )
+    k1 = program.setting("intervals") + 1
+    return subroutine(SOLVE_CORE, solve_core.__doc__, [
+        (Var("x0", NX), "in"), (Var("xr", (k1, "NX")), "in"), (Var("u_ref", NU), "in"), (Var("cur", NX), "inout"),
+        (Var("iterations", (), "long"), "in"), (Var("lam", NX), "out"), (Var("residual", ()), "out")],
+        body, newton_pool(program), codes=SOLVE_CODES)
+
+
+def newton_solve(program: ir.Program, preview: bool = False) -> Procedure:
+    k1 = program.setting("intervals") + 1
+    ref = "x_ref" if preview else "xr"
+    body = (
+        If(Less("iterations", Const(0.0)), (Return(-1),)),
+        If(Present("lam_start"), (Copy("cur", "lam_start"),), (Fill("cur"),)),
+        *(() if preview else _fill_nodes(program, "x_ref")),
+        Invoke(SOLVE_CORE, ("x0", ref, "u_ref", "cur", "iterations", "lam", "residual"), "code"),
+        Return("code"),
+    )
+    doc = ("The tracking TPBVP from x0 to x_ref over the horizon: `iterations` Newton "
+           "steps from lam_start (zeros if NULL); lam its lam0, *residual the squared norm of the "
+           "terminal residual at lam.")
+    if preview:
+        doc += (" Preview form: x_ref the reference at the INTERVALS + 1 sub-interval nodes "
+                "(as controller_step_preview).")
+    return Procedure(
+        "newton_solve_preview" if preview else "newton_solve", doc,
+        (Arg(Var("x0", NX)), Arg(Var("x_ref", (k1, "NX") if preview else NX)), Arg(Var("u_ref", NU)),
+         Arg(Var("lam_start", NX), optional=True), Arg(Var("iterations", (), "long")),
+         Arg(Var("lam", NX), "out"), Arg(Var("residual", ()), "out")),
+        _only_used(newton_pool(program), body), body, codes=SOLVE_CODES)
+
+
+def newton_subroutines(program: ir.Program) -> tuple[Procedure, ...]:
+    """Single shooting's subroutines, callees first."""
+    box = (box_procedure(program, False), box_procedure(program, True)) if limited(program) else ()
+    return (*box, shoot_procedure(program, False), shoot_procedure(program, True), merit_procedure(program),
+            iterate_procedure(program),
+            step_core(program), solve_core(program))

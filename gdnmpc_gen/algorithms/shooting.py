@@ -1,0 +1,345 @@
+"""Multiple shooting (controller.shooting: multiple, docs/newton.md): the unknowns are the
+nodes z_k = (x_k, lam_k), k = 0..N-1 (x_0 = x_meas), each node's segment is
+segment_intervals sub-intervals of `segment`; the residuals are the continuity defects
+d_k = phi_k(z_k) - z_{k+1} and the terminal residual at phi_{N-1}(z_{N-1}). The Newton
+step is a backward sweep of an affine relation between the two halves of dz (weight:
+dlam = P dx + p from P_N = Q_f; hard: dx = S dlam + s from S_N = 0), one (NX, NX) solve per
+node, then a forward pass from dx_0 = 0: O(N NX^3), not a dense (2 NX N)^3 solve."""
+
+from __future__ import annotations
+
+from .. import ir
+from ..ir import (Arg, Assign, Axpy, Break, Call, Const, Copy, Dot, Field, Fill, Finite, Flag, GetRow, Horner,
+                   If, Less, Loop, MatMul, Not, Or, Invoke, Present, Procedure, PutRow, Return, Setting, Solve,
+                   Transpose, Var)
+from .common import (M1, NU, NX, _only_used, subroutine)
+from .newton import (COUNTERS, NEWTON_CODES, convergence_verdict, segment)
+
+def ms_state(program: ir.Program) -> tuple[Field, ...]:
+    nodes = program.setting("nodes")
+    return (Field(Var("node_x", (nodes, "NX"), doc="warm start: the node states shifted by Ts")),
+            Field(Var("node_lam", (nodes, "NX"), doc="warm start: the node costates shifted by Ts")))
+
+
+def ms_locals(program: ir.Program) -> tuple[Var, ...]:
+    n, nodes = program.nx, program.setting("nodes")
+    n2 = n * n
+    blocks = tuple(Var(name, (nodes, "NX")) for name in ("X", "L", "dX", "dL", "TX", "TL", "BX", "BL"))
+    rel = (Var("RM", (nodes, n2)), Var("rv", (nodes, "NX")), Var("FM", (nodes, n2)), Var("fw", (nodes, "NX")))
+    mats = tuple(Var(name, (n2,)) for name in ("eye", "zero", "sxa", "sla", "sxb", "slb", "Am", "Bm", "Cm",
+                                                "Dm", "Pm", "Wm", "Ym", "Pk", "Fm", "jac", "A"))
+    vecs = tuple(Var(name, NX) for name in ("xs", "ls", "zx", "zl", "zx1", "zl1", "ex", "el", "dxv", "dlv",
+                                           "pv", "yv", "pk", "fv", "res", "g", "dlam", "dls", "mres",
+                                           "free", "dep", "nfree"))
+    return blocks + rel + mats + vecs + (
+        Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("cs", M1),
+        Var("da", ("M1", n2)), Var("db", ("M1", n2)), Var("dcs", ("M1", n * program.nu)),
+        Var("it", (), "long"), Var("nd", (), "int"), Var("seg", (), "int"), Var("ls_it", (), "int"),
+        Var("st", (), "int"), Var("ok", (), "int"),
+        Var("alpha", ()), Var("r2", ()), Var("r2t", ()), Var("d2", ()), Var("c2", ()), Var("lim", ()),
+        Var("rbest", ()), Var("wd", ()))
+
+
+def ms_merit(X: str, L: str, r: str, uref: str, out: str, nodes: int) -> tuple:
+    """out = sum over nodes of |d_k|^2 plus |res|^2 at the end (no tangents)."""
+    return (
+        Assign(out, Const(0.0)),
+        Fill("ex"), Fill("el"),  # set by node 0's pass before any use
+        Loop("nd", Const(float(nodes)), (
+            GetRow("zx", X, "nd"), GetRow("zl", L, "nd"),
+            If(Not(Less("nd", Const(1.0))), (
+                Axpy("dxv", "ex", Const(-1.0), "zx"), Axpy("dlv", "el", Const(-1.0), "zl"),
+                Dot(out, "dxv", "dxv", add=True), Dot(out, "dlv", "dlv", add=True))),
+            Copy("xs", "zx"), Copy("ls", "zl"),
+            Invoke(MS_SHOOT, ("xs", "ls", r, uref)),
+            Copy("ex", "xs"), Copy("el", "ls"))),
+        Call("newton_residual", ("ex", "el", r, "res")),
+        Dot(out, "res", "res", add=True),
+    )
+
+
+def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
+    """r2 = the merit at the nodes (X, L), and the Newton step (dX, dL) of the stacked
+    system by the backward sweep and the forward pass; -3 when a node's (NX, NX) system is
+    singular, -2 when the relations are not finite."""
+    n, nodes = program.nx, program.setting("nodes")
+    hard = program.setting("terminal") == "hard"
+    # Phi_k = [[A, B], [C, D]] (dx, dlam at the segment's end by dx, dlam at its start); the
+    # tangent blocks are direction-major (sxa[j NX + i] = d x_i / d x_j), so transposed. The
+    # hard terminal's relation dx = S dlam + s is the weight's dlam = P dx + p with the roles
+    # of x and lam swapped: A <-> D, B <-> C, d_x <-> d_lam.
+    blocks = (("Am", "slb"), ("Bm", "sla"), ("Cm", "sxb"), ("Dm", "sxa")) if hard else \
+        (("Am", "sxa"), ("Bm", "sxb"), ("Cm", "sla"), ("Dm", "slb"))
+    dfree, ddep = ("dlv", "dxv") if hard else ("dxv", "dlv")
+    terminal = (Fill("Pm"),) if hard else (Call("newton_qf", ("Pm",)),)
+    back = (
+        GetRow("zx", X, "nd", reverse=True), GetRow("zl", L, "nd", reverse=True),
+        Copy("xs", "zx"), Copy("ls", "zl"),
+        Copy("sxa", "eye"), Copy("sla", "zero"), Copy("sxb", "zero"), Copy("slb", "eye"),
+        Loop("seg", Setting("segment_intervals"),
+             tuple(segment(r, uref, True, seeds=(("sxa", "sla"), ("sxb", "slb"))))),
+        *(Transpose(dst, src, n) for dst, src in blocks),
+        If(Less("nd", Const(1.0)), (
+            # the last node: the terminal relation at T, d = 0 (z_N is phi_{N-1}(z_{N-1}))
+            Call("newton_residual", ("xs", "ls", r, "res")),
+            Dot("r2", "res", "res", add=True),
+            *terminal,
+            Fill("pv"), Axpy("pv", "pv", Const(-1.0), "res"),
+            Fill("dxv"), Fill("dlv"),
+        ), (
+            # d_k = phi_k(z_k) - z_{k+1}
+            Axpy("dxv", "xs", Const(-1.0), "zx1"),
+            Axpy("dlv", "ls", Const(-1.0), "zl1"),
+            Dot("r2", "dxv", "dxv", add=True), Dot("r2", "dlv", "dlv", add=True),
+        )),
+        # dlam_k = P_k dx_k + p_k from dlam_{k+1} = P dx_{k+1} + p and dz_{k+1} = Phi dz_k + d:
+        # (D - P B) [P_k p_k] = [P A - C, P d_x + p - d_lam]
+        MatMul("Wm", "Pm", "Bm", n, add="Dm", sign=-1.0),
+        MatMul("Ym", "Pm", "Am", n), Axpy("Ym", "Ym", Const(-1.0), "Cm"),
+        MatMul("yv", "Pm", dfree, n, add="pv"), Axpy("yv", "yv", Const(-1.0), ddep),
+        Solve("Pk", "Wm", "Ym", "st"),
+        If(Flag("st"), (Return(-3),)),
+        Solve("pk", "Wm", "yv", "st"),
+        If(Flag("st"), (Return(-3),)),
+        # the forward pass's dx_{k+1} = (A + B P_k) dx_k + (B p_k + d_x)
+        MatMul("Fm", "Bm", "Pk", n, add="Am"),
+        MatMul("fv", "Bm", "pk", n, add=dfree),
+        PutRow("RM", "Pk", "nd", reverse=True), PutRow("rv", "pk", "nd", reverse=True),
+        PutRow("FM", "Fm", "nd", reverse=True), PutRow("fw", "fv", "nd", reverse=True),
+        Copy("Pm", "Pk"), Copy("pv", "pk"),
+        Copy("zx1", "zx"), Copy("zl1", "zl"),
+    )
+    if hard:
+        # node 0: dx_0 = 0 = S_0 dlam_0 + s_0. S_0 is singular where a direction is
+        # unreachable (the quaternion's norm, a yaw torque of 1e-9): the plain step when it is
+        # at most 10 times longer than the damped least-squares one (as single shooting)
+        first = (
+            Assign("nd", Const(0.0)),
+            GetRow("jac", "RM", "nd"), GetRow("res", "rv", "nd"),
+            Call("newton_normal", ("jac", "res", "A", "g")),
+            If(Not(Finite(("A", "g"))), (Return(-2),)),
+            Solve("dls", "A", "g", "st"),
+            If(Flag("st"), (Return(-3),)),
+            Fill("mres"), Axpy("mres", "mres", Const(-1.0), "res"),
+            Solve("dlam", "jac", "mres", "st"),
+            Dot("d2", "dlam", "dlam"), Dot("c2", "dls", "dls"),
+            Assign("lim", "c2", Const(100.0)),
+            If(Or(Flag("st"), Less("lim", "d2")), (Copy("free", "dls"),), (Copy("free", "dlam"),)),
+        )
+    else:
+        first = (Fill("free"),)  # dx_0 = 0
+    forward = Loop("nd", Const(float(nodes)), (
+        GetRow("Pk", "RM", "nd"), GetRow("pk", "rv", "nd"),
+        MatMul("dep", "Pk", "free", n, add="pk"),
+        *((If(Less("nd", Const(1.0)), (Fill("dep"),)),) if hard else ()),
+        PutRow("dX", "dep" if hard else "free", "nd"), PutRow("dL", "free" if hard else "dep", "nd"),
+        GetRow("Fm", "FM", "nd"), GetRow("fv", "fw", "nd"),
+        MatMul("nfree", "Fm", "free", n, add="fv"),
+        Copy("free", "nfree"),
+    ))
+    return (
+        Call("newton_start", ("zero", "eye")),
+        Assign("r2", Const(0.0)),
+        # set by the first (last-node) pass before any use; zeroed so no compiler has to see it
+        Fill("Pm"), Fill("pv"), Fill("zx1"), Fill("zl1"),
+        Fill("RM"), Fill("rv"), Fill("FM"), Fill("fw"), Fill("dX"), Fill("dL"),  # written row by row
+        Loop("nd", Const(float(nodes)), back),
+        If(Not(Finite(("RM", "rv", "FM", "fw"))), (Return(-2),)),
+        *first,
+        forward,
+    )
+
+
+#: multiple shooting's watchdog: full Newton steps that raise the merit accepted at most
+#: this many times in a row (a doubling counter up to 2^3) before a return to the best nodes
+WATCHDOG = 8.0
+
+
+def ms_iteration(program: ir.Program, r: str, uref: str) -> tuple:
+    """One Newton step on the nodes (X, L): the structured step, taken in full where it
+    lowers the merit (every residual squared) or, non-monotone (a watchdog), up to three
+    times in a row where it does not; otherwise a backtracking line search from the best
+    nodes seen (BX, BL: merit rbest), halving alpha from 1. r2 is the merit at (X, L)
+    afterwards; ms_best restores the best nodes at the end. Why: a large first step on the
+    quaternion's singular map raises the costate defects before it converges (docs/newton.md).
+    Returns 1 when the iterations should stop (no decrease at all, or converged)."""
+    sweep = (Invoke(MS_SWEEP, ("X", "L", r, uref, "dX", "dL", "r2"), "st"),
+             If(Less("st", Const(0.0)), (Return("st"),)))
+    merit = Invoke(MS_MERIT, ("TX", "TL", r, uref, "r2t"))
+    return (Assign("nits", "nits", None, Const(1.0)), *sweep,
+        If(Or(Less("it", Const(1.0)), Less("r2", "rbest")), (
+            Copy("BX", "X"), Copy("BL", "L"), Assign("rbest", "r2"), Assign("wd", Const(1.0)))),
+        Assign("ok", Const(0.0)),
+        Axpy("TX", "X", Const(1.0), "dX"), Axpy("TL", "L", Const(1.0), "dL"),
+        merit,
+        If(Less("r2t", "r2"), (Assign("ok", Const(1.0)),)),
+        If(Not(Flag("ok")), (
+            If(Less("wd", Const(WATCHDOG)), (
+                If(Finite(("r2t",)), (Assign("ok", Const(1.0)), Assign("wd", "wd", Const(2.0)))),)),)),
+        If(Not(Flag("ok")), (
+            # back to the best nodes (their step recomputed), then the monotone line search
+            If(Less("rbest", "r2"), (
+                Copy("X", "BX"), Copy("L", "BL"),
+                *sweep,
+                Assign("wd", Const(WATCHDOG)))),
+            Assign("alpha", Const(1.0)),
+            Loop("ls_it", Setting("line_search_steps"), (
+                Assign("nls", "nls", None, Const(1.0)),
+                Axpy("TX", "X", "alpha", "dX"), Axpy("TL", "L", "alpha", "dL"),
+                merit,
+                If(Less("r2t", "r2"), (Assign("ok", Const(1.0)), Break())),
+                Assign("alpha", "alpha", Const(0.5)),
+            )))),
+        # no decrease at all: the next iteration would repeat this one exactly (the
+        # rounding floor of the merit, ~1e-29 for the hexacopter's 240 residuals)
+        If(Not(Flag("ok")), (Return(1),)),
+        Copy("X", "TX"), Copy("L", "TL"), Assign("r2", "r2t"),
+        If(Less("r2", Const(1e-30)), (Return(1),)),
+        Return(0),
+    )
+
+
+def ms_best() -> tuple:
+    """After the iterations: the best nodes seen, where the watchdog left worse ones."""
+    return (If(Less("rbest", "r2"), (Copy("X", "BX"), Copy("L", "BL"), Assign("r2", "rbest"))),)
+
+
+def ms_cold_nodes(program: ir.Program, x0: str, lam: str, r: str, uref: str) -> tuple:
+    """Nodes from one forward integration from (x0, lam); constant nodes (x0, lam) where
+    that overflows."""
+    nodes = program.setting("nodes")
+    return (
+        Copy("xs", x0), Copy("ls", lam), Fill("X"), Fill("L"),
+        Loop("nd", Const(float(nodes)), (
+            PutRow("X", "xs", "nd"), PutRow("L", "ls", "nd"),
+            Invoke(MS_SHOOT, ("xs", "ls", r, uref)))),
+        If(Not(Finite(("X", "L"))), (
+            Loop("nd", Const(float(nodes)), (PutRow("X", x0, "nd"), PutRow("L", lam, "nd"))),)),
+    )
+
+
+def ms_step(program: ir.Program) -> Procedure:
+    nodes = program.setting("nodes")
+    body = (
+        If(Flag("c.started"), (
+            # warm start: every node shifted by Ts along its own segment; x_0 measured
+            Copy("X", "c.node_x"), Copy("L", "c.node_lam"),
+            Assign("nd", Const(0.0)), PutRow("X", "x_meas", "nd"),
+            Assign("nit", Setting("newton_iterations")),
+        ), (
+            Invoke(MS_COLD, ("x_meas", "c.lam_next", "x_ref", "c.u_ref", "X", "L")),
+            Assign("nit", Setting("first_iterations")),
+        )),
+        Assign("r2", Const(0.0)), Assign("rbest", Const(0.0)), Assign("wd", Const(1.0)),
+        Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
+        Copy("BX", "X"), Copy("BL", "L"),
+        *_ms_iterations("nit", "x_ref", "c.u_ref"),
+        *ms_best(),
+        Assign("nd", Const(0.0)),
+        GetRow("cur", "L", "nd"),
+        Call("newton_series", ("x_meas", "cur", "x_ref", "c.u_ref", "a", "b", "coef")),
+        Horner("u_new", "coef", Setting("sample_time"), mean=True),
+        Fill("TX"), Fill("TL"),
+        Loop("nd", Const(float(nodes)), (
+            GetRow("zx", "X", "nd"), GetRow("zl", "L", "nd"),
+            Call("newton_series", ("zx", "zl", "x_ref", "c.u_ref", "a", "b", "cs")),
+            Horner("xs", "a", Setting("sample_time")), Horner("ls", "b", Setting("sample_time")),
+            PutRow("TX", "xs", "nd"), PutRow("TL", "ls", "nd"))),
+        Assign("nd", Const(0.0)),
+        GetRow("next", "TL", "nd"),
+        If(Not(Finite(("cur", "u_new", "TX", "TL", "r2", "coef"))), (Return(-2),)),
+        Copy("c.lam", "cur"),
+        Copy("c.lam_next", "next"),
+        Copy("c.node_x", "TX"),
+        Copy("c.node_lam", "TL"),
+        Copy("c.x_prev", "x_meas"),
+        Copy("c.u", "u_new"),
+        Copy("c.coef", "coef"),
+        Assign("c.residual", "r2"),
+        Assign("c.started", Const(1.0)),
+        Copy("u", "u_new"),
+        *convergence_verdict(),
+        Return(0),
+    )
+    return Procedure(
+        "controller_step", "One sample of algorithm newton by multiple shooting: newton_iterations "
+        "structured Newton steps on the node values of the tracking TPBVP from x_meas to the target "
+        "x_ref, warm-started from the nodes shifted by Ts; returns the mean over the next Ts of the "
+        "solution's input.",
+        (Arg(Var("x_meas", NX)), Arg(Var("x_ref", NX)), Arg(Var("u", NU), "out")),
+        _only_used(ms_pool(program), body),
+        body, state="write", codes=NEWTON_CODES)
+
+
+def ms_solve(program: ir.Program) -> Procedure:
+    nodes = program.setting("nodes")
+    body = (
+        If(Less("iterations", Const(0.0)), (Return(-1),)),
+        If(Present("lam_start"), (Copy("cur", "lam_start"),), (Fill("cur"),)),
+        Invoke(MS_COLD, ("x0", "cur", "x_ref", "u_ref", "X", "L")),
+        Assign("r2", Const(0.0)), Assign("rbest", Const(0.0)), Assign("wd", Const(1.0)),
+        Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
+        Copy("BX", "X"), Copy("BL", "L"),
+        *_ms_iterations("iterations", "x_ref", "u_ref"),
+        *ms_best(),
+        Invoke(MS_MERIT, ("X", "L", "x_ref", "u_ref", "r2")),
+        Assign("nd", Const(0.0)),
+        GetRow("cur", "L", "nd"),
+        If(Not(Finite(("cur", "r2"))), (Return(-2),)),
+        Copy("lam", "cur"),
+        Assign("residual", "r2"),
+        Return(0),
+    )
+    return Procedure(
+        "newton_solve", "The tracking TPBVP from x0 to x_ref over the horizon by multiple shooting: "
+        "nodes from a forward integration from lam_start (zeros if NULL), then `iterations` structured "
+        "Newton steps; lam the solution's lam0, *residual the merit (every continuity defect and the "
+        "terminal residual, squared) at the nodes.",
+        (Arg(Var("x0", NX)), Arg(Var("x_ref", NX)), Arg(Var("u_ref", NU)),
+         Arg(Var("lam_start", NX), optional=True), Arg(Var("iterations", (), "long")),
+         Arg(Var("lam", NX), "out"), Arg(Var("residual", ()), "out")),
+        _only_used(ms_pool(program), body), body,
+        codes=((-1, "bad input"), (-2, "non-finite result"), (-3, "singular Newton system")))
+
+
+MS_SHOOT, MS_MERIT, MS_SWEEP, MS_ITERATE, MS_COLD = "ms_shoot", "ms_merit", "ms_sweep", "ms_iterate", "ms_cold"
+
+
+def ms_pool(program: ir.Program) -> tuple[Var, ...]:
+    """Every variable the multiple-shooting procedures use; each takes what it mentions."""
+    return ms_locals(program) + (Var("cur", NX), Var("u_new", NU), Var("next", NX), Var("coef", M1),
+                                 Var("nit", (), "long"), Var("tol2", ()), *COUNTERS, Var("code", (), "int"))
+
+
+def _ms_iterations(count: str, r: str, uref: str) -> tuple:
+    return (Loop("it", count, (
+        Invoke(MS_ITERATE, ("X", "L", "BX", "BL", "rbest", "wd", "r2", "it", r, uref, "nits", "nls"), "code"),
+        If(Less("code", Const(0.0)), (Return("code"),)),
+        If(Flag("code"), (Break(),)))),)
+
+
+def ms_subroutines(program: ir.Program) -> tuple[Procedure, ...]:
+    """Multiple shooting's subroutines, callees first."""
+    nodes = program.setting("nodes")
+    pool = ms_pool(program)
+    blk = (nodes, "NX")
+    ref = [(Var("r", NX), "in"), (Var("uref", NU), "in")]
+    shoot = subroutine(MS_SHOOT, "(xs, ls) carried over one node segment (segment_intervals sub-intervals).",
+                       [(Var("xs", NX), "inout"), (Var("ls", NX), "inout"), *ref],
+                       (Loop("seg", Setting("segment_intervals"), tuple(segment("r", "uref", False))), Return(0)), pool)
+    merit = subroutine(MS_MERIT, ms_merit.__doc__, [(Var("X", blk), "in"), (Var("L", blk), "in"), *ref,
+                                                    (Var("r2", ()), "out")],
+                       (*ms_merit("X", "L", "r", "uref", "r2", nodes), Return(0)), pool)
+    sweep = subroutine(MS_SWEEP, ms_sweep.__doc__, [(Var("X", blk), "in"), (Var("L", blk), "in"), *ref,
+                                                    (Var("dX", blk), "out"), (Var("dL", blk), "out"),
+                                                    (Var("r2", ()), "out")],
+                       (*ms_sweep(program, "X", "L", "r", "uref"), Return(0)), pool)
+    iterate = subroutine(MS_ITERATE, ms_iteration.__doc__, [
+        (Var("X", blk), "inout"), (Var("L", blk), "inout"), (Var("BX", blk), "inout"), (Var("BL", blk), "inout"),
+        (Var("rbest", ()), "inout"), (Var("wd", ()), "inout"), (Var("r2", ()), "out"), (Var("it", (), "long"), "in"),
+        *ref, (Var("nits", (), "int"), "inout"), (Var("nls", (), "int"), "inout")],
+        ms_iteration(program, "r", "uref"), pool)
+    cold = subroutine(MS_COLD, ms_cold_nodes.__doc__, [(Var("x0", NX), "in"), (Var("lam", NX), "in"), *ref,
+                                                      (Var("X", blk), "out"), (Var("L", blk), "out")],
+                      (*ms_cold_nodes(program, "x0", "lam", "r", "uref"), Return(0)), pool)
+    return (shoot, merit, sweep, iterate, cold)
