@@ -310,6 +310,18 @@ NEWTON_CODES = ((-1, "bad input (NULL or non-finite)"),
 #: a step's counters (locals), committed to the fields iterations, line_search_steps
 COUNTERS = (Var("nits", (), "int"), Var("nls", (), "int"))
 
+#: Tuning constants of the Newton steps, named once: plan.newton_plan puts each into the
+#: program's settings (header `<NAME>_<KEY>`, Python module `<KEY>`, manifest) under its
+#: lower-case name. STEP_RATIO_LIMIT: the plain step J dlam = -res is refused when
+#: |dlam|^2 > STEP_RATIO_LIMIT |damped step|^2 (10 times longer: a near-singular J's);
+#: SUFFICIENT_DECREASE: it must lower |res|^2 to this fraction (|res| halved);
+#: BACKTRACK: the line search's factor on alpha; CONVERGED_MERIT: |res|^2 below which the
+#: iterations stop (|res| < 1e-15: the rest is rounding).
+STEP_RATIO_LIMIT = 100.0
+SUFFICIENT_DECREASE = 0.25
+BACKTRACK = 0.5
+CONVERGED_MERIT = 1e-30
+
 
 def _count(name: str, count: bool) -> tuple:
     return (Assign(name, name, None, Const(1.0)),) if count else ()
@@ -538,14 +550,14 @@ def newton_iteration(cur: str, x0: str, r: str, uref: str, keep: bool = False, l
         # J's (a component along its null space): refused
         Dot("d2", "dlam", "dlam"),
         Dot("c2", "dls", "dls"),
-        Assign("lim", "c2", Const(100.0)),
+        Assign("lim", "c2", Const(STEP_RATIO_LIMIT)),
         If(Or(Flag("st"), Less("lim", "d2")), (Assign("st", Const(1.0)),)),
         If(Not(Flag("st")), (
             Axpy("trial", cur, Const(1.0), "dlam"),
             *newton_residual("trial", x0, r, uref, "r2t", at_trial, preview, program),
             # a sufficient decrease (|res| halved): a near-singular J's huge step along its
             # null space lowers |res| by rounding only, and is refused
-            Assign("r2q", "r2", Const(0.25)),
+            Assign("r2q", "r2", Const(SUFFICIENT_DECREASE)),
             If(Less("r2t", "r2q"), (Assign("ok", Const(1.0)),)),
         )),
         If(Not(Flag("ok")), (
@@ -556,11 +568,11 @@ def newton_iteration(cur: str, x0: str, r: str, uref: str, keep: bool = False, l
                 Axpy("trial", cur, "alpha", "dlam"),
                 *newton_residual("trial", x0, r, uref, "r2t", at_trial, preview, program),
                 If(Less("r2t", "r2"), (Assign("ok", Const(1.0)), Break())),
-                Assign("alpha", "alpha", Const(0.5)),
+                Assign("alpha", "alpha", Const(BACKTRACK)),
             )),
         )),
         If(Flag("ok"), accept),
-        If(Less("r2", Const(1e-30)), (Break(),)),  # converged (|res| < 1e-15): the rest is rounding
+        If(Less("r2", Const(CONVERGED_MERIT)), (Break(),)),  # converged (|res| < 1e-15): the rest is rounding
     )
 
 
@@ -877,7 +889,7 @@ def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
             Fill("mres"), Axpy("mres", "mres", Const(-1.0), "res"),
             Solve("dlam", "jac", "mres", "st"),
             Dot("d2", "dlam", "dlam"), Dot("c2", "dls", "dls"),
-            Assign("lim", "c2", Const(100.0)),
+            Assign("lim", "c2", Const(STEP_RATIO_LIMIT)),
             If(Or(Flag("st"), Less("lim", "d2")), (Copy("free", "dls"),), (Copy("free", "dlam"),)),
         )
     else:
@@ -939,13 +951,13 @@ def ms_iteration(program: ir.Program, r: str, uref: str, count: bool = False) ->
                 Axpy("TX", "X", "alpha", "dX"), Axpy("TL", "L", "alpha", "dL"),
                 *ms_merit("TX", "TL", r, uref, "r2t", nodes),
                 If(Less("r2t", "r2"), (Assign("ok", Const(1.0)), Break())),
-                Assign("alpha", "alpha", Const(0.5)),
+                Assign("alpha", "alpha", Const(BACKTRACK)),
             )))),
         # no decrease at all: the next iteration would repeat this one exactly (the
         # rounding floor of the merit, ~1e-29 for the hexacopter's 240 residuals)
         If(Not(Flag("ok")), (Break(),)),
         Copy("X", "TX"), Copy("L", "TL"), Assign("r2", "r2t"),
-        If(Less("r2", Const(1e-30)), (Break(),)),
+        If(Less("r2", Const(CONVERGED_MERIT)), (Break(),)),
     )
 
 

@@ -536,6 +536,9 @@ class Program:
     # the input box (u_min, u_max, anti_windup) of the spec's constraints (+-inf: no
     # bound), () without one; the procedures read it through the kernel `limits`
     limits: tuple = field(default=())
+    # algorithm newton: what plan.newton_plan chose and why, (key, value, why) per choice
+    # (the manifest records it), () for the other algorithms
+    plan: tuple[tuple[str, Union[float, int, str], str], ...] = field(default=())
 
     @property
     def nx(self) -> int:

@@ -12,7 +12,7 @@ from typing import Any
 
 import sympy as sp
 
-ALGORITHMS = ("simplified", "series", "newton")
+from .settings import ALGORITHMS, CONTROLLER_SETTINGS, NEWTON_SETTINGS, SettingSpec  # noqa: F401 (re-exported)
 
 #: The checks of `gdnmpc-gen validate`, the keys `validation.tolerances` accepts.
 VALIDATION_CHECKS = ("model", "series", "series_total", "tpbvp", "tpbvp_exact", "tpbvp_residual",
@@ -40,55 +40,6 @@ class Origin:
     """Where an entry came from in the spec file, for error messages."""
     key: str
     line: int | None
-
-
-@dataclass(frozen=True)
-class SettingSpec:
-    """One key of the spec's `controller:` section: how spec.py reads it (kind, default,
-    range) and what it means. The value reaches `ir.Program.settings`, the header
-    (`<NAME>_<KEY>`), the Python module (`<KEY>`) and the manifest without further code.
-    kind: "positive" (a number > 0, may use parameters), "int" (lo..hi) or "choice"."""
-    key: str
-    kind: str
-    default: Any
-    doc: str
-    lo: int = 0
-    hi: int = 0
-    choices: tuple[str, ...] = ()
-
-
-#: The controller settings, in header order. Adding one is an entry here (and its use in
-#: algorithms.py, and a line of docs/spec-format.md): see docs/architecture.md.
-CONTROLLER_SETTINGS = (
-    SettingSpec("sample_time", "positive", None, "Ts, seconds"),
-    SettingSpec("step_size", "positive", None, "mu, the gradient step of Algorithms 1-3"),
-    SettingSpec("tolerance", "positive", 1e-3, "epsilon, stop criterion of Algorithm 1"),
-    SettingSpec("max_iterations", "int", 100000, "cap on Algorithm 1", lo=1, hi=10 ** 9),
-    SettingSpec("algorithm", "choice", "simplified", "simplified (Algorithm 3) | series (Algorithm 2) "
-                "| newton (the tracking TPBVP over a horizon, docs/newton.md)", choices=ALGORITHMS),
-    # algorithm newton only (spec.py checks them together; program.py resolves the automatic
-    # values and leaves them out of the other algorithms' programs)
-    SettingSpec("horizon", "positive", 0.0, "T, seconds, >= sample_time (0: 10 sample times)"),
-    SettingSpec("newton_iterations", "int", 1, "Newton steps per sample, warm-started", lo=1, hi=100),
-    SettingSpec("intervals", "int", 0, "sub-intervals of the horizon (0: automatic)", lo=0, hi=1000),
-    SettingSpec("terminal", "choice", "weight", "weight: lam(T) = Q_f (x(T) - r) | hard: x(T) = r",
-                choices=("weight", "hard")),
-    SettingSpec("jacobian_order", "int", 0, "series order of the Newton Jacobian's sensitivities "
-                "(0: series.order; lower: an inexact Jacobian, same converged solution)", lo=0, hi=40),
-    SettingSpec("series_form", "choice", "compact", "compact: the C series kernels loop over the order | "
-                "unrolled: written out per order (fewer instructions, code O(M^2) terms)",
-                choices=("compact", "unrolled")),
-    SettingSpec("shooting", "choice", "auto", "single: Newton on lam0 | multiple: nodes (x_k, lam_k) with "
-                "a Riccati-type sweep | auto: multiple when the linearised growth exp(rho T) of the "
-                "tangent block exceeds exp(10) (docs/newton.md)", choices=("auto", "single", "multiple")),
-    SettingSpec("nodes", "int", 0, "multiple-shooting nodes, a divisor of intervals (0: automatic, "
-                "growth exp(rho h) <= 100 per node segment)", lo=0, hi=1000),
-    SettingSpec("residual_tolerance", "positive", 0.0, "|res| above which a step returns NOT_CONVERGED "
-                "(1) with the best iterate's input (0: automatic, from the terminal's scaling)"),
-)
-#: the settings only algorithm newton reads
-NEWTON_SETTINGS = ("horizon", "newton_iterations", "intervals", "terminal", "jacobian_order", "series_form",
-                   "shooting", "nodes", "residual_tolerance")
 
 
 class ControllerSettings:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import warnings
 
 import sympy as sp
 
@@ -12,8 +11,11 @@ from . import __version__, algorithms, ir, pmp as pmp_mod, taylor
 from .decompose import Builder
 from .errors import DerivationError, SpecError
 from .model import NEWTON_SETTINGS, Model
+from .plan import (FIRST_ITERATIONS, INTERVAL_TOLERANCE, LINE_SEARCH_STEPS, MULTIPLE_SHOOTING_RATE,  # noqa: F401
+                   NEWTON_DAMPING, NODE_GROWTH, RESIDUAL_TOLERANCE, SWITCH_BISECTIONS, SWITCH_SAMPLES,
+                   SWITCHES_PER_INPUT, Plan, ShootingNote, hamiltonian_rate, newton_intervals, newton_nodes,
+                   newton_plan, residual_scale)
 from .series import series_kernel, stage_inputs
-from .spec import multiple_shooting_refusals
 
 
 class Coefficients:
@@ -244,9 +246,10 @@ def build(model: Model) -> ir.Program:
     series = series_kernel(p, model.series_order, coefs)
     _check_finite(model, kernels, series)
     settings = tuple((k, v) for k, v in c.items() if k not in NEWTON_SETTINGS)
+    plan = ()
     if c.algorithm == "newton":  # before theta's size is fixed: its kernels add slots
-        more, settings = build_newton(model, Ft, Gt, p, coefs)
-        kernels += more
+        more, newton = build_newton(model, Ft, Gt, p, coefs)
+        kernels, settings, plan = kernels + more, newton.settings, newton.record()
     if coefs.active:
         if not coefs.slots:  # declared runtime but used nowhere: keep theta non-empty
             coefs.slots.append(sp.Integer(0))
@@ -263,6 +266,7 @@ def build(model: Model) -> ir.Program:
         x_bar=tuple(float(v) for v in model.x_bar),
         parameters=tuple((name, float(v)) for name, _, v in model.runtime),
         ntheta=len(coefs.slots),
+        plan=plan,
         limits=() if model.limits is None else (model.limits.u_min, model.limits.u_max,
                                                  model.limits.anti_windup)))
 
@@ -270,95 +274,6 @@ def build(model: Model) -> ir.Program:
 
 # ---------------------------------------------------------------------------------------
 # Algorithm newton (docs/newton.md)
-
-#: relative damping delta of the damped Newton system (J^T J + delta tr(J^T J)/NX I) dlam =
-#: -J^T res (docs/newton.md: small enough to resolve J up to cond ~1e7, large enough to keep
-#: the singular quaternion map's system regular)
-NEWTON_DAMPING = 1e-14
-#: per sub-interval bound on the first neglected series term, relative (the estimate that
-#: chooses the number of sub-intervals when the spec does not)
-INTERVAL_TOLERANCE = 1e-12
-#: Newton steps of the first sample (a cold start), and the line search's halvings
-FIRST_ITERATIONS = 30
-LINE_SEARCH_STEPS = 30
-#: shooting "auto" picks multiple shooting when rho T, the log of the linearised growth of
-#: the tangent block over the horizon, exceeds this (docs/newton.md: every single-shooting
-#: target has rho T <= 2.4; the hexacopter at T = 1 s, rho T = 36, stalls)
-MULTIPLE_SHOOTING_RATE = 10.0
-
-
-class ShootingNote(UserWarning):
-    """compile's note that `shooting: auto` picked single shooting where rho T asks for
-    multiple, because multiple shooting does not take the spec's settings yet."""
-
-
-#: multiple shooting: the fewest nodes such that the linearised growth exp(rho h_node) per
-#: node segment stays below this (each segment a whole number of sub-intervals)
-NODE_GROWTH = 100.0
-#: With input limits (docs/limits.md, newton): per sub-interval at most SWITCHES_PER_INPUT
-#: NU restarts of the series at a switch of the active set, found by sampling the
-#: unconstrained input series at SWITCH_SAMPLES points, then SWITCH_BISECTIONS halvings
-#: (the switching time to h / SWITCH_SAMPLES / 2^40: its error enters x as its square)
-SWITCHES_PER_INPUT = 2
-SWITCH_SAMPLES = 8
-SWITCH_BISECTIONS = 40
-#: controller.residual_tolerance 0 (automatic): this fraction of the residual's unit scale
-#: (residual_scale): a step whose |res| after its iterations is above it returns 1
-RESIDUAL_TOLERANCE = 1e-2
-
-
-def residual_scale(model: Model) -> float:
-    """The size of the terminal residual that one unit of state error makes: hard, res =
-    x(T) - r is a state error itself (1); weight, res = lam(T) - Q_f (x(T) - r) is a
-    costate, of the size of the terminal weight or, where that is smaller (Q_f = 0 as in
-    GRAMPC's crane), of the running weight integrated over the horizon, Q T. Largest
-    eigenvalue magnitudes (infinity-norm bounds, exact for diagonal weights), at the spec's
-    values of runtime parameters, never below 1."""
-    if model.controller.terminal == "hard":
-        return 1.0
-    at = model.at() if model.runtime else model
-
-    def norm(m) -> float:
-        return max((sum(abs(float(m[i, j])) for j in range(m.shape[1])) for i in range(m.shape[0])), default=0.0)
-    return max(1.0, norm(at.Q_f), norm(at.Q) * float(model.controller.horizon))
-
-
-def hamiltonian_rate(tr: pmp_mod.Tracking, F, G, x_bar, u_ref) -> float:
-    """Largest |eigenvalue| of the tracking PMP system linearised at (x-bar, lam = 0,
-    u = u_ref): [[A, -B R^-1 B^T], [-Q, -A^T]], A = d(F~ + G~ u_ref)/dx, B = G~(x-bar)."""
-    import numpy as np
-    n = len(tr.x)
-    at = dict(zip(tr.x, x_bar))
-    f = sp.Matrix(F) + sp.Matrix(G) * sp.Matrix(u_ref)
-    A = np.array(f.jacobian(sp.Matrix(tr.x)).xreplace(at).evalf(), dtype=float).reshape(n, n)
-    B = np.array(sp.Matrix(G).xreplace(at).evalf(), dtype=float).reshape(n, -1)
-    Rinv = np.array(tr.R_inv.evalf(), dtype=float)
-    Q = np.array(tr.Q.evalf(), dtype=float)
-    Hm = np.block([[A, -B @ Rinv @ B.T], [-Q, -A.T]])
-    return float(np.max(np.abs(np.linalg.eigvals(Hm)))) if Hm.size else 0.0
-
-
-def newton_intervals(rate: float, horizon: float, sample_time: float, order: int) -> int:
-    """K sub-intervals so that the linearised estimate (rate h)^(M+1) / (M+1)! of the first
-    neglected term stays below INTERVAL_TOLERANCE, h = T / K; at most T / Ts (the held
-    input is the mean over the first sub-interval, which must cover Ts)."""
-    import math
-    reach = (INTERVAL_TOLERANCE * math.factorial(order + 1)) ** (1.0 / (order + 1))
-    k = max(1, math.ceil(horizon * rate / reach - 1e-9))
-    return max(1, min(k, int(math.floor(horizon / sample_time * (1 + 1e-12)))))
-
-
-def newton_nodes(rate: float, horizon: float, intervals: int) -> int:
-    """Multiple-shooting nodes: the smallest divisor N of the sub-intervals K with
-    rate T / N <= ln(NODE_GROWTH), so that every node segment is K / N whole sub-intervals
-    and its tangent block grows at most ~NODE_GROWTH (K if none)."""
-    import math
-    need = rate * horizon / math.log(NODE_GROWTH)
-    for n in range(1, intervals + 1):
-        if intervals % n == 0 and n >= need - 1e-9:
-            return n
-    return intervals
-
 
 def newton_kernels(model: Model, tr: pmp_mod.Tracking, coefs: Coefficients | None = None,
                    multiple: bool = False) -> tuple[ir.Kernel, ...]:
@@ -447,75 +362,21 @@ def newton_kernels(model: Model, tr: pmp_mod.Tracking, coefs: Coefficients | Non
     return out
 
 
-def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP, coefs: Coefficients | None = None) -> tuple[tuple, tuple]:
-    """(kernels, settings) of algorithm newton: the spec's settings with the number of
-    sub-intervals resolved, and the derived ones its procedures read. With runtime
+def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP, coefs: Coefficients | None = None) -> tuple[tuple, Plan]:
+    """(kernels, plan) of algorithm newton: the plan (plan.newton_plan) resolves every
+    automatic setting and adds the derived ones its procedures read. With runtime
     parameters (`coefs`) the kernels read theta as the others do; the automatic number of
     sub-intervals is chosen at the spec's values."""
     from .series import newton_series_kernel
-    c = model.controller
     tr = pmp_mod.derive_tracking(model, Ft, Gt)
     lim = model.limits is not None
     prim = newton_series_kernel(tr, model.series_order, coefs, limited=lim)
+    plan = newton_plan(model, Ft, Gt, tr)
     # the Jacobian's sensitivities with their own series (one call per sub-interval); at a
-    # lower jacobian_order (an inexact Jacobian) of a lower-order copy of the primal
-    jo = int(c.jacobian_order) or model.series_order
-    if lim and jo != model.series_order:  # refused by the loader (spec._newton_combinations) first
-        raise SpecError("jacobian_order below series.order is not built with input limits "
-                        "(the switched shooting map uses the fused tangent; docs/limits.md)",
-                        file=model.source, key="controller.jacobian_order")
+    # lower jacobian_order (an inexact Jacobian, never with limits: the loader's rule) of a
+    # lower-order copy of the primal
+    jo = plan.value("jacobian_order")
     tang = ir.tangent(prim if jo == model.series_order else newton_series_kernel(tr, jo, coefs),
                       "newton_tangent", model.nx, fused=True)
-    horizon = float(c.horizon)
-    at, F0, G0 = model, Ft, Gt
-    if model.runtime:  # the rate at the spec's values of the runtime parameters
-        sub = {sym: sp.Rational(repr(float(v))) for _, sym, v in model.runtime}
-        at, F0, G0 = model.at(), Ft.xreplace(sub), Gt.xreplace(sub)
-    rate = hamiltonian_rate(pmp_mod.derive_tracking(at, F0, G0) if model.runtime else tr, F0, G0,
-                            at.x_bar, at.u_ref or (0,) * model.nu)
-    if c.intervals:
-        k = int(c.intervals)
-    else:
-        k = newton_intervals(rate, horizon, float(c.sample_time), model.series_order)
-    shooting = c.shooting
-    if shooting == "auto":
-        shooting = "multiple" if rate * horizon > MULTIPLE_SHOOTING_RATE else "single"
-        refused = multiple_shooting_refusals(limits=lim, runtime=bool(model.runtime), jacobian_order=jo,
-                                             series_order=model.series_order)
-        if shooting == "multiple" and refused:
-            # never a combination compile would refuse: single shooting, and say so
-            shooting = "single"
-            warnings.warn(ShootingNote(
-                f"{model.source}, key 'controller.shooting': auto picks single shooting: rho T = "
-                f"{rate * horizon:.3g} > {MULTIPLE_SHOOTING_RATE:g} asks for multiple shooting, which does not "
-                f"take {' or '.join(w for _, w in refused)} yet (single shooting may converge slowly over "
-                f"this horizon; docs/newton.md)"), stacklevel=2)
-    nodes = 1
-    if shooting == "multiple":
-        nodes = int(c.nodes) or newton_nodes(rate, horizon, k)
-        if k % nodes:
-            raise SpecError(f"controller.nodes = {nodes} must divide the {k} sub-intervals (controller."
-                            f"intervals{'' if c.intervals else ', automatic here'})",
-                            file=model.source, key="controller.nodes")
-    tol = float(c.residual_tolerance) or RESIDUAL_TOLERANCE * residual_scale(model)
-    resolved = {"intervals": k, "shooting": shooting, "nodes": nodes, "jacobian_order": jo,
-                "residual_tolerance": tol}
-    settings = tuple((key, resolved.get(key, v)) for key, v in c.items())
-    settings += (("sub_interval", horizon / k), ("first_iterations", FIRST_ITERATIONS),
-                 ("line_search_steps", LINE_SEARCH_STEPS), ("newton_damping", NEWTON_DAMPING))
-    if shooting == "multiple":
-        if model.runtime:
-            raise SpecError("multiple shooting does not take runtime parameters yet (use "
-                            "shooting: single)", file=model.source, key="controller.shooting")
-        if jo != model.series_order:
-            raise SpecError("multiple shooting takes the exact Jacobian only (jacobian_order 0 or "
-                            "series.order)", file=model.source, key="controller.jacobian_order")
-        if model.limits is not None:
-            raise SpecError("multiple shooting does not take input limits yet (use shooting: single)",
-                            file=model.source, key="controller.shooting")
-        settings += (("segment_intervals", k // nodes),)
-    if model.limits is not None:
-        p_ = SWITCHES_PER_INPUT * model.nu
-        settings += (("switches", p_), ("pieces", p_ + 1), ("switch_samples", SWITCH_SAMPLES),
-                     ("switch_bisections", SWITCH_BISECTIONS))
-    return (prim, tang) + newton_kernels(model, tr, coefs, multiple=shooting == "multiple"), settings
+    multiple = plan.value("shooting") == "multiple"
+    return (prim, tang) + newton_kernels(model, tr, coefs, multiple=multiple), plan

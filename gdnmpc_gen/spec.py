@@ -21,9 +21,9 @@ import numpy as np
 import sympy as sp
 import yaml
 
-from . import expr
+from . import expr, settings
 from .errors import SpecError
-from .model import (ALGORITHMS, CONTROLLER_SETTINGS, VALIDATION_CHECKS, ControllerSettings, InputLimits, Model,
+from .model import (CONTROLLER_SETTINGS, VALIDATION_CHECKS, ControllerSettings, InputLimits, Model,
                     Origin, ValidationSettings, input_symbols, state_symbols)
 
 MAX_FILE_BYTES = 1_000_000
@@ -125,7 +125,7 @@ KEYS: tuple[Key, ...] = (
     Key("series.order", "integer", "M, power-series terms", required=True, lo=1,
         hi=MAX_SERIES_ORDER, label="series.order (M)", hint=" (M, the power-series terms)"),
     Key("controller", "section", "settings of the generated controller", required=True),
-    *(Key(f"controller.{st.key}", _SETTING_KIND[st.kind], st.doc, required=st.default is None,
+    *(Key(f"controller.{st.key}", _SETTING_KIND[st.kind], settings.describe(st), required=st.default is None,
           default=st.default, lo=st.lo if st.kind == "int" else None,
           hi=st.hi if st.kind == "int" else None, choices=st.choices, label=st.key)
       for st in CONTROLLER_SETTINGS),
@@ -894,28 +894,11 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
     _require(ctx, top, "series", se)
     M = _int_key(ctx, se, "series.order")
 
-    # controller: every key of model.CONTROLLER_SETTINGS, read by its kind
+    # controller: every key of settings.CONTROLLER_SETTINGS, read by its kind, then every
+    # row's rules in one pass (the facts they read are all known here)
     co = sections["controller"]
     _require(ctx, top, "controller", co)
-    values = {}
-    for st in CONTROLLER_SETTINGS:
-        key = f"controller.{st.key}"
-        if st.key not in co:
-            if st.default is None:
-                raise ctx.error(key, top["controller"][0], f"missing required key '{key}'")
-            values[st.key] = st.default
-            continue
-        node = co[st.key][1]
-        if st.kind == "positive":
-            values[st.key] = _positive_float(ctx, node, key, params)
-        elif st.kind == "int":
-            values[st.key] = _integer(ctx, node, key, st.lo, st.hi, st.key)
-        else:
-            v = ctx.scalar(node, key)
-            if v not in st.choices:
-                raise ctx.error(key, node, f"{st.key} must be one of {', '.join(st.choices)}, got {v!r}")
-            values[st.key] = v
-    _newton_checks(ctx, co, values, M)
+    values = _controller(ctx, top, co, params, M, "constraints" in top, bool(runtime))
     controller = ControllerSettings(**values)
 
     validation = _validation(ctx, sections.get("validation", {}), n, params, params_ast)
@@ -924,8 +907,6 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
     if limits is not None and values["algorithm"] == "newton":
         _newton_limits(ctx, top["constraints"][0], limits, R, u_ref, inputs,
                        {sym: params_float[nm] for nm, sym in params_sym.items() if isinstance(sym, sp.Symbol)})
-    if values["algorithm"] == "newton":
-        _newton_combinations(ctx, co, values, M, limits is not None, bool(runtime))
     if limits is not None:
         _reference_inside(ctx, top["constraints"][0], limits, F, G, validation.reference, inputs,
                           {sym: params_float[nm] for nm, sym in params_sym.items() if isinstance(sym, sp.Symbol)})
@@ -1012,6 +993,46 @@ def _reference_inside(ctx: _Ctx, node, limits: InputLimits, F, G, reference, inp
                             f"outside [{limits.u_min[j]:g}, {limits.u_max[j]:g}] (u_ref must lie inside the box)")
 
 
+# --- controller: the rows of settings.CONTROLLER_SETTINGS ---------------------------
+
+def _controller(ctx: _Ctx, top: dict, co: dict, params: dict, order: int, limits: bool,
+                runtime: bool) -> dict:
+    """The controller values by key: each read by its row's kind, the automatic values the
+    loader can choose chosen (settings.resolve), then every row's requires and conflicts
+    checked (settings.violations); the first broken rule is the error, at its key's line."""
+    values = {}
+    for st in CONTROLLER_SETTINGS:
+        key = f"controller.{st.key}"
+        if st.key not in co:
+            if st.default is None:
+                raise ctx.error(key, top["controller"][0], f"missing required key '{key}'")
+            values[st.key] = st.default
+            continue
+        node = co[st.key][1]
+        if st.kind == "positive":
+            values[st.key] = _positive_float(ctx, node, key, params)
+        elif st.kind == "int":
+            values[st.key] = _integer(ctx, node, key, st.lo, st.hi, st.key)
+        else:
+            v = ctx.scalar(node, key)
+            if v not in st.choices:
+                raise ctx.error(key, node, f"{st.key} must be one of {', '.join(st.choices)}, got {v!r}")
+            values[st.key] = v
+    facts = settings.resolve(settings_facts(values, order, limits, runtime))
+    broken = settings.violations(facts, co)
+    if broken:
+        key, message = broken[0]
+        node = co[key][1] if key in co else top["controller"][0]
+        raise ctx.error(f"controller.{key}", node, message)
+    return {st.key: facts[st.key] for st in CONTROLLER_SETTINGS}
+
+
+def settings_facts(values: dict, series_order: int, limits: bool, runtime: bool) -> dict:
+    """What the settings' rules read (settings.Fact): the controller values, the series
+    order, and whether the spec has input limits and runtime parameters."""
+    return dict(values, series_order=series_order, constraints=limits, runtime=runtime)
+
+
 # --- algorithm newton (docs/newton.md): its own keys, read here only -----------------
 
 
@@ -1049,70 +1070,6 @@ def _newton_limits(ctx: _Ctx, node, limits: InputLimits, R, u_ref, inputs, runti
         if not limits.u_min[j] <= v <= limits.u_max[j]:
             raise ctx.error("constraints", node, f"cost.u_ref of {name} = {v:g} is outside "
                             f"[{limits.u_min[j]:g}, {limits.u_max[j]:g}] (u_ref must lie inside the box)")
-
-
-def _newton_checks(ctx: _Ctx, co: dict, values: dict, order: int) -> None:
-    """horizon >= sample_time (0, the default: 10 sample times, resolved here) and
-    sub-intervals no shorter than a sample (the held input is the mean over the first)."""
-    ts = values["sample_time"]
-    if values["horizon"] == 0.0:
-        values["horizon"] = 10.0 * ts
-    elif values["horizon"] < ts * (1 - 1e-12):
-        raise ctx.error("controller.horizon", co["horizon"][1],
-                        f"horizon must be >= sample_time ({ts}), got {values['horizon']}")
-    jo = values["jacobian_order"]
-    if jo > order:
-        raise ctx.error("controller.jacobian_order", co["jacobian_order"][1],
-                        f"jacobian_order must be <= series.order ({order}), got {jo}")
-    k = values["intervals"]
-    if k and values["horizon"] / k < ts * (1 - 1e-12):
-        raise ctx.error("controller.intervals", co["intervals"][1],
-                        "intervals must leave sub-intervals >= sample_time (horizon / intervals "
-                        ">= sample_time: the held input is the mean over the first one)")
-
-
-#: what multiple shooting does not take yet, for `_newton_combinations` and the automatic
-#: choice in program.build_newton (which then picks single shooting): name -> reason
-def multiple_shooting_refusals(*, limits: bool, runtime: bool, jacobian_order: int,
-                               series_order: int) -> list[tuple[str, str]]:
-    """(key, what) for every setting that multiple shooting does not take yet."""
-    out = []
-    if limits:
-        out.append(("constraints", "input limits"))
-    if runtime:
-        out.append(("parameters", "runtime parameters"))
-    if jacobian_order and jacobian_order != series_order:
-        out.append(("controller.jacobian_order", f"an inexact Jacobian (jacobian_order {jacobian_order} "
-                                                 f"below series.order {series_order})"))
-    return out
-
-
-def _newton_combinations(ctx: _Ctx, co: dict, values: dict, order: int, limits: bool, runtime: bool) -> None:
-    """The settings combinations algorithm newton does not build, refused here (so `check`
-    sees them) rather than at compile time: a lower jacobian_order with input limits; an
-    explicit `shooting: multiple` with input limits, runtime parameters or a lower
-    jacobian_order; explicit nodes that do not divide explicit intervals wherever multiple
-    shooting may be picked. (With `shooting: auto` the compiler picks single shooting in
-    the first cases.)"""
-    jo = values["jacobian_order"]
-    if limits and jo and jo != order:
-        raise ctx.error("controller.jacobian_order", co["jacobian_order"][1],
-                        f"jacobian_order {jo} below series.order ({order}) is not built with input limits "
-                        "(the switched shooting map uses the fused tangent; docs/limits.md): "
-                        "leave it out (0) or set it to series.order")
-    refused = multiple_shooting_refusals(limits=limits, runtime=runtime, jacobian_order=jo, series_order=order)
-    if values["shooting"] == "multiple" and refused:
-        what = " or ".join(w for _, w in refused)
-        raise ctx.error("controller.shooting", co["shooting"][1],
-                        f"multiple shooting does not take {what} yet (key "
-                        f"'{refused[0][0]}'): use shooting: single, or auto (picks single here)")
-    # nodes are read by multiple shooting, which auto may pick (not where it is refused)
-    k, nodes = values["intervals"], values["nodes"]
-    maybe_multiple = values["shooting"] == "multiple" or (values["shooting"] == "auto" and not refused)
-    if maybe_multiple and k and nodes and k % nodes:
-        raise ctx.error("controller.nodes", co["nodes"][1],
-                        f"nodes = {nodes} must divide controller.intervals = {k} (every node "
-                        "segment is a whole number of sub-intervals)")
 
 
 def _validation(ctx: _Ctx, va: dict, n: int, params: dict, params_ast: dict):

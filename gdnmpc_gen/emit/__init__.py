@@ -311,5 +311,7 @@ def manifest(program: ir.Program, files: dict[str, bytes]) -> bytes:
                                 "anti_windup": bool(program.limits[2])}} if program.limits else {}),
         },
         "files": {p: hashlib.sha256(b).hexdigest() for p, b in sorted(files.items())},
+        # algorithm newton: what plan.newton_plan chose and why, one entry per choice
+        **({"plan": [{"key": k, "value": v, "why": why} for k, v, why in program.plan]} if program.plan else {}),
     }
     return (json.dumps(data, indent=2, sort_keys=True) + "\n").encode("utf-8")

@@ -289,9 +289,13 @@ class CPrinter(SeriesStatements):
     def setting_defines(self) -> list[str]:
         """`<NAME>_<KEY>` for every controller setting: a real in the cast macro, a count
         as a long, a choice as a string plus `<NAME>_<KEY>_<VALUE> 1` for #if."""
+        from ..plan import TUNING
         out = []
         for key, v in self.program.settings:
             K = f"{self.P}_{key.upper()}"
+            if key == TUNING[0][0]:
+                out.append("/* Tuning constants of the Newton steps, named in algorithms.py (the generated "
+                           "code holds their values as literals). */")
             if isinstance(v, str):
                 out += [f"#define {K}_{v.upper()} 1", f'#define {K} "{v}"']
             elif isinstance(v, int) and not isinstance(v, bool):
