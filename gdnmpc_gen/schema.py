@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 from typing import Any
 
-from . import __version__, expr, spec
+from . import __version__, expr, settings, spec
 
 DIALECT = "https://json-schema.org/draft/2020-12/schema"
 #: The file name `gdnmpc-gen init` points its modeline at (next to the spec).
@@ -156,8 +156,27 @@ def schema() -> dict[str, Any]:
         "properties": {k.path: _property(k) for k in top},
         "required": list(spec.REQUIRED_TOP),
         "additionalProperties": False,
+        "allOf": rules(),
         "$defs": _defs(),
     }
+
+
+def rules() -> list[dict[str, Any]]:
+    """The settings' rules a JSON Schema can state (settings.Rule), as if/then clauses on
+    the whole spec: a newton-only key requires `algorithm: newton`, `shooting: multiple`
+    conflicts with a constraints section. The others (relative to series.order, to the
+    sample time, to runtime parameters) are in the keys' descriptions; `check` has them all."""
+    out = []
+    for row in settings.CONTROLLER_SETTINGS:
+        for rule in row.rules:
+            fact = settings.FACTS[rule.fact].schema
+            when = ({"required": ["controller"], "properties": {"controller": {"required": [row.key]}}}
+                    if rule.when == "given" else settings.FACTS[rule.when].schema)
+            if fact is None or when is None:
+                continue
+            out.append({"description": f"controller.{row.key}: {settings.describe_rule(rule)}",
+                        "if": when, "then": fact if rule.kind == "requires" else {"not": fact}})
+    return out
 
 
 def text() -> str:

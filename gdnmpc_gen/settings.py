@@ -25,11 +25,17 @@ class Fact:
     `constraints` and `runtime`: whether the spec has input limits and runtime parameters);
     `text` is how messages and docs say it (formatted with the facts); `key` the spec key it
     is about; `schema`, where a JSON Schema of the whole spec can say it, holds exactly when
-    the fact does (None: the rule is stated in the description only)."""
+    the fact does (None: the rule is stated in the description only); `doc`, where `text`
+    needs the facts, how the docs say it."""
     text: str
     key: str
     holds: Callable[[dict], bool]
     schema: dict | None = None
+    doc: str = ""
+
+    @property
+    def words(self) -> str:
+        return self.doc or self.text
 
 
 @dataclass(frozen=True)
@@ -96,7 +102,8 @@ FACTS: dict[str, Fact] = {
     "runtime": Fact("runtime parameters", "parameters", lambda f: f["runtime"]),
     "inexact_jacobian": Fact("an inexact Jacobian (jacobian_order {jacobian_order} below series.order "
                              "{series_order})", "controller.jacobian_order",
-                             lambda f: 0 < f["jacobian_order"] < f["series_order"]),
+                             lambda f: 0 < f["jacobian_order"] < f["series_order"],
+                             doc="an inexact Jacobian (0 < jacobian_order < series.order)"),
     "multiple": Fact("shooting: multiple", "controller.shooting", lambda f: f["shooting"] == "multiple",
                      _controller_is("shooting", "multiple")),
     "may_pick_multiple": Fact("multiple shooting may be picked (shooting: multiple, or auto where nothing "
@@ -228,18 +235,22 @@ def describe(row: SettingSpec) -> str:
     parts = [row.doc]
     if row.auto is not None:
         parts.append(f"{row.auto!r} (automatic): {row.resolve}")
-    for rule in row.rules:
-        when = "" if rule.when == "given" else f"where {FACTS[rule.when].text}, "
-        fact = FACTS[rule.fact].text.replace("{", "").replace("}", "")
-        parts.append(f"{when}{rule.kind} {fact}")
+    parts += [describe_rule(rule) for rule in row.rules]
     return "; ".join(parts)
+
+
+def describe_rule(rule: Rule) -> str:
+    """A rule in words: "requires algorithm newton", "where ..., conflicts with input limits"."""
+    when = "" if rule.when == "given" else f"where {FACTS[rule.when].words}, "
+    fact = FACTS[rule.fact].words
+    return f"{when}{rule.kind if rule.kind == 'requires' else 'conflicts with'} {fact}"
 
 
 def _kind_text(row: SettingSpec) -> str:
     if row.kind == "int":
         return f"integer {row.lo}..{row.hi}"
     if row.kind == "choice":
-        return " \\| ".join(row.choices)
+        return " | ".join(row.choices)
     return "number > 0"
 
 
@@ -252,16 +263,18 @@ def markdown_table() -> str:
         out = []
         for rule in row.rules:
             if rule.kind == kind:
-                fact = FACTS[rule.fact].text.replace("{", "").replace("}", "")
-                out.append(fact if rule.when == "given" else f"{fact}, where {FACTS[rule.when].text}")
+                fact = FACTS[rule.fact].words
+                out.append(fact if rule.when == "given" else f"{fact}, where {FACTS[rule.when].words}")
         return "; ".join(out) or "-"
+
+    def cell(text: str) -> str:
+        return text.replace("|", "\\|")
 
     for row in CONTROLLER_SETTINGS:
         default = "required" if row.default is None else f"`{row.default}`"
         auto = f"`{row.auto}`: {row.resolve}" if row.auto is not None else "-"
-        doc = row.doc.replace("|", "\\|")
-        lines.append(f"| `{row.key}` | {_kind_text(row)} | {default} | {auto} | {rules(row, 'requires')} "
-                     f"| {rules(row, 'conflicts')} | {doc} |")
+        lines.append(f"| `{row.key}` | {cell(_kind_text(row))} | {default} | {cell(auto)} | {cell(rules(row, 'requires'))} "
+                     f"| {cell(rules(row, 'conflicts'))} | {cell(row.doc)} |")
     return "\n".join(lines) + "\n"
 
 

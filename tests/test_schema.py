@@ -16,7 +16,7 @@ from click.testing import CliRunner
 
 jsonschema = pytest.importorskip("jsonschema")
 
-from gdnmpc_gen import cli, schema, spec  # noqa: E402
+from gdnmpc_gen import cli, schema, settings, spec  # noqa: E402
 from gdnmpc_gen.errors import SpecError  # noqa: E402
 
 from conftest import SPECS_DIR, SPEC_FILES  # noqa: E402
@@ -141,6 +141,8 @@ MUTATIONS = [
     (("validation", "radius"), -0.1, "validation.radius", ("validation", "radius")),
     (("validation", "reference"), "0.2*sin(t)", "validation.reference",
      ("validation", "reference")),
+    # a settings rule (settings.Rule): a newton-only key under algorithm series
+    (("controller", "horizon"), 1.0, "controller.horizon", ("controller", "algorithm")),
 ]
 
 
@@ -169,6 +171,8 @@ def test_integer_ranges_agree_with_the_loader(validator, key):
     for value, ok in ((key.lo, True), (key.hi, True), (key.lo - 1, False), (key.hi + 1, False)):
         data = yaml.safe_load(BASE.read_text())
         data.setdefault(section, {})[name] = value
+        if section == "controller" and settings.SETTING[name].algorithms == ("newton",):
+            data["controller"]["algorithm"] = "newton"   # a rule the schema states (below)
         if key.path == "controller.intervals":
             # a cross-key rule the schema cannot state: horizon / intervals >= sample_time
             data["controller"]["horizon"] = key.hi * data["controller"]["sample_time"]
@@ -261,3 +265,52 @@ def test_verdicts_are_the_same_under_draft_07_semantics(validator):
         e12, e7 = errors(validator, inst), errors(d7, inst)
         assert bool(e12) == bool(e7)
         assert [tuple(e.absolute_path) for e in e12] == [tuple(e.absolute_path) for e in e7]
+
+
+SCHEMA_RULES = [(row.key, rule) for row in settings.CONTROLLER_SETTINGS for rule in row.rules
+                if settings.FACTS[rule.fact].schema is not None
+                and (rule.when == "given" or settings.FACTS[rule.when].schema is not None)]
+
+
+def test_the_schema_states_the_rules_it_can():
+    """Every newton-only key's `requires algorithm newton`, and `shooting: multiple` against
+    a constraints section: nine clauses of the table, one each, nothing else."""
+    expected = []
+    for k in settings.NEWTON_SETTINGS:
+        expected += [(k, "newton")] + ([(k, "constraints")] if k == "shooting" else [])
+    assert [(k, r.fact) for k, r in SCHEMA_RULES] == expected
+    assert len(schema.schema()["allOf"]) == len(SCHEMA_RULES) == len(settings.NEWTON_SETTINGS) + 1
+
+
+NEWTON_KEYS = {"horizon": 1.0, "newton_iterations": 2, "intervals": 10, "terminal": "hard", "jacobian_order": 6,
+               "series_form": "unrolled", "shooting": "single", "nodes": 2, "residual_tolerance": 0.1}
+
+
+@pytest.mark.parametrize("key", sorted(NEWTON_KEYS))
+def test_newton_keys_need_algorithm_newton_in_schema_and_loader(validator, key):
+    """Under algorithm series the key is refused by both, naming the key (the loader) and
+    the algorithm (the schema); under newton both accept it."""
+    assert set(NEWTON_KEYS) == set(settings.NEWTON_SETTINGS)
+    data = yaml.safe_load(BASE.read_text())
+    data["controller"][key] = NEWTON_KEYS[key]
+    with pytest.raises(SpecError) as info:
+        spec.load_spec_text(yaml.safe_dump(data, sort_keys=False), "bad.yaml")
+    assert info.value.key == f"controller.{key}" and info.value.file == "bad.yaml"
+    assert "read by algorithm newton only (algorithm is series)" in info.value.reason
+    assert [tuple(e.absolute_path) for e in errors(validator, data)] == [("controller", "algorithm")]
+    data["controller"]["algorithm"] = "newton"
+    spec.load_spec_text(yaml.safe_dump(data, sort_keys=False), "ok.yaml")
+    assert errors(validator, data) == []
+
+
+def test_multiple_shooting_with_constraints_is_refused_by_schema_and_loader(validator):
+    data = yaml.safe_load(BASE.read_text())
+    data["controller"].update(algorithm="newton", shooting="multiple")
+    spec.load_spec_text(yaml.safe_dump(data, sort_keys=False), "ok.yaml")
+    assert errors(validator, data) == []
+    data["constraints"] = {"u_min": [-10], "u_max": [10]}
+    with pytest.raises(SpecError) as info:
+        spec.load_spec_text(yaml.safe_dump(data, sort_keys=False), "bad.yaml")
+    assert info.value.key == "controller.shooting"
+    assert "multiple shooting does not take input limits yet (key 'constraints')" in info.value.reason
+    assert [tuple(e.absolute_path) for e in errors(validator, data)] == [()]

@@ -1,0 +1,153 @@
+"""The controller settings' declared rules (gdnmpc_gen/settings.py): every requires and
+conflicts of every row is enforced by the loader, naming the file, the key and its line,
+with the row's own message; a spec that keeps the rule loads. The table below holds one
+breaking spec per declared rule, and the first test fails when a rule has none.
+
+Line numbers refer to BASE (line 1 is `name: demo`); the controller keys start at 19.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from gdnmpc_gen import settings
+from gdnmpc_gen.errors import SpecError
+from gdnmpc_gen.spec import load_spec_text
+
+BASE = """\
+name: demo
+states: [x, v]
+inputs: [u]
+parameters:
+  k: 2.0
+dynamics:
+  F: [v, -k*x]
+  G:
+    - [0]
+    - [1]
+cost:
+  Q: [1, 1]
+  R: [1]
+expansion:
+  order: 3
+series:
+  order: 6
+controller:
+  sample_time: 0.01
+  step_size: 1
+"""
+FILE = "demo.yaml"
+BOX = "constraints: {u_min: [-1], u_max: [1]}\n"
+RUNTIME = ("  k: 2.0\n", "  k: {value: 2.0, runtime: true}\n")
+
+
+def spec(extra: str, tail: str = "", runtime: bool = False) -> str:
+    """BASE with controller lines `extra` (from line 21 on) and sections `tail`."""
+    text = BASE + "".join(f"  {line}\n" for line in extra.split(";") if line) + tail
+    return text.replace(*RUNTIME) if runtime else text
+
+
+NEWTON = "algorithm: newton;horizon: 10;"   # lines 21, 22
+
+# (row key, kind, fact, when) -> (spec text, line of the key, the message's substance)
+BROKEN = {
+    ("horizon", "requires", "horizon_covers_sample", "given"):
+        (spec("algorithm: newton;horizon: 0.001"), 22, "horizon must be >= sample_time (0.01), got 0.001"),
+    ("intervals", "requires", "intervals_cover_sample", "given"):
+        (spec("algorithm: newton;horizon: 0.01;intervals: 20"), 23,
+         "intervals must leave sub-intervals >= sample_time (horizon / intervals >= sample_time"),
+    ("jacobian_order", "requires", "jacobian_within_series", "given"):
+        (spec("algorithm: newton;jacobian_order: 9"), 22, "jacobian_order must be <= series.order (6), got 9"),
+    ("jacobian_order", "conflicts", "constraints", "inexact_jacobian"):
+        (spec(NEWTON + "jacobian_order: 3", BOX), 23,
+         "jacobian_order 3 below series.order (6) is not built with input limits"),
+    ("shooting", "conflicts", "constraints", "multiple"):
+        (spec(NEWTON + "shooting: multiple", BOX), 23,
+         "multiple shooting does not take input limits yet (key 'constraints')"),
+    ("shooting", "conflicts", "runtime", "multiple"):
+        (spec(NEWTON + "shooting: multiple", runtime=True), 23,
+         "multiple shooting does not take runtime parameters yet (key 'parameters')"),
+    ("shooting", "conflicts", "inexact_jacobian", "multiple"):
+        (spec(NEWTON + "shooting: multiple;jacobian_order: 3"), 23,
+         "multiple shooting does not take an inexact Jacobian (jacobian_order 3 below series.order 6) yet "
+         "(key 'controller.jacobian_order')"),
+    ("nodes", "requires", "nodes_divide_intervals", "may_pick_multiple"):
+        (spec(NEWTON + "intervals: 20;nodes: 3"), 24, "nodes = 3 must divide controller.intervals = 20"),
+}
+NEWTON_VALUES = {"horizon": "1.0", "newton_iterations": "2", "intervals": "10", "terminal": "hard",
+                 "jacobian_order": "6", "series_form": "unrolled", "shooting": "single", "nodes": "2",
+                 "residual_tolerance": "0.1"}
+for _key, _value in NEWTON_VALUES.items():   # every newton-only row: requires algorithm newton
+    BROKEN[(_key, "requires", "newton", "given")] = (
+        spec(f"algorithm: series;{_key}: {_value}"), 22,
+        f"{_key} is read by algorithm newton only (algorithm is series): set algorithm: newton")
+
+# the same specs with the rule kept (or its `when` not holding): they load
+KEPT = {
+    ("horizon", "requires", "horizon_covers_sample", "given"): spec("algorithm: newton;horizon: 0.01"),
+    ("intervals", "requires", "intervals_cover_sample", "given"): spec("algorithm: newton;horizon: 0.2;intervals: 20"),
+    ("jacobian_order", "requires", "jacobian_within_series", "given"): spec("algorithm: newton;jacobian_order: 6"),
+    ("jacobian_order", "conflicts", "constraints", "inexact_jacobian"): spec(NEWTON + "jacobian_order: 6", BOX),
+    ("shooting", "conflicts", "constraints", "multiple"): spec(NEWTON + "shooting: auto", BOX),
+    ("shooting", "conflicts", "runtime", "multiple"): spec(NEWTON + "shooting: single", runtime=True),
+    ("shooting", "conflicts", "inexact_jacobian", "multiple"): spec(NEWTON + "shooting: single;jacobian_order: 3"),
+    # auto would pick single with the box (multiple is refused), so nodes are not read
+    ("nodes", "requires", "nodes_divide_intervals", "may_pick_multiple"): spec(NEWTON + "intervals: 20;nodes: 3", BOX),
+}
+for _key, _value in NEWTON_VALUES.items():
+    KEPT[(_key, "requires", "newton", "given")] = spec(f"algorithm: newton;{_key}: {_value}")
+
+DECLARED = [(row.key, r.kind, r.fact, r.when) for row in settings.CONTROLLER_SETTINGS for r in row.rules]
+
+
+def test_every_declared_rule_has_a_breaking_spec_here():
+    assert sorted(BROKEN) == sorted(DECLARED) == sorted(KEPT)
+    assert len(DECLARED) == len(settings.NEWTON_SETTINGS) + 8
+
+
+@pytest.mark.parametrize("rule", DECLARED, ids=["-".join(r) for r in DECLARED])
+def test_every_declared_rule_is_enforced_naming_file_key_and_line(rule):
+    text, line, message = BROKEN[rule]
+    with pytest.raises(SpecError) as info:
+        load_spec_text(text, FILE)
+    e = info.value
+    assert (e.file, e.key, e.line) == (FILE, f"controller.{rule[0]}", line), str(e)
+    assert message in e.reason, e.reason
+    assert str(e).startswith(f"{FILE}:{line}, key 'controller.{rule[0]}': ")
+    load_spec_text(KEPT[rule], FILE)   # the rule kept: the spec loads
+
+
+def test_violations_is_the_pure_pass_the_loader_runs():
+    """settings.violations on hand-made facts: the shooting row's three conflicts are one
+    message (the loader's), the other rows' rules each their own, in table order."""
+    facts = dict({s.key: s.default for s in settings.CONTROLLER_SETTINGS}, sample_time=0.01, step_size=1.0,
+                 series_order=6, constraints=True, runtime=True)
+    facts.update(algorithm="newton", jacobian_order=3, shooting="multiple", intervals=20, nodes=3)
+    facts = settings.resolve(facts)
+    assert facts["horizon"] == 0.1                    # 10 sample times: the loader's automatic value
+    out = settings.violations(facts, given={"jacobian_order", "shooting", "intervals", "nodes"})
+    assert [k for k, _ in out] == ["intervals", "jacobian_order", "shooting", "nodes"]
+    assert dict(out)["shooting"] == (
+        "multiple shooting does not take input limits or runtime parameters or an inexact Jacobian "
+        "(jacobian_order 3 below series.order 6) yet (key 'constraints'): use shooting: single, or auto "
+        "(picks single here)")
+    # auto where something refuses multiple: nodes are not read, so no rule on them
+    facts.update(shooting="auto", intervals=0, horizon=1.0)
+    assert [k for k, _ in settings.violations(facts, given={"jacobian_order", "nodes"})] == ["jacobian_order"]
+    assert [f.text for f in settings.refused(facts, "shooting", "multiple")][:2] == ["input limits",
+                                                                                   "runtime parameters"]
+
+
+def test_newton_settings_are_the_rows_that_require_newton():
+    assert settings.NEWTON_SETTINGS == ("horizon", "newton_iterations", "intervals", "terminal", "jacobian_order",
+                                        "series_form", "shooting", "nodes", "residual_tolerance")
+    assert settings.SETTING["sample_time"].algorithms == settings.ALGORITHMS
+
+
+def test_docs_table_is_the_generated_one():
+    """docs/spec-format.md carries `python -m gdnmpc_gen.settings`'s table, one row a setting."""
+    from pathlib import Path
+    doc = (Path(__file__).resolve().parent.parent / "docs" / "spec-format.md").read_text()
+    table = settings.markdown_table()
+    assert table in doc, "regenerate: python -m gdnmpc_gen.settings"
+    assert len(table.splitlines()) == len(settings.CONTROLLER_SETTINGS) + 2
