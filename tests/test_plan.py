@@ -1,0 +1,123 @@
+"""plan.newton_plan: the automatic values of algorithm newton, from the model and its
+settings, against a hand calculation.
+
+The plant is scalar, xdot = x + u with Q = 3, R = 1: the tracking PMP system linearised
+at x = 0 is [[1, -1], [-3, -1]], whose eigenvalues are +-sqrt(1 + 3) = +-2, so rho = 2/s
+exactly. The series order is M = 6, so the sub-interval rule (rho h)^7 / 7! <= 1e-12
+gives h <= (7! 1e-12)^(1/7) = 0.0652579... s.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import warnings
+
+import pytest
+
+from gdnmpc_gen import algorithms, emit, plan, program
+from gdnmpc_gen.emit import c as emit_c
+from gdnmpc_gen.spec import load_spec_text
+
+SCALAR = """\
+name: scalar
+states: [x]
+inputs: [u]
+dynamics:
+  F: [x]
+  G: [[1]]
+cost:
+  Q: [3]
+  R: [1]
+expansion:
+  order: 1
+series:
+  order: 6
+controller:
+  sample_time: 0.01
+  step_size: 1
+  algorithm: newton
+"""
+REACH = (math.factorial(7) * 1e-12) ** (1 / 7)   # the rule's bound on rho h
+
+
+def model(extra: str = "", tail: str = ""):
+    return load_spec_text(SCALAR + "".join(f"  {line}\n" for line in extra.split(";") if line) + tail, "scalar.yaml")
+
+
+def test_the_hand_calculation():
+    assert REACH == pytest.approx(0.0652579, abs=1e-7)
+    assert plan.model_rate(model("horizon: 1")) == pytest.approx(2.0, rel=1e-12)
+
+
+def test_single_shooting_over_one_second():
+    """T = 1: K = ceil(2 / 0.06526) = ceil(30.65) = 31; rho T = 2 <= 10: single shooting;
+    weight terminal with Q_f = I: residual scale max(1, 1, 3 x 1) = 3, tolerance 0.03."""
+    p = plan.newton_plan(model("horizon: 1"))
+    assert math.ceil(2.0 / REACH) == 31
+    assert [(c.key, c.value) for c in p.choices] == [
+        ("jacobian_order", 6), ("intervals", 31), ("shooting", "single"), ("nodes", 1),
+        ("residual_tolerance", pytest.approx(0.03, rel=1e-15))]
+    assert p.value("sub_interval") == pytest.approx(1 / 31, rel=1e-15)
+    assert "segment_intervals" not in dict(p.settings) and "watchdog" not in dict(p.settings)
+    assert len(p.lines()) == 5 and p.lines()[2] == "shooting = single: rho T = 2 <= 10"
+
+
+def test_multiple_shooting_over_six_seconds():
+    """T = 6: K = ceil(12 / 0.06526) = ceil(183.9) = 184 (below T / Ts = 600); rho T = 12 > 10:
+    multiple shooting; nodes: the smallest divisor of 184 = 8 x 23 that is >= 12 / ln 100 =
+    2.61, i.e. 4, so 46 sub-intervals per node segment; tolerance 0.01 x max(1, 1, 3 x 6) = 0.18."""
+    p = plan.newton_plan(model("horizon: 6"))
+    assert math.ceil(12.0 / REACH) == 184 and 12 / math.log(100) == pytest.approx(2.6058, abs=1e-4)
+    d = dict(p.settings)
+    assert (d["intervals"], d["shooting"], d["nodes"], d["segment_intervals"]) == (184, "multiple", 4, 46)
+    assert d["residual_tolerance"] == pytest.approx(0.18, rel=1e-15)
+    assert d["watchdog"] == algorithms.WATCHDOG == 8.0
+
+
+def test_the_cap_at_one_sub_interval_per_sample_and_explicit_values():
+    """Ts = 0.1 over T = 1: 31 sub-intervals would be shorter than a sample; capped at 10.
+    Explicit values are kept and said to be given; hard terminal: tolerance 0.01."""
+    p = plan.newton_plan(load_spec_text(SCALAR.replace("sample_time: 0.01", "sample_time: 0.1")
+                                        + "  horizon: 1\n", "scalar.yaml"))
+    assert p.value("intervals") == 10 and "capped at T/Ts = 10" in p.lines()[1]
+    p = plan.newton_plan(model("horizon: 6;intervals: 12;nodes: 3;jacobian_order: 6;terminal: hard"))
+    d = dict(p.settings)
+    assert (d["intervals"], d["shooting"], d["nodes"], d["segment_intervals"]) == (12, "multiple", 3, 4)
+    assert d["residual_tolerance"] == 0.01
+    assert [c.why for c in p.choices if c.key in ("intervals", "nodes")] == ["given in the spec"] * 2
+
+
+def test_auto_picks_single_where_multiple_is_refused_and_says_so():
+    box = "constraints: {u_min: [-10], u_max: [10]}\n"
+    with pytest.warns(plan.ShootingNote, match="does not take input limits yet"):
+        p = plan.newton_plan(model("horizon: 6", box))
+    assert p.value("shooting") == "single" and p.value("nodes") == 1
+    assert (p.value("switches"), p.value("pieces")) == (2, 3)   # SWITCHES_PER_INPUT x NU, + 1
+    assert "asks for multiple shooting, which does not take input limits yet" in p.lines()[2]
+
+
+def test_explicit_nodes_must_divide_automatic_intervals():
+    from gdnmpc_gen.errors import SpecError
+    with pytest.raises(SpecError) as info:
+        plan.newton_plan(model("horizon: 6;nodes: 5;shooting: multiple"))
+    assert info.value.key == "controller.nodes" and "must divide the 184 sub-intervals" in info.value.reason
+
+
+def test_the_plan_reaches_the_program_the_manifest_and_the_header():
+    """The program's settings are the plan's; the manifest records every choice with its
+    reason; the header prints the tuning constants as named macros with algorithms.py's values."""
+    m = model("horizon: 6")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        prog = program.build(m)
+    p = plan.newton_plan(m)
+    assert prog.settings == p.settings and prog.plan == p.record()
+    data = json.loads(emit.manifest(prog, {}))
+    assert [(e["key"], e["value"]) for e in data["plan"]] == [(c.key, c.value) for c in p.choices]
+    assert data["plan"][1]["why"].startswith("the fewest with (rho h)^(M+1)/(M+1)! <= 1e-12 (rho = 2/s")
+    defines = emit_c.CPrinter(prog).setting_defines()
+    for name, value in (("STEP_RATIO_LIMIT", 100.0), ("SUFFICIENT_DECREASE", 0.25), ("BACKTRACK", 0.5),
+                        ("CONVERGED_MERIT", 1e-30), ("WATCHDOG", 8.0)):
+        assert f"#define SCALAR_{name} SCALAR_R({value!r})" in defines
+    assert dict(prog.settings)["converged_merit"] == algorithms.CONVERGED_MERIT == 1e-30
