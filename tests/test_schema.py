@@ -273,26 +273,25 @@ SCHEMA_RULES = [(row.key, rule) for row in settings.CONTROLLER_SETTINGS for rule
 
 
 def test_the_schema_states_the_rules_it_can():
-    """Every newton-only key's `requires algorithm newton`, and `shooting: multiple` against
-    a constraints section: nine clauses of the table, one each, nothing else."""
-    expected = []
-    for k in settings.NEWTON_SETTINGS:
-        expected += [(k, "newton")] + ([(k, "constraints")] if k == "shooting" else [])
-    assert [(k, r.fact) for k, r in SCHEMA_RULES] == expected
-    assert len(schema.schema()["allOf"]) == len(SCHEMA_RULES) == len(settings.NEWTON_SETTINGS) + 1
+    """One if/then clause per settings rule whose facts a JSON Schema can say: every
+    newton-only key's `requires algorithm newton` and `shooting: multiple` against a
+    constraints section among them (tests/test_settings.py checks each clause's verdicts)."""
+    stated = [(k, r.fact) for k, r in SCHEMA_RULES]
+    assert set((k, "newton") for k in settings.NEWTON_SETTINGS) | {("shooting", "constraints")} <= set(stated)
+    assert len(schema.schema()["allOf"]) == len(SCHEMA_RULES)
 
 
-NEWTON_KEYS = {"horizon": 1.0, "newton_iterations": 2, "intervals": 10, "terminal": "hard", "jacobian_order": 6,
-               "series_form": "unrolled", "shooting": "single", "nodes": 2, "residual_tolerance": 0.1}
+def _newton_value(key: str):
+    row = settings.SETTING[key]
+    return row.choices[-1] if row.kind == "choice" else {"int": row.lo, "positive": 1.0}[row.kind]
 
 
-@pytest.mark.parametrize("key", sorted(NEWTON_KEYS))
+@pytest.mark.parametrize("key", settings.NEWTON_SETTINGS)
 def test_newton_keys_need_algorithm_newton_in_schema_and_loader(validator, key):
     """Under algorithm series the key is refused by both, naming the key (the loader) and
     the algorithm (the schema); under newton both accept it."""
-    assert set(NEWTON_KEYS) == set(settings.NEWTON_SETTINGS)
     data = yaml.safe_load(BASE.read_text())
-    data["controller"][key] = NEWTON_KEYS[key]
+    data["controller"][key] = _newton_value(key)
     with pytest.raises(SpecError) as info:
         spec.load_spec_text(yaml.safe_dump(data, sort_keys=False), "bad.yaml")
     assert info.value.key == f"controller.{key}" and info.value.file == "bad.yaml"

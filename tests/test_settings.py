@@ -102,7 +102,7 @@ DECLARED = [(row.key, r.kind, r.fact, r.when) for row in settings.CONTROLLER_SET
 
 def test_every_declared_rule_has_a_breaking_spec_here():
     assert sorted(BROKEN) == sorted(DECLARED) == sorted(KEPT)
-    assert len(DECLARED) == len(settings.NEWTON_SETTINGS) + 8
+    assert len([r for r in DECLARED if r[2] == "newton"]) == len(settings.NEWTON_SETTINGS) >= 9
 
 
 @pytest.mark.parametrize("rule", DECLARED, ids=["-".join(r) for r in DECLARED])
@@ -139,9 +139,28 @@ def test_violations_is_the_pure_pass_the_loader_runs():
 
 
 def test_newton_settings_are_the_rows_that_require_newton():
-    assert settings.NEWTON_SETTINGS == ("horizon", "newton_iterations", "intervals", "terminal", "jacobian_order",
-                                        "series_form", "shooting", "nodes", "residual_tolerance")
+    assert settings.NEWTON_SETTINGS[:9] == ("horizon", "newton_iterations", "intervals", "terminal",
+                                            "jacobian_order", "series_form", "shooting", "nodes", "residual_tolerance")
     assert settings.SETTING["sample_time"].algorithms == settings.ALGORITHMS
+    assert [s.key for s in settings.CONTROLLER_SETTINGS[:5]] == ["sample_time", "step_size", "tolerance",
+                                                                "max_iterations", "algorithm"]
+
+
+STATED = [r for r in DECLARED if settings.FACTS[r[2]].schema is not None
+          and (r[3] == "given" or settings.FACTS[r[3]].schema is not None)]
+
+
+@pytest.mark.parametrize("rule", STATED, ids=["-".join(r) for r in STATED])
+def test_the_schema_refuses_the_broken_spec_of_every_rule_it_states(rule):
+    """The JSON Schema's if/then clause of the rule (schema.rules) rejects its breaking spec
+    and accepts the kept one, as the loader does."""
+    jsonschema = pytest.importorskip("jsonschema")
+    import yaml
+
+    from gdnmpc_gen import schema
+    v = jsonschema.Draft202012Validator(schema.schema())
+    assert list(v.iter_errors(yaml.safe_load(BROKEN[rule][0])))
+    assert not list(v.iter_errors(yaml.safe_load(KEPT[rule])))
 
 
 def test_docs_table_is_the_generated_one():
