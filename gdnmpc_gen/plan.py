@@ -25,8 +25,8 @@ from .model import Model
 #: the singular quaternion map's system regular)
 NEWTON_DAMPING = 1e-14
 #: per sub-interval bound on the first neglected series term, relative (the estimate that
-#: chooses the number of sub-intervals when the spec does not)
-INTERVAL_TOLERANCE = 1e-12
+#: chooses the number of sub-intervals when the spec does not): controller.series_tolerance's default
+INTERVAL_TOLERANCE = settings_mod.SETTING["series_tolerance"].default
 #: Newton steps of the first sample (a cold start), and the line search's halvings
 FIRST_ITERATIONS = 30
 LINE_SEARCH_STEPS = 30
@@ -118,11 +118,12 @@ def hamiltonian_rate(tr: pmp_mod.Tracking, F, G, x_bar, u_ref) -> float:
     return float(np.max(np.abs(np.linalg.eigvals(Hm)))) if Hm.size else 0.0
 
 
-def newton_intervals(rate: float, horizon: float, sample_time: float, order: int) -> int:
+def newton_intervals(rate: float, horizon: float, sample_time: float, order: int,
+                     tolerance: float = INTERVAL_TOLERANCE) -> int:
     """K sub-intervals so that the linearised estimate (rate h)^(M+1) / (M+1)! of the first
-    neglected term stays below INTERVAL_TOLERANCE, h = T / K; at most T / Ts (the held
-    input is the mean over the first sub-interval, which must cover Ts)."""
-    reach = (INTERVAL_TOLERANCE * math.factorial(order + 1)) ** (1.0 / (order + 1))
+    neglected term stays below `tolerance` (controller.series_tolerance), h = T / K; at
+    most T / Ts (the held input is the mean over the first sub-interval, which must cover Ts)."""
+    reach = (tolerance * math.factorial(order + 1)) ** (1.0 / (order + 1))
     k = max(1, math.ceil(horizon * rate / reach - 1e-9))
     return max(1, min(k, int(math.floor(horizon / sample_time * (1 + 1e-12)))))
 
@@ -170,9 +171,9 @@ def newton_plan(model: Model, Ft=None, Gt=None, tr: pmp_mod.Tracking | None = No
         k = int(c.intervals)
         choices.append(Choice("intervals", k, given))
     else:
-        k = newton_intervals(rate, horizon, ts, M)
+        k = newton_intervals(rate, horizon, ts, M, float(c.series_tolerance))
         cap = int(math.floor(horizon / ts * (1 + 1e-12)))
-        why = (f"the fewest with (rho h)^(M+1)/(M+1)! <= {INTERVAL_TOLERANCE:g} (rho = {rate:.4g}/s, "
+        why = (f"the fewest with (rho h)^(M+1)/(M+1)! <= {c.series_tolerance:g} (rho = {rate:.4g}/s, "
                f"M = {M}, h = T/K = {horizon / k:.4g} s)")
         if k == cap and k > 1:
             why += f", capped at T/Ts = {cap}"

@@ -116,6 +116,10 @@ FACTS: dict[str, Fact] = {
                                    lambda f: f["jacobian_order"] <= f["series_order"]),
     "intervals_cover_sample": Fact("horizon / intervals >= sample_time", "controller.intervals",
                                    lambda f: not f["intervals"] or f["horizon"] / f["intervals"] >= _slack(f)),
+    "intervals_given": Fact("controller.intervals (sub-intervals set by hand)", "controller.intervals",
+                            lambda f: f["intervals"] != 0,
+                            {"required": ["controller"], "properties": {"controller": {
+                                "required": ["intervals"], "properties": {"intervals": {"not": {"const": 0}}}}}}),
     "nodes_divide_intervals": Fact("nodes divides intervals (when both are given)", "controller.nodes",
                                    lambda f: not (f["intervals"] and f["nodes"]) or f["intervals"] % f["nodes"] == 0),
 }
@@ -146,7 +150,7 @@ CONTROLLER_SETTINGS = (
                 rules=(_NEWTON,)),
     SettingSpec("intervals", "int", 0, "sub-intervals of the horizon (the series restarts at each)",
                 lo=0, hi=1000, auto=0,
-                resolve="the fewest with (rho h)^(M+1) / (M+1)! <= 1e-12 per sub-interval, at most T / Ts",
+                resolve="the fewest with (rho h)^(M+1) / (M+1)! <= series_tolerance per sub-interval, at most T / Ts",
                 rules=(_NEWTON, Rule("requires", "intervals_cover_sample",
                                      message="intervals must leave sub-intervals >= sample_time (horizon / "
                                      "intervals >= sample_time: the held input is the mean over the first one)"))),
@@ -183,6 +187,10 @@ CONTROLLER_SETTINGS = (
                 "(1) with the best iterate's input", auto=0.0,
                 resolve="1e-2 of the residual's unit scale: 1 (hard), max(1, |Q_f|, |Q| T) (weight)",
                 rules=(_NEWTON,)),
+    SettingSpec("series_tolerance", "positive", 1e-12, "bound on the first neglected series term per "
+                "sub-interval, relative, (rho h)^(M+1) / (M+1)!: what the automatic sub-intervals keep to",
+                rules=(_NEWTON, Rule("conflicts", "intervals_given", message="series_tolerance chooses the "
+                                     "sub-intervals, and {what} sets them (key '{first}'): give one of the two"))),
 )
 SETTING: dict[str, SettingSpec] = {s.key: s for s in CONTROLLER_SETTINGS}
 #: the settings only algorithm newton reads

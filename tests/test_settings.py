@@ -8,6 +8,8 @@ Line numbers refer to BASE (line 1 is `name: demo`); the controller keys start a
 
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from gdnmpc_gen import settings
@@ -73,10 +75,14 @@ BROKEN = {
          "(key 'controller.jacobian_order')"),
     ("nodes", "requires", "nodes_divide_intervals", "may_pick_multiple"):
         (spec(NEWTON + "intervals: 20;nodes: 3"), 24, "nodes = 3 must divide controller.intervals = 20"),
+    ("series_tolerance", "conflicts", "intervals_given", "given"):
+        (spec(NEWTON + "intervals: 20;series_tolerance: 1.0e-6"), 24,
+         "series_tolerance chooses the sub-intervals, and controller.intervals (sub-intervals set by hand) sets "
+         "them (key 'controller.intervals'): give one of the two"),
 }
 NEWTON_VALUES = {"horizon": "1.0", "newton_iterations": "2", "intervals": "10", "terminal": "hard",
                  "jacobian_order": "6", "series_form": "unrolled", "shooting": "single", "nodes": "2",
-                 "residual_tolerance": "0.1"}
+                 "residual_tolerance": "0.1", "series_tolerance": "1.0e-6"}
 for _key, _value in NEWTON_VALUES.items():   # every newton-only row: requires algorithm newton
     BROKEN[(_key, "requires", "newton", "given")] = (
         spec(f"algorithm: series;{_key}: {_value}"), 22,
@@ -93,6 +99,7 @@ KEPT = {
     ("shooting", "conflicts", "inexact_jacobian", "multiple"): spec(NEWTON + "shooting: single;jacobian_order: 3"),
     # auto would pick single with the box (multiple is refused), so nodes are not read
     ("nodes", "requires", "nodes_divide_intervals", "may_pick_multiple"): spec(NEWTON + "intervals: 20;nodes: 3", BOX),
+    ("series_tolerance", "conflicts", "intervals_given", "given"): spec(NEWTON + "intervals: 0;series_tolerance: 1.0e-6"),
 }
 for _key, _value in NEWTON_VALUES.items():
     KEPT[(_key, "requires", "newton", "given")] = spec(f"algorithm: newton;{_key}: {_value}")
@@ -170,3 +177,23 @@ def test_docs_table_is_the_generated_one():
     table = settings.markdown_table()
     assert table in doc, "regenerate: python -m gdnmpc_gen.settings"
     assert len(table.splitlines()) == len(settings.CONTROLLER_SETTINGS) + 2
+
+
+def test_series_tolerance_sets_the_automatic_sub_intervals():
+    """xdot = x + u, Q = 3, R = 1: rho = sqrt(1 + 3) = 2 (the linearised PMP system
+    [[1, -1], [-3, -1]]); M = 6, T = 1 s. The automatic K is the fewest with
+    (rho T / K)^7 / 7! <= series_tolerance: 1e-12 (the default) gives
+    ceil(2 / (7! 1e-12)^(1/7)) = ceil(30.65) = 31, 1e-6 gives ceil(2 / 0.46965) = ceil(4.26) = 5."""
+    from gdnmpc_gen import plan
+    scalar = ("name: scalar\nstates: [x]\ninputs: [u]\ndynamics:\n  F: [x]\n  G: [[1]]\ncost:\n  Q: [3]\n"
+              "  R: [1]\nexpansion:\n  order: 1\nseries:\n  order: 6\ncontroller:\n  sample_time: 0.01\n"
+              "  step_size: 1\n  algorithm: newton\n  horizon: 1\n")
+    for tol, reach, k in ((None, 0.0652579, 31), (1e-6, 0.469652, 5)):
+        assert (math.factorial(7) * (tol or 1e-12)) ** (1 / 7) == pytest.approx(reach, abs=1e-6)
+        assert math.ceil(2 / reach) == k
+        m = load_spec_text(scalar + (f"  series_tolerance: {tol!r}\n" if tol else ""), "scalar.yaml")
+        assert m.controller.series_tolerance == (tol or 1e-12)
+        p = plan.newton_plan(m)
+        assert (p.value("intervals"), p.value("sub_interval")) == (k, pytest.approx(1 / k, rel=1e-15))
+        assert p.value("series_tolerance") == (tol or 1e-12)
+        assert p.lines()[1].startswith(f"intervals = {k}: the fewest with (rho h)^(M+1)/(M+1)! <= {tol or 1e-12:g}")
