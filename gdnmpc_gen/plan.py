@@ -159,6 +159,13 @@ def newton_plan(model: Model, Ft=None, Gt=None, tr: pmp_mod.Tracking | None = No
     tr: the Taylor model and its tracking PMP when the caller has them (else derived)."""
     c = model.controller
     M = model.series_order
+    facts = settings_mod.resolve(dict(c.items(), series_order=M, constraints=model.limits is not None,
+                                      runtime=bool(model.runtime)))
+    # the loader's rules again, for a Model built without the loader (a value off its
+    # default counts as written): never a combination the procedures do not build
+    written = {k for k, v in c.items() if v != settings_mod.SETTING[k].default}
+    for key, message in settings_mod.violations(facts, written)[:1]:
+        raise SpecError(message, file=model.source, key=f"controller.{key}")
     rate = model_rate(model, Ft, Gt, tr)
     horizon, ts = float(c.horizon), float(c.sample_time)
     choices = []
@@ -180,7 +187,6 @@ def newton_plan(model: Model, Ft=None, Gt=None, tr: pmp_mod.Tracking | None = No
         choices.append(Choice("intervals", k, why))
 
     shooting = c.shooting
-    facts = dict(c.items(), series_order=M, constraints=model.limits is not None, runtime=bool(model.runtime))
     if shooting == "auto":
         shooting = "multiple" if rate * horizon > MULTIPLE_SHOOTING_RATE else "single"
         why = f"rho T = {rate * horizon:.3g} {'>' if shooting == 'multiple' else '<='} {MULTIPLE_SHOOTING_RATE:g}"

@@ -121,3 +121,18 @@ def test_the_plan_reaches_the_program_the_manifest_and_the_header():
                         ("CONVERGED_MERIT", 1e-30), ("WATCHDOG", 8.0)):
         assert f"#define SCALAR_{name} SCALAR_R({value!r})" in defines
     assert dict(prog.settings)["converged_merit"] == algorithms.CONVERGED_MERIT == 1e-30
+
+
+def test_a_model_built_without_the_loader_meets_the_same_rules():
+    """A Model whose settings were replaced in code (as bench scripts do) is checked by the
+    plan against the same rows: multiple shooting with a box is the loader's error."""
+    import dataclasses
+
+    from gdnmpc_gen.errors import SpecError
+    from gdnmpc_gen.model import ControllerSettings
+    m = model("horizon: 6", "constraints: {u_min: [-10], u_max: [10]}\n")
+    c = ControllerSettings(**dict(m.controller.items(), shooting="multiple"))
+    with pytest.raises(SpecError) as info:
+        plan.newton_plan(dataclasses.replace(m, controller=c))
+    assert (info.value.file, info.value.key) == ("scalar.yaml", "controller.shooting")
+    assert "multiple shooting does not take input limits yet (key 'constraints')" in info.value.reason
