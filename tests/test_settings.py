@@ -3,7 +3,7 @@ conflicts of every row is enforced by the loader, naming the file, the key and i
 with the row's own message; a spec that keeps the rule loads. The table below holds one
 breaking spec per declared rule, and the first test fails when a rule has none.
 
-Line numbers refer to BASE (line 1 is `name: demo`); the controller keys start at 19.
+Line numbers refer to test_spec.BASE (line 1 is `name: demo`); its controller keys are lines 19-20.
 """
 
 from __future__ import annotations
@@ -16,29 +16,8 @@ from gdnmpc_gen import settings
 from gdnmpc_gen.errors import SpecError
 from gdnmpc_gen.spec import load_spec_text
 
-BASE = """\
-name: demo
-states: [x, v]
-inputs: [u]
-parameters:
-  k: 2.0
-dynamics:
-  F: [v, -k*x]
-  G:
-    - [0]
-    - [1]
-cost:
-  Q: [1, 1]
-  R: [1]
-expansion:
-  order: 3
-series:
-  order: 6
-controller:
-  sample_time: 0.01
-  step_size: 1
-"""
-FILE = "demo.yaml"
+from test_spec import BASE, FILE  # noqa: E402 (the demo spec whose lines the errors count)
+
 BOX = "constraints: {u_min: [-1], u_max: [1]}\n"
 RUNTIME = ("  k: 2.0\n", "  k: {value: 2.0, runtime: true}\n")
 
