@@ -25,6 +25,18 @@ TAIL_STATE = (
 )
 
 
+#: Tuning constants of the Newton steps, named once: plan.newton_plan puts each into the
+#: program's settings (header `<NAME>_<KEY>`, Python module `<KEY>`, manifest) under its
+#: lower-case name. STEP_RATIO_LIMIT: the plain step J dlam = -res is refused when
+#: |dlam|^2 > STEP_RATIO_LIMIT |damped step|^2 (10 times longer: a near-singular J's);
+#: SUFFICIENT_DECREASE: it must lower |res|^2 to this fraction (|res| halved);
+#: BACKTRACK: the line search's factor on alpha; CONVERGED_MERIT: |res|^2 below which the
+#: iterations stop (|res| < 1e-15: the rest is rounding).
+STEP_RATIO_LIMIT = 100.0
+SUFFICIENT_DECREASE = 0.25
+BACKTRACK = 0.5
+CONVERGED_MERIT = 1e-30
+
 STEP_CODES = ((-1, "bad input (NULL or non-finite)"),
               (-2, "non-finite result (step_size too large?)"))
 

@@ -228,14 +228,14 @@ def iterate_procedure(program: ir.Program) -> Procedure:
         # J's (a component along its null space): refused
         Dot("d2", "dlam", "dlam"),
         Dot("c2", "dls", "dls"),
-        Assign("lim", "c2", Const(100.0)),
+        Assign("lim", "c2", Setting("step_ratio_limit")),
         If(Or(Flag("st"), Less("lim", "d2")), (Assign("st", Const(1.0)),)),
         If(Not(Flag("st")), (
             Axpy("trial", "cur", Const(1.0), "dlam"),
             *trial,
             # a sufficient decrease (|res| halved): a near-singular J's huge step along its
             # null space lowers |res| by rounding only, and is refused
-            Assign("r2q", "r2", Const(0.25)),
+            Assign("r2q", "r2", Setting("sufficient_decrease")),
             If(Less("r2t", "r2q"), (Assign("ok", Const(1.0)),)),
         )),
         If(Not(Flag("ok")), (
@@ -246,11 +246,11 @@ def iterate_procedure(program: ir.Program) -> Procedure:
                 Axpy("trial", "cur", "alpha", "dlam"),
                 *trial,
                 If(Less("r2t", "r2"), (Assign("ok", Const(1.0)), Break())),
-                Assign("alpha", "alpha", Const(0.5)),
+                Assign("alpha", "alpha", Setting("backtrack")),
             )),
         )),
         If(Flag("ok"), accept),
-        If(Less("r2", Const(1e-30)), (Return(1),)),
+        If(Less("r2", Setting("converged_merit")), (Return(1),)),
         Return(0),
     )
     k1 = program.setting("intervals") + 1

@@ -852,14 +852,14 @@ static int pendulum_newton_newton_iterate(pendulum_newton_real_t cur[],
     pendulum_newton_solve(2, 1, dlam, jac, mres, &st);
     d2 = pendulum_newton_dot(dlam, dlam, PENDULUM_NEWTON_NX, PENDULUM_NEWTON_R(0.0));
     c2 = pendulum_newton_dot(dls, dls, PENDULUM_NEWTON_NX, PENDULUM_NEWTON_R(0.0));
-    lim = c2 * PENDULUM_NEWTON_R(100.0);
+    lim = c2 * PENDULUM_NEWTON_STEP_RATIO_LIMIT;
     if (st || lim < d2) {
         st = 1;
     }
     if (!st) {
         pendulum_newton_axpy(trial, cur, PENDULUM_NEWTON_R(1.0), dlam, PENDULUM_NEWTON_NX);
         (void)pendulum_newton_newton_merit(trial, x0, xr, r_end, uref, &r2t, coef_t, next_t);
-        r2q = *r2 * PENDULUM_NEWTON_R(0.25);
+        r2q = *r2 * PENDULUM_NEWTON_SUFFICIENT_DECREASE;
         if (r2t < r2q) {
             ok = 1;
         }
@@ -875,7 +875,7 @@ static int pendulum_newton_newton_iterate(pendulum_newton_real_t cur[],
                 ok = 1;
                 break;
             }
-            alpha = alpha * PENDULUM_NEWTON_R(0.5);
+            alpha = alpha * PENDULUM_NEWTON_BACKTRACK;
         }
     }
     if (ok) {
@@ -884,7 +884,7 @@ static int pendulum_newton_newton_iterate(pendulum_newton_real_t cur[],
         pendulum_newton_copy(coef, coef_t, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
         pendulum_newton_copy(next, next_t, PENDULUM_NEWTON_NX);
     }
-    if (*r2 < PENDULUM_NEWTON_R(1e-30)) {
+    if (*r2 < PENDULUM_NEWTON_CONVERGED_MERIT) {
         return 1;
     }
     return 0;
