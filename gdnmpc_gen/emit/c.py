@@ -1021,7 +1021,7 @@ def newton_residual2(program: ir.Program, x0, r, lam0, u_ref, theta=None) -> flo
 
 def _steps(program: ir.Program, J: np.ndarray, res: np.ndarray):
     """(plain, damped, length, path) of a Newton iteration at (J, res), as
-    algorithms.newton_iteration computes them: the plain step J dlam = -res, the damped
+    algorithms.iterate_procedure computes them: the plain step J dlam = -res, the damped
     (J'J + eps I) dlam = -J'res, length = |plain| / |damped|, and the path the iteration takes
     far from its threshold (plain where length <= GOLDEN_LENGTH, damped where the plain step
     is refused by far, length >= GOLDEN_REFUSED; else None: the branch is near its threshold)."""
@@ -1142,7 +1142,7 @@ SELFTEST_TOL = {"double": 1e-12, "float": 1e-5}
 SELFTEST_TOL_TEXT = {"double": "1e-12", "float": "1e-5"}
 
 #: A golden Newton step is compared only where its iterations are Newton's own, far from
-#: every threshold that could flip on rounding (algorithms.newton_iteration): the plain step
+#: every threshold that could flip on rounding (algorithms.iterate_procedure): the plain step
 #: is taken when it at least halves |res| (contraction < 1/2) and is at most 10 times
 #: longer than the damped step; the golden step asks contraction <= 0.1 (a rounding of r2t
 #: by 25x to flip) and length <= 5 at every step's start, or (a rank-deficient J) a plain
