@@ -517,6 +517,15 @@ NAME_FIELDS: dict[type, tuple[str, ...]] = {
     Break: (), Return: ("code",)}
 
 
+#: The fields each statement writes (a Call's and an Invoke's outputs come from the
+#: callee's declaration): verify_procedure checks every one of them the same way.
+WRITE_FIELDS: dict[type, tuple[str, ...]] = {
+    Axpy: ("dst",), Copy: ("dst",), Fill: ("dst",), SPD: ("status",), Horner: ("dst",), Row: ("dst",),
+    Dot: ("dst",), Assign: ("dst",), Clamp: ("dst",), ProjectBox: ("dst",), Freeze: ("dst",),
+    BoxCheck: ("status",), Solve: ("x", "status"), MatMul: ("dst",), Transpose: ("dst",), GetRow: ("dst",),
+    PutRow: ("dst",), Loop: ("counter",), Invoke: ("status",)}
+
+
 def walk(ops):
     """Every statement, nested ones included, in program order."""
     for op in ops:
@@ -804,6 +813,9 @@ def verify_procedure(program: "Program", proc: Procedure) -> None:
 
     def block(ops, in_loop):
         for op in ops:
+            for f in WRITE_FIELDS.get(type(op), ()):
+                if getattr(op, f) is not None:
+                    written(getattr(op, f))
             if isinstance(op, Call):
                 k = program.kernel(op.kernel)
                 sig = k.inputs + k.outputs
@@ -820,7 +832,6 @@ def verify_procedure(program: "Program", proc: Procedure) -> None:
                     raise ValueError(f"{where}: {op.kernel}: outputs must not alias")
             elif isinstance(op, (Axpy, Copy)):
                 srcs = (op.a, op.b) if isinstance(op, Axpy) else (op.src,)
-                written(op.dst)
                 for n in (op.dst,) + srcs:
                     vector(n)
                     if size(n) != size(op.dst):
@@ -833,23 +844,19 @@ def verify_procedure(program: "Program", proc: Procedure) -> None:
                     raise ValueError(f"{where}: Copy onto itself")
             elif isinstance(op, Fill):
                 vector(op.dst)
-                written(op.dst)
                 if op.values and len(op.values) != size(op.dst):
                     raise ValueError(f"{where}: Fill {op.dst}: {len(op.values)} values")
             elif isinstance(op, SPD):
-                written(op.status)
                 n = int(round(size(op.A) ** 0.5))
                 if n * n != size(op.A) or var(op.status).dtype != "int":
                     raise ValueError(f"{where}: SPD needs a square matrix and an int status")
             elif isinstance(op, Row):
-                written(op.dst)
                 vector(op.dst)
                 vector(op.src)
                 if size(op.src) % size(op.dst) or size(op.src) < (2 if op.mean else 1) * size(op.dst):
                     raise ValueError(f"{where}: Row: {op.src} is not rows of size({op.dst})")
                 scalar(op.index)
             elif isinstance(op, Horner):
-                written(op.dst)
                 vector(op.dst)
                 shape = var(op.coef).shape
                 if len(shape) != 2 or program.dim(shape[0]) < 1 \
@@ -857,12 +864,10 @@ def verify_procedure(program: "Program", proc: Procedure) -> None:
                     raise ValueError(f"{where}: Horner: {op.coef} is not (rows, size of {op.dst})")
                 scalar(op.t)
             elif isinstance(op, Dot):
-                written(op.dst)
                 scalar(op.dst)
                 if size(op.a) != size(op.b):
                     raise ValueError(f"{where}: Dot size mismatch")
             elif isinstance(op, Assign):
-                written(op.dst)
                 scalar(op.dst)
                 scalar(op.value)
                 if op.factor is not None:
@@ -875,27 +880,21 @@ def verify_procedure(program: "Program", proc: Procedure) -> None:
                     raise ValueError(f"{where}: Choose {op.dst}: new name, equal sizes")
                 aliases[op.dst] = var(op.a)
             elif isinstance(op, Clamp):
-                written(op.dst)
                 if not size(op.lo) == size(op.hi) == size(op.dst):
                     raise ValueError(f"{where}: Clamp size mismatch")
             elif isinstance(op, ProjectBox):
-                written(op.dst)
                 n = size(op.dst)
                 if not size(op.src) == size(op.lo) == size(op.hi) == n or size(op.weight) != n * n:
                     raise ValueError(f"{where}: ProjectBox shapes")
                 if op.src == op.dst:
                     raise ValueError(f"{where}: ProjectBox dst must not be src")
             elif isinstance(op, Freeze):
-                written(op.dst)
                 if not size(op.value) == size(op.change) == size(op.lo) == size(op.hi) == size(op.dst):
                     raise ValueError(f"{where}: Freeze size mismatch")
             elif isinstance(op, BoxCheck):
-                written(op.status)
                 if size(op.lo) != size(op.hi) or var(op.status).dtype != "int":
                     raise ValueError(f"{where}: BoxCheck shapes")
             elif isinstance(op, Solve):
-                written(op.x)
-                written(op.status)
                 n = int(round(size(op.A) ** 0.5))
                 if n * n != size(op.A) or size(op.b) != size(op.x) or size(op.x) % n \
                         or var(op.status).dtype != "int":
@@ -903,7 +902,6 @@ def verify_procedure(program: "Program", proc: Procedure) -> None:
                 if op.x in (op.A, op.b):
                     raise ValueError(f"{where}: Solve x must not be A or b")
             elif isinstance(op, MatMul):
-                written(op.dst)
                 rows = op.rows
                 if rows < 1 or size(op.a) % rows or size(op.dst) % rows:
                     raise ValueError(f"{where}: MatMul {op.dst}: {rows} rows do not divide a or dst")
@@ -916,13 +914,11 @@ def verify_procedure(program: "Program", proc: Procedure) -> None:
                 if op.add is not None and size(op.add) != size(op.dst):
                     raise ValueError(f"{where}: MatMul add size mismatch")
             elif isinstance(op, Transpose):
-                written(op.dst)
                 if op.rows < 1 or size(op.src) % op.rows or size(op.src) != size(op.dst) or op.dst == op.src:
                     raise ValueError(f"{where}: Transpose shapes")
             elif isinstance(op, (GetRow, PutRow)):
                 block2 = op.src if isinstance(op, GetRow) else op.dst
                 row = op.dst if isinstance(op, GetRow) else op.src
-                written(op.dst)
                 shape = var(block2).shape
                 if len(shape) != 2 or program.dim(shape[1]) != size(row):
                     raise ValueError(f"{where}: {type(op).__name__}: {block2} is not (rows, size of {row})")
@@ -933,7 +929,6 @@ def verify_procedure(program: "Program", proc: Procedure) -> None:
                 block(op.then, in_loop)
                 block(op.orelse, in_loop)
             elif isinstance(op, Loop):
-                written(op.counter)
                 if var(op.counter).dtype == "real":
                     raise ValueError(f"{where}: loop counter {op.counter} must be an integer")
                 scalar(op.count)
@@ -973,7 +968,6 @@ def verify_procedure(program: "Program", proc: Procedure) -> None:
                 if len(set(outs)) != len(outs):
                     raise ValueError(f"{where}: {op.proc}: out arguments must not alias")
                 if op.status is not None:
-                    written(op.status)
                     if var(op.status).shape != () or var(op.status).dtype != "int":
                         raise ValueError(f"{where}: {op.proc} status {op.status} must be an int scalar")
             else:
