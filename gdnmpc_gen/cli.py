@@ -164,7 +164,7 @@ def compile(spec: Path, out_dir: Path | None) -> None:  # noqa: A001 - the comma
     import warnings
 
     from . import compiler  # imported by the command: SymPy only when compiling
-    from .emit.c import SelfTestNote
+    from .selftest import SelfTestNote
     from .program import ShootingNote
     try:
         with warnings.catch_warnings(record=True) as notes:

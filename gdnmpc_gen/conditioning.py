@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 
 def cond_factor(cond: float) -> float:
     """cond rounded up to a power of ten (>= 1); inf where cond is not finite."""
@@ -32,3 +34,109 @@ def rounding_factor(cond: float, intervals: int, series_order: int) -> float:
     precision's tolerance by which a converged Newton solution may differ between two
     implementations."""
     return cond_factor(cond * chain_factor(intervals, series_order))
+
+
+# ---------------------------------------------------------------------------------------
+# Order-defined linear algebra for the self-test's well-posedness figures (selftest.py):
+# elementwise numpy and sums written out row by row, never LAPACK, BLAS or a numpy
+# reduction, whose summation order depends on the CPU, so the figures printed into the
+# generated self-test are the same bytes on every machine.
+
+
+def _colsums(X, Y):
+    """sum_i X[i, j] Y[i, j] per column j, by a fixed pairwise tree over the rows (row i
+    plus row i + half, the odd last row carried): elementwise additions only."""
+    acc = X * Y
+    while acc.shape[0] > 1:
+        half = acc.shape[0] // 2
+        top = acc[:half] + acc[half:2 * half]
+        acc = top if acc.shape[0] % 2 == 0 else np.vstack([top, acc[2 * half:]])
+    return acc[0]
+
+
+def singular_values(A, sweeps: int = 60):
+    """(sigma, U): the singular values of A (m x n, m >= n) in descending order and the
+    matching left singular vectors (columns of U), by one-sided Jacobi (Hestenes) with the
+    round-robin order, n / 2 disjoint column pairs rotated at once. Relative accuracy on
+    small singular values, so cond(J) = 1e12 is measured, not lost to squaring as in J'J."""
+    W = np.array(A, dtype=float)
+    m, n = W.shape
+    if n % 2:
+        W = np.hstack([W, np.zeros((m, 1))])
+    cols = W.shape[1]
+    order = list(range(cols))
+    for _ in range(sweeps):
+        moved = False
+        for _ in range(cols - 1):
+            P = np.array(order[: cols // 2])
+            Q = np.array(order[cols // 2:][::-1])
+            X, Y = W[:, P], W[:, Q]
+            a, b, c = _colsums(X, X), _colsums(Y, Y), _colsums(X, Y)
+            turn = np.abs(c) > 1e-15 * np.sqrt(a * b)
+            if turn.any():
+                moved = True
+                cc = np.where(turn, c, 1.0)
+                zeta = (b - a) / (2.0 * cc)
+                t = np.where(zeta >= 0.0, 1.0, -1.0) / (np.abs(zeta) + np.sqrt(1.0 + zeta * zeta))
+                cs = np.where(turn, 1.0 / np.sqrt(1.0 + t * t), 1.0)
+                sn = np.where(turn, cs * t, 0.0)
+                W[:, P], W[:, Q] = cs * X - sn * Y, sn * X + cs * Y
+            order = [order[0], order[-1]] + order[1:-1]   # round robin, the first fixed
+        if not moved:
+            break
+    W = W[:, :n]
+    sigma = np.sqrt(_colsums(W, W))
+    rank = sorted(range(n), key=lambda j: (-sigma[j], j))
+    sigma = sigma[rank]
+    U = W[:, rank] / np.where(sigma > 0.0, sigma, 1.0)
+    return sigma, U
+
+
+def cond2(A) -> float:
+    """cond(A) in the 2-norm, sigma_max / sigma_min; 1e300 when singular or not finite."""
+    A = np.asarray(A, dtype=float)
+    if not np.all(np.isfinite(A)):
+        return 1e300
+    sigma = singular_values(A)[0]
+    if not sigma[-1] > 0.0:
+        return 1e300
+    cond = float(sigma[0] / sigma[-1])
+    return cond if math.isfinite(cond) and cond <= 1e300 else 1e300
+
+
+def largest_eigenvalue(S, sweeps: int = 60) -> float:
+    """The largest eigenvalue of the symmetric S (n x n) by the cyclic Jacobi method, each
+    rotation written out row by row."""
+    S = np.array(S, dtype=float)
+    n = S.shape[0]
+    for _ in range(sweeps):
+        off = 0.0
+        for p in range(n):
+            for q in range(p + 1, n):
+                off += S[p, q] * S[p, q]
+        scale = 0.0
+        for p in range(n):
+            scale += S[p, p] * S[p, p]
+        if not off > 1e-30 * scale:
+            break
+        for p in range(n - 1):
+            for q in range(p + 1, n):
+                if S[p, q] == 0.0:
+                    continue
+                zeta = (S[q, q] - S[p, p]) / (2.0 * S[p, q])
+                t = (1.0 if zeta >= 0.0 else -1.0) / (abs(zeta) + math.sqrt(1.0 + zeta * zeta))
+                c = 1.0 / math.sqrt(1.0 + t * t)
+                s = c * t
+                Sp, Sq = S[:, p].copy(), S[:, q].copy()
+                S[:, p], S[:, q] = c * Sp - s * Sq, s * Sp + c * Sq
+                Sp, Sq = S[p, :].copy(), S[q, :].copy()
+                S[p, :], S[q, :] = c * Sp - s * Sq, s * Sp + c * Sq
+    return max(float(S[i, i]) for i in range(n))
+
+
+def norm(v) -> float:
+    """|v|, summed in order."""
+    acc = 0.0
+    for x in [float(y) for y in (v.reshape(-1) if hasattr(v, "reshape") else v)]:
+        acc += x * x
+    return math.sqrt(acc)

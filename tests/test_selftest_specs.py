@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from gdnmpc_gen.emit.c import SelfTestNote
+from gdnmpc_gen.selftest import SelfTestNote
 from gdnmpc_gen import compiler, conditioning
 from gdnmpc_gen.errors import SpecError
 
