@@ -573,7 +573,8 @@ def newton_jacobian_procedure(program: ir.Program) -> Procedure:
          Arg(Var("jac", (program.nx * program.nx,)), "out"), Arg(Var("res", NX), "out"),
          Arg(Var("xT", NX), "out"), Arg(Var("lT", NX), "out")),
         tuple(v for v in newton_locals(program) if v.name not in ("jac", "res")),
-        (*newton_box_start(program), *shoot("lam0", "x0", "r", "uref", True, program=program),
+        (*newton_box_start(program), *shoot("lam0", "x0", "r", "uref", True, program=program,
+                                            low=jacobian_rows(program) != program.series_order + 1),
          Call("newton_residual", ("xs", "ls", "r", "res")), Call("newton_jacobian", ("sx", "sl", "jac")),
          Copy("xT", "xs"), Copy("lT", "ls"), Return(0)))
 

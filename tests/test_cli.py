@@ -137,11 +137,11 @@ def test_badly_scaled_cstr_compiles_without_numpy_warnings(tmp_path):
     min(mu, 1/(Ts lambda_max(M Q_f M))) with M from the exact G(x0) (G is affine in x, so
     G~ = G): cA0 - cA, -cB, theta0 - theta for u1 and gamma for u2."""
     from gdnmpc_gen.compiler import build_program
-    from gdnmpc_gen.emit import c as c_emit
+    from gdnmpc_gen import selftest
     p = _compile_subprocess(DATA / "cstr_grampc.yaml", tmp_path / "out")
     assert p.returncode == 0, p.stderr
     assert "Warning" not in p.stderr and p.stderr == ""
-    off = c_emit.golden(build_program(DATA / "cstr_grampc.yaml"))["offline"]
+    off = selftest.golden(build_program(DATA / "cstr_grampc.yaml"))["offline"]
     cA, cB, th, _ = off["x0"]
     G = np.array([[5.1e3 - cA, 0.0], [-cB, 0.0], [104.9 - th, 0.0], [0.0, 0.1]])
     M = G @ G.T                                   # R = I, Q_f = I

@@ -22,9 +22,12 @@ BIT FOR BIT (float.hex, so -0.0 and 0.0 differ):
   series function and the sums of interp are the reference's arithmetic through a whole
   Newton iteration, not only per kernel.
 
-The step-size choice and the conditioning factor 1e<k> of emit/c.py come from LAPACK
-(eigvalsh, cond) and are rounded before they are written (two significant digits down, a
-power of ten up), so they are not recomputed here. One spec costs about a second.
+The step-size choice and the conditioning factor 1e<k> of the self-test stage
+(selftest.py) come from interp runs and conditioning.py's Jacobi methods, elementwise
+operations and fixed summation trees, not LAPACK (tests/test_selftest.py runs the stage
+with LAPACK, BLAS and numpy's reductions refused), and are rounded before they are written
+(two significant digits down, a power of ten up), so they are not recomputed here. One
+spec costs about a second.
 
 And the claim itself, on one machine: `compile` of every spec renders the same bytes when
 OpenBLAS is forced onto another CPU's kernels (test_compile_bytes_do_not_depend_on_the_
@@ -44,7 +47,7 @@ import numpy as np
 import pytest
 
 from gdnmpc_gen import compiler, interp, ir
-from gdnmpc_gen.emit import c as c_emit
+from gdnmpc_gen import selftest
 from conftest import SPEC_FILES
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -215,12 +218,12 @@ def assert_bits(got, want, what: str) -> None:
 @pytest.fixture(scope="module", params=SPEC_FILES, ids=lambda p: p.stem)
 def compiled(request):
     program = compiler.build_program(request.param)
-    return program, c_emit.golden(program)
+    return program, selftest.golden(program)
 
 
 def test_golden_kernel_cases_are_the_reference_to_the_bit(compiled):
     program, gold = compiled
-    theta = {"theta": c_emit.theta0(program)} if program.parameters else {}
+    theta = {"theta": selftest.theta0(program)} if program.parameters else {}
 
     def kern(name, **ins):
         k = program.kernel(name)
@@ -235,7 +238,7 @@ def test_golden_kernel_cases_are_the_reference_to_the_bit(compiled):
         assert_bits(case["m"], kern("M", x=x), f"case {i} M")
         assert_bits(case["u"], kern("control", x=x, lam=lam), f"case {i} control")
         assert_bits(case["d"], kern("descent", x_o=x, x_f=case["x_f"], x_ref=case["x_ref"]), f"case {i} descent")
-        ser = ref_series(program.series, x, lam, *([c_emit.theta0(program)] if program.parameters else []))
+        ser = ref_series(program.series, x, lam, *([selftest.theta0(program)] if program.parameters else []))
         for name in ("a", "b", "c"):
             assert_bits(case[name], ser[name], f"case {i} series {name}")
         assert_bits(case["sx"], ref_horner(ser["a"], case["t"]), f"case {i} x(t)")

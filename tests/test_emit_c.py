@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import ctypes
-import math
 import shutil
 import subprocess
 from pathlib import Path
@@ -295,14 +294,14 @@ def test_hexacopter_golden_offline_case_contracts_where_the_specs_mu_diverges(he
     At x0 the golden step is 1/(Ts lambda_max(M Q_f M)) from the generated module's M, the
     residual falls at every iterate, while at mu = 100 it grows by orders of magnitude."""
     from ir_fixtures import load_module
-    from gdnmpc_gen.emit import c as c_emit
+    from gdnmpc_gen import selftest
     program, out = hexacopter
     mod = load_module(out / "python" / "hexacopter.py")
     m, l, Ixx, r, Ts = 1.44, 0.23, 0.0348, 0.01, 0.01
     Mbar = mod.M(mod.X_BAR)
     assert Mbar[8, 8] == pytest.approx(6 / (m * m * r), rel=1e-14)
     assert Mbar[9, 9] == pytest.approx(3 * (l / Ixx) ** 2 / r, rel=1e-14)
-    off = c_emit.golden(program)["offline"]
+    off = selftest.golden(program)["offline"]
     Qf = np.diag([1, 1, 1, 0.01, 0.01, 0, 0.01, 0.01, 0.01, 0.1, 0.1, 0.001])
     M0 = mod.M(off["x0"])
     safe = 1.0 / (Ts * np.linalg.eigvalsh(M0 @ Qf @ M0).max())
@@ -343,47 +342,3 @@ def test_controller_layout_is_reported_by_the_library(libs):
              ctypes.byref(ctypes.c_char())) is None
     flt = libs("damped_series", "gcc", True)
     assert [getattr(flt.Controller, n).offset for n in names] == [0, 8, 16, 20, 48, 52]
-
-
-def test_newton_probe_predicts_the_plain_step_and_its_jacobian_is_the_maps():
-    """The golden steps' well-posedness test (emit/c.py newton_probe) against interp's own
-    Newton iteration and central differences: on the newton pendulum from lam = 0 at an
-    offset, the probe's contraction |res(lam + dlam)| / |res(lam)| is what newton_solve's
-    one iteration reaches (the plain step is taken: contraction < 1/2), and J (from the
-    tangent kernels) is the central difference of the residual map to 1e-6."""
-    from gdnmpc_gen.emit import c as c_emit
-    program = program_for("spec:pendulum_newton")
-    xbar = np.array(program.x_bar, float)
-    x0, r, lam = xbar + np.array([0.03, -0.02]), xbar, np.zeros(program.nx)
-    uref = np.asarray(interp.Controller(program, lam).u_ref, float)
-    probe = c_emit.newton_probe(program, x0, r, lam, uref)
-    assert probe["contraction"] < 0.1 and probe["length"] == pytest.approx(1.0, abs=1e-6)
-    code, out = interp.run_procedure(program, "newton_solve", x0=x0, x_ref=r, u_ref=uref, lam_start=lam,
-                                     iterations=1)
-    assert code == 0
-    assert math.sqrt(out["residual"]) == pytest.approx(probe["contraction"] * math.sqrt(probe["r2"]), rel=1e-9)
-    J, res = c_emit.newton_jacobian_at(program, x0, r, lam, uref)
-    h = 1e-6
-    fd = np.column_stack([(c_emit.newton_jacobian_at(program, x0, r, lam + h * e, uref)[1]
-                           - c_emit.newton_jacobian_at(program, x0, r, lam - h * e, uref)[1]) / (2 * h)
-                          for e in np.eye(program.nx)])
-    assert np.max(np.abs(fd - J)) <= 1e-6 * np.max(np.abs(J))
-    assert probe["cond"] == pytest.approx(np.linalg.cond(fd), rel=1e-5)
-
-
-def test_golden_newton_steps_say_their_factor_and_are_not_compared_where_not_well_posed(monkeypatch):
-    """The factor written into the self-test is cond(J) sqrt(K (M+1)) rounded up (the
-    pendulum: cond 2.1, K = 12, M = 8: 2.1 x 10.4 -> 1e2, by hand); a spec whose golden
-    steps contract at no scale ships them uncompared with a note naming controller.horizon
-    (here forced by asking a contraction no Newton step reaches)."""
-    from gdnmpc_gen.emit import c as c_emit
-    program = program_for("spec:pendulum_newton")
-    g = c_emit.golden(program)
-    assert [st["factor"] for st in g["steps"]] == ["1e2"] * 3 and all(st["scale"] == 1.0 for st in g["steps"])
-    assert all(st["contraction"] <= c_emit.GOLDEN_CONTRACTION for st in g["steps"])
-    monkeypatch.setattr(c_emit, "GOLDEN_CONTRACTION", 0.0)
-    with pytest.warns(c_emit.SelfTestNote) as notes:
-        g = c_emit.golden(program)
-    # shipped, not compared: the note names the key and every scale tried; the steps say why
-    assert "controller.horizon" in str(notes[0].message) and "offsets x 0.001" in str(notes[0].message)
-    assert all(st["skip"] and st["skip"].startswith("single shooting, step") for st in g["steps"])

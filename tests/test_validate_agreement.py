@@ -13,7 +13,7 @@ import pytest
 
 from gdnmpc_gen import compiler
 from gdnmpc_gen.emit import cbuild
-from gdnmpc_gen.selftest import newton_jacobian_cond
+from gdnmpc_gen.selftest_newton import newton_jacobian_cond
 from gdnmpc_gen.spec import load_spec
 from gdnmpc_gen.validate import checks
 from ir_fixtures import load_module

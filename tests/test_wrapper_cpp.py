@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from gdnmpc_gen import compiler
-from gdnmpc_gen.emit import c as emit_c
+from gdnmpc_gen import selftest
 
 REPO = Path(__file__).resolve().parents[1]
 SPEC_FILES = sorted((REPO / "specs").glob("*.yaml"))
@@ -246,7 +246,7 @@ def test_wrapper_agrees_with_the_c_api_bit_for_bit(generated, spec, cxx, precisi
         pytest.skip("gcc not installed")
     cc = "gcc" if cxx == "g++" else "clang"
     flt = [f"-D{name.upper()}_USE_FLOAT"] if precision == "float" else []
-    gold = emit_c.golden(program)
+    gold = selftest.golden(program)
     (tmp_path / "use_wrapper.cpp").write_text(_source(name, program, gold))
     for cmd in ([cc, *CFLAGS, *flt, "-c", str(c_dir / f"{name}.c"), "-o", f"{name}.o"],
                 [cxx, *CXXFLAGS, "-O2", *flt, f"-I{c_dir}", "use_wrapper.cpp", f"{name}.o", "-o", "use_wrapper"]):

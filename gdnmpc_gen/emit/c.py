@@ -840,12 +840,13 @@ def step_stack(program: ir.Program) -> dict:
 
 def context(program: ir.Program) -> dict:
     pr = CPrinter(program)
+    gold = selftest.golden(program)
     return dict(program=program, pr=pr, p=pr.p, P=pr.P, real=pr.real, header=header_lines(program),
                 kernels=[k for k in program.kernels if isinstance(k, ir.Kernel)],
                 api_kernels=[program.kernel(n) for n in ("F", "G", "M", "control", "descent")],
                 series_kernels=called_series(program),
-                procedures=pr.procedures(), golden=selftest.golden(program), tol=selftest.SELFTEST_TOL_TEXT,
-                contraction_max=selftest.GOLDEN_CONTRACTION, max_float_factor=f"{selftest.MAX_FLOAT_FACTOR:.0e}",
+                procedures=pr.procedures(), golden=gold, tol=gold["tol"],
+                contraction_max=gold["contraction_max"], max_float_factor=gold["max_float_factor"],
                 ntemps=max(1, program.series.ntemps), step_stack=step_stack(program),
                 preview=any(p.name == "controller_step_preview" for p in program.procedures))
 
