@@ -1,4 +1,4 @@
-"""How much a Newton solve amplifies rounding: the factor the C self-test (emit/c.py's golden
+"""How much a Newton solve amplifies rounding: the factor the C self-test (selftest.py's golden
 vectors) and `validate`'s agreement check allow between two implementations of newton.
 
 The error analysis (docs/newton.md, "Self-test tolerances"): where the Newton iteration
@@ -61,8 +61,19 @@ def singular_values(A, sweeps: int = 60):
     small singular values, so cond(J) = 1e12 is measured, not lost to squaring as in J'J."""
     W = np.array(A, dtype=float)
     m, n = W.shape
+    top = float(np.max(np.abs(W), initial=0.0))
+    # scaled by a power of two (exact) so the largest entry is in [1/2, 1): no sum of
+    # squares overflows; the singular values scale back exactly
+    scale = math.ldexp(1.0, -math.frexp(top)[1]) if 0.0 < top < math.inf else 1.0
+    W = W * scale
     if n % 2:
         W = np.hstack([W, np.zeros((m, 1))])
+    with np.errstate(all="ignore"):   # (the caller's may raise on overflow: none here matters)
+        sigma, U = _hestenes(W, n, sweeps)
+    return sigma / scale, U
+
+
+def _hestenes(W, n: int, sweeps: int):
     cols = W.shape[1]
     order = list(range(cols))
     for _ in range(sweeps):
@@ -72,12 +83,12 @@ def singular_values(A, sweeps: int = 60):
             Q = np.array(order[cols // 2:][::-1])
             X, Y = W[:, P], W[:, Q]
             a, b, c = _colsums(X, X), _colsums(Y, Y), _colsums(X, Y)
-            turn = np.abs(c) > 1e-15 * np.sqrt(a * b)
+            turn = np.abs(c) > 1e-15 * np.sqrt(a) * np.sqrt(b)
             if turn.any():
                 moved = True
                 cc = np.where(turn, c, 1.0)
                 zeta = (b - a) / (2.0 * cc)
-                t = np.where(zeta >= 0.0, 1.0, -1.0) / (np.abs(zeta) + np.sqrt(1.0 + zeta * zeta))
+                t = np.where(zeta >= 0.0, 1.0, -1.0) / (np.abs(zeta) + _root(zeta))
                 cs = np.where(turn, 1.0 / np.sqrt(1.0 + t * t), 1.0)
                 sn = np.where(turn, cs * t, 0.0)
                 W[:, P], W[:, Q] = cs * X - sn * Y, sn * X + cs * Y
@@ -92,8 +103,16 @@ def singular_values(A, sweeps: int = 60):
     return sigma, U
 
 
+def _root(zeta):
+    """sqrt(1 + zeta^2) without overflow (|zeta| where 1 is below its rounding)."""
+    big = np.abs(zeta) > 1e150
+    z = np.where(big, 0.0, zeta)
+    return np.where(big, np.abs(zeta), np.sqrt(1.0 + z * z))
+
+
 def cond2(A) -> float:
-    """cond(A) in the 2-norm, sigma_max / sigma_min; 1e300 when singular or not finite."""
+    """cond(A) in the 2-norm, sigma_max / sigma_min; 1e300 when singular or not finite (or
+    beyond ~1e150, where the smallest column's squares underflow)."""
     A = np.asarray(A, dtype=float)
     if not np.all(np.isfinite(A)):
         return 1e300
@@ -108,7 +127,11 @@ def largest_eigenvalue(S, sweeps: int = 60) -> float:
     """The largest eigenvalue of the symmetric S (n x n) by the cyclic Jacobi method, each
     rotation written out row by row."""
     S = np.array(S, dtype=float)
-    n = S.shape[0]
+    with np.errstate(all="ignore"):
+        return _cyclic_jacobi(S, S.shape[0], sweeps)
+
+
+def _cyclic_jacobi(S, n: int, sweeps: int) -> float:
     for _ in range(sweeps):
         off = 0.0
         for p in range(n):
@@ -124,7 +147,7 @@ def largest_eigenvalue(S, sweeps: int = 60) -> float:
                 if S[p, q] == 0.0:
                     continue
                 zeta = (S[q, q] - S[p, p]) / (2.0 * S[p, q])
-                t = (1.0 if zeta >= 0.0 else -1.0) / (abs(zeta) + math.sqrt(1.0 + zeta * zeta))
+                t = (1.0 if zeta >= 0.0 else -1.0) / (abs(zeta) + float(_root(np.float64(zeta))))
                 c = 1.0 / math.sqrt(1.0 + t * t)
                 s = c * t
                 Sp, Sq = S[:, p].copy(), S[:, q].copy()

@@ -42,15 +42,18 @@ def test_jacobi_singular_values_are_the_constructed_ones():
 
 
 def test_jacobi_cond_of_the_hilbert_matrix_and_singular_ones():
-    """cond_2 of the 6 x 6 Hilbert matrix is 1.495105864e7 (tabulated, e.g. Higham,
-    Accuracy and Stability, table 28.1); a singular or non-finite matrix is 1e300; an odd
-    size (the padded column) and a 1 x 1 alike."""
+    """cond_2 of the 6 x 6 Hilbert matrix is 1.495105864e7 (the tabulated value); a singular
+    or non-finite matrix is 1e300; an odd size (the padded column) and a 1 x 1 alike; huge
+    entries neither overflow nor raise."""
     H = np.array([[1.0 / (i + j + 1) for j in range(6)] for i in range(6)])
     assert conditioning.cond2(H) == pytest.approx(1.495105864e7, rel=1e-6)
     assert conditioning.cond2(np.diag([1.0, 0.0, 2.0])) == 1e300
     assert conditioning.cond2(np.array([[1.0, np.inf], [0.0, 1.0]])) == 1e300
     assert conditioning.cond2(np.array([[-4.0]])) == 1.0
     assert conditioning.cond2(np.array([[2.0, 0, 0], [0, 0.5, 0], [0, 0, 1.0]])) == 4.0
+    with np.errstate(all="raise"):   # as golden() runs: entries past sqrt(DBL_MAX) do not overflow
+        assert conditioning.cond2(np.diag([1e160, 1.0])) == pytest.approx(1e160, rel=1e-15)
+        assert conditioning.largest_eigenvalue(np.array([[1e200, 1e-100], [1e-100, -1.0]])) == 1e200
 
 
 def test_jacobi_largest_eigenvalue_is_the_constructed_one():
