@@ -311,9 +311,11 @@ def _c_only(P, tmp_path, monkeypatch, opt="-O0"):
     """The C source and header alone (no self-test, so no golden vectors: the interpreter
     needs minutes for the hexacopter's), built at `opt` (gcc -O2 takes minutes on its
     1.4 MB source, -O0 seconds)."""
+    from gdnmpc_gen import selftest
     from gdnmpc_gen.algorithms import DESCRIPTIONS
     from gdnmpc_gen.emit import c as c_emit
-    monkeypatch.setattr(c_emit, "golden", lambda program, samples=3: None)
+    monkeypatch.setattr(selftest, "golden", lambda program, samples=3: dict.fromkeys(
+        ("tol", "contraction_max", "max_float_factor")))
     env = emit.environment()
     ctx = dict(c_emit.context(P), descriptions=DESCRIPTIONS["newton"])
     files = {path.format(name=P.name): emit.render_template(env, tpl, ctx).encode()

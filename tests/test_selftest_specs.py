@@ -1,9 +1,9 @@
 """Issue 16 item 2: the shipped self-test passes wherever compile succeeds. Every spec in
 specs/ and tests/specs is compiled (once per session) and its vendored C folder built and
 run with its own Makefile, `make` (double) and `make float`: each must exit 0 with every
-check line passed. The reference is the IR interpreter's golden vectors (gdnmpc_gen/emit/c.py);
+check line passed. The reference is the IR interpreter's golden vectors (gdnmpc_gen/selftest.py);
 the tolerance factor of the Newton steps is checked against a hand calculation below, the
-well-posedness prediction against interp's own iteration in tests/test_emit_c.py."""
+well-posedness prediction against interp's own iteration in tests/test_selftest.py."""
 
 from __future__ import annotations
 

@@ -13,7 +13,7 @@ import inspect
 from .. import interp, ir
 from ..errors import EmitError
 from . import SeriesStatements, Target, called_series, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
-from .c import theta0
+from ..selftest import theta0
 from .proc import ProcPrinter, walk
 
 
