@@ -83,7 +83,7 @@ def _hestenes(W, n: int, sweeps: int):
             Q = np.array(order[cols // 2:][::-1])
             X, Y = W[:, P], W[:, Q]
             a, b, c = _colsums(X, X), _colsums(Y, Y), _colsums(X, Y)
-            turn = np.abs(c) > 1e-15 * np.sqrt(a) * np.sqrt(b)
+            turn = np.abs(c) > 1e-12 * np.sqrt(a) * np.sqrt(b)   # sigma then to ~1e-14: the error is quadratic
             if turn.any():
                 moved = True
                 cc = np.where(turn, c, 1.0)
