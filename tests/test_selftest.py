@@ -5,12 +5,13 @@ BLAS or numpy reduction behind anything it returns."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
-from gdnmpc_gen import compiler, conditioning, interp, selftest, selftest_newton
+from gdnmpc_gen import compiler, conditioning, interp, ir, selftest, selftest_newton
 from gdnmpc_gen.validate.reference import Shooter, System, TrackingShooter
 
 from ir_fixtures import program_for
@@ -114,6 +115,8 @@ def test_multiple_shooting_matrix_is_cvodes_blocks():
     is cvodes' d z(t_k + T/N) / d z_k and -I, the last the terminal residual's Jacobian
     times the last segment's; lam_0 the only unknown of node 0 (x_0 is measured)."""
     model, P = build(PEND, shooting="multiple", intervals=12, nodes=4)
+    proc = selftest_newton.node_blocks_procedure(P)
+    ir.verify_procedure(dataclasses.replace(P, procedures=P.procedures + (proc,)), proc)
     n, N = P.nx, P.setting("nodes")
     rng = np.random.default_rng(8)
     xb = np.array(P.x_bar)
