@@ -123,7 +123,7 @@ def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
             Fill("mres"), Axpy("mres", "mres", Const(-1.0), "res"),
             Solve("dlam", "jac", "mres", "st"),
             Dot("d2", "dlam", "dlam"), Dot("c2", "dls", "dls"),
-            Assign("lim", "c2", Const(100.0)),
+            Assign("lim", "c2", Setting("step_ratio_limit")),
             If(Or(Flag("st"), Less("lim", "d2")), (Copy("free", "dls"),), (Copy("free", "dlam"),)),
         )
     else:
@@ -174,27 +174,27 @@ def ms_iteration(program: ir.Program, r: str, uref: str) -> tuple:
         merit,
         If(Less("r2t", "r2"), (Assign("ok", Const(1.0)),)),
         If(Not(Flag("ok")), (
-            If(Less("wd", Const(WATCHDOG)), (
+            If(Less("wd", Setting("watchdog")), (
                 If(Finite(("r2t",)), (Assign("ok", Const(1.0)), Assign("wd", "wd", Const(2.0)))),)),)),
         If(Not(Flag("ok")), (
             # back to the best nodes (their step recomputed), then the monotone line search
             If(Less("rbest", "r2"), (
                 Copy("X", "BX"), Copy("L", "BL"),
                 *sweep,
-                Assign("wd", Const(WATCHDOG)))),
+                Assign("wd", Setting("watchdog")))),
             Assign("alpha", Const(1.0)),
             Loop("ls_it", Setting("line_search_steps"), (
                 Assign("nls", "nls", None, Const(1.0)),
                 Axpy("TX", "X", "alpha", "dX"), Axpy("TL", "L", "alpha", "dL"),
                 merit,
                 If(Less("r2t", "r2"), (Assign("ok", Const(1.0)), Break())),
-                Assign("alpha", "alpha", Const(0.5)),
+                Assign("alpha", "alpha", Setting("backtrack")),
             )))),
         # no decrease at all: the next iteration would repeat this one exactly (the
         # rounding floor of the merit, ~1e-29 for the hexacopter's 240 residuals)
         If(Not(Flag("ok")), (Return(1),)),
         Copy("X", "TX"), Copy("L", "TL"), Assign("r2", "r2t"),
-        If(Less("r2", Const(1e-30)), (Return(1),)),
+        If(Less("r2", Setting("converged_merit")), (Return(1),)),
         Return(0),
     )
 

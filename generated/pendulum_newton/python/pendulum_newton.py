@@ -31,10 +31,15 @@ SERIES_FORM = "compact"
 SHOOTING = "single"
 NODES = 1
 RESIDUAL_TOLERANCE = 0.01
+SERIES_TOLERANCE = 1e-12
 SUB_INTERVAL = 0.041666666666666664
 FIRST_ITERATIONS = 30
 LINE_SEARCH_STEPS = 30
 NEWTON_DAMPING = 1e-14
+STEP_RATIO_LIMIT = 100.0
+SUFFICIENT_DECREASE = 0.25
+BACKTRACK = 0.5
+CONVERGED_MERIT = 1e-30
 TAYLOR_ORDER = 5
 SERIES_ORDER = 8
 X_BAR = (0.0, 0.0)
@@ -45,7 +50,7 @@ _K1 = np.arange(1, _M1 + 1, dtype=np.float64)[:, None]  # k + 1, for the mean of
 _STEP_CODES = {-1: 'bad input (NULL or non-finite)', -2: 'non-finite result', -3: 'singular Newton system', 1: "not converged: |res| after the iterations is above RESIDUAL_TOLERANCE; u and the state are the best iterate's"}
 
 __all__ = ["NX", "NU", "STATES", "INPUTS",
-           "SAMPLE_TIME", "STEP_SIZE", "TOLERANCE", "MAX_ITERATIONS", "ALGORITHM", "HORIZON", "NEWTON_ITERATIONS", "INTERVALS", "TERMINAL", "JACOBIAN_ORDER", "SERIES_FORM", "SHOOTING", "NODES", "RESIDUAL_TOLERANCE", "SUB_INTERVAL", "FIRST_ITERATIONS", "LINE_SEARCH_STEPS", "NEWTON_DAMPING",
+           "SAMPLE_TIME", "STEP_SIZE", "TOLERANCE", "MAX_ITERATIONS", "ALGORITHM", "HORIZON", "NEWTON_ITERATIONS", "INTERVALS", "TERMINAL", "JACOBIAN_ORDER", "SERIES_FORM", "SHOOTING", "NODES", "RESIDUAL_TOLERANCE", "SERIES_TOLERANCE", "SUB_INTERVAL", "FIRST_ITERATIONS", "LINE_SEARCH_STEPS", "NEWTON_DAMPING", "STEP_RATIO_LIMIT", "SUFFICIENT_DECREASE", "BACKTRACK", "CONVERGED_MERIT",
            "TAYLOR_ORDER", "SERIES_ORDER", "X_BAR", "NotConverged", "F", "G", "M",
            "control", "descent", "series_coefficients", "input_coefficients", "series",
            "offline_init", "Controller", "PARAMETERS", "ConvergenceWarning", "StepError", "newton_solve"]
@@ -563,13 +568,13 @@ def _newton_iterate(cur, x0, xr, r_end, uref, nits, nls):
     dlam, st = _solve(jac, mres)
     d2 = float(np.dot(dlam, dlam))
     c2 = float(np.dot(dls, dls))
-    lim = c2 * 100.0
+    lim = c2 * STEP_RATIO_LIMIT
     if st or lim < d2:
         st = 1
     if not st:
         trial = cur + 1.0 * dlam
         _, r2t, coef_t, next_t = _newton_merit(trial, x0, xr, r_end, uref)
-        r2q = r2 * 0.25
+        r2q = r2 * SUFFICIENT_DECREASE
         if r2t < r2q:
             ok = 1
     if not ok:
@@ -583,14 +588,14 @@ def _newton_iterate(cur, x0, xr, r_end, uref, nits, nls):
             if r2t < r2:
                 ok = 1
                 break
-            alpha = alpha * 0.5
+            alpha = alpha * BACKTRACK
             ls_it += 1
     if ok:
         cur = np.array(trial, dtype=np.float64)
         r2 = r2t
         coef = np.array(coef_t, dtype=np.float64)
         next = np.array(next_t, dtype=np.float64)
-    if r2 < 1e-30:
+    if r2 < CONVERGED_MERIT:
         return 1, cur, r2, nits, nls, coef, next
     return 0, cur, r2, nits, nls, coef, next
 
