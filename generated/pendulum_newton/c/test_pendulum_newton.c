@@ -195,7 +195,7 @@ static void test_case_2(void)
  * M+1 series terms chained into the residual, their rounding adding up like a random walk;
  * cond(J) of the Newton Jacobian by interp at compile time, the product rounded up to a power
  * of ten: gdnmpc_gen/conditioning.py). The golden steps are well posed by construction
- * (gdnmpc_gen/emit/c.py, golden_newton_steps): every step's first iteration is a Newton
+ * (gdnmpc_gen/selftest_newton.py, golden_newton_steps): every step's first iteration is a Newton
  * step (plain, or damped where J is rank-deficient) contracting |res| by <= 0.1, far
  * from the thresholds of the step's branches, the cold start ends at its solution.
  * step 0: cond(J) = 2.1 at the step (interp), sqrt(K (M+1)) = sqrt(12 x 9) = 10.4: factor 1e+02; the cold start ends 8.2e-17 from its solution (|J^-1 res| / |lam|; the factor is at least 100 times that over TOL)
