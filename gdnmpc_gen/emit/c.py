@@ -22,6 +22,7 @@ from .. import ir, selftest
 from ..errors import EmitError
 from ..selftest import theta0
 from . import SeriesStatements, Target, called_series, series_scaling, c_comment, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
+from .api import STATES as API_STATES, api_functions
 from .proc import ProcPrinter, walk
 
 #: With `controller.series_form: unrolled`, a series kernel with at most this many
@@ -351,6 +352,42 @@ class CPrinter(SeriesStatements):
         body = ["int i, j, l, piv;", *body]
         return "\n".join([f"static void {self.p}_solve(int n, int r, {self.real} x[], const {self.real} A[], "
                           f"const {self.real} b[], int *st)", "{", *("    " + line for line in body), "}"])
+
+    # procedure table ---------------------------------------------------------------
+    def api(self) -> list:
+        """The API's int functions (emit/api.py), for the header and the C++ wrapper."""
+        return api_functions(self.program)
+
+    def procedure_table(self) -> str:
+        """`<name>_procedure` and `<name>_procedure_arg`: the API's int functions and their
+        arguments (emit/api.py) as two const arrays and two bounds-checked lookups, so an
+        FFI user builds every call from the library itself (cbuild.CModule does)."""
+        p, P = self.p, self.P
+        funcs, rows, procs = api_functions(self.program), [], []
+        for f in funcs:
+            procs.append(f'    {{"{f.name}", {len(rows)}, {len(f.args)}, {API_STATES.index(f.state)}}},')
+            for a in f.args:
+                count = " * ".join(c_dim(P, d) for d in a.var.shape) or "1"
+                kind = {"real": "r", "int": "i", "long": "l"}[a.var.dtype]
+                kind = kind.upper() if a.var.shape else kind
+                rows.append(f'    {{"{a.var.name}", {count}, \'{kind}\', \'{a.intent[0]}\', {int(a.optional)}}},')
+        rows = rows or ["    {NULL, 0, 0, 0, 0},"]
+        return "\n".join([
+            "typedef struct {", "    const char *name;", "    size_t count;", "    char kind;",
+            "    char intent;", "    int optional;", f"}} {p}_api_arg_t;", "",
+            f"static const {p}_api_arg_t {p}_api_args[] = {{", *rows, "};", "",
+            "typedef struct {", "    const char *name;", "    int first;", "    int nargs;", "    int state;",
+            f"}} {p}_api_proc_t;", "",
+            f"static const {p}_api_proc_t {p}_api_procs[{P}_NPROCEDURES] = {{", *procs, "};", "",
+            f"const char *{p}_procedure(int i, int *nargs, int *state)", "{",
+            f"    if (i < 0 || i >= {P}_NPROCEDURES) {{", "        return NULL;", "    }",
+            f"    *nargs = {p}_api_procs[i].nargs;", f"    *state = {p}_api_procs[i].state;",
+            f"    return {p}_api_procs[i].name;", "}", "",
+            f"const char *{p}_procedure_arg(int i, int j, size_t *count, char *kind, char *intent, int *optional)",
+            "{", f"    const {p}_api_arg_t *a;", f"    if (i < 0 || i >= {P}_NPROCEDURES || j < 0 || j >= {p}_api_procs[i].nargs) {{",
+            "        return NULL;", "    }", f"    a = &{p}_api_args[{p}_api_procs[i].first + j];",
+            "    *count = a->count;", "    *kind = a->kind;", "    *intent = a->intent;",
+            "    *optional = a->optional;", "    return a->name;", "}"])
 
     def procedures(self, internal: bool = False) -> list["CProc"]:
         """The API's procedures, or (internal) the subroutines they invoke, callees first."""
