@@ -360,34 +360,31 @@ class CPrinter(SeriesStatements):
 
     def procedure_table(self) -> str:
         """`<name>_procedure` and `<name>_procedure_arg`: the API's int functions and their
-        arguments (emit/api.py) as two const arrays and two bounds-checked lookups, so an
-        FFI user builds every call from the library itself (cbuild.CModule does)."""
+        arguments (emit/api.py) as switches returning string literals, as the field table (no
+        data object, so nothing in .data), so an FFI user builds every call from the library
+        itself (cbuild.CModule does)."""
         p, P = self.p, self.P
-        funcs, rows, procs = api_functions(self.program), [], []
-        for f in funcs:
-            procs.append(f'    {{"{f.name}", {len(rows)}, {len(f.args)}, {API_STATES.index(f.state)}}},')
-            for a in f.args:
+        procs, args = [], []
+        for i, f in enumerate(api_functions(self.program)):
+            procs += [f"    case {i}:", f"        *nargs = {len(f.args)};",
+                      f"        *state = {API_STATES.index(f.state)};", f'        return "{f.name}";']
+            args += [f"    case {i}:", "        switch (j) {"]
+            for j, a in enumerate(f.args):
                 count = " * ".join(c_dim(P, d) for d in a.var.shape) or "1"
                 kind = {"real": "r", "int": "i", "long": "l"}[a.var.dtype]
                 kind = kind.upper() if a.var.shape else kind
-                rows.append(f'    {{"{a.var.name}", {count}, \'{kind}\', \'{a.intent[0]}\', {int(a.optional)}}},')
-        rows = rows or ["    {NULL, 0, 0, 0, 0},"]
+                args += [f"        case {j}:",
+                         f"            return {p}_api_arg(\"{a.var.name}\", {count}, '{kind}', '{a.intent[0]}', "
+                         f"{int(a.optional)}, count, kind, intent, optional);"]
+            args += ["        default:", "            return NULL;", "        }"]
+        default = ["    default:", "        return NULL;", "    }", "}"]
         return "\n".join([
-            "typedef struct {", "    const char *name;", "    size_t count;", "    char kind;",
-            "    char intent;", "    int optional;", f"}} {p}_api_arg_t;", "",
-            f"static const {p}_api_arg_t {p}_api_args[] = {{", *rows, "};", "",
-            "typedef struct {", "    const char *name;", "    int first;", "    int nargs;", "    int state;",
-            f"}} {p}_api_proc_t;", "",
-            f"static const {p}_api_proc_t {p}_api_procs[{P}_NPROCEDURES] = {{", *procs, "};", "",
-            f"const char *{p}_procedure(int i, int *nargs, int *state)", "{",
-            f"    if (i < 0 || i >= {P}_NPROCEDURES) {{", "        return NULL;", "    }",
-            f"    *nargs = {p}_api_procs[i].nargs;", f"    *state = {p}_api_procs[i].state;",
-            f"    return {p}_api_procs[i].name;", "}", "",
+            f"static const char *{p}_api_arg(const char *name, size_t n, char k, char in, int opt, size_t *count,",
+            "    char *kind, char *intent, int *optional)", "{",
+            "    *count = n;", "    *kind = k;", "    *intent = in;", "    *optional = opt;", "    return name;", "}", "",
+            f"const char *{p}_procedure(int i, int *nargs, int *state)", "{", "    switch (i) {", *procs, *default, "",
             f"const char *{p}_procedure_arg(int i, int j, size_t *count, char *kind, char *intent, int *optional)",
-            "{", f"    const {p}_api_arg_t *a;", f"    if (i < 0 || i >= {P}_NPROCEDURES || j < 0 || j >= {p}_api_procs[i].nargs) {{",
-            "        return NULL;", "    }", f"    a = &{p}_api_args[{p}_api_procs[i].first + j];",
-            "    *count = a->count;", "    *kind = a->kind;", "    *intent = a->intent;",
-            "    *optional = a->optional;", "    return a->name;", "}"])
+            "{", "    switch (i) {", *args, *default])
 
     def procedures(self, internal: bool = False) -> list["CProc"]:
         """The API's procedures, or (internal) the subroutines they invoke, callees first."""

@@ -3,7 +3,8 @@
 `build_shared` compiles `<name>.c` into a shared library with the strict warning flags
 and loads it with ctypes; `CController`-style access goes through `CModule`, which reads
 the dimensions from the generated header and the controller struct's layout from the
-library itself (`<name>_controller_field`).
+library itself (`<name>_controller_field`), and builds every API call from the library's
+procedure table (`<name>_procedure`, `<name>_procedure_arg`): no argument list by hand.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import re
 import shutil
 import subprocess
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -73,7 +75,7 @@ def header_constants(c_dir, name: str) -> dict[str, int]:
     text = (Path(c_dir) / f"{name}.h").read_text()
     P = name.upper()
     found = {}
-    for key in ("NX", "NU", "SERIES_ORDER", "CONTROLLER_NFIELDS"):
+    for key in ("NX", "NU", "SERIES_ORDER", "CONTROLLER_NFIELDS", "NPROCEDURES"):
         m = re.search(rf"^#define {P}_{key} (\d+)$", text, re.M)
         if not m:
             raise EmitError(f"{name}.h: no {P}_{key}")
@@ -116,6 +118,90 @@ def controller_struct(lib: ctypes.CDLL, name: str, nfields: int, real) -> type:
     return struct
 
 
+@dataclass(frozen=True)
+class CArg:
+    """An argument as the procedure table reports it."""
+    name: str
+    count: int
+    kind: str      # r, i, l; upper case: an array (a pointer)
+    intent: str    # i or o
+    optional: bool
+
+    @property
+    def array(self) -> bool:
+        return self.kind.isupper()
+
+
+@dataclass(frozen=True)
+class CFunction:
+    """An API function of the library: its table entry and its ctypes function."""
+    name: str
+    state: str
+    args: tuple[CArg, ...]
+    fn: object
+
+    @property
+    def inputs(self) -> tuple[CArg, ...]:
+        return tuple(a for a in self.args if a.intent == "i")
+
+
+STATES = ("none", "read", "write")  # the table's state code is the index
+
+
+def _prototype(header: str, p: str, fname: str) -> list[tuple[str, bool]]:
+    """(argument name, whether it is an input) of `int <p>_<fname>(...)` in the header."""
+    m = re.search(rf"^int {p}_{fname}\(([^)]*)\);", header, re.M)
+    if not m:
+        raise EmitError(f"{p}.h: no prototype of {p}_{fname}, the procedure table lists it")
+    out = []
+    for decl in (d.strip() for d in m.group(1).split(",")):
+        name = re.sub(r"\[\]$", "", decl.split()[-1]).lstrip("*")
+        out.append((name, decl.startswith("const ") or ("*" not in decl and "[]" not in decl)))
+    return out
+
+
+def procedure_table(lib: ctypes.CDLL, name: str, nprocs: int, real, struct, header: str) -> dict:
+    """Every API function as a CFunction, its argtypes from the library's own table; the
+    table is checked against the header (the count, each prototype's names and intents)."""
+    proc, arg = getattr(lib, f"{name}_procedure"), getattr(lib, f"{name}_procedure_arg")
+    proc.restype = arg.restype = ctypes.c_char_p
+    proc.argtypes = [ctypes.c_int, ctypes.POINTER(ctypes.c_int), ctypes.POINTER(ctypes.c_int)]
+    arg.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.POINTER(ctypes.c_size_t), ctypes.POINTER(ctypes.c_char),
+                    ctypes.POINTER(ctypes.c_char), ctypes.POINTER(ctypes.c_int)]
+    bases = {"r": real, "i": ctypes.c_int, "l": ctypes.c_long}
+    out = {}
+    for i in range(nprocs + 1):
+        nargs, state = ctypes.c_int(), ctypes.c_int()
+        fname = proc(i, ctypes.byref(nargs), ctypes.byref(state))
+        if i == nprocs:
+            if fname is not None:
+                raise EmitError(f"{name}_procedure reports more than {name.upper()}_NPROCEDURES = {nprocs}")
+            break
+        if fname is None:
+            raise EmitError(f"{name}_procedure({i}) is NULL, the header says {nprocs} procedures")
+        fname = fname.decode()
+        args = []
+        for j in range(nargs.value):
+            count, kind, intent, opt = ctypes.c_size_t(), ctypes.c_char(), ctypes.c_char(), ctypes.c_int()
+            aname = arg(i, j, ctypes.byref(count), ctypes.byref(kind), ctypes.byref(intent), ctypes.byref(opt))
+            if aname is None:
+                raise EmitError(f"{name}_procedure_arg({i}, {j}) is NULL, {fname} has {nargs.value} arguments")
+            args.append(CArg(aname.decode(), count.value, kind.value.decode(), intent.value.decode(),
+                             bool(opt.value)))
+        if _prototype(header, name, fname) != [("c", state.value == 1)] * (state.value > 0) + [
+                (a.name, a.intent == "i") for a in args]:
+            raise EmitError(f"{name}_{fname}: the procedure table's arguments "
+                            f"{[(a.name, a.intent) for a in args]} disagree with {name}.h")
+        argtypes = [ctypes.POINTER(struct)] if state.value else []
+        for a in args:
+            base = bases[a.kind.lower()]
+            argtypes.append(ctypes.POINTER(base) if a.array or a.intent == "o" else base)
+        fn = getattr(lib, f"{name}_{fname}")
+        fn.restype, fn.argtypes = ctypes.c_int, argtypes
+        out[fname] = CFunction(fname, STATES[state.value], tuple(args), fn)
+    return out
+
+
 class CModule:
     """numpy-in, numpy-out access to a generated C library (same call shapes as the
     generated Python module). Return codes are returned, not raised."""
@@ -128,6 +214,8 @@ class CModule:
         self.dtype = np.float32 if use_float else np.float64
         self.Controller = controller_struct(lib, name, k["CONTROLLER_NFIELDS"], self.real)
         self.np, self.ntheta = k["NP"], k["NTHETA"]
+        self.functions = procedure_table(lib, name, k["NPROCEDURES"], self.real, self.Controller,
+                                         (Path(c_dir) / f"{name}.h").read_text())
 
     def _fn(self, fname: str, restype=None):
         f = getattr(self.lib, f"{self.name}_{fname}")
@@ -180,69 +268,71 @@ class CModule:
         f(self._ptr(a0), self._ptr(b0), self.real(t), self._ptr(x), self._ptr(lam))
         return x, lam
 
+    def call(self, fname: str, c, *inputs):
+        """`<name>_<fname>` through the procedure table: c the controller (ignored by a
+        function without one), inputs in the order of its "in" arguments (None: NULL, an
+        optional one's default or a bad input the C reports). Returns (rc, *outputs): an
+        array flat, a scalar as a Python number. An array of the wrong size is a ValueError."""
+        f = self.functions[fname]
+        if len(inputs) != len(f.inputs):
+            raise TypeError(f"{fname}: {len(f.inputs)} inputs ({', '.join(a.name for a in f.inputs)}), "
+                            f"got {len(inputs)}")
+        args = [None if c is None else ctypes.byref(c)] if f.state != "none" else []
+        outs, keep, values = [], [], iter(inputs)
+        for a in f.args:
+            base = {"r": self.real, "i": ctypes.c_int, "l": ctypes.c_long}[a.kind.lower()]
+            if a.intent == "i":
+                v = next(values)
+                if not a.array:
+                    args.append(base(v))
+                elif v is None:
+                    args.append(None)
+                else:
+                    keep.append(self._in(v, a.count) if a.kind == "R" else (base * a.count)(*np.reshape(v, -1)))
+                    args.append(self._ptr(keep[-1]) if a.kind == "R" else keep[-1])
+            elif a.array:
+                outs.append(np.zeros(a.count, self.dtype) if a.kind == "R" else (base * a.count)())
+                args.append(self._ptr(outs[-1]) if a.kind == "R" else outs[-1])
+            else:
+                outs.append(base(0.0 if a.kind == "r" else -1))  # -1: a count the C did not write
+                args.append(ctypes.byref(outs[-1]))
+        rc = f.fn(*args)
+        return (rc, *[o if isinstance(o, np.ndarray) else np.array(o[:]) if isinstance(o, ctypes.Array)
+                      else o.value for o in outs])
+
     def offline_init_ex(self, x0, x_target, lam_start, step_size, tolerance, max_iterations):
         """(status, lam, iterations)."""
-        lam = np.zeros(self.nx, self.dtype)
-        it = ctypes.c_long(-1)
-        a, b = self._in(x0), self._in(x_target)
-        s = None if lam_start is None else self._in(lam_start)
-        f = self._fn("offline_init_ex", ctypes.c_int)
-        rc = f(self._ptr(a), self._ptr(b), self._ptr(s), self.real(step_size), self.real(tolerance),
-               ctypes.c_long(max_iterations), self._ptr(lam), ctypes.byref(it))
-        return rc, lam, it.value
+        return self.call("offline_init_ex", None, x0, x_target, lam_start, step_size, tolerance,
+                         max_iterations)
 
     def offline_init(self, x0, x_target, lam_start=None):
-        lam = np.zeros(self.nx, self.dtype)
-        a, b = self._in(x0), self._in(x_target)
-        s = None if lam_start is None else self._in(lam_start)
-        rc = self._fn("offline_init", ctypes.c_int)(self._ptr(a), self._ptr(b), self._ptr(s), self._ptr(lam))
-        return rc, lam
+        return self.call("offline_init", None, x0, x_target, lam_start)
 
     def newton_solve(self, x0, x_ref, u_ref, lam_start, iterations):
         """Algorithm newton's TPBVP solve: (status, lam0, squared residual norm); x_ref of
         more than NX values is the preview form (newton_solve_preview: the reference at the
         sub-interval nodes)."""
-        lam, res = np.zeros(self.nx, self.dtype), self.real(0.0)
-        preview = np.size(x_ref) != self.nx
-        ins = [self._in(x0), self._in(x_ref, np.size(x_ref)), self._in(u_ref)]
-        s = None if lam_start is None else self._in(lam_start)
-        rc = self._fn("newton_solve_preview" if preview else "newton_solve", ctypes.c_int)(*[self._ptr(v) for v in ins], self._ptr(s),
-                                                     ctypes.c_long(iterations), self._ptr(lam),
-                                                     ctypes.byref(res))
-        return rc, lam, res.value
+        fname = "newton_solve_preview" if np.size(x_ref) != self.nx else "newton_solve"
+        return self.call(fname, None, x0, x_ref, u_ref, lam_start, iterations)
 
     # controller -------------------------------------------------------------------------
     def controller(self):
         return self.Controller()
 
     def controller_init(self, c, lam0=None):
-        s = None if lam0 is None else self._in(lam0)
-        return self._fn("controller_init", ctypes.c_int)(ctypes.byref(c) if c is not None else None,
-                                                          self._ptr(s))
+        return self.call("controller_init", c, lam0)[0]
 
     def controller_step(self, c, x_meas, x_ref):
         """(rc, u)."""
-        u = np.zeros(self.nu, self.dtype)
-        xm = None if x_meas is None else self._in(x_meas)
-        xr = None if x_ref is None else self._in(x_ref)
-        rc = self._fn("controller_step", ctypes.c_int)(ctypes.byref(c), self._ptr(xm), self._ptr(xr),
-                                                        self._ptr(u))
-        return rc, u
+        return self.call("controller_step", c, x_meas, x_ref)
 
     def controller_step_preview(self, c, x_meas, x_ref):
         """(rc, u); x_ref the reference at the sub-interval nodes ((INTERVALS + 1) NX values)."""
-        u = np.zeros(self.nu, self.dtype)
-        xm = None if x_meas is None else self._in(x_meas)
-        xr = None if x_ref is None else self._in(x_ref, np.size(x_ref))
-        rc = self._fn("controller_step_preview", ctypes.c_int)(ctypes.byref(c), self._ptr(xm), self._ptr(xr),
-                                                                self._ptr(u))
-        return rc, u
+        return self.call("controller_step_preview", c, x_meas, x_ref)
 
     def controller_set_parameters(self, c, p):
         """rc (0, or non-zero with the controller unchanged)."""
-        a = None if p is None else self._in(p)
-        return self._fn("controller_set_parameters", ctypes.c_int)(
-            ctypes.byref(c) if c is not None else None, self._ptr(a))
+        return self.call("controller_set_parameters", c, p)[0]
 
     def with_theta(self, name: str, theta, *inputs):
         """`<name>_<kernel>_theta(inputs..., theta, outputs)` at given coefficients (e.g. a
@@ -252,6 +342,4 @@ class CModule:
         return self._call(f"{name}_theta", [*inputs, theta], [sizes[name]])[0]
 
     def controller_input_at(self, c, t):
-        u = np.zeros(self.nu, self.dtype)
-        rc = self._fn("controller_input_at", ctypes.c_int)(ctypes.byref(c), self.real(t), self._ptr(u))
-        return rc, u
+        return self.call("controller_input_at", c, t)
