@@ -598,41 +598,44 @@ def run_procedure(program: ir.Program, proc: ir.Procedure | str, state: dict | N
 
 class Controller:
     """The controller on the interpreter: the reference the C and Python controllers are
-    tested against. `state` holds the fields of the generated struct."""
+    tested against. `state` holds the fields of the generated struct. Its methods are the
+    API's procedures that take the controller, read from their signatures: `ctl.step(x_meas,
+    x_ref)` runs controller_step, `ctl.input_at(t)` controller_input_at, and so on (inputs
+    positional in signature order or by name); each returns (status, *outputs)."""
 
     def __init__(self, program: ir.Program, lam0=None):
         self.program = program
         self.state: dict = {}
-        code, _ = run_procedure(program, "controller_init", self.state, lam0=lam0)
+        code, = self.call("controller_init", lam0)
         if code != 0:
             raise ValueError(f"controller_init: status {code}")
 
+    def call(self, name: str, *inputs, **named) -> tuple:
+        """(status, *outputs) of the procedure `name` on this controller. One that writes
+        the controller works on a copy, kept unless the status is negative (a positive one,
+        newton's NOT_CONVERGED, is a result: the procedure committed the best iterate)."""
+        proc = self.program.procedure(name)
+        ins = [a.var.name for a in proc.args if a.intent == "in"]
+        if len(inputs) > len(ins):
+            raise TypeError(f"{name}: {len(ins)} inputs ({', '.join(ins)}), got {len(inputs)}")
+        named.update(zip(ins, inputs))
+        write = proc.state == "write"
+        work = {k: (v.copy() if isinstance(v, np.ndarray) and write else v) for k, v in self.state.items()}
+        code, out = run_procedure(self.program, proc, work, **named)
+        if write and code >= 0:
+            self.state = work
+        return (code, *[out.get(a.var.name) for a in proc.args if a.intent != "in"])
+
     def __getattr__(self, name):
-        state = self.__dict__.get("state", {})
-        if name in state:
-            return state[name]
+        d = self.__dict__
+        if name in d.get("state", {}):
+            return d["state"][name]
+        program = d.get("program")
+        proc = f"controller_{name}"
+        if program is not None and any(p.name == proc and p.state != "none" and not p.internal
+                                       for p in program.procedures):
+            return lambda *inputs, **named: self.call(proc, *inputs, **named)
         raise AttributeError(name)
-
-    def step(self, x_meas, x_ref) -> tuple[int, np.ndarray]:
-        """(status, u); on a negative status the state is unchanged (a positive one, newton's
-        NOT_CONVERGED, is a result: the procedure committed the best iterate first)."""
-        work = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in self.state.items()}
-        code, out = run_procedure(self.program, "controller_step", work, x_meas=x_meas, x_ref=x_ref)
-        if code >= 0:
-            self.state = work
-        return code, out.get("u")
-
-    def step_preview(self, x_meas, x_ref) -> tuple[int, np.ndarray]:
-        """The preview form (algorithm newton): x_ref at the sub-interval nodes."""
-        work = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in self.state.items()}
-        code, out = run_procedure(self.program, "controller_step_preview", work, x_meas=x_meas, x_ref=x_ref)
-        if code >= 0:
-            self.state = work
-        return code, out.get("u")
-
-    def input_at(self, t) -> tuple[int, np.ndarray]:
-        code, out = run_procedure(self.program, "controller_input_at", dict(self.state), t=t)
-        return code, out.get("u")
 
 
 def offline_init(program: ir.Program, x0, x_target, lam_start=None, step_size=None, tolerance=None,
