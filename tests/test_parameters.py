@@ -97,7 +97,6 @@ def test_model_functions_with_parameters_match_the_baked_spec(pair):
 def test_offline_init_with_parameters_matches_the_baked_spec(pair):
     """Algorithm 1 at the new values: Python `parameters=`, C offline_init_theta with a
     controller's theta, against the baked spec's offline_init (same iterations, same lam)."""
-    import ctypes
     _, (py, lib), (pyb, libb) = pair
     x0 = np.array([0.1, -0.2])
     target = pyb.series(x0, np.array([0.3, -0.5]), pyb.SAMPLE_TIME)[0]
@@ -110,17 +109,10 @@ def test_offline_init_with_parameters_matches_the_baked_spec(pair):
         assert_close(wr.value.lam, wb.value.lam, 1e-12, "py lam")
         c = lib.controller()
         assert lib.controller_init(c) == 0 and lib.controller_set_parameters(c, [NEW[k] for k in py.PARAMETERS]) == 0
-        lam, it = np.zeros(2), ctypes.c_long(-1)
-        dp = ctypes.POINTER(ctypes.c_double)
-        f = lib.lib.pend_r_offline_init_theta
-        f.restype = ctypes.c_int
-        ins = [np.ascontiguousarray(v, dtype=float) for v in (x0, target)]
-        theta = np.array(c.theta[:])
-        rc = f(ins[0].ctypes.data_as(dp), ins[1].ctypes.data_as(dp), None, ctypes.c_double(pyb.STEP_SIZE),
-               ctypes.c_double(0.0), ctypes.c_long(cap), theta.ctypes.data_as(dp), lam.ctypes.data_as(dp),
-               ctypes.byref(it))
+        rc, lam, it = lib.call("offline_init_theta", None, x0, target, None, pyb.STEP_SIZE, 0.0, cap,
+                               c.theta[:])
         rcb, lamb, itb = libb.offline_init_ex(x0, target, None, pyb.STEP_SIZE, 0.0, cap)
-        assert (rc, it.value) == (rcb, itb) == (1, cap)
+        assert (rc, it) == (rcb, itb) == (1, cap)
         assert_close(lam, lamb, 1e-12, "C lam")
     # without parameters: the spec's values, as offline_init_ex in C
     rc, lam0, _ = lib.offline_init_ex(x0, target, None, py.STEP_SIZE, 0.0, 3)
@@ -387,7 +379,6 @@ def test_newton_set_parameters_mid_run_keeps_the_warm_start(newton_set):
 def test_newton_solve_and_bad_parameters(newton_set):
     """newton_solve(parameters=NEW) (Python) and newton_solve_theta with a controller's theta
     (C) equal the baked spec's newton_solve; bad values are refused with the state unchanged."""
-    import ctypes
     terminal, (py, lib), _, (pyn, libn) = newton_set
     x0, xr = np.array([0.1, -0.1]), np.array([0.3, 0.0])
     lam_b, res_b = pyn.newton_solve(x0, xr, iterations=30)
@@ -397,14 +388,7 @@ def test_newton_solve_and_bad_parameters(newton_set):
     c = lib.controller()
     assert lib.controller_init(c) == 0
     assert lib.controller_set_parameters(c, [NEWTON_NEW[k] for k in py.PARAMETERS]) == 0
-    dp = ctypes.POINTER(ctypes.c_double)
-    theta, uref = np.array(c.theta[:]), np.array(c.u_ref[:])
-    lam, res = np.zeros(2), ctypes.c_double(0.0)
-    f = lib.lib.pnr_hr_newton_solve_theta if terminal == "hard" else lib.lib.pnr_wr_newton_solve_theta
-    f.restype = ctypes.c_int
-    ins = [np.ascontiguousarray(v, dtype=float) for v in (x0, xr, uref)]
-    rc = f(*(v.ctypes.data_as(dp) for v in ins), None, ctypes.c_long(30), theta.ctypes.data_as(dp),
-           lam.ctypes.data_as(dp), ctypes.byref(res))
+    rc, lam, _ = lib.call("newton_solve_theta", None, x0, xr, c.u_ref[:], None, 30, c.theta[:])
     assert rc == 0
     assert_close(lam, lam_b, 1e-12, "C newton_solve_theta")
     rc, lam_s, _ = lib.newton_solve(x0, xr, [NEWTON_VALUES["m"] * 9.81 * 0.5 * math.sin(0.3)], None, 30)
