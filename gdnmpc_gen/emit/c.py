@@ -360,31 +360,46 @@ class CPrinter(SeriesStatements):
 
     def procedure_table(self) -> str:
         """`<name>_procedure` and `<name>_procedure_arg`: the API's int functions and their
-        arguments (emit/api.py) as switches returning string literals, as the field table (no
-        data object, so nothing in .data), so an FFI user builds every call from the library
-        itself (cbuild.CModule does)."""
+        arguments (emit/api.py) as two const tables of numbers (no pointer, so they sit in
+        .rodata) and one string of their names, read by two bounds-checked lookups; an FFI
+        user builds every call from the library itself (cbuild.CModule does)."""
         p, P = self.p, self.P
-        procs, args = [], []
-        for i, f in enumerate(api_functions(self.program)):
-            procs += [f"    case {i}:", f"        *nargs = {len(f.args)};",
-                      f"        *state = {API_STATES.index(f.state)};", f'        return "{f.name}";']
-            args += [f"    case {i}:", "        switch (j) {"]
-            for j, a in enumerate(f.args):
+        names, procs, args = [], [], []
+
+        def name(text: str) -> int:   # its offset in the names string, each name once
+            if text not in names:
+                names.append(text)
+            return sum(len(n) + 1 for n in names[:names.index(text)])
+
+        for f in api_functions(self.program):
+            procs.append(f"    {{{name(f.name)}, {len(args)}, {len(f.args)}, {API_STATES.index(f.state)}}},")
+            for a in f.args:
                 count = " * ".join(c_dim(P, d) for d in a.var.shape) or "1"
                 kind = {"real": "r", "int": "i", "long": "l"}[a.var.dtype]
-                kind = kind.upper() if a.var.shape else kind
-                args += [f"        case {j}:",
-                         f"            return {p}_api_arg(\"{a.var.name}\", {count}, '{kind}', '{a.intent[0]}', "
-                         f"{int(a.optional)}, count, kind, intent, optional);"]
-            args += ["        default:", "            return NULL;", "        }"]
-        default = ["    default:", "        return NULL;", "    }", "}"]
+                args.append(f"    {{{name(a.var.name)}, {count}, '{kind.upper() if a.var.shape else kind}', "
+                            f"'{a.intent[0]}', {int(a.optional)}}},")
+        if sum(len(n) + 1 for n in names) > 4095:   # C99's minimum string length
+            raise EmitError(f"{p}: the procedure table's names exceed 4095 characters")
+        text = [" ".join(f'"{n}\\0"' for n in names[i:i + 6]) for i in range(0, len(names), 6)]
         return "\n".join([
-            f"static const char *{p}_api_arg(const char *name, size_t n, char k, char in, int opt, size_t *count,",
-            "    char *kind, char *intent, int *optional)", "{",
-            "    *count = n;", "    *kind = k;", "    *intent = in;", "    *optional = opt;", "    return name;", "}", "",
-            f"const char *{p}_procedure(int i, int *nargs, int *state)", "{", "    switch (i) {", *procs, *default, "",
+            "/* The procedure table (offsets into the names): name, first argument, count, state;",
+            " * each argument's name, element count, kind, intent, optional. */",
+            f"static const char {p}_api_names[] =", *("    " + t for t in text[:-1]), f"    {text[-1]};",
+            f"static const struct {{ int name, first, nargs, state; }} {p}_api_procs[{P}_NPROCEDURES] = {{",
+            *procs, "};",
+            f"static const struct {{ int name; size_t count; char kind, intent; int optional; }} {p}_api_args[] = {{",
+            *(args or ["    {0, 0, 0, 0, 0},"]), "};", "",
+            f"const char *{p}_procedure(int i, int *nargs, int *state)", "{",
+            f"    if (i < 0 || i >= {P}_NPROCEDURES) {{", "        return NULL;", "    }",
+            f"    *nargs = {p}_api_procs[i].nargs;", f"    *state = {p}_api_procs[i].state;",
+            f"    return {p}_api_names + {p}_api_procs[i].name;", "}", "",
             f"const char *{p}_procedure_arg(int i, int j, size_t *count, char *kind, char *intent, int *optional)",
-            "{", "    switch (i) {", *args, *default])
+            "{", f"    int a;",
+            f"    if (i < 0 || i >= {P}_NPROCEDURES || j < 0 || j >= {p}_api_procs[i].nargs) {{",
+            "        return NULL;", "    }", f"    a = {p}_api_procs[i].first + j;",
+            f"    *count = {p}_api_args[a].count;", f"    *kind = {p}_api_args[a].kind;",
+            f"    *intent = {p}_api_args[a].intent;", f"    *optional = {p}_api_args[a].optional;",
+            f"    return {p}_api_names + {p}_api_args[a].name;", "}"])
 
     def procedures(self, internal: bool = False) -> list["CProc"]:
         """The API's procedures, or (internal) the subroutines they invoke, callees first."""
