@@ -416,3 +416,61 @@ const char *coupled_tanks_controller_field(int i, size_t *offset, size_t *count,
         return NULL;
     }
 }
+
+/* The procedure table (offsets into the names): name, first argument, count, state;
+ * each argument's name, element count, kind, intent, optional. */
+static const char coupled_tanks_api_names[] =
+    "controller_init\0" "lam0\0" "controller_step\0" "x_meas\0" "x_ref\0" "u\0"
+    "controller_input_at\0" "t\0" "offline_init_ex\0" "x0\0" "x_target\0" "lam_start\0"
+    "step_size\0" "tolerance\0" "max_iterations\0" "lam\0" "iterations\0" "offline_init\0";
+static const struct { int name, first, nargs, state; } coupled_tanks_api_procs[COUPLED_TANKS_NPROCEDURES] = {
+    {0, 0, 1, 2},
+    {21, 1, 3, 2},
+    {52, 4, 2, 1},
+    {74, 6, 8, 0},
+    {162, 14, 4, 0},
+};
+static const struct { int name; size_t count; char kind, intent; int optional; } coupled_tanks_api_args[] = {
+    {16, COUPLED_TANKS_NX, 'R', 'i', 1},
+    {37, COUPLED_TANKS_NX, 'R', 'i', 0},
+    {44, COUPLED_TANKS_NX, 'R', 'i', 0},
+    {50, COUPLED_TANKS_NU, 'R', 'o', 0},
+    {72, 1, 'r', 'i', 0},
+    {50, COUPLED_TANKS_NU, 'R', 'o', 0},
+    {90, COUPLED_TANKS_NX, 'R', 'i', 0},
+    {93, COUPLED_TANKS_NX, 'R', 'i', 0},
+    {102, COUPLED_TANKS_NX, 'R', 'i', 1},
+    {112, 1, 'r', 'i', 0},
+    {122, 1, 'r', 'i', 0},
+    {132, 1, 'l', 'i', 0},
+    {147, COUPLED_TANKS_NX, 'R', 'o', 0},
+    {151, 1, 'l', 'o', 1},
+    {90, COUPLED_TANKS_NX, 'R', 'i', 0},
+    {93, COUPLED_TANKS_NX, 'R', 'i', 0},
+    {102, COUPLED_TANKS_NX, 'R', 'i', 1},
+    {147, COUPLED_TANKS_NX, 'R', 'o', 0},
+};
+
+const char *coupled_tanks_procedure(int i, int *nargs, int *state)
+{
+    if (i < 0 || i >= COUPLED_TANKS_NPROCEDURES) {
+        return NULL;
+    }
+    *nargs = coupled_tanks_api_procs[i].nargs;
+    *state = coupled_tanks_api_procs[i].state;
+    return coupled_tanks_api_names + coupled_tanks_api_procs[i].name;
+}
+
+const char *coupled_tanks_procedure_arg(int i, int j, size_t *count, char *kind, char *intent, int *optional)
+{
+    int a;
+    if (i < 0 || i >= COUPLED_TANKS_NPROCEDURES || j < 0 || j >= coupled_tanks_api_procs[i].nargs) {
+        return NULL;
+    }
+    a = coupled_tanks_api_procs[i].first + j;
+    *count = coupled_tanks_api_args[a].count;
+    *kind = coupled_tanks_api_args[a].kind;
+    *intent = coupled_tanks_api_args[a].intent;
+    *optional = coupled_tanks_api_args[a].optional;
+    return coupled_tanks_api_names + coupled_tanks_api_args[a].name;
+}

@@ -122,6 +122,14 @@ size_t coupled_tanks_controller_size(void);
  * case for an array of them); NULL for any other i. */
 #define COUPLED_TANKS_CONTROLLER_NFIELDS 5
 const char *coupled_tanks_controller_field(int i, size_t *offset, size_t *count, char *kind);
+/* The API's int functions, for FFI users (no prototype mirrored by hand): function
+ * i < COUPLED_TANKS_NPROCEDURES has this name, nargs arguments after the controller, and state 0 (no
+ * controller), 1 (a const one) or 2 (it may change it). Its argument j < nargs has this name,
+ * element count, kind ('r' coupled_tanks_real_t, 'i' int, 'l' long; upper case for an array: a pointer),
+ * intent ('i' in, 'o' out: a pointer) and optional (1: may be NULL). NULL for any other i, j. */
+#define COUPLED_TANKS_NPROCEDURES 5
+const char *coupled_tanks_procedure(int i, int *nargs, int *state);
+const char *coupled_tanks_procedure_arg(int i, int j, size_t *count, char *kind, char *intent, int *optional);
 
 #ifdef __cplusplus
 }

@@ -125,6 +125,14 @@ size_t damped_pendulum_controller_size(void);
  * case for an array of them); NULL for any other i. */
 #define DAMPED_PENDULUM_CONTROLLER_NFIELDS 6
 const char *damped_pendulum_controller_field(int i, size_t *offset, size_t *count, char *kind);
+/* The API's int functions, for FFI users (no prototype mirrored by hand): function
+ * i < DAMPED_PENDULUM_NPROCEDURES has this name, nargs arguments after the controller, and state 0 (no
+ * controller), 1 (a const one) or 2 (it may change it). Its argument j < nargs has this name,
+ * element count, kind ('r' damped_pendulum_real_t, 'i' int, 'l' long; upper case for an array: a pointer),
+ * intent ('i' in, 'o' out: a pointer) and optional (1: may be NULL). NULL for any other i, j. */
+#define DAMPED_PENDULUM_NPROCEDURES 5
+const char *damped_pendulum_procedure(int i, int *nargs, int *state);
+const char *damped_pendulum_procedure_arg(int i, int j, size_t *count, char *kind, char *intent, int *optional);
 
 #ifdef __cplusplus
 }

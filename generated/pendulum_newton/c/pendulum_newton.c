@@ -1258,3 +1258,82 @@ const char *pendulum_newton_controller_field(int i, size_t *offset, size_t *coun
         return NULL;
     }
 }
+
+/* The procedure table (offsets into the names): name, first argument, count, state;
+ * each argument's name, element count, kind, intent, optional. */
+static const char pendulum_newton_api_names[] =
+    "controller_init\0" "lam0\0" "controller_step\0" "x_meas\0" "x_ref\0" "u\0"
+    "controller_input_at\0" "t\0" "offline_init_ex\0" "x0\0" "x_target\0" "lam_start\0"
+    "step_size\0" "tolerance\0" "max_iterations\0" "lam\0" "iterations\0" "newton_solve\0"
+    "u_ref\0" "residual\0" "controller_step_preview\0" "newton_solve_preview\0" "offline_init\0";
+static const struct { int name, first, nargs, state; } pendulum_newton_api_procs[PENDULUM_NEWTON_NPROCEDURES] = {
+    {0, 0, 1, 2},
+    {21, 1, 3, 2},
+    {52, 4, 2, 1},
+    {74, 6, 8, 0},
+    {162, 14, 7, 0},
+    {190, 21, 3, 2},
+    {214, 24, 7, 0},
+    {235, 31, 4, 0},
+};
+static const struct { int name; size_t count; char kind, intent; int optional; } pendulum_newton_api_args[] = {
+    {16, PENDULUM_NEWTON_NX, 'R', 'i', 1},
+    {37, PENDULUM_NEWTON_NX, 'R', 'i', 0},
+    {44, PENDULUM_NEWTON_NX, 'R', 'i', 0},
+    {50, PENDULUM_NEWTON_NU, 'R', 'o', 0},
+    {72, 1, 'r', 'i', 0},
+    {50, PENDULUM_NEWTON_NU, 'R', 'o', 0},
+    {90, PENDULUM_NEWTON_NX, 'R', 'i', 0},
+    {93, PENDULUM_NEWTON_NX, 'R', 'i', 0},
+    {102, PENDULUM_NEWTON_NX, 'R', 'i', 1},
+    {112, 1, 'r', 'i', 0},
+    {122, 1, 'r', 'i', 0},
+    {132, 1, 'l', 'i', 0},
+    {147, PENDULUM_NEWTON_NX, 'R', 'o', 0},
+    {151, 1, 'l', 'o', 1},
+    {90, PENDULUM_NEWTON_NX, 'R', 'i', 0},
+    {44, PENDULUM_NEWTON_NX, 'R', 'i', 0},
+    {175, PENDULUM_NEWTON_NU, 'R', 'i', 0},
+    {102, PENDULUM_NEWTON_NX, 'R', 'i', 1},
+    {151, 1, 'l', 'i', 0},
+    {147, PENDULUM_NEWTON_NX, 'R', 'o', 0},
+    {181, 1, 'r', 'o', 0},
+    {37, PENDULUM_NEWTON_NX, 'R', 'i', 0},
+    {44, 13 * PENDULUM_NEWTON_NX, 'R', 'i', 0},
+    {50, PENDULUM_NEWTON_NU, 'R', 'o', 0},
+    {90, PENDULUM_NEWTON_NX, 'R', 'i', 0},
+    {44, 13 * PENDULUM_NEWTON_NX, 'R', 'i', 0},
+    {175, PENDULUM_NEWTON_NU, 'R', 'i', 0},
+    {102, PENDULUM_NEWTON_NX, 'R', 'i', 1},
+    {151, 1, 'l', 'i', 0},
+    {147, PENDULUM_NEWTON_NX, 'R', 'o', 0},
+    {181, 1, 'r', 'o', 0},
+    {90, PENDULUM_NEWTON_NX, 'R', 'i', 0},
+    {93, PENDULUM_NEWTON_NX, 'R', 'i', 0},
+    {102, PENDULUM_NEWTON_NX, 'R', 'i', 1},
+    {147, PENDULUM_NEWTON_NX, 'R', 'o', 0},
+};
+
+const char *pendulum_newton_procedure(int i, int *nargs, int *state)
+{
+    if (i < 0 || i >= PENDULUM_NEWTON_NPROCEDURES) {
+        return NULL;
+    }
+    *nargs = pendulum_newton_api_procs[i].nargs;
+    *state = pendulum_newton_api_procs[i].state;
+    return pendulum_newton_api_names + pendulum_newton_api_procs[i].name;
+}
+
+const char *pendulum_newton_procedure_arg(int i, int j, size_t *count, char *kind, char *intent, int *optional)
+{
+    int a;
+    if (i < 0 || i >= PENDULUM_NEWTON_NPROCEDURES || j < 0 || j >= pendulum_newton_api_procs[i].nargs) {
+        return NULL;
+    }
+    a = pendulum_newton_api_procs[i].first + j;
+    *count = pendulum_newton_api_args[a].count;
+    *kind = pendulum_newton_api_args[a].kind;
+    *intent = pendulum_newton_api_args[a].intent;
+    *optional = pendulum_newton_api_args[a].optional;
+    return pendulum_newton_api_names + pendulum_newton_api_args[a].name;
+}

@@ -193,6 +193,14 @@ size_t pendulum_newton_controller_size(void);
  * case for an array of them); NULL for any other i. */
 #define PENDULUM_NEWTON_CONTROLLER_NFIELDS 11
 const char *pendulum_newton_controller_field(int i, size_t *offset, size_t *count, char *kind);
+/* The API's int functions, for FFI users (no prototype mirrored by hand): function
+ * i < PENDULUM_NEWTON_NPROCEDURES has this name, nargs arguments after the controller, and state 0 (no
+ * controller), 1 (a const one) or 2 (it may change it). Its argument j < nargs has this name,
+ * element count, kind ('r' pendulum_newton_real_t, 'i' int, 'l' long; upper case for an array: a pointer),
+ * intent ('i' in, 'o' out: a pointer) and optional (1: may be NULL). NULL for any other i, j. */
+#define PENDULUM_NEWTON_NPROCEDURES 8
+const char *pendulum_newton_procedure(int i, int *nargs, int *state);
+const char *pendulum_newton_procedure_arg(int i, int j, size_t *count, char *kind, char *intent, int *optional);
 
 #ifdef __cplusplus
 }

@@ -83,31 +83,49 @@ public:
     /* lam = 0, step size PENDULUM_NEWTON_STEP_SIZE. */
     Controller() noexcept : c_{} { init(); }
 
-    /* 0, or non-zero (state unchanged) if lam0 is not finite. */
-    int init() noexcept { return pendulum_newton_controller_init(&c_, nullptr); }
-    int init(const State &lam0) noexcept { return pendulum_newton_controller_init(&c_, lam0.data()); }
+    /* The reference at the INTERVALS + 1 sub-interval nodes, node j (NX values) at
+     * t + j HORIZON / INTERVALS. */
+    using Preview = std::array<real_t, (PENDULUM_NEWTON_INTERVALS + 1) * PENDULUM_NEWTON_NX>;
 
-    /* One sample: 0 and u written, or negative (NaN/inf input or result) with the
-     * controller and u unchanged, or PENDULUM_NEWTON_NOT_CONVERGED (1): u and the
-     * controller hold the best iterate, |res| above PENDULUM_NEWTON_RESIDUAL_TOLERANCE (status()). */
+    /* Start the controller from lam0 (zeros if NULL), u_ref from the spec. Returns 0 on
+     * success; -1: bad input (NULL or non-finite). */
+    int init() noexcept
+    {
+        return pendulum_newton_controller_init(&c_, nullptr);
+    }
+    int init(const State &lam0) noexcept
+    {
+        return pendulum_newton_controller_init(&c_, lam0.data());
+    }
+
+    /* One sample of algorithm newton: newton_iterations Newton steps on the tracking TPBVP over
+     * the horizon from x_meas to the target x_ref (held over the horizon), warm-started;
+     * returns the mean over the next Ts of the solution's input. Returns 0 on success; -1: bad
+     * input (NULL or non-finite); -2: non-finite result; -3: singular Newton system; 1: not
+     * converged: |res| after the iterations is above RESIDUAL_TOLERANCE; u and the state are
+     * the best iterate's. */
     int step(const State &x_meas, const State &x_ref, Input &u) noexcept
     {
         return pendulum_newton_controller_step(&c_, x_meas.data(), x_ref.data(), u.data());
     }
 
-    /* The reference at the INTERVALS + 1 sub-interval nodes, node j (NX values) at
-     * t + j HORIZON / INTERVALS. */
-    using Preview = std::array<real_t, (PENDULUM_NEWTON_INTERVALS + 1) * PENDULUM_NEWTON_NX>;
+    /* u(t) for t in [0, Ts] after the last step (the series of the solution's input). Returns 0
+     * on success; -1: no step has been taken yet. */
+    int input_at(real_t t, Input &u) const noexcept
+    {
+        return pendulum_newton_controller_input_at(&c_, t, u.data());
+    }
 
-    /* One sample, the preview form (docs/newton.md): as step, with the reference over the
-     * horizon at the sub-interval nodes. */
+    /* One sample of algorithm newton, the preview form: as controller_step, with x_ref the
+     * reference at the INTERVALS + 1 sub-interval nodes t + j HORIZON / INTERVALS (row j); sub-
+     * interval k's running cost tracks the mean of nodes k and k + 1, the terminal condition
+     * node INTERVALS. Returns 0 on success; -1: bad input (NULL or non-finite); -2: non-finite
+     * result; -3: singular Newton system; 1: not converged: |res| after the iterations is above
+     * RESIDUAL_TOLERANCE; u and the state are the best iterate's. */
     int step_preview(const State &x_meas, const Preview &x_ref, Input &u) noexcept
     {
         return pendulum_newton_controller_step_preview(&c_, x_meas.data(), x_ref.data(), u.data());
     }
-
-    /* u(t) for t in [0, Ts] after the last step. */
-    int input_at(real_t t, Input &u) const noexcept { return pendulum_newton_controller_input_at(&c_, t, u.data()); }
 
     State lam() const noexcept { return copy<NX>(c_.lam); }
     Input u() const noexcept { return copy<NU>(c_.u); }

@@ -853,14 +853,6 @@ class Controller:
         if parameters is not None:
             self.set_parameters(parameters)
 
-    def set_parameters(self, values):
-        """New runtime parameters: a mapping by name (the others keep their value) or a
-        sequence in PARAMETERS order. The coefficients that depend on them are recomputed
-        here, never in a step. ValueError (and nothing changed) on a non-finite value, an R
-        that is not positive definite or a non-finite coefficient."""
-        if len(values):
-            raise ValueError("this model has no runtime parameters")
-
     def step(self, x_meas, x_ref):
         """One sample: update lam from the measurement and this instant's reference, and
         return the input to hold for the next Ts."""
@@ -869,17 +861,25 @@ class Controller:
         _step_status(self, status)
         return u
 
-    def step_preview(self, x_meas, x_ref):
-        """One sample, the preview form: x_ref is the reference at the INTERVALS + 1
-        sub-interval nodes t + j HORIZON / INTERVALS ((INTERVALS + 1, NX) values, row j)."""
-        with np.errstate(over="ignore", invalid="ignore"):
-            status, u = _controller_step_preview(self, x_meas, x_ref)
-        _step_status(self, status)
-        return u
-
     def input_at(self, t):
         """u(t) over the current sample, t in [0, Ts] (the series of the solution's input)."""
         status, u = _controller_input_at(self, t)
         if status:
-            raise RuntimeError("input_at: no step has been taken yet")
+            raise RuntimeError("input_at: " + {-1: 'no step has been taken yet'}[status])
         return u
+
+    def step_preview(self, x_meas, x_ref):
+        """One sample, the preview form: x_ref is the reference at the INTERVALS + 1
+        sub-interval nodes t + j HORIZON / INTERVALS ((INTERVALS + 1, NX) values, row j)."""
+        with np.errstate(over="ignore", invalid="ignore"):  # a non-finite result is reported
+            status, u = _controller_step_preview(self, x_meas, x_ref)
+        _step_status(self, status)
+        return u
+
+    def set_parameters(self, values):
+        """New runtime parameters: a mapping by name (the others keep their value) or a
+        sequence in PARAMETERS order. The coefficients that depend on them are recomputed
+        here, never in a step. ValueError (and nothing changed) on a non-finite value, an R
+        that is not positive definite or a non-finite coefficient."""
+        if len(values):
+            raise ValueError("this model has no runtime parameters")

@@ -568,3 +568,74 @@ const char *pendulum_runtime_controller_field(int i, size_t *offset, size_t *cou
         return NULL;
     }
 }
+
+/* The procedure table (offsets into the names): name, first argument, count, state;
+ * each argument's name, element count, kind, intent, optional. */
+static const char pendulum_runtime_api_names[] =
+    "controller_init\0" "lam0\0" "controller_step\0" "x_meas\0" "x_ref\0" "u\0"
+    "controller_input_at\0" "t\0" "offline_init_theta\0" "x0\0" "x_target\0" "lam_start\0"
+    "step_size\0" "tolerance\0" "max_iterations\0" "theta\0" "lam\0" "iterations\0"
+    "controller_set_parameters\0" "p\0" "offline_init_ex\0" "offline_init\0";
+static const struct { int name, first, nargs, state; } pendulum_runtime_api_procs[PENDULUM_RUNTIME_NPROCEDURES] = {
+    {0, 0, 1, 2},
+    {21, 1, 3, 2},
+    {52, 4, 2, 1},
+    {74, 6, 9, 0},
+    {171, 15, 1, 2},
+    {199, 16, 8, 0},
+    {215, 24, 4, 0},
+};
+static const struct { int name; size_t count; char kind, intent; int optional; } pendulum_runtime_api_args[] = {
+    {16, PENDULUM_RUNTIME_NX, 'R', 'i', 1},
+    {37, PENDULUM_RUNTIME_NX, 'R', 'i', 0},
+    {44, PENDULUM_RUNTIME_NX, 'R', 'i', 0},
+    {50, PENDULUM_RUNTIME_NU, 'R', 'o', 0},
+    {72, 1, 'r', 'i', 0},
+    {50, PENDULUM_RUNTIME_NU, 'R', 'o', 0},
+    {93, PENDULUM_RUNTIME_NX, 'R', 'i', 0},
+    {96, PENDULUM_RUNTIME_NX, 'R', 'i', 0},
+    {105, PENDULUM_RUNTIME_NX, 'R', 'i', 1},
+    {115, 1, 'r', 'i', 0},
+    {125, 1, 'r', 'i', 0},
+    {135, 1, 'l', 'i', 0},
+    {150, PENDULUM_RUNTIME_NTHETA, 'R', 'i', 0},
+    {156, PENDULUM_RUNTIME_NX, 'R', 'o', 0},
+    {160, 1, 'l', 'o', 1},
+    {197, PENDULUM_RUNTIME_NP, 'R', 'i', 0},
+    {93, PENDULUM_RUNTIME_NX, 'R', 'i', 0},
+    {96, PENDULUM_RUNTIME_NX, 'R', 'i', 0},
+    {105, PENDULUM_RUNTIME_NX, 'R', 'i', 1},
+    {115, 1, 'r', 'i', 0},
+    {125, 1, 'r', 'i', 0},
+    {135, 1, 'l', 'i', 0},
+    {156, PENDULUM_RUNTIME_NX, 'R', 'o', 0},
+    {160, 1, 'l', 'o', 1},
+    {93, PENDULUM_RUNTIME_NX, 'R', 'i', 0},
+    {96, PENDULUM_RUNTIME_NX, 'R', 'i', 0},
+    {105, PENDULUM_RUNTIME_NX, 'R', 'i', 1},
+    {156, PENDULUM_RUNTIME_NX, 'R', 'o', 0},
+};
+
+const char *pendulum_runtime_procedure(int i, int *nargs, int *state)
+{
+    if (i < 0 || i >= PENDULUM_RUNTIME_NPROCEDURES) {
+        return NULL;
+    }
+    *nargs = pendulum_runtime_api_procs[i].nargs;
+    *state = pendulum_runtime_api_procs[i].state;
+    return pendulum_runtime_api_names + pendulum_runtime_api_procs[i].name;
+}
+
+const char *pendulum_runtime_procedure_arg(int i, int j, size_t *count, char *kind, char *intent, int *optional)
+{
+    int a;
+    if (i < 0 || i >= PENDULUM_RUNTIME_NPROCEDURES || j < 0 || j >= pendulum_runtime_api_procs[i].nargs) {
+        return NULL;
+    }
+    a = pendulum_runtime_api_procs[i].first + j;
+    *count = pendulum_runtime_api_args[a].count;
+    *kind = pendulum_runtime_api_args[a].kind;
+    *intent = pendulum_runtime_api_args[a].intent;
+    *optional = pendulum_runtime_api_args[a].optional;
+    return pendulum_runtime_api_names + pendulum_runtime_api_args[a].name;
+}

@@ -493,15 +493,6 @@ class Controller:
         if parameters is not None:
             self.set_parameters(parameters)
 
-    def set_parameters(self, values):
-        """New runtime parameters: a mapping by name (the others keep their value) or a
-        sequence in PARAMETERS order. The coefficients that depend on them are recomputed
-        here, never in a step. ValueError (and nothing changed) on a non-finite value, an R
-        that is not positive definite or a non-finite coefficient."""
-        status = _controller_set_parameters(self, _parameter_vector(values, self.p))
-        if status:
-            raise ValueError(f"set_parameters: {_SET_CODES[status]}")
-
     def step(self, x_meas, x_ref):
         """One sample: update lam from the measurement and this instant's reference, and
         return the input to hold for the next Ts."""
@@ -514,5 +505,14 @@ class Controller:
         """u(t) over the current sample, t in [0, Ts] (constant: the held input)."""
         status, u = _controller_input_at(self, t)
         if status:
-            raise RuntimeError("input_at: no step has been taken yet")
+            raise RuntimeError("input_at: " + {-1: 'no step has been taken yet'}[status])
         return u
+
+    def set_parameters(self, values):
+        """New runtime parameters: a mapping by name (the others keep their value) or a
+        sequence in PARAMETERS order. The coefficients that depend on them are recomputed
+        here, never in a step. ValueError (and nothing changed) on a non-finite value, an R
+        that is not positive definite or a non-finite coefficient."""
+        status = _controller_set_parameters(self, _parameter_vector(values, self.p))
+        if status:
+            raise ValueError("set_parameters: " + {-1: 'bad input (NULL or non-finite)', -2: 'R is not symmetric positive definite', -3: 'a coefficient is not finite'}[status])

@@ -723,3 +723,61 @@ const char *quadrotor_attitude_controller_field(int i, size_t *offset, size_t *c
         return NULL;
     }
 }
+
+/* The procedure table (offsets into the names): name, first argument, count, state;
+ * each argument's name, element count, kind, intent, optional. */
+static const char quadrotor_attitude_api_names[] =
+    "controller_init\0" "lam0\0" "controller_step\0" "x_meas\0" "x_ref\0" "u\0"
+    "controller_input_at\0" "t\0" "offline_init_ex\0" "x0\0" "x_target\0" "lam_start\0"
+    "step_size\0" "tolerance\0" "max_iterations\0" "lam\0" "iterations\0" "offline_init\0";
+static const struct { int name, first, nargs, state; } quadrotor_attitude_api_procs[QUADROTOR_ATTITUDE_NPROCEDURES] = {
+    {0, 0, 1, 2},
+    {21, 1, 3, 2},
+    {52, 4, 2, 1},
+    {74, 6, 8, 0},
+    {162, 14, 4, 0},
+};
+static const struct { int name; size_t count; char kind, intent; int optional; } quadrotor_attitude_api_args[] = {
+    {16, QUADROTOR_ATTITUDE_NX, 'R', 'i', 1},
+    {37, QUADROTOR_ATTITUDE_NX, 'R', 'i', 0},
+    {44, QUADROTOR_ATTITUDE_NX, 'R', 'i', 0},
+    {50, QUADROTOR_ATTITUDE_NU, 'R', 'o', 0},
+    {72, 1, 'r', 'i', 0},
+    {50, QUADROTOR_ATTITUDE_NU, 'R', 'o', 0},
+    {90, QUADROTOR_ATTITUDE_NX, 'R', 'i', 0},
+    {93, QUADROTOR_ATTITUDE_NX, 'R', 'i', 0},
+    {102, QUADROTOR_ATTITUDE_NX, 'R', 'i', 1},
+    {112, 1, 'r', 'i', 0},
+    {122, 1, 'r', 'i', 0},
+    {132, 1, 'l', 'i', 0},
+    {147, QUADROTOR_ATTITUDE_NX, 'R', 'o', 0},
+    {151, 1, 'l', 'o', 1},
+    {90, QUADROTOR_ATTITUDE_NX, 'R', 'i', 0},
+    {93, QUADROTOR_ATTITUDE_NX, 'R', 'i', 0},
+    {102, QUADROTOR_ATTITUDE_NX, 'R', 'i', 1},
+    {147, QUADROTOR_ATTITUDE_NX, 'R', 'o', 0},
+};
+
+const char *quadrotor_attitude_procedure(int i, int *nargs, int *state)
+{
+    if (i < 0 || i >= QUADROTOR_ATTITUDE_NPROCEDURES) {
+        return NULL;
+    }
+    *nargs = quadrotor_attitude_api_procs[i].nargs;
+    *state = quadrotor_attitude_api_procs[i].state;
+    return quadrotor_attitude_api_names + quadrotor_attitude_api_procs[i].name;
+}
+
+const char *quadrotor_attitude_procedure_arg(int i, int j, size_t *count, char *kind, char *intent, int *optional)
+{
+    int a;
+    if (i < 0 || i >= QUADROTOR_ATTITUDE_NPROCEDURES || j < 0 || j >= quadrotor_attitude_api_procs[i].nargs) {
+        return NULL;
+    }
+    a = quadrotor_attitude_api_procs[i].first + j;
+    *count = quadrotor_attitude_api_args[a].count;
+    *kind = quadrotor_attitude_api_args[a].kind;
+    *intent = quadrotor_attitude_api_args[a].intent;
+    *optional = quadrotor_attitude_api_args[a].optional;
+    return quadrotor_attitude_api_names + quadrotor_attitude_api_args[a].name;
+}

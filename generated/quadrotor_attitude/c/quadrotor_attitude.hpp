@@ -83,19 +83,31 @@ public:
     /* lam = 0, step size QUADROTOR_ATTITUDE_STEP_SIZE. */
     Controller() noexcept : c_{} { init(); }
 
-    /* 0, or non-zero (state unchanged) if lam0 is not finite. */
-    int init() noexcept { return quadrotor_attitude_controller_init(&c_, nullptr); }
-    int init(const State &lam0) noexcept { return quadrotor_attitude_controller_init(&c_, lam0.data()); }
+    /* Start the controller from lam0 (zeros if NULL). Returns 0 on success; -1: bad input (NULL
+     * or non-finite). */
+    int init() noexcept
+    {
+        return quadrotor_attitude_controller_init(&c_, nullptr);
+    }
+    int init(const State &lam0) noexcept
+    {
+        return quadrotor_attitude_controller_init(&c_, lam0.data());
+    }
 
-    /* One sample: 0 and u written, or negative (NaN/inf input or result) with the
-     * controller and u unchanged. */
+    /* One sample (Algorithm 3: input held constant): update lam from the measurement and this
+     * instant's reference, and return the input to hold for the next Ts. Returns 0 on success;
+     * -1: bad input (NULL or non-finite); -2: non-finite result (step_size too large?). */
     int step(const State &x_meas, const State &x_ref, Input &u) noexcept
     {
         return quadrotor_attitude_controller_step(&c_, x_meas.data(), x_ref.data(), u.data());
     }
 
-    /* u(t) for t in [0, Ts] after the last step. */
-    int input_at(real_t t, Input &u) const noexcept { return quadrotor_attitude_controller_input_at(&c_, t, u.data()); }
+    /* u(t) for t in [0, Ts] after the last step (constant: the held input). Returns 0 on
+     * success; -1: no step has been taken yet. */
+    int input_at(real_t t, Input &u) const noexcept
+    {
+        return quadrotor_attitude_controller_input_at(&c_, t, u.data());
+    }
 
     State lam() const noexcept { return copy<NX>(c_.lam); }
     Input u() const noexcept { return copy<NU>(c_.u); }
