@@ -156,11 +156,14 @@ def preview(t, horizon, intervals):
 
 
 def generated_c(cm, newton=None):
-    """`newton` = (horizon, intervals): the preview form with the feed-forward u_ref."""
+    """`newton` = (horizon, intervals): the preview form with the feed-forward u_ref. A step
+    that did not converge (code 1: u the best iterate's, as acados' MAXITER) is counted in
+    `make.not_converged` (its times), not a failure; a negative code is."""
     def make():
         c = cm.controller()
         if cm.controller_init(c, None) != 0:
             raise StudyFailure("controller_init failed")
+        make.not_converged = []
 
         def step(k, t, x):
             if newton:
@@ -170,7 +173,9 @@ def generated_c(cm, newton=None):
                 rc, u = cm.controller_step_preview(c, x, nodes)
             else:
                 rc, u = cm.controller_step(c, x, q_ref(t))
-            if rc != 0:
+            if rc == 1:
+                make.not_converged.append(t)
+            elif rc != 0:
                 raise StudyFailure(f"controller_step returned {rc} at t = {t:.3f} s")
             return u
         return step
@@ -463,6 +468,9 @@ def main(argv=None) -> int:
                 failures.append(f"{label} [{case}]: {type(e).__name__}: {e}")
                 continue
             m = metrics(xs, refs, us, dts)
+            if hasattr(make, "not_converged"):
+                m["not_converged"] = len(make.not_converged)
+                m["first_not_converged_s"] = make.not_converged[0] if make.not_converged else None
             base = {"perturbed": "nominal", "inner-perturbed": "inner"}.get(case)
             if base and (label, base) in runs:
                 m["roll_recovery_s"] = recovery(xs, runs[(label, base)][0], Ts)
@@ -518,6 +526,9 @@ def main(argv=None) -> int:
                 if not (np.all(np.isfinite(xs)) and np.all(np.isfinite(us))):
                     raise StudyFailure(f"acados [{case}]: non-finite trajectory")
                 m = metrics(xs, refs, us, dts)
+            if hasattr(make, "not_converged"):
+                m["not_converged"] = len(make.not_converged)
+                m["first_not_converged_s"] = make.not_converged[0] if make.not_converged else None
                 m["solver_failures"] = r["failures"]
                 m["acados_time_tot_us"] = float(np.mean(r["time_tot"]) * 1e6)
                 if r["failures"]:
