@@ -157,53 +157,67 @@ def _lit(v: float) -> str:
 def _series_source(kernel: ir.SeriesKernel) -> tuple[str, list, list]:
     """Python source of `_series(*inputs)` for a series kernel: one statement per IR
     statement and order, on local floats, in the order described in `run_series`. An
-    operand never written reads as 0.0, as the zero-initialised arrays of the C code. The
+    operand never written reads as 0.0, as the zero-initialised arrays of the C code. A
+    temporary lives in its storage row (``kernel.slots``), as in C, so a row reused too
+    early gives other numbers. The direction phase is one loop over the directions (its
+    statements written once), whose values a later direction reads as C leaves them. The
     source holds only float literals (repr, exact) and names made here, never text from
     the spec."""
     M = kernel.order
     scal = {t.name for t in kernel.scalars()}
     var = {v.name: v for v in kernel.series}
     given = {g.name: g for g in kernel.given}
+    dnames = set(kernel.dnames)
     inputs = list(kernel.inputs)
     names = [t.name for t in inputs]
     sizes = []
     cur: dict = {}  # (array key, index, order) -> local name holding the value
     lines = [f"def _series({', '.join(f'i{n}' for n in range(len(inputs)))}):"]
     count = [0]
+    ind = ["    "]
+    outer: dict = {}  # inside the direction loop: key -> the name it had before the loop
+    outer_reads: set = set()
 
     def new() -> str:
         count[0] += 1
         return f"v{count[0]}"
 
-    def unpack(n: int, size: int) -> list[str]:
+    def emit(text: str) -> None:
+        lines.append(ind[0] + text)
+
+    def unpack(src: str, size: int) -> list[str]:
         locs = [new() for _ in range(size)]
         if size:
-            lines.append(f"    {', '.join(locs)}, = i{n}")
+            emit(f"{', '.join(locs)}, = {src}")
         return locs
 
     by_init = {v.init: v for v in kernel.series}
     by_given = {g.init: g for g in kernel.given}
+    dinit = []
     for n, t in enumerate(inputs):
         if t.name in by_init:
             v = by_init[t.name]
             sizes.append(v.size)
-            for i, loc in enumerate(unpack(n, v.size)):
+            if v.name in dnames:
+                dinit.append((n, v))
+                continue
+            for i, loc in enumerate(unpack(f"i{n}", v.size)):
                 cur[("O", v.coef, i, 0)] = loc
         elif t.name in by_given:
             g = by_given[t.name]
             sizes.append((M + 1) * g.size)
-            locs = unpack(n, (M + 1) * g.size)
+            locs = unpack(f"i{n}", (M + 1) * g.size)
             for k in range(M + 1):
                 for i in range(g.size):
                     cur[("G", g.name, i, k)] = locs[k * g.size + i]
         else:
             sizes.append(t.size)
-            for i, loc in enumerate(unpack(n, t.size)):
+            for i, loc in enumerate(unpack(f"i{n}", t.size)):
                 cur[("S", t.name, i, 0)] = loc
 
     def key(op: ir.Operand, k: int):
         if isinstance(op, ir.Temp):
-            return ("T", op.id, 0, k)
+            return ("T", kernel.row(op.id), 0, k)
         if isinstance(op, ir.Elem):
             if op.arg in var:
                 return ("O", var[op.arg].coef, op.index, k)
@@ -214,56 +228,93 @@ def _series_source(kernel: ir.SeriesKernel) -> tuple[str, list, list]:
         raise TypeError("constants in a series kernel live in Lin.const")
 
     def rd(op: ir.Operand, k: int) -> str:
-        return cur.get(key(op, k), "0.0")
+        kk = key(op, k)
+        name = cur.get(kk, "0.0")
+        if kk in outer and outer[kk] == name:
+            outer_reads.add(kk)
+        return name
 
     def chain(dst: str, head: str, terms: list[str]) -> None:
         """dst = head + terms[0] + terms[1] + ..., left to right, in chunks."""
         for i in range(0, max(1, len(terms)), _CHUNK):
-            lines.append(f"    {dst} = {' + '.join([head] + terms[i:i + _CHUNK])}")
+            emit(f"{dst} = {' + '.join([head] + terms[i:i + _CHUNK])}")
             head = dst
 
-    for k in range(M + 1):
-        for s in (kernel.body if k < M else kernel.final):
-            if isinstance(s, ir.Lin):
-                terms = [rd(src, k) if coef == 1.0 else f"{_lit(coef)} * {rd(src, k)}"
-                         for coef, src in s.terms]
-                dst = new()
-                if s.const != 0.0:
-                    chain(dst, _lit(s.const) if k == 0 else "0.0", terms)
-                elif terms:
-                    chain(dst, terms[0], terms[1:])
-                else:
-                    lines.append(f"    {dst} = 0.0")
-                cur[("T", s.dst, 0, k)] = dst
-            elif isinstance(s, ir.Mul):
-                dst = new()
-                sc = next(((c, o) for c, o in ((s.a, s.b), (s.b, s.a))
-                           if isinstance(c, ir.Elem) and c.arg in scal), None)
-                if sc is not None:  # emit.series_scaling: one product per order
-                    lines.append(f"    {dst} = {rd(sc[0], 0)} * {rd(sc[1], k)}")
-                elif s.a == s.b:
-                    acc = new()
-                    chain(acc, "0.0", [f"{rd(s.a, j)} * {rd(s.a, k - j)}" for j in range(k + 1) if 2 * j < k])
-                    mid = f" + {rd(s.a, k // 2)} * {rd(s.a, k // 2)}" if k % 2 == 0 else ""
-                    lines.append(f"    {dst} = {acc} + {acc}{mid}")
-                else:
-                    chain(dst, "0.0", [f"{rd(s.a, j)} * {rd(s.b, k - j)}" for j in range(k + 1)])
-                cur[("T", s.dst, 0, k)] = dst
-            elif isinstance(s, ir.Rate):
-                if k < M:
-                    dst = new()
-                    lines.append(f"    {dst} = {rd(s.src, k)} / {float(k + 1)!r}")
-                    cur[("O", var[s.arg].coef, s.index, k + 1)] = dst
-            elif isinstance(s, ir.Store):
-                cur[("O", s.arg, s.index, k)] = rd(s.src, k)
+    def phase(body, final) -> None:
+        for k in range(M + 1):
+            for s in (body if k < M else final):
+                statement(s, k)
+
+    def statement(s, k: int) -> None:
+        if isinstance(s, ir.Lin):
+            terms = [rd(src, k) if coef == 1.0 else f"{_lit(coef)} * {rd(src, k)}"
+                     for coef, src in s.terms]
+            dst = new()
+            if s.const != 0.0:
+                chain(dst, _lit(s.const) if k == 0 else "0.0", terms)
+            elif terms:
+                chain(dst, terms[0], terms[1:])
             else:
-                raise TypeError(f"{type(s).__name__} is not allowed in a series kernel")
-    outs = []
-    for t in kernel.outputs:
-        rows, width = t.shape
-        outs.append("[" + ", ".join(cur.get(("O", t.name, i, k), "0.0")
-                                    for k in range(rows) for i in range(width)) + "]")
-    lines.append(f"    return ({', '.join(outs)},)")
+                emit(f"{dst} = 0.0")
+            cur[("T", kernel.row(s.dst), 0, k)] = dst
+        elif isinstance(s, ir.Mul):
+            dst = new()
+            sc = next(((c, o) for c, o in ((s.a, s.b), (s.b, s.a))
+                       if isinstance(c, ir.Elem) and c.arg in scal), None)
+            if sc is not None:  # emit.series_scaling: one product per order
+                emit(f"{dst} = {rd(sc[0], 0)} * {rd(sc[1], k)}")
+            elif s.a == s.b:
+                acc = new()
+                chain(acc, "0.0", [f"{rd(s.a, j)} * {rd(s.a, k - j)}" for j in range(k + 1) if 2 * j < k])
+                mid = f" + {rd(s.a, k // 2)} * {rd(s.a, k // 2)}" if k % 2 == 0 else ""
+                emit(f"{dst} = {acc} + {acc}{mid}")
+            else:
+                chain(dst, "0.0", [f"{rd(s.a, j)} * {rd(s.b, k - j)}" for j in range(k + 1)])
+            cur[("T", kernel.row(s.dst), 0, k)] = dst
+        elif isinstance(s, ir.Rate):
+            if k < M:
+                dst = new()
+                emit(f"{dst} = {rd(s.src, k)} / {float(k + 1)!r}")
+                cur[("O", var[s.arg].coef, s.index, k + 1)] = dst
+        elif isinstance(s, ir.Store):
+            cur[("O", s.arg, s.index, k)] = rd(s.src, k)
+        else:
+            raise TypeError(f"{type(s).__name__} is not allowed in a series kernel")
+
+    def collect(name: str, rows: int, width: int) -> str:
+        return "[" + ", ".join(cur.get(("O", name, i, k), "0.0") for k in range(rows) for i in range(width)) + "]"
+
+    phase(kernel.body, kernel.final)
+    outs = {}
+    for n, t in enumerate(kernel.outputs):  # before the direction loop rebinds any name
+        if t.name not in dnames and t.name not in {v.coef for v in kernel.series if v.name in dnames}:
+            outs[t.name] = f"o{n}"
+            emit(f"o{n} = {collect(t.name, *t.shape)}")
+    dout = [(n, t) for n, t in enumerate(kernel.outputs) if t.name not in outs]
+    if kernel.dirs:
+        for n, _ in dout:
+            emit(f"d{n} = []")
+        emit(f"for _d in range({kernel.dirs}):")
+        ind[0] = "        "
+        outer.update(cur)
+        for n, v in dinit:
+            w = v.size // kernel.dirs
+            for i, loc in enumerate(unpack(f"i{n}[_d * {w}:(_d + 1) * {w}]", w)):
+                cur[("O", v.coef, i, 0)] = loc
+        phase(kernel.dbody, kernel.dfinal)
+        for n, t in dout:
+            emit(f"d{n}.append({collect(t.name, t.shape[0], kernel.dwidth(t.name))})")
+        for kk in sorted(outer_reads, key=repr):  # what the next direction finds in storage
+            if cur[kk] != outer[kk]:
+                emit(f"{outer[kk]} = {cur[kk]}")
+        ind[0] = "    "
+        for n, t in dout:
+            w = kernel.dwidth(t.name)
+            outs[t.name] = f"o{n}"
+            emit(f"o{n} = [_x for _k in range({t.shape[0]}) for _r in d{n} for _x in _r[_k * {w}:(_k + 1) * {w}]]")
+    for n, t in dout:
+        outs.setdefault(t.name, "[" + ", ".join(["0.0"] * (t.shape[0] * t.shape[1])) + "]")
+    emit(f"return ({', '.join(outs[t.name] for t in kernel.outputs)},)")
     return "\n".join(lines) + "\n", names, sizes
 
 

@@ -19,6 +19,8 @@ named input array, flat row-major index). Nothing here knows SymPy.
 
 from __future__ import annotations
 
+import dataclasses
+import heapq
 from dataclasses import dataclass, field
 from typing import Union
 
@@ -149,6 +151,34 @@ class SeriesKernel:
     final: tuple[Stmt, ...]
     ntemps: int
     given: tuple[SeriesVar, ...] = ()
+    # The direction phase (a tangent kernel, ``tangent``): after the body has run for every
+    # order, ``dbody`` (``dfinal`` at k = M) runs for k = 0..M once per direction j <
+    # ``dirs``, reading the body's temporaries. ``dnames`` are its direction-blocked series
+    # and stored outputs (width dirs * w, direction j at j w .. j w + w - 1): there an
+    # element or a Rate/Store index i < w is direction j's element j w + i, so the phase's
+    # code is one direction's and the directions' temporaries share storage.
+    dirs: int = 0
+    dbody: tuple[Stmt, ...] = ()
+    dfinal: tuple[Stmt, ...] = ()
+    dnames: tuple[str, ...] = ()
+    # temporary id -> storage row of M+1 coefficients (``allocate``); () is one row each
+    slots: tuple[int, ...] = ()
+
+    @property
+    def rows(self) -> int:
+        """Storage rows of M+1 coefficients the temporaries need (the printers' s array)."""
+        return max(self.slots) + 1 if self.slots else self.ntemps
+
+    def row(self, temp: int) -> int:
+        return self.slots[temp] if self.slots else temp
+
+    def dwidth(self, name: str) -> int:
+        """Per-direction width of a direction-blocked series (by its name, init or coef)
+        or stored output."""
+        for v in self.series:
+            if name in (v.name, v.init, v.coef):
+                return v.size // self.dirs
+        return next(t.shape[1] for t in self.outputs if t.name == name) // self.dirs
 
     def stored(self) -> tuple[Tensor, ...]:
         """Outputs written by Store (not the coefficient arrays of a series)."""
@@ -594,11 +624,14 @@ def _operands(stmt: Stmt) -> tuple[Operand, ...]:
 def verify(kernel: Kernel | SeriesKernel) -> None:
     """Raise ValueError unless every temporary is defined once, before use, every operand
     names a declared input (in a SeriesKernel: a declared series) and every output element
-    is written exactly once (a malformed IR is a compiler bug). Read off the declaration."""
+    is written exactly once (a malformed IR is a compiler bug). Read off the declaration.
+    A SeriesKernel's direction phase is checked per direction, and its storage rows
+    (``slots``) by `check_slots`."""
     defined: set[int] = set()
     if isinstance(kernel, Kernel):
         inputs = {t.name: t.size for t in kernel.inputs}
         outputs = {t.name: t.size for t in kernel.outputs}
+        phases = [(kernel.body, inputs, outputs)]
     else:
         declared_in = {t.name: t for t in kernel.inputs}
         declared_out = {t.name: t for t in kernel.outputs}
@@ -611,7 +644,7 @@ def verify(kernel: Kernel | SeriesKernel) -> None:
         for g in kernel.given:
             if declared_in.get(g.init) is None or declared_in[g.init].shape != (m1, g.size):
                 raise ValueError(f"{kernel.name}: given series {g.name}: input {g.init} must be ({m1}, {g.size})")
-        inputs = {v.name: v.size for v in kernel.series + kernel.given}
+        inputs = {v.name: v.size for v in kernel.series + kernel.given if v.name not in kernel.dnames}
         for t in kernel.scalars():
             if len(t.shape) != 1 or t.name in inputs:
                 raise ValueError(f"{kernel.name}: constant input {t.name} must be a vector with its own name")
@@ -621,41 +654,105 @@ def verify(kernel: Kernel | SeriesKernel) -> None:
             if len(t.shape) != 2 or t.shape[0] != m1:
                 raise ValueError(f"{kernel.name}: stored output {t.name} must be ({m1}, n)")
             outputs[t.name] = t.shape[1]
-    written: dict[str, set[int]] = {name: set() for name in outputs}
+        if (kernel.dirs > 0) != bool(kernel.dbody) or (kernel.dnames and not kernel.dirs):
+            raise ValueError(f"{kernel.name}: a direction phase needs dirs > 0 and a dbody")
+        dins, douts = dict(inputs), {}
+        for name in kernel.dnames:
+            full = next((v.size for v in kernel.series if v.name == name), outputs.get(name))
+            if full is None or full % kernel.dirs:
+                raise ValueError(f"{kernel.name}: direction name {name} is not a series or stored "
+                                 f"output of {kernel.dirs} blocks")
+            if name in outputs:
+                douts[name] = outputs.pop(name) // kernel.dirs
+            else:
+                dins[name] = full // kernel.dirs
+        phases = [(kernel.body, inputs, outputs)]
+        if kernel.dirs:
+            phases.append((kernel.dbody, dins, douts))
     rates: set[tuple[str, int]] = set()
-    for stmt in kernel.body:
-        for op in _operands(stmt):
-            if isinstance(op, Temp) and op.id not in defined:
-                raise ValueError(f"{kernel.name}: temp {op.id} used before definition")
-            if isinstance(op, Elem) and (op.arg not in inputs or not 0 <= op.index < inputs[op.arg]):
-                raise ValueError(f"{kernel.name}: bad input element {op}")
-            if isinstance(op, Const) and isinstance(kernel, SeriesKernel):
-                raise ValueError(f"{kernel.name}: series kernel: operand {op} (constants "
-                                 "belong in Lin.const)")
-        if isinstance(stmt, Div) and isinstance(kernel, SeriesKernel):
-            raise ValueError(f"{kernel.name}: Div in a series kernel")
-        if isinstance(stmt, DEFS):
-            if stmt.dst in defined or not 0 <= stmt.dst < kernel.ntemps:
-                raise ValueError(f"{kernel.name}: temp {stmt.dst} defined twice or out of range")
-            defined.add(stmt.dst)
-        elif isinstance(stmt, Store):
-            if stmt.arg not in outputs or stmt.index in written[stmt.arg]:
-                raise ValueError(f"{kernel.name}: bad or repeated store {stmt.arg}[{stmt.index}]")
-            written[stmt.arg].add(stmt.index)
-        elif isinstance(stmt, Rate):
-            if isinstance(kernel, Kernel):
-                raise ValueError(f"{kernel.name}: Rate in a straight-line kernel")
-            rates.add((stmt.arg, stmt.index))
-    for name, size in outputs.items():
-        if written[name] != set(range(size)):
-            raise ValueError(f"{kernel.name}: output {name} not fully written")
+    for stmts, inputs, outputs in phases:
+        written: dict[str, set[int]] = {name: set() for name in outputs}
+        for stmt in stmts:
+            for op in _operands(stmt):
+                if isinstance(op, Temp) and op.id not in defined:
+                    raise ValueError(f"{kernel.name}: temp {op.id} used before definition")
+                if isinstance(op, Elem) and (op.arg not in inputs or not 0 <= op.index < inputs[op.arg]):
+                    raise ValueError(f"{kernel.name}: bad input element {op}")
+                if isinstance(op, Const) and isinstance(kernel, SeriesKernel):
+                    raise ValueError(f"{kernel.name}: series kernel: operand {op} (constants "
+                                     "belong in Lin.const)")
+            if isinstance(stmt, Div) and isinstance(kernel, SeriesKernel):
+                raise ValueError(f"{kernel.name}: Div in a series kernel")
+            if isinstance(stmt, DEFS):
+                if stmt.dst in defined or not 0 <= stmt.dst < kernel.ntemps:
+                    raise ValueError(f"{kernel.name}: temp {stmt.dst} defined twice or out of range")
+                defined.add(stmt.dst)
+            elif isinstance(stmt, Store):
+                if stmt.arg not in outputs or stmt.index in written[stmt.arg]:
+                    raise ValueError(f"{kernel.name}: bad or repeated store {stmt.arg}[{stmt.index}]")
+                written[stmt.arg].add(stmt.index)
+            elif isinstance(stmt, Rate):
+                if isinstance(kernel, Kernel):
+                    raise ValueError(f"{kernel.name}: Rate in a straight-line kernel")
+                if (stmt.arg in kernel.dnames) != (stmts is kernel.dbody):
+                    raise ValueError(f"{kernel.name}: Rate of {stmt.arg} outside its phase")
+                rates.add((stmt.arg, stmt.index))
+        for name, size in outputs.items():
+            if written[name] != set(range(size)):
+                raise ValueError(f"{kernel.name}: output {name} not fully written")
     if isinstance(kernel, SeriesKernel):
-        want = {(v.name, i) for v in kernel.series for i in range(v.size)}
+        want = {(v.name, i) for v in kernel.series
+                for i in range(v.size // kernel.dirs if v.name in kernel.dnames else v.size)}
         if rates != want:
             raise ValueError(f"{kernel.name}: every element of every series needs exactly one Rate")
-        body = set(kernel.body)
-        if not set(kernel.final) <= body:
-            raise ValueError(f"{kernel.name}: final must be a sub-list of body")
+        if not set(kernel.final) <= set(kernel.body) or not set(kernel.dfinal) <= set(kernel.dbody):
+            raise ValueError(f"{kernel.name}: final must be a sub-list of body (dfinal of dbody)")
+        # at k = M only final runs: what dfinal reads of the body must be in it
+        fin = {s.dst for s in kernel.final if isinstance(s, DEFS)}
+        own = {s.dst for s in kernel.dbody if isinstance(s, DEFS)}
+        for s in kernel.dfinal:
+            for op in _operands(s):
+                if isinstance(op, Temp) and op.id not in own and op.id not in fin:
+                    raise ValueError(f"{kernel.name}: dfinal reads temp {op.id}, not in final")
+        if kernel.slots:
+            if len(kernel.slots) != kernel.ntemps or min(kernel.slots) < 0:
+                raise ValueError(f"{kernel.name}: slots must map each of {kernel.ntemps} temps to a row")
+            check_slots(kernel)
+
+
+def _reads(kernel: SeriesKernel, s: Stmt, k: int):
+    """(temp id, coefficient index) pairs a series statement reads at order k."""
+    if isinstance(s, Mul):
+        scal = {t.name for t in kernel.scalars()}
+        if any(isinstance(o, Elem) and o.arg in scal for o in (s.a, s.b)):
+            return [(o.id, k) for o in (s.a, s.b) if isinstance(o, Temp)]
+        return [(o.id, i) for o in (s.a, s.b) if isinstance(o, Temp) for i in range(k + 1)]
+    return [(o.id, k) for o in _operands(s) if isinstance(o, Temp)]
+
+
+def check_slots(kernel: SeriesKernel) -> None:
+    """Raise ValueError unless every read of a temporary's coefficient finds it in its row:
+    the passes run on abstract storage ((row, index) -> the temporary last written there),
+    the body at k = 0..M (final at M), then the direction phase twice (every later
+    direction starts from the state the second one starts from)."""
+    cell: dict[tuple[int, int], int] = {}
+    slot = kernel.slots
+
+    def run(stmts, k):
+        for s in stmts:
+            for t, i in _reads(kernel, s, k):
+                if cell.get((slot[t], i)) != t:
+                    raise ValueError(f"{kernel.name}: slots: temp {t} coefficient {i} (row {slot[t]}) "
+                                     f"overwritten before its read at order {k}")
+            if isinstance(s, DEFS):
+                cell[(slot[s.dst], k)] = s.dst
+
+    M = kernel.order
+    for k in range(M + 1):
+        run(kernel.body if k < M else kernel.final, k)
+    for _ in range(min(kernel.dirs, 2)):
+        for k in range(M + 1):
+            run(kernel.dbody if k < M else kernel.dfinal, k)
 
 
 def _cond_names(c) -> list[tuple[str, str]]:
@@ -899,32 +996,35 @@ def flops(kernel: Kernel | SeriesKernel) -> int:
     if isinstance(kernel, Kernel):
         return sum(_lin_flops(s) if isinstance(s, Lin) else 1 if isinstance(s, (Mul, Div)) else 0
                    for s in kernel.body)
-    total = 0
-    for k in range(kernel.order + 1):
-        stmts = kernel.body if k < kernel.order else kernel.final
-        for s in stmts:
-            if isinstance(s, Lin):
-                f = _lin_flops(s)
-                if k > 0 and s.const != 0.0:
-                    f -= 1
-                total += f
-            elif isinstance(s, Mul):
-                scal = {t.name for t in kernel.scalars()}
-                if any(isinstance(o, Elem) and o.arg in scal for o in (s.a, s.b)):
+    scal = {t.name for t in kernel.scalars()}
+
+    def phase(body, final) -> int:
+        total = 0
+        for k in range(kernel.order + 1):
+            for s in (body if k < kernel.order else final):
+                if isinstance(s, Lin):
+                    f = _lin_flops(s)
+                    if k > 0 and s.const != 0.0:
+                        f -= 1
+                    total += f
+                elif isinstance(s, Mul):
+                    if any(isinstance(o, Elem) and o.arg in scal for o in (s.a, s.b)):
+                        total += 1
+                    elif s.a == s.b:  # Cauchy square: (k+1)//2 products and sums, doubled, + the middle term
+                        h = (k + 1) // 2
+                        total += 2 * h + (2 if k % 2 == 0 else 0)
+                    else:
+                        total += 2 * k + 1
+                elif isinstance(s, Rate) and k < kernel.order:
                     total += 1
-                elif s.a == s.b:  # Cauchy square: (k+1)//2 products and sums, doubled, + the middle term
-                    h = (k + 1) // 2
-                    total += 2 * h + (2 if k % 2 == 0 else 0)
-                else:
-                    total += 2 * k + 1
-            elif isinstance(s, Rate) and k < kernel.order:
-                total += 1
-    return total
+        return total
+    return phase(kernel.body, kernel.final) + kernel.dirs * phase(kernel.dbody, kernel.dfinal)
 
 
 def size(kernel: Kernel | SeriesKernel) -> int:
-    """Number of statements: the size of the generated code, independent of M."""
-    return len(kernel.body)
+    """Number of statements: the size of the generated code, independent of M (and of the
+    number of directions: the direction phase is written once)."""
+    return len(kernel.body) + len(getattr(kernel, "dbody", ()))
 
 
 # ---------------------------------------------------------------------------------------
@@ -1036,6 +1136,66 @@ def factor_common(stmts: tuple[Stmt, ...], first_temp: int) -> tuple[tuple[Stmt,
     return tuple(out), nxt
 
 
+def _closure(stmts, need: set[int], roots) -> list[Stmt]:
+    """The statements of `roots` and those defining `need`, with their dependencies, in
+    program order."""
+    keep: list[Stmt] = []
+    for s in reversed(stmts):
+        if s in roots or (isinstance(s, DEFS) and s.dst in need):
+            keep.append(s)
+            need |= {op.id for op in _operands(s) if isinstance(op, Temp)}
+    keep.reverse()
+    return keep
+
+
+def allocate(kernel: SeriesKernel) -> SeriesKernel:
+    """Storage rows for the temporaries by liveness (linear scan over body then dbody, the
+    lowest free row first), so a kernel's stack is what is live, not every intermediate.
+
+    A temporary read by a Cauchy product (its history: coefficients 0..k at order k) keeps
+    its row to the end of its phase, and to the end of the kernel when the direction phase
+    reads it (every direction does, at every order); one read only at the current order
+    (a Lin term, a scaling, a Rate, a Store) frees its row after its last read. The rule
+    is checked by `check_slots` (abstract storage), not trusted."""
+    scal = {t.name for t in kernel.scalars()}
+    seq = list(kernel.body) + list(kernel.dbody)
+    nb, end = len(kernel.body), len(kernel.body) + len(kernel.dbody)
+    last: dict[int, int] = {}
+    hist: set[int] = set()
+    in_d: set[int] = set()
+    for pos, s in enumerate(seq):
+        for op in _operands(s):
+            if isinstance(op, Temp):
+                last[op.id] = pos
+                if pos >= nb:
+                    in_d.add(op.id)
+        if isinstance(s, Mul) and not any(isinstance(o, Elem) and o.arg in scal for o in (s.a, s.b)):
+            hist.update(o.id for o in (s.a, s.b) if isinstance(o, Temp))
+    slots = [0] * kernel.ntemps  # (an id never defined keeps row 0: it is never read)
+    free: list[int] = []
+    active: list[tuple[int, int]] = []
+    rows = 0
+    for pos, s in enumerate(seq):
+        if not isinstance(s, DEFS):
+            continue
+        while active and active[0][0] < pos:
+            heapq.heappush(free, heapq.heappop(active)[1])
+        t = s.dst
+        if pos < nb and t in in_d:
+            stop = end
+        elif t in hist:
+            stop = nb - 1 if pos < nb else end
+        else:
+            stop = last.get(t, pos)
+        if free:
+            row = heapq.heappop(free)
+        else:
+            row, rows = rows, rows + 1
+        slots[t] = row
+        heapq.heappush(active, (stop, row))
+    return dataclasses.replace(kernel, slots=tuple(slots))
+
+
 def tangent(kernel: SeriesKernel, name: str, directions: int = 1, fused: bool = False) -> SeriesKernel:
     """Forward sensitivities of a series kernel, as another series kernel (the Jacobian
     columns of issue 10's Newton step): for `directions` tangent directions at once, the
@@ -1046,8 +1206,10 @@ def tangent(kernel: SeriesKernel, name: str, directions: int = 1, fused: bool = 
     j n .. j n + n - 1) into outputs d<coef> ((M+1, directions * n)), and every stored
     output s gets d<s>. Constant inputs (theta) keep their name and have no tangent. The
     body is the primal's Lin/Mul (recomputing the primal temporaries from the given
-    series) followed, statement by statement, by its tangent: d(Lin) is the Lin of the
-    tangents, d(a b) = da b + a db, d(a a) = 2 a da, Rate and Store carry over.
+    series); the direction phase (``dbody``, run once per direction) its tangent, statement
+    by statement: d(Lin) is the Lin of the tangents, d(a b) = da b + a db, d(a a) = 2 a da,
+    Rate and Store carry over. Each direction's arithmetic is that of a kernel unrolled
+    over the directions, operation for operation.
 
     ``fused``: the primal series are integrated in the same kernel instead of given (its
     inputs and outputs first, as the primal's, then the tangent ones): one call gives both,
@@ -1056,74 +1218,74 @@ def tangent(kernel: SeriesKernel, name: str, directions: int = 1, fused: bool = 
     sizes = {v.name: v.size for v in kernel.series}
     scalars = {t.name for t in kernel.scalars()}
     ntemps = kernel.ntemps
-    body: list[Stmt] = []
-    tan: dict[tuple[int, int], Operand | None] = {}
+    dbody: list[Stmt] = []
+    tan: dict[int, Operand | None] = {}
 
     def new() -> int:
         nonlocal ntemps
         ntemps += 1
         return ntemps - 1
 
-    def d(op: Operand, j: int):
+    def d(op: Operand):
         if isinstance(op, Temp):
-            return tan.get((op.id, j))
+            return tan.get(op.id)
         if isinstance(op, Elem) and op.arg in sizes:
-            return Elem("d" + op.arg, j * sizes[op.arg] + op.index)
+            return Elem("d" + op.arg, op.index)
         return None  # a constant (Const, theta): no tangent
 
     def zero() -> Operand:
         t = new()
-        body.append(Lin(t, 0.0, ()))
+        dbody.append(Lin(t, 0.0, ()))
         return Temp(t)
 
     for s in kernel.body:
-        if fused or isinstance(s, (Lin, Mul)):
-            body.append(s)
-        for j in range(directions):
-            if isinstance(s, Lin):
-                terms = tuple((c, d(op, j)) for c, op in s.terms if d(op, j) is not None)
-                if terms:
+        if isinstance(s, Lin):
+            terms = tuple((c, d(op)) for c, op in s.terms if d(op) is not None)
+            if terms:
+                t = new()
+                dbody.append(Lin(t, 0.0, terms))
+                tan[s.dst] = Temp(t)
+            else:
+                tan[s.dst] = None
+        elif isinstance(s, Mul):
+            da, db = d(s.a), d(s.b)
+            parts = []
+            if s.a == s.b:
+                if da is not None:
                     t = new()
-                    body.append(Lin(t, 0.0, terms))
-                    tan[(s.dst, j)] = Temp(t)
-                else:
-                    tan[(s.dst, j)] = None
-            elif isinstance(s, Mul):
-                da, db = d(s.a, j), d(s.b, j)
-                parts = []
-                if s.a == s.b:
-                    if da is not None:
+                    dbody.append(Mul(t, s.a, da))
+                    parts.append((2.0, Temp(t)))
+            else:
+                for x, dy in ((s.a, db), (s.b, da)):
+                    if dy is not None:
                         t = new()
-                        body.append(Mul(t, s.a, da))
-                        parts.append((2.0, Temp(t)))
-                else:
-                    for x, dy in ((s.a, db), (s.b, da)):
-                        if dy is not None:
-                            t = new()
-                            body.append(Mul(t, x, dy))
-                            parts.append((1.0, Temp(t)))
-                if len(parts) == 1 and parts[0][0] == 1.0:
-                    tan[(s.dst, j)] = parts[0][1]
-                elif parts:
-                    t = new()
-                    body.append(Lin(t, 0.0, tuple(parts)))
-                    tan[(s.dst, j)] = Temp(t)
-                else:
-                    tan[(s.dst, j)] = None
-            elif isinstance(s, Rate):
-                src = d(s.src, j)
-                body.append(Rate("d" + s.arg, j * sizes[s.arg] + s.index, src if src is not None else zero()))
-            elif isinstance(s, Store):
-                width = next(t.shape[1] for t in kernel.outputs if t.name == s.arg)
-                src = d(s.src, j)
-                body.append(Store("d" + s.arg, j * width + s.index, src if src is not None else zero()))
-    final = tuple(live(body, (Store,)))
-    nt, body_c, final_c = compact(tuple(body), final)
+                        dbody.append(Mul(t, x, dy))
+                        parts.append((1.0, Temp(t)))
+            if len(parts) == 1 and parts[0][0] == 1.0:
+                tan[s.dst] = parts[0][1]
+            elif parts:
+                t = new()
+                dbody.append(Lin(t, 0.0, tuple(parts)))
+                tan[s.dst] = Temp(t)
+            else:
+                tan[s.dst] = None
+        elif isinstance(s, Rate):
+            src = d(s.src)
+            dbody.append(Rate("d" + s.arg, s.index, src if src is not None else zero()))
+        elif isinstance(s, Store):
+            src = d(s.src)
+            dbody.append(Store("d" + s.arg, s.index, src if src is not None else zero()))
+    body = tuple(kernel.body) if fused else tuple(s for s in kernel.body if isinstance(s, (Lin, Mul)))
+    dfinal = tuple(live(dbody, (Store,)))
+    read = {op.id for s in dfinal for op in _operands(s) if isinstance(op, Temp)}
+    final = tuple(_closure(body, read, set(kernel.final) if fused else set()))
+    nt, _, body_c, dbody_c, final_c, dfinal_c = compact(body + tuple(dbody), body, tuple(dbody), final, dfinal)
     d_inputs = tuple(Tensor("d" + v.init, (directions * v.size,)) for v in kernel.series)
     outputs = tuple(Tensor("d" + v.coef, (m1, directions * v.size)) for v in kernel.series)
     outputs += tuple(Tensor("d" + t.name, (m1, directions * t.shape[1])) for t in kernel.stored())
     d_series = tuple(SeriesVar("d" + v.name, "d" + v.init, "d" + v.coef, directions * v.size)
                      for v in kernel.series)
+    dnames = tuple(v.name for v in d_series) + tuple("d" + t.name for t in kernel.stored())
     if fused:
         inputs, outputs = kernel.inputs + d_inputs, kernel.outputs + outputs
         series, given = kernel.series + d_series, ()
@@ -1135,6 +1297,8 @@ def tangent(kernel: SeriesKernel, name: str, directions: int = 1, fused: bool = 
         name=name, doc=f"Forward sensitivities of {kernel.name} along {directions} direction(s)"
         + (f", with its own series (order {kernel.order})." if fused else "."),
         order=kernel.order, inputs=inputs, outputs=outputs, series=series,
-        body=body_c, final=final_c, ntemps=max(nt, 1), given=given)
+        body=body_c, final=final_c, ntemps=max(nt, 1), given=given,
+        dirs=directions, dbody=dbody_c, dfinal=dfinal_c, dnames=dnames)
+    k = allocate(k)
     verify(k)
     return k

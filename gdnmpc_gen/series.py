@@ -53,6 +53,7 @@ def series_kernel(pmp: PMP, order: int, coefs=None) -> ir.SeriesKernel:
     if coefs is not None and coefs.active:
         from .program import THETA_PLACEHOLDER
         kernel = dataclasses.replace(kernel, inputs=kernel.inputs + (THETA_PLACEHOLDER,))
+    kernel = ir.allocate(kernel)
     ir.verify(kernel)
     return kernel
 
@@ -119,5 +120,6 @@ def newton_series_kernel(tr, order: int, coefs=None, limited: bool = False) -> i
     if coefs is not None and coefs.active:
         from .program import THETA_PLACEHOLDER
         kernel = dataclasses.replace(kernel, inputs=kernel.inputs + (THETA_PLACEHOLDER,))
+    kernel = ir.allocate(kernel)
     ir.verify(kernel)
     return kernel

@@ -114,14 +114,16 @@ def live_body(stmts: tuple, roots: tuple[type, ...]) -> list:
     return ir.live(stmts, roots)
 
 
-def series_parts(series: ir.SeriesKernel) -> tuple[list, list]:
-    """The live series body split for one loop `for k = 0..M: first; if k == M break; rest`.
+def series_parts(series: ir.SeriesKernel, direction: bool = False) -> tuple[list, list]:
+    """The live series body (``direction``: the direction phase, dbody and dfinal) split
+    for one loop `for k = 0..M: first; if k == M break; rest`.
 
     `first` is what `final` lists (u's statements, closed under their dependencies, so it
     never needs anything from `rest`); running it once more at k = M completes u[M]
     without a second copy of those statements in the generated code."""
-    live = live_body(series.body, (ir.Store, ir.Rate))
-    fin = set(series.final)
+    body, final = (series.dbody, series.dfinal) if direction else (series.body, series.final)
+    live = live_body(body, (ir.Store, ir.Rate))
+    fin = set(final)
     return [s for s in live if s in fin], [s for s in live if s not in fin]
 
 

@@ -129,15 +129,20 @@ class CPrinter(SeriesStatements):
     # series kernels ---------------------------------------------------------------------
     def _sop(self, k: ir.SeriesKernel, op: ir.Operand, idx: str) -> str:
         if isinstance(op, ir.Temp):
-            return f"s[{op.id}][{idx}]"
+            return f"s[{k.row(op.id)}][{idx}]"
         arrays = k.operands()
         if isinstance(op, ir.Elem) and op.arg in arrays:
             arr, width = arrays[op.arg]
-            return f"{arr}[({idx}) * {self.width(k, arr, width)} + {op.index}]"
+            return f"{arr}[({idx}) * {self.width(k, arr, width)} + {self._dir(k, op.arg)}{op.index}]"
         if isinstance(op, ir.Elem) and op.arg in {t.name for t in k.scalars()}:
             return f"({idx} == 0 ? {op.arg}[{op.index}] : {self.P}_R(0.0))"
         raise EmitError(f"series kernel: operand {op} (constants belong in Lin.const, "
                         "operands are the declared series)")
+
+    @staticmethod
+    def _dir(k: ir.SeriesKernel, name: str) -> str:
+        """The direction's offset inside a direction-blocked row (the phase's loop is jd)."""
+        return f"jd * {k.dwidth(name)} + " if name in k.dnames else ""
 
     def width(self, k: ir.SeriesKernel, array: str, size: int) -> str:
         """Row width of a coefficient array: the header's macro for the PMP kernel's
@@ -157,10 +162,10 @@ class CPrinter(SeriesStatements):
         const = None
         if s.const != 0.0:
             const = f"(k == 0 ? {self.lit(s.const)} : {self.P}_R(0.0))"
-        return [f"s[{s.dst}][k] = {lin_expr(s, lambda o: self._sop(k, o, 'k'), self.lit, const)};"]
+        return [f"s[{k.row(s.dst)}][k] = {lin_expr(s, lambda o: self._sop(k, o, 'k'), self.lit, const)};"]
 
     def s_scale(self, k, s, c, other):
-        return [f"s[{s.dst}][k] = {c.arg}[{c.index}] * {self._sop(k, other, 'k')};"]
+        return [f"s[{k.row(s.dst)}][k] = {c.arg}[{c.index}] * {self._sop(k, other, 'k')};"]
 
     def s_square(self, k, s):
         """2 sum_{j < k - j} a_j a_{k-j} (+ a_{k/2}^2): half the products."""
@@ -168,84 +173,106 @@ class CPrinter(SeriesStatements):
         return ["{", f"    {self.real} acc = {self.P}_R(0.0);", "    for (j = 0; 2 * j < k; ++j) {",
                 f"        acc += {a('j')} * {a('k - j')};", "    }", "    acc = acc + acc;",
                 "    if (k % 2 == 0) {", f"        acc += {a('k / 2')} * {a('k / 2')};", "    }",
-                f"    s[{s.dst}][k] = acc;", "}"]
+                f"    s[{k.row(s.dst)}][k] = acc;", "}"]
 
     def s_mul(self, k, s):
         return ["{", f"    {self.real} acc = {self.P}_R(0.0);", "    for (j = 0; j <= k; ++j) {",
                 f"        acc += {self._sop(k, s.a, 'j')} * {self._sop(k, s.b, 'k - j')};", "    }",
-                f"    s[{s.dst}][k] = acc;", "}"]
+                f"    s[{k.row(s.dst)}][k] = acc;", "}"]
 
     def s_rate(self, k, s, v):
-        return [f"{v.coef}[(k + 1) * {self.width(k, v.coef, v.size)} + {s.index}] = "
+        return [f"{v.coef}[(k + 1) * {self.width(k, v.coef, v.size)} + {self._dir(k, v.name)}{s.index}] = "
                 f"{self._sop(k, s.src, 'k')} / ({self.real})(k + 1);"]
 
     def s_store(self, k, s, width):
-        return [f"{s.arg}[k * {self.width(k, s.arg, width)} + {s.index}] = {self._sop(k, s.src, 'k')};"]
+        return [f"{s.arg}[k * {self.width(k, s.arg, width)} + {self._dir(k, s.arg)}{s.index}] = "
+                f"{self._sop(k, s.src, 'k')};"]
 
     def series_terms(self, k: ir.SeriesKernel) -> int:
-        """Products of one call (the Cauchy products' terms over k = 0..M): the size of the
-        unrolled form."""
+        """Products the Cauchy products of the code hold over k = 0..M (the direction phase
+        written once): the size of the unrolled form."""
         m1 = k.order + 1
-        live = live_body(k.body, (ir.Store, ir.Rate))
+        live = live_body(k.body, (ir.Store, ir.Rate)) + live_body(k.dbody, (ir.Store, ir.Rate))
         return sum(m1 if series_scaling(k, s) else m1 * (m1 + 1) // 2
                    for s in live if isinstance(s, ir.Mul))
 
-    def series_unrolled(self, k: ir.SeriesKernel) -> str:
-        """Unrolled form, for small kernels (series_terms <= UNROLL_TERMS): the compact
-        form's statements written out per order with literal indices (each Cauchy product
-        one expression summed in the loop's order, so the results are the compact form's to
-        the bit): no loop or index arithmetic, which is most of the compact form's
-        instructions at low orders (the quaternion newton step: 4 instructions per flop)."""
-        P, R = self.P, self.real
-        live = live_body(k.body, (ir.Store, ir.Rate))
-        first, rest = series_parts(k)
-        rate = {v.name: v for v in k.series}
+    def _series_head(self, k: ir.SeriesKernel, order: str, loops: str) -> list[str]:
+        """Signature, the temporaries' storage (``rows``), the counters, the unread inputs
+        voided, the outputs zeroed and the series started at their initial values."""
+        P = self.P
+        m1 = f"({order} + 1)"
+        live = live_body(k.body, (ir.Store, ir.Rate)) + live_body(k.dbody, (ir.Store, ir.Rate))
         lines = [self.series_signature(k), "{"]
         if any(isinstance(s, (ir.Lin, ir.Mul)) for s in live):
-            nt = f"{P}_SERIES_NTEMPS" if k is self.program.series else str(max(1, k.ntemps))
-            lines += [f"    {R} s[{nt}][{k.order + 1}];", "    (void)s;  /* (at M = 0 a final temporary may go unread) */"]
-        lines.append("    int i;")
+            nt = f"{P}_SERIES_NTEMPS" if k is self.program.series else str(max(1, k.rows))
+            lines.append(f"    {self.real} s[{nt}][{order} + 1];")
+            if loops == "i":
+                lines.append("    (void)s;  /* (at M = 0 a final temporary may go unread) */")
+        counters = ["i"] if k.outputs or loops == "i" else []
+        counters += [c for c in loops.split() if c != "i"]
+        if k.dirs:
+            counters.append("jd")
+        lines.append(f"    int {', '.join(counters)};")
         used = used_args(live)
         lines += [f"    (void){t.name};" for t in k.scalars() if t.name not in used]
         lines += [f"    (void){g.init};" for g in k.given if g.name not in used]
-        m1 = f"({k.order} + 1)"
         for t in k.outputs:
             lines += [f"    for (i = 0; i < {m1} * {self.width(k, t.name, t.shape[1])}; ++i) {{",
                       f"        {t.name}[i] = {P}_R(0.0);", "    }"]
         for v in k.series:
             lines += [f"    for (i = 0; i < {self.width(k, v.coef, v.size)}; ++i) {{",
                       f"        {v.coef}[i] = {v.init}[i];", "    }"]
+        return lines
+
+    def series_unrolled(self, k: ir.SeriesKernel) -> str:
+        """Unrolled form, for small kernels (series_terms <= UNROLL_TERMS): the compact
+        form's statements written out per order with literal indices (each Cauchy product
+        one expression summed in the loop's order, so the results are the compact form's to
+        the bit): no loop or index arithmetic, which is most of the compact form's
+        instructions at low orders (the quaternion newton step: 4 instructions per flop).
+        The direction phase stays a loop over the directions around its unrolled orders."""
+        lines = self._series_head(k, str(k.order), "i")
+        lines += self._unrolled_phase(k, *series_parts(k), "    ")
+        if k.dirs:
+            lines += [f"    for (jd = 0; jd < {k.dirs}; ++jd) {{",
+                      *self._unrolled_phase(k, *series_parts(k, True), "        "), "    }"]
+        lines.append("}")
+        return "\n".join(lines)
+
+    def _unrolled_phase(self, k: ir.SeriesKernel, first: list, rest: list, ind: str) -> list[str]:
+        R = self.real
+        rate = {v.name: v for v in k.series}
+        lines = []
         for order in range(k.order + 1):
             op = lambda o, j: self._sop(k, o, str(j))  # noqa: E731
             for st in (first if order == k.order else first + rest):
                 if isinstance(st, ir.Lin):
                     lin = st if order == 0 else dataclasses.replace(st, const=0.0)
                     expr = lin_expr(lin, lambda o: op(o, order), self.lit)
-                    lines.append(f"    s[{st.dst}][{order}] = {expr};")
+                    lines.append(f"{ind}s[{k.row(st.dst)}][{order}] = {expr};")
                 elif isinstance(st, ir.Mul) and series_scaling(k, st):
                     c, other = series_scaling(k, st)
-                    lines.append(f"    s[{st.dst}][{order}] = {c.arg}[{c.index}] * {op(other, order)};")
+                    lines.append(f"{ind}s[{k.row(st.dst)}][{order}] = {c.arg}[{c.index}] * {op(other, order)};")
                 elif isinstance(st, ir.Mul) and st.a == st.b:
                     half = [f"{op(st.a, j)} * {op(st.a, order - j)}" for j in range(order + 1) if 2 * j < order]
                     mid = f" + {op(st.a, order // 2)} * {op(st.a, order // 2)}" if order % 2 == 0 else ""
                     if half:
-                        lines += ["    {", f"        {R} acc = {' + '.join(half)};",
-                                  f"        s[{st.dst}][{order}] = (acc + acc){mid};", "    }"]
+                        lines += [f"{ind}{{", f"{ind}    {R} acc = {' + '.join(half)};",
+                                  f"{ind}    s[{k.row(st.dst)}][{order}] = (acc + acc){mid};", f"{ind}}}"]
                     else:
-                        lines.append(f"    s[{st.dst}][{order}] = {mid[3:]};")
+                        lines.append(f"{ind}s[{k.row(st.dst)}][{order}] = {mid[3:]};")
                 elif isinstance(st, ir.Mul):
                     terms = [f"{op(st.a, j)} * {op(st.b, order - j)}" for j in range(order + 1)]
-                    lines.append(f"    s[{st.dst}][{order}] = {' + '.join(terms)};")
+                    lines.append(f"{ind}s[{k.row(st.dst)}][{order}] = {' + '.join(terms)};")
                 elif isinstance(st, ir.Rate):
                     v = rate[st.arg]
-                    lines.append(f"    {v.coef}[{(order + 1)} * {self.width(k, v.coef, v.size)} + {st.index}] = "
-                                 f"{op(st.src, order)} / ({R}){order + 1};")
+                    lines.append(f"{ind}{v.coef}[{(order + 1)} * {self.width(k, v.coef, v.size)} + "
+                                 f"{self._dir(k, v.name)}{st.index}] = {op(st.src, order)} / ({R}){order + 1};")
                 elif isinstance(st, ir.Store):
                     width = next(t.shape[1] for t in k.outputs if t.name == st.arg)
-                    lines.append(f"    {st.arg}[{order} * {self.width(k, st.arg, width)} + {st.index}] = "
-                                 f"{op(st.src, order)};")
-        lines.append("}")
-        return "\n".join(lines)
+                    lines.append(f"{ind}{st.arg}[{order} * {self.width(k, st.arg, width)} + "
+                                 f"{self._dir(k, st.arg)}{st.index}] = {op(st.src, order)};")
+        return lines
 
     def series_function(self, k: ir.SeriesKernel) -> str:
         """`controller.series_form: unrolled` (newton): the unrolled form up to UNROLL_TERMS."""
@@ -257,33 +284,24 @@ class CPrinter(SeriesStatements):
     def series_compact(self, k: ir.SeriesKernel) -> str:
         """Compact form: the body runs once per order k on the k-th coefficients (Lin
         coefficient-wise, Mul as a Cauchy product, Rate closing coef[k+1] = src[k] / (k+1));
-        at k = M only `final` runs (see emit.series_parts), to complete the stored series."""
+        at k = M only `final` runs (see emit.series_parts), to complete the stored series.
+        The direction phase is the same loop inside one over the directions jd."""
         P = self.P
         # a kernel at another order than the spec's series (a lower-order Jacobian) spells it out
         order = f"{P}_SERIES_ORDER" if k.order == self.program.series_order else str(k.order)
-        m1 = f"({order} + 1)"
-        live = live_body(k.body, (ir.Store, ir.Rate))
-        first, rest = series_parts(k)
-        lines = [self.series_signature(k), "{"]
-        unread = [g.init for g in k.given if g.name not in used_args(live)]
-        if any(isinstance(s, (ir.Lin, ir.Mul)) for s in live):
-            nt = f"{P}_SERIES_NTEMPS" if k is self.program.series else str(max(1, k.ntemps))
-            lines.append(f"    {self.real} s[{nt}][{order} + 1];")
-        lines.append("    int i, k;" if k.outputs else "    int k;")
-        if any(isinstance(s, ir.Mul) and not series_scaling(k, s) for s in live):
-            lines.append("    int j;")
-        used = used_args(live)
-        lines += [f"    (void){t.name};" for t in k.scalars() if t.name not in used]
-        lines += [f"    (void){g.init};" for g in k.given if g.name not in used]
-        for t in k.outputs:
-            lines += [f"    for (i = 0; i < {m1} * {self.width(k, t.name, t.shape[1])}; ++i) {{",
-                      f"        {t.name}[i] = {P}_R(0.0);", "    }"]
-        for v in k.series:
-            lines += [f"    for (i = 0; i < {self.width(k, v.coef, v.size)}; ++i) {{",
-                      f"        {v.coef}[i] = {v.init}[i];", "    }"]
-        lines += ["    for (k = 0; ; ++k) {", self.series_stmts(k, first, "        "),
-                  f"        if (k == {order}) {{", "            break;", "        }",
-                  self.series_stmts(k, rest, "        "), "    }", "}"]
+        live = live_body(k.body, (ir.Store, ir.Rate)) + live_body(k.dbody, (ir.Store, ir.Rate))
+        loops = "k j" if any(isinstance(s, ir.Mul) and not series_scaling(k, s) for s in live) else "k"
+        lines = self._series_head(k, order, loops)
+
+        def orders(direction: bool, ind: str) -> list[str]:
+            first, rest = series_parts(k, direction)
+            return [f"{ind}for (k = 0; ; ++k) {{", self.series_stmts(k, first, ind + "    "),
+                    f"{ind}    if (k == {order}) {{", f"{ind}        break;", f"{ind}    }}",
+                    self.series_stmts(k, rest, ind + "    "), f"{ind}}}"]
+        lines += orders(False, "    ")
+        if k.dirs:
+            lines += [f"    for (jd = 0; jd < {k.dirs}; ++jd) {{", *orders(True, "        "), "    }"]
+        lines.append("}")
         return "\n".join(line for line in lines if line != "")
 
     def setting_defines(self) -> list[str]:
@@ -1465,7 +1483,7 @@ def step_stack(program: ir.Program) -> dict:
     for name in sorted(called):
         k = program.kernel(name)
         if isinstance(k, ir.SeriesKernel):
-            reals += max(1, k.ntemps) * m1 + 1
+            reals += max(1, k.rows) * m1 + 1
             series = True
         else:
             reals += sum(isinstance(s, ir.DEFS) for s in live_body(k.body, (ir.Store,)))
@@ -1481,7 +1499,7 @@ def context(program: ir.Program) -> dict:
                 series_kernels=called_series(program),
                 procedures=pr.procedures(), golden=golden(program), tol=SELFTEST_TOL_TEXT,
                 contraction_max=GOLDEN_CONTRACTION, max_float_factor=f"{MAX_FLOAT_FACTOR:.0e}",
-                ntemps=max(1, program.series.ntemps), step_stack=step_stack(program),
+                ntemps=max(1, program.series.rows), step_stack=step_stack(program),
                 preview=any(p.name == "controller_step_preview" for p in program.procedures))
 
 

@@ -80,14 +80,19 @@ class PyPrinter(SeriesStatements):
     # series kernels ---------------------------------------------------------------------
     def _sop(self, k: ir.SeriesKernel, op: ir.Operand, idx: str) -> str:
         if isinstance(op, ir.Temp):
-            return f"s[{op.id}, {idx}]"
+            return f"s[{k.row(op.id)}, {idx}]"
         arrays = k.operands()
         if isinstance(op, ir.Elem) and op.arg in arrays:
-            return f"{arrays[op.arg][0]}[{idx}, {op.index}]"
+            return f"{arrays[op.arg][0]}[{idx}, {self._dir(k, op.arg)}{op.index}]"
         if isinstance(op, ir.Elem) and op.arg in {t.name for t in k.scalars()}:
             return f"({op.arg}[{op.index}] if {idx} == 0 else 0.0)"
         raise EmitError(f"series kernel: operand {op} (constants belong in Lin.const, "
                         "operands are the declared series)")
+
+    @staticmethod
+    def _dir(k: ir.SeriesKernel, name: str) -> str:
+        """The direction's offset inside a direction-blocked row (the phase's loop is jd)."""
+        return f"jd * {k.dwidth(name)} + " if name in k.dnames else ""
 
     # the forms of emit.SeriesStatements
     empty = ["pass"]
@@ -96,26 +101,26 @@ class PyPrinter(SeriesStatements):
         const = None
         if s.const != 0.0:
             const = f"({self.lit(s.const)} if k == 0 else 0.0)"
-        return [f"s[{s.dst}, k] = {lin_expr(s, lambda o: self._sop(k, o, 'k'), self.lit, const)}"]
+        return [f"s[{k.row(s.dst)}, k] = {lin_expr(s, lambda o: self._sop(k, o, 'k'), self.lit, const)}"]
 
     def s_scale(self, k, s, c, other):
-        return [f"s[{s.dst}, k] = {c.arg}[{c.index}] * {self._sop(k, other, 'k')}"]
+        return [f"s[{k.row(s.dst)}, k] = {c.arg}[{c.index}] * {self._sop(k, other, 'k')}"]
 
     def s_square(self, k, s):
         """As interp: the pairs by one np.dot, doubled, plus the middle term."""
         a = lambda sl: self._sop(k, s.a, sl)  # noqa: E731
         return ["h = (k + 1) // 2",
                 f"acc = 2.0 * float(np.dot({a(':h')}, {a('k:k - h:-1')})) if h else 0.0",
-                f"s[{s.dst}, k] = acc + {a('k // 2')} * {a('k // 2')} if k % 2 == 0 else acc"]
+                f"s[{k.row(s.dst)}, k] = acc + {a('k // 2')} * {a('k // 2')} if k % 2 == 0 else acc"]
 
     def s_mul(self, k, s):
-        return [f"s[{s.dst}, k] = np.dot({self._sop(k, s.a, ':k + 1')}, {self._sop(k, s.b, 'k::-1')})"]
+        return [f"s[{k.row(s.dst)}, k] = np.dot({self._sop(k, s.a, ':k + 1')}, {self._sop(k, s.b, 'k::-1')})"]
 
     def s_rate(self, k, s, v):
-        return [f"{v.coef}[k + 1, {s.index}] = {self._sop(k, s.src, 'k')} / (k + 1)"]
+        return [f"{v.coef}[k + 1, {self._dir(k, v.name)}{s.index}] = {self._sop(k, s.src, 'k')} / (k + 1)"]
 
     def s_store(self, k, s, width):
-        return [f"{s.arg}[k, {s.index}] = {self._sop(k, s.src, 'k')}"]
+        return [f"{s.arg}[k, {self._dir(k, s.arg)}{s.index}] = {self._sop(k, s.src, 'k')}"]
 
     def series_function(self, k: ir.SeriesKernel) -> str:
         """The body runs once per order k on the k-th coefficients (Cauchy products by
@@ -124,11 +129,16 @@ class PyPrinter(SeriesStatements):
         ins = ", ".join(t.name for t in k.inputs)
         lines = [f"def _{k.name}({ins}):", f'    """{k.doc}"""']
         lines += [f"    {t.name} = np.zeros({t.shape!r})" for t in k.outputs]
-        lines.append(f"    s = np.zeros(({max(1, k.ntemps)}, {k.order + 1}))")
+        lines.append(f"    s = np.zeros(({max(1, k.rows)}, {k.order + 1}))")
         lines += [f"    {v.coef}[0] = {v.init}" for v in k.series]
         lines += [f"    {g.init} = np.reshape({g.init}, ({k.order + 1}, {g.size}))" for g in k.given]
         lines += [f"    for k in range({k.order + 1}):", self.series_stmts(k, first, "        "),
                   f"        if k == {k.order}:", "            break", self.series_stmts(k, rest, "        ")]
+        if k.dirs:  # the direction phase, written once, in a loop over the directions jd
+            first, rest = series_parts(k, True)
+            lines += [f"    for jd in range({k.dirs}):", f"        for k in range({k.order + 1}):",
+                      self.series_stmts(k, first, "            "), f"            if k == {k.order}:",
+                      "                break", self.series_stmts(k, rest, "            ")]
         lines.append(f"    return {', '.join(t.name for t in k.outputs)}")
         return "\n".join(lines)
 
