@@ -167,18 +167,47 @@ class CPrinter(SeriesStatements):
     def s_scale(self, k, s, c, other):
         return [f"s[{k.row(s.dst)}][k] = {c.arg}[{c.index}] * {self._sop(k, other, 'k')};"]
 
+    def _ptr(self, k: ir.SeriesKernel, op: ir.Operand) -> str:
+        """A Cauchy operand as (first coefficient, stride) for the helpers."""
+        if isinstance(op, ir.Temp):
+            return f"s[{k.row(op.id)}], 1"
+        arr, width = k.operands()[op.arg]
+        return f"{arr} + {self._dir(k, op.arg)}{op.index}, {self.width(k, arr, width)}"
+
     def s_square(self, k, s):
-        """2 sum_{j < k - j} a_j a_{k-j} (+ a_{k/2}^2): half the products."""
-        a = lambda i: self._sop(k, s.a, i)  # noqa: E731
-        return ["{", f"    {self.real} acc = {self.P}_R(0.0);", "    for (j = 0; 2 * j < k; ++j) {",
-                f"        acc += {a('j')} * {a('k - j')};", "    }", "    acc = acc + acc;",
-                "    if (k % 2 == 0) {", f"        acc += {a('k / 2')} * {a('k / 2')};", "    }",
-                f"    s[{k.row(s.dst)}][k] = acc;", "}"]
+        """2 sum_{j < k - j} a_j a_{k-j} (+ a_{k/2}^2): half the products (series_helpers)."""
+        return [f"s[{k.row(s.dst)}][k] = {self.p}_cauchy_square({self._ptr(k, s.a)}, k);"]
 
     def s_mul(self, k, s):
-        return ["{", f"    {self.real} acc = {self.P}_R(0.0);", "    for (j = 0; j <= k; ++j) {",
-                f"        acc += {self._sop(k, s.a, 'j')} * {self._sop(k, s.b, 'k - j')};", "    }",
-                f"    s[{k.row(s.dst)}][k] = acc;", "}"]
+        return [f"s[{k.row(s.dst)}][k] = {self.p}_cauchy({self._ptr(k, s.a)}, {self._ptr(k, s.b)}, k);"]
+
+    def series_helpers(self, kernels) -> str:
+        """The Cauchy product and square of the compact form, each once (a statement is then
+        one line, not a loop block): sum_j a_j b_(k-j) with acc = 0, acc += ..., j upward,
+        the sums the inline loop made. Only what some compact kernel calls (an unused static
+        function is a warning)."""
+        R, P, p = self.real, self.P, self.p
+        forms = set()
+        for k in kernels:
+            if self.series_function_form(k) != "compact":
+                continue
+            for st in live_body(k.body, (ir.Store, ir.Rate)) + live_body(k.dbody, (ir.Store, ir.Rate)):
+                if isinstance(st, ir.Mul) and not series_scaling(k, st):
+                    forms.add("square" if st.a == st.b else "mul")
+        out = []
+        if "mul" in forms:
+            out += [f"/* sum_(j = 0..k) a[j sa] b[(k - j) sb]: coefficient k of a Cauchy product */",
+                    f"static {R} {p}_cauchy(const {R} *a, int sa, const {R} *b, int sb, int k)", "{",
+                    f"    {R} acc = {P}_R(0.0);", "    int j;", "    for (j = 0; j <= k; ++j) {",
+                    "        acc += a[j * sa] * b[(k - j) * sb];", "    }", "    return acc;", "}", ""]
+        if "square" in forms:
+            out += [f"/* coefficient k of a Cauchy square: 2 sum_(j < k - j) a_j a_(k-j) (+ a_(k/2)^2) */",
+                    f"static {R} {p}_cauchy_square(const {R} *a, int sa, int k)", "{",
+                    f"    {R} acc = {P}_R(0.0);", "    int j;", "    for (j = 0; 2 * j < k; ++j) {",
+                    "        acc += a[j * sa] * a[(k - j) * sa];", "    }", "    acc = acc + acc;",
+                    "    if (k % 2 == 0) {", "        acc += a[(k / 2) * sa] * a[(k / 2) * sa];", "    }",
+                    "    return acc;", "}", ""]
+        return "\n".join(out)
 
     def s_rate(self, k, s, v):
         return [f"{v.coef}[(k + 1) * {self.width(k, v.coef, v.size)} + {self._dir(k, v.name)}{s.index}] = "
@@ -274,10 +303,13 @@ class CPrinter(SeriesStatements):
                                  f"{self._dir(k, st.arg)}{st.index}] = {op(st.src, order)};")
         return lines
 
-    def series_function(self, k: ir.SeriesKernel) -> str:
+    def series_function_form(self, k: ir.SeriesKernel) -> str:
         """`controller.series_form: unrolled` (newton): the unrolled form up to UNROLL_TERMS."""
         form = dict(self.program.settings).get("series_form", "compact")
-        if form == "unrolled" and self.series_terms(k) <= UNROLL_TERMS:
+        return "unrolled" if form == "unrolled" and self.series_terms(k) <= UNROLL_TERMS else "compact"
+
+    def series_function(self, k: ir.SeriesKernel) -> str:
+        if self.series_function_form(k) == "unrolled":
             return self.series_unrolled(k)
         return self.series_compact(k)
 
@@ -290,8 +322,7 @@ class CPrinter(SeriesStatements):
         # a kernel at another order than the spec's series (a lower-order Jacobian) spells it out
         order = f"{P}_SERIES_ORDER" if k.order == self.program.series_order else str(k.order)
         live = live_body(k.body, (ir.Store, ir.Rate)) + live_body(k.dbody, (ir.Store, ir.Rate))
-        loops = "k j" if any(isinstance(s, ir.Mul) and not series_scaling(k, s) for s in live) else "k"
-        lines = self._series_head(k, order, loops)
+        lines = self._series_head(k, order, "k")
 
         def orders(direction: bool, ind: str) -> list[str]:
             first, rest = series_parts(k, direction)
