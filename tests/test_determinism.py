@@ -117,40 +117,49 @@ def ref_series(kernel: ir.SeriesKernel, *init, **named) -> dict:
         rows[g.name] = [flat[k * g.size:(k + 1) * g.size] for k in range(M + 1)]
     for t in kernel.scalars():
         rows[t.name] = [_floats(given[t.name])] + [[0.0] * t.size for _ in range(M)]
-    temps = [[0.0] * (M + 1) for _ in range(kernel.ntemps)]
+    temps = [[0.0] * (M + 1) for _ in range(kernel.ntemps)]  # one row per temporary (no slots)
+    off = {}  # name of a direction-blocked series or output -> offset of the current direction
 
     def c(op, k):
-        return temps[op.id][k] if isinstance(op, ir.Temp) else rows[op.arg][k][op.index]
+        if isinstance(op, ir.Temp):
+            return temps[op.id][k]
+        return rows[op.arg][k][off.get(op.arg, 0) + op.index]
 
-    for k in range(M + 1):
-        for s in (kernel.body if k < M else kernel.final):
-            if isinstance(s, ir.Lin):
-                head = _lin_zero_head if k > 0 and s.const != 0.0 else _lin
-                temps[s.dst][k] = head(s, lambda o: c(o, k))
-            elif isinstance(s, ir.Mul):
-                sc = [(a, b) for a, b in ((s.a, s.b), (s.b, s.a)) if isinstance(a, ir.Elem) and a.arg in scal]
-                if sc:
-                    temps[s.dst][k] = c(sc[0][0], 0) * c(sc[0][1], k)
-                elif s.a == s.b:
-                    acc = 0.0
-                    j = 0
-                    while 2 * j < k:
-                        acc += c(s.a, j) * c(s.a, k - j)
-                        j += 1
-                    acc = acc + acc
-                    if k % 2 == 0:
-                        acc += c(s.a, k // 2) * c(s.a, k // 2)
-                    temps[s.dst][k] = acc
-                else:
-                    acc = 0.0
-                    for j in range(k + 1):
-                        acc += c(s.a, j) * c(s.b, k - j)
-                    temps[s.dst][k] = acc
-            elif isinstance(s, ir.Rate):
-                if k < M:
-                    rows[s.arg][k + 1][s.index] = c(s.src, k) / float(k + 1)
-            elif isinstance(s, ir.Store):
-                outs[s.arg][k][s.index] = c(s.src, k)
+    def run(body, final):
+        for k in range(M + 1):
+            for s in (body if k < M else final):
+                if isinstance(s, ir.Lin):
+                    head = _lin_zero_head if k > 0 and s.const != 0.0 else _lin
+                    temps[s.dst][k] = head(s, lambda o: c(o, k))
+                elif isinstance(s, ir.Mul):
+                    sc = [(a, b) for a, b in ((s.a, s.b), (s.b, s.a)) if isinstance(a, ir.Elem) and a.arg in scal]
+                    if sc:
+                        temps[s.dst][k] = c(sc[0][0], 0) * c(sc[0][1], k)
+                    elif s.a == s.b:
+                        acc = 0.0
+                        j = 0
+                        while 2 * j < k:
+                            acc += c(s.a, j) * c(s.a, k - j)
+                            j += 1
+                        acc = acc + acc
+                        if k % 2 == 0:
+                            acc += c(s.a, k // 2) * c(s.a, k // 2)
+                        temps[s.dst][k] = acc
+                    else:
+                        acc = 0.0
+                        for j in range(k + 1):
+                            acc += c(s.a, j) * c(s.b, k - j)
+                        temps[s.dst][k] = acc
+                elif isinstance(s, ir.Rate):
+                    if k < M:
+                        rows[s.arg][k + 1][off.get(s.arg, 0) + s.index] = c(s.src, k) / float(k + 1)
+                elif isinstance(s, ir.Store):
+                    outs[s.arg][k][off.get(s.arg, 0) + s.index] = c(s.src, k)
+
+    run(kernel.body, kernel.final)
+    for d in range(kernel.dirs):  # the direction phase: direction d at d w .. d w + w - 1
+        off = {name: d * kernel.dwidth(name) for name in kernel.dnames}
+        run(kernel.dbody, kernel.dfinal)
     return {t.name: np.array(outs[t.name]) for t in kernel.outputs}
 
 

@@ -121,10 +121,18 @@ def series_parts(series: ir.SeriesKernel, direction: bool = False) -> tuple[list
     `first` is what `final` lists (u's statements, closed under their dependencies, so it
     never needs anything from `rest`); running it once more at k = M completes u[M]
     without a second copy of those statements in the generated code."""
-    body, final = (series.dbody, series.dfinal) if direction else (series.body, series.final)
-    live = live_body(body, (ir.Store, ir.Rate))
+    final = series.dfinal if direction else series.final
+    live = series_live(series)[1 if direction else 0]
     fin = set(final)
     return [s for s in live if s in fin], [s for s in live if s not in fin]
+
+
+def series_live(series: ir.SeriesKernel) -> tuple[list, list]:
+    """The live statements of the body and of the direction phase (a body temporary only
+    the direction phase reads is live)."""
+    live = live_body(series.body + series.dbody, (ir.Store, ir.Rate))
+    body = set(series.body)
+    return [s for s in live if s in body], [s for s in live if s not in body]
 
 
 def series_scaling(k: ir.SeriesKernel, s: ir.Mul):

@@ -22,7 +22,7 @@ import numpy as np
 from .. import interp, ir
 from ..errors import EmitError, SpecError
 from ..conditioning import chain_factor, cond_factor, rounding_factor
-from . import SeriesStatements, Target, called_series, series_scaling, c_comment, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
+from . import SeriesStatements, Target, called_series, series_live, series_scaling, c_comment, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
 from .proc import ProcPrinter, walk
 
 #: With `controller.series_form: unrolled`, a series kernel with at most this many
@@ -151,11 +151,35 @@ class CPrinter(SeriesStatements):
             return f"{self.P}_NU" if array == "c" else f"{self.P}_NX"
         return str(size)
 
-    def series_signature(self, k: ir.SeriesKernel) -> str:
+    def series_signature(self, k: ir.SeriesKernel, rows: str = "") -> str:
+        """``rows``: the function of a shared primal phase, taking the storage rows s."""
         r = f"{self.P}_RESTRICT"
         args = [f"const {self.real} *{r} {t.name}" for t in k.inputs]
         args += [f"{self.real} *{r} {t.name}" for t in k.outputs]
-        return "\n".join(_wrap(f"static void {self.p}_{k.name}(", args, ", ", ")", 4, 120))
+        if rows:
+            args.append(f"{self.real} s[][{rows} + 1]")
+        name = f"{self.p}_{k.name}" + ("_rows" if rows else "")
+        return "\n".join(_wrap(f"static void {name}(", args, ", ", ")", 4, 120))
+
+    def shared_primal(self, k: ir.SeriesKernel) -> ir.SeriesKernel | None:
+        """The printed series kernel whose body is k's body (the same statements,
+        temporaries and rows: a fused tangent's primal phase), or None. k then calls that
+        kernel's rows function instead of a second copy of the statements."""
+        if not k.dirs or not k.slots:
+            return None
+        for p in called_series(self.program):
+            if p is k or p.dirs or p.given or k.given or p.order != k.order or not p.slots:
+                continue
+            if p.body == k.body and p.final == k.final and p.inputs == k.inputs[:len(p.inputs)] \
+                    and p.outputs == k.outputs[:len(p.outputs)] and p.series == k.series[:len(p.series)] \
+                    and k.slots[:p.ntemps] == p.slots \
+                    and any(isinstance(st, (ir.Lin, ir.Mul)) for st in series_live(p)[0]):
+                return p
+        return None
+
+    def shares_rows(self, k: ir.SeriesKernel) -> bool:
+        """k's statements are printed as a rows function some tangent calls."""
+        return any(self.shared_primal(t) is k for t in called_series(self.program))
 
     # the forms of emit.SeriesStatements
     def s_lin(self, k, s):
@@ -191,7 +215,7 @@ class CPrinter(SeriesStatements):
         for k in kernels:
             if self.series_function_form(k) != "compact":
                 continue
-            for st in live_body(k.body, (ir.Store, ir.Rate)) + live_body(k.dbody, (ir.Store, ir.Rate)):
+            for st in sum(series_live(k), []):
                 if isinstance(st, ir.Mul) and not series_scaling(k, st):
                     forms.add("square" if st.a == st.b else "mul")
         out = []
@@ -221,18 +245,20 @@ class CPrinter(SeriesStatements):
         """Products the Cauchy products of the code hold over k = 0..M (the direction phase
         written once): the size of the unrolled form."""
         m1 = k.order + 1
-        live = live_body(k.body, (ir.Store, ir.Rate)) + live_body(k.dbody, (ir.Store, ir.Rate))
+        live = sum(series_live(k), [])
         return sum(m1 if series_scaling(k, s) else m1 * (m1 + 1) // 2
                    for s in live if isinstance(s, ir.Mul))
 
-    def _series_head(self, k: ir.SeriesKernel, order: str, loops: str) -> list[str]:
-        """Signature, the temporaries' storage (``rows``), the counters, the unread inputs
-        voided, the outputs zeroed and the series started at their initial values."""
+    def _series_head(self, k: ir.SeriesKernel, order: str, loops: str, rows: bool = False) -> list[str]:
+        """Signature, the temporaries' storage (``rows``: a parameter), the counters, the
+        unread inputs voided, the outputs zeroed and the series started at their initial
+        values (of a shared primal: by its rows function, called after)."""
         P = self.P
         m1 = f"({order} + 1)"
-        live = live_body(k.body, (ir.Store, ir.Rate)) + live_body(k.dbody, (ir.Store, ir.Rate))
-        lines = [self.series_signature(k), "{"]
-        if any(isinstance(s, (ir.Lin, ir.Mul)) for s in live):
+        live = sum(series_live(k), [])
+        primal = self.shared_primal(k)
+        lines = [self.series_signature(k, order if rows else ""), "{"]
+        if any(isinstance(s, (ir.Lin, ir.Mul)) for s in live) and not rows:
             nt = f"{P}_SERIES_NTEMPS" if k is self.program.series else str(max(1, k.rows))
             lines.append(f"    {self.real} s[{nt}][{order} + 1];")
             if loops == "i":
@@ -242,16 +268,29 @@ class CPrinter(SeriesStatements):
         if k.dirs:
             counters.append("jd")
         lines.append(f"    int {', '.join(counters)};")
-        used = used_args(live)
+        used = used_args(live) | ({t.name for t in primal.inputs} if primal else set())
         lines += [f"    (void){t.name};" for t in k.scalars() if t.name not in used]
         lines += [f"    (void){g.init};" for g in k.given if g.name not in used]
+        skip = {t.name for t in primal.outputs} if primal else set()
         for t in k.outputs:
-            lines += [f"    for (i = 0; i < {m1} * {self.width(k, t.name, t.shape[1])}; ++i) {{",
-                      f"        {t.name}[i] = {P}_R(0.0);", "    }"]
+            if t.name not in skip:
+                lines += [f"    for (i = 0; i < {m1} * {self.width(k, t.name, t.shape[1])}; ++i) {{",
+                          f"        {t.name}[i] = {P}_R(0.0);", "    }"]
         for v in k.series:
-            lines += [f"    for (i = 0; i < {self.width(k, v.coef, v.size)}; ++i) {{",
-                      f"        {v.coef}[i] = {v.init}[i];", "    }"]
+            if v.coef not in skip:
+                lines += [f"    for (i = 0; i < {self.width(k, v.coef, v.size)}; ++i) {{",
+                          f"        {v.coef}[i] = {v.init}[i];", "    }"]
+        if primal:
+            args = [t.name for t in primal.inputs + primal.outputs] + ["s"]
+            lines.append(f"    {self.p}_{primal.name}_rows({', '.join(args)});")
         return lines
+
+    def _rows_wrapper(self, k: ir.SeriesKernel, order: str) -> str:
+        """The kernel itself around its rows function: the storage on its own stack."""
+        args = [t.name for t in k.inputs + k.outputs] + ["s"]
+        return "\n".join(["", "", self.series_signature(k), "{",
+                           f"    {self.real} s[{max(1, k.rows)}][{order} + 1];",
+                           f"    {self.p}_{k.name}_rows({', '.join(args)});", "}"])
 
     def series_unrolled(self, k: ir.SeriesKernel) -> str:
         """Unrolled form, for small kernels (series_terms <= UNROLL_TERMS): the compact
@@ -260,13 +299,15 @@ class CPrinter(SeriesStatements):
         the bit): no loop or index arithmetic, which is most of the compact form's
         instructions at low orders (the quaternion newton step: 4 instructions per flop).
         The direction phase stays a loop over the directions around its unrolled orders."""
-        lines = self._series_head(k, str(k.order), "i")
-        lines += self._unrolled_phase(k, *series_parts(k), "    ")
+        rows = self.shares_rows(k)
+        lines = self._series_head(k, str(k.order), "i", rows)
+        if not self.shared_primal(k):
+            lines += self._unrolled_phase(k, *series_parts(k), "    ")
         if k.dirs:
             lines += [f"    for (jd = 0; jd < {k.dirs}; ++jd) {{",
                       *self._unrolled_phase(k, *series_parts(k, True), "        "), "    }"]
         lines.append("}")
-        return "\n".join(lines)
+        return "\n".join(lines) + (self._rows_wrapper(k, str(k.order)) if rows else "")
 
     def _unrolled_phase(self, k: ir.SeriesKernel, first: list, rest: list, ind: str) -> list[str]:
         R = self.real
@@ -321,19 +362,20 @@ class CPrinter(SeriesStatements):
         P = self.P
         # a kernel at another order than the spec's series (a lower-order Jacobian) spells it out
         order = f"{P}_SERIES_ORDER" if k.order == self.program.series_order else str(k.order)
-        live = live_body(k.body, (ir.Store, ir.Rate)) + live_body(k.dbody, (ir.Store, ir.Rate))
-        lines = self._series_head(k, order, "k")
+        rows = self.shares_rows(k)
+        lines = self._series_head(k, order, "k", rows)
 
         def orders(direction: bool, ind: str) -> list[str]:
             first, rest = series_parts(k, direction)
             return [f"{ind}for (k = 0; ; ++k) {{", self.series_stmts(k, first, ind + "    "),
                     f"{ind}    if (k == {order}) {{", f"{ind}        break;", f"{ind}    }}",
                     self.series_stmts(k, rest, ind + "    "), f"{ind}}}"]
-        lines += orders(False, "    ")
+        if not self.shared_primal(k):
+            lines += orders(False, "    ")
         if k.dirs:
             lines += [f"    for (jd = 0; jd < {k.dirs}; ++jd) {{", *orders(True, "        "), "    }"]
         lines.append("}")
-        return "\n".join(line for line in lines if line != "")
+        return "\n".join(line for line in lines if line != "") + (self._rows_wrapper(k, order) if rows else "")
 
     def setting_defines(self) -> list[str]:
         """`<NAME>_<KEY>` for every controller setting: a real in the cast macro, a count
@@ -1518,8 +1560,12 @@ def step_stack(program: ir.Program) -> dict:
             series = True
         else:
             reals += sum(isinstance(s, ir.DEFS) for s in live_body(k.body, (ir.Store,)))
-    # step -> straight-line kernel; or step -> series kernel -> memset, with one to spare
-    return dict(reals=reals, frames=4 if series else 2, words=STEP_FRAME_WORDS)
+    # step -> straight-line kernel; or step -> series kernel -> memset or a Cauchy helper,
+    # with one to spare; a tangent calling its primal's rows function is one deeper
+    pr = CPrinter(program)
+    shared = any(isinstance(program.kernel(n), ir.SeriesKernel) and pr.shared_primal(program.kernel(n))
+                 for n in called)
+    return dict(reals=reals, frames=(5 if shared else 4) if series else 2, words=STEP_FRAME_WORDS)
 
 
 def context(program: ir.Program) -> dict:
