@@ -195,3 +195,22 @@ def test_step_stack_counts_the_rows():
         else:
             reals += sum(isinstance(s, ir.DEFS) for s in ir.live(k.body, (Store,)))
     assert emit_c.step_stack(P)["reals"] == reals
+
+
+def test_c_of_the_tangent_does_not_grow_with_the_directions():
+    """The printed tangent of NX directions has as many lines as that of one direction (the
+    direction count is a loop bound), and its primal phase is a call of the primal
+    kernel's rows function, not a second copy of its statements."""
+    P = compiler.build_program(PEND)
+    tang, prim = P.kernel("newton_tangent"), P.kernel("newton_series")
+    one = ir.tangent(prim, "newton_tangent", 1, fused=True)
+    P1 = dataclasses.replace(P, kernels=tuple(one if k.name == "newton_tangent" else k for k in P.kernels))
+    text, text1 = emit_c.CPrinter(P).series_function(tang), emit_c.CPrinter(P1).series_function(one)
+    assert text.count("\n") == text1.count("\n")
+    assert f"for (jd = 0; jd < {P.nx}; ++jd)" in text and "for (jd = 0; jd < 1; ++jd)" in text1
+    call = "pendulum_newton_newton_series_rows(x0, lam0, r, uref, a, b, c, s);"
+    assert call in text and emit_c.CPrinter(P).shared_primal(tang) is prim
+    assert "pendulum_newton_cauchy(" in text
+    # the primal's statements are in its rows function only
+    rows = emit_c.CPrinter(P).series_function(prim)
+    assert rows.startswith("static void pendulum_newton_newton_series_rows(") and call in rows
