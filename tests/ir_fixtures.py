@@ -98,7 +98,7 @@ def damped_program(algorithm: str = "simplified", order: int = 6, name: str = "d
         Lin(9, 0.0, ((-1.0, x(1)), (-1.0, lam(0)), (0.5, lam(1)))),
         Rate("lam", 1, T(9)),
     )
-    series = pmp_series("series_kernel", "PMP power series", order, 2, 1, body, body[:4], 10)
+    series = ir.allocate(pmp_series("series_kernel", "PMP power series", order, 2, 1, body, body[:4], 10))
     return _program(name, ("pos", "vel"), ("force",), (F, G, M, control, descent), series, algorithm)
 
 
@@ -153,7 +153,7 @@ def linear_program(algorithm: str = "series", order: int = 5, name: str = "linea
         sb.append(_lin_row(t, list(qrow) + list(-A[:, i]), xs + lams))
         sb.append(Rate("lam", i, T(t)))
         t += 1
-    series = pmp_series("series_kernel", "PMP power series", order, n, m, tuple(sb), final, t)
+    series = ir.allocate(pmp_series("series_kernel", "PMP power series", order, n, m, tuple(sb), final, t))
     return _program(name, ("a", "b", "c"), ("u", "v"), (F, G, Mk, control, descent), series, algorithm,
                     sample_time=0.02, step_size=5.0, tolerance=1e-8, max_iterations=5000)
 
@@ -351,6 +351,6 @@ def random_program(seed: int, algorithm: str | None = None) -> ir.Program:
     rates = [Rate(a, i, r.choice(pool)) for a in ("x", "lam") for i in range(nx)]
     r.shuffle(rates)
     body += rates
-    series = pmp_series("series_kernel", "random series", order, nx, nu, tuple(body), final, nt)
+    series = ir.allocate(pmp_series("series_kernel", "random series", order, nx, nu, tuple(body), final, nt))
     return _program(name, tuple(f"s{i}" for i in range(nx)), tuple(f"i{j}" for j in range(nu)), kernels,
                     series, algorithm or r.choice(("simplified", "series")), sample_time=0.1, step_size=0.5)

@@ -106,13 +106,15 @@ def live_temps(program: ir.Program, kernel: str) -> int:
 def test_step_stack_terms_by_hand():
     """The bound's terms for a hand-countable program: the quadrotor (NX 4, NU 3,
     simplified) has 2*4 + 3 = 11 reals of arrays in the step; the pendulum (NX 2, NU 1,
-    M 6, series) adds coef (7), a and b (2 * 7 * 2) and the kernel's s (NTEMPS * 7) plus
-    its accumulator (the ZOH mean is a Horner op into u_new: no accumulator of its own)."""
+    M 6, series) adds coef (7), a and b (2 * 7 * 2) and the kernel's s (its storage rows * 7:
+    the temporaries share rows by liveness, fewer than one each) plus its accumulator (the
+    ZOH mean is a Horner op into u_new: no accumulator of its own)."""
     quad, pend = spec_program("quadrotor_attitude"), spec_program("damped_pendulum")
     assert emit_c.step_stack(quad) == dict(
         reals=11 + live_temps(quad, "descent") + live_temps(quad, "control"), frames=2, words=32)
     assert emit_c.step_stack(quad)["reals"] == 71
-    nt = pend.series.ntemps
+    nt = pend.series.rows
+    assert 0 < nt < pend.series.ntemps
     assert emit_c.step_stack(pend) == dict(
         reals=5 + live_temps(pend, "descent") + 7 + 28 + 7 * nt + 1, frames=4, words=32)
 

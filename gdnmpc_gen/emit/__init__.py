@@ -153,6 +153,11 @@ class SeriesStatements:
     block is."""
     empty: list[str] = []
 
+    @staticmethod
+    def _dir(k: ir.SeriesKernel, name: str) -> str:
+        """The direction's offset inside a direction-blocked row (the phase's loop is jd)."""
+        return f"jd * {k.dwidth(name)} + " if name in k.dnames else ""
+
     def series_stmts(self, k: ir.SeriesKernel, stmts, indent: str) -> str:
         rate = {v.name: v for v in k.series}
         lines: list[str] = []

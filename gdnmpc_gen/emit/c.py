@@ -139,11 +139,6 @@ class CPrinter(SeriesStatements):
         raise EmitError(f"series kernel: operand {op} (constants belong in Lin.const, "
                         "operands are the declared series)")
 
-    @staticmethod
-    def _dir(k: ir.SeriesKernel, name: str) -> str:
-        """The direction's offset inside a direction-blocked row (the phase's loop is jd)."""
-        return f"jd * {k.dwidth(name)} + " if name in k.dnames else ""
-
     def width(self, k: ir.SeriesKernel, array: str, size: int) -> str:
         """Row width of a coefficient array: the header's macro for the PMP kernel's
         a, b (NX) and c (NU), the number otherwise."""

@@ -89,11 +89,6 @@ class PyPrinter(SeriesStatements):
         raise EmitError(f"series kernel: operand {op} (constants belong in Lin.const, "
                         "operands are the declared series)")
 
-    @staticmethod
-    def _dir(k: ir.SeriesKernel, name: str) -> str:
-        """The direction's offset inside a direction-blocked row (the phase's loop is jd)."""
-        return f"jd * {k.dwidth(name)} + " if name in k.dnames else ""
-
     # the forms of emit.SeriesStatements
     empty = ["pass"]
 
