@@ -267,7 +267,7 @@ def check_program(program: ir.Program) -> None:
         except (ValueError, KeyError) as e:
             raise EmitError(f"malformed procedure: {e}") from e
     for k in (*program.kernels, s):
-        for stmt in k.body:
+        for stmt in k.body + getattr(k, "dbody", ()):
             if not all(math.isfinite(v) for v in ir.numbers(stmt)):
                 raise EmitError(f"kernel {k.name}: non-finite constant in the program")
     if not re.fullmatch(r"[a-z][a-z0-9_]*", program.name):
