@@ -515,19 +515,79 @@ class Break:
 
 @dataclass(frozen=True)
 class Return:
-    code: int
+    """Return `code`: an int, or the name of an int scalar (a subroutine's status passed on)."""
+    code: int | str
+
+
+@dataclass(frozen=True)
+class Invoke:
+    """Call the internal procedure `proc` (a subroutine: a static C function, a Python
+    function) with `args`, its declared arguments in order; an out or inout argument's
+    value is the callee's on return. ``status`` (an int local) receives its return code."""
+    proc: str
+    args: tuple[str, ...]
+    status: str | None = None
 
 
 Op = Union[Call, Axpy, Copy, Fill, Horner, Row, Dot, Assign, Choose, Clamp, ProjectBox, Freeze, BoxCheck, Solve, SPD,
            MatMul, Transpose, GetRow, PutRow,
-           If, Loop, Break, Return]
+           If, Loop, Break, Return, Invoke]
+
+
+#: The fields of each statement that name variables (the others name a kernel or a
+#: procedure, or hold numbers and flags): the one definition of "which names an op uses".
+NAME_FIELDS: dict[type, tuple[str, ...]] = {
+    Call: ("args",), Invoke: ("args", "status"), Axpy: ("dst", "a", "alpha", "b"), Copy: ("dst", "src"),
+    Fill: ("dst",), SPD: ("A", "status"), Horner: ("dst", "coef", "t"), Row: ("dst", "src", "index"),
+    Dot: ("dst", "a", "b"), Assign: ("dst", "value", "factor", "plus"), Choose: ("dst", "a", "b"),
+    Clamp: ("dst", "lo", "hi"), ProjectBox: ("dst", "src", "weight", "lo", "hi"),
+    Freeze: ("dst", "value", "change", "lo", "hi"), BoxCheck: ("lo", "hi", "status"),
+    Solve: ("x", "A", "b", "status"), MatMul: ("dst", "a", "b", "add"), Transpose: ("dst", "src"),
+    GetRow: ("dst", "src", "index"), PutRow: ("dst", "src", "index"), If: (), Loop: ("counter", "count"),
+    Break: (), Return: ("code",)}
+
+
+def walk(ops):
+    """Every statement, nested ones included, in program order."""
+    for op in ops:
+        yield op
+        if isinstance(op, If):
+            yield from walk(op.then)
+            yield from walk(op.orelse)
+        elif isinstance(op, Loop):
+            yield from walk(op.body)
+
+
+def op_names(op) -> set[str]:
+    """The variable names one statement mentions (its condition's too, not a nested body's)."""
+    out: set[str] = set()
+    for f in NAME_FIELDS[type(op)]:
+        v = getattr(op, f)
+        if isinstance(v, str):
+            out.add(v)
+        elif isinstance(v, tuple):
+            out.update(x for x in v if isinstance(x, str))
+    if isinstance(op, (If, Choose)):
+        out.update(n for n, _ in _cond_names(op.cond))
+    return out
+
+
+def names(ops) -> set[str]:
+    """Every variable name the statements, nested ones included, mention."""
+    out: set[str] = set()
+    for op in walk(ops):
+        out |= op_names(op)
+    return out
 
 
 @dataclass(frozen=True)
 class Procedure:
     """A function of the generated API returning an int status. ``state`` is "none", "read"
     or "write": whether it takes the controller (`c`) and may change it. ``codes`` maps
-    each non-zero status to its meaning (the Python wrappers raise with it)."""
+    each non-zero status to its meaning (the Python wrappers raise with it).
+    ``internal``: a subroutine of other procedures (`Invoke`), not part of the API: no
+    checks on entry, "inout" arguments allowed, one copy in the generated code however
+    often it is called; it takes the controller only if its callers do."""
     name: str
     doc: str
     args: tuple[Arg, ...]
@@ -535,6 +595,7 @@ class Procedure:
     body: tuple[Op, ...]
     state: str = "none"
     codes: tuple[tuple[int, str], ...] = ()
+    internal: bool = False
 
 
 @dataclass(frozen=True)
@@ -783,7 +844,7 @@ def verify_procedure(program: "Program", proc: Procedure) -> None:
     for a in proc.args:
         vars_[a.var.name] = a.var
         intents[a.var.name] = a
-        if a.intent not in ("in", "out"):
+        if a.intent not in (("in", "out", "inout") if proc.internal else ("in", "out")):
             raise ValueError(f"{where}: bad intent {a.intent!r}")
     for v in proc.locals:
         if v.name in vars_:
@@ -975,8 +1036,40 @@ def verify_procedure(program: "Program", proc: Procedure) -> None:
                 if not in_loop:
                     raise ValueError(f"{where}: Break outside a Loop")
             elif isinstance(op, Return):
-                if not isinstance(op.code, int):
+                if isinstance(op.code, str):
+                    if var(op.code).shape != () or var(op.code).dtype != "int":
+                        raise ValueError(f"{where}: return code {op.code!r} is not an int scalar")
+                elif not isinstance(op.code, int):
                     raise ValueError(f"{where}: return code {op.code!r}")
+            elif isinstance(op, Invoke):
+                try:
+                    callee = program.procedure(op.proc)
+                except KeyError:
+                    raise ValueError(f"{where}: invokes unknown procedure {op.proc!r}") from None
+                if not callee.internal:
+                    raise ValueError(f"{where}: invokes {op.proc}, not an internal procedure")
+                rank = {"none": 0, "read": 1, "write": 2}
+                if rank[callee.state] > rank[proc.state]:
+                    raise ValueError(f"{where}: invokes {op.proc} (state={callee.state!r}) with state={proc.state!r}")
+                if len(op.args) != len(callee.args):
+                    raise ValueError(f"{where}: {op.proc} takes {len(callee.args)} arguments, "
+                                     f"{len(op.args)} given")
+                outs = []
+                for name, a in zip(op.args, callee.args):
+                    v = var(name)
+                    if (v.shape == ()) != (a.var.shape == ()) or size(name) != program.size(a.var) \
+                            or v.shape == () and v.dtype != a.var.dtype:
+                        raise ValueError(f"{where}: {op.proc} argument {a.var.name}: {name} does not match "
+                                         f"its declaration")
+                    if a.intent != "in":
+                        written(name)
+                        outs.append(name)
+                if len(set(outs)) != len(outs):
+                    raise ValueError(f"{where}: {op.proc}: out arguments must not alias")
+                if op.status is not None:
+                    written(op.status)
+                    if var(op.status).shape != () or var(op.status).dtype != "int":
+                        raise ValueError(f"{where}: {op.proc} status {op.status} must be an int scalar")
             else:
                 raise ValueError(f"{where}: unknown statement {op!r}")
 

@@ -413,8 +413,32 @@ class CPrinter(SeriesStatements):
         doc = f.var.doc + ("; tunable" if f.tunable else "")
         return f"{decl:<40} /* {c_comment(doc)} */" if doc else decl
 
-    def procedures(self) -> list["CProc"]:
-        return [CProc(self, proc) for proc in self.program.procedures]
+    def uses(self, kind: str) -> bool:
+        """Whether a procedure has a statement of `kind` (its helper function is printed)."""
+        cls = getattr(ir, kind)
+        return any(isinstance(op, cls) and not (kind == "Fill" and op.values)
+                   for p in self.program.procedures for op in walk(p.body))
+
+    def solve_size(self) -> int:
+        """The largest n of a Solve in the procedures (0: no solver function)."""
+        sizes = [int(round(self.program.size(CProc(self, p).var(op.A)) ** 0.5))
+                 for p in self.program.procedures for op in walk(p.body) if isinstance(op, ir.Solve)]
+        return max(sizes, default=0)
+
+    def solve_function(self) -> str:
+        """x = A^-1 b, (n, n) A and r right-hand sides, n <= solve_size(): one copy of the
+        Gaussian elimination for every Solve of the procedures (the row operations on all r
+        columns in the order of the r = 1 case, so the figures are those of interp._solve)."""
+        n_max = self.solve_size()
+        body = CProc(self, self.program.procedures[0])._solve_lines("n", "x", "A", "b", "*st", "r")
+        body[0] = f"{self.real} w[{n_max} * {n_max}], f, acc;"
+        body = ["int i, j, l, piv;", *body]
+        return "\n".join([f"static void {self.p}_solve(int n, int r, {self.real} x[], const {self.real} A[], "
+                          f"const {self.real} b[], int *st)", "{", *("    " + line for line in body), "}"])
+
+    def procedures(self, internal: bool = False) -> list["CProc"]:
+        """The API's procedures, or (internal) the subroutines they invoke, callees first."""
+        return [CProc(self, proc) for proc in self.program.procedures if proc.internal == internal]
 
 
 # ---------------------------------------------------------------------------------------
@@ -471,11 +495,15 @@ class CProc(ProcPrinter):
                 args.append(f"{t} {a.var.name}" if a.intent == "in" else f"{t} *{a.var.name}")
             else:
                 args.append(f"{'const ' if a.intent == 'in' else ''}{t} {a.var.name}[]")
-        return "\n".join(_wrap(f"int {p}_{self.proc.name}(", args, ", ", ")", 4))
+        head = f"static int {p}_{self.proc.name}(" if self.proc.internal else f"int {p}_{self.proc.name}("
+        return "\n".join(_wrap(head, args or ["void"], ", ", ")", 4))
 
     def prologue(self) -> list[str]:
-        """-1 on a NULL pointer or a non-finite input, before anything is written."""
+        """-1 on a NULL pointer or a non-finite input, before anything is written (a
+        subroutine's caller has checked)."""
         p, checks = self.pr.p, []
+        if self.proc.internal:
+            return []
         if self.proc.state != "none":
             checks.append("!c")
         for a in self.proc.args:
@@ -499,21 +527,19 @@ class CProc(ProcPrinter):
 
     def function(self) -> str:
         proc, lines = self.proc, []
-        for v in proc.locals:
-            t = self.ctype(v.dtype)
-            lines.append(f"{t} {v.name}[{self.n(v.name)}];" if v.shape else f"{t} {v.name};")
+        for dtype in ("real", "int", "long"):   # one declaration per type
+            decls = [f"{v.name}[{self.n(v.name)}]" if v.shape else v.name for v in proc.locals if v.dtype == dtype]
+            if decls:
+                lines += _wrap(f"{self.ctype(dtype)} ", decls, ", ", ";", 4)
         for name, v in self.aliases.items():
             lines.append(f"const {self.ctype(v.dtype)} *{name};")
-        loops = [op for op in walk(proc.body) if isinstance(op, (ir.Axpy, ir.Horner, ir.Row, ir.Dot, ir.Clamp,
-                                                                   ir.Solve, ir.SPD, ir.ProjectBox, ir.Freeze, ir.BoxCheck,
-                                                                   ir.MatMul, ir.Transpose, ir.GetRow, ir.PutRow))
-                 or isinstance(op, ir.Fill) and not op.values]
+        loops = [op for op in walk(proc.body) if isinstance(op, (ir.Row, ir.Clamp, ir.SPD, ir.ProjectBox,
+                                                                   ir.Freeze, ir.BoxCheck, ir.MatMul, ir.Transpose,
+                                                                   ir.GetRow, ir.PutRow))]
         idx = ["i"] if loops else []
-        if any(isinstance(op, ir.Horner) for op in loops):
-            idx.append("k")
-        if any(isinstance(op, (ir.Solve, ir.SPD, ir.ProjectBox, ir.MatMul, ir.Transpose)) for op in loops):
+        if any(isinstance(op, (ir.SPD, ir.ProjectBox, ir.MatMul, ir.Transpose)) for op in loops):
             idx += ["j", "l"]
-        if any(isinstance(op, (ir.Solve, ir.ProjectBox)) for op in loops):
+        if any(isinstance(op, ir.ProjectBox) for op in loops):
             idx += ["piv"]
         if idx:
             lines.append(f"int {', '.join(idx)};")
@@ -556,7 +582,7 @@ class CProc(ProcPrinter):
 
     def op_Axpy(self, op, depth):
         d, a, b = self.ref(op.dst), self.ref(op.a), self.ref(op.b)
-        return self._for(self.n(op.dst), [f"{d}[i] = {a}[i] + {self.scalar(op.alpha)} * {b}[i];"])
+        return [f"{self.pr.p}_axpy({d}, {a}, {self.scalar(op.alpha)}, {b}, {self.n(op.dst)});"]
 
     def op_Copy(self, op, depth):
         return [f"{self.pr.p}_copy({self.ref(op.dst)}, {self.ref(op.src)}, {self.n(op.dst)});"]
@@ -564,7 +590,7 @@ class CProc(ProcPrinter):
     def op_Fill(self, op, depth):
         if op.values:
             return [f"{self.ref(op.dst)}[{i}] = {self.pr.lit(v)};" for i, v in enumerate(op.values)]
-        return self._for(self.n(op.dst), [f"{self.ref(op.dst)}[i] = {self.pr.lit(op.value)};"])
+        return [f"{self.pr.p}_fill({self.ref(op.dst)}, {self.pr.lit(op.value)}, {self.n(op.dst)});"]
 
     def op_SPD(self, op, depth):
         """LDL^T pivots, as interp._spd (no square root, so no libm)."""
@@ -594,14 +620,9 @@ class CProc(ProcPrinter):
 
     def op_Horner(self, op, depth):
         n, coef = self.n(op.dst), self.ref(op.coef)
-        term = f"{coef}[k * {n} + i]" + (f" / ({self.real})(k + 1)" if op.mean else "")
         rows = self.program.dim(self.var(op.coef).shape[0])
-        top = f"{self.P}_SERIES_ORDER" if rows == self.program.series_order + 1 else str(rows - 1)
-        return self._for(n, [f"{self.real} acc = {self.P}_R(0.0);",
-                             f"for (k = {top}; k >= 0; --k) {{",
-                             f"    acc = acc * {self.scalar(op.t)} + {term};",
-                             "}",
-                             f"{self.ref(op.dst)}[i] = acc;"])
+        m1 = f"{self.P}_SERIES_ORDER + 1" if rows == self.program.series_order + 1 else str(rows)
+        return [f"{self.pr.p}_horner({coef}, {m1}, {n}, {self.scalar(op.t)}, {int(op.mean)}, {self.ref(op.dst)});"]
 
     def op_Row(self, op, depth):
         n, d, src = self.n(op.dst), self.ref(op.dst), self.ref(op.src)
@@ -614,8 +635,8 @@ class CProc(ProcPrinter):
 
     def op_Dot(self, op, depth):
         d = self.ref(op.dst)
-        return [*([] if op.add else [f"{d} = {self.P}_R(0.0);"]),
-                *self._for(self.n(op.a), [f"{d} += {self.ref(op.a)}[i] * {self.ref(op.b)}[i];"])]
+        start = d if op.add else f"{self.P}_R(0.0)"
+        return [f"{d} = {self.pr.p}_dot({self.ref(op.a)}, {self.ref(op.b)}, {self.n(op.a)}, {start});"]
 
     def op_Assign(self, op, depth):
         t = self.var(op.dst).dtype
@@ -635,11 +656,13 @@ class CProc(ProcPrinter):
                                           f"}} else if ({d}[i] > {hi}[i]) {{", f"    {d}[i] = {hi}[i];", "}"])
 
     def op_Solve(self, op, depth):
-        """Gaussian elimination with partial pivoting on copies (as interp._solve)."""
+        """Gaussian elimination with partial pivoting on copies (as interp._solve), by the
+        one solver function of the file (CPrinter.solve_function)."""
         n = int(round(self.size(op.A) ** 0.5))
         r = self.size(op.x) // n
-        return ["{", *("    " + line for line in self._solve_lines(
-            n, self.ref(op.x), self.ref(op.A), self.ref(op.b), self.ref(op.status), r)), "}"]
+        st = self.ref(op.status)
+        return [f"{self.pr.p}_solve({n}, {r}, {self.ref(op.x)}, {self.ref(op.A)}, {self.ref(op.b)}, "
+                f"{st if self.is_out_scalar(op.status) else '&' + st});"]
 
     def op_MatMul(self, op, depth):
         """Inner products summed left to right (as interp.matmul)."""
@@ -848,7 +871,26 @@ class CProc(ProcPrinter):
         return ["break;"]
 
     def op_Return(self, op, depth):
-        return [f"return {op.code};"]
+        return [f"return {self.ref(op.code) if isinstance(op.code, str) else op.code};"]
+
+    def op_Invoke(self, op, depth):
+        callee = self.program.procedure(op.proc)
+        args = ["c"] if callee.state != "none" else []
+        for name, a in zip(op.args, callee.args):
+            if a.var.shape != ():
+                args.append(self.ref(name))
+            elif a.intent == "in":
+                args.append(self.scalar(name, a.var.dtype))
+            elif self.is_out_scalar(name):
+                args.append(name)   # already a pointer
+            else:
+                args.append("&" + self.ref(name))
+        call = _wrap(f"{self.pr.p}_{op.proc}(", args, ", ", ");", 8)
+        if op.status is not None:
+            call[0] = f"{self.ref(op.status)} = " + call[0]
+        else:
+            call[0] = "(void)" + call[0]
+        return call
 
 
 def _wrap(head: str, parts: list[str], sep: str, tail: str, cont: int, width: int = 100) -> list[str]:
@@ -1524,15 +1566,17 @@ def step_stack(program: ir.Program) -> dict:
     """Terms of `<NAME>_STEP_STACK_BYTES` = reals * sizeof(real_t) + frames * words *
     sizeof(void *), a bound on the stack of `controller_step` and everything it calls.
 
-    Read off the controller_step procedure (algorithms.py): `reals` sums its real locals
-    and, over every kernel it calls (so it holds even when the compiler inlines them all
-    into one frame without sharing slots), one slot per live temporary of a straight-line
-    kernel (every `const real_t tN` spilled, as at -O0) or a series kernel's temporaries'
-    coefficients and accumulator. `frames`: the deepest call chain.
+    Read off the IR from controller_step down (algorithms.py): `reals` sums a procedure's
+    real locals, the solver's working copy where it solves, and, over every kernel it calls
+    (so it holds even when the compiler inlines them all into one frame without sharing
+    slots), one slot per live temporary of a straight-line kernel (every `const real_t tN`
+    spilled, as at -O0) or a series kernel's temporaries' coefficients and accumulator;
+    plus, for every subroutine it invokes, that subroutine's own bound once per call site
+    (inlined copies need not share slots). `frames`: the deepest call chain.
     tools/embedded.py and tests/test_embedded.py measure the real figure (-fstack-usage
     along the call graph) and fail if it exceeds the bound."""
-    proc = program.procedure("controller_step")
     m1 = program.series_order + 1
+    solver = CPrinter(program).solve_size()
 
     def size(v) -> int:
         n = 1
@@ -1540,27 +1584,36 @@ def step_stack(program: ir.Program) -> dict:
             n *= program.dim(d)
         return n
 
-    reals = sum(size(v) for v in proc.locals if v.dtype == "real")
-    # the inline blocks' own arrays: a Solve's working copy w (n x n) with f, acc (their
-    # scopes are disjoint, but -O0 need not share slots: each counted)
-    for op in walk(proc.body):
-        if isinstance(op, ir.Solve):
-            reals += program.size(_var(proc, program, op.A)) + 2
-    called = {op.kernel for op in walk(proc.body) if isinstance(op, ir.Call)}
-    series = False
-    for name in sorted(called):
-        k = program.kernel(name)
-        if isinstance(k, ir.SeriesKernel):
-            reals += max(1, k.rows) * m1 + 1
-            series = True
-        else:
-            reals += sum(isinstance(s, ir.DEFS) for s in live_body(k.body, (ir.Store,)))
-    # step -> straight-line kernel; or step -> series kernel -> memset or a Cauchy helper,
-    # with one to spare; a tangent calling its primal's rows function is one deeper
     pr = CPrinter(program)
-    shared = any(isinstance(program.kernel(n), ir.SeriesKernel) and pr.shared_primal(program.kernel(n))
-                 for n in called)
-    return dict(reals=reals, frames=(5 if shared else 4) if series else 2, words=STEP_FRAME_WORDS)
+
+    def bound(proc: ir.Procedure) -> tuple[int, int, bool]:
+        reals = sum(size(v) for v in proc.locals if v.dtype == "real")
+        depth, series = 1, False
+        for op in walk(proc.body):
+            if isinstance(op, ir.Solve):   # the solver function's w, f, acc, per call site
+                reals += solver * solver + 2
+                depth = 2
+        called = {op.kernel for op in walk(proc.body) if isinstance(op, ir.Call)}
+        for name in sorted(called):
+            k = program.kernel(name)
+            if isinstance(k, ir.SeriesKernel):
+                reals += max(1, k.rows) * m1 + 1
+                # -> series kernel -> memset or a Cauchy helper; a tangent calling its
+                # primal's rows function is one deeper
+                depth, series = max(depth, 4 if pr.shared_primal(k) else 3), True
+            else:
+                reals += sum(isinstance(s, ir.DEFS) for s in live_body(k.body, (ir.Store,)))
+                depth = max(depth, 2)
+        for op in walk(proc.body):
+            if isinstance(op, ir.Invoke):
+                r, d, sr = bound(program.procedure(op.proc))
+                reals += r
+                depth, series = max(depth, 1 + d), series or sr
+        return reals, depth, series
+
+    reals, depth, series = bound(program.procedure("controller_step"))
+    # a series kernel's chain ends in memset: one frame to spare there
+    return dict(reals=reals, frames=depth + 1 if series else depth, words=STEP_FRAME_WORDS)
 
 
 def context(program: ir.Program) -> dict:
@@ -1569,7 +1622,7 @@ def context(program: ir.Program) -> dict:
                 kernels=[k for k in program.kernels if isinstance(k, ir.Kernel)],
                 api_kernels=[program.kernel(n) for n in ("F", "G", "M", "control", "descent")],
                 series_kernels=called_series(program),
-                procedures=pr.procedures(), golden=golden(program), tol=SELFTEST_TOL_TEXT,
+                procedures=pr.procedures(), subroutines=pr.procedures(internal=True), golden=golden(program), tol=SELFTEST_TOL_TEXT,
                 contraction_max=GOLDEN_CONTRACTION, max_float_factor=f"{MAX_FLOAT_FACTOR:.0e}",
                 ntemps=max(1, program.series.rows), step_stack=step_stack(program),
                 preview=any(p.name == "controller_step_preview" for p in program.procedures))

@@ -40,7 +40,7 @@ class ProcPrinter:
 
     def is_out_scalar(self, name: str) -> bool:
         a = self.args.get(name)
-        return a is not None and a.intent == "out" and a.var.shape == ()
+        return a is not None and a.intent != "in" and a.var.shape == ()
 
     # the walk ---------------------------------------------------------------------------
     def lines(self, ops, depth: int = 1) -> list[str]:
@@ -52,35 +52,12 @@ class ProcPrinter:
         return out
 
 
-def walk(ops):
-    """Every statement, nested ones included, in program order."""
-    for op in ops:
-        yield op
-        if isinstance(op, ir.If):
-            yield from walk(op.then)
-            yield from walk(op.orelse)
-        elif isinstance(op, ir.Loop):
-            yield from walk(op.body)
-
-
-def _cond_names(c) -> list[str]:
-    return [n for n, _ in ir._cond_names(c)]
+walk = ir.walk
 
 
 def used_names(proc: ir.Procedure) -> set[str]:
     """Every name a statement or condition of the body reads or writes."""
-    names: set[str] = set()
-    for op in walk(proc.body):
-        for f in ("dst", "a", "b", "src", "coef", "t", "alpha", "value", "factor", "lo", "hi",
-                  "x", "A", "status", "counter", "count", "weight", "change", "add", "index"):
-            v = getattr(op, f, None)
-            if isinstance(v, str):
-                names.add(v)
-        if isinstance(op, ir.Call):
-            names.update(op.args)
-        if isinstance(op, (ir.If, ir.Choose)):
-            names.update(_cond_names(op.cond))
-    return names
+    return ir.names(proc.body)
 
 
 def needs(proc: ir.Procedure, *kinds: type) -> bool:
