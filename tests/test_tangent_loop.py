@@ -177,24 +177,29 @@ def test_wrong_slots_are_rejected_and_change_the_numbers():
 
 
 def test_step_stack_counts_the_rows():
-    """The step's bound counts each series kernel's rows (not its temporaries): the
-    pendulum_newton terms by hand from the kernels' declarations."""
-    P = compiler.build_program(PEND)
-    proc = P.procedure("controller_step")
-    m1 = P.series_order + 1
+    """The step's bound counts each series kernel's rows, not its temporaries: against the
+    same program with one row per temporary, the bound is smaller by (temporaries - rows)
+    (M+1) reals for every call site of a series kernel in the step's call tree (counted
+    here by hand over the procedures and their subroutines)."""
     from gdnmpc_gen.emit.proc import walk
-    called = {op.kernel for op in walk(proc.body) if isinstance(op, ir.Call)}
-    reals = sum(P.size(v) for v in proc.locals if v.dtype == "real")
-    reals += sum(P.size(next(v for v in proc.locals if v.name == op.A)) + 2
-                 for op in walk(proc.body) if isinstance(op, ir.Solve))
-    for name in sorted(called):
-        k = P.kernel(name)
-        if isinstance(k, SeriesKernel):
-            assert k.rows < k.ntemps
-            reals += k.rows * m1 + 1
-        else:
-            reals += sum(isinstance(s, ir.DEFS) for s in ir.live(k.body, (Store,)))
-    assert emit_c.step_stack(P)["reals"] == reals
+    P = compiler.build_program(PEND)
+    m1 = P.series_order + 1
+    plain = dataclasses.replace(P, kernels=tuple(dataclasses.replace(k, slots=()) if isinstance(k, SeriesKernel)
+                                                 else k for k in P.kernels))
+
+    def sites(proc, name) -> int:
+        ops = list(walk(proc.body))
+        own = int(any(isinstance(op, ir.Call) and op.kernel == name for op in ops))
+        return own + sum(sites(P.procedure(op.proc), name) for op in ops if isinstance(op, ir.Invoke))
+
+    step = P.procedure("controller_step")
+    saved = 0
+    for k in P.kernels:
+        if isinstance(k, SeriesKernel) and sites(step, k.name):
+            assert 0 < k.rows < k.ntemps
+            saved += sites(step, k.name) * (k.ntemps - k.rows) * m1
+    assert saved > 0
+    assert emit_c.step_stack(plain)["reals"] - emit_c.step_stack(P)["reals"] == saved
 
 
 def test_c_of_the_tangent_does_not_grow_with_the_directions():
