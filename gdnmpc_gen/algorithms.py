@@ -427,10 +427,12 @@ def box_segment(program: ir.Program, tangent: bool) -> tuple:
     piece += [
         Assign("tp", "rem"),
         Assign("sw", Const(0.0)),
+        # tb before the branch: read after it only when sw is set, but gcc -O2 cannot always
+        # see that (-Werror=maybe-uninitialized, depending on what it inlines)
+        Assign("tb", Const(0.0)),
         If(Less("pc", Setting("switches")), (
             # first sample at which the active set differs, then bisection on [ta, tb]
             Assign("dt", "rem", Const(1.0 / program.setting("switch_samples"))),
-            Assign("tb", Const(0.0)),
             Loop("sq", Setting("switch_samples"), (
                 Assign("ta", "tb"),
                 Assign("tb", "dt", None, "tb"),
