@@ -114,15 +114,25 @@ def live_body(stmts: tuple, roots: tuple[type, ...]) -> list:
     return ir.live(stmts, roots)
 
 
-def series_parts(series: ir.SeriesKernel) -> tuple[list, list]:
-    """The live series body split for one loop `for k = 0..M: first; if k == M break; rest`.
+def series_parts(series: ir.SeriesKernel, direction: bool = False) -> tuple[list, list]:
+    """The live series body (``direction``: the direction phase, dbody and dfinal) split
+    for one loop `for k = 0..M: first; if k == M break; rest`.
 
     `first` is what `final` lists (u's statements, closed under their dependencies, so it
     never needs anything from `rest`); running it once more at k = M completes u[M]
     without a second copy of those statements in the generated code."""
-    live = live_body(series.body, (ir.Store, ir.Rate))
-    fin = set(series.final)
+    final = series.dfinal if direction else series.final
+    live = series_live(series)[1 if direction else 0]
+    fin = set(final)
     return [s for s in live if s in fin], [s for s in live if s not in fin]
+
+
+def series_live(series: ir.SeriesKernel) -> tuple[list, list]:
+    """The live statements of the body and of the direction phase (a body temporary only
+    the direction phase reads is live)."""
+    live = live_body(series.body + series.dbody, (ir.Store, ir.Rate))
+    body = set(series.body)
+    return [s for s in live if s in body], [s for s in live if s not in body]
 
 
 def series_scaling(k: ir.SeriesKernel, s: ir.Mul):
@@ -142,6 +152,11 @@ class SeriesStatements:
     `s_square`, `s_mul`, `s_rate`, `s_store`, each a list of lines) and what an empty
     block is."""
     empty: list[str] = []
+
+    @staticmethod
+    def _dir(k: ir.SeriesKernel, name: str) -> str:
+        """The direction's offset inside a direction-blocked row (the phase's loop is jd)."""
+        return f"jd * {k.dwidth(name)} + " if name in k.dnames else ""
 
     def series_stmts(self, k: ir.SeriesKernel, stmts, indent: str) -> str:
         rate = {v.name: v for v in k.series}
@@ -252,7 +267,7 @@ def check_program(program: ir.Program) -> None:
         except (ValueError, KeyError) as e:
             raise EmitError(f"malformed procedure: {e}") from e
     for k in (*program.kernels, s):
-        for stmt in k.body:
+        for stmt in k.body + getattr(k, "dbody", ()):
             if not all(math.isfinite(v) for v in ir.numbers(stmt)):
                 raise EmitError(f"kernel {k.name}: non-finite constant in the program")
     if not re.fullmatch(r"[a-z][a-z0-9_]*", program.name):

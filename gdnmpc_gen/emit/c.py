@@ -21,7 +21,8 @@ import numpy as np
 from .. import ir, selftest
 from ..errors import EmitError
 from ..selftest import theta0
-from . import SeriesStatements, Target, called_series, series_scaling, c_comment, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
+from . import (SeriesStatements, Target, called_series, series_live, series_scaling, c_comment, float_literal,
+               header_lines, lin_expr, live_body, series_parts, used_args)
 from .api import STATES as API_STATES, api_functions
 from .proc import ProcPrinter, walk
 
@@ -129,11 +130,11 @@ class CPrinter(SeriesStatements):
     # series kernels ---------------------------------------------------------------------
     def _sop(self, k: ir.SeriesKernel, op: ir.Operand, idx: str) -> str:
         if isinstance(op, ir.Temp):
-            return f"s[{op.id}][{idx}]"
+            return f"s[{k.row(op.id)}][{idx}]"
         arrays = k.operands()
         if isinstance(op, ir.Elem) and op.arg in arrays:
             arr, width = arrays[op.arg]
-            return f"{arr}[({idx}) * {self.width(k, arr, width)} + {op.index}]"
+            return f"{arr}[({idx}) * {self.width(k, arr, width)} + {self._dir(k, op.arg)}{op.index}]"
         if isinstance(op, ir.Elem) and op.arg in {t.name for t in k.scalars()}:
             return f"({idx} == 0 ? {op.arg}[{op.index}] : {self.P}_R(0.0))"
         raise EmitError(f"series kernel: operand {op} (constants belong in Lin.const, "
@@ -146,145 +147,231 @@ class CPrinter(SeriesStatements):
             return f"{self.P}_NU" if array == "c" else f"{self.P}_NX"
         return str(size)
 
-    def series_signature(self, k: ir.SeriesKernel) -> str:
+    def series_signature(self, k: ir.SeriesKernel, rows: str = "") -> str:
+        """``rows``: the function of a shared primal phase, taking the storage rows s."""
         r = f"{self.P}_RESTRICT"
         args = [f"const {self.real} *{r} {t.name}" for t in k.inputs]
         args += [f"{self.real} *{r} {t.name}" for t in k.outputs]
-        return "\n".join(_wrap(f"static void {self.p}_{k.name}(", args, ", ", ")", 4, 120))
+        if rows:
+            args.append(f"{self.real} s[][{rows} + 1]")
+        name = f"{self.p}_{k.name}" + ("_rows" if rows else "")
+        return "\n".join(_wrap(f"static void {name}(", args, ", ", ")", 4, 120))
+
+    def shared_primal(self, k: ir.SeriesKernel) -> ir.SeriesKernel | None:
+        """The printed series kernel whose body is k's body (the same statements,
+        temporaries and rows: a fused tangent's primal phase), or None. k then calls that
+        kernel's rows function instead of a second copy of the statements."""
+        if not k.dirs or not k.slots:
+            return None
+        for p in called_series(self.program):
+            if p is k or p.dirs or p.given or k.given or p.order != k.order or not p.slots:
+                continue
+            if p.body == k.body and p.final == k.final and p.inputs == k.inputs[:len(p.inputs)] \
+                    and p.outputs == k.outputs[:len(p.outputs)] and p.series == k.series[:len(p.series)] \
+                    and k.slots[:p.ntemps] == p.slots \
+                    and any(isinstance(st, (ir.Lin, ir.Mul)) for st in series_live(p)[0]):
+                return p
+        return None
+
+    def shares_rows(self, k: ir.SeriesKernel) -> bool:
+        """k's statements are printed as a rows function some tangent calls."""
+        return any(self.shared_primal(t) is k for t in called_series(self.program))
 
     # the forms of emit.SeriesStatements
     def s_lin(self, k, s):
         const = None
         if s.const != 0.0:
             const = f"(k == 0 ? {self.lit(s.const)} : {self.P}_R(0.0))"
-        return [f"s[{s.dst}][k] = {lin_expr(s, lambda o: self._sop(k, o, 'k'), self.lit, const)};"]
+        return [f"s[{k.row(s.dst)}][k] = {lin_expr(s, lambda o: self._sop(k, o, 'k'), self.lit, const)};"]
 
     def s_scale(self, k, s, c, other):
-        return [f"s[{s.dst}][k] = {c.arg}[{c.index}] * {self._sop(k, other, 'k')};"]
+        return [f"s[{k.row(s.dst)}][k] = {c.arg}[{c.index}] * {self._sop(k, other, 'k')};"]
+
+    def _ptr(self, k: ir.SeriesKernel, op: ir.Operand) -> str:
+        """A Cauchy operand as (first coefficient, stride) for the helpers."""
+        if isinstance(op, ir.Temp):
+            return f"s[{k.row(op.id)}], 1"
+        arr, width = k.operands()[op.arg]
+        return f"{arr} + {self._dir(k, op.arg)}{op.index}, {self.width(k, arr, width)}"
 
     def s_square(self, k, s):
-        """2 sum_{j < k - j} a_j a_{k-j} (+ a_{k/2}^2): half the products."""
-        a = lambda i: self._sop(k, s.a, i)  # noqa: E731
-        return ["{", f"    {self.real} acc = {self.P}_R(0.0);", "    for (j = 0; 2 * j < k; ++j) {",
-                f"        acc += {a('j')} * {a('k - j')};", "    }", "    acc = acc + acc;",
-                "    if (k % 2 == 0) {", f"        acc += {a('k / 2')} * {a('k / 2')};", "    }",
-                f"    s[{s.dst}][k] = acc;", "}"]
+        """2 sum_{j < k - j} a_j a_{k-j} (+ a_{k/2}^2): half the products (series_helpers)."""
+        return [f"s[{k.row(s.dst)}][k] = {self.p}_cauchy_square({self._ptr(k, s.a)}, k);"]
 
     def s_mul(self, k, s):
-        return ["{", f"    {self.real} acc = {self.P}_R(0.0);", "    for (j = 0; j <= k; ++j) {",
-                f"        acc += {self._sop(k, s.a, 'j')} * {self._sop(k, s.b, 'k - j')};", "    }",
-                f"    s[{s.dst}][k] = acc;", "}"]
+        return [f"s[{k.row(s.dst)}][k] = {self.p}_cauchy({self._ptr(k, s.a)}, {self._ptr(k, s.b)}, k);"]
+
+    def series_helpers(self, kernels) -> str:
+        """The Cauchy product and square of the compact form, each once (a statement is then
+        one line, not a loop block): sum_j a_j b_(k-j) with acc = 0, acc += ..., j upward,
+        the sums the inline loop made. Only what some compact kernel calls (an unused static
+        function is a warning)."""
+        R, P, p = self.real, self.P, self.p
+        forms = set()
+        for k in kernels:
+            if self.series_function_form(k) != "compact":
+                continue
+            for st in sum(series_live(k), []):
+                if isinstance(st, ir.Mul) and not series_scaling(k, st):
+                    forms.add("square" if st.a == st.b else "mul")
+        out = []
+        if "mul" in forms:
+            out += [f"/* sum_(j = 0..k) a[j sa] b[(k - j) sb]: coefficient k of a Cauchy product */",
+                    f"static {R} {p}_cauchy(const {R} *a, int sa, const {R} *b, int sb, int k)", "{",
+                    f"    {R} acc = {P}_R(0.0);", "    int j;", "    for (j = 0; j <= k; ++j) {",
+                    "        acc += a[j * sa] * b[(k - j) * sb];", "    }", "    return acc;", "}", ""]
+        if "square" in forms:
+            out += [f"/* coefficient k of a Cauchy square: 2 sum_(j < k - j) a_j a_(k-j) (+ a_(k/2)^2) */",
+                    f"static {R} {p}_cauchy_square(const {R} *a, int sa, int k)", "{",
+                    f"    {R} acc = {P}_R(0.0);", "    int j;", "    for (j = 0; 2 * j < k; ++j) {",
+                    "        acc += a[j * sa] * a[(k - j) * sa];", "    }", "    acc = acc + acc;",
+                    "    if (k % 2 == 0) {", "        acc += a[(k / 2) * sa] * a[(k / 2) * sa];", "    }",
+                    "    return acc;", "}", ""]
+        return "\n".join(out)
 
     def s_rate(self, k, s, v):
-        return [f"{v.coef}[(k + 1) * {self.width(k, v.coef, v.size)} + {s.index}] = "
+        return [f"{v.coef}[(k + 1) * {self.width(k, v.coef, v.size)} + {self._dir(k, v.name)}{s.index}] = "
                 f"{self._sop(k, s.src, 'k')} / ({self.real})(k + 1);"]
 
     def s_store(self, k, s, width):
-        return [f"{s.arg}[k * {self.width(k, s.arg, width)} + {s.index}] = {self._sop(k, s.src, 'k')};"]
+        return [f"{s.arg}[k * {self.width(k, s.arg, width)} + {self._dir(k, s.arg)}{s.index}] = "
+                f"{self._sop(k, s.src, 'k')};"]
 
     def series_terms(self, k: ir.SeriesKernel) -> int:
-        """Products of one call (the Cauchy products' terms over k = 0..M): the size of the
-        unrolled form."""
+        """Products the Cauchy products of the code hold over k = 0..M (the direction phase
+        written once): the size of the unrolled form."""
         m1 = k.order + 1
-        live = live_body(k.body, (ir.Store, ir.Rate))
+        live = sum(series_live(k), [])
         return sum(m1 if series_scaling(k, s) else m1 * (m1 + 1) // 2
                    for s in live if isinstance(s, ir.Mul))
+
+    def _series_head(self, k: ir.SeriesKernel, order: str, loops: str, rows: bool = False) -> list[str]:
+        """Signature, the temporaries' storage (``rows``: a parameter), the counters, the
+        unread inputs voided, the outputs zeroed and the series started at their initial
+        values (of a shared primal: by its rows function, called after)."""
+        P = self.P
+        m1 = f"({order} + 1)"
+        live = sum(series_live(k), [])
+        primal = self.shared_primal(k)
+        lines = [self.series_signature(k, order if rows else ""), "{"]
+        if any(isinstance(s, (ir.Lin, ir.Mul)) for s in live) and not rows:
+            nt = f"{P}_SERIES_NTEMPS" if k is self.program.series else str(max(1, k.rows))
+            lines.append(f"    {self.real} s[{nt}][{order} + 1];")
+            if loops == "i":
+                lines.append("    (void)s;  /* (at M = 0 a final temporary may go unread) */")
+        counters = ["i"] if k.outputs or loops == "i" else []
+        counters += [c for c in loops.split() if c != "i"]
+        if k.dirs:
+            counters.append("jd")
+        lines.append(f"    int {', '.join(counters)};")
+        used = used_args(live) | ({t.name for t in primal.inputs} if primal else set())
+        lines += [f"    (void){t.name};" for t in k.scalars() if t.name not in used]
+        lines += [f"    (void){g.init};" for g in k.given if g.name not in used]
+        skip = {t.name for t in primal.outputs} if primal else set()
+        for t in k.outputs:
+            if t.name not in skip:
+                lines += [f"    for (i = 0; i < {m1} * {self.width(k, t.name, t.shape[1])}; ++i) {{",
+                          f"        {t.name}[i] = {P}_R(0.0);", "    }"]
+        for v in k.series:
+            if v.coef not in skip:
+                lines += [f"    for (i = 0; i < {self.width(k, v.coef, v.size)}; ++i) {{",
+                          f"        {v.coef}[i] = {v.init}[i];", "    }"]
+        if primal:
+            args = [t.name for t in primal.inputs + primal.outputs] + ["s"]
+            lines.append(f"    {self.p}_{primal.name}_rows({', '.join(args)});")
+        return lines
+
+    def _rows_wrapper(self, k: ir.SeriesKernel, order: str) -> str:
+        """The kernel itself around its rows function: the storage on its own stack."""
+        args = [t.name for t in k.inputs + k.outputs] + ["s"]
+        return "\n".join(["", "", self.series_signature(k), "{",
+                           f"    {self.real} s[{max(1, k.rows)}][{order} + 1];",
+                           f"    {self.p}_{k.name}_rows({', '.join(args)});", "}"])
 
     def series_unrolled(self, k: ir.SeriesKernel) -> str:
         """Unrolled form, for small kernels (series_terms <= UNROLL_TERMS): the compact
         form's statements written out per order with literal indices (each Cauchy product
         one expression summed in the loop's order, so the results are the compact form's to
         the bit): no loop or index arithmetic, which is most of the compact form's
-        instructions at low orders (the quaternion newton step: 4 instructions per flop)."""
-        P, R = self.P, self.real
-        live = live_body(k.body, (ir.Store, ir.Rate))
-        first, rest = series_parts(k)
+        instructions at low orders (the quaternion newton step: 4 instructions per flop).
+        The direction phase stays a loop over the directions around its unrolled orders."""
+        rows = self.shares_rows(k)
+        lines = self._series_head(k, str(k.order), "i", rows)
+        if not self.shared_primal(k):
+            lines += self._unrolled_phase(k, *series_parts(k), "    ")
+        if k.dirs:
+            lines += [f"    for (jd = 0; jd < {k.dirs}; ++jd) {{",
+                      *self._unrolled_phase(k, *series_parts(k, True), "        "), "    }"]
+        lines.append("}")
+        return "\n".join(lines) + (self._rows_wrapper(k, str(k.order)) if rows else "")
+
+    def _unrolled_phase(self, k: ir.SeriesKernel, first: list, rest: list, ind: str) -> list[str]:
+        R = self.real
         rate = {v.name: v for v in k.series}
-        lines = [self.series_signature(k), "{"]
-        if any(isinstance(s, (ir.Lin, ir.Mul)) for s in live):
-            nt = f"{P}_SERIES_NTEMPS" if k is self.program.series else str(max(1, k.ntemps))
-            lines += [f"    {R} s[{nt}][{k.order + 1}];", "    (void)s;  /* (at M = 0 a final temporary may go unread) */"]
-        lines.append("    int i;")
-        used = used_args(live)
-        lines += [f"    (void){t.name};" for t in k.scalars() if t.name not in used]
-        lines += [f"    (void){g.init};" for g in k.given if g.name not in used]
-        m1 = f"({k.order} + 1)"
-        for t in k.outputs:
-            lines += [f"    for (i = 0; i < {m1} * {self.width(k, t.name, t.shape[1])}; ++i) {{",
-                      f"        {t.name}[i] = {P}_R(0.0);", "    }"]
-        for v in k.series:
-            lines += [f"    for (i = 0; i < {self.width(k, v.coef, v.size)}; ++i) {{",
-                      f"        {v.coef}[i] = {v.init}[i];", "    }"]
+        lines = []
         for order in range(k.order + 1):
             op = lambda o, j: self._sop(k, o, str(j))  # noqa: E731
             for st in (first if order == k.order else first + rest):
                 if isinstance(st, ir.Lin):
                     lin = st if order == 0 else dataclasses.replace(st, const=0.0)
                     expr = lin_expr(lin, lambda o: op(o, order), self.lit)
-                    lines.append(f"    s[{st.dst}][{order}] = {expr};")
+                    lines.append(f"{ind}s[{k.row(st.dst)}][{order}] = {expr};")
                 elif isinstance(st, ir.Mul) and series_scaling(k, st):
                     c, other = series_scaling(k, st)
-                    lines.append(f"    s[{st.dst}][{order}] = {c.arg}[{c.index}] * {op(other, order)};")
+                    lines.append(f"{ind}s[{k.row(st.dst)}][{order}] = {c.arg}[{c.index}] * {op(other, order)};")
                 elif isinstance(st, ir.Mul) and st.a == st.b:
                     half = [f"{op(st.a, j)} * {op(st.a, order - j)}" for j in range(order + 1) if 2 * j < order]
                     mid = f" + {op(st.a, order // 2)} * {op(st.a, order // 2)}" if order % 2 == 0 else ""
                     if half:
-                        lines += ["    {", f"        {R} acc = {' + '.join(half)};",
-                                  f"        s[{st.dst}][{order}] = (acc + acc){mid};", "    }"]
+                        lines += [f"{ind}{{", f"{ind}    {R} acc = {' + '.join(half)};",
+                                  f"{ind}    s[{k.row(st.dst)}][{order}] = (acc + acc){mid};", f"{ind}}}"]
                     else:
-                        lines.append(f"    s[{st.dst}][{order}] = {mid[3:]};")
+                        lines.append(f"{ind}s[{k.row(st.dst)}][{order}] = {mid[3:]};")
                 elif isinstance(st, ir.Mul):
                     terms = [f"{op(st.a, j)} * {op(st.b, order - j)}" for j in range(order + 1)]
-                    lines.append(f"    s[{st.dst}][{order}] = {' + '.join(terms)};")
+                    lines.append(f"{ind}s[{k.row(st.dst)}][{order}] = {' + '.join(terms)};")
                 elif isinstance(st, ir.Rate):
                     v = rate[st.arg]
-                    lines.append(f"    {v.coef}[{(order + 1)} * {self.width(k, v.coef, v.size)} + {st.index}] = "
-                                 f"{op(st.src, order)} / ({R}){order + 1};")
+                    lines.append(f"{ind}{v.coef}[{(order + 1)} * {self.width(k, v.coef, v.size)} + "
+                                 f"{self._dir(k, v.name)}{st.index}] = {op(st.src, order)} / ({R}){order + 1};")
                 elif isinstance(st, ir.Store):
                     width = next(t.shape[1] for t in k.outputs if t.name == st.arg)
-                    lines.append(f"    {st.arg}[{order} * {self.width(k, st.arg, width)} + {st.index}] = "
-                                 f"{op(st.src, order)};")
-        lines.append("}")
-        return "\n".join(lines)
+                    lines.append(f"{ind}{st.arg}[{order} * {self.width(k, st.arg, width)} + "
+                                 f"{self._dir(k, st.arg)}{st.index}] = {op(st.src, order)};")
+        return lines
 
-    def series_function(self, k: ir.SeriesKernel) -> str:
+    def series_function_form(self, k: ir.SeriesKernel) -> str:
         """`controller.series_form: unrolled` (newton): the unrolled form up to UNROLL_TERMS."""
         form = dict(self.program.settings).get("series_form", "compact")
-        if form == "unrolled" and self.series_terms(k) <= UNROLL_TERMS:
+        return "unrolled" if form == "unrolled" and self.series_terms(k) <= UNROLL_TERMS else "compact"
+
+    def series_function(self, k: ir.SeriesKernel) -> str:
+        if self.series_function_form(k) == "unrolled":
             return self.series_unrolled(k)
         return self.series_compact(k)
 
     def series_compact(self, k: ir.SeriesKernel) -> str:
         """Compact form: the body runs once per order k on the k-th coefficients (Lin
         coefficient-wise, Mul as a Cauchy product, Rate closing coef[k+1] = src[k] / (k+1));
-        at k = M only `final` runs (see emit.series_parts), to complete the stored series."""
+        at k = M only `final` runs (see emit.series_parts), to complete the stored series.
+        The direction phase is the same loop inside one over the directions jd."""
         P = self.P
         # a kernel at another order than the spec's series (a lower-order Jacobian) spells it out
         order = f"{P}_SERIES_ORDER" if k.order == self.program.series_order else str(k.order)
-        m1 = f"({order} + 1)"
-        live = live_body(k.body, (ir.Store, ir.Rate))
-        first, rest = series_parts(k)
-        lines = [self.series_signature(k), "{"]
-        unread = [g.init for g in k.given if g.name not in used_args(live)]
-        if any(isinstance(s, (ir.Lin, ir.Mul)) for s in live):
-            nt = f"{P}_SERIES_NTEMPS" if k is self.program.series else str(max(1, k.ntemps))
-            lines.append(f"    {self.real} s[{nt}][{order} + 1];")
-        lines.append("    int i, k;" if k.outputs else "    int k;")
-        if any(isinstance(s, ir.Mul) and not series_scaling(k, s) for s in live):
-            lines.append("    int j;")
-        used = used_args(live)
-        lines += [f"    (void){t.name};" for t in k.scalars() if t.name not in used]
-        lines += [f"    (void){g.init};" for g in k.given if g.name not in used]
-        for t in k.outputs:
-            lines += [f"    for (i = 0; i < {m1} * {self.width(k, t.name, t.shape[1])}; ++i) {{",
-                      f"        {t.name}[i] = {P}_R(0.0);", "    }"]
-        for v in k.series:
-            lines += [f"    for (i = 0; i < {self.width(k, v.coef, v.size)}; ++i) {{",
-                      f"        {v.coef}[i] = {v.init}[i];", "    }"]
-        lines += ["    for (k = 0; ; ++k) {", self.series_stmts(k, first, "        "),
-                  f"        if (k == {order}) {{", "            break;", "        }",
-                  self.series_stmts(k, rest, "        "), "    }", "}"]
-        return "\n".join(line for line in lines if line != "")
+        rows = self.shares_rows(k)
+        lines = self._series_head(k, order, "k", rows)
+
+        def orders(direction: bool, ind: str) -> list[str]:
+            first, rest = series_parts(k, direction)
+            return [f"{ind}for (k = 0; ; ++k) {{", self.series_stmts(k, first, ind + "    "),
+                    f"{ind}    if (k == {order}) {{", f"{ind}        break;", f"{ind}    }}",
+                    self.series_stmts(k, rest, ind + "    "), f"{ind}}}"]
+        if not self.shared_primal(k):
+            lines += orders(False, "    ")
+        if k.dirs:
+            lines += [f"    for (jd = 0; jd < {k.dirs}; ++jd) {{", *orders(True, "        "), "    }"]
+        lines.append("}")
+        return "\n".join(line for line in lines if line != "") + (self._rows_wrapper(k, order) if rows else "")
 
     def setting_defines(self) -> list[str]:
         """`<NAME>_<KEY>` for every controller setting: a real in the cast macro, a count
@@ -915,6 +1002,8 @@ def step_stack(program: ir.Program) -> dict:
             n *= program.dim(d)
         return n
 
+    pr = CPrinter(program)
+
     def bound(proc: ir.Procedure) -> tuple[int, int, bool]:
         reals = sum(size(v) for v in proc.locals if v.dtype == "real")
         depth, series = 1, False
@@ -926,8 +1015,10 @@ def step_stack(program: ir.Program) -> dict:
         for name in sorted(called):
             k = program.kernel(name)
             if isinstance(k, ir.SeriesKernel):
-                reals += max(1, k.ntemps) * m1 + 1
-                depth, series = max(depth, 3), True   # -> series kernel -> memset
+                reals += max(1, k.rows) * m1 + 1
+                # -> series kernel -> memset or a Cauchy helper; a tangent calling its
+                # primal's rows function is one deeper
+                depth, series = max(depth, 4 if pr.shared_primal(k) else 3), True
             else:
                 reals += sum(isinstance(s, ir.DEFS) for s in live_body(k.body, (ir.Store,)))
                 depth = max(depth, 2)
@@ -952,7 +1043,7 @@ def context(program: ir.Program) -> dict:
                 series_kernels=called_series(program),
                 procedures=pr.procedures(), subroutines=pr.procedures(internal=True), golden=gold, tol=gold["tol"],
                 contraction_max=gold["contraction_max"], max_float_factor=gold["max_float_factor"],
-                ntemps=max(1, program.series.ntemps), step_stack=step_stack(program),
+                ntemps=max(1, program.series.rows), step_stack=step_stack(program),
                 preview=any(p.name == "controller_step_preview" for p in program.procedures))
 
 

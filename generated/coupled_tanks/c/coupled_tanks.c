@@ -84,6 +84,32 @@ void coupled_tanks_descent(const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT x_
     d[1] = t3;
 }
 
+/* sum_(j = 0..k) a[j sa] b[(k - j) sb]: coefficient k of a Cauchy product */
+static coupled_tanks_real_t coupled_tanks_cauchy(const coupled_tanks_real_t *a, int sa, const coupled_tanks_real_t *b, int sb, int k)
+{
+    coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
+    int j;
+    for (j = 0; j <= k; ++j) {
+        acc += a[j * sa] * b[(k - j) * sb];
+    }
+    return acc;
+}
+
+/* coefficient k of a Cauchy square: 2 sum_(j < k - j) a_j a_(k-j) (+ a_(k/2)^2) */
+static coupled_tanks_real_t coupled_tanks_cauchy_square(const coupled_tanks_real_t *a, int sa, int k)
+{
+    coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
+    int j;
+    for (j = 0; 2 * j < k; ++j) {
+        acc += a[j * sa] * a[(k - j) * sa];
+    }
+    acc = acc + acc;
+    if (k % 2 == 0) {
+        acc += a[(k / 2) * sa] * a[(k / 2) * sa];
+    }
+    return acc;
+}
+
 /* Power-series coefficients of x(t), lam(t) and u(t) of the PMP system (6)-(7).
  * Compact form: the body runs once per order k on the k-th coefficients (Lin
  * coefficient-wise, Mul as a Cauchy product, a square pairwise, Rate closing
@@ -94,7 +120,6 @@ static void coupled_tanks_series_kernel(const coupled_tanks_real_t *COUPLED_TANK
 {
     coupled_tanks_real_t s[COUPLED_TANKS_SERIES_NTEMPS][COUPLED_TANKS_SERIES_ORDER + 1];
     int i, k;
-    int j;
     for (i = 0; i < (COUPLED_TANKS_SERIES_ORDER + 1) * COUPLED_TANKS_NX; ++i) {
         a[i] = COUPLED_TANKS_R(0.0);
     }
@@ -119,75 +144,25 @@ static void coupled_tanks_series_kernel(const coupled_tanks_real_t *COUPLED_TANK
             break;
         }
         s[2][k] = (k == 0 ? -COUPLED_TANKS_R(0.5) : COUPLED_TANKS_R(0.0)) + a[(k) * COUPLED_TANKS_NX + 0];
-        {
-            coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
-            for (j = 0; 2 * j < k; ++j) {
-                acc += s[2][j] * s[2][k - j];
-            }
-            acc = acc + acc;
-            if (k % 2 == 0) {
-                acc += s[2][k / 2] * s[2][k / 2];
-            }
-            s[3][k] = acc;
-        }
-        {
-            coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[3][j] * s[2][k - j];
-            }
-            s[4][k] = acc;
-        }
+        s[3][k] = coupled_tanks_cauchy_square(s[2], 1, k);
+        s[4][k] = coupled_tanks_cauchy(s[3], 1, s[2], 1, k);
         s[5][k] = (k == 0 ? -COUPLED_TANKS_R(0.626418390534633) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(0.5) * s[0][k] + COUPLED_TANKS_R(0.626418390534633) * s[3][k] - COUPLED_TANKS_R(1.252836781069266) * a[(k) * COUPLED_TANKS_NX + 0] - COUPLED_TANKS_R(0.626418390534633) * s[4][k];
         s[6][k] = (k == 0 ? -COUPLED_TANKS_R(0.5) : COUPLED_TANKS_R(0.0)) + a[(k) * COUPLED_TANKS_NX + 1];
-        {
-            coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
-            for (j = 0; 2 * j < k; ++j) {
-                acc += s[6][j] * s[6][k - j];
-            }
-            acc = acc + acc;
-            if (k % 2 == 0) {
-                acc += s[6][k / 2] * s[6][k / 2];
-            }
-            s[7][k] = acc;
-        }
-        {
-            coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[7][j] * s[6][k - j];
-            }
-            s[8][k] = acc;
-        }
+        s[7][k] = coupled_tanks_cauchy_square(s[6], 1, k);
+        s[8][k] = coupled_tanks_cauchy(s[7], 1, s[6], 1, k);
         s[9][k] = (k == 0 ? -COUPLED_TANKS_R(0.15660459763365825) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(0.5) * s[1][k] + COUPLED_TANKS_R(1.252836781069266) * a[(k) * COUPLED_TANKS_NX + 0] + COUPLED_TANKS_R(0.7830229881682913) * s[7][k] + COUPLED_TANKS_R(0.626418390534633) * s[4][k] - COUPLED_TANKS_R(0.626418390534633) * s[3][k] - COUPLED_TANKS_R(0.7830229881682913) * s[8][k] - COUPLED_TANKS_R(1.5660459763365826) * a[(k) * COUPLED_TANKS_NX + 1];
-        s[10][k] = (k == 0 ? -COUPLED_TANKS_R(1.879255171603899) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(1.252836781069266) * a[(k) * COUPLED_TANKS_NX + 0] - COUPLED_TANKS_R(1.879255171603899) * s[3][k];
-        {
-            coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * COUPLED_TANKS_NX + 0] * s[10][k - j];
-            }
-            s[11][k] = acc;
-        }
-        s[12][k] = (k == 0 ? COUPLED_TANKS_R(1.879255171603899) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(1.879255171603899) * s[3][k] - COUPLED_TANKS_R(1.252836781069266) * a[(k) * COUPLED_TANKS_NX + 0];
-        {
-            coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * COUPLED_TANKS_NX + 1] * s[12][k - j];
-            }
-            s[13][k] = acc;
-        }
-        s[14][k] = -a[(k) * COUPLED_TANKS_NX + 0] - s[11][k] - s[13][k];
-        s[15][k] = (k == 0 ? -COUPLED_TANKS_R(2.3490689645048737) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(1.5660459763365826) * a[(k) * COUPLED_TANKS_NX + 1] - COUPLED_TANKS_R(2.3490689645048737) * s[7][k];
-        {
-            coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * COUPLED_TANKS_NX + 1] * s[15][k - j];
-            }
-            s[16][k] = acc;
-        }
-        s[17][k] = -a[(k) * COUPLED_TANKS_NX + 1] - s[16][k];
+        s[4][k] = (k == 0 ? -COUPLED_TANKS_R(1.879255171603899) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(1.252836781069266) * a[(k) * COUPLED_TANKS_NX + 0] - COUPLED_TANKS_R(1.879255171603899) * s[3][k];
+        s[8][k] = coupled_tanks_cauchy(b + 0, COUPLED_TANKS_NX, s[4], 1, k);
+        s[10][k] = (k == 0 ? COUPLED_TANKS_R(1.879255171603899) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(1.879255171603899) * s[3][k] - COUPLED_TANKS_R(1.252836781069266) * a[(k) * COUPLED_TANKS_NX + 0];
+        s[11][k] = coupled_tanks_cauchy(b + 1, COUPLED_TANKS_NX, s[10], 1, k);
+        s[12][k] = -a[(k) * COUPLED_TANKS_NX + 0] - s[8][k] - s[11][k];
+        s[8][k] = (k == 0 ? -COUPLED_TANKS_R(2.3490689645048737) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(1.5660459763365826) * a[(k) * COUPLED_TANKS_NX + 1] - COUPLED_TANKS_R(2.3490689645048737) * s[7][k];
+        s[11][k] = coupled_tanks_cauchy(b + 1, COUPLED_TANKS_NX, s[8], 1, k);
+        s[13][k] = -a[(k) * COUPLED_TANKS_NX + 1] - s[11][k];
         a[(k + 1) * COUPLED_TANKS_NX + 0] = s[5][k] / (coupled_tanks_real_t)(k + 1);
         a[(k + 1) * COUPLED_TANKS_NX + 1] = s[9][k] / (coupled_tanks_real_t)(k + 1);
-        b[(k + 1) * COUPLED_TANKS_NX + 0] = s[14][k] / (coupled_tanks_real_t)(k + 1);
-        b[(k + 1) * COUPLED_TANKS_NX + 1] = s[17][k] / (coupled_tanks_real_t)(k + 1);
+        b[(k + 1) * COUPLED_TANKS_NX + 0] = s[12][k] / (coupled_tanks_real_t)(k + 1);
+        b[(k + 1) * COUPLED_TANKS_NX + 1] = s[13][k] / (coupled_tanks_real_t)(k + 1);
     }
 }
 

@@ -50,7 +50,7 @@ typedef COUPLED_TANKS_REAL coupled_tanks_real_t;
 #define COUPLED_TANKS_ALGORITHM "simplified"
 /* Temporaries of the series kernel, and the arrays on the stack of the deepest call
  * (offline_init -> series -> series kernel), in bytes; add O(NX) scalars. */
-#define COUPLED_TANKS_SERIES_NTEMPS 18
+#define COUPLED_TANKS_SERIES_NTEMPS 14
 #define COUPLED_TANKS_STACK_BYTES ((COUPLED_TANKS_SERIES_NTEMPS + 2 * COUPLED_TANKS_NX + COUPLED_TANKS_NU) * (COUPLED_TANKS_SERIES_ORDER + 1) * sizeof(coupled_tanks_real_t))
 /* A conservative bound on the stack of coupled_tanks_controller_step and all it calls, in bytes:
  * its arrays and kernel temporaries, plus 32 words per frame of the deepest call chain. */

@@ -76,6 +76,32 @@ void damped_pendulum_descent(const damped_pendulum_real_t *DAMPED_PENDULUM_RESTR
     d[1] = t1;
 }
 
+/* sum_(j = 0..k) a[j sa] b[(k - j) sb]: coefficient k of a Cauchy product */
+static damped_pendulum_real_t damped_pendulum_cauchy(const damped_pendulum_real_t *a, int sa, const damped_pendulum_real_t *b, int sb, int k)
+{
+    damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
+    int j;
+    for (j = 0; j <= k; ++j) {
+        acc += a[j * sa] * b[(k - j) * sb];
+    }
+    return acc;
+}
+
+/* coefficient k of a Cauchy square: 2 sum_(j < k - j) a_j a_(k-j) (+ a_(k/2)^2) */
+static damped_pendulum_real_t damped_pendulum_cauchy_square(const damped_pendulum_real_t *a, int sa, int k)
+{
+    damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
+    int j;
+    for (j = 0; 2 * j < k; ++j) {
+        acc += a[j * sa] * a[(k - j) * sa];
+    }
+    acc = acc + acc;
+    if (k % 2 == 0) {
+        acc += a[(k / 2) * sa] * a[(k / 2) * sa];
+    }
+    return acc;
+}
+
 /* Power-series coefficients of x(t), lam(t) and u(t) of the PMP system (6)-(7).
  * Compact form: the body runs once per order k on the k-th coefficients (Lin
  * coefficient-wise, Mul as a Cauchy product, a square pairwise, Rate closing
@@ -86,7 +112,6 @@ static void damped_pendulum_series_kernel(const damped_pendulum_real_t *DAMPED_P
 {
     damped_pendulum_real_t s[DAMPED_PENDULUM_SERIES_NTEMPS][DAMPED_PENDULUM_SERIES_ORDER + 1];
     int i, k;
-    int j;
     for (i = 0; i < (DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NX; ++i) {
         a[i] = DAMPED_PENDULUM_R(0.0);
     }
@@ -109,57 +134,19 @@ static void damped_pendulum_series_kernel(const damped_pendulum_real_t *DAMPED_P
         if (k == DAMPED_PENDULUM_SERIES_ORDER) {
             break;
         }
-        {
-            damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
-            for (j = 0; 2 * j < k; ++j) {
-                acc += a[(j) * DAMPED_PENDULUM_NX + 0] * a[(k - j) * DAMPED_PENDULUM_NX + 0];
-            }
-            acc = acc + acc;
-            if (k % 2 == 0) {
-                acc += a[(k / 2) * DAMPED_PENDULUM_NX + 0] * a[(k / 2) * DAMPED_PENDULUM_NX + 0];
-            }
-            s[2][k] = acc;
-        }
-        {
-            damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
-            for (j = 0; 2 * j < k; ++j) {
-                acc += s[2][j] * s[2][k - j];
-            }
-            acc = acc + acc;
-            if (k % 2 == 0) {
-                acc += s[2][k / 2] * s[2][k / 2];
-            }
-            s[3][k] = acc;
-        }
-        {
-            damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[3][j] * a[(k - j) * DAMPED_PENDULUM_NX + 0];
-            }
-            s[4][k] = acc;
-        }
-        {
-            damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[2][j] * a[(k - j) * DAMPED_PENDULUM_NX + 0];
-            }
-            s[5][k] = acc;
-        }
-        s[6][k] = DAMPED_PENDULUM_R(4.0) * s[1][k] - DAMPED_PENDULUM_R(19.62) * a[(k) * DAMPED_PENDULUM_NX + 0] - DAMPED_PENDULUM_R(0.1635) * s[4][k] - DAMPED_PENDULUM_R(0.4) * a[(k) * DAMPED_PENDULUM_NX + 1] + DAMPED_PENDULUM_R(3.27) * s[5][k];
-        s[7][k] = (k == 0 ? -DAMPED_PENDULUM_R(19.62) : DAMPED_PENDULUM_R(0.0)) - DAMPED_PENDULUM_R(0.8175) * s[3][k] + DAMPED_PENDULUM_R(9.81) * s[2][k];
-        {
-            damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * DAMPED_PENDULUM_NX + 1] * s[7][k - j];
-            }
-            s[8][k] = acc;
-        }
-        s[9][k] = -a[(k) * DAMPED_PENDULUM_NX + 0] - s[8][k];
-        s[10][k] = -b[(k) * DAMPED_PENDULUM_NX + 0] - DAMPED_PENDULUM_R(0.1) * a[(k) * DAMPED_PENDULUM_NX + 1] + DAMPED_PENDULUM_R(0.4) * b[(k) * DAMPED_PENDULUM_NX + 1];
+        s[0][k] = damped_pendulum_cauchy_square(a + 0, DAMPED_PENDULUM_NX, k);
+        s[2][k] = damped_pendulum_cauchy_square(s[0], 1, k);
+        s[3][k] = damped_pendulum_cauchy(s[2], 1, a + 0, DAMPED_PENDULUM_NX, k);
+        s[4][k] = damped_pendulum_cauchy(s[0], 1, a + 0, DAMPED_PENDULUM_NX, k);
+        s[5][k] = DAMPED_PENDULUM_R(4.0) * s[1][k] - DAMPED_PENDULUM_R(19.62) * a[(k) * DAMPED_PENDULUM_NX + 0] - DAMPED_PENDULUM_R(0.1635) * s[3][k] - DAMPED_PENDULUM_R(0.4) * a[(k) * DAMPED_PENDULUM_NX + 1] + DAMPED_PENDULUM_R(3.27) * s[4][k];
+        s[3][k] = (k == 0 ? -DAMPED_PENDULUM_R(19.62) : DAMPED_PENDULUM_R(0.0)) - DAMPED_PENDULUM_R(0.8175) * s[2][k] + DAMPED_PENDULUM_R(9.81) * s[0][k];
+        s[4][k] = damped_pendulum_cauchy(b + 1, DAMPED_PENDULUM_NX, s[3], 1, k);
+        s[6][k] = -a[(k) * DAMPED_PENDULUM_NX + 0] - s[4][k];
+        s[4][k] = -b[(k) * DAMPED_PENDULUM_NX + 0] - DAMPED_PENDULUM_R(0.1) * a[(k) * DAMPED_PENDULUM_NX + 1] + DAMPED_PENDULUM_R(0.4) * b[(k) * DAMPED_PENDULUM_NX + 1];
         a[(k + 1) * DAMPED_PENDULUM_NX + 0] = a[(k) * DAMPED_PENDULUM_NX + 1] / (damped_pendulum_real_t)(k + 1);
-        a[(k + 1) * DAMPED_PENDULUM_NX + 1] = s[6][k] / (damped_pendulum_real_t)(k + 1);
-        b[(k + 1) * DAMPED_PENDULUM_NX + 0] = s[9][k] / (damped_pendulum_real_t)(k + 1);
-        b[(k + 1) * DAMPED_PENDULUM_NX + 1] = s[10][k] / (damped_pendulum_real_t)(k + 1);
+        a[(k + 1) * DAMPED_PENDULUM_NX + 1] = s[5][k] / (damped_pendulum_real_t)(k + 1);
+        b[(k + 1) * DAMPED_PENDULUM_NX + 0] = s[6][k] / (damped_pendulum_real_t)(k + 1);
+        b[(k + 1) * DAMPED_PENDULUM_NX + 1] = s[4][k] / (damped_pendulum_real_t)(k + 1);
     }
 }
 

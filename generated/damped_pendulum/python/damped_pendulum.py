@@ -177,7 +177,7 @@ def _series_kernel(x0, lam0):
     a = np.zeros((7, 2))
     b = np.zeros((7, 2))
     c = np.zeros((7, 1))
-    s = np.zeros((11, 7))
+    s = np.zeros((7, 7))
     a[0] = x0
     b[0] = lam0
     for k in range(7):
@@ -188,21 +188,21 @@ def _series_kernel(x0, lam0):
             break
         h = (k + 1) // 2
         acc = 2.0 * float(np.dot(a[:h, 0], a[k:k - h:-1, 0])) if h else 0.0
-        s[2, k] = acc + a[k // 2, 0] * a[k // 2, 0] if k % 2 == 0 else acc
+        s[0, k] = acc + a[k // 2, 0] * a[k // 2, 0] if k % 2 == 0 else acc
         h = (k + 1) // 2
-        acc = 2.0 * float(np.dot(s[2, :h], s[2, k:k - h:-1])) if h else 0.0
-        s[3, k] = acc + s[2, k // 2] * s[2, k // 2] if k % 2 == 0 else acc
-        s[4, k] = np.dot(s[3, :k + 1], a[k::-1, 0])
-        s[5, k] = np.dot(s[2, :k + 1], a[k::-1, 0])
-        s[6, k] = 4.0 * s[1, k] - 19.62 * a[k, 0] - 0.1635 * s[4, k] - 0.4 * a[k, 1] + 3.27 * s[5, k]
-        s[7, k] = (-19.62 if k == 0 else 0.0) - 0.8175 * s[3, k] + 9.81 * s[2, k]
-        s[8, k] = np.dot(b[:k + 1, 1], s[7, k::-1])
-        s[9, k] = -a[k, 0] - s[8, k]
-        s[10, k] = -b[k, 0] - 0.1 * a[k, 1] + 0.4 * b[k, 1]
+        acc = 2.0 * float(np.dot(s[0, :h], s[0, k:k - h:-1])) if h else 0.0
+        s[2, k] = acc + s[0, k // 2] * s[0, k // 2] if k % 2 == 0 else acc
+        s[3, k] = np.dot(s[2, :k + 1], a[k::-1, 0])
+        s[4, k] = np.dot(s[0, :k + 1], a[k::-1, 0])
+        s[5, k] = 4.0 * s[1, k] - 19.62 * a[k, 0] - 0.1635 * s[3, k] - 0.4 * a[k, 1] + 3.27 * s[4, k]
+        s[3, k] = (-19.62 if k == 0 else 0.0) - 0.8175 * s[2, k] + 9.81 * s[0, k]
+        s[4, k] = np.dot(b[:k + 1, 1], s[3, k::-1])
+        s[6, k] = -a[k, 0] - s[4, k]
+        s[4, k] = -b[k, 0] - 0.1 * a[k, 1] + 0.4 * b[k, 1]
         a[k + 1, 0] = a[k, 1] / (k + 1)
-        a[k + 1, 1] = s[6, k] / (k + 1)
-        b[k + 1, 0] = s[9, k] / (k + 1)
-        b[k + 1, 1] = s[10, k] / (k + 1)
+        a[k + 1, 1] = s[5, k] / (k + 1)
+        b[k + 1, 0] = s[6, k] / (k + 1)
+        b[k + 1, 1] = s[4, k] / (k + 1)
     return a, b, c
 
 

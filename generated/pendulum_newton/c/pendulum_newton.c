@@ -145,6 +145,32 @@ void pendulum_newton_newton_normal(const pendulum_newton_real_t *PENDULUM_NEWTON
     g[1] = t18;
 }
 
+/* sum_(j = 0..k) a[j sa] b[(k - j) sb]: coefficient k of a Cauchy product */
+static pendulum_newton_real_t pendulum_newton_cauchy(const pendulum_newton_real_t *a, int sa, const pendulum_newton_real_t *b, int sb, int k)
+{
+    pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+    int j;
+    for (j = 0; j <= k; ++j) {
+        acc += a[j * sa] * b[(k - j) * sb];
+    }
+    return acc;
+}
+
+/* coefficient k of a Cauchy square: 2 sum_(j < k - j) a_j a_(k-j) (+ a_(k/2)^2) */
+static pendulum_newton_real_t pendulum_newton_cauchy_square(const pendulum_newton_real_t *a, int sa, int k)
+{
+    pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+    int j;
+    for (j = 0; 2 * j < k; ++j) {
+        acc += a[j * sa] * a[(k - j) * sa];
+    }
+    acc = acc + acc;
+    if (k % 2 == 0) {
+        acc += a[(k / 2) * sa] * a[(k / 2) * sa];
+    }
+    return acc;
+}
+
 /* Power-series coefficients of x(t), lam(t) and u(t) of the PMP system (6)-(7).
  * Compact form: the body runs once per order k on the k-th coefficients (Lin
  * coefficient-wise, Mul as a Cauchy product, a square pairwise, Rate closing
@@ -155,7 +181,6 @@ static void pendulum_newton_series_kernel(const pendulum_newton_real_t *PENDULUM
 {
     pendulum_newton_real_t s[PENDULUM_NEWTON_SERIES_NTEMPS][PENDULUM_NEWTON_SERIES_ORDER + 1];
     int i, k;
-    int j;
     for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX; ++i) {
         a[i] = PENDULUM_NEWTON_R(0.0);
     }
@@ -178,57 +203,19 @@ static void pendulum_newton_series_kernel(const pendulum_newton_real_t *PENDULUM
         if (k == PENDULUM_NEWTON_SERIES_ORDER) {
             break;
         }
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; 2 * j < k; ++j) {
-                acc += a[(j) * PENDULUM_NEWTON_NX + 0] * a[(k - j) * PENDULUM_NEWTON_NX + 0];
-            }
-            acc = acc + acc;
-            if (k % 2 == 0) {
-                acc += a[(k / 2) * PENDULUM_NEWTON_NX + 0] * a[(k / 2) * PENDULUM_NEWTON_NX + 0];
-            }
-            s[2][k] = acc;
-        }
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; 2 * j < k; ++j) {
-                acc += s[2][j] * s[2][k - j];
-            }
-            acc = acc + acc;
-            if (k % 2 == 0) {
-                acc += s[2][k / 2] * s[2][k / 2];
-            }
-            s[3][k] = acc;
-        }
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[3][j] * a[(k - j) * PENDULUM_NEWTON_NX + 0];
-            }
-            s[4][k] = acc;
-        }
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[2][j] * a[(k - j) * PENDULUM_NEWTON_NX + 0];
-            }
-            s[5][k] = acc;
-        }
-        s[6][k] = PENDULUM_NEWTON_R(4.0) * s[1][k] - PENDULUM_NEWTON_R(19.62) * a[(k) * PENDULUM_NEWTON_NX + 0] - PENDULUM_NEWTON_R(0.1635) * s[4][k] - PENDULUM_NEWTON_R(0.4) * a[(k) * PENDULUM_NEWTON_NX + 1] + PENDULUM_NEWTON_R(3.27) * s[5][k];
-        s[7][k] = (k == 0 ? -PENDULUM_NEWTON_R(19.62) : PENDULUM_NEWTON_R(0.0)) - PENDULUM_NEWTON_R(0.8175) * s[3][k] + PENDULUM_NEWTON_R(9.81) * s[2][k];
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * PENDULUM_NEWTON_NX + 1] * s[7][k - j];
-            }
-            s[8][k] = acc;
-        }
-        s[9][k] = -a[(k) * PENDULUM_NEWTON_NX + 0] - s[8][k];
-        s[10][k] = -b[(k) * PENDULUM_NEWTON_NX + 0] - PENDULUM_NEWTON_R(0.1) * a[(k) * PENDULUM_NEWTON_NX + 1] + PENDULUM_NEWTON_R(0.4) * b[(k) * PENDULUM_NEWTON_NX + 1];
+        s[0][k] = pendulum_newton_cauchy_square(a + 0, PENDULUM_NEWTON_NX, k);
+        s[2][k] = pendulum_newton_cauchy_square(s[0], 1, k);
+        s[3][k] = pendulum_newton_cauchy(s[2], 1, a + 0, PENDULUM_NEWTON_NX, k);
+        s[4][k] = pendulum_newton_cauchy(s[0], 1, a + 0, PENDULUM_NEWTON_NX, k);
+        s[5][k] = PENDULUM_NEWTON_R(4.0) * s[1][k] - PENDULUM_NEWTON_R(19.62) * a[(k) * PENDULUM_NEWTON_NX + 0] - PENDULUM_NEWTON_R(0.1635) * s[3][k] - PENDULUM_NEWTON_R(0.4) * a[(k) * PENDULUM_NEWTON_NX + 1] + PENDULUM_NEWTON_R(3.27) * s[4][k];
+        s[3][k] = (k == 0 ? -PENDULUM_NEWTON_R(19.62) : PENDULUM_NEWTON_R(0.0)) - PENDULUM_NEWTON_R(0.8175) * s[2][k] + PENDULUM_NEWTON_R(9.81) * s[0][k];
+        s[4][k] = pendulum_newton_cauchy(b + 1, PENDULUM_NEWTON_NX, s[3], 1, k);
+        s[6][k] = -a[(k) * PENDULUM_NEWTON_NX + 0] - s[4][k];
+        s[4][k] = -b[(k) * PENDULUM_NEWTON_NX + 0] - PENDULUM_NEWTON_R(0.1) * a[(k) * PENDULUM_NEWTON_NX + 1] + PENDULUM_NEWTON_R(0.4) * b[(k) * PENDULUM_NEWTON_NX + 1];
         a[(k + 1) * PENDULUM_NEWTON_NX + 0] = a[(k) * PENDULUM_NEWTON_NX + 1] / (pendulum_newton_real_t)(k + 1);
-        a[(k + 1) * PENDULUM_NEWTON_NX + 1] = s[6][k] / (pendulum_newton_real_t)(k + 1);
-        b[(k + 1) * PENDULUM_NEWTON_NX + 0] = s[9][k] / (pendulum_newton_real_t)(k + 1);
-        b[(k + 1) * PENDULUM_NEWTON_NX + 1] = s[10][k] / (pendulum_newton_real_t)(k + 1);
+        a[(k + 1) * PENDULUM_NEWTON_NX + 1] = s[5][k] / (pendulum_newton_real_t)(k + 1);
+        b[(k + 1) * PENDULUM_NEWTON_NX + 0] = s[6][k] / (pendulum_newton_real_t)(k + 1);
+        b[(k + 1) * PENDULUM_NEWTON_NX + 1] = s[4][k] / (pendulum_newton_real_t)(k + 1);
     }
 }
 
@@ -236,15 +223,14 @@ static void pendulum_newton_series_kernel(const pendulum_newton_real_t *PENDULUM
  * Compact form: the body runs once per order k on the k-th coefficients (Lin
  * coefficient-wise, Mul as a Cauchy product, a square pairwise, Rate closing
  * x[k+1] = xdot[k] / (k+1)); at k = M only the stored series' part runs. */
-static void pendulum_newton_newton_series(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT x0,
+static void pendulum_newton_newton_series_rows(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT x0,
     const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT lam0,
     const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT r,
     const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT uref, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT a,
-    pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT b, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT c)
+    pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT b, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT c,
+    pendulum_newton_real_t s[][PENDULUM_NEWTON_SERIES_ORDER + 1])
 {
-    pendulum_newton_real_t s[12][PENDULUM_NEWTON_SERIES_ORDER + 1];
     int i, k;
-    int j;
     for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 2; ++i) {
         a[i] = PENDULUM_NEWTON_R(0.0);
     }
@@ -263,69 +249,35 @@ static void pendulum_newton_newton_series(const pendulum_newton_real_t *PENDULUM
     for (k = 0; ; ++k) {
         s[0][k] = PENDULUM_NEWTON_R(4.0) * b[(k) * 2 + 1];
         s[1][k] = -s[0][k];
-        s[2][k] = (k == 0 ? uref[0] : PENDULUM_NEWTON_R(0.0)) + s[1][k];
-        c[k * 1 + 0] = s[2][k];
+        s[0][k] = (k == 0 ? uref[0] : PENDULUM_NEWTON_R(0.0)) + s[1][k];
+        c[k * 1 + 0] = s[0][k];
         if (k == PENDULUM_NEWTON_SERIES_ORDER) {
             break;
         }
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; 2 * j < k; ++j) {
-                acc += a[(j) * 2 + 0] * a[(k - j) * 2 + 0];
-            }
-            acc = acc + acc;
-            if (k % 2 == 0) {
-                acc += a[(k / 2) * 2 + 0] * a[(k / 2) * 2 + 0];
-            }
-            s[3][k] = acc;
-        }
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; 2 * j < k; ++j) {
-                acc += s[3][j] * s[3][k - j];
-            }
-            acc = acc + acc;
-            if (k % 2 == 0) {
-                acc += s[3][k / 2] * s[3][k / 2];
-            }
-            s[4][k] = acc;
-        }
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[4][j] * a[(k - j) * 2 + 0];
-            }
-            s[5][k] = acc;
-        }
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[3][j] * a[(k - j) * 2 + 0];
-            }
-            s[6][k] = acc;
-        }
-        s[7][k] = PENDULUM_NEWTON_R(4.0) * s[2][k] - PENDULUM_NEWTON_R(19.62) * a[(k) * 2 + 0] - PENDULUM_NEWTON_R(0.1635) * s[5][k] - PENDULUM_NEWTON_R(0.4) * a[(k) * 2 + 1] + PENDULUM_NEWTON_R(3.27) * s[6][k];
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 2 + 1] * s[3][k - j];
-            }
-            s[8][k] = acc;
-        }
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 2 + 1] * s[4][k - j];
-            }
-            s[9][k] = acc;
-        }
-        s[10][k] = (k == 0 ? r[0] : PENDULUM_NEWTON_R(0.0)) - a[(k) * 2 + 0] + PENDULUM_NEWTON_R(19.62) * b[(k) * 2 + 1] - PENDULUM_NEWTON_R(9.81) * s[8][k] + PENDULUM_NEWTON_R(0.8175) * s[9][k];
-        s[11][k] = -b[(k) * 2 + 0] - PENDULUM_NEWTON_R(0.1) * a[(k) * 2 + 1] + PENDULUM_NEWTON_R(0.1) * (k == 0 ? r[1] : PENDULUM_NEWTON_R(0.0)) + PENDULUM_NEWTON_R(0.4) * b[(k) * 2 + 1];
+        s[1][k] = pendulum_newton_cauchy_square(a + 0, 2, k);
+        s[2][k] = pendulum_newton_cauchy_square(s[1], 1, k);
+        s[3][k] = pendulum_newton_cauchy(s[2], 1, a + 0, 2, k);
+        s[4][k] = pendulum_newton_cauchy(s[1], 1, a + 0, 2, k);
+        s[5][k] = PENDULUM_NEWTON_R(4.0) * s[0][k] - PENDULUM_NEWTON_R(19.62) * a[(k) * 2 + 0] - PENDULUM_NEWTON_R(0.1635) * s[3][k] - PENDULUM_NEWTON_R(0.4) * a[(k) * 2 + 1] + PENDULUM_NEWTON_R(3.27) * s[4][k];
+        s[3][k] = pendulum_newton_cauchy(b + 1, 2, s[1], 1, k);
+        s[4][k] = pendulum_newton_cauchy(b + 1, 2, s[2], 1, k);
+        s[6][k] = (k == 0 ? r[0] : PENDULUM_NEWTON_R(0.0)) - a[(k) * 2 + 0] + PENDULUM_NEWTON_R(19.62) * b[(k) * 2 + 1] - PENDULUM_NEWTON_R(9.81) * s[3][k] + PENDULUM_NEWTON_R(0.8175) * s[4][k];
+        s[3][k] = -b[(k) * 2 + 0] - PENDULUM_NEWTON_R(0.1) * a[(k) * 2 + 1] + PENDULUM_NEWTON_R(0.1) * (k == 0 ? r[1] : PENDULUM_NEWTON_R(0.0)) + PENDULUM_NEWTON_R(0.4) * b[(k) * 2 + 1];
         a[(k + 1) * 2 + 0] = a[(k) * 2 + 1] / (pendulum_newton_real_t)(k + 1);
-        a[(k + 1) * 2 + 1] = s[7][k] / (pendulum_newton_real_t)(k + 1);
-        b[(k + 1) * 2 + 0] = s[10][k] / (pendulum_newton_real_t)(k + 1);
-        b[(k + 1) * 2 + 1] = s[11][k] / (pendulum_newton_real_t)(k + 1);
+        a[(k + 1) * 2 + 1] = s[5][k] / (pendulum_newton_real_t)(k + 1);
+        b[(k + 1) * 2 + 0] = s[6][k] / (pendulum_newton_real_t)(k + 1);
+        b[(k + 1) * 2 + 1] = s[3][k] / (pendulum_newton_real_t)(k + 1);
     }
+}
+
+static void pendulum_newton_newton_series(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT x0,
+    const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT lam0,
+    const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT r,
+    const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT uref, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT a,
+    pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT b, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT c)
+{
+    pendulum_newton_real_t s[7][PENDULUM_NEWTON_SERIES_ORDER + 1];
+    pendulum_newton_newton_series_rows(x0, lam0, r, uref, a, b, c, s);
 }
 
 /* Forward sensitivities of newton_series along 2 direction(s), with its own series (order 8).
@@ -342,18 +294,8 @@ static void pendulum_newton_newton_tangent(const pendulum_newton_real_t *PENDULU
     pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT da, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT db,
     pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT dc)
 {
-    pendulum_newton_real_t s[56][PENDULUM_NEWTON_SERIES_ORDER + 1];
-    int i, k;
-    int j;
-    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 2; ++i) {
-        a[i] = PENDULUM_NEWTON_R(0.0);
-    }
-    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 2; ++i) {
-        b[i] = PENDULUM_NEWTON_R(0.0);
-    }
-    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 1; ++i) {
-        c[i] = PENDULUM_NEWTON_R(0.0);
-    }
+    pendulum_newton_real_t s[10][PENDULUM_NEWTON_SERIES_ORDER + 1];
+    int i, k, jd;
     for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 4; ++i) {
         da[i] = PENDULUM_NEWTON_R(0.0);
     }
@@ -363,257 +305,46 @@ static void pendulum_newton_newton_tangent(const pendulum_newton_real_t *PENDULU
     for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 2; ++i) {
         dc[i] = PENDULUM_NEWTON_R(0.0);
     }
-    for (i = 0; i < 2; ++i) {
-        a[i] = x0[i];
-    }
-    for (i = 0; i < 2; ++i) {
-        b[i] = lam0[i];
-    }
     for (i = 0; i < 4; ++i) {
         da[i] = dx0[i];
     }
     for (i = 0; i < 4; ++i) {
         db[i] = dlam0[i];
     }
-    for (k = 0; ; ++k) {
-        s[0][k] = PENDULUM_NEWTON_R(4.0) * b[(k) * 2 + 1];
-        s[1][k] = PENDULUM_NEWTON_R(4.0) * db[(k) * 4 + 1];
-        s[2][k] = PENDULUM_NEWTON_R(4.0) * db[(k) * 4 + 3];
-        s[3][k] = -s[0][k];
-        s[4][k] = -s[1][k];
-        s[5][k] = -s[2][k];
-        s[6][k] = (k == 0 ? uref[0] : PENDULUM_NEWTON_R(0.0)) + s[3][k];
-        s[7][k] = s[4][k];
-        s[8][k] = s[5][k];
-        c[k * 1 + 0] = s[6][k];
-        dc[k * 2 + 0] = s[7][k];
-        dc[k * 2 + 1] = s[8][k];
-        if (k == PENDULUM_NEWTON_SERIES_ORDER) {
-            break;
+    pendulum_newton_newton_series_rows(x0, lam0, r, uref, a, b, c, s);
+    for (jd = 0; jd < 2; ++jd) {
+        for (k = 0; ; ++k) {
+            s[0][k] = PENDULUM_NEWTON_R(4.0) * db[(k) * 4 + jd * 2 + 1];
+            s[3][k] = -s[0][k];
+            s[0][k] = s[3][k];
+            dc[k * 2 + jd * 1 + 0] = s[0][k];
+            if (k == PENDULUM_NEWTON_SERIES_ORDER) {
+                break;
+            }
+            s[3][k] = pendulum_newton_cauchy(a + 0, 2, da + jd * 2 + 0, 4, k);
+            s[4][k] = PENDULUM_NEWTON_R(2.0) * s[3][k];
+            s[3][k] = pendulum_newton_cauchy(s[1], 1, s[4], 1, k);
+            s[5][k] = PENDULUM_NEWTON_R(2.0) * s[3][k];
+            s[3][k] = pendulum_newton_cauchy(s[2], 1, da + jd * 2 + 0, 4, k);
+            s[6][k] = pendulum_newton_cauchy(a + 0, 2, s[5], 1, k);
+            s[7][k] = s[3][k] + s[6][k];
+            s[3][k] = pendulum_newton_cauchy(s[1], 1, da + jd * 2 + 0, 4, k);
+            s[6][k] = pendulum_newton_cauchy(a + 0, 2, s[4], 1, k);
+            s[8][k] = s[3][k] + s[6][k];
+            s[3][k] = PENDULUM_NEWTON_R(4.0) * s[0][k] - PENDULUM_NEWTON_R(19.62) * da[(k) * 4 + jd * 2 + 0] - PENDULUM_NEWTON_R(0.1635) * s[7][k] - PENDULUM_NEWTON_R(0.4) * da[(k) * 4 + jd * 2 + 1] + PENDULUM_NEWTON_R(3.27) * s[8][k];
+            s[6][k] = pendulum_newton_cauchy(b + 1, 2, s[4], 1, k);
+            s[7][k] = pendulum_newton_cauchy(s[1], 1, db + jd * 2 + 1, 4, k);
+            s[8][k] = s[6][k] + s[7][k];
+            s[6][k] = pendulum_newton_cauchy(b + 1, 2, s[5], 1, k);
+            s[7][k] = pendulum_newton_cauchy(s[2], 1, db + jd * 2 + 1, 4, k);
+            s[9][k] = s[6][k] + s[7][k];
+            s[6][k] = -da[(k) * 4 + jd * 2 + 0] + PENDULUM_NEWTON_R(19.62) * db[(k) * 4 + jd * 2 + 1] - PENDULUM_NEWTON_R(9.81) * s[8][k] + PENDULUM_NEWTON_R(0.8175) * s[9][k];
+            s[7][k] = -db[(k) * 4 + jd * 2 + 0] - PENDULUM_NEWTON_R(0.1) * da[(k) * 4 + jd * 2 + 1] + PENDULUM_NEWTON_R(0.4) * db[(k) * 4 + jd * 2 + 1];
+            da[(k + 1) * 4 + jd * 2 + 0] = da[(k) * 4 + jd * 2 + 1] / (pendulum_newton_real_t)(k + 1);
+            da[(k + 1) * 4 + jd * 2 + 1] = s[3][k] / (pendulum_newton_real_t)(k + 1);
+            db[(k + 1) * 4 + jd * 2 + 0] = s[6][k] / (pendulum_newton_real_t)(k + 1);
+            db[(k + 1) * 4 + jd * 2 + 1] = s[7][k] / (pendulum_newton_real_t)(k + 1);
         }
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; 2 * j < k; ++j) {
-                acc += a[(j) * 2 + 0] * a[(k - j) * 2 + 0];
-            }
-            acc = acc + acc;
-            if (k % 2 == 0) {
-                acc += a[(k / 2) * 2 + 0] * a[(k / 2) * 2 + 0];
-            }
-            s[9][k] = acc;
-        }
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += a[(j) * 2 + 0] * da[(k - j) * 4 + 0];
-            }
-            s[10][k] = acc;
-        }
-        s[11][k] = PENDULUM_NEWTON_R(2.0) * s[10][k];
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += a[(j) * 2 + 0] * da[(k - j) * 4 + 2];
-            }
-            s[12][k] = acc;
-        }
-        s[13][k] = PENDULUM_NEWTON_R(2.0) * s[12][k];
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; 2 * j < k; ++j) {
-                acc += s[9][j] * s[9][k - j];
-            }
-            acc = acc + acc;
-            if (k % 2 == 0) {
-                acc += s[9][k / 2] * s[9][k / 2];
-            }
-            s[14][k] = acc;
-        }
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[9][j] * s[11][k - j];
-            }
-            s[15][k] = acc;
-        }
-        s[16][k] = PENDULUM_NEWTON_R(2.0) * s[15][k];
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[9][j] * s[13][k - j];
-            }
-            s[17][k] = acc;
-        }
-        s[18][k] = PENDULUM_NEWTON_R(2.0) * s[17][k];
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[14][j] * a[(k - j) * 2 + 0];
-            }
-            s[19][k] = acc;
-        }
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[14][j] * da[(k - j) * 4 + 0];
-            }
-            s[20][k] = acc;
-        }
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += a[(j) * 2 + 0] * s[16][k - j];
-            }
-            s[21][k] = acc;
-        }
-        s[22][k] = s[20][k] + s[21][k];
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[14][j] * da[(k - j) * 4 + 2];
-            }
-            s[23][k] = acc;
-        }
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += a[(j) * 2 + 0] * s[18][k - j];
-            }
-            s[24][k] = acc;
-        }
-        s[25][k] = s[23][k] + s[24][k];
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[9][j] * a[(k - j) * 2 + 0];
-            }
-            s[26][k] = acc;
-        }
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[9][j] * da[(k - j) * 4 + 0];
-            }
-            s[27][k] = acc;
-        }
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += a[(j) * 2 + 0] * s[11][k - j];
-            }
-            s[28][k] = acc;
-        }
-        s[29][k] = s[27][k] + s[28][k];
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[9][j] * da[(k - j) * 4 + 2];
-            }
-            s[30][k] = acc;
-        }
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += a[(j) * 2 + 0] * s[13][k - j];
-            }
-            s[31][k] = acc;
-        }
-        s[32][k] = s[30][k] + s[31][k];
-        s[33][k] = PENDULUM_NEWTON_R(4.0) * s[6][k] - PENDULUM_NEWTON_R(19.62) * a[(k) * 2 + 0] - PENDULUM_NEWTON_R(0.1635) * s[19][k] - PENDULUM_NEWTON_R(0.4) * a[(k) * 2 + 1] + PENDULUM_NEWTON_R(3.27) * s[26][k];
-        s[34][k] = PENDULUM_NEWTON_R(4.0) * s[7][k] - PENDULUM_NEWTON_R(19.62) * da[(k) * 4 + 0] - PENDULUM_NEWTON_R(0.1635) * s[22][k] - PENDULUM_NEWTON_R(0.4) * da[(k) * 4 + 1] + PENDULUM_NEWTON_R(3.27) * s[29][k];
-        s[35][k] = PENDULUM_NEWTON_R(4.0) * s[8][k] - PENDULUM_NEWTON_R(19.62) * da[(k) * 4 + 2] - PENDULUM_NEWTON_R(0.1635) * s[25][k] - PENDULUM_NEWTON_R(0.4) * da[(k) * 4 + 3] + PENDULUM_NEWTON_R(3.27) * s[32][k];
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 2 + 1] * s[9][k - j];
-            }
-            s[36][k] = acc;
-        }
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 2 + 1] * s[11][k - j];
-            }
-            s[37][k] = acc;
-        }
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[9][j] * db[(k - j) * 4 + 1];
-            }
-            s[38][k] = acc;
-        }
-        s[39][k] = s[37][k] + s[38][k];
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 2 + 1] * s[13][k - j];
-            }
-            s[40][k] = acc;
-        }
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[9][j] * db[(k - j) * 4 + 3];
-            }
-            s[41][k] = acc;
-        }
-        s[42][k] = s[40][k] + s[41][k];
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 2 + 1] * s[14][k - j];
-            }
-            s[43][k] = acc;
-        }
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 2 + 1] * s[16][k - j];
-            }
-            s[44][k] = acc;
-        }
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[14][j] * db[(k - j) * 4 + 1];
-            }
-            s[45][k] = acc;
-        }
-        s[46][k] = s[44][k] + s[45][k];
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * 2 + 1] * s[18][k - j];
-            }
-            s[47][k] = acc;
-        }
-        {
-            pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[14][j] * db[(k - j) * 4 + 3];
-            }
-            s[48][k] = acc;
-        }
-        s[49][k] = s[47][k] + s[48][k];
-        s[50][k] = (k == 0 ? r[0] : PENDULUM_NEWTON_R(0.0)) - a[(k) * 2 + 0] + PENDULUM_NEWTON_R(19.62) * b[(k) * 2 + 1] - PENDULUM_NEWTON_R(9.81) * s[36][k] + PENDULUM_NEWTON_R(0.8175) * s[43][k];
-        s[51][k] = -da[(k) * 4 + 0] + PENDULUM_NEWTON_R(19.62) * db[(k) * 4 + 1] - PENDULUM_NEWTON_R(9.81) * s[39][k] + PENDULUM_NEWTON_R(0.8175) * s[46][k];
-        s[52][k] = -da[(k) * 4 + 2] + PENDULUM_NEWTON_R(19.62) * db[(k) * 4 + 3] - PENDULUM_NEWTON_R(9.81) * s[42][k] + PENDULUM_NEWTON_R(0.8175) * s[49][k];
-        s[53][k] = -b[(k) * 2 + 0] - PENDULUM_NEWTON_R(0.1) * a[(k) * 2 + 1] + PENDULUM_NEWTON_R(0.1) * (k == 0 ? r[1] : PENDULUM_NEWTON_R(0.0)) + PENDULUM_NEWTON_R(0.4) * b[(k) * 2 + 1];
-        s[54][k] = -db[(k) * 4 + 0] - PENDULUM_NEWTON_R(0.1) * da[(k) * 4 + 1] + PENDULUM_NEWTON_R(0.4) * db[(k) * 4 + 1];
-        s[55][k] = -db[(k) * 4 + 2] - PENDULUM_NEWTON_R(0.1) * da[(k) * 4 + 3] + PENDULUM_NEWTON_R(0.4) * db[(k) * 4 + 3];
-        a[(k + 1) * 2 + 0] = a[(k) * 2 + 1] / (pendulum_newton_real_t)(k + 1);
-        da[(k + 1) * 4 + 0] = da[(k) * 4 + 1] / (pendulum_newton_real_t)(k + 1);
-        da[(k + 1) * 4 + 2] = da[(k) * 4 + 3] / (pendulum_newton_real_t)(k + 1);
-        a[(k + 1) * 2 + 1] = s[33][k] / (pendulum_newton_real_t)(k + 1);
-        da[(k + 1) * 4 + 1] = s[34][k] / (pendulum_newton_real_t)(k + 1);
-        da[(k + 1) * 4 + 3] = s[35][k] / (pendulum_newton_real_t)(k + 1);
-        b[(k + 1) * 2 + 0] = s[50][k] / (pendulum_newton_real_t)(k + 1);
-        db[(k + 1) * 4 + 0] = s[51][k] / (pendulum_newton_real_t)(k + 1);
-        db[(k + 1) * 4 + 2] = s[52][k] / (pendulum_newton_real_t)(k + 1);
-        b[(k + 1) * 2 + 1] = s[53][k] / (pendulum_newton_real_t)(k + 1);
-        db[(k + 1) * 4 + 1] = s[54][k] / (pendulum_newton_real_t)(k + 1);
-        db[(k + 1) * 4 + 3] = s[55][k] / (pendulum_newton_real_t)(k + 1);
     }
 }
 

@@ -75,11 +75,11 @@ typedef PENDULUM_NEWTON_REAL pendulum_newton_real_t;
 #define PENDULUM_NEWTON_NOT_CONVERGED 1
 /* Temporaries of the series kernel, and the arrays on the stack of the deepest call
  * (offline_init -> series -> series kernel), in bytes; add O(NX) scalars. */
-#define PENDULUM_NEWTON_SERIES_NTEMPS 11
+#define PENDULUM_NEWTON_SERIES_NTEMPS 7
 #define PENDULUM_NEWTON_STACK_BYTES ((PENDULUM_NEWTON_SERIES_NTEMPS + 2 * PENDULUM_NEWTON_NX + PENDULUM_NEWTON_NU) * (PENDULUM_NEWTON_SERIES_ORDER + 1) * sizeof(pendulum_newton_real_t))
 /* A conservative bound on the stack of pendulum_newton_controller_step and all it calls, in bytes:
  * its arrays and kernel temporaries, plus 32 words per frame of the deepest call chain. */
-#define PENDULUM_NEWTON_STEP_STACK_BYTES (1096 * sizeof(pendulum_newton_real_t) + 8 * 32 * sizeof(void *))
+#define PENDULUM_NEWTON_STEP_STACK_BYTES (592 * sizeof(pendulum_newton_real_t) + 8 * 32 * sizeof(void *))
 
 /* Expansion point x-bar of the Taylor model (states: theta, omega). */
 #define PENDULUM_NEWTON_X_BAR { PENDULUM_NEWTON_R(0.0), PENDULUM_NEWTON_R(0.0) }

@@ -269,7 +269,7 @@ def _series_kernel(x0, lam0):
     a = np.zeros((9, 2))
     b = np.zeros((9, 2))
     c = np.zeros((9, 1))
-    s = np.zeros((11, 9))
+    s = np.zeros((7, 9))
     a[0] = x0
     b[0] = lam0
     for k in range(9):
@@ -280,21 +280,21 @@ def _series_kernel(x0, lam0):
             break
         h = (k + 1) // 2
         acc = 2.0 * float(np.dot(a[:h, 0], a[k:k - h:-1, 0])) if h else 0.0
-        s[2, k] = acc + a[k // 2, 0] * a[k // 2, 0] if k % 2 == 0 else acc
+        s[0, k] = acc + a[k // 2, 0] * a[k // 2, 0] if k % 2 == 0 else acc
         h = (k + 1) // 2
-        acc = 2.0 * float(np.dot(s[2, :h], s[2, k:k - h:-1])) if h else 0.0
-        s[3, k] = acc + s[2, k // 2] * s[2, k // 2] if k % 2 == 0 else acc
-        s[4, k] = np.dot(s[3, :k + 1], a[k::-1, 0])
-        s[5, k] = np.dot(s[2, :k + 1], a[k::-1, 0])
-        s[6, k] = 4.0 * s[1, k] - 19.62 * a[k, 0] - 0.1635 * s[4, k] - 0.4 * a[k, 1] + 3.27 * s[5, k]
-        s[7, k] = (-19.62 if k == 0 else 0.0) - 0.8175 * s[3, k] + 9.81 * s[2, k]
-        s[8, k] = np.dot(b[:k + 1, 1], s[7, k::-1])
-        s[9, k] = -a[k, 0] - s[8, k]
-        s[10, k] = -b[k, 0] - 0.1 * a[k, 1] + 0.4 * b[k, 1]
+        acc = 2.0 * float(np.dot(s[0, :h], s[0, k:k - h:-1])) if h else 0.0
+        s[2, k] = acc + s[0, k // 2] * s[0, k // 2] if k % 2 == 0 else acc
+        s[3, k] = np.dot(s[2, :k + 1], a[k::-1, 0])
+        s[4, k] = np.dot(s[0, :k + 1], a[k::-1, 0])
+        s[5, k] = 4.0 * s[1, k] - 19.62 * a[k, 0] - 0.1635 * s[3, k] - 0.4 * a[k, 1] + 3.27 * s[4, k]
+        s[3, k] = (-19.62 if k == 0 else 0.0) - 0.8175 * s[2, k] + 9.81 * s[0, k]
+        s[4, k] = np.dot(b[:k + 1, 1], s[3, k::-1])
+        s[6, k] = -a[k, 0] - s[4, k]
+        s[4, k] = -b[k, 0] - 0.1 * a[k, 1] + 0.4 * b[k, 1]
         a[k + 1, 0] = a[k, 1] / (k + 1)
-        a[k + 1, 1] = s[6, k] / (k + 1)
-        b[k + 1, 0] = s[9, k] / (k + 1)
-        b[k + 1, 1] = s[10, k] / (k + 1)
+        a[k + 1, 1] = s[5, k] / (k + 1)
+        b[k + 1, 0] = s[6, k] / (k + 1)
+        b[k + 1, 1] = s[4, k] / (k + 1)
     return a, b, c
 
 
@@ -303,33 +303,33 @@ def _newton_series(x0, lam0, r, uref):
     a = np.zeros((9, 2))
     b = np.zeros((9, 2))
     c = np.zeros((9, 1))
-    s = np.zeros((12, 9))
+    s = np.zeros((7, 9))
     a[0] = x0
     b[0] = lam0
     for k in range(9):
         s[0, k] = 4.0 * b[k, 1]
         s[1, k] = -s[0, k]
-        s[2, k] = (uref[0] if k == 0 else 0.0) + s[1, k]
-        c[k, 0] = s[2, k]
+        s[0, k] = (uref[0] if k == 0 else 0.0) + s[1, k]
+        c[k, 0] = s[0, k]
         if k == 8:
             break
         h = (k + 1) // 2
         acc = 2.0 * float(np.dot(a[:h, 0], a[k:k - h:-1, 0])) if h else 0.0
-        s[3, k] = acc + a[k // 2, 0] * a[k // 2, 0] if k % 2 == 0 else acc
+        s[1, k] = acc + a[k // 2, 0] * a[k // 2, 0] if k % 2 == 0 else acc
         h = (k + 1) // 2
-        acc = 2.0 * float(np.dot(s[3, :h], s[3, k:k - h:-1])) if h else 0.0
-        s[4, k] = acc + s[3, k // 2] * s[3, k // 2] if k % 2 == 0 else acc
-        s[5, k] = np.dot(s[4, :k + 1], a[k::-1, 0])
-        s[6, k] = np.dot(s[3, :k + 1], a[k::-1, 0])
-        s[7, k] = 4.0 * s[2, k] - 19.62 * a[k, 0] - 0.1635 * s[5, k] - 0.4 * a[k, 1] + 3.27 * s[6, k]
-        s[8, k] = np.dot(b[:k + 1, 1], s[3, k::-1])
-        s[9, k] = np.dot(b[:k + 1, 1], s[4, k::-1])
-        s[10, k] = (r[0] if k == 0 else 0.0) - a[k, 0] + 19.62 * b[k, 1] - 9.81 * s[8, k] + 0.8175 * s[9, k]
-        s[11, k] = -b[k, 0] - 0.1 * a[k, 1] + 0.1 * (r[1] if k == 0 else 0.0) + 0.4 * b[k, 1]
+        acc = 2.0 * float(np.dot(s[1, :h], s[1, k:k - h:-1])) if h else 0.0
+        s[2, k] = acc + s[1, k // 2] * s[1, k // 2] if k % 2 == 0 else acc
+        s[3, k] = np.dot(s[2, :k + 1], a[k::-1, 0])
+        s[4, k] = np.dot(s[1, :k + 1], a[k::-1, 0])
+        s[5, k] = 4.0 * s[0, k] - 19.62 * a[k, 0] - 0.1635 * s[3, k] - 0.4 * a[k, 1] + 3.27 * s[4, k]
+        s[3, k] = np.dot(b[:k + 1, 1], s[1, k::-1])
+        s[4, k] = np.dot(b[:k + 1, 1], s[2, k::-1])
+        s[6, k] = (r[0] if k == 0 else 0.0) - a[k, 0] + 19.62 * b[k, 1] - 9.81 * s[3, k] + 0.8175 * s[4, k]
+        s[3, k] = -b[k, 0] - 0.1 * a[k, 1] + 0.1 * (r[1] if k == 0 else 0.0) + 0.4 * b[k, 1]
         a[k + 1, 0] = a[k, 1] / (k + 1)
-        a[k + 1, 1] = s[7, k] / (k + 1)
-        b[k + 1, 0] = s[10, k] / (k + 1)
-        b[k + 1, 1] = s[11, k] / (k + 1)
+        a[k + 1, 1] = s[5, k] / (k + 1)
+        b[k + 1, 0] = s[6, k] / (k + 1)
+        b[k + 1, 1] = s[3, k] / (k + 1)
     return a, b, c
 
 
@@ -341,89 +341,66 @@ def _newton_tangent(x0, lam0, r, uref, dx0, dlam0):
     da = np.zeros((9, 4))
     db = np.zeros((9, 4))
     dc = np.zeros((9, 2))
-    s = np.zeros((56, 9))
+    s = np.zeros((10, 9))
     a[0] = x0
     b[0] = lam0
     da[0] = dx0
     db[0] = dlam0
     for k in range(9):
         s[0, k] = 4.0 * b[k, 1]
-        s[1, k] = 4.0 * db[k, 1]
-        s[2, k] = 4.0 * db[k, 3]
-        s[3, k] = -s[0, k]
-        s[4, k] = -s[1, k]
-        s[5, k] = -s[2, k]
-        s[6, k] = (uref[0] if k == 0 else 0.0) + s[3, k]
-        s[7, k] = s[4, k]
-        s[8, k] = s[5, k]
-        c[k, 0] = s[6, k]
-        dc[k, 0] = s[7, k]
-        dc[k, 1] = s[8, k]
+        s[1, k] = -s[0, k]
+        s[0, k] = (uref[0] if k == 0 else 0.0) + s[1, k]
+        c[k, 0] = s[0, k]
         if k == 8:
             break
         h = (k + 1) // 2
         acc = 2.0 * float(np.dot(a[:h, 0], a[k:k - h:-1, 0])) if h else 0.0
-        s[9, k] = acc + a[k // 2, 0] * a[k // 2, 0] if k % 2 == 0 else acc
-        s[10, k] = np.dot(a[:k + 1, 0], da[k::-1, 0])
-        s[11, k] = 2.0 * s[10, k]
-        s[12, k] = np.dot(a[:k + 1, 0], da[k::-1, 2])
-        s[13, k] = 2.0 * s[12, k]
+        s[1, k] = acc + a[k // 2, 0] * a[k // 2, 0] if k % 2 == 0 else acc
         h = (k + 1) // 2
-        acc = 2.0 * float(np.dot(s[9, :h], s[9, k:k - h:-1])) if h else 0.0
-        s[14, k] = acc + s[9, k // 2] * s[9, k // 2] if k % 2 == 0 else acc
-        s[15, k] = np.dot(s[9, :k + 1], s[11, k::-1])
-        s[16, k] = 2.0 * s[15, k]
-        s[17, k] = np.dot(s[9, :k + 1], s[13, k::-1])
-        s[18, k] = 2.0 * s[17, k]
-        s[19, k] = np.dot(s[14, :k + 1], a[k::-1, 0])
-        s[20, k] = np.dot(s[14, :k + 1], da[k::-1, 0])
-        s[21, k] = np.dot(a[:k + 1, 0], s[16, k::-1])
-        s[22, k] = s[20, k] + s[21, k]
-        s[23, k] = np.dot(s[14, :k + 1], da[k::-1, 2])
-        s[24, k] = np.dot(a[:k + 1, 0], s[18, k::-1])
-        s[25, k] = s[23, k] + s[24, k]
-        s[26, k] = np.dot(s[9, :k + 1], a[k::-1, 0])
-        s[27, k] = np.dot(s[9, :k + 1], da[k::-1, 0])
-        s[28, k] = np.dot(a[:k + 1, 0], s[11, k::-1])
-        s[29, k] = s[27, k] + s[28, k]
-        s[30, k] = np.dot(s[9, :k + 1], da[k::-1, 2])
-        s[31, k] = np.dot(a[:k + 1, 0], s[13, k::-1])
-        s[32, k] = s[30, k] + s[31, k]
-        s[33, k] = 4.0 * s[6, k] - 19.62 * a[k, 0] - 0.1635 * s[19, k] - 0.4 * a[k, 1] + 3.27 * s[26, k]
-        s[34, k] = 4.0 * s[7, k] - 19.62 * da[k, 0] - 0.1635 * s[22, k] - 0.4 * da[k, 1] + 3.27 * s[29, k]
-        s[35, k] = 4.0 * s[8, k] - 19.62 * da[k, 2] - 0.1635 * s[25, k] - 0.4 * da[k, 3] + 3.27 * s[32, k]
-        s[36, k] = np.dot(b[:k + 1, 1], s[9, k::-1])
-        s[37, k] = np.dot(b[:k + 1, 1], s[11, k::-1])
-        s[38, k] = np.dot(s[9, :k + 1], db[k::-1, 1])
-        s[39, k] = s[37, k] + s[38, k]
-        s[40, k] = np.dot(b[:k + 1, 1], s[13, k::-1])
-        s[41, k] = np.dot(s[9, :k + 1], db[k::-1, 3])
-        s[42, k] = s[40, k] + s[41, k]
-        s[43, k] = np.dot(b[:k + 1, 1], s[14, k::-1])
-        s[44, k] = np.dot(b[:k + 1, 1], s[16, k::-1])
-        s[45, k] = np.dot(s[14, :k + 1], db[k::-1, 1])
-        s[46, k] = s[44, k] + s[45, k]
-        s[47, k] = np.dot(b[:k + 1, 1], s[18, k::-1])
-        s[48, k] = np.dot(s[14, :k + 1], db[k::-1, 3])
-        s[49, k] = s[47, k] + s[48, k]
-        s[50, k] = (r[0] if k == 0 else 0.0) - a[k, 0] + 19.62 * b[k, 1] - 9.81 * s[36, k] + 0.8175 * s[43, k]
-        s[51, k] = -da[k, 0] + 19.62 * db[k, 1] - 9.81 * s[39, k] + 0.8175 * s[46, k]
-        s[52, k] = -da[k, 2] + 19.62 * db[k, 3] - 9.81 * s[42, k] + 0.8175 * s[49, k]
-        s[53, k] = -b[k, 0] - 0.1 * a[k, 1] + 0.1 * (r[1] if k == 0 else 0.0) + 0.4 * b[k, 1]
-        s[54, k] = -db[k, 0] - 0.1 * da[k, 1] + 0.4 * db[k, 1]
-        s[55, k] = -db[k, 2] - 0.1 * da[k, 3] + 0.4 * db[k, 3]
+        acc = 2.0 * float(np.dot(s[1, :h], s[1, k:k - h:-1])) if h else 0.0
+        s[2, k] = acc + s[1, k // 2] * s[1, k // 2] if k % 2 == 0 else acc
+        s[3, k] = np.dot(s[2, :k + 1], a[k::-1, 0])
+        s[4, k] = np.dot(s[1, :k + 1], a[k::-1, 0])
+        s[5, k] = 4.0 * s[0, k] - 19.62 * a[k, 0] - 0.1635 * s[3, k] - 0.4 * a[k, 1] + 3.27 * s[4, k]
+        s[3, k] = np.dot(b[:k + 1, 1], s[1, k::-1])
+        s[4, k] = np.dot(b[:k + 1, 1], s[2, k::-1])
+        s[6, k] = (r[0] if k == 0 else 0.0) - a[k, 0] + 19.62 * b[k, 1] - 9.81 * s[3, k] + 0.8175 * s[4, k]
+        s[3, k] = -b[k, 0] - 0.1 * a[k, 1] + 0.1 * (r[1] if k == 0 else 0.0) + 0.4 * b[k, 1]
         a[k + 1, 0] = a[k, 1] / (k + 1)
-        da[k + 1, 0] = da[k, 1] / (k + 1)
-        da[k + 1, 2] = da[k, 3] / (k + 1)
-        a[k + 1, 1] = s[33, k] / (k + 1)
-        da[k + 1, 1] = s[34, k] / (k + 1)
-        da[k + 1, 3] = s[35, k] / (k + 1)
-        b[k + 1, 0] = s[50, k] / (k + 1)
-        db[k + 1, 0] = s[51, k] / (k + 1)
-        db[k + 1, 2] = s[52, k] / (k + 1)
-        b[k + 1, 1] = s[53, k] / (k + 1)
-        db[k + 1, 1] = s[54, k] / (k + 1)
-        db[k + 1, 3] = s[55, k] / (k + 1)
+        a[k + 1, 1] = s[5, k] / (k + 1)
+        b[k + 1, 0] = s[6, k] / (k + 1)
+        b[k + 1, 1] = s[3, k] / (k + 1)
+    for jd in range(2):
+        for k in range(9):
+            s[0, k] = 4.0 * db[k, jd * 2 + 1]
+            s[3, k] = -s[0, k]
+            s[0, k] = s[3, k]
+            dc[k, jd * 1 + 0] = s[0, k]
+            if k == 8:
+                break
+            s[3, k] = np.dot(a[:k + 1, 0], da[k::-1, jd * 2 + 0])
+            s[4, k] = 2.0 * s[3, k]
+            s[3, k] = np.dot(s[1, :k + 1], s[4, k::-1])
+            s[5, k] = 2.0 * s[3, k]
+            s[3, k] = np.dot(s[2, :k + 1], da[k::-1, jd * 2 + 0])
+            s[6, k] = np.dot(a[:k + 1, 0], s[5, k::-1])
+            s[7, k] = s[3, k] + s[6, k]
+            s[3, k] = np.dot(s[1, :k + 1], da[k::-1, jd * 2 + 0])
+            s[6, k] = np.dot(a[:k + 1, 0], s[4, k::-1])
+            s[8, k] = s[3, k] + s[6, k]
+            s[3, k] = 4.0 * s[0, k] - 19.62 * da[k, jd * 2 + 0] - 0.1635 * s[7, k] - 0.4 * da[k, jd * 2 + 1] + 3.27 * s[8, k]
+            s[6, k] = np.dot(b[:k + 1, 1], s[4, k::-1])
+            s[7, k] = np.dot(s[1, :k + 1], db[k::-1, jd * 2 + 1])
+            s[8, k] = s[6, k] + s[7, k]
+            s[6, k] = np.dot(b[:k + 1, 1], s[5, k::-1])
+            s[7, k] = np.dot(s[2, :k + 1], db[k::-1, jd * 2 + 1])
+            s[9, k] = s[6, k] + s[7, k]
+            s[6, k] = -da[k, jd * 2 + 0] + 19.62 * db[k, jd * 2 + 1] - 9.81 * s[8, k] + 0.8175 * s[9, k]
+            s[7, k] = -db[k, jd * 2 + 0] - 0.1 * da[k, jd * 2 + 1] + 0.4 * db[k, jd * 2 + 1]
+            da[k + 1, jd * 2 + 0] = da[k, jd * 2 + 1] / (k + 1)
+            da[k + 1, jd * 2 + 1] = s[3, k] / (k + 1)
+            db[k + 1, jd * 2 + 0] = s[6, k] / (k + 1)
+            db[k + 1, jd * 2 + 1] = s[7, k] / (k + 1)
     return a, b, c, da, db, dc
 
 

@@ -145,6 +145,32 @@ void pendulum_runtime_descent(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RE
 {
     pendulum_runtime_descent_theta(x_o, x_f, x_ref, pendulum_runtime_theta0, d);
 }
+/* sum_(j = 0..k) a[j sa] b[(k - j) sb]: coefficient k of a Cauchy product */
+static pendulum_runtime_real_t pendulum_runtime_cauchy(const pendulum_runtime_real_t *a, int sa, const pendulum_runtime_real_t *b, int sb, int k)
+{
+    pendulum_runtime_real_t acc = PENDULUM_RUNTIME_R(0.0);
+    int j;
+    for (j = 0; j <= k; ++j) {
+        acc += a[j * sa] * b[(k - j) * sb];
+    }
+    return acc;
+}
+
+/* coefficient k of a Cauchy square: 2 sum_(j < k - j) a_j a_(k-j) (+ a_(k/2)^2) */
+static pendulum_runtime_real_t pendulum_runtime_cauchy_square(const pendulum_runtime_real_t *a, int sa, int k)
+{
+    pendulum_runtime_real_t acc = PENDULUM_RUNTIME_R(0.0);
+    int j;
+    for (j = 0; 2 * j < k; ++j) {
+        acc += a[j * sa] * a[(k - j) * sa];
+    }
+    acc = acc + acc;
+    if (k % 2 == 0) {
+        acc += a[(k / 2) * sa] * a[(k / 2) * sa];
+    }
+    return acc;
+}
+
 /* Power-series coefficients of x(t), lam(t) and u(t) of the PMP system (6)-(7).
  * Compact form: the body runs once per order k on the k-th coefficients (Lin
  * coefficient-wise, Mul as a Cauchy product, a square pairwise, Rate closing
@@ -156,7 +182,6 @@ static void pendulum_runtime_series_kernel(const pendulum_runtime_real_t *PENDUL
 {
     pendulum_runtime_real_t s[PENDULUM_RUNTIME_SERIES_NTEMPS][PENDULUM_RUNTIME_SERIES_ORDER + 1];
     int i, k;
-    int j;
     for (i = 0; i < (PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NX; ++i) {
         a[i] = PENDULUM_RUNTIME_R(0.0);
     }
@@ -179,72 +204,28 @@ static void pendulum_runtime_series_kernel(const pendulum_runtime_real_t *PENDUL
         if (k == PENDULUM_RUNTIME_SERIES_ORDER) {
             break;
         }
-        {
-            pendulum_runtime_real_t acc = PENDULUM_RUNTIME_R(0.0);
-            for (j = 0; 2 * j < k; ++j) {
-                acc += a[(j) * PENDULUM_RUNTIME_NX + 0] * a[(k - j) * PENDULUM_RUNTIME_NX + 0];
-            }
-            acc = acc + acc;
-            if (k % 2 == 0) {
-                acc += a[(k / 2) * PENDULUM_RUNTIME_NX + 0] * a[(k / 2) * PENDULUM_RUNTIME_NX + 0];
-            }
-            s[2][k] = acc;
-        }
-        {
-            pendulum_runtime_real_t acc = PENDULUM_RUNTIME_R(0.0);
-            for (j = 0; 2 * j < k; ++j) {
-                acc += s[2][j] * s[2][k - j];
-            }
-            acc = acc + acc;
-            if (k % 2 == 0) {
-                acc += s[2][k / 2] * s[2][k / 2];
-            }
-            s[3][k] = acc;
-        }
-        {
-            pendulum_runtime_real_t acc = PENDULUM_RUNTIME_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[3][j] * a[(k - j) * PENDULUM_RUNTIME_NX + 0];
-            }
-            s[4][k] = acc;
-        }
-        s[5][k] = theta[0] * s[4][k];
-        {
-            pendulum_runtime_real_t acc = PENDULUM_RUNTIME_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[2][j] * a[(k - j) * PENDULUM_RUNTIME_NX + 0];
-            }
-            s[6][k] = acc;
-        }
-        s[7][k] = theta[1] * s[6][k];
-        s[8][k] = theta[2] * a[(k) * PENDULUM_RUNTIME_NX + 0];
-        s[9][k] = theta[3] * a[(k) * PENDULUM_RUNTIME_NX + 1];
-        s[10][k] = theta[4] * s[1][k];
-        s[11][k] = s[5][k] + s[7][k] + s[8][k] + s[9][k] + s[10][k];
-        s[12][k] = theta[2] * b[(k) * PENDULUM_RUNTIME_NX + 1];
-        s[13][k] = theta[7] * b[(k) * PENDULUM_RUNTIME_NX + 1];
-        {
-            pendulum_runtime_real_t acc = PENDULUM_RUNTIME_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[13][j] * s[3][k - j];
-            }
-            s[14][k] = acc;
-        }
-        s[15][k] = theta[8] * b[(k) * PENDULUM_RUNTIME_NX + 1];
-        {
-            pendulum_runtime_real_t acc = PENDULUM_RUNTIME_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[15][j] * s[2][k - j];
-            }
-            s[16][k] = acc;
-        }
-        s[17][k] = -a[(k) * PENDULUM_RUNTIME_NX + 0] - s[12][k] + s[14][k] + s[16][k];
-        s[18][k] = theta[3] * b[(k) * PENDULUM_RUNTIME_NX + 1];
-        s[19][k] = -b[(k) * PENDULUM_RUNTIME_NX + 0] - PENDULUM_RUNTIME_R(0.1) * a[(k) * PENDULUM_RUNTIME_NX + 1] - s[18][k];
+        s[0][k] = pendulum_runtime_cauchy_square(a + 0, PENDULUM_RUNTIME_NX, k);
+        s[2][k] = pendulum_runtime_cauchy_square(s[0], 1, k);
+        s[3][k] = pendulum_runtime_cauchy(s[2], 1, a + 0, PENDULUM_RUNTIME_NX, k);
+        s[4][k] = theta[0] * s[3][k];
+        s[3][k] = pendulum_runtime_cauchy(s[0], 1, a + 0, PENDULUM_RUNTIME_NX, k);
+        s[5][k] = theta[1] * s[3][k];
+        s[3][k] = theta[2] * a[(k) * PENDULUM_RUNTIME_NX + 0];
+        s[6][k] = theta[3] * a[(k) * PENDULUM_RUNTIME_NX + 1];
+        s[7][k] = theta[4] * s[1][k];
+        s[8][k] = s[4][k] + s[5][k] + s[3][k] + s[6][k] + s[7][k];
+        s[3][k] = theta[2] * b[(k) * PENDULUM_RUNTIME_NX + 1];
+        s[4][k] = theta[7] * b[(k) * PENDULUM_RUNTIME_NX + 1];
+        s[5][k] = pendulum_runtime_cauchy(s[4], 1, s[2], 1, k);
+        s[6][k] = theta[8] * b[(k) * PENDULUM_RUNTIME_NX + 1];
+        s[7][k] = pendulum_runtime_cauchy(s[6], 1, s[0], 1, k);
+        s[9][k] = -a[(k) * PENDULUM_RUNTIME_NX + 0] - s[3][k] + s[5][k] + s[7][k];
+        s[3][k] = theta[3] * b[(k) * PENDULUM_RUNTIME_NX + 1];
+        s[5][k] = -b[(k) * PENDULUM_RUNTIME_NX + 0] - PENDULUM_RUNTIME_R(0.1) * a[(k) * PENDULUM_RUNTIME_NX + 1] - s[3][k];
         a[(k + 1) * PENDULUM_RUNTIME_NX + 0] = a[(k) * PENDULUM_RUNTIME_NX + 1] / (pendulum_runtime_real_t)(k + 1);
-        a[(k + 1) * PENDULUM_RUNTIME_NX + 1] = s[11][k] / (pendulum_runtime_real_t)(k + 1);
-        b[(k + 1) * PENDULUM_RUNTIME_NX + 0] = s[17][k] / (pendulum_runtime_real_t)(k + 1);
-        b[(k + 1) * PENDULUM_RUNTIME_NX + 1] = s[19][k] / (pendulum_runtime_real_t)(k + 1);
+        a[(k + 1) * PENDULUM_RUNTIME_NX + 1] = s[8][k] / (pendulum_runtime_real_t)(k + 1);
+        b[(k + 1) * PENDULUM_RUNTIME_NX + 0] = s[9][k] / (pendulum_runtime_real_t)(k + 1);
+        b[(k + 1) * PENDULUM_RUNTIME_NX + 1] = s[5][k] / (pendulum_runtime_real_t)(k + 1);
     }
 }
 

@@ -56,7 +56,7 @@ typedef PENDULUM_RUNTIME_REAL pendulum_runtime_real_t;
 #define PENDULUM_RUNTIME_NTHETA 9
 /* Temporaries of the series kernel, and the arrays on the stack of the deepest call
  * (offline_init -> series -> series kernel), in bytes; add O(NX) scalars. */
-#define PENDULUM_RUNTIME_SERIES_NTEMPS 20
+#define PENDULUM_RUNTIME_SERIES_NTEMPS 10
 #define PENDULUM_RUNTIME_STACK_BYTES ((PENDULUM_RUNTIME_SERIES_NTEMPS + 2 * PENDULUM_RUNTIME_NX + PENDULUM_RUNTIME_NU) * (PENDULUM_RUNTIME_SERIES_ORDER + 1) * sizeof(pendulum_runtime_real_t))
 /* A conservative bound on the stack of pendulum_runtime_controller_step and all it calls, in bytes:
  * its arrays and kernel temporaries, plus 32 words per frame of the deepest call chain. */

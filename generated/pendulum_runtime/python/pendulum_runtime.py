@@ -288,7 +288,7 @@ def _series_kernel(x0, lam0, theta):
     a = np.zeros((7, 2))
     b = np.zeros((7, 2))
     c = np.zeros((7, 1))
-    s = np.zeros((20, 7))
+    s = np.zeros((10, 7))
     a[0] = x0
     b[0] = lam0
     for k in range(7):
@@ -299,30 +299,30 @@ def _series_kernel(x0, lam0, theta):
             break
         h = (k + 1) // 2
         acc = 2.0 * float(np.dot(a[:h, 0], a[k:k - h:-1, 0])) if h else 0.0
-        s[2, k] = acc + a[k // 2, 0] * a[k // 2, 0] if k % 2 == 0 else acc
+        s[0, k] = acc + a[k // 2, 0] * a[k // 2, 0] if k % 2 == 0 else acc
         h = (k + 1) // 2
-        acc = 2.0 * float(np.dot(s[2, :h], s[2, k:k - h:-1])) if h else 0.0
-        s[3, k] = acc + s[2, k // 2] * s[2, k // 2] if k % 2 == 0 else acc
-        s[4, k] = np.dot(s[3, :k + 1], a[k::-1, 0])
-        s[5, k] = theta[0] * s[4, k]
-        s[6, k] = np.dot(s[2, :k + 1], a[k::-1, 0])
-        s[7, k] = theta[1] * s[6, k]
-        s[8, k] = theta[2] * a[k, 0]
-        s[9, k] = theta[3] * a[k, 1]
-        s[10, k] = theta[4] * s[1, k]
-        s[11, k] = s[5, k] + s[7, k] + s[8, k] + s[9, k] + s[10, k]
-        s[12, k] = theta[2] * b[k, 1]
-        s[13, k] = theta[7] * b[k, 1]
-        s[14, k] = np.dot(s[13, :k + 1], s[3, k::-1])
-        s[15, k] = theta[8] * b[k, 1]
-        s[16, k] = np.dot(s[15, :k + 1], s[2, k::-1])
-        s[17, k] = -a[k, 0] - s[12, k] + s[14, k] + s[16, k]
-        s[18, k] = theta[3] * b[k, 1]
-        s[19, k] = -b[k, 0] - 0.1 * a[k, 1] - s[18, k]
+        acc = 2.0 * float(np.dot(s[0, :h], s[0, k:k - h:-1])) if h else 0.0
+        s[2, k] = acc + s[0, k // 2] * s[0, k // 2] if k % 2 == 0 else acc
+        s[3, k] = np.dot(s[2, :k + 1], a[k::-1, 0])
+        s[4, k] = theta[0] * s[3, k]
+        s[3, k] = np.dot(s[0, :k + 1], a[k::-1, 0])
+        s[5, k] = theta[1] * s[3, k]
+        s[3, k] = theta[2] * a[k, 0]
+        s[6, k] = theta[3] * a[k, 1]
+        s[7, k] = theta[4] * s[1, k]
+        s[8, k] = s[4, k] + s[5, k] + s[3, k] + s[6, k] + s[7, k]
+        s[3, k] = theta[2] * b[k, 1]
+        s[4, k] = theta[7] * b[k, 1]
+        s[5, k] = np.dot(s[4, :k + 1], s[2, k::-1])
+        s[6, k] = theta[8] * b[k, 1]
+        s[7, k] = np.dot(s[6, :k + 1], s[0, k::-1])
+        s[9, k] = -a[k, 0] - s[3, k] + s[5, k] + s[7, k]
+        s[3, k] = theta[3] * b[k, 1]
+        s[5, k] = -b[k, 0] - 0.1 * a[k, 1] - s[3, k]
         a[k + 1, 0] = a[k, 1] / (k + 1)
-        a[k + 1, 1] = s[11, k] / (k + 1)
-        b[k + 1, 0] = s[17, k] / (k + 1)
-        b[k + 1, 1] = s[19, k] / (k + 1)
+        a[k + 1, 1] = s[8, k] / (k + 1)
+        b[k + 1, 0] = s[9, k] / (k + 1)
+        b[k + 1, 1] = s[5, k] / (k + 1)
     return a, b, c
 
 

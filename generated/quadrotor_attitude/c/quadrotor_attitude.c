@@ -179,6 +179,17 @@ void quadrotor_attitude_descent(const quadrotor_attitude_real_t *QUADROTOR_ATTIT
     d[3] = t41;
 }
 
+/* sum_(j = 0..k) a[j sa] b[(k - j) sb]: coefficient k of a Cauchy product */
+static quadrotor_attitude_real_t quadrotor_attitude_cauchy(const quadrotor_attitude_real_t *a, int sa, const quadrotor_attitude_real_t *b, int sb, int k)
+{
+    quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+    int j;
+    for (j = 0; j <= k; ++j) {
+        acc += a[j * sa] * b[(k - j) * sb];
+    }
+    return acc;
+}
+
 /* Power-series coefficients of x(t), lam(t) and u(t) of the PMP system (6)-(7).
  * Compact form: the body runs once per order k on the k-th coefficients (Lin
  * coefficient-wise, Mul as a Cauchy product, a square pairwise, Rate closing
@@ -190,7 +201,6 @@ static void quadrotor_attitude_series_kernel(const quadrotor_attitude_real_t *QU
 {
     quadrotor_attitude_real_t s[QUADROTOR_ATTITUDE_SERIES_NTEMPS][QUADROTOR_ATTITUDE_SERIES_ORDER + 1];
     int i, k;
-    int j;
     for (i = 0; i < (QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * QUADROTOR_ATTITUDE_NX; ++i) {
         a[i] = QUADROTOR_ATTITUDE_R(0.0);
     }
@@ -207,290 +217,74 @@ static void quadrotor_attitude_series_kernel(const quadrotor_attitude_real_t *QU
         b[i] = lam0[i];
     }
     for (k = 0; ; ++k) {
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
-            }
-            s[0][k] = acc;
-        }
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
-            }
-            s[1][k] = acc;
-        }
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
-            }
-            s[2][k] = acc;
-        }
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
-            }
-            s[3][k] = acc;
-        }
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
-            }
-            s[4][k] = acc;
-        }
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
-            }
-            s[5][k] = acc;
-        }
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
-            }
-            s[6][k] = acc;
-        }
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
-            }
-            s[7][k] = acc;
-        }
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
-            }
-            s[8][k] = acc;
-        }
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
-            }
-            s[9][k] = acc;
-        }
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
-            }
-            s[10][k] = acc;
-        }
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
-            }
-            s[11][k] = acc;
-        }
+        s[0][k] = quadrotor_attitude_cauchy(b + 1, QUADROTOR_ATTITUDE_NX, a + 0, QUADROTOR_ATTITUDE_NX, k);
+        s[1][k] = quadrotor_attitude_cauchy(b + 2, QUADROTOR_ATTITUDE_NX, a + 3, QUADROTOR_ATTITUDE_NX, k);
+        s[2][k] = quadrotor_attitude_cauchy(b + 0, QUADROTOR_ATTITUDE_NX, a + 1, QUADROTOR_ATTITUDE_NX, k);
+        s[3][k] = quadrotor_attitude_cauchy(b + 3, QUADROTOR_ATTITUDE_NX, a + 2, QUADROTOR_ATTITUDE_NX, k);
+        s[4][k] = quadrotor_attitude_cauchy(b + 2, QUADROTOR_ATTITUDE_NX, a + 0, QUADROTOR_ATTITUDE_NX, k);
+        s[5][k] = quadrotor_attitude_cauchy(b + 3, QUADROTOR_ATTITUDE_NX, a + 1, QUADROTOR_ATTITUDE_NX, k);
+        s[6][k] = quadrotor_attitude_cauchy(b + 0, QUADROTOR_ATTITUDE_NX, a + 2, QUADROTOR_ATTITUDE_NX, k);
+        s[7][k] = quadrotor_attitude_cauchy(b + 1, QUADROTOR_ATTITUDE_NX, a + 3, QUADROTOR_ATTITUDE_NX, k);
+        s[8][k] = quadrotor_attitude_cauchy(b + 1, QUADROTOR_ATTITUDE_NX, a + 2, QUADROTOR_ATTITUDE_NX, k);
+        s[9][k] = quadrotor_attitude_cauchy(b + 3, QUADROTOR_ATTITUDE_NX, a + 0, QUADROTOR_ATTITUDE_NX, k);
+        s[10][k] = quadrotor_attitude_cauchy(b + 0, QUADROTOR_ATTITUDE_NX, a + 3, QUADROTOR_ATTITUDE_NX, k);
+        s[11][k] = quadrotor_attitude_cauchy(b + 2, QUADROTOR_ATTITUDE_NX, a + 1, QUADROTOR_ATTITUDE_NX, k);
         s[12][k] = -s[0][k] - s[1][k] + s[2][k] + s[3][k];
-        s[13][k] = QUADROTOR_ATTITUDE_R(0.05) * s[12][k];
-        s[14][k] = -s[4][k] - s[5][k] + s[6][k] + s[7][k];
-        s[15][k] = QUADROTOR_ATTITUDE_R(0.03333333333333333) * s[14][k];
-        s[16][k] = -s[8][k] - s[9][k] + s[10][k] + s[11][k];
-        s[17][k] = QUADROTOR_ATTITUDE_R(0.025) * s[16][k];
-        c[k * QUADROTOR_ATTITUDE_NU + 0] = s[13][k];
-        c[k * QUADROTOR_ATTITUDE_NU + 1] = s[15][k];
-        c[k * QUADROTOR_ATTITUDE_NU + 2] = s[17][k];
+        s[0][k] = QUADROTOR_ATTITUDE_R(0.05) * s[12][k];
+        s[1][k] = -s[4][k] - s[5][k] + s[6][k] + s[7][k];
+        s[2][k] = QUADROTOR_ATTITUDE_R(0.03333333333333333) * s[1][k];
+        s[1][k] = -s[8][k] - s[9][k] + s[10][k] + s[11][k];
+        s[3][k] = QUADROTOR_ATTITUDE_R(0.025) * s[1][k];
+        c[k * QUADROTOR_ATTITUDE_NU + 0] = s[0][k];
+        c[k * QUADROTOR_ATTITUDE_NU + 1] = s[2][k];
+        c[k * QUADROTOR_ATTITUDE_NU + 2] = s[3][k];
         if (k == QUADROTOR_ATTITUDE_SERIES_ORDER) {
             break;
         }
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[13][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
-            }
-            s[18][k] = acc;
-        }
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[15][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
-            }
-            s[19][k] = acc;
-        }
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[17][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
-            }
-            s[20][k] = acc;
-        }
-        s[21][k] = -s[18][k] - s[19][k] - s[20][k];
-        s[22][k] = QUADROTOR_ATTITUDE_R(0.5) * s[21][k];
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[13][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
-            }
-            s[23][k] = acc;
-        }
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[17][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
-            }
-            s[24][k] = acc;
-        }
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[15][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
-            }
-            s[25][k] = acc;
-        }
-        s[26][k] = s[23][k] + s[24][k] - s[25][k];
-        s[27][k] = QUADROTOR_ATTITUDE_R(0.5) * s[26][k];
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[13][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 3];
-            }
-            s[28][k] = acc;
-        }
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[15][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
-            }
-            s[29][k] = acc;
-        }
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[17][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
-            }
-            s[30][k] = acc;
-        }
-        s[31][k] = s[28][k] + s[29][k] - s[30][k];
-        s[32][k] = QUADROTOR_ATTITUDE_R(0.5) * s[31][k];
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[15][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 1];
-            }
-            s[33][k] = acc;
-        }
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[17][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 0];
-            }
-            s[34][k] = acc;
-        }
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += s[13][j] * a[(k - j) * QUADROTOR_ATTITUDE_NX + 2];
-            }
-            s[35][k] = acc;
-        }
-        s[36][k] = s[33][k] + s[34][k] - s[35][k];
-        s[37][k] = QUADROTOR_ATTITUDE_R(0.5) * s[36][k];
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * s[13][k - j];
-            }
-            s[38][k] = acc;
-        }
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * s[15][k - j];
-            }
-            s[39][k] = acc;
-        }
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * s[17][k - j];
-            }
-            s[40][k] = acc;
-        }
-        s[41][k] = -a[(k) * QUADROTOR_ATTITUDE_NX + 0] - QUADROTOR_ATTITUDE_R(0.5) * s[38][k] - QUADROTOR_ATTITUDE_R(0.5) * s[39][k] - QUADROTOR_ATTITUDE_R(0.5) * s[40][k];
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * s[13][k - j];
-            }
-            s[42][k] = acc;
-        }
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * s[17][k - j];
-            }
-            s[43][k] = acc;
-        }
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * s[15][k - j];
-            }
-            s[44][k] = acc;
-        }
-        s[45][k] = -a[(k) * QUADROTOR_ATTITUDE_NX + 1] + QUADROTOR_ATTITUDE_R(0.5) * s[42][k] + QUADROTOR_ATTITUDE_R(0.5) * s[43][k] - QUADROTOR_ATTITUDE_R(0.5) * s[44][k];
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * s[15][k - j];
-            }
-            s[46][k] = acc;
-        }
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 3] * s[13][k - j];
-            }
-            s[47][k] = acc;
-        }
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * s[17][k - j];
-            }
-            s[48][k] = acc;
-        }
-        s[49][k] = -a[(k) * QUADROTOR_ATTITUDE_NX + 2] + QUADROTOR_ATTITUDE_R(0.5) * s[46][k] + QUADROTOR_ATTITUDE_R(0.5) * s[47][k] - QUADROTOR_ATTITUDE_R(0.5) * s[48][k];
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 0] * s[17][k - j];
-            }
-            s[50][k] = acc;
-        }
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 1] * s[15][k - j];
-            }
-            s[51][k] = acc;
-        }
-        {
-            quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
-            for (j = 0; j <= k; ++j) {
-                acc += b[(j) * QUADROTOR_ATTITUDE_NX + 2] * s[13][k - j];
-            }
-            s[52][k] = acc;
-        }
-        s[53][k] = -a[(k) * QUADROTOR_ATTITUDE_NX + 3] + QUADROTOR_ATTITUDE_R(0.5) * s[50][k] + QUADROTOR_ATTITUDE_R(0.5) * s[51][k] - QUADROTOR_ATTITUDE_R(0.5) * s[52][k];
-        a[(k + 1) * QUADROTOR_ATTITUDE_NX + 0] = s[22][k] / (quadrotor_attitude_real_t)(k + 1);
-        a[(k + 1) * QUADROTOR_ATTITUDE_NX + 1] = s[27][k] / (quadrotor_attitude_real_t)(k + 1);
-        a[(k + 1) * QUADROTOR_ATTITUDE_NX + 2] = s[32][k] / (quadrotor_attitude_real_t)(k + 1);
-        a[(k + 1) * QUADROTOR_ATTITUDE_NX + 3] = s[37][k] / (quadrotor_attitude_real_t)(k + 1);
-        b[(k + 1) * QUADROTOR_ATTITUDE_NX + 0] = s[41][k] / (quadrotor_attitude_real_t)(k + 1);
-        b[(k + 1) * QUADROTOR_ATTITUDE_NX + 1] = s[45][k] / (quadrotor_attitude_real_t)(k + 1);
-        b[(k + 1) * QUADROTOR_ATTITUDE_NX + 2] = s[49][k] / (quadrotor_attitude_real_t)(k + 1);
-        b[(k + 1) * QUADROTOR_ATTITUDE_NX + 3] = s[53][k] / (quadrotor_attitude_real_t)(k + 1);
+        s[1][k] = quadrotor_attitude_cauchy(s[0], 1, a + 1, QUADROTOR_ATTITUDE_NX, k);
+        s[4][k] = quadrotor_attitude_cauchy(s[2], 1, a + 2, QUADROTOR_ATTITUDE_NX, k);
+        s[5][k] = quadrotor_attitude_cauchy(s[3], 1, a + 3, QUADROTOR_ATTITUDE_NX, k);
+        s[6][k] = -s[1][k] - s[4][k] - s[5][k];
+        s[1][k] = QUADROTOR_ATTITUDE_R(0.5) * s[6][k];
+        s[4][k] = quadrotor_attitude_cauchy(s[0], 1, a + 0, QUADROTOR_ATTITUDE_NX, k);
+        s[5][k] = quadrotor_attitude_cauchy(s[3], 1, a + 2, QUADROTOR_ATTITUDE_NX, k);
+        s[6][k] = quadrotor_attitude_cauchy(s[2], 1, a + 3, QUADROTOR_ATTITUDE_NX, k);
+        s[7][k] = s[4][k] + s[5][k] - s[6][k];
+        s[4][k] = QUADROTOR_ATTITUDE_R(0.5) * s[7][k];
+        s[5][k] = quadrotor_attitude_cauchy(s[0], 1, a + 3, QUADROTOR_ATTITUDE_NX, k);
+        s[6][k] = quadrotor_attitude_cauchy(s[2], 1, a + 0, QUADROTOR_ATTITUDE_NX, k);
+        s[7][k] = quadrotor_attitude_cauchy(s[3], 1, a + 1, QUADROTOR_ATTITUDE_NX, k);
+        s[8][k] = s[5][k] + s[6][k] - s[7][k];
+        s[5][k] = QUADROTOR_ATTITUDE_R(0.5) * s[8][k];
+        s[6][k] = quadrotor_attitude_cauchy(s[2], 1, a + 1, QUADROTOR_ATTITUDE_NX, k);
+        s[7][k] = quadrotor_attitude_cauchy(s[3], 1, a + 0, QUADROTOR_ATTITUDE_NX, k);
+        s[8][k] = quadrotor_attitude_cauchy(s[0], 1, a + 2, QUADROTOR_ATTITUDE_NX, k);
+        s[9][k] = s[6][k] + s[7][k] - s[8][k];
+        s[6][k] = QUADROTOR_ATTITUDE_R(0.5) * s[9][k];
+        s[7][k] = quadrotor_attitude_cauchy(b + 1, QUADROTOR_ATTITUDE_NX, s[0], 1, k);
+        s[8][k] = quadrotor_attitude_cauchy(b + 2, QUADROTOR_ATTITUDE_NX, s[2], 1, k);
+        s[9][k] = quadrotor_attitude_cauchy(b + 3, QUADROTOR_ATTITUDE_NX, s[3], 1, k);
+        s[10][k] = -a[(k) * QUADROTOR_ATTITUDE_NX + 0] - QUADROTOR_ATTITUDE_R(0.5) * s[7][k] - QUADROTOR_ATTITUDE_R(0.5) * s[8][k] - QUADROTOR_ATTITUDE_R(0.5) * s[9][k];
+        s[7][k] = quadrotor_attitude_cauchy(b + 0, QUADROTOR_ATTITUDE_NX, s[0], 1, k);
+        s[8][k] = quadrotor_attitude_cauchy(b + 2, QUADROTOR_ATTITUDE_NX, s[3], 1, k);
+        s[9][k] = quadrotor_attitude_cauchy(b + 3, QUADROTOR_ATTITUDE_NX, s[2], 1, k);
+        s[11][k] = -a[(k) * QUADROTOR_ATTITUDE_NX + 1] + QUADROTOR_ATTITUDE_R(0.5) * s[7][k] + QUADROTOR_ATTITUDE_R(0.5) * s[8][k] - QUADROTOR_ATTITUDE_R(0.5) * s[9][k];
+        s[7][k] = quadrotor_attitude_cauchy(b + 0, QUADROTOR_ATTITUDE_NX, s[2], 1, k);
+        s[8][k] = quadrotor_attitude_cauchy(b + 3, QUADROTOR_ATTITUDE_NX, s[0], 1, k);
+        s[9][k] = quadrotor_attitude_cauchy(b + 1, QUADROTOR_ATTITUDE_NX, s[3], 1, k);
+        s[12][k] = -a[(k) * QUADROTOR_ATTITUDE_NX + 2] + QUADROTOR_ATTITUDE_R(0.5) * s[7][k] + QUADROTOR_ATTITUDE_R(0.5) * s[8][k] - QUADROTOR_ATTITUDE_R(0.5) * s[9][k];
+        s[7][k] = quadrotor_attitude_cauchy(b + 0, QUADROTOR_ATTITUDE_NX, s[3], 1, k);
+        s[8][k] = quadrotor_attitude_cauchy(b + 1, QUADROTOR_ATTITUDE_NX, s[2], 1, k);
+        s[9][k] = quadrotor_attitude_cauchy(b + 2, QUADROTOR_ATTITUDE_NX, s[0], 1, k);
+        s[13][k] = -a[(k) * QUADROTOR_ATTITUDE_NX + 3] + QUADROTOR_ATTITUDE_R(0.5) * s[7][k] + QUADROTOR_ATTITUDE_R(0.5) * s[8][k] - QUADROTOR_ATTITUDE_R(0.5) * s[9][k];
+        a[(k + 1) * QUADROTOR_ATTITUDE_NX + 0] = s[1][k] / (quadrotor_attitude_real_t)(k + 1);
+        a[(k + 1) * QUADROTOR_ATTITUDE_NX + 1] = s[4][k] / (quadrotor_attitude_real_t)(k + 1);
+        a[(k + 1) * QUADROTOR_ATTITUDE_NX + 2] = s[5][k] / (quadrotor_attitude_real_t)(k + 1);
+        a[(k + 1) * QUADROTOR_ATTITUDE_NX + 3] = s[6][k] / (quadrotor_attitude_real_t)(k + 1);
+        b[(k + 1) * QUADROTOR_ATTITUDE_NX + 0] = s[10][k] / (quadrotor_attitude_real_t)(k + 1);
+        b[(k + 1) * QUADROTOR_ATTITUDE_NX + 1] = s[11][k] / (quadrotor_attitude_real_t)(k + 1);
+        b[(k + 1) * QUADROTOR_ATTITUDE_NX + 2] = s[12][k] / (quadrotor_attitude_real_t)(k + 1);
+        b[(k + 1) * QUADROTOR_ATTITUDE_NX + 3] = s[13][k] / (quadrotor_attitude_real_t)(k + 1);
     }
 }
 
