@@ -158,6 +158,24 @@ class SeriesStatements:
         """The direction's offset inside a direction-blocked row (the phase's loop is jd)."""
         return f"jd * {k.dwidth(name)} + " if name in k.dnames else ""
 
+    #: How a straight-line kernel's statements read in the target: format strings over
+    #: dst, expr (a Lin's), a, b (a Mul's or Div's operands), arg, index, src (a Store's), real.
+    line_formats: dict[str, str] = {}
+
+    def straight_lines(self, k: ir.Kernel, stmts) -> list[str]:
+        """A straight-line kernel's live statements, one line each (`line_formats`)."""
+        f, real, lines = self.line_formats, getattr(self, "real", ""), []
+        for s in stmts:
+            if isinstance(s, ir.Lin):
+                lines.append(f["Lin"].format(dst=s.dst, expr=lin_expr(s, self._op, self.lit), real=real))
+            elif isinstance(s, (ir.Mul, ir.Div)):
+                lines.append(f[type(s).__name__].format(dst=s.dst, a=self._op(s.a), b=self._op(s.b), real=real))
+            elif isinstance(s, ir.Store):
+                lines.append(f["Store"].format(arg=s.arg, index=s.index, src=self._op(s.src)))
+            else:
+                raise EmitError(f"kernel {k.name}: {type(s).__name__} in a straight-line kernel")
+        return lines
+
     def series_stmts(self, k: ir.SeriesKernel, stmts, indent: str) -> str:
         rate = {v.name: v for v in k.series}
         lines: list[str] = []

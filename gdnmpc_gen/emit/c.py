@@ -36,6 +36,9 @@ UNROLL_TERMS = 4000
 
 
 class CPrinter(SeriesStatements):
+    line_formats = {"Lin": "const {real} t{dst} = {expr};", "Mul": "const {real} t{dst} = {a} * {b};",
+                    "Div": "const {real} t{dst} = {a} / {b};", "Store": "{arg}[{index}] = {src};"}
+
     def __init__(self, program: ir.Program):
         self.program = program
         self.p = program.name
@@ -106,18 +109,7 @@ class CPrinter(SeriesStatements):
     def kernel_body(self, k: ir.Kernel, indent: str = "    ") -> str:
         stmts = live_body(k.body, (ir.Store,))
         used = used_args(stmts)
-        lines = [f"(void){t.name};" for t in k.inputs if t.name not in used]
-        for s in stmts:
-            if isinstance(s, ir.Lin):
-                lines.append(f"const {self.real} t{s.dst} = {lin_expr(s, self._op, self.lit)};")
-            elif isinstance(s, ir.Mul):
-                lines.append(f"const {self.real} t{s.dst} = {self._op(s.a)} * {self._op(s.b)};")
-            elif isinstance(s, ir.Div):
-                lines.append(f"const {self.real} t{s.dst} = {self._op(s.a)} / {self._op(s.b)};")
-            elif isinstance(s, ir.Store):
-                lines.append(f"{s.arg}[{s.index}] = {self._op(s.src)};")
-            else:
-                raise EmitError(f"kernel {k.name}: {type(s).__name__} in a straight-line kernel")
+        lines = [f"(void){t.name};" for t in k.inputs if t.name not in used] + self.straight_lines(k, stmts)
         return "\n".join(indent + line for line in lines)
 
     # series kernels ---------------------------------------------------------------------

@@ -18,6 +18,9 @@ from .proc import ProcPrinter, walk
 
 
 class PyPrinter(SeriesStatements):
+    line_formats = {"Lin": "t{dst} = {expr}", "Mul": "t{dst} = {a} * {b}", "Div": "t{dst} = _div({a}, {b})",
+                    "Store": "_{arg}[{index}] = {src}"}
+
     def __init__(self, program: ir.Program):
         self.program = program
 
@@ -64,17 +67,7 @@ class PyPrinter(SeriesStatements):
         lines = [f"_{t.name} = {t.name}.tolist()" for t in k.inputs if t.name in used]
         for t in k.outputs:
             lines.append(f"_{t.name} = [0.0] * {t.size}")
-        for s in stmts:
-            if isinstance(s, ir.Lin):
-                lines.append(f"t{s.dst} = {lin_expr(s, self._op, self.lit)}")
-            elif isinstance(s, ir.Mul):
-                lines.append(f"t{s.dst} = {self._op(s.a)} * {self._op(s.b)}")
-            elif isinstance(s, ir.Div):
-                lines.append(f"t{s.dst} = _div({self._op(s.a)}, {self._op(s.b)})")
-            elif isinstance(s, ir.Store):
-                lines.append(f"_{s.arg}[{s.index}] = {self._op(s.src)}")
-            else:
-                raise EmitError(f"kernel {k.name}: {type(s).__name__} in a straight-line kernel")
+        lines += self.straight_lines(k, stmts)
         return "\n".join(indent + line for line in lines)
 
     # series kernels ---------------------------------------------------------------------
