@@ -47,6 +47,8 @@ def _offline_norms(program, x0, x_target, lam_start, step_size, count: int) -> l
     lam, norms = np.array(lam_start, dtype=float), []
     for _ in range(count):
         _, nxt, _ = interp.offline_init(program, x0, x_target, lam, step_size, 0.0, 1)
+        if nxt is None or not np.all(np.isfinite(nxt)):   # the iterate overflowed: diverged
+            return norms + [math.inf] * (count - len(norms))
         norms.append(norm(nxt - lam) / step_size)
         lam = nxt
     return norms
