@@ -15,7 +15,8 @@ SPECS = Path(__file__).resolve().parent / "specs"
 sys.path.insert(0, str(ROOT / "examples"))
 from quadrotor_demo import flow  # noqa: E402,F401  (the exact plant, checked against cvodes in test_closed_loop)
 
-from gdnmpc_gen import compiler, program  # noqa: E402
+import buildcache  # noqa: E402
+from gdnmpc_gen import program  # noqa: E402
 from gdnmpc_gen.emit import cbuild  # noqa: E402
 from gdnmpc_gen.spec import load_spec, load_spec_text  # noqa: E402
 
@@ -28,19 +29,17 @@ def load_python(path: Path, tag: str = ""):
 
 
 class Generated:
-    """A compiled spec: .py (module), .c (CModule), .program (the IR), .out (DIR)."""
+    """A compiled spec: .py (module), .c (CModule), .program (the IR), .out (DIR, read only:
+    built once per run by tests/buildcache.py and shared)."""
 
-    def __init__(self, spec_path: Path, out: Path, text: str | None = None):
-        if text is not None:
-            spec_path = out.parent / spec_path.name
-            spec_path.write_text(text)
-        compiler.compile_spec(spec_path, out)
+    def __init__(self, spec_path: Path, out: Path | None = None, text: str | None = None):
+        out = buildcache.compiled(spec_path, text)
+        spec_path = buildcache.spec_path(out, spec_path)
         model = load_spec(spec_path)
         self.model, self.name, self.out = model, model.name, out
         self.program = program.build(model)
         self.py = load_python(out / "python" / f"{model.name}.py", "_" + out.parent.name)
-        lib = cbuild.build_shared(out / "c", model.name, workdir=out.parent / "lib")
-        self.c = cbuild.CModule(lib, out / "c", model.name)
+        self.c = cbuild.CModule(buildcache.shared_lib(out / "c", model.name), out / "c", model.name)
 
 
 def compile_spec(tmp_path_factory, stem: str, replace: tuple[tuple[str, str], ...] = ()) -> Generated:
@@ -50,8 +49,7 @@ def compile_spec(tmp_path_factory, stem: str, replace: tuple[tuple[str, str], ..
     for a, b in replace:
         assert a in text, a
         text = text.replace(a, b)
-    base = tmp_path_factory.mktemp(stem)
-    return Generated(path, base / "out", text if replace else None)
+    return Generated(path, None, text if replace else None)
 
 
 def roll_quaternion(angle: float) -> np.ndarray:

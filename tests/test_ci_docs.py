@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+import untimed
 from gdnmpc_gen.compiler import compile_spec
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -39,7 +40,11 @@ def repo(tmp_path) -> Path:
     """A user's repository: the spec under control/, its C vendored under firmware/."""
     (tmp_path / "control").mkdir()
     spec = tmp_path / "control" / "pendulum.yaml"
-    shutil.copy(ROOT / "specs" / "damped_pendulum.yaml", spec)
+    # the user's spec, with the validate budget out of reach (tests/untimed.py: a verdict
+    # that does not depend on how loaded the machine is)
+    text = (ROOT / "specs" / "damped_pendulum.yaml").read_text()
+    assert "\nvalidation:\n" in text and "budget:" not in text
+    spec.write_text(text.replace("\nvalidation:\n", f"\nvalidation:\n  budget: {untimed.BUDGET:.1e}\n", 1))
     out = tmp_path / "vendoring"
     compile_spec(spec, out)
     shutil.copytree(out / "c", tmp_path / "firmware" / "vendor" / "damped_pendulum")

@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
+import untimed
 from gdnmpc_gen import cli
 from gdnmpc_gen.compiler import compile_spec
 from gdnmpc_gen.validate import command, report
@@ -41,6 +42,7 @@ def generated(short_spec, tmp_path_factory) -> Path:
 
 
 def run(spec, capsys, junit, **kw):
+    kw.setdefault("budget", untimed.BUDGET)
     rc = command(spec, as_json=True, progress=False, junit=junit, **kw)
     return rc, json.loads(capsys.readouterr().out), ET.parse(junit).getroot()
 

@@ -13,6 +13,7 @@ import shutil
 import numpy as np
 import pytest
 
+import buildcache
 from gdnmpc_gen import algorithms, compiler, interp, program
 from gdnmpc_gen.errors import SpecError
 from gdnmpc_gen.validate.reference import System, TrackingShooter
@@ -128,9 +129,9 @@ def test_jacobian_through_the_switches_matches_central_differences(quad, case):
 def test_c_is_deterministic_allocation_free_and_its_selftest_passes_in_double_and_float(tmp_path):
     from gdnmpc_gen.emit import cbuild
     from test_sanitizers import ALLOC, mutable_file_scope_objects
-    a, b = tmp_path / "a", tmp_path / "b"
+    # b: the run's shared build (another process, under pytest-xdist, may have made it)
+    a, b = tmp_path / "a", buildcache.compiled(SPEC)
     compiler.compile_spec(SPEC, a)
-    compiler.compile_spec(SPEC, b)
     files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
     assert files and all((a / f).read_bytes() == (b / f).read_bytes() for f in files)
     stem = "quadrotor_newton_limited"
@@ -324,8 +325,7 @@ def test_selftest_clean_under_asan_ubsan_and_valgrind(tmp_path):
     import test_sanitizers as ts
     if ts.GCC is None:
         pytest.skip("no gcc")
-    out = tmp_path / "out"
-    compiler.compile_spec(SPEC, out)
+    out = buildcache.compiled(SPEC)
     name = "quadrotor_newton_limited"
     (tmp_path / "san").mkdir()
     (tmp_path / "vg").mkdir()

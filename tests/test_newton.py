@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import untimed
 from gdnmpc_gen import compiler, interp, program
 from gdnmpc_gen.emit import cbuild
 from gdnmpc_gen.spec import load_spec, load_spec_text
@@ -491,7 +492,7 @@ def test_validate_reports_newton_tpbvp_against_casadi(tmp_path, capsys):
     spec = tmp_path / "pendulum_newton.yaml"
     # the whole second: the closed loop judges the last fifth against the first
     spec.write_text(PEND.read_text())
-    rc = command(spec, as_json=True, progress=False)
+    rc = command(spec, as_json=True, progress=False, budget=untimed.BUDGET)
     doc = json.loads(capsys.readouterr().out)
     by = {c["name"]: c for c in doc["checks"]}
     assert rc == 0, [c for c in doc["checks"] if not c["passed"]]

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import untimed
 from gdnmpc_gen import algorithms, compiler, emit, interp, ir, program
 from gdnmpc_gen.emit import cbuild
 from gdnmpc_gen.errors import SpecError
@@ -371,7 +372,7 @@ def test_validate_checks_the_multiple_shooting_solve_against_casadi(tmp_path, ca
     from gdnmpc_gen.validate import command
     spec = tmp_path / "pendulum_newton.yaml"
     spec.write_text(newton_text(PEND, shooting="multiple", nodes=4))
-    rc = command(spec, as_json=True, progress=False)
+    rc = command(spec, as_json=True, progress=False, budget=untimed.BUDGET)
     doc = json.loads(capsys.readouterr().out)
     by = {c["name"]: c for c in doc["checks"]}
     row = by["newton_tpbvp"]

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from gdnmpc_gen import compiler
+import buildcache
 
 REPO = Path(__file__).resolve().parents[1]
 SPEC_FILES = sorted((REPO / "specs").glob("*.yaml"))
@@ -40,14 +40,9 @@ WRITABLE_NM_TYPES = set("DdBbGgSs")   # initialised / zero-initialised (small) d
 
 
 @pytest.fixture(scope="module")
-def generated(tmp_path_factory):
-    """name -> absolute DIR/c of each spec in specs/, compiled once for the module."""
-    out = {}
-    for spec in SPEC_FILES:
-        d = tmp_path_factory.mktemp(spec.stem).resolve() / "out"
-        compiler.compile_spec(spec, d)
-        out[spec.stem] = d / "c"
-    return out
+def generated():
+    """name -> absolute DIR/c of each spec in specs/, compiled once per run (read only)."""
+    return {spec.stem: buildcache.compiled(spec).resolve() / "c" for spec in SPEC_FILES}
 
 
 def _c_dir(generated, spec_stem: str) -> tuple[Path, str]:

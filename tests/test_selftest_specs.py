@@ -12,13 +12,13 @@ import platform
 import re
 import shutil
 import subprocess
-import warnings
 from pathlib import Path
 
 import pytest
 
+import buildcache
 from gdnmpc_gen.selftest import SelfTestNote
-from gdnmpc_gen import compiler, conditioning
+from gdnmpc_gen import conditioning
 from gdnmpc_gen.errors import SpecError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -50,24 +50,28 @@ FLOAT_FAILS = {"quadrotor_newton_limited": "FAIL offline_init_ex lam", "cstr_gra
 
 
 @pytest.fixture(scope="session")
-def compiled(tmp_path_factory):
-    """spec path -> (name, DIR), each spec compiled once per session."""
+def compiled():
+    """spec path -> (name, DIR, self-test notes), each spec compiled once per run
+    (tests/buildcache.py; DIR is shared and read only: builds go to a copy)."""
     cache: dict = {}
 
     def get(spec: Path):
         if spec not in cache:
-            out = tmp_path_factory.mktemp(spec.stem) / "out"
             try:
-                with warnings.catch_warnings(record=True) as notes:
-                    warnings.simplefilter("always", SelfTestNote)
-                    compiler.compile_spec(spec, out)
+                out = buildcache.compiled(spec)
             except SpecError as exc:
                 cache[spec] = exc
             else:
+                note = f"{SelfTestNote.__module__}.{SelfTestNote.__qualname__}"
                 cache[spec] = (next((out / "c").glob("test_*.c")).stem[len("test_"):], out,
-                               [str(w.message) for w in notes if issubclass(w.category, SelfTestNote)])
+                               [msg for cat, msg in buildcache.notes(out) if cat == note])
         return cache[spec]
     return get
+
+
+def _c_copy(out: Path, work: Path) -> Path:
+    """A copy of the vendored C folder to build in (the compiled DIR is shared)."""
+    return Path(shutil.copytree(out / "c", work / "c"))
 
 
 def _make(c_dir: Path, name: str, target: str, check: bool = True) -> str:
@@ -90,7 +94,7 @@ def _checks(out: str) -> int:
 
 @pytest.mark.parametrize("precision", ["double", "float"])
 @pytest.mark.parametrize("spec", SPECS, ids=[f"{p.parent.name}/{p.stem}" for p in SPECS])
-def test_vendored_selftest_passes(compiled, spec, precision):
+def test_vendored_selftest_passes(compiled, spec, precision, tmp_path):
     got = compiled(spec)
     assert not isinstance(got, SpecError), str(got)
     name, out, notes = got
@@ -99,7 +103,7 @@ def test_vendored_selftest_passes(compiled, spec, precision):
         assert "Not compared: single shooting, step 0" in (out / "c" / f"test_{name}.c").read_text()
     else:
         assert notes == [], notes
-    c_dir = out / "c"
+    c_dir = _c_copy(out, tmp_path)
     if precision == "float" and spec.stem in FLOAT_FAILS:
         fails = [ln for ln in _make(c_dir, name, "float", check=False).splitlines() if ln.startswith("FAIL")]
         assert fails and all(ln.startswith(FLOAT_FAILS[spec.stem]) for ln in fails), fails
@@ -140,14 +144,14 @@ NEWTON = [p for p in SPECS if re.search(r"^\s*algorithm:\s*newton\b", p.read_tex
 
 @pytest.mark.skipif(not _fma_host(), reason="needs an x86-64 host with FMA")
 @pytest.mark.parametrize("spec", NEWTON, ids=[f"{p.parent.name}/{p.stem}" for p in NEWTON])
-def test_newton_selftest_passes_with_fused_multiply_add(compiled, spec):
+def test_newton_selftest_passes_with_fused_multiply_add(compiled, spec, tmp_path):
     """The tolerance follows the error analysis, not the interpreter's operation order: built
     with -mfma -ffp-contract=fast (a * b + c rounded once, as GCC does by default on aarch64
     outside ISO mode), C no longer repeats interp's rounding and the steps must still agree to
     cond(J) sqrt(K (M+1)) x 1e-12. On main before issue 16 AutoGenU's pendubot failed this
     (lam 1[0]: got -17.318142 want -17.318904, an unconverged golden iterate)."""
     name, out, _ = compiled(spec)
-    c_dir = out / "c"
+    c_dir = _c_copy(out, tmp_path)
     opt = "-O0" if (c_dir / f"{name}.c").stat().st_size > LARGE_SOURCE else "-O2"
     subprocess.run(["make", "-s", "clean"], cwd=c_dir, capture_output=True, check=True)
     proc = subprocess.run(["make", "-s", "test", f"CFLAGS=-std=c99 -Wall -Wextra -Werror -pedantic {opt} -mfma "

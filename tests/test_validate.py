@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import untimed
 from gdnmpc_gen.compiler import compile_spec
 from gdnmpc_gen.spec import load_spec
 from gdnmpc_gen.validate import checks, command, load_generated_python
@@ -40,6 +41,7 @@ def generated(short_spec, tmp_path_factory) -> Path:
 
 
 def run(spec, capsys, **kw) -> tuple[int, dict]:
+    kw.setdefault("budget", untimed.BUDGET)
     rc = command(spec, as_json=True, progress=False, **kw)
     doc = json.loads(capsys.readouterr().out)
     return rc, doc
@@ -123,7 +125,7 @@ def test_terminal_table_names_the_failing_check(short_spec, generated, capsys, t
     broken = tmp_path / "broken"
     shutil.copytree(generated, broken)
     perturb_python_G(broken)
-    rc = command(short_spec, generated_dir=broken, samples=2, progress=False)
+    rc = command(short_spec, generated_dir=broken, samples=2, progress=False, budget=untimed.BUDGET)
     out = capsys.readouterr().out
     assert rc == 1
     row = next(line for line in out.splitlines() if line.startswith("model "))

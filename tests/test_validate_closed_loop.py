@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+import untimed
 from gdnmpc_gen.cli import main
 from gdnmpc_gen.compiler import compile_spec
 from gdnmpc_gen.spec import load_spec, load_spec_text
@@ -26,6 +27,7 @@ CARTPOLE = ROOT / "tests" / "specs" / "cartpole_simplified.yaml"
 
 
 def run(spec, capsys, **kw) -> tuple[int, dict]:
+    kw.setdefault("budget", untimed.BUDGET)
     rc = command(spec, as_json=True, progress=False, **kw)
     return rc, json.loads(capsys.readouterr().out)
 

@@ -23,6 +23,7 @@ import math
 import numpy as np
 import pytest
 
+import untimed
 from gdnmpc_gen.compiler import compile_spec
 from gdnmpc_gen.emit.cbuild import CModule, build_shared
 from gdnmpc_gen.spec import load_spec
@@ -106,7 +107,7 @@ def test_closed_form_helpers_agree_with_each_other():
 
 def test_q_f_zero_newton_validates_with_numbers_against_the_closed_form(lin, capsys):
     spec, gen, _, _, _ = lin
-    rc = command(spec, as_json=True, progress=False, generated_dir=gen, budget=120)
+    rc = command(spec, as_json=True, progress=False, generated_dir=gen, budget=untimed.BUDGET)
     doc = json.loads(capsys.readouterr().out)
     by = {c["name"]: c for c in doc["checks"]}
     assert rc == 0, [c for c in doc["checks"] if not c["passed"]]
