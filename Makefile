@@ -22,8 +22,9 @@ demo: $(STAMP)
 	$(BIN)/gdnmpc-gen compile specs/quadrotor_attitude.yaml -o out/quadrotor_attitude
 	$(BIN)/python examples/quadrotor_demo.py out/quadrotor_attitude
 
+# one pytest-xdist worker per core; the slowest tests are scheduled first (tests/conftest.py)
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n auto
 
 # Regenerate the committed golden output after a reviewed template change.
 generated: $(STAMP)

@@ -1,7 +1,7 @@
 """Compile a spec (and build its C library) once per test run, shared by every test and
-every pytest-xdist worker: most of the suite's time was the same large specs compiled
-again in each file. What it returns is read only: a test that changes files copies them
-first (`copy_out`). Keyed by the spec's path and text, so a changed text is another build.
+every pytest-xdist worker: much of the suite's time was the same specs compiled again in
+each file. What it returns is read only: a test that changes files copies them first
+(`copy_out`). Keyed by the spec's file name and text, so a changed text is another build.
 
 conftest.py points it at the run's temporary folder (under xdist the parent of the
 workers' own, with a file lock per entry); used from a script it takes a fresh one."""
@@ -60,7 +60,8 @@ def compiled(spec: Path, text: str | None = None) -> Path:
     from gdnmpc_gen import compiler
     spec = Path(spec).resolve()
     src = spec.read_text() if text is None else text
-    entry = f"{spec.stem}-{_key(str(spec), src)}"
+    # a spec is self-contained: what compile writes depends on its file name and text only
+    entry = f"{spec.stem}-{_key(spec.name, src)}"
     out = _base() / entry / "out"
     with _locked(entry):
         if not (out / "manifest.json").is_file():

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import buildcache
 from gdnmpc_gen import compiler
 from gdnmpc_gen.emit import cbuild
 from ir_fixtures import assert_close, load_module
@@ -38,11 +39,10 @@ def _build(tmp, algorithm, baked=None):
     path = tmp / f"{algorithm}_{'baked' if baked else 'rt'}.yaml"
     path.write_text(_text(algorithm, baked).replace("name: pendulum_runtime",
                                                      f"name: pend_{'b' if baked else 'r'}"))
-    out = tmp / path.stem
-    compiler.compile_spec(path, out)
+    out = buildcache.compiled(path)
     name = f"pend_{'b' if baked else 'r'}"
     py = load_module(out / "python" / f"{name}.py")
-    lib = cbuild.CModule(cbuild.build_shared(out / "c", name, workdir=tmp / f"w_{path.stem}"), out / "c", name)
+    lib = cbuild.CModule(buildcache.shared_lib(out / "c", name), out / "c", name)
     return py, lib
 
 
@@ -275,9 +275,9 @@ def _newton_build(tmp, terminal: str, baked: dict | None, tag: str):
     name = f"pnr_{tag}"
     path = tmp / f"{name}.yaml"
     path.write_text(text.replace("name: pendulum_newton_runtime", f"name: {name}"))
-    compiler.compile_spec(path, tmp / name)
-    py = load_module(tmp / name / "python" / f"{name}.py")
-    lib = cbuild.CModule(cbuild.build_shared(tmp / name / "c", name, workdir=tmp / f"w_{name}"), tmp / name / "c", name)
+    out = buildcache.compiled(path)
+    py = load_module(out / "python" / f"{name}.py")
+    lib = cbuild.CModule(buildcache.shared_lib(out / "c", name), out / "c", name)
     return py, lib
 
 
