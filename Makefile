@@ -22,9 +22,10 @@ demo: $(STAMP)
 	$(BIN)/gdnmpc-gen compile specs/quadrotor_attitude.yaml -o out/quadrotor_attitude
 	$(BIN)/python examples/quadrotor_demo.py out/quadrotor_attitude
 
-# one pytest-xdist worker per core; the slowest tests are scheduled first (tests/conftest.py)
+# One pytest-xdist worker per core, tests handed out one at a time, the slowest first
+# (tests/conftest.py SLOW_FIRST), so that no core idles at the end.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -n auto
+	$(BIN)/python -m pytest -q -n auto --maxschedchunk=1
 
 # Regenerate the committed golden output after a reviewed template change.
 generated: $(STAMP)

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
+import buildcache
 from gdnmpc_gen import compiler, emit, interp
 from gdnmpc_gen.emit import cbuild
 from gdnmpc_gen.errors import EmitError
@@ -271,9 +272,8 @@ HEXACOPTER = Path(__file__).resolve().parent / "data" / "hexacopter.yaml"
 
 
 @pytest.fixture(scope="module")
-def hexacopter(tmp_path_factory):
-    out = tmp_path_factory.mktemp("hexacopter") / "out"
-    compiler.compile_spec(HEXACOPTER, out)
+def hexacopter():
+    out = buildcache.compiled(HEXACOPTER)   # shared with test_validate_closed_loop (read only)
     return compiler.build_program(HEXACOPTER), out
 
 

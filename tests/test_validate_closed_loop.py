@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+import buildcache
 import untimed
 from gdnmpc_gen.cli import main
 from gdnmpc_gen.compiler import compile_spec
@@ -217,7 +218,9 @@ def test_a_plant_that_runs_away_is_a_diverged_start_not_a_crash(capsys):
     # does not converge and the first input throws the plant out of cvodes' reach. That
     # is a diverged start with its time, reported per start, and every other check still
     # gives its figure (agreement used to crash on an explicit Euler step of the model)
-    rc, doc = run(ROOT / "tests" / "data" / "hexacopter.yaml", capsys)
+    # compiled once per run (tests/buildcache.py, shared with test_emit_c): the checks are the test
+    hexa = ROOT / "tests" / "data" / "hexacopter.yaml"
+    rc, doc = run(hexa, capsys, generated_dir=buildcache.compiled(hexa))
     by = by_name(doc)
     assert rc == 1 and "closed_loop" in failed(doc)
     assert by["agreement"]["passed"] and by["agreement"]["figure"] < 1e-12
