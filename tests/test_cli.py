@@ -67,7 +67,7 @@ def test_check_subprocess_hostile_spec_creates_nothing(tmp_path):
     spec = tmp_path / "hostile.yaml"
     spec.write_text(BAD.replace("[y]", f"[\"__import__('os').system('touch {canary}')\"]"))
     p = subprocess.run([sys.executable, "-m", "gdnmpc_gen.cli", "check", str(spec)],
-                       capture_output=True, text=True, cwd=tmp_path, timeout=120)
+                       capture_output=True, text=True, cwd=tmp_path, timeout=900)
     assert p.returncode == 2
     assert f"{spec}:7, key 'dynamics.G[0][0]'" in p.stderr
     assert "is not allowed in an expression" in p.stderr

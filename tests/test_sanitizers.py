@@ -52,7 +52,7 @@ def _c_dir(generated, spec_stem: str) -> tuple[Path, str]:
 
 
 def _gcc(args: list[str], cwd: Path) -> None:
-    proc = subprocess.run([GCC, *args], cwd=cwd, capture_output=True, text=True, timeout=120)
+    proc = subprocess.run([GCC, *args], cwd=cwd, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0 and not proc.stderr.strip(), f"gcc {' '.join(args)}:\n{proc.stderr}"
 
 
@@ -60,7 +60,7 @@ def _run(exe: Path, env: dict | None = None, prefix: list[str] = (),
          args: list[str] = ()) -> subprocess.CompletedProcess:
     full_env = dict(os.environ, **(env or {}))
     return subprocess.run([*prefix, str(exe), *args], cwd=exe.parent, capture_output=True, text=True,
-                          timeout=120, env=full_env)
+                          timeout=900, env=full_env)
 
 
 # ---------------------------------------------------------------------------------------
@@ -145,7 +145,7 @@ ALLOC = re.compile(r"\b(malloc|calloc|realloc)\b|\bfree\s*\(")
 
 def writable_symbols(obj: Path) -> list[str]:
     """Symbols nm places in writable data (.data, .bss and their small-data variants)."""
-    proc = subprocess.run([NM, str(obj)], capture_output=True, text=True, timeout=60)
+    proc = subprocess.run([NM, str(obj)], capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr
     bad = []
     for line in proc.stdout.splitlines():

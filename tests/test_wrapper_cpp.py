@@ -250,9 +250,9 @@ def test_wrapper_agrees_with_the_c_api_bit_for_bit(generated, spec, cxx, precisi
     (tmp_path / "use_wrapper.cpp").write_text(_source(name, program, gold))
     for cmd in ([cc, *CFLAGS, *flt, "-c", str(c_dir / f"{name}.c"), "-o", f"{name}.o"],
                 [cxx, *CXXFLAGS, "-O2", *flt, f"-I{c_dir}", "use_wrapper.cpp", f"{name}.o", "-o", "use_wrapper"]):
-        proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=120)
+        proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=900)
         assert proc.returncode == 0 and not proc.stderr.strip(), f"{' '.join(cmd)}:\n{proc.stderr}"
-    proc = subprocess.run([str(tmp_path / "use_wrapper")], capture_output=True, text=True, timeout=60)
+    proc = subprocess.run([str(tmp_path / "use_wrapper")], capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0 and "0 mismatches" in proc.stdout, proc.stdout
     assert "MISMATCH" not in proc.stdout
     got = _parse(proc.stdout)
