@@ -19,7 +19,7 @@ from casadi_util import integrate, to_casadi  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 from quadrotor_demo import flow  # noqa: E402  (the plant of `make demo`, tested here)
 
-from gdnmpc_gen import compiler  # noqa: E402
+import buildcache  # noqa: E402
 from gdnmpc_gen.emit import cbuild  # noqa: E402
 from gdnmpc_gen.spec import load_spec  # noqa: E402
 
@@ -36,11 +36,10 @@ def _load_python(path: Path):
 
 
 @pytest.fixture(scope="module")
-def quad(tmp_path_factory):
-    out = tmp_path_factory.mktemp("quad") / "gen"
-    compiler.compile_spec(QUAD, out)
+def quad():
+    out = buildcache.compiled(QUAD)   # once per run, read only
     py = _load_python(out / "python" / "quadrotor_attitude.py")
-    lib = cbuild.build_shared(out / "c", "quadrotor_attitude", workdir=tmp_path_factory.mktemp("lib"))
+    lib = buildcache.shared_lib(out / "c", "quadrotor_attitude")
     return py, cbuild.CModule(lib, out / "c", "quadrotor_attitude")
 
 
@@ -151,8 +150,7 @@ def test_damped_plant_converges_to_a_reachable_constant_target(tmp_path):
     import casadi as ca
 
     model = load_spec(TANKS)
-    out = tmp_path / "gen"
-    compiler.compile_spec(TANKS, out)
+    out = buildcache.compiled(TANKS)
     py = _load_python(out / "python" / "coupled_tanks.py")
     n, m = model.nx, model.nu
     x = ca.SX.sym("x", n)

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from hypothesis import given, strategies as st
 
+import buildcache
 from gdnmpc_gen import compiler, emit, ir
 from gdnmpc_gen.errors import EmitError
 from ir_fixtures import PROGRAMS
@@ -185,11 +186,10 @@ def test_float_literals_round_trip_exactly(v):
 
 
 @pytest.mark.parametrize("spec", SPECS, ids=[s.stem for s in SPECS])
-def test_generated_golden_output_is_up_to_date(spec, tmp_path):
+def test_generated_golden_output_is_up_to_date(spec):
     golden = ROOT / "generated" / spec.stem
     assert golden.is_dir(), f"generated/{spec.stem} is missing: run `make generated` and review"
-    compiler.compile_spec(spec, tmp_path / spec.stem)
-    new, old = snapshot(tmp_path / spec.stem), snapshot(golden)
+    new, old = snapshot(buildcache.compiled(spec)), snapshot(golden)   # the run's compile of it
     if new != old:
         diff = []
         for path in sorted(set(new) | set(old)):

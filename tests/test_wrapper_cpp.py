@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import buildcache
 from gdnmpc_gen import compiler
 from gdnmpc_gen import selftest
 
@@ -205,11 +206,10 @@ STEP = """\
 
 
 @pytest.fixture(scope="module")
-def generated(tmp_path_factory):
+def generated():
     out = {}
     for spec in SPEC_FILES:
-        d = tmp_path_factory.mktemp(spec.stem).resolve() / "out"
-        compiler.compile_spec(spec, d)
+        d = buildcache.compiled(spec).resolve()   # once per run, read only
         (header,) = sorted((d / "c").glob("*.h"))
         out[spec.stem] = (d / "c", header.stem, compiler.build_program(spec))
     return out
