@@ -147,7 +147,8 @@ MUTATIONS = [
 
 
 @pytest.mark.parametrize("path, value, key, where", MUTATIONS,
-                         ids=[f"{'.'.join(map(str, m[0]))}={m[1]!r}"[:40] for m in MUTATIONS])
+                         ids=[f"{'.'.join(map(str, m[0]))}={'DELETE' if m[1] is DELETE else repr(m[1])}"[:40]
+                              for m in MUTATIONS])   # no address in an id: xdist's workers must agree
 def test_schema_rejects_what_the_loader_rejects(validator, path, value, key, where):
     data = yaml.safe_load(BASE.read_text())
     assert errors(validator, data) == []
