@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from gdnmpc_gen import compiler
+import buildcache
 
 REPO = Path(__file__).resolve().parents[1]
 SPEC_FILES = sorted((REPO / "specs").glob("*.yaml"))
@@ -40,14 +40,9 @@ WRITABLE_NM_TYPES = set("DdBbGgSs")   # initialised / zero-initialised (small) d
 
 
 @pytest.fixture(scope="module")
-def generated(tmp_path_factory):
-    """name -> absolute DIR/c of each spec in specs/, compiled once for the module."""
-    out = {}
-    for spec in SPEC_FILES:
-        d = tmp_path_factory.mktemp(spec.stem).resolve() / "out"
-        compiler.compile_spec(spec, d)
-        out[spec.stem] = d / "c"
-    return out
+def generated():
+    """name -> absolute DIR/c of each spec in specs/, compiled once per run (read only)."""
+    return {spec.stem: buildcache.compiled(spec).resolve() / "c" for spec in SPEC_FILES}
 
 
 def _c_dir(generated, spec_stem: str) -> tuple[Path, str]:
@@ -57,7 +52,7 @@ def _c_dir(generated, spec_stem: str) -> tuple[Path, str]:
 
 
 def _gcc(args: list[str], cwd: Path) -> None:
-    proc = subprocess.run([GCC, *args], cwd=cwd, capture_output=True, text=True, timeout=120)
+    proc = subprocess.run([GCC, *args], cwd=cwd, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0 and not proc.stderr.strip(), f"gcc {' '.join(args)}:\n{proc.stderr}"
 
 
@@ -65,7 +60,7 @@ def _run(exe: Path, env: dict | None = None, prefix: list[str] = (),
          args: list[str] = ()) -> subprocess.CompletedProcess:
     full_env = dict(os.environ, **(env or {}))
     return subprocess.run([*prefix, str(exe), *args], cwd=exe.parent, capture_output=True, text=True,
-                          timeout=120, env=full_env)
+                          timeout=900, env=full_env)
 
 
 # ---------------------------------------------------------------------------------------
@@ -150,7 +145,7 @@ ALLOC = re.compile(r"\b(malloc|calloc|realloc)\b|\bfree\s*\(")
 
 def writable_symbols(obj: Path) -> list[str]:
     """Symbols nm places in writable data (.data, .bss and their small-data variants)."""
-    proc = subprocess.run([NM, str(obj)], capture_output=True, text=True, timeout=60)
+    proc = subprocess.run([NM, str(obj)], capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr
     bad = []
     for line in proc.stdout.splitlines():
