@@ -36,6 +36,14 @@ NEWTON_CODES = ((-1, "bad input (NULL or non-finite)"),
 COUNTERS = (Var("nits", (), "int"), Var("nls", (), "int"))
 
 
+def commit_step() -> tuple:
+    """The end of a newton step once its result is finite: the rest of the state (after the
+    costates, and multiple shooting's nodes), u, then the convergence verdict."""
+    return (Copy("c.x_prev", "x_meas"), Copy("c.u", "u_new"), Copy("c.coef", "coef"),
+            Assign("c.residual", "r2"), Assign("c.started", Const(1.0)), Copy("u", "u_new"),
+            *convergence_verdict(), Return(0))
+
+
 def convergence_verdict() -> tuple:
     """The end of a newton step, after its state is committed: the counters, then 1 where
     sqrt(r2) > residual_tolerance (r2 the squared residual, or multiple shooting's merit)."""
@@ -371,14 +379,7 @@ def step_core(program: ir.Program) -> Procedure:
         If(Not(Finite(("cur", "u_new", "next", "r2", "coef"))), (Return(-2),)),
         Copy("c.lam", "cur"),
         Copy("c.lam_next", "next"),
-        Copy("c.x_prev", "x_meas"),
-        Copy("c.u", "u_new"),
-        Copy("c.coef", "coef"),
-        Assign("c.residual", "r2"),
-        Assign("c.started", Const(1.0)),
-        Copy("u", "u_new"),
-        *convergence_verdict(),
-        Return(0),
+        *commit_step(),
     )
     k1 = program.setting("intervals") + 1
     return subroutine(STEP_CORE, step_core.__doc__, [(Var("x_meas", NX), "in"), (Var("xr", (k1, "NX")), "in"),

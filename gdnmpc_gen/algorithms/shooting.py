@@ -13,7 +13,7 @@ from ..ir import (Arg, Assign, Axpy, Break, Call, Const, Copy, Dot, Field, Fill,
                    If, Less, Loop, MatMul, Not, Or, Invoke, Present, Procedure, PutRow, Return, Setting, Solve,
                    Transpose, Var)
 from .common import (M1, NU, NX, _only_used, subroutine)
-from .newton import (COUNTERS, NEWTON_CODES, convergence_verdict, segment)
+from .newton import (COUNTERS, NEWTON_CODES, commit_step, segment)
 
 def ms_state(program: ir.Program) -> tuple[Field, ...]:
     nodes = program.setting("nodes")
@@ -252,14 +252,7 @@ def ms_step(program: ir.Program) -> Procedure:
         Copy("c.lam_next", "next"),
         Copy("c.node_x", "TX"),
         Copy("c.node_lam", "TL"),
-        Copy("c.x_prev", "x_meas"),
-        Copy("c.u", "u_new"),
-        Copy("c.coef", "coef"),
-        Assign("c.residual", "r2"),
-        Assign("c.started", Const(1.0)),
-        Copy("u", "u_new"),
-        *convergence_verdict(),
-        Return(0),
+        *commit_step(),
     )
     return Procedure(
         "controller_step", "One sample of algorithm newton by multiple shooting: newton_iterations "
