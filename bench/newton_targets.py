@@ -122,7 +122,7 @@ def main(argv=None) -> int:
          dict(terminal="weight")),
         # multiple shooting (rho T = 36): the spec's weight terminal, and the hard one (its
         # yaw is unreachable: feasible here only because the start has no yaw offset); -O1
-        # (gcc -O2 takes minutes on the 1.4 MB source, for ~10 % less time per step)
+        # (kept from when gcc -O2 took minutes on its 1.4 MB source; 267 KB and 15 s now)
         ("hexacopter climb 0.5 m, weight, 1 s", HEXA, climb, hover, 5.0, dict(position=slice(0, 3), opt="-O1")),
         ("hexacopter climb 0.5 m, hard, 1 s", HEXA, climb, hover, 5.0, dict(position=slice(0, 3), opt="-O1",
                                                                             terminal="hard")),
