@@ -59,7 +59,8 @@ def anti_windup_descent(program: ir.Program, x_o: str, x_meas: str, x_ref: str, 
 
 
 def newton_box_start(program: ir.Program) -> tuple:
-    """Once per procedure, before any shooting: the box and the +-1 vectors `_side` uses."""
+    """Once per procedure, before any shooting: the box and the +-1 vectors `_side` uses
+    (passed to every box_segment, not reloaded per sub-interval)."""
     if not limited(program):
         return ()
     # the kernel called without theta: bind_theta passes c.theta or newton_solve_theta's theta
@@ -150,6 +151,6 @@ def box_segment(program: ir.Program, tangent: bool) -> tuple:
         Horner("vt", "vs", "tb"), *_active_set("vt"),
         Assign("rem", "tb", Const(-1.0), "rem"),
     ]
-    return (*newton_box_start(program), Assign("rem", "length"),
+    return (Assign("rem", "length"),
             Call("newton_control", ("xs", "ls", "uref", "vt")), *_active_set("vt"),
             Loop("pc", Setting("pieces"), tuple(piece)), Return(0))

@@ -131,6 +131,8 @@ ITERATE, STEP_CORE, SOLVE_CORE = "newton_iterate", "newton_step_core", "newton_s
 
 
 MERIT = "newton_merit"
+#: what newton_box_start loads once per procedure and every box_segment reads
+BOX_CONSTANTS = ("u_lo", "u_hi", "pone", "mone")
 
 
 def newton_pool(program: ir.Program) -> tuple[Var, ...]:
@@ -161,11 +163,12 @@ def shoot_procedure(program: ir.Program, tangent: bool) -> Procedure:
     if limited(program):   # the box: switched pieces
         if tangent:
             body = (Assign("length", Setting("sub_interval")),
-                    Invoke(BOX_TANGENT, ("xs", "ls", "sx", "sl", "rs", "uref", "length")))
+                    Invoke(BOX_TANGENT, ("xs", "ls", "sx", "sl", "rs", "uref", "length", *BOX_CONSTANTS)))
         else:
             ops.append(Fill("usum"))
             body = (Assign("length", Setting("sub_interval")),
-                    Invoke(BOX, ("xs", "ls", "rs", "uref", "length", "usum")))
+                    Invoke(BOX, ("xs", "ls", "rs", "uref", "length", *BOX_CONSTANTS, "usum")))
+        ops = [*newton_box_start(program), *ops]
     else:
         low = jacobian_rows(program) != program.series_order + 1
         body = tuple(segment("rs", "uref", tangent, ("coef", "next"), low))
@@ -188,6 +191,7 @@ def box_procedure(program: ir.Program, tangent: bool) -> Procedure:
     if tangent:
         args += [(Var("sx", (n2,)), "inout"), (Var("sl", (n2,)), "inout")]
     args += [(Var("r", NX), "in"), (Var("uref", NU), "in"), (Var("length", ()), "in")]
+    args += [(Var(n, NU), "in") for n in BOX_CONSTANTS]
     if not tangent:
         args.append((Var("usum", NU), "inout"))
     return subroutine(BOX_TANGENT if tangent else BOX, "One sub-interval over `length` with the input box, "
@@ -348,7 +352,7 @@ def newton_input(program: ir.Program) -> tuple:
     return (Copy("xs", "x_meas"), Copy("ls", "cur"), Fill("usum"),
             Assign("seg", Const(0.0)), Row("rs", "xr", "seg", mean=True),
             Assign("length", Setting("sample_time")),
-            Invoke(BOX, ("xs", "ls", "rs", "c.u_ref", "length", "usum")),
+            Invoke(BOX, ("xs", "ls", "rs", "c.u_ref", "length", *BOX_CONSTANTS, "usum")),
             Fill("u_new"), Axpy("u_new", "u_new", Const(1.0 / program.setting("sample_time")), "usum"),
             Clamp("u_new", "u_lo", "u_hi"),
             Copy("next", "ls"),

@@ -488,13 +488,6 @@ class CPrinter(SeriesStatements):
 STEP_FRAME_WORDS = 32
 
 
-def _var(proc: ir.Procedure, program: ir.Program, name: str) -> ir.Var:
-    for v in proc.locals + tuple(a.var for a in proc.args):
-        if v.name == name:
-            return v
-    return next(f.var for f in program.state if "c." + f.var.name == name)
-
-
 def step_stack(program: ir.Program) -> dict:
     """Terms of `<NAME>_STEP_STACK_BYTES` = reals * sizeof(real_t) + frames * words *
     sizeof(void *), a bound on the stack of `controller_step` and everything it calls.
