@@ -70,17 +70,24 @@ static double now_ns(void)
     return (double)ts.tv_sec * 1e9 + (double)ts.tv_nsec;
 }}
 
-/* One pass from a fresh controller; per-step ns into dt (if not NULL); max |u - us|. */
+static int not_converged;
+
+/* One pass from a fresh controller; per-step ns into dt (if not NULL); max |u - us|. A
+ * failed step (negative code) makes it NAN; code 1 (not converged: the best iterate's u,
+ * as the closed loop applied) is counted in not_converged. */
 static double pass(double *dt)
 {{
     {name}_controller_t c;
     double u[NU], worst = 0.0;
-    int k, j;
+    int k, j, code;
     {name}_controller_init(&c, NULL);
+    not_converged = 0;
     for (k = 0; k < NSTEP; ++k) {{
         double t0 = dt ? now_ns() : 0.0;
         for (j = 0; j < NU; ++j) c.u_ref[j] = ur[k][j];
-        if ({name}_controller_step_preview(&c, xs[k], nodes[k], u) != 0) return NAN;
+        code = {name}_controller_step_preview(&c, xs[k], nodes[k], u);
+        if (code < 0) return NAN;
+        not_converged += code == 1;
         if (dt) dt[k] = now_ns() - t0;
         for (j = 0; j < NU; ++j) {{
             double d = fabs(u[j] - us[k][j]);
@@ -103,6 +110,7 @@ int main(int argc, char **argv)
     double best = 1e300, slowest = 1e300, worst = 0.0, median = 1e300;
     if (argc > 1 && strcmp(argv[1], "once") == 0) {{  /* for callgrind */
         printf("maxdiff %.17g\n", pass(NULL));
+        printf("not_converged %d\n", not_converged);
         return 0;
     }}
     for (r = 0; r < repeats; ++r) {{
@@ -116,7 +124,8 @@ int main(int argc, char **argv)
         qsort(dt, NSTEP, sizeof dt[0], by_value);
         if (dt[NSTEP / 2] < median) median = dt[NSTEP / 2];
     }}
-    printf("mean_ns %.3f\nmedian_ns %.3f\nmax_ns %.3f\nmaxdiff %.17g\n", best, median, slowest, worst);
+    printf("mean_ns %.3f\nmedian_ns %.3f\nmax_ns %.3f\nmaxdiff %.17g\nnot_converged %d\n", best, median, slowest,
+           worst, not_converged);
     return isnan(worst) ? 2 : 0;
 }}
 """
@@ -162,6 +171,7 @@ def newton_row(out: Path, args) -> dict:
     row = {"mean_us": field(res, "mean_ns") / 1e3, "median_us": field(res, "median_ns") / 1e3,
            "max_us": field(res, "max_ns") / 1e3,
            "maxdiff_vs_ctypes": field(res, "maxdiff"), "steps": len(xs),
+           "not_converged": int(field(res, "not_converged")),
            "horizon": T, "intervals": K, "series_order": int(py.SERIES_ORDER),
            "jacobian_order": int(py.JACOBIAN_ORDER), "max_abs_u": float(np.max(np.abs(us)))}
     if row["maxdiff_vs_ctypes"] > 1e-9 * max(1.0, row["max_abs_u"]):
@@ -231,6 +241,7 @@ def main(argv=None) -> int:
     for label, r in rows.items():
         print(f"{label:<24} {r['mean_us']:9.2f} {r['median_us']:10.2f} {r['max_us']:9.2f} "
               f"{r['mean_us'] / nw['mean_us']:14.1f} {r['median_us'] / nw['median_us']:16.1f}")
+    print(f"newton: {nw['not_converged']} of {nw['steps']} steps not converged (code 1)")
     if "instructions" in nw:
         print(f"newton: {nw['instructions']:.0f} callgrind instructions per step; C harness vs the ctypes "
               f"closed loop max |du| {nw['maxdiff_vs_ctypes']:.1e}")
