@@ -80,7 +80,8 @@ static double pass(double *dt)
     for (k = 0; k < NSTEP; ++k) {{
         double t0 = dt ? now_ns() : 0.0;
         for (j = 0; j < NU; ++j) c.u_ref[j] = ur[k][j];
-        if ({name}_controller_step_preview(&c, xs[k], nodes[k], u) != 0) return NAN;
+        /* code 1 (not converged: the best iterate's input) is applied, as in the ctypes loop */
+        if ({name}_controller_step_preview(&c, xs[k], nodes[k], u) < 0) return NAN;
         if (dt) dt[k] = now_ns() - t0;
         for (j = 0; j < NU; ++j) {{
             double d = fabs(u[j] - us[k][j]);

@@ -291,6 +291,7 @@ def quaternion_rows(work: Path, acados_dir, repeats: int) -> list[dict]:
 GEN = r'''
 import json, sys
 nb = json.load(open(sys.argv[1]))
+edits = json.load(open(sys.argv[2])) if len(sys.argv) > 2 else []
 cells = []
 for c in nb["cells"]:
     if c["cell_type"] != "code":
@@ -299,8 +300,45 @@ for c in nb["cells"]:
     if "ag.build(" in src:   # stop before its cmake build and run: ours follows
         break
     cells.append(src)
-exec(compile("\n".join(cells), sys.argv[1], "exec"), {})
+code = "\n".join(cells)
+for old, new in edits:   # the notebook's own code with our problem's numbers (each must match)
+    if old not in code:
+        sys.exit("edit not found in the notebook: " + old)
+    code = code.replace(old, new)
+exec(compile(code, sys.argv[1], "exec"), {})
 '''
+
+# AutoGenU's notebooks edited to OUR problems (textual edits of their code; a missing one
+# is an error). Its horizon still grows as T_f (1 - exp(-alpha t)) from 0 (its design: the
+# initial solution is the zero-horizon OCP's), and its simulator applies each update's
+# input one sample late and integrates the plant by Runge-Kutta-Gill, not cvodes.
+AUTOGENU_OURS = {
+    "hexacopter": [
+        ("model_name = 'hexacopter'", "model_name = 'hexacopter_ours'"),
+        ("xyz_ref = [sin(2*t), (1-cos(2*t)), z_ref + 2*sin(t)]", "xyz_ref = [0, 0, z_ref]"),
+        (" + epsilon * u_barrier", ""),              # our OCP has no input bounds
+        ("zeta = 1000", "zeta = 100"),               # 1 / Ts, as its notebook says
+        ("initial_state = [0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0]", "initial_state = [0, 0, 4.5, 0, 0, 0, 0, 0, 0, 0, 0, 0]"),
+        ("simulation_time = 10", "simulation_time = 5"),
+        ("sampling_time = 0.001", "sampling_time = 0.01"),
+    ],
+    "cartpole": [
+        ("model_name = 'cartpole'", "model_name = 'cartpole_ours'"),
+        ("dimu = 2", "dimu = 1"),                    # no dummy input: our OCP has no force bound
+        ("l*x[1]*x[1]", "l*x[3]*x[3]"),              # its notebook squares theta where the model has dtheta
+        ("C = [u[0]**2 + u[1]**2 - ((u_max-u_min)**2)/4]", "C = []"),
+        (" - dummy_weight*u[1]", ""),
+        ("ag.set_array_var('r', [1, 0.01])", "ag.set_array_var('r', [1])"),
+        ("ag.set_array_var('q_terminal', [2.5, 10, 0.01, 0.01])",
+         "ag.set_array_var('q_terminal', [25000, 100000, 100, 100])"),   # Q_f x 1e4, as acados'
+        ("T_f = 2.0", "T_f = 0.5"), ("N = 100", "N = 50"), ("zeta = 1000", "zeta = 100"),
+        ("solution_initial_guess = [0.01, 10, 0.01]", "solution_initial_guess = [0.01]"),
+        ("initial_state = [0, 0, 0, 0]", "initial_state = [0, 2.8915926535897931, 0, 0]"),
+        ("simulation_time = 10", "simulation_time = 5"),
+        ("sampling_time = 0.001", "sampling_time = 0.01"),
+    ],
+}
+
 
 AUTOGENU_SOURCES = ["multiple_shooting_cgmres", "multiple_shooting_continuation", "multiple_shooting_ocp",
                     "continuation_gmres", "single_shooting_continuation", "single_shooting_ocp",
@@ -327,27 +365,34 @@ def autogenu_tree(src: Path, work: Path) -> tuple[Path, str]:
     return tree, commit
 
 
-def autogenu_row(tree: Path, example: str, commit: str) -> dict:
-    print(f"  AutoGenU {example}.ipynb: generating and building ...", file=sys.stderr, flush=True)
+def autogenu_row(tree: Path, example: str, commit: str, ours: dict | None = None) -> dict:
+    """Its example as its notebook sets it up, or (`ours`: the problem) edited to our OCP."""
+    what = "our OCP" if ours else "its own problem"
+    print(f"  AutoGenU {example}.ipynb ({what}): generating and building ...", file=sys.stderr, flush=True)
     (tree / "bench_gen.py").write_text(GEN)
     env = dict(os.environ, PYTHONPATH=str(tree))
-    run([sys.executable, "bench_gen.py", f"{example}.ipynb"], cwd=tree, env=env)
-    mdir = tree / "models" / example
+    cmd = [sys.executable, "bench_gen.py", f"{example}.ipynb"]
+    if ours:
+        (tree / f"{example}_edits.json").write_text(json.dumps(AUTOGENU_OURS[example]))
+        cmd.append(f"{example}_edits.json")
+    run(cmd, cwd=tree, env=env)
+    mdir = tree / "models" / (f"{example}_ours" if ours else example)
     main = (mdir / "main.cpp").read_text()
     if '#include "cgmres_simulator.hpp"' not in main:
         raise RuntimeError(f"{mdir / 'main.cpp'}: no cgmres_simulator.hpp include to replace")
     (mdir / "bench_main.cpp").write_text(main.replace('#include "cgmres_simulator.hpp"', '#include "bench_simulator.hpp"'))
     inc = tree / "include" / "cgmres"
-    run(["g++", "-O2", "-std=c++11", f"-I{inc}", f"-I{inc / 'simulator'}", f"-I{mdir}", f"-I{BENCH / 'autogenu'}",
+    xref = ["-DBENCH_XREF={" + ", ".join(repr(float(v)) for v in ours["x_ref"]) + "}"] if ours else []
+    run(["g++", "-O2", "-std=c++11", *xref, f"-I{inc}", f"-I{inc / 'simulator'}", f"-I{mdir}", f"-I{BENCH / 'autogenu'}",
          mdir / "bench_main.cpp", mdir / "nmpc_model.cpp", *[tree / "src" / f"{s}.cpp" for s in AUTOGENU_SOURCES],
          tree / "src" / "simulator" / "numerical_integrator.cpp", "-o", mdir / "bench"], cwd=mdir)
     out = run([mdir / "bench"], cwd=mdir)
     kv = dict(re.findall(r"^(\w+) (.*)$", out, re.M))
     solver = re.search(r"cgmres::(\w+) nmpc_solver\(([^;]*)\);", main)
-    return {"solver": "autogenu", "label": f"AutoGenU C/GMRES ({example}.ipynb, its own problem)",
+    return {"solver": "autogenu", "label": f"AutoGenU C/GMRES ({example}.ipynb, {what})",
             "median_us": float(kv["median_ns"]) / 1e3, "max_us": float(kv["max_ns"]) / 1e3,
             "mean_us": float(kv["mean_ns"]) / 1e3, "max_after_first_us": float(kv["max_ns"]) / 1e3,
-            "err_last20": None, "failed": None, "not_converged": None,
+            "err_last20": float(kv["x_err_last20_max"]) if "x_err_last20_max" in kv else None, "failed": None, "not_converged": None,
             "steps": int(kv["steps"]), "Ts": float(kv["Ts"]), "finite": kv["finite"] == "1",
             "error_norm_median": float(kv["error_norm_median"]),
             "error_norm_last20_max": float(kv["error_norm_last20_max"]),
@@ -405,6 +450,8 @@ def main(argv=None) -> int:
                     help=f"acados_template/ and install/ (default {ACADOS_DEFAULT}); 'none' skips acados")
     ap.add_argument("--autogenu", default=AUTOGENU_DEFAULT,
                     help=f"AutoGenU's repository, bare or a work tree (default {AUTOGENU_DEFAULT}); 'none' skips it")
+    ap.add_argument("--autogenu-ours", action="store_true",
+                    help="also AutoGenU's notebooks edited to our hexacopter and cart-pole OCPs (AUTOGENU_OURS)")
     ap.add_argument("--out", default=None, help="work directory (default: a temp dir, removed)")
     ap.add_argument("--repeats", type=int, default=7, help="the quaternion harness's passes")
     ap.add_argument("--json", nargs="?", const="-", default=None, metavar="FILE",
@@ -456,6 +503,8 @@ def main(argv=None) -> int:
                     if ag_tree is None:
                         ag_tree, commit = autogenu_tree(ag_src, work)
                     res["rows"].append(autogenu_row(ag_tree, prob["autogenu"], commit))
+                    if args.autogenu_ours:
+                        res["rows"].append(autogenu_row(ag_tree, prob["autogenu"], commit, ours=prob))
                 except (RuntimeError, subprocess.CalledProcessError, KeyError) as e:
                     res["skipped"].append(f"AutoGenU: {type(e).__name__}: {str(e).strip().splitlines()[0]}")
     finally:

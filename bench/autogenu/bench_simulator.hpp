@@ -4,6 +4,8 @@
 // loop (the plant advanced by its Runge-Kutta-Gill integrator with the input of the
 // previous update, then controlUpdate on the current state), each controlUpdate timed
 // with steady_clock in ns, and no data files; prints key-value lines for the script.
+// With -DBENCH_XREF="{...}" (a constant reference, one number per state) it also prints
+// the largest max_i |x_i - x_ref_i| over the last 20 % of the run.
 #ifndef BENCH_CGMRES_SIMULATOR_H
 #define BENCH_CGMRES_SIMULATOR_H
 
@@ -27,7 +29,7 @@ void simulation(NMPCSolver& nmpc, const double* initial_state_vec,
   NumericalIntegrator integrator;
   const int nx = model.dim_state(), nu = model.dim_control_input();
   std::vector<double> x(nx), xn(nx), u(nu);
-  std::vector<double> dt, err;
+  std::vector<double> dt, err, xerr;
   for (int i = 0; i < nx; ++i) x[i] = initial_state_vec[i];
   nmpc.initializeSolution(start_time, x.data());
   nmpc.getControlInput(u.data());
@@ -41,6 +43,14 @@ void simulation(NMPCSolver& nmpc, const double* initial_state_vec,
     const auto t1 = std::chrono::steady_clock::now();
     dt.push_back(std::chrono::duration<double, std::nano>(t1 - t0).count());
     x = xn;
+#ifdef BENCH_XREF
+    {
+      static const double xr[] = BENCH_XREF;
+      double e = 0.0;
+      for (int i = 0; i < nx; ++i) e = std::max(e, std::fabs(x[i] - xr[i]));
+      xerr.push_back(e);
+    }
+#endif
   }
   double mean = 0.0, err_last = 0.0;
   for (double v : dt) mean += v;
@@ -51,6 +61,11 @@ void simulation(NMPCSolver& nmpc, const double* initial_state_vec,
   std::printf("model %s\nsteps %d\nTs %.17g\n", savefile_name.c_str(), steps, sampling_period);
   std::printf("mean_ns %.3f\nmedian_ns %.3f\nmax_ns %.3f\n", mean, s[s.size() / 2], s.back());
   std::printf("error_norm_median %.6g\nerror_norm_last20_max %.6g\n", err[err.size() / 2], err_last);
+  if (!xerr.empty()) {
+    double e = 0.0;
+    for (size_t k = (size_t)(0.8 * xerr.size()); k < xerr.size(); ++k) e = std::max(e, xerr[k]);
+    std::printf("x_err_last20_max %.6g\n", e);
+  }
   std::printf("final_state");
   for (int i = 0; i < nx; ++i) std::printf(" %.17g", x[i]);
   std::printf("\n");
