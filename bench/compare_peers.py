@@ -37,7 +37,8 @@ Columns per problem:
             (its simulator's loop, each controlUpdate timed); not our OCP, so no error column
             (its optimality residual instead). Skipped when the repository is missing.
 
-The ratio column is each row's median over the first ours row's median (> 1: ours faster).
+The "/ ours" column is each row's median over the problem's first ours row's median (> 1: ours
+faster); the lines under each table give every ours row against every peer.
 Machine: 2 shared cores; the three columns of one problem run back to back, not at once.
 """
 
@@ -411,7 +412,7 @@ def fmt(v, f) -> str:
 
 def print_table(results: dict, notes: list[str]) -> None:
     head = (f"{'solver':<58} {'median us':>10} {'worst us':>10} {'worst k>0':>10} {'err last20%':>11} {'failed':>6} "
-            f"{'not conv':>8} {'median / ours':>13}")
+            f"{'not conv':>8} {'/ ours':>8}")
     for name, res in results.items():
         print(f"\n{name}: {res['title']}")
         print(head)
@@ -422,7 +423,7 @@ def print_table(results: dict, notes: list[str]) -> None:
             print(f"{r['label'][:58]:<58} {fmt(r['median_us'], '10.1f')} {fmt(r['max_us'], '10.1f')} "
                   f"{fmt(r.get('max_after_first_us'), '10.1f')} "
                   f"{fmt(r.get('err_last20'), '11.2e')} {fmt(r.get('failed'), '6d')} "
-                  f"{fmt(r.get('not_converged'), '8d')} {fmt(ratio, '13.2f')}")
+                  f"{fmt(r.get('not_converged'), '8d')} {fmt(ratio, '8.3g')}")
         for r in res["rows"]:
             if r["solver"] == "ours":
                 print(f"  {r['label']}: {', '.join(f'{k} {v}' for k, v in r['settings'].items())}; "
@@ -437,6 +438,11 @@ def print_table(results: dict, notes: list[str]) -> None:
                 print(f"  acados: status counts {r['status_counts']}, W_e = {r['terminal_scale']:g} Q_f")
         for s in res.get("skipped", []):
             print(f"  skipped: {s}")
+        for o in [r for r in res["rows"] if r["solver"] == "ours"]:
+            for p in [r for r in res["rows"] if r["solver"] != "ours"]:
+                f = p["median_us"] / o["median_us"]
+                print(f"  {o['label']} against {p['label']}: "
+                      + (f"ours {f:.3g}x faster" if f >= 1 else f"ours {1 / f:.3g}x slower") + " (medians)")
     for n in notes:
         print(n)
 
@@ -454,9 +460,14 @@ def main(argv=None) -> int:
                     help="also AutoGenU's notebooks edited to our hexacopter and cart-pole OCPs (AUTOGENU_OURS)")
     ap.add_argument("--out", default=None, help="work directory (default: a temp dir, removed)")
     ap.add_argument("--repeats", type=int, default=7, help="the quaternion harness's passes")
+    ap.add_argument("--from-json", default=None, metavar="FILE", help="print the table of an earlier --json FILE")
     ap.add_argument("--json", nargs="?", const="-", default=None, metavar="FILE",
                     help="print JSON instead of the table; with FILE, write it there and print the table")
     args = ap.parse_args(argv)
+    if args.from_json:
+        d = json.loads(Path(args.from_json).read_text())
+        print_table(d["results"], d["notes"])
+        return 0
     specs: dict[str, list[Path]] = {}
     for s in args.spec:
         if "=" not in s or s.split("=", 1)[0] not in ("hexacopter", "cartpole"):
