@@ -201,6 +201,14 @@ class Result:
     stack_painted: int = 0
     state: int = 0
     undefined: list = field(default_factory=list)
+    insn_cold: int = 0          # instructions of the first step (newton: the cold start)
+    insn_median: float = 0      # median over the warm steps of the closed loop
+    insn_worst: int = 0
+    ms_worst: float = 0.0       # the worst warm step at TARGET_HZ and TARGET_CPI
+    fits_100hz: bool = False
+    loop_codes: list = field(default_factory=list)       # controller_step's status per step
+    loop_residuals: list = field(default_factory=list)   # newton: |res|^2 after each step
+    loop_error: float = 0.0     # max-norm state error after the closed loop
     seconds: float = 0.0
     error: str = ""
 
@@ -211,6 +219,10 @@ class Result:
         s = (f"{verdict} {self.name:<20} text {self.text:5d}  data {self.data}  bss {self.bss}  "
              f"state {self.state:3d}  step stack {self.stack:4d} (painted {self.stack_painted:4d}) "
              f"<= {self.stack_bound:4d} B  self-test {self.tests} checks")
+        if self.insn_cold:
+            s += (f"  step {self.insn_median:.0f} insn (worst {self.insn_worst}, first {self.insn_cold}): "
+                  f"{self.ms_worst:.3g} ms at {TARGET_HZ / 1e6:.0f} MHz CPI {TARGET_CPI}, "
+                  f"{TARGET_RATE:.0f} Hz {'yes' if self.fits_100hz else 'no'}")
         return s + (f"  ({self.error})" if self.error else "")
 
 
@@ -316,6 +328,94 @@ def painted_stack(c_dir: Path, name: str, obj: Path, work: Path, float_flag: str
     return int(m.group(1))
 
 
+# ---------------------------------------------------------------------------------------
+# Instructions per controller_step (tools/embedded/timing.c.in): QEMU with -icount shift=0
+# advances its virtual clock 1 ns per guest instruction, and the board's APB timer counts
+# that clock (25 MHz SYSCLK: 40 instructions per tick), exact at the device read (icount
+# ends the translation block there). QEMU 7.2 here has no instruction-count plugin.
+
+ICOUNT = ("-icount", "shift=0")
+TIMING_STEPS = 6          # one cold start (first_iterations for newton), then warm steps
+TIMING_OFFSET = 0.05      # the closed loop starts at x-bar +- this on every state
+TIMING_TIMEOUT = 600.0
+TARGET_HZ = 168e6         # the Cortex-M4F the verdict is for (an STM32F407's clock)
+TARGET_RATE = 100.0       # samples per second asked
+#: cycles per instruction assumed for the verdict: the upper end of a Cortex-M4 on this code
+#: (float arrays in RAM: LDR/VLDR 2 cycles unless pipelined, taken branches 2-4, VDIV 14),
+#: so a "yes" holds without the best case of flash wait states hidden by a cache
+TARGET_CPI = 1.5
+
+
+def loop_length_from_disassembly(text: str) -> int:
+    """Instructions in the loop of `objdump -d --disassemble=spin`: from the backward
+    branch's target to the branch, inclusive."""
+    insns = []
+    for line in text.splitlines():
+        m = re.match(r"^\s*([0-9a-f]+):\s+(?:[0-9a-f]{4}\s?){1,2}\s+(\S+)\s*(.*)$", line)
+        if m:
+            insns.append((int(m.group(1), 16), m.group(2), m.group(3)))
+    for i, (addr, op, args) in enumerate(insns):
+        if op.startswith("b") and op.split(".")[0] in ("bne", "bgt", "bhi", "b"):
+            target = int(args.split()[0], 16)
+            if target < addr:
+                return sum(1 for a, _, _ in insns[:i + 1] if a >= target)
+    raise ValueError("spin: no backward branch in the disassembly")
+
+
+def parse_timing(text: str, loop_insns: int = 2) -> dict:
+    """The timing firmware's output -> instructions per tick (from the calibration), the
+    instructions of every step (ticks minus the empty interval, times that), status codes,
+    the Newton residuals (|res|^2) and the final max-norm state error."""
+    cal = re.search(r"^calibrate (\d+) (\d+) (\d+) (\d+)$", text, re.M)
+    empty = re.search(r"^empty (\d+)$", text, re.M)
+    if not cal or not empty:
+        raise RuntimeError(f"timing run printed no calibration: {text.strip()[-300:]}")
+    n1, t1, n2, t2 = (int(v) for v in cal.groups())
+    per_tick = loop_insns * (n2 - n1) / (t2 - t1)
+    steps = [(int(k), int(t), int(rc), float(r) if r else None)
+             for k, t, rc, r in re.findall(r"^step (\d+) ticks (\d+) rc (-?\d+)(?: residual (\S+))?", text, re.M)]
+    err = re.search(r"^error (\S+)$", text, re.M)
+    return dict(per_tick=per_tick, insns=[round((t - int(empty.group(1))) * per_tick) for _, t, _, _ in steps],
+                codes=[rc for _, _, rc, _ in steps], residuals=[r for _, _, _, r in steps],
+                error=float(err.group(1)) if err else None)
+
+
+def step_timing(c_dir: Path, name: str, obj: Path, work: Path, float_flag: str,
+                steps: int = TIMING_STEPS) -> dict:
+    """parse_timing of the timing firmware on QEMU, its calibration loop checked against
+    the disassembly (2 instructions per pass) and against the board's clock (40 per tick)."""
+    src = work / f"timing_{name}.c"
+    src.write_text((HERE / "timing.c.in").read_text().format(p=name, P=name.upper(), steps=steps,
+                                                               offset=TIMING_OFFSET))
+    tobj = work / f"timing_{name}.o"
+    _check(["arm-none-eabi-gcc", *CFLAGS, float_flag, f"-I{c_dir}", "-c", src, "-o", tobj])
+    elf = link_firmware([tobj, obj], work / f"timing_{name}.elf")
+    loop = loop_length_from_disassembly(_check(["arm-none-eabi-objdump", "-d", "--disassemble=spin", elf]))
+    if loop != 2:
+        raise RuntimeError(f"timing: the calibration loop has {loop} instructions, not 2")
+    rc, out = run_on_qemu(elf, TIMING_TIMEOUT, ICOUNT)
+    (work / "timing.log").write_text(out)
+    if rc != 0:
+        raise RuntimeError(f"timing run failed (exit {rc}): {out.strip()[-300:]}")
+    t = parse_timing(out, loop)
+    if abs(t["per_tick"] - 40.0) > 0.01:
+        raise RuntimeError(f"timing: {t['per_tick']:.4f} instructions per tick, not 40 (1 ns per "
+                           "instruction at -icount shift=0, 25 MHz SYSCLK)")
+    return t
+
+
+def timing_verdict(insns: list[int], cpi: float = TARGET_CPI, hz: float = TARGET_HZ,
+                   rate: float = TARGET_RATE) -> dict:
+    """Median and worst of the warm steps (all but the first, the cold start), and whether
+    the worst fits 1/rate seconds at hz with cpi cycles per instruction."""
+    warm = sorted(insns[1:]) or sorted(insns)
+    median = warm[len(warm) // 2] if len(warm) % 2 else (warm[len(warm) // 2 - 1] + warm[len(warm) // 2]) / 2
+    worst = warm[-1]
+    return dict(insn_cold=insns[0], insn_median=median, insn_worst=worst,
+                ms_median=1e3 * median * cpi / hz, ms_worst=1e3 * worst * cpi / hz,
+                fits=worst * cpi / hz <= 1.0 / rate)
+
+
 def measure_step_stack(ci: Path, name: str, elf: Path | None = None,
                        objdump: str = "arm-none-eabi-objdump") -> tuple[int, list[str]]:
     g = parse_callgraph(ci.read_text())
@@ -337,11 +437,11 @@ def link_firmware(objects: list[Path], elf: Path) -> Path:
     return elf
 
 
-def run_on_qemu(elf: Path, timeout: float = QEMU_TIMEOUT) -> tuple[int, str]:
+def run_on_qemu(elf: Path, timeout: float = QEMU_TIMEOUT, extra: tuple = ()) -> tuple[int, str]:
     """(exit status of main, semihosting output); newlib's exit reports the status through
     SYS_EXIT_EXTENDED, so QEMU exits with it. A timeout is status -1."""
     try:
-        proc = _run([*QEMU, elf], timeout=timeout)
+        proc = _run([*QEMU[:-1], *extra, QEMU[-1], elf], timeout=timeout)
     except subprocess.TimeoutExpired as e:
         out = e.stdout.decode() if isinstance(e.stdout, bytes) else (e.stdout or "")
         return -1, out + f"\n(timed out after {timeout} s)"
@@ -368,6 +468,11 @@ def run_spec(spec: Path, out: Path) -> Result:
         res.stack, res.stack_path = measure_step_stack(work / f"{name}.ci", name, elf)
         res.stack_bound = stack_bound(c_dir, name, work, flags=[*CFLAGS, float_flag])
         res.state = probe_size(c_dir, name, f"sizeof({name}_controller_t)", work, flags=[*CFLAGS, float_flag])
+        t = step_timing(c_dir, name, obj, work, float_flag)
+        v = timing_verdict(t["insns"])
+        res.insn_cold, res.insn_median, res.insn_worst = v["insn_cold"], v["insn_median"], v["insn_worst"]
+        res.ms_worst, res.fits_100hz = round(v["ms_worst"], 4), v["fits"]
+        res.loop_codes, res.loop_residuals, res.loop_error = t["codes"], t["residuals"], t["error"]
         res.stack_painted = painted_stack(c_dir, name, obj, work, float_flag)
         rc, stdout = run_on_qemu(elf)
         (work / "qemu.log").write_text(stdout)
