@@ -227,9 +227,11 @@ def _golden(program: ir.Program, samples: int, where: list) -> dict:
     # newton solves a TPBVP over its whole horizon per step: a start 0.5 away is a target
     # no horizon need reach (and an unstable plant's flow may overflow); 0.05 is the test
     spread = 0.05 if program.algorithm == "newton" else 0.5
+    precision = None   # newton: whether the float build is expected to converge
     pairs = [(rng.uniform(-spread, spread, nx), rng.uniform(-spread, spread, nx)) for _ in range(3)]
     if program.algorithm == "newton":
         lam0, steps = newton.golden_newton_steps(program, xbar, lam0, pairs, where)
+        precision = newton.precision_verdict(steps)
     else:
         ctl = interp.Controller(program, lam0)
         steps = []
@@ -253,6 +255,6 @@ def _golden(program: ir.Program, samples: int, where: list) -> dict:
     # the tolerances the template states: per precision, and the Newton steps' thresholds
     return dict(cases=cases, lam0=lam0, steps=steps, parameters=params, offline=offline,
                 tol=SELFTEST_TOL_TEXT, contraction_max=newton.GOLDEN_CONTRACTION,
-                max_float_factor=f"{newton.MAX_FLOAT_FACTOR:.0e}")
+                max_float_factor=f"{newton.MAX_FLOAT_FACTOR:.0e}", precision=precision)
 
 

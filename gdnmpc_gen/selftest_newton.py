@@ -298,6 +298,31 @@ def golden_newton_steps(program: ir.Program, xbar, lam0, pairs, where: list):
     return lam0, steps
 
 
+def precision_verdict(steps: list) -> dict:
+    """Whether the float build is expected to converge to controller.residual_tolerance, by
+    the self-test's own float rule: the float solve differs from the exact one by about
+    SELFTEST_TOL["float"] x cond(J) sqrt(K (M+1)) relative (the step's `factor`,
+    conditioning.rounding_factor), and that must stay within the residual tolerance relative
+    to the residual's scale, plan.RESIDUAL_TOLERANCE = 1e-2 = SELFTEST_TOL["float"] x
+    MAX_FLOAT_FACTOR: so "float" exactly where every golden step is float_ok. A golden step
+    not compared (a solve not converged in double, or not well posed) measured cond(J) at no
+    solution: then the verdict is "unknown" rather than a guess."""
+    tol = SELFTEST_TOL["float"]
+    bound = tol * MAX_FLOAT_FACTOR
+    compared = [st for st in steps if not st.get("skip")]
+    if not compared or len(compared) < len(steps):
+        return dict(precision="unknown", factor=None, why=(
+            "the self-test's golden steps are not all compared (a solve not converged in double, or not "
+            "well posed: test_<name>.c says why), so cond(J) at a solution is not known; tools/embedded.py "
+            "runs the float closed loop and reports its status"))
+    factor = max(float(st["factor"]) for st in compared)
+    fits = all(st["float_ok"] for st in compared)
+    return dict(precision="float" if fits else "double", factor=factor, why=(
+        f"float's self-test tolerance {tol:g} x cond(J) sqrt(K (M+1)) (at most {factor:.0e} over the golden "
+        f"steps) = {tol * factor:.0e} {'<=' if fits else '>'} {bound:.0e} (residual_tolerance relative to the "
+        f"residual's scale): float {'is' if fits else 'is not'} expected to converge to residual_tolerance"))
+
+
 def _uncompared_steps(program, xbar, lam0, pairs, where, why):
     """The golden steps at the spec's offsets, marked not compared, or None if interp
     fails one (a negative code)."""

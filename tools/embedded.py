@@ -209,6 +209,8 @@ class Result:
     loop_codes: list = field(default_factory=list)       # controller_step's status per step
     loop_residuals: list = field(default_factory=list)   # newton: |res|^2 after each step
     loop_error: float = 0.0     # max-norm state error after the closed loop
+    loop_converged: bool = False  # every step returned 0 (newton: |res| <= residual_tolerance)
+    precision: str = ""         # newton: compile's verdict on float (manifest.json "precision")
     seconds: float = 0.0
     error: str = ""
 
@@ -223,6 +225,9 @@ class Result:
             s += (f"  step {self.insn_median:.0f} insn (worst {self.insn_worst}, first {self.insn_cold}): "
                   f"{self.ms_worst:.3g} ms at {TARGET_HZ / 1e6:.0f} MHz CPI {TARGET_CPI}, "
                   f"{TARGET_RATE:.0f} Hz {'yes' if self.fits_100hz else 'no'}")
+        if self.precision:
+            s += (f"  precision {self.precision}, float loop "
+                  f"{'converged' if self.loop_converged else 'not converged'} (codes {self.loop_codes})")
         return s + (f"  ({self.error})" if self.error else "")
 
 
@@ -374,10 +379,11 @@ def parse_timing(text: str, loop_insns: int = 2) -> dict:
     per_tick = loop_insns * (n2 - n1) / (t2 - t1)
     steps = [(int(k), int(t), int(rc), float(r) if r else None)
              for k, t, rc, r in re.findall(r"^step (\d+) ticks (\d+) rc (-?\d+)(?: residual (\S+))?", text, re.M)]
-    err = re.search(r"^error (\S+)$", text, re.M)
+    err = re.search(r"^error (\S+)(?: state (\d+))?$", text, re.M)
     return dict(per_tick=per_tick, insns=[round((t - int(empty.group(1))) * per_tick) for _, t, _, _ in steps],
                 codes=[rc for _, _, rc, _ in steps], residuals=[r for _, _, _, r in steps],
-                error=float(err.group(1)) if err else None)
+                error=float(err.group(1)) if err else None,
+                error_state=int(err.group(2)) if err and err.group(2) else None)
 
 
 def step_timing(c_dir: Path, name: str, obj: Path, work: Path, float_flag: str,
@@ -473,6 +479,8 @@ def run_spec(spec: Path, out: Path) -> Result:
         res.insn_cold, res.insn_median, res.insn_worst = v["insn_cold"], v["insn_median"], v["insn_worst"]
         res.ms_worst, res.fits_100hz = round(v["ms_worst"], 4), v["fits"]
         res.loop_codes, res.loop_residuals, res.loop_error = t["codes"], t["residuals"], t["error"]
+        res.loop_converged = all(code == 0 for code in t["codes"])
+        res.precision = json.loads((out / spec.stem / "manifest.json").read_text()).get("precision", {}).get("value", "")
         res.stack_painted = painted_stack(c_dir, name, obj, work, float_flag)
         rc, stdout = run_on_qemu(elf)
         (work / "qemu.log").write_text(stdout)

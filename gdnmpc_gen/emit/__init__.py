@@ -316,17 +316,19 @@ def render(program: ir.Program, env: jinja2.Environment | None = None,
     check_program(program)
     env = env or environment()
     out: dict[str, bytes] = {}
+    precision = None
     for target in selected or targets():
         from ..algorithms import DESCRIPTIONS
         context = dict(target.context(program), descriptions=DESCRIPTIONS.get(program.algorithm, ("", "")))
+        precision = context.get("precision") or precision
         for template, path in target.files:
             text = render_template(env, template, context)
             out[path.format(name=program.name)] = text.encode("utf-8")
-    out["manifest.json"] = manifest(program, out)
+    out["manifest.json"] = manifest(program, out, precision)
     return dict(sorted(out.items()))
 
 
-def manifest(program: ir.Program, files: dict[str, bytes]) -> bytes:
+def manifest(program: ir.Program, files: dict[str, bytes], precision: dict | None = None) -> bytes:
     data = {
         "tool": "gdnmpc-gen",
         "tool_version": program.tool_version,
@@ -346,5 +348,7 @@ def manifest(program: ir.Program, files: dict[str, bytes]) -> bytes:
         "files": {p: hashlib.sha256(b).hexdigest() for p, b in sorted(files.items())},
         # algorithm newton: what plan.newton_plan chose and why, one entry per choice
         **({"plan": [{"key": k, "value": v, "why": why} for k, v, why in program.plan]} if program.plan else {}),
+        # algorithm newton: the C self-test's verdict on single precision (selftest_newton.precision_verdict)
+        **({"precision": {"value": precision["precision"], "why": precision["why"]}} if precision else {}),
     }
     return (json.dumps(data, indent=2, sort_keys=True) + "\n").encode("utf-8")
