@@ -22,6 +22,15 @@ controller state, sizeof(<name>_controller_t), the same way). As a cross-check o
 figure, a second firmware paints 16 KiB below the stack pointer, calls controller_step three
 times and reports the deepest word it changed; painted > static also makes the spec FAIL.
 
+Instructions per step: a third firmware (embedded/timing.c.in) runs a short closed loop
+(controller_step, then the Taylor model F + G u by RK4 as the plant, from x-bar +- 0.05 to
+x-bar) under `-icount shift=0`, where QEMU's virtual clock advances 1 ns per instruction,
+and reads the board's CMSDK APB timer (25 MHz SYSCLK: 40 instructions per tick) around each
+step; a loop of known length (2 instructions per pass, checked in the disassembly) calibrates
+it. The line gives the median and worst of the warm steps and the first (newton's cold
+start), and whether the worst fits 10 ms on a 168 MHz Cortex-M4F at TARGET_CPI; for newton
+also compile's precision verdict (manifest.json) and whether the float loop converged.
+
 Usage: python tools/embedded.py [--out DIR] [--json FILE] [SPEC ...]   (exit 1 on any FAIL)
 """
 
