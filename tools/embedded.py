@@ -489,7 +489,8 @@ def run_spec(spec: Path, out: Path) -> Result:
         res.ms_worst, res.fits_100hz = round(v["ms_worst"], 4), v["fits"]
         res.loop_codes, res.loop_residuals, res.loop_error = t["codes"], t["residuals"], t["error"]
         res.loop_converged = all(code == 0 for code in t["codes"])
-        res.precision = json.loads((out / spec.stem / "manifest.json").read_text()).get("precision", {}).get("value", "")
+        manifest = json.loads((out / spec.stem / "manifest.json").read_text())
+        res.precision = manifest.get("precision", {}).get("value", "")
         res.stack_painted = painted_stack(c_dir, name, obj, work, float_flag)
         rc, stdout = run_on_qemu(elf)
         (work / "qemu.log").write_text(stdout)
