@@ -376,6 +376,19 @@ def matmul(a: np.ndarray, b: np.ndarray, rows: int, cols: int, trans_a: bool, tr
     return out.reshape(-1)
 
 
+def damp(A: np.ndarray, factor: float) -> np.ndarray:
+    """ir.Damp: A + (factor tr(A)) I, the trace summed in index order (as the C loop)."""
+    n = int(round(A.size ** 0.5))
+    out = np.array(A, dtype=float)
+    tr = 0.0
+    for i in range(n):
+        tr += float(out[i * n + i])
+    eps = factor * tr
+    for i in range(n):
+        out[i * n + i] += eps
+    return out
+
+
 def _spd(A: np.ndarray) -> int:
     """0 if A (flat, n*n) is symmetric positive definite by its LDL^T pivots, else 1."""
     n = int(round(A.size ** 0.5))
@@ -595,6 +608,8 @@ def run_procedure(program: ir.Program, proc: ir.Procedure | str, state: dict | N
                 prod = op.sign * matmul(get(op.a), get(op.b), rows, program.size(shapes[op.dst]) // rows,
                                         op.trans_a, op.trans_b)
                 put(op.dst, prod if op.add is None else get(op.add) + prod)
+            elif isinstance(op, ir.Damp):
+                put(op.dst, damp(get(op.dst), op.factor))
             elif isinstance(op, ir.Transpose):
                 src = get(op.src)
                 put(op.dst, src.reshape(op.rows, -1).T.reshape(-1).copy())

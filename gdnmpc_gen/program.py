@@ -278,7 +278,8 @@ def build(model: Model) -> ir.Program:
 def newton_kernels(model: Model, tr: pmp_mod.Tracking, coefs: Coefficients | None = None,
                    multiple: bool = False) -> tuple[ir.Kernel, ...]:
     """Straight-line kernels of the Newton step: the start of the tangent block, the
-    terminal residual and its Jacobian, the damped normal equations, the input offset.
+    terminal residual and its Jacobian, the input offset (the damped normal equations are
+    statements: algorithms.normal_procedure).
     With runtime parameters, newton_uref (a u_ref of them) and the weight terminal's
     residual and Jacobian (a Q_f of them) read theta; the others never do."""
     n, m = len(tr.x), len(tr.u)
@@ -330,24 +331,7 @@ def newton_kernels(model: Model, tr: pmp_mod.Tracking, coefs: Coefficients | Non
                        "(direction-major: sx[j NX + k] = d x_k / d lam0_j).",
                        [(NN("sx", (n * n,)), sx), (NN("sl", (n * n,)), sl)], b, [(NN("jac", (n * n,)), jac)])
 
-    J = tuple(sp.Symbol(f"j{i}") for i in range(n * n))
-    rr = tuple(sp.Symbol(f"e{i}") for i in range(n))
-    b = Builder(_leaves(("jac", J), ("res", rr)))
-    jtj = {}
-    for i in range(n):
-        for j in range(i, n):
-            s = sp.Symbol(f"n{i}_{j}")
-            b.define(s, sum((J[k * n + i] * J[k * n + j] for k in range(n)), sp.Integer(0)))
-            jtj[i, j] = jtj[j, i] = s
-    eps = sp.Symbol("eps")
-    b.define(eps, sp.Float(NEWTON_DAMPING / n, 17) * sum((jtj[i, i] for i in range(n)), sp.Integer(0)))
-    A = [b.operand(jtj[i, j] + (eps if i == j else 0)) for i in range(n) for j in range(n)]
-    g = [b.operand(-sum((J[k * n + i] * rr[k] for k in range(n)), sp.Integer(0))) for i in range(n)]
-    normal = _kernel("newton_normal", f"Damped normal equations A = J^T J + ({NEWTON_DAMPING:g} tr(J^T J) / NX) I, "
-                     "g = -J^T res (row-major A).",
-                     [(NN("jac", (n * n,)), J), (NN("res", (n,)), rr)], b,
-                     [(NN("A", (n * n,)), A), (NN("g", (n,)), g)])
-    out = (start, uref, residual, jacobian, normal)
+    out = (start, uref, residual, jacobian)
     if multiple and not hard:
         b = Builder({})
         out += (_kernel("newton_qf", "Q_f, row-major (NX, NX): the multiple-shooting sweep's terminal relation "

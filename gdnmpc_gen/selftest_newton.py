@@ -6,7 +6,7 @@ Newton iteration, predicted on interp (newton_probe), is a Newton step far from 
 threshold of algorithms.iterate_procedure, the cold start ends at its solution, and the
 factor is cond(J) sqrt(K (M+1)) (conditioning.rounding_factor). J is the newton_jacobian_at
 procedure's, or (multiple shooting) the stacked matrix of node_blocks_procedure's blocks;
-the steps are the newton_normal kernel's and interp's Gaussian elimination; cond(J) is
+the steps are the newton_normal subroutine's and interp's Gaussian elimination; cond(J) is
 conditioning.py's order-defined Jacobi SVD: nothing here is numpy linear algebra."""
 
 from __future__ import annotations
@@ -58,14 +58,15 @@ def newton_residual2(program: ir.Program, x0, r, lam0, u_ref, theta=None) -> flo
 
 def _steps(program: ir.Program, J: np.ndarray, res: np.ndarray):
     """(plain, damped, length, path) of a Newton iteration at (J, res), as
-    algorithms.iterate_procedure computes them (the newton_normal kernel, interp's Gaussian
+    algorithms.iterate_procedure computes them (the newton_normal subroutine, interp's Gaussian
     elimination of ir.Solve): the plain step J dlam = -res, the damped (J'J + eps I) dlam =
     -J'res, length = |plain| / |damped|, and the path the iteration takes far from its
     threshold (plain where length <= GOLDEN_LENGTH, damped where the plain step is refused
     by far, length >= GOLDEN_REFUSED; else None: the branch is near its threshold)."""
     n = program.nx
     with np.errstate(all="ignore"):
-        normal = interp.run_kernel(program.kernel("newton_normal"), jac=J.reshape(-1), res=res)
+        _, normal = interp.run_procedure(program, "newton_normal", None, jac=J.reshape(-1), res=res,
+                                         A=np.zeros(n * n), g=np.zeros(n))
         damped, st = interp._solve(normal["A"], normal["g"])
         if st:
             damped = np.full(n, np.inf)

@@ -4,8 +4,9 @@ per sample, by Newton on the series shooting map lam0 -> res(x(T), lam(T)), warm
 from __future__ import annotations
 
 from .. import ir
-from ..ir import (Arg, Assign, Axpy, Break, Call, Clamp, Const, Copy, Dot, Field, Fill, Finite, Flag, Horner, If,
-                   Less, Loop, Not, Or, Invoke, Present, Procedure, PutRow, Return, Row, Setting, Solve, Var)
+from ..ir import (Arg, Assign, Axpy, Break, Call, Clamp, Const, Copy, Damp, Dot, Field, Fill, Finite, Flag, Horner,
+                   If, Less, Loop, MatMul, Not, Or, Invoke, Present, Procedure, PutRow, Return, Row, Setting, Solve,
+                   Var)
 from .common import (M1, NU, NX, _by_name, _only_used, limited, subroutine)
 from .limits import (_free_and_bound, box_segment, limit_locals, load_limits, newton_box_start)
 from .paper import DESCRIPTIONS
@@ -131,6 +132,7 @@ ITERATE, STEP_CORE, SOLVE_CORE = "newton_iterate", "newton_step_core", "newton_s
 
 
 MERIT = "newton_merit"
+NORMAL = "newton_normal"
 #: what newton_box_start loads once per procedure and every box_segment reads
 BOX_CONSTANTS = ("u_lo", "u_hi", "pone", "mone")
 
@@ -228,7 +230,7 @@ def iterate_procedure(program: ir.Program) -> Procedure:
         Call("newton_residual", ("xs", "ls", "r_end", "res")),
         Dot("r2", "res", "res"),
         Call("newton_jacobian", ("sx", "sl", "jac")),
-        Call("newton_normal", ("jac", "res", "A", "g")),
+        Invoke(NORMAL, ("jac", "res", "A", "g")),
         If(Not(Finite(("A", "g"))), (Return(-2),)),
         Fill("mres"),
         Axpy("mres", "mres", Const(-1.0), "res"),
@@ -273,6 +275,18 @@ def iterate_procedure(program: ir.Program) -> Procedure:
         args += [(Var("coef", M1), "out"), (Var("next", NX), "out")]
     return subroutine(ITERATE, iterate_procedure.__doc__.split(". First")[0] + ".", args, body,
                       newton_pool(program))
+
+
+def normal_procedure(program: ir.Program) -> Procedure:
+    """The damped normal equations A = J^T J + (newton_damping tr(J^T J) / NX) I and
+    g = -J^T res (row-major A), as loops: the sums run over J's rows in index order."""
+    n = program.nx
+    n2 = (n * n,)
+    body = (MatMul("A", "jac", "jac", n, trans_a=True), Damp("A", program.setting("newton_damping") / n),
+            MatMul("g", "jac", "res", n, trans_a=True, sign=-1.0), Return(0))
+    return subroutine(NORMAL, normal_procedure.__doc__.split(" (row-major")[0] + ".",
+                      [(Var("jac", n2), "in"), (Var("res", NX), "in"), (Var("A", n2), "out"), (Var("g", NX), "out")],
+                      body, ())
 
 
 def merit_procedure(program: ir.Program) -> Procedure:
@@ -474,5 +488,5 @@ def newton_subroutines(program: ir.Program) -> tuple[Procedure, ...]:
     """Single shooting's subroutines, callees first."""
     box = (box_procedure(program, False), box_procedure(program, True)) if limited(program) else ()
     return (*box, shoot_procedure(program, False), shoot_procedure(program, True), merit_procedure(program),
-            iterate_procedure(program),
+            normal_procedure(program), iterate_procedure(program),
             step_core(program), solve_core(program))

@@ -13,7 +13,7 @@ from ..ir import (Arg, Assign, Axpy, Break, Call, Const, Copy, Dot, Field, Fill,
                    If, Less, Loop, MatMul, Not, Or, Invoke, Present, Procedure, PutRow, Return, Setting, Solve,
                    Transpose, Var)
 from .common import (M1, NU, NX, _only_used, subroutine)
-from .newton import (COUNTERS, NEWTON_CODES, commit_step, segment)
+from .newton import (COUNTERS, NEWTON_CODES, NORMAL, commit_step, normal_procedure, segment)
 
 def ms_state(program: ir.Program) -> tuple[Field, ...]:
     nodes = program.setting("nodes")
@@ -116,7 +116,7 @@ def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
         first = (
             Assign("nd", Const(0.0)),
             GetRow("jac", "RM", "nd"), GetRow("res", "rv", "nd"),
-            Call("newton_normal", ("jac", "res", "A", "g")),
+            Invoke(NORMAL, ("jac", "res", "A", "g")),
             If(Not(Finite(("A", "g"))), (Return(-2),)),
             Solve("dls", "A", "g", "st"),
             If(Flag("st"), (Return(-3),)),
@@ -335,4 +335,5 @@ def ms_subroutines(program: ir.Program) -> tuple[Procedure, ...]:
     cold = subroutine(MS_COLD, ms_cold_nodes.__doc__, [(Var("x0", NX), "in"), (Var("lam", NX), "in"), *ref,
                                                       (Var("X", blk), "out"), (Var("L", blk), "out")],
                       (*ms_cold_nodes(program, "x0", "lam", "r", "uref"), Return(0)), pool)
-    return (shoot, merit, sweep, iterate, cold)
+    hard = program.setting("terminal") == "hard"  # (the weight terminal's sweep needs no normal equations)
+    return (shoot, merit) + ((normal_procedure(program),) if hard else ()) + (sweep, iterate, cold)

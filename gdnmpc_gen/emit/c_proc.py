@@ -111,7 +111,7 @@ class CProc(ProcPrinter):
             lines.append(f"const {self.ctype(v.dtype)} *{name};")
         loops = [op for op in walk(proc.body) if isinstance(op, (ir.Row, ir.Clamp, ir.SPD, ir.ProjectBox,
                                                                    ir.Freeze, ir.BoxCheck, ir.MatMul, ir.Transpose,
-                                                                   ir.GetRow, ir.PutRow))]
+                                                                   ir.GetRow, ir.PutRow, ir.Damp))]
         idx = ["i"] if loops else []
         if any(isinstance(op, (ir.SPD, ir.ProjectBox, ir.MatMul, ir.Transpose)) for op in loops):
             idx += ["j", "l"]
@@ -262,6 +262,15 @@ class CProc(ProcPrinter):
                 f"        {out} = {value};",
                 "    }",
                 "}"]
+
+    def op_Damp(self, op, depth):
+        """The trace summed in index order, then added to the diagonal (as interp.damp)."""
+        n = int(round(self.size(op.dst) ** 0.5))
+        d = self.ref(op.dst)
+        return ["{", f"    {self.real} eps = {self.P}_R(0.0);",
+                *("    " + x for x in self._for(str(n), [f"eps += {d}[i * {n + 1}];"])),
+                f"    eps = {self.scalar(ir.Const(op.factor))} * eps;",
+                *("    " + x for x in self._for(str(n), [f"{d}[i * {n + 1}] += eps;"])), "}"]
 
     def op_Transpose(self, op, depth):
         rows = op.rows

@@ -305,6 +305,13 @@ class PyProc(ProcPrinter):
             prod = f"{self.pr.lit(op.sign)} * {prod}"
         return [f"{op.dst} = {prod}" if op.add is None else f"{op.dst} = {op.add} + {prod}"]
 
+    def op_Damp(self, op, depth):
+        """The trace summed in index order (as interp.damp); off the diagonal eps * 0 adds 0."""
+        n = int(round(self.size(op.dst) ** 0.5))
+        d = op.dst
+        return [f"{d} = {d} + ({self.pr.lit(op.factor)} * sum(float({d}[i * {n + 1}]) for i in range({n}))) "
+                f"* np.eye({n}).reshape(-1)"]
+
     def op_Transpose(self, op, depth):
         return [f"{op.dst} = {op.src}.reshape({op.rows}, -1).T.reshape(-1)"]
 

@@ -258,6 +258,15 @@ class MatMul:
 
 
 @dataclass(frozen=True)
+class Damp:
+    """dst = dst + (factor tr(dst)) I for a square row-major dst, the trace summed from the
+    first diagonal entry on: the damping of newton's normal equations J^T J (scaled by
+    the trace, so it follows the units of J)."""
+    dst: str
+    factor: float
+
+
+@dataclass(frozen=True)
 class Transpose:
     """dst (cols, rows) = src^T for a row-major src (rows, cols); dst must not be src."""
     dst: str
@@ -324,7 +333,7 @@ class Invoke:
 
 
 Op = Union[Call, Axpy, Copy, Fill, Horner, Row, Dot, Assign, Choose, Clamp, ProjectBox, Freeze, BoxCheck, Solve, SPD,
-           MatMul, Transpose, GetRow, PutRow,
+           MatMul, Damp, Transpose, GetRow, PutRow,
            If, Loop, Break, Return, Invoke]
 
 
@@ -338,7 +347,7 @@ NAME_FIELDS: dict[type, tuple[str, ...]] = {
     Freeze: ("dst", "value", "change", "lo", "hi"), BoxCheck: ("lo", "hi", "status"),
     Solve: ("x", "A", "b", "status"), MatMul: ("dst", "a", "b", "add"), Transpose: ("dst", "src"),
     GetRow: ("dst", "src", "index"), PutRow: ("dst", "src", "index"), If: (), Loop: ("counter", "count"),
-    Break: (), Return: ("code",)}
+    Break: (), Return: ("code",), Damp: ("dst",)}
 
 
 #: The fields each statement writes (a Call's and an Invoke's outputs come from the
@@ -347,7 +356,7 @@ WRITE_FIELDS: dict[type, tuple[str, ...]] = {
     Axpy: ("dst",), Copy: ("dst",), Fill: ("dst",), SPD: ("status",), Horner: ("dst",), Row: ("dst",),
     Dot: ("dst",), Assign: ("dst",), Clamp: ("dst",), ProjectBox: ("dst",), Freeze: ("dst",),
     BoxCheck: ("status",), Solve: ("x", "status"), MatMul: ("dst",), Transpose: ("dst",), GetRow: ("dst",),
-    PutRow: ("dst",), Loop: ("counter",), Invoke: ("status",)}
+    PutRow: ("dst",), Damp: ("dst",), Loop: ("counter",), Invoke: ("status",)}
 
 
 def walk(ops):

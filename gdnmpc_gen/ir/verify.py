@@ -5,7 +5,7 @@ from __future__ import annotations
 
 
 
-from .procedure import (_cond_names, Arg, Assign, Axpy, BoxCheck, Break, Call, Choose, Clamp, Copy, Dot, Fill,
+from .procedure import (_cond_names, Arg, Assign, Axpy, BoxCheck, Break, Call, Choose, Clamp, Copy, Damp, Dot, Fill,
     Freeze, GetRow, Horner, If, Invoke, Loop, MatMul, Procedure, Program, ProjectBox, PutRow,
     Return, Row, Setting, Solve, SPD, Transpose, Var, WRITE_FIELDS)
 
@@ -175,6 +175,10 @@ def verify_procedure(program: "Program", proc: Procedure) -> None:
                     raise ValueError(f"{where}: MatMul dst must not be a or b")
                 if op.add is not None and size(op.add) != size(op.dst):
                     raise ValueError(f"{where}: MatMul add size mismatch")
+            elif isinstance(op, Damp):
+                n = int(round(size(op.dst) ** 0.5))
+                if n * n != size(op.dst):
+                    raise ValueError(f"{where}: Damp {op.dst}: {size(op.dst)} elements, not a square matrix")
             elif isinstance(op, Transpose):
                 if op.rows < 1 or size(op.src) % op.rows or size(op.src) != size(op.dst) or op.dst == op.src:
                     raise ValueError(f"{where}: Transpose shapes")
