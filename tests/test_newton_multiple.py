@@ -19,7 +19,7 @@ import untimed
 from gdnmpc_gen import algorithms, compiler, emit, interp, ir, program
 from gdnmpc_gen.emit import cbuild
 from gdnmpc_gen.errors import SpecError
-from gdnmpc_gen.ir import Arg, Copy, GetRow, MatMul, Procedure, PutRow, Return, Solve, Transpose, Var
+from gdnmpc_gen.ir import Arg, Copy, Damp, GetRow, MatMul, Procedure, PutRow, Return, Solve, Transpose, Var
 from gdnmpc_gen.spec import load_spec_text
 from gdnmpc_gen.validate.reference import System, TrackingShooter, plant_integrator
 
@@ -45,7 +45,7 @@ def _modules(P, tmp_path):
 
 # ---------------------------------------------------------------------------------------
 # The IR's matrix statements (MatMul, Transpose, GetRow/PutRow, Solve with r right-hand
-# sides) against numpy, in interp, C and Python
+# sides, Damp) against numpy, in interp, C and Python
 
 
 def _matrix_procedure() -> Procedure:
@@ -62,9 +62,11 @@ def _matrix_procedure() -> Procedure:
         GetRow("p7", "N", "k", reverse=True),                            # row 3 - k
         Copy("p8", "N"),
         PutRow("p8", "w", "k", reverse=True),                            # N with row 3 - k = w
+        Copy("p9", "C"),
+        Damp("p9", 0.25),                                                # C + 0.25 tr(C) I
         Return(0),
     )
-    outs = (("p1", 9), ("p2", 6), ("p3", 3), ("p4", 6), ("p5", 6), ("p6", 3), ("p7", 3), ("p8", (4, 3)))
+    outs = (("p1", 9), ("p2", 6), ("p3", 3), ("p4", 6), ("p5", 6), ("p6", 3), ("p7", 3), ("p8", (4, 3)), ("p9", 9))
     return Procedure(
         "matrix_ops", "test", (Arg(v("A", (9,))), Arg(v("B", (9,))), Arg(v("C", (9,))), Arg(v("D", (6,))),
                                Arg(v("w", (3,))), Arg(v("N", (4, 3))), Arg(Var("k", (), "int")))
@@ -84,7 +86,7 @@ def test_matrix_statements_match_numpy_in_interp_c_and_python(tmp_path):
     N8 = N.copy()
     N8[3 - k] = w
     want = dict(p1=C - A @ B.T, p2=A.T @ D, p3=w + 0.5 * A @ w, p4=D.T, p5=np.linalg.solve(A, D), p6=N[k],
-                p7=N[3 - k], p8=N8)
+                p7=N[3 - k], p8=N8, p9=C + 0.25 * np.trace(C) * np.eye(3))
     ins = dict(A=A.reshape(-1), B=B.reshape(-1), C=C.reshape(-1), D=D.reshape(-1), w=w, N=N.reshape(-1), k=k)
     code, out = interp.run_procedure(P, proc, **ins)
     assert code == 0

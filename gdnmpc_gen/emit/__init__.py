@@ -299,10 +299,12 @@ def check_program(program: ir.Program) -> None:
 @dataclass(frozen=True)
 class Target:
     """A language: how to build the template context, and which files it writes.
-    Output paths may use `{name}`."""
+    Output paths may use `{name}`. ``finish``: (template, function of (text, program))
+    pairs, a last pass over that template's text (the C source's short names)."""
     name: str
     context: Callable[[ir.Program], dict]
     files: tuple[tuple[str, str], ...]
+    finish: tuple[tuple[str, Callable[[str, ir.Program], str]], ...] = ()
 
 
 def targets() -> tuple[Target, ...]:
@@ -321,6 +323,9 @@ def render(program: ir.Program, env: jinja2.Environment | None = None,
         context = dict(target.context(program), descriptions=DESCRIPTIONS.get(program.algorithm, ("", "")))
         for template, path in target.files:
             text = render_template(env, template, context)
+            for name, fn in target.finish:
+                if name == template:
+                    text = fn(text, program)
             out[path.format(name=program.name)] = text.encode("utf-8")
     out["manifest.json"] = manifest(program, out)
     return dict(sorted(out.items()))

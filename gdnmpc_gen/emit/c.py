@@ -15,6 +15,7 @@ only formatted here.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 
@@ -23,6 +24,7 @@ from ..errors import EmitError
 from ..selftest import theta0
 from . import (SeriesStatements, Target, called_series, series_live, series_scaling, c_comment, float_literal,
                header_lines, lin_expr, live_body, series_parts, used_args)
+from . import c_names
 from .api import STATES as API_STATES, api_functions
 from .c_proc import CProc, _wrap, c_dim  # noqa: F401 - c_dim, _wrap: the printers' shared helpers
 from .proc import walk
@@ -33,6 +35,10 @@ from .proc import walk
 #: tangent would be ~100 KB of straight-line code, past the instruction cache). Opt-in:
 #: the unrolled pendulum_newton tangent (1170 terms) is 34 KB of Thumb-2 against ~4 KB.
 UNROLL_TERMS = 4000
+
+#: A straight-line kernel's output with at least this many stored zeros (and zeros for
+#: at least half its entries) is zeroed by a loop before its other entries are stored.
+FILL_ZEROS = 8
 
 
 class CPrinter(SeriesStatements):
@@ -109,7 +115,18 @@ class CPrinter(SeriesStatements):
     def kernel_body(self, k: ir.Kernel, indent: str = "    ") -> str:
         stmts = live_body(k.body, (ir.Store,))
         used = used_args(stmts)
-        lines = [f"(void){t.name};" for t in k.inputs if t.name not in used] + self.straight_lines(k, stmts)
+        lines = [f"(void){t.name};" for t in k.inputs if t.name not in used]
+        # an output mostly of stored zeros (the tangent's start, Q_f, G, M) is filled by
+        # one loop, then its other entries stored: the same values, a few lines
+        zero = lambda s: (isinstance(s, ir.Store) and isinstance(s.src, ir.Const)  # noqa: E731
+                          and s.src.value == 0.0 and math.copysign(1.0, s.src.value) > 0)
+        filled = set()
+        for t in k.outputs:
+            n, size = sum(1 for s in stmts if zero(s) and s.arg == t.name), t.size
+            if n >= FILL_ZEROS and 2 * n >= size:
+                lines += [f"for (int i = 0; i < {size}; ++i) {{", f"    {t.name}[i] = {self.lit(0.0)};", "}"]
+                filled.add(t.name)
+        lines += self.straight_lines(k, [s for s in stmts if not (zero(s) and s.arg in filled)])
         return "\n".join(indent + line for line in lines)
 
     # series kernels ---------------------------------------------------------------------
@@ -563,4 +580,4 @@ TARGET = Target("c", context, (
     ("c/Makefile.j2", "c/Makefile"),
     ("c/CMakeLists.txt.j2", "c/CMakeLists.txt"),
     ("c/README.md.j2", "c/README.md"),
-))
+), finish=(("c/source.c.j2", lambda text, program: c_names.shorten(text, program.name, program.name.upper())),))
