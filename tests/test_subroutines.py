@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from gdnmpc_gen import compiler, interp, ir
-from gdnmpc_gen.emit import cbuild, render
+from gdnmpc_gen.emit import c_names, cbuild, render
 from gdnmpc_gen.ir import Arg, Assign, Axpy, Break, Const, Copy, Dot, Flag, If, Invoke, Less, Loop, Procedure, Return, Var
 
 from ir_fixtures import damped_program
@@ -80,7 +80,7 @@ def test_generated_python_and_c_run_invoke_as_the_hand_loop(with_subroutine, tmp
     for rel, data in files.items():
         (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / rel).write_bytes(data)
-    c_src = files["c/damped.c"].decode()
+    c_src = c_names.expand(files["c/damped.c"].decode())
     assert c_src.count("static int damped_accumulate(") == 1       # defined once, static
     assert "damped_accumulate" not in files["c/damped.h"].decode()  # not part of the API
     spec = importlib.util.spec_from_file_location("damped_sub", tmp_path / "python" / "damped.py")
@@ -114,8 +114,9 @@ def test_verify_refuses_a_bad_invoke(with_subroutine, bad, message):
 
 
 def _c_source(spec: Path) -> tuple[str, str]:
+    """The .c text with its short names (emit/c_names.py) written in full."""
     p = compiler.build_program(spec)
-    return p.name, render(p)[f"c/{p.name}.c"].decode()
+    return p.name, c_names.expand(render(p)[f"c/{p.name}.c"].decode())
 
 
 def _definitions(src: str, p: str, fn: str) -> int:

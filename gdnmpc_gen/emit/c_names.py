@@ -68,7 +68,7 @@ def aliases(text: str, p: str, P: str) -> dict[str, str]:
 
 def shorten(text: str, p: str, P: str) -> str:
     """The .c text with its aliases (`aliases`) written short, mapped after the header's
-    #include and #undef'd at the end."""
+    #include and #undef'd at the end; the text as it was if that is not shorter."""
     table = aliases(text, p, P)
     if not table:
         return text
@@ -87,4 +87,20 @@ def shorten(text: str, p: str, P: str) -> str:
     undefs = "".join(f"#undef {short}\n" for short in table.values())
     head = "\n/* short names of this file (#undef'd at its end): gd_x is <name>_x, GD_X is <NAME>_X */\n"
     body = body[:at] + head + defines + body[at:]
-    return body.rstrip("\n") + "\n\n" + undefs
+    out = body.rstrip("\n") + "\n\n" + undefs
+    return out if len(out) < len(text) else text   # (a short prefix: nothing to gain)
+
+
+def expand(text: str) -> str:
+    """The .c text with its short names written in full again and their #define and #undef
+    lines dropped (what a reader or a test greps for: `<name>_solve(`)."""
+    table = dict(re.findall(rf"^#define ((?:{SHORT}|{SHORT_MACRO})\w+) (\w+)$", text, re.M))
+    kept = [line for line in text.splitlines(keepends=True)
+            if not re.match(rf"#(?:define|undef) (?:{SHORT}|{SHORT_MACRO})\w+\b", line)]
+    text = "".join(kept)
+    parts, last = [], 0
+    for start, end, tok in _identifiers(text):
+        if tok in table:
+            parts += [text[last:start], table[tok]]
+            last = end
+    return "".join(parts) + text[last:]
