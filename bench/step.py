@@ -292,9 +292,9 @@ def newton_flops(P) -> int:
     """Flops of one warm-started newton step on its usual path (the plain Newton step taken
     after one trial), read off the IR: per iteration K sub-intervals of the tangent kernel
     (fused with the primal series; with a lower jacobian_order plus the primal series
-    kernel) and their Horner evaluations (2 M flops per coefficient column), the residual,
-    Jacobian and normal-equation kernels, two Gaussian eliminations (damped and plain, each
-    2/3 n^3 + 2 n^2), the step-length norms and one trial shooting (K series + Horner);
+    kernel) and their Horner evaluations (2 M flops per coefficient column), the residual
+    and Jacobian kernels, the normal equations (J'J: n^3 multiply-adds), two Gaussian
+    eliminations (damped and plain, each 2/3 n^3 + 2 n^2), the step-length norms and one trial shooting (K series + Horner);
     the first sub-interval's lam(Ts) kept by both shootings, then the mean input."""
     n, m, M = P.nx, P.nu, P.series_order
     K, iters = P.setting("intervals"), P.setting("newton_iterations")
@@ -306,7 +306,8 @@ def newton_flops(P) -> int:
     if tk.order != M:
         tangent += K * f("newton_series")
     solve = (2 * n ** 3) // 3 + 2 * n * n
-    per_it = tangent + 2 * f("newton_residual") + f("newton_jacobian") + f("newton_normal") \
+    normal = 2 * n ** 3 + 2 * n * n + 2 * n + 1   # the newton_normal subroutine: J'J, its damping, -J'res
+    per_it = tangent + 2 * f("newton_residual") + f("newton_jacobian") + normal \
         + 2 * solve + shoot + 6 * n + 2 * horner(n)
     return iters * per_it + horner(m)
 
