@@ -448,10 +448,11 @@ class CPrinter(SeriesStatements):
         return api_functions(self.program)
 
     def procedure_table(self) -> str:
-        """`<name>_procedure` and `<name>_procedure_arg`: the API's int functions and their
-        arguments (emit/api.py) as two const tables of numbers (no pointer, so they sit in
-        .rodata) and one string of their names, read by two bounds-checked lookups; an FFI
-        user builds every call from the library itself (cbuild.CModule does)."""
+        """`<name>_procedure`, `<name>_procedure_arg` and `<name>_controller_field`: the
+        API's int functions, their arguments (emit/api.py) and the controller's fields as
+        three const tables of numbers (no pointer, so they sit in .rodata) and one string of
+        their names, read by three bounds-checked lookups; an FFI user builds every call and
+        the struct from the library itself (cbuild.CModule does)."""
         p, P = self.p, self.P
         names, procs, args = [], [], []
 
@@ -467,17 +468,26 @@ class CPrinter(SeriesStatements):
                 kind = {"real": "r", "int": "i", "long": "l"}[a.var.dtype]
                 args.append(f"    {{{name(a.var.name)}, {count}, '{kind.upper() if a.var.shape else kind}', "
                             f"'{a.intent[0]}', {int(a.optional)}}},")
+        fields = [f"    {{{name(f.var.name)}, offsetof({p}_controller_t, {f.var.name}), {self.field_count(f)}, "
+                  f"'{self.field_kind(f)}'}}," for f in self.program.state]
         if sum(len(n) + 1 for n in names) > 4095:   # C99's minimum string length
             raise EmitError(f"{p}: the procedure table's names exceed 4095 characters")
         text = [" ".join(f'"{n}\\0"' for n in names[i:i + 6]) for i in range(0, len(names), 6)]
         return "\n".join([
             "/* The procedure table (offsets into the names): name, first argument, count, state;",
-            " * each argument's name, element count, kind, intent, optional. */",
+            " * each argument's name, element count, kind, intent, optional; each field's name,",
+            " * offset, element count, kind. */",
             f"static const char {p}_api_names[] =", *("    " + t for t in text[:-1]), f"    {text[-1]};",
             f"static const struct {{ int name, first, nargs, state; }} {p}_api_procs[{P}_NPROCEDURES] = {{",
             *procs, "};",
             f"static const struct {{ int name; size_t count; char kind, intent; int optional; }} {p}_api_args[] = {{",
-            *(args or ["    {0, 0, 0, 0, 0},"]), "};", "",
+            *(args or ["    {0, 0, 0, 0, 0},"]), "};",
+            f"static const struct {{ int name; size_t offset, count; char kind; }} "
+            f"{p}_api_fields[{P}_CONTROLLER_NFIELDS] = {{", *fields, "};", "",
+            f"const char *{p}_controller_field(int i, size_t *offset, size_t *count, char *kind)", "{",
+            f"    if (i < 0 || i >= {P}_CONTROLLER_NFIELDS) {{", "        return NULL;", "    }",
+            f"    *offset = {p}_api_fields[i].offset;", f"    *count = {p}_api_fields[i].count;",
+            f"    *kind = {p}_api_fields[i].kind;", f"    return {p}_api_names + {p}_api_fields[i].name;", "}", "",
             f"const char *{p}_procedure(int i, int *nargs, int *state)", "{",
             f"    if (i < 0 || i >= {P}_NPROCEDURES) {{", "        return NULL;", "    }",
             f"    *nargs = {p}_api_procs[i].nargs;", f"    *state = {p}_api_procs[i].state;",
