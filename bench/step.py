@@ -294,8 +294,9 @@ def newton_flops(P) -> int:
     (fused with the primal series; with a lower jacobian_order plus the primal series
     kernel) and their Horner evaluations (2 M flops per coefficient column), the residual
     and Jacobian kernels, the normal equations (J'J: n^3 multiply-adds), two Gaussian
-    eliminations (damped and plain, each 2/3 n^3 + 2 n^2), the step-length norms and one trial shooting (K series + Horner);
-    the first sub-interval's lam(Ts) kept by both shootings, then the mean input."""
+    eliminations (damped and plain, each 2/3 n^3 + 2 n^2), the step-length norms and one
+    trial shooting (K series + Horner); the first sub-interval's lam(Ts) kept by both
+    shootings, then the mean input."""
     n, m, M = P.nx, P.nu, P.series_order
     K, iters = P.setting("intervals"), P.setting("newton_iterations")
     f = lambda name: ir.flops(P.kernel(name))  # noqa: E731
