@@ -15,6 +15,7 @@ only formatted here.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 
@@ -23,6 +24,7 @@ from ..errors import EmitError
 from ..selftest import theta0
 from . import (SeriesStatements, Target, called_series, series_live, series_scaling, c_comment, float_literal,
                header_lines, lin_expr, live_body, series_parts, used_args)
+from . import c_names
 from .api import STATES as API_STATES, api_functions
 from .c_proc import CProc, _wrap, c_dim  # noqa: F401 - c_dim, _wrap: the printers' shared helpers
 from .proc import walk
@@ -33,6 +35,10 @@ from .proc import walk
 #: tangent would be ~100 KB of straight-line code, past the instruction cache). Opt-in:
 #: the unrolled pendulum_newton tangent (1170 terms) is 34 KB of Thumb-2 against ~4 KB.
 UNROLL_TERMS = 4000
+
+#: A straight-line kernel's output with at least this many stored zeros (and zeros for
+#: at least half its entries) is zeroed by a loop before its other entries are stored.
+FILL_ZEROS = 8
 
 
 class CPrinter(SeriesStatements):
@@ -109,7 +115,18 @@ class CPrinter(SeriesStatements):
     def kernel_body(self, k: ir.Kernel, indent: str = "    ") -> str:
         stmts = live_body(k.body, (ir.Store,))
         used = used_args(stmts)
-        lines = [f"(void){t.name};" for t in k.inputs if t.name not in used] + self.straight_lines(k, stmts)
+        lines = [f"(void){t.name};" for t in k.inputs if t.name not in used]
+        # an output mostly of stored zeros (the tangent's start, Q_f, G, M) is filled by
+        # one loop, then its other entries stored: the same values, a few lines
+        zero = lambda s: (isinstance(s, ir.Store) and isinstance(s.src, ir.Const)  # noqa: E731
+                          and s.src.value == 0.0 and math.copysign(1.0, s.src.value) > 0)
+        filled = set()
+        for t in k.outputs:
+            n, size = sum(1 for s in stmts if zero(s) and s.arg == t.name), t.size
+            if n >= FILL_ZEROS and 2 * n >= size:
+                lines += [f"for (int i = 0; i < {size}; ++i) {{", f"    {t.name}[i] = {self.lit(0.0)};", "}"]
+                filled.add(t.name)
+        lines += self.straight_lines(k, [s for s in stmts if not (zero(s) and s.arg in filled)])
         return "\n".join(indent + line for line in lines)
 
     # series kernels ---------------------------------------------------------------------
@@ -431,10 +448,11 @@ class CPrinter(SeriesStatements):
         return api_functions(self.program)
 
     def procedure_table(self) -> str:
-        """`<name>_procedure` and `<name>_procedure_arg`: the API's int functions and their
-        arguments (emit/api.py) as two const tables of numbers (no pointer, so they sit in
-        .rodata) and one string of their names, read by two bounds-checked lookups; an FFI
-        user builds every call from the library itself (cbuild.CModule does)."""
+        """`<name>_procedure`, `<name>_procedure_arg` and `<name>_controller_field`: the
+        API's int functions, their arguments (emit/api.py) and the controller's fields as
+        three const tables of numbers (no pointer, so they sit in .rodata) and one string of
+        their names, read by three bounds-checked lookups; an FFI user builds every call and
+        the struct from the library itself (cbuild.CModule does)."""
         p, P = self.p, self.P
         names, procs, args = [], [], []
 
@@ -450,17 +468,26 @@ class CPrinter(SeriesStatements):
                 kind = {"real": "r", "int": "i", "long": "l"}[a.var.dtype]
                 args.append(f"    {{{name(a.var.name)}, {count}, '{kind.upper() if a.var.shape else kind}', "
                             f"'{a.intent[0]}', {int(a.optional)}}},")
+        fields = [f"    {{{name(f.var.name)}, offsetof({p}_controller_t, {f.var.name}), {self.field_count(f)}, "
+                  f"'{self.field_kind(f)}'}}," for f in self.program.state]
         if sum(len(n) + 1 for n in names) > 4095:   # C99's minimum string length
             raise EmitError(f"{p}: the procedure table's names exceed 4095 characters")
         text = [" ".join(f'"{n}\\0"' for n in names[i:i + 6]) for i in range(0, len(names), 6)]
         return "\n".join([
             "/* The procedure table (offsets into the names): name, first argument, count, state;",
-            " * each argument's name, element count, kind, intent, optional. */",
+            " * each argument's name, element count, kind, intent, optional; each field's name,",
+            " * offset, element count, kind. */",
             f"static const char {p}_api_names[] =", *("    " + t for t in text[:-1]), f"    {text[-1]};",
             f"static const struct {{ int name, first, nargs, state; }} {p}_api_procs[{P}_NPROCEDURES] = {{",
             *procs, "};",
             f"static const struct {{ int name; size_t count; char kind, intent; int optional; }} {p}_api_args[] = {{",
-            *(args or ["    {0, 0, 0, 0, 0},"]), "};", "",
+            *(args or ["    {0, 0, 0, 0, 0},"]), "};",
+            f"static const struct {{ int name; size_t offset, count; char kind; }} "
+            f"{p}_api_fields[{P}_CONTROLLER_NFIELDS] = {{", *fields, "};", "",
+            f"const char *{p}_controller_field(int i, size_t *offset, size_t *count, char *kind)", "{",
+            f"    if (i < 0 || i >= {P}_CONTROLLER_NFIELDS) {{", "        return NULL;", "    }",
+            f"    *offset = {p}_api_fields[i].offset;", f"    *count = {p}_api_fields[i].count;",
+            f"    *kind = {p}_api_fields[i].kind;", f"    return {p}_api_names + {p}_api_fields[i].name;", "}", "",
             f"const char *{p}_procedure(int i, int *nargs, int *state)", "{",
             f"    if (i < 0 || i >= {P}_NPROCEDURES) {{", "        return NULL;", "    }",
             f"    *nargs = {p}_api_procs[i].nargs;", f"    *state = {p}_api_procs[i].state;",
@@ -563,4 +590,4 @@ TARGET = Target("c", context, (
     ("c/Makefile.j2", "c/Makefile"),
     ("c/CMakeLists.txt.j2", "c/CMakeLists.txt"),
     ("c/README.md.j2", "c/README.md"),
-))
+), finish=(("c/source.c.j2", lambda text, program: c_names.shorten(text, program.name, program.name.upper())),))
