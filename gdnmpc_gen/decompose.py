@@ -105,7 +105,7 @@ class Builder:
             return self.lin(_real(expr), []) if self.series else ir.Const(_real(expr))
         if expr.is_Symbol:
             if self.coefficients is not None and expr in self.coefficients.index:
-                return ir.Elem("theta", self.coefficients.index[expr])
+                return ir.Elem(ir.THETA, self.coefficients.index[expr])
             if expr not in self.leaves:
                 raise DerivationError(f"internal: symbol {expr} has no value in this kernel")
             return self.leaves[expr]

@@ -689,16 +689,32 @@ class Controller:
         raise AttributeError(name)
 
 
+def theta_at(program: ir.Program, p) -> np.ndarray:
+    """The runtime-parameter coefficients at parameters p (the parameters kernel's output
+    with role THETA)."""
+    k = program.kernel("parameters")
+    return run_kernel(k, p=p)[ir.with_role(k.outputs, ir.THETA).name]
+
+
+def theta_args(program: ir.Program, proc, theta) -> dict:
+    """{name: theta} for the argument of `proc` (a Procedure or its name) with role THETA,
+    {} when it has none: the keyword run_procedure binds it by."""
+    proc = program.procedure(proc) if isinstance(proc, str) else proc
+    a = ir.with_role(proc.args, ir.THETA)
+    return {} if a is None else {a.var.name: theta}
+
+
 def offline_init(program: ir.Program, x0, x_target, lam_start=None, step_size=None, tolerance=None,
                  max_iterations=None, parameters=None) -> tuple[int, np.ndarray, int]:
     """Algorithm 1 on the interpreter: (status, lam, iterations); `parameters` (runtime
     ones, PARAMETERS order) default to the spec's values."""
     extra = {}
+    name = "offline_init_theta" if program.parameters else "offline_init_ex"
     if program.parameters:
         p = [v for _, v in program.parameters] if parameters is None else parameters
-        extra["theta"] = run_kernel(program.kernel("parameters"), p=p)["theta"]
+        extra = theta_args(program, name, theta_at(program, p))
     code, out = run_procedure(
-        program, "offline_init_theta" if program.parameters else "offline_init_ex", **extra,
+        program, name, **extra,
         x0=x0, x_target=x_target, lam_start=lam_start,
         step_size=program.step_size if step_size is None else step_size,
         tolerance=program.tolerance if tolerance is None else tolerance,

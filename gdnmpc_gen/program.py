@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import sympy as sp
@@ -71,15 +70,11 @@ def _kernel(name: str, doc: str, inputs: list[tuple[ir.Tensor, tuple]], b: Build
     body, _ = ir.factor_common(ir.fold_scalings(tuple(body)), b.ntemps)
     ntemps, body = ir.compact(body)
     if b.coefficients is not None and b.coefficients.active:
-        inputs = list(inputs) + [(THETA_PLACEHOLDER, ())]
+        inputs = list(inputs) + [(ir.theta_input(), ())]
     k = ir.Kernel(name=name, doc=doc, inputs=tuple(t for t, _ in inputs),
                   outputs=tuple(t for t, _ in outputs), body=body, ntemps=ntemps)
     ir.verify(k)
     return k
-
-
-# theta's size is known once every kernel is lowered; `build` fixes it afterwards.
-THETA_PLACEHOLDER = ir.Tensor("theta", (1 << 20,), "coefficients that depend on runtime parameters")
 
 
 def _leaves(*pairs: tuple[str, tuple]) -> dict:
@@ -224,17 +219,7 @@ def parameter_kernel(model: Model, coefs: Coefficients, p: pmp_mod.PMP) -> ir.Ke
                         file=model.source, key="parameters") from None
     return _kernel("parameters", "theta (coefficients that depend on the runtime parameters) and R "
                    "from the parameters p.", [(ir.Tensor("p", (len(syms),)), ())], b,
-                   [(ir.Tensor("theta", (len(theta),)), theta), (ir.Tensor("r", (m, m)), R)])
-
-
-def _fix_theta(k, n: int):
-    if not any(t.name == "theta" for t in k.inputs):
-        return k
-    inputs = tuple(ir.Tensor("theta", (n,), THETA_PLACEHOLDER.doc) if t.name == "theta" else t
-                   for t in k.inputs)
-    k = dataclasses.replace(k, inputs=inputs)
-    ir.verify(k)
-    return k
+                   [(ir.Tensor(ir.THETA, (len(theta),), role=ir.THETA), theta), (ir.Tensor("r", (m, m)), R)])
 
 
 def build(model: Model) -> ir.Program:
@@ -247,15 +232,15 @@ def build(model: Model) -> ir.Program:
     _check_finite(model, kernels, series)
     settings = tuple((k, v) for k, v in c.items() if k not in NEWTON_SETTINGS)
     plan = ()
-    if c.algorithm == "newton":  # before theta's size is fixed: its kernels add slots
+    if c.algorithm == "newton":  # before theta's size is known: its kernels add slots
         more, newton = build_newton(model, Ft, Gt, p, coefs)
         kernels, settings, plan = kernels + more, newton.settings, newton.record()
     if coefs.active:
         if not coefs.slots:  # declared runtime but used nowhere: keep theta non-empty
             coefs.slots.append(sp.Integer(0))
-        n = len(coefs.slots)
-        kernels = tuple(_fix_theta(k, n) for k in kernels) + (parameter_kernel(model, coefs, p),)
-        series = _fix_theta(series, n)
+        dims = {"NTH": len(coefs.slots)}  # theta's kernels were sized symbolically until now
+        kernels = tuple(ir.resolve(k, dims) for k in kernels) + (parameter_kernel(model, coefs, p),)
+        series = ir.resolve(series, dims)
     return algorithms.attach(ir.Program(
         name=model.name, description=model.description, tool_version=__version__,
         source=model.source, source_sha256=model.source_sha256,

@@ -25,14 +25,14 @@ def theta0(program: ir.Program) -> list[float]:
     """The runtime parameters' coefficients at the spec's values (the parameters kernel)."""
     if not program.parameters:
         return []
-    k = program.kernel("parameters")
-    return list(interp.run_kernel(k, p=[v for _, v in program.parameters])["theta"])
+    return list(interp.theta_at(program, [v for _, v in program.parameters]))
 
 
 def _kernel(program: ir.Program, name: str, **inputs) -> np.ndarray:
     k = program.kernel(name)
-    if any(t.name == "theta" for t in k.inputs):
-        inputs["theta"] = theta0(program)
+    theta = ir.with_role(k.inputs, ir.THETA)
+    if theta is not None:
+        inputs[theta.name] = theta0(program)
     return interp.run_kernel(k, **inputs)[k.outputs[0].name].reshape(-1)
 
 
@@ -249,7 +249,7 @@ def _golden(program: ir.Program, samples: int, where: list) -> dict:
     if program.parameters:  # set_parameters at the spec's values x 1.1
         p_new = [1.1 * v for _, v in program.parameters]
         params = dict(p=p_new, theta0=theta0(program),
-                      theta=interp.run_kernel(program.kernel("parameters"), p=p_new)["theta"])
+                      theta=interp.theta_at(program, p_new))
     # the tolerances the template states: per precision, and the Newton steps' thresholds
     return dict(cases=cases, lam0=lam0, steps=steps, parameters=params, offline=offline,
                 tol=SELFTEST_TOL_TEXT, contraction_max=newton.GOLDEN_CONTRACTION,

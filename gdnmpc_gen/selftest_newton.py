@@ -28,10 +28,9 @@ def newton_jacobian_at(program: ir.Program, x0, r, lam0, u_ref, theta=None) -> t
     the box's switches where there is one) on interp (theta: the runtime-parameter
     coefficients, the spec's by default)."""
     n = program.nx
-    extra = {}
-    if program.parameters:
-        extra["theta"] = theta0(program) if theta is None else theta
     proc = algorithms.bind_theta(program, algorithms.newton_jacobian_procedure(program))
+    extra = interp.theta_args(program, proc, theta0(program) if theta is None else theta) \
+        if program.parameters else {}
     code, out = interp.run_procedure(program, proc, x0=np.asarray(x0, float), lam0=np.asarray(lam0, float),
                                      r=np.asarray(r, float), uref=np.asarray(u_ref, float), **extra)
     if code != 0:   # a non-finite input: a singular map
@@ -47,10 +46,9 @@ def newton_jacobian_cond(program: ir.Program, x0, r, lam0, u_ref, theta=None) ->
 
 def newton_residual2(program: ir.Program, x0, r, lam0, u_ref, theta=None) -> float:
     """|res|^2 of the shooting map at lam0 (interp's newton_solve with no iteration)."""
-    extra = {}
-    if program.parameters:
-        extra["theta"] = theta0(program) if theta is None else theta
     name = "newton_solve_theta" if program.parameters else "newton_solve"
+    extra = interp.theta_args(program, name, theta0(program) if theta is None else theta) \
+        if program.parameters else {}
     code, out = interp.run_procedure(program, name, x0=x0, x_ref=r, u_ref=u_ref, lam_start=lam0,
                                      iterations=0, **extra)
     return float(out["residual"]) if code == 0 else float("inf")
@@ -332,8 +330,8 @@ def _cold_start_cut(program: ir.Program, xm, xr, lam_init) -> ir.Program:
     ref = np.asarray(xr, float)
     uref = np.asarray(interp.Controller(program, lam_init).u_ref, float)
     lam, r2 = np.asarray(lam_init, float), newton_residual2(program, xm, ref, lam_init, uref)
-    extra = {"theta": theta0(program)} if program.parameters else {}
     name = "newton_solve_theta" if program.parameters else "newton_solve"
+    extra = interp.theta_args(program, name, theta0(program)) if program.parameters else {}
     total = int(program.setting("first_iterations"))
     for n in range(1, total + 1):
         code, out = interp.run_procedure(program, name, x0=xm, x_ref=ref, u_ref=uref, lam_start=lam,

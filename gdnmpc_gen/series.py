@@ -51,8 +51,7 @@ def series_kernel(pmp: PMP, order: int, coefs=None) -> ir.SeriesKernel:
         "series_kernel", "Power-series coefficients of x(t), lam(t) and u(t) of the PMP system (6)-(7).",
         order, n, m, body, final, ntemps)
     if coefs is not None and coefs.active:
-        from .program import THETA_PLACEHOLDER
-        kernel = dataclasses.replace(kernel, inputs=kernel.inputs + (THETA_PLACEHOLDER,))
+        kernel = dataclasses.replace(kernel, inputs=kernel.inputs + (ir.theta_input(),))
     kernel = ir.allocate(kernel)
     ir.verify(kernel)
     return kernel
@@ -118,8 +117,7 @@ def newton_series_kernel(tr, order: int, coefs=None, limited: bool = False) -> i
         series=(ir.SeriesVar("x", "x0", "a", n), ir.SeriesVar("lam", "lam0", "b", n)),
         body=body, final=final, ntemps=ntemps)
     if coefs is not None and coefs.active:
-        from .program import THETA_PLACEHOLDER
-        kernel = dataclasses.replace(kernel, inputs=kernel.inputs + (THETA_PLACEHOLDER,))
+        kernel = dataclasses.replace(kernel, inputs=kernel.inputs + (ir.theta_input(),))
     kernel = ir.allocate(kernel)
     ir.verify(kernel)
     return kernel

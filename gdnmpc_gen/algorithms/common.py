@@ -6,7 +6,7 @@ from __future__ import annotations
 import dataclasses
 
 from .. import ir
-from ..ir import (Arg, Call, Field, If, Loop, Invoke, Procedure, Var)
+from ..ir import (THETA, Arg, Call, Field, If, Loop, Invoke, Procedure, Var, theta_var, with_role)
 
 NX, NU, M1 = ("NX",), ("NU",), ("M1", "NU")
 
@@ -41,11 +41,17 @@ STEP_CODES = ((-1, "bad input (NULL or non-finite)"),
               (-2, "non-finite result (step_size too large?)"))
 
 
-def call(program: ir.Program, kernel: str, *args: str, theta: str = "c.theta") -> Call:
+def theta_field() -> str:
+    """`c.<field>` of the controller's field with role THETA (PARAMETER_STATE's)."""
+    return "c." + with_role(PARAMETER_STATE, THETA).var.name
+
+
+def call(program: ir.Program, kernel: str, *args: str, theta: str | None = None) -> Call:
     """Call `kernel` with `args` (its declared inputs, then outputs, in order), passing
     `theta` where the kernel declares the runtime-parameter coefficients."""
     k = program.kernel(kernel)
-    slots = [t.name == "theta" for t in k.inputs] + [False] * len(k.outputs)
+    slots = [t.role == THETA for t in k.inputs] + [False] * len(k.outputs)
+    theta = theta_field() if theta is None and any(slots) else theta
     given = iter(args)
     full = tuple(theta if is_theta else next(given) for is_theta in slots)
     if next(given, None) is not None:
@@ -67,7 +73,7 @@ def _has(program: ir.Program, kernel: str) -> bool:
 
 PARAMETER_STATE = (
     Field(Var("p", ("NP",), doc="runtime parameters (PARAMETER_NAMES order); set_parameters")),
-    Field(Var("theta", ("NTH",), doc="coefficients that depend on them, computed when they are set")),
+    Field(theta_var("coefficients that depend on them, computed when they are set")),
 )
 
 
@@ -75,7 +81,7 @@ def _by_name(program: ir.Program, kernel: str, names: dict) -> Call:
     """A call of `kernel` with its declared tensors named through `names` (theta left out:
     bind_theta passes it)."""
     k = program.kernel(kernel)
-    return Call(kernel, tuple(names[t.name] for t in k.inputs + k.outputs if t.name != "theta"))
+    return Call(kernel, tuple(names[t.name] for t in k.inputs + k.outputs if t.role != THETA))
 
 
 def subroutine(name: str, doc: str, args, body, pool, state: str = "none", codes=()) -> Procedure:
@@ -103,21 +109,21 @@ def bind_theta(program: ir.Program, proc: Procedure) -> Procedure:
     if not program.parameters:
         return proc
     used = [False]
-    name = "c.theta" if proc.state != "none" else "theta"
+    name = theta_field() if proc.state != "none" else theta_var().name
 
     def fix(ops):
         out = []
         for op in ops:
             if isinstance(op, Call):
                 k = program.kernel(op.kernel)
-                slots = [t.name == "theta" for t in k.inputs] + [False] * len(k.outputs)
+                slots = [t.role == THETA for t in k.inputs] + [False] * len(k.outputs)
                 if any(slots) and len(op.args) == len(slots) - sum(slots):
                     given = iter(op.args)
                     op = Call(op.kernel, tuple(name if t else next(given) for t in slots))
                     used[0] = True
             elif isinstance(op, Invoke):
                 callee = program.procedure(op.proc)
-                slots = [a.var.name == "theta" and callee.state == "none" for a in callee.args]
+                slots = [a.var.role == THETA and callee.state == "none" for a in callee.args]
                 if any(slots) and len(op.args) == len(slots) - sum(slots):
                     given = iter(op.args)
                     op = Invoke(op.proc, tuple(name if t else next(given) for t in slots), op.status)
@@ -134,10 +140,10 @@ def bind_theta(program: ir.Program, proc: Procedure) -> Procedure:
         return proc
     if proc.state != "none":
         return dataclasses.replace(proc, body=body)
-    if any(a.var.name == "theta" for a in proc.args):
+    if with_role(proc.args, THETA) is not None:
         return dataclasses.replace(proc, body=body)
     first_out = next((i for i, a in enumerate(proc.args) if a.intent == "out"), len(proc.args))
-    args = proc.args[:first_out] + (Arg(Var("theta", ("NTH",))),) + proc.args[first_out:]
+    args = proc.args[:first_out] + (Arg(theta_var()),) + proc.args[first_out:]
     if proc.internal:  # a subroutine keeps its name: its callers pass theta (above)
         return dataclasses.replace(proc, args=args, body=body)
     return dataclasses.replace(proc, name=proc.name + "_theta", args=args, body=body,

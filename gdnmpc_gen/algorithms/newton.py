@@ -4,9 +4,9 @@ per sample, by Newton on the series shooting map lam0 -> res(x(T), lam(T)), warm
 from __future__ import annotations
 
 from .. import ir
-from ..ir import (Arg, Assign, Axpy, Break, Call, Clamp, Const, Copy, Dot, Field, Fill, Finite, Flag, Horner, If,
+from ..ir import (THETA, Arg, Assign, Axpy, Break, Call, Clamp, Const, Copy, Dot, Field, Fill, Finite, Flag, Horner, If,
                    Less, Loop, Not, Or, Invoke, Present, Procedure, PutRow, Return, Row, Setting, Solve, Var)
-from .common import (M1, NU, NX, _by_name, _only_used, limited, subroutine)
+from .common import (M1, NU, NX, _by_name, _only_used, limited, subroutine, theta_field)
 from .limits import (_free_and_bound, box_segment, limit_locals, load_limits, newton_box_start)
 from .paper import DESCRIPTIONS
 
@@ -323,11 +323,11 @@ def newton_init(fields, program: ir.Program | None = None) -> Procedure:
     locals_: tuple = ()
     if program is not None and program.parameters:  # theta first: u_ref may read it
         body += [Fill("c.p", values=tuple(val for _, val in program.parameters)),
-                 Call("parameters", ("c.p", "c.theta", "r"))]
+                 Call("parameters", ("c.p", theta_field(), "r"))]
         locals_ = (Var("r", ("NU", "NU")),)
     for f in fields:
         v = f.var
-        if v.name in ("lam", "lam_next", "p", "theta"):
+        if v.name in ("lam", "lam_next", "p") or v.role == THETA:
             continue
         if v.name == "u_ref":
             body.append(Call("newton_uref", ("c.u_ref",)))

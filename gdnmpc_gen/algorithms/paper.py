@@ -13,9 +13,9 @@ pushes the state away from the reference."""
 from __future__ import annotations
 
 from .. import ir
-from ..ir import (SPD, Arg, Assign, Axpy, BoxCheck, Break, Choose, Const, Copy, Dot, Field, Fill, Finite, Flag,
-                   Horner, If, Less, Loop, Not, Or, Present, Procedure, Return, Setting, Var)
-from .common import (BASE_STATE, M1, NU, NX, PARAMETER_STATE, STEP_CODES, TAIL_STATE, call, limited)
+from ..ir import (SPD, THETA, Arg, Assign, Axpy, BoxCheck, Break, Choose, Const, Copy, Dot, Field, Fill, Finite, Flag,
+                   Horner, If, Less, Loop, Not, Or, Present, Procedure, Return, Setting, Var, theta_var, with_role)
+from .common import (BASE_STATE, M1, NU, NX, PARAMETER_STATE, STEP_CODES, TAIL_STATE, call, limited, theta_field)
 from .limits import (anti_windup_descent, limit_locals, load_limits, project)
 
 def _simplified_input(program: ir.Program):
@@ -74,11 +74,11 @@ def controller_init(program: ir.Program, fields: tuple[Field, ...]) -> Procedure
     locals_: tuple = ()
     for f in fields:
         v = f.var
-        if v.name in ("lam", "theta"):
+        if v.name == "lam" or v.role == THETA:
             continue
         if v.name == "p":
             body += [Fill("c.p", values=tuple(val for _, val in program.parameters)),
-                     call(program, "parameters", "c.p", "c.theta", "r")]
+                     call(program, "parameters", "c.p", theta_field(), "r")]
             locals_ = (Var("r", ("NU", "NU")),)
             continue
         if v.shape == () and v.name in dict(program.settings):  # a tunable setting
@@ -143,15 +143,16 @@ def controller_input_at(program: ir.Program) -> Procedure:
 def offline_init(program: ir.Program) -> Procedure:
     """Algorithm 1 from lam_start (zeros if absent). 0 converged; 1 not converged (or
     diverged: the last finite iterate is returned); -1 bad input."""
+    theta = theta_var()
     body = (
         If(Or(Less("tolerance", Const(0.0)), Less("max_iterations", Const(0.0))), (Return(-1),)),
         If(Present("lam_start"), (Copy("cur", "lam_start"),), (Fill("cur"),)),
         Assign("status", Const(1.0)),
         Assign("tol2", "tolerance", "tolerance"),
         Loop("it", "max_iterations", (
-            call(program, program.series.name, "x0", "cur", "a", "b", "cs", theta="theta"),
+            call(program, program.series.name, "x0", "cur", "a", "b", "cs", theta=theta.name),
             Horner("x_f", "a", Setting("sample_time")),
-            call(program, "descent", "x0", "x_f", "x_target", "d", theta="theta"),
+            call(program, "descent", "x0", "x_f", "x_target", "d", theta=theta.name),
             Dot("norm2", "d", "d"),
             If(Not(Finite(("norm2",))), (Break(),)),  # diverged: keep the last finite iterate
             If(Less("norm2", "tol2"), (Assign("status", Const(0.0)), Break())),
@@ -164,7 +165,7 @@ def offline_init(program: ir.Program) -> Procedure:
     )
     # With runtime parameters it takes their coefficients theta (c->theta of a controller;
     # the frame's offline_init_ex passes the spec's), without it is offline_init_ex itself.
-    theta_arg = (Arg(Var("theta", ("NTH",))),) if program.parameters else ()
+    theta_arg = (Arg(theta),) if program.parameters else ()
     return Procedure(
         "offline_init_theta" if program.parameters else "offline_init_ex",
         "Algorithm 1: gradient descent on the series map phi from lam_start (zeros "
@@ -186,32 +187,33 @@ def set_parameters(program: ir.Program) -> Procedure:
     box_locals: tuple = ()
     codes = ((-1, "bad input (NULL or non-finite)"), (-2, "R is not symmetric positive definite"),
              (-3, "a coefficient is not finite"))
-    if limited(program) and any(t.name == "theta" for t in program.kernel("limits").inputs):
+    theta = theta_var()
+    if limited(program) and with_role(program.kernel("limits").inputs, THETA) is not None:
         # bounds that are runtime parameters: the new box must stay ordered
-        box = (call(program, "limits", "u_lo", "u_hi", theta="theta"), BoxCheck("u_lo", "u_hi", "st"),
+        box = (call(program, "limits", "u_lo", "u_hi", theta=theta.name), BoxCheck("u_lo", "u_hi", "st"),
                If(Flag("st"), (Return(-4),)))
         box_locals = (Var("u_lo", NU), Var("u_hi", NU))
         codes += ((-4, "u_min < u_max does not hold at these parameters"),)
     uref: tuple = ()
     uref_commit: tuple = ()
     doc = ""
-    if program.algorithm == "newton" and any(t.name == "theta" for t in program.kernel("newton_uref").inputs):
+    if program.algorithm == "newton" and with_role(program.kernel("newton_uref").inputs, THETA) is not None:
         # a cost.u_ref of the parameters (a hover thrust m g / 6) follows them; the warm
         # start (lam, lam_next) is kept: the next step's Newton iterations correct it
-        uref = (call(program, "newton_uref", "u_ref", theta="theta"), If(Not(Finite(("u_ref",))), (Return(-3),)))
+        uref = (call(program, "newton_uref", "u_ref", theta=theta.name), If(Not(Finite(("u_ref",))), (Return(-3),)))
         uref_commit = (Copy("c.u_ref", "u_ref"),)
         box_locals += (Var("u_ref", NU),)
         doc = " c.u_ref is reset to cost.u_ref at the new values."
     return Procedure(
         "controller_set_parameters", "Set the runtime parameters p (PARAMETER_NAMES order) and "
         "recompute the coefficients that depend on them." + doc,
-        (Arg(Var("p", ("NP",))),), (Var("theta", ("NTH",)), Var("r", ("NU", "NU")), Var("st", (), "int"))
+        (Arg(Var("p", ("NP",))),), (theta, Var("r", ("NU", "NU")), Var("st", (), "int"))
         + box_locals,
-        (call(program, "parameters", "p", "theta", "r"),
+        (call(program, "parameters", "p", theta.name, "r"),
          SPD("r", "st"),
          If(Flag("st"), (Return(-2),)),
-         If(Not(Finite(("theta",))), (Return(-3),)),
+         If(Not(Finite((theta.name,))), (Return(-3),)),
          *box,
          *uref,
-         Copy("c.p", "p"), Copy("c.theta", "theta"), *uref_commit, Return(0)),
+         Copy("c.p", "p"), Copy(theta_field(), theta.name), *uref_commit, Return(0)),
         state="write", codes=codes)

@@ -248,9 +248,9 @@ def check_program(program: ir.Program) -> None:
             k = program.kernel(name)
         except KeyError:
             raise EmitError(f"program {program.name} has no kernel {name!r}") from None
-        declared = tuple(t.name for t in k.inputs)
+        declared = tuple(t.role or t.name for t in k.inputs)
         if program.parameters:  # the runtime-parameter coefficients come last
-            ins = ins + ("theta",)
+            ins = ins + (ir.THETA,)
         if declared != ins or tuple(t.name for t in k.outputs) != outs:
             raise EmitError(f"kernel {name}: expected inputs {ins} and outputs {outs}")
         try:
@@ -261,8 +261,8 @@ def check_program(program: ir.Program) -> None:
     m1, nx, nu = program.series_order + 1, program.nx, program.nu
     want = ((("x0", (nx,)), ("lam0", (nx,))), (("a", (m1, nx)), ("b", (m1, nx)), ("c", (m1, nu))))
     if program.parameters:
-        want = (want[0] + (("theta", (program.ntheta,)),), want[1])
-    got = (tuple((t.name, t.shape) for t in s.inputs), tuple((t.name, t.shape) for t in s.outputs))
+        want = (want[0] + ((ir.THETA, (program.ntheta,)),), want[1])
+    got = (tuple((t.role or t.name, t.shape) for t in s.inputs), tuple((t.name, t.shape) for t in s.outputs))
     if got != want or s.order != program.series_order:
         raise EmitError(f"series kernel: declared {got}, the API needs {want} at order M")
     try:

@@ -46,7 +46,7 @@ def api_functions(program: ir.Program) -> list[ApiFunction]:
            for p in program.procedures if not p.internal]
     if program.parameters:
         out += [ApiFunction(_AT_SPEC.get(f.name, f.name[:-len("_theta")]), f.state,
-                            tuple(a for a in f.args if a.var.name != "theta"),
+                            tuple(a for a in f.args if a.var.role != ir.THETA),
                             f"{f.name} at the spec's parameter values.", f.codes, f.name)
                 for f in list(out) if f.name.endswith("_theta")]
     ex = next((f for f in out if f.name == "offline_init_ex"), None)

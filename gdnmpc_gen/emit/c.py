@@ -74,31 +74,31 @@ class CPrinter(SeriesStatements):
         """C name of a kernel: `<name>_<kernel>`, with `_theta` when it reads the runtime
         coefficients (the plain name is then the API wrapper at the spec's values)."""
         k = self.program.kernel(name)
-        theta = isinstance(k, ir.Kernel) and any(t.name == "theta" for t in k.inputs)
+        theta = isinstance(k, ir.Kernel) and any(t.role == ir.THETA for t in k.inputs)
         return f"{self.p}_{name}" + ("_theta" if theta else "")
 
     def signature(self, k: ir.Kernel, api: bool = False) -> str:
         """The kernel's signature (api: the wrapper's, without theta)."""
         r = f"{self.P}_RESTRICT"
-        ins = [t for t in k.inputs if not (api and t.name == "theta")]
+        ins = [t for t in k.inputs if not (api and t.role == ir.THETA)]
         args = [f"const {self.real} *{r} {t.name}" for t in ins]
         args += [f"{self.real} *{r} {t.name}" for t in k.outputs]
         name = f"{self.p}_{k.name}" if api else self.fname(k.name)
         return f"void {name}({', '.join(args)})"
 
     def has_theta(self, k) -> bool:
-        return any(t.name == "theta" for t in k.inputs)
+        return any(t.role == ir.THETA for t in k.inputs)
 
     def api_wrapper(self, k: ir.Kernel) -> str:
         """`<name>_<kernel>` at the spec's parameter values."""
-        args = ", ".join(f"{self.p}_theta0" if t.name == "theta" else t.name for t in k.inputs + k.outputs)
+        args = ", ".join(f"{self.p}_theta0" if t.role == ir.THETA else t.name for t in k.inputs + k.outputs)
         return f"{self.signature(k, api=True)}\n{{\n    {self.fname(k.name)}({args});\n}}"
 
     def series_call(self, *args: str) -> str:
         """A call of the PMP series kernel at the spec's parameter values."""
         k = self.program.series
         given = iter(args)
-        full = [f"{self.p}_theta0" if t.name == "theta" else next(given) for t in k.inputs]
+        full = [f"{self.p}_theta0" if t.role == ir.THETA else next(given) for t in k.inputs]
         full += list(given)
         return f"{self.p}_{k.name}({', '.join(full)});"
 

@@ -19,6 +19,7 @@ named input array, flat row-major index). Nothing here knows SymPy.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Union
 
@@ -99,18 +100,64 @@ def numbers(stmt: Stmt) -> list[float]:
     return [o.value for o in ops if isinstance(o, Const)]
 
 
+#: The role of the runtime-parameter coefficients, wherever they appear (a kernel's input,
+#: the parameters kernel's output, a procedure's argument or local, a controller field):
+#: code asks for the role, never for a name. The generated code names them after it.
+THETA = "theta"
+
+
 @dataclass(frozen=True)
 class Tensor:
+    """A kernel's input or output. ``shape`` holds ints, or a symbolic dimension ("NTH":
+    theta's size, known once every kernel is lowered) until `resolve` fixes it; ``role``
+    is THETA for the runtime-parameter coefficients, "" otherwise."""
     name: str
-    shape: tuple[int, ...]
+    shape: tuple[int | str, ...]
     doc: str = ""
+    role: str = ""
 
     @property
     def size(self) -> int:
         n = 1
         for s in self.shape:
+            if not isinstance(s, int):
+                raise ValueError(f"tensor {self.name}: shape {self.shape} is symbolic (ir.resolve it first)")
             n *= s
         return n
+
+
+def theta_input() -> Tensor:
+    """The runtime-parameter coefficients as a kernel input, sized symbolically."""
+    return Tensor(THETA, ("NTH",), "coefficients that depend on runtime parameters", THETA)
+
+
+def with_role(items, role: str):
+    """The first of `items` (tensors, or vars/args/fields with a ``var``) with `role`, or None."""
+    for t in items:
+        if getattr(getattr(t, "var", t), "role", "") == role:
+            return t
+    return None
+
+
+def _bound(t: Tensor) -> float:
+    """Elements of t for verify's index checks (a symbolic shape bounds nothing yet)."""
+    return t.size if all(isinstance(s, int) for s in t.shape) else float("inf")
+
+
+def resolve(kernel, dims: dict):
+    """`kernel` with every symbolic dimension of its tensors replaced from `dims`
+    ({"NTH": n} once theta's size is known), verified again."""
+    import dataclasses
+
+    def fix(ts):
+        return tuple(dataclasses.replace(t, shape=tuple(dims[d] if isinstance(d, str) else d for d in t.shape))
+                     if any(isinstance(d, str) for d in t.shape) else t for t in ts)
+    inputs, outputs = fix(kernel.inputs), fix(kernel.outputs)
+    if inputs == kernel.inputs and outputs == kernel.outputs:
+        return kernel
+    kernel = dataclasses.replace(kernel, inputs=inputs, outputs=outputs)
+    verify(kernel)
+    return kernel
 
 
 @dataclass(frozen=True)
@@ -226,7 +273,7 @@ def verify(kernel: Kernel | SeriesKernel) -> None:
     (``slots``) by `check_slots`."""
     defined: set[int] = set()
     if isinstance(kernel, Kernel):
-        inputs = {t.name: t.size for t in kernel.inputs}
+        inputs = {t.name: _bound(t) for t in kernel.inputs}
         outputs = {t.name: t.size for t in kernel.outputs}
         phases = [(kernel.body, inputs, outputs)]
     else:
@@ -245,7 +292,7 @@ def verify(kernel: Kernel | SeriesKernel) -> None:
         for t in kernel.scalars():
             if len(t.shape) != 1 or t.name in inputs:
                 raise ValueError(f"{kernel.name}: constant input {t.name} must be a vector with its own name")
-            inputs[t.name] = t.size
+            inputs[t.name] = _bound(t)
         outputs = {}
         for t in kernel.stored():
             if len(t.shape) != 2 or t.shape[0] != m1:

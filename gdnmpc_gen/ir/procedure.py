@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Union
 
-from .kernel import (Const, Kernel, SeriesKernel)
+from .kernel import (THETA, Const, Kernel, SeriesKernel)
 
 
 Dim = Union[int, str]
@@ -22,11 +22,18 @@ Dim = Union[int, str]
 @dataclass(frozen=True)
 class Var:
     """A vector (shape (n,) or a row-major (r, n) block) or a scalar (shape ()).
-    dtype: "real", "int" (C int: flags, codes) or "long" (C long: counts)."""
+    dtype: "real", "int" (C int: flags, codes) or "long" (C long: counts). ``role``: THETA
+    for the runtime-parameter coefficients (what bind_theta and the wrappers look for)."""
     name: str
     shape: tuple[Dim, ...] = ()
     dtype: str = "real"
     doc: str = ""
+    role: str = ""
+
+
+def theta_var(doc: str = "") -> Var:
+    """The runtime-parameter coefficients as a procedure's variable or a field (NTH of them)."""
+    return Var(THETA, ("NTH",), doc=doc, role=THETA)
 
 
 @dataclass(frozen=True)
