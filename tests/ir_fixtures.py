@@ -202,7 +202,7 @@ def assert_close(got, want, rtol, what=""):
 def kernel(program, name, **inputs):
     """A kernel's first output on interp (theta: the spec's parameter values by default)."""
     k = program.kernel(name)
-    if any(t.name == "theta" for t in k.inputs) and "theta" not in inputs:
+    if any(t.role == ir.THETA for t in k.inputs) and "theta" not in inputs:
         inputs["theta"] = theta0(program)
     return interp.run_kernel(k, **inputs)[k.outputs[0].name]
 

@@ -10,7 +10,7 @@ import shutil
 import numpy as np
 import pytest
 
-from gdnmpc_gen import compiler, emit, interp
+from gdnmpc_gen import compiler, emit, interp, ir
 from gdnmpc_gen.emit import cbuild
 from gdnmpc_gen.errors import EmitError
 from ir_fixtures import program_for
@@ -81,7 +81,7 @@ def test_table_is_the_headers_api_and_the_ir_signatures(built, key):
     for p in api:
         if program.parameters and p.name.endswith("_theta"):
             at_spec = "offline_init_ex" if p.name == "offline_init_theta" else p.name[:-6]
-            assert table[at_spec] == (STATE[p.state], ir_rows(program, [a for a in p.args if a.var.name != "theta"]))
+            assert table[at_spec] == (STATE[p.state], ir_rows(program, [a for a in p.args if a.var.role != ir.THETA]))
     ex = table["offline_init_ex"][1]
     assert table["offline_init"] == (0, [r for r in ex if r[0] not in ("step_size", "tolerance", "max_iterations",
                                                                       "iterations")])

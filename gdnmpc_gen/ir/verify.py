@@ -1,13 +1,58 @@
 """verify_procedure: a procedure's names, shapes, intents and control flow checked against
-its program (kernels' declarations, the subroutines' signatures)."""
+its program (kernels' declarations, the subroutines' signatures). The shapes are each
+statement's own rule (`shape`, ir/ops.py), run on a `Shapes` of the procedure."""
 
 from __future__ import annotations
 
+from .ops import (_cond_names, _Op, Break, Call, Choose, If, Invoke, Loop, Return, Setting)
+from .procedure import (Arg, Procedure, Program, Var)
 
 
-from .procedure import (_cond_names, Arg, Assign, Axpy, BoxCheck, Break, Call, Choose, Clamp, Copy, Dot, Fill,
-    Freeze, GetRow, Horner, If, Invoke, Loop, MatMul, Procedure, Program, ProjectBox, PutRow,
-    Return, Row, Setting, Solve, SPD, Transpose, Var, WRITE_FIELDS)
+class Shapes:
+    """A procedure's declarations as the statements' shape rules read them: `var`, `size`,
+    `dim`, `vector`, `scalar`, and `fail` (a ValueError naming the procedure). Anything
+    that needs a statement's dimensions asks `op.shape(Shapes(program, proc))`."""
+
+    def __init__(self, program: Program, proc: Procedure):
+        self.program, self.proc = program, proc
+        self.where = f"procedure {proc.name}"
+        self.vars: dict[str, Var] = {}
+        self.aliases: dict[str, Var] = {}
+        for a in proc.args:
+            self.vars[a.var.name] = a.var
+        for v in proc.locals:
+            if v.name in self.vars:
+                self.fail(f"{v.name} declared twice")
+            self.vars[v.name] = v
+        if proc.state != "none":
+            for f in program.state:
+                self.vars["c." + f.var.name] = f.var
+
+    def fail(self, message: str):
+        raise ValueError(f"{self.where}: {message}")
+
+    def var(self, name) -> Var:
+        if name in self.aliases:
+            return self.aliases[name]
+        if name not in self.vars:
+            self.fail(f"undeclared {name!r}")
+        return self.vars[name]
+
+    def size(self, name) -> int:
+        return self.program.size(self.var(name))
+
+    def dim(self, d) -> int:
+        return self.program.dim(d)
+
+    def vector(self, name):
+        if self.var(name).shape == ():
+            self.fail(f"{name} is a scalar, a vector is needed")
+
+    def scalar(self, op):
+        if isinstance(op, Setting):
+            self.program.setting(op.name)
+        elif isinstance(op, str) and self.var(op).shape != ():
+            self.fail(f"{op} is not a scalar")
 
 
 def verify_procedure(program: "Program", proc: Procedure) -> None:
@@ -16,47 +61,19 @@ def verify_procedure(program: "Program", proc: Procedure) -> None:
     statements' rules, only "write" procedures write the state, nothing writes an input,
     Break sits inside a Loop, and the body ends in a Return."""
     where = f"procedure {proc.name}"
-    vars_: dict[str, Var] = {}
     intents: dict[str, Arg] = {}
     for a in proc.args:
-        vars_[a.var.name] = a.var
         intents[a.var.name] = a
         if a.intent not in (("in", "out", "inout") if proc.internal else ("in", "out")):
             raise ValueError(f"{where}: bad intent {a.intent!r}")
-    for v in proc.locals:
-        if v.name in vars_:
-            raise ValueError(f"{where}: {v.name} declared twice")
-        vars_[v.name] = v
+    s = Shapes(program, proc)
     if proc.state not in ("none", "read", "write"):
         raise ValueError(f"{where}: bad state {proc.state!r}")
-    if proc.state != "none":
-        for f in program.state:
-            vars_["c." + f.var.name] = f.var
-    aliases = {}
-
-    def var(name) -> Var:
-        if name in aliases:
-            return aliases[name]
-        if name not in vars_:
-            raise ValueError(f"{where}: undeclared {name!r}")
-        return vars_[name]
-
-    def size(name) -> int:
-        return program.size(var(name))
-
-    def vector(name):
-        if var(name).shape == ():
-            raise ValueError(f"{where}: {name} is a scalar, a vector is needed")
-
-    def scalar(op):
-        if isinstance(op, Setting):
-            program.setting(op.name)
-        elif isinstance(op, str) and var(op).shape != ():
-            raise ValueError(f"{where}: {op} is not a scalar")
+    var = s.var
 
     def written(name):
         v = var(name)
-        if name in aliases:
+        if name in s.aliases:
             raise ValueError(f"{where}: {name} is an alias, read-only")
         if name.startswith("c.") and proc.state != "write":
             raise ValueError(f"{where}: writes {name} without state='write'")
@@ -75,136 +92,12 @@ def verify_procedure(program: "Program", proc: Procedure) -> None:
 
     def block(ops, in_loop):
         for op in ops:
-            for f in WRITE_FIELDS.get(type(op), ()):
+            if not isinstance(op, _Op):
+                raise ValueError(f"{where}: unknown statement {op!r}")
+            for f in op.WRITES:
                 if getattr(op, f) is not None:
                     written(getattr(op, f))
-            if isinstance(op, Call):
-                k = program.kernel(op.kernel)
-                sig = k.inputs + k.outputs
-                if len(op.args) != len(sig):
-                    raise ValueError(f"{where}: {op.kernel} takes {len(sig)} arguments")
-                for i, (name, t) in enumerate(zip(op.args, sig)):
-                    if size(name) != t.size:
-                        raise ValueError(f"{where}: {op.kernel} argument {t.name}: {name} has "
-                                         f"{size(name)} elements, {t.size} declared")
-                    if i >= len(k.inputs):
-                        written(name)
-                outs = op.args[len(k.inputs):]
-                if len(set(outs)) != len(outs) or set(outs) & set(op.args[:len(k.inputs)]):
-                    raise ValueError(f"{where}: {op.kernel}: outputs must not alias")
-            elif isinstance(op, (Axpy, Copy)):
-                srcs = (op.a, op.b) if isinstance(op, Axpy) else (op.src,)
-                for n in (op.dst,) + srcs:
-                    vector(n)
-                    if size(n) != size(op.dst):
-                        raise ValueError(f"{where}: size mismatch {op.dst} / {n}")
-                if isinstance(op, Axpy):
-                    scalar(op.alpha)
-                    if op.b == op.dst:
-                        raise ValueError(f"{where}: Axpy dst must not be b")
-                elif op.src == op.dst:
-                    raise ValueError(f"{where}: Copy onto itself")
-            elif isinstance(op, Fill):
-                vector(op.dst)
-                if op.values and len(op.values) != size(op.dst):
-                    raise ValueError(f"{where}: Fill {op.dst}: {len(op.values)} values")
-            elif isinstance(op, SPD):
-                n = int(round(size(op.A) ** 0.5))
-                if n * n != size(op.A) or var(op.status).dtype != "int":
-                    raise ValueError(f"{where}: SPD needs a square matrix and an int status")
-            elif isinstance(op, Row):
-                vector(op.dst)
-                vector(op.src)
-                if size(op.src) % size(op.dst) or size(op.src) < (2 if op.mean else 1) * size(op.dst):
-                    raise ValueError(f"{where}: Row: {op.src} is not rows of size({op.dst})")
-                scalar(op.index)
-            elif isinstance(op, Horner):
-                vector(op.dst)
-                shape = var(op.coef).shape
-                if len(shape) != 2 or program.dim(shape[0]) < 1 \
-                        or program.dim(shape[1]) != size(op.dst):
-                    raise ValueError(f"{where}: Horner: {op.coef} is not (rows, size of {op.dst})")
-                scalar(op.t)
-            elif isinstance(op, Dot):
-                scalar(op.dst)
-                if size(op.a) != size(op.b):
-                    raise ValueError(f"{where}: Dot size mismatch")
-            elif isinstance(op, Assign):
-                scalar(op.dst)
-                scalar(op.value)
-                if op.factor is not None:
-                    scalar(op.factor)
-                if op.plus is not None:
-                    scalar(op.plus)
-            elif isinstance(op, Choose):
-                cond(op.cond)
-                if op.dst in vars_ or op.dst in aliases or size(op.a) != size(op.b):
-                    raise ValueError(f"{where}: Choose {op.dst}: new name, equal sizes")
-                aliases[op.dst] = var(op.a)
-            elif isinstance(op, Clamp):
-                if not size(op.lo) == size(op.hi) == size(op.dst):
-                    raise ValueError(f"{where}: Clamp size mismatch")
-            elif isinstance(op, ProjectBox):
-                n = size(op.dst)
-                if not size(op.src) == size(op.lo) == size(op.hi) == n or size(op.weight) != n * n:
-                    raise ValueError(f"{where}: ProjectBox shapes")
-                if op.src == op.dst:
-                    raise ValueError(f"{where}: ProjectBox dst must not be src")
-            elif isinstance(op, Freeze):
-                if not size(op.value) == size(op.change) == size(op.lo) == size(op.hi) == size(op.dst):
-                    raise ValueError(f"{where}: Freeze size mismatch")
-            elif isinstance(op, BoxCheck):
-                if size(op.lo) != size(op.hi) or var(op.status).dtype != "int":
-                    raise ValueError(f"{where}: BoxCheck shapes")
-            elif isinstance(op, Solve):
-                n = int(round(size(op.A) ** 0.5))
-                if n * n != size(op.A) or size(op.b) != size(op.x) or size(op.x) % n \
-                        or var(op.status).dtype != "int":
-                    raise ValueError(f"{where}: Solve shapes")
-                if op.x in (op.A, op.b):
-                    raise ValueError(f"{where}: Solve x must not be A or b")
-            elif isinstance(op, MatMul):
-                rows = op.rows
-                if rows < 1 or size(op.a) % rows or size(op.dst) % rows:
-                    raise ValueError(f"{where}: MatMul {op.dst}: {rows} rows do not divide a or dst")
-                inner, cols = size(op.a) // rows, size(op.dst) // rows
-                if size(op.b) != inner * cols:
-                    raise ValueError(f"{where}: MatMul {op.dst}: b has {size(op.b)} elements, "
-                                     f"{inner} x {cols} needed")
-                if op.dst in (op.a, op.b):
-                    raise ValueError(f"{where}: MatMul dst must not be a or b")
-                if op.add is not None and size(op.add) != size(op.dst):
-                    raise ValueError(f"{where}: MatMul add size mismatch")
-            elif isinstance(op, Transpose):
-                if op.rows < 1 or size(op.src) % op.rows or size(op.src) != size(op.dst) or op.dst == op.src:
-                    raise ValueError(f"{where}: Transpose shapes")
-            elif isinstance(op, (GetRow, PutRow)):
-                block2 = op.src if isinstance(op, GetRow) else op.dst
-                row = op.dst if isinstance(op, GetRow) else op.src
-                shape = var(block2).shape
-                if len(shape) != 2 or program.dim(shape[1]) != size(row):
-                    raise ValueError(f"{where}: {type(op).__name__}: {block2} is not (rows, size of {row})")
-                if var(op.index).shape != () or var(op.index).dtype == "real":
-                    raise ValueError(f"{where}: {type(op).__name__} index {op.index} must be an integer scalar")
-            elif isinstance(op, If):
-                cond(op.cond)
-                block(op.then, in_loop)
-                block(op.orelse, in_loop)
-            elif isinstance(op, Loop):
-                if var(op.counter).dtype == "real":
-                    raise ValueError(f"{where}: loop counter {op.counter} must be an integer")
-                scalar(op.count)
-                block(op.body, True)
-            elif isinstance(op, Break):
-                if not in_loop:
-                    raise ValueError(f"{where}: Break outside a Loop")
-            elif isinstance(op, Return):
-                if isinstance(op.code, str):
-                    if var(op.code).shape != () or var(op.code).dtype != "int":
-                        raise ValueError(f"{where}: return code {op.code!r} is not an int scalar")
-                elif not isinstance(op.code, int):
-                    raise ValueError(f"{where}: return code {op.code!r}")
-            elif isinstance(op, Invoke):
+            if isinstance(op, Invoke):  # which procedure, before its signature
                 try:
                     callee = program.procedure(op.proc)
                 except KeyError:
@@ -214,26 +107,34 @@ def verify_procedure(program: "Program", proc: Procedure) -> None:
                 rank = {"none": 0, "read": 1, "write": 2}
                 if rank[callee.state] > rank[proc.state]:
                     raise ValueError(f"{where}: invokes {op.proc} (state={callee.state!r}) with state={proc.state!r}")
-                if len(op.args) != len(callee.args):
-                    raise ValueError(f"{where}: {op.proc} takes {len(callee.args)} arguments, "
-                                     f"{len(op.args)} given")
-                outs = []
-                for name, a in zip(op.args, callee.args):
-                    v = var(name)
-                    if (v.shape == ()) != (a.var.shape == ()) or size(name) != program.size(a.var) \
-                            or v.shape == () and v.dtype != a.var.dtype:
-                        raise ValueError(f"{where}: {op.proc} argument {a.var.name}: {name} does not match "
-                                         f"its declaration")
-                    if a.intent != "in":
-                        written(name)
-                        outs.append(name)
+            elif isinstance(op, Choose):
+                cond(op.cond)
+                if op.dst in s.vars or op.dst in s.aliases:
+                    raise ValueError(f"{where}: Choose {op.dst}: new name, equal sizes")
+            dims = op.shape(s)  # the statement's own rule
+            if isinstance(op, Choose):
+                s.aliases[op.dst] = var(op.a)
+            elif isinstance(op, Call):
+                outs = op.args[dims["inputs"]:]
+                for name in outs:
+                    written(name)
+                if len(set(outs)) != len(outs) or set(outs) & set(op.args[:dims["inputs"]]):
+                    raise ValueError(f"{where}: {op.kernel}: outputs must not alias")
+            elif isinstance(op, If):
+                cond(op.cond)
+                block(op.then, in_loop)
+                block(op.orelse, in_loop)
+            elif isinstance(op, Loop):
+                block(op.body, True)
+            elif isinstance(op, Break):
+                if not in_loop:
+                    raise ValueError(f"{where}: Break outside a Loop")
+            elif isinstance(op, Invoke):
+                outs = [name for name, a in zip(op.args, callee.args) if a.intent != "in"]
+                for name in outs:
+                    written(name)
                 if len(set(outs)) != len(outs):
                     raise ValueError(f"{where}: {op.proc}: out arguments must not alias")
-                if op.status is not None:
-                    if var(op.status).shape != () or var(op.status).dtype != "int":
-                        raise ValueError(f"{where}: {op.proc} status {op.status} must be an int scalar")
-            else:
-                raise ValueError(f"{where}: unknown statement {op!r}")
 
     block(proc.body, False)
     if not proc.body or not isinstance(proc.body[-1], Return):
