@@ -6,7 +6,7 @@ from __future__ import annotations
 import dataclasses
 
 from .. import ir
-from ..ir import (THETA, Arg, Call, Field, If, Loop, Invoke, Procedure, Var, theta_var, with_role)
+from ..ir import (THETA, Arg, Call, Field, If, Loop, Invoke, Procedure, Scope, Var, theta_var, with_role)
 
 NX, NU, M1 = ("NX",), ("NU",), ("M1", "NU")
 
@@ -87,11 +87,10 @@ def _by_name(program: ir.Program, kernel: str, names: dict) -> Call:
 def subroutine(name: str, doc: str, args, body, pool, state: str = "none", codes=()) -> Procedure:
     """An internal procedure: `args` (Var, intent) pairs, its locals the variables of
     `pool` the body mentions and the arguments do not name."""
-    body = tuple(body)
-    names = {v.name for v, _ in args}
-    return Procedure(name, doc, tuple(Arg(v, intent) for v, intent in args),
-                     tuple(v for v in _only_used(pool, body) if v.name not in names), body,
-                     state=state, codes=codes, internal=True)
+    s = Scope(pool)
+    for v, intent in args:
+        s.arg_var(v, intent)
+    return s.procedure(name, doc, body, state=state, codes=codes, internal=True)
 
 
 def _only_used(local_vars, body) -> tuple[Var, ...]:

@@ -4,9 +4,10 @@ per sample, by Newton on the series shooting map lam0 -> res(x(T), lam(T)), warm
 from __future__ import annotations
 
 from .. import ir
-from ..ir import (THETA, Arg, Assign, Axpy, Break, Call, Clamp, Const, Copy, Dot, Field, Fill, Finite, Flag, Horner, If,
-                   Less, Loop, Not, Or, Invoke, Present, Procedure, PutRow, Return, Row, Setting, Solve, Var)
-from .common import (M1, NU, NX, _by_name, _only_used, limited, subroutine, theta_field)
+from ..ir import (THETA, Assign, Axpy, Break, Call, Clamp, Const, Copy, Dot, Field, Fill, Finite, Flag, Horner, If,
+                   Less, Loop, Not, Or, Invoke, Present, Procedure, PutRow, Return, Row, Scope, Setting, Solve,
+                   Var)
+from .common import (M1, NU, NX, _by_name, limited, subroutine, theta_field)
 from .limits import (_free_and_bound, box_segment, limit_locals, load_limits, newton_box_start)
 from .paper import DESCRIPTIONS
 
@@ -300,16 +301,15 @@ def _iterations(program: ir.Program, x0: str, uref: str, count: str) -> tuple:
 def newton_jacobian_procedure(program: ir.Program) -> Procedure:
     """J = d res / d lam0 at (x0, lam0) by the shooting map's own ops (not emitted: the
     self-test's conditioning estimate and the tests run it on interp)."""
-    args = (Arg(Var("x0", NX)), Arg(Var("lam0", NX)), Arg(Var("r", NX)), Arg(Var("uref", NU)),
-            Arg(Var("jac", (program.nx * program.nx,)), "out"), Arg(Var("res", NX), "out"),
-            Arg(Var("xT", NX), "out"), Arg(Var("lT", NX), "out"))
-    body = (*_fill_nodes(program, "r"),
-            Invoke(SHOOT_TANGENT, _shoot_args(program, "lam0", "x0", "xr", "uref", True, ("coef", "next"))),
-            Call("newton_residual", ("xs", "ls", "r", "res")), Call("newton_jacobian", ("sx", "sl", "jac")),
-            Copy("xT", "xs"), Copy("lT", "ls"), Return(0))
-    names = {a.var.name for a in args}
-    return Procedure("newton_jacobian_at", "The Newton Jacobian and residual at lam0.", args,
-                     _only_used(tuple(v for v in newton_pool(program) if v.name not in names), body), body)
+    s = Scope(newton_pool(program))
+    x0, lam0, r, uref = s.arg("x0", NX), s.arg("lam0", NX), s.arg("r", NX), s.arg("uref", NU)
+    jac, res = s.arg("jac", (program.nx * program.nx,), "out"), s.arg("res", NX, "out")
+    xT, lT = s.arg("xT", NX, "out"), s.arg("lT", NX, "out")
+    body = (*_fill_nodes(program, r),
+            Invoke(SHOOT_TANGENT, _shoot_args(program, lam0, x0, "xr", uref, True, ("coef", "next"))),
+            Call("newton_residual", ("xs", "ls", r, res)), Call("newton_jacobian", ("sx", "sl", jac)),
+            Copy(xT, "xs"), Copy(lT, "ls"), Return(0))
+    return s.procedure("newton_jacobian_at", "The Newton Jacobian and residual at lam0.", body)
 
 
 def _fill_nodes(program: ir.Program, ref: str) -> tuple:
@@ -318,13 +318,13 @@ def _fill_nodes(program: ir.Program, ref: str) -> tuple:
 
 
 def newton_init(fields, program: ir.Program | None = None) -> Procedure:
-    body: list = [If(Present("lam0"), (Copy("c.lam", "lam0"),), (Fill("c.lam"),)),
+    s = Scope()
+    lam0 = s.arg("lam0", NX, optional=True)
+    body: list = [If(Present(lam0), (Copy("c.lam", lam0),), (Fill("c.lam"),)),
                   Copy("c.lam_next", "c.lam")]
-    locals_: tuple = ()
     if program is not None and program.parameters:  # theta first: u_ref may read it
         body += [Fill("c.p", values=tuple(val for _, val in program.parameters)),
-                 Call("parameters", ("c.p", theta_field(), "r"))]
-        locals_ = (Var("r", ("NU", "NU")),)
+                 Call("parameters", ("c.p", theta_field(), s.local("r", ("NU", "NU"))))]
     for f in fields:
         v = f.var
         if v.name in ("lam", "lam_next", "p") or v.role == THETA:
@@ -338,9 +338,8 @@ def newton_init(fields, program: ir.Program | None = None) -> Procedure:
         else:
             body.append(Fill("c." + v.name))
     body.append(Return(0))
-    return Procedure("controller_init", "Start the controller from lam0 (zeros if NULL), u_ref "
-                     "from the spec.", (Arg(Var("lam0", NX), optional=True),), locals_, tuple(body),
-                     state="write", codes=((-1, "bad input (NULL or non-finite)"),))
+    return s.procedure("controller_init", "Start the controller from lam0 (zeros if NULL), u_ref "
+                       "from the spec.", body, state="write", codes=((-1, "bad input (NULL or non-finite)"),))
 
 
 def newton_input(program: ir.Program) -> tuple:
@@ -393,32 +392,34 @@ def step_core(program: ir.Program) -> Procedure:
 
 def newton_step(program: ir.Program, preview: bool = False) -> Procedure:
     k1 = program.setting("intervals") + 1
+    s = Scope(newton_pool(program))
+    x_meas, x_ref, u = s.arg("x_meas", NX), s.arg("x_ref", (k1, "NX") if preview else NX), s.arg("u", NU, "out")
     if preview:
         name, doc = "controller_step_preview", (
             "One sample of algorithm newton, the preview form: as controller_step, with x_ref the "
             "reference at the INTERVALS + 1 sub-interval nodes t + j HORIZON / INTERVALS (row j); "
             "sub-interval k's running cost tracks the mean of nodes k and k + 1, the terminal "
             "condition node INTERVALS.")
-        body = (Invoke(STEP_CORE, ("x_meas", "x_ref", "u"), "code"), Return("code"))
+        body = (Invoke(STEP_CORE, (x_meas, x_ref, u), "code"), Return("code"))
     else:
         name, doc = "controller_step", (
             "One sample of algorithm newton: newton_iterations Newton steps on the "
             "tracking TPBVP over the horizon from x_meas to the target x_ref (held over the horizon), "
             "warm-started; returns the mean over the next Ts of the solution's input.")
-        body = (*_fill_nodes(program, "x_ref"), Invoke(STEP_CORE, ("x_meas", "xr", "u"), "code"), Return("code"))
-    return Procedure(
-        name, doc, (Arg(Var("x_meas", NX)), Arg(Var("x_ref", (k1, "NX") if preview else NX)), Arg(Var("u", NU), "out")),
-        _only_used(newton_pool(program), body), body, state="write", codes=NEWTON_CODES)
+        body = (*_fill_nodes(program, x_ref), Invoke(STEP_CORE, (x_meas, "xr", u), "code"), Return("code"))
+    return s.procedure(name, doc, body, state="write", codes=NEWTON_CODES)
 
 
 def newton_input_at(program: ir.Program) -> Procedure:
-    at: tuple = (Horner("u", "c.coef", "t"),)
+    s = Scope()
+    t, u = s.arg("t", ()), s.arg("u", NU, "out")
+    at: tuple = (Horner(u, "c.coef", t),)
     if limited(program):  # the first piece's series, clamped (exact up to the first switch)
-        at = (*load_limits(program), Horner("u_free", "c.coef", "t"), Copy("u", "u_free"), Clamp("u", "u_lo", "u_hi"))
-    return Procedure(
+        s.declare(limit_locals(program))
+        u_free = s.local("u_free", NU)
+        at = (*load_limits(program), Horner(u_free, "c.coef", t), Copy(u, u_free), Clamp(u, "u_lo", "u_hi"))
+    return s.procedure(
         "controller_input_at", f"u(t) for t in [0, Ts] after the last step ({DESCRIPTIONS['newton'][1]}).",
-        (Arg(Var("t", ())), Arg(Var("u", NU), "out")),
-        limit_locals(program) + ((Var("u_free", NU),) if limited(program) else ()),
         (If(Not(Flag("c.started")), (Return(-1),)), *at, Return(0)), state="read",
         codes=((-1, "no step has been taken yet"),))
 
@@ -448,12 +449,16 @@ def solve_core(program: ir.Program) -> Procedure:
 
 def newton_solve(program: ir.Program, preview: bool = False) -> Procedure:
     k1 = program.setting("intervals") + 1
-    ref = "x_ref" if preview else "xr"
+    s = Scope(newton_pool(program))
+    x0, x_ref, u_ref = s.arg("x0", NX), s.arg("x_ref", (k1, "NX") if preview else NX), s.arg("u_ref", NU)
+    lam_start, iterations = s.arg("lam_start", NX, optional=True), s.arg("iterations", (), dtype="long")
+    lam, residual = s.arg("lam", NX, "out"), s.arg("residual", (), "out")
+    ref = x_ref if preview else "xr"
     body = (
-        If(Less("iterations", Const(0.0)), (Return(-1),)),
-        If(Present("lam_start"), (Copy("cur", "lam_start"),), (Fill("cur"),)),
-        *(() if preview else _fill_nodes(program, "x_ref")),
-        Invoke(SOLVE_CORE, ("x0", ref, "u_ref", "cur", "iterations", "lam", "residual"), "code"),
+        If(Less(iterations, Const(0.0)), (Return(-1),)),
+        If(Present(lam_start), (Copy("cur", lam_start),), (Fill("cur"),)),
+        *(() if preview else _fill_nodes(program, x_ref)),
+        Invoke(SOLVE_CORE, (x0, ref, u_ref, "cur", iterations, lam, residual), "code"),
         Return("code"),
     )
     doc = ("The tracking TPBVP from x0 to x_ref over the horizon: `iterations` Newton "
@@ -462,12 +467,7 @@ def newton_solve(program: ir.Program, preview: bool = False) -> Procedure:
     if preview:
         doc += (" Preview form: x_ref the reference at the INTERVALS + 1 sub-interval nodes "
                 "(as controller_step_preview).")
-    return Procedure(
-        "newton_solve_preview" if preview else "newton_solve", doc,
-        (Arg(Var("x0", NX)), Arg(Var("x_ref", (k1, "NX") if preview else NX)), Arg(Var("u_ref", NU)),
-         Arg(Var("lam_start", NX), optional=True), Arg(Var("iterations", (), "long")),
-         Arg(Var("lam", NX), "out"), Arg(Var("residual", ()), "out")),
-        _only_used(newton_pool(program), body), body, codes=SOLVE_CODES)
+    return s.procedure("newton_solve_preview" if preview else "newton_solve", doc, body, codes=SOLVE_CODES)
 
 
 def newton_subroutines(program: ir.Program) -> tuple[Procedure, ...]:

@@ -74,6 +74,72 @@ class Procedure:
     internal: bool = False
 
 
+class Ref(str):
+    """A variable's handle from a `Scope`: its name (what the statements hold; a str, so
+    every statement, printer and interp takes it as before) with its declaration ``var``
+    (name, shape, dtype, role)."""
+    var: Var
+
+    def __new__(cls, var: Var) -> "Ref":
+        r = super().__new__(cls, var.name)
+        r.var = var
+        return r
+
+    def __reduce__(self):
+        return (Ref, (self.var,))
+
+
+class Scope:
+    """Builds a procedure's declarations: `arg` and `local` declare a variable and return
+    its handle (a `Ref`), in declaration order; `procedure` makes the Procedure from them
+    and a body. ``pool``: variables shared by several procedures' helpers (newton's
+    shooting), of which a procedure takes as locals those its body mentions; a declared
+    local the body does not mention is an error (the C build refuses an unused variable)."""
+
+    def __init__(self, pool: tuple[Var, ...] = ()):
+        self.args: list[Arg] = []
+        self.locals: list[Var] = []
+        self.pool = tuple(pool)
+
+    def _taken(self, name: str) -> None:
+        if any(a.var.name == name for a in self.args) or any(v.name == name for v in self.locals):
+            raise ValueError(f"{name} declared twice")
+
+    def arg(self, name: str, shape: tuple[Dim, ...] = (), intent: str = "in", dtype: str = "real",
+            optional: bool = False, role: str = "", doc: str = "") -> Ref:
+        return self.arg_var(Var(name, shape, dtype, doc, role), intent, optional)
+
+    def arg_var(self, var: Var, intent: str = "in", optional: bool = False) -> Ref:
+        self._taken(var.name)
+        self.args.append(Arg(var, intent, optional))
+        return Ref(var)
+
+    def local(self, name: str, shape: tuple[Dim, ...] = (), dtype: str = "real", role: str = "",
+              doc: str = "") -> Ref:
+        return self.local_var(Var(name, shape, dtype, doc, role))
+
+    def local_var(self, var: Var) -> Ref:
+        self._taken(var.name)
+        self.locals.append(var)
+        return Ref(var)
+
+    def declare(self, vars_) -> tuple[Ref, ...]:
+        """Locals declared elsewhere (limits.limit_locals: shared by several procedures)."""
+        return tuple(self.local_var(v) for v in vars_)
+
+    def procedure(self, name: str, doc: str, body, **kw) -> Procedure:
+        """The Procedure (``kw``: state, codes, internal): the declared arguments, the
+        declared locals, then the pool's variables the body mentions (not arguments)."""
+        body = tuple(body)
+        used = names(body)
+        unused = [v.name for v in self.locals if v.name not in used]
+        if unused:
+            raise ValueError(f"procedure {name}: locals {unused} declared but not used")
+        taken = {a.var.name for a in self.args} | {v.name for v in self.locals}
+        pooled = tuple(v for v in self.pool if v.name in used and v.name not in taken)
+        return Procedure(name, doc, tuple(self.args), tuple(self.locals) + pooled, body, **kw)
+
+
 @dataclass(frozen=True)
 class Program:
     """Everything an emitter needs: the kernels, the controller state and procedures, and
