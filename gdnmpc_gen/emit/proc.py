@@ -22,6 +22,8 @@ class ProcPrinter:
             if isinstance(op, ir.Choose):
                 self.aliases[op.dst] = self.vars[op.a]
         self.used = used_names(proc)
+        self.shapes = ir.Shapes(program, proc)
+        self.shapes.aliases = self.aliases
 
     # names and types --------------------------------------------------------------------
     def var(self, name: str) -> ir.Var:
@@ -29,6 +31,10 @@ class ProcPrinter:
 
     def size(self, name: str) -> int:
         return self.program.size(self.var(name))
+
+    def dims(self, op) -> dict:
+        """A statement's dimensions (MatMul's rows, inner, cols; ...) by its own shape rule."""
+        return op.shape(self.shapes)
 
     def dtype(self, op) -> str:
         if isinstance(op, str):

@@ -254,7 +254,7 @@ class PyProc(ProcPrinter):
         return [f"{op.dst} = _horner({coef}, {self.scalar(op.t)})"]
 
     def op_Row(self, op, depth):
-        n = self.size(op.dst)
+        n = self.dims(op)["n"]
         i = f"int({self.scalar(op.index, 'long')})"
         src = f"np.ravel({op.src})"
         row = f"{src}[{i} * {n}:({i} + 1) * {n}]"
@@ -296,8 +296,8 @@ class PyProc(ProcPrinter):
         return [f"{op.x}, {op.status} = _solve({op.A}, {op.b})"]
 
     def op_MatMul(self, op, depth):
-        rows = op.rows
-        inner, cols = self.size(op.a) // rows, self.size(op.dst) // rows
+        d = self.dims(op)
+        rows, inner, cols = d["rows"], d["inner"], d["cols"]
         a = f"{op.a}.reshape({inner}, {rows}).T" if op.trans_a else f"{op.a}.reshape({rows}, {inner})"
         b = f"{op.b}.reshape({cols}, {inner}).T" if op.trans_b else f"{op.b}.reshape({inner}, {cols})"
         prod = f"({a} @ {b}).reshape(-1)"
@@ -308,17 +308,17 @@ class PyProc(ProcPrinter):
     def op_Transpose(self, op, depth):
         return [f"{op.dst} = {op.src}.reshape({op.rows}, -1).T.reshape(-1)"]
 
-    def _row(self, block: str, op) -> tuple[str, int]:
-        rows, cols = (self.program.dim(d) for d in self.var(block).shape)
-        return (f"({rows - 1} - {op.index})" if op.reverse else op.index), cols
+    def _row(self, op) -> tuple[str, int]:
+        d = self.dims(op)
+        return (f"({d['rows'] - 1} - {op.index})" if op.reverse else op.index), d["n"]
 
     def op_GetRow(self, op, depth):
-        row, cols = self._row(op.src, op)
+        row, cols = self._row(op)
         return [f"{op.dst} = {op.src}.reshape(-1)[{row} * {cols}:({row} + 1) * {cols}]"]
 
     def op_PutRow(self, op, depth):
         """A new array of dst's (rows, cols) shape (arrays are only ever rebound)."""
-        row, cols = self._row(op.dst, op)
+        row, cols = self._row(op)
         d = f"{op.dst}.reshape(-1)"
         return [f"{op.dst} = np.concatenate(({d}[:{row} * {cols}], {op.src}, {d}[({row} + 1) * {cols}:]))"
                 f".reshape({self.shape(op.dst)})"]
