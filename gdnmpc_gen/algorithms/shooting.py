@@ -254,13 +254,13 @@ def ms_step(program: ir.Program) -> Procedure:
         Copy("c.node_lam", "TL"),
         *commit_step(),
     )
-    return Procedure(
+    s = ir.Scope(ms_pool(program))
+    s.arg("x_meas", NX), s.arg("x_ref", NX), s.arg("u", NU, "out")
+    return s.procedure(
         "controller_step", "One sample of algorithm newton by multiple shooting: newton_iterations "
         "structured Newton steps on the node values of the tracking TPBVP from x_meas to the target "
         "x_ref, warm-started from the nodes shifted by Ts; returns the mean over the next Ts of the "
         "solution's input.",
-        (Arg(Var("x_meas", NX)), Arg(Var("x_ref", NX)), Arg(Var("u", NU), "out")),
-        _only_used(ms_pool(program), body),
         body, state="write", codes=NEWTON_CODES)
 
 
@@ -283,16 +283,16 @@ def ms_solve(program: ir.Program) -> Procedure:
         Assign("residual", "r2"),
         Return(0),
     )
-    return Procedure(
+    s = ir.Scope(ms_pool(program))
+    s.arg("x0", NX), s.arg("x_ref", NX), s.arg("u_ref", NU)
+    s.arg("lam_start", NX, optional=True), s.arg("iterations", (), dtype="long")
+    s.arg("lam", NX, "out"), s.arg("residual", (), "out")
+    return s.procedure(
         "newton_solve", "The tracking TPBVP from x0 to x_ref over the horizon by multiple shooting: "
         "nodes from a forward integration from lam_start (zeros if NULL), then `iterations` structured "
         "Newton steps; lam the solution's lam0, *residual the merit (every continuity defect and the "
         "terminal residual, squared) at the nodes.",
-        (Arg(Var("x0", NX)), Arg(Var("x_ref", NX)), Arg(Var("u_ref", NU)),
-         Arg(Var("lam_start", NX), optional=True), Arg(Var("iterations", (), "long")),
-         Arg(Var("lam", NX), "out"), Arg(Var("residual", ()), "out")),
-        _only_used(ms_pool(program), body), body,
-        codes=((-1, "bad input"), (-2, "non-finite result"), (-3, "singular Newton system")))
+        body, codes=((-1, "bad input"), (-2, "non-finite result"), (-3, "singular Newton system")))
 
 
 MS_SHOOT, MS_MERIT, MS_SWEEP, MS_ITERATE, MS_COLD = "ms_shoot", "ms_merit", "ms_sweep", "ms_iterate", "ms_cold"
