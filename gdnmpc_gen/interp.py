@@ -508,6 +508,18 @@ def run_procedure(program: ir.Program, proc: ir.Procedure | str, state: dict | N
     shapes = {a.var.name: a.var for a in proc.args}
     shapes.update({v.name: v for v in proc.locals})
     shapes.update({"c." + f.var.name: f.var for f in program.state})
+    decl = ir.Shapes(program, proc)
+    for op in ir.walk(proc.body):
+        if isinstance(op, ir.Choose):
+            decl.aliases[op.dst] = decl.var(op.a)
+    derived: dict = {}
+
+    def dims(op) -> dict:
+        """The statement's dimensions by its own shape rule, once per statement and call."""
+        d = derived.get(id(op))
+        if d is None:
+            d = derived[id(op)] = op.shape(decl)
+        return d
 
     def get(name):
         return state[name[2:]] if name.startswith("c.") else env[name]
@@ -540,10 +552,6 @@ def run_procedure(program: ir.Program, proc: ir.Procedure | str, state: dict | N
             return cond(c.a) or cond(c.b)
         raise TypeError(c)
 
-    def shape2(name):
-        v = shapes[name] if name in shapes else None
-        return tuple(program.dim(d) for d in v.shape)
-
     def block(ops):
         for op in ops:
             if isinstance(op, ir.Call):
@@ -558,14 +566,15 @@ def run_procedure(program: ir.Program, proc: ir.Procedure | str, state: dict | N
                 put(op.dst, np.array(get(op.src), dtype=float))
             elif isinstance(op, ir.Fill):
                 put(op.dst, np.array(op.values, dtype=float) if op.values
-                    else np.full(program.size(shapes[op.dst]), float(op.value)))
+                    else np.full(dims(op)["n"], float(op.value)))
             elif isinstance(op, ir.SPD):
                 put(op.status, _spd(get(op.A)))
             elif isinstance(op, ir.Horner):
-                coef = get(op.coef).reshape(shape2(op.coef))
+                d = dims(op)
+                coef = get(op.coef).reshape(d["rows"], d["n"])
                 put(op.dst, evaluate_series(coef, scal(op.t), op.mean))
             elif isinstance(op, ir.Row):
-                n, i = program.size(shapes[op.dst]), int(scal(op.index))
+                n, i = dims(op)["n"], int(scal(op.index))
                 src = get(op.src)
                 row = src[i * n:(i + 1) * n]
                 put(op.dst, 0.5 * (row + src[(i + 1) * n:(i + 2) * n]) if op.mean else np.array(row, dtype=float))
@@ -591,20 +600,19 @@ def run_procedure(program: ir.Program, proc: ir.Procedure | str, state: dict | N
                 put(op.x, x)
                 put(op.status, st)
             elif isinstance(op, ir.MatMul):
-                rows = op.rows
-                prod = op.sign * matmul(get(op.a), get(op.b), rows, program.size(shapes[op.dst]) // rows,
-                                        op.trans_a, op.trans_b)
+                d = dims(op)
+                prod = op.sign * matmul(get(op.a), get(op.b), d["rows"], d["cols"], op.trans_a, op.trans_b)
                 put(op.dst, prod if op.add is None else get(op.add) + prod)
             elif isinstance(op, ir.Transpose):
                 src = get(op.src)
                 put(op.dst, src.reshape(op.rows, -1).T.reshape(-1).copy())
             elif isinstance(op, ir.GetRow):
                 blk = get(op.src)
-                rows, cols = shape2(op.src)
+                rows, cols = dims(op)["rows"], dims(op)["n"]
                 i = rows - 1 - int(get(op.index)) if op.reverse else int(get(op.index))
                 put(op.dst, blk.reshape(rows, cols)[i].copy())
             elif isinstance(op, ir.PutRow):
-                rows, cols = shape2(op.dst)
+                rows, cols = dims(op)["rows"], dims(op)["n"]
                 i = rows - 1 - int(get(op.index)) if op.reverse else int(get(op.index))
                 new = np.array(get(op.dst), dtype=float).reshape(rows, cols).copy()
                 new[i] = get(op.src)
