@@ -411,31 +411,30 @@ class Transpose(_Op):
 
 
 @dataclass(frozen=True)
-class GetRow(_Op):
-    """dst = row `index` of src, a (rows, size of dst) block; with ``reverse`` the row
-    rows - 1 - index (a backward sweep over nodes with a forward loop counter). index is
-    an integer scalar (a loop counter)."""
+class _RowOp(_Op):
+    """GetRow's and PutRow's fields: one row `index` (an integer scalar: a loop counter;
+    ``reverse``: rows - 1 - index) of a (rows, n) block."""
     dst: str
     src: str
     index: str
     reverse: bool = False
     NAMES: ClassVar[tuple[str, ...]] = ("dst", "src", "index")
     WRITES: ClassVar[tuple[str, ...]] = ("dst",)
+
+
+@dataclass(frozen=True)
+class GetRow(_RowOp):
+    """dst = row `index` of src, a (rows, size of dst) block; with ``reverse`` the row
+    rows - 1 - index (a backward sweep over nodes with a forward loop counter)."""
 
     def shape(self, s) -> dict:
         return _row_block(s, self, self.src, self.dst)
 
 
 @dataclass(frozen=True)
-class PutRow(_Op):
+class PutRow(_RowOp):
     """Row `index` (``reverse``: rows - 1 - index) of dst, a (rows, size of src) block, =
     src; the rest of dst unchanged."""
-    dst: str
-    src: str
-    index: str
-    reverse: bool = False
-    NAMES: ClassVar[tuple[str, ...]] = ("dst", "src", "index")
-    WRITES: ClassVar[tuple[str, ...]] = ("dst",)
 
     def shape(self, s) -> dict:
         return _row_block(s, self, self.dst, self.src)
