@@ -521,6 +521,18 @@ def run_procedure(program: ir.Program, proc: ir.Procedure | str, state: dict | N
     shapes = {a.var.name: a.var for a in proc.args}
     shapes.update({v.name: v for v in proc.locals})
     shapes.update({"c." + f.var.name: f.var for f in program.state})
+    decl = ir.Shapes(program, proc)
+    for op in ir.walk(proc.body):
+        if isinstance(op, ir.Choose):
+            decl.aliases[op.dst] = decl.var(op.a)
+    derived: dict = {}
+
+    def dims(op) -> dict:
+        """The statement's dimensions by its own shape rule, once per statement and call."""
+        d = derived.get(id(op))
+        if d is None:
+            d = derived[id(op)] = op.shape(decl)
+        return d
 
     def get(name):
         return state[name[2:]] if name.startswith("c.") else env[name]
@@ -553,10 +565,6 @@ def run_procedure(program: ir.Program, proc: ir.Procedure | str, state: dict | N
             return cond(c.a) or cond(c.b)
         raise TypeError(c)
 
-    def shape2(name):
-        v = shapes[name] if name in shapes else None
-        return tuple(program.dim(d) for d in v.shape)
-
     def block(ops):
         for op in ops:
             if isinstance(op, ir.Call):
@@ -571,14 +579,15 @@ def run_procedure(program: ir.Program, proc: ir.Procedure | str, state: dict | N
                 put(op.dst, np.array(get(op.src), dtype=float))
             elif isinstance(op, ir.Fill):
                 put(op.dst, np.array(op.values, dtype=float) if op.values
-                    else np.full(program.size(shapes[op.dst]), float(op.value)))
+                    else np.full(dims(op)["n"], float(op.value)))
             elif isinstance(op, ir.SPD):
                 put(op.status, _spd(get(op.A)))
             elif isinstance(op, ir.Horner):
-                coef = get(op.coef).reshape(shape2(op.coef))
+                d = dims(op)
+                coef = get(op.coef).reshape(d["rows"], d["n"])
                 put(op.dst, evaluate_series(coef, scal(op.t), op.mean))
             elif isinstance(op, ir.Row):
-                n, i = program.size(shapes[op.dst]), int(scal(op.index))
+                n, i = dims(op)["n"], int(scal(op.index))
                 src = get(op.src)
                 row = src[i * n:(i + 1) * n]
                 put(op.dst, 0.5 * (row + src[(i + 1) * n:(i + 2) * n]) if op.mean else np.array(row, dtype=float))
@@ -604,9 +613,8 @@ def run_procedure(program: ir.Program, proc: ir.Procedure | str, state: dict | N
                 put(op.x, x)
                 put(op.status, st)
             elif isinstance(op, ir.MatMul):
-                rows = op.rows
-                prod = op.sign * matmul(get(op.a), get(op.b), rows, program.size(shapes[op.dst]) // rows,
-                                        op.trans_a, op.trans_b)
+                d = dims(op)
+                prod = op.sign * matmul(get(op.a), get(op.b), d["rows"], d["cols"], op.trans_a, op.trans_b)
                 put(op.dst, prod if op.add is None else get(op.add) + prod)
             elif isinstance(op, ir.Damp):
                 put(op.dst, damp(get(op.dst), op.factor))
@@ -615,11 +623,11 @@ def run_procedure(program: ir.Program, proc: ir.Procedure | str, state: dict | N
                 put(op.dst, src.reshape(op.rows, -1).T.reshape(-1).copy())
             elif isinstance(op, ir.GetRow):
                 blk = get(op.src)
-                rows, cols = shape2(op.src)
+                rows, cols = dims(op)["rows"], dims(op)["n"]
                 i = rows - 1 - int(get(op.index)) if op.reverse else int(get(op.index))
                 put(op.dst, blk.reshape(rows, cols)[i].copy())
             elif isinstance(op, ir.PutRow):
-                rows, cols = shape2(op.dst)
+                rows, cols = dims(op)["rows"], dims(op)["n"]
                 i = rows - 1 - int(get(op.index)) if op.reverse else int(get(op.index))
                 new = np.array(get(op.dst), dtype=float).reshape(rows, cols).copy()
                 new[i] = get(op.src)
@@ -704,16 +712,32 @@ class Controller:
         raise AttributeError(name)
 
 
+def theta_at(program: ir.Program, p) -> np.ndarray:
+    """The runtime-parameter coefficients at parameters p (the parameters kernel's output
+    with role THETA)."""
+    k = program.kernel("parameters")
+    return run_kernel(k, p=p)[ir.with_role(k.outputs, ir.THETA).name]
+
+
+def theta_args(program: ir.Program, proc, theta) -> dict:
+    """{name: theta} for the argument of `proc` (a Procedure or its name) with role THETA,
+    {} when it has none: the keyword run_procedure binds it by."""
+    proc = program.procedure(proc) if isinstance(proc, str) else proc
+    a = ir.with_role(proc.args, ir.THETA)
+    return {} if a is None else {a.var.name: theta}
+
+
 def offline_init(program: ir.Program, x0, x_target, lam_start=None, step_size=None, tolerance=None,
                  max_iterations=None, parameters=None) -> tuple[int, np.ndarray, int]:
     """Algorithm 1 on the interpreter: (status, lam, iterations); `parameters` (runtime
     ones, PARAMETERS order) default to the spec's values."""
     extra = {}
+    name = "offline_init_theta" if program.parameters else "offline_init_ex"
     if program.parameters:
         p = [v for _, v in program.parameters] if parameters is None else parameters
-        extra["theta"] = run_kernel(program.kernel("parameters"), p=p)["theta"]
+        extra = theta_args(program, name, theta_at(program, p))
     code, out = run_procedure(
-        program, "offline_init_theta" if program.parameters else "offline_init_ex", **extra,
+        program, name, **extra,
         x0=x0, x_target=x_target, lam_start=lam_start,
         step_size=program.step_size if step_size is None else step_size,
         tolerance=program.tolerance if tolerance is None else tolerance,
