@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import sympy as sp
@@ -71,15 +70,11 @@ def _kernel(name: str, doc: str, inputs: list[tuple[ir.Tensor, tuple]], b: Build
     body, _ = ir.factor_common(ir.fold_scalings(tuple(body)), b.ntemps)
     ntemps, body = ir.compact(body)
     if b.coefficients is not None and b.coefficients.active:
-        inputs = list(inputs) + [(THETA_PLACEHOLDER, ())]
+        inputs = list(inputs) + [(ir.theta_input(), ())]
     k = ir.Kernel(name=name, doc=doc, inputs=tuple(t for t, _ in inputs),
                   outputs=tuple(t for t, _ in outputs), body=body, ntemps=ntemps)
     ir.verify(k)
     return k
-
-
-# theta's size is known once every kernel is lowered; `build` fixes it afterwards.
-THETA_PLACEHOLDER = ir.Tensor("theta", (1 << 20,), "coefficients that depend on runtime parameters")
 
 
 def _leaves(*pairs: tuple[str, tuple]) -> dict:
@@ -224,17 +219,7 @@ def parameter_kernel(model: Model, coefs: Coefficients, p: pmp_mod.PMP) -> ir.Ke
                         file=model.source, key="parameters") from None
     return _kernel("parameters", "theta (coefficients that depend on the runtime parameters) and R "
                    "from the parameters p.", [(ir.Tensor("p", (len(syms),)), ())], b,
-                   [(ir.Tensor("theta", (len(theta),)), theta), (ir.Tensor("r", (m, m)), R)])
-
-
-def _fix_theta(k, n: int):
-    if not any(t.name == "theta" for t in k.inputs):
-        return k
-    inputs = tuple(ir.Tensor("theta", (n,), THETA_PLACEHOLDER.doc) if t.name == "theta" else t
-                   for t in k.inputs)
-    k = dataclasses.replace(k, inputs=inputs)
-    ir.verify(k)
-    return k
+                   [(ir.Tensor(ir.THETA, (len(theta),), role=ir.THETA), theta), (ir.Tensor("r", (m, m)), R)])
 
 
 def build(model: Model) -> ir.Program:
@@ -247,15 +232,15 @@ def build(model: Model) -> ir.Program:
     _check_finite(model, kernels, series)
     settings = tuple((k, v) for k, v in c.items() if k not in NEWTON_SETTINGS)
     plan = ()
-    if c.algorithm == "newton":  # before theta's size is fixed: its kernels add slots
+    if c.algorithm == "newton":  # before theta's size is known: its kernels add slots
         more, newton = build_newton(model, Ft, Gt, p, coefs)
         kernels, settings, plan = kernels + more, newton.settings, newton.record()
     if coefs.active:
         if not coefs.slots:  # declared runtime but used nowhere: keep theta non-empty
             coefs.slots.append(sp.Integer(0))
-        n = len(coefs.slots)
-        kernels = tuple(_fix_theta(k, n) for k in kernels) + (parameter_kernel(model, coefs, p),)
-        series = _fix_theta(series, n)
+        dims = {"NTH": len(coefs.slots)}  # theta's kernels were sized symbolically until now
+        kernels = tuple(ir.resolve(k, dims) for k in kernels) + (parameter_kernel(model, coefs, p),)
+        series = ir.resolve(series, dims)
     return algorithms.attach(ir.Program(
         name=model.name, description=model.description, tool_version=__version__,
         source=model.source, source_sha256=model.source_sha256,
@@ -278,7 +263,8 @@ def build(model: Model) -> ir.Program:
 def newton_kernels(model: Model, tr: pmp_mod.Tracking, coefs: Coefficients | None = None,
                    multiple: bool = False) -> tuple[ir.Kernel, ...]:
     """Straight-line kernels of the Newton step: the start of the tangent block, the
-    terminal residual and its Jacobian, the damped normal equations, the input offset.
+    terminal residual and its Jacobian, the input offset (the damped normal equations are
+    statements: algorithms.normal_procedure).
     With runtime parameters, newton_uref (a u_ref of them) and the weight terminal's
     residual and Jacobian (a Q_f of them) read theta; the others never do."""
     n, m = len(tr.x), len(tr.u)
@@ -330,24 +316,7 @@ def newton_kernels(model: Model, tr: pmp_mod.Tracking, coefs: Coefficients | Non
                        "(direction-major: sx[j NX + k] = d x_k / d lam0_j).",
                        [(NN("sx", (n * n,)), sx), (NN("sl", (n * n,)), sl)], b, [(NN("jac", (n * n,)), jac)])
 
-    J = tuple(sp.Symbol(f"j{i}") for i in range(n * n))
-    rr = tuple(sp.Symbol(f"e{i}") for i in range(n))
-    b = Builder(_leaves(("jac", J), ("res", rr)))
-    jtj = {}
-    for i in range(n):
-        for j in range(i, n):
-            s = sp.Symbol(f"n{i}_{j}")
-            b.define(s, sum((J[k * n + i] * J[k * n + j] for k in range(n)), sp.Integer(0)))
-            jtj[i, j] = jtj[j, i] = s
-    eps = sp.Symbol("eps")
-    b.define(eps, sp.Float(NEWTON_DAMPING / n, 17) * sum((jtj[i, i] for i in range(n)), sp.Integer(0)))
-    A = [b.operand(jtj[i, j] + (eps if i == j else 0)) for i in range(n) for j in range(n)]
-    g = [b.operand(-sum((J[k * n + i] * rr[k] for k in range(n)), sp.Integer(0))) for i in range(n)]
-    normal = _kernel("newton_normal", f"Damped normal equations A = J^T J + ({NEWTON_DAMPING:g} tr(J^T J) / NX) I, "
-                     "g = -J^T res (row-major A).",
-                     [(NN("jac", (n * n,)), J), (NN("res", (n,)), rr)], b,
-                     [(NN("A", (n * n,)), A), (NN("g", (n,)), g)])
-    out = (start, uref, residual, jacobian, normal)
+    out = (start, uref, residual, jacobian)
     if multiple and not hard:
         b = Builder({})
         out += (_kernel("newton_qf", "Q_f, row-major (NX, NX): the multiple-shooting sweep's terminal relation "

@@ -248,9 +248,9 @@ def check_program(program: ir.Program) -> None:
             k = program.kernel(name)
         except KeyError:
             raise EmitError(f"program {program.name} has no kernel {name!r}") from None
-        declared = tuple(t.name for t in k.inputs)
+        declared = tuple(t.role or t.name for t in k.inputs)
         if program.parameters:  # the runtime-parameter coefficients come last
-            ins = ins + ("theta",)
+            ins = ins + (ir.THETA,)
         if declared != ins or tuple(t.name for t in k.outputs) != outs:
             raise EmitError(f"kernel {name}: expected inputs {ins} and outputs {outs}")
         try:
@@ -261,8 +261,8 @@ def check_program(program: ir.Program) -> None:
     m1, nx, nu = program.series_order + 1, program.nx, program.nu
     want = ((("x0", (nx,)), ("lam0", (nx,))), (("a", (m1, nx)), ("b", (m1, nx)), ("c", (m1, nu))))
     if program.parameters:
-        want = (want[0] + (("theta", (program.ntheta,)),), want[1])
-    got = (tuple((t.name, t.shape) for t in s.inputs), tuple((t.name, t.shape) for t in s.outputs))
+        want = (want[0] + ((ir.THETA, (program.ntheta,)),), want[1])
+    got = (tuple((t.role or t.name, t.shape) for t in s.inputs), tuple((t.name, t.shape) for t in s.outputs))
     if got != want or s.order != program.series_order:
         raise EmitError(f"series kernel: declared {got}, the API needs {want} at order M")
     try:
@@ -299,10 +299,12 @@ def check_program(program: ir.Program) -> None:
 @dataclass(frozen=True)
 class Target:
     """A language: how to build the template context, and which files it writes.
-    Output paths may use `{name}`."""
+    Output paths may use `{name}`. ``finish``: (template, function of (text, program))
+    pairs, a last pass over that template's text (the C source's short names)."""
     name: str
     context: Callable[[ir.Program], dict]
     files: tuple[tuple[str, str], ...]
+    finish: tuple[tuple[str, Callable[[str, ir.Program], str]], ...] = ()
 
 
 def targets() -> tuple[Target, ...]:
@@ -323,6 +325,9 @@ def render(program: ir.Program, env: jinja2.Environment | None = None,
         precision = context.get("precision") or precision
         for template, path in target.files:
             text = render_template(env, template, context)
+            for name, fn in target.finish:
+                if name == template:
+                    text = fn(text, program)
             out[path.format(name=program.name)] = text.encode("utf-8")
     out["manifest.json"] = manifest(program, out, precision)
     return dict(sorted(out.items()))

@@ -254,7 +254,7 @@ class PyProc(ProcPrinter):
         return [f"{op.dst} = _horner({coef}, {self.scalar(op.t)})"]
 
     def op_Row(self, op, depth):
-        n = self.size(op.dst)
+        n = self.dims(op)["n"]
         i = f"int({self.scalar(op.index, 'long')})"
         src = f"np.ravel({op.src})"
         row = f"{src}[{i} * {n}:({i} + 1) * {n}]"
@@ -296,8 +296,8 @@ class PyProc(ProcPrinter):
         return [f"{op.x}, {op.status} = _solve({op.A}, {op.b})"]
 
     def op_MatMul(self, op, depth):
-        rows = op.rows
-        inner, cols = self.size(op.a) // rows, self.size(op.dst) // rows
+        d = self.dims(op)
+        rows, inner, cols = d["rows"], d["inner"], d["cols"]
         a = f"{op.a}.reshape({inner}, {rows}).T" if op.trans_a else f"{op.a}.reshape({rows}, {inner})"
         b = f"{op.b}.reshape({cols}, {inner}).T" if op.trans_b else f"{op.b}.reshape({inner}, {cols})"
         prod = f"({a} @ {b}).reshape(-1)"
@@ -305,20 +305,27 @@ class PyProc(ProcPrinter):
             prod = f"{self.pr.lit(op.sign)} * {prod}"
         return [f"{op.dst} = {prod}" if op.add is None else f"{op.dst} = {op.add} + {prod}"]
 
+    def op_Damp(self, op, depth):
+        """The trace summed in index order (as interp.damp); off the diagonal eps * 0 adds 0."""
+        n = int(round(self.size(op.dst) ** 0.5))
+        d = op.dst
+        return [f"{d} = {d} + ({self.pr.lit(op.factor)} * sum(float({d}[i * {n + 1}]) for i in range({n}))) "
+                f"* np.eye({n}).reshape(-1)"]
+
     def op_Transpose(self, op, depth):
         return [f"{op.dst} = {op.src}.reshape({op.rows}, -1).T.reshape(-1)"]
 
-    def _row(self, block: str, op) -> tuple[str, int]:
-        rows, cols = (self.program.dim(d) for d in self.var(block).shape)
-        return (f"({rows - 1} - {op.index})" if op.reverse else op.index), cols
+    def _row(self, op) -> tuple[str, int]:
+        d = self.dims(op)
+        return (f"({d['rows'] - 1} - {op.index})" if op.reverse else op.index), d["n"]
 
     def op_GetRow(self, op, depth):
-        row, cols = self._row(op.src, op)
+        row, cols = self._row(op)
         return [f"{op.dst} = {op.src}.reshape(-1)[{row} * {cols}:({row} + 1) * {cols}]"]
 
     def op_PutRow(self, op, depth):
         """A new array of dst's (rows, cols) shape (arrays are only ever rebound)."""
-        row, cols = self._row(op.dst, op)
+        row, cols = self._row(op)
         d = f"{op.dst}.reshape(-1)"
         return [f"{op.dst} = np.concatenate(({d}[:{row} * {cols}], {op.src}, {d}[({row} + 1) * {cols}:]))"
                 f".reshape({self.shape(op.dst)})"]
