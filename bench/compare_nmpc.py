@@ -150,6 +150,10 @@ def field(text, key) -> float:
 
 def newton_row(out: Path, args) -> dict:
     spec = study.write_newton_spec(out / "newton.yaml", args.intervals, args.order, args.jacobian_order)
+    if args.series_form != "study":  # the study writes `unrolled`; "default": the spec's default
+        text = spec.read_text().replace("  series_form: unrolled\n", "")
+        spec.write_text(text if args.series_form == "default" else
+                        text.replace("  algorithm: newton\n", f"  algorithm: newton\n  series_form: {args.series_form}\n"))
     d = out / "gen_newton"
     compile_spec(spec, d)
     lib = cbuild.build_shared(d / "c", study.NAME, workdir=(d / "build").resolve())
@@ -213,6 +217,8 @@ def main(argv=None) -> int:
     ap.add_argument("--order", type=int, default=study.NEWTON_ORDER, help="series order M (the study's)")
     ap.add_argument("--jacobian-order", type=int, default=study.NEWTON_JACOBIAN_ORDER,
                     help="controller.jacobian_order (the study's; 0: M, the exact Jacobian)")
+    ap.add_argument("--series-form", default="study", choices=("study", "default", "compact", "unrolled"),
+                    help="controller.series_form (study: the study's, unrolled; default: the spec's default)")
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--opt", default="-O2", help="optimisation flags of the newton C step's build "
                     "(appended after -O2; e.g. \"-O3 -march=native\")")

@@ -27,6 +27,16 @@ NEWTON_DAMPING = 1e-14
 #: per sub-interval bound on the first neglected series term, relative (the estimate that
 #: chooses the number of sub-intervals when the spec does not): controller.series_tolerance's default
 INTERVAL_TOLERANCE = settings_mod.SETTING["series_tolerance"].default
+#: jacobian_order 0 (automatic), where an inexact Jacobian is built (single shooting, no
+#: input limits): the lowest order J whose first neglected tangent terms over the horizon, by
+#: the estimate that chooses the sub-intervals, K (rho h)^(J+1) / (J+1)!, are at most this. The converged
+#: solution is the exact series' either way (the residual is); the inexact Newton step
+#: contracts the error by about this factor per iteration instead of quadratically, at a
+#: tangent cost of ~(J+1)(J+2)/2 Cauchy terms per product instead of (M+1)(M+2)/2
+#: (docs/newton.md, cost model). Measured: at 1e-2 the cart-pole (hard terminal, K = 36)
+#: got J = 2, whose first Newton step from a cold start grew |res| 80x (the linearised
+#: estimate does not see cond(J)); 1e-4 gives J = 3 there, which converges as the exact one.
+JACOBIAN_CONTRACTION = 1e-4
 #: Newton steps of the first sample (a cold start), and the line search's halvings
 FIRST_ITERATIONS = 30
 LINE_SEARCH_STEPS = 30
@@ -139,6 +149,23 @@ def newton_nodes(rate: float, horizon: float, intervals: int) -> int:
     return intervals
 
 
+def newton_jacobian_order(model: Model, rate_h: float, k: int, shooting: str) -> tuple[int, str]:
+    """(J, why): the spec's jacobian_order, else the lowest J <= M with K (rho h)^(J+1) / (J+1)!
+    <= JACOBIAN_CONTRACTION where an inexact Jacobian is built, else M (the exact one)."""
+    M, given = model.series_order, int(model.controller.jacobian_order)
+    if given:
+        return given, "given in the spec" + (" (an inexact Jacobian)" if given < M else "")
+    if model.limits is not None or shooting == "multiple":
+        return M, ("series.order, the exact Jacobian: "
+                   + ("input limits take" if model.limits is not None else "multiple shooting takes") + " no other")
+    for j in range(1, M + 1):
+        if k * rate_h ** (j + 1) / math.factorial(j + 1) <= JACOBIAN_CONTRACTION:
+            break
+    exact = " (series.order: the exact Jacobian)" if j == M else ""
+    return j, (f"the lowest with K (rho h)^(J+1)/(J+1)! <= {JACOBIAN_CONTRACTION:g} (rho h = {rate_h:.3g}), "
+               f"the contraction per Newton step{exact}")
+
+
 def model_rate(model: Model, Ft=None, Gt=None, tr: pmp_mod.Tracking | None = None) -> float:
     """rho of `hamiltonian_rate` for the model, at the spec's values of runtime parameters."""
     if Ft is None:
@@ -171,9 +198,6 @@ def newton_plan(model: Model, Ft=None, Gt=None, tr: pmp_mod.Tracking | None = No
     choices = []
     given = "given in the spec"
 
-    jo = int(c.jacobian_order) or M
-    choices.append(Choice("jacobian_order", jo, given + (" (an inexact Jacobian)" if jo < M else "")
-                          if c.jacobian_order else "series.order: the exact Jacobian"))
     if c.intervals:
         k = int(c.intervals)
         choices.append(Choice("intervals", k, given))
@@ -204,6 +228,9 @@ def newton_plan(model: Model, Ft=None, Gt=None, tr: pmp_mod.Tracking | None = No
         choices.append(Choice("shooting", shooting, why))
     else:
         choices.append(Choice("shooting", shooting, given))
+
+    jo, why = newton_jacobian_order(model, rate * horizon / k, k, shooting)
+    choices.insert(0, Choice("jacobian_order", jo, why))  # (first in the manifest, as before)
 
     nodes = 1
     if shooting == "multiple":

@@ -52,15 +52,30 @@ def test_the_hand_calculation():
 
 def test_single_shooting_over_one_second():
     """T = 1: K = ceil(2 / 0.06526) = ceil(30.65) = 31; rho T = 2 <= 10: single shooting;
-    weight terminal with Q_f = I: residual scale max(1, 1, 3 x 1) = 3, tolerance 0.03."""
+    Jacobian order: rho h = 2/31, K (rho h)^(J+1)/(J+1)! = 0.0645 (J = 1), 1.39e-3 (J = 2),
+    2.24e-5 (J = 3) <= 1e-4: J = 3; weight terminal with Q_f = I: residual scale
+    max(1, 1, 3 x 1) = 3, tolerance 0.03."""
     p = plan.newton_plan(model("horizon: 1"))
     assert math.ceil(2.0 / REACH) == 31
+    rh = 2.0 / 31
+    assert [31 * rh ** (j + 1) / math.factorial(j + 1) for j in (1, 2, 3)] == pytest.approx(
+        [0.0645, 1.39e-3, 2.24e-5], rel=3e-3)
     assert [(c.key, c.value) for c in p.choices] == [
-        ("jacobian_order", 6), ("intervals", 31), ("shooting", "single"), ("nodes", 1),
+        ("jacobian_order", 3), ("intervals", 31), ("shooting", "single"), ("nodes", 1),
         ("residual_tolerance", pytest.approx(0.03, rel=1e-15))]
     assert p.value("sub_interval") == pytest.approx(1 / 31, rel=1e-15)
     assert "segment_intervals" not in dict(p.settings) and "watchdog" not in dict(p.settings)
     assert len(p.lines()) == 5 and p.lines()[2] == "shooting = single: rho T = 2 <= 10"
+
+
+def test_automatic_jacobian_order_where_an_inexact_one_is_built():
+    """The lowest J of the contraction estimate in single shooting (above: 3); the exact one
+    (series.order 6) in multiple shooting (T = 6) and with input limits; the spec's own."""
+    assert plan.newton_plan(model("horizon: 6")).value("jacobian_order") == 6
+    assert plan.newton_plan(model("horizon: 1;jacobian_order: 2")).value("jacobian_order") == 2
+    assert plan.newton_plan(model("horizon: 1;jacobian_order: 6")).value("jacobian_order") == 6
+    why = dict((c.key, c.why) for c in plan.newton_plan(model("horizon: 6")).choices)["jacobian_order"]
+    assert why == "series.order, the exact Jacobian: multiple shooting takes no other"
 
 
 def test_multiple_shooting_over_six_seconds():
