@@ -223,13 +223,13 @@ static void pendulum_newton_series_kernel(const pendulum_newton_real_t *PENDULUM
  * Compact form: the body runs once per order k on the k-th coefficients (Lin
  * coefficient-wise, Mul as a Cauchy product, a square pairwise, Rate closing
  * x[k+1] = xdot[k] / (k+1)); at k = M only the stored series' part runs. */
-static void pendulum_newton_newton_series_rows(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT x0,
+static void pendulum_newton_newton_series(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT x0,
     const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT lam0,
     const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT r,
     const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT uref, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT a,
-    pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT b, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT c,
-    pendulum_newton_real_t s[][PENDULUM_NEWTON_SERIES_ORDER + 1])
+    pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT b, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT c)
 {
+    pendulum_newton_real_t s[7][PENDULUM_NEWTON_SERIES_ORDER + 1];
     int i, k;
     for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 2; ++i) {
         a[i] = PENDULUM_NEWTON_R(0.0);
@@ -270,17 +270,7 @@ static void pendulum_newton_newton_series_rows(const pendulum_newton_real_t *PEN
     }
 }
 
-static void pendulum_newton_newton_series(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT x0,
-    const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT lam0,
-    const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT r,
-    const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT uref, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT a,
-    pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT b, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT c)
-{
-    pendulum_newton_real_t s[7][PENDULUM_NEWTON_SERIES_ORDER + 1];
-    pendulum_newton_newton_series_rows(x0, lam0, r, uref, a, b, c, s);
-}
-
-/* Forward sensitivities of newton_series along 2 direction(s), with its own series (order 8).
+/* Forward sensitivities of newton_series along 2 direction(s), with its own series (order 4).
  * Compact form: the body runs once per order k on the k-th coefficients (Lin
  * coefficient-wise, Mul as a Cauchy product, a square pairwise, Rate closing
  * x[k+1] = xdot[k] / (k+1)); at k = M only the stored series' part runs. */
@@ -294,16 +284,31 @@ static void pendulum_newton_newton_tangent(const pendulum_newton_real_t *PENDULU
     pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT da, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT db,
     pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT dc)
 {
-    pendulum_newton_real_t s[10][PENDULUM_NEWTON_SERIES_ORDER + 1];
+    pendulum_newton_real_t s[10][4 + 1];
     int i, k, jd;
-    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 4; ++i) {
+    for (i = 0; i < (4 + 1) * 2; ++i) {
+        a[i] = PENDULUM_NEWTON_R(0.0);
+    }
+    for (i = 0; i < (4 + 1) * 2; ++i) {
+        b[i] = PENDULUM_NEWTON_R(0.0);
+    }
+    for (i = 0; i < (4 + 1) * 1; ++i) {
+        c[i] = PENDULUM_NEWTON_R(0.0);
+    }
+    for (i = 0; i < (4 + 1) * 4; ++i) {
         da[i] = PENDULUM_NEWTON_R(0.0);
     }
-    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 4; ++i) {
+    for (i = 0; i < (4 + 1) * 4; ++i) {
         db[i] = PENDULUM_NEWTON_R(0.0);
     }
-    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 2; ++i) {
+    for (i = 0; i < (4 + 1) * 2; ++i) {
         dc[i] = PENDULUM_NEWTON_R(0.0);
+    }
+    for (i = 0; i < 2; ++i) {
+        a[i] = x0[i];
+    }
+    for (i = 0; i < 2; ++i) {
+        b[i] = lam0[i];
     }
     for (i = 0; i < 4; ++i) {
         da[i] = dx0[i];
@@ -311,14 +316,35 @@ static void pendulum_newton_newton_tangent(const pendulum_newton_real_t *PENDULU
     for (i = 0; i < 4; ++i) {
         db[i] = dlam0[i];
     }
-    pendulum_newton_newton_series_rows(x0, lam0, r, uref, a, b, c, s);
+    for (k = 0; ; ++k) {
+        s[0][k] = PENDULUM_NEWTON_R(4.0) * b[(k) * 2 + 1];
+        s[1][k] = -s[0][k];
+        s[0][k] = (k == 0 ? uref[0] : PENDULUM_NEWTON_R(0.0)) + s[1][k];
+        c[k * 1 + 0] = s[0][k];
+        if (k == 4) {
+            break;
+        }
+        s[1][k] = pendulum_newton_cauchy_square(a + 0, 2, k);
+        s[2][k] = pendulum_newton_cauchy_square(s[1], 1, k);
+        s[3][k] = pendulum_newton_cauchy(s[2], 1, a + 0, 2, k);
+        s[4][k] = pendulum_newton_cauchy(s[1], 1, a + 0, 2, k);
+        s[5][k] = PENDULUM_NEWTON_R(4.0) * s[0][k] - PENDULUM_NEWTON_R(19.62) * a[(k) * 2 + 0] - PENDULUM_NEWTON_R(0.1635) * s[3][k] - PENDULUM_NEWTON_R(0.4) * a[(k) * 2 + 1] + PENDULUM_NEWTON_R(3.27) * s[4][k];
+        s[3][k] = pendulum_newton_cauchy(b + 1, 2, s[1], 1, k);
+        s[4][k] = pendulum_newton_cauchy(b + 1, 2, s[2], 1, k);
+        s[6][k] = (k == 0 ? r[0] : PENDULUM_NEWTON_R(0.0)) - a[(k) * 2 + 0] + PENDULUM_NEWTON_R(19.62) * b[(k) * 2 + 1] - PENDULUM_NEWTON_R(9.81) * s[3][k] + PENDULUM_NEWTON_R(0.8175) * s[4][k];
+        s[3][k] = -b[(k) * 2 + 0] - PENDULUM_NEWTON_R(0.1) * a[(k) * 2 + 1] + PENDULUM_NEWTON_R(0.1) * (k == 0 ? r[1] : PENDULUM_NEWTON_R(0.0)) + PENDULUM_NEWTON_R(0.4) * b[(k) * 2 + 1];
+        a[(k + 1) * 2 + 0] = a[(k) * 2 + 1] / (pendulum_newton_real_t)(k + 1);
+        a[(k + 1) * 2 + 1] = s[5][k] / (pendulum_newton_real_t)(k + 1);
+        b[(k + 1) * 2 + 0] = s[6][k] / (pendulum_newton_real_t)(k + 1);
+        b[(k + 1) * 2 + 1] = s[3][k] / (pendulum_newton_real_t)(k + 1);
+    }
     for (jd = 0; jd < 2; ++jd) {
         for (k = 0; ; ++k) {
             s[0][k] = PENDULUM_NEWTON_R(4.0) * db[(k) * 4 + jd * 2 + 1];
             s[3][k] = -s[0][k];
             s[0][k] = s[3][k];
             dc[k * 2 + jd * 1 + 0] = s[0][k];
-            if (k == PENDULUM_NEWTON_SERIES_ORDER) {
+            if (k == 4) {
                 break;
             }
             s[3][k] = pendulum_newton_cauchy(a + 0, 2, da + jd * 2 + 0, 4, k);
@@ -512,7 +538,8 @@ static int pendulum_newton_shoot_tangent(const pendulum_newton_real_t lam[],
 {
     pendulum_newton_real_t a[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX],
         b[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX],
-        cs[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU], da[9 * 4], db[9 * 4], dcs[9 * 2],
+        cs[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU], ja[5 * PENDULUM_NEWTON_NX],
+        jb[5 * PENDULUM_NEWTON_NX], jc[5 * PENDULUM_NEWTON_NU], da[5 * 4], db[5 * 4], dcs[5 * 2],
         rs[PENDULUM_NEWTON_NX];
     int seg;
     int i;
@@ -523,15 +550,16 @@ static int pendulum_newton_shoot_tangent(const pendulum_newton_real_t lam[],
         for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
             rs[i] = PENDULUM_NEWTON_R(0.5) * (xr[(long)(seg) * PENDULUM_NEWTON_NX + i] + xr[(long)(seg) * PENDULUM_NEWTON_NX + PENDULUM_NEWTON_NX + i]);
         }
-        pendulum_newton_newton_tangent(xs, ls, rs, uref, sx, sl, a, b, cs, da, db, dcs);
+        pendulum_newton_newton_series(xs, ls, rs, uref, a, b, cs);
+        pendulum_newton_newton_tangent(xs, ls, rs, uref, sx, sl, ja, jb, jc, da, db, dcs);
         if (seg < 1) {
             pendulum_newton_copy(coef, cs, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
             pendulum_newton_horner(b, PENDULUM_NEWTON_SERIES_ORDER + 1, PENDULUM_NEWTON_NX, PENDULUM_NEWTON_SAMPLE_TIME, 0, next);
         }
         pendulum_newton_horner(a, PENDULUM_NEWTON_SERIES_ORDER + 1, PENDULUM_NEWTON_NX, PENDULUM_NEWTON_SUB_INTERVAL, 0, xs);
         pendulum_newton_horner(b, PENDULUM_NEWTON_SERIES_ORDER + 1, PENDULUM_NEWTON_NX, PENDULUM_NEWTON_SUB_INTERVAL, 0, ls);
-        pendulum_newton_horner(da, PENDULUM_NEWTON_SERIES_ORDER + 1, 4, PENDULUM_NEWTON_SUB_INTERVAL, 0, sx);
-        pendulum_newton_horner(db, PENDULUM_NEWTON_SERIES_ORDER + 1, 4, PENDULUM_NEWTON_SUB_INTERVAL, 0, sl);
+        pendulum_newton_horner(da, 5, 4, PENDULUM_NEWTON_SUB_INTERVAL, 0, sx);
+        pendulum_newton_horner(db, 5, 4, PENDULUM_NEWTON_SUB_INTERVAL, 0, sl);
     }
     return 0;
 }

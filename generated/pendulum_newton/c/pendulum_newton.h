@@ -53,7 +53,7 @@ typedef PENDULUM_NEWTON_REAL pendulum_newton_real_t;
 #define PENDULUM_NEWTON_INTERVALS 12L
 #define PENDULUM_NEWTON_TERMINAL_HARD 1
 #define PENDULUM_NEWTON_TERMINAL "hard"
-#define PENDULUM_NEWTON_JACOBIAN_ORDER 8L
+#define PENDULUM_NEWTON_JACOBIAN_ORDER 4L
 #define PENDULUM_NEWTON_SERIES_FORM_COMPACT 1
 #define PENDULUM_NEWTON_SERIES_FORM "compact"
 #define PENDULUM_NEWTON_SHOOTING_SINGLE 1
@@ -79,7 +79,7 @@ typedef PENDULUM_NEWTON_REAL pendulum_newton_real_t;
 #define PENDULUM_NEWTON_STACK_BYTES ((PENDULUM_NEWTON_SERIES_NTEMPS + 2 * PENDULUM_NEWTON_NX + PENDULUM_NEWTON_NU) * (PENDULUM_NEWTON_SERIES_ORDER + 1) * sizeof(pendulum_newton_real_t))
 /* A conservative bound on the stack of pendulum_newton_controller_step and all it calls, in bytes:
  * its arrays and kernel temporaries, plus 32 words per frame of the deepest call chain. */
-#define PENDULUM_NEWTON_STEP_STACK_BYTES (592 * sizeof(pendulum_newton_real_t) + 8 * 32 * sizeof(void *))
+#define PENDULUM_NEWTON_STEP_STACK_BYTES (641 * sizeof(pendulum_newton_real_t) + 8 * 32 * sizeof(void *))
 
 /* Expansion point x-bar of the Taylor model (states: theta, omega). */
 #define PENDULUM_NEWTON_X_BAR { PENDULUM_NEWTON_R(0.0), PENDULUM_NEWTON_R(0.0) }

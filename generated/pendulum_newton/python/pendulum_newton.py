@@ -26,7 +26,7 @@ HORIZON = 0.5
 NEWTON_ITERATIONS = 1
 INTERVALS = 12
 TERMINAL = "hard"
-JACOBIAN_ORDER = 8
+JACOBIAN_ORDER = 4
 SERIES_FORM = "compact"
 SHOOTING = "single"
 NODES = 1
@@ -334,24 +334,24 @@ def _newton_series(x0, lam0, r, uref):
 
 
 def _newton_tangent(x0, lam0, r, uref, dx0, dlam0):
-    """Forward sensitivities of newton_series along 2 direction(s), with its own series (order 8)."""
-    a = np.zeros((9, 2))
-    b = np.zeros((9, 2))
-    c = np.zeros((9, 1))
-    da = np.zeros((9, 4))
-    db = np.zeros((9, 4))
-    dc = np.zeros((9, 2))
-    s = np.zeros((10, 9))
+    """Forward sensitivities of newton_series along 2 direction(s), with its own series (order 4)."""
+    a = np.zeros((5, 2))
+    b = np.zeros((5, 2))
+    c = np.zeros((5, 1))
+    da = np.zeros((5, 4))
+    db = np.zeros((5, 4))
+    dc = np.zeros((5, 2))
+    s = np.zeros((10, 5))
     a[0] = x0
     b[0] = lam0
     da[0] = dx0
     db[0] = dlam0
-    for k in range(9):
+    for k in range(5):
         s[0, k] = 4.0 * b[k, 1]
         s[1, k] = -s[0, k]
         s[0, k] = (uref[0] if k == 0 else 0.0) + s[1, k]
         c[k, 0] = s[0, k]
-        if k == 8:
+        if k == 4:
             break
         h = (k + 1) // 2
         acc = 2.0 * float(np.dot(a[:h, 0], a[k:k - h:-1, 0])) if h else 0.0
@@ -371,12 +371,12 @@ def _newton_tangent(x0, lam0, r, uref, dx0, dlam0):
         b[k + 1, 0] = s[6, k] / (k + 1)
         b[k + 1, 1] = s[3, k] / (k + 1)
     for jd in range(2):
-        for k in range(9):
+        for k in range(5):
             s[0, k] = 4.0 * db[k, jd * 2 + 1]
             s[3, k] = -s[0, k]
             s[0, k] = s[3, k]
             dc[k, jd * 1 + 0] = s[0, k]
-            if k == 8:
+            if k == 4:
                 break
             s[3, k] = np.dot(a[:k + 1, 0], da[k::-1, jd * 2 + 0])
             s[4, k] = 2.0 * s[3, k]
@@ -496,7 +496,8 @@ def _shoot_tangent(lam, x0, xr, uref):
     seg = 0
     while seg < INTERVALS:
         rs = 0.5 * (np.ravel(xr)[int(seg) * 2:(int(seg) + 1) * 2] + np.ravel(xr)[(int(seg) + 1) * 2:(int(seg) + 2) * 2])
-        a, b, cs, da, db, dcs = _newton_tangent(xs, ls, rs, uref, sx, sl)
+        a, b, cs = _newton_series(xs, ls, rs, uref)
+        ja, jb, jc, da, db, dcs = _newton_tangent(xs, ls, rs, uref, sx, sl)
         if seg < 1:
             coef = np.array(cs, dtype=np.float64)
             next = _horner(b, SAMPLE_TIME)
