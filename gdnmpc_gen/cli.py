@@ -178,8 +178,21 @@ def compile(spec: Path, out_dir: Path | None) -> None:  # noqa: A001 - the comma
             click.echo(f"note: {w.message}", err=True)
         else:
             warnings.showwarning(w.message, w.category, w.filename, w.lineno)
+    for line in _plan_lines(files):   # algorithm newton: what it chose by itself, and why
+        click.echo(line)
     for f in files:
         click.echo(str(f))
+
+
+def _plan_lines(files) -> list[str]:
+    """`plan: key = value: why`, one line per automatic choice of plan.newton_plan, from the
+    manifest compile just wrote (its `plan`, empty for the other algorithms)."""
+    import json
+
+    manifest = next((Path(f) for f in files if Path(f).name == "manifest.json"), None)
+    if manifest is None or not manifest.is_file():
+        return []
+    return [f"plan: {c['key']} = {c['value']}: {c['why']}" for c in json.loads(manifest.read_text()).get("plan", ())]
 
 
 @main.command()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -124,6 +125,7 @@ def test_usage_error_exits_2():
 
 
 DATA = Path(__file__).resolve().parent / "data"
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _compile_subprocess(spec: Path, out: Path) -> subprocess.CompletedProcess:
@@ -282,3 +284,29 @@ def test_compile_prints_the_automatic_shooting_choice(write_spec, monkeypatch, t
     r = runner().invoke(cli.main, ["compile", str(path), "-o", str(tmp_path / "out")])
     assert r.exit_code == 0 and r.stdout == f"{tmp_path / 'x.c'}\n"
     assert r.stderr == f"note: {path}, key 'controller.shooting': auto picks single shooting\n"
+
+
+def test_compile_prints_newtons_automatic_choices_one_line_each(tmp_path):
+    """Issue 18: the compiler says what it chose by itself and why, one line each, as the
+    manifest records it; the intervals line's rule checked by hand from its own rho:
+    the fewest K with (rho T / K)^(M+1) / (M+1)! <= 1e-12."""
+    import json
+
+    r = runner().invoke(cli.main, ["compile", str(ROOT / "specs" / "pendulum_newton.yaml"), "-o", str(tmp_path / "out")])
+    assert r.exit_code == 0, r.stderr
+    lines = [ln for ln in r.stdout.splitlines() if ln.startswith("plan: ")]
+    plan = json.loads((tmp_path / "out" / "manifest.json").read_text())["plan"]
+    assert lines == [f"plan: {c['key']} = {c['value']}: {c['why']}" for c in plan]
+    assert [c["key"] for c in plan] == ["jacobian_order", "intervals", "shooting", "nodes", "residual_tolerance"]
+    intervals = next(c for c in plan if c["key"] == "intervals")
+    rho = float(intervals["why"].split("rho = ")[1].split("/s")[0])
+    T, M = 0.5, 8   # the spec's horizon and series order
+    K = next(k for k in range(1, 1000) if (rho * T / k) ** (M + 1) / math.factorial(M + 1) <= 1e-12)
+    assert intervals["value"] == K == 12
+    # the Jacobian's order: the lowest J with K (rho h)^(J+1) / (J+1)! <= 1e-4, h = T / K
+    J = next(j for j in range(1, M + 1) if K * (rho * T / K) ** (j + 1) / math.factorial(j + 1) <= 1e-4)
+    assert next(c["value"] for c in plan if c["key"] == "jacobian_order") == J == 4
+    assert "rho T = %.2f <= 10" % (rho * T) in next(c["why"] for c in plan if c["key"] == "shooting")
+    quiet = runner().invoke(cli.main, ["compile", str(ROOT / "specs" / "damped_pendulum.yaml"), "-o", str(tmp_path / "d")])
+    assert quiet.exit_code == 0 and quiet.stderr == ""   # Algorithm 2/3: nothing chosen by itself
+    assert not [ln for ln in quiet.stdout.splitlines() if ln.startswith("plan: ")]
