@@ -27,8 +27,7 @@ NEWTON_DAMPING = 1e-14
 #: per sub-interval bound on the first neglected series term, relative (the estimate that
 #: chooses the number of sub-intervals when the spec does not): controller.series_tolerance's default
 INTERVAL_TOLERANCE = settings_mod.SETTING["series_tolerance"].default
-#: jacobian_order 0 (automatic), where an inexact Jacobian is built (single shooting, no
-#: input limits): the lowest order J whose first neglected tangent terms over the horizon, by
+#: jacobian_order 0 (automatic), where an inexact Jacobian is built (no input limits): the lowest order J whose first neglected tangent terms over the horizon, by
 #: the estimate that chooses the sub-intervals, K (rho h)^(J+1) / (J+1)!, are at most this. The converged
 #: solution is the exact series' either way (the residual is); the inexact Newton step
 #: contracts the error by about this factor per iteration instead of quadratically, at a
@@ -155,9 +154,8 @@ def newton_jacobian_order(model: Model, rate_h: float, k: int, shooting: str) ->
     M, given = model.series_order, int(model.controller.jacobian_order)
     if given:
         return given, "given in the spec" + (" (an inexact Jacobian)" if given < M else "")
-    if model.limits is not None or shooting == "multiple":
-        return M, ("series.order, the exact Jacobian: "
-                   + ("input limits take" if model.limits is not None else "multiple shooting takes") + " no other")
+    if model.limits is not None:
+        return M, "series.order, the exact Jacobian: input limits take no other"
     for j in range(1, M + 1):
         if k * rate_h ** (j + 1) / math.factorial(j + 1) <= JACOBIAN_CONTRACTION:
             break

@@ -159,7 +159,8 @@ def node_blocks_procedure(program: ir.Program) -> ir.Procedure:
         Loop("nd", Const(float(N)), (
             GetRow("xs", "node_x", "nd"), GetRow("ls", "node_lam", "nd"),
             Copy("sxa", "eye"), Copy("sla", "zero"), Copy("sxb", "zero"), Copy("slb", "eye"),
-            Loop("seg", Setting("segment_intervals"), tuple(algorithms.segment("r", "uref", True, seeds=seeds))),
+            Loop("seg", Setting("segment_intervals"),
+                 tuple(algorithms.segment("r", "uref", True, low=algorithms.low_jacobian(program), seeds=seeds))),
             *(PutRow(B, b, "nd") for B, b in zip(blocks, ("sxa", "sla", "sxb", "slb"))))),
         Call("newton_jacobian", ("sxa", "sla", "ja")), Call("newton_jacobian", ("sxb", "slb", "jb")),
         Return(0))
@@ -168,6 +169,8 @@ def node_blocks_procedure(program: ir.Program) -> ir.Procedure:
                *(Var(v, (n2,)) for v in ("eye", "zero", "sxa", "sla", "sxb", "slb")),
                Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("cs", ("M1", "NU")),
                Var("da", (mj, n2)), Var("db", (mj, n2)), Var("dcs", (mj, n * program.nu)),
+               *((Var("la", (mj, "NX")), Var("lb", (mj, "NX")), Var("lc", (mj, "NU")))
+                 if algorithms.low_jacobian(program) else ()),
                Var("nd", (), "int"), Var("seg", (), "int"))
     args = (Arg(Var("node_x", (N, "NX"))), Arg(Var("node_lam", (N, "NX"))), Arg(Var("r", ("NX",))),
             Arg(Var("uref", ("NU",))), *(Arg(Var(B, (N, n2)), "out") for B in blocks),

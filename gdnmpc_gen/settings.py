@@ -158,8 +158,8 @@ CONTROLLER_SETTINGS = (
                 choices=("weight", "hard"), rules=(_NEWTON,)),
     SettingSpec("jacobian_order", "int", 0, "series order of the Newton Jacobian's sensitivities "
                 "(lower: an inexact Jacobian, same converged solution)", lo=0, hi=40, auto=0,
-                resolve="the lowest J with K (rho h)^(J+1) / (J+1)! <= 1e-4 (the contraction per Newton step) in "
-                "single shooting without input limits; series.order (the exact Jacobian) otherwise",
+                resolve="the lowest J with K (rho h)^(J+1) / (J+1)! <= 1e-4 (the contraction per Newton step) "
+                "without input limits; series.order (the exact Jacobian) with them",
                 rules=(_NEWTON,
                        Rule("requires", "jacobian_within_series",
                             message="jacobian_order must be <= series.order ({series_order}), got {jacobian_order}"),
@@ -176,8 +176,7 @@ CONTROLLER_SETTINGS = (
                 "unless the spec has what multiple shooting does not take (then single, with a note)",
                 rules=(_NEWTON,
                        Rule("conflicts", "constraints", when="multiple", message=_MS),
-                       Rule("conflicts", "runtime", when="multiple", message=_MS),
-                       Rule("conflicts", "inexact_jacobian", when="multiple", message=_MS))),
+                       Rule("conflicts", "runtime", when="multiple", message=_MS))),
     SettingSpec("nodes", "int", 0, "multiple-shooting nodes, a divisor of intervals", lo=0, hi=1000, auto=0,
                 resolve="the fewest dividing the sub-intervals with growth exp(rho h) <= 100 per node segment",
                 rules=(_NEWTON,

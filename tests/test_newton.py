@@ -194,8 +194,9 @@ def test_lower_jacobian_order_is_the_leading_coefficients_and_converges_to_the_s
     depend on where the series is cut), and Newton with that inexact Jacobian converges to
     the full-Jacobian solution (the residual is the full-order map's)."""
     keys = {"horizon": 0.02, "terminal": "weight"}
-    _, full = build(QUAD, **keys)
+    _, full = build(QUAD, jacobian_order=8, **keys)
     _, low = build(QUAD, jacobian_order=3, **keys)
+    assert full.kernel("newton_tangent").order == 8
     assert low.kernel("newton_tangent").order == 3 and low.setting("jacobian_order") == 3
     n = 4
     rng = np.random.default_rng(5)

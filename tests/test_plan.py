@@ -69,13 +69,20 @@ def test_single_shooting_over_one_second():
 
 
 def test_automatic_jacobian_order_where_an_inexact_one_is_built():
-    """The lowest J of the contraction estimate in single shooting (above: 3); the exact one
-    (series.order 6) in multiple shooting (T = 6) and with input limits; the spec's own."""
-    assert plan.newton_plan(model("horizon: 6")).value("jacobian_order") == 6
+    """The lowest J of the contraction estimate, single shooting (above: 3) or multiple (T = 6:
+    K = 184, rho h = 12/184, K (rho h)^(J+1)/(J+1)! = 1.39e-4 at J = 3, 1.81e-6 at J = 4);
+    the exact one (series.order 6) with input limits; the spec's own."""
+    rh = 12.0 / 184
+    assert [184 * rh ** (j + 1) / math.factorial(j + 1) for j in (3, 4)] == pytest.approx([1.39e-4, 1.81e-6],
+                                                                                        rel=3e-3)
+    six = plan.newton_plan(model("horizon: 6"))
+    assert (six.value("shooting"), six.value("jacobian_order")) == ("multiple", 4)
     assert plan.newton_plan(model("horizon: 1;jacobian_order: 2")).value("jacobian_order") == 2
     assert plan.newton_plan(model("horizon: 1;jacobian_order: 6")).value("jacobian_order") == 6
-    why = dict((c.key, c.why) for c in plan.newton_plan(model("horizon: 6")).choices)["jacobian_order"]
-    assert why == "series.order, the exact Jacobian: multiple shooting takes no other"
+    box = plan.newton_plan(model("horizon: 1", "constraints: {u_min: [-1], u_max: [1]}\n"))
+    assert box.value("jacobian_order") == 6
+    assert dict((c.key, c.why) for c in box.choices)["jacobian_order"] == \
+        "series.order, the exact Jacobian: input limits take no other"
 
 
 def test_multiple_shooting_over_six_seconds():

@@ -48,10 +48,6 @@ BROKEN = {
     ("shooting", "conflicts", "runtime", "multiple"):
         (spec(NEWTON + "shooting: multiple", runtime=True), 23,
          "multiple shooting does not take runtime parameters yet (key 'parameters')"),
-    ("shooting", "conflicts", "inexact_jacobian", "multiple"):
-        (spec(NEWTON + "shooting: multiple;jacobian_order: 3"), 23,
-         "multiple shooting does not take an inexact Jacobian (jacobian_order 3 below series.order 6) yet "
-         "(key 'controller.jacobian_order')"),
     ("nodes", "requires", "nodes_divide_intervals", "may_pick_multiple"):
         (spec(NEWTON + "intervals: 20;nodes: 3"), 24, "nodes = 3 must divide controller.intervals = 20"),
     ("series_tolerance", "conflicts", "intervals_given", "given"):
@@ -75,7 +71,6 @@ KEPT = {
     ("jacobian_order", "conflicts", "constraints", "inexact_jacobian"): spec(NEWTON + "jacobian_order: 6", BOX),
     ("shooting", "conflicts", "constraints", "multiple"): spec(NEWTON + "shooting: auto", BOX),
     ("shooting", "conflicts", "runtime", "multiple"): spec(NEWTON + "shooting: single", runtime=True),
-    ("shooting", "conflicts", "inexact_jacobian", "multiple"): spec(NEWTON + "shooting: single;jacobian_order: 3"),
     # auto would pick single with the box (multiple is refused), so nodes are not read
     ("nodes", "requires", "nodes_divide_intervals", "may_pick_multiple"): spec(NEWTON + "intervals: 20;nodes: 3", BOX),
     ("series_tolerance", "conflicts", "intervals_given", "given"): spec(NEWTON + "intervals: 0;series_tolerance: 1.0e-6"),
@@ -114,9 +109,8 @@ def test_violations_is_the_pure_pass_the_loader_runs():
     out = settings.violations(facts, given={"jacobian_order", "shooting", "intervals", "nodes"})
     assert [k for k, _ in out] == ["intervals", "jacobian_order", "shooting", "nodes"]
     assert dict(out)["shooting"] == (
-        "multiple shooting does not take input limits or runtime parameters or an inexact Jacobian "
-        "(jacobian_order 3 below series.order 6) yet (key 'constraints'): use shooting: single, or auto "
-        "(picks single here)")
+        "multiple shooting does not take input limits or runtime parameters yet (key 'constraints'): use "
+        "shooting: single, or auto (picks single here)")
     # auto where something refuses multiple: nodes are not read, so no rule on them
     facts.update(shooting="auto", intervals=0, horizon=1.0)
     assert [k for k, _ in settings.violations(facts, given={"jacobian_order", "nodes"})] == ["jacobian_order"]

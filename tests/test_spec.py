@@ -752,8 +752,6 @@ RUNTIME = ("parameters:\n  k: 2.0", "parameters:\n  k: {value: 2.0, runtime: tru
     # an explicit multiple shooting with what it does not take (compile refused these)
     ("\n  shooting: multiple", BOX, "controller.shooting", 23,
      "multiple shooting does not take input limits yet (key 'constraints')"),
-    ("\n  shooting: multiple\n  jacobian_order: 3", "", "controller.shooting", 23,
-     "multiple shooting does not take an inexact Jacobian (jacobian_order 3 below series.order 6) yet"),
     ("\n  shooting: multiple\n  intervals: 20\n  nodes: 3", "", "controller.nodes", 25,
      "nodes = 3 must divide controller.intervals = 20"),
     ("\n  intervals: 20\n  nodes: 3", "", "controller.nodes", 24,      # auto may pick multiple

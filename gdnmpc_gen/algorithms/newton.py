@@ -57,6 +57,11 @@ def jacobian_rows(program: ir.Program) -> int:
     return program.kernel("newton_tangent").order + 1
 
 
+def low_jacobian(program: ir.Program) -> bool:
+    """Whether the tangent kernel is at a lower order than the series (an inexact Jacobian)."""
+    return jacobian_rows(program) != program.series_order + 1
+
+
 def newton_locals(program: ir.Program) -> tuple[Var, ...]:
     n2 = program.nx * program.nx
     mj = jacobian_rows(program)
@@ -97,10 +102,12 @@ def segment(r: str, uref: str, tangent: bool, keep: tuple | None = None, low: bo
     the fused kernel once per block, the primal series recomputed alike)."""
     series = Call("newton_series", ("xs", "ls", r, uref, "a", "b", "cs"))
     if tangent and len(seeds) > 1:
+        # the primal rows of a lower-order tangent are its own (la, lb, lc: jacobian_order + 1
+        # rows); the full-order primal is then one call of its own
         h = Setting("sub_interval")
-        seg = []
+        seg, rows = ([series], ("la", "lb", "lc")) if low else ([], ("a", "b", "cs"))
         for sx, sl in seeds:
-            seg += [Call("newton_tangent", ("xs", "ls", r, uref, sx, sl, "a", "b", "cs", "da", "db", "dcs")),
+            seg += [Call("newton_tangent", ("xs", "ls", r, uref, sx, sl, *rows, "da", "db", "dcs")),
                     Horner(sx, "da", h), Horner(sl, "db", h)]
         return seg + [Horner("xs", "a", h), Horner("ls", "b", h)]
     if not tangent:
@@ -170,8 +177,7 @@ def shoot_procedure(program: ir.Program, tangent: bool) -> Procedure:
                     Invoke(BOX, ("xs", "ls", "rs", "uref", "length", *BOX_CONSTANTS, "usum")))
         ops = [*newton_box_start(program), *ops]
     else:
-        low = jacobian_rows(program) != program.series_order + 1
-        body = tuple(segment("rs", "uref", tangent, ("coef", "next"), low))
+        body = tuple(segment("rs", "uref", tangent, ("coef", "next"), low_jacobian(program)))
     ops.append(Loop("seg", Setting("intervals"), (pick, *body)))
     args = [(Var("lam", NX), "in"), (Var("x0", NX), "in"), (Var("xr", (program.setting("intervals") + 1, "NX")), "in"),
             (Var("uref", NU), "in"), (Var("xs", NX), "out"), (Var("ls", NX), "out")]

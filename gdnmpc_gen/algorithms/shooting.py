@@ -13,7 +13,7 @@ from ..ir import (Arg, Assign, Axpy, Break, Call, Const, Copy, Dot, Field, Fill,
                    If, Less, Loop, MatMul, Not, Or, Invoke, Present, Procedure, PutRow, Return, Setting, Solve,
                    Transpose, Var)
 from .common import (M1, NU, NX, _only_used, subroutine)
-from .newton import (COUNTERS, NEWTON_CODES, commit_step, segment)
+from .newton import (COUNTERS, NEWTON_CODES, commit_step, jacobian_rows, low_jacobian, segment)
 
 def ms_state(program: ir.Program) -> tuple[Field, ...]:
     nodes = program.setting("nodes")
@@ -31,9 +31,11 @@ def ms_locals(program: ir.Program) -> tuple[Var, ...]:
     vecs = tuple(Var(name, NX) for name in ("xs", "ls", "zx", "zl", "zx1", "zl1", "ex", "el", "dxv", "dlv",
                                            "pv", "yv", "pk", "fv", "res", "g", "dlam", "dls", "mres",
                                            "free", "dep", "nfree"))
-    return blocks + rel + mats + vecs + (
+    mj = jacobian_rows(program)
+    low = (Var("la", (mj, "NX")), Var("lb", (mj, "NX")), Var("lc", (mj, "NU"))) if low_jacobian(program) else ()
+    return blocks + rel + mats + vecs + low + (
         Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("cs", M1),
-        Var("da", ("M1", n2)), Var("db", ("M1", n2)), Var("dcs", ("M1", n * program.nu)),
+        Var("da", (mj, n2)), Var("db", (mj, n2)), Var("dcs", (mj, n * program.nu)),
         Var("it", (), "long"), Var("nd", (), "int"), Var("seg", (), "int"), Var("ls_it", (), "int"),
         Var("st", (), "int"), Var("ok", (), "int"),
         Var("alpha", ()), Var("r2", ()), Var("r2t", ()), Var("d2", ()), Var("c2", ()), Var("lim", ()),
@@ -77,7 +79,7 @@ def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
         Copy("xs", "zx"), Copy("ls", "zl"),
         Copy("sxa", "eye"), Copy("sla", "zero"), Copy("sxb", "zero"), Copy("slb", "eye"),
         Loop("seg", Setting("segment_intervals"),
-             tuple(segment(r, uref, True, seeds=(("sxa", "sla"), ("sxb", "slb"))))),
+             tuple(segment(r, uref, True, low=low_jacobian(program), seeds=(("sxa", "sla"), ("sxb", "slb"))))),
         *(Transpose(dst, src, n) for dst, src in blocks),
         If(Less("nd", Const(1.0)), (
             # the last node: the terminal relation at T, d = 0 (z_N is phi_{N-1}(z_{N-1}))
