@@ -27,14 +27,14 @@ NEWTON_DAMPING = 1e-14
 #: per sub-interval bound on the first neglected series term, relative (the estimate that
 #: chooses the number of sub-intervals when the spec does not): controller.series_tolerance's default
 INTERVAL_TOLERANCE = settings_mod.SETTING["series_tolerance"].default
-#: jacobian_order 0 (automatic), where an inexact Jacobian is built (no input limits): the lowest order J whose first neglected tangent terms over the horizon, by
-#: the estimate that chooses the sub-intervals, K (rho h)^(J+1) / (J+1)!, are at most this. The converged
-#: solution is the exact series' either way (the residual is); the inexact Newton step
-#: contracts the error by about this factor per iteration instead of quadratically, at a
-#: tangent cost of ~(J+1)(J+2)/2 Cauchy terms per product instead of (M+1)(M+2)/2
-#: (docs/newton.md, cost model). Measured: at 1e-2 the cart-pole (hard terminal, K = 36)
-#: got J = 2, whose first Newton step from a cold start grew |res| 80x (the linearised
-#: estimate does not see cond(J)); 1e-4 gives J = 3 there, which converges as the exact one.
+#: jacobian_order 0 keeps the exact Jacobian (series.order); the plan's line names the lowest
+#: order J whose first neglected tangent terms over the horizon, by the estimate that
+#: chooses the sub-intervals, K (rho h)^(J+1) / (J+1)!, are at most this: the contraction of
+#: one inexact Newton step, the cheaper choice a spec may write (the converged solution is
+#: the same). Not the default (docs/newton.md, cost model): it cut the quaternion's step
+#: 5.8x and the cart-pole's 2.8x, but from the cart-pole's 0.25 rad start J = 3 left 7 steps
+#: unconverged after the first 0.5 s where the exact one leaves none, and at 1e-2 (J = 2)
+#: the first Newton step grew |res| 80x: the linearised estimate does not see cond(J).
 JACOBIAN_CONTRACTION = 1e-4
 #: Newton steps of the first sample (a cold start), and the line search's halvings
 FIRST_ITERATIONS = 30
@@ -148,20 +148,21 @@ def newton_nodes(rate: float, horizon: float, intervals: int) -> int:
     return intervals
 
 
-def newton_jacobian_order(model: Model, rate_h: float, k: int, shooting: str) -> tuple[int, str]:
-    """(J, why): the spec's jacobian_order, else the lowest J <= M with K (rho h)^(J+1) / (J+1)!
-    <= JACOBIAN_CONTRACTION where an inexact Jacobian is built, else M (the exact one)."""
+def newton_jacobian_order(model: Model, rate_h: float, k: int) -> tuple[int, str]:
+    """(J, why): the spec's jacobian_order, else M (the exact Jacobian), with the lowest J
+    the contraction estimate K (rho h)^(J+1) / (J+1)! <= JACOBIAN_CONTRACTION would allow
+    (without input limits, which take no other)."""
     M, given = model.series_order, int(model.controller.jacobian_order)
     if given:
         return given, "given in the spec" + (" (an inexact Jacobian)" if given < M else "")
     if model.limits is not None:
         return M, "series.order, the exact Jacobian: input limits take no other"
-    for j in range(1, M + 1):
-        if k * rate_h ** (j + 1) / math.factorial(j + 1) <= JACOBIAN_CONTRACTION:
-            break
-    exact = " (series.order: the exact Jacobian)" if j == M else ""
-    return j, (f"the lowest with K (rho h)^(J+1)/(J+1)! <= {JACOBIAN_CONTRACTION:g} (rho h = {rate_h:.3g}), "
-               f"the contraction per Newton step{exact}")
+    low = next((j for j in range(1, M) if k * rate_h ** (j + 1) / math.factorial(j + 1) <= JACOBIAN_CONTRACTION), M)
+    if low == M:
+        return M, f"series.order, the exact Jacobian (rho h = {rate_h:.3g}: no lower order contracts enough)"
+    return M, (f"series.order, the exact Jacobian; jacobian_order: {low} would be cheaper (the lowest with "
+               f"K (rho h)^(J+1)/(J+1)! <= {JACOBIAN_CONTRACTION:g}, rho h = {rate_h:.3g}: an inexact Newton "
+               f"step, slower from far starts)")
 
 
 def model_rate(model: Model, Ft=None, Gt=None, tr: pmp_mod.Tracking | None = None) -> float:
@@ -227,7 +228,7 @@ def newton_plan(model: Model, Ft=None, Gt=None, tr: pmp_mod.Tracking | None = No
     else:
         choices.append(Choice("shooting", shooting, given))
 
-    jo, why = newton_jacobian_order(model, rate * horizon / k, k, shooting)
+    jo, why = newton_jacobian_order(model, rate * horizon / k, k)
     choices.insert(0, Choice("jacobian_order", jo, why))  # (first in the manifest, as before)
 
     nodes = 1

@@ -158,8 +158,7 @@ CONTROLLER_SETTINGS = (
                 choices=("weight", "hard"), rules=(_NEWTON,)),
     SettingSpec("jacobian_order", "int", 0, "series order of the Newton Jacobian's sensitivities "
                 "(lower: an inexact Jacobian, same converged solution)", lo=0, hi=40, auto=0,
-                resolve="the lowest J with K (rho h)^(J+1) / (J+1)! <= 1e-4 (the contraction per Newton step) "
-                "without input limits; series.order (the exact Jacobian) with them",
+                resolve="series.order (the exact Jacobian)",
                 rules=(_NEWTON,
                        Rule("requires", "jacobian_within_series",
                             message="jacobian_order must be <= series.order ({series_order}), got {jacobian_order}"),

@@ -301,9 +301,10 @@ def test_compile_prints_newtons_automatic_choices_one_line_each(tmp_path):
     T, M = 0.5, 8   # the spec's horizon and series order
     K = next(k for k in range(1, 1000) if (rho * T / k) ** (M + 1) / math.factorial(M + 1) <= 1e-12)
     assert intervals["value"] == K == 12
-    # the Jacobian's order: the lowest J with K (rho h)^(J+1) / (J+1)! <= 1e-4, h = T / K
+    # the Jacobian: the exact one, its line naming the lowest J with K (rho h)^(J+1) / (J+1)! <= 1e-4
     J = next(j for j in range(1, M + 1) if K * (rho * T / K) ** (j + 1) / math.factorial(j + 1) <= 1e-4)
-    assert next(c["value"] for c in plan if c["key"] == "jacobian_order") == J == 4
+    jac = next(c for c in plan if c["key"] == "jacobian_order")
+    assert jac["value"] == M and f"jacobian_order: {J} would be cheaper" in jac["why"] and J == 4
     assert "rho T = %.2f <= 10" % (rho * T) in next(c["why"] for c in plan if c["key"] == "shooting")
     quiet = runner().invoke(cli.main, ["compile", str(ROOT / "specs" / "damped_pendulum.yaml"), "-o", str(tmp_path / "d")])
     assert quiet.exit_code == 0 and quiet.stderr == ""   # Algorithm 2/3: nothing chosen by itself

@@ -210,17 +210,17 @@ def test_structured_step_equals_the_dense_newton_step(path, keys):
 @pytest.mark.parametrize("path,keys", [
     (PEND, {"terminal": "weight", "intervals": 12, "nodes": 4}),
     (PEND, {"terminal": "hard", "intervals": 12, "nodes": 3}),
-    (PEND, {"terminal": "weight", "intervals": 12, "nodes": 4, "jacobian_order": 8}),
+    (PEND, {"terminal": "weight", "intervals": 12, "nodes": 4, "jacobian_order": 4}),
     (PEND, {"terminal": "weight", "intervals": 12, "nodes": 4, "jacobian_order": 2}),
     (CARTPOLE, {"terminal": "hard", "nodes": 6}),
-], ids=["pendulum-weight", "pendulum-hard", "pendulum-weight-exact-jacobian", "pendulum-weight-jacobian-2",
+], ids=["pendulum-weight", "pendulum-hard", "pendulum-weight-jacobian-4", "pendulum-weight-jacobian-2",
         "cartpole-hard"])
 def test_converged_nodes_match_casadi_shooting(path, keys, tmp_path):
     """newton_solve (C) converges; its lam0 is CasADi's shooting solution of the same TPBVP
     on the truncated model to 1e-8 relative; after one controller step from x0 the nodes the
     controller keeps (the solution shifted by Ts) are cvodes' flow from (x0, lam0) at
-    t_k + Ts. The Jacobian's order: automatic (4 on the pendulum at K = 12), the exact one
-    (8) and a coarser one (2): an inexact Jacobian changes the iterates, not the solution."""
+    t_k + Ts. The Jacobian's order: the exact one (8), and the inexact 4 (what the plan's
+    line names on the pendulum at K = 12) and 2: it changes the iterates, not the solution."""
     model, P = build(path, shooting="multiple", **keys)
     if "jacobian_order" in keys:
         assert P.kernel("newton_tangent").order == keys["jacobian_order"]

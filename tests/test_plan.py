@@ -52,37 +52,39 @@ def test_the_hand_calculation():
 
 def test_single_shooting_over_one_second():
     """T = 1: K = ceil(2 / 0.06526) = ceil(30.65) = 31; rho T = 2 <= 10: single shooting;
-    Jacobian order: rho h = 2/31, K (rho h)^(J+1)/(J+1)! = 0.0645 (J = 1), 1.39e-3 (J = 2),
-    2.24e-5 (J = 3) <= 1e-4: J = 3; weight terminal with Q_f = I: residual scale
-    max(1, 1, 3 x 1) = 3, tolerance 0.03."""
+    Jacobian order: the exact one (6); its line names the cheaper one, rho h = 2/31,
+    K (rho h)^(J+1)/(J+1)! = 0.0645 (J = 1), 1.39e-3 (J = 2), 2.24e-5 (J = 3) <= 1e-4: 3;
+    weight terminal with Q_f = I: residual scale max(1, 1, 3 x 1) = 3, tolerance 0.03."""
     p = plan.newton_plan(model("horizon: 1"))
     assert math.ceil(2.0 / REACH) == 31
     rh = 2.0 / 31
     assert [31 * rh ** (j + 1) / math.factorial(j + 1) for j in (1, 2, 3)] == pytest.approx(
         [0.0645, 1.39e-3, 2.24e-5], rel=3e-3)
     assert [(c.key, c.value) for c in p.choices] == [
-        ("jacobian_order", 3), ("intervals", 31), ("shooting", "single"), ("nodes", 1),
+        ("jacobian_order", 6), ("intervals", 31), ("shooting", "single"), ("nodes", 1),
         ("residual_tolerance", pytest.approx(0.03, rel=1e-15))]
     assert p.value("sub_interval") == pytest.approx(1 / 31, rel=1e-15)
     assert "segment_intervals" not in dict(p.settings) and "watchdog" not in dict(p.settings)
     assert len(p.lines()) == 5 and p.lines()[2] == "shooting = single: rho T = 2 <= 10"
 
 
-def test_automatic_jacobian_order_where_an_inexact_one_is_built():
-    """The lowest J of the contraction estimate, single shooting (above: 3) or multiple (T = 6:
-    K = 184, rho h = 12/184, K (rho h)^(J+1)/(J+1)! = 1.39e-4 at J = 3, 1.81e-6 at J = 4);
-    the exact one (series.order 6) with input limits; the spec's own."""
+def test_jacobian_order_is_exact_and_its_line_names_the_cheaper_one():
+    """jacobian_order 0 is the exact Jacobian (series.order 6); the plan's line names the lowest
+    J of the contraction estimate: 3 above (single shooting, T = 1), 4 for multiple shooting
+    at T = 6 (K = 184, rho h = 12/184: K (rho h)^(J+1)/(J+1)! = 1.39e-4 at J = 3, 1.81e-6 at
+    J = 4); with input limits no other; the spec's own value as given."""
     rh = 12.0 / 184
     assert [184 * rh ** (j + 1) / math.factorial(j + 1) for j in (3, 4)] == pytest.approx([1.39e-4, 1.81e-6],
                                                                                         rel=3e-3)
-    six = plan.newton_plan(model("horizon: 6"))
-    assert (six.value("shooting"), six.value("jacobian_order")) == ("multiple", 4)
+    why = lambda p: dict((c.key, c.why) for c in p.choices)["jacobian_order"]  # noqa: E731
+    one, six = plan.newton_plan(model("horizon: 1")), plan.newton_plan(model("horizon: 6"))
+    assert one.value("jacobian_order") == six.value("jacobian_order") == 6 and six.value("shooting") == "multiple"
+    assert why(one).startswith("series.order, the exact Jacobian; jacobian_order: 3 would be cheaper")
+    assert why(six).startswith("series.order, the exact Jacobian; jacobian_order: 4 would be cheaper")
     assert plan.newton_plan(model("horizon: 1;jacobian_order: 2")).value("jacobian_order") == 2
-    assert plan.newton_plan(model("horizon: 1;jacobian_order: 6")).value("jacobian_order") == 6
     box = plan.newton_plan(model("horizon: 1", "constraints: {u_min: [-1], u_max: [1]}\n"))
     assert box.value("jacobian_order") == 6
-    assert dict((c.key, c.why) for c in box.choices)["jacobian_order"] == \
-        "series.order, the exact Jacobian: input limits take no other"
+    assert why(box) == "series.order, the exact Jacobian: input limits take no other"
 
 
 def test_multiple_shooting_over_six_seconds():
