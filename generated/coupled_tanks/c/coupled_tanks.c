@@ -6,9 +6,24 @@
  */
 #include "coupled_tanks.h"
 
+/* short names of this file (#undef'd at its end): gd_x is <name>_x, GD_X is <NAME>_X */
+#define GD_NU COUPLED_TANKS_NU
+#define GD_NX COUPLED_TANKS_NX
+#define GD_R COUPLED_TANKS_R
+#define GD_RESTRICT COUPLED_TANKS_RESTRICT
+#define GD_SERIES_ORDER COUPLED_TANKS_SERIES_ORDER
+#define gd_all_finite coupled_tanks_all_finite
+#define gd_api_args coupled_tanks_api_args
+#define gd_api_procs coupled_tanks_api_procs
+#define gd_cauchy coupled_tanks_cauchy
+#define gd_controller_t coupled_tanks_controller_t
+#define gd_copy coupled_tanks_copy
+#define gd_fill coupled_tanks_fill
+#define gd_real_t coupled_tanks_real_t
+
 #include <math.h> /* isfinite (a macro, no libm call) */
 
-static int coupled_tanks_all_finite(const coupled_tanks_real_t *v, int n)
+static int gd_all_finite(const gd_real_t *v, int n)
 {
     int i;
     for (i = 0; i < n; ++i) {
@@ -19,7 +34,7 @@ static int coupled_tanks_all_finite(const coupled_tanks_real_t *v, int n)
     return 1;
 }
 
-static void coupled_tanks_copy(coupled_tanks_real_t *COUPLED_TANKS_RESTRICT dst, const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT src, int n)
+static void gd_copy(gd_real_t *GD_RESTRICT dst, const gd_real_t *GD_RESTRICT src, int n)
 {
     int i;
     for (i = 0; i < n; ++i) {
@@ -28,66 +43,66 @@ static void coupled_tanks_copy(coupled_tanks_real_t *COUPLED_TANKS_RESTRICT dst,
 }
 
 /* F~(x): drift of the Taylor model. */
-void coupled_tanks_F(const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT x, coupled_tanks_real_t *COUPLED_TANKS_RESTRICT f)
+void coupled_tanks_F(const gd_real_t *GD_RESTRICT x, gd_real_t *GD_RESTRICT f)
 {
-    const coupled_tanks_real_t t0 = -COUPLED_TANKS_R(0.5) + x[0];
-    const coupled_tanks_real_t t1 = t0 * t0;
-    const coupled_tanks_real_t t2 = t1 * t0;
-    const coupled_tanks_real_t t3 = -COUPLED_TANKS_R(0.626418390534633) + COUPLED_TANKS_R(0.626418390534633) * t1 - COUPLED_TANKS_R(1.252836781069266) * x[0] - COUPLED_TANKS_R(0.626418390534633) * t2;
-    const coupled_tanks_real_t t4 = -COUPLED_TANKS_R(0.5) + x[1];
-    const coupled_tanks_real_t t5 = t4 * t4;
-    const coupled_tanks_real_t t6 = t5 * t4;
-    const coupled_tanks_real_t t7 = -COUPLED_TANKS_R(0.15660459763365825) + COUPLED_TANKS_R(1.252836781069266) * x[0] + COUPLED_TANKS_R(0.7830229881682913) * t5 + COUPLED_TANKS_R(0.626418390534633) * t2 - COUPLED_TANKS_R(0.626418390534633) * t1 - COUPLED_TANKS_R(0.7830229881682913) * t6 - COUPLED_TANKS_R(1.5660459763365826) * x[1];
+    const gd_real_t t0 = -GD_R(0.5) + x[0];
+    const gd_real_t t1 = t0 * t0;
+    const gd_real_t t2 = t1 * t0;
+    const gd_real_t t3 = -GD_R(0.626418390534633) + GD_R(0.626418390534633) * t1 - GD_R(1.252836781069266) * x[0] - GD_R(0.626418390534633) * t2;
+    const gd_real_t t4 = -GD_R(0.5) + x[1];
+    const gd_real_t t5 = t4 * t4;
+    const gd_real_t t6 = t5 * t4;
+    const gd_real_t t7 = -GD_R(0.15660459763365825) + GD_R(1.252836781069266) * x[0] + GD_R(0.7830229881682913) * t5 + GD_R(0.626418390534633) * t2 - GD_R(0.626418390534633) * t1 - GD_R(0.7830229881682913) * t6 - GD_R(1.5660459763365826) * x[1];
     f[0] = t3;
     f[1] = t7;
 }
 
 /* G~(x): input matrix of the Taylor model, row-major (NX, NU). */
-void coupled_tanks_G(const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT x, coupled_tanks_real_t *COUPLED_TANKS_RESTRICT g)
+void coupled_tanks_G(const gd_real_t *GD_RESTRICT x, gd_real_t *GD_RESTRICT g)
 {
     (void)x;
-    g[0] = COUPLED_TANKS_R(0.5);
-    g[1] = COUPLED_TANKS_R(0.0);
-    g[2] = COUPLED_TANKS_R(0.0);
-    g[3] = COUPLED_TANKS_R(0.5);
+    g[0] = GD_R(0.5);
+    g[1] = GD_R(0.0);
+    g[2] = GD_R(0.0);
+    g[3] = GD_R(0.5);
 }
 
 /* M(x) = G~ R^-1 G~^T, row-major (NX, NX). */
-void coupled_tanks_M(const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT x, coupled_tanks_real_t *COUPLED_TANKS_RESTRICT m)
+void coupled_tanks_M(const gd_real_t *GD_RESTRICT x, gd_real_t *GD_RESTRICT m)
 {
     (void)x;
-    m[0] = COUPLED_TANKS_R(1.0);
-    m[1] = COUPLED_TANKS_R(0.0);
-    m[2] = COUPLED_TANKS_R(0.0);
-    m[3] = COUPLED_TANKS_R(1.0);
+    m[0] = GD_R(1.0);
+    m[1] = GD_R(0.0);
+    m[2] = GD_R(0.0);
+    m[3] = GD_R(1.0);
 }
 
 /* u = -R^-1 G~^T(x) lam (eq. 5). */
-void coupled_tanks_control(const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT x, const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT lam, coupled_tanks_real_t *COUPLED_TANKS_RESTRICT u)
+void coupled_tanks_control(const gd_real_t *GD_RESTRICT x, const gd_real_t *GD_RESTRICT lam, gd_real_t *GD_RESTRICT u)
 {
     (void)x;
-    const coupled_tanks_real_t t0 = -COUPLED_TANKS_R(2.0) * lam[0];
-    const coupled_tanks_real_t t1 = -COUPLED_TANKS_R(2.0) * lam[1];
+    const gd_real_t t0 = -GD_R(2.0) * lam[0];
+    const gd_real_t t1 = -GD_R(2.0) * lam[1];
     u[0] = t0;
     u[1] = t1;
 }
 
 /* d = M(x_o) Q_f (x_f - x_ref); Algorithms 1-3 step lam <- lam + mu d. */
-void coupled_tanks_descent(const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT x_o, const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT x_f, const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT x_ref, coupled_tanks_real_t *COUPLED_TANKS_RESTRICT d)
+void coupled_tanks_descent(const gd_real_t *GD_RESTRICT x_o, const gd_real_t *GD_RESTRICT x_f, const gd_real_t *GD_RESTRICT x_ref, gd_real_t *GD_RESTRICT d)
 {
     (void)x_o;
-    const coupled_tanks_real_t t0 = x_f[0] - x_ref[0];
-    const coupled_tanks_real_t t1 = x_f[1] - x_ref[1];
-    const coupled_tanks_real_t t2 = t0;
-    const coupled_tanks_real_t t3 = t1;
+    const gd_real_t t0 = x_f[0] - x_ref[0];
+    const gd_real_t t1 = x_f[1] - x_ref[1];
+    const gd_real_t t2 = t0;
+    const gd_real_t t3 = t1;
     d[0] = t2;
     d[1] = t3;
 }
 
 /* sum_(j = 0..k) a[j sa] b[(k - j) sb]: coefficient k of a Cauchy product */
-static coupled_tanks_real_t coupled_tanks_cauchy(const coupled_tanks_real_t *a, int sa, const coupled_tanks_real_t *b, int sb, int k)
+static gd_real_t gd_cauchy(const gd_real_t *a, int sa, const gd_real_t *b, int sb, int k)
 {
-    coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
+    gd_real_t acc = GD_R(0.0);
     int j;
     for (j = 0; j <= k; ++j) {
         acc += a[j * sa] * b[(k - j) * sb];
@@ -96,9 +111,9 @@ static coupled_tanks_real_t coupled_tanks_cauchy(const coupled_tanks_real_t *a, 
 }
 
 /* coefficient k of a Cauchy square: 2 sum_(j < k - j) a_j a_(k-j) (+ a_(k/2)^2) */
-static coupled_tanks_real_t coupled_tanks_cauchy_square(const coupled_tanks_real_t *a, int sa, int k)
+static gd_real_t coupled_tanks_cauchy_square(const gd_real_t *a, int sa, int k)
 {
-    coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
+    gd_real_t acc = GD_R(0.0);
     int j;
     for (j = 0; 2 * j < k; ++j) {
         acc += a[j * sa] * a[(k - j) * sa];
@@ -114,90 +129,90 @@ static coupled_tanks_real_t coupled_tanks_cauchy_square(const coupled_tanks_real
  * Compact form: the body runs once per order k on the k-th coefficients (Lin
  * coefficient-wise, Mul as a Cauchy product, a square pairwise, Rate closing
  * x[k+1] = xdot[k] / (k+1)); at k = M only the stored series' part runs. */
-static void coupled_tanks_series_kernel(const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT x0,
-    const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT lam0, coupled_tanks_real_t *COUPLED_TANKS_RESTRICT a,
-    coupled_tanks_real_t *COUPLED_TANKS_RESTRICT b, coupled_tanks_real_t *COUPLED_TANKS_RESTRICT c)
+static void coupled_tanks_series_kernel(const gd_real_t *GD_RESTRICT x0,
+    const gd_real_t *GD_RESTRICT lam0, gd_real_t *GD_RESTRICT a,
+    gd_real_t *GD_RESTRICT b, gd_real_t *GD_RESTRICT c)
 {
-    coupled_tanks_real_t s[COUPLED_TANKS_SERIES_NTEMPS][COUPLED_TANKS_SERIES_ORDER + 1];
+    gd_real_t s[COUPLED_TANKS_SERIES_NTEMPS][GD_SERIES_ORDER + 1];
     int i, k;
-    for (i = 0; i < (COUPLED_TANKS_SERIES_ORDER + 1) * COUPLED_TANKS_NX; ++i) {
-        a[i] = COUPLED_TANKS_R(0.0);
+    for (i = 0; i < (GD_SERIES_ORDER + 1) * GD_NX; ++i) {
+        a[i] = GD_R(0.0);
     }
-    for (i = 0; i < (COUPLED_TANKS_SERIES_ORDER + 1) * COUPLED_TANKS_NX; ++i) {
-        b[i] = COUPLED_TANKS_R(0.0);
+    for (i = 0; i < (GD_SERIES_ORDER + 1) * GD_NX; ++i) {
+        b[i] = GD_R(0.0);
     }
-    for (i = 0; i < (COUPLED_TANKS_SERIES_ORDER + 1) * COUPLED_TANKS_NU; ++i) {
-        c[i] = COUPLED_TANKS_R(0.0);
+    for (i = 0; i < (GD_SERIES_ORDER + 1) * GD_NU; ++i) {
+        c[i] = GD_R(0.0);
     }
-    for (i = 0; i < COUPLED_TANKS_NX; ++i) {
+    for (i = 0; i < GD_NX; ++i) {
         a[i] = x0[i];
     }
-    for (i = 0; i < COUPLED_TANKS_NX; ++i) {
+    for (i = 0; i < GD_NX; ++i) {
         b[i] = lam0[i];
     }
     for (k = 0; ; ++k) {
-        s[0][k] = -COUPLED_TANKS_R(2.0) * b[(k) * COUPLED_TANKS_NX + 0];
-        s[1][k] = -COUPLED_TANKS_R(2.0) * b[(k) * COUPLED_TANKS_NX + 1];
-        c[k * COUPLED_TANKS_NU + 0] = s[0][k];
-        c[k * COUPLED_TANKS_NU + 1] = s[1][k];
-        if (k == COUPLED_TANKS_SERIES_ORDER) {
+        s[0][k] = -GD_R(2.0) * b[(k) * GD_NX + 0];
+        s[1][k] = -GD_R(2.0) * b[(k) * GD_NX + 1];
+        c[k * GD_NU + 0] = s[0][k];
+        c[k * GD_NU + 1] = s[1][k];
+        if (k == GD_SERIES_ORDER) {
             break;
         }
-        s[2][k] = (k == 0 ? -COUPLED_TANKS_R(0.5) : COUPLED_TANKS_R(0.0)) + a[(k) * COUPLED_TANKS_NX + 0];
+        s[2][k] = (k == 0 ? -GD_R(0.5) : GD_R(0.0)) + a[(k) * GD_NX + 0];
         s[3][k] = coupled_tanks_cauchy_square(s[2], 1, k);
-        s[4][k] = coupled_tanks_cauchy(s[3], 1, s[2], 1, k);
-        s[5][k] = (k == 0 ? -COUPLED_TANKS_R(0.626418390534633) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(0.5) * s[0][k] + COUPLED_TANKS_R(0.626418390534633) * s[3][k] - COUPLED_TANKS_R(1.252836781069266) * a[(k) * COUPLED_TANKS_NX + 0] - COUPLED_TANKS_R(0.626418390534633) * s[4][k];
-        s[6][k] = (k == 0 ? -COUPLED_TANKS_R(0.5) : COUPLED_TANKS_R(0.0)) + a[(k) * COUPLED_TANKS_NX + 1];
+        s[4][k] = gd_cauchy(s[3], 1, s[2], 1, k);
+        s[5][k] = (k == 0 ? -GD_R(0.626418390534633) : GD_R(0.0)) + GD_R(0.5) * s[0][k] + GD_R(0.626418390534633) * s[3][k] - GD_R(1.252836781069266) * a[(k) * GD_NX + 0] - GD_R(0.626418390534633) * s[4][k];
+        s[6][k] = (k == 0 ? -GD_R(0.5) : GD_R(0.0)) + a[(k) * GD_NX + 1];
         s[7][k] = coupled_tanks_cauchy_square(s[6], 1, k);
-        s[8][k] = coupled_tanks_cauchy(s[7], 1, s[6], 1, k);
-        s[9][k] = (k == 0 ? -COUPLED_TANKS_R(0.15660459763365825) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(0.5) * s[1][k] + COUPLED_TANKS_R(1.252836781069266) * a[(k) * COUPLED_TANKS_NX + 0] + COUPLED_TANKS_R(0.7830229881682913) * s[7][k] + COUPLED_TANKS_R(0.626418390534633) * s[4][k] - COUPLED_TANKS_R(0.626418390534633) * s[3][k] - COUPLED_TANKS_R(0.7830229881682913) * s[8][k] - COUPLED_TANKS_R(1.5660459763365826) * a[(k) * COUPLED_TANKS_NX + 1];
-        s[4][k] = (k == 0 ? -COUPLED_TANKS_R(1.879255171603899) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(1.252836781069266) * a[(k) * COUPLED_TANKS_NX + 0] - COUPLED_TANKS_R(1.879255171603899) * s[3][k];
-        s[8][k] = coupled_tanks_cauchy(b + 0, COUPLED_TANKS_NX, s[4], 1, k);
-        s[10][k] = (k == 0 ? COUPLED_TANKS_R(1.879255171603899) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(1.879255171603899) * s[3][k] - COUPLED_TANKS_R(1.252836781069266) * a[(k) * COUPLED_TANKS_NX + 0];
-        s[11][k] = coupled_tanks_cauchy(b + 1, COUPLED_TANKS_NX, s[10], 1, k);
-        s[12][k] = -a[(k) * COUPLED_TANKS_NX + 0] - s[8][k] - s[11][k];
-        s[8][k] = (k == 0 ? -COUPLED_TANKS_R(2.3490689645048737) : COUPLED_TANKS_R(0.0)) + COUPLED_TANKS_R(1.5660459763365826) * a[(k) * COUPLED_TANKS_NX + 1] - COUPLED_TANKS_R(2.3490689645048737) * s[7][k];
-        s[11][k] = coupled_tanks_cauchy(b + 1, COUPLED_TANKS_NX, s[8], 1, k);
-        s[13][k] = -a[(k) * COUPLED_TANKS_NX + 1] - s[11][k];
-        a[(k + 1) * COUPLED_TANKS_NX + 0] = s[5][k] / (coupled_tanks_real_t)(k + 1);
-        a[(k + 1) * COUPLED_TANKS_NX + 1] = s[9][k] / (coupled_tanks_real_t)(k + 1);
-        b[(k + 1) * COUPLED_TANKS_NX + 0] = s[12][k] / (coupled_tanks_real_t)(k + 1);
-        b[(k + 1) * COUPLED_TANKS_NX + 1] = s[13][k] / (coupled_tanks_real_t)(k + 1);
+        s[8][k] = gd_cauchy(s[7], 1, s[6], 1, k);
+        s[9][k] = (k == 0 ? -GD_R(0.15660459763365825) : GD_R(0.0)) + GD_R(0.5) * s[1][k] + GD_R(1.252836781069266) * a[(k) * GD_NX + 0] + GD_R(0.7830229881682913) * s[7][k] + GD_R(0.626418390534633) * s[4][k] - GD_R(0.626418390534633) * s[3][k] - GD_R(0.7830229881682913) * s[8][k] - GD_R(1.5660459763365826) * a[(k) * GD_NX + 1];
+        s[4][k] = (k == 0 ? -GD_R(1.879255171603899) : GD_R(0.0)) + GD_R(1.252836781069266) * a[(k) * GD_NX + 0] - GD_R(1.879255171603899) * s[3][k];
+        s[8][k] = gd_cauchy(b + 0, GD_NX, s[4], 1, k);
+        s[10][k] = (k == 0 ? GD_R(1.879255171603899) : GD_R(0.0)) + GD_R(1.879255171603899) * s[3][k] - GD_R(1.252836781069266) * a[(k) * GD_NX + 0];
+        s[11][k] = gd_cauchy(b + 1, GD_NX, s[10], 1, k);
+        s[12][k] = -a[(k) * GD_NX + 0] - s[8][k] - s[11][k];
+        s[8][k] = (k == 0 ? -GD_R(2.3490689645048737) : GD_R(0.0)) + GD_R(1.5660459763365826) * a[(k) * GD_NX + 1] - GD_R(2.3490689645048737) * s[7][k];
+        s[11][k] = gd_cauchy(b + 1, GD_NX, s[8], 1, k);
+        s[13][k] = -a[(k) * GD_NX + 1] - s[11][k];
+        a[(k + 1) * GD_NX + 0] = s[5][k] / (gd_real_t)(k + 1);
+        a[(k + 1) * GD_NX + 1] = s[9][k] / (gd_real_t)(k + 1);
+        b[(k + 1) * GD_NX + 0] = s[12][k] / (gd_real_t)(k + 1);
+        b[(k + 1) * GD_NX + 1] = s[13][k] / (gd_real_t)(k + 1);
     }
 }
 
-void coupled_tanks_series_coefficients(const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT x0, const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT lam0,
-    coupled_tanks_real_t *COUPLED_TANKS_RESTRICT a, coupled_tanks_real_t *COUPLED_TANKS_RESTRICT b)
+void coupled_tanks_series_coefficients(const gd_real_t *GD_RESTRICT x0, const gd_real_t *GD_RESTRICT lam0,
+    gd_real_t *GD_RESTRICT a, gd_real_t *GD_RESTRICT b)
 {
-    coupled_tanks_real_t c[(COUPLED_TANKS_SERIES_ORDER + 1) * COUPLED_TANKS_NU];
+    gd_real_t c[(GD_SERIES_ORDER + 1) * GD_NU];
     coupled_tanks_series_kernel(x0, lam0, a, b, c);
 }
 
-void coupled_tanks_input_coefficients(const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT x0, const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT lam0,
-    coupled_tanks_real_t *COUPLED_TANKS_RESTRICT c)
+void coupled_tanks_input_coefficients(const gd_real_t *GD_RESTRICT x0, const gd_real_t *GD_RESTRICT lam0,
+    gd_real_t *GD_RESTRICT c)
 {
-    coupled_tanks_real_t a[(COUPLED_TANKS_SERIES_ORDER + 1) * COUPLED_TANKS_NX];
-    coupled_tanks_real_t b[(COUPLED_TANKS_SERIES_ORDER + 1) * COUPLED_TANKS_NX];
+    gd_real_t a[(GD_SERIES_ORDER + 1) * GD_NX];
+    gd_real_t b[(GD_SERIES_ORDER + 1) * GD_NX];
     coupled_tanks_series_kernel(x0, lam0, a, b, c);
 }
 
 /* sum_k coef[k][i] t^k by Horner's rule, coef (rows, n); mean: sum_k coef[k][i] t^k / (k + 1),
  * the mean of the series over [0, t]. */
-static void coupled_tanks_horner(const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT coef, int rows, int n, coupled_tanks_real_t t, int mean,
-    coupled_tanks_real_t *COUPLED_TANKS_RESTRICT out)
+static void coupled_tanks_horner(const gd_real_t *GD_RESTRICT coef, int rows, int n, gd_real_t t, int mean,
+    gd_real_t *GD_RESTRICT out)
 {
     int i, k;
     for (i = 0; i < n; ++i) {
-        coupled_tanks_real_t acc = COUPLED_TANKS_R(0.0);
+        gd_real_t acc = GD_R(0.0);
         for (k = rows - 1; k >= 0; --k) {
-            acc = acc * t + (mean ? coef[k * n + i] / (coupled_tanks_real_t)(k + 1) : coef[k * n + i]);
+            acc = acc * t + (mean ? coef[k * n + i] / (gd_real_t)(k + 1) : coef[k * n + i]);
         }
         out[i] = acc;
     }
 }
 
 /* dst = a + alpha b (dst may be a) */
-static void coupled_tanks_axpy(coupled_tanks_real_t *dst, const coupled_tanks_real_t *a, coupled_tanks_real_t alpha, const coupled_tanks_real_t *b, int n)
+static void coupled_tanks_axpy(gd_real_t *dst, const gd_real_t *a, gd_real_t alpha, const gd_real_t *b, int n)
 {
     int i;
     for (i = 0; i < n; ++i) {
@@ -205,7 +220,7 @@ static void coupled_tanks_axpy(coupled_tanks_real_t *dst, const coupled_tanks_re
     }
 }
 
-static void coupled_tanks_fill(coupled_tanks_real_t *dst, coupled_tanks_real_t value, int n)
+static void gd_fill(gd_real_t *dst, gd_real_t value, int n)
 {
     int i;
     for (i = 0; i < n; ++i) {
@@ -214,7 +229,7 @@ static void coupled_tanks_fill(coupled_tanks_real_t *dst, coupled_tanks_real_t v
 }
 
 /* acc + a . b, summed left to right */
-static coupled_tanks_real_t coupled_tanks_dot(const coupled_tanks_real_t *a, const coupled_tanks_real_t *b, int n, coupled_tanks_real_t acc)
+static gd_real_t coupled_tanks_dot(const gd_real_t *a, const gd_real_t *b, int n, gd_real_t acc)
 {
     int i;
     for (i = 0; i < n; ++i) {
@@ -223,30 +238,30 @@ static coupled_tanks_real_t coupled_tanks_dot(const coupled_tanks_real_t *a, con
     return acc;
 }
 
-void coupled_tanks_series(const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT x0, const coupled_tanks_real_t *COUPLED_TANKS_RESTRICT lam0, coupled_tanks_real_t t,
-    coupled_tanks_real_t *COUPLED_TANKS_RESTRICT x, coupled_tanks_real_t *COUPLED_TANKS_RESTRICT lam)
+void coupled_tanks_series(const gd_real_t *GD_RESTRICT x0, const gd_real_t *GD_RESTRICT lam0, gd_real_t t,
+    gd_real_t *GD_RESTRICT x, gd_real_t *GD_RESTRICT lam)
 {
-    coupled_tanks_real_t a[(COUPLED_TANKS_SERIES_ORDER + 1) * COUPLED_TANKS_NX];
-    coupled_tanks_real_t b[(COUPLED_TANKS_SERIES_ORDER + 1) * COUPLED_TANKS_NX];
-    coupled_tanks_real_t c[(COUPLED_TANKS_SERIES_ORDER + 1) * COUPLED_TANKS_NU];
+    gd_real_t a[(GD_SERIES_ORDER + 1) * GD_NX];
+    gd_real_t b[(GD_SERIES_ORDER + 1) * GD_NX];
+    gd_real_t c[(GD_SERIES_ORDER + 1) * GD_NU];
     coupled_tanks_series_kernel(x0, lam0, a, b, c);
-    coupled_tanks_horner(a, COUPLED_TANKS_SERIES_ORDER + 1, COUPLED_TANKS_NX, t, 0, x);
-    coupled_tanks_horner(b, COUPLED_TANKS_SERIES_ORDER + 1, COUPLED_TANKS_NX, t, 0, lam);
+    coupled_tanks_horner(a, GD_SERIES_ORDER + 1, GD_NX, t, 0, x);
+    coupled_tanks_horner(b, GD_SERIES_ORDER + 1, GD_NX, t, 0, lam);
 }
 
 /* Start the controller from lam0 (zeros if NULL). */
-int coupled_tanks_controller_init(coupled_tanks_controller_t *c, const coupled_tanks_real_t lam0[])
+int coupled_tanks_controller_init(gd_controller_t *c, const gd_real_t lam0[])
 {
-    if (!c || (lam0 && !coupled_tanks_all_finite(lam0, COUPLED_TANKS_NX))) {
+    if (!c || (lam0 && !gd_all_finite(lam0, GD_NX))) {
         return -1;
     }
     if (lam0) {
-        coupled_tanks_copy(c->lam, lam0, COUPLED_TANKS_NX);
+        gd_copy(c->lam, lam0, GD_NX);
     } else {
-        coupled_tanks_fill(c->lam, COUPLED_TANKS_R(0.0), COUPLED_TANKS_NX);
+        gd_fill(c->lam, GD_R(0.0), GD_NX);
     }
-    coupled_tanks_fill(c->x_prev, COUPLED_TANKS_R(0.0), COUPLED_TANKS_NX);
-    coupled_tanks_fill(c->u, COUPLED_TANKS_R(0.0), COUPLED_TANKS_NU);
+    gd_fill(c->x_prev, GD_R(0.0), GD_NX);
+    gd_fill(c->u, GD_R(0.0), GD_NU);
     c->step_size = COUPLED_TANKS_STEP_SIZE;
     c->started = 0;
     return 0;
@@ -254,34 +269,34 @@ int coupled_tanks_controller_init(coupled_tanks_controller_t *c, const coupled_t
 
 /* One sample (Algorithm 3: input held constant): update lam from the measurement and this
  * instant's reference, and return the input to hold for the next Ts. */
-int coupled_tanks_controller_step(coupled_tanks_controller_t *c, const coupled_tanks_real_t x_meas[],
-    const coupled_tanks_real_t x_ref[], coupled_tanks_real_t u[])
+int coupled_tanks_controller_step(gd_controller_t *c, const gd_real_t x_meas[],
+    const gd_real_t x_ref[], gd_real_t u[])
 {
-    coupled_tanks_real_t d[COUPLED_TANKS_NX], lam_new[COUPLED_TANKS_NX], u_new[COUPLED_TANKS_NU];
-    const coupled_tanks_real_t *x_o;
-    if (!c || !x_meas || !x_ref || !u || !coupled_tanks_all_finite(x_meas, COUPLED_TANKS_NX)
-            || !coupled_tanks_all_finite(x_ref, COUPLED_TANKS_NX)) {
+    gd_real_t d[GD_NX], lam_new[GD_NX], u_new[GD_NU];
+    const gd_real_t *x_o;
+    if (!c || !x_meas || !x_ref || !u || !gd_all_finite(x_meas, GD_NX)
+            || !gd_all_finite(x_ref, GD_NX)) {
         return -1;
     }
     x_o = c->started ? c->x_prev : x_meas;
     coupled_tanks_descent(x_o, x_meas, x_ref, d);
-    coupled_tanks_axpy(lam_new, c->lam, c->step_size, d, COUPLED_TANKS_NX);
+    coupled_tanks_axpy(lam_new, c->lam, c->step_size, d, GD_NX);
     coupled_tanks_control(x_meas, lam_new, u_new);
-    if (!coupled_tanks_all_finite(lam_new, COUPLED_TANKS_NX)
-            || !coupled_tanks_all_finite(u_new, COUPLED_TANKS_NU)) {
+    if (!gd_all_finite(lam_new, GD_NX)
+            || !gd_all_finite(u_new, GD_NU)) {
         return -2;
     }
-    coupled_tanks_copy(c->lam, lam_new, COUPLED_TANKS_NX);
-    coupled_tanks_copy(c->x_prev, x_meas, COUPLED_TANKS_NX);
-    coupled_tanks_copy(c->u, u_new, COUPLED_TANKS_NU);
+    gd_copy(c->lam, lam_new, GD_NX);
+    gd_copy(c->x_prev, x_meas, GD_NX);
+    gd_copy(c->u, u_new, GD_NU);
     c->started = 1;
-    coupled_tanks_copy(u, u_new, COUPLED_TANKS_NU);
+    gd_copy(u, u_new, GD_NU);
     return 0;
 }
 
 /* u(t) for t in [0, Ts] after the last step (constant: the held input). */
-int coupled_tanks_controller_input_at(const coupled_tanks_controller_t *c, coupled_tanks_real_t t,
-    coupled_tanks_real_t u[])
+int coupled_tanks_controller_input_at(const gd_controller_t *c, gd_real_t t,
+    gd_real_t u[])
 {
     if (!c || !u || !isfinite(t)) {
         return -1;
@@ -289,45 +304,45 @@ int coupled_tanks_controller_input_at(const coupled_tanks_controller_t *c, coupl
     if (!c->started) {
         return -1;
     }
-    coupled_tanks_copy(u, c->u, COUPLED_TANKS_NU);
+    gd_copy(u, c->u, GD_NU);
     return 0;
 }
 
 /* Algorithm 1: gradient descent on the series map phi from lam_start (zeros if NULL), at most
  * max_iterations updates; *iterations (if not NULL) the updates done. Where M(x0) is rank-
  * deficient the part of lam in its null space keeps its start value. */
-int coupled_tanks_offline_init_ex(const coupled_tanks_real_t x0[],
-    const coupled_tanks_real_t x_target[], const coupled_tanks_real_t lam_start[],
-    coupled_tanks_real_t step_size, coupled_tanks_real_t tolerance, long max_iterations,
-    coupled_tanks_real_t lam[], long *iterations)
+int coupled_tanks_offline_init_ex(const gd_real_t x0[],
+    const gd_real_t x_target[], const gd_real_t lam_start[],
+    gd_real_t step_size, gd_real_t tolerance, long max_iterations,
+    gd_real_t lam[], long *iterations)
 {
-    coupled_tanks_real_t cur[COUPLED_TANKS_NX], a[(COUPLED_TANKS_SERIES_ORDER + 1) * COUPLED_TANKS_NX],
-        b[(COUPLED_TANKS_SERIES_ORDER + 1) * COUPLED_TANKS_NX],
-        cs[(COUPLED_TANKS_SERIES_ORDER + 1) * COUPLED_TANKS_NU], x_f[COUPLED_TANKS_NX],
-        d[COUPLED_TANKS_NX], norm2, tol2;
+    gd_real_t cur[GD_NX], a[(GD_SERIES_ORDER + 1) * GD_NX],
+        b[(GD_SERIES_ORDER + 1) * GD_NX],
+        cs[(GD_SERIES_ORDER + 1) * GD_NU], x_f[GD_NX],
+        d[GD_NX], norm2, tol2;
     int status;
     long it;
-    if (!x0 || !x_target || !lam || !coupled_tanks_all_finite(x0, COUPLED_TANKS_NX)
-            || !coupled_tanks_all_finite(x_target, COUPLED_TANKS_NX)
-            || (lam_start && !coupled_tanks_all_finite(lam_start, COUPLED_TANKS_NX))
+    if (!x0 || !x_target || !lam || !gd_all_finite(x0, GD_NX)
+            || !gd_all_finite(x_target, GD_NX)
+            || (lam_start && !gd_all_finite(lam_start, GD_NX))
             || !isfinite(step_size) || !isfinite(tolerance)) {
         return -1;
     }
-    if (tolerance < COUPLED_TANKS_R(0.0) || max_iterations < 0) {
+    if (tolerance < GD_R(0.0) || max_iterations < 0) {
         return -1;
     }
     if (lam_start) {
-        coupled_tanks_copy(cur, lam_start, COUPLED_TANKS_NX);
+        gd_copy(cur, lam_start, GD_NX);
     } else {
-        coupled_tanks_fill(cur, COUPLED_TANKS_R(0.0), COUPLED_TANKS_NX);
+        gd_fill(cur, GD_R(0.0), GD_NX);
     }
     status = 1;
     tol2 = tolerance * tolerance;
     for (it = 0; it < max_iterations; ++it) {
         coupled_tanks_series_kernel(x0, cur, a, b, cs);
-        coupled_tanks_horner(a, COUPLED_TANKS_SERIES_ORDER + 1, COUPLED_TANKS_NX, COUPLED_TANKS_SAMPLE_TIME, 0, x_f);
+        coupled_tanks_horner(a, GD_SERIES_ORDER + 1, GD_NX, COUPLED_TANKS_SAMPLE_TIME, 0, x_f);
         coupled_tanks_descent(x0, x_f, x_target, d);
-        norm2 = coupled_tanks_dot(d, d, COUPLED_TANKS_NX, COUPLED_TANKS_R(0.0));
+        norm2 = coupled_tanks_dot(d, d, GD_NX, GD_R(0.0));
         if (!isfinite(norm2)) {
             break;
         }
@@ -335,9 +350,9 @@ int coupled_tanks_offline_init_ex(const coupled_tanks_real_t x0[],
             status = 0;
             break;
         }
-        coupled_tanks_axpy(cur, cur, step_size, d, COUPLED_TANKS_NX);
+        coupled_tanks_axpy(cur, cur, step_size, d, GD_NX);
     }
-    coupled_tanks_copy(lam, cur, COUPLED_TANKS_NX);
+    gd_copy(lam, cur, GD_NX);
     if (iterations) {
         *iterations = it;
     }
@@ -347,8 +362,8 @@ int coupled_tanks_offline_init_ex(const coupled_tanks_real_t x0[],
     return 0;
 }
 
-int coupled_tanks_offline_init(const coupled_tanks_real_t x0[], const coupled_tanks_real_t x_target[], const coupled_tanks_real_t lam_start[],
-    coupled_tanks_real_t lam[])
+int coupled_tanks_offline_init(const gd_real_t x0[], const gd_real_t x_target[], const gd_real_t lam_start[],
+    gd_real_t lam[])
 {
     return coupled_tanks_offline_init_ex(x0, x_target, lam_start, COUPLED_TANKS_STEP_SIZE, COUPLED_TANKS_TOLERANCE,
         COUPLED_TANKS_MAX_ITERATIONS, lam, NULL);
@@ -356,96 +371,97 @@ int coupled_tanks_offline_init(const coupled_tanks_real_t x0[], const coupled_ta
 
 size_t coupled_tanks_controller_size(void)
 {
-    return sizeof(coupled_tanks_controller_t);
-}
-
-const char *coupled_tanks_controller_field(int i, size_t *offset, size_t *count, char *kind)
-{
-    switch (i) {
-    case 0:
-        *offset = offsetof(coupled_tanks_controller_t, lam);
-        *count = COUPLED_TANKS_NX;
-        *kind = 'R';
-        return "lam";
-    case 1:
-        *offset = offsetof(coupled_tanks_controller_t, x_prev);
-        *count = COUPLED_TANKS_NX;
-        *kind = 'R';
-        return "x_prev";
-    case 2:
-        *offset = offsetof(coupled_tanks_controller_t, u);
-        *count = COUPLED_TANKS_NU;
-        *kind = 'R';
-        return "u";
-    case 3:
-        *offset = offsetof(coupled_tanks_controller_t, step_size);
-        *count = 1;
-        *kind = 'r';
-        return "step_size";
-    case 4:
-        *offset = offsetof(coupled_tanks_controller_t, started);
-        *count = 1;
-        *kind = 'i';
-        return "started";
-    default:
-        return NULL;
-    }
+    return sizeof(gd_controller_t);
 }
 
 /* The procedure table (offsets into the names): name, first argument, count, state;
- * each argument's name, element count, kind, intent, optional. */
+ * each argument's name, element count, kind, intent, optional; each field's name,
+ * offset, element count, kind. */
 static const char coupled_tanks_api_names[] =
     "controller_init\0" "lam0\0" "controller_step\0" "x_meas\0" "x_ref\0" "u\0"
     "controller_input_at\0" "t\0" "offline_init_ex\0" "x0\0" "x_target\0" "lam_start\0"
-    "step_size\0" "tolerance\0" "max_iterations\0" "lam\0" "iterations\0" "offline_init\0";
-static const struct { int name, first, nargs, state; } coupled_tanks_api_procs[COUPLED_TANKS_NPROCEDURES] = {
+    "step_size\0" "tolerance\0" "max_iterations\0" "lam\0" "iterations\0" "offline_init\0"
+    "x_prev\0" "started\0";
+static const struct { int name, first, nargs, state; } gd_api_procs[COUPLED_TANKS_NPROCEDURES] = {
     {0, 0, 1, 2},
     {21, 1, 3, 2},
     {52, 4, 2, 1},
     {74, 6, 8, 0},
     {162, 14, 4, 0},
 };
-static const struct { int name; size_t count; char kind, intent; int optional; } coupled_tanks_api_args[] = {
-    {16, COUPLED_TANKS_NX, 'R', 'i', 1},
-    {37, COUPLED_TANKS_NX, 'R', 'i', 0},
-    {44, COUPLED_TANKS_NX, 'R', 'i', 0},
-    {50, COUPLED_TANKS_NU, 'R', 'o', 0},
+static const struct { int name; size_t count; char kind, intent; int optional; } gd_api_args[] = {
+    {16, GD_NX, 'R', 'i', 1},
+    {37, GD_NX, 'R', 'i', 0},
+    {44, GD_NX, 'R', 'i', 0},
+    {50, GD_NU, 'R', 'o', 0},
     {72, 1, 'r', 'i', 0},
-    {50, COUPLED_TANKS_NU, 'R', 'o', 0},
-    {90, COUPLED_TANKS_NX, 'R', 'i', 0},
-    {93, COUPLED_TANKS_NX, 'R', 'i', 0},
-    {102, COUPLED_TANKS_NX, 'R', 'i', 1},
+    {50, GD_NU, 'R', 'o', 0},
+    {90, GD_NX, 'R', 'i', 0},
+    {93, GD_NX, 'R', 'i', 0},
+    {102, GD_NX, 'R', 'i', 1},
     {112, 1, 'r', 'i', 0},
     {122, 1, 'r', 'i', 0},
     {132, 1, 'l', 'i', 0},
-    {147, COUPLED_TANKS_NX, 'R', 'o', 0},
+    {147, GD_NX, 'R', 'o', 0},
     {151, 1, 'l', 'o', 1},
-    {90, COUPLED_TANKS_NX, 'R', 'i', 0},
-    {93, COUPLED_TANKS_NX, 'R', 'i', 0},
-    {102, COUPLED_TANKS_NX, 'R', 'i', 1},
-    {147, COUPLED_TANKS_NX, 'R', 'o', 0},
+    {90, GD_NX, 'R', 'i', 0},
+    {93, GD_NX, 'R', 'i', 0},
+    {102, GD_NX, 'R', 'i', 1},
+    {147, GD_NX, 'R', 'o', 0},
 };
+static const struct { int name; size_t offset, count; char kind; } coupled_tanks_api_fields[COUPLED_TANKS_CONTROLLER_NFIELDS] = {
+    {147, offsetof(gd_controller_t, lam), GD_NX, 'R'},
+    {175, offsetof(gd_controller_t, x_prev), GD_NX, 'R'},
+    {50, offsetof(gd_controller_t, u), GD_NU, 'R'},
+    {112, offsetof(gd_controller_t, step_size), 1, 'r'},
+    {182, offsetof(gd_controller_t, started), 1, 'i'},
+};
+
+const char *coupled_tanks_controller_field(int i, size_t *offset, size_t *count, char *kind)
+{
+    if (i < 0 || i >= COUPLED_TANKS_CONTROLLER_NFIELDS) {
+        return NULL;
+    }
+    *offset = coupled_tanks_api_fields[i].offset;
+    *count = coupled_tanks_api_fields[i].count;
+    *kind = coupled_tanks_api_fields[i].kind;
+    return coupled_tanks_api_names + coupled_tanks_api_fields[i].name;
+}
 
 const char *coupled_tanks_procedure(int i, int *nargs, int *state)
 {
     if (i < 0 || i >= COUPLED_TANKS_NPROCEDURES) {
         return NULL;
     }
-    *nargs = coupled_tanks_api_procs[i].nargs;
-    *state = coupled_tanks_api_procs[i].state;
-    return coupled_tanks_api_names + coupled_tanks_api_procs[i].name;
+    *nargs = gd_api_procs[i].nargs;
+    *state = gd_api_procs[i].state;
+    return coupled_tanks_api_names + gd_api_procs[i].name;
 }
 
 const char *coupled_tanks_procedure_arg(int i, int j, size_t *count, char *kind, char *intent, int *optional)
 {
     int a;
-    if (i < 0 || i >= COUPLED_TANKS_NPROCEDURES || j < 0 || j >= coupled_tanks_api_procs[i].nargs) {
+    if (i < 0 || i >= COUPLED_TANKS_NPROCEDURES || j < 0 || j >= gd_api_procs[i].nargs) {
         return NULL;
     }
-    a = coupled_tanks_api_procs[i].first + j;
-    *count = coupled_tanks_api_args[a].count;
-    *kind = coupled_tanks_api_args[a].kind;
-    *intent = coupled_tanks_api_args[a].intent;
-    *optional = coupled_tanks_api_args[a].optional;
-    return coupled_tanks_api_names + coupled_tanks_api_args[a].name;
+    a = gd_api_procs[i].first + j;
+    *count = gd_api_args[a].count;
+    *kind = gd_api_args[a].kind;
+    *intent = gd_api_args[a].intent;
+    *optional = gd_api_args[a].optional;
+    return coupled_tanks_api_names + gd_api_args[a].name;
 }
+
+#undef GD_NU
+#undef GD_NX
+#undef GD_R
+#undef GD_RESTRICT
+#undef GD_SERIES_ORDER
+#undef gd_all_finite
+#undef gd_api_args
+#undef gd_api_procs
+#undef gd_cauchy
+#undef gd_controller_t
+#undef gd_copy
+#undef gd_fill
+#undef gd_real_t

@@ -6,9 +6,24 @@
  */
 #include "damped_pendulum.h"
 
+/* short names of this file (#undef'd at its end): gd_x is <name>_x, GD_X is <NAME>_X */
+#define GD_NU DAMPED_PENDULUM_NU
+#define GD_NX DAMPED_PENDULUM_NX
+#define GD_R DAMPED_PENDULUM_R
+#define GD_RESTRICT DAMPED_PENDULUM_RESTRICT
+#define GD_SERIES_ORDER DAMPED_PENDULUM_SERIES_ORDER
+#define gd_all_finite damped_pendulum_all_finite
+#define gd_api_args damped_pendulum_api_args
+#define gd_api_procs damped_pendulum_api_procs
+#define gd_controller_t damped_pendulum_controller_t
+#define gd_copy damped_pendulum_copy
+#define gd_fill damped_pendulum_fill
+#define gd_horner damped_pendulum_horner
+#define gd_real_t damped_pendulum_real_t
+
 #include <math.h> /* isfinite (a macro, no libm call) */
 
-static int damped_pendulum_all_finite(const damped_pendulum_real_t *v, int n)
+static int gd_all_finite(const gd_real_t *v, int n)
 {
     int i;
     for (i = 0; i < n; ++i) {
@@ -19,7 +34,7 @@ static int damped_pendulum_all_finite(const damped_pendulum_real_t *v, int n)
     return 1;
 }
 
-static void damped_pendulum_copy(damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT dst, const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT src, int n)
+static void gd_copy(gd_real_t *GD_RESTRICT dst, const gd_real_t *GD_RESTRICT src, int n)
 {
     int i;
     for (i = 0; i < n; ++i) {
@@ -28,58 +43,58 @@ static void damped_pendulum_copy(damped_pendulum_real_t *DAMPED_PENDULUM_RESTRIC
 }
 
 /* F~(x): drift of the Taylor model. */
-void damped_pendulum_F(const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT x, damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT f)
+void damped_pendulum_F(const gd_real_t *GD_RESTRICT x, gd_real_t *GD_RESTRICT f)
 {
-    const damped_pendulum_real_t t0 = x[0] * x[0];
-    const damped_pendulum_real_t t1 = t0 * t0;
-    const damped_pendulum_real_t t2 = t1 * x[0];
-    const damped_pendulum_real_t t3 = t0 * x[0];
-    const damped_pendulum_real_t t4 = -DAMPED_PENDULUM_R(19.62) * x[0] - DAMPED_PENDULUM_R(0.1635) * t2 - DAMPED_PENDULUM_R(0.4) * x[1] + DAMPED_PENDULUM_R(3.27) * t3;
+    const gd_real_t t0 = x[0] * x[0];
+    const gd_real_t t1 = t0 * t0;
+    const gd_real_t t2 = t1 * x[0];
+    const gd_real_t t3 = t0 * x[0];
+    const gd_real_t t4 = -GD_R(19.62) * x[0] - GD_R(0.1635) * t2 - GD_R(0.4) * x[1] + GD_R(3.27) * t3;
     f[0] = x[1];
     f[1] = t4;
 }
 
 /* G~(x): input matrix of the Taylor model, row-major (NX, NU). */
-void damped_pendulum_G(const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT x, damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT g)
+void damped_pendulum_G(const gd_real_t *GD_RESTRICT x, gd_real_t *GD_RESTRICT g)
 {
     (void)x;
-    g[0] = DAMPED_PENDULUM_R(0.0);
-    g[1] = DAMPED_PENDULUM_R(4.0);
+    g[0] = GD_R(0.0);
+    g[1] = GD_R(4.0);
 }
 
 /* M(x) = G~ R^-1 G~^T, row-major (NX, NX). */
-void damped_pendulum_M(const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT x, damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT m)
+void damped_pendulum_M(const gd_real_t *GD_RESTRICT x, gd_real_t *GD_RESTRICT m)
 {
     (void)x;
-    m[0] = DAMPED_PENDULUM_R(0.0);
-    m[1] = DAMPED_PENDULUM_R(0.0);
-    m[2] = DAMPED_PENDULUM_R(0.0);
-    m[3] = DAMPED_PENDULUM_R(16.0);
+    m[0] = GD_R(0.0);
+    m[1] = GD_R(0.0);
+    m[2] = GD_R(0.0);
+    m[3] = GD_R(16.0);
 }
 
 /* u = -R^-1 G~^T(x) lam (eq. 5). */
-void damped_pendulum_control(const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT x, const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT lam, damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT u)
+void damped_pendulum_control(const gd_real_t *GD_RESTRICT x, const gd_real_t *GD_RESTRICT lam, gd_real_t *GD_RESTRICT u)
 {
     (void)x;
-    const damped_pendulum_real_t t0 = DAMPED_PENDULUM_R(4.0) * lam[1];
-    const damped_pendulum_real_t t1 = -t0;
+    const gd_real_t t0 = GD_R(4.0) * lam[1];
+    const gd_real_t t1 = -t0;
     u[0] = t1;
 }
 
 /* d = M(x_o) Q_f (x_f - x_ref); Algorithms 1-3 step lam <- lam + mu d. */
-void damped_pendulum_descent(const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT x_o, const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT x_f, const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT x_ref, damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT d)
+void damped_pendulum_descent(const gd_real_t *GD_RESTRICT x_o, const gd_real_t *GD_RESTRICT x_f, const gd_real_t *GD_RESTRICT x_ref, gd_real_t *GD_RESTRICT d)
 {
     (void)x_o;
-    const damped_pendulum_real_t t0 = x_f[1] - x_ref[1];
-    const damped_pendulum_real_t t1 = DAMPED_PENDULUM_R(16.0) * t0;
-    d[0] = DAMPED_PENDULUM_R(0.0);
+    const gd_real_t t0 = x_f[1] - x_ref[1];
+    const gd_real_t t1 = GD_R(16.0) * t0;
+    d[0] = GD_R(0.0);
     d[1] = t1;
 }
 
 /* sum_(j = 0..k) a[j sa] b[(k - j) sb]: coefficient k of a Cauchy product */
-static damped_pendulum_real_t damped_pendulum_cauchy(const damped_pendulum_real_t *a, int sa, const damped_pendulum_real_t *b, int sb, int k)
+static gd_real_t damped_pendulum_cauchy(const gd_real_t *a, int sa, const gd_real_t *b, int sb, int k)
 {
-    damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
+    gd_real_t acc = GD_R(0.0);
     int j;
     for (j = 0; j <= k; ++j) {
         acc += a[j * sa] * b[(k - j) * sb];
@@ -88,9 +103,9 @@ static damped_pendulum_real_t damped_pendulum_cauchy(const damped_pendulum_real_
 }
 
 /* coefficient k of a Cauchy square: 2 sum_(j < k - j) a_j a_(k-j) (+ a_(k/2)^2) */
-static damped_pendulum_real_t damped_pendulum_cauchy_square(const damped_pendulum_real_t *a, int sa, int k)
+static gd_real_t damped_pendulum_cauchy_square(const gd_real_t *a, int sa, int k)
 {
-    damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
+    gd_real_t acc = GD_R(0.0);
     int j;
     for (j = 0; 2 * j < k; ++j) {
         acc += a[j * sa] * a[(k - j) * sa];
@@ -106,82 +121,82 @@ static damped_pendulum_real_t damped_pendulum_cauchy_square(const damped_pendulu
  * Compact form: the body runs once per order k on the k-th coefficients (Lin
  * coefficient-wise, Mul as a Cauchy product, a square pairwise, Rate closing
  * x[k+1] = xdot[k] / (k+1)); at k = M only the stored series' part runs. */
-static void damped_pendulum_series_kernel(const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT x0,
-    const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT lam0, damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT a,
-    damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT b, damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT c)
+static void damped_pendulum_series_kernel(const gd_real_t *GD_RESTRICT x0,
+    const gd_real_t *GD_RESTRICT lam0, gd_real_t *GD_RESTRICT a,
+    gd_real_t *GD_RESTRICT b, gd_real_t *GD_RESTRICT c)
 {
-    damped_pendulum_real_t s[DAMPED_PENDULUM_SERIES_NTEMPS][DAMPED_PENDULUM_SERIES_ORDER + 1];
+    gd_real_t s[DAMPED_PENDULUM_SERIES_NTEMPS][GD_SERIES_ORDER + 1];
     int i, k;
-    for (i = 0; i < (DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NX; ++i) {
-        a[i] = DAMPED_PENDULUM_R(0.0);
+    for (i = 0; i < (GD_SERIES_ORDER + 1) * GD_NX; ++i) {
+        a[i] = GD_R(0.0);
     }
-    for (i = 0; i < (DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NX; ++i) {
-        b[i] = DAMPED_PENDULUM_R(0.0);
+    for (i = 0; i < (GD_SERIES_ORDER + 1) * GD_NX; ++i) {
+        b[i] = GD_R(0.0);
     }
-    for (i = 0; i < (DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NU; ++i) {
-        c[i] = DAMPED_PENDULUM_R(0.0);
+    for (i = 0; i < (GD_SERIES_ORDER + 1) * GD_NU; ++i) {
+        c[i] = GD_R(0.0);
     }
-    for (i = 0; i < DAMPED_PENDULUM_NX; ++i) {
+    for (i = 0; i < GD_NX; ++i) {
         a[i] = x0[i];
     }
-    for (i = 0; i < DAMPED_PENDULUM_NX; ++i) {
+    for (i = 0; i < GD_NX; ++i) {
         b[i] = lam0[i];
     }
     for (k = 0; ; ++k) {
-        s[0][k] = DAMPED_PENDULUM_R(4.0) * b[(k) * DAMPED_PENDULUM_NX + 1];
+        s[0][k] = GD_R(4.0) * b[(k) * GD_NX + 1];
         s[1][k] = -s[0][k];
-        c[k * DAMPED_PENDULUM_NU + 0] = s[1][k];
-        if (k == DAMPED_PENDULUM_SERIES_ORDER) {
+        c[k * GD_NU + 0] = s[1][k];
+        if (k == GD_SERIES_ORDER) {
             break;
         }
-        s[0][k] = damped_pendulum_cauchy_square(a + 0, DAMPED_PENDULUM_NX, k);
+        s[0][k] = damped_pendulum_cauchy_square(a + 0, GD_NX, k);
         s[2][k] = damped_pendulum_cauchy_square(s[0], 1, k);
-        s[3][k] = damped_pendulum_cauchy(s[2], 1, a + 0, DAMPED_PENDULUM_NX, k);
-        s[4][k] = damped_pendulum_cauchy(s[0], 1, a + 0, DAMPED_PENDULUM_NX, k);
-        s[5][k] = DAMPED_PENDULUM_R(4.0) * s[1][k] - DAMPED_PENDULUM_R(19.62) * a[(k) * DAMPED_PENDULUM_NX + 0] - DAMPED_PENDULUM_R(0.1635) * s[3][k] - DAMPED_PENDULUM_R(0.4) * a[(k) * DAMPED_PENDULUM_NX + 1] + DAMPED_PENDULUM_R(3.27) * s[4][k];
-        s[3][k] = (k == 0 ? -DAMPED_PENDULUM_R(19.62) : DAMPED_PENDULUM_R(0.0)) - DAMPED_PENDULUM_R(0.8175) * s[2][k] + DAMPED_PENDULUM_R(9.81) * s[0][k];
-        s[4][k] = damped_pendulum_cauchy(b + 1, DAMPED_PENDULUM_NX, s[3], 1, k);
-        s[6][k] = -a[(k) * DAMPED_PENDULUM_NX + 0] - s[4][k];
-        s[4][k] = -b[(k) * DAMPED_PENDULUM_NX + 0] - DAMPED_PENDULUM_R(0.1) * a[(k) * DAMPED_PENDULUM_NX + 1] + DAMPED_PENDULUM_R(0.4) * b[(k) * DAMPED_PENDULUM_NX + 1];
-        a[(k + 1) * DAMPED_PENDULUM_NX + 0] = a[(k) * DAMPED_PENDULUM_NX + 1] / (damped_pendulum_real_t)(k + 1);
-        a[(k + 1) * DAMPED_PENDULUM_NX + 1] = s[5][k] / (damped_pendulum_real_t)(k + 1);
-        b[(k + 1) * DAMPED_PENDULUM_NX + 0] = s[6][k] / (damped_pendulum_real_t)(k + 1);
-        b[(k + 1) * DAMPED_PENDULUM_NX + 1] = s[4][k] / (damped_pendulum_real_t)(k + 1);
+        s[3][k] = damped_pendulum_cauchy(s[2], 1, a + 0, GD_NX, k);
+        s[4][k] = damped_pendulum_cauchy(s[0], 1, a + 0, GD_NX, k);
+        s[5][k] = GD_R(4.0) * s[1][k] - GD_R(19.62) * a[(k) * GD_NX + 0] - GD_R(0.1635) * s[3][k] - GD_R(0.4) * a[(k) * GD_NX + 1] + GD_R(3.27) * s[4][k];
+        s[3][k] = (k == 0 ? -GD_R(19.62) : GD_R(0.0)) - GD_R(0.8175) * s[2][k] + GD_R(9.81) * s[0][k];
+        s[4][k] = damped_pendulum_cauchy(b + 1, GD_NX, s[3], 1, k);
+        s[6][k] = -a[(k) * GD_NX + 0] - s[4][k];
+        s[4][k] = -b[(k) * GD_NX + 0] - GD_R(0.1) * a[(k) * GD_NX + 1] + GD_R(0.4) * b[(k) * GD_NX + 1];
+        a[(k + 1) * GD_NX + 0] = a[(k) * GD_NX + 1] / (gd_real_t)(k + 1);
+        a[(k + 1) * GD_NX + 1] = s[5][k] / (gd_real_t)(k + 1);
+        b[(k + 1) * GD_NX + 0] = s[6][k] / (gd_real_t)(k + 1);
+        b[(k + 1) * GD_NX + 1] = s[4][k] / (gd_real_t)(k + 1);
     }
 }
 
-void damped_pendulum_series_coefficients(const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT x0, const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT lam0,
-    damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT a, damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT b)
+void damped_pendulum_series_coefficients(const gd_real_t *GD_RESTRICT x0, const gd_real_t *GD_RESTRICT lam0,
+    gd_real_t *GD_RESTRICT a, gd_real_t *GD_RESTRICT b)
 {
-    damped_pendulum_real_t c[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NU];
+    gd_real_t c[(GD_SERIES_ORDER + 1) * GD_NU];
     damped_pendulum_series_kernel(x0, lam0, a, b, c);
 }
 
-void damped_pendulum_input_coefficients(const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT x0, const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT lam0,
-    damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT c)
+void damped_pendulum_input_coefficients(const gd_real_t *GD_RESTRICT x0, const gd_real_t *GD_RESTRICT lam0,
+    gd_real_t *GD_RESTRICT c)
 {
-    damped_pendulum_real_t a[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NX];
-    damped_pendulum_real_t b[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NX];
+    gd_real_t a[(GD_SERIES_ORDER + 1) * GD_NX];
+    gd_real_t b[(GD_SERIES_ORDER + 1) * GD_NX];
     damped_pendulum_series_kernel(x0, lam0, a, b, c);
 }
 
 /* sum_k coef[k][i] t^k by Horner's rule, coef (rows, n); mean: sum_k coef[k][i] t^k / (k + 1),
  * the mean of the series over [0, t]. */
-static void damped_pendulum_horner(const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT coef, int rows, int n, damped_pendulum_real_t t, int mean,
-    damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT out)
+static void gd_horner(const gd_real_t *GD_RESTRICT coef, int rows, int n, gd_real_t t, int mean,
+    gd_real_t *GD_RESTRICT out)
 {
     int i, k;
     for (i = 0; i < n; ++i) {
-        damped_pendulum_real_t acc = DAMPED_PENDULUM_R(0.0);
+        gd_real_t acc = GD_R(0.0);
         for (k = rows - 1; k >= 0; --k) {
-            acc = acc * t + (mean ? coef[k * n + i] / (damped_pendulum_real_t)(k + 1) : coef[k * n + i]);
+            acc = acc * t + (mean ? coef[k * n + i] / (gd_real_t)(k + 1) : coef[k * n + i]);
         }
         out[i] = acc;
     }
 }
 
 /* dst = a + alpha b (dst may be a) */
-static void damped_pendulum_axpy(damped_pendulum_real_t *dst, const damped_pendulum_real_t *a, damped_pendulum_real_t alpha, const damped_pendulum_real_t *b, int n)
+static void damped_pendulum_axpy(gd_real_t *dst, const gd_real_t *a, gd_real_t alpha, const gd_real_t *b, int n)
 {
     int i;
     for (i = 0; i < n; ++i) {
@@ -189,7 +204,7 @@ static void damped_pendulum_axpy(damped_pendulum_real_t *dst, const damped_pendu
     }
 }
 
-static void damped_pendulum_fill(damped_pendulum_real_t *dst, damped_pendulum_real_t value, int n)
+static void gd_fill(gd_real_t *dst, gd_real_t value, int n)
 {
     int i;
     for (i = 0; i < n; ++i) {
@@ -198,7 +213,7 @@ static void damped_pendulum_fill(damped_pendulum_real_t *dst, damped_pendulum_re
 }
 
 /* acc + a . b, summed left to right */
-static damped_pendulum_real_t damped_pendulum_dot(const damped_pendulum_real_t *a, const damped_pendulum_real_t *b, int n, damped_pendulum_real_t acc)
+static gd_real_t damped_pendulum_dot(const gd_real_t *a, const gd_real_t *b, int n, gd_real_t acc)
 {
     int i;
     for (i = 0; i < n; ++i) {
@@ -207,32 +222,32 @@ static damped_pendulum_real_t damped_pendulum_dot(const damped_pendulum_real_t *
     return acc;
 }
 
-void damped_pendulum_series(const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT x0, const damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT lam0, damped_pendulum_real_t t,
-    damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT x, damped_pendulum_real_t *DAMPED_PENDULUM_RESTRICT lam)
+void damped_pendulum_series(const gd_real_t *GD_RESTRICT x0, const gd_real_t *GD_RESTRICT lam0, gd_real_t t,
+    gd_real_t *GD_RESTRICT x, gd_real_t *GD_RESTRICT lam)
 {
-    damped_pendulum_real_t a[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NX];
-    damped_pendulum_real_t b[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NX];
-    damped_pendulum_real_t c[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NU];
+    gd_real_t a[(GD_SERIES_ORDER + 1) * GD_NX];
+    gd_real_t b[(GD_SERIES_ORDER + 1) * GD_NX];
+    gd_real_t c[(GD_SERIES_ORDER + 1) * GD_NU];
     damped_pendulum_series_kernel(x0, lam0, a, b, c);
-    damped_pendulum_horner(a, DAMPED_PENDULUM_SERIES_ORDER + 1, DAMPED_PENDULUM_NX, t, 0, x);
-    damped_pendulum_horner(b, DAMPED_PENDULUM_SERIES_ORDER + 1, DAMPED_PENDULUM_NX, t, 0, lam);
+    gd_horner(a, GD_SERIES_ORDER + 1, GD_NX, t, 0, x);
+    gd_horner(b, GD_SERIES_ORDER + 1, GD_NX, t, 0, lam);
 }
 
 /* Start the controller from lam0 (zeros if NULL). */
-int damped_pendulum_controller_init(damped_pendulum_controller_t *c,
-    const damped_pendulum_real_t lam0[])
+int damped_pendulum_controller_init(gd_controller_t *c,
+    const gd_real_t lam0[])
 {
-    if (!c || (lam0 && !damped_pendulum_all_finite(lam0, DAMPED_PENDULUM_NX))) {
+    if (!c || (lam0 && !gd_all_finite(lam0, GD_NX))) {
         return -1;
     }
     if (lam0) {
-        damped_pendulum_copy(c->lam, lam0, DAMPED_PENDULUM_NX);
+        gd_copy(c->lam, lam0, GD_NX);
     } else {
-        damped_pendulum_fill(c->lam, DAMPED_PENDULUM_R(0.0), DAMPED_PENDULUM_NX);
+        gd_fill(c->lam, GD_R(0.0), GD_NX);
     }
-    damped_pendulum_fill(c->x_prev, DAMPED_PENDULUM_R(0.0), DAMPED_PENDULUM_NX);
-    damped_pendulum_fill(c->u, DAMPED_PENDULUM_R(0.0), DAMPED_PENDULUM_NU);
-    damped_pendulum_fill(c->coef, DAMPED_PENDULUM_R(0.0), (DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NU);
+    gd_fill(c->x_prev, GD_R(0.0), GD_NX);
+    gd_fill(c->u, GD_R(0.0), GD_NU);
+    gd_fill(c->coef, GD_R(0.0), (GD_SERIES_ORDER + 1) * GD_NU);
     c->step_size = DAMPED_PENDULUM_STEP_SIZE;
     c->started = 0;
     return 0;
@@ -240,40 +255,40 @@ int damped_pendulum_controller_init(damped_pendulum_controller_t *c,
 
 /* One sample (Algorithm 2: series input): update lam from the measurement and this instant's
  * reference, and return the input to hold for the next Ts. */
-int damped_pendulum_controller_step(damped_pendulum_controller_t *c,
-    const damped_pendulum_real_t x_meas[], const damped_pendulum_real_t x_ref[],
-    damped_pendulum_real_t u[])
+int damped_pendulum_controller_step(gd_controller_t *c,
+    const gd_real_t x_meas[], const gd_real_t x_ref[],
+    gd_real_t u[])
 {
-    damped_pendulum_real_t d[DAMPED_PENDULUM_NX], lam_new[DAMPED_PENDULUM_NX], u_new[DAMPED_PENDULUM_NU],
-        a[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NX],
-        b[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NX],
-        coef[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NU];
-    const damped_pendulum_real_t *x_o;
-    if (!c || !x_meas || !x_ref || !u || !damped_pendulum_all_finite(x_meas, DAMPED_PENDULUM_NX)
-            || !damped_pendulum_all_finite(x_ref, DAMPED_PENDULUM_NX)) {
+    gd_real_t d[GD_NX], lam_new[GD_NX], u_new[GD_NU],
+        a[(GD_SERIES_ORDER + 1) * GD_NX],
+        b[(GD_SERIES_ORDER + 1) * GD_NX],
+        coef[(GD_SERIES_ORDER + 1) * GD_NU];
+    const gd_real_t *x_o;
+    if (!c || !x_meas || !x_ref || !u || !gd_all_finite(x_meas, GD_NX)
+            || !gd_all_finite(x_ref, GD_NX)) {
         return -1;
     }
     x_o = c->started ? c->x_prev : x_meas;
     damped_pendulum_descent(x_o, x_meas, x_ref, d);
-    damped_pendulum_axpy(lam_new, c->lam, c->step_size, d, DAMPED_PENDULUM_NX);
+    damped_pendulum_axpy(lam_new, c->lam, c->step_size, d, GD_NX);
     damped_pendulum_series_kernel(x_meas, lam_new, a, b, coef);
-    damped_pendulum_horner(coef, DAMPED_PENDULUM_SERIES_ORDER + 1, DAMPED_PENDULUM_NU, DAMPED_PENDULUM_SAMPLE_TIME, 1, u_new);
-    if (!damped_pendulum_all_finite(lam_new, DAMPED_PENDULUM_NX)
-            || !damped_pendulum_all_finite(u_new, DAMPED_PENDULUM_NU)) {
+    gd_horner(coef, GD_SERIES_ORDER + 1, GD_NU, DAMPED_PENDULUM_SAMPLE_TIME, 1, u_new);
+    if (!gd_all_finite(lam_new, GD_NX)
+            || !gd_all_finite(u_new, GD_NU)) {
         return -2;
     }
-    damped_pendulum_copy(c->lam, lam_new, DAMPED_PENDULUM_NX);
-    damped_pendulum_copy(c->x_prev, x_meas, DAMPED_PENDULUM_NX);
-    damped_pendulum_copy(c->u, u_new, DAMPED_PENDULUM_NU);
-    damped_pendulum_copy(c->coef, coef, (DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NU);
+    gd_copy(c->lam, lam_new, GD_NX);
+    gd_copy(c->x_prev, x_meas, GD_NX);
+    gd_copy(c->u, u_new, GD_NU);
+    gd_copy(c->coef, coef, (GD_SERIES_ORDER + 1) * GD_NU);
     c->started = 1;
-    damped_pendulum_copy(u, u_new, DAMPED_PENDULUM_NU);
+    gd_copy(u, u_new, GD_NU);
     return 0;
 }
 
 /* u(t) for t in [0, Ts] after the last step (the series). */
-int damped_pendulum_controller_input_at(const damped_pendulum_controller_t *c,
-    damped_pendulum_real_t t, damped_pendulum_real_t u[])
+int damped_pendulum_controller_input_at(const gd_controller_t *c,
+    gd_real_t t, gd_real_t u[])
 {
     if (!c || !u || !isfinite(t)) {
         return -1;
@@ -281,46 +296,46 @@ int damped_pendulum_controller_input_at(const damped_pendulum_controller_t *c,
     if (!c->started) {
         return -1;
     }
-    damped_pendulum_horner(c->coef, DAMPED_PENDULUM_SERIES_ORDER + 1, DAMPED_PENDULUM_NU, t, 0, u);
+    gd_horner(c->coef, GD_SERIES_ORDER + 1, GD_NU, t, 0, u);
     return 0;
 }
 
 /* Algorithm 1: gradient descent on the series map phi from lam_start (zeros if NULL), at most
  * max_iterations updates; *iterations (if not NULL) the updates done. Where M(x0) is rank-
  * deficient the part of lam in its null space keeps its start value. */
-int damped_pendulum_offline_init_ex(const damped_pendulum_real_t x0[],
-    const damped_pendulum_real_t x_target[], const damped_pendulum_real_t lam_start[],
-    damped_pendulum_real_t step_size, damped_pendulum_real_t tolerance, long max_iterations,
-    damped_pendulum_real_t lam[], long *iterations)
+int damped_pendulum_offline_init_ex(const gd_real_t x0[],
+    const gd_real_t x_target[], const gd_real_t lam_start[],
+    gd_real_t step_size, gd_real_t tolerance, long max_iterations,
+    gd_real_t lam[], long *iterations)
 {
-    damped_pendulum_real_t cur[DAMPED_PENDULUM_NX],
-        a[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NX],
-        b[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NX],
-        cs[(DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NU], x_f[DAMPED_PENDULUM_NX],
-        d[DAMPED_PENDULUM_NX], norm2, tol2;
+    gd_real_t cur[GD_NX],
+        a[(GD_SERIES_ORDER + 1) * GD_NX],
+        b[(GD_SERIES_ORDER + 1) * GD_NX],
+        cs[(GD_SERIES_ORDER + 1) * GD_NU], x_f[GD_NX],
+        d[GD_NX], norm2, tol2;
     int status;
     long it;
-    if (!x0 || !x_target || !lam || !damped_pendulum_all_finite(x0, DAMPED_PENDULUM_NX)
-            || !damped_pendulum_all_finite(x_target, DAMPED_PENDULUM_NX)
-            || (lam_start && !damped_pendulum_all_finite(lam_start, DAMPED_PENDULUM_NX))
+    if (!x0 || !x_target || !lam || !gd_all_finite(x0, GD_NX)
+            || !gd_all_finite(x_target, GD_NX)
+            || (lam_start && !gd_all_finite(lam_start, GD_NX))
             || !isfinite(step_size) || !isfinite(tolerance)) {
         return -1;
     }
-    if (tolerance < DAMPED_PENDULUM_R(0.0) || max_iterations < 0) {
+    if (tolerance < GD_R(0.0) || max_iterations < 0) {
         return -1;
     }
     if (lam_start) {
-        damped_pendulum_copy(cur, lam_start, DAMPED_PENDULUM_NX);
+        gd_copy(cur, lam_start, GD_NX);
     } else {
-        damped_pendulum_fill(cur, DAMPED_PENDULUM_R(0.0), DAMPED_PENDULUM_NX);
+        gd_fill(cur, GD_R(0.0), GD_NX);
     }
     status = 1;
     tol2 = tolerance * tolerance;
     for (it = 0; it < max_iterations; ++it) {
         damped_pendulum_series_kernel(x0, cur, a, b, cs);
-        damped_pendulum_horner(a, DAMPED_PENDULUM_SERIES_ORDER + 1, DAMPED_PENDULUM_NX, DAMPED_PENDULUM_SAMPLE_TIME, 0, x_f);
+        gd_horner(a, GD_SERIES_ORDER + 1, GD_NX, DAMPED_PENDULUM_SAMPLE_TIME, 0, x_f);
         damped_pendulum_descent(x0, x_f, x_target, d);
-        norm2 = damped_pendulum_dot(d, d, DAMPED_PENDULUM_NX, DAMPED_PENDULUM_R(0.0));
+        norm2 = damped_pendulum_dot(d, d, GD_NX, GD_R(0.0));
         if (!isfinite(norm2)) {
             break;
         }
@@ -328,9 +343,9 @@ int damped_pendulum_offline_init_ex(const damped_pendulum_real_t x0[],
             status = 0;
             break;
         }
-        damped_pendulum_axpy(cur, cur, step_size, d, DAMPED_PENDULUM_NX);
+        damped_pendulum_axpy(cur, cur, step_size, d, GD_NX);
     }
-    damped_pendulum_copy(lam, cur, DAMPED_PENDULUM_NX);
+    gd_copy(lam, cur, GD_NX);
     if (iterations) {
         *iterations = it;
     }
@@ -340,8 +355,8 @@ int damped_pendulum_offline_init_ex(const damped_pendulum_real_t x0[],
     return 0;
 }
 
-int damped_pendulum_offline_init(const damped_pendulum_real_t x0[], const damped_pendulum_real_t x_target[], const damped_pendulum_real_t lam_start[],
-    damped_pendulum_real_t lam[])
+int damped_pendulum_offline_init(const gd_real_t x0[], const gd_real_t x_target[], const gd_real_t lam_start[],
+    gd_real_t lam[])
 {
     return damped_pendulum_offline_init_ex(x0, x_target, lam_start, DAMPED_PENDULUM_STEP_SIZE, DAMPED_PENDULUM_TOLERANCE,
         DAMPED_PENDULUM_MAX_ITERATIONS, lam, NULL);
@@ -349,101 +364,98 @@ int damped_pendulum_offline_init(const damped_pendulum_real_t x0[], const damped
 
 size_t damped_pendulum_controller_size(void)
 {
-    return sizeof(damped_pendulum_controller_t);
-}
-
-const char *damped_pendulum_controller_field(int i, size_t *offset, size_t *count, char *kind)
-{
-    switch (i) {
-    case 0:
-        *offset = offsetof(damped_pendulum_controller_t, lam);
-        *count = DAMPED_PENDULUM_NX;
-        *kind = 'R';
-        return "lam";
-    case 1:
-        *offset = offsetof(damped_pendulum_controller_t, x_prev);
-        *count = DAMPED_PENDULUM_NX;
-        *kind = 'R';
-        return "x_prev";
-    case 2:
-        *offset = offsetof(damped_pendulum_controller_t, u);
-        *count = DAMPED_PENDULUM_NU;
-        *kind = 'R';
-        return "u";
-    case 3:
-        *offset = offsetof(damped_pendulum_controller_t, coef);
-        *count = (DAMPED_PENDULUM_SERIES_ORDER + 1) * DAMPED_PENDULUM_NU;
-        *kind = 'R';
-        return "coef";
-    case 4:
-        *offset = offsetof(damped_pendulum_controller_t, step_size);
-        *count = 1;
-        *kind = 'r';
-        return "step_size";
-    case 5:
-        *offset = offsetof(damped_pendulum_controller_t, started);
-        *count = 1;
-        *kind = 'i';
-        return "started";
-    default:
-        return NULL;
-    }
+    return sizeof(gd_controller_t);
 }
 
 /* The procedure table (offsets into the names): name, first argument, count, state;
- * each argument's name, element count, kind, intent, optional. */
+ * each argument's name, element count, kind, intent, optional; each field's name,
+ * offset, element count, kind. */
 static const char damped_pendulum_api_names[] =
     "controller_init\0" "lam0\0" "controller_step\0" "x_meas\0" "x_ref\0" "u\0"
     "controller_input_at\0" "t\0" "offline_init_ex\0" "x0\0" "x_target\0" "lam_start\0"
-    "step_size\0" "tolerance\0" "max_iterations\0" "lam\0" "iterations\0" "offline_init\0";
-static const struct { int name, first, nargs, state; } damped_pendulum_api_procs[DAMPED_PENDULUM_NPROCEDURES] = {
+    "step_size\0" "tolerance\0" "max_iterations\0" "lam\0" "iterations\0" "offline_init\0"
+    "x_prev\0" "coef\0" "started\0";
+static const struct { int name, first, nargs, state; } gd_api_procs[DAMPED_PENDULUM_NPROCEDURES] = {
     {0, 0, 1, 2},
     {21, 1, 3, 2},
     {52, 4, 2, 1},
     {74, 6, 8, 0},
     {162, 14, 4, 0},
 };
-static const struct { int name; size_t count; char kind, intent; int optional; } damped_pendulum_api_args[] = {
-    {16, DAMPED_PENDULUM_NX, 'R', 'i', 1},
-    {37, DAMPED_PENDULUM_NX, 'R', 'i', 0},
-    {44, DAMPED_PENDULUM_NX, 'R', 'i', 0},
-    {50, DAMPED_PENDULUM_NU, 'R', 'o', 0},
+static const struct { int name; size_t count; char kind, intent; int optional; } gd_api_args[] = {
+    {16, GD_NX, 'R', 'i', 1},
+    {37, GD_NX, 'R', 'i', 0},
+    {44, GD_NX, 'R', 'i', 0},
+    {50, GD_NU, 'R', 'o', 0},
     {72, 1, 'r', 'i', 0},
-    {50, DAMPED_PENDULUM_NU, 'R', 'o', 0},
-    {90, DAMPED_PENDULUM_NX, 'R', 'i', 0},
-    {93, DAMPED_PENDULUM_NX, 'R', 'i', 0},
-    {102, DAMPED_PENDULUM_NX, 'R', 'i', 1},
+    {50, GD_NU, 'R', 'o', 0},
+    {90, GD_NX, 'R', 'i', 0},
+    {93, GD_NX, 'R', 'i', 0},
+    {102, GD_NX, 'R', 'i', 1},
     {112, 1, 'r', 'i', 0},
     {122, 1, 'r', 'i', 0},
     {132, 1, 'l', 'i', 0},
-    {147, DAMPED_PENDULUM_NX, 'R', 'o', 0},
+    {147, GD_NX, 'R', 'o', 0},
     {151, 1, 'l', 'o', 1},
-    {90, DAMPED_PENDULUM_NX, 'R', 'i', 0},
-    {93, DAMPED_PENDULUM_NX, 'R', 'i', 0},
-    {102, DAMPED_PENDULUM_NX, 'R', 'i', 1},
-    {147, DAMPED_PENDULUM_NX, 'R', 'o', 0},
+    {90, GD_NX, 'R', 'i', 0},
+    {93, GD_NX, 'R', 'i', 0},
+    {102, GD_NX, 'R', 'i', 1},
+    {147, GD_NX, 'R', 'o', 0},
 };
+static const struct { int name; size_t offset, count; char kind; } damped_pendulum_api_fields[DAMPED_PENDULUM_CONTROLLER_NFIELDS] = {
+    {147, offsetof(gd_controller_t, lam), GD_NX, 'R'},
+    {175, offsetof(gd_controller_t, x_prev), GD_NX, 'R'},
+    {50, offsetof(gd_controller_t, u), GD_NU, 'R'},
+    {182, offsetof(gd_controller_t, coef), (GD_SERIES_ORDER + 1) * GD_NU, 'R'},
+    {112, offsetof(gd_controller_t, step_size), 1, 'r'},
+    {187, offsetof(gd_controller_t, started), 1, 'i'},
+};
+
+const char *damped_pendulum_controller_field(int i, size_t *offset, size_t *count, char *kind)
+{
+    if (i < 0 || i >= DAMPED_PENDULUM_CONTROLLER_NFIELDS) {
+        return NULL;
+    }
+    *offset = damped_pendulum_api_fields[i].offset;
+    *count = damped_pendulum_api_fields[i].count;
+    *kind = damped_pendulum_api_fields[i].kind;
+    return damped_pendulum_api_names + damped_pendulum_api_fields[i].name;
+}
 
 const char *damped_pendulum_procedure(int i, int *nargs, int *state)
 {
     if (i < 0 || i >= DAMPED_PENDULUM_NPROCEDURES) {
         return NULL;
     }
-    *nargs = damped_pendulum_api_procs[i].nargs;
-    *state = damped_pendulum_api_procs[i].state;
-    return damped_pendulum_api_names + damped_pendulum_api_procs[i].name;
+    *nargs = gd_api_procs[i].nargs;
+    *state = gd_api_procs[i].state;
+    return damped_pendulum_api_names + gd_api_procs[i].name;
 }
 
 const char *damped_pendulum_procedure_arg(int i, int j, size_t *count, char *kind, char *intent, int *optional)
 {
     int a;
-    if (i < 0 || i >= DAMPED_PENDULUM_NPROCEDURES || j < 0 || j >= damped_pendulum_api_procs[i].nargs) {
+    if (i < 0 || i >= DAMPED_PENDULUM_NPROCEDURES || j < 0 || j >= gd_api_procs[i].nargs) {
         return NULL;
     }
-    a = damped_pendulum_api_procs[i].first + j;
-    *count = damped_pendulum_api_args[a].count;
-    *kind = damped_pendulum_api_args[a].kind;
-    *intent = damped_pendulum_api_args[a].intent;
-    *optional = damped_pendulum_api_args[a].optional;
-    return damped_pendulum_api_names + damped_pendulum_api_args[a].name;
+    a = gd_api_procs[i].first + j;
+    *count = gd_api_args[a].count;
+    *kind = gd_api_args[a].kind;
+    *intent = gd_api_args[a].intent;
+    *optional = gd_api_args[a].optional;
+    return damped_pendulum_api_names + gd_api_args[a].name;
 }
+
+#undef GD_NU
+#undef GD_NX
+#undef GD_R
+#undef GD_RESTRICT
+#undef GD_SERIES_ORDER
+#undef gd_all_finite
+#undef gd_api_args
+#undef gd_api_procs
+#undef gd_controller_t
+#undef gd_copy
+#undef gd_fill
+#undef gd_horner
+#undef gd_real_t

@@ -6,9 +6,28 @@
  */
 #include "pendulum_newton.h"
 
+/* short names of this file (#undef'd at its end): gd_x is <name>_x, GD_X is <NAME>_X */
+#define GD_NU PENDULUM_NEWTON_NU
+#define GD_NX PENDULUM_NEWTON_NX
+#define GD_R PENDULUM_NEWTON_R
+#define GD_RESTRICT PENDULUM_NEWTON_RESTRICT
+#define GD_SERIES_ORDER PENDULUM_NEWTON_SERIES_ORDER
+#define GD_SUB_INTERVAL PENDULUM_NEWTON_SUB_INTERVAL
+#define gd_all_finite pendulum_newton_all_finite
+#define gd_api_args pendulum_newton_api_args
+#define gd_api_procs pendulum_newton_api_procs
+#define gd_axpy pendulum_newton_axpy
+#define gd_cauchy pendulum_newton_cauchy
+#define gd_controller_t pendulum_newton_controller_t
+#define gd_copy pendulum_newton_copy
+#define gd_dot pendulum_newton_dot
+#define gd_fill pendulum_newton_fill
+#define gd_horner pendulum_newton_horner
+#define gd_real_t pendulum_newton_real_t
+
 #include <math.h> /* isfinite (a macro, no libm call) */
 
-static int pendulum_newton_all_finite(const pendulum_newton_real_t *v, int n)
+static int gd_all_finite(const gd_real_t *v, int n)
 {
     int i;
     for (i = 0; i < n; ++i) {
@@ -19,7 +38,7 @@ static int pendulum_newton_all_finite(const pendulum_newton_real_t *v, int n)
     return 1;
 }
 
-static void pendulum_newton_copy(pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT dst, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT src, int n)
+static void gd_copy(gd_real_t *GD_RESTRICT dst, const gd_real_t *GD_RESTRICT src, int n)
 {
     int i;
     for (i = 0; i < n; ++i) {
@@ -28,85 +47,85 @@ static void pendulum_newton_copy(pendulum_newton_real_t *PENDULUM_NEWTON_RESTRIC
 }
 
 /* F~(x): drift of the Taylor model. */
-void pendulum_newton_F(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT x, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT f)
+void pendulum_newton_F(const gd_real_t *GD_RESTRICT x, gd_real_t *GD_RESTRICT f)
 {
-    const pendulum_newton_real_t t0 = x[0] * x[0];
-    const pendulum_newton_real_t t1 = t0 * t0;
-    const pendulum_newton_real_t t2 = t1 * x[0];
-    const pendulum_newton_real_t t3 = t0 * x[0];
-    const pendulum_newton_real_t t4 = -PENDULUM_NEWTON_R(19.62) * x[0] - PENDULUM_NEWTON_R(0.1635) * t2 - PENDULUM_NEWTON_R(0.4) * x[1] + PENDULUM_NEWTON_R(3.27) * t3;
+    const gd_real_t t0 = x[0] * x[0];
+    const gd_real_t t1 = t0 * t0;
+    const gd_real_t t2 = t1 * x[0];
+    const gd_real_t t3 = t0 * x[0];
+    const gd_real_t t4 = -GD_R(19.62) * x[0] - GD_R(0.1635) * t2 - GD_R(0.4) * x[1] + GD_R(3.27) * t3;
     f[0] = x[1];
     f[1] = t4;
 }
 
 /* G~(x): input matrix of the Taylor model, row-major (NX, NU). */
-void pendulum_newton_G(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT x, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT g)
+void pendulum_newton_G(const gd_real_t *GD_RESTRICT x, gd_real_t *GD_RESTRICT g)
 {
     (void)x;
-    g[0] = PENDULUM_NEWTON_R(0.0);
-    g[1] = PENDULUM_NEWTON_R(4.0);
+    g[0] = GD_R(0.0);
+    g[1] = GD_R(4.0);
 }
 
 /* M(x) = G~ R^-1 G~^T, row-major (NX, NX). */
-void pendulum_newton_M(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT x, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT m)
+void pendulum_newton_M(const gd_real_t *GD_RESTRICT x, gd_real_t *GD_RESTRICT m)
 {
     (void)x;
-    m[0] = PENDULUM_NEWTON_R(0.0);
-    m[1] = PENDULUM_NEWTON_R(0.0);
-    m[2] = PENDULUM_NEWTON_R(0.0);
-    m[3] = PENDULUM_NEWTON_R(16.0);
+    m[0] = GD_R(0.0);
+    m[1] = GD_R(0.0);
+    m[2] = GD_R(0.0);
+    m[3] = GD_R(16.0);
 }
 
 /* u = -R^-1 G~^T(x) lam (eq. 5). */
-void pendulum_newton_control(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT x, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT lam, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT u)
+void pendulum_newton_control(const gd_real_t *GD_RESTRICT x, const gd_real_t *GD_RESTRICT lam, gd_real_t *GD_RESTRICT u)
 {
     (void)x;
-    const pendulum_newton_real_t t0 = PENDULUM_NEWTON_R(4.0) * lam[1];
-    const pendulum_newton_real_t t1 = -t0;
+    const gd_real_t t0 = GD_R(4.0) * lam[1];
+    const gd_real_t t1 = -t0;
     u[0] = t1;
 }
 
 /* d = M(x_o) Q_f (x_f - x_ref); Algorithms 1-3 step lam <- lam + mu d. */
-void pendulum_newton_descent(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT x_o, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT x_f, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT x_ref, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT d)
+void pendulum_newton_descent(const gd_real_t *GD_RESTRICT x_o, const gd_real_t *GD_RESTRICT x_f, const gd_real_t *GD_RESTRICT x_ref, gd_real_t *GD_RESTRICT d)
 {
     (void)x_o;
-    const pendulum_newton_real_t t0 = x_f[1] - x_ref[1];
-    const pendulum_newton_real_t t1 = PENDULUM_NEWTON_R(16.0) * t0;
-    d[0] = PENDULUM_NEWTON_R(0.0);
+    const gd_real_t t0 = x_f[1] - x_ref[1];
+    const gd_real_t t1 = GD_R(16.0) * t0;
+    d[0] = GD_R(0.0);
     d[1] = t1;
 }
 
 /* Tangent block at t = 0: d x0/d lam0 = 0, d lam0/d lam0 = I. */
-void pendulum_newton_newton_start(pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT sa0, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT sb0)
+void pendulum_newton_newton_start(gd_real_t *GD_RESTRICT sa0, gd_real_t *GD_RESTRICT sb0)
 {
-    sa0[0] = PENDULUM_NEWTON_R(0.0);
-    sa0[1] = PENDULUM_NEWTON_R(0.0);
-    sa0[2] = PENDULUM_NEWTON_R(0.0);
-    sa0[3] = PENDULUM_NEWTON_R(0.0);
-    sb0[0] = PENDULUM_NEWTON_R(1.0);
-    sb0[1] = PENDULUM_NEWTON_R(0.0);
-    sb0[2] = PENDULUM_NEWTON_R(0.0);
-    sb0[3] = PENDULUM_NEWTON_R(1.0);
+    sa0[0] = GD_R(0.0);
+    sa0[1] = GD_R(0.0);
+    sa0[2] = GD_R(0.0);
+    sa0[3] = GD_R(0.0);
+    sb0[0] = GD_R(1.0);
+    sb0[1] = GD_R(0.0);
+    sb0[2] = GD_R(0.0);
+    sb0[3] = GD_R(1.0);
 }
 
 /* cost.u_ref: the input the tracking cost penalises u about. */
-void pendulum_newton_newton_uref(pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT uref)
+void pendulum_newton_newton_uref(gd_real_t *GD_RESTRICT uref)
 {
-    uref[0] = PENDULUM_NEWTON_R(1.4495266136738707);
+    uref[0] = GD_R(1.4495266136738707);
 }
 
 /* Terminal residual x(T) - r (hard terminal). */
-void pendulum_newton_newton_residual(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT x, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT lam, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT r, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT res)
+void pendulum_newton_newton_residual(const gd_real_t *GD_RESTRICT x, const gd_real_t *GD_RESTRICT lam, const gd_real_t *GD_RESTRICT r, gd_real_t *GD_RESTRICT res)
 {
     (void)lam;
-    const pendulum_newton_real_t t0 = x[0] - r[0];
-    const pendulum_newton_real_t t1 = x[1] - r[1];
+    const gd_real_t t0 = x[0] - r[0];
+    const gd_real_t t1 = x[1] - r[1];
     res[0] = t0;
     res[1] = t1;
 }
 
 /* d res / d lam0, row-major (NX, NX), from the tangent block at T (direction-major: sx[j NX + k] = d x_k / d lam0_j). */
-void pendulum_newton_newton_jacobian(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT sx, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT sl, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT jac)
+void pendulum_newton_newton_jacobian(const gd_real_t *GD_RESTRICT sx, const gd_real_t *GD_RESTRICT sl, gd_real_t *GD_RESTRICT jac)
 {
     (void)sl;
     jac[0] = sx[0];
@@ -115,40 +134,10 @@ void pendulum_newton_newton_jacobian(const pendulum_newton_real_t *PENDULUM_NEWT
     jac[3] = sx[3];
 }
 
-/* Damped normal equations A = J^T J + (1e-14 tr(J^T J) / NX) I, g = -J^T res (row-major A). */
-void pendulum_newton_newton_normal(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT jac, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT res, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT A, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT g)
-{
-    const pendulum_newton_real_t t0 = jac[0] * jac[0];
-    const pendulum_newton_real_t t1 = jac[2] * jac[2];
-    const pendulum_newton_real_t t2 = t0 + t1;
-    const pendulum_newton_real_t t3 = jac[0] * jac[1];
-    const pendulum_newton_real_t t4 = jac[2] * jac[3];
-    const pendulum_newton_real_t t5 = t3 + t4;
-    const pendulum_newton_real_t t6 = jac[1] * jac[1];
-    const pendulum_newton_real_t t7 = jac[3] * jac[3];
-    const pendulum_newton_real_t t8 = t6 + t7;
-    const pendulum_newton_real_t t9 = t2 + t8;
-    const pendulum_newton_real_t t10 = PENDULUM_NEWTON_R(5e-15) * t9;
-    const pendulum_newton_real_t t11 = t10 + t2;
-    const pendulum_newton_real_t t12 = t10 + t8;
-    const pendulum_newton_real_t t13 = res[0] * jac[0];
-    const pendulum_newton_real_t t14 = res[1] * jac[2];
-    const pendulum_newton_real_t t15 = -t13 - t14;
-    const pendulum_newton_real_t t16 = res[0] * jac[1];
-    const pendulum_newton_real_t t17 = res[1] * jac[3];
-    const pendulum_newton_real_t t18 = -t16 - t17;
-    A[0] = t11;
-    A[1] = t5;
-    A[2] = t5;
-    A[3] = t12;
-    g[0] = t15;
-    g[1] = t18;
-}
-
 /* sum_(j = 0..k) a[j sa] b[(k - j) sb]: coefficient k of a Cauchy product */
-static pendulum_newton_real_t pendulum_newton_cauchy(const pendulum_newton_real_t *a, int sa, const pendulum_newton_real_t *b, int sb, int k)
+static gd_real_t gd_cauchy(const gd_real_t *a, int sa, const gd_real_t *b, int sb, int k)
 {
-    pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+    gd_real_t acc = GD_R(0.0);
     int j;
     for (j = 0; j <= k; ++j) {
         acc += a[j * sa] * b[(k - j) * sb];
@@ -157,9 +146,9 @@ static pendulum_newton_real_t pendulum_newton_cauchy(const pendulum_newton_real_
 }
 
 /* coefficient k of a Cauchy square: 2 sum_(j < k - j) a_j a_(k-j) (+ a_(k/2)^2) */
-static pendulum_newton_real_t pendulum_newton_cauchy_square(const pendulum_newton_real_t *a, int sa, int k)
+static gd_real_t pendulum_newton_cauchy_square(const gd_real_t *a, int sa, int k)
 {
-    pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+    gd_real_t acc = GD_R(0.0);
     int j;
     for (j = 0; 2 * j < k; ++j) {
         acc += a[j * sa] * a[(k - j) * sa];
@@ -175,70 +164,68 @@ static pendulum_newton_real_t pendulum_newton_cauchy_square(const pendulum_newto
  * Compact form: the body runs once per order k on the k-th coefficients (Lin
  * coefficient-wise, Mul as a Cauchy product, a square pairwise, Rate closing
  * x[k+1] = xdot[k] / (k+1)); at k = M only the stored series' part runs. */
-static void pendulum_newton_series_kernel(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT x0,
-    const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT lam0, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT a,
-    pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT b, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT c)
+static void pendulum_newton_series_kernel(const gd_real_t *GD_RESTRICT x0,
+    const gd_real_t *GD_RESTRICT lam0, gd_real_t *GD_RESTRICT a,
+    gd_real_t *GD_RESTRICT b, gd_real_t *GD_RESTRICT c)
 {
-    pendulum_newton_real_t s[PENDULUM_NEWTON_SERIES_NTEMPS][PENDULUM_NEWTON_SERIES_ORDER + 1];
+    gd_real_t s[PENDULUM_NEWTON_SERIES_NTEMPS][GD_SERIES_ORDER + 1];
     int i, k;
-    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX; ++i) {
-        a[i] = PENDULUM_NEWTON_R(0.0);
+    for (i = 0; i < (GD_SERIES_ORDER + 1) * GD_NX; ++i) {
+        a[i] = GD_R(0.0);
     }
-    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX; ++i) {
-        b[i] = PENDULUM_NEWTON_R(0.0);
+    for (i = 0; i < (GD_SERIES_ORDER + 1) * GD_NX; ++i) {
+        b[i] = GD_R(0.0);
     }
-    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU; ++i) {
-        c[i] = PENDULUM_NEWTON_R(0.0);
+    for (i = 0; i < (GD_SERIES_ORDER + 1) * GD_NU; ++i) {
+        c[i] = GD_R(0.0);
     }
-    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+    for (i = 0; i < GD_NX; ++i) {
         a[i] = x0[i];
     }
-    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
+    for (i = 0; i < GD_NX; ++i) {
         b[i] = lam0[i];
     }
     for (k = 0; ; ++k) {
-        s[0][k] = PENDULUM_NEWTON_R(4.0) * b[(k) * PENDULUM_NEWTON_NX + 1];
+        s[0][k] = GD_R(4.0) * b[(k) * GD_NX + 1];
         s[1][k] = -s[0][k];
-        c[k * PENDULUM_NEWTON_NU + 0] = s[1][k];
-        if (k == PENDULUM_NEWTON_SERIES_ORDER) {
+        c[k * GD_NU + 0] = s[1][k];
+        if (k == GD_SERIES_ORDER) {
             break;
         }
-        s[0][k] = pendulum_newton_cauchy_square(a + 0, PENDULUM_NEWTON_NX, k);
+        s[0][k] = pendulum_newton_cauchy_square(a + 0, GD_NX, k);
         s[2][k] = pendulum_newton_cauchy_square(s[0], 1, k);
-        s[3][k] = pendulum_newton_cauchy(s[2], 1, a + 0, PENDULUM_NEWTON_NX, k);
-        s[4][k] = pendulum_newton_cauchy(s[0], 1, a + 0, PENDULUM_NEWTON_NX, k);
-        s[5][k] = PENDULUM_NEWTON_R(4.0) * s[1][k] - PENDULUM_NEWTON_R(19.62) * a[(k) * PENDULUM_NEWTON_NX + 0] - PENDULUM_NEWTON_R(0.1635) * s[3][k] - PENDULUM_NEWTON_R(0.4) * a[(k) * PENDULUM_NEWTON_NX + 1] + PENDULUM_NEWTON_R(3.27) * s[4][k];
-        s[3][k] = (k == 0 ? -PENDULUM_NEWTON_R(19.62) : PENDULUM_NEWTON_R(0.0)) - PENDULUM_NEWTON_R(0.8175) * s[2][k] + PENDULUM_NEWTON_R(9.81) * s[0][k];
-        s[4][k] = pendulum_newton_cauchy(b + 1, PENDULUM_NEWTON_NX, s[3], 1, k);
-        s[6][k] = -a[(k) * PENDULUM_NEWTON_NX + 0] - s[4][k];
-        s[4][k] = -b[(k) * PENDULUM_NEWTON_NX + 0] - PENDULUM_NEWTON_R(0.1) * a[(k) * PENDULUM_NEWTON_NX + 1] + PENDULUM_NEWTON_R(0.4) * b[(k) * PENDULUM_NEWTON_NX + 1];
-        a[(k + 1) * PENDULUM_NEWTON_NX + 0] = a[(k) * PENDULUM_NEWTON_NX + 1] / (pendulum_newton_real_t)(k + 1);
-        a[(k + 1) * PENDULUM_NEWTON_NX + 1] = s[5][k] / (pendulum_newton_real_t)(k + 1);
-        b[(k + 1) * PENDULUM_NEWTON_NX + 0] = s[6][k] / (pendulum_newton_real_t)(k + 1);
-        b[(k + 1) * PENDULUM_NEWTON_NX + 1] = s[4][k] / (pendulum_newton_real_t)(k + 1);
+        s[3][k] = gd_cauchy(s[2], 1, a + 0, GD_NX, k);
+        s[4][k] = gd_cauchy(s[0], 1, a + 0, GD_NX, k);
+        s[5][k] = GD_R(4.0) * s[1][k] - GD_R(19.62) * a[(k) * GD_NX + 0] - GD_R(0.1635) * s[3][k] - GD_R(0.4) * a[(k) * GD_NX + 1] + GD_R(3.27) * s[4][k];
+        s[3][k] = (k == 0 ? -GD_R(19.62) : GD_R(0.0)) - GD_R(0.8175) * s[2][k] + GD_R(9.81) * s[0][k];
+        s[4][k] = gd_cauchy(b + 1, GD_NX, s[3], 1, k);
+        s[6][k] = -a[(k) * GD_NX + 0] - s[4][k];
+        s[4][k] = -b[(k) * GD_NX + 0] - GD_R(0.1) * a[(k) * GD_NX + 1] + GD_R(0.4) * b[(k) * GD_NX + 1];
+        a[(k + 1) * GD_NX + 0] = a[(k) * GD_NX + 1] / (gd_real_t)(k + 1);
+        a[(k + 1) * GD_NX + 1] = s[5][k] / (gd_real_t)(k + 1);
+        b[(k + 1) * GD_NX + 0] = s[6][k] / (gd_real_t)(k + 1);
+        b[(k + 1) * GD_NX + 1] = s[4][k] / (gd_real_t)(k + 1);
     }
 }
 
 /* Power series of x(t), lam(t), u(t) of the tracking PMP system (algorithm newton) from x0, lam0, the reference r and the input offset uref.
- * Compact form: the body runs once per order k on the k-th coefficients (Lin
- * coefficient-wise, Mul as a Cauchy product, a square pairwise, Rate closing
- * x[k+1] = xdot[k] / (k+1)); at k = M only the stored series' part runs. */
-static void pendulum_newton_newton_series(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT x0,
-    const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT lam0,
-    const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT r,
-    const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT uref, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT a,
-    pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT b, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT c)
+ * Compact form, as the first series kernel's above. */
+static void pendulum_newton_newton_series_rows(const gd_real_t *GD_RESTRICT x0,
+    const gd_real_t *GD_RESTRICT lam0,
+    const gd_real_t *GD_RESTRICT r,
+    const gd_real_t *GD_RESTRICT uref, gd_real_t *GD_RESTRICT a,
+    gd_real_t *GD_RESTRICT b, gd_real_t *GD_RESTRICT c,
+    gd_real_t s[][GD_SERIES_ORDER + 1])
 {
-    pendulum_newton_real_t s[7][PENDULUM_NEWTON_SERIES_ORDER + 1];
     int i, k;
-    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 2; ++i) {
-        a[i] = PENDULUM_NEWTON_R(0.0);
+    for (i = 0; i < (GD_SERIES_ORDER + 1) * 2; ++i) {
+        a[i] = GD_R(0.0);
     }
-    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 2; ++i) {
-        b[i] = PENDULUM_NEWTON_R(0.0);
+    for (i = 0; i < (GD_SERIES_ORDER + 1) * 2; ++i) {
+        b[i] = GD_R(0.0);
     }
-    for (i = 0; i < (PENDULUM_NEWTON_SERIES_ORDER + 1) * 1; ++i) {
-        c[i] = PENDULUM_NEWTON_R(0.0);
+    for (i = 0; i < (GD_SERIES_ORDER + 1) * 1; ++i) {
+        c[i] = GD_R(0.0);
     }
     for (i = 0; i < 2; ++i) {
         a[i] = x0[i];
@@ -247,68 +234,61 @@ static void pendulum_newton_newton_series(const pendulum_newton_real_t *PENDULUM
         b[i] = lam0[i];
     }
     for (k = 0; ; ++k) {
-        s[0][k] = PENDULUM_NEWTON_R(4.0) * b[(k) * 2 + 1];
+        s[0][k] = GD_R(4.0) * b[(k) * 2 + 1];
         s[1][k] = -s[0][k];
-        s[0][k] = (k == 0 ? uref[0] : PENDULUM_NEWTON_R(0.0)) + s[1][k];
+        s[0][k] = (k == 0 ? uref[0] : GD_R(0.0)) + s[1][k];
         c[k * 1 + 0] = s[0][k];
-        if (k == PENDULUM_NEWTON_SERIES_ORDER) {
+        if (k == GD_SERIES_ORDER) {
             break;
         }
         s[1][k] = pendulum_newton_cauchy_square(a + 0, 2, k);
         s[2][k] = pendulum_newton_cauchy_square(s[1], 1, k);
-        s[3][k] = pendulum_newton_cauchy(s[2], 1, a + 0, 2, k);
-        s[4][k] = pendulum_newton_cauchy(s[1], 1, a + 0, 2, k);
-        s[5][k] = PENDULUM_NEWTON_R(4.0) * s[0][k] - PENDULUM_NEWTON_R(19.62) * a[(k) * 2 + 0] - PENDULUM_NEWTON_R(0.1635) * s[3][k] - PENDULUM_NEWTON_R(0.4) * a[(k) * 2 + 1] + PENDULUM_NEWTON_R(3.27) * s[4][k];
-        s[3][k] = pendulum_newton_cauchy(b + 1, 2, s[1], 1, k);
-        s[4][k] = pendulum_newton_cauchy(b + 1, 2, s[2], 1, k);
-        s[6][k] = (k == 0 ? r[0] : PENDULUM_NEWTON_R(0.0)) - a[(k) * 2 + 0] + PENDULUM_NEWTON_R(19.62) * b[(k) * 2 + 1] - PENDULUM_NEWTON_R(9.81) * s[3][k] + PENDULUM_NEWTON_R(0.8175) * s[4][k];
-        s[3][k] = -b[(k) * 2 + 0] - PENDULUM_NEWTON_R(0.1) * a[(k) * 2 + 1] + PENDULUM_NEWTON_R(0.1) * (k == 0 ? r[1] : PENDULUM_NEWTON_R(0.0)) + PENDULUM_NEWTON_R(0.4) * b[(k) * 2 + 1];
-        a[(k + 1) * 2 + 0] = a[(k) * 2 + 1] / (pendulum_newton_real_t)(k + 1);
-        a[(k + 1) * 2 + 1] = s[5][k] / (pendulum_newton_real_t)(k + 1);
-        b[(k + 1) * 2 + 0] = s[6][k] / (pendulum_newton_real_t)(k + 1);
-        b[(k + 1) * 2 + 1] = s[3][k] / (pendulum_newton_real_t)(k + 1);
+        s[3][k] = gd_cauchy(s[2], 1, a + 0, 2, k);
+        s[4][k] = gd_cauchy(s[1], 1, a + 0, 2, k);
+        s[5][k] = GD_R(4.0) * s[0][k] - GD_R(19.62) * a[(k) * 2 + 0] - GD_R(0.1635) * s[3][k] - GD_R(0.4) * a[(k) * 2 + 1] + GD_R(3.27) * s[4][k];
+        s[3][k] = gd_cauchy(b + 1, 2, s[1], 1, k);
+        s[4][k] = gd_cauchy(b + 1, 2, s[2], 1, k);
+        s[6][k] = (k == 0 ? r[0] : GD_R(0.0)) - a[(k) * 2 + 0] + GD_R(19.62) * b[(k) * 2 + 1] - GD_R(9.81) * s[3][k] + GD_R(0.8175) * s[4][k];
+        s[3][k] = -b[(k) * 2 + 0] - GD_R(0.1) * a[(k) * 2 + 1] + GD_R(0.1) * (k == 0 ? r[1] : GD_R(0.0)) + GD_R(0.4) * b[(k) * 2 + 1];
+        a[(k + 1) * 2 + 0] = a[(k) * 2 + 1] / (gd_real_t)(k + 1);
+        a[(k + 1) * 2 + 1] = s[5][k] / (gd_real_t)(k + 1);
+        b[(k + 1) * 2 + 0] = s[6][k] / (gd_real_t)(k + 1);
+        b[(k + 1) * 2 + 1] = s[3][k] / (gd_real_t)(k + 1);
     }
 }
 
-/* Forward sensitivities of newton_series along 2 direction(s), with its own series (order 4).
- * Compact form: the body runs once per order k on the k-th coefficients (Lin
- * coefficient-wise, Mul as a Cauchy product, a square pairwise, Rate closing
- * x[k+1] = xdot[k] / (k+1)); at k = M only the stored series' part runs. */
-static void pendulum_newton_newton_tangent(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT x0,
-    const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT lam0,
-    const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT r,
-    const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT uref,
-    const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT dx0,
-    const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT dlam0, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT a,
-    pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT b, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT c,
-    pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT da, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT db,
-    pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT dc)
+static void pendulum_newton_newton_series(const gd_real_t *GD_RESTRICT x0,
+    const gd_real_t *GD_RESTRICT lam0,
+    const gd_real_t *GD_RESTRICT r,
+    const gd_real_t *GD_RESTRICT uref, gd_real_t *GD_RESTRICT a,
+    gd_real_t *GD_RESTRICT b, gd_real_t *GD_RESTRICT c)
 {
-    pendulum_newton_real_t s[10][4 + 1];
+    gd_real_t s[7][GD_SERIES_ORDER + 1];
+    pendulum_newton_newton_series_rows(x0, lam0, r, uref, a, b, c, s);
+}
+
+/* Forward sensitivities of newton_series along 2 direction(s), with its own series (order 8).
+ * Compact form, as the first series kernel's above. */
+static void pendulum_newton_newton_tangent(const gd_real_t *GD_RESTRICT x0,
+    const gd_real_t *GD_RESTRICT lam0,
+    const gd_real_t *GD_RESTRICT r,
+    const gd_real_t *GD_RESTRICT uref,
+    const gd_real_t *GD_RESTRICT dx0,
+    const gd_real_t *GD_RESTRICT dlam0, gd_real_t *GD_RESTRICT a,
+    gd_real_t *GD_RESTRICT b, gd_real_t *GD_RESTRICT c,
+    gd_real_t *GD_RESTRICT da, gd_real_t *GD_RESTRICT db,
+    gd_real_t *GD_RESTRICT dc)
+{
+    gd_real_t s[10][GD_SERIES_ORDER + 1];
     int i, k, jd;
-    for (i = 0; i < (4 + 1) * 2; ++i) {
-        a[i] = PENDULUM_NEWTON_R(0.0);
+    for (i = 0; i < (GD_SERIES_ORDER + 1) * 4; ++i) {
+        da[i] = GD_R(0.0);
     }
-    for (i = 0; i < (4 + 1) * 2; ++i) {
-        b[i] = PENDULUM_NEWTON_R(0.0);
+    for (i = 0; i < (GD_SERIES_ORDER + 1) * 4; ++i) {
+        db[i] = GD_R(0.0);
     }
-    for (i = 0; i < (4 + 1) * 1; ++i) {
-        c[i] = PENDULUM_NEWTON_R(0.0);
-    }
-    for (i = 0; i < (4 + 1) * 4; ++i) {
-        da[i] = PENDULUM_NEWTON_R(0.0);
-    }
-    for (i = 0; i < (4 + 1) * 4; ++i) {
-        db[i] = PENDULUM_NEWTON_R(0.0);
-    }
-    for (i = 0; i < (4 + 1) * 2; ++i) {
-        dc[i] = PENDULUM_NEWTON_R(0.0);
-    }
-    for (i = 0; i < 2; ++i) {
-        a[i] = x0[i];
-    }
-    for (i = 0; i < 2; ++i) {
-        b[i] = lam0[i];
+    for (i = 0; i < (GD_SERIES_ORDER + 1) * 2; ++i) {
+        dc[i] = GD_R(0.0);
     }
     for (i = 0; i < 4; ++i) {
         da[i] = dx0[i];
@@ -316,96 +296,75 @@ static void pendulum_newton_newton_tangent(const pendulum_newton_real_t *PENDULU
     for (i = 0; i < 4; ++i) {
         db[i] = dlam0[i];
     }
-    for (k = 0; ; ++k) {
-        s[0][k] = PENDULUM_NEWTON_R(4.0) * b[(k) * 2 + 1];
-        s[1][k] = -s[0][k];
-        s[0][k] = (k == 0 ? uref[0] : PENDULUM_NEWTON_R(0.0)) + s[1][k];
-        c[k * 1 + 0] = s[0][k];
-        if (k == 4) {
-            break;
-        }
-        s[1][k] = pendulum_newton_cauchy_square(a + 0, 2, k);
-        s[2][k] = pendulum_newton_cauchy_square(s[1], 1, k);
-        s[3][k] = pendulum_newton_cauchy(s[2], 1, a + 0, 2, k);
-        s[4][k] = pendulum_newton_cauchy(s[1], 1, a + 0, 2, k);
-        s[5][k] = PENDULUM_NEWTON_R(4.0) * s[0][k] - PENDULUM_NEWTON_R(19.62) * a[(k) * 2 + 0] - PENDULUM_NEWTON_R(0.1635) * s[3][k] - PENDULUM_NEWTON_R(0.4) * a[(k) * 2 + 1] + PENDULUM_NEWTON_R(3.27) * s[4][k];
-        s[3][k] = pendulum_newton_cauchy(b + 1, 2, s[1], 1, k);
-        s[4][k] = pendulum_newton_cauchy(b + 1, 2, s[2], 1, k);
-        s[6][k] = (k == 0 ? r[0] : PENDULUM_NEWTON_R(0.0)) - a[(k) * 2 + 0] + PENDULUM_NEWTON_R(19.62) * b[(k) * 2 + 1] - PENDULUM_NEWTON_R(9.81) * s[3][k] + PENDULUM_NEWTON_R(0.8175) * s[4][k];
-        s[3][k] = -b[(k) * 2 + 0] - PENDULUM_NEWTON_R(0.1) * a[(k) * 2 + 1] + PENDULUM_NEWTON_R(0.1) * (k == 0 ? r[1] : PENDULUM_NEWTON_R(0.0)) + PENDULUM_NEWTON_R(0.4) * b[(k) * 2 + 1];
-        a[(k + 1) * 2 + 0] = a[(k) * 2 + 1] / (pendulum_newton_real_t)(k + 1);
-        a[(k + 1) * 2 + 1] = s[5][k] / (pendulum_newton_real_t)(k + 1);
-        b[(k + 1) * 2 + 0] = s[6][k] / (pendulum_newton_real_t)(k + 1);
-        b[(k + 1) * 2 + 1] = s[3][k] / (pendulum_newton_real_t)(k + 1);
-    }
+    pendulum_newton_newton_series_rows(x0, lam0, r, uref, a, b, c, s);
     for (jd = 0; jd < 2; ++jd) {
         for (k = 0; ; ++k) {
-            s[0][k] = PENDULUM_NEWTON_R(4.0) * db[(k) * 4 + jd * 2 + 1];
+            s[0][k] = GD_R(4.0) * db[(k) * 4 + jd * 2 + 1];
             s[3][k] = -s[0][k];
             s[0][k] = s[3][k];
             dc[k * 2 + jd * 1 + 0] = s[0][k];
-            if (k == 4) {
+            if (k == GD_SERIES_ORDER) {
                 break;
             }
-            s[3][k] = pendulum_newton_cauchy(a + 0, 2, da + jd * 2 + 0, 4, k);
-            s[4][k] = PENDULUM_NEWTON_R(2.0) * s[3][k];
-            s[3][k] = pendulum_newton_cauchy(s[1], 1, s[4], 1, k);
-            s[5][k] = PENDULUM_NEWTON_R(2.0) * s[3][k];
-            s[3][k] = pendulum_newton_cauchy(s[2], 1, da + jd * 2 + 0, 4, k);
-            s[6][k] = pendulum_newton_cauchy(a + 0, 2, s[5], 1, k);
+            s[3][k] = gd_cauchy(a + 0, 2, da + jd * 2 + 0, 4, k);
+            s[4][k] = GD_R(2.0) * s[3][k];
+            s[3][k] = gd_cauchy(s[1], 1, s[4], 1, k);
+            s[5][k] = GD_R(2.0) * s[3][k];
+            s[3][k] = gd_cauchy(s[2], 1, da + jd * 2 + 0, 4, k);
+            s[6][k] = gd_cauchy(a + 0, 2, s[5], 1, k);
             s[7][k] = s[3][k] + s[6][k];
-            s[3][k] = pendulum_newton_cauchy(s[1], 1, da + jd * 2 + 0, 4, k);
-            s[6][k] = pendulum_newton_cauchy(a + 0, 2, s[4], 1, k);
+            s[3][k] = gd_cauchy(s[1], 1, da + jd * 2 + 0, 4, k);
+            s[6][k] = gd_cauchy(a + 0, 2, s[4], 1, k);
             s[8][k] = s[3][k] + s[6][k];
-            s[3][k] = PENDULUM_NEWTON_R(4.0) * s[0][k] - PENDULUM_NEWTON_R(19.62) * da[(k) * 4 + jd * 2 + 0] - PENDULUM_NEWTON_R(0.1635) * s[7][k] - PENDULUM_NEWTON_R(0.4) * da[(k) * 4 + jd * 2 + 1] + PENDULUM_NEWTON_R(3.27) * s[8][k];
-            s[6][k] = pendulum_newton_cauchy(b + 1, 2, s[4], 1, k);
-            s[7][k] = pendulum_newton_cauchy(s[1], 1, db + jd * 2 + 1, 4, k);
+            s[3][k] = GD_R(4.0) * s[0][k] - GD_R(19.62) * da[(k) * 4 + jd * 2 + 0] - GD_R(0.1635) * s[7][k] - GD_R(0.4) * da[(k) * 4 + jd * 2 + 1] + GD_R(3.27) * s[8][k];
+            s[6][k] = gd_cauchy(b + 1, 2, s[4], 1, k);
+            s[7][k] = gd_cauchy(s[1], 1, db + jd * 2 + 1, 4, k);
             s[8][k] = s[6][k] + s[7][k];
-            s[6][k] = pendulum_newton_cauchy(b + 1, 2, s[5], 1, k);
-            s[7][k] = pendulum_newton_cauchy(s[2], 1, db + jd * 2 + 1, 4, k);
+            s[6][k] = gd_cauchy(b + 1, 2, s[5], 1, k);
+            s[7][k] = gd_cauchy(s[2], 1, db + jd * 2 + 1, 4, k);
             s[9][k] = s[6][k] + s[7][k];
-            s[6][k] = -da[(k) * 4 + jd * 2 + 0] + PENDULUM_NEWTON_R(19.62) * db[(k) * 4 + jd * 2 + 1] - PENDULUM_NEWTON_R(9.81) * s[8][k] + PENDULUM_NEWTON_R(0.8175) * s[9][k];
-            s[7][k] = -db[(k) * 4 + jd * 2 + 0] - PENDULUM_NEWTON_R(0.1) * da[(k) * 4 + jd * 2 + 1] + PENDULUM_NEWTON_R(0.4) * db[(k) * 4 + jd * 2 + 1];
-            da[(k + 1) * 4 + jd * 2 + 0] = da[(k) * 4 + jd * 2 + 1] / (pendulum_newton_real_t)(k + 1);
-            da[(k + 1) * 4 + jd * 2 + 1] = s[3][k] / (pendulum_newton_real_t)(k + 1);
-            db[(k + 1) * 4 + jd * 2 + 0] = s[6][k] / (pendulum_newton_real_t)(k + 1);
-            db[(k + 1) * 4 + jd * 2 + 1] = s[7][k] / (pendulum_newton_real_t)(k + 1);
+            s[6][k] = -da[(k) * 4 + jd * 2 + 0] + GD_R(19.62) * db[(k) * 4 + jd * 2 + 1] - GD_R(9.81) * s[8][k] + GD_R(0.8175) * s[9][k];
+            s[7][k] = -db[(k) * 4 + jd * 2 + 0] - GD_R(0.1) * da[(k) * 4 + jd * 2 + 1] + GD_R(0.4) * db[(k) * 4 + jd * 2 + 1];
+            da[(k + 1) * 4 + jd * 2 + 0] = da[(k) * 4 + jd * 2 + 1] / (gd_real_t)(k + 1);
+            da[(k + 1) * 4 + jd * 2 + 1] = s[3][k] / (gd_real_t)(k + 1);
+            db[(k + 1) * 4 + jd * 2 + 0] = s[6][k] / (gd_real_t)(k + 1);
+            db[(k + 1) * 4 + jd * 2 + 1] = s[7][k] / (gd_real_t)(k + 1);
         }
     }
 }
 
-void pendulum_newton_series_coefficients(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT x0, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT lam0,
-    pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT a, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT b)
+void pendulum_newton_series_coefficients(const gd_real_t *GD_RESTRICT x0, const gd_real_t *GD_RESTRICT lam0,
+    gd_real_t *GD_RESTRICT a, gd_real_t *GD_RESTRICT b)
 {
-    pendulum_newton_real_t c[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
+    gd_real_t c[(GD_SERIES_ORDER + 1) * GD_NU];
     pendulum_newton_series_kernel(x0, lam0, a, b, c);
 }
 
-void pendulum_newton_input_coefficients(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT x0, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT lam0,
-    pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT c)
+void pendulum_newton_input_coefficients(const gd_real_t *GD_RESTRICT x0, const gd_real_t *GD_RESTRICT lam0,
+    gd_real_t *GD_RESTRICT c)
 {
-    pendulum_newton_real_t a[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t b[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX];
+    gd_real_t a[(GD_SERIES_ORDER + 1) * GD_NX];
+    gd_real_t b[(GD_SERIES_ORDER + 1) * GD_NX];
     pendulum_newton_series_kernel(x0, lam0, a, b, c);
 }
 
 /* sum_k coef[k][i] t^k by Horner's rule, coef (rows, n); mean: sum_k coef[k][i] t^k / (k + 1),
  * the mean of the series over [0, t]. */
-static void pendulum_newton_horner(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT coef, int rows, int n, pendulum_newton_real_t t, int mean,
-    pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT out)
+static void gd_horner(const gd_real_t *GD_RESTRICT coef, int rows, int n, gd_real_t t, int mean,
+    gd_real_t *GD_RESTRICT out)
 {
     int i, k;
     for (i = 0; i < n; ++i) {
-        pendulum_newton_real_t acc = PENDULUM_NEWTON_R(0.0);
+        gd_real_t acc = GD_R(0.0);
         for (k = rows - 1; k >= 0; --k) {
-            acc = acc * t + (mean ? coef[k * n + i] / (pendulum_newton_real_t)(k + 1) : coef[k * n + i]);
+            acc = acc * t + (mean ? coef[k * n + i] / (gd_real_t)(k + 1) : coef[k * n + i]);
         }
         out[i] = acc;
     }
 }
 
 /* dst = a + alpha b (dst may be a) */
-static void pendulum_newton_axpy(pendulum_newton_real_t *dst, const pendulum_newton_real_t *a, pendulum_newton_real_t alpha, const pendulum_newton_real_t *b, int n)
+static void gd_axpy(gd_real_t *dst, const gd_real_t *a, gd_real_t alpha, const gd_real_t *b, int n)
 {
     int i;
     for (i = 0; i < n; ++i) {
@@ -413,7 +372,7 @@ static void pendulum_newton_axpy(pendulum_newton_real_t *dst, const pendulum_new
     }
 }
 
-static void pendulum_newton_fill(pendulum_newton_real_t *dst, pendulum_newton_real_t value, int n)
+static void gd_fill(gd_real_t *dst, gd_real_t value, int n)
 {
     int i;
     for (i = 0; i < n; ++i) {
@@ -422,7 +381,7 @@ static void pendulum_newton_fill(pendulum_newton_real_t *dst, pendulum_newton_re
 }
 
 /* acc + a . b, summed left to right */
-static pendulum_newton_real_t pendulum_newton_dot(const pendulum_newton_real_t *a, const pendulum_newton_real_t *b, int n, pendulum_newton_real_t acc)
+static gd_real_t gd_dot(const gd_real_t *a, const gd_real_t *b, int n, gd_real_t acc)
 {
     int i;
     for (i = 0; i < n; ++i) {
@@ -431,21 +390,21 @@ static pendulum_newton_real_t pendulum_newton_dot(const pendulum_newton_real_t *
     return acc;
 }
 
-void pendulum_newton_series(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT x0, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT lam0, pendulum_newton_real_t t,
-    pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT x, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT lam)
+void pendulum_newton_series(const gd_real_t *GD_RESTRICT x0, const gd_real_t *GD_RESTRICT lam0, gd_real_t t,
+    gd_real_t *GD_RESTRICT x, gd_real_t *GD_RESTRICT lam)
 {
-    pendulum_newton_real_t a[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t b[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX];
-    pendulum_newton_real_t c[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
+    gd_real_t a[(GD_SERIES_ORDER + 1) * GD_NX];
+    gd_real_t b[(GD_SERIES_ORDER + 1) * GD_NX];
+    gd_real_t c[(GD_SERIES_ORDER + 1) * GD_NU];
     pendulum_newton_series_kernel(x0, lam0, a, b, c);
-    pendulum_newton_horner(a, PENDULUM_NEWTON_SERIES_ORDER + 1, PENDULUM_NEWTON_NX, t, 0, x);
-    pendulum_newton_horner(b, PENDULUM_NEWTON_SERIES_ORDER + 1, PENDULUM_NEWTON_NX, t, 0, lam);
+    gd_horner(a, GD_SERIES_ORDER + 1, GD_NX, t, 0, x);
+    gd_horner(b, GD_SERIES_ORDER + 1, GD_NX, t, 0, lam);
 }
 
-static void pendulum_newton_solve(int n, int r, pendulum_newton_real_t x[], const pendulum_newton_real_t A[], const pendulum_newton_real_t b[], int *st)
+static void pendulum_newton_solve(int n, int r, gd_real_t x[], const gd_real_t A[], const gd_real_t b[], int *st)
 {
     int i, j, l, piv;
-    pendulum_newton_real_t w[2 * 2], f, acc;
+    gd_real_t w[2 * 2], f, acc;
     for (i = 0; i < n * n; ++i) {
         w[i] = A[i];
     }
@@ -456,11 +415,11 @@ static void pendulum_newton_solve(int n, int r, pendulum_newton_real_t x[], cons
     for (j = 0; j < n && *st == 0; ++j) {
         piv = j;
         for (i = j + 1; i < n; ++i) {
-            if ((w[i * n + j] < PENDULUM_NEWTON_R(0.0) ? -w[i * n + j] : w[i * n + j]) > (w[piv * n + j] < PENDULUM_NEWTON_R(0.0) ? -w[piv * n + j] : w[piv * n + j])) {
+            if ((w[i * n + j] < GD_R(0.0) ? -w[i * n + j] : w[i * n + j]) > (w[piv * n + j] < GD_R(0.0) ? -w[piv * n + j] : w[piv * n + j])) {
                 piv = i;
             }
         }
-        if (!(w[piv * n + j] < PENDULUM_NEWTON_R(0.0) || w[piv * n + j] > PENDULUM_NEWTON_R(0.0)) || !isfinite(w[piv * n + j])) {
+        if (!(w[piv * n + j] < GD_R(0.0) || w[piv * n + j] > GD_R(0.0)) || !isfinite(w[piv * n + j])) {
             *st = 1;
             break;
         }
@@ -495,128 +454,162 @@ static void pendulum_newton_solve(int n, int r, pendulum_newton_real_t x[], cons
             x[j * r + piv] = acc / w[j * n + j];
         }
     }
-    if (*st == 0 && !pendulum_newton_all_finite(x, n * r)) {
+    if (*st == 0 && !gd_all_finite(x, n * r)) {
         *st = 1;
     }
 }
 
 /* x(T), lam(T) from (x0, lam) over the sub-intervals (reference xr at the nodes). */
-static int pendulum_newton_shoot(const pendulum_newton_real_t lam[],
-    const pendulum_newton_real_t x0[], const pendulum_newton_real_t xr[],
-    const pendulum_newton_real_t uref[], pendulum_newton_real_t xs[], pendulum_newton_real_t ls[],
-    pendulum_newton_real_t coef[], pendulum_newton_real_t next[])
+static int pendulum_newton_shoot(const gd_real_t lam[],
+    const gd_real_t x0[], const gd_real_t xr[],
+    const gd_real_t uref[], gd_real_t xs[], gd_real_t ls[],
+    gd_real_t coef[], gd_real_t next[])
 {
-    pendulum_newton_real_t a[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX],
-        b[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX],
-        cs[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU], rs[PENDULUM_NEWTON_NX];
+    gd_real_t a[(GD_SERIES_ORDER + 1) * GD_NX],
+        b[(GD_SERIES_ORDER + 1) * GD_NX],
+        cs[(GD_SERIES_ORDER + 1) * GD_NU], rs[GD_NX];
     int seg;
     int i;
-    pendulum_newton_copy(xs, x0, PENDULUM_NEWTON_NX);
-    pendulum_newton_copy(ls, lam, PENDULUM_NEWTON_NX);
+    gd_copy(xs, x0, GD_NX);
+    gd_copy(ls, lam, GD_NX);
     for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            rs[i] = PENDULUM_NEWTON_R(0.5) * (xr[(long)(seg) * PENDULUM_NEWTON_NX + i] + xr[(long)(seg) * PENDULUM_NEWTON_NX + PENDULUM_NEWTON_NX + i]);
+        for (i = 0; i < GD_NX; ++i) {
+            rs[i] = GD_R(0.5) * (xr[(long)(seg) * GD_NX + i] + xr[(long)(seg) * GD_NX + GD_NX + i]);
         }
         pendulum_newton_newton_series(xs, ls, rs, uref, a, b, cs);
         if (seg < 1) {
-            pendulum_newton_copy(coef, cs, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
-            pendulum_newton_horner(b, PENDULUM_NEWTON_SERIES_ORDER + 1, PENDULUM_NEWTON_NX, PENDULUM_NEWTON_SAMPLE_TIME, 0, next);
+            gd_copy(coef, cs, (GD_SERIES_ORDER + 1) * GD_NU);
+            gd_horner(b, GD_SERIES_ORDER + 1, GD_NX, PENDULUM_NEWTON_SAMPLE_TIME, 0, next);
         }
-        pendulum_newton_horner(a, PENDULUM_NEWTON_SERIES_ORDER + 1, PENDULUM_NEWTON_NX, PENDULUM_NEWTON_SUB_INTERVAL, 0, xs);
-        pendulum_newton_horner(b, PENDULUM_NEWTON_SERIES_ORDER + 1, PENDULUM_NEWTON_NX, PENDULUM_NEWTON_SUB_INTERVAL, 0, ls);
+        gd_horner(a, GD_SERIES_ORDER + 1, GD_NX, GD_SUB_INTERVAL, 0, xs);
+        gd_horner(b, GD_SERIES_ORDER + 1, GD_NX, GD_SUB_INTERVAL, 0, ls);
     }
     return 0;
 }
 
 /* x(T), lam(T) and the tangent block from (x0, lam) over the sub-intervals (reference xr at the
  * nodes). */
-static int pendulum_newton_shoot_tangent(const pendulum_newton_real_t lam[],
-    const pendulum_newton_real_t x0[], const pendulum_newton_real_t xr[],
-    const pendulum_newton_real_t uref[], pendulum_newton_real_t xs[], pendulum_newton_real_t ls[],
-    pendulum_newton_real_t sx[], pendulum_newton_real_t sl[], pendulum_newton_real_t coef[],
-    pendulum_newton_real_t next[])
+static int pendulum_newton_shoot_tangent(const gd_real_t lam[],
+    const gd_real_t x0[], const gd_real_t xr[],
+    const gd_real_t uref[], gd_real_t xs[], gd_real_t ls[],
+    gd_real_t sx[], gd_real_t sl[], gd_real_t coef[],
+    gd_real_t next[])
 {
-    pendulum_newton_real_t a[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX],
-        b[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX],
-        cs[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU], ja[5 * PENDULUM_NEWTON_NX],
-        jb[5 * PENDULUM_NEWTON_NX], jc[5 * PENDULUM_NEWTON_NU], da[5 * 4], db[5 * 4], dcs[5 * 2],
-        rs[PENDULUM_NEWTON_NX];
+    gd_real_t a[(GD_SERIES_ORDER + 1) * GD_NX],
+        b[(GD_SERIES_ORDER + 1) * GD_NX],
+        cs[(GD_SERIES_ORDER + 1) * GD_NU], da[9 * 4], db[9 * 4], dcs[9 * 2],
+        rs[GD_NX];
     int seg;
     int i;
-    pendulum_newton_copy(xs, x0, PENDULUM_NEWTON_NX);
-    pendulum_newton_copy(ls, lam, PENDULUM_NEWTON_NX);
+    gd_copy(xs, x0, GD_NX);
+    gd_copy(ls, lam, GD_NX);
     pendulum_newton_newton_start(sx, sl);
     for (seg = 0; seg < PENDULUM_NEWTON_INTERVALS; ++seg) {
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            rs[i] = PENDULUM_NEWTON_R(0.5) * (xr[(long)(seg) * PENDULUM_NEWTON_NX + i] + xr[(long)(seg) * PENDULUM_NEWTON_NX + PENDULUM_NEWTON_NX + i]);
+        for (i = 0; i < GD_NX; ++i) {
+            rs[i] = GD_R(0.5) * (xr[(long)(seg) * GD_NX + i] + xr[(long)(seg) * GD_NX + GD_NX + i]);
         }
-        pendulum_newton_newton_series(xs, ls, rs, uref, a, b, cs);
-        pendulum_newton_newton_tangent(xs, ls, rs, uref, sx, sl, ja, jb, jc, da, db, dcs);
+        pendulum_newton_newton_tangent(xs, ls, rs, uref, sx, sl, a, b, cs, da, db, dcs);
         if (seg < 1) {
-            pendulum_newton_copy(coef, cs, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
-            pendulum_newton_horner(b, PENDULUM_NEWTON_SERIES_ORDER + 1, PENDULUM_NEWTON_NX, PENDULUM_NEWTON_SAMPLE_TIME, 0, next);
+            gd_copy(coef, cs, (GD_SERIES_ORDER + 1) * GD_NU);
+            gd_horner(b, GD_SERIES_ORDER + 1, GD_NX, PENDULUM_NEWTON_SAMPLE_TIME, 0, next);
         }
-        pendulum_newton_horner(a, PENDULUM_NEWTON_SERIES_ORDER + 1, PENDULUM_NEWTON_NX, PENDULUM_NEWTON_SUB_INTERVAL, 0, xs);
-        pendulum_newton_horner(b, PENDULUM_NEWTON_SERIES_ORDER + 1, PENDULUM_NEWTON_NX, PENDULUM_NEWTON_SUB_INTERVAL, 0, ls);
-        pendulum_newton_horner(da, 5, 4, PENDULUM_NEWTON_SUB_INTERVAL, 0, sx);
-        pendulum_newton_horner(db, 5, 4, PENDULUM_NEWTON_SUB_INTERVAL, 0, sl);
+        gd_horner(a, GD_SERIES_ORDER + 1, GD_NX, GD_SUB_INTERVAL, 0, xs);
+        gd_horner(b, GD_SERIES_ORDER + 1, GD_NX, GD_SUB_INTERVAL, 0, ls);
+        gd_horner(da, GD_SERIES_ORDER + 1, 4, GD_SUB_INTERVAL, 0, sx);
+        gd_horner(db, GD_SERIES_ORDER + 1, 4, GD_SUB_INTERVAL, 0, sl);
     }
     return 0;
 }
 
 /* r2 = |res|^2 at lam, the line search's merit (and coef, next there, without the box). */
-static int pendulum_newton_newton_merit(const pendulum_newton_real_t lam[],
-    const pendulum_newton_real_t x0[], const pendulum_newton_real_t xr[],
-    const pendulum_newton_real_t r_end[], const pendulum_newton_real_t uref[],
-    pendulum_newton_real_t *r2, pendulum_newton_real_t coef[], pendulum_newton_real_t next[])
+static int pendulum_newton_newton_merit(const gd_real_t lam[],
+    const gd_real_t x0[], const gd_real_t xr[],
+    const gd_real_t r_end[], const gd_real_t uref[],
+    gd_real_t *r2, gd_real_t coef[], gd_real_t next[])
 {
-    pendulum_newton_real_t xs[PENDULUM_NEWTON_NX], ls[PENDULUM_NEWTON_NX], res[PENDULUM_NEWTON_NX];
+    gd_real_t xs[GD_NX], ls[GD_NX], res[GD_NX];
     (void)pendulum_newton_shoot(lam, x0, xr, uref, xs, ls, coef, next);
     pendulum_newton_newton_residual(xs, ls, r_end, res);
-    *r2 = pendulum_newton_dot(res, res, PENDULUM_NEWTON_NX, PENDULUM_NEWTON_R(0.0));
+    *r2 = gd_dot(res, res, GD_NX, GD_R(0.0));
+    return 0;
+}
+
+/* The damped normal equations A = J^T J + (newton_damping tr(J^T J) / NX) I and g = -J^T res. */
+static int pendulum_newton_newton_normal(const gd_real_t jac[],
+    const gd_real_t res[], gd_real_t A[], gd_real_t g[])
+{
+    int i, j, l;
+    for (i = 0; i < 2; ++i) {
+        for (j = 0; j < 2; ++j) {
+            gd_real_t acc = GD_R(0.0);
+            for (l = 0; l < 2; ++l) {
+                acc += jac[l * 2 + i] * jac[l * 2 + j];
+            }
+            A[i * 2 + j] = acc;
+        }
+    }
+    {
+        gd_real_t eps = GD_R(0.0);
+        for (i = 0; i < 2; ++i) {
+            eps += A[i * 3];
+        }
+        eps = GD_R(5e-15) * eps;
+        for (i = 0; i < 2; ++i) {
+            A[i * 3] += eps;
+        }
+    }
+    for (i = 0; i < 2; ++i) {
+        for (j = 0; j < 1; ++j) {
+            gd_real_t acc = GD_R(0.0);
+            for (l = 0; l < 2; ++l) {
+                acc += jac[l * 2 + i] * res[l * 1 + j];
+            }
+            g[i * 1 + j] = (-GD_R(1.0)) * acc;
+        }
+    }
     return 0;
 }
 
 /* One Newton step on cur. */
-static int pendulum_newton_newton_iterate(pendulum_newton_real_t cur[],
-    const pendulum_newton_real_t x0[], const pendulum_newton_real_t xr[],
-    const pendulum_newton_real_t r_end[], const pendulum_newton_real_t uref[],
-    pendulum_newton_real_t *r2, int *nits, int *nls, pendulum_newton_real_t coef[],
-    pendulum_newton_real_t next[])
+static int pendulum_newton_newton_iterate(gd_real_t cur[],
+    const gd_real_t x0[], const gd_real_t xr[],
+    const gd_real_t r_end[], const gd_real_t uref[],
+    gd_real_t *r2, int *nits, int *nls, gd_real_t coef[],
+    gd_real_t next[])
 {
-    pendulum_newton_real_t xs[PENDULUM_NEWTON_NX], ls[PENDULUM_NEWTON_NX], sx[4], sl[4],
-        res[PENDULUM_NEWTON_NX], jac[4], A[4], g[PENDULUM_NEWTON_NX], dlam[PENDULUM_NEWTON_NX],
-        trial[PENDULUM_NEWTON_NX], mres[PENDULUM_NEWTON_NX], dls[PENDULUM_NEWTON_NX], alpha, r2t, r2q,
-        d2, c2, lim, next_t[PENDULUM_NEWTON_NX],
-        coef_t[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU];
+    gd_real_t xs[GD_NX], ls[GD_NX], sx[4], sl[4],
+        res[GD_NX], jac[4], A[4], g[GD_NX], dlam[GD_NX],
+        trial[GD_NX], mres[GD_NX], dls[GD_NX], alpha, r2t, r2q,
+        d2, c2, lim, next_t[GD_NX],
+        coef_t[(GD_SERIES_ORDER + 1) * GD_NU];
     int ls_it, st, ok;
-    pendulum_newton_fill(coef_t, PENDULUM_NEWTON_R(0.0), (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
-    pendulum_newton_fill(next_t, PENDULUM_NEWTON_R(0.0), PENDULUM_NEWTON_NX);
+    gd_fill(coef_t, GD_R(0.0), (GD_SERIES_ORDER + 1) * GD_NU);
+    gd_fill(next_t, GD_R(0.0), GD_NX);
     *nits = *nits + 1;
     (void)pendulum_newton_shoot_tangent(cur, x0, xr, uref, xs, ls, sx, sl, coef, next);
     pendulum_newton_newton_residual(xs, ls, r_end, res);
-    *r2 = pendulum_newton_dot(res, res, PENDULUM_NEWTON_NX, PENDULUM_NEWTON_R(0.0));
+    *r2 = gd_dot(res, res, GD_NX, GD_R(0.0));
     pendulum_newton_newton_jacobian(sx, sl, jac);
-    pendulum_newton_newton_normal(jac, res, A, g);
-    if (!pendulum_newton_all_finite(A, 4) || !pendulum_newton_all_finite(g, PENDULUM_NEWTON_NX)) {
+    (void)pendulum_newton_newton_normal(jac, res, A, g);
+    if (!gd_all_finite(A, 4) || !gd_all_finite(g, GD_NX)) {
         return -2;
     }
-    pendulum_newton_fill(mres, PENDULUM_NEWTON_R(0.0), PENDULUM_NEWTON_NX);
-    pendulum_newton_axpy(mres, mres, (-PENDULUM_NEWTON_R(1.0)), res, PENDULUM_NEWTON_NX);
+    gd_fill(mres, GD_R(0.0), GD_NX);
+    gd_axpy(mres, mres, (-GD_R(1.0)), res, GD_NX);
     ok = 0;
     pendulum_newton_solve(2, 1, dls, A, g, &st);
     if (st) {
         return -3;
     }
     pendulum_newton_solve(2, 1, dlam, jac, mres, &st);
-    d2 = pendulum_newton_dot(dlam, dlam, PENDULUM_NEWTON_NX, PENDULUM_NEWTON_R(0.0));
-    c2 = pendulum_newton_dot(dls, dls, PENDULUM_NEWTON_NX, PENDULUM_NEWTON_R(0.0));
+    d2 = gd_dot(dlam, dlam, GD_NX, GD_R(0.0));
+    c2 = gd_dot(dls, dls, GD_NX, GD_R(0.0));
     lim = c2 * PENDULUM_NEWTON_STEP_RATIO_LIMIT;
     if (st || lim < d2) {
         st = 1;
     }
     if (!st) {
-        pendulum_newton_axpy(trial, cur, PENDULUM_NEWTON_R(1.0), dlam, PENDULUM_NEWTON_NX);
+        gd_axpy(trial, cur, GD_R(1.0), dlam, GD_NX);
         (void)pendulum_newton_newton_merit(trial, x0, xr, r_end, uref, &r2t, coef_t, next_t);
         r2q = *r2 * PENDULUM_NEWTON_SUFFICIENT_DECREASE;
         if (r2t < r2q) {
@@ -624,11 +617,11 @@ static int pendulum_newton_newton_iterate(pendulum_newton_real_t cur[],
         }
     }
     if (!ok) {
-        pendulum_newton_copy(dlam, dls, PENDULUM_NEWTON_NX);
-        alpha = PENDULUM_NEWTON_R(1.0);
+        gd_copy(dlam, dls, GD_NX);
+        alpha = GD_R(1.0);
         for (ls_it = 0; ls_it < PENDULUM_NEWTON_LINE_SEARCH_STEPS; ++ls_it) {
             *nls = *nls + 1;
-            pendulum_newton_axpy(trial, cur, alpha, dlam, PENDULUM_NEWTON_NX);
+            gd_axpy(trial, cur, alpha, dlam, GD_NX);
             (void)pendulum_newton_newton_merit(trial, x0, xr, r_end, uref, &r2t, coef_t, next_t);
             if (r2t < *r2) {
                 ok = 1;
@@ -638,10 +631,10 @@ static int pendulum_newton_newton_iterate(pendulum_newton_real_t cur[],
         }
     }
     if (ok) {
-        pendulum_newton_copy(cur, trial, PENDULUM_NEWTON_NX);
+        gd_copy(cur, trial, GD_NX);
         *r2 = r2t;
-        pendulum_newton_copy(coef, coef_t, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
-        pendulum_newton_copy(next, next_t, PENDULUM_NEWTON_NX);
+        gd_copy(coef, coef_t, (GD_SERIES_ORDER + 1) * GD_NU);
+        gd_copy(next, next_t, GD_NX);
     }
     if (*r2 < PENDULUM_NEWTON_CONVERGED_MERIT) {
         return 1;
@@ -650,30 +643,30 @@ static int pendulum_newton_newton_iterate(pendulum_newton_real_t cur[],
 }
 
 /* One sample of algorithm newton with the reference at the nodes (both forms). */
-static int pendulum_newton_newton_step_core(pendulum_newton_controller_t *c,
-    const pendulum_newton_real_t x_meas[], const pendulum_newton_real_t xr[],
-    pendulum_newton_real_t u[])
+static int pendulum_newton_newton_step_core(gd_controller_t *c,
+    const gd_real_t x_meas[], const gd_real_t xr[],
+    gd_real_t u[])
 {
-    pendulum_newton_real_t r2, cur[PENDULUM_NEWTON_NX], u_new[PENDULUM_NEWTON_NU],
-        next[PENDULUM_NEWTON_NX], coef[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU], tol2,
-        r_end[PENDULUM_NEWTON_NX];
+    gd_real_t r2, cur[GD_NX], u_new[GD_NU],
+        next[GD_NX], coef[(GD_SERIES_ORDER + 1) * GD_NU], tol2,
+        r_end[GD_NX];
     int nits, nls, code;
     long it, nit;
     int i;
-    pendulum_newton_copy(cur, c->lam_next, PENDULUM_NEWTON_NX);
+    gd_copy(cur, c->lam_next, GD_NX);
     if (c->started) {
         nit = PENDULUM_NEWTON_NEWTON_ITERATIONS;
     } else {
         nit = PENDULUM_NEWTON_FIRST_ITERATIONS;
     }
-    r2 = PENDULUM_NEWTON_R(0.0);
+    r2 = GD_R(0.0);
     nits = 0;
     nls = 0;
-    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-        r_end[i] = xr[(long)(PENDULUM_NEWTON_INTERVALS) * PENDULUM_NEWTON_NX + i];
+    for (i = 0; i < GD_NX; ++i) {
+        r_end[i] = xr[(long)(PENDULUM_NEWTON_INTERVALS) * GD_NX + i];
     }
-    pendulum_newton_fill(coef, PENDULUM_NEWTON_R(0.0), (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
-    pendulum_newton_fill(next, PENDULUM_NEWTON_R(0.0), PENDULUM_NEWTON_NX);
+    gd_fill(coef, GD_R(0.0), (GD_SERIES_ORDER + 1) * GD_NU);
+    gd_fill(next, GD_R(0.0), GD_NX);
     for (it = 0; it < nit; ++it) {
         code = pendulum_newton_newton_iterate(cur, x_meas, xr, r_end, c->u_ref, &r2, &nits, &nls, coef, next);
         if (code < 0) {
@@ -683,21 +676,21 @@ static int pendulum_newton_newton_step_core(pendulum_newton_controller_t *c,
             break;
         }
     }
-    pendulum_newton_horner(coef, PENDULUM_NEWTON_SERIES_ORDER + 1, PENDULUM_NEWTON_NU, PENDULUM_NEWTON_SAMPLE_TIME, 1, u_new);
-    if (!pendulum_newton_all_finite(cur, PENDULUM_NEWTON_NX)
-            || !pendulum_newton_all_finite(u_new, PENDULUM_NEWTON_NU)
-            || !pendulum_newton_all_finite(next, PENDULUM_NEWTON_NX) || !isfinite(r2)
-            || !pendulum_newton_all_finite(coef, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU)) {
+    gd_horner(coef, GD_SERIES_ORDER + 1, GD_NU, PENDULUM_NEWTON_SAMPLE_TIME, 1, u_new);
+    if (!gd_all_finite(cur, GD_NX)
+            || !gd_all_finite(u_new, GD_NU)
+            || !gd_all_finite(next, GD_NX) || !isfinite(r2)
+            || !gd_all_finite(coef, (GD_SERIES_ORDER + 1) * GD_NU)) {
         return -2;
     }
-    pendulum_newton_copy(c->lam, cur, PENDULUM_NEWTON_NX);
-    pendulum_newton_copy(c->lam_next, next, PENDULUM_NEWTON_NX);
-    pendulum_newton_copy(c->x_prev, x_meas, PENDULUM_NEWTON_NX);
-    pendulum_newton_copy(c->u, u_new, PENDULUM_NEWTON_NU);
-    pendulum_newton_copy(c->coef, coef, (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
+    gd_copy(c->lam, cur, GD_NX);
+    gd_copy(c->lam_next, next, GD_NX);
+    gd_copy(c->x_prev, x_meas, GD_NX);
+    gd_copy(c->u, u_new, GD_NU);
+    gd_copy(c->coef, coef, (GD_SERIES_ORDER + 1) * GD_NU);
     c->residual = r2;
     c->started = 1;
-    pendulum_newton_copy(u, u_new, PENDULUM_NEWTON_NU);
+    gd_copy(u, u_new, GD_NU);
     c->iterations = nits;
     c->line_search_steps = nls;
     tol2 = PENDULUM_NEWTON_RESIDUAL_TOLERANCE * PENDULUM_NEWTON_RESIDUAL_TOLERANCE;
@@ -708,21 +701,21 @@ static int pendulum_newton_newton_step_core(pendulum_newton_controller_t *c,
 }
 
 /* The tracking TPBVP with the reference at the nodes (both forms of newton_solve). */
-static int pendulum_newton_newton_solve_core(const pendulum_newton_real_t x0[],
-    const pendulum_newton_real_t xr[], const pendulum_newton_real_t u_ref[],
-    pendulum_newton_real_t cur[], long iterations, pendulum_newton_real_t lam[],
-    pendulum_newton_real_t *residual)
+static int pendulum_newton_newton_solve_core(const gd_real_t x0[],
+    const gd_real_t xr[], const gd_real_t u_ref[],
+    gd_real_t cur[], long iterations, gd_real_t lam[],
+    gd_real_t *residual)
 {
-    pendulum_newton_real_t r2, next[PENDULUM_NEWTON_NX],
-        coef[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU], r_end[PENDULUM_NEWTON_NX];
+    gd_real_t r2, next[GD_NX],
+        coef[(GD_SERIES_ORDER + 1) * GD_NU], r_end[GD_NX];
     int nits, nls, code;
     long it;
     int i;
-    r2 = PENDULUM_NEWTON_R(0.0);
+    r2 = GD_R(0.0);
     nits = 0;
     nls = 0;
-    for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-        r_end[i] = xr[(long)(PENDULUM_NEWTON_INTERVALS) * PENDULUM_NEWTON_NX + i];
+    for (i = 0; i < GD_NX; ++i) {
+        r_end[i] = xr[(long)(PENDULUM_NEWTON_INTERVALS) * GD_NX + i];
     }
     for (it = 0; it < iterations; ++it) {
         code = pendulum_newton_newton_iterate(cur, x0, xr, r_end, u_ref, &r2, &nits, &nls, coef, next);
@@ -734,32 +727,32 @@ static int pendulum_newton_newton_solve_core(const pendulum_newton_real_t x0[],
         }
     }
     (void)pendulum_newton_newton_merit(cur, x0, xr, r_end, u_ref, &r2, coef, next);
-    if (!pendulum_newton_all_finite(cur, PENDULUM_NEWTON_NX) || !isfinite(r2)) {
+    if (!gd_all_finite(cur, GD_NX) || !isfinite(r2)) {
         return -2;
     }
-    pendulum_newton_copy(lam, cur, PENDULUM_NEWTON_NX);
+    gd_copy(lam, cur, GD_NX);
     *residual = r2;
     return 0;
 }
 
 /* Start the controller from lam0 (zeros if NULL), u_ref from the spec. */
-int pendulum_newton_controller_init(pendulum_newton_controller_t *c,
-    const pendulum_newton_real_t lam0[])
+int pendulum_newton_controller_init(gd_controller_t *c,
+    const gd_real_t lam0[])
 {
-    if (!c || (lam0 && !pendulum_newton_all_finite(lam0, PENDULUM_NEWTON_NX))) {
+    if (!c || (lam0 && !gd_all_finite(lam0, GD_NX))) {
         return -1;
     }
     if (lam0) {
-        pendulum_newton_copy(c->lam, lam0, PENDULUM_NEWTON_NX);
+        gd_copy(c->lam, lam0, GD_NX);
     } else {
-        pendulum_newton_fill(c->lam, PENDULUM_NEWTON_R(0.0), PENDULUM_NEWTON_NX);
+        gd_fill(c->lam, GD_R(0.0), GD_NX);
     }
-    pendulum_newton_copy(c->lam_next, c->lam, PENDULUM_NEWTON_NX);
-    pendulum_newton_fill(c->x_prev, PENDULUM_NEWTON_R(0.0), PENDULUM_NEWTON_NX);
-    pendulum_newton_fill(c->u, PENDULUM_NEWTON_R(0.0), PENDULUM_NEWTON_NU);
-    pendulum_newton_fill(c->coef, PENDULUM_NEWTON_R(0.0), (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU);
+    gd_copy(c->lam_next, c->lam, GD_NX);
+    gd_fill(c->x_prev, GD_R(0.0), GD_NX);
+    gd_fill(c->u, GD_R(0.0), GD_NU);
+    gd_fill(c->coef, GD_R(0.0), (GD_SERIES_ORDER + 1) * GD_NU);
     pendulum_newton_newton_uref(c->u_ref);
-    c->residual = PENDULUM_NEWTON_R(0.0);
+    c->residual = GD_R(0.0);
     c->iterations = 0;
     c->line_search_steps = 0;
     c->step_size = PENDULUM_NEWTON_STEP_SIZE;
@@ -770,21 +763,21 @@ int pendulum_newton_controller_init(pendulum_newton_controller_t *c,
 /* One sample of algorithm newton: newton_iterations Newton steps on the tracking TPBVP over the
  * horizon from x_meas to the target x_ref (held over the horizon), warm-started; returns the
  * mean over the next Ts of the solution's input. */
-int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
-    const pendulum_newton_real_t x_meas[], const pendulum_newton_real_t x_ref[],
-    pendulum_newton_real_t u[])
+int pendulum_newton_controller_step(gd_controller_t *c,
+    const gd_real_t x_meas[], const gd_real_t x_ref[],
+    gd_real_t u[])
 {
-    pendulum_newton_real_t xr[13 * PENDULUM_NEWTON_NX];
+    gd_real_t xr[13 * GD_NX];
     int seg, code;
     int i;
-    if (!c || !x_meas || !x_ref || !u || !pendulum_newton_all_finite(x_meas, PENDULUM_NEWTON_NX)
-            || !pendulum_newton_all_finite(x_ref, PENDULUM_NEWTON_NX)) {
+    if (!c || !x_meas || !x_ref || !u || !gd_all_finite(x_meas, GD_NX)
+            || !gd_all_finite(x_ref, GD_NX)) {
         return -1;
     }
-    pendulum_newton_fill(xr, PENDULUM_NEWTON_R(0.0), 13 * PENDULUM_NEWTON_NX);
+    gd_fill(xr, GD_R(0.0), 13 * GD_NX);
     for (seg = 0; seg < 13; ++seg) {
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            xr[seg * PENDULUM_NEWTON_NX + i] = x_ref[i];
+        for (i = 0; i < GD_NX; ++i) {
+            xr[seg * GD_NX + i] = x_ref[i];
         }
     }
     code = pendulum_newton_newton_step_core(c, x_meas, xr, u);
@@ -792,8 +785,8 @@ int pendulum_newton_controller_step(pendulum_newton_controller_t *c,
 }
 
 /* u(t) for t in [0, Ts] after the last step (the series of the solution's input). */
-int pendulum_newton_controller_input_at(const pendulum_newton_controller_t *c,
-    pendulum_newton_real_t t, pendulum_newton_real_t u[])
+int pendulum_newton_controller_input_at(const gd_controller_t *c,
+    gd_real_t t, gd_real_t u[])
 {
     if (!c || !u || !isfinite(t)) {
         return -1;
@@ -801,46 +794,46 @@ int pendulum_newton_controller_input_at(const pendulum_newton_controller_t *c,
     if (!c->started) {
         return -1;
     }
-    pendulum_newton_horner(c->coef, PENDULUM_NEWTON_SERIES_ORDER + 1, PENDULUM_NEWTON_NU, t, 0, u);
+    gd_horner(c->coef, GD_SERIES_ORDER + 1, GD_NU, t, 0, u);
     return 0;
 }
 
 /* Algorithm 1: gradient descent on the series map phi from lam_start (zeros if NULL), at most
  * max_iterations updates; *iterations (if not NULL) the updates done. Where M(x0) is rank-
  * deficient the part of lam in its null space keeps its start value. */
-int pendulum_newton_offline_init_ex(const pendulum_newton_real_t x0[],
-    const pendulum_newton_real_t x_target[], const pendulum_newton_real_t lam_start[],
-    pendulum_newton_real_t step_size, pendulum_newton_real_t tolerance, long max_iterations,
-    pendulum_newton_real_t lam[], long *iterations)
+int pendulum_newton_offline_init_ex(const gd_real_t x0[],
+    const gd_real_t x_target[], const gd_real_t lam_start[],
+    gd_real_t step_size, gd_real_t tolerance, long max_iterations,
+    gd_real_t lam[], long *iterations)
 {
-    pendulum_newton_real_t cur[PENDULUM_NEWTON_NX],
-        a[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX],
-        b[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NX],
-        cs[(PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU], x_f[PENDULUM_NEWTON_NX],
-        d[PENDULUM_NEWTON_NX], norm2, tol2;
+    gd_real_t cur[GD_NX],
+        a[(GD_SERIES_ORDER + 1) * GD_NX],
+        b[(GD_SERIES_ORDER + 1) * GD_NX],
+        cs[(GD_SERIES_ORDER + 1) * GD_NU], x_f[GD_NX],
+        d[GD_NX], norm2, tol2;
     int status;
     long it;
-    if (!x0 || !x_target || !lam || !pendulum_newton_all_finite(x0, PENDULUM_NEWTON_NX)
-            || !pendulum_newton_all_finite(x_target, PENDULUM_NEWTON_NX)
-            || (lam_start && !pendulum_newton_all_finite(lam_start, PENDULUM_NEWTON_NX))
+    if (!x0 || !x_target || !lam || !gd_all_finite(x0, GD_NX)
+            || !gd_all_finite(x_target, GD_NX)
+            || (lam_start && !gd_all_finite(lam_start, GD_NX))
             || !isfinite(step_size) || !isfinite(tolerance)) {
         return -1;
     }
-    if (tolerance < PENDULUM_NEWTON_R(0.0) || max_iterations < 0) {
+    if (tolerance < GD_R(0.0) || max_iterations < 0) {
         return -1;
     }
     if (lam_start) {
-        pendulum_newton_copy(cur, lam_start, PENDULUM_NEWTON_NX);
+        gd_copy(cur, lam_start, GD_NX);
     } else {
-        pendulum_newton_fill(cur, PENDULUM_NEWTON_R(0.0), PENDULUM_NEWTON_NX);
+        gd_fill(cur, GD_R(0.0), GD_NX);
     }
     status = 1;
     tol2 = tolerance * tolerance;
     for (it = 0; it < max_iterations; ++it) {
         pendulum_newton_series_kernel(x0, cur, a, b, cs);
-        pendulum_newton_horner(a, PENDULUM_NEWTON_SERIES_ORDER + 1, PENDULUM_NEWTON_NX, PENDULUM_NEWTON_SAMPLE_TIME, 0, x_f);
+        gd_horner(a, GD_SERIES_ORDER + 1, GD_NX, PENDULUM_NEWTON_SAMPLE_TIME, 0, x_f);
         pendulum_newton_descent(x0, x_f, x_target, d);
-        norm2 = pendulum_newton_dot(d, d, PENDULUM_NEWTON_NX, PENDULUM_NEWTON_R(0.0));
+        norm2 = gd_dot(d, d, GD_NX, GD_R(0.0));
         if (!isfinite(norm2)) {
             break;
         }
@@ -848,9 +841,9 @@ int pendulum_newton_offline_init_ex(const pendulum_newton_real_t x0[],
             status = 0;
             break;
         }
-        pendulum_newton_axpy(cur, cur, step_size, d, PENDULUM_NEWTON_NX);
+        gd_axpy(cur, cur, step_size, d, GD_NX);
     }
-    pendulum_newton_copy(lam, cur, PENDULUM_NEWTON_NX);
+    gd_copy(lam, cur, GD_NX);
     if (iterations) {
         *iterations = it;
     }
@@ -863,33 +856,33 @@ int pendulum_newton_offline_init_ex(const pendulum_newton_real_t x0[],
 /* The tracking TPBVP from x0 to x_ref over the horizon: `iterations` Newton steps from
  * lam_start (zeros if NULL); lam its lam0, *residual the squared norm of the terminal residual
  * at lam. */
-int pendulum_newton_newton_solve(const pendulum_newton_real_t x0[],
-    const pendulum_newton_real_t x_ref[], const pendulum_newton_real_t u_ref[],
-    const pendulum_newton_real_t lam_start[], long iterations, pendulum_newton_real_t lam[],
-    pendulum_newton_real_t *residual)
+int pendulum_newton_newton_solve(const gd_real_t x0[],
+    const gd_real_t x_ref[], const gd_real_t u_ref[],
+    const gd_real_t lam_start[], long iterations, gd_real_t lam[],
+    gd_real_t *residual)
 {
-    pendulum_newton_real_t cur[PENDULUM_NEWTON_NX], xr[13 * PENDULUM_NEWTON_NX];
+    gd_real_t cur[GD_NX], xr[13 * GD_NX];
     int seg, code;
     int i;
     if (!x0 || !x_ref || !u_ref || !lam || !residual
-            || !pendulum_newton_all_finite(x0, PENDULUM_NEWTON_NX)
-            || !pendulum_newton_all_finite(x_ref, PENDULUM_NEWTON_NX)
-            || !pendulum_newton_all_finite(u_ref, PENDULUM_NEWTON_NU)
-            || (lam_start && !pendulum_newton_all_finite(lam_start, PENDULUM_NEWTON_NX))) {
+            || !gd_all_finite(x0, GD_NX)
+            || !gd_all_finite(x_ref, GD_NX)
+            || !gd_all_finite(u_ref, GD_NU)
+            || (lam_start && !gd_all_finite(lam_start, GD_NX))) {
         return -1;
     }
     if (iterations < 0) {
         return -1;
     }
     if (lam_start) {
-        pendulum_newton_copy(cur, lam_start, PENDULUM_NEWTON_NX);
+        gd_copy(cur, lam_start, GD_NX);
     } else {
-        pendulum_newton_fill(cur, PENDULUM_NEWTON_R(0.0), PENDULUM_NEWTON_NX);
+        gd_fill(cur, GD_R(0.0), GD_NX);
     }
-    pendulum_newton_fill(xr, PENDULUM_NEWTON_R(0.0), 13 * PENDULUM_NEWTON_NX);
+    gd_fill(xr, GD_R(0.0), 13 * GD_NX);
     for (seg = 0; seg < 13; ++seg) {
-        for (i = 0; i < PENDULUM_NEWTON_NX; ++i) {
-            xr[seg * PENDULUM_NEWTON_NX + i] = x_ref[i];
+        for (i = 0; i < GD_NX; ++i) {
+            xr[seg * GD_NX + i] = x_ref[i];
         }
     }
     code = pendulum_newton_newton_solve_core(x0, xr, u_ref, cur, iterations, lam, residual);
@@ -900,13 +893,13 @@ int pendulum_newton_newton_solve(const pendulum_newton_real_t x0[],
  * reference at the INTERVALS + 1 sub-interval nodes t + j HORIZON / INTERVALS (row j); sub-
  * interval k's running cost tracks the mean of nodes k and k + 1, the terminal condition node
  * INTERVALS. */
-int pendulum_newton_controller_step_preview(pendulum_newton_controller_t *c,
-    const pendulum_newton_real_t x_meas[], const pendulum_newton_real_t x_ref[],
-    pendulum_newton_real_t u[])
+int pendulum_newton_controller_step_preview(gd_controller_t *c,
+    const gd_real_t x_meas[], const gd_real_t x_ref[],
+    gd_real_t u[])
 {
     int code;
-    if (!c || !x_meas || !x_ref || !u || !pendulum_newton_all_finite(x_meas, PENDULUM_NEWTON_NX)
-            || !pendulum_newton_all_finite(x_ref, 13 * PENDULUM_NEWTON_NX)) {
+    if (!c || !x_meas || !x_ref || !u || !gd_all_finite(x_meas, GD_NX)
+            || !gd_all_finite(x_ref, 13 * GD_NX)) {
         return -1;
     }
     code = pendulum_newton_newton_step_core(c, x_meas, x_ref, u);
@@ -917,34 +910,34 @@ int pendulum_newton_controller_step_preview(pendulum_newton_controller_t *c,
  * lam_start (zeros if NULL); lam its lam0, *residual the squared norm of the terminal residual
  * at lam. Preview form: x_ref the reference at the INTERVALS + 1 sub-interval nodes (as
  * controller_step_preview). */
-int pendulum_newton_newton_solve_preview(const pendulum_newton_real_t x0[],
-    const pendulum_newton_real_t x_ref[], const pendulum_newton_real_t u_ref[],
-    const pendulum_newton_real_t lam_start[], long iterations, pendulum_newton_real_t lam[],
-    pendulum_newton_real_t *residual)
+int pendulum_newton_newton_solve_preview(const gd_real_t x0[],
+    const gd_real_t x_ref[], const gd_real_t u_ref[],
+    const gd_real_t lam_start[], long iterations, gd_real_t lam[],
+    gd_real_t *residual)
 {
-    pendulum_newton_real_t cur[PENDULUM_NEWTON_NX];
+    gd_real_t cur[GD_NX];
     int code;
     if (!x0 || !x_ref || !u_ref || !lam || !residual
-            || !pendulum_newton_all_finite(x0, PENDULUM_NEWTON_NX)
-            || !pendulum_newton_all_finite(x_ref, 13 * PENDULUM_NEWTON_NX)
-            || !pendulum_newton_all_finite(u_ref, PENDULUM_NEWTON_NU)
-            || (lam_start && !pendulum_newton_all_finite(lam_start, PENDULUM_NEWTON_NX))) {
+            || !gd_all_finite(x0, GD_NX)
+            || !gd_all_finite(x_ref, 13 * GD_NX)
+            || !gd_all_finite(u_ref, GD_NU)
+            || (lam_start && !gd_all_finite(lam_start, GD_NX))) {
         return -1;
     }
     if (iterations < 0) {
         return -1;
     }
     if (lam_start) {
-        pendulum_newton_copy(cur, lam_start, PENDULUM_NEWTON_NX);
+        gd_copy(cur, lam_start, GD_NX);
     } else {
-        pendulum_newton_fill(cur, PENDULUM_NEWTON_R(0.0), PENDULUM_NEWTON_NX);
+        gd_fill(cur, GD_R(0.0), GD_NX);
     }
     code = pendulum_newton_newton_solve_core(x0, x_ref, u_ref, cur, iterations, lam, residual);
     return code;
 }
 
-int pendulum_newton_offline_init(const pendulum_newton_real_t x0[], const pendulum_newton_real_t x_target[], const pendulum_newton_real_t lam_start[],
-    pendulum_newton_real_t lam[])
+int pendulum_newton_offline_init(const gd_real_t x0[], const gd_real_t x_target[], const gd_real_t lam_start[],
+    gd_real_t lam[])
 {
     return pendulum_newton_offline_init_ex(x0, x_target, lam_start, PENDULUM_NEWTON_STEP_SIZE, PENDULUM_NEWTON_TOLERANCE,
         PENDULUM_NEWTON_MAX_ITERATIONS, lam, NULL);
@@ -952,80 +945,19 @@ int pendulum_newton_offline_init(const pendulum_newton_real_t x0[], const pendul
 
 size_t pendulum_newton_controller_size(void)
 {
-    return sizeof(pendulum_newton_controller_t);
-}
-
-const char *pendulum_newton_controller_field(int i, size_t *offset, size_t *count, char *kind)
-{
-    switch (i) {
-    case 0:
-        *offset = offsetof(pendulum_newton_controller_t, lam);
-        *count = PENDULUM_NEWTON_NX;
-        *kind = 'R';
-        return "lam";
-    case 1:
-        *offset = offsetof(pendulum_newton_controller_t, x_prev);
-        *count = PENDULUM_NEWTON_NX;
-        *kind = 'R';
-        return "x_prev";
-    case 2:
-        *offset = offsetof(pendulum_newton_controller_t, u);
-        *count = PENDULUM_NEWTON_NU;
-        *kind = 'R';
-        return "u";
-    case 3:
-        *offset = offsetof(pendulum_newton_controller_t, coef);
-        *count = (PENDULUM_NEWTON_SERIES_ORDER + 1) * PENDULUM_NEWTON_NU;
-        *kind = 'R';
-        return "coef";
-    case 4:
-        *offset = offsetof(pendulum_newton_controller_t, lam_next);
-        *count = PENDULUM_NEWTON_NX;
-        *kind = 'R';
-        return "lam_next";
-    case 5:
-        *offset = offsetof(pendulum_newton_controller_t, u_ref);
-        *count = PENDULUM_NEWTON_NU;
-        *kind = 'R';
-        return "u_ref";
-    case 6:
-        *offset = offsetof(pendulum_newton_controller_t, residual);
-        *count = 1;
-        *kind = 'r';
-        return "residual";
-    case 7:
-        *offset = offsetof(pendulum_newton_controller_t, iterations);
-        *count = 1;
-        *kind = 'i';
-        return "iterations";
-    case 8:
-        *offset = offsetof(pendulum_newton_controller_t, line_search_steps);
-        *count = 1;
-        *kind = 'i';
-        return "line_search_steps";
-    case 9:
-        *offset = offsetof(pendulum_newton_controller_t, step_size);
-        *count = 1;
-        *kind = 'r';
-        return "step_size";
-    case 10:
-        *offset = offsetof(pendulum_newton_controller_t, started);
-        *count = 1;
-        *kind = 'i';
-        return "started";
-    default:
-        return NULL;
-    }
+    return sizeof(gd_controller_t);
 }
 
 /* The procedure table (offsets into the names): name, first argument, count, state;
- * each argument's name, element count, kind, intent, optional. */
+ * each argument's name, element count, kind, intent, optional; each field's name,
+ * offset, element count, kind. */
 static const char pendulum_newton_api_names[] =
     "controller_init\0" "lam0\0" "controller_step\0" "x_meas\0" "x_ref\0" "u\0"
     "controller_input_at\0" "t\0" "offline_init_ex\0" "x0\0" "x_target\0" "lam_start\0"
     "step_size\0" "tolerance\0" "max_iterations\0" "lam\0" "iterations\0" "newton_solve\0"
-    "u_ref\0" "residual\0" "controller_step_preview\0" "newton_solve_preview\0" "offline_init\0";
-static const struct { int name, first, nargs, state; } pendulum_newton_api_procs[PENDULUM_NEWTON_NPROCEDURES] = {
+    "u_ref\0" "residual\0" "controller_step_preview\0" "newton_solve_preview\0" "offline_init\0" "x_prev\0"
+    "coef\0" "lam_next\0" "line_search_steps\0" "started\0";
+static const struct { int name, first, nargs, state; } gd_api_procs[PENDULUM_NEWTON_NPROCEDURES] = {
     {0, 0, 1, 2},
     {21, 1, 3, 2},
     {52, 4, 2, 1},
@@ -1035,64 +967,106 @@ static const struct { int name, first, nargs, state; } pendulum_newton_api_procs
     {214, 24, 7, 0},
     {235, 31, 4, 0},
 };
-static const struct { int name; size_t count; char kind, intent; int optional; } pendulum_newton_api_args[] = {
-    {16, PENDULUM_NEWTON_NX, 'R', 'i', 1},
-    {37, PENDULUM_NEWTON_NX, 'R', 'i', 0},
-    {44, PENDULUM_NEWTON_NX, 'R', 'i', 0},
-    {50, PENDULUM_NEWTON_NU, 'R', 'o', 0},
+static const struct { int name; size_t count; char kind, intent; int optional; } gd_api_args[] = {
+    {16, GD_NX, 'R', 'i', 1},
+    {37, GD_NX, 'R', 'i', 0},
+    {44, GD_NX, 'R', 'i', 0},
+    {50, GD_NU, 'R', 'o', 0},
     {72, 1, 'r', 'i', 0},
-    {50, PENDULUM_NEWTON_NU, 'R', 'o', 0},
-    {90, PENDULUM_NEWTON_NX, 'R', 'i', 0},
-    {93, PENDULUM_NEWTON_NX, 'R', 'i', 0},
-    {102, PENDULUM_NEWTON_NX, 'R', 'i', 1},
+    {50, GD_NU, 'R', 'o', 0},
+    {90, GD_NX, 'R', 'i', 0},
+    {93, GD_NX, 'R', 'i', 0},
+    {102, GD_NX, 'R', 'i', 1},
     {112, 1, 'r', 'i', 0},
     {122, 1, 'r', 'i', 0},
     {132, 1, 'l', 'i', 0},
-    {147, PENDULUM_NEWTON_NX, 'R', 'o', 0},
+    {147, GD_NX, 'R', 'o', 0},
     {151, 1, 'l', 'o', 1},
-    {90, PENDULUM_NEWTON_NX, 'R', 'i', 0},
-    {44, PENDULUM_NEWTON_NX, 'R', 'i', 0},
-    {175, PENDULUM_NEWTON_NU, 'R', 'i', 0},
-    {102, PENDULUM_NEWTON_NX, 'R', 'i', 1},
+    {90, GD_NX, 'R', 'i', 0},
+    {44, GD_NX, 'R', 'i', 0},
+    {175, GD_NU, 'R', 'i', 0},
+    {102, GD_NX, 'R', 'i', 1},
     {151, 1, 'l', 'i', 0},
-    {147, PENDULUM_NEWTON_NX, 'R', 'o', 0},
+    {147, GD_NX, 'R', 'o', 0},
     {181, 1, 'r', 'o', 0},
-    {37, PENDULUM_NEWTON_NX, 'R', 'i', 0},
-    {44, 13 * PENDULUM_NEWTON_NX, 'R', 'i', 0},
-    {50, PENDULUM_NEWTON_NU, 'R', 'o', 0},
-    {90, PENDULUM_NEWTON_NX, 'R', 'i', 0},
-    {44, 13 * PENDULUM_NEWTON_NX, 'R', 'i', 0},
-    {175, PENDULUM_NEWTON_NU, 'R', 'i', 0},
-    {102, PENDULUM_NEWTON_NX, 'R', 'i', 1},
+    {37, GD_NX, 'R', 'i', 0},
+    {44, 13 * GD_NX, 'R', 'i', 0},
+    {50, GD_NU, 'R', 'o', 0},
+    {90, GD_NX, 'R', 'i', 0},
+    {44, 13 * GD_NX, 'R', 'i', 0},
+    {175, GD_NU, 'R', 'i', 0},
+    {102, GD_NX, 'R', 'i', 1},
     {151, 1, 'l', 'i', 0},
-    {147, PENDULUM_NEWTON_NX, 'R', 'o', 0},
+    {147, GD_NX, 'R', 'o', 0},
     {181, 1, 'r', 'o', 0},
-    {90, PENDULUM_NEWTON_NX, 'R', 'i', 0},
-    {93, PENDULUM_NEWTON_NX, 'R', 'i', 0},
-    {102, PENDULUM_NEWTON_NX, 'R', 'i', 1},
-    {147, PENDULUM_NEWTON_NX, 'R', 'o', 0},
+    {90, GD_NX, 'R', 'i', 0},
+    {93, GD_NX, 'R', 'i', 0},
+    {102, GD_NX, 'R', 'i', 1},
+    {147, GD_NX, 'R', 'o', 0},
 };
+static const struct { int name; size_t offset, count; char kind; } pendulum_newton_api_fields[PENDULUM_NEWTON_CONTROLLER_NFIELDS] = {
+    {147, offsetof(gd_controller_t, lam), GD_NX, 'R'},
+    {248, offsetof(gd_controller_t, x_prev), GD_NX, 'R'},
+    {50, offsetof(gd_controller_t, u), GD_NU, 'R'},
+    {255, offsetof(gd_controller_t, coef), (GD_SERIES_ORDER + 1) * GD_NU, 'R'},
+    {260, offsetof(gd_controller_t, lam_next), GD_NX, 'R'},
+    {175, offsetof(gd_controller_t, u_ref), GD_NU, 'R'},
+    {181, offsetof(gd_controller_t, residual), 1, 'r'},
+    {151, offsetof(gd_controller_t, iterations), 1, 'i'},
+    {269, offsetof(gd_controller_t, line_search_steps), 1, 'i'},
+    {112, offsetof(gd_controller_t, step_size), 1, 'r'},
+    {287, offsetof(gd_controller_t, started), 1, 'i'},
+};
+
+const char *pendulum_newton_controller_field(int i, size_t *offset, size_t *count, char *kind)
+{
+    if (i < 0 || i >= PENDULUM_NEWTON_CONTROLLER_NFIELDS) {
+        return NULL;
+    }
+    *offset = pendulum_newton_api_fields[i].offset;
+    *count = pendulum_newton_api_fields[i].count;
+    *kind = pendulum_newton_api_fields[i].kind;
+    return pendulum_newton_api_names + pendulum_newton_api_fields[i].name;
+}
 
 const char *pendulum_newton_procedure(int i, int *nargs, int *state)
 {
     if (i < 0 || i >= PENDULUM_NEWTON_NPROCEDURES) {
         return NULL;
     }
-    *nargs = pendulum_newton_api_procs[i].nargs;
-    *state = pendulum_newton_api_procs[i].state;
-    return pendulum_newton_api_names + pendulum_newton_api_procs[i].name;
+    *nargs = gd_api_procs[i].nargs;
+    *state = gd_api_procs[i].state;
+    return pendulum_newton_api_names + gd_api_procs[i].name;
 }
 
 const char *pendulum_newton_procedure_arg(int i, int j, size_t *count, char *kind, char *intent, int *optional)
 {
     int a;
-    if (i < 0 || i >= PENDULUM_NEWTON_NPROCEDURES || j < 0 || j >= pendulum_newton_api_procs[i].nargs) {
+    if (i < 0 || i >= PENDULUM_NEWTON_NPROCEDURES || j < 0 || j >= gd_api_procs[i].nargs) {
         return NULL;
     }
-    a = pendulum_newton_api_procs[i].first + j;
-    *count = pendulum_newton_api_args[a].count;
-    *kind = pendulum_newton_api_args[a].kind;
-    *intent = pendulum_newton_api_args[a].intent;
-    *optional = pendulum_newton_api_args[a].optional;
-    return pendulum_newton_api_names + pendulum_newton_api_args[a].name;
+    a = gd_api_procs[i].first + j;
+    *count = gd_api_args[a].count;
+    *kind = gd_api_args[a].kind;
+    *intent = gd_api_args[a].intent;
+    *optional = gd_api_args[a].optional;
+    return pendulum_newton_api_names + gd_api_args[a].name;
 }
+
+#undef GD_NU
+#undef GD_NX
+#undef GD_R
+#undef GD_RESTRICT
+#undef GD_SERIES_ORDER
+#undef GD_SUB_INTERVAL
+#undef gd_all_finite
+#undef gd_api_args
+#undef gd_api_procs
+#undef gd_axpy
+#undef gd_cauchy
+#undef gd_controller_t
+#undef gd_copy
+#undef gd_dot
+#undef gd_fill
+#undef gd_horner
+#undef gd_real_t

@@ -10,6 +10,10 @@
  * xdot = F~(x) + G~(x) u. C99, no allocation, no global mutable state, no libm call.
  * Arrays are row-major. Outputs must not alias inputs (they are `restrict`).
  * Define PENDULUM_NEWTON_USE_FLOAT to build in single precision.
+ * precision = float: float's self-test tolerance 1e-05 x cond(J) sqrt(K (M+1)) (at most
+ * 1e+02 over the golden steps) = 1e-03 <= 1e-02 (residual_tolerance relative
+ * to the residual's scale): float is expected to converge to
+ * residual_tolerance
  */
 #ifndef PENDULUM_NEWTON_H
 #define PENDULUM_NEWTON_H
@@ -53,7 +57,7 @@ typedef PENDULUM_NEWTON_REAL pendulum_newton_real_t;
 #define PENDULUM_NEWTON_INTERVALS 12L
 #define PENDULUM_NEWTON_TERMINAL_HARD 1
 #define PENDULUM_NEWTON_TERMINAL "hard"
-#define PENDULUM_NEWTON_JACOBIAN_ORDER 4L
+#define PENDULUM_NEWTON_JACOBIAN_ORDER 8L
 #define PENDULUM_NEWTON_SERIES_FORM_COMPACT 1
 #define PENDULUM_NEWTON_SERIES_FORM "compact"
 #define PENDULUM_NEWTON_SHOOTING_SINGLE 1
@@ -79,7 +83,7 @@ typedef PENDULUM_NEWTON_REAL pendulum_newton_real_t;
 #define PENDULUM_NEWTON_STACK_BYTES ((PENDULUM_NEWTON_SERIES_NTEMPS + 2 * PENDULUM_NEWTON_NX + PENDULUM_NEWTON_NU) * (PENDULUM_NEWTON_SERIES_ORDER + 1) * sizeof(pendulum_newton_real_t))
 /* A conservative bound on the stack of pendulum_newton_controller_step and all it calls, in bytes:
  * its arrays and kernel temporaries, plus 32 words per frame of the deepest call chain. */
-#define PENDULUM_NEWTON_STEP_STACK_BYTES (641 * sizeof(pendulum_newton_real_t) + 8 * 32 * sizeof(void *))
+#define PENDULUM_NEWTON_STEP_STACK_BYTES (573 * sizeof(pendulum_newton_real_t) + 8 * 32 * sizeof(void *))
 
 /* Expansion point x-bar of the Taylor model (states: theta, omega). */
 #define PENDULUM_NEWTON_X_BAR { PENDULUM_NEWTON_R(0.0), PENDULUM_NEWTON_R(0.0) }
@@ -102,8 +106,6 @@ void pendulum_newton_newton_uref(pendulum_newton_real_t *PENDULUM_NEWTON_RESTRIC
 void pendulum_newton_newton_residual(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT x, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT lam, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT r, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT res);
 /* d res / d lam0, row-major (NX, NX), from the tangent block at T (direction-major: sx[j NX + k] = d x_k / d lam0_j). */
 void pendulum_newton_newton_jacobian(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT sx, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT sl, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT jac);
-/* Damped normal equations A = J^T J + (1e-14 tr(J^T J) / NX) I, g = -J^T res (row-major A). */
-void pendulum_newton_newton_normal(const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT jac, const pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT res, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT A, pendulum_newton_real_t *PENDULUM_NEWTON_RESTRICT g);
 
 /* Power-series coefficients of x(t) and lam(t) from x(0) = x0, lam(0) = lam0:
  * a, b are (M+1, NX), row k the coefficient of t^k. */

@@ -198,7 +198,7 @@ static void test_case_2(void)
  * (gdnmpc_gen/selftest_newton.py, golden_newton_steps): every step's first iteration is a Newton
  * step (plain, or damped where J is rank-deficient) contracting |res| by <= 0.1, far
  * from the thresholds of the step's branches, the cold start ends at its solution.
- * step 0: cond(J) = 2.1 at the step (interp), sqrt(K (M+1)) = sqrt(12 x 9) = 10.4: factor 1e+02; the cold start ends 7.1e-17 from its solution (|J^-1 res| / |lam|; the factor is at least 100 times that over TOL)
+ * step 0: cond(J) = 2.1 at the step (interp), sqrt(K (M+1)) = sqrt(12 x 9) = 10.4: factor 1e+02; the cold start ends 8.2e-17 from its solution (|J^-1 res| / |lam|; the factor is at least 100 times that over TOL)
  * step 1: cond(J) = 2.1 at the step (interp), sqrt(K (M+1)) = sqrt(12 x 9) = 10.4: factor 1e+02
  * step 2: cond(J) = 2.1 at the step (interp), sqrt(K (M+1)) = sqrt(12 x 9) = 10.4: factor 1e+02
  */
@@ -207,19 +207,19 @@ static void test_controller(void)
     static const pendulum_newton_real_t lam_init[] = { -PENDULUM_NEWTON_R(0.08938255906105042), PENDULUM_NEWTON_R(0.04547286033630371) };
     static const pendulum_newton_real_t x_meas0[] = { -PENDULUM_NEWTON_R(0.04543029234125271), -PENDULUM_NEWTON_R(0.022255335640219545) };
     static const pendulum_newton_real_t x_ref0[] = { PENDULUM_NEWTON_R(0.015159435187585404), -PENDULUM_NEWTON_R(0.021533419533511722) };
-    static const double u0[] = { 0.8239846675233976 };
-    static const double lam_want0[] = { -1.775110134228745, 0.1472605885205522 };
-    static const double at0[] = { 0.8239377244312871 };
+    static const double u0[] = { 0.8239846675233978 };
+    static const double lam_want0[] = { -1.7751101342287452, 0.14726058852055215 };
+    static const double at0[] = { 0.8239377244312873 };
     static const pendulum_newton_real_t x_meas1[] = { PENDULUM_NEWTON_R(0.004439447004318996), PENDULUM_NEWTON_R(0.04900006338745905) };
     static const pendulum_newton_real_t x_ref1[] = { PENDULUM_NEWTON_R(0.025537708670950815), -PENDULUM_NEWTON_R(0.010313554355556295) };
-    static const double u1[] = { 0.6864976180022867 };
-    static const double lam_want1[] = { -1.5069768584842431, 0.18294164451841852 };
-    static const double at1[] = { 0.6864408941011318 };
+    static const double u1[] = { 0.6865043223042996 };
+    static const double lam_want1[] = { -1.506988384842487, 0.18293991368828644 };
+    static const double at1[] = { 0.6864475989800538 };
     static const pendulum_newton_real_t x_meas2[] = { -PENDULUM_NEWTON_R(0.0064200672273993925), -PENDULUM_NEWTON_R(0.03121124735927061) };
     static const pendulum_newton_real_t x_ref2[] = { -PENDULUM_NEWTON_R(0.033323354031330604), -PENDULUM_NEWTON_R(0.016879770176470778) };
-    static const double u2[] = { 0.5686423955074846 };
-    static const double lam_want2[] = { -1.6466788756616821, 0.2116200605155382 };
-    static const double at2[] = { 0.5685782361724516 };
+    static const double u2[] = { 0.5686446970351847 };
+    static const double lam_want2[] = { -1.6466729312124715, 0.21161951581799066 };
+    static const double at2[] = { 0.5685805378321702 };
     pendulum_newton_controller_t c, saved;
     pendulum_newton_real_t u[PENDULUM_NEWTON_NU], bad[PENDULUM_NEWTON_NX];
     int i;

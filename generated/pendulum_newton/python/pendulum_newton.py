@@ -26,7 +26,7 @@ HORIZON = 0.5
 NEWTON_ITERATIONS = 1
 INTERVALS = 12
 TERMINAL = "hard"
-JACOBIAN_ORDER = 4
+JACOBIAN_ORDER = 8
 SERIES_FORM = "compact"
 SHOOTING = "single"
 NODES = 1
@@ -204,39 +204,6 @@ def _newton_jacobian(sx, sl):
     return _jac
 
 
-def _newton_normal(jac, res):
-    _jac = jac.tolist()
-    _res = res.tolist()
-    _A = [0.0] * 4
-    _g = [0.0] * 2
-    t0 = _jac[0] * _jac[0]
-    t1 = _jac[2] * _jac[2]
-    t2 = t0 + t1
-    t3 = _jac[0] * _jac[1]
-    t4 = _jac[2] * _jac[3]
-    t5 = t3 + t4
-    t6 = _jac[1] * _jac[1]
-    t7 = _jac[3] * _jac[3]
-    t8 = t6 + t7
-    t9 = t2 + t8
-    t10 = 5e-15 * t9
-    t11 = t10 + t2
-    t12 = t10 + t8
-    t13 = _res[0] * _jac[0]
-    t14 = _res[1] * _jac[2]
-    t15 = -t13 - t14
-    t16 = _res[0] * _jac[1]
-    t17 = _res[1] * _jac[3]
-    t18 = -t16 - t17
-    _A[0] = t11
-    _A[1] = t5
-    _A[2] = t5
-    _A[3] = t12
-    _g[0] = t15
-    _g[1] = t18
-    return _A, _g
-
-
 def F(x):
     """F~(x), shape (NX,)."""
     return np.array(_F(_vector(x, NX, "x")))
@@ -334,24 +301,24 @@ def _newton_series(x0, lam0, r, uref):
 
 
 def _newton_tangent(x0, lam0, r, uref, dx0, dlam0):
-    """Forward sensitivities of newton_series along 2 direction(s), with its own series (order 4)."""
-    a = np.zeros((5, 2))
-    b = np.zeros((5, 2))
-    c = np.zeros((5, 1))
-    da = np.zeros((5, 4))
-    db = np.zeros((5, 4))
-    dc = np.zeros((5, 2))
-    s = np.zeros((10, 5))
+    """Forward sensitivities of newton_series along 2 direction(s), with its own series (order 8)."""
+    a = np.zeros((9, 2))
+    b = np.zeros((9, 2))
+    c = np.zeros((9, 1))
+    da = np.zeros((9, 4))
+    db = np.zeros((9, 4))
+    dc = np.zeros((9, 2))
+    s = np.zeros((10, 9))
     a[0] = x0
     b[0] = lam0
     da[0] = dx0
     db[0] = dlam0
-    for k in range(5):
+    for k in range(9):
         s[0, k] = 4.0 * b[k, 1]
         s[1, k] = -s[0, k]
         s[0, k] = (uref[0] if k == 0 else 0.0) + s[1, k]
         c[k, 0] = s[0, k]
-        if k == 4:
+        if k == 8:
             break
         h = (k + 1) // 2
         acc = 2.0 * float(np.dot(a[:h, 0], a[k:k - h:-1, 0])) if h else 0.0
@@ -371,12 +338,12 @@ def _newton_tangent(x0, lam0, r, uref, dx0, dlam0):
         b[k + 1, 0] = s[6, k] / (k + 1)
         b[k + 1, 1] = s[3, k] / (k + 1)
     for jd in range(2):
-        for k in range(5):
+        for k in range(9):
             s[0, k] = 4.0 * db[k, jd * 2 + 1]
             s[3, k] = -s[0, k]
             s[0, k] = s[3, k]
             dc[k, jd * 1 + 0] = s[0, k]
-            if k == 4:
+            if k == 8:
                 break
             s[3, k] = np.dot(a[:k + 1, 0], da[k::-1, jd * 2 + 0])
             s[4, k] = 2.0 * s[3, k]
@@ -496,8 +463,7 @@ def _shoot_tangent(lam, x0, xr, uref):
     seg = 0
     while seg < INTERVALS:
         rs = 0.5 * (np.ravel(xr)[int(seg) * 2:(int(seg) + 1) * 2] + np.ravel(xr)[(int(seg) + 1) * 2:(int(seg) + 2) * 2])
-        a, b, cs = _newton_series(xs, ls, rs, uref)
-        ja, jb, jc, da, db, dcs = _newton_tangent(xs, ls, rs, uref, sx, sl)
+        a, b, cs, da, db, dcs = _newton_tangent(xs, ls, rs, uref, sx, sl)
         if seg < 1:
             coef = np.array(cs, dtype=np.float64)
             next = _horner(b, SAMPLE_TIME)
@@ -520,6 +486,17 @@ def _newton_merit(lam, x0, xr, r_end, uref):
     return 0, r2, coef, next
 
 
+def _newton_normal(jac, res):
+    """The damped normal equations A = J^T J + (newton_damping tr(J^T J) / NX) I and
+    g = -J^T res."""
+    A = None
+    g = None
+    A = (jac.reshape(2, 2).T @ jac.reshape(2, 2)).reshape(-1)
+    A = A + (5e-15 * sum(float(A[i * 3]) for i in range(2))) * np.eye(2).reshape(-1)
+    g = -1.0 * (jac.reshape(2, 2).T @ res.reshape(2, 1)).reshape(-1)
+    return 0, A, g
+
+
 def _newton_iterate(cur, x0, xr, r_end, uref, nits, nls):
     """One Newton step on cur."""
     r2 = None
@@ -532,9 +509,7 @@ def _newton_iterate(cur, x0, xr, r_end, uref, nits, nls):
     res = np.array(_newton_residual(xs, ls, r_end))
     r2 = float(np.dot(res, res))
     jac = np.array(_newton_jacobian(sx, sl))
-    A, g = _newton_normal(jac, res)
-    A = np.array(A)
-    g = np.array(g)
+    _, A, g = _newton_normal(jac, res)
     if not (np.all(np.isfinite(A)) and np.all(np.isfinite(g))):
         return -2, cur, r2, nits, nls, coef, next
     mres = np.full(NX, 0.0)

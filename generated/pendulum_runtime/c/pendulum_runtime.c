@@ -6,9 +6,27 @@
  */
 #include "pendulum_runtime.h"
 
+/* short names of this file (#undef'd at its end): gd_x is <name>_x, GD_X is <NAME>_X */
+#define GD_NP PENDULUM_RUNTIME_NP
+#define GD_NTHETA PENDULUM_RUNTIME_NTHETA
+#define GD_NU PENDULUM_RUNTIME_NU
+#define GD_NX PENDULUM_RUNTIME_NX
+#define GD_R PENDULUM_RUNTIME_R
+#define GD_RESTRICT PENDULUM_RUNTIME_RESTRICT
+#define GD_SERIES_ORDER PENDULUM_RUNTIME_SERIES_ORDER
+#define gd_all_finite pendulum_runtime_all_finite
+#define gd_api_args pendulum_runtime_api_args
+#define gd_api_procs pendulum_runtime_api_procs
+#define gd_cauchy pendulum_runtime_cauchy
+#define gd_controller_t pendulum_runtime_controller_t
+#define gd_copy pendulum_runtime_copy
+#define gd_fill pendulum_runtime_fill
+#define gd_real_t pendulum_runtime_real_t
+#define gd_theta0 pendulum_runtime_theta0
+
 #include <math.h> /* isfinite (a macro, no libm call) */
 
-static int pendulum_runtime_all_finite(const pendulum_runtime_real_t *v, int n)
+static int gd_all_finite(const gd_real_t *v, int n)
 {
     int i;
     for (i = 0; i < n; ++i) {
@@ -19,7 +37,7 @@ static int pendulum_runtime_all_finite(const pendulum_runtime_real_t *v, int n)
     return 1;
 }
 
-static void pendulum_runtime_copy(pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT dst, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT src, int n)
+static void gd_copy(gd_real_t *GD_RESTRICT dst, const gd_real_t *GD_RESTRICT src, int n)
 {
     int i;
     for (i = 0; i < n; ++i) {
@@ -28,86 +46,86 @@ static void pendulum_runtime_copy(pendulum_runtime_real_t *PENDULUM_RUNTIME_REST
 }
 
 /* theta at the spec's parameter values (read-only; the API functions without a controller use it) */
-static const pendulum_runtime_real_t pendulum_runtime_theta0[PENDULUM_RUNTIME_NTHETA] = { -PENDULUM_RUNTIME_R(0.1635), PENDULUM_RUNTIME_R(3.27), -PENDULUM_RUNTIME_R(19.62), -PENDULUM_RUNTIME_R(0.4), PENDULUM_RUNTIME_R(4.0), PENDULUM_RUNTIME_R(16.0), -PENDULUM_RUNTIME_R(1.0), PENDULUM_RUNTIME_R(0.8175), -PENDULUM_RUNTIME_R(9.81) };
+static const gd_real_t gd_theta0[GD_NTHETA] = { -GD_R(0.1635), GD_R(3.27), -GD_R(19.62), -GD_R(0.4), GD_R(4.0), GD_R(16.0), -GD_R(1.0), GD_R(0.8175), -GD_R(9.81) };
 
 /* F~(x): drift of the Taylor model. */
-void pendulum_runtime_F_theta(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT theta, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT f)
+void pendulum_runtime_F_theta(const gd_real_t *GD_RESTRICT x, const gd_real_t *GD_RESTRICT theta, gd_real_t *GD_RESTRICT f)
 {
-    const pendulum_runtime_real_t t0 = x[0] * x[0];
-    const pendulum_runtime_real_t t1 = t0 * t0;
-    const pendulum_runtime_real_t t2 = t1 * x[0];
-    const pendulum_runtime_real_t t3 = theta[0] * t2;
-    const pendulum_runtime_real_t t4 = t0 * x[0];
-    const pendulum_runtime_real_t t5 = theta[1] * t4;
-    const pendulum_runtime_real_t t6 = theta[2] * x[0];
-    const pendulum_runtime_real_t t7 = theta[3] * x[1];
-    const pendulum_runtime_real_t t8 = t3 + t5 + t6 + t7;
+    const gd_real_t t0 = x[0] * x[0];
+    const gd_real_t t1 = t0 * t0;
+    const gd_real_t t2 = t1 * x[0];
+    const gd_real_t t3 = theta[0] * t2;
+    const gd_real_t t4 = t0 * x[0];
+    const gd_real_t t5 = theta[1] * t4;
+    const gd_real_t t6 = theta[2] * x[0];
+    const gd_real_t t7 = theta[3] * x[1];
+    const gd_real_t t8 = t3 + t5 + t6 + t7;
     f[0] = x[1];
     f[1] = t8;
 }
 
 /* G~(x): input matrix of the Taylor model, row-major (NX, NU). */
-void pendulum_runtime_G_theta(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT theta, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT g)
+void pendulum_runtime_G_theta(const gd_real_t *GD_RESTRICT x, const gd_real_t *GD_RESTRICT theta, gd_real_t *GD_RESTRICT g)
 {
     (void)x;
-    g[0] = PENDULUM_RUNTIME_R(0.0);
+    g[0] = GD_R(0.0);
     g[1] = theta[4];
 }
 
 /* M(x) = G~ R^-1 G~^T, row-major (NX, NX). */
-void pendulum_runtime_M_theta(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT theta, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT m)
+void pendulum_runtime_M_theta(const gd_real_t *GD_RESTRICT x, const gd_real_t *GD_RESTRICT theta, gd_real_t *GD_RESTRICT m)
 {
     (void)x;
-    m[0] = PENDULUM_RUNTIME_R(0.0);
-    m[1] = PENDULUM_RUNTIME_R(0.0);
-    m[2] = PENDULUM_RUNTIME_R(0.0);
+    m[0] = GD_R(0.0);
+    m[1] = GD_R(0.0);
+    m[2] = GD_R(0.0);
     m[3] = theta[5];
 }
 
 /* u = -R^-1 G~^T(x) lam (eq. 5). */
-void pendulum_runtime_control_theta(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT theta, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT u)
+void pendulum_runtime_control_theta(const gd_real_t *GD_RESTRICT x, const gd_real_t *GD_RESTRICT lam, const gd_real_t *GD_RESTRICT theta, gd_real_t *GD_RESTRICT u)
 {
     (void)x;
-    const pendulum_runtime_real_t t0 = lam[1] * theta[4];
-    const pendulum_runtime_real_t t1 = t0 * theta[6];
+    const gd_real_t t0 = lam[1] * theta[4];
+    const gd_real_t t1 = t0 * theta[6];
     u[0] = t1;
 }
 
 /* d = M(x_o) Q_f (x_f - x_ref); Algorithms 1-3 step lam <- lam + mu d. */
-void pendulum_runtime_descent_theta(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x_o, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x_f, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x_ref, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT theta, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT d)
+void pendulum_runtime_descent_theta(const gd_real_t *GD_RESTRICT x_o, const gd_real_t *GD_RESTRICT x_f, const gd_real_t *GD_RESTRICT x_ref, const gd_real_t *GD_RESTRICT theta, gd_real_t *GD_RESTRICT d)
 {
     (void)x_o;
-    const pendulum_runtime_real_t t0 = x_f[1] - x_ref[1];
-    const pendulum_runtime_real_t t1 = t0 * theta[4];
-    const pendulum_runtime_real_t t2 = t1 * theta[6];
-    const pendulum_runtime_real_t t3 = -t2;
-    const pendulum_runtime_real_t t4 = t3 * theta[4];
-    d[0] = PENDULUM_RUNTIME_R(0.0);
+    const gd_real_t t0 = x_f[1] - x_ref[1];
+    const gd_real_t t1 = t0 * theta[4];
+    const gd_real_t t2 = t1 * theta[6];
+    const gd_real_t t3 = -t2;
+    const gd_real_t t4 = t3 * theta[4];
+    d[0] = GD_R(0.0);
     d[1] = t4;
 }
 
 /* theta (coefficients that depend on the runtime parameters) and R from the parameters p. */
-void pendulum_runtime_parameters(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT p, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT theta, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT r)
+void pendulum_runtime_parameters(const gd_real_t *GD_RESTRICT p, gd_real_t *GD_RESTRICT theta, gd_real_t *GD_RESTRICT r)
 {
-    const pendulum_runtime_real_t t0 = PENDULUM_RUNTIME_R(1.0) / p[1];
-    const pendulum_runtime_real_t t1 = -PENDULUM_RUNTIME_R(0.08175) * t0;
-    const pendulum_runtime_real_t t2 = PENDULUM_RUNTIME_R(1.635) * t0;
-    const pendulum_runtime_real_t t3 = -PENDULUM_RUNTIME_R(9.81) * t0;
-    const pendulum_runtime_real_t t4 = PENDULUM_RUNTIME_R(1.0) / p[0];
-    const pendulum_runtime_real_t t5 = p[1] * p[1];
-    const pendulum_runtime_real_t t6 = PENDULUM_RUNTIME_R(1.0) / t5;
-    const pendulum_runtime_real_t t7 = t4 * t6;
-    const pendulum_runtime_real_t t8 = -PENDULUM_RUNTIME_R(0.1) * t7;
-    const pendulum_runtime_real_t t9 = p[0] * p[0];
-    const pendulum_runtime_real_t t10 = PENDULUM_RUNTIME_R(1.0) / t9;
-    const pendulum_runtime_real_t t11 = t5 * t5;
-    const pendulum_runtime_real_t t12 = PENDULUM_RUNTIME_R(1.0) / t11;
-    const pendulum_runtime_real_t t13 = t10 * t12;
-    const pendulum_runtime_real_t t14 = PENDULUM_RUNTIME_R(1.0) / p[2];
-    const pendulum_runtime_real_t t15 = t13 * t14;
-    const pendulum_runtime_real_t t16 = -t14;
-    const pendulum_runtime_real_t t17 = PENDULUM_RUNTIME_R(0.40875) * t0;
-    const pendulum_runtime_real_t t18 = -PENDULUM_RUNTIME_R(4.905) * t0;
+    const gd_real_t t0 = GD_R(1.0) / p[1];
+    const gd_real_t t1 = -GD_R(0.08175) * t0;
+    const gd_real_t t2 = GD_R(1.635) * t0;
+    const gd_real_t t3 = -GD_R(9.81) * t0;
+    const gd_real_t t4 = GD_R(1.0) / p[0];
+    const gd_real_t t5 = p[1] * p[1];
+    const gd_real_t t6 = GD_R(1.0) / t5;
+    const gd_real_t t7 = t4 * t6;
+    const gd_real_t t8 = -GD_R(0.1) * t7;
+    const gd_real_t t9 = p[0] * p[0];
+    const gd_real_t t10 = GD_R(1.0) / t9;
+    const gd_real_t t11 = t5 * t5;
+    const gd_real_t t12 = GD_R(1.0) / t11;
+    const gd_real_t t13 = t10 * t12;
+    const gd_real_t t14 = GD_R(1.0) / p[2];
+    const gd_real_t t15 = t13 * t14;
+    const gd_real_t t16 = -t14;
+    const gd_real_t t17 = GD_R(0.40875) * t0;
+    const gd_real_t t18 = -GD_R(4.905) * t0;
     theta[0] = t1;
     theta[1] = t2;
     theta[2] = t3;
@@ -121,34 +139,34 @@ void pendulum_runtime_parameters(const pendulum_runtime_real_t *PENDULUM_RUNTIME
 }
 
 
-void pendulum_runtime_F(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT f)
+void pendulum_runtime_F(const gd_real_t *GD_RESTRICT x, gd_real_t *GD_RESTRICT f)
 {
-    pendulum_runtime_F_theta(x, pendulum_runtime_theta0, f);
+    pendulum_runtime_F_theta(x, gd_theta0, f);
 }
 
-void pendulum_runtime_G(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT g)
+void pendulum_runtime_G(const gd_real_t *GD_RESTRICT x, gd_real_t *GD_RESTRICT g)
 {
-    pendulum_runtime_G_theta(x, pendulum_runtime_theta0, g);
+    pendulum_runtime_G_theta(x, gd_theta0, g);
 }
 
-void pendulum_runtime_M(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT m)
+void pendulum_runtime_M(const gd_real_t *GD_RESTRICT x, gd_real_t *GD_RESTRICT m)
 {
-    pendulum_runtime_M_theta(x, pendulum_runtime_theta0, m);
+    pendulum_runtime_M_theta(x, gd_theta0, m);
 }
 
-void pendulum_runtime_control(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT u)
+void pendulum_runtime_control(const gd_real_t *GD_RESTRICT x, const gd_real_t *GD_RESTRICT lam, gd_real_t *GD_RESTRICT u)
 {
-    pendulum_runtime_control_theta(x, lam, pendulum_runtime_theta0, u);
+    pendulum_runtime_control_theta(x, lam, gd_theta0, u);
 }
 
-void pendulum_runtime_descent(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x_o, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x_f, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x_ref, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT d)
+void pendulum_runtime_descent(const gd_real_t *GD_RESTRICT x_o, const gd_real_t *GD_RESTRICT x_f, const gd_real_t *GD_RESTRICT x_ref, gd_real_t *GD_RESTRICT d)
 {
-    pendulum_runtime_descent_theta(x_o, x_f, x_ref, pendulum_runtime_theta0, d);
+    pendulum_runtime_descent_theta(x_o, x_f, x_ref, gd_theta0, d);
 }
 /* sum_(j = 0..k) a[j sa] b[(k - j) sb]: coefficient k of a Cauchy product */
-static pendulum_runtime_real_t pendulum_runtime_cauchy(const pendulum_runtime_real_t *a, int sa, const pendulum_runtime_real_t *b, int sb, int k)
+static gd_real_t gd_cauchy(const gd_real_t *a, int sa, const gd_real_t *b, int sb, int k)
 {
-    pendulum_runtime_real_t acc = PENDULUM_RUNTIME_R(0.0);
+    gd_real_t acc = GD_R(0.0);
     int j;
     for (j = 0; j <= k; ++j) {
         acc += a[j * sa] * b[(k - j) * sb];
@@ -157,9 +175,9 @@ static pendulum_runtime_real_t pendulum_runtime_cauchy(const pendulum_runtime_re
 }
 
 /* coefficient k of a Cauchy square: 2 sum_(j < k - j) a_j a_(k-j) (+ a_(k/2)^2) */
-static pendulum_runtime_real_t pendulum_runtime_cauchy_square(const pendulum_runtime_real_t *a, int sa, int k)
+static gd_real_t pendulum_runtime_cauchy_square(const gd_real_t *a, int sa, int k)
 {
-    pendulum_runtime_real_t acc = PENDULUM_RUNTIME_R(0.0);
+    gd_real_t acc = GD_R(0.0);
     int j;
     for (j = 0; 2 * j < k; ++j) {
         acc += a[j * sa] * a[(k - j) * sa];
@@ -175,104 +193,104 @@ static pendulum_runtime_real_t pendulum_runtime_cauchy_square(const pendulum_run
  * Compact form: the body runs once per order k on the k-th coefficients (Lin
  * coefficient-wise, Mul as a Cauchy product, a square pairwise, Rate closing
  * x[k+1] = xdot[k] / (k+1)); at k = M only the stored series' part runs. */
-static void pendulum_runtime_series_kernel(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x0,
-    const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam0,
-    const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT theta, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT a,
-    pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT b, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT c)
+static void pendulum_runtime_series_kernel(const gd_real_t *GD_RESTRICT x0,
+    const gd_real_t *GD_RESTRICT lam0,
+    const gd_real_t *GD_RESTRICT theta, gd_real_t *GD_RESTRICT a,
+    gd_real_t *GD_RESTRICT b, gd_real_t *GD_RESTRICT c)
 {
-    pendulum_runtime_real_t s[PENDULUM_RUNTIME_SERIES_NTEMPS][PENDULUM_RUNTIME_SERIES_ORDER + 1];
+    gd_real_t s[PENDULUM_RUNTIME_SERIES_NTEMPS][GD_SERIES_ORDER + 1];
     int i, k;
-    for (i = 0; i < (PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NX; ++i) {
-        a[i] = PENDULUM_RUNTIME_R(0.0);
+    for (i = 0; i < (GD_SERIES_ORDER + 1) * GD_NX; ++i) {
+        a[i] = GD_R(0.0);
     }
-    for (i = 0; i < (PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NX; ++i) {
-        b[i] = PENDULUM_RUNTIME_R(0.0);
+    for (i = 0; i < (GD_SERIES_ORDER + 1) * GD_NX; ++i) {
+        b[i] = GD_R(0.0);
     }
-    for (i = 0; i < (PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NU; ++i) {
-        c[i] = PENDULUM_RUNTIME_R(0.0);
+    for (i = 0; i < (GD_SERIES_ORDER + 1) * GD_NU; ++i) {
+        c[i] = GD_R(0.0);
     }
-    for (i = 0; i < PENDULUM_RUNTIME_NX; ++i) {
+    for (i = 0; i < GD_NX; ++i) {
         a[i] = x0[i];
     }
-    for (i = 0; i < PENDULUM_RUNTIME_NX; ++i) {
+    for (i = 0; i < GD_NX; ++i) {
         b[i] = lam0[i];
     }
     for (k = 0; ; ++k) {
-        s[0][k] = theta[4] * b[(k) * PENDULUM_RUNTIME_NX + 1];
+        s[0][k] = theta[4] * b[(k) * GD_NX + 1];
         s[1][k] = theta[6] * s[0][k];
-        c[k * PENDULUM_RUNTIME_NU + 0] = s[1][k];
-        if (k == PENDULUM_RUNTIME_SERIES_ORDER) {
+        c[k * GD_NU + 0] = s[1][k];
+        if (k == GD_SERIES_ORDER) {
             break;
         }
-        s[0][k] = pendulum_runtime_cauchy_square(a + 0, PENDULUM_RUNTIME_NX, k);
+        s[0][k] = pendulum_runtime_cauchy_square(a + 0, GD_NX, k);
         s[2][k] = pendulum_runtime_cauchy_square(s[0], 1, k);
-        s[3][k] = pendulum_runtime_cauchy(s[2], 1, a + 0, PENDULUM_RUNTIME_NX, k);
+        s[3][k] = gd_cauchy(s[2], 1, a + 0, GD_NX, k);
         s[4][k] = theta[0] * s[3][k];
-        s[3][k] = pendulum_runtime_cauchy(s[0], 1, a + 0, PENDULUM_RUNTIME_NX, k);
+        s[3][k] = gd_cauchy(s[0], 1, a + 0, GD_NX, k);
         s[5][k] = theta[1] * s[3][k];
-        s[3][k] = theta[2] * a[(k) * PENDULUM_RUNTIME_NX + 0];
-        s[6][k] = theta[3] * a[(k) * PENDULUM_RUNTIME_NX + 1];
+        s[3][k] = theta[2] * a[(k) * GD_NX + 0];
+        s[6][k] = theta[3] * a[(k) * GD_NX + 1];
         s[7][k] = theta[4] * s[1][k];
         s[8][k] = s[4][k] + s[5][k] + s[3][k] + s[6][k] + s[7][k];
-        s[3][k] = theta[2] * b[(k) * PENDULUM_RUNTIME_NX + 1];
-        s[4][k] = theta[7] * b[(k) * PENDULUM_RUNTIME_NX + 1];
-        s[5][k] = pendulum_runtime_cauchy(s[4], 1, s[2], 1, k);
-        s[6][k] = theta[8] * b[(k) * PENDULUM_RUNTIME_NX + 1];
-        s[7][k] = pendulum_runtime_cauchy(s[6], 1, s[0], 1, k);
-        s[9][k] = -a[(k) * PENDULUM_RUNTIME_NX + 0] - s[3][k] + s[5][k] + s[7][k];
-        s[3][k] = theta[3] * b[(k) * PENDULUM_RUNTIME_NX + 1];
-        s[5][k] = -b[(k) * PENDULUM_RUNTIME_NX + 0] - PENDULUM_RUNTIME_R(0.1) * a[(k) * PENDULUM_RUNTIME_NX + 1] - s[3][k];
-        a[(k + 1) * PENDULUM_RUNTIME_NX + 0] = a[(k) * PENDULUM_RUNTIME_NX + 1] / (pendulum_runtime_real_t)(k + 1);
-        a[(k + 1) * PENDULUM_RUNTIME_NX + 1] = s[8][k] / (pendulum_runtime_real_t)(k + 1);
-        b[(k + 1) * PENDULUM_RUNTIME_NX + 0] = s[9][k] / (pendulum_runtime_real_t)(k + 1);
-        b[(k + 1) * PENDULUM_RUNTIME_NX + 1] = s[5][k] / (pendulum_runtime_real_t)(k + 1);
+        s[3][k] = theta[2] * b[(k) * GD_NX + 1];
+        s[4][k] = theta[7] * b[(k) * GD_NX + 1];
+        s[5][k] = gd_cauchy(s[4], 1, s[2], 1, k);
+        s[6][k] = theta[8] * b[(k) * GD_NX + 1];
+        s[7][k] = gd_cauchy(s[6], 1, s[0], 1, k);
+        s[9][k] = -a[(k) * GD_NX + 0] - s[3][k] + s[5][k] + s[7][k];
+        s[3][k] = theta[3] * b[(k) * GD_NX + 1];
+        s[5][k] = -b[(k) * GD_NX + 0] - GD_R(0.1) * a[(k) * GD_NX + 1] - s[3][k];
+        a[(k + 1) * GD_NX + 0] = a[(k) * GD_NX + 1] / (gd_real_t)(k + 1);
+        a[(k + 1) * GD_NX + 1] = s[8][k] / (gd_real_t)(k + 1);
+        b[(k + 1) * GD_NX + 0] = s[9][k] / (gd_real_t)(k + 1);
+        b[(k + 1) * GD_NX + 1] = s[5][k] / (gd_real_t)(k + 1);
     }
 }
 
-void pendulum_runtime_series_coefficients_theta(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x0, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam0,
-    const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT theta, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT a, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT b)
+void pendulum_runtime_series_coefficients_theta(const gd_real_t *GD_RESTRICT x0, const gd_real_t *GD_RESTRICT lam0,
+    const gd_real_t *GD_RESTRICT theta, gd_real_t *GD_RESTRICT a, gd_real_t *GD_RESTRICT b)
 {
-    pendulum_runtime_real_t c[(PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NU];
+    gd_real_t c[(GD_SERIES_ORDER + 1) * GD_NU];
     pendulum_runtime_series_kernel(x0, lam0, theta, a, b, c);
 }
 
-void pendulum_runtime_input_coefficients_theta(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x0, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam0,
-    const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT theta, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT c)
+void pendulum_runtime_input_coefficients_theta(const gd_real_t *GD_RESTRICT x0, const gd_real_t *GD_RESTRICT lam0,
+    const gd_real_t *GD_RESTRICT theta, gd_real_t *GD_RESTRICT c)
 {
-    pendulum_runtime_real_t a[(PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NX];
-    pendulum_runtime_real_t b[(PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NX];
+    gd_real_t a[(GD_SERIES_ORDER + 1) * GD_NX];
+    gd_real_t b[(GD_SERIES_ORDER + 1) * GD_NX];
     pendulum_runtime_series_kernel(x0, lam0, theta, a, b, c);
 }
 
-void pendulum_runtime_series_coefficients(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x0, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam0,
-    pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT a, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT b)
+void pendulum_runtime_series_coefficients(const gd_real_t *GD_RESTRICT x0, const gd_real_t *GD_RESTRICT lam0,
+    gd_real_t *GD_RESTRICT a, gd_real_t *GD_RESTRICT b)
 {
-    pendulum_runtime_series_coefficients_theta(x0, lam0, pendulum_runtime_theta0, a, b);
+    pendulum_runtime_series_coefficients_theta(x0, lam0, gd_theta0, a, b);
 }
 
-void pendulum_runtime_input_coefficients(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x0, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam0,
-    pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT c)
+void pendulum_runtime_input_coefficients(const gd_real_t *GD_RESTRICT x0, const gd_real_t *GD_RESTRICT lam0,
+    gd_real_t *GD_RESTRICT c)
 {
-    pendulum_runtime_input_coefficients_theta(x0, lam0, pendulum_runtime_theta0, c);
+    pendulum_runtime_input_coefficients_theta(x0, lam0, gd_theta0, c);
 }
 
 /* sum_k coef[k][i] t^k by Horner's rule, coef (rows, n); mean: sum_k coef[k][i] t^k / (k + 1),
  * the mean of the series over [0, t]. */
-static void pendulum_runtime_horner(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT coef, int rows, int n, pendulum_runtime_real_t t, int mean,
-    pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT out)
+static void pendulum_runtime_horner(const gd_real_t *GD_RESTRICT coef, int rows, int n, gd_real_t t, int mean,
+    gd_real_t *GD_RESTRICT out)
 {
     int i, k;
     for (i = 0; i < n; ++i) {
-        pendulum_runtime_real_t acc = PENDULUM_RUNTIME_R(0.0);
+        gd_real_t acc = GD_R(0.0);
         for (k = rows - 1; k >= 0; --k) {
-            acc = acc * t + (mean ? coef[k * n + i] / (pendulum_runtime_real_t)(k + 1) : coef[k * n + i]);
+            acc = acc * t + (mean ? coef[k * n + i] / (gd_real_t)(k + 1) : coef[k * n + i]);
         }
         out[i] = acc;
     }
 }
 
 /* dst = a + alpha b (dst may be a) */
-static void pendulum_runtime_axpy(pendulum_runtime_real_t *dst, const pendulum_runtime_real_t *a, pendulum_runtime_real_t alpha, const pendulum_runtime_real_t *b, int n)
+static void pendulum_runtime_axpy(gd_real_t *dst, const gd_real_t *a, gd_real_t alpha, const gd_real_t *b, int n)
 {
     int i;
     for (i = 0; i < n; ++i) {
@@ -280,7 +298,7 @@ static void pendulum_runtime_axpy(pendulum_runtime_real_t *dst, const pendulum_r
     }
 }
 
-static void pendulum_runtime_fill(pendulum_runtime_real_t *dst, pendulum_runtime_real_t value, int n)
+static void gd_fill(gd_real_t *dst, gd_real_t value, int n)
 {
     int i;
     for (i = 0; i < n; ++i) {
@@ -289,7 +307,7 @@ static void pendulum_runtime_fill(pendulum_runtime_real_t *dst, pendulum_runtime
 }
 
 /* acc + a . b, summed left to right */
-static pendulum_runtime_real_t pendulum_runtime_dot(const pendulum_runtime_real_t *a, const pendulum_runtime_real_t *b, int n, pendulum_runtime_real_t acc)
+static gd_real_t pendulum_runtime_dot(const gd_real_t *a, const gd_real_t *b, int n, gd_real_t acc)
 {
     int i;
     for (i = 0; i < n; ++i) {
@@ -298,79 +316,79 @@ static pendulum_runtime_real_t pendulum_runtime_dot(const pendulum_runtime_real_
     return acc;
 }
 
-void pendulum_runtime_series_theta(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x0, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam0, pendulum_runtime_real_t t,
-    const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT theta, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam)
+void pendulum_runtime_series_theta(const gd_real_t *GD_RESTRICT x0, const gd_real_t *GD_RESTRICT lam0, gd_real_t t,
+    const gd_real_t *GD_RESTRICT theta, gd_real_t *GD_RESTRICT x, gd_real_t *GD_RESTRICT lam)
 {
-    pendulum_runtime_real_t a[(PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NX];
-    pendulum_runtime_real_t b[(PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NX];
-    pendulum_runtime_real_t c[(PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NU];
+    gd_real_t a[(GD_SERIES_ORDER + 1) * GD_NX];
+    gd_real_t b[(GD_SERIES_ORDER + 1) * GD_NX];
+    gd_real_t c[(GD_SERIES_ORDER + 1) * GD_NU];
     pendulum_runtime_series_kernel(x0, lam0, theta, a, b, c);
-    pendulum_runtime_horner(a, PENDULUM_RUNTIME_SERIES_ORDER + 1, PENDULUM_RUNTIME_NX, t, 0, x);
-    pendulum_runtime_horner(b, PENDULUM_RUNTIME_SERIES_ORDER + 1, PENDULUM_RUNTIME_NX, t, 0, lam);
+    pendulum_runtime_horner(a, GD_SERIES_ORDER + 1, GD_NX, t, 0, x);
+    pendulum_runtime_horner(b, GD_SERIES_ORDER + 1, GD_NX, t, 0, lam);
 }
 
-void pendulum_runtime_series(const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x0, const pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam0, pendulum_runtime_real_t t,
-    pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT x, pendulum_runtime_real_t *PENDULUM_RUNTIME_RESTRICT lam)
+void pendulum_runtime_series(const gd_real_t *GD_RESTRICT x0, const gd_real_t *GD_RESTRICT lam0, gd_real_t t,
+    gd_real_t *GD_RESTRICT x, gd_real_t *GD_RESTRICT lam)
 {
-    pendulum_runtime_series_theta(x0, lam0, t, pendulum_runtime_theta0, x, lam);
+    pendulum_runtime_series_theta(x0, lam0, t, gd_theta0, x, lam);
 }
 
 /* Start the controller from lam0 (zeros if NULL). */
-int pendulum_runtime_controller_init(pendulum_runtime_controller_t *c,
-    const pendulum_runtime_real_t lam0[])
+int pendulum_runtime_controller_init(gd_controller_t *c,
+    const gd_real_t lam0[])
 {
-    pendulum_runtime_real_t r[PENDULUM_RUNTIME_NU * PENDULUM_RUNTIME_NU];
-    if (!c || (lam0 && !pendulum_runtime_all_finite(lam0, PENDULUM_RUNTIME_NX))) {
+    gd_real_t r[GD_NU * GD_NU];
+    if (!c || (lam0 && !gd_all_finite(lam0, GD_NX))) {
         return -1;
     }
     if (lam0) {
-        pendulum_runtime_copy(c->lam, lam0, PENDULUM_RUNTIME_NX);
+        gd_copy(c->lam, lam0, GD_NX);
     } else {
-        pendulum_runtime_fill(c->lam, PENDULUM_RUNTIME_R(0.0), PENDULUM_RUNTIME_NX);
+        gd_fill(c->lam, GD_R(0.0), GD_NX);
     }
-    pendulum_runtime_fill(c->x_prev, PENDULUM_RUNTIME_R(0.0), PENDULUM_RUNTIME_NX);
-    pendulum_runtime_fill(c->u, PENDULUM_RUNTIME_R(0.0), PENDULUM_RUNTIME_NU);
+    gd_fill(c->x_prev, GD_R(0.0), GD_NX);
+    gd_fill(c->u, GD_R(0.0), GD_NU);
     c->step_size = PENDULUM_RUNTIME_STEP_SIZE;
     c->started = 0;
-    c->p[0] = PENDULUM_RUNTIME_R(1.0);
-    c->p[1] = PENDULUM_RUNTIME_R(0.5);
-    c->p[2] = PENDULUM_RUNTIME_R(1.0);
+    c->p[0] = GD_R(1.0);
+    c->p[1] = GD_R(0.5);
+    c->p[2] = GD_R(1.0);
     pendulum_runtime_parameters(c->p, c->theta, r);
     return 0;
 }
 
 /* One sample (Algorithm 3: input held constant): update lam from the measurement and this
  * instant's reference, and return the input to hold for the next Ts. */
-int pendulum_runtime_controller_step(pendulum_runtime_controller_t *c,
-    const pendulum_runtime_real_t x_meas[], const pendulum_runtime_real_t x_ref[],
-    pendulum_runtime_real_t u[])
+int pendulum_runtime_controller_step(gd_controller_t *c,
+    const gd_real_t x_meas[], const gd_real_t x_ref[],
+    gd_real_t u[])
 {
-    pendulum_runtime_real_t d[PENDULUM_RUNTIME_NX], lam_new[PENDULUM_RUNTIME_NX],
-        u_new[PENDULUM_RUNTIME_NU];
-    const pendulum_runtime_real_t *x_o;
-    if (!c || !x_meas || !x_ref || !u || !pendulum_runtime_all_finite(x_meas, PENDULUM_RUNTIME_NX)
-            || !pendulum_runtime_all_finite(x_ref, PENDULUM_RUNTIME_NX)) {
+    gd_real_t d[GD_NX], lam_new[GD_NX],
+        u_new[GD_NU];
+    const gd_real_t *x_o;
+    if (!c || !x_meas || !x_ref || !u || !gd_all_finite(x_meas, GD_NX)
+            || !gd_all_finite(x_ref, GD_NX)) {
         return -1;
     }
     x_o = c->started ? c->x_prev : x_meas;
     pendulum_runtime_descent_theta(x_o, x_meas, x_ref, c->theta, d);
-    pendulum_runtime_axpy(lam_new, c->lam, c->step_size, d, PENDULUM_RUNTIME_NX);
+    pendulum_runtime_axpy(lam_new, c->lam, c->step_size, d, GD_NX);
     pendulum_runtime_control_theta(x_meas, lam_new, c->theta, u_new);
-    if (!pendulum_runtime_all_finite(lam_new, PENDULUM_RUNTIME_NX)
-            || !pendulum_runtime_all_finite(u_new, PENDULUM_RUNTIME_NU)) {
+    if (!gd_all_finite(lam_new, GD_NX)
+            || !gd_all_finite(u_new, GD_NU)) {
         return -2;
     }
-    pendulum_runtime_copy(c->lam, lam_new, PENDULUM_RUNTIME_NX);
-    pendulum_runtime_copy(c->x_prev, x_meas, PENDULUM_RUNTIME_NX);
-    pendulum_runtime_copy(c->u, u_new, PENDULUM_RUNTIME_NU);
+    gd_copy(c->lam, lam_new, GD_NX);
+    gd_copy(c->x_prev, x_meas, GD_NX);
+    gd_copy(c->u, u_new, GD_NU);
     c->started = 1;
-    pendulum_runtime_copy(u, u_new, PENDULUM_RUNTIME_NU);
+    gd_copy(u, u_new, GD_NU);
     return 0;
 }
 
 /* u(t) for t in [0, Ts] after the last step (constant: the held input). */
-int pendulum_runtime_controller_input_at(const pendulum_runtime_controller_t *c,
-    pendulum_runtime_real_t t, pendulum_runtime_real_t u[])
+int pendulum_runtime_controller_input_at(const gd_controller_t *c,
+    gd_real_t t, gd_real_t u[])
 {
     if (!c || !u || !isfinite(t)) {
         return -1;
@@ -378,47 +396,47 @@ int pendulum_runtime_controller_input_at(const pendulum_runtime_controller_t *c,
     if (!c->started) {
         return -1;
     }
-    pendulum_runtime_copy(u, c->u, PENDULUM_RUNTIME_NU);
+    gd_copy(u, c->u, GD_NU);
     return 0;
 }
 
 /* Algorithm 1: gradient descent on the series map phi from lam_start (zeros if NULL), at most
  * max_iterations updates; *iterations (if not NULL) the updates done. Where M(x0) is rank-
  * deficient the part of lam in its null space keeps its start value. */
-int pendulum_runtime_offline_init_theta(const pendulum_runtime_real_t x0[],
-    const pendulum_runtime_real_t x_target[], const pendulum_runtime_real_t lam_start[],
-    pendulum_runtime_real_t step_size, pendulum_runtime_real_t tolerance, long max_iterations,
-    const pendulum_runtime_real_t theta[], pendulum_runtime_real_t lam[], long *iterations)
+int pendulum_runtime_offline_init_theta(const gd_real_t x0[],
+    const gd_real_t x_target[], const gd_real_t lam_start[],
+    gd_real_t step_size, gd_real_t tolerance, long max_iterations,
+    const gd_real_t theta[], gd_real_t lam[], long *iterations)
 {
-    pendulum_runtime_real_t cur[PENDULUM_RUNTIME_NX],
-        a[(PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NX],
-        b[(PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NX],
-        cs[(PENDULUM_RUNTIME_SERIES_ORDER + 1) * PENDULUM_RUNTIME_NU], x_f[PENDULUM_RUNTIME_NX],
-        d[PENDULUM_RUNTIME_NX], norm2, tol2;
+    gd_real_t cur[GD_NX],
+        a[(GD_SERIES_ORDER + 1) * GD_NX],
+        b[(GD_SERIES_ORDER + 1) * GD_NX],
+        cs[(GD_SERIES_ORDER + 1) * GD_NU], x_f[GD_NX],
+        d[GD_NX], norm2, tol2;
     int status;
     long it;
-    if (!x0 || !x_target || !theta || !lam || !pendulum_runtime_all_finite(x0, PENDULUM_RUNTIME_NX)
-            || !pendulum_runtime_all_finite(x_target, PENDULUM_RUNTIME_NX)
-            || (lam_start && !pendulum_runtime_all_finite(lam_start, PENDULUM_RUNTIME_NX))
+    if (!x0 || !x_target || !theta || !lam || !gd_all_finite(x0, GD_NX)
+            || !gd_all_finite(x_target, GD_NX)
+            || (lam_start && !gd_all_finite(lam_start, GD_NX))
             || !isfinite(step_size) || !isfinite(tolerance)
-            || !pendulum_runtime_all_finite(theta, PENDULUM_RUNTIME_NTHETA)) {
+            || !gd_all_finite(theta, GD_NTHETA)) {
         return -1;
     }
-    if (tolerance < PENDULUM_RUNTIME_R(0.0) || max_iterations < 0) {
+    if (tolerance < GD_R(0.0) || max_iterations < 0) {
         return -1;
     }
     if (lam_start) {
-        pendulum_runtime_copy(cur, lam_start, PENDULUM_RUNTIME_NX);
+        gd_copy(cur, lam_start, GD_NX);
     } else {
-        pendulum_runtime_fill(cur, PENDULUM_RUNTIME_R(0.0), PENDULUM_RUNTIME_NX);
+        gd_fill(cur, GD_R(0.0), GD_NX);
     }
     status = 1;
     tol2 = tolerance * tolerance;
     for (it = 0; it < max_iterations; ++it) {
         pendulum_runtime_series_kernel(x0, cur, theta, a, b, cs);
-        pendulum_runtime_horner(a, PENDULUM_RUNTIME_SERIES_ORDER + 1, PENDULUM_RUNTIME_NX, PENDULUM_RUNTIME_SAMPLE_TIME, 0, x_f);
+        pendulum_runtime_horner(a, GD_SERIES_ORDER + 1, GD_NX, PENDULUM_RUNTIME_SAMPLE_TIME, 0, x_f);
         pendulum_runtime_descent_theta(x0, x_f, x_target, theta, d);
-        norm2 = pendulum_runtime_dot(d, d, PENDULUM_RUNTIME_NX, PENDULUM_RUNTIME_R(0.0));
+        norm2 = pendulum_runtime_dot(d, d, GD_NX, GD_R(0.0));
         if (!isfinite(norm2)) {
             break;
         }
@@ -426,9 +444,9 @@ int pendulum_runtime_offline_init_theta(const pendulum_runtime_real_t x0[],
             status = 0;
             break;
         }
-        pendulum_runtime_axpy(cur, cur, step_size, d, PENDULUM_RUNTIME_NX);
+        pendulum_runtime_axpy(cur, cur, step_size, d, GD_NX);
     }
-    pendulum_runtime_copy(lam, cur, PENDULUM_RUNTIME_NX);
+    gd_copy(lam, cur, GD_NX);
     if (iterations) {
         *iterations = it;
     }
@@ -440,18 +458,18 @@ int pendulum_runtime_offline_init_theta(const pendulum_runtime_real_t x0[],
 
 /* Set the runtime parameters p (PARAMETER_NAMES order) and recompute the coefficients that
  * depend on them. */
-int pendulum_runtime_controller_set_parameters(pendulum_runtime_controller_t *c,
-    const pendulum_runtime_real_t p[])
+int pendulum_runtime_controller_set_parameters(gd_controller_t *c,
+    const gd_real_t p[])
 {
-    pendulum_runtime_real_t theta[PENDULUM_RUNTIME_NTHETA], r[PENDULUM_RUNTIME_NU * PENDULUM_RUNTIME_NU];
+    gd_real_t theta[GD_NTHETA], r[GD_NU * GD_NU];
     int st;
     int i, j, l;
-    if (!c || !p || !pendulum_runtime_all_finite(p, PENDULUM_RUNTIME_NP)) {
+    if (!c || !p || !gd_all_finite(p, GD_NP)) {
         return -1;
     }
     pendulum_runtime_parameters(p, theta, r);
     {
-        pendulum_runtime_real_t L[1 * 1], dd[1], acc;
+        gd_real_t L[1 * 1], dd[1], acc;
         st = 0;
         for (j = 0; j < 1 && st == 0; ++j) {
             for (i = 0; i < j; ++i) {
@@ -463,7 +481,7 @@ int pendulum_runtime_controller_set_parameters(pendulum_runtime_controller_t *c,
             for (l = 0; l < j; ++l) {
                 acc -= L[j * 1 + l] * L[j * 1 + l] * dd[l];
             }
-            if (!(acc > PENDULUM_RUNTIME_R(0.0))) {
+            if (!(acc > GD_R(0.0))) {
                 st = 1;
                 break;
             }
@@ -480,23 +498,23 @@ int pendulum_runtime_controller_set_parameters(pendulum_runtime_controller_t *c,
     if (st) {
         return -2;
     }
-    if (!pendulum_runtime_all_finite(theta, PENDULUM_RUNTIME_NTHETA)) {
+    if (!gd_all_finite(theta, GD_NTHETA)) {
         return -3;
     }
-    pendulum_runtime_copy(c->p, p, PENDULUM_RUNTIME_NP);
-    pendulum_runtime_copy(c->theta, theta, PENDULUM_RUNTIME_NTHETA);
+    gd_copy(c->p, p, GD_NP);
+    gd_copy(c->theta, theta, GD_NTHETA);
     return 0;
 }
 
-int pendulum_runtime_offline_init_ex(const pendulum_runtime_real_t x0[], const pendulum_runtime_real_t x_target[], const pendulum_runtime_real_t lam_start[],
-    pendulum_runtime_real_t step_size, pendulum_runtime_real_t tolerance, long max_iterations, pendulum_runtime_real_t lam[], long *iterations)
+int pendulum_runtime_offline_init_ex(const gd_real_t x0[], const gd_real_t x_target[], const gd_real_t lam_start[],
+    gd_real_t step_size, gd_real_t tolerance, long max_iterations, gd_real_t lam[], long *iterations)
 {
     return pendulum_runtime_offline_init_theta(x0, x_target, lam_start, step_size, tolerance, max_iterations,
-        pendulum_runtime_theta0, lam, iterations);
+        gd_theta0, lam, iterations);
 }
 
-int pendulum_runtime_offline_init(const pendulum_runtime_real_t x0[], const pendulum_runtime_real_t x_target[], const pendulum_runtime_real_t lam_start[],
-    pendulum_runtime_real_t lam[])
+int pendulum_runtime_offline_init(const gd_real_t x0[], const gd_real_t x_target[], const gd_real_t lam_start[],
+    gd_real_t lam[])
 {
     return pendulum_runtime_offline_init_ex(x0, x_target, lam_start, PENDULUM_RUNTIME_STEP_SIZE, PENDULUM_RUNTIME_TOLERANCE,
         PENDULUM_RUNTIME_MAX_ITERATIONS, lam, NULL);
@@ -504,60 +522,18 @@ int pendulum_runtime_offline_init(const pendulum_runtime_real_t x0[], const pend
 
 size_t pendulum_runtime_controller_size(void)
 {
-    return sizeof(pendulum_runtime_controller_t);
-}
-
-const char *pendulum_runtime_controller_field(int i, size_t *offset, size_t *count, char *kind)
-{
-    switch (i) {
-    case 0:
-        *offset = offsetof(pendulum_runtime_controller_t, lam);
-        *count = PENDULUM_RUNTIME_NX;
-        *kind = 'R';
-        return "lam";
-    case 1:
-        *offset = offsetof(pendulum_runtime_controller_t, x_prev);
-        *count = PENDULUM_RUNTIME_NX;
-        *kind = 'R';
-        return "x_prev";
-    case 2:
-        *offset = offsetof(pendulum_runtime_controller_t, u);
-        *count = PENDULUM_RUNTIME_NU;
-        *kind = 'R';
-        return "u";
-    case 3:
-        *offset = offsetof(pendulum_runtime_controller_t, step_size);
-        *count = 1;
-        *kind = 'r';
-        return "step_size";
-    case 4:
-        *offset = offsetof(pendulum_runtime_controller_t, started);
-        *count = 1;
-        *kind = 'i';
-        return "started";
-    case 5:
-        *offset = offsetof(pendulum_runtime_controller_t, p);
-        *count = PENDULUM_RUNTIME_NP;
-        *kind = 'R';
-        return "p";
-    case 6:
-        *offset = offsetof(pendulum_runtime_controller_t, theta);
-        *count = PENDULUM_RUNTIME_NTHETA;
-        *kind = 'R';
-        return "theta";
-    default:
-        return NULL;
-    }
+    return sizeof(gd_controller_t);
 }
 
 /* The procedure table (offsets into the names): name, first argument, count, state;
- * each argument's name, element count, kind, intent, optional. */
+ * each argument's name, element count, kind, intent, optional; each field's name,
+ * offset, element count, kind. */
 static const char pendulum_runtime_api_names[] =
     "controller_init\0" "lam0\0" "controller_step\0" "x_meas\0" "x_ref\0" "u\0"
     "controller_input_at\0" "t\0" "offline_init_theta\0" "x0\0" "x_target\0" "lam_start\0"
     "step_size\0" "tolerance\0" "max_iterations\0" "theta\0" "lam\0" "iterations\0"
-    "controller_set_parameters\0" "p\0" "offline_init_ex\0" "offline_init\0";
-static const struct { int name, first, nargs, state; } pendulum_runtime_api_procs[PENDULUM_RUNTIME_NPROCEDURES] = {
+    "controller_set_parameters\0" "p\0" "offline_init_ex\0" "offline_init\0" "x_prev\0" "started\0";
+static const struct { int name, first, nargs, state; } gd_api_procs[PENDULUM_RUNTIME_NPROCEDURES] = {
     {0, 0, 1, 2},
     {21, 1, 3, 2},
     {52, 4, 2, 1},
@@ -566,57 +542,94 @@ static const struct { int name, first, nargs, state; } pendulum_runtime_api_proc
     {199, 16, 8, 0},
     {215, 24, 4, 0},
 };
-static const struct { int name; size_t count; char kind, intent; int optional; } pendulum_runtime_api_args[] = {
-    {16, PENDULUM_RUNTIME_NX, 'R', 'i', 1},
-    {37, PENDULUM_RUNTIME_NX, 'R', 'i', 0},
-    {44, PENDULUM_RUNTIME_NX, 'R', 'i', 0},
-    {50, PENDULUM_RUNTIME_NU, 'R', 'o', 0},
+static const struct { int name; size_t count; char kind, intent; int optional; } gd_api_args[] = {
+    {16, GD_NX, 'R', 'i', 1},
+    {37, GD_NX, 'R', 'i', 0},
+    {44, GD_NX, 'R', 'i', 0},
+    {50, GD_NU, 'R', 'o', 0},
     {72, 1, 'r', 'i', 0},
-    {50, PENDULUM_RUNTIME_NU, 'R', 'o', 0},
-    {93, PENDULUM_RUNTIME_NX, 'R', 'i', 0},
-    {96, PENDULUM_RUNTIME_NX, 'R', 'i', 0},
-    {105, PENDULUM_RUNTIME_NX, 'R', 'i', 1},
+    {50, GD_NU, 'R', 'o', 0},
+    {93, GD_NX, 'R', 'i', 0},
+    {96, GD_NX, 'R', 'i', 0},
+    {105, GD_NX, 'R', 'i', 1},
     {115, 1, 'r', 'i', 0},
     {125, 1, 'r', 'i', 0},
     {135, 1, 'l', 'i', 0},
-    {150, PENDULUM_RUNTIME_NTHETA, 'R', 'i', 0},
-    {156, PENDULUM_RUNTIME_NX, 'R', 'o', 0},
+    {150, GD_NTHETA, 'R', 'i', 0},
+    {156, GD_NX, 'R', 'o', 0},
     {160, 1, 'l', 'o', 1},
-    {197, PENDULUM_RUNTIME_NP, 'R', 'i', 0},
-    {93, PENDULUM_RUNTIME_NX, 'R', 'i', 0},
-    {96, PENDULUM_RUNTIME_NX, 'R', 'i', 0},
-    {105, PENDULUM_RUNTIME_NX, 'R', 'i', 1},
+    {197, GD_NP, 'R', 'i', 0},
+    {93, GD_NX, 'R', 'i', 0},
+    {96, GD_NX, 'R', 'i', 0},
+    {105, GD_NX, 'R', 'i', 1},
     {115, 1, 'r', 'i', 0},
     {125, 1, 'r', 'i', 0},
     {135, 1, 'l', 'i', 0},
-    {156, PENDULUM_RUNTIME_NX, 'R', 'o', 0},
+    {156, GD_NX, 'R', 'o', 0},
     {160, 1, 'l', 'o', 1},
-    {93, PENDULUM_RUNTIME_NX, 'R', 'i', 0},
-    {96, PENDULUM_RUNTIME_NX, 'R', 'i', 0},
-    {105, PENDULUM_RUNTIME_NX, 'R', 'i', 1},
-    {156, PENDULUM_RUNTIME_NX, 'R', 'o', 0},
+    {93, GD_NX, 'R', 'i', 0},
+    {96, GD_NX, 'R', 'i', 0},
+    {105, GD_NX, 'R', 'i', 1},
+    {156, GD_NX, 'R', 'o', 0},
 };
+static const struct { int name; size_t offset, count; char kind; } pendulum_runtime_api_fields[PENDULUM_RUNTIME_CONTROLLER_NFIELDS] = {
+    {156, offsetof(gd_controller_t, lam), GD_NX, 'R'},
+    {228, offsetof(gd_controller_t, x_prev), GD_NX, 'R'},
+    {50, offsetof(gd_controller_t, u), GD_NU, 'R'},
+    {115, offsetof(gd_controller_t, step_size), 1, 'r'},
+    {235, offsetof(gd_controller_t, started), 1, 'i'},
+    {197, offsetof(gd_controller_t, p), GD_NP, 'R'},
+    {150, offsetof(gd_controller_t, theta), GD_NTHETA, 'R'},
+};
+
+const char *pendulum_runtime_controller_field(int i, size_t *offset, size_t *count, char *kind)
+{
+    if (i < 0 || i >= PENDULUM_RUNTIME_CONTROLLER_NFIELDS) {
+        return NULL;
+    }
+    *offset = pendulum_runtime_api_fields[i].offset;
+    *count = pendulum_runtime_api_fields[i].count;
+    *kind = pendulum_runtime_api_fields[i].kind;
+    return pendulum_runtime_api_names + pendulum_runtime_api_fields[i].name;
+}
 
 const char *pendulum_runtime_procedure(int i, int *nargs, int *state)
 {
     if (i < 0 || i >= PENDULUM_RUNTIME_NPROCEDURES) {
         return NULL;
     }
-    *nargs = pendulum_runtime_api_procs[i].nargs;
-    *state = pendulum_runtime_api_procs[i].state;
-    return pendulum_runtime_api_names + pendulum_runtime_api_procs[i].name;
+    *nargs = gd_api_procs[i].nargs;
+    *state = gd_api_procs[i].state;
+    return pendulum_runtime_api_names + gd_api_procs[i].name;
 }
 
 const char *pendulum_runtime_procedure_arg(int i, int j, size_t *count, char *kind, char *intent, int *optional)
 {
     int a;
-    if (i < 0 || i >= PENDULUM_RUNTIME_NPROCEDURES || j < 0 || j >= pendulum_runtime_api_procs[i].nargs) {
+    if (i < 0 || i >= PENDULUM_RUNTIME_NPROCEDURES || j < 0 || j >= gd_api_procs[i].nargs) {
         return NULL;
     }
-    a = pendulum_runtime_api_procs[i].first + j;
-    *count = pendulum_runtime_api_args[a].count;
-    *kind = pendulum_runtime_api_args[a].kind;
-    *intent = pendulum_runtime_api_args[a].intent;
-    *optional = pendulum_runtime_api_args[a].optional;
-    return pendulum_runtime_api_names + pendulum_runtime_api_args[a].name;
+    a = gd_api_procs[i].first + j;
+    *count = gd_api_args[a].count;
+    *kind = gd_api_args[a].kind;
+    *intent = gd_api_args[a].intent;
+    *optional = gd_api_args[a].optional;
+    return pendulum_runtime_api_names + gd_api_args[a].name;
 }
+
+#undef GD_NP
+#undef GD_NTHETA
+#undef GD_NU
+#undef GD_NX
+#undef GD_R
+#undef GD_RESTRICT
+#undef GD_SERIES_ORDER
+#undef gd_all_finite
+#undef gd_api_args
+#undef gd_api_procs
+#undef gd_cauchy
+#undef gd_controller_t
+#undef gd_copy
+#undef gd_fill
+#undef gd_real_t
+#undef gd_theta0

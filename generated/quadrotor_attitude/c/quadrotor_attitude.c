@@ -6,9 +6,26 @@
  */
 #include "quadrotor_attitude.h"
 
+/* short names of this file (#undef'd at its end): gd_x is <name>_x, GD_X is <NAME>_X */
+#define GD_NU QUADROTOR_ATTITUDE_NU
+#define GD_NX QUADROTOR_ATTITUDE_NX
+#define GD_R QUADROTOR_ATTITUDE_R
+#define GD_RESTRICT QUADROTOR_ATTITUDE_RESTRICT
+#define GD_SERIES_ORDER QUADROTOR_ATTITUDE_SERIES_ORDER
+#define gd_all_finite quadrotor_attitude_all_finite
+#define gd_api_args quadrotor_attitude_api_args
+#define gd_api_fields quadrotor_attitude_api_fields
+#define gd_api_procs quadrotor_attitude_api_procs
+#define gd_cauchy quadrotor_attitude_cauchy
+#define gd_controller_t quadrotor_attitude_controller_t
+#define gd_copy quadrotor_attitude_copy
+#define gd_fill quadrotor_attitude_fill
+#define gd_horner quadrotor_attitude_horner
+#define gd_real_t quadrotor_attitude_real_t
+
 #include <math.h> /* isfinite (a macro, no libm call) */
 
-static int quadrotor_attitude_all_finite(const quadrotor_attitude_real_t *v, int n)
+static int gd_all_finite(const gd_real_t *v, int n)
 {
     int i;
     for (i = 0; i < n; ++i) {
@@ -19,7 +36,7 @@ static int quadrotor_attitude_all_finite(const quadrotor_attitude_real_t *v, int
     return 1;
 }
 
-static void quadrotor_attitude_copy(quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT dst, const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT src, int n)
+static void gd_copy(gd_real_t *GD_RESTRICT dst, const gd_real_t *GD_RESTRICT src, int n)
 {
     int i;
     for (i = 0; i < n; ++i) {
@@ -28,25 +45,25 @@ static void quadrotor_attitude_copy(quadrotor_attitude_real_t *QUADROTOR_ATTITUD
 }
 
 /* F~(x): drift of the Taylor model. */
-void quadrotor_attitude_F(const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT x, quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT f)
+void quadrotor_attitude_F(const gd_real_t *GD_RESTRICT x, gd_real_t *GD_RESTRICT f)
 {
     (void)x;
-    f[0] = QUADROTOR_ATTITUDE_R(0.0);
-    f[1] = QUADROTOR_ATTITUDE_R(0.0);
-    f[2] = QUADROTOR_ATTITUDE_R(0.0);
-    f[3] = QUADROTOR_ATTITUDE_R(0.0);
+    f[0] = GD_R(0.0);
+    f[1] = GD_R(0.0);
+    f[2] = GD_R(0.0);
+    f[3] = GD_R(0.0);
 }
 
 /* G~(x): input matrix of the Taylor model, row-major (NX, NU). */
-void quadrotor_attitude_G(const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT x, quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT g)
+void quadrotor_attitude_G(const gd_real_t *GD_RESTRICT x, gd_real_t *GD_RESTRICT g)
 {
-    const quadrotor_attitude_real_t t0 = -QUADROTOR_ATTITUDE_R(0.5) * x[1];
-    const quadrotor_attitude_real_t t1 = -QUADROTOR_ATTITUDE_R(0.5) * x[2];
-    const quadrotor_attitude_real_t t2 = -QUADROTOR_ATTITUDE_R(0.5) * x[3];
-    const quadrotor_attitude_real_t t3 = QUADROTOR_ATTITUDE_R(0.5) * x[0];
-    const quadrotor_attitude_real_t t4 = QUADROTOR_ATTITUDE_R(0.5) * x[2];
-    const quadrotor_attitude_real_t t5 = QUADROTOR_ATTITUDE_R(0.5) * x[3];
-    const quadrotor_attitude_real_t t6 = QUADROTOR_ATTITUDE_R(0.5) * x[1];
+    const gd_real_t t0 = -GD_R(0.5) * x[1];
+    const gd_real_t t1 = -GD_R(0.5) * x[2];
+    const gd_real_t t2 = -GD_R(0.5) * x[3];
+    const gd_real_t t3 = GD_R(0.5) * x[0];
+    const gd_real_t t4 = GD_R(0.5) * x[2];
+    const gd_real_t t5 = GD_R(0.5) * x[3];
+    const gd_real_t t6 = GD_R(0.5) * x[1];
     g[0] = t0;
     g[1] = t1;
     g[2] = t2;
@@ -62,28 +79,28 @@ void quadrotor_attitude_G(const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RE
 }
 
 /* M(x) = G~ R^-1 G~^T, row-major (NX, NX). */
-void quadrotor_attitude_M(const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT x, quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT m)
+void quadrotor_attitude_M(const gd_real_t *GD_RESTRICT x, gd_real_t *GD_RESTRICT m)
 {
-    const quadrotor_attitude_real_t t0 = x[1] * x[1];
-    const quadrotor_attitude_real_t t1 = x[2] * x[2];
-    const quadrotor_attitude_real_t t2 = x[3] * x[3];
-    const quadrotor_attitude_real_t t3 = QUADROTOR_ATTITUDE_R(0.025) * t0 + QUADROTOR_ATTITUDE_R(0.016666666666666666) * t1 + QUADROTOR_ATTITUDE_R(0.0125) * t2;
-    const quadrotor_attitude_real_t t4 = x[0] * x[1];
-    const quadrotor_attitude_real_t t5 = x[2] * x[3];
-    const quadrotor_attitude_real_t t6 = -QUADROTOR_ATTITUDE_R(0.025) * t4 + QUADROTOR_ATTITUDE_R(0.004166666666666667) * t5;
-    const quadrotor_attitude_real_t t7 = x[0] * x[2];
-    const quadrotor_attitude_real_t t8 = x[1] * x[3];
-    const quadrotor_attitude_real_t t9 = -QUADROTOR_ATTITUDE_R(0.016666666666666666) * t7 - QUADROTOR_ATTITUDE_R(0.0125) * t8;
-    const quadrotor_attitude_real_t t10 = x[0] * x[3];
-    const quadrotor_attitude_real_t t11 = x[1] * x[2];
-    const quadrotor_attitude_real_t t12 = -QUADROTOR_ATTITUDE_R(0.0125) * t10 + QUADROTOR_ATTITUDE_R(0.008333333333333333) * t11;
-    const quadrotor_attitude_real_t t13 = x[0] * x[0];
-    const quadrotor_attitude_real_t t14 = QUADROTOR_ATTITUDE_R(0.025) * t13 + QUADROTOR_ATTITUDE_R(0.016666666666666666) * t2 + QUADROTOR_ATTITUDE_R(0.0125) * t1;
-    const quadrotor_attitude_real_t t15 = -QUADROTOR_ATTITUDE_R(0.0125) * t11 + QUADROTOR_ATTITUDE_R(0.008333333333333333) * t10;
-    const quadrotor_attitude_real_t t16 = -QUADROTOR_ATTITUDE_R(0.016666666666666666) * t8 - QUADROTOR_ATTITUDE_R(0.0125) * t7;
-    const quadrotor_attitude_real_t t17 = QUADROTOR_ATTITUDE_R(0.025) * t2 + QUADROTOR_ATTITUDE_R(0.016666666666666666) * t13 + QUADROTOR_ATTITUDE_R(0.0125) * t0;
-    const quadrotor_attitude_real_t t18 = -QUADROTOR_ATTITUDE_R(0.025) * t5 + QUADROTOR_ATTITUDE_R(0.004166666666666667) * t4;
-    const quadrotor_attitude_real_t t19 = QUADROTOR_ATTITUDE_R(0.025) * t1 + QUADROTOR_ATTITUDE_R(0.016666666666666666) * t0 + QUADROTOR_ATTITUDE_R(0.0125) * t13;
+    const gd_real_t t0 = x[1] * x[1];
+    const gd_real_t t1 = x[2] * x[2];
+    const gd_real_t t2 = x[3] * x[3];
+    const gd_real_t t3 = GD_R(0.025) * t0 + GD_R(0.016666666666666666) * t1 + GD_R(0.0125) * t2;
+    const gd_real_t t4 = x[0] * x[1];
+    const gd_real_t t5 = x[2] * x[3];
+    const gd_real_t t6 = -GD_R(0.025) * t4 + GD_R(0.004166666666666667) * t5;
+    const gd_real_t t7 = x[0] * x[2];
+    const gd_real_t t8 = x[1] * x[3];
+    const gd_real_t t9 = -GD_R(0.016666666666666666) * t7 - GD_R(0.0125) * t8;
+    const gd_real_t t10 = x[0] * x[3];
+    const gd_real_t t11 = x[1] * x[2];
+    const gd_real_t t12 = -GD_R(0.0125) * t10 + GD_R(0.008333333333333333) * t11;
+    const gd_real_t t13 = x[0] * x[0];
+    const gd_real_t t14 = GD_R(0.025) * t13 + GD_R(0.016666666666666666) * t2 + GD_R(0.0125) * t1;
+    const gd_real_t t15 = -GD_R(0.0125) * t11 + GD_R(0.008333333333333333) * t10;
+    const gd_real_t t16 = -GD_R(0.016666666666666666) * t8 - GD_R(0.0125) * t7;
+    const gd_real_t t17 = GD_R(0.025) * t2 + GD_R(0.016666666666666666) * t13 + GD_R(0.0125) * t0;
+    const gd_real_t t18 = -GD_R(0.025) * t5 + GD_R(0.004166666666666667) * t4;
+    const gd_real_t t19 = GD_R(0.025) * t1 + GD_R(0.016666666666666666) * t0 + GD_R(0.0125) * t13;
     m[0] = t3;
     m[1] = t6;
     m[2] = t9;
@@ -103,76 +120,76 @@ void quadrotor_attitude_M(const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RE
 }
 
 /* u = -R^-1 G~^T(x) lam (eq. 5). */
-void quadrotor_attitude_control(const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT x, const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT lam, quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT u)
+void quadrotor_attitude_control(const gd_real_t *GD_RESTRICT x, const gd_real_t *GD_RESTRICT lam, gd_real_t *GD_RESTRICT u)
 {
-    const quadrotor_attitude_real_t t0 = lam[1] * x[0];
-    const quadrotor_attitude_real_t t1 = lam[2] * x[3];
-    const quadrotor_attitude_real_t t2 = lam[0] * x[1];
-    const quadrotor_attitude_real_t t3 = lam[3] * x[2];
-    const quadrotor_attitude_real_t t4 = lam[2] * x[0];
-    const quadrotor_attitude_real_t t5 = lam[3] * x[1];
-    const quadrotor_attitude_real_t t6 = lam[0] * x[2];
-    const quadrotor_attitude_real_t t7 = lam[1] * x[3];
-    const quadrotor_attitude_real_t t8 = lam[1] * x[2];
-    const quadrotor_attitude_real_t t9 = lam[3] * x[0];
-    const quadrotor_attitude_real_t t10 = lam[0] * x[3];
-    const quadrotor_attitude_real_t t11 = lam[2] * x[1];
-    const quadrotor_attitude_real_t t12 = -t0 - t1 + t2 + t3;
-    const quadrotor_attitude_real_t t13 = QUADROTOR_ATTITUDE_R(0.05) * t12;
-    const quadrotor_attitude_real_t t14 = -t4 - t5 + t6 + t7;
-    const quadrotor_attitude_real_t t15 = QUADROTOR_ATTITUDE_R(0.03333333333333333) * t14;
-    const quadrotor_attitude_real_t t16 = -t8 - t9 + t10 + t11;
-    const quadrotor_attitude_real_t t17 = QUADROTOR_ATTITUDE_R(0.025) * t16;
+    const gd_real_t t0 = lam[1] * x[0];
+    const gd_real_t t1 = lam[2] * x[3];
+    const gd_real_t t2 = lam[0] * x[1];
+    const gd_real_t t3 = lam[3] * x[2];
+    const gd_real_t t4 = lam[2] * x[0];
+    const gd_real_t t5 = lam[3] * x[1];
+    const gd_real_t t6 = lam[0] * x[2];
+    const gd_real_t t7 = lam[1] * x[3];
+    const gd_real_t t8 = lam[1] * x[2];
+    const gd_real_t t9 = lam[3] * x[0];
+    const gd_real_t t10 = lam[0] * x[3];
+    const gd_real_t t11 = lam[2] * x[1];
+    const gd_real_t t12 = -t0 - t1 + t2 + t3;
+    const gd_real_t t13 = GD_R(0.05) * t12;
+    const gd_real_t t14 = -t4 - t5 + t6 + t7;
+    const gd_real_t t15 = GD_R(0.03333333333333333) * t14;
+    const gd_real_t t16 = -t8 - t9 + t10 + t11;
+    const gd_real_t t17 = GD_R(0.025) * t16;
     u[0] = t13;
     u[1] = t15;
     u[2] = t17;
 }
 
 /* d = M(x_o) Q_f (x_f - x_ref); Algorithms 1-3 step lam <- lam + mu d. */
-void quadrotor_attitude_descent(const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT x_o, const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT x_f, const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT x_ref, quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT d)
+void quadrotor_attitude_descent(const gd_real_t *GD_RESTRICT x_o, const gd_real_t *GD_RESTRICT x_f, const gd_real_t *GD_RESTRICT x_ref, gd_real_t *GD_RESTRICT d)
 {
-    const quadrotor_attitude_real_t t0 = x_f[0] - x_ref[0];
-    const quadrotor_attitude_real_t t1 = x_f[1] - x_ref[1];
-    const quadrotor_attitude_real_t t2 = x_f[2] - x_ref[2];
-    const quadrotor_attitude_real_t t3 = x_f[3] - x_ref[3];
-    const quadrotor_attitude_real_t t4 = t1 * x_o[0];
-    const quadrotor_attitude_real_t t5 = t2 * x_o[3];
-    const quadrotor_attitude_real_t t6 = t0 * x_o[1];
-    const quadrotor_attitude_real_t t7 = t3 * x_o[2];
-    const quadrotor_attitude_real_t t8 = t2 * x_o[0];
-    const quadrotor_attitude_real_t t9 = t3 * x_o[1];
-    const quadrotor_attitude_real_t t10 = t0 * x_o[2];
-    const quadrotor_attitude_real_t t11 = t1 * x_o[3];
-    const quadrotor_attitude_real_t t12 = t1 * x_o[2];
-    const quadrotor_attitude_real_t t13 = t3 * x_o[0];
-    const quadrotor_attitude_real_t t14 = t0 * x_o[3];
-    const quadrotor_attitude_real_t t15 = t2 * x_o[1];
-    const quadrotor_attitude_real_t t16 = t4 + t5 - t6 - t7;
-    const quadrotor_attitude_real_t t17 = QUADROTOR_ATTITUDE_R(0.05) * t16;
-    const quadrotor_attitude_real_t t18 = t8 + t9 - t10 - t11;
-    const quadrotor_attitude_real_t t19 = QUADROTOR_ATTITUDE_R(0.03333333333333333) * t18;
-    const quadrotor_attitude_real_t t20 = t12 + t13 - t14 - t15;
-    const quadrotor_attitude_real_t t21 = QUADROTOR_ATTITUDE_R(0.025) * t20;
-    const quadrotor_attitude_real_t t22 = t17 * x_o[1];
-    const quadrotor_attitude_real_t t23 = t19 * x_o[2];
-    const quadrotor_attitude_real_t t24 = t21 * x_o[3];
-    const quadrotor_attitude_real_t t25 = -t22 - t23 - t24;
-    const quadrotor_attitude_real_t t26 = QUADROTOR_ATTITUDE_R(0.5) * t25;
-    const quadrotor_attitude_real_t t27 = t17 * x_o[0];
-    const quadrotor_attitude_real_t t28 = t21 * x_o[2];
-    const quadrotor_attitude_real_t t29 = t19 * x_o[3];
-    const quadrotor_attitude_real_t t30 = t27 + t28 - t29;
-    const quadrotor_attitude_real_t t31 = QUADROTOR_ATTITUDE_R(0.5) * t30;
-    const quadrotor_attitude_real_t t32 = t17 * x_o[3];
-    const quadrotor_attitude_real_t t33 = t19 * x_o[0];
-    const quadrotor_attitude_real_t t34 = t21 * x_o[1];
-    const quadrotor_attitude_real_t t35 = t32 + t33 - t34;
-    const quadrotor_attitude_real_t t36 = QUADROTOR_ATTITUDE_R(0.5) * t35;
-    const quadrotor_attitude_real_t t37 = t19 * x_o[1];
-    const quadrotor_attitude_real_t t38 = t21 * x_o[0];
-    const quadrotor_attitude_real_t t39 = t17 * x_o[2];
-    const quadrotor_attitude_real_t t40 = t37 + t38 - t39;
-    const quadrotor_attitude_real_t t41 = QUADROTOR_ATTITUDE_R(0.5) * t40;
+    const gd_real_t t0 = x_f[0] - x_ref[0];
+    const gd_real_t t1 = x_f[1] - x_ref[1];
+    const gd_real_t t2 = x_f[2] - x_ref[2];
+    const gd_real_t t3 = x_f[3] - x_ref[3];
+    const gd_real_t t4 = t1 * x_o[0];
+    const gd_real_t t5 = t2 * x_o[3];
+    const gd_real_t t6 = t0 * x_o[1];
+    const gd_real_t t7 = t3 * x_o[2];
+    const gd_real_t t8 = t2 * x_o[0];
+    const gd_real_t t9 = t3 * x_o[1];
+    const gd_real_t t10 = t0 * x_o[2];
+    const gd_real_t t11 = t1 * x_o[3];
+    const gd_real_t t12 = t1 * x_o[2];
+    const gd_real_t t13 = t3 * x_o[0];
+    const gd_real_t t14 = t0 * x_o[3];
+    const gd_real_t t15 = t2 * x_o[1];
+    const gd_real_t t16 = t4 + t5 - t6 - t7;
+    const gd_real_t t17 = GD_R(0.05) * t16;
+    const gd_real_t t18 = t8 + t9 - t10 - t11;
+    const gd_real_t t19 = GD_R(0.03333333333333333) * t18;
+    const gd_real_t t20 = t12 + t13 - t14 - t15;
+    const gd_real_t t21 = GD_R(0.025) * t20;
+    const gd_real_t t22 = t17 * x_o[1];
+    const gd_real_t t23 = t19 * x_o[2];
+    const gd_real_t t24 = t21 * x_o[3];
+    const gd_real_t t25 = -t22 - t23 - t24;
+    const gd_real_t t26 = GD_R(0.5) * t25;
+    const gd_real_t t27 = t17 * x_o[0];
+    const gd_real_t t28 = t21 * x_o[2];
+    const gd_real_t t29 = t19 * x_o[3];
+    const gd_real_t t30 = t27 + t28 - t29;
+    const gd_real_t t31 = GD_R(0.5) * t30;
+    const gd_real_t t32 = t17 * x_o[3];
+    const gd_real_t t33 = t19 * x_o[0];
+    const gd_real_t t34 = t21 * x_o[1];
+    const gd_real_t t35 = t32 + t33 - t34;
+    const gd_real_t t36 = GD_R(0.5) * t35;
+    const gd_real_t t37 = t19 * x_o[1];
+    const gd_real_t t38 = t21 * x_o[0];
+    const gd_real_t t39 = t17 * x_o[2];
+    const gd_real_t t40 = t37 + t38 - t39;
+    const gd_real_t t41 = GD_R(0.5) * t40;
     d[0] = t26;
     d[1] = t31;
     d[2] = t36;
@@ -180,9 +197,9 @@ void quadrotor_attitude_descent(const quadrotor_attitude_real_t *QUADROTOR_ATTIT
 }
 
 /* sum_(j = 0..k) a[j sa] b[(k - j) sb]: coefficient k of a Cauchy product */
-static quadrotor_attitude_real_t quadrotor_attitude_cauchy(const quadrotor_attitude_real_t *a, int sa, const quadrotor_attitude_real_t *b, int sb, int k)
+static gd_real_t gd_cauchy(const gd_real_t *a, int sa, const gd_real_t *b, int sb, int k)
 {
-    quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+    gd_real_t acc = GD_R(0.0);
     int j;
     for (j = 0; j <= k; ++j) {
         acc += a[j * sa] * b[(k - j) * sb];
@@ -194,132 +211,132 @@ static quadrotor_attitude_real_t quadrotor_attitude_cauchy(const quadrotor_attit
  * Compact form: the body runs once per order k on the k-th coefficients (Lin
  * coefficient-wise, Mul as a Cauchy product, a square pairwise, Rate closing
  * x[k+1] = xdot[k] / (k+1)); at k = M only the stored series' part runs. */
-static void quadrotor_attitude_series_kernel(const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT x0,
-    const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT lam0,
-    quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT a, quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT b,
-    quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT c)
+static void quadrotor_attitude_series_kernel(const gd_real_t *GD_RESTRICT x0,
+    const gd_real_t *GD_RESTRICT lam0,
+    gd_real_t *GD_RESTRICT a, gd_real_t *GD_RESTRICT b,
+    gd_real_t *GD_RESTRICT c)
 {
-    quadrotor_attitude_real_t s[QUADROTOR_ATTITUDE_SERIES_NTEMPS][QUADROTOR_ATTITUDE_SERIES_ORDER + 1];
+    gd_real_t s[QUADROTOR_ATTITUDE_SERIES_NTEMPS][GD_SERIES_ORDER + 1];
     int i, k;
-    for (i = 0; i < (QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * QUADROTOR_ATTITUDE_NX; ++i) {
-        a[i] = QUADROTOR_ATTITUDE_R(0.0);
+    for (i = 0; i < (GD_SERIES_ORDER + 1) * GD_NX; ++i) {
+        a[i] = GD_R(0.0);
     }
-    for (i = 0; i < (QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * QUADROTOR_ATTITUDE_NX; ++i) {
-        b[i] = QUADROTOR_ATTITUDE_R(0.0);
+    for (i = 0; i < (GD_SERIES_ORDER + 1) * GD_NX; ++i) {
+        b[i] = GD_R(0.0);
     }
-    for (i = 0; i < (QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * QUADROTOR_ATTITUDE_NU; ++i) {
-        c[i] = QUADROTOR_ATTITUDE_R(0.0);
+    for (i = 0; i < (GD_SERIES_ORDER + 1) * GD_NU; ++i) {
+        c[i] = GD_R(0.0);
     }
-    for (i = 0; i < QUADROTOR_ATTITUDE_NX; ++i) {
+    for (i = 0; i < GD_NX; ++i) {
         a[i] = x0[i];
     }
-    for (i = 0; i < QUADROTOR_ATTITUDE_NX; ++i) {
+    for (i = 0; i < GD_NX; ++i) {
         b[i] = lam0[i];
     }
     for (k = 0; ; ++k) {
-        s[0][k] = quadrotor_attitude_cauchy(b + 1, QUADROTOR_ATTITUDE_NX, a + 0, QUADROTOR_ATTITUDE_NX, k);
-        s[1][k] = quadrotor_attitude_cauchy(b + 2, QUADROTOR_ATTITUDE_NX, a + 3, QUADROTOR_ATTITUDE_NX, k);
-        s[2][k] = quadrotor_attitude_cauchy(b + 0, QUADROTOR_ATTITUDE_NX, a + 1, QUADROTOR_ATTITUDE_NX, k);
-        s[3][k] = quadrotor_attitude_cauchy(b + 3, QUADROTOR_ATTITUDE_NX, a + 2, QUADROTOR_ATTITUDE_NX, k);
-        s[4][k] = quadrotor_attitude_cauchy(b + 2, QUADROTOR_ATTITUDE_NX, a + 0, QUADROTOR_ATTITUDE_NX, k);
-        s[5][k] = quadrotor_attitude_cauchy(b + 3, QUADROTOR_ATTITUDE_NX, a + 1, QUADROTOR_ATTITUDE_NX, k);
-        s[6][k] = quadrotor_attitude_cauchy(b + 0, QUADROTOR_ATTITUDE_NX, a + 2, QUADROTOR_ATTITUDE_NX, k);
-        s[7][k] = quadrotor_attitude_cauchy(b + 1, QUADROTOR_ATTITUDE_NX, a + 3, QUADROTOR_ATTITUDE_NX, k);
-        s[8][k] = quadrotor_attitude_cauchy(b + 1, QUADROTOR_ATTITUDE_NX, a + 2, QUADROTOR_ATTITUDE_NX, k);
-        s[9][k] = quadrotor_attitude_cauchy(b + 3, QUADROTOR_ATTITUDE_NX, a + 0, QUADROTOR_ATTITUDE_NX, k);
-        s[10][k] = quadrotor_attitude_cauchy(b + 0, QUADROTOR_ATTITUDE_NX, a + 3, QUADROTOR_ATTITUDE_NX, k);
-        s[11][k] = quadrotor_attitude_cauchy(b + 2, QUADROTOR_ATTITUDE_NX, a + 1, QUADROTOR_ATTITUDE_NX, k);
+        s[0][k] = gd_cauchy(b + 1, GD_NX, a + 0, GD_NX, k);
+        s[1][k] = gd_cauchy(b + 2, GD_NX, a + 3, GD_NX, k);
+        s[2][k] = gd_cauchy(b + 0, GD_NX, a + 1, GD_NX, k);
+        s[3][k] = gd_cauchy(b + 3, GD_NX, a + 2, GD_NX, k);
+        s[4][k] = gd_cauchy(b + 2, GD_NX, a + 0, GD_NX, k);
+        s[5][k] = gd_cauchy(b + 3, GD_NX, a + 1, GD_NX, k);
+        s[6][k] = gd_cauchy(b + 0, GD_NX, a + 2, GD_NX, k);
+        s[7][k] = gd_cauchy(b + 1, GD_NX, a + 3, GD_NX, k);
+        s[8][k] = gd_cauchy(b + 1, GD_NX, a + 2, GD_NX, k);
+        s[9][k] = gd_cauchy(b + 3, GD_NX, a + 0, GD_NX, k);
+        s[10][k] = gd_cauchy(b + 0, GD_NX, a + 3, GD_NX, k);
+        s[11][k] = gd_cauchy(b + 2, GD_NX, a + 1, GD_NX, k);
         s[12][k] = -s[0][k] - s[1][k] + s[2][k] + s[3][k];
-        s[0][k] = QUADROTOR_ATTITUDE_R(0.05) * s[12][k];
+        s[0][k] = GD_R(0.05) * s[12][k];
         s[1][k] = -s[4][k] - s[5][k] + s[6][k] + s[7][k];
-        s[2][k] = QUADROTOR_ATTITUDE_R(0.03333333333333333) * s[1][k];
+        s[2][k] = GD_R(0.03333333333333333) * s[1][k];
         s[1][k] = -s[8][k] - s[9][k] + s[10][k] + s[11][k];
-        s[3][k] = QUADROTOR_ATTITUDE_R(0.025) * s[1][k];
-        c[k * QUADROTOR_ATTITUDE_NU + 0] = s[0][k];
-        c[k * QUADROTOR_ATTITUDE_NU + 1] = s[2][k];
-        c[k * QUADROTOR_ATTITUDE_NU + 2] = s[3][k];
-        if (k == QUADROTOR_ATTITUDE_SERIES_ORDER) {
+        s[3][k] = GD_R(0.025) * s[1][k];
+        c[k * GD_NU + 0] = s[0][k];
+        c[k * GD_NU + 1] = s[2][k];
+        c[k * GD_NU + 2] = s[3][k];
+        if (k == GD_SERIES_ORDER) {
             break;
         }
-        s[1][k] = quadrotor_attitude_cauchy(s[0], 1, a + 1, QUADROTOR_ATTITUDE_NX, k);
-        s[4][k] = quadrotor_attitude_cauchy(s[2], 1, a + 2, QUADROTOR_ATTITUDE_NX, k);
-        s[5][k] = quadrotor_attitude_cauchy(s[3], 1, a + 3, QUADROTOR_ATTITUDE_NX, k);
+        s[1][k] = gd_cauchy(s[0], 1, a + 1, GD_NX, k);
+        s[4][k] = gd_cauchy(s[2], 1, a + 2, GD_NX, k);
+        s[5][k] = gd_cauchy(s[3], 1, a + 3, GD_NX, k);
         s[6][k] = -s[1][k] - s[4][k] - s[5][k];
-        s[1][k] = QUADROTOR_ATTITUDE_R(0.5) * s[6][k];
-        s[4][k] = quadrotor_attitude_cauchy(s[0], 1, a + 0, QUADROTOR_ATTITUDE_NX, k);
-        s[5][k] = quadrotor_attitude_cauchy(s[3], 1, a + 2, QUADROTOR_ATTITUDE_NX, k);
-        s[6][k] = quadrotor_attitude_cauchy(s[2], 1, a + 3, QUADROTOR_ATTITUDE_NX, k);
+        s[1][k] = GD_R(0.5) * s[6][k];
+        s[4][k] = gd_cauchy(s[0], 1, a + 0, GD_NX, k);
+        s[5][k] = gd_cauchy(s[3], 1, a + 2, GD_NX, k);
+        s[6][k] = gd_cauchy(s[2], 1, a + 3, GD_NX, k);
         s[7][k] = s[4][k] + s[5][k] - s[6][k];
-        s[4][k] = QUADROTOR_ATTITUDE_R(0.5) * s[7][k];
-        s[5][k] = quadrotor_attitude_cauchy(s[0], 1, a + 3, QUADROTOR_ATTITUDE_NX, k);
-        s[6][k] = quadrotor_attitude_cauchy(s[2], 1, a + 0, QUADROTOR_ATTITUDE_NX, k);
-        s[7][k] = quadrotor_attitude_cauchy(s[3], 1, a + 1, QUADROTOR_ATTITUDE_NX, k);
+        s[4][k] = GD_R(0.5) * s[7][k];
+        s[5][k] = gd_cauchy(s[0], 1, a + 3, GD_NX, k);
+        s[6][k] = gd_cauchy(s[2], 1, a + 0, GD_NX, k);
+        s[7][k] = gd_cauchy(s[3], 1, a + 1, GD_NX, k);
         s[8][k] = s[5][k] + s[6][k] - s[7][k];
-        s[5][k] = QUADROTOR_ATTITUDE_R(0.5) * s[8][k];
-        s[6][k] = quadrotor_attitude_cauchy(s[2], 1, a + 1, QUADROTOR_ATTITUDE_NX, k);
-        s[7][k] = quadrotor_attitude_cauchy(s[3], 1, a + 0, QUADROTOR_ATTITUDE_NX, k);
-        s[8][k] = quadrotor_attitude_cauchy(s[0], 1, a + 2, QUADROTOR_ATTITUDE_NX, k);
+        s[5][k] = GD_R(0.5) * s[8][k];
+        s[6][k] = gd_cauchy(s[2], 1, a + 1, GD_NX, k);
+        s[7][k] = gd_cauchy(s[3], 1, a + 0, GD_NX, k);
+        s[8][k] = gd_cauchy(s[0], 1, a + 2, GD_NX, k);
         s[9][k] = s[6][k] + s[7][k] - s[8][k];
-        s[6][k] = QUADROTOR_ATTITUDE_R(0.5) * s[9][k];
-        s[7][k] = quadrotor_attitude_cauchy(b + 1, QUADROTOR_ATTITUDE_NX, s[0], 1, k);
-        s[8][k] = quadrotor_attitude_cauchy(b + 2, QUADROTOR_ATTITUDE_NX, s[2], 1, k);
-        s[9][k] = quadrotor_attitude_cauchy(b + 3, QUADROTOR_ATTITUDE_NX, s[3], 1, k);
-        s[10][k] = -a[(k) * QUADROTOR_ATTITUDE_NX + 0] - QUADROTOR_ATTITUDE_R(0.5) * s[7][k] - QUADROTOR_ATTITUDE_R(0.5) * s[8][k] - QUADROTOR_ATTITUDE_R(0.5) * s[9][k];
-        s[7][k] = quadrotor_attitude_cauchy(b + 0, QUADROTOR_ATTITUDE_NX, s[0], 1, k);
-        s[8][k] = quadrotor_attitude_cauchy(b + 2, QUADROTOR_ATTITUDE_NX, s[3], 1, k);
-        s[9][k] = quadrotor_attitude_cauchy(b + 3, QUADROTOR_ATTITUDE_NX, s[2], 1, k);
-        s[11][k] = -a[(k) * QUADROTOR_ATTITUDE_NX + 1] + QUADROTOR_ATTITUDE_R(0.5) * s[7][k] + QUADROTOR_ATTITUDE_R(0.5) * s[8][k] - QUADROTOR_ATTITUDE_R(0.5) * s[9][k];
-        s[7][k] = quadrotor_attitude_cauchy(b + 0, QUADROTOR_ATTITUDE_NX, s[2], 1, k);
-        s[8][k] = quadrotor_attitude_cauchy(b + 3, QUADROTOR_ATTITUDE_NX, s[0], 1, k);
-        s[9][k] = quadrotor_attitude_cauchy(b + 1, QUADROTOR_ATTITUDE_NX, s[3], 1, k);
-        s[12][k] = -a[(k) * QUADROTOR_ATTITUDE_NX + 2] + QUADROTOR_ATTITUDE_R(0.5) * s[7][k] + QUADROTOR_ATTITUDE_R(0.5) * s[8][k] - QUADROTOR_ATTITUDE_R(0.5) * s[9][k];
-        s[7][k] = quadrotor_attitude_cauchy(b + 0, QUADROTOR_ATTITUDE_NX, s[3], 1, k);
-        s[8][k] = quadrotor_attitude_cauchy(b + 1, QUADROTOR_ATTITUDE_NX, s[2], 1, k);
-        s[9][k] = quadrotor_attitude_cauchy(b + 2, QUADROTOR_ATTITUDE_NX, s[0], 1, k);
-        s[13][k] = -a[(k) * QUADROTOR_ATTITUDE_NX + 3] + QUADROTOR_ATTITUDE_R(0.5) * s[7][k] + QUADROTOR_ATTITUDE_R(0.5) * s[8][k] - QUADROTOR_ATTITUDE_R(0.5) * s[9][k];
-        a[(k + 1) * QUADROTOR_ATTITUDE_NX + 0] = s[1][k] / (quadrotor_attitude_real_t)(k + 1);
-        a[(k + 1) * QUADROTOR_ATTITUDE_NX + 1] = s[4][k] / (quadrotor_attitude_real_t)(k + 1);
-        a[(k + 1) * QUADROTOR_ATTITUDE_NX + 2] = s[5][k] / (quadrotor_attitude_real_t)(k + 1);
-        a[(k + 1) * QUADROTOR_ATTITUDE_NX + 3] = s[6][k] / (quadrotor_attitude_real_t)(k + 1);
-        b[(k + 1) * QUADROTOR_ATTITUDE_NX + 0] = s[10][k] / (quadrotor_attitude_real_t)(k + 1);
-        b[(k + 1) * QUADROTOR_ATTITUDE_NX + 1] = s[11][k] / (quadrotor_attitude_real_t)(k + 1);
-        b[(k + 1) * QUADROTOR_ATTITUDE_NX + 2] = s[12][k] / (quadrotor_attitude_real_t)(k + 1);
-        b[(k + 1) * QUADROTOR_ATTITUDE_NX + 3] = s[13][k] / (quadrotor_attitude_real_t)(k + 1);
+        s[6][k] = GD_R(0.5) * s[9][k];
+        s[7][k] = gd_cauchy(b + 1, GD_NX, s[0], 1, k);
+        s[8][k] = gd_cauchy(b + 2, GD_NX, s[2], 1, k);
+        s[9][k] = gd_cauchy(b + 3, GD_NX, s[3], 1, k);
+        s[10][k] = -a[(k) * GD_NX + 0] - GD_R(0.5) * s[7][k] - GD_R(0.5) * s[8][k] - GD_R(0.5) * s[9][k];
+        s[7][k] = gd_cauchy(b + 0, GD_NX, s[0], 1, k);
+        s[8][k] = gd_cauchy(b + 2, GD_NX, s[3], 1, k);
+        s[9][k] = gd_cauchy(b + 3, GD_NX, s[2], 1, k);
+        s[11][k] = -a[(k) * GD_NX + 1] + GD_R(0.5) * s[7][k] + GD_R(0.5) * s[8][k] - GD_R(0.5) * s[9][k];
+        s[7][k] = gd_cauchy(b + 0, GD_NX, s[2], 1, k);
+        s[8][k] = gd_cauchy(b + 3, GD_NX, s[0], 1, k);
+        s[9][k] = gd_cauchy(b + 1, GD_NX, s[3], 1, k);
+        s[12][k] = -a[(k) * GD_NX + 2] + GD_R(0.5) * s[7][k] + GD_R(0.5) * s[8][k] - GD_R(0.5) * s[9][k];
+        s[7][k] = gd_cauchy(b + 0, GD_NX, s[3], 1, k);
+        s[8][k] = gd_cauchy(b + 1, GD_NX, s[2], 1, k);
+        s[9][k] = gd_cauchy(b + 2, GD_NX, s[0], 1, k);
+        s[13][k] = -a[(k) * GD_NX + 3] + GD_R(0.5) * s[7][k] + GD_R(0.5) * s[8][k] - GD_R(0.5) * s[9][k];
+        a[(k + 1) * GD_NX + 0] = s[1][k] / (gd_real_t)(k + 1);
+        a[(k + 1) * GD_NX + 1] = s[4][k] / (gd_real_t)(k + 1);
+        a[(k + 1) * GD_NX + 2] = s[5][k] / (gd_real_t)(k + 1);
+        a[(k + 1) * GD_NX + 3] = s[6][k] / (gd_real_t)(k + 1);
+        b[(k + 1) * GD_NX + 0] = s[10][k] / (gd_real_t)(k + 1);
+        b[(k + 1) * GD_NX + 1] = s[11][k] / (gd_real_t)(k + 1);
+        b[(k + 1) * GD_NX + 2] = s[12][k] / (gd_real_t)(k + 1);
+        b[(k + 1) * GD_NX + 3] = s[13][k] / (gd_real_t)(k + 1);
     }
 }
 
-void quadrotor_attitude_series_coefficients(const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT x0, const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT lam0,
-    quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT a, quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT b)
+void quadrotor_attitude_series_coefficients(const gd_real_t *GD_RESTRICT x0, const gd_real_t *GD_RESTRICT lam0,
+    gd_real_t *GD_RESTRICT a, gd_real_t *GD_RESTRICT b)
 {
-    quadrotor_attitude_real_t c[(QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * QUADROTOR_ATTITUDE_NU];
+    gd_real_t c[(GD_SERIES_ORDER + 1) * GD_NU];
     quadrotor_attitude_series_kernel(x0, lam0, a, b, c);
 }
 
-void quadrotor_attitude_input_coefficients(const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT x0, const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT lam0,
-    quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT c)
+void quadrotor_attitude_input_coefficients(const gd_real_t *GD_RESTRICT x0, const gd_real_t *GD_RESTRICT lam0,
+    gd_real_t *GD_RESTRICT c)
 {
-    quadrotor_attitude_real_t a[(QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * QUADROTOR_ATTITUDE_NX];
-    quadrotor_attitude_real_t b[(QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * QUADROTOR_ATTITUDE_NX];
+    gd_real_t a[(GD_SERIES_ORDER + 1) * GD_NX];
+    gd_real_t b[(GD_SERIES_ORDER + 1) * GD_NX];
     quadrotor_attitude_series_kernel(x0, lam0, a, b, c);
 }
 
 /* sum_k coef[k][i] t^k by Horner's rule, coef (rows, n); mean: sum_k coef[k][i] t^k / (k + 1),
  * the mean of the series over [0, t]. */
-static void quadrotor_attitude_horner(const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT coef, int rows, int n, quadrotor_attitude_real_t t, int mean,
-    quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT out)
+static void gd_horner(const gd_real_t *GD_RESTRICT coef, int rows, int n, gd_real_t t, int mean,
+    gd_real_t *GD_RESTRICT out)
 {
     int i, k;
     for (i = 0; i < n; ++i) {
-        quadrotor_attitude_real_t acc = QUADROTOR_ATTITUDE_R(0.0);
+        gd_real_t acc = GD_R(0.0);
         for (k = rows - 1; k >= 0; --k) {
-            acc = acc * t + (mean ? coef[k * n + i] / (quadrotor_attitude_real_t)(k + 1) : coef[k * n + i]);
+            acc = acc * t + (mean ? coef[k * n + i] / (gd_real_t)(k + 1) : coef[k * n + i]);
         }
         out[i] = acc;
     }
 }
 
 /* dst = a + alpha b (dst may be a) */
-static void quadrotor_attitude_axpy(quadrotor_attitude_real_t *dst, const quadrotor_attitude_real_t *a, quadrotor_attitude_real_t alpha, const quadrotor_attitude_real_t *b, int n)
+static void quadrotor_attitude_axpy(gd_real_t *dst, const gd_real_t *a, gd_real_t alpha, const gd_real_t *b, int n)
 {
     int i;
     for (i = 0; i < n; ++i) {
@@ -327,7 +344,7 @@ static void quadrotor_attitude_axpy(quadrotor_attitude_real_t *dst, const quadro
     }
 }
 
-static void quadrotor_attitude_fill(quadrotor_attitude_real_t *dst, quadrotor_attitude_real_t value, int n)
+static void gd_fill(gd_real_t *dst, gd_real_t value, int n)
 {
     int i;
     for (i = 0; i < n; ++i) {
@@ -336,7 +353,7 @@ static void quadrotor_attitude_fill(quadrotor_attitude_real_t *dst, quadrotor_at
 }
 
 /* acc + a . b, summed left to right */
-static quadrotor_attitude_real_t quadrotor_attitude_dot(const quadrotor_attitude_real_t *a, const quadrotor_attitude_real_t *b, int n, quadrotor_attitude_real_t acc)
+static gd_real_t quadrotor_attitude_dot(const gd_real_t *a, const gd_real_t *b, int n, gd_real_t acc)
 {
     int i;
     for (i = 0; i < n; ++i) {
@@ -345,31 +362,31 @@ static quadrotor_attitude_real_t quadrotor_attitude_dot(const quadrotor_attitude
     return acc;
 }
 
-void quadrotor_attitude_series(const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT x0, const quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT lam0, quadrotor_attitude_real_t t,
-    quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT x, quadrotor_attitude_real_t *QUADROTOR_ATTITUDE_RESTRICT lam)
+void quadrotor_attitude_series(const gd_real_t *GD_RESTRICT x0, const gd_real_t *GD_RESTRICT lam0, gd_real_t t,
+    gd_real_t *GD_RESTRICT x, gd_real_t *GD_RESTRICT lam)
 {
-    quadrotor_attitude_real_t a[(QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * QUADROTOR_ATTITUDE_NX];
-    quadrotor_attitude_real_t b[(QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * QUADROTOR_ATTITUDE_NX];
-    quadrotor_attitude_real_t c[(QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * QUADROTOR_ATTITUDE_NU];
+    gd_real_t a[(GD_SERIES_ORDER + 1) * GD_NX];
+    gd_real_t b[(GD_SERIES_ORDER + 1) * GD_NX];
+    gd_real_t c[(GD_SERIES_ORDER + 1) * GD_NU];
     quadrotor_attitude_series_kernel(x0, lam0, a, b, c);
-    quadrotor_attitude_horner(a, QUADROTOR_ATTITUDE_SERIES_ORDER + 1, QUADROTOR_ATTITUDE_NX, t, 0, x);
-    quadrotor_attitude_horner(b, QUADROTOR_ATTITUDE_SERIES_ORDER + 1, QUADROTOR_ATTITUDE_NX, t, 0, lam);
+    gd_horner(a, GD_SERIES_ORDER + 1, GD_NX, t, 0, x);
+    gd_horner(b, GD_SERIES_ORDER + 1, GD_NX, t, 0, lam);
 }
 
 /* Start the controller from lam0 (zeros if NULL). */
-int quadrotor_attitude_controller_init(quadrotor_attitude_controller_t *c,
-    const quadrotor_attitude_real_t lam0[])
+int quadrotor_attitude_controller_init(gd_controller_t *c,
+    const gd_real_t lam0[])
 {
-    if (!c || (lam0 && !quadrotor_attitude_all_finite(lam0, QUADROTOR_ATTITUDE_NX))) {
+    if (!c || (lam0 && !gd_all_finite(lam0, GD_NX))) {
         return -1;
     }
     if (lam0) {
-        quadrotor_attitude_copy(c->lam, lam0, QUADROTOR_ATTITUDE_NX);
+        gd_copy(c->lam, lam0, GD_NX);
     } else {
-        quadrotor_attitude_fill(c->lam, QUADROTOR_ATTITUDE_R(0.0), QUADROTOR_ATTITUDE_NX);
+        gd_fill(c->lam, GD_R(0.0), GD_NX);
     }
-    quadrotor_attitude_fill(c->x_prev, QUADROTOR_ATTITUDE_R(0.0), QUADROTOR_ATTITUDE_NX);
-    quadrotor_attitude_fill(c->u, QUADROTOR_ATTITUDE_R(0.0), QUADROTOR_ATTITUDE_NU);
+    gd_fill(c->x_prev, GD_R(0.0), GD_NX);
+    gd_fill(c->u, GD_R(0.0), GD_NU);
     c->step_size = QUADROTOR_ATTITUDE_STEP_SIZE;
     c->started = 0;
     return 0;
@@ -377,36 +394,36 @@ int quadrotor_attitude_controller_init(quadrotor_attitude_controller_t *c,
 
 /* One sample (Algorithm 3: input held constant): update lam from the measurement and this
  * instant's reference, and return the input to hold for the next Ts. */
-int quadrotor_attitude_controller_step(quadrotor_attitude_controller_t *c,
-    const quadrotor_attitude_real_t x_meas[], const quadrotor_attitude_real_t x_ref[],
-    quadrotor_attitude_real_t u[])
+int quadrotor_attitude_controller_step(gd_controller_t *c,
+    const gd_real_t x_meas[], const gd_real_t x_ref[],
+    gd_real_t u[])
 {
-    quadrotor_attitude_real_t d[QUADROTOR_ATTITUDE_NX], lam_new[QUADROTOR_ATTITUDE_NX],
-        u_new[QUADROTOR_ATTITUDE_NU];
-    const quadrotor_attitude_real_t *x_o;
-    if (!c || !x_meas || !x_ref || !u || !quadrotor_attitude_all_finite(x_meas, QUADROTOR_ATTITUDE_NX)
-            || !quadrotor_attitude_all_finite(x_ref, QUADROTOR_ATTITUDE_NX)) {
+    gd_real_t d[GD_NX], lam_new[GD_NX],
+        u_new[GD_NU];
+    const gd_real_t *x_o;
+    if (!c || !x_meas || !x_ref || !u || !gd_all_finite(x_meas, GD_NX)
+            || !gd_all_finite(x_ref, GD_NX)) {
         return -1;
     }
     x_o = c->started ? c->x_prev : x_meas;
     quadrotor_attitude_descent(x_o, x_meas, x_ref, d);
-    quadrotor_attitude_axpy(lam_new, c->lam, c->step_size, d, QUADROTOR_ATTITUDE_NX);
+    quadrotor_attitude_axpy(lam_new, c->lam, c->step_size, d, GD_NX);
     quadrotor_attitude_control(x_meas, lam_new, u_new);
-    if (!quadrotor_attitude_all_finite(lam_new, QUADROTOR_ATTITUDE_NX)
-            || !quadrotor_attitude_all_finite(u_new, QUADROTOR_ATTITUDE_NU)) {
+    if (!gd_all_finite(lam_new, GD_NX)
+            || !gd_all_finite(u_new, GD_NU)) {
         return -2;
     }
-    quadrotor_attitude_copy(c->lam, lam_new, QUADROTOR_ATTITUDE_NX);
-    quadrotor_attitude_copy(c->x_prev, x_meas, QUADROTOR_ATTITUDE_NX);
-    quadrotor_attitude_copy(c->u, u_new, QUADROTOR_ATTITUDE_NU);
+    gd_copy(c->lam, lam_new, GD_NX);
+    gd_copy(c->x_prev, x_meas, GD_NX);
+    gd_copy(c->u, u_new, GD_NU);
     c->started = 1;
-    quadrotor_attitude_copy(u, u_new, QUADROTOR_ATTITUDE_NU);
+    gd_copy(u, u_new, GD_NU);
     return 0;
 }
 
 /* u(t) for t in [0, Ts] after the last step (constant: the held input). */
-int quadrotor_attitude_controller_input_at(const quadrotor_attitude_controller_t *c,
-    quadrotor_attitude_real_t t, quadrotor_attitude_real_t u[])
+int quadrotor_attitude_controller_input_at(const gd_controller_t *c,
+    gd_real_t t, gd_real_t u[])
 {
     if (!c || !u || !isfinite(t)) {
         return -1;
@@ -414,46 +431,46 @@ int quadrotor_attitude_controller_input_at(const quadrotor_attitude_controller_t
     if (!c->started) {
         return -1;
     }
-    quadrotor_attitude_copy(u, c->u, QUADROTOR_ATTITUDE_NU);
+    gd_copy(u, c->u, GD_NU);
     return 0;
 }
 
 /* Algorithm 1: gradient descent on the series map phi from lam_start (zeros if NULL), at most
  * max_iterations updates; *iterations (if not NULL) the updates done. Where M(x0) is rank-
  * deficient the part of lam in its null space keeps its start value. */
-int quadrotor_attitude_offline_init_ex(const quadrotor_attitude_real_t x0[],
-    const quadrotor_attitude_real_t x_target[], const quadrotor_attitude_real_t lam_start[],
-    quadrotor_attitude_real_t step_size, quadrotor_attitude_real_t tolerance, long max_iterations,
-    quadrotor_attitude_real_t lam[], long *iterations)
+int quadrotor_attitude_offline_init_ex(const gd_real_t x0[],
+    const gd_real_t x_target[], const gd_real_t lam_start[],
+    gd_real_t step_size, gd_real_t tolerance, long max_iterations,
+    gd_real_t lam[], long *iterations)
 {
-    quadrotor_attitude_real_t cur[QUADROTOR_ATTITUDE_NX],
-        a[(QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * QUADROTOR_ATTITUDE_NX],
-        b[(QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * QUADROTOR_ATTITUDE_NX],
-        cs[(QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * QUADROTOR_ATTITUDE_NU], x_f[QUADROTOR_ATTITUDE_NX],
-        d[QUADROTOR_ATTITUDE_NX], norm2, tol2;
+    gd_real_t cur[GD_NX],
+        a[(GD_SERIES_ORDER + 1) * GD_NX],
+        b[(GD_SERIES_ORDER + 1) * GD_NX],
+        cs[(GD_SERIES_ORDER + 1) * GD_NU], x_f[GD_NX],
+        d[GD_NX], norm2, tol2;
     int status;
     long it;
-    if (!x0 || !x_target || !lam || !quadrotor_attitude_all_finite(x0, QUADROTOR_ATTITUDE_NX)
-            || !quadrotor_attitude_all_finite(x_target, QUADROTOR_ATTITUDE_NX)
-            || (lam_start && !quadrotor_attitude_all_finite(lam_start, QUADROTOR_ATTITUDE_NX))
+    if (!x0 || !x_target || !lam || !gd_all_finite(x0, GD_NX)
+            || !gd_all_finite(x_target, GD_NX)
+            || (lam_start && !gd_all_finite(lam_start, GD_NX))
             || !isfinite(step_size) || !isfinite(tolerance)) {
         return -1;
     }
-    if (tolerance < QUADROTOR_ATTITUDE_R(0.0) || max_iterations < 0) {
+    if (tolerance < GD_R(0.0) || max_iterations < 0) {
         return -1;
     }
     if (lam_start) {
-        quadrotor_attitude_copy(cur, lam_start, QUADROTOR_ATTITUDE_NX);
+        gd_copy(cur, lam_start, GD_NX);
     } else {
-        quadrotor_attitude_fill(cur, QUADROTOR_ATTITUDE_R(0.0), QUADROTOR_ATTITUDE_NX);
+        gd_fill(cur, GD_R(0.0), GD_NX);
     }
     status = 1;
     tol2 = tolerance * tolerance;
     for (it = 0; it < max_iterations; ++it) {
         quadrotor_attitude_series_kernel(x0, cur, a, b, cs);
-        quadrotor_attitude_horner(a, QUADROTOR_ATTITUDE_SERIES_ORDER + 1, QUADROTOR_ATTITUDE_NX, QUADROTOR_ATTITUDE_SAMPLE_TIME, 0, x_f);
+        gd_horner(a, GD_SERIES_ORDER + 1, GD_NX, QUADROTOR_ATTITUDE_SAMPLE_TIME, 0, x_f);
         quadrotor_attitude_descent(x0, x_f, x_target, d);
-        norm2 = quadrotor_attitude_dot(d, d, QUADROTOR_ATTITUDE_NX, QUADROTOR_ATTITUDE_R(0.0));
+        norm2 = quadrotor_attitude_dot(d, d, GD_NX, GD_R(0.0));
         if (!isfinite(norm2)) {
             break;
         }
@@ -461,9 +478,9 @@ int quadrotor_attitude_offline_init_ex(const quadrotor_attitude_real_t x0[],
             status = 0;
             break;
         }
-        quadrotor_attitude_axpy(cur, cur, step_size, d, QUADROTOR_ATTITUDE_NX);
+        quadrotor_attitude_axpy(cur, cur, step_size, d, GD_NX);
     }
-    quadrotor_attitude_copy(lam, cur, QUADROTOR_ATTITUDE_NX);
+    gd_copy(lam, cur, GD_NX);
     if (iterations) {
         *iterations = it;
     }
@@ -473,8 +490,8 @@ int quadrotor_attitude_offline_init_ex(const quadrotor_attitude_real_t x0[],
     return 0;
 }
 
-int quadrotor_attitude_offline_init(const quadrotor_attitude_real_t x0[], const quadrotor_attitude_real_t x_target[], const quadrotor_attitude_real_t lam_start[],
-    quadrotor_attitude_real_t lam[])
+int quadrotor_attitude_offline_init(const gd_real_t x0[], const gd_real_t x_target[], const gd_real_t lam_start[],
+    gd_real_t lam[])
 {
     return quadrotor_attitude_offline_init_ex(x0, x_target, lam_start, QUADROTOR_ATTITUDE_STEP_SIZE, QUADROTOR_ATTITUDE_TOLERANCE,
         QUADROTOR_ATTITUDE_MAX_ITERATIONS, lam, NULL);
@@ -482,96 +499,99 @@ int quadrotor_attitude_offline_init(const quadrotor_attitude_real_t x0[], const 
 
 size_t quadrotor_attitude_controller_size(void)
 {
-    return sizeof(quadrotor_attitude_controller_t);
-}
-
-const char *quadrotor_attitude_controller_field(int i, size_t *offset, size_t *count, char *kind)
-{
-    switch (i) {
-    case 0:
-        *offset = offsetof(quadrotor_attitude_controller_t, lam);
-        *count = QUADROTOR_ATTITUDE_NX;
-        *kind = 'R';
-        return "lam";
-    case 1:
-        *offset = offsetof(quadrotor_attitude_controller_t, x_prev);
-        *count = QUADROTOR_ATTITUDE_NX;
-        *kind = 'R';
-        return "x_prev";
-    case 2:
-        *offset = offsetof(quadrotor_attitude_controller_t, u);
-        *count = QUADROTOR_ATTITUDE_NU;
-        *kind = 'R';
-        return "u";
-    case 3:
-        *offset = offsetof(quadrotor_attitude_controller_t, step_size);
-        *count = 1;
-        *kind = 'r';
-        return "step_size";
-    case 4:
-        *offset = offsetof(quadrotor_attitude_controller_t, started);
-        *count = 1;
-        *kind = 'i';
-        return "started";
-    default:
-        return NULL;
-    }
+    return sizeof(gd_controller_t);
 }
 
 /* The procedure table (offsets into the names): name, first argument, count, state;
- * each argument's name, element count, kind, intent, optional. */
+ * each argument's name, element count, kind, intent, optional; each field's name,
+ * offset, element count, kind. */
 static const char quadrotor_attitude_api_names[] =
     "controller_init\0" "lam0\0" "controller_step\0" "x_meas\0" "x_ref\0" "u\0"
     "controller_input_at\0" "t\0" "offline_init_ex\0" "x0\0" "x_target\0" "lam_start\0"
-    "step_size\0" "tolerance\0" "max_iterations\0" "lam\0" "iterations\0" "offline_init\0";
-static const struct { int name, first, nargs, state; } quadrotor_attitude_api_procs[QUADROTOR_ATTITUDE_NPROCEDURES] = {
+    "step_size\0" "tolerance\0" "max_iterations\0" "lam\0" "iterations\0" "offline_init\0"
+    "x_prev\0" "started\0";
+static const struct { int name, first, nargs, state; } gd_api_procs[QUADROTOR_ATTITUDE_NPROCEDURES] = {
     {0, 0, 1, 2},
     {21, 1, 3, 2},
     {52, 4, 2, 1},
     {74, 6, 8, 0},
     {162, 14, 4, 0},
 };
-static const struct { int name; size_t count; char kind, intent; int optional; } quadrotor_attitude_api_args[] = {
-    {16, QUADROTOR_ATTITUDE_NX, 'R', 'i', 1},
-    {37, QUADROTOR_ATTITUDE_NX, 'R', 'i', 0},
-    {44, QUADROTOR_ATTITUDE_NX, 'R', 'i', 0},
-    {50, QUADROTOR_ATTITUDE_NU, 'R', 'o', 0},
+static const struct { int name; size_t count; char kind, intent; int optional; } gd_api_args[] = {
+    {16, GD_NX, 'R', 'i', 1},
+    {37, GD_NX, 'R', 'i', 0},
+    {44, GD_NX, 'R', 'i', 0},
+    {50, GD_NU, 'R', 'o', 0},
     {72, 1, 'r', 'i', 0},
-    {50, QUADROTOR_ATTITUDE_NU, 'R', 'o', 0},
-    {90, QUADROTOR_ATTITUDE_NX, 'R', 'i', 0},
-    {93, QUADROTOR_ATTITUDE_NX, 'R', 'i', 0},
-    {102, QUADROTOR_ATTITUDE_NX, 'R', 'i', 1},
+    {50, GD_NU, 'R', 'o', 0},
+    {90, GD_NX, 'R', 'i', 0},
+    {93, GD_NX, 'R', 'i', 0},
+    {102, GD_NX, 'R', 'i', 1},
     {112, 1, 'r', 'i', 0},
     {122, 1, 'r', 'i', 0},
     {132, 1, 'l', 'i', 0},
-    {147, QUADROTOR_ATTITUDE_NX, 'R', 'o', 0},
+    {147, GD_NX, 'R', 'o', 0},
     {151, 1, 'l', 'o', 1},
-    {90, QUADROTOR_ATTITUDE_NX, 'R', 'i', 0},
-    {93, QUADROTOR_ATTITUDE_NX, 'R', 'i', 0},
-    {102, QUADROTOR_ATTITUDE_NX, 'R', 'i', 1},
-    {147, QUADROTOR_ATTITUDE_NX, 'R', 'o', 0},
+    {90, GD_NX, 'R', 'i', 0},
+    {93, GD_NX, 'R', 'i', 0},
+    {102, GD_NX, 'R', 'i', 1},
+    {147, GD_NX, 'R', 'o', 0},
 };
+static const struct { int name; size_t offset, count; char kind; } gd_api_fields[QUADROTOR_ATTITUDE_CONTROLLER_NFIELDS] = {
+    {147, offsetof(gd_controller_t, lam), GD_NX, 'R'},
+    {175, offsetof(gd_controller_t, x_prev), GD_NX, 'R'},
+    {50, offsetof(gd_controller_t, u), GD_NU, 'R'},
+    {112, offsetof(gd_controller_t, step_size), 1, 'r'},
+    {182, offsetof(gd_controller_t, started), 1, 'i'},
+};
+
+const char *quadrotor_attitude_controller_field(int i, size_t *offset, size_t *count, char *kind)
+{
+    if (i < 0 || i >= QUADROTOR_ATTITUDE_CONTROLLER_NFIELDS) {
+        return NULL;
+    }
+    *offset = gd_api_fields[i].offset;
+    *count = gd_api_fields[i].count;
+    *kind = gd_api_fields[i].kind;
+    return quadrotor_attitude_api_names + gd_api_fields[i].name;
+}
 
 const char *quadrotor_attitude_procedure(int i, int *nargs, int *state)
 {
     if (i < 0 || i >= QUADROTOR_ATTITUDE_NPROCEDURES) {
         return NULL;
     }
-    *nargs = quadrotor_attitude_api_procs[i].nargs;
-    *state = quadrotor_attitude_api_procs[i].state;
-    return quadrotor_attitude_api_names + quadrotor_attitude_api_procs[i].name;
+    *nargs = gd_api_procs[i].nargs;
+    *state = gd_api_procs[i].state;
+    return quadrotor_attitude_api_names + gd_api_procs[i].name;
 }
 
 const char *quadrotor_attitude_procedure_arg(int i, int j, size_t *count, char *kind, char *intent, int *optional)
 {
     int a;
-    if (i < 0 || i >= QUADROTOR_ATTITUDE_NPROCEDURES || j < 0 || j >= quadrotor_attitude_api_procs[i].nargs) {
+    if (i < 0 || i >= QUADROTOR_ATTITUDE_NPROCEDURES || j < 0 || j >= gd_api_procs[i].nargs) {
         return NULL;
     }
-    a = quadrotor_attitude_api_procs[i].first + j;
-    *count = quadrotor_attitude_api_args[a].count;
-    *kind = quadrotor_attitude_api_args[a].kind;
-    *intent = quadrotor_attitude_api_args[a].intent;
-    *optional = quadrotor_attitude_api_args[a].optional;
-    return quadrotor_attitude_api_names + quadrotor_attitude_api_args[a].name;
+    a = gd_api_procs[i].first + j;
+    *count = gd_api_args[a].count;
+    *kind = gd_api_args[a].kind;
+    *intent = gd_api_args[a].intent;
+    *optional = gd_api_args[a].optional;
+    return quadrotor_attitude_api_names + gd_api_args[a].name;
 }
+
+#undef GD_NU
+#undef GD_NX
+#undef GD_R
+#undef GD_RESTRICT
+#undef GD_SERIES_ORDER
+#undef gd_all_finite
+#undef gd_api_args
+#undef gd_api_fields
+#undef gd_api_procs
+#undef gd_cauchy
+#undef gd_controller_t
+#undef gd_copy
+#undef gd_fill
+#undef gd_horner
+#undef gd_real_t
