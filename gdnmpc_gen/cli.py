@@ -192,7 +192,11 @@ def _plan_lines(files) -> list[str]:
     manifest = next((Path(f) for f in files if Path(f).name == "manifest.json"), None)
     if manifest is None or not manifest.is_file():
         return []
-    return [f"plan: {c['key']} = {c['value']}: {c['why']}" for c in json.loads(manifest.read_text()).get("plan", ())]
+    doc = json.loads(manifest.read_text())
+    lines = [f"plan: {c['key']} = {c['value']}: {c['why']}" for c in doc.get("plan", ())]
+    if "precision" in doc:   # the self-test's verdict on the float build (selftest_newton.precision_verdict)
+        lines.append(f"plan: precision = {doc['precision']['value']}: {doc['precision']['why']}")
+    return lines
 
 
 @main.command()

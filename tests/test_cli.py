@@ -294,7 +294,10 @@ def test_compile_prints_newtons_automatic_choices_one_line_each(tmp_path):
     assert r.exit_code == 0, r.stderr
     lines = [ln for ln in r.stdout.splitlines() if ln.startswith("plan: ")]
     plan = json.loads((tmp_path / "out" / "manifest.json").read_text())["plan"]
-    assert lines == [f"plan: {c['key']} = {c['value']}: {c['why']}" for c in plan]
+    prec = json.loads((tmp_path / "out" / "manifest.json").read_text())["precision"]
+    assert lines == [f"plan: {c['key']} = {c['value']}: {c['why']}" for c in plan] + [
+        f"plan: precision = {prec['value']}: {prec['why']}"]
+    assert prec["value"] == "float"   # cond(J) 2.1 on the pendulum (tests/test_embedded_timing.py)
     assert [c["key"] for c in plan] == ["jacobian_order", "intervals", "shooting", "nodes", "residual_tolerance"]
     intervals = next(c for c in plan if c["key"] == "intervals")
     rho = float(intervals["why"].split("rho = ")[1].split("/s")[0])

@@ -578,7 +578,7 @@ def context(program: ir.Program) -> dict:
                 series_kernels=called_series(program),
                 procedures=pr.procedures(), subroutines=pr.procedures(internal=True), golden=gold, tol=gold["tol"],
                 contraction_max=gold["contraction_max"], max_float_factor=gold["max_float_factor"],
-                precision=gold["precision"],
+                precision=gold.get("precision"),
                 ntemps=max(1, program.series.rows), step_stack=step_stack(program),
                 preview=any(p.name == "controller_step_preview" for p in program.procedures))
 
