@@ -492,17 +492,22 @@ def step_stack(program: ir.Program) -> dict:
     """Terms of `<NAME>_STEP_STACK_BYTES` = reals * sizeof(real_t) + frames * words *
     sizeof(void *), a bound on the stack of `controller_step` and everything it calls.
 
-    Read off the IR from controller_step down (algorithms/): `reals` sums a procedure's
-    real locals, the solver's working copy where it solves, and, over every kernel it calls
-    (so it holds even when the compiler inlines them all into one frame without sharing
-    slots), one slot per live temporary of a straight-line kernel (every `const real_t tN`
-    spilled, as at -O0) or a series kernel's temporaries' coefficients and accumulator;
-    plus, for every subroutine it invokes, that subroutine's own bound once per call site
-    (inlined copies need not share slots). `frames`: the deepest call chain.
-    tools/embedded.py and tests/test_embedded.py measure the real figure (-fstack-usage
-    along the call graph) and fail if it exceeds the bound."""
+    Read off the IR from controller_step down (algorithms/), per call site. A callee is
+    the solver function (its working copy), a straight-line kernel (one slot per live
+    temporary: every `const real_t tN` spilled, as at -O0), a series kernel (its
+    temporaries' rows of coefficients and accumulator) or a subroutine. Calls are
+    sequential, so a callee's frame is gone before the next call; but a compiler may inline
+    any site (gcc inlines the 4 KB newton_series), whose arrays then stay in the caller's
+    frame while the other sites run. Disjoint inlined scopes share slots (gcc's
+    -fstack-reuse, clang's lifetime markers). So with `own` a function's real locals,
+    `inl` = own + the largest `inl` of its sites (everything inlined) and
+    `reals` = own + the largest of: one site's `reals`, or one site's `inl` plus another
+    site's `reals`. `frames`: the deepest call chain. tools/embedded.py and
+    tests/test_embedded.py measure the real figure (-fstack-usage along the call graph)
+    and fail if it exceeds the bound."""
     m1 = program.series_order + 1
-    solver = CPrinter(program).solve_size()
+    pr = CPrinter(program)
+    solver = pr.solve_size()
 
     def size(v) -> int:
         n = 1
@@ -510,34 +515,40 @@ def step_stack(program: ir.Program) -> dict:
             n *= program.dim(d)
         return n
 
-    pr = CPrinter(program)
+    def site(op) -> tuple[int, int, int, bool] | None:
+        """(inl, reals, depth: the callee's chain, series) of one op's callee, or None."""
+        if isinstance(op, ir.Solve):   # the solver function's w, f, acc
+            return solver * solver + 2, solver * solver + 2, 1, False
+        if isinstance(op, ir.Invoke):
+            return bound(program.procedure(op.proc))
+        if not isinstance(op, ir.Call):
+            return None
+        k = program.kernel(op.kernel)
+        if isinstance(k, ir.SeriesKernel):
+            n = max(1, k.rows) * m1 + 1
+            # -> series kernel -> memset or a Cauchy helper; a tangent calling its primal's
+            # rows function is one deeper
+            return n, n, 3 if pr.shared_primal(k) else 2, True
+        n = sum(isinstance(s, ir.DEFS) for s in live_body(k.body, (ir.Store,)))
+        return n, n, 1, False
 
-    def bound(proc: ir.Procedure) -> tuple[int, int, bool]:
-        reals = sum(size(v) for v in proc.locals if v.dtype == "real")
-        depth, series = 1, False
-        for op in walk(proc.body):
-            if isinstance(op, ir.Solve):   # the solver function's w, f, acc, per call site
-                reals += solver * solver + 2
-                depth = 2
-        called = {op.kernel for op in walk(proc.body) if isinstance(op, ir.Call)}
-        for name in sorted(called):
-            k = program.kernel(name)
-            if isinstance(k, ir.SeriesKernel):
-                reals += max(1, k.rows) * m1 + 1
-                # -> series kernel -> memset or a Cauchy helper; a tangent calling its
-                # primal's rows function is one deeper
-                depth, series = max(depth, 4 if pr.shared_primal(k) else 3), True
-            else:
-                reals += sum(isinstance(s, ir.DEFS) for s in live_body(k.body, (ir.Store,)))
-                depth = max(depth, 2)
-        for op in walk(proc.body):
-            if isinstance(op, ir.Invoke):
-                r, d, sr = bound(program.procedure(op.proc))
-                reals += r
-                depth, series = max(depth, 1 + d), series or sr
-        return reals, depth, series
+    memo: dict = {}
 
-    reals, depth, series = bound(program.procedure("controller_step"))
+    def bound(proc: ir.Procedure) -> tuple[int, int, int, bool]:
+        if proc.name not in memo:
+            own = sum(size(v) for v in proc.locals if v.dtype == "real")
+            sites = [t for t in map(site, walk(proc.body)) if t is not None]
+            inl = max((t[0] for t in sites), default=0)
+            reals = max((t[1] for t in sites), default=0)
+            for i, ti in enumerate(sites):
+                for j, tj in enumerate(sites):
+                    if i != j:
+                        reals = max(reals, ti[0] + tj[1])
+            memo[proc.name] = (own + inl, own + reals, max((1 + t[2] for t in sites), default=1),
+                               any(t[3] for t in sites))
+        return memo[proc.name]
+
+    _, reals, depth, series = bound(program.procedure("controller_step"))
     # a series kernel's chain ends in memset: one frame to spare there
     return dict(reals=reals, frames=depth + 1 if series else depth, words=STEP_FRAME_WORDS)
 
