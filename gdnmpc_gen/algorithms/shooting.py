@@ -68,8 +68,14 @@ def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
     # tangent blocks are direction-major (sxa[j NX + i] = d x_i / d x_j), so transposed. The
     # hard terminal's relation dx = S dlam + s is the weight's dlam = P dx + p with the roles
     # of x and lam swapped: A <-> D, B <-> C, d_x <-> d_lam.
-    blocks = (("Am", "slb"), ("Bm", "sla"), ("Cm", "sxb"), ("Dm", "sxa")) if hard else \
-        (("Am", "sxa"), ("Bm", "sxb"), ("Cm", "sla"), ("Dm", "slb"))
+    src = ("slb", "sla", "sxb", "sxa") if hard else ("sxa", "sxb", "sla", "slb")
+    # Storage by liveness (the (NX, NX) blocks are most of the sweep's stack): each block
+    # goes where the seed transposed before it was (A into Am), then W where the last seed
+    # was, Y over D (read by W only), P_k over C (read by Y only), F over W (dead after the
+    # solves); the hard terminal's jac and A after the sweep over Am and D.
+    Am, Bm, Cm, Dm = "Am", src[0], src[1], src[2]
+    Wm, Ym, Pk, Fm, jac, A = src[3], Dm, Cm, src[3], "Am", Dm
+    blocks = tuple(zip((Am, Bm, Cm, Dm), src))
     dfree, ddep = ("dlv", "dxv") if hard else ("dxv", "dlv")
     terminal = (Fill("Pm"),) if hard else (Call("newton_qf", ("Pm",)),)
     back = (
@@ -94,19 +100,19 @@ def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
         )),
         # dlam_k = P_k dx_k + p_k from dlam_{k+1} = P dx_{k+1} + p and dz_{k+1} = Phi dz_k + d:
         # (D - P B) [P_k p_k] = [P A - C, P d_x + p - d_lam]
-        MatMul("Wm", "Pm", "Bm", n, add="Dm", sign=-1.0),
-        MatMul("Ym", "Pm", "Am", n), Axpy("Ym", "Ym", Const(-1.0), "Cm"),
+        MatMul(Wm, "Pm", Bm, n, add=Dm, sign=-1.0),
+        MatMul(Ym, "Pm", Am, n), Axpy(Ym, Ym, Const(-1.0), Cm),
         MatMul("yv", "Pm", dfree, n, add="pv"), Axpy("yv", "yv", Const(-1.0), ddep),
-        Solve("Pk", "Wm", "Ym", "st"),
+        Solve(Pk, Wm, Ym, "st"),
         If(Flag("st"), (Return(-3),)),
-        Solve("pk", "Wm", "yv", "st"),
+        Solve("pk", Wm, "yv", "st"),
         If(Flag("st"), (Return(-3),)),
         # the forward pass's dx_{k+1} = (A + B P_k) dx_k + (B p_k + d_x)
-        MatMul("Fm", "Bm", "Pk", n, add="Am"),
-        MatMul("fv", "Bm", "pk", n, add=dfree),
-        PutRow("RM", "Pk", "nd", reverse=True), PutRow("rv", "pk", "nd", reverse=True),
-        PutRow("FM", "Fm", "nd", reverse=True), PutRow("fw", "fv", "nd", reverse=True),
-        Copy("Pm", "Pk"), Copy("pv", "pk"),
+        MatMul(Fm, Bm, Pk, n, add=Am),
+        MatMul("fv", Bm, "pk", n, add=dfree),
+        PutRow("RM", Pk, "nd", reverse=True), PutRow("rv", "pk", "nd", reverse=True),
+        PutRow("FM", Fm, "nd", reverse=True), PutRow("fw", "fv", "nd", reverse=True),
+        Copy("Pm", Pk), Copy("pv", "pk"),
         Copy("zx1", "zx"), Copy("zl1", "zl"),
     )
     if hard:
@@ -115,13 +121,13 @@ def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
         # at most 10 times longer than the damped least-squares one (as single shooting)
         first = (
             Assign("nd", Const(0.0)),
-            GetRow("jac", "RM", "nd"), GetRow("res", "rv", "nd"),
-            Call("newton_normal", ("jac", "res", "A", "g")),
-            If(Not(Finite(("A", "g"))), (Return(-2),)),
-            Solve("dls", "A", "g", "st"),
+            GetRow(jac, "RM", "nd"), GetRow("res", "rv", "nd"),
+            Call("newton_normal", (jac, "res", A, "g")),
+            If(Not(Finite((A, "g"))), (Return(-2),)),
+            Solve("dls", A, "g", "st"),
             If(Flag("st"), (Return(-3),)),
             Fill("mres"), Axpy("mres", "mres", Const(-1.0), "res"),
-            Solve("dlam", "jac", "mres", "st"),
+            Solve("dlam", jac, "mres", "st"),
             Dot("d2", "dlam", "dlam"), Dot("c2", "dls", "dls"),
             Assign("lim", "c2", Setting("step_ratio_limit")),
             If(Or(Flag("st"), Less("lim", "d2")), (Copy("free", "dls"),), (Copy("free", "dlam"),)),
@@ -129,12 +135,12 @@ def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
     else:
         first = (Fill("free"),)  # dx_0 = 0
     forward = Loop("nd", Const(float(nodes)), (
-        GetRow("Pk", "RM", "nd"), GetRow("pk", "rv", "nd"),
-        MatMul("dep", "Pk", "free", n, add="pk"),
+        GetRow(Pk, "RM", "nd"), GetRow("pk", "rv", "nd"),
+        MatMul("dep", Pk, "free", n, add="pk"),
         *((If(Less("nd", Const(1.0)), (Fill("dep"),)),) if hard else ()),
         PutRow("dX", "dep" if hard else "free", "nd"), PutRow("dL", "free" if hard else "dep", "nd"),
-        GetRow("Fm", "FM", "nd"), GetRow("fv", "fw", "nd"),
-        MatMul("nfree", "Fm", "free", n, add="fv"),
+        GetRow(Fm, "FM", "nd"), GetRow("fv", "fw", "nd"),
+        MatMul("nfree", Fm, "free", n, add="fv"),
         Copy("free", "nfree"),
     ))
     return (
