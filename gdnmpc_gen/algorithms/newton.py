@@ -97,12 +97,20 @@ def segment(r: str, uref: str, tangent: bool, keep: tuple | None = None, low: bo
     the fused kernel once per block, the primal series recomputed alike)."""
     series = Call("newton_series", ("xs", "ls", r, uref, "a", "b", "cs"))
     if tangent and len(seeds) > 1:
+        # one call site of the fused kernel, in a loop over the blocks (the seeds copied to
+        # sx, sl): one copy of its frame in the step's stack bound (emit/c.step_stack)
         h = Setting("sub_interval")
-        seg = []
-        for sx, sl in seeds:
-            seg += [Call("newton_tangent", ("xs", "ls", r, uref, sx, sl, "a", "b", "cs", "da", "db", "dcs")),
-                    Horner(sx, "da", h), Horner(sl, "db", h)]
-        return seg + [Horner("xs", "a", h), Horner("ls", "b", h)]
+
+        def each(ops):
+            out = ()
+            for b in reversed(range(len(seeds))):
+                out = ops(*seeds[b]) if not out else (If(Less("blk", Const(float(b + 1))), ops(*seeds[b]), out),)
+            return out
+        return [Loop("blk", Const(float(len(seeds))), (
+            *each(lambda sx, sl: (Copy("sx", sx), Copy("sl", sl))),
+            Call("newton_tangent", ("xs", "ls", r, uref, "sx", "sl", "a", "b", "cs", "da", "db", "dcs")),
+            *each(lambda sx, sl: (Horner(sx, "da", h), Horner(sl, "db", h))))),
+            Horner("xs", "a", h), Horner("ls", "b", h)]
     if not tangent:
         seg = [series]
     elif low:

@@ -27,14 +27,14 @@ def ms_locals(program: ir.Program) -> tuple[Var, ...]:
     blocks = tuple(Var(name, (nodes, "NX")) for name in ("X", "L", "dX", "dL", "TX", "TL", "BX", "BL"))
     rel = (Var("RM", (nodes, n2)), Var("rv", (nodes, "NX")), Var("FM", (nodes, n2)), Var("fw", (nodes, "NX")))
     mats = tuple(Var(name, (n2,)) for name in ("eye", "zero", "sxa", "sla", "sxb", "slb", "Am", "Bm", "Cm",
-                                                "Dm", "Pm", "Wm", "Ym", "Pk", "Fm", "jac", "A"))
+                                                "Dm", "Pm", "Wm", "Ym", "Pk", "Fm", "jac", "A", "sx", "sl"))
     vecs = tuple(Var(name, NX) for name in ("xs", "ls", "zx", "zl", "zx1", "zl1", "ex", "el", "dxv", "dlv",
                                            "pv", "yv", "pk", "fv", "res", "g", "dlam", "dls", "mres",
                                            "free", "dep", "nfree"))
     return blocks + rel + mats + vecs + (
         Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("cs", M1),
         Var("da", ("M1", n2)), Var("db", ("M1", n2)), Var("dcs", ("M1", n * program.nu)),
-        Var("it", (), "long"), Var("nd", (), "int"), Var("seg", (), "int"), Var("ls_it", (), "int"),
+        Var("it", (), "long"), Var("nd", (), "int"), Var("ps", (), "int"), Var("blk", (), "int"), Var("seg", (), "int"), Var("ls_it", (), "int"),
         Var("st", (), "int"), Var("ok", (), "int"),
         Var("alpha", ()), Var("r2", ()), Var("r2t", ()), Var("d2", ()), Var("c2", ()), Var("lim", ()),
         Var("rbest", ()), Var("wd", ()))
@@ -169,25 +169,32 @@ def ms_iteration(program: ir.Program, r: str, uref: str) -> tuple:
     afterwards; ms_best restores the best nodes at the end. Why: a large first step on the
     quaternion's singular map raises the costate defects before it converges (docs/newton.md).
     Returns 1 when the iterations should stop (no decrease at all, or converged)."""
+    # one call site of ms_sweep (and so one copy of its frame in the step's stack bound,
+    # emit/c.step_stack): the second pass sweeps again from the best nodes, only where the
+    # full step was refused and the best nodes are not these
     sweep = (Invoke(MS_SWEEP, ("X", "L", r, uref, "dX", "dL", "r2"), "st"),
              If(Less("st", Const(0.0)), (Return("st"),)))
     merit = Invoke(MS_MERIT, ("TX", "TL", r, uref, "r2t"))
-    return (Assign("nits", "nits", None, Const(1.0)), *sweep,
-        If(Or(Less("it", Const(1.0)), Less("r2", "rbest")), (
-            Copy("BX", "X"), Copy("BL", "L"), Assign("rbest", "r2"), Assign("wd", Const(1.0)))),
-        Assign("ok", Const(0.0)),
-        Axpy("TX", "X", Const(1.0), "dX"), Axpy("TL", "L", Const(1.0), "dL"),
-        merit,
-        If(Less("r2t", "r2"), (Assign("ok", Const(1.0)),)),
-        If(Not(Flag("ok")), (
-            If(Less("wd", Setting("watchdog")), (
-                If(Finite(("r2t",)), (Assign("ok", Const(1.0)), Assign("wd", "wd", Const(2.0)))),)),)),
-        If(Not(Flag("ok")), (
-            # back to the best nodes (their step recomputed), then the monotone line search
-            If(Less("rbest", "r2"), (
+    return (Assign("nits", "nits", None, Const(1.0)),
+        Loop("ps", Const(2.0), (
+            *sweep,
+            If(Less("ps", Const(1.0)), (
+                If(Or(Less("it", Const(1.0)), Less("r2", "rbest")), (
+                    Copy("BX", "X"), Copy("BL", "L"), Assign("rbest", "r2"), Assign("wd", Const(1.0)))),
+                Assign("ok", Const(0.0)),
+                Axpy("TX", "X", Const(1.0), "dX"), Axpy("TL", "L", Const(1.0), "dL"),
+                merit,
+                If(Less("r2t", "r2"), (Assign("ok", Const(1.0)),)),
+                If(Not(Flag("ok")), (
+                    If(Less("wd", Setting("watchdog")), (
+                        If(Finite(("r2t",)), (Assign("ok", Const(1.0)), Assign("wd", "wd", Const(2.0)))),)),)),
+                If(Flag("ok"), (Break(),)),
+                # back to the best nodes (their step recomputed by the second pass), then the
+                # monotone line search
+                If(Not(Less("rbest", "r2")), (Break(),)),
                 Copy("X", "BX"), Copy("L", "BL"),
-                *sweep,
-                Assign("wd", Setting("watchdog")))),
+            ), (Assign("wd", Setting("watchdog")),)))),
+        If(Not(Flag("ok")), (
             Assign("alpha", Const(1.0)),
             Loop("ls_it", Setting("line_search_steps"), (
                 Assign("nls", "nls", None, Const(1.0)),
