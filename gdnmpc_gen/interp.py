@@ -303,6 +303,16 @@ def _series_source(kernel: ir.SeriesKernel) -> tuple[str, list, list]:
                 cur[("O", v.coef, i, 0)] = loc
         phase(kernel.dbody, kernel.dfinal)
         for n, t in dout:
+            if kernel.local(t.name):  # its value at t = at, Horner from the top coefficient
+                vals = []
+                for i in range(kernel.dwidth(t.name)):
+                    acc = new()
+                    emit(f"{acc} = 0.0")
+                    for k in range(M, -1, -1):
+                        emit(f"{acc} = {acc} * {kernel.at!r} + {cur.get(('O', t.name, i, k), '0.0')}")
+                    vals.append(acc)
+                emit(f"d{n}.append([{', '.join(vals)}])")
+                continue
             emit(f"d{n}.append({collect(t.name, t.shape[0], kernel.dwidth(t.name))})")
         for kk in sorted(outer_reads, key=repr):  # what the next direction finds in storage
             if cur[kk] != outer[kk]:
@@ -311,9 +321,10 @@ def _series_source(kernel: ir.SeriesKernel) -> tuple[str, list, list]:
         for n, t in dout:
             w = kernel.dwidth(t.name)
             outs[t.name] = f"o{n}"
-            emit(f"o{n} = [_x for _k in range({t.shape[0]}) for _r in d{n} for _x in _r[_k * {w}:(_k + 1) * {w}]]")
+            rows = 1 if kernel.local(t.name) else t.shape[0]
+            emit(f"o{n} = [_x for _k in range({rows}) for _r in d{n} for _x in _r[_k * {w}:(_k + 1) * {w}]]")
     for n, t in dout:
-        outs.setdefault(t.name, "[" + ", ".join(["0.0"] * (t.shape[0] * t.shape[1])) + "]")
+        outs.setdefault(t.name, "[" + ", ".join(["0.0"] * t.size) + "]")
     emit(f"return ({', '.join(outs[t.name] for t in kernel.outputs)},)")
     return "\n".join(lines) + "\n", names, sizes
 

@@ -160,6 +160,6 @@ def test_multiple_shooting_c_has_each_algorithm_once(tmp_path):
         assert _definitions(src, p, fn) == 1, fn
     assert src.count(ELIMINATION) == 1
     assert _calls(src, p, "ms_iterate") == 2      # controller_step and newton_solve
-    assert _calls(src, p, "ms_sweep") == 2        # the step, and again from the best nodes
+    assert _calls(src, p, "ms_sweep") == 1        # one site: its second pass is the step from the best nodes
     assert _calls(src, p, "ms_shoot") == 2        # the merit and the cold nodes
-    assert _calls(src, p, "newton_tangent") == 2  # one per seed block of the node's segment
+    assert _calls(src, p, "newton_tangent") == 1  # one site, in a loop over the node segment's seed blocks

@@ -90,6 +90,10 @@ def test_direction_loop_is_the_unrolled_tangent_to_the_bit(path):
     P = compiler.build_program(path)
     tang = P.kernel("newton_tangent")
     n = P.nx
+    if tang.at is not None:   # multiple shooting: the blocks at the sub-interval's end (ir.at_point)
+        full = ir.tangent(P.kernel("newton_series"), "newton_tangent", n, fused=True)
+        assert tang == ir.at_point(full, tang.at)
+        tang = full
     assert tang.dirs == n and tang.slots
     # the phase is written once: as many statements as one direction's tangent
     one = ir.tangent(P.kernel("newton_series"), "t1", 1, fused=True)
@@ -103,6 +107,31 @@ def test_direction_loop_is_the_unrolled_tangent_to_the_bit(path):
         ins = random_inputs(tang, rng)
         ins["x0"] = np.array(P.x_bar) + 0.1 * ins["x0"]
         assert_same(tang, flat, ins, path.stem)
+
+
+@pytest.mark.parametrize("path", [PEND, HEXA], ids=["pendulum_newton", "hexacopter_newton"])
+def test_at_point_is_the_tangent_evaluated_at_the_point(path):
+    """ir.at_point's kernel (multiple shooting's: the direction series held one direction
+    at a time, returned at t) gives the full tangent's primal series to the bit and, for
+    every direction, the full tangent's (M+1, dirs NX) blocks evaluated by the procedures'
+    Horner (interp.evaluate_series) at t, to the bit; its u tangent is gone."""
+    P = compiler.build_program(path)
+    full = ir.tangent(P.kernel("newton_series"), "newton_tangent", P.nx, fused=True)
+    t = 0.05
+    at = ir.at_point(full, t)
+    assert at.at == t and {o.name for o in full.outputs} - {o.name for o in at.outputs} == {"dc"}
+    assert at.rows == full.rows and at.body == full.body
+    assert {o.name: o.shape for o in at.outputs}["da"] == (P.nx * P.nx,)
+    rng = np.random.default_rng(11)
+    ins = random_inputs(full, rng)
+    ins["x0"] = np.array(P.x_bar) + 0.1 * ins["x0"]
+    o1, o2 = interp.run_series(full, **ins), interp.run_series(at, **ins)
+    for name in ("a", "b", "c"):
+        assert bits(o1[name]) == bits(o2[name]), name
+    for name in ("da", "db"):
+        want = interp.evaluate_series(np.asarray(o1[name]).reshape(P.series_order + 1, -1), t)
+        assert bits(o2[name]) == bits(want), name
+        assert np.max(np.abs(want)) > 0.1   # the directions are not all zero
 
 
 def series_kernel(seed: int, slots: bool = True) -> SeriesKernel:
@@ -178,28 +207,18 @@ def test_wrong_slots_are_rejected_and_change_the_numbers():
 
 def test_step_stack_counts_the_rows():
     """The step's bound counts each series kernel's rows, not its temporaries: against the
-    same program with one row per temporary, the bound is smaller by (temporaries - rows)
-    (M+1) reals for every call site of a series kernel in the step's call tree (counted
-    here by hand over the procedures and their subroutines)."""
-    from gdnmpc_gen.emit.proc import walk
+    same program with one row per temporary, the bound is larger by (temporaries - rows)
+    (M+1) reals for each series kernel on the bound's worst path. For the pendulum (single
+    shooting) that path is newton_iterate with shoot_tangent inlined (the tangent kernel
+    inside) while newton_merit runs (shoot, the series kernel): each kernel once."""
     P = compiler.build_program(PEND)
     m1 = P.series_order + 1
     plain = dataclasses.replace(P, kernels=tuple(dataclasses.replace(k, slots=()) if isinstance(k, SeriesKernel)
                                                  else k for k in P.kernels))
-
-    def sites(proc, name) -> int:
-        ops = list(walk(proc.body))
-        own = int(any(isinstance(op, ir.Call) and op.kernel == name for op in ops))
-        return own + sum(sites(P.procedure(op.proc), name) for op in ops if isinstance(op, ir.Invoke))
-
-    step = P.procedure("controller_step")
-    saved = 0
-    for k in P.kernels:
-        if isinstance(k, SeriesKernel) and sites(step, k.name):
-            assert 0 < k.rows < k.ntemps
-            saved += sites(step, k.name) * (k.ntemps - k.rows) * m1
-    assert saved > 0
-    assert emit_c.step_stack(plain)["reals"] - emit_c.step_stack(P)["reals"] == saved
+    tang, prim = P.kernel("newton_tangent"), P.kernel("newton_series")
+    assert 0 < tang.rows < tang.ntemps and 0 < prim.rows < prim.ntemps
+    saved = (tang.ntemps - tang.rows) * m1 + (prim.ntemps - prim.rows) * m1
+    assert emit_c.step_stack(plain)["reals"] - emit_c.step_stack(P)["reals"] == saved == 261
 
 
 def test_c_of_the_tangent_does_not_grow_with_the_directions():

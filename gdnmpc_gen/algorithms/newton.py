@@ -98,7 +98,8 @@ def segment(r: str, uref: str, tangent: bool, keep: tuple | None = None, low: bo
     series = Call("newton_series", ("xs", "ls", r, uref, "a", "b", "cs"))
     if tangent and len(seeds) > 1:
         # one call site of the fused kernel, in a loop over the blocks (the seeds copied to
-        # sx, sl): one copy of its frame in the step's stack bound (emit/c.step_stack)
+        # sx, sl): one copy of its frame in the step's stack bound (emit/c.step_stack); the
+        # kernel returns the blocks at the sub-interval's end (ir.at_point)
         h = Setting("sub_interval")
 
         def each(ops):
@@ -108,8 +109,8 @@ def segment(r: str, uref: str, tangent: bool, keep: tuple | None = None, low: bo
             return out
         return [Loop("blk", Const(float(len(seeds))), (
             *each(lambda sx, sl: (Copy("sx", sx), Copy("sl", sl))),
-            Call("newton_tangent", ("xs", "ls", r, uref, "sx", "sl", "a", "b", "cs", "da", "db", "dcs")),
-            *each(lambda sx, sl: (Horner(sx, "da", h), Horner(sl, "db", h))))),
+            Call("newton_tangent", ("xs", "ls", r, uref, "sx", "sl", "a", "b", "cs", "da", "db")),
+            *each(lambda sx, sl: (Copy(sx, "da"), Copy(sl, "db"))))),
             Horner("xs", "a", h), Horner("ls", "b", h)]
     if not tangent:
         seg = [series]

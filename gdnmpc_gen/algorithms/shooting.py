@@ -33,7 +33,7 @@ def ms_locals(program: ir.Program) -> tuple[Var, ...]:
                                            "free", "dep", "nfree"))
     return blocks + rel + mats + vecs + (
         Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("cs", M1),
-        Var("da", ("M1", n2)), Var("db", ("M1", n2)), Var("dcs", ("M1", n * program.nu)),
+        Var("da", (n2,)), Var("db", (n2,)),   # the blocks at the sub-interval's end (ir.at_point)
         Var("it", (), "long"), Var("nd", (), "int"), Var("ps", (), "int"), Var("blk", (), "int"), Var("seg", (), "int"), Var("ls_it", (), "int"),
         Var("st", (), "int"), Var("ok", (), "int"),
         Var("alpha", ()), Var("r2", ()), Var("r2t", ()), Var("d2", ()), Var("c2", ()), Var("lim", ()),
@@ -81,7 +81,9 @@ def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
     back = (
         GetRow("zx", X, "nd", reverse=True), GetRow("zl", L, "nd", reverse=True),
         Copy("xs", "zx"), Copy("ls", "zl"),
-        Copy("sxa", "eye"), Copy("sla", "zero"), Copy("sxb", "zero"), Copy("slb", "eye"),
+        # the seeds (I, 0) and (0, I) written by the kernel of the constant blocks (no
+        # copies of I and 0 kept over the sweep)
+        Call("newton_start", ("sla", "sxa")), Call("newton_start", ("sxb", "slb")),
         Loop("seg", Setting("segment_intervals"),
              tuple(segment(r, uref, True, seeds=(("sxa", "sla"), ("sxb", "slb"))))),
         *(Transpose(dst, src, n) for dst, src in blocks),
@@ -144,7 +146,6 @@ def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
         Copy("free", "nfree"),
     ))
     return (
-        Call("newton_start", ("zero", "eye")),
         Assign("r2", Const(0.0)),
         # set by the first (last-node) pass before any use; zeroed so no compiler has to see it
         Fill("Pm"), Fill("pv"), Fill("zx1"), Fill("zl1"),

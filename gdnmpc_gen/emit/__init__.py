@@ -156,7 +156,7 @@ class SeriesStatements:
     @staticmethod
     def _dir(k: ir.SeriesKernel, name: str) -> str:
         """The direction's offset inside a direction-blocked row (the phase's loop is jd)."""
-        return f"jd * {k.dwidth(name)} + " if name in k.dnames else ""
+        return f"jd * {k.dwidth(name)} + " if name in k.dnames and not k.local(name) else ""
 
     #: How a straight-line kernel's statements read in the target: format strings over
     #: dst, expr (a Lin's), a, b (a Mul's or Div's operands), arg, index, src (a Store's), real.

@@ -215,8 +215,27 @@ class CPrinter(SeriesStatements):
         return "\n".join(out)
 
     def s_rate(self, k, s, v):
-        return [f"{v.coef}[(k + 1) * {self.width(k, v.coef, v.size)} + {self._dir(k, v.name)}{s.index}] = "
+        arr, width = k.operands()[v.name]
+        return [f"{arr}[(k + 1) * {self.width(k, arr, width)} + {self._dir(k, v.name)}{s.index}] = "
                 f"{self._sop(k, s.src, 'k')} / ({self.real})(k + 1);"]
+
+    def _local_phase(self, k: ir.SeriesKernel, order: str, ind: str) -> tuple[list[str], list[str]]:
+        """A kernel with ``at``: each direction's series started in the kernel's own storage
+        (zeroed, its initial values), and after its orders their values at t = at into the
+        outputs, by Horner's rule as the procedures' horner (acc = acc t + coef[k], from M)."""
+        P, head, tail = self.P, [], []
+        for v in k.series:
+            arr = k.local(v.name)
+            if not arr:
+                continue
+            w = v.size // k.dirs
+            head += [f"{ind}for (i = 0; i < ({order} + 1) * {w}; ++i) {{", f"{ind}    {arr}[i] = {P}_R(0.0);",
+                     f"{ind}}}", f"{ind}for (i = 0; i < {w}; ++i) {{", f"{ind}    {arr}[i] = {v.init}[jd * {w} + i];",
+                     f"{ind}}}"]
+            tail += [f"{ind}for (i = 0; i < {w}; ++i) {{", f"{ind}    {self.real} acc = {P}_R(0.0);",
+                     *(f"{ind}    acc = acc * {self.lit(k.at)} + {arr}[{j * w} + i];" for j in range(k.order, -1, -1)),
+                     f"{ind}    {v.coef}[jd * {w} + i] = acc;", f"{ind}}}"]
+        return head, tail
 
     def s_store(self, k, s, width):
         return [f"{s.arg}[k * {self.width(k, s.arg, width)} + {self._dir(k, s.arg)}{s.index}] = "
@@ -242,6 +261,8 @@ class CPrinter(SeriesStatements):
         if any(isinstance(s, (ir.Lin, ir.Mul)) for s in live) and not rows:
             nt = f"{P}_SERIES_NTEMPS" if k is self.program.series else str(max(1, k.rows))
             lines.append(f"    {self.real} s[{nt}][{order} + 1];")
+            lines += [f"    {self.real} {k.local(v.name)}[({order} + 1) * {v.size // k.dirs}];"
+                      for v in k.series if k.local(v.name)]
             if loops == "i":
                 lines.append("    (void)s;  /* (at M = 0 a final temporary may go unread) */")
         counters = ["i"] if k.outputs or loops == "i" else []
@@ -254,11 +275,11 @@ class CPrinter(SeriesStatements):
         lines += [f"    (void){g.init};" for g in k.given if g.name not in used]
         skip = {t.name for t in primal.outputs} if primal else set()
         for t in k.outputs:
-            if t.name not in skip:
+            if t.name not in skip and not k.local(t.name):
                 lines += [f"    for (i = 0; i < {m1} * {self.width(k, t.name, t.shape[1])}; ++i) {{",
                           f"        {t.name}[i] = {P}_R(0.0);", "    }"]
         for v in k.series:
-            if v.coef not in skip:
+            if v.coef not in skip and not k.local(v.name):
                 lines += [f"    for (i = 0; i < {self.width(k, v.coef, v.size)}; ++i) {{",
                           f"        {v.coef}[i] = {v.init}[i];", "    }"]
         if primal:
@@ -285,8 +306,9 @@ class CPrinter(SeriesStatements):
         if not self.shared_primal(k):
             lines += self._unrolled_phase(k, *series_parts(k), "    ")
         if k.dirs:
-            lines += [f"    for (jd = 0; jd < {k.dirs}; ++jd) {{",
-                      *self._unrolled_phase(k, *series_parts(k, True), "        "), "    }"]
+            head, tail = self._local_phase(k, str(k.order), "        ")
+            lines += [f"    for (jd = 0; jd < {k.dirs}; ++jd) {{", *head,
+                      *self._unrolled_phase(k, *series_parts(k, True), "        "), *tail, "    }"]
         lines.append("}")
         return "\n".join(lines) + (self._rows_wrapper(k, str(k.order)) if rows else "")
 
@@ -317,7 +339,8 @@ class CPrinter(SeriesStatements):
                     lines.append(f"{ind}s[{k.row(st.dst)}][{order}] = {' + '.join(terms)};")
                 elif isinstance(st, ir.Rate):
                     v = rate[st.arg]
-                    lines.append(f"{ind}{v.coef}[{(order + 1)} * {self.width(k, v.coef, v.size)} + "
+                    arr, width = k.operands()[v.name]
+                    lines.append(f"{ind}{arr}[{(order + 1)} * {self.width(k, arr, width)} + "
                                  f"{self._dir(k, v.name)}{st.index}] = {op(st.src, order)} / ({R}){order + 1};")
                 elif isinstance(st, ir.Store):
                     width = next(t.shape[1] for t in k.outputs if t.name == st.arg)
@@ -354,7 +377,8 @@ class CPrinter(SeriesStatements):
         if not self.shared_primal(k):
             lines += orders(False, "    ")
         if k.dirs:
-            lines += [f"    for (jd = 0; jd < {k.dirs}; ++jd) {{", *orders(True, "        "), "    }"]
+            head, tail = self._local_phase(k, order, "        ")
+            lines += [f"    for (jd = 0; jd < {k.dirs}; ++jd) {{", *head, *orders(True, "        "), *tail, "    }"]
         lines.append("}")
         return "\n".join(line for line in lines if line != "") + (self._rows_wrapper(k, order) if rows else "")
 
@@ -525,7 +549,8 @@ def step_stack(program: ir.Program) -> dict:
             return None
         k = program.kernel(op.kernel)
         if isinstance(k, ir.SeriesKernel):
-            n = max(1, k.rows) * m1 + 1
+            # (``at``: each direction series' own (M+1, w) storage and Horner's accumulator)
+            n = max(1, k.rows) * m1 + 1 + sum(m1 * (v.size // k.dirs) + 1 for v in k.series if k.local(v.name))
             # -> series kernel -> memset or a Cauchy helper; a tangent calling its primal's
             # rows function is one deeper
             return n, n, 3 if pr.shared_primal(k) else 2, True

@@ -105,7 +105,8 @@ class PyPrinter(SeriesStatements):
         return [f"s[{k.row(s.dst)}, k] = np.dot({self._sop(k, s.a, ':k + 1')}, {self._sop(k, s.b, 'k::-1')})"]
 
     def s_rate(self, k, s, v):
-        return [f"{v.coef}[k + 1, {self._dir(k, v.name)}{s.index}] = {self._sop(k, s.src, 'k')} / (k + 1)"]
+        arr = k.operands()[v.name][0]
+        return [f"{arr}[k + 1, {self._dir(k, v.name)}{s.index}] = {self._sop(k, s.src, 'k')} / (k + 1)"]
 
     def s_store(self, k, s, width):
         return [f"{s.arg}[k, {self._dir(k, s.arg)}{s.index}] = {self._sop(k, s.src, 'k')}"]
@@ -118,15 +119,21 @@ class PyPrinter(SeriesStatements):
         lines = [f"def _{k.name}({ins}):", f'    """{k.doc}"""']
         lines += [f"    {t.name} = np.zeros({t.shape!r})" for t in k.outputs]
         lines.append(f"    s = np.zeros(({max(1, k.rows)}, {k.order + 1}))")
-        lines += [f"    {v.coef}[0] = {v.init}" for v in k.series]
+        lines += [f"    {v.coef}[0] = {v.init}" for v in k.series if not k.local(v.name)]
         lines += [f"    {g.init} = np.reshape({g.init}, ({k.order + 1}, {g.size}))" for g in k.given]
         lines += [f"    for k in range({k.order + 1}):", self.series_stmts(k, first, "        "),
                   f"        if k == {k.order}:", "            break", self.series_stmts(k, rest, "        ")]
         if k.dirs:  # the direction phase, written once, in a loop over the directions jd
             first, rest = series_parts(k, True)
-            lines += [f"    for jd in range({k.dirs}):", f"        for k in range({k.order + 1}):",
+            # ``at``: each direction's series in its own (M+1, w) array, returned at t = at
+            own = [(v, k.local(v.name), v.size // k.dirs) for v in k.series if k.local(v.name)]
+            lines += [f"    for jd in range({k.dirs}):",
+                      *(f"        {a} = np.zeros(({k.order + 1}, {w}))" for _, a, w in own),
+                      *(f"        {a}[0] = {v.init}[jd * {w}:(jd + 1) * {w}]" for v, a, w in own),
+                      f"        for k in range({k.order + 1}):",
                       self.series_stmts(k, first, "            "), f"            if k == {k.order}:",
-                      "                break", self.series_stmts(k, rest, "            ")]
+                      "                break", self.series_stmts(k, rest, "            "),
+                      *(f"        {v.coef}[jd * {w}:(jd + 1) * {w}] = _horner({a}, {k.at!r})" for v, a, w in own)]
         lines.append(f"    return {', '.join(t.name for t in k.outputs)}")
         return "\n".join(lines)
 

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 
+import dataclasses
+
 from .kernel import (_operands, Elem, Lin, Mul, Operand, Rate, SeriesKernel, SeriesVar, Stmt, Store, Temp,
     Tensor, verify)
 from .passes import (_closure, allocate, compact, live)
@@ -112,5 +114,25 @@ def tangent(kernel: SeriesKernel, name: str, directions: int = 1, fused: bool = 
         body=body_c, final=final_c, ntemps=max(nt, 1), given=given,
         dirs=directions, dbody=dbody_c, dfinal=dfinal_c, dnames=dnames)
     k = allocate(k)
+    verify(k)
+    return k
+
+
+def at_point(kernel: SeriesKernel, t: float) -> SeriesKernel:
+    """A tangent kernel whose direction series are returned at t only (``at``): each
+    direction's (M+1, w) coefficients live in the kernel, its outputs d<coef> are
+    (dirs * w,); the stored tangents (u's, dc) are dropped with what only they read. Why:
+    multiple shooting evaluates the blocks at the sub-interval's end and reads nothing
+    else, and the (M+1, NX^2) blocks were most of the step's stack. Every remaining
+    statement, and so every value, is the tangent kernel's (slots kept: the primal phase
+    stays its primal's rows function)."""
+    own = {v.coef for v in kernel.series if v.name in kernel.dnames}
+    drop = {t.name for t in kernel.stored() if t.name in kernel.dnames}
+    dbody = tuple(s for s in kernel.dbody if not (isinstance(s, Store) and s.arg in drop))
+    outputs = tuple(Tensor(o.name, (o.shape[1],)) if o.name in own else o
+                    for o in kernel.outputs if o.name not in drop)
+    k = dataclasses.replace(kernel, outputs=outputs, dbody=dbody, dfinal=tuple(live(dbody, (Store,))),
+                            dnames=tuple(n for n in kernel.dnames if n not in drop), at=float(t),
+                            doc=kernel.doc + f" The directions' series at t = {t!r} only.")
     verify(k)
     return k

@@ -163,6 +163,11 @@ class SeriesKernel:
     dnames: tuple[str, ...] = ()
     # temporary id -> storage row of M+1 coefficients (``allocate``); () is one row each
     slots: tuple[int, ...] = ()
+    # ``at`` (``ad.at_point``): the direction phase's series are held for one direction at
+    # a time (the kernel's own (M+1, w) storage, `local`), and their outputs (dirs * w,)
+    # are their values at t = at, by Horner's rule from the top coefficient as the
+    # procedures' Horner: what a shooting reads of them, without the (M+1, dirs * w) blocks
+    at: float | None = None
 
     @property
     def rows(self) -> int:
@@ -180,6 +185,14 @@ class SeriesKernel:
                 return v.size // self.dirs
         return next(t.shape[1] for t in self.outputs if t.name == name) // self.dirs
 
+    def local(self, name: str) -> str | None:
+        """The kernel's own storage of a direction series held per direction (by its
+        name or coef), or None."""
+        if self.at is None:
+            return None
+        return next((v.coef + "_k" for v in self.series if v.name in self.dnames and name in (v.name, v.coef)),
+                    None)
+
     def stored(self) -> tuple[Tensor, ...]:
         """Outputs written by Store (not the coefficient arrays of a series)."""
         own = {v.coef for v in self.series}
@@ -194,7 +207,8 @@ class SeriesKernel:
 
     def operands(self) -> dict[str, tuple[str, int]]:
         """Series name -> (array holding its coefficients, width): integrated and given."""
-        out = {v.name: (v.coef, v.size) for v in self.series}
+        out = {v.name: (self.local(v.name), v.size // self.dirs) if self.local(v.name) else (v.coef, v.size)
+               for v in self.series}
         out.update({g.name: (g.init, g.size) for g in self.given})
         return out
 
@@ -236,8 +250,9 @@ def verify(kernel: Kernel | SeriesKernel) -> None:
         for v in kernel.series:
             if declared_in.get(v.init) is None or declared_in[v.init].shape != (v.size,):
                 raise ValueError(f"{kernel.name}: series {v.name}: input {v.init} must be ({v.size},)")
-            if declared_out.get(v.coef) is None or declared_out[v.coef].shape != (m1, v.size):
-                raise ValueError(f"{kernel.name}: series {v.name}: output {v.coef} must be ({m1}, {v.size})")
+            want = (v.size,) if kernel.local(v.name) else (m1, v.size)
+            if declared_out.get(v.coef) is None or declared_out[v.coef].shape != want:
+                raise ValueError(f"{kernel.name}: series {v.name}: output {v.coef} must be {want}")
         for g in kernel.given:
             if declared_in.get(g.init) is None or declared_in[g.init].shape != (m1, g.size):
                 raise ValueError(f"{kernel.name}: given series {g.name}: input {g.init} must be ({m1}, {g.size})")
