@@ -132,13 +132,14 @@ def _segment_map(P, z, r, ur):
     seeds = np.eye(2 * n)
     sx, sl = seeds[:, :n].reshape(-1).copy(), seeds[:, n:].reshape(-1).copy()  # direction-major
     prim, tang = P.kernel("newton_series"), P.kernel("newton_tangent")
+    assert tang.at == h   # the blocks at the sub-interval's end (ir.at_point, tests/test_tangent_loop.py)
     half = n * n
     for _ in range(S):
         base = interp.run_series(prim, xs, ls, r, ur)
         ends = []
         for part in (slice(0, half), slice(half, 2 * half)):
             t = interp.run_series(tang, x0=xs, lam0=ls, dx0=sx[part], dlam0=sl[part], r=r, uref=ur)
-            ends.append((interp.evaluate_series(t["da"], h), interp.evaluate_series(t["db"], h)))
+            ends.append((np.asarray(t["da"]), np.asarray(t["db"])))
         sx = np.concatenate([ends[0][0], ends[1][0]])
         sl = np.concatenate([ends[0][1], ends[1][1]])
         xs, ls = interp.evaluate_series(base["a"], h), interp.evaluate_series(base["b"], h)
@@ -268,16 +269,20 @@ def test_failures_change_nothing_and_match_the_interpreter(tmp_path):
         assert rel(uc, u) < 1e-10 and rel(up, u) < 1e-10
         assert rel(np.array(ctl.node_lam), ref.node_lam) < 1e-9
         x = x + 0.01 * np.array([x[1], -19.62 * x[0] + 4 * u[0]])
-    saved = bytes(ctl)
+    # the state: every byte before the workspace (the last fields, scratch of one step)
+    end = type(ctl).work_X.offset
+    assert [f.var.name for f in P.state][-len(algorithms.WORK):] == ["work_" + n for n in algorithms.WORK]
+    assert end + 8 * sum(P.size(f.var) for f in P.state if f.var.name.startswith("work_")) == len(bytes(ctl))
+    saved = bytes(ctl)[:end]
     assert c.controller_step(ctl, [np.nan, 0.0], r)[0] == -1
     assert c.controller_step(ctl, [1e300, 1e300], r)[0] in (-2, -3)
     assert c.controller_step(ctl, [0.0, 0.0], [1e300, -1e300])[0] in (-2, -3)
-    assert bytes(ctl) == saved
+    assert bytes(ctl)[:end] == saved
     lam = pc.node_lam.copy()
     with pytest.raises(ValueError):
         pc.step([1e300, 1e300], r)
     assert np.array_equal(pc.node_lam, lam)
-    state = {k: np.copy(v) for k, v in ref.state.items()}
+    state = {k: np.copy(v) for k, v in ref.state.items() if not k.startswith("work_")}
     assert ref.step([1e300, 1e300], r)[0] in (-2, -3)
     assert all(np.array_equal(state[k], ref.state[k]) for k in state)
 

@@ -24,7 +24,7 @@ from .paper import *  # noqa: F401,F403
 from .paper import (INPUT_RULES, controller_init, controller_input_at, controller_step, offline_init,
                     set_parameters, state)
 from .shooting import *  # noqa: F401,F403
-from .shooting import ms_solve, ms_state, ms_step, ms_subroutines
+from .shooting import ms_solve, ms_state, ms_step, ms_subroutines, ms_workspace
 from .common import _by_name, _has, _only_used  # noqa: F401 - used by the tests
 from .limits import _active_set, _changed, _free_and_bound, _side  # noqa: F401
 
@@ -34,7 +34,7 @@ def attach(program: ir.Program) -> ir.Program:
     if program.algorithm == "newton":
         multiple = program.setting("shooting") == "multiple"
         fields = BASE_STATE + NEWTON_STATE + (ms_state(program) if multiple else ()) + TAIL_STATE \
-            + (PARAMETER_STATE if program.parameters else ())
+            + (PARAMETER_STATE if program.parameters else ()) + (ms_workspace(program) if multiple else ())
         with_state = dataclasses.replace(program, state=fields)
         step, solve = (ms_step, ms_solve) if multiple else (newton_step, newton_solve)
         subs: tuple = ()

@@ -15,10 +15,31 @@ from ..ir import (Arg, Assign, Axpy, Break, Call, Const, Copy, Dot, Field, Fill,
 from .common import (M1, NU, NX, _only_used, subroutine)
 from .newton import (COUNTERS, NEWTON_CODES, commit_step, segment)
 
+#: The step's per-node blocks, in the controller as its workspace (`work_<name>`, as
+#: acados' solver memory): the nodes X, L, the best BX, BL, the trial TX, TL, the step dX,
+#: dL and the sweep's relations RM, rv, FM, fw ((N, NX^2) and (N, NX)). Scratch of one step,
+#: fully written before any read: on the stack they were most of it (docs/embedded.md).
+#: newton_solve, without a controller, keeps them as locals.
+WORK = ("X", "L", "BX", "BL", "TX", "TL", "dX", "dL", "RM", "rv", "FM", "fw")
+
+
 def ms_state(program: ir.Program) -> tuple[Field, ...]:
     nodes = program.setting("nodes")
     return (Field(Var("node_x", (nodes, "NX"), doc="warm start: the node states shifted by Ts")),
             Field(Var("node_lam", (nodes, "NX"), doc="warm start: the node costates shifted by Ts")))
+
+
+def ms_workspace(program: ir.Program) -> tuple[Field, ...]:
+    """The workspace fields, last in the struct: a failed step leaves everything before
+    them as it was (docs/api.md)."""
+    shape = {v.name: v.shape for v in ms_locals(program)}
+    return tuple(Field(Var("work_" + n, shape[n], doc="workspace of one step (scratch, any value between steps)"))
+                 for n in WORK)
+
+
+def _work(name: str) -> str:
+    """A per-node block of controller_step: the controller's workspace field."""
+    return "c.work_" + name if name in WORK else name
 
 
 def ms_locals(program: ir.Program) -> tuple[Var, ...]:
@@ -34,8 +55,8 @@ def ms_locals(program: ir.Program) -> tuple[Var, ...]:
     return blocks + rel + mats + vecs + (
         Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("cs", M1),
         Var("da", (n2,)), Var("db", (n2,)),   # the blocks at the sub-interval's end (ir.at_point)
-        Var("it", (), "long"), Var("nd", (), "int"), Var("ps", (), "int"), Var("blk", (), "int"), Var("seg", (), "int"), Var("ls_it", (), "int"),
-        Var("st", (), "int"), Var("ok", (), "int"),
+        Var("it", (), "long"), Var("nd", (), "int"), Var("ps", (), "int"), Var("blk", (), "int"),
+        Var("seg", (), "int"), Var("ls_it", (), "int"), Var("st", (), "int"), Var("ok", (), "int"),
         Var("alpha", ()), Var("r2", ()), Var("r2t", ()), Var("d2", ()), Var("c2", ()), Var("lim", ()),
         Var("rbest", ()), Var("wd", ()))
 
@@ -173,7 +194,7 @@ def ms_iteration(program: ir.Program, r: str, uref: str) -> tuple:
     # one call site of ms_sweep (and so one copy of its frame in the step's stack bound,
     # emit/c.step_stack): the second pass sweeps again from the best nodes, only where the
     # full step was refused and the best nodes are not these
-    sweep = (Invoke(MS_SWEEP, ("X", "L", r, uref, "dX", "dL", "r2"), "st"),
+    sweep = (Invoke(MS_SWEEP, ("X", "L", r, uref, "dX", "dL", "r2", "RM", "rv", "FM", "fw"), "st"),
              If(Less("st", Const(0.0)), (Return("st"),)))
     merit = Invoke(MS_MERIT, ("TX", "TL", r, uref, "r2t"))
     return (Assign("nits", "nits", None, Const(1.0)),
@@ -213,9 +234,9 @@ def ms_iteration(program: ir.Program, r: str, uref: str) -> tuple:
     )
 
 
-def ms_best() -> tuple:
+def ms_best(w=str) -> tuple:
     """After the iterations: the best nodes seen, where the watchdog left worse ones."""
-    return (If(Less("rbest", "r2"), (Copy("X", "BX"), Copy("L", "BL"), Assign("r2", "rbest"))),)
+    return (If(Less("rbest", "r2"), (Copy(w("X"), w("BX")), Copy(w("L"), w("BL")), Assign("r2", "rbest"))),)
 
 
 def ms_cold_nodes(program: ir.Program, x0: str, lam: str, r: str, uref: str) -> tuple:
@@ -234,38 +255,39 @@ def ms_cold_nodes(program: ir.Program, x0: str, lam: str, r: str, uref: str) -> 
 
 def ms_step(program: ir.Program) -> Procedure:
     nodes = program.setting("nodes")
+    w = _work
     body = (
         If(Flag("c.started"), (
             # warm start: every node shifted by Ts along its own segment; x_0 measured
-            Copy("X", "c.node_x"), Copy("L", "c.node_lam"),
-            Assign("nd", Const(0.0)), PutRow("X", "x_meas", "nd"),
+            Copy(w("X"), "c.node_x"), Copy(w("L"), "c.node_lam"),
+            Assign("nd", Const(0.0)), PutRow(w("X"), "x_meas", "nd"),
             Assign("nit", Setting("newton_iterations")),
         ), (
-            Invoke(MS_COLD, ("x_meas", "c.lam_next", "x_ref", "c.u_ref", "X", "L")),
+            Invoke(MS_COLD, ("x_meas", "c.lam_next", "x_ref", "c.u_ref", w("X"), w("L"))),
             Assign("nit", Setting("first_iterations")),
         )),
         Assign("r2", Const(0.0)), Assign("rbest", Const(0.0)), Assign("wd", Const(1.0)),
         Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
-        Copy("BX", "X"), Copy("BL", "L"),
-        *_ms_iterations("nit", "x_ref", "c.u_ref"),
-        *ms_best(),
+        Copy(w("BX"), w("X")), Copy(w("BL"), w("L")),
+        *_ms_iterations("nit", "x_ref", "c.u_ref", w),
+        *ms_best(w),
         Assign("nd", Const(0.0)),
-        GetRow("cur", "L", "nd"),
+        GetRow("cur", w("L"), "nd"),
         Call("newton_series", ("x_meas", "cur", "x_ref", "c.u_ref", "a", "b", "coef")),
         Horner("u_new", "coef", Setting("sample_time"), mean=True),
-        Fill("TX"), Fill("TL"),
+        Fill(w("TX")), Fill(w("TL")),
         Loop("nd", Const(float(nodes)), (
-            GetRow("zx", "X", "nd"), GetRow("zl", "L", "nd"),
+            GetRow("zx", w("X"), "nd"), GetRow("zl", w("L"), "nd"),
             Call("newton_series", ("zx", "zl", "x_ref", "c.u_ref", "a", "b", "cs")),
             Horner("xs", "a", Setting("sample_time")), Horner("ls", "b", Setting("sample_time")),
-            PutRow("TX", "xs", "nd"), PutRow("TL", "ls", "nd"))),
+            PutRow(w("TX"), "xs", "nd"), PutRow(w("TL"), "ls", "nd"))),
         Assign("nd", Const(0.0)),
-        GetRow("next", "TL", "nd"),
-        If(Not(Finite(("cur", "u_new", "TX", "TL", "r2", "coef"))), (Return(-2),)),
+        GetRow("next", w("TL"), "nd"),
+        If(Not(Finite(("cur", "u_new", w("TX"), w("TL"), "r2", "coef"))), (Return(-2),)),
         Copy("c.lam", "cur"),
         Copy("c.lam_next", "next"),
-        Copy("c.node_x", "TX"),
-        Copy("c.node_lam", "TL"),
+        Copy("c.node_x", w("TX")),
+        Copy("c.node_lam", w("TL")),
         *commit_step(),
     )
     return Procedure(
@@ -287,6 +309,8 @@ def ms_solve(program: ir.Program) -> Procedure:
         Assign("r2", Const(0.0)), Assign("rbest", Const(0.0)), Assign("wd", Const(1.0)),
         Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
         Copy("BX", "X"), Copy("BL", "L"),
+        # ms_iterate's scratch (the controller's workspace in the step), written before read
+        *(Fill(n) for n in ("TX", "TL", "dX", "dL", "RM", "rv", "FM", "fw")),
         *_ms_iterations("iterations", "x_ref", "u_ref"),
         *ms_best(),
         Invoke(MS_MERIT, ("X", "L", "x_ref", "u_ref", "r2")),
@@ -318,9 +342,10 @@ def ms_pool(program: ir.Program) -> tuple[Var, ...]:
                                  Var("nit", (), "long"), Var("tol2", ()), *COUNTERS, Var("code", (), "int"))
 
 
-def _ms_iterations(count: str, r: str, uref: str) -> tuple:
+def _ms_iterations(count: str, r: str, uref: str, w=str) -> tuple:
     return (Loop("it", count, (
-        Invoke(MS_ITERATE, ("X", "L", "BX", "BL", "rbest", "wd", "r2", "it", r, uref, "nits", "nls"), "code"),
+        Invoke(MS_ITERATE, (w("X"), w("L"), w("BX"), w("BL"), "rbest", "wd", "r2", "it", r, uref, "nits", "nls",
+                            *map(w, ("TX", "TL", "dX", "dL", "RM", "rv", "FM", "fw"))), "code"),
         If(Less("code", Const(0.0)), (Return("code"),)),
         If(Flag("code"), (Break(),)))),)
 
@@ -337,14 +362,17 @@ def ms_subroutines(program: ir.Program) -> tuple[Procedure, ...]:
     merit = subroutine(MS_MERIT, ms_merit.__doc__, [(Var("X", blk), "in"), (Var("L", blk), "in"), *ref,
                                                     (Var("r2", ()), "out")],
                        (*ms_merit("X", "L", "r", "uref", "r2", nodes), Return(0)), pool)
+    shape = {v.name: v.shape for v in pool}
+    scratch = [(Var(n, shape[n]), "inout") for n in ("RM", "rv", "FM", "fw")]
     sweep = subroutine(MS_SWEEP, ms_sweep.__doc__, [(Var("X", blk), "in"), (Var("L", blk), "in"), *ref,
                                                     (Var("dX", blk), "out"), (Var("dL", blk), "out"),
-                                                    (Var("r2", ()), "out")],
+                                                    (Var("r2", ()), "out"), *scratch],
                        (*ms_sweep(program, "X", "L", "r", "uref"), Return(0)), pool)
     iterate = subroutine(MS_ITERATE, ms_iteration.__doc__, [
         (Var("X", blk), "inout"), (Var("L", blk), "inout"), (Var("BX", blk), "inout"), (Var("BL", blk), "inout"),
         (Var("rbest", ()), "inout"), (Var("wd", ()), "inout"), (Var("r2", ()), "out"), (Var("it", (), "long"), "in"),
-        *ref, (Var("nits", (), "int"), "inout"), (Var("nls", (), "int"), "inout")],
+        *ref, (Var("nits", (), "int"), "inout"), (Var("nls", (), "int"), "inout"),
+        *((Var(n, blk), "inout") for n in ("TX", "TL", "dX", "dL")), *scratch],
         ms_iteration(program, "r", "uref"), pool)
     cold = subroutine(MS_COLD, ms_cold_nodes.__doc__, [(Var("x0", NX), "in"), (Var("lam", NX), "in"), *ref,
                                                       (Var("X", blk), "out"), (Var("L", blk), "out")],

@@ -588,6 +588,7 @@ def context(program: ir.Program) -> dict:
                 procedures=pr.procedures(), subroutines=pr.procedures(internal=True), golden=gold, tol=gold["tol"],
                 contraction_max=gold["contraction_max"], max_float_factor=gold["max_float_factor"],
                 ntemps=max(1, program.series.rows), step_stack=step_stack(program),
+                workspace=sum(program.size(f.var) for f in program.state if f.var.name.startswith("work_")),
                 preview=any(p.name == "controller_step_preview" for p in program.procedures))
 
 
