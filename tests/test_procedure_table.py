@@ -6,6 +6,7 @@ from __future__ import annotations
 import ctypes
 import re
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,6 +19,7 @@ from ir_fixtures import program_for
 SPECS = ["spec:pendulum_newton", "spec:pendulum_runtime", "spec:damped_pendulum"]
 KIND = {"real": "r", "int": "i", "long": "l"}
 STATE = {"none": 0, "read": 1, "write": 2}
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -168,3 +170,59 @@ def test_calls_check_sizes_and_the_header(built, tmp_path):
     h.write_text(re.sub(r"_NPROCEDURES (\d+)", lambda m: f"_NPROCEDURES {int(m.group(1)) - 1}", text))
     with pytest.raises(EmitError, match="NPROCEDURES"):
         cbuild.CModule(lib, bad, program.name)
+
+
+WRAPPER_SPECS = [ROOT / "specs" / "pendulum_runtime.yaml", ROOT / "tests" / "specs" / "pendulum_newton_runtime.yaml",
+                 ROOT / "specs" / "pendulum_newton.yaml"]
+
+
+@pytest.mark.parametrize("path", WRAPPER_SPECS, ids=lambda p: p.stem)
+def test_spec_value_wrappers_are_generated_and_forward_bit_for_bit(path, tmp_path):
+    """The C's wrappers at the spec's values (emit/api.py's functions with `calls`) come
+    from their signatures, none is written in templates/c: each is defined once, as one
+    return of the function it calls; called through the table, each equals that function
+    at the spec's values (theta0, the settings' step size, tolerance and iteration cap)
+    bit for bit."""
+    from gdnmpc_gen.emit import c as emit_c
+    from gdnmpc_gen.emit.api import api_functions
+    for tpl in (ROOT / "templates" / "c").glob("*.j2"):
+        text = tpl.read_text()
+        assert "_theta0, lam" not in text and "return {{ p }}_offline_init_ex(" not in text, tpl.name
+    program = compiler.build_program(path)
+    out = tmp_path / "out"
+    compiler.write_atomic(emit.render(program), out)
+    lib = cbuild.build_shared(out / "c", program.name, workdir=tmp_path / "lib")
+    c = cbuild.CModule(lib, out / "c", program.name)
+    src = (out / "c" / f"{program.name}.c").read_text()
+    p = program.name
+    wrappers = [f for f in api_functions(program) if f.calls]
+    assert {f.name for f in wrappers} == ({"offline_init"} | ({"offline_init_ex"} if program.parameters else set())
+                                          | ({"newton_solve", "newton_solve_preview"}
+                                             if program.parameters and program.algorithm == "newton" else set()))
+    theta0 = np.array(emit_c.theta0(program), float) if program.parameters else None
+    xbar = np.array(program.x_bar or [0.0] * program.nx, float)
+    x0 = xbar + 0.02 * np.arange(1, program.nx + 1)
+    uref = np.asarray(interp.Controller(program).u_ref, float) if program.algorithm == "newton" else None
+    values = {"x0": x0, "x_target": xbar, "x_ref": xbar, "u_ref": uref, "lam_start": None, "iterations": 2,
+              "step_size": program.step_size, "tolerance": program.setting("tolerance"),
+              "max_iterations": program.setting("max_iterations"), "theta": theta0}
+    api = {f.name: f for f in api_functions(program)}
+    for f in wrappers:
+        assert src.count(f"\nint {p}_{f.name}(") == 1, f.name
+        body = src.split(f"\nint {p}_{f.name}(", 1)[1].split("\n}\n", 1)[0]
+        assert body.count(";") == 1 and f"return {p}_{f.calls}(" in body, f.name
+        sizes = {a.var.name: program.size(a.var) for a in api[f.calls].args}
+
+        def arg(name):
+            v = values[name]
+            if name == "x_ref" and sizes[name] > program.nx:   # the preview form's nodes
+                v = np.tile(xbar, sizes[name] // program.nx)
+            return v
+        got = c.call(f.name, None, *[arg(a.var.name) for a in f.inputs])
+        want = c.call(f.calls, None, *[arg(a.var.name) for a in api[f.calls].inputs])
+        outs = [a.var.name for a in api[f.calls].outputs]
+        keep = [outs.index(a.var.name) for a in f.outputs]
+        assert got[0] == want[0], f.name
+        assert np.any(np.asarray(got[1]) != 0.0), f.name   # a real result
+        for g, i in zip(got[1:], keep):
+            assert np.array_equal(np.asarray(g, float), np.asarray(want[1 + i], float)), (f.name, g, want[1 + i])

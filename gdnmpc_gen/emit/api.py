@@ -53,5 +53,8 @@ def api_functions(program: ir.Program) -> list[ApiFunction]:
     if ex is not None:
         out.append(ApiFunction("offline_init", "none",
                                tuple(a for a in ex.args if a.var.name not in _OFFLINE_FIXED),
-                               "offline_init_ex with the spec's settings.", ex.codes, ex.name))
+                               "Algorithm 1 with the spec's step size, tolerance and iteration cap. 0: "
+                               "converged; 1: not converged (or diverged), lam = last finite iterate; -1: bad "
+                               "input. Where M(x0) is rank-deficient the part of lam in its null space keeps "
+                               "its start value.", ex.codes, ex.name))
     return out

@@ -454,6 +454,42 @@ class CPrinter(SeriesStatements):
         """The API's int functions (emit/api.py), for the header and the C++ wrapper."""
         return api_functions(self.program)
 
+    def api_wrappers(self, declare: bool = False) -> str:
+        """The C's thin wrappers at the spec's values (emit/api.py: the functions with
+        `calls`), from their signatures: each forwards its arguments to the function it
+        calls, with theta0 where that takes theta, the setting's macro where it takes a
+        setting the wrapper fixes, NULL for an optional output it drops. ``declare``: the
+        header's prototypes with their docs."""
+        from .c_proc import _wrap, signature
+        p, P = self.p, self.P
+        api = {f.name: f for f in api_functions(self.program)}
+        settings = dict(self.program.settings)
+        out = []
+        for f in api.values():
+            if not f.calls:
+                continue
+            sig = signature(self, f.name, f.state, f.args)
+            if declare:
+                out += [self.comment(f.doc), sig + ";"]
+                continue
+            target = api[f.calls].args
+            own = {a.var.name for a in f.args}
+            args = ["c"] if f.state != "none" else []
+            for a in target:
+                name = a.var.name
+                if name in own:
+                    args.append(name)
+                elif name == "theta":
+                    args.append(f"{p}_theta0")
+                elif a.intent == "in" and a.var.shape == () and name in settings:
+                    args.append(f"{P}_{name.upper()}")
+                elif a.intent != "in" and a.optional:
+                    args.append("NULL")
+                else:
+                    raise EmitError(f"{p}: wrapper {f.name}: no value for {f.calls}'s argument {name}")
+            out += [sig, "{", *_wrap(f"    return {p}_{f.calls}(", args, ", ", ");", 8), "}", ""]
+        return "\n".join(out)
+
     def procedure_table(self) -> str:
         """`<name>_procedure` and `<name>_procedure_arg`: the API's int functions and their
         arguments (emit/api.py) as two const tables of numbers (no pointer, so they sit in

@@ -60,19 +60,7 @@ class CProc(ProcPrinter):
 
     # signature and prologue -------------------------------------------------------------
     def signature(self) -> str:
-        p = self.pr.p
-        args = []
-        if self.proc.state != "none":
-            const = "const " if self.proc.state == "read" else ""
-            args.append(f"{const}{p}_controller_t *c")
-        for a in self.proc.args:
-            t = self.ctype(a.var.dtype)
-            if a.var.shape == ():
-                args.append(f"{t} {a.var.name}" if a.intent == "in" else f"{t} *{a.var.name}")
-            else:
-                args.append(f"{'const ' if a.intent == 'in' else ''}{t} {a.var.name}[]")
-        head = f"static int {p}_{self.proc.name}(" if self.proc.internal else f"int {p}_{self.proc.name}("
-        return "\n".join(_wrap(head, args or ["void"], ", ", ")", 4))
+        return signature(self.pr, self.proc.name, self.proc.state, self.proc.args, self.proc.internal)
 
     def prologue(self) -> list[str]:
         """-1 on a NULL pointer or a non-finite input, before anything is written (a
@@ -467,6 +455,23 @@ class CProc(ProcPrinter):
         else:
             call[0] = "(void)" + call[0]
         return call
+
+
+def signature(pr, name: str, state: str, args, internal: bool = False) -> str:
+    """The C signature of an int function of the API (or a subroutine) from its arguments:
+    the controller first where it has a state, arrays as [], output scalars as pointers."""
+    p = pr.p
+    parts = []
+    if state != "none":
+        parts.append(f"{'const ' if state == 'read' else ''}{p}_controller_t *c")
+    for a in args:
+        t = {"real": pr.real, "int": "int", "long": "long"}[a.var.dtype]
+        if a.var.shape == ():
+            parts.append(f"{t} {a.var.name}" if a.intent == "in" else f"{t} *{a.var.name}")
+        else:
+            parts.append(f"{'const ' if a.intent == 'in' else ''}{t} {a.var.name}[]")
+    head = f"static int {p}_{name}(" if internal else f"int {p}_{name}("
+    return "\n".join(_wrap(head, parts or ["void"], ", ", ")", 4))
 
 
 def _wrap(head: str, parts: list[str], sep: str, tail: str, cont: int, width: int = 100) -> list[str]:
