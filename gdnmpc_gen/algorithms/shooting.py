@@ -15,12 +15,16 @@ from ..ir import (Arg, Assign, Axpy, Break, Call, Const, Copy, Dot, Field, Fill,
 from .common import (M1, NU, NX, _only_used, subroutine)
 from .newton import (COUNTERS, NEWTON_CODES, commit_step, segment)
 
-#: The step's per-node blocks, in the controller as its workspace (`work_<name>`, as
-#: acados' solver memory): the nodes X, L, the best BX, BL, the trial TX, TL, the step dX,
-#: dL and the sweep's relations RM, rv, FM, fw ((N, NX^2) and (N, NX)). Scratch of one step,
-#: fully written before any read: on the stack they were most of it (docs/embedded.md).
-#: newton_solve, without a controller, keeps them as locals.
-WORK = ("X", "L", "BX", "BL", "TX", "TL", "dX", "dL", "RM", "rv", "FM", "fw")
+#: The sweep's scratch passed down from the step: its relations RM, rv, FM, fw ((N, NX^2)
+#: and (N, NX)) and its (NX, NX) blocks (the seeds of both halves, the kernel's copies and
+#: results, and by liveness every block of the backward sweep: see ms_sweep).
+SCRATCH = ("RM", "rv", "FM", "fw", "sxa", "sla", "sxb", "slb", "sx", "sl", "da", "db", "Am", "Pm")
+#: The step's per-node blocks and the sweep's scratch, in the controller as its workspace
+#: (`work_<name>`, as acados' solver memory): the nodes X, L, the best BX, BL, the trial
+#: TX, TL, the step dX, dL and SCRATCH. Scratch of one step, fully written before any
+#: read: on the stack they were most of it (docs/embedded.md). newton_solve, without a
+#: controller, keeps them as locals.
+WORK = ("X", "L", "BX", "BL", "TX", "TL", "dX", "dL") + SCRATCH
 
 
 def ms_state(program: ir.Program) -> tuple[Field, ...]:
@@ -194,7 +198,7 @@ def ms_iteration(program: ir.Program, r: str, uref: str) -> tuple:
     # one call site of ms_sweep (and so one copy of its frame in the step's stack bound,
     # emit/c.step_stack): the second pass sweeps again from the best nodes, only where the
     # full step was refused and the best nodes are not these
-    sweep = (Invoke(MS_SWEEP, ("X", "L", r, uref, "dX", "dL", "r2", "RM", "rv", "FM", "fw"), "st"),
+    sweep = (Invoke(MS_SWEEP, ("X", "L", r, uref, "dX", "dL", "r2", *SCRATCH), "st"),
              If(Less("st", Const(0.0)), (Return("st"),)))
     merit = Invoke(MS_MERIT, ("TX", "TL", r, uref, "r2t"))
     return (Assign("nits", "nits", None, Const(1.0)),
@@ -310,7 +314,7 @@ def ms_solve(program: ir.Program) -> Procedure:
         Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
         Copy("BX", "X"), Copy("BL", "L"),
         # ms_iterate's scratch (the controller's workspace in the step), written before read
-        *(Fill(n) for n in ("TX", "TL", "dX", "dL", "RM", "rv", "FM", "fw")),
+        *(Fill(n) for n in ("TX", "TL", "dX", "dL", *SCRATCH)),
         *_ms_iterations("iterations", "x_ref", "u_ref"),
         *ms_best(),
         Invoke(MS_MERIT, ("X", "L", "x_ref", "u_ref", "r2")),
@@ -345,7 +349,7 @@ def ms_pool(program: ir.Program) -> tuple[Var, ...]:
 def _ms_iterations(count: str, r: str, uref: str, w=str) -> tuple:
     return (Loop("it", count, (
         Invoke(MS_ITERATE, (w("X"), w("L"), w("BX"), w("BL"), "rbest", "wd", "r2", "it", r, uref, "nits", "nls",
-                            *map(w, ("TX", "TL", "dX", "dL", "RM", "rv", "FM", "fw"))), "code"),
+                            *map(w, ("TX", "TL", "dX", "dL", *SCRATCH))), "code"),
         If(Less("code", Const(0.0)), (Return("code"),)),
         If(Flag("code"), (Break(),)))),)
 
@@ -363,7 +367,7 @@ def ms_subroutines(program: ir.Program) -> tuple[Procedure, ...]:
                                                     (Var("r2", ()), "out")],
                        (*ms_merit("X", "L", "r", "uref", "r2", nodes), Return(0)), pool)
     shape = {v.name: v.shape for v in pool}
-    scratch = [(Var(n, shape[n]), "inout") for n in ("RM", "rv", "FM", "fw")]
+    scratch = [(Var(n, shape[n]), "inout") for n in SCRATCH]
     sweep = subroutine(MS_SWEEP, ms_sweep.__doc__, [(Var("X", blk), "in"), (Var("L", blk), "in"), *ref,
                                                     (Var("dX", blk), "out"), (Var("dL", blk), "out"),
                                                     (Var("r2", ()), "out"), *scratch],
