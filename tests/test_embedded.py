@@ -118,6 +118,30 @@ def test_step_stack_terms_by_hand():
         reals=5 + live_temps(pend, "descent") + 7 + 28 + 7 * nt + 1, frames=4, words=32)
 
 
+def test_step_stack_pairs_by_hand():
+    """Per call site, not summed: a function's bound is its own arrays plus the largest of
+    one callee's bound, or one callee inlined (its arrays staying in the frame) beside
+    another's call. specs/pendulum_newton (single shooting, M 8): controller_step ->
+    newton_step_core -> newton_iterate, whose worst pair is shoot_tangent inlined (its
+    arrays and the tangent kernel's rows) while newton_merit runs (its arrays, then the
+    residual kernel's live temporaries inlined beside shoot: its arrays and the series
+    kernel's rows). Every other pair is smaller (the solver's 2 x 2 working copy, the
+    merit twice)."""
+    P = spec_program("pendulum_newton")
+    m1 = P.series_order + 1
+
+    def own(name):
+        return sum(P.size(v) for v in P.procedure(name).locals if v.dtype == "real")
+
+    def rows(kernel):
+        return P.kernel(kernel).rows * m1 + 1
+    merit = own("newton_merit") + live_temps(P, "newton_residual") + own("shoot") + rows("newton_series")
+    want = own("controller_step") + own("newton_step_core") + own("newton_iterate") \
+        + own("shoot_tangent") + rows("newton_tangent") + merit
+    assert emit_c.step_stack(P) == dict(reals=want, frames=8, words=32)
+    assert want == 440   # main summed every site: 592
+
+
 def host_program(key: str) -> ir.Program:
     """`spec:<stem>`, a hand-built fixture of ir_fixtures, or `random:<seed>`."""
     from ir_fixtures import program_for, random_program

@@ -416,6 +416,43 @@ def test_step_stack_bound_holds_for_multiple_shooting(variant, tmp_path):
         assert stack >= (6 * 4 * 2 + 2 * 4 * 4) * real
 
 
+@pytest.mark.parametrize("opt", ["-O0", "-O2"])
+def test_hexacopter_step_stack_is_bounded_by_32_kib(opt, tmp_path):
+    """AutoGenU's hexacopter (tests/specs, 10 nodes of 2 sub-intervals, NX 12, M 6): gcc's
+    stack of controller_step along its call graph (x86-64, double) is below
+    <NAME>_STEP_STACK_BYTES, which is at most 32 KiB (issue 17); the per-node blocks and the
+    sweep's (NX, NX) blocks are the controller's workspace, <NAME>_WORKSPACE_BYTES, counted by
+    hand: X, L, BX, BL, TX, TL, dX, dL and rv, fw (N, NX), RM, FM (N, NX^2) and ten (NX, NX)."""
+    import subprocess
+
+    from test_embedded import HOST_FLAGS, embedded
+
+    from gdnmpc_gen.emit import c as emit_c
+    P = compiler.build_program(ROOT / "tests" / "specs" / "hexacopter_newton.yaml")
+    assert (P.nx, P.setting("nodes"), P.series_order) == (12, 10, 6)
+    out = tmp_path / P.name
+    compiler.write_atomic(emit.render(P), out)
+    c_dir, name = out / "c", P.name
+    flags = [*HOST_FLAGS, opt]
+    subprocess.run(["gcc", *flags, "-fno-tree-loop-distribute-patterns", "-fstack-usage",
+                    "-fcallgraph-info=su", "-c", str(c_dir / f"{name}.c")], cwd=tmp_path, check=True,
+                   capture_output=True)
+    stack, path = embedded.measure_step_stack(tmp_path / f"{name}.ci", name)
+    bound = embedded.stack_bound(c_dir, name, tmp_path, cc="gcc", nm="nm", flags=flags)
+    terms = emit_c.step_stack(P)
+    assert bound == terms["reals"] * 8 + terms["frames"] * terms["words"] * 8
+    assert stack <= bound <= 32 * 1024, (stack, bound, path)
+    # the tangent kernel's storage rows alone (127 of M+1) are on the deepest path
+    assert path[:4] == [f"{name}_{f}" for f in ("controller_step", "ms_iterate", "ms_sweep", "newton_tangent")]
+    assert stack > P.kernel("newton_tangent").rows * 7 * 8
+    work = embedded.probe_size(c_dir, name, f"{name.upper()}_WORKSPACE_BYTES", tmp_path, cc="gcc", nm="nm",
+                               flags=flags)
+    n, N = 12, 10
+    assert work == (10 * N * n + 2 * N * n * n + 10 * n * n) * 8 == 5520 * 8
+    assert embedded.probe_size(c_dir, name, f"sizeof({name}_controller_t)", tmp_path, cc="gcc", nm="nm",
+                               flags=flags) > work
+
+
 @pytest.mark.parametrize("cc", ["gcc", "clang"])
 def test_self_test_passes_in_double_and_float(cc, tmp_path):
     """The generated self-test (golden vectors from interp, its tolerance scaled by the
