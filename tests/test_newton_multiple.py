@@ -387,33 +387,40 @@ def test_validate_checks_the_multiple_shooting_solve_against_casadi(tmp_path, ca
     assert rc == 0, [c for c in doc["checks"] if not c["passed"]]
 
 
-@pytest.mark.parametrize("variant", ["-O0 double", "-O2 float"])
-def test_step_stack_bound_holds_for_multiple_shooting(variant, tmp_path):
-    """<NAME>_STEP_STACK_BYTES (the node and relation blocks, the Solve working copies) is
-    above gcc's measured stack of controller_step along its call graph (as
-    tests/test_embedded.py measures every spec)."""
+def _measured_stack(P, flags, tmp_path):
+    """(gcc's stack of controller_step along its call graph, the path, the header's bound as
+    that compiler evaluates it, the C directory), as tests/test_embedded.py measures."""
     import subprocess
 
-    from test_embedded import HOST_FLAGS, embedded
-
-    from gdnmpc_gen.emit import c as emit_c
-    model, P = build(PEND, shooting="multiple", intervals=12, nodes=4)
+    from test_embedded import embedded
     out = tmp_path / P.name
     compiler.write_atomic(emit.render(P), out)
     c_dir, name = out / "c", P.name
-    opt, prec = variant.split()
-    flags = [*HOST_FLAGS, opt] + ([f"-D{name.upper()}_USE_FLOAT"] if prec == "float" else [])
     subprocess.run(["gcc", *flags, "-fno-tree-loop-distribute-patterns", "-fstack-usage",
                     "-fcallgraph-info=su", "-c", str(c_dir / f"{name}.c")], cwd=tmp_path, check=True,
                    capture_output=True)
     stack, path = embedded.measure_step_stack(tmp_path / f"{name}.ci", name)
-    bound = embedded.stack_bound(c_dir, name, tmp_path, cc="gcc", nm="nm", flags=flags)
+    return stack, path, embedded.stack_bound(c_dir, name, tmp_path, cc="gcc", nm="nm", flags=flags), c_dir
+
+
+@pytest.mark.parametrize("variant", ["-O0 double", "-O2 float"])
+def test_step_stack_bound_holds_for_multiple_shooting(variant, tmp_path):
+    """<NAME>_STEP_STACK_BYTES (the kernels' rows, the Solve working copies, the O(NX)
+    vectors; the node blocks are the workspace) is above gcc's measured stack of
+    controller_step along its call graph (as tests/test_embedded.py measures every spec)."""
+    from test_embedded import HOST_FLAGS
+
+    from gdnmpc_gen.emit import c as emit_c
+    model, P = build(PEND, shooting="multiple", intervals=12, nodes=4)
+    opt, prec = variant.split()
+    flags = [*HOST_FLAGS, opt] + ([f"-D{P.name.upper()}_USE_FLOAT"] if prec == "float" else [])
+    stack, path, bound, _ = _measured_stack(P, flags, tmp_path)
     terms = emit_c.step_stack(P)
     real = 4 if prec == "float" else 8
     assert bound == terms["reals"] * real + terms["frames"] * terms["words"] * 8
     assert stack <= bound, (stack, bound, path)
-    if opt == "-O0":  # the node blocks alone: X, L, dX, dL, TX, TL (N, NX) and RM, FM (N, NX^2)
-        assert stack >= (6 * 4 * 2 + 2 * 4 * 4) * real
+    if opt == "-O0":  # the tangent kernel's storage rows alone, on the deepest path
+        assert stack >= P.kernel("newton_tangent").rows * (P.series_order + 1) * real
 
 
 @pytest.mark.parametrize("opt", ["-O0", "-O2"])
@@ -423,22 +430,13 @@ def test_hexacopter_step_stack_is_bounded_by_32_kib(opt, tmp_path):
     <NAME>_STEP_STACK_BYTES, which is at most 32 KiB (issue 17); the per-node blocks and the
     sweep's (NX, NX) blocks are the controller's workspace, <NAME>_WORKSPACE_BYTES, counted by
     hand: X, L, BX, BL, TX, TL, dX, dL and rv, fw (N, NX), RM, FM (N, NX^2) and ten (NX, NX)."""
-    import subprocess
-
     from test_embedded import HOST_FLAGS, embedded
 
     from gdnmpc_gen.emit import c as emit_c
     P = compiler.build_program(ROOT / "tests" / "specs" / "hexacopter_newton.yaml")
     assert (P.nx, P.setting("nodes"), P.series_order) == (12, 10, 6)
-    out = tmp_path / P.name
-    compiler.write_atomic(emit.render(P), out)
-    c_dir, name = out / "c", P.name
-    flags = [*HOST_FLAGS, opt]
-    subprocess.run(["gcc", *flags, "-fno-tree-loop-distribute-patterns", "-fstack-usage",
-                    "-fcallgraph-info=su", "-c", str(c_dir / f"{name}.c")], cwd=tmp_path, check=True,
-                   capture_output=True)
-    stack, path = embedded.measure_step_stack(tmp_path / f"{name}.ci", name)
-    bound = embedded.stack_bound(c_dir, name, tmp_path, cc="gcc", nm="nm", flags=flags)
+    name, flags = P.name, [*HOST_FLAGS, opt]
+    stack, path, bound, c_dir = _measured_stack(P, flags, tmp_path)
     terms = emit_c.step_stack(P)
     assert bound == terms["reals"] * 8 + terms["frames"] * terms["words"] * 8
     assert stack <= bound <= 32 * 1024, (stack, bound, path)
