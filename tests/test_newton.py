@@ -81,6 +81,8 @@ def test_tangent_kernel_matches_central_differences(path):
         m = interp.run_series(prim, x0 - h * Sx[:, j], l0 - h * Sl[:, j], r, ur)
         for got, key in ((da, "a"), (db, "b")):
             fd = (p[key] - m[key]) / (2 * h)
+            if tang.at is not None:   # multiple shooting's kernel: the tangent of x(at), lam(at)
+                fd = interp.evaluate_series(fd, tang.at)[None]
             assert np.max(np.abs(got[:, :, j] - fd)) <= 1e-7 * (1 + np.max(np.abs(fd))), (path.stem, key, j)
 
 

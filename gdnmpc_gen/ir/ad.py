@@ -127,7 +127,7 @@ def at_point(kernel: SeriesKernel, t: float) -> SeriesKernel:
     statement, and so every value, is the tangent kernel's (slots kept: the primal phase
     stays its primal's rows function)."""
     own = {v.coef for v in kernel.series if v.name in kernel.dnames}
-    drop = {t.name for t in kernel.stored() if t.name in kernel.dnames}
+    drop = {o.name for o in kernel.stored() if o.name in kernel.dnames}
     dbody = tuple(s for s in kernel.dbody if not (isinstance(s, Store) and s.arg in drop))
     outputs = tuple(Tensor(o.name, (o.shape[1],)) if o.name in own else o
                     for o in kernel.outputs if o.name not in drop)
