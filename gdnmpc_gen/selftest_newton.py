@@ -6,7 +6,7 @@ Newton iteration, predicted on interp (newton_probe), is a Newton step far from 
 threshold of algorithms.iterate_procedure, the cold start ends at its solution, and the
 factor is cond(J) sqrt(K (M+1)) (conditioning.rounding_factor). J is the newton_jacobian_at
 procedure's, or (multiple shooting) the stacked matrix of node_blocks_procedure's blocks;
-the steps are the newton_normal kernel's and interp's Gaussian elimination; cond(J) is
+the steps are the newton_normal subroutine's and interp's Gaussian elimination; cond(J) is
 conditioning.py's order-defined Jacobi SVD: nothing here is numpy linear algebra."""
 
 from __future__ import annotations
@@ -28,10 +28,9 @@ def newton_jacobian_at(program: ir.Program, x0, r, lam0, u_ref, theta=None) -> t
     the box's switches where there is one) on interp (theta: the runtime-parameter
     coefficients, the spec's by default)."""
     n = program.nx
-    extra = {}
-    if program.parameters:
-        extra["theta"] = theta0(program) if theta is None else theta
     proc = algorithms.bind_theta(program, algorithms.newton_jacobian_procedure(program))
+    extra = interp.theta_args(program, proc, theta0(program) if theta is None else theta) \
+        if program.parameters else {}
     code, out = interp.run_procedure(program, proc, x0=np.asarray(x0, float), lam0=np.asarray(lam0, float),
                                      r=np.asarray(r, float), uref=np.asarray(u_ref, float), **extra)
     if code != 0:   # a non-finite input: a singular map
@@ -47,10 +46,9 @@ def newton_jacobian_cond(program: ir.Program, x0, r, lam0, u_ref, theta=None) ->
 
 def newton_residual2(program: ir.Program, x0, r, lam0, u_ref, theta=None) -> float:
     """|res|^2 of the shooting map at lam0 (interp's newton_solve with no iteration)."""
-    extra = {}
-    if program.parameters:
-        extra["theta"] = theta0(program) if theta is None else theta
     name = "newton_solve_theta" if program.parameters else "newton_solve"
+    extra = interp.theta_args(program, name, theta0(program) if theta is None else theta) \
+        if program.parameters else {}
     code, out = interp.run_procedure(program, name, x0=x0, x_ref=r, u_ref=u_ref, lam_start=lam0,
                                      iterations=0, **extra)
     return float(out["residual"]) if code == 0 else float("inf")
@@ -58,14 +56,15 @@ def newton_residual2(program: ir.Program, x0, r, lam0, u_ref, theta=None) -> flo
 
 def _steps(program: ir.Program, J: np.ndarray, res: np.ndarray):
     """(plain, damped, length, path) of a Newton iteration at (J, res), as
-    algorithms.iterate_procedure computes them (the newton_normal kernel, interp's Gaussian
+    algorithms.iterate_procedure computes them (the newton_normal subroutine, interp's Gaussian
     elimination of ir.Solve): the plain step J dlam = -res, the damped (J'J + eps I) dlam =
     -J'res, length = |plain| / |damped|, and the path the iteration takes far from its
     threshold (plain where length <= GOLDEN_LENGTH, damped where the plain step is refused
     by far, length >= GOLDEN_REFUSED; else None: the branch is near its threshold)."""
     n = program.nx
     with np.errstate(all="ignore"):
-        normal = interp.run_kernel(program.kernel("newton_normal"), jac=J.reshape(-1), res=res)
+        _, normal = interp.run_procedure(program, "newton_normal", None, jac=J.reshape(-1), res=res,
+                                         A=np.zeros(n * n), g=np.zeros(n))
         damped, st = interp._solve(normal["A"], normal["g"])
         if st:
             damped = np.full(n, np.inf)
@@ -159,7 +158,8 @@ def node_blocks_procedure(program: ir.Program) -> ir.Procedure:
         Loop("nd", Const(float(N)), (
             GetRow("xs", "node_x", "nd"), GetRow("ls", "node_lam", "nd"),
             Copy("sxa", "eye"), Copy("sla", "zero"), Copy("sxb", "zero"), Copy("slb", "eye"),
-            Loop("seg", Setting("segment_intervals"), tuple(algorithms.segment("r", "uref", True, seeds=seeds))),
+            Loop("seg", Setting("segment_intervals"),
+                 tuple(algorithms.segment("r", "uref", True, low=algorithms.low_jacobian(program), seeds=seeds))),
             *(PutRow(B, b, "nd") for B, b in zip(blocks, ("sxa", "sla", "sxb", "slb"))))),
         Call("newton_jacobian", ("sxa", "sla", "ja")), Call("newton_jacobian", ("sxb", "slb", "jb")),
         Return(0))
@@ -168,6 +168,8 @@ def node_blocks_procedure(program: ir.Program) -> ir.Procedure:
                *(Var(v, (n2,)) for v in ("eye", "zero", "sxa", "sla", "sxb", "slb")),
                Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("cs", ("M1", "NU")),
                Var("da", (mj, n2)), Var("db", (mj, n2)), Var("dcs", (mj, n * program.nu)),
+               *((Var("la", (mj, "NX")), Var("lb", (mj, "NX")), Var("lc", (mj, "NU")))
+                 if algorithms.low_jacobian(program) else ()),
                Var("nd", (), "int"), Var("seg", (), "int"))
     args = (Arg(Var("node_x", (N, "NX"))), Arg(Var("node_lam", (N, "NX"))), Arg(Var("r", ("NX",))),
             Arg(Var("uref", ("NU",))), *(Arg(Var(B, (N, n2)), "out") for B in blocks),
@@ -298,6 +300,31 @@ def golden_newton_steps(program: ir.Program, xbar, lam0, pairs, where: list):
     return lam0, steps
 
 
+def precision_verdict(steps: list) -> dict:
+    """Whether the float build is expected to converge to controller.residual_tolerance, by
+    the self-test's own float rule: the float solve differs from the exact one by about
+    SELFTEST_TOL["float"] x cond(J) sqrt(K (M+1)) relative (the step's `factor`,
+    conditioning.rounding_factor), and that must stay within the residual tolerance relative
+    to the residual's scale, plan.RESIDUAL_TOLERANCE = 1e-2 = SELFTEST_TOL["float"] x
+    MAX_FLOAT_FACTOR: so "float" exactly where every golden step is float_ok. A golden step
+    not compared (a solve not converged in double, or not well posed) measured cond(J) at no
+    solution: then the verdict is "unknown" rather than a guess."""
+    tol = SELFTEST_TOL["float"]
+    bound = tol * MAX_FLOAT_FACTOR
+    compared = [st for st in steps if not st.get("skip")]
+    if not compared or len(compared) < len(steps):
+        return dict(precision="unknown", factor=None, why=(
+            "the self-test's golden steps are not all compared (a solve not converged in double, or not "
+            "well posed: test_<name>.c says why), so cond(J) at a solution is not known; tools/embedded.py "
+            "runs the float closed loop and reports its status"))
+    factor = max(float(st["factor"]) for st in compared)
+    fits = all(st["float_ok"] for st in compared)
+    return dict(precision="float" if fits else "double", factor=factor, why=(
+        f"float's self-test tolerance {tol:g} x cond(J) sqrt(K (M+1)) (at most {factor:.0e} over the golden "
+        f"steps) = {tol * factor:.0e} {'<=' if fits else '>'} {bound:.0e} (residual_tolerance relative to the "
+        f"residual's scale): float {'is' if fits else 'is not'} expected to converge to residual_tolerance"))
+
+
 def _uncompared_steps(program, xbar, lam0, pairs, where, why):
     """The golden steps at the spec's offsets, marked not compared, or None if interp
     fails one (a negative code)."""
@@ -332,8 +359,8 @@ def _cold_start_cut(program: ir.Program, xm, xr, lam_init) -> ir.Program:
     ref = np.asarray(xr, float)
     uref = np.asarray(interp.Controller(program, lam_init).u_ref, float)
     lam, r2 = np.asarray(lam_init, float), newton_residual2(program, xm, ref, lam_init, uref)
-    extra = {"theta": theta0(program)} if program.parameters else {}
     name = "newton_solve_theta" if program.parameters else "newton_solve"
+    extra = interp.theta_args(program, name, theta0(program)) if program.parameters else {}
     total = int(program.setting("first_iterations"))
     for n in range(1, total + 1):
         code, out = interp.run_procedure(program, name, x0=xm, x_ref=ref, u_ref=uref, lam_start=lam,

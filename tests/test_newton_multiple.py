@@ -19,7 +19,7 @@ import untimed
 from gdnmpc_gen import algorithms, compiler, emit, interp, ir, program
 from gdnmpc_gen.emit import cbuild
 from gdnmpc_gen.errors import SpecError
-from gdnmpc_gen.ir import Arg, Copy, GetRow, MatMul, Procedure, PutRow, Return, Solve, Transpose, Var
+from gdnmpc_gen.ir import Arg, Copy, Damp, GetRow, MatMul, Procedure, PutRow, Return, Solve, Transpose, Var
 from gdnmpc_gen.spec import load_spec_text
 from gdnmpc_gen.validate.reference import System, TrackingShooter, plant_integrator
 
@@ -45,7 +45,7 @@ def _modules(P, tmp_path):
 
 # ---------------------------------------------------------------------------------------
 # The IR's matrix statements (MatMul, Transpose, GetRow/PutRow, Solve with r right-hand
-# sides) against numpy, in interp, C and Python
+# sides, Damp) against numpy, in interp, C and Python
 
 
 def _matrix_procedure() -> Procedure:
@@ -62,9 +62,11 @@ def _matrix_procedure() -> Procedure:
         GetRow("p7", "N", "k", reverse=True),                            # row 3 - k
         Copy("p8", "N"),
         PutRow("p8", "w", "k", reverse=True),                            # N with row 3 - k = w
+        Copy("p9", "C"),
+        Damp("p9", 0.25),                                                # C + 0.25 tr(C) I
         Return(0),
     )
-    outs = (("p1", 9), ("p2", 6), ("p3", 3), ("p4", 6), ("p5", 6), ("p6", 3), ("p7", 3), ("p8", (4, 3)))
+    outs = (("p1", 9), ("p2", 6), ("p3", 3), ("p4", 6), ("p5", 6), ("p6", 3), ("p7", 3), ("p8", (4, 3)), ("p9", 9))
     return Procedure(
         "matrix_ops", "test", (Arg(v("A", (9,))), Arg(v("B", (9,))), Arg(v("C", (9,))), Arg(v("D", (6,))),
                                Arg(v("w", (3,))), Arg(v("N", (4, 3))), Arg(Var("k", (), "int")))
@@ -84,7 +86,7 @@ def test_matrix_statements_match_numpy_in_interp_c_and_python(tmp_path):
     N8 = N.copy()
     N8[3 - k] = w
     want = dict(p1=C - A @ B.T, p2=A.T @ D, p3=w + 0.5 * A @ w, p4=D.T, p5=np.linalg.solve(A, D), p6=N[k],
-                p7=N[3 - k], p8=N8)
+                p7=N[3 - k], p8=N8, p9=C + 0.25 * np.trace(C) * np.eye(3))
     ins = dict(A=A.reshape(-1), B=B.reshape(-1), C=C.reshape(-1), D=D.reshape(-1), w=w, N=N.reshape(-1), k=k)
     code, out = interp.run_procedure(P, proc, **ins)
     assert code == 0
@@ -211,14 +213,20 @@ def test_structured_step_equals_the_dense_newton_step(path, keys):
 @pytest.mark.parametrize("path,keys", [
     (PEND, {"terminal": "weight", "intervals": 12, "nodes": 4}),
     (PEND, {"terminal": "hard", "intervals": 12, "nodes": 3}),
+    (PEND, {"terminal": "weight", "intervals": 12, "nodes": 4, "jacobian_order": 4}),
+    (PEND, {"terminal": "weight", "intervals": 12, "nodes": 4, "jacobian_order": 2}),
     (CARTPOLE, {"terminal": "hard", "nodes": 6}),
-], ids=["pendulum-weight", "pendulum-hard", "cartpole-hard"])
+], ids=["pendulum-weight", "pendulum-hard", "pendulum-weight-jacobian-4", "pendulum-weight-jacobian-2",
+        "cartpole-hard"])
 def test_converged_nodes_match_casadi_shooting(path, keys, tmp_path):
     """newton_solve (C) converges; its lam0 is CasADi's shooting solution of the same TPBVP
     on the truncated model to 1e-8 relative; after one controller step from x0 the nodes the
     controller keeps (the solution shifted by Ts) are cvodes' flow from (x0, lam0) at
-    t_k + Ts."""
+    t_k + Ts. The Jacobian's order: the exact one (8), and the inexact 4 (what the plan's
+    line names on the pendulum at K = 12) and 2: it changes the iterates, not the solution."""
     model, P = build(path, shooting="multiple", **keys)
+    if "jacobian_order" in keys:
+        assert P.kernel("newton_tangent").order == keys["jacobian_order"]
     c, py, _ = _modules(P, tmp_path)
     n, N = P.nx, P.setting("nodes")
     rng = np.random.default_rng(11)

@@ -204,39 +204,6 @@ def _newton_jacobian(sx, sl):
     return _jac
 
 
-def _newton_normal(jac, res):
-    _jac = jac.tolist()
-    _res = res.tolist()
-    _A = [0.0] * 4
-    _g = [0.0] * 2
-    t0 = _jac[0] * _jac[0]
-    t1 = _jac[2] * _jac[2]
-    t2 = t0 + t1
-    t3 = _jac[0] * _jac[1]
-    t4 = _jac[2] * _jac[3]
-    t5 = t3 + t4
-    t6 = _jac[1] * _jac[1]
-    t7 = _jac[3] * _jac[3]
-    t8 = t6 + t7
-    t9 = t2 + t8
-    t10 = 5e-15 * t9
-    t11 = t10 + t2
-    t12 = t10 + t8
-    t13 = _res[0] * _jac[0]
-    t14 = _res[1] * _jac[2]
-    t15 = -t13 - t14
-    t16 = _res[0] * _jac[1]
-    t17 = _res[1] * _jac[3]
-    t18 = -t16 - t17
-    _A[0] = t11
-    _A[1] = t5
-    _A[2] = t5
-    _A[3] = t12
-    _g[0] = t15
-    _g[1] = t18
-    return _A, _g
-
-
 def F(x):
     """F~(x), shape (NX,)."""
     return np.array(_F(_vector(x, NX, "x")))
@@ -519,6 +486,17 @@ def _newton_merit(lam, x0, xr, r_end, uref):
     return 0, r2, coef, next
 
 
+def _newton_normal(jac, res):
+    """The damped normal equations A = J^T J + (newton_damping tr(J^T J) / NX) I and
+    g = -J^T res."""
+    A = None
+    g = None
+    A = (jac.reshape(2, 2).T @ jac.reshape(2, 2)).reshape(-1)
+    A = A + (5e-15 * sum(float(A[i * 3]) for i in range(2))) * np.eye(2).reshape(-1)
+    g = -1.0 * (jac.reshape(2, 2).T @ res.reshape(2, 1)).reshape(-1)
+    return 0, A, g
+
+
 def _newton_iterate(cur, x0, xr, r_end, uref, nits, nls):
     """One Newton step on cur."""
     r2 = None
@@ -531,9 +509,7 @@ def _newton_iterate(cur, x0, xr, r_end, uref, nits, nls):
     res = np.array(_newton_residual(xs, ls, r_end))
     r2 = float(np.dot(res, res))
     jac = np.array(_newton_jacobian(sx, sl))
-    A, g = _newton_normal(jac, res)
-    A = np.array(A)
-    g = np.array(g)
+    _, A, g = _newton_normal(jac, res)
     if not (np.all(np.isfinite(A)) and np.all(np.isfinite(g))):
         return -2, cur, r2, nits, nls, coef, next
     mres = np.full(NX, 0.0)
