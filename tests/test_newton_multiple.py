@@ -329,7 +329,7 @@ def _c_only(P, tmp_path, monkeypatch, opt="-O0"):
     from gdnmpc_gen.algorithms import DESCRIPTIONS
     from gdnmpc_gen.emit import c as c_emit
     monkeypatch.setattr(selftest, "golden", lambda program, samples=3: dict.fromkeys(
-        ("tol", "contraction_max", "max_float_factor")))
+        ("tol", "contraction_max", "max_float_factor", "precision")))
     env = emit.environment()
     ctx = dict(c_emit.context(P), descriptions=DESCRIPTIONS["newton"])
     files = {path.format(name=P.name): emit.render_template(env, tpl, ctx).encode()
