@@ -317,7 +317,7 @@ int main(void)
             r[i] = x_bar[i] + {P}_R(0.02);
         }}
         used = painted_call(x, r, u, &rc);
-        bad |= rc;
+        bad |= rc < 0;   /* 1 (newton, not converged) used the stack as any step */
         if (used > most) {{
             most = used;
         }}
