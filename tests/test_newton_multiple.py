@@ -134,13 +134,14 @@ def _segment_map(P, z, r, ur):
     seeds = np.eye(2 * n)
     sx, sl = seeds[:, :n].reshape(-1).copy(), seeds[:, n:].reshape(-1).copy()  # direction-major
     prim, tang = P.kernel("newton_series"), P.kernel("newton_tangent")
+    assert tang.at == h   # the blocks at the sub-interval's end (ir.at_point, tests/test_tangent_loop.py)
     half = n * n
     for _ in range(S):
         base = interp.run_series(prim, xs, ls, r, ur)
         ends = []
         for part in (slice(0, half), slice(half, 2 * half)):
             t = interp.run_series(tang, x0=xs, lam0=ls, dx0=sx[part], dlam0=sl[part], r=r, uref=ur)
-            ends.append((interp.evaluate_series(t["da"], h), interp.evaluate_series(t["db"], h)))
+            ends.append((np.asarray(t["da"]), np.asarray(t["db"])))
         sx = np.concatenate([ends[0][0], ends[1][0]])
         sl = np.concatenate([ends[0][1], ends[1][1]])
         xs, ls = interp.evaluate_series(base["a"], h), interp.evaluate_series(base["b"], h)
@@ -276,16 +277,20 @@ def test_failures_change_nothing_and_match_the_interpreter(tmp_path):
         assert rel(uc, u) < 1e-10 and rel(up, u) < 1e-10
         assert rel(np.array(ctl.node_lam), ref.node_lam) < 1e-9
         x = x + 0.01 * np.array([x[1], -19.62 * x[0] + 4 * u[0]])
-    saved = bytes(ctl)
+    # the state: every byte before the workspace (the last fields, scratch of one step)
+    end = type(ctl).work_X.offset
+    assert [f.var.name for f in P.state][-len(algorithms.WORK):] == ["work_" + n for n in algorithms.WORK]
+    assert end + 8 * sum(P.size(f.var) for f in P.state if f.var.name.startswith("work_")) == len(bytes(ctl))
+    saved = bytes(ctl)[:end]
     assert c.controller_step(ctl, [np.nan, 0.0], r)[0] == -1
     assert c.controller_step(ctl, [1e300, 1e300], r)[0] in (-2, -3)
     assert c.controller_step(ctl, [0.0, 0.0], [1e300, -1e300])[0] in (-2, -3)
-    assert bytes(ctl) == saved
+    assert bytes(ctl)[:end] == saved
     lam = pc.node_lam.copy()
     with pytest.raises(ValueError):
         pc.step([1e300, 1e300], r)
     assert np.array_equal(pc.node_lam, lam)
-    state = {k: np.copy(v) for k, v in ref.state.items()}
+    state = {k: np.copy(v) for k, v in ref.state.items() if not k.startswith("work_")}
     assert ref.step([1e300, 1e300], r)[0] in (-2, -3)
     assert all(np.array_equal(state[k], ref.state[k]) for k in state)
 
@@ -324,7 +329,7 @@ def _c_only(P, tmp_path, monkeypatch, opt="-O0"):
     from gdnmpc_gen.algorithms import DESCRIPTIONS
     from gdnmpc_gen.emit import c as c_emit
     monkeypatch.setattr(selftest, "golden", lambda program, samples=3: dict.fromkeys(
-        ("tol", "contraction_max", "max_float_factor")))
+        ("tol", "contraction_max", "max_float_factor", "precision")))
     env = emit.environment()
     ctx = dict(c_emit.context(P), descriptions=DESCRIPTIONS["newton"])
     files = {path.format(name=P.name): emit.render_template(env, tpl, ctx).encode()
@@ -390,33 +395,68 @@ def test_validate_checks_the_multiple_shooting_solve_against_casadi(tmp_path, ca
     assert rc == 0, [c for c in doc["checks"] if not c["passed"]]
 
 
-@pytest.mark.parametrize("variant", ["-O0 double", "-O2 float"])
-def test_step_stack_bound_holds_for_multiple_shooting(variant, tmp_path):
-    """<NAME>_STEP_STACK_BYTES (the node and relation blocks, the Solve working copies) is
-    above gcc's measured stack of controller_step along its call graph (as
-    tests/test_embedded.py measures every spec)."""
+def _measured_stack(P, flags, tmp_path):
+    """(gcc's stack of controller_step along its call graph, the path, the header's bound as
+    that compiler evaluates it, the C directory), as tests/test_embedded.py measures."""
     import subprocess
 
-    from test_embedded import HOST_FLAGS, embedded
-
-    from gdnmpc_gen.emit import c as emit_c
-    model, P = build(PEND, shooting="multiple", intervals=12, nodes=4)
+    from test_embedded import embedded
     out = tmp_path / P.name
     compiler.write_atomic(emit.render(P), out)
     c_dir, name = out / "c", P.name
-    opt, prec = variant.split()
-    flags = [*HOST_FLAGS, opt] + ([f"-D{name.upper()}_USE_FLOAT"] if prec == "float" else [])
     subprocess.run(["gcc", *flags, "-fno-tree-loop-distribute-patterns", "-fstack-usage",
                     "-fcallgraph-info=su", "-c", str(c_dir / f"{name}.c")], cwd=tmp_path, check=True,
                    capture_output=True)
     stack, path = embedded.measure_step_stack(tmp_path / f"{name}.ci", name)
-    bound = embedded.stack_bound(c_dir, name, tmp_path, cc="gcc", nm="nm", flags=flags)
+    return stack, path, embedded.stack_bound(c_dir, name, tmp_path, cc="gcc", nm="nm", flags=flags), c_dir
+
+
+@pytest.mark.parametrize("variant", ["-O0 double", "-O2 float"])
+def test_step_stack_bound_holds_for_multiple_shooting(variant, tmp_path):
+    """<NAME>_STEP_STACK_BYTES (the kernels' rows, the Solve working copies, the O(NX)
+    vectors; the node blocks are the workspace) is above gcc's measured stack of
+    controller_step along its call graph (as tests/test_embedded.py measures every spec)."""
+    from test_embedded import HOST_FLAGS
+
+    from gdnmpc_gen.emit import c as emit_c
+    model, P = build(PEND, shooting="multiple", intervals=12, nodes=4)
+    opt, prec = variant.split()
+    flags = [*HOST_FLAGS, opt] + ([f"-D{P.name.upper()}_USE_FLOAT"] if prec == "float" else [])
+    stack, path, bound, _ = _measured_stack(P, flags, tmp_path)
     terms = emit_c.step_stack(P)
     real = 4 if prec == "float" else 8
     assert bound == terms["reals"] * real + terms["frames"] * terms["words"] * 8
     assert stack <= bound, (stack, bound, path)
-    if opt == "-O0":  # the node blocks alone: X, L, dX, dL, TX, TL (N, NX) and RM, FM (N, NX^2)
-        assert stack >= (6 * 4 * 2 + 2 * 4 * 4) * real
+    if opt == "-O0":  # the tangent kernel's storage rows alone, on the deepest path
+        assert stack >= P.kernel("newton_tangent").rows * (P.series_order + 1) * real
+
+
+@pytest.mark.parametrize("opt", ["-O0", "-O2"])
+def test_hexacopter_step_stack_is_bounded_by_32_kib(opt, tmp_path):
+    """AutoGenU's hexacopter (tests/specs, 10 nodes of 2 sub-intervals, NX 12, M 6): gcc's
+    stack of controller_step along its call graph (x86-64, double) is below
+    <NAME>_STEP_STACK_BYTES, which is at most 32 KiB (issue 17); the per-node blocks and the
+    sweep's (NX, NX) blocks are the controller's workspace, <NAME>_WORKSPACE_BYTES, counted by
+    hand: X, L, BX, BL, TX, TL, dX, dL and rv, fw (N, NX), RM, FM (N, NX^2) and ten (NX, NX)."""
+    from test_embedded import HOST_FLAGS, embedded
+
+    from gdnmpc_gen.emit import c as emit_c
+    P = compiler.build_program(ROOT / "tests" / "specs" / "hexacopter_newton.yaml")
+    assert (P.nx, P.setting("nodes"), P.series_order) == (12, 10, 6)
+    name, flags = P.name, [*HOST_FLAGS, opt]
+    stack, path, bound, c_dir = _measured_stack(P, flags, tmp_path)
+    terms = emit_c.step_stack(P)
+    assert bound == terms["reals"] * 8 + terms["frames"] * terms["words"] * 8
+    assert stack <= bound <= 32 * 1024, (stack, bound, path)
+    # the tangent kernel's storage rows alone (127 of M+1) are on the deepest path
+    assert path[:4] == [f"{name}_{f}" for f in ("controller_step", "ms_iterate", "ms_sweep", "newton_tangent")]
+    assert stack > P.kernel("newton_tangent").rows * 7 * 8
+    work = embedded.probe_size(c_dir, name, f"{name.upper()}_WORKSPACE_BYTES", tmp_path, cc="gcc", nm="nm",
+                               flags=flags)
+    n, N = 12, 10
+    assert work == (10 * N * n + 2 * N * n * n + 10 * n * n) * 8 == 5520 * 8
+    assert embedded.probe_size(c_dir, name, f"sizeof({name}_controller_t)", tmp_path, cc="gcc", nm="nm",
+                               flags=flags) > work
 
 
 @pytest.mark.parametrize("cc", ["gcc", "clang"])

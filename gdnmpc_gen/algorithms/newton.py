@@ -103,14 +103,24 @@ def segment(r: str, uref: str, tangent: bool, keep: tuple | None = None, low: bo
     the fused kernel once per block, the primal series recomputed alike)."""
     series = Call("newton_series", ("xs", "ls", r, uref, "a", "b", "cs"))
     if tangent and len(seeds) > 1:
-        # the primal rows of a lower-order tangent are its own (la, lb, lc: jacobian_order + 1
-        # rows); the full-order primal is then one call of its own
+        # one call site of the fused kernel, in a loop over the blocks (the seeds copied to
+        # sx, sl): one copy of its frame in the step's stack bound (emit/c.step_stack); the
+        # kernel returns the blocks at the sub-interval's end (ir.at_point). The primal rows
+        # of a lower-order tangent are its own (la, lb, lc: jacobian_order + 1 rows); the
+        # full-order primal is then one call of its own
         h = Setting("sub_interval")
         seg, rows = ([series], ("la", "lb", "lc")) if low else ([], ("a", "b", "cs"))
-        for sx, sl in seeds:
-            seg += [Call("newton_tangent", ("xs", "ls", r, uref, sx, sl, *rows, "da", "db", "dcs")),
-                    Horner(sx, "da", h), Horner(sl, "db", h)]
-        return seg + [Horner("xs", "a", h), Horner("ls", "b", h)]
+
+        def each(ops):
+            out = ()
+            for b in reversed(range(len(seeds))):
+                out = ops(*seeds[b]) if not out else (If(Less("blk", Const(float(b + 1))), ops(*seeds[b]), out),)
+            return out
+        return seg + [Loop("blk", Const(float(len(seeds))), (
+            *each(lambda sx, sl: (Copy("sx", sx), Copy("sl", sl))),
+            Call("newton_tangent", ("xs", "ls", r, uref, "sx", "sl", *rows, "da", "db")),
+            *each(lambda sx, sl: (Copy(sx, "da"), Copy(sl, "db"))))),
+            Horner("xs", "a", h), Horner("ls", "b", h)]
     if not tangent:
         seg = [series]
     elif low:

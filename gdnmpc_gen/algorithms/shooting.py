@@ -16,10 +16,35 @@ from .common import (M1, NU, NX, _only_used, subroutine)
 from .newton import (COUNTERS, NEWTON_CODES, NORMAL, commit_step, jacobian_rows, low_jacobian, normal_procedure,
                      segment)
 
+#: The sweep's scratch passed down from the step: its relations RM, rv, FM, fw ((N, NX^2)
+#: and (N, NX)) and its (NX, NX) blocks (the seeds of both halves, the kernel's copies and
+#: results, and by liveness every block of the backward sweep: see ms_sweep).
+SCRATCH = ("RM", "rv", "FM", "fw", "sxa", "sla", "sxb", "slb", "sx", "sl", "da", "db", "Am", "Pm")
+#: The step's per-node blocks and the sweep's scratch, in the controller as its workspace
+#: (`work_<name>`, as acados' solver memory): the nodes X, L, the best BX, BL, the trial
+#: TX, TL, the step dX, dL and SCRATCH. Scratch of one step, fully written before any
+#: read: on the stack they were most of it (docs/embedded.md). newton_solve, without a
+#: controller, keeps them as locals.
+WORK = ("X", "L", "BX", "BL", "TX", "TL", "dX", "dL") + SCRATCH
+
+
 def ms_state(program: ir.Program) -> tuple[Field, ...]:
     nodes = program.setting("nodes")
     return (Field(Var("node_x", (nodes, "NX"), doc="warm start: the node states shifted by Ts")),
             Field(Var("node_lam", (nodes, "NX"), doc="warm start: the node costates shifted by Ts")))
+
+
+def ms_workspace(program: ir.Program) -> tuple[Field, ...]:
+    """The workspace fields, last in the struct: a failed step leaves everything before
+    them as it was (docs/api.md)."""
+    shape = {v.name: v.shape for v in ms_locals(program)}
+    return tuple(Field(Var("work_" + n, shape[n], doc="workspace of one step (scratch, any value between steps)"))
+                 for n in WORK)
+
+
+def _work(name: str) -> str:
+    """A per-node block of controller_step: the controller's workspace field."""
+    return "c.work_" + name if name in WORK else name
 
 
 def ms_locals(program: ir.Program) -> tuple[Var, ...]:
@@ -28,7 +53,7 @@ def ms_locals(program: ir.Program) -> tuple[Var, ...]:
     blocks = tuple(Var(name, (nodes, "NX")) for name in ("X", "L", "dX", "dL", "TX", "TL", "BX", "BL"))
     rel = (Var("RM", (nodes, n2)), Var("rv", (nodes, "NX")), Var("FM", (nodes, n2)), Var("fw", (nodes, "NX")))
     mats = tuple(Var(name, (n2,)) for name in ("eye", "zero", "sxa", "sla", "sxb", "slb", "Am", "Bm", "Cm",
-                                                "Dm", "Pm", "Wm", "Ym", "Pk", "Fm", "jac", "A"))
+                                                "Dm", "Pm", "Wm", "Ym", "Pk", "Fm", "jac", "A", "sx", "sl"))
     vecs = tuple(Var(name, NX) for name in ("xs", "ls", "zx", "zl", "zx1", "zl1", "ex", "el", "dxv", "dlv",
                                            "pv", "yv", "pk", "fv", "res", "g", "dlam", "dls", "mres",
                                            "free", "dep", "nfree"))
@@ -36,9 +61,9 @@ def ms_locals(program: ir.Program) -> tuple[Var, ...]:
     low = (Var("la", (mj, "NX")), Var("lb", (mj, "NX")), Var("lc", (mj, "NU"))) if low_jacobian(program) else ()
     return blocks + rel + mats + vecs + low + (
         Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("cs", M1),
-        Var("da", (mj, n2)), Var("db", (mj, n2)), Var("dcs", (mj, n * program.nu)),
-        Var("it", (), "long"), Var("nd", (), "int"), Var("seg", (), "int"), Var("ls_it", (), "int"),
-        Var("st", (), "int"), Var("ok", (), "int"),
+        Var("da", (n2,)), Var("db", (n2,)),   # the blocks at the sub-interval's end (ir.at_point)
+        Var("it", (), "long"), Var("nd", (), "int"), Var("ps", (), "int"), Var("blk", (), "int"),
+        Var("seg", (), "int"), Var("ls_it", (), "int"), Var("st", (), "int"), Var("ok", (), "int"),
         Var("alpha", ()), Var("r2", ()), Var("r2t", ()), Var("d2", ()), Var("c2", ()), Var("lim", ()),
         Var("rbest", ()), Var("wd", ()))
 
@@ -71,14 +96,22 @@ def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
     # tangent blocks are direction-major (sxa[j NX + i] = d x_i / d x_j), so transposed. The
     # hard terminal's relation dx = S dlam + s is the weight's dlam = P dx + p with the roles
     # of x and lam swapped: A <-> D, B <-> C, d_x <-> d_lam.
-    blocks = (("Am", "slb"), ("Bm", "sla"), ("Cm", "sxb"), ("Dm", "sxa")) if hard else \
-        (("Am", "sxa"), ("Bm", "sxb"), ("Cm", "sla"), ("Dm", "slb"))
+    src = ("slb", "sla", "sxb", "sxa") if hard else ("sxa", "sxb", "sla", "slb")
+    # Storage by liveness (the (NX, NX) blocks are most of the sweep's stack): each block
+    # goes where the seed transposed before it was (A into Am), then W where the last seed
+    # was, Y over D (read by W only), P_k over C (read by Y only), F over W (dead after the
+    # solves); the hard terminal's jac and A after the sweep over Am and D.
+    Am, Bm, Cm, Dm = "Am", src[0], src[1], src[2]
+    Wm, Ym, Pk, Fm, jac, A = src[3], Dm, Cm, src[3], "Am", Dm
+    blocks = tuple(zip((Am, Bm, Cm, Dm), src))
     dfree, ddep = ("dlv", "dxv") if hard else ("dxv", "dlv")
     terminal = (Fill("Pm"),) if hard else (Call("newton_qf", ("Pm",)),)
     back = (
         GetRow("zx", X, "nd", reverse=True), GetRow("zl", L, "nd", reverse=True),
         Copy("xs", "zx"), Copy("ls", "zl"),
-        Copy("sxa", "eye"), Copy("sla", "zero"), Copy("sxb", "zero"), Copy("slb", "eye"),
+        # the seeds (I, 0) and (0, I) written by the kernel of the constant blocks (no
+        # copies of I and 0 kept over the sweep)
+        Call("newton_start", ("sla", "sxa")), Call("newton_start", ("sxb", "slb")),
         Loop("seg", Setting("segment_intervals"),
              tuple(segment(r, uref, True, low=low_jacobian(program), seeds=(("sxa", "sla"), ("sxb", "slb"))))),
         *(Transpose(dst, src, n) for dst, src in blocks),
@@ -97,19 +130,19 @@ def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
         )),
         # dlam_k = P_k dx_k + p_k from dlam_{k+1} = P dx_{k+1} + p and dz_{k+1} = Phi dz_k + d:
         # (D - P B) [P_k p_k] = [P A - C, P d_x + p - d_lam]
-        MatMul("Wm", "Pm", "Bm", n, add="Dm", sign=-1.0),
-        MatMul("Ym", "Pm", "Am", n), Axpy("Ym", "Ym", Const(-1.0), "Cm"),
+        MatMul(Wm, "Pm", Bm, n, add=Dm, sign=-1.0),
+        MatMul(Ym, "Pm", Am, n), Axpy(Ym, Ym, Const(-1.0), Cm),
         MatMul("yv", "Pm", dfree, n, add="pv"), Axpy("yv", "yv", Const(-1.0), ddep),
-        Solve("Pk", "Wm", "Ym", "st"),
+        Solve(Pk, Wm, Ym, "st"),
         If(Flag("st"), (Return(-3),)),
-        Solve("pk", "Wm", "yv", "st"),
+        Solve("pk", Wm, "yv", "st"),
         If(Flag("st"), (Return(-3),)),
         # the forward pass's dx_{k+1} = (A + B P_k) dx_k + (B p_k + d_x)
-        MatMul("Fm", "Bm", "Pk", n, add="Am"),
-        MatMul("fv", "Bm", "pk", n, add=dfree),
-        PutRow("RM", "Pk", "nd", reverse=True), PutRow("rv", "pk", "nd", reverse=True),
-        PutRow("FM", "Fm", "nd", reverse=True), PutRow("fw", "fv", "nd", reverse=True),
-        Copy("Pm", "Pk"), Copy("pv", "pk"),
+        MatMul(Fm, Bm, Pk, n, add=Am),
+        MatMul("fv", Bm, "pk", n, add=dfree),
+        PutRow("RM", Pk, "nd", reverse=True), PutRow("rv", "pk", "nd", reverse=True),
+        PutRow("FM", Fm, "nd", reverse=True), PutRow("fw", "fv", "nd", reverse=True),
+        Copy("Pm", Pk), Copy("pv", "pk"),
         Copy("zx1", "zx"), Copy("zl1", "zl"),
     )
     if hard:
@@ -118,13 +151,13 @@ def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
         # at most 10 times longer than the damped least-squares one (as single shooting)
         first = (
             Assign("nd", Const(0.0)),
-            GetRow("jac", "RM", "nd"), GetRow("res", "rv", "nd"),
-            Invoke(NORMAL, ("jac", "res", "A", "g")),
-            If(Not(Finite(("A", "g"))), (Return(-2),)),
-            Solve("dls", "A", "g", "st"),
+            GetRow(jac, "RM", "nd"), GetRow("res", "rv", "nd"),
+            Invoke(NORMAL, (jac, "res", A, "g")),
+            If(Not(Finite((A, "g"))), (Return(-2),)),
+            Solve("dls", A, "g", "st"),
             If(Flag("st"), (Return(-3),)),
             Fill("mres"), Axpy("mres", "mres", Const(-1.0), "res"),
-            Solve("dlam", "jac", "mres", "st"),
+            Solve("dlam", jac, "mres", "st"),
             Dot("d2", "dlam", "dlam"), Dot("c2", "dls", "dls"),
             Assign("lim", "c2", Setting("step_ratio_limit")),
             If(Or(Flag("st"), Less("lim", "d2")), (Copy("free", "dls"),), (Copy("free", "dlam"),)),
@@ -132,16 +165,15 @@ def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
     else:
         first = (Fill("free"),)  # dx_0 = 0
     forward = Loop("nd", Const(float(nodes)), (
-        GetRow("Pk", "RM", "nd"), GetRow("pk", "rv", "nd"),
-        MatMul("dep", "Pk", "free", n, add="pk"),
+        GetRow(Pk, "RM", "nd"), GetRow("pk", "rv", "nd"),
+        MatMul("dep", Pk, "free", n, add="pk"),
         *((If(Less("nd", Const(1.0)), (Fill("dep"),)),) if hard else ()),
         PutRow("dX", "dep" if hard else "free", "nd"), PutRow("dL", "free" if hard else "dep", "nd"),
-        GetRow("Fm", "FM", "nd"), GetRow("fv", "fw", "nd"),
-        MatMul("nfree", "Fm", "free", n, add="fv"),
+        GetRow(Fm, "FM", "nd"), GetRow("fv", "fw", "nd"),
+        MatMul("nfree", Fm, "free", n, add="fv"),
         Copy("free", "nfree"),
     ))
     return (
-        Call("newton_start", ("zero", "eye")),
         Assign("r2", Const(0.0)),
         # set by the first (last-node) pass before any use; zeroed so no compiler has to see it
         Fill("Pm"), Fill("pv"), Fill("zx1"), Fill("zl1"),
@@ -166,25 +198,32 @@ def ms_iteration(program: ir.Program, r: str, uref: str) -> tuple:
     afterwards; ms_best restores the best nodes at the end. Why: a large first step on the
     quaternion's singular map raises the costate defects before it converges (docs/newton.md).
     Returns 1 when the iterations should stop (no decrease at all, or converged)."""
-    sweep = (Invoke(MS_SWEEP, ("X", "L", r, uref, "dX", "dL", "r2"), "st"),
+    # one call site of ms_sweep (and so one copy of its frame in the step's stack bound,
+    # emit/c.step_stack): the second pass sweeps again from the best nodes, only where the
+    # full step was refused and the best nodes are not these
+    sweep = (Invoke(MS_SWEEP, ("X", "L", r, uref, "dX", "dL", "r2", *SCRATCH), "st"),
              If(Less("st", Const(0.0)), (Return("st"),)))
     merit = Invoke(MS_MERIT, ("TX", "TL", r, uref, "r2t"))
-    return (Assign("nits", "nits", None, Const(1.0)), *sweep,
-        If(Or(Less("it", Const(1.0)), Less("r2", "rbest")), (
-            Copy("BX", "X"), Copy("BL", "L"), Assign("rbest", "r2"), Assign("wd", Const(1.0)))),
-        Assign("ok", Const(0.0)),
-        Axpy("TX", "X", Const(1.0), "dX"), Axpy("TL", "L", Const(1.0), "dL"),
-        merit,
-        If(Less("r2t", "r2"), (Assign("ok", Const(1.0)),)),
-        If(Not(Flag("ok")), (
-            If(Less("wd", Setting("watchdog")), (
-                If(Finite(("r2t",)), (Assign("ok", Const(1.0)), Assign("wd", "wd", Const(2.0)))),)),)),
-        If(Not(Flag("ok")), (
-            # back to the best nodes (their step recomputed), then the monotone line search
-            If(Less("rbest", "r2"), (
+    return (Assign("nits", "nits", None, Const(1.0)),
+        Loop("ps", Const(2.0), (
+            *sweep,
+            If(Less("ps", Const(1.0)), (
+                If(Or(Less("it", Const(1.0)), Less("r2", "rbest")), (
+                    Copy("BX", "X"), Copy("BL", "L"), Assign("rbest", "r2"), Assign("wd", Const(1.0)))),
+                Assign("ok", Const(0.0)),
+                Axpy("TX", "X", Const(1.0), "dX"), Axpy("TL", "L", Const(1.0), "dL"),
+                merit,
+                If(Less("r2t", "r2"), (Assign("ok", Const(1.0)),)),
+                If(Not(Flag("ok")), (
+                    If(Less("wd", Setting("watchdog")), (
+                        If(Finite(("r2t",)), (Assign("ok", Const(1.0)), Assign("wd", "wd", Const(2.0)))),)),)),
+                If(Flag("ok"), (Break(),)),
+                # back to the best nodes (their step recomputed by the second pass), then the
+                # monotone line search
+                If(Not(Less("rbest", "r2")), (Break(),)),
                 Copy("X", "BX"), Copy("L", "BL"),
-                *sweep,
-                Assign("wd", Setting("watchdog")))),
+            ), (Assign("wd", Setting("watchdog")),)))),
+        If(Not(Flag("ok")), (
             Assign("alpha", Const(1.0)),
             Loop("ls_it", Setting("line_search_steps"), (
                 Assign("nls", "nls", None, Const(1.0)),
@@ -202,9 +241,9 @@ def ms_iteration(program: ir.Program, r: str, uref: str) -> tuple:
     )
 
 
-def ms_best() -> tuple:
+def ms_best(w=str) -> tuple:
     """After the iterations: the best nodes seen, where the watchdog left worse ones."""
-    return (If(Less("rbest", "r2"), (Copy("X", "BX"), Copy("L", "BL"), Assign("r2", "rbest"))),)
+    return (If(Less("rbest", "r2"), (Copy(w("X"), w("BX")), Copy(w("L"), w("BL")), Assign("r2", "rbest"))),)
 
 
 def ms_cold_nodes(program: ir.Program, x0: str, lam: str, r: str, uref: str) -> tuple:
@@ -223,38 +262,39 @@ def ms_cold_nodes(program: ir.Program, x0: str, lam: str, r: str, uref: str) -> 
 
 def ms_step(program: ir.Program) -> Procedure:
     nodes = program.setting("nodes")
+    w = _work
     body = (
         If(Flag("c.started"), (
             # warm start: every node shifted by Ts along its own segment; x_0 measured
-            Copy("X", "c.node_x"), Copy("L", "c.node_lam"),
-            Assign("nd", Const(0.0)), PutRow("X", "x_meas", "nd"),
+            Copy(w("X"), "c.node_x"), Copy(w("L"), "c.node_lam"),
+            Assign("nd", Const(0.0)), PutRow(w("X"), "x_meas", "nd"),
             Assign("nit", Setting("newton_iterations")),
         ), (
-            Invoke(MS_COLD, ("x_meas", "c.lam_next", "x_ref", "c.u_ref", "X", "L")),
+            Invoke(MS_COLD, ("x_meas", "c.lam_next", "x_ref", "c.u_ref", w("X"), w("L"))),
             Assign("nit", Setting("first_iterations")),
         )),
         Assign("r2", Const(0.0)), Assign("rbest", Const(0.0)), Assign("wd", Const(1.0)),
         Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
-        Copy("BX", "X"), Copy("BL", "L"),
-        *_ms_iterations("nit", "x_ref", "c.u_ref"),
-        *ms_best(),
+        Copy(w("BX"), w("X")), Copy(w("BL"), w("L")),
+        *_ms_iterations("nit", "x_ref", "c.u_ref", w),
+        *ms_best(w),
         Assign("nd", Const(0.0)),
-        GetRow("cur", "L", "nd"),
+        GetRow("cur", w("L"), "nd"),
         Call("newton_series", ("x_meas", "cur", "x_ref", "c.u_ref", "a", "b", "coef")),
         Horner("u_new", "coef", Setting("sample_time"), mean=True),
-        Fill("TX"), Fill("TL"),
+        Fill(w("TX")), Fill(w("TL")),
         Loop("nd", Const(float(nodes)), (
-            GetRow("zx", "X", "nd"), GetRow("zl", "L", "nd"),
+            GetRow("zx", w("X"), "nd"), GetRow("zl", w("L"), "nd"),
             Call("newton_series", ("zx", "zl", "x_ref", "c.u_ref", "a", "b", "cs")),
             Horner("xs", "a", Setting("sample_time")), Horner("ls", "b", Setting("sample_time")),
-            PutRow("TX", "xs", "nd"), PutRow("TL", "ls", "nd"))),
+            PutRow(w("TX"), "xs", "nd"), PutRow(w("TL"), "ls", "nd"))),
         Assign("nd", Const(0.0)),
-        GetRow("next", "TL", "nd"),
-        If(Not(Finite(("cur", "u_new", "TX", "TL", "r2", "coef"))), (Return(-2),)),
+        GetRow("next", w("TL"), "nd"),
+        If(Not(Finite(("cur", "u_new", w("TX"), w("TL"), "r2", "coef"))), (Return(-2),)),
         Copy("c.lam", "cur"),
         Copy("c.lam_next", "next"),
-        Copy("c.node_x", "TX"),
-        Copy("c.node_lam", "TL"),
+        Copy("c.node_x", w("TX")),
+        Copy("c.node_lam", w("TL")),
         *commit_step(),
     )
     s = ir.Scope(ms_pool(program))
@@ -276,6 +316,8 @@ def ms_solve(program: ir.Program) -> Procedure:
         Assign("r2", Const(0.0)), Assign("rbest", Const(0.0)), Assign("wd", Const(1.0)),
         Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
         Copy("BX", "X"), Copy("BL", "L"),
+        # ms_iterate's scratch (the controller's workspace in the step), written before read
+        *(Fill(n) for n in ("TX", "TL", "dX", "dL", *SCRATCH)),
         *_ms_iterations("iterations", "x_ref", "u_ref"),
         *ms_best(),
         Invoke(MS_MERIT, ("X", "L", "x_ref", "u_ref", "r2")),
@@ -307,9 +349,10 @@ def ms_pool(program: ir.Program) -> tuple[Var, ...]:
                                  Var("nit", (), "long"), Var("tol2", ()), *COUNTERS, Var("code", (), "int"))
 
 
-def _ms_iterations(count: str, r: str, uref: str) -> tuple:
+def _ms_iterations(count: str, r: str, uref: str, w=str) -> tuple:
     return (Loop("it", count, (
-        Invoke(MS_ITERATE, ("X", "L", "BX", "BL", "rbest", "wd", "r2", "it", r, uref, "nits", "nls"), "code"),
+        Invoke(MS_ITERATE, (w("X"), w("L"), w("BX"), w("BL"), "rbest", "wd", "r2", "it", r, uref, "nits", "nls",
+                            *map(w, ("TX", "TL", "dX", "dL", *SCRATCH))), "code"),
         If(Less("code", Const(0.0)), (Return("code"),)),
         If(Flag("code"), (Break(),)))),)
 
@@ -326,14 +369,17 @@ def ms_subroutines(program: ir.Program) -> tuple[Procedure, ...]:
     merit = subroutine(MS_MERIT, ms_merit.__doc__, [(Var("X", blk), "in"), (Var("L", blk), "in"), *ref,
                                                     (Var("r2", ()), "out")],
                        (*ms_merit("X", "L", "r", "uref", "r2", nodes), Return(0)), pool)
+    shape = {v.name: v.shape for v in pool}
+    scratch = [(Var(n, shape[n]), "inout") for n in SCRATCH]
     sweep = subroutine(MS_SWEEP, ms_sweep.__doc__, [(Var("X", blk), "in"), (Var("L", blk), "in"), *ref,
                                                     (Var("dX", blk), "out"), (Var("dL", blk), "out"),
-                                                    (Var("r2", ()), "out")],
+                                                    (Var("r2", ()), "out"), *scratch],
                        (*ms_sweep(program, "X", "L", "r", "uref"), Return(0)), pool)
     iterate = subroutine(MS_ITERATE, ms_iteration.__doc__, [
         (Var("X", blk), "inout"), (Var("L", blk), "inout"), (Var("BX", blk), "inout"), (Var("BL", blk), "inout"),
         (Var("rbest", ()), "inout"), (Var("wd", ()), "inout"), (Var("r2", ()), "out"), (Var("it", (), "long"), "in"),
-        *ref, (Var("nits", (), "int"), "inout"), (Var("nls", (), "int"), "inout")],
+        *ref, (Var("nits", (), "int"), "inout"), (Var("nls", (), "int"), "inout"),
+        *((Var(n, blk), "inout") for n in ("TX", "TL", "dX", "dL")), *scratch],
         ms_iteration(program, "r", "uref"), pool)
     cold = subroutine(MS_COLD, ms_cold_nodes.__doc__, [(Var("x0", NX), "in"), (Var("lam", NX), "in"), *ref,
                                                       (Var("X", blk), "out"), (Var("L", blk), "out")],

@@ -232,8 +232,27 @@ class CPrinter(SeriesStatements):
         return "\n".join(out)
 
     def s_rate(self, k, s, v):
-        return [f"{v.coef}[(k + 1) * {self.width(k, v.coef, v.size)} + {self._dir(k, v.name)}{s.index}] = "
+        arr, width = k.operands()[v.name]
+        return [f"{arr}[(k + 1) * {self.width(k, arr, width)} + {self._dir(k, v.name)}{s.index}] = "
                 f"{self._sop(k, s.src, 'k')} / ({self.real})(k + 1);"]
+
+    def _local_phase(self, k: ir.SeriesKernel, order: str, ind: str) -> tuple[list[str], list[str]]:
+        """A kernel with ``at``: each direction's series started in the kernel's own storage
+        (zeroed, its initial values), and after its orders their values at t = at into the
+        outputs, by Horner's rule as the procedures' horner (acc = acc t + coef[k], from M)."""
+        P, head, tail = self.P, [], []
+        for v in k.series:
+            arr = k.local(v.name)
+            if not arr:
+                continue
+            w = v.size // k.dirs
+            head += [f"{ind}for (i = 0; i < ({order} + 1) * {w}; ++i) {{", f"{ind}    {arr}[i] = {P}_R(0.0);",
+                     f"{ind}}}", f"{ind}for (i = 0; i < {w}; ++i) {{", f"{ind}    {arr}[i] = {v.init}[jd * {w} + i];",
+                     f"{ind}}}"]
+            tail += [f"{ind}for (i = 0; i < {w}; ++i) {{", f"{ind}    {self.real} acc = {P}_R(0.0);",
+                     *(f"{ind}    acc = acc * {self.lit(k.at)} + {arr}[{j * w} + i];" for j in range(k.order, -1, -1)),
+                     f"{ind}    {v.coef}[jd * {w} + i] = acc;", f"{ind}}}"]
+        return head, tail
 
     def s_store(self, k, s, width):
         return [f"{s.arg}[k * {self.width(k, s.arg, width)} + {self._dir(k, s.arg)}{s.index}] = "
@@ -259,6 +278,8 @@ class CPrinter(SeriesStatements):
         if any(isinstance(s, (ir.Lin, ir.Mul)) for s in live) and not rows:
             nt = f"{P}_SERIES_NTEMPS" if k is self.program.series else str(max(1, k.rows))
             lines.append(f"    {self.real} s[{nt}][{order} + 1];")
+            lines += [f"    {self.real} {k.local(v.name)}[({order} + 1) * {v.size // k.dirs}];"
+                      for v in k.series if k.local(v.name)]
             if loops == "i":
                 lines.append("    (void)s;  /* (at M = 0 a final temporary may go unread) */")
         counters = ["i"] if k.outputs or loops == "i" else []
@@ -271,11 +292,11 @@ class CPrinter(SeriesStatements):
         lines += [f"    (void){g.init};" for g in k.given if g.name not in used]
         skip = {t.name for t in primal.outputs} if primal else set()
         for t in k.outputs:
-            if t.name not in skip:
+            if t.name not in skip and not k.local(t.name):
                 lines += [f"    for (i = 0; i < {m1} * {self.width(k, t.name, t.shape[1])}; ++i) {{",
                           f"        {t.name}[i] = {P}_R(0.0);", "    }"]
         for v in k.series:
-            if v.coef not in skip:
+            if v.coef not in skip and not k.local(v.name):
                 lines += [f"    for (i = 0; i < {self.width(k, v.coef, v.size)}; ++i) {{",
                           f"        {v.coef}[i] = {v.init}[i];", "    }"]
         if primal:
@@ -302,8 +323,9 @@ class CPrinter(SeriesStatements):
         if not self.shared_primal(k):
             lines += self._unrolled_phase(k, *series_parts(k), "    ")
         if k.dirs:
-            lines += [f"    for (jd = 0; jd < {k.dirs}; ++jd) {{",
-                      *self._unrolled_phase(k, *series_parts(k, True), "        "), "    }"]
+            head, tail = self._local_phase(k, str(k.order), "        ")
+            lines += [f"    for (jd = 0; jd < {k.dirs}; ++jd) {{", *head,
+                      *self._unrolled_phase(k, *series_parts(k, True), "        "), *tail, "    }"]
         lines.append("}")
         return "\n".join(lines) + (self._rows_wrapper(k, str(k.order)) if rows else "")
 
@@ -334,7 +356,8 @@ class CPrinter(SeriesStatements):
                     lines.append(f"{ind}s[{k.row(st.dst)}][{order}] = {' + '.join(terms)};")
                 elif isinstance(st, ir.Rate):
                     v = rate[st.arg]
-                    lines.append(f"{ind}{v.coef}[{(order + 1)} * {self.width(k, v.coef, v.size)} + "
+                    arr, width = k.operands()[v.name]
+                    lines.append(f"{ind}{arr}[{(order + 1)} * {self.width(k, arr, width)} + "
                                  f"{self._dir(k, v.name)}{st.index}] = {op(st.src, order)} / ({R}){order + 1};")
                 elif isinstance(st, ir.Store):
                     width = next(t.shape[1] for t in k.outputs if t.name == st.arg)
@@ -371,7 +394,8 @@ class CPrinter(SeriesStatements):
         if not self.shared_primal(k):
             lines += orders(False, "    ")
         if k.dirs:
-            lines += [f"    for (jd = 0; jd < {k.dirs}; ++jd) {{", *orders(True, "        "), "    }"]
+            head, tail = self._local_phase(k, order, "        ")
+            lines += [f"    for (jd = 0; jd < {k.dirs}; ++jd) {{", *head, *orders(True, "        "), *tail, "    }"]
         lines.append("}")
         return "\n".join(line for line in lines if line != "") + (self._rows_wrapper(k, order) if rows else "")
 
@@ -447,6 +471,42 @@ class CPrinter(SeriesStatements):
         """The API's int functions (emit/api.py), for the header and the C++ wrapper."""
         return api_functions(self.program)
 
+    def api_wrappers(self, declare: bool = False) -> str:
+        """The C's thin wrappers at the spec's values (emit/api.py: the functions with
+        `calls`), from their signatures: each forwards its arguments to the function it
+        calls, with theta0 where that takes theta, the setting's macro where it takes a
+        setting the wrapper fixes, NULL for an optional output it drops. ``declare``: the
+        header's prototypes with their docs."""
+        from .c_proc import _wrap, signature
+        p, P = self.p, self.P
+        api = {f.name: f for f in api_functions(self.program)}
+        settings = dict(self.program.settings)
+        out = []
+        for f in api.values():
+            if not f.calls:
+                continue
+            sig = signature(self, f.name, f.state, f.args)
+            if declare:
+                out += [self.comment(f.doc), sig + ";"]
+                continue
+            target = api[f.calls].args
+            own = {a.var.name for a in f.args}
+            args = ["c"] if f.state != "none" else []
+            for a in target:
+                name = a.var.name
+                if name in own:
+                    args.append(name)
+                elif name == "theta":
+                    args.append(f"{p}_theta0")
+                elif a.intent == "in" and a.var.shape == () and name in settings:
+                    args.append(f"{P}_{name.upper()}")
+                elif a.intent != "in" and a.optional:
+                    args.append("NULL")
+                else:
+                    raise EmitError(f"{p}: wrapper {f.name}: no value for {f.calls}'s argument {name}")
+            out += [sig, "{", *_wrap(f"    return {p}_{f.calls}(", args, ", ", ");", 8), "}", ""]
+        return "\n".join(out)
+
     def procedure_table(self) -> str:
         """`<name>_procedure`, `<name>_procedure_arg` and `<name>_controller_field`: the
         API's int functions, their arguments (emit/api.py) and the controller's fields as
@@ -519,17 +579,22 @@ def step_stack(program: ir.Program) -> dict:
     """Terms of `<NAME>_STEP_STACK_BYTES` = reals * sizeof(real_t) + frames * words *
     sizeof(void *), a bound on the stack of `controller_step` and everything it calls.
 
-    Read off the IR from controller_step down (algorithms/): `reals` sums a procedure's
-    real locals, the solver's working copy where it solves, and, over every kernel it calls
-    (so it holds even when the compiler inlines them all into one frame without sharing
-    slots), one slot per live temporary of a straight-line kernel (every `const real_t tN`
-    spilled, as at -O0) or a series kernel's temporaries' coefficients and accumulator;
-    plus, for every subroutine it invokes, that subroutine's own bound once per call site
-    (inlined copies need not share slots). `frames`: the deepest call chain.
-    tools/embedded.py and tests/test_embedded.py measure the real figure (-fstack-usage
-    along the call graph) and fail if it exceeds the bound."""
+    Read off the IR from controller_step down (algorithms/), per call site. A callee is
+    the solver function (its working copy), a straight-line kernel (one slot per live
+    temporary: every `const real_t tN` spilled, as at -O0), a series kernel (its
+    temporaries' rows of coefficients and accumulator) or a subroutine. Calls are
+    sequential, so a callee's frame is gone before the next call; but a compiler may inline
+    any site (gcc inlines the 4 KB newton_series), whose arrays then stay in the caller's
+    frame while the other sites run. Disjoint inlined scopes share slots (gcc's
+    -fstack-reuse, clang's lifetime markers). So with `own` a function's real locals,
+    `inl` = own + the largest `inl` of its sites (everything inlined) and
+    `reals` = own + the largest of: one site's `reals`, or one site's `inl` plus another
+    site's `reals`. `frames`: the deepest call chain. tools/embedded.py and
+    tests/test_embedded.py measure the real figure (-fstack-usage along the call graph)
+    and fail if it exceeds the bound."""
     m1 = program.series_order + 1
-    solver = CPrinter(program).solve_size()
+    pr = CPrinter(program)
+    solver = pr.solve_size()
 
     def size(v) -> int:
         n = 1
@@ -537,34 +602,41 @@ def step_stack(program: ir.Program) -> dict:
             n *= program.dim(d)
         return n
 
-    pr = CPrinter(program)
+    def site(op) -> tuple[int, int, int, bool] | None:
+        """(inl, reals, depth: the callee's chain, series) of one op's callee, or None."""
+        if isinstance(op, ir.Solve):   # the solver function's w, f, acc
+            return solver * solver + 2, solver * solver + 2, 1, False
+        if isinstance(op, ir.Invoke):
+            return bound(program.procedure(op.proc))
+        if not isinstance(op, ir.Call):
+            return None
+        k = program.kernel(op.kernel)
+        if isinstance(k, ir.SeriesKernel):
+            # (``at``: each direction series' own (M+1, w) storage and Horner's accumulator)
+            n = max(1, k.rows) * m1 + 1 + sum(m1 * (v.size // k.dirs) + 1 for v in k.series if k.local(v.name))
+            # -> series kernel -> memset or a Cauchy helper; a tangent calling its primal's
+            # rows function is one deeper
+            return n, n, 3 if pr.shared_primal(k) else 2, True
+        n = sum(isinstance(s, ir.DEFS) for s in live_body(k.body, (ir.Store,)))
+        return n, n, 1, False
 
-    def bound(proc: ir.Procedure) -> tuple[int, int, bool]:
-        reals = sum(size(v) for v in proc.locals if v.dtype == "real")
-        depth, series = 1, False
-        for op in walk(proc.body):
-            if isinstance(op, ir.Solve):   # the solver function's w, f, acc, per call site
-                reals += solver * solver + 2
-                depth = 2
-        called = {op.kernel for op in walk(proc.body) if isinstance(op, ir.Call)}
-        for name in sorted(called):
-            k = program.kernel(name)
-            if isinstance(k, ir.SeriesKernel):
-                reals += max(1, k.rows) * m1 + 1
-                # -> series kernel -> memset or a Cauchy helper; a tangent calling its
-                # primal's rows function is one deeper
-                depth, series = max(depth, 4 if pr.shared_primal(k) else 3), True
-            else:
-                reals += sum(isinstance(s, ir.DEFS) for s in live_body(k.body, (ir.Store,)))
-                depth = max(depth, 2)
-        for op in walk(proc.body):
-            if isinstance(op, ir.Invoke):
-                r, d, sr = bound(program.procedure(op.proc))
-                reals += r
-                depth, series = max(depth, 1 + d), series or sr
-        return reals, depth, series
+    memo: dict = {}
 
-    reals, depth, series = bound(program.procedure("controller_step"))
+    def bound(proc: ir.Procedure) -> tuple[int, int, int, bool]:
+        if proc.name not in memo:
+            own = sum(size(v) for v in proc.locals if v.dtype == "real")
+            sites = [t for t in map(site, walk(proc.body)) if t is not None]
+            inl = max((t[0] for t in sites), default=0)
+            reals = max((t[1] for t in sites), default=0)
+            for i, ti in enumerate(sites):
+                for j, tj in enumerate(sites):
+                    if i != j:
+                        reals = max(reals, ti[0] + tj[1])
+            memo[proc.name] = (own + inl, own + reals, max((1 + t[2] for t in sites), default=1),
+                               any(t[3] for t in sites))
+        return memo[proc.name]
+
+    _, reals, depth, series = bound(program.procedure("controller_step"))
     # a series kernel's chain ends in memset: one frame to spare there
     return dict(reals=reals, frames=depth + 1 if series else depth, words=STEP_FRAME_WORDS)
 
@@ -580,6 +652,7 @@ def context(program: ir.Program) -> dict:
                 contraction_max=gold["contraction_max"], max_float_factor=gold["max_float_factor"],
                 precision=gold.get("precision"),
                 ntemps=max(1, program.series.rows), step_stack=step_stack(program),
+                workspace=sum(program.size(f.var) for f in program.state if f.var.name.startswith("work_")),
                 preview=any(p.name == "controller_step_preview" for p in program.procedures))
 
 
