@@ -362,11 +362,12 @@ int coupled_tanks_offline_init_ex(const gd_real_t x0[],
     return 0;
 }
 
-int coupled_tanks_offline_init(const gd_real_t x0[], const gd_real_t x_target[], const gd_real_t lam_start[],
+int coupled_tanks_offline_init(const gd_real_t x0[],
+    const gd_real_t x_target[], const gd_real_t lam_start[],
     gd_real_t lam[])
 {
-    return coupled_tanks_offline_init_ex(x0, x_target, lam_start, COUPLED_TANKS_STEP_SIZE, COUPLED_TANKS_TOLERANCE,
-        COUPLED_TANKS_MAX_ITERATIONS, lam, NULL);
+    return coupled_tanks_offline_init_ex(x0, x_target, lam_start, COUPLED_TANKS_STEP_SIZE,
+        COUPLED_TANKS_TOLERANCE, COUPLED_TANKS_MAX_ITERATIONS, lam, NULL);
 }
 
 size_t coupled_tanks_controller_size(void)

@@ -53,7 +53,8 @@ typedef COUPLED_TANKS_REAL coupled_tanks_real_t;
 #define COUPLED_TANKS_SERIES_NTEMPS 14
 #define COUPLED_TANKS_STACK_BYTES ((COUPLED_TANKS_SERIES_NTEMPS + 2 * COUPLED_TANKS_NX + COUPLED_TANKS_NU) * (COUPLED_TANKS_SERIES_ORDER + 1) * sizeof(coupled_tanks_real_t))
 /* A conservative bound on the stack of coupled_tanks_controller_step and all it calls, in bytes:
- * its arrays and kernel temporaries, plus 32 words per frame of the deepest call chain. */
+ * its arrays and kernel temporaries (per call site: one inlined callee's beside another's
+ * call), plus 32 words per frame of the deepest call chain. */
 #define COUPLED_TANKS_STEP_STACK_BYTES (12 * sizeof(coupled_tanks_real_t) + 2 * 32 * sizeof(void *))
 
 /* Expansion point x-bar of the Taylor model (states: h1, h2). */
@@ -111,10 +112,11 @@ int coupled_tanks_offline_init_ex(const coupled_tanks_real_t x0[],
     const coupled_tanks_real_t x_target[], const coupled_tanks_real_t lam_start[],
     coupled_tanks_real_t step_size, coupled_tanks_real_t tolerance, long max_iterations,
     coupled_tanks_real_t lam[], long *iterations);
-/* Algorithm 1 with the spec's step size, tolerance and iteration cap. 0: converged;
- * 1: not converged (or diverged), lam = last finite iterate; -1: bad input. Where M(x0)
- * is rank-deficient the part of lam in its null space keeps its start value. */
-int coupled_tanks_offline_init(const coupled_tanks_real_t x0[], const coupled_tanks_real_t x_target[], const coupled_tanks_real_t lam_start[],
+/* Algorithm 1 with the spec's step size, tolerance and iteration cap. 0: converged; 1: not
+ * converged (or diverged), lam = last finite iterate; -1: bad input. Where M(x0) is rank-
+ * deficient the part of lam in its null space keeps its start value. */
+int coupled_tanks_offline_init(const coupled_tanks_real_t x0[],
+    const coupled_tanks_real_t x_target[], const coupled_tanks_real_t lam_start[],
     coupled_tanks_real_t lam[]);
 size_t coupled_tanks_controller_size(void);
 /* The struct's layout, for FFI users (no struct mirrored by hand): field i < COUPLED_TANKS_CONTROLLER_NFIELDS

@@ -355,11 +355,12 @@ int damped_pendulum_offline_init_ex(const gd_real_t x0[],
     return 0;
 }
 
-int damped_pendulum_offline_init(const gd_real_t x0[], const gd_real_t x_target[], const gd_real_t lam_start[],
+int damped_pendulum_offline_init(const gd_real_t x0[],
+    const gd_real_t x_target[], const gd_real_t lam_start[],
     gd_real_t lam[])
 {
-    return damped_pendulum_offline_init_ex(x0, x_target, lam_start, DAMPED_PENDULUM_STEP_SIZE, DAMPED_PENDULUM_TOLERANCE,
-        DAMPED_PENDULUM_MAX_ITERATIONS, lam, NULL);
+    return damped_pendulum_offline_init_ex(x0, x_target, lam_start, DAMPED_PENDULUM_STEP_SIZE,
+        DAMPED_PENDULUM_TOLERANCE, DAMPED_PENDULUM_MAX_ITERATIONS, lam, NULL);
 }
 
 size_t damped_pendulum_controller_size(void)

@@ -53,7 +53,8 @@ typedef DAMPED_PENDULUM_REAL damped_pendulum_real_t;
 #define DAMPED_PENDULUM_SERIES_NTEMPS 7
 #define DAMPED_PENDULUM_STACK_BYTES ((DAMPED_PENDULUM_SERIES_NTEMPS + 2 * DAMPED_PENDULUM_NX + DAMPED_PENDULUM_NU) * (DAMPED_PENDULUM_SERIES_ORDER + 1) * sizeof(damped_pendulum_real_t))
 /* A conservative bound on the stack of damped_pendulum_controller_step and all it calls, in bytes:
- * its arrays and kernel temporaries, plus 32 words per frame of the deepest call chain. */
+ * its arrays and kernel temporaries (per call site: one inlined callee's beside another's
+ * call), plus 32 words per frame of the deepest call chain. */
 #define DAMPED_PENDULUM_STEP_STACK_BYTES (92 * sizeof(damped_pendulum_real_t) + 4 * 32 * sizeof(void *))
 
 /* Expansion point x-bar of the Taylor model (states: theta, omega). */
@@ -114,10 +115,11 @@ int damped_pendulum_offline_init_ex(const damped_pendulum_real_t x0[],
     const damped_pendulum_real_t x_target[], const damped_pendulum_real_t lam_start[],
     damped_pendulum_real_t step_size, damped_pendulum_real_t tolerance, long max_iterations,
     damped_pendulum_real_t lam[], long *iterations);
-/* Algorithm 1 with the spec's step size, tolerance and iteration cap. 0: converged;
- * 1: not converged (or diverged), lam = last finite iterate; -1: bad input. Where M(x0)
- * is rank-deficient the part of lam in its null space keeps its start value. */
-int damped_pendulum_offline_init(const damped_pendulum_real_t x0[], const damped_pendulum_real_t x_target[], const damped_pendulum_real_t lam_start[],
+/* Algorithm 1 with the spec's step size, tolerance and iteration cap. 0: converged; 1: not
+ * converged (or diverged), lam = last finite iterate; -1: bad input. Where M(x0) is rank-
+ * deficient the part of lam in its null space keeps its start value. */
+int damped_pendulum_offline_init(const damped_pendulum_real_t x0[],
+    const damped_pendulum_real_t x_target[], const damped_pendulum_real_t lam_start[],
     damped_pendulum_real_t lam[]);
 size_t damped_pendulum_controller_size(void);
 /* The struct's layout, for FFI users (no struct mirrored by hand): field i < DAMPED_PENDULUM_CONTROLLER_NFIELDS

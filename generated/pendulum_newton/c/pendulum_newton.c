@@ -936,11 +936,12 @@ int pendulum_newton_newton_solve_preview(const gd_real_t x0[],
     return code;
 }
 
-int pendulum_newton_offline_init(const gd_real_t x0[], const gd_real_t x_target[], const gd_real_t lam_start[],
+int pendulum_newton_offline_init(const gd_real_t x0[],
+    const gd_real_t x_target[], const gd_real_t lam_start[],
     gd_real_t lam[])
 {
-    return pendulum_newton_offline_init_ex(x0, x_target, lam_start, PENDULUM_NEWTON_STEP_SIZE, PENDULUM_NEWTON_TOLERANCE,
-        PENDULUM_NEWTON_MAX_ITERATIONS, lam, NULL);
+    return pendulum_newton_offline_init_ex(x0, x_target, lam_start, PENDULUM_NEWTON_STEP_SIZE,
+        PENDULUM_NEWTON_TOLERANCE, PENDULUM_NEWTON_MAX_ITERATIONS, lam, NULL);
 }
 
 size_t pendulum_newton_controller_size(void)

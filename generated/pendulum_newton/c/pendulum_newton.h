@@ -82,8 +82,9 @@ typedef PENDULUM_NEWTON_REAL pendulum_newton_real_t;
 #define PENDULUM_NEWTON_SERIES_NTEMPS 7
 #define PENDULUM_NEWTON_STACK_BYTES ((PENDULUM_NEWTON_SERIES_NTEMPS + 2 * PENDULUM_NEWTON_NX + PENDULUM_NEWTON_NU) * (PENDULUM_NEWTON_SERIES_ORDER + 1) * sizeof(pendulum_newton_real_t))
 /* A conservative bound on the stack of pendulum_newton_controller_step and all it calls, in bytes:
- * its arrays and kernel temporaries, plus 32 words per frame of the deepest call chain. */
-#define PENDULUM_NEWTON_STEP_STACK_BYTES (573 * sizeof(pendulum_newton_real_t) + 8 * 32 * sizeof(void *))
+ * its arrays and kernel temporaries (per call site: one inlined callee's beside another's
+ * call), plus 32 words per frame of the deepest call chain. */
+#define PENDULUM_NEWTON_STEP_STACK_BYTES (440 * sizeof(pendulum_newton_real_t) + 8 * 32 * sizeof(void *))
 
 /* Expansion point x-bar of the Taylor model (states: theta, omega). */
 #define PENDULUM_NEWTON_X_BAR { PENDULUM_NEWTON_R(0.0), PENDULUM_NEWTON_R(0.0) }
@@ -184,10 +185,11 @@ int pendulum_newton_newton_solve_preview(const pendulum_newton_real_t x0[],
     const pendulum_newton_real_t x_ref[], const pendulum_newton_real_t u_ref[],
     const pendulum_newton_real_t lam_start[], long iterations, pendulum_newton_real_t lam[],
     pendulum_newton_real_t *residual);
-/* Algorithm 1 with the spec's step size, tolerance and iteration cap. 0: converged;
- * 1: not converged (or diverged), lam = last finite iterate; -1: bad input. Where M(x0)
- * is rank-deficient the part of lam in its null space keeps its start value. */
-int pendulum_newton_offline_init(const pendulum_newton_real_t x0[], const pendulum_newton_real_t x_target[], const pendulum_newton_real_t lam_start[],
+/* Algorithm 1 with the spec's step size, tolerance and iteration cap. 0: converged; 1: not
+ * converged (or diverged), lam = last finite iterate; -1: bad input. Where M(x0) is rank-
+ * deficient the part of lam in its null space keeps its start value. */
+int pendulum_newton_offline_init(const pendulum_newton_real_t x0[],
+    const pendulum_newton_real_t x_target[], const pendulum_newton_real_t lam_start[],
     pendulum_newton_real_t lam[]);
 size_t pendulum_newton_controller_size(void);
 /* The struct's layout, for FFI users (no struct mirrored by hand): field i < PENDULUM_NEWTON_CONTROLLER_NFIELDS

@@ -506,18 +506,21 @@ int pendulum_runtime_controller_set_parameters(gd_controller_t *c,
     return 0;
 }
 
-int pendulum_runtime_offline_init_ex(const gd_real_t x0[], const gd_real_t x_target[], const gd_real_t lam_start[],
-    gd_real_t step_size, gd_real_t tolerance, long max_iterations, gd_real_t lam[], long *iterations)
+int pendulum_runtime_offline_init_ex(const gd_real_t x0[],
+    const gd_real_t x_target[], const gd_real_t lam_start[],
+    gd_real_t step_size, gd_real_t tolerance, long max_iterations,
+    gd_real_t lam[], long *iterations)
 {
-    return pendulum_runtime_offline_init_theta(x0, x_target, lam_start, step_size, tolerance, max_iterations,
-        gd_theta0, lam, iterations);
+    return pendulum_runtime_offline_init_theta(x0, x_target, lam_start, step_size, tolerance,
+        max_iterations, gd_theta0, lam, iterations);
 }
 
-int pendulum_runtime_offline_init(const gd_real_t x0[], const gd_real_t x_target[], const gd_real_t lam_start[],
+int pendulum_runtime_offline_init(const gd_real_t x0[],
+    const gd_real_t x_target[], const gd_real_t lam_start[],
     gd_real_t lam[])
 {
-    return pendulum_runtime_offline_init_ex(x0, x_target, lam_start, PENDULUM_RUNTIME_STEP_SIZE, PENDULUM_RUNTIME_TOLERANCE,
-        PENDULUM_RUNTIME_MAX_ITERATIONS, lam, NULL);
+    return pendulum_runtime_offline_init_ex(x0, x_target, lam_start, PENDULUM_RUNTIME_STEP_SIZE,
+        PENDULUM_RUNTIME_TOLERANCE, PENDULUM_RUNTIME_MAX_ITERATIONS, lam, NULL);
 }
 
 size_t pendulum_runtime_controller_size(void)

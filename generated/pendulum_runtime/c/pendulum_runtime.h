@@ -59,7 +59,8 @@ typedef PENDULUM_RUNTIME_REAL pendulum_runtime_real_t;
 #define PENDULUM_RUNTIME_SERIES_NTEMPS 10
 #define PENDULUM_RUNTIME_STACK_BYTES ((PENDULUM_RUNTIME_SERIES_NTEMPS + 2 * PENDULUM_RUNTIME_NX + PENDULUM_RUNTIME_NU) * (PENDULUM_RUNTIME_SERIES_ORDER + 1) * sizeof(pendulum_runtime_real_t))
 /* A conservative bound on the stack of pendulum_runtime_controller_step and all it calls, in bytes:
- * its arrays and kernel temporaries, plus 32 words per frame of the deepest call chain. */
+ * its arrays and kernel temporaries (per call site: one inlined callee's beside another's
+ * call), plus 32 words per frame of the deepest call chain. */
 #define PENDULUM_RUNTIME_STEP_STACK_BYTES (12 * sizeof(pendulum_runtime_real_t) + 2 * 32 * sizeof(void *))
 
 /* Expansion point x-bar of the Taylor model (states: theta, omega). */
@@ -147,12 +148,15 @@ int pendulum_runtime_offline_init_theta(const pendulum_runtime_real_t x0[],
 int pendulum_runtime_controller_set_parameters(pendulum_runtime_controller_t *c,
     const pendulum_runtime_real_t p[]);
 /* offline_init_theta at the spec's parameter values. */
-int pendulum_runtime_offline_init_ex(const pendulum_runtime_real_t x0[], const pendulum_runtime_real_t x_target[], const pendulum_runtime_real_t lam_start[],
-    pendulum_runtime_real_t step_size, pendulum_runtime_real_t tolerance, long max_iterations, pendulum_runtime_real_t lam[], long *iterations);
-/* Algorithm 1 with the spec's step size, tolerance and iteration cap. 0: converged;
- * 1: not converged (or diverged), lam = last finite iterate; -1: bad input. Where M(x0)
- * is rank-deficient the part of lam in its null space keeps its start value. */
-int pendulum_runtime_offline_init(const pendulum_runtime_real_t x0[], const pendulum_runtime_real_t x_target[], const pendulum_runtime_real_t lam_start[],
+int pendulum_runtime_offline_init_ex(const pendulum_runtime_real_t x0[],
+    const pendulum_runtime_real_t x_target[], const pendulum_runtime_real_t lam_start[],
+    pendulum_runtime_real_t step_size, pendulum_runtime_real_t tolerance, long max_iterations,
+    pendulum_runtime_real_t lam[], long *iterations);
+/* Algorithm 1 with the spec's step size, tolerance and iteration cap. 0: converged; 1: not
+ * converged (or diverged), lam = last finite iterate; -1: bad input. Where M(x0) is rank-
+ * deficient the part of lam in its null space keeps its start value. */
+int pendulum_runtime_offline_init(const pendulum_runtime_real_t x0[],
+    const pendulum_runtime_real_t x_target[], const pendulum_runtime_real_t lam_start[],
     pendulum_runtime_real_t lam[]);
 size_t pendulum_runtime_controller_size(void);
 /* The struct's layout, for FFI users (no struct mirrored by hand): field i < PENDULUM_RUNTIME_CONTROLLER_NFIELDS

@@ -490,11 +490,12 @@ int quadrotor_attitude_offline_init_ex(const gd_real_t x0[],
     return 0;
 }
 
-int quadrotor_attitude_offline_init(const gd_real_t x0[], const gd_real_t x_target[], const gd_real_t lam_start[],
+int quadrotor_attitude_offline_init(const gd_real_t x0[],
+    const gd_real_t x_target[], const gd_real_t lam_start[],
     gd_real_t lam[])
 {
-    return quadrotor_attitude_offline_init_ex(x0, x_target, lam_start, QUADROTOR_ATTITUDE_STEP_SIZE, QUADROTOR_ATTITUDE_TOLERANCE,
-        QUADROTOR_ATTITUDE_MAX_ITERATIONS, lam, NULL);
+    return quadrotor_attitude_offline_init_ex(x0, x_target, lam_start, QUADROTOR_ATTITUDE_STEP_SIZE,
+        QUADROTOR_ATTITUDE_TOLERANCE, QUADROTOR_ATTITUDE_MAX_ITERATIONS, lam, NULL);
 }
 
 size_t quadrotor_attitude_controller_size(void)

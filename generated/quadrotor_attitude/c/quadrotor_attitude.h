@@ -53,7 +53,8 @@ typedef QUADROTOR_ATTITUDE_REAL quadrotor_attitude_real_t;
 #define QUADROTOR_ATTITUDE_SERIES_NTEMPS 14
 #define QUADROTOR_ATTITUDE_STACK_BYTES ((QUADROTOR_ATTITUDE_SERIES_NTEMPS + 2 * QUADROTOR_ATTITUDE_NX + QUADROTOR_ATTITUDE_NU) * (QUADROTOR_ATTITUDE_SERIES_ORDER + 1) * sizeof(quadrotor_attitude_real_t))
 /* A conservative bound on the stack of quadrotor_attitude_controller_step and all it calls, in bytes:
- * its arrays and kernel temporaries, plus 32 words per frame of the deepest call chain. */
+ * its arrays and kernel temporaries (per call site: one inlined callee's beside another's
+ * call), plus 32 words per frame of the deepest call chain. */
 #define QUADROTOR_ATTITUDE_STEP_STACK_BYTES (71 * sizeof(quadrotor_attitude_real_t) + 2 * 32 * sizeof(void *))
 
 /* Expansion point x-bar of the Taylor model (states: q0, q1, q2, q3). */
@@ -113,10 +114,11 @@ int quadrotor_attitude_offline_init_ex(const quadrotor_attitude_real_t x0[],
     const quadrotor_attitude_real_t x_target[], const quadrotor_attitude_real_t lam_start[],
     quadrotor_attitude_real_t step_size, quadrotor_attitude_real_t tolerance, long max_iterations,
     quadrotor_attitude_real_t lam[], long *iterations);
-/* Algorithm 1 with the spec's step size, tolerance and iteration cap. 0: converged;
- * 1: not converged (or diverged), lam = last finite iterate; -1: bad input. Where M(x0)
- * is rank-deficient the part of lam in its null space keeps its start value. */
-int quadrotor_attitude_offline_init(const quadrotor_attitude_real_t x0[], const quadrotor_attitude_real_t x_target[], const quadrotor_attitude_real_t lam_start[],
+/* Algorithm 1 with the spec's step size, tolerance and iteration cap. 0: converged; 1: not
+ * converged (or diverged), lam = last finite iterate; -1: bad input. Where M(x0) is rank-
+ * deficient the part of lam in its null space keeps its start value. */
+int quadrotor_attitude_offline_init(const quadrotor_attitude_real_t x0[],
+    const quadrotor_attitude_real_t x_target[], const quadrotor_attitude_real_t lam_start[],
     quadrotor_attitude_real_t lam[]);
 size_t quadrotor_attitude_controller_size(void);
 /* The struct's layout, for FFI users (no struct mirrored by hand): field i < QUADROTOR_ATTITUDE_CONTROLLER_NFIELDS
