@@ -150,10 +150,11 @@ def field(text, key) -> float:
 
 def newton_row(out: Path, args) -> dict:
     spec = study.write_newton_spec(out / "newton.yaml", args.intervals, args.order, args.jacobian_order)
-    if args.series_form != "study":  # the study writes `unrolled`; "default": the spec's default
+    form = getattr(args, "series_form", "study")   # (compare_peers passes a Namespace without it)
+    if form != "study":  # the study writes `unrolled`; "default": the spec's default
         text = spec.read_text().replace("  series_form: unrolled\n", "")
-        spec.write_text(text if args.series_form == "default" else
-                        text.replace("  algorithm: newton\n", f"  algorithm: newton\n  series_form: {args.series_form}\n"))
+        spec.write_text(text if form == "default" else
+                        text.replace("  algorithm: newton\n", f"  algorithm: newton\n  series_form: {form}\n"))
     d = out / "gen_newton"
     compile_spec(spec, d)
     lib = cbuild.build_shared(d / "c", study.NAME, workdir=(d / "build").resolve())
