@@ -494,6 +494,27 @@ def freeze(z: np.ndarray, value: np.ndarray, change: np.ndarray, lo: np.ndarray,
     return out
 
 
+#: (id(program), id(proc)) -> (program, proc, Shapes, derived dims by id(op)): a procedure's
+#: declarations and its statements' dimensions, worked out once, not on every call (an
+#: Invoke-heavy solve runs its callees tens of thousands of times). The entry keeps both
+#: objects alive, so their ids cannot be reused while it stands; cleared when it grows.
+_DECLARATIONS: dict = {}
+
+
+def _declarations(program: ir.Program, proc: ir.Procedure):
+    key = (id(program), id(proc))
+    hit = _DECLARATIONS.get(key)
+    if hit is None:
+        if len(_DECLARATIONS) > 512:
+            _DECLARATIONS.clear()
+        decl = ir.Shapes(program, proc)
+        for op in ir.walk(proc.body):
+            if isinstance(op, ir.Choose):
+                decl.aliases[op.dst] = decl.var(op.a)
+        hit = _DECLARATIONS[key] = (program, proc, decl, {})
+    return hit[2], hit[3]
+
+
 def run_procedure(program: ir.Program, proc: ir.Procedure | str, state: dict | None = None,
                   **args) -> tuple[int, dict]:
     """Execute a procedure. `state` (a dict of the controller's fields, numpy arrays and
@@ -532,11 +553,7 @@ def run_procedure(program: ir.Program, proc: ir.Procedure | str, state: dict | N
     shapes = {a.var.name: a.var for a in proc.args}
     shapes.update({v.name: v for v in proc.locals})
     shapes.update({"c." + f.var.name: f.var for f in program.state})
-    decl = ir.Shapes(program, proc)
-    for op in ir.walk(proc.body):
-        if isinstance(op, ir.Choose):
-            decl.aliases[op.dst] = decl.var(op.a)
-    derived: dict = {}
+    decl, derived = _declarations(program, proc)
 
     def dims(op) -> dict:
         """The statement's dimensions by its own shape rule, once per statement and call."""
