@@ -163,15 +163,8 @@ def node_blocks_procedure(program: ir.Program) -> ir.Procedure:
             *(PutRow(B, b, "nd") for B, b in zip(blocks, ("sxa", "sla", "sxb", "slb"))))),
         Call("newton_jacobian", ("sxa", "sla", "ja")), Call("newton_jacobian", ("sxb", "slb", "jb")),
         Return(0))
-    mj = algorithms.jacobian_rows(program)
-    # the sub-interval's ops are ms_sweep's: the seed blocks copied to sx, sl, one call of the
-    # tangent kernel per block (blk), its blocks at the sub-interval's end in da, db (ir.at_point)
-    locals_ = (Var("xs", ("NX",)), Var("ls", ("NX",)),
-               *(Var(v, (n2,)) for v in ("eye", "zero", "sxa", "sla", "sxb", "slb", "sx", "sl", "da", "db")),
-               Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("cs", ("M1", "NU")),
-               *((Var("la", (mj, "NX")), Var("lb", (mj, "NX")), Var("lc", (mj, "NU")))
-                 if algorithms.low_jacobian(program) else ()),
-               Var("nd", (), "int"), Var("seg", (), "int"), Var("blk", (), "int"))
+    # the sub-interval's ops are ms_sweep's: its declarations, as many as the body mentions
+    locals_ = algorithms.common._only_used(algorithms.ms_locals(program), body)
     args = (Arg(Var("node_x", (N, "NX"))), Arg(Var("node_lam", (N, "NX"))), Arg(Var("r", ("NX",))),
             Arg(Var("uref", ("NU",))), *(Arg(Var(B, (N, n2)), "out") for B in blocks),
             Arg(Var("ja", (n2,)), "out"), Arg(Var("jb", (n2,)), "out"))

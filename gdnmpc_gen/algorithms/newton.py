@@ -66,8 +66,7 @@ def low_jacobian(program: ir.Program) -> bool:
 def newton_locals(program: ir.Program) -> tuple[Var, ...]:
     n2 = program.nx * program.nx
     mj = jacobian_rows(program)
-    low = mj != program.series_order + 1
-    jac_series = (Var("ja", (mj, "NX")), Var("jb", (mj, "NX")), Var("jc", (mj, "NU"))) if low else ()
+    jac_series = (Var("ja", (mj, "NX")), Var("jb", (mj, "NX")), Var("jc", (mj, "NU"))) if low_jacobian(program) else ()
     return (Var("xs", NX), Var("ls", NX), Var("sx", (n2,)), Var("sl", (n2,)),
             Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("cs", M1), *jac_series,
             Var("da", (mj, n2)), Var("db", (mj, n2)), Var("dcs", (mj, program.nx * program.nu)),

@@ -9,10 +9,10 @@ node, then a forward pass from dx_0 = 0: O(N NX^3), not a dense (2 NX N)^3 solve
 from __future__ import annotations
 
 from .. import ir
-from ..ir import (Arg, Assign, Axpy, Break, Call, Const, Copy, Dot, Field, Fill, Finite, Flag, GetRow, Horner,
+from ..ir import (Assign, Axpy, Break, Call, Const, Copy, Dot, Field, Fill, Finite, Flag, GetRow, Horner,
                    If, Less, Loop, MatMul, Not, Or, Invoke, Present, Procedure, PutRow, Return, Setting, Solve,
                    Transpose, Var)
-from .common import (M1, NU, NX, _only_used, subroutine)
+from .common import (M1, NU, NX, subroutine)
 from .newton import (COUNTERS, NEWTON_CODES, NORMAL, commit_step, jacobian_rows, low_jacobian, normal_procedure,
                      segment)
 

@@ -650,7 +650,7 @@ def context(program: ir.Program) -> dict:
                 series_kernels=called_series(program),
                 procedures=pr.procedures(), subroutines=pr.procedures(internal=True), golden=gold, tol=gold["tol"],
                 contraction_max=gold["contraction_max"], max_float_factor=gold["max_float_factor"],
-                precision=gold.get("precision"),
+                precision=gold["precision"],
                 ntemps=max(1, program.series.rows), step_stack=step_stack(program),
                 workspace=sum(program.size(f.var) for f in program.state if f.var.name.startswith("work_")),
                 preview=any(p.name == "controller_step_preview" for p in program.procedures))
