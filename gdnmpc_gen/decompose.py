@@ -89,6 +89,51 @@ class Builder:
             self._products[key] = ir.Temp(dst)
         return self._products[key]
 
+    def func(self, kind: str, args: tuple, c: float = 0.0, aux: bool = False) -> tuple[ir.Operand, ...]:
+        """A function statement (hash-consed): its value, and its companion with ``aux``."""
+        key = ("func", kind, c) + tuple(args)
+        if key not in self._products:
+            dst = self._new()
+            second = self._new() if aux else None
+            self.stmts.append(ir.Func(kind, dst, tuple(args), second, c))
+            self._products[key] = (ir.Temp(dst),) + ((ir.Temp(second),) if aux else ())
+        return self._products[key]
+
+    def _quotient(self, num: ir.Operand, den: ir.Operand) -> ir.Operand:
+        return self.func("div", (num, den))[0]
+
+    def _function(self, expr: sp.Expr) -> ir.Operand:
+        """An elementary function of the exact model (docs/exact.md): a libm call in a
+        straight-line kernel, a Taylor-mode recurrence in a series kernel."""
+        name = FUNCTIONS.get(expr.func)
+        if name is None:
+            raise DerivationError(f"the power-series recurrences cannot take the term {expr}")
+        args = [self.operand(a) for a in expr.args]
+        if not self.series:
+            if any(isinstance(a, ir.Const) for a in args):  # (numbers are folded before)
+                raise DerivationError(f"internal: constant argument in {expr}")
+            return self.func(name, tuple(args))[0]
+        if name in ("sin", "cos"):
+            return self.func("sin", (args[0],), aux=True)[name == "cos"]
+        if name in ("sinh", "cosh"):
+            return self.func("sinh", (args[0],), aux=True)[name == "cosh"]
+        if name in ("tan", "tanh"):
+            return self.func(name, (args[0],), aux=True)[0]
+        if name in ("asin", "acos"):
+            w = self.operand(sp.Pow(1 - expr.args[0] ** 2, sp.Rational(-1, 2)))
+            return self.func(name, (args[0], w))[0]
+        if name == "atan":
+            w = self.operand(1 / (1 + expr.args[0] ** 2))
+            return self.func(name, (args[0], w))[0]
+        if name == "atan2":
+            y, x = expr.args
+            r2 = x ** 2 + y ** 2
+            P, N = self.operand(x / r2), self.operand(y / r2)
+            return self.func(name, (args[0], args[1], P, N))[0]
+        if name == "abs":
+            return self.func(name, (args[0], args[0]))[0]
+        return self.func(name, tuple(args))[0]
+
     def operand(self, expr: sp.Expr) -> ir.Operand:
         if self.coefficients is not None:
             expr = self.coefficients.split(expr)
@@ -123,6 +168,12 @@ class Builder:
             if coef != 1:
                 return self.lin(0.0, [(_real(coef), self.operand(rest))])
             factors = rest.args
+            if self.series:  # the exact model: a/b as one quotient recurrence
+                den = [f for f in factors if f.is_Pow and f.exp.is_Integer and f.exp < 0]
+                if den:
+                    num = [f for f in factors if f not in den]
+                    top = self.operand(sp.Mul(*num)) if num else self.lin(1.0, [])
+                    return self._quotient(top, self.operand(sp.Mul(*(f.base ** -f.exp for f in den))))
             acc = self.operand(factors[0])
             for i in range(1, len(factors)):
                 prefix = sp.Mul(*factors[: i + 1], evaluate=False)
@@ -138,6 +189,26 @@ class Builder:
             sq = self.mul(half, half)
             return self.mul(sq, self.operand(expr.base)) if e % 2 else sq
         if expr.is_Pow and expr.exp.is_Integer and expr.exp < 0 and not self.series:
-            # only in the parameter kernel (a rational function of the runtime parameters)
+            # the parameter kernel (a rational function of the runtime parameters), a
+            # quotient of the exact model at a point
             return self.div(ir.Const(1.0), self.operand(sp.Pow(expr.base, -expr.exp)))
+        if expr.is_Pow and expr.exp.is_Integer and expr.exp < 0:
+            return self._quotient(self.lin(1.0, []), self.operand(sp.Pow(expr.base, -expr.exp)))
+        if expr.is_Pow and expr.exp.is_number and expr.exp.is_real:
+            c = _real(expr.exp)
+            if c == 0.5:
+                return self.func("sqrt", (self.operand(expr.base),))[0]
+            return self.func("pow", (self.operand(expr.base),), c=c)[0]
+        if expr.is_Pow and expr.base.is_number and expr.base.is_positive:  # b**y = exp(y log b)
+            return self.operand(sp.exp(expr.exp * sp.log(expr.base)))
+        if isinstance(expr, sp.sign):
+            # d|a|/dx (the exact model's costate): sign(a) = |a|/a, a of one sign
+            return self.operand(sp.Abs(expr.args[0]) / expr.args[0])
+        if isinstance(expr, sp.Function):
+            return self._function(expr)
         raise DerivationError(f"not a polynomial after the Taylor step: {expr}")
+
+
+FUNCTIONS = {sp.sin: "sin", sp.cos: "cos", sp.tan: "tan", sp.exp: "exp", sp.log: "log", sp.sinh: "sinh",
+             sp.cosh: "cosh", sp.tanh: "tanh", sp.asin: "asin", sp.acos: "acos", sp.atan: "atan",
+             sp.atan2: "atan2", sp.Abs: "abs"}

@@ -20,6 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import ir
+from .recurrences import scalar_func, series_func
 
 
 def _value(op: ir.Operand, temps: list, arrays: dict):
@@ -65,6 +66,8 @@ def run_kernel(kernel: ir.Kernel, **inputs) -> dict[str, np.ndarray]:
         elif isinstance(s, ir.Div):
             with np.errstate(divide="ignore", invalid="ignore"):  # IEEE, as C: inf or nan
                 temps[s.dst] = float(np.float64(_value(s.a, temps, arrays)) / _value(s.b, temps, arrays))
+        elif isinstance(s, ir.Func):
+            temps[s.dst] = scalar_func(s.kind, s.c, *(float(_value(a, temps, arrays)) for a in s.args))
         elif isinstance(s, ir.Store):
             outputs[s.arg][s.index] = _value(s.src, temps, arrays)
         else:
@@ -136,7 +139,7 @@ def _series_function(kernel: ir.SeriesKernel):
     if hit is not None and hit[0] is kernel:
         return hit[1:]
     src, names, sizes = _series_source(kernel)
-    env = {"_inf": float("inf"), "_nan": float("nan")}
+    env = {"_inf": float("inf"), "_nan": float("nan"), "_sf": series_func}
     exec(compile(src, f"<interp series {kernel.name}>", "exec"), env)
     entry = (kernel, env["_series"], names, sizes)
     while len(_SERIES_CACHE) >= _SERIES_CACHE_SIZE:
@@ -271,6 +274,16 @@ def _series_source(kernel: ir.SeriesKernel) -> tuple[str, list, list]:
             else:
                 chain(dst, "0.0", [f"{rd(s.a, j)} * {rd(s.b, k - j)}" for j in range(k + 1)])
             cur[("T", kernel.row(s.dst), 0, k)] = dst
+        elif isinstance(s, ir.Func):  # recurrences.series_func, on this order's histories
+            def hist(t):
+                return "[" + ", ".join(cur.get(("T", kernel.row(t), 0, i), "0.0") for i in range(k)) + "]"
+            args = ", ".join("[" + ", ".join(rd(a, i) for i in range(k + 1)) + "]" for a in s.args)
+            dst, aux = new(), new()
+            emit(f"{dst}, {aux} = _sf({s.kind!r}, {_lit(s.c)}, {k}, {hist(s.dst)}, "
+                 f"{hist(s.aux) if s.aux is not None else 'None'}, [{args}])")
+            cur[("T", kernel.row(s.dst), 0, k)] = dst
+            if s.aux is not None:
+                cur[("T", kernel.row(s.aux), 0, k)] = aux
         elif isinstance(s, ir.Rate):
             if k < M:
                 dst = new()

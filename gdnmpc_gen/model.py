@@ -144,6 +144,8 @@ class Model:
     # Runtime parameters (spec order): (name, symbol p<i> standing for it in F, G, Q, R,
     # Q_f, spec value). Empty when every parameter is a compile-time constant.
     runtime: tuple[tuple[str, sp.Symbol, float], ...] = ()
+    # expansion: exact (docs/exact.md): F, G as they are, no Taylor step (taylor_order 0)
+    exact: bool = False
 
     def at(self, values: dict[str, float] | None = None) -> "Model":
         """This model with its runtime parameters replaced by numbers (the spec's values,

@@ -133,13 +133,16 @@ def derive_tracking(model: Model, F: sp.ImmutableMatrix, G: sp.ImmutableMatrix) 
     u_star = tuple(ur[j] - sum((R_inv[j, l] * GT_lam[l] for l in range(m)), sp.Integer(0))
                    for j in range(m))
     dH_du = [sp.expand(sp.diff(H, uj)) for uj in u]
+    # the exact model's costate: the derivative as SymPy writes it (products of shared
+    # pieces the lowering hash-conses), never expanded (docs/exact.md)
+    expand = (lambda e: e) if model.exact else sp.expand
     at_star = dict(zip(u, u_star))
     if any(sp.expand(d.xreplace(at_star)) != 0 for d in dH_du):  # a derivation bug otherwise
         raise AssertionError("dH/du != 0 at u*")
     xdot = tuple(sp.diff(H, li) for li in lam)
     # -dH/dx with the quadratic term written Q (x - r) unexpanded in r, so r enters the
     # recurrences only through sums (kernel parameters are constant series in a Lin)
-    lamdot = tuple(sp.expand(-(Q * E)[i]) - sp.expand(sp.diff((L.T * (F + G * U))[0, 0], x[i]))
+    lamdot = tuple(sp.expand(-(Q * E)[i]) - expand(sp.diff((L.T * (F + G * U))[0, 0], x[i]))
                    for i in range(n))
     return Tracking(x=x, lam=lam, u=u, r=r, u_ref=ur, G=sp.ImmutableMatrix(G),
                     Q=sp.ImmutableMatrix(Q), R_inv=R_inv, Q_f=sp.ImmutableMatrix(model.Q_f), H=H,

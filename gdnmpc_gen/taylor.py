@@ -154,8 +154,11 @@ def taylor_polynomial(expr: sp.Expr, xs, x_bar, order: int, params=frozenset()) 
 
 
 def expand_model(model: Model) -> tuple[sp.ImmutableMatrix, sp.ImmutableMatrix]:
-    """F~, G~ of the model; a non-analytic entry is a SpecError naming its spec key."""
+    """F~, G~ of the model; a non-analytic entry is a SpecError naming its spec key. With
+    `expansion: exact` F and G themselves (constants as numbers, docs/exact.md)."""
     xs = model.x
+    if model.exact:
+        return (sp.ImmutableMatrix(model.F.applyfunc(numeric)), sp.ImmutableMatrix(model.G.applyfunc(numeric)))
 
     def one(expr, *entry):
         try:

@@ -170,6 +170,8 @@ class SeriesStatements:
                 lines.append(f["Lin"].format(dst=s.dst, expr=lin_expr(s, self._op, self.lit), real=real))
             elif isinstance(s, (ir.Mul, ir.Div)):
                 lines.append(f[type(s).__name__].format(dst=s.dst, a=self._op(s.a), b=self._op(s.b), real=real))
+            elif isinstance(s, ir.Func):
+                lines.append(f["Func"].format(dst=s.dst, call=self.func_call(s), real=real))
             elif isinstance(s, ir.Store):
                 lines.append(f["Store"].format(arg=s.arg, index=s.index, src=self._op(s.src)))
             else:
@@ -188,12 +190,24 @@ class SeriesStatements:
                 lines += self.s_square(k, s)
             elif isinstance(s, ir.Mul):
                 lines += self.s_mul(k, s)
+            elif isinstance(s, ir.Func):
+                lines += self.s_func(k, s, "k")
             elif isinstance(s, ir.Rate):
                 lines += self.s_rate(k, s, rate[s.arg])
             elif isinstance(s, ir.Store):
                 width = next(t.shape[1] for t in k.outputs if t.name == s.arg)
                 lines += self.s_store(k, s, width)
         return "\n".join(indent + line for line in (lines or self.empty))
+
+
+def funcs_used(kernels) -> set:
+    """(kind, series?) of every live function statement of `kernels` (the helpers and
+    libm calls the printers add)."""
+    out = set()
+    for k in kernels:
+        stmts = sum(series_live(k), []) if isinstance(k, ir.SeriesKernel) else live_body(k.body, (ir.Store,))
+        out |= {(s.kind, isinstance(k, ir.SeriesKernel)) for s in stmts if isinstance(s, ir.Func)}
+    return out
 
 
 def lin_expr(s: ir.Lin, operand: Callable, lit: Callable, const: str | None = None) -> str:
@@ -218,7 +232,7 @@ def used_args(stmts) -> set[str]:
     names = set()
     for s in stmts:
         ops = [src for _, src in s.terms] if isinstance(s, ir.Lin) else \
-            [s.a, s.b] if isinstance(s, (ir.Mul, ir.Div)) else [s.src]
+            [s.a, s.b] if isinstance(s, (ir.Mul, ir.Div)) else list(s.args) if isinstance(s, ir.Func) else [s.src]
         names.update(o.arg for o in ops if isinstance(o, ir.Elem))
     return names
 

@@ -41,9 +41,16 @@ UNROLL_TERMS = 4000
 FILL_ZEROS = 8
 
 
+#: The C helper of each series function kind (CPrinter.func_helpers).
+FUNC_HELPER = {"div": "div", "pow": "pow", "sqrt": "pow", "exp": "exp", "log": "log", "sin": "sin",
+               "sinh": "sin", "tan": "tan", "tanh": "tan", "asin": "int", "acos": "int", "atan": "int",
+               "atan2": "atan2", "abs": "abs"}
+
+
 class CPrinter(SeriesStatements):
     line_formats = {"Lin": "const {real} t{dst} = {expr};", "Mul": "const {real} t{dst} = {a} * {b};",
-                    "Div": "const {real} t{dst} = {a} / {b};", "Store": "{arg}[{index}] = {src};"}
+                    "Div": "const {real} t{dst} = {a} / {b};", "Store": "{arg}[{index}] = {src};",
+                    "Func": "const {real} t{dst} = {call};"}
 
     def __init__(self, program: ir.Program):
         self.program = program
@@ -171,7 +178,7 @@ class CPrinter(SeriesStatements):
             if p.body == k.body and p.final == k.final and p.inputs == k.inputs[:len(p.inputs)] \
                     and p.outputs == k.outputs[:len(p.outputs)] and p.series == k.series[:len(p.series)] \
                     and k.slots[:p.ntemps] == p.slots \
-                    and any(isinstance(st, (ir.Lin, ir.Mul)) for st in series_live(p)[0]):
+                    and any(isinstance(st, (ir.Lin, ir.Mul, ir.Func)) for st in series_live(p)[0]):
                 return p
         return None
 
@@ -202,6 +209,89 @@ class CPrinter(SeriesStatements):
 
     def s_mul(self, k, s):
         return [f"s[{k.row(s.dst)}][k] = {self.p}_cauchy({self._ptr(k, s.a)}, {self._ptr(k, s.b)}, k);"]
+
+    def func_call(self, s: ir.Func) -> str:
+        """A libm call of a straight-line kernel (expansion: exact), cast to the real type."""
+        args = [self._op(a) for a in s.args]
+        name = {"abs": "fabs"}.get(s.kind, s.kind)
+        if s.kind == "pow":
+            args.append(self.lit(s.c))
+        return f"({self.real}){name}({', '.join(args)})"
+
+    def s_func(self, k, s, idx):
+        """A series function: its helper (func_helpers) writes coefficient idx of its row
+        (and of its companion's)."""
+        rows = [f"s[{k.row(s.dst)}]"] + ([f"s[{k.row(s.aux)}]"] if s.aux is not None else [])
+        args = rows + [self._ptr(k, a) for a in s.args]
+        if s.kind in ("pow", "sqrt"):
+            args.append(self.lit(0.5 if s.kind == "sqrt" else s.c))
+        flag = {"sqrt": "1", "pow": "0", "sinh": "1", "sin": "0", "tanh": "1", "tan": "0",
+                "asin": "0", "acos": "1", "atan": "2"}.get(s.kind)
+        if flag is not None:
+            args.append(flag)
+        return [f"{self.p}_sf_{FUNC_HELPER[s.kind]}({', '.join(args)}, {idx});"]
+
+    def func_helpers(self, kernels) -> str:
+        """The Taylor-mode recurrences of the series functions some kernel calls (docs/exact.md),
+        summed in recurrences.series_func's order (interp's arithmetic, bit for bit)."""
+        from . import funcs_used
+        used = {FUNC_HELPER[kind] for kind, series in funcs_used(kernels) if series}
+        R, P, p = self.real, self.P, self.p
+        z = f"{P}_R(0.0)"
+        src = {
+            "div": [f"static void {p}_sf_div({R} *q, const {R} *a, int sa, const {R} *b, int sb, int k)", "{",
+                    f"    {R} acc;", "    int j;", "    if (k == 0) {", "        q[0] = a[0] / b[0];",
+                    "        return;", "    }", "    acc = a[k * sa];", "    for (j = 1; j <= k; ++j) {",
+                    "        acc = acc - b[j * sb] * q[k - j];", "    }", "    q[k] = acc / b[0];", "}"],
+            "pow": [f"static void {p}_sf_pow({R} *q, const {R} *a, int sa, {R} c, int root, int k)", "{",
+                    f"    {R} acc = {z};", "    int j;", "    if (k == 0) {",
+                    f"        q[0] = root ? ({R})sqrt(a[0]) : ({R})pow(a[0], c);", "        return;", "    }",
+                    "    for (j = 0; j < k; ++j) {",
+                    f"        acc = acc + (c * ({R})(k - j) - ({R})j) * a[(k - j) * sa] * q[j];", "    }",
+                    f"    q[k] = acc / (({R})k * a[0]);", "}"],
+            "exp": [f"static void {p}_sf_exp({R} *q, const {R} *a, int sa, int k)", "{",
+                    f"    {R} acc = {z};", "    int j;", "    if (k == 0) {", f"        q[0] = ({R})exp(a[0]);",
+                    "        return;", "    }", "    for (j = 1; j <= k; ++j) {",
+                    f"        acc = acc + ({R})j * a[j * sa] * q[k - j];", "    }", f"    q[k] = acc / ({R})k;", "}"],
+            "log": [f"static void {p}_sf_log({R} *q, const {R} *a, int sa, int k)", "{",
+                    f"    {R} acc = {z};", "    int j;", "    if (k == 0) {", f"        q[0] = ({R})log(a[0]);",
+                    "        return;", "    }", "    for (j = 1; j < k; ++j) {",
+                    f"        acc = acc + ({R})j * q[j] * a[(k - j) * sa];", "    }",
+                    f"    q[k] = (a[k * sa] - acc / ({R})k) / a[0];", "}"],
+            "sin": [f"static void {p}_sf_sin({R} *q, {R} *r, const {R} *a, int sa, int hyp, int k)", "{",
+                    f"    {R} acs = {z}, acc = {z};", "    int j;", "    if (k == 0) {",
+                    f"        q[0] = hyp ? ({R})sinh(a[0]) : ({R})sin(a[0]);",
+                    f"        r[0] = hyp ? ({R})cosh(a[0]) : ({R})cos(a[0]);", "        return;", "    }",
+                    "    for (j = 1; j <= k; ++j) {", f"        acs = acs + ({R})j * a[j * sa] * r[k - j];",
+                    f"        acc = acc + ({R})j * a[j * sa] * q[k - j];", "    }", f"    q[k] = acs / ({R})k;",
+                    f"    r[k] = hyp ? acc / ({R})k : -acc / ({R})k;", "}"],
+            "tan": [f"static void {p}_sf_tan({R} *q, {R} *r, const {R} *a, int sa, int hyp, int k)", "{",
+                    f"    {R} acc = {z};", "    int j;", "    if (k == 0) {",
+                    f"        q[0] = hyp ? ({R})tanh(a[0]) : ({R})tan(a[0]);",
+                    f"        r[0] = hyp ? {P}_R(1.0) - q[0] * q[0] : {P}_R(1.0) + q[0] * q[0];", "        return;",
+                    "    }", "    for (j = 1; j <= k; ++j) {", f"        acc = acc + ({R})j * a[j * sa] * r[k - j];",
+                    "    }", f"    q[k] = acc / ({R})k;", f"    acc = {z};", "    for (j = 0; j <= k; ++j) {",
+                    "        acc = acc + q[j] * q[k - j];", "    }", "    r[k] = hyp ? -acc : acc;", "}"],
+            "int": [f"static void {p}_sf_int({R} *q, const {R} *a, int sa, const {R} *w, int sw, int kind, int k)",
+                    "{", f"    {R} acc = {z};", "    int j;", "    if (k == 0) {",
+                    f"        q[0] = kind == 0 ? ({R})asin(a[0]) : kind == 1 ? ({R})acos(a[0]) : ({R})atan(a[0]);",
+                    "        return;", "    }", "    for (j = 1; j <= k; ++j) {",
+                    f"        acc = acc + ({R})j * a[j * sa] * w[(k - j) * sw];", "    }",
+                    f"    q[k] = kind == 1 ? -acc / ({R})k : acc / ({R})k;", "}"],
+            "atan2": [f"static void {p}_sf_atan2({R} *q, const {R} *y, int sy, const {R} *x, int sx, "
+                      f"const {R} *pp, int sp, const {R} *nn, int sn, int k)", "{", f"    {R} acc = {z};",
+                      "    int j;", "    if (k == 0) {", f"        q[0] = ({R})atan2(y[0], x[0]);", "        return;",
+                      "    }", "    for (j = 1; j <= k; ++j) {",
+                      f"        acc = acc + ({R})j * (y[j * sy] * pp[(k - j) * sp] - x[j * sx] * nn[(k - j) * sn]);",
+                      "    }", f"    q[k] = acc / ({R})k;", "}"],
+            "abs": [f"static void {p}_sf_abs({R} *q, const {R} *a, int sa, const {R} *b, int sb, int k)", "{",
+                    f"    q[k] = a[0] < {z} ? -b[k * sb] : b[k * sb];", "    (void)sa;", "}"],
+        }
+        out = []
+        for name in ("div", "pow", "exp", "log", "sin", "tan", "int", "atan2", "abs"):
+            if name in used:
+                out += [f"/* coefficient k of a series {name} (docs/exact.md) */"] + src[name] + [""]
+        return "\n".join(out)
 
     def series_helpers(self, kernels) -> str:
         """The Cauchy product and square of the compact form, each once (a statement is then
@@ -275,7 +365,7 @@ class CPrinter(SeriesStatements):
         live = sum(series_live(k), [])
         primal = self.shared_primal(k)
         lines = [self.series_signature(k, order if rows else ""), "{"]
-        if any(isinstance(s, (ir.Lin, ir.Mul)) for s in live) and not rows:
+        if any(isinstance(s, (ir.Lin, ir.Mul, ir.Func)) for s in live) and not rows:
             nt = f"{P}_SERIES_NTEMPS" if k is self.program.series else str(max(1, k.rows))
             lines.append(f"    {self.real} s[{nt}][{order} + 1];")
             lines += [f"    {self.real} {k.local(v.name)}[({order} + 1) * {v.size // k.dirs}];"
@@ -354,6 +444,8 @@ class CPrinter(SeriesStatements):
                 elif isinstance(st, ir.Mul):
                     terms = [f"{op(st.a, j)} * {op(st.b, order - j)}" for j in range(order + 1)]
                     lines.append(f"{ind}s[{k.row(st.dst)}][{order}] = {' + '.join(terms)};")
+                elif isinstance(st, ir.Func):
+                    lines += [ind + line for line in self.s_func(k, st, str(order))]
                 elif isinstance(st, ir.Rate):
                     v = rate[st.arg]
                     arr, width = k.operands()[v.name]

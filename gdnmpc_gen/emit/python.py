@@ -12,14 +12,15 @@ import inspect
 
 from .. import interp, ir
 from ..errors import EmitError
-from . import SeriesStatements, Target, called_series, float_literal, header_lines, lin_expr, live_body, series_parts, used_args
+from . import (SeriesStatements, Target, called_series, float_literal, funcs_used, header_lines, lin_expr, live_body,
+               series_parts, used_args)
 from ..selftest import theta0
 from .proc import ProcPrinter, walk
 
 
 class PyPrinter(SeriesStatements):
     line_formats = {"Lin": "t{dst} = {expr}", "Mul": "t{dst} = {a} * {b}", "Div": "t{dst} = _div({a}, {b})",
-                    "Store": "_{arg}[{index}] = {src}"}
+                    "Store": "_{arg}[{index}] = {src}", "Func": "t{dst} = {call}"}
 
     def __init__(self, program: ir.Program):
         self.program = program
@@ -103,6 +104,26 @@ class PyPrinter(SeriesStatements):
 
     def s_mul(self, k, s):
         return [f"s[{k.row(s.dst)}, k] = np.dot({self._sop(k, s.a, ':k + 1')}, {self._sop(k, s.b, 'k::-1')})"]
+
+    def func_call(self, s: ir.Func) -> str:
+        """A function of a straight-line kernel (expansion: exact): recurrences.scalar_func."""
+        return f"_scalar_func({s.kind!r}, {self.lit(s.c)}, {', '.join(self._op(a) for a in s.args)})"
+
+    def _view(self, k, op) -> str:
+        """A series operand's coefficients as a 1-D view (the helpers index it by order)."""
+        if isinstance(op, ir.Temp):
+            return f"s[{k.row(op.id)}]"
+        arr = k.operands()[op.arg][0]
+        return f"{arr}[:, {self._dir(k, op.arg)}{op.index}]"
+
+    def s_func(self, k, s, idx):
+        """recurrences.series_func (interp's arithmetic) on the histories."""
+        aux = f"s[{k.row(s.aux)}]" if s.aux is not None else "None"
+        call = (f"_sf({s.kind!r}, {self.lit(s.c)}, {idx}, s[{k.row(s.dst)}], {aux}, "
+                f"[{', '.join(self._view(k, a) for a in s.args)}])")
+        if s.aux is None:
+            return [f"s[{k.row(s.dst)}, {idx}] = {call}[0]"]
+        return [f"s[{k.row(s.dst)}, {idx}], s[{k.row(s.aux)}, {idx}] = {call}"]
 
     def s_rate(self, k, s, v):
         arr = k.operands()[v.name][0]
@@ -377,6 +398,14 @@ def _helper_source(fn, name: str) -> str:
 PROJECT_BOX = _helper_source(interp.project_box, "_project_box")
 
 
+def _func_helpers() -> str:
+    """recurrences.py's functions for a module with function statements (expansion: exact)."""
+    from .. import recurrences
+    src = "\n\n".join(inspect.getsource(f) for f in (recurrences.scalar_func, recurrences.series_func, recurrences._q))
+    src = src.replace("def series_func(", "def _sf(").replace("scalar_func(", "_scalar_func(")
+    return "import math\n\n_INF, _NAN = float(\"inf\"), float(\"nan\")\n\n\n" + src
+
+
 def context(program: ir.Program) -> dict:
     pr = PyPrinter(program)
     ops = [op for p in program.procedures for op in walk(p.body)]
@@ -386,7 +415,8 @@ def context(program: ir.Program) -> dict:
                 kernels=[k for k in program.kernels if isinstance(k, ir.Kernel)],
                 series_kernels=called_series(program),
                 procedures=pr.procedures(), needs_solve=box or any(isinstance(op, ir.Solve) for op in ops),
-                helpers=PROJECT_BOX if box else "",
+                helpers="\n\n".join(h for h in (PROJECT_BOX if box else "",
+                                                  _func_helpers() if funcs_used([program.series, *program.kernels]) else "") if h),
                 limits=program.limits,
                 x_bar=tuple(program.x_bar) if program.x_bar else (0.0,) * program.nx,
                 pk=", parameters=None" if program.parameters else "",

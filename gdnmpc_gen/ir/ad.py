@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from .kernel import (_operands, Elem, Lin, Mul, Operand, Rate, SeriesKernel, SeriesVar, Stmt, Store, Temp,
+from .kernel import (_operands, Elem, Func, Lin, Mul, Operand, Rate, SeriesKernel, SeriesVar, Stmt, Store, Temp,
     Tensor, verify)
 from .passes import (_closure, allocate, compact, live)
 
@@ -83,13 +83,15 @@ def tangent(kernel: SeriesKernel, name: str, directions: int = 1, fused: bool = 
                 tan[s.dst] = Temp(t)
             else:
                 tan[s.dst] = None
+        elif isinstance(s, Func):
+            _func_tangent(s, d, tan, dbody, new)
         elif isinstance(s, Rate):
             src = d(s.src)
             dbody.append(Rate("d" + s.arg, s.index, src if src is not None else zero()))
         elif isinstance(s, Store):
             src = d(s.src)
             dbody.append(Store("d" + s.arg, s.index, src if src is not None else zero()))
-    body = tuple(kernel.body) if fused else tuple(s for s in kernel.body if isinstance(s, (Lin, Mul)))
+    body = tuple(kernel.body) if fused else tuple(s for s in kernel.body if isinstance(s, (Lin, Mul, Func)))
     dfinal = tuple(live(dbody, (Store,)))
     read = {op.id for s in dfinal for op in _operands(s) if isinstance(op, Temp)}
     final = tuple(_closure(body, read, set(kernel.final) if fused else set()))
@@ -116,6 +118,65 @@ def tangent(kernel: SeriesKernel, name: str, directions: int = 1, fused: bool = 
     k = allocate(k)
     verify(k)
     return k
+
+
+def _func_tangent(s: Func, d, tan: dict, dbody: list, new) -> None:
+    """The tangent of a function statement over the primal series (docs/exact.md): Mul,
+    Lin and quotients only, e.g. d sin a = cos a da, d(a/b) = (da - q db)/b."""
+    def emit(stmt_of):
+        t = new()
+        dbody.append(stmt_of(t))
+        return Temp(t)
+
+    def mul(x, dy):
+        return None if dy is None else emit(lambda t: Mul(t, x, dy))
+
+    def lin(*terms):
+        kept = tuple((c, o) for c, o in terms if o is not None)
+        if not kept:
+            return None
+        if len(kept) == 1 and kept[0][0] == 1.0:
+            return kept[0][1]
+        return emit(lambda t: Lin(t, 0.0, kept))
+
+    def quot(num, den):
+        return None if num is None else emit(lambda t: Func("div", t, (num, den)))
+
+    a = s.args[0]
+    da = d(a)
+    me, aux = Temp(s.dst), (Temp(s.aux) if s.aux is not None else None)
+    k = s.kind
+    if k == "div":
+        dq = quot(lin((1.0, da), (-1.0, mul(me, d(s.args[1])))), s.args[1])
+    elif k == "pow":
+        dq = lin((s.c, quot(mul(me, da), a)))
+    elif k == "sqrt":
+        dq = lin((0.5, quot(da, me)))
+    elif k == "exp":
+        dq = mul(me, da)
+    elif k == "log":
+        dq = quot(da, a)
+    elif k == "sin":
+        dq = mul(aux, da)
+        tan[s.aux] = lin((-1.0, mul(me, da)))
+    elif k == "sinh":
+        dq = mul(aux, da)
+        tan[s.aux] = mul(me, da)
+    elif k in ("tan", "tanh"):
+        dq = mul(aux, da)
+        tan[s.aux] = lin((2.0 if k == "tan" else -2.0, mul(me, dq)))
+    elif k in ("asin", "atan"):
+        dq = mul(s.args[1], da)
+    elif k == "acos":
+        dq = lin((-1.0, mul(s.args[1], da)))
+    elif k == "atan2":
+        dq = lin((1.0, mul(s.args[2], da)), (-1.0, mul(s.args[3], d(s.args[1]))))
+    elif k == "abs":
+        db = d(s.args[1])
+        dq = None if db is None else emit(lambda t: Func("abs", t, (a, db)))
+    else:  # pragma: no cover - verify refuses an unknown kind
+        raise ValueError(f"no tangent rule for {k}")
+    tan[s.dst] = dq
 
 
 def at_point(kernel: SeriesKernel, t: float) -> SeriesKernel:

@@ -84,10 +84,42 @@ class Rate:
     src: Operand
 
 
-Stmt = Union[Lin, Mul, Div, Store, Rate]
+@dataclass(frozen=True)
+class Func:
+    """dst = kind(args): an elementary function of the exact model (``expansion: exact``,
+    docs/exact.md). In a straight-line kernel a libm call (c: the exponent of "pow"). In a
+    series kernel a Taylor-mode recurrence: coefficient k from coefficients 0..k of the
+    operands and 0..k-1 of its own, and for the coupled kinds (SERIES_AUX) of ``aux``, a
+    second temporary the statement writes alongside (cos for sin, cosh for sinh, 1 + t^2
+    for tan, 1 - t^2 for tanh). Series arities: SERIES_FUNCS; straight-line: SCALAR_FUNCS."""
+    kind: str
+    dst: int
+    args: tuple
+    aux: int | None = None
+    c: float = 0.0
 
 
-DEFS = (Lin, Mul, Div)  # statements that define a temporary
+#: Series kinds and their operands: asin/acos/atan integrate w a' (w = their derivative,
+#: lowered before them), atan2(y, x) integrates y' P - x' N with P = x/(x^2+y^2), N = y/(..),
+#: abs(a, b) is sign(a_0) b (|a| = abs(a, a); its tangent abs(a, da)).
+SERIES_FUNCS = {"div": 2, "pow": 1, "sqrt": 1, "exp": 1, "log": 1, "sin": 1, "sinh": 1, "tan": 1,
+                "tanh": 1, "asin": 2, "acos": 2, "atan": 2, "atan2": 4, "abs": 2}
+SERIES_AUX = ("sin", "sinh", "tan", "tanh")
+SCALAR_FUNCS = {"pow": 1, "sqrt": 1, "exp": 1, "log": 1, "sin": 1, "cos": 1, "tan": 1, "sinh": 1,
+                "cosh": 1, "tanh": 1, "asin": 1, "acos": 1, "atan": 1, "atan2": 2, "abs": 1}
+
+
+Stmt = Union[Lin, Mul, Div, Func, Store, Rate]
+
+
+DEFS = (Lin, Mul, Div, Func)  # statements that define a temporary
+
+
+def defines(stmt: Stmt) -> tuple[int, ...]:
+    """The temporaries a statement writes (a coupled Func writes two)."""
+    if isinstance(stmt, Func):
+        return (stmt.dst,) if stmt.aux is None else (stmt.dst, stmt.aux)
+    return (stmt.dst,) if isinstance(stmt, DEFS) else ()
 
 
 def numbers(stmt: Stmt) -> list[float]:
@@ -96,8 +128,9 @@ def numbers(stmt: Stmt) -> list[float]:
     if isinstance(stmt, Lin):
         return [stmt.const] + [c for c, _ in stmt.terms] + \
             [o.value for _, o in stmt.terms if isinstance(o, Const)]
-    ops = (stmt.a, stmt.b) if isinstance(stmt, (Mul, Div)) else (stmt.src,)
-    return [o.value for o in ops if isinstance(o, Const)]
+    ops = (stmt.a, stmt.b) if isinstance(stmt, (Mul, Div)) else stmt.args if isinstance(stmt, Func) \
+        else (stmt.src,)
+    return [o.value for o in ops if isinstance(o, Const)] + ([stmt.c] if isinstance(stmt, Func) else [])
 
 
 #: The role of the runtime-parameter coefficients, wherever they appear (a kernel's input,
@@ -276,6 +309,8 @@ def _operands(stmt: Stmt) -> tuple[Operand, ...]:
         return tuple(src for _, src in stmt.terms)
     if isinstance(stmt, (Mul, Div)):
         return (stmt.a, stmt.b)
+    if isinstance(stmt, Func):
+        return tuple(stmt.args)
     return (stmt.src,)
 
 
@@ -342,10 +377,16 @@ def verify(kernel: Kernel | SeriesKernel) -> None:
                                      "belong in Lin.const)")
             if isinstance(stmt, Div) and isinstance(kernel, SeriesKernel):
                 raise ValueError(f"{kernel.name}: Div in a series kernel")
+            if isinstance(stmt, Func):
+                table = SERIES_FUNCS if isinstance(kernel, SeriesKernel) else SCALAR_FUNCS
+                coupled = isinstance(kernel, SeriesKernel) and stmt.kind in SERIES_AUX
+                if table.get(stmt.kind) != len(stmt.args) or (stmt.aux is not None) != coupled:
+                    raise ValueError(f"{kernel.name}: bad function statement {stmt}")
             if isinstance(stmt, DEFS):
-                if stmt.dst in defined or not 0 <= stmt.dst < kernel.ntemps:
-                    raise ValueError(f"{kernel.name}: temp {stmt.dst} defined twice or out of range")
-                defined.add(stmt.dst)
+                for t in defines(stmt):
+                    if t in defined or not 0 <= t < kernel.ntemps:
+                        raise ValueError(f"{kernel.name}: temp {t} defined twice or out of range")
+                    defined.add(t)
             elif isinstance(stmt, Store):
                 if stmt.arg not in outputs or stmt.index in written[stmt.arg]:
                     raise ValueError(f"{kernel.name}: bad or repeated store {stmt.arg}[{stmt.index}]")
@@ -367,8 +408,8 @@ def verify(kernel: Kernel | SeriesKernel) -> None:
         if not set(kernel.final) <= set(kernel.body) or not set(kernel.dfinal) <= set(kernel.dbody):
             raise ValueError(f"{kernel.name}: final must be a sub-list of body (dfinal of dbody)")
         # at k = M only final runs: what dfinal reads of the body must be in it
-        fin = {s.dst for s in kernel.final if isinstance(s, DEFS)}
-        own = {s.dst for s in kernel.dbody if isinstance(s, DEFS)}
+        fin = {t for s in kernel.final for t in defines(s)}
+        own = {t for s in kernel.dbody for t in defines(s)}
         for s in kernel.dfinal:
             for op in _operands(s):
                 if isinstance(op, Temp) and op.id not in own and op.id not in fin:
@@ -386,6 +427,9 @@ def _reads(kernel: SeriesKernel, s: Stmt, k: int):
         if any(isinstance(o, Elem) and o.arg in scal for o in (s.a, s.b)):
             return [(o.id, k) for o in (s.a, s.b) if isinstance(o, Temp)]
         return [(o.id, i) for o in (s.a, s.b) if isinstance(o, Temp) for i in range(k + 1)]
+    if isinstance(s, Func):  # the operands' history and its own (coefficients below k)
+        return [(o.id, i) for o in s.args if isinstance(o, Temp) for i in range(k + 1)] + \
+            [(t, i) for t in defines(s) for i in range(k)]
     return [(o.id, k) for o in _operands(s) if isinstance(o, Temp)]
 
 
@@ -403,8 +447,8 @@ def check_slots(kernel: SeriesKernel) -> None:
                 if cell.get((slot[t], i)) != t:
                     raise ValueError(f"{kernel.name}: slots: temp {t} coefficient {i} (row {slot[t]}) "
                                      f"overwritten before its read at order {k}")
-            if isinstance(s, DEFS):
-                cell[(slot[s.dst], k)] = s.dst
+            for t in defines(s):
+                cell[(slot[t], k)] = t
 
     M = kernel.order
     for k in range(M + 1):
@@ -420,10 +464,23 @@ def _lin_flops(stmt: Lin) -> int:
     return mults + max(adds, 0)
 
 
+def func_flops(s: Func, k: int) -> int:
+    """Operations of a series Func at order k (a libm call at k = 0 counts as one): its
+    recurrence's products and sums (docs/exact.md)."""
+    if k == 0:
+        return 2 if s.aux is not None else 1
+    if s.kind == "abs":
+        return 1
+    per = {"div": 2, "pow": 6, "sqrt": 6, "exp": 3, "log": 3, "sin": 6, "sinh": 6, "tan": 5, "tanh": 5,
+           "asin": 3, "acos": 3, "atan": 3, "atan2": 6}[s.kind]
+    return per * k + 2
+
+
 def flops(kernel: Kernel | SeriesKernel) -> int:
-    """Floating-point operations of one call (multiplications and additions)."""
+    """Floating-point operations of one call (multiplications and additions; a libm call
+    counts as one)."""
     if isinstance(kernel, Kernel):
-        return sum(_lin_flops(s) if isinstance(s, Lin) else 1 if isinstance(s, (Mul, Div)) else 0
+        return sum(_lin_flops(s) if isinstance(s, Lin) else 1 if isinstance(s, (Mul, Div, Func)) else 0
                    for s in kernel.body)
     scal = {t.name for t in kernel.scalars()}
 
@@ -444,6 +501,8 @@ def flops(kernel: Kernel | SeriesKernel) -> int:
                         total += 2 * h + (2 if k % 2 == 0 else 0)
                     else:
                         total += 2 * k + 1
+                elif isinstance(s, Func):
+                    total += func_flops(s, k)
                 elif isinstance(s, Rate) and k < kernel.order:
                     total += 1
         return total

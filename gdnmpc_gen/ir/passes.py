@@ -6,8 +6,8 @@ from __future__ import annotations
 import dataclasses
 import heapq
 
-from .kernel import (_lin_flops, _operands, DEFS, Elem, Lin, Mul, Operand, Rate, SeriesKernel, Stmt, Store,
-    Temp)
+from .kernel import (_lin_flops, _operands, DEFS, Elem, Func, Lin, Mul, Operand, Rate, SeriesKernel, Stmt, Store,
+    Temp, defines)
 
 
 def _uses(stmts) -> dict[int, int]:
@@ -50,7 +50,7 @@ def live(stmts, roots: tuple[type, ...] = (Store, Rate)) -> list[Stmt]:
     need: set[int] = set()
     keep: list[Stmt] = []
     for s in reversed(stmts):
-        if isinstance(s, DEFS) and s.dst not in need:
+        if isinstance(s, DEFS) and not need.intersection(defines(s)):
             continue
         if not isinstance(s, DEFS) and not isinstance(s, roots):
             continue
@@ -69,11 +69,12 @@ def compact(stmts: tuple[Stmt, ...], *extra: tuple[Stmt, ...]) -> tuple[int, tup
 
     `extra` are sub-lists of `stmts` (a SeriesKernel's `final`) renamed the same way.
     Returns (ntemps, stmts, *extra)."""
-    alive = {s.dst for s in live(stmts) if isinstance(s, DEFS)}
+    alive = {t for s in live(stmts) for t in defines(s)}
     new: dict[int, int] = {}
     for s in stmts:
         if isinstance(s, DEFS) and s.dst in alive:
-            new[s.dst] = len(new)
+            for t in defines(s):
+                new[t] = len(new)
 
     def rewrite(seq):
         res = []
@@ -83,6 +84,9 @@ def compact(stmts: tuple[Stmt, ...], *extra: tuple[Stmt, ...]) -> tuple[int, tup
                     continue
                 if isinstance(s, Lin):
                     s = Lin(new[s.dst], s.const, tuple((c, _rename(op, new)) for c, op in s.terms))
+                elif isinstance(s, Func):
+                    s = Func(s.kind, new[s.dst], tuple(_rename(op, new) for op in s.args),
+                             None if s.aux is None else new[s.aux], s.c)
                 else:
                     s = type(s)(new[s.dst], _rename(s.a, new), _rename(s.b, new))
             elif isinstance(s, Store):
@@ -120,7 +124,7 @@ def _closure(stmts, need: set[int], roots) -> list[Stmt]:
     program order."""
     keep: list[Stmt] = []
     for s in reversed(stmts):
-        if s in roots or (isinstance(s, DEFS) and s.dst in need):
+        if s in roots or need.intersection(defines(s)):
             keep.append(s)
             need |= {op.id for op in _operands(s) if isinstance(op, Temp)}
     keep.reverse()
@@ -150,6 +154,9 @@ def allocate(kernel: SeriesKernel) -> SeriesKernel:
                     in_d.add(op.id)
         if isinstance(s, Mul) and not any(isinstance(o, Elem) and o.arg in scal for o in (s.a, s.b)):
             hist.update(o.id for o in (s.a, s.b) if isinstance(o, Temp))
+        if isinstance(s, Func):  # a recurrence reads its operands' history and its own
+            hist.update(o.id for o in s.args if isinstance(o, Temp))
+            hist.update(defines(s))
     slots = [0] * kernel.ntemps  # (an id never defined keeps row 0: it is never read)
     free: list[int] = []
     active: list[tuple[int, int]] = []
@@ -159,17 +166,17 @@ def allocate(kernel: SeriesKernel) -> SeriesKernel:
             continue
         while active and active[0][0] < pos:
             heapq.heappush(free, heapq.heappop(active)[1])
-        t = s.dst
-        if pos < nb and t in in_d:
-            stop = end
-        elif t in hist:
-            stop = nb - 1 if pos < nb else end
-        else:
-            stop = last.get(t, pos)
-        if free:
-            row = heapq.heappop(free)
-        else:
-            row, rows = rows, rows + 1
-        slots[t] = row
-        heapq.heappush(active, (stop, row))
+        for t in defines(s):
+            if pos < nb and t in in_d:
+                stop = end
+            elif t in hist:
+                stop = nb - 1 if pos < nb else end
+            else:
+                stop = last.get(t, pos)
+            if free:
+                row = heapq.heappop(free)
+            else:
+                row, rows = rows, rows + 1
+            slots[t] = row
+            heapq.heappush(active, (stop, row))
     return dataclasses.replace(kernel, slots=tuple(slots))

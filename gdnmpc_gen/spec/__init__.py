@@ -89,8 +89,9 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
     for k in REQUIRED_TOP:
         if k not in top:
             raise ctx.error(k, root, f"missing required key {k!r}")
+    exact = _exact(ctx, top)
     sections = {k: ctx.mapping(top[k][1], k, SECTION_KEYS[k])
-                for k in SECTION_KEYS if k in top and k != "dynamics"}
+                for k in SECTION_KEYS if k in top and k != "dynamics" and not (k == "expansion" and exact)}
 
     # name and description
     nnode = top["name"][1]
@@ -202,9 +203,15 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
     u_ref = _u_ref(ctx, cost, m, params, params_sym if runtime else None)
 
     # expansion and series
-    ex = sections["expansion"]
-    _require(ctx, top, "expansion", ex)
-    N = _int_key(ctx, ex, "expansion.order")
+    ex = {} if exact else sections["expansion"]
+    if not exact:
+        _require(ctx, top, "expansion", ex)
+    N = 0 if exact else _int_key(ctx, ex, "expansion.order")
+    if exact and runtime:
+        raise ctx.error("expansion", top["expansion"][1], "expansion: exact does not take runtime "
+                        "parameters yet (make them constants, or use the Taylor expansion)")
+    if exact:
+        _exact_terms(filename, F, G, origins)
     if "point" in ex:
         pts = ctx.sequence(ex["point"][1], "expansion.point", n, "numbers (one per state)")
         x_bar = tuple(_constant(ctx, nd, f"expansion.point[{i}]", params)[0]
@@ -238,4 +245,40 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
         parameters=tuple(params_float.items()),
         F=F, G=G, Q=Q, R=R, Q_f=Q_f, taylor_order=N, x_bar=x_bar, series_order=M,
         controller=controller, validation=validation, u_ref=u_ref, dynamics_ast=dyn_ast,
-        origins=origins, runtime=runtime, limits=limits)
+        origins=origins, runtime=runtime, limits=limits, exact=exact)
+
+
+def _exact(ctx: _Ctx, top) -> bool:
+    """`expansion: exact` (the string in place of the mapping): no Taylor step."""
+    if "expansion" not in top or not isinstance(top["expansion"][1], yaml.ScalarNode):
+        return False
+    node = top["expansion"][1]
+    if node.tag != "tag:yaml.org,2002:str" or node.value != "exact":
+        raise ctx.error("expansion", node, f"expansion must be a mapping (order, point) or the word "
+                        f"exact, not {node.value!r}")
+    return True
+
+
+def _exact_terms(filename: str, F, G, origins) -> None:
+    """Every term of the exact model must have a Taylor-mode recurrence (docs/exact.md):
+    the first one that has none is a SpecError naming its key."""
+    from ..decompose import FUNCTIONS
+    where = dict(origins)
+    entries = [(("F", i), F[i]) for i in range(F.rows)]
+    entries += [(("G", i, j), G[i, j]) for i in range(G.rows) for j in range(G.cols)]
+    for entry, e in entries:
+        for node in sp.preorder_traversal(e):
+            bad = None
+            if isinstance(node, sp.Function) and node.func not in FUNCTIONS:
+                bad = node
+            elif isinstance(node, (sp.Piecewise, sp.Min, sp.Max)) or node.has(sp.zoo, sp.nan, sp.I, sp.oo):
+                bad = node
+            elif node.is_Pow and not node.exp.is_number and not (node.base.is_number and node.base.is_positive):
+                bad = node
+            if bad is not None:
+                o = where.get(entry)
+                raise SpecError(f"expansion: exact: the power-series recurrences cannot take the term "
+                                f"{bad} (functions: + - * /, constant powers, sqrt, exp, log, sin, cos, "
+                                "tan, sinh, cosh, tanh, asin, acos, atan, atan2, abs; docs/exact.md)",
+                                file=filename, key=o.key if o else f"dynamics.{entry[0]}",
+                                line=o.line if o else None)
