@@ -745,7 +745,8 @@ def context(program: ir.Program) -> dict:
                 precision=gold["precision"],
                 ntemps=max(1, program.series.rows), step_stack=step_stack(program),
                 workspace=sum(program.size(f.var) for f in program.state if f.var.name.startswith("work_")),
-                preview=any(p.name == "controller_step_preview" for p in program.procedures))
+                preview=any(p.name == "controller_step_preview" for p in program.procedures),
+                libm=program.taylor_order == 0)
 
 
 TARGET = Target("c", context, (

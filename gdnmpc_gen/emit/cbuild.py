@@ -63,7 +63,7 @@ def run_selftest(c_dir, name: str, cc: str = "gcc", use_float: bool = False,
         shutil.rmtree(work)
     shutil.copytree(c_dir, work)
     flags = list(STRICT_FLAGS) + ([f"-D{name.upper()}_USE_FLOAT"] if use_float else [])
-    _run([cc, *flags, f"{name}.c", f"test_{name}.c", "-o", f"test_{name}"], work)
+    _run([cc, *flags, f"{name}.c", f"test_{name}.c", "-o", f"test_{name}", "-lm"], work)
     proc = subprocess.run([str(work / f"test_{name}")], cwd=work, capture_output=True, text=True,
                           timeout=300)
     if proc.returncode != 0:

@@ -230,6 +230,8 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
     controller = ControllerSettings(**values)
 
     validation = _validation(ctx, sections.get("validation", {}), n, params, params_ast)
+    if exact and validation.reference is not None:
+        x_bar = _reference_start(validation.reference, params) or x_bar
     limits = (_constraints(ctx, sections["constraints"], inputs, params, params_sym)
               if "constraints" in top else None)
     if limits is not None and values["algorithm"] == "newton":
@@ -257,6 +259,18 @@ def _exact(ctx: _Ctx, top) -> bool:
         raise ctx.error("expansion", node, f"expansion must be a mapping (order, point) or the word "
                         f"exact, not {node.value!r}")
     return True
+
+
+def _reference_start(reference, params) -> tuple | None:
+    """validation.reference at t = 0: where the self-test and validate sample the exact
+    model (it has no expansion point; zeros would be outside a model such as the tanks')."""
+    env = {k: sp.sympify(v) for k, v in params.items()}
+    env["t"] = sp.Integer(0)
+    try:
+        vals = tuple(expr.to_sympy(a, env) for a in reference)
+    except Exception:  # noqa: BLE001 - a reference this cannot evaluate: the zeros stay
+        return None
+    return vals if all(v.is_real and v.is_finite for v in vals) else None
 
 
 def _exact_terms(filename: str, F, G, origins) -> None:
