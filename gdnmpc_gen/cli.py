@@ -39,6 +39,7 @@ cost:
 expansion:
   order: 3                    # N: Taylor order of F and G (1..12)
   point: [0, 0]               # x-bar: expansion point; default zeros
+# expansion: exact            # or no Taylor step: the series of F, G themselves (docs/exact.md)
 series:
   order: 6                    # M: power-series terms (1..40)
 controller:

@@ -102,7 +102,8 @@ KEYS: tuple[Key, ...] = (
         "default identity"),
     Key("cost.u_ref", "const_list", "algorithm newton: the input R penalises u about, m "
         "numbers or expressions of parameters (e.g. a hover thrust); default zeros"),
-    Key("expansion", "section", "the Taylor expansion of F and G", required=True),
+    Key("expansion", "section", "the Taylor expansion of F and G, or the word exact (no Taylor "
+        "step: the series of F and G themselves, docs/exact.md)", required=True),
     Key("expansion.order", "integer", "N, total Taylor degree of F and G", required=True,
         lo=1, hi=MAX_TAYLOR_ORDER, label="expansion.order (N)", hint=" (N, the Taylor order)"),
     Key("expansion.point", "const_list", "x-bar, n numbers; default zeros"),

@@ -1,0 +1,38 @@
+# acados' getting-started pendulum on a cart (examples/acados_python/getting_started,
+# pendulum_model.py): cart position p, pole angle theta (theta = 0 upright, pi hanging),
+# their rates; one force F on the cart. M = 1 kg cart, m = 0.1 kg pole mass, l = 0.8 m,
+# g = 9.81. The accelerations divide by the mass matrix's determinant
+# M + m - m cos(theta)^2, which no Taylor cubic follows through a swing: the spec is
+# compiled with the exact model (issue 19; Q = 2 diag(1e3, 1e3, 1e-2, 1e-2), R = 2e-2,
+# T = 1 s, Ts = 50 ms as acados' closed-loop example).
+name: pendulum_cart_acados
+states: [p, theta, v, omega]
+inputs: [F]
+parameters:
+  M: 1.0
+  m: 0.1
+  l: 0.8
+  g: 9.81
+definitions:
+  den: M + m - m*cos(theta)**2
+dynamics:
+  f:
+    - v
+    - omega
+    - (-m*l*sin(theta)*omega**2 + m*g*cos(theta)*sin(theta) + F) / den
+    - (-m*l*cos(theta)*sin(theta)*omega**2 + F*cos(theta) + (M + m)*g*sin(theta)) / (l*den)
+cost:
+  Q: [2000, 2000, 0.02, 0.02]
+  R: [0.04]
+expansion: exact
+series:
+  order: 10
+controller:
+  sample_time: 0.05
+  step_size: 1
+  algorithm: newton
+  horizon: 1.0
+  terminal: weight
+validation:
+  radius: [0.1, 0.3, 0.1, 0.3]
+  duration: 1.0
