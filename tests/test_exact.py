@@ -186,6 +186,11 @@ SERIES_SPECS = [REPO / "specs" / f for f in ("damped_pendulum.yaml", "coupled_ta
                                             "pendulum_cart_acados.yaml")]
 
 
+#: The hexacopter's 50 ms sub-interval at its M = 6 is a truncation error of 3e-4 here (its
+#: Q on the positions and R = 0.01 make the costate fast; 9e-9 at M = 12): compared at M = 16
+SERIES_ORDER = {"hexacopter_newton": 16}
+
+
 def horner(coef: np.ndarray, t: float) -> np.ndarray:
     acc = np.zeros(coef.shape[1])
     for k in range(coef.shape[0] - 1, -1, -1):
@@ -195,24 +200,42 @@ def horner(coef: np.ndarray, t: float) -> np.ndarray:
 
 @pytest.mark.parametrize("path", SERIES_SPECS, ids=[p.stem for p in SERIES_SPECS])
 def test_exact_series_matches_cvodes(path):
-    """The exact PMP system's series over one sub-interval (Ts; T/K for newton) against
-    cvodes (abstol = reltol = 1e-14) on CasADi's own PMP of the exact F, G: <= 1e-10."""
+    """The exact PMP system's series over one sub-interval against cvodes (abstol = reltol
+    = 1e-14) on CasADi's own PMP of the exact F, G (validate/reference.py): <= 1e-10.
+    Algorithms 1-3: the PMP kernel over Ts from costates of 0.1; newton: its tracking
+    kernel over T/K about the reference x-bar and the spec's u_ref, from costates of
+    0.01 R (inputs 0.01 off u_ref: where its Newton steps run)."""
     text = path.read_text() if path == ACADOS else exact_text(path)
+    if path.stem in SERIES_ORDER:
+        text = re.sub(r"^series:\n  order: \d+", f"series:\n  order: {SERIES_ORDER[path.stem]}", text, flags=re.M)
     m = spec_mod.load_spec_text(text, str(path))
     prog = program_mod.build(m)
-    h = float(dict(prog.settings).get("sub_interval", m.controller.sample_time))
-    sh = Shooter(System.from_model(m), abstol=1e-14, reltol=1e-14)
-    rng = np.random.default_rng(7)
+    newton = m.controller.algorithm == "newton"
+    h = float(dict(prog.settings)["sub_interval"]) if newton else float(m.controller.sample_time)
+    system = System.from_model(m)
     xb = np.array([float(v) for v in m.x_bar])
+    u_ref = np.array([float(v) for v in (m.u_ref or (0,) * m.nu)])
+    if newton:
+        sh = TrackingShooter(system, xb, u_ref, m.controller.terminal, abstol=1e-14, reltol=1e-14)
+        kern = prog.kernel("newton_series")
+    else:
+        sh = Shooter(system, abstol=1e-14, reltol=1e-14)
+    rng = np.random.default_rng(7)
     worst = 0.0
     for _ in range(3):
         x0 = xb + np.asarray(m.validation.radius) * rng.uniform(-1, 1, m.nx)
-        lam0 = rng.uniform(-1, 1, m.nx) * 0.1
-        out = interp.run_series(prog.series, x0, lam0)
-        xs, ls = horner(out["a"], h), horner(out["b"], h)
-        xr, lr = sh.flow(x0, lam0, h)
-        ref = np.concatenate([xr, lr])
-        worst = max(worst, float(np.max(np.abs(np.concatenate([xs, ls]) - ref)) / max(1.0, np.max(np.abs(ref)))))
+        if newton:
+            lam0 = rng.uniform(-1, 1, m.nx) * 0.01 * float(np.max(np.abs(np.asarray(m.R, dtype=float))))
+            out = interp.run_series(kern, x0=x0, lam0=lam0, r=xb, uref=u_ref)
+            zr, _ = sh.flow(x0, lam0, h)
+            ref = np.asarray(zr)
+        else:
+            lam0 = rng.uniform(-1, 1, m.nx) * 0.1
+            out = interp.run_series(prog.series, x0, lam0)
+            ref = np.concatenate(sh.flow(x0, lam0, h))
+        got = np.concatenate([horner(out["a"], h), horner(out["b"], h)])
+        worst = max(worst, float(np.max(np.abs(got - ref)) / max(1.0, np.max(np.abs(ref)))))
+    print(f"{path.stem}: h = {h:g} s, M = {m.series_order}: {worst:.3g}")
     assert worst <= 1e-10, worst
 
 

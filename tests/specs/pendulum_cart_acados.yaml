@@ -26,13 +26,15 @@ cost:
   R: [0.04]
 expansion: exact
 series:
-  order: 10
+  order: 18              # Q = 2000 makes the costate the fast series: at M = 10 the 50 ms
+                         # sub-interval's series is off cvodes by 2e-7, at 18 by 3e-12
 controller:
   sample_time: 0.05
   step_size: 1
   algorithm: newton
   horizon: 1.0
   terminal: weight
+  intervals: 20           # h = Ts = 50 ms (the plan would take 11 at M = 18: 91 ms, 3e-7 off cvodes)
 validation:
   radius: [0.1, 0.3, 0.1, 0.3]
   duration: 1.0
