@@ -89,8 +89,9 @@ def _kind(key: spec.Key) -> dict[str, Any]:
         req = [s.name for s in sub if s.required]
         if req:
             out["required"] = req
-        if key.path == "expansion":  # or the word exact (docs/exact.md)
-            return {"anyOf": [out, {"const": "exact"}]}
+        if key.path == "expansion":  # or the word exact (docs/exact.md); the object keywords
+            del out["type"]          # apply to a mapping only
+            out["anyOf"] = [{"type": "object"}, {"const": "exact"}]
         if key.path == "dynamics":   # the loader's "either f, or F and G" (spec._dynamics)
             out["oneOf"] = [
                 {"required": ["f"], "not": {"anyOf": [{"required": ["F"]},

@@ -243,12 +243,12 @@ def test_exact_series_matches_cvodes(path):
 
 def test_newton_closed_loop_through_a_large_angle_matches_casadi():
     """pendulum_newton with the exact model, from theta = 1.6 rad to its 0.3 rad set-point:
-    the generated controller (4 warm-started Newton steps per sample) against a loop that
+    the generated controller (20 warm-started Newton steps per sample: converged) against a loop that
     solves the same exact TPBVP with CasADi each sample, on the same cvodes plant. The
     order-5 Taylor model about 0 gets sin(1.6) wrong by 1e-2: its loop leaves the exact one."""
     from ir_fixtures import load_module
     path = REPO / "specs" / "pendulum_newton.yaml"
-    extra = "  newton_iterations: 4\n"
+    extra = "  newton_iterations: 20\n"
     mod_e = load_module(compiled_exact(path, extra) / "python" / "pendulum_newton.py")
     mod_t = load_module(buildcache.compiled(path, path.read_text().replace("controller:\n", "controller:\n" + extra, 1))
                         / "python" / "pendulum_newton.py")
@@ -261,16 +261,22 @@ def test_newton_closed_loop_through_a_large_angle_matches_casadi():
     plant = plant_integrator(sysm, float(m.controller.sample_time))
     x_ref, x_e, x_t = (np.array([1.6, 0.0]) for _ in range(3))
     ce, ct = mod_e.Controller(), mod_t.Controller()
+    ts = np.linspace(0.0, float(m.controller.sample_time), 21)
+    simpson = np.array([1.0] + [4.0 if i % 2 else 2.0 for i in range(1, 20)] + [1.0]) / 60.0
     lam = None
     dev_e = dev_t = 0.0
     for _ in range(60):
         lam, _ = ref.solve(x_ref, T_h, lam_guess=lam, segments=8, tol=1e-12)
-        u_ref_loop = np.asarray(ref.u_fun(x_ref, lam)).reshape(-1)
+        # the applied input: u(t)'s mean over the sample (docs/newton.md), by Simpson's rule
+        us = [np.asarray(ref.u_fun(z[:2], z[2:])).reshape(-1)
+              for z in (ref.flow(x_ref, lam, t)[0] if t > 0 else np.concatenate([x_ref, lam]) for t in ts)]
+        u_ref_loop = sum(w * u for w, u in zip(simpson, us))
         x_ref = plant(x_ref, u_ref_loop)
         x_e = plant(x_e, np.asarray(ce.step(x_e, r), dtype=float))
         x_t = plant(x_t, np.asarray(ct.step(x_t, r), dtype=float))
         dev_e = max(dev_e, float(np.max(np.abs(x_e - x_ref))))
         dev_t = max(dev_t, float(np.max(np.abs(x_t - x_ref))))
+    print(f"closed loop: max deviation exact {dev_e:.3g}, Taylor {dev_t:.3g}, final theta {x_ref[0]:.4f}")
     assert abs(x_ref[0] - 0.3) < 0.1       # the reference loop got near its set-point
     assert dev_e <= 1e-6, dev_e
     assert dev_t >= 1e-3, dev_t
