@@ -30,6 +30,9 @@ TPBVP_ITERATIONS = 200000   # Algorithm 1 at the safe step size, to a 1e-9 relat
 AGREEMENT_ITERATIONS = 500  # offline_init iterations compared between C and Python
 
 
+#: The series of the exact model against cvodes over Ts (issue 19): no truncation to allow for
+EXACT_SERIES_TOLERANCE = 1e-10
+
 DEFAULT_TOLERANCES = {
     "model": 1e-4,          # max |F~ - F|, |G~ - G| over the region / max(1, |F|, |G|)
     "series": 1e-9,         # generated series vs CasADi on the truncated PMP system, at Ts
@@ -115,9 +118,11 @@ class Context:
         self.radius = np.array(m.validation.radius, dtype=float)
         self.exact = System.from_model(m)
         # expansion: exact: the controller's model is the exact one (no truncation to check)
-        self.trunc = self.exact if getattr(m, "exact", False) else self.exact.truncated(self.x_bar, int(m.taylor_order))
-        self.sh_exact = Shooter(self.exact)
-        self.sh_trunc = Shooter(self.trunc)
+        exact = getattr(m, "exact", False)
+        self.trunc = self.exact if exact else self.exact.truncated(self.x_bar, int(m.taylor_order))
+        # with the exact model the series is compared at 1e-10 (docs/exact.md): cvodes tighter
+        self.sh_exact = Shooter(self.exact, abstol=1e-14, reltol=1e-14) if exact else Shooter(self.exact)
+        self.sh_trunc = self.sh_exact if exact else Shooter(self.trunc)
         self.rng = np.random.default_rng(self.seed)
         probe = self.x_bar + self.radius * self.rng.uniform(-1, 1, (8, self.exact.n))
         self.on_sphere = bool(np.linalg.norm(self.x_bar) > 0 and self.exact.preserves_norm(probe))
@@ -180,6 +185,8 @@ class Context:
 
     def tol(self, check: str) -> float:
         default = DEFAULT_TOLERANCES[check]
+        if check == "series" and getattr(self.model, "exact", False):
+            default = EXACT_SERIES_TOLERANCE
         if default is None:
             default = float(np.max(self.radius))
         return float(self.model.validation.tolerance(check, default))
