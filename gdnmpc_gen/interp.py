@@ -42,6 +42,12 @@ def dot(a, b, start: float = 0.0) -> float:
     return acc
 
 
+def _ieee_div(a, b):
+    """a / b in IEEE arithmetic, as C: inf or nan instead of ZeroDivisionError."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return float(np.float64(a) / np.float64(b))
+
+
 def run_kernel(kernel: ir.Kernel, **inputs) -> dict[str, np.ndarray]:
     arrays = {t.name: np.asarray(inputs[t.name], dtype=float).reshape(-1) for t in kernel.inputs}
     outputs = {t.name: np.full(t.size, np.nan) for t in kernel.outputs}

@@ -398,12 +398,13 @@ def _helper_source(fn, name: str) -> str:
 PROJECT_BOX = _helper_source(interp.project_box, "_project_box")
 
 
-def _func_helpers() -> str:
+def _func_helpers(program) -> str:
     """recurrences.py's functions for a module with function statements (expansion: exact)."""
     from .. import recurrences
     src = "\n\n".join(inspect.getsource(f) for f in (recurrences.scalar_func, recurrences.series_func, recurrences._q))
     src = src.replace("def series_func(", "def _sf(").replace("scalar_func(", "_scalar_func(")
-    return "import math\n\n_INF, _NAN = float(\"inf\"), float(\"nan\")\n\n\n" + src
+    div = "" if program.parameters else "\n\n\n" + inspect.getsource(interp._ieee_div).replace("def _ieee_div(", "def _div(", 1)
+    return "import math\n\n_INF, _NAN = float(\"inf\"), float(\"nan\")\n\n\n" + src + div
 
 
 def context(program: ir.Program) -> dict:
@@ -416,7 +417,7 @@ def context(program: ir.Program) -> dict:
                 series_kernels=called_series(program),
                 procedures=pr.procedures(), needs_solve=box or any(isinstance(op, ir.Solve) for op in ops),
                 helpers="\n\n".join(h for h in (PROJECT_BOX if box else "",
-                                                  _func_helpers() if funcs_used([program.series, *program.kernels]) else "") if h),
+                                                  _func_helpers(program) if funcs_used([program.series, *program.kernels]) else "") if h),
                 limits=program.limits,
                 x_bar=tuple(program.x_bar) if program.x_bar else (0.0,) * program.nx,
                 pk=", parameters=None" if program.parameters else "",

@@ -26,8 +26,10 @@ cost:
   R: [0.04]
 expansion: exact
 series:
-  order: 18              # Q = 2000 makes the costate the fast series: at M = 10 the 50 ms
+  order: 24              # Q = 2000 makes the costate the fast series: at M = 10 the 50 ms
                          # sub-interval's series is off cvodes by 2e-7, at 18 by 3e-12
+                         # near x-bar; along the TPBVP solution (|lam| ~ 100) M = 18 leaves lam0
+                         # 1e-6 off CasADi's, M = 26 1.6e-9 (newton_tpbvp asks 1e-8)
 controller:
   sample_time: 0.05
   step_size: 1
