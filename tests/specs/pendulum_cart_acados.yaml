@@ -29,7 +29,9 @@ series:
   order: 24              # Q = 2000 makes the costate the fast series: at M = 10 the 50 ms
                          # sub-interval's series is off cvodes by 2e-7, at 18 by 3e-12
                          # near x-bar; along the TPBVP solution (|lam| ~ 100) M = 18 leaves lam0
-                         # 1e-6 off CasADi's, M = 26 1.6e-9 (newton_tpbvp asks 1e-8)
+                         # 1e-6 off CasADi's multiple shooting, M = 26 1.6e-9. validate's
+                         # newton_tpbvp still reports a miss: it re-integrates the horizon in one
+                         # cvodes run (rho T = 19: a 1e-12 error grows by exp(19) = 2e8)
 controller:
   sample_time: 0.05
   step_size: 1
