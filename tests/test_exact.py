@@ -280,3 +280,20 @@ def test_newton_closed_loop_through_a_large_angle_matches_casadi():
     assert abs(x_ref[0] - 0.3) < 0.1       # the reference loop got near its set-point
     assert dev_e <= 1e-6, dev_e
     assert dev_t >= 1e-3, dev_t
+
+
+def test_verify_refuses_malformed_function_statements():
+    """Arity, the companion of a coupled kind, and a constant input as a series operand."""
+    good = one_state_kernel(sp.sin(X) + 1 / (2 + X))
+    f = next(s for s in good.body if isinstance(s, ir.Func) and s.kind == "sin")
+    import dataclasses
+    for bad in (dataclasses.replace(f, aux=None), dataclasses.replace(f, args=f.args * 2),
+                dataclasses.replace(f, kind="cos")):
+        k = dataclasses.replace(good, body=tuple(bad if s is f else s for s in good.body), final=(), slots=())
+        with pytest.raises(ValueError, match="bad function statement"):
+            ir.verify(k)
+    k = dataclasses.replace(good, inputs=good.inputs + (ir.Tensor("theta", (1,)),), final=(), slots=(),
+                            body=tuple(dataclasses.replace(f, args=(ir.Elem("theta", 0),)) if s is f else s
+                                       for s in good.body))
+    with pytest.raises(ValueError, match="constant input"):
+        ir.verify(k)

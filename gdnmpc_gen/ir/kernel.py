@@ -382,6 +382,10 @@ def verify(kernel: Kernel | SeriesKernel) -> None:
                 coupled = isinstance(kernel, SeriesKernel) and stmt.kind in SERIES_AUX
                 if table.get(stmt.kind) != len(stmt.args) or (stmt.aux is not None) != coupled:
                     raise ValueError(f"{kernel.name}: bad function statement {stmt}")
+                if isinstance(kernel, SeriesKernel) and any(
+                        isinstance(o, Elem) and o.arg in {t.name for t in kernel.scalars()} for o in stmt.args):
+                    raise ValueError(f"{kernel.name}: function of a constant input {stmt} (its helpers "
+                                     "read series)")
             if isinstance(stmt, DEFS):
                 for t in defines(stmt):
                     if t in defined or not 0 <= t < kernel.ntemps:
