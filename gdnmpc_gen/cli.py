@@ -81,7 +81,7 @@ def check(spec: Path) -> None:
     ndefs = len((m.dynamics_ast or {}).get("definitions") or {})
     defs = f"{ndefs} definition{'s' if ndefs != 1 else ''}, " if ndefs else ""
     click.echo(f"{spec}: ok: {m.name}: {m.nx} states, {m.nu} inputs, "
-               f"{len(m.parameters)} parameters, {defs}dynamics {form}, N={m.taylor_order}, "
+               f"{len(m.parameters)} parameters, {defs}dynamics {form}, {'exact model' if m.exact else f'N={m.taylor_order}'}, "
                f"M={m.series_order}, Ts={m.controller.sample_time:g} s, "
                f"algorithm {m.controller.algorithm}")
     mu = float(m.controller.step_size)
