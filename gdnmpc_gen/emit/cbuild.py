@@ -24,9 +24,9 @@ from ..errors import EmitError
 STRICT_FLAGS = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2")
 
 
-def _run(cmd: list[str], cwd: Path) -> subprocess.CompletedProcess:
+def _run(cmd: list[str], cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
     try:
-        proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=300)
+        proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout)
     except FileNotFoundError as e:
         raise EmitError(f"compiler not found: {cmd[0]}") from e
     if proc.returncode != 0 or proc.stderr.strip():
@@ -35,10 +35,11 @@ def _run(cmd: list[str], cwd: Path) -> subprocess.CompletedProcess:
 
 
 def build_shared(c_dir, name: str, cc: str = "gcc", use_float: bool = False,
-                 workdir=None, opt: str = "-O2") -> ctypes.CDLL:
+                 workdir=None, opt: str = "-O2", timeout: float = 300) -> ctypes.CDLL:
     """Compile DIR/c/<name>.c to a shared library in workdir (a fresh temp dir if None)
     and load it. Any compiler output at all (a warning) is an EmitError. `opt` replaces
-    -O2 (the hexacopter's 1.4 MB source takes gcc -O2 minutes, -O0 seconds)."""
+    -O2 (the hexacopter's 1.4 MB source takes gcc -O2 minutes, -O0 seconds). A compiler
+    still running after `timeout` seconds is stopped: subprocess.TimeoutExpired."""
     c_dir = Path(c_dir)
     workdir = Path(workdir).resolve() if workdir is not None else Path(tempfile.mkdtemp(prefix="gdnmpc-c-"))
     workdir.mkdir(parents=True, exist_ok=True)
@@ -48,7 +49,7 @@ def build_shared(c_dir, name: str, cc: str = "gcc", use_float: bool = False,
     if use_float:
         cmd.append(f"-D{name.upper()}_USE_FLOAT")
     cmd += [str((c_dir / f"{name}.c").resolve()), "-o", str(out)]
-    _run(cmd, workdir)
+    _run(cmd, workdir, timeout)
     return ctypes.CDLL(str(out))
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
+import subprocess
 import sys
 import tempfile
 import time
@@ -53,12 +54,15 @@ def _compile(spec_path, out: Path, *, timeout: float) -> bool:
     return True
 
 
-def _out_of_budget(model, budget: float, t0: float, *, as_json, junit, report_dir) -> int:
-    """Compiling took the whole budget (stopped, or finished past it): one failed row that
-    says so, exit 1."""
+def _out_of_budget(model, budget: float, t0: float, *, as_json, junit, report_dir, stage: str = "compile") -> int:
+    """Compiling (or building the C) took the whole budget (stopped, or finished past it):
+    one failed row, cut short, that says so, exit 1. The table's totals still print."""
     from . import checks, report
-    results = [checks.result("compile", float("inf"), budget, False, figures={"timed_out": True, "budget_s": budget},
-                             note=f"timed out: compiling the spec did not finish within validation.budget = "
+    at, what = {"compile": ("the compile", "compiling the spec"),
+                "build": ("the C build", "building the generated C")}[stage]
+    results = [checks.result(stage, float("nan"), budget, False, figures={"timed_out": True, "budget_s": budget,
+                                                                           "cut_short_at": at},
+                             note=f"budget: cut short at {at}: {what} did not finish within validation.budget = "
                                   f"{budget:g} s (the whole validate's); no check was run")]
     doc = report.summary(model, results, seconds=time.perf_counter() - t0)
     if junit is not None:
@@ -150,8 +154,12 @@ def command(spec_path, *, as_json: bool = False, report_dir=None, seed=None, sam
         try:
             from ..emit.cbuild import CModule, build_shared
             lib = build_shared(gen / "c", model.name, cc="gcc", use_float=False,
-                               workdir=Path(tmp) / "build")
+                               workdir=Path(tmp) / "build", timeout=max(1.0, t0 + budget - time.perf_counter()))
             c_mod = CModule(lib, gen / "c", model.name)
+        except subprocess.TimeoutExpired:  # the compiler ran past the whole budget
+            say.done()
+            return _out_of_budget(model, budget, t0, as_json=as_json, junit=junit, report_dir=report_dir,
+                                  stage="build")
         except (GdnmpcError, OSError, AttributeError, KeyError) as e:
             c_err = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         if py is None:

@@ -28,6 +28,7 @@ from .context import *  # noqa: F401,F403 - the checks' names, as before the spl
 from .offline import *  # noqa: F401,F403 - the checks' names, as before the split
 from .closed_loop import *  # noqa: F401,F403 - the checks' names, as before the split
 from .parameter_checks import *  # noqa: F401,F403 - the checks' names, as before the split
+from .budget import CheckTimedOut, Watchdog, cut_short, is_cut_short
 
 
 CHECKS = (("model", check_model), ("series", check_series), ("tpbvp", check_tpbvp),
@@ -84,7 +85,8 @@ def run_all(ctx: Context, *, end: float | None = None) -> list[dict]:
     (`end`, a perf_counter time, when the caller has already spent some of it compiling;
     else now + budget), each in its share (WEIGHTS). Whatever the generated code (a black
     box) raises is that check's failure, with the error as its note, so one bad check never
-    hides the others; a check past its share reports `timed out` with what it was doing."""
+    hides the others. A check stops at its deadline (it polls it; budget.Watchdog stops a
+    call that does not return): its row is cut short (budget.cut_short), FAIL, exit 1."""
     out: list[dict] = []
     budget = float(ctx.model.validation.budget)
     if end is None:
@@ -95,23 +97,47 @@ def run_all(ctx: Context, *, end: float | None = None) -> list[dict]:
         t0 = time.perf_counter()
         ctx.deadline, ctx.doing = check_deadlines(t0, end, weights, i), ""
         share = ctx.deadline - t0
+        dog = Watchdog(ctx.deadline, lambda: ctx.doing, protected=(run_all.__code__,))
         try:
-            with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-                r = fn(ctx)  # broken code overflowing is a figure, not a warning
+            if weights[i] > 0.0 and share <= 0.0:
+                raise CheckTimedOut("its start (no time left)")
+            try:
+                dog.arm()
+                with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+                    r = fn(ctx)  # broken code overflowing is a figure, not a warning
+            finally:
+                dog.disarm()
         except CheckTimedOut as e:
-            r = result(name, math.inf, DEFAULT_TOLERANCES.get(name) or 0.0, False,
-                       figures={"timed_out": True, "budget_s": budget, "share_s": share},
-                       note=f"timed out after its {share:.3g} s share of validation.budget = {budget:g} s "
-                            f"(the whole validate's); it was at: {e}")
+            r = cut_short(result(name, math.nan, DEFAULT_TOLERANCES.get(name) or 0.0, False), str(e))
         except Exception as e:  # noqa: BLE001 - reported as a failed check, not swallowed
             r = result(name, math.inf, DEFAULT_TOLERANCES.get(name) or 0.0, False,
                        note=f"{type(e).__name__}: {e}")
+            if dog.fired:  # the watchdog's interrupt, surfaced by CasADi as its own error
+                r = cut_short(r, ctx.doing or "a call stopped by the watchdog")
         finally:
             ctx.deadline = None
-        for rr in (r if isinstance(r, list) else [r]):
+        rows = r if isinstance(r, list) else [r]
+        for rr in rows:
+            if dog.fired and not is_cut_short(rr):
+                # the watchdog stopped a call the check then took for a failure of its own
+                # (CasADi reports the interrupt as a RuntimeError): its rows are cut short
+                cut_short(rr, ctx.doing or "a call stopped by the watchdog")
+            if is_cut_short(rr):
+                _share_note(rr, share, budget)
             rr["seconds"] = round(time.perf_counter() - t0, 3)
             out.append(rr)
     return out
+
+
+def _share_note(row: dict, share: float, budget: float) -> None:
+    """The share and the budget in a cut-short row's figures and note (once)."""
+    row["figures"].setdefault("budget_s", budget)
+    row["figures"].setdefault("share_s", max(0.0, share))
+    text = (f"past its {max(0.0, share):.3g} s share of validation.budget = {budget:g} s "
+            "(the whole validate's)")
+    if text not in row["note"]:
+        head, sep, rest = row["note"].partition("; ")
+        row["note"] = f"{head}, {text}" + (sep + rest if sep else "")
 
 
 def step_size_guidance(ctx: Context) -> dict:

@@ -9,6 +9,7 @@ from .limits import bound_figures, input_bounds
 from .nmpc import NMPC, tracking_cost
 from ..conditioning import chain_factor
 from .reference import TrackingShooter, plant_grid_integrator, plant_integrator
+from .budget import CheckTimedOut, cut_short
 from .context import (Context, DIVERGED, TAIL, is_newton, result)
 
 
@@ -241,12 +242,15 @@ def check_closed_loop(ctx: Context) -> dict:
       nmpc.tracking_cost) is at most that many times the NMPC's.
 
     Ours and the two do-nothing runs of every start come first, within the check's share
-    of the budget (past it: timed out); the NMPC baseline then gets what is left, split
-    over the starts, and a baseline run that does not finish in it is cut short and its
+    of the budget: a start of ours that does not finish in it, or one that would not fit,
+    cuts the check short (budget.cut_short: FAIL, the starts run still reported). The NMPC
+    baseline then gets what is left, split over the starts (IPOPT's max_wall_time stops a
+    solve there), and a baseline run that does not finish in it is cut short and its
     ratios reported as not measured (None): a comparison, never a verdict on ours, unless
-    `closed_loop_nmpc` is set. The figure is the worst tail/start error ratio over the starts."""
+    `closed_loop_nmpc` is set (then it cuts the check short). The figure is the worst tail/start error ratio over the starts."""
     Ts = ctx.Ts
     steps = max(1, int(round(float(ctx.model.validation.duration) / Ts)))
+    ctx.tick("closed loop, setting up (the reference, the NMPC)")
     mpc = NMPC.for_model(ctx.model, ctx.exact)
     N = mpc.N
     track, ref_kind = ctx.reference()
@@ -282,6 +286,12 @@ def check_closed_loop(ctx: Context) -> dict:
             t0 = time.perf_counter()
             try:
                 code, u = policy(k, x)
+            except CheckTimedOut as e:
+                if soft_deadline is None:
+                    raise
+                why = (f"budget: cut short at step {k}/{steps} ({e}: the check's share of "
+                       "validation.budget ran out)")
+                break
             except (ValueError, RuntimeError, ArithmeticError) as e:
                 code, u = -1, str(e)
             dts.append(time.perf_counter() - t0)
@@ -344,22 +354,24 @@ def check_closed_loop(ctx: Context) -> dict:
     runs = []
     dts_o, dts_n = [], []
     cut_ours = 0
+    cut_at = ""  # where the budget cut the check short ("": it did not)
     t_runs = time.perf_counter()
     for si, (label, x0) in enumerate(starts):
-        if si and ctx.deadline is not None and \
-                time.perf_counter() + 1.2 * (time.perf_counter() - t_runs) / si > ctx.deadline:
-            # the budget: another start would not fit (measured on those run); the verdict
-            # is on the starts run, and says so
-            notes.append(f"budget: {si} of {len(starts)} starts run")
+        if ctx.late(1.2 * (time.perf_counter() - t_runs) / si if si else 0.0):
+            # the budget: another start would not fit (measured on those run): the check is
+            # cut short; the starts run are still reported
+            cut_at = (f"start {si + 1}/{len(starts)} (it would not fit in what is left: "
+                      f"{si} of {len(starts)} starts run)")
             starts = starts[:si]
             break
         ours.start()
         # at the deadline ours is cut short rather than the check timed out: the steps run
-        # are judged (their failed steps are a verdict), the cut run fails "did not finish"
+        # are reported (their failed steps too), the check is cut short
         o = run(lambda k, x: ours.step(k, x, refs), x0, f"start {si + 1}/{len(starts)} ours ({ours.backend})",
                 soft_deadline=ctx.deadline)
         if o[3].startswith("budget:"):
             cut_ours += 1
+            cut_at = f"start {si + 1}/{len(starts)} of ours, step {len(o[1])}/{steps}"
         dts_o.extend(o[2])
         residuals = list(ours.residuals)
         status_fields = ({"iterations_max": max(ours.iterations), "line_search_steps_max": max(ours.line_search),
@@ -368,6 +380,11 @@ def check_closed_loop(ctx: Context) -> dict:
         z = open_loop(np.tile(clip(np.zeros(m)), (steps, 1)), x0, f"start {si + 1} u = 0")
         f = open_loop(np.array([clip(urefs[k]) for k in range(steps)]), x0, f"start {si + 1} feed-forward")
         runs.append((o, z, f, residuals, status_fields))
+        if cut_at:  # ours ran out of the share: the starts after it are not run
+            starts = starts[:si + 1]
+            break
+    if not runs:
+        raise CheckTimedOut(f"closed loop, {cut_at or 'before the first start'}")
     # the NMPC baseline in what is left of the share, split over the starts
     nmpc_runs = []
     for si, (label, x0) in enumerate(starts):
@@ -376,6 +393,7 @@ def check_closed_loop(ctx: Context) -> dict:
             now = time.perf_counter()
             soft = now + max(0.0, 0.97 * (ctx.deadline - now)) / (len(starts) - si)
         mpc._w = mpc._lam_g = None  # every start from a cold NMPC
+        mpc.deadline = soft          # and IPOPT itself stops there (max_wall_time)
         n_ = run(lambda k, x: (0, mpc.step(x, refs[k:k + N + 1].T, urefs[k:k + N].T)), x0,
                  f"start {si + 1}/{len(starts)} NMPC", soft_deadline=soft)
         dts_n.extend(n_[2])
@@ -427,6 +445,8 @@ def check_closed_loop(ctx: Context) -> dict:
         if math.isfinite(tol_nmpc):
             if r_nmpc is None:
                 fails.append(f"J/J_NMPC not measured: the NMPC baseline {why_n}")
+                # closed_loop_nmpc is set: the baseline is part of the verdict
+                cut_at = cut_at or f"the NMPC baseline of start {si + 1}/{len(starts)}, step {len(us_n)}/{steps}"
             elif not r_nmpc <= tol_nmpc:
                 fails.append(f"J/J_NMPC = {r_nmpc:.3g} > {tol_nmpc:g}")
         ok = not fails
@@ -470,7 +490,7 @@ def check_closed_loop(ctx: Context) -> dict:
         return max(v) if v else None
     n_failed = sum(s["failed_steps"] for s in per_start)
     res_all = [s["residual_max"] for s in per_start if s["residual_max"] is not None]
-    return result(
+    row = result(
         "closed_loop", worst, tol, all_pass,
         figures={"criterion": (f"per start: no failed step (a non-zero step code, not converged included) "
                                f"and no divergence; "
@@ -501,3 +521,4 @@ def check_closed_loop(ctx: Context) -> dict:
                      "nmpc_saturation_time_s": max(s["nmpc_saturation_time_s"] for s in per_start)}
                     if bounds is not None else {})},
         note="; ".join(notes), plot=plot)
+    return cut_short(row, f"closed loop, {cut_at}") if cut_at else row

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 import casadi as ca
 import numpy as np
+from .budget import CheckTimedOut, cut_short
 from .nmpc import TrackingReference, feedforward
 from .reference import CasadiReferenceError, Shooter, System, fold
 
@@ -45,10 +46,6 @@ DEFAULT_TOLERANCES = {
     "parameters": 1.0,      # model and closed_loop at perturbed runtime parameters: max figure / its tolerance
     "newton_tpbvp": 1e-8,   # algorithm newton: |P (lam0_generated - lam0_casadi)| / |P lam0_casadi|, truncated model
 }
-
-
-class CheckTimedOut(Exception):
-    """A check ran past its budget (validation.budget); carries what it was doing."""
 
 
 #: A check's status: PASS and FAIL judge the generated code; N/A (the check does not apply
@@ -124,14 +121,25 @@ class Context:
 
     deadline: float | None = None
     doing: str = ""
+    parent: Any = None               # the Context whose check this one's sub-checks are part of
 
     def tick(self, doing: str = "") -> None:
-        """Called in every loop of a check: past the deadline the check stops with
-        `timed out`, reporting the last thing it was doing."""
+        """Called in every loop of a check: past the deadline the check stops, cut short,
+        reporting the last thing it was doing."""
         if doing:
             self.doing = doing
+            if self.parent is not None:
+                self.parent.doing = doing
         if self.deadline is not None and time.perf_counter() > self.deadline:
             raise CheckTimedOut(self.doing)
+
+    def remaining(self) -> float:
+        """Seconds to this check's deadline (inf without one; negative past it)."""
+        return math.inf if self.deadline is None else self.deadline - time.perf_counter()
+
+    def late(self, extra: float = 0.0) -> bool:
+        """True when `extra` more seconds would go past the deadline."""
+        return self.deadline is not None and time.perf_counter() + extra > self.deadline
 
     def offline_init(self, x0, target, *, step_size=None, tolerance=None, max_iterations=None):
         """Algorithm 1 (the generated C when it built, else the Python) in chunks of CHUNK

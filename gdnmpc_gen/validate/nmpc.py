@@ -29,6 +29,7 @@ from typing import Callable
 import casadi as ca
 import numpy as np
 
+from .budget import MIN_SOLVE_S, CheckTimedOut, ipopt_wall_time
 from .reference import CasadiReferenceError, System
 
 #: automatic horizon: max(MIN_STEPS Ts, HORIZON_FRACTION duration), at most MAX_STEPS steps
@@ -141,8 +142,14 @@ def rk4_step(system: System, substeps: int, Ts: float) -> ca.Function:
     return ca.Function("rk4", [x, u], [xn])
 
 
+#: IPOPT's return statuses of a solve stopped by its time limits
+TIMED_OUT = ("Maximum_WallTime_Exceeded", "Maximum_CpuTime_Exceeded")
+
+
 class NMPC:
-    """Receding-horizon tracking NMPC; `step(x, refs, urefs)` returns the first input."""
+    """Receding-horizon tracking NMPC; `step(x, refs, urefs)` returns the first input.
+    With `deadline` set, every solve ends by it (IPOPT's max_wall_time) or raises
+    budget.CheckTimedOut."""
 
     def __init__(self, system: System, Ts: float, horizon: int = MIN_STEPS, *, substeps: int = 1,
                  terminal_weight=None, tol: float = 1e-8, max_iter: int = 200, u_min=None, u_max=None):
@@ -182,11 +189,33 @@ class NMPC:
         self.u_max = np.full(m, np.inf) if u_max is None else np.asarray(u_max, float).reshape(m)
         self._lbx = np.concatenate([np.tile(self.u_min, N), np.full(n * N, -np.inf)])
         self._ubx = np.concatenate([np.tile(self.u_max, N), np.full(n * N, np.inf)])
-        self._solver = ca.nlpsol("nmpc", "ipopt", {"x": w, "p": p, "f": J, "g": ca.vertcat(*g)}, opts)
+        self._nlp, self._opts = {"x": w, "p": p, "f": J, "g": ca.vertcat(*g)}, opts
+        self._solver = ca.nlpsol("nmpc", "ipopt", self._nlp, opts)
         self._step = step
         self._w = None
         self._lam_g = None
         self.stats = NMPCStats()
+        #: validate's budget: a time.perf_counter time (`clock`'s) no solve may run past;
+        #: None: no limit
+        self.deadline: float | None = None
+        self.clock: Callable[[], float] = time.perf_counter
+        self._timed: tuple[float, object] | None = None  # (max_wall_time, the solver built with it)
+
+    def _solver_now(self):
+        """The solver for the next solve: without a deadline the plain one; with one, a
+        solver whose IPOPT max_wall_time (budget.ipopt_wall_time of the time left when it
+        was built) still fits in the time left, built anew when it no longer does, so that
+        IPOPT itself stops at the deadline. CheckTimedOut (no solve) when less than
+        MIN_SOLVE_S is left."""
+        if self.deadline is None:
+            return self._solver
+        left = self.deadline - self.clock()
+        if left <= MIN_SOLVE_S:
+            raise CheckTimedOut(f"the NMPC's IPOPT solve {len(self.stats.solve_times) + 1} (no time left for it)")
+        if self._timed is None or self._timed[0] > left:
+            wall = ipopt_wall_time(left)
+            self._timed = (wall, ca.nlpsol("nmpc", "ipopt", self._nlp, {**self._opts, "ipopt.max_wall_time": wall}))
+        return self._timed[1]
 
     @classmethod
     def for_model(cls, model, system: System | None = None, **kw) -> "NMPC":
@@ -221,10 +250,17 @@ class NMPC:
                 "lbx": self._lbx, "ubx": self._ubx}
         if self._lam_g is not None:
             args["lam_g0"] = self._lam_g
+        solver = self._solver_now()
         t0 = time.perf_counter()
-        sol = self._solver(**args)
+        sol = solver(**args)
         self.stats.solve_times.append(time.perf_counter() - t0)
-        if not self._solver.stats().get("success", False):
+        st = solver.stats()
+        if not st.get("success", False):
+            if self.deadline is not None and (st.get("return_status") in TIMED_OUT
+                                              or self.clock() > self.deadline):
+                # stopped by its max_wall_time (or validate's watchdog): not a solution
+                raise CheckTimedOut(f"the NMPC's IPOPT solve {len(self.stats.solve_times)} "
+                                    f"({st.get('return_status')})")
             self.stats.failures += 1
         w = np.array(sol["x"]).ravel()
         self._w = w

@@ -7,6 +7,7 @@ import time
 import numpy as np
 from ..conditioning import cond_factor
 from .reference import CasadiReferenceError, ShootingNotConverged, plant_integrator
+from .budget import cut_short
 from .context import (AGREEMENT_ITERATIONS, Context, TPBVP_ITERATIONS, _rel, is_newton, not_applicable, result)
 from .closed_loop import (AGREEMENT_NEWTON_POINTS, AGREEMENT_NEWTON_STEPS, copy_controller_state, newton_chain,
     newton_jacobian_cond)
@@ -17,7 +18,8 @@ def check_model(ctx: Context) -> dict:
     pts = np.vstack([ctx.points, ctx.draw(8 * ctx.samples)])  # cheap: more points
     eF = eG = 0.0
     scale = 1.0
-    for x in pts:
+    for i, x in enumerate(pts):
+        ctx.tick(f"model, point {i + 1}/{len(pts)}")
         F, G = ctx.exact.f(x), ctx.exact.g(x)
         eF = max(eF, float(np.max(np.abs(np.asarray(ctx.py.F(x)) - F), initial=0.0)))
         eG = max(eG, float(np.max(np.abs(np.asarray(ctx.py.G(x)) - G), initial=0.0)))
@@ -42,6 +44,7 @@ def check_series(ctx: Context) -> list[dict]:
     M = int(ctx.model.series_order)
     err_m = np.zeros(M + 1)
     for i, x0 in enumerate(ctx.points):
+        ctx.tick(f"series, sample {i + 1}/{len(ctx.points)}")
         lam0 = ctx.costate(x0)
         xg, lg = ctx.py.series(x0, lam0, ctx.Ts)
         xt, lt = ctx.sh_trunc.flow(x0, lam0, ctx.Ts)
@@ -50,6 +53,7 @@ def check_series(ctx: Context) -> list[dict]:
         total.append(_zrel(xg, lg, xe, le))
         if i == 0:
             for j, t in enumerate(t_grid):
+                ctx.tick(f"series against t, t = {t:.3g}")
                 xgt, lgt = ctx.py.series(x0, lam0, t)
                 xtt, ltt = ctx.sh_trunc.flow(x0, lam0, t)
                 err_t[j] = _zrel(xgt, lgt, xtt, ltt)
@@ -99,7 +103,8 @@ def check_tpbvp(ctx: Context) -> list[dict]:
     resid, hits, notes = [], [], []
     failed = False           # any failure, offline_init included
     shooting_failed = False  # the CasADi reference itself did not converge
-    for x0 in ctx.points:
+    for i, x0 in enumerate(ctx.points):
+        ctx.tick(f"tpbvp, sample {i + 1}/{len(ctx.points)}")
         lam_true = ctx.costate(x0, in_range=True)
         V = range_basis(ctx.exact.M(x0))
         mu = ctx.step_size(x0)
@@ -111,7 +116,8 @@ def check_tpbvp(ctx: Context) -> list[dict]:
         for kind, sh in (("trunc", ctx.sh_trunc), ("exact", ctx.sh_exact)):
             x_f = sh.phi(x0, lam_true, ctx.Ts)
             try:
-                sol = sh.solve_tpbvp(x0, x_f, ctx.Ts, basis=V)
+                sol = sh.solve_tpbvp(x0, x_f, ctx.Ts, basis=V,
+                                     tick=lambda what, kind=kind, i=i: ctx.tick(f"tpbvp, {kind} model, sample {i + 1}: {what}"))
             except ShootingNotConverged as e:
                 notes.append(f"{kind}: {e}")
                 failed = shooting_failed = True
@@ -161,7 +167,8 @@ def check_descent(ctx: Context) -> dict:
     Qf = ctx.exact.Q_f
     skipped = 0
     ratios, paper, cosines = [], [], []
-    for x0 in ctx.points:
+    for i, x0 in enumerate(ctx.points):
+        ctx.tick(f"descent, sample {i + 1}/{len(ctx.points)}")
         lam = ctx.costate(x0, in_range=True)
         # a reachable reference that differs from phi(lam) even when range M is 1-D
         x_ref = ctx.sh_exact.phi(x0, ctx.rng.uniform(0.2, 0.8) * ctx.costate(x0, in_range=True), ctx.Ts)
@@ -220,7 +227,8 @@ def check_agreement(ctx: Context) -> dict:
     def cmp(name, a, b):
         worst[name] = max(worst.get(name, 0.0), _rel(a, b))
 
-    for x0 in ctx.points:
+    for i, x0 in enumerate(ctx.points):
+        ctx.tick(f"agreement, sample {i + 1}/{len(ctx.points)}")
         lam0 = ctx.costate(x0)
         x1 = ctx.draw(1)[0]
         x2 = ctx.draw(1)[0]
@@ -250,7 +258,6 @@ def check_agreement(ctx: Context) -> dict:
         # offline_init with the spec's own mu and tolerance on a reachable target, the same
         # bounded number of iterations in both (agreement of the iteration, not of its
         # convergence: the tpbvp check runs it to the end)
-        ctx.tick("agreement")
         try:
             target = ctx.sh_exact.phi(x0, ctx.costate(x0, in_range=True), ctx.Ts)
         except (RuntimeError, CasadiReferenceError):
@@ -301,14 +308,15 @@ def check_agreement(ctx: Context) -> dict:
         plant = plant_integrator(ctx.exact, ctx.Ts)
         not_judged, codes, skipped = 0, [], 0
         t_steps, n_steps = 0.0, 0
-        def late(extra: float = 0.0) -> bool:
-            return ctx.deadline is not None and time.perf_counter() + extra > ctx.deadline
+        cut_at = ""  # where the budget cut the controller steps short
 
-        for x0 in ctx.points[:AGREEMENT_NEWTON_POINTS]:
-            # the budget, softly: a point whose Python steps (and cond(J)) would not fit is
-            # skipped and counted, never the check timed out (the functions above stand)
-            if late(1.5 * AGREEMENT_NEWTON_STEPS * t_steps / n_steps if n_steps else 0.0):
+        for pi, x0 in enumerate(ctx.points[:AGREEMENT_NEWTON_POINTS]):
+            # the budget: a point whose Python steps (and cond(J)) would not fit is skipped
+            # and counted, and the check is cut short (the functions above are reported)
+            if ctx.late(1.5 * AGREEMENT_NEWTON_STEPS * t_steps / n_steps if n_steps else 0.0):
                 skipped += 1
+                cut_at = cut_at or (f"agreement, the controller steps at point {pi + 1}/{AGREEMENT_NEWTON_POINTS} "
+                                    "(they would not fit in what is left)")
                 continue
             cc = c.controller()
             c.controller_init(cc, None)
@@ -319,7 +327,9 @@ def check_agreement(ctx: Context) -> dict:
                 continue
             x = np.asarray(x0, float)
             for _k in range(AGREEMENT_NEWTON_STEPS):
-                if _k and late():
+                if _k and ctx.late():
+                    cut_at = cut_at or (f"agreement, point {pi + 1}/{AGREEMENT_NEWTON_POINTS}, "
+                                        f"warm step {_k + 1}/{AGREEMENT_NEWTON_STEPS}")
                     break
                 try:
                     x = plant(x, uc)
@@ -373,5 +383,6 @@ def check_agreement(ctx: Context) -> dict:
             note += f"; budget: {skipped} of {AGREEMENT_NEWTON_POINTS} points' warm steps skipped"
         if not conds and not not_judged:
             note += "; controller_step NOT compared (the budget ran out first)"
-    return result("agreement", fig, tol, fig <= tol, figures=figs,
-                  note=("C and Python differ in: " + ", ".join(bad)) if bad else note)
+    row = result("agreement", fig, tol, fig <= tol, figures=figs,
+                 note=("C and Python differ in: " + ", ".join(bad)) if bad else note)
+    return cut_short(row, cut_at) if newton and cut_at else row

@@ -6,7 +6,8 @@ import time
 import numpy as np
 from ..conditioning import cond_factor
 from .reference import TrackingShooter, plant_integrator
-from .context import (CheckTimedOut, Context, NO_REFERENCE, _rel, is_newton, result)
+from .budget import CheckTimedOut, cut_short, is_cut_short
+from .context import (Context, NO_REFERENCE, _rel, is_newton, result)
 from .offline import (check_model)
 from .closed_loop import (AGREEMENT_NEWTON_STEPS, MISS, REFERENCE_SEGMENTS, check_closed_loop,
     copy_controller_state, newton_chain, newton_jacobian_cond)
@@ -53,12 +54,13 @@ def check_parameters(ctx: Context) -> list[dict]:
     values = {name: v * PARAMETER_PERTURBATION for name, _, v in rt.runtime}
     model = dataclasses.replace(rt.at(values), validation=ctx.model.validation)
     ctx.progress("parameters: checks at the perturbed set")
+    ctx.tick("parameters, setting up the perturbed set")
     pvec = [values[name] for name, _, _ in rt.runtime]
     # the closed loop of algorithm newton runs the C controller (controller_set_parameters)
     sub = Context(model=model, py=_AtParameters(ctx.py, values), progress=ctx.progress,
                   seed=ctx.seed, samples=ctx.samples,
                   loop_c=ctx.c if is_newton(ctx.py) else None, loop_parameters=pvec)
-    sub.deadline = ctx.deadline  # the sub-checks share this check's budget
+    sub.deadline, sub.parent = ctx.deadline, ctx  # the sub-checks share this check's budget
     parts = [check_model(sub), check_closed_loop(sub)]
     if getattr(ctx.py, "ALGORITHM", None) == "newton":  # the TPBVP solve at those values too
         parts += check_newton_tpbvp(sub)
@@ -92,13 +94,17 @@ def check_parameters(ctx: Context) -> list[dict]:
             return r["figure"] / r["tolerance"]
         return 0.0 if r["passed"] else math.inf
 
+    cut = [r for r in parts if is_cut_short(r)]
     fig = max(ratio(r) for r in parts)
     tol = ctx.tol("parameters")
-    return [result("parameters", fig, tol, all(r["passed"] for r in parts) and fig <= tol,
+    row = result("parameters", fig, tol, all(r["passed"] for r in parts) and fig <= tol,
                    figures={"values": values, **{f"{r['name']}_figure": r["figure"] for r in parts},
                             **{f"{r['name']}_tolerance": r["tolerance"] for r in parts}},
                    note=f"{', '.join(r['name'] for r in parts)} at {values} (spec values x "
-                        f"{PARAMETER_PERTURBATION}); figure: the largest figure / its tolerance")]
+                        f"{PARAMETER_PERTURBATION}); figure: the largest figure / its tolerance")
+    if cut:  # a sub-check ran out of this check's share
+        row = cut_short(row, f"parameters, {cut[0]['name']}: {cut[0]['figures']['cut_short_at']}")
+    return [row]
 
 
 def check_newton_tpbvp(ctx: Context) -> list[dict]:
@@ -175,86 +181,88 @@ def check_newton_tpbvp(ctx: Context) -> list[dict]:
     k = max(2, min(ctx.samples, 4))
     qf = float(np.max(np.abs(ctx.trunc.Q_f))) if terminal == "weight" else 1.0
     compared, no_ref, ours_failed, ours_missed = 0, 0, 0, 0
+    cut_at = ""  # where the budget cut the check short
     t_start = time.perf_counter()
     for i, x0 in enumerate(ctx.points[:k]):
-        ctx.tick(f"newton_tpbvp: point {i + 1}/{k}, the generated solve")
-        if i and ctx.deadline is not None:
-            # the budget: stop before a point that would not fit (the mean so far), and
-            # report how many were compared
-            per = (time.perf_counter() - t_start) / i
-            if time.perf_counter() + 1.5 * per > ctx.deadline:
-                notes.append(f"budget: {i} of {k} points compared")
-                break
-        r = ctx.x_bar
-        lam, res2, code = solve(x0, r)
-        figs[f"residual_{i}"] = math.sqrt(max(res2, 0.0)) if math.isfinite(res2) else math.inf
-        if code < 0 or not np.all(np.isfinite(lam)):
-            ours_failed += 1
-            notes.append(f"point {i}: the generated newton_solve failed (code {code})")
-            continue
-        # CasADi's residual is trusted at 1e-9 in the residual's own scale: the weight
-        # terminal's lam(T) - Q_f (x(T) - r) carries cvodes' error in x(T) times |Q_f| (with a box
-        # the flow has kinks, which cvodes resolves to ~1e-13: 4e-9 at Q_f = 1e4)
-        scale = max(1.0, float(np.max(np.abs(x0))), float(np.max(np.abs(r))))
-        trust = 1e-9 * max(1.0, qf) * scale
-        # with a box: the same clipped minimiser inside CasADi's flow (docs/limits.md, newton)
-        sh = TrackingShooter(ctx.trunc, r, u_ref, terminal, u_min=getattr(py, "U_MIN", None),
-                             u_max=getattr(py, "U_MAX", None))
-        # CasADi's residual AT the generated solution first (one flow): far above what any
-        # solution leaves, the generated lam0 is not a solution of the TPBVP, whatever the
-        # reference would converge to (GRAMPC's crane: |res| 3.2 where the generated solve
-        # stalled); no need to wait for a reference
         try:
-            zT, _ = sh.flow(x0, lam, T)
-            at_ours = float(np.max(np.abs(sh.residual(zT)[0])))
-        except RuntimeError:
-            at_ours = math.nan
-        figs[f"reference_residual_at_generated_{i}"] = at_ours
-        if at_ours > MISS * trust:
-            worst = math.inf
-            ours_missed += 1
-            notes.append(f"point {i}: the generated lam0 misses the TPBVP: CasADi's |res| at it = {at_ours:.3g} "
-                         f"(the generated solve's own |res| = {figs[f'residual_{i}']:.3g}, code {code})")
-            continue
-        info: dict = {}
-        # iterated to its own tolerance (a tenth of the trust bound: beyond it Gauss-Newton
-        # only polishes rounding, each iteration one cvodes flow with sensitivities per
-        # segment); REFERENCE_SEGMENTS at most: the reference discretises the same continuous
-        # TPBVP, and 79 segments (GRAMPC's crane) cost 79 integrator calls per iteration
-        try:
+            ctx.tick(f"newton_tpbvp: point {i + 1}/{k}, the generated solve")
+            if i and ctx.deadline is not None:
+                # the budget: stop before a point that would not fit (the mean so far), and
+                # report how many were compared
+                per = (time.perf_counter() - t_start) / i
+                if time.perf_counter() + 1.5 * per > ctx.deadline:
+                    cut_at = f"newton_tpbvp, point {i + 1}/{k} (it would not fit in what is left: {i} of {k} compared)"
+                    break
+            r = ctx.x_bar
+            lam, res2, code = solve(x0, r)
+            figs[f"residual_{i}"] = math.sqrt(max(res2, 0.0)) if math.isfinite(res2) else math.inf
+            if code < 0 or not np.all(np.isfinite(lam)):
+                ours_failed += 1
+                notes.append(f"point {i}: the generated newton_solve failed (code {code})")
+                continue
+            # CasADi's residual is trusted at 1e-9 in the residual's own scale: the weight
+            # terminal's lam(T) - Q_f (x(T) - r) carries cvodes' error in x(T) times |Q_f| (with a box
+            # the flow has kinks, which cvodes resolves to ~1e-13: 4e-9 at Q_f = 1e4)
+            scale = max(1.0, float(np.max(np.abs(x0))), float(np.max(np.abs(r))))
+            trust = 1e-9 * max(1.0, qf) * scale
+            # with a box: the same clipped minimiser inside CasADi's flow (docs/limits.md, newton)
+            sh = TrackingShooter(ctx.trunc, r, u_ref, terminal, u_min=getattr(py, "U_MIN", None),
+                                 u_max=getattr(py, "U_MAX", None))
+            # CasADi's residual AT the generated solution first (one flow): far above what any
+            # solution leaves, the generated lam0 is not a solution of the TPBVP, whatever the
+            # reference would converge to (GRAMPC's crane: |res| 3.2 where the generated solve
+            # stalled); no need to wait for a reference
+            ctx.tick(f"newton_tpbvp: point {i + 1}/{k}, CasADi's residual at the generated lam0")
+            try:
+                zT, _ = sh.flow(x0, lam, T)
+                at_ours = float(np.max(np.abs(sh.residual(zT)[0])))
+            except RuntimeError:
+                at_ours = math.nan
+            figs[f"reference_residual_at_generated_{i}"] = at_ours
+            if at_ours > MISS * trust:
+                worst = math.inf
+                ours_missed += 1
+                notes.append(f"point {i}: the generated lam0 misses the TPBVP: CasADi's |res| at it = {at_ours:.3g} "
+                             f"(the generated solve's own |res| = {figs[f'residual_{i}']:.3g}, code {code})")
+                continue
+            info: dict = {}
+            # iterated to its own tolerance (a tenth of the trust bound: beyond it Gauss-Newton
+            # only polishes rounding, each iteration one cvodes flow with sensitivities per
+            # segment); REFERENCE_SEGMENTS at most: the reference discretises the same continuous
+            # TPBVP, and 79 segments (GRAMPC's crane) cost 79 integrator calls per iteration
             want, _ = sh.solve(x0, T, segments=max(4, min(K, REFERENCE_SEGMENTS)), lam_guess=lam,
                                tick=ctx.tick, info=info, tol=0.1 * trust, max_iterations=20,
                                min_iterations=1)
-        except CheckTimedOut:
-            # the budget ran out inside CasADi's reference: what was compared stands; with
-            # nothing compared the row says the reference did not finish (not a failure of ours)
-            no_ref += 1
-            notes.append(f"budget: CasADi's reference did not finish at point {i} ({i} of {k} points compared)")
+            cres = info["multiple_shooting_residual"]
+            figs[f"reference_residual_{i}"] = cres
+            figs[f"reference_iterations_{i}"] = info["iterations"]
+            if not cres <= trust:
+                no_ref += 1
+                notes.append(f"point {i}: the reference (CasADi multiple shooting from the generated "
+                             f"solution) did not converge: |res| {cres:.2e} > {trust:.1e}")
+                continue
+            ctx.tick(f"newton_tpbvp: point {i + 1}/{k}, the sensitivities at CasADi's lam0")
+            try:
+                zf, J = sh.flow(x0, want, T, True)
+                _, dres = sh.residual(zf)
+                _, sv, Vt = np.linalg.svd(dres @ J[:, n:])
+                V = Vt[sv > 1e-9 * sv[0]].T
+            except (RuntimeError, np.linalg.LinAlgError):
+                V = np.eye(n)  # the whole space when cvodes cannot give the sensitivities in one go
+                notes.append(f"point {i}: compared in the whole space (no single-shooting sensitivities)")
+            d = _rel(V.T @ lam, V.T @ want)
+            figs[f"lam_difference_{i}"] = d
+            figs[f"lam0_generated_{i}"] = lam.tolist()
+            figs[f"lam0_reference_{i}"] = want.tolist()
+            if code == 1:
+                notes.append(f"point {i}: the generated solve returned 'not converged' (|res| {math.sqrt(res2):.2e})")
+            worst = max(worst, d)
+            compared += 1
+        except CheckTimedOut as e:
+            # the budget ran out at this point (inside CasADi's reference, say): the check is
+            # cut short, what was compared is reported
+            cut_at = f"newton_tpbvp, point {i + 1}/{k}: {e} ({compared} of {k} compared)"
             break
-        cres = info["multiple_shooting_residual"]
-        figs[f"reference_residual_{i}"] = cres
-        figs[f"reference_iterations_{i}"] = info["iterations"]
-        if not cres <= trust:
-            no_ref += 1
-            notes.append(f"point {i}: the reference (CasADi multiple shooting from the generated "
-                         f"solution) did not converge: |res| {cres:.2e} > {trust:.1e}")
-            continue
-        try:
-            zf, J = sh.flow(x0, want, T, True)
-            _, dres = sh.residual(zf)
-            _, sv, Vt = np.linalg.svd(dres @ J[:, n:])
-            V = Vt[sv > 1e-9 * sv[0]].T
-        except (RuntimeError, np.linalg.LinAlgError):
-            V = np.eye(n)  # the whole space when cvodes cannot give the sensitivities in one go
-            notes.append(f"point {i}: compared in the whole space (no single-shooting sensitivities)")
-        d = _rel(V.T @ lam, V.T @ want)
-        figs[f"lam_difference_{i}"] = d
-        figs[f"lam0_generated_{i}"] = lam.tolist()
-        figs[f"lam0_reference_{i}"] = want.tolist()
-        if code == 1:
-            notes.append(f"point {i}: the generated solve returned 'not converged' (|res| {math.sqrt(res2):.2e})")
-        worst = max(worst, d)
-        compared += 1
     figs.update({"closed_loop_residual_median": float(np.median(per_step)) if per_step else math.inf,
                  "closed_loop_residual_max": float(np.max(per_step)) if per_step else math.inf,
                  "closed_loop_failed_steps": failed,
@@ -269,5 +277,6 @@ def check_newton_tpbvp(ctx: Context) -> list[dict]:
     status = None
     if ok and compared == 0:
         worst, status = math.nan, NO_REFERENCE  # nothing of ours could be judged
-    return [result("newton_tpbvp", worst, tol, ok, figures=figs, status=status,
-                   note="; ".join(notes) or f"{k} TPBVPs from sample points to x-bar")]
+    row = result("newton_tpbvp", worst, tol, ok, figures=figs, status=status,
+                 note="; ".join(notes) or f"{k} TPBVPs from sample points to x-bar")
+    return [cut_short(row, cut_at) if cut_at else row]

@@ -22,6 +22,7 @@ import numpy as np
 
 from .. import expr
 from ..errors import GdnmpcError
+from .budget import protect
 
 __all__ = [
     "CasadiReferenceError", "ShootingNotConverged", "casadi_lib", "fold", "System",
@@ -42,6 +43,7 @@ class ShootingNotConverged(CasadiReferenceError):
         self.lam, self.residual, self.iterations = lam, residual, iterations
 
 
+@protect  # validate's watchdog never interrupts the restore of fd 2
 @contextlib.contextmanager
 def quiet_stderr():
     """Silence SUNDIALS' own prints (fd 2) while a trial step may legitimately fail;
@@ -332,7 +334,8 @@ class Shooter:
 
     # -- the TPBVP ----------------------------------------------------------------------
     def solve_tpbvp(self, x_o, x_f, T: float, *, lam_guess=None, segments: int = 1,
-                    tol: float = 1e-10, max_iterations: int = 60, basis=None) -> TPBVPSolution:
+                    tol: float = 1e-10, max_iterations: int = 60, basis=None,
+                    tick: Callable[[str], None] | None = None) -> TPBVPSolution:
         """lam_o with phi(x_o, lam_o, T) = x_f, by Gauss-Newton with a minimum-norm
         (pseudo-inverse) step and backtracking; `segments` > 1 is multiple shooting.
 
@@ -344,8 +347,11 @@ class Shooter:
 
         `basis` (n x r, orthonormal columns) restricts lam_o to lam_guess + basis @ alpha:
         with the range of M(x_o) this is the subspace Algorithm 1 moves in, and it takes
-        away the weakly determined directions of an under-actuated map."""
+        away the weakly determined directions of an under-actuated map. `tick(what)` is
+        called before every Gauss-Newton iteration and every trial step (validate's budget:
+        it may raise to stop)."""
         n = self.sys.n
+        tick = tick or (lambda what: None)
         x_o = np.asarray(x_o, dtype=float)
         x_f = np.asarray(x_f, dtype=float)
         lam0 = np.zeros(n) if lam_guess is None else np.asarray(lam_guess, dtype=float)
@@ -388,6 +394,7 @@ class Shooter:
             return float(np.max(np.abs(r))) if np.all(np.isfinite(r)) else math.inf
 
         it = 0
+        tick("CasADi shooting, Gauss-Newton iteration 0")
         try:
             r, J = residual(w, True)
             it = 0
@@ -395,9 +402,12 @@ class Shooter:
                 if norm(r) <= bound * 0.1:
                     break
                 it += 1
+                tick(f"CasADi shooting, Gauss-Newton iteration {it}")
                 step = -np.linalg.lstsq(J, r, rcond=1e-8)[0]
                 alpha, improved = 1.0, False
-                for _ in range(40):
+                for j in range(40):
+                    if j:
+                        tick(f"CasADi shooting, Gauss-Newton iteration {it}, trial step {j + 1}")
                     w_try = w + alpha * step
                     try:
                         r_try, _ = residual(w_try, False)
@@ -424,6 +434,7 @@ class Shooter:
         for _ in range(3 if K > 1 and math.isfinite(final) else 0):
             if final <= bound:
                 break
+            tick("CasADi shooting, single-shooting polish")
             try:
                 phi, Jl = self.phi_jacobian(x_o, lam_o, T)
                 trial = lam_o - V @ np.linalg.lstsq(Jl @ V, phi - x_f, rcond=1e-8)[0]

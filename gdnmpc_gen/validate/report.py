@@ -59,6 +59,8 @@ def _verdict(r: dict) -> str:
 
 
 def _fig(r: dict) -> str:
+    if (r.get("figures") or {}).get("timed_out"):
+        return "cut short"  # by the budget: no figure (budget.cut_short)
     return "n/a" if r.get("status") == "n/a" else _fmt(r["figure"])
 
 
@@ -108,8 +110,10 @@ def table(doc: dict) -> str:
     other = [r for r in doc["checks"] if r["passed"] and r.get("status") not in (None, "pass")]
     tail = (f" ({len(other)} not judged: " + ", ".join(f"{r['name']} {_verdict(r)}" for r in other) + ")"
             if other else "")
+    ncut = sum(bool((r.get("figures") or {}).get("timed_out")) for r in doc["checks"])
+    cut = f", {ncut} of them cut short by validation.budget" if ncut else ""
     lines.append(f"{doc['name']}: " + ("all checks passed" if nfail == 0 else
-                                      f"{nfail} check(s) FAILED") + tail + f" in {doc['seconds']:.1f} s")
+                                      f"{nfail} check(s) FAILED{cut}") + tail + f" in {doc['seconds']:.1f} s")
     return "\n".join(lines)
 
 
