@@ -1,8 +1,9 @@
 """validate's time budget inside a check (docs/validate.md, "Bounded time").
 
 Every check gets a deadline (its share of validation.budget) and polls it between its
-steps: shooting iterations, closed-loop steps, IPOPT calls (IPOPT is also given the time
-left as its own `max_wall_time`, `ipopt_wall_time`). Behind that, `Watchdog` is the hard
+steps: shooting iterations, closed-loop steps, IPOPT calls (the NMPC baseline's IPOPT is
+also given the time left as its own `max_wall_time`, and an iteration callback stops a
+solve at the deadline, nmpc.NMPC). Behind that, `Watchdog` is the hard
 stop for a single call that cannot be polled (one cvodes integration that runs into
 CV_TOO_MUCH_WORK, one IPOPT solve): a SIGALRM just past the deadline whose handler raises
 CheckTimedOut. CasADi polls for interrupts inside SUNDIALS and IPOPT, so the exception
@@ -21,18 +22,21 @@ import time
 import warnings
 from typing import Callable
 
-#: IPOPT is given this fraction of the time left as max_wall_time (rebuilt when less than
-#: that is left, so a solve never runs past the deadline and the solver is built only about
-#: log2(share / MIN_SOLVE_S) times in a check)
-IPOPT_FRACTION = 0.5
-
 #: below this many seconds left no IPOPT solve is started
 MIN_SOLVE_S = 0.01
 
-#: the watchdog fires this long after the deadline (the polls stop a check at the
-#: deadline; the watchdog only catches a call that does not return), then every INTERVAL_S
+#: the watchdog fires GRACE_S + GRACE_FRACTION x the check's share (at most GRACE_MAX_S)
+#: after the deadline (the polls stop a check at the deadline and it reports what ran; the
+#: watchdog only catches a call that does not return), then every INTERVAL_S
 GRACE_S = 0.5
+GRACE_FRACTION = 0.05
+GRACE_MAX_S = 3.0
 INTERVAL_S = 0.25
+
+
+def grace(share: float) -> float:
+    """How long after a check's deadline its watchdog fires."""
+    return min(GRACE_MAX_S, GRACE_S + GRACE_FRACTION * max(0.0, share))
 
 
 #: code objects the watchdog never raises in (protect())
@@ -48,11 +52,6 @@ def protect(fn):
 
 class CheckTimedOut(Exception):
     """A check ran past its budget (validation.budget); carries what it was doing."""
-
-
-def ipopt_wall_time(left: float) -> float:
-    """IPOPT's max_wall_time for a solver built with `left` seconds to the deadline."""
-    return IPOPT_FRACTION * left
 
 
 def cut_short(row: dict, at: str) -> dict:
@@ -75,7 +74,7 @@ def is_cut_short(row: dict) -> bool:
 
 
 class Watchdog:
-    """The hard stop at `at` (a time.perf_counter time) + GRACE_S: SIGALRM, then every
+    """The hard stop at `at` (a time.perf_counter time) + `grace_s`: SIGALRM, then every
     INTERVAL_S until disarmed, each raising CheckTimedOut(doing()). Inert where signals
     cannot be used (not the main thread, no setitimer) or when `at` is None. Never raises
     in its own frames, in `protected` code objects (the caller's frame, which must handle
@@ -83,8 +82,9 @@ class Watchdog:
     stderr or of warning filters is never skipped): there it waits for the next interval.
     `fired` counts the alarms that raised."""
 
-    def __init__(self, at: float | None, doing: Callable[[], str] = lambda: "", *, protected=()):
-        self.at, self.doing = at, doing
+    def __init__(self, at: float | None, doing: Callable[[], str] = lambda: "", *, protected=(),
+                 grace_s: float = GRACE_S):
+        self.at, self.doing, self.grace_s = at, doing, grace_s
         self.fired = 0
         self.armed = False
         self._protected = {*protected, *(f.__code__ for f in (Watchdog._fire, Watchdog.arm, Watchdog.disarm))}
@@ -104,7 +104,7 @@ class Watchdog:
         if self.at is None or threading.current_thread() is not threading.main_thread() \
                 or not hasattr(signal, "setitimer"):
             return self
-        delay = max(1e-3, self.at + GRACE_S - time.perf_counter())
+        delay = max(1e-3, self.at + self.grace_s - time.perf_counter())
         self._old = (signal.signal(signal.SIGALRM, self._fire), signal.getitimer(signal.ITIMER_REAL),
                      time.perf_counter())
         self.armed = True
@@ -123,5 +123,4 @@ class Watchdog:
             signal.setitimer(signal.ITIMER_REAL, max(1e-3, delay - (time.perf_counter() - t_arm)), interval)
 
 
-__all__ = ["CheckTimedOut", "IPOPT_FRACTION", "MIN_SOLVE_S", "Watchdog", "cut_short", "ipopt_wall_time",
-           "is_cut_short", "protect"]
+__all__ = ["CheckTimedOut", "MIN_SOLVE_S", "Watchdog", "cut_short", "grace", "is_cut_short", "protect"]

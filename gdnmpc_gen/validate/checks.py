@@ -28,7 +28,7 @@ from .context import *  # noqa: F401,F403 - the checks' names, as before the spl
 from .offline import *  # noqa: F401,F403 - the checks' names, as before the split
 from .closed_loop import *  # noqa: F401,F403 - the checks' names, as before the split
 from .parameter_checks import *  # noqa: F401,F403 - the checks' names, as before the split
-from .budget import CheckTimedOut, Watchdog, cut_short, is_cut_short
+from .budget import CheckTimedOut, Watchdog, cut_short, grace, is_cut_short
 
 
 CHECKS = (("model", check_model), ("series", check_series), ("tpbvp", check_tpbvp),
@@ -97,7 +97,7 @@ def run_all(ctx: Context, *, end: float | None = None) -> list[dict]:
         t0 = time.perf_counter()
         ctx.deadline, ctx.doing = check_deadlines(t0, end, weights, i), ""
         share = ctx.deadline - t0
-        dog = Watchdog(ctx.deadline, lambda: ctx.doing, protected=(run_all.__code__,))
+        dog = Watchdog(ctx.deadline, lambda: ctx.doing, protected=(run_all.__code__,), grace_s=grace(share))
         try:
             if weights[i] > 0.0 and share <= 0.0:
                 raise CheckTimedOut("its start (no time left)")
@@ -112,8 +112,9 @@ def run_all(ctx: Context, *, end: float | None = None) -> list[dict]:
         except Exception as e:  # noqa: BLE001 - reported as a failed check, not swallowed
             r = result(name, math.inf, DEFAULT_TOLERANCES.get(name) or 0.0, False,
                        note=f"{type(e).__name__}: {e}")
-            if dog.fired:  # the watchdog's interrupt, surfaced by CasADi as its own error
-                r = cut_short(r, ctx.doing or "a call stopped by the watchdog")
+            if dog.fired:  # the watchdog's interrupt, surfaced (by CasADi, SWIG) as another error
+                r = cut_short(result(name, math.nan, r["tolerance"], False),
+                              ctx.doing or "a call stopped by the watchdog")
         finally:
             ctx.deadline = None
         rows = r if isinstance(r, list) else [r]

@@ -251,7 +251,7 @@ def check_closed_loop(ctx: Context) -> dict:
     Ts = ctx.Ts
     steps = max(1, int(round(float(ctx.model.validation.duration) / Ts)))
     ctx.tick("closed loop, setting up (the reference, the NMPC)")
-    mpc = NMPC.for_model(ctx.model, ctx.exact)
+    mpc = NMPC.for_model(ctx.model, ctx.exact, deadline=ctx.deadline)  # IPOPT gets the time left
     N = mpc.N
     track, ref_kind = ctx.reference()
     refs, urefs = track.sample(Ts * np.arange(steps + 1 + N))
@@ -277,6 +277,7 @@ def check_closed_loop(ctx: Context) -> dict:
         bound = DIVERGED * max(float(np.max(np.abs(x0 - refs[0]))), radius)
         for k in range(steps):
             if soft_deadline is not None:
+                ctx.now_doing(f"closed loop, {label}, step {k}/{steps}")
                 if time.perf_counter() > soft_deadline:
                     why = (f"budget: cut short at step {k}/{steps} (the check's share of validation.budget "
                            "ran out)")
@@ -376,13 +377,16 @@ def check_closed_loop(ctx: Context) -> dict:
         residuals = list(ours.residuals)
         status_fields = ({"iterations_max": max(ours.iterations), "line_search_steps_max": max(ours.line_search),
                           "line_search_steps_total": sum(ours.line_search)} if ours.iterations else {})
+        if cut_at:  # ours ran out of the share: no baselines for it, the starts after it not run
+            none = (x0[None, :], np.zeros((0, m)), np.zeros(0), "budget: not run", [])
+            runs.append((o, none, none, residuals, status_fields))
+            starts = starts[:si + 1]
+            break
         # doing nothing inside the box: u = 0 and the feed-forward, each clipped to it
+        ctx.now_doing(f"closed loop, start {si + 1}/{len(starts)}, u = 0 and the feed-forward")
         z = open_loop(np.tile(clip(np.zeros(m)), (steps, 1)), x0, f"start {si + 1} u = 0")
         f = open_loop(np.array([clip(urefs[k]) for k in range(steps)]), x0, f"start {si + 1} feed-forward")
         runs.append((o, z, f, residuals, status_fields))
-        if cut_at:  # ours ran out of the share: the starts after it are not run
-            starts = starts[:si + 1]
-            break
     if not runs:
         raise CheckTimedOut(f"closed loop, {cut_at or 'before the first start'}")
     # the NMPC baseline in what is left of the share, split over the starts
@@ -423,6 +427,9 @@ def check_closed_loop(ctx: Context) -> dict:
         r_nmpc = so["cost"] / sn["cost"] if sn["cost"] > 0 else (1.0 if so["cost"] == 0 else math.inf)
         if not finished:
             r_nothing = r_nmpc = math.inf
+        budget_cut = why.startswith("budget:")
+        if budget_cut:  # not measured: the run did not finish in the budget (no verdict, no inf)
+            decay = r_nothing = r_nmpc = None
         if not nmpc_done:
             r_nmpc = None  # not measured: the baseline did not finish in the budget
         # input limits: ours must never leave the box (0 exactly); the NMPC has them as bounds
@@ -438,11 +445,11 @@ def check_closed_loop(ctx: Context) -> dict:
             fails.append(f"an input left the box by {bf['max_bound_violation']:.3g}")
         if not finished:
             fails.append(why or "did not finish")
-        if not decay < tol:
+        if not budget_cut and not decay < tol:
             fails.append(f"error did not come down: RMS last/first {TAIL:.0%} = {decay:.3g} > {tol:g}")
-        if not r_nothing < tol_nothing:
+        if not budget_cut and not r_nothing < tol_nothing:
             fails.append(f"worse than doing nothing: J/J_nothing = {r_nothing:.3g}")
-        if math.isfinite(tol_nmpc):
+        if math.isfinite(tol_nmpc) and not budget_cut:
             if r_nmpc is None:
                 fails.append(f"J/J_NMPC not measured: the NMPC baseline {why_n}")
                 # closed_loop_nmpc is set: the baseline is part of the verdict
@@ -451,7 +458,7 @@ def check_closed_loop(ctx: Context) -> dict:
                 fails.append(f"J/J_NMPC = {r_nmpc:.3g} > {tol_nmpc:g}")
         ok = not fails
         all_pass &= ok
-        worst = max(worst, decay)
+        worst = worst if decay is None else max(worst, decay)
         per_start.append({
             "start": label, "x0": x0.tolist(), "passed": ok, "why": "; ".join(fails),
             "steps_run": len(us), "failed_steps": n_fail, "not_converged_steps": n_nc,
@@ -506,7 +513,7 @@ def check_closed_loop(ctx: Context) -> dict:
                  "max_abs_error": max(s["peak_error"] for s in per_start),
                  "max_abs_error_nmpc": worst_of("tail_error_nmpc"),
                  "cost_ratio": worst_of("cost_ratio_nmpc"),
-                 "cost_ratio_nothing": max(s["cost_ratio_nothing"] for s in per_start),
+                 "cost_ratio_nothing": worst_of("cost_ratio_nothing"),
                  "mae": first["mae"], "mae_nmpc": first["mae_nmpc"],
                  "time_per_step_s": float(np.mean(dts_o)) if len(dts_o) else math.nan,
                  "time_per_step_nmpc_s": float(np.mean(dts_n)) if len(dts_n) else math.nan,

@@ -123,13 +123,17 @@ class Context:
     doing: str = ""
     parent: Any = None               # the Context whose check this one's sub-checks are part of
 
+    def now_doing(self, doing: str) -> None:
+        """What the check is doing (the watchdog's and a cut-short row's "cut short at")."""
+        self.doing = doing
+        if self.parent is not None:
+            self.parent.now_doing(doing)
+
     def tick(self, doing: str = "") -> None:
         """Called in every loop of a check: past the deadline the check stops, cut short,
         reporting the last thing it was doing."""
         if doing:
-            self.doing = doing
-            if self.parent is not None:
-                self.parent.doing = doing
+            self.now_doing(doing)
         if self.deadline is not None and time.perf_counter() > self.deadline:
             raise CheckTimedOut(self.doing)
 

@@ -29,7 +29,7 @@ from typing import Callable
 import casadi as ca
 import numpy as np
 
-from .budget import MIN_SOLVE_S, CheckTimedOut, ipopt_wall_time
+from .budget import MIN_SOLVE_S, CheckTimedOut
 from .reference import CasadiReferenceError, System
 
 #: automatic horizon: max(MIN_STEPS Ts, HORIZON_FRACTION duration), at most MAX_STEPS steps
@@ -95,10 +95,19 @@ class TrackingReference:
         return feedforward(self.system, np.array(r).reshape(-1), np.array(rd).reshape(-1))
 
     def sample(self, times) -> tuple[np.ndarray, np.ndarray]:
-        """(x_ref, u_ref) at each time, shapes (len, n) and (len, m)."""
+        """(x_ref, u_ref) at each time, shapes (len, n) and (len, m). A constant reference
+        is evaluated once (the closed loop's 5000 samples took 4 s, one CasADi call and one
+        pseudo-inverse each, out of validate's budget); the same numbers."""
+        times = [float(tt) for tt in times]
+        if not self.varying and times:
+            r, rd = self._fun(times[0])
+            r, rd = np.array(r).reshape(-1), np.array(rd).reshape(-1)
+            u = feedforward(self.system, r, rd)
+            k = len(times)
+            return np.tile(r, (k, 1)).reshape(k, self.system.n), np.tile(u, (k, 1)).reshape(k, self.system.m)
         xs, us = [], []
         for tt in times:
-            r, rd = self._fun(float(tt))
+            r, rd = self._fun(tt)
             r, rd = np.array(r).reshape(-1), np.array(rd).reshape(-1)
             xs.append(r)
             us.append(feedforward(self.system, r, rd))
@@ -142,8 +151,46 @@ def rk4_step(system: System, substeps: int, Ts: float) -> ca.Function:
     return ca.Function("rk4", [x, u], [xn])
 
 
-#: IPOPT's return statuses of a solve stopped by its time limits
-TIMED_OUT = ("Maximum_WallTime_Exceeded", "Maximum_CpuTime_Exceeded")
+#: IPOPT's return statuses of a solve stopped by its time limit or by _DeadlineCallback
+TIMED_OUT = ("Maximum_WallTime_Exceeded", "Maximum_CpuTime_Exceeded", "User_Requested_Stop")
+
+
+class _DeadlineCallback(ca.Callback):
+    """IPOPT's iteration callback: 1 (stop) once the NMPC's deadline has passed. IPOPT's
+    own max_wall_time is fixed when the solver is built; this follows the deadline as it
+    is at every iteration. `calls` counts the iterations it saw."""
+
+    def __init__(self, mpc: "NMPC", nx: int, ng: int):
+        ca.Callback.__init__(self)
+        self.mpc, self.nx, self.ng, self.calls = mpc, nx, ng, 0
+        self.construct("nmpc_deadline", {})
+
+    def get_n_in(self):
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self):
+        return 1
+
+    def get_name_in(self, i):
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i):
+        return "stop"
+
+    def get_sparsity_in(self, i):
+        name = ca.nlpsol_out(i)
+        if name == "f":
+            return ca.Sparsity.scalar()
+        if name in ("x", "lam_x"):
+            return ca.Sparsity.dense(self.nx)
+        if name in ("g", "lam_g"):
+            return ca.Sparsity.dense(self.ng)
+        return ca.Sparsity(0, 0)
+
+    def eval(self, arg):
+        self.calls += 1
+        d = self.mpc.deadline
+        return [1 if d is not None and self.mpc.clock() > d else 0]
 
 
 class NMPC:
@@ -152,7 +199,8 @@ class NMPC:
     budget.CheckTimedOut."""
 
     def __init__(self, system: System, Ts: float, horizon: int = MIN_STEPS, *, substeps: int = 1,
-                 terminal_weight=None, tol: float = 1e-8, max_iter: int = 200, u_min=None, u_max=None):
+                 terminal_weight=None, tol: float = 1e-8, max_iter: int = 200, u_min=None, u_max=None,
+                 deadline: float | None = None, clock: Callable[[], float] = time.perf_counter):
         if horizon < 1:
             raise CasadiReferenceError("NMPC horizon must be >= 1")
         n, m, N = system.n, system.m, int(horizon)
@@ -189,33 +237,22 @@ class NMPC:
         self.u_max = np.full(m, np.inf) if u_max is None else np.asarray(u_max, float).reshape(m)
         self._lbx = np.concatenate([np.tile(self.u_min, N), np.full(n * N, -np.inf)])
         self._ubx = np.concatenate([np.tile(self.u_max, N), np.full(n * N, np.inf)])
-        self._nlp, self._opts = {"x": w, "p": p, "f": J, "g": ca.vertcat(*g)}, opts
-        self._solver = ca.nlpsol("nmpc", "ipopt", self._nlp, opts)
+        #: validate's budget: a time.perf_counter time (`clock`'s) no solve may run past;
+        #: None: no limit. Given at construction, IPOPT gets the time to it as its own
+        #: max_wall_time, and an iteration callback stops a solve at the deadline as it is
+        #: then (moved per closed-loop start); set later, it is checked before every solve.
+        self.clock: Callable[[], float] = clock
+        self.deadline: float | None = deadline
+        self.ipopt_wall_time: float | None = None
+        if deadline is not None:
+            self.ipopt_wall_time = max(MIN_SOLVE_S, deadline - clock())
+            self._stopper = _DeadlineCallback(self, w.numel(), sum(e.numel() for e in g))
+            opts.update({"ipopt.max_wall_time": self.ipopt_wall_time, "iteration_callback": self._stopper})
+        self._solver = ca.nlpsol("nmpc", "ipopt", {"x": w, "p": p, "f": J, "g": ca.vertcat(*g)}, opts)
         self._step = step
         self._w = None
         self._lam_g = None
         self.stats = NMPCStats()
-        #: validate's budget: a time.perf_counter time (`clock`'s) no solve may run past;
-        #: None: no limit
-        self.deadline: float | None = None
-        self.clock: Callable[[], float] = time.perf_counter
-        self._timed: tuple[float, object] | None = None  # (max_wall_time, the solver built with it)
-
-    def _solver_now(self):
-        """The solver for the next solve: without a deadline the plain one; with one, a
-        solver whose IPOPT max_wall_time (budget.ipopt_wall_time of the time left when it
-        was built) still fits in the time left, built anew when it no longer does, so that
-        IPOPT itself stops at the deadline. CheckTimedOut (no solve) when less than
-        MIN_SOLVE_S is left."""
-        if self.deadline is None:
-            return self._solver
-        left = self.deadline - self.clock()
-        if left <= MIN_SOLVE_S:
-            raise CheckTimedOut(f"the NMPC's IPOPT solve {len(self.stats.solve_times) + 1} (no time left for it)")
-        if self._timed is None or self._timed[0] > left:
-            wall = ipopt_wall_time(left)
-            self._timed = (wall, ca.nlpsol("nmpc", "ipopt", self._nlp, {**self._opts, "ipopt.max_wall_time": wall}))
-        return self._timed[1]
 
     @classmethod
     def for_model(cls, model, system: System | None = None, **kw) -> "NMPC":
@@ -250,11 +287,12 @@ class NMPC:
                 "lbx": self._lbx, "ubx": self._ubx}
         if self._lam_g is not None:
             args["lam_g0"] = self._lam_g
-        solver = self._solver_now()
+        if self.deadline is not None and self.deadline - self.clock() <= MIN_SOLVE_S:
+            raise CheckTimedOut(f"the NMPC's IPOPT solve {len(self.stats.solve_times) + 1} (no time left for it)")
         t0 = time.perf_counter()
-        sol = solver(**args)
+        sol = self._solver(**args)
         self.stats.solve_times.append(time.perf_counter() - t0)
-        st = solver.stats()
+        st = self._solver.stats()
         if not st.get("success", False):
             if self.deadline is not None and (st.get("return_status") in TIMED_OUT
                                               or self.clock() > self.deadline):
