@@ -102,7 +102,8 @@ def run_all(ctx: Context, *, end: float | None = None) -> list[dict]:
             if weights[i] > 0.0 and share <= 0.0:
                 raise CheckTimedOut("its start (no time left)")
             try:
-                dog.arm()
+                if weights[i] > 0.0:  # a check that does not apply returns its N/A row at once
+                    dog.arm()
                 with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
                     r = fn(ctx)  # broken code overflowing is a figure, not a warning
             finally:

@@ -271,14 +271,18 @@ def check_closed_loop(ctx: Context) -> dict:
     ours = _Ours(ctx, lam0, track, Ts)
 
     def run(policy, x0, label, soft_deadline=None):
-        """(xs, us, dts, why, codes): codes = [(k, code)] of the non-zero step codes."""
+        """(xs, us, dts, why, codes): codes = [(k, code)] of the non-zero step codes.
+        `soft_deadline` (a perf_counter time, or a function giving it at each step): past it
+        the run stops, "budget: cut short at step k"; None: ctx.tick, past ctx.deadline the
+        check stops."""
         xs, us, dts, codes = [x0.copy()], [], [], []
         x, why = x0.copy(), ""
         bound = DIVERGED * max(float(np.max(np.abs(x0 - refs[0]))), radius)
         for k in range(steps):
             if soft_deadline is not None:
                 ctx.now_doing(f"closed loop, {label}, step {k}/{steps}")
-                if time.perf_counter() > soft_deadline:
+                limit = soft_deadline() if callable(soft_deadline) else soft_deadline
+                if limit is not None and time.perf_counter() > limit:
                     why = (f"budget: cut short at step {k}/{steps} (the check's share of validation.budget "
                            "ran out)")
                     break
@@ -369,7 +373,7 @@ def check_closed_loop(ctx: Context) -> dict:
         # at the deadline ours is cut short rather than the check timed out: the steps run
         # are reported (their failed steps too), the check is cut short
         o = run(lambda k, x: ours.step(k, x, refs), x0, f"start {si + 1}/{len(starts)} ours ({ours.backend})",
-                soft_deadline=ctx.deadline)
+                soft_deadline=lambda: ctx.deadline)
         if o[3].startswith("budget:"):
             cut_ours += 1
             cut_at = f"start {si + 1}/{len(starts)} of ours, step {len(o[1])}/{steps}"
