@@ -321,3 +321,28 @@ def test_crane_with_a_20_s_budget_ends_in_time_with_its_cut_short_rows(capsys):
     assert by["model"]["status"] == "pass"          # the cheap checks still ran and passed
     text = report.table(doc)
     assert "cut short by validation.budget" in text and text.splitlines()[-1].startswith("crane_grampc: ")
+
+
+def test_a_c_build_past_the_budget_is_one_cut_short_row(tmp_path, capsys, monkeypatch):
+    """gcc given what is left of the budget as its timeout: a build that runs past it is
+    stopped and reported as the one failed row `build`, exit 1 (no check runs on Python
+    alone in the time that is not there)."""
+    import subprocess
+
+    from gdnmpc_gen.emit import cbuild
+    seen = {}
+
+    def slow_build(*a, timeout, **kw):
+        seen["timeout"] = timeout
+        raise subprocess.TimeoutExpired("gcc", timeout)
+    monkeypatch.setattr(cbuild, "build_shared", slow_build)
+    spec = tmp_path / "lin_budget.yaml"
+    spec.write_text(LIN)
+    gen = buildcache.compiled(spec)
+    rc = command(spec, as_json=True, progress=False, generated_dir=gen, budget=50.0)
+    doc = json.loads(capsys.readouterr().out)
+    assert rc == 1 and [c["name"] for c in doc["checks"]] == ["build"]
+    assert 0.0 < seen["timeout"] <= 50.0                 # the budget less what was spent before
+    c = doc["checks"][0]
+    assert c["figure"] == "nan" and c["figures"]["timed_out"] is True and not c["passed"]
+    assert c["note"].startswith("budget: cut short at the C build: building the generated C did not finish")
