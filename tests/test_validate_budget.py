@@ -342,7 +342,10 @@ def test_a_c_build_past_the_budget_is_one_cut_short_row(tmp_path, capsys, monkey
     rc = command(spec, as_json=True, progress=False, generated_dir=gen, budget=50.0)
     doc = json.loads(capsys.readouterr().out)
     assert rc == 1 and [c["name"] for c in doc["checks"]] == ["build"]
-    assert 0.0 < seen["timeout"] <= 50.0                 # the budget less what was spent before
+    assert 10.0 <= seen["timeout"] <= 50.0                 # the budget less what was spent before
+    command(spec, as_json=True, progress=False, generated_dir=gen, budget=1e-6)
+    assert seen["timeout"] == 10.0                         # nothing left: the 10 s floor
+    capsys.readouterr()
     c = doc["checks"][0]
     assert c["figure"] == "nan" and c["figures"]["timed_out"] is True and not c["passed"]
     assert c["note"].startswith("budget: cut short at the C build: building the generated C did not finish")

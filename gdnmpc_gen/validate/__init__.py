@@ -19,6 +19,10 @@ from ..errors import GdnmpcError
 
 __all__ = ["command", "load_generated_python"]
 
+#: gcc gets what is left of validation.budget, but at least this (a small fixed overhead:
+#: a spec whose compile ends just inside the budget still gets its C built and reported)
+BUILD_FLOOR_S = 10.0
+
 
 def load_generated_python(path, name: str):
     """Import a generated module from its file, under a private name so that two
@@ -154,7 +158,8 @@ def command(spec_path, *, as_json: bool = False, report_dir=None, seed=None, sam
         try:
             from ..emit.cbuild import CModule, build_shared
             lib = build_shared(gen / "c", model.name, cc="gcc", use_float=False,
-                               workdir=Path(tmp) / "build", timeout=max(1.0, t0 + budget - time.perf_counter()))
+                               workdir=Path(tmp) / "build",
+                               timeout=max(BUILD_FLOOR_S, t0 + budget - time.perf_counter()))
             c_mod = CModule(lib, gen / "c", model.name)
         except subprocess.TimeoutExpired:  # the compiler ran past the whole budget
             say.done()
