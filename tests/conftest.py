@@ -28,6 +28,7 @@ SLOW_FIRST = [
     "test_limits.py::test_validate_closed_loop_and_nmpc_take_the_box",
     "test_limits_newton.py::test_saturation_for_half_a_second_then_recovery",
     "test_validate_closed_loop.py::test_a_plant_that_runs_away_is_a_diverged_start_not_a_crash",
+    "test_validate_budget.py::test_crane_with_a_20_s_budget_ends_in_time_with_its_cut_short_rows",
     "test_parameters.py::test_newton_with_runtime_parameters_equals_the_baked_spec[hard]",
     "test_limits_newton.py::test_c_is_deterministic_allocation_free_and_its_selftest_passes_in_double_and_float",
     "test_selftest_specs.py::test_vendored_selftest_passes[specs/crane_grampc-double]",

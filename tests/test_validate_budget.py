@@ -194,6 +194,7 @@ def test_the_closed_loop_cut_mid_run_keeps_the_steps_it_ran_and_gives_no_ratio(l
     assert row["figures"]["cut_short_at"] == "closed loop, start 1/1 of ours, step 7/50"
     s = row["figures"]["starts"][0]
     assert s["steps_run"] == 7 and s["tail_over_head_rms"] is None and s["cost_ratio_nothing"] is None
+    assert s["tail_error_zero_input"] is None and s["tail_error_feedforward"] is None  # not run, not inf
     assert counted["ipopt"] == 0
 
 
@@ -252,8 +253,9 @@ def test_ipopt_receives_the_time_left_and_is_stopped_at_the_deadline(monkeypatch
 def test_the_watchdog_stops_a_cvodes_call_that_does_not_return():
     """Van der Pol at mu = 1e3 over 3e7 s: minutes of cvodes in one call. The watchdog fires
     0.2 s in; CasADi's interrupt check inside SUNDIALS stops the call."""
-    if not hasattr(signal, "setitimer"):
-        pytest.skip("no setitimer")
+    import threading
+    if not hasattr(signal, "setitimer") or threading.current_thread() is not threading.main_thread():
+        pytest.skip("the watchdog needs setitimer and the main thread")
     x = ca.SX.sym("x", 2)
     I = ca.integrator("vdp", "cvodes", {"x": x, "ode": ca.vertcat(x[1], 1e3 * (1 - x[0] ** 2) * x[1] - x[0])},
                       0.0, 3e7, {"max_num_steps": 10 ** 9})
