@@ -225,7 +225,10 @@ def test_shooting_polls_its_deadline_before_every_gauss_newton_iteration():
 def test_ipopt_receives_the_time_left_and_is_stopped_at_the_deadline(monkeypatch):
     seen = []
     real_nlpsol = ca.nlpsol
-    monkeypatch.setattr(ca, "nlpsol", lambda name, plugin, nlp, opts: (seen.append(opts), real_nlpsol(name, plugin, nlp, opts))[1])
+    def nlpsol(name, plugin, nlp, opts):
+        seen.append(opts)
+        return real_nlpsol(name, plugin, nlp, opts)
+    monkeypatch.setattr(ca, "nlpsol", nlpsol)
     x = ca.SX.sym("x", 1)
     sysm = System(x, 0.5 * x, ca.SX(1), np.eye(1) * 4, np.eye(1))
     now = {"t": 92.5}

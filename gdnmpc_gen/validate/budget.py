@@ -3,10 +3,9 @@
 Every check gets a deadline (its share of validation.budget) and polls it between its
 steps: shooting iterations, closed-loop steps, IPOPT calls (the NMPC baseline's IPOPT is
 also given the time left as its own `max_wall_time`, and an iteration callback stops a
-solve at the deadline, nmpc.NMPC). Behind that, `Watchdog` is the hard
-stop for a single call that cannot be polled (one cvodes integration that runs into
-CV_TOO_MUCH_WORK, one IPOPT solve): a SIGALRM just past the deadline whose handler raises
-CheckTimedOut. CasADi polls for interrupts inside SUNDIALS and IPOPT, so the exception
+solve at the deadline, nmpc.NMPC). Behind that, `Watchdog` is the hard stop for a single
+call that cannot be polled (one cvodes integration that runs into CV_TOO_MUCH_WORK, one
+IPOPT solve): a SIGALRM just past the deadline whose handler raises CheckTimedOut. CasADi polls for interrupts inside SUNDIALS and IPOPT, so the exception
 stops the call. A check that was stopped gets a row marked `cut_short`: FAIL, no figure
 (nan: a figure over part of the work would read as a verdict), `timed_out` in its
 figures, and a note that starts "budget: cut short at ...".
@@ -94,7 +93,8 @@ class Watchdog:
         if not self.armed:
             return
         f = frame
-        if f is not None and (f.f_code in self._protected or f.f_code in _PROTECTED or f.f_code.co_name in ("__enter__", "__exit__")
+        if f is not None and (f.f_code in self._protected or f.f_code in _PROTECTED
+                              or f.f_code.co_name in ("__enter__", "__exit__")
                               or f.f_code.co_filename in (contextlib.__file__, warnings.__file__)):
             return  # the next interval
         self.fired += 1

@@ -247,7 +247,8 @@ def check_closed_loop(ctx: Context) -> dict:
     baseline then gets what is left, split over the starts (IPOPT's max_wall_time stops a
     solve there), and a baseline run that does not finish in it is cut short and its
     ratios reported as not measured (None): a comparison, never a verdict on ours, unless
-    `closed_loop_nmpc` is set (then it cuts the check short). The figure is the worst tail/start error ratio over the starts."""
+    `closed_loop_nmpc` is set (then it cuts the check short). The figure is the worst
+    tail/start error ratio over the starts."""
     Ts = ctx.Ts
     steps = max(1, int(round(float(ctx.model.validation.duration) / Ts)))
     ctx.tick("closed loop, setting up (the reference, the NMPC)")

@@ -116,8 +116,8 @@ def check_tpbvp(ctx: Context) -> list[dict]:
         for kind, sh in (("trunc", ctx.sh_trunc), ("exact", ctx.sh_exact)):
             x_f = sh.phi(x0, lam_true, ctx.Ts)
             try:
-                sol = sh.solve_tpbvp(x0, x_f, ctx.Ts, basis=V,
-                                     tick=lambda what, kind=kind, i=i: ctx.tick(f"tpbvp, {kind} model, sample {i + 1}: {what}"))
+                sol = sh.solve_tpbvp(x0, x_f, ctx.Ts, basis=V, tick=lambda what, kind=kind, i=i: ctx.tick(
+                    f"tpbvp, {kind} model, sample {i + 1}: {what}"))
             except ShootingNotConverged as e:
                 notes.append(f"{kind}: {e}")
                 failed = shooting_failed = True
