@@ -17,9 +17,47 @@ machine; tests/test_determinism.py checks it against an independent evaluator.
 
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 import numpy as np
 
 from . import ir
+from .ir import cost as _cost
+
+#: The operation count of `counting` (None: not counting); see ir/cost.py for the convention.
+_TALLY: list | None = None
+
+
+@contextmanager
+def counting():
+    """Count the floating-point operations the procedures execute, by ir.cost's convention
+    (each kernel call its kernel_flops, each statement what it executes: the Newton
+    iterations, line-search trials and active-set iterations actually taken). Yields a
+    one-element list holding the running total; the arithmetic is unchanged."""
+    global _TALLY
+    prev, _TALLY = _TALLY, [0]
+    try:
+        yield _TALLY
+    finally:
+        _TALLY = prev
+
+
+def _tally(n: int) -> None:
+    if _TALLY is not None:
+        _TALLY[0] += n
+
+
+#: id(kernel) -> (kernel, its kernel_flops): counted once per kernel, not per call
+_KERNEL_FLOPS: dict = {}
+
+
+def _kernel_flops(k) -> int:
+    hit = _KERNEL_FLOPS.get(id(k))
+    if hit is None or hit[0] is not k:
+        if len(_KERNEL_FLOPS) > 256:
+            _KERNEL_FLOPS.clear()
+        hit = _KERNEL_FLOPS[id(k)] = (k, _cost.kernel_flops(k))
+    return hit[1]
 
 
 def _value(op: ir.Operand, temps: list, arrays: dict):
@@ -359,6 +397,7 @@ def _solve(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, int]:
     for j in range(n):
         p = j + int(np.argmax(np.abs(A[j:, j])))
         if A[p, j] == 0.0 or not np.isfinite(A[p, j]):
+            _tally(_cost.solve_flops(n, x.shape[1], j))
             return x.reshape(-1), 1
         if p != j:
             A[[j, p]] = A[[p, j]]
@@ -373,6 +412,7 @@ def _solve(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, int]:
         for l in range(j + 1, n):
             acc -= A[j, l] * x[l]
         x[j] = acc / A[j, j]
+    _tally(_cost.solve_flops(n, x.shape[1]))
     return x.reshape(-1), 0 if np.all(np.isfinite(x)) else 1
 
 
@@ -409,11 +449,13 @@ def _spd(A: np.ndarray) -> int:
     for j in range(n):
         for i in range(j):
             if A[i, j] != A[j, i]:
+                _tally(_cost.spd_flops(n, j + 1))   # (the C finishes the column)
                 return 1
         acc = A[j, j]
         for k in range(j):
             acc -= L[j, k] * L[j, k] * d[k]
         if not acc > 0.0:
+            _tally(_cost.spd_flops(n, j + 1))
             return 1
         d[j] = acc
         for i in range(j + 1, n):
@@ -421,6 +463,7 @@ def _spd(A: np.ndarray) -> int:
             for k in range(j):
                 acc -= L[i, k] * L[j, k] * d[k]
             L[i, j] = acc / d[j]
+    _tally(_cost.spd_flops(n))
     return 0
 
 
@@ -440,6 +483,7 @@ def project_box(W: np.ndarray, c: np.ndarray, lo: np.ndarray, hi: np.ndarray) ->
             u[i] = c[i]
     for _ in range(4 * n + 4):
         A, rhs = np.zeros((n, n)), np.zeros(n)
+        _tally(3 * n * s.count(0))   # the reduced gradient of the free entries
         for i in range(n):
             if s[i] == 0:
                 acc = 0.0
@@ -457,6 +501,8 @@ def project_box(W: np.ndarray, c: np.ndarray, lo: np.ndarray, hi: np.ndarray) ->
         alpha, bl, side = 1.0, -1, 0
         for i in range(n):
             if s[i] == 0:
+                _tally(int(p[i] != 0.0) + 2 * int(p[i] < 0.0 and u[i] + p[i] < lo[i]
+                                                 or p[i] > 0.0 and u[i] + p[i] > hi[i]))
                 if p[i] < 0.0 and u[i] + p[i] < lo[i]:
                     a = (lo[i] - u[i]) / p[i]
                     if a < alpha:
@@ -465,6 +511,7 @@ def project_box(W: np.ndarray, c: np.ndarray, lo: np.ndarray, hi: np.ndarray) ->
                     a = (hi[i] - u[i]) / p[i]
                     if a < alpha:
                         alpha, bl, side = a, i, 1
+        _tally(2 * s.count(0))
         for i in range(n):
             if s[i] == 0:
                 u[i] = u[i] + alpha * p[i]
@@ -473,6 +520,7 @@ def project_box(W: np.ndarray, c: np.ndarray, lo: np.ndarray, hi: np.ndarray) ->
             s[bl] = side
             continue
         worst, wi = 0.0, -1
+        _tally(3 * n * (n - s.count(0)))   # the multipliers of the fixed entries
         for i in range(n):
             if s[i] != 0:
                 acc = 0.0
@@ -513,6 +561,11 @@ def _declarations(program: ir.Program, proc: ir.Procedure):
                 decl.aliases[op.dst] = decl.var(op.a)
         hit = _DECLARATIONS[key] = (program, proc, decl, {})
     return hit[2], hit[3]
+
+
+#: statements whose operations their helpers count as executed (_solve, _spd, project_box),
+#: or control flow (its statements count themselves)
+_COUNTED_INSIDE = (ir.Solve, ir.SPD, ir.ProjectBox, ir.If, ir.Loop, ir.Invoke)
 
 
 def run_procedure(program: ir.Program, proc: ir.Procedure | str, state: dict | None = None,
@@ -595,6 +648,11 @@ def run_procedure(program: ir.Program, proc: ir.Procedure | str, state: dict | N
 
     def block(ops):
         for op in ops:
+            if _TALLY is not None:
+                if isinstance(op, ir.Call):
+                    _TALLY[0] += _kernel_flops(program.kernel(op.kernel))
+                elif not isinstance(op, _COUNTED_INSIDE):
+                    _TALLY[0] += _cost.OP_FLOPS[type(op)](op, dims(op), decl)
             if isinstance(op, ir.Call):
                 k = program.kernel(op.kernel)
                 ins = {t.name: get(n) for t, n in zip(k.inputs, op.args)}
