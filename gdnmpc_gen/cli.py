@@ -196,6 +196,9 @@ def _plan_lines(files) -> list[str]:
     lines = [f"plan: {c['key']} = {c['value']}: {c['why']}" for c in doc.get("plan", ())]
     if "precision" in doc:   # the self-test's verdict on the float build (selftest_newton.precision_verdict)
         lines.append(f"plan: precision = {doc['precision']['value']}: {doc['precision']['why']}")
+    if "step_flops" in doc:   # the worst-case step (ir/cost.py), as the header's <NAME>_STEP_FLOPS_MAX
+        f = doc["step_flops"]
+        lines.append(f"bound: step_flops_max = {f['max']} (warm {f['warm']}, cold {f['cold']}): {f['counts']}")
     return lines
 
 

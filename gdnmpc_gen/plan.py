@@ -260,7 +260,7 @@ def newton_plan(model: Model, Ft=None, Gt=None, tr: pmp_mod.Tracking | None = No
 
     resolved = {"intervals": k, "shooting": shooting, "nodes": nodes, "jacobian_order": jo,
                 "residual_tolerance": tol}
-    out = tuple((key, resolved.get(key, v)) for key, v in c.items())
+    out = tuple((key, resolved.get(key, v)) for key, v in c.items() if key not in settings_mod.COMPILE_SETTINGS)
     out += (("sub_interval", horizon / k), ("first_iterations", FIRST_ITERATIONS),
             ("line_search_steps", LINE_SEARCH_STEPS), ("newton_damping", NEWTON_DAMPING))
     if shooting == "multiple":

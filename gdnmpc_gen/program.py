@@ -10,6 +10,7 @@ from . import __version__, algorithms, ir, pmp as pmp_mod, taylor
 from .decompose import Builder
 from .errors import DerivationError, SpecError
 from .model import NEWTON_SETTINGS, Model
+from .settings import COMPILE_SETTINGS
 from .plan import (FIRST_ITERATIONS, INTERVAL_TOLERANCE, LINE_SEARCH_STEPS, MULTIPLE_SHOOTING_RATE,  # noqa: F401
                    NEWTON_DAMPING, NODE_GROWTH, RESIDUAL_TOLERANCE, SWITCH_BISECTIONS, SWITCH_SAMPLES,
                    SWITCHES_PER_INPUT, Plan, ShootingNote, hamiltonian_rate, newton_intervals, newton_nodes,
@@ -230,7 +231,7 @@ def build(model: Model) -> ir.Program:
     kernels = scalar_kernels(p, coefs) + limit_kernels(p, model, coefs)
     series = series_kernel(p, model.series_order, coefs)
     _check_finite(model, kernels, series)
-    settings = tuple((k, v) for k, v in c.items() if k not in NEWTON_SETTINGS)
+    settings = tuple((k, v) for k, v in c.items() if k not in NEWTON_SETTINGS + COMPILE_SETTINGS)
     plan = ()
     if c.algorithm == "newton":  # before theta's size is known: its kernels add slots
         more, newton = build_newton(model, Ft, Gt, p, coefs)
@@ -241,7 +242,7 @@ def build(model: Model) -> ir.Program:
         dims = {"NTH": len(coefs.slots)}  # theta's kernels were sized symbolically until now
         kernels = tuple(ir.resolve(k, dims) for k in kernels) + (parameter_kernel(model, coefs, p),)
         series = ir.resolve(series, dims)
-    return algorithms.attach(ir.Program(
+    return _within_step_flops(model, algorithms.attach(ir.Program(
         name=model.name, description=model.description, tool_version=__version__,
         source=model.source, source_sha256=model.source_sha256,
         states=model.states, inputs=model.inputs,
@@ -253,7 +254,20 @@ def build(model: Model) -> ir.Program:
         ntheta=len(coefs.slots),
         plan=plan,
         limits=() if model.limits is None else (model.limits.u_min, model.limits.u_max,
-                                                 model.limits.anti_windup)))
+                                                 model.limits.anti_windup))))
+
+
+def _within_step_flops(model: Model, program: ir.Program) -> ir.Program:
+    """The program, unless its worst-case step (ir/cost.py) exceeds controller.max_step_flops."""
+    limit = model.controller.max_step_flops
+    if limit:
+        from .ir import cost
+        sf = cost.step_flops(program)
+        if sf.max > limit:
+            raise SpecError(f"the worst-case controller step takes {sf.max} floating-point operations "
+                            f"(warm {sf.warm}, cold {sf.cold}; <NAME>_STEP_FLOPS_MAX, ir/cost.py), more than "
+                            f"max_step_flops = {limit}", file=model.source, key="controller.max_step_flops")
+    return program
 
 
 

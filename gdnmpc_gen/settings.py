@@ -190,10 +190,16 @@ CONTROLLER_SETTINGS = (
                 "sub-interval, relative, (rho h)^(M+1) / (M+1)!: what the automatic sub-intervals keep to",
                 rules=(_NEWTON, Rule("conflicts", "intervals_given", message="series_tolerance chooses the "
                                      "sub-intervals, and {what} sets them (key '{first}'): give one of the two"))),
+    SettingSpec("max_step_flops", "int", 0, "compile refuses a controller whose worst-case step (the header's "
+                "<NAME>_STEP_FLOPS_MAX: floating-point operations read off the IR, any call) exceeds this; "
+                "0: no limit", lo=0, hi=10 ** 15),
 )
 SETTING: dict[str, SettingSpec] = {s.key: s for s in CONTROLLER_SETTINGS}
 #: the settings only algorithm newton reads
 NEWTON_SETTINGS = tuple(s.key for s in CONTROLLER_SETTINGS if s.algorithms == ("newton",))
+#: the settings compile checks and no controller reads: not in the program's settings (the
+#: header, the Python module)
+COMPILE_SETTINGS = ("max_step_flops",)
 
 
 def resolve(values: dict) -> dict:

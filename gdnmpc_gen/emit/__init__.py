@@ -333,6 +333,12 @@ def render(program: ir.Program, env: jinja2.Environment | None = None,
     return dict(sorted(out.items()))
 
 
+def _step_flops(program: ir.Program) -> dict:
+    from ..ir import cost
+    sf = cost.step_flops(program)
+    return {"max": sf.max, "warm": sf.warm, "cold": sf.cold, "counts": cost.CONVENTION}
+
+
 def manifest(program: ir.Program, files: dict[str, bytes], precision: dict | None = None) -> bytes:
     data = {
         "tool": "gdnmpc-gen",
@@ -353,6 +359,8 @@ def manifest(program: ir.Program, files: dict[str, bytes], precision: dict | Non
         "files": {p: hashlib.sha256(b).hexdigest() for p, b in sorted(files.items())},
         # algorithm newton: what plan.newton_plan chose and why, one entry per choice
         **({"plan": [{"key": k, "value": v, "why": why} for k, v, why in program.plan]} if program.plan else {}),
+        # the worst-case floating-point operations of a controller step (ir/cost.py)
+        "step_flops": _step_flops(program),
         # algorithm newton: the C self-test's verdict on single precision (selftest_newton.precision_verdict)
         **({"precision": {"value": precision["precision"], "why": precision["why"]}} if precision else {}),
     }

@@ -20,6 +20,7 @@ import math
 import numpy as np
 
 from .. import ir, selftest
+from ..ir import cost
 from ..errors import EmitError
 from ..selftest import theta0
 from . import (SeriesStatements, Target, called_series, series_live, series_scaling, c_comment, float_literal,
@@ -652,6 +653,7 @@ def context(program: ir.Program) -> dict:
                 contraction_max=gold["contraction_max"], max_float_factor=gold["max_float_factor"],
                 precision=gold["precision"],
                 ntemps=max(1, program.series.rows), step_stack=step_stack(program),
+                step_flops=cost.step_flops(program),
                 workspace=sum(program.size(f.var) for f in program.state if f.var.name.startswith("work_")),
                 preview=any(p.name == "controller_step_preview" for p in program.procedures))
 
