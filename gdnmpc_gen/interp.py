@@ -42,9 +42,10 @@ def counting():
         _TALLY = prev
 
 
-def _tally(n: int) -> None:
+def _tally(n) -> None:
+    """Add n (a number, or a function giving it: not evaluated unless counting)."""
     if _TALLY is not None:
-        _TALLY[0] += n
+        _TALLY[0] += n() if callable(n) else n
 
 
 #: id(kernel) -> (kernel, its kernel_flops): counted once per kernel, not per call
@@ -397,7 +398,7 @@ def _solve(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, int]:
     for j in range(n):
         p = j + int(np.argmax(np.abs(A[j:, j])))
         if A[p, j] == 0.0 or not np.isfinite(A[p, j]):
-            _tally(_cost.solve_flops(n, x.shape[1], j))
+            _tally(lambda: _cost.solve_flops(n, x.shape[1], j))
             return x.reshape(-1), 1
         if p != j:
             A[[j, p]] = A[[p, j]]
@@ -412,7 +413,7 @@ def _solve(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, int]:
         for l in range(j + 1, n):
             acc -= A[j, l] * x[l]
         x[j] = acc / A[j, j]
-    _tally(_cost.solve_flops(n, x.shape[1]))
+    _tally(lambda: _cost.solve_flops(n, x.shape[1]))
     return x.reshape(-1), 0 if np.all(np.isfinite(x)) else 1
 
 
@@ -449,13 +450,13 @@ def _spd(A: np.ndarray) -> int:
     for j in range(n):
         for i in range(j):
             if A[i, j] != A[j, i]:
-                _tally(_cost.spd_flops(n, j + 1))   # (the C finishes the column)
+                _tally(lambda: _cost.spd_flops(n, j + 1))   # (the C finishes the column)
                 return 1
         acc = A[j, j]
         for k in range(j):
             acc -= L[j, k] * L[j, k] * d[k]
         if not acc > 0.0:
-            _tally(_cost.spd_flops(n, j + 1))
+            _tally(lambda: _cost.spd_flops(n, j + 1))
             return 1
         d[j] = acc
         for i in range(j + 1, n):
@@ -463,7 +464,7 @@ def _spd(A: np.ndarray) -> int:
             for k in range(j):
                 acc -= L[i, k] * L[j, k] * d[k]
             L[i, j] = acc / d[j]
-    _tally(_cost.spd_flops(n))
+    _tally(lambda: _cost.spd_flops(n))
     return 0
 
 
@@ -501,8 +502,9 @@ def project_box(W: np.ndarray, c: np.ndarray, lo: np.ndarray, hi: np.ndarray) ->
         alpha, bl, side = 1.0, -1, 0
         for i in range(n):
             if s[i] == 0:
-                _tally(int(p[i] != 0.0) + 2 * int(p[i] < 0.0 and u[i] + p[i] < lo[i]
-                                                 or p[i] > 0.0 and u[i] + p[i] > hi[i]))
+                if _TALLY is not None:   # u + p when p != 0, then (bound - u) / p where it blocks
+                    _TALLY[0] += int(p[i] != 0.0) + 2 * int(p[i] < 0.0 and u[i] + p[i] < lo[i]
+                                                            or p[i] > 0.0 and u[i] + p[i] > hi[i])
                 if p[i] < 0.0 and u[i] + p[i] < lo[i]:
                     a = (lo[i] - u[i]) / p[i]
                     if a < alpha:

@@ -6,7 +6,8 @@ rdimon.specs, and this folder's embedded/startup.c and embedded/mps2_an386.ld) b
 generated self-test, run it on `qemu-system-arm -M mps2-an386` (a Cortex-M4 board) and print
 one line: PASS/FAIL, .text/.data/.bss of the controller object (arm-none-eabi-size,
 Berkeley format: .text includes .rodata) and the worst stack of <name>_controller_step
-against the header's <NAME>_STEP_STACK_BYTES.
+against the header's <NAME>_STEP_STACK_BYTES; beside the instructions per step, the header's
+<NAME>_STEP_FLOPS_MAX (and _WARM), the worst-case floating-point operations of a step.
 
 Stack method: the controller object is compiled with -fstack-usage -fcallgraph-info=su, so
 GCC writes every function's frame size (static, i.e. fixed: no alloca or VLA) and the call
@@ -220,6 +221,8 @@ class Result:
     loop_error: float = 0.0     # max-norm state error after the closed loop
     loop_converged: bool = False  # every step returned 0 (newton: |res| <= residual_tolerance)
     precision: str = ""         # newton: compile's verdict on float (manifest.json "precision")
+    flops_max: int = 0          # the header's <NAME>_STEP_FLOPS_MAX (manifest.json "step_flops")
+    flops_warm: int = 0         # <NAME>_STEP_FLOPS_WARM: the bound of every step after the first
     seconds: float = 0.0
     error: str = ""
 
@@ -234,6 +237,9 @@ class Result:
             s += (f"  step {self.insn_median:.0f} insn (worst {self.insn_worst}, first {self.insn_cold}): "
                   f"{self.ms_worst:.3g} ms at {TARGET_HZ / 1e6:.0f} MHz CPI {TARGET_CPI}, "
                   f"{TARGET_RATE:.0f} Hz {'yes' if self.fits_100hz else 'no'}")
+        if self.flops_max:
+            s += f"  flops bound {self.flops_max}" + (f" (warm {self.flops_warm})" if self.flops_warm != self.flops_max
+                                                      else "")
         if self.precision:
             s += (f"  precision {self.precision}, float loop "
                   f"{'converged' if self.loop_converged else 'not converged'} (codes {self.loop_codes})")
@@ -491,6 +497,8 @@ def run_spec(spec: Path, out: Path) -> Result:
         res.loop_converged = all(code == 0 for code in t["codes"])
         manifest = json.loads((out / spec.stem / "manifest.json").read_text())
         res.precision = manifest.get("precision", {}).get("value", "")
+        res.flops_max = manifest.get("step_flops", {}).get("max", 0)
+        res.flops_warm = manifest.get("step_flops", {}).get("warm", 0)
         res.stack_painted = painted_stack(c_dir, name, obj, work, float_flag)
         rc, stdout = run_on_qemu(elf)
         (work / "qemu.log").write_text(stdout)
