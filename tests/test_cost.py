@@ -149,6 +149,17 @@ def test_counted_never_exceeds_the_bound(spec):
         assert r.counts == [r.bound] * len(r.counts) and r.ratio == 1.0
 
 
+@pytest.mark.parametrize("spec", ["quadrotor_full_r", "quadrotor_newton_limited"])
+def test_counted_never_exceeds_the_bound_with_limits(spec):
+    """The input box: the active-set projection (series, full R: its iterations as taken)
+    and newton's switch search (sampling, bisections, restarts at the switches), two steps:
+    the cold one and a warm one."""
+    path = REPO / "tests" / "specs" / f"{spec}.yaml"
+    r = step_flops.count_closed_loop(path, duration=2 * float(program(path).sample_time))
+    print(r.line())
+    assert r.ok and len(r.counts) == 2 and 0.01 < r.ratio <= 1
+
+
 def test_header_manifest_and_compile_line(tmp_path):
     from click.testing import CliRunner
 
