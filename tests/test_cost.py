@@ -105,6 +105,29 @@ def test_solve_and_project_box_counts_by_hand():
     assert 0 < c[0] <= cost.project_box_iterations(n) * cost.project_iteration_flops(n)
 
 
+def test_paths_loops_break_and_return_by_hand():
+    """A loop of 3 trips, each an axpy (2 NX = 4) and, on a data-dependent branch, a dot (4)
+    then Return: the dearest path is two full trips and the returning third, 2 x 4 + 8 = 16,
+    not 3 x 8 (both sides every trip); a Break leaves after the trip that takes it, the
+    count of the trips before; a count the body writes is refused."""
+    P = program(REPO / "specs" / "damped_pendulum.yaml")
+    x, y, k, r, n = "x", "y", "k", "r", "n"
+    args = (ir.Arg(ir.Var(x, ("NX",))),)
+    local = (ir.Var(y, ("NX",)), ir.Var(k, (), "int"), ir.Var(r, ()), ir.Var(n, (), "int"))
+
+    def bound(*body):
+        return cost.bound(P, ir.Procedure("p", "", args, local, body))
+    axpy, dot = ir.Axpy(y, x, ir.Const(2.0), x), ir.Dot(r, x, x)
+    small = ir.Less(r, ir.Const(1.0))
+    assert bound(ir.Loop(k, ir.Const(3.0), (axpy, ir.If(small, (dot, ir.Return(1))))), ir.Return(0)) == 2 * 4 + 8
+    assert bound(ir.Loop(k, ir.Const(3.0), (axpy, ir.If(small, (ir.Break(),)))), dot, ir.Return(0)) == 3 * 4 + 4
+    with pytest.raises(ValueError, match="writes its count n"):
+        bound(ir.Assign(n, ir.Const(2.0)), ir.Loop(k, n, (ir.Assign(n, n, None, ir.Const(1.0)), dot)), ir.Return(0))
+    # the larger of the two counts the branch leaves
+    assert bound(ir.Assign(n, ir.Const(2.0)), ir.If(small, (ir.Assign(n, ir.Const(5.0)),)),
+                 ir.Loop(k, n, (dot,)), ir.Return(0)) == 5 * 4
+
+
 def test_a_loop_without_a_static_bound_is_refused():
     """newton_solve's `iterations` is the caller's: no static cap, so no bound (the step's
     loops all have one)."""

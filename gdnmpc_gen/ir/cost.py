@@ -282,6 +282,8 @@ class _Bound:
         if any(isinstance(x, O.Invoke) and self.program.procedure(x.proc).state == "write"
                for x in O.walk(op.body)):
             written |= {k for k in env if k.startswith("c.")}
+        if isinstance(op.count, str) and op.count in written:   # C re-reads the count each trip
+            raise ValueError(f"ir.cost: {proc.name}: loop over {op.counter} writes its count {op.count}")
         for name in written:
             if isinstance(name, str) and (name in env or self.tracked(name, s)):
                 env[name] = UNKNOWN
