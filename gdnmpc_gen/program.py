@@ -266,8 +266,22 @@ def _within_step_flops(model: Model, program: ir.Program) -> ir.Program:
         if sf.max > limit:
             raise SpecError(f"the worst-case controller step takes {sf.max} floating-point operations "
                             f"(warm {sf.warm}, cold {sf.cold}; <NAME>_STEP_FLOPS_MAX, ir/cost.py), more than "
-                            f"max_step_flops = {limit}", file=model.source, key="controller.max_step_flops")
+                            f"max_step_flops = {limit}", file=model.source, key="controller.max_step_flops",
+                            line=_key_line(model.source, "max_step_flops"))
     return program
+
+
+def _key_line(source: str, key: str) -> int | None:
+    """The line of `key:` in the spec file (its first), for the message; None if unread."""
+    import re
+    try:
+        with open(source, encoding="utf-8") as fh:
+            for n, text in enumerate(fh, 1):
+                if re.match(rf"\s*{key}\s*:", text):
+                    return n
+    except (OSError, TypeError, UnicodeDecodeError):
+        pass
+    return None
 
 
 

@@ -212,7 +212,9 @@ def test_max_step_flops_refuses_a_larger_bound(tmp_path, slack):
     r = CliRunner().invoke(cli.main, ["compile", str(spec), "-o", str(tmp_path / "out")])
     if slack < 0:
         assert r.exit_code == 2 and not (tmp_path / "out").exists()
-        assert f"{spec}, key 'controller.max_step_flops': the worst-case controller step takes {bound} " in r.output
+        line = src[:src.index("controller:\n")].count("\n") + 2
+        assert f"{spec}:{line}, key 'controller.max_step_flops': the worst-case controller step takes {bound} " \
+            in r.output
         assert f"more than max_step_flops = {bound - 1}" in r.output
         with pytest.raises(SpecError, match="max_step_flops"):
             compiler.build_program(spec)
