@@ -60,7 +60,8 @@ RESIDUAL_TOLERANCE = 1e-2
 #: the tuning constants of the procedures (algorithms/common.py), as the program's settings: the
 #: header prints `<NAME>_<KEY>`, the Python module `<KEY>`
 TUNING = (("step_ratio_limit", algorithms.STEP_RATIO_LIMIT), ("sufficient_decrease", algorithms.SUFFICIENT_DECREASE),
-          ("backtrack", algorithms.BACKTRACK), ("converged_merit", algorithms.CONVERGED_MERIT))
+          ("backtrack", algorithms.BACKTRACK), ("converged_merit", algorithms.CONVERGED_MERIT),
+          ("chord_floor", algorithms.CHORD_FLOOR))
 
 
 class ShootingNote(UserWarning):

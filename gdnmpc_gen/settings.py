@@ -166,6 +166,10 @@ CONTROLLER_SETTINGS = (
                             message="jacobian_order {jacobian_order} below series.order ({series_order}) is not "
                             "built with input limits (the switched shooting map uses the fused tangent; "
                             "docs/limits.md): leave it out (0) or set it to series.order"))),
+    SettingSpec("jacobian_reuse", "choice", "on", "on: a Newton iteration first tries the chord step on the "
+                "Jacobian kept from the last full iteration (of this or an earlier sample), taken where it "
+                "halves |res|; off: every iteration evaluates the Jacobian", choices=("on", "off"),
+                rules=(_NEWTON,)),
     SettingSpec("series_form", "choice", "compact", "compact: the C series kernels loop over the order | "
                 "unrolled: written out per order (fewer instructions, code O(M^2) terms)",
                 choices=("compact", "unrolled"), rules=(_NEWTON,)),

@@ -31,8 +31,12 @@ TAIL_STATE = (
 #: |dlam|^2 > STEP_RATIO_LIMIT |damped step|^2 (10 times longer: a near-singular J's);
 #: SUFFICIENT_DECREASE: it must lower |res|^2 to this fraction (|res| halved);
 #: BACKTRACK: the line search's factor on alpha; CONVERGED_MERIT: |res|^2 below which the
-#: iterations stop (|res| < 1e-15: the rest is rounding).
+#: iterations stop (|res| < 1e-15: the rest is rounding). CHORD_FLOOR: a chord step
+#: (jacobian_reuse) is taken only where it ends below CHORD_FLOOR residual_tolerance (as
+#: converged as a Newton step from a warm start; a weaker test left the self-test's golden
+#: steps near the tolerance); otherwise the Jacobian is evaluated anew.
 STEP_RATIO_LIMIT = 100.0
+CHORD_FLOOR = 1e-3
 SUFFICIENT_DECREASE = 0.25
 BACKTRACK = 0.5
 CONVERGED_MERIT = 1e-30

@@ -160,7 +160,7 @@ def newton_pool(program: ir.Program) -> tuple[Var, ...]:
         Var("cur", NX), Var("u_new", NU), Var("next", NX), Var("coef", M1), Var("next_t", NX),
         Var("coef_t", M1), Var("nit", (), "long"), Var("tol2", ()), *COUNTERS, Var("r_end", NX),
         Var("rs", NX), Var("um", NU), Var("usum", NU), Var("xr", (k1, "NX")), Var("code", (), "int"),
-        Var("length", ()))
+        Var("length", ()), Var("reuse", (), "int"), Var("jst", (program.nx * program.nx,)), Var("jok", ()))
 
 
 def _keeps(program: ir.Program) -> bool:
@@ -238,13 +238,40 @@ def iterate_procedure(program: ir.Program) -> Procedure:
     accept = (Copy("cur", "trial"), Assign("r2", "r2t"))
     if keep:
         accept += (Copy("coef", "coef_t"), Copy("next", "next_t"))
-    body = (
-        *((Fill("coef_t"), Fill("next_t")) if keep else ()),  # (written by the trial shooting)
-        Assign("nits", "nits", None, Const(1.0)),
+    # the chord step (jacobian_reuse): the residual at cur by the primal shooting, the step
+    # by the Jacobian kept from the last full iteration (jst, valid where jok), taken only
+    # where it ends below chord_floor residual_tolerance; otherwise the full iteration
+    # below at cur. The exact residual keeps the converged solution that of the full one.
+    chord = (If(Flag("reuse"), (If(Flag("jok"), (
+        Invoke(SHOOT, _shoot_args(program, "cur", "x0", "xr", "uref", False, ("coef", "next"))),
+        Call("newton_residual", ("xs", "ls", "r_end", "res")),
+        Dot("r2", "res", "res"),
+        If(Less("r2", Setting("converged_merit")), (Assign("ok", Const(1.0)),), (
+            Copy("jac", "jst"),
+            Invoke(NORMAL, ("jac", "res", "A", "g")),
+            Fill("mres"), Axpy("mres", "mres", Const(-1.0), "res"),
+            Solve("dls", "A", "g", "st"),
+            If(Not(Flag("st")), (
+                # the full iteration's choice of the plain or the damped step, on the kept J
+                Solve("dlam", "jac", "mres", "st"),
+                Dot("d2", "dlam", "dlam"), Dot("c2", "dls", "dls"),
+                Assign("lim", "c2", Setting("step_ratio_limit")),
+                If(Or(Flag("st"), Less("lim", "d2")), (Copy("dlam", "dls"),)),
+                Axpy("trial", "cur", Const(1.0), "dlam"),
+                *trial,
+                Assign("tol2", Setting("residual_tolerance"), Setting("chord_floor")),
+                Assign("tol2", "tol2", "tol2"),
+                If(Less("r2t", "tol2"), (Assign("ok", Const(1.0)), *accept)),
+            )),
+        )),
+    )),)),)
+    full = (
         Invoke(SHOOT_TANGENT, _shoot_args(program, "cur", "x0", "xr", "uref", True, ("coef", "next"))),
         Call("newton_residual", ("xs", "ls", "r_end", "res")),
         Dot("r2", "res", "res"),
         Call("newton_jacobian", ("sx", "sl", "jac")),
+        Assign("jok", Const(0.0)),
+        If(Finite(("jac",)), (Copy("jst", "jac"), Assign("jok", Const(1.0)))),
         Invoke(NORMAL, ("jac", "res", "A", "g")),
         If(Not(Finite(("A", "g"))), (Return(-2),)),
         Fill("mres"),
@@ -279,13 +306,22 @@ def iterate_procedure(program: ir.Program) -> Procedure:
             )),
         )),
         If(Flag("ok"), accept),
+    )
+    body = (
+        *((Fill("coef_t"), Fill("next_t")) if keep else ()),  # (written by the trial shooting)
+        Assign("nits", "nits", None, Const(1.0)),
+        Assign("ok", Const(0.0)),
+        *chord,
+        If(Not(Flag("ok")), full),
         If(Less("r2", Setting("converged_merit")), (Return(1),)),
         Return(0),
     )
     k1 = program.setting("intervals") + 1
     args = [(Var("cur", NX), "inout"), (Var("x0", NX), "in"), (Var("xr", (k1, "NX")), "in"),
             (Var("r_end", NX), "in"), (Var("uref", NU), "in"), (Var("r2", ()), "out"),
-            (Var("nits", (), "int"), "inout"), (Var("nls", (), "int"), "inout")]
+            (Var("nits", (), "int"), "inout"), (Var("nls", (), "int"), "inout"),
+            (Var("reuse", (), "int"), "in"), (Var("jst", (program.nx * program.nx,)), "inout"),
+            (Var("jok", ()), "inout")]
     if keep:
         args += [(Var("coef", M1), "out"), (Var("next", NX), "out")]
     return subroutine(ITERATE, iterate_procedure.__doc__.split(". First")[0] + ".", args, body,
@@ -317,11 +353,28 @@ def merit_procedure(program: ir.Program) -> Procedure:
         newton_pool(program))
 
 
-def _iterations(program: ir.Program, x0: str, uref: str, count: str) -> tuple:
-    """`count` Newton iterations on cur (iterate_procedure), stopping when converged."""
+def reuses(program: ir.Program) -> bool:
+    """Whether the step keeps the Newton Jacobian between iterations and samples (the chord
+    step of iterate_procedure; controller.jacobian_reuse)."""
+    return program.setting("jacobian_reuse") == "on"
+
+
+#: the single-shooting step's kept Jacobian: the controller's workspace (last in the struct,
+#: so a failed step leaves the state before it as it was), cleared by controller_init
+def reuse_workspace(program: ir.Program) -> tuple[Field, ...]:
+    if not reuses(program) or program.setting("shooting") == "multiple":
+        return ()
+    return (Field(Var("work_jac", (program.nx * program.nx,),
+                      doc="the Newton Jacobian of the last full iteration (kept between steps)")),
+            Field(Var("work_jok", (), doc="1 where work_jac holds a Jacobian (0 from controller_init)")))
+
+
+def _iterations(program: ir.Program, x0: str, uref: str, count: str, jst: str = "jst", jok: str = "jok") -> tuple:
+    """`count` Newton iterations on cur (iterate_procedure), stopping when converged; the
+    chord step where `reuse` is set, on the Jacobian kept in (jst, jok)."""
     keep = ("coef", "next") if _keeps(program) else ()
     return (Loop("it", count, (
-        Invoke(ITERATE, ("cur", x0, "xr", "r_end", uref, "r2", "nits", "nls", *keep), "code"),
+        Invoke(ITERATE, ("cur", x0, "xr", "r_end", uref, "r2", "nits", "nls", "reuse", jst, jok, *keep), "code"),
         If(Less("code", Const(0.0)), (Return("code"),)),
         If(Flag("code"), (Break(),)))),)
 
@@ -388,15 +441,20 @@ def newton_input(program: ir.Program) -> tuple:
                                                  "ubnd": "ubnd", "a": "a", "b": "b", "c": "coef", "v": "vs"}))
 
 
+def _kept(program: ir.Program) -> tuple:
+    """Where the step keeps the Jacobian: the controller's workspace, else step locals."""
+    return ("c.work_jac", "c.work_jok") if reuses(program) else ("jst", "jok")
+
+
 def step_core(program: ir.Program) -> Procedure:
     """One sample of algorithm newton with the reference at the nodes (both forms)."""
     if limited(program):   # the box (docs/limits.md, newton): the held input from its own shooting over Ts
-        run = (*newton_box_start(program), *_iterations(program, "x_meas", "c.u_ref", "nit"),
+        run = (*newton_box_start(program), *_iterations(program, "x_meas", "c.u_ref", "nit", *_kept(program)),
                *newton_input(program))
     else:
         run = (Fill("coef"), Fill("next"),  # (written by the first shooting)
                # every iteration leaves coef, next those of cur: no shooting of the accepted point
-               *_iterations(program, "x_meas", "c.u_ref", "nit"),
+               *_iterations(program, "x_meas", "c.u_ref", "nit", *_kept(program)),
                Horner("u_new", "coef", Setting("sample_time"), mean=True))
     body = (
         # warm start: lam(Ts) of the last solution (lam0 from init on the first call, which
@@ -405,6 +463,7 @@ def step_core(program: ir.Program) -> Procedure:
         If(Flag("c.started"), (Assign("nit", Setting("newton_iterations")),),
            (Assign("nit", Setting("first_iterations")),)),
         Assign("r2", Const(0.0)), Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
+        Assign("reuse", Const(1.0 if reuses(program) else 0.0)),
         Row("r_end", "xr", Setting("intervals")),
         *run,
         If(Not(Finite(("cur", "u_new", "next", "r2", "coef"))), (Return(-2),)),
@@ -460,6 +519,7 @@ def solve_core(program: ir.Program) -> Procedure:
     keep = ("coef", "next") if _keeps(program) else ()
     body = (
         Assign("r2", Const(0.0)), Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
+        Assign("reuse", Const(0.0)), Assign("jok", Const(0.0)), Fill("jst"),  # newton_solve: Newton's own steps
         Row("r_end", "xr", Setting("intervals")),
         *_iterations(program, "x0", "u_ref", "iterations"),
         Invoke(MERIT, ("cur", "x0", "xr", "r_end", "u_ref", "r2") + keep),
