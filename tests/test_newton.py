@@ -414,10 +414,13 @@ def test_c_and_python_steps_match_the_interpreter_and_failures_change_nothing(tm
         assert rel(np.array(ctl.lam), ref.lam) < 1e-10 and rel(pc.lam, ref.lam) < 1e-12
         assert abs(ctl.residual - ref.residual) <= 1e-20 + 1e-6 * ref.residual
         x = x + 0.01 * np.array([x[1], -19.62 * x[0] + 4 * u[0]])  # any trajectory will do
-    saved = bytes(ctl)
+    # a failed step leaves every byte before the workspace (the kept Jacobian, last) as it was
+    end = type(ctl).work_jac.offset
+    assert end + 8 * (P.nx * P.nx + 1) == len(bytes(ctl))
+    saved = bytes(ctl)[:end]
     assert c.controller_step(ctl, [np.nan, 0.0], r)[0] == -1
     assert c.controller_step(ctl, [1e300, 1e300], r)[0] == -2  # overflows inside the shooting
-    assert bytes(ctl) == saved
+    assert bytes(ctl)[:end] == saved
     lam = pc.lam.copy()
     with pytest.raises(ValueError, match="non-finite result"):
         pc.step([1e300, 1e300], r)

@@ -32,9 +32,10 @@ TAIL_STATE = (
 #: SUFFICIENT_DECREASE: it must lower |res|^2 to this fraction (|res| halved);
 #: BACKTRACK: the line search's factor on alpha; CONVERGED_MERIT: |res|^2 below which the
 #: iterations stop (|res| < 1e-15: the rest is rounding). CHORD_FLOOR: a chord step
-#: (jacobian_reuse) is taken only where it ends below CHORD_FLOOR residual_tolerance (as
-#: converged as a Newton step from a warm start; a weaker test left the self-test's golden
-#: steps near the tolerance); otherwise the Jacobian is evaluated anew.
+#: (jacobian_reuse) is taken only where it ends below CHORD_FLOOR x the automatic
+#: residual_tolerance (plan.py's chord_merit: as converged as a Newton step from a warm
+#: start; a weaker test left the self-test's golden steps near the tolerance); otherwise
+#: the Jacobian is evaluated anew.
 STEP_RATIO_LIMIT = 100.0
 CHORD_FLOOR = 1e-3
 SUFFICIENT_DECREASE = 0.25

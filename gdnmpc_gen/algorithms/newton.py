@@ -240,7 +240,7 @@ def iterate_procedure(program: ir.Program) -> Procedure:
         accept += (Copy("coef", "coef_t"), Copy("next", "next_t"))
     # the chord step (jacobian_reuse): the residual at cur by the primal shooting, the step
     # by the Jacobian kept from the last full iteration (jst, valid where jok), taken only
-    # where it ends below chord_floor residual_tolerance; otherwise the full iteration
+    # where |res|^2 ends below chord_merit; otherwise the full iteration
     # below at cur. The exact residual keeps the converged solution that of the full one.
     chord = (If(Flag("reuse"), (If(Flag("jok"), (
         Invoke(SHOOT, _shoot_args(program, "cur", "x0", "xr", "uref", False, ("coef", "next"))),
@@ -259,9 +259,7 @@ def iterate_procedure(program: ir.Program) -> Procedure:
                 If(Or(Flag("st"), Less("lim", "d2")), (Copy("dlam", "dls"),)),
                 Axpy("trial", "cur", Const(1.0), "dlam"),
                 *trial,
-                Assign("tol2", Setting("residual_tolerance"), Setting("chord_floor")),
-                Assign("tol2", "tol2", "tol2"),
-                If(Less("r2t", "tol2"), (Assign("ok", Const(1.0)), *accept)),
+                If(Less("r2t", Setting("chord_merit")), (Assign("ok", Const(1.0)), *accept)),
             )),
         )),
     )),)),)
