@@ -14,18 +14,24 @@ from ..ir import (Assign, Axpy, Break, Call, Const, Copy, Dot, Field, Fill, Fini
                    Transpose, Var)
 from .common import (M1, NU, NX, subroutine)
 from .newton import (COUNTERS, NEWTON_CODES, NORMAL, commit_step, jacobian_rows, low_jacobian, normal_procedure,
-                     segment)
+                     reuses, segment)
 
 #: The sweep's scratch passed down from the step: its relations RM, rv, FM, fw ((N, NX^2)
 #: and (N, NX)) and its (NX, NX) blocks (the seeds of both halves, the kernel's copies and
 #: results, and by liveness every block of the backward sweep: see ms_sweep).
 SCRATCH = ("RM", "rv", "FM", "fw", "sxa", "sla", "sxb", "slb", "sx", "sl", "da", "db", "Am", "Pm")
+#: What the chord step (jacobian_reuse) reads from the last full sweep, besides its relations
+#: RM, FM: each node's (NX, NX) system W and block B, and whether they are valid (jok).
+#: Workspace too: kept between steps, cleared by controller_init.
+KEPT = ("WM", "BM", "jok")
+#: what ms_chord reads and writes of them (the rest of its blocks are its own locals)
+CHORD_ARGS = ("RM", "rv", "FM", "fw", "WM", "BM")
 #: The step's per-node blocks and the sweep's scratch, in the controller as its workspace
 #: (`work_<name>`, as acados' solver memory): the nodes X, L, the best BX, BL, the trial
 #: TX, TL, the step dX, dL and SCRATCH. Scratch of one step, fully written before any
 #: read: on the stack they were most of it (docs/embedded.md). newton_solve, without a
 #: controller, keeps them as locals.
-WORK = ("X", "L", "BX", "BL", "TX", "TL", "dX", "dL") + SCRATCH
+WORK = ("X", "L", "BX", "BL", "TX", "TL", "dX", "dL") + SCRATCH + KEPT
 
 
 def ms_state(program: ir.Program) -> tuple[Field, ...]:
@@ -51,7 +57,8 @@ def ms_locals(program: ir.Program) -> tuple[Var, ...]:
     n, nodes = program.nx, program.setting("nodes")
     n2 = n * n
     blocks = tuple(Var(name, (nodes, "NX")) for name in ("X", "L", "dX", "dL", "TX", "TL", "BX", "BL"))
-    rel = (Var("RM", (nodes, n2)), Var("rv", (nodes, "NX")), Var("FM", (nodes, n2)), Var("fw", (nodes, "NX")))
+    rel = (Var("RM", (nodes, n2)), Var("rv", (nodes, "NX")), Var("FM", (nodes, n2)), Var("fw", (nodes, "NX")),
+           Var("WM", (nodes, n2)), Var("BM", (nodes, n2)), Var("jok", ()))
     mats = tuple(Var(name, (n2,)) for name in ("eye", "zero", "sxa", "sla", "sxb", "slb", "Am", "Bm", "Cm",
                                                 "Dm", "Pm", "Wm", "Ym", "Pk", "Fm", "jac", "A", "sx", "sl"))
     vecs = tuple(Var(name, NX) for name in ("xs", "ls", "zx", "zl", "zx1", "zl1", "ex", "el", "dxv", "dlv",
@@ -131,6 +138,7 @@ def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
         # dlam_k = P_k dx_k + p_k from dlam_{k+1} = P dx_{k+1} + p and dz_{k+1} = Phi dz_k + d:
         # (D - P B) [P_k p_k] = [P A - C, P d_x + p - d_lam]
         MatMul(Wm, "Pm", Bm, n, add=Dm, sign=-1.0),
+        PutRow("WM", Wm, "nd", reverse=True), PutRow("BM", Bm, "nd", reverse=True),
         MatMul(Ym, "Pm", Am, n), Axpy(Ym, Ym, Const(-1.0), Cm),
         MatMul("yv", "Pm", dfree, n, add="pv"), Axpy("yv", "yv", Const(-1.0), ddep),
         Solve(Pk, Wm, Ym, "st"),
@@ -145,6 +153,69 @@ def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
         Copy("Pm", Pk), Copy("pv", "pk"),
         Copy("zx1", "zx"), Copy("zl1", "zl"),
     )
+    first, forward = _ms_first_forward(program, Pk, Fm, jac, A)
+    return (
+        Assign("r2", Const(0.0)), Assign("jok", Const(0.0)),
+        # set by the first (last-node) pass before any use; zeroed so no compiler has to see it
+        Fill("Pm"), Fill("pv"), Fill("zx1"), Fill("zl1"),
+        Fill("RM"), Fill("rv"), Fill("FM"), Fill("fw"), Fill("dX"), Fill("dL"),  # written row by row
+        Fill("WM"), Fill("BM"),
+        Loop("nd", Const(float(nodes)), back),
+        If(Not(Finite(("RM", "rv", "FM", "fw"))), (Return(-2),)),
+        Assign("jok", Const(1.0)),
+        *first,
+        forward,
+    )
+
+
+def ms_chord(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
+    """r2 = the merit at the nodes (X, L), and the chord step (dX, dL): ms_sweep's backward
+    sweep and forward pass on the relations P_k, F_k and the blocks W_k, B_k kept from the
+    last full sweep (jacobian_reuse), with the defects at (X, L): no tangents, each node's
+    segment integrated once. -3 where a kept W_k is singular."""
+    n, nodes = program.nx, program.setting("nodes")
+    hard = program.setting("terminal") == "hard"
+    dfree, ddep = ("dlv", "dxv") if hard else ("dxv", "dlv")
+    terminal = (Fill("Pm"),) if hard else (Call("newton_qf", ("Pm",)),)
+    back = (
+        GetRow("zx", X, "nd", reverse=True), GetRow("zl", L, "nd", reverse=True),
+        Copy("xs", "zx"), Copy("ls", "zl"),
+        Invoke(MS_SHOOT, ("xs", "ls", r, uref)),
+        If(Less("nd", Const(1.0)), (
+            Call("newton_residual", ("xs", "ls", r, "res")),
+            Dot("r2", "res", "res", add=True),
+            *terminal,
+            Fill("pv"), Axpy("pv", "pv", Const(-1.0), "res"),
+            Fill("dxv"), Fill("dlv"),
+        ), (
+            Axpy("dxv", "xs", Const(-1.0), "zx1"),
+            Axpy("dlv", "ls", Const(-1.0), "zl1"),
+            Dot("r2", "dxv", "dxv", add=True), Dot("r2", "dlv", "dlv", add=True),
+        )),
+        MatMul("yv", "Pm", dfree, n, add="pv"), Axpy("yv", "yv", Const(-1.0), ddep),
+        GetRow("Wm", "WM", "nd", reverse=True), GetRow("Bm", "BM", "nd", reverse=True),
+        Solve("pk", "Wm", "yv", "st"),
+        If(Flag("st"), (Return(-3),)),
+        MatMul("fv", "Bm", "pk", n, add=dfree),
+        PutRow("rv", "pk", "nd", reverse=True), PutRow("fw", "fv", "nd", reverse=True),
+        GetRow("Pm", "RM", "nd", reverse=True), Copy("pv", "pk"),
+        Copy("zx1", "zx"), Copy("zl1", "zl"),
+    )
+    first, forward = _ms_first_forward(program, "Pk", "Fm", "jac", "A")
+    return (
+        Assign("r2", Const(0.0)),
+        Fill("Pm"), Fill("pv"), Fill("zx1"), Fill("zl1"), Fill("dX"), Fill("dL"),
+        Loop("nd", Const(float(nodes)), back),
+        If(Not(Finite(("rv", "fw"))), (Return(-2),)),
+        *first,
+        forward,
+    )
+
+
+def _ms_first_forward(program: ir.Program, Pk: str, Fm: str, jac: str, A: str) -> tuple:
+    """The sweep's end: dz_0 from the relation at node 0, then the forward pass."""
+    n, nodes = program.nx, program.setting("nodes")
+    hard = program.setting("terminal") == "hard"
     if hard:
         # node 0: dx_0 = 0 = S_0 dlam_0 + s_0. S_0 is singular where a direction is
         # unreachable (the quaternion's norm, a yaw torque of 1e-9): the plain step when it is
@@ -173,16 +244,7 @@ def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
         MatMul("nfree", Fm, "free", n, add="fv"),
         Copy("free", "nfree"),
     ))
-    return (
-        Assign("r2", Const(0.0)),
-        # set by the first (last-node) pass before any use; zeroed so no compiler has to see it
-        Fill("Pm"), Fill("pv"), Fill("zx1"), Fill("zl1"),
-        Fill("RM"), Fill("rv"), Fill("FM"), Fill("fw"), Fill("dX"), Fill("dL"),  # written row by row
-        Loop("nd", Const(float(nodes)), back),
-        If(Not(Finite(("RM", "rv", "FM", "fw"))), (Return(-2),)),
-        *first,
-        forward,
-    )
+    return first, forward
 
 
 #: multiple shooting's watchdog: full Newton steps that raise the merit accepted at most
@@ -201,10 +263,23 @@ def ms_iteration(program: ir.Program, r: str, uref: str) -> tuple:
     # one call site of ms_sweep (and so one copy of its frame in the step's stack bound,
     # emit/c.step_stack): the second pass sweeps again from the best nodes, only where the
     # full step was refused and the best nodes are not these
-    sweep = (Invoke(MS_SWEEP, ("X", "L", r, uref, "dX", "dL", "r2", *SCRATCH), "st"),
+    sweep = (Invoke(MS_SWEEP, ("X", "L", r, uref, "dX", "dL", "r2", *SCRATCH, *KEPT), "st"),
              If(Less("st", Const(0.0)), (Return("st"),)))
     merit = Invoke(MS_MERIT, ("TX", "TL", r, uref, "r2t"))
+    # the chord step (jacobian_reuse): the step on the relations kept from the last full
+    # sweep, taken only where the merit ends below chord_merit; otherwise the full step below
+    chord = (If(Flag("reuse"), (If(Flag("jok"), (
+        Invoke(MS_CHORD, ("X", "L", r, uref, "dX", "dL", "r2", *CHORD_ARGS), "st"),
+        If(Not(Less("st", Const(0.0))), (
+            Axpy("TX", "X", Const(1.0), "dX"), Axpy("TL", "L", Const(1.0), "dL"),
+            merit,
+            If(Less("r2t", Setting("chord_merit")), (
+                Copy("X", "TX"), Copy("L", "TL"), Assign("r2", "r2t"),
+                Copy("BX", "X"), Copy("BL", "L"), Assign("rbest", "r2"), Return(1))),
+        )),
+    )),)),)
     return (Assign("nits", "nits", None, Const(1.0)),
+        *chord,
         Loop("ps", Const(2.0), (
             *sweep,
             If(Less("ps", Const(1.0)), (
@@ -275,6 +350,7 @@ def ms_step(program: ir.Program) -> Procedure:
         )),
         Assign("r2", Const(0.0)), Assign("rbest", Const(0.0)), Assign("wd", Const(1.0)),
         Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
+        Assign("reuse", Const(1.0 if reuses(program) else 0.0)),
         Copy(w("BX"), w("X")), Copy(w("BL"), w("L")),
         *_ms_iterations("nit", "x_ref", "c.u_ref", w),
         *ms_best(w),
@@ -317,7 +393,8 @@ def ms_solve(program: ir.Program) -> Procedure:
         Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
         Copy("BX", "X"), Copy("BL", "L"),
         # ms_iterate's scratch (the controller's workspace in the step), written before read
-        *(Fill(n) for n in ("TX", "TL", "dX", "dL", *SCRATCH)),
+        *(Fill(n) for n in ("TX", "TL", "dX", "dL", *SCRATCH, "WM", "BM")),
+        Assign("jok", Const(0.0)), Assign("reuse", Const(0.0)),  # newton_solve: Newton's own steps
         *_ms_iterations("iterations", "x_ref", "u_ref"),
         *ms_best(),
         Invoke(MS_MERIT, ("X", "L", "x_ref", "u_ref", "r2")),
@@ -341,18 +418,19 @@ def ms_solve(program: ir.Program) -> Procedure:
 
 
 MS_SHOOT, MS_MERIT, MS_SWEEP, MS_ITERATE, MS_COLD = "ms_shoot", "ms_merit", "ms_sweep", "ms_iterate", "ms_cold"
+MS_CHORD = "ms_chord"
 
 
 def ms_pool(program: ir.Program) -> tuple[Var, ...]:
     """Every variable the multiple-shooting procedures use; each takes what it mentions."""
-    return ms_locals(program) + (Var("cur", NX), Var("u_new", NU), Var("next", NX), Var("coef", M1),
+    return ms_locals(program) + (Var("reuse", (), "int"), Var("cur", NX), Var("u_new", NU), Var("next", NX), Var("coef", M1),
                                  Var("nit", (), "long"), Var("tol2", ()), *COUNTERS, Var("code", (), "int"))
 
 
 def _ms_iterations(count: str, r: str, uref: str, w=str) -> tuple:
     return (Loop("it", count, (
         Invoke(MS_ITERATE, (w("X"), w("L"), w("BX"), w("BL"), "rbest", "wd", "r2", "it", r, uref, "nits", "nls",
-                            *map(w, ("TX", "TL", "dX", "dL", *SCRATCH))), "code"),
+                            *map(w, ("TX", "TL", "dX", "dL", *SCRATCH, *KEPT)), "reuse"), "code"),
         If(Less("code", Const(0.0)), (Return("code"),)),
         If(Flag("code"), (Break(),)))),)
 
@@ -371,18 +449,25 @@ def ms_subroutines(program: ir.Program) -> tuple[Procedure, ...]:
                        (*ms_merit("X", "L", "r", "uref", "r2", nodes), Return(0)), pool)
     shape = {v.name: v.shape for v in pool}
     scratch = [(Var(n, shape[n]), "inout") for n in SCRATCH]
+    kept = [(Var(n, shape[n]), "inout") for n in KEPT]
     sweep = subroutine(MS_SWEEP, ms_sweep.__doc__, [(Var("X", blk), "in"), (Var("L", blk), "in"), *ref,
                                                     (Var("dX", blk), "out"), (Var("dL", blk), "out"),
-                                                    (Var("r2", ()), "out"), *scratch],
+                                                    (Var("r2", ()), "out"), *scratch, *kept],
                        (*ms_sweep(program, "X", "L", "r", "uref"), Return(0)), pool)
+    chord = subroutine(MS_CHORD, ms_chord.__doc__, [(Var("X", blk), "in"), (Var("L", blk), "in"), *ref,
+                                                    (Var("dX", blk), "out"), (Var("dL", blk), "out"),
+                                                    (Var("r2", ()), "out"),
+                                                    *((Var(n, shape[n]), "inout") for n in CHORD_ARGS)],
+                       (*ms_chord(program, "X", "L", "r", "uref"), Return(0)), pool)
     iterate = subroutine(MS_ITERATE, ms_iteration.__doc__, [
         (Var("X", blk), "inout"), (Var("L", blk), "inout"), (Var("BX", blk), "inout"), (Var("BL", blk), "inout"),
         (Var("rbest", ()), "inout"), (Var("wd", ()), "inout"), (Var("r2", ()), "out"), (Var("it", (), "long"), "in"),
         *ref, (Var("nits", (), "int"), "inout"), (Var("nls", (), "int"), "inout"),
-        *((Var(n, blk), "inout") for n in ("TX", "TL", "dX", "dL")), *scratch],
+        *((Var(n, blk), "inout") for n in ("TX", "TL", "dX", "dL")), *scratch, *kept,
+        (Var("reuse", (), "int"), "in")],
         ms_iteration(program, "r", "uref"), pool)
     cold = subroutine(MS_COLD, ms_cold_nodes.__doc__, [(Var("x0", NX), "in"), (Var("lam", NX), "in"), *ref,
                                                       (Var("X", blk), "out"), (Var("L", blk), "out")],
                       (*ms_cold_nodes(program, "x0", "lam", "r", "uref"), Return(0)), pool)
     hard = program.setting("terminal") == "hard"  # (the weight terminal's sweep needs no normal equations)
-    return (shoot, merit) + ((normal_procedure(program),) if hard else ()) + (sweep, iterate, cold)
+    return (shoot, merit) + ((normal_procedure(program),) if hard else ()) + (sweep, chord, iterate, cold)
