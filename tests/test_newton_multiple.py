@@ -437,7 +437,8 @@ def test_hexacopter_step_stack_is_bounded_by_32_kib(opt, tmp_path):
     stack of controller_step along its call graph (x86-64, double) is below
     <NAME>_STEP_STACK_BYTES, which is at most 32 KiB (issue 17); the per-node blocks and the
     sweep's (NX, NX) blocks are the controller's workspace, <NAME>_WORKSPACE_BYTES, counted by
-    hand: X, L, BX, BL, TX, TL, dX, dL and rv, fw (N, NX), RM, FM (N, NX^2) and ten (NX, NX)."""
+    hand: X, L, BX, BL, TX, TL, dX, dL and rv, fw (N, NX), RM, FM (N, NX^2), ten (NX, NX), and
+    what the chord step keeps (jacobian_reuse): WM, BM (N, NX^2) and the flag jok."""
     from test_embedded import HOST_FLAGS, embedded
 
     from gdnmpc_gen.emit import c as emit_c
@@ -454,7 +455,7 @@ def test_hexacopter_step_stack_is_bounded_by_32_kib(opt, tmp_path):
     work = embedded.probe_size(c_dir, name, f"{name.upper()}_WORKSPACE_BYTES", tmp_path, cc="gcc", nm="nm",
                                flags=flags)
     n, N = 12, 10
-    assert work == (10 * N * n + 2 * N * n * n + 10 * n * n) * 8 == 5520 * 8
+    assert work == (10 * N * n + 2 * N * n * n + 10 * n * n + 2 * N * n * n + 1) * 8 == 8401 * 8
     assert embedded.probe_size(c_dir, name, f"sizeof({name}_controller_t)", tmp_path, cc="gcc", nm="nm",
                                flags=flags) > work
 

@@ -259,7 +259,7 @@ def iterate_procedure(program: ir.Program) -> Procedure:
                 If(Or(Flag("st"), Less("lim", "d2")), (Copy("dlam", "dls"),)),
                 Axpy("trial", "cur", Const(1.0), "dlam"),
                 *trial,
-                If(Less("r2t", Setting("chord_merit")), (Assign("ok", Const(1.0)), *accept)),
+                If(Less("r2t", Setting("chord_merit")), (If(Less("r2t", "r2"), (Assign("ok", Const(1.0)), *accept)),)),
             )),
         )),
     )),)),)

@@ -24,8 +24,14 @@ SCRATCH = ("RM", "rv", "FM", "fw", "sxa", "sla", "sxb", "slb", "sx", "sl", "da",
 #: RM, FM: each node's (NX, NX) system W and block B, and whether they are valid (jok).
 #: Workspace too: kept between steps, cleared by controller_init.
 KEPT = ("WM", "BM", "jok")
-#: what ms_chord reads and writes of them (the rest of its blocks are its own locals)
-CHORD_ARGS = ("RM", "rv", "FM", "fw", "WM", "BM")
+#: what ms_chord reads and writes of them, and the scratch blocks it works in (as ms_sweep
+#: does: none of its (NX, NX) blocks on the stack)
+CHORD_ARGS = ("RM", "rv", "FM", "fw", "WM", "BM", "Am", "Pm", "sxa")
+
+
+def chord_args(program: ir.Program) -> tuple:
+    """CHORD_ARGS, and the hard terminal's two blocks of its node-0 normal equations."""
+    return CHORD_ARGS + (("sla", "sxb") if program.setting("terminal") == "hard" else ())
 #: The step's per-node blocks and the sweep's scratch, in the controller as its workspace
 #: (`work_<name>`, as acados' solver memory): the nodes X, L, the best BX, BL, the trial
 #: TX, TL, the step dX, dL and SCRATCH. Scratch of one step, fully written before any
@@ -193,15 +199,15 @@ def ms_chord(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
             Dot("r2", "dxv", "dxv", add=True), Dot("r2", "dlv", "dlv", add=True),
         )),
         MatMul("yv", "Pm", dfree, n, add="pv"), Axpy("yv", "yv", Const(-1.0), ddep),
-        GetRow("Wm", "WM", "nd", reverse=True), GetRow("Bm", "BM", "nd", reverse=True),
-        Solve("pk", "Wm", "yv", "st"),
+        GetRow("Am", "WM", "nd", reverse=True), GetRow("sxa", "BM", "nd", reverse=True),
+        Solve("pk", "Am", "yv", "st"),
         If(Flag("st"), (Return(-3),)),
-        MatMul("fv", "Bm", "pk", n, add=dfree),
+        MatMul("fv", "sxa", "pk", n, add=dfree),
         PutRow("rv", "pk", "nd", reverse=True), PutRow("fw", "fv", "nd", reverse=True),
         GetRow("Pm", "RM", "nd", reverse=True), Copy("pv", "pk"),
         Copy("zx1", "zx"), Copy("zl1", "zl"),
     )
-    first, forward = _ms_first_forward(program, "Pk", "Fm", "jac", "A")
+    first, forward = _ms_first_forward(program, "Am", "sxa", "sla", "sxb")
     return (
         Assign("r2", Const(0.0)),
         Fill("Pm"), Fill("pv"), Fill("zx1"), Fill("zl1"), Fill("dX"), Fill("dL"),
@@ -269,13 +275,15 @@ def ms_iteration(program: ir.Program, r: str, uref: str) -> tuple:
     # the chord step (jacobian_reuse): the step on the relations kept from the last full
     # sweep, taken only where the merit ends below chord_merit; otherwise the full step below
     chord = (If(Flag("reuse"), (If(Flag("jok"), (
-        Invoke(MS_CHORD, ("X", "L", r, uref, "dX", "dL", "r2", *CHORD_ARGS), "st"),
+        Invoke(MS_CHORD, ("X", "L", r, uref, "dX", "dL", "r2", *chord_args(program)), "st"),
         If(Not(Less("st", Const(0.0))), (
             Axpy("TX", "X", Const(1.0), "dX"), Axpy("TL", "L", Const(1.0), "dL"),
             merit,
-            If(Less("r2t", Setting("chord_merit")), (
+            If(Less("r2t", Setting("chord_merit")), (If(Less("r2t", "r2"), (
                 Copy("X", "TX"), Copy("L", "TL"), Assign("r2", "r2t"),
-                Copy("BX", "X"), Copy("BL", "L"), Assign("rbest", "r2"), Return(1))),
+                Copy("BX", "X"), Copy("BL", "L"), Assign("rbest", "r2"),
+                If(Less("r2", Setting("converged_merit")), (Return(1),)),
+                Return(0))),)),
         )),
     )),)),)
     return (Assign("nits", "nits", None, Const(1.0)),
@@ -457,7 +465,7 @@ def ms_subroutines(program: ir.Program) -> tuple[Procedure, ...]:
     chord = subroutine(MS_CHORD, ms_chord.__doc__, [(Var("X", blk), "in"), (Var("L", blk), "in"), *ref,
                                                     (Var("dX", blk), "out"), (Var("dL", blk), "out"),
                                                     (Var("r2", ()), "out"),
-                                                    *((Var(n, shape[n]), "inout") for n in CHORD_ARGS)],
+                                                    *((Var(n, shape[n]), "inout") for n in chord_args(program))],
                        (*ms_chord(program, "X", "L", "r", "uref"), Return(0)), pool)
     iterate = subroutine(MS_ITERATE, ms_iteration.__doc__, [
         (Var("X", blk), "inout"), (Var("L", blk), "inout"), (Var("BX", blk), "inout"), (Var("BL", blk), "inout"),
