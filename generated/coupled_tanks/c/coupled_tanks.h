@@ -56,6 +56,12 @@ typedef COUPLED_TANKS_REAL coupled_tanks_real_t;
  * its arrays and kernel temporaries (per call site: one inlined callee's beside another's
  * call), plus 32 words per frame of the deepest call chain. */
 #define COUPLED_TANKS_STEP_STACK_BYTES (12 * sizeof(coupled_tanks_real_t) + 2 * 32 * sizeof(void *))
+/* A bound on the floating-point operations of one coupled_tanks_controller_step, read off the IR
+ * (gdnmpc_gen/ir/cost.py): each real +, -, *, / counts one (comparisons, copies, isfinite and
+ * integer arithmetic none; a kernel as ir.flops counts its statements, a Cauchy product at
+ * order k 2k + 1); the larger side of every branch. Every call alike: MAX = WARM. */
+#define COUPLED_TANKS_STEP_FLOPS_MAX 8L
+#define COUPLED_TANKS_STEP_FLOPS_WARM 8L
 
 /* Expansion point x-bar of the Taylor model (states: h1, h2). */
 #define COUPLED_TANKS_X_BAR { COUPLED_TANKS_R(0.5), COUPLED_TANKS_R(0.5) }

@@ -56,6 +56,12 @@ typedef DAMPED_PENDULUM_REAL damped_pendulum_real_t;
  * its arrays and kernel temporaries (per call site: one inlined callee's beside another's
  * call), plus 32 words per frame of the deepest call chain. */
 #define DAMPED_PENDULUM_STEP_STACK_BYTES (92 * sizeof(damped_pendulum_real_t) + 4 * 32 * sizeof(void *))
+/* A bound on the floating-point operations of one damped_pendulum_controller_step, read off the IR
+ * (gdnmpc_gen/ir/cost.py): each real +, -, *, / counts one (comparisons, copies, isfinite and
+ * integer arithmetic none; a kernel as ir.flops counts its statements, a Cauchy product at
+ * order k 2k + 1); the larger side of every branch. Every call alike: MAX = WARM. */
+#define DAMPED_PENDULUM_STEP_FLOPS_MAX 317L
+#define DAMPED_PENDULUM_STEP_FLOPS_WARM 317L
 
 /* Expansion point x-bar of the Taylor model (states: theta, omega). */
 #define DAMPED_PENDULUM_X_BAR { DAMPED_PENDULUM_R(0.0), DAMPED_PENDULUM_R(0.0) }

@@ -24,6 +24,7 @@
 #define gd_fill pendulum_newton_fill
 #define gd_horner pendulum_newton_horner
 #define gd_real_t pendulum_newton_real_t
+#define gd_solve pendulum_newton_solve
 
 #include <math.h> /* isfinite (a macro, no libm call) */
 
@@ -401,7 +402,7 @@ void pendulum_newton_series(const gd_real_t *GD_RESTRICT x0, const gd_real_t *GD
     gd_horner(b, GD_SERIES_ORDER + 1, GD_NX, t, 0, lam);
 }
 
-static void pendulum_newton_solve(int n, int r, gd_real_t x[], const gd_real_t A[], const gd_real_t b[], int *st)
+static void gd_solve(int n, int r, gd_real_t x[], const gd_real_t A[], const gd_real_t b[], int *st)
 {
     int i, j, l, piv;
     gd_real_t w[2 * 2], f, acc;
@@ -574,8 +575,8 @@ static int pendulum_newton_newton_normal(const gd_real_t jac[],
 static int pendulum_newton_newton_iterate(gd_real_t cur[],
     const gd_real_t x0[], const gd_real_t xr[],
     const gd_real_t r_end[], const gd_real_t uref[],
-    gd_real_t *r2, int *nits, int *nls, gd_real_t coef[],
-    gd_real_t next[])
+    gd_real_t *r2, int *nits, int *nls, int reuse, gd_real_t jst[],
+    gd_real_t *jok, gd_real_t coef[], gd_real_t next[])
 {
     gd_real_t xs[GD_NX], ls[GD_NX], sx[4], sl[4],
         res[GD_NX], jac[4], A[4], g[GD_NX], dlam[GD_NX],
@@ -586,55 +587,99 @@ static int pendulum_newton_newton_iterate(gd_real_t cur[],
     gd_fill(coef_t, GD_R(0.0), (GD_SERIES_ORDER + 1) * GD_NU);
     gd_fill(next_t, GD_R(0.0), GD_NX);
     *nits = *nits + 1;
-    (void)pendulum_newton_shoot_tangent(cur, x0, xr, uref, xs, ls, sx, sl, coef, next);
-    pendulum_newton_newton_residual(xs, ls, r_end, res);
-    *r2 = gd_dot(res, res, GD_NX, GD_R(0.0));
-    pendulum_newton_newton_jacobian(sx, sl, jac);
-    (void)pendulum_newton_newton_normal(jac, res, A, g);
-    if (!gd_all_finite(A, 4) || !gd_all_finite(g, GD_NX)) {
-        return -2;
-    }
-    gd_fill(mres, GD_R(0.0), GD_NX);
-    gd_axpy(mres, mres, (-GD_R(1.0)), res, GD_NX);
     ok = 0;
-    pendulum_newton_solve(2, 1, dls, A, g, &st);
-    if (st) {
-        return -3;
-    }
-    pendulum_newton_solve(2, 1, dlam, jac, mres, &st);
-    d2 = gd_dot(dlam, dlam, GD_NX, GD_R(0.0));
-    c2 = gd_dot(dls, dls, GD_NX, GD_R(0.0));
-    lim = c2 * PENDULUM_NEWTON_STEP_RATIO_LIMIT;
-    if (st || lim < d2) {
-        st = 1;
-    }
-    if (!st) {
-        gd_axpy(trial, cur, GD_R(1.0), dlam, GD_NX);
-        (void)pendulum_newton_newton_merit(trial, x0, xr, r_end, uref, &r2t, coef_t, next_t);
-        r2q = *r2 * PENDULUM_NEWTON_SUFFICIENT_DECREASE;
-        if (r2t < r2q) {
-            ok = 1;
+    if (reuse) {
+        if (*jok) {
+            (void)pendulum_newton_shoot(cur, x0, xr, uref, xs, ls, coef, next);
+            pendulum_newton_newton_residual(xs, ls, r_end, res);
+            *r2 = gd_dot(res, res, GD_NX, GD_R(0.0));
+            if (*r2 < PENDULUM_NEWTON_CONVERGED_MERIT) {
+                ok = 1;
+            } else {
+                gd_copy(jac, jst, 4);
+                (void)pendulum_newton_newton_normal(jac, res, A, g);
+                gd_fill(mres, GD_R(0.0), GD_NX);
+                gd_axpy(mres, mres, (-GD_R(1.0)), res, GD_NX);
+                gd_solve(2, 1, dls, A, g, &st);
+                if (!st) {
+                    gd_solve(2, 1, dlam, jac, mres, &st);
+                    d2 = gd_dot(dlam, dlam, GD_NX, GD_R(0.0));
+                    c2 = gd_dot(dls, dls, GD_NX, GD_R(0.0));
+                    lim = c2 * PENDULUM_NEWTON_STEP_RATIO_LIMIT;
+                    if (st || lim < d2) {
+                        gd_copy(dlam, dls, GD_NX);
+                    }
+                    gd_axpy(trial, cur, GD_R(1.0), dlam, GD_NX);
+                    (void)pendulum_newton_newton_merit(trial, x0, xr, r_end, uref, &r2t, coef_t, next_t);
+                    if (r2t < PENDULUM_NEWTON_CHORD_MERIT) {
+                        if (r2t < *r2) {
+                            ok = 1;
+                            gd_copy(cur, trial, GD_NX);
+                            *r2 = r2t;
+                            gd_copy(coef, coef_t, (GD_SERIES_ORDER + 1) * GD_NU);
+                            gd_copy(next, next_t, GD_NX);
+                        }
+                    }
+                }
+            }
         }
     }
     if (!ok) {
-        gd_copy(dlam, dls, GD_NX);
-        alpha = GD_R(1.0);
-        for (ls_it = 0; ls_it < PENDULUM_NEWTON_LINE_SEARCH_STEPS; ++ls_it) {
-            *nls = *nls + 1;
-            gd_axpy(trial, cur, alpha, dlam, GD_NX);
-            (void)pendulum_newton_newton_merit(trial, x0, xr, r_end, uref, &r2t, coef_t, next_t);
-            if (r2t < *r2) {
-                ok = 1;
-                break;
-            }
-            alpha = alpha * PENDULUM_NEWTON_BACKTRACK;
+        (void)pendulum_newton_shoot_tangent(cur, x0, xr, uref, xs, ls, sx, sl, coef, next);
+        pendulum_newton_newton_residual(xs, ls, r_end, res);
+        *r2 = gd_dot(res, res, GD_NX, GD_R(0.0));
+        pendulum_newton_newton_jacobian(sx, sl, jac);
+        *jok = GD_R(0.0);
+        if (gd_all_finite(jac, 4)) {
+            gd_copy(jst, jac, 4);
+            *jok = GD_R(1.0);
         }
-    }
-    if (ok) {
-        gd_copy(cur, trial, GD_NX);
-        *r2 = r2t;
-        gd_copy(coef, coef_t, (GD_SERIES_ORDER + 1) * GD_NU);
-        gd_copy(next, next_t, GD_NX);
+        (void)pendulum_newton_newton_normal(jac, res, A, g);
+        if (!gd_all_finite(A, 4) || !gd_all_finite(g, GD_NX)) {
+            return -2;
+        }
+        gd_fill(mres, GD_R(0.0), GD_NX);
+        gd_axpy(mres, mres, (-GD_R(1.0)), res, GD_NX);
+        ok = 0;
+        gd_solve(2, 1, dls, A, g, &st);
+        if (st) {
+            return -3;
+        }
+        gd_solve(2, 1, dlam, jac, mres, &st);
+        d2 = gd_dot(dlam, dlam, GD_NX, GD_R(0.0));
+        c2 = gd_dot(dls, dls, GD_NX, GD_R(0.0));
+        lim = c2 * PENDULUM_NEWTON_STEP_RATIO_LIMIT;
+        if (st || lim < d2) {
+            st = 1;
+        }
+        if (!st) {
+            gd_axpy(trial, cur, GD_R(1.0), dlam, GD_NX);
+            (void)pendulum_newton_newton_merit(trial, x0, xr, r_end, uref, &r2t, coef_t, next_t);
+            r2q = *r2 * PENDULUM_NEWTON_SUFFICIENT_DECREASE;
+            if (r2t < r2q) {
+                ok = 1;
+            }
+        }
+        if (!ok) {
+            gd_copy(dlam, dls, GD_NX);
+            alpha = GD_R(1.0);
+            for (ls_it = 0; ls_it < PENDULUM_NEWTON_LINE_SEARCH_STEPS; ++ls_it) {
+                *nls = *nls + 1;
+                gd_axpy(trial, cur, alpha, dlam, GD_NX);
+                (void)pendulum_newton_newton_merit(trial, x0, xr, r_end, uref, &r2t, coef_t, next_t);
+                if (r2t < *r2) {
+                    ok = 1;
+                    break;
+                }
+                alpha = alpha * PENDULUM_NEWTON_BACKTRACK;
+            }
+        }
+        if (ok) {
+            gd_copy(cur, trial, GD_NX);
+            *r2 = r2t;
+            gd_copy(coef, coef_t, (GD_SERIES_ORDER + 1) * GD_NU);
+            gd_copy(next, next_t, GD_NX);
+        }
     }
     if (*r2 < PENDULUM_NEWTON_CONVERGED_MERIT) {
         return 1;
@@ -650,7 +695,7 @@ static int pendulum_newton_newton_step_core(gd_controller_t *c,
     gd_real_t r2, cur[GD_NX], u_new[GD_NU],
         next[GD_NX], coef[(GD_SERIES_ORDER + 1) * GD_NU], tol2,
         r_end[GD_NX];
-    int nits, nls, code;
+    int nits, nls, code, reuse;
     long it, nit;
     int i;
     gd_copy(cur, c->lam_next, GD_NX);
@@ -662,13 +707,15 @@ static int pendulum_newton_newton_step_core(gd_controller_t *c,
     r2 = GD_R(0.0);
     nits = 0;
     nls = 0;
+    reuse = 1;
     for (i = 0; i < GD_NX; ++i) {
         r_end[i] = xr[(long)(PENDULUM_NEWTON_INTERVALS) * GD_NX + i];
     }
     gd_fill(coef, GD_R(0.0), (GD_SERIES_ORDER + 1) * GD_NU);
     gd_fill(next, GD_R(0.0), GD_NX);
     for (it = 0; it < nit; ++it) {
-        code = pendulum_newton_newton_iterate(cur, x_meas, xr, r_end, c->u_ref, &r2, &nits, &nls, coef, next);
+        code = pendulum_newton_newton_iterate(cur, x_meas, xr, r_end, c->u_ref, &r2, &nits, &nls, reuse,
+                c->work_jac, &c->work_jok, coef, next);
         if (code < 0) {
             return code;
         }
@@ -707,18 +754,23 @@ static int pendulum_newton_newton_solve_core(const gd_real_t x0[],
     gd_real_t *residual)
 {
     gd_real_t r2, next[GD_NX],
-        coef[(GD_SERIES_ORDER + 1) * GD_NU], r_end[GD_NX];
-    int nits, nls, code;
+        coef[(GD_SERIES_ORDER + 1) * GD_NU], r_end[GD_NX], jst[4],
+        jok;
+    int nits, nls, code, reuse;
     long it;
     int i;
     r2 = GD_R(0.0);
     nits = 0;
     nls = 0;
+    reuse = 0;
+    jok = GD_R(0.0);
+    gd_fill(jst, GD_R(0.0), 4);
     for (i = 0; i < GD_NX; ++i) {
         r_end[i] = xr[(long)(PENDULUM_NEWTON_INTERVALS) * GD_NX + i];
     }
     for (it = 0; it < iterations; ++it) {
-        code = pendulum_newton_newton_iterate(cur, x0, xr, r_end, u_ref, &r2, &nits, &nls, coef, next);
+        code = pendulum_newton_newton_iterate(cur, x0, xr, r_end, u_ref, &r2, &nits, &nls, reuse, jst, &jok, coef,
+                next);
         if (code < 0) {
             return code;
         }
@@ -757,6 +809,8 @@ int pendulum_newton_controller_init(gd_controller_t *c,
     c->line_search_steps = 0;
     c->step_size = PENDULUM_NEWTON_STEP_SIZE;
     c->started = 0;
+    gd_fill(c->work_jac, GD_R(0.0), 4);
+    c->work_jok = GD_R(0.0);
     return 0;
 }
 
@@ -957,7 +1011,7 @@ static const char pendulum_newton_api_names[] =
     "controller_input_at\0" "t\0" "offline_init_ex\0" "x0\0" "x_target\0" "lam_start\0"
     "step_size\0" "tolerance\0" "max_iterations\0" "lam\0" "iterations\0" "newton_solve\0"
     "u_ref\0" "residual\0" "controller_step_preview\0" "newton_solve_preview\0" "offline_init\0" "x_prev\0"
-    "coef\0" "lam_next\0" "line_search_steps\0" "started\0";
+    "coef\0" "lam_next\0" "line_search_steps\0" "started\0" "work_jac\0" "work_jok\0";
 static const struct { int name, first, nargs, state; } gd_api_procs[PENDULUM_NEWTON_NPROCEDURES] = {
     {0, 0, 1, 2},
     {21, 1, 3, 2},
@@ -1017,6 +1071,8 @@ static const struct { int name; size_t offset, count; char kind; } pendulum_newt
     {269, offsetof(gd_controller_t, line_search_steps), 1, 'i'},
     {112, offsetof(gd_controller_t, step_size), 1, 'r'},
     {287, offsetof(gd_controller_t, started), 1, 'i'},
+    {295, offsetof(gd_controller_t, work_jac), 4, 'R'},
+    {304, offsetof(gd_controller_t, work_jok), 1, 'r'},
 };
 
 const char *pendulum_newton_controller_field(int i, size_t *offset, size_t *count, char *kind)
@@ -1071,3 +1127,4 @@ const char *pendulum_newton_procedure_arg(int i, int j, size_t *count, char *kin
 #undef gd_fill
 #undef gd_horner
 #undef gd_real_t
+#undef gd_solve

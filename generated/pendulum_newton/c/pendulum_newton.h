@@ -58,6 +58,8 @@ typedef PENDULUM_NEWTON_REAL pendulum_newton_real_t;
 #define PENDULUM_NEWTON_TERMINAL_HARD 1
 #define PENDULUM_NEWTON_TERMINAL "hard"
 #define PENDULUM_NEWTON_JACOBIAN_ORDER 8L
+#define PENDULUM_NEWTON_JACOBIAN_REUSE_ON 1
+#define PENDULUM_NEWTON_JACOBIAN_REUSE "on"
 #define PENDULUM_NEWTON_SERIES_FORM_COMPACT 1
 #define PENDULUM_NEWTON_SERIES_FORM "compact"
 #define PENDULUM_NEWTON_SHOOTING_SINGLE 1
@@ -74,6 +76,7 @@ typedef PENDULUM_NEWTON_REAL pendulum_newton_real_t;
 #define PENDULUM_NEWTON_SUFFICIENT_DECREASE PENDULUM_NEWTON_R(0.25)
 #define PENDULUM_NEWTON_BACKTRACK PENDULUM_NEWTON_R(0.5)
 #define PENDULUM_NEWTON_CONVERGED_MERIT PENDULUM_NEWTON_R(1e-30)
+#define PENDULUM_NEWTON_CHORD_MERIT PENDULUM_NEWTON_R(1.0000000000000002e-10)
 /* controller_step's warning code: the solve did not converge (sqrt(c->residual) above
  * PENDULUM_NEWTON_RESIDUAL_TOLERANCE); u and the controller hold the best iterate. */
 #define PENDULUM_NEWTON_NOT_CONVERGED 1
@@ -85,6 +88,19 @@ typedef PENDULUM_NEWTON_REAL pendulum_newton_real_t;
  * its arrays and kernel temporaries (per call site: one inlined callee's beside another's
  * call), plus 32 words per frame of the deepest call chain. */
 #define PENDULUM_NEWTON_STEP_STACK_BYTES (440 * sizeof(pendulum_newton_real_t) + 8 * 32 * sizeof(void *))
+/* A bound on the floating-point operations of one pendulum_newton_controller_step (or _step_preview),
+ * read off the IR (gdnmpc_gen/ir/cost.py): each real +, -, *, / counts one (comparisons,
+ * copies, isfinite and integer arithmetic none; a kernel as ir.flops counts its statements, a
+ * Cauchy product at order k 2k + 1); every loop at its cap (the first call's
+ * FIRST_ITERATIONS Newton steps, the others' NEWTON_ITERATIONS, LINE_SEARCH_STEPS trials
+ * each), the larger side of every branch. MAX covers any call, WARM every call after the
+ * first (the cold start). */
+#define PENDULUM_NEWTON_STEP_FLOPS_MAX 8950798L
+#define PENDULUM_NEWTON_STEP_FLOPS_WARM 298387L
+/* The step's per-node blocks, kept in pendulum_newton_controller_t as its workspace (the work_
+ * fields: scratch of one step, not on the stack), in bytes; sizeof(pendulum_newton_controller_t)
+ * includes them. */
+#define PENDULUM_NEWTON_WORKSPACE_BYTES (5 * sizeof(pendulum_newton_real_t))
 
 /* Expansion point x-bar of the Taylor model (states: theta, omega). */
 #define PENDULUM_NEWTON_X_BAR { PENDULUM_NEWTON_R(0.0), PENDULUM_NEWTON_R(0.0) }
@@ -131,6 +147,8 @@ typedef struct {
     int line_search_steps;                   /* trial points of the line search in the last step */
     pendulum_newton_real_t step_size;        /* mu, initialised to the spec's step_size; tunable */
     int started;                             /* 0 until the first successful step */
+    pendulum_newton_real_t work_jac[4];      /* the Newton Jacobian of the last full iteration (kept between steps) */
+    pendulum_newton_real_t work_jok;         /* 1 where work_jac holds a Jacobian (0 from controller_init) */
 } pendulum_newton_controller_t;
 
 /* The procedures return 0 on success and non-zero on a NULL pointer or a non-finite input
@@ -195,7 +213,7 @@ size_t pendulum_newton_controller_size(void);
 /* The struct's layout, for FFI users (no struct mirrored by hand): field i < PENDULUM_NEWTON_CONTROLLER_NFIELDS
  * has this name, byte offset, element count and kind ('r' pendulum_newton_real_t, 'i' int, 'l' long; upper
  * case for an array of them); NULL for any other i. */
-#define PENDULUM_NEWTON_CONTROLLER_NFIELDS 11
+#define PENDULUM_NEWTON_CONTROLLER_NFIELDS 13
 const char *pendulum_newton_controller_field(int i, size_t *offset, size_t *count, char *kind);
 /* The API's int functions, for FFI users (no prototype mirrored by hand): function
  * i < PENDULUM_NEWTON_NPROCEDURES has this name, nargs arguments after the controller, and state 0 (no

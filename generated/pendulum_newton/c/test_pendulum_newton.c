@@ -208,13 +208,13 @@ static void test_controller(void)
     static const pendulum_newton_real_t x_meas0[] = { -PENDULUM_NEWTON_R(0.04543029234125271), -PENDULUM_NEWTON_R(0.022255335640219545) };
     static const pendulum_newton_real_t x_ref0[] = { PENDULUM_NEWTON_R(0.015159435187585404), -PENDULUM_NEWTON_R(0.021533419533511722) };
     static const double u0[] = { 0.8239846675233978 };
-    static const double lam_want0[] = { -1.7751101342287452, 0.14726058852055215 };
+    static const double lam_want0[] = { -1.775110134228745, 0.14726058852055215 };
     static const double at0[] = { 0.8239377244312873 };
     static const pendulum_newton_real_t x_meas1[] = { PENDULUM_NEWTON_R(0.004439447004318996), PENDULUM_NEWTON_R(0.04900006338745905) };
     static const pendulum_newton_real_t x_ref1[] = { PENDULUM_NEWTON_R(0.025537708670950815), -PENDULUM_NEWTON_R(0.010313554355556295) };
-    static const double u1[] = { 0.6865043223042996 };
-    static const double lam_want1[] = { -1.506988384842487, 0.18293991368828644 };
-    static const double at1[] = { 0.6864475989800538 };
+    static const double u1[] = { 0.6865043223042997 };
+    static const double lam_want1[] = { -1.506988384842487, 0.1829399136882864 };
+    static const double at1[] = { 0.6864475989800539 };
     static const pendulum_newton_real_t x_meas2[] = { -PENDULUM_NEWTON_R(0.0064200672273993925), -PENDULUM_NEWTON_R(0.03121124735927061) };
     static const pendulum_newton_real_t x_ref2[] = { -PENDULUM_NEWTON_R(0.033323354031330604), -PENDULUM_NEWTON_R(0.016879770176470778) };
     static const double u2[] = { 0.5686446970351847 };

@@ -27,6 +27,7 @@ NEWTON_ITERATIONS = 1
 INTERVALS = 12
 TERMINAL = "hard"
 JACOBIAN_ORDER = 8
+JACOBIAN_REUSE = "on"
 SERIES_FORM = "compact"
 SHOOTING = "single"
 NODES = 1
@@ -40,6 +41,7 @@ STEP_RATIO_LIMIT = 100.0
 SUFFICIENT_DECREASE = 0.25
 BACKTRACK = 0.5
 CONVERGED_MERIT = 1e-30
+CHORD_MERIT = 1.0000000000000002e-10
 TAYLOR_ORDER = 5
 SERIES_ORDER = 8
 X_BAR = (0.0, 0.0)
@@ -50,7 +52,7 @@ _K1 = np.arange(1, _M1 + 1, dtype=np.float64)[:, None]  # k + 1, for the mean of
 _STEP_CODES = {-1: 'bad input (NULL or non-finite)', -2: 'non-finite result', -3: 'singular Newton system', 1: "not converged: |res| after the iterations is above RESIDUAL_TOLERANCE; u and the state are the best iterate's"}
 
 __all__ = ["NX", "NU", "STATES", "INPUTS",
-           "SAMPLE_TIME", "STEP_SIZE", "TOLERANCE", "MAX_ITERATIONS", "ALGORITHM", "HORIZON", "NEWTON_ITERATIONS", "INTERVALS", "TERMINAL", "JACOBIAN_ORDER", "SERIES_FORM", "SHOOTING", "NODES", "RESIDUAL_TOLERANCE", "SERIES_TOLERANCE", "SUB_INTERVAL", "FIRST_ITERATIONS", "LINE_SEARCH_STEPS", "NEWTON_DAMPING", "STEP_RATIO_LIMIT", "SUFFICIENT_DECREASE", "BACKTRACK", "CONVERGED_MERIT",
+           "SAMPLE_TIME", "STEP_SIZE", "TOLERANCE", "MAX_ITERATIONS", "ALGORITHM", "HORIZON", "NEWTON_ITERATIONS", "INTERVALS", "TERMINAL", "JACOBIAN_ORDER", "JACOBIAN_REUSE", "SERIES_FORM", "SHOOTING", "NODES", "RESIDUAL_TOLERANCE", "SERIES_TOLERANCE", "SUB_INTERVAL", "FIRST_ITERATIONS", "LINE_SEARCH_STEPS", "NEWTON_DAMPING", "STEP_RATIO_LIMIT", "SUFFICIENT_DECREASE", "BACKTRACK", "CONVERGED_MERIT", "CHORD_MERIT",
            "TAYLOR_ORDER", "SERIES_ORDER", "X_BAR", "NotConverged", "F", "G", "M",
            "control", "descent", "series_coefficients", "input_coefficients", "series",
            "offline_init", "Controller", "PARAMETERS", "ConvergenceWarning", "StepError", "newton_solve"]
@@ -497,7 +499,7 @@ def _newton_normal(jac, res):
     return 0, A, g
 
 
-def _newton_iterate(cur, x0, xr, r_end, uref, nits, nls):
+def _newton_iterate(cur, x0, xr, r_end, uref, nits, nls, reuse, jst, jok):
     """One Newton step on cur."""
     r2 = None
     coef = None
@@ -505,52 +507,87 @@ def _newton_iterate(cur, x0, xr, r_end, uref, nits, nls):
     coef_t = np.full((_M1, NU), 0.0)
     next_t = np.full(NX, 0.0)
     nits = nits + 1
-    _, xs, ls, sx, sl, coef, next = _shoot_tangent(cur, x0, xr, uref)
-    res = np.array(_newton_residual(xs, ls, r_end))
-    r2 = float(np.dot(res, res))
-    jac = np.array(_newton_jacobian(sx, sl))
-    _, A, g = _newton_normal(jac, res)
-    if not (np.all(np.isfinite(A)) and np.all(np.isfinite(g))):
-        return -2, cur, r2, nits, nls, coef, next
-    mres = np.full(NX, 0.0)
-    mres = mres + -1.0 * res
     ok = 0
-    dls, st = _solve(A, g)
-    if st:
-        return -3, cur, r2, nits, nls, coef, next
-    dlam, st = _solve(jac, mres)
-    d2 = float(np.dot(dlam, dlam))
-    c2 = float(np.dot(dls, dls))
-    lim = c2 * STEP_RATIO_LIMIT
-    if st or lim < d2:
-        st = 1
-    if not st:
-        trial = cur + 1.0 * dlam
-        _, r2t, coef_t, next_t = _newton_merit(trial, x0, xr, r_end, uref)
-        r2q = r2 * SUFFICIENT_DECREASE
-        if r2t < r2q:
-            ok = 1
-    if not ok:
-        dlam = dls
-        alpha = 1.0
-        ls_it = 0
-        while ls_it < LINE_SEARCH_STEPS:
-            nls = nls + 1
-            trial = cur + alpha * dlam
-            _, r2t, coef_t, next_t = _newton_merit(trial, x0, xr, r_end, uref)
-            if r2t < r2:
+    if reuse:
+        if jok:
+            _, xs, ls, coef, next = _shoot(cur, x0, xr, uref)
+            res = np.array(_newton_residual(xs, ls, r_end))
+            r2 = float(np.dot(res, res))
+            if r2 < CONVERGED_MERIT:
                 ok = 1
-                break
-            alpha = alpha * BACKTRACK
-            ls_it += 1
-    if ok:
-        cur = np.array(trial, dtype=np.float64)
-        r2 = r2t
-        coef = np.array(coef_t, dtype=np.float64)
-        next = np.array(next_t, dtype=np.float64)
+            else:
+                jac = jst
+                _, A, g = _newton_normal(jac, res)
+                mres = np.full(NX, 0.0)
+                mres = mres + -1.0 * res
+                dls, st = _solve(A, g)
+                if not st:
+                    dlam, st = _solve(jac, mres)
+                    d2 = float(np.dot(dlam, dlam))
+                    c2 = float(np.dot(dls, dls))
+                    lim = c2 * STEP_RATIO_LIMIT
+                    if st or lim < d2:
+                        dlam = dls
+                    trial = cur + 1.0 * dlam
+                    _, r2t, coef_t, next_t = _newton_merit(trial, x0, xr, r_end, uref)
+                    if r2t < CHORD_MERIT:
+                        if r2t < r2:
+                            ok = 1
+                            cur = np.array(trial, dtype=np.float64)
+                            r2 = r2t
+                            coef = np.array(coef_t, dtype=np.float64)
+                            next = np.array(next_t, dtype=np.float64)
+    if not ok:
+        _, xs, ls, sx, sl, coef, next = _shoot_tangent(cur, x0, xr, uref)
+        res = np.array(_newton_residual(xs, ls, r_end))
+        r2 = float(np.dot(res, res))
+        jac = np.array(_newton_jacobian(sx, sl))
+        jok = 0.0
+        if np.all(np.isfinite(jac)):
+            jst = np.array(jac, dtype=np.float64)
+            jok = 1.0
+        _, A, g = _newton_normal(jac, res)
+        if not (np.all(np.isfinite(A)) and np.all(np.isfinite(g))):
+            return -2, cur, r2, nits, nls, jst, jok, coef, next
+        mres = np.full(NX, 0.0)
+        mres = mres + -1.0 * res
+        ok = 0
+        dls, st = _solve(A, g)
+        if st:
+            return -3, cur, r2, nits, nls, jst, jok, coef, next
+        dlam, st = _solve(jac, mres)
+        d2 = float(np.dot(dlam, dlam))
+        c2 = float(np.dot(dls, dls))
+        lim = c2 * STEP_RATIO_LIMIT
+        if st or lim < d2:
+            st = 1
+        if not st:
+            trial = cur + 1.0 * dlam
+            _, r2t, coef_t, next_t = _newton_merit(trial, x0, xr, r_end, uref)
+            r2q = r2 * SUFFICIENT_DECREASE
+            if r2t < r2q:
+                ok = 1
+        if not ok:
+            dlam = dls
+            alpha = 1.0
+            ls_it = 0
+            while ls_it < LINE_SEARCH_STEPS:
+                nls = nls + 1
+                trial = cur + alpha * dlam
+                _, r2t, coef_t, next_t = _newton_merit(trial, x0, xr, r_end, uref)
+                if r2t < r2:
+                    ok = 1
+                    break
+                alpha = alpha * BACKTRACK
+                ls_it += 1
+        if ok:
+            cur = np.array(trial, dtype=np.float64)
+            r2 = r2t
+            coef = np.array(coef_t, dtype=np.float64)
+            next = np.array(next_t, dtype=np.float64)
     if r2 < CONVERGED_MERIT:
-        return 1, cur, r2, nits, nls, coef, next
-    return 0, cur, r2, nits, nls, coef, next
+        return 1, cur, r2, nits, nls, jst, jok, coef, next
+    return 0, cur, r2, nits, nls, jst, jok, coef, next
 
 
 def _newton_step_core(c, x_meas, xr):
@@ -564,12 +601,13 @@ def _newton_step_core(c, x_meas, xr):
     r2 = 0.0
     nits = 0
     nls = 0
+    reuse = 1
     r_end = np.array(np.ravel(xr)[int(INTERVALS) * 2:(int(INTERVALS) + 1) * 2], dtype=np.float64)
     coef = np.full((_M1, NU), 0.0)
     next = np.full(NX, 0.0)
     it = 0
     while it < nit:
-        code, cur, r2, nits, nls, coef, next = _newton_iterate(cur, x_meas, xr, r_end, c.u_ref, nits, nls)
+        code, cur, r2, nits, nls, c.work_jac, c.work_jok, coef, next = _newton_iterate(cur, x_meas, xr, r_end, c.u_ref, nits, nls, reuse, c.work_jac, float(c.work_jok))
         if code < 0:
             return code, u
         if code:
@@ -601,10 +639,13 @@ def _newton_solve_core(x0, xr, u_ref, cur, iterations):
     r2 = 0.0
     nits = 0
     nls = 0
+    reuse = 0
+    jok = 0.0
+    jst = np.full(4, 0.0)
     r_end = np.array(np.ravel(xr)[int(INTERVALS) * 2:(int(INTERVALS) + 1) * 2], dtype=np.float64)
     it = 0
     while it < iterations:
-        code, cur, r2, nits, nls, coef, next = _newton_iterate(cur, x0, xr, r_end, u_ref, nits, nls)
+        code, cur, r2, nits, nls, jst, jok, coef, next = _newton_iterate(cur, x0, xr, r_end, u_ref, nits, nls, reuse, jst, jok)
         if code < 0:
             return code, cur, lam, residual
         if code:
@@ -636,6 +677,8 @@ def _controller_init(c, lam0):
     c.line_search_steps = 0
     c.step_size = STEP_SIZE
     c.started = 0
+    c.work_jac = np.full(4, 0.0)
+    c.work_jok = 0.0
     return 0
 
 
@@ -793,7 +836,7 @@ def offline_init(x0, x_target, lam_start=None, *, step_size=None, tolerance=None
 class Controller:
     """The online controller (the tracking TPBVP over the horizon by Newton, docs/newton.md).
 
-    Its attributes are the fields of the C struct: lam, x_prev, u, coef, lam_next, u_ref, residual, iterations, line_search_steps, step_size, started.
+    Its attributes are the fields of the C struct: lam, x_prev, u, coef, lam_next, u_ref, residual, iterations, line_search_steps, step_size, started, work_jac, work_jok.
     `.lam` is the costate, `.step_size` the gain mu (defaults to STEP_SIZE, tunable).
     A failed step (bad input or non-finite result) raises ValueError and changes nothing;
     a step that did not converge (a positive code) warns ConvergenceWarning and returns the

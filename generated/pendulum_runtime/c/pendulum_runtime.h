@@ -62,6 +62,12 @@ typedef PENDULUM_RUNTIME_REAL pendulum_runtime_real_t;
  * its arrays and kernel temporaries (per call site: one inlined callee's beside another's
  * call), plus 32 words per frame of the deepest call chain. */
 #define PENDULUM_RUNTIME_STEP_STACK_BYTES (12 * sizeof(pendulum_runtime_real_t) + 2 * 32 * sizeof(void *))
+/* A bound on the floating-point operations of one pendulum_runtime_controller_step, read off the IR
+ * (gdnmpc_gen/ir/cost.py): each real +, -, *, / counts one (comparisons, copies, isfinite and
+ * integer arithmetic none; a kernel as ir.flops counts its statements, a Cauchy product at
+ * order k 2k + 1); the larger side of every branch. Every call alike: MAX = WARM. */
+#define PENDULUM_RUNTIME_STEP_FLOPS_MAX 10L
+#define PENDULUM_RUNTIME_STEP_FLOPS_WARM 10L
 
 /* Expansion point x-bar of the Taylor model (states: theta, omega). */
 #define PENDULUM_RUNTIME_X_BAR { PENDULUM_RUNTIME_R(0.0), PENDULUM_RUNTIME_R(0.0) }

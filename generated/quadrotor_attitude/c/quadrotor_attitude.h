@@ -56,6 +56,12 @@ typedef QUADROTOR_ATTITUDE_REAL quadrotor_attitude_real_t;
  * its arrays and kernel temporaries (per call site: one inlined callee's beside another's
  * call), plus 32 words per frame of the deepest call chain. */
 #define QUADROTOR_ATTITUDE_STEP_STACK_BYTES (71 * sizeof(quadrotor_attitude_real_t) + 2 * 32 * sizeof(void *))
+/* A bound on the floating-point operations of one quadrotor_attitude_controller_step, read off the IR
+ * (gdnmpc_gen/ir/cost.py): each real +, -, *, / counts one (comparisons, copies, isfinite and
+ * integer arithmetic none; a kernel as ir.flops counts its statements, a Cauchy product at
+ * order k 2k + 1); the larger side of every branch. Every call alike: MAX = WARM. */
+#define QUADROTOR_ATTITUDE_STEP_FLOPS_MAX 84L
+#define QUADROTOR_ATTITUDE_STEP_FLOPS_WARM 84L
 
 /* Expansion point x-bar of the Taylor model (states: q0, q1, q2, q3). */
 #define QUADROTOR_ATTITUDE_X_BAR { QUADROTOR_ATTITUDE_R(1.0), QUADROTOR_ATTITUDE_R(0.0), QUADROTOR_ATTITUDE_R(0.0), QUADROTOR_ATTITUDE_R(0.0) }
