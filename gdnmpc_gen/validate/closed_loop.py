@@ -9,6 +9,7 @@ from .limits import bound_figures, input_bounds
 from .nmpc import NMPC, tracking_cost
 from ..conditioning import chain_factor
 from .reference import TrackingShooter, plant_grid_integrator, plant_integrator
+from .budget import CheckTimedOut, cut_short
 from .context import (Context, DIVERGED, TAIL, is_newton, result)
 
 
@@ -241,13 +242,17 @@ def check_closed_loop(ctx: Context) -> dict:
       nmpc.tracking_cost) is at most that many times the NMPC's.
 
     Ours and the two do-nothing runs of every start come first, within the check's share
-    of the budget (past it: timed out); the NMPC baseline then gets what is left, split
-    over the starts, and a baseline run that does not finish in it is cut short and its
+    of the budget: a start of ours that does not finish in it, or one that would not fit,
+    cuts the check short (budget.cut_short: FAIL, the starts run still reported). The NMPC
+    baseline then gets what is left, split over the starts (IPOPT's max_wall_time stops a
+    solve there), and a baseline run that does not finish in it is cut short and its
     ratios reported as not measured (None): a comparison, never a verdict on ours, unless
-    `closed_loop_nmpc` is set. The figure is the worst tail/start error ratio over the starts."""
+    `closed_loop_nmpc` is set (then it cuts the check short). The figure is the worst
+    tail/start error ratio over the starts."""
     Ts = ctx.Ts
     steps = max(1, int(round(float(ctx.model.validation.duration) / Ts)))
-    mpc = NMPC.for_model(ctx.model, ctx.exact)
+    ctx.tick("closed loop, setting up (the reference, the NMPC)")
+    mpc = NMPC.for_model(ctx.model, ctx.exact, deadline=ctx.deadline)  # IPOPT gets the time left
     N = mpc.N
     track, ref_kind = ctx.reference()
     refs, urefs = track.sample(Ts * np.arange(steps + 1 + N))
@@ -267,13 +272,18 @@ def check_closed_loop(ctx: Context) -> dict:
     ours = _Ours(ctx, lam0, track, Ts)
 
     def run(policy, x0, label, soft_deadline=None):
-        """(xs, us, dts, why, codes): codes = [(k, code)] of the non-zero step codes."""
+        """(xs, us, dts, why, codes): codes = [(k, code)] of the non-zero step codes.
+        `soft_deadline` (a perf_counter time, or a function giving it at each step): past it
+        the run stops, "budget: cut short at step k"; None: ctx.tick, past ctx.deadline the
+        check stops."""
         xs, us, dts, codes = [x0.copy()], [], [], []
         x, why = x0.copy(), ""
         bound = DIVERGED * max(float(np.max(np.abs(x0 - refs[0]))), radius)
         for k in range(steps):
             if soft_deadline is not None:
-                if time.perf_counter() > soft_deadline:
+                ctx.now_doing(f"closed loop, {label}, step {k}/{steps}")
+                limit = soft_deadline() if callable(soft_deadline) else soft_deadline
+                if limit is not None and time.perf_counter() > limit:
                     why = (f"budget: cut short at step {k}/{steps} (the check's share of validation.budget "
                            "ran out)")
                     break
@@ -282,6 +292,12 @@ def check_closed_loop(ctx: Context) -> dict:
             t0 = time.perf_counter()
             try:
                 code, u = policy(k, x)
+            except CheckTimedOut as e:
+                if soft_deadline is None:
+                    raise
+                why = (f"budget: cut short at step {k}/{steps} ({e}: the check's share of "
+                       "validation.budget ran out)")
+                break
             except (ValueError, RuntimeError, ArithmeticError) as e:
                 code, u = -1, str(e)
             dts.append(time.perf_counter() - t0)
@@ -344,30 +360,40 @@ def check_closed_loop(ctx: Context) -> dict:
     runs = []
     dts_o, dts_n = [], []
     cut_ours = 0
+    cut_at = ""  # where the budget cut the check short ("": it did not)
     t_runs = time.perf_counter()
     for si, (label, x0) in enumerate(starts):
-        if si and ctx.deadline is not None and \
-                time.perf_counter() + 1.2 * (time.perf_counter() - t_runs) / si > ctx.deadline:
-            # the budget: another start would not fit (measured on those run); the verdict
-            # is on the starts run, and says so
-            notes.append(f"budget: {si} of {len(starts)} starts run")
+        if ctx.late(1.2 * (time.perf_counter() - t_runs) / si if si else 0.0):
+            # the budget: another start would not fit (measured on those run): the check is
+            # cut short; the starts run are still reported
+            cut_at = (f"start {si + 1}/{len(starts)} (it would not fit in what is left: "
+                      f"{si} of {len(starts)} starts run)")
             starts = starts[:si]
             break
         ours.start()
         # at the deadline ours is cut short rather than the check timed out: the steps run
-        # are judged (their failed steps are a verdict), the cut run fails "did not finish"
+        # are reported (their failed steps too), the check is cut short
         o = run(lambda k, x: ours.step(k, x, refs), x0, f"start {si + 1}/{len(starts)} ours ({ours.backend})",
-                soft_deadline=ctx.deadline)
+                soft_deadline=lambda: ctx.deadline)
         if o[3].startswith("budget:"):
             cut_ours += 1
+            cut_at = f"start {si + 1}/{len(starts)} of ours, step {len(o[1])}/{steps}"
         dts_o.extend(o[2])
         residuals = list(ours.residuals)
         status_fields = ({"iterations_max": max(ours.iterations), "line_search_steps_max": max(ours.line_search),
                           "line_search_steps_total": sum(ours.line_search)} if ours.iterations else {})
+        if cut_at:  # ours ran out of the share: no baselines for it, the starts after it not run
+            none = (x0[None, :], np.zeros((0, m)), np.zeros(0), "budget: not run", [])
+            runs.append((o, none, none, residuals, status_fields))
+            starts = starts[:si + 1]
+            break
         # doing nothing inside the box: u = 0 and the feed-forward, each clipped to it
+        ctx.now_doing(f"closed loop, start {si + 1}/{len(starts)}, u = 0 and the feed-forward")
         z = open_loop(np.tile(clip(np.zeros(m)), (steps, 1)), x0, f"start {si + 1} u = 0")
         f = open_loop(np.array([clip(urefs[k]) for k in range(steps)]), x0, f"start {si + 1} feed-forward")
         runs.append((o, z, f, residuals, status_fields))
+    if not runs:
+        raise CheckTimedOut(f"closed loop, {cut_at or 'before the first start'}")
     # the NMPC baseline in what is left of the share, split over the starts
     nmpc_runs = []
     for si, (label, x0) in enumerate(starts):
@@ -376,6 +402,7 @@ def check_closed_loop(ctx: Context) -> dict:
             now = time.perf_counter()
             soft = now + max(0.0, 0.97 * (ctx.deadline - now)) / (len(starts) - si)
         mpc._w = mpc._lam_g = None  # every start from a cold NMPC
+        mpc.deadline = soft          # and IPOPT itself stops there (max_wall_time)
         n_ = run(lambda k, x: (0, mpc.step(x, refs[k:k + N + 1].T, urefs[k:k + N].T)), x0,
                  f"start {si + 1}/{len(starts)} NMPC", soft_deadline=soft)
         dts_n.extend(n_[2])
@@ -405,6 +432,9 @@ def check_closed_loop(ctx: Context) -> dict:
         r_nmpc = so["cost"] / sn["cost"] if sn["cost"] > 0 else (1.0 if so["cost"] == 0 else math.inf)
         if not finished:
             r_nothing = r_nmpc = math.inf
+        budget_cut = why.startswith("budget:")
+        if budget_cut:  # not measured: the run did not finish in the budget (no verdict, no inf)
+            decay = r_nothing = r_nmpc = None
         if not nmpc_done:
             r_nmpc = None  # not measured: the baseline did not finish in the budget
         # input limits: ours must never leave the box (0 exactly); the NMPC has them as bounds
@@ -420,18 +450,20 @@ def check_closed_loop(ctx: Context) -> dict:
             fails.append(f"an input left the box by {bf['max_bound_violation']:.3g}")
         if not finished:
             fails.append(why or "did not finish")
-        if not decay < tol:
+        if not budget_cut and not decay < tol:
             fails.append(f"error did not come down: RMS last/first {TAIL:.0%} = {decay:.3g} > {tol:g}")
-        if not r_nothing < tol_nothing:
+        if not budget_cut and not r_nothing < tol_nothing:
             fails.append(f"worse than doing nothing: J/J_nothing = {r_nothing:.3g}")
-        if math.isfinite(tol_nmpc):
+        if math.isfinite(tol_nmpc) and not budget_cut:
             if r_nmpc is None:
                 fails.append(f"J/J_NMPC not measured: the NMPC baseline {why_n}")
+                # closed_loop_nmpc is set: the baseline is part of the verdict
+                cut_at = cut_at or f"the NMPC baseline of start {si + 1}/{len(starts)}, step {len(us_n)}/{steps}"
             elif not r_nmpc <= tol_nmpc:
                 fails.append(f"J/J_NMPC = {r_nmpc:.3g} > {tol_nmpc:g}")
         ok = not fails
         all_pass &= ok
-        worst = max(worst, decay)
+        worst = worst if decay is None else max(worst, decay)
         per_start.append({
             "start": label, "x0": x0.tolist(), "passed": ok, "why": "; ".join(fails),
             "steps_run": len(us), "failed_steps": n_fail, "not_converged_steps": n_nc,
@@ -441,11 +473,12 @@ def check_closed_loop(ctx: Context) -> dict:
             "start_error": e0, "tail_error": so["tail_error"], "peak_error": so["peak_error"],
             "tail_over_head_rms": decay, "head_rms": so["head_rms"], "tail_rms": so["tail_rms"],
             "tail_error_nmpc": sn["tail_error"] if nmpc_done else None,
-            "tail_error_zero_input": sz["tail_error"],
-            "tail_error_feedforward": sf["tail_error"],
+            "tail_error_zero_input": None if budget_cut else sz["tail_error"],  # not run when cut
+            "tail_error_feedforward": None if budget_cut else sf["tail_error"],
             "cost": so["cost"], "cost_nmpc": sn["cost"] if nmpc_done else None,
             "error_cost": so["error_cost"], "error_cost_nmpc": sn["error_cost"] if nmpc_done else None,
-            "error_cost_zero_input": sz["error_cost"], "error_cost_feedforward": sf["error_cost"],
+            "error_cost_zero_input": None if budget_cut else sz["error_cost"],
+            "error_cost_feedforward": None if budget_cut else sf["error_cost"],
             "cost_ratio_nmpc": r_nmpc, "cost_ratio_nothing": r_nothing,
             "nmpc_failed": why_n, "nmpc_steps_run": len(us_n), **bf,
             "mae": None if so["mae"] is None else dict(zip(ctx.model.states, so["mae"].tolist())),
@@ -470,7 +503,7 @@ def check_closed_loop(ctx: Context) -> dict:
         return max(v) if v else None
     n_failed = sum(s["failed_steps"] for s in per_start)
     res_all = [s["residual_max"] for s in per_start if s["residual_max"] is not None]
-    return result(
+    row = result(
         "closed_loop", worst, tol, all_pass,
         figures={"criterion": (f"per start: no failed step (a non-zero step code, not converged included) "
                                f"and no divergence; "
@@ -486,7 +519,7 @@ def check_closed_loop(ctx: Context) -> dict:
                  "max_abs_error": max(s["peak_error"] for s in per_start),
                  "max_abs_error_nmpc": worst_of("tail_error_nmpc"),
                  "cost_ratio": worst_of("cost_ratio_nmpc"),
-                 "cost_ratio_nothing": max(s["cost_ratio_nothing"] for s in per_start),
+                 "cost_ratio_nothing": worst_of("cost_ratio_nothing"),
                  "mae": first["mae"], "mae_nmpc": first["mae_nmpc"],
                  "time_per_step_s": float(np.mean(dts_o)) if len(dts_o) else math.nan,
                  "time_per_step_nmpc_s": float(np.mean(dts_n)) if len(dts_n) else math.nan,
@@ -501,3 +534,4 @@ def check_closed_loop(ctx: Context) -> dict:
                      "nmpc_saturation_time_s": max(s["nmpc_saturation_time_s"] for s in per_start)}
                     if bounds is not None else {})},
         note="; ".join(notes), plot=plot)
+    return cut_short(row, f"closed loop, {cut_at}") if cut_at else row
