@@ -318,10 +318,10 @@ def newton_kernels(model: Model, tr: pmp_mod.Tracking, coefs: Coefficients | Non
 
     out = (start, uref, residual, jacobian)
     if multiple and not hard:
-        b = Builder({})
+        b = Builder({}, coefficients=qf)  # (a Q_f of runtime parameters reads theta)
         out += (_kernel("newton_qf", "Q_f, row-major (NX, NX): the multiple-shooting sweep's terminal relation "
                         "dlam(T) = Q_f dx(T) - res.", [], b,
-                        [(NN("qf", (n * n,)), [ir.Const(float(Qf[i, j])) for i in range(n) for j in range(n)])]),)
+                        [(NN("qf", (n * n,)), [b.operand(sp.sympify(Qf[i, j])) for i in range(n) for j in range(n)])]),)
     if model.limits is not None:
         b = Builder(_leaves(("x", tr.x), ("lam", tr.lam), ("uref", tr.u_ref)), coefficients=depends(tr.u_star))
         out += (_kernel("newton_control", "v = u_ref - R^-1 G~^T(x) lam: the unconstrained minimiser of the "

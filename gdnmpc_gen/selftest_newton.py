@@ -140,7 +140,7 @@ def newton_conditioning(program: ir.Program, x0, r, lam0, u_ref, theta=None, nod
     """Condition number of the Newton Jacobian at a solution (interp). Multiple shooting: the
     stacked system's at the controller's `nodes` (node_x, node_lam)."""
     if program.setting("shooting") == "multiple":
-        return cond2(_stacked_jacobian(program, r, u_ref, *nodes))
+        return cond2(_stacked_jacobian(program, r, u_ref, *nodes, theta=theta))
     return newton_jacobian_cond(program, x0, r, lam0, u_ref, theta)
 
 
@@ -171,15 +171,17 @@ def node_blocks_procedure(program: ir.Program) -> ir.Procedure:
     return Procedure("node_blocks", "The segment Jacobians at the nodes.", args, locals_, body)
 
 
-def _stacked_jacobian(program: ir.Program, r, u_ref, node_x, node_lam) -> np.ndarray:
+def _stacked_jacobian(program: ir.Program, r, u_ref, node_x, node_lam, theta=None) -> np.ndarray:
     """Multiple shooting's stacked Newton matrix at the nodes (node_x, node_lam), (N, NX)
     each (a controller's, the solution shifted by Ts; a forward integration over the whole
     horizon would overflow where the flow is unstable), laid out from the blocks of
     node_blocks_procedure: unknowns lam_0, z_1..z_{N-1}; rows the continuity defects
     (Phi_k, -I), then the terminal residual's (ja, jb)."""
     n, N = program.nx, program.setting("nodes")
-    code, out = interp.run_procedure(program, node_blocks_procedure(program), node_x=node_x,
-                                     node_lam=node_lam, r=r, uref=u_ref)
+    proc = algorithms.bind_theta(program, node_blocks_procedure(program))
+    extra = interp.theta_args(program, proc, theta0(program) if theta is None else theta) \
+        if program.parameters else {}
+    code, out = interp.run_procedure(program, proc, node_x=node_x, node_lam=node_lam, r=r, uref=u_ref, **extra)
     size = n * (2 * N - 1)
     J = np.zeros((size, size))
     if code != 0:

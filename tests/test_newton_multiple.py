@@ -311,8 +311,6 @@ def test_auto_shooting_picks_multiple_only_for_the_hexacopter():
         assert P.setting("shooting") == "single"
     with pytest.raises(SpecError, match="controller.nodes"):
         build(PEND, shooting="multiple", intervals=12, nodes=5)
-    with pytest.raises(SpecError, match="controller.shooting.*runtime parameters"):
-        build(ROOT / "specs" / "pendulum_runtime.yaml", shooting="multiple")
     with pytest.raises(SpecError, match="controller.shooting.*input limits"):
         build(ROOT / "tests" / "specs" / "quadrotor_newton_limited.yaml", shooting="multiple")
 

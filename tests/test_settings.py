@@ -45,9 +45,6 @@ BROKEN = {
     ("shooting", "conflicts", "constraints", "multiple"):
         (spec(NEWTON + "shooting: multiple", BOX), 23,
          "multiple shooting does not take input limits yet (key 'constraints')"),
-    ("shooting", "conflicts", "runtime", "multiple"):
-        (spec(NEWTON + "shooting: multiple", runtime=True), 23,
-         "multiple shooting does not take runtime parameters yet (key 'parameters')"),
     ("nodes", "requires", "nodes_divide_intervals", "may_pick_multiple"):
         (spec(NEWTON + "intervals: 20;nodes: 3"), 24, "nodes = 3 must divide controller.intervals = 20"),
     ("series_tolerance", "conflicts", "intervals_given", "given"):
@@ -70,7 +67,6 @@ KEPT = {
     ("jacobian_order", "requires", "jacobian_within_series", "given"): spec("algorithm: newton;jacobian_order: 6"),
     ("jacobian_order", "conflicts", "constraints", "inexact_jacobian"): spec(NEWTON + "jacobian_order: 6", BOX),
     ("shooting", "conflicts", "constraints", "multiple"): spec(NEWTON + "shooting: auto", BOX),
-    ("shooting", "conflicts", "runtime", "multiple"): spec(NEWTON + "shooting: single", runtime=True),
     # auto would pick single with the box (multiple is refused), so nodes are not read
     ("nodes", "requires", "nodes_divide_intervals", "may_pick_multiple"): spec(NEWTON + "intervals: 20;nodes: 3", BOX),
     ("series_tolerance", "conflicts", "intervals_given", "given"): spec(NEWTON + "intervals: 0;series_tolerance: 1.0e-6"),
@@ -109,13 +105,12 @@ def test_violations_is_the_pure_pass_the_loader_runs():
     out = settings.violations(facts, given={"jacobian_order", "shooting", "intervals", "nodes"})
     assert [k for k, _ in out] == ["intervals", "jacobian_order", "shooting", "nodes"]
     assert dict(out)["shooting"] == (
-        "multiple shooting does not take input limits or runtime parameters yet (key 'constraints'): use "
+        "multiple shooting does not take input limits yet (key 'constraints'): use "
         "shooting: single, or auto (picks single here)")
     # auto where something refuses multiple: nodes are not read, so no rule on them
     facts.update(shooting="auto", intervals=0, horizon=1.0)
     assert [k for k, _ in settings.violations(facts, given={"jacobian_order", "nodes"})] == ["jacobian_order"]
-    assert [f.text for f in settings.refused(facts, "shooting", "multiple")][:2] == ["input limits",
-                                                                                   "runtime parameters"]
+    assert [f.text for f in settings.refused(facts, "shooting", "multiple")] == ["input limits"]
 
 
 def test_newton_settings_are_the_rows_that_require_newton():

@@ -761,9 +761,9 @@ def test_newton_combinations_are_refused_by_the_loader(extra, tail, key, line, m
     check(err(edit("horizon: 10", "horizon: 10" + extra, NEWTON) + tail), key, line, msg)
 
 
-def test_newton_multiple_shooting_with_runtime_parameters_is_refused_by_the_loader():
+def test_newton_multiple_shooting_with_runtime_parameters_loads():
     text = edit(*RUNTIME, edit("horizon: 10", "horizon: 10\n  shooting: multiple", NEWTON))
-    check(err(text), "controller.shooting", 23, "multiple shooting does not take runtime parameters yet")
+    assert load(text).controller.shooting == "multiple"
 
 
 @pytest.mark.parametrize("extra,tail", [
@@ -780,7 +780,7 @@ def test_newton_combinations_that_are_built_load(extra, tail):
 
 def test_auto_shooting_never_picks_a_refused_combination():
     """rho T of the demo oscillator over 10 s is above the multiple-shooting threshold, so
-    auto picks multiple; with a box (or runtime parameters) it must pick single, and say so."""
+    auto picks multiple, with runtime parameters too; with a box it must pick single, and say so."""
     import warnings
 
     import numpy as np
@@ -797,7 +797,10 @@ def test_auto_shooting_never_picks_a_refused_combination():
     with warnings.catch_warnings():
         warnings.simplefilter("error", program.ShootingNote)   # none without a refused setting
         assert dict(program.build(load(text)).settings)["shooting"] == "multiple"
-    for variant in (text + BOX, edit(*RUNTIME, text)):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", program.ShootingNote)
+        assert dict(program.build(load(edit(*RUNTIME, text))).settings)["shooting"] == "multiple"
+    for variant in (text + BOX,):
         with pytest.warns(program.ShootingNote) as rec:
             s = dict(program.build(load(variant)).settings)
         assert (s["shooting"], s["nodes"]) == ("single", 1)
