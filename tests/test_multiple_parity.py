@@ -83,3 +83,114 @@ def test_runtime_parameters_converge_to_casadis_solution_at_two_values(terminal,
             assert rel(got[k], z) < 1e-8, k
         lams.append(lam)
     assert rel(lams[0], lams[1]) > 1e-2   # the parameters matter
+
+
+# ---------------------------------------------------------------------------------------
+# (b) the preview form
+
+PEND = ROOT / "specs" / "pendulum_newton.yaml"
+
+
+def _piecewise_solution(S, x0, nodes, ur, terminal, h, lam_guess):
+    """lam0 of the TPBVP whose running cost tracks, on sub-interval k, the mean of nodes k
+    and k + 1 and whose terminal condition is at the last node: Newton on cvodes' chained
+    flows and forward sensitivities (one TrackingShooter per sub-interval), independent of
+    the IR; and the shooters."""
+    n, K = S.n, len(nodes) - 1
+    shooters = [TrackingShooter(S, 0.5 * (nodes[k] + nodes[k + 1]), ur, terminal) for k in range(K)]
+    Qf = np.array(S.Q_f, float)
+
+    def residual(l0):
+        z, J = np.concatenate([x0, l0]), np.eye(2 * n)
+        for sh in shooters:
+            z, Jk = sh.flow(z[:n], z[n:], h, True)
+            J = Jk @ J
+        if terminal == "hard":
+            return z[:n] - nodes[K], J[:n, n:]
+        return z[n:] - Qf @ (z[:n] - nodes[K]), J[n:, n:] - Qf @ J[:n, n:]
+    want = np.asarray(lam_guess, float)
+    for _ in range(20):
+        res, J = residual(want)
+        want = want - np.linalg.solve(J, res)
+    assert np.max(np.abs(residual(want)[0])) < 1e-11
+    return want, shooters
+
+
+def _chained(shooters, x0, lam0, t, h):
+    """z(t) along the piecewise flow (t a multiple of nothing in particular)."""
+    n = len(x0)
+    z = np.concatenate([x0, lam0])
+    k = 0
+    while t > h * (1 + 1e-12):
+        z, _ = shooters[k].flow(z[:n], z[n:], h)
+        t -= h
+        k += 1
+    return shooters[k].flow(z[:n], z[n:], t)[0]
+
+
+@pytest.mark.parametrize("terminal", ["weight", "hard"])
+def test_preview_form_matches_casadi_with_a_moving_reference(terminal, tmp_path):
+    """Multiple shooting's newton_solve_preview and controller_step_preview (4 nodes of 3
+    sub-intervals) with a reference moving over the horizon: lam0 is the solution of the
+    piecewise-reference TPBVP (cvodes, above) to 1e-8 in C, Python and interp; one preview
+    step keeps the nodes of that solution shifted by Ts; single shooting's preview solve is
+    the same solution; every node equal to x_ref is the simple form bit for bit."""
+    model, P = None, None
+    model = load_spec_text(newton_text(PEND, intervals=12, terminal=terminal, shooting="multiple", nodes=4),
+                           PEND.name)
+    P = program.build(model)
+    assert {"controller_step_preview", "newton_solve_preview"} <= {p.name for p in P.procedures}
+    c, py, _ = _modules(P, tmp_path)
+    n, K, N, T, ts = 2, P.setting("intervals"), P.setting("nodes"), P.setting("horizon"), P.sample_time
+    h = T / K
+    t = np.linspace(0.0, T, K + 1)
+    nodes = np.stack([0.3 * np.sin(3 * t), 0.9 * np.cos(3 * t)], axis=1)
+    x0, ur = np.array([0.05, -0.1]), np.array(py.Controller().u_ref)   # the spec's u_ref (holding torque)
+    assert ur[0] > 1.0
+    rc, lam, res2 = c.newton_solve(x0, nodes, ur, None, 60)
+    assert rc == 0 and res2 < 1e-24
+    lam_py, _ = py.newton_solve(x0, nodes, ur, None, 60)
+    assert rel(lam_py, lam) < 1e-10
+    from gdnmpc_gen import interp
+    code, out = interp.run_procedure(P, "newton_solve_preview", x0=x0, x_ref=nodes.reshape(-1), u_ref=ur,
+                                     lam_start=None, iterations=60)
+    assert code == 0 and rel(out["lam"], lam) < 1e-10
+    S = System.from_model(model).truncated(list(P.x_bar), model.taylor_order)
+    want, shooters = _piecewise_solution(S, x0, nodes, ur, terminal, h, 0.9 * lam)
+    assert rel(lam, want) < 1e-8
+    # single shooting's preview form solves the same TPBVP
+    Ps = program.build(load_spec_text(newton_text(PEND, intervals=12, terminal=terminal, shooting="single"),
+                                      PEND.name))
+    code, out = interp.run_procedure(Ps, "newton_solve_preview", x0=x0, x_ref=nodes.reshape(-1), u_ref=ur,
+                                     lam_start=None, iterations=60)
+    assert code == 0 and rel(out["lam"], want) < 1e-8
+    # the simple form's solution is another one (the reference matters)
+    rc, lam_simple, _ = c.newton_solve(x0, nodes[K], ur, None, 60)
+    assert rel(lam_simple, want) > 1e-3
+    # one preview step from the solution: the nodes kept are the solution shifted by Ts
+    ctl = c.controller()
+    assert c.controller_init(ctl, lam) == 0
+    rc, u = c.controller_step_preview(ctl, x0, nodes.reshape(-1))
+    assert rc == 0 and ctl.residual < 1e-22
+    got = np.hstack([np.array(ctl.node_x).reshape(N, n), np.array(ctl.node_lam).reshape(N, n)])
+    for k in range(N):
+        assert rel(got[k], _chained(shooters, x0, want, k * T / N + ts, h)) < 1e-8, k
+    pc = py.Controller()
+    pc.lam[:] = lam
+    pc.lam_next[:] = lam
+    assert rel(pc.step_preview(x0, nodes), u) < 1e-10
+    # constant nodes: the simple form bit for bit (C, Python, interp)
+    a, b = c.controller(), c.controller()
+    assert c.controller_init(a) == 0 and c.controller_init(b) == 0
+    pa, pb = py.Controller(), py.Controller()
+    ia, ib = interp.Controller(P), interp.Controller(P)
+    x, r = np.array([0.1, 0.2]), np.array([0.3, 0.0])
+    for _ in range(5):
+        (ra, ua), (rb, ub) = c.controller_step(a, x, r), c.controller_step_preview(b, x, np.tile(r, K + 1))
+        assert ra == rb == 0 and np.array_equal(ua, ub)
+        assert np.array_equal(pa.step(x, r), pb.step_preview(x, np.tile(r, (K + 1, 1))))
+        (ca, va), (cb, vb) = ia.step(x, r), ib.step_preview(x, np.tile(r, K + 1))
+        assert ca == cb == 0 and np.array_equal(va, vb) and rel(va, ua) < 1e-10
+        x = x + 0.01 * np.array([x[1], -19.62 * x[0] + 4 * ua[0]])
+    end = type(a).work_X.offset
+    assert bytes(a)[:end] == bytes(b)[:end]

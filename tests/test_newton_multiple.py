@@ -113,11 +113,13 @@ def test_matrix_statements_match_numpy_in_interp_c_and_python(tmp_path):
 
 
 def _sweep_procedure(P) -> Procedure:
-    """The sweep of algorithms.ms_sweep alone: nodes in, the Newton step and the merit out."""
+    """The sweep of algorithms.ms_sweep alone: nodes in (the reference at the sub-interval
+    nodes), the Newton step and the merit out."""
     body = algorithms.ms_sweep(P, "X", "L", "x_ref", "u_ref") + (
         Copy("oX", "dX"), Copy("oL", "dL"), ir.Assign("merit", "r2"), Return(0))
     nodes = P.setting("nodes")
-    args = (Arg(Var("X", (nodes, "NX"))), Arg(Var("L", (nodes, "NX"))), Arg(Var("x_ref", ("NX",))),
+    args = (Arg(Var("X", (nodes, "NX"))), Arg(Var("L", (nodes, "NX"))),
+            Arg(Var("x_ref", (P.setting("intervals") + 1, "NX"))),
             Arg(Var("u_ref", ("NU",))), Arg(Var("oX", (nodes, "NX")), "out"), Arg(Var("oL", (nodes, "NX")), "out"),
             Arg(Var("merit", ()), "out"))
     names = {a.var.name for a in args}
@@ -195,7 +197,8 @@ def test_structured_step_equals_the_dense_newton_step(path, keys):
     proc = _sweep_procedure(P)
     P2 = dataclasses.replace(P, procedures=P.procedures + (proc,))
     ir.verify_procedure(P2, proc)
-    code, out = interp.run_procedure(P2, proc, X=X.reshape(-1), L=L.reshape(-1), x_ref=r, u_ref=ur)
+    code, out = interp.run_procedure(P2, proc, X=X.reshape(-1), L=L.reshape(-1),
+                                     x_ref=np.tile(r, P.setting("intervals") + 1), u_ref=ur)
     assert code == 0
     Qf = np.array(System.from_model(model).Q_f, dtype=float)
     dX, dL, merit = dense_step(P, X, L, r, ur, Qf, P.setting("terminal") == "hard")
@@ -435,7 +438,8 @@ def test_hexacopter_step_stack_is_bounded_by_32_kib(opt, tmp_path):
     stack of controller_step along its call graph (x86-64, double) is below
     <NAME>_STEP_STACK_BYTES, which is at most 32 KiB (issue 17); the per-node blocks and the
     sweep's (NX, NX) blocks are the controller's workspace, <NAME>_WORKSPACE_BYTES, counted by
-    hand: X, L, BX, BL, TX, TL, dX, dL and rv, fw (N, NX), RM, FM (N, NX^2) and ten (NX, NX)."""
+    hand: X, L, BX, BL, TX, TL, dX, dL and rv, fw (N, NX), RM, FM (N, NX^2), ten (NX, NX) and
+    XR, the simple form's reference at the K + 1 = 21 sub-interval nodes (K + 1, NX)."""
     from test_embedded import HOST_FLAGS, embedded
 
     from gdnmpc_gen.emit import c as emit_c
@@ -452,7 +456,7 @@ def test_hexacopter_step_stack_is_bounded_by_32_kib(opt, tmp_path):
     work = embedded.probe_size(c_dir, name, f"{name.upper()}_WORKSPACE_BYTES", tmp_path, cc="gcc", nm="nm",
                                flags=flags)
     n, N = 12, 10
-    assert work == (10 * N * n + 2 * N * n * n + 10 * n * n) * 8 == 5520 * 8
+    assert work == (10 * N * n + 2 * N * n * n + 10 * n * n + 21 * n) * 8 == 5772 * 8
     assert embedded.probe_size(c_dir, name, f"sizeof({name}_controller_t)", tmp_path, cc="gcc", nm="nm",
                                flags=flags) > work
 

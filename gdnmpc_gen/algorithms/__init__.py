@@ -45,7 +45,7 @@ def attach(program: ir.Program) -> ir.Program:
         procs = (newton_init(fields, with_state), step(with_state),
                  newton_input_at(with_state),
                  offline_init(with_state), solve(with_state),
-                 *(() if multiple else (newton_step(with_state, preview=True), newton_solve(with_state, preview=True))))
+                 step(with_state, preview=True), solve(with_state, preview=True))
         if program.parameters:
             procs += (set_parameters(with_state),)
         procs = subs + tuple(bind_theta(with_subs, p) for p in procs)

@@ -340,9 +340,9 @@ def newton_jacobian_procedure(program: ir.Program) -> Procedure:
     return s.procedure("newton_jacobian_at", "The Newton Jacobian and residual at lam0.", body)
 
 
-def _fill_nodes(program: ir.Program, ref: str) -> tuple:
+def _fill_nodes(program: ir.Program, ref: str, xr: str = "xr") -> tuple:
     """xr = the simple form's reference, at every node."""
-    return (Fill("xr"), Loop("seg", Const(float(program.setting("intervals") + 1)), (PutRow("xr", ref, "seg"),)))
+    return (Fill(xr), Loop("seg", Const(float(program.setting("intervals") + 1)), (PutRow(xr, ref, "seg"),)))
 
 
 def newton_init(fields, program: ir.Program | None = None) -> Procedure:

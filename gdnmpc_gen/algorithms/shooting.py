@@ -10,11 +10,11 @@ from __future__ import annotations
 
 from .. import ir
 from ..ir import (Assign, Axpy, Break, Call, Const, Copy, Dot, Field, Fill, Finite, Flag, GetRow, Horner,
-                   If, Less, Loop, MatMul, Not, Or, Invoke, Present, Procedure, PutRow, Return, Setting, Solve,
+                   If, Less, Loop, MatMul, Not, Or, Invoke, Present, Procedure, PutRow, Return, Row, Setting, Solve,
                    Transpose, Var)
 from .common import (M1, NU, NX, subroutine)
 from .newton import (COUNTERS, NEWTON_CODES, NORMAL, commit_step, jacobian_rows, low_jacobian, normal_procedure,
-                     segment)
+                     segment, _fill_nodes)
 
 #: The sweep's scratch passed down from the step: its relations RM, rv, FM, fw ((N, NX^2)
 #: and (N, NX)) and its (NX, NX) blocks (the seeds of both halves, the kernel's copies and
@@ -25,7 +25,7 @@ SCRATCH = ("RM", "rv", "FM", "fw", "sxa", "sla", "sxb", "slb", "sx", "sl", "da",
 #: TX, TL, the step dX, dL and SCRATCH. Scratch of one step, fully written before any
 #: read: on the stack they were most of it (docs/embedded.md). newton_solve, without a
 #: controller, keeps them as locals.
-WORK = ("X", "L", "BX", "BL", "TX", "TL", "dX", "dL") + SCRATCH
+WORK = ("X", "L", "BX", "BL", "TX", "TL", "dX", "dL") + SCRATCH + ("XR",)
 
 
 def ms_state(program: ir.Program) -> tuple[Field, ...]:
@@ -51,21 +51,35 @@ def ms_locals(program: ir.Program) -> tuple[Var, ...]:
     n, nodes = program.nx, program.setting("nodes")
     n2 = n * n
     blocks = tuple(Var(name, (nodes, "NX")) for name in ("X", "L", "dX", "dL", "TX", "TL", "BX", "BL"))
+    blocks += (Var("XR", (program.setting("intervals") + 1, "NX")),)
     rel = (Var("RM", (nodes, n2)), Var("rv", (nodes, "NX")), Var("FM", (nodes, n2)), Var("fw", (nodes, "NX")))
     mats = tuple(Var(name, (n2,)) for name in ("eye", "zero", "sxa", "sla", "sxb", "slb", "Am", "Bm", "Cm",
                                                 "Dm", "Pm", "Wm", "Ym", "Pk", "Fm", "jac", "A", "sx", "sl"))
     vecs = tuple(Var(name, NX) for name in ("xs", "ls", "zx", "zl", "zx1", "zl1", "ex", "el", "dxv", "dlv",
                                            "pv", "yv", "pk", "fv", "res", "g", "dlam", "dls", "mres",
-                                           "free", "dep", "nfree"))
+                                           "free", "dep", "nfree", "rs", "r_end"))
     mj = jacobian_rows(program)
     low = (Var("la", (mj, "NX")), Var("lb", (mj, "NX")), Var("lc", (mj, "NU"))) if low_jacobian(program) else ()
     return blocks + rel + mats + vecs + low + (
         Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("cs", M1),
         Var("da", (n2,)), Var("db", (n2,)),   # the blocks at the sub-interval's end (ir.at_point)
-        Var("it", (), "long"), Var("nd", (), "int"), Var("ps", (), "int"), Var("blk", (), "int"),
+        Var("it", (), "long"), Var("nd", (), "int"), Var("kn", (), "int"), Var("gi", (), "int"), Var("ps", (), "int"), Var("blk", (), "int"),
         Var("seg", (), "int"), Var("ls_it", (), "int"), Var("st", (), "int"), Var("ok", (), "int"),
         Var("alpha", ()), Var("r2", ()), Var("r2t", ()), Var("d2", ()), Var("c2", ()), Var("lim", ()),
         Var("rbest", ()), Var("wd", ()))
+
+
+def pick(xr: str, node: str) -> tuple:
+    """rs = the reference of sub-interval seg of node `node`'s segment: the midpoint mean of
+    the sub-interval nodes node S + seg and node S + seg + 1 (S = segment_intervals), as
+    single shooting's preview form; the simple form passes x_ref at every node, whose mean
+    is x_ref exactly."""
+    return (Assign("gi", node, Setting("segment_intervals"), "seg"), Row("rs", xr, "gi", mean=True))
+
+
+def _end(xr: str) -> Row:
+    """r_end = the terminal condition's reference, the last sub-interval node."""
+    return Row("r_end", xr, Setting("intervals"))
 
 
 def ms_merit(X: str, L: str, r: str, uref: str, out: str, nodes: int) -> tuple:
@@ -79,9 +93,10 @@ def ms_merit(X: str, L: str, r: str, uref: str, out: str, nodes: int) -> tuple:
                 Axpy("dxv", "ex", Const(-1.0), "zx"), Axpy("dlv", "el", Const(-1.0), "zl"),
                 Dot(out, "dxv", "dxv", add=True), Dot(out, "dlv", "dlv", add=True))),
             Copy("xs", "zx"), Copy("ls", "zl"),
-            Invoke(MS_SHOOT, ("xs", "ls", r, uref)),
+            Invoke(MS_SHOOT, ("xs", "ls", r, uref, "nd")),
             Copy("ex", "xs"), Copy("el", "ls"))),
-        Call("newton_residual", ("ex", "el", r, "res")),
+        _end(r),
+        Call("newton_residual", ("ex", "el", "r_end", "res")),
         Dot(out, "res", "res", add=True),
     )
 
@@ -107,17 +122,19 @@ def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
     dfree, ddep = ("dlv", "dxv") if hard else ("dxv", "dlv")
     terminal = (Fill("Pm"),) if hard else (Call("newton_qf", ("Pm",)),)
     back = (
+        Assign("kn", "nd", Const(-1.0), Const(float(nodes - 1))),  # the node, from the last
         GetRow("zx", X, "nd", reverse=True), GetRow("zl", L, "nd", reverse=True),
         Copy("xs", "zx"), Copy("ls", "zl"),
         # the seeds (I, 0) and (0, I) written by the kernel of the constant blocks (no
         # copies of I and 0 kept over the sweep)
         Call("newton_start", ("sla", "sxa")), Call("newton_start", ("sxb", "slb")),
         Loop("seg", Setting("segment_intervals"),
-             tuple(segment(r, uref, True, low=low_jacobian(program), seeds=(("sxa", "sla"), ("sxb", "slb"))))),
+             (*pick(r, "kn"), *segment("rs", uref, True, low=low_jacobian(program),
+                                      seeds=(("sxa", "sla"), ("sxb", "slb"))))),
         *(Transpose(dst, src, n) for dst, src in blocks),
         If(Less("nd", Const(1.0)), (
             # the last node: the terminal relation at T, d = 0 (z_N is phi_{N-1}(z_{N-1}))
-            Call("newton_residual", ("xs", "ls", r, "res")),
+            Call("newton_residual", ("xs", "ls", "r_end", "res")),
             Dot("r2", "res", "res", add=True),
             *terminal,
             Fill("pv"), Axpy("pv", "pv", Const(-1.0), "res"),
@@ -178,6 +195,7 @@ def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
         # set by the first (last-node) pass before any use; zeroed so no compiler has to see it
         Fill("Pm"), Fill("pv"), Fill("zx1"), Fill("zl1"),
         Fill("RM"), Fill("rv"), Fill("FM"), Fill("fw"), Fill("dX"), Fill("dL"),  # written row by row
+        _end(r),
         Loop("nd", Const(float(nodes)), back),
         If(Not(Finite(("RM", "rv", "FM", "fw"))), (Return(-2),)),
         *first,
@@ -254,38 +272,44 @@ def ms_cold_nodes(program: ir.Program, x0: str, lam: str, r: str, uref: str) -> 
         Copy("xs", x0), Copy("ls", lam), Fill("X"), Fill("L"),
         Loop("nd", Const(float(nodes)), (
             PutRow("X", "xs", "nd"), PutRow("L", "ls", "nd"),
-            Invoke(MS_SHOOT, ("xs", "ls", r, uref)))),
+            Invoke(MS_SHOOT, ("xs", "ls", r, uref, "nd")))),
         If(Not(Finite(("X", "L"))), (
             Loop("nd", Const(float(nodes)), (PutRow("X", x0, "nd"), PutRow("L", lam, "nd"))),)),
     )
 
 
-def ms_step(program: ir.Program) -> Procedure:
+def ms_step(program: ir.Program, preview: bool = False) -> Procedure:
+    """controller_step (the simple form: x_ref at every sub-interval node, in the workspace's
+    XR) or controller_step_preview (x_ref the (INTERVALS + 1, NX) nodes), one body."""
     nodes = program.setting("nodes")
     w = _work
+    xr = "x_ref" if preview else w("XR")
     body = (
+        *(() if preview else _fill_nodes(program, "x_ref", w("XR"))),
         If(Flag("c.started"), (
             # warm start: every node shifted by Ts along its own segment; x_0 measured
             Copy(w("X"), "c.node_x"), Copy(w("L"), "c.node_lam"),
             Assign("nd", Const(0.0)), PutRow(w("X"), "x_meas", "nd"),
             Assign("nit", Setting("newton_iterations")),
         ), (
-            Invoke(MS_COLD, ("x_meas", "c.lam_next", "x_ref", "c.u_ref", w("X"), w("L"))),
+            Invoke(MS_COLD, ("x_meas", "c.lam_next", xr, "c.u_ref", w("X"), w("L"))),
             Assign("nit", Setting("first_iterations")),
         )),
         Assign("r2", Const(0.0)), Assign("rbest", Const(0.0)), Assign("wd", Const(1.0)),
         Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
         Copy(w("BX"), w("X")), Copy(w("BL"), w("L")),
-        *_ms_iterations("nit", "x_ref", "c.u_ref", w),
+        *_ms_iterations("nit", xr, "c.u_ref", w),
         *ms_best(w),
         Assign("nd", Const(0.0)),
         GetRow("cur", w("L"), "nd"),
-        Call("newton_series", ("x_meas", "cur", "x_ref", "c.u_ref", "a", "b", "coef")),
+        Assign("seg", Const(0.0)), *pick(xr, "nd"),
+        Call("newton_series", ("x_meas", "cur", "rs", "c.u_ref", "a", "b", "coef")),
         Horner("u_new", "coef", Setting("sample_time"), mean=True),
         Fill(w("TX")), Fill(w("TL")),
         Loop("nd", Const(float(nodes)), (
             GetRow("zx", w("X"), "nd"), GetRow("zl", w("L"), "nd"),
-            Call("newton_series", ("zx", "zl", "x_ref", "c.u_ref", "a", "b", "cs")),
+            *pick(xr, "nd"),   # (seg = 0: the segment's first sub-interval)
+            Call("newton_series", ("zx", "zl", "rs", "c.u_ref", "a", "b", "cs")),
             Horner("xs", "a", Setting("sample_time")), Horner("ls", "b", Setting("sample_time")),
             PutRow(w("TX"), "xs", "nd"), PutRow(w("TL"), "ls", "nd"))),
         Assign("nd", Const(0.0)),
@@ -298,29 +322,38 @@ def ms_step(program: ir.Program) -> Procedure:
         *commit_step(),
     )
     s = ir.Scope(ms_pool(program))
-    s.arg("x_meas", NX), s.arg("x_ref", NX), s.arg("u", NU, "out")
-    return s.procedure(
-        "controller_step", "One sample of algorithm newton by multiple shooting: newton_iterations "
-        "structured Newton steps on the node values of the tracking TPBVP from x_meas to the target "
-        "x_ref, warm-started from the nodes shifted by Ts; returns the mean over the next Ts of the "
-        "solution's input.",
-        body, state="write", codes=NEWTON_CODES)
+    s.arg("x_meas", NX), s.arg("x_ref", (program.setting("intervals") + 1, "NX") if preview else NX)
+    s.arg("u", NU, "out")
+    if preview:
+        name, doc = "controller_step_preview", (
+            "One sample of algorithm newton by multiple shooting, the preview form: as controller_step, "
+            "with x_ref the reference at the INTERVALS + 1 sub-interval nodes t + j HORIZON / INTERVALS "
+            "(row j); sub-interval k's running cost tracks the mean of nodes k and k + 1, the terminal "
+            "condition node INTERVALS.")
+    else:
+        name, doc = "controller_step", (
+            "One sample of algorithm newton by multiple shooting: newton_iterations structured Newton "
+            "steps on the node values of the tracking TPBVP from x_meas to the target x_ref, "
+            "warm-started from the nodes shifted by Ts; returns the mean over the next Ts of the "
+            "solution's input.")
+    return s.procedure(name, doc, body, state="write", codes=NEWTON_CODES)
 
 
-def ms_solve(program: ir.Program) -> Procedure:
-    nodes = program.setting("nodes")
+def ms_solve(program: ir.Program, preview: bool = False) -> Procedure:
+    xr = "x_ref" if preview else "XR"
     body = (
         If(Less("iterations", Const(0.0)), (Return(-1),)),
         If(Present("lam_start"), (Copy("cur", "lam_start"),), (Fill("cur"),)),
-        Invoke(MS_COLD, ("x0", "cur", "x_ref", "u_ref", "X", "L")),
+        *(() if preview else _fill_nodes(program, "x_ref", "XR")),
+        Invoke(MS_COLD, ("x0", "cur", xr, "u_ref", "X", "L")),
         Assign("r2", Const(0.0)), Assign("rbest", Const(0.0)), Assign("wd", Const(1.0)),
         Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
         Copy("BX", "X"), Copy("BL", "L"),
         # ms_iterate's scratch (the controller's workspace in the step), written before read
         *(Fill(n) for n in ("TX", "TL", "dX", "dL", *SCRATCH)),
-        *_ms_iterations("iterations", "x_ref", "u_ref"),
+        *_ms_iterations("iterations", xr, "u_ref"),
         *ms_best(),
-        Invoke(MS_MERIT, ("X", "L", "x_ref", "u_ref", "r2")),
+        Invoke(MS_MERIT, ("X", "L", xr, "u_ref", "r2")),
         Assign("nd", Const(0.0)),
         GetRow("cur", "L", "nd"),
         If(Not(Finite(("cur", "r2"))), (Return(-2),)),
@@ -329,15 +362,18 @@ def ms_solve(program: ir.Program) -> Procedure:
         Return(0),
     )
     s = ir.Scope(ms_pool(program))
-    s.arg("x0", NX), s.arg("x_ref", NX), s.arg("u_ref", NU)
+    s.arg("x0", NX), s.arg("x_ref", (program.setting("intervals") + 1, "NX") if preview else NX), s.arg("u_ref", NU)
     s.arg("lam_start", NX, optional=True), s.arg("iterations", (), dtype="long")
     s.arg("lam", NX, "out"), s.arg("residual", (), "out")
-    return s.procedure(
-        "newton_solve", "The tracking TPBVP from x0 to x_ref over the horizon by multiple shooting: "
-        "nodes from a forward integration from lam_start (zeros if NULL), then `iterations` structured "
-        "Newton steps; lam the solution's lam0, *residual the merit (every continuity defect and the "
-        "terminal residual, squared) at the nodes.",
-        body, codes=((-1, "bad input"), (-2, "non-finite result"), (-3, "singular Newton system")))
+    doc = ("The tracking TPBVP from x0 to x_ref over the horizon by multiple shooting: "
+           "nodes from a forward integration from lam_start (zeros if NULL), then `iterations` structured "
+           "Newton steps; lam the solution's lam0, *residual the merit (every continuity defect and the "
+           "terminal residual, squared) at the nodes.")
+    if preview:
+        doc += (" Preview form: x_ref the reference at the INTERVALS + 1 sub-interval nodes "
+                "(as controller_step_preview).")
+    return s.procedure("newton_solve_preview" if preview else "newton_solve", doc, body,
+                       codes=((-1, "bad input"), (-2, "non-finite result"), (-3, "singular Newton system")))
 
 
 MS_SHOOT, MS_MERIT, MS_SWEEP, MS_ITERATE, MS_COLD = "ms_shoot", "ms_merit", "ms_sweep", "ms_iterate", "ms_cold"
@@ -362,27 +398,29 @@ def ms_subroutines(program: ir.Program) -> tuple[Procedure, ...]:
     nodes = program.setting("nodes")
     pool = ms_pool(program)
     blk = (nodes, "NX")
-    ref = [(Var("r", NX), "in"), (Var("uref", NU), "in")]
-    shoot = subroutine(MS_SHOOT, "(xs, ls) carried over one node segment (segment_intervals sub-intervals).",
-                       [(Var("xs", NX), "inout"), (Var("ls", NX), "inout"), *ref],
-                       (Loop("seg", Setting("segment_intervals"), tuple(segment("r", "uref", False))), Return(0)), pool)
+    ref = [(Var("xr", (program.setting("intervals") + 1, "NX")), "in"), (Var("uref", NU), "in")]
+    shoot = subroutine(MS_SHOOT, "(xs, ls) carried over the segment of node kn (segment_intervals "
+                       "sub-intervals; the reference xr at the sub-interval nodes).",
+                       [(Var("xs", NX), "inout"), (Var("ls", NX), "inout"), *ref, (Var("kn", (), "int"), "in")],
+                       (Loop("seg", Setting("segment_intervals"), (*pick("xr", "kn"), *segment("rs", "uref", False))),
+                        Return(0)), pool)
     merit = subroutine(MS_MERIT, ms_merit.__doc__, [(Var("X", blk), "in"), (Var("L", blk), "in"), *ref,
                                                     (Var("r2", ()), "out")],
-                       (*ms_merit("X", "L", "r", "uref", "r2", nodes), Return(0)), pool)
+                       (*ms_merit("X", "L", "xr", "uref", "r2", nodes), Return(0)), pool)
     shape = {v.name: v.shape for v in pool}
     scratch = [(Var(n, shape[n]), "inout") for n in SCRATCH]
     sweep = subroutine(MS_SWEEP, ms_sweep.__doc__, [(Var("X", blk), "in"), (Var("L", blk), "in"), *ref,
                                                     (Var("dX", blk), "out"), (Var("dL", blk), "out"),
                                                     (Var("r2", ()), "out"), *scratch],
-                       (*ms_sweep(program, "X", "L", "r", "uref"), Return(0)), pool)
+                       (*ms_sweep(program, "X", "L", "xr", "uref"), Return(0)), pool)
     iterate = subroutine(MS_ITERATE, ms_iteration.__doc__, [
         (Var("X", blk), "inout"), (Var("L", blk), "inout"), (Var("BX", blk), "inout"), (Var("BL", blk), "inout"),
         (Var("rbest", ()), "inout"), (Var("wd", ()), "inout"), (Var("r2", ()), "out"), (Var("it", (), "long"), "in"),
         *ref, (Var("nits", (), "int"), "inout"), (Var("nls", (), "int"), "inout"),
         *((Var(n, blk), "inout") for n in ("TX", "TL", "dX", "dL")), *scratch],
-        ms_iteration(program, "r", "uref"), pool)
+        ms_iteration(program, "xr", "uref"), pool)
     cold = subroutine(MS_COLD, ms_cold_nodes.__doc__, [(Var("x0", NX), "in"), (Var("lam", NX), "in"), *ref,
                                                       (Var("X", blk), "out"), (Var("L", blk), "out")],
-                      (*ms_cold_nodes(program, "x0", "lam", "r", "uref"), Return(0)), pool)
+                      (*ms_cold_nodes(program, "x0", "lam", "xr", "uref"), Return(0)), pool)
     hard = program.setting("terminal") == "hard"  # (the weight terminal's sweep needs no normal equations)
     return (shoot, merit) + ((normal_procedure(program),) if hard else ()) + (sweep, iterate, cold)
