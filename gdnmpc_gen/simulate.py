@@ -17,9 +17,8 @@ imported (`--python`), and the controller is run against the exact plant of `val
   to x_ref(Ts), as validate starts; newton starts from its own cold start.
 
 Algorithm newton takes the preview form (`controller_step_preview`, the reference at the
-INTERVALS + 1 sub-interval nodes t + j HORIZON / INTERVALS) when the reference depends on
-t and the controller has it (multiple shooting has no preview form yet: x_ref(t) held over
-the horizon, and the report says so), else `controller_step` with x_ref(t). A step that returns a negative code (failure: the
+INTERVALS + 1 sub-interval nodes t + j HORIZON / INTERVALS; single and multiple
+shooting alike) when the reference depends on t, else `controller_step` with x_ref(t). A step that returns a negative code (failure: the
 controller's state is unchanged) holds the previous input (zero before the first), as an
 embedded loop would; code 1 (newton did not converge: its best iterate's input) is
 applied and counted separately. A non-finite state or a failed plant integration stops
@@ -219,9 +218,7 @@ class _Controller:
     def __init__(self, backend: str, py, cm, sc: Scenario):
         self.backend, self.py, self.cm, self.sc = backend, py, cm, sc
         self.newton = py.ALGORITHM == "newton"
-        # multiple shooting has no preview form: a moving reference is then x_ref(t) held
-        self.preview = self.newton and sc.varies and hasattr(py.Controller, "step_preview")
-        self.held = self.newton and sc.varies and not self.preview
+        self.preview = self.newton and sc.varies
         if self.preview:
             K = int(py.INTERVALS)
             self.offsets = [j * float(py.HORIZON) / K for j in range(K + 1)]
@@ -283,7 +280,6 @@ class Run:
     step_s: np.ndarray     # (K,) seconds per controller step
     why: str = ""          # why the run stopped early ("" if it did not)
     preview: bool = False
-    held: bool = False     # newton without a preview form, the reference moving: x_ref(t) held
 
 
 def run(sc: Scenario, system, py, cm=None, *, backend: str = "c",
@@ -330,7 +326,7 @@ def run(sc: Scenario, system, py, cm=None, *, backend: str = "c",
     K = len(us)
     return Run(backend=backend, t=sc.Ts * np.arange(len(xs)), xs=np.array(xs), refs=np.array(refs),
                us=np.array(us).reshape(K, system.m), codes=np.array(codes, dtype=int),
-               step_s=np.array(dts), why=why, preview=ctl.preview, held=ctl.held)
+               step_s=np.array(dts), why=why, preview=ctl.preview)
 
 
 def failed(r: Run) -> bool:
@@ -358,7 +354,7 @@ def summary(r: Run, model, sc: Scenario, py=None) -> dict:
         "first_not_converged_time": (float(r.t[int(np.argmax(r.codes == 1))]) if np.any(r.codes == 1) else None),
         "step_median_us": float(np.median(r.step_s) * 1e6) if len(r.step_s) else math.nan,
         "step_worst_us": float(np.max(r.step_s) * 1e6) if len(r.step_s) else math.nan,
-        "why": r.why, "failed": failed(r), "preview": r.preview, "held": r.held,
+        "why": r.why, "failed": failed(r), "preview": r.preview,
     }
     for c in sorted(set(r.codes[r.codes < 0].tolist())):
         at = r.t[:len(r.codes)][r.codes == c]
@@ -382,8 +378,7 @@ def print_summary(s: dict, model, sc: Scenario, out=None) -> None:
     who = "C controller (gcc -O2, through ctypes)" if s["backend"] == "c" else "Python controller"
     p(f"{model.name}: algorithm {model.controller.algorithm}, {who}, Ts = {sc.Ts:g} s, "
       f"{s['steps']} of {s['planned_steps']} steps ({sc.duration:g} s) on the exact model (cvodes, input held)")
-    form = (" (preview form: x_ref at the sub-interval nodes)" if s["preview"] else
-            " (x_ref(t) held over the horizon: this controller has no preview form)" if s["held"] else "")
+    form = " (preview form: x_ref at the sub-interval nodes)" if s["preview"] else ""
     p(f"  reference: {sc.kind}{form}")
     p(f"  start: {sc.start} = [" + ", ".join(f"{v:.6g}" for v in sc.x0) + "]")
     for k, dx in sc.disturbances:

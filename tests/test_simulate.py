@@ -166,28 +166,34 @@ def test_a_failed_step_exits_1_with_its_code(tmp_path, backend):
     assert np.all(got[:-1, 6] == -2) and np.all(got[:-1, 5] == 0.0)
 
 
-def test_multiple_shooting_with_a_moving_reference_holds_x_ref_of_t(tmp_path):
-    """Multiple shooting has no preview form: with the spec's moving reference simulate runs
-    controller_step at x_ref(t) (it raised a KeyError for the missing controller_step_preview)
-    and says so; the loop written here with the same module and plant, and C against Python."""
+def test_multiple_shooting_with_a_moving_reference_takes_the_preview_form(tmp_path):
+    """Multiple shooting has the preview form: with the spec's moving reference simulate runs
+    controller_step_preview with x_ref at the sub-interval nodes t + j T / K and says so;
+    the loop written here with the same module and plant, and C against Python."""
     spec = tmp_path / "pendulum_ms.yaml"
     text = PEND_NEWTON.read_text().replace("name: pendulum_newton", "name: pendulum_ms")
     spec.write_text(text.replace("controller:\n", "controller:\n  shooting: multiple\n  intervals: 12\n  nodes: 4\n", 1))
     code, out = simulate([spec, "--python", "--x0", "0.1,-0.2", "--duration", "0.05", "--csv", tmp_path / "py.csv"],
                          tmp_path)
     assert code == 0, out
-    assert "held over the horizon" in out
+    assert "preview form: x_ref at the sub-interval nodes" in out
     _, got = read_csv(tmp_path / "py.csv")
     compiler.compile_spec(spec, tmp_path / "gen")
     py = load_generated_python(tmp_path / "gen" / "python" / "pendulum_ms.py", "pendulum_ms")
-    assert py.SHOOTING == "multiple" and not hasattr(py.Controller, "step_preview")
+    assert py.SHOOTING == "multiple" and hasattr(py.Controller, "step_preview")
     plant, ctl = pendulum_plant(), py.Controller()
     ref = lambda t: np.array([0.2 * math.sin(t), 0.2 * math.cos(t)])  # noqa: E731
+    K, T = int(py.INTERVALS), float(py.HORIZON)
     x, xs = np.array([0.1, -0.2]), [np.array([0.1, -0.2])]
     for k in range(5):
-        x = plant(x, ctl.step(x, ref(k * TS)))
+        x = plant(x, ctl.step_preview(x, np.array([ref(k * TS + j * T / K) for j in range(K + 1)])))
         xs.append(x.copy())
     assert np.max(np.abs(got[:, 1:3] - np.array(xs))) < 1e-9
+    # the held reference is another loop (the preview matters)
+    held, x = py.Controller(), np.array([0.1, -0.2])
+    for k in range(5):
+        x = plant(x, held.step(x, ref(k * TS)))
+    assert np.max(np.abs(x - xs[-1])) > 1e-6
     code, out_c = simulate([spec, "--c", "--x0", "0.1,-0.2", "--duration", "0.05", "--csv", tmp_path / "c.csv"],
                            tmp_path)
     assert code == 0, out_c
