@@ -348,6 +348,6 @@ def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP, coefs: Coefficients | Non
     tang = ir.tangent(prim if jo == model.series_order else newton_series_kernel(tr, jo, coefs),
                       "newton_tangent", model.nx, fused=True)
     multiple = plan.value("shooting") == "multiple"
-    if multiple:  # the shooting reads the blocks at the sub-interval's end only
-        tang = ir.at_point(tang, plan.value("sub_interval"))
+    if multiple and not lim:  # the shooting reads the blocks at the sub-interval's end only (with the
+        tang = ir.at_point(tang, plan.value("sub_interval"))  # box: at each switch, box_segment)
     return (prim, tang) + newton_kernels(model, tr, coefs, multiple=multiple), plan

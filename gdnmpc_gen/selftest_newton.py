@@ -152,14 +152,13 @@ def node_blocks_procedure(program: ir.Program) -> ir.Procedure:
     from .ir import Arg, Call, Const, Copy, GetRow, Loop, Procedure, PutRow, Return, Setting, Var
     n, N = program.nx, program.setting("nodes")
     n2, blocks = n * n, ("SXA", "SLA", "SXB", "SLB")
-    seeds = (("sxa", "sla"), ("sxb", "slb"))
     body = (
+        *algorithms.box_start(program),
         Call("newton_start", ("zero", "eye")),
         Loop("nd", Const(float(N)), (
             GetRow("xs", "node_x", "nd"), GetRow("ls", "node_lam", "nd"),
             Copy("sxa", "eye"), Copy("sla", "zero"), Copy("sxb", "zero"), Copy("slb", "eye"),
-            Loop("seg", Setting("segment_intervals"),
-                 tuple(algorithms.segment("r", "uref", True, low=algorithms.low_jacobian(program), seeds=seeds))),
+            Loop("seg", Setting("segment_intervals"), algorithms.sub_interval(program, "r", "uref", True)),
             *(PutRow(B, b, "nd") for B, b in zip(blocks, ("sxa", "sla", "sxb", "slb"))))),
         Call("newton_jacobian", ("sxa", "sla", "ja")), Call("newton_jacobian", ("sxb", "slb", "jb")),
         Return(0))

@@ -173,8 +173,7 @@ CONTROLLER_SETTINGS = (
                 "a Riccati-type sweep", choices=("auto", "single", "multiple"), auto="auto",
                 resolve="multiple when the linearised growth exp(rho T) of the tangent block exceeds exp(10), "
                 "unless the spec has what multiple shooting does not take (then single, with a note)",
-                rules=(_NEWTON,
-                       Rule("conflicts", "constraints", when="multiple", message=_MS))),
+                rules=(_NEWTON,)),
     SettingSpec("nodes", "int", 0, "multiple-shooting nodes, a divisor of intervals", lo=0, hi=1000, auto=0,
                 resolve="the fewest dividing the sub-intervals with growth exp(rho h) <= 100 per node segment",
                 rules=(_NEWTON,

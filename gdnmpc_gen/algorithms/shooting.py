@@ -9,12 +9,14 @@ node, then a forward pass from dx_0 = 0: O(N NX^3), not a dense (2 NX N)^3 solve
 from __future__ import annotations
 
 from .. import ir
-from ..ir import (Assign, Axpy, Break, Call, Const, Copy, Dot, Field, Fill, Finite, Flag, GetRow, Horner,
+from ..ir import (Assign, Axpy, Break, Call, Clamp, Const, Copy, Dot, Field, Fill, Finite, Flag, GetRow, Horner,
                    If, Less, Loop, MatMul, Not, Or, Invoke, Present, Procedure, PutRow, Return, Row, Setting, Solve,
                    Transpose, Var)
-from .common import (M1, NU, NX, subroutine)
-from .newton import (COUNTERS, NEWTON_CODES, NORMAL, commit_step, jacobian_rows, low_jacobian, normal_procedure,
-                     segment, _fill_nodes)
+from .common import (M1, NU, NX, limited, subroutine)
+from .limits import _free_and_bound, newton_box_start
+from .newton import (BOX, BOX_CONSTANTS, BOX_TANGENT, COUNTERS, NEWTON_CODES, NORMAL, _by_name, _fill_nodes,
+                     _limit_locals, box_procedure, commit_step, jacobian_rows, low_jacobian, normal_procedure,
+                     segment)
 
 #: The sweep's scratch passed down from the step: its relations RM, rv, FM, fw ((N, NX^2)
 #: and (N, NX)) and its (NX, NX) blocks (the seeds of both halves, the kernel's copies and
@@ -28,6 +30,17 @@ SCRATCH = ("RM", "rv", "FM", "fw", "sxa", "sla", "sxb", "slb", "sx", "sl", "da",
 WORK = ("X", "L", "BX", "BL", "TX", "TL", "dX", "dL") + SCRATCH + ("XR",)
 
 
+def scratch(program: ir.Program) -> tuple[str, ...]:
+    """SCRATCH of this program: with input limits the sweep carries the blocks through
+    box_segment_tangent, whose own frame holds the tangent series (no da, db here)."""
+    return tuple(n for n in SCRATCH if not (limited(program) and n in ("da", "db")))
+
+
+def work(program: ir.Program) -> tuple[str, ...]:
+    """WORK of this program (its scratch)."""
+    return tuple(n for n in WORK if n not in SCRATCH or n in scratch(program))
+
+
 def ms_state(program: ir.Program) -> tuple[Field, ...]:
     nodes = program.setting("nodes")
     return (Field(Var("node_x", (nodes, "NX"), doc="warm start: the node states shifted by Ts")),
@@ -39,7 +52,7 @@ def ms_workspace(program: ir.Program) -> tuple[Field, ...]:
     them as it was (docs/api.md)."""
     shape = {v.name: v.shape for v in ms_locals(program)}
     return tuple(Field(Var("work_" + n, shape[n], doc="workspace of one step (scratch, any value between steps)"))
-                 for n in WORK)
+                 for n in work(program))
 
 
 def _work(name: str) -> str:
@@ -57,16 +70,48 @@ def ms_locals(program: ir.Program) -> tuple[Var, ...]:
                                                 "Dm", "Pm", "Wm", "Ym", "Pk", "Fm", "jac", "A", "sx", "sl"))
     vecs = tuple(Var(name, NX) for name in ("xs", "ls", "zx", "zl", "zx1", "zl1", "ex", "el", "dxv", "dlv",
                                            "pv", "yv", "pk", "fv", "res", "g", "dlam", "dls", "mres",
-                                           "free", "dep", "nfree", "rs", "r_end"))
+                                           "ind", "dep", "nind", "rs", "r_end"))
     mj = jacobian_rows(program)
     low = (Var("la", (mj, "NX")), Var("lb", (mj, "NX")), Var("lc", (mj, "NU"))) if low_jacobian(program) else ()
-    return blocks + rel + mats + vecs + low + (
+    # the box (docs/limits.md): box_segment's constants and the held input's locals
+    box = (Var("xs0", NX), Var("ls0", NX), Var("usum", NU), Var("length", ()),
+           *(v for v in _limit_locals(program) if v.name in ("u_lo", "u_hi", "pone", "mone", "vs", "vt", "free",
+                                                              "ubnd", "ih0", "il0"))) if limited(program) else ()
+    return blocks + rel + mats + vecs + low + box + (
         Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("cs", M1),
         Var("da", (n2,)), Var("db", (n2,)),   # the blocks at the sub-interval's end (ir.at_point)
         Var("it", (), "long"), Var("nd", (), "int"), Var("kn", (), "int"), Var("gi", (), "int"), Var("ps", (), "int"), Var("blk", (), "int"),
         Var("seg", (), "int"), Var("ls_it", (), "int"), Var("st", (), "int"), Var("ok", (), "int"),
         Var("alpha", ()), Var("r2", ()), Var("r2t", ()), Var("d2", ()), Var("c2", ()), Var("lim", ()),
         Var("rbest", ()), Var("wd", ()))
+
+
+def sub_interval(program: ir.Program, r: str, uref: str, tangent: bool) -> tuple:
+    """One sub-interval from (xs, ls) with reference r: the series (algorithms.segment; with
+    the tangent, both seed blocks (sxa, sla), (sxb, slb)), or with input limits the switched
+    map of single shooting (box_segment: the series restarted at each switch of the active
+    set), once per seed block from the same start, one call site."""
+    if not limited(program):
+        if not tangent:
+            return tuple(segment(r, uref, False))
+        return tuple(segment(r, uref, True, low=low_jacobian(program), seeds=(("sxa", "sla"), ("sxb", "slb"))))
+    length = Assign("length", Setting("sub_interval"))
+    if not tangent:
+        return (length, Invoke(BOX, ("xs", "ls", r, uref, "length", *BOX_CONSTANTS, "usum")))
+    seeds = (("sxa", "sla"), ("sxb", "slb"))
+
+    def each(ops):
+        return (If(Less("blk", Const(1.0)), ops(*seeds[0]), ops(*seeds[1])),)
+    return (length, Copy("xs0", "xs"), Copy("ls0", "ls"), Loop("blk", Const(2.0), (
+        Copy("xs", "xs0"), Copy("ls", "ls0"),
+        *each(lambda sx, sl: (Copy("sx", sx), Copy("sl", sl))),
+        Invoke(BOX_TANGENT, ("xs", "ls", "sx", "sl", r, uref, "length", *BOX_CONSTANTS)),
+        *each(lambda sx, sl: (Copy(sx, "sx"), Copy(sl, "sl"))))))
+
+
+def box_start(program: ir.Program) -> tuple:
+    """The box's constants, once per procedure that shoots (nothing without limits)."""
+    return (*newton_box_start(program), Fill("usum")) if limited(program) else ()
 
 
 def pick(xr: str, node: str) -> tuple:
@@ -128,9 +173,7 @@ def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
         # the seeds (I, 0) and (0, I) written by the kernel of the constant blocks (no
         # copies of I and 0 kept over the sweep)
         Call("newton_start", ("sla", "sxa")), Call("newton_start", ("sxb", "slb")),
-        Loop("seg", Setting("segment_intervals"),
-             (*pick(r, "kn"), *segment("rs", uref, True, low=low_jacobian(program),
-                                      seeds=(("sxa", "sla"), ("sxb", "slb"))))),
+        Loop("seg", Setting("segment_intervals"), (*pick(r, "kn"), *sub_interval(program, "rs", uref, True))),
         *(Transpose(dst, src, n) for dst, src in blocks),
         If(Less("nd", Const(1.0)), (
             # the last node: the terminal relation at T, d = 0 (z_N is phi_{N-1}(z_{N-1}))
@@ -177,20 +220,21 @@ def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
             Solve("dlam", jac, "mres", "st"),
             Dot("d2", "dlam", "dlam"), Dot("c2", "dls", "dls"),
             Assign("lim", "c2", Setting("step_ratio_limit")),
-            If(Or(Flag("st"), Less("lim", "d2")), (Copy("free", "dls"),), (Copy("free", "dlam"),)),
+            If(Or(Flag("st"), Less("lim", "d2")), (Copy("ind", "dls"),), (Copy("ind", "dlam"),)),
         )
     else:
-        first = (Fill("free"),)  # dx_0 = 0
+        first = (Fill("ind"),)  # dx_0 = 0
     forward = Loop("nd", Const(float(nodes)), (
         GetRow(Pk, "RM", "nd"), GetRow("pk", "rv", "nd"),
-        MatMul("dep", Pk, "free", n, add="pk"),
+        MatMul("dep", Pk, "ind", n, add="pk"),
         *((If(Less("nd", Const(1.0)), (Fill("dep"),)),) if hard else ()),
-        PutRow("dX", "dep" if hard else "free", "nd"), PutRow("dL", "free" if hard else "dep", "nd"),
+        PutRow("dX", "dep" if hard else "ind", "nd"), PutRow("dL", "ind" if hard else "dep", "nd"),
         GetRow(Fm, "FM", "nd"), GetRow("fv", "fw", "nd"),
-        MatMul("nfree", Fm, "free", n, add="fv"),
-        Copy("free", "nfree"),
+        MatMul("nind", Fm, "ind", n, add="fv"),
+        Copy("ind", "nind"),
     ))
     return (
+        *box_start(program),
         Assign("r2", Const(0.0)),
         # set by the first (last-node) pass before any use; zeroed so no compiler has to see it
         Fill("Pm"), Fill("pv"), Fill("zx1"), Fill("zl1"),
@@ -219,7 +263,7 @@ def ms_iteration(program: ir.Program, r: str, uref: str) -> tuple:
     # one call site of ms_sweep (and so one copy of its frame in the step's stack bound,
     # emit/c.step_stack): the second pass sweeps again from the best nodes, only where the
     # full step was refused and the best nodes are not these
-    sweep = (Invoke(MS_SWEEP, ("X", "L", r, uref, "dX", "dL", "r2", *SCRATCH), "st"),
+    sweep = (Invoke(MS_SWEEP, ("X", "L", r, uref, "dX", "dL", "r2", *scratch(program)), "st"),
              If(Less("st", Const(0.0)), (Return("st"),)))
     merit = Invoke(MS_MERIT, ("TX", "TL", r, uref, "r2t"))
     return (Assign("nits", "nits", None, Const(1.0)),
@@ -278,6 +322,35 @@ def ms_cold_nodes(program: ir.Program, x0: str, lam: str, r: str, uref: str) -> 
     )
 
 
+def _held_input(program: ir.Program) -> tuple:
+    """u_new, the mean over [0, Ts] of the solution's u from (x_meas, cur) with node 0's
+    first reference rs, and coef, u's series from t = 0. With the box as single shooting's
+    newton_input: the mean piece by piece over the switches (box_segment over Ts), clamped
+    against rounding; coef the first piece's series."""
+    if not limited(program):
+        return (Call("newton_series", ("x_meas", "cur", "rs", "c.u_ref", "a", "b", "coef")),
+                Horner("u_new", "coef", Setting("sample_time"), mean=True))
+    return (*box_start(program),
+            Copy("xs", "x_meas"), Copy("ls", "cur"), Assign("length", Setting("sample_time")),
+            Invoke(BOX, ("xs", "ls", "rs", "c.u_ref", "length", *BOX_CONSTANTS, "usum")),
+            Fill("u_new"), Axpy("u_new", "u_new", Const(1.0 / program.setting("sample_time")), "usum"),
+            Clamp("u_new", "u_lo", "u_hi"),
+            Call("newton_control", ("x_meas", "cur", "c.u_ref", "vt")), *_free_and_bound("vt"),
+            _by_name(program, "newton_series", {"x0": "x_meas", "lam0": "cur", "r": "rs", "uref": "c.u_ref",
+                                                 "free": "free", "ubnd": "ubnd", "a": "a", "b": "b", "c": "coef",
+                                                 "v": "vs"}))
+
+
+def _shifted(program: ir.Program) -> tuple:
+    """(xs, ls) = the node (zx, zl) carried over Ts (the warm start), with the reference rs;
+    with the box over its switches."""
+    if not limited(program):
+        return (Call("newton_series", ("zx", "zl", "rs", "c.u_ref", "a", "b", "cs")),
+                Horner("xs", "a", Setting("sample_time")), Horner("ls", "b", Setting("sample_time")))
+    return (Copy("xs", "zx"), Copy("ls", "zl"), Assign("length", Setting("sample_time")),
+            Invoke(BOX, ("xs", "ls", "rs", "c.u_ref", "length", *BOX_CONSTANTS, "usum")))
+
+
 def ms_step(program: ir.Program, preview: bool = False) -> Procedure:
     """controller_step (the simple form: x_ref at every sub-interval node, in the workspace's
     XR) or controller_step_preview (x_ref the (INTERVALS + 1, NX) nodes), one body."""
@@ -298,19 +371,17 @@ def ms_step(program: ir.Program, preview: bool = False) -> Procedure:
         Assign("r2", Const(0.0)), Assign("rbest", Const(0.0)), Assign("wd", Const(1.0)),
         Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
         Copy(w("BX"), w("X")), Copy(w("BL"), w("L")),
-        *_ms_iterations("nit", xr, "c.u_ref", w),
+        *_ms_iterations(program, "nit", xr, "c.u_ref", w),
         *ms_best(w),
         Assign("nd", Const(0.0)),
         GetRow("cur", w("L"), "nd"),
         Assign("seg", Const(0.0)), *pick(xr, "nd"),
-        Call("newton_series", ("x_meas", "cur", "rs", "c.u_ref", "a", "b", "coef")),
-        Horner("u_new", "coef", Setting("sample_time"), mean=True),
+        *_held_input(program),
         Fill(w("TX")), Fill(w("TL")),
         Loop("nd", Const(float(nodes)), (
             GetRow("zx", w("X"), "nd"), GetRow("zl", w("L"), "nd"),
             *pick(xr, "nd"),   # (seg = 0: the segment's first sub-interval)
-            Call("newton_series", ("zx", "zl", "rs", "c.u_ref", "a", "b", "cs")),
-            Horner("xs", "a", Setting("sample_time")), Horner("ls", "b", Setting("sample_time")),
+            *_shifted(program),
             PutRow(w("TX"), "xs", "nd"), PutRow(w("TL"), "ls", "nd"))),
         Assign("nd", Const(0.0)),
         GetRow("next", w("TL"), "nd"),
@@ -350,8 +421,8 @@ def ms_solve(program: ir.Program, preview: bool = False) -> Procedure:
         Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
         Copy("BX", "X"), Copy("BL", "L"),
         # ms_iterate's scratch (the controller's workspace in the step), written before read
-        *(Fill(n) for n in ("TX", "TL", "dX", "dL", *SCRATCH)),
-        *_ms_iterations("iterations", xr, "u_ref"),
+        *(Fill(n) for n in ("TX", "TL", "dX", "dL", *scratch(program))),
+        *_ms_iterations(program, "iterations", xr, "u_ref"),
         *ms_best(),
         Invoke(MS_MERIT, ("X", "L", xr, "u_ref", "r2")),
         Assign("nd", Const(0.0)),
@@ -385,10 +456,10 @@ def ms_pool(program: ir.Program) -> tuple[Var, ...]:
                                  Var("nit", (), "long"), Var("tol2", ()), *COUNTERS, Var("code", (), "int"))
 
 
-def _ms_iterations(count: str, r: str, uref: str, w=str) -> tuple:
+def _ms_iterations(program: ir.Program, count: str, r: str, uref: str, w=str) -> tuple:
     return (Loop("it", count, (
         Invoke(MS_ITERATE, (w("X"), w("L"), w("BX"), w("BL"), "rbest", "wd", "r2", "it", r, uref, "nits", "nls",
-                            *map(w, ("TX", "TL", "dX", "dL", *SCRATCH))), "code"),
+                            *map(w, ("TX", "TL", "dX", "dL", *scratch(program)))), "code"),
         If(Less("code", Const(0.0)), (Return("code"),)),
         If(Flag("code"), (Break(),)))),)
 
@@ -402,25 +473,28 @@ def ms_subroutines(program: ir.Program) -> tuple[Procedure, ...]:
     shoot = subroutine(MS_SHOOT, "(xs, ls) carried over the segment of node kn (segment_intervals "
                        "sub-intervals; the reference xr at the sub-interval nodes).",
                        [(Var("xs", NX), "inout"), (Var("ls", NX), "inout"), *ref, (Var("kn", (), "int"), "in")],
-                       (Loop("seg", Setting("segment_intervals"), (*pick("xr", "kn"), *segment("rs", "uref", False))),
+                       (*box_start(program),
+                        Loop("seg", Setting("segment_intervals"), (*pick("xr", "kn"),
+                                                                   *sub_interval(program, "rs", "uref", False))),
                         Return(0)), pool)
     merit = subroutine(MS_MERIT, ms_merit.__doc__, [(Var("X", blk), "in"), (Var("L", blk), "in"), *ref,
                                                     (Var("r2", ()), "out")],
                        (*ms_merit("X", "L", "xr", "uref", "r2", nodes), Return(0)), pool)
     shape = {v.name: v.shape for v in pool}
-    scratch = [(Var(n, shape[n]), "inout") for n in SCRATCH]
+    scratch_args = [(Var(n, shape[n]), "inout") for n in scratch(program)]
     sweep = subroutine(MS_SWEEP, ms_sweep.__doc__, [(Var("X", blk), "in"), (Var("L", blk), "in"), *ref,
                                                     (Var("dX", blk), "out"), (Var("dL", blk), "out"),
-                                                    (Var("r2", ()), "out"), *scratch],
+                                                    (Var("r2", ()), "out"), *scratch_args],
                        (*ms_sweep(program, "X", "L", "xr", "uref"), Return(0)), pool)
     iterate = subroutine(MS_ITERATE, ms_iteration.__doc__, [
         (Var("X", blk), "inout"), (Var("L", blk), "inout"), (Var("BX", blk), "inout"), (Var("BL", blk), "inout"),
         (Var("rbest", ()), "inout"), (Var("wd", ()), "inout"), (Var("r2", ()), "out"), (Var("it", (), "long"), "in"),
         *ref, (Var("nits", (), "int"), "inout"), (Var("nls", (), "int"), "inout"),
-        *((Var(n, blk), "inout") for n in ("TX", "TL", "dX", "dL")), *scratch],
+        *((Var(n, blk), "inout") for n in ("TX", "TL", "dX", "dL")), *scratch_args],
         ms_iteration(program, "xr", "uref"), pool)
     cold = subroutine(MS_COLD, ms_cold_nodes.__doc__, [(Var("x0", NX), "in"), (Var("lam", NX), "in"), *ref,
                                                       (Var("X", blk), "out"), (Var("L", blk), "out")],
                       (*ms_cold_nodes(program, "x0", "lam", "xr", "uref"), Return(0)), pool)
     hard = program.setting("terminal") == "hard"  # (the weight terminal's sweep needs no normal equations)
-    return (shoot, merit) + ((normal_procedure(program),) if hard else ()) + (sweep, iterate, cold)
+    box = (box_procedure(program, False), box_procedure(program, True)) if limited(program) else ()
+    return box + (shoot, merit) + ((normal_procedure(program),) if hard else ()) + (sweep, iterate, cold)
