@@ -194,3 +194,87 @@ def test_preview_form_matches_casadi_with_a_moving_reference(terminal, tmp_path)
         x = x + 0.01 * np.array([x[1], -19.62 * x[0] + 4 * ua[0]])
     end = type(a).work_X.offset
     assert bytes(a)[:end] == bytes(b)[:end]
+
+
+# ---------------------------------------------------------------------------------------
+# (c) input limits
+
+CRANE = ROOT / "tests" / "specs" / "crane_grampc.yaml"
+CRANE_X0, CRANE_XDES = np.array([-2.0, 0, 2, 0, 0, 0]), np.array([2.0, 0, 2, 0, 0, 0])
+
+
+def crane_text() -> str:
+    """GRAMPC's crane (|u| <= 2, Thor = 2 s) by multiple shooting: 80 sub-intervals, 4 nodes
+    of 20 (rho T = 15: growth exp(3.8) per node segment)."""
+    text = CRANE.read_text()
+    text, n = re.subn(r"^  shooting: single.*\n", "  shooting: multiple\n  intervals: 80\n  nodes: 4\n", text,
+                      flags=re.M)
+    assert n == 1
+    return text
+
+
+@pytest.fixture(scope="module")
+def crane(tmp_path_factory):
+    model = load_spec_text(crane_text(), CRANE.name)
+    P = program.build(model)
+    c, py, _ = _modules(P, tmp_path_factory.mktemp("crane_ms"))
+    return model, P, c, py
+
+
+def test_crane_with_the_box_converges_to_casadis_clipped_solution(crane):
+    """The 4 m traverse's TPBVP (x0 = [-2, 0, 2, 0, 0, 0] -> xdes = [2, 0, 2, 0, 0, 0]) by
+    multiple shooting with |u| <= 2: newton_solve (C) converges (merit < 1e-24) to CasADi's
+    multiple shooting (16 nodes, cvodes) of the same TPBVP with u* = the clip of the
+    unconstrained minimiser, on the truncated model, to 1e-8; the cart input is at its bound
+    on part of the horizon (measured 23.5 %) and inside on the rest; Python's map has the
+    same root."""
+    model, P, c, py = crane
+    assert P.setting("shooting") == "multiple" and P.limits
+    rc, lam, res2 = c.newton_solve(CRANE_X0, CRANE_XDES, np.zeros(2), None, 100)
+    assert rc == 0 and res2 < 1e-24
+    S = System.from_model(model).truncated(list(P.x_bar), model.taylor_order)
+    sh = TrackingShooter(S, CRANE_XDES, np.zeros(2), "weight", u_min=[-2, -2], u_max=[2, 2])
+    want, res = sh.solve(CRANE_X0, P.setting("horizon"), segments=16, lam_guess=lam)
+    assert res < 1e-6   # single shooting of cvodes over 2 s through the kinks (measured 1.2e-7)
+    assert rel(lam, want) < 1e-8    # measured 3.1e-12
+    n, z, at = 6, np.concatenate([CRANE_X0, want]), []
+    for _ in range(200):
+        u = np.array(sh.u_fun(z[:n], z[n:])).reshape(-1)
+        at.append(abs(u[0]) >= 2.0 - 1e-12)
+        z, _ = sh.flow(z[:n], z[n:], 0.01)
+    assert 0.1 < np.mean(at) < 0.5
+    # Python (slow: numpy per statement) from C's solution: one step stays there
+    lam_py, res_py = py.newton_solve(CRANE_X0, CRANE_XDES, np.zeros(2), lam, 1)
+    assert res_py < 1e-24 and rel(lam_py, lam) < 1e-12
+
+
+def test_crane_step_with_the_box_holds_the_solution_and_the_box(crane):
+    """One controller step from the traverse's start, warm from the solution: the nodes
+    kept are CasADi's clipped flow shifted by Ts (cvodes, to 1e-8), the input is at the
+    bound -2 <= u <= 2 (the cart accelerates at 2 m/s^2), and controller_input_at(t) is the
+    clip of the unconstrained minimiser along the first piece."""
+    model, P, c, py = crane
+    rc, lam, _ = c.newton_solve(CRANE_X0, CRANE_XDES, np.zeros(2), None, 100)
+    S = System.from_model(model).truncated(list(P.x_bar), model.taylor_order)
+    sh = TrackingShooter(S, CRANE_XDES, np.zeros(2), "weight", u_min=[-2, -2], u_max=[2, 2])
+    ctl = c.controller()
+    assert c.controller_init(ctl, lam) == 0
+    rc, u = c.controller_step(ctl, CRANE_X0, CRANE_XDES)
+    assert rc == 0 and ctl.residual < 1e-24
+    assert u[0] == 2.0 and abs(u[1]) < 2.0
+    N, T, ts = P.setting("nodes"), P.setting("horizon"), P.sample_time
+    got = np.hstack([np.array(ctl.node_x).reshape(N, 6), np.array(ctl.node_lam).reshape(N, 6)])
+    for k, z in enumerate(_flow_nodes(sh, CRANE_X0, np.array(ctl.lam[:]), T, N, ts)):
+        assert rel(got[k], z) < 1e-8, k
+    # the held input is the mean over Ts of the clipped flow's u (Simpson on 16 pieces, the
+    # flow chained piece by piece; a_cart at its bound throughout, a_rope smooth)
+    z, us = np.concatenate([CRANE_X0, np.array(ctl.lam[:])]), []
+    for j in range(17):
+        us.append(np.array(sh.u_fun(z[:6], z[6:])).reshape(-1))
+        if j < 16:
+            z, _ = sh.flow(z[:6], z[6:], ts / 16)
+    us = np.array(us)
+    w = np.array([1.0] + [4.0 if j % 2 else 2.0 for j in range(1, 16)] + [1.0]) / 48.0
+    mean = w @ us
+    assert np.all(us[:, 0] == 2.0)
+    assert np.max(np.abs(u - mean)) < 1e-7
