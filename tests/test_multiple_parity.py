@@ -278,3 +278,58 @@ def test_crane_step_with_the_box_holds_the_solution_and_the_box(crane):
     mean = w @ us
     assert np.all(us[:, 0] == 2.0)
     assert np.max(np.abs(u - mean)) < 1e-7
+
+
+BOX = "\nconstraints:\n  u_min: [-1.6]\n  u_max: [1.6]\n"
+
+
+def test_runtime_parameters_with_the_box_converge_to_casadis_clipped_solution(tmp_path):
+    """Every piece at once: runtime parameters, the box and multiple shooting (weight
+    terminal, 4 nodes, |tau| <= 2.2 around u_ref = 1.83 at NEW): after set_parameters(NEW),
+    newton_solve_theta (C) is CasADi's
+    solution of the clipped TPBVP of the spec baked at NEW to 1e-8, from a start where the
+    solution saturates at first."""
+    text = newton_text(RUNTIME, shooting="multiple", nodes=4, terminal="weight") + BOX.replace("1.6", "2.2")
+    P = program.build(load_spec_text(text, RUNTIME.name))
+    c, py, _ = _modules(P, tmp_path)
+    x0, r = np.array([-0.8, -0.5]), np.array([0.3, 0.0])
+    ctl = c.controller()
+    assert c.controller_init(ctl) == 0
+    assert c.controller_set_parameters(ctl, [NEW[k] for k in py.PARAMETERS]) == 0
+    rc, lam, res2 = c.call("newton_solve_theta", None, x0, r, ctl.u_ref[:], None, 60, ctl.theta[:])
+    assert rc == 0 and res2 < 1e-22
+    model = load_spec_text(_baked(text, NEW), RUNTIME.name)
+    S = System.from_model(model).truncated(list(P.x_bar), model.taylor_order)
+    sh = TrackingShooter(S, r, np.array(ctl.u_ref[:]), "weight", u_min=[-2.2], u_max=[2.2])
+    want, res = sh.solve(x0, P.setting("horizon"), segments=12, lam_guess=lam)
+    assert res < 1e-8
+    assert rel(lam, want) < 1e-8
+    assert np.array(sh.u_fun(x0, want)).reshape(-1)[0] == 2.2    # at the bound at t = 0
+    z, _ = sh.flow(x0, want, P.setting("horizon"))
+    assert abs(np.array(sh.u_fun(z[:2], z[2:])).reshape(-1)[0]) < 2.2   # and inside at T
+
+
+@pytest.mark.parametrize("cc", ["gcc", "clang"])
+@pytest.mark.parametrize("case", ["runtime", "box", "runtime-box"])
+def test_self_test_passes_with_each_new_combination(case, cc, tmp_path):
+    """The generated self-test (interp's golden vectors, C bit for bit up to its tolerance)
+    of multiple shooting with runtime parameters, the box, and both, under -Wall -Wextra
+    -Werror -pedantic, double and float; in double the controller steps are compared."""
+    import shutil
+
+    from gdnmpc_gen import compiler, emit
+    from gdnmpc_gen.emit import cbuild
+    if shutil.which(cc) is None:
+        pytest.skip(f"{cc} not installed")
+    path = PEND if case == "box" else RUNTIME
+    keys = dict(shooting="multiple", nodes=4, **({"intervals": 12} if case == "box" else {"terminal": "weight"}))
+    P = program.build(load_spec_text(newton_text(path, **keys) + (BOX if "box" in case else ""), path.name))
+    assert P.setting("shooting") == "multiple" and bool(P.limits) == ("box" in case)
+    out = tmp_path / P.name
+    compiler.write_atomic(emit.render(P), out)
+    assert "Not compared: multiple shooting" not in (out / "c" / f"test_{P.name}.c").read_text()
+    for use_float in (False, True):
+        text = cbuild.run_selftest(out / "c", P.name, cc=cc, use_float=use_float, workdir=tmp_path)
+        assert "FAIL" not in text and "passed" in text.lower(), text
+        if not use_float:
+            assert "controller step 0 and after not compared" not in text
