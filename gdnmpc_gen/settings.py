@@ -128,8 +128,6 @@ FACTS: dict[str, Fact] = {
 #: spec that forgot `algorithm: newton`, not one to run Algorithm 2 silently)
 _NEWTON = Rule("requires", "newton", message="{name} is read by algorithm newton only (algorithm is "
                "{algorithm}): set algorithm: newton, or leave it out")
-_MS = ("multiple shooting does not take {what} yet (key '{first}'): use shooting: single, or auto "
-       "(picks single here)")
 
 #: The controller settings, in header order. Adding one is a row here (and its use, in
 #: algorithms/ or plan.py): see docs/architecture.md.

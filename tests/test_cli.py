@@ -229,7 +229,6 @@ BOX = "constraints: {u_min: [-1], u_max: [1]}\n"
 
 
 @pytest.mark.parametrize("extra,tail,key,line,msg", [
-    ("  shooting: multiple\n", BOX, "controller.shooting", 23, "multiple shooting does not take input limits yet"),
     ("  jacobian_order: 3\n", BOX, "controller.jacobian_order", 23,
      "jacobian_order 3 below series.order (6) is not built with input limits"),
     ("  shooting: multiple\n  intervals: 20\n  nodes: 3\n", "", "controller.nodes", 25,
@@ -247,9 +246,7 @@ def test_check_runtime_parameters_with_multiple_shooting(write_spec):
     text = DEMO.replace("  k: 2.0", "  k: {value: 2.0, runtime: true}") + "  shooting: multiple\n"
     path = write_spec(text, "runtime.yaml")
     r = runner().invoke(cli.main, ["check", str(path)])
-    assert r.exit_code == 2
-    assert r.stderr.startswith(f"{path}:23, key 'controller.shooting': multiple shooting does not take "
-                               "runtime parameters yet")
+    assert r.exit_code == 0 and r.stderr == "", r.stderr   # taken (tests/test_multiple_parity.py)
 
 
 def test_check_step_size_warning_is_for_the_gradient_algorithms_only(write_spec):

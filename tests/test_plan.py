@@ -112,13 +112,17 @@ def test_the_cap_at_one_sub_interval_per_sample_and_explicit_values():
     assert [c.why for c in p.choices if c.key in ("intervals", "nodes")] == ["given in the spec"] * 2
 
 
-def test_auto_picks_single_where_multiple_is_refused_and_says_so():
+def test_auto_picks_multiple_with_a_box_too_and_says_nothing():
+    """The box does not change rho (the unconstrained linearisation): T = 6 picks multiple
+    shooting with the same 4 nodes of 46 sub-intervals as without it, and no note."""
+    import warnings
     box = "constraints: {u_min: [-10], u_max: [10]}\n"
-    with pytest.warns(plan.ShootingNote, match="does not take input limits yet"):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", plan.ShootingNote)
         p = plan.newton_plan(model("horizon: 6", box))
-    assert p.value("shooting") == "single" and p.value("nodes") == 1
+    assert (p.value("shooting"), p.value("nodes"), p.value("segment_intervals")) == ("multiple", 4, 46)
     assert (p.value("switches"), p.value("pieces")) == (2, 3)   # SWITCHES_PER_INPUT x NU, + 1
-    assert "asks for multiple shooting, which does not take input limits yet" in p.lines()[2]
+    assert p.lines()[2].startswith("shooting = multiple: rho T = 12 > 10")
 
 
 def test_explicit_nodes_must_divide_automatic_intervals():
@@ -149,14 +153,14 @@ def test_the_plan_reaches_the_program_the_manifest_and_the_header():
 
 def test_a_model_built_without_the_loader_meets_the_same_rules():
     """A Model whose settings were replaced in code (as bench scripts do) is checked by the
-    plan against the same rows: multiple shooting with a box is the loader's error."""
+    plan against the same rows: nodes that do not divide the sub-intervals are the loader's error."""
     import dataclasses
 
     from gdnmpc_gen.errors import SpecError
     from gdnmpc_gen.model import ControllerSettings
     m = model("horizon: 6", "constraints: {u_min: [-10], u_max: [10]}\n")
-    c = ControllerSettings(**dict(m.controller.items(), shooting="multiple"))
+    c = ControllerSettings(**dict(m.controller.items(), shooting="multiple", intervals=20, nodes=3))
     with pytest.raises(SpecError) as info:
         plan.newton_plan(dataclasses.replace(m, controller=c))
-    assert (info.value.file, info.value.key) == ("scalar.yaml", "controller.shooting")
-    assert "multiple shooting does not take input limits yet (key 'constraints')" in info.value.reason
+    assert (info.value.file, info.value.key) == ("scalar.yaml", "controller.nodes")
+    assert "nodes = 3 must divide controller.intervals = 20" in info.value.reason

@@ -275,10 +275,10 @@ SCHEMA_RULES = [(row.key, rule) for row in settings.CONTROLLER_SETTINGS for rule
 
 def test_the_schema_states_the_rules_it_can():
     """One if/then clause per settings rule whose facts a JSON Schema can say: every
-    newton-only key's `requires algorithm newton` and `shooting: multiple` against a
-    constraints section among them (tests/test_settings.py checks each clause's verdicts)."""
+    newton-only key's `requires algorithm newton` among them (tests/test_settings.py checks
+    each clause's verdicts)."""
     stated = [(k, r.fact) for k, r in SCHEMA_RULES]
-    assert set((k, "newton") for k in settings.NEWTON_SETTINGS) | {("shooting", "constraints")} <= set(stated)
+    assert set((k, "newton") for k in settings.NEWTON_SETTINGS) <= set(stated)
     assert len(schema.schema()["allOf"]) == len(SCHEMA_RULES)
 
 
@@ -303,14 +303,12 @@ def test_newton_keys_need_algorithm_newton_in_schema_and_loader(validator, key):
     assert errors(validator, data) == []
 
 
-def test_multiple_shooting_with_constraints_is_refused_by_schema_and_loader(validator):
+def test_multiple_shooting_with_constraints_is_taken_by_schema_and_loader(validator):
     data = yaml.safe_load(BASE.read_text())
     data["controller"].update(algorithm="newton", shooting="multiple")
     spec.load_spec_text(yaml.safe_dump(data, sort_keys=False), "ok.yaml")
     assert errors(validator, data) == []
     data["constraints"] = {"u_min": [-10], "u_max": [10]}
-    with pytest.raises(SpecError) as info:
-        spec.load_spec_text(yaml.safe_dump(data, sort_keys=False), "bad.yaml")
-    assert info.value.key == "controller.shooting"
-    assert "multiple shooting does not take input limits yet (key 'constraints')" in info.value.reason
-    assert [tuple(e.absolute_path) for e in errors(validator, data)] == [()]
+    model = spec.load_spec_text(yaml.safe_dump(data, sort_keys=False), "box.yaml")
+    assert model.controller.shooting == "multiple" and model.limits.u_max == (10.0,)
+    assert errors(validator, data) == []

@@ -42,9 +42,6 @@ BROKEN = {
     ("jacobian_order", "conflicts", "constraints", "inexact_jacobian"):
         (spec(NEWTON + "jacobian_order: 3", BOX), 23,
          "jacobian_order 3 below series.order (6) is not built with input limits"),
-    ("shooting", "conflicts", "constraints", "multiple"):
-        (spec(NEWTON + "shooting: multiple", BOX), 23,
-         "multiple shooting does not take input limits yet (key 'constraints')"),
     ("nodes", "requires", "nodes_divide_intervals", "may_pick_multiple"):
         (spec(NEWTON + "intervals: 20;nodes: 3"), 24, "nodes = 3 must divide controller.intervals = 20"),
     ("series_tolerance", "conflicts", "intervals_given", "given"):
@@ -66,9 +63,9 @@ KEPT = {
     ("intervals", "requires", "intervals_cover_sample", "given"): spec("algorithm: newton;horizon: 0.2;intervals: 20"),
     ("jacobian_order", "requires", "jacobian_within_series", "given"): spec("algorithm: newton;jacobian_order: 6"),
     ("jacobian_order", "conflicts", "constraints", "inexact_jacobian"): spec(NEWTON + "jacobian_order: 6", BOX),
-    ("shooting", "conflicts", "constraints", "multiple"): spec(NEWTON + "shooting: auto", BOX),
-    # auto would pick single with the box (multiple is refused), so nodes are not read
-    ("nodes", "requires", "nodes_divide_intervals", "may_pick_multiple"): spec(NEWTON + "intervals: 20;nodes: 3", BOX),
+    # single shooting reads no nodes
+    ("nodes", "requires", "nodes_divide_intervals", "may_pick_multiple"):
+        spec(NEWTON + "shooting: single;intervals: 20;nodes: 3", BOX),
     ("series_tolerance", "conflicts", "intervals_given", "given"): spec(NEWTON + "intervals: 0;series_tolerance: 1.0e-6"),
 }
 for _key, _value in NEWTON_VALUES.items():
@@ -95,22 +92,24 @@ def test_every_declared_rule_is_enforced_naming_file_key_and_line(rule):
 
 
 def test_violations_is_the_pure_pass_the_loader_runs():
-    """settings.violations on hand-made facts: the shooting row's three conflicts are one
-    message (the loader's), the other rows' rules each their own, in table order."""
+    """settings.violations on hand-made facts: each row's rules their own message, in table
+    order; multiple shooting takes input limits and runtime parameters (nothing refuses it)."""
     facts = dict({s.key: s.default for s in settings.CONTROLLER_SETTINGS}, sample_time=0.01, step_size=1.0,
                  series_order=6, constraints=True, runtime=True)
     facts.update(algorithm="newton", jacobian_order=3, shooting="multiple", intervals=20, nodes=3)
     facts = settings.resolve(facts)
     assert facts["horizon"] == 0.1                    # 10 sample times: the loader's automatic value
     out = settings.violations(facts, given={"jacobian_order", "shooting", "intervals", "nodes"})
-    assert [k for k, _ in out] == ["intervals", "jacobian_order", "shooting", "nodes"]
-    assert dict(out)["shooting"] == (
-        "multiple shooting does not take input limits yet (key 'constraints'): use "
-        "shooting: single, or auto (picks single here)")
-    # auto where something refuses multiple: nodes are not read, so no rule on them
-    facts.update(shooting="auto", intervals=0, horizon=1.0)
+    assert [k for k, _ in out] == ["intervals", "jacobian_order", "nodes"]
+    assert dict(out)["nodes"] == ("nodes = 3 must divide controller.intervals = 20 (every node segment is a "
+                                  "whole number of sub-intervals)")
+    # auto may pick multiple with the box and runtime parameters: the nodes rule holds for it
+    facts.update(shooting="auto", horizon=1.0)
+    assert [k for k, _ in settings.violations(facts, given={"jacobian_order", "nodes"})] == [
+        "jacobian_order", "nodes"]
+    facts.update(intervals=0)
     assert [k for k, _ in settings.violations(facts, given={"jacobian_order", "nodes"})] == ["jacobian_order"]
-    assert [f.text for f in settings.refused(facts, "shooting", "multiple")] == ["input limits"]
+    assert settings.refused(facts, "shooting", "multiple") == []
 
 
 def test_newton_settings_are_the_rows_that_require_newton():

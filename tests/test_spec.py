@@ -749,9 +749,6 @@ RUNTIME = ("parameters:\n  k: 2.0", "parameters:\n  k: {value: 2.0, runtime: tru
     # a lower jacobian_order with a box (program.build_newton raised a DerivationError without a key)
     ("\n  jacobian_order: 3", BOX, "controller.jacobian_order", 23,
      "jacobian_order 3 below series.order (6) is not built with input limits"),
-    # an explicit multiple shooting with what it does not take (compile refused these)
-    ("\n  shooting: multiple", BOX, "controller.shooting", 23,
-     "multiple shooting does not take input limits yet (key 'constraints')"),
     ("\n  shooting: multiple\n  intervals: 20\n  nodes: 3", "", "controller.nodes", 25,
      "nodes = 3 must divide controller.intervals = 20"),
     ("\n  intervals: 20\n  nodes: 3", "", "controller.nodes", 24,      # auto may pick multiple
@@ -770,9 +767,9 @@ def test_newton_multiple_shooting_with_runtime_parameters_loads():
     ("\n  jacobian_order: 6", BOX),                       # = series.order: the exact Jacobian
     ("\n  shooting: single\n  jacobian_order: 3", ""),
     ("\n  shooting: multiple\n  intervals: 20\n  nodes: 4", ""),
-    ("\n  shooting: auto", BOX),                          # auto picks single (below)
+    ("\n  shooting: auto", BOX),                          # auto picks multiple (below)
     ("\n  shooting: single\n  nodes: 3\n  intervals: 20", ""),   # nodes: multiple shooting's only
-    ("\n  nodes: 3\n  intervals: 20", BOX),             # auto picks single with a box
+    ("\n  shooting: multiple\n  nodes: 4\n  intervals: 20", BOX),   # multiple shooting with the box
 ])
 def test_newton_combinations_that_are_built_load(extra, tail):
     load(edit("horizon: 10", "horizon: 10" + extra, NEWTON) + tail)
@@ -780,7 +777,8 @@ def test_newton_combinations_that_are_built_load(extra, tail):
 
 def test_auto_shooting_never_picks_a_refused_combination():
     """rho T of the demo oscillator over 10 s is above the multiple-shooting threshold, so
-    auto picks multiple, with runtime parameters too; with a box it must pick single, and say so."""
+    auto picks multiple, with a box and with runtime parameters too (both are built), and
+    says nothing."""
     import warnings
 
     import numpy as np
@@ -797,14 +795,8 @@ def test_auto_shooting_never_picks_a_refused_combination():
     with warnings.catch_warnings():
         warnings.simplefilter("error", program.ShootingNote)   # none without a refused setting
         assert dict(program.build(load(text)).settings)["shooting"] == "multiple"
-    with warnings.catch_warnings():
-        warnings.simplefilter("error", program.ShootingNote)
-        assert dict(program.build(load(edit(*RUNTIME, text))).settings)["shooting"] == "multiple"
-    for variant in (text + BOX,):
-        with pytest.warns(program.ShootingNote) as rec:
+    for variant in (text + BOX, edit(*RUNTIME, text)):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", program.ShootingNote)
             s = dict(program.build(load(variant)).settings)
-        assert (s["shooting"], s["nodes"]) == ("single", 1)
-        note = str(rec[0].message)
-        assert note.startswith(f"{FILE}, key 'controller.shooting': auto picks single shooting: rho T = "
-                               f"{rho_t:.3g} > 10")
-        assert ("input limits" if "constraints" in variant else "runtime parameters") in note
+        assert s["shooting"] == "multiple" and 20 % s["nodes"] == 0 and s["nodes"] > 1
