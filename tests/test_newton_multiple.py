@@ -314,8 +314,9 @@ def test_auto_shooting_picks_multiple_only_for_the_hexacopter():
         assert P.setting("shooting") == "single"
     with pytest.raises(SpecError, match="controller.nodes"):
         build(PEND, shooting="multiple", intervals=12, nodes=5)
-    with pytest.raises(SpecError, match="controller.shooting.*input limits"):
-        build(ROOT / "tests" / "specs" / "quadrotor_newton_limited.yaml", shooting="multiple")
+    # multiple shooting takes the box and runtime parameters (tests/test_multiple_parity.py)
+    _, P = build(ROOT / "tests" / "specs" / "quadrotor_newton_limited.yaml", shooting="multiple")
+    assert P.setting("shooting") == "multiple" and P.limits
 
 
 # ---------------------------------------------------------------------------------------

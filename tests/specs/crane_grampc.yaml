@@ -45,7 +45,7 @@ controller:
   algorithm: newton
   horizon: 2.0            # Thor
   terminal: weight        # with Q_f = 0: lam(T) = 0, GRAMPC's free end without terminal cost
-  shooting: single        # rho T = 15 > 10 asks for multiple shooting, which takes no box yet
+  shooting: single        # rho T = 15 > 10 asks for multiple shooting (which takes the box: tests/test_multiple_parity.py); single keeps docs/newton.md's figures
 constraints:
   u_min: [-2, -2]         # umin
   u_max: [2, 2]           # umax
