@@ -151,12 +151,12 @@ def newton_nodes(rate: float, horizon: float, intervals: int) -> int:
 def newton_jacobian_order(model: Model, rate_h: float, k: int) -> tuple[int, str]:
     """(J, why): the spec's jacobian_order, else M (the exact Jacobian), with the lowest J
     the contraction estimate K (rho h)^(J+1) / (J+1)! <= JACOBIAN_CONTRACTION would allow
-    (without input limits, which take no other)."""
+    (not named with input limits: the estimate does not see the switches)."""
     M, given = model.series_order, int(model.controller.jacobian_order)
     if given:
         return given, "given in the spec" + (" (an inexact Jacobian)" if given < M else "")
     if model.limits is not None:
-        return M, "series.order, the exact Jacobian: input limits take no other"
+        return M, "series.order, the exact Jacobian (with input limits no cheaper order is estimated)"
     low = next((j for j in range(1, M) if k * rate_h ** (j + 1) / math.factorial(j + 1) <= JACOBIAN_CONTRACTION), M)
     if low == M:
         return M, f"series.order, the exact Jacobian (rho h = {rate_h:.3g}: no lower order contracts enough)"

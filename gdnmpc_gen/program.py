@@ -345,7 +345,7 @@ def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP, coefs: Coefficients | Non
     # lower jacobian_order (an inexact Jacobian, never with limits: the loader's rule) of a
     # lower-order copy of the primal
     jo = plan.value("jacobian_order")
-    tang = ir.tangent(prim if jo == model.series_order else newton_series_kernel(tr, jo, coefs),
+    tang = ir.tangent(prim if jo == model.series_order else newton_series_kernel(tr, jo, coefs, limited=lim),
                       "newton_tangent", model.nx, fused=True)
     multiple = plan.value("shooting") == "multiple"
     if multiple and not lim:  # the shooting reads the blocks at the sub-interval's end only (with the

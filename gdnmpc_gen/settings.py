@@ -100,10 +100,6 @@ FACTS: dict[str, Fact] = {
                    _controller_is("algorithm", "newton")),
     "constraints": Fact("input limits", "constraints", lambda f: f["constraints"], {"required": ["constraints"]}),
     "runtime": Fact("runtime parameters", "parameters", lambda f: f["runtime"]),
-    "inexact_jacobian": Fact("an inexact Jacobian (jacobian_order {jacobian_order} below series.order "
-                             "{series_order})", "controller.jacobian_order",
-                             lambda f: 0 < f["jacobian_order"] < f["series_order"],
-                             doc="an inexact Jacobian (0 < jacobian_order < series.order)"),
     "multiple": Fact("shooting: multiple", "controller.shooting", lambda f: f["shooting"] == "multiple",
                      _controller_is("shooting", "multiple")),
     "may_pick_multiple": Fact("multiple shooting may be picked (shooting: multiple, or auto where nothing "
@@ -159,11 +155,7 @@ CONTROLLER_SETTINGS = (
                 resolve="series.order (the exact Jacobian)",
                 rules=(_NEWTON,
                        Rule("requires", "jacobian_within_series",
-                            message="jacobian_order must be <= series.order ({series_order}), got {jacobian_order}"),
-                       Rule("conflicts", "constraints", when="inexact_jacobian",
-                            message="jacobian_order {jacobian_order} below series.order ({series_order}) is not "
-                            "built with input limits (the switched shooting map uses the fused tangent; "
-                            "docs/limits.md): leave it out (0) or set it to series.order"))),
+                            message="jacobian_order must be <= series.order ({series_order}), got {jacobian_order}"))),
     SettingSpec("series_form", "choice", "compact", "compact: the C series kernels loop over the order | "
                 "unrolled: written out per order (fewer instructions, code O(M^2) terms)",
                 choices=("compact", "unrolled"), rules=(_NEWTON,)),

@@ -229,8 +229,6 @@ BOX = "constraints: {u_min: [-1], u_max: [1]}\n"
 
 
 @pytest.mark.parametrize("extra,tail,key,line,msg", [
-    ("  jacobian_order: 3\n", BOX, "controller.jacobian_order", 23,
-     "jacobian_order 3 below series.order (6) is not built with input limits"),
     ("  shooting: multiple\n  intervals: 20\n  nodes: 3\n", "", "controller.nodes", 25,
      "nodes = 3 must divide controller.intervals = 20"),
 ])

@@ -333,3 +333,36 @@ def test_self_test_passes_with_each_new_combination(case, cc, tmp_path):
         assert "FAIL" not in text and "passed" in text.lower(), text
         if not use_float:
             assert "controller step 0 and after not compared" not in text
+
+
+# ---------------------------------------------------------------------------------------
+# (d) a lower jacobian_order with the box
+
+
+@pytest.mark.parametrize("shooting", ["single", "multiple"])
+def test_lower_jacobian_order_with_the_box_converges_to_the_same_solution(shooting, tmp_path):
+    """jacobian_order 4 and 2 below series.order 8 with |tau| <= 1.6 (the pendulum, weight
+    terminal): the inexact Jacobian's Newton iterates (the full-order series restarted at
+    the switches, the lower-order tangent beside it) converge to the exact Jacobian's lam0
+    to 1e-12 and to CasADi's clipped TPBVP to 1e-8, from a start where u starts at the
+    bound; the lower tangent kernels are at their order."""
+    x0, r = np.array([-0.5, 0.0]), np.array([0.3, 0.0])
+    lams = {}
+    for jo in (0, 4, 2):
+        keys = dict(shooting=shooting, intervals=12, terminal="weight", jacobian_order=jo,
+                    **({"nodes": 4} if shooting == "multiple" else {}))
+        model = load_spec_text(newton_text(PEND, **keys) + BOX, PEND.name)
+        P = program.build(model)
+        assert P.kernel("newton_tangent").order == (jo or 8)
+        c, py, _ = _modules(P, tmp_path / str(jo))
+        ur = np.array(py.Controller().u_ref)
+        rc, lams[jo], res2 = c.newton_solve(x0, r, ur, None, 80)
+        assert rc == 0 and res2 < 1e-24, (jo, res2)
+    S = System.from_model(model).truncated(list(P.x_bar), model.taylor_order)
+    sh = TrackingShooter(S, r, ur, "weight", u_min=[-1.6], u_max=[1.6])
+    want, res = sh.solve(x0, P.setting("horizon"), segments=12, lam_guess=lams[0])
+    assert res < 1e-9
+    assert np.array(sh.u_fun(x0, want)).reshape(-1)[0] == 1.6
+    for jo in (0, 4, 2):
+        assert rel(lams[jo], want) < 1e-8, jo
+        assert rel(lams[jo], lams[0]) < 1e-12, jo

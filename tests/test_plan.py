@@ -84,7 +84,9 @@ def test_jacobian_order_is_exact_and_its_line_names_the_cheaper_one():
     assert plan.newton_plan(model("horizon: 1;jacobian_order: 2")).value("jacobian_order") == 2
     box = plan.newton_plan(model("horizon: 1", "constraints: {u_min: [-1], u_max: [1]}\n"))
     assert box.value("jacobian_order") == 6
-    assert why(box) == "series.order, the exact Jacobian: input limits take no other"
+    assert why(box) == "series.order, the exact Jacobian (with input limits no cheaper order is estimated)"
+    box = plan.newton_plan(model("horizon: 1;jacobian_order: 3", "constraints: {u_min: [-1], u_max: [1]}\n"))
+    assert box.value("jacobian_order") == 3      # taken (tests/test_multiple_parity.py)
 
 
 def test_multiple_shooting_over_six_seconds():

@@ -39,9 +39,6 @@ BROKEN = {
          "intervals must leave sub-intervals >= sample_time (horizon / intervals >= sample_time"),
     ("jacobian_order", "requires", "jacobian_within_series", "given"):
         (spec("algorithm: newton;jacobian_order: 9"), 22, "jacobian_order must be <= series.order (6), got 9"),
-    ("jacobian_order", "conflicts", "constraints", "inexact_jacobian"):
-        (spec(NEWTON + "jacobian_order: 3", BOX), 23,
-         "jacobian_order 3 below series.order (6) is not built with input limits"),
     ("nodes", "requires", "nodes_divide_intervals", "may_pick_multiple"):
         (spec(NEWTON + "intervals: 20;nodes: 3"), 24, "nodes = 3 must divide controller.intervals = 20"),
     ("series_tolerance", "conflicts", "intervals_given", "given"):
@@ -62,7 +59,6 @@ KEPT = {
     ("horizon", "requires", "horizon_covers_sample", "given"): spec("algorithm: newton;horizon: 0.01"),
     ("intervals", "requires", "intervals_cover_sample", "given"): spec("algorithm: newton;horizon: 0.2;intervals: 20"),
     ("jacobian_order", "requires", "jacobian_within_series", "given"): spec("algorithm: newton;jacobian_order: 6"),
-    ("jacobian_order", "conflicts", "constraints", "inexact_jacobian"): spec(NEWTON + "jacobian_order: 6", BOX),
     # single shooting reads no nodes
     ("nodes", "requires", "nodes_divide_intervals", "may_pick_multiple"):
         spec(NEWTON + "shooting: single;intervals: 20;nodes: 3", BOX),
@@ -96,7 +92,7 @@ def test_violations_is_the_pure_pass_the_loader_runs():
     order; multiple shooting takes input limits and runtime parameters (nothing refuses it)."""
     facts = dict({s.key: s.default for s in settings.CONTROLLER_SETTINGS}, sample_time=0.01, step_size=1.0,
                  series_order=6, constraints=True, runtime=True)
-    facts.update(algorithm="newton", jacobian_order=3, shooting="multiple", intervals=20, nodes=3)
+    facts.update(algorithm="newton", jacobian_order=9, shooting="multiple", intervals=20, nodes=3)
     facts = settings.resolve(facts)
     assert facts["horizon"] == 0.1                    # 10 sample times: the loader's automatic value
     out = settings.violations(facts, given={"jacobian_order", "shooting", "intervals", "nodes"})

@@ -746,9 +746,6 @@ RUNTIME = ("parameters:\n  k: 2.0", "parameters:\n  k: {value: 2.0, runtime: tru
 
 
 @pytest.mark.parametrize("extra,tail,key,line,msg", [
-    # a lower jacobian_order with a box (program.build_newton raised a DerivationError without a key)
-    ("\n  jacobian_order: 3", BOX, "controller.jacobian_order", 23,
-     "jacobian_order 3 below series.order (6) is not built with input limits"),
     ("\n  shooting: multiple\n  intervals: 20\n  nodes: 3", "", "controller.nodes", 25,
      "nodes = 3 must divide controller.intervals = 20"),
     ("\n  intervals: 20\n  nodes: 3", "", "controller.nodes", 24,      # auto may pick multiple
@@ -765,6 +762,7 @@ def test_newton_multiple_shooting_with_runtime_parameters_loads():
 
 @pytest.mark.parametrize("extra,tail", [
     ("\n  jacobian_order: 6", BOX),                       # = series.order: the exact Jacobian
+    ("\n  jacobian_order: 3", BOX),                       # an inexact Jacobian with the box
     ("\n  shooting: single\n  jacobian_order: 3", ""),
     ("\n  shooting: multiple\n  intervals: 20\n  nodes: 4", ""),
     ("\n  shooting: auto", BOX),                          # auto picks multiple (below)

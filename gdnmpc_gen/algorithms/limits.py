@@ -97,7 +97,7 @@ def _changed(t) -> tuple:
             Assign("chg", "chg", None, "chg2"))
 
 
-def box_segment(program: ir.Program, tangent: bool) -> tuple:
+def box_segment(program: ir.Program, tangent: bool, low: bool = False) -> tuple:
     """One sub-interval with input limits (docs/limits.md, newton), from (xs, ls) (and the
     tangent block sx, sl) over `length`: the series is only piecewise analytic, so it is
     split at the switching times. The active set is decided at the start (the clamp of the
@@ -109,11 +109,18 @@ def box_segment(program: ir.Program, tangent: bool) -> tuple:
     `switches` times per segment, then the last active set holds to the end. u*(t) is
     continuous across a switch, so the chained tangent block needs no jump term; a
     saturated input's tangent is 0. Without the tangent, usum accumulates the integral of
-    u over the segment (the held input of newton_step)."""
+    u over the segment (the held input of newton_step). `low` (jacobian_order below
+    series.order, an inexact Jacobian): the full-order series is a call of its own (its v
+    finds the switches, its a, b carry the state) and the tangent kernel's own primal rows
+    (ja, jb, jc, jv) are its lower-order copy, as newton's `segment`."""
     names = {"x0": "xs", "lam0": "ls", "r": "r", "uref": "uref", "free": "free", "ubnd": "ubnd",
              "dx0": "sx", "dlam0": "sl", "a": "a", "b": "b", "c": "cs", "v": "vs",
              "da": "da", "db": "db", "dc": "dcs", "dv": "dvs"}
-    piece = [_by_name(program, "newton_tangent" if tangent else "newton_series", names)]
+    if tangent and low:
+        piece = [_by_name(program, "newton_series", names),
+                 _by_name(program, "newton_tangent", dict(names, a="ja", b="jb", c="jc", v="jv"))]
+    else:
+        piece = [_by_name(program, "newton_tangent" if tangent else "newton_series", names)]
     piece += [
         Assign("tp", "rem"),
         Assign("sw", Const(0.0)),

@@ -81,13 +81,15 @@ def newton_locals(program: ir.Program) -> tuple[Var, ...]:
 def _limit_locals(program: ir.Program) -> tuple[Var, ...]:
     if not limited(program):
         return ()
+    mj = ("M1",) if not low_jacobian(program) else (jacobian_rows(program),)
     return limit_locals(program) + (
-        Var("vs", M1), Var("dvs", ("M1", program.nx * program.nu)), Var("vt", NU),
+        Var("vs", M1), Var("dvs", (*mj, program.nx * program.nu)), Var("vt", NU),
         Var("free", NU), Var("ubnd", NU), Var("ih", NU), Var("il", NU), Var("ih0", NU), Var("il0", NU),
         Var("dih", NU), Var("pone", NU), Var("mone", NU),
         Var("rem", ()), Var("tp", ()), Var("ta", ()), Var("tb", ()), Var("tm", ()), Var("dt", ()),
         Var("chg", ()), Var("chg2", ()), Var("sw", (), "int"),
-        Var("pc", (), "long"), Var("sq", (), "long"), Var("bi", (), "long"))
+        Var("pc", (), "long"), Var("sq", (), "long"), Var("bi", (), "long"),
+        *((Var("jv", (jacobian_rows(program), "NU")),) if low_jacobian(program) else ()))
 
 
 def segment(r: str, uref: str, tangent: bool, keep: tuple | None = None, low: bool = False,
@@ -214,7 +216,7 @@ def box_procedure(program: ir.Program, tangent: bool) -> Procedure:
     return subroutine(BOX_TANGENT if tangent else BOX, "One sub-interval over `length` with the input box, "
                       "split at the switching times" + (" (with the tangent block)." if tangent else
                                                         "; usum += the integral of u over it."),
-                      args, box_segment(program, tangent), newton_pool(program))
+                      args, box_segment(program, tangent, low_jacobian(program)), newton_pool(program))
 
 
 def _shoot_args(program: ir.Program, lam: str, x0: str, xr: str, uref: str, tangent: bool, keep=()) -> tuple:
