@@ -60,7 +60,8 @@ RESIDUAL_TOLERANCE = 1e-2
 #: the tuning constants of the procedures (algorithms/common.py), as the program's settings: the
 #: header prints `<NAME>_<KEY>`, the Python module `<KEY>`
 TUNING = (("step_ratio_limit", algorithms.STEP_RATIO_LIMIT), ("sufficient_decrease", algorithms.SUFFICIENT_DECREASE),
-          ("backtrack", algorithms.BACKTRACK), ("converged_merit", algorithms.CONVERGED_MERIT))
+          ("backtrack", algorithms.BACKTRACK), ("converged_merit", algorithms.CONVERGED_MERIT),
+)
 
 
 class ShootingNote(UserWarning):
@@ -260,7 +261,7 @@ def newton_plan(model: Model, Ft=None, Gt=None, tr: pmp_mod.Tracking | None = No
 
     resolved = {"intervals": k, "shooting": shooting, "nodes": nodes, "jacobian_order": jo,
                 "residual_tolerance": tol}
-    out = tuple((key, resolved.get(key, v)) for key, v in c.items())
+    out = tuple((key, resolved.get(key, v)) for key, v in c.items() if key not in settings_mod.COMPILE_SETTINGS)
     out += (("sub_interval", horizon / k), ("first_iterations", FIRST_ITERATIONS),
             ("line_search_steps", LINE_SEARCH_STEPS), ("newton_damping", NEWTON_DAMPING))
     if shooting == "multiple":
@@ -270,6 +271,9 @@ def newton_plan(model: Model, Ft=None, Gt=None, tr: pmp_mod.Tracking | None = No
         out += (("switches", p_), ("pieces", p_ + 1), ("switch_samples", SWITCH_SAMPLES),
                 ("switch_bisections", SWITCH_BISECTIONS))
     out += TUNING
+    # the chord step's bar (jacobian_reuse), squared: of the residual's unit scale, so that
+    # residual_tolerance decides the code only, never the iterate
+    out += (("chord_merit", (algorithms.CHORD_FLOOR * RESIDUAL_TOLERANCE * residual_scale(model)) ** 2),)
     if shooting == "multiple":
         out += (("watchdog", algorithms.WATCHDOG),)
     return Plan(rate=rate, choices=tuple(choices), settings=out)

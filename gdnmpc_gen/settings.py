@@ -156,13 +156,16 @@ CONTROLLER_SETTINGS = (
                 rules=(_NEWTON,
                        Rule("requires", "jacobian_within_series",
                             message="jacobian_order must be <= series.order ({series_order}), got {jacobian_order}"))),
+    SettingSpec("jacobian_reuse", "choice", "on", "on: a Newton iteration first tries the chord step on the "
+                "Jacobian kept from the last full iteration (of this or an earlier sample), taken where it "
+                "halves |res|; off: every iteration evaluates the Jacobian", choices=("on", "off"),
+                rules=(_NEWTON,)),
     SettingSpec("series_form", "choice", "compact", "compact: the C series kernels loop over the order | "
                 "unrolled: written out per order (fewer instructions, code O(M^2) terms)",
                 choices=("compact", "unrolled"), rules=(_NEWTON,)),
     SettingSpec("shooting", "choice", "auto", "single: Newton on lam0 | multiple: nodes (x_k, lam_k) with "
                 "a Riccati-type sweep", choices=("auto", "single", "multiple"), auto="auto",
-                resolve="multiple when the linearised growth exp(rho T) of the tangent block exceeds exp(10), "
-                "unless the spec has what multiple shooting does not take (then single, with a note)",
+                resolve="multiple when the linearised growth exp(rho T) of the tangent block exceeds exp(10)",
                 rules=(_NEWTON,)),
     SettingSpec("nodes", "int", 0, "multiple-shooting nodes, a divisor of intervals", lo=0, hi=1000, auto=0,
                 resolve="the fewest dividing the sub-intervals with growth exp(rho h) <= 100 per node segment",
@@ -178,10 +181,16 @@ CONTROLLER_SETTINGS = (
                 "sub-interval, relative, (rho h)^(M+1) / (M+1)!: what the automatic sub-intervals keep to",
                 rules=(_NEWTON, Rule("conflicts", "intervals_given", message="series_tolerance chooses the "
                                      "sub-intervals, and {what} sets them (key '{first}'): give one of the two"))),
+    SettingSpec("max_step_flops", "int", 0, "compile refuses a controller whose worst-case step (the header's "
+                "<NAME>_STEP_FLOPS_MAX: floating-point operations read off the IR, any call) exceeds this; "
+                "0: no limit", lo=0, hi=10 ** 15),
 )
 SETTING: dict[str, SettingSpec] = {s.key: s for s in CONTROLLER_SETTINGS}
 #: the settings only algorithm newton reads
 NEWTON_SETTINGS = tuple(s.key for s in CONTROLLER_SETTINGS if s.algorithms == ("newton",))
+#: the settings compile checks and no controller reads: not in the program's settings (the
+#: header, the Python module)
+COMPILE_SETTINGS = ("max_step_flops",)
 
 
 def resolve(values: dict) -> dict:
