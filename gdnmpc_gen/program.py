@@ -370,7 +370,7 @@ def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP, coefs: Coefficients | Non
     prim = newton_series_kernel(tr, model.series_order, coefs, limited=lim)
     plan = newton_plan(model, Ft, Gt, tr)
     # the Jacobian's sensitivities with their own series (one call per sub-interval); at a
-    # lower jacobian_order (an inexact Jacobian, never with limits: the loader's rule) of a
+    # lower jacobian_order (an inexact Jacobian; with limits box_segment calls both) of a
     # lower-order copy of the primal
     jo = plan.value("jacobian_order")
     tang = ir.tangent(prim if jo == model.series_order else newton_series_kernel(tr, jo, coefs, limited=lim),
