@@ -216,7 +216,8 @@ def newton_plan(model: Model, Ft=None, Gt=None, tr: pmp_mod.Tracking | None = No
         why = f"rho T = {rate * horizon:.3g} {'>' if shooting == 'multiple' else '<='} {MULTIPLE_SHOOTING_RATE:g}"
         refused = settings_mod.refused(facts, "shooting", "multiple")
         if shooting == "multiple" and refused:
-            # never a combination compile would refuse: single shooting, and say so
+            # never a combination compile would refuse: single shooting, and say so (no rule
+            # refuses multiple shooting since issue 19; kept for the rows that may come)
             shooting = "single"
             what = " or ".join(f.text.format(**facts) for f in refused)
             why += f" asks for multiple shooting, which does not take {what} yet"
