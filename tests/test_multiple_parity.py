@@ -366,3 +366,25 @@ def test_lower_jacobian_order_with_the_box_converges_to_the_same_solution(shooti
     for jo in (0, 4, 2):
         assert rel(lams[jo], want) < 1e-8, jo
         assert rel(lams[jo], lams[0]) < 1e-12, jo
+
+
+@pytest.mark.parametrize("variant", ["-O0 double", "-O2 float"])
+def test_step_stack_bound_holds_with_the_box(variant, tmp_path):
+    """<NAME>_STEP_STACK_BYTES holds for multiple shooting with the box (the switched map's
+    full tangent series in box_segment_tangent's frame): above gcc's measured stack of
+    controller_step along its call graph, as tests/test_newton_multiple.py measures
+    without the box."""
+    from test_embedded import HOST_FLAGS
+    from test_newton_multiple import _measured_stack
+
+    from gdnmpc_gen.emit import c as emit_c
+    P = program.build(load_spec_text(newton_text(PEND, shooting="multiple", intervals=12, nodes=4) + BOX,
+                                     PEND.name))
+    opt, prec = variant.split()
+    flags = [*HOST_FLAGS, opt] + ([f"-D{P.name.upper()}_USE_FLOAT"] if prec == "float" else [])
+    stack, path, bound, _ = _measured_stack(P, flags, tmp_path)
+    terms = emit_c.step_stack(P)
+    real = 4 if prec == "float" else 8
+    assert bound == terms["reals"] * real + terms["frames"] * terms["words"] * 8
+    assert stack <= bound, (stack, bound, path)
+    assert f"{P.name}_box_segment_tangent" in path or opt == "-O2"
