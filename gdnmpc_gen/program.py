@@ -346,10 +346,10 @@ def newton_kernels(model: Model, tr: pmp_mod.Tracking, coefs: Coefficients | Non
 
     out = (start, uref, residual, jacobian)
     if multiple and not hard:
-        b = Builder({})
+        b = Builder({}, coefficients=qf)  # (a Q_f of runtime parameters reads theta)
         out += (_kernel("newton_qf", "Q_f, row-major (NX, NX): the multiple-shooting sweep's terminal relation "
                         "dlam(T) = Q_f dx(T) - res.", [], b,
-                        [(NN("qf", (n * n,)), [ir.Const(float(Qf[i, j])) for i in range(n) for j in range(n)])]),)
+                        [(NN("qf", (n * n,)), [b.operand(sp.sympify(Qf[i, j])) for i in range(n) for j in range(n)])]),)
     if model.limits is not None:
         b = Builder(_leaves(("x", tr.x), ("lam", tr.lam), ("uref", tr.u_ref)), coefficients=depends(tr.u_star))
         out += (_kernel("newton_control", "v = u_ref - R^-1 G~^T(x) lam: the unconstrained minimiser of the "
@@ -370,12 +370,12 @@ def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP, coefs: Coefficients | Non
     prim = newton_series_kernel(tr, model.series_order, coefs, limited=lim)
     plan = newton_plan(model, Ft, Gt, tr)
     # the Jacobian's sensitivities with their own series (one call per sub-interval); at a
-    # lower jacobian_order (an inexact Jacobian, never with limits: the loader's rule) of a
+    # lower jacobian_order (an inexact Jacobian; with limits box_segment calls both) of a
     # lower-order copy of the primal
     jo = plan.value("jacobian_order")
-    tang = ir.tangent(prim if jo == model.series_order else newton_series_kernel(tr, jo, coefs),
+    tang = ir.tangent(prim if jo == model.series_order else newton_series_kernel(tr, jo, coefs, limited=lim),
                       "newton_tangent", model.nx, fused=True)
     multiple = plan.value("shooting") == "multiple"
-    if multiple:  # the shooting reads the blocks at the sub-interval's end only
-        tang = ir.at_point(tang, plan.value("sub_interval"))
+    if multiple and not lim:  # the shooting reads the blocks at the sub-interval's end only (with the
+        tang = ir.at_point(tang, plan.value("sub_interval"))  # box: at each switch, box_segment)
     return (prim, tang) + newton_kernels(model, tr, coefs, multiple=multiple), plan

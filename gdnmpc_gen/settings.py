@@ -100,10 +100,6 @@ FACTS: dict[str, Fact] = {
                    _controller_is("algorithm", "newton")),
     "constraints": Fact("input limits", "constraints", lambda f: f["constraints"], {"required": ["constraints"]}),
     "runtime": Fact("runtime parameters", "parameters", lambda f: f["runtime"]),
-    "inexact_jacobian": Fact("an inexact Jacobian (jacobian_order {jacobian_order} below series.order "
-                             "{series_order})", "controller.jacobian_order",
-                             lambda f: 0 < f["jacobian_order"] < f["series_order"],
-                             doc="an inexact Jacobian (0 < jacobian_order < series.order)"),
     "multiple": Fact("shooting: multiple", "controller.shooting", lambda f: f["shooting"] == "multiple",
                      _controller_is("shooting", "multiple")),
     "may_pick_multiple": Fact("multiple shooting may be picked (shooting: multiple, or auto where nothing "
@@ -128,8 +124,6 @@ FACTS: dict[str, Fact] = {
 #: spec that forgot `algorithm: newton`, not one to run Algorithm 2 silently)
 _NEWTON = Rule("requires", "newton", message="{name} is read by algorithm newton only (algorithm is "
                "{algorithm}): set algorithm: newton, or leave it out")
-_MS = ("multiple shooting does not take {what} yet (key '{first}'): use shooting: single, or auto "
-       "(picks single here)")
 
 #: The controller settings, in header order. Adding one is a row here (and its use, in
 #: algorithms/ or plan.py): see docs/architecture.md.
@@ -161,11 +155,7 @@ CONTROLLER_SETTINGS = (
                 resolve="series.order (the exact Jacobian)",
                 rules=(_NEWTON,
                        Rule("requires", "jacobian_within_series",
-                            message="jacobian_order must be <= series.order ({series_order}), got {jacobian_order}"),
-                       Rule("conflicts", "constraints", when="inexact_jacobian",
-                            message="jacobian_order {jacobian_order} below series.order ({series_order}) is not "
-                            "built with input limits (the switched shooting map uses the fused tangent; "
-                            "docs/limits.md): leave it out (0) or set it to series.order"))),
+                            message="jacobian_order must be <= series.order ({series_order}), got {jacobian_order}"))),
     SettingSpec("jacobian_reuse", "choice", "on", "on: a Newton iteration first tries the chord step on the "
                 "Jacobian kept from the last full iteration (of this or an earlier sample), taken where it "
                 "halves |res|; off: every iteration evaluates the Jacobian", choices=("on", "off"),
@@ -175,11 +165,8 @@ CONTROLLER_SETTINGS = (
                 choices=("compact", "unrolled"), rules=(_NEWTON,)),
     SettingSpec("shooting", "choice", "auto", "single: Newton on lam0 | multiple: nodes (x_k, lam_k) with "
                 "a Riccati-type sweep", choices=("auto", "single", "multiple"), auto="auto",
-                resolve="multiple when the linearised growth exp(rho T) of the tangent block exceeds exp(10), "
-                "unless the spec has what multiple shooting does not take (then single, with a note)",
-                rules=(_NEWTON,
-                       Rule("conflicts", "constraints", when="multiple", message=_MS),
-                       Rule("conflicts", "runtime", when="multiple", message=_MS))),
+                resolve="multiple when the linearised growth exp(rho T) of the tangent block exceeds exp(10)",
+                rules=(_NEWTON,)),
     SettingSpec("nodes", "int", 0, "multiple-shooting nodes, a divisor of intervals", lo=0, hi=1000, auto=0,
                 resolve="the fewest dividing the sub-intervals with growth exp(rho h) <= 100 per node segment",
                 rules=(_NEWTON,

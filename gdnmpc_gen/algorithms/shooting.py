@@ -9,11 +9,13 @@ node, then a forward pass from dx_0 = 0: O(N NX^3), not a dense (2 NX N)^3 solve
 from __future__ import annotations
 
 from .. import ir
-from ..ir import (Assign, Axpy, Break, Call, Const, Copy, Dot, Field, Fill, Finite, Flag, GetRow, Horner,
-                   If, Less, Loop, MatMul, Not, Or, Invoke, Present, Procedure, PutRow, Return, Setting, Solve,
+from ..ir import (Assign, Axpy, Break, Call, Clamp, Const, Copy, Dot, Field, Fill, Finite, Flag, GetRow, Horner,
+                   If, Less, Loop, MatMul, Not, Or, Invoke, Present, Procedure, PutRow, Return, Row, Setting, Solve,
                    Transpose, Var)
-from .common import (M1, NU, NX, subroutine)
-from .newton import (COUNTERS, NEWTON_CODES, NORMAL, commit_step, jacobian_rows, low_jacobian, normal_procedure,
+from .common import (M1, NU, NX, limited, subroutine)
+from .limits import _free_and_bound, newton_box_start
+from .newton import (BOX, BOX_CONSTANTS, BOX_TANGENT, COUNTERS, NEWTON_CODES, NORMAL, _by_name, _fill_nodes,
+                     _limit_locals, box_procedure, commit_step, jacobian_rows, low_jacobian, normal_procedure,
                      reuses, segment)
 
 #: The sweep's scratch passed down from the step: its relations RM, rv, FM, fw ((N, NX^2)
@@ -37,7 +39,18 @@ def chord_args(program: ir.Program) -> tuple:
 #: TX, TL, the step dX, dL and SCRATCH. Scratch of one step, fully written before any
 #: read: on the stack they were most of it (docs/embedded.md). newton_solve, without a
 #: controller, keeps them as locals.
-WORK = ("X", "L", "BX", "BL", "TX", "TL", "dX", "dL") + SCRATCH + KEPT
+WORK = ("X", "L", "BX", "BL", "TX", "TL", "dX", "dL") + SCRATCH + KEPT + ("XR",)
+
+
+def scratch(program: ir.Program) -> tuple[str, ...]:
+    """SCRATCH of this program: with input limits the sweep carries the blocks through
+    box_segment_tangent, whose own frame holds the tangent series (no da, db here)."""
+    return tuple(n for n in SCRATCH if not (limited(program) and n in ("da", "db")))
+
+
+def work(program: ir.Program) -> tuple[str, ...]:
+    """WORK of this program (its scratch)."""
+    return tuple(n for n in WORK if n not in SCRATCH or n in scratch(program))
 
 
 def ms_state(program: ir.Program) -> tuple[Field, ...]:
@@ -51,7 +64,7 @@ def ms_workspace(program: ir.Program) -> tuple[Field, ...]:
     them as it was (docs/api.md)."""
     shape = {v.name: v.shape for v in ms_locals(program)}
     return tuple(Field(Var("work_" + n, shape[n], doc="workspace of one step (scratch, any value between steps)"))
-                 for n in WORK)
+                 for n in work(program))
 
 
 def _work(name: str) -> str:
@@ -63,22 +76,68 @@ def ms_locals(program: ir.Program) -> tuple[Var, ...]:
     n, nodes = program.nx, program.setting("nodes")
     n2 = n * n
     blocks = tuple(Var(name, (nodes, "NX")) for name in ("X", "L", "dX", "dL", "TX", "TL", "BX", "BL"))
+    blocks += (Var("XR", (program.setting("intervals") + 1, "NX")),)
     rel = (Var("RM", (nodes, n2)), Var("rv", (nodes, "NX")), Var("FM", (nodes, n2)), Var("fw", (nodes, "NX")),
            Var("WM", (nodes, n2)), Var("BM", (nodes, n2)), Var("jok", ()))
     mats = tuple(Var(name, (n2,)) for name in ("eye", "zero", "sxa", "sla", "sxb", "slb", "Am", "Bm", "Cm",
                                                 "Dm", "Pm", "Wm", "Ym", "Pk", "Fm", "jac", "A", "sx", "sl"))
     vecs = tuple(Var(name, NX) for name in ("xs", "ls", "zx", "zl", "zx1", "zl1", "ex", "el", "dxv", "dlv",
                                            "pv", "yv", "pk", "fv", "res", "g", "dlam", "dls", "mres",
-                                           "free", "dep", "nfree"))
+                                           "ind", "dep", "nind", "rs", "r_end"))
     mj = jacobian_rows(program)
     low = (Var("la", (mj, "NX")), Var("lb", (mj, "NX")), Var("lc", (mj, "NU"))) if low_jacobian(program) else ()
-    return blocks + rel + mats + vecs + low + (
+    # the box (docs/limits.md): box_segment's constants and the held input's locals
+    box = (Var("xs0", NX), Var("ls0", NX), Var("usum", NU), Var("length", ()),
+           *(v for v in _limit_locals(program) if v.name in ("u_lo", "u_hi", "pone", "mone", "vs", "vt", "free",
+                                                              "ubnd", "ih0", "il0"))) if limited(program) else ()
+    return blocks + rel + mats + vecs + low + box + (
         Var("a", ("M1", "NX")), Var("b", ("M1", "NX")), Var("cs", M1),
         Var("da", (n2,)), Var("db", (n2,)),   # the blocks at the sub-interval's end (ir.at_point)
-        Var("it", (), "long"), Var("nd", (), "int"), Var("ps", (), "int"), Var("blk", (), "int"),
+        Var("it", (), "long"), Var("nd", (), "int"), Var("kn", (), "int"), Var("gi", (), "int"), Var("ps", (), "int"), Var("blk", (), "int"),
         Var("seg", (), "int"), Var("ls_it", (), "int"), Var("st", (), "int"), Var("ok", (), "int"),
         Var("alpha", ()), Var("r2", ()), Var("r2t", ()), Var("d2", ()), Var("c2", ()), Var("lim", ()),
         Var("rbest", ()), Var("wd", ()))
+
+
+def sub_interval(program: ir.Program, r: str, uref: str, tangent: bool) -> tuple:
+    """One sub-interval from (xs, ls) with reference r: the series (algorithms.segment; with
+    the tangent, both seed blocks (sxa, sla), (sxb, slb)), or with input limits the switched
+    map of single shooting (box_segment: the series restarted at each switch of the active
+    set), once per seed block from the same start, one call site."""
+    if not limited(program):
+        if not tangent:
+            return tuple(segment(r, uref, False))
+        return tuple(segment(r, uref, True, low=low_jacobian(program), seeds=(("sxa", "sla"), ("sxb", "slb"))))
+    length = Assign("length", Setting("sub_interval"))
+    if not tangent:
+        return (length, Invoke(BOX, ("xs", "ls", r, uref, "length", *BOX_CONSTANTS, "usum")))
+    seeds = (("sxa", "sla"), ("sxb", "slb"))
+
+    def each(ops):
+        return (If(Less("blk", Const(1.0)), ops(*seeds[0]), ops(*seeds[1])),)
+    return (length, Copy("xs0", "xs"), Copy("ls0", "ls"), Loop("blk", Const(2.0), (
+        Copy("xs", "xs0"), Copy("ls", "ls0"),
+        *each(lambda sx, sl: (Copy("sx", sx), Copy("sl", sl))),
+        Invoke(BOX_TANGENT, ("xs", "ls", "sx", "sl", r, uref, "length", *BOX_CONSTANTS)),
+        *each(lambda sx, sl: (Copy(sx, "sx"), Copy(sl, "sl"))))))
+
+
+def box_start(program: ir.Program) -> tuple:
+    """The box's constants, once per procedure that shoots (nothing without limits)."""
+    return (*newton_box_start(program), Fill("usum")) if limited(program) else ()
+
+
+def pick(xr: str, node: str) -> tuple:
+    """rs = the reference of sub-interval seg of node `node`'s segment: the midpoint mean of
+    the sub-interval nodes node S + seg and node S + seg + 1 (S = segment_intervals), as
+    single shooting's preview form; the simple form passes x_ref at every node, whose mean
+    is x_ref exactly."""
+    return (Assign("gi", node, Setting("segment_intervals"), "seg"), Row("rs", xr, "gi", mean=True))
+
+
+def _end(xr: str) -> Row:
+    """r_end = the terminal condition's reference, the last sub-interval node."""
+    return Row("r_end", xr, Setting("intervals"))
 
 
 def ms_merit(X: str, L: str, r: str, uref: str, out: str, nodes: int) -> tuple:
@@ -92,9 +151,10 @@ def ms_merit(X: str, L: str, r: str, uref: str, out: str, nodes: int) -> tuple:
                 Axpy("dxv", "ex", Const(-1.0), "zx"), Axpy("dlv", "el", Const(-1.0), "zl"),
                 Dot(out, "dxv", "dxv", add=True), Dot(out, "dlv", "dlv", add=True))),
             Copy("xs", "zx"), Copy("ls", "zl"),
-            Invoke(MS_SHOOT, ("xs", "ls", r, uref)),
+            Invoke(MS_SHOOT, ("xs", "ls", r, uref, "nd")),
             Copy("ex", "xs"), Copy("el", "ls"))),
-        Call("newton_residual", ("ex", "el", r, "res")),
+        _end(r),
+        Call("newton_residual", ("ex", "el", "r_end", "res")),
         Dot(out, "res", "res", add=True),
     )
 
@@ -120,17 +180,17 @@ def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
     dfree, ddep = ("dlv", "dxv") if hard else ("dxv", "dlv")
     terminal = (Fill("Pm"),) if hard else (Call("newton_qf", ("Pm",)),)
     back = (
+        Assign("kn", "nd", Const(-1.0), Const(float(nodes - 1))),  # the node, from the last
         GetRow("zx", X, "nd", reverse=True), GetRow("zl", L, "nd", reverse=True),
         Copy("xs", "zx"), Copy("ls", "zl"),
         # the seeds (I, 0) and (0, I) written by the kernel of the constant blocks (no
         # copies of I and 0 kept over the sweep)
         Call("newton_start", ("sla", "sxa")), Call("newton_start", ("sxb", "slb")),
-        Loop("seg", Setting("segment_intervals"),
-             tuple(segment(r, uref, True, low=low_jacobian(program), seeds=(("sxa", "sla"), ("sxb", "slb"))))),
+        Loop("seg", Setting("segment_intervals"), (*pick(r, "kn"), *sub_interval(program, "rs", uref, True))),
         *(Transpose(dst, src, n) for dst, src in blocks),
         If(Less("nd", Const(1.0)), (
             # the last node: the terminal relation at T, d = 0 (z_N is phi_{N-1}(z_{N-1}))
-            Call("newton_residual", ("xs", "ls", r, "res")),
+            Call("newton_residual", ("xs", "ls", "r_end", "res")),
             Dot("r2", "res", "res", add=True),
             *terminal,
             Fill("pv"), Axpy("pv", "pv", Const(-1.0), "res"),
@@ -161,11 +221,13 @@ def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
     )
     first, forward = _ms_first_forward(program, Pk, Fm, jac, A)
     return (
+        *box_start(program),
         Assign("r2", Const(0.0)), Assign("jok", Const(0.0)),
         # set by the first (last-node) pass before any use; zeroed so no compiler has to see it
         Fill("Pm"), Fill("pv"), Fill("zx1"), Fill("zl1"),
         Fill("RM"), Fill("rv"), Fill("FM"), Fill("fw"), Fill("dX"), Fill("dL"),  # written row by row
         Fill("WM"), Fill("BM"),
+        _end(r),
         Loop("nd", Const(float(nodes)), back),
         If(Not(Finite(("RM", "rv", "FM", "fw"))), (Return(-2),)),
         Assign("jok", Const(1.0)),
@@ -184,11 +246,12 @@ def ms_chord(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
     dfree, ddep = ("dlv", "dxv") if hard else ("dxv", "dlv")
     terminal = (Fill("Pm"),) if hard else (Call("newton_qf", ("Pm",)),)
     back = (
+        Assign("kn", "nd", Const(-1.0), Const(float(nodes - 1))),  # the node, from the last
         GetRow("zx", X, "nd", reverse=True), GetRow("zl", L, "nd", reverse=True),
         Copy("xs", "zx"), Copy("ls", "zl"),
-        Invoke(MS_SHOOT, ("xs", "ls", r, uref)),
+        Invoke(MS_SHOOT, ("xs", "ls", r, uref, "kn")),
         If(Less("nd", Const(1.0)), (
-            Call("newton_residual", ("xs", "ls", r, "res")),
+            Call("newton_residual", ("xs", "ls", "r_end", "res")),
             Dot("r2", "res", "res", add=True),
             *terminal,
             Fill("pv"), Axpy("pv", "pv", Const(-1.0), "res"),
@@ -211,6 +274,7 @@ def ms_chord(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
     return (
         Assign("r2", Const(0.0)),
         Fill("Pm"), Fill("pv"), Fill("zx1"), Fill("zl1"), Fill("dX"), Fill("dL"),
+        _end(r),
         Loop("nd", Const(float(nodes)), back),
         If(Not(Finite(("rv", "fw"))), (Return(-2),)),
         *first,
@@ -237,18 +301,18 @@ def _ms_first_forward(program: ir.Program, Pk: str, Fm: str, jac: str, A: str) -
             Solve("dlam", jac, "mres", "st"),
             Dot("d2", "dlam", "dlam"), Dot("c2", "dls", "dls"),
             Assign("lim", "c2", Setting("step_ratio_limit")),
-            If(Or(Flag("st"), Less("lim", "d2")), (Copy("free", "dls"),), (Copy("free", "dlam"),)),
+            If(Or(Flag("st"), Less("lim", "d2")), (Copy("ind", "dls"),), (Copy("ind", "dlam"),)),
         )
     else:
-        first = (Fill("free"),)  # dx_0 = 0
+        first = (Fill("ind"),)  # dx_0 = 0
     forward = Loop("nd", Const(float(nodes)), (
         GetRow(Pk, "RM", "nd"), GetRow("pk", "rv", "nd"),
-        MatMul("dep", Pk, "free", n, add="pk"),
+        MatMul("dep", Pk, "ind", n, add="pk"),
         *((If(Less("nd", Const(1.0)), (Fill("dep"),)),) if hard else ()),
-        PutRow("dX", "dep" if hard else "free", "nd"), PutRow("dL", "free" if hard else "dep", "nd"),
+        PutRow("dX", "dep" if hard else "ind", "nd"), PutRow("dL", "ind" if hard else "dep", "nd"),
         GetRow(Fm, "FM", "nd"), GetRow("fv", "fw", "nd"),
-        MatMul("nfree", Fm, "free", n, add="fv"),
-        Copy("free", "nfree"),
+        MatMul("nind", Fm, "ind", n, add="fv"),
+        Copy("ind", "nind"),
     ))
     return first, forward
 
@@ -269,7 +333,7 @@ def ms_iteration(program: ir.Program, r: str, uref: str) -> tuple:
     # one call site of ms_sweep (and so one copy of its frame in the step's stack bound,
     # emit/c.step_stack): the second pass sweeps again from the best nodes, only where the
     # full step was refused and the best nodes are not these
-    sweep = (Invoke(MS_SWEEP, ("X", "L", r, uref, "dX", "dL", "r2", *SCRATCH, *KEPT), "st"),
+    sweep = (Invoke(MS_SWEEP, ("X", "L", r, uref, "dX", "dL", "r2", *scratch(program), *KEPT), "st"),
              If(Less("st", Const(0.0)), (Return("st"),)))
     merit = Invoke(MS_MERIT, ("TX", "TL", r, uref, "r2t"))
     # the chord step (jacobian_reuse): the step on the relations kept from the last full
@@ -337,40 +401,73 @@ def ms_cold_nodes(program: ir.Program, x0: str, lam: str, r: str, uref: str) -> 
         Copy("xs", x0), Copy("ls", lam), Fill("X"), Fill("L"),
         Loop("nd", Const(float(nodes)), (
             PutRow("X", "xs", "nd"), PutRow("L", "ls", "nd"),
-            Invoke(MS_SHOOT, ("xs", "ls", r, uref)))),
+            Invoke(MS_SHOOT, ("xs", "ls", r, uref, "nd")))),
         If(Not(Finite(("X", "L"))), (
             Loop("nd", Const(float(nodes)), (PutRow("X", x0, "nd"), PutRow("L", lam, "nd"))),)),
     )
 
 
-def ms_step(program: ir.Program) -> Procedure:
+def _held_input(program: ir.Program) -> tuple:
+    """u_new, the mean over [0, Ts] of the solution's u from (x_meas, cur) with node 0's
+    first reference rs, and coef, u's series from t = 0. With the box as single shooting's
+    newton_input: the mean piece by piece over the switches (box_segment over Ts), clamped
+    against rounding; coef the first piece's series."""
+    if not limited(program):
+        return (Call("newton_series", ("x_meas", "cur", "rs", "c.u_ref", "a", "b", "coef")),
+                Horner("u_new", "coef", Setting("sample_time"), mean=True))
+    return (*box_start(program),
+            Copy("xs", "x_meas"), Copy("ls", "cur"), Assign("length", Setting("sample_time")),
+            Invoke(BOX, ("xs", "ls", "rs", "c.u_ref", "length", *BOX_CONSTANTS, "usum")),
+            Fill("u_new"), Axpy("u_new", "u_new", Const(1.0 / program.setting("sample_time")), "usum"),
+            Clamp("u_new", "u_lo", "u_hi"),
+            Call("newton_control", ("x_meas", "cur", "c.u_ref", "vt")), *_free_and_bound("vt"),
+            _by_name(program, "newton_series", {"x0": "x_meas", "lam0": "cur", "r": "rs", "uref": "c.u_ref",
+                                                 "free": "free", "ubnd": "ubnd", "a": "a", "b": "b", "c": "coef",
+                                                 "v": "vs"}))
+
+
+def _shifted(program: ir.Program) -> tuple:
+    """(xs, ls) = the node (zx, zl) carried over Ts (the warm start), with the reference rs;
+    with the box over its switches."""
+    if not limited(program):
+        return (Call("newton_series", ("zx", "zl", "rs", "c.u_ref", "a", "b", "cs")),
+                Horner("xs", "a", Setting("sample_time")), Horner("ls", "b", Setting("sample_time")))
+    return (Copy("xs", "zx"), Copy("ls", "zl"), Assign("length", Setting("sample_time")),
+            Invoke(BOX, ("xs", "ls", "rs", "c.u_ref", "length", *BOX_CONSTANTS, "usum")))
+
+
+def ms_step(program: ir.Program, preview: bool = False) -> Procedure:
+    """controller_step (the simple form: x_ref at every sub-interval node, in the workspace's
+    XR) or controller_step_preview (x_ref the (INTERVALS + 1, NX) nodes), one body."""
     nodes = program.setting("nodes")
     w = _work
+    xr = "x_ref" if preview else w("XR")
     body = (
+        *(() if preview else _fill_nodes(program, "x_ref", w("XR"))),
         If(Flag("c.started"), (
             # warm start: every node shifted by Ts along its own segment; x_0 measured
             Copy(w("X"), "c.node_x"), Copy(w("L"), "c.node_lam"),
             Assign("nd", Const(0.0)), PutRow(w("X"), "x_meas", "nd"),
             Assign("nit", Setting("newton_iterations")),
         ), (
-            Invoke(MS_COLD, ("x_meas", "c.lam_next", "x_ref", "c.u_ref", w("X"), w("L"))),
+            Invoke(MS_COLD, ("x_meas", "c.lam_next", xr, "c.u_ref", w("X"), w("L"))),
             Assign("nit", Setting("first_iterations")),
         )),
         Assign("r2", Const(0.0)), Assign("rbest", Const(0.0)), Assign("wd", Const(1.0)),
         Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
         Assign("reuse", Const(1.0 if reuses(program) else 0.0)),
         Copy(w("BX"), w("X")), Copy(w("BL"), w("L")),
-        *_ms_iterations("nit", "x_ref", "c.u_ref", w),
+        *_ms_iterations(program, "nit", xr, "c.u_ref", w),
         *ms_best(w),
         Assign("nd", Const(0.0)),
         GetRow("cur", w("L"), "nd"),
-        Call("newton_series", ("x_meas", "cur", "x_ref", "c.u_ref", "a", "b", "coef")),
-        Horner("u_new", "coef", Setting("sample_time"), mean=True),
+        Assign("seg", Const(0.0)), *pick(xr, "nd"),
+        *_held_input(program),
         Fill(w("TX")), Fill(w("TL")),
         Loop("nd", Const(float(nodes)), (
             GetRow("zx", w("X"), "nd"), GetRow("zl", w("L"), "nd"),
-            Call("newton_series", ("zx", "zl", "x_ref", "c.u_ref", "a", "b", "cs")),
-            Horner("xs", "a", Setting("sample_time")), Horner("ls", "b", Setting("sample_time")),
+            *pick(xr, "nd"),   # (seg = 0: the segment's first sub-interval)
+            *_shifted(program),
             PutRow(w("TX"), "xs", "nd"), PutRow(w("TL"), "ls", "nd"))),
         Assign("nd", Const(0.0)),
         GetRow("next", w("TL"), "nd"),
@@ -382,30 +479,39 @@ def ms_step(program: ir.Program) -> Procedure:
         *commit_step(),
     )
     s = ir.Scope(ms_pool(program))
-    s.arg("x_meas", NX), s.arg("x_ref", NX), s.arg("u", NU, "out")
-    return s.procedure(
-        "controller_step", "One sample of algorithm newton by multiple shooting: newton_iterations "
-        "structured Newton steps on the node values of the tracking TPBVP from x_meas to the target "
-        "x_ref, warm-started from the nodes shifted by Ts; returns the mean over the next Ts of the "
-        "solution's input.",
-        body, state="write", codes=NEWTON_CODES)
+    s.arg("x_meas", NX), s.arg("x_ref", (program.setting("intervals") + 1, "NX") if preview else NX)
+    s.arg("u", NU, "out")
+    if preview:
+        name, doc = "controller_step_preview", (
+            "One sample of algorithm newton by multiple shooting, the preview form: as controller_step, "
+            "with x_ref the reference at the INTERVALS + 1 sub-interval nodes t + j HORIZON / INTERVALS "
+            "(row j); sub-interval k's running cost tracks the mean of nodes k and k + 1, the terminal "
+            "condition node INTERVALS.")
+    else:
+        name, doc = "controller_step", (
+            "One sample of algorithm newton by multiple shooting: newton_iterations structured Newton "
+            "steps on the node values of the tracking TPBVP from x_meas to the target x_ref, "
+            "warm-started from the nodes shifted by Ts; returns the mean over the next Ts of the "
+            "solution's input.")
+    return s.procedure(name, doc, body, state="write", codes=NEWTON_CODES)
 
 
-def ms_solve(program: ir.Program) -> Procedure:
-    nodes = program.setting("nodes")
+def ms_solve(program: ir.Program, preview: bool = False) -> Procedure:
+    xr = "x_ref" if preview else "XR"
     body = (
         If(Less("iterations", Const(0.0)), (Return(-1),)),
         If(Present("lam_start"), (Copy("cur", "lam_start"),), (Fill("cur"),)),
-        Invoke(MS_COLD, ("x0", "cur", "x_ref", "u_ref", "X", "L")),
+        *(() if preview else _fill_nodes(program, "x_ref", "XR")),
+        Invoke(MS_COLD, ("x0", "cur", xr, "u_ref", "X", "L")),
         Assign("r2", Const(0.0)), Assign("rbest", Const(0.0)), Assign("wd", Const(1.0)),
         Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
         Copy("BX", "X"), Copy("BL", "L"),
         # ms_iterate's scratch (the controller's workspace in the step), written before read
-        *(Fill(n) for n in ("TX", "TL", "dX", "dL", *SCRATCH, "WM", "BM")),
+        *(Fill(n) for n in ("TX", "TL", "dX", "dL", *scratch(program), "WM", "BM")),
         Assign("jok", Const(0.0)), Assign("reuse", Const(0.0)),  # newton_solve: Newton's own steps
-        *_ms_iterations("iterations", "x_ref", "u_ref"),
+        *_ms_iterations(program, "iterations", xr, "u_ref"),
         *ms_best(),
-        Invoke(MS_MERIT, ("X", "L", "x_ref", "u_ref", "r2")),
+        Invoke(MS_MERIT, ("X", "L", xr, "u_ref", "r2")),
         Assign("nd", Const(0.0)),
         GetRow("cur", "L", "nd"),
         If(Not(Finite(("cur", "r2"))), (Return(-2),)),
@@ -414,15 +520,18 @@ def ms_solve(program: ir.Program) -> Procedure:
         Return(0),
     )
     s = ir.Scope(ms_pool(program))
-    s.arg("x0", NX), s.arg("x_ref", NX), s.arg("u_ref", NU)
+    s.arg("x0", NX), s.arg("x_ref", (program.setting("intervals") + 1, "NX") if preview else NX), s.arg("u_ref", NU)
     s.arg("lam_start", NX, optional=True), s.arg("iterations", (), dtype="long")
     s.arg("lam", NX, "out"), s.arg("residual", (), "out")
-    return s.procedure(
-        "newton_solve", "The tracking TPBVP from x0 to x_ref over the horizon by multiple shooting: "
-        "nodes from a forward integration from lam_start (zeros if NULL), then `iterations` structured "
-        "Newton steps; lam the solution's lam0, *residual the merit (every continuity defect and the "
-        "terminal residual, squared) at the nodes.",
-        body, codes=((-1, "bad input"), (-2, "non-finite result"), (-3, "singular Newton system")))
+    doc = ("The tracking TPBVP from x0 to x_ref over the horizon by multiple shooting: "
+           "nodes from a forward integration from lam_start (zeros if NULL), then `iterations` structured "
+           "Newton steps; lam the solution's lam0, *residual the merit (every continuity defect and the "
+           "terminal residual, squared) at the nodes.")
+    if preview:
+        doc += (" Preview form: x_ref the reference at the INTERVALS + 1 sub-interval nodes "
+                "(as controller_step_preview).")
+    return s.procedure("newton_solve_preview" if preview else "newton_solve", doc, body,
+                       codes=((-1, "bad input"), (-2, "non-finite result"), (-3, "singular Newton system")))
 
 
 MS_SHOOT, MS_MERIT, MS_SWEEP, MS_ITERATE, MS_COLD = "ms_shoot", "ms_merit", "ms_sweep", "ms_iterate", "ms_cold"
@@ -435,10 +544,10 @@ def ms_pool(program: ir.Program) -> tuple[Var, ...]:
                                  Var("nit", (), "long"), Var("tol2", ()), *COUNTERS, Var("code", (), "int"))
 
 
-def _ms_iterations(count: str, r: str, uref: str, w=str) -> tuple:
+def _ms_iterations(program: ir.Program, count: str, r: str, uref: str, w=str) -> tuple:
     return (Loop("it", count, (
         Invoke(MS_ITERATE, (w("X"), w("L"), w("BX"), w("BL"), "rbest", "wd", "r2", "it", r, uref, "nits", "nls",
-                            *map(w, ("TX", "TL", "dX", "dL", *SCRATCH, *KEPT)), "reuse"), "code"),
+                            *map(w, ("TX", "TL", "dX", "dL", *scratch(program), *KEPT)), "reuse"), "code"),
         If(Less("code", Const(0.0)), (Return("code"),)),
         If(Flag("code"), (Break(),)))),)
 
@@ -448,34 +557,39 @@ def ms_subroutines(program: ir.Program) -> tuple[Procedure, ...]:
     nodes = program.setting("nodes")
     pool = ms_pool(program)
     blk = (nodes, "NX")
-    ref = [(Var("r", NX), "in"), (Var("uref", NU), "in")]
-    shoot = subroutine(MS_SHOOT, "(xs, ls) carried over one node segment (segment_intervals sub-intervals).",
-                       [(Var("xs", NX), "inout"), (Var("ls", NX), "inout"), *ref],
-                       (Loop("seg", Setting("segment_intervals"), tuple(segment("r", "uref", False))), Return(0)), pool)
+    ref = [(Var("xr", (program.setting("intervals") + 1, "NX")), "in"), (Var("uref", NU), "in")]
+    shoot = subroutine(MS_SHOOT, "(xs, ls) carried over the segment of node kn (segment_intervals "
+                       "sub-intervals; the reference xr at the sub-interval nodes).",
+                       [(Var("xs", NX), "inout"), (Var("ls", NX), "inout"), *ref, (Var("kn", (), "int"), "in")],
+                       (*box_start(program),
+                        Loop("seg", Setting("segment_intervals"), (*pick("xr", "kn"),
+                                                                   *sub_interval(program, "rs", "uref", False))),
+                        Return(0)), pool)
     merit = subroutine(MS_MERIT, ms_merit.__doc__, [(Var("X", blk), "in"), (Var("L", blk), "in"), *ref,
                                                     (Var("r2", ()), "out")],
-                       (*ms_merit("X", "L", "r", "uref", "r2", nodes), Return(0)), pool)
+                       (*ms_merit("X", "L", "xr", "uref", "r2", nodes), Return(0)), pool)
     shape = {v.name: v.shape for v in pool}
-    scratch = [(Var(n, shape[n]), "inout") for n in SCRATCH]
+    scratch_args = [(Var(n, shape[n]), "inout") for n in scratch(program)]
     kept = [(Var(n, shape[n]), "inout") for n in KEPT]
     sweep = subroutine(MS_SWEEP, ms_sweep.__doc__, [(Var("X", blk), "in"), (Var("L", blk), "in"), *ref,
                                                     (Var("dX", blk), "out"), (Var("dL", blk), "out"),
-                                                    (Var("r2", ()), "out"), *scratch, *kept],
-                       (*ms_sweep(program, "X", "L", "r", "uref"), Return(0)), pool)
+                                                    (Var("r2", ()), "out"), *scratch_args, *kept],
+                       (*ms_sweep(program, "X", "L", "xr", "uref"), Return(0)), pool)
     chord = subroutine(MS_CHORD, ms_chord.__doc__, [(Var("X", blk), "in"), (Var("L", blk), "in"), *ref,
                                                     (Var("dX", blk), "out"), (Var("dL", blk), "out"),
                                                     (Var("r2", ()), "out"),
                                                     *((Var(n, shape[n]), "inout") for n in chord_args(program))],
-                       (*ms_chord(program, "X", "L", "r", "uref"), Return(0)), pool)
+                       (*ms_chord(program, "X", "L", "xr", "uref"), Return(0)), pool)
     iterate = subroutine(MS_ITERATE, ms_iteration.__doc__, [
         (Var("X", blk), "inout"), (Var("L", blk), "inout"), (Var("BX", blk), "inout"), (Var("BL", blk), "inout"),
         (Var("rbest", ()), "inout"), (Var("wd", ()), "inout"), (Var("r2", ()), "out"), (Var("it", (), "long"), "in"),
         *ref, (Var("nits", (), "int"), "inout"), (Var("nls", (), "int"), "inout"),
-        *((Var(n, blk), "inout") for n in ("TX", "TL", "dX", "dL")), *scratch, *kept,
+        *((Var(n, blk), "inout") for n in ("TX", "TL", "dX", "dL")), *scratch_args, *kept,
         (Var("reuse", (), "int"), "in")],
-        ms_iteration(program, "r", "uref"), pool)
+        ms_iteration(program, "xr", "uref"), pool)
     cold = subroutine(MS_COLD, ms_cold_nodes.__doc__, [(Var("x0", NX), "in"), (Var("lam", NX), "in"), *ref,
                                                       (Var("X", blk), "out"), (Var("L", blk), "out")],
-                      (*ms_cold_nodes(program, "x0", "lam", "r", "uref"), Return(0)), pool)
+                      (*ms_cold_nodes(program, "x0", "lam", "xr", "uref"), Return(0)), pool)
     hard = program.setting("terminal") == "hard"  # (the weight terminal's sweep needs no normal equations)
-    return (shoot, merit) + ((normal_procedure(program),) if hard else ()) + (sweep, chord, iterate, cold)
+    box = (box_procedure(program, False), box_procedure(program, True)) if limited(program) else ()
+    return box + (shoot, merit) + ((normal_procedure(program),) if hard else ()) + (sweep, chord, iterate, cold)
