@@ -126,8 +126,8 @@ def _kind(key: spec.Key) -> dict[str, Any]:
                                     {"enum": ["inf", "-inf", "+inf"]}]}}
     if k == "boolean":
         return {"type": "boolean"}
-    if k == "choice":
-        return {"enum": list(key.choices)}
+    if k == "choice":   # a bare on/off is a YAML 1.1 boolean, which the loader takes
+        return {"enum": list(key.choices) + ([True, False] if set(key.choices) == {"on", "off"} else [])}
     if k == "tolerances":
         return {"type": "object", "propertyNames": {"enum": list(key.choices)},
                 "additionalProperties": {"$ref": "#/$defs/positive"}}

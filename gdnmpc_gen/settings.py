@@ -167,12 +167,13 @@ CONTROLLER_SETTINGS = (
                             "built with input limits (the switched shooting map uses the fused tangent; "
                             "docs/limits.md): leave it out (0) or set it to series.order"))),
     SettingSpec("jacobian_reuse", "choice", "on", "on: a Newton iteration first tries the chord step on the "
-                "Jacobian kept from the last full iteration (of this or an earlier sample), taken where it "
-                "halves |res|; off: every iteration evaluates the Jacobian", choices=("on", "off"),
+                "Jacobian kept from the last full iteration (of this or an earlier sample), taken only where it "
+                "ends as converged as a Newton step would; off: every iteration evaluates the Jacobian", choices=("on", "off"),
                 rules=(_NEWTON,)),
-    SettingSpec("series_form", "choice", "compact", "compact: the C series kernels loop over the order | "
+    SettingSpec("series_form", "choice", "auto", "auto: the primal series kernels written out per order up "
+                "to 2000 Cauchy terms, the tangents looped | compact: the C series kernels loop over the order | "
                 "unrolled: written out per order (fewer instructions, code O(M^2) terms)",
-                choices=("compact", "unrolled"), rules=(_NEWTON,)),
+                choices=("auto", "compact", "unrolled"), rules=(_NEWTON,)),
     SettingSpec("shooting", "choice", "auto", "single: Newton on lam0 | multiple: nodes (x_k, lam_k) with "
                 "a Riccati-type sweep", choices=("auto", "single", "multiple"), auto="auto",
                 resolve="multiple when the linearised growth exp(rho T) of the tangent block exceeds exp(10), "

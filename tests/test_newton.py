@@ -247,6 +247,36 @@ def test_unrolled_series_form_is_the_compact_form_to_the_bit(tmp_path):
         x /= np.linalg.norm(x)
 
 
+def test_auto_series_form_unrolls_the_primal_only_and_is_the_compact_form_to_the_bit(tmp_path):
+    """controller.series_form: auto (the default) writes out the primal series kernels (what
+    the chord step runs) and keeps the tangent's loop: the same sums in the same order, so
+    the C controllers agree with the compact form bit for bit."""
+    from gdnmpc_gen.emit import c as emit_c
+    keys = {"horizon": 0.02, "terminal": "weight"}
+    _, Pc = build(QUAD, series_form="compact", **keys)
+    _, Pa = build(QUAD, **keys)
+    assert Pa.setting("series_form") == "auto"
+    printer = emit_c.CPrinter(Pa)
+    forms = {k.name: printer.series_function_form(k) for k in (Pa.kernel("newton_series"), Pa.kernel("newton_tangent"))}
+    assert forms == {"newton_series": "unrolled", "newton_tangent": "compact"}
+    # the primal's terms by hand: 1 + 2 + ... + (M + 1) per product, within the auto bound
+    k = Pa.kernel("newton_series")
+    assert printer.series_terms(k) <= emit_c.AUTO_UNROLL_TERMS
+    (tmp_path / "c").mkdir()
+    (tmp_path / "a").mkdir()
+    cc, _ = _cmodule(Pc, tmp_path / "c")
+    ca, _ = _cmodule(Pa, tmp_path / "a")
+    a, b = cc.controller(), ca.controller()
+    assert cc.controller_init(a) == 0 and ca.controller_init(b) == 0
+    x, r = np.array([1.0, 0.0, 0.0, 0.0]), np.array([np.cos(0.2), np.sin(0.2), 0.0, 0.0])
+    for _ in range(10):
+        ra, ua = cc.controller_step(a, x, r)
+        rb, ub = ca.controller_step(b, x, r)
+        assert ra == rb == 0 and np.array_equal(ua, ub) and bytes(a) == bytes(b)
+        x = x + 0.001 * 0.5 * np.array([-x[1:] @ ua, x[0] * ua[0], x[0] * ua[1], x[0] * ua[2]])
+        x /= np.linalg.norm(x)
+
+
 def test_jacobian_order_above_the_series_order_is_refused():
     from gdnmpc_gen.errors import SpecError
     with pytest.raises(SpecError, match="jacobian_order must be <= series.order"):

@@ -56,7 +56,8 @@ BROKEN = {
          "them (key 'controller.intervals'): give one of the two"),
 }
 NEWTON_VALUES = {"horizon": "1.0", "newton_iterations": "2", "intervals": "10", "terminal": "hard",
-                 "jacobian_order": "6", "series_form": "unrolled", "shooting": "single", "nodes": "2",
+                 "jacobian_order": "6", "jacobian_reuse": "off", "series_form": "unrolled", "shooting": "single",
+                 "nodes": "2",
                  "residual_tolerance": "0.1", "series_tolerance": "1.0e-6"}
 for _key, _value in NEWTON_VALUES.items():   # every newton-only row: requires algorithm newton
     BROKEN[(_key, "requires", "newton", "given")] = (
@@ -119,8 +120,9 @@ def test_violations_is_the_pure_pass_the_loader_runs():
 
 
 def test_newton_settings_are_the_rows_that_require_newton():
-    assert settings.NEWTON_SETTINGS[:9] == ("horizon", "newton_iterations", "intervals", "terminal",
-                                            "jacobian_order", "series_form", "shooting", "nodes", "residual_tolerance")
+    assert settings.NEWTON_SETTINGS[:10] == ("horizon", "newton_iterations", "intervals", "terminal",
+                                             "jacobian_order", "jacobian_reuse", "series_form", "shooting", "nodes",
+                                             "residual_tolerance")
     assert settings.SETTING["sample_time"].algorithms == settings.ALGORITHMS
     assert [s.key for s in settings.CONTROLLER_SETTINGS[:5]] == ["sample_time", "step_size", "tolerance",
                                                                 "max_iterations", "algorithm"]

@@ -36,6 +36,15 @@ from .proc import walk
 #: tangent would be ~100 KB of straight-line code, past the instruction cache). Opt-in:
 #: the unrolled pendulum_newton tangent (1170 terms) is 34 KB of Thumb-2 against ~4 KB.
 UNROLL_TERMS = 4000
+#: `series_form: auto` (the default): a series kernel without tangent directions (the
+#: primal series, what the chord step of jacobian_reuse runs twice per horizon) with at most
+#: this many terms is unrolled, every other kernel stays compact. Measured (issue 18,
+#: docs/newton.md): the quaternion's chord step 4.96 -> ~2.5 us; the C grows by about
+#: 25 bytes a term, so a few dozen KB at most.
+AUTO_UNROLL_TERMS = 2000
+#: `series_form: unrolled`: a primal kernel with at most this many terms is unrolled (the
+#: hexacopter's, 4312 terms: 924 -> 504 us per step at K = 100; ~240 KB more C)
+PRIMAL_UNROLL_TERMS = 6000
 
 #: A straight-line kernel's output with at least this many stored zeros (and zeros for
 #: at least half its entries) is zeroed by a loop before its other entries are stored.
@@ -304,7 +313,9 @@ class CPrinter(SeriesStatements):
         for k in kernels:
             if self.series_function_form(k) != "compact":
                 continue
-            for st in sum(series_live(k), []):
+            # a shared primal phase is its rows function's (which may be unrolled)
+            phases = series_live(k)[1:] if self.shared_primal(k) is not None else series_live(k)
+            for st in sum(phases, []):
                 if isinstance(st, ir.Mul) and not series_scaling(k, st):
                     forms.add("square" if st.a == st.b else "mul")
         out = []
@@ -459,9 +470,16 @@ class CPrinter(SeriesStatements):
         return lines
 
     def series_function_form(self, k: ir.SeriesKernel) -> str:
-        """`controller.series_form: unrolled` (newton): the unrolled form up to UNROLL_TERMS."""
+        """`controller.series_form` (newton): unrolled, every kernel up to UNROLL_TERMS and a
+        primal one up to PRIMAL_UNROLL_TERMS; auto, a primal kernel up to AUTO_UNROLL_TERMS;
+        compact (and every other algorithm), none."""
         form = dict(self.program.settings).get("series_form", "compact")
-        return "unrolled" if form == "unrolled" and self.series_terms(k) <= UNROLL_TERMS else "compact"
+        terms = self.series_terms(k)
+        if form == "unrolled":
+            return "unrolled" if terms <= (UNROLL_TERMS if k.dirs else PRIMAL_UNROLL_TERMS) else "compact"
+        if form == "auto":
+            return "unrolled" if not k.dirs and terms <= AUTO_UNROLL_TERMS else "compact"
+        return "compact"
 
     def series_function(self, k: ir.SeriesKernel) -> str:
         if self.series_function_form(k) == "unrolled":

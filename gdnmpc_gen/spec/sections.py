@@ -111,6 +111,8 @@ def _controller(ctx: _Ctx, top: dict, co: dict, params: dict, order: int, limits
             values[st.key] = _integer(ctx, node, key, st.lo, st.hi, st.key)
         else:
             v = ctx.scalar(node, key)
+            if isinstance(v, bool) and set(st.choices) == {"on", "off"}:
+                v = "on" if v else "off"  # YAML 1.1 reads a bare on/off as a boolean
             if v not in st.choices:
                 raise ctx.error(key, node, f"{st.key} must be one of {', '.join(st.choices)}, got {v!r}")
             values[st.key] = v
