@@ -29,8 +29,9 @@ class Builder:
     """
 
     def __init__(self, leaves: dict[sp.Symbol, ir.Operand], *, series: bool = False,
-                 coefficients=None):
+                 coefficients=None, functions: bool = True):
         self.leaves = dict(leaves)
+        self.functions = functions  # False: + - * / and integer powers only (set_parameters, no libm)
         self.series = series
         self.coefficients = coefficients  # a Coefficients (program.py): runtime-parameter slots
         self.stmts: list[ir.Stmt] = []
@@ -92,6 +93,8 @@ class Builder:
     def func(self, kind: str, args: tuple, c: float = 0.0, aux: bool = False) -> tuple[ir.Operand, ...]:
         """A function statement (hash-consed): its value, and its companion with ``aux``."""
         key = ("func", kind, c) + tuple(args)
+        if not self.functions and kind != "div":
+            raise DerivationError(f"{kind} is an elementary function (libm)")
         if key not in self._products:
             dst = self._new()
             second = self._new() if aux else None

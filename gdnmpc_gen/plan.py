@@ -61,7 +61,7 @@ RESIDUAL_TOLERANCE = 1e-2
 #: header prints `<NAME>_<KEY>`, the Python module `<KEY>`
 TUNING = (("step_ratio_limit", algorithms.STEP_RATIO_LIMIT), ("sufficient_decrease", algorithms.SUFFICIENT_DECREASE),
           ("backtrack", algorithms.BACKTRACK), ("converged_merit", algorithms.CONVERGED_MERIT),
-)
+          ("chord_ratio", algorithms.CHORD_RATIO), ("chord_floor", algorithms.CHORD_FLOOR))
 
 
 class ShootingNote(UserWarning):
@@ -272,9 +272,6 @@ def newton_plan(model: Model, Ft=None, Gt=None, tr: pmp_mod.Tracking | None = No
         out += (("switches", p_), ("pieces", p_ + 1), ("switch_samples", SWITCH_SAMPLES),
                 ("switch_bisections", SWITCH_BISECTIONS))
     out += TUNING
-    # the chord step's bar (jacobian_reuse), squared: of the residual's unit scale, so that
-    # residual_tolerance decides the code only, never the iterate
-    out += (("chord_merit", (algorithms.CHORD_FLOOR * RESIDUAL_TOLERANCE * residual_scale(model)) ** 2),)
     if shooting == "multiple":
         out += (("watchdog", algorithms.WATCHDOG),)
     return Plan(rate=rate, choices=tuple(choices), settings=out)

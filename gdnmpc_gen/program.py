@@ -209,7 +209,7 @@ def parameter_kernel(model: Model, coefs: Coefficients, p: pmp_mod.PMP) -> ir.Ke
     run by set_parameters and controller_init, never by a step."""
     from .errors import SpecError
     syms = [sym for _, sym, _ in model.runtime]
-    b = Builder({sym: ir.Elem("p", i) for i, sym in enumerate(syms)})
+    b = Builder({sym: ir.Elem("p", i) for i, sym in enumerate(syms)}, functions=False)
     m = model.nu
     try:
         theta = [b.operand(c) for c in coefs.slots]

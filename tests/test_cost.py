@@ -74,9 +74,14 @@ def test_pendulum_newton_bound_by_hand():
     trial = 2 * n + merit + 1              # lam + dlam, its merit, r2 * sufficient_decrease
     iteration = (tangent + f("newton_residual") + 2 * n + f("newton_jacobian") + normal + 2 * n
                  + 2 * solve2 + 2 * (2 * n) + 1 + trial + P.setting("line_search_steps") * trial)
+    # the chord step first (jacobian_reuse; its worst case is a refused one, then the full
+    # iteration): the primal shooting and its residual, the normal equations and both
+    # eliminations on the kept J, the plain step's length test, and the trial (r2 x chord_ratio)
+    chord = shoot + f("newton_residual") + 2 * n + normal + 2 * n + 2 * solve2 + 2 * (2 * n) + 1 + trial
+    iteration += chord
     rest = 3 * M1 * m + 1                  # the mean input; residual_tolerance squared
     sf = cost.step_flops(P)
-    assert sf.warm == P.setting("newton_iterations") * iteration + rest == 282129
+    assert sf.warm == P.setting("newton_iterations") * iteration + rest == 298388
     assert sf.cold == P.setting("first_iterations") * iteration + rest
     assert sf.max == sf.cold
 

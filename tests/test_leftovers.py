@@ -126,7 +126,10 @@ def test_a_huge_finite_measurement_never_gives_a_non_finite_output(kind, tmp_pat
             x[i] = big
             c = lib.controller()
             assert lib.controller_init(c) == 0 and lib.controller_step(c, xbar, xref)[0] == 0
-            saved, lam_before = bytes(c), np.array(c.lam[:])
+            # the workspace (work_ fields, last: the kept Jacobian of jacobian_reuse) aside
+            end = min((getattr(type(c), f).offset for f, _ in c._fields_ if f.startswith("work_")),
+                      default=len(bytes(c)))
+            saved, lam_before = bytes(c)[:end], np.array(c.lam[:])
             rc, u = lib.controller_step(c, x, xref)
             codes["c"].append(rc)
             if rc == 0:
@@ -136,7 +139,7 @@ def test_a_huge_finite_measurement_never_gives_a_non_finite_output(kind, tmp_pat
                     want = py.control(x, lam_before + py.STEP_SIZE * py.descent(xbar, x, xref))
                     np.testing.assert_allclose(u, want, rtol=1e-13, atol=0)
             else:
-                assert rc == -2 and bytes(c) == saved, (big, i, rc)
+                assert rc == -2 and bytes(c)[:end] == saved, (big, i, rc)
             ctl = py.Controller()
             ctl.step(xbar, xref)
             before = {k: np.array(v, copy=True) for k, v in vars(ctl).items()}
@@ -152,6 +155,7 @@ def test_a_huge_finite_measurement_never_gives_a_non_finite_output(kind, tmp_pat
                 except ValueError:
                     codes["py"].append(-2)
                     for k, v in before.items():
-                        np.testing.assert_array_equal(getattr(ctl, k), v)
+                        if not k.startswith("work_"):   # the workspace aside, as in C
+                            np.testing.assert_array_equal(getattr(ctl, k), v)
     assert codes["c"] == codes["py"]
     assert -2 in codes["c"]  # an overflow is reached and refused, for every algorithm

@@ -139,11 +139,13 @@ def test_single_shooting_c_has_each_algorithm_once(spec):
         assert _definitions(src, p, fn) == 1, fn
     assert src.count(ELIMINATION) == 1
     # the call sites: the iteration from the step and the solve, the tangent shooting from
-    # the iteration, the merit from the plain step's check, the line search and the solve's end
+    # the iteration, the merit from the chord step's check (jacobian_reuse), the plain step's
+    # check, the line search and the solve's end; the eliminations: two in the chord step
+    # (the damped and the plain step on the kept J), two in the full iteration
     assert _calls(src, p, "newton_iterate") == 2
     assert _calls(src, p, "shoot_tangent") == 1
-    assert _calls(src, p, "newton_merit") == 3
-    assert _calls(src, p, "solve") == 2
+    assert _calls(src, p, "newton_merit") == 4
+    assert _calls(src, p, "solve") == 4
     assert _calls(src, p, "newton_step_core") == 2      # controller_step and its preview form
     assert _calls(src, p, "newton_tangent") == 1   # in the sub-interval (the box: its switched piece)
     if "limited" in spec:
@@ -160,7 +162,9 @@ def test_multiple_shooting_c_has_each_algorithm_once(tmp_path):
     for fn in ("ms_iterate", "ms_sweep", "ms_merit", "ms_shoot", "ms_cold", "solve"):
         assert _definitions(src, p, fn) == 1, fn
     assert src.count(ELIMINATION) == 1
-    assert _calls(src, p, "ms_iterate") == 2      # controller_step and newton_solve
+    # controller_step and newton_solve, each in its simple and its preview form
+    assert _calls(src, p, "ms_iterate") == 4
     assert _calls(src, p, "ms_sweep") == 1        # one site: its second pass is the step from the best nodes
-    assert _calls(src, p, "ms_shoot") == 2        # the merit and the cold nodes
+    assert _calls(src, p, "ms_chord") == 1        # jacobian_reuse's chord step, before the sweep
+    assert _calls(src, p, "ms_shoot") == 3        # the merit, the cold nodes and the chord step
     assert _calls(src, p, "newton_tangent") == 1  # one site, in a loop over the node segment's seed blocks

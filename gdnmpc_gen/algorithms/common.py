@@ -31,13 +31,16 @@ TAIL_STATE = (
 #: |dlam|^2 > STEP_RATIO_LIMIT |damped step|^2 (10 times longer: a near-singular J's);
 #: SUFFICIENT_DECREASE: it must lower |res|^2 to this fraction (|res| halved);
 #: BACKTRACK: the line search's factor on alpha; CONVERGED_MERIT: |res|^2 below which the
-#: iterations stop (|res| < 1e-15: the rest is rounding). CHORD_FLOOR: a chord step
-#: (jacobian_reuse) is taken only where it ends below CHORD_FLOOR x the automatic
-#: residual_tolerance (plan.py's chord_merit: as converged as a Newton step from a warm
-#: start; a weaker test left the self-test's golden steps near the tolerance); otherwise
-#: the Jacobian is evaluated anew.
+#: iterations stop (|res| < 1e-15: the rest is rounding). CHORD_RATIO, CHORD_FLOOR: a
+#: chord step (jacobian_reuse) is taken only where it lowers |res|^2 and ends below
+#: CHORD_RATIO of it (|res| / 100: nearly what a Newton step from a warm start does; the
+#: test |res| halved left the self-test's golden steps near the tolerance) or below
+#: CHORD_FLOOR (|res| < 1e-12, rounding's neighbourhood, where no ratio can be kept); scale-
+#: free, so runtime parameters and the tolerance never change the iterate; otherwise the
+#: Jacobian is evaluated anew.
 STEP_RATIO_LIMIT = 100.0
-CHORD_FLOOR = 1e-3
+CHORD_RATIO = 1e-6
+CHORD_FLOOR = 1e-24
 SUFFICIENT_DECREASE = 0.25
 BACKTRACK = 0.5
 CONVERGED_MERIT = 1e-30

@@ -162,7 +162,7 @@ def newton_pool(program: ir.Program) -> tuple[Var, ...]:
         Var("cur", NX), Var("u_new", NU), Var("next", NX), Var("coef", M1), Var("next_t", NX),
         Var("coef_t", M1), Var("nit", (), "long"), Var("tol2", ()), *COUNTERS, Var("r_end", NX),
         Var("rs", NX), Var("um", NU), Var("usum", NU), Var("xr", (k1, "NX")), Var("code", (), "int"),
-        Var("length", ()), Var("reuse", (), "int"), Var("jst", (program.nx * program.nx,)), Var("jok", ()))
+        Var("length", ()), Var("reuse", (), "int"), Var("jst", (program.nx * program.nx,)), Var("jok", (), "int"))
 
 
 def _keeps(program: ir.Program) -> bool:
@@ -242,7 +242,7 @@ def iterate_procedure(program: ir.Program) -> Procedure:
         accept += (Copy("coef", "coef_t"), Copy("next", "next_t"))
     # the chord step (jacobian_reuse): the residual at cur by the primal shooting, the step
     # by the Jacobian kept from the last full iteration (jst, valid where jok), taken only
-    # where |res|^2 ends below chord_merit; otherwise the full iteration
+    # where |res|^2 drops below chord_ratio of it (or chord_floor); otherwise the full iteration
     # below at cur. The exact residual keeps the converged solution that of the full one.
     chord = (If(Flag("reuse"), (If(Flag("jok"), (
         Invoke(SHOOT, _shoot_args(program, "cur", "x0", "xr", "uref", False, ("coef", "next"))),
@@ -261,7 +261,9 @@ def iterate_procedure(program: ir.Program) -> Procedure:
                 If(Or(Flag("st"), Less("lim", "d2")), (Copy("dlam", "dls"),)),
                 Axpy("trial", "cur", Const(1.0), "dlam"),
                 *trial,
-                If(Less("r2t", Setting("chord_merit")), (If(Less("r2t", "r2"), (Assign("ok", Const(1.0)), *accept)),)),
+                Assign("r2q", "r2", Setting("chord_ratio")),
+                If(Or(Less("r2t", "r2q"), Less("r2t", Setting("chord_floor"))), (
+                    If(Less("r2t", "r2"), (Assign("ok", Const(1.0)), *accept)),)),
             )),
         )),
     )),)),)
@@ -321,7 +323,7 @@ def iterate_procedure(program: ir.Program) -> Procedure:
             (Var("r_end", NX), "in"), (Var("uref", NU), "in"), (Var("r2", ()), "out"),
             (Var("nits", (), "int"), "inout"), (Var("nls", (), "int"), "inout"),
             (Var("reuse", (), "int"), "in"), (Var("jst", (program.nx * program.nx,)), "inout"),
-            (Var("jok", ()), "inout")]
+            (Var("jok", (), "int"), "inout")]
     if keep:
         args += [(Var("coef", M1), "out"), (Var("next", NX), "out")]
     return subroutine(ITERATE, iterate_procedure.__doc__.split(". First")[0] + ".", args, body,
@@ -366,7 +368,7 @@ def reuse_workspace(program: ir.Program) -> tuple[Field, ...]:
         return ()
     return (Field(Var("work_jac", (program.nx * program.nx,),
                       doc="the Newton Jacobian of the last full iteration (kept between steps)")),
-            Field(Var("work_jok", (), doc="1 where work_jac holds a Jacobian (0 from controller_init)")))
+            Field(Var("work_jok", (), "int", doc="1 where work_jac holds a Jacobian (0 from controller_init)")))
 
 
 def _iterations(program: ir.Program, x0: str, uref: str, count: str, jst: str = "jst", jok: str = "jok") -> tuple:

@@ -62,8 +62,8 @@ def ms_state(program: ir.Program) -> tuple[Field, ...]:
 def ms_workspace(program: ir.Program) -> tuple[Field, ...]:
     """The workspace fields, last in the struct: a failed step leaves everything before
     them as it was (docs/api.md)."""
-    shape = {v.name: v.shape for v in ms_locals(program)}
-    return tuple(Field(Var("work_" + n, shape[n], doc="workspace of one step (scratch, any value between steps)"))
+    var = {v.name: v for v in ms_locals(program)}
+    return tuple(Field(Var("work_" + n, var[n].shape, var[n].dtype, doc="workspace of one step (scratch, any value between steps)"))
                  for n in work(program))
 
 
@@ -78,7 +78,7 @@ def ms_locals(program: ir.Program) -> tuple[Var, ...]:
     blocks = tuple(Var(name, (nodes, "NX")) for name in ("X", "L", "dX", "dL", "TX", "TL", "BX", "BL"))
     blocks += (Var("XR", (program.setting("intervals") + 1, "NX")),)
     rel = (Var("RM", (nodes, n2)), Var("rv", (nodes, "NX")), Var("FM", (nodes, n2)), Var("fw", (nodes, "NX")),
-           Var("WM", (nodes, n2)), Var("BM", (nodes, n2)), Var("jok", ()))
+           Var("WM", (nodes, n2)), Var("BM", (nodes, n2)), Var("jok", (), "int"))
     mats = tuple(Var(name, (n2,)) for name in ("eye", "zero", "sxa", "sla", "sxb", "slb", "Am", "Bm", "Cm",
                                                 "Dm", "Pm", "Wm", "Ym", "Pk", "Fm", "jac", "A", "sx", "sl"))
     vecs = tuple(Var(name, NX) for name in ("xs", "ls", "zx", "zl", "zx1", "zl1", "ex", "el", "dxv", "dlv",
@@ -337,13 +337,15 @@ def ms_iteration(program: ir.Program, r: str, uref: str) -> tuple:
              If(Less("st", Const(0.0)), (Return("st"),)))
     merit = Invoke(MS_MERIT, ("TX", "TL", r, uref, "r2t"))
     # the chord step (jacobian_reuse): the step on the relations kept from the last full
-    # sweep, taken only where the merit ends below chord_merit; otherwise the full step below
+    # sweep, taken only where the merit drops below chord_ratio of it (or chord_floor);
+    # otherwise the full step below
     chord = (If(Flag("reuse"), (If(Flag("jok"), (
         Invoke(MS_CHORD, ("X", "L", r, uref, "dX", "dL", "r2", *chord_args(program)), "st"),
         If(Not(Less("st", Const(0.0))), (
             Axpy("TX", "X", Const(1.0), "dX"), Axpy("TL", "L", Const(1.0), "dL"),
             merit,
-            If(Less("r2t", Setting("chord_merit")), (If(Less("r2t", "r2"), (
+            Assign("c2", "r2", Setting("chord_ratio")),
+            If(Or(Less("r2t", "c2"), Less("r2t", Setting("chord_floor"))), (If(Less("r2t", "r2"), (
                 Copy("X", "TX"), Copy("L", "TL"), Assign("r2", "r2t"),
                 Copy("BX", "X"), Copy("BL", "L"), Assign("rbest", "r2"),
                 If(Less("r2", Setting("converged_merit")), (Return(1),)),
@@ -570,7 +572,8 @@ def ms_subroutines(program: ir.Program) -> tuple[Procedure, ...]:
                        (*ms_merit("X", "L", "xr", "uref", "r2", nodes), Return(0)), pool)
     shape = {v.name: v.shape for v in pool}
     scratch_args = [(Var(n, shape[n]), "inout") for n in scratch(program)]
-    kept = [(Var(n, shape[n]), "inout") for n in KEPT]
+    var = {v.name: v for v in pool}
+    kept = [(Var(n, shape[n], var[n].dtype), "inout") for n in KEPT]
     sweep = subroutine(MS_SWEEP, ms_sweep.__doc__, [(Var("X", blk), "in"), (Var("L", blk), "in"), *ref,
                                                     (Var("dX", blk), "out"), (Var("dL", blk), "out"),
                                                     (Var("r2", ()), "out"), *scratch_args, *kept],

@@ -392,6 +392,21 @@ def _helper_source(fn, name: str) -> str:
     """A helper of the generated module as the interpreter's own source (renamed): the box
     projection is written once, in interp.py, the reference the printers are tested on."""
     src = inspect.getsource(fn)
+    # interp's operation counting (interp.counting, ir/cost.py) is not the module's: its
+    # _tally lines go (each a whole statement on its own line)
+    kept, skip = [], None
+    for line in src.split("\n"):
+        ind = len(line) - len(line.lstrip())
+        if skip is not None and (ind > skip or not line.strip()):
+            continue   # the body of an `if _TALLY is not None:` block
+        skip = None
+        if line.strip().startswith("_tally("):
+            continue
+        if line.strip().startswith("if _TALLY is not None:"):
+            skip = ind
+            continue
+        kept.append(line)
+    src = "\n".join(kept)
     return src.replace(f"def {fn.__name__}(", f"def {name}(", 1)
 
 

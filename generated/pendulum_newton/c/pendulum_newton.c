@@ -874,7 +874,7 @@ static int pendulum_newton_newton_iterate(gd_real_t cur[],
     const gd_real_t x0[], const gd_real_t xr[],
     const gd_real_t r_end[], const gd_real_t uref[],
     gd_real_t *r2, int *nits, int *nls, int reuse, gd_real_t jst[],
-    gd_real_t *jok, gd_real_t coef[], gd_real_t next[])
+    int *jok, gd_real_t coef[], gd_real_t next[])
 {
     gd_real_t xs[GD_NX], ls[GD_NX], sx[4], sl[4],
         res[GD_NX], jac[4], A[4], g[GD_NX], dlam[GD_NX],
@@ -909,7 +909,8 @@ static int pendulum_newton_newton_iterate(gd_real_t cur[],
                     }
                     gd_axpy(trial, cur, GD_R(1.0), dlam, GD_NX);
                     (void)pendulum_newton_newton_merit(trial, x0, xr, r_end, uref, &r2t, coef_t, next_t);
-                    if (r2t < PENDULUM_NEWTON_CHORD_MERIT) {
+                    r2q = *r2 * PENDULUM_NEWTON_CHORD_RATIO;
+                    if (r2t < r2q || r2t < PENDULUM_NEWTON_CHORD_FLOOR) {
                         if (r2t < *r2) {
                             ok = 1;
                             gd_copy(cur, trial, GD_NX);
@@ -927,10 +928,10 @@ static int pendulum_newton_newton_iterate(gd_real_t cur[],
         pendulum_newton_newton_residual(xs, ls, r_end, res);
         *r2 = gd_dot(res, res, GD_NX, GD_R(0.0));
         pendulum_newton_newton_jacobian(sx, sl, jac);
-        *jok = GD_R(0.0);
+        *jok = 0;
         if (gd_all_finite(jac, 4)) {
             gd_copy(jst, jac, 4);
-            *jok = GD_R(1.0);
+            *jok = 1;
         }
         (void)pendulum_newton_newton_normal(jac, res, A, g);
         if (!gd_all_finite(A, 4) || !gd_all_finite(g, GD_NX)) {
@@ -1052,16 +1053,15 @@ static int pendulum_newton_newton_solve_core(const gd_real_t x0[],
     gd_real_t *residual)
 {
     gd_real_t r2, next[GD_NX],
-        coef[(GD_SERIES_ORDER + 1) * GD_NU], r_end[GD_NX], jst[4],
-        jok;
-    int nits, nls, code, reuse;
+        coef[(GD_SERIES_ORDER + 1) * GD_NU], r_end[GD_NX], jst[4];
+    int nits, nls, code, reuse, jok;
     long it;
     int i;
     r2 = GD_R(0.0);
     nits = 0;
     nls = 0;
     reuse = 0;
-    jok = GD_R(0.0);
+    jok = 0;
     gd_fill(jst, GD_R(0.0), 4);
     for (i = 0; i < GD_NX; ++i) {
         r_end[i] = xr[(long)(PENDULUM_NEWTON_INTERVALS) * GD_NX + i];
@@ -1108,7 +1108,7 @@ int pendulum_newton_controller_init(gd_controller_t *c,
     c->step_size = PENDULUM_NEWTON_STEP_SIZE;
     c->started = 0;
     gd_fill(c->work_jac, GD_R(0.0), 4);
-    c->work_jok = GD_R(0.0);
+    c->work_jok = 0;
     return 0;
 }
 
@@ -1370,7 +1370,7 @@ static const struct { int name; size_t offset, count; char kind; } pendulum_newt
     {112, offsetof(gd_controller_t, step_size), 1, 'r'},
     {287, offsetof(gd_controller_t, started), 1, 'i'},
     {295, offsetof(gd_controller_t, work_jac), 4, 'R'},
-    {304, offsetof(gd_controller_t, work_jok), 1, 'r'},
+    {304, offsetof(gd_controller_t, work_jok), 1, 'i'},
 };
 
 const char *pendulum_newton_controller_field(int i, size_t *offset, size_t *count, char *kind)

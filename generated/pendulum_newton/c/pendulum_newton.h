@@ -76,7 +76,8 @@ typedef PENDULUM_NEWTON_REAL pendulum_newton_real_t;
 #define PENDULUM_NEWTON_SUFFICIENT_DECREASE PENDULUM_NEWTON_R(0.25)
 #define PENDULUM_NEWTON_BACKTRACK PENDULUM_NEWTON_R(0.5)
 #define PENDULUM_NEWTON_CONVERGED_MERIT PENDULUM_NEWTON_R(1e-30)
-#define PENDULUM_NEWTON_CHORD_MERIT PENDULUM_NEWTON_R(1.0000000000000002e-10)
+#define PENDULUM_NEWTON_CHORD_RATIO PENDULUM_NEWTON_R(1e-06)
+#define PENDULUM_NEWTON_CHORD_FLOOR PENDULUM_NEWTON_R(1e-24)
 /* controller_step's warning code: the solve did not converge (sqrt(c->residual) above
  * PENDULUM_NEWTON_RESIDUAL_TOLERANCE); u and the controller hold the best iterate. */
 #define PENDULUM_NEWTON_NOT_CONVERGED 1
@@ -95,8 +96,8 @@ typedef PENDULUM_NEWTON_REAL pendulum_newton_real_t;
  * FIRST_ITERATIONS Newton steps, the others' NEWTON_ITERATIONS, LINE_SEARCH_STEPS trials
  * each), the larger side of every branch. MAX covers any call, WARM every call after the
  * first (the cold start). */
-#define PENDULUM_NEWTON_STEP_FLOPS_MAX 8950798L
-#define PENDULUM_NEWTON_STEP_FLOPS_WARM 298387L
+#define PENDULUM_NEWTON_STEP_FLOPS_MAX 8950828L
+#define PENDULUM_NEWTON_STEP_FLOPS_WARM 298388L
 /* The step's per-node blocks, kept in pendulum_newton_controller_t as its workspace (the work_
  * fields: scratch of one step, not on the stack), in bytes; sizeof(pendulum_newton_controller_t)
  * includes them. */
@@ -148,7 +149,7 @@ typedef struct {
     pendulum_newton_real_t step_size;        /* mu, initialised to the spec's step_size; tunable */
     int started;                             /* 0 until the first successful step */
     pendulum_newton_real_t work_jac[4];      /* the Newton Jacobian of the last full iteration (kept between steps) */
-    pendulum_newton_real_t work_jok;         /* 1 where work_jac holds a Jacobian (0 from controller_init) */
+    int work_jok;                            /* 1 where work_jac holds a Jacobian (0 from controller_init) */
 } pendulum_newton_controller_t;
 
 /* The procedures return 0 on success and non-zero on a NULL pointer or a non-finite input

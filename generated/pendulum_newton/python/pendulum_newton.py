@@ -41,7 +41,8 @@ STEP_RATIO_LIMIT = 100.0
 SUFFICIENT_DECREASE = 0.25
 BACKTRACK = 0.5
 CONVERGED_MERIT = 1e-30
-CHORD_MERIT = 1.0000000000000002e-10
+CHORD_RATIO = 1e-06
+CHORD_FLOOR = 1e-24
 TAYLOR_ORDER = 5
 SERIES_ORDER = 8
 X_BAR = (0.0, 0.0)
@@ -52,7 +53,7 @@ _K1 = np.arange(1, _M1 + 1, dtype=np.float64)[:, None]  # k + 1, for the mean of
 _STEP_CODES = {-1: 'bad input (NULL or non-finite)', -2: 'non-finite result', -3: 'singular Newton system', 1: "not converged: |res| after the iterations is above RESIDUAL_TOLERANCE; u and the state are the best iterate's"}
 
 __all__ = ["NX", "NU", "STATES", "INPUTS",
-           "SAMPLE_TIME", "STEP_SIZE", "TOLERANCE", "MAX_ITERATIONS", "ALGORITHM", "HORIZON", "NEWTON_ITERATIONS", "INTERVALS", "TERMINAL", "JACOBIAN_ORDER", "JACOBIAN_REUSE", "SERIES_FORM", "SHOOTING", "NODES", "RESIDUAL_TOLERANCE", "SERIES_TOLERANCE", "SUB_INTERVAL", "FIRST_ITERATIONS", "LINE_SEARCH_STEPS", "NEWTON_DAMPING", "STEP_RATIO_LIMIT", "SUFFICIENT_DECREASE", "BACKTRACK", "CONVERGED_MERIT", "CHORD_MERIT",
+           "SAMPLE_TIME", "STEP_SIZE", "TOLERANCE", "MAX_ITERATIONS", "ALGORITHM", "HORIZON", "NEWTON_ITERATIONS", "INTERVALS", "TERMINAL", "JACOBIAN_ORDER", "JACOBIAN_REUSE", "SERIES_FORM", "SHOOTING", "NODES", "RESIDUAL_TOLERANCE", "SERIES_TOLERANCE", "SUB_INTERVAL", "FIRST_ITERATIONS", "LINE_SEARCH_STEPS", "NEWTON_DAMPING", "STEP_RATIO_LIMIT", "SUFFICIENT_DECREASE", "BACKTRACK", "CONVERGED_MERIT", "CHORD_RATIO", "CHORD_FLOOR",
            "TAYLOR_ORDER", "SERIES_ORDER", "X_BAR", "NotConverged", "F", "G", "M",
            "control", "descent", "series_coefficients", "input_coefficients", "series",
            "offline_init", "Controller", "PARAMETERS", "ConvergenceWarning", "StepError", "newton_solve"]
@@ -530,7 +531,8 @@ def _newton_iterate(cur, x0, xr, r_end, uref, nits, nls, reuse, jst, jok):
                         dlam = dls
                     trial = cur + 1.0 * dlam
                     _, r2t, coef_t, next_t = _newton_merit(trial, x0, xr, r_end, uref)
-                    if r2t < CHORD_MERIT:
+                    r2q = r2 * CHORD_RATIO
+                    if r2t < r2q or r2t < CHORD_FLOOR:
                         if r2t < r2:
                             ok = 1
                             cur = np.array(trial, dtype=np.float64)
@@ -542,10 +544,10 @@ def _newton_iterate(cur, x0, xr, r_end, uref, nits, nls, reuse, jst, jok):
         res = np.array(_newton_residual(xs, ls, r_end))
         r2 = float(np.dot(res, res))
         jac = np.array(_newton_jacobian(sx, sl))
-        jok = 0.0
+        jok = 0
         if np.all(np.isfinite(jac)):
             jst = np.array(jac, dtype=np.float64)
-            jok = 1.0
+            jok = 1
         _, A, g = _newton_normal(jac, res)
         if not (np.all(np.isfinite(A)) and np.all(np.isfinite(g))):
             return -2, cur, r2, nits, nls, jst, jok, coef, next
@@ -607,7 +609,7 @@ def _newton_step_core(c, x_meas, xr):
     next = np.full(NX, 0.0)
     it = 0
     while it < nit:
-        code, cur, r2, nits, nls, c.work_jac, c.work_jok, coef, next = _newton_iterate(cur, x_meas, xr, r_end, c.u_ref, nits, nls, reuse, c.work_jac, float(c.work_jok))
+        code, cur, r2, nits, nls, c.work_jac, c.work_jok, coef, next = _newton_iterate(cur, x_meas, xr, r_end, c.u_ref, nits, nls, reuse, c.work_jac, c.work_jok)
         if code < 0:
             return code, u
         if code:
@@ -640,7 +642,7 @@ def _newton_solve_core(x0, xr, u_ref, cur, iterations):
     nits = 0
     nls = 0
     reuse = 0
-    jok = 0.0
+    jok = 0
     jst = np.full(4, 0.0)
     r_end = np.array(np.ravel(xr)[int(INTERVALS) * 2:(int(INTERVALS) + 1) * 2], dtype=np.float64)
     it = 0
@@ -678,7 +680,7 @@ def _controller_init(c, lam0):
     c.step_size = STEP_SIZE
     c.started = 0
     c.work_jac = np.full(4, 0.0)
-    c.work_jok = 0.0
+    c.work_jok = 0
     return 0
 
 
