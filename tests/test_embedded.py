@@ -276,6 +276,9 @@ def test_make_embedded_passes_every_spec(tmp_path, capsys):
         # ints iterations and line_search_steps (4 bytes each, as started)
         newton = program.nx + program.nu + 1 if program.algorithm == "newton" else 0
         ints = 3 if program.algorithm == "newton" else 1
+        # jacobian_reuse (single shooting): the workspace's kept Jacobian (NX^2) and its int flag
+        if program.algorithm == "newton" and program.setting("jacobian_reuse") == "on":
+            newton, ints = newton + program.nx * program.nx, ints + 1
         assert r["state"] == (2 * program.nx + program.nu + coef + 1 + runtime + newton) * 4 + 4 * ints, s
         assert r["stack_path"][0] == f"{r['name']}_controller_step"
         terms = emit_c.step_stack(spec_program(s))
@@ -289,6 +292,7 @@ def test_make_embedded_passes_every_spec(tmp_path, capsys):
         # lam 2, x_prev 2, u 1, step_size 1, p 3 (m, l, r), theta 9: 18 floats + started
         "pendulum_runtime": 18 * 4 + 4,
         # lam 2, x_prev 2, u 1, coef 9 (M = 8), lam_next 2, u_ref 1, residual, step_size; the
-        # ints iterations, line_search_steps and started
-        "pendulum_newton": 19 * 4 + 3 * 4}
+        # ints iterations, line_search_steps and started; the workspace's kept Jacobian (2 x 2)
+        # and its flag
+        "pendulum_newton": 19 * 4 + 3 * 4 + 4 * 4 + 4}
     assert pend["stack"] > max(results["quadrotor_attitude"]["stack"], results["coupled_tanks"]["stack"])

@@ -457,7 +457,11 @@ def ms_step(program: ir.Program, preview: bool = False) -> Procedure:
         )),
         Assign("r2", Const(0.0)), Assign("rbest", Const(0.0)), Assign("wd", Const(1.0)),
         Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
-        Assign("reuse", Const(1.0 if reuses(program) else 0.0)),
+        # the chord step from the second sample on: a cold start takes Newton's own steps
+        # (quadratic convergence; its kept Jacobian then does not depend on how many of its
+        # iterations ran at the rounding floor, which the self-test's golden run cuts)
+        Assign("reuse", Const(0.0)),
+        *((If(Flag("c.started"), (Assign("reuse", Const(1.0)),)),) if reuses(program) else ()),
         Copy(w("BX"), w("X")), Copy(w("BL"), w("L")),
         *_ms_iterations(program, "nit", xr, "c.u_ref", w),
         *ms_best(w),

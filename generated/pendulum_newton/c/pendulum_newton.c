@@ -1006,7 +1006,10 @@ static int pendulum_newton_newton_step_core(gd_controller_t *c,
     r2 = GD_R(0.0);
     nits = 0;
     nls = 0;
-    reuse = 1;
+    reuse = 0;
+    if (c->started) {
+        reuse = 1;
+    }
     for (i = 0; i < GD_NX; ++i) {
         r_end[i] = xr[(long)(PENDULUM_NEWTON_INTERVALS) * GD_NX + i];
     }

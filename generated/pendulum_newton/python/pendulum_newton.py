@@ -603,7 +603,9 @@ def _newton_step_core(c, x_meas, xr):
     r2 = 0.0
     nits = 0
     nls = 0
-    reuse = 1
+    reuse = 0
+    if c.started:
+        reuse = 1
     r_end = np.array(np.ravel(xr)[int(INTERVALS) * 2:(int(INTERVALS) + 1) * 2], dtype=np.float64)
     coef = np.full((_M1, NU), 0.0)
     next = np.full(NX, 0.0)
