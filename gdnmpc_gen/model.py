@@ -112,6 +112,21 @@ class InputLimits:
 
 
 @dataclass(frozen=True)
+class StateConstraints:
+    """h_i(x) <= 0 over the horizon (`path`, with x_min/x_max as x_i - x_max_i and
+    x_min_i - x_i first) and at its end (`terminal`), SymPy in state_symbols, parameters
+    substituted; `labels` name each for reports (constraints.x_max[1], constraints.path[0]).
+    Algorithm newton prices them with the smooth penalty (rho/2) softplus_beta(h)^2
+    (docs/constraints.md): rho = `penalty`, beta = `smoothing`."""
+    path: tuple = ()
+    terminal: tuple = ()
+    labels: tuple[str, ...] = ()
+    terminal_labels: tuple[str, ...] = ()
+    penalty: float = 1.0e4
+    smoothing: float = 50.0
+
+
+@dataclass(frozen=True)
 class Model:
     """A spec after validation. Matrices are SymPy ImmutableMatrix with exact numbers."""
     name: str
@@ -146,6 +161,8 @@ class Model:
     runtime: tuple[tuple[str, sp.Symbol, float], ...] = ()
     # expansion: exact (docs/exact.md): F, G as they are, no Taylor step (taylor_order 0)
     exact: bool = False
+    # constraints.x_min/x_max/path/terminal (docs/constraints.md); None without any
+    state_constraints: StateConstraints | None = None
 
     def at(self, values: dict[str, float] | None = None) -> "Model":
         """This model with its runtime parameters replaced by numbers (the spec's values,

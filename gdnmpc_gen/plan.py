@@ -176,7 +176,22 @@ def model_rate(model: Model, Ft=None, Gt=None, tr: pmp_mod.Tracking | None = Non
         tr = None
     if tr is None:
         tr = pmp_mod.derive_tracking(at, F0, G0)
+    if model.state_constraints is not None and model.state_constraints.path:
+        tr = penalised(tr, model.state_constraints, at.x_bar)
     return hamiltonian_rate(tr, F0, G0, at.x_bar, at.u_ref or (0,) * model.nu)
+
+
+def penalised(tr: pmp_mod.Tracking, sc, x_bar) -> pmp_mod.Tracking:
+    """tr with Q + the penalty's Hessian at h = 0, (1 + ln 2)/4 rho grad h grad h' per
+    constraint at x-bar (docs/constraints.md): an active constraint is a stiffer state weight,
+    and the automatic sub-intervals must follow it."""
+    import dataclasses
+    at = dict(zip(tr.x, x_bar))
+    Q = sp.Matrix(tr.Q)
+    for h in sc.path:
+        g = sp.Matrix([sp.diff(h, xi) for xi in tr.x]).xreplace(at).evalf()
+        Q += sp.Float((1 + math.log(2)) / 4 * sc.penalty) * g * g.T
+    return dataclasses.replace(tr, Q=sp.ImmutableMatrix(Q))
 
 
 def newton_plan(model: Model, Ft=None, Gt=None, tr: pmp_mod.Tracking | None = None) -> Plan:
@@ -185,7 +200,8 @@ def newton_plan(model: Model, Ft=None, Gt=None, tr: pmp_mod.Tracking | None = No
     tr: the Taylor model and its tracking PMP when the caller has them (else derived)."""
     c = model.controller
     M = model.series_order
-    facts = settings_mod.resolve(dict(c.items(), series_order=M, constraints=model.limits is not None,
+    facts = settings_mod.resolve(dict(c.items(), series_order=M, constraints=model.limits is not None
+                                      or model.state_constraints is not None,
                                       runtime=bool(model.runtime)))
     # the loader's rules again, for a Model built without the loader (a value off its
     # default counts as written): never a combination the procedures do not build

@@ -144,6 +144,34 @@ def derive_tracking(model: Model, F: sp.ImmutableMatrix, G: sp.ImmutableMatrix) 
     # recurrences only through sums (kernel parameters are constant series in a Lin)
     lamdot = tuple(sp.expand(-(Q * E)[i]) - expand(sp.diff((L.T * (F + G * U))[0, 0], x[i]))
                    for i in range(n))
+    if model.state_constraints is not None and model.state_constraints.path:
+        P, grad = penalty(model.state_constraints, model.state_constraints.path, x)
+        H = H + P
+        lamdot = tuple(l - g for l, g in zip(lamdot, grad))
     return Tracking(x=x, lam=lam, u=u, r=r, u_ref=ur, G=sp.ImmutableMatrix(G),
                     Q=sp.ImmutableMatrix(Q), R_inv=R_inv, Q_f=sp.ImmutableMatrix(model.Q_f), H=H,
                     GT_lam=GT_lam, u_star=u_star, xdot=xdot, lamdot=lamdot)
+
+
+def softplus_terms(h: sp.Expr, beta: float) -> tuple[sp.Expr, sp.Expr]:
+    """(softplus_beta(h), its derivative sigma(beta h)) in exp and log only, the form the
+    series lowering takes (decompose.Builder: one exp, one log, one quotient per h)."""
+    b = sp.Float(beta, 17)
+    e = sp.exp(b * h)
+    return sp.log(1 + e) / b, e / (1 + e)
+
+
+def penalty(sc, hs, x) -> tuple[sp.Expr, tuple[sp.Expr, ...]]:
+    """The smooth penalty sum (rho/2) softplus_beta(h)^2 of the constraints `hs` and its
+    gradient in x, rho softplus(h) sigma(beta h) dh/dx, never expanded (an expanded
+    exp(a + b) would be exp(a) exp(b): more recurrences). docs/constraints.md."""
+    rho = sp.Float(sc.penalty, 17)
+    P, grad = sp.Integer(0), [sp.Integer(0)] * len(x)
+    for h in hs:
+        s_, sig = softplus_terms(h, sc.smoothing)
+        P += rho / 2 * s_ ** 2
+        for i, xi in enumerate(x):
+            d = sp.diff(h, xi)
+            if d != 0:
+                grad[i] += rho * s_ * sig * d
+    return P, tuple(grad)

@@ -317,6 +317,8 @@ def newton_kernels(model: Model, tr: pmp_mod.Tracking, coefs: Coefficients | Non
                        [(NN("sx", (n * n,)), sx), (NN("sl", (n * n,)), sl)], b, [(NN("jac", (n * n,)), jac)])
 
     out = (start, uref, residual, jacobian)
+    if model.state_constraints is not None and model.state_constraints.path:
+        out += (violation_kernel(model.state_constraints, tr.x),)
     if multiple and not hard:
         b = Builder({})
         out += (_kernel("newton_qf", "Q_f, row-major (NX, NX): the multiple-shooting sweep's terminal relation "
@@ -329,6 +331,24 @@ def newton_kernels(model: Model, tr: pmp_mod.Tracking, coefs: Coefficients | Non
                         [(NN("x", (n,)), tr.x), (NN("lam", (n,)), tr.lam), (NN("uref", (m,)), tr.u_ref)], b,
                         [(NN("v", (m,)), [b.operand(e) for e in tr.u_star])]),)
     return out
+
+
+def violation_kernel(sc, x) -> ir.Kernel:
+    """max(0, h_1(x), ..., h_k(x)) of the path constraints (x_min/x_max first): the
+    `violation` a newton step reports (docs/constraints.md), max(a, b) = (a + b + |a - b|)/2;
+    and 1 (`one`: the step reads the scalar out with a Dot)."""
+    n = len(x)
+    b = Builder(_leaves(("x", x)))
+    m = ir.Const(0.0)
+    for h in sc.path:
+        op = b.operand(h)
+        if isinstance(op, ir.Const):  # (the loader refuses a constant h)
+            raise AssertionError("constant path constraint")
+        d = b.lin(0.0, [(1.0, m), (-1.0, op)])
+        a = b.func("abs", (d,))[0]
+        m = b.lin(0.0, [(0.5, m), (0.5, op), (0.5, a)])
+    return _kernel("newton_violation", "max(0, h_i(x)) over the path constraints (x_min, x_max first).",
+                   [(ir.Tensor("x", (n,)), x)], b, [(ir.Tensor("viol", (1,)), [m]), (ir.Tensor("one", (1,)), [ir.Const(1.0)])])
 
 
 def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP, coefs: Coefficients | None = None) -> tuple[tuple, Plan]:

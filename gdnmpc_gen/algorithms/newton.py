@@ -21,6 +21,24 @@ NEWTON_STATE = (
 )
 
 
+#: the field of a spec with state constraints (docs/constraints.md): max(0, h_i(x_meas)) of
+#: the step's measured state, after every step that commits
+VIOLATION_STATE = (Field(Var("violation", (), doc="max over the path constraints of max(0, h(x)) at the "
+                                                  "last step's measured state")),)
+
+
+def constrained(program: ir.Program) -> bool:
+    """Whether the program prices state constraints (it has the kernel newton_violation)."""
+    return any(k.name == "newton_violation" for k in program.kernels)
+
+
+def violation_ops(program: ir.Program) -> tuple:
+    """c.violation of the measured state (nothing without state constraints)."""
+    if not constrained(program):
+        return ()
+    return (Call("newton_violation", ("x_meas", "viol", "vone")), Dot("c.violation", "viol", "vone"))
+
+
 #: a positive code is a warning (the step's u and state are the best iterate's, state
 #: advanced, as acados' MAXITER); a negative one a failure (state unchanged)
 NOT_CONVERGED = 1
@@ -160,7 +178,7 @@ def newton_pool(program: ir.Program) -> tuple[Var, ...]:
         Var("cur", NX), Var("u_new", NU), Var("next", NX), Var("coef", M1), Var("next_t", NX),
         Var("coef_t", M1), Var("nit", (), "long"), Var("tol2", ()), *COUNTERS, Var("r_end", NX),
         Var("rs", NX), Var("um", NU), Var("usum", NU), Var("xr", (k1, "NX")), Var("code", (), "int"),
-        Var("length", ()))
+        Var("length", ()), Var("viol", (1,)), Var("vone", (1,)))
 
 
 def _keeps(program: ir.Program) -> bool:
@@ -410,6 +428,7 @@ def step_core(program: ir.Program) -> Procedure:
         If(Not(Finite(("cur", "u_new", "next", "r2", "coef"))), (Return(-2),)),
         Copy("c.lam", "cur"),
         Copy("c.lam_next", "next"),
+        *violation_ops(program),
         *commit_step(),
     )
     k1 = program.setting("intervals") + 1

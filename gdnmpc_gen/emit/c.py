@@ -746,7 +746,19 @@ def context(program: ir.Program) -> dict:
                 ntemps=max(1, program.series.rows), step_stack=step_stack(program),
                 workspace=sum(program.size(f.var) for f in program.state if f.var.name.startswith("work_")),
                 preview=any(p.name == "controller_step_preview" for p in program.procedures),
-                libm=program.taylor_order == 0)
+                libm=uses_libm(program), exact=program.taylor_order == 0)
+
+
+def uses_libm(program: ir.Program) -> bool:
+    """The exact model, or a function statement anywhere (the state constraints' smooth
+    penalty on the Taylor path, docs/constraints.md): the build links -lm."""
+    if program.taylor_order == 0:
+        return True
+    for k in program.kernels + (program.series,):
+        for st in tuple(getattr(k, "body", ())) + tuple(getattr(k, "final", ())) + tuple(getattr(k, "dbody", ())):
+            if isinstance(st, ir.Func):
+                return True
+    return False
 
 
 TARGET = Target("c", context, (

@@ -30,6 +30,7 @@ from .keys import (C_KEYWORDS, C_MACROS, KEY, KEYS, MAX_DEFINITIONS, MAX_FILE_BY
                    MAX_INLINED_NODES, MAX_INPUTS, MAX_ITERATIONS_CAP, MAX_NAME_CHARS, MAX_NMPC_HORIZON,
                    MAX_SAMPLES, MAX_SERIES_ORDER, MAX_SPEC_NAME_CHARS, MAX_STARTS, MAX_STATES, MAX_TAYLOR_ORDER,
                    PY_KEYWORDS, REQUIRED_TOP, SECTION_KEYS, TIME_NAME, TOP_KEYS, Key, _SPEC_NAME)
+from .constraints import BOX_KEYS, state_constraints
 from .sections import (_constraints, _controller, _newton_limits, _reference_inside, _u_ref, _validation,
                        settings_facts)  # noqa: F401
 from .yamlctx import _Ctx, _Loader
@@ -232,8 +233,12 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
     validation = _validation(ctx, sections.get("validation", {}), n, params, params_ast)
     if exact and validation.reference is not None:
         x_bar = _reference_start(validation.reference, params) or x_bar
-    limits = (_constraints(ctx, sections["constraints"], inputs, params, params_sym)
-              if "constraints" in top else None)
+    csec = sections.get("constraints", {})
+    state_con = (state_constraints(ctx, top, csec, states, inputs, params, params_sym, runtime_names,
+                                   values["algorithm"]) if "constraints" in top else None)
+    # a section with state constraints only has no input box (the box path stays off)
+    limits = (_constraints(ctx, csec, inputs, params, params_sym)
+              if "constraints" in top and (state_con is None or any(k in csec for k in BOX_KEYS)) else None)
     if limits is not None and values["algorithm"] == "newton":
         _newton_limits(ctx, top["constraints"][0], limits, R, u_ref, inputs,
                        {sym: params_float[nm] for nm, sym in params_sym.items() if isinstance(sym, sp.Symbol)})
@@ -247,7 +252,7 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
         parameters=tuple(params_float.items()),
         F=F, G=G, Q=Q, R=R, Q_f=Q_f, taylor_order=N, x_bar=x_bar, series_order=M,
         controller=controller, validation=validation, u_ref=u_ref, dynamics_ast=dyn_ast,
-        origins=origins, runtime=runtime, limits=limits, exact=exact)
+        origins=origins, runtime=runtime, limits=limits, exact=exact, state_constraints=state_con)
 
 
 def _exact(ctx: _Ctx, top) -> bool:

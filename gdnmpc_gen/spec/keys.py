@@ -144,6 +144,18 @@ KEYS: tuple[Key, ...] = (
         "expression of parameters (runtime ones included); null or inf for none"),
     Key("constraints.anti_windup", "boolean", "conditional integration of lam along saturated "
         "inputs", default=True),
+    Key("constraints.x_min", "bound_list", "lower bounds, one per state (algorithm newton; "
+        "docs/constraints.md): a number or an expression of parameters; null or -inf for none"),
+    Key("constraints.x_max", "bound_list", "upper bounds, one per state (algorithm newton): a number "
+        "or an expression of parameters; null or inf for none"),
+    Key("constraints.path", "expr_list", "path constraints h(x) <= 0 over the horizon (algorithm "
+        "newton): expressions of states and parameters"),
+    Key("constraints.terminal", "expr_list", "terminal constraints h(x(T)) <= 0 (algorithm newton): "
+        "expressions of states and parameters"),
+    Key("constraints.penalty", "positive", "rho of the smooth penalty (rho/2) softplus_beta(h)^2 of "
+        "every state constraint (docs/constraints.md)", default=1.0e4),
+    Key("constraints.smoothing", "positive", "beta of softplus_beta(h) = log(1 + exp(beta h)) / beta",
+        default=50.0),
 )
 KEY: dict[str, Key] = {k.path: k for k in KEYS}
 
