@@ -17,6 +17,7 @@ from .settings import ALGORITHMS, CONTROLLER_SETTINGS, NEWTON_SETTINGS, SettingS
 #: The checks of `gdnmpc-gen validate`, the keys `validation.tolerances` accepts.
 VALIDATION_CHECKS = ("model", "series", "series_total", "tpbvp", "tpbvp_exact", "tpbvp_residual",
                      "descent", "agreement", "closed_loop", "closed_loop_nmpc", "closed_loop_nothing",
+                     "closed_loop_constraints",
                      "parameters", "newton_tpbvp")
 
 
@@ -116,7 +117,7 @@ class StateConstraints:
     """h_i(x) <= 0 over the horizon (`path`, with x_min/x_max as x_i - x_max_i and
     x_min_i - x_i first) and at its end (`terminal`), SymPy in state_symbols, parameters
     substituted; `labels` name each for reports (constraints.x_max[1], constraints.path[0]).
-    Algorithm newton prices them with the smooth penalty (rho/2) softplus_beta(h)^2
+    Algorithm newton prices them with the smoothed exact penalty rho softplus_beta(h)
     (docs/constraints.md): rho = `penalty`, beta = `smoothing`."""
     path: tuple = ()
     terminal: tuple = ()

@@ -182,15 +182,15 @@ def model_rate(model: Model, Ft=None, Gt=None, tr: pmp_mod.Tracking | None = Non
 
 
 def penalised(tr: pmp_mod.Tracking, sc, x_bar) -> pmp_mod.Tracking:
-    """tr with Q + the penalty's Hessian at h = 0, (1 + ln 2)/4 rho grad h grad h' per
-    constraint at x-bar (docs/constraints.md): an active constraint is a stiffer state weight,
-    and the automatic sub-intervals must follow it."""
+    """tr with Q + the penalty's Hessian at h = 0, rho beta / 4 grad h grad h' per constraint
+    at x-bar (docs/constraints.md): an active constraint is a stiffer state weight, and the
+    automatic sub-intervals must follow it."""
     import dataclasses
     at = dict(zip(tr.x, x_bar))
     Q = sp.Matrix(tr.Q)
     for h in sc.path:
         g = sp.Matrix([sp.diff(h, xi) for xi in tr.x]).xreplace(at).evalf()
-        Q += sp.Float((1 + math.log(2)) / 4 * sc.penalty) * g * g.T
+        Q += sp.Float(sc.penalty * sc.smoothing / 4) * g * g.T
     return dataclasses.replace(tr, Q=sp.ImmutableMatrix(Q))
 
 

@@ -153,25 +153,19 @@ def derive_tracking(model: Model, F: sp.ImmutableMatrix, G: sp.ImmutableMatrix) 
                     GT_lam=GT_lam, u_star=u_star, xdot=xdot, lamdot=lamdot)
 
 
-def softplus_terms(h: sp.Expr, beta: float) -> tuple[sp.Expr, sp.Expr]:
-    """(softplus_beta(h), its derivative sigma(beta h)) in exp and log only, the form the
-    series lowering takes (decompose.Builder: one exp, one log, one quotient per h)."""
-    b = sp.Float(beta, 17)
-    e = sp.exp(b * h)
-    return sp.log(1 + e) / b, e / (1 + e)
-
-
 def penalty(sc, hs, x) -> tuple[sp.Expr, tuple[sp.Expr, ...]]:
-    """The smooth penalty sum (rho/2) softplus_beta(h)^2 of the constraints `hs` and its
-    gradient in x, rho softplus(h) sigma(beta h) dh/dx, never expanded (an expanded
-    exp(a + b) would be exp(a) exp(b): more recurrences). docs/constraints.md."""
-    rho = sp.Float(sc.penalty, 17)
+    """The smoothed exact penalty sum rho softplus_beta(h), softplus_beta(h) = log(1 +
+    exp(beta h)) / beta, of the constraints `hs`, and its gradient in x, rho sigma(beta h)
+    dh/dx with sigma(z) = e^z / (1 + e^z): one exp and one quotient per h in the costate
+    (docs/constraints.md: the force is bounded by rho, so a far trial point cannot run away
+    as a quadratic penalty's does). Never expanded (an expanded exp(a + b) is exp(a) exp(b))."""
+    rho, b = sp.Float(sc.penalty, 17), sp.Float(sc.smoothing, 17)
     P, grad = sp.Integer(0), [sp.Integer(0)] * len(x)
     for h in hs:
-        s_, sig = softplus_terms(h, sc.smoothing)
-        P += rho / 2 * s_ ** 2
+        e = sp.exp(b * h)
+        P += rho / b * sp.log(1 + e)
         for i, xi in enumerate(x):
             d = sp.diff(h, xi)
             if d != 0:
-                grad[i] += rho * s_ * sig * d
+                grad[i] += rho * d * e / (1 + e)
     return P, tuple(grad)

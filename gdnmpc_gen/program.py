@@ -292,29 +292,38 @@ def newton_kernels(model: Model, tr: pmp_mod.Tracking, coefs: Coefficients | Non
     Qf = tr.Q_f
     qf = None if hard else depends(Qf)
     b = Builder(_leaves(("x", xs), ("lam", ls), ("r", rs)), coefficients=qf)
+    sc = model.state_constraints
+    tgrad = thess = None
+    if sc is not None and sc.terminal:  # the terminal penalty's gradient and Hessian at x(T)
+        _, tgrad = pmp_mod.penalty(sc, tuple(h.xreplace(dict(zip(tr.x, xs))) for h in sc.terminal), xs)
+        thess = [[sp.diff(tgrad[i], xs[k]) for k in range(n)] for i in range(n)]
     if hard:
         res = [b.operand(xs[i] - rs[i]) for i in range(n)]
         what = "x(T) - r (hard terminal)"
     else:
-        res = [b.operand(ls[i] - sum((Qf[i, j] * (xs[j] - rs[j]) for j in range(n)), sp.Integer(0)))
-               for i in range(n)]
-        what = "lam(T) - Q_f (x(T) - r) (terminal weight)"
+        res = [b.operand(ls[i] - sum((Qf[i, j] * (xs[j] - rs[j]) for j in range(n)), sp.Integer(0))
+                         - (tgrad[i] if tgrad else 0)) for i in range(n)]
+        what = "lam(T) - Q_f (x(T) - r) (terminal weight)" + (
+            " - d/dx of the terminal constraints' penalty" if tgrad else "")
     residual = _kernel("newton_residual", f"Terminal residual {what}.",
                        [(NN("x", (n,)), xs), (NN("lam", (n,)), ls), (NN("r", (n,)), rs)], b,
                        [(NN("res", (n,)), res)])
 
     sx = tuple(sp.Symbol(f"sx{i}") for i in range(n * n))
     sl = tuple(sp.Symbol(f"sl{i}") for i in range(n * n))
-    b = Builder(_leaves(("sx", sx), ("sl", sl)), coefficients=qf)
+    b = Builder(_leaves(("sx", sx), ("sl", sl)) | (_leaves(("x", xs)) if thess else {}), coefficients=qf)
     # the tangent block is direction-major (ir.tangent): sx[j NX + k] = d x_k(T) / d lam0_j
     if hard:
         jac = [b.operand(sx[j * n + i]) for i in range(n) for j in range(n)]
     else:
-        jac = [b.operand(sl[j * n + i] - sum((Qf[i, k] * sx[j * n + k] for k in range(n)), sp.Integer(0)))
+        W = [[Qf[i, k] + (thess[i][k] if thess else 0) for k in range(n)] for i in range(n)]
+        jac = [b.operand(sl[j * n + i] - sum((W[i][k] * sx[j * n + k] for k in range(n)), sp.Integer(0)))
                for i in range(n) for j in range(n)]
     jacobian = _kernel("newton_jacobian", "d res / d lam0, row-major (NX, NX), from the tangent block at T "
-                       "(direction-major: sx[j NX + k] = d x_k / d lam0_j).",
-                       [(NN("sx", (n * n,)), sx), (NN("sl", (n * n,)), sl)], b, [(NN("jac", (n * n,)), jac)])
+                       "(direction-major: sx[j NX + k] = d x_k / d lam0_j)" + (", and x(T) (the terminal "
+                       "constraints' penalty Hessian)." if thess else "."),
+                       ([(NN("x", (n,)), xs)] if thess else []) + [(NN("sx", (n * n,)), sx), (NN("sl", (n * n,)), sl)],
+                       b, [(NN("jac", (n * n,)), jac)])
 
     out = (start, uref, residual, jacobian)
     if model.state_constraints is not None and model.state_constraints.path:

@@ -27,6 +27,13 @@ VIOLATION_STATE = (Field(Var("violation", (), doc="max over the path constraints
                                                   "last step's measured state")),)
 
 
+def jacobian_args(program: ir.Program, sx: str, sl: str, jac: str) -> tuple:
+    """newton_jacobian's arguments: x(T) (xs) first where terminal constraints make the
+    Jacobian depend on it (docs/constraints.md)."""
+    first = program.kernel("newton_jacobian").inputs[0].name
+    return ("xs", sx, sl, jac) if first == "x" else (sx, sl, jac)
+
+
 def constrained(program: ir.Program) -> bool:
     """Whether the program prices state constraints (it has the kernel newton_violation)."""
     return any(k.name == "newton_violation" for k in program.kernels)
@@ -262,7 +269,7 @@ def iterate_procedure(program: ir.Program) -> Procedure:
         Invoke(SHOOT_TANGENT, _shoot_args(program, "cur", "x0", "xr", "uref", True, ("coef", "next"))),
         Call("newton_residual", ("xs", "ls", "r_end", "res")),
         Dot("r2", "res", "res"),
-        Call("newton_jacobian", ("sx", "sl", "jac")),
+        Call("newton_jacobian", jacobian_args(program, "sx", "sl", "jac")),
         Invoke(NORMAL, ("jac", "res", "A", "g")),
         If(Not(Finite(("A", "g"))), (Return(-2),)),
         Fill("mres"),
@@ -353,7 +360,7 @@ def newton_jacobian_procedure(program: ir.Program) -> Procedure:
     xT, lT = s.arg("xT", NX, "out"), s.arg("lT", NX, "out")
     body = (*_fill_nodes(program, r),
             Invoke(SHOOT_TANGENT, _shoot_args(program, lam0, x0, "xr", uref, True, ("coef", "next"))),
-            Call("newton_residual", ("xs", "ls", r, res)), Call("newton_jacobian", ("sx", "sl", jac)),
+            Call("newton_residual", ("xs", "ls", r, res)), Call("newton_jacobian", jacobian_args(program, "sx", "sl", jac)),
             Copy(xT, "xs"), Copy(lT, "ls"), Return(0))
     return s.procedure("newton_jacobian_at", "The Newton Jacobian and residual at lam0.", body)
 

@@ -235,7 +235,7 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
         x_bar = _reference_start(validation.reference, params) or x_bar
     csec = sections.get("constraints", {})
     state_con = (state_constraints(ctx, top, csec, states, inputs, params, params_sym, runtime_names,
-                                   values["algorithm"]) if "constraints" in top else None)
+                                   values["algorithm"], values["terminal"]) if "constraints" in top else None)
     # a section with state constraints only has no input box (the box path stays off)
     limits = (_constraints(ctx, csec, inputs, params, params_sym)
               if "constraints" in top and (state_con is None or any(k in csec for k in BOX_KEYS)) else None)

@@ -63,7 +63,7 @@ def _expressions(ctx: _Ctx, sec: dict, key: str, states, inputs, params: dict, r
 
 
 def state_constraints(ctx: _Ctx, top: dict, sec: dict, states, inputs, params: dict, params_sym: dict,
-                      runtime_names, algorithm: str) -> StateConstraints | None:
+                      runtime_names, algorithm: str, terminal_mode: str = "weight") -> StateConstraints | None:
     """The section's state constraints, or None when it has none (u_min, u_max only)."""
     present = [k for k in STATE_KEYS if k in sec]
     if not present:
@@ -113,6 +113,9 @@ def state_constraints(ctx: _Ctx, top: dict, sec: dict, states, inputs, params: d
     if not path and not terminal:
         raise ctx.error(f"constraints.{first}", sec[first][1], "no finite bound and no constraint: "
                         "leave the key out")
+    if terminal and terminal_mode == "hard":
+        raise ctx.error("constraints.terminal", sec["terminal"][1], "terminal constraints need controller."
+                        "terminal: weight (a hard terminal x(T) = r leaves nothing to constrain)")
     rho, beta = PENALTY, SMOOTHING
     if "penalty" in sec:
         rho = float(_positive_float(ctx, sec["penalty"][1], "constraints.penalty", params))

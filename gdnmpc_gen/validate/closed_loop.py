@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import time
 import numpy as np
+from .constraints import violations as con_violations
 from .limits import bound_figures, input_bounds
 from .nmpc import NMPC, tracking_cost
 from ..conditioning import chain_factor
@@ -341,6 +342,7 @@ def check_closed_loop(ctx: Context) -> dict:
     ours.drive_u_ref(steps, bounds)
     starts = ctx.closed_loop_starts(refs[0])
     tol, tol_nothing, tol_nmpc = ctx.tol("closed_loop"), ctx.tol("closed_loop_nothing"), ctx.tol("closed_loop_nmpc")
+    con_tol = ctx.tol("closed_loop_constraints")
     runs = []
     dts_o, dts_n = [], []
     cut_ours = 0
@@ -418,6 +420,13 @@ def check_closed_loop(ctx: Context) -> dict:
                          f"({n_nc} not converged, code 1), the first at t = {k1 * Ts:.4g} s")
         if bf.get("max_bound_violation", 0.0) > 0.0:
             fails.append(f"an input left the box by {bf['max_bound_violation']:.3g}")
+        # state constraints (docs/constraints.md): max(0, h) over the run's states, per constraint
+        cv, cv_n = con_violations(ctx.model, xs), con_violations(ctx.model, xs_n)
+        for lab, v in cv.items():
+            if v > con_tol:
+                fails.append(f"{lab} violated by {v:.3g} > {con_tol:g}")
+        if cv:
+            bf = {**bf, "constraint_violation": cv, "nmpc_constraint_violation": cv_n}
         if not finished:
             fails.append(why or "did not finish")
         if not decay < tol:
@@ -464,6 +473,13 @@ def check_closed_loop(ctx: Context) -> dict:
         notes.append(f"the NMPC baseline did not finish {nmpc_cut} of {len(starts)} start(s) in the budget "
                      "(J/J_NMPC not measured there)")
     first = per_start[0]
+    con = {}
+    if "constraint_violation" in first:
+        con = {"constraint_violation": {lab: max(s["constraint_violation"][lab] for s in per_start)
+                                        for lab in first["constraint_violation"]},
+               "nmpc_constraint_violation": {lab: max(s["nmpc_constraint_violation"][lab] for s in per_start)
+                                             for lab in first["nmpc_constraint_violation"]},
+               "constraint_tolerance": con_tol}
 
     def worst_of(key):
         v = [s[key] for s in per_start if s[key] is not None]
@@ -499,5 +515,5 @@ def check_closed_loop(ctx: Context) -> dict:
                      "saturation_time_s": max(s["saturation_time_s"] for s in per_start),
                      "nmpc_max_bound_violation": max(s["nmpc_max_bound_violation"] for s in per_start),
                      "nmpc_saturation_time_s": max(s["nmpc_saturation_time_s"] for s in per_start)}
-                    if bounds is not None else {})},
+                    if bounds is not None else {}), **con},
         note="; ".join(notes), plot=plot)

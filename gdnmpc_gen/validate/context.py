@@ -45,6 +45,7 @@ DEFAULT_TOLERANCES = {
     "closed_loop": 1.0,     # per start: RMS |e|_Q over the last TAIL of the run / over the first, strict
     "closed_loop_nmpc": math.inf,   # per start: tracking cost / the NMPC's (not gated unless set)
     "closed_loop_nothing": 1.0,     # per start: tracking cost / min(u = 0, feed-forward alone), strict
+    "closed_loop_constraints": 1e-3,  # per start and state constraint: max(0, h) over the run (docs/constraints.md)
     "parameters": 1.0,      # model and closed_loop at perturbed runtime parameters: max figure / its tolerance
     "newton_tpbvp": 1e-8,   # algorithm newton: |P (lam0_generated - lam0_casadi)| / |P lam0_casadi|, truncated model
 }

@@ -145,7 +145,8 @@ class NMPC:
     """Receding-horizon tracking NMPC; `step(x, refs, urefs)` returns the first input."""
 
     def __init__(self, system: System, Ts: float, horizon: int = MIN_STEPS, *, substeps: int = 1,
-                 terminal_weight=None, tol: float = 1e-8, max_iter: int = 200, u_min=None, u_max=None):
+                 terminal_weight=None, tol: float = 1e-8, max_iter: int = 200, u_min=None, u_max=None,
+                 path=None, terminal=None):
         if horizon < 1:
             raise CasadiReferenceError("NMPC horizon must be >= 1")
         n, m, N = system.n, system.m, int(horizon)
@@ -171,6 +172,13 @@ class NMPC:
             xk = X[:, k]
         eN = xk - ref[:, N]
         J = J + ca.dot(eN, P @ eN)
+        # state constraints (docs/constraints.md), hard: path h(x_k) <= 0 at x_1..x_N (x_0 is
+        # measured), terminal h_T(x_N) <= 0
+        hard = [path(X[:, k]) for k in range(N)] if path is not None else []
+        if terminal is not None:
+            hard.append(terminal(X[:, N - 1]))
+        self._nh = int(sum(h.numel() for h in hard))
+        g += hard
         w = ca.vertcat(ca.vec(U), ca.vec(X))
         p = ca.vertcat(x0, ca.vec(ref), ca.vec(uref))
         opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
@@ -200,6 +208,11 @@ class NMPC:
         if limits is not None:
             kw.setdefault("u_min", limits.u_min)
             kw.setdefault("u_max", limits.u_max)
+        if getattr(model, "state_constraints", None) is not None:
+            from .constraints import functions
+            h, hT = functions(model)
+            kw.setdefault("path", h)
+            kw.setdefault("terminal", hT)
         return cls(system, Ts, N, **kw)
 
     def solve(self, x, refs, urefs=None) -> tuple[np.ndarray, np.ndarray, float]:
@@ -217,7 +230,8 @@ class NMPC:
             Uo = self._w[:m * N].reshape(N, m)
             Xo = self._w[m * N:].reshape(N, n)
             w0 = np.concatenate([np.vstack([Uo[1:], Uo[-1:]]).ravel(), np.vstack([Xo[1:], Xo[-1:]]).ravel()])
-        args = {"x0": w0, "p": np.concatenate([x, refs.T.ravel(), urefs.T.ravel()]), "lbg": 0, "ubg": 0,
+        lbg = np.concatenate([np.zeros(n * N), np.full(self._nh, -np.inf)])
+        args = {"x0": w0, "p": np.concatenate([x, refs.T.ravel(), urefs.T.ravel()]), "lbg": lbg, "ubg": 0,
                 "lbx": self._lbx, "ubx": self._ubx}
         if self._lam_g is not None:
             args["lam_g0"] = self._lam_g

@@ -1,0 +1,125 @@
+"""State constraints with algorithm newton (docs/constraints.md): the converged penalised
+TPBVP against IPOPT's solution of the same OCP, the closed loop's violation computed here
+from the states, the reported `violation` field, generated C under gcc and clang."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import pytest
+
+import buildcache
+from gdnmpc_gen import program as program_mod, spec as spec_mod
+from gdnmpc_gen.emit import cbuild
+from ir_fixtures import load_module
+
+SPEC = Path(__file__).parent / "specs" / "speed_limited.yaml"
+FREE = SPEC.read_text().replace("  x_max: [.inf, vmax]\n  penalty: 100\n  smoothing: 10\n", "  u_min: [-100]\n  u_max: [100]\n")
+X0, R = np.array([0.0, 0.0]), np.array([1.0, 0.0])
+RHO, BETA, VMAX = 100.0, 10.0, 0.5
+
+
+def module(text=None):
+    out = buildcache.compiled(SPEC, text)
+    return out, load_module(out / "python" / f"{spec_mod.load_spec(buildcache.spec_path(out, SPEC)).name}.py")
+
+
+def ipopt_u0(penalised: bool, N: int = 1000) -> tuple[float, float]:
+    """u(0) and max v of the tracking OCP over T = 1 s: the spec's cost with the penalty
+    rho softplus_beta(v - vmax) (or none), trapezoidal collocation with u at the nodes."""
+    T = 1.0
+    h = T / N
+    X, U = ca.SX.sym("X", 2, N + 1), ca.SX.sym("U", N + 1)
+    f = lambda x, u: ca.vertcat(x[1], u)  # noqa: E731
+
+    def L(x, u):
+        e = x - R
+        run = 0.5 * (10 * e[0] ** 2 + e[1] ** 2 + u ** 2)
+        return run + (RHO / BETA * ca.log(1 + ca.exp(BETA * (x[1] - VMAX))) if penalised else 0)
+    J, g = 0, [X[:, 0] - X0]
+    for k in range(N):
+        g.append(X[:, k + 1] - X[:, k] - h / 2 * (f(X[:, k], U[k]) + f(X[:, k + 1], U[k + 1])))
+        J += h / 2 * (L(X[:, k], U[k]) + L(X[:, k + 1], U[k + 1]))
+    eN = X[:, N] - R
+    J += 0.5 * ca.dot(eN, eN)
+    S = ca.nlpsol("s", "ipopt", {"x": ca.vertcat(ca.vec(X), U), "f": J, "g": ca.vertcat(*g)},
+                  {"ipopt.print_level": 0, "print_time": False, "ipopt.tol": 1e-12, "ipopt.sb": "yes"})
+    w = np.array(S(x0=0, lbg=0, ubg=0)["x"]).ravel()
+    Xs = w[:2 * (N + 1)].reshape(N + 1, 2)
+    return float(w[2 * (N + 1)]), float(Xs[:, 1].max())
+
+
+def test_penalised_tpbvp_matches_ipopt_on_the_same_ocp():
+    _, mod = module()
+    lam, r2 = mod.newton_solve(X0, R, iterations=40)
+    assert r2 < 1e-20
+    u0 = -lam[1]                       # u* = -R^-1 G' lam at t = 0
+    # trapezoidal collocation's u(0) is first order in 1/N: Richardson over N = 1000, 2000
+    (a, vmax_pen), (b, _) = ipopt_u0(True, 1000), ipopt_u0(True, 2000)
+    (fa, vmax_free), (fb, _) = ipopt_u0(False, 1000), ipopt_u0(False, 2000)
+    want, free = 2 * b - a, 2 * fb - fa
+    print(f"u(0): ours {u0:.8f}, IPOPT penalised {want:.8f}, unconstrained {free:.6f}; max v {vmax_pen:.4f} "
+          f"(unconstrained {vmax_free:.4f})")
+    assert abs(u0 - want) < 2e-5       # (0.0044 before the extrapolation)
+    assert abs(free - want) > 0.1      # the constraint changes the solution
+    assert vmax_free > VMAX + 0.1 and vmax_pen <= VMAX + 1e-3
+
+
+def plant(x, u, Ts):
+    """The double integrator's exact flow under a held input."""
+    return np.array([x[0] + Ts * x[1] + 0.5 * Ts * Ts * u, x[1] + Ts * u])
+
+
+def closed_loop(ctrl, steps=400, Ts=0.01):
+    x, xs, viol = X0.copy(), [X0.copy()], []
+    for _ in range(steps):
+        u = float(np.asarray(ctrl.step(x, R)).ravel()[0])
+        viol.append((getattr(ctrl, "violation", None), max(0.0, x[1] - VMAX)))
+        x = plant(x, u, Ts)
+        xs.append(x)
+    return np.array(xs), viol
+
+
+def test_closed_loop_holds_the_speed_limit_and_reports_its_violation():
+    _, mod = module()
+    xs, viol = closed_loop(mod.Controller())
+    _, free = module(FREE)
+    xf, _ = closed_loop(free.Controller())
+    over, over_free = float(np.max(xs[:, 1]) - VMAX), float(np.max(xf[:, 1]) - VMAX)
+    print(f"max v - vmax: constrained {over:.3g}, unconstrained {over_free:.3g}; final p {xs[-1, 0]:.6f}")
+    assert over <= 1e-3 and over_free > 0.1
+    assert abs(xs[-1, 0] - 1.0) < 1e-3 and abs(xf[-1, 0] - 1.0) < 1e-3
+    # the field: max(0, v - vmax) of each step's measured state, as computed here
+    assert all(abs(a - b) <= 1e-15 for a, b in viol)
+
+
+@pytest.mark.parametrize("cc", ["gcc", "clang"])
+def test_c_step_matches_python_and_reports_the_violation(tmp_path, cc):
+    if shutil.which(cc) is None:
+        pytest.skip(f"needs {cc}")
+    out, mod = module()
+    m = spec_mod.load_spec(buildcache.spec_path(out, SPEC))
+    lib = cbuild.CModule(cbuild.build_shared(out / "c", m.name, cc=cc, workdir=tmp_path), out / "c", m.name)
+    ctl = lib.controller()
+    assert lib.controller_init(ctl) == 0
+    py = mod.Controller()
+    x = np.array([0.0, 0.6])           # above the limit: a violation of 0.1 to report
+    for _ in range(30):
+        rc, u = lib.controller_step(ctl, x, R)
+        up = float(np.asarray(py.step(x, R)).ravel()[0])
+        assert rc == 0 and abs(float(u[0]) - up) <= 1e-12 * max(1.0, abs(up))
+        assert abs(ctl.violation - max(0.0, x[1] - VMAX)) <= 1e-15 and abs(ctl.violation - py.violation) <= 1e-15
+        x = plant(x, float(u[0]), 0.01)
+    text = cbuild.run_selftest(out / "c", m.name, cc=cc, workdir=tmp_path)
+    assert text.strip().splitlines()[-1].endswith(" 0 failed")
+
+
+def test_program_has_the_penalty_as_function_statements():
+    m = spec_mod.load_spec(SPEC)
+    p = program_mod.build(m)
+    kinds = {s.kind for s in p.kernel("newton_series").body if hasattr(s, "kind")}
+    assert {"exp", "log", "div"} <= kinds
+    assert [f.var.name for f in p.state].count("violation") == 1
