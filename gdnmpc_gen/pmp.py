@@ -156,16 +156,17 @@ def derive_tracking(model: Model, F: sp.ImmutableMatrix, G: sp.ImmutableMatrix) 
 def penalty(sc, hs, x) -> tuple[sp.Expr, tuple[sp.Expr, ...]]:
     """The smoothed exact penalty sum rho softplus_beta(h), softplus_beta(h) = log(1 +
     exp(beta h)) / beta, of the constraints `hs`, and its gradient in x, rho sigma(beta h)
-    dh/dx with sigma(z) = e^z / (1 + e^z): one exp and one quotient per h in the costate
-    (docs/constraints.md: the force is bounded by rho, so a far trial point cannot run away
-    as a quadratic penalty's does). Never expanded (an expanded exp(a + b) is exp(a) exp(b))."""
+    dh/dx, the sigmoid written sigma(z) = (1 + tanh(z / 2)) / 2: one tanh recurrence per h,
+    bounded along any trajectory (e^z / (1 + e^z) overflows to inf / inf once beta h > 709,
+    which a far Newton trial reaches). docs/constraints.md: the force is bounded by rho, so
+    a far trial cannot run away as a quadratic penalty's does. Never expanded."""
     rho, b = sp.Float(sc.penalty, 17), sp.Float(sc.smoothing, 17)
     P, grad = sp.Integer(0), [sp.Integer(0)] * len(x)
     for h in hs:
-        e = sp.exp(b * h)
-        P += rho / b * sp.log(1 + e)
+        P += rho / b * sp.log(1 + sp.exp(b * h))
+        sig = (1 + sp.tanh(b * h / 2)) / 2
         for i, xi in enumerate(x):
             d = sp.diff(h, xi)
             if d != 0:
-                grad[i] += rho * d * e / (1 + e)
+                grad[i] += rho * d * sig
     return P, tuple(grad)

@@ -418,6 +418,9 @@ def context(program: ir.Program) -> dict:
                 helpers="\n\n".join(h for h in (PROJECT_BOX if box else "",
                                                   _func_helpers() if funcs_used([program.series, *program.kernels]) else "") if h),
                 limits=program.limits,
+                # a quotient in a straight-line kernel without runtime parameters (the terminal
+                # constraints' penalty, docs/constraints.md) needs _div too
+                div=any(isinstance(st, ir.Div) for k in program.kernels if isinstance(k, ir.Kernel) for st in k.body),
                 x_bar=tuple(program.x_bar) if program.x_bar else (0.0,) * program.nx,
                 pk=", parameters=None" if program.parameters else "",
                 th=", _theta(parameters)" if program.parameters else "", theta0=theta0(program))

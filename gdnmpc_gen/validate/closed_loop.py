@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import time
 import numpy as np
-from .constraints import violations as con_violations
+from .constraints import penalty as con_penalty, violations as con_violations
 from .limits import bound_figures, input_bounds
 from .nmpc import NMPC, tracking_cost
 from ..conditioning import chain_factor
@@ -61,7 +61,7 @@ def newton_jacobian_cond(ctx: Context, x0, r, lam0, u_ref) -> float:
     py = ctx.py
     sh = TrackingShooter(ctx.trunc, r, u_ref, str(py.TERMINAL), abstol=1e-10, reltol=1e-10,
                          u_min=getattr(py, "U_MIN", None), u_max=getattr(py, "U_MAX", None),
-                         max_num_steps=100000)
+                         max_num_steps=100000, penalty=con_penalty(ctx.model))
     try:
         zf, J = sh.flow(np.asarray(x0, float), np.asarray(lam0, float), float(py.HORIZON), True)
     except RuntimeError:

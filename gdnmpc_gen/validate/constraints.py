@@ -62,3 +62,12 @@ def violations(model, xs) -> dict[str, float]:
     vals = np.array(h.map(xs.shape[0])(xs.T)).reshape(-1, xs.shape[0])
     labels = model.state_constraints.labels
     return {lab: float(max(0.0, np.max(vals[i]))) for i, lab in enumerate(labels)}
+
+
+def penalty(model):
+    """(h, h_T, rho, beta) for reference.TrackingShooter, or None without state constraints."""
+    sc = getattr(model, "state_constraints", None)
+    if sc is None:
+        return None
+    h, hT = functions(model)
+    return h, hT, float(sc.penalty), float(sc.smoothing)

@@ -5,6 +5,7 @@ import math
 import time
 import numpy as np
 from ..conditioning import cond_factor
+from .constraints import penalty as con_penalty
 from .reference import TrackingShooter, plant_integrator
 from .context import (CheckTimedOut, Context, NO_REFERENCE, _rel, is_newton, result)
 from .offline import (check_model)
@@ -199,7 +200,7 @@ def check_newton_tpbvp(ctx: Context) -> list[dict]:
         trust = 1e-9 * max(1.0, qf) * scale
         # with a box: the same clipped minimiser inside CasADi's flow (docs/limits.md, newton)
         sh = TrackingShooter(ctx.trunc, r, u_ref, terminal, u_min=getattr(py, "U_MIN", None),
-                             u_max=getattr(py, "U_MAX", None))
+                             u_max=getattr(py, "U_MAX", None), penalty=con_penalty(ctx.model))
         # CasADi's residual AT the generated solution first (one flow): far above what any
         # solution leaves, the generated lam0 is not a solution of the TPBVP, whatever the
         # reference would converge to (GRAMPC's crane: |res| 3.2 where the generated solve

@@ -490,7 +490,7 @@ class TrackingShooter:
 
     def __init__(self, system: System, r, u_ref, terminal: str = "weight", *,
                  abstol: float = 1e-13, reltol: float = 1e-13, u_min=None, u_max=None,
-                 max_num_steps: int = 200000):
+                 max_num_steps: int = 200000, penalty=None):
         s = system
         self.sys, self.terminal = s, terminal
         self.r = np.asarray(r, dtype=float).reshape(s.n)
@@ -499,6 +499,19 @@ class TrackingShooter:
         e, d = s.x - r_, s.u - ur
         H = (0.5 * ca.dot(e, ca.DM(s.Q) @ e) + 0.5 * ca.dot(d, ca.DM(s.R) @ d)
              + ca.dot(s.lam, s.F + s.G @ s.u))
+        # state constraints (docs/constraints.md): penalty = (h, h_T, rho, beta), h and h_T
+        # CasADi Functions of x (or None); rho softplus_beta(h) added to the running cost and
+        # to the terminal one, differentiated by CasADi here
+        self._terminal_pen = None
+        if penalty is not None:
+            h, hT, rho, beta = penalty
+            sp_ = lambda v: rho / beta * ca.log(1 + ca.exp(beta * v))  # noqa: E731
+            if h is not None:
+                H = H + ca.sum1(sp_(h(s.x)))
+            if hT is not None:
+                V = ca.sum1(sp_(hT(s.x)))
+                gV = ca.jacobian(V, s.x).T
+                self._terminal_pen = ca.Function("terminal_pen", [s.x], [gV, ca.jacobian(gV, s.x)])
         u_star = ur - ca.DM(s.R_inv) @ s.G.T @ s.lam
         if u_min is not None or u_max is not None:
             # the minimiser over the box u_min <= u <= u_max (R diagonal, as the loader asks
@@ -534,7 +547,11 @@ class TrackingShooter:
         n = self.sys.n
         if self.terminal == "hard":
             return zT[:n] - self.r, np.hstack([np.eye(n), np.zeros((n, n))])
-        return zT[n:] - self.sys.Q_f @ (zT[:n] - self.r), np.hstack([-self.sys.Q_f, np.eye(n)])
+        res, jac = zT[n:] - self.sys.Q_f @ (zT[:n] - self.r), np.hstack([-self.sys.Q_f, np.eye(n)])
+        if self._terminal_pen is not None:
+            g, Hs = (np.array(v) for v in self._terminal_pen(zT[:n]))
+            res, jac = res - g.reshape(n), jac - np.hstack([Hs, np.zeros((n, n))])
+        return res, jac
 
     def solve(self, x0, T: float, *, lam_guess=None, segments: int = 8, tol: float = 1e-13,
               max_iterations: int = 50, tick: Callable[[str], None] | None = None,

@@ -29,7 +29,7 @@ controller:
 constraints:
   x_max: [.inf, vmax]
   penalty: 100
-  smoothing: 10
+  smoothing: 20
 validation:
   reference: [1, 0]
   initial_state: [0, 0]
