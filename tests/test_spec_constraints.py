@@ -97,6 +97,11 @@ def test_multiple_shooting_refuses_state_constraints():
     assert e.file == FILE and e.key == "controller.shooting", (e.key, e.reason)
 
 
+def test_terminal_constraints_need_the_weight_terminal():
+    text = BASE.replace("  horizon: 0.5\n", "  horizon: 0.5\n  terminal: hard\n")
+    check(err(text + "  terminal: [x - 1]\n"), "constraints.terminal", 26, "terminal: weight")
+
+
 def test_runtime_parameter_in_a_path_constraint_is_refused():
     text = BASE.replace("  vmax: 0.5\n", "  vmax: {value: 0.5, runtime: true}\n")
     check(err(text + "  path: [v - vmax]\n"), "constraints.path[0]", 25, "runtime parameter 'vmax'")

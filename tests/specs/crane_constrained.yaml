@@ -7,11 +7,12 @@
 # (after Kaepernick and Graichen, ACC 2013). States: cart position s, its rate, rope length
 # l, its rate, rope angle phi, its rate; inputs: cart and hoist accelerations. GRAMPC's
 # cost lfct is sum Q_i (x_i - xdes_i)^2 + R_j u_j^2 without the 1/2 of ours: the same
-# weights scale the whole cost by 1/2, which leaves the optimum unchanged. Left out: GRAMPC's
-# three state inequalities hfct (a rope-load height bound and |phi'| <= 0.3 rad/s; no state
-# constraints here yet) and its horizon grid Nhor = 20 (ours is controller.intervals).
+# weights scale the whole cost by 1/2, which leaves the optimum unchanged. With GRAMPC's
+# three state inequalities hfct as path constraints (docs/constraints.md): NOT SOLVED yet,
+# every step ends unconverged (single shooting over 2 s does not solve the penalised
+# TPBVP; multiple shooting does not take the input box). Kept as the reproduction.
 name: crane_constrained
-description: GRAMPC's 2D crane (Kaepernick, Graichen), its weights, |u| <= 2, Thor 2 s, Ts 2 ms
+description: GRAMPC's 2D crane with its path constraints (hfct), |u| <= 2, Thor 2 s, Ts 2 ms
 states: [s, ds, l, dl, phi, dphi]
 inputs: [a_cart, a_rope]
 parameters:
@@ -46,12 +47,14 @@ controller:
   horizon: 2.0            # Thor
   terminal: weight        # with Q_f = 0: lam(T) = 0, GRAMPC's free end without terminal cost
   shooting: single
-  intervals: 100
+  intervals: 80
 constraints:
   u_min: [-2, -2]         # umin
   u_max: [2, 2]           # umax
   # GRAMPC's hfct (probfct_CRANE_2D.c, pSys[8..10] = 0.2, 1.25, 0.3): the load's depth
   # cos(phi) l below the parabola 0.2 xpos^2 + 1.25, xpos = s + sin(phi) l, and |dphi| <= 0.3
+  penalty: 30            # measured: 30 and 100 with smoothing 20, 1e3/1e4 quadratic: none converges
+  smoothing: 20
   path: [cos(phi)*l - 0.2*(s + sin(phi)*l)**2 - 1.25, dphi - 0.3, -dphi - 0.3]
 validation:
   radius: [0.2, 0.1, 0.1, 0.1, 0.05, 0.05]
