@@ -152,3 +152,36 @@ def test_program_has_the_penalty_as_function_statements():
     kinds = {s.kind for s in p.kernel("newton_series").body if hasattr(s, "kind")}
     assert "tanh" in kinds
     assert [f.var.name for f in p.state].count("violation") == 1
+
+
+def test_quaternion_holds_q1_limit_over_the_papers_manoeuvre(tmp_path):
+    """bench/constraints_quaternion.py's case, the first 0.6 s (q1_ref rises to 0.47): the
+    study's ours-newton with |q1| <= 0.3 (rho 1e4, beta 200, K = 4) holds it to 1e-3, computed
+    here from the closed loop's states; the same loop without the bounds reaches 0.47."""
+    import sys
+    import yaml
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+    import quadrotor_study as S
+    from gdnmpc_gen.compiler import compile_spec
+    peaks = {}
+    for label, con in (("free", False), ("limited", True)):
+        p = S.write_newton_spec(tmp_path / f"{label}.yaml", intervals=4)
+        doc = yaml.safe_load(p.read_text())
+        doc["name"] = f"quat_{label}"
+        doc["controller"].pop("jacobian_order", None)
+        if con:
+            doc["constraints"] = {"x_min": [None, -0.3, None, None], "x_max": [None, 0.3, None, None],
+                                  "penalty": 1e4, "smoothing": 200}
+        p.write_text(yaml.safe_dump(doc, sort_keys=False))
+        compile_spec(p, tmp_path / label)
+        cm = cbuild.CModule(cbuild.build_shared(tmp_path / label / "c", doc["name"], workdir=tmp_path / f"b{label}"),
+                            tmp_path / label / "c", doc["name"])
+        step = S.generated_c(cm, (S.NEWTON_HORIZON, 4))()
+        x, peak = S.q_ref(0.0), 0.0
+        for k in range(600):
+            u = np.asarray(step(k, k * 0.001, x), dtype=float)
+            x = S.flow(x, u, 0.001)
+            peak = max(peak, abs(float(x[1])))
+        peaks[label] = peak
+    print(f"max |q1| over 0.6 s: limited {peaks['limited']:.4f}, free {peaks['free']:.4f}")
+    assert peaks["limited"] <= 0.3 + 1e-3 and peaks["free"] > 0.45

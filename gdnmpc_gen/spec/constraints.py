@@ -17,7 +17,8 @@ from .yamlctx import _Ctx
 STATE_KEYS = ("x_min", "x_max", "path", "terminal")
 #: the keys of the input box (model.InputLimits)
 BOX_KEYS = ("u_min", "u_max", "anti_windup")
-#: the default penalty weight rho and smoothing beta (docs/constraints.md: measured on the crane)
+#: the default penalty weight rho and smoothing beta (docs/constraints.md: rho must exceed twice
+#: the constraint's multiplier; the margin inside the constraint is ~ ln(rho / mu) / beta)
 PENALTY, SMOOTHING = 1.0e4, 50.0
 
 

@@ -152,8 +152,8 @@ KEYS: tuple[Key, ...] = (
         "newton): expressions of states and parameters"),
     Key("constraints.terminal", "expr_list", "terminal constraints h(x(T)) <= 0 (algorithm newton): "
         "expressions of states and parameters"),
-    Key("constraints.penalty", "positive", "rho of the smooth penalty (rho/2) softplus_beta(h)^2 of "
-        "every state constraint (docs/constraints.md)", default=1.0e4),
+    Key("constraints.penalty", "positive", "rho of the smoothed exact penalty rho softplus_beta(h) of "
+        "every state constraint (docs/constraints.md): above twice its multiplier", default=1.0e4),
     Key("constraints.smoothing", "positive", "beta of softplus_beta(h) = log(1 + exp(beta h)) / beta",
         default=50.0),
 )
