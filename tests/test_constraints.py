@@ -19,9 +19,9 @@ from gdnmpc_gen.validate.closed_loop import copy_controller_state
 from ir_fixtures import load_module
 
 SPEC = Path(__file__).parent / "specs" / "speed_limited.yaml"
-FREE = SPEC.read_text().replace("  x_max: [.inf, vmax]\n  penalty: 100\n  smoothing: 20\n", "  u_min: [-100]\n  u_max: [100]\n")
+FREE = SPEC.read_text().replace("  x_max: [.inf, vmax]\n  penalty: 50\n  smoothing: 20\n", "  u_min: [-100]\n  u_max: [100]\n")
 X0, R = np.array([0.0, 0.0]), np.array([1.0, 0.0])
-RHO, BETA, VMAX = 100.0, 20.0, 0.5
+RHO, BETA, VMAX = 50.0, 20.0, 0.5
 
 
 def module(text=None):
@@ -58,7 +58,7 @@ def ipopt_u0(penalised: bool, N: int = 1000, terminal: float | None = None) -> t
 
 def test_penalised_tpbvp_matches_ipopt_on_the_same_ocp():
     _, mod = module()
-    lam, r2 = mod.newton_solve(X0, R, iterations=100)   # (|res|^2 = 0.76 after 40 from lam0 = 0)
+    lam, r2 = mod.newton_solve(X0, R, iterations=30)   # the cold start's budget (rho = 100: 3.7 after 30)
     assert r2 < 1e-20
     u0 = -lam[1]                       # u* = -R^-1 G' lam at t = 0
     # trapezoidal collocation's u(0) is first order in 1/N: Richardson over N = 1000, 2000
@@ -75,7 +75,8 @@ def test_penalised_tpbvp_matches_ipopt_on_the_same_ocp():
 def test_terminal_constraint_matches_ipopt():
     """terminal: [p - 0.4] (p(T) = 0.45 without it): the weight residual gains the penalty's
     gradient, its Jacobian the Hessian; u(0) against IPOPT's with the same terminal penalty."""
-    text = SPEC.read_text().replace("  penalty: 100\n", "  terminal: [p - 0.4]\n  penalty: 100\n")
+    text = SPEC.read_text().replace("  penalty: 50\n", "  terminal: [p - 0.4]\n  penalty: 50\n")
+    assert "terminal:" in text
     _, mod = module(text)
     _, plain = module()
     lam_p, _ = plain.newton_solve(X0, R, iterations=40)

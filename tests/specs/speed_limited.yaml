@@ -28,7 +28,7 @@ controller:
   intervals: 20
 constraints:
   x_max: [.inf, vmax]
-  penalty: 100
+  penalty: 50
   smoothing: 20
 validation:
   reference: [1, 0]
