@@ -73,7 +73,7 @@ def test_penalised_tpbvp_matches_ipopt_on_the_same_ocp():
 
 
 def test_terminal_constraint_matches_ipopt():
-    """terminal: [p - 0.4] (p(T) = 0.45 without it): the weight residual gains the penalty's
+    """terminal: [p - 0.4]: the weight residual gains the penalty's
     gradient, its Jacobian the Hessian; u(0) against IPOPT's with the same terminal penalty."""
     text = SPEC.read_text().replace("  penalty: 50\n", "  terminal: [p - 0.4]\n  penalty: 50\n")
     assert "terminal:" in text
@@ -114,7 +114,7 @@ def test_closed_loop_holds_the_speed_limit_and_reports_its_violation():
     over, over_free = float(np.max(xs[:, 1]) - VMAX), float(np.max(xf[:, 1]) - VMAX)
     print(f"max v - vmax: constrained {over:.3g}, unconstrained {over_free:.3g}; final p {xs[-1, 0]:.6f}")
     assert over <= 1e-3 and over_free > 0.1
-    # both still settling after 6 s (1.4e-3, 1.3e-3 off); the limited loop holds v 0.136 below vmax
+    # both settle within 5e-3 in 6 s (2e-4, 1.3e-3 off); the limited loop holds v 0.102 below vmax
     assert abs(xs[-1, 0] - 1.0) < 5e-3 and abs(xf[-1, 0] - 1.0) < 5e-3
     # the field: max(0, v - vmax) of each step's measured state, as computed here
     assert all(abs(a - b) <= 1e-15 for a, b in viol)
