@@ -203,7 +203,8 @@ def newton_plan(model: Model, Ft=None, Gt=None, tr: pmp_mod.Tracking | None = No
     M = model.series_order
     facts = settings_mod.resolve(dict(c.items(), series_order=M, constraints=model.limits is not None
                                       or model.state_constraints is not None,
-                                      runtime=bool(model.runtime)))
+                                      runtime=bool(model.runtime),
+                                      state_constraints=model.state_constraints is not None))
     # the loader's rules again, for a Model built without the loader (a value off its
     # default counts as written): never a combination the procedures do not build
     written = {k for k, v in c.items() if v != settings_mod.SETTING[k].default}

@@ -100,6 +100,7 @@ FACTS: dict[str, Fact] = {
                    _controller_is("algorithm", "newton")),
     "constraints": Fact("input limits", "constraints", lambda f: f["constraints"], {"required": ["constraints"]}),
     "runtime": Fact("runtime parameters", "parameters", lambda f: f["runtime"]),
+    "state_constraints": Fact("state constraints", "constraints", lambda f: f.get("state_constraints", False)),
     "multiple": Fact("shooting: multiple", "controller.shooting", lambda f: f["shooting"] == "multiple",
                      _controller_is("shooting", "multiple")),
     "may_pick_multiple": Fact("multiple shooting may be picked (shooting: multiple, or auto where nothing "
@@ -166,8 +167,11 @@ CONTROLLER_SETTINGS = (
                 choices=("auto", "compact", "unrolled"), rules=(_NEWTON,)),
     SettingSpec("shooting", "choice", "auto", "single: Newton on lam0 | multiple: nodes (x_k, lam_k) with "
                 "a Riccati-type sweep", choices=("auto", "single", "multiple"), auto="auto",
-                resolve="multiple when the linearised growth exp(rho T) of the tangent block exceeds exp(10)",
-                rules=(_NEWTON,)),
+                resolve="multiple when the linearised growth exp(rho T) of the tangent block exceeds exp(10), "
+                "unless the spec has state constraints (then single, with a note)",
+                rules=(_NEWTON, Rule("conflicts", "state_constraints", when="multiple",
+                                     message="multiple shooting does not take {what} yet (key '{first}'): use "
+                                     "shooting: single, or auto (picks single here)"))),
     SettingSpec("nodes", "int", 0, "multiple-shooting nodes, a divisor of intervals", lo=0, hi=1000, auto=0,
                 resolve="the fewest dividing the sub-intervals with growth exp(rho h) <= 100 per node segment",
                 rules=(_NEWTON,
