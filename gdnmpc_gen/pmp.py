@@ -144,6 +144,29 @@ def derive_tracking(model: Model, F: sp.ImmutableMatrix, G: sp.ImmutableMatrix) 
     # recurrences only through sums (kernel parameters are constant series in a Lin)
     lamdot = tuple(sp.expand(-(Q * E)[i]) - expand(sp.diff((L.T * (F + G * U))[0, 0], x[i]))
                    for i in range(n))
+    if model.state_constraints is not None and model.state_constraints.path:
+        P, grad = penalty(model.state_constraints, model.state_constraints.path, x)
+        H = H + P
+        lamdot = tuple(l - g for l, g in zip(lamdot, grad))
     return Tracking(x=x, lam=lam, u=u, r=r, u_ref=ur, G=sp.ImmutableMatrix(G),
                     Q=sp.ImmutableMatrix(Q), R_inv=R_inv, Q_f=sp.ImmutableMatrix(model.Q_f), H=H,
                     GT_lam=GT_lam, u_star=u_star, xdot=xdot, lamdot=lamdot)
+
+
+def penalty(sc, hs, x) -> tuple[sp.Expr, tuple[sp.Expr, ...]]:
+    """The smoothed exact penalty sum rho softplus_beta(h), softplus_beta(h) = log(1 +
+    exp(beta h)) / beta, of the constraints `hs`, and its gradient in x, rho sigma(beta h)
+    dh/dx, the sigmoid written sigma(z) = (1 + tanh(z / 2)) / 2: one tanh recurrence per h,
+    bounded along any trajectory (e^z / (1 + e^z) overflows to inf / inf once beta h > 709,
+    which a far Newton trial reaches). docs/constraints.md: the force is bounded by rho, so
+    a far trial cannot run away as a quadratic penalty's does. Never expanded."""
+    rho, b = sp.Float(sc.penalty, 17), sp.Float(sc.smoothing, 17)
+    P, grad = sp.Integer(0), [sp.Integer(0)] * len(x)
+    for h in hs:
+        P += rho / b * sp.log(1 + sp.exp(b * h))
+        sig = (1 + sp.tanh(b * h / 2)) / 2
+        for i, xi in enumerate(x):
+            d = sp.diff(h, xi)
+            if d != 0:
+                grad[i] += rho * d * sig
+    return P, tuple(grad)

@@ -21,6 +21,31 @@ NEWTON_STATE = (
 )
 
 
+#: the field of a spec with state constraints (docs/constraints.md): max(0, h_i(x_meas)) of
+#: the step's measured state, after every step that commits
+VIOLATION_STATE = (Field(Var("violation", (), doc="max over the path constraints of max(0, h(x)) at the "
+                                                  "last step's measured state")),)
+
+
+def jacobian_args(program: ir.Program, sx: str, sl: str, jac: str) -> tuple:
+    """newton_jacobian's arguments: x(T) (xs) first where terminal constraints make the
+    Jacobian depend on it (docs/constraints.md)."""
+    first = program.kernel("newton_jacobian").inputs[0].name
+    return ("xs", sx, sl, jac) if first == "x" else (sx, sl, jac)
+
+
+def constrained(program: ir.Program) -> bool:
+    """Whether the program prices state constraints (it has the kernel newton_violation)."""
+    return any(k.name == "newton_violation" for k in program.kernels)
+
+
+def violation_ops(program: ir.Program) -> tuple:
+    """c.violation of the measured state (nothing without state constraints)."""
+    if not constrained(program):
+        return ()
+    return (Call("newton_violation", ("x_meas", "viol", "vone")), Dot("c.violation", "viol", "vone"))
+
+
 #: a positive code is a warning (the step's u and state are the best iterate's, state
 #: advanced, as acados' MAXITER); a negative one a failure (state unchanged)
 NOT_CONVERGED = 1
@@ -162,7 +187,8 @@ def newton_pool(program: ir.Program) -> tuple[Var, ...]:
         Var("cur", NX), Var("u_new", NU), Var("next", NX), Var("coef", M1), Var("next_t", NX),
         Var("coef_t", M1), Var("nit", (), "long"), Var("tol2", ()), *COUNTERS, Var("r_end", NX),
         Var("rs", NX), Var("um", NU), Var("usum", NU), Var("xr", (k1, "NX")), Var("code", (), "int"),
-        Var("length", ()), Var("reuse", (), "int"), Var("jst", (program.nx * program.nx,)), Var("jok", (), "int"))
+        Var("length", ()), Var("reuse", (), "int"), Var("jst", (program.nx * program.nx,)), Var("jok", (), "int"),
+        Var("viol", (1,)), Var("vone", (1,)))
 
 
 def _keeps(program: ir.Program) -> bool:
@@ -271,7 +297,7 @@ def iterate_procedure(program: ir.Program) -> Procedure:
         Invoke(SHOOT_TANGENT, _shoot_args(program, "cur", "x0", "xr", "uref", True, ("coef", "next"))),
         Call("newton_residual", ("xs", "ls", "r_end", "res")),
         Dot("r2", "res", "res"),
-        Call("newton_jacobian", ("sx", "sl", "jac")),
+        Call("newton_jacobian", jacobian_args(program, "sx", "sl", "jac")),
         Assign("jok", Const(0.0)),
         If(Finite(("jac",)), (Copy("jst", "jac"), Assign("jok", Const(1.0)))),
         Invoke(NORMAL, ("jac", "res", "A", "g")),
@@ -390,7 +416,7 @@ def newton_jacobian_procedure(program: ir.Program) -> Procedure:
     xT, lT = s.arg("xT", NX, "out"), s.arg("lT", NX, "out")
     body = (*_fill_nodes(program, r),
             Invoke(SHOOT_TANGENT, _shoot_args(program, lam0, x0, "xr", uref, True, ("coef", "next"))),
-            Call("newton_residual", ("xs", "ls", r, res)), Call("newton_jacobian", ("sx", "sl", jac)),
+            Call("newton_residual", ("xs", "ls", r, res)), Call("newton_jacobian", jacobian_args(program, "sx", "sl", jac)),
             Copy(xT, "xs"), Copy(lT, "ls"), Return(0))
     return s.procedure("newton_jacobian_at", "The Newton Jacobian and residual at lam0.", body)
 
@@ -475,6 +501,7 @@ def step_core(program: ir.Program) -> Procedure:
         If(Not(Finite(("cur", "u_new", "next", "r2", "coef"))), (Return(-2),)),
         Copy("c.lam", "cur"),
         Copy("c.lam_next", "next"),
+        *violation_ops(program),
         *commit_step(),
     )
     k1 = program.setting("intervals") + 1
