@@ -7,7 +7,8 @@
  * Damped pendulum held at 0.3 rad by algorithm newton (tracking TPBVP over 0.5 s)
  *
  * Gradient-descent NMPC controller (Devia, Colorado, Patino) for the Taylor model
- * xdot = F~(x) + G~(x) u. C99, no allocation, no global mutable state, no libm call. * Arrays are row-major. Outputs must not alias inputs (they are `restrict`).
+ * xdot = F~(x) + G~(x) u. C99, no allocation, no global mutable state, no libm call.
+ * Arrays are row-major. Outputs must not alias inputs (they are `restrict`).
  * Define PENDULUM_NEWTON_USE_FLOAT to build in single precision.
  * precision = float: float's self-test tolerance 1e-05 x cond(J) sqrt(K (M+1)) (at most
  * 1e+02 over the golden steps) = 1e-03 <= 1e-02 (residual_tolerance relative

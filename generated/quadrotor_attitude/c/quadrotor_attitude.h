@@ -7,7 +7,8 @@
  * Quaternion attitude kinematics (paper, section IV)
  *
  * Gradient-descent NMPC controller (Devia, Colorado, Patino) for the Taylor model
- * xdot = F~(x) + G~(x) u. C99, no allocation, no global mutable state, no libm call. * Arrays are row-major. Outputs must not alias inputs (they are `restrict`).
+ * xdot = F~(x) + G~(x) u. C99, no allocation, no global mutable state, no libm call.
+ * Arrays are row-major. Outputs must not alias inputs (they are `restrict`).
  * Define QUADROTOR_ATTITUDE_USE_FLOAT to build in single precision.
  */
 #ifndef QUADROTOR_ATTITUDE_H
