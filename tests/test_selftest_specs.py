@@ -39,7 +39,9 @@ pytestmark = pytest.mark.skipif(shutil.which("make") is None or shutil.which("cc
 #: tried. Compile ships them with the steps not compared (as multiple shooting's ill-posed
 #: ones), says so as a note naming controller.horizon with the figures, and the self-test
 #: says why: what is tested here (their closed loops still run: validate judges them).
-UNCOMPARED = {"crane_grampc", "vtol_grampc"}
+#: crane_constrained is the crane with GRAMPC's path constraints (issue 20, docs/constraints.md),
+#: the same single-shooting map over the same 2 s.
+UNCOMPARED = {"crane_grampc", "vtol_grampc", "crane_constrained"}
 
 #: `make float` fails on a check that is not a Newton step, the same on main before issue 16
 #: (left to its own issue; the test pins exactly which check, so a new failure still fails):
