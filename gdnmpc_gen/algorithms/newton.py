@@ -387,6 +387,14 @@ def reuses(program: ir.Program) -> bool:
     return program.setting("jacobian_reuse") == "on"
 
 
+def reuse_flag(program: ir.Program) -> tuple:
+    """The step's `reuse`: the chord step from the second sample on. A cold start takes
+    Newton's own steps (quadratic convergence; its kept Jacobian then does not depend on how
+    many of its iterations ran at the rounding floor, which the self-test's golden run cuts)."""
+    return (Assign("reuse", Const(0.0)),
+            *((If(Flag("c.started"), (Assign("reuse", Const(1.0)),)),) if reuses(program) else ()))
+
+
 #: the single-shooting step's kept Jacobian: the controller's workspace (last in the struct,
 #: so a failed step leaves the state before it as it was), cleared by controller_init
 def reuse_workspace(program: ir.Program) -> tuple[Field, ...]:
@@ -491,11 +499,7 @@ def step_core(program: ir.Program) -> Procedure:
         If(Flag("c.started"), (Assign("nit", Setting("newton_iterations")),),
            (Assign("nit", Setting("first_iterations")),)),
         Assign("r2", Const(0.0)), Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
-        # the chord step from the second sample on: a cold start takes Newton's own steps
-        # (quadratic convergence; its kept Jacobian then does not depend on how many of its
-        # iterations ran at the rounding floor, which the self-test's golden run cuts)
-        Assign("reuse", Const(0.0)),
-        *((If(Flag("c.started"), (Assign("reuse", Const(1.0)),)),) if reuses(program) else ()),
+        *reuse_flag(program),
         Row("r_end", "xr", Setting("intervals")),
         *run,
         If(Not(Finite(("cur", "u_new", "next", "r2", "coef"))), (Return(-2),)),

@@ -16,7 +16,7 @@ from .common import (M1, NU, NX, limited, subroutine)
 from .limits import _free_and_bound, newton_box_start
 from .newton import (BOX, BOX_CONSTANTS, BOX_TANGENT, COUNTERS, NEWTON_CODES, NORMAL, _by_name, _fill_nodes,
                      _limit_locals, box_procedure, commit_step, jacobian_rows, low_jacobian, normal_procedure,
-                     reuses, segment)
+                     reuse_flag, segment)
 
 #: The sweep's scratch passed down from the step: its relations RM, rv, FM, fw ((N, NX^2)
 #: and (N, NX)) and its (NX, NX) blocks (the seeds of both halves, the kernel's copies and
@@ -159,6 +159,24 @@ def ms_merit(X: str, L: str, r: str, uref: str, out: str, nodes: int) -> tuple:
     )
 
 
+def _node_residual(program: ir.Program) -> If:
+    """A node's residual in the backward sweep (ms_sweep's and ms_chord's), r2 += its square:
+    at the last node the terminal relation at T (z_N is phi_{N-1}(z_{N-1}), d = 0, P the
+    terminal's), elsewhere the defect d_k = phi_k(z_k) - z_{k+1}."""
+    terminal = (Fill("Pm"),) if program.setting("terminal") == "hard" else (Call("newton_qf", ("Pm",)),)
+    return If(Less("nd", Const(1.0)), (
+        Call("newton_residual", ("xs", "ls", "r_end", "res")),
+        Dot("r2", "res", "res", add=True),
+        *terminal,
+        Fill("pv"), Axpy("pv", "pv", Const(-1.0), "res"),
+        Fill("dxv"), Fill("dlv"),
+    ), (
+        Axpy("dxv", "xs", Const(-1.0), "zx1"),
+        Axpy("dlv", "ls", Const(-1.0), "zl1"),
+        Dot("r2", "dxv", "dxv", add=True), Dot("r2", "dlv", "dlv", add=True),
+    ))
+
+
 def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
     """r2 = the merit at the nodes (X, L), and the Newton step (dX, dL) of the stacked
     system by the backward sweep and the forward pass; -3 when a node's (NX, NX) system is
@@ -178,7 +196,6 @@ def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
     Wm, Ym, Pk, Fm, jac, A = src[3], Dm, Cm, src[3], "Am", Dm
     blocks = tuple(zip((Am, Bm, Cm, Dm), src))
     dfree, ddep = ("dlv", "dxv") if hard else ("dxv", "dlv")
-    terminal = (Fill("Pm"),) if hard else (Call("newton_qf", ("Pm",)),)
     back = (
         Assign("kn", "nd", Const(-1.0), Const(float(nodes - 1))),  # the node, from the last
         GetRow("zx", X, "nd", reverse=True), GetRow("zl", L, "nd", reverse=True),
@@ -188,19 +205,7 @@ def ms_sweep(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
         Call("newton_start", ("sla", "sxa")), Call("newton_start", ("sxb", "slb")),
         Loop("seg", Setting("segment_intervals"), (*pick(r, "kn"), *sub_interval(program, "rs", uref, True))),
         *(Transpose(dst, src, n) for dst, src in blocks),
-        If(Less("nd", Const(1.0)), (
-            # the last node: the terminal relation at T, d = 0 (z_N is phi_{N-1}(z_{N-1}))
-            Call("newton_residual", ("xs", "ls", "r_end", "res")),
-            Dot("r2", "res", "res", add=True),
-            *terminal,
-            Fill("pv"), Axpy("pv", "pv", Const(-1.0), "res"),
-            Fill("dxv"), Fill("dlv"),
-        ), (
-            # d_k = phi_k(z_k) - z_{k+1}
-            Axpy("dxv", "xs", Const(-1.0), "zx1"),
-            Axpy("dlv", "ls", Const(-1.0), "zl1"),
-            Dot("r2", "dxv", "dxv", add=True), Dot("r2", "dlv", "dlv", add=True),
-        )),
+        _node_residual(program),
         # dlam_k = P_k dx_k + p_k from dlam_{k+1} = P dx_{k+1} + p and dz_{k+1} = Phi dz_k + d:
         # (D - P B) [P_k p_k] = [P A - C, P d_x + p - d_lam]
         MatMul(Wm, "Pm", Bm, n, add=Dm, sign=-1.0),
@@ -244,23 +249,12 @@ def ms_chord(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
     n, nodes = program.nx, program.setting("nodes")
     hard = program.setting("terminal") == "hard"
     dfree, ddep = ("dlv", "dxv") if hard else ("dxv", "dlv")
-    terminal = (Fill("Pm"),) if hard else (Call("newton_qf", ("Pm",)),)
     back = (
         Assign("kn", "nd", Const(-1.0), Const(float(nodes - 1))),  # the node, from the last
         GetRow("zx", X, "nd", reverse=True), GetRow("zl", L, "nd", reverse=True),
         Copy("xs", "zx"), Copy("ls", "zl"),
         Invoke(MS_SHOOT, ("xs", "ls", r, uref, "kn")),
-        If(Less("nd", Const(1.0)), (
-            Call("newton_residual", ("xs", "ls", "r_end", "res")),
-            Dot("r2", "res", "res", add=True),
-            *terminal,
-            Fill("pv"), Axpy("pv", "pv", Const(-1.0), "res"),
-            Fill("dxv"), Fill("dlv"),
-        ), (
-            Axpy("dxv", "xs", Const(-1.0), "zx1"),
-            Axpy("dlv", "ls", Const(-1.0), "zl1"),
-            Dot("r2", "dxv", "dxv", add=True), Dot("r2", "dlv", "dlv", add=True),
-        )),
+        _node_residual(program),
         MatMul("yv", "Pm", dfree, n, add="pv"), Axpy("yv", "yv", Const(-1.0), ddep),
         GetRow("Am", "WM", "nd", reverse=True), GetRow("sxa", "BM", "nd", reverse=True),
         Solve("pk", "Am", "yv", "st"),
@@ -457,11 +451,7 @@ def ms_step(program: ir.Program, preview: bool = False) -> Procedure:
         )),
         Assign("r2", Const(0.0)), Assign("rbest", Const(0.0)), Assign("wd", Const(1.0)),
         Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
-        # the chord step from the second sample on: a cold start takes Newton's own steps
-        # (quadratic convergence; its kept Jacobian then does not depend on how many of its
-        # iterations ran at the rounding floor, which the self-test's golden run cuts)
-        Assign("reuse", Const(0.0)),
-        *((If(Flag("c.started"), (Assign("reuse", Const(1.0)),)),) if reuses(program) else ()),
+        *reuse_flag(program),
         Copy(w("BX"), w("X")), Copy(w("BL"), w("L")),
         *_ms_iterations(program, "nit", xr, "c.u_ref", w),
         *ms_best(w),
