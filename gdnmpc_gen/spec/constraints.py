@@ -9,7 +9,7 @@ import sympy as sp
 
 from .. import expr
 from ..model import StateConstraints, input_symbols, state_symbols
-from .expressions import _ast, _check_names, _inline, _positive_float, _sympy, _text, _with_definitions
+from .expressions import _parsed, _positive_float, _with_definitions
 from .sections import _bound
 from .yamlctx import _Ctx
 
@@ -39,11 +39,7 @@ def _expressions(ctx: _Ctx, sec: dict, key: str, states, inputs, params: dict, r
     out, labels = [], []
     for i, nd in enumerate(items):
         k = f"constraints.{key}[{i}]"
-        ast = _ast(ctx, nd, k)
-        text = _text(ctx, nd, k)
-        _check_names(ctx, ast, k, nd, allowed, text)
-        ast = _inline(ctx, ast, k, nd, text)
-        h = _sympy(ctx, ast, env, k, nd, text)
+        ast, h, text = _parsed(ctx, nd, k, allowed, env)
         used = h.free_symbols
         rt = sorted(set(runtime_names) & expr.names(ast))
         if rt:

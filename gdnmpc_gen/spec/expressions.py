@@ -202,14 +202,20 @@ def _text(ctx: _Ctx, node, key: str):
     return ctx.scalar(node, key)
 
 
-def _constant(ctx: _Ctx, node, key: str, params: dict, params_ast: dict | None = None):
-    """A number or constant expression (of parameters and pi) -> (exact value, ast)."""
+def _parsed(ctx: _Ctx, node, key: str, allowed: dict[str, str], env: dict):
+    """One expression of the spec -> (its inlined ast, its SymPy value, its text): parsed by
+    the whitelist parser, its names checked against `allowed` (name -> role), the
+    definitions inlined, then built over `env`; every error names `key`."""
     ast = _ast(ctx, node, key)
     text = _text(ctx, node, key)
-    _check_names(ctx, ast, key, node, _with_definitions(ctx, {p: "parameter" for p in params}),
-                 text)
+    _check_names(ctx, ast, key, node, allowed, text)
     ast = _inline(ctx, ast, key, node, text)
-    value = _sympy(ctx, ast, params, key, node, text)
+    return ast, _sympy(ctx, ast, env, key, node, text), text
+
+
+def _constant(ctx: _Ctx, node, key: str, params: dict, params_ast: dict | None = None):
+    """A number or constant expression (of parameters and pi) -> (exact value, ast)."""
+    ast, value, text = _parsed(ctx, node, key, _with_definitions(ctx, {p: "parameter" for p in params}), params)
     try:
         num = complex(sp.N(value, 30))
     except (TypeError, ValueError):

@@ -11,8 +11,8 @@ import yaml
 
 from .. import expr, settings
 from ..model import CONTROLLER_SETTINGS, InputLimits, ValidationSettings, state_symbols
-from .expressions import (_ast, _check_names, _constant, _inline, _int_key, _integer, _positive_float,
-                          _positive_key, _sympy, _text, _with_definitions)
+from .expressions import (_ast, _constant, _inline, _int_key, _integer, _positive_float,
+                          _parsed, _positive_key, _sympy, _text, _with_definitions)
 from .keys import KEY, TIME_NAME
 from .yamlctx import _Ctx
 
@@ -195,11 +195,7 @@ def _validation(ctx: _Ctx, va: dict, n: int, params: dict, params_ast: dict):
         env[TIME_NAME] = sp.Symbol(TIME_NAME, real=True)
         for i, nd in enumerate(items):
             key = f"validation.reference[{i}]"
-            ast = _ast(ctx, nd, key)
-            text = _text(ctx, nd, key)
-            _check_names(ctx, ast, key, nd, allowed, text)
-            ast = _inline(ctx, ast, key, nd, text)
-            _sympy(ctx, ast, env, key, nd, text)
+            ast, _, _ = _parsed(ctx, nd, key, allowed, env)
             refs.append(expr.substitute(ast, params_ast))
         reference = tuple(refs)
     tols = []
