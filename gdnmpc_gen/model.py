@@ -125,6 +125,12 @@ class StateConstraints:
     terminal_labels: tuple[str, ...] = ()
     penalty: float = 1.0e4
     smoothing: float = 50.0
+    # `multipliers` (docs/constraints.md): the penalty shifted per path constraint and
+    # sub-interval, rho softplus_beta(h + m / beta), the shifts m (logits of the multiplier
+    # estimates, in the controller state) updated once per sample, m <- clamp(m + beta h, floor, ceiling)
+    multipliers: bool = False
+    multiplier_floor: float = -5.0
+    multiplier_ceiling: float = 10.0
 
 
 @dataclass(frozen=True)

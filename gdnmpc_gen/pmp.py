@@ -117,6 +117,8 @@ class Tracking:
     u_star: tuple[sp.Expr, ...]  # in x, lam, u_ref
     xdot: tuple[sp.Expr, ...]    # in x, u
     lamdot: tuple[sp.Expr, ...]  # in x, lam, u, r
+    # the path constraints' multiplier shifts m_i (constraints.multipliers; kernel input mb)
+    mult: tuple[sp.Symbol, ...] = ()
 
 
 def derive_tracking(model: Model, F: sp.ImmutableMatrix, G: sp.ImmutableMatrix) -> Tracking:
@@ -144,27 +146,34 @@ def derive_tracking(model: Model, F: sp.ImmutableMatrix, G: sp.ImmutableMatrix) 
     # recurrences only through sums (kernel parameters are constant series in a Lin)
     lamdot = tuple(sp.expand(-(Q * E)[i]) - expand(sp.diff((L.T * (F + G * U))[0, 0], x[i]))
                    for i in range(n))
-    if model.state_constraints is not None and model.state_constraints.path:
-        P, grad = penalty(model.state_constraints, model.state_constraints.path, x)
+    sc = model.state_constraints
+    mult: tuple = ()
+    if sc is not None and sc.path:
+        if sc.multipliers:
+            mult = tuple(sp.Symbol(f"m{i}", real=True) for i in range(len(sc.path)))
+        P, grad = penalty(sc, sc.path, x, mult or None)
         H = H + P
         lamdot = tuple(l - g for l, g in zip(lamdot, grad))
     return Tracking(x=x, lam=lam, u=u, r=r, u_ref=ur, G=sp.ImmutableMatrix(G),
                     Q=sp.ImmutableMatrix(Q), R_inv=R_inv, Q_f=sp.ImmutableMatrix(model.Q_f), H=H,
-                    GT_lam=GT_lam, u_star=u_star, xdot=xdot, lamdot=lamdot)
+                    GT_lam=GT_lam, u_star=u_star, xdot=xdot, lamdot=lamdot, mult=mult)
 
 
-def penalty(sc, hs, x) -> tuple[sp.Expr, tuple[sp.Expr, ...]]:
+def penalty(sc, hs, x, shifts=None) -> tuple[sp.Expr, tuple[sp.Expr, ...]]:
     """The smoothed exact penalty sum rho softplus_beta(h), softplus_beta(h) = log(1 +
     exp(beta h)) / beta, of the constraints `hs`, and its gradient in x, rho sigma(beta h)
     dh/dx, the sigmoid written sigma(z) = (1 + tanh(z / 2)) / 2: one tanh recurrence per h,
     bounded along any trajectory (e^z / (1 + e^z) overflows to inf / inf once beta h > 709,
     which a far Newton trial reaches). docs/constraints.md: the force is bounded by rho, so
-    a far trial cannot run away as a quadratic penalty's does. Never expanded."""
+    a far trial cannot run away as a quadratic penalty's does. Never expanded. `shifts`
+    (constraints.multipliers): symbols m_i, the penalty rho softplus_beta(h_i + m_i / beta),
+    whose force at h = 0 is rho sigma(m_i), the multiplier estimate."""
     rho, b = sp.Float(sc.penalty, 17), sp.Float(sc.smoothing, 17)
     P, grad = sp.Integer(0), [sp.Integer(0)] * len(x)
-    for h in hs:
-        P += rho / b * sp.log(1 + sp.exp(b * h))
-        sig = (1 + sp.tanh(b * h / 2)) / 2
+    for k, h in enumerate(hs):
+        z = b * h + (shifts[k] if shifts else 0)
+        P += rho / b * sp.log(1 + sp.exp(z))
+        sig = (1 + sp.tanh(z / 2)) / 2
         for i, xi in enumerate(x):
             d = sp.diff(h, xi)
             if d != 0:

@@ -356,6 +356,8 @@ def newton_kernels(model: Model, tr: pmp_mod.Tracking, coefs: Coefficients | Non
     out = (start, uref, residual, jacobian)
     if model.state_constraints is not None and model.state_constraints.path:
         out += (violation_kernel(model.state_constraints, tr.x),)
+        if model.state_constraints.multipliers:
+            out += (multiplier_kernel(model.state_constraints, tr.x),)
     if multiple and not hard:
         b = Builder({}, coefficients=qf)  # (a Q_f of runtime parameters reads theta)
         out += (_kernel("newton_qf", "Q_f, row-major (NX, NX): the multiple-shooting sweep's terminal relation "
@@ -386,6 +388,28 @@ def violation_kernel(sc, x) -> ir.Kernel:
         m = b.lin(0.0, [(0.5, m), (0.5, op), (0.5, a)])
     return _kernel("newton_violation", "max(0, h_i(x)) over the path constraints (x_min, x_max first).",
                    [(ir.Tensor("x", (n,)), x)], b, [(ir.Tensor("viol", (1,)), [m]), (ir.Tensor("one", (1,)), [ir.Const(1.0)])])
+
+
+def multiplier_kernel(sc, x) -> ir.Kernel:
+    """The multiplier update of constraints.multipliers (docs/constraints.md): mn_i =
+    clamp(m_i + beta h_i(x), floor, ceiling) at a sub-interval's end node x: the exponential
+    method of multipliers (mu <- mu e^(beta h), mu = rho sigma(m) the force at h = 0), the
+    clamp by min/max = (a + b -+ |a - b|) / 2."""
+    n, k = len(x), len(sc.path)
+    ms = tuple(sp.Symbol(f"m{i}") for i in range(k))
+    b = Builder(_leaves(("x", x), ("m", ms)))
+    lo, hi, beta = float(sc.multiplier_floor), float(sc.multiplier_ceiling), float(sc.smoothing)
+    outs = []
+    for i, h in enumerate(sc.path):
+        v = b.lin(0.0, [(1.0, ir.Elem("m", i)), (beta, b.operand(h))])
+        d = b.lin(-lo, [(1.0, v)])                                  # max(v, lo)
+        v = b.lin(0.5 * lo, [(0.5, v), (0.5, b.func("abs", (d,))[0])])
+        d = b.lin(-hi, [(1.0, v)])                                  # min(v, hi)
+        v = b.lin(0.5 * hi, [(0.5, v), (-0.5, b.func("abs", (d,))[0])])
+        outs.append(v)
+    return _kernel("newton_mult", "clamp(m + beta h(x), floor, ceiling) per path constraint: the "
+                   "multiplier shifts' update at a sub-interval's end node.",
+                   [(ir.Tensor("x", (n,)), x), (ir.Tensor("m", (k,)), ms)], b, [(ir.Tensor("mn", (k,)), outs)])
 
 
 def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP, coefs: Coefficients | None = None) -> tuple[tuple, Plan]:

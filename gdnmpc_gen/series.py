@@ -79,6 +79,7 @@ def newton_series_kernel(tr, order: int, coefs=None, limited: bool = False) -> i
     leaves.update({li: ir.Elem("lam", i) for i, li in enumerate(tr.lam)})
     leaves.update({ri: ir.Elem("r", i) for i, ri in enumerate(tr.r)})
     leaves.update({uj: ir.Elem("uref", j) for j, uj in enumerate(tr.u_ref)})
+    leaves.update({mi: ir.Elem("mb", i) for i, mi in enumerate(tr.mult)})
     b = Builder(leaves, series=True, coefficients=coefs)
     w = [sp.Symbol(f"w{l}") for l in range(m)]
     for wl, expr in zip(w, tr.GT_lam):
@@ -112,7 +113,7 @@ def newton_series_kernel(tr, order: int, coefs=None, limited: bool = False) -> i
             "from x0, lam0, the reference r and the input offset uref.",
         order=order,
         inputs=(ir.Tensor("x0", (n,)), ir.Tensor("lam0", (n,)), ir.Tensor("r", (n,)),
-                ir.Tensor("uref", (m,))) + box_in,
+                ir.Tensor("uref", (m,))) + ((ir.Tensor("mb", (len(tr.mult),)),) if tr.mult else ()) + box_in,
         outputs=(ir.Tensor("a", (m1, n)), ir.Tensor("b", (m1, n)), ir.Tensor("c", (m1, m))) + box_out,
         series=(ir.SeriesVar("x", "x0", "a", n), ir.SeriesVar("lam", "lam0", "b", n)),
         body=body, final=final, ntemps=ntemps)

@@ -115,7 +115,7 @@ def box_segment(program: ir.Program, tangent: bool, low: bool = False) -> tuple:
     (ja, jb, jc, jv) are its lower-order copy, as newton's `segment`."""
     names = {"x0": "xs", "lam0": "ls", "r": "r", "uref": "uref", "free": "free", "ubnd": "ubnd",
              "dx0": "sx", "dlam0": "sl", "a": "a", "b": "b", "c": "cs", "v": "vs",
-             "da": "da", "db": "db", "dc": "dcs", "dv": "dvs"}
+             "da": "da", "db": "db", "dc": "dcs", "dv": "dvs", "mb": "ms"}
     if tangent and low:
         piece = [_by_name(program, "newton_series", names),
                  _by_name(program, "newton_tangent", dict(names, a="ja", b="jb", c="jc", v="jv"))]

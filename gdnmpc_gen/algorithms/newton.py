@@ -39,6 +39,52 @@ def constrained(program: ir.Program) -> bool:
     return any(k.name == "newton_violation" for k in program.kernels)
 
 
+def multiplied(program: ir.Program) -> bool:
+    """Whether the path constraints' penalty is shifted by multipliers (constraints.multipliers:
+    the kernel newton_mult, the field mult, the series kernels' input mb)."""
+    return any(k.name == "newton_mult" for k in program.kernels)
+
+
+def _nc(program: ir.Program) -> int:
+    return program.kernel("newton_mult").inputs[1].shape[0]
+
+
+def multiplier_state(program: ir.Program) -> tuple[Field, ...]:
+    """c.mult (INTERVALS, path constraints): the shifts m of sub-interval k's penalty rho
+    softplus_beta(h + m / beta), warm-started across samples, zeros (the plain penalty) from
+    controller_init."""
+    if not multiplied(program):
+        return ()
+    return (Field(Var("mult", (program.setting("intervals"), _nc(program)),
+                      doc="multiplier shifts per sub-interval and path constraint (logits of the "
+                          "multiplier estimates over rho)")),)
+
+
+def _mb(program: ir.Program, name: str = "mb") -> tuple:
+    """The multiplier argument of a shooting (nothing without constraints.multipliers)."""
+    return (name,) if multiplied(program) else ()
+
+
+def multiplier_update(program: ir.Program) -> tuple:
+    """Once per sample after the Newton iterations: the accepted solution shot from x_meas
+    (a primal shooting), each sub-interval's shifts moved by beta h at its end node,
+    m <- clamp(m + beta h, floor, ceiling) (newton_mult): the exponential method of
+    multipliers, one update per sample, warm-started in c.mult."""
+    if not multiplied(program):
+        return ()
+    h = Setting("sub_interval")
+    if limited(program):
+        seg = (Assign("length", h), Invoke(BOX, ("xs", "ls", "rs", "c.u_ref", "ms", "length", *BOX_CONSTANTS, "usum")))
+    else:
+        seg = (Call("newton_series", ("xs", "ls", "rs", "c.u_ref", "ms", "a", "b", "cs")),
+               Horner("xs", "a", h), Horner("ls", "b", h))
+    return (Copy("xs", "x_meas"), Copy("ls", "cur"), Copy("mnext", "c.mult"),
+            Loop("seg", Setting("intervals"), (
+                Row("rs", "xr", "seg", mean=True), Row("ms", "c.mult", "seg"), *seg,
+                Call("newton_mult", ("xs", "ms", "mn")), PutRow("mnext", "mn", "seg"))),
+            If(Finite(("mnext",)), (Copy("c.mult", "mnext"),)))
+
+
 def violation_ops(program: ir.Program) -> tuple:
     """c.violation of the measured state (nothing without state constraints)."""
     if not constrained(program):
@@ -118,7 +164,7 @@ def _limit_locals(program: ir.Program) -> tuple[Var, ...]:
 
 
 def segment(r: str, uref: str, tangent: bool, keep: tuple | None = None, low: bool = False,
-            seeds: tuple = (("sx", "sl"),)) -> list:
+            seeds: tuple = (("sx", "sl"),), mult: tuple = ()) -> list:
     """The ops of one sub-interval from (xs, ls) (and the tangent block sx, sl), with the
     running cost's reference r over it: the series (with the tangent, one call of the
     fused kernel gives both; `low`: the Jacobian at a lower order, jacobian_order, so the
@@ -126,8 +172,10 @@ def segment(r: str, uref: str, tangent: bool, keep: tuple | None = None, low: bo
     next): the first sub-interval's u series and lam(Ts), what the step applies and
     warm-starts from, so the accepted point needs no shooting of its own. `seeds`: the
     tangent blocks carried (multiple shooting: (sxa, sla) and (sxb, slb), 2 NX directions;
-    the fused kernel once per block, the primal series recomputed alike)."""
-    series = Call("newton_series", ("xs", "ls", r, uref, "a", "b", "cs"))
+    the fused kernel once per block, the primal series recomputed alike). `mult`: (the
+    sub-interval's multiplier shifts,) with constraints.multipliers."""
+    ins = ("xs", "ls", r, uref, *mult)
+    series = Call("newton_series", (*ins, "a", "b", "cs"))
     if tangent and len(seeds) > 1:
         # one call site of the fused kernel, in a loop over the blocks (the seeds copied to
         # sx, sl): one copy of its frame in the step's stack bound (emit/c.step_stack); the
@@ -144,16 +192,16 @@ def segment(r: str, uref: str, tangent: bool, keep: tuple | None = None, low: bo
             return out
         return seg + [Loop("blk", Const(float(len(seeds))), (
             *each(lambda sx, sl: (Copy("sx", sx), Copy("sl", sl))),
-            Call("newton_tangent", ("xs", "ls", r, uref, "sx", "sl", *rows, "da", "db")),
+            Call("newton_tangent", (*ins, "sx", "sl", *rows, "da", "db")),
             *each(lambda sx, sl: (Copy(sx, "da"), Copy(sl, "db"))))),
             Horner("xs", "a", h), Horner("ls", "b", h)]
     if not tangent:
         seg = [series]
     elif low:
-        seg = [series, Call("newton_tangent", ("xs", "ls", r, uref, "sx", "sl", "ja", "jb", "jc",
+        seg = [series, Call("newton_tangent", (*ins, "sx", "sl", "ja", "jb", "jc",
                                                "da", "db", "dcs"))]
     else:
-        seg = [Call("newton_tangent", ("xs", "ls", r, uref, "sx", "sl", "a", "b", "cs", "da", "db", "dcs"))]
+        seg = [Call("newton_tangent", (*ins, "sx", "sl", "a", "b", "cs", "da", "db", "dcs"))]
     if keep:
         seg.append(If(Less("seg", Const(1.0)), (Copy(keep[0], "cs"),
                                                  Horner(keep[1], "b", Setting("sample_time")))))
@@ -188,7 +236,14 @@ def newton_pool(program: ir.Program) -> tuple[Var, ...]:
         Var("coef_t", M1), Var("nit", (), "long"), Var("tol2", ()), *COUNTERS, Var("r_end", NX),
         Var("rs", NX), Var("um", NU), Var("usum", NU), Var("xr", (k1, "NX")), Var("code", (), "int"),
         Var("length", ()), Var("reuse", (), "int"), Var("jst", (program.nx * program.nx,)), Var("jok", (), "int"),
-        Var("viol", (1,)), Var("vone", (1,)))
+        Var("viol", (1,)), Var("vone", (1,))) + _mult_locals(program)
+
+
+def _mult_locals(program: ir.Program) -> tuple[Var, ...]:
+    if not multiplied(program):
+        return ()
+    k, nc = program.setting("intervals"), _nc(program)
+    return (Var("mb", (k, nc)), Var("mnext", (k, nc)), Var("ms", (nc,)), Var("mn", (nc,)))
 
 
 def _keeps(program: ir.Program) -> bool:
@@ -205,21 +260,22 @@ def shoot_procedure(program: ir.Program, tangent: bool) -> Procedure:
     ops = [Copy("xs", "x0"), Copy("ls", "lam")]
     if tangent:
         ops.append(Call("newton_start", ("sx", "sl")))
-    pick = Row("rs", "xr", "seg", mean=True)
+    pick = (Row("rs", "xr", "seg", mean=True),) + ((Row("ms", "mb", "seg"),) if multiplied(program) else ())
+    ms = _mb(program, "ms")
     if limited(program):   # the box: switched pieces
         if tangent:
             body = (Assign("length", Setting("sub_interval")),
-                    Invoke(BOX_TANGENT, ("xs", "ls", "sx", "sl", "rs", "uref", "length", *BOX_CONSTANTS)))
+                    Invoke(BOX_TANGENT, ("xs", "ls", "sx", "sl", "rs", "uref", *ms, "length", *BOX_CONSTANTS)))
         else:
             ops.append(Fill("usum"))
             body = (Assign("length", Setting("sub_interval")),
-                    Invoke(BOX, ("xs", "ls", "rs", "uref", "length", *BOX_CONSTANTS, "usum")))
+                    Invoke(BOX, ("xs", "ls", "rs", "uref", *ms, "length", *BOX_CONSTANTS, "usum")))
         ops = [*newton_box_start(program), *ops]
     else:
-        body = tuple(segment("rs", "uref", tangent, ("coef", "next"), low_jacobian(program)))
-    ops.append(Loop("seg", Setting("intervals"), (pick, *body)))
+        body = tuple(segment("rs", "uref", tangent, ("coef", "next"), low_jacobian(program), mult=ms))
+    ops.append(Loop("seg", Setting("intervals"), (*pick, *body)))
     args = [(Var("lam", NX), "in"), (Var("x0", NX), "in"), (Var("xr", (program.setting("intervals") + 1, "NX")), "in"),
-            (Var("uref", NU), "in"), (Var("xs", NX), "out"), (Var("ls", NX), "out")]
+            (Var("uref", NU), "in"), *_mult_args(program), (Var("xs", NX), "out"), (Var("ls", NX), "out")]
     if tangent:
         args += [(Var("sx", (n2,)), "out"), (Var("sl", (n2,)), "out")]
     if _keeps(program):
@@ -230,12 +286,22 @@ def shoot_procedure(program: ir.Program, tangent: bool) -> Procedure:
                       args, (*ops, Return(0)), pool)
 
 
+def _mult_args(program: ir.Program, rows: bool = True) -> list:
+    """The (Var, intent) of a procedure's multiplier argument mb ((INTERVALS, path
+    constraints); a box_segment's, `rows` False, one sub-interval's row ms)."""
+    if not multiplied(program):
+        return []
+    nc = _nc(program)
+    return [(Var("mb", (program.setting("intervals"), nc)), "in")] if rows else [(Var("ms", (nc,)), "in")]
+
+
 def box_procedure(program: ir.Program, tangent: bool) -> Procedure:
     n2 = program.nx * program.nx
     args = [(Var("xs", NX), "inout"), (Var("ls", NX), "inout")]
     if tangent:
         args += [(Var("sx", (n2,)), "inout"), (Var("sl", (n2,)), "inout")]
-    args += [(Var("r", NX), "in"), (Var("uref", NU), "in"), (Var("length", ()), "in")]
+    args += [(Var("r", NX), "in"), (Var("uref", NU), "in"), *_mult_args(program, rows=False),
+             (Var("length", ()), "in")]
     args += [(Var(n, NU), "in") for n in BOX_CONSTANTS]
     if not tangent:
         args.append((Var("usum", NU), "inout"))
@@ -246,7 +312,7 @@ def box_procedure(program: ir.Program, tangent: bool) -> Procedure:
 
 
 def _shoot_args(program: ir.Program, lam: str, x0: str, xr: str, uref: str, tangent: bool, keep=()) -> tuple:
-    out = (lam, x0, xr, uref, "xs", "ls") + (("sx", "sl") if tangent else ())
+    out = (lam, x0, xr, uref, *_mb(program), "xs", "ls") + (("sx", "sl") if tangent else ())
     return out + (tuple(keep) if _keeps(program) else ())
 
 
@@ -262,7 +328,8 @@ def iterate_procedure(program: ir.Program) -> Procedure:
     iterations and line-search trials. Returns 1 when converged (|res| < 1e-15: the rest
     is rounding), -2 or -3 on a non-finite or singular system."""
     keep = _keeps(program)
-    trial = (Invoke(MERIT, ("trial", "x0", "xr", "r_end", "uref", "r2t") + (("coef_t", "next_t") if keep else ())),)
+    trial = (Invoke(MERIT, ("trial", "x0", "xr", "r_end", "uref", *_mb(program), "r2t")
+                    + (("coef_t", "next_t") if keep else ())),)
     accept = (Copy("cur", "trial"), Assign("r2", "r2t"))
     if keep:
         accept += (Copy("coef", "coef_t"), Copy("next", "next_t"))
@@ -346,7 +413,7 @@ def iterate_procedure(program: ir.Program) -> Procedure:
     )
     k1 = program.setting("intervals") + 1
     args = [(Var("cur", NX), "inout"), (Var("x0", NX), "in"), (Var("xr", (k1, "NX")), "in"),
-            (Var("r_end", NX), "in"), (Var("uref", NU), "in"), (Var("r2", ()), "out"),
+            (Var("r_end", NX), "in"), (Var("uref", NU), "in"), *_mult_args(program), (Var("r2", ()), "out"),
             (Var("nits", (), "int"), "inout"), (Var("nls", (), "int"), "inout"),
             (Var("reuse", (), "int"), "in"), (Var("jst", (program.nx * program.nx,)), "inout"),
             (Var("jok", (), "int"), "inout")]
@@ -373,7 +440,7 @@ def merit_procedure(program: ir.Program) -> Procedure:
     keep = ("coef", "next") if _keeps(program) else ()
     k1 = program.setting("intervals") + 1
     args = [(Var("lam", NX), "in"), (Var("x0", NX), "in"), (Var("xr", (k1, "NX")), "in"), (Var("r_end", NX), "in"),
-            (Var("uref", NU), "in"), (Var("r2", ()), "out")]
+            (Var("uref", NU), "in"), *_mult_args(program), (Var("r2", ()), "out")]
     args += [(Var("coef", M1), "out"), (Var("next", NX), "out")] if keep else []
     return subroutine(MERIT, merit_procedure.__doc__, args, (
         Invoke(SHOOT, _shoot_args(program, "lam", "x0", "xr", "uref", False, keep)),
@@ -405,12 +472,14 @@ def reuse_workspace(program: ir.Program) -> tuple[Field, ...]:
             Field(Var("work_jok", (), "int", doc="1 where work_jac holds a Jacobian (0 from controller_init)")))
 
 
-def _iterations(program: ir.Program, x0: str, uref: str, count: str, jst: str = "jst", jok: str = "jok") -> tuple:
+def _iterations(program: ir.Program, x0: str, uref: str, count: str, jst: str = "jst", jok: str = "jok",
+                mb: str = "mb") -> tuple:
     """`count` Newton iterations on cur (iterate_procedure), stopping when converged; the
     chord step where `reuse` is set, on the Jacobian kept in (jst, jok)."""
     keep = ("coef", "next") if _keeps(program) else ()
     return (Loop("it", count, (
-        Invoke(ITERATE, ("cur", x0, "xr", "r_end", uref, "r2", "nits", "nls", "reuse", jst, jok, *keep), "code"),
+        Invoke(ITERATE, ("cur", x0, "xr", "r_end", uref, *_mb(program, mb), "r2", "nits", "nls", "reuse", jst, jok,
+                         *keep), "code"),
         If(Less("code", Const(0.0)), (Return("code"),)),
         If(Flag("code"), (Break(),)))),)
 
@@ -422,7 +491,7 @@ def newton_jacobian_procedure(program: ir.Program) -> Procedure:
     x0, lam0, r, uref = s.arg("x0", NX), s.arg("lam0", NX), s.arg("r", NX), s.arg("uref", NU)
     jac, res = s.arg("jac", (program.nx * program.nx,), "out"), s.arg("res", NX, "out")
     xT, lT = s.arg("xT", NX, "out"), s.arg("lT", NX, "out")
-    body = (*_fill_nodes(program, r),
+    body = (*_fill_nodes(program, r), *((Fill("mb"),) if multiplied(program) else ()),
             Invoke(SHOOT_TANGENT, _shoot_args(program, lam0, x0, "xr", uref, True, ("coef", "next"))),
             Call("newton_residual", ("xs", "ls", r, res)), Call("newton_jacobian", jacobian_args(program, "sx", "sl", jac)),
             Copy(xT, "xs"), Copy(lT, "ls"), Return(0))
@@ -465,16 +534,19 @@ def newton_input(program: ir.Program) -> tuple:
     With input limits the mean is taken piece by piece over the switches (box_segment),
     clamped against rounding (so it is in the box exactly), and coef is the first piece's
     series."""
+    ms = _mb(program, "ms")
     return (Copy("xs", "x_meas"), Copy("ls", "cur"), Fill("usum"),
             Assign("seg", Const(0.0)), Row("rs", "xr", "seg", mean=True),
+            *((Row("ms", "c.mult", "seg"),) if ms else ()),
             Assign("length", Setting("sample_time")),
-            Invoke(BOX, ("xs", "ls", "rs", "c.u_ref", "length", *BOX_CONSTANTS, "usum")),
+            Invoke(BOX, ("xs", "ls", "rs", "c.u_ref", *ms, "length", *BOX_CONSTANTS, "usum")),
             Fill("u_new"), Axpy("u_new", "u_new", Const(1.0 / program.setting("sample_time")), "usum"),
             Clamp("u_new", "u_lo", "u_hi"),
             Copy("next", "ls"),
             Call("newton_control", ("x_meas", "cur", "c.u_ref", "vt")), *_free_and_bound("vt"),
             _by_name(program, "newton_series", {"x0": "x_meas", "lam0": "cur", "r": "rs", "uref": "c.u_ref", "free": "free",
-                                                 "ubnd": "ubnd", "a": "a", "b": "b", "c": "coef", "v": "vs"}))
+                                                 "ubnd": "ubnd", "a": "a", "b": "b", "c": "coef", "v": "vs",
+                                                 "mb": "ms"}))
 
 
 def _kept(program: ir.Program) -> tuple:
@@ -485,12 +557,12 @@ def _kept(program: ir.Program) -> tuple:
 def step_core(program: ir.Program) -> Procedure:
     """One sample of algorithm newton with the reference at the nodes (both forms)."""
     if limited(program):   # the box (docs/limits.md, newton): the held input from its own shooting over Ts
-        run = (*newton_box_start(program), *_iterations(program, "x_meas", "c.u_ref", "nit", *_kept(program)),
+        run = (*newton_box_start(program), *_iterations(program, "x_meas", "c.u_ref", "nit", *_kept(program), "c.mult"),
                *newton_input(program))
     else:
         run = (Fill("coef"), Fill("next"),  # (written by the first shooting)
                # every iteration leaves coef, next those of cur: no shooting of the accepted point
-               *_iterations(program, "x_meas", "c.u_ref", "nit", *_kept(program)),
+               *_iterations(program, "x_meas", "c.u_ref", "nit", *_kept(program), "c.mult"),
                Horner("u_new", "coef", Setting("sample_time"), mean=True))
     body = (
         # warm start: lam(Ts) of the last solution (lam0 from init on the first call, which
@@ -506,6 +578,7 @@ def step_core(program: ir.Program) -> Procedure:
         Copy("c.lam", "cur"),
         Copy("c.lam_next", "next"),
         *violation_ops(program),
+        *multiplier_update(program),
         *commit_step(),
     )
     k1 = program.setting("intervals") + 1
@@ -558,8 +631,9 @@ def solve_core(program: ir.Program) -> Procedure:
         Assign("r2", Const(0.0)), Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
         Assign("reuse", Const(0.0)), Assign("jok", Const(0.0)), Fill("jst"),  # newton_solve: Newton's own steps
         Row("r_end", "xr", Setting("intervals")),
+        *((Fill("mb"),) if multiplied(program) else ()),  # newton_solve: the plain penalty (shifts 0)
         *_iterations(program, "x0", "u_ref", "iterations"),
-        Invoke(MERIT, ("cur", "x0", "xr", "r_end", "u_ref", "r2") + keep),
+        Invoke(MERIT, ("cur", "x0", "xr", "r_end", "u_ref", *_mb(program), "r2") + keep),
         If(Not(Finite(("cur", "r2"))), (Return(-2),)),
         Copy("lam", "cur"),
         Assign("residual", "r2"),

@@ -20,6 +20,10 @@ BOX_KEYS = ("u_min", "u_max", "anti_windup")
 #: the default penalty weight rho and smoothing beta (docs/constraints.md: rho must exceed twice
 #: the constraint's multiplier; the margin inside the constraint is ~ ln(rho / mu) / beta)
 PENALTY, SMOOTHING = 1.0e4, 50.0
+#: constraints.multiplier_floor's default: the shifts m >= -5, the force at h = 0 at least
+#: rho sigma(-5) ~ 6.7e-3 rho where a constraint has been inactive (docs/constraints.md: a lower
+#: floor re-activates the multiplier too slowly, the constraint overshoots: 4.8e-3 at 20)
+MULTIPLIER_FLOOR = 5.0
 
 
 def _expressions(ctx: _Ctx, sec: dict, key: str, states, inputs, params: dict, runtime_names,
@@ -64,7 +68,7 @@ def state_constraints(ctx: _Ctx, top: dict, sec: dict, states, inputs, params: d
     """The section's state constraints, or None when it has none (u_min, u_max only)."""
     present = [k for k in STATE_KEYS if k in sec]
     if not present:
-        for k in ("penalty", "smoothing"):
+        for k in ("penalty", "smoothing", "multipliers", "multiplier_floor"):
             if k in sec:
                 raise ctx.error(f"constraints.{k}", sec[k][1], f"constraints.{k} prices state constraints: "
                                 "give x_min, x_max, path or terminal, or leave it out")
@@ -118,5 +122,20 @@ def state_constraints(ctx: _Ctx, top: dict, sec: dict, states, inputs, params: d
         rho = float(_positive_float(ctx, sec["penalty"][1], "constraints.penalty", params))
     if "smoothing" in sec:
         beta = float(_positive_float(ctx, sec["smoothing"][1], "constraints.smoothing", params))
+    mult, floor = False, MULTIPLIER_FLOOR
+    if "multipliers" in sec:
+        mult = ctx.scalar(sec["multipliers"][1], "constraints.multipliers")
+        if not isinstance(mult, bool):
+            raise ctx.error("constraints.multipliers", sec["multipliers"][1],
+                            f"multipliers must be true or false, got {mult!r}")
+        if mult and not path:
+            raise ctx.error("constraints.multipliers", sec["multipliers"][1], "multipliers shift the path "
+                            "constraints' penalty: give x_min, x_max or path (terminal ones keep the penalty)")
+    if "multiplier_floor" in sec:
+        if not mult:
+            raise ctx.error("constraints.multiplier_floor", sec["multiplier_floor"][1],
+                            "multiplier_floor needs multipliers: true")
+        floor = float(_positive_float(ctx, sec["multiplier_floor"][1], "constraints.multiplier_floor", params))
     return StateConstraints(path=tuple(path), terminal=tuple(terminal), labels=tuple(labels),
-                            terminal_labels=tuple(tlabels), penalty=rho, smoothing=beta)
+                            terminal_labels=tuple(tlabels), penalty=rho, smoothing=beta,
+                            multipliers=mult, multiplier_floor=-floor)

@@ -156,6 +156,11 @@ KEYS: tuple[Key, ...] = (
         "every state constraint (docs/constraints.md): above twice its multiplier", default=1.0e4),
     Key("constraints.smoothing", "positive", "beta of softplus_beta(h) = log(1 + exp(beta h)) / beta",
         default=50.0),
+    Key("constraints.multipliers", "boolean", "the penalty shifted by multiplier estimates per path "
+        "constraint and sub-interval, updated once per sample (docs/constraints.md): no push where "
+        "inactive", default=False),
+    Key("constraints.multiplier_floor", "positive", "the shifts' lower bound is minus this (the force at "
+        "h = 0 at least rho sigma(-floor))", default=5.0),
 )
 KEY: dict[str, Key] = {k.path: k for k in KEYS}
 
