@@ -127,10 +127,13 @@ class StateConstraints:
     smoothing: float = 50.0
     # `multipliers` (docs/constraints.md): the penalty shifted per path constraint and
     # sub-interval, rho softplus_beta(h + m / beta), the shifts m (logits of the multiplier
-    # estimates, in the controller state) updated once per sample, m <- clamp(m + beta h, floor, ceiling)
+    # estimates, in the controller state) updated once per sample after a converged step,
+    # m <- clamp(m + clamp(beta h, -step, step), floor, ceiling)
     multipliers: bool = False
     multiplier_floor: float = -5.0
     multiplier_ceiling: float = 10.0
+    multiplier_step: float = 2.0
+    multiplier_gain: float = 0.0    # the update's gain on h; 0: beta (mu <- mu e^(beta h))
 
 
 @dataclass(frozen=True)

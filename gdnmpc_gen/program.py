@@ -392,22 +392,28 @@ def violation_kernel(sc, x) -> ir.Kernel:
 
 def multiplier_kernel(sc, x) -> ir.Kernel:
     """The multiplier update of constraints.multipliers (docs/constraints.md): mn_i =
-    clamp(m_i + beta h_i(x), floor, ceiling) at a sub-interval's end node x: the exponential
-    method of multipliers (mu <- mu e^(beta h), mu = rho sigma(m) the force at h = 0), the
-    clamp by min/max = (a + b -+ |a - b|) / 2."""
+    clamp(m_i + clamp(beta h_i(x), -step, step), floor, ceiling) at a sub-interval's end node x:
+    the exponential method of multipliers (mu <- mu e^(beta h), mu = rho sigma(m) the force at
+    h = 0), at most a factor e^step per sample; the clamps by min/max = (a + b -+ |a - b|) / 2."""
     n, k = len(x), len(sc.path)
     ms = tuple(sp.Symbol(f"m{i}") for i in range(k))
     b = Builder(_leaves(("x", x), ("m", ms)))
     lo, hi, beta = float(sc.multiplier_floor), float(sc.multiplier_ceiling), float(sc.smoothing)
     outs = []
+    cap, gain = float(sc.multiplier_step), float(sc.multiplier_gain or beta)
     for i, h in enumerate(sc.path):
-        v = b.lin(0.0, [(1.0, ir.Elem("m", i)), (beta, b.operand(h))])
+        s = b.lin(0.0, [(gain, b.operand(h))])                      # gain h, clamped to +-cap
+        d = b.lin(cap, [(1.0, s)])                                  # max(s, -cap)
+        s = b.lin(-0.5 * cap, [(0.5, s), (0.5, b.func("abs", (d,))[0])])
+        d = b.lin(-cap, [(1.0, s)])                                 # min(s, cap)
+        s = b.lin(0.5 * cap, [(0.5, s), (-0.5, b.func("abs", (d,))[0])])
+        v = b.lin(0.0, [(1.0, ir.Elem("m", i)), (1.0, s)])
         d = b.lin(-lo, [(1.0, v)])                                  # max(v, lo)
         v = b.lin(0.5 * lo, [(0.5, v), (0.5, b.func("abs", (d,))[0])])
         d = b.lin(-hi, [(1.0, v)])                                  # min(v, hi)
         v = b.lin(0.5 * hi, [(0.5, v), (-0.5, b.func("abs", (d,))[0])])
         outs.append(v)
-    return _kernel("newton_mult", "clamp(m + beta h(x), floor, ceiling) per path constraint: the "
+    return _kernel("newton_mult", "clamp(m + clamp(beta h(x), -step, step), floor, ceiling) per path constraint: the "
                    "multiplier shifts' update at a sub-interval's end node.",
                    [(ir.Tensor("x", (n,)), x), (ir.Tensor("m", (k,)), ms)], b, [(ir.Tensor("mn", (k,)), outs)])
 

@@ -120,11 +120,16 @@ def test_closed_loop_holds_the_speed_limit_and_reports_its_violation():
     assert all(abs(a - b) <= 1e-15 for a, b in viol)
 
 
+#: the speed limit with constraints.multipliers (docs/constraints.md), rho 200
+MULT = SPEC.read_text().replace("  penalty: 50\n", "  penalty: 200\n  multipliers: true\n")
+
+
+@pytest.mark.parametrize("multipliers", [False, True])
 @pytest.mark.parametrize("cc", ["gcc", "clang"])
-def test_c_step_matches_python_and_reports_the_violation(tmp_path, cc):
+def test_c_step_matches_python_and_reports_the_violation(tmp_path, cc, multipliers):
     if shutil.which(cc) is None:
         pytest.skip(f"needs {cc}")
-    out, mod = module()
+    out, mod = module(MULT if multipliers else None)
     m = spec_mod.load_spec(buildcache.spec_path(out, SPEC))
     lib = cbuild.CModule(cbuild.build_shared(out / "c", m.name, cc=cc, workdir=tmp_path), out / "c", m.name)
     ctl = lib.controller()
@@ -140,11 +145,32 @@ def test_c_step_matches_python_and_reports_the_violation(tmp_path, cc):
         # one Newton iteration per sample: a step may end above residual_tolerance (code 1, both
         # say so); 1e-10: the series' sums (C loops, Python np.dot) round apart by ulps and a
         # Newton step amplifies them (1.4e-12 measured)
-        assert rc in (0, 1) and rc == py.status and abs(float(u[0]) - up) <= 1e-10 * max(1.0, abs(up))
+        # (the multipliers' variant: 1e-8, an unconverged step's shifts move by beta h of its nodes,
+        # 8.3e-10 measured)
+        tol = 1e-8 if multipliers else 1e-10
+        assert rc in (0, 1) and rc == py.status and abs(float(u[0]) - up) <= tol * max(1.0, abs(up))
         assert abs(ctl.violation - max(0.0, x[1] - VMAX)) <= 1e-15 and abs(ctl.violation - py.violation) <= 1e-15
+        if multipliers:   # the shifts, C and Python alike
+            assert np.max(np.abs(np.array(ctl.mult).ravel() - np.asarray(py.mult).ravel())) <= 1e-7   # beta x ulps of h
         x = plant(x, float(u[0]), 0.01)
     text = cbuild.run_selftest(out / "c", m.name, cc=cc, workdir=tmp_path)
     assert text.strip().splitlines()[-1].endswith(" 0 failed")
+
+
+def test_multipliers_fall_to_the_floor_where_inactive():
+    """constraints.multipliers' update by hand: from rest toward p = 0.05 the speed stays far
+    below vmax (h = v - 0.5 < -0.4 at every node, beta h < -8), so each converged step moves
+    every shift by the step's bound -2 (multiplier_step), to the floor -5: 0, -2, -4, -5."""
+    _, mod = module(MULT)
+    c = mod.Controller()
+    seen = []
+    for _ in range(3):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            c.step(X0, np.array([0.05, 0.0]))
+        assert c.status == 0
+        seen.append(sorted(set(np.asarray(c.mult).ravel().tolist())))
+    assert seen == [[-2.0], [-4.0], [-5.0]]
 
 
 def test_program_has_the_penalty_as_function_statements():
@@ -157,32 +183,45 @@ def test_program_has_the_penalty_as_function_statements():
 
 def test_quaternion_holds_q1_limit_over_the_papers_manoeuvre(tmp_path):
     """bench/constraints_quaternion.py's case, the first 0.6 s (q1_ref rises to 0.47): the
-    study's ours-newton with |q1| <= 0.3 (rho 1e4, beta 200, K = 4) holds it to 1e-3, computed
-    here from the closed loop's states; the same loop without the bounds reaches 0.47."""
+    study's ours-newton with |q1| <= 0.3 (K = 4) holds it to 1e-3, computed here from the
+    closed loop's states, with the plain penalty (rho 1e4, beta 200) and with
+    constraints.multipliers (rho 1e5, beta 200, floor 5); the same loop without the bounds
+    reaches 0.47. "Elsewhere" (docs/constraints.md), the approach before the bound is reached
+    ([0, 0.122 s): |q1_ref| <= 0.3 until 0.152 s, less the 30 ms look-ahead), against the
+    unconstrained loop over the same samples from the same start: the multipliers' error
+    exceeds it by < 5 % of its size at every sample (3.4e-6 of 1.9e-4 measured), the plain
+    penalty's by 26 % (its bias rho sigma(beta h) where inactive)."""
     import sys
     import yaml
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
     import quadrotor_study as S
     from gdnmpc_gen.compiler import compile_spec
-    peaks = {}
-    for label, con in (("free", False), ("limited", True)):
+    peaks, errs = {}, {}
+    box = {"x_min": [None, -0.3, None, None], "x_max": [None, 0.3, None, None], "smoothing": 200}
+    for label, con in (("free", None), ("limited", dict(box, penalty=1e4)),
+                       ("mult", dict(box, penalty=1e5, multipliers=True, multiplier_floor=5))):
         p = S.write_newton_spec(tmp_path / f"{label}.yaml", intervals=4)
         doc = yaml.safe_load(p.read_text())
         doc["name"] = f"quat_{label}"
         doc["controller"].pop("jacobian_order", None)
         if con:
-            doc["constraints"] = {"x_min": [None, -0.3, None, None], "x_max": [None, 0.3, None, None],
-                                  "penalty": 1e4, "smoothing": 200}
+            doc["constraints"] = con
         p.write_text(yaml.safe_dump(doc, sort_keys=False))
-        compile_spec(p, tmp_path / label)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")   # the ShootingNote of rho T = 10 at rho 1e5
+            compile_spec(p, tmp_path / label)
         cm = cbuild.CModule(cbuild.build_shared(tmp_path / label / "c", doc["name"], workdir=tmp_path / f"b{label}"),
                             tmp_path / label / "c", doc["name"])
         step = S.generated_c(cm, (S.NEWTON_HORIZON, 4))()
-        x, peak = S.q_ref(0.0), 0.0
+        x, peak, err = S.q_ref(0.0), 0.0, []
         for k in range(600):
+            if k < 122:
+                err.append(float(np.abs(x - S.q_ref(k * 0.001)).max()))
             u = np.asarray(step(k, k * 0.001, x), dtype=float)
             x = S.flow(x, u, 0.001)
             peak = max(peak, abs(float(x[1])))
-        peaks[label] = peak
-    print(f"max |q1| over 0.6 s: limited {peaks['limited']:.4f}, free {peaks['free']:.4f}")
-    assert peaks["limited"] <= 0.3 + 1e-3 and peaks["free"] > 0.45
+        peaks[label], errs[label] = peak, np.array(err)
+    excess = {k: float((errs[k] - errs["free"]).max() / errs["free"].max()) for k in ("limited", "mult")}
+    print(f"max |q1| over 0.6 s: {peaks}; approach error's excess over the free loop's, relative: {excess}")
+    assert peaks["limited"] <= 0.3 + 1e-3 and peaks["mult"] <= 0.3 + 1e-3 and peaks["free"] > 0.45
+    assert excess["mult"] < 0.05 < 0.2 < excess["limited"]

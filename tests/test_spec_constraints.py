@@ -80,9 +80,25 @@ def test_bounds_and_path_become_h_le_0_in_order():
     ("  x_max: [.inf, null]\n", "constraints.x_max", 25, ("no finite bound",)),
     ("  path: [x - 1]\n  paths: [v]\n", "constraints.paths", 26, ("unknown key",)),
     ("  path: ['__import__(\"os\")']\n", "constraints.path[0]", 25, ()),
+    ("  path: [x - 1]\n  multipliers: 1\n", "constraints.multipliers", 26, ("true or false", "1")),
+    ("  path: [x - 1]\n  multiplier_floor: 3\n", "constraints.multiplier_floor", 26, ("needs multipliers: true",)),
+    ("  path: [x - 1]\n  multipliers: true\n  multiplier_floor: -3\n", "constraints.multiplier_floor", 27, ()),
+    ("  terminal: [x - 1]\n  multipliers: true\n", "constraints.multipliers", 26, ("path constraints",)),
+    ("  path: [x - 1]\n  multiplier_gain: 3\n", "constraints.multiplier_gain", 26, ("needs multipliers: true",)),
+    ("  path: [x - 1]\n  multipliers: true\n  multiplier_step: 0\n", "constraints.multiplier_step", 27, ()),
+    ("  multipliers: true\n", "constraints.multipliers", 25, ("x_min, x_max, path or terminal",)),
 ])
 def test_hostile_constraints(body, key, line, frags):
     check(err(BASE + body), key, line, *frags)
+
+
+def test_multipliers_keys_reach_the_model():
+    m = load_spec_text(BASE + "  path: [x - 1]\n  multipliers: true\n  multiplier_floor: 7\n"
+                       "  multiplier_gain: 300\n  multiplier_step: 0.5\n", FILE)
+    sc = m.state_constraints
+    assert (sc.multipliers, sc.multiplier_floor, sc.multiplier_gain, sc.multiplier_step) == (True, -7.0, 300.0, 0.5)
+    plain = load_spec_text(BASE + "  path: [x - 1]\n", FILE).state_constraints
+    assert (plain.multipliers, plain.multiplier_floor, plain.multiplier_gain, plain.multiplier_step) == (False, -5.0, 0.0, 2.0)
 
 
 @pytest.mark.parametrize("algorithm", ["simplified", "series"])

@@ -66,10 +66,10 @@ def _mb(program: ir.Program, name: str = "mb") -> tuple:
 
 
 def multiplier_update(program: ir.Program) -> tuple:
-    """Once per sample after the Newton iterations: the accepted solution shot from x_meas
-    (a primal shooting), each sub-interval's shifts moved by beta h at its end node,
-    m <- clamp(m + beta h, floor, ceiling) (newton_mult): the exponential method of
-    multipliers, one update per sample, warm-started in c.mult."""
+    """Once per sample after the Newton iterations, where they converged: the accepted
+    solution shot from x_meas (a primal shooting), each sub-interval's shifts moved by beta h
+    at its end node, m <- clamp(m + clamp(beta h, -step, step), floor, ceiling) (newton_mult):
+    the exponential method of multipliers, one update per sample, warm-started in c.mult."""
     if not multiplied(program):
         return ()
     h = Setting("sub_interval")
@@ -78,11 +78,15 @@ def multiplier_update(program: ir.Program) -> tuple:
     else:
         seg = (Call("newton_series", ("xs", "ls", "rs", "c.u_ref", "ms", "a", "b", "cs")),
                Horner("xs", "a", h), Horner("ls", "b", h))
-    return (Copy("xs", "x_meas"), Copy("ls", "cur"), Copy("mnext", "c.mult"),
-            Loop("seg", Setting("intervals"), (
-                Row("rs", "xr", "seg", mean=True), Row("ms", "c.mult", "seg"), *seg,
-                Call("newton_mult", ("xs", "ms", "mn")), PutRow("mnext", "mn", "seg"))),
-            If(Finite(("mnext",)), (Copy("c.mult", "mnext"),)))
+    # only after a converged step: an unconverged plan's nodes say nothing of the constraint
+    # (from a start above the bound its h jumps, and the shifts with it)
+    return (Assign("tol2", Setting("residual_tolerance"), Setting("residual_tolerance")),
+            If(Not(Less("tol2", "r2")), (
+                Copy("xs", "x_meas"), Copy("ls", "cur"), Copy("mnext", "c.mult"),
+                Loop("seg", Setting("intervals"), (
+                    Row("rs", "xr", "seg", mean=True), Row("ms", "c.mult", "seg"), *seg,
+                    Call("newton_mult", ("xs", "ms", "mn")), PutRow("mnext", "mn", "seg"))),
+                If(Finite(("mnext",)), (Copy("c.mult", "mnext"),)))),)
 
 
 def violation_ops(program: ir.Program) -> tuple:

@@ -24,6 +24,9 @@ PENALTY, SMOOTHING = 1.0e4, 50.0
 #: rho sigma(-5) ~ 6.7e-3 rho where a constraint has been inactive (docs/constraints.md: a lower
 #: floor re-activates the multiplier too slowly, the constraint overshoots: 4.8e-3 at 20)
 MULTIPLIER_FLOOR = 5.0
+#: constraints.multiplier_step's default: a shift moves at most 2 per sample (the multiplier
+#: by e^2): the quaternion's re-activation needs -5 -> 10 within ~8 samples (docs/constraints.md)
+MULTIPLIER_STEP = 2.0
 
 
 def _expressions(ctx: _Ctx, sec: dict, key: str, states, inputs, params: dict, runtime_names,
@@ -68,7 +71,7 @@ def state_constraints(ctx: _Ctx, top: dict, sec: dict, states, inputs, params: d
     """The section's state constraints, or None when it has none (u_min, u_max only)."""
     present = [k for k in STATE_KEYS if k in sec]
     if not present:
-        for k in ("penalty", "smoothing", "multipliers", "multiplier_floor"):
+        for k in ("penalty", "smoothing", "multipliers", "multiplier_floor", "multiplier_gain", "multiplier_step"):
             if k in sec:
                 raise ctx.error(f"constraints.{k}", sec[k][1], f"constraints.{k} prices state constraints: "
                                 "give x_min, x_max, path or terminal, or leave it out")
@@ -131,11 +134,15 @@ def state_constraints(ctx: _Ctx, top: dict, sec: dict, states, inputs, params: d
         if mult and not path:
             raise ctx.error("constraints.multipliers", sec["multipliers"][1], "multipliers shift the path "
                             "constraints' penalty: give x_min, x_max or path (terminal ones keep the penalty)")
-    if "multiplier_floor" in sec:
-        if not mult:
-            raise ctx.error("constraints.multiplier_floor", sec["multiplier_floor"][1],
-                            "multiplier_floor needs multipliers: true")
-        floor = float(_positive_float(ctx, sec["multiplier_floor"][1], "constraints.multiplier_floor", params))
+    got = {}
+    for k in ("multiplier_floor", "multiplier_gain", "multiplier_step"):
+        if k in sec:
+            if not mult:
+                raise ctx.error(f"constraints.{k}", sec[k][1], f"{k} needs multipliers: true")
+            got[k] = float(_positive_float(ctx, sec[k][1], f"constraints.{k}", params))
+    floor = got.get("multiplier_floor", floor)
     return StateConstraints(path=tuple(path), terminal=tuple(terminal), labels=tuple(labels),
                             terminal_labels=tuple(tlabels), penalty=rho, smoothing=beta,
-                            multipliers=mult, multiplier_floor=-floor)
+                            multipliers=mult, multiplier_floor=-floor,
+                            multiplier_gain=got.get("multiplier_gain", 0.0),
+                            multiplier_step=got.get("multiplier_step", MULTIPLIER_STEP))

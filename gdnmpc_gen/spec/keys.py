@@ -161,6 +161,10 @@ KEYS: tuple[Key, ...] = (
         "inactive", default=False),
     Key("constraints.multiplier_floor", "positive", "the shifts' lower bound is minus this (the force at "
         "h = 0 at least rho sigma(-floor))", default=5.0),
+    Key("constraints.multiplier_gain", "positive", "the multiplier update's gain g: m <- m + g h per "
+        "sample (at most multiplier_step), the multiplier times e^(g h); default: smoothing (beta)"),
+    Key("constraints.multiplier_step", "positive", "the largest change of a shift per sample (the "
+        "multiplier by at most e^step)", default=2.0),
 )
 KEY: dict[str, Key] = {k.path: k for k in KEYS}
 
