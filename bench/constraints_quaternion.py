@@ -3,7 +3,7 @@ ours-newton (examples/quadrotor_study.py: Q x 1e4, 20 ms horizon, preview form, 
 reference body rate) with and without x_min/x_max on q1, over the study's 3 s manoeuvre on
 its exact plant, the generated C through ctypes.
 
-    PYTHONPATH=. .venv/bin/python bench/constraints_quaternion.py OUT [RHO BETA [K]] [--multipliers FLOOR] [--nmpc]
+    PYTHONPATH=. .venv/bin/python bench/constraints_quaternion.py OUT [RHO BETA [K]] [--multipliers FLOOR [--step S]] [--nmpc]
 
 Prints per run: max |q1|, its violation of 0.3, the tracking error (max and mean of
 |q - q_ref|_inf) where the reference has kept |q1| <= 0.3 for the last 0.1 s, the steps not
@@ -128,6 +128,11 @@ def main(argv) -> int:
         i = argv.index("--multipliers")
         mult = float(argv[i + 1])
         argv = argv[:i] + argv[i + 2:]
+    step = None
+    if "--step" in argv:          # constraints.multiplier_step
+        i = argv.index("--step")
+        step = float(argv[i + 1])
+        argv = argv[:i] + argv[i + 2:]
     argv = [a for a in argv if a != "--nmpc"]
     out = Path(argv[0])
     out.mkdir(parents=True, exist_ok=True)
@@ -144,6 +149,8 @@ def main(argv) -> int:
                                   "penalty": rho, "smoothing": beta}
             if mult is not None:
                 doc["constraints"].update(multipliers=True, multiplier_floor=mult)
+                if step is not None:
+                    doc["constraints"]["multiplier_step"] = step
         p.write_text(yaml.safe_dump(doc, sort_keys=False))
         compile_spec(p, out / label)
         cm = cbuild.CModule(cbuild.build_shared(out / label / "c", doc["name"], workdir=out / f"b_{label}"),

@@ -132,7 +132,7 @@ class StateConstraints:
     multipliers: bool = False
     multiplier_floor: float = -5.0
     multiplier_ceiling: float = 10.0
-    multiplier_step: float = 2.0
+    multiplier_step: float = 0.1
     multiplier_gain: float = 0.0    # the update's gain on h; 0: beta (mu <- mu e^(beta h))
 
 

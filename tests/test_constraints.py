@@ -120,8 +120,8 @@ def test_closed_loop_holds_the_speed_limit_and_reports_its_violation():
     assert all(abs(a - b) <= 1e-15 for a, b in viol)
 
 
-#: the speed limit with constraints.multipliers (docs/constraints.md), rho 200
-MULT = SPEC.read_text().replace("  penalty: 50\n", "  penalty: 200\n  multipliers: true\n")
+#: the speed limit with constraints.multipliers (docs/constraints.md)
+MULT = SPEC.read_text().replace("  penalty: 50\n", "  penalty: 50\n  multipliers: true\n")
 
 
 @pytest.mark.parametrize("multipliers", [False, True])
@@ -160,17 +160,22 @@ def test_c_step_matches_python_and_reports_the_violation(tmp_path, cc, multiplie
 def test_multipliers_fall_to_the_floor_where_inactive():
     """constraints.multipliers' update by hand: from rest toward p = 0.05 the speed stays far
     below vmax (h = v - 0.5 < -0.4 at every node, beta h < -8), so each converged step moves
-    every shift by the step's bound -2 (multiplier_step), to the floor -5: 0, -2, -4, -5."""
-    _, mod = module(MULT)
-    c = mod.Controller()
-    seen = []
-    for _ in range(3):
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            c.step(X0, np.array([0.05, 0.0]))
-        assert c.status == 0
-        seen.append(sorted(set(np.asarray(c.mult).ravel().tolist())))
-    assert seen == [[-2.0], [-4.0], [-5.0]]
+    every shift by the step's bound -0.1 (multiplier_step): 0, -0.1, -0.2, -0.3; with
+    multiplier_step 2, to the floor -5: 0, -2, -4, -5."""
+    for text, want in ((MULT, [-0.1, -0.2, -0.3]),
+                       (MULT.replace("  multipliers: true\n", "  multipliers: true\n  multiplier_step: 2\n"),
+                        [-2.0, -4.0, -5.0])):
+        _, mod = module(text)
+        c = mod.Controller()
+        seen = []
+        for _ in range(3):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                c.step(X0, np.array([0.05, 0.0]))
+            assert c.status == 0
+            m = np.asarray(c.mult).ravel()
+            seen.append((float(m.min()), float(m.max())))
+        assert all(abs(lo - w) < 1e-14 and abs(hi - w) < 1e-14 for (lo, hi), w in zip(seen, want)), seen
 
 
 def test_program_has_the_penalty_as_function_statements():

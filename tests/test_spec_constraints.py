@@ -98,7 +98,7 @@ def test_multipliers_keys_reach_the_model():
     sc = m.state_constraints
     assert (sc.multipliers, sc.multiplier_floor, sc.multiplier_gain, sc.multiplier_step) == (True, -7.0, 300.0, 0.5)
     plain = load_spec_text(BASE + "  path: [x - 1]\n", FILE).state_constraints
-    assert (plain.multipliers, plain.multiplier_floor, plain.multiplier_gain, plain.multiplier_step) == (False, -5.0, 0.0, 2.0)
+    assert (plain.multipliers, plain.multiplier_floor, plain.multiplier_gain, plain.multiplier_step) == (False, -5.0, 0.0, 0.1)
 
 
 @pytest.mark.parametrize("algorithm", ["simplified", "series"])

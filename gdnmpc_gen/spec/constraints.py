@@ -24,9 +24,9 @@ PENALTY, SMOOTHING = 1.0e4, 50.0
 #: rho sigma(-5) ~ 6.7e-3 rho where a constraint has been inactive (docs/constraints.md: a lower
 #: floor re-activates the multiplier too slowly, the constraint overshoots: 4.8e-3 at 20)
 MULTIPLIER_FLOOR = 5.0
-#: constraints.multiplier_step's default: a shift moves at most 2 per sample (the multiplier
-#: by e^2): the quaternion's re-activation needs -5 -> 10 within ~8 samples (docs/constraints.md)
-MULTIPLIER_STEP = 2.0
+#: constraints.multiplier_step's default: a shift moves at most 0.1 per sample (the multiplier
+#: by e^0.1): a larger change leaves single shooting's warm start behind (docs/constraints.md)
+MULTIPLIER_STEP = 0.1
 
 
 def _expressions(ctx: _Ctx, sec: dict, key: str, states, inputs, params: dict, runtime_names,

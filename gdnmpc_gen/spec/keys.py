@@ -164,7 +164,7 @@ KEYS: tuple[Key, ...] = (
     Key("constraints.multiplier_gain", "positive", "the multiplier update's gain g: m <- m + g h per "
         "sample (at most multiplier_step), the multiplier times e^(g h); default: smoothing (beta)"),
     Key("constraints.multiplier_step", "positive", "the largest change of a shift per sample (the "
-        "multiplier by at most e^step)", default=2.0),
+        "multiplier by at most e^step)", default=0.1),
 )
 KEY: dict[str, Key] = {k.path: k for k in KEYS}
 
