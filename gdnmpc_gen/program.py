@@ -392,17 +392,22 @@ def violation_kernel(sc, x) -> ir.Kernel:
 
 def multiplier_kernel(sc, x) -> ir.Kernel:
     """The multiplier update of constraints.multipliers (docs/constraints.md): mn_i =
-    clamp(m_i + clamp(beta h_i(x), -step, step), floor, ceiling) at a sub-interval's end node x:
+    clamp(m_i + clamp(beta h_i, -step, step), floor, ceiling), h_i the larger of h_i at the
+    sub-interval's start node xa and its end node x (the penalty prices the whole sub-interval):
     the exponential method of multipliers (mu <- mu e^(beta h), mu = rho sigma(m) the force at
     h = 0), at most a factor e^step per sample; the clamps by min/max = (a + b -+ |a - b|) / 2."""
     n, k = len(x), len(sc.path)
     ms = tuple(sp.Symbol(f"m{i}") for i in range(k))
-    b = Builder(_leaves(("x", x), ("m", ms)))
+    xa = tuple(sp.Symbol(f"xa{i}", real=True) for i in range(n))
+    b = Builder(_leaves(("x", x), ("xa", xa), ("m", ms)))
     lo, hi, beta = float(sc.multiplier_floor), float(sc.multiplier_ceiling), float(sc.smoothing)
     outs = []
     cap, gain = float(sc.multiplier_step), float(sc.multiplier_gain or beta)
     for i, h in enumerate(sc.path):
-        s = b.lin(0.0, [(gain, b.operand(h))])                      # gain h, clamped to +-cap
+        ha, hb = b.operand(h.xreplace(dict(zip(x, xa)))), b.operand(h)
+        d = b.lin(0.0, [(1.0, ha), (-1.0, hb)])                     # max(h(xa), h(x))
+        hm = b.lin(0.0, [(0.5, ha), (0.5, hb), (0.5, b.func("abs", (d,))[0])])
+        s = b.lin(0.0, [(gain, hm)])                                # gain h, clamped to +-cap
         d = b.lin(cap, [(1.0, s)])                                  # max(s, -cap)
         s = b.lin(-0.5 * cap, [(0.5, s), (0.5, b.func("abs", (d,))[0])])
         d = b.lin(-cap, [(1.0, s)])                                 # min(s, cap)
@@ -415,7 +420,8 @@ def multiplier_kernel(sc, x) -> ir.Kernel:
         outs.append(v)
     return _kernel("newton_mult", "clamp(m + clamp(beta h(x), -step, step), floor, ceiling) per path constraint: the "
                    "multiplier shifts' update at a sub-interval's end node.",
-                   [(ir.Tensor("x", (n,)), x), (ir.Tensor("m", (k,)), ms)], b, [(ir.Tensor("mn", (k,)), outs)])
+                   [(ir.Tensor("xa", (n,)), xa), (ir.Tensor("x", (n,)), x), (ir.Tensor("m", (k,)), ms)], b,
+                   [(ir.Tensor("mn", (k,)), outs)])
 
 
 def build_newton(model: Model, Ft, Gt, p: pmp_mod.PMP, coefs: Coefficients | None = None) -> tuple[tuple, Plan]:

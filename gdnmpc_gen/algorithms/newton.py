@@ -46,7 +46,7 @@ def multiplied(program: ir.Program) -> bool:
 
 
 def _nc(program: ir.Program) -> int:
-    return program.kernel("newton_mult").inputs[1].shape[0]
+    return program.kernel("newton_mult").inputs[2].shape[0]
 
 
 def multiplier_state(program: ir.Program) -> tuple[Field, ...]:
@@ -67,8 +67,8 @@ def _mb(program: ir.Program, name: str = "mb") -> tuple:
 
 def multiplier_update(program: ir.Program) -> tuple:
     """Once per sample after the Newton iterations, where they converged: the accepted
-    solution shot from x_meas (a primal shooting), each sub-interval's shifts moved by beta h
-    at its end node, m <- clamp(m + clamp(beta h, -step, step), floor, ceiling) (newton_mult):
+    solution shot from x_meas (a primal shooting), each sub-interval's shifts moved by beta h,
+    h the larger of its values at the sub-interval's two nodes, m <- clamp(m + clamp(beta h, -step, step), floor, ceiling) (newton_mult):
     the exponential method of multipliers, one update per sample, warm-started in c.mult."""
     if not multiplied(program):
         return ()
@@ -84,8 +84,8 @@ def multiplier_update(program: ir.Program) -> tuple:
             If(Not(Less("tol2", "r2")), (
                 Copy("xs", "x_meas"), Copy("ls", "cur"), Copy("mnext", "c.mult"),
                 Loop("seg", Setting("intervals"), (
-                    Row("rs", "xr", "seg", mean=True), Row("ms", "c.mult", "seg"), *seg,
-                    Call("newton_mult", ("xs", "ms", "mn")), PutRow("mnext", "mn", "seg"))),
+                    Row("rs", "xr", "seg", mean=True), Row("ms", "c.mult", "seg"), Copy("xa", "xs"), *seg,
+                    Call("newton_mult", ("xa", "xs", "ms", "mn")), PutRow("mnext", "mn", "seg"))),
                 If(Finite(("mnext",)), (Copy("c.mult", "mnext"),)))),)
 
 
@@ -247,7 +247,7 @@ def _mult_locals(program: ir.Program) -> tuple[Var, ...]:
     if not multiplied(program):
         return ()
     k, nc = program.setting("intervals"), _nc(program)
-    return (Var("mb", (k, nc)), Var("mnext", (k, nc)), Var("ms", (nc,)), Var("mn", (nc,)))
+    return (Var("mb", (k, nc)), Var("mnext", (k, nc)), Var("ms", (nc,)), Var("mn", (nc,)), Var("xa", NX))
 
 
 def _keeps(program: ir.Program) -> bool:
