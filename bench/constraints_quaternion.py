@@ -7,7 +7,11 @@ its exact plant, the generated C through ctypes.
 
 Prints per run: max |q1|, its violation of 0.3, the tracking error (max and mean of
 |q - q_ref|_inf) where the reference has kept |q1| <= 0.3 for the last 0.1 s, the steps not
-converged and the median step time; writes OUT/<label>.npz (xs, refs, us). With `--nmpc`
+converged and the median step time; writes OUT/<label>.npz (xs, refs, us). For the
+constrained run, the "elsewhere" lines (docs/constraints.md): in each window where the
+constraint has stopped being active, its error against the unconstrained controller's
+started from the same state. `--multipliers FLOOR` sets constraints.multipliers (and
+multiplier_floor; `--step S` multiplier_step). With `--nmpc`
 last, the study's NMPC (N = 20, Q x 1e4, IPOPT) with and without |q1| <= 0.3 as a hard
 constraint runs the same manoeuvre: the reference for what a constrained optimum costs."""
 import sys

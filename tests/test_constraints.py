@@ -157,6 +157,34 @@ def test_c_step_matches_python_and_reports_the_violation(tmp_path, cc, multiplie
     assert text.strip().splitlines()[-1].endswith(" 0 failed")
 
 
+def test_multipliers_with_the_input_box_c_matches_python(tmp_path):
+    """constraints.multipliers beside the input box (the box_segment shootings take each
+    sub-interval's shifts): C (gcc, strict flags) and Python steps from the same state agree
+    (2.3e-14 measured), the shifts alike, the C self-test passes, and the closed loop holds
+    v <= vmax to 2e-3 (1.1e-3 measured; the plain penalty's 0.398, docs/constraints.md)."""
+    if shutil.which("gcc") is None:
+        pytest.skip("needs gcc")
+    text = MULT.replace("  x_max: [.inf, vmax]\n", "  u_min: [-2]\n  u_max: [2]\n  x_max: [.inf, vmax]\n")
+    out, mod = module(text)
+    xs, _ = closed_loop(mod.Controller(), steps=400)
+    assert float(np.max(xs[:, 1])) - VMAX <= 2e-3 and float(np.max(xs[:, 1])) > VMAX - 0.01
+    m = spec_mod.load_spec(buildcache.spec_path(out, SPEC))
+    lib = cbuild.CModule(cbuild.build_shared(out / "c", m.name, cc="gcc", workdir=tmp_path), out / "c", m.name)
+    ctl, py = lib.controller(), mod.Controller()
+    assert lib.controller_init(ctl) == 0
+    x = np.array([0.0, 0.55])
+    for _ in range(30):
+        copy_controller_state(ctl, py)
+        rc, u = lib.controller_step(ctl, x, R)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            up = float(np.asarray(py.step(x, R)).ravel()[0])
+        assert rc == py.status and abs(float(u[0]) - up) <= 1e-8 * max(1.0, abs(up)) and -2 <= up <= 2
+        assert np.max(np.abs(np.array(ctl.mult).ravel() - np.asarray(py.mult).ravel())) <= 1e-7
+        x = plant(x, float(u[0]), 0.01)
+    assert cbuild.run_selftest(out / "c", m.name, cc="gcc", workdir=tmp_path).strip().splitlines()[-1].endswith(" 0 failed")
+
+
 def test_multipliers_fall_to_the_floor_where_inactive():
     """constraints.multipliers' update by hand: from rest toward p = 0.05 the speed stays far
     below vmax (h = v - 0.5 < -0.4 at every node, beta h < -8), so each converged step moves
