@@ -70,7 +70,8 @@ def ours(spec: Path, duration: float, work: Path) -> dict:
     s = sim.summary(r, model, sc, py)
     Ts = float(model.controller.sample_time)
     ts = np.arange(len(r.xs)) * Ts
-    lo, hi = np.array(py.U_MIN, float), np.array(py.U_MAX, float)
+    lo = np.array(getattr(py, "U_MIN", [-np.inf] * model.nu), float)
+    hi = np.array(getattr(py, "U_MAX", [np.inf] * model.nu), float)
     us = np.asarray(r.us, float).reshape(-1, model.nu)
     settings = json.loads((work / "gen" / "manifest.json").read_text())["settings"]
     return {"solver": "ours", **figures(ts, np.asarray(r.xs, float), us, lo, hi),
@@ -105,10 +106,11 @@ ocp.cost.W = np.block([[s.Q, np.zeros((n, m))], [np.zeros((m, n)), s.R]])
 ocp.cost.W_e = s.Q_f
 ocp.cost.Vx = np.vstack([np.eye(n), np.zeros((m, n))]); ocp.cost.Vu = np.vstack([np.zeros((n, m)), np.eye(m)])
 ocp.cost.Vx_e = np.eye(n)
-ur, x0 = np.array(d["u_ref"]), np.zeros(n)
+ur, x0 = np.array(d["u_ref"]), np.array(d["x0"], float)
 ocp.cost.yref = np.concatenate([reference(0.0), ur]); ocp.cost.yref_e = reference(T)
 ocp.constraints.x0 = x0
-ocp.constraints.idxbu = np.arange(m); ocp.constraints.lbu = np.array(d["u_min"]); ocp.constraints.ubu = np.array(d["u_max"])
+if d["u_min"] is not None:
+    ocp.constraints.idxbu = np.arange(m); ocp.constraints.lbu = np.array(d["u_min"]); ocp.constraints.ubu = np.array(d["u_max"])
 ocp.solver_options.qp_solver = "PARTIAL_CONDENSING_HPIPM"
 ocp.solver_options.hessian_approx = "GAUSS_NEWTON"
 ocp.solver_options.integrator_type = "ERK"
@@ -145,13 +147,14 @@ def acados(acados_dir: Path, spec: Path, duration: float, work: Path, N: int = 5
     from gdnmpc_gen.spec import load_spec
     model = load_spec(spec).at()
     Ts, T = float(model.controller.sample_time), float(model.controller.horizon)
-    lo = [float(v) for v in model.limits.u_min] if hasattr(model.limits, "u_min") else None
-    hi = [float(v) for v in model.limits.u_max] if hasattr(model.limits, "u_max") else None
+    lo = [float(v) for v in model.limits.u_min] if model.limits is not None else None
+    hi = [float(v) for v in model.limits.u_max] if model.limits is not None else None
     d = work.resolve()
     d.mkdir(parents=True, exist_ok=True)
     steps = int(round(duration / Ts))
     cfg = {"spec": str(Path(spec).resolve()), "N": N, "T": T, "Ts": Ts, "steps": steps, "dir": str(d),
-           "u_ref": [float(v) for v in model.u_ref], "u_min": lo, "u_max": hi}
+           "u_ref": [float(v) for v in model.u_ref], "u_min": lo, "u_max": hi,
+           "x0": [float(v) for v in model.validation.initial_state]}
     (d / "config.json").write_text(json.dumps(cfg))
     (d / "runner.py").write_text(ACADOS_RUNNER)
     peers.run([sys.executable, d / "runner.py", d / "config.json", ROOT / "bench"], cwd=d,
@@ -161,7 +164,8 @@ def acados(acados_dir: Path, spec: Path, duration: float, work: Path, N: int = 5
     ts = np.arange(len(xs)) * Ts
     t = np.array(res["time_tot"]) * 1e6
     st = np.array(res["status"])
-    return {"solver": f"acados SQP-RTI (N={N})", **figures(ts, xs, us, np.array(lo), np.array(hi)),
+    box = (np.full(model.nu, -np.inf), np.full(model.nu, np.inf)) if lo is None else (np.array(lo), np.array(hi))
+    return {"solver": f"acados SQP-RTI (N={N})", **figures(ts, xs, us, *box),
             "median_us": float(np.median(t)), "max_us": float(np.max(t)), "failed": int(np.sum(st != 0)),
             "not_converged": None, "steps": len(t), "planned_steps": steps,
             "status_counts": {str(k): int(v) for k, v in zip(*np.unique(st, return_counts=True))}}
