@@ -204,7 +204,8 @@ def newton_plan(model: Model, Ft=None, Gt=None, tr: pmp_mod.Tracking | None = No
     facts = settings_mod.resolve(dict(c.items(), series_order=M, constraints=model.limits is not None
                                       or model.state_constraints is not None,
                                       runtime=bool(model.runtime),
-                                      state_constraints=model.state_constraints is not None))
+                                      terminal_constraints=model.state_constraints is not None
+                                      and bool(model.state_constraints.terminal)))
     # the loader's rules again, for a Model built without the loader (a value off its
     # default counts as written): never a combination the procedures do not build
     written = {k for k, v in c.items() if v != settings_mod.SETTING[k].default}
@@ -232,6 +233,12 @@ def newton_plan(model: Model, Ft=None, Gt=None, tr: pmp_mod.Tracking | None = No
         shooting = "multiple" if rate * horizon > MULTIPLE_SHOOTING_RATE else "single"
         why = f"rho T = {rate * horizon:.3g} {'>' if shooting == 'multiple' else '<='} {MULTIPLE_SHOOTING_RATE:g}"
         refused = settings_mod.refused(facts, "shooting", "multiple")
+        if model.state_constraints is not None and model.state_constraints.path and not refused:
+            # multiple shooting takes path constraints when asked, but its automatic nodes are
+            # not measured on a penalised TPBVP (GRAMPC's crane with its hfct: 20 nodes,
+            # singular from the cold start; 80 converge): auto keeps single shooting here
+            refused = [settings_mod.Fact("path constraints by its automatic nodes", "constraints.path",
+                                         lambda f: True)]
         if shooting == "multiple" and refused:
             # never a combination compile would refuse: single shooting, and say so (no rule
             # refuses multiple shooting since issue 19; kept for the rows that may come)

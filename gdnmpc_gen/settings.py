@@ -100,7 +100,8 @@ FACTS: dict[str, Fact] = {
                    _controller_is("algorithm", "newton")),
     "constraints": Fact("input limits", "constraints", lambda f: f["constraints"], {"required": ["constraints"]}),
     "runtime": Fact("runtime parameters", "parameters", lambda f: f["runtime"]),
-    "state_constraints": Fact("state constraints", "constraints", lambda f: f.get("state_constraints", False)),
+    "terminal_constraints": Fact("terminal constraints", "constraints.terminal",
+                                 lambda f: f.get("terminal_constraints", False)),
     "multiple": Fact("shooting: multiple", "controller.shooting", lambda f: f["shooting"] == "multiple",
                      _controller_is("shooting", "multiple")),
     "may_pick_multiple": Fact("multiple shooting may be picked (shooting: multiple, or auto where nothing "
@@ -168,8 +169,9 @@ CONTROLLER_SETTINGS = (
     SettingSpec("shooting", "choice", "auto", "single: Newton on lam0 | multiple: nodes (x_k, lam_k) with "
                 "a Riccati-type sweep", choices=("auto", "single", "multiple"), auto="auto",
                 resolve="multiple when the linearised growth exp(rho T) of the tangent block exceeds exp(10), "
-                "unless the spec has state constraints (then single, with a note)",
-                rules=(_NEWTON, Rule("conflicts", "state_constraints", when="multiple",
+                "unless the spec has state constraints (then single, with a note; shooting: multiple takes "
+                "path constraints, not terminal ones)",
+                rules=(_NEWTON, Rule("conflicts", "terminal_constraints", when="multiple",
                                      message="multiple shooting does not take {what} yet (key '{first}'): use "
                                      "shooting: single, or auto (picks single here)"))),
     SettingSpec("nodes", "int", 0, "multiple-shooting nodes, a divisor of intervals", lo=0, hi=1000, auto=0,

@@ -20,6 +20,7 @@ from test_spec import BASE, FILE  # noqa: E402 (the demo spec whose lines the er
 
 BOX = "constraints: {u_min: [-1], u_max: [1]}\n"
 STATE = "constraints: {x_max: [1, .inf]}\n"
+TERMINAL = "constraints: {terminal: [x - 1]}\n"
 RUNTIME = ("  k: 2.0\n", "  k: {value: 2.0, runtime: true}\n")
 
 
@@ -42,9 +43,9 @@ BROKEN = {
         (spec("algorithm: newton;jacobian_order: 9"), 22, "jacobian_order must be <= series.order (6), got 9"),
     ("nodes", "requires", "nodes_divide_intervals", "may_pick_multiple"):
         (spec(NEWTON + "intervals: 20;nodes: 3"), 24, "nodes = 3 must divide controller.intervals = 20"),
-    ("shooting", "conflicts", "state_constraints", "multiple"):
-        (spec(NEWTON + "shooting: multiple", STATE), 23,
-         "multiple shooting does not take state constraints yet (key 'constraints')"),
+    ("shooting", "conflicts", "terminal_constraints", "multiple"):
+        (spec(NEWTON + "shooting: multiple", TERMINAL), 23,
+         "multiple shooting does not take terminal constraints yet (key 'constraints.terminal')"),
     ("series_tolerance", "conflicts", "intervals_given", "given"):
         (spec(NEWTON + "intervals: 20;series_tolerance: 1.0e-6"), 24,
          "series_tolerance chooses the sub-intervals, and controller.intervals (sub-intervals set by hand) sets "
@@ -61,7 +62,7 @@ for _key, _value in NEWTON_VALUES.items():   # every newton-only row: requires a
 
 # the same specs with the rule kept (or its `when` not holding): they load
 KEPT = {
-    ("shooting", "conflicts", "state_constraints", "multiple"): spec(NEWTON + "shooting: auto", STATE),
+    ("shooting", "conflicts", "terminal_constraints", "multiple"): spec(NEWTON + "shooting: auto", TERMINAL),
     ("horizon", "requires", "horizon_covers_sample", "given"): spec("algorithm: newton;horizon: 0.01"),
     ("intervals", "requires", "intervals_cover_sample", "given"): spec("algorithm: newton;horizon: 0.2;intervals: 20"),
     ("jacobian_order", "requires", "jacobian_within_series", "given"): spec("algorithm: newton;jacobian_order: 6"),

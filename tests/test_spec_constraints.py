@@ -91,10 +91,15 @@ def test_algorithms_1_to_3_refuse_state_constraints(algorithm):
     check(err(text + "  x_max: [1, 1]\n"), "constraints.x_max", 24, f"algorithm {algorithm}", "need algorithm newton")
 
 
-def test_multiple_shooting_refuses_state_constraints():
+def test_multiple_shooting_refuses_terminal_constraints_and_takes_path_ones():
+    """Its sweep's terminal relation has no term for a terminal penalty (newton_qf is Q_f);
+    path constraints are in the Hamiltonian of every node's segment (tests/test_crane_multiple.py)."""
     text = BASE.replace("  horizon: 0.5\n", "  horizon: 0.5\n  shooting: multiple\n")
-    e = err(text + "  x_max: [1, 1]\n")
+    e = err(text + "  terminal: [x - 1]\n")
     assert e.file == FILE and e.key == "controller.shooting", (e.key, e.reason)
+    assert "terminal constraints" in e.reason
+    model = load_spec_text(text + "  x_max: [1, 1]\n", FILE)
+    assert model.controller.shooting == "multiple" and model.state_constraints.path
 
 
 def test_terminal_constraints_need_the_weight_terminal():

@@ -16,7 +16,7 @@ from .common import (M1, NU, NX, limited, subroutine)
 from .limits import _free_and_bound, newton_box_start
 from .newton import (BOX, BOX_CONSTANTS, BOX_TANGENT, COUNTERS, NEWTON_CODES, NORMAL, _by_name, _fill_nodes,
                      _limit_locals, box_procedure, commit_step, jacobian_rows, low_jacobian, normal_procedure,
-                     reuse_flag, segment)
+                     reuse_flag, segment, violation_ops)
 
 #: The sweep's scratch passed down from the step: its relations RM, rv, FM, fw ((N, NX^2)
 #: and (N, NX)) and its (NX, NX) blocks (the seeds of both halves, the kernel's copies and
@@ -390,15 +390,38 @@ def ms_best(w=str) -> tuple:
 
 
 def ms_cold_nodes(program: ir.Program, x0: str, lam: str, r: str, uref: str) -> tuple:
-    """Nodes from one forward integration from (x0, lam); constant nodes (x0, lam) where
-    that overflows."""
+    """Nodes from one forward integration from (x0, lam), or constant nodes (x0, lam) where
+    their merit is lower (or the forward nodes' is not finite). Why: the PMP flow is unstable
+    forward (exp(rho T)), so from a guessed lam the forward nodes of a long horizon are far
+    from the solution (GRAMPC's crane, T = 2 s, lam0 within 0.1 of 0: without the box the
+    flow reaches 95 at 1.5 s; with it 30 Newton steps from them end at merit 5.9, u at the
+    box's corners, or the Riccati sweep reaches 1e34 and is singular, the compile self-test's
+    -3), while constant nodes cost only their defects and converge there; from a good lam (a
+    warm start, a solution) the forward nodes' merit is the terminal residual alone and they
+    are kept."""
     nodes = program.setting("nodes")
     return (
         Copy("xs", x0), Copy("ls", lam), Fill("X"), Fill("L"),
         Loop("nd", Const(float(nodes)), (
             PutRow("X", "xs", "nd"), PutRow("L", "ls", "nd"),
             Invoke(MS_SHOOT, ("xs", "ls", r, uref, "nd")))),
-        If(Not(Finite(("X", "L"))), (
+        # their merit: the terminal residual at the flow's end (every defect is 0, each node
+        # being its predecessor's segment end as ms_merit computes it)
+        _end(r), Call("newton_residual", ("xs", "ls", "r_end", "res")),
+        Dot("r2", "res", "res"),
+        # the constant nodes' merit, without storing them: each segment from (x0, lam), its
+        # defect to (x0, lam), the last one's terminal residual
+        Assign("r2t", Const(0.0)),
+        Loop("nd", Const(float(nodes)), (
+            Copy("xs", x0), Copy("ls", lam),
+            Invoke(MS_SHOOT, ("xs", "ls", r, uref, "nd")),
+            Assign("kn", "nd", None, Const(1.0)),
+            If(Less("kn", Const(float(nodes))), (
+                Axpy("dxv", "xs", Const(-1.0), x0), Axpy("dlv", "ls", Const(-1.0), lam),
+                Dot("r2t", "dxv", "dxv", add=True), Dot("r2t", "dlv", "dlv", add=True)),
+               (_end(r), Call("newton_residual", ("xs", "ls", "r_end", "res")),
+                Dot("r2t", "res", "res", add=True))))),
+        If(Or(Not(Finite(("r2",))), Less("r2t", "r2")), (
             Loop("nd", Const(float(nodes)), (PutRow("X", x0, "nd"), PutRow("L", lam, "nd"))),)),
     )
 
@@ -472,6 +495,7 @@ def ms_step(program: ir.Program, preview: bool = False) -> Procedure:
         Copy("c.lam_next", "next"),
         Copy("c.node_x", w("TX")),
         Copy("c.node_lam", w("TL")),
+        *violation_ops(program),
         *commit_step(),
     )
     s = ir.Scope(ms_pool(program))
@@ -537,7 +561,8 @@ MS_CHORD = "ms_chord"
 def ms_pool(program: ir.Program) -> tuple[Var, ...]:
     """Every variable the multiple-shooting procedures use; each takes what it mentions."""
     return ms_locals(program) + (Var("reuse", (), "int"), Var("cur", NX), Var("u_new", NU), Var("next", NX), Var("coef", M1),
-                                 Var("nit", (), "long"), Var("tol2", ()), *COUNTERS, Var("code", (), "int"))
+                                 Var("nit", (), "long"), Var("tol2", ()), *COUNTERS, Var("code", (), "int"),
+                                 Var("viol", (1,)), Var("vone", (1,)))   # (violation_ops)
 
 
 def _ms_iterations(program: ir.Program, count: str, r: str, uref: str, w=str) -> tuple:

@@ -227,8 +227,8 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
     # row's rules in one pass (the facts they read are all known here)
     co = sections["controller"]
     _require(ctx, top, "controller", co)
-    state_keys = any(k in sections.get("constraints", {}) for k in ("x_min", "x_max", "path", "terminal"))
-    values = _controller(ctx, top, co, params, M, "constraints" in top, bool(runtime), state_keys)
+    terminal_keys = "terminal" in sections.get("constraints", {})
+    values = _controller(ctx, top, co, params, M, "constraints" in top, bool(runtime), terminal_keys)
     controller = ControllerSettings(**values)
 
     validation = _validation(ctx, sections.get("validation", {}), n, params, params_ast)

@@ -1,0 +1,155 @@
+"""GRAMPC's own closed loop on its 2D crane example, built from its repository, one run.
+
+    .venv/bin/python bench/grampc_crane.py [--grampc DIR] [--work DIR] [--no-hfct]
+        [--tsim S] [--repeats R] [--json]
+
+Extracts GRAMPC (a bare git dir or a work tree; default the mirror) into --work, builds
+libgrampc with its Makefile, and builds examples/Crane_2D with its own probfct and config and a
+copy of its main whose only changes are: the printing precision (%.5f -> %.17g, so the error
+at 10 s is read to 1e-15, not 1e-5), Tsim from --tsim, and (with --no-hfct) Nh = 0 in
+ocp_dim and its config's ConstraintsAbsTol (one per constraint) and the call of
+grampc_estim_penmin (it evaluates hfct whatever Nh) left out, which is
+issue 19's OCP (the box only). Its main is GRAMPC's loop: grampc_run timed
+by its timer_now, the plant one Heun step of dt per sample. Reports the state at Tsim, its
+max-norm error to xdes, the first time after which the error stays <= 1e-3 (or never), the
+max violation of each hfct over the samples (positive part of out[0..2]), the max |u|, the
+status counts, and the time per step (GRAMPC's own average; median and max of its per-step
+times, best run of --repeats). GRAMPC is never a dependency of the product: bench/ only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+GRAMPC_DEFAULT = "/work/.mirror/grampc+grampc/repo"
+XDES = np.array([2.0, 0.0, 2.0, 0.0, 0.0, 0.0])
+
+
+def extract(src: Path, work: Path) -> Path:
+    """GRAMPC's tree under work/grampc (git archive of a bare dir, or a copy of a work tree)."""
+    dst = work / "grampc"
+    if (dst / "libs" / "libgrampc.a").exists():
+        return dst
+    shutil.rmtree(dst, ignore_errors=True)
+    dst.mkdir(parents=True)
+    if (src / "HEAD").exists() and (src / "objects").exists():
+        arch = subprocess.run(["git", f"--git-dir={src}", "archive", "HEAD"], check=True,
+                              capture_output=True).stdout
+        subprocess.run(["tar", "-x", "-C", str(dst)], input=arch, check=True)
+    else:
+        shutil.copytree(src, dst, dirs_exist_ok=True)
+    subprocess.run(["make"], cwd=dst, check=True, capture_output=True)
+    return dst
+
+
+def build_example(root: Path, *, hfct: bool, tsim: float) -> Path:
+    ex = root / "examples" / "Crane_2D"
+    out = root / f"crane_{'hfct' if hfct else 'box'}"
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir()
+    for f in ("probfct_CRANE_2D.c", "config_CRANE_2D.cfg", "main_CRANE_2D.c"):
+        shutil.copy(ex / f, out / f)
+    main = (out / "main_CRANE_2D.c").read_text()
+    main = main.replace('"%.5f, "', '"%.17g, "').replace('"%.5f\\n"', '"%.17g\\n"')
+    main, n = re.subn(r"ctypeRNum Tsim = [0-9.]+;", f"ctypeRNum Tsim = {tsim!r};", main)
+    assert n == 1, "main_CRANE_2D.c: Tsim not found"
+    main = main.replace('Average computation time: %.3f ms.', 'Average computation time: %.6f ms.')
+    # the per-step times: GRAMPC's main frees them before printing; write them first
+    main = main.replace("\tgrampc_free(&grampc);\n\tfree(CPUtimeVec);",
+                        '\t{ FILE *fs = fopen("cputimes.txt", "w"); for (i = 0; i <= MaxSimIter; i++) '
+                        'fprintf(fs, "%.9g\\n", CPUtimeVec[i]); fclose(fs); }\n'
+                        "\tgrampc_free(&grampc);\n\tfree(CPUtimeVec);")
+    (out / "main_CRANE_2D.c").write_text(main)
+    if not hfct:
+        p = (out / "probfct_CRANE_2D.c").read_text()
+        p, n = re.subn(r"\*Nh = 3;", "*Nh = 0;", p)
+        assert n == 1, "probfct_CRANE_2D.c: Nh not found"
+        (out / "probfct_CRANE_2D.c").write_text(p)
+        c = (out / "config_CRANE_2D.cfg").read_text()   # its tolerances are per constraint
+        c, n = re.subn(r"\nConstraintsAbsTol = \[[^\]]*\]", "", c)
+        assert n == 1, "config_CRANE_2D.cfg: ConstraintsAbsTol not found"
+        (out / "config_CRANE_2D.cfg").write_text(c)
+        # grampc_estim_penmin calls hfct whatever Nh (out = NULL with Nh = 0): no constraint, no penalty
+        m, n = re.subn(r"\n\tgrampc_estim_penmin\(grampc, 1\);", "", (out / "main_CRANE_2D.c").read_text())
+        assert n == 1, "main_CRANE_2D.c: grampc_estim_penmin not found"
+        (out / "main_CRANE_2D.c").write_text(m)
+    inc, lib = root / "include", root / "libs"
+    subprocess.run(["gcc", "-O3", "-Wall", "-o", "startMPC", "main_CRANE_2D.c", "probfct_CRANE_2D.c",
+                    f"-I{inc}", f"-L{lib}", "-lgrampc", "-lm"], cwd=out, check=True, capture_output=True)
+    return out
+
+
+def hfct(x: np.ndarray) -> np.ndarray:
+    """GRAMPC's hfct (probfct_CRANE_2D.c, pSys[8..10] = 0.2, 1.25, 0.3), rows of x."""
+    xpos = x[:, 0] + np.sin(x[:, 4]) * x[:, 2]
+    return np.stack([np.cos(x[:, 4]) * x[:, 2] - 0.2 * xpos ** 2 - 1.25, x[:, 5] - 0.3, -x[:, 5] - 0.3], axis=1)
+
+
+def run(out: Path, repeats: int) -> dict:
+    best = None
+    for _ in range(repeats):
+        r = subprocess.run(["./startMPC"], cwd=out, check=True, capture_output=True, text=True)
+        avg = float(re.search(r"Average computation time: ([0-9.eE+-]+) ms", r.stdout).group(1))
+        times = np.loadtxt(out / "cputimes.txt")
+        if best is None or avg < best[0]:
+            best = (avg, times)
+    avg, times = best
+    x = np.loadtxt(out / "xvec.txt", delimiter=",")
+    t = np.loadtxt(out / "tvec.txt")
+    u = np.loadtxt(out / "uvec.txt", delimiter=",")
+    status = np.loadtxt(out / "status.txt").astype(int)
+    err = np.max(np.abs(x - XDES), axis=1)
+    bad = np.nonzero(err > 1e-3)[0]
+    settle = (None if len(bad) and bad[-1] == len(err) - 1 else float(t[bad[-1]] if len(bad) else 0.0))
+    viol = np.maximum(hfct(x), 0.0).max(axis=0)
+    codes, counts = np.unique(status, return_counts=True)
+    return {"t_end": float(t[-1]), "x_end": x[-1].tolist(), "err_end": float(err[-1]),
+            "err_end_per_state": np.abs(x[-1] - XDES).tolist(),
+            "settled_1e-3_at": settle, "max_violation_hfct": viol.tolist(),
+            "max_abs_u": np.max(np.abs(u), axis=0).tolist(),
+            "status_counts": {int(c): int(n) for c, n in zip(codes, counts)},
+            "step_ms_avg": avg, "step_ms_median": float(np.median(times)), "step_ms_max": float(np.max(times)),
+            "steps": int(len(times))}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--grampc", default=GRAMPC_DEFAULT)
+    ap.add_argument("--work", default="/tmp/grampc_bench")
+    ap.add_argument("--no-hfct", action="store_true", help="Nh = 0: the box only (issue 19's OCP)")
+    ap.add_argument("--tsim", type=float, default=10.0)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args(argv)
+    work = Path(a.work)
+    work.mkdir(parents=True, exist_ok=True)
+    root = extract(Path(a.grampc), work)
+    res = run(build_example(root, hfct=not a.no_hfct, tsim=a.tsim), a.repeats)
+    res["ocp"] = "box only (Nh = 0)" if a.no_hfct else "GRAMPC's example (hfct, Nh = 3)"
+    if a.json:
+        print(json.dumps(res, indent=1))
+        return 0
+    s = res["settled_1e-3_at"]
+    print(f"GRAMPC Crane_2D, {res['ocp']}, Tsim = {a.tsim:g} s, {res['steps']} steps")
+    print("  x(t_end) = [" + ", ".join(f"{v:.6g}" for v in res["x_end"]) + f"], t_end = {res['t_end']:.6g}")
+    print(f"  max-norm error to xdes at t_end: {res['err_end']:.4g}; stays <= 1e-3 from: "
+          + ("never" if s is None else f"{s:g} s"))
+    print("  max violation of hfct[0..2]: " + ", ".join(f"{v:.3g}" for v in res["max_violation_hfct"])
+          + "; max |u|: " + ", ".join(f"{v:.4g}" for v in res["max_abs_u"]))
+    print(f"  status counts: {res['status_counts']}")
+    print(f"  step (grampc_run, best of {a.repeats}): average {res['step_ms_avg'] * 1e3:.1f} us, "
+          f"median {res['step_ms_median'] * 1e3:.1f} us, max {res['step_ms_max'] * 1e3:.1f} us")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
