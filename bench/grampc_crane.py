@@ -1,7 +1,7 @@
 """GRAMPC's own closed loop on its 2D crane example, built from its repository, one run.
 
-    .venv/bin/python bench/grampc_crane.py [--grampc DIR] [--work DIR] [--no-hfct]
-        [--tsim S] [--repeats R] [--json]
+    PYTHONPATH=. .venv/bin/python bench/grampc_crane.py [--grampc DIR] [--work DIR] [--no-hfct]
+        [--tsim S] [--repeats R] [--ours SPEC ...] [--json]
 
 Extracts GRAMPC (a bare git dir or a work tree; default the mirror) into --work, builds
 libgrampc with its Makefile, and builds examples/Crane_2D with its own probfct and config and a
@@ -15,6 +15,14 @@ max-norm error to xdes, the first time after which the error stays <= 1e-3 (or n
 max violation of each hfct over the samples (positive part of out[0..2]), the max |u|, the
 status counts, and the time per step (GRAMPC's own average; median and max of its per-step
 times, best run of --repeats). GRAMPC is never a dependency of the product: bench/ only.
+
+--ours SPEC (repeatable) then runs our generated C on the same problem in the same run:
+compiled by the product's own compile (self-test included; its wall time printed), closed
+loop by gdnmpc_gen.simulate (the exact model under cvodes, the input held over each sample,
+the step timed through ctypes), from the spec's validation.initial_state for --tsim seconds;
+the same figures (error at the end, the settle time, each hfct's violation, status counts:
+our step codes, and the step's median and max). Last, the OCP's own tail rate near the
+target (lq_tail_rate), which bounds how fast any exact solver's closed loop settles.
 """
 
 from __future__ import annotations
@@ -109,7 +117,7 @@ def run(out: Path, repeats: int) -> dict:
     status = np.loadtxt(out / "status.txt").astype(int)
     err = np.max(np.abs(x - XDES), axis=1)
     bad = np.nonzero(err > 1e-3)[0]
-    settle = (None if len(bad) and bad[-1] == len(err) - 1 else float(t[bad[-1]] if len(bad) else 0.0))
+    settle = (None if len(bad) and bad[-1] == len(err) - 1 else float(t[bad[-1] + 1] if len(bad) else t[0]))
     viol = np.maximum(hfct(x), 0.0).max(axis=0)
     codes, counts = np.unique(status, return_counts=True)
     return {"t_end": float(t[-1]), "x_end": x[-1].tolist(), "err_end": float(err[-1]),
@@ -121,6 +129,72 @@ def run(out: Path, repeats: int) -> dict:
             "steps": int(len(times))}
 
 
+def lq_tail_rate(T: float, qf: float = 0.0, steps: int = 20000) -> float:
+    """The OCP's own speed near the target: the slowest closed-loop pole (largest real part)
+    of the receding-horizon LQ law u = -R^-1 B' P(0) x of the crane linearised at xdes
+    (l = 2, phi = 0), P from the Riccati equation over [0, T] with P(T) = qf Q (RK4 backward).
+    Every controller that solves GRAMPC's OCP exactly at each sample (Thor = 2 s, Q_f = 0)
+    ends its approach at this rate; no solver setting changes it."""
+    g, l = 9.81, 2.0
+    A = np.zeros((6, 6))
+    A[0, 1] = A[2, 3] = A[4, 5] = 1.0
+    A[5, 4] = -g / l
+    B = np.zeros((6, 2))
+    B[1, 0] = B[3, 1] = 1.0
+    B[5, 0] = -1.0 / l
+    Q, Ri = np.diag([1.0, 2, 2, 1, 1, 4]), np.diag([1 / 0.05, 1 / 0.05])
+    rhs = lambda P: A.T @ P + P @ A - P @ B @ Ri @ B.T @ P + Q  # noqa: E731  (dP/d(T - t))
+    P, h = qf * Q, T / steps
+    for _ in range(steps):
+        k1 = rhs(P); k2 = rhs(P + h / 2 * k1); k3 = rhs(P + h / 2 * k2); k4 = rhs(P + h * k3)  # noqa: E702
+        P = P + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return float(np.max(np.linalg.eigvals(A - B @ Ri @ B.T @ P).real))
+
+
+def ours(spec: Path, tsim: float, work: Path) -> dict:
+    """Our generated C in closed loop (simulate's loop, not a copy), GRAMPC's figures."""
+    import time
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from gdnmpc_gen import simulate as sim
+    from gdnmpc_gen.spec import load_spec
+    model = load_spec(spec).at()
+    sc, system = sim.scenario(model, duration=tsim)
+    t0 = time.perf_counter()
+    model, py, cm = sim.prepare(spec, work / "gen", workdir=work)
+    compile_s = time.perf_counter() - t0
+    r = sim.run(sc, system, py, cm)
+    x, t = r.xs, r.t
+    err = np.max(np.abs(x - XDES), axis=1)
+    bad = np.nonzero(err > 1e-3)[0]
+    settle = (None if len(bad) and bad[-1] == len(err) - 1 else float(t[bad[-1] + 1] if len(bad) else 0.0))
+    codes, counts = np.unique(r.codes, return_counts=True)
+    return {"ocp": f"ours ({spec})", "t_end": float(t[-1]), "x_end": x[-1].tolist(), "err_end": float(err[-1]),
+            "err_end_per_state": np.abs(x[-1] - XDES).tolist(), "settled_1e-3_at": settle,
+            "max_violation_hfct": np.maximum(hfct(x), 0.0).max(axis=0).tolist(),
+            "max_abs_u": np.max(np.abs(r.us), axis=0).tolist(),
+            "status_counts": {int(c): int(n) for c, n in zip(codes, counts)},
+            "step_ms_median": float(np.median(r.step_s) * 1e3), "step_ms_max": float(np.max(r.step_s) * 1e3),
+            "steps": int(len(r.step_s)), "compile_s": compile_s, "why": r.why}
+
+
+def report(res: dict, tsim: float, repeats: int) -> None:
+    s = res["settled_1e-3_at"]
+    print(f"{res['ocp']}, Tsim = {tsim:g} s, {res['steps']} steps")
+    print("  x(t_end) = [" + ", ".join(f"{v:.6g}" for v in res["x_end"]) + f"], t_end = {res['t_end']:.6g}")
+    print(f"  max-norm error to xdes at t_end: {res['err_end']:.4g}; stays <= 1e-3 from: "
+          + ("never" if s is None else f"{s:g} s"))
+    print("  max violation of hfct[0..2]: " + ", ".join(f"{v:.3g}" for v in res["max_violation_hfct"])
+          + "; max |u|: " + ", ".join(f"{v:.4g}" for v in res["max_abs_u"]))
+    print(f"  status counts: {res['status_counts']}")
+    if "compile_s" in res:
+        print(f"  step (controller_step through ctypes): median {res['step_ms_median'] * 1e3:.1f} us, "
+              f"max {res['step_ms_max'] * 1e3:.1f} us; compile {res['compile_s']:.0f} s"
+              + (f"; STOPPED: {res['why']}" if res["why"] else ""))
+    else:
+        print(f"  step (grampc_run, best of {repeats}): average {res['step_ms_avg'] * 1e3:.1f} us, "
+              f"median {res['step_ms_median'] * 1e3:.1f} us, max {res['step_ms_max'] * 1e3:.1f} us")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--grampc", default=GRAMPC_DEFAULT)
@@ -128,26 +202,24 @@ def main(argv=None) -> int:
     ap.add_argument("--no-hfct", action="store_true", help="Nh = 0: the box only (issue 19's OCP)")
     ap.add_argument("--tsim", type=float, default=10.0)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--ours", action="append", default=[], metavar="SPEC",
+                    help="also run this spec's generated C on the same problem (repeatable)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     work = Path(a.work)
     work.mkdir(parents=True, exist_ok=True)
     root = extract(Path(a.grampc), work)
     res = run(build_example(root, hfct=not a.no_hfct, tsim=a.tsim), a.repeats)
-    res["ocp"] = "box only (Nh = 0)" if a.no_hfct else "GRAMPC's example (hfct, Nh = 3)"
+    res["ocp"] = "GRAMPC Crane_2D, " + ("box only (Nh = 0)" if a.no_hfct else "its example (hfct, Nh = 3)")
+    rows = [res] + [ours(Path(spec), a.tsim, work / f"ours{i}") for i, spec in enumerate(a.ours)]
     if a.json:
-        print(json.dumps(res, indent=1))
+        print(json.dumps(rows, indent=1))
         return 0
-    s = res["settled_1e-3_at"]
-    print(f"GRAMPC Crane_2D, {res['ocp']}, Tsim = {a.tsim:g} s, {res['steps']} steps")
-    print("  x(t_end) = [" + ", ".join(f"{v:.6g}" for v in res["x_end"]) + f"], t_end = {res['t_end']:.6g}")
-    print(f"  max-norm error to xdes at t_end: {res['err_end']:.4g}; stays <= 1e-3 from: "
-          + ("never" if s is None else f"{s:g} s"))
-    print("  max violation of hfct[0..2]: " + ", ".join(f"{v:.3g}" for v in res["max_violation_hfct"])
-          + "; max |u|: " + ", ".join(f"{v:.4g}" for v in res["max_abs_u"]))
-    print(f"  status counts: {res['status_counts']}")
-    print(f"  step (grampc_run, best of {a.repeats}): average {res['step_ms_avg'] * 1e3:.1f} us, "
-          f"median {res['step_ms_median'] * 1e3:.1f} us, max {res['step_ms_max'] * 1e3:.1f} us")
+    for row in rows:
+        report(row, a.tsim, a.repeats)
+    print(f"the OCP's own tail (receding-horizon LQ at xdes, slowest pole): T = 2 s, Q_f = 0: "
+          f"{lq_tail_rate(2.0):.4g}/s; Q_f = Q: {lq_tail_rate(2.0, 1.0):.4g}/s; T = 4 s: {lq_tail_rate(4.0):.4g}/s; "
+          f"T = 30 s (~ infinite horizon): {lq_tail_rate(30.0, 0.0, 60000):.4g}/s")
     return 0
 
 
