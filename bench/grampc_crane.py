@@ -17,7 +17,8 @@ status counts, and the time per step (GRAMPC's own average; median and max of it
 times, best run of --repeats). GRAMPC is never a dependency of the product: bench/ only.
 
 --ours SPEC (repeatable) then runs our generated C on the same problem in the same run:
-compiled by the product's own compile (self-test included; its wall time printed), closed
+compiled by the product's own compile (self-test included; its wall time printed; SPEC=GEN
+takes GEN, an earlier `gdnmpc-gen compile SPEC -o GEN`, instead), closed
 loop by gdnmpc_gen.simulate (the exact model under cvodes, the input held over each sample,
 the step timed through ctypes), from the spec's validation.initial_state for --tsim seconds;
 the same figures (error at the end, the settle time, each hfct's violation, status counts:
@@ -151,7 +152,7 @@ def lq_tail_rate(T: float, qf: float = 0.0, steps: int = 20000) -> float:
     return float(np.max(np.linalg.eigvals(A - B @ Ri @ B.T @ P).real))
 
 
-def ours(spec: Path, tsim: float, work: Path) -> dict:
+def ours(spec: Path, tsim: float, work: Path, gen: Path | None = None) -> dict:
     """Our generated C in closed loop (simulate's loop, not a copy), GRAMPC's figures."""
     import time
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -160,8 +161,13 @@ def ours(spec: Path, tsim: float, work: Path) -> dict:
     model = load_spec(spec).at()
     sc, system = sim.scenario(model, duration=tsim)
     t0 = time.perf_counter()
-    model, py, cm = sim.prepare(spec, work / "gen", workdir=work)
-    compile_s = time.perf_counter() - t0
+    if gen is not None:   # an existing `gdnmpc-gen compile SPEC -o GEN` of this spec
+        from gdnmpc_gen.validate import load_generated_python
+        py = load_generated_python(gen / "python" / f"{model.name}.py", model.name)
+        cm, compile_s = sim._build_c(gen, model.name, work), None
+    else:
+        model, py, cm = sim.prepare(spec, work / "gen", workdir=work)
+        compile_s = time.perf_counter() - t0
     r = sim.run(sc, system, py, cm)
     x, t = r.xs, r.t
     err = np.max(np.abs(x - XDES), axis=1)
@@ -188,7 +194,8 @@ def report(res: dict, tsim: float, repeats: int) -> None:
     print(f"  status counts: {res['status_counts']}")
     if "compile_s" in res:
         print(f"  step (controller_step through ctypes): median {res['step_ms_median'] * 1e3:.1f} us, "
-              f"max {res['step_ms_max'] * 1e3:.1f} us; compile {res['compile_s']:.0f} s"
+              f"max {res['step_ms_max'] * 1e3:.1f} us; compile "
+              + ("given (SPEC=GEN)" if res["compile_s"] is None else f"{res['compile_s']:.0f} s")
               + (f"; STOPPED: {res['why']}" if res["why"] else ""))
     else:
         print(f"  step (grampc_run, best of {repeats}): average {res['step_ms_avg'] * 1e3:.1f} us, "
@@ -202,8 +209,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-hfct", action="store_true", help="Nh = 0: the box only (issue 19's OCP)")
     ap.add_argument("--tsim", type=float, default=10.0)
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--ours", action="append", default=[], metavar="SPEC",
-                    help="also run this spec's generated C on the same problem (repeatable)")
+    ap.add_argument("--ours", action="append", default=[], metavar="SPEC[=GEN]",
+                    help="also run this spec's generated C on the same problem (repeatable); =GEN: "
+                    "an existing `gdnmpc-gen compile SPEC -o GEN` instead of compiling")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     work = Path(a.work)
@@ -211,7 +219,10 @@ def main(argv=None) -> int:
     root = extract(Path(a.grampc), work)
     res = run(build_example(root, hfct=not a.no_hfct, tsim=a.tsim), a.repeats)
     res["ocp"] = "GRAMPC Crane_2D, " + ("box only (Nh = 0)" if a.no_hfct else "its example (hfct, Nh = 3)")
-    rows = [res] + [ours(Path(spec), a.tsim, work / f"ours{i}") for i, spec in enumerate(a.ours)]
+    rows = [res]
+    for i, arg in enumerate(a.ours):
+        spec, _, gen = arg.partition("=")
+        rows.append(ours(Path(spec), a.tsim, work / f"ours{i}", Path(gen) if gen else None))
     if a.json:
         print(json.dumps(rows, indent=1))
         return 0
