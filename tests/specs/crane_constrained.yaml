@@ -8,9 +8,10 @@
 # l, its rate, rope angle phi, its rate; inputs: cart and hoist accelerations. GRAMPC's
 # cost lfct is sum Q_i (x_i - xdes_i)^2 + R_j u_j^2 without the 1/2 of ours: the same
 # weights scale the whole cost by 1/2, which leaves the optimum unchanged. With GRAMPC's
-# three state inequalities hfct as path constraints (docs/constraints.md): NOT SOLVED yet,
-# every step ends unconverged (single shooting over 2 s does not solve the penalised
-# TPBVP; multiple shooting does not take the input box). Kept as the reproduction.
+# three state inequalities hfct as path constraints (docs/constraints.md): NOT SOLVED by
+# single shooting, every step ends unconverged (single shooting over 2 s does not solve the
+# penalised TPBVP). Kept as the reproduction; multiple shooting, which takes the box and the
+# path constraints, solves it: bench/specs/crane_constrained_ms.yaml (docs/constraints.md).
 name: crane_constrained
 description: GRAMPC's 2D crane with its path constraints (hfct), |u| <= 2, Thor 2 s, Ts 2 ms
 states: [s, ds, l, dl, phi, dphi]
