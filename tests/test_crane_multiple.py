@@ -9,7 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from gdnmpc_gen import interp, program
+from gdnmpc_gen import compiler, emit, interp, program
+from gdnmpc_gen.emit import cbuild
 from gdnmpc_gen.spec import load_spec_text
 from gdnmpc_gen.validate.reference import System, TrackingShooter
 
@@ -56,11 +57,12 @@ def test_cold_nodes_from_a_guessed_costate_converge_on_grampcs_crane():
     assert np.all(np.abs(u) <= 2.0)
 
 
-def test_multiple_shooting_prices_path_constraints_as_single_shooting_does():
+def test_multiple_shooting_prices_path_constraints_as_single_shooting_does(tmp_path):
     """tests/specs/speed_limited.yaml (v <= 0.5, rho 50, beta 20) by multiple shooting (4
     nodes of 5 sub-intervals): newton_solve's u(0) = -lam_v(0) is IPOPT's on the same
     penalised OCP (Richardson over N = 1000, 2000, as tests/test_constraints.py) to 2e-5
-    and single shooting's to 1e-10; a step from v = 0.6 reports violation 0.1 = v - vmax."""
+    and single shooting's to 1e-10; a step from v = 0.6 reports violation 0.1 = v - vmax, in
+    interp and in the generated C (strict flags), whose step equals interp's to 1e-12."""
     text = SPEED.read_text().replace("  intervals: 20\n", "  intervals: 20\n  shooting: multiple\n  nodes: 4\n")
     P = program.build(load_spec_text(text, SPEED.name))
     assert (P.setting("shooting"), P.setting("nodes")) == ("multiple", 4)
@@ -76,5 +78,13 @@ def test_multiple_shooting_prices_path_constraints_as_single_shooting_does():
     (a, _), (b, _) = ipopt_u0(True, 1000), ipopt_u0(True, 2000)
     assert abs(-out["lam"][1] - (2 * b - a)) < 2e-5
     ctl = interp.Controller(P)
-    code, _ = ctl.step(np.array([0.1, 0.6]), r)
+    x = np.array([0.1, 0.6])
+    code, u = ctl.step(x, r)
     assert code in (0, 1) and abs(ctl.violation - 0.1) < 1e-15
+    out = tmp_path / P.name
+    compiler.write_atomic(emit.render(P), out)
+    cm = cbuild.CModule(cbuild.build_shared(out / "c", P.name, workdir=tmp_path / "lib"), out / "c", P.name)
+    c = cm.controller()
+    assert cm.controller_init(c) == 0
+    rc, uc = cm.controller_step(c, x, r)
+    assert rc == code and abs(uc[0] - u[0]) < 1e-12 * max(1.0, abs(u[0])) and abs(c.violation - 0.1) < 1e-15
