@@ -205,7 +205,9 @@ def newton_plan(model: Model, Ft=None, Gt=None, tr: pmp_mod.Tracking | None = No
                                       or model.state_constraints is not None,
                                       runtime=bool(model.runtime),
                                       terminal_constraints=model.state_constraints is not None
-                                      and bool(model.state_constraints.terminal)))
+                                      and bool(model.state_constraints.terminal),
+                                      multipliers=model.state_constraints is not None
+                                      and bool(model.state_constraints.multipliers)))
     # the loader's rules again, for a Model built without the loader (a value off its
     # default counts as written): never a combination the procedures do not build
     written = {k for k, v in c.items() if v != settings_mod.SETTING[k].default}

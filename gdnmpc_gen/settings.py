@@ -102,6 +102,8 @@ FACTS: dict[str, Fact] = {
     "runtime": Fact("runtime parameters", "parameters", lambda f: f["runtime"]),
     "terminal_constraints": Fact("terminal constraints", "constraints.terminal",
                                  lambda f: f.get("terminal_constraints", False)),
+    "multipliers": Fact("constraints.multipliers", "constraints.multipliers",
+                        lambda f: f.get("multipliers", False)),
     "multiple": Fact("shooting: multiple", "controller.shooting", lambda f: f["shooting"] == "multiple",
                      _controller_is("shooting", "multiple")),
     "may_pick_multiple": Fact("multiple shooting may be picked (shooting: multiple, or auto where nothing "
@@ -173,7 +175,10 @@ CONTROLLER_SETTINGS = (
                 "path constraints, not terminal ones)",
                 rules=(_NEWTON, Rule("conflicts", "terminal_constraints", when="multiple",
                                      message="multiple shooting does not take {what} yet (key '{first}'): use "
-                                     "shooting: single, or auto (picks single here)"))),
+                                     "shooting: single, or auto (picks single here)"),
+                       Rule("conflicts", "multipliers", when="multiple",
+                            message="multiple shooting does not take {what} yet (key '{first}'): use "
+                            "shooting: single, or auto (picks single here)"))),
     SettingSpec("nodes", "int", 0, "multiple-shooting nodes, a divisor of intervals", lo=0, hi=1000, auto=0,
                 resolve="the fewest dividing the sub-intervals with growth exp(rho h) <= 100 per node segment",
                 rules=(_NEWTON,

@@ -21,6 +21,7 @@ from test_spec import BASE, FILE  # noqa: E402 (the demo spec whose lines the er
 BOX = "constraints: {u_min: [-1], u_max: [1]}\n"
 STATE = "constraints: {x_max: [1, .inf]}\n"
 TERMINAL = "constraints: {terminal: [x - 1]}\n"
+MULTIPLIERS = "constraints: {path: [x - 1], multipliers: true}\n"
 RUNTIME = ("  k: 2.0\n", "  k: {value: 2.0, runtime: true}\n")
 
 
@@ -46,6 +47,9 @@ BROKEN = {
     ("shooting", "conflicts", "terminal_constraints", "multiple"):
         (spec(NEWTON + "shooting: multiple", TERMINAL), 23,
          "multiple shooting does not take terminal constraints yet (key 'constraints.terminal')"),
+    ("shooting", "conflicts", "multipliers", "multiple"):
+        (spec(NEWTON + "shooting: multiple", MULTIPLIERS), 23,
+         "multiple shooting does not take constraints.multipliers yet (key 'constraints.multipliers')"),
     ("series_tolerance", "conflicts", "intervals_given", "given"):
         (spec(NEWTON + "intervals: 20;series_tolerance: 1.0e-6"), 24,
          "series_tolerance chooses the sub-intervals, and controller.intervals (sub-intervals set by hand) sets "
@@ -63,6 +67,7 @@ for _key, _value in NEWTON_VALUES.items():   # every newton-only row: requires a
 # the same specs with the rule kept (or its `when` not holding): they load
 KEPT = {
     ("shooting", "conflicts", "terminal_constraints", "multiple"): spec(NEWTON + "shooting: auto", TERMINAL),
+    ("shooting", "conflicts", "multipliers", "multiple"): spec(NEWTON + "shooting: single", MULTIPLIERS),
     ("horizon", "requires", "horizon_covers_sample", "given"): spec("algorithm: newton;horizon: 0.01"),
     ("intervals", "requires", "intervals_cover_sample", "given"): spec("algorithm: newton;horizon: 0.2;intervals: 20"),
     ("jacobian_order", "requires", "jacobian_within_series", "given"): spec("algorithm: newton;jacobian_order: 6"),

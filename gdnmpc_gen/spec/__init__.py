@@ -228,7 +228,9 @@ def _build(ctx: _Ctx, root, filename: str, sha256: str) -> Model:
     co = sections["controller"]
     _require(ctx, top, "controller", co)
     terminal_keys = "terminal" in sections.get("constraints", {})
-    values = _controller(ctx, top, co, params, M, "constraints" in top, bool(runtime), terminal_keys)
+    cs = sections.get("constraints", {})
+    multipliers = "multipliers" in cs and ctx.scalar(cs["multipliers"][1], "constraints.multipliers") is True
+    values = _controller(ctx, top, co, params, M, "constraints" in top, bool(runtime), terminal_keys, multipliers)
     controller = ControllerSettings(**values)
 
     validation = _validation(ctx, sections.get("validation", {}), n, params, params_ast)

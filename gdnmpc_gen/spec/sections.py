@@ -92,7 +92,7 @@ def _reference_inside(ctx: _Ctx, node, limits: InputLimits, F, G, reference, inp
 # --- controller: the rows of settings.CONTROLLER_SETTINGS ---------------------------
 
 def _controller(ctx: _Ctx, top: dict, co: dict, params: dict, order: int, limits: bool,
-                runtime: bool, terminal: bool = False) -> dict:
+                runtime: bool, terminal: bool = False, multipliers: bool = False) -> dict:
     """The controller values by key: each read by its row's kind, the automatic values the
     loader can choose chosen (settings.resolve), then every row's requires and conflicts
     checked (settings.violations); the first broken rule is the error, at its key's line."""
@@ -116,7 +116,7 @@ def _controller(ctx: _Ctx, top: dict, co: dict, params: dict, order: int, limits
             if v not in st.choices:
                 raise ctx.error(key, node, f"{st.key} must be one of {', '.join(st.choices)}, got {v!r}")
             values[st.key] = v
-    facts = settings.resolve(settings_facts(values, order, limits, runtime, terminal))
+    facts = settings.resolve(settings_facts(values, order, limits, runtime, terminal, multipliers))
     broken = settings.violations(facts, co)
     if broken:
         key, message = broken[0]
@@ -125,12 +125,13 @@ def _controller(ctx: _Ctx, top: dict, co: dict, params: dict, order: int, limits
     return {st.key: facts[st.key] for st in CONTROLLER_SETTINGS}
 
 
-def settings_facts(values: dict, series_order: int, limits: bool, runtime: bool, terminal: bool = False) -> dict:
+def settings_facts(values: dict, series_order: int, limits: bool, runtime: bool, terminal: bool = False,
+                   multipliers: bool = False) -> dict:
     """What the settings' rules read (settings.Fact): the controller values, the series
     order, and whether the spec has input limits, runtime parameters, terminal constraints
     (multiple shooting's sweep has no relation for them; path constraints it takes)."""
     return dict(values, series_order=series_order, constraints=limits, runtime=runtime,
-                terminal_constraints=terminal)
+                terminal_constraints=terminal, multipliers=multipliers)
 
 
 # --- algorithm newton (docs/newton.md): its own keys, read here only -----------------
