@@ -39,6 +39,11 @@ JACOBIAN_CONTRACTION = 1e-4
 #: Newton steps of the first sample (a cold start), and the line search's halvings
 FIRST_ITERATIONS = 30
 LINE_SEARCH_STEPS = 30
+#: the cold start's horizon continuation (cold_start: horizon, docs/newton.md): the horizons
+#: j T / COLD_STAGES, j = 1 .. COLD_STAGES - 1, COLD_ITERATIONS Newton steps each, then
+#: FIRST_ITERATIONS at T
+COLD_STAGES = 20
+COLD_ITERATIONS = 5
 #: shooting "auto" picks multiple shooting when rho T, the log of the linearised growth of
 #: the tangent block over the horizon, exceeds this (docs/newton.md: every single-shooting
 #: target has rho T <= 2.4; the hexacopter at T = 1 s, rho T = 36, stalls)
@@ -277,13 +282,28 @@ def newton_plan(model: Model, Ft=None, Gt=None, tr: pmp_mod.Tracking | None = No
         choices.append(Choice("residual_tolerance", tol, f"{RESIDUAL_TOLERANCE:g} x the residual's unit scale "
                               f"{scale:.4g} ({c.terminal} terminal)"))
 
+    cold = c.cold_start
+    if cold == "auto":
+        cold = "horizon" if shooting == "single" else "iterate"
+        choices.append(Choice("cold_start", cold, f"{shooting} shooting" + (
+            ": the horizon continuation where the first iterations do not converge" if cold == "horizon"
+            else ": no horizon continuation built for multiple shooting")))
+    else:
+        if cold == "horizon" and shooting == "multiple":
+            raise SpecError("cold_start: horizon is built for single shooting only (use cold_start: iterate, "
+                            "or shooting: single)", file=model.source, key="controller.cold_start")
+        choices.append(Choice("cold_start", cold, given))
+
     resolved = {"intervals": k, "shooting": shooting, "nodes": nodes, "jacobian_order": jo,
-                "residual_tolerance": tol}
+                "residual_tolerance": tol, "cold_start": cold}
     out = tuple((key, resolved.get(key, v)) for key, v in c.items() if key not in settings_mod.COMPILE_SETTINGS)
     out += (("sub_interval", horizon / k), ("first_iterations", FIRST_ITERATIONS),
             ("line_search_steps", LINE_SEARCH_STEPS), ("newton_damping", NEWTON_DAMPING))
     if shooting == "multiple":
         out += (("segment_intervals", k // nodes),)
+    if cold == "horizon":
+        out += (("cold_stages", COLD_STAGES - 1), ("cold_step", horizon / k / COLD_STAGES),
+                ("cold_iterations", COLD_ITERATIONS))
     if model.limits is not None:
         p_ = SWITCHES_PER_INPUT * model.nu
         out += (("switches", p_), ("pieces", p_ + 1), ("switch_samples", SWITCH_SAMPLES),

@@ -161,6 +161,12 @@ CONTROLLER_SETTINGS = (
                 "Jacobian kept from the last full iteration (of this or an earlier sample), taken only where it "
                 "ends as converged as a Newton step would; off: every iteration evaluates the Jacobian", choices=("on", "off"),
                 rules=(_NEWTON,)),
+    SettingSpec("cold_start", "choice", "auto", "the first step from controller_init's lam0 | iterate: "
+                "first_iterations Newton steps at the full horizon | horizon: those, and where they end above "
+                "residual_tolerance or fail, a continuation in the horizon from T -> 0 (docs/newton.md, "
+                "\"The cold start\")", choices=("auto", "iterate", "horizon"), auto="auto",
+                resolve="horizon with single shooting, iterate with multiple shooting (no continuation built there)",
+                rules=(_NEWTON,)),
     SettingSpec("series_form", "choice", "auto", "auto: the primal series kernels written out per order up "
                 "to 2000 Cauchy terms, the tangents looped | compact: the C series kernels loop over the order | "
                 "unrolled: written out per order (fewer instructions, code O(M^2) terms)",

@@ -118,7 +118,7 @@ def _limit_locals(program: ir.Program) -> tuple[Var, ...]:
 
 
 def segment(r: str, uref: str, tangent: bool, keep: tuple | None = None, low: bool = False,
-            seeds: tuple = (("sx", "sl"),)) -> list:
+            seeds: tuple = (("sx", "sl"),), h=Setting("sub_interval")) -> list:
     """The ops of one sub-interval from (xs, ls) (and the tangent block sx, sl), with the
     running cost's reference r over it: the series (with the tangent, one call of the
     fused kernel gives both; `low`: the Jacobian at a lower order, jacobian_order, so the
@@ -126,7 +126,9 @@ def segment(r: str, uref: str, tangent: bool, keep: tuple | None = None, low: bo
     next): the first sub-interval's u series and lam(Ts), what the step applies and
     warm-starts from, so the accepted point needs no shooting of its own. `seeds`: the
     tangent blocks carried (multiple shooting: (sxa, sla) and (sxb, slb), 2 NX directions;
-    the fused kernel once per block, the primal series recomputed alike)."""
+    the fused kernel once per block, the primal series recomputed alike). `h`: the
+    sub-interval's length (single shooting: the variable hsub, which the cold start's
+    horizon continuation shortens)."""
     series = Call("newton_series", ("xs", "ls", r, uref, "a", "b", "cs"))
     if tangent and len(seeds) > 1:
         # one call site of the fused kernel, in a loop over the blocks (the seeds copied to
@@ -134,7 +136,6 @@ def segment(r: str, uref: str, tangent: bool, keep: tuple | None = None, low: bo
         # kernel returns the blocks at the sub-interval's end (ir.at_point). The primal rows
         # of a lower-order tangent are its own (la, lb, lc: jacobian_order + 1 rows); the
         # full-order primal is then one call of its own
-        h = Setting("sub_interval")
         seg, rows = ([series], ("la", "lb", "lc")) if low else ([], ("a", "b", "cs"))
 
         def each(ops):
@@ -157,7 +158,6 @@ def segment(r: str, uref: str, tangent: bool, keep: tuple | None = None, low: bo
     if keep:
         seg.append(If(Less("seg", Const(1.0)), (Copy(keep[0], "cs"),
                                                  Horner(keep[1], "b", Setting("sample_time")))))
-    h = Setting("sub_interval")
     seg += [Horner("xs", "a", h), Horner("ls", "b", h)]
     if tangent:
         seg += [Horner("sx", "da", h), Horner("sl", "db", h)]
@@ -188,7 +188,7 @@ def newton_pool(program: ir.Program) -> tuple[Var, ...]:
         Var("coef_t", M1), Var("nit", (), "long"), Var("tol2", ()), *COUNTERS, Var("r_end", NX),
         Var("rs", NX), Var("um", NU), Var("usum", NU), Var("xr", (k1, "NX")), Var("code", (), "int"),
         Var("length", ()), Var("reuse", (), "int"), Var("jst", (program.nx * program.nx,)), Var("jok", (), "int"),
-        Var("viol", (1,)), Var("vone", (1,)))
+        Var("viol", (1,)), Var("vone", (1,)), Var("hsub", ()), Var("stage", (), "int"), Var("bad", (), "int"))
 
 
 def _keeps(program: ir.Program) -> bool:
@@ -208,25 +208,25 @@ def shoot_procedure(program: ir.Program, tangent: bool) -> Procedure:
     pick = Row("rs", "xr", "seg", mean=True)
     if limited(program):   # the box: switched pieces
         if tangent:
-            body = (Assign("length", Setting("sub_interval")),
+            body = (Assign("length", "hsub"),
                     Invoke(BOX_TANGENT, ("xs", "ls", "sx", "sl", "rs", "uref", "length", *BOX_CONSTANTS)))
         else:
             ops.append(Fill("usum"))
-            body = (Assign("length", Setting("sub_interval")),
+            body = (Assign("length", "hsub"),
                     Invoke(BOX, ("xs", "ls", "rs", "uref", "length", *BOX_CONSTANTS, "usum")))
         ops = [*newton_box_start(program), *ops]
     else:
-        body = tuple(segment("rs", "uref", tangent, ("coef", "next"), low_jacobian(program)))
+        body = tuple(segment("rs", "uref", tangent, ("coef", "next"), low_jacobian(program), h="hsub"))
     ops.append(Loop("seg", Setting("intervals"), (pick, *body)))
     args = [(Var("lam", NX), "in"), (Var("x0", NX), "in"), (Var("xr", (program.setting("intervals") + 1, "NX")), "in"),
-            (Var("uref", NU), "in"), (Var("xs", NX), "out"), (Var("ls", NX), "out")]
+            (Var("uref", NU), "in"), (Var("hsub", ()), "in"), (Var("xs", NX), "out"), (Var("ls", NX), "out")]
     if tangent:
         args += [(Var("sx", (n2,)), "out"), (Var("sl", (n2,)), "out")]
     if _keeps(program):
         args += [(Var("coef", M1), "out"), (Var("next", NX), "out")]
     what = "and the tangent block " if tangent else ""
     return subroutine(SHOOT_TANGENT if tangent else SHOOT,
-                      f"x(T), lam(T) {what}from (x0, lam) over the sub-intervals (reference xr at the nodes).",
+                      f"x(T), lam(T) {what}from (x0, lam) over the sub-intervals of length hsub (reference xr at the nodes).",
                       args, (*ops, Return(0)), pool)
 
 
@@ -246,7 +246,7 @@ def box_procedure(program: ir.Program, tangent: bool) -> Procedure:
 
 
 def _shoot_args(program: ir.Program, lam: str, x0: str, xr: str, uref: str, tangent: bool, keep=()) -> tuple:
-    out = (lam, x0, xr, uref, "xs", "ls") + (("sx", "sl") if tangent else ())
+    out = (lam, x0, xr, uref, "hsub", "xs", "ls") + (("sx", "sl") if tangent else ())
     return out + (tuple(keep) if _keeps(program) else ())
 
 
@@ -262,7 +262,7 @@ def iterate_procedure(program: ir.Program) -> Procedure:
     iterations and line-search trials. Returns 1 when converged (|res| < 1e-15: the rest
     is rounding), -2 or -3 on a non-finite or singular system."""
     keep = _keeps(program)
-    trial = (Invoke(MERIT, ("trial", "x0", "xr", "r_end", "uref", "r2t") + (("coef_t", "next_t") if keep else ())),)
+    trial = (Invoke(MERIT, ("trial", "x0", "xr", "r_end", "uref", "hsub", "r2t") + (("coef_t", "next_t") if keep else ())),)
     accept = (Copy("cur", "trial"), Assign("r2", "r2t"))
     if keep:
         accept += (Copy("coef", "coef_t"), Copy("next", "next_t"))
@@ -346,7 +346,7 @@ def iterate_procedure(program: ir.Program) -> Procedure:
     )
     k1 = program.setting("intervals") + 1
     args = [(Var("cur", NX), "inout"), (Var("x0", NX), "in"), (Var("xr", (k1, "NX")), "in"),
-            (Var("r_end", NX), "in"), (Var("uref", NU), "in"), (Var("r2", ()), "out"),
+            (Var("r_end", NX), "in"), (Var("uref", NU), "in"), (Var("hsub", ()), "in"), (Var("r2", ()), "out"),
             (Var("nits", (), "int"), "inout"), (Var("nls", (), "int"), "inout"),
             (Var("reuse", (), "int"), "in"), (Var("jst", (program.nx * program.nx,)), "inout"),
             (Var("jok", (), "int"), "inout")]
@@ -373,7 +373,7 @@ def merit_procedure(program: ir.Program) -> Procedure:
     keep = ("coef", "next") if _keeps(program) else ()
     k1 = program.setting("intervals") + 1
     args = [(Var("lam", NX), "in"), (Var("x0", NX), "in"), (Var("xr", (k1, "NX")), "in"), (Var("r_end", NX), "in"),
-            (Var("uref", NU), "in"), (Var("r2", ()), "out")]
+            (Var("uref", NU), "in"), (Var("hsub", ()), "in"), (Var("r2", ()), "out")]
     args += [(Var("coef", M1), "out"), (Var("next", NX), "out")] if keep else []
     return subroutine(MERIT, merit_procedure.__doc__, args, (
         Invoke(SHOOT, _shoot_args(program, "lam", "x0", "xr", "uref", False, keep)),
@@ -405,14 +405,49 @@ def reuse_workspace(program: ir.Program) -> tuple[Field, ...]:
             Field(Var("work_jok", (), "int", doc="1 where work_jac holds a Jacobian (0 from controller_init)")))
 
 
-def _iterations(program: ir.Program, x0: str, uref: str, count: str, jst: str = "jst", jok: str = "jok") -> tuple:
+def _iterations(program: ir.Program, x0: str, uref: str, count, jst: str = "jst", jok: str = "jok",
+                on_fail: tuple = (Return("code"),)) -> tuple:
     """`count` Newton iterations on cur (iterate_procedure), stopping when converged; the
-    chord step where `reuse` is set, on the Jacobian kept in (jst, jok)."""
+    chord step where `reuse` is set, on the Jacobian kept in (jst, jok). `on_fail`: what a
+    negative code does (return it; the cold start's first attempt instead falls back to
+    the horizon continuation)."""
     keep = ("coef", "next") if _keeps(program) else ()
     return (Loop("it", count, (
-        Invoke(ITERATE, ("cur", x0, "xr", "r_end", uref, "r2", "nits", "nls", "reuse", jst, jok, *keep), "code"),
-        If(Less("code", Const(0.0)), (Return("code"),)),
+        Invoke(ITERATE, ("cur", x0, "xr", "r_end", uref, "hsub", "r2", "nits", "nls", "reuse", jst, jok, *keep), "code"),
+        If(Less("code", Const(0.0)), on_fail),
         If(Flag("code"), (Break(),)))),)
+
+
+def continues(program: ir.Program) -> bool:
+    """Whether the cold start falls back to the horizon continuation (controller.cold_start)."""
+    return program.setting("cold_start") == "horizon"
+
+
+def cold_start(program: ir.Program) -> tuple:
+    """The first sample (docs/newton.md, "The cold start"): first_iterations Newton steps from
+    controller_init's lam0 at the full horizon, as every spec before; where they end above
+    residual_tolerance or fail (a non-finite or singular system), the horizon continuation:
+    from the same lam0, the TPBVP over the horizons j T / (cold_stages + 1), j = 1 ..
+    cold_stages, cold_iterations Newton steps each (the series over sub-intervals of
+    hsub = j T / ((cold_stages + 1) K)), each warm-started from the last, then
+    first_iterations at the full horizon (hsub = sub_interval exactly). From T -> 0 the
+    map is nearly the identity (weight terminal: lam0 -> Q_f (x0 - r)), so each stage starts
+    inside the contraction of the next."""
+    kept = _kept(program)
+    plain = _iterations(program, "x_meas", "c.u_ref", Setting("first_iterations"), *kept)
+    if not continues(program):
+        return plain
+    return (Assign("bad", Const(0.0)),
+            *_iterations(program, "x_meas", "c.u_ref", Setting("first_iterations"), *kept,
+                         on_fail=(Assign("bad", Const(1.0)), Break())),
+            Assign("tol2", Setting("residual_tolerance"), Setting("residual_tolerance")),
+            If(Or(Flag("bad"), Not(Less("r2", "tol2"))), (
+                Copy("cur", "c.lam_next"),
+                Loop("stage", Setting("cold_stages"), (
+                    Assign("hsub", "stage", Setting("cold_step"), Setting("cold_step")),
+                    *_iterations(program, "x_meas", "c.u_ref", Setting("cold_iterations"), *kept))),
+                Assign("hsub", Setting("sub_interval")),
+                *plain)))
 
 
 def newton_jacobian_procedure(program: ir.Program) -> Procedure:
@@ -422,7 +457,7 @@ def newton_jacobian_procedure(program: ir.Program) -> Procedure:
     x0, lam0, r, uref = s.arg("x0", NX), s.arg("lam0", NX), s.arg("r", NX), s.arg("uref", NU)
     jac, res = s.arg("jac", (program.nx * program.nx,), "out"), s.arg("res", NX, "out")
     xT, lT = s.arg("xT", NX, "out"), s.arg("lT", NX, "out")
-    body = (*_fill_nodes(program, r),
+    body = (*_fill_nodes(program, r), Assign("hsub", Setting("sub_interval")),
             Invoke(SHOOT_TANGENT, _shoot_args(program, lam0, x0, "xr", uref, True, ("coef", "next"))),
             Call("newton_residual", ("xs", "ls", r, res)), Call("newton_jacobian", jacobian_args(program, "sx", "sl", jac)),
             Copy(xT, "xs"), Copy(lT, "ls"), Return(0))
@@ -484,20 +519,19 @@ def _kept(program: ir.Program) -> tuple:
 
 def step_core(program: ir.Program) -> Procedure:
     """One sample of algorithm newton with the reference at the nodes (both forms)."""
+    # warm start: lam(Ts) of the last solution, newton_iterations steps; the first call
+    # from controller_init's lam0 (a cold start needs more than one step: cold_start)
+    iterations = (If(Flag("c.started"), _iterations(program, "x_meas", "c.u_ref", Setting("newton_iterations"),
+                                                    *_kept(program)), cold_start(program)),)
     if limited(program):   # the box (docs/limits.md, newton): the held input from its own shooting over Ts
-        run = (*newton_box_start(program), *_iterations(program, "x_meas", "c.u_ref", "nit", *_kept(program)),
-               *newton_input(program))
+        run = (*newton_box_start(program), *iterations, *newton_input(program))
     else:
         run = (Fill("coef"), Fill("next"),  # (written by the first shooting)
                # every iteration leaves coef, next those of cur: no shooting of the accepted point
-               *_iterations(program, "x_meas", "c.u_ref", "nit", *_kept(program)),
+               *iterations,
                Horner("u_new", "coef", Setting("sample_time"), mean=True))
     body = (
-        # warm start: lam(Ts) of the last solution (lam0 from init on the first call, which
-        # iterates first_iterations times: a cold start needs more than one step)
-        Copy("cur", "c.lam_next"),
-        If(Flag("c.started"), (Assign("nit", Setting("newton_iterations")),),
-           (Assign("nit", Setting("first_iterations")),)),
+        Copy("cur", "c.lam_next"), Assign("hsub", Setting("sub_interval")),
         Assign("r2", Const(0.0)), Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
         *reuse_flag(program),
         Row("r_end", "xr", Setting("intervals")),
@@ -557,9 +591,10 @@ def solve_core(program: ir.Program) -> Procedure:
     body = (
         Assign("r2", Const(0.0)), Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
         Assign("reuse", Const(0.0)), Assign("jok", Const(0.0)), Fill("jst"),  # newton_solve: Newton's own steps
+        Assign("hsub", Setting("sub_interval")),
         Row("r_end", "xr", Setting("intervals")),
         *_iterations(program, "x0", "u_ref", "iterations"),
-        Invoke(MERIT, ("cur", "x0", "xr", "r_end", "u_ref", "r2") + keep),
+        Invoke(MERIT, ("cur", "x0", "xr", "r_end", "u_ref", "hsub", "r2") + keep),
         If(Not(Finite(("cur", "r2"))), (Return(-2),)),
         Copy("lam", "cur"),
         Assign("residual", "r2"),
