@@ -289,8 +289,8 @@ def newton_plan(model: Model, Ft=None, Gt=None, tr: pmp_mod.Tracking | None = No
             ": the horizon continuation where the first iterations do not converge" if cold == "horizon"
             else ": no horizon continuation built for multiple shooting")))
     else:
-        if cold == "horizon" and shooting == "multiple":
-            raise SpecError("cold_start: horizon is built for single shooting only (use cold_start: iterate, "
+        if cold in ("horizon", "grow") and shooting == "multiple":
+            raise SpecError(f"cold_start: {cold} is built for single shooting only (use cold_start: iterate, "
                             "or shooting: single)", file=model.source, key="controller.cold_start")
         choices.append(Choice("cold_start", cold, given))
 
@@ -304,6 +304,9 @@ def newton_plan(model: Model, Ft=None, Gt=None, tr: pmp_mod.Tracking | None = No
     if cold == "horizon":
         out += (("cold_stages", COLD_STAGES - 1), ("cold_step", horizon / k / COLD_STAGES),
                 ("cold_iterations", COLD_ITERATIONS))
+    if cold == "grow":
+        q = math.exp(-float(c.horizon_rate) * ts)
+        out += (("grow_factor", q), ("grow_plus", (1.0 - q) * horizon / k))
     if model.limits is not None:
         p_ = SWITCHES_PER_INPUT * model.nu
         out += (("switches", p_), ("pieces", p_ + 1), ("switch_samples", SWITCH_SAMPLES),

@@ -161,12 +161,6 @@ CONTROLLER_SETTINGS = (
                 "Jacobian kept from the last full iteration (of this or an earlier sample), taken only where it "
                 "ends as converged as a Newton step would; off: every iteration evaluates the Jacobian", choices=("on", "off"),
                 rules=(_NEWTON,)),
-    SettingSpec("cold_start", "choice", "auto", "the first step from controller_init's lam0 | iterate: "
-                "first_iterations Newton steps at the full horizon | horizon: those, and where they end above "
-                "residual_tolerance or fail, a continuation in the horizon from T -> 0 (docs/newton.md, "
-                "\"The cold start\")", choices=("auto", "iterate", "horizon"), auto="auto",
-                resolve="horizon with single shooting, iterate with multiple shooting (no continuation built there)",
-                rules=(_NEWTON,)),
     SettingSpec("series_form", "choice", "auto", "auto: the primal series kernels written out per order up "
                 "to 2000 Cauchy terms, the tangents looped | compact: the C series kernels loop over the order | "
                 "unrolled: written out per order (fewer instructions, code O(M^2) terms)",
@@ -192,6 +186,15 @@ CONTROLLER_SETTINGS = (
                 "sub-interval, relative, (rho h)^(M+1) / (M+1)!: what the automatic sub-intervals keep to",
                 rules=(_NEWTON, Rule("conflicts", "intervals_given", message="series_tolerance chooses the "
                                      "sub-intervals, and {what} sets them (key '{first}'): give one of the two"))),
+    SettingSpec("cold_start", "choice", "auto", "the first step from controller_init's lam0 | iterate: "
+                "first_iterations Newton steps at the full horizon | horizon: those, and where they end above "
+                "residual_tolerance or fail, a continuation in the horizon from T -> 0 | grow: AutoGenU's growing "
+                "horizon T (1 - exp(-horizon_rate t)) over the closed loop (docs/newton.md, \"The cold start\")",
+                choices=("auto", "iterate", "horizon", "grow"), auto="auto",
+                resolve="horizon with single shooting, iterate with multiple shooting (no continuation built there)",
+                rules=(_NEWTON,)),
+    SettingSpec("horizon_rate", "positive", 1.0, "alpha of cold_start: grow, 1/s: the horizon at time t of "
+                "the closed loop is T (1 - exp(-alpha (t + Ts)))", rules=(_NEWTON,)),
     SettingSpec("max_step_flops", "int", 0, "compile refuses a controller whose worst-case step (the header's "
                 "<NAME>_STEP_FLOPS_MAX: floating-point operations read off the IR, any call) exceeds this; "
                 "0: no limit", lo=0, hi=10 ** 15),

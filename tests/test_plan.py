@@ -62,10 +62,13 @@ def test_single_shooting_over_one_second():
         [0.0645, 1.39e-3, 2.24e-5], rel=3e-3)
     assert [(c.key, c.value) for c in p.choices] == [
         ("jacobian_order", 6), ("intervals", 31), ("shooting", "single"), ("nodes", 1),
-        ("residual_tolerance", pytest.approx(0.03, rel=1e-15))]
+        ("residual_tolerance", pytest.approx(0.03, rel=1e-15)), ("cold_start", "horizon")]
     assert p.value("sub_interval") == pytest.approx(1 / 31, rel=1e-15)
+    # the cold start's continuation: 19 shorter horizons j T / 20, h = T / (20 K) apart
+    assert (p.value("cold_stages"), p.value("cold_iterations")) == (19, 5)
+    assert p.value("cold_step") == pytest.approx(1 / 31 / 20, rel=1e-15)
     assert "segment_intervals" not in dict(p.settings) and "watchdog" not in dict(p.settings)
-    assert len(p.lines()) == 5 and p.lines()[2] == "shooting = single: rho T = 2 <= 10"
+    assert len(p.lines()) == 6 and p.lines()[2] == "shooting = single: rho T = 2 <= 10"
 
 
 def test_jacobian_order_is_exact_and_its_line_names_the_cheaper_one():

@@ -53,7 +53,8 @@ BROKEN = {
 NEWTON_VALUES = {"horizon": "1.0", "newton_iterations": "2", "intervals": "10", "terminal": "hard",
                  "jacobian_order": "6", "jacobian_reuse": "off", "series_form": "unrolled", "shooting": "single",
                  "nodes": "2",
-                 "residual_tolerance": "0.1", "series_tolerance": "1.0e-6"}
+                 "residual_tolerance": "0.1", "series_tolerance": "1.0e-6", "cold_start": "grow",
+                 "horizon_rate": "2.0"}
 for _key, _value in NEWTON_VALUES.items():   # every newton-only row: requires algorithm newton
     BROKEN[(_key, "requires", "newton", "given")] = (
         spec(f"algorithm: series;{_key}: {_value}"), 22,

@@ -18,7 +18,7 @@ from .common import *  # noqa: F401,F403 - the package's names, as before the sp
 from .common import BASE_STATE, PARAMETER_STATE, TAIL_STATE, bind_theta
 from .limits import *  # noqa: F401,F403
 from .newton import *  # noqa: F401,F403
-from .newton import (NEWTON_STATE, VIOLATION_STATE, constrained, reuse_workspace, newton_init, newton_input_at,
+from .newton import (GROW_STATE, NEWTON_STATE, VIOLATION_STATE, grows, constrained, reuse_workspace, newton_init, newton_input_at,
                      newton_solve, newton_step,
                      newton_subroutines)
 from .paper import *  # noqa: F401,F403
@@ -34,7 +34,8 @@ def attach(program: ir.Program) -> ir.Program:
     """The program with its controller state and procedures, each verified."""
     if program.algorithm == "newton":
         multiple = program.setting("shooting") == "multiple"
-        fields = BASE_STATE + NEWTON_STATE + (VIOLATION_STATE if constrained(program) else ()) \
+        fields = BASE_STATE + NEWTON_STATE + (GROW_STATE if grows(program) else ()) \
+            + (VIOLATION_STATE if constrained(program) else ()) \
             + (ms_state(program) if multiple else ()) + TAIL_STATE \
             + (PARAMETER_STATE if program.parameters else ()) + (ms_workspace(program) if multiple else reuse_workspace(program))
         with_state = dataclasses.replace(program, state=fields)

@@ -21,6 +21,17 @@ NEWTON_STATE = (
 )
 
 
+#: the field of cold_start: grow (AutoGenU's growing horizon): the sub-interval length of the
+#: last step, 0 from controller_init
+GROW_STATE = (Field(Var("hsub", (), doc="sub-interval length of the last step: the horizon grows as "
+                                       "T (1 - exp(-horizon_rate t)) (cold_start: grow)")),)
+
+
+def grows(program: ir.Program) -> bool:
+    """Whether the horizon grows from the first sample (controller.cold_start: grow)."""
+    return program.setting("cold_start") == "grow"
+
+
 #: the field of a spec with state constraints (docs/constraints.md): max(0, h_i(x_meas)) of
 #: the step's measured state, after every step that commits
 VIOLATION_STATE = (Field(Var("violation", (), doc="max over the path constraints of max(0, h(x)) at the "
@@ -435,7 +446,7 @@ def cold_start(program: ir.Program) -> tuple:
     inside the contraction of the next."""
     kept = _kept(program)
     plain = _iterations(program, "x_meas", "c.u_ref", Setting("first_iterations"), *kept)
-    if not continues(program):
+    if not continues(program):   # iterate, grow (its first horizon is Ts-short: plain Newton)
         return plain
     return (Assign("bad", Const(0.0)),
             *_iterations(program, "x_meas", "c.u_ref", Setting("first_iterations"), *kept,
@@ -530,8 +541,12 @@ def step_core(program: ir.Program) -> Procedure:
                # every iteration leaves coef, next those of cur: no shooting of the accepted point
                *iterations,
                Horner("u_new", "coef", Setting("sample_time"), mean=True))
+    # cold_start: grow: the sub-interval h_k = h_f (1 - q^(k+1)), q = exp(-horizon_rate Ts),
+    # as h_k = q h_(k-1) + (1 - q) h_f from controller_init's 0; committed with the step
+    length = ((Assign("hsub", "c.hsub", Setting("grow_factor"), Setting("grow_plus")),) if grows(program)
+              else (Assign("hsub", Setting("sub_interval")),))
     body = (
-        Copy("cur", "c.lam_next"), Assign("hsub", Setting("sub_interval")),
+        Copy("cur", "c.lam_next"), *length,
         Assign("r2", Const(0.0)), Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
         *reuse_flag(program),
         Row("r_end", "xr", Setting("intervals")),
@@ -539,6 +554,7 @@ def step_core(program: ir.Program) -> Procedure:
         If(Not(Finite(("cur", "u_new", "next", "r2", "coef"))), (Return(-2),)),
         Copy("c.lam", "cur"),
         Copy("c.lam_next", "next"),
+        *((Assign("c.hsub", "hsub"),) if grows(program) else ()),
         *violation_ops(program),
         *commit_step(),
     )
