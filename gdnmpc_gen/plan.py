@@ -284,10 +284,12 @@ def newton_plan(model: Model, Ft=None, Gt=None, tr: pmp_mod.Tracking | None = No
 
     cold = c.cold_start
     if cold == "auto":
-        cold = "horizon" if shooting == "single" else "iterate"
-        choices.append(Choice("cold_start", cold, f"{shooting} shooting" + (
+        # not with the hard terminal: x(T) = r over T -> 0 asks for an unbounded lam0 (the
+        # continuation overflowed on the cart-pole from 0.25 rad, where iterate returns 1)
+        cold = "horizon" if shooting == "single" and c.terminal == "weight" else "iterate"
+        choices.append(Choice("cold_start", cold, f"{shooting} shooting, {c.terminal} terminal" + (
             ": the horizon continuation where the first iterations do not converge" if cold == "horizon"
-            else ": no horizon continuation built for multiple shooting")))
+            else ": no horizon continuation (built for single shooting with the weight terminal)")))
     else:
         if cold in ("horizon", "grow") and shooting == "multiple":
             raise SpecError(f"cold_start: {cold} is built for single shooting only (use cold_start: iterate, "

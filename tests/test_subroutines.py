@@ -142,7 +142,10 @@ def test_single_shooting_c_has_each_algorithm_once(spec):
     # the iteration, the merit from the chord step's check (jacobian_reuse), the plain step's
     # check, the line search and the solve's end; the eliminations: two in the chord step
     # (the damped and the plain step on the kept J), two in the full iteration
-    assert _calls(src, p, "newton_iterate") == 2
+    # (cold_start: horizon, the weight terminal's default: three more, the first attempt, the
+    # continuation's stages and its last stage at the full horizon; docs/newton.md)
+    horizon = compiler.build_program(ROOT / spec).setting("cold_start") == "horizon"
+    assert _calls(src, p, "newton_iterate") == (5 if horizon else 2)
     assert _calls(src, p, "shoot_tangent") == 1
     assert _calls(src, p, "newton_merit") == 4
     assert _calls(src, p, "solve") == 4

@@ -532,8 +532,13 @@ def step_core(program: ir.Program) -> Procedure:
     """One sample of algorithm newton with the reference at the nodes (both forms)."""
     # warm start: lam(Ts) of the last solution, newton_iterations steps; the first call
     # from controller_init's lam0 (a cold start needs more than one step: cold_start)
-    iterations = (If(Flag("c.started"), _iterations(program, "x_meas", "c.u_ref", Setting("newton_iterations"),
-                                                    *_kept(program)), cold_start(program)),)
+    if continues(program):
+        iterations = (If(Flag("c.started"), _iterations(program, "x_meas", "c.u_ref", Setting("newton_iterations"),
+                                                        *_kept(program)), cold_start(program)),)
+    else:   # one call site: nit Newton steps, first_iterations on the first call
+        iterations = (If(Flag("c.started"), (Assign("nit", Setting("newton_iterations")),),
+                         (Assign("nit", Setting("first_iterations")),)),
+                      *_iterations(program, "x_meas", "c.u_ref", "nit", *_kept(program)))
     if limited(program):   # the box (docs/limits.md, newton): the held input from its own shooting over Ts
         run = (*newton_box_start(program), *iterations, *newton_input(program))
     else:
