@@ -291,7 +291,7 @@ def newton_plan(model: Model, Ft=None, Gt=None, tr: pmp_mod.Tracking | None = No
             ": the horizon continuation where the first iterations do not converge" if cold == "horizon"
             else ": no horizon continuation (built for single shooting with the weight terminal)")))
     else:
-        if cold in ("horizon", "grow") and shooting == "multiple":
+        if cold == "horizon" and shooting == "multiple":
             raise SpecError(f"cold_start: {cold} is built for single shooting only (use cold_start: iterate, "
                             "or shooting: single)", file=model.source, key="controller.cold_start")
         choices.append(Choice("cold_start", cold, given))

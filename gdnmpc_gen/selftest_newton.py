@@ -158,7 +158,8 @@ def node_blocks_procedure(program: ir.Program) -> ir.Procedure:
         Loop("nd", Const(float(N)), (
             GetRow("xs", "node_x", "nd"), GetRow("ls", "node_lam", "nd"),
             Copy("sxa", "eye"), Copy("sla", "zero"), Copy("sxb", "zero"), Copy("slb", "eye"),
-            Loop("seg", Setting("segment_intervals"), algorithms.sub_interval(program, "r", "uref", True)),
+            Loop("seg", Setting("segment_intervals"), algorithms.sub_interval(program, "r", "uref", True,
+                                                                              h=Setting("sub_interval"))),
             *(PutRow(B, b, "nd") for B, b in zip(blocks, ("sxa", "sla", "sxb", "slb"))))),
         Call("newton_jacobian", ("sxa", "sla", "ja")), Call("newton_jacobian", ("sxb", "slb", "jb")),
         Return(0))

@@ -191,7 +191,8 @@ CONTROLLER_SETTINGS = (
                 "residual_tolerance or fail, a continuation in the horizon from T -> 0 | grow: AutoGenU's growing "
                 "horizon T (1 - exp(-horizon_rate t)) over the closed loop (docs/newton.md, \"The cold start\")",
                 choices=("auto", "iterate", "horizon", "grow"), auto="auto",
-                resolve="horizon with single shooting, iterate with multiple shooting (no continuation built there)",
+                resolve="horizon with single shooting and the weight terminal, else iterate (no continuation built for "
+                "multiple shooting or the hard terminal; grow takes both shootings)",
                 rules=(_NEWTON,)),
     SettingSpec("horizon_rate", "positive", 1.0, "alpha of cold_start: grow, 1/s: the horizon at time t of "
                 "the closed loop is T (1 - exp(-alpha (t + Ts)))", rules=(_NEWTON,)),

@@ -16,7 +16,7 @@ from .common import (M1, NU, NX, limited, subroutine)
 from .limits import _free_and_bound, newton_box_start
 from .newton import (BOX, BOX_CONSTANTS, BOX_TANGENT, COUNTERS, NEWTON_CODES, NORMAL, _by_name, _fill_nodes,
                      _limit_locals, box_procedure, commit_step, jacobian_rows, low_jacobian, normal_procedure,
-                     reuse_flag, segment)
+                     grows, reuse_flag, segment)
 
 #: The sweep's scratch passed down from the step: its relations RM, rv, FM, fw ((N, NX^2)
 #: and (N, NX)) and its (NX, NX) blocks (the seeds of both halves, the kernel's copies and
@@ -99,16 +99,17 @@ def ms_locals(program: ir.Program) -> tuple[Var, ...]:
         Var("rbest", ()), Var("wd", ()))
 
 
-def sub_interval(program: ir.Program, r: str, uref: str, tangent: bool) -> tuple:
+def sub_interval(program: ir.Program, r: str, uref: str, tangent: bool, h="hsub") -> tuple:
     """One sub-interval from (xs, ls) with reference r: the series (algorithms.segment; with
     the tangent, both seed blocks (sxa, sla), (sxb, slb)), or with input limits the switched
     map of single shooting (box_segment: the series restarted at each switch of the active
-    set), once per seed block from the same start, one call site."""
+    set), once per seed block from the same start, one call site. `h`: the sub-interval's
+    length (the procedures' hsub: cold_start grow shortens it)."""
     if not limited(program):
         if not tangent:
-            return tuple(segment(r, uref, False))
-        return tuple(segment(r, uref, True, low=low_jacobian(program), seeds=(("sxa", "sla"), ("sxb", "slb"))))
-    length = Assign("length", Setting("sub_interval"))
+            return tuple(segment(r, uref, False, h=h))
+        return tuple(segment(r, uref, True, low=low_jacobian(program), seeds=(("sxa", "sla"), ("sxb", "slb")), h=h))
+    length = Assign("length", h)
     if not tangent:
         return (length, Invoke(BOX, ("xs", "ls", r, uref, "length", *BOX_CONSTANTS, "usum")))
     seeds = (("sxa", "sla"), ("sxb", "slb"))
@@ -151,7 +152,7 @@ def ms_merit(X: str, L: str, r: str, uref: str, out: str, nodes: int) -> tuple:
                 Axpy("dxv", "ex", Const(-1.0), "zx"), Axpy("dlv", "el", Const(-1.0), "zl"),
                 Dot(out, "dxv", "dxv", add=True), Dot(out, "dlv", "dlv", add=True))),
             Copy("xs", "zx"), Copy("ls", "zl"),
-            Invoke(MS_SHOOT, ("xs", "ls", r, uref, "nd")),
+            Invoke(MS_SHOOT, ("xs", "ls", r, uref, "hsub", "nd")),
             Copy("ex", "xs"), Copy("el", "ls"))),
         _end(r),
         Call("newton_residual", ("ex", "el", "r_end", "res")),
@@ -253,7 +254,7 @@ def ms_chord(program: ir.Program, X: str, L: str, r: str, uref: str) -> tuple:
         Assign("kn", "nd", Const(-1.0), Const(float(nodes - 1))),  # the node, from the last
         GetRow("zx", X, "nd", reverse=True), GetRow("zl", L, "nd", reverse=True),
         Copy("xs", "zx"), Copy("ls", "zl"),
-        Invoke(MS_SHOOT, ("xs", "ls", r, uref, "kn")),
+        Invoke(MS_SHOOT, ("xs", "ls", r, uref, "hsub", "kn")),
         _node_residual(program),
         MatMul("yv", "Pm", dfree, n, add="pv"), Axpy("yv", "yv", Const(-1.0), ddep),
         GetRow("Am", "WM", "nd", reverse=True), GetRow("sxa", "BM", "nd", reverse=True),
@@ -327,14 +328,14 @@ def ms_iteration(program: ir.Program, r: str, uref: str) -> tuple:
     # one call site of ms_sweep (and so one copy of its frame in the step's stack bound,
     # emit/c.step_stack): the second pass sweeps again from the best nodes, only where the
     # full step was refused and the best nodes are not these
-    sweep = (Invoke(MS_SWEEP, ("X", "L", r, uref, "dX", "dL", "r2", *scratch(program), *KEPT), "st"),
+    sweep = (Invoke(MS_SWEEP, ("X", "L", r, uref, "hsub", "dX", "dL", "r2", *scratch(program), *KEPT), "st"),
              If(Less("st", Const(0.0)), (Return("st"),)))
-    merit = Invoke(MS_MERIT, ("TX", "TL", r, uref, "r2t"))
+    merit = Invoke(MS_MERIT, ("TX", "TL", r, uref, "hsub", "r2t"))
     # the chord step (jacobian_reuse): the step on the relations kept from the last full
     # sweep, taken only where the merit drops below chord_ratio of it (or chord_floor);
     # otherwise the full step below
     chord = (If(Flag("reuse"), (If(Flag("jok"), (
-        Invoke(MS_CHORD, ("X", "L", r, uref, "dX", "dL", "r2", *chord_args(program)), "st"),
+        Invoke(MS_CHORD, ("X", "L", r, uref, "hsub", "dX", "dL", "r2", *chord_args(program)), "st"),
         If(Not(Less("st", Const(0.0))), (
             Axpy("TX", "X", Const(1.0), "dX"), Axpy("TL", "L", Const(1.0), "dL"),
             merit,
@@ -397,7 +398,7 @@ def ms_cold_nodes(program: ir.Program, x0: str, lam: str, r: str, uref: str) -> 
         Copy("xs", x0), Copy("ls", lam), Fill("X"), Fill("L"),
         Loop("nd", Const(float(nodes)), (
             PutRow("X", "xs", "nd"), PutRow("L", "ls", "nd"),
-            Invoke(MS_SHOOT, ("xs", "ls", r, uref, "nd")))),
+            Invoke(MS_SHOOT, ("xs", "ls", r, uref, "hsub", "nd")))),
         If(Not(Finite(("X", "L"))), (
             Loop("nd", Const(float(nodes)), (PutRow("X", x0, "nd"), PutRow("L", lam, "nd"))),)),
     )
@@ -438,15 +439,19 @@ def ms_step(program: ir.Program, preview: bool = False) -> Procedure:
     nodes = program.setting("nodes")
     w = _work
     xr = "x_ref" if preview else w("XR")
+    # cold_start: grow, as single shooting's step_core: h_k = q h_(k-1) + (1 - q) h_f
+    length = ((Assign("hsub", "c.hsub", Setting("grow_factor"), Setting("grow_plus")),) if grows(program)
+              else (Assign("hsub", Setting("sub_interval")),))
     body = (
         *(() if preview else _fill_nodes(program, "x_ref", w("XR"))),
+        *length,
         If(Flag("c.started"), (
             # warm start: every node shifted by Ts along its own segment; x_0 measured
             Copy(w("X"), "c.node_x"), Copy(w("L"), "c.node_lam"),
             Assign("nd", Const(0.0)), PutRow(w("X"), "x_meas", "nd"),
             Assign("nit", Setting("newton_iterations")),
         ), (
-            Invoke(MS_COLD, ("x_meas", "c.lam_next", xr, "c.u_ref", w("X"), w("L"))),
+            Invoke(MS_COLD, ("x_meas", "c.lam_next", xr, "c.u_ref", "hsub", w("X"), w("L"))),
             Assign("nit", Setting("first_iterations")),
         )),
         Assign("r2", Const(0.0)), Assign("rbest", Const(0.0)), Assign("wd", Const(1.0)),
@@ -472,6 +477,7 @@ def ms_step(program: ir.Program, preview: bool = False) -> Procedure:
         Copy("c.lam_next", "next"),
         Copy("c.node_x", w("TX")),
         Copy("c.node_lam", w("TL")),
+        *((Assign("c.hsub", "hsub"),) if grows(program) else ()),
         *commit_step(),
     )
     s = ir.Scope(ms_pool(program))
@@ -498,7 +504,8 @@ def ms_solve(program: ir.Program, preview: bool = False) -> Procedure:
         If(Less("iterations", Const(0.0)), (Return(-1),)),
         If(Present("lam_start"), (Copy("cur", "lam_start"),), (Fill("cur"),)),
         *(() if preview else _fill_nodes(program, "x_ref", "XR")),
-        Invoke(MS_COLD, ("x0", "cur", xr, "u_ref", "X", "L")),
+        Assign("hsub", Setting("sub_interval")),
+        Invoke(MS_COLD, ("x0", "cur", xr, "u_ref", "hsub", "X", "L")),
         Assign("r2", Const(0.0)), Assign("rbest", Const(0.0)), Assign("wd", Const(1.0)),
         Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
         Copy("BX", "X"), Copy("BL", "L"),
@@ -507,7 +514,7 @@ def ms_solve(program: ir.Program, preview: bool = False) -> Procedure:
         Assign("jok", Const(0.0)), Assign("reuse", Const(0.0)),  # newton_solve: Newton's own steps
         *_ms_iterations(program, "iterations", xr, "u_ref"),
         *ms_best(),
-        Invoke(MS_MERIT, ("X", "L", xr, "u_ref", "r2")),
+        Invoke(MS_MERIT, ("X", "L", xr, "u_ref", "hsub", "r2")),
         Assign("nd", Const(0.0)),
         GetRow("cur", "L", "nd"),
         If(Not(Finite(("cur", "r2"))), (Return(-2),)),
@@ -537,12 +544,12 @@ MS_CHORD = "ms_chord"
 def ms_pool(program: ir.Program) -> tuple[Var, ...]:
     """Every variable the multiple-shooting procedures use; each takes what it mentions."""
     return ms_locals(program) + (Var("reuse", (), "int"), Var("cur", NX), Var("u_new", NU), Var("next", NX), Var("coef", M1),
-                                 Var("nit", (), "long"), Var("tol2", ()), *COUNTERS, Var("code", (), "int"))
+                                 Var("nit", (), "long"), Var("tol2", ()), *COUNTERS, Var("code", (), "int"), Var("hsub", ()))
 
 
 def _ms_iterations(program: ir.Program, count: str, r: str, uref: str, w=str) -> tuple:
     return (Loop("it", count, (
-        Invoke(MS_ITERATE, (w("X"), w("L"), w("BX"), w("BL"), "rbest", "wd", "r2", "it", r, uref, "nits", "nls",
+        Invoke(MS_ITERATE, (w("X"), w("L"), w("BX"), w("BL"), "rbest", "wd", "r2", "it", r, uref, "hsub", "nits", "nls",
                             *map(w, ("TX", "TL", "dX", "dL", *scratch(program), *KEPT)), "reuse"), "code"),
         If(Less("code", Const(0.0)), (Return("code"),)),
         If(Flag("code"), (Break(),)))),)
@@ -553,7 +560,7 @@ def ms_subroutines(program: ir.Program) -> tuple[Procedure, ...]:
     nodes = program.setting("nodes")
     pool = ms_pool(program)
     blk = (nodes, "NX")
-    ref = [(Var("xr", (program.setting("intervals") + 1, "NX")), "in"), (Var("uref", NU), "in")]
+    ref = [(Var("xr", (program.setting("intervals") + 1, "NX")), "in"), (Var("uref", NU), "in"), (Var("hsub", ()), "in")]
     shoot = subroutine(MS_SHOOT, "(xs, ls) carried over the segment of node kn (segment_intervals "
                        "sub-intervals; the reference xr at the sub-interval nodes).",
                        [(Var("xs", NX), "inout"), (Var("ls", NX), "inout"), *ref, (Var("kn", (), "int"), "in")],
