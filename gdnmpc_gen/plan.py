@@ -291,6 +291,15 @@ def newton_plan(model: Model, Ft=None, Gt=None, tr: pmp_mod.Tracking | None = No
             ": the horizon continuation where the first iterations do not converge" if cold == "horizon"
             else ": no horizon continuation (built for single shooting with the weight terminal)")))
     else:
+        if cold in ("horizon", "grow") and c.terminal == "hard":
+            raise SpecError(f"cold_start: {cold} needs terminal: weight (with the hard terminal x(T) = r over a "
+                            "horizon near 0 asks for an unbounded lam0)", file=model.source, key="controller.cold_start")
+        if cold == "grow" and shooting == "multiple" and model.limits is None:
+            # (without the box its tangent kernel returns the blocks at the compile-time
+            # sub-interval's end, ir.at_point; with the box the full series, at any length)
+            raise SpecError("cold_start: grow by multiple shooting is built with input limits only (its tangent "
+                            "kernel is evaluated at the fixed sub-interval otherwise): use shooting: single, or "
+                            "give constraints", file=model.source, key="controller.cold_start")
         if cold == "horizon" and shooting == "multiple":
             raise SpecError(f"cold_start: {cold} is built for single shooting only (use cold_start: iterate, "
                             "or shooting: single)", file=model.source, key="controller.cold_start")

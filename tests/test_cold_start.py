@@ -65,3 +65,49 @@ def test_growing_horizon_follows_autogenu_law(tmp_path_factory):
         code, _ = g.c.controller_step(c, x, R)
         assert code == 0
     assert c.hsub == pytest.approx(Tf / K * (1 - math.exp(-40 * Ts)), rel=1e-13)
+
+
+BOX = "constraints:\n  u_min: [-2]\n  u_max: [2]\n"
+
+
+def test_growing_horizon_by_multiple_shooting(tmp_path_factory):
+    """cold_start: grow with multiple shooting (specs/pendulum_newton.yaml, weight terminal,
+    2 nodes, |tau| <= 2: grow by multiple shooting takes the box's full-series tangent;
+    without the box it is refused): the first step's node-0 lam0 solves the TPBVP over T (1 - exp(-Ts)) by cvodes,
+    the tenth step's over T (1 - exp(-10 Ts)) (each from the state the loop reached; measured
+    1e-10 and 3.9e-8, the tenth one warm Newton step on a new TPBVP), and
+    c.hsub follows the closed form; `grow` or `horizon` with the hard terminal is refused."""
+    from gdnmpc_gen.errors import SpecError
+    from gdnmpc_gen.spec import load_spec_text
+    from gdnmpc_gen import plan
+    from limits_util import ROOT, Generated
+    path = ROOT / "specs" / "pendulum_newton.yaml"
+    text = path.read_text().replace("  terminal: hard ", "  terminal: weight\n  shooting: multiple\n  nodes: 2\n"
+                                    "  cold_start: grow\n  #", 1).replace("validation:", BOX + "validation:", 1)
+    g = Generated(path, None, text)
+    K, Ts, Tf = int(g.py.INTERVALS), float(g.py.SAMPLE_TIME), float(g.py.HORIZON)
+    S = System.from_model(g.model).truncated(list(g.program.x_bar), g.model.taylor_order)
+    r = np.array([0.3, 0.0])
+    u_ref = np.array(g.py.Controller().u_ref, dtype=float)
+    sh = TrackingShooter(S, r, u_ref, "weight", abstol=1e-13, reltol=1e-13, u_min=np.array([-2.0]),
+                         u_max=np.array([2.0]))
+    qf = np.array(S.Q_f)
+    c = g.c.controller()
+    assert g.c.controller_init(c, None) == 0
+    x = np.array([0.0, 0.0])
+    for k in range(10):
+        code, _ = g.c.controller_step(c, x, r)
+        assert code == 0, (k, c.residual, c.iterations)
+        T_k = Tf * (1 - math.exp(-(k + 1) * Ts))
+        assert c.hsub == pytest.approx(T_k / K, rel=1e-13)
+        if k in (0, 9):
+            zT, _ = sh.flow(x, np.array(c.lam[:2]), T_k)
+            assert float(np.max(np.abs(zT[2:] - qf @ (zT[:2] - r)))) < (1e-9 if k == 0 else 1e-6), k
+        x = x + 0.01 * np.array([x[1], -0.5 * x[0]])   # any nearby state: each step a new TPBVP
+    no_box = text.replace(BOX, "")
+    with pytest.raises(SpecError, match="input limits only"):
+        plan.newton_plan(load_spec_text(no_box, str(path)))
+    for cold in ("grow", "horizon"):
+        hard = path.read_text().replace("  algorithm: newton\n", f"  algorithm: newton\n  cold_start: {cold}\n", 1)
+        with pytest.raises(SpecError, match="cold_start"):
+            plan.newton_plan(load_spec_text(hard, str(path)))
