@@ -115,7 +115,7 @@ def test_matrix_statements_match_numpy_in_interp_c_and_python(tmp_path):
 def _sweep_procedure(P) -> Procedure:
     """The sweep of algorithms.ms_sweep alone: nodes in (the reference at the sub-interval
     nodes), the Newton step and the merit out."""
-    body = algorithms.ms_sweep(P, "X", "L", "x_ref", "u_ref") + (
+    body = (ir.Assign("hsub", ir.Setting("sub_interval")),) + algorithms.ms_sweep(P, "X", "L", "x_ref", "u_ref") + (
         Copy("oX", "dX"), Copy("oL", "dL"), ir.Assign("merit", "r2"), Return(0))
     nodes = P.setting("nodes")
     args = (Arg(Var("X", (nodes, "NX"))), Arg(Var("L", (nodes, "NX"))),
@@ -124,7 +124,7 @@ def _sweep_procedure(P) -> Procedure:
             Arg(Var("merit", ()), "out"))
     names = {a.var.name for a in args}
     local = algorithms._only_used(tuple(v for v in algorithms.ms_locals(P) if v.name not in names), body)
-    return Procedure("ms_sweep_test", "test", args, local, body)
+    return Procedure("ms_sweep_test", "test", args, local + (Var("hsub", ()),), body)
 
 
 def _segment_map(P, z, r, ur):
@@ -453,7 +453,9 @@ def test_hexacopter_step_stack_is_bounded_by_32_kib(opt, tmp_path):
     assert bound == terms["reals"] * 8 + terms["frames"] * terms["words"] * 8
     assert stack <= bound <= 32 * 1024, (stack, bound, path)
     # the tangent kernel's storage rows alone (127 of M+1) are on the deepest path
-    assert path[:4] == [f"{name}_{f}" for f in ("controller_step", "ms_iterate", "ms_sweep", "newton_tangent")]
+    # (gcc -O2 may clone a callee with a constant argument, hsub: ms_iterate.constprop.0)
+    assert [p.split(".")[0] for p in path[:4]] == [f"{name}_{f}" for f in ("controller_step", "ms_iterate", "ms_sweep",
+                                                                           "newton_tangent")]
     assert stack > P.kernel("newton_tangent").rows * 7 * 8
     work = embedded.probe_size(c_dir, name, f"{name.upper()}_WORKSPACE_BYTES", tmp_path, cc="gcc", nm="nm",
                                flags=flags)
