@@ -5,7 +5,7 @@
 # r = 1, x_ref = [0, pi, 0, 0], |u| <= 15 (u_min, u_max), T_f = 2 s, from hanging at rest
 # (initial_state [0, 0, 0, 0]). Not AutoGenU's: the box is the minimiser's clip where
 # AutoGenU writes u^2 + u_dummy^2 = 15^2 with a dummy input (weight r = 0.01, linear 0.1);
-# the horizon is T_f from the first sample (AutoGenU's grows as T_f (1 - exp(-t))); Ts = 10
+# the horizon grows as AutoGenU's (cold_start: grow, alpha = 1); Ts = 10
 # ms (its simulation: 1 ms); the model's centripetal term is l dtheta^2, as
 # tests/specs/cartpole_newton.yaml (the notebook at that commit writes l*x[1]*x[1], theta^2).
 # The exact model (expansion: exact): the swing-up goes far from any expansion point.
@@ -38,6 +38,9 @@ controller:
   horizon: 2.0
   terminal: weight
   shooting: single
+  cold_start: grow        # AutoGenU's T_f (1 - exp(-alpha t)), alpha = horizon_rate = 1 (its alpha)
+  intervals: 50           # h = 40 ms (the plan's 14, 143 ms, lost the solve in the swing)
+  newton_iterations: 3    # (1: 92 steps code 1 in the swing; docs/newton.md, "The cold start")
 constraints:
   u_min: [-15]
   u_max: [15]
