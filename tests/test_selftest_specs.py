@@ -41,7 +41,9 @@ pytestmark = pytest.mark.skipif(shutil.which("make") is None or shutil.which("cc
 #: says why: what is tested here (their closed loops still run: validate judges them).
 #: crane_constrained is the crane with GRAMPC's path constraints (issue 20, docs/constraints.md),
 #: the same single-shooting map over the same 2 s.
-UNCOMPARED = {"crane_grampc", "vtol_grampc", "crane_constrained"}
+#: cartpole_swingup is AutoGenU's cart-pole over its 2 s horizon with |f| <= 15 (issue 19,
+#: docs/newton.md, "The cold start"): the same, at the self-test's sampled offsets from upright.
+UNCOMPARED = {"crane_grampc", "vtol_grampc", "crane_constrained", "cartpole_swingup"}
 
 #: `make float` fails on a check that is not a Newton step, the same on main before issue 16
 #: (left to its own issue; the test pins exactly which check, so a new failure still fails):
