@@ -39,6 +39,11 @@ JACOBIAN_CONTRACTION = 1e-4
 #: Newton steps of the first sample (a cold start), and the line search's halvings
 FIRST_ITERATIONS = 30
 LINE_SEARCH_STEPS = 30
+#: the cold start's horizon continuation (cold_start: horizon, docs/newton.md): the horizons
+#: j T / COLD_STAGES, j = 1 .. COLD_STAGES - 1, COLD_ITERATIONS Newton steps each, then
+#: FIRST_ITERATIONS at T
+COLD_STAGES = 20
+COLD_ITERATIONS = 5
 #: shooting "auto" picks multiple shooting when rho T, the log of the linearised growth of
 #: the tangent block over the horizon, exceeds this (docs/newton.md: every single-shooting
 #: target has rho T <= 2.4; the hexacopter at T = 1 s, rho T = 36, stalls)
@@ -286,13 +291,42 @@ def newton_plan(model: Model, Ft=None, Gt=None, tr: pmp_mod.Tracking | None = No
         choices.append(Choice("residual_tolerance", tol, f"{RESIDUAL_TOLERANCE:g} x the residual's unit scale "
                               f"{scale:.4g} ({c.terminal} terminal)"))
 
+    cold = c.cold_start
+    if cold == "auto":
+        # not with the hard terminal: x(T) = r over T -> 0 asks for an unbounded lam0 (the
+        # continuation overflowed on the cart-pole from 0.25 rad, where iterate returns 1)
+        cold = "horizon" if shooting == "single" and c.terminal == "weight" else "iterate"
+        choices.append(Choice("cold_start", cold, f"{shooting} shooting, {c.terminal} terminal" + (
+            ": the horizon continuation where the first iterations do not converge" if cold == "horizon"
+            else ": no horizon continuation (built for single shooting with the weight terminal)")))
+    else:
+        if cold in ("horizon", "grow") and c.terminal == "hard":
+            raise SpecError(f"cold_start: {cold} needs terminal: weight (with the hard terminal x(T) = r over a "
+                            "horizon near 0 asks for an unbounded lam0)", file=model.source, key="controller.cold_start")
+        if cold == "grow" and shooting == "multiple" and model.limits is None:
+            # (without the box its tangent kernel returns the blocks at the compile-time
+            # sub-interval's end, ir.at_point; with the box the full series, at any length)
+            raise SpecError("cold_start: grow by multiple shooting is built with input limits only (its tangent "
+                            "kernel is evaluated at the fixed sub-interval otherwise): use shooting: single, or "
+                            "give constraints", file=model.source, key="controller.cold_start")
+        if cold == "horizon" and shooting == "multiple":
+            raise SpecError(f"cold_start: {cold} is built for single shooting only (use cold_start: iterate, "
+                            "or shooting: single)", file=model.source, key="controller.cold_start")
+        choices.append(Choice("cold_start", cold, given))
+
     resolved = {"intervals": k, "shooting": shooting, "nodes": nodes, "jacobian_order": jo,
-                "residual_tolerance": tol}
+                "residual_tolerance": tol, "cold_start": cold}
     out = tuple((key, resolved.get(key, v)) for key, v in c.items() if key not in settings_mod.COMPILE_SETTINGS)
     out += (("sub_interval", horizon / k), ("first_iterations", FIRST_ITERATIONS),
             ("line_search_steps", LINE_SEARCH_STEPS), ("newton_damping", NEWTON_DAMPING))
     if shooting == "multiple":
         out += (("segment_intervals", k // nodes),)
+    if cold == "horizon":
+        out += (("cold_stages", COLD_STAGES - 1), ("cold_step", horizon / k / COLD_STAGES),
+                ("cold_iterations", COLD_ITERATIONS))
+    if cold == "grow":
+        q = math.exp(-float(c.horizon_rate) * ts)
+        out += (("grow_factor", q), ("grow_plus", (1.0 - q) * horizon / k))
     if model.limits is not None:
         p_ = SWITCHES_PER_INPUT * model.nu
         out += (("switches", p_), ("pieces", p_ + 1), ("switch_samples", SWITCH_SAMPLES),

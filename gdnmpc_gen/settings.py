@@ -193,6 +193,16 @@ CONTROLLER_SETTINGS = (
                 "sub-interval, relative, (rho h)^(M+1) / (M+1)!: what the automatic sub-intervals keep to",
                 rules=(_NEWTON, Rule("conflicts", "intervals_given", message="series_tolerance chooses the "
                                      "sub-intervals, and {what} sets them (key '{first}'): give one of the two"))),
+    SettingSpec("cold_start", "choice", "auto", "the first step from controller_init's lam0 | iterate: "
+                "first_iterations Newton steps at the full horizon | horizon: those, and where they end above "
+                "residual_tolerance or fail, a continuation in the horizon from T -> 0 | grow: AutoGenU's growing "
+                "horizon T (1 - exp(-horizon_rate t)) over the closed loop (docs/newton.md, \"The cold start\")",
+                choices=("auto", "iterate", "horizon", "grow"), auto="auto",
+                resolve="horizon with single shooting and the weight terminal, else iterate (no continuation built for "
+                "multiple shooting or the hard terminal; grow takes both shootings)",
+                rules=(_NEWTON,)),
+    SettingSpec("horizon_rate", "positive", 1.0, "alpha of cold_start: grow, 1/s: the horizon at time t of "
+                "the closed loop is T (1 - exp(-alpha (t + Ts)))", rules=(_NEWTON,)),
     SettingSpec("max_step_flops", "int", 0, "compile refuses a controller whose worst-case step (the header's "
                 "<NAME>_STEP_FLOPS_MAX: floating-point operations read off the IR, any call) exceeds this; "
                 "0: no limit", lo=0, hi=10 ** 15),
