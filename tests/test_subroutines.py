@@ -169,5 +169,6 @@ def test_multiple_shooting_c_has_each_algorithm_once(tmp_path):
     assert _calls(src, p, "ms_iterate") == 4
     assert _calls(src, p, "ms_sweep") == 1        # one site: its second pass is the step from the best nodes
     assert _calls(src, p, "ms_chord") == 1        # jacobian_reuse's chord step, before the sweep
-    assert _calls(src, p, "ms_shoot") == 3        # the merit, the cold nodes and the chord step
+    assert _calls(src, p, "ms_shoot") == 4        # the merit, the cold nodes (their flow and the constant
+                                                  # nodes' merit, ms_cold) and the chord step
     assert _calls(src, p, "newton_tangent") == 1  # one site, in a loop over the node segment's seed blocks
