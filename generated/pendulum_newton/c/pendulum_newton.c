@@ -12,7 +12,6 @@
 #define GD_R PENDULUM_NEWTON_R
 #define GD_RESTRICT PENDULUM_NEWTON_RESTRICT
 #define GD_SERIES_ORDER PENDULUM_NEWTON_SERIES_ORDER
-#define GD_SUB_INTERVAL PENDULUM_NEWTON_SUB_INTERVAL
 #define gd_all_finite pendulum_newton_all_finite
 #define gd_api_args pendulum_newton_api_args
 #define gd_api_procs pendulum_newton_api_procs
@@ -758,11 +757,12 @@ static void gd_solve(int n, int r, gd_real_t x[], const gd_real_t A[], const gd_
     }
 }
 
-/* x(T), lam(T) from (x0, lam) over the sub-intervals (reference xr at the nodes). */
+/* x(T), lam(T) from (x0, lam) over the sub-intervals of length hsub (reference xr at the
+ * nodes). */
 static int pendulum_newton_shoot(const gd_real_t lam[],
     const gd_real_t x0[], const gd_real_t xr[],
-    const gd_real_t uref[], gd_real_t xs[], gd_real_t ls[],
-    gd_real_t coef[], gd_real_t next[])
+    const gd_real_t uref[], gd_real_t hsub, gd_real_t xs[],
+    gd_real_t ls[], gd_real_t coef[], gd_real_t next[])
 {
     gd_real_t a[(GD_SERIES_ORDER + 1) * GD_NX],
         b[(GD_SERIES_ORDER + 1) * GD_NX],
@@ -780,19 +780,19 @@ static int pendulum_newton_shoot(const gd_real_t lam[],
             gd_copy(coef, cs, (GD_SERIES_ORDER + 1) * GD_NU);
             gd_horner(b, GD_SERIES_ORDER + 1, GD_NX, PENDULUM_NEWTON_SAMPLE_TIME, 0, next);
         }
-        gd_horner(a, GD_SERIES_ORDER + 1, GD_NX, GD_SUB_INTERVAL, 0, xs);
-        gd_horner(b, GD_SERIES_ORDER + 1, GD_NX, GD_SUB_INTERVAL, 0, ls);
+        gd_horner(a, GD_SERIES_ORDER + 1, GD_NX, hsub, 0, xs);
+        gd_horner(b, GD_SERIES_ORDER + 1, GD_NX, hsub, 0, ls);
     }
     return 0;
 }
 
-/* x(T), lam(T) and the tangent block from (x0, lam) over the sub-intervals (reference xr at the
- * nodes). */
+/* x(T), lam(T) and the tangent block from (x0, lam) over the sub-intervals of length hsub
+ * (reference xr at the nodes). */
 static int pendulum_newton_shoot_tangent(const gd_real_t lam[],
     const gd_real_t x0[], const gd_real_t xr[],
-    const gd_real_t uref[], gd_real_t xs[], gd_real_t ls[],
-    gd_real_t sx[], gd_real_t sl[], gd_real_t coef[],
-    gd_real_t next[])
+    const gd_real_t uref[], gd_real_t hsub, gd_real_t xs[],
+    gd_real_t ls[], gd_real_t sx[], gd_real_t sl[],
+    gd_real_t coef[], gd_real_t next[])
 {
     gd_real_t a[(GD_SERIES_ORDER + 1) * GD_NX],
         b[(GD_SERIES_ORDER + 1) * GD_NX],
@@ -812,10 +812,10 @@ static int pendulum_newton_shoot_tangent(const gd_real_t lam[],
             gd_copy(coef, cs, (GD_SERIES_ORDER + 1) * GD_NU);
             gd_horner(b, GD_SERIES_ORDER + 1, GD_NX, PENDULUM_NEWTON_SAMPLE_TIME, 0, next);
         }
-        gd_horner(a, GD_SERIES_ORDER + 1, GD_NX, GD_SUB_INTERVAL, 0, xs);
-        gd_horner(b, GD_SERIES_ORDER + 1, GD_NX, GD_SUB_INTERVAL, 0, ls);
-        gd_horner(da, GD_SERIES_ORDER + 1, 4, GD_SUB_INTERVAL, 0, sx);
-        gd_horner(db, GD_SERIES_ORDER + 1, 4, GD_SUB_INTERVAL, 0, sl);
+        gd_horner(a, GD_SERIES_ORDER + 1, GD_NX, hsub, 0, xs);
+        gd_horner(b, GD_SERIES_ORDER + 1, GD_NX, hsub, 0, ls);
+        gd_horner(da, GD_SERIES_ORDER + 1, 4, hsub, 0, sx);
+        gd_horner(db, GD_SERIES_ORDER + 1, 4, hsub, 0, sl);
     }
     return 0;
 }
@@ -824,10 +824,11 @@ static int pendulum_newton_shoot_tangent(const gd_real_t lam[],
 static int pendulum_newton_newton_merit(const gd_real_t lam[],
     const gd_real_t x0[], const gd_real_t xr[],
     const gd_real_t r_end[], const gd_real_t uref[],
-    gd_real_t *r2, gd_real_t coef[], gd_real_t next[])
+    gd_real_t hsub, gd_real_t *r2, gd_real_t coef[],
+    gd_real_t next[])
 {
     gd_real_t xs[GD_NX], ls[GD_NX], res[GD_NX];
-    (void)pendulum_newton_shoot(lam, x0, xr, uref, xs, ls, coef, next);
+    (void)pendulum_newton_shoot(lam, x0, xr, uref, hsub, xs, ls, coef, next);
     pendulum_newton_newton_residual(xs, ls, r_end, res);
     *r2 = gd_dot(res, res, GD_NX, GD_R(0.0));
     return 0;
@@ -873,8 +874,9 @@ static int pendulum_newton_newton_normal(const gd_real_t jac[],
 static int pendulum_newton_newton_iterate(gd_real_t cur[],
     const gd_real_t x0[], const gd_real_t xr[],
     const gd_real_t r_end[], const gd_real_t uref[],
-    gd_real_t *r2, int *nits, int *nls, int reuse, gd_real_t jst[],
-    int *jok, gd_real_t coef[], gd_real_t next[])
+    gd_real_t hsub, gd_real_t *r2, int *nits, int *nls, int reuse,
+    gd_real_t jst[], int *jok, gd_real_t coef[],
+    gd_real_t next[])
 {
     gd_real_t xs[GD_NX], ls[GD_NX], sx[4], sl[4],
         res[GD_NX], jac[4], A[4], g[GD_NX], dlam[GD_NX],
@@ -888,7 +890,7 @@ static int pendulum_newton_newton_iterate(gd_real_t cur[],
     ok = 0;
     if (reuse) {
         if (*jok) {
-            (void)pendulum_newton_shoot(cur, x0, xr, uref, xs, ls, coef, next);
+            (void)pendulum_newton_shoot(cur, x0, xr, uref, hsub, xs, ls, coef, next);
             pendulum_newton_newton_residual(xs, ls, r_end, res);
             *r2 = gd_dot(res, res, GD_NX, GD_R(0.0));
             if (*r2 < PENDULUM_NEWTON_CONVERGED_MERIT) {
@@ -908,7 +910,7 @@ static int pendulum_newton_newton_iterate(gd_real_t cur[],
                         gd_copy(dlam, dls, GD_NX);
                     }
                     gd_axpy(trial, cur, GD_R(1.0), dlam, GD_NX);
-                    (void)pendulum_newton_newton_merit(trial, x0, xr, r_end, uref, &r2t, coef_t, next_t);
+                    (void)pendulum_newton_newton_merit(trial, x0, xr, r_end, uref, hsub, &r2t, coef_t, next_t);
                     r2q = *r2 * PENDULUM_NEWTON_CHORD_RATIO;
                     if (r2t < r2q || r2t < PENDULUM_NEWTON_CHORD_FLOOR) {
                         if (r2t < *r2) {
@@ -924,7 +926,7 @@ static int pendulum_newton_newton_iterate(gd_real_t cur[],
         }
     }
     if (!ok) {
-        (void)pendulum_newton_shoot_tangent(cur, x0, xr, uref, xs, ls, sx, sl, coef, next);
+        (void)pendulum_newton_shoot_tangent(cur, x0, xr, uref, hsub, xs, ls, sx, sl, coef, next);
         pendulum_newton_newton_residual(xs, ls, r_end, res);
         *r2 = gd_dot(res, res, GD_NX, GD_R(0.0));
         pendulum_newton_newton_jacobian(sx, sl, jac);
@@ -953,7 +955,7 @@ static int pendulum_newton_newton_iterate(gd_real_t cur[],
         }
         if (!st) {
             gd_axpy(trial, cur, GD_R(1.0), dlam, GD_NX);
-            (void)pendulum_newton_newton_merit(trial, x0, xr, r_end, uref, &r2t, coef_t, next_t);
+            (void)pendulum_newton_newton_merit(trial, x0, xr, r_end, uref, hsub, &r2t, coef_t, next_t);
             r2q = *r2 * PENDULUM_NEWTON_SUFFICIENT_DECREASE;
             if (r2t < r2q) {
                 ok = 1;
@@ -965,7 +967,7 @@ static int pendulum_newton_newton_iterate(gd_real_t cur[],
             for (ls_it = 0; ls_it < PENDULUM_NEWTON_LINE_SEARCH_STEPS; ++ls_it) {
                 *nls = *nls + 1;
                 gd_axpy(trial, cur, alpha, dlam, GD_NX);
-                (void)pendulum_newton_newton_merit(trial, x0, xr, r_end, uref, &r2t, coef_t, next_t);
+                (void)pendulum_newton_newton_merit(trial, x0, xr, r_end, uref, hsub, &r2t, coef_t, next_t);
                 if (r2t < *r2) {
                     ok = 1;
                     break;
@@ -993,16 +995,12 @@ static int pendulum_newton_newton_step_core(gd_controller_t *c,
 {
     gd_real_t r2, cur[GD_NX], u_new[GD_NU],
         next[GD_NX], coef[(GD_SERIES_ORDER + 1) * GD_NU], tol2,
-        r_end[GD_NX];
+        r_end[GD_NX], hsub;
     int nits, nls, code, reuse;
     long it, nit;
     int i;
     gd_copy(cur, c->lam_next, GD_NX);
-    if (c->started) {
-        nit = PENDULUM_NEWTON_NEWTON_ITERATIONS;
-    } else {
-        nit = PENDULUM_NEWTON_FIRST_ITERATIONS;
-    }
+    hsub = PENDULUM_NEWTON_SUB_INTERVAL;
     r2 = GD_R(0.0);
     nits = 0;
     nls = 0;
@@ -1015,8 +1013,13 @@ static int pendulum_newton_newton_step_core(gd_controller_t *c,
     }
     gd_fill(coef, GD_R(0.0), (GD_SERIES_ORDER + 1) * GD_NU);
     gd_fill(next, GD_R(0.0), GD_NX);
+    if (c->started) {
+        nit = PENDULUM_NEWTON_NEWTON_ITERATIONS;
+    } else {
+        nit = PENDULUM_NEWTON_FIRST_ITERATIONS;
+    }
     for (it = 0; it < nit; ++it) {
-        code = pendulum_newton_newton_iterate(cur, x_meas, xr, r_end, c->u_ref, &r2, &nits, &nls, reuse,
+        code = pendulum_newton_newton_iterate(cur, x_meas, xr, r_end, c->u_ref, hsub, &r2, &nits, &nls, reuse,
                 c->work_jac, &c->work_jok, coef, next);
         if (code < 0) {
             return code;
@@ -1056,7 +1059,8 @@ static int pendulum_newton_newton_solve_core(const gd_real_t x0[],
     gd_real_t *residual)
 {
     gd_real_t r2, next[GD_NX],
-        coef[(GD_SERIES_ORDER + 1) * GD_NU], r_end[GD_NX], jst[4];
+        coef[(GD_SERIES_ORDER + 1) * GD_NU], r_end[GD_NX], jst[4],
+        hsub;
     int nits, nls, code, reuse, jok;
     long it;
     int i;
@@ -1066,12 +1070,13 @@ static int pendulum_newton_newton_solve_core(const gd_real_t x0[],
     reuse = 0;
     jok = 0;
     gd_fill(jst, GD_R(0.0), 4);
+    hsub = PENDULUM_NEWTON_SUB_INTERVAL;
     for (i = 0; i < GD_NX; ++i) {
         r_end[i] = xr[(long)(PENDULUM_NEWTON_INTERVALS) * GD_NX + i];
     }
     for (it = 0; it < iterations; ++it) {
-        code = pendulum_newton_newton_iterate(cur, x0, xr, r_end, u_ref, &r2, &nits, &nls, reuse, jst, &jok, coef,
-                next);
+        code = pendulum_newton_newton_iterate(cur, x0, xr, r_end, u_ref, hsub, &r2, &nits, &nls, reuse, jst, &jok,
+                coef, next);
         if (code < 0) {
             return code;
         }
@@ -1079,7 +1084,7 @@ static int pendulum_newton_newton_solve_core(const gd_real_t x0[],
             break;
         }
     }
-    (void)pendulum_newton_newton_merit(cur, x0, xr, r_end, u_ref, &r2, coef, next);
+    (void)pendulum_newton_newton_merit(cur, x0, xr, r_end, u_ref, hsub, &r2, coef, next);
     if (!gd_all_finite(cur, GD_NX) || !isfinite(r2)) {
         return -2;
     }
@@ -1416,7 +1421,6 @@ const char *pendulum_newton_procedure_arg(int i, int j, size_t *count, char *kin
 #undef GD_R
 #undef GD_RESTRICT
 #undef GD_SERIES_ORDER
-#undef GD_SUB_INTERVAL
 #undef gd_all_finite
 #undef gd_api_args
 #undef gd_api_procs

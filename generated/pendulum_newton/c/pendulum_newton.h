@@ -67,6 +67,9 @@ typedef PENDULUM_NEWTON_REAL pendulum_newton_real_t;
 #define PENDULUM_NEWTON_NODES 1L
 #define PENDULUM_NEWTON_RESIDUAL_TOLERANCE PENDULUM_NEWTON_R(0.01)
 #define PENDULUM_NEWTON_SERIES_TOLERANCE PENDULUM_NEWTON_R(1e-12)
+#define PENDULUM_NEWTON_COLD_START_ITERATE 1
+#define PENDULUM_NEWTON_COLD_START "iterate"
+#define PENDULUM_NEWTON_HORIZON_RATE PENDULUM_NEWTON_R(1.0)
 #define PENDULUM_NEWTON_SUB_INTERVAL PENDULUM_NEWTON_R(0.041666666666666664)
 #define PENDULUM_NEWTON_FIRST_ITERATIONS 30L
 #define PENDULUM_NEWTON_LINE_SEARCH_STEPS 30L
@@ -88,7 +91,7 @@ typedef PENDULUM_NEWTON_REAL pendulum_newton_real_t;
 /* A conservative bound on the stack of pendulum_newton_controller_step and all it calls, in bytes:
  * its arrays and kernel temporaries (per call site: one inlined callee's beside another's
  * call), plus 32 words per frame of the deepest call chain. */
-#define PENDULUM_NEWTON_STEP_STACK_BYTES (440 * sizeof(pendulum_newton_real_t) + 8 * 32 * sizeof(void *))
+#define PENDULUM_NEWTON_STEP_STACK_BYTES (441 * sizeof(pendulum_newton_real_t) + 8 * 32 * sizeof(void *))
 /* A bound on the floating-point operations of one pendulum_newton_controller_step (or _step_preview),
  * read off the IR (gdnmpc_gen/ir/cost.py): each real +, -, *, / counts one (comparisons,
  * copies, isfinite and integer arithmetic none; a kernel as ir.flops counts its statements, a

@@ -33,6 +33,8 @@ SHOOTING = "single"
 NODES = 1
 RESIDUAL_TOLERANCE = 0.01
 SERIES_TOLERANCE = 1e-12
+COLD_START = "iterate"
+HORIZON_RATE = 1.0
 SUB_INTERVAL = 0.041666666666666664
 FIRST_ITERATIONS = 30
 LINE_SEARCH_STEPS = 30
@@ -53,7 +55,7 @@ _K1 = np.arange(1, _M1 + 1, dtype=np.float64)[:, None]  # k + 1, for the mean of
 _STEP_CODES = {-1: 'bad input (NULL or non-finite)', -2: 'non-finite result', -3: 'singular Newton system', 1: "not converged: |res| after the iterations is above RESIDUAL_TOLERANCE; u and the state are the best iterate's"}
 
 __all__ = ["NX", "NU", "STATES", "INPUTS",
-           "SAMPLE_TIME", "STEP_SIZE", "TOLERANCE", "MAX_ITERATIONS", "ALGORITHM", "HORIZON", "NEWTON_ITERATIONS", "INTERVALS", "TERMINAL", "JACOBIAN_ORDER", "JACOBIAN_REUSE", "SERIES_FORM", "SHOOTING", "NODES", "RESIDUAL_TOLERANCE", "SERIES_TOLERANCE", "SUB_INTERVAL", "FIRST_ITERATIONS", "LINE_SEARCH_STEPS", "NEWTON_DAMPING", "STEP_RATIO_LIMIT", "SUFFICIENT_DECREASE", "BACKTRACK", "CONVERGED_MERIT", "CHORD_RATIO", "CHORD_FLOOR",
+           "SAMPLE_TIME", "STEP_SIZE", "TOLERANCE", "MAX_ITERATIONS", "ALGORITHM", "HORIZON", "NEWTON_ITERATIONS", "INTERVALS", "TERMINAL", "JACOBIAN_ORDER", "JACOBIAN_REUSE", "SERIES_FORM", "SHOOTING", "NODES", "RESIDUAL_TOLERANCE", "SERIES_TOLERANCE", "COLD_START", "HORIZON_RATE", "SUB_INTERVAL", "FIRST_ITERATIONS", "LINE_SEARCH_STEPS", "NEWTON_DAMPING", "STEP_RATIO_LIMIT", "SUFFICIENT_DECREASE", "BACKTRACK", "CONVERGED_MERIT", "CHORD_RATIO", "CHORD_FLOOR",
            "TAYLOR_ORDER", "SERIES_ORDER", "X_BAR", "NotConverged", "F", "G", "M",
            "control", "descent", "series_coefficients", "input_coefficients", "series",
            "offline_init", "Controller", "PARAMETERS", "ConvergenceWarning", "StepError", "newton_solve"]
@@ -429,8 +431,8 @@ def _solve(A, b):
 # each returns (status, *outputs); the wrappers below turn a non-zero status into an exception.
 
 
-def _shoot(lam, x0, xr, uref):
-    """x(T), lam(T) from (x0, lam) over the sub-intervals (reference xr at the nodes)."""
+def _shoot(lam, x0, xr, uref, hsub):
+    """x(T), lam(T) from (x0, lam) over the sub-intervals of length hsub (reference xr at the nodes)."""
     xs = None
     ls = None
     coef = None
@@ -444,14 +446,14 @@ def _shoot(lam, x0, xr, uref):
         if seg < 1:
             coef = np.array(cs, dtype=np.float64)
             next = _horner(b, SAMPLE_TIME)
-        xs = _horner(a, SUB_INTERVAL)
-        ls = _horner(b, SUB_INTERVAL)
+        xs = _horner(a, hsub)
+        ls = _horner(b, hsub)
         seg += 1
     return 0, xs, ls, coef, next
 
 
-def _shoot_tangent(lam, x0, xr, uref):
-    """x(T), lam(T) and the tangent block from (x0, lam) over the sub-intervals (reference xr at the nodes)."""
+def _shoot_tangent(lam, x0, xr, uref, hsub):
+    """x(T), lam(T) and the tangent block from (x0, lam) over the sub-intervals of length hsub (reference xr at the nodes)."""
     xs = None
     ls = None
     sx = None
@@ -470,20 +472,20 @@ def _shoot_tangent(lam, x0, xr, uref):
         if seg < 1:
             coef = np.array(cs, dtype=np.float64)
             next = _horner(b, SAMPLE_TIME)
-        xs = _horner(a, SUB_INTERVAL)
-        ls = _horner(b, SUB_INTERVAL)
-        sx = _horner(da, SUB_INTERVAL)
-        sl = _horner(db, SUB_INTERVAL)
+        xs = _horner(a, hsub)
+        ls = _horner(b, hsub)
+        sx = _horner(da, hsub)
+        sl = _horner(db, hsub)
         seg += 1
     return 0, xs, ls, sx, sl, coef, next
 
 
-def _newton_merit(lam, x0, xr, r_end, uref):
+def _newton_merit(lam, x0, xr, r_end, uref, hsub):
     """r2 = |res|^2 at lam, the line search's merit (and coef, next there, without the box)."""
     r2 = None
     coef = None
     next = None
-    _, xs, ls, coef, next = _shoot(lam, x0, xr, uref)
+    _, xs, ls, coef, next = _shoot(lam, x0, xr, uref, hsub)
     res = np.array(_newton_residual(xs, ls, r_end))
     r2 = float(np.dot(res, res))
     return 0, r2, coef, next
@@ -500,7 +502,7 @@ def _newton_normal(jac, res):
     return 0, A, g
 
 
-def _newton_iterate(cur, x0, xr, r_end, uref, nits, nls, reuse, jst, jok):
+def _newton_iterate(cur, x0, xr, r_end, uref, hsub, nits, nls, reuse, jst, jok):
     """One Newton step on cur."""
     r2 = None
     coef = None
@@ -511,7 +513,7 @@ def _newton_iterate(cur, x0, xr, r_end, uref, nits, nls, reuse, jst, jok):
     ok = 0
     if reuse:
         if jok:
-            _, xs, ls, coef, next = _shoot(cur, x0, xr, uref)
+            _, xs, ls, coef, next = _shoot(cur, x0, xr, uref, hsub)
             res = np.array(_newton_residual(xs, ls, r_end))
             r2 = float(np.dot(res, res))
             if r2 < CONVERGED_MERIT:
@@ -530,7 +532,7 @@ def _newton_iterate(cur, x0, xr, r_end, uref, nits, nls, reuse, jst, jok):
                     if st or lim < d2:
                         dlam = dls
                     trial = cur + 1.0 * dlam
-                    _, r2t, coef_t, next_t = _newton_merit(trial, x0, xr, r_end, uref)
+                    _, r2t, coef_t, next_t = _newton_merit(trial, x0, xr, r_end, uref, hsub)
                     r2q = r2 * CHORD_RATIO
                     if r2t < r2q or r2t < CHORD_FLOOR:
                         if r2t < r2:
@@ -540,7 +542,7 @@ def _newton_iterate(cur, x0, xr, r_end, uref, nits, nls, reuse, jst, jok):
                             coef = np.array(coef_t, dtype=np.float64)
                             next = np.array(next_t, dtype=np.float64)
     if not ok:
-        _, xs, ls, sx, sl, coef, next = _shoot_tangent(cur, x0, xr, uref)
+        _, xs, ls, sx, sl, coef, next = _shoot_tangent(cur, x0, xr, uref, hsub)
         res = np.array(_newton_residual(xs, ls, r_end))
         r2 = float(np.dot(res, res))
         jac = np.array(_newton_jacobian(sx, sl))
@@ -565,7 +567,7 @@ def _newton_iterate(cur, x0, xr, r_end, uref, nits, nls, reuse, jst, jok):
             st = 1
         if not st:
             trial = cur + 1.0 * dlam
-            _, r2t, coef_t, next_t = _newton_merit(trial, x0, xr, r_end, uref)
+            _, r2t, coef_t, next_t = _newton_merit(trial, x0, xr, r_end, uref, hsub)
             r2q = r2 * SUFFICIENT_DECREASE
             if r2t < r2q:
                 ok = 1
@@ -576,7 +578,7 @@ def _newton_iterate(cur, x0, xr, r_end, uref, nits, nls, reuse, jst, jok):
             while ls_it < LINE_SEARCH_STEPS:
                 nls = nls + 1
                 trial = cur + alpha * dlam
-                _, r2t, coef_t, next_t = _newton_merit(trial, x0, xr, r_end, uref)
+                _, r2t, coef_t, next_t = _newton_merit(trial, x0, xr, r_end, uref, hsub)
                 if r2t < r2:
                     ok = 1
                     break
@@ -596,10 +598,7 @@ def _newton_step_core(c, x_meas, xr):
     """One sample of algorithm newton with the reference at the nodes (both forms)."""
     u = None
     cur = c.lam_next
-    if c.started:
-        nit = NEWTON_ITERATIONS
-    else:
-        nit = FIRST_ITERATIONS
+    hsub = SUB_INTERVAL
     r2 = 0.0
     nits = 0
     nls = 0
@@ -609,9 +608,13 @@ def _newton_step_core(c, x_meas, xr):
     r_end = np.array(np.ravel(xr)[int(INTERVALS) * 2:(int(INTERVALS) + 1) * 2], dtype=np.float64)
     coef = np.full((_M1, NU), 0.0)
     next = np.full(NX, 0.0)
+    if c.started:
+        nit = NEWTON_ITERATIONS
+    else:
+        nit = FIRST_ITERATIONS
     it = 0
     while it < nit:
-        code, cur, r2, nits, nls, c.work_jac, c.work_jok, coef, next = _newton_iterate(cur, x_meas, xr, r_end, c.u_ref, nits, nls, reuse, c.work_jac, c.work_jok)
+        code, cur, r2, nits, nls, c.work_jac, c.work_jok, coef, next = _newton_iterate(cur, x_meas, xr, r_end, c.u_ref, hsub, nits, nls, reuse, c.work_jac, c.work_jok)
         if code < 0:
             return code, u
         if code:
@@ -646,16 +649,17 @@ def _newton_solve_core(x0, xr, u_ref, cur, iterations):
     reuse = 0
     jok = 0
     jst = np.full(4, 0.0)
+    hsub = SUB_INTERVAL
     r_end = np.array(np.ravel(xr)[int(INTERVALS) * 2:(int(INTERVALS) + 1) * 2], dtype=np.float64)
     it = 0
     while it < iterations:
-        code, cur, r2, nits, nls, jst, jok, coef, next = _newton_iterate(cur, x0, xr, r_end, u_ref, nits, nls, reuse, jst, jok)
+        code, cur, r2, nits, nls, jst, jok, coef, next = _newton_iterate(cur, x0, xr, r_end, u_ref, hsub, nits, nls, reuse, jst, jok)
         if code < 0:
             return code, cur, lam, residual
         if code:
             break
         it += 1
-    _, r2, coef, next = _newton_merit(cur, x0, xr, r_end, u_ref)
+    _, r2, coef, next = _newton_merit(cur, x0, xr, r_end, u_ref, hsub)
     if not (np.all(np.isfinite(cur)) and np.all(np.isfinite(r2))):
         return -2, cur, lam, residual
     lam = np.array(cur, dtype=np.float64)
