@@ -22,10 +22,11 @@ demo: $(STAMP)
 	$(BIN)/gdnmpc-gen compile specs/quadrotor_attitude.yaml -o out/quadrotor_attitude
 	$(BIN)/python examples/quadrotor_demo.py out/quadrotor_attitude
 
-# One pytest-xdist worker per core, tests handed out one at a time, the slowest first
-# (tests/conftest.py SLOW_FIRST), so that no core idles at the end.
+# One pytest-xdist worker per core, tests handed out one at a time in collection order, the
+# slowest first (tests/conftest.py SLOW_FIRST), so that no core idles at the end; the tests of
+# a costly module fixture together on one worker (xdist_group, conftest ONE_WORKER).
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -n auto --maxschedchunk=1
+	$(BIN)/python -m pytest -q -n auto --dist loadgroup --no-loadscope-reorder
 
 # Regenerate the committed golden output after a reviewed template change.
 generated: $(STAMP)

@@ -53,14 +53,35 @@ SLOW_FIRST = [
 ]
 
 
+#: Module-scoped fixtures that compute what tests/buildcache.py does not share (closed loops,
+#: golden vectors): every test using one goes to the same pytest-xdist worker (`make test`
+#: runs --dist loadgroup), so that the fixture runs once per run, not once on each worker
+#: that draws one of its tests. A parametrised one: one group per parameter.
+ONE_WORKER = {
+    "test_faults.py": "runs",          # 11 fault cases x (Python, C), and the replays from them
+    "test_limits.py": "quad_runs",     # two 3 s quaternion loops (anti-windup on and off)
+    "test_determinism.py": "compiled",  # every spec's golden vectors, recomputed by interp
+}
+
+
 def pytest_collection_modifyitems(config, items):
-    """SLOW_FIRST to the front, in its order; every other test keeps its place."""
+    """SLOW_FIRST to the front, in its order; every other test keeps its place. Tests of an
+    ONE_WORKER fixture marked with its xdist_group (which starts where its first test is)."""
     rank = {name: i for i, name in enumerate(SLOW_FIRST)}
 
     def key(item):
         nodeid = item.nodeid.removeprefix("tests/")
         return min((i for name, i in rank.items() if nodeid.startswith(name)), default=len(rank))
     items.sort(key=key)
+    for item in items:
+        fixture = ONE_WORKER.get(item.path.name)
+        if fixture is None or fixture not in getattr(item, "fixturenames", ()):
+            continue
+        group = f"{item.path.name}::{fixture}"
+        params = getattr(getattr(item, "callspec", None), "params", {})
+        if fixture in params:
+            group += ":" + str(getattr(params[fixture], "stem", params[fixture]))
+        item.add_marker(pytest.mark.xdist_group(group))
 
 
 @pytest.hookimpl(tryfirst=True)
