@@ -11,6 +11,7 @@ import math
 import numpy as np
 import pytest
 
+import buildcache
 from gdnmpc_gen import interp
 from gdnmpc_gen.errors import SpecError
 from gdnmpc_gen.validate.reference import System, plant_integrator
@@ -384,9 +385,9 @@ def test_limited_c_is_strict_c99_in_both_precisions_and_deterministic(stem, tmp_
     from gdnmpc_gen import compiler
     from gdnmpc_gen.emit import cbuild
     from test_sanitizers import ALLOC, mutable_file_scope_objects
-    a, b = tmp_path / "a", tmp_path / "b"
+    # b: the run's shared build (another process, under pytest-xdist, may have made it)
+    a, b = tmp_path / "a", buildcache.compiled(SPECS / f"{stem}.yaml")
     compiler.compile_spec(SPECS / f"{stem}.yaml", a)
-    compiler.compile_spec(SPECS / f"{stem}.yaml", b)
     files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
     assert files and all((a / f).read_bytes() == (b / f).read_bytes() for f in files)
     src = (a / "c" / f"{stem}.c").read_text()
@@ -455,11 +456,9 @@ def test_limited_selftest_is_clean_under_asan_ubsan_and_valgrind(stem, tmp_path)
     import shutil
 
     import test_sanitizers as ts
-    from gdnmpc_gen import compiler
     if ts.GCC is None:
         pytest.skip("gcc not installed")
-    out = tmp_path / "out"
-    compiler.compile_spec(SPECS / f"{stem}.yaml", out)
+    out = buildcache.compiled(SPECS / f"{stem}.yaml")   # read only: the builds go to tmp_path
     exe = ts._build_selftest(out / "c", stem, tmp_path, ts.SAN_FLAGS)
     proc = ts._run(exe, ts.SAN_ENV)
     assert proc.returncode == 0 and not ts.SAN_REPORT.search(proc.stdout + proc.stderr), proc.stderr
