@@ -293,7 +293,8 @@ def test_compile_prints_newtons_automatic_choices_one_line_each(tmp_path):
     assert lines == [f"plan: {c['key']} = {c['value']}: {c['why']}" for c in plan] + [
         f"plan: precision = {prec['value']}: {prec['why']}"]
     assert prec["value"] == "float"   # cond(J) 2.1 on the pendulum (tests/test_embedded_timing.py)
-    assert [c["key"] for c in plan] == ["jacobian_order", "intervals", "shooting", "nodes", "residual_tolerance"]
+    assert [c["key"] for c in plan] == ["jacobian_order", "intervals", "shooting", "nodes", "residual_tolerance",
+                                        "cold_start"]
     intervals = next(c for c in plan if c["key"] == "intervals")
     rho = float(intervals["why"].split("rho = ")[1].split("/s")[0])
     T, M = 0.5, 8   # the spec's horizon and series order

@@ -139,7 +139,7 @@ def test_step_stack_pairs_by_hand():
     want = own("controller_step") + own("newton_step_core") + own("newton_iterate") \
         + own("shoot_tangent") + rows("newton_tangent") + merit
     assert emit_c.step_stack(P) == dict(reals=want, frames=8, words=32)
-    assert want == 440   # main summed every site: 592
+    assert want == 441   # main summed every site: 592 (+1 since issue 19's cold start: hsub, the sub-interval)
 
 
 def host_program(key: str) -> ir.Program:

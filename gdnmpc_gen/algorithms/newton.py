@@ -527,6 +527,8 @@ def cold_start(program: ir.Program) -> tuple:
             *_iterations(program, "x_meas", "c.u_ref", Setting("first_iterations"), *kept, mb="c.mult",
                          on_fail=(Assign("bad", Const(1.0)), Break())),
             Assign("tol2", Setting("residual_tolerance"), Setting("residual_tolerance")),
+            # converged to rounding is converged, whatever residual_tolerance asks
+            If(Less("tol2", Setting("converged_merit")), (Assign("tol2", Setting("converged_merit")),)),
             If(Or(Flag("bad"), Not(Less("r2", "tol2"))), (
                 Copy("cur", "c.lam_next"),
                 Loop("stage", Setting("cold_stages"), (
