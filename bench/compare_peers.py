@@ -131,42 +131,11 @@ def ours_row(spec: Path, prob: dict, work: Path) -> dict:
 ACADOS_OCP_RUNNER = r'''
 import json, sys
 import numpy as np
-import casadi as ca
-from acados_template import AcadosOcp, AcadosOcpSolver, AcadosModel
-from gdnmpc_gen.spec import load_spec
-from gdnmpc_gen.validate.reference import System, plant_integrator, quiet_stderr
+from acados_ocp import rti_solver
+from gdnmpc_gen.validate.reference import plant_integrator, quiet_stderr
 d = json.load(open(sys.argv[1]))
-model = load_spec(d["spec"]).at()
-s = System.from_model(model)
-n, m, N = s.n, s.m, d["N"]
-u = ca.SX.sym("u", m)
-f = s.F + s.G @ u
-am = AcadosModel(); am.name = d["name"]; am.x = s.x; am.u = u
-am.f_expl_expr = f; am.xdot = ca.SX.sym("xdot", n); am.f_impl_expr = am.xdot - f
-ocp = AcadosOcp(); ocp.model = am
-ocp.dims.N = N   # this acados version; newer ones: solver_options.N_horizon
-ocp.solver_options.tf = d["T"]
-# acados: sum_k dt 1/2 |y - yref|_W^2 + 1/2 |x_N - yref_e|_We^2 ~ ours 1/2 int (e'Qe + d'Rd) + 1/2 e(T)'Q_f e(T)
-ocp.cost.cost_type = "LINEAR_LS"; ocp.cost.cost_type_e = "LINEAR_LS"
-ocp.cost.W = np.block([[s.Q, np.zeros((n, m))], [np.zeros((m, n)), s.R]])
-ocp.cost.W_e = d["terminal_scale"] * s.Q_f
-ocp.cost.Vx = np.vstack([np.eye(n), np.zeros((m, n))]); ocp.cost.Vu = np.vstack([np.zeros((n, m)), np.eye(m)])
-ocp.cost.Vx_e = np.eye(n)
 xr, ur, x0 = np.array(d["x_ref"]), np.array(d["u_ref"]), np.array(d["x0"])
-ocp.cost.yref = np.concatenate([xr, ur]); ocp.cost.yref_e = xr
-ocp.constraints.x0 = x0
-ocp.solver_options.qp_solver = "PARTIAL_CONDENSING_HPIPM"
-ocp.solver_options.hessian_approx = "GAUSS_NEWTON"
-ocp.solver_options.integrator_type = "ERK"
-ocp.solver_options.sim_method_num_stages = 4
-ocp.solver_options.sim_method_num_steps = 1
-ocp.solver_options.nlp_solver_type = "SQP_RTI"
-ocp.code_export_directory = d["dir"] + "/c_generated_code"
-solver = AcadosOcpSolver(ocp, json_file=d["dir"] + "/acados_ocp.json", verbose=False)
-for j in range(N + 1):
-    solver.set(j, "x", x0)
-for j in range(N):
-    solver.set(j, "u", ur)
+solver, s = rti_solver(d["spec"], d["name"], d["N"], d["T"], d["dir"], x0, xr, ur, d["terminal_scale"])
 plant = plant_integrator(s, d["Ts"])
 x = x0.copy(); errs = [float(np.max(np.abs(x - xr)))]; tot, status = [], []
 for k in range(d["steps"]):
@@ -186,7 +155,7 @@ json.dump({"time_tot": tot, "status": status, "errs": errs}, open(d["dir"] + "/r
 def acados_env(acados_dir: Path) -> dict:
     """examples/quadrotor_study.run_acados's environment, with this tree importable too."""
     env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(acados_dir), str(ROOT), str(ROOT / "examples"),
+    env["PYTHONPATH"] = os.pathsep.join([str(acados_dir), str(ROOT), str(ROOT / "examples"), str(BENCH),
                                          env.get("PYTHONPATH", "")])
     env["ACADOS_SOURCE_DIR"] = str(acados_dir / "install")
     env["ACADOS_PYTHON_INTERFACE_PATH"] = str(acados_dir / "acados_template")

@@ -84,45 +84,14 @@ def ours(spec: Path, duration: float, work: Path) -> dict:
 ACADOS_RUNNER = r'''
 import json, sys
 import numpy as np
-import casadi as ca
-from acados_template import AcadosOcp, AcadosOcpSolver, AcadosModel
-from gdnmpc_gen.spec import load_spec
-from gdnmpc_gen.validate.reference import System, plant_integrator, quiet_stderr
-sys.path.insert(0, sys.argv[2])
+from acados_ocp import rti_solver
+from gdnmpc_gen.validate.reference import plant_integrator, quiet_stderr
 from hexacopter_helix import reference
 d = json.load(open(sys.argv[1]))
-model = load_spec(d["spec"]).at()
-s = System.from_model(model)
-n, m, N, T, Ts = s.n, s.m, d["N"], d["T"], d["Ts"]
-u = ca.SX.sym("u", m)
-f = s.F + s.G @ u
-am = AcadosModel(); am.name = "hexacopter_helix_rti"; am.x = s.x; am.u = u
-am.f_expl_expr = f; am.xdot = ca.SX.sym("xdot", n); am.f_impl_expr = am.xdot - f
-ocp = AcadosOcp(); ocp.model = am
-ocp.dims.N = N
-ocp.solver_options.tf = T
-ocp.cost.cost_type = "LINEAR_LS"; ocp.cost.cost_type_e = "LINEAR_LS"
-ocp.cost.W = np.block([[s.Q, np.zeros((n, m))], [np.zeros((m, n)), s.R]])
-ocp.cost.W_e = s.Q_f
-ocp.cost.Vx = np.vstack([np.eye(n), np.zeros((m, n))]); ocp.cost.Vu = np.vstack([np.zeros((n, m)), np.eye(m)])
-ocp.cost.Vx_e = np.eye(n)
+N, T, Ts = d["N"], d["T"], d["Ts"]
 ur, x0 = np.array(d["u_ref"]), np.array(d["x0"], float)
-ocp.cost.yref = np.concatenate([reference(0.0), ur]); ocp.cost.yref_e = reference(T)
-ocp.constraints.x0 = x0
-if d["u_min"] is not None:
-    ocp.constraints.idxbu = np.arange(m); ocp.constraints.lbu = np.array(d["u_min"]); ocp.constraints.ubu = np.array(d["u_max"])
-ocp.solver_options.qp_solver = "PARTIAL_CONDENSING_HPIPM"
-ocp.solver_options.hessian_approx = "GAUSS_NEWTON"
-ocp.solver_options.integrator_type = "ERK"
-ocp.solver_options.sim_method_num_stages = 4
-ocp.solver_options.sim_method_num_steps = 1
-ocp.solver_options.nlp_solver_type = "SQP_RTI"
-ocp.code_export_directory = d["dir"] + "/c_generated_code"
-solver = AcadosOcpSolver(ocp, json_file=d["dir"] + "/acados_ocp.json", verbose=False)
-for j in range(N + 1):
-    solver.set(j, "x", x0)
-for j in range(N):
-    solver.set(j, "u", ur)
+solver, s = rti_solver(d["spec"], "hexacopter_helix_rti", N, T, d["dir"], x0, reference(0.0), ur,
+                       u_min=d["u_min"], u_max=d["u_max"])
 plant = plant_integrator(s, Ts)
 x = x0.copy(); xs, us, tot, status = [x.tolist()], [], [], []
 for k in range(d["steps"]):
@@ -157,7 +126,7 @@ def acados(acados_dir: Path, spec: Path, duration: float, work: Path, N: int = 5
            "x0": [float(v) for v in model.validation.initial_state]}
     (d / "config.json").write_text(json.dumps(cfg))
     (d / "runner.py").write_text(ACADOS_RUNNER)
-    peers.run([sys.executable, d / "runner.py", d / "config.json", ROOT / "bench"], cwd=d,
+    peers.run([sys.executable, d / "runner.py", d / "config.json"], cwd=d,
               env=peers.acados_env(acados_dir))
     res = json.loads((d / "result.json").read_text())
     xs, us = np.array(res["xs"]), np.array(res["us"])
