@@ -32,6 +32,20 @@ def grows(program: ir.Program) -> bool:
     return program.setting("cold_start") == "grow"
 
 
+def step_length(program: ir.Program) -> tuple:
+    """A step's sub-interval length hsub: sub_interval, or with cold_start: grow h_k = q h_(k-1)
+    + (1 - q) h_f from controller_init's 0 (h_k = h_f (1 - q^(k+1)), q = exp(-horizon_rate Ts));
+    both shootings' steps, committed by commit_length."""
+    if grows(program):
+        return (Assign("hsub", "c.hsub", Setting("grow_factor"), Setting("grow_plus")),)
+    return (Assign("hsub", Setting("sub_interval")),)
+
+
+def commit_length(program: ir.Program) -> tuple:
+    """c.hsub = the step's hsub, with the state the step commits (cold_start: grow only)."""
+    return (Assign("c.hsub", "hsub"),) if grows(program) else ()
+
+
 #: the field of a spec with state constraints (docs/constraints.md): max(0, h_i(x_meas)) of
 #: the step's measured state, after every step that commits
 VIOLATION_STATE = (Field(Var("violation", (), doc="max over the path constraints of max(0, h(x)) at the "
@@ -83,12 +97,11 @@ def multiplier_update(program: ir.Program) -> tuple:
     the exponential method of multipliers, one update per sample, warm-started in c.mult."""
     if not multiplied(program):
         return ()
-    h = Setting("sub_interval")
     if limited(program):
-        seg = (Assign("length", h), Invoke(BOX, ("xs", "ls", "rs", "c.u_ref", "ms", "length", *BOX_CONSTANTS, "usum")))
-    else:
-        seg = (Call("newton_series", ("xs", "ls", "rs", "c.u_ref", "ms", "a", "b", "cs")),
-               Horner("xs", "a", h), Horner("ls", "b", h))
+        seg = (Assign("length", "hsub"),
+               Invoke(BOX, ("xs", "ls", "rs", "c.u_ref", "ms", "length", *BOX_CONSTANTS, "usum")))
+    else:   # the shootings' own sub-interval, over the step's length (cold_start: grow shortens it)
+        seg = tuple(segment("rs", "c.u_ref", False, mult=("ms",), h="hsub"))
     # only after a converged step: an unconverged plan's nodes say nothing of the constraint
     # (from a start above the bound its h jumps, and the shifts with it)
     return (Assign("tol2", Setting("residual_tolerance"), Setting("residual_tolerance")),
@@ -627,12 +640,8 @@ def step_core(program: ir.Program) -> Procedure:
                # every iteration leaves coef, next those of cur: no shooting of the accepted point
                *iterations,
                Horner("u_new", "coef", Setting("sample_time"), mean=True))
-    # cold_start: grow: the sub-interval h_k = h_f (1 - q^(k+1)), q = exp(-horizon_rate Ts),
-    # as h_k = q h_(k-1) + (1 - q) h_f from controller_init's 0; committed with the step
-    length = ((Assign("hsub", "c.hsub", Setting("grow_factor"), Setting("grow_plus")),) if grows(program)
-              else (Assign("hsub", Setting("sub_interval")),))
     body = (
-        Copy("cur", "c.lam_next"), *length,
+        Copy("cur", "c.lam_next"), *step_length(program),
         Assign("r2", Const(0.0)), Assign("nits", Const(0.0)), Assign("nls", Const(0.0)),
         *reuse_flag(program),
         Row("r_end", "xr", Setting("intervals")),
@@ -640,7 +649,7 @@ def step_core(program: ir.Program) -> Procedure:
         If(Not(Finite(("cur", "u_new", "next", "r2", "coef"))), (Return(-2),)),
         Copy("c.lam", "cur"),
         Copy("c.lam_next", "next"),
-        *((Assign("c.hsub", "hsub"),) if grows(program) else ()),
+        *commit_length(program),
         *violation_ops(program),
         *multiplier_update(program),
         *commit_step(),

@@ -16,7 +16,7 @@ from .common import (M1, NU, NX, limited, subroutine)
 from .limits import _free_and_bound, newton_box_start
 from .newton import (BOX, BOX_CONSTANTS, BOX_TANGENT, COUNTERS, NEWTON_CODES, NORMAL, _by_name, _fill_nodes,
                      _limit_locals, box_procedure, commit_step, jacobian_rows, low_jacobian, normal_procedure,
-                     grows, reuse_flag, segment, violation_ops)
+                     commit_length, reuse_flag, segment, step_length, violation_ops)
 
 #: The sweep's scratch passed down from the step: its relations RM, rv, FM, fw ((N, NX^2)
 #: and (N, NX)) and its (NX, NX) blocks (the seeds of both halves, the kernel's copies and
@@ -462,12 +462,9 @@ def ms_step(program: ir.Program, preview: bool = False) -> Procedure:
     nodes = program.setting("nodes")
     w = _work
     xr = "x_ref" if preview else w("XR")
-    # cold_start: grow, as single shooting's step_core: h_k = q h_(k-1) + (1 - q) h_f
-    length = ((Assign("hsub", "c.hsub", Setting("grow_factor"), Setting("grow_plus")),) if grows(program)
-              else (Assign("hsub", Setting("sub_interval")),))
     body = (
         *(() if preview else _fill_nodes(program, "x_ref", w("XR"))),
-        *length,
+        *step_length(program),
         If(Flag("c.started"), (
             # warm start: every node shifted by Ts along its own segment; x_0 measured
             Copy(w("X"), "c.node_x"), Copy(w("L"), "c.node_lam"),
@@ -501,7 +498,7 @@ def ms_step(program: ir.Program, preview: bool = False) -> Procedure:
         Copy("c.node_x", w("TX")),
         Copy("c.node_lam", w("TL")),
         *violation_ops(program),
-        *((Assign("c.hsub", "hsub"),) if grows(program) else ()),
+        *commit_length(program),
         *commit_step(),
     )
     s = ir.Scope(ms_pool(program))
