@@ -55,3 +55,16 @@ def rti_solver(spec: str, name: str, N: int, T: float, out_dir: str, x0, x_ref, 
     for j in range(N):
         solver.set(j, "u", u_ref)
     return solver, s
+
+
+def rti_step(solver, plant, x):
+    """One closed-loop sample: x fixed as stage 0, one SQP-RTI solve, its first input held
+    over Ts on the plant: (status, u, time_tot in s, the next state)."""
+    from gdnmpc_gen.validate.reference import quiet_stderr
+    solver.set(0, "lbx", x)
+    solver.set(0, "ubx", x)
+    status = int(solver.solve())
+    u = np.asarray(solver.get(0, "u"), float)
+    tot = float(np.asarray(solver.get_stats("time_tot")).ravel()[0])
+    with quiet_stderr():
+        return status, u, tot, plant(x, u)

@@ -131,20 +131,16 @@ def ours_row(spec: Path, prob: dict, work: Path) -> dict:
 ACADOS_OCP_RUNNER = r'''
 import json, sys
 import numpy as np
-from acados_ocp import rti_solver
-from gdnmpc_gen.validate.reference import plant_integrator, quiet_stderr
+from acados_ocp import rti_solver, rti_step
+from gdnmpc_gen.validate.reference import plant_integrator
 d = json.load(open(sys.argv[1]))
 xr, ur, x0 = np.array(d["x_ref"]), np.array(d["u_ref"]), np.array(d["x0"])
 solver, s = rti_solver(d["spec"], d["name"], d["N"], d["T"], d["dir"], x0, xr, ur, d["terminal_scale"])
 plant = plant_integrator(s, d["Ts"])
 x = x0.copy(); errs = [float(np.max(np.abs(x - xr)))]; tot, status = [], []
 for k in range(d["steps"]):
-    solver.set(0, "lbx", x); solver.set(0, "ubx", x)
-    status.append(int(solver.solve()))
-    uk = np.asarray(solver.get(0, "u"), float)
-    tot.append(float(np.asarray(solver.get_stats("time_tot")).ravel()[0]))
-    with quiet_stderr():
-        x = plant(x, uk)
+    st, uk, t, x = rti_step(solver, plant, x)
+    status.append(st); tot.append(t)
     errs.append(float(np.max(np.abs(x - xr))))
     if not np.all(np.isfinite(x)):
         break

@@ -84,8 +84,8 @@ def ours(spec: Path, duration: float, work: Path) -> dict:
 ACADOS_RUNNER = r'''
 import json, sys
 import numpy as np
-from acados_ocp import rti_solver
-from gdnmpc_gen.validate.reference import plant_integrator, quiet_stderr
+from acados_ocp import rti_solver, rti_step
+from gdnmpc_gen.validate.reference import plant_integrator
 from hexacopter_helix import reference
 d = json.load(open(sys.argv[1]))
 N, T, Ts = d["N"], d["T"], d["Ts"]
@@ -99,12 +99,8 @@ for k in range(d["steps"]):
     for j in range(N):
         solver.set(j, "yref", np.concatenate([reference(t + j * T / N), ur]))
     solver.set(N, "yref", reference(t + T))
-    solver.set(0, "lbx", x); solver.set(0, "ubx", x)
-    status.append(int(solver.solve()))
-    uk = np.asarray(solver.get(0, "u"), float)
-    tot.append(float(np.asarray(solver.get_stats("time_tot")).ravel()[0]))
-    with quiet_stderr():
-        x = plant(x, uk)
+    st, uk, t, x = rti_step(solver, plant, x)
+    status.append(st); tot.append(t)
     xs.append(x.tolist()); us.append(uk.tolist())
     if not np.all(np.isfinite(x)):
         break
